@@ -1,0 +1,355 @@
+//! The command line: the contract of DESIGN.md §5. Names here are relied on
+//! by scripts; add, never rename.
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use std::path::PathBuf;
+
+/// Real-time shared-memory estimation server for incremental encoders.
+///
+/// Encoder counts for many axes arrive over iceoryx2 shared memory; a pinned
+/// real-time loop turns them into low-noise, low-lag position, speed and
+/// acceleration with the fixed-point Kalman filter of Bellini et al. (or the
+/// SDKF of Wang & Wan and the usual baselines) and publishes them back,
+/// recording latency histograms that prove every frame met its deadline.
+///
+/// Start with `encoder-estimator bench` (the whole pipeline on this machine),
+/// `encoder-estimator design` (the paper's gains) or
+/// `encoder-estimator evaluate` (the filters on a simulated encoder).
+#[derive(Debug, Parser)]
+#[command(name = "encoder-estimator", version, about, long_about)]
+pub struct Cli {
+    /// The command.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the estimation server (the real-time loop).
+    Serve(ServeArgs),
+    /// Publish simulated encoder counts, as a drive's fieldbus master would.
+    Source(SourceArgs),
+    /// Measure the whole pipeline (source → server → subscriber) against the raw iceoryx2 floor.
+    Bench(BenchArgs),
+    /// Design the SSLKF gains: pole placement or Riccati, fixed-point scaling and mantissas.
+    Design(DesignArgs),
+    /// Run filters on a simulated motion profile with exact encoder quantisation.
+    Evaluate(EvaluateArgs),
+    /// Print a running server's statistics once a second.
+    Monitor(MonitorArgs),
+    #[command(hide = true)]
+    /// Internal: the bench's subscriber and raw forwarder processes.
+    BenchChild(BenchChildArgs),
+}
+
+/// How the real-time loop waits for the next sample frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum WaitMode {
+    /// Busy-poll the subscriber: lowest latency, burns the core.
+    Spin,
+    /// Block on the samples-ready event (WaitSet): cheapest, one wake-up per frame (~30 µs on a VM).
+    Event,
+    /// Learn the frame phase, sleep until a margin before the next frame, then poll.
+    Hybrid,
+}
+
+/// Motion profile of a simulated axis.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ProfileName {
+    /// Constant speed `--speed-rpm`.
+    Constant,
+    /// Constant acceleration `--accel` from rest.
+    Ramp,
+    /// Accelerate at `--accel` to `--speed-rpm`, hold, decelerate to rest.
+    Trapezoid,
+    /// Speed `--speed-rpm` × sin(2π `--freq-hz` t).
+    Sine,
+    /// Speed steps from 0 to `--speed-rpm` at a quarter of the run.
+    Step,
+}
+
+/// Flags shared by everything that talks to a server instance.
+#[derive(Debug, Clone, Args)]
+pub struct InstanceArgs {
+    /// Server instance: services are `encoder-estimator/<INSTANCE>/...`.
+    #[arg(long, default_value = "default")]
+    pub instance: String,
+}
+
+/// `serve`.
+#[derive(Debug, Clone, Args)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    pub instance: InstanceArgs,
+    /// Number of axes of the paper's drive (8192 counts/rev, T = 150 µs, sslkf) when no --config is given.
+    #[arg(long, default_value_t = 8)]
+    pub axes: usize,
+    /// Per-axis configuration (TOML); see the README's "Configuration".
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Filter spec for every axis when no --config is given (e.g. `sslkf:p0=800`).
+    #[arg(long, default_value = "sslkf")]
+    pub filter: String,
+    /// Sampling period in µs when no --config is given.
+    #[arg(long, default_value_t = 150.0)]
+    pub period_us: f64,
+    /// How the loop waits for frames.
+    #[arg(long, value_enum, default_value_t = WaitMode::Hybrid)]
+    pub wait: WaitMode,
+    /// CPU to pin the real-time thread to (default: the last core).
+    #[arg(long)]
+    pub cpu: Option<usize>,
+    /// SCHED_FIFO priority (1..=99, cyclictest's -p); 0 keeps SCHED_OTHER.
+    #[arg(long, default_value_t = 80)]
+    pub priority: i32,
+    /// Deadline in µs for publish − sample time (default: the period).
+    #[arg(long)]
+    pub budget_us: Option<f64>,
+    /// Periods without input before every axis is flagged STALE.
+    #[arg(long, default_value_t = 3)]
+    pub stale_periods: u32,
+    /// Write e2e/compute/wakeup .hgrm, latency.hlog and summary.json here at exit.
+    #[arg(long)]
+    pub hist_dir: Option<PathBuf>,
+    /// Stop after this many input frames.
+    #[arg(long)]
+    pub frames: Option<u64>,
+    /// Stop after this many seconds.
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Print the exit summary as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `source`.
+#[derive(Debug, Clone, Args)]
+pub struct SourceArgs {
+    #[command(flatten)]
+    pub instance: InstanceArgs,
+    /// Number of axes to publish.
+    #[arg(long, default_value_t = 8)]
+    pub axes: usize,
+    /// Publishing period, µs.
+    #[arg(long, default_value_t = 150.0)]
+    pub period_us: f64,
+    /// Motion profile of every axis (axis i runs at (1 + i/axes) × the speed).
+    #[arg(long, value_enum, default_value_t = ProfileName::Sine)]
+    pub profile: ProfileName,
+    /// Peak speed, r/min.
+    #[arg(long, default_value_t = 600.0)]
+    pub speed_rpm: f64,
+    /// Acceleration for ramp and trapezoid, rad/s².
+    #[arg(long, default_value_t = 1000.0)]
+    pub accel: f64,
+    /// Frequency of the sine profile, Hz.
+    #[arg(long, default_value_t = 1.0)]
+    pub freq_hz: f64,
+    /// Encoder counts per revolution.
+    #[arg(long, default_value_t = 8192)]
+    pub counts_per_rev: u32,
+    /// Publish ă = ff × the true acceleration.
+    #[arg(long, default_value_t = 0.0)]
+    pub ff: f64,
+    /// Stop after this many frames (default: run until SIGINT/SIGTERM).
+    #[arg(long)]
+    pub frames: Option<u64>,
+    /// CPU to pin to.
+    #[arg(long)]
+    pub cpu: Option<usize>,
+    /// SCHED_FIFO priority (0 keeps SCHED_OTHER).
+    #[arg(long, default_value_t = 0)]
+    pub priority: i32,
+    /// Sequence number of the first frame.
+    #[arg(long, default_value_t = 1)]
+    pub first_sequence: u64,
+    /// Publish back to back without sleeping (soak and throughput tests).
+    #[arg(long)]
+    pub no_pacing: bool,
+    /// Print a JSON summary at exit.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `bench`.
+#[derive(Debug, Clone, Args)]
+pub struct BenchArgs {
+    /// Frames per wait mode (default: ~30 s at 150 µs).
+    #[arg(long, default_value_t = 200_000)]
+    pub frames: u64,
+    /// Sampling period, µs.
+    #[arg(long, default_value_t = 150.0)]
+    pub period_us: f64,
+    /// Axes per frame.
+    #[arg(long, default_value_t = 64)]
+    pub axes: usize,
+    /// Wait modes to measure (comma-separated; default all three).
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [WaitMode::Spin, WaitMode::Hybrid, WaitMode::Event])]
+    pub wait: Vec<WaitMode>,
+    /// Filter spec the server runs.
+    #[arg(long, default_value = "sslkf")]
+    pub filter: String,
+    /// Deadline, µs (default: the period).
+    #[arg(long)]
+    pub budget_us: Option<f64>,
+    /// Keep every histogram (.hgrm, .hlog, summary.json) here.
+    #[arg(long)]
+    pub hist_dir: Option<PathBuf>,
+    /// Draw the latency percentile distributions of server and floor to this PNG.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Skip the raw iceoryx2 floor measurement.
+    #[arg(long)]
+    pub no_floor: bool,
+    /// Soak: run for this many seconds per mode instead of --frames.
+    #[arg(long)]
+    pub soak: Option<f64>,
+    /// One JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `bench-child` (internal).
+#[derive(Debug, Clone, Args)]
+pub struct BenchChildArgs {
+    /// Role: `subscriber` or `forwarder`.
+    #[arg(long)]
+    pub role: String,
+    #[command(flatten)]
+    pub instance: InstanceArgs,
+    /// Wait mode.
+    #[arg(long, value_enum, default_value_t = WaitMode::Spin)]
+    pub wait: WaitMode,
+    /// Frames to expect.
+    #[arg(long)]
+    pub frames: u64,
+    /// Axes.
+    #[arg(long)]
+    pub axes: usize,
+    /// Period, µs.
+    #[arg(long, default_value_t = 150.0)]
+    pub period_us: f64,
+    /// CPU to pin to.
+    #[arg(long)]
+    pub cpu: Option<usize>,
+    /// Output directory for the measured histogram.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// `design`.
+#[derive(Debug, Clone, Args)]
+pub struct DesignArgs {
+    /// Sampling period T, µs.
+    #[arg(long, default_value_t = 150.0)]
+    pub period_us: f64,
+    /// Real pole p0, rad/s.
+    #[arg(long, default_value_t = 1000.0)]
+    pub p0: f64,
+    /// Modulus w of the complex pole pair, rad/s.
+    #[arg(long, default_value_t = 1000.0)]
+    pub w: f64,
+    /// Angle φ of the complex pole pair, degrees (0 < φ < 90).
+    #[arg(long, default_value_t = 40.0)]
+    pub phi_deg: f64,
+    /// Encoder counts per revolution.
+    #[arg(long, default_value_t = 8192)]
+    pub counts_per_rev: u32,
+    /// Largest speed, r/min (sets kω, eq. 16).
+    #[arg(long, default_value_t = 6000.0)]
+    pub omega_max_rpm: f64,
+    /// Largest acceleration, rad/s² (sets ka, eq. 18).
+    #[arg(long, default_value_t = 50_000.0)]
+    pub accel_max: f64,
+    /// Riccati design: process noise Q[0,0], rad². Any --q-* or --r selects the Riccati design.
+    #[arg(long)]
+    pub q_theta: Option<f64>,
+    /// Riccati design: Q[1,1], (rad/s)².
+    #[arg(long)]
+    pub q_omega: Option<f64>,
+    /// Riccati design: Q[2,2], (rad/s²)².
+    #[arg(long)]
+    pub q_eps: Option<f64>,
+    /// Riccati design: measurement noise variance r, rad².
+    #[arg(long)]
+    pub r: Option<f64>,
+    /// One JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `evaluate`.
+#[derive(Debug, Clone, Args)]
+#[command(after_long_help = EVALUATE_METRICS)]
+pub struct EvaluateArgs {
+    /// Motion profile.
+    #[arg(long, value_enum, default_value_t = ProfileName::Ramp)]
+    pub profile: ProfileName,
+    /// Speed (constant, trapezoid plateau, sine amplitude, step height), r/min.
+    #[arg(long, default_value_t = 600.0)]
+    pub speed_rpm: f64,
+    /// Acceleration for ramp and trapezoid, rad/s².
+    #[arg(long, default_value_t = 1000.0)]
+    pub accel: f64,
+    /// Frequency of the sine profile, Hz.
+    #[arg(long, default_value_t = 1.0)]
+    pub freq_hz: f64,
+    /// Number of samples (overrides --duration-ms).
+    #[arg(long)]
+    pub samples: Option<u64>,
+    /// Duration of the run, ms.
+    #[arg(long, default_value_t = 100.0)]
+    pub duration_ms: f64,
+    /// Encoder counts per revolution.
+    #[arg(long, default_value_t = 8192)]
+    pub counts_per_rev: u32,
+    /// Sampling period, µs.
+    #[arg(long, default_value_t = 150.0)]
+    pub period_us: f64,
+    /// Largest speed of the drive, r/min (SSLKF scaling; the profile must stay below it).
+    #[arg(long, default_value_t = 6000.0)]
+    pub omega_max_rpm: f64,
+    /// Largest acceleration of the drive, rad/s².
+    #[arg(long, default_value_t = 50_000.0)]
+    pub accel_max: f64,
+    /// Filter specs, comma-separated (repeatable). Default: the papers' comparison.
+    #[arg(long)]
+    pub filters: Vec<String>,
+    /// Write one row per sample (`-` for stdout).
+    #[arg(long)]
+    pub csv: Option<PathBuf>,
+    /// Draw speed and acceleration against time to this PNG.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// One JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Metric definitions shown by `evaluate --help`.
+pub const EVALUATE_METRICS: &str = "\
+Metrics (SI units):
+  velocity_rms_error      RMS of (estimated − true) speed over the run, rad/s
+  velocity_max_error      largest |estimated − true| speed, rad/s
+  lag_s                   the time shift (whole periods, ≥ 0) of the true speed that
+                          minimises the RMS speed error, s
+  velocity_noise_rms      RMS of the speed error after removing that lag, rad/s
+  acceleration_rms_error  RMS of (estimated − true) acceleration, rad/s²
+The first 10 % of the run (at least 20 samples) is excluded as the filters' start-up.";
+
+/// `monitor`.
+#[derive(Debug, Clone, Args)]
+pub struct MonitorArgs {
+    #[command(flatten)]
+    pub instance: InstanceArgs,
+    /// Stop after this many lines.
+    #[arg(long)]
+    pub count: Option<u64>,
+    /// Give up when no stats arrive within this many seconds.
+    #[arg(long, default_value_t = 3.0)]
+    pub timeout: f64,
+    /// One JSON object per line.
+    #[arg(long)]
+    pub json: bool,
+}

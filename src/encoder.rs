@@ -1,0 +1,1 @@
+//! Motion profiles and exact encoder quantisation. TODO(issue 2).

@@ -1,0 +1,140 @@
+//! The estimators: fixed-point SSLKF (Bellini et al.), its f64 reference,
+//! the adaptive SDKF with PLL acceleration (Wang & Wan), and the baselines.
+//!
+//! Every filter follows one shape: a configuration value designed off the hot
+//! path, per-axis state stored structure-of-arrays, and one
+//! [`BatchEstimator::step`] call that advances every axis of a frame by one
+//! sampling period. Nothing here allocates after construction.
+#![forbid(unsafe_code)]
+
+pub mod baseline;
+pub mod sdkf;
+pub mod spec;
+pub mod sslkf;
+pub mod sslkf_f64;
+
+pub use crate::ipc::abi::AxisEstimate;
+pub use spec::{FilterKind, FilterSpec, SpecError};
+
+use core::f64::consts::TAU;
+
+/// The physical description of an axis that every filter needs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AxisConfig {
+    /// Quadrature counts per mechanical revolution (any value ≥ 1, not only powers of two).
+    pub counts_per_rev: u32,
+    /// Sampling period T, s.
+    pub period_s: f64,
+    /// Largest speed the axis can reach, rad/s (sets the SSLKF speed scaling and the count-jump limit).
+    pub omega_max: f64,
+    /// Largest acceleration, rad/s² (sets the SSLKF acceleration scaling).
+    pub accel_max: f64,
+}
+
+impl AxisConfig {
+    /// The paper's drive (Bellini §5): 8192 counts/rev, T = 150 µs, 6000 r/min, 50 000 rad/s².
+    pub const PAPER_DRIVE: AxisConfig = AxisConfig {
+        counts_per_rev: 8192,
+        period_s: 150e-6,
+        omega_max: 6000.0 * TAU / 60.0,
+        accel_max: 50_000.0,
+    };
+
+    /// Radians per count.
+    pub fn rad_per_count(&self) -> f64 {
+        TAU / f64::from(self.counts_per_rev)
+    }
+}
+
+impl Default for AxisConfig {
+    fn default() -> Self {
+        Self::PAPER_DRIVE
+    }
+}
+
+/// A bank of identical filters, one per axis, stepped together.
+///
+/// Protocol: construct, call [`reset_axis`](Self::reset_axis) for every axis
+/// with its first count, then call [`step`](Self::step) once per sampling
+/// period with the new counts. Implementations never panic on any input
+/// values (counts wrap, accelerations are finite by contract but
+/// non-finite values must not poison other axes) and never allocate in
+/// `step`, `reset_axis` or `write`.
+pub trait BatchEstimator: Send {
+    /// Number of axes in the bank.
+    fn axes(&self) -> usize;
+
+    /// Re-initialise one axis at raw count `count`: position from the count,
+    /// speed and acceleration zero.
+    fn reset_axis(&mut self, axis: usize, count: i32);
+
+    /// Advance every axis by `periods` sampling periods (`periods >= 1`; more
+    /// than one means frames were lost: predict through the missing ones, then
+    /// update with these counts). `counts` and `expected_accel` (ă, rad/s²)
+    /// have [`axes`](Self::axes) elements. Filters without an ă input ignore it.
+    fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32);
+
+    /// Write every axis's current estimate into `out` (`axes()` elements):
+    /// position (rad, unwrapped), velocity (rad/s), acceleration (rad/s²) and
+    /// the status bits the filter itself knows (`SATURATED`); other bits zero.
+    fn write(&self, out: &mut [AxisEstimate]);
+}
+
+/// Unwraps raw i32 quadrature counts into a 64-bit running total, per axis.
+///
+/// Differences are taken wrapping, so a counter that wraps at ±2^31 is
+/// followed exactly as long as fewer than 2^31 counts pass between two
+/// samples.
+#[derive(Debug, Clone, Default)]
+pub struct CountUnwrapper {
+    last: Vec<i32>,
+    total: Vec<i64>,
+}
+
+impl CountUnwrapper {
+    /// `axes` axes, all at count 0.
+    pub fn new(axes: usize) -> Self {
+        Self {
+            last: vec![0; axes],
+            total: vec![0; axes],
+        }
+    }
+
+    /// Restart one axis: its total becomes `count` (sign-extended).
+    pub fn reset(&mut self, axis: usize, count: i32) {
+        self.last[axis] = count;
+        self.total[axis] = i64::from(count);
+    }
+
+    /// Take a new raw count; returns the wrapping difference to the previous one.
+    #[inline]
+    pub fn update(&mut self, axis: usize, count: i32) -> i32 {
+        let delta = count.wrapping_sub(self.last[axis]);
+        self.last[axis] = count;
+        self.total[axis] = self.total[axis].wrapping_add(i64::from(delta));
+        delta
+    }
+
+    /// The unwrapped total of one axis.
+    #[inline]
+    pub fn total(&self, axis: usize) -> i64 {
+        self.total[axis]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn count_unwrapper_follows_i32_wrap() {
+        let mut sut = CountUnwrapper::new(1);
+        sut.reset(0, i32::MAX - 1);
+        assert_eq!(sut.update(0, i32::MAX), 1);
+        assert_eq!(sut.update(0, i32::MIN), 1);
+        assert_eq!(sut.update(0, i32::MIN + 5), 5);
+        assert_eq!(sut.total(0), i64::from(i32::MAX) + 7);
+        assert_eq!(sut.update(0, i32::MAX), -6);
+        assert_eq!(sut.total(0), i64::from(i32::MAX) + 1);
+    }
+}

@@ -1,0 +1,563 @@
+//! Filter specifications: `name[:key=value[,key=value...]]`, as written on the
+//! command line (`--filters`) and in the server's axis configuration.
+//!
+//! The text as given is kept: it names the filter's CSV columns and JSON
+//! entry. Parsing validates every value, so building a filter from a parsed
+//! spec only fails for reasons of design (an unstable pole choice, a speed
+//! range that does not fit the fixed-point scaling).
+
+use super::{AxisConfig, BatchEstimator, baseline, sdkf, sslkf, sslkf_f64};
+use core::fmt;
+
+/// Parameters of the SSLKF design, fixed point or f64.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SslkfParams {
+    /// Real pole p0 of the continuous prototype, rad/s (Bellini §3).
+    pub p0: f64,
+    /// Modulus w of the complex pole pair, rad/s.
+    pub w: f64,
+    /// Angle φ of the complex pole pair, degrees, in (0, 90).
+    pub phi_deg: f64,
+    /// When set, the gain comes from the (Q, r) Riccati design instead of pole placement.
+    pub riccati: Option<RiccatiParams>,
+}
+
+impl Default for SslkfParams {
+    /// The paper's choice: p0 = w = 1000 rad/s, φ = 40°.
+    fn default() -> Self {
+        Self {
+            p0: 1000.0,
+            w: 1000.0,
+            phi_deg: 40.0,
+            riccati: None,
+        }
+    }
+}
+
+/// The "usual" Kalman design: diagonal process noise Q and measurement noise r.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RiccatiParams {
+    /// Q\[0,0\], rad².
+    pub q_theta: f64,
+    /// Q\[1,1\], (rad/s)².
+    pub q_omega: f64,
+    /// Q\[2,2\], (rad/s²)².
+    pub q_eps: f64,
+    /// Measurement noise variance r, rad².
+    pub r: f64,
+}
+
+/// How the SDKF's process noise Q is obtained (Wang & Wan).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SdkfQ {
+    /// Eq. 7: Q = λ²T²Γ²·exp(−γω²).
+    AdaptiveExp,
+    /// Eq. 8: Q = λ²T²Γ² / (1 + γω²).
+    AdaptiveRational,
+    /// A constant Q (`qc`).
+    Const,
+}
+
+/// Parameters of the SDKF with PLL acceleration (Wang & Wan eqs. 1–11).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SdkfParams {
+    /// Q mode.
+    pub q: SdkfQ,
+    /// Q when `q` is `Const` (the paper's Fig. 2b: 10).
+    pub q_const: f64,
+    /// Measurement noise variance R; `None`: computed by eqs. 3–4.
+    pub r: Option<f64>,
+    /// λ of eqs. 7–8 (paper: 10).
+    pub lambda: f64,
+    /// γ of eqs. 7–8 (paper: 1).
+    pub gamma: f64,
+    /// Correction factor δ of eq. 3 (paper: within ±0.2; default 0).
+    pub delta: f64,
+    /// Rated speed n_N of eq. 4, r/min (paper: 3000).
+    pub rated_rpm: f64,
+    /// PLL proportional gain k_p of eqs. 9–11 (paper: 0.9).
+    pub kp: f64,
+    /// PLL integral gain k_i (paper: 0.5).
+    pub ki: f64,
+    /// Low-pass time constant τ of eq. 10, s (paper: 100 µs).
+    pub tau_s: f64,
+}
+
+impl Default for SdkfParams {
+    /// The paper's values: adaptive Q by eq. 7, λ = 10, γ = 1, R by eq. 3, kp = 0.9, ki = 0.5, τ = 100 µs.
+    fn default() -> Self {
+        Self {
+            q: SdkfQ::AdaptiveExp,
+            q_const: 10.0,
+            r: None,
+            lambda: 10.0,
+            gamma: 1.0,
+            delta: 0.0,
+            rated_rpm: 3000.0,
+            kp: 0.9,
+            ki: 0.5,
+            tau_s: 100e-6,
+        }
+    }
+}
+
+/// Which filter, with its parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum FilterKind {
+    /// `sslkf`: Bellini's SSLKF in 16/32-bit fixed point.
+    Sslkf(SslkfParams),
+    /// `sslkf-f64`: the same filter in f64 (the reference).
+    SslkfF64(SslkfParams),
+    /// `sdkf`: Wang & Wan's SDKF with adaptive Q and PLL acceleration.
+    Sdkf(SdkfParams),
+    /// `m-method`: count difference per period; acceleration by difference.
+    MMethod,
+    /// `iir:tau=N`: first-order low-pass of the M-method speed, time constant N periods.
+    Iir {
+        /// Time constant, in sampling periods (> 0).
+        tau_periods: f64,
+    },
+    /// `pll:bw=B`: second-order tracking PLL, kp = 2·B, ki = B² (B in rad/s).
+    Pll {
+        /// Bandwidth, rad/s (> 0).
+        bw: f64,
+    },
+}
+
+/// A parsed filter specification.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FilterSpec {
+    /// The spec as the user wrote it (names the CSV columns and JSON entry).
+    pub text: String,
+    /// The filter and its parameters.
+    pub kind: FilterKind,
+    /// Feed-forward fraction for simulations: ă = ff × the true acceleration (`evaluate` only).
+    pub ff: f64,
+}
+
+/// Why a filter spec was refused.
+#[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
+pub enum SpecError {
+    /// The spec was empty.
+    Empty,
+    /// The name is not one of the known filters.
+    UnknownFilter(String),
+    /// A `key=value` item had no `=`.
+    Malformed {
+        /// The spec.
+        spec: String,
+        /// The offending item.
+        item: String,
+    },
+    /// The key is not a parameter of this filter.
+    UnknownKey {
+        /// The filter name.
+        filter: String,
+        /// The key.
+        key: String,
+        /// The keys this filter accepts.
+        allowed: &'static str,
+    },
+    /// The value did not parse or is out of range.
+    BadValue {
+        /// The filter name.
+        filter: String,
+        /// The key.
+        key: String,
+        /// The value given.
+        value: String,
+        /// What is expected.
+        expected: &'static str,
+    },
+    /// The gain design failed.
+    Design(String),
+}
+
+impl fmt::Display for SpecError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Empty => write!(f, "empty filter spec"),
+            Self::UnknownFilter(name) => write!(
+                f,
+                "unknown filter `{name}` (known: {})",
+                FilterSpec::KNOWN_NAMES.join(", ")
+            ),
+            Self::Malformed { spec, item } => {
+                write!(
+                    f,
+                    "malformed filter spec `{spec}`: `{item}` is not key=value"
+                )
+            }
+            Self::UnknownKey {
+                filter,
+                key,
+                allowed,
+            } => write!(
+                f,
+                "filter `{filter}` has no parameter `{key}` (parameters: {allowed})"
+            ),
+            Self::BadValue {
+                filter,
+                key,
+                value,
+                expected,
+            } => write!(
+                f,
+                "filter `{filter}`: {key}={value} is invalid: expected {expected}"
+            ),
+            Self::Design(msg) => write!(f, "gain design failed: {msg}"),
+        }
+    }
+}
+
+impl std::error::Error for SpecError {}
+
+impl FilterSpec {
+    /// The filter names this parser knows.
+    pub const KNOWN_NAMES: [&'static str; 6] =
+        ["sslkf", "sslkf-f64", "sdkf", "m-method", "iir", "pll"];
+
+    /// The comparison of the two papers: `sslkf`, `sslkf:ff=0.5`, `sslkf-f64`,
+    /// `sdkf`, `m-method`, `iir:tau=2`, `iir:tau=5`, `pll:bw=1000`.
+    pub const DEFAULT_SET: &'static str =
+        "sslkf,sslkf:ff=0.5,sslkf-f64,sdkf,m-method,iir:tau=2,iir:tau=5,pll:bw=1000";
+
+    /// Parse one spec, `name[:key=value[,key=value | :key=value]...]`.
+    ///
+    /// ```
+    /// use encoder_estimator::filter::{FilterKind, FilterSpec};
+    /// let spec = FilterSpec::parse("iir:tau=5").unwrap();
+    /// assert_eq!(spec.kind, FilterKind::Iir { tau_periods: 5.0 });
+    /// assert_eq!(spec.text, "iir:tau=5");
+    /// ```
+    pub fn parse(text: &str) -> Result<Self, SpecError> {
+        let text = text.trim();
+        if text.is_empty() {
+            return Err(SpecError::Empty);
+        }
+        let (name, rest) = match text.split_once(':') {
+            Some((n, r)) => (n.trim(), Some(r)),
+            None => (text, None),
+        };
+        let mut items: Vec<(&str, &str)> = Vec::new();
+        if let Some(rest) = rest {
+            for item in rest.split([':', ',']) {
+                let item = item.trim();
+                let Some((k, v)) = item.split_once('=') else {
+                    return Err(SpecError::Malformed {
+                        spec: text.to_owned(),
+                        item: item.to_owned(),
+                    });
+                };
+                items.push((k.trim(), v.trim()));
+            }
+        }
+        let mut ff = 0.0;
+        let kind = match name {
+            "sslkf" | "sslkf-f64" => {
+                let mut p = SslkfParams::default();
+                let mut ric = [None::<f64>; 4];
+                const KEYS: &str = "p0, w, phi (degrees), ff, or q_theta, q_omega, q_eps, r for the Riccati design";
+                for &(k, v) in &items {
+                    match k {
+                        "p0" => p.p0 = positive(name, k, v)?,
+                        "w" => p.w = positive(name, k, v)?,
+                        "phi" => p.phi_deg = in_open_range(name, k, v, 0.0, 90.0)?,
+                        "ff" => ff = finite(name, k, v)?,
+                        "q_theta" => ric[0] = Some(non_negative(name, k, v)?),
+                        "q_omega" => ric[1] = Some(non_negative(name, k, v)?),
+                        "q_eps" => ric[2] = Some(non_negative(name, k, v)?),
+                        "r" => ric[3] = Some(positive(name, k, v)?),
+                        _ => return Err(unknown_key(name, k, KEYS)),
+                    }
+                }
+                if ric.iter().any(Option::is_some) {
+                    p.riccati = Some(RiccatiParams {
+                        q_theta: ric[0].unwrap_or(0.0),
+                        q_omega: ric[1].unwrap_or(0.0),
+                        q_eps: ric[2].unwrap_or(0.0),
+                        r: ric[3].unwrap_or(1.0),
+                    });
+                }
+                if name == "sslkf" {
+                    FilterKind::Sslkf(p)
+                } else {
+                    FilterKind::SslkfF64(p)
+                }
+            }
+            "sdkf" => {
+                let mut p = SdkfParams::default();
+                const KEYS: &str = "q (adaptive-exp|adaptive-rational|const), qc, r, lambda, gamma, delta, rated_rpm, kp, ki, tau (s)";
+                for &(k, v) in &items {
+                    match k {
+                        "q" => {
+                            p.q = match v {
+                                "adaptive-exp" | "adaptive" | "exp" => SdkfQ::AdaptiveExp,
+                                "adaptive-rational" | "rational" => SdkfQ::AdaptiveRational,
+                                "const" => SdkfQ::Const,
+                                _ => {
+                                    return Err(bad_value(
+                                        name,
+                                        k,
+                                        v,
+                                        "adaptive-exp, adaptive-rational or const",
+                                    ));
+                                }
+                            }
+                        }
+                        "qc" => p.q_const = non_negative(name, k, v)?,
+                        "r" => p.r = Some(positive(name, k, v)?),
+                        "lambda" => p.lambda = non_negative(name, k, v)?,
+                        "gamma" => p.gamma = non_negative(name, k, v)?,
+                        "delta" => p.delta = in_open_range(name, k, v, -1.0, 1.0)?,
+                        "rated_rpm" => p.rated_rpm = positive(name, k, v)?,
+                        "kp" => p.kp = non_negative(name, k, v)?,
+                        "ki" => p.ki = non_negative(name, k, v)?,
+                        "tau" => p.tau_s = non_negative(name, k, v)?,
+                        _ => return Err(unknown_key(name, k, KEYS)),
+                    }
+                }
+                FilterKind::Sdkf(p)
+            }
+            "m-method" => {
+                if let Some(&(k, _)) = items.first() {
+                    return Err(unknown_key(name, k, "none"));
+                }
+                FilterKind::MMethod
+            }
+            "iir" => {
+                let mut tau = None;
+                for &(k, v) in &items {
+                    match k {
+                        "tau" => tau = Some(positive(name, k, v)?),
+                        _ => return Err(unknown_key(name, k, "tau (periods)")),
+                    }
+                }
+                FilterKind::Iir {
+                    tau_periods: tau.unwrap_or(2.0),
+                }
+            }
+            "pll" => {
+                let mut bw = None;
+                for &(k, v) in &items {
+                    match k {
+                        "bw" => bw = Some(positive(name, k, v)?),
+                        _ => return Err(unknown_key(name, k, "bw (rad/s)")),
+                    }
+                }
+                FilterKind::Pll {
+                    bw: bw.unwrap_or(1000.0),
+                }
+            }
+            other => return Err(SpecError::UnknownFilter(other.to_owned())),
+        };
+        Ok(Self {
+            text: text.to_owned(),
+            kind,
+            ff,
+        })
+    }
+
+    /// Parse a comma-separated list of specs. A comma starts a new spec when
+    /// the item after it is not a bare `key=value`, so
+    /// `sslkf:p0=900,w=900,iir:tau=2` is two specs.
+    pub fn parse_list(text: &str) -> Result<Vec<Self>, SpecError> {
+        let mut groups: Vec<String> = Vec::new();
+        for item in text.split(',') {
+            let item = item.trim();
+            let continues = !item.contains(':') && item.contains('=') && !groups.is_empty();
+            if continues {
+                let last = groups.last_mut().expect("non-empty checked");
+                last.push(',');
+                last.push_str(item);
+            } else {
+                groups.push(item.to_owned());
+            }
+        }
+        groups.iter().map(|g| Self::parse(g)).collect()
+    }
+
+    /// Build a bank of `axes` filters of this kind for the given axis.
+    pub fn build(
+        &self,
+        axis: &AxisConfig,
+        axes: usize,
+    ) -> Result<Box<dyn BatchEstimator>, SpecError> {
+        let design = |e: crate::design::DesignError| SpecError::Design(e.to_string());
+        Ok(match &self.kind {
+            FilterKind::Sslkf(p) => {
+                Box::new(sslkf::SslkfBank::from_params(p, axis, axes).map_err(design)?)
+            }
+            FilterKind::SslkfF64(p) => {
+                Box::new(sslkf_f64::SslkfF64Bank::from_params(p, axis, axes).map_err(design)?)
+            }
+            FilterKind::Sdkf(p) => Box::new(sdkf::SdkfBank::new(p, axis, axes)),
+            FilterKind::MMethod => Box::new(baseline::MMethodBank::new(axis, axes)),
+            FilterKind::Iir { tau_periods } => {
+                Box::new(baseline::IirBank::new(*tau_periods, axis, axes))
+            }
+            FilterKind::Pll { bw } => Box::new(baseline::PllBank::new(*bw, axis, axes)),
+        })
+    }
+
+    /// Whether this filter uses the expected-acceleration input ă.
+    pub fn uses_expected_accel(&self) -> bool {
+        matches!(self.kind, FilterKind::Sslkf(_) | FilterKind::SslkfF64(_))
+    }
+}
+
+fn number(filter: &str, key: &str, value: &str, expected: &'static str) -> Result<f64, SpecError> {
+    value
+        .parse::<f64>()
+        .ok()
+        .filter(|x| x.is_finite())
+        .ok_or_else(|| bad_value(filter, key, value, expected))
+}
+
+fn finite(filter: &str, key: &str, value: &str) -> Result<f64, SpecError> {
+    number(filter, key, value, "a finite number")
+}
+
+fn positive(filter: &str, key: &str, value: &str) -> Result<f64, SpecError> {
+    let x = number(filter, key, value, "a number > 0")?;
+    if x > 0.0 {
+        Ok(x)
+    } else {
+        Err(bad_value(filter, key, value, "a number > 0"))
+    }
+}
+
+fn non_negative(filter: &str, key: &str, value: &str) -> Result<f64, SpecError> {
+    let x = number(filter, key, value, "a number >= 0")?;
+    if x >= 0.0 {
+        Ok(x)
+    } else {
+        Err(bad_value(filter, key, value, "a number >= 0"))
+    }
+}
+
+fn in_open_range(filter: &str, key: &str, value: &str, lo: f64, hi: f64) -> Result<f64, SpecError> {
+    let x = number(filter, key, value, "a number in the open range")?;
+    if x > lo && x < hi {
+        Ok(x)
+    } else {
+        Err(SpecError::BadValue {
+            filter: filter.to_owned(),
+            key: key.to_owned(),
+            value: value.to_owned(),
+            expected: if lo == 0.0 {
+                "a number strictly between 0 and 90"
+            } else {
+                "a number strictly between -1 and 1"
+            },
+        })
+    }
+}
+
+fn bad_value(filter: &str, key: &str, value: &str, expected: &'static str) -> SpecError {
+    SpecError::BadValue {
+        filter: filter.to_owned(),
+        key: key.to_owned(),
+        value: value.to_owned(),
+        expected,
+    }
+}
+
+fn unknown_key(filter: &str, key: &str, allowed: &'static str) -> SpecError {
+    SpecError::UnknownKey {
+        filter: filter.to_owned(),
+        key: key.to_owned(),
+        allowed,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parse_defaults_are_the_papers() {
+        let sut = FilterSpec::parse("sslkf").unwrap();
+        assert_eq!(sut.kind, FilterKind::Sslkf(SslkfParams::default()));
+        assert_eq!(sut.ff, 0.0);
+        let sut = FilterSpec::parse("sdkf").unwrap();
+        assert_eq!(sut.kind, FilterKind::Sdkf(SdkfParams::default()));
+    }
+
+    #[test]
+    fn parse_keys_with_colons_or_commas_works() {
+        let a = FilterSpec::parse("sslkf:p0=900:w=800:phi=50:ff=0.5").unwrap();
+        let b = FilterSpec::parse("sslkf:p0=900,w=800,phi=50,ff=0.5").unwrap();
+        assert_eq!(a.kind, b.kind);
+        assert_eq!(a.ff, 0.5);
+        let FilterKind::Sslkf(p) = a.kind else {
+            panic!("wrong kind")
+        };
+        assert_eq!((p.p0, p.w, p.phi_deg), (900.0, 800.0, 50.0));
+    }
+
+    #[test]
+    fn parse_list_splits_specs_not_parameters() {
+        let sut = FilterSpec::parse_list("sslkf:p0=900,w=900,iir:tau=2,m-method").unwrap();
+        let texts: Vec<&str> = sut.iter().map(|s| s.text.as_str()).collect();
+        assert_eq!(texts, ["sslkf:p0=900,w=900", "iir:tau=2", "m-method"]);
+    }
+
+    #[test]
+    fn parse_default_set_works() {
+        let sut = FilterSpec::parse_list(FilterSpec::DEFAULT_SET).unwrap();
+        assert_eq!(sut.len(), 8);
+    }
+
+    #[test]
+    fn parse_riccati_keys_select_the_riccati_design() {
+        let sut = FilterSpec::parse("sslkf-f64:q_eps=1e6,r=1e-6").unwrap();
+        let FilterKind::SslkfF64(p) = sut.kind else {
+            panic!("wrong kind")
+        };
+        let r = p.riccati.unwrap();
+        assert_eq!((r.q_theta, r.q_eps, r.r), (0.0, 1e6, 1e-6));
+    }
+
+    #[test]
+    fn parse_unknown_filter_fails() {
+        assert!(matches!(
+            FilterSpec::parse("kalman"),
+            Err(SpecError::UnknownFilter(_))
+        ));
+    }
+
+    #[test]
+    fn parse_malformed_item_fails() {
+        assert!(matches!(
+            FilterSpec::parse("iir:tau"),
+            Err(SpecError::Malformed { .. })
+        ));
+    }
+
+    #[test]
+    fn parse_unknown_key_fails() {
+        assert!(matches!(
+            FilterSpec::parse("pll:tau=3"),
+            Err(SpecError::UnknownKey { .. })
+        ));
+    }
+
+    #[test]
+    fn parse_bad_values_fail() {
+        for bad in [
+            "iir:tau=0",
+            "iir:tau=-1",
+            "pll:bw=nan",
+            "sslkf:phi=90",
+            "sslkf:p0=x",
+            "sdkf:q=fast",
+        ] {
+            assert!(
+                matches!(FilterSpec::parse(bad), Err(SpecError::BadValue { .. })),
+                "{bad} should fail"
+            );
+        }
+    }
+}

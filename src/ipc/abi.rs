@@ -1,0 +1,297 @@
+//! The wire ABI: every type that crosses shared memory, its flag bits and its
+//! language-neutral type name.
+//!
+//! Layout is `#[repr(C)]`, little-endian (the machine's), with explicit
+//! reserved fields so that no padding is implicit. The layout is frozen for
+//! [`ABI_VERSION`]; any change bumps the version *and* the type names, so an
+//! old client fails at open time with `IncompatibleTypes` instead of reading
+//! garbage. Tests at the bottom of this file pin every size and offset, and
+//! `include/encoder_estimator.h` mirrors it for C and C++.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Version of this wire layout. Carried in every header and in the type names.
+pub const ABI_VERSION: u32 = 1;
+
+/// Type name of [`SampleHeader`] as iceoryx2 sees it (other languages must use the same string).
+pub const SAMPLE_HEADER_TYPE_NAME: &str = "EncoderEstimator.SampleHeader.v1";
+/// Type name of [`AxisSample`].
+pub const AXIS_SAMPLE_TYPE_NAME: &str = "EncoderEstimator.AxisSample.v1";
+/// Type name of [`EstimateHeader`].
+pub const ESTIMATE_HEADER_TYPE_NAME: &str = "EncoderEstimator.EstimateHeader.v1";
+/// Type name of [`AxisEstimate`].
+pub const AXIS_ESTIMATE_TYPE_NAME: &str = "EncoderEstimator.AxisEstimate.v1";
+/// Type name of [`LoopStats`].
+pub const LOOP_STATS_TYPE_NAME: &str = "EncoderEstimator.LoopStats.v1";
+
+/// Bits of [`SampleHeader::flags`].
+pub mod sample_flags {
+    /// Re-initialise every axis from this frame's counts (after a homing, a fault reset, ...).
+    pub const RESET: u32 = 1 << 0;
+}
+
+/// Bits of [`EstimateHeader::flags`].
+pub mod frame_flags {
+    /// `publish_time_ns - sample_time_ns` exceeded the server's budget.
+    pub const LATE: u32 = 1 << 0;
+    /// One or more input frames were missing before this one; the filters predicted through them.
+    pub const GAP: u32 = 1 << 1;
+    /// The filters were re-initialised at this frame (RESET flag, sequence went backwards, first frame).
+    pub const REINIT: u32 = 1 << 2;
+    /// No input arrived for the stale limit: this frame is a hold, not a measurement update.
+    pub const STALE: u32 = 1 << 3;
+    /// The newest input frame was rejected (wrong axis count, short slice, wrong ABI version);
+    /// the estimates are the last good ones.
+    pub const REJECTED: u32 = 1 << 4;
+}
+
+/// Bits of [`AxisEstimate::status`].
+pub mod axis_status {
+    /// No fresh count for this axis for the stale limit (source gone or frames rejected).
+    pub const STALE: u32 = 1 << 0;
+    /// The count moved further in one period than the axis's ωmax allows; the axis was re-initialised.
+    pub const COUNT_JUMP: u32 = 1 << 1;
+    /// A fixed-point state hit its range limit (speed or acceleration beyond ωmax / amax).
+    pub const SATURATED: u32 = 1 << 2;
+    /// The expected acceleration was NaN, infinite or beyond amax; it was replaced by 0 or clamped.
+    pub const INVALID_INPUT: u32 = 1 << 3;
+    /// This axis was predicted through missing frames before this update.
+    pub const GAP: u32 = 1 << 4;
+    /// This axis was (re-)initialised at this frame: speed and acceleration restart from 0.
+    pub const REINIT: u32 = 1 << 5;
+}
+
+/// User header of the `samples` service: one per frame, written by the encoder source.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("EncoderEstimator.SampleHeader.v1")]
+#[repr(C)]
+pub struct SampleHeader {
+    /// +1 per frame. A gap means lost frames; equal means a duplicate; smaller means a restart.
+    pub sequence: u64,
+    /// CLOCK_MONOTONIC, ns, when the counts were latched.
+    pub sample_time_ns: u64,
+    /// Number of valid [`AxisSample`]s in the slice.
+    pub axis_count: u32,
+    /// [`sample_flags`] bits.
+    pub flags: u32,
+    /// Must be [`ABI_VERSION`].
+    pub abi_version: u32,
+    /// Zero.
+    pub reserved: u32,
+}
+
+/// One axis of a sample frame.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("EncoderEstimator.AxisSample.v1")]
+#[repr(C)]
+pub struct AxisSample {
+    /// Raw accumulated quadrature count; wraps at i32 (differences are taken wrapping).
+    pub count: i32,
+    /// Expected acceleration ă in rad/s² for the period ending at this sample (0.0 when unknown).
+    pub expected_accel: f32,
+}
+
+/// User header of the `estimates` service: one per published frame, written by the server.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("EncoderEstimator.EstimateHeader.v1")]
+#[repr(C)]
+pub struct EstimateHeader {
+    /// `sequence` of the input frame these estimates answer.
+    pub sequence: u64,
+    /// `sample_time_ns` of that input frame.
+    pub sample_time_ns: u64,
+    /// CLOCK_MONOTONIC, ns, when the server took the input frame.
+    pub receive_time_ns: u64,
+    /// CLOCK_MONOTONIC, ns, just before the estimates were sent.
+    pub publish_time_ns: u64,
+    /// +1 per published frame since this server started (resets when the server restarts).
+    pub output_sequence: u64,
+    /// Receive → publish, ns.
+    pub compute_ns: u32,
+    /// [`frame_flags`] bits.
+    pub flags: u32,
+    /// Number of valid [`AxisEstimate`]s in the slice.
+    pub axis_count: u32,
+    /// [`ABI_VERSION`] of the server.
+    pub abi_version: u32,
+}
+
+/// One axis of an estimate frame.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("EncoderEstimator.AxisEstimate.v1")]
+#[repr(C)]
+pub struct AxisEstimate {
+    /// Unwrapped multi-turn position, rad.
+    pub position: f64,
+    /// Speed, rad/s.
+    pub velocity: f32,
+    /// Acceleration ε̂ + ă, rad/s².
+    pub acceleration: f32,
+    /// [`axis_status`] bits.
+    pub status: u32,
+    /// Zero.
+    pub reserved: u32,
+}
+
+/// Payload of the `stats` service, published by the server once a second.
+///
+/// Counters are totals since the server started; latency figures cover the
+/// last interval (`interval_frames` frames), in ns.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("EncoderEstimator.LoopStats.v1")]
+#[repr(C)]
+pub struct LoopStats {
+    /// [`ABI_VERSION`] of the server.
+    pub abi_version: u32,
+    /// Axes served.
+    pub axis_count: u32,
+    /// Deadline, ns.
+    pub budget_ns: u64,
+    /// ns since the server started.
+    pub uptime_ns: u64,
+    /// Input frames processed (accepted).
+    pub frames: u64,
+    /// Estimate frames published.
+    pub published: u64,
+    /// Frames whose e2e latency exceeded the budget.
+    pub misses: u64,
+    /// Input frames lost, from sequence gaps.
+    pub lost: u64,
+    /// Duplicate input frames ignored.
+    pub duplicates: u64,
+    /// Input frames rejected (axis count, slice length, ABI version).
+    pub rejected: u64,
+    /// Sequence went backwards (source restarted): re-initialisations.
+    pub restarts: u64,
+    /// Axis updates flagged COUNT_JUMP.
+    pub count_jumps: u64,
+    /// Axis updates flagged INVALID_INPUT.
+    pub invalid_inputs: u64,
+    /// Times the input went stale.
+    pub stale_events: u64,
+    /// Frames in the last interval.
+    pub interval_frames: u64,
+    /// e2e (publish − sample time) over the last interval: p50, p99, p99.9, max.
+    pub e2e_p50_ns: u64,
+    /// See `e2e_p50_ns`.
+    pub e2e_p99_ns: u64,
+    /// See `e2e_p50_ns`.
+    pub e2e_p999_ns: u64,
+    /// See `e2e_p50_ns`.
+    pub e2e_max_ns: u64,
+    /// compute (receive → publish) over the last interval: p50, p99, p99.9, max.
+    pub compute_p50_ns: u64,
+    /// See `compute_p50_ns`.
+    pub compute_p99_ns: u64,
+    /// See `compute_p50_ns`.
+    pub compute_p999_ns: u64,
+    /// See `compute_p50_ns`.
+    pub compute_max_ns: u64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use core::mem::{align_of, offset_of, size_of};
+
+    #[test]
+    fn sample_header_layout_is_frozen() {
+        assert_eq!(size_of::<SampleHeader>(), 32);
+        assert_eq!(align_of::<SampleHeader>(), 8);
+        assert_eq!(offset_of!(SampleHeader, sequence), 0);
+        assert_eq!(offset_of!(SampleHeader, sample_time_ns), 8);
+        assert_eq!(offset_of!(SampleHeader, axis_count), 16);
+        assert_eq!(offset_of!(SampleHeader, flags), 20);
+        assert_eq!(offset_of!(SampleHeader, abi_version), 24);
+        assert_eq!(offset_of!(SampleHeader, reserved), 28);
+    }
+
+    #[test]
+    fn axis_sample_layout_is_frozen() {
+        assert_eq!(size_of::<AxisSample>(), 8);
+        assert_eq!(align_of::<AxisSample>(), 4);
+        assert_eq!(offset_of!(AxisSample, count), 0);
+        assert_eq!(offset_of!(AxisSample, expected_accel), 4);
+    }
+
+    #[test]
+    fn estimate_header_layout_is_frozen() {
+        assert_eq!(size_of::<EstimateHeader>(), 56);
+        assert_eq!(align_of::<EstimateHeader>(), 8);
+        assert_eq!(offset_of!(EstimateHeader, sequence), 0);
+        assert_eq!(offset_of!(EstimateHeader, sample_time_ns), 8);
+        assert_eq!(offset_of!(EstimateHeader, receive_time_ns), 16);
+        assert_eq!(offset_of!(EstimateHeader, publish_time_ns), 24);
+        assert_eq!(offset_of!(EstimateHeader, output_sequence), 32);
+        assert_eq!(offset_of!(EstimateHeader, compute_ns), 40);
+        assert_eq!(offset_of!(EstimateHeader, flags), 44);
+        assert_eq!(offset_of!(EstimateHeader, axis_count), 48);
+        assert_eq!(offset_of!(EstimateHeader, abi_version), 52);
+    }
+
+    #[test]
+    fn axis_estimate_layout_is_frozen() {
+        assert_eq!(size_of::<AxisEstimate>(), 24);
+        assert_eq!(align_of::<AxisEstimate>(), 8);
+        assert_eq!(offset_of!(AxisEstimate, position), 0);
+        assert_eq!(offset_of!(AxisEstimate, velocity), 8);
+        assert_eq!(offset_of!(AxisEstimate, acceleration), 12);
+        assert_eq!(offset_of!(AxisEstimate, status), 16);
+        assert_eq!(offset_of!(AxisEstimate, reserved), 20);
+    }
+
+    #[test]
+    fn loop_stats_layout_is_frozen() {
+        assert_eq!(size_of::<LoopStats>(), 8 + 8 * 22);
+        assert_eq!(align_of::<LoopStats>(), 8);
+        assert_eq!(offset_of!(LoopStats, abi_version), 0);
+        assert_eq!(offset_of!(LoopStats, axis_count), 4);
+        assert_eq!(offset_of!(LoopStats, budget_ns), 8);
+        assert_eq!(offset_of!(LoopStats, uptime_ns), 16);
+        assert_eq!(offset_of!(LoopStats, frames), 24);
+        assert_eq!(offset_of!(LoopStats, published), 32);
+        assert_eq!(offset_of!(LoopStats, misses), 40);
+        assert_eq!(offset_of!(LoopStats, lost), 48);
+        assert_eq!(offset_of!(LoopStats, duplicates), 56);
+        assert_eq!(offset_of!(LoopStats, rejected), 64);
+        assert_eq!(offset_of!(LoopStats, restarts), 72);
+        assert_eq!(offset_of!(LoopStats, count_jumps), 80);
+        assert_eq!(offset_of!(LoopStats, invalid_inputs), 88);
+        assert_eq!(offset_of!(LoopStats, stale_events), 96);
+        assert_eq!(offset_of!(LoopStats, interval_frames), 104);
+        assert_eq!(offset_of!(LoopStats, e2e_p50_ns), 112);
+        assert_eq!(offset_of!(LoopStats, e2e_p99_ns), 120);
+        assert_eq!(offset_of!(LoopStats, e2e_p999_ns), 128);
+        assert_eq!(offset_of!(LoopStats, e2e_max_ns), 136);
+        assert_eq!(offset_of!(LoopStats, compute_p50_ns), 144);
+        assert_eq!(offset_of!(LoopStats, compute_p99_ns), 152);
+        assert_eq!(offset_of!(LoopStats, compute_p999_ns), 160);
+        assert_eq!(offset_of!(LoopStats, compute_max_ns), 168);
+    }
+
+    #[test]
+    fn type_name_constants_match_the_derives() {
+        // SAFETY: `type_name` only returns the string given to `#[type_name]`; the
+        // `unsafe` marks the layout promise of the trait, which this file's
+        // layout tests pin down.
+        let names = unsafe {
+            [
+                <SampleHeader as ZeroCopySend>::type_name(),
+                <AxisSample as ZeroCopySend>::type_name(),
+                <EstimateHeader as ZeroCopySend>::type_name(),
+                <AxisEstimate as ZeroCopySend>::type_name(),
+                <LoopStats as ZeroCopySend>::type_name(),
+            ]
+        };
+        assert_eq!(
+            names,
+            [
+                SAMPLE_HEADER_TYPE_NAME,
+                AXIS_SAMPLE_TYPE_NAME,
+                ESTIMATE_HEADER_TYPE_NAME,
+                AXIS_ESTIMATE_TYPE_NAME,
+                LOOP_STATS_TYPE_NAME,
+            ]
+        );
+    }
+}

@@ -1,0 +1,1 @@
+//! Client library (sources and consumers). TODO(issue 4).

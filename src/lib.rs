@@ -1,0 +1,28 @@
+//! # encoder-estimator
+//!
+//! A real-time shared-memory estimation server for low-resolution incremental
+//! encoders. Motion-control processes publish raw quadrature counts for many
+//! axes every sampling period over zero-copy iceoryx2 publish-subscribe; a
+//! pinned real-time loop runs batched fixed-point filters — the steady-state
+//! Kalman filter of Bellini et al. with pole-placement gains and power-of-two
+//! scaling, the adaptive-noise single-dimensional Kalman filter with PLL
+//! acceleration of Wang & Wan, and the baselines they are compared with — and
+//! publishes position, speed and acceleration back through shared memory,
+//! recording HDR latency histograms that prove every frame met its deadline.
+//!
+//! Tour:
+//! - [`filter`]: the estimators (no `unsafe`, no allocation in `step`);
+//! - [`design`]: gain design (pole placement, Riccati) and fixed-point scaling;
+//! - [`encoder`]: motion profiles and exact encoder quantisation;
+//! - [`ipc`]: the wire ABI and the client library;
+//! - [`rt`]: the real-time loop, scheduling, clocks;
+//! - [`metrics`]: latency histograms, deadline accounting, export.
+#![warn(missing_docs, missing_debug_implementations, unreachable_pub)]
+#![deny(unsafe_op_in_unsafe_fn)]
+
+pub mod design;
+pub mod encoder;
+pub mod filter;
+pub mod ipc;
+pub mod metrics;
+pub mod rt;

@@ -1,0 +1,1 @@
+//! Latency histograms, deadline accounting, export. TODO(issue 5).
