@@ -1,1 +1,333 @@
-//! Motion profiles and exact encoder quantisation. TODO(issue 2).
+//! Motion profiles and the exact quantisation of an incremental encoder.
+//!
+//! A profile gives the true angle θ(t), speed ω(t) and acceleration α(t) in
+//! closed form; the encoder reports `floor(θ(kT) · cpr / 2π)` at each sample
+//! instant kT (Wang & Wan eq. 2). Time is computed as `k · T` for every
+//! sample, never accumulated, and a count that lands within 10⁻⁹ (relative) of
+//! an encoder edge is taken as on the edge, so that floating-point rounding
+//! cannot turn an exact 8 into 7.999… (which would shift Wang & Wan's Table 1).
+
+use core::f64::consts::TAU;
+
+/// True motion at one instant.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct MotionState {
+    /// Angle, rad.
+    pub theta: f64,
+    /// Speed, rad/s.
+    pub omega: f64,
+    /// Acceleration, rad/s².
+    pub alpha: f64,
+}
+
+/// A motion profile, starting at θ = 0 at t = 0.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Profile {
+    /// Constant speed ω (rad/s).
+    Constant {
+        /// Speed, rad/s.
+        omega: f64,
+    },
+    /// Constant acceleration from rest.
+    Ramp {
+        /// Acceleration, rad/s².
+        accel: f64,
+    },
+    /// Accelerate at `accel` to `omega`, hold for `hold_s`, decelerate at `accel` to rest, stay.
+    Trapezoid {
+        /// Acceleration magnitude, rad/s² (> 0).
+        accel: f64,
+        /// Plateau speed, rad/s.
+        omega: f64,
+        /// Plateau duration, s.
+        hold_s: f64,
+    },
+    /// ω(t) = `omega_amp` · sin(2π `freq_hz` t).
+    Sine {
+        /// Speed amplitude, rad/s.
+        omega_amp: f64,
+        /// Frequency, Hz (> 0).
+        freq_hz: f64,
+    },
+    /// ω = 0 before `t_step`, `omega` after (α is reported as 0: the impulse is not sampled).
+    Step {
+        /// Speed after the step, rad/s.
+        omega: f64,
+        /// Time of the step, s.
+        t_step: f64,
+    },
+    /// Piecewise-constant acceleration: speed moves linearly from `omega0`
+    /// to `omega1` between `t0` and `t1` (Wang & Wan's 96 → 420 r/min run).
+    SpeedChange {
+        /// Initial speed, rad/s.
+        omega0: f64,
+        /// Final speed, rad/s.
+        omega1: f64,
+        /// Start of the change, s.
+        t0: f64,
+        /// End of the change, s (> t0).
+        t1: f64,
+    },
+}
+
+impl Profile {
+    /// The true motion at time `t` (s, ≥ 0).
+    pub fn state(&self, t: f64) -> MotionState {
+        match *self {
+            Profile::Constant { omega } => MotionState {
+                theta: omega * t,
+                omega,
+                alpha: 0.0,
+            },
+            Profile::Ramp { accel } => MotionState {
+                theta: 0.5 * accel * t * t,
+                omega: accel * t,
+                alpha: accel,
+            },
+            Profile::Trapezoid {
+                accel,
+                omega,
+                hold_s,
+            } => {
+                let a = accel.abs() * omega.signum();
+                let t1 = if accel == 0.0 { 0.0 } else { (omega / a).abs() };
+                let th1 = 0.5 * a * t1 * t1;
+                let t2 = t1 + hold_s.max(0.0);
+                let th2 = th1 + omega * (t2 - t1);
+                let t3 = t2 + t1;
+                if t < t1 {
+                    MotionState {
+                        theta: 0.5 * a * t * t,
+                        omega: a * t,
+                        alpha: a,
+                    }
+                } else if t < t2 {
+                    MotionState {
+                        theta: th1 + omega * (t - t1),
+                        omega,
+                        alpha: 0.0,
+                    }
+                } else if t < t3 {
+                    let d = t - t2;
+                    MotionState {
+                        theta: th2 + omega * d - 0.5 * a * d * d,
+                        omega: omega - a * d,
+                        alpha: -a,
+                    }
+                } else {
+                    MotionState {
+                        theta: th2 + 0.5 * omega * t1,
+                        omega: 0.0,
+                        alpha: 0.0,
+                    }
+                }
+            }
+            Profile::Sine { omega_amp, freq_hz } => {
+                let w = TAU * freq_hz;
+                MotionState {
+                    theta: omega_amp * (1.0 - (w * t).cos()) / w,
+                    omega: omega_amp * (w * t).sin(),
+                    alpha: omega_amp * w * (w * t).cos(),
+                }
+            }
+            Profile::Step { omega, t_step } => MotionState {
+                theta: omega * (t - t_step).max(0.0),
+                omega: if t >= t_step { omega } else { 0.0 },
+                alpha: 0.0,
+            },
+            Profile::SpeedChange {
+                omega0,
+                omega1,
+                t0,
+                t1,
+            } => {
+                let a = (omega1 - omega0) / (t1 - t0);
+                if t < t0 {
+                    MotionState {
+                        theta: omega0 * t,
+                        omega: omega0,
+                        alpha: 0.0,
+                    }
+                } else if t < t1 {
+                    let d = t - t0;
+                    MotionState {
+                        theta: omega0 * t + 0.5 * a * d * d,
+                        omega: omega0 + a * d,
+                        alpha: a,
+                    }
+                } else {
+                    let d = t1 - t0;
+                    MotionState {
+                        theta: omega0 * t1 + 0.5 * a * d * d + omega1 * (t - t1),
+                        omega: omega1,
+                        alpha: 0.0,
+                    }
+                }
+            }
+        }
+    }
+
+    /// The largest |ω| the profile reaches in `[0, duration_s]` (sampled finely for the sine).
+    pub fn max_speed(&self, duration_s: f64) -> f64 {
+        match *self {
+            Profile::Constant { omega } => omega.abs(),
+            Profile::Ramp { accel } => (accel * duration_s).abs(),
+            Profile::Trapezoid { accel, omega, .. } => omega.abs().min(accel.abs() * duration_s),
+            Profile::Sine { omega_amp, freq_hz } => {
+                if duration_s * freq_hz >= 0.25 {
+                    omega_amp.abs()
+                } else {
+                    (omega_amp * (TAU * freq_hz * duration_s).sin()).abs()
+                }
+            }
+            Profile::Step { omega, t_step } => {
+                if duration_s >= t_step {
+                    omega.abs()
+                } else {
+                    0.0
+                }
+            }
+            Profile::SpeedChange { omega0, omega1, .. } => omega0.abs().max(omega1.abs()),
+        }
+    }
+}
+
+/// Quantise an angle to the encoder count: `floor(θ · cpr / 2π)`, with values
+/// within 10⁻⁹ (relative) of an edge taken as on it.
+///
+/// ```
+/// use encoder_estimator::encoder::quantise;
+/// // 96 r/min, 10000 counts/rev, t = 500 µs: exactly 8 counts, not 7.
+/// let theta = 96.0 / 60.0 * core::f64::consts::TAU * 500e-6;
+/// assert_eq!(quantise(theta, 10_000), 8);
+/// ```
+pub fn quantise(theta: f64, counts_per_rev: u32) -> i64 {
+    let x = theta / TAU * f64::from(counts_per_rev);
+    let nearest = x.round();
+    if (x - nearest).abs() <= 1e-9 * nearest.abs().max(1.0) {
+        nearest as i64
+    } else {
+        x.floor() as i64
+    }
+}
+
+/// One sample of a simulated encoder.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sample {
+    /// Sample index (0 is the initial instant).
+    pub k: u64,
+    /// Time kT, s.
+    pub t: f64,
+    /// True motion at kT.
+    pub truth: MotionState,
+    /// Accumulated count at kT (unwrapped; the wire carries it as a wrapping i32).
+    pub count: i64,
+}
+
+/// A simulated encoder following a profile, sampled every `period_s`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Simulation {
+    /// The motion.
+    pub profile: Profile,
+    /// Counts per revolution.
+    pub counts_per_rev: u32,
+    /// Sampling period, s.
+    pub period_s: f64,
+}
+
+impl Simulation {
+    /// Sample `k` (time `k · period_s`).
+    pub fn sample(&self, k: u64) -> Sample {
+        let t = k as f64 * self.period_s;
+        let truth = self.profile.state(t);
+        Sample {
+            k,
+            t,
+            truth,
+            count: quantise(truth.theta, self.counts_per_rev),
+        }
+    }
+
+    /// Samples `0..=n`.
+    pub fn samples(&self, n: u64) -> impl Iterator<Item = Sample> + '_ {
+        (0..=n).map(move |k| self.sample(k))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Wang & Wan, Table 1: 96 r/min, 2500 lines × 4, T = 100 µs.
+    #[test]
+    fn table1_counts_are_exact() {
+        let sut = Simulation {
+            profile: Profile::Constant {
+                omega: 96.0 * TAU / 60.0,
+            },
+            counts_per_rev: 10_000,
+            period_s: 100e-6,
+        };
+        let counts: Vec<i64> = (1..=10).map(|k| sut.sample(k).count).collect();
+        assert_eq!(counts, [1, 3, 4, 6, 8, 9, 11, 12, 14, 16]);
+    }
+
+    #[test]
+    fn profiles_are_consistent_derivatives() {
+        // θ' = ω and ω' = α, checked by central differences away from phase edges.
+        let profiles = [
+            Profile::Constant { omega: 3.0 },
+            Profile::Ramp { accel: 1000.0 },
+            Profile::Trapezoid {
+                accel: 1000.0,
+                omega: 100.0,
+                hold_s: 0.05,
+            },
+            Profile::Sine {
+                omega_amp: 62.8,
+                freq_hz: 1.0,
+            },
+            Profile::SpeedChange {
+                omega0: 10.0,
+                omega1: 44.0,
+                t0: 0.01,
+                t1: 0.05,
+            },
+        ];
+        let h = 1e-6;
+        for p in profiles {
+            for t in [0.003, 0.037, 0.07, 0.121, 0.2] {
+                let d_theta = (p.state(t + h).theta - p.state(t - h).theta) / (2.0 * h);
+                let d_omega = (p.state(t + h).omega - p.state(t - h).omega) / (2.0 * h);
+                let s = p.state(t);
+                assert!(
+                    (d_theta - s.omega).abs() < 1e-4 * (1.0 + s.omega.abs()),
+                    "{p:?} at {t}"
+                );
+                assert!(
+                    (d_omega - s.alpha).abs() < 1e-3 * (1.0 + s.alpha.abs()),
+                    "{p:?} at {t}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn trapezoid_returns_to_rest() {
+        let sut = Profile::Trapezoid {
+            accel: 1000.0,
+            omega: 100.0,
+            hold_s: 0.1,
+        };
+        let end = sut.state(1.0);
+        assert_eq!(end.omega, 0.0);
+        // 2 × ½·a·t1² + ω·hold with t1 = 0.1 s.
+        assert!((end.theta - (10.0 + 10.0)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn quantise_floors_below_an_edge() {
+        assert_eq!(quantise(TAU * 0.99995 / 10_000.0, 10_000), 0);
+        assert_eq!(quantise(-TAU * 0.5 / 10_000.0, 10_000), -1);
+    }
+}
