@@ -20,6 +20,7 @@
 #![warn(missing_docs, missing_debug_implementations, unreachable_pub)]
 #![deny(unsafe_op_in_unsafe_fn)]
 
+pub mod config;
 pub mod design;
 pub mod encoder;
 pub mod filter;

@@ -1,1 +1,9 @@
-//! The real-time loop. TODO(issue 5).
+//! The real-time side: clocks, scheduling and pinning, frame processing, and
+//! the server loop.
+
+pub mod alloc;
+pub mod clock;
+pub mod frame;
+pub mod sched;
+pub mod server;
+pub mod signals;

@@ -1,0 +1,337 @@
+//! Frame processing: the part of the real-time loop that turns one received
+//! sample frame into one estimate frame. Pure (no IPC, no clock, no
+//! allocation after construction), so that it can be tested and fuzzed with
+//! arbitrary bytes a client could send.
+//!
+//! Checks, in order: ABI version, axis count equal to the configuration,
+//! slice length equal to the header, then the sequence number: a duplicate is
+//! ignored, a gap of k frames is predicted through (k extra prediction steps,
+//! flagged GAP), a backwards jump or the RESET flag re-initialises every
+//! axis. Per axis: a non-finite or out-of-range ă is replaced (0 or clamped)
+//! and flagged INVALID_INPUT; a count that moved further than ωmax allows in
+//! the elapsed periods re-initialises that axis only (COUNT_JUMP).
+#![forbid(unsafe_code)]
+
+use crate::filter::{AxisConfig, BatchEstimator, FilterSpec, SpecError};
+use crate::ipc::abi::{
+    ABI_VERSION, AxisEstimate, AxisSample, SampleHeader, axis_status, frame_flags, sample_flags,
+};
+use core::f64::consts::TAU;
+
+/// Largest gap (in frames) that is predicted through; a longer one re-initialises.
+pub const MAX_GAP_FRAMES: u64 = 1000;
+
+/// One axis as the server runs it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AxisSetup {
+    /// Name (for messages and summaries).
+    pub name: String,
+    /// The encoder and drive limits.
+    pub axis: AxisConfig,
+    /// The filter.
+    pub filter: FilterSpec,
+}
+
+/// Why a frame was rejected.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rejection {
+    /// `abi_version` is not [`ABI_VERSION`].
+    AbiVersion(u32),
+    /// `axis_count` differs from the configuration.
+    AxisCount(u32),
+    /// The slice length differs from `axis_count`.
+    SliceLength(usize),
+}
+
+/// What [`FrameProcessor::process`] did with a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    /// Estimates updated; publish them with these [`frame_flags`].
+    Updated {
+        /// Frame flags for the estimate header.
+        flags: u32,
+    },
+    /// Same sequence as the last accepted frame: nothing to publish.
+    Duplicate,
+    /// Frame refused; the held estimates may be published with `REJECTED`.
+    Rejected(Rejection),
+}
+
+/// Running totals of what the processor saw (the stats service carries them).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FrameCounters {
+    /// Frames accepted and stepped.
+    pub frames: u64,
+    /// Frames missing from sequence gaps.
+    pub lost: u64,
+    /// Duplicate frames ignored.
+    pub duplicates: u64,
+    /// Frames rejected.
+    pub rejected: u64,
+    /// Backwards sequence jumps (source restarts), RESET flags and over-long gaps.
+    pub restarts: u64,
+    /// Axis updates flagged COUNT_JUMP.
+    pub count_jumps: u64,
+    /// Axis updates flagged INVALID_INPUT.
+    pub invalid_inputs: u64,
+    /// Times the input went stale.
+    pub stale_events: u64,
+}
+
+#[derive(Debug)]
+struct Bank {
+    filter: Box<dyn BatchEstimator>,
+    /// Axis index of each bank slot.
+    axes: Vec<usize>,
+    counts: Vec<i32>,
+    accel: Vec<f32>,
+    out: Vec<AxisEstimate>,
+}
+
+impl core::fmt::Debug for dyn BatchEstimator {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "BatchEstimator({} axes)", self.axes())
+    }
+}
+
+/// Steps every axis of a frame through its filter bank.
+///
+/// Axes with the same filter spec and axis configuration share one bank, so
+/// a uniform server runs one batched call per frame.
+#[derive(Debug)]
+pub struct FrameProcessor {
+    banks: Vec<Bank>,
+    /// (bank, slot) of each axis.
+    slot_of: Vec<(usize, usize)>,
+    /// Largest plausible |Δcount| per period, per axis.
+    max_step: Vec<i64>,
+    accel_max: Vec<f32>,
+    last_count: Vec<i32>,
+    /// Per-axis status bits of the current frame.
+    status: Vec<u32>,
+    estimates: Vec<AxisEstimate>,
+    last_sequence: Option<u64>,
+    stale: bool,
+    counters: FrameCounters,
+}
+
+impl FrameProcessor {
+    /// Build the banks for `axes` (designs every filter; an error names the axis).
+    pub fn new(axes: &[AxisSetup]) -> Result<Self, (String, SpecError)> {
+        let mut banks: Vec<Bank> = Vec::new();
+        let mut keys: Vec<(FilterSpec, AxisConfig)> = Vec::new();
+        let mut slot_of = Vec::with_capacity(axes.len());
+        for (i, a) in axes.iter().enumerate() {
+            let key = (a.filter.clone(), a.axis);
+            let b = match keys.iter().position(|k| *k == key) {
+                Some(b) => b,
+                None => {
+                    keys.push(key);
+                    banks.push(Bank {
+                        filter: Box::new(Placeholder),
+                        axes: Vec::new(),
+                        counts: Vec::new(),
+                        accel: Vec::new(),
+                        out: Vec::new(),
+                    });
+                    banks.len() - 1
+                }
+            };
+            slot_of.push((b, banks[b].axes.len()));
+            banks[b].axes.push(i);
+        }
+        for (bank, (spec, axis)) in banks.iter_mut().zip(&keys) {
+            let n = bank.axes.len();
+            let first = &axes[bank.axes[0]];
+            bank.filter = spec.build(axis, n).map_err(|e| (first.name.clone(), e))?;
+            bank.counts = vec![0; n];
+            bank.accel = vec![0.0; n];
+            bank.out = vec![AxisEstimate::default(); n];
+        }
+        let max_step = axes
+            .iter()
+            .map(|a| {
+                let per_period =
+                    a.axis.omega_max * a.axis.period_s / TAU * f64::from(a.axis.counts_per_rev);
+                // 1.5× ωmax plus two counts of quantisation: what a healthy encoder cannot exceed.
+                (1.5 * per_period).ceil().min(1e15) as i64 + 2
+            })
+            .collect();
+        let n = axes.len();
+        Ok(Self {
+            banks,
+            slot_of,
+            max_step,
+            accel_max: axes.iter().map(|a| a.axis.accel_max as f32).collect(),
+            last_count: vec![0; n],
+            status: vec![0; n],
+            estimates: vec![AxisEstimate::default(); n],
+            last_sequence: None,
+            stale: false,
+            counters: FrameCounters::default(),
+        })
+    }
+
+    /// Number of axes.
+    pub fn axes(&self) -> usize {
+        self.slot_of.len()
+    }
+
+    /// Number of filter banks (one batched call each per frame).
+    pub fn banks(&self) -> usize {
+        self.banks.len()
+    }
+
+    /// The estimates of the last frame (or the held ones).
+    pub fn estimates(&self) -> &[AxisEstimate] {
+        &self.estimates
+    }
+
+    /// Totals so far.
+    pub fn counters(&self) -> &FrameCounters {
+        &self.counters
+    }
+
+    /// Sequence of the last accepted frame.
+    pub fn last_sequence(&self) -> Option<u64> {
+        self.last_sequence
+    }
+
+    /// Whether the input is currently stale.
+    pub fn is_stale(&self) -> bool {
+        self.stale
+    }
+
+    /// Process one received frame.
+    pub fn process(&mut self, header: &SampleHeader, samples: &[AxisSample]) -> Outcome {
+        let n = self.axes();
+        let rejection = if header.abi_version != ABI_VERSION {
+            Some(Rejection::AbiVersion(header.abi_version))
+        } else if header.axis_count as usize != n {
+            Some(Rejection::AxisCount(header.axis_count))
+        } else if samples.len() != n {
+            Some(Rejection::SliceLength(samples.len()))
+        } else {
+            None
+        };
+        if let Some(r) = rejection {
+            self.counters.rejected += 1;
+            return Outcome::Rejected(r);
+        }
+
+        let mut flags = 0;
+        let reinit_all;
+        let mut periods: u32 = 1;
+        match self.last_sequence {
+            None => reinit_all = true,
+            Some(last) if header.sequence == last => {
+                self.counters.duplicates += 1;
+                return Outcome::Duplicate;
+            }
+            Some(last) if header.sequence < last => {
+                self.counters.restarts += 1;
+                reinit_all = true;
+            }
+            Some(last) => {
+                let missing = header.sequence - last - 1;
+                if missing > MAX_GAP_FRAMES {
+                    self.counters.lost = self.counters.lost.saturating_add(missing);
+                    self.counters.restarts += 1;
+                    flags |= frame_flags::GAP;
+                    reinit_all = true;
+                } else {
+                    if missing > 0 {
+                        self.counters.lost += missing;
+                        flags |= frame_flags::GAP;
+                    }
+                    periods = missing as u32 + 1;
+                    reinit_all = false;
+                }
+            }
+        }
+        let reinit_all = reinit_all || header.flags & sample_flags::RESET != 0;
+        if reinit_all {
+            flags |= frame_flags::REINIT;
+            if self.last_sequence.is_some() && header.flags & sample_flags::RESET != 0 {
+                self.counters.restarts += 1;
+            }
+        }
+        self.last_sequence = Some(header.sequence);
+        self.stale = false;
+        self.counters.frames += 1;
+
+        for (i, s) in samples.iter().enumerate() {
+            let mut st = 0;
+            let mut a = s.expected_accel;
+            if !a.is_finite() {
+                a = 0.0;
+                st |= axis_status::INVALID_INPUT;
+            } else if a.abs() > self.accel_max[i] {
+                a = a.clamp(-self.accel_max[i], self.accel_max[i]);
+                st |= axis_status::INVALID_INPUT;
+            }
+            let (b, slot) = self.slot_of[i];
+            let bank = &mut self.banks[b];
+            if reinit_all {
+                bank.filter.reset_axis(slot, s.count);
+                st |= axis_status::REINIT;
+            } else {
+                let delta = i64::from(s.count.wrapping_sub(self.last_count[i]));
+                if delta.abs() > self.max_step[i].saturating_mul(i64::from(periods)) {
+                    bank.filter.reset_axis(slot, s.count);
+                    st |= axis_status::COUNT_JUMP | axis_status::REINIT;
+                    self.counters.count_jumps += 1;
+                }
+            }
+            if periods > 1 {
+                st |= axis_status::GAP;
+            }
+            if st & axis_status::INVALID_INPUT != 0 {
+                self.counters.invalid_inputs += 1;
+            }
+            self.last_count[i] = s.count;
+            bank.counts[slot] = s.count;
+            bank.accel[slot] = a;
+            self.status[i] = st;
+        }
+
+        for bank in &mut self.banks {
+            bank.filter.step(&bank.counts, &bank.accel, periods);
+            bank.filter.write(&mut bank.out);
+            for (slot, &axis) in bank.axes.iter().enumerate() {
+                let mut e = bank.out[slot];
+                e.status |= self.status[axis];
+                self.estimates[axis] = e;
+            }
+        }
+        Outcome::Updated { flags }
+    }
+
+    /// No input for the stale limit: flag every axis STALE (estimates held).
+    /// Returns true the first time (a stale event).
+    pub fn mark_stale(&mut self) -> bool {
+        for e in &mut self.estimates {
+            e.status |= axis_status::STALE;
+        }
+        if self.stale {
+            false
+        } else {
+            self.stale = true;
+            self.counters.stale_events += 1;
+            true
+        }
+    }
+}
+
+/// Stands in for a bank's filter between grouping and building.
+#[derive(Debug)]
+struct Placeholder;
+
+impl BatchEstimator for Placeholder {
+    fn axes(&self) -> usize {
+        0
+    }
+    fn reset_axis(&mut self, _axis: usize, _count: i32) {}
+    fn step(&mut self, _counts: &[i32], _expected_accel: &[f32], _periods: u32) {}
+    fn write(&self, _out: &mut [AxisEstimate]) {}
+}

@@ -1,0 +1,164 @@
+//! Making a thread real-time: pinning, SCHED_FIFO, mlockall, timer slack,
+//! `/dev/cpu_dma_latency`, pre-faulting. Each step reports what it got; a
+//! refused step is one clear warning line and the server carries on.
+
+use std::fs::File;
+use std::io::Write;
+
+/// What the real-time set-up obtained.
+#[derive(Debug, Default)]
+pub struct RtSetup {
+    /// CPU the thread is pinned to, if pinning worked.
+    pub cpu: Option<usize>,
+    /// SCHED_FIFO priority, if granted.
+    pub fifo_priority: Option<i32>,
+    /// Whether mlockall(MCL_CURRENT | MCL_FUTURE) succeeded.
+    pub mlocked: bool,
+    /// Whether the timer slack is 1 ns.
+    pub timer_slack_1ns: bool,
+    /// Held open while running: `/dev/cpu_dma_latency` with 0 written.
+    pub dma_latency: Option<File>,
+    /// One line per refused step.
+    pub warnings: Vec<String>,
+}
+
+impl RtSetup {
+    /// The scheduling policy as text (`SCHED_FIFO 80` or `SCHED_OTHER`).
+    pub fn policy(&self) -> String {
+        match self.fifo_priority {
+            Some(p) => format!("SCHED_FIFO {p}"),
+            None => "SCHED_OTHER".to_owned(),
+        }
+    }
+}
+
+/// The last core of the machine (the default real-time CPU).
+pub fn last_cpu() -> Option<usize> {
+    core_affinity::get_core_ids().and_then(|ids| ids.iter().map(|c| c.id).max())
+}
+
+/// Number of CPUs this process may use.
+pub fn cpu_count() -> usize {
+    core_affinity::get_core_ids().map_or(1, |ids| ids.len().max(1))
+}
+
+/// Pin the calling thread to `cpu`.
+pub fn pin(cpu: usize) -> Result<(), String> {
+    let ids = core_affinity::get_core_ids().unwrap_or_default();
+    let Some(id) = ids.into_iter().find(|c| c.id == cpu) else {
+        return Err(format!("CPU {cpu} is not available to this process"));
+    };
+    if core_affinity::set_for_current(id) {
+        Ok(())
+    } else {
+        Err(format!("could not pin to CPU {cpu}"))
+    }
+}
+
+/// Switch the calling thread to SCHED_FIFO at `priority` (1..=99).
+pub fn set_fifo(priority: i32) -> Result<(), String> {
+    let param = libc::sched_param {
+        sched_priority: priority,
+    };
+    // SAFETY: pid 0 is the calling thread; `param` is a valid sched_param.
+    let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error().to_string())
+    }
+}
+
+/// Lock all current and future pages in memory.
+pub fn lock_memory() -> Result<(), String> {
+    // SAFETY: mlockall has no memory-safety preconditions.
+    let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error().to_string())
+    }
+}
+
+/// Set the calling thread's timer slack to 1 ns (the default 50 µs delays every wake-up).
+pub fn timer_slack_1ns() -> Result<(), String> {
+    // SAFETY: PR_SET_TIMERSLACK takes an unsigned long by value; no pointers.
+    let rc = unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0) };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error().to_string())
+    }
+}
+
+/// Hold `/dev/cpu_dma_latency` at 0 µs while the returned file is open.
+pub fn hold_cpu_dma_latency() -> Result<File, String> {
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .open("/dev/cpu_dma_latency")
+        .map_err(|e| e.to_string())?;
+    f.write_all(&0i32.to_ne_bytes())
+        .map_err(|e| e.to_string())?;
+    Ok(f)
+}
+
+/// Touch `bytes` of stack so that the real-time path never faults a stack page in.
+#[inline(never)]
+pub fn prefault_stack(bytes: usize) {
+    const CHUNK: usize = 16 * 1024;
+    fn touch(left: usize) {
+        let mut buf = [0u8; CHUNK];
+        std::hint::black_box(&mut buf);
+        if left > CHUNK {
+            touch(left - CHUNK);
+        }
+    }
+    touch(bytes);
+}
+
+/// Whether the kernel throttles real-time tasks (runtime < period), and the numbers.
+pub fn rt_throttling() -> Option<(i64, i64)> {
+    let read = |p: &str| -> Option<i64> { std::fs::read_to_string(p).ok()?.trim().parse().ok() };
+    let runtime = read("/proc/sys/kernel/sched_rt_runtime_us")?;
+    let period = read("/proc/sys/kernel/sched_rt_period_us")?;
+    (runtime >= 0 && runtime < period).then_some((runtime, period))
+}
+
+/// Apply the whole real-time set-up to the calling thread. `priority` 0 keeps SCHED_OTHER.
+pub fn make_realtime(cpu: Option<usize>, priority: i32) -> RtSetup {
+    let mut s = RtSetup::default();
+    if let Some(cpu) = cpu {
+        match pin(cpu) {
+            Ok(()) => s.cpu = Some(cpu),
+            Err(e) => s.warnings.push(format!("warning: not pinned: {e}")),
+        }
+    }
+    if priority > 0 {
+        match set_fifo(priority) {
+            Ok(()) => s.fifo_priority = Some(priority),
+            Err(e) => s.warnings.push(format!(
+                "warning: SCHED_FIFO {priority} refused ({e}); running SCHED_OTHER"
+            )),
+        }
+    }
+    match lock_memory() {
+        Ok(()) => s.mlocked = true,
+        Err(e) => s.warnings.push(format!(
+            "warning: mlockall refused ({e}); pages may fault on the RT path"
+        )),
+    }
+    match timer_slack_1ns() {
+        Ok(()) => s.timer_slack_1ns = true,
+        Err(e) => s
+            .warnings
+            .push(format!("warning: timer slack not set ({e})")),
+    }
+    match hold_cpu_dma_latency() {
+        Ok(f) => s.dma_latency = Some(f),
+        Err(e) => s.warnings.push(format!(
+            "warning: /dev/cpu_dma_latency not held at 0 ({e}); idle CPUs wake slower"
+        )),
+    }
+    prefault_stack(256 * 1024);
+    s
+}

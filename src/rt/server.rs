@@ -1,0 +1,878 @@
+//! The server: start-up off the real-time path, the real-time loop, and the
+//! reporter thread.
+//!
+//! The loop, top to bottom: **wait** (spin, event or hybrid) → **take** the
+//! newest sample frame → **step** every axis in one batched call per filter
+//! bank → **publish** the estimates and notify → **record** e2e, compute and
+//! wake-up latency. Its budget is one sampling period: a frame is late when
+//! `publish_time − sample_time > budget`; late frames are still published,
+//! with `LATE` set. Nothing inside the loop allocates (the counting allocator
+//! proves it: `rt_allocations` in `summary.json`), locks a lock of ours,
+//! logs or formats; the reporter thread does the printing and file writing
+//! and receives the histograms by swapping pre-allocated sets through
+//! bounded channels that the loop only ever `try_send`s / `try_recv`s.
+
+use crate::config::ServerConfig;
+use crate::ipc::abi::{
+    ABI_VERSION, AxisEstimate, AxisSample, EstimateHeader, LoopStats, SampleHeader, frame_flags,
+};
+use crate::ipc::services::ServiceNames;
+use crate::metrics::{IntervalLog, LatencySet, Percentiles, RunSummary};
+use crate::rt::frame::{FrameProcessor, Outcome};
+use crate::rt::{alloc, clock, sched, signals};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, TryRecvError};
+use std::time::Duration;
+
+/// How the loop waits for the next frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WaitStrategy {
+    /// Busy-poll the subscriber.
+    Spin,
+    /// Block on the samples-ready event.
+    Event,
+    /// Sleep until `margin` before the expected frame, then poll.
+    Hybrid,
+}
+
+impl WaitStrategy {
+    /// The name used on the command line and in summaries.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Spin => "spin",
+            Self::Event => "event",
+            Self::Hybrid => "hybrid",
+        }
+    }
+}
+
+/// Everything the server needs to run.
+#[derive(Debug, Clone)]
+pub struct ServerOptions {
+    /// Instance name.
+    pub instance: String,
+    /// Axes and period.
+    pub config: ServerConfig,
+    /// Wait strategy.
+    pub wait: WaitStrategy,
+    /// CPU for the real-time thread.
+    pub cpu: Option<usize>,
+    /// SCHED_FIFO priority (0: SCHED_OTHER).
+    pub priority: i32,
+    /// Deadline, ns.
+    pub budget_ns: u64,
+    /// Hybrid: wake this long before the expected frame, ns.
+    pub margin_ns: u64,
+    /// Periods without input before STALE.
+    pub stale_periods: u32,
+    /// Stop after this many accepted frames.
+    pub frames: Option<u64>,
+    /// Stop after this long.
+    pub duration: Option<Duration>,
+    /// Export directory.
+    pub hist_dir: Option<PathBuf>,
+    /// Print progress lines (the start-up line and warnings are always printed to stderr).
+    pub verbose: bool,
+}
+
+/// Why the server could not run.
+#[derive(Debug)]
+#[non_exhaustive]
+pub enum ServerError {
+    /// Another server holds this instance.
+    AlreadyRunning(String),
+    /// An iceoryx2 operation failed; the text says which and why.
+    Ipc(String),
+    /// Writing the histograms failed.
+    Export(std::io::Error),
+    /// Bad options.
+    Options(String),
+}
+
+impl core::fmt::Display for ServerError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            Self::AlreadyRunning(i) => write!(
+                f,
+                "another encoder-estimator server is already running on instance `{i}`; stop it or use --instance NAME"
+            ),
+            Self::Ipc(m) => write!(f, "{m}"),
+            Self::Export(e) => write!(f, "cannot write the histograms: {e}"),
+            Self::Options(m) => write!(f, "{m}"),
+        }
+    }
+}
+
+impl std::error::Error for ServerError {}
+
+/// Quality of service of every service of an instance (see the README's "Wire format").
+pub mod qos {
+    /// Publishers per pub-sub service.
+    pub const MAX_PUBLISHERS: usize = 4;
+    /// Subscribers per pub-sub service.
+    pub const MAX_SUBSCRIBERS: usize = 16;
+    /// Subscriber buffer (safe overflow keeps the newest).
+    pub const BUFFER_SIZE: usize = 4;
+    /// History for late joiners.
+    pub const HISTORY_SIZE: usize = 0;
+    /// Nodes per service.
+    pub const MAX_NODES: usize = 32;
+    /// Loans per publisher.
+    pub const MAX_LOANED_SAMPLES: usize = 2;
+    /// Notifiers per event service.
+    pub const MAX_NOTIFIERS: usize = 8;
+    /// Listeners per event service.
+    pub const MAX_LISTENERS: usize = 16;
+}
+
+type Ipc = ipc::Service;
+
+/// Totals the loop publishes to the reporter (relaxed atomics: monotonic counters).
+#[derive(Debug, Default)]
+struct Shared {
+    frames: AtomicU64,
+    published: AtomicU64,
+    lost: AtomicU64,
+    duplicates: AtomicU64,
+    rejected: AtomicU64,
+    restarts: AtomicU64,
+    count_jumps: AtomicU64,
+    invalid_inputs: AtomicU64,
+    stale_events: AtomicU64,
+}
+
+enum ToReporter {
+    Interval(Box<LatencySet>, u64),
+    Done(Box<LatencySet>, u64),
+}
+
+fn ipc_err(what: &str, e: impl core::fmt::Debug) -> ServerError {
+    ServerError::Ipc(format!("{what}: {e:?}"))
+}
+
+/// Remove what dead iceoryx2 nodes (e.g. a SIGKILLed server or source) left behind.
+pub fn cleanup_dead_nodes() -> usize {
+    let mut dead = Vec::new();
+    let _ = Node::<Ipc>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(v) = state {
+            dead.push(v);
+        }
+        CallbackProgression::Continue
+    });
+    dead.into_iter()
+        .map(|v| usize::from(v.try_remove_stale_resources().is_ok()))
+        .sum()
+}
+
+/// An advisory lock: one server per instance. Released by the kernel when the process dies.
+#[derive(Debug)]
+struct InstanceLock {
+    _file: std::fs::File,
+    path: PathBuf,
+}
+
+impl InstanceLock {
+    fn acquire(instance: &str) -> Result<Self, ServerError> {
+        let dir = std::env::temp_dir().join("encoder-estimator");
+        std::fs::create_dir_all(&dir)
+            .map_err(|e| ServerError::Options(format!("cannot create {}: {e}", dir.display())))?;
+        let path = dir.join(format!("{instance}.lock"));
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .map_err(|e| ServerError::Options(format!("cannot open {}: {e}", path.display())))?;
+        use std::os::fd::AsRawFd;
+        // SAFETY: flock on a file descriptor this function owns; no memory is involved.
+        let rc = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
+        if rc != 0 {
+            return Err(ServerError::AlreadyRunning(instance.to_owned()));
+        }
+        Ok(Self { _file: file, path })
+    }
+}
+
+impl Drop for InstanceLock {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+struct Ports {
+    _node: Node<Ipc>,
+    samples: Subscriber<Ipc, [AxisSample], SampleHeader>,
+    estimates: Publisher<Ipc, [AxisEstimate], EstimateHeader>,
+    estimates_ready: Notifier<Ipc>,
+    samples_ready: Listener<Ipc>,
+}
+
+fn node(name: &str) -> Result<Node<Ipc>, ServerError> {
+    let name = NodeName::new(name).map_err(|e| ipc_err("node name", e))?;
+    NodeBuilder::new()
+        .name(&name)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Ipc>()
+        .map_err(|e| ipc_err("cannot create the iceoryx2 node", e))
+}
+
+fn service_name(s: &str) -> Result<ServiceName, ServerError> {
+    ServiceName::new(s).map_err(|e| ipc_err("service name", e))
+}
+
+fn open_ports(names: &ServiceNames, axes: usize) -> Result<Ports, ServerError> {
+    let node = node("encoder-estimator-server")?;
+    let incompatible = |svc: &str, e: &dyn core::fmt::Debug| {
+        ServerError::Ipc(format!(
+            "cannot open service `{svc}`: {e:?} (a process created it with a different layout or QoS: an older encoder-estimator ABI than v{ABI_VERSION}?)"
+        ))
+    };
+    let samples_svc = node
+        .service_builder(&service_name(&names.samples)?)
+        .publish_subscribe::<[AxisSample]>()
+        .user_header::<SampleHeader>()
+        .max_publishers(qos::MAX_PUBLISHERS)
+        .max_subscribers(qos::MAX_SUBSCRIBERS)
+        .subscriber_max_buffer_size(qos::BUFFER_SIZE)
+        .history_size(qos::HISTORY_SIZE)
+        .enable_safe_overflow(true)
+        .max_nodes(qos::MAX_NODES)
+        .open_or_create()
+        .map_err(|e| incompatible(&names.samples, &e))?;
+    let estimates_svc = node
+        .service_builder(&service_name(&names.estimates)?)
+        .publish_subscribe::<[AxisEstimate]>()
+        .user_header::<EstimateHeader>()
+        .max_publishers(qos::MAX_PUBLISHERS)
+        .max_subscribers(qos::MAX_SUBSCRIBERS)
+        .subscriber_max_buffer_size(qos::BUFFER_SIZE)
+        .history_size(qos::HISTORY_SIZE)
+        .enable_safe_overflow(true)
+        .max_nodes(qos::MAX_NODES)
+        .open_or_create()
+        .map_err(|e| incompatible(&names.estimates, &e))?;
+    let event = |n: &str| -> Result<_, ServerError> {
+        node.service_builder(&service_name(n)?)
+            .event()
+            .max_notifiers(qos::MAX_NOTIFIERS)
+            .max_listeners(qos::MAX_LISTENERS)
+            .max_nodes(qos::MAX_NODES)
+            .open_or_create()
+            .map_err(|e| incompatible(n, &e))
+    };
+    let samples_ready_svc = event(&names.samples_ready)?;
+    let estimates_ready_svc = event(&names.estimates_ready)?;
+    let samples = samples_svc
+        .subscriber_builder()
+        .buffer_size(qos::BUFFER_SIZE)
+        .create()
+        .map_err(|e| ipc_err("cannot create the samples subscriber", e))?;
+    let estimates = estimates_svc
+        .publisher_builder()
+        .initial_max_slice_len(axes)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .max_loaned_samples(qos::MAX_LOANED_SAMPLES)
+        .create()
+        .map_err(|e| ipc_err("cannot create the estimates publisher", e))?;
+    let estimates_ready = estimates_ready_svc
+        .notifier_builder()
+        .create()
+        .map_err(|e| ipc_err("cannot create the estimates-ready notifier", e))?;
+    let samples_ready = samples_ready_svc
+        .listener_builder()
+        .create()
+        .map_err(|e| ipc_err("cannot create the samples-ready listener", e))?;
+    Ok(Ports {
+        _node: node,
+        samples,
+        estimates,
+        estimates_ready,
+        samples_ready,
+    })
+}
+
+/// CPU time of the calling thread, ns.
+fn thread_cpu_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Lower-envelope tracker of the source's frame phase (hybrid mode).
+///
+/// Sources stamp `sample_time_ns` when they latch the counts; their own
+/// wake-up jitter only ever makes a frame *late*, so the earliest observed
+/// phase is the schedule. Early frames move the phase at once; late ones
+/// move it by at most 0.5 µs per frame (clock drift between the two
+/// periods), and a jump of more than half a period resynchronises.
+#[derive(Debug, Clone, Copy)]
+struct PhaseTracker {
+    period_ns: u64,
+    expected: Option<u64>,
+}
+
+impl PhaseTracker {
+    fn observe(&mut self, sample_time_ns: u64) {
+        let p = self.period_ns;
+        self.expected = Some(match self.expected {
+            None => sample_time_ns,
+            Some(mut e) => {
+                // Advance the prediction to the period nearest this sample.
+                while e + p / 2 < sample_time_ns {
+                    e += p;
+                }
+                let diff = sample_time_ns as i64 - e as i64;
+                if diff.unsigned_abs() > p / 2 {
+                    sample_time_ns
+                } else if diff < 0 {
+                    sample_time_ns
+                } else {
+                    e + (diff as u64).min(500)
+                }
+            }
+        });
+    }
+
+    /// The next expected sample time after `now`.
+    fn next_after(&self, now: u64) -> Option<u64> {
+        let mut e = self.expected? + self.period_ns;
+        if e < now {
+            let behind = (now - e) / self.period_ns + 1;
+            e += behind * self.period_ns;
+        }
+        Some(e)
+    }
+}
+
+/// Run the server until the frame count, the duration or a signal ends it.
+pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
+    let names =
+        ServiceNames::new(&opts.instance).map_err(|e| ServerError::Options(e.to_string()))?;
+    let _lock = InstanceLock::acquire(&opts.instance)?;
+    iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error);
+    let stop = signals::install_termination_handler();
+    cleanup_dead_nodes();
+
+    let axes = opts.config.axes.len();
+    let period_ns = (opts.config.period_s * 1e9).round() as u64;
+    let mut processor = FrameProcessor::new(&opts.config.axes)
+        .map_err(|(axis, e)| ServerError::Options(format!("axis `{axis}`: {e}")))?;
+
+    // Reporter thread first: threads inherit affinity and policy.
+    let shared = Arc::new(Shared::default());
+    let (full_tx, full_rx) = std::sync::mpsc::sync_channel::<ToReporter>(4);
+    let (empty_tx, empty_rx) = std::sync::mpsc::sync_channel::<Box<LatencySet>>(4);
+    let start_ns = clock::monotonic_ns();
+    for _ in 0..3 {
+        let _ = empty_tx.try_send(Box::new(LatencySet::new(start_ns)));
+    }
+    let reporter = {
+        let shared = Arc::clone(&shared);
+        let stats_name = names.stats.clone();
+        let budget_ns = opts.budget_ns;
+        std::thread::Builder::new()
+            .name("ee-reporter".into())
+            .spawn(move || {
+                reporter_thread(
+                    full_rx,
+                    empty_tx,
+                    shared,
+                    &stats_name,
+                    axes,
+                    budget_ns,
+                    start_ns,
+                )
+            })
+            .map_err(|e| ServerError::Options(format!("cannot start the reporter thread: {e}")))?
+    };
+
+    let ports = open_ports(&names, axes)?;
+    let waitset = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Ipc>()
+        .map_err(|e| ipc_err("cannot create the WaitSet", e))?;
+    let _guard = if opts.wait == WaitStrategy::Event {
+        Some(
+            waitset
+                .attach_notification(&ports.samples_ready)
+                .map_err(|e| ipc_err("cannot attach samples-ready to the WaitSet", e))?,
+        )
+    } else {
+        None
+    };
+
+    let rt = sched::make_realtime(opts.cpu, opts.priority);
+    for w in &rt.warnings {
+        eprintln!("{w}");
+    }
+    if opts.wait == WaitStrategy::Spin && rt.fifo_priority.is_some() {
+        if let Some((runtime, period)) = sched::rt_throttling() {
+            eprintln!(
+                "warning: spin at SCHED_FIFO is throttled by the kernel ({runtime}/{period} µs RT runtime): expect a ~{} ms stall each second; use --wait hybrid or --priority 0",
+                (period - runtime) / 1000
+            );
+        }
+    }
+    eprintln!(
+        "encoder-estimator serve: instance `{}`, {} axes in {} bank(s), period {:.1} µs, budget {:.1} µs, wait {}, cpu {}, {}, mlockall {}, ABI v{ABI_VERSION}",
+        opts.instance,
+        axes,
+        processor.banks(),
+        period_ns as f64 / 1e3,
+        opts.budget_ns as f64 / 1e3,
+        opts.wait.name(),
+        rt.cpu.map_or("unpinned".to_owned(), |c| c.to_string()),
+        rt.policy(),
+        if rt.mlocked { "on" } else { "off" },
+    );
+
+    // Warm the publish path once (faults the loan pages in) before the first frame.
+    if let Ok(s) = ports.estimates.loan_slice_uninit(axes) {
+        drop(s);
+    }
+    let counting = alloc::counting_installed();
+    let alloc_before = alloc::armed_allocations();
+    let cpu_before = thread_cpu_ns();
+    let t0 = clock::monotonic_ns();
+    alloc::arm_current_thread(true);
+
+    let mut active: Box<LatencySet> = match empty_rx.try_recv() {
+        Ok(s) => s,
+        Err(_) => Box::new(LatencySet::new(t0)),
+    };
+    active.reset(t0);
+    let mut phase = PhaseTracker {
+        period_ns,
+        expected: None,
+    };
+    let deadline_ns = opts.duration.map(|d| t0 + d.as_nanos() as u64);
+    let stale_after_ns = period_ns.saturating_mul(u64::from(opts.stale_periods.max(1)));
+    let mut next_report = t0 + 1_000_000_000;
+    let mut last_input_ns = t0;
+    let mut next_hold_ns = u64::MAX;
+    let mut output_sequence = 0u64;
+    let mut published = 0u64;
+    let mut interval_dropped = false;
+    let mut publish_error: Option<String> = None;
+
+    'run: loop {
+        // ---- wait ----
+        let mut frame = None;
+        match opts.wait {
+            WaitStrategy::Spin => {
+                let mut spins = 0u32;
+                loop {
+                    if let Some(s) = newest(&ports.samples) {
+                        frame = Some(s);
+                        break;
+                    }
+                    spins = spins.wrapping_add(1);
+                    if spins % 64 == 0 {
+                        if stop.load(Ordering::Relaxed) {
+                            break 'run;
+                        }
+                        let now = clock::monotonic_ns();
+                        if now >= next_report
+                            || now >= next_hold_ns.min(last_input_ns + stale_after_ns)
+                            || deadline_ns.is_some_and(|d| now >= d)
+                        {
+                            break;
+                        }
+                    }
+                    core::hint::spin_loop();
+                }
+            }
+            WaitStrategy::Event => {
+                let _ = waitset.wait_and_process_once_with_timeout(
+                    |_| {
+                        let _ = ports.samples_ready.try_wait(|_| {});
+                        CallbackProgression::Continue
+                    },
+                    Duration::from_nanos(period_ns),
+                );
+                frame = newest(&ports.samples);
+            }
+            WaitStrategy::Hybrid => {
+                let now = clock::monotonic_ns();
+                frame = newest(&ports.samples);
+                if frame.is_none() {
+                    // Sleep until the margin before the expected frame (or a period when unknown).
+                    let wake = match phase.next_after(now) {
+                        Some(e) => e.saturating_sub(opts.margin_ns),
+                        None => now + period_ns / 2,
+                    };
+                    let wake = wake.min(next_report).min(deadline_ns.unwrap_or(u64::MAX));
+                    if wake > now + 2_000 {
+                        clock::sleep_until_ns(wake);
+                    }
+                    // Poll until the frame arrives or a period past the expectation.
+                    let give_up = clock::monotonic_ns().max(wake) + opts.margin_ns + period_ns / 2;
+                    let mut spins = 0u32;
+                    loop {
+                        if let Some(s) = newest(&ports.samples) {
+                            frame = Some(s);
+                            break;
+                        }
+                        spins = spins.wrapping_add(1);
+                        if spins % 64 == 0 {
+                            if stop.load(Ordering::Relaxed) {
+                                break 'run;
+                            }
+                            if clock::monotonic_ns() >= give_up {
+                                break;
+                            }
+                        }
+                        core::hint::spin_loop();
+                    }
+                }
+            }
+        }
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
+
+        // ---- take, step, publish, record ----
+        if let Some(sample) = frame {
+            let receive_ns = clock::monotonic_ns();
+            let header = *sample.user_header();
+            let outcome = processor.process(&header, sample.payload());
+            drop(sample);
+            match outcome {
+                Outcome::Updated { flags } => {
+                    last_input_ns = receive_ns;
+                    next_hold_ns = u64::MAX;
+                    phase.observe(header.sample_time_ns);
+                    match publish(
+                        &ports,
+                        &processor,
+                        &header,
+                        receive_ns,
+                        flags,
+                        opts.budget_ns,
+                        &mut output_sequence,
+                    ) {
+                        Ok((publish_ns, late)) => {
+                            published += 1;
+                            let _ = late;
+                            active.record(
+                                publish_ns.saturating_sub(header.sample_time_ns),
+                                publish_ns - receive_ns,
+                                receive_ns.saturating_sub(header.sample_time_ns),
+                                opts.budget_ns,
+                            );
+                        }
+                        Err(e) => {
+                            if publish_error.is_none() {
+                                publish_error = Some(e);
+                            }
+                        }
+                    }
+                }
+                Outcome::Duplicate => {}
+                Outcome::Rejected(_) => {
+                    if publish(
+                        &ports,
+                        &processor,
+                        &header,
+                        receive_ns,
+                        frame_flags::REJECTED,
+                        u64::MAX,
+                        &mut output_sequence,
+                    )
+                    .is_ok()
+                    {
+                        published += 1;
+                    }
+                }
+            }
+        }
+
+        let now = clock::monotonic_ns();
+        // ---- stale input: hold the estimates, flagged, once a period ----
+        if now.saturating_sub(last_input_ns) >= stale_after_ns
+            && processor.last_sequence().is_some()
+            && now >= next_hold_ns.min(last_input_ns + stale_after_ns)
+        {
+            processor.mark_stale();
+            let header = SampleHeader {
+                sequence: processor.last_sequence().unwrap_or(0),
+                sample_time_ns: now,
+                ..SampleHeader::default()
+            };
+            if publish(
+                &ports,
+                &processor,
+                &header,
+                now,
+                frame_flags::STALE,
+                u64::MAX,
+                &mut output_sequence,
+            )
+            .is_ok()
+            {
+                published += 1;
+            }
+            next_hold_ns = now + period_ns;
+        }
+
+        // ---- report: swap the interval's histograms (no allocation, no blocking) ----
+        if now >= next_report {
+            store_counters(&shared, &processor, published);
+            match empty_rx.try_recv() {
+                Ok(mut fresh) => {
+                    fresh.reset(now);
+                    let full = core::mem::replace(&mut active, fresh);
+                    if let Err(
+                        std::sync::mpsc::TrySendError::Full(ToReporter::Interval(back, _))
+                        | std::sync::mpsc::TrySendError::Disconnected(ToReporter::Interval(back, _)),
+                    ) = full_tx.try_send(ToReporter::Interval(full, now))
+                    {
+                        // Reporter is behind: keep accumulating into the old set.
+                        active.add(&back);
+                        interval_dropped = true;
+                    }
+                }
+                Err(TryRecvError::Empty | TryRecvError::Disconnected) => interval_dropped = true,
+            }
+            next_report = now + 1_000_000_000;
+        }
+        if opts
+            .frames
+            .is_some_and(|n| processor.counters().frames >= n)
+            || deadline_ns.is_some_and(|d| now >= d)
+        {
+            break;
+        }
+    }
+
+    alloc::arm_current_thread(false);
+    let t_end = clock::monotonic_ns();
+    let cpu_ns = thread_cpu_ns() - cpu_before;
+    let rt_allocations = alloc::armed_allocations() - alloc_before;
+    store_counters(&shared, &processor, published);
+    let _ = full_tx.send(ToReporter::Done(active, t_end));
+    drop(full_tx);
+    drop(_guard);
+    drop(waitset);
+    drop(ports);
+    let (total, log) = reporter
+        .join()
+        .map_err(|_| ServerError::Options("the reporter thread panicked".into()))?;
+    let c = processor.counters();
+    let duration_s = (t_end - t0) as f64 / 1e9;
+    let summary = RunSummary {
+        frames: c.frames,
+        published,
+        misses: total.misses,
+        lost: c.lost,
+        duplicates: c.duplicates,
+        rejected: c.rejected,
+        restarts: c.restarts,
+        count_jumps: c.count_jumps,
+        invalid_inputs: c.invalid_inputs,
+        stale_events: c.stale_events,
+        budget_ns: opts.budget_ns,
+        period_ns,
+        axes,
+        wait: opts.wait.name().to_owned(),
+        policy: rt.policy(),
+        cpu: rt.cpu,
+        duration_s,
+        cpu_percent: if duration_s > 0.0 {
+            cpu_ns as f64 / 1e7 / duration_s
+        } else {
+            0.0
+        },
+        rt_allocations: if counting { rt_allocations } else { 0 },
+        clamped: total.clamped,
+        e2e_ns: Percentiles::of(&total.e2e),
+        compute_ns: Percentiles::of(&total.compute),
+        wakeup_ns: Percentiles::of(&total.wakeup),
+    };
+    if interval_dropped {
+        eprintln!(
+            "warning: the reporter fell behind; some 1 s intervals were merged into the next"
+        );
+    }
+    if let Some(e) = publish_error {
+        eprintln!("warning: publishing failed at least once: {e}");
+    }
+    if !counting {
+        eprintln!(
+            "note: the counting allocator is not installed in this process; rt_allocations was not measured"
+        );
+    }
+    if let Some(dir) = &opts.hist_dir {
+        crate::metrics::export(dir, &total, &log, &summary).map_err(ServerError::Export)?;
+    }
+    Ok(summary)
+}
+
+/// The newest sample frame: drain the buffer, keep the last (older ones show up as a sequence gap).
+#[inline]
+fn newest(
+    sub: &Subscriber<Ipc, [AxisSample], SampleHeader>,
+) -> Option<iceoryx2::sample::Sample<Ipc, [AxisSample], SampleHeader>> {
+    let mut last = None;
+    while let Ok(Some(s)) = sub.receive() {
+        last = Some(s);
+    }
+    last
+}
+
+#[inline]
+fn publish(
+    ports: &Ports,
+    processor: &FrameProcessor,
+    input: &SampleHeader,
+    receive_ns: u64,
+    mut flags: u32,
+    budget_ns: u64,
+    output_sequence: &mut u64,
+) -> Result<(u64, bool), String> {
+    let estimates = processor.estimates();
+    let sample = ports
+        .estimates
+        .loan_slice_uninit(estimates.len())
+        .map_err(|e| format!("loan: {e:?}"))?;
+    let mut sample = sample.write_from_slice(estimates);
+    let publish_ns = clock::monotonic_ns();
+    let late = publish_ns.saturating_sub(input.sample_time_ns) > budget_ns;
+    if late {
+        flags |= frame_flags::LATE;
+    }
+    *output_sequence += 1;
+    *sample.user_header_mut() = EstimateHeader {
+        sequence: input.sequence,
+        sample_time_ns: input.sample_time_ns,
+        receive_time_ns: receive_ns,
+        publish_time_ns: publish_ns,
+        output_sequence: *output_sequence,
+        compute_ns: (publish_ns - receive_ns).min(u64::from(u32::MAX)) as u32,
+        flags,
+        axis_count: estimates.len() as u32,
+        abi_version: ABI_VERSION,
+    };
+    sample.send().map_err(|e| format!("send: {e:?}"))?;
+    let _ = ports.estimates_ready.notify();
+    Ok((publish_ns, late))
+}
+
+fn store_counters(shared: &Shared, p: &FrameProcessor, published: u64) {
+    let c = p.counters();
+    shared.frames.store(c.frames, Ordering::Relaxed);
+    shared.published.store(published, Ordering::Relaxed);
+    shared.lost.store(c.lost, Ordering::Relaxed);
+    shared.duplicates.store(c.duplicates, Ordering::Relaxed);
+    shared.rejected.store(c.rejected, Ordering::Relaxed);
+    shared.restarts.store(c.restarts, Ordering::Relaxed);
+    shared.count_jumps.store(c.count_jumps, Ordering::Relaxed);
+    shared
+        .invalid_inputs
+        .store(c.invalid_inputs, Ordering::Relaxed);
+    shared.stale_events.store(c.stale_events, Ordering::Relaxed);
+}
+
+/// The reporter: merges intervals, writes the interval log, publishes `LoopStats`.
+fn reporter_thread(
+    rx: Receiver<ToReporter>,
+    empties: SyncSender<Box<LatencySet>>,
+    shared: Arc<Shared>,
+    stats_name: &str,
+    axes: usize,
+    budget_ns: u64,
+    start_ns: u64,
+) -> (LatencySet, IntervalLog) {
+    let mut total = LatencySet::new(start_ns);
+    let mut log = IntervalLog::new(start_ns);
+    let stats_node = node("encoder-estimator-reporter");
+    let stats_pub = stats_node
+        .as_ref()
+        .map_err(|e| ServerError::Ipc(e.to_string()))
+        .and_then(|node| {
+            let svc = node
+                .service_builder(&service_name(stats_name)?)
+                .publish_subscribe::<LoopStats>()
+                .max_publishers(qos::MAX_PUBLISHERS)
+                .max_subscribers(qos::MAX_SUBSCRIBERS)
+                .subscriber_max_buffer_size(qos::BUFFER_SIZE)
+                .history_size(1)
+                .enable_safe_overflow(true)
+                .max_nodes(qos::MAX_NODES)
+                .open_or_create()
+                .map_err(|e| ipc_err("stats service", e))?;
+            svc.publisher_builder()
+                .create()
+                .map_err(|e| ipc_err("stats publisher", e))
+        });
+    if let Err(e) = &stats_pub {
+        eprintln!("warning: no stats service: {e}");
+    }
+    loop {
+        // Poll rather than block: the loop's try_send then never has a waiter to wake.
+        let msg = match rx.try_recv() {
+            Ok(m) => m,
+            Err(TryRecvError::Empty) => {
+                std::thread::sleep(Duration::from_millis(20));
+                continue;
+            }
+            Err(TryRecvError::Disconnected) => break,
+        };
+        let (set, end_ns, done) = match msg {
+            ToReporter::Interval(s, t) => (s, t, false),
+            ToReporter::Done(s, t) => (s, t, true),
+        };
+        total.add(&set);
+        if !set.e2e.is_empty() || !done {
+            let _ = log.append(&set, end_ns);
+        }
+        if let Ok(p) = &stats_pub {
+            let e2e = Percentiles::of(&set.e2e);
+            let compute = Percentiles::of(&set.compute);
+            let stats = LoopStats {
+                abi_version: ABI_VERSION,
+                axis_count: axes as u32,
+                budget_ns,
+                uptime_ns: end_ns.saturating_sub(start_ns),
+                frames: shared.frames.load(Ordering::Relaxed),
+                published: shared.published.load(Ordering::Relaxed),
+                misses: total.misses,
+                lost: shared.lost.load(Ordering::Relaxed),
+                duplicates: shared.duplicates.load(Ordering::Relaxed),
+                rejected: shared.rejected.load(Ordering::Relaxed),
+                restarts: shared.restarts.load(Ordering::Relaxed),
+                count_jumps: shared.count_jumps.load(Ordering::Relaxed),
+                invalid_inputs: shared.invalid_inputs.load(Ordering::Relaxed),
+                stale_events: shared.stale_events.load(Ordering::Relaxed),
+                interval_frames: set.e2e.len(),
+                e2e_p50_ns: e2e.p50,
+                e2e_p99_ns: e2e.p99,
+                e2e_p999_ns: e2e.p999,
+                e2e_max_ns: e2e.max,
+                compute_p50_ns: compute.p50,
+                compute_p99_ns: compute.p99,
+                compute_p999_ns: compute.p999,
+                compute_max_ns: compute.max,
+            };
+            let _ = p.send_copy(stats);
+        }
+        if done {
+            break;
+        }
+        let mut set = set;
+        set.reset(end_ns);
+        let _ = empties.try_send(set);
+    }
+    (total, log)
+}

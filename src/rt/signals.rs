@@ -1,0 +1,39 @@
+//! SIGINT/SIGTERM → a flag the loops poll. iceoryx2's own handling is
+//! disabled on every node and WaitSet of this crate, so that spin and hybrid
+//! loops (which never block in iceoryx2) stop the same way as event loops.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+static TERMINATE: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_sig: libc::c_int) {
+    // Async-signal-safe: a relaxed atomic store.
+    TERMINATE.store(true, Ordering::Relaxed);
+}
+
+/// Install the handler for SIGINT and SIGTERM (idempotent) and return the flag.
+pub fn install_termination_handler() -> &'static AtomicBool {
+    for sig in [libc::SIGINT, libc::SIGTERM] {
+        // SAFETY: `sa` is zero-initialised (a valid empty sigaction), its handler is an
+        // `extern "C" fn(c_int)` that only performs an atomic store, which is
+        // async-signal-safe; no SA_SIGINFO, so the one-argument form is correct.
+        unsafe {
+            let mut sa: libc::sigaction = core::mem::zeroed();
+            sa.sa_sigaction = on_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
+            libc::sigemptyset(&mut sa.sa_mask);
+            sa.sa_flags = libc::SA_RESTART;
+            libc::sigaction(sig, &sa, core::ptr::null_mut());
+        }
+    }
+    &TERMINATE
+}
+
+/// Whether SIGINT or SIGTERM arrived.
+pub fn termination_requested() -> bool {
+    TERMINATE.load(Ordering::Relaxed)
+}
+
+/// Ask the loops to stop, as a signal would.
+pub fn request_termination() {
+    TERMINATE.store(true, Ordering::Relaxed);
+}
