@@ -1,1 +1,753 @@
-//! Client library (sources and consumers). TODO(issue 4).
+//! Client library for encoder sources and estimate consumers: a
+//! [`SampleSource`] publishes count frames, an [`EstimateStream`] receives the
+//! server's estimates, a [`StatsStream`] its once-a-second [`LoopStats`].
+//!
+//! Every type opens its services with `open_or_create` and the QoS of
+//! [`qos`](super::qos), so clients and server can start in any order, and a
+//! client outlives a server restart on the same instance without being
+//! recreated: its ports keep the services alive, and the new server opens them
+//! again (tested in `tests/clients.rs`).
+//!
+//! Ports of `ipc::Service` are not `Send`: create each client on the thread
+//! that uses it.
+//!
+//! ```no_run
+//! use encoder_estimator::ipc::abi::AxisSample;
+//! use encoder_estimator::ipc::client::{EstimateStream, SampleSource};
+//! use std::time::Duration;
+//!
+//! # fn main() -> Result<(), encoder_estimator::ipc::client::ClientError> {
+//! let mut source = SampleSource::new("default", 8)?;
+//! let mut estimates = EstimateStream::new("default")?;
+//! let now_ns = 0; // CLOCK_MONOTONIC when the counts were latched
+//! source.publish(now_ns, |axis| AxisSample { count: axis as i32, expected_accel: 0.0 })?;
+//! if let Some(frame) = estimates.next_timeout(Duration::from_millis(10))? {
+//!     println!("axis 0: {} rad/s", frame.estimates()[0].velocity);
+//! }
+//! # Ok(())
+//! # }
+//! ```
+
+use core::fmt;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::service::builder::event::{EventCreateError, EventOpenError, EventOpenOrCreateError};
+use iceoryx2::service::builder::publish_subscribe::{
+    PublishSubscribeCreateError, PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
+};
+
+use super::abi::{ABI_VERSION, AxisEstimate, AxisSample, EstimateHeader, LoopStats, sample_flags};
+use super::qos::{self, EstimatesService, EstimatesSubscriber, SamplesPublisher, SamplesService};
+use super::services::{InstanceNameError, ServiceNames};
+
+/// Why a client call failed. Every message says what to do about it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum ClientError {
+    /// The instance name is not a valid service-name component.
+    InvalidInstance(InstanceNameError),
+    /// No server published on the instance within the time asked for
+    /// ([`EstimateStream::wait_for_server`]).
+    ServerNotRunning {
+        /// The instance that was waited for.
+        instance: String,
+    },
+    /// A frame carried another [`ABI_VERSION`] than this client's.
+    AbiVersionMismatch {
+        /// Service the frame came from.
+        service: String,
+        /// Version in the frame.
+        server: u32,
+        /// This client's [`ABI_VERSION`].
+        client: u32,
+    },
+    /// The server publishes a different number of axes than this client expects
+    /// ([`EstimateStream::expect_axes`]).
+    AxisCountMismatch {
+        /// Axes in the server's frame.
+        server: usize,
+        /// Axes this client expects.
+        client: usize,
+    },
+    /// [`SampleSource::publish_slice`] got a slice of another length than the source's axes.
+    WrongSliceLength {
+        /// Axes the source was created with.
+        expected: usize,
+        /// Length of the slice given.
+        actual: usize,
+    },
+    /// A received frame is inconsistent (its header claims more axes than its slice holds).
+    MalformedFrame {
+        /// Service the frame came from.
+        service: String,
+        /// What is wrong.
+        detail: String,
+    },
+    /// The service exists with another payload or header layout (type name, size,
+    /// alignment): another process created it from an older or foreign ABI.
+    IncompatibleTypes {
+        /// The service name.
+        service: String,
+    },
+    /// The service exists with smaller limits or another overflow behaviour than
+    /// the contract of [`qos`](super::qos) (another process created it with other QoS).
+    IncompatibleQos {
+        /// The service name.
+        service: String,
+        /// iceoryx2's reason.
+        detail: String,
+    },
+    /// The service belongs to another user (iceoryx2 services are owner-only).
+    PermissionDenied {
+        /// The service name.
+        service: String,
+    },
+    /// A wait was interrupted by a signal (SIGINT, SIGTERM).
+    Interrupted,
+    /// Any other iceoryx2 failure.
+    Iceoryx {
+        /// What was attempted.
+        operation: &'static str,
+        /// The service (or node) concerned.
+        service: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+}
+
+impl fmt::Display for ClientError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::InvalidInstance(e) => write!(f, "{e}"),
+            Self::ServerNotRunning { instance } => write!(
+                f,
+                "server not running on instance {instance} (start `encoder-estimator serve --instance {instance}`)"
+            ),
+            Self::AbiVersionMismatch {
+                service,
+                server,
+                client,
+            } => write!(
+                f,
+                "ABI version mismatch on {service}: server speaks v{server}, this client v{client} (rebuild the client against the server's encoder-estimator version)"
+            ),
+            Self::AxisCountMismatch { server, client } => write!(
+                f,
+                "axis count mismatch: server serves {server} axes, frame has {client} (start the server with `--axes {client}` or adapt the client)"
+            ),
+            Self::WrongSliceLength { expected, actual } => write!(
+                f,
+                "publish_slice got {actual} samples but this source publishes {expected} axes"
+            ),
+            Self::MalformedFrame { service, detail } => {
+                write!(f, "malformed frame on {service}: {detail}")
+            }
+            Self::IncompatibleTypes { service } => write!(
+                f,
+                "incompatible types on service {service}: another process created it with a different layout (type names/sizes); stop the processes of the other ABI version or use another --instance"
+            ),
+            Self::IncompatibleQos { service, detail } => write!(
+                f,
+                "incompatible QoS on service {service}: another process created it with other limits ({detail}); open every service with encoder_estimator::ipc::qos"
+            ),
+            Self::PermissionDenied { service } => write!(
+                f,
+                "permission denied on service {service}: it belongs to another user (run client and server as the same user)"
+            ),
+            Self::Interrupted => write!(f, "interrupted by a signal"),
+            Self::Iceoryx {
+                operation,
+                service,
+                detail,
+            } => write!(f, "iceoryx2 {operation} failed on {service}: {detail}"),
+        }
+    }
+}
+
+impl std::error::Error for ClientError {}
+
+impl From<InstanceNameError> for ClientError {
+    fn from(e: InstanceNameError) -> Self {
+        Self::InvalidInstance(e)
+    }
+}
+
+/// What an iceoryx2 open-or-create failure means for a client.
+#[derive(Debug)]
+enum OpenFailure {
+    Types,
+    Qos,
+    Permissions,
+    Other,
+}
+
+/// iceoryx2 open-or-create errors this crate maps to [`ClientError`].
+pub(crate) trait OpenOrCreateError: fmt::Debug {
+    /// Classifies the failure.
+    #[allow(private_interfaces)]
+    fn classify(&self) -> OpenFailure;
+}
+
+impl OpenOrCreateError for PublishSubscribeOpenOrCreateError {
+    #[allow(private_interfaces)]
+    fn classify(&self) -> OpenFailure {
+        use PublishSubscribeOpenError as O;
+        match self {
+            Self::PublishSubscribeOpenError(
+                O::IncompatibleTypes | O::IncompatibleMessagingPattern,
+            ) => OpenFailure::Types,
+            Self::PublishSubscribeOpenError(
+                O::DoesNotSupportRequestedMinBufferSize
+                | O::DoesNotSupportRequestedMinHistorySize
+                | O::DoesNotSupportRequestedMinSubscriberBorrowedSamples
+                | O::DoesNotSupportRequestedAmountOfPublishers
+                | O::DoesNotSupportRequestedAmountOfSubscribers
+                | O::DoesNotSupportRequestedAmountOfNodes
+                | O::IncompatibleOverflowBehavior
+                | O::ExceedsMaxNumberOfNodes,
+            ) => OpenFailure::Qos,
+            Self::PublishSubscribeOpenError(O::InsufficientPermissions)
+            | Self::PublishSubscribeCreateError(
+                PublishSubscribeCreateError::InsufficientPermissions,
+            ) => OpenFailure::Permissions,
+            _ => OpenFailure::Other,
+        }
+    }
+}
+
+impl OpenOrCreateError for EventOpenOrCreateError {
+    #[allow(private_interfaces)]
+    fn classify(&self) -> OpenFailure {
+        use EventOpenError as O;
+        match self {
+            Self::EventOpenError(O::IncompatibleMessagingPattern) => OpenFailure::Types,
+            Self::EventOpenError(
+                O::DoesNotSupportRequestedAmountOfNotifiers
+                | O::DoesNotSupportRequestedAmountOfListeners
+                | O::DoesNotSupportRequestedMaxEventId
+                | O::DoesNotSupportRequestedAmountOfNodes
+                | O::ExceedsMaxNumberOfNodes
+                | O::IncompatibleDeadline
+                | O::IncompatibleNotifierCreatedEvent
+                | O::IncompatibleNotifierDroppedEvent
+                | O::IncompatibleNotifierDeadEvent,
+            ) => OpenFailure::Qos,
+            Self::EventOpenError(O::InsufficientPermissions)
+            | Self::EventCreateError(EventCreateError::InsufficientPermissions) => {
+                OpenFailure::Permissions
+            }
+            _ => OpenFailure::Other,
+        }
+    }
+}
+
+/// Maps an iceoryx2 open-or-create failure on `service` to a [`ClientError`].
+pub(crate) fn map_open_error(service: &str, e: impl OpenOrCreateError) -> ClientError {
+    let service = service.to_owned();
+    match e.classify() {
+        OpenFailure::Types => ClientError::IncompatibleTypes { service },
+        OpenFailure::Qos => ClientError::IncompatibleQos {
+            service,
+            detail: format!("{e:?}"),
+        },
+        OpenFailure::Permissions => ClientError::PermissionDenied { service },
+        OpenFailure::Other => ClientError::Iceoryx {
+            operation: "open_or_create",
+            service,
+            detail: format!("{e:?}"),
+        },
+    }
+}
+
+fn iceoryx(operation: &'static str, service: &str, e: impl fmt::Debug) -> ClientError {
+    ClientError::Iceoryx {
+        operation,
+        service: service.to_owned(),
+        detail: format!("{e:?}"),
+    }
+}
+
+/// Sets iceoryx2's log level from `IOX2_LOG_LEVEL`, or to `Error` when unset
+/// (silences the "No config file was loaded" warning). Every constructor here calls it.
+pub fn quiet_iceoryx2_logs() {
+    set_log_level_from_env_or(LogLevel::Error);
+}
+
+/// Removes the stale resources (ports, shared memory, node files) of every dead
+/// iceoryx2 node of this user, e.g. of a SIGKILLed server or source. Returns how
+/// many dead nodes were cleaned. The server calls it at start; it is harmless to
+/// call at any time.
+pub fn cleanup_dead_nodes() -> usize {
+    quiet_iceoryx2_logs();
+    let mut cleaned = 0;
+    // A listing failure (no node directory yet) means there is nothing to clean.
+    let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state {
+            if view.try_remove_stale_resources().is_ok() {
+                cleaned += 1;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    cleaned
+}
+
+/// Publishes frames of raw counts (and ă) to a server instance: the encoder side.
+///
+/// [`publish`](Self::publish) never blocks: with safe overflow, a slow server
+/// loses the oldest frames, never the newest.
+///
+/// ```no_run
+/// use encoder_estimator::ipc::abi::AxisSample;
+/// # fn main() -> Result<(), encoder_estimator::ipc::client::ClientError> {
+/// let mut sut = encoder_estimator::ipc::client::SampleSource::new("default", 2)?;
+/// let counts = [100, -7];
+/// let sequence = sut.publish(1_000, |i| AxisSample { count: counts[i], expected_accel: 0.0 })?;
+/// assert_eq!(sequence, 0);
+/// # Ok(())
+/// # }
+/// ```
+#[derive(Debug)]
+pub struct SampleSource {
+    publisher: SamplesPublisher,
+    notifier: Notifier<ipc::Service>,
+    service: SamplesService,
+    // Dropped last: the ports above belong to it.
+    _node: Node<ipc::Service>,
+    names: ServiceNames,
+    axes: usize,
+    next_sequence: u64,
+    pending_flags: u32,
+}
+
+impl SampleSource {
+    /// Opens (or creates) the `samples` and `samples-ready` services of
+    /// `instance` and creates a publisher for frames of `axes` axes.
+    pub fn new(instance: &str, axes: usize) -> Result<Self, ClientError> {
+        let names = ServiceNames::new(instance)?;
+        let node = qos::create_node("source")?;
+        let service = qos::samples_service(&node, &names)?;
+        let ready = qos::samples_ready_service(&node, &names)?;
+        let publisher = qos::samples_publisher(&service, axes)?;
+        let notifier = qos::notifier(&ready)?;
+        Ok(Self {
+            publisher,
+            notifier,
+            service,
+            _node: node,
+            names,
+            axes,
+            next_sequence: 0,
+            pending_flags: 0,
+        })
+    }
+
+    /// Axes per frame.
+    pub fn axes(&self) -> usize {
+        self.axes
+    }
+
+    /// The sequence number the next frame will carry (starts at 0).
+    pub fn next_sequence(&self) -> u64 {
+        self.next_sequence
+    }
+
+    /// Sets the sequence number of the next frame (e.g. to continue after a restart).
+    pub fn set_next_sequence(&mut self, sequence: u64) {
+        self.next_sequence = sequence;
+    }
+
+    /// Sets [`sample_flags::RESET`] on the next frame: the server re-initialises every axis from it.
+    pub fn reset(&mut self) {
+        self.pending_flags |= sample_flags::RESET;
+    }
+
+    /// Whether a subscriber (normally the server) is connected to `samples`.
+    pub fn server_connected(&self) -> bool {
+        self.service.dynamic_config().number_of_subscribers() > 0
+    }
+
+    /// Publishes one frame: `fill(axis)` gives each axis's sample. Stamps
+    /// sequence, time, axis count, flags and ABI version, sends, notifies
+    /// `samples-ready`. Returns the frame's sequence number.
+    pub fn publish(
+        &mut self,
+        sample_time_ns: u64,
+        fill: impl FnMut(usize) -> AxisSample,
+    ) -> Result<u64, ClientError> {
+        let service = &self.names.samples;
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(self.axes)
+            .map_err(|e| iceoryx("loan", service, e))?;
+        let sequence = self.next_sequence;
+        *sample.user_header_mut() = super::abi::SampleHeader {
+            sequence,
+            sample_time_ns,
+            axis_count: self.axes as u32,
+            flags: self.pending_flags,
+            abi_version: ABI_VERSION,
+            reserved: 0,
+        };
+        let sample = sample.write_from_fn(fill);
+        sample.send().map_err(|e| iceoryx("send", service, e))?;
+        self.pending_flags = 0;
+        self.next_sequence = sequence.wrapping_add(1);
+        self.notifier
+            .notify()
+            .map_err(|e| iceoryx("notify", &self.names.samples_ready, e))?;
+        Ok(sequence)
+    }
+
+    /// Publishes one frame from a slice of exactly [`axes`](Self::axes) samples.
+    pub fn publish_slice(
+        &mut self,
+        sample_time_ns: u64,
+        samples: &[AxisSample],
+    ) -> Result<u64, ClientError> {
+        if samples.len() != self.axes {
+            return Err(ClientError::WrongSliceLength {
+                expected: self.axes,
+                actual: samples.len(),
+            });
+        }
+        self.publish(sample_time_ns, |i| samples[i])
+    }
+}
+
+/// One received estimate frame, borrowed from shared memory (zero-copy).
+///
+/// Holding a frame holds one of the subscriber's two borrow slots: keep at
+/// most one frame alive while calling `try_next` again.
+#[derive(Debug)]
+pub struct EstimateFrame {
+    sample: Sample<ipc::Service, [AxisEstimate], EstimateHeader>,
+}
+
+impl EstimateFrame {
+    /// The frame's header.
+    pub fn header(&self) -> &EstimateHeader {
+        self.sample.user_header()
+    }
+
+    /// The estimates, one per axis (`header().axis_count` of them).
+    pub fn estimates(&self) -> &[AxisEstimate] {
+        let payload = self.sample.payload();
+        // `try_next` checked axis_count <= payload.len().
+        &payload[..self.header().axis_count as usize]
+    }
+
+    /// Copies the estimates into `out` (cleared first; reuses its allocation).
+    pub fn copy_into(&self, out: &mut Vec<AxisEstimate>) {
+        out.clear();
+        out.extend_from_slice(self.estimates());
+    }
+}
+
+/// Drains `subscriber` and keeps only the newest sample, never borrowing more than one at a time.
+fn newest<P, H>(
+    subscriber: &iceoryx2::port::subscriber::Subscriber<ipc::Service, P, H>,
+    receive: impl Fn(
+        &iceoryx2::port::subscriber::Subscriber<ipc::Service, P, H>,
+    ) -> Result<Option<Sample<ipc::Service, P, H>>, iceoryx2::port::ReceiveError>,
+    service: &str,
+) -> Result<Option<Sample<ipc::Service, P, H>>, ClientError>
+where
+    P: fmt::Debug + IceoryxSend + ?Sized,
+    H: fmt::Debug + ZeroCopySend,
+{
+    let mut newest = receive(subscriber).map_err(|e| iceoryx("receive", service, e))?;
+    while newest.is_some()
+        && subscriber
+            .has_samples()
+            .map_err(|e| iceoryx("receive", service, e))?
+    {
+        drop(newest.take());
+        newest = receive(subscriber).map_err(|e| iceoryx("receive", service, e))?;
+    }
+    Ok(newest)
+}
+
+fn wait_on(
+    listener: &Listener<ipc::Service>,
+    timeout: Duration,
+    service: &str,
+) -> Result<(), ClientError> {
+    listener
+        .timed_wait(|_| {}, timeout)
+        .map(|_| ())
+        .map_err(|e| match e {
+            iceoryx2::port::listener::ListenerWaitError::InterruptSignal => {
+                ClientError::Interrupted
+            }
+            e => iceoryx("wait", service, e),
+        })
+}
+
+/// Receives the server's estimate frames: the consumer side.
+///
+/// ```no_run
+/// use std::time::Duration;
+/// # fn main() -> Result<(), encoder_estimator::ipc::client::ClientError> {
+/// let mut sut = encoder_estimator::ipc::client::EstimateStream::new("default")?;
+/// sut.wait_for_server(Duration::from_secs(5))?;
+/// while let Some(frame) = sut.next_timeout(Duration::from_secs(1))? {
+///     println!("{} {:?}", frame.header().sequence, frame.estimates()[0]);
+/// }
+/// # Ok(())
+/// # }
+/// ```
+#[derive(Debug)]
+pub struct EstimateStream {
+    subscriber: EstimatesSubscriber,
+    listener: Listener<ipc::Service>,
+    service: EstimatesService,
+    _node: Node<ipc::Service>,
+    names: ServiceNames,
+    instance: String,
+    expected_axes: Option<usize>,
+}
+
+impl EstimateStream {
+    /// Opens (or creates) the `estimates` and `estimates-ready` services of
+    /// `instance` and subscribes.
+    pub fn new(instance: &str) -> Result<Self, ClientError> {
+        let names = ServiceNames::new(instance)?;
+        let node = qos::create_node("consumer")?;
+        let service = qos::estimates_service(&node, &names)?;
+        let ready = qos::estimates_ready_service(&node, &names)?;
+        let subscriber = qos::estimates_subscriber(&service)?;
+        let listener = qos::listener(&ready)?;
+        Ok(Self {
+            subscriber,
+            listener,
+            service,
+            _node: node,
+            names,
+            instance: instance.to_owned(),
+            expected_axes: None,
+        })
+    }
+
+    /// Makes every received frame with another axis count an
+    /// [`ClientError::AxisCountMismatch`].
+    pub fn expect_axes(mut self, axes: usize) -> Self {
+        self.expected_axes = Some(axes);
+        self
+    }
+
+    /// Whether a publisher (normally the server) is connected to `estimates`.
+    pub fn server_connected(&self) -> bool {
+        self.service.dynamic_config().number_of_publishers() > 0
+    }
+
+    /// Waits until a server publishes on the instance; [`ClientError::ServerNotRunning`] after `timeout`.
+    pub fn wait_for_server(&self, timeout: Duration) -> Result<(), ClientError> {
+        let deadline = Instant::now() + timeout;
+        while !self.server_connected() {
+            if Instant::now() >= deadline {
+                return Err(ClientError::ServerNotRunning {
+                    instance: self.instance.clone(),
+                });
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        Ok(())
+    }
+
+    /// The newest frame received since the last call, or `None`; never blocks.
+    /// Older frames still queued are skipped.
+    pub fn try_next(&mut self) -> Result<Option<EstimateFrame>, ClientError> {
+        let service = &self.names.estimates;
+        let Some(sample) = newest(&self.subscriber, |s| s.receive(), service)? else {
+            return Ok(None);
+        };
+        let header = *sample.user_header();
+        if header.abi_version != ABI_VERSION {
+            return Err(ClientError::AbiVersionMismatch {
+                service: service.clone(),
+                server: header.abi_version,
+                client: ABI_VERSION,
+            });
+        }
+        let axes = header.axis_count as usize;
+        if axes > sample.payload().len() {
+            return Err(ClientError::MalformedFrame {
+                service: service.clone(),
+                detail: format!(
+                    "header says {axes} axes, slice holds {}",
+                    sample.payload().len()
+                ),
+            });
+        }
+        if let Some(client) = self.expected_axes
+            && client != axes
+        {
+            return Err(ClientError::AxisCountMismatch {
+                server: axes,
+                client,
+            });
+        }
+        Ok(Some(EstimateFrame { sample }))
+    }
+
+    /// Like [`try_next`](Self::try_next), copying into `out`; returns the header.
+    pub fn try_next_into(
+        &mut self,
+        out: &mut Vec<AxisEstimate>,
+    ) -> Result<Option<EstimateHeader>, ClientError> {
+        Ok(self.try_next()?.map(|frame| {
+            frame.copy_into(out);
+            *frame.header()
+        }))
+    }
+
+    /// The newest frame, waiting on `estimates-ready` up to `timeout` for one
+    /// (blocking: costs a wake-up, ~30 µs across cores on a VM). `None` on timeout.
+    pub fn next_timeout(
+        &mut self,
+        timeout: Duration,
+    ) -> Result<Option<EstimateFrame>, ClientError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(frame) = self.try_next()? {
+                return Ok(Some(frame));
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            // Returns at the first notification and drains every pending one, so
+            // notifications of frames already taken only cost one extra turn.
+            wait_on(&self.listener, deadline - now, &self.names.estimates_ready)?;
+        }
+    }
+
+    /// The newest frame, busy-polling until `deadline` (lowest latency, burns the core). `None` at the deadline.
+    pub fn poll_spin(&mut self, deadline: Instant) -> Result<Option<EstimateFrame>, ClientError> {
+        loop {
+            if let Some(frame) = self.try_next()? {
+                // Keep the listener from piling up notifications nobody waits for.
+                let _ = self.listener.try_wait(|_| {});
+                return Ok(Some(frame));
+            }
+            if Instant::now() >= deadline {
+                return Ok(None);
+            }
+            core::hint::spin_loop();
+        }
+    }
+}
+
+/// Receives the server's [`LoopStats`] (published once a second); what `monitor` uses.
+///
+/// ```no_run
+/// use std::time::Duration;
+/// # fn main() -> Result<(), encoder_estimator::ipc::client::ClientError> {
+/// let mut sut = encoder_estimator::ipc::client::StatsStream::new("default")?;
+/// if let Some(stats) = sut.next_timeout(Duration::from_secs(2))? {
+///     println!("{} frames, {} misses", stats.frames, stats.misses);
+/// }
+/// # Ok(())
+/// # }
+/// ```
+#[derive(Debug)]
+pub struct StatsStream {
+    subscriber: qos::StatsSubscriber,
+    _service: qos::StatsService,
+    _node: Node<ipc::Service>,
+    names: ServiceNames,
+}
+
+impl StatsStream {
+    /// How often [`next_timeout`](Self::next_timeout) polls (stats have no event service).
+    pub const POLL_INTERVAL: Duration = Duration::from_millis(10);
+
+    /// Opens (or creates) the `stats` service of `instance` and subscribes.
+    pub fn new(instance: &str) -> Result<Self, ClientError> {
+        let names = ServiceNames::new(instance)?;
+        let node = qos::create_node("monitor")?;
+        let service = qos::stats_service(&node, &names)?;
+        let subscriber = qos::stats_subscriber(&service)?;
+        Ok(Self {
+            subscriber,
+            _service: service,
+            _node: node,
+            names,
+        })
+    }
+
+    /// The newest stats received since the last call, or `None`; never blocks.
+    pub fn try_next(&mut self) -> Result<Option<LoopStats>, ClientError> {
+        let service = &self.names.stats;
+        let Some(sample) = newest(&self.subscriber, |s| s.receive(), service)? else {
+            return Ok(None);
+        };
+        let stats = *sample.payload();
+        if stats.abi_version != ABI_VERSION {
+            return Err(ClientError::AbiVersionMismatch {
+                service: service.clone(),
+                server: stats.abi_version,
+                client: ABI_VERSION,
+            });
+        }
+        Ok(Some(stats))
+    }
+
+    /// The newest stats, polling every [`POLL_INTERVAL`](Self::POLL_INTERVAL) up to `timeout`.
+    pub fn next_timeout(&mut self, timeout: Duration) -> Result<Option<LoopStats>, ClientError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(stats) = self.try_next()? {
+                return Ok(Some(stats));
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            std::thread::sleep(Self::POLL_INTERVAL.min(deadline - now));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn display_says_what_to_do() {
+        let sut = ClientError::ServerNotRunning {
+            instance: "x".into(),
+        };
+        assert_eq!(
+            sut.to_string(),
+            "server not running on instance x (start `encoder-estimator serve --instance x`)"
+        );
+        let sut = ClientError::AbiVersionMismatch {
+            service: "s".into(),
+            server: 2,
+            client: 1,
+        };
+        assert!(sut.to_string().contains("server speaks v2, this client v1"));
+        let sut = ClientError::AxisCountMismatch {
+            server: 8,
+            client: 4,
+        };
+        assert!(
+            sut.to_string()
+                .starts_with("axis count mismatch: server serves 8 axes, frame has 4")
+        );
+    }
+
+    #[test]
+    fn new_with_bad_instance_fails() {
+        assert!(matches!(
+            SampleSource::new("a/b", 1),
+            Err(ClientError::InvalidInstance(_))
+        ));
+    }
+}

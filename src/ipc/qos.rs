@@ -1,0 +1,262 @@
+//! The service QoS contract between the server and its clients, and the
+//! helpers that open (or create) every service and port with it.
+//!
+//! Every process — server, encoder source, consumer, in any language — calls
+//! `open_or_create` with *these* numbers, so start order does not matter.
+//! iceoryx2 treats the QoS passed when opening an existing service as
+//! minimums: a process asking for more than the creator granted is refused
+//! (`DoesNotSupportRequestedAmountOfPublishers`, ...). Changing a number here
+//! is therefore a contract change: change it in `docs/wire-format.md`, in
+//! `include/encoder_estimator.h` and in `examples/python/` too.
+//!
+//! Who creates what: the server open_or_creates all five services (so it can
+//! start before the source); sources open_or_create `samples` and
+//! `samples-ready`, consumers `estimates`, `estimates-ready` and `stats`.
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event, publish_subscribe};
+
+use super::abi::{AxisEstimate, AxisSample, EstimateHeader, LoopStats, SampleHeader};
+use super::client::{ClientError, map_open_error};
+use super::services::ServiceNames;
+
+/// Publish-subscribe: publishers per service (source, spare, tools).
+pub const MAX_PUBLISHERS: usize = 4;
+/// Publish-subscribe: subscribers per service (server, controllers, loggers, monitor).
+pub const MAX_SUBSCRIBERS: usize = 16;
+/// Publish-subscribe: the largest buffer a subscriber may ask for.
+pub const SUBSCRIBER_MAX_BUFFER_SIZE: usize = 4;
+/// Publish-subscribe: no history — a late joiner starts with the next frame.
+pub const HISTORY_SIZE: usize = 0;
+/// Publish-subscribe: a full subscriber buffer drops its oldest sample; a publisher never blocks.
+pub const ENABLE_SAFE_OVERFLOW: bool = true;
+/// Nodes per service (publish-subscribe and event). Dead nodes count until cleaned up.
+pub const MAX_NODES: usize = 32;
+/// Publisher: samples loaned at once.
+pub const MAX_LOANED_SAMPLES: usize = 2;
+/// Publisher: slices grow in powers of two beyond `initial_max_slice_len(axes)`.
+pub const ALLOCATION_STRATEGY: AllocationStrategy = AllocationStrategy::PowerOfTwo;
+/// Subscriber: buffer size (newest 4 frames kept).
+pub const SUBSCRIBER_BUFFER_SIZE: usize = 4;
+/// Event: notifiers per service.
+pub const MAX_NOTIFIERS: usize = 8;
+/// Event: listeners per service.
+pub const MAX_LISTENERS: usize = 16;
+
+/// The `samples` service: `[AxisSample]` with a [`SampleHeader`].
+pub type SamplesService = publish_subscribe::PortFactory<ipc::Service, [AxisSample], SampleHeader>;
+/// The `estimates` service: `[AxisEstimate]` with an [`EstimateHeader`].
+pub type EstimatesService =
+    publish_subscribe::PortFactory<ipc::Service, [AxisEstimate], EstimateHeader>;
+/// The `stats` service: one [`LoopStats`].
+pub type StatsService = publish_subscribe::PortFactory<ipc::Service, LoopStats, ()>;
+/// An event service (`samples-ready`, `estimates-ready`).
+pub type EventService = event::PortFactory<ipc::Service>;
+
+/// Publisher of sample frames.
+pub type SamplesPublisher = Publisher<ipc::Service, [AxisSample], SampleHeader>;
+/// Subscriber of sample frames (the server's input).
+pub type SamplesSubscriber = Subscriber<ipc::Service, [AxisSample], SampleHeader>;
+/// Publisher of estimate frames (the server's output).
+pub type EstimatesPublisher = Publisher<ipc::Service, [AxisEstimate], EstimateHeader>;
+/// Subscriber of estimate frames.
+pub type EstimatesSubscriber = Subscriber<ipc::Service, [AxisEstimate], EstimateHeader>;
+/// Publisher of [`LoopStats`].
+pub type StatsPublisher = Publisher<ipc::Service, LoopStats, ()>;
+/// Subscriber of [`LoopStats`].
+pub type StatsSubscriber = Subscriber<ipc::Service, LoopStats, ()>;
+
+fn service_name(name: &str) -> Result<ServiceName, ClientError> {
+    ServiceName::new(name).map_err(|e| ClientError::Iceoryx {
+        operation: "service name",
+        service: name.to_owned(),
+        detail: format!("{e:?}"),
+    })
+}
+
+/// Applies the publish-subscribe QoS of this module to a builder.
+macro_rules! pubsub_qos {
+    ($builder:expr) => {
+        $builder
+            .max_publishers(MAX_PUBLISHERS)
+            .max_subscribers(MAX_SUBSCRIBERS)
+            .subscriber_max_buffer_size(SUBSCRIBER_MAX_BUFFER_SIZE)
+            .history_size(HISTORY_SIZE)
+            .enable_safe_overflow(ENABLE_SAFE_OVERFLOW)
+            .max_nodes(MAX_NODES)
+    };
+}
+
+/// Opens or creates `encoder-estimator/<instance>/samples` with the contract QoS.
+pub fn samples_service(
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+) -> Result<SamplesService, ClientError> {
+    let name = service_name(&names.samples)?;
+    pubsub_qos!(
+        node.service_builder(&name)
+            .publish_subscribe::<[AxisSample]>()
+            .user_header::<SampleHeader>()
+    )
+    .open_or_create()
+    .map_err(|e| map_open_error(&names.samples, e))
+}
+
+/// Opens or creates `encoder-estimator/<instance>/estimates` with the contract QoS.
+pub fn estimates_service(
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+) -> Result<EstimatesService, ClientError> {
+    let name = service_name(&names.estimates)?;
+    pubsub_qos!(
+        node.service_builder(&name)
+            .publish_subscribe::<[AxisEstimate]>()
+            .user_header::<EstimateHeader>()
+    )
+    .open_or_create()
+    .map_err(|e| map_open_error(&names.estimates, e))
+}
+
+/// Opens or creates `encoder-estimator/<instance>/stats` with the contract QoS.
+pub fn stats_service(
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+) -> Result<StatsService, ClientError> {
+    let name = service_name(&names.stats)?;
+    pubsub_qos!(node.service_builder(&name).publish_subscribe::<LoopStats>())
+        .open_or_create()
+        .map_err(|e| map_open_error(&names.stats, e))
+}
+
+fn event_service(node: &Node<ipc::Service>, name: &str) -> Result<EventService, ClientError> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .max_notifiers(MAX_NOTIFIERS)
+        .max_listeners(MAX_LISTENERS)
+        .max_nodes(MAX_NODES)
+        .open_or_create()
+        .map_err(|e| map_open_error(name, e))
+}
+
+/// Opens or creates `encoder-estimator/<instance>/samples-ready` with the contract QoS.
+pub fn samples_ready_service(
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+) -> Result<EventService, ClientError> {
+    event_service(node, &names.samples_ready)
+}
+
+/// Opens or creates `encoder-estimator/<instance>/estimates-ready` with the contract QoS.
+pub fn estimates_ready_service(
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+) -> Result<EventService, ClientError> {
+    event_service(node, &names.estimates_ready)
+}
+
+fn port_error(operation: &'static str, service: &str, e: impl core::fmt::Debug) -> ClientError {
+    ClientError::Iceoryx {
+        operation,
+        service: service.to_owned(),
+        detail: format!("{e:?}"),
+    }
+}
+
+/// A publisher of sample frames of `axes` axes (slices grow past that in powers of two).
+pub fn samples_publisher(
+    service: &SamplesService,
+    axes: usize,
+) -> Result<SamplesPublisher, ClientError> {
+    service
+        .publisher_builder()
+        .initial_max_slice_len(axes)
+        .allocation_strategy(ALLOCATION_STRATEGY)
+        .max_loaned_samples(MAX_LOANED_SAMPLES)
+        .create()
+        .map_err(|e| port_error("create publisher", service.name().as_str(), e))
+}
+
+/// A subscriber of sample frames (what the server reads).
+pub fn samples_subscriber(service: &SamplesService) -> Result<SamplesSubscriber, ClientError> {
+    service
+        .subscriber_builder()
+        .buffer_size(SUBSCRIBER_BUFFER_SIZE)
+        .create()
+        .map_err(|e| port_error("create subscriber", service.name().as_str(), e))
+}
+
+/// A publisher of estimate frames of `axes` axes (what the server writes).
+pub fn estimates_publisher(
+    service: &EstimatesService,
+    axes: usize,
+) -> Result<EstimatesPublisher, ClientError> {
+    service
+        .publisher_builder()
+        .initial_max_slice_len(axes)
+        .allocation_strategy(ALLOCATION_STRATEGY)
+        .max_loaned_samples(MAX_LOANED_SAMPLES)
+        .create()
+        .map_err(|e| port_error("create publisher", service.name().as_str(), e))
+}
+
+/// A subscriber of estimate frames.
+pub fn estimates_subscriber(
+    service: &EstimatesService,
+) -> Result<EstimatesSubscriber, ClientError> {
+    service
+        .subscriber_builder()
+        .buffer_size(SUBSCRIBER_BUFFER_SIZE)
+        .create()
+        .map_err(|e| port_error("create subscriber", service.name().as_str(), e))
+}
+
+/// A publisher of [`LoopStats`] (the server, once a second).
+pub fn stats_publisher(service: &StatsService) -> Result<StatsPublisher, ClientError> {
+    service
+        .publisher_builder()
+        .max_loaned_samples(MAX_LOANED_SAMPLES)
+        .create()
+        .map_err(|e| port_error("create publisher", service.name().as_str(), e))
+}
+
+/// A subscriber of [`LoopStats`].
+pub fn stats_subscriber(service: &StatsService) -> Result<StatsSubscriber, ClientError> {
+    service
+        .subscriber_builder()
+        .buffer_size(SUBSCRIBER_BUFFER_SIZE)
+        .create()
+        .map_err(|e| port_error("create subscriber", service.name().as_str(), e))
+}
+
+/// A notifier on an event service (`notify()` after every `send()`).
+pub fn notifier(service: &EventService) -> Result<Notifier<ipc::Service>, ClientError> {
+    service
+        .notifier_builder()
+        .create()
+        .map_err(|e| port_error("create notifier", service.name().as_str(), e))
+}
+
+/// A listener on an event service (attach it to a WaitSet, or `timed_wait`; drain it with `try_wait`).
+pub fn listener(service: &EventService) -> Result<Listener<ipc::Service>, ClientError> {
+    service
+        .listener_builder()
+        .create()
+        .map_err(|e| port_error("create listener", service.name().as_str(), e))
+}
+
+/// A node named `encoder-estimator-<role>` (the name is informational; it shows in `iox2 node list`).
+///
+/// Quiets iceoryx2's logging first ([`quiet_iceoryx2_logs`](super::client::quiet_iceoryx2_logs)).
+pub fn create_node(role: &str) -> Result<Node<ipc::Service>, ClientError> {
+    super::client::quiet_iceoryx2_logs();
+    let text = format!("encoder-estimator-{role}");
+    let name = NodeName::new(&text).map_err(|e| port_error("node name", &text, e))?;
+    NodeBuilder::new()
+        .name(&name)
+        .create::<ipc::Service>()
+        .map_err(|e| port_error("create node", &text, e))
+}
