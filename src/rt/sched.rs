@@ -162,3 +162,13 @@ pub fn make_realtime(cpu: Option<usize>, priority: i32) -> RtSetup {
     prefault_stack(256 * 1024);
     s
 }
+
+/// Whether `cpu` exists and is in this process's affinity mask (without pinning).
+pub fn pin_check(cpu: usize) -> Result<(), String> {
+    let ids = core_affinity::get_core_ids().unwrap_or_default();
+    if ids.iter().any(|c| c.id == cpu) {
+        Ok(())
+    } else {
+        Err(format!("CPU {cpu} is not available to this process"))
+    }
+}

@@ -14,16 +14,16 @@
 
 use crate::config::ServerConfig;
 use crate::ipc::abi::{
-    ABI_VERSION, AxisEstimate, AxisSample, EstimateHeader, LoopStats, SampleHeader, frame_flags,
+    ABI_VERSION, AxisSample, EstimateHeader, LoopStats, SampleHeader, frame_flags,
 };
+use crate::ipc::client::ClientError;
+use crate::ipc::qos;
 use crate::ipc::services::ServiceNames;
 use crate::metrics::{IntervalLog, LatencySet, Percentiles, RunSummary};
 use crate::rt::frame::{FrameProcessor, Outcome};
 use crate::rt::{alloc, clock, sched, signals};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -112,26 +112,6 @@ impl core::fmt::Display for ServerError {
 
 impl std::error::Error for ServerError {}
 
-/// Quality of service of every service of an instance (see the README's "Wire format").
-pub mod qos {
-    /// Publishers per pub-sub service.
-    pub const MAX_PUBLISHERS: usize = 4;
-    /// Subscribers per pub-sub service.
-    pub const MAX_SUBSCRIBERS: usize = 16;
-    /// Subscriber buffer (safe overflow keeps the newest).
-    pub const BUFFER_SIZE: usize = 4;
-    /// History for late joiners.
-    pub const HISTORY_SIZE: usize = 0;
-    /// Nodes per service.
-    pub const MAX_NODES: usize = 32;
-    /// Loans per publisher.
-    pub const MAX_LOANED_SAMPLES: usize = 2;
-    /// Notifiers per event service.
-    pub const MAX_NOTIFIERS: usize = 8;
-    /// Listeners per event service.
-    pub const MAX_LISTENERS: usize = 16;
-}
-
 type Ipc = ipc::Service;
 
 /// Totals the loop publishes to the reporter (relaxed atomics: monotonic counters).
@@ -155,20 +135,6 @@ enum ToReporter {
 
 fn ipc_err(what: &str, e: impl core::fmt::Debug) -> ServerError {
     ServerError::Ipc(format!("{what}: {e:?}"))
-}
-
-/// Remove what dead iceoryx2 nodes (e.g. a SIGKILLed server or source) left behind.
-pub fn cleanup_dead_nodes() -> usize {
-    let mut dead = Vec::new();
-    let _ = Node::<Ipc>::list(Config::global_config(), |state| {
-        if let NodeState::Dead(v) = state {
-            dead.push(v);
-        }
-        CallbackProgression::Continue
-    });
-    dead.into_iter()
-        .map(|v| usize::from(v.try_remove_stale_resources().is_ok()))
-        .sum()
 }
 
 /// An advisory lock: one server per instance. Released by the kernel when the process dies.
@@ -208,8 +174,8 @@ impl Drop for InstanceLock {
 
 struct Ports {
     _node: Node<Ipc>,
-    samples: Subscriber<Ipc, [AxisSample], SampleHeader>,
-    estimates: Publisher<Ipc, [AxisEstimate], EstimateHeader>,
+    samples: qos::SamplesSubscriber,
+    estimates: qos::EstimatesPublisher,
     estimates_ready: Notifier<Ipc>,
     samples_ready: Listener<Ipc>,
 }
@@ -223,64 +189,15 @@ fn node(name: &str) -> Result<Node<Ipc>, ServerError> {
         .map_err(|e| ipc_err("cannot create the iceoryx2 node", e))
 }
 
-fn service_name(s: &str) -> Result<ServiceName, ServerError> {
-    ServiceName::new(s).map_err(|e| ipc_err("service name", e))
-}
-
 fn open_ports(names: &ServiceNames, axes: usize) -> Result<Ports, ServerError> {
     let node = node("encoder-estimator-server")?;
-    let incompatible = |svc: &str, e: &dyn core::fmt::Debug| {
-        ServerError::Ipc(format!(
-            "cannot open service `{svc}`: {e:?} (a process created it with a different layout or QoS: an older encoder-estimator ABI than v{ABI_VERSION}?)"
-        ))
-    };
-    let samples_svc = node
-        .service_builder(&service_name(&names.samples)?)
-        .publish_subscribe::<[AxisSample]>()
-        .user_header::<SampleHeader>()
-        .max_publishers(qos::MAX_PUBLISHERS)
-        .max_subscribers(qos::MAX_SUBSCRIBERS)
-        .subscriber_max_buffer_size(qos::BUFFER_SIZE)
-        .history_size(qos::HISTORY_SIZE)
-        .enable_safe_overflow(true)
-        .max_nodes(qos::MAX_NODES)
-        .open_or_create()
-        .map_err(|e| incompatible(&names.samples, &e))?;
-    let estimates_svc = node
-        .service_builder(&service_name(&names.estimates)?)
-        .publish_subscribe::<[AxisEstimate]>()
-        .user_header::<EstimateHeader>()
-        .max_publishers(qos::MAX_PUBLISHERS)
-        .max_subscribers(qos::MAX_SUBSCRIBERS)
-        .subscriber_max_buffer_size(qos::BUFFER_SIZE)
-        .history_size(qos::HISTORY_SIZE)
-        .enable_safe_overflow(true)
-        .max_nodes(qos::MAX_NODES)
-        .open_or_create()
-        .map_err(|e| incompatible(&names.estimates, &e))?;
-    let event = |n: &str| -> Result<_, ServerError> {
-        node.service_builder(&service_name(n)?)
-            .event()
-            .max_notifiers(qos::MAX_NOTIFIERS)
-            .max_listeners(qos::MAX_LISTENERS)
-            .max_nodes(qos::MAX_NODES)
-            .open_or_create()
-            .map_err(|e| incompatible(n, &e))
-    };
-    let samples_ready_svc = event(&names.samples_ready)?;
-    let estimates_ready_svc = event(&names.estimates_ready)?;
-    let samples = samples_svc
-        .subscriber_builder()
-        .buffer_size(qos::BUFFER_SIZE)
-        .create()
-        .map_err(|e| ipc_err("cannot create the samples subscriber", e))?;
-    let estimates = estimates_svc
-        .publisher_builder()
-        .initial_max_slice_len(axes)
-        .allocation_strategy(AllocationStrategy::PowerOfTwo)
-        .max_loaned_samples(qos::MAX_LOANED_SAMPLES)
-        .create()
-        .map_err(|e| ipc_err("cannot create the estimates publisher", e))?;
+    let client = |e: ClientError| ServerError::Ipc(e.to_string());
+    let samples_svc = qos::samples_service(&node, names).map_err(client)?;
+    let estimates_svc = qos::estimates_service(&node, names).map_err(client)?;
+    let samples_ready_svc = qos::samples_ready_service(&node, names).map_err(client)?;
+    let estimates_ready_svc = qos::estimates_ready_service(&node, names).map_err(client)?;
+    let samples = qos::samples_subscriber(&samples_svc).map_err(client)?;
+    let estimates = qos::estimates_publisher(&estimates_svc, axes).map_err(client)?;
     let estimates_ready = estimates_ready_svc
         .notifier_builder()
         .create()
@@ -362,7 +279,7 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
     let _lock = InstanceLock::acquire(&opts.instance)?;
     iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error);
     let stop = signals::install_termination_handler();
-    cleanup_dead_nodes();
+    crate::ipc::client::cleanup_dead_nodes();
 
     let axes = opts.config.axes.len();
     let period_ns = (opts.config.period_s * 1e9).round() as u64;
@@ -379,19 +296,13 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
     }
     let reporter = {
         let shared = Arc::clone(&shared);
-        let stats_name = names.stats.clone();
+        let instance = opts.instance.clone();
         let budget_ns = opts.budget_ns;
         std::thread::Builder::new()
             .name("ee-reporter".into())
             .spawn(move || {
                 reporter_thread(
-                    full_rx,
-                    empty_tx,
-                    shared,
-                    &stats_name,
-                    axes,
-                    budget_ns,
-                    start_ns,
+                    full_rx, empty_tx, shared, &instance, axes, budget_ns, start_ns,
                 )
             })
             .map_err(|e| ServerError::Options(format!("cannot start the reporter thread: {e}")))?
@@ -722,7 +633,7 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
 /// The newest sample frame: drain the buffer, keep the last (older ones show up as a sequence gap).
 #[inline]
 fn newest(
-    sub: &Subscriber<Ipc, [AxisSample], SampleHeader>,
+    sub: &qos::SamplesSubscriber,
 ) -> Option<iceoryx2::sample::Sample<Ipc, [AxisSample], SampleHeader>> {
     let mut last = None;
     while let Ok(Some(s)) = sub.receive() {
@@ -789,7 +700,7 @@ fn reporter_thread(
     rx: Receiver<ToReporter>,
     empties: SyncSender<Box<LatencySet>>,
     shared: Arc<Shared>,
-    stats_name: &str,
+    instance: &str,
     axes: usize,
     budget_ns: u64,
     start_ns: u64,
@@ -801,20 +712,11 @@ fn reporter_thread(
         .as_ref()
         .map_err(|e| ServerError::Ipc(e.to_string()))
         .and_then(|node| {
-            let svc = node
-                .service_builder(&service_name(stats_name)?)
-                .publish_subscribe::<LoopStats>()
-                .max_publishers(qos::MAX_PUBLISHERS)
-                .max_subscribers(qos::MAX_SUBSCRIBERS)
-                .subscriber_max_buffer_size(qos::BUFFER_SIZE)
-                .history_size(1)
-                .enable_safe_overflow(true)
-                .max_nodes(qos::MAX_NODES)
-                .open_or_create()
-                .map_err(|e| ipc_err("stats service", e))?;
-            svc.publisher_builder()
-                .create()
-                .map_err(|e| ipc_err("stats publisher", e))
+            let names =
+                ServiceNames::new(instance).map_err(|e| ServerError::Options(e.to_string()))?;
+            let svc =
+                qos::stats_service(node, &names).map_err(|e| ServerError::Ipc(e.to_string()))?;
+            qos::stats_publisher(&svc).map_err(|e| ServerError::Ipc(e.to_string()))
         });
     if let Err(e) = &stats_pub {
         eprintln!("warning: no stats service: {e}");

@@ -101,11 +101,16 @@ pub struct ServeArgs {
     #[arg(long)]
     pub cpu: Option<usize>,
     /// SCHED_FIFO priority (1..=99, cyclictest's -p); 0 keeps SCHED_OTHER.
-    #[arg(long, default_value_t = 80)]
-    pub priority: i32,
+    /// Default 80 for `event` and `hybrid`; 0 for `spin`, because a thread that
+    /// never sleeps at SCHED_FIFO is stalled by the kernel's RT throttling.
+    #[arg(long)]
+    pub priority: Option<i32>,
     /// Deadline in µs for publish − sample time (default: the period).
     #[arg(long)]
     pub budget_us: Option<f64>,
+    /// Hybrid: wake this many µs before the expected frame, then poll.
+    #[arg(long, default_value_t = 30.0)]
+    pub margin_us: f64,
     /// Periods without input before every axis is flagged STALE.
     #[arg(long, default_value_t = 3)]
     pub stale_periods: u32,

@@ -2,19 +2,27 @@
 //! its own file; `main` maps errors to exit code 1 and prints the chain once.
 
 mod cli;
+mod monitor;
+mod serve;
+mod source;
 
 use clap::Parser;
+
+/// Counts allocations of the real-time thread after start-up (`rt_allocations`).
+#[global_allocator]
+static GLOBAL: encoder_estimator::rt::alloc::CountingAllocator =
+    encoder_estimator::rt::alloc::CountingAllocator;
 use cli::{Cli, Command};
 
 fn main() {
     let cli = Cli::parse();
     let result: anyhow::Result<()> = match cli.command {
-        Command::Serve(_) => Err(anyhow::anyhow!("serve: not built yet")),
-        Command::Source(_) => Err(anyhow::anyhow!("source: not built yet")),
+        Command::Serve(a) => serve::run(&a),
+        Command::Source(a) => source::run(&a),
         Command::Bench(_) => Err(anyhow::anyhow!("bench: not built yet")),
         Command::Design(_) => Err(anyhow::anyhow!("design: not built yet")),
         Command::Evaluate(_) => Err(anyhow::anyhow!("evaluate: not built yet")),
-        Command::Monitor(_) => Err(anyhow::anyhow!("monitor: not built yet")),
+        Command::Monitor(a) => monitor::run(&a),
         Command::BenchChild(_) => Err(anyhow::anyhow!("bench-child: not built yet")),
     };
     if let Err(e) = result {

@@ -1,0 +1,137 @@
+//! `serve`: the estimation server.
+
+use crate::cli::{ServeArgs, WaitMode};
+use anyhow::{Context, bail};
+use encoder_estimator::config::ServerConfig;
+use encoder_estimator::metrics::{Percentiles, RunSummary};
+use encoder_estimator::rt::sched;
+use encoder_estimator::rt::server::{self, ServerOptions, WaitStrategy};
+use std::time::Duration;
+
+pub(crate) fn wait_strategy(w: WaitMode) -> WaitStrategy {
+    match w {
+        WaitMode::Spin => WaitStrategy::Spin,
+        WaitMode::Event => WaitStrategy::Event,
+        WaitMode::Hybrid => WaitStrategy::Hybrid,
+    }
+}
+
+/// Turn the command line into validated server options (no service is created here).
+pub(crate) fn options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
+    let config = match &args.config {
+        Some(path) => ServerConfig::from_file(path)?,
+        None => ServerConfig::uniform(args.axes, args.period_us, &args.filter)?,
+    };
+    let period_us = config.period_s * 1e6;
+    let budget_us = args.budget_us.unwrap_or(period_us);
+    if !(budget_us.is_finite() && budget_us > 0.0) {
+        bail!("--budget-us {budget_us}: must be a number > 0");
+    }
+    if !(args.margin_us.is_finite() && args.margin_us >= 0.0 && args.margin_us < period_us) {
+        bail!(
+            "--margin-us {}: must be between 0 and the period ({period_us} µs)",
+            args.margin_us
+        );
+    }
+    let priority = args.priority.unwrap_or(match args.wait {
+        WaitMode::Spin => 0,
+        _ => 80,
+    });
+    if !(0..=99).contains(&priority) {
+        bail!("--priority {priority}: must be between 0 (SCHED_OTHER) and 99");
+    }
+    if let Some(d) = args.duration {
+        if !(d.is_finite() && d > 0.0) {
+            bail!("--duration {d}: must be a number of seconds > 0");
+        }
+    }
+    if args.frames == Some(0) {
+        bail!("--frames 0: must be at least 1");
+    }
+    if args.stale_periods == 0 {
+        bail!("--stale-periods 0: must be at least 1");
+    }
+    let cpu = match args.cpu {
+        Some(c) => {
+            if c >= 1024 || sched::pin_check(c).is_err() {
+                bail!(
+                    "--cpu {c}: no such CPU available to this process (have {})",
+                    sched::cpu_count()
+                );
+            }
+            Some(c)
+        }
+        None => sched::last_cpu(),
+    };
+    Ok(ServerOptions {
+        instance: args.instance.instance.clone(),
+        config,
+        wait: wait_strategy(args.wait),
+        cpu,
+        priority,
+        budget_ns: (budget_us * 1e3).round() as u64,
+        margin_ns: (args.margin_us * 1e3).round() as u64,
+        stale_periods: args.stale_periods,
+        frames: args.frames,
+        duration: args.duration.map(Duration::from_secs_f64),
+        hist_dir: args.hist_dir.clone(),
+        verbose: !args.json,
+    })
+}
+
+pub(crate) fn run(args: &ServeArgs) -> anyhow::Result<()> {
+    let opts = options(args)?;
+    let summary = server::run(&opts).context("serve")?;
+    if args.json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        print_summary(&summary);
+    }
+    Ok(())
+}
+
+fn us(ns: u64) -> f64 {
+    ns as f64 / 1e3
+}
+
+fn line(name: &str, p: &Percentiles, count: u64) -> String {
+    format!(
+        "# {name:<8} C: {count:>9}  p50: {:>8.1}  p99: {:>8.1}  p99.9: {:>8.1}  p99.99: {:>8.1}  Max: {:>9.1} µs",
+        us(p.p50),
+        us(p.p99),
+        us(p.p999),
+        us(p.p9999),
+        us(p.max)
+    )
+}
+
+/// A cyclictest-like summary on stdout.
+pub(crate) fn print_summary(s: &RunSummary) {
+    println!(
+        "encoder-estimator serve: {} frames in {:.1} s ({} axes, wait {}, {}, cpu {}), {:.1} % CPU",
+        s.frames,
+        s.duration_s,
+        s.axes,
+        s.wait,
+        s.policy,
+        s.cpu.map_or("-".into(), |c| c.to_string()),
+        s.cpu_percent
+    );
+    println!("{}", line("e2e", &s.e2e_ns, s.published));
+    println!("{}", line("compute", &s.compute_ns, s.published));
+    println!("{}", line("wakeup", &s.wakeup_ns, s.published));
+    println!(
+        "# misses: {} of {} frames over {:.1} µs; lost {}, duplicates {}, rejected {}, restarts {}, count jumps {}, invalid ă {}, stale events {}; RT-thread allocations after start-up: {}",
+        s.misses,
+        s.frames,
+        us(s.budget_ns),
+        s.lost,
+        s.duplicates,
+        s.rejected,
+        s.restarts,
+        s.count_jumps,
+        s.invalid_inputs,
+        s.stale_events,
+        s.rt_allocations
+    );
+}

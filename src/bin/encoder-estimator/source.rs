@@ -1,0 +1,124 @@
+//! `source`: a simulated encoder publisher, paced by absolute-time sleeps.
+
+use crate::cli::{ProfileName, SourceArgs};
+use anyhow::{Context, bail};
+use encoder_estimator::encoder::{Profile, Simulation, quantise};
+use encoder_estimator::ipc::abi::AxisSample;
+use encoder_estimator::ipc::client::SampleSource;
+use encoder_estimator::rt::{clock, sched, signals};
+use std::f64::consts::TAU;
+
+/// The profile of axis `i` of `n`: the base profile at (1 + i/n) × the speed.
+pub(crate) fn axis_profile(args: &SourceArgs, i: usize, n: usize, duration_s: f64) -> Profile {
+    let scale = 1.0 + i as f64 / n as f64;
+    let omega = args.speed_rpm * TAU / 60.0 * scale;
+    match args.profile {
+        ProfileName::Constant => Profile::Constant { omega },
+        ProfileName::Ramp => Profile::Ramp {
+            accel: args.accel * scale,
+        },
+        ProfileName::Trapezoid => {
+            let t1 = omega.abs() / args.accel.abs().max(1e-9);
+            Profile::Trapezoid {
+                accel: args.accel,
+                omega,
+                hold_s: (duration_s - 2.0 * t1).max(0.0) / 2.0,
+            }
+        }
+        ProfileName::Sine => Profile::Sine {
+            omega_amp: omega,
+            freq_hz: args.freq_hz,
+        },
+        ProfileName::Step => Profile::Step {
+            omega,
+            t_step: duration_s / 4.0,
+        },
+    }
+}
+
+pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
+    if args.axes == 0 || args.axes > encoder_estimator::config::MAX_AXES {
+        bail!(
+            "--axes {}: must be between 1 and {}",
+            args.axes,
+            encoder_estimator::config::MAX_AXES
+        );
+    }
+    if !(args.period_us.is_finite() && args.period_us >= 1.0) {
+        bail!("--period-us {}: must be a number ≥ 1", args.period_us);
+    }
+    if args.counts_per_rev == 0 {
+        bail!("--counts-per-rev 0: must be at least 1");
+    }
+    for (name, v) in [
+        ("--speed-rpm", args.speed_rpm),
+        ("--accel", args.accel),
+        ("--freq-hz", args.freq_hz),
+        ("--ff", args.ff),
+    ] {
+        if !v.is_finite() {
+            bail!("{name} {v}: must be a finite number");
+        }
+    }
+    let stop = signals::install_termination_handler();
+    if let Some(cpu) = args.cpu {
+        sched::pin(cpu).map_err(|e| anyhow::anyhow!("--cpu {cpu}: {e}"))?;
+    }
+    if args.priority > 0 {
+        if let Err(e) = sched::set_fifo(args.priority) {
+            eprintln!(
+                "warning: SCHED_FIFO {} refused ({e}); running SCHED_OTHER",
+                args.priority
+            );
+        }
+    }
+    let _ = sched::timer_slack_1ns();
+
+    let period_ns = (args.period_us * 1e3).round() as u64;
+    let period_s = period_ns as f64 * 1e-9;
+    let duration_s = args.frames.map_or(60.0, |n| n as f64 * period_s);
+    let sims: Vec<Simulation> = (0..args.axes)
+        .map(|i| Simulation {
+            profile: axis_profile(args, i, args.axes, duration_s),
+            counts_per_rev: args.counts_per_rev,
+            period_s,
+        })
+        .collect();
+    let mut source = SampleSource::new(&args.instance.instance, args.axes).context("source")?;
+    source.set_next_sequence(args.first_sequence);
+    let mut frame = vec![AxisSample::default(); args.axes];
+    let t0 = clock::monotonic_ns() + 1_000_000;
+    let mut k: u64 = 0;
+    let mut errors = 0u64;
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) && args.frames.is_none_or(|n| k < n) {
+        if !args.no_pacing {
+            clock::sleep_until_ns(t0 + k * period_ns);
+        }
+        for (s, sim) in frame.iter_mut().zip(&sims) {
+            let sample = sim.sample(k);
+            *s = AxisSample {
+                count: quantise(sample.truth.theta, sim.counts_per_rev) as i32,
+                expected_accel: (args.ff * sample.truth.alpha) as f32,
+            };
+        }
+        // The counts are latched now: stamp the frame with this instant.
+        let latched = clock::monotonic_ns();
+        if source.publish_slice(latched, &frame).is_err() {
+            errors += 1;
+        }
+        k += 1;
+    }
+    let elapsed = (clock::monotonic_ns().saturating_sub(t0)) as f64 / 1e9;
+    if args.json {
+        println!(
+            "{}",
+            serde_json::json!({"frames": k, "errors": errors, "first_sequence": args.first_sequence, "duration_s": elapsed})
+        );
+    } else {
+        eprintln!(
+            "encoder-estimator source: published {k} frames of {} axes ({errors} errors) in {elapsed:.1} s",
+            args.axes
+        );
+    }
+    Ok(())
+}
