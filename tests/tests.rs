@@ -1,1 +1,4 @@
+//! The one integration-test binary (`autotests = false`).
 
+mod clients;
+mod util;

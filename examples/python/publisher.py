@@ -1,0 +1,69 @@
+"""Publishes a simulated constant-speed encoder to encoder-estimator in Python.
+
+    python3 examples/python/publisher.py --instance default --axes 8 --frames 2000 --speed-rpm 300
+
+Counts are floor(theta * cpr / 2pi); one frame every --period-us, paced to absolute deadlines.
+"""
+
+import argparse
+import math
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import iceoryx2 as iox2  # noqa: E402
+from encoder_estimator_abi import (  # noqa: E402
+    ABI_VERSION,
+    AxisSample,
+    SampleHeader,
+    create_node,
+    open_event,
+    open_pubsub,
+)
+
+parser = argparse.ArgumentParser(description=__doc__)
+parser.add_argument("--instance", default="default")
+parser.add_argument("--axes", type=int, default=8)
+parser.add_argument("--frames", type=int, default=2000)
+parser.add_argument("--period-us", type=float, default=150.0)
+parser.add_argument("--speed-rpm", type=float, default=300.0)
+parser.add_argument("--counts-per-rev", type=int, default=8192)
+args = parser.parse_args()
+
+node = create_node()
+samples = open_pubsub(node, args.instance, "samples", AxisSample, SampleHeader)
+publisher = (
+    samples.publisher_builder()
+    .initial_max_slice_len(args.axes)
+    .allocation_strategy(iox2.AllocationStrategy.PowerOfTwo)
+    .create()
+)
+notifier = open_event(node, args.instance, "samples-ready").notifier_builder().create()
+
+omega = args.speed_rpm * 2.0 * math.pi / 60.0
+period = args.period_us * 1e-6
+start = time.monotonic()
+for sequence in range(args.frames):
+    deadline = start + sequence * period
+    delay = deadline - time.monotonic()
+    if delay > 0:
+        time.sleep(delay)
+    theta = omega * sequence * period
+    count = math.floor(theta * args.counts_per_rev / (2.0 * math.pi))
+    count = (count + 2**31) % 2**32 - 2**31  # wraps like i32
+    sample = publisher.loan_slice_uninit(args.axes)
+    header = sample.user_header().contents
+    header.sequence = sequence
+    header.sample_time_ns = time.monotonic_ns()
+    header.axis_count = args.axes
+    header.flags = 0
+    header.abi_version = ABI_VERSION
+    header.reserved = 0
+    payload = sample.payload()
+    for axis in range(args.axes):  # never range(len(payload)): len() is bytes (#1533)
+        payload[axis] = AxisSample(count, 0.0)
+    sample.assume_init().send()
+    notifier.notify()
+print(f"published {args.frames} frames on {args.axes} axes at {args.speed_rpm} r/min")

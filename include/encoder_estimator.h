@@ -1,0 +1,146 @@
+/*
+ * encoder_estimator.h — the encoder-estimator wire ABI v1 for C and C++.
+ *
+ * Mirrors src/ipc/abi.rs exactly (fixed-width types, explicit reserved fields,
+ * no implicit padding); tests/clients.rs compiles a program against this header
+ * and compares every size, offset, flag and type name with the Rust types.
+ *
+ * Use with iceoryx2's C or C++ bindings: the payload and user-header type
+ * names given to iceoryx2 must be the EE_*_TYPE_NAME strings below (iceoryx2
+ * matches type name + size + alignment when a service is opened). Services:
+ * "encoder-estimator/<instance>/samples" ([EE_AxisSample] + EE_SampleHeader),
+ * ".../samples-ready" (event), ".../estimates" ([EE_AxisEstimate] +
+ * EE_EstimateHeader), ".../estimates-ready" (event), ".../stats" (EE_LoopStats).
+ * Open every service with the QoS EE_QOS_* below (open_or_create).
+ *
+ * A layout change bumps EE_ABI_VERSION and every type name.
+ */
+#ifndef ENCODER_ESTIMATOR_H
+#define ENCODER_ESTIMATOR_H
+
+#include <stdint.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#define EE_ABI_VERSION 1u
+
+#define EE_SAMPLE_HEADER_TYPE_NAME "EncoderEstimator.SampleHeader.v1"
+#define EE_AXIS_SAMPLE_TYPE_NAME "EncoderEstimator.AxisSample.v1"
+#define EE_ESTIMATE_HEADER_TYPE_NAME "EncoderEstimator.EstimateHeader.v1"
+#define EE_AXIS_ESTIMATE_TYPE_NAME "EncoderEstimator.AxisEstimate.v1"
+#define EE_LOOP_STATS_TYPE_NAME "EncoderEstimator.LoopStats.v1"
+
+/* EE_SampleHeader.flags */
+#define EE_SAMPLE_RESET (1u << 0) /* re-initialise every axis from this frame */
+
+/* EE_EstimateHeader.flags */
+#define EE_FRAME_LATE (1u << 0)     /* publish - sample time exceeded the budget */
+#define EE_FRAME_GAP (1u << 1)      /* input frames were lost before this one */
+#define EE_FRAME_REINIT (1u << 2)   /* filters re-initialised at this frame */
+#define EE_FRAME_STALE (1u << 3)    /* no input for the stale limit: a hold */
+#define EE_FRAME_REJECTED (1u << 4) /* newest input rejected; last good estimates */
+
+/* EE_AxisEstimate.status */
+#define EE_AXIS_STALE (1u << 0)
+#define EE_AXIS_COUNT_JUMP (1u << 1)
+#define EE_AXIS_SATURATED (1u << 2)
+#define EE_AXIS_INVALID_INPUT (1u << 3)
+#define EE_AXIS_GAP (1u << 4)
+#define EE_AXIS_REINIT (1u << 5)
+
+/* Service QoS contract (src/ipc/qos.rs). */
+#define EE_QOS_MAX_PUBLISHERS 4
+#define EE_QOS_MAX_SUBSCRIBERS 16
+#define EE_QOS_SUBSCRIBER_MAX_BUFFER_SIZE 4
+#define EE_QOS_HISTORY_SIZE 0
+#define EE_QOS_ENABLE_SAFE_OVERFLOW 1
+#define EE_QOS_MAX_NODES 32
+#define EE_QOS_MAX_LOANED_SAMPLES 2
+#define EE_QOS_SUBSCRIBER_BUFFER_SIZE 4
+#define EE_QOS_MAX_NOTIFIERS 8
+#define EE_QOS_MAX_LISTENERS 16
+
+/* User header of `samples`, one per frame, written by the encoder source. */
+typedef struct EE_SampleHeader {
+    uint64_t sequence;       /* +1 per frame */
+    uint64_t sample_time_ns; /* CLOCK_MONOTONIC, ns, when the counts were latched */
+    uint32_t axis_count;     /* valid EE_AxisSample elements in the slice */
+    uint32_t flags;          /* EE_SAMPLE_* */
+    uint32_t abi_version;    /* EE_ABI_VERSION */
+    uint32_t reserved;       /* zero */
+} EE_SampleHeader;
+
+/* One axis of a sample frame. */
+typedef struct EE_AxisSample {
+    int32_t count;        /* raw accumulated quadrature count, wraps */
+    float expected_accel; /* expected acceleration, rad/s^2, 0 when unknown */
+} EE_AxisSample;
+
+/* User header of `estimates`, written by the server. */
+typedef struct EE_EstimateHeader {
+    uint64_t sequence;        /* sequence of the input frame answered */
+    uint64_t sample_time_ns;  /* its sample_time_ns */
+    uint64_t receive_time_ns; /* CLOCK_MONOTONIC when the server took it */
+    uint64_t publish_time_ns; /* CLOCK_MONOTONIC just before send */
+    uint64_t output_sequence; /* +1 per published frame since server start */
+    uint32_t compute_ns;      /* receive -> publish */
+    uint32_t flags;           /* EE_FRAME_* */
+    uint32_t axis_count;      /* valid EE_AxisEstimate elements in the slice */
+    uint32_t abi_version;     /* EE_ABI_VERSION of the server */
+} EE_EstimateHeader;
+
+/* One axis of an estimate frame. */
+typedef struct EE_AxisEstimate {
+    double position;    /* unwrapped multi-turn position, rad */
+    float velocity;     /* rad/s */
+    float acceleration; /* epsilon-hat + expected accel, rad/s^2 */
+    uint32_t status;    /* EE_AXIS_* */
+    uint32_t reserved;  /* zero */
+} EE_AxisEstimate;
+
+/* Payload of `stats`, once a second. Totals since start; latencies (ns) over the last interval. */
+typedef struct EE_LoopStats {
+    uint32_t abi_version;
+    uint32_t axis_count;
+    uint64_t budget_ns;
+    uint64_t uptime_ns;
+    uint64_t frames;
+    uint64_t published;
+    uint64_t misses;
+    uint64_t lost;
+    uint64_t duplicates;
+    uint64_t rejected;
+    uint64_t restarts;
+    uint64_t count_jumps;
+    uint64_t invalid_inputs;
+    uint64_t stale_events;
+    uint64_t interval_frames;
+    uint64_t e2e_p50_ns;
+    uint64_t e2e_p99_ns;
+    uint64_t e2e_p999_ns;
+    uint64_t e2e_max_ns;
+    uint64_t compute_p50_ns;
+    uint64_t compute_p99_ns;
+    uint64_t compute_p999_ns;
+    uint64_t compute_max_ns;
+} EE_LoopStats;
+
+#ifdef __cplusplus
+#define EE_STATIC_ASSERT(c, m) static_assert(c, m)
+#else
+#define EE_STATIC_ASSERT(c, m) _Static_assert(c, m)
+#endif
+
+EE_STATIC_ASSERT(sizeof(EE_SampleHeader) == 32, "EE_SampleHeader layout");
+EE_STATIC_ASSERT(sizeof(EE_AxisSample) == 8, "EE_AxisSample layout");
+EE_STATIC_ASSERT(sizeof(EE_EstimateHeader) == 56, "EE_EstimateHeader layout");
+EE_STATIC_ASSERT(sizeof(EE_AxisEstimate) == 24, "EE_AxisEstimate layout");
+EE_STATIC_ASSERT(sizeof(EE_LoopStats) == 176, "EE_LoopStats layout");
+
+#ifdef __cplusplus
+} /* extern "C" */
+#endif
+
+#endif /* ENCODER_ESTIMATOR_H */

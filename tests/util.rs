@@ -1,0 +1,202 @@
+//! Test helpers: unique instance names, child processes that die with the
+//! test, the binary under test, and cleanup of what a test left in shared memory.
+//!
+//! How cleanup finds a test's files: iceoryx2 does not put the service name
+//! in file names; it names every file of a service by the service's *hash*
+//! (`/dev/shm/iox2_<hash>...`, `/tmp/iceoryx2/services/iox2_<hash>...`) and
+//! the node directories under `/tmp/iceoryx2/nodes/` hold tags named by the
+//! hash too. So [`InstanceCleanup`] (1) removes the stale resources of dead
+//! nodes through iceoryx2 (`cleanup_dead_nodes`: the files of a SIGKILLed
+//! child go with them), then (2) lists the services still registered,
+//! keeps those whose name contains the test's unique instance, and removes
+//! every `/dev/shm/iox2_*` and `/tmp/iceoryx2/**` entry whose name contains
+//! one of their hashes. Files of other tests running in parallel are never
+//! touched: their hashes come from other instance names.
+//!
+//! One file is left on purpose: `/dev/shm/iox2_<hash>_node.<version>.global_mgmt`,
+//! iceoryx2's global node-management segment, created by the first node of
+//! any process and shared by every iceoryx2 process of the user — it belongs
+//! to no instance, and removing it under a running process would break it.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use encoder_estimator::ipc::client::cleanup_dead_nodes;
+use iceoryx2::prelude::*;
+
+/// A name no other test (in this or another process) uses: `t-<tag>-<pid>-<n>-<nanos>`.
+pub fn unique_instance(tag: &str) -> String {
+    static COUNTER: AtomicU32 = AtomicU32::new(0);
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    let nanos = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.subsec_nanos())
+        .unwrap_or(0);
+    format!("t-{tag}-{}-{n}-{nanos}", std::process::id())
+}
+
+/// The `encoder-estimator` binary cargo built for these tests.
+pub fn bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_encoder-estimator"))
+}
+
+/// The crate root (for `examples/python/...`).
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// A child process killed (SIGKILL, by its PID) and reaped when dropped.
+#[derive(Debug)]
+pub struct ChildGuard(pub Option<Child>);
+
+impl ChildGuard {
+    /// Spawns `command`.
+    pub fn spawn(command: &mut Command) -> std::io::Result<Self> {
+        command.spawn().map(|c| Self(Some(c)))
+    }
+
+    /// The child's PID.
+    pub fn id(&self) -> u32 {
+        self.0.as_ref().map_or(0, Child::id)
+    }
+
+    /// SIGKILLs the child now and reaps it.
+    pub fn kill(&mut self) {
+        if let Some(mut child) = self.0.take() {
+            // Child::kill sends SIGKILL to this PID only.
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+
+    /// Waits for the child to exit by itself (polling until `timeout`), then
+    /// takes it: the guard no longer kills it. `None` if it is still running.
+    pub fn wait_timeout(
+        &mut self,
+        timeout: std::time::Duration,
+    ) -> Option<std::process::ExitStatus> {
+        let deadline = std::time::Instant::now() + timeout;
+        loop {
+            let child = self.0.as_mut()?;
+            if let Ok(Some(status)) = child.try_wait() {
+                self.0 = None;
+                return Some(status);
+            }
+            if std::time::Instant::now() >= deadline {
+                return None;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+    }
+
+    /// Takes the child out of the guard (it is no longer killed on drop).
+    pub fn into_inner(mut self) -> Option<Child> {
+        self.0.take()
+    }
+}
+
+impl Drop for ChildGuard {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+/// Removes, on drop, the shared-memory and `/tmp/iceoryx2` entries of one
+/// test instance (see the module doc). Declare it *before* the clients so it
+/// drops after them.
+#[derive(Debug)]
+pub struct InstanceCleanup {
+    instance: String,
+}
+
+impl InstanceCleanup {
+    /// Cleans up after `instance` when dropped.
+    pub fn new(instance: &str) -> Self {
+        Self {
+            instance: instance.to_owned(),
+        }
+    }
+
+    /// Hashes of the services still registered whose name contains the instance.
+    pub fn service_hashes(&self) -> Vec<String> {
+        let mut hashes = Vec::new();
+        let _ = ipc::Service::list(Config::global_config(), |details| {
+            if details
+                .static_details
+                .name()
+                .as_str()
+                .contains(&self.instance)
+            {
+                hashes.push(details.static_details.service_hash().as_str().to_owned());
+            }
+            CallbackProgression::Continue
+        });
+        hashes
+    }
+
+    /// Runs the cleanup now; returns the entries it had to remove by hand.
+    pub fn run(&self) -> Vec<PathBuf> {
+        cleanup_dead_nodes();
+        let hashes = self.service_hashes();
+        let mut removed = Vec::new();
+        if hashes.is_empty() {
+            return removed;
+        }
+        remove_matching(Path::new("/dev/shm"), &hashes, &mut removed);
+        remove_matching(Path::new("/tmp/iceoryx2"), &hashes, &mut removed);
+        removed
+    }
+}
+
+impl Drop for InstanceCleanup {
+    fn drop(&mut self) {
+        self.run();
+    }
+}
+
+fn remove_matching(dir: &Path, hashes: &[String], removed: &mut Vec<PathBuf>) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let path = entry.path();
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let is_dir = entry.file_type().map(|t| t.is_dir()).unwrap_or(false);
+        if hashes.iter().any(|h| name.contains(h.as_str())) {
+            let ok = if is_dir {
+                std::fs::remove_dir_all(&path)
+            } else {
+                std::fs::remove_file(&path)
+            };
+            if ok.is_ok() {
+                removed.push(path);
+            }
+        } else if is_dir {
+            remove_matching(&path, hashes, removed);
+        }
+    }
+}
+
+/// Whether `python3` with the `iceoryx2` module is available; prints why not.
+pub fn python_with_iceoryx2() -> bool {
+    match Command::new("python3")
+        .args(["-c", "import iceoryx2"])
+        .output()
+    {
+        Ok(out) if out.status.success() => true,
+        Ok(_) => {
+            eprintln!(
+                "SKIPPED: python3 has no `iceoryx2` module (pip install -r examples/python/requirements.txt)"
+            );
+            false
+        }
+        Err(_) => {
+            eprintln!("SKIPPED: python3 not found");
+            false
+        }
+    }
+}
