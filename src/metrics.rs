@@ -288,8 +288,11 @@ pub struct RunSummary {
     pub duration_s: f64,
     /// CPU time the RT thread used, as % of one core over the run.
     pub cpu_percent: f64,
-    /// Heap allocations made by the RT thread after start-up (must be 0).
+    /// Heap allocations made by this crate's code on the RT thread after start-up (must be 0).
     pub rt_allocations: u64,
+    /// Heap allocations made inside iceoryx2 calls on the RT thread after start-up
+    /// (iceoryx2 0.10: one small block per loaned sample, plus connection changes).
+    pub ipc_allocations: u64,
     /// Latencies clamped to the histogram range.
     pub clamped: u64,
     /// publish − sample time.

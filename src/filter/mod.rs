@@ -133,8 +133,9 @@ mod tests {
         assert_eq!(sut.update(0, i32::MAX), 1);
         assert_eq!(sut.update(0, i32::MIN), 1);
         assert_eq!(sut.update(0, i32::MIN + 5), 5);
-        assert_eq!(sut.total(0), i64::from(i32::MAX) + 7);
+        // (MAX - 1) + 1 + 1 + 5
+        assert_eq!(sut.total(0), i64::from(i32::MAX) + 6);
         assert_eq!(sut.update(0, i32::MAX), -6);
-        assert_eq!(sut.total(0), i64::from(i32::MAX) + 1);
+        assert_eq!(sut.total(0), i64::from(i32::MAX));
     }
 }

@@ -13,9 +13,11 @@ use std::cell::Cell;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 static ARMED_ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+static FOREIGN_ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
 
 thread_local! {
     static ARMED: Cell<bool> = const { Cell::new(false) };
+    static FOREIGN: Cell<bool> = const { Cell::new(false) };
 }
 
 /// The system allocator, counting allocations made on armed threads.
@@ -26,7 +28,11 @@ pub struct CountingAllocator;
 fn note() {
     // `try_with`: during thread teardown the TLS slot may be gone; then do not count.
     if ARMED.try_with(Cell::get).unwrap_or(false) {
-        ARMED_ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        if FOREIGN.try_with(Cell::get).unwrap_or(false) {
+            FOREIGN_ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        } else {
+            ARMED_ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
     }
 }
 
@@ -64,7 +70,24 @@ pub fn arm_current_thread(armed: bool) {
     ARMED.with(|a| a.set(armed));
 }
 
-/// Allocations counted on armed threads so far.
+/// Run `f` (a call into a dependency) with its allocations counted apart, in
+/// [`foreign_allocations`]. iceoryx2 0.10 allocates one small reference-counted
+/// block per loaned sample and some on connection changes; this separates them
+/// from this crate's own code, which must not allocate at all.
+#[inline]
+pub fn foreign<R>(f: impl FnOnce() -> R) -> R {
+    let _ = FOREIGN.try_with(|c| c.set(true));
+    let r = f();
+    let _ = FOREIGN.try_with(|c| c.set(false));
+    r
+}
+
+/// Allocations made inside [`foreign`] calls on armed threads.
+pub fn foreign_allocations() -> u64 {
+    FOREIGN_ALLOCATIONS.load(Ordering::Relaxed)
+}
+
+/// Allocations counted on armed threads so far (outside [`foreign`] calls).
 pub fn armed_allocations() -> u64 {
     ARMED_ALLOCATIONS.load(Ordering::Relaxed)
 }

@@ -335,3 +335,225 @@ impl BatchEstimator for Placeholder {
     fn step(&mut self, _counts: &[i32], _expected_accel: &[f32], _periods: u32) {}
     fn write(&self, _out: &mut [AxisEstimate]) {}
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ipc::abi::{axis_status as st, frame_flags as ff};
+
+    const T: f64 = 150e-6;
+
+    fn setup(n: usize, spec: &str) -> FrameProcessor {
+        let axes: Vec<AxisSetup> = (0..n)
+            .map(|i| AxisSetup {
+                name: format!("a{i}"),
+                axis: AxisConfig::PAPER_DRIVE,
+                filter: FilterSpec::parse(spec).unwrap(),
+            })
+            .collect();
+        FrameProcessor::new(&axes).unwrap()
+    }
+
+    fn header(sequence: u64, axes: usize) -> SampleHeader {
+        SampleHeader {
+            sequence,
+            sample_time_ns: sequence * 150_000,
+            axis_count: axes as u32,
+            flags: 0,
+            abi_version: ABI_VERSION,
+            reserved: 0,
+        }
+    }
+
+    fn samples(counts: &[i32]) -> Vec<AxisSample> {
+        counts
+            .iter()
+            .map(|&count| AxisSample {
+                count,
+                expected_accel: 0.0,
+            })
+            .collect()
+    }
+
+    /// M-method speed of `delta` counts over `periods` periods, computed here independently.
+    fn m_speed(delta: i32, periods: u32) -> f32 {
+        (f64::from(delta) * core::f64::consts::TAU / (8192.0 * T * f64::from(periods))) as f32
+    }
+
+    fn assert_close(a: f32, b: f32) {
+        assert!((a - b).abs() <= 1e-3 * b.abs().max(1.0), "{a} != {b}");
+    }
+
+    #[test]
+    fn process_first_frame_reinitialises() {
+        let mut sut = setup(2, "m-method");
+        let out = sut.process(&header(7, 2), &samples(&[10, 20]));
+        assert_eq!(out, Outcome::Updated { flags: ff::REINIT });
+        assert!(sut.estimates().iter().all(|e| e.status & st::REINIT != 0));
+        assert_eq!(sut.last_sequence(), Some(7));
+    }
+
+    #[test]
+    fn process_steps_every_axis() {
+        let mut sut = setup(2, "m-method");
+        sut.process(&header(1, 2), &samples(&[0, 100]));
+        let out = sut.process(&header(2, 2), &samples(&[3, 95]));
+        assert_eq!(out, Outcome::Updated { flags: 0 });
+        assert_close(sut.estimates()[0].velocity, m_speed(3, 1));
+        assert_close(sut.estimates()[1].velocity, m_speed(-5, 1));
+        assert_eq!(sut.estimates()[0].status, 0);
+        assert_eq!(sut.counters().frames, 2);
+    }
+
+    #[test]
+    fn process_wrong_axis_count_fails_and_keeps_state() {
+        let mut sut = setup(2, "m-method");
+        sut.process(&header(1, 2), &samples(&[0, 0]));
+        sut.process(&header(2, 2), &samples(&[4, 4]));
+        let before = sut.estimates().to_vec();
+        let out = sut.process(&header(3, 3), &samples(&[9, 9, 9]));
+        assert_eq!(out, Outcome::Rejected(Rejection::AxisCount(3)));
+        assert_eq!(sut.estimates(), &before[..]);
+        assert_eq!(sut.counters().rejected, 1);
+        // The next good frame is processed normally.
+        let out = sut.process(&header(3, 2), &samples(&[8, 8]));
+        assert_eq!(out, Outcome::Updated { flags: 0 });
+    }
+
+    #[test]
+    fn process_short_slice_fails() {
+        let mut sut = setup(3, "m-method");
+        let out = sut.process(&header(1, 3), &samples(&[1, 2]));
+        assert_eq!(out, Outcome::Rejected(Rejection::SliceLength(2)));
+        assert_eq!(sut.counters().rejected, 1);
+        assert_eq!(sut.counters().frames, 0);
+    }
+
+    #[test]
+    fn process_wrong_abi_version_fails() {
+        let mut sut = setup(1, "m-method");
+        let mut h = header(1, 1);
+        h.abi_version = 0;
+        assert_eq!(
+            sut.process(&h, &samples(&[1])),
+            Outcome::Rejected(Rejection::AbiVersion(0))
+        );
+    }
+
+    #[test]
+    fn process_duplicate_is_ignored() {
+        let mut sut = setup(1, "m-method");
+        sut.process(&header(1, 1), &samples(&[0]));
+        sut.process(&header(2, 1), &samples(&[5]));
+        let out = sut.process(&header(2, 1), &samples(&[500]));
+        assert_eq!(out, Outcome::Duplicate);
+        assert_eq!(sut.counters().duplicates, 1);
+        assert_close(sut.estimates()[0].velocity, m_speed(5, 1));
+    }
+
+    #[test]
+    fn process_gap_of_three_predicts_through_and_flags() {
+        let mut sut = setup(1, "m-method");
+        sut.process(&header(10, 1), &samples(&[0]));
+        let out = sut.process(&header(14, 1), &samples(&[8]));
+        assert_eq!(out, Outcome::Updated { flags: ff::GAP });
+        assert_eq!(sut.counters().lost, 3);
+        assert!(sut.estimates()[0].status & st::GAP != 0);
+        // Eight counts over the four elapsed periods.
+        assert_close(sut.estimates()[0].velocity, m_speed(8, 4));
+    }
+
+    #[test]
+    fn process_backwards_sequence_reinitialises() {
+        let mut sut = setup(1, "m-method");
+        sut.process(&header(100, 1), &samples(&[0]));
+        sut.process(&header(101, 1), &samples(&[5]));
+        let out = sut.process(&header(1, 1), &samples(&[1000]));
+        assert_eq!(out, Outcome::Updated { flags: ff::REINIT });
+        assert_eq!(sut.counters().restarts, 1);
+        assert_eq!(sut.estimates()[0].velocity, 0.0);
+    }
+
+    #[test]
+    fn process_reset_flag_reinitialises() {
+        let mut sut = setup(1, "m-method");
+        sut.process(&header(1, 1), &samples(&[0]));
+        sut.process(&header(2, 1), &samples(&[5]));
+        let mut h = header(3, 1);
+        h.flags = sample_flags::RESET;
+        let out = sut.process(&h, &samples(&[9]));
+        assert_eq!(out, Outcome::Updated { flags: ff::REINIT });
+        assert_eq!(sut.estimates()[0].velocity, 0.0);
+        assert_eq!(sut.counters().restarts, 1);
+    }
+
+    #[test]
+    fn process_non_finite_accel_flags_that_axis_only() {
+        let mut sut = setup(3, "m-method");
+        sut.process(&header(1, 3), &samples(&[0, 0, 0]));
+        let mut s = samples(&[2, 2, 2]);
+        s[1].expected_accel = f32::NAN;
+        s[2].expected_accel = 1e30;
+        sut.process(&header(2, 3), &s);
+        let e = sut.estimates();
+        assert_eq!(e[0].status, 0);
+        assert_eq!(e[1].status, st::INVALID_INPUT);
+        assert_eq!(e[2].status, st::INVALID_INPUT);
+        assert_eq!(sut.counters().invalid_inputs, 2);
+        assert!(e.iter().all(|x| x.velocity.is_finite()));
+    }
+
+    #[test]
+    fn process_count_jump_reinitialises_that_axis_only() {
+        let mut sut = setup(2, "m-method");
+        sut.process(&header(1, 2), &samples(&[0, 0]));
+        // ωmax = 6000 r/min is 20.48 counts per 150 µs period at 8192 counts/rev.
+        sut.process(&header(2, 2), &samples(&[10, 5000]));
+        let e = sut.estimates();
+        assert_eq!(e[0].status, 0);
+        assert_close(e[0].velocity, m_speed(10, 1));
+        assert_eq!(e[1].status, st::COUNT_JUMP | st::REINIT);
+        assert_eq!(e[1].velocity, 0.0);
+        assert_eq!(sut.counters().count_jumps, 1);
+        // The re-initialised axis then continues from its new count.
+        sut.process(&header(3, 2), &samples(&[20, 5004]));
+        assert_close(sut.estimates()[1].velocity, m_speed(4, 1));
+    }
+
+    #[test]
+    fn process_counter_wrap_is_not_a_jump() {
+        let mut sut = setup(1, "m-method");
+        sut.process(&header(1, 1), &samples(&[i32::MAX - 2]));
+        sut.process(&header(2, 1), &samples(&[i32::MIN + 3]));
+        assert_eq!(sut.estimates()[0].status, 0);
+        assert_close(sut.estimates()[0].velocity, m_speed(6, 1));
+    }
+
+    #[test]
+    fn mark_stale_flags_all_axes_once_per_outage() {
+        let mut sut = setup(2, "m-method");
+        sut.process(&header(1, 2), &samples(&[0, 0]));
+        assert!(sut.mark_stale());
+        assert!(!sut.mark_stale());
+        assert!(sut.estimates().iter().all(|e| e.status & st::STALE != 0));
+        assert_eq!(sut.counters().stale_events, 1);
+        sut.process(&header(2, 2), &samples(&[1, 1]));
+        assert!(!sut.is_stale());
+        assert!(sut.estimates().iter().all(|e| e.status & st::STALE == 0));
+    }
+
+    #[test]
+    fn new_groups_identical_axes_into_one_bank() {
+        let mut axes: Vec<AxisSetup> = (0..4)
+            .map(|i| AxisSetup {
+                name: format!("a{i}"),
+                axis: AxisConfig::PAPER_DRIVE,
+                filter: FilterSpec::parse("m-method").unwrap(),
+            })
+            .collect();
+        axes[2].filter = FilterSpec::parse("iir:tau=2").unwrap();
+        let sut = FrameProcessor::new(&axes).unwrap();
+        assert_eq!(sut.banks(), 2);
+        assert_eq!(sut.axes(), 4);
+    }
+}

@@ -172,3 +172,9 @@ pub fn pin_check(cpu: usize) -> Result<(), String> {
         Err(format!("CPU {cpu} is not available to this process"))
     }
 }
+
+/// A CPU other than `rt_cpu` for helper threads (None on a single-CPU machine).
+pub fn other_cpu(rt_cpu: Option<usize>) -> Option<usize> {
+    let ids = core_affinity::get_core_ids()?;
+    ids.iter().map(|c| c.id).find(|&c| Some(c) != rt_cpu)
+}

@@ -294,6 +294,7 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
     for _ in 0..3 {
         let _ = empty_tx.try_send(Box::new(LatencySet::new(start_ns)));
     }
+    let reporter_cpu = sched::other_cpu(opts.cpu);
     let reporter = {
         let shared = Arc::clone(&shared);
         let instance = opts.instance.clone();
@@ -301,6 +302,9 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
         std::thread::Builder::new()
             .name("ee-reporter".into())
             .spawn(move || {
+                if let Some(c) = reporter_cpu {
+                    let _ = sched::pin(c);
+                }
                 reporter_thread(
                     full_rx, empty_tx, shared, &instance, axes, budget_ns, start_ns,
                 )
@@ -354,6 +358,7 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
     }
     let counting = alloc::counting_installed();
     let alloc_before = alloc::armed_allocations();
+    let foreign_before = alloc::foreign_allocations();
     let cpu_before = thread_cpu_ns();
     let t0 = clock::monotonic_ns();
     alloc::arm_current_thread(true);
@@ -384,7 +389,7 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
             WaitStrategy::Spin => {
                 let mut spins = 0u32;
                 loop {
-                    if let Some(s) = newest(&ports.samples) {
+                    if let Some(s) = take(&ports.samples) {
                         frame = Some(s);
                         break;
                     }
@@ -405,18 +410,21 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
                 }
             }
             WaitStrategy::Event => {
-                let _ = waitset.wait_and_process_once_with_timeout(
-                    |_| {
-                        let _ = ports.samples_ready.try_wait(|_| {});
-                        CallbackProgression::Continue
-                    },
-                    Duration::from_nanos(period_ns),
-                );
-                frame = newest(&ports.samples);
+                // The WaitSet allocates a little per wake-up in iceoryx2 0.10: counted apart.
+                let _ = alloc::foreign(|| {
+                    waitset.wait_and_process_once_with_timeout(
+                        |_| {
+                            let _ = ports.samples_ready.try_wait(|_| {});
+                            CallbackProgression::Continue
+                        },
+                        Duration::from_nanos(period_ns),
+                    )
+                });
+                frame = take(&ports.samples);
             }
             WaitStrategy::Hybrid => {
                 let now = clock::monotonic_ns();
-                frame = newest(&ports.samples);
+                frame = take(&ports.samples);
                 if frame.is_none() {
                     // Sleep until the margin before the expected frame (or a period when unknown).
                     let wake = match phase.next_after(now) {
@@ -431,7 +439,7 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
                     let give_up = clock::monotonic_ns().max(wake) + opts.margin_ns + period_ns / 2;
                     let mut spins = 0u32;
                     loop {
-                        if let Some(s) = newest(&ports.samples) {
+                        if let Some(s) = take(&ports.samples) {
                             frame = Some(s);
                             break;
                         }
@@ -453,12 +461,14 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
             break;
         }
 
-        // ---- take, step, publish, record ----
-        if let Some(sample) = frame {
+        // ---- take, step, publish, record: every queued frame, oldest first ----
+        // (the subscriber buffer holds 4; anything older was overwritten and
+        // shows up as a sequence gap, predicted through and counted as lost)
+        while let Some(sample) = frame.take() {
             let receive_ns = clock::monotonic_ns();
             let header = *sample.user_header();
             let outcome = processor.process(&header, sample.payload());
-            drop(sample);
+            alloc::foreign(|| drop(sample));
             match outcome {
                 Outcome::Updated { flags } => {
                     last_input_ns = receive_ns;
@@ -473,9 +483,8 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
                         opts.budget_ns,
                         &mut output_sequence,
                     ) {
-                        Ok((publish_ns, late)) => {
+                        Ok(publish_ns) => {
                             published += 1;
-                            let _ = late;
                             active.record(
                                 publish_ns.saturating_sub(header.sample_time_ns),
                                 publish_ns - receive_ns,
@@ -507,6 +516,7 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
                     }
                 }
             }
+            frame = take(&ports.samples);
         }
 
         let now = clock::monotonic_ns();
@@ -571,6 +581,7 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
     let t_end = clock::monotonic_ns();
     let cpu_ns = thread_cpu_ns() - cpu_before;
     let rt_allocations = alloc::armed_allocations() - alloc_before;
+    let ipc_allocations = alloc::foreign_allocations() - foreign_before;
     store_counters(&shared, &processor, published);
     let _ = full_tx.send(ToReporter::Done(active, t_end));
     drop(full_tx);
@@ -606,6 +617,7 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
             0.0
         },
         rt_allocations: if counting { rt_allocations } else { 0 },
+        ipc_allocations: if counting { ipc_allocations } else { 0 },
         clamped: total.clamped,
         e2e_ns: Percentiles::of(&total.e2e),
         compute_ns: Percentiles::of(&total.compute),
@@ -630,16 +642,13 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
     Ok(summary)
 }
 
-/// The newest sample frame: drain the buffer, keep the last (older ones show up as a sequence gap).
+/// The oldest queued sample frame, if any.
 #[inline]
-fn newest(
+fn take(
     sub: &qos::SamplesSubscriber,
 ) -> Option<iceoryx2::sample::Sample<Ipc, [AxisSample], SampleHeader>> {
-    let mut last = None;
-    while let Ok(Some(s)) = sub.receive() {
-        last = Some(s);
-    }
-    last
+    // iceoryx2 allocates when publishers connect or leave: count that apart.
+    alloc::foreign(|| sub.receive().ok().flatten())
 }
 
 #[inline]
@@ -651,16 +660,14 @@ fn publish(
     mut flags: u32,
     budget_ns: u64,
     output_sequence: &mut u64,
-) -> Result<(u64, bool), String> {
+) -> Result<u64, String> {
     let estimates = processor.estimates();
-    let sample = ports
-        .estimates
-        .loan_slice_uninit(estimates.len())
+    // iceoryx2 0.10 allocates one small Rc per loan (its sample's shared state).
+    let sample = alloc::foreign(|| ports.estimates.loan_slice_uninit(estimates.len()))
         .map_err(|e| format!("loan: {e:?}"))?;
     let mut sample = sample.write_from_slice(estimates);
     let publish_ns = clock::monotonic_ns();
-    let late = publish_ns.saturating_sub(input.sample_time_ns) > budget_ns;
-    if late {
+    if publish_ns.saturating_sub(input.sample_time_ns) > budget_ns {
         flags |= frame_flags::LATE;
     }
     *output_sequence += 1;
@@ -675,9 +682,9 @@ fn publish(
         axis_count: estimates.len() as u32,
         abi_version: ABI_VERSION,
     };
-    sample.send().map_err(|e| format!("send: {e:?}"))?;
-    let _ = ports.estimates_ready.notify();
-    Ok((publish_ns, late))
+    alloc::foreign(|| sample.send()).map_err(|e| format!("send: {e:?}"))?;
+    let _ = alloc::foreign(|| ports.estimates_ready.notify());
+    Ok(publish_ns)
 }
 
 fn store_counters(shared: &Shared, p: &FrameProcessor, published: u64) {

@@ -117,11 +117,12 @@ pub(crate) fn print_summary(s: &RunSummary) {
         s.cpu.map_or("-".into(), |c| c.to_string()),
         s.cpu_percent
     );
-    println!("{}", line("e2e", &s.e2e_ns, s.published));
-    println!("{}", line("compute", &s.compute_ns, s.published));
-    println!("{}", line("wakeup", &s.wakeup_ns, s.published));
+    let n = s.frames;
+    println!("{}", line("e2e", &s.e2e_ns, n));
+    println!("{}", line("compute", &s.compute_ns, n));
+    println!("{}", line("wakeup", &s.wakeup_ns, n));
     println!(
-        "# misses: {} of {} frames over {:.1} µs; lost {}, duplicates {}, rejected {}, restarts {}, count jumps {}, invalid ă {}, stale events {}; RT-thread allocations after start-up: {}",
+        "# misses: {} of {} frames over {:.1} µs; lost {}, duplicates {}, rejected {}, restarts {}, count jumps {}, invalid ă {}, stale events {}; RT-thread allocations after start-up: {} ours, {} in iceoryx2",
         s.misses,
         s.frames,
         us(s.budget_ns),
@@ -132,6 +133,7 @@ pub(crate) fn print_summary(s: &RunSummary) {
         s.count_jumps,
         s.invalid_inputs,
         s.stale_events,
-        s.rt_allocations
+        s.rt_allocations,
+        s.ipc_allocations
     );
 }
