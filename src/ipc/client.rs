@@ -296,6 +296,19 @@ pub fn cleanup_dead_nodes() -> usize {
     cleaned
 }
 
+/// CLOCK_MONOTONIC now, ns: the clock of every `*_time_ns` field of the wire ABI.
+pub fn monotonic_now_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on
+    // Linux, so the call cannot fail and only writes `ts`. std has no safe way to
+    // read CLOCK_MONOTONIC as a number, which the ABI's timestamps need.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
 /// Publishes frames of raw counts (and ă) to a server instance: the encoder side.
 ///
 /// [`publish`](Self::publish) never blocks: with safe overflow, a slow server

@@ -1,0 +1,48 @@
+//! Prints the estimates of axis 0 (and the frame flags) a few times a second.
+//!
+//! `cargo run --release --example estimate_subscriber [INSTANCE]`
+
+use encoder_estimator::ipc::abi::frame_flags;
+use encoder_estimator::ipc::client::EstimateStream;
+use std::time::{Duration, Instant};
+
+const PRINT_EVERY: Duration = Duration::from_millis(250);
+
+fn main() -> Result<(), Box<dyn core::error::Error>> {
+    let instance = std::env::args().nth(1).unwrap_or_else(|| "default".into());
+    let mut estimates = EstimateStream::new(&instance)?;
+    println!("waiting for estimates on instance {instance}");
+
+    let mut frames = 0u64;
+    let mut next_print = Instant::now();
+    loop {
+        let Some(frame) = estimates.next_timeout(Duration::from_secs(1))? else {
+            println!(
+                "no estimates for 1 s (is `encoder-estimator serve --instance {instance}` running?)"
+            );
+            continue;
+        };
+        frames += 1;
+        if Instant::now() < next_print {
+            continue;
+        }
+        next_print += PRINT_EVERY;
+        let h = frame.header();
+        let Some(axis0) = frame.estimates().first() else {
+            continue;
+        };
+        let flag = |bit, name| if h.flags & bit != 0 { name } else { "" };
+        println!(
+            "#{:>8} ({frames} frames) θ {:>10.3} rad  ω {:>9.3} rad/s  α {:>10.1} rad/s²  status {:#x} {}{}{}{}",
+            h.sequence,
+            axis0.position,
+            axis0.velocity,
+            axis0.acceleration,
+            axis0.status,
+            flag(frame_flags::LATE, "LATE "),
+            flag(frame_flags::GAP, "GAP "),
+            flag(frame_flags::REINIT, "REINIT "),
+            flag(frame_flags::STALE, "STALE "),
+        );
+    }
+}
