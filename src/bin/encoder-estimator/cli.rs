@@ -67,6 +67,9 @@ pub enum ProfileName {
     Sine,
     /// Speed steps from 0 to `--speed-rpm` at a quarter of the run.
     Step,
+    /// Wang & Wan's run: `--from-rpm` (default 96), then from a quarter of the
+    /// run a linear change at `--accel` to `--speed-rpm`, then hold.
+    SpeedChange,
 }
 
 /// Flags shared by everything that talks to a server instance.
@@ -295,6 +298,9 @@ pub struct EvaluateArgs {
     /// Frequency of the sine profile, Hz.
     #[arg(long, default_value_t = 1.0)]
     pub freq_hz: f64,
+    /// Initial speed of the speed-change profile, r/min.
+    #[arg(long, default_value_t = 96.0)]
+    pub from_rpm: f64,
     /// Number of samples (overrides --duration-ms).
     #[arg(long)]
     pub samples: Option<u64>,
@@ -329,14 +335,18 @@ pub struct EvaluateArgs {
 
 /// Metric definitions shown by `evaluate --help`.
 pub const EVALUATE_METRICS: &str = "\
-Metrics (SI units):
-  velocity_rms_error      RMS of (estimated − true) speed over the run, rad/s
+Metrics (SI units), over the samples after the start-up window:
+  velocity_rms_error      RMS of (estimated − true) speed, rad/s
   velocity_max_error      largest |estimated − true| speed, rad/s
-  lag_s                   the time shift (whole periods, ≥ 0) of the true speed that
-                          minimises the RMS speed error, s
-  velocity_noise_rms      RMS of the speed error after removing that lag, rad/s
+  lag_s                   the shift L (whole periods, 0 ≤ L ≤ min(200, start-up window))
+                          of the true speed that minimises the RMS of
+                          estimated(k) − true(k − L); reported as L·T, s
+  velocity_noise_rms      RMS of estimated(k) − true(k − L) at that L, rad/s
   acceleration_rms_error  RMS of (estimated − true) acceleration, rad/s²
-The first 10 % of the run (at least 20 samples) is excluded as the filters' start-up.";
+The start-up window is the first 10 % of the run (at least 20 samples, at
+most N − 1); filters start from rest at sample 0 and are stepped for k = 1..=N.
+Profiles: trapezoid holds for max(0, D − 2·t1)/2 (t1 = speed/accel, D = the run)
+and then rests; step jumps at D/4; speed-change starts at D/4.";
 
 /// `monitor`.
 #[derive(Debug, Clone, Args)]

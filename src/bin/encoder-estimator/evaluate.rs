@@ -1,0 +1,565 @@
+//! `evaluate`: run filters on a simulated motion profile with exact encoder
+//! quantisation, and report speed and acceleration errors, lag and noise
+//! (see [`cli::EVALUATE_METRICS`]), a per-sample CSV and a plot.
+
+use crate::cli::{self, ProfileName};
+use anyhow::{Context, Result, bail};
+use core::f64::consts::TAU;
+use encoder_estimator::encoder::{Profile, Simulation};
+use encoder_estimator::filter::{AxisConfig, AxisEstimate, BatchEstimator, FilterSpec};
+use std::io::{BufWriter, IsTerminal, Write};
+use std::path::Path;
+use std::time::Instant;
+
+/// Largest lag searched, periods.
+const MAX_LAG: usize = 200;
+/// Points per plotted series at most (the series are decimated to this).
+const PLOT_POINTS: usize = 4000;
+
+/// The validated run.
+struct Setup {
+    profile: Profile,
+    axis: AxisConfig,
+    samples: u64,
+    specs: Vec<FilterSpec>,
+}
+
+/// Metrics of one filter, SI.
+#[derive(Debug, Clone, serde::Serialize)]
+struct FilterMetrics {
+    name: String,
+    velocity_rms_error: f64,
+    velocity_max_error: f64,
+    velocity_noise_rms: f64,
+    lag_s: f64,
+    acceleration_rms_error: f64,
+}
+
+/// Runs `evaluate`.
+pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
+    let setup = validate(args)?;
+    let n = usize::try_from(setup.samples).context("--samples does not fit in memory")?;
+    let mut banks: Vec<Box<dyn BatchEstimator>> = setup
+        .specs
+        .iter()
+        .map(|s| {
+            s.build(&setup.axis, 1)
+                .map_err(|e| anyhow::anyhow!("filter `{}`: {e}", s.text))
+        })
+        .collect::<Result<_>>()?;
+    let sim = Simulation {
+        profile: setup.profile,
+        counts_per_rev: setup.axis.counts_per_rev,
+        period_s: setup.axis.period_s,
+    };
+
+    let csv_to_stdout = args.csv.as_deref() == Some(Path::new("-"));
+    let mut csv: Option<Box<dyn Write>> = match &args.csv {
+        None => None,
+        Some(_) if csv_to_stdout => Some(Box::new(BufWriter::new(std::io::stdout().lock()))),
+        Some(p) => Some(Box::new(BufWriter::new(
+            std::fs::File::create(p).with_context(|| format!("cannot create {}", p.display()))?,
+        ))),
+    };
+    if let Some(w) = csv.as_mut() {
+        write!(w, "k,t,true_position,true_velocity,true_acceleration,count")?;
+        for s in &setup.specs {
+            write!(w, ",{0}.velocity,{0}.acceleration", s.text)?;
+        }
+        writeln!(w)?;
+    }
+
+    // Truth and estimates, index 0 = sample 1.
+    let mut true_omega = Vec::with_capacity(n + 1);
+    let mut true_alpha = Vec::with_capacity(n);
+    let mut est_omega: Vec<Vec<f32>> = banks.iter().map(|_| Vec::with_capacity(n)).collect();
+    let mut est_alpha: Vec<Vec<f32>> = banks.iter().map(|_| Vec::with_capacity(n)).collect();
+
+    let first = sim.sample(0);
+    for b in &mut banks {
+        b.reset_axis(0, first.count as i32);
+    }
+    let ff: Vec<f64> = setup.specs.iter().map(|s| s.ff).collect();
+    let progress = progress_bar(setup.samples, csv_to_stdout);
+    let started = Instant::now();
+    let mut out = [AxisEstimate::default()];
+    for k in 1..=setup.samples {
+        let s = sim.sample(k);
+        true_omega.push(s.truth.omega);
+        true_alpha.push(s.truth.alpha);
+        let count = [s.count as i32];
+        if let Some(w) = csv.as_mut() {
+            write!(
+                w,
+                "{k},{},{},{},{},{}",
+                s.t, s.truth.theta, s.truth.omega, s.truth.alpha, s.count
+            )?;
+        }
+        for (i, b) in banks.iter_mut().enumerate() {
+            b.step(&count, &[(ff[i] * s.truth.alpha) as f32], 1);
+            b.write(&mut out);
+            est_omega[i].push(out[0].velocity);
+            est_alpha[i].push(out[0].acceleration);
+            if let Some(w) = csv.as_mut() {
+                write!(w, ",{},{}", out[0].velocity, out[0].acceleration)?;
+            }
+        }
+        if let Some(w) = csv.as_mut() {
+            writeln!(w)?;
+        }
+        if k % 8192 == 0 {
+            progress.set_position(k);
+        }
+    }
+    if let Some(w) = csv.as_mut() {
+        w.flush()?;
+    }
+    let simulated_s = started.elapsed().as_secs_f64();
+    progress.finish_and_clear();
+
+    let skip = startup_window(n);
+    let metrics: Vec<FilterMetrics> = setup
+        .specs
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            measure(
+                &s.text,
+                &true_omega,
+                &true_alpha,
+                &est_omega[i],
+                &est_alpha[i],
+                skip,
+                setup.axis.period_s,
+            )
+        })
+        .collect();
+    let elapsed_s = started.elapsed().as_secs_f64();
+
+    if let Some(path) = &args.plot {
+        plot(
+            path,
+            args,
+            &setup,
+            &true_omega,
+            &true_alpha,
+            &est_omega,
+            &est_alpha,
+        )
+        .with_context(|| format!("cannot draw {}", path.display()))?;
+    }
+
+    if csv_to_stdout {
+        return Ok(());
+    }
+    let profile = profile_name(args.profile);
+    if args.json {
+        let json = serde_json::json!({
+            "profile": profile,
+            "samples": setup.samples,
+            "period_s": setup.axis.period_s,
+            "counts_per_rev": setup.axis.counts_per_rev,
+            "startup_samples": skip,
+            "elapsed_s": elapsed_s,
+            "filters": metrics,
+        });
+        println!("{json}");
+    } else {
+        print_table(profile, &setup, &metrics, skip, simulated_s, elapsed_s);
+    }
+    Ok(())
+}
+
+/// Check every argument; a one-line error names the problem.
+fn validate(args: &cli::EvaluateArgs) -> Result<Setup> {
+    if !(args.period_us.is_finite() && args.period_us > 0.0) {
+        bail!(
+            "--period-us must be a finite number > 0, got {}",
+            args.period_us
+        );
+    }
+    if args.counts_per_rev == 0 {
+        bail!("--counts-per-rev must be at least 1, got 0");
+    }
+    if !(args.omega_max_rpm.is_finite() && args.omega_max_rpm > 0.0) {
+        bail!(
+            "--omega-max-rpm must be a finite number > 0, got {}",
+            args.omega_max_rpm
+        );
+    }
+    if !(args.accel_max.is_finite() && args.accel_max > 0.0) {
+        bail!(
+            "--accel-max must be a finite number > 0, got {}",
+            args.accel_max
+        );
+    }
+    if !args.speed_rpm.is_finite() {
+        bail!("--speed-rpm must be finite, got {}", args.speed_rpm);
+    }
+    let period_s = args.period_us / 1e6;
+    let samples = match args.samples {
+        Some(0) => bail!("--samples must be at least 1, got 0"),
+        Some(n) => n,
+        None => {
+            if !(args.duration_ms.is_finite() && args.duration_ms > 0.0) {
+                bail!(
+                    "--duration-ms must be a finite number > 0, got {}",
+                    args.duration_ms
+                );
+            }
+            let n = (args.duration_ms * 1e-3 / period_s).round();
+            if n < 1.0 {
+                bail!(
+                    "--duration-ms {} is shorter than one period ({} µs)",
+                    args.duration_ms,
+                    args.period_us
+                );
+            }
+            if n > 1e10 {
+                bail!(
+                    "--duration-ms {} gives more than 10^10 samples",
+                    args.duration_ms
+                );
+            }
+            n as u64
+        }
+    };
+    let duration_s = samples as f64 * period_s;
+    let omega = args.speed_rpm * TAU / 60.0;
+    let accel_needed = matches!(
+        args.profile,
+        ProfileName::Ramp | ProfileName::Trapezoid | ProfileName::SpeedChange
+    );
+    if accel_needed && !(args.accel.is_finite() && args.accel > 0.0) {
+        bail!(
+            "--accel must be a finite number > 0 for this profile, got {}",
+            args.accel
+        );
+    }
+    let profile = match args.profile {
+        ProfileName::Constant => Profile::Constant { omega },
+        ProfileName::Ramp => Profile::Ramp { accel: args.accel },
+        ProfileName::Trapezoid => {
+            let t1 = omega.abs() / args.accel;
+            Profile::Trapezoid {
+                accel: args.accel,
+                omega,
+                hold_s: (duration_s - 2.0 * t1).max(0.0) / 2.0,
+            }
+        }
+        ProfileName::Sine => {
+            if !(args.freq_hz.is_finite() && args.freq_hz > 0.0) {
+                bail!(
+                    "--freq-hz must be a finite number > 0, got {}",
+                    args.freq_hz
+                );
+            }
+            Profile::Sine {
+                omega_amp: omega,
+                freq_hz: args.freq_hz,
+            }
+        }
+        ProfileName::Step => Profile::Step {
+            omega,
+            t_step: duration_s / 4.0,
+        },
+        ProfileName::SpeedChange => {
+            if !args.from_rpm.is_finite() {
+                bail!("--from-rpm must be finite, got {}", args.from_rpm);
+            }
+            let omega0 = args.from_rpm * TAU / 60.0;
+            let t0 = duration_s / 4.0;
+            let dt = ((omega - omega0).abs() / args.accel).max(period_s);
+            Profile::SpeedChange {
+                omega0,
+                omega1: omega,
+                t0,
+                t1: t0 + dt,
+            }
+        }
+    };
+    let omega_max = args.omega_max_rpm * TAU / 60.0;
+    let peak = profile.max_speed(duration_s);
+    if peak > omega_max {
+        bail!(
+            "the profile reaches {:.1} r/min, above --omega-max-rpm {}",
+            peak * 60.0 / TAU,
+            args.omega_max_rpm
+        );
+    }
+    let text = if args.filters.is_empty() {
+        FilterSpec::DEFAULT_SET.to_owned()
+    } else {
+        args.filters.join(",")
+    };
+    let specs = FilterSpec::parse_list(&text).map_err(|e| anyhow::anyhow!("--filters: {e}"))?;
+    Ok(Setup {
+        profile,
+        axis: AxisConfig {
+            counts_per_rev: args.counts_per_rev,
+            period_s,
+            omega_max,
+            accel_max: args.accel_max,
+        },
+        samples,
+        specs,
+    })
+}
+
+/// Samples excluded at the start: 10 % of the run, at least 20, at most N − 1.
+fn startup_window(n: usize) -> usize {
+    (n / 10).max(20).min(n.saturating_sub(1))
+}
+
+/// The metrics of one filter over samples `skip..` (index 0 = sample 1).
+fn measure(
+    name: &str,
+    true_omega: &[f64],
+    true_alpha: &[f64],
+    est_omega: &[f32],
+    est_alpha: &[f32],
+    skip: usize,
+    period_s: f64,
+) -> FilterMetrics {
+    let window = skip..true_omega.len();
+    let count = window.len().max(1) as f64;
+    let mut sq = 0.0;
+    let mut max: f64 = 0.0;
+    let mut sq_a = 0.0;
+    for k in window.clone() {
+        let e = f64::from(est_omega[k]) - true_omega[k];
+        sq += e * e;
+        max = max.max(e.abs());
+        let ea = f64::from(est_alpha[k]) - true_alpha[k];
+        sq_a += ea * ea;
+    }
+    // Lag: the same sample set for every shift, so the start-up window bounds it.
+    let mut best = (0usize, sq);
+    for lag in 1..=MAX_LAG.min(skip) {
+        let s: f64 = window
+            .clone()
+            .map(|k| {
+                let e = f64::from(est_omega[k]) - true_omega[k - lag];
+                e * e
+            })
+            .sum();
+        if s < best.1 {
+            best = (lag, s);
+        }
+    }
+    FilterMetrics {
+        name: name.to_owned(),
+        velocity_rms_error: (sq / count).sqrt(),
+        velocity_max_error: max,
+        velocity_noise_rms: (best.1 / count).sqrt(),
+        lag_s: best.0 as f64 * period_s,
+        acceleration_rms_error: (sq_a / count).sqrt(),
+    }
+}
+
+fn profile_name(p: ProfileName) -> &'static str {
+    match p {
+        ProfileName::Constant => "constant",
+        ProfileName::Ramp => "ramp",
+        ProfileName::Trapezoid => "trapezoid",
+        ProfileName::Sine => "sine",
+        ProfileName::Step => "step",
+        ProfileName::SpeedChange => "speed-change",
+    }
+}
+
+/// A progress bar on stderr when both stdout and stderr are terminals (and stdout carries no CSV).
+fn progress_bar(samples: u64, csv_to_stdout: bool) -> indicatif::ProgressBar {
+    let on_terminal =
+        std::io::stdout().is_terminal() && std::io::stderr().is_terminal() && !csv_to_stdout;
+    if !on_terminal || samples < 100_000 {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(samples);
+    if let Ok(style) =
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} samples ({eta} left)")
+    {
+        bar.set_style(style);
+    }
+    bar
+}
+
+fn print_table(
+    profile: &str,
+    setup: &Setup,
+    metrics: &[FilterMetrics],
+    skip: usize,
+    simulated_s: f64,
+    elapsed_s: f64,
+) {
+    println!(
+        "profile {profile}, {} samples at T = {} µs, {} counts/rev (first {skip} samples excluded)",
+        setup.samples,
+        setup.axis.period_s * 1e6,
+        setup.axis.counts_per_rev
+    );
+    let width = metrics
+        .iter()
+        .map(|m| m.name.len())
+        .max()
+        .unwrap_or(6)
+        .max(6);
+    println!(
+        "{:<width$}  {:>16}  {:>16}  {:>16}  {:>10}  {:>18}",
+        "filter",
+        "vel rms [rad/s]",
+        "vel max [rad/s]",
+        "noise [rad/s]",
+        "lag [ms]",
+        "acc rms [rad/s²]"
+    );
+    for m in metrics {
+        println!(
+            "{:<width$}  {:>16.5}  {:>16.5}  {:>16.5}  {:>10.3}  {:>18.2}",
+            m.name,
+            m.velocity_rms_error,
+            m.velocity_max_error,
+            m.velocity_noise_rms,
+            m.lag_s * 1e3,
+            m.acceleration_rms_error
+        );
+    }
+    println!(
+        "{} samples × {} filters simulated in {simulated_s:.3} s ({elapsed_s:.3} s with metrics)",
+        setup.samples,
+        metrics.len()
+    );
+}
+
+/// One plot panel: axis label, truth, one estimate series per filter.
+/// and the margin around the truth as a fraction of its peak (acceleration
+/// estimates are far noisier than speed estimates).
+type Panel<'a> = (&'a str, &'a [f64], &'a [Vec<f32>], f64);
+
+/// Two panels, speed and acceleration against time, truth and every filter.
+fn plot(
+    path: &Path,
+    args: &cli::EvaluateArgs,
+    setup: &Setup,
+    true_omega: &[f64],
+    true_alpha: &[f64],
+    est_omega: &[Vec<f32>],
+    est_alpha: &[Vec<f32>],
+) -> Result<()> {
+    use plotters::prelude::*;
+    let t_ms = |i: usize| (i + 1) as f64 * setup.axis.period_s * 1e3;
+    let n = true_omega.len();
+    let stride = n.div_ceil(PLOT_POINTS).max(1);
+    let idx: Vec<usize> = (0..n).step_by(stride).collect();
+    let t_end = t_ms(n.saturating_sub(1));
+    let colours = [
+        RGBColor(31, 119, 180),
+        RGBColor(255, 127, 14),
+        RGBColor(44, 160, 44),
+        RGBColor(214, 39, 40),
+        RGBColor(148, 103, 189),
+        RGBColor(140, 86, 75),
+        RGBColor(227, 119, 194),
+        RGBColor(127, 127, 127),
+        RGBColor(188, 189, 34),
+        RGBColor(23, 190, 207),
+    ];
+    let root = BitMapBackend::new(path, (1400, 1000)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let caption = format!(
+        "evaluate --profile {}: {} counts/rev, T = {} µs, {} samples",
+        profile_name(args.profile),
+        setup.axis.counts_per_rev,
+        setup.axis.period_s * 1e6,
+        setup.samples
+    );
+    let root = root.titled(&caption, ("sans-serif", 26))?;
+    let panels = root.split_evenly((2, 1));
+    let series: [Panel<'_>; 2] = [
+        ("speed [rad/s]", true_omega, est_omega, 0.1),
+        ("acceleration [rad/s²]", true_alpha, est_alpha, 1.5),
+    ];
+    for (panel, (label, truth, est, peak_margin)) in panels.iter().zip(series) {
+        // The range follows the truth with a margin, so one filter's start-up
+        // spike does not flatten every curve.
+        let (lo, hi) = truth
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| {
+                (a.min(x), b.max(x))
+            });
+        let span = (hi - lo).max(1e-9);
+        let margin = (0.25 * span)
+            .max(peak_margin * hi.abs().max(lo.abs()))
+            .max(1.0);
+        let (lo, hi) = (lo - margin, hi + margin);
+        let mut chart = ChartBuilder::on(panel)
+            .margin(15)
+            .x_label_area_size(45)
+            .y_label_area_size(80)
+            .build_cartesian_2d(0.0..t_end, lo..hi)?;
+        chart
+            .configure_mesh()
+            .x_desc("time [ms]")
+            .y_desc(label)
+            .light_line_style(RGBColor(238, 238, 238))
+            .label_style(("sans-serif", 16))
+            .axis_desc_style(("sans-serif", 18))
+            .draw()?;
+        for (i, (spec, e)) in setup.specs.iter().zip(est).enumerate() {
+            let c = colours[i % colours.len()];
+            chart
+                .draw_series(LineSeries::new(
+                    idx.iter()
+                        .map(|&k| (t_ms(k), f64::from(e[k]).clamp(lo, hi))),
+                    c.stroke_width(1),
+                ))?
+                .label(spec.text.as_str())
+                .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], c.stroke_width(2)));
+        }
+        chart
+            .draw_series(LineSeries::new(
+                idx.iter().map(|&k| (t_ms(k), truth[k])),
+                BLACK.stroke_width(2),
+            ))?
+            .label("true")
+            .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK.stroke_width(2)));
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 15))
+            .draw()?;
+    }
+    root.present()?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn startup_window_is_ten_percent_at_least_20() {
+        assert_eq!(startup_window(10), 9);
+        assert_eq!(startup_window(100), 20);
+        assert_eq!(startup_window(1000), 100);
+    }
+
+    #[test]
+    fn measure_finds_a_known_lag() {
+        // The estimate is the truth delayed by 7 periods plus ±0.1 alternating noise.
+        let truth: Vec<f64> = (0..1000).map(|k| k as f64 * 0.01).collect();
+        let est: Vec<f32> = (0..1000)
+            .map(|k| {
+                let d = if k >= 7 { truth[k - 7] } else { 0.0 };
+                (d + if k % 2 == 0 { 0.1 } else { -0.1 }) as f32
+            })
+            .collect();
+        let zeros = vec![0.0f32; 1000];
+        let m = measure("x", &truth, &vec![0.0; 1000], &est, &zeros, 100, 1e-3);
+        assert!((m.lag_s - 7e-3).abs() < 1e-12);
+        assert!((m.velocity_noise_rms - 0.1).abs() < 1e-3);
+        assert!((m.velocity_rms_error - (0.07f64 * 0.07 + 0.01).sqrt()).abs() < 1e-3);
+    }
+}
