@@ -1,1 +1,1 @@
-
+mod evaluate;
