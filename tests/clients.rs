@@ -1,6 +1,6 @@
 //! Client library tests: round trips against raw iceoryx2 ports, type and ABI
 //! mismatches, reconnection across a SIGKILLed server, the C header layout,
-//! Python clients, and (ignored until `serve` exists) the server end to end.
+//! Python clients, and the server end to end.
 
 use std::f64::consts::TAU;
 use std::process::{Command, Stdio};
@@ -768,7 +768,6 @@ fn publish_constant_speed(source: &mut SampleSource, rpm: f64, duration: Duratio
 }
 
 #[test]
-#[ignore = "needs serve (issue 5)"]
 fn serve_tracks_rust_publisher_speed() {
     let instance = unique_instance("serve-speed");
     let _cleanup = InstanceCleanup::new(&instance);
@@ -794,7 +793,6 @@ fn serve_tracks_rust_publisher_speed() {
 }
 
 #[test]
-#[ignore = "needs serve (issue 5)"]
 fn python_subscriber_receives_from_server() {
     if !python_with_iceoryx2() {
         return;
@@ -829,7 +827,6 @@ fn python_subscriber_receives_from_server() {
 }
 
 #[test]
-#[ignore = "needs serve (issue 5)"]
 fn python_publisher_feeds_server() {
     if !python_with_iceoryx2() {
         return;

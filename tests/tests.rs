@@ -1,4 +1,5 @@
 //! The one integration-test binary (`autotests = false`).
 
 mod clients;
+mod evaluate;
 mod util;

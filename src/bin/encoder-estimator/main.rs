@@ -2,6 +2,7 @@
 //! its own file; `main` maps errors to exit code 1 and prints the chain once.
 
 mod cli;
+mod evaluate;
 mod monitor;
 mod serve;
 mod source;
@@ -21,8 +22,8 @@ fn main() {
         Command::Source(a) => source::run(&a),
         Command::Bench(_) => Err(anyhow::anyhow!("bench: not built yet")),
         Command::Design(_) => Err(anyhow::anyhow!("design: not built yet")),
-        Command::Evaluate(_) => Err(anyhow::anyhow!("evaluate: not built yet")),
         Command::Monitor(a) => monitor::run(&a),
+        Command::Evaluate(args) => evaluate::run(&args),
         Command::BenchChild(_) => Err(anyhow::anyhow!("bench-child: not built yet")),
     };
     if let Err(e) = result {

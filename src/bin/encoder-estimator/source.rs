@@ -33,6 +33,16 @@ pub(crate) fn axis_profile(args: &SourceArgs, i: usize, n: usize, duration_s: f6
             omega,
             t_step: duration_s / 4.0,
         },
+        ProfileName::SpeedChange => {
+            let omega0 = args.from_rpm * TAU / 60.0 * scale;
+            let t0 = duration_s / 4.0;
+            Profile::SpeedChange {
+                omega0,
+                omega1: omega,
+                t0,
+                t1: t0 + ((omega - omega0).abs() / args.accel.abs().max(1e-9)).max(1e-9),
+            }
+        }
     }
 }
 
