@@ -1,33 +1,862 @@
-//! TODO(issue 2).
-use super::{AxisConfig, AxisEstimate, BatchEstimator, spec::SslkfParams};
-use crate::design::DesignError;
+//! Bellini's steady-state Kalman filter in 16/32-bit fixed point (eqs. 11, 13, 19), batched over axes.
+//!
+//! # Number format
+//!
+//! The paper represents θ, ω and a = ε + ă as 16-bit integers θ* = θ/Sθ,
+//! ω* = ω/Sω, a* = a/Sa (eq. 12) and keeps the state in "double precision"
+//! (32 bits) with those 16 bits on top. Here:
+//!
+//! - `theta_q32: i32` = θ*·2^16 = θ·2^32/2π, a **wrapping** angle: the upper
+//!   16 bits are the paper's θ*, which wraps the turn by itself (eq. 14);
+//! - `omega_q16: i32` = ω*·2^16 (LSB = Sω/2^16 rad/s), saturating;
+//! - `eps_q16: i32` = ε*·2^16 (LSB = Sa/2^16 rad/s²), saturating;
+//! - ă is converted once per step (a separate float pre-pass) into the same
+//!   format as ε, saturating, NaN → 0;
+//! - the prediction error e* = θ_meas* − θ̃* is 16-bit (the wrapping 32-bit
+//!   difference rounded to its upper 16 bits, saturated to i16);
+//! - the gains are g* = m·2^-s with a 16-bit mantissa m (eq. 20, see
+//!   [`crate::design::FixedGain`]).
+//!
+//! Prediction (eq. 13) is shifts only: θ̃ = θ̂ + (ω̂ >> kω) + (a >> (1+ka+kω)),
+//! ω̃ = ω̂ + (a >> ka), ε̃ = ε̂ with a = ε̂ + ă. Correction (eq. 19) adds
+//! round((m·e)·2^(16−s)) to each state.
+//!
+//! # Why it cannot overflow
+//!
+//! - θ arithmetic is wrapping by definition (it is an angle modulo a turn).
+//! - a = ε̂ + ă, ω̃ = ω̂ + (a >> ka), ω̂ = ω̃ + Δω, ε̂ = ε̃ + Δε are saturating
+//!   i32 additions; any saturation sets `axis_status::SATURATED` for the axis.
+//! - e ∈ [−2^15, 2^15 − 1] and 0 < m < 2^15, so |m·e| < 2^30.
+//! - For s ≤ 16 the correction is (m·e) << (16 − s), wrapping for θ and
+//!   saturating (checked by shifting back) for ω and ε. For s > 16 it is
+//!   (m·e + 2^(s−17)) >> (s − 16); with s ≤ 40 the rounding constant is at
+//!   most 2^23, so the sum stays below 2^31.
+//!
+//! The debug build checks every non-wrapping operation, so the tests
+//! (including the proptest at ±ωmax, ±amax) exercise this argument.
+//!
+//! # Measurement
+//!
+//! Counts are unwrapped with wrapping i32 differences into an i64 total (for
+//! the multi-turn position) and a residue modulo counts-per-rev. The measured
+//! angle is θ_meas = floor(residue·2^32/cpr), computed exactly: by a shift
+//! when cpr is a power of two, otherwise by a 128-bit multiply with a
+//! reciprocal M = ⌈2^(32+k)/cpr⌉, 2^k ≥ cpr² (exact because the rounding
+//! error r·(M − 2^(32+k)/cpr)/2^k < cpr/2^k ≤ 1/cpr is below the distance of
+//! r·2^32/cpr to the next integer). Nothing is accumulated in floating point.
 
-/// TODO.
-#[derive(Debug)]
-pub struct SslkfBank;
+use super::{AxisConfig, AxisEstimate, BatchEstimator, spec::SslkfParams};
+use crate::design::{DesignError, SslkfDesign};
+use crate::ipc::abi::axis_status;
+use core::f64::consts::TAU;
+
+/// Most periods predicted through a gap; beyond it the axes are re-initialised.
+pub const MAX_GAP_PERIODS: u32 = 1024;
+
+/// 2^32 as f64: θ_q32 LSB is 2π/2^32 rad.
+const TWO_POW_32: f64 = 4_294_967_296.0;
+/// The 16 fractional bits below the paper's 16-bit representation.
+const FRACTION_BITS: u32 = 16;
+const FRACTION_SCALE: f64 = 65_536.0;
+
+/// The per-bank constants of the integer kernel, hoisted out of the loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SslkfKernel {
+    /// Right shift for k1 = 2^-kω.
+    pub k1_shift: u32,
+    /// Right shift for k2 = 2^-(1+ka+kω).
+    pub k2_shift: u32,
+    /// Right shift for k3 = 2^-ka.
+    pub k3_shift: u32,
+    /// Gain mantissas m1..m3 (g* = m·2^-s).
+    pub mantissa: [i32; 3],
+    /// Left shift 16 − s where s ≤ 16, else 0.
+    pub left: [u32; 3],
+    /// Right shift s − 16 where s > 16, else 0.
+    pub right: [u32; 3],
+    /// Rounding constant for the right shift, 2^(right−1) or 0.
+    pub round: [i32; 3],
+}
+
+impl SslkfKernel {
+    /// The kernel constants of a design.
+    pub fn new(design: &SslkfDesign) -> Self {
+        let s = &design.scaling;
+        let mut k = Self {
+            k1_shift: s.k1_shift(),
+            k2_shift: s.k2_shift(),
+            k3_shift: s.k3_shift(),
+            mantissa: [0; 3],
+            left: [0; 3],
+            right: [0; 3],
+            round: [0; 3],
+        };
+        for (i, g) in design.g_fixed.iter().enumerate() {
+            k.mantissa[i] = i32::from(g.mantissa);
+            if g.shift <= FRACTION_BITS {
+                k.left[i] = FRACTION_BITS - g.shift;
+            } else {
+                k.right[i] = g.shift - FRACTION_BITS;
+                k.round[i] = (1i32 << k.right[i]) >> 1;
+            }
+        }
+        k
+    }
+}
+
+/// How a count residue becomes a 32-bit angle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Measure {
+    /// cpr = 2^b: θ = count << (32 − b).
+    PowerOfTwo { shift: u32 },
+    /// θ = (residue·magic) >> magic_shift.
+    General {
+        cpr: u32,
+        magic: u128,
+        magic_shift: u32,
+    },
+}
+
+impl Measure {
+    fn new(cpr: u32) -> Self {
+        if cpr.is_power_of_two() {
+            Self::PowerOfTwo {
+                shift: 32 - cpr.trailing_zeros(),
+            }
+        } else {
+            let bits = 32 - (cpr - 1).leading_zeros(); // 2^bits ≥ cpr
+            let k = 2 * bits;
+            let magic = (1u128 << (32 + k)) / u128::from(cpr) + 1;
+            Self::General {
+                cpr,
+                magic,
+                magic_shift: k,
+            }
+        }
+    }
+
+    /// θ_q32 of a raw count whose residue modulo cpr is `residue`.
+    #[inline]
+    fn angle(&self, count: i32, residue: u32) -> i32 {
+        match *self {
+            Self::PowerOfTwo { shift } => ((u64::from(count as u32) << shift) as u32) as i32,
+            Self::General {
+                magic, magic_shift, ..
+            } => ((u128::from(residue) * magic) >> magic_shift) as u32 as i32,
+        }
+    }
+
+    fn cpr(&self) -> Option<u32> {
+        match *self {
+            Self::PowerOfTwo { .. } => None,
+            Self::General { cpr, .. } => Some(cpr),
+        }
+    }
+}
+
+/// (residue + delta) mod cpr, exact for every delta.
+#[inline]
+fn advance_residue(residue: u32, delta: i32, cpr: u32) -> u32 {
+    let cpr = i64::from(cpr);
+    let x = i64::from(residue) + i64::from(delta);
+    let x = if x < 0 {
+        x + cpr
+    } else if x >= cpr {
+        x - cpr
+    } else {
+        x
+    };
+    if (0..cpr).contains(&x) {
+        x as u32
+    } else {
+        x.rem_euclid(cpr) as u32
+    }
+}
+
+/// Saturating i32 addition that reports whether it saturated.
+#[inline(always)]
+fn sat_add(x: i32, y: i32) -> (i32, bool) {
+    let (s, o) = x.overflowing_add(y);
+    (if o { (x >> 31) ^ i32::MAX } else { s }, o)
+}
+
+/// round(p · 2^(left − right)) with saturation on the left shift.
+#[inline(always)]
+fn scale_sat(p: i32, left: u32, right: u32, round: i32) -> (i32, bool) {
+    let t = p.wrapping_shl(left);
+    let o = (t >> left) != p;
+    let t = if o { (p >> 31) ^ i32::MAX } else { t };
+    // left > 0 ⇒ round = 0; left = 0 ⇒ |t| < 2^30, round ≤ 2^23.
+    ((t + round) >> right, o)
+}
+
+/// The fixed-point SSLKF for a bank of identical axes.
+#[derive(Debug, Clone)]
+pub struct SslkfBank {
+    design: SslkfDesign,
+    kernel: SslkfKernel,
+    measure: Measure,
+    /// ă → ε format: 2^16/Sa.
+    accel_to_q16: f64,
+    /// θ̂·2^32/2π (θ̂*·2^16), wrapping.
+    theta_q32: Vec<i32>,
+    /// ω̂*·2^16.
+    omega_q16: Vec<i32>,
+    /// ε̂*·2^16.
+    eps_q16: Vec<i32>,
+    /// ă*·2^16 of the last step.
+    accel_q16: Vec<i32>,
+    /// θ_meas·2^32/2π of the last step, wrapping.
+    theta_meas_q32: Vec<i32>,
+    last_count: Vec<i32>,
+    total_count: Vec<i64>,
+    residue: Vec<u32>,
+    status: Vec<u32>,
+}
 
 impl SslkfBank {
-    /// TODO.
+    /// Design the gains for `(p, axis)` and build `axes` filters, all at count 0.
     pub fn from_params(
-        _p: &SslkfParams,
-        _axis: &AxisConfig,
-        _axes: usize,
+        p: &SslkfParams,
+        axis: &AxisConfig,
+        axes: usize,
     ) -> Result<Self, DesignError> {
-        todo!()
+        Ok(Self::new(&SslkfDesign::new(p, axis)?, axes))
+    }
+
+    /// Build `axes` filters of a finished design, all at count 0.
+    pub fn new(design: &SslkfDesign, axes: usize) -> Self {
+        let mut bank = Self {
+            design: *design,
+            kernel: SslkfKernel::new(design),
+            measure: Measure::new(design.axis.counts_per_rev.max(1)),
+            accel_to_q16: FRACTION_SCALE / design.scaling.s_a,
+            theta_q32: vec![0; axes],
+            omega_q16: vec![0; axes],
+            eps_q16: vec![0; axes],
+            accel_q16: vec![0; axes],
+            theta_meas_q32: vec![0; axes],
+            last_count: vec![0; axes],
+            total_count: vec![0; axes],
+            residue: vec![0; axes],
+            status: vec![0; axes],
+        };
+        for i in 0..axes {
+            bank.reset_axis(i, 0);
+        }
+        bank
+    }
+
+    /// The design in use.
+    pub fn design(&self) -> &SslkfDesign {
+        &self.design
+    }
+
+    /// The kernel constants in use.
+    pub fn kernel(&self) -> &SslkfKernel {
+        &self.kernel
+    }
+
+    /// Raw state of one axis: (θ̂·2^32/2π wrapping, ω̂*·2^16, ε̂*·2^16), or `None` out of range.
+    pub fn raw_state(&self, axis: usize) -> Option<(i32, i32, i32)> {
+        Some((
+            *self.theta_q32.get(axis)?,
+            *self.omega_q16.get(axis)?,
+            *self.eps_q16.get(axis)?,
+        ))
+    }
+
+    /// Float pre-pass: ă (rad/s²) → ă*·2^16, saturating, NaN → 0; missing entries are 0.
+    fn convert_accel(&mut self, expected_accel: &[f32], n: usize) {
+        let scale = self.accel_to_q16;
+        let m = n.min(expected_accel.len());
+        for (q, &a) in self.accel_q16[..m].iter_mut().zip(&expected_accel[..m]) {
+            // `as` saturates and maps NaN to 0.
+            *q = (f64::from(a) * scale) as i32;
+        }
+        self.accel_q16[m..n].fill(0);
+    }
+
+    /// Integer pre-pass: counts → unwrapped total, residue and θ_meas.
+    fn measure(&mut self, counts: &[i32], n: usize) {
+        let counts = &counts[..n];
+        let last = &mut self.last_count[..n];
+        let total = &mut self.total_count[..n];
+        let meas = &mut self.theta_meas_q32[..n];
+        match self.measure {
+            Measure::PowerOfTwo { shift } => {
+                for (((&c, l), t), m) in counts.iter().zip(last).zip(total).zip(meas) {
+                    let delta = c.wrapping_sub(*l);
+                    *l = c;
+                    *t = t.wrapping_add(i64::from(delta));
+                    *m = ((u64::from(c as u32) << shift) as u32) as i32;
+                }
+            }
+            Measure::General {
+                cpr,
+                magic,
+                magic_shift,
+            } => {
+                let res = &mut self.residue[..n];
+                for ((((&c, l), t), m), r) in counts.iter().zip(last).zip(total).zip(meas).zip(res)
+                {
+                    let delta = c.wrapping_sub(*l);
+                    *l = c;
+                    *t = t.wrapping_add(i64::from(delta));
+                    *r = advance_residue(*r, delta, cpr);
+                    *m = ((u128::from(*r) * magic) >> magic_shift) as u32 as i32;
+                }
+            }
+        }
+    }
+
+    /// Eq. 13 alone, for periods without a measurement. ORs SATURATED into status.
+    fn predict_only(&mut self, n: usize) {
+        let k = self.kernel;
+        let it = self.theta_q32[..n]
+            .iter_mut()
+            .zip(&mut self.omega_q16[..n])
+            .zip(&self.eps_q16[..n])
+            .zip(&self.accel_q16[..n])
+            .zip(&mut self.status[..n]);
+        for ((((theta, omega), &eps), &accel), status) in it {
+            let (a, s0) = sat_add(eps, accel);
+            *theta = theta
+                .wrapping_add(*omega >> k.k1_shift)
+                .wrapping_add(a >> k.k2_shift);
+            let (w, s1) = sat_add(*omega, a >> k.k3_shift);
+            *omega = w;
+            *status |= if s0 | s1 { axis_status::SATURATED } else { 0 };
+        }
+    }
+
+    /// Eqs. 13 and 19 for axes `..n`: predict, 16-bit error, correct.
+    /// `keep` keeps the status bits of a preceding `predict_only`.
+    fn predict_correct(&mut self, n: usize, keep: bool) {
+        let k = self.kernel;
+        let keep_mask = if keep { u32::MAX } else { 0 };
+        let [m1, m2, m3] = k.mantissa;
+        let it = self.theta_q32[..n]
+            .iter_mut()
+            .zip(&mut self.omega_q16[..n])
+            .zip(&mut self.eps_q16[..n])
+            .zip(&self.accel_q16[..n])
+            .zip(&self.theta_meas_q32[..n])
+            .zip(&mut self.status[..n]);
+        for (((((theta, omega), eps), &accel), &meas), status) in it {
+            // Eq. 13.
+            let (a, s0) = sat_add(*eps, accel);
+            let theta_pred = theta
+                .wrapping_add(*omega >> k.k1_shift)
+                .wrapping_add(a >> k.k2_shift);
+            let (omega_pred, s1) = sat_add(*omega, a >> k.k3_shift);
+            // e* = θ_meas* − θ̃*, the wrapping difference rounded to 16 bits.
+            let d = meas.wrapping_sub(theta_pred);
+            let e = ((d >> FRACTION_BITS) + ((d >> (FRACTION_BITS - 1)) & 1)).min(0x7fff);
+            // Eq. 19; |m·e| < 2^30.
+            let d_theta = (m1 * e).wrapping_shl(k.left[0]).wrapping_add(k.round[0]) >> k.right[0];
+            let (d_omega, s2) = scale_sat(m2 * e, k.left[1], k.right[1], k.round[1]);
+            let (d_eps, s3) = scale_sat(m3 * e, k.left[2], k.right[2], k.round[2]);
+            *theta = theta_pred.wrapping_add(d_theta);
+            let (w, s4) = sat_add(omega_pred, d_omega);
+            let (x, s5) = sat_add(*eps, d_eps);
+            *omega = w;
+            *eps = x;
+            let sat = s0 | s1 | s2 | s3 | s4 | s5;
+            *status = (*status & keep_mask) | if sat { axis_status::SATURATED } else { 0 };
+        }
+    }
+
+    fn reset_all(&mut self, counts: &[i32], n: usize) {
+        for (i, &c) in counts[..n].iter().enumerate() {
+            self.reset_axis(i, c);
+        }
     }
 }
 
 impl BatchEstimator for SslkfBank {
     fn axes(&self) -> usize {
-        todo!()
+        self.theta_q32.len()
     }
-    fn reset_axis(&mut self, _axis: usize, _count: i32) {
-        todo!()
+
+    fn reset_axis(&mut self, axis: usize, count: i32) {
+        if axis >= self.axes() {
+            return;
+        }
+        let residue = match self.measure.cpr() {
+            Some(cpr) => i64::from(count).rem_euclid(i64::from(cpr)) as u32,
+            None => 0,
+        };
+        let theta = self.measure.angle(count, residue);
+        self.last_count[axis] = count;
+        self.total_count[axis] = i64::from(count);
+        self.residue[axis] = residue;
+        self.theta_meas_q32[axis] = theta;
+        self.theta_q32[axis] = theta;
+        self.omega_q16[axis] = 0;
+        self.eps_q16[axis] = 0;
+        self.accel_q16[axis] = 0;
+        self.status[axis] = 0;
     }
-    fn step(&mut self, _counts: &[i32], _expected_accel: &[f32], _periods: u32) {
-        todo!()
+
+    /// Advance `min(axes, counts.len())` axes; missing ă entries count as 0.
+    /// `periods = 0` is taken as 1; more than [`MAX_GAP_PERIODS`] + 1
+    /// re-initialises the axes at these counts. Predicting through a gap uses
+    /// this step's ă for every missing period.
+    fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
+        let n = self.axes().min(counts.len());
+        let gap = periods.max(1) - 1;
+        if gap > MAX_GAP_PERIODS {
+            self.reset_all(counts, n);
+            return;
+        }
+        self.convert_accel(expected_accel, n);
+        if gap > 0 {
+            self.status[..n].fill(0);
+            for _ in 0..gap {
+                self.predict_only(n);
+            }
+        }
+        self.measure(counts, n);
+        self.predict_correct(n, gap > 0);
     }
-    fn write(&self, _out: &mut [AxisEstimate]) {
-        todo!()
+
+    fn write(&self, out: &mut [AxisEstimate]) {
+        let rad_per_count = TAU / f64::from(self.design.axis.counts_per_rev.max(1));
+        let rad_per_q32 = TAU / TWO_POW_32;
+        let s_omega = self.design.scaling.s_omega / FRACTION_SCALE;
+        let s_a = self.design.scaling.s_a / FRACTION_SCALE;
+        for (i, o) in out.iter_mut().enumerate().take(self.axes()) {
+            let offset = self.theta_q32[i].wrapping_sub(self.theta_meas_q32[i]);
+            *o = AxisEstimate {
+                position: self.total_count[i] as f64 * rad_per_count
+                    + f64::from(offset) * rad_per_q32,
+                velocity: (f64::from(self.omega_q16[i]) * s_omega) as f32,
+                acceleration: ((i64::from(self.eps_q16[i]) + i64::from(self.accel_q16[i])) as f64
+                    * s_a) as f32,
+                status: self.status[i],
+                reserved: 0,
+            };
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::filter::sslkf_f64::SslkfF64Bank;
+    use proptest::prelude::*;
+
+    fn paper_bank(axes: usize) -> SslkfBank {
+        SslkfBank::from_params(&SslkfParams::default(), &AxisConfig::PAPER_DRIVE, axes).unwrap()
+    }
+
+    fn estimate<B: BatchEstimator>(b: &B) -> AxisEstimate {
+        let mut out = [AxisEstimate::default()];
+        b.write(&mut out);
+        out[0]
+    }
+
+    #[test]
+    fn measure_general_is_exact_works() {
+        for cpr in [
+            3u32,
+            100,
+            3600,
+            10_000,
+            8191,
+            1_000_003,
+            (1 << 20) - 1,
+            u32::MAX,
+        ] {
+            let m = Measure::new(cpr);
+            let step = (cpr / 997).max(1);
+            let mut r = 0u32;
+            while r < cpr {
+                let want = ((u128::from(r) << 32) / u128::from(cpr)) as u32 as i32;
+                assert_eq!(m.angle(0, r), want, "cpr {cpr} r {r}");
+                let Some(next) = r.checked_add(step) else {
+                    break;
+                };
+                r = next;
+            }
+            assert_eq!(
+                m.angle(0, cpr - 1),
+                ((u128::from(cpr - 1) << 32) / u128::from(cpr)) as u32 as i32
+            );
+        }
+    }
+
+    #[test]
+    fn advance_residue_matches_rem_euclid_works() {
+        for cpr in [1u32, 7, 3600, 10_000] {
+            for r in [0, cpr / 2, cpr - 1] {
+                for d in [0, 1, -1, 5000, -5000, i32::MAX, i32::MIN, 12345] {
+                    let want = (i64::from(r) + i64::from(d)).rem_euclid(i64::from(cpr)) as u32;
+                    assert_eq!(advance_residue(r, d, cpr), want);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn kernel_paper_constants_work() {
+        let sut = paper_bank(1);
+        let k = sut.kernel();
+        assert_eq!((k.k1_shift, k.k2_shift, k.k3_shift), (5, 12, 6));
+        assert_eq!(k.mantissa, [20710, 24780, 23444]);
+        assert_eq!(k.left, [0, 2, 4]);
+    }
+
+    #[test]
+    fn reset_axis_sets_position_works() {
+        let mut sut = paper_bank(2);
+        sut.reset_axis(1, 4096);
+        let mut out = [AxisEstimate::default(); 2];
+        sut.write(&mut out);
+        assert!((out[1].position - core::f64::consts::PI).abs() < 1e-12);
+        assert_eq!((out[1].velocity, out[1].acceleration), (0.0, 0.0));
+        // Out of range: ignored, no panic.
+        sut.reset_axis(7, 1);
+    }
+
+    #[test]
+    fn step_with_short_slices_does_not_panic_works() {
+        let mut sut = paper_bank(4);
+        sut.step(&[1, 2], &[], 1);
+        sut.step(&[], &[1.0; 9], 0);
+        let mut out = [AxisEstimate::default(); 2];
+        sut.write(&mut out);
+    }
+
+    /// Runs the fixed and the f64 filter (same effective gains) on a count
+    /// sequence; returns (true ω, fixed ω̂, f64 ω̂, fixed â, saturated) per sample.
+    fn run(
+        axis: &AxisConfig,
+        params: &SslkfParams,
+        n: usize,
+        theta: impl Fn(f64) -> (f64, f64, f64),
+        ff: f64,
+    ) -> Vec<(f64, f64, f64, f64, bool)> {
+        let design = SslkfDesign::new(params, axis).unwrap();
+        let mut fixed = SslkfBank::new(&design, 1);
+        let g = design.gains_fixed.g;
+        let mut float = SslkfF64Bank::with_gains(&design, g, 1);
+        let cpr = f64::from(axis.counts_per_rev);
+        let count = |th: f64| (th * cpr / TAU).floor() as i64 as i32;
+        let c0 = count(theta(0.0).0);
+        fixed.reset_axis(0, c0);
+        float.reset_axis(0, c0);
+        let mut rows = Vec::with_capacity(n);
+        for k in 1..=n {
+            let (th, w, a) = theta(k as f64 * axis.period_s);
+            let c = count(th);
+            let acc = [(ff * a) as f32];
+            fixed.step(&[c], &acc, 1);
+            float.step(&[c], &acc, 1);
+            let (ef, e64) = (estimate(&fixed), estimate(&float));
+            assert!(ef.position.is_finite() && ef.velocity.is_finite());
+            rows.push((
+                w,
+                f64::from(ef.velocity),
+                f64::from(e64.velocity),
+                f64::from(ef.acceleration),
+                ef.status & axis_status::SATURATED != 0,
+            ));
+        }
+        rows
+    }
+
+    fn rms(x: impl Iterator<Item = f64>) -> f64 {
+        let (s, n) = x.fold((0.0, 0usize), |(s, n), v| (s + v * v, n + 1));
+        (s / n as f64).sqrt()
+    }
+
+    /// max |fixed − f64| in units of Sω over a slice of rows.
+    fn max_diff(rows: &[(f64, f64, f64, f64, bool)], s_omega: f64) -> f64 {
+        rows.iter()
+            .map(|r| (r.1 - r.2).abs() / s_omega)
+            .fold(0.0, f64::max)
+    }
+
+    fn check_fixed_vs_f64(rows: &[(f64, f64, f64, f64, bool)], s_omega: f64, bound: f64) {
+        let tenth = rows.len() / 10;
+        let first = max_diff(&rows[tenth..2 * tenth], s_omega);
+        let last = max_diff(&rows[rows.len() - tenth..], s_omega);
+        let all = max_diff(&rows[tenth..], s_omega);
+        eprintln!("fixed vs f64: max {all:.3} Sω (2nd tenth {first:.3}, last tenth {last:.3})");
+        assert!(all <= bound, "max diff {all} Sω > {bound}");
+        assert!(
+            last <= first.max(bound / 2.0) * 1.5,
+            "error grows: {first} → {last}"
+        );
+        // The start from rest may saturate (a speed step); nothing after it may.
+        assert!(rows[tenth..].iter().all(|r| !r.4), "saturated");
+    }
+
+    const SAMPLES: usize = 200_000;
+
+    #[test]
+    fn fixed_vs_f64_constant_speed_works() {
+        let axis = AxisConfig::PAPER_DRIVE;
+        let w = 2000.0 * TAU / 60.0 + 0.123;
+        let rows = run(
+            &axis,
+            &SslkfParams::default(),
+            SAMPLES,
+            |t| (w * t, w, 0.0),
+            0.0,
+        );
+        let s = FixedPointScaling_s_omega(&axis);
+        check_fixed_vs_f64(&rows, s, 4.0);
+    }
+
+    #[test]
+    fn fixed_vs_f64_acceleration_ramp_works() {
+        let axis = AxisConfig::PAPER_DRIVE;
+        // A slow constant-acceleration ramp from −590 to +590 rad/s over SAMPLES periods.
+        let n = SAMPLES;
+        let (w0, a) = (-590.0, 1180.0 / (n as f64 * axis.period_s));
+        let rows = run(
+            &axis,
+            &SslkfParams::default(),
+            n,
+            |t| (w0 * t + a * t * t / 2.0, w0 + a * t, a),
+            0.0,
+        );
+        let s = FixedPointScaling_s_omega(&axis);
+        check_fixed_vs_f64(&rows, s, 4.0);
+    }
+
+    #[test]
+    fn fixed_vs_f64_sine_works() {
+        let axis = AxisConfig::PAPER_DRIVE;
+        // 3000 r/min amplitude at 20 Hz: peak acceleration 39 478 rad/s² < amax.
+        let (wa, f) = (3000.0 * TAU / 60.0, 20.0);
+        let om = TAU * f;
+        let rows = run(
+            &axis,
+            &SslkfParams::default(),
+            SAMPLES,
+            |t| {
+                (
+                    wa * (1.0 - (om * t).cos()) / om,
+                    wa * (om * t).sin(),
+                    wa * om * (om * t).cos(),
+                )
+            },
+            0.5,
+        );
+        let s = FixedPointScaling_s_omega(&axis);
+        check_fixed_vs_f64(&rows, s, 4.0);
+    }
+
+    #[allow(non_snake_case)]
+    fn FixedPointScaling_s_omega(axis: &AxisConfig) -> f64 {
+        crate::design::FixedPointScaling::new(axis).unwrap().s_omega
+    }
+
+    #[test]
+    fn constant_acceleration_speed_error_goes_to_zero_works() {
+        let axis = AxisConfig::PAPER_DRIVE;
+        let a = 1000.0;
+        let n = (600.0 / a / axis.period_s) as usize; // 0 → 600 rad/s
+        let rows = run(
+            &axis,
+            &SslkfParams::default(),
+            n,
+            |t| (a * t * t / 2.0, a * t, a),
+            0.0,
+        );
+        let quantum = TAU / (f64::from(axis.counts_per_rev) * axis.period_s);
+        let tail = &rows[rows.len() / 2..];
+        let mean_fixed = tail.iter().map(|r| r.1 - r.0).sum::<f64>() / tail.len() as f64;
+        let mean_f64 = tail.iter().map(|r| r.2 - r.0).sum::<f64>() / tail.len() as f64;
+        eprintln!(
+            "ramp mean speed error: fixed {:.5} ({:.2e} q), f64 {:.5} ({:.2e} q)",
+            mean_fixed,
+            mean_fixed / quantum,
+            mean_f64,
+            mean_f64 / quantum
+        );
+        assert!(mean_fixed.abs() < 0.01 * quantum);
+        assert!(mean_f64.abs() < 0.01 * quantum);
+    }
+
+    #[test]
+    fn low_speed_noise_far_below_m_method_works() {
+        let axis = AxisConfig::PAPER_DRIVE;
+        let scaling = crate::design::FixedPointScaling::new(&axis).unwrap();
+        let w = 1.1 * scaling.omega_min;
+        let n = SAMPLES;
+        let rows = run(
+            &axis,
+            &SslkfParams::default(),
+            n,
+            |t| (w * t + 0.3, w, 0.0),
+            0.0,
+        );
+        let cpr = f64::from(axis.counts_per_rev);
+        let t = axis.period_s;
+        let count = |k: usize| ((w * k as f64 * t + 0.3) * cpr / TAU).floor();
+        let m_err = rms((n / 10..n).map(|k| (count(k + 1) - count(k)) * TAU / (cpr * t) - w));
+        let kf_err = rms(rows[n / 10..].iter().map(|r| r.1 - r.0));
+        eprintln!(
+            "at 1.1 ωmin: M-method RMS {m_err:.4} rad/s, SSLKF RMS {kf_err:.4} rad/s, factor {:.1}",
+            m_err / kf_err
+        );
+        assert!(kf_err * 5.0 < m_err);
+    }
+
+    #[test]
+    fn non_power_of_two_cpr_does_not_drift_works() {
+        for cpr in [10_000u32, 3600] {
+            let axis = AxisConfig {
+                counts_per_rev: cpr,
+                ..AxisConfig::PAPER_DRIVE
+            };
+            let mut sut = SslkfBank::from_params(&SslkfParams::default(), &axis, 1).unwrap();
+            let start: i64 = -123_456;
+            sut.reset_axis(0, start as i32);
+            // 10^9 counts forward in jumps of 1000 per period would take 10^6
+            // steps; instead jump in large strides (the residue is exact for
+            // any difference) and let the filter settle at the end.
+            let mut c = start;
+            let target = start + 1_000_000_000 + 3 * (1i64 << 32); // wraps the i32 counter 3 times
+            let stride = 1i64 << 30;
+            while c + stride < target {
+                c += stride;
+                sut.step(&[c as i32], &[0.0], 1);
+            }
+            for _ in 0..5000 {
+                sut.step(&[target as i32], &[0.0], 1);
+            }
+            let est = estimate(&sut);
+            assert_eq!(sut.total_count[0], target);
+            let want = target as f64 * TAU / f64::from(cpr);
+            // The filter may rest anywhere inside the dead zone of the 16-bit
+            // error, ±Sθ/2 around the measurement; the count part is exact.
+            let s_theta = TAU / 65536.0;
+            assert!(
+                (est.position - want).abs() <= s_theta / 2.0 + 1e-9,
+                "cpr {cpr}: {} vs {want}",
+                est.position
+            );
+            // The measured angle equals the exact residue.
+            let residue = target.rem_euclid(i64::from(cpr)) as u128;
+            assert_eq!(
+                sut.theta_meas_q32[0] as u32,
+                ((residue << 32) / u128::from(cpr)) as u32
+            );
+            // At rest the 16-bit error leaves a small limit cycle (measured
+            // ≈ 0.6 Sω for cpr 10 000); it stays below 2 Sω.
+            let s_omega = sut.design().scaling.s_omega;
+            eprintln!(
+                "cpr {cpr}: at rest velocity {} rad/s = {:.2} Sω",
+                est.velocity,
+                f64::from(est.velocity) / s_omega
+            );
+            assert!(f64::from(est.velocity).abs() < 2.0 * s_omega);
+        }
+    }
+
+    #[test]
+    fn gap_predicts_then_updates_works() {
+        let axis = AxisConfig::PAPER_DRIVE;
+        let mut sut = paper_bank(1);
+        let w = 300.0;
+        let cpr = f64::from(axis.counts_per_rev);
+        let count = |k: u64| (w * k as f64 * axis.period_s * cpr / TAU).floor() as i32;
+        sut.reset_axis(0, 0);
+        for k in 1..4000 {
+            sut.step(&[count(k)], &[0.0], 1);
+        }
+        // Skip 9 frames.
+        sut.step(&[count(4009)], &[0.0], 10);
+        let est = estimate(&sut);
+        assert!(
+            (f64::from(est.velocity) - w).abs() < 1.0,
+            "{}",
+            est.velocity
+        );
+        // A gap beyond the cap re-initialises.
+        sut.step(&[count(9000)], &[0.0], MAX_GAP_PERIODS + 2);
+        let est = estimate(&sut);
+        assert_eq!(est.velocity, 0.0);
+        assert!((est.position - f64::from(count(9000)) * TAU / cpr).abs() < 1e-9);
+    }
+
+    #[test]
+    fn saturation_sets_status_works() {
+        let mut sut = paper_bank(1);
+        // A half-turn jump every period: far beyond ωmax.
+        for k in 0..200 {
+            sut.step(&[k * 4096], &[f32::INFINITY], 1);
+        }
+        let est = estimate(&sut);
+        assert_ne!(est.status & axis_status::SATURATED, 0);
+        assert!(est.velocity.is_finite() && est.acceleration.is_finite());
+        // NaN ă is taken as 0.
+        sut.step(&[0], &[f32::NAN], 1);
+        assert!(estimate(&sut).acceleration.is_finite());
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+
+        /// Random design, encoder and smooth profile to ±ωmax at up to amax:
+        /// no panic (debug checks overflow), finite outputs, and a bounded
+        /// difference to the f64 filter when nothing saturated.
+        #[test]
+        fn random_designs_at_limits_do_not_overflow_works(
+            p0 in 100.0f64..5000.0,
+            w in 100.0f64..5000.0,
+            phi in 20.0f64..70.0,
+            cpr in 100u32..(1 << 20),
+            period in 50e-6f64..1e-3,
+            speed_log2 in 3.0f64..14.9,
+            accel_periods in 5.0f64..2000.0,
+            speed_frac in -1.0f64..1.0,
+            accel_frac in 0.3f64..0.95,
+            ff in 0.0f64..1.0,
+        ) {
+            let omega_min = TAU / 65536.0 / period;
+            let omega_max = omega_min * speed_log2.exp2();
+            let axis = AxisConfig {
+                counts_per_rev: cpr,
+                period_s: period,
+                omega_max,
+                accel_max: omega_max / (period * accel_periods),
+            };
+            let params = SslkfParams { p0, w, phi_deg: phi, riccati: None };
+            let Ok(design) = SslkfDesign::new(&params, &axis) else {
+                // A design outside the representable range is refused, not a panic.
+                return Ok(());
+            };
+            let wa = speed_frac * omega_max;
+            let amax = accel_frac * axis.accel_max;
+            let t_r = (wa.abs() * core::f64::consts::PI / (2.0 * amax)).max(period);
+            let hold = 3000usize;
+            let n = ((t_r / period) as usize).min(20_000) + hold;
+            let pi = core::f64::consts::PI;
+            let profile = move |t: f64| {
+                if t < t_r {
+                    let x = pi * t / t_r;
+                    (wa / 2.0 * (t - t_r / pi * x.sin()), wa / 2.0 * (1.0 - x.cos()), wa * pi / (2.0 * t_r) * x.sin())
+                } else {
+                    (wa / 2.0 * t_r + wa * (t - t_r), wa, 0.0)
+                }
+            };
+            let rows = run(&axis, &params, n, profile, ff);
+            let saturated = rows.iter().any(|r| r.4);
+            prop_assert!(rows.iter().all(|r| r.1.is_finite() && r.3.is_finite()));
+            if !saturated {
+                let s = design.scaling.s_omega;
+                let g2 = design.g_star[1];
+                let bound = 16.0 + 8.0 * g2;
+                let d = max_diff(&rows[rows.len() / 2..], s);
+                prop_assert!(d <= bound, "diff {} Sω > {}", d, bound);
+            }
+        }
     }
 }
