@@ -2,6 +2,7 @@
 //! its own file; `main` maps errors to exit code 1 and prints the chain once.
 
 mod cli;
+mod design;
 
 use clap::Parser;
 use cli::{Cli, Command};
@@ -12,7 +13,7 @@ fn main() {
         Command::Serve(_) => Err(anyhow::anyhow!("serve: not built yet")),
         Command::Source(_) => Err(anyhow::anyhow!("source: not built yet")),
         Command::Bench(_) => Err(anyhow::anyhow!("bench: not built yet")),
-        Command::Design(_) => Err(anyhow::anyhow!("design: not built yet")),
+        Command::Design(args) => design::run(&args),
         Command::Evaluate(_) => Err(anyhow::anyhow!("evaluate: not built yet")),
         Command::Monitor(_) => Err(anyhow::anyhow!("monitor: not built yet")),
         Command::BenchChild(_) => Err(anyhow::anyhow!("bench-child: not built yet")),
