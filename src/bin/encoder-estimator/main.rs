@@ -2,18 +2,19 @@
 //! its own file; `main` maps errors to exit code 1 and prints the chain once.
 
 mod cli;
+mod design;
 mod evaluate;
 mod monitor;
 mod serve;
 mod source;
 
 use clap::Parser;
+use cli::{Cli, Command};
 
 /// Counts allocations of the real-time thread after start-up (`rt_allocations`).
 #[global_allocator]
 static GLOBAL: encoder_estimator::rt::alloc::CountingAllocator =
     encoder_estimator::rt::alloc::CountingAllocator;
-use cli::{Cli, Command};
 
 fn main() {
     let cli = Cli::parse();
@@ -21,9 +22,9 @@ fn main() {
         Command::Serve(a) => serve::run(&a),
         Command::Source(a) => source::run(&a),
         Command::Bench(_) => Err(anyhow::anyhow!("bench: not built yet")),
-        Command::Design(_) => Err(anyhow::anyhow!("design: not built yet")),
-        Command::Monitor(a) => monitor::run(&a),
+        Command::Design(args) => design::run(&args),
         Command::Evaluate(args) => evaluate::run(&args),
+        Command::Monitor(a) => monitor::run(&a),
         Command::BenchChild(_) => Err(anyhow::anyhow!("bench-child: not built yet")),
     };
     if let Err(e) = result {
