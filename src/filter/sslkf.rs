@@ -173,19 +173,26 @@ fn advance_residue(residue: u32, delta: i32, cpr: u32) -> u32 {
     }
 }
 
-/// Saturating i32 addition that reports whether it saturated.
+/// Saturating i32 addition; the second value is −1 when it saturated, else 0.
+///
+/// Written with wrapping arithmetic and a sign test instead of
+/// `overflowing_add`, whose intrinsic blocks LLVM's loop vectoriser.
 #[inline(always)]
-fn sat_add(x: i32, y: i32) -> (i32, bool) {
-    let (s, o) = x.overflowing_add(y);
-    (if o { (x >> 31) ^ i32::MAX } else { s }, o)
+fn sat_add(x: i32, y: i32) -> (i32, i32) {
+    let s = x.wrapping_add(y);
+    let o = ((x ^ s) & (y ^ s)) >> 31;
+    let limit = (x >> 31) ^ i32::MAX;
+    (s ^ (o & (s ^ limit)), o)
 }
 
-/// round(p · 2^(left − right)) with saturation on the left shift.
+/// round(p · 2^(left − right)) with saturation on the left shift; the
+/// second value is −1 when it saturated, else 0.
 #[inline(always)]
-fn scale_sat(p: i32, left: u32, right: u32, round: i32) -> (i32, bool) {
+fn scale_sat(p: i32, left: u32, right: u32, round: i32) -> (i32, i32) {
     let t = p.wrapping_shl(left);
-    let o = (t >> left) != p;
-    let t = if o { (p >> 31) ^ i32::MAX } else { t };
+    let o = -i32::from((t >> left) != p);
+    let limit = (p >> 31) ^ i32::MAX;
+    let t = t ^ (o & (t ^ limit));
     // left > 0 ⇒ round = 0; left = 0 ⇒ |t| < 2^30, round ≤ 2^23.
     ((t + round) >> right, o)
 }
@@ -196,8 +203,8 @@ pub struct SslkfBank {
     design: SslkfDesign,
     kernel: SslkfKernel,
     measure: Measure,
-    /// ă → ε format: 2^16/Sa.
-    accel_to_q16: f64,
+    /// ă → ε format: 2^16/Sa (f32: ă is an f32 input and the product only needs 24 bits).
+    accel_to_q16: f32,
     /// θ̂·2^32/2π (θ̂*·2^16), wrapping.
     theta_q32: Vec<i32>,
     /// ω̂*·2^16.
@@ -230,7 +237,7 @@ impl SslkfBank {
             design: *design,
             kernel: SslkfKernel::new(design),
             measure: Measure::new(design.axis.counts_per_rev.max(1)),
-            accel_to_q16: FRACTION_SCALE / design.scaling.s_a,
+            accel_to_q16: (FRACTION_SCALE / design.scaling.s_a) as f32,
             theta_q32: vec![0; axes],
             omega_q16: vec![0; axes],
             eps_q16: vec![0; axes],
@@ -272,7 +279,7 @@ impl SslkfBank {
         let m = n.min(expected_accel.len());
         for (q, &a) in self.accel_q16[..m].iter_mut().zip(&expected_accel[..m]) {
             // `as` saturates and maps NaN to 0.
-            *q = (f64::from(a) * scale) as i32;
+            *q = (a * scale) as i32;
         }
         self.accel_q16[m..n].fill(0);
     }
@@ -326,7 +333,7 @@ impl SslkfBank {
                 .wrapping_add(a >> k.k2_shift);
             let (w, s1) = sat_add(*omega, a >> k.k3_shift);
             *omega = w;
-            *status |= if s0 | s1 { axis_status::SATURATED } else { 0 };
+            *status |= (s0 | s1) as u32 & axis_status::SATURATED;
         }
     }
 
@@ -362,8 +369,8 @@ impl SslkfBank {
             let (x, s5) = sat_add(*eps, d_eps);
             *omega = w;
             *eps = x;
-            let sat = s0 | s1 | s2 | s3 | s4 | s5;
-            *status = (*status & keep_mask) | if sat { axis_status::SATURATED } else { 0 };
+            let sat = (s0 | s1 | s2 | s3 | s4 | s5) as u32;
+            *status = (*status & keep_mask) | (sat & axis_status::SATURATED);
         }
     }
 
