@@ -197,6 +197,12 @@ fn scale_sat(p: i32, left: u32, right: u32, round: i32) -> (i32, i32) {
     ((t + round) >> right, o)
 }
 
+/// The exact 32-bit product of two 16-bit values.
+#[inline(always)]
+fn mul16(a: i16, b: i16) -> i32 {
+    i32::from(a) * i32::from(b)
+}
+
 /// The fixed-point SSLKF for a bank of identical axes.
 #[derive(Debug, Clone)]
 pub struct SslkfBank {
@@ -342,7 +348,7 @@ impl SslkfBank {
     fn predict_correct(&mut self, n: usize, keep: bool) {
         let k = self.kernel;
         let keep_mask = if keep { u32::MAX } else { 0 };
-        let [m1, m2, m3] = k.mantissa;
+        let [m1, m2, m3] = k.mantissa.map(|m| m as i16);
         let it = self.theta_q32[..n]
             .iter_mut()
             .zip(&mut self.omega_q16[..n])
@@ -359,11 +365,14 @@ impl SslkfBank {
             let (omega_pred, s1) = sat_add(*omega, a >> k.k3_shift);
             // e* = θ_meas* − θ̃*, the wrapping difference rounded to 16 bits.
             let d = meas.wrapping_sub(theta_pred);
-            let e = ((d >> FRACTION_BITS) + ((d >> (FRACTION_BITS - 1)) & 1)).min(0x7fff);
-            // Eq. 19; |m·e| < 2^30.
-            let d_theta = (m1 * e).wrapping_shl(k.left[0]).wrapping_add(k.round[0]) >> k.right[0];
-            let (d_omega, s2) = scale_sat(m2 * e, k.left[1], k.right[1], k.round[1]);
-            let (d_eps, s3) = scale_sat(m3 * e, k.left[2], k.right[2], k.round[2]);
+            let e = ((d >> FRACTION_BITS) + ((d >> (FRACTION_BITS - 1)) & 1)).min(0x7fff) as i16;
+            // Eq. 19: 16 × 16 → 32-bit products (|m·e| < 2^30), which SSE2 has.
+            let d_theta = mul16(m1, e)
+                .wrapping_shl(k.left[0])
+                .wrapping_add(k.round[0])
+                >> k.right[0];
+            let (d_omega, s2) = scale_sat(mul16(m2, e), k.left[1], k.right[1], k.round[1]);
+            let (d_eps, s3) = scale_sat(mul16(m3, e), k.left[2], k.right[2], k.round[2]);
             *theta = theta_pred.wrapping_add(d_theta);
             let (w, s4) = sat_add(omega_pred, d_omega);
             let (x, s5) = sat_add(*eps, d_eps);
