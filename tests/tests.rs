@@ -2,4 +2,5 @@
 
 mod clients;
 mod evaluate;
+mod serve;
 mod util;
