@@ -1,6 +1,7 @@
 //! The one integration-test binary (`autotests = false`).
 
 mod clients;
+mod design;
 mod evaluate;
 mod serve;
 mod util;
