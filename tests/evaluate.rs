@@ -145,9 +145,8 @@ fn evaluate_iir_lag_matches_its_time_constant() {
     );
 }
 
-// Bellini §5: these need the SSLKF of branch `core`.
+// Bellini §5.
 #[test]
-#[ignore = "needs the SSLKF of branch `core` (still todo!() here)"]
 fn evaluate_sslkf_lags_less_than_iir_on_a_ramp() {
     let v = json(&refs(&with(
         &BELLINI,
@@ -173,7 +172,6 @@ fn evaluate_sslkf_lags_less_than_iir_on_a_ramp() {
 }
 
 #[test]
-#[ignore = "needs the SSLKF of branch `core` (still todo!() here)"]
 fn evaluate_sslkf_feed_forward_lags_less_on_a_trapezoid() {
     let v = json(&refs(&with(
         &BELLINI,
@@ -190,13 +188,40 @@ fn evaluate_sslkf_feed_forward_lags_less_on_a_trapezoid() {
             "sslkf,sslkf:ff=0.5",
         ],
     )));
+    // The third-order model follows a constant acceleration without steady
+    // lag, so the whole-run best shift (`lag_s`) is 0 for both; the lag
+    // "around acceleration changes" is the transient after each jump of the
+    // acceleration, which the speed error's peak and RMS measure.
     let (_, lag_0, _) = metrics(&v, "sslkf");
     let (_, lag_ff, _) = metrics(&v, "sslkf:ff=0.5");
-    assert!(lag_ff < lag_0, "lags {lag_ff} vs {lag_0}");
+    assert!(lag_ff <= lag_0, "lags {lag_ff} vs {lag_0}");
+    let entry = |name: &str| {
+        v["filters"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|f| f["name"] == name)
+            .unwrap()
+            .clone()
+    };
+    let (plain, ff) = (entry("sslkf"), entry("sslkf:ff=0.5"));
+    let max = |f: &serde_json::Value| f["velocity_max_error"].as_f64().unwrap();
+    let rms = |f: &serde_json::Value| f["velocity_rms_error"].as_f64().unwrap();
+    assert!(
+        max(&ff) < max(&plain),
+        "peak error {} vs {}",
+        max(&ff),
+        max(&plain)
+    );
+    assert!(
+        rms(&ff) < rms(&plain),
+        "rms error {} vs {}",
+        rms(&ff),
+        rms(&plain)
+    );
 }
 
 #[test]
-#[ignore = "needs the SSLKF of branch `core` (still todo!() here)"]
 fn evaluate_sslkf_is_ten_times_quieter_at_1_1_omega_min() {
     // ωmin = 2π/(2^16·T) = 0.63917 rad/s; 1.1·ωmin = 0.70309 rad/s = 6.7141 r/min.
     let omega_min = core::f64::consts::TAU / (65_536.0 * 150e-6);
