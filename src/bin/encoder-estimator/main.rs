@@ -2,6 +2,7 @@
 //! its own file; `main` maps errors to exit code 1 and prints the chain once.
 
 mod cli;
+mod design;
 mod evaluate;
 mod monitor;
 mod serve;
@@ -21,7 +22,7 @@ fn main() {
         Command::Serve(a) => serve::run(&a),
         Command::Source(a) => source::run(&a),
         Command::Bench(_) => Err(anyhow::anyhow!("bench: not built yet")),
-        Command::Design(_) => Err(anyhow::anyhow!("design: not built yet")),
+        Command::Design(args) => design::run(&args),
         Command::Monitor(a) => monitor::run(&a),
         Command::Evaluate(args) => evaluate::run(&args),
         Command::BenchChild(_) => Err(anyhow::anyhow!("bench-child: not built yet")),
