@@ -219,6 +219,13 @@ pub struct BenchArgs {
     /// One JSON object on stdout.
     #[arg(long)]
     pub json: bool,
+    /// After the modes, run `cyclictest` (rt-tests) on the server's CPU for as
+    /// many loops at the same period, and report its own count over the budget.
+    #[arg(long)]
+    pub cyclictest: bool,
+    /// Prefix of the instance names (default `bench-<pid>`): `<prefix>-<mode>` and `<prefix>-<mode>-floor`.
+    #[arg(long)]
+    pub instance_prefix: Option<String>,
 }
 
 /// `bench-child` (internal).
@@ -247,6 +254,21 @@ pub struct BenchChildArgs {
     /// Output directory for the measured histogram.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// SCHED_FIFO priority (0 keeps SCHED_OTHER).
+    #[arg(long, default_value_t = 0)]
+    pub priority: i32,
+    /// Subscriber: deadline in µs for delivery latency (default: the period).
+    #[arg(long)]
+    pub budget_us: Option<f64>,
+    /// Safety cap: stop after this many seconds.
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Forwarder, hybrid: wake this many µs before the expected frame, then poll.
+    #[arg(long, default_value_t = 30.0)]
+    pub margin_us: f64,
+    /// Subscriber: sequence number of the source's first frame.
+    #[arg(long, default_value_t = 1)]
+    pub first_sequence: u64,
 }
 
 /// `design`.

@@ -1,6 +1,8 @@
 //! `encoder-estimator`: the command-line entry point. Each command lives in
 //! its own file; `main` maps errors to exit code 1 and prints the chain once.
 
+mod bench;
+mod bench_child;
 mod cli;
 mod design;
 mod evaluate;
@@ -21,11 +23,11 @@ fn main() {
     let result: anyhow::Result<()> = match cli.command {
         Command::Serve(a) => serve::run(&a),
         Command::Source(a) => source::run(&a),
-        Command::Bench(_) => Err(anyhow::anyhow!("bench: not built yet")),
+        Command::Bench(a) => bench::run(&a),
         Command::Design(args) => design::run(&args),
         Command::Monitor(a) => monitor::run(&a),
         Command::Evaluate(args) => evaluate::run(&args),
-        Command::BenchChild(_) => Err(anyhow::anyhow!("bench-child: not built yet")),
+        Command::BenchChild(a) => bench_child::run(&a),
     };
     if let Err(e) = result {
         eprintln!("encoder-estimator: error: {e:#}");
