@@ -1,5 +1,6 @@
 //! The one integration-test binary (`autotests = false`).
 
+mod bench;
 mod clients;
 mod evaluate;
 mod util;

@@ -11,9 +11,11 @@
 //! Pinning: on 2 CPUs the server (or forwarder) is alone on the last CPU and
 //! source and subscriber share CPU 0, where the subscriber blocks on the
 //! event (a same-core busy-poll would cost a whole scheduler slice). The
-//! source runs at SCHED_FIFO 70 above the subscriber (60), so the
-//! subscriber never delays a latch; `sample_time_ns` is stamped at latch
-//! time, so the source's own wake-up jitter is not in the delivery latency.
+//! subscriber runs at SCHED_FIFO 75 above the source (70): `sample_time_ns`
+//! is stamped at latch time, so the source's own jitter (and a late latch
+//! caused by the subscriber's few µs of work) never enters the delivery
+//! latency, while a subscriber preempted by the source's simulation (≈ 30 ns
+//! per axis: 4096 axes take most of a period) would.
 //! With 3 or more CPUs the subscriber gets its own CPU and busy-polls in the
 //! spin and hybrid modes.
 //!
@@ -40,10 +42,10 @@ const START_TIMEOUT: Duration = Duration::from_secs(30);
 const DRAIN_GRACE: Duration = Duration::from_secs(2);
 /// SIGTERM → SIGKILL.
 const KILL_GRACE: Duration = Duration::from_secs(3);
-/// Source SCHED_FIFO priority (above the subscriber, below the server).
+/// Source SCHED_FIFO priority (below the subscriber and the server).
 const SOURCE_PRIORITY: i32 = 70;
-/// Subscriber SCHED_FIFO priority when it blocks.
-const SUBSCRIBER_PRIORITY: i32 = 60;
+/// Subscriber SCHED_FIFO priority when it blocks (above the source it shares a CPU with).
+const SUBSCRIBER_PRIORITY: i32 = 75;
 
 fn mode_name(w: WaitMode) -> &'static str {
     match w {
@@ -87,6 +89,7 @@ struct Proc {
     stderr: Arc<Mutex<Vec<String>>>,
     status: Option<ExitStatus>,
     stopped_by_us: bool,
+    readers: Vec<std::thread::JoinHandle<()>>,
 }
 
 impl Proc {
@@ -152,7 +155,10 @@ impl Drop for Procs {
     }
 }
 
-fn reader(stream: impl std::io::Read + Send + 'static, sink: Arc<Mutex<Vec<String>>>) {
+fn reader(
+    stream: impl std::io::Read + Send + 'static,
+    sink: Arc<Mutex<Vec<String>>>,
+) -> std::thread::JoinHandle<()> {
     std::thread::spawn(move || {
         for line in BufReader::new(stream).lines() {
             let Ok(line) = line else { break };
@@ -160,7 +166,7 @@ fn reader(stream: impl std::io::Read + Send + 'static, sink: Arc<Mutex<Vec<Strin
                 v.push(line);
             }
         }
-    });
+    })
 }
 
 impl Procs {
@@ -209,11 +215,12 @@ impl Procs {
         let pid = child.id();
         let stdout = Arc::new(Mutex::new(Vec::new()));
         let stderr = Arc::new(Mutex::new(Vec::new()));
+        let mut readers = Vec::new();
         if let Some(s) = child.stdout.take() {
-            reader(s, Arc::clone(&stdout));
+            readers.push(reader(s, Arc::clone(&stdout)));
         }
         if let Some(s) = child.stderr.take() {
-            reader(s, Arc::clone(&stderr));
+            readers.push(reader(s, Arc::clone(&stderr)));
         }
         self.say(&format!("bench: started {label} pid {pid}"));
         self.all_pids.push(pid);
@@ -225,6 +232,7 @@ impl Procs {
             stderr,
             status: None,
             stopped_by_us: false,
+            readers,
         });
         Ok(self.list.len() - 1)
     }
@@ -306,6 +314,10 @@ impl Procs {
             p.signal(libc::SIGKILL);
             if p.status.is_none() {
                 p.status = p.child.wait().ok();
+            }
+            // The pipes are closed now: the readers have every line.
+            for r in p.readers.drain(..) {
+                let _ = r.join();
             }
         }
     }
