@@ -7,3 +7,4 @@ pub mod frame;
 pub mod sched;
 pub mod server;
 pub mod signals;
+pub mod wait;

@@ -21,6 +21,7 @@ use crate::ipc::qos;
 use crate::ipc::services::ServiceNames;
 use crate::metrics::{IntervalLog, LatencySet, Percentiles, RunSummary};
 use crate::rt::frame::{FrameProcessor, Outcome};
+use crate::rt::wait::Waiter;
 use crate::rt::{alloc, clock, sched, signals};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -31,27 +32,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TryRecvError};
 use std::time::Duration;
 
-/// How the loop waits for the next frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum WaitStrategy {
-    /// Busy-poll the subscriber.
-    Spin,
-    /// Block on the samples-ready event.
-    Event,
-    /// Sleep until `margin` before the expected frame, then poll.
-    Hybrid,
-}
-
-impl WaitStrategy {
-    /// The name used on the command line and in summaries.
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Spin => "spin",
-            Self::Event => "event",
-            Self::Hybrid => "hybrid",
-        }
-    }
-}
+pub use crate::rt::wait::WaitStrategy;
 
 /// Everything the server needs to run.
 #[derive(Debug, Clone)]
@@ -72,7 +53,7 @@ pub struct ServerOptions {
     pub margin_ns: u64,
     /// Periods without input before STALE.
     pub stale_periods: u32,
-    /// Stop after this many accepted frames.
+    /// Stop after this many input frames, counted by sequence (processed + lost).
     pub frames: Option<u64>,
     /// Stop after this long.
     pub duration: Option<Duration>,
@@ -226,50 +207,6 @@ fn thread_cpu_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
-/// Lower-envelope tracker of the source's frame phase (hybrid mode).
-///
-/// Sources stamp `sample_time_ns` when they latch the counts; their own
-/// wake-up jitter only ever makes a frame *late*, so the earliest observed
-/// phase is the schedule. Early frames move the phase at once; late ones
-/// move it by at most 0.5 µs per frame (clock drift between the two
-/// periods), and a jump of more than half a period resynchronises.
-#[derive(Debug, Clone, Copy)]
-struct PhaseTracker {
-    period_ns: u64,
-    expected: Option<u64>,
-}
-
-impl PhaseTracker {
-    fn observe(&mut self, sample_time_ns: u64) {
-        let p = self.period_ns;
-        self.expected = Some(match self.expected {
-            None => sample_time_ns,
-            Some(mut e) => {
-                // Advance the prediction to the period nearest this sample.
-                while e + p / 2 < sample_time_ns {
-                    e += p;
-                }
-                let diff = sample_time_ns as i64 - e as i64;
-                if diff.unsigned_abs() > p / 2 || diff < 0 {
-                    sample_time_ns
-                } else {
-                    e + (diff as u64).min(500)
-                }
-            }
-        });
-    }
-
-    /// The next expected sample time after `now`.
-    fn next_after(&self, now: u64) -> Option<u64> {
-        let mut e = self.expected? + self.period_ns;
-        if e < now {
-            let behind = (now - e) / self.period_ns + 1;
-            e += behind * self.period_ns;
-        }
-        Some(e)
-    }
-}
-
 /// Run the server until the frame count, the duration or a signal ends it.
 pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
     let names =
@@ -366,10 +303,6 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
         Err(_) => Box::new(LatencySet::new(t0)),
     };
     active.reset(t0);
-    let mut phase = PhaseTracker {
-        period_ns,
-        expected: None,
-    };
     let deadline_ns = opts.duration.map(|d| t0 + d.as_nanos() as u64);
     let stale_after_ns = period_ns.saturating_mul(u64::from(opts.stale_periods.max(1)));
     let mut next_report = t0 + 1_000_000_000;
@@ -380,34 +313,30 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
     let mut interval_dropped = false;
     let mut publish_error: Option<String> = None;
 
-    'run: loop {
+    // When the stale hold is next due (u64::MAX before the first frame).
+    let hold_due = |next_hold_ns: u64, last_input_ns: u64, seen: bool| {
+        if !seen {
+            u64::MAX
+        } else if next_hold_ns == u64::MAX {
+            last_input_ns.saturating_add(stale_after_ns)
+        } else {
+            next_hold_ns
+        }
+    };
+    let mut waiter = Waiter::new(opts.wait, period_ns, opts.margin_ns);
+
+    loop {
         // ---- wait ----
-        let mut frame = None;
-        match opts.wait {
-            WaitStrategy::Spin => {
-                let mut spins = 0u32;
-                loop {
-                    if let Some(s) = take(&ports.samples) {
-                        frame = Some(s);
-                        break;
-                    }
-                    spins = spins.wrapping_add(1);
-                    if spins % 64 == 0 {
-                        if stop.load(Ordering::Relaxed) {
-                            break 'run;
-                        }
-                        let now = clock::monotonic_ns();
-                        if now >= next_report
-                            || now >= next_hold_ns.min(last_input_ns + stale_after_ns)
-                            || deadline_ns.is_some_and(|d| now >= d)
-                        {
-                            break;
-                        }
-                    }
-                    core::hint::spin_loop();
-                }
-            }
-            WaitStrategy::Event => {
+        let until = next_report
+            .min(deadline_ns.unwrap_or(u64::MAX))
+            .min(hold_due(
+                next_hold_ns,
+                last_input_ns,
+                processor.last_sequence().is_some(),
+            ));
+        let mut frame = waiter.wait(
+            || take(&ports.samples),
+            |timeout_ns| {
                 // The WaitSet allocates a little per wake-up in iceoryx2 0.10: counted apart.
                 let _ = alloc::foreign(|| {
                     waitset.wait_and_process_once_with_timeout(
@@ -415,46 +344,13 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
                             let _ = ports.samples_ready.try_wait(|_| {});
                             CallbackProgression::Continue
                         },
-                        Duration::from_nanos(period_ns),
+                        Duration::from_nanos(timeout_ns),
                     )
                 });
-                frame = take(&ports.samples);
-            }
-            WaitStrategy::Hybrid => {
-                let now = clock::monotonic_ns();
-                frame = take(&ports.samples);
-                if frame.is_none() {
-                    // Sleep until the margin before the expected frame (or a period when unknown).
-                    let wake = match phase.next_after(now) {
-                        Some(e) => e.saturating_sub(opts.margin_ns),
-                        None => now + period_ns / 2,
-                    };
-                    let wake = wake.min(next_report).min(deadline_ns.unwrap_or(u64::MAX));
-                    if wake > now + 2_000 {
-                        clock::sleep_until_ns(wake);
-                    }
-                    // Poll until the frame arrives or a period past the expectation.
-                    let give_up = clock::monotonic_ns().max(wake) + opts.margin_ns + period_ns / 2;
-                    let mut spins = 0u32;
-                    loop {
-                        if let Some(s) = take(&ports.samples) {
-                            frame = Some(s);
-                            break;
-                        }
-                        spins = spins.wrapping_add(1);
-                        if spins % 64 == 0 {
-                            if stop.load(Ordering::Relaxed) {
-                                break 'run;
-                            }
-                            if clock::monotonic_ns() >= give_up {
-                                break;
-                            }
-                        }
-                        core::hint::spin_loop();
-                    }
-                }
-            }
-        }
+            },
+            until,
+            stop,
+        );
         if stop.load(Ordering::Relaxed) {
             break;
         }
@@ -471,7 +367,7 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
                 Outcome::Updated { flags } => {
                     last_input_ns = receive_ns;
                     next_hold_ns = u64::MAX;
-                    phase.observe(header.sample_time_ns);
+                    waiter.observe(header.sample_time_ns);
                     match publish(
                         &ports,
                         &processor,
@@ -519,9 +415,12 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
 
         let now = clock::monotonic_ns();
         // ---- stale input: hold the estimates, flagged, once a period ----
-        if now.saturating_sub(last_input_ns) >= stale_after_ns
-            && processor.last_sequence().is_some()
-            && now >= next_hold_ns.min(last_input_ns + stale_after_ns)
+        if now
+            >= hold_due(
+                next_hold_ns,
+                last_input_ns,
+                processor.last_sequence().is_some(),
+            )
         {
             processor.mark_stale();
             let header = SampleHeader {

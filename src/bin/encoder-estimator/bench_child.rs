@@ -21,6 +21,7 @@ use encoder_estimator::ipc::abi::{
 use encoder_estimator::ipc::qos;
 use encoder_estimator::ipc::services::ServiceNames;
 use encoder_estimator::metrics::{self, Percentiles};
+use encoder_estimator::rt::wait::Waiter;
 use encoder_estimator::rt::{clock, sched, signals};
 use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -234,41 +235,6 @@ fn write_report(
     Ok(())
 }
 
-/// A copy of the server's lower-envelope phase tracker (hybrid wait).
-#[derive(Debug, Clone, Copy)]
-struct PhaseTracker {
-    period_ns: u64,
-    expected: Option<u64>,
-}
-
-impl PhaseTracker {
-    fn observe(&mut self, sample_time_ns: u64) {
-        let p = self.period_ns;
-        self.expected = Some(match self.expected {
-            None => sample_time_ns,
-            Some(mut e) => {
-                while e + p / 2 < sample_time_ns {
-                    e += p;
-                }
-                let diff = sample_time_ns as i64 - e as i64;
-                if diff.unsigned_abs() > p / 2 || diff < 0 {
-                    sample_time_ns
-                } else {
-                    e + (diff as u64).min(500)
-                }
-            }
-        });
-    }
-
-    fn next_after(&self, now: u64) -> Option<u64> {
-        let mut e = self.expected? + self.period_ns;
-        if e < now {
-            e += ((now - e) / self.period_ns + 1) * self.period_ns;
-        }
-        Some(e)
-    }
-}
-
 type SampleIn = iceoryx2::sample::Sample<Ipc, [AxisSample], SampleHeader>;
 
 struct ForwardPorts {
@@ -351,79 +317,29 @@ fn forwarder(args: &BenchChildArgs) -> anyhow::Result<()> {
 
     let start = clock::monotonic_ns();
     let deadline = deadline_of(args, start);
-    let mut phase = PhaseTracker {
-        period_ns,
-        expected: None,
-    };
+    let mut waiter = Waiter::new(crate::serve::wait_strategy(args.wait), period_ns, margin_ns);
     let mut forwarded = 0u64;
     let mut output_sequence = 0u64;
     'run: while forwarded < args.frames {
-        // ---- wait ----
-        let mut frame;
-        match args.wait {
-            WaitMode::Spin => {
-                let mut spins = 0u32;
-                loop {
-                    if let Some(s) = take(&ports) {
-                        frame = Some(s);
-                        break;
-                    }
-                    spins = spins.wrapping_add(1);
-                    if spins % 64 == 0
-                        && (stop.load(Ordering::Relaxed) || clock::monotonic_ns() >= deadline)
-                    {
-                        break 'run;
-                    }
-                    core::hint::spin_loop();
-                }
-            }
-            WaitMode::Event => {
+        // ---- wait: the server's own wait code ----
+        let mut frame = waiter.wait(
+            || take(&ports),
+            |timeout_ns| {
                 let _ = waitset.wait_and_process_once_with_timeout(
                     |_| {
                         let _ = samples_ready.try_wait(|_| {});
                         CallbackProgression::Continue
                     },
-                    Duration::from_nanos(period_ns),
+                    Duration::from_nanos(timeout_ns),
                 );
-                frame = take(&ports);
-            }
-            WaitMode::Hybrid => {
-                let now = clock::monotonic_ns();
-                frame = take(&ports);
-                if frame.is_none() {
-                    let wake = match phase.next_after(now) {
-                        Some(e) => e.saturating_sub(margin_ns),
-                        None => now + period_ns / 2,
-                    };
-                    let wake = wake.min(deadline);
-                    if wake > now + 2_000 {
-                        clock::sleep_until_ns(wake);
-                    }
-                    let give_up = clock::monotonic_ns().max(wake) + margin_ns + period_ns / 2;
-                    let mut spins = 0u32;
-                    loop {
-                        if let Some(s) = take(&ports) {
-                            frame = Some(s);
-                            break;
-                        }
-                        spins = spins.wrapping_add(1);
-                        if spins % 64 == 0 {
-                            if stop.load(Ordering::Relaxed) {
-                                break 'run;
-                            }
-                            if clock::monotonic_ns() >= give_up {
-                                break;
-                            }
-                        }
-                        core::hint::spin_loop();
-                    }
-                }
-            }
-        }
+            },
+            deadline,
+            stop,
+        );
         // ---- forward every queued frame, oldest first ----
         while let Some(sample) = frame.take() {
             if let Some(t) = forward(&ports, sample, &mut output_sequence) {
-                phase.observe(t);
+                waiter.observe(t);
                 forwarded += 1;
             }
             if forwarded >= args.frames {

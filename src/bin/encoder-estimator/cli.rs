@@ -120,7 +120,7 @@ pub struct ServeArgs {
     /// Write e2e/compute/wakeup .hgrm, latency.hlog and summary.json here at exit.
     #[arg(long)]
     pub hist_dir: Option<PathBuf>,
-    /// Stop after this many input frames.
+    /// Stop after this many input frames, counted by sequence number (processed or lost).
     #[arg(long)]
     pub frames: Option<u64>,
     /// Stop after this many seconds.
