@@ -198,7 +198,7 @@ fn cfg_index(axes: &[AxisSetup], name: &str) -> usize {
 }
 
 fn check_period(period_us: f64) -> Result<f64, String> {
-    if period_us.is_finite() && period_us >= 1.0 && period_us <= 1e6 {
+    if (1.0..=1e6).contains(&period_us) {
         Ok(period_us * 1e-6)
     } else {
         Err(format!("{period_us}: must be between 1 and 1000000 µs"))

@@ -382,8 +382,7 @@ mod tests {
         // Percentile column ends at 1.0 with the total count.
         let last_row = text
             .lines()
-            .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
-            .last()
+            .rfind(|l| !l.starts_with('#') && !l.trim().is_empty())
             .unwrap();
         let cols: Vec<&str> = last_row.split_whitespace().collect();
         assert_eq!(cols[1].parse::<f64>().unwrap(), 1.0);

@@ -250,9 +250,8 @@ impl PhaseTracker {
                     e += p;
                 }
                 let diff = sample_time_ns as i64 - e as i64;
-                if diff.unsigned_abs() > p / 2 {
-                    sample_time_ns
-                } else if diff < 0 {
+                // A jump (resynchronise) or an early frame (the schedule is earlier) takes the sample.
+                if diff.unsigned_abs() > p / 2 || diff < 0 {
                     sample_time_ns
                 } else {
                     e + (diff as u64).min(500)
