@@ -101,16 +101,7 @@ impl ServerConfig {
 
     /// Parse and validate TOML text; `file` names the source in messages.
     pub fn from_toml(text: &str, file: &str) -> Result<Self, ConfigError> {
-        let raw: FileConfig = toml::from_str(text).map_err(|e| {
-            let msg = e.message().trim().to_owned();
-            let line = e
-                .span()
-                .map(|s| text[..s.start.min(text.len())].lines().count().max(1));
-            match line {
-                Some(l) => ConfigError(format!("{file}:{l}: {msg}")),
-                None => ConfigError(format!("{file}: {msg}")),
-            }
-        })?;
+        let raw: FileConfig = toml::from_str(text).map_err(|e| toml_error(&e, text, file))?;
         let period_us = raw.period_us.unwrap_or(150.0);
         let period_s = check_period(period_us)
             .map_err(|m| ConfigError(format!("{file}: key `period_us`: {m}")))?;
@@ -191,6 +182,52 @@ impl ServerConfig {
             .map(|_| ())
             .map_err(|(name, e)| ConfigError(msg(&name, &e)))
     }
+}
+
+/// A TOML or schema error located by line, `[[axis]]` table (with its name when
+/// the text parses as TOML) and key, like the validation errors.
+fn toml_error(e: &toml::de::Error, text: &str, file: &str) -> ConfigError {
+    let msg = e.message().trim();
+    let Some(span) = e.span() else {
+        return ConfigError(format!("{file}: {msg}"));
+    };
+    let start = span.start.min(text.len());
+    // 1-based: the number of line breaks before the error, plus one.
+    let line = text[..start].matches('\n').count() + 1;
+    let lines: Vec<&str> = text.lines().collect();
+    let here = lines.get(line - 1).map_or("", |l| l.trim());
+    let key = here
+        .split_once('=')
+        .map(|(k, _)| k.trim().trim_matches('"'))
+        .filter(|k| !k.is_empty() && !k.starts_with('['));
+    // The table the line belongs to: the last header at or above it.
+    let header = lines[..line.min(lines.len())]
+        .iter()
+        .rev()
+        .map(|l| l.trim())
+        .find(|l| l.starts_with('['));
+    let mut at = format!("{file}:{line}: ");
+    if header.is_some_and(|h| h.starts_with("[[axis]]")) {
+        let i = lines[..line.min(lines.len())]
+            .iter()
+            .filter(|l| l.trim().starts_with("[[axis]]"))
+            .count()
+            - 1;
+        let name = toml::from_str::<toml::Table>(text).ok().and_then(|t| {
+            t.get("axis")?
+                .as_array()?
+                .get(i)?
+                .get("name")?
+                .as_str()
+                .map(str::to_owned)
+        });
+        let name = name.unwrap_or_else(|| format!("axis{i}"));
+        at += &format!("axis `{name}` (#{i}): ");
+    }
+    if let Some(k) = key {
+        at += &format!("key `{k}`: ");
+    }
+    ConfigError(format!("{at}{msg}"))
 }
 
 fn cfg_index(axes: &[AxisSetup], name: &str) -> usize {
