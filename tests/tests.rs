@@ -2,4 +2,6 @@
 
 mod clients;
 mod evaluate;
+mod fuzz_frame;
+mod reliability;
 mod util;

@@ -1,0 +1,495 @@
+//! Property-based fuzzing of the frame path: [`FrameProcessor::process`]
+//! driven through the library API with arbitrary headers and samples, for
+//! every filter kind, checked against an independent model of the
+//! sequence-number and per-axis checks.
+//!
+//! Each proptest case is a stream of [`FRAMES_PER_CASE`] frames generated
+//! from a seed and a mix of fault probabilities (the strategy), so a case
+//! exercises state: gaps after duplicates, jumps after re-initialisation,
+//! stale marks between frames. A failure prints the seed, the frame index
+//! and the frame. `cargo test --release` (CI) runs 1024 cases × 4096 frames
+//! per filter (≈4.2 M frames each, ≈25 M in all); a debug build (where arithmetic overflow panics) runs 32 × 1024.
+//! `FUZZ_FRAME_CASES` overrides the number of cases.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+
+use encoder_estimator::filter::{AxisConfig, FilterSpec};
+use encoder_estimator::ipc::abi::{
+    ABI_VERSION, AxisEstimate, AxisSample, SampleHeader, axis_status, frame_flags, sample_flags,
+};
+use encoder_estimator::rt::frame::{AxisSetup, FrameProcessor, MAX_GAP_FRAMES, Outcome, Rejection};
+use proptest::prelude::*;
+
+/// Frames per proptest case.
+const FRAMES_PER_CASE: usize = if cfg!(debug_assertions) { 1024 } else { 4096 };
+/// Proptest cases per filter (overridden by `FUZZ_FRAME_CASES`).
+const CASES: u32 = if cfg!(debug_assertions) { 32 } else { 1024 };
+
+fn cases() -> u32 {
+    std::env::var("FUZZ_FRAME_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(CASES)
+}
+
+/// Every bit `FrameProcessor` or a filter may set.
+const AXIS_BITS: u32 = axis_status::STALE
+    | axis_status::COUNT_JUMP
+    | axis_status::SATURATED
+    | axis_status::INVALID_INPUT
+    | axis_status::GAP
+    | axis_status::REINIT;
+
+/// xorshift64*: fast, deterministic, good enough to pick faults.
+#[derive(Debug, Clone)]
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        self.0.wrapping_mul(0x2545_F491_4F6C_DD1D)
+    }
+    /// True with probability `p_per_1024`/1024.
+    fn chance(&mut self, p_per_1024: u32) -> bool {
+        (self.next() >> 54) < u64::from(p_per_1024)
+    }
+    fn below(&mut self, n: u64) -> u64 {
+        if n == 0 { 0 } else { self.next() % n }
+    }
+}
+
+/// How often each fault appears in a case (per 1024 frames or axis updates).
+#[derive(Debug, Clone)]
+struct Mix {
+    axes: usize,
+    seed: u64,
+    bad_abi: u32,
+    bad_axis_count: u32,
+    bad_slice: u32,
+    duplicate: u32,
+    backwards: u32,
+    gap: u32,
+    huge_gap: u32,
+    random_sequence: u32,
+    reset_flag: u32,
+    random_flags: u32,
+    count_jump: u32,
+    random_count: u32,
+    bad_accel: u32,
+    random_accel_bits: u32,
+    stale: u32,
+}
+
+fn mix() -> impl Strategy<Value = Mix> {
+    let p = || 0u32..200;
+    (
+        (1usize..=6, any::<u64>(), p(), p(), p(), p(), p(), p()),
+        (p(), p(), p(), p(), p(), p(), p(), p(), p()),
+    )
+        .prop_map(
+            |(
+                (axes, seed, bad_abi, bad_axis_count, bad_slice, duplicate, backwards, gap),
+                (
+                    huge_gap,
+                    random_sequence,
+                    reset_flag,
+                    random_flags,
+                    count_jump,
+                    random_count,
+                    bad_accel,
+                    random_accel_bits,
+                    stale,
+                ),
+            )| Mix {
+                axes,
+                seed: seed | 1,
+                bad_abi,
+                bad_axis_count,
+                bad_slice,
+                duplicate,
+                backwards,
+                gap,
+                huge_gap: huge_gap / 8,
+                random_sequence: random_sequence / 8,
+                reset_flag,
+                random_flags,
+                count_jump,
+                random_count,
+                bad_accel,
+                random_accel_bits,
+                stale,
+            },
+        )
+}
+
+/// Special ă values a broken client could send.
+const SPECIAL_ACCEL: [f32; 12] = [
+    f32::NAN,
+    f32::INFINITY,
+    f32::NEG_INFINITY,
+    1e30,
+    -1e30,
+    f32::MAX,
+    f32::MIN,
+    f32::MIN_POSITIVE,
+    1e-45,
+    -0.0,
+    50_000.0,
+    -50_000.001,
+];
+
+/// One generated frame.
+struct Frame {
+    header: SampleHeader,
+    samples: Vec<AxisSample>,
+    stale_before: bool,
+}
+
+/// The frame stream of one case; keeps each axis's "true" count moving at a speed.
+struct Generator {
+    rng: Rng,
+    mix: Mix,
+    sequence: u64,
+    counts: Vec<i32>,
+    speed: Vec<i32>,
+}
+
+impl Generator {
+    fn new(mix: &Mix) -> Self {
+        let mut rng = Rng(mix.seed);
+        let n = mix.axes;
+        let counts = (0..n).map(|_| rng.next() as i32).collect();
+        // Up to ±20 counts/period: below ωmax (20.48 counts per 150 µs at 8192 counts/rev).
+        let speed = (0..n).map(|_| rng.below(41) as i32 - 20).collect();
+        Self {
+            sequence: rng.below(1 << 20),
+            rng,
+            mix: mix.clone(),
+            counts,
+            speed,
+        }
+    }
+
+    fn next(&mut self) -> Frame {
+        let n = self.mix.axes;
+        let m = self.mix.clone();
+        let r = &mut self.rng;
+        self.sequence = if r.chance(m.duplicate) {
+            self.sequence
+        } else if r.chance(m.backwards) {
+            self.sequence.wrapping_sub(1 + r.below(50))
+        } else if r.chance(m.gap) {
+            self.sequence.wrapping_add(2 + r.below(10))
+        } else if r.chance(m.huge_gap) {
+            self.sequence.wrapping_add(MAX_GAP_FRAMES + r.below(3))
+        } else if r.chance(m.random_sequence) {
+            match r.below(3) {
+                0 => u64::MAX - r.below(3),
+                1 => r.below(3),
+                _ => r.next(),
+            }
+        } else {
+            self.sequence.wrapping_add(1)
+        };
+        for i in 0..n {
+            self.counts[i] = self.counts[i].wrapping_add(self.speed[i]);
+            if r.chance(m.count_jump) {
+                self.counts[i] = self.counts[i].wrapping_add(r.next() as i32 | 0x40);
+            } else if r.chance(m.random_count) {
+                self.counts[i] = match r.below(4) {
+                    0 => i32::MAX,
+                    1 => i32::MIN,
+                    _ => r.next() as i32,
+                };
+            }
+        }
+        let len = if r.chance(m.bad_slice) {
+            r.below(2 * n as u64 + 1) as usize
+        } else {
+            n
+        };
+        let samples = (0..len)
+            .map(|i| {
+                let expected_accel = if r.chance(m.random_accel_bits) {
+                    f32::from_bits(r.next() as u32)
+                } else if r.chance(m.bad_accel) {
+                    SPECIAL_ACCEL[r.below(SPECIAL_ACCEL.len() as u64) as usize]
+                } else {
+                    (r.below(20_001) as f32 - 10_000.0) * 0.5
+                };
+                AxisSample {
+                    count: self.counts.get(i).copied().unwrap_or(r.next() as i32),
+                    expected_accel,
+                }
+            })
+            .collect();
+        let header = SampleHeader {
+            sequence: self.sequence,
+            sample_time_ns: r.next(),
+            axis_count: if r.chance(m.bad_axis_count) {
+                if r.chance(512) {
+                    r.next() as u32
+                } else {
+                    r.below(2 * n as u64 + 1) as u32
+                }
+            } else {
+                n as u32
+            },
+            flags: if r.chance(m.random_flags) {
+                r.next() as u32
+            } else if r.chance(m.reset_flag) {
+                sample_flags::RESET
+            } else {
+                0
+            },
+            abi_version: if r.chance(m.bad_abi) {
+                r.next() as u32
+            } else {
+                ABI_VERSION
+            },
+            reserved: r.next() as u32,
+        };
+        Frame {
+            header,
+            samples,
+            stale_before: r.chance(m.stale),
+        }
+    }
+}
+
+fn bits(e: &[AxisEstimate]) -> Vec<(u64, u32, u32, u32)> {
+    e.iter()
+        .map(|x| {
+            (
+                x.position.to_bits(),
+                x.velocity.to_bits(),
+                x.acceleration.to_bits(),
+                x.status,
+            )
+        })
+        .collect()
+}
+
+/// Runs one case through `spec`; `Err` names the frame that broke a property.
+/// Adds the frames and the processor's counters to `totals`.
+fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError> {
+    let n = mix.axes;
+    let axis = AxisConfig::PAPER_DRIVE;
+    let amax = axis.accel_max as f32;
+    let setups: Vec<AxisSetup> = (0..n)
+        .map(|i| AxisSetup {
+            name: format!("a{i}"),
+            axis,
+            filter: FilterSpec::parse(spec).unwrap(),
+        })
+        .collect();
+    let mut sut = FrameProcessor::new(&setups).unwrap();
+    let mut generator = Generator::new(mix);
+    let mut last: Option<u64> = None;
+    for k in 0..FRAMES_PER_CASE {
+        let f = generator.next();
+        let (h, s) = (&f.header, &f.samples[..]);
+        let ctx = || format!("{spec}, seed {:#x}, frame {k}: {h:?} {s:?}", mix.seed);
+        if f.stale_before && last.is_some() {
+            sut.mark_stale();
+            prop_assert!(
+                sut.estimates()
+                    .iter()
+                    .all(|e| e.status & axis_status::STALE != 0),
+                "mark_stale: {}",
+                ctx()
+            );
+        }
+        let before = bits(sut.estimates());
+        let c0 = *sut.counters();
+        let out = sut.process(h, s);
+        let c1 = *sut.counters();
+
+        let expected_rejection = if h.abi_version != ABI_VERSION {
+            Some(Rejection::AbiVersion(h.abi_version))
+        } else if h.axis_count as usize != n {
+            Some(Rejection::AxisCount(h.axis_count))
+        } else if s.len() != n {
+            Some(Rejection::SliceLength(s.len()))
+        } else {
+            None
+        };
+        if let Some(r) = expected_rejection {
+            prop_assert_eq!(out, Outcome::Rejected(r), "{}", ctx());
+            prop_assert_eq!(
+                bits(sut.estimates()),
+                before,
+                "rejected changed state: {}",
+                ctx()
+            );
+            prop_assert_eq!(c1.rejected, c0.rejected + 1, "{}", ctx());
+            continue;
+        }
+        if last == Some(h.sequence) {
+            prop_assert_eq!(out, Outcome::Duplicate, "{}", ctx());
+            prop_assert_eq!(
+                bits(sut.estimates()),
+                before,
+                "duplicate changed state: {}",
+                ctx()
+            );
+            prop_assert_eq!(c1.duplicates, c0.duplicates + 1, "{}", ctx());
+            continue;
+        }
+        let Outcome::Updated { flags } = out else {
+            return Err(TestCaseError::fail(format!(
+                "expected Updated, got {out:?}: {}",
+                ctx()
+            )));
+        };
+        let missing = last.and_then(|l| h.sequence.checked_sub(l)?.checked_sub(1));
+        let reinit_all = last.is_none()
+            || h.sequence < last.unwrap_or(0)
+            || missing.is_some_and(|m| m > MAX_GAP_FRAMES)
+            || h.flags & sample_flags::RESET != 0;
+        let gap = missing.is_some_and(|m| m > 0);
+        let predicted_through = missing.is_some_and(|m| (1..=MAX_GAP_FRAMES).contains(&m));
+        let mut expected_flags = 0;
+        if reinit_all {
+            expected_flags |= frame_flags::REINIT;
+        }
+        if gap {
+            expected_flags |= frame_flags::GAP;
+        }
+        prop_assert_eq!(flags, expected_flags, "frame flags: {}", ctx());
+        prop_assert_eq!(c1.frames, c0.frames + 1, "{}", ctx());
+        prop_assert_eq!(sut.last_sequence(), Some(h.sequence), "{}", ctx());
+        prop_assert!(!sut.is_stale(), "{}", ctx());
+        last = Some(h.sequence);
+
+        let mut invalid = 0;
+        let mut jumps = 0;
+        for (i, (e, x)) in sut.estimates().iter().zip(s).enumerate() {
+            prop_assert!(
+                e.position.is_finite() && e.velocity.is_finite() && e.acceleration.is_finite(),
+                "axis {i} not finite: {e:?}: {}",
+                ctx()
+            );
+            prop_assert_eq!(
+                e.status & !AXIS_BITS,
+                0,
+                "axis {} unknown bits: {}",
+                i,
+                ctx()
+            );
+            prop_assert_eq!(
+                e.status & axis_status::STALE,
+                0,
+                "axis {} STALE: {}",
+                i,
+                ctx()
+            );
+            let bad = !x.expected_accel.is_finite() || x.expected_accel.abs() > amax;
+            prop_assert_eq!(
+                e.status & axis_status::INVALID_INPUT != 0,
+                bad,
+                "axis {} INVALID_INPUT for ă {}: {}",
+                i,
+                x.expected_accel,
+                ctx()
+            );
+            invalid += u64::from(bad);
+            if e.status & axis_status::COUNT_JUMP != 0 {
+                jumps += 1;
+                prop_assert!(e.status & axis_status::REINIT != 0, "axis {i}: {}", ctx());
+                prop_assert!(
+                    !reinit_all,
+                    "COUNT_JUMP on a frame that reinits all: {}",
+                    ctx()
+                );
+            }
+            if reinit_all {
+                prop_assert!(e.status & axis_status::REINIT != 0, "axis {i}: {}", ctx());
+            }
+            prop_assert_eq!(
+                e.status & axis_status::GAP != 0,
+                predicted_through,
+                "axis {} GAP: {}",
+                i,
+                ctx()
+            );
+        }
+        prop_assert_eq!(c1.invalid_inputs, c0.invalid_inputs + invalid, "{}", ctx());
+        prop_assert_eq!(c1.count_jumps, c0.count_jumps + jumps, "{}", ctx());
+    }
+    let c = sut.counters();
+    for (t, v) in totals.0.iter().zip([
+        FRAMES_PER_CASE as u64,
+        c.rejected,
+        c.duplicates,
+        c.restarts,
+        c.count_jumps,
+        c.invalid_inputs,
+    ]) {
+        t.fetch_add(v, Ordering::Relaxed);
+    }
+    Ok(())
+}
+
+/// Frames, rejected, duplicates, restarts, count jumps, invalid ă over every case.
+#[derive(Debug, Default)]
+struct Totals([AtomicU64; 6]);
+
+fn fuzz(spec: &str) {
+    let start = Instant::now();
+    let totals = Totals::default();
+    let mut runner = proptest::test_runner::TestRunner::new(ProptestConfig {
+        cases: cases(),
+        failure_persistence: None,
+        ..ProptestConfig::default()
+    });
+    let result = runner.run(&mix(), |m| run_case(spec, &m, &totals));
+    if let Err(e) = result {
+        panic!("{spec}: {e}");
+    }
+    let t: Vec<u64> = totals.0.iter().map(|a| a.load(Ordering::Relaxed)).collect();
+    let s = start.elapsed().as_secs_f64();
+    eprintln!(
+        "fuzz_frame {spec}: {} frames in {s:.1} s ({:.2} M frames/s); rejected {}, duplicates {}, restarts {}, count jumps {}, invalid ă {}",
+        t[0],
+        t[0] as f64 / s / 1e6,
+        t[1],
+        t[2],
+        t[3],
+        t[4],
+        t[5]
+    );
+}
+
+#[test]
+fn process_fuzz_sslkf_works() {
+    fuzz("sslkf");
+}
+
+#[test]
+fn process_fuzz_sslkf_f64_works() {
+    fuzz("sslkf-f64");
+}
+
+#[test]
+fn process_fuzz_sdkf_works() {
+    fuzz("sdkf");
+}
+
+#[test]
+fn process_fuzz_m_method_works() {
+    fuzz("m-method");
+}
+
+#[test]
+fn process_fuzz_iir_works() {
+    fuzz("iir:tau=2");
+}
+
+#[test]
+fn process_fuzz_pll_works() {
+    fuzz("pll:bw=1000");
+}
