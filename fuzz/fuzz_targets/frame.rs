@@ -1,0 +1,90 @@
+//! libFuzzer target: bytes → a stream of (header, samples) frames through
+//! `FrameProcessor::process`, for a filter chosen by the first byte. Panics
+//! (including arithmetic overflow: cargo fuzz builds with debug assertions),
+//! non-finite estimates and REJECTED/flag inconsistencies are crashes.
+//! Run: `cargo +nightly fuzz run frame` (see docs/failure-behaviour.md).
+#![no_main]
+
+use encoder_estimator::filter::{AxisConfig, FilterSpec};
+use encoder_estimator::ipc::abi::{ABI_VERSION, AxisSample, SampleHeader, axis_status};
+use encoder_estimator::rt::frame::{AxisSetup, FrameProcessor, Outcome};
+use libfuzzer_sys::fuzz_target;
+
+const FILTERS: [&str; 6] = ["sslkf", "sslkf-f64", "sdkf", "m-method", "iir:tau=2", "pll:bw=1000"];
+
+/// Reads little-endian integers from the input; zeros once it runs out.
+struct Bytes<'a>(&'a [u8]);
+
+impl Bytes<'_> {
+    fn take<const N: usize>(&mut self) -> [u8; N] {
+        let mut out = [0; N];
+        let n = N.min(self.0.len());
+        out[..n].copy_from_slice(&self.0[..n]);
+        self.0 = &self.0[n..];
+        out
+    }
+    fn u8(&mut self) -> u8 {
+        self.take::<1>()[0]
+    }
+    fn u32(&mut self) -> u32 {
+        u32::from_le_bytes(self.take())
+    }
+    fn u64(&mut self) -> u64 {
+        u64::from_le_bytes(self.take())
+    }
+}
+
+fuzz_target!(|data: &[u8]| {
+    let mut b = Bytes(data);
+    let spec = FILTERS[usize::from(b.u8()) % FILTERS.len()];
+    let n = usize::from(b.u8() % 8) + 1;
+    let axis = AxisConfig::PAPER_DRIVE;
+    let setups: Vec<AxisSetup> = (0..n)
+        .map(|i| AxisSetup {
+            name: format!("a{i}"),
+            axis,
+            filter: FilterSpec::parse(spec).unwrap(),
+        })
+        .collect();
+    let mut sut = FrameProcessor::new(&setups).unwrap();
+    while !b.0.is_empty() {
+        // Control byte: bit 0 valid ABI, bit 1 axis_count = n, bit 2 len = n, bit 3 mark stale.
+        let control = b.u8();
+        let header = SampleHeader {
+            sequence: b.u64(),
+            sample_time_ns: 0,
+            axis_count: if control & 2 != 0 { n as u32 } else { b.u32() },
+            flags: b.u32(),
+            abi_version: if control & 1 != 0 { ABI_VERSION } else { b.u32() },
+            reserved: 0,
+        };
+        let len = if control & 4 != 0 { n } else { usize::from(b.u8()) % (2 * n + 1) };
+        let samples: Vec<AxisSample> = (0..len)
+            .map(|_| AxisSample {
+                count: b.u32() as i32,
+                expected_accel: f32::from_bits(b.u32()),
+            })
+            .collect();
+        if control & 8 != 0 {
+            sut.mark_stale();
+        }
+        let ok = header.abi_version == ABI_VERSION
+            && header.axis_count as usize == n
+            && samples.len() == n;
+        match sut.process(&header, &samples) {
+            Outcome::Rejected(_) => assert!(!ok, "rejected a well-formed frame"),
+            Outcome::Duplicate => assert!(ok),
+            Outcome::Updated { .. } => {
+                assert!(ok, "accepted a malformed frame");
+                for (e, s) in sut.estimates().iter().zip(&samples) {
+                    assert!(e.position.is_finite() && e.velocity.is_finite() && e.acceleration.is_finite());
+                    let bad = !s.expected_accel.is_finite() || s.expected_accel.abs() > axis.accel_max as f32;
+                    assert_eq!(e.status & axis_status::INVALID_INPUT != 0, bad);
+                    if e.status & axis_status::COUNT_JUMP != 0 {
+                        assert!(e.status & axis_status::REINIT != 0);
+                    }
+                }
+            }
+        }
+    }
+});
