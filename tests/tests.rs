@@ -4,5 +4,7 @@ mod bench;
 mod clients;
 mod design;
 mod evaluate;
+mod fuzz_frame;
+mod reliability;
 mod serve;
 mod util;
