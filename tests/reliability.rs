@@ -433,7 +433,14 @@ fn subscriber_run(instance: &str, frames: u64, stalled: bool) -> serde_json::Val
         assert!(svc.dynamic_config().number_of_subscribers() >= 3);
         // SAFETY: kill(2) on the PID of a child this test spawned.
         unsafe { libc::kill(child.id() as i32, libc::SIGSTOP) };
-        let stat = read(Path::new(&format!("/proc/{}/stat", child.id())));
+        // The stop is delivered asynchronously: poll /proc until the state is T.
+        let stat_path = format!("/proc/{}/stat", child.id());
+        let deadline = Instant::now() + PATIENCE;
+        let mut stat = read(Path::new(&stat_path));
+        while !stat.contains(") T ") && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(5));
+            stat = read(Path::new(&stat_path));
+        }
         assert!(stat.contains(") T "), "not stopped: {stat}");
         child
     });
