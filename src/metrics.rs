@@ -262,6 +262,8 @@ pub struct RunSummary {
     pub lost: u64,
     /// Duplicates ignored.
     pub duplicates: u64,
+    /// Late (out-of-order) frames ignored.
+    pub reordered: u64,
     /// Frames rejected.
     pub rejected: u64,
     /// Re-initialisations from the sequence or RESET.

@@ -18,7 +18,9 @@ use encoder_estimator::filter::{AxisConfig, FilterSpec};
 use encoder_estimator::ipc::abi::{
     ABI_VERSION, AxisEstimate, AxisSample, SampleHeader, axis_status, frame_flags, sample_flags,
 };
-use encoder_estimator::rt::frame::{AxisSetup, FrameProcessor, MAX_GAP_FRAMES, Outcome, Rejection};
+use encoder_estimator::rt::frame::{
+    AxisSetup, FrameProcessor, MAX_GAP_FRAMES, Outcome, REORDER_WINDOW, Rejection,
+};
 use proptest::prelude::*;
 
 /// Frames per proptest case.
@@ -328,7 +330,21 @@ fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError>
             prop_assert_eq!(c1.rejected, c0.rejected + 1, "{}", ctx());
             continue;
         }
-        if last == Some(h.sequence) {
+        let reset = h.flags & sample_flags::RESET != 0;
+        let late =
+            !reset && last.is_some_and(|l| h.sequence < l && l - h.sequence <= REORDER_WINDOW);
+        if late {
+            prop_assert_eq!(out, Outcome::Late, "{}", ctx());
+            prop_assert_eq!(
+                bits(sut.estimates()),
+                before,
+                "late frame changed state: {}",
+                ctx()
+            );
+            prop_assert_eq!(c1.reordered, c0.reordered + 1, "{}", ctx());
+            continue;
+        }
+        if !reset && last == Some(h.sequence) {
             prop_assert_eq!(out, Outcome::Duplicate, "{}", ctx());
             prop_assert_eq!(
                 bits(sut.estimates()),
@@ -349,9 +365,10 @@ fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError>
         let reinit_all = last.is_none()
             || h.sequence < last.unwrap_or(0)
             || missing.is_some_and(|m| m > MAX_GAP_FRAMES)
-            || h.flags & sample_flags::RESET != 0;
+            || reset;
         let gap = missing.is_some_and(|m| m > 0);
-        let predicted_through = missing.is_some_and(|m| (1..=MAX_GAP_FRAMES).contains(&m));
+        let predicted_through =
+            !reinit_all && missing.is_some_and(|m| (1..=MAX_GAP_FRAMES).contains(&m));
         let mut expected_flags = 0;
         if reinit_all {
             expected_flags |= frame_flags::REINIT;

@@ -746,7 +746,8 @@ fn serve_bad_frames_are_counted_and_flagged_works() {
         assert!(e.iter().all(|x| x.status == axis_status::GAP), "{e:?}");
         run.settle(5);
 
-        // Reordered: k+2 before k+1. k+2 is a gap of one; k+1 goes backwards: a restart.
+        // Reordered: k+2 before k+1. k+2 is a gap of one; k+1 arrives late
+        // (within the reorder window, same source): ignored, not answered.
         let k = run.sequence;
         let s1 = {
             run.advance();
@@ -758,19 +759,15 @@ fn serve_bad_frames_are_counted_and_flagged_works() {
         };
         let (h2, _) = run.exchange(run.header(k + 2), &s2);
         assert_eq!(h2.flags & frame_flags::GAP, frame_flags::GAP, "{h2:?}");
-        let (h1, e1) = run.exchange(run.header(k + 1), &s1);
+        run.raw.send(run.header(k + 1), &s1);
+        // The next frame continues from k+2: no gap, no re-initialisation.
+        let (h, e) = run.good();
         assert_eq!(
-            h1.flags & frame_flags::REINIT,
-            frame_flags::REINIT,
-            "{h1:?}"
+            h.flags & (frame_flags::GAP | frame_flags::REINIT),
+            0,
+            "{h:?}"
         );
-        assert!(
-            e1.iter().all(|x| x.status & axis_status::REINIT != 0),
-            "{e1:?}"
-        );
-        // Continue after k+2 (k+1 is now the last accepted: one more gap).
-        let (h, _) = run.good();
-        assert_eq!(h.flags & frame_flags::GAP, frame_flags::GAP, "{h:?}");
+        assert!(e.iter().all(|x| x.status == 0), "{e:?}");
         run.settle(5);
 
         // RESET flag: every axis re-initialised.
@@ -788,11 +785,14 @@ fn serve_bad_frames_are_counted_and_flagged_works() {
 
         let expected = [
             ("rejected", rejects.len() as u64),
-            ("duplicates", 1),
-            ("restarts", 2),
+            // The duplicate and the late frame.
+            ("duplicates", 2),
+            // The RESET flag.
+            ("restarts", 1),
             ("count_jumps", 1),
             ("invalid_inputs", invalid),
-            ("lost", 3 + 1 + 1),
+            // The gap of 3 and k+1 (counted lost when k+2 came).
+            ("lost", 3 + 1),
         ];
         let of = |s: &LoopStats| {
             [
@@ -810,8 +810,15 @@ fn serve_bad_frames_are_counted_and_flagged_works() {
         });
         let sum = stop_and_summary(&mut server, &hist);
         for (key, want) in expected {
-            assert_eq!(u(&sum, key), want, "summary {key} ({filter:?}): {sum}");
+            // summary.json keeps late frames apart (`reordered`); the wire folds them in.
+            let got = if key == "duplicates" {
+                u(&sum, "duplicates") + u(&sum, "reordered")
+            } else {
+                u(&sum, key)
+            };
+            assert_eq!(got, want, "summary {key} ({filter:?}): {sum}");
         }
+        assert_eq!(u(&sum, "reordered"), 1, "{sum}");
     }
 }
 
@@ -1144,10 +1151,10 @@ fn client_of_other_user_is_refused_works() {
             args[0]
         );
         assert!(stderr.contains("encoder-estimator: error:"), "{stderr}");
-        // iceoryx2 0.10 reports the owner-only /tmp/iceoryx2 as `InternalError`
-        // when creating the node; the message names the operation that was refused.
+        // iceoryx2 0.10 reports the owner-only /tmp/iceoryx2 as `InternalError`;
+        // the client library turns it into a permission message.
         assert!(
-            stderr.contains("create node") || stderr.to_lowercase().contains("permission"),
+            stderr.contains("permission denied") && stderr.contains("same user"),
             "the refusal does not say what failed: {stderr}"
         );
     }

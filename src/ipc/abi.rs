@@ -157,11 +157,12 @@ pub struct LoopStats {
     pub misses: u64,
     /// Input frames lost, from sequence gaps.
     pub lost: u64,
-    /// Duplicate input frames ignored.
+    /// Duplicate and late (out-of-order) input frames ignored.
     pub duplicates: u64,
     /// Input frames rejected (axis count, slice length, ABI version).
     pub rejected: u64,
-    /// Sequence went backwards (source restarted): re-initialisations.
+    /// Re-initialisations: a new source, a sequence more than 64 frames back,
+    /// a RESET flag, or a gap over 1000 frames.
     pub restarts: u64,
     /// Axis updates flagged COUNT_JUMP.
     pub count_jumps: u64,

@@ -19,6 +19,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
+use std::path::Path;
 
 use super::abi::{AxisEstimate, AxisSample, EstimateHeader, LoopStats, SampleHeader};
 use super::client::{ClientError, map_open_error};
@@ -258,5 +259,37 @@ pub fn create_node(role: &str) -> Result<Node<ipc::Service>, ClientError> {
     NodeBuilder::new()
         .name(&name)
         .create::<ipc::Service>()
-        .map_err(|e| port_error("create node", &text, e))
+        .map_err(|e| {
+            // iceoryx2 0.10 reports a foreign-owned node directory as an
+            // `InternalError`; say what it is.
+            if owned_by_someone_else(Path::new(ICEORYX2_ROOT)) {
+                ClientError::PermissionDenied {
+                    service: format!("{ICEORYX2_ROOT} (iceoryx2's node and service directory)"),
+                }
+            } else {
+                port_error("create node", &text, e)
+            }
+        })
+}
+
+/// Where iceoryx2 0.10 keeps its node and service files by default.
+const ICEORYX2_ROOT: &str = "/tmp/iceoryx2";
+
+/// Whether `dir` exists but this process may not create files in it.
+fn owned_by_someone_else(dir: &Path) -> bool {
+    if !dir.is_dir() {
+        return false;
+    }
+    let probe = dir.join(format!(".encoder-estimator-probe-{}", std::process::id()));
+    match std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&probe)
+    {
+        Ok(_) => {
+            let _ = std::fs::remove_file(&probe);
+            false
+        }
+        Err(e) => e.kind() == std::io::ErrorKind::PermissionDenied,
+    }
 }

@@ -21,6 +21,11 @@ use core::f64::consts::TAU;
 /// Largest gap (in frames) that is predicted through; a longer one re-initialises.
 pub const MAX_GAP_FRAMES: u64 = 1000;
 
+/// A frame at most this far behind the last accepted one, from the same
+/// source, arrived late (out of order): it is ignored. Further back is a
+/// restart of the source's sequence: every axis is re-initialised.
+pub const REORDER_WINDOW: u64 = 64;
+
 /// One axis as the server runs it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct AxisSetup {
@@ -53,6 +58,9 @@ pub enum Outcome {
     },
     /// Same sequence as the last accepted frame: nothing to publish.
     Duplicate,
+    /// Up to [`REORDER_WINDOW`] behind the last accepted frame: arrived late,
+    /// ignored (it was already counted as lost when its successor came).
+    Late,
     /// Frame refused; the held estimates may be published with `REJECTED`.
     Rejected(Rejection),
 }
@@ -66,6 +74,8 @@ pub struct FrameCounters {
     pub lost: u64,
     /// Duplicate frames ignored.
     pub duplicates: u64,
+    /// Late (out-of-order) frames ignored.
+    pub reordered: u64,
     /// Frames rejected.
     pub rejected: u64,
     /// Backwards sequence jumps (source restarts), RESET flags and over-long gaps.
@@ -111,6 +121,8 @@ pub struct FrameProcessor {
     status: Vec<u32>,
     estimates: Vec<AxisEstimate>,
     last_sequence: Option<u64>,
+    /// A different source (publisher) sends from now on: re-initialise at its first frame.
+    new_source: bool,
     stale: bool,
     counters: FrameCounters,
 }
@@ -167,6 +179,7 @@ impl FrameProcessor {
             status: vec![0; n],
             estimates: vec![AxisEstimate::default(); n],
             last_sequence: None,
+            new_source: false,
             stale: false,
             counters: FrameCounters::default(),
         })
@@ -220,42 +233,47 @@ impl FrameProcessor {
         }
 
         let mut flags = 0;
-        let reinit_all;
+        let reset = header.flags & sample_flags::RESET != 0;
         let mut periods: u32 = 1;
-        match self.last_sequence {
-            None => reinit_all = true,
-            Some(last) if header.sequence == last => {
+        let reinit_all = match self.last_sequence {
+            None => true,
+            Some(last) if header.sequence == last && !reset && !self.new_source => {
                 self.counters.duplicates += 1;
                 return Outcome::Duplicate;
             }
-            Some(last) if header.sequence < last => {
-                self.counters.restarts += 1;
-                reinit_all = true;
+            Some(last)
+                if header.sequence < last
+                    && last - header.sequence <= REORDER_WINDOW
+                    && !reset
+                    && !self.new_source =>
+            {
+                self.counters.reordered += 1;
+                return Outcome::Late;
             }
             Some(last) => {
-                let missing = header.sequence - last - 1;
-                if missing > MAX_GAP_FRAMES {
-                    self.counters.lost = self.counters.lost.saturating_add(missing);
-                    self.counters.restarts += 1;
-                    flags |= frame_flags::GAP;
-                    reinit_all = true;
-                } else {
+                let mut missing = 0;
+                if header.sequence > last {
+                    missing = header.sequence - last - 1;
                     if missing > 0 {
-                        self.counters.lost += missing;
+                        self.counters.lost = self.counters.lost.saturating_add(missing);
                         flags |= frame_flags::GAP;
                     }
-                    periods = missing as u32 + 1;
-                    reinit_all = false;
                 }
+                let restart =
+                    reset || self.new_source || header.sequence < last || missing > MAX_GAP_FRAMES;
+                if restart {
+                    self.counters.restarts += 1;
+                } else {
+                    periods = missing as u32 + 1;
+                }
+                restart
             }
-        }
-        let reinit_all = reinit_all || header.flags & sample_flags::RESET != 0;
+        };
         if reinit_all {
             flags |= frame_flags::REINIT;
-            if self.last_sequence.is_some() && header.flags & sample_flags::RESET != 0 {
-                self.counters.restarts += 1;
-            }
+            periods = 1;
         }
+        self.new_source = false;
         self.last_sequence = Some(header.sequence);
         self.stale = false;
         self.counters.frames += 1;
@@ -305,6 +323,14 @@ impl FrameProcessor {
             }
         }
         Outcome::Updated { flags }
+    }
+
+    /// Frames now come from a different source (publisher): its first frame
+    /// re-initialises every axis, whatever its sequence number.
+    pub fn source_changed(&mut self) {
+        if self.last_sequence.is_some() {
+            self.new_source = true;
+        }
     }
 
     /// No input for the stale limit: flag every axis STALE (estimates held).
@@ -469,6 +495,40 @@ mod tests {
         sut.process(&header(100, 1), &samples(&[0]));
         sut.process(&header(101, 1), &samples(&[5]));
         let out = sut.process(&header(1, 1), &samples(&[1000]));
+        assert_eq!(out, Outcome::Updated { flags: ff::REINIT });
+        assert_eq!(sut.counters().restarts, 1);
+        assert_eq!(sut.estimates()[0].velocity, 0.0);
+    }
+
+    #[test]
+    fn process_late_frame_is_ignored() {
+        let mut sut = setup(1, "m-method");
+        sut.process(&header(10, 1), &samples(&[0]));
+        // 12 before 11: 12 is a gap of one, 11 arrives late and is ignored.
+        assert_eq!(
+            sut.process(&header(12, 1), &samples(&[4])),
+            Outcome::Updated { flags: ff::GAP }
+        );
+        let before = sut.estimates().to_vec();
+        assert_eq!(sut.process(&header(11, 1), &samples(&[2])), Outcome::Late);
+        assert_eq!(sut.estimates(), &before[..]);
+        assert_eq!(sut.counters().reordered, 1);
+        assert_eq!(sut.counters().restarts, 0);
+        assert_eq!(
+            sut.process(&header(13, 1), &samples(&[6])),
+            Outcome::Updated { flags: 0 }
+        );
+        assert_close(sut.estimates()[0].velocity, m_speed(2, 1));
+    }
+
+    #[test]
+    fn process_after_source_changed_reinitialises() {
+        let mut sut = setup(1, "m-method");
+        sut.process(&header(10, 1), &samples(&[0]));
+        sut.process(&header(11, 1), &samples(&[3]));
+        sut.source_changed();
+        // A new source whose sequence happens to continue: still a restart.
+        let out = sut.process(&header(12, 1), &samples(&[500]));
         assert_eq!(out, Outcome::Updated { flags: ff::REINIT });
         assert_eq!(sut.counters().restarts, 1);
         assert_eq!(sut.estimates()[0].velocity, 0.0);

@@ -324,6 +324,7 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
         }
     };
     let mut waiter = Waiter::new(opts.wait, period_ns, opts.margin_ns);
+    let mut last_origin = None;
 
     loop {
         // ---- wait ----
@@ -361,6 +362,12 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
         while let Some(sample) = frame.take() {
             let receive_ns = clock::monotonic_ns();
             let header = *sample.user_header();
+            // A new publisher is a new source: its sequence starts afresh.
+            let origin = sample.origin();
+            if last_origin.is_some_and(|o| o != origin) {
+                processor.source_changed();
+            }
+            last_origin = Some(origin);
             let outcome = processor.process(&header, sample.payload());
             alloc::foreign(|| drop(sample));
             match outcome {
@@ -393,7 +400,7 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
                         }
                     }
                 }
-                Outcome::Duplicate => {}
+                Outcome::Duplicate | Outcome::Late => {}
                 Outcome::Rejected(_) => {
                     if publish(
                         &ports,
@@ -496,6 +503,7 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
         misses: total.misses,
         lost: c.lost,
         duplicates: c.duplicates,
+        reordered: c.reordered,
         rejected: c.rejected,
         restarts: c.restarts,
         count_jumps: c.count_jumps,
@@ -589,7 +597,10 @@ fn store_counters(shared: &Shared, p: &FrameProcessor, published: u64) {
     shared.frames.store(c.frames, Ordering::Relaxed);
     shared.published.store(published, Ordering::Relaxed);
     shared.lost.store(c.lost, Ordering::Relaxed);
-    shared.duplicates.store(c.duplicates, Ordering::Relaxed);
+    // The wire's `duplicates` counts duplicate and late (out-of-order) frames.
+    shared
+        .duplicates
+        .store(c.duplicates + c.reordered, Ordering::Relaxed);
     shared.rejected.store(c.rejected, Ordering::Relaxed);
     shared.restarts.store(c.restarts, Ordering::Relaxed);
     shared.count_jumps.store(c.count_jumps, Ordering::Relaxed);

@@ -178,6 +178,10 @@ pub struct SourceArgs {
     /// Publish back to back without sleeping (soak and throughput tests).
     #[arg(long)]
     pub no_pacing: bool,
+    /// Keep the publisher this many ms after the last frame, so the server
+    /// reads it (iceoryx2 drops the unread samples of a publisher that left).
+    #[arg(long, default_value_t = 100)]
+    pub linger_ms: u64,
     /// Print a JSON summary at exit.
     #[arg(long)]
     pub json: bool,

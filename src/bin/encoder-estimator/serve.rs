@@ -122,12 +122,13 @@ pub(crate) fn print_summary(s: &RunSummary) {
     println!("{}", line("compute", &s.compute_ns, n));
     println!("{}", line("wakeup", &s.wakeup_ns, n));
     println!(
-        "# misses: {} of {} frames over {:.1} µs; lost {}, duplicates {}, rejected {}, restarts {}, count jumps {}, invalid ă {}, stale events {}; RT-thread allocations after start-up: {} ours, {} in iceoryx2",
+        "# misses: {} of {} frames over {:.1} µs; lost {}, duplicates {}, late {}, rejected {}, restarts {}, count jumps {}, invalid ă {}, stale events {}; RT-thread allocations after start-up: {} ours, {} in iceoryx2",
         s.misses,
         s.frames,
         us(s.budget_ns),
         s.lost,
         s.duplicates,
+        s.reordered,
         s.rejected,
         s.restarts,
         s.count_jumps,

@@ -119,6 +119,11 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
         k += 1;
     }
     let elapsed = (clock::monotonic_ns().saturating_sub(t0)) as f64 / 1e9;
+    // Give the server time to take the last frames before the publisher goes.
+    let linger_end = clock::monotonic_ns() + args.linger_ms * 1_000_000;
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) && clock::monotonic_ns() < linger_end {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
     if args.json {
         println!(
             "{}",
