@@ -442,15 +442,22 @@ impl BatchEstimator for SslkfBank {
         let rad_per_q32 = TAU / TWO_POW_32;
         let s_omega = self.design.scaling.s_omega / FRACTION_SCALE;
         let s_a = self.design.scaling.s_a / FRACTION_SCALE;
-        for (i, o) in out.iter_mut().enumerate().take(self.axes()) {
-            let offset = self.theta_q32[i].wrapping_sub(self.theta_meas_q32[i]);
+        let it = out
+            .iter_mut()
+            .zip(&self.theta_q32)
+            .zip(&self.theta_meas_q32)
+            .zip(&self.total_count)
+            .zip(&self.omega_q16)
+            .zip(&self.eps_q16)
+            .zip(&self.accel_q16)
+            .zip(&self.status);
+        for (((((((o, &theta), &meas), &total), &omega), &eps), &accel), &status) in it {
+            let offset = theta.wrapping_sub(meas);
             *o = AxisEstimate {
-                position: self.total_count[i] as f64 * rad_per_count
-                    + f64::from(offset) * rad_per_q32,
-                velocity: (f64::from(self.omega_q16[i]) * s_omega) as f32,
-                acceleration: ((i64::from(self.eps_q16[i]) + i64::from(self.accel_q16[i])) as f64
-                    * s_a) as f32,
-                status: self.status[i],
+                position: total as f64 * rad_per_count + f64::from(offset) * rad_per_q32,
+                velocity: (f64::from(omega) * s_omega) as f32,
+                acceleration: ((i64::from(eps) + i64::from(accel)) as f64 * s_a) as f32,
+                status,
                 reserved: 0,
             };
         }

@@ -91,11 +91,31 @@ pub struct FrameCounters {
 #[derive(Debug)]
 struct Bank {
     filter: Box<dyn BatchEstimator>,
-    /// Axis index of each bank slot.
-    axes: Vec<usize>,
+    /// Which axes the bank's slots are.
+    axes: BankAxes,
+    /// Gather/scatter buffers (only for `BankAxes::List`).
     counts: Vec<i32>,
     accel: Vec<f32>,
     out: Vec<AxisEstimate>,
+}
+
+/// The axes of a bank, slot by slot.
+#[derive(Debug, Clone, PartialEq, Eq)]
+enum BankAxes {
+    /// Axes `start..end`, in order (the usual case: no gather or scatter).
+    Range(usize, usize),
+    /// Any other set.
+    List(Vec<usize>),
+}
+
+impl BankAxes {
+    fn from_list(axes: Vec<usize>) -> Self {
+        let contiguous = axes.windows(2).all(|w| w[1] == w[0] + 1);
+        match (axes.first(), axes.last()) {
+            (Some(&a), Some(&b)) if contiguous => Self::Range(a, b + 1),
+            _ => Self::List(axes),
+        }
+    }
 }
 
 impl core::fmt::Debug for dyn BatchEstimator {
@@ -111,12 +131,13 @@ impl core::fmt::Debug for dyn BatchEstimator {
 #[derive(Debug)]
 pub struct FrameProcessor {
     banks: Vec<Bank>,
-    /// (bank, slot) of each axis.
-    slot_of: Vec<(usize, usize)>,
     /// Largest plausible |Δcount| per period, per axis.
     max_step: Vec<i64>,
     accel_max: Vec<f32>,
     last_count: Vec<i32>,
+    /// The frame's counts and sanitised ă, de-interleaved (wire order).
+    counts: Vec<i32>,
+    accel: Vec<f32>,
     /// Per-axis status bits of the current frame.
     status: Vec<u32>,
     estimates: Vec<AxisEstimate>,
@@ -130,35 +151,38 @@ pub struct FrameProcessor {
 impl FrameProcessor {
     /// Build the banks for `axes` (designs every filter; an error names the axis).
     pub fn new(axes: &[AxisSetup]) -> Result<Self, (String, SpecError)> {
-        let mut banks: Vec<Bank> = Vec::new();
+        // Group axes by (filter, encoder): one bank each.
         let mut keys: Vec<(FilterSpec, AxisConfig)> = Vec::new();
-        let mut slot_of = Vec::with_capacity(axes.len());
+        let mut members: Vec<Vec<usize>> = Vec::new();
         for (i, a) in axes.iter().enumerate() {
             let key = (a.filter.clone(), a.axis);
-            let b = match keys.iter().position(|k| *k == key) {
-                Some(b) => b,
+            match keys.iter().position(|k| *k == key) {
+                Some(b) => members[b].push(i),
                 None => {
                     keys.push(key);
-                    banks.push(Bank {
-                        filter: Box::new(Placeholder),
-                        axes: Vec::new(),
-                        counts: Vec::new(),
-                        accel: Vec::new(),
-                        out: Vec::new(),
-                    });
-                    banks.len() - 1
+                    members.push(vec![i]);
                 }
-            };
-            slot_of.push((b, banks[b].axes.len()));
-            banks[b].axes.push(i);
+            }
         }
-        for (bank, (spec, axis)) in banks.iter_mut().zip(&keys) {
-            let n = bank.axes.len();
-            let first = &axes[bank.axes[0]];
-            bank.filter = spec.build(axis, n).map_err(|e| (first.name.clone(), e))?;
-            bank.counts = vec![0; n];
-            bank.accel = vec![0.0; n];
-            bank.out = vec![AxisEstimate::default(); n];
+        let mut banks = Vec::with_capacity(keys.len());
+        for ((spec, axis), list) in keys.iter().zip(members) {
+            let n = list.len();
+            let filter = spec
+                .build(axis, n)
+                .map_err(|e| (axes[list[0]].name.clone(), e))?;
+            let axes = BankAxes::from_list(list);
+            let scratch = if matches!(axes, BankAxes::List(_)) {
+                n
+            } else {
+                0
+            };
+            banks.push(Bank {
+                filter,
+                axes,
+                counts: vec![0; scratch],
+                accel: vec![0.0; scratch],
+                out: vec![AxisEstimate::default(); scratch],
+            });
         }
         let max_step = axes
             .iter()
@@ -172,10 +196,11 @@ impl FrameProcessor {
         let n = axes.len();
         Ok(Self {
             banks,
-            slot_of,
             max_step,
             accel_max: axes.iter().map(|a| a.axis.accel_max as f32).collect(),
             last_count: vec![0; n],
+            counts: vec![0; n],
+            accel: vec![0.0; n],
             status: vec![0; n],
             estimates: vec![AxisEstimate::default(); n],
             last_sequence: None,
@@ -187,7 +212,7 @@ impl FrameProcessor {
 
     /// Number of axes.
     pub fn axes(&self) -> usize {
-        self.slot_of.len()
+        self.estimates.len()
     }
 
     /// Number of filter banks (one batched call each per frame).
@@ -278,48 +303,81 @@ impl FrameProcessor {
         self.stale = false;
         self.counters.frames += 1;
 
-        for (i, s) in samples.iter().enumerate() {
-            let mut st = 0;
-            let mut a = s.expected_accel;
-            if !a.is_finite() {
-                a = 0.0;
-                st |= axis_status::INVALID_INPUT;
-            } else if a.abs() > self.accel_max[i] {
-                a = a.clamp(-self.accel_max[i], self.accel_max[i]);
-                st |= axis_status::INVALID_INPUT;
-            }
-            let (b, slot) = self.slot_of[i];
-            let bank = &mut self.banks[b];
-            if reinit_all {
-                bank.filter.reset_axis(slot, s.count);
-                st |= axis_status::REINIT;
-            } else {
-                let delta = i64::from(s.count.wrapping_sub(self.last_count[i]));
-                if delta.abs() > self.max_step[i].saturating_mul(i64::from(periods)) {
-                    bank.filter.reset_axis(slot, s.count);
-                    st |= axis_status::COUNT_JUMP | axis_status::REINIT;
-                    self.counters.count_jumps += 1;
+        // Per axis, in wire order: de-interleave, sanitise ă, flag. Branch-free
+        // but for the (rare) count jump; one pass over the frame.
+        let gap_bit = if periods > 1 { axis_status::GAP } else { 0 };
+        let max_factor = i64::from(periods);
+        let mut invalid = 0u64;
+        let mut jumps = 0u64;
+        let it = samples
+            .iter()
+            .zip(&mut self.counts)
+            .zip(&mut self.accel)
+            .zip(&mut self.status)
+            .zip(&mut self.last_count)
+            .zip(&self.accel_max)
+            .zip(&self.max_step);
+        for ((((((s, count), accel), status), last), &amax), &max_step) in it {
+            let a = s.expected_accel;
+            let finite = a.is_finite();
+            let bad = !finite || a.abs() > amax;
+            *accel = if finite { a.clamp(-amax, amax) } else { 0.0 };
+            let delta = i64::from(s.count.wrapping_sub(*last));
+            let jump = !reinit_all && delta.abs() > max_step.saturating_mul(max_factor);
+            *count = s.count;
+            *last = s.count;
+            *status = gap_bit
+                | if bad { axis_status::INVALID_INPUT } else { 0 }
+                | if jump {
+                    axis_status::COUNT_JUMP | axis_status::REINIT
+                } else {
+                    0
                 }
-            }
-            if periods > 1 {
-                st |= axis_status::GAP;
-            }
-            if st & axis_status::INVALID_INPUT != 0 {
-                self.counters.invalid_inputs += 1;
-            }
-            self.last_count[i] = s.count;
-            bank.counts[slot] = s.count;
-            bank.accel[slot] = a;
-            self.status[i] = st;
+                | if reinit_all { axis_status::REINIT } else { 0 };
+            invalid += u64::from(bad);
+            jumps += u64::from(jump);
         }
+        self.counters.invalid_inputs += invalid;
+        self.counters.count_jumps += jumps;
 
         for bank in &mut self.banks {
-            bank.filter.step(&bank.counts, &bank.accel, periods);
-            bank.filter.write(&mut bank.out);
-            for (slot, &axis) in bank.axes.iter().enumerate() {
-                let mut e = bank.out[slot];
-                e.status |= self.status[axis];
-                self.estimates[axis] = e;
+            match bank.axes {
+                // Axes start..end in order: the bank works on the frame's own arrays.
+                BankAxes::Range(start, end) => {
+                    let counts = &self.counts[start..end];
+                    if reinit_all || jumps > 0 {
+                        let status = &self.status[start..end];
+                        for (slot, (&c, &st)) in counts.iter().zip(status).enumerate() {
+                            if st & axis_status::REINIT != 0 {
+                                bank.filter.reset_axis(slot, c);
+                            }
+                        }
+                    }
+                    bank.filter.step(counts, &self.accel[start..end], periods);
+                    let out = &mut self.estimates[start..end];
+                    bank.filter.write(out);
+                    for (e, &st) in out.iter_mut().zip(&self.status[start..end]) {
+                        e.status |= st;
+                    }
+                }
+                // Scattered axes: gather, step, scatter.
+                BankAxes::List(ref axes) => {
+                    for (slot, &axis) in axes.iter().enumerate() {
+                        let c = self.counts[axis];
+                        if self.status[axis] & axis_status::REINIT != 0 {
+                            bank.filter.reset_axis(slot, c);
+                        }
+                        bank.counts[slot] = c;
+                        bank.accel[slot] = self.accel[axis];
+                    }
+                    bank.filter.step(&bank.counts, &bank.accel, periods);
+                    bank.filter.write(&mut bank.out);
+                    for (slot, &axis) in axes.iter().enumerate() {
+                        let mut e = bank.out[slot];
+                        e.status |= self.status[axis];
+                        self.estimates[axis] = e;
+                    }
+                }
             }
         }
         Outcome::Updated { flags }
@@ -347,19 +405,6 @@ impl FrameProcessor {
             true
         }
     }
-}
-
-/// Stands in for a bank's filter between grouping and building.
-#[derive(Debug)]
-struct Placeholder;
-
-impl BatchEstimator for Placeholder {
-    fn axes(&self) -> usize {
-        0
-    }
-    fn reset_axis(&mut self, _axis: usize, _count: i32) {}
-    fn step(&mut self, _counts: &[i32], _expected_accel: &[f32], _periods: u32) {}
-    fn write(&self, _out: &mut [AxisEstimate]) {}
 }
 
 #[cfg(test)]
