@@ -472,11 +472,9 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
             }
             next_report = now + 1_000_000_000;
         }
-        if opts
-            .frames
-            .is_some_and(|n| processor.counters().frames >= n)
-            || deadline_ns.is_some_and(|d| now >= d)
-        {
+        // Frames are counted by sequence: processed or lost in a gap.
+        let accounted = processor.counters().frames + processor.counters().lost;
+        if opts.frames.is_some_and(|n| accounted >= n) || deadline_ns.is_some_and(|d| now >= d) {
             break;
         }
     }

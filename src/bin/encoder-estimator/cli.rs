@@ -111,8 +111,9 @@ pub struct ServeArgs {
     /// Deadline in µs for publish − sample time (default: the period).
     #[arg(long)]
     pub budget_us: Option<f64>,
-    /// Hybrid: wake this many µs before the expected frame, then poll.
-    #[arg(long, default_value_t = 30.0)]
+    /// Hybrid: wake this many µs before the expected frame, then poll (more:
+    /// lower p99 latency, more CPU; see the README's "Performance").
+    #[arg(long, default_value_t = 50.0)]
     pub margin_us: f64,
     /// Periods without input before every axis is flagged STALE.
     #[arg(long, default_value_t = 3)]
@@ -268,7 +269,7 @@ pub struct BenchChildArgs {
     #[arg(long)]
     pub duration: Option<f64>,
     /// Forwarder, hybrid: wake this many µs before the expected frame, then poll.
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, default_value_t = 50.0)]
     pub margin_us: f64,
     /// Subscriber: sequence number of the source's first frame.
     #[arg(long, default_value_t = 1)]
