@@ -2,7 +2,7 @@
 //! `FrameProcessor::process`, for a filter chosen by the first byte. Panics
 //! (including arithmetic overflow: cargo fuzz builds with debug assertions),
 //! non-finite estimates and REJECTED/flag inconsistencies are crashes.
-//! Run: `cargo +nightly fuzz run frame` (see docs/failure-behaviour.md).
+//! Run: `cargo +nightly fuzz run frame` (see the README's "Failure behaviour").
 #![no_main]
 
 use encoder_estimator::filter::{AxisConfig, FilterSpec};
