@@ -14,7 +14,7 @@
 
 use crate::config::ServerConfig;
 use crate::ipc::abi::{
-    ABI_VERSION, AxisSample, EstimateHeader, LoopStats, SampleHeader, frame_flags,
+    ABI_VERSION, AxisEstimate, AxisSample, EstimateHeader, LoopStats, SampleHeader, frame_flags,
 };
 use crate::ipc::client::ClientError;
 use crate::ipc::qos;
@@ -287,10 +287,8 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
         if rt.mlocked { "on" } else { "off" },
     );
 
-    // Warm the publish path once (faults the loan pages in) before the first frame.
-    if let Ok(s) = ports.estimates.loan_slice_uninit(axes) {
-        drop(s);
-    }
+    // Loan the first estimate sample now: faults the publish path in before the first frame.
+    let mut sender = EstimateSender::new(&ports, axes);
     let counting = alloc::counting_installed();
     let alloc_before = alloc::armed_allocations();
     let foreign_before = alloc::foreign_allocations();
@@ -308,7 +306,6 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
     let mut next_report = t0 + 1_000_000_000;
     let mut last_input_ns = t0;
     let mut next_hold_ns = u64::MAX;
-    let mut output_sequence = 0u64;
     let mut published = 0u64;
     let mut interval_dropped = false;
     let mut publish_error: Option<String> = None;
@@ -369,21 +366,12 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
             }
             last_origin = Some(origin);
             let outcome = processor.process(&header, sample.payload());
-            alloc::foreign(|| drop(sample));
             match outcome {
                 Outcome::Updated { flags } => {
                     last_input_ns = receive_ns;
                     next_hold_ns = u64::MAX;
                     waiter.observe(header.sample_time_ns);
-                    match publish(
-                        &ports,
-                        &processor,
-                        &header,
-                        receive_ns,
-                        flags,
-                        opts.budget_ns,
-                        &mut output_sequence,
-                    ) {
+                    match sender.publish(&processor, &header, receive_ns, flags, opts.budget_ns) {
                         Ok(publish_ns) => {
                             published += 1;
                             active.record(
@@ -402,21 +390,23 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
                 }
                 Outcome::Duplicate | Outcome::Late => {}
                 Outcome::Rejected(_) => {
-                    if publish(
-                        &ports,
-                        &processor,
-                        &header,
-                        receive_ns,
-                        frame_flags::REJECTED,
-                        u64::MAX,
-                        &mut output_sequence,
-                    )
-                    .is_ok()
+                    if sender
+                        .publish(
+                            &processor,
+                            &header,
+                            receive_ns,
+                            frame_flags::REJECTED,
+                            u64::MAX,
+                        )
+                        .is_ok()
                     {
                         published += 1;
                     }
                 }
             }
+            // After the answer is out: release the input, loan the next output.
+            alloc::foreign(|| drop(sample));
+            sender.loan_ahead();
             frame = take(&ports.samples);
         }
 
@@ -435,20 +425,14 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
                 sample_time_ns: now,
                 ..SampleHeader::default()
             };
-            if publish(
-                &ports,
-                &processor,
-                &header,
-                now,
-                frame_flags::STALE,
-                u64::MAX,
-                &mut output_sequence,
-            )
-            .is_ok()
+            if sender
+                .publish(&processor, &header, now, frame_flags::STALE, u64::MAX)
+                .is_ok()
             {
                 published += 1;
             }
             next_hold_ns = now + period_ns;
+            sender.loan_ahead();
         }
 
         // ---- report: swap the interval's histograms (no allocation, no blocking) ----
@@ -487,6 +471,8 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
     store_counters(&shared, &processor, published);
     let _ = full_tx.send(ToReporter::Done(active, t_end));
     drop(full_tx);
+    // The loaned-ahead sample goes back before its publisher.
+    drop(sender);
     drop(_guard);
     drop(waitset);
     drop(ports);
@@ -554,40 +540,79 @@ fn take(
     alloc::foreign(|| sub.receive().ok().flatten())
 }
 
-#[inline]
-fn publish(
-    ports: &Ports,
-    processor: &FrameProcessor,
-    input: &SampleHeader,
-    receive_ns: u64,
-    mut flags: u32,
-    budget_ns: u64,
-    output_sequence: &mut u64,
-) -> Result<u64, String> {
-    let estimates = processor.estimates();
-    // iceoryx2 0.10 allocates one small Rc per loan (its sample's shared state).
-    let sample = alloc::foreign(|| ports.estimates.loan_slice_uninit(estimates.len()))
-        .map_err(|e| format!("loan: {e:?}"))?;
-    let mut sample = sample.write_from_slice(estimates);
-    let publish_ns = clock::monotonic_ns();
-    if publish_ns.saturating_sub(input.sample_time_ns) > budget_ns {
-        flags |= frame_flags::LATE;
+type EstimateLoan = iceoryx2::sample_mut_uninit::SampleMutUninit<
+    Ipc,
+    [core::mem::MaybeUninit<AxisEstimate>],
+    EstimateHeader,
+>;
+
+/// Publishes estimate frames from a sample loaned ahead of time, so that the
+/// loan (iceoryx2 0.10 allocates and takes its pool lock) is off the path
+/// between receiving a frame and publishing its answer.
+struct EstimateSender<'a> {
+    ports: &'a Ports,
+    axes: usize,
+    next: Option<EstimateLoan>,
+    output_sequence: u64,
+}
+
+impl<'a> EstimateSender<'a> {
+    fn new(ports: &'a Ports, axes: usize) -> Self {
+        let mut s = Self {
+            ports,
+            axes,
+            next: None,
+            output_sequence: 0,
+        };
+        s.loan_ahead();
+        s
     }
-    *output_sequence += 1;
-    *sample.user_header_mut() = EstimateHeader {
-        sequence: input.sequence,
-        sample_time_ns: input.sample_time_ns,
-        receive_time_ns: receive_ns,
-        publish_time_ns: publish_ns,
-        output_sequence: *output_sequence,
-        compute_ns: (publish_ns - receive_ns).min(u64::from(u32::MAX)) as u32,
-        flags,
-        axis_count: estimates.len() as u32,
-        abi_version: ABI_VERSION,
-    };
-    alloc::foreign(|| sample.send()).map_err(|e| format!("send: {e:?}"))?;
-    let _ = alloc::foreign(|| ports.estimates_ready.notify());
-    Ok(publish_ns)
+
+    /// Loan the next sample now (between frames).
+    #[inline]
+    fn loan_ahead(&mut self) {
+        if self.next.is_none() {
+            self.next = alloc::foreign(|| self.ports.estimates.loan_slice_uninit(self.axes)).ok();
+        }
+    }
+
+    /// Write the processor's estimates, stamp, send, notify; returns the publish time.
+    #[inline]
+    fn publish(
+        &mut self,
+        processor: &FrameProcessor,
+        input: &SampleHeader,
+        receive_ns: u64,
+        mut flags: u32,
+        budget_ns: u64,
+    ) -> Result<u64, String> {
+        let estimates = processor.estimates();
+        let sample = match self.next.take() {
+            Some(s) => s,
+            None => alloc::foreign(|| self.ports.estimates.loan_slice_uninit(estimates.len()))
+                .map_err(|e| format!("loan: {e:?}"))?,
+        };
+        let mut sample = sample.write_from_slice(estimates);
+        let publish_ns = clock::monotonic_ns();
+        if publish_ns.saturating_sub(input.sample_time_ns) > budget_ns {
+            flags |= frame_flags::LATE;
+        }
+        self.output_sequence += 1;
+        *sample.user_header_mut() = EstimateHeader {
+            sequence: input.sequence,
+            sample_time_ns: input.sample_time_ns,
+            receive_time_ns: receive_ns,
+            publish_time_ns: publish_ns,
+            output_sequence: self.output_sequence,
+            compute_ns: (publish_ns - receive_ns).min(u64::from(u32::MAX)) as u32,
+            flags,
+            axis_count: estimates.len() as u32,
+            abi_version: ABI_VERSION,
+        };
+        alloc::foreign(|| sample.send()).map_err(|e| format!("send: {e:?}"))?;
+        let _ = alloc::foreign(|| self.ports.estimates_ready.notify());
+        Ok(publish_ns)
+    }
 }
 
 fn store_counters(shared: &Shared, p: &FrameProcessor, published: u64) {
