@@ -10,6 +10,7 @@
 //! All values are recorded in nanoseconds with 3 significant figures; the
 //! text exports (`.hgrm`, the interval log's max column) are in microseconds.
 
+use crate::rt::frame::FrameCounters;
 use hdrhistogram::Histogram;
 use hdrhistogram::serialization::V2DeflateSerializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
@@ -252,28 +253,14 @@ impl IntervalLog {
 /// `summary.json` of a server run.
 #[derive(Debug, Clone, Default, Serialize, serde::Deserialize)]
 pub struct RunSummary {
-    /// Input frames processed.
-    pub frames: u64,
+    /// Frames processed, lost, duplicate, late, rejected; restarts, count
+    /// jumps, invalid ă, stale events (flattened: one key each).
+    #[serde(flatten)]
+    pub counters: FrameCounters,
     /// Estimate frames published.
     pub published: u64,
     /// Frames over the budget.
     pub misses: u64,
-    /// Input frames lost (sequence gaps).
-    pub lost: u64,
-    /// Duplicates ignored.
-    pub duplicates: u64,
-    /// Late (out-of-order) frames ignored.
-    pub reordered: u64,
-    /// Frames rejected.
-    pub rejected: u64,
-    /// Re-initialisations from the sequence or RESET.
-    pub restarts: u64,
-    /// Axis updates flagged COUNT_JUMP.
-    pub count_jumps: u64,
-    /// Axis updates flagged INVALID_INPUT.
-    pub invalid_inputs: u64,
-    /// Times the input went stale.
-    pub stale_events: u64,
     /// Deadline, ns.
     pub budget_ns: u64,
     /// Sampling period, ns.

@@ -66,7 +66,7 @@ pub enum Outcome {
 }
 
 /// Running totals of what the processor saw (the stats service carries them).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct FrameCounters {
     /// Frames accepted and stepped.
     pub frames: u64,
@@ -78,7 +78,8 @@ pub struct FrameCounters {
     pub reordered: u64,
     /// Frames rejected.
     pub rejected: u64,
-    /// Backwards sequence jumps (source restarts), RESET flags and over-long gaps.
+    /// Re-initialisations: a new source, a sequence more than
+    /// [`REORDER_WINDOW`] back, a RESET flag, a gap over [`MAX_GAP_FRAMES`].
     pub restarts: u64,
     /// Axis updates flagged COUNT_JUMP.
     pub count_jumps: u64,

@@ -482,17 +482,9 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
     let c = processor.counters();
     let duration_s = (t_end - t0) as f64 / 1e9;
     let summary = RunSummary {
-        frames: c.frames,
+        counters: *c,
         published,
         misses: total.misses,
-        lost: c.lost,
-        duplicates: c.duplicates,
-        reordered: c.reordered,
-        rejected: c.rejected,
-        restarts: c.restarts,
-        count_jumps: c.count_jumps,
-        invalid_inputs: c.invalid_inputs,
-        stale_events: c.stale_events,
         budget_ns: opts.budget_ns,
         period_ns,
         axes,

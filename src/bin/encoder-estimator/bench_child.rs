@@ -59,16 +59,7 @@ pub(crate) struct SubscriberReport {
 
 /// Run one helper role.
 pub(crate) fn run(args: &BenchChildArgs) -> anyhow::Result<()> {
-    if args.axes == 0 || args.axes > encoder_estimator::config::MAX_AXES {
-        bail!(
-            "--axes {}: must be between 1 and {}",
-            args.axes,
-            encoder_estimator::config::MAX_AXES
-        );
-    }
-    if !(args.period_us.is_finite() && args.period_us >= 1.0) {
-        bail!("--period-us {}: must be a number ≥ 1", args.period_us);
-    }
+    crate::cli::check_axes_and_period(args.axes, args.period_us)?;
     if args.frames == 0 {
         bail!("--frames 0: must be at least 1");
     }

@@ -398,3 +398,16 @@ pub struct MonitorArgs {
     #[arg(long)]
     pub json: bool,
 }
+
+/// Checks shared by the commands that publish frames: an axis count the
+/// server accepts and a period of at least 1 µs.
+pub fn check_axes_and_period(axes: usize, period_us: f64) -> anyhow::Result<()> {
+    let max = encoder_estimator::config::MAX_AXES;
+    if axes == 0 || axes > max {
+        anyhow::bail!("--axes {axes}: must be between 1 and {max}");
+    }
+    if !(period_us.is_finite() && period_us >= 1.0) {
+        anyhow::bail!("--period-us {period_us}: must be a number ≥ 1");
+    }
+    Ok(())
+}

@@ -109,7 +109,7 @@ fn line(name: &str, p: &Percentiles, count: u64) -> String {
 pub(crate) fn print_summary(s: &RunSummary) {
     println!(
         "encoder-estimator serve: {} frames in {:.1} s ({} axes, wait {}, {}, cpu {}), {:.1} % CPU",
-        s.frames,
+        s.counters.frames,
         s.duration_s,
         s.axes,
         s.wait,
@@ -117,23 +117,23 @@ pub(crate) fn print_summary(s: &RunSummary) {
         s.cpu.map_or("-".into(), |c| c.to_string()),
         s.cpu_percent
     );
-    let n = s.frames;
+    let n = s.counters.frames;
     println!("{}", line("e2e", &s.e2e_ns, n));
     println!("{}", line("compute", &s.compute_ns, n));
     println!("{}", line("wakeup", &s.wakeup_ns, n));
     println!(
         "# misses: {} of {} frames over {:.1} µs; lost {}, duplicates {}, late {}, rejected {}, restarts {}, count jumps {}, invalid ă {}, stale events {}; RT-thread allocations after start-up: {} ours, {} in iceoryx2",
         s.misses,
-        s.frames,
+        s.counters.frames,
         us(s.budget_ns),
-        s.lost,
-        s.duplicates,
-        s.reordered,
-        s.rejected,
-        s.restarts,
-        s.count_jumps,
-        s.invalid_inputs,
-        s.stale_events,
+        s.counters.lost,
+        s.counters.duplicates,
+        s.counters.reordered,
+        s.counters.rejected,
+        s.counters.restarts,
+        s.counters.count_jumps,
+        s.counters.invalid_inputs,
+        s.counters.stale_events,
         s.rt_allocations,
         s.ipc_allocations
     );
