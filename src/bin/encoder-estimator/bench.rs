@@ -827,11 +827,17 @@ pub(crate) fn run(args: &BenchArgs) -> anyhow::Result<()> {
         }
         let d = &server.delivery;
         let f = floor.as_ref().map(|f| &f.delivery);
+        // An interrupted run counts only the frames the source had reached.
+        let (frames, lost) = if server.interrupted {
+            (d.reached, d.reached.saturating_sub(d.received))
+        } else {
+            (frames, d.lost)
+        };
         modes.push(ModeResult {
             wait: name,
             frames,
             received: d.received,
-            lost: d.lost,
+            lost,
             budget_ns: d.budget_ns,
             misses: d.misses,
             e2e_ns: d.e2e_ns,
@@ -850,7 +856,7 @@ pub(crate) fn run(args: &BenchArgs) -> anyhow::Result<()> {
             server_pid: server.head_pid,
             floor_pid: floor.as_ref().map(|f| f.head_pid),
             interrupted: server.interrupted || floor.as_ref().is_some_and(|f| f.interrupted),
-            verdict: verdict(d.misses, d.lost, frames, budget_us, d.e2e_ns.max),
+            verdict: verdict(d.misses, lost, frames, budget_us, d.e2e_ns.max),
         });
         if failure.is_some() || signals::termination_requested() {
             break;
@@ -1123,7 +1129,14 @@ fn plot(path: &Path, r: &Report, hist_root: &Path) -> anyhow::Result<()> {
                 BLACK.mix(0.6).stroke_width(1),
             ))?
             .label(format!("budget {budget} µs"))
-            .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK.mix(0.6)));
+            .legend(|(x, y)| {
+                plotters::element::DashedPathElement::new(
+                    [(x, y), (x + 20, y)],
+                    5,
+                    3,
+                    BLACK.mix(0.6).stroke_width(1),
+                )
+            });
     }
     for (wait, what, pts) in &series {
         let i = r.modes.iter().position(|m| m.wait == *wait).unwrap_or(0);
@@ -1142,7 +1155,14 @@ fn plot(path: &Path, r: &Report, hist_root: &Path) -> anyhow::Result<()> {
             chart
                 .draw_series(DashedLineSeries::new(pts, 6, 4, c.stroke_width(2)))?
                 .label(label)
-                .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], c.stroke_width(1)));
+                .legend(move |(x, y)| {
+                    plotters::element::DashedPathElement::new(
+                        [(x, y), (x + 20, y)],
+                        5,
+                        3,
+                        c.stroke_width(2),
+                    )
+                });
         }
     }
     chart

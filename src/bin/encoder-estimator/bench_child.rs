@@ -37,6 +37,9 @@ type Ipc = ipc::Service;
 pub(crate) struct SubscriberReport {
     /// Frames the source was asked to send.
     pub frames: u64,
+    /// Frames up to the highest sequence received (what an interrupted run reached).
+    #[serde(default)]
+    pub reached: u64,
     /// Distinct frames of `first_expected ..` received.
     pub received: u64,
     /// `frames − received`: never delivered (overwritten, dropped, or not sent).
@@ -192,6 +195,7 @@ fn subscriber(args: &BenchChildArgs) -> anyhow::Result<()> {
 
     let report = SubscriberReport {
         frames: args.frames,
+        reached: highest.map_or(0, |h| h + 1 - first_expected),
         received,
         lost: args.frames.saturating_sub(received),
         duplicates,
