@@ -23,59 +23,33 @@ use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper};
 /// // 2 counts in 100 µs on 10 000 counts/rev = 120 r/min = 4π rad/s.
 /// assert!((out[0].velocity - 4.0 * core::f32::consts::PI).abs() < 1e-4);
 /// ```
+///
+/// It is the IIR bank below without filtering (τ = 0, gain 1): y = x, α = Δx/Δt.
 #[derive(Debug, Clone)]
-pub struct MMethodBank {
-    rad_per_count: f64,
-    period_s: f64,
-    counts: CountUnwrapper,
-    /// Speed, rad/s, per axis.
-    omega: Vec<f64>,
-    /// Acceleration, rad/s², per axis.
-    alpha: Vec<f64>,
-}
+pub struct MMethodBank(IirBank);
 
 impl MMethodBank {
     /// A bank of `axes` M-method estimators for `axis`.
     pub fn new(axis: &AxisConfig, axes: usize) -> Self {
-        Self {
-            rad_per_count: axis.rad_per_count(),
-            period_s: axis.period_s,
-            counts: CountUnwrapper::new(axes),
-            omega: vec![0.0; axes],
-            alpha: vec![0.0; axes],
-        }
+        Self(IirBank::new(0.0, axis, axes))
     }
 }
 
 impl BatchEstimator for MMethodBank {
     fn axes(&self) -> usize {
-        self.omega.len()
+        self.0.axes()
     }
 
     fn reset_axis(&mut self, axis: usize, count: i32) {
-        self.counts.reset(axis, count);
-        self.omega[axis] = 0.0;
-        self.alpha[axis] = 0.0;
+        self.0.reset_axis(axis, count);
     }
 
-    fn step(&mut self, counts: &[i32], _expected_accel: &[f32], periods: u32) {
-        let dt = self.period_s * f64::from(periods.max(1));
-        for (axis, &count) in counts.iter().enumerate().take(self.omega.len()) {
-            let delta = self.counts.update(axis, count);
-            let omega = f64::from(delta) * self.rad_per_count / dt;
-            self.alpha[axis] = (omega - self.omega[axis]) / dt;
-            self.omega[axis] = omega;
-        }
+    fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
+        self.0.step(counts, expected_accel, periods);
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        for (axis, o) in out.iter_mut().enumerate().take(self.omega.len()) {
-            *o = estimate(
-                self.counts.total(axis) as f64 * self.rad_per_count,
-                self.omega[axis],
-                self.alpha[axis],
-            );
-        }
+        self.0.write(out);
     }
 }
 
@@ -151,7 +125,12 @@ impl BatchEstimator for IirBank {
         for (axis, &count) in counts.iter().enumerate().take(self.omega.len()) {
             let delta = self.counts.update(axis, count);
             let x = f64::from(delta) * self.rad_per_count / dt;
-            let y = self.omega[axis] + gain * (x - self.omega[axis]);
+            // Gain 1 (τ = 0, the M-method) is exactly x, not x ± rounding.
+            let y = if gain == 1.0 {
+                x
+            } else {
+                self.omega[axis] + gain * (x - self.omega[axis])
+            };
             self.alpha[axis] = (y - self.omega[axis]) / dt;
             self.omega[axis] = y;
         }
