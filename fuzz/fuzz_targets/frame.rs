@@ -39,13 +39,7 @@ fuzz_target!(|data: &[u8]| {
     let spec = FILTERS[usize::from(b.u8()) % FILTERS.len()];
     let n = usize::from(b.u8() % 8) + 1;
     let axis = AxisConfig::PAPER_DRIVE;
-    let setups: Vec<AxisSetup> = (0..n)
-        .map(|i| AxisSetup {
-            name: format!("a{i}"),
-            axis,
-            filter: FilterSpec::parse(spec).unwrap(),
-        })
-        .collect();
+    let setups = AxisSetup::uniform(n, axis, &FilterSpec::parse(spec).unwrap());
     let mut sut = FrameProcessor::new(&setups).unwrap();
     while !b.0.is_empty() {
         // Control byte: bit 0 valid ABI, bit 1 axis_count = n, bit 2 len = n, bit 3 mark stale.
@@ -73,7 +67,7 @@ fuzz_target!(|data: &[u8]| {
             && samples.len() == n;
         match sut.process(&header, &samples) {
             Outcome::Rejected(_) => assert!(!ok, "rejected a well-formed frame"),
-            Outcome::Duplicate => assert!(ok),
+            Outcome::Duplicate | Outcome::Late => assert!(ok),
             Outcome::Updated { .. } => {
                 assert!(ok, "accepted a malformed frame");
                 for (e, s) in sut.estimates().iter().zip(&samples) {
