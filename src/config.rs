@@ -79,13 +79,7 @@ impl ServerConfig {
         };
         let cfg = Self {
             period_s,
-            axes: (0..axes)
-                .map(|i| AxisSetup {
-                    name: format!("axis{i}"),
-                    axis,
-                    filter: spec.clone(),
-                })
-                .collect(),
+            axes: AxisSetup::uniform(axes, axis, &spec),
         };
         cfg.check_design(|name, e| format!("--filter `{filter}` for {name}: {e}"))?;
         Ok(cfg)

@@ -281,13 +281,7 @@ fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError>
     let n = mix.axes;
     let axis = AxisConfig::PAPER_DRIVE;
     let amax = axis.accel_max as f32;
-    let setups: Vec<AxisSetup> = (0..n)
-        .map(|i| AxisSetup {
-            name: format!("a{i}"),
-            axis,
-            filter: FilterSpec::parse(spec).unwrap(),
-        })
-        .collect();
+    let setups = AxisSetup::uniform(n, axis, &FilterSpec::parse(spec).unwrap());
     let mut sut = FrameProcessor::new(&setups).unwrap();
     let mut generator = Generator::new(mix);
     let mut last: Option<u64> = None;

@@ -37,6 +37,19 @@ pub struct AxisSetup {
     pub filter: FilterSpec,
 }
 
+impl AxisSetup {
+    /// `n` identical axes named `axis0`, `axis1`, …
+    pub fn uniform(n: usize, axis: AxisConfig, filter: &FilterSpec) -> Vec<AxisSetup> {
+        (0..n)
+            .map(|i| AxisSetup {
+                name: format!("axis{i}"),
+                axis,
+                filter: filter.clone(),
+            })
+            .collect()
+    }
+}
+
 /// Why a frame was rejected.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Rejection {
@@ -416,13 +429,11 @@ mod tests {
     const T: f64 = 150e-6;
 
     fn setup(n: usize, spec: &str) -> FrameProcessor {
-        let axes: Vec<AxisSetup> = (0..n)
-            .map(|i| AxisSetup {
-                name: format!("a{i}"),
-                axis: AxisConfig::PAPER_DRIVE,
-                filter: FilterSpec::parse(spec).unwrap(),
-            })
-            .collect();
+        let axes = AxisSetup::uniform(
+            n,
+            AxisConfig::PAPER_DRIVE,
+            &FilterSpec::parse(spec).unwrap(),
+        );
         FrameProcessor::new(&axes).unwrap()
     }
 
@@ -650,13 +661,11 @@ mod tests {
 
     #[test]
     fn new_groups_identical_axes_into_one_bank() {
-        let mut axes: Vec<AxisSetup> = (0..4)
-            .map(|i| AxisSetup {
-                name: format!("a{i}"),
-                axis: AxisConfig::PAPER_DRIVE,
-                filter: FilterSpec::parse("m-method").unwrap(),
-            })
-            .collect();
+        let mut axes = AxisSetup::uniform(
+            4,
+            AxisConfig::PAPER_DRIVE,
+            &FilterSpec::parse("m-method").unwrap(),
+        );
         axes[2].filter = FilterSpec::parse("iir:tau=2").unwrap();
         let sut = FrameProcessor::new(&axes).unwrap();
         assert_eq!(sut.banks(), 2);
