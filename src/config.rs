@@ -14,7 +14,6 @@
 //! ```
 
 use crate::filter::{AxisConfig, FilterSpec};
-use crate::rt::frame::{AxisSetup, FrameProcessor};
 use core::f64::consts::TAU;
 use serde::Deserialize;
 use std::path::Path;
@@ -51,6 +50,30 @@ struct FileAxis {
     omega_max_rpm: Option<f64>,
     accel_max: Option<f64>,
     filter: Option<String>,
+}
+
+/// One axis as the server runs it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AxisSetup {
+    /// Name (for messages and summaries).
+    pub name: String,
+    /// The encoder and drive limits.
+    pub axis: AxisConfig,
+    /// The filter.
+    pub filter: FilterSpec,
+}
+
+impl AxisSetup {
+    /// `n` identical axes named `axis0`, `axis1`, …
+    pub fn uniform(n: usize, axis: AxisConfig, filter: &FilterSpec) -> Vec<AxisSetup> {
+        (0..n)
+            .map(|i| AxisSetup {
+                name: format!("axis{i}"),
+                axis,
+                filter: filter.clone(),
+            })
+            .collect()
+    }
 }
 
 /// A validated server configuration: every axis designed.
@@ -172,9 +195,12 @@ impl ServerConfig {
         &self,
         msg: impl Fn(&str, &dyn core::fmt::Display) -> String,
     ) -> Result<(), ConfigError> {
-        FrameProcessor::new(&self.axes)
-            .map(|_| ())
-            .map_err(|(name, e)| ConfigError(msg(&name, &e)))
+        for a in &self.axes {
+            a.filter
+                .validate(&a.axis)
+                .map_err(|e| ConfigError(msg(&a.name, &e)))?;
+        }
+        Ok(())
     }
 }
 

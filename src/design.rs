@@ -14,8 +14,7 @@
 //! assert_eq!((d.g_fixed[0].mantissa, d.g_fixed[0].shift), (20710, 16));
 //! ```
 
-use crate::filter::AxisConfig;
-use crate::filter::spec::{RiccatiParams, SslkfParams};
+use crate::params::{AxisConfig, RiccatiParams, SslkfParams};
 use core::f64::consts::TAU;
 use core::fmt;
 use nalgebra::{Matrix3, Vector3};

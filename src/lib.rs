@@ -11,6 +11,7 @@
 //! recording HDR latency histograms that prove every frame met its deadline.
 //!
 //! Tour:
+//! - [`params`]: axis and filter parameters, plain values (the bottom layer);
 //! - [`filter`]: the estimators (no `unsafe`, no allocation in `step`);
 //! - [`design`]: gain design (pole placement, Riccati) and fixed-point scaling;
 //! - [`encoder`]: motion profiles and exact encoder quantisation;
@@ -26,4 +27,5 @@ pub mod encoder;
 pub mod filter;
 pub mod ipc;
 pub mod metrics;
+pub mod params;
 pub mod rt;

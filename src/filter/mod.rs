@@ -14,43 +14,8 @@ pub mod sslkf;
 pub mod sslkf_f64;
 
 pub use crate::ipc::abi::AxisEstimate;
+pub use crate::params::AxisConfig;
 pub use spec::{FilterKind, FilterSpec, SpecError};
-
-use core::f64::consts::TAU;
-
-/// The physical description of an axis that every filter needs.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct AxisConfig {
-    /// Quadrature counts per mechanical revolution (any value ≥ 1, not only powers of two).
-    pub counts_per_rev: u32,
-    /// Sampling period T, s.
-    pub period_s: f64,
-    /// Largest speed the axis can reach, rad/s (sets the SSLKF speed scaling and the count-jump limit).
-    pub omega_max: f64,
-    /// Largest acceleration, rad/s² (sets the SSLKF acceleration scaling).
-    pub accel_max: f64,
-}
-
-impl AxisConfig {
-    /// The paper's drive (Bellini §5): 8192 counts/rev, T = 150 µs, 6000 r/min, 50 000 rad/s².
-    pub const PAPER_DRIVE: AxisConfig = AxisConfig {
-        counts_per_rev: 8192,
-        period_s: 150e-6,
-        omega_max: 6000.0 * TAU / 60.0,
-        accel_max: 50_000.0,
-    };
-
-    /// Radians per count.
-    pub fn rad_per_count(&self) -> f64 {
-        TAU / f64::from(self.counts_per_rev)
-    }
-}
-
-impl Default for AxisConfig {
-    fn default() -> Self {
-        Self::PAPER_DRIVE
-    }
-}
 
 /// A bank of identical filters, one per axis, stepped together.
 ///

@@ -7,99 +7,10 @@
 //! range that does not fit the fixed-point scaling).
 
 use super::{AxisConfig, BatchEstimator, baseline, sdkf, sslkf, sslkf_f64};
+use crate::design::{DesignError, SslkfDesign};
 use core::fmt;
 
-/// Parameters of the SSLKF design, fixed point or f64.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct SslkfParams {
-    /// Real pole p0 of the continuous prototype, rad/s (Bellini §3).
-    pub p0: f64,
-    /// Modulus w of the complex pole pair, rad/s.
-    pub w: f64,
-    /// Angle φ of the complex pole pair, degrees, in (0, 90).
-    pub phi_deg: f64,
-    /// When set, the gain comes from the (Q, r) Riccati design instead of pole placement.
-    pub riccati: Option<RiccatiParams>,
-}
-
-impl Default for SslkfParams {
-    /// The paper's choice: p0 = w = 1000 rad/s, φ = 40°.
-    fn default() -> Self {
-        Self {
-            p0: 1000.0,
-            w: 1000.0,
-            phi_deg: 40.0,
-            riccati: None,
-        }
-    }
-}
-
-/// The "usual" Kalman design: diagonal process noise Q and measurement noise r.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RiccatiParams {
-    /// Q\[0,0\], rad².
-    pub q_theta: f64,
-    /// Q\[1,1\], (rad/s)².
-    pub q_omega: f64,
-    /// Q\[2,2\], (rad/s²)².
-    pub q_eps: f64,
-    /// Measurement noise variance r, rad².
-    pub r: f64,
-}
-
-/// How the SDKF's process noise Q is obtained (Wang & Wan).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum SdkfQ {
-    /// Eq. 7: Q = λ²T²Γ²·exp(−γω²).
-    AdaptiveExp,
-    /// Eq. 8: Q = λ²T²Γ² / (1 + γω²).
-    AdaptiveRational,
-    /// A constant Q (`qc`).
-    Const,
-}
-
-/// Parameters of the SDKF with PLL acceleration (Wang & Wan eqs. 1–11).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct SdkfParams {
-    /// Q mode.
-    pub q: SdkfQ,
-    /// Q when `q` is `Const` (the paper's Fig. 2b: 10).
-    pub q_const: f64,
-    /// Measurement noise variance R; `None`: computed by eqs. 3–4.
-    pub r: Option<f64>,
-    /// λ of eqs. 7–8 (paper: 10).
-    pub lambda: f64,
-    /// γ of eqs. 7–8 (paper: 1).
-    pub gamma: f64,
-    /// Correction factor δ of eq. 3 (paper: within ±0.2; default 0).
-    pub delta: f64,
-    /// Rated speed n_N of eq. 4, r/min (paper: 3000).
-    pub rated_rpm: f64,
-    /// PLL proportional gain k_p of eqs. 9–11 (paper: 0.9).
-    pub kp: f64,
-    /// PLL integral gain k_i (paper: 0.5).
-    pub ki: f64,
-    /// Low-pass time constant τ of eq. 10, s (paper: 100 µs).
-    pub tau_s: f64,
-}
-
-impl Default for SdkfParams {
-    /// The paper's values: adaptive Q by eq. 7, λ = 10, γ = 1, R by eq. 3, kp = 0.9, ki = 0.5, τ = 100 µs.
-    fn default() -> Self {
-        Self {
-            q: SdkfQ::AdaptiveExp,
-            q_const: 10.0,
-            r: None,
-            lambda: 10.0,
-            gamma: 1.0,
-            delta: 0.0,
-            rated_rpm: 3000.0,
-            kp: 0.9,
-            ki: 0.5,
-            tau_s: 100e-6,
-        }
-    }
-}
+pub use crate::params::{RiccatiParams, SdkfParams, SdkfQ, SslkfParams};
 
 /// Which filter, with its parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -171,7 +82,7 @@ pub enum SpecError {
         expected: &'static str,
     },
     /// The gain design failed.
-    Design(String),
+    Design(DesignError),
 }
 
 impl fmt::Display for SpecError {
@@ -206,12 +117,19 @@ impl fmt::Display for SpecError {
                 f,
                 "filter `{filter}`: {key}={value} is invalid: expected {expected}"
             ),
-            Self::Design(msg) => write!(f, "gain design failed: {msg}"),
+            Self::Design(e) => write!(f, "gain design failed: {e}"),
         }
     }
 }
 
-impl std::error::Error for SpecError {}
+impl std::error::Error for SpecError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            Self::Design(e) => Some(e),
+            _ => None,
+        }
+    }
+}
 
 impl FilterSpec {
     /// The filter names this parser knows.
@@ -384,7 +302,7 @@ impl FilterSpec {
         axis: &AxisConfig,
         axes: usize,
     ) -> Result<Box<dyn BatchEstimator>, SpecError> {
-        let design = |e: crate::design::DesignError| SpecError::Design(e.to_string());
+        let design = SpecError::Design;
         Ok(match &self.kind {
             FilterKind::Sslkf(p) => {
                 Box::new(sslkf::SslkfBank::from_params(p, axis, axes).map_err(design)?)
@@ -401,9 +319,17 @@ impl FilterSpec {
         })
     }
 
-    /// Whether this filter uses the expected-acceleration input ă.
-    pub fn uses_expected_accel(&self) -> bool {
-        matches!(self.kind, FilterKind::Sslkf(_) | FilterKind::SslkfF64(_))
+    /// Run this filter's gain design for `axis` without building a bank:
+    /// `Ok` exactly when [`build`](Self::build) would succeed.
+    pub fn validate(&self, axis: &AxisConfig) -> Result<(), SpecError> {
+        match &self.kind {
+            FilterKind::Sslkf(p) | FilterKind::SslkfF64(p) => SslkfDesign::new(p, axis)
+                .map(|_| ())
+                .map_err(SpecError::Design),
+            FilterKind::Sdkf(_) | FilterKind::MMethod | FilterKind::Iir { .. } | FilterKind::Pll { .. } => {
+                Ok(())
+            }
+        }
     }
 }
 

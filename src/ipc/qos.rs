@@ -22,7 +22,7 @@ use iceoryx2::service::port_factory::{event, publish_subscribe};
 use std::path::Path;
 
 use super::abi::{AxisEstimate, AxisSample, EstimateHeader, LoopStats, SampleHeader};
-use super::client::{ClientError, map_open_error};
+use super::error::{ClientError, iceoryx as port_error, map_open_error, quiet_iceoryx2_logs};
 use super::services::ServiceNames;
 
 /// Publish-subscribe: publishers per service (source, spare, tools).
@@ -159,14 +159,6 @@ pub fn estimates_ready_service(
     event_service(node, &names.estimates_ready)
 }
 
-fn port_error(operation: &'static str, service: &str, e: impl core::fmt::Debug) -> ClientError {
-    ClientError::Iceoryx {
-        operation,
-        service: service.to_owned(),
-        detail: format!("{e:?}"),
-    }
-}
-
 /// A publisher of sample frames of `axes` axes (slices grow past that in powers of two).
 pub fn samples_publisher(
     service: &SamplesService,
@@ -249,15 +241,29 @@ pub fn listener(service: &EventService) -> Result<Listener<ipc::Service>, Client
         .map_err(|e| port_error("create listener", service.name().as_str(), e))
 }
 
-/// A node named `encoder-estimator-<role>` (the name is informational; it shows in `iox2 node list`).
+/// A node named `encoder-estimator-<role>` (the name is informational; it shows in `iox2 node list`),
+/// with iceoryx2's own SIGINT/SIGTERM handling, so that a client's blocking waits end with
+/// [`ClientError::Interrupted`].
 ///
-/// Quiets iceoryx2's logging first ([`quiet_iceoryx2_logs`](super::client::quiet_iceoryx2_logs)).
+/// Quiets iceoryx2's logging first ([`quiet_iceoryx2_logs`]).
 pub fn create_node(role: &str) -> Result<Node<ipc::Service>, ClientError> {
-    super::client::quiet_iceoryx2_logs();
+    node_with(role, SignalHandlingMode::HandleTerminationRequests)
+}
+
+/// A node for the server's own threads (and the bench's floor forwarder): iceoryx2's signal
+/// handling is disabled, because those loops poll [`crate::rt::signals`] instead (a spin loop
+/// never blocks in iceoryx2, so iceoryx2 could not stop it).
+pub fn create_server_node(role: &str) -> Result<Node<ipc::Service>, ClientError> {
+    node_with(role, SignalHandlingMode::Disabled)
+}
+
+fn node_with(role: &str, signals: SignalHandlingMode) -> Result<Node<ipc::Service>, ClientError> {
+    quiet_iceoryx2_logs();
     let text = format!("encoder-estimator-{role}");
     let name = NodeName::new(&text).map_err(|e| port_error("node name", &text, e))?;
     NodeBuilder::new()
         .name(&name)
+        .signal_handling_mode(signals)
         .create::<ipc::Service>()
         .map_err(|e| {
             // iceoryx2 0.10 reports a foreign-owned node directory as an

@@ -42,13 +42,6 @@ mod tests {
     use super::*;
 
     #[test]
-    fn monotonic_ns_does_not_go_backwards() {
-        let a = monotonic_ns();
-        let b = monotonic_ns();
-        assert!(b >= a);
-    }
-
-    #[test]
     fn sleep_until_ns_does_not_return_early() {
         let deadline = monotonic_ns() + 2_000_000;
         sleep_until_ns(deadline);

@@ -26,29 +26,7 @@ pub const MAX_GAP_FRAMES: u64 = 1000;
 /// restart of the source's sequence: every axis is re-initialised.
 pub const REORDER_WINDOW: u64 = 64;
 
-/// One axis as the server runs it.
-#[derive(Debug, Clone, PartialEq)]
-pub struct AxisSetup {
-    /// Name (for messages and summaries).
-    pub name: String,
-    /// The encoder and drive limits.
-    pub axis: AxisConfig,
-    /// The filter.
-    pub filter: FilterSpec,
-}
-
-impl AxisSetup {
-    /// `n` identical axes named `axis0`, `axis1`, …
-    pub fn uniform(n: usize, axis: AxisConfig, filter: &FilterSpec) -> Vec<AxisSetup> {
-        (0..n)
-            .map(|i| AxisSetup {
-                name: format!("axis{i}"),
-                axis,
-                filter: filter.clone(),
-            })
-            .collect()
-    }
-}
+pub use crate::config::AxisSetup;
 
 /// Why a frame was rejected.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

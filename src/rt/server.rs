@@ -14,13 +14,14 @@
 
 use crate::config::ServerConfig;
 use crate::ipc::abi::{
-    ABI_VERSION, AxisEstimate, AxisSample, EstimateHeader, LoopStats, SampleHeader, frame_flags,
+    ABI_VERSION, AxisEstimate, AxisSample, EstimateHeader, SampleHeader, frame_flags,
 };
-use crate::ipc::client::ClientError;
+use crate::ipc::error::ClientError;
 use crate::ipc::qos;
 use crate::ipc::services::ServiceNames;
-use crate::metrics::{IntervalLog, LatencySet, Percentiles, RunSummary};
+use crate::metrics::{LatencySet, Percentiles, RunSummary};
 use crate::rt::frame::{FrameProcessor, Outcome};
+use crate::rt::reporter::{Shared, ToReporter, reporter_thread, store_counters};
 use crate::rt::wait::Waiter;
 use crate::rt::{alloc, clock, sched, signals};
 use iceoryx2::port::listener::Listener;
@@ -28,8 +29,8 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, SyncSender, TryRecvError};
+use std::sync::atomic::Ordering;
+use std::sync::mpsc::TryRecvError;
 use std::time::Duration;
 
 pub use crate::rt::wait::WaitStrategy;
@@ -59,8 +60,6 @@ pub struct ServerOptions {
     pub duration: Option<Duration>,
     /// Export directory.
     pub hist_dir: Option<PathBuf>,
-    /// Print progress lines (the start-up line and warnings are always printed to stderr).
-    pub verbose: bool,
 }
 
 /// Why the server could not run.
@@ -69,12 +68,21 @@ pub struct ServerOptions {
 pub enum ServerError {
     /// Another server holds this instance.
     AlreadyRunning(String),
-    /// An iceoryx2 operation failed; the text says which and why.
-    Ipc(String),
+    /// An iceoryx2 operation failed.
+    Ipc(ClientError),
     /// Writing the histograms failed.
     Export(std::io::Error),
-    /// Bad options.
+    /// Bad options or configuration (an invalid instance name, an axis whose filter cannot be built).
     Options(String),
+    /// A file or thread the server needs could not be created.
+    Io {
+        /// What was attempted.
+        what: String,
+        /// The operating system's error.
+        source: std::io::Error,
+    },
+    /// The reporter thread panicked; the run's totals are lost.
+    ReporterPanicked,
 }
 
 impl core::fmt::Display for ServerError {
@@ -84,38 +92,35 @@ impl core::fmt::Display for ServerError {
                 f,
                 "another encoder-estimator server is already running on instance `{i}`; stop it or use --instance NAME"
             ),
-            Self::Ipc(m) => write!(f, "{m}"),
+            Self::Ipc(e) => write!(f, "{e}"),
             Self::Export(e) => write!(f, "cannot write the histograms: {e}"),
             Self::Options(m) => write!(f, "{m}"),
+            Self::Io { what, source } => write!(f, "{what}: {source}"),
+            Self::ReporterPanicked => write!(f, "the reporter thread panicked"),
         }
     }
 }
 
-impl std::error::Error for ServerError {}
+impl std::error::Error for ServerError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            Self::Ipc(e) => Some(e),
+            Self::Export(e) | Self::Io { source: e, .. } => Some(e),
+            _ => None,
+        }
+    }
+}
+
+impl From<ClientError> for ServerError {
+    fn from(e: ClientError) -> Self {
+        Self::Ipc(e)
+    }
+}
 
 type Ipc = ipc::Service;
 
-/// Totals the loop publishes to the reporter (relaxed atomics: monotonic counters).
-#[derive(Debug, Default)]
-struct Shared {
-    frames: AtomicU64,
-    published: AtomicU64,
-    lost: AtomicU64,
-    duplicates: AtomicU64,
-    rejected: AtomicU64,
-    restarts: AtomicU64,
-    count_jumps: AtomicU64,
-    invalid_inputs: AtomicU64,
-    stale_events: AtomicU64,
-}
-
-enum ToReporter {
-    Interval(Box<LatencySet>, u64),
-    Done(Box<LatencySet>, u64),
-}
-
-fn ipc_err(what: &str, e: impl core::fmt::Debug) -> ServerError {
-    ServerError::Ipc(format!("{what}: {e:?}"))
+fn ipc_err(operation: &'static str, service: &str, e: impl core::fmt::Debug) -> ServerError {
+    ServerError::Ipc(crate::ipc::error::iceoryx(operation, service, e))
 }
 
 /// An advisory lock: one server per instance. Released by the kernel when the process dies.
@@ -129,14 +134,20 @@ impl InstanceLock {
     fn acquire(instance: &str) -> Result<Self, ServerError> {
         let dir = std::env::temp_dir().join("encoder-estimator");
         std::fs::create_dir_all(&dir)
-            .map_err(|e| ServerError::Options(format!("cannot create {}: {e}", dir.display())))?;
+            .map_err(|source| ServerError::Io {
+                what: format!("cannot create {}", dir.display()),
+                source,
+            })?;
         let path = dir.join(format!("{instance}.lock"));
         let file = std::fs::OpenOptions::new()
             .create(true)
             .truncate(false)
             .write(true)
             .open(&path)
-            .map_err(|e| ServerError::Options(format!("cannot open {}: {e}", path.display())))?;
+            .map_err(|source| ServerError::Io {
+                what: format!("cannot open {}", path.display()),
+                source,
+            })?;
         use std::os::fd::AsRawFd;
         // SAFETY: flock on a file descriptor this function owns; no memory is involved.
         let rc = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
@@ -161,32 +172,16 @@ struct Ports {
     samples_ready: Listener<Ipc>,
 }
 
-fn node(name: &str) -> Result<Node<Ipc>, ServerError> {
-    let name = NodeName::new(name).map_err(|e| ipc_err("node name", e))?;
-    NodeBuilder::new()
-        .name(&name)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<Ipc>()
-        .map_err(|e| ipc_err("cannot create the iceoryx2 node", e))
-}
-
 fn open_ports(names: &ServiceNames, axes: usize) -> Result<Ports, ServerError> {
-    let node = node("encoder-estimator-server")?;
-    let client = |e: ClientError| ServerError::Ipc(e.to_string());
-    let samples_svc = qos::samples_service(&node, names).map_err(client)?;
-    let estimates_svc = qos::estimates_service(&node, names).map_err(client)?;
-    let samples_ready_svc = qos::samples_ready_service(&node, names).map_err(client)?;
-    let estimates_ready_svc = qos::estimates_ready_service(&node, names).map_err(client)?;
-    let samples = qos::samples_subscriber(&samples_svc).map_err(client)?;
-    let estimates = qos::estimates_publisher(&estimates_svc, axes).map_err(client)?;
-    let estimates_ready = estimates_ready_svc
-        .notifier_builder()
-        .create()
-        .map_err(|e| ipc_err("cannot create the estimates-ready notifier", e))?;
-    let samples_ready = samples_ready_svc
-        .listener_builder()
-        .create()
-        .map_err(|e| ipc_err("cannot create the samples-ready listener", e))?;
+    let node = qos::create_server_node("server")?;
+    let samples_svc = qos::samples_service(&node, names)?;
+    let estimates_svc = qos::estimates_service(&node, names)?;
+    let samples_ready_svc = qos::samples_ready_service(&node, names)?;
+    let estimates_ready_svc = qos::estimates_ready_service(&node, names)?;
+    let samples = qos::samples_subscriber(&samples_svc)?;
+    let estimates = qos::estimates_publisher(&estimates_svc, axes)?;
+    let estimates_ready = qos::notifier(&estimates_ready_svc)?;
+    let samples_ready = qos::listener(&samples_ready_svc)?;
     Ok(Ports {
         _node: node,
         samples,
@@ -244,19 +239,22 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
                     full_rx, empty_tx, shared, &instance, axes, budget_ns, start_ns,
                 )
             })
-            .map_err(|e| ServerError::Options(format!("cannot start the reporter thread: {e}")))?
+            .map_err(|source| ServerError::Io {
+                what: "cannot start the reporter thread".into(),
+                source,
+            })?
     };
 
     let ports = open_ports(&names, axes)?;
     let waitset = WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
-        .map_err(|e| ipc_err("cannot create the WaitSet", e))?;
+        .map_err(|e| ipc_err("create WaitSet", "the server's WaitSet", e))?;
     let _guard = if opts.wait == WaitStrategy::Event {
         Some(
             waitset
                 .attach_notification(&ports.samples_ready)
-                .map_err(|e| ipc_err("cannot attach samples-ready to the WaitSet", e))?,
+                .map_err(|e| ipc_err("attach to WaitSet", &names.samples_ready, e))?,
         )
     } else {
         None
@@ -478,7 +476,7 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
     drop(ports);
     let (total, log) = reporter
         .join()
-        .map_err(|_| ServerError::Options("the reporter thread panicked".into()))?;
+        .map_err(|_| ServerError::ReporterPanicked)?;
     let c = processor.counters();
     let duration_s = (t_end - t0) as f64 / 1e9;
     let summary = RunSummary {
@@ -607,104 +605,3 @@ impl<'a> EstimateSender<'a> {
     }
 }
 
-fn store_counters(shared: &Shared, p: &FrameProcessor, published: u64) {
-    let c = p.counters();
-    shared.frames.store(c.frames, Ordering::Relaxed);
-    shared.published.store(published, Ordering::Relaxed);
-    shared.lost.store(c.lost, Ordering::Relaxed);
-    // The wire's `duplicates` counts duplicate and late (out-of-order) frames.
-    shared
-        .duplicates
-        .store(c.duplicates + c.reordered, Ordering::Relaxed);
-    shared.rejected.store(c.rejected, Ordering::Relaxed);
-    shared.restarts.store(c.restarts, Ordering::Relaxed);
-    shared.count_jumps.store(c.count_jumps, Ordering::Relaxed);
-    shared
-        .invalid_inputs
-        .store(c.invalid_inputs, Ordering::Relaxed);
-    shared.stale_events.store(c.stale_events, Ordering::Relaxed);
-}
-
-/// The reporter: merges intervals, writes the interval log, publishes `LoopStats`.
-fn reporter_thread(
-    rx: Receiver<ToReporter>,
-    empties: SyncSender<Box<LatencySet>>,
-    shared: Arc<Shared>,
-    instance: &str,
-    axes: usize,
-    budget_ns: u64,
-    start_ns: u64,
-) -> (LatencySet, IntervalLog) {
-    let mut total = LatencySet::new(start_ns);
-    let mut log = IntervalLog::new(start_ns);
-    let stats_node = node("encoder-estimator-reporter");
-    let stats_pub = stats_node
-        .as_ref()
-        .map_err(|e| ServerError::Ipc(e.to_string()))
-        .and_then(|node| {
-            let names =
-                ServiceNames::new(instance).map_err(|e| ServerError::Options(e.to_string()))?;
-            let svc =
-                qos::stats_service(node, &names).map_err(|e| ServerError::Ipc(e.to_string()))?;
-            qos::stats_publisher(&svc).map_err(|e| ServerError::Ipc(e.to_string()))
-        });
-    if let Err(e) = &stats_pub {
-        eprintln!("warning: no stats service: {e}");
-    }
-    loop {
-        // Poll rather than block: the loop's try_send then never has a waiter to wake.
-        let msg = match rx.try_recv() {
-            Ok(m) => m,
-            Err(TryRecvError::Empty) => {
-                std::thread::sleep(Duration::from_millis(20));
-                continue;
-            }
-            Err(TryRecvError::Disconnected) => break,
-        };
-        let (set, end_ns, done) = match msg {
-            ToReporter::Interval(s, t) => (s, t, false),
-            ToReporter::Done(s, t) => (s, t, true),
-        };
-        total.add(&set);
-        if !set.e2e.is_empty() || !done {
-            let _ = log.append(&set, end_ns);
-        }
-        if let Ok(p) = &stats_pub {
-            let e2e = Percentiles::of(&set.e2e);
-            let compute = Percentiles::of(&set.compute);
-            let stats = LoopStats {
-                abi_version: ABI_VERSION,
-                axis_count: axes as u32,
-                budget_ns,
-                uptime_ns: end_ns.saturating_sub(start_ns),
-                frames: shared.frames.load(Ordering::Relaxed),
-                published: shared.published.load(Ordering::Relaxed),
-                misses: total.misses,
-                lost: shared.lost.load(Ordering::Relaxed),
-                duplicates: shared.duplicates.load(Ordering::Relaxed),
-                rejected: shared.rejected.load(Ordering::Relaxed),
-                restarts: shared.restarts.load(Ordering::Relaxed),
-                count_jumps: shared.count_jumps.load(Ordering::Relaxed),
-                invalid_inputs: shared.invalid_inputs.load(Ordering::Relaxed),
-                stale_events: shared.stale_events.load(Ordering::Relaxed),
-                interval_frames: set.e2e.len(),
-                e2e_p50_ns: e2e.p50,
-                e2e_p99_ns: e2e.p99,
-                e2e_p999_ns: e2e.p999,
-                e2e_max_ns: e2e.max,
-                compute_p50_ns: compute.p50,
-                compute_p99_ns: compute.p99,
-                compute_p999_ns: compute.p999,
-                compute_max_ns: compute.max,
-            };
-            let _ = p.send_copy(stats);
-        }
-        if done {
-            break;
-        }
-        let mut set = set;
-        set.reset(end_ns);
-        let _ = empties.try_send(set);
-    }
-    (total, log)
-}

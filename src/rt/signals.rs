@@ -1,6 +1,9 @@
 //! SIGINT/SIGTERM → a flag the loops poll. iceoryx2's own handling is
-//! disabled on every node and WaitSet of this crate, so that spin and hybrid
-//! loops (which never block in iceoryx2) stop the same way as event loops.
+//! disabled on every node and WaitSet of the server and the bench's children
+//! ([`qos::create_server_node`](crate::ipc::qos::create_server_node)), so that
+//! spin and hybrid loops (which never block in iceoryx2) stop the same way as
+//! event loops. Client nodes keep iceoryx2's handling (their waits end with
+//! `ClientError::Interrupted`).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -33,7 +36,3 @@ pub fn termination_requested() -> bool {
     TERMINATE.load(Ordering::Relaxed)
 }
 
-/// Ask the loops to stop, as a signal would.
-pub fn request_termination() {
-    TERMINATE.store(true, Ordering::Relaxed);
-}

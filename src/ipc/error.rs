@@ -1,0 +1,254 @@
+//! Errors of the IPC layer: [`ClientError`], and how iceoryx2's open, create
+//! and port failures map to it. Used by [`qos`](super::qos) and
+//! [`client`](super::client); imports neither.
+
+use core::fmt;
+
+use iceoryx2::prelude::{LogLevel, set_log_level_from_env_or};
+use iceoryx2::service::builder::event::{EventCreateError, EventOpenError, EventOpenOrCreateError};
+use iceoryx2::service::builder::publish_subscribe::{
+    PublishSubscribeCreateError, PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
+};
+
+use super::services::InstanceNameError;
+
+/// Why a client call failed. Every message says what to do about it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum ClientError {
+    /// The instance name is not a valid service-name component.
+    InvalidInstance(InstanceNameError),
+    /// No server published on the instance within the time asked for
+    /// ([`EstimateStream::wait_for_server`](super::client::EstimateStream::wait_for_server)).
+    ServerNotRunning {
+        /// The instance that was waited for.
+        instance: String,
+    },
+    /// A frame carried another [`ABI_VERSION`](super::abi::ABI_VERSION) than this client's.
+    AbiVersionMismatch {
+        /// Service the frame came from.
+        service: String,
+        /// Version in the frame.
+        server: u32,
+        /// This client's [`ABI_VERSION`](super::abi::ABI_VERSION).
+        client: u32,
+    },
+    /// The server publishes a different number of axes than this client expects
+    /// ([`EstimateStream::expect_axes`](super::client::EstimateStream::expect_axes)).
+    AxisCountMismatch {
+        /// Axes in the server's frame.
+        server: usize,
+        /// Axes this client expects.
+        client: usize,
+    },
+    /// [`SampleSource::publish_slice`](super::client::SampleSource::publish_slice) got a slice of another length than the source's axes.
+    WrongSliceLength {
+        /// Axes the source was created with.
+        expected: usize,
+        /// Length of the slice given.
+        actual: usize,
+    },
+    /// A received frame is inconsistent (its header claims more axes than its slice holds).
+    MalformedFrame {
+        /// Service the frame came from.
+        service: String,
+        /// What is wrong.
+        detail: String,
+    },
+    /// The service exists with another payload or header layout (type name, size,
+    /// alignment): another process created it from an older or foreign ABI.
+    IncompatibleTypes {
+        /// The service name.
+        service: String,
+    },
+    /// The service exists with smaller limits or another overflow behaviour than
+    /// the contract of [`qos`](super::qos) (another process created it with other QoS).
+    IncompatibleQos {
+        /// The service name.
+        service: String,
+        /// iceoryx2's reason.
+        detail: String,
+    },
+    /// The service belongs to another user (iceoryx2 services are owner-only).
+    PermissionDenied {
+        /// The service name.
+        service: String,
+    },
+    /// A wait was interrupted by a signal (SIGINT, SIGTERM).
+    Interrupted,
+    /// Any other iceoryx2 failure.
+    Iceoryx {
+        /// What was attempted.
+        operation: &'static str,
+        /// The service (or node) concerned.
+        service: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+}
+
+impl fmt::Display for ClientError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::InvalidInstance(e) => write!(f, "{e}"),
+            Self::ServerNotRunning { instance } => write!(
+                f,
+                "server not running on instance {instance} (start `encoder-estimator serve --instance {instance}`)"
+            ),
+            Self::AbiVersionMismatch {
+                service,
+                server,
+                client,
+            } => write!(
+                f,
+                "ABI version mismatch on {service}: server speaks v{server}, this client v{client} (rebuild the client against the server's encoder-estimator version)"
+            ),
+            Self::AxisCountMismatch { server, client } => write!(
+                f,
+                "axis count mismatch: server serves {server} axes, frame has {client} (start the server with `--axes {client}` or adapt the client)"
+            ),
+            Self::WrongSliceLength { expected, actual } => write!(
+                f,
+                "publish_slice got {actual} samples but this source publishes {expected} axes"
+            ),
+            Self::MalformedFrame { service, detail } => {
+                write!(f, "malformed frame on {service}: {detail}")
+            }
+            Self::IncompatibleTypes { service } => write!(
+                f,
+                "incompatible types on service {service}: another process created it with a different layout (type names/sizes); stop the processes of the other ABI version or use another --instance"
+            ),
+            Self::IncompatibleQos { service, detail } => write!(
+                f,
+                "incompatible QoS on service {service}: another process created it with other limits ({detail}); open every service with encoder_estimator::ipc::qos"
+            ),
+            Self::PermissionDenied { service } => write!(
+                f,
+                "permission denied on service {service}: it belongs to another user (run client and server as the same user)"
+            ),
+            Self::Interrupted => write!(f, "interrupted by a signal"),
+            Self::Iceoryx {
+                operation,
+                service,
+                detail,
+            } => write!(f, "iceoryx2 {operation} failed on {service}: {detail}"),
+        }
+    }
+}
+
+impl std::error::Error for ClientError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            Self::InvalidInstance(e) => Some(e),
+            _ => None,
+        }
+    }
+}
+
+impl From<InstanceNameError> for ClientError {
+    fn from(e: InstanceNameError) -> Self {
+        Self::InvalidInstance(e)
+    }
+}
+
+/// What an iceoryx2 open-or-create failure means for a client.
+#[derive(Debug)]
+enum OpenFailure {
+    Types,
+    Qos,
+    Permissions,
+    Other,
+}
+
+/// iceoryx2 open-or-create errors this crate maps to [`ClientError`].
+pub(crate) trait OpenOrCreateError: fmt::Debug {
+    /// Classifies the failure.
+    #[allow(private_interfaces)]
+    fn classify(&self) -> OpenFailure;
+}
+
+impl OpenOrCreateError for PublishSubscribeOpenOrCreateError {
+    #[allow(private_interfaces)]
+    fn classify(&self) -> OpenFailure {
+        use PublishSubscribeOpenError as O;
+        match self {
+            Self::PublishSubscribeOpenError(
+                O::IncompatibleTypes | O::IncompatibleMessagingPattern,
+            ) => OpenFailure::Types,
+            Self::PublishSubscribeOpenError(
+                O::DoesNotSupportRequestedMinBufferSize
+                | O::DoesNotSupportRequestedMinHistorySize
+                | O::DoesNotSupportRequestedMinSubscriberBorrowedSamples
+                | O::DoesNotSupportRequestedAmountOfPublishers
+                | O::DoesNotSupportRequestedAmountOfSubscribers
+                | O::DoesNotSupportRequestedAmountOfNodes
+                | O::IncompatibleOverflowBehavior
+                | O::ExceedsMaxNumberOfNodes,
+            ) => OpenFailure::Qos,
+            Self::PublishSubscribeOpenError(O::InsufficientPermissions)
+            | Self::PublishSubscribeCreateError(
+                PublishSubscribeCreateError::InsufficientPermissions,
+            ) => OpenFailure::Permissions,
+            _ => OpenFailure::Other,
+        }
+    }
+}
+
+impl OpenOrCreateError for EventOpenOrCreateError {
+    #[allow(private_interfaces)]
+    fn classify(&self) -> OpenFailure {
+        use EventOpenError as O;
+        match self {
+            Self::EventOpenError(O::IncompatibleMessagingPattern) => OpenFailure::Types,
+            Self::EventOpenError(
+                O::DoesNotSupportRequestedAmountOfNotifiers
+                | O::DoesNotSupportRequestedAmountOfListeners
+                | O::DoesNotSupportRequestedMaxEventId
+                | O::DoesNotSupportRequestedAmountOfNodes
+                | O::ExceedsMaxNumberOfNodes
+                | O::IncompatibleDeadline
+                | O::IncompatibleNotifierCreatedEvent
+                | O::IncompatibleNotifierDroppedEvent
+                | O::IncompatibleNotifierDeadEvent,
+            ) => OpenFailure::Qos,
+            Self::EventOpenError(O::InsufficientPermissions)
+            | Self::EventCreateError(EventCreateError::InsufficientPermissions) => {
+                OpenFailure::Permissions
+            }
+            _ => OpenFailure::Other,
+        }
+    }
+}
+
+/// Maps an iceoryx2 open-or-create failure on `service` to a [`ClientError`].
+pub(crate) fn map_open_error(service: &str, e: impl OpenOrCreateError) -> ClientError {
+    let service = service.to_owned();
+    match e.classify() {
+        OpenFailure::Types => ClientError::IncompatibleTypes { service },
+        OpenFailure::Qos => ClientError::IncompatibleQos {
+            service,
+            detail: format!("{e:?}"),
+        },
+        OpenFailure::Permissions => ClientError::PermissionDenied { service },
+        OpenFailure::Other => ClientError::Iceoryx {
+            operation: "open_or_create",
+            service,
+            detail: format!("{e:?}"),
+        },
+    }
+}
+
+pub(crate) fn iceoryx(operation: &'static str, service: &str, e: impl fmt::Debug) -> ClientError {
+    ClientError::Iceoryx {
+        operation,
+        service: service.to_owned(),
+        detail: format!("{e:?}"),
+    }
+}
+
+/// Sets iceoryx2's log level from `IOX2_LOG_LEVEL`, or to `Error` when unset
+/// (silences the "No config file was loaded" warning). Every constructor here calls it.
+pub fn quiet_iceoryx2_logs() {
+    set_log_level_from_env_or(LogLevel::Error);
+}
+
