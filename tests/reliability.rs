@@ -4,7 +4,7 @@
 //! binary (or this test binary as a helper), on its own unique instance,
 //! killed by PID on every path ([`ChildGuard`]); shared memory is cleaned by
 //! [`InstanceCleanup`]. No test asserts a maximum time: [`PATIENCE`] only
-//! stops a hung test. See the README's "Failure behaviour".
+//! stops a hung test. See the docs/failure-behaviour.md.
 
 use std::f64::consts::TAU;
 use std::path::{Path, PathBuf};

@@ -43,7 +43,7 @@
 //! ω·2π/(cpr·T) rad/s and α·2π/(cpr·T²) rad/s²; position is the unwrapped
 //! count·2π/cpr.
 
-use super::spec::{SdkfParams, SdkfQ};
+use crate::params::{SdkfParams, SdkfQ};
 use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper, baseline::estimate};
 
 /// Most periods the PLL is advanced in one step after lost frames (the PLL

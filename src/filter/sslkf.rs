@@ -45,7 +45,8 @@
 //! error r·(M − 2^(32+k)/cpr)/2^k < cpr/2^k ≤ 1/cpr is below the distance of
 //! r·2^32/cpr to the next integer). Nothing is accumulated in floating point.
 
-use super::{AxisConfig, AxisEstimate, BatchEstimator, spec::SslkfParams};
+use super::{AxisConfig, AxisEstimate, BatchEstimator};
+use crate::params::SslkfParams;
 use crate::design::{DesignError, SslkfDesign};
 use crate::ipc::abi::axis_status;
 use core::f64::consts::TAU;

@@ -4,7 +4,8 @@
 //! State per axis, structure-of-arrays: θ̂ (rad, unwrapped), ω̂ (rad/s),
 //! ε̂ (rad/s²). The measurement is the unwrapped count · 2π/cpr.
 
-use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper, spec::SslkfParams};
+use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper};
+use crate::params::SslkfParams;
 use crate::design::{DesignError, SslkfDesign};
 use crate::filter::sslkf::MAX_GAP_PERIODS;
 use core::f64::consts::TAU;

@@ -6,7 +6,7 @@
 //! iceoryx2 treats the QoS passed when opening an existing service as
 //! minimums: a process asking for more than the creator granted is refused
 //! (`DoesNotSupportRequestedAmountOfPublishers`, ...). Changing a number here
-//! is therefore a contract change: change it in the README's "Wire format", in
+//! is therefore a contract change: change it in docs/wire-format.md, in
 //! `include/encoder_estimator.h` and in `examples/python/` too.
 //!
 //! Who creates what: the server open_or_creates all five services (so it can

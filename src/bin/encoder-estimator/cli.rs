@@ -88,7 +88,7 @@ pub struct ServeArgs {
     /// Number of axes of the paper's drive (8192 counts/rev, T = 150 µs, sslkf) when no --config is given.
     #[arg(long, default_value_t = 8)]
     pub axes: usize,
-    /// Per-axis configuration (TOML); see the README's "Configuration".
+    /// Per-axis configuration (TOML); see docs/server.md.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Filter spec for every axis when no --config is given (e.g. `sslkf:p0=800`).
@@ -112,7 +112,7 @@ pub struct ServeArgs {
     #[arg(long)]
     pub budget_us: Option<f64>,
     /// Hybrid: wake this many µs before the expected frame, then poll (more:
-    /// lower p99 latency, more CPU; see the README's "Performance").
+    /// lower p99 latency, more CPU; see docs/performance.md).
     #[arg(long, default_value_t = 50.0)]
     pub margin_us: f64,
     /// Periods without input before every axis is flagged STALE.
