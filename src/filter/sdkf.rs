@@ -43,8 +43,8 @@
 //! ω·2π/(cpr·T) rad/s and α·2π/(cpr·T²) rad/s²; position is the unwrapped
 //! count·2π/cpr.
 
-use crate::params::{SdkfParams, SdkfQ};
 use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper, baseline::estimate};
+use crate::params::{SdkfParams, SdkfQ};
 
 /// Most periods the PLL is advanced in one step after lost frames (the PLL
 /// runs once per period; a longer gap is treated as this many).

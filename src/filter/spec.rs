@@ -326,9 +326,10 @@ impl FilterSpec {
             FilterKind::Sslkf(p) | FilterKind::SslkfF64(p) => SslkfDesign::new(p, axis)
                 .map(|_| ())
                 .map_err(SpecError::Design),
-            FilterKind::Sdkf(_) | FilterKind::MMethod | FilterKind::Iir { .. } | FilterKind::Pll { .. } => {
-                Ok(())
-            }
+            FilterKind::Sdkf(_)
+            | FilterKind::MMethod
+            | FilterKind::Iir { .. }
+            | FilterKind::Pll { .. } => Ok(()),
         }
     }
 }

@@ -46,9 +46,9 @@
 //! r·2^32/cpr to the next integer). Nothing is accumulated in floating point.
 
 use super::{AxisConfig, AxisEstimate, BatchEstimator};
-use crate::params::SslkfParams;
 use crate::design::{DesignError, SslkfDesign};
 use crate::ipc::abi::axis_status;
+use crate::params::SslkfParams;
 use core::f64::consts::TAU;
 
 /// Most periods predicted through a gap; beyond it the axes are re-initialised.

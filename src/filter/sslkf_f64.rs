@@ -5,9 +5,9 @@
 //! ε̂ (rad/s²). The measurement is the unwrapped count · 2π/cpr.
 
 use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper};
-use crate::params::SslkfParams;
 use crate::design::{DesignError, SslkfDesign};
 use crate::filter::sslkf::MAX_GAP_PERIODS;
+use crate::params::SslkfParams;
 use core::f64::consts::TAU;
 
 /// The f64 SSLKF for a bank of identical axes.

@@ -37,8 +37,8 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 
 use super::abi::{ABI_VERSION, AxisEstimate, AxisSample, EstimateHeader, LoopStats, sample_flags};
-use super::qos::{self, EstimatesService, EstimatesSubscriber, SamplesPublisher, SamplesService};
 use super::error::iceoryx;
+use super::qos::{self, EstimatesService, EstimatesSubscriber, SamplesPublisher, SamplesService};
 use super::services::ServiceNames;
 
 pub use super::error::{ClientError, quiet_iceoryx2_logs};

@@ -251,4 +251,3 @@ pub(crate) fn iceoryx(operation: &'static str, service: &str, e: impl fmt::Debug
 pub fn quiet_iceoryx2_logs() {
     set_log_level_from_env_or(LogLevel::Error);
 }
-

@@ -133,11 +133,10 @@ struct InstanceLock {
 impl InstanceLock {
     fn acquire(instance: &str) -> Result<Self, ServerError> {
         let dir = std::env::temp_dir().join("encoder-estimator");
-        std::fs::create_dir_all(&dir)
-            .map_err(|source| ServerError::Io {
-                what: format!("cannot create {}", dir.display()),
-                source,
-            })?;
+        std::fs::create_dir_all(&dir).map_err(|source| ServerError::Io {
+            what: format!("cannot create {}", dir.display()),
+            source,
+        })?;
         let path = dir.join(format!("{instance}.lock"));
         let file = std::fs::OpenOptions::new()
             .create(true)
@@ -474,9 +473,7 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
     drop(_guard);
     drop(waitset);
     drop(ports);
-    let (total, log) = reporter
-        .join()
-        .map_err(|_| ServerError::ReporterPanicked)?;
+    let (total, log) = reporter.join().map_err(|_| ServerError::ReporterPanicked)?;
     let c = processor.counters();
     let duration_s = (t_end - t0) as f64 / 1e9;
     let summary = RunSummary {
@@ -604,4 +601,3 @@ impl<'a> EstimateSender<'a> {
         Ok(publish_ns)
     }
 }
-

@@ -35,4 +35,3 @@ pub fn install_termination_handler() -> &'static AtomicBool {
 pub fn termination_requested() -> bool {
     TERMINATE.load(Ordering::Relaxed)
 }
-
