@@ -47,6 +47,12 @@ pub struct LatencySet {
     pub compute: Histogram<u64>,
     /// receive − sample time: how late the loop had the frame in hand.
     pub wakeup: Histogram<u64>,
+    /// Where compute goes, part 1: receive → checked (ABI, sequence and input checks, de-interleave).
+    pub check: Histogram<u64>,
+    /// Part 2: checked → stepped (the filter banks).
+    pub filter: Histogram<u64>,
+    /// Part 3: stepped → sent (estimates written into shared memory, header, send, notify).
+    pub publish: Histogram<u64>,
     /// Frames whose e2e exceeded the budget.
     pub misses: u64,
     /// Values clamped to the histogram range.
@@ -62,6 +68,9 @@ impl LatencySet {
             e2e: new_histogram(),
             compute: new_histogram(),
             wakeup: new_histogram(),
+            check: new_histogram(),
+            filter: new_histogram(),
+            publish: new_histogram(),
             misses: 0,
             clamped: 0,
             start_ns,
@@ -78,11 +87,23 @@ impl LatencySet {
         self.misses += u64::from(e2e > budget_ns);
     }
 
+    /// Record where one frame's compute time went (see [`check`](Self::check)). No allocation.
+    #[inline]
+    pub fn record_breakdown(&mut self, check: u64, filter: u64, publish: u64) {
+        let ok = record_clamped(&mut self.check, check)
+            & record_clamped(&mut self.filter, filter)
+            & record_clamped(&mut self.publish, publish);
+        self.clamped += u64::from(!ok);
+    }
+
     /// Empty it for reuse (no allocation).
     pub fn reset(&mut self, start_ns: u64) {
         self.e2e.reset();
         self.compute.reset();
         self.wakeup.reset();
+        self.check.reset();
+        self.filter.reset();
+        self.publish.reset();
         self.misses = 0;
         self.clamped = 0;
         self.start_ns = start_ns;
@@ -94,6 +115,9 @@ impl LatencySet {
         let _ = self.e2e.add(&other.e2e);
         let _ = self.compute.add(&other.compute);
         let _ = self.wakeup.add(&other.wakeup);
+        let _ = self.check.add(&other.check);
+        let _ = self.filter.add(&other.filter);
+        let _ = self.publish.add(&other.publish);
         self.misses += other.misses;
         self.clamped += other.clamped;
     }
@@ -290,6 +314,15 @@ pub struct RunSummary {
     pub compute_ns: Percentiles,
     /// receive − sample time.
     pub wakeup_ns: Percentiles,
+    /// `compute_ns`, part 1: receive → checked (frame and input checks).
+    #[serde(default)]
+    pub check_ns: Percentiles,
+    /// `compute_ns`, part 2: checked → stepped (the filter banks).
+    #[serde(default)]
+    pub filter_ns: Percentiles,
+    /// `compute_ns`, part 3: stepped → sent (estimates into shared memory, send, notify).
+    #[serde(default)]
+    pub publish_ns: Percentiles,
 }
 
 /// Write `.hgrm` files, the interval log and `summary.json` into `dir`.

@@ -56,6 +56,17 @@ pub enum Outcome {
     Rejected(Rejection),
 }
 
+/// A frame that passed [`FrameProcessor::check`], to be given to
+/// [`FrameProcessor::step`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[must_use]
+pub struct Checked {
+    flags: u32,
+    periods: u32,
+    /// Some axis is flagged REINIT.
+    reinit: bool,
+}
+
 /// Running totals of what the processor saw (the stats service carries them).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct FrameCounters {
@@ -232,8 +243,30 @@ impl FrameProcessor {
         self.stale
     }
 
-    /// Process one received frame.
+    /// Process one received frame: [`check`](Self::check), [`step`](Self::step)
+    /// and write the estimates into [`estimates`](Self::estimates). (The
+    /// server does the three apart, writing straight into shared memory.)
     pub fn process(&mut self, header: &SampleHeader, samples: &[AxisSample]) -> Outcome {
+        match self.check(header, samples) {
+            Ok(checked) => {
+                let outcome = self.step(checked);
+                let mut out = core::mem::take(&mut self.estimates);
+                self.write_estimates(&mut out);
+                self.estimates = out;
+                outcome
+            }
+            Err(outcome) => outcome,
+        }
+    }
+
+    /// The checks of one frame, in wire order, and its inputs de-interleaved
+    /// and sanitised: `Ok` when the frame is to be stepped, `Err` with the
+    /// outcome when there is nothing to step (duplicate, late, rejected).
+    pub fn check(
+        &mut self,
+        header: &SampleHeader,
+        samples: &[AxisSample],
+    ) -> Result<Checked, Outcome> {
         let n = self.axes();
         let rejection = if header.abi_version != ABI_VERSION {
             Some(Rejection::AbiVersion(header.abi_version))
@@ -246,7 +279,7 @@ impl FrameProcessor {
         };
         if let Some(r) = rejection {
             self.counters.rejected += 1;
-            return Outcome::Rejected(r);
+            return Err(Outcome::Rejected(r));
         }
 
         let mut flags = 0;
@@ -256,7 +289,7 @@ impl FrameProcessor {
             None => true,
             Some(last) if header.sequence == last && !reset && !self.new_source => {
                 self.counters.duplicates += 1;
-                return Outcome::Duplicate;
+                return Err(Outcome::Duplicate);
             }
             Some(last)
                 if header.sequence < last
@@ -265,7 +298,7 @@ impl FrameProcessor {
                     && !self.new_source =>
             {
                 self.counters.reordered += 1;
-                return Outcome::Late;
+                return Err(Outcome::Late);
             }
             Some(last) => {
                 let mut missing = 0;
@@ -331,13 +364,27 @@ impl FrameProcessor {
         }
         self.counters.invalid_inputs += invalid;
         self.counters.count_jumps += jumps;
+        Ok(Checked {
+            flags,
+            periods,
+            reinit: reinit_all || jumps > 0,
+        })
+    }
 
+    /// Step every bank by the checked frame's periods (re-initialising the
+    /// axes flagged REINIT first).
+    pub fn step(&mut self, checked: Checked) -> Outcome {
+        let Checked {
+            flags,
+            periods,
+            reinit,
+        } = checked;
         for bank in &mut self.banks {
             match bank.axes {
                 // Axes start..end in order: the bank works on the frame's own arrays.
                 BankAxes::Range(start, end) => {
                     let counts = &self.counts[start..end];
-                    if reinit_all || jumps > 0 {
+                    if reinit {
                         let status = &self.status[start..end];
                         for (slot, (&c, &st)) in counts.iter().zip(status).enumerate() {
                             if st & axis_status::REINIT != 0 {
@@ -346,13 +393,8 @@ impl FrameProcessor {
                         }
                     }
                     bank.filter.step(counts, &self.accel[start..end], periods);
-                    let out = &mut self.estimates[start..end];
-                    bank.filter.write(out);
-                    for (e, &st) in out.iter_mut().zip(&self.status[start..end]) {
-                        e.status |= st;
-                    }
                 }
-                // Scattered axes: gather, step, scatter.
+                // Scattered axes: gather, then step.
                 BankAxes::List(ref axes) => {
                     for (slot, &axis) in axes.iter().enumerate() {
                         let c = self.counts[axis];
@@ -363,16 +405,40 @@ impl FrameProcessor {
                         bank.accel[slot] = self.accel[axis];
                     }
                     bank.filter.step(&bank.counts, &bank.accel, periods);
-                    bank.filter.write(&mut bank.out);
-                    for (slot, &axis) in axes.iter().enumerate() {
-                        let mut e = bank.out[slot];
-                        e.status |= self.status[axis];
-                        self.estimates[axis] = e;
-                    }
                 }
             }
         }
         Outcome::Updated { flags }
+    }
+
+    /// Write every axis's current estimate, with the status bits of the last
+    /// frame (and STALE while stale), into `out` (one element per axis, wire
+    /// order): the frame's answer, or the held estimates.
+    pub fn write_estimates(&mut self, out: &mut [AxisEstimate]) {
+        for bank in &mut self.banks {
+            match bank.axes {
+                BankAxes::Range(start, end) => {
+                    let Some(out) = out.get_mut(start..end) else {
+                        continue;
+                    };
+                    bank.filter.write(out);
+                    for (e, &st) in out.iter_mut().zip(&self.status[start..end]) {
+                        e.status |= st;
+                    }
+                }
+                // Scattered axes: write, then scatter.
+                BankAxes::List(ref axes) => {
+                    bank.filter.write(&mut bank.out);
+                    for (slot, &axis) in axes.iter().enumerate() {
+                        if let Some(o) = out.get_mut(axis) {
+                            let mut e = bank.out[slot];
+                            e.status |= self.status[axis];
+                            *o = e;
+                        }
+                    }
+                }
+            }
+        }
     }
 
     /// Frames now come from a different source (publisher): its first frame
@@ -388,6 +454,9 @@ impl FrameProcessor {
     pub fn mark_stale(&mut self) -> bool {
         for e in &mut self.estimates {
             e.status |= axis_status::STALE;
+        }
+        for s in &mut self.status {
+            *s |= axis_status::STALE;
         }
         if self.stale {
             false

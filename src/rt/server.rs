@@ -13,24 +13,21 @@
 //! bounded channels that the loop only ever `try_send`s / `try_recv`s.
 
 use crate::config::ServerConfig;
-use crate::ipc::abi::{
-    ABI_VERSION, AxisEstimate, AxisSample, EstimateHeader, SampleHeader, frame_flags,
-};
+use crate::ipc::abi::{ABI_VERSION, SampleHeader, frame_flags};
 use crate::ipc::error::ClientError;
-use crate::ipc::qos;
 use crate::ipc::services::ServiceNames;
-use crate::metrics::{LatencySet, Percentiles, RunSummary};
+use crate::metrics::{IntervalLog, LatencySet, Percentiles, RunSummary};
 use crate::rt::frame::{FrameProcessor, Outcome};
+use crate::rt::ports::{EstimateSender, PublishError, SampleFrame, ServerPorts};
 use crate::rt::reporter::{Shared, ToReporter, reporter_thread, store_counters};
+use crate::rt::sched::RtSetup;
 use crate::rt::wait::Waiter;
 use crate::rt::{alloc, clock, sched, signals};
-use iceoryx2::port::listener::Listener;
-use iceoryx2::port::notifier::Notifier;
-use iceoryx2::prelude::*;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::Ordering;
-use std::sync::mpsc::TryRecvError;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, TryRecvError, TrySendError};
+use std::thread::JoinHandle;
 use std::time::Duration;
 
 pub use crate::rt::wait::WaitStrategy;
@@ -117,12 +114,6 @@ impl From<ClientError> for ServerError {
     }
 }
 
-type Ipc = ipc::Service;
-
-fn ipc_err(operation: &'static str, service: &str, e: impl core::fmt::Debug) -> ServerError {
-    ServerError::Ipc(crate::ipc::error::iceoryx(operation, service, e))
-}
-
 /// An advisory lock: one server per instance. Released by the kernel when the process dies.
 #[derive(Debug)]
 struct InstanceLock {
@@ -163,33 +154,6 @@ impl Drop for InstanceLock {
     }
 }
 
-struct Ports {
-    _node: Node<Ipc>,
-    samples: qos::SamplesSubscriber,
-    estimates: qos::EstimatesPublisher,
-    estimates_ready: Notifier<Ipc>,
-    samples_ready: Listener<Ipc>,
-}
-
-fn open_ports(names: &ServiceNames, axes: usize) -> Result<Ports, ServerError> {
-    let node = qos::create_server_node("server")?;
-    let samples_svc = qos::samples_service(&node, names)?;
-    let estimates_svc = qos::estimates_service(&node, names)?;
-    let samples_ready_svc = qos::samples_ready_service(&node, names)?;
-    let estimates_ready_svc = qos::estimates_ready_service(&node, names)?;
-    let samples = qos::samples_subscriber(&samples_svc)?;
-    let estimates = qos::estimates_publisher(&estimates_svc, axes)?;
-    let estimates_ready = qos::notifier(&estimates_ready_svc)?;
-    let samples_ready = qos::listener(&samples_ready_svc)?;
-    Ok(Ports {
-        _node: node,
-        samples,
-        estimates,
-        estimates_ready,
-        samples_ready,
-    })
-}
-
 /// CPU time of the calling thread, ns.
 fn thread_cpu_ns() -> u64 {
     let mut ts = libc::timespec {
@@ -201,403 +165,437 @@ fn thread_cpu_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
+/// Length of one reporting interval (stats sample, interval-log entry).
+const REPORT_INTERVAL_NS: u64 = 1_000_000_000;
+
 /// Run the server until the frame count, the duration or a signal ends it.
+///
+/// The loop body reads top to bottom: wait → take → check → step → publish →
+/// record (in [`LoopState::on_frame`]); the stale hold and the interval swap
+/// run between frames.
 pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
-    let names =
-        ServiceNames::new(&opts.instance).map_err(|e| ServerError::Options(e.to_string()))?;
-    let _lock = InstanceLock::acquire(&opts.instance)?;
-    iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error);
-    let stop = signals::install_termination_handler();
-    crate::ipc::client::cleanup_dead_nodes();
-
-    let axes = opts.config.axes.len();
-    let period_ns = (opts.config.period_s * 1e9).round() as u64;
-    let mut processor = FrameProcessor::new(&opts.config.axes)
-        .map_err(|(axis, e)| ServerError::Options(format!("axis `{axis}`: {e}")))?;
-
-    // Reporter thread first: threads inherit affinity and policy.
-    let shared = Arc::new(Shared::default());
-    let (full_tx, full_rx) = std::sync::mpsc::sync_channel::<ToReporter>(4);
-    let (empty_tx, empty_rx) = std::sync::mpsc::sync_channel::<Box<LatencySet>>(4);
-    let start_ns = clock::monotonic_ns();
-    for _ in 0..3 {
-        let _ = empty_tx.try_send(Box::new(LatencySet::new(start_ns)));
-    }
-    let reporter_cpu = sched::other_cpu(opts.cpu);
-    let reporter = {
-        let shared = Arc::clone(&shared);
-        let instance = opts.instance.clone();
-        let budget_ns = opts.budget_ns;
-        std::thread::Builder::new()
-            .name("ee-reporter".into())
-            .spawn(move || {
-                if let Some(c) = reporter_cpu {
-                    let _ = sched::pin(c);
-                }
-                reporter_thread(
-                    full_rx, empty_tx, shared, &instance, axes, budget_ns, start_ns,
-                )
-            })
-            .map_err(|source| ServerError::Io {
-                what: "cannot start the reporter thread".into(),
-                source,
-            })?
-    };
-
-    let ports = open_ports(&names, axes)?;
-    let waitset = WaitSetBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<Ipc>()
-        .map_err(|e| ipc_err("create WaitSet", "the server's WaitSet", e))?;
-    let _guard = if opts.wait == WaitStrategy::Event {
-        Some(
-            waitset
-                .attach_notification(&ports.samples_ready)
-                .map_err(|e| ipc_err("attach to WaitSet", &names.samples_ready, e))?,
-        )
-    } else {
-        None
-    };
-
-    let rt = sched::make_realtime(opts.cpu, opts.priority);
-    for w in &rt.warnings {
-        eprintln!("{w}");
-    }
-    if opts.wait == WaitStrategy::Spin && rt.fifo_priority.is_some() {
-        if let Some((runtime, period)) = sched::rt_throttling() {
-            eprintln!(
-                "warning: spin at SCHED_FIFO is throttled by the kernel ({runtime}/{period} µs RT runtime): expect a ~{} ms stall each second; use --wait hybrid or --priority 0",
-                (period - runtime) / 1000
-            );
-        }
-    }
-    eprintln!(
-        "encoder-estimator serve: instance `{}`, {} axes in {} bank(s), period {:.1} µs, budget {:.1} µs, wait {}, cpu {}, {}, mlockall {}, ABI v{ABI_VERSION}",
-        opts.instance,
-        axes,
-        processor.banks(),
-        period_ns as f64 / 1e3,
-        opts.budget_ns as f64 / 1e3,
-        opts.wait.name(),
-        rt.cpu.map_or("unpinned".to_owned(), |c| c.to_string()),
-        rt.policy(),
-        if rt.mlocked { "on" } else { "off" },
-    );
-
+    let (server, mut state) = Server::start(opts)?;
+    let _attached = server.ports.attach(opts.wait)?;
     // Loan the first estimate sample now: faults the publish path in before the first frame.
-    let mut sender = EstimateSender::new(&ports, axes);
-    let counting = alloc::counting_installed();
-    let alloc_before = alloc::armed_allocations();
-    let foreign_before = alloc::foreign_allocations();
-    let cpu_before = thread_cpu_ns();
-    let t0 = clock::monotonic_ns();
-    alloc::arm_current_thread(true);
-
-    let mut active: Box<LatencySet> = match empty_rx.try_recv() {
-        Ok(s) => s,
-        Err(_) => Box::new(LatencySet::new(t0)),
-    };
-    active.reset(t0);
-    let deadline_ns = opts.duration.map(|d| t0 + d.as_nanos() as u64);
-    let stale_after_ns = period_ns.saturating_mul(u64::from(opts.stale_periods.max(1)));
-    let mut next_report = t0 + 1_000_000_000;
-    let mut last_input_ns = t0;
-    let mut next_hold_ns = u64::MAX;
-    let mut published = 0u64;
-    let mut interval_dropped = false;
-    let mut publish_error: Option<String> = None;
-
-    // When the stale hold is next due (u64::MAX before the first frame).
-    let hold_due = |next_hold_ns: u64, last_input_ns: u64, seen: bool| {
-        if !seen {
-            u64::MAX
-        } else if next_hold_ns == u64::MAX {
-            last_input_ns.saturating_add(stale_after_ns)
-        } else {
-            next_hold_ns
-        }
-    };
-    let mut waiter = Waiter::new(opts.wait, period_ns, opts.margin_ns);
-    let mut last_origin = None;
+    let mut sender = EstimateSender::new(&server.ports, server.axes);
+    let stop = server.stop;
+    state.arm();
 
     loop {
-        // ---- wait ----
-        let until = next_report
-            .min(deadline_ns.unwrap_or(u64::MAX))
-            .min(hold_due(
-                next_hold_ns,
-                last_input_ns,
-                processor.last_sequence().is_some(),
-            ));
-        let mut frame = waiter.wait(
-            || take(&ports.samples),
-            |timeout_ns| {
-                // The WaitSet allocates a little per wake-up in iceoryx2 0.10: counted apart.
-                let _ = alloc::foreign(|| {
-                    waitset.wait_and_process_once_with_timeout(
-                        |_| {
-                            let _ = ports.samples_ready.try_wait(|_| {});
-                            CallbackProgression::Continue
-                        },
-                        Duration::from_nanos(timeout_ns),
-                    )
-                });
-            },
+        let until = state.next_duty();
+        let mut frame = state.waiter.wait(
+            || server.ports.take(),
+            |timeout_ns| server.ports.block(timeout_ns),
             until,
             stop,
         );
         if stop.load(Ordering::Relaxed) {
             break;
         }
-
-        // ---- take, step, publish, record: every queued frame, oldest first ----
-        // (the subscriber buffer holds 4; anything older was overwritten and
-        // shows up as a sequence gap, predicted through and counted as lost)
+        // Every queued frame, oldest first (the subscriber buffer holds 4;
+        // anything older was overwritten and shows up as a sequence gap).
         while let Some(sample) = frame.take() {
-            let receive_ns = clock::monotonic_ns();
-            let header = *sample.user_header();
-            // A new publisher is a new source: its sequence starts afresh.
-            let origin = sample.origin();
-            if last_origin.is_some_and(|o| o != origin) {
-                processor.source_changed();
-            }
-            last_origin = Some(origin);
-            let outcome = processor.process(&header, sample.payload());
-            match outcome {
-                Outcome::Updated { flags } => {
-                    last_input_ns = receive_ns;
-                    next_hold_ns = u64::MAX;
-                    waiter.observe(header.sample_time_ns);
-                    match sender.publish(&processor, &header, receive_ns, flags, opts.budget_ns) {
-                        Ok(publish_ns) => {
-                            published += 1;
-                            active.record(
-                                publish_ns.saturating_sub(header.sample_time_ns),
-                                publish_ns - receive_ns,
-                                receive_ns.saturating_sub(header.sample_time_ns),
-                                opts.budget_ns,
-                            );
-                        }
-                        Err(e) => {
-                            if publish_error.is_none() {
-                                publish_error = Some(e);
-                            }
-                        }
-                    }
-                }
-                Outcome::Duplicate | Outcome::Late => {}
-                Outcome::Rejected(_) => {
-                    if sender
-                        .publish(
-                            &processor,
-                            &header,
-                            receive_ns,
-                            frame_flags::REJECTED,
-                            u64::MAX,
-                        )
-                        .is_ok()
-                    {
-                        published += 1;
-                    }
-                }
-            }
+            state.on_frame(&sample, &mut sender);
             // After the answer is out: release the input, loan the next output.
             alloc::foreign(|| drop(sample));
             sender.loan_ahead();
-            frame = take(&ports.samples);
+            frame = server.ports.take();
         }
-
         let now = clock::monotonic_ns();
-        // ---- stale input: hold the estimates, flagged, once a period ----
-        if now
-            >= hold_due(
-                next_hold_ns,
-                last_input_ns,
-                processor.last_sequence().is_some(),
-            )
-        {
-            processor.mark_stale();
-            let header = SampleHeader {
-                sequence: processor.last_sequence().unwrap_or(0),
-                sample_time_ns: now,
-                ..SampleHeader::default()
-            };
-            if sender
-                .publish(&processor, &header, now, frame_flags::STALE, u64::MAX)
-                .is_ok()
-            {
-                published += 1;
-            }
-            next_hold_ns = now + period_ns;
-            sender.loan_ahead();
-        }
-
-        // ---- report: swap the interval's histograms (no allocation, no blocking) ----
-        if now >= next_report {
-            store_counters(&shared, &processor, published);
-            match empty_rx.try_recv() {
-                Ok(mut fresh) => {
-                    fresh.reset(now);
-                    let full = core::mem::replace(&mut active, fresh);
-                    if let Err(
-                        std::sync::mpsc::TrySendError::Full(ToReporter::Interval(back, _))
-                        | std::sync::mpsc::TrySendError::Disconnected(ToReporter::Interval(back, _)),
-                    ) = full_tx.try_send(ToReporter::Interval(full, now))
-                    {
-                        // Reporter is behind: keep accumulating into the old set.
-                        active.add(&back);
-                        interval_dropped = true;
-                    }
-                }
-                Err(TryRecvError::Empty | TryRecvError::Disconnected) => interval_dropped = true,
-            }
-            next_report = now + 1_000_000_000;
-        }
-        // Frames are counted by sequence: processed or lost in a gap.
-        let accounted = processor.counters().frames + processor.counters().lost;
-        if opts.frames.is_some_and(|n| accounted >= n) || deadline_ns.is_some_and(|d| now >= d) {
+        state.hold_if_stale(now, &mut sender);
+        state.swap_interval(now);
+        if state.finished(now) {
             break;
         }
     }
 
-    alloc::arm_current_thread(false);
-    let t_end = clock::monotonic_ns();
-    let cpu_ns = thread_cpu_ns() - cpu_before;
-    let rt_allocations = alloc::armed_allocations() - alloc_before;
-    let ipc_allocations = alloc::foreign_allocations() - foreign_before;
-    store_counters(&shared, &processor, published);
-    let _ = full_tx.send(ToReporter::Done(active, t_end));
-    drop(full_tx);
-    // The loaned-ahead sample goes back before its publisher.
     drop(sender);
-    drop(_guard);
-    drop(waitset);
-    drop(ports);
-    let (total, log) = reporter.join().map_err(|_| ServerError::ReporterPanicked)?;
-    let c = processor.counters();
-    let duration_s = (t_end - t0) as f64 / 1e9;
-    let summary = RunSummary {
-        counters: *c,
-        published,
-        misses: total.misses,
-        budget_ns: opts.budget_ns,
-        period_ns,
-        axes,
-        wait: opts.wait.name().to_owned(),
-        policy: rt.policy(),
-        cpu: rt.cpu,
-        duration_s,
-        cpu_percent: if duration_s > 0.0 {
-            cpu_ns as f64 / 1e7 / duration_s
-        } else {
-            0.0
-        },
-        rt_allocations: if counting { rt_allocations } else { 0 },
-        ipc_allocations: if counting { ipc_allocations } else { 0 },
-        clamped: total.clamped,
-        e2e_ns: Percentiles::of(&total.e2e),
-        compute_ns: Percentiles::of(&total.compute),
-        wakeup_ns: Percentiles::of(&total.wakeup),
-    };
-    if interval_dropped {
-        eprintln!(
-            "warning: the reporter fell behind; some 1 s intervals were merged into the next"
-        );
-    }
-    if let Some(e) = publish_error {
-        eprintln!("warning: publishing failed at least once: {e}");
-    }
-    if !counting {
-        eprintln!(
-            "note: the counting allocator is not installed in this process; rt_allocations was not measured"
-        );
-    }
-    if let Some(dir) = &opts.hist_dir {
-        crate::metrics::export(dir, &total, &log, &summary).map_err(ServerError::Export)?;
-    }
-    Ok(summary)
+    drop(_attached);
+    server.finish(state)
 }
 
-/// The oldest queued sample frame, if any.
-#[inline]
-fn take(
-    sub: &qos::SamplesSubscriber,
-) -> Option<iceoryx2::sample::Sample<Ipc, [AxisSample], SampleHeader>> {
-    // iceoryx2 allocates when publishers connect or leave: count that apart.
-    alloc::foreign(|| sub.receive().ok().flatten())
-}
-
-type EstimateLoan = iceoryx2::sample_mut_uninit::SampleMutUninit<
-    Ipc,
-    [core::mem::MaybeUninit<AxisEstimate>],
-    EstimateHeader,
->;
-
-/// Publishes estimate frames from a sample loaned ahead of time, so that the
-/// loan (iceoryx2 0.10 allocates and takes its pool lock) is off the path
-/// between receiving a frame and publishing its answer.
-struct EstimateSender<'a> {
-    ports: &'a Ports,
+/// What start-up built and the run keeps until its end: the instance lock,
+/// the reporter thread, every port, the real-time set-up.
+struct Server<'o> {
+    opts: &'o ServerOptions,
     axes: usize,
-    next: Option<EstimateLoan>,
-    output_sequence: u64,
+    period_ns: u64,
+    stop: &'static AtomicBool,
+    reporter: JoinHandle<(LatencySet, IntervalLog)>,
+    // Dropped before the lock (field order): nothing of the instance outlives it.
+    ports: ServerPorts,
+    rt: RtSetup,
+    _lock: InstanceLock,
 }
 
-impl<'a> EstimateSender<'a> {
-    fn new(ports: &'a Ports, axes: usize) -> Self {
-        let mut s = Self {
-            ports,
+impl<'o> Server<'o> {
+    /// Start-up, off the real-time path: lock the instance, design every
+    /// filter bank, start the reporter (before pinning: threads inherit
+    /// affinity and policy), open every port, go real-time, print one line.
+    fn start(opts: &'o ServerOptions) -> Result<(Self, LoopState), ServerError> {
+        let names =
+            ServiceNames::new(&opts.instance).map_err(|e| ServerError::Options(e.to_string()))?;
+        let lock = InstanceLock::acquire(&opts.instance)?;
+        crate::ipc::client::quiet_iceoryx2_logs();
+        let stop = signals::install_termination_handler();
+        crate::ipc::client::cleanup_dead_nodes();
+
+        let axes = opts.config.axes.len();
+        let period_ns = (opts.config.period_s * 1e9).round() as u64;
+        let processor = FrameProcessor::new(&opts.config.axes)
+            .map_err(|(axis, e)| ServerError::Options(format!("axis `{axis}`: {e}")))?;
+
+        let shared = Arc::new(Shared::default());
+        let (to_reporter, full_rx) = std::sync::mpsc::sync_channel::<ToReporter>(4);
+        let (empty_tx, empties) = std::sync::mpsc::sync_channel::<Box<LatencySet>>(4);
+        let start_ns = clock::monotonic_ns();
+        for _ in 0..3 {
+            let _ = empty_tx.try_send(Box::new(LatencySet::new(start_ns)));
+        }
+        let reporter_cpu = sched::other_cpu(opts.cpu);
+        let reporter = {
+            let shared = Arc::clone(&shared);
+            let instance = opts.instance.clone();
+            let budget_ns = opts.budget_ns;
+            std::thread::Builder::new()
+                .name("ee-reporter".into())
+                .spawn(move || {
+                    if let Some(c) = reporter_cpu {
+                        let _ = sched::pin(c);
+                    }
+                    reporter_thread(
+                        full_rx, empty_tx, shared, &instance, axes, budget_ns, start_ns,
+                    )
+                })
+                .map_err(|source| ServerError::Io {
+                    what: "cannot start the reporter thread".into(),
+                    source,
+                })?
+        };
+
+        let ports = ServerPorts::open(&names, "server", axes)?;
+        let rt = sched::make_realtime(opts.cpu, opts.priority);
+        for w in &rt.warnings {
+            eprintln!("{w}");
+        }
+        if opts.wait == WaitStrategy::Spin && rt.fifo_priority.is_some() {
+            if let Some((runtime, period)) = sched::rt_throttling() {
+                eprintln!(
+                    "warning: spin at SCHED_FIFO is throttled by the kernel ({runtime}/{period} µs RT runtime): expect a ~{} ms stall each second; use --wait hybrid or --priority 0",
+                    (period - runtime) / 1000
+                );
+            }
+        }
+        eprintln!(
+            "encoder-estimator serve: instance `{}`, {} axes in {} bank(s), period {:.1} µs, budget {:.1} µs, wait {}, cpu {}, {}, mlockall {}, ABI v{ABI_VERSION}",
+            opts.instance,
             axes,
-            next: None,
-            output_sequence: 0,
+            processor.banks(),
+            period_ns as f64 / 1e3,
+            opts.budget_ns as f64 / 1e3,
+            opts.wait.name(),
+            rt.cpu.map_or("unpinned".to_owned(), |c| c.to_string()),
+            rt.policy(),
+            if rt.mlocked { "on" } else { "off" },
+        );
+
+        let state = LoopState {
+            processor,
+            waiter: Waiter::new(opts.wait, period_ns, opts.margin_ns),
+            shared,
+            to_reporter,
+            empties,
+            active: Box::new(LatencySet::new(start_ns)),
+            budget_ns: opts.budget_ns,
+            period_ns,
+            stale_after_ns: period_ns.saturating_mul(u64::from(opts.stale_periods.max(1))),
+            frames_limit: opts.frames,
+            duration: opts.duration,
+            deadline_ns: None,
+            next_report_ns: u64::MAX,
+            last_input_ns: 0,
+            next_hold_ns: u64::MAX,
+            last_origin: None,
+            published: 0,
+            interval_dropped: false,
+            publish_error: None,
+            start: Baseline::default(),
         };
-        s.loan_ahead();
-        s
+        let server = Self {
+            opts,
+            axes,
+            period_ns,
+            stop,
+            reporter,
+            ports,
+            rt,
+            _lock: lock,
+        };
+        Ok((server, state))
     }
 
-    /// Loan the next sample now (between frames).
-    #[inline]
-    fn loan_ahead(&mut self) {
-        if self.next.is_none() {
-            self.next = alloc::foreign(|| self.ports.estimates.loan_slice_uninit(self.axes)).ok();
+    /// Teardown: hand the last interval to the reporter, close the ports, join
+    /// the reporter, assemble the summary and write the histograms.
+    fn finish(self, state: LoopState) -> Result<RunSummary, ServerError> {
+        alloc::arm_current_thread(false);
+        let t_end = clock::monotonic_ns();
+        let start = state.start;
+        let cpu_ns = thread_cpu_ns() - start.cpu_ns;
+        let rt_allocations = alloc::armed_allocations() - start.allocations;
+        let ipc_allocations = alloc::foreign_allocations() - start.foreign_allocations;
+        let counting = alloc::counting_installed();
+        store_counters(&state.shared, &state.processor, state.published);
+        let _ = state
+            .to_reporter
+            .send(ToReporter::Done(state.active, t_end));
+        drop(state.to_reporter);
+        let Self {
+            opts,
+            axes,
+            period_ns,
+            reporter,
+            ports,
+            rt,
+            ..
+        } = self;
+        drop(ports);
+        let (total, log) = reporter.join().map_err(|_| ServerError::ReporterPanicked)?;
+        let duration_s = t_end.saturating_sub(start.t0_ns) as f64 / 1e9;
+        let summary = RunSummary {
+            counters: *state.processor.counters(),
+            published: state.published,
+            misses: total.misses,
+            budget_ns: opts.budget_ns,
+            period_ns,
+            axes,
+            wait: opts.wait.name().to_owned(),
+            policy: rt.policy(),
+            cpu: rt.cpu,
+            duration_s,
+            cpu_percent: if duration_s > 0.0 {
+                cpu_ns as f64 / 1e7 / duration_s
+            } else {
+                0.0
+            },
+            rt_allocations: if counting { rt_allocations } else { 0 },
+            ipc_allocations: if counting { ipc_allocations } else { 0 },
+            clamped: total.clamped,
+            e2e_ns: Percentiles::of(&total.e2e),
+            compute_ns: Percentiles::of(&total.compute),
+            wakeup_ns: Percentiles::of(&total.wakeup),
+            check_ns: Percentiles::of(&total.check),
+            filter_ns: Percentiles::of(&total.filter),
+            publish_ns: Percentiles::of(&total.publish),
+        };
+        if state.interval_dropped {
+            eprintln!(
+                "warning: the reporter fell behind; some 1 s intervals were merged into the next"
+            );
+        }
+        if let Some(e) = state.publish_error {
+            eprintln!("warning: publishing failed at least once: {e}");
+        }
+        if !counting {
+            eprintln!(
+                "note: the counting allocator is not installed in this process; rt_allocations was not measured"
+            );
+        }
+        if let Some(dir) = &opts.hist_dir {
+            crate::metrics::export(dir, &total, &log, &summary).map_err(ServerError::Export)?;
+        }
+        Ok(summary)
+    }
+}
+
+/// Where the run's CPU and allocation counters stood when the loop started.
+#[derive(Debug, Clone, Copy, Default)]
+struct Baseline {
+    t0_ns: u64,
+    cpu_ns: u64,
+    allocations: u64,
+    foreign_allocations: u64,
+}
+
+/// Everything the loop changes, and the steps it is made of.
+struct LoopState {
+    processor: FrameProcessor,
+    waiter: Waiter,
+    shared: Arc<Shared>,
+    to_reporter: SyncSender<ToReporter>,
+    empties: Receiver<Box<LatencySet>>,
+    /// This interval's histograms.
+    active: Box<LatencySet>,
+    budget_ns: u64,
+    period_ns: u64,
+    stale_after_ns: u64,
+    frames_limit: Option<u64>,
+    duration: Option<Duration>,
+    deadline_ns: Option<u64>,
+    next_report_ns: u64,
+    /// When the last frame was stepped (the stale clock).
+    last_input_ns: u64,
+    /// When the next stale hold is due once holding (u64::MAX: not holding).
+    next_hold_ns: u64,
+    /// The publisher the frames came from.
+    last_origin: Option<iceoryx2::identifiers::UniquePublisherId>,
+    published: u64,
+    interval_dropped: bool,
+    publish_error: Option<PublishError>,
+    start: Baseline,
+}
+
+impl LoopState {
+    /// Start the clocks and arm the allocation counter: from here on, this
+    /// crate's code on this thread must not allocate.
+    fn arm(&mut self) {
+        self.start = Baseline {
+            allocations: alloc::armed_allocations(),
+            foreign_allocations: alloc::foreign_allocations(),
+            cpu_ns: thread_cpu_ns(),
+            t0_ns: clock::monotonic_ns(),
+        };
+        let t0 = self.start.t0_ns;
+        if let Ok(fresh) = self.empties.try_recv() {
+            self.active = fresh;
+        }
+        self.active.reset(t0);
+        self.deadline_ns = self.duration.map(|d| t0 + d.as_nanos() as u64);
+        self.next_report_ns = t0 + REPORT_INTERVAL_NS;
+        self.last_input_ns = t0;
+        alloc::arm_current_thread(true);
+    }
+
+    /// When the stale hold is next due (never before the first frame).
+    fn hold_due_ns(&self) -> u64 {
+        if self.processor.last_sequence().is_none() {
+            u64::MAX
+        } else if self.next_hold_ns == u64::MAX {
+            self.last_input_ns.saturating_add(self.stale_after_ns)
+        } else {
+            self.next_hold_ns
         }
     }
 
-    /// Write the processor's estimates, stamp, send, notify; returns the publish time.
+    /// The wait's limit: the next report, the end of the run or a stale hold.
+    fn next_duty(&self) -> u64 {
+        self.next_report_ns
+            .min(self.deadline_ns.unwrap_or(u64::MAX))
+            .min(self.hold_due_ns())
+    }
+
+    /// One received frame: check → step → publish (estimates written straight
+    /// into the loaned sample) → record.
     #[inline]
-    fn publish(
-        &mut self,
-        processor: &FrameProcessor,
-        input: &SampleHeader,
-        receive_ns: u64,
-        mut flags: u32,
-        budget_ns: u64,
-    ) -> Result<u64, String> {
-        let estimates = processor.estimates();
-        let sample = match self.next.take() {
-            Some(s) => s,
-            None => alloc::foreign(|| self.ports.estimates.loan_slice_uninit(estimates.len()))
-                .map_err(|e| format!("loan: {e:?}"))?,
-        };
-        let mut sample = sample.write_from_slice(estimates);
-        let publish_ns = clock::monotonic_ns();
-        if publish_ns.saturating_sub(input.sample_time_ns) > budget_ns {
-            flags |= frame_flags::LATE;
+    fn on_frame(&mut self, sample: &SampleFrame, sender: &mut EstimateSender<'_>) {
+        let receive_ns = clock::monotonic_ns();
+        let header = *sample.user_header();
+        // A new publisher is a new source: its sequence starts afresh.
+        let origin = sample.origin();
+        if self.last_origin.is_some_and(|o| o != origin) {
+            self.processor.source_changed();
         }
-        self.output_sequence += 1;
-        *sample.user_header_mut() = EstimateHeader {
-            sequence: input.sequence,
-            sample_time_ns: input.sample_time_ns,
-            receive_time_ns: receive_ns,
-            publish_time_ns: publish_ns,
-            output_sequence: self.output_sequence,
-            compute_ns: (publish_ns - receive_ns).min(u64::from(u32::MAX)) as u32,
-            flags,
-            axis_count: estimates.len() as u32,
-            abi_version: ABI_VERSION,
+        self.last_origin = Some(origin);
+        let checked = self.processor.check(&header, sample.payload());
+        let checked_ns = clock::monotonic_ns();
+        let processor = &mut self.processor;
+        match checked {
+            Ok(checked) => {
+                let Outcome::Updated { flags } = processor.step(checked) else {
+                    unreachable!("step always updates")
+                };
+                let stepped_ns = clock::monotonic_ns();
+                self.last_input_ns = receive_ns;
+                self.next_hold_ns = u64::MAX;
+                self.waiter.observe(header.sample_time_ns);
+                match sender.publish(&header, receive_ns, flags, self.budget_ns, |out| {
+                    processor.write_estimates(out)
+                }) {
+                    Ok(publish_ns) => {
+                        self.published += 1;
+                        self.active.record(
+                            publish_ns.saturating_sub(header.sample_time_ns),
+                            publish_ns - receive_ns,
+                            receive_ns.saturating_sub(header.sample_time_ns),
+                            self.budget_ns,
+                        );
+                        self.active.record_breakdown(
+                            checked_ns - receive_ns,
+                            stepped_ns - checked_ns,
+                            publish_ns.saturating_sub(stepped_ns),
+                        );
+                    }
+                    Err(e) => {
+                        self.publish_error.get_or_insert(e);
+                    }
+                }
+            }
+            Err(Outcome::Rejected(_)) => {
+                // The held estimates, flagged REJECTED (never LATE: no budget applies).
+                let sent = sender.publish(
+                    &header,
+                    receive_ns,
+                    frame_flags::REJECTED,
+                    u64::MAX,
+                    |out| processor.write_estimates(out),
+                );
+                self.published += u64::from(sent.is_ok());
+            }
+            Err(_) => {} // duplicate or late: nothing to answer
+        }
+    }
+
+    /// No input for `--stale-periods`: publish the held estimates, flagged
+    /// STALE, once a period.
+    fn hold_if_stale(&mut self, now: u64, sender: &mut EstimateSender<'_>) {
+        if now < self.hold_due_ns() {
+            return;
+        }
+        self.processor.mark_stale();
+        let header = SampleHeader {
+            sequence: self.processor.last_sequence().unwrap_or(0),
+            sample_time_ns: now,
+            ..SampleHeader::default()
         };
-        alloc::foreign(|| sample.send()).map_err(|e| format!("send: {e:?}"))?;
-        let _ = alloc::foreign(|| self.ports.estimates_ready.notify());
-        Ok(publish_ns)
+        let processor = &mut self.processor;
+        let sent = sender.publish(&header, now, frame_flags::STALE, u64::MAX, |out| {
+            processor.write_estimates(out)
+        });
+        self.published += u64::from(sent.is_ok());
+        self.next_hold_ns = now + self.period_ns;
+        sender.loan_ahead();
+    }
+
+    /// Once a second: hand this interval's histograms to the reporter and
+    /// continue with an empty set (no allocation, no blocking).
+    fn swap_interval(&mut self, now: u64) {
+        if now < self.next_report_ns {
+            return;
+        }
+        store_counters(&self.shared, &self.processor, self.published);
+        match self.empties.try_recv() {
+            Ok(mut fresh) => {
+                fresh.reset(now);
+                let full = core::mem::replace(&mut self.active, fresh);
+                if let Err(
+                    TrySendError::Full(ToReporter::Interval(back, _))
+                    | TrySendError::Disconnected(ToReporter::Interval(back, _)),
+                ) = self.to_reporter.try_send(ToReporter::Interval(full, now))
+                {
+                    // Reporter is behind: keep accumulating into the old set.
+                    self.active.add(&back);
+                    self.interval_dropped = true;
+                }
+            }
+            Err(TryRecvError::Empty | TryRecvError::Disconnected) => self.interval_dropped = true,
+        }
+        self.next_report_ns = now + REPORT_INTERVAL_NS;
+    }
+
+    /// The run is over: enough frames (counted by sequence: processed or lost
+    /// in a gap) or the duration has passed.
+    fn finished(&self, now: u64) -> bool {
+        let c = self.processor.counters();
+        self.frames_limit.is_some_and(|n| c.frames + c.lost >= n)
+            || self.deadline_ns.is_some_and(|d| now >= d)
     }
 }

@@ -12,14 +12,15 @@
 use crate::rt::clock;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-/// How the loop waits for the next frame.
+/// How the real-time loop waits for the next sample frame (`--wait`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 pub enum WaitStrategy {
-    /// Busy-poll the subscriber.
+    /// Busy-poll the subscriber: lowest latency, burns the core.
     Spin,
-    /// Block on the samples-ready event.
+    /// Block on the samples-ready event (WaitSet): cheapest, one wake-up per frame (~30 µs on a VM).
     Event,
-    /// Sleep until a margin before the expected frame, then poll.
+    /// Learn the frame phase, sleep until a margin before the next frame, then poll.
     Hybrid,
 }
 
@@ -104,11 +105,6 @@ impl Waiter {
             margin_ns,
             phase: PhaseTracker::new(period_ns),
         }
-    }
-
-    /// The strategy.
-    pub fn strategy(&self) -> WaitStrategy {
-        self.strategy
     }
 
     /// Tell the hybrid phase tracker about a frame's sample time.

@@ -24,7 +24,7 @@
 //! drop, and stopped SIGTERM-then-SIGKILL on Ctrl-C or when a sibling dies.
 
 use crate::bench_child::SubscriberReport;
-use crate::cli::{BenchArgs, WaitMode};
+use crate::cli::{BenchArgs, WaitStrategy};
 use anyhow::{Context, anyhow, bail};
 use encoder_estimator::metrics::{Percentiles, RunSummary};
 use encoder_estimator::rt::{sched, signals};
@@ -46,14 +46,6 @@ const KILL_GRACE: Duration = Duration::from_secs(3);
 const SOURCE_PRIORITY: i32 = 70;
 /// Subscriber SCHED_FIFO priority when it blocks (above the source it shares a CPU with).
 const SUBSCRIBER_PRIORITY: i32 = 75;
-
-fn mode_name(w: WaitMode) -> &'static str {
-    match w {
-        WaitMode::Spin => "spin",
-        WaitMode::Event => "event",
-        WaitMode::Hybrid => "hybrid",
-    }
-}
 
 /// Who runs where.
 #[derive(Debug, Clone, Copy, Serialize)]
@@ -353,12 +345,12 @@ fn s<T: ToString>(v: T) -> String {
 fn run_path(
     procs: &mut Procs,
     ctx: &Ctx<'_>,
-    mode: WaitMode,
+    mode: WaitStrategy,
     instance: &str,
     floor: bool,
 ) -> anyhow::Result<PathResult> {
     let a = ctx.args;
-    let name = mode_name(mode);
+    let name = mode.name();
     let mode_dir = ctx.hist_root.join(name);
     let sub_dir = mode_dir.join(if floor { "floor" } else { "subscriber" });
     let _ = std::fs::remove_file(sub_dir.join("delivery.json"));
@@ -387,7 +379,7 @@ fn run_path(
             s("--cpu"),
             s(ctx.place.server),
             s("--priority"),
-            s(if mode == WaitMode::Spin { 0 } else { 80 }),
+            s(if mode == WaitStrategy::Spin { 0 } else { 80 }),
             s("--duration"),
             s(cap_s),
         ]);
@@ -422,7 +414,7 @@ fn run_path(
     // ---- the subscriber ----
     let mut v = vec![s("bench-child"), s("--role"), s("subscriber")];
     common(&mut v);
-    let spins = ctx.subscriber_spins && mode != WaitMode::Event;
+    let spins = ctx.subscriber_spins && mode != WaitStrategy::Event;
     v.extend([
         s("--wait"),
         s(if spins { name } else { "event" }),
@@ -791,7 +783,7 @@ pub(crate) fn run(args: &BenchArgs) -> anyhow::Result<()> {
     let mut failure: Option<anyhow::Error> = None;
     let mut offset = 0u64;
     for &mode in &args.wait {
-        let name = mode_name(mode);
+        let name = mode.name();
         let server = run_path(&mut procs, &ctx, mode, &format!("{prefix}-{name}"), false);
         offset += frames;
         if let Some(pb) = &procs.progress {

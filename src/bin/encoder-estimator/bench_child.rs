@@ -6,31 +6,27 @@
 //!   `delivery.json` ([`SubscriberReport`]) into `--out`.
 //! - `--role forwarder` is the floor: a plain iceoryx2 hop that copies each
 //!   sample frame into an estimates frame of the same length (count →
-//!   position, nothing computed), sends and notifies, waiting the way
-//!   `--wait` says (a faithful small copy of the server's three waits).
+//!   position, nothing computed), sends and notifies, with the server's own
+//!   port set, estimate sender and wait code (`rt::ports`, `rt::wait`).
 //!
 //! Both print `ready` on stdout once every port exists, so the bench starts
 //! the source only when nobody can miss its first frame. Inside the
 //! per-frame loops nothing allocates, formats or prints.
 
-use crate::cli::{BenchChildArgs, WaitMode};
+use crate::cli::{BenchChildArgs, WaitStrategy};
 use anyhow::{Context, bail};
-use encoder_estimator::ipc::abi::{
-    ABI_VERSION, AxisEstimate, AxisSample, EstimateHeader, SampleHeader, frame_flags,
-};
+use encoder_estimator::ipc::abi::{EstimateHeader, frame_flags};
 use encoder_estimator::ipc::qos;
 use encoder_estimator::ipc::services::ServiceNames;
 use encoder_estimator::metrics::{self, Percentiles};
+use encoder_estimator::rt::ports::{EstimateSender, ServerPorts};
 use encoder_estimator::rt::wait::Waiter;
 use encoder_estimator::rt::{clock, sched, signals};
-use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::Path;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
-
-type Ipc = ipc::Service;
 
 /// What the subscriber measured (`delivery.json`).
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
@@ -76,17 +72,6 @@ pub(crate) fn run(args: &BenchChildArgs) -> anyhow::Result<()> {
     }
 }
 
-fn node(role: &str) -> anyhow::Result<Node<Ipc>> {
-    encoder_estimator::ipc::client::quiet_iceoryx2_logs();
-    let name = NodeName::new(&format!("encoder-estimator-bench-{role}"))
-        .map_err(|e| anyhow::anyhow!("node name: {e:?}"))?;
-    NodeBuilder::new()
-        .name(&name)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<Ipc>()
-        .map_err(|e| anyhow::anyhow!("cannot create the iceoryx2 node: {e:?}"))
-}
-
 fn realtime(args: &BenchChildArgs) {
     let rt = sched::make_realtime(args.cpu, args.priority);
     for w in &rt.warnings {
@@ -123,10 +108,10 @@ fn subscriber(args: &BenchChildArgs) -> anyhow::Result<()> {
     let budget_ns = args
         .budget_us
         .map_or(period_ns, |b| (b * 1e3).round() as u64);
-    let blocking = args.wait != WaitMode::Spin;
+    let blocking = args.wait != WaitStrategy::Spin;
 
     let names = ServiceNames::new(&args.instance.instance)?;
-    let node = node("subscriber")?;
+    let node = qos::create_server_node("bench-subscriber")?;
     let service = qos::estimates_service(&node, &names)?;
     let ready_svc = qos::estimates_ready_service(&node, &names)?;
     let sub = qos::estimates_subscriber(&service)?;
@@ -230,126 +215,50 @@ fn write_report(
     Ok(())
 }
 
-type SampleIn = iceoryx2::sample::Sample<Ipc, [AxisSample], SampleHeader>;
-
-struct ForwardPorts {
-    samples: qos::SamplesSubscriber,
-    estimates: qos::EstimatesPublisher,
-    notifier: iceoryx2::port::notifier::Notifier<Ipc>,
-}
-
-#[inline]
-fn take(p: &ForwardPorts) -> Option<SampleIn> {
-    p.samples.receive().ok().flatten()
-}
-
-/// Copy one frame through: count → position, nothing computed.
-#[inline]
-fn forward(p: &ForwardPorts, sample: SampleIn, output_sequence: &mut u64) -> Option<u64> {
-    let receive_ns = clock::monotonic_ns();
-    let h = *sample.user_header();
-    let input = sample.payload();
-    let n = (h.axis_count as usize).min(input.len());
-    let out = p.estimates.loan_slice_uninit(n).ok()?;
-    let mut out = out.write_from_fn(|i| AxisEstimate {
-        position: f64::from(input[i].count),
-        ..AxisEstimate::default()
-    });
-    drop(sample);
-    let publish_ns = clock::monotonic_ns();
-    *output_sequence += 1;
-    *out.user_header_mut() = EstimateHeader {
-        sequence: h.sequence,
-        sample_time_ns: h.sample_time_ns,
-        receive_time_ns: receive_ns,
-        publish_time_ns: publish_ns,
-        output_sequence: *output_sequence,
-        compute_ns: (publish_ns - receive_ns).min(u64::from(u32::MAX)) as u32,
-        flags: 0,
-        axis_count: n as u32,
-        abi_version: ABI_VERSION,
-    };
-    out.send().ok()?;
-    let _ = p.notifier.notify();
-    Some(h.sample_time_ns)
-}
-
 fn forwarder(args: &BenchChildArgs) -> anyhow::Result<()> {
     let stop = signals::install_termination_handler();
     let period_ns = (args.period_us * 1e3).round() as u64;
     let margin_ns = (args.margin_us.clamp(0.0, args.period_us) * 1e3).round() as u64;
+    let wait = args.wait;
     let names = ServiceNames::new(&args.instance.instance)?;
-    let node = node("forwarder")?;
-    let samples_svc = qos::samples_service(&node, &names)?;
-    let estimates_svc = qos::estimates_service(&node, &names)?;
-    let samples_ready_svc = qos::samples_ready_service(&node, &names)?;
-    let estimates_ready_svc = qos::estimates_ready_service(&node, &names)?;
-    let ports = ForwardPorts {
-        samples: qos::samples_subscriber(&samples_svc)?,
-        estimates: qos::estimates_publisher(&estimates_svc, args.axes)?,
-        notifier: qos::notifier(&estimates_ready_svc)?,
-    };
-    let samples_ready = qos::listener(&samples_ready_svc)?;
-    let waitset = WaitSetBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<Ipc>()
-        .map_err(|e| anyhow::anyhow!("cannot create the WaitSet: {e:?}"))?;
-    let _guard = if args.wait == WaitMode::Event {
-        Some(
-            waitset
-                .attach_notification(&samples_ready)
-                .map_err(|e| anyhow::anyhow!("cannot attach samples-ready: {e:?}"))?,
-        )
-    } else {
-        None
-    };
+    // The server's own port set, wait code and estimate sender: the floor
+    // differs from the server only in "no filter".
+    let ports = ServerPorts::open(&names, "bench-forwarder", args.axes)?;
+    let _attached = ports.attach(wait)?;
     realtime(args);
-    // Fault the publish path in before the first frame, as the server does.
-    if let Ok(s) = ports.estimates.loan_slice_uninit(args.axes) {
-        drop(s);
-    }
+    let mut sender = EstimateSender::new(&ports, args.axes);
     ready();
 
     let start = clock::monotonic_ns();
     let deadline = deadline_of(args, start);
-    let mut waiter = Waiter::new(crate::serve::wait_strategy(args.wait), period_ns, margin_ns);
+    let mut waiter = Waiter::new(wait, period_ns, margin_ns);
     let mut forwarded = 0u64;
-    let mut output_sequence = 0u64;
     'run: while forwarded < args.frames {
-        // ---- wait: the server's own wait code ----
-        let mut frame = waiter.wait(
-            || take(&ports),
-            |timeout_ns| {
-                let _ = waitset.wait_and_process_once_with_timeout(
-                    |_| {
-                        let _ = samples_ready.try_wait(|_| {});
-                        CallbackProgression::Continue
-                    },
-                    Duration::from_nanos(timeout_ns),
-                );
-            },
-            deadline,
-            stop,
-        );
-        // ---- forward every queued frame, oldest first ----
+        let mut frame = waiter.wait(|| ports.take(), |t| ports.block(t), deadline, stop);
+        // ---- forward every queued frame, oldest first: count → position ----
         while let Some(sample) = frame.take() {
-            if let Some(t) = forward(&ports, sample, &mut output_sequence) {
-                waiter.observe(t);
+            let receive_ns = clock::monotonic_ns();
+            let h = *sample.user_header();
+            let input = sample.payload();
+            let sent = sender.publish(&h, receive_ns, 0, u64::MAX, |out| {
+                for (o, s) in out.iter_mut().zip(input) {
+                    o.position = f64::from(s.count);
+                }
+            });
+            drop(sample);
+            sender.loan_ahead();
+            if sent.is_ok() {
+                waiter.observe(h.sample_time_ns);
                 forwarded += 1;
             }
             if forwarded >= args.frames {
                 break 'run;
             }
-            frame = take(&ports);
+            frame = ports.take();
         }
         if stop.load(Ordering::Relaxed) || clock::monotonic_ns() >= deadline {
             break;
         }
     }
-    drop(_guard);
-    drop(waitset);
-    drop(samples_ready);
-    drop(ports);
-    drop(node);
     Ok(())
 }

@@ -43,16 +43,7 @@ pub enum Command {
     BenchChild(BenchChildArgs),
 }
 
-/// How the real-time loop waits for the next sample frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum WaitMode {
-    /// Busy-poll the subscriber: lowest latency, burns the core.
-    Spin,
-    /// Block on the samples-ready event (WaitSet): cheapest, one wake-up per frame (~30 µs on a VM).
-    Event,
-    /// Learn the frame phase, sleep until a margin before the next frame, then poll.
-    Hybrid,
-}
+pub use encoder_estimator::rt::wait::WaitStrategy;
 
 /// Motion profile of a simulated axis.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -98,8 +89,8 @@ pub struct ServeArgs {
     #[arg(long, default_value_t = 150.0)]
     pub period_us: f64,
     /// How the loop waits for frames.
-    #[arg(long, value_enum, default_value_t = WaitMode::Hybrid)]
-    pub wait: WaitMode,
+    #[arg(long, value_enum, default_value_t = WaitStrategy::Hybrid)]
+    pub wait: WaitStrategy,
     /// CPU to pin the real-time thread to (default: the last core).
     #[arg(long)]
     pub cpu: Option<usize>,
@@ -201,8 +192,8 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = 64)]
     pub axes: usize,
     /// Wait modes to measure (comma-separated; default all three).
-    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [WaitMode::Spin, WaitMode::Hybrid, WaitMode::Event])]
-    pub wait: Vec<WaitMode>,
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [WaitStrategy::Spin, WaitStrategy::Hybrid, WaitStrategy::Event])]
+    pub wait: Vec<WaitStrategy>,
     /// Filter spec the server runs.
     #[arg(long, default_value = "sslkf")]
     pub filter: String,
@@ -242,8 +233,8 @@ pub struct BenchChildArgs {
     #[command(flatten)]
     pub instance: InstanceArgs,
     /// Wait mode.
-    #[arg(long, value_enum, default_value_t = WaitMode::Spin)]
-    pub wait: WaitMode,
+    #[arg(long, value_enum, default_value_t = WaitStrategy::Spin)]
+    pub wait: WaitStrategy,
     /// Frames to expect.
     #[arg(long)]
     pub frames: u64,

@@ -1,20 +1,12 @@
 //! `serve`: the estimation server.
 
-use crate::cli::{ServeArgs, WaitMode};
+use crate::cli::ServeArgs;
 use anyhow::{Context, bail};
 use encoder_estimator::config::ServerConfig;
 use encoder_estimator::metrics::{Percentiles, RunSummary};
 use encoder_estimator::rt::sched;
 use encoder_estimator::rt::server::{self, ServerOptions, WaitStrategy};
 use std::time::Duration;
-
-pub(crate) fn wait_strategy(w: WaitMode) -> WaitStrategy {
-    match w {
-        WaitMode::Spin => WaitStrategy::Spin,
-        WaitMode::Event => WaitStrategy::Event,
-        WaitMode::Hybrid => WaitStrategy::Hybrid,
-    }
-}
 
 /// Turn the command line into validated server options (no service is created here).
 pub(crate) fn options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
@@ -34,7 +26,7 @@ pub(crate) fn options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
         );
     }
     let priority = args.priority.unwrap_or(match args.wait {
-        WaitMode::Spin => 0,
+        WaitStrategy::Spin => 0,
         _ => 80,
     });
     if !(0..=99).contains(&priority) {
@@ -66,7 +58,7 @@ pub(crate) fn options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
     Ok(ServerOptions {
         instance: args.instance.instance.clone(),
         config,
-        wait: wait_strategy(args.wait),
+        wait: args.wait,
         cpu,
         priority,
         budget_ns: (budget_us * 1e3).round() as u64,
