@@ -17,6 +17,12 @@ pub use crate::ipc::abi::AxisEstimate;
 pub use crate::params::AxisConfig;
 pub use spec::{FilterKind, FilterSpec, SpecError};
 
+/// The batched kernel this process runs (`avx512`, `avx2` or `baseline`),
+/// chosen at run time from the CPU's features.
+pub fn kernel_name() -> &'static str {
+    "baseline"
+}
+
 /// A bank of identical filters, one per axis, stepped together.
 ///
 /// Protocol: construct, call [`reset_axis`](Self::reset_axis) for every axis

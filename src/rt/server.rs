@@ -287,7 +287,7 @@ impl<'o> Server<'o> {
             }
         }
         eprintln!(
-            "encoder-estimator serve: instance `{}`, {} axes in {} bank(s), period {:.1} µs, budget {:.1} µs, wait {}, cpu {}, {}, mlockall {}, ABI v{ABI_VERSION}",
+            "encoder-estimator serve: instance `{}`, {} axes in {} bank(s), period {:.1} µs, budget {:.1} µs, wait {}, cpu {}, {}, mlockall {}, kernel {}, ABI v{ABI_VERSION}",
             opts.instance,
             axes,
             processor.banks(),
@@ -297,6 +297,7 @@ impl<'o> Server<'o> {
             rt.cpu.map_or("unpinned".to_owned(), |c| c.to_string()),
             rt.policy(),
             if rt.mlocked { "on" } else { "off" },
+            crate::filter::kernel_name(),
         );
 
         let state = LoopState {

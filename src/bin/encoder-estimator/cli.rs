@@ -402,3 +402,214 @@ pub fn check_axes_and_period(axes: usize, period_us: f64) -> anyhow::Result<()> 
     }
     Ok(())
 }
+
+/// Child command lines built from the clap structs themselves: the bench
+/// fills a [`ServeArgs`], [`SourceArgs`] or [`BenchChildArgs`] (starting from
+/// the parser's own defaults, [`defaults`]) and [`ToArgv::argv`] turns it
+/// back into arguments. Flag names come from clap's metadata by field, so a
+/// renamed field fails to compile and a renamed flag follows by itself; the
+/// round-trip tests below catch a field that `argv` forgets.
+pub trait ToArgv {
+    /// The subcommand name.
+    const COMMAND: &'static str;
+    /// Each field as `(clap argument id = field name, value)`; `None` leaves it
+    /// out (its default applies); a `bool` flag is `Some("")` when set.
+    fn fields(&self) -> Vec<(&'static str, Option<String>)>;
+
+    /// The full argument list (without the program name).
+    fn argv(&self) -> Vec<String> {
+        use clap::CommandFactory;
+        let root = Cli::command();
+        let cmd = root
+            .find_subcommand(Self::COMMAND)
+            .unwrap_or_else(|| panic!("no subcommand `{}`", Self::COMMAND));
+        let mut out = vec![Self::COMMAND.to_owned()];
+        for (id, value) in self.fields() {
+            let Some(value) = value else { continue };
+            let arg = cmd
+                .get_arguments()
+                .find(|a| a.get_id() == id)
+                .unwrap_or_else(|| panic!("`{}` has no argument `{id}`", Self::COMMAND));
+            let long = arg.get_long().expect("every argument has a long flag");
+            out.push(format!("--{long}"));
+            if !value.is_empty() {
+                out.push(value);
+            }
+        }
+        out
+    }
+}
+
+/// The parser's defaults for a subcommand's arguments (`required` ones given in `required`).
+pub fn defaults<T: ToArgv>(required: &[&str], pick: impl FnOnce(Command) -> Option<T>) -> T {
+    let mut argv = vec!["encoder-estimator", T::COMMAND];
+    argv.extend_from_slice(required);
+    let cli = Cli::try_parse_from(argv).expect("the defaults parse");
+    pick(cli.command).expect("the subcommand parsed is the one asked for")
+}
+
+fn some<T: ToString>(v: T) -> Option<String> {
+    Some(v.to_string())
+}
+
+fn opt<T: ToString>(v: &Option<T>) -> Option<String> {
+    v.as_ref().map(ToString::to_string)
+}
+
+fn flag(set: bool) -> Option<String> {
+    set.then(String::new)
+}
+
+fn path(p: &Option<PathBuf>) -> Option<String> {
+    p.as_ref().map(|p| p.display().to_string())
+}
+
+impl ToArgv for ServeArgs {
+    const COMMAND: &'static str = "serve";
+    fn fields(&self) -> Vec<(&'static str, Option<String>)> {
+        vec![
+            ("instance", some(&self.instance.instance)),
+            ("axes", some(self.axes)),
+            ("config", path(&self.config)),
+            ("filter", some(&self.filter)),
+            ("period_us", some(self.period_us)),
+            ("wait", some(self.wait.name())),
+            ("cpu", opt(&self.cpu)),
+            ("priority", opt(&self.priority)),
+            ("budget_us", opt(&self.budget_us)),
+            ("margin_us", some(self.margin_us)),
+            ("stale_periods", some(self.stale_periods)),
+            ("hist_dir", path(&self.hist_dir)),
+            ("frames", opt(&self.frames)),
+            ("duration", opt(&self.duration)),
+            ("json", flag(self.json)),
+        ]
+    }
+}
+
+impl ToArgv for SourceArgs {
+    const COMMAND: &'static str = "source";
+    fn fields(&self) -> Vec<(&'static str, Option<String>)> {
+        use clap::ValueEnum;
+        vec![
+            ("instance", some(&self.instance.instance)),
+            ("axes", some(self.axes)),
+            ("period_us", some(self.period_us)),
+            (
+                "profile",
+                self.profile
+                    .to_possible_value()
+                    .map(|v| v.get_name().to_owned()),
+            ),
+            ("speed_rpm", some(self.speed_rpm)),
+            ("accel", some(self.accel)),
+            ("freq_hz", some(self.freq_hz)),
+            ("from_rpm", some(self.from_rpm)),
+            ("counts_per_rev", some(self.counts_per_rev)),
+            ("ff", some(self.ff)),
+            ("frames", opt(&self.frames)),
+            ("cpu", opt(&self.cpu)),
+            ("priority", some(self.priority)),
+            ("first_sequence", some(self.first_sequence)),
+            ("no_pacing", flag(self.no_pacing)),
+            ("linger_ms", some(self.linger_ms)),
+            ("json", flag(self.json)),
+        ]
+    }
+}
+
+impl ToArgv for BenchChildArgs {
+    const COMMAND: &'static str = "bench-child";
+    fn fields(&self) -> Vec<(&'static str, Option<String>)> {
+        vec![
+            ("role", some(&self.role)),
+            ("instance", some(&self.instance.instance)),
+            ("wait", some(self.wait.name())),
+            ("frames", some(self.frames)),
+            ("axes", some(self.axes)),
+            ("period_us", some(self.period_us)),
+            ("cpu", opt(&self.cpu)),
+            ("out", path(&self.out)),
+            ("priority", some(self.priority)),
+            ("budget_us", opt(&self.budget_us)),
+            ("duration", opt(&self.duration)),
+            ("margin_us", some(self.margin_us)),
+            ("first_sequence", some(self.first_sequence)),
+        ]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn reparse(argv: Vec<String>) -> Command {
+        let mut full = vec!["encoder-estimator".to_owned()];
+        full.extend(argv);
+        Cli::try_parse_from(full).expect("argv parses").command
+    }
+
+    #[test]
+    fn serve_args_argv_round_trips_works() {
+        let mut sut = defaults::<ServeArgs>(&[], |c| match c {
+            Command::Serve(a) => Some(a),
+            _ => None,
+        });
+        sut.instance.instance = "x-1".into();
+        sut.axes = 17;
+        sut.filter = "sslkf:p0=900,w=900".into();
+        sut.wait = WaitStrategy::Event;
+        sut.cpu = Some(1);
+        sut.priority = Some(7);
+        sut.budget_us = Some(120.5);
+        sut.hist_dir = Some("/tmp/h d".into());
+        sut.frames = Some(99);
+        sut.duration = Some(2.5);
+        sut.json = true;
+        let Command::Serve(back) = reparse(sut.argv()) else {
+            panic!("not serve")
+        };
+        assert_eq!(format!("{back:?}"), format!("{sut:?}"));
+    }
+
+    #[test]
+    fn source_args_argv_round_trips_works() {
+        let mut sut = defaults::<SourceArgs>(&[], |c| match c {
+            Command::Source(a) => Some(a),
+            _ => None,
+        });
+        sut.axes = 3;
+        sut.profile = ProfileName::Trapezoid;
+        sut.frames = Some(5);
+        sut.cpu = Some(0);
+        sut.priority = 70;
+        sut.no_pacing = true;
+        sut.ff = 0.5;
+        let Command::Source(back) = reparse(sut.argv()) else {
+            panic!("not source")
+        };
+        assert_eq!(format!("{back:?}"), format!("{sut:?}"));
+    }
+
+    #[test]
+    fn bench_child_args_argv_round_trips_works() {
+        let mut sut = defaults::<BenchChildArgs>(
+            &["--role", "forwarder", "--frames", "1", "--axes", "1"],
+            |c| match c {
+                Command::BenchChild(a) => Some(a),
+                _ => None,
+            },
+        );
+        sut.role = "subscriber".into();
+        sut.frames = 1234;
+        sut.axes = 64;
+        sut.out = Some("/tmp/o".into());
+        sut.budget_us = Some(150.0);
+        sut.duration = Some(61.5);
+        sut.wait = WaitStrategy::Hybrid;
+        let Command::BenchChild(back) = reparse(sut.argv()) else {
+            panic!("not bench-child")
+        };
+        assert_eq!(format!("{back:?}"), format!("{sut:?}"));
+    }
+}

@@ -1,0 +1,187 @@
+//! One measured path of a wait mode: the server (or the floor forwarder),
+//! a subscriber and a source, with arguments built from the clap structs.
+
+use super::*;
+
+/// One measured path (server or floor) of a mode.
+pub(super) struct PathResult {
+    pub(super) delivery: SubscriberReport,
+    pub(super) summary: Option<RunSummary>,
+    pub(super) head_pid: u32,
+    pub(super) interrupted: bool,
+}
+
+/// Everything a path needs to know.
+pub(super) struct Ctx<'a> {
+    pub(super) args: &'a BenchArgs,
+    pub(super) frames: u64,
+    pub(super) budget_us: f64,
+    pub(super) place: Placement,
+    pub(super) subscriber_spins: bool,
+    pub(super) hist_root: PathBuf,
+}
+
+/// `bench-child` arguments at the parser's defaults.
+pub(super) fn child_defaults() -> BenchChildArgs {
+    cli::defaults::<BenchChildArgs>(
+        &["--role", "subscriber", "--frames", "1", "--axes", "1"],
+        |c| match c {
+            CliCommand::BenchChild(a) => Some(a),
+            _ => None,
+        },
+    )
+}
+
+pub(super) fn run_path(
+    procs: &mut Procs,
+    ctx: &Ctx<'_>,
+    mode: WaitStrategy,
+    instance: &str,
+    floor: bool,
+) -> anyhow::Result<PathResult> {
+    let a = ctx.args;
+    let name = mode.name();
+    let mode_dir = ctx.hist_root.join(name);
+    let sub_dir = mode_dir.join(if floor { "floor" } else { "subscriber" });
+    let _ = std::fs::remove_file(sub_dir.join("delivery.json"));
+    let period_s = a.period_us * 1e-6;
+    let cap_s = ctx.frames as f64 * period_s + 60.0;
+    let path = if floor { "floor" } else { "server" };
+
+    // ---- the head: server or forwarder, alone on the last CPU ----
+    let head = if floor {
+        let mut c = child_defaults();
+        c.role = "forwarder".into();
+        c.instance.instance = instance.to_owned();
+        c.axes = a.axes;
+        c.period_us = a.period_us;
+        c.wait = mode;
+        c.frames = ctx.frames;
+        c.cpu = Some(ctx.place.server);
+        c.priority = if mode == WaitStrategy::Spin { 0 } else { 80 };
+        c.duration = Some(cap_s);
+        let i = procs.spawn(format!("forwarder ({name})"), &c.argv())?;
+        procs.wait_ready(i, true, |l| l == "ready")?;
+        i
+    } else {
+        let mut c = cli::defaults::<ServeArgs>(&[], |c| match c {
+            CliCommand::Serve(a) => Some(a),
+            _ => None,
+        });
+        c.instance.instance = instance.to_owned();
+        c.axes = a.axes;
+        c.period_us = a.period_us;
+        c.wait = mode;
+        c.filter = a.filter.clone();
+        c.budget_us = Some(ctx.budget_us);
+        c.frames = Some(ctx.frames);
+        c.duration = Some(cap_s);
+        c.cpu = Some(ctx.place.server);
+        c.hist_dir = Some(mode_dir.join("server"));
+        c.json = true;
+        let i = procs.spawn(format!("serve ({name})"), &c.argv())?;
+        procs.wait_ready(i, false, |l| l.starts_with("encoder-estimator serve:"))?;
+        i
+    };
+
+    // ---- the subscriber ----
+    let spins = ctx.subscriber_spins && mode != WaitStrategy::Event;
+    let mut c = child_defaults();
+    c.role = "subscriber".into();
+    c.instance.instance = instance.to_owned();
+    c.axes = a.axes;
+    c.period_us = a.period_us;
+    c.wait = if spins { mode } else { WaitStrategy::Event };
+    c.frames = ctx.frames;
+    c.cpu = Some(ctx.place.subscriber);
+    c.priority = if spins { 0 } else { SUBSCRIBER_PRIORITY };
+    c.budget_us = Some(ctx.budget_us);
+    c.duration = Some(cap_s);
+    c.out = Some(sub_dir.clone());
+    let sub = procs.spawn(format!("subscriber ({name}, {path})"), &c.argv())?;
+    procs.wait_ready(sub, true, |l| l == "ready")?;
+
+    // ---- the source ----
+    let mut c = cli::defaults::<SourceArgs>(&[], |c| match c {
+        CliCommand::Source(a) => Some(a),
+        _ => None,
+    });
+    c.instance.instance = instance.to_owned();
+    c.axes = a.axes;
+    c.period_us = a.period_us;
+    c.frames = Some(ctx.frames);
+    c.cpu = Some(ctx.place.source);
+    c.priority = SOURCE_PRIORITY;
+    let v = c.argv();
+    let src = procs.spawn(format!("source ({name}, {path})"), &v)?;
+
+    let started = Instant::now();
+    let mut interrupted = false;
+    loop {
+        if let Some(e) = procs.crashed() {
+            procs.stop_all();
+            return Err(e);
+        }
+        if signals::termination_requested() {
+            interrupted = true;
+            break;
+        }
+        if procs.list[src].poll().is_some() {
+            break;
+        }
+        if let Some(pb) = &procs.progress {
+            let done = (started.elapsed().as_secs_f64() / period_s) as u64;
+            pb.set_message(format!("{name} {path}"));
+            pb.set_position(pb.position().max(done.min(ctx.frames)));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // ---- drain: let subscriber and head finish by themselves, then stop them ----
+    let deadline = Instant::now() + DRAIN_GRACE;
+    while !interrupted
+        && Instant::now() < deadline
+        && (procs.list[sub].poll().is_none() || procs.list[head].poll().is_none())
+    {
+        if let Some(e) = procs.crashed() {
+            procs.stop_all();
+            return Err(e);
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    if let Some(e) = procs.crashed() {
+        procs.stop_all();
+        return Err(e);
+    }
+    procs.stop_all();
+    if let Some(pb) = &procs.progress {
+        pb.inc(0);
+    }
+    let report_path = sub_dir.join("delivery.json");
+    let delivery: SubscriberReport = std::fs::read_to_string(&report_path)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .with_context(|| {
+            format!(
+                "the {path} subscriber of {name} wrote no report ({}): {}",
+                report_path.display(),
+                procs.list[sub].stderr_tail(5)
+            )
+        })?;
+    let summary = if floor {
+        None
+    } else {
+        procs.list[head]
+            .stdout
+            .lock()
+            .ok()
+            .and_then(|l| l.iter().rev().find_map(|t| serde_json::from_str(t).ok()))
+    };
+    let head_pid = procs.list[head].pid;
+    procs.clear();
+    Ok(PathResult {
+        delivery,
+        summary,
+        head_pid,
+        interrupted,
+    })
+}
