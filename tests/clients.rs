@@ -12,7 +12,9 @@ use encoder_estimator::ipc::qos;
 use encoder_estimator::ipc::services::ServiceNames;
 use iceoryx2::prelude::*;
 
-use crate::util::{ChildGuard, InstanceCleanup, bin, python_with_iceoryx2, root, unique_instance};
+use crate::util::{
+    ChildGuard, InstanceCleanup, bin, python_with_iceoryx2, root, skip, unique_instance,
+};
 
 /// Generous: tests never assert a maximum time, this only stops a hung test.
 const PATIENCE: Duration = Duration::from_secs(20);
@@ -569,7 +571,7 @@ fn rust_layout() -> String {
 #[test]
 fn c_header_layout_matches_rust() {
     if Command::new("cc").arg("--version").output().is_err() {
-        eprintln!("SKIPPED: no C compiler `cc` on PATH");
+        skip("no C compiler `cc` on PATH");
         return;
     }
     let dir = std::env::temp_dir().join(unique_instance("c-layout"));
@@ -579,7 +581,7 @@ fn c_header_layout_matches_rust() {
     let exe = dir.join("layout");
     for (compiler, std) in [("cc", "-std=c11"), ("c++", "-std=c++11")] {
         if compiler == "c++" && Command::new("c++").arg("--version").output().is_err() {
-            eprintln!("note: no `c++`; the header was checked as C only");
+            skip("no C++ compiler `c++`: the header was checked as C only");
             continue;
         }
         let mut cmd = Command::new(compiler);
@@ -870,5 +872,45 @@ fn python_publisher_feeds_server() {
     assert!(
         (f64::from(last[0].velocity) - omega).abs() < 1.0,
         "{last:?}"
+    );
+}
+
+/// The QoS numbers exist in three languages; `qos::CONTRACT` is the truth and
+/// the C header and the Python module must say exactly the same, no more, no less.
+#[test]
+fn qos_contract_is_the_same_in_c_and_python_works() {
+    let contract: std::collections::BTreeMap<String, usize> = qos::CONTRACT
+        .iter()
+        .map(|&(k, v)| (k.to_owned(), v))
+        .collect();
+    let header = std::fs::read_to_string(root().join("include/encoder_estimator.h")).unwrap();
+    let c: std::collections::BTreeMap<String, usize> = header
+        .lines()
+        .filter_map(|l| l.trim().strip_prefix("#define EE_QOS_"))
+        .map(|l| {
+            let (k, v) = l.split_once(' ').expect("#define EE_QOS_NAME VALUE");
+            (k.to_owned(), v.trim().parse().expect("a number"))
+        })
+        .collect();
+    assert_eq!(c, contract, "include/encoder_estimator.h vs src/ipc/qos.rs");
+    let python =
+        std::fs::read_to_string(root().join("examples/python/encoder_estimator_abi.py")).unwrap();
+    let py: std::collections::BTreeMap<String, usize> = python
+        .lines()
+        .filter_map(|l| {
+            let (k, v) = l.split_once(" = ")?;
+            let v = v.split('#').next()?.trim();
+            contract.contains_key(k).then_some(())?;
+            let v = match v {
+                "True" => 1,
+                "False" => 0,
+                n => n.parse().expect("a number"),
+            };
+            Some((k.to_owned(), v))
+        })
+        .collect();
+    assert_eq!(
+        py, contract,
+        "examples/python/encoder_estimator_abi.py vs src/ipc/qos.rs"
     );
 }

@@ -18,10 +18,9 @@ use encoder_estimator::ipc::services::ServiceNames;
 use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 
-use crate::util::{ChildGuard, InstanceCleanup, bin, root, unique_instance};
-
-/// Generous: only stops a hung test.
-const PATIENCE: Duration = Duration::from_secs(30);
+use crate::util::{
+    ChildGuard, InstanceCleanup, PATIENCE, bin, is_root, root, skip, summary, unique_instance,
+};
 
 /// The filters the server tests run: the default (`sslkf`) and the M-method baseline.
 const FILTERS: [Option<&str>; 2] = [None, Some("m-method")];
@@ -186,10 +185,6 @@ fn stop_and_summary(child: &mut ChildGuard, dir: &Path) -> serde_json::Value {
         .expect("server exits on SIGTERM");
     assert!(status.success(), "server exit: {status:?}");
     summary(dir)
-}
-
-fn summary(dir: &Path) -> serde_json::Value {
-    serde_json::from_str(&read(&dir.join("summary.json"))).expect("summary.json")
 }
 
 fn u(v: &serde_json::Value, key: &str) -> u64 {
@@ -1060,9 +1055,8 @@ fn client_of_other_user_is_refused_works() {
         !cargo.contains("dev_permissions"),
         "iceoryx2's dev_permissions feature makes services world-accessible"
     );
-    // SAFETY: geteuid has no preconditions.
-    if unsafe { libc::geteuid() } != 0 {
-        eprintln!("SKIPPED: not root (cannot create a throwaway user)");
+    if !is_root() {
+        skip("not root (cannot create a throwaway user)");
         return;
     }
     let user = format!("ee-test-{}", std::process::id());
@@ -1076,7 +1070,7 @@ fn client_of_other_user_is_refused_works() {
         ])
         .output()
     else {
-        eprintln!("SKIPPED: useradd not found");
+        skip("useradd not found");
         return;
     };
     assert!(

@@ -13,10 +13,7 @@ use hdrhistogram::Histogram;
 use hdrhistogram::serialization::Deserializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
 
-use crate::util::{ChildGuard, InstanceCleanup, bin, unique_instance};
-
-/// Only stops a hung test; never a performance bound.
-const PATIENCE: Duration = Duration::from_secs(30);
+use crate::util::{ChildGuard, InstanceCleanup, PATIENCE, bin, summary, unique_instance};
 
 fn temp_dir(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(unique_instance(tag));
@@ -59,11 +56,6 @@ fn wait_for_server(instance: &str) -> EstimateStream {
     let stream = EstimateStream::new(instance).unwrap();
     stream.wait_for_server(PATIENCE).unwrap();
     stream
-}
-
-fn summary(dir: &Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(dir.join("summary.json")).unwrap();
-    serde_json::from_str(&text).unwrap()
 }
 
 /// The total count and last percentile row of a `.hgrm` file.

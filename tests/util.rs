@@ -28,6 +28,33 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use encoder_estimator::ipc::client::cleanup_dead_nodes;
 use iceoryx2::prelude::*;
 
+/// Generous: tests never assert a maximum time, this only stops a hung test.
+pub const PATIENCE: std::time::Duration = std::time::Duration::from_secs(30);
+
+/// The `summary.json` a server wrote into `dir`.
+pub fn summary(dir: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(dir.join("summary.json"))
+        .unwrap_or_else(|e| panic!("{}/summary.json: {e}", dir.display()));
+    serde_json::from_str(&text).expect("summary.json parses")
+}
+
+/// A test's prerequisite (a compiler, root, Python, a CLI) is missing: on a
+/// developer's machine the test is skipped with a `SKIPPED:` line; under CI
+/// (`CI=true`, as `.ci/run` runs) it fails, because CI installs everything
+/// the suite needs and a silent skip would hide a test that never ran.
+pub fn skip(reason: &str) {
+    if std::env::var("CI").is_ok_and(|v| v == "true") {
+        panic!("prerequisite missing under CI=true: {reason}");
+    }
+    eprintln!("SKIPPED: {reason}");
+}
+
+/// Whether this process runs as root.
+pub fn is_root() -> bool {
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    unsafe { libc::geteuid() == 0 }
+}
+
 /// A name no other test (in this or another process) uses: `t-<tag>-<pid>-<n>-<nanos>`.
 pub fn unique_instance(tag: &str) -> String {
     static COUNTER: AtomicU32 = AtomicU32::new(0);
@@ -189,13 +216,13 @@ pub fn python_with_iceoryx2() -> bool {
     {
         Ok(out) if out.status.success() => true,
         Ok(_) => {
-            eprintln!(
-                "SKIPPED: python3 has no `iceoryx2` module (pip install -r examples/python/requirements.txt)"
+            skip(
+                "python3 has no `iceoryx2` module (pip install -r examples/python/requirements.txt)",
             );
             false
         }
         Err(_) => {
-            eprintln!("SKIPPED: python3 not found");
+            skip("python3 not found");
             false
         }
     }

@@ -506,8 +506,9 @@ mod tests {
             client: 4,
         };
         assert!(
-            sut.to_string()
-                .starts_with("axis count mismatch: server serves 8 axes, frame has 4")
+            sut.to_string().starts_with(
+                "axis count mismatch: the server serves 8 axes, this client expects 4"
+            )
         );
     }
 

@@ -105,7 +105,7 @@ impl fmt::Display for ClientError {
             ),
             Self::AxisCountMismatch { server, client } => write!(
                 f,
-                "axis count mismatch: server serves {server} axes, frame has {client} (start the server with `--axes {client}` or adapt the client)"
+                "axis count mismatch: the server serves {server} axes, this client expects {client} (start the server with `--axes {client}` or adapt the client)"
             ),
             Self::WrongSliceLength { expected, actual } => write!(
                 f,

@@ -7,7 +7,8 @@
 //! minimums: a process asking for more than the creator granted is refused
 //! (`DoesNotSupportRequestedAmountOfPublishers`, ...). Changing a number here
 //! is therefore a contract change: change it in docs/wire-format.md, in
-//! `include/encoder_estimator.h` and in `examples/python/` too.
+//! `include/encoder_estimator.h` and in `examples/python/` too ([`CONTRACT`]
+//! lists them; a test compares both files with it).
 //!
 //! Who creates what: the server open_or_creates all five services (so it can
 //! start before the source); sources open_or_create `samples` and
@@ -47,6 +48,22 @@ pub const SUBSCRIBER_BUFFER_SIZE: usize = 4;
 pub const MAX_NOTIFIERS: usize = 8;
 /// Event: listeners per service.
 pub const MAX_LISTENERS: usize = 16;
+
+/// Every number of the contract above by name: the one list that the C header
+/// (`EE_QOS_<NAME>`) and the Python module (`<NAME>`) must repeat exactly
+/// (a test reads both files and compares every entry). Booleans are 0/1.
+pub const CONTRACT: [(&str, usize); 10] = [
+    ("MAX_PUBLISHERS", MAX_PUBLISHERS),
+    ("MAX_SUBSCRIBERS", MAX_SUBSCRIBERS),
+    ("SUBSCRIBER_MAX_BUFFER_SIZE", SUBSCRIBER_MAX_BUFFER_SIZE),
+    ("HISTORY_SIZE", HISTORY_SIZE),
+    ("ENABLE_SAFE_OVERFLOW", ENABLE_SAFE_OVERFLOW as usize),
+    ("MAX_NODES", MAX_NODES),
+    ("MAX_LOANED_SAMPLES", MAX_LOANED_SAMPLES),
+    ("SUBSCRIBER_BUFFER_SIZE", SUBSCRIBER_BUFFER_SIZE),
+    ("MAX_NOTIFIERS", MAX_NOTIFIERS),
+    ("MAX_LISTENERS", MAX_LISTENERS),
+];
 
 /// The `samples` service: `[AxisSample]` with a [`SampleHeader`].
 pub type SamplesService = publish_subscribe::PortFactory<ipc::Service, [AxisSample], SampleHeader>;
