@@ -176,11 +176,15 @@ pub fn estimates_ready_service(
     event_service(node, &names.estimates_ready)
 }
 
-/// A publisher of sample frames of `axes` axes (slices grow past that in powers of two).
-pub fn samples_publisher(
-    service: &SamplesService,
+/// A publisher of `axes`-element slices with the contract's loans and growth.
+fn slice_publisher<T, H>(
+    service: &publish_subscribe::PortFactory<ipc::Service, [T], H>,
     axes: usize,
-) -> Result<SamplesPublisher, ClientError> {
+) -> Result<Publisher<ipc::Service, [T], H>, ClientError>
+where
+    T: core::fmt::Debug + ZeroCopySend + 'static,
+    H: core::fmt::Debug + ZeroCopySend + 'static,
+{
     service
         .publisher_builder()
         .initial_max_slice_len(axes)
@@ -188,6 +192,14 @@ pub fn samples_publisher(
         .max_loaned_samples(MAX_LOANED_SAMPLES)
         .create()
         .map_err(|e| port_error("create publisher", service.name().as_str(), e))
+}
+
+/// A publisher of sample frames of `axes` axes (slices grow past that in powers of two).
+pub fn samples_publisher(
+    service: &SamplesService,
+    axes: usize,
+) -> Result<SamplesPublisher, ClientError> {
+    slice_publisher(service, axes)
 }
 
 /// A subscriber of sample frames (what the server reads).
@@ -204,13 +216,7 @@ pub fn estimates_publisher(
     service: &EstimatesService,
     axes: usize,
 ) -> Result<EstimatesPublisher, ClientError> {
-    service
-        .publisher_builder()
-        .initial_max_slice_len(axes)
-        .allocation_strategy(ALLOCATION_STRATEGY)
-        .max_loaned_samples(MAX_LOANED_SAMPLES)
-        .create()
-        .map_err(|e| port_error("create publisher", service.name().as_str(), e))
+    slice_publisher(service, axes)
 }
 
 /// A subscriber of estimate frames.
