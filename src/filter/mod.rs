@@ -39,6 +39,15 @@ pub trait BatchEstimator: Send {
     /// speed and acceleration zero.
     fn reset_axis(&mut self, axis: usize, count: i32);
 
+    /// Re-initialise one axis bumplessly, from another filter's estimate
+    /// `from` (position, velocity, acceleration) at raw count `count`. The
+    /// default restarts from rest ([`reset_axis`](Self::reset_axis)); filters
+    /// that can take a state override it.
+    fn seed_axis(&mut self, axis: usize, count: i32, from: &AxisEstimate) {
+        let _ = from;
+        self.reset_axis(axis, count);
+    }
+
     /// Advance every axis by `periods` sampling periods (`periods >= 1`; more
     /// than one means frames were lost: predict through the missing ones, then
     /// update with these counts). `counts` and `expected_accel` (ă, rad/s²)

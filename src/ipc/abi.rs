@@ -23,6 +23,10 @@ pub const ESTIMATE_HEADER_TYPE_NAME: &str = "EncoderEstimator.EstimateHeader.v1"
 pub const AXIS_ESTIMATE_TYPE_NAME: &str = "EncoderEstimator.AxisEstimate.v1";
 /// Type name of [`LoopStats`].
 pub const LOOP_STATS_TYPE_NAME: &str = "EncoderEstimator.LoopStats.v1";
+/// Type name of [`ControlRequest`].
+pub const CONTROL_REQUEST_TYPE_NAME: &str = "EncoderEstimator.ControlRequest.v1";
+/// Type name of [`ControlResponse`].
+pub const CONTROL_RESPONSE_TYPE_NAME: &str = "EncoderEstimator.ControlResponse.v1";
 
 /// Bits of [`SampleHeader::flags`].
 pub mod sample_flags {
@@ -40,9 +44,13 @@ pub mod frame_flags {
     pub const REINIT: u32 = 1 << 2;
     /// No input arrived for the stale limit: this frame is a hold, not a measurement update.
     pub const STALE: u32 = 1 << 3;
-    /// The newest input frame was rejected (wrong axis count, short slice, wrong ABI version);
-    /// the estimates are the last good ones.
+    /// The newest input frame was rejected (wrong axis count, short slice, wrong ABI version,
+    /// or it came from a second publisher while the followed one is alive); the estimates are
+    /// the last good ones.
     pub const REJECTED: u32 = 1 << 4;
+    /// A control request changed the filter of one or more axes just before this frame
+    /// (the axes concerned carry [`axis_status::RETUNED`](super::axis_status::RETUNED)).
+    pub const RETUNED: u32 = 1 << 5;
 }
 
 /// Bits of [`AxisEstimate::status`].
@@ -59,6 +67,9 @@ pub mod axis_status {
     pub const GAP: u32 = 1 << 4;
     /// This axis was (re-)initialised at this frame: speed and acceleration restart from 0.
     pub const REINIT: u32 = 1 << 5;
+    /// This axis's filter was replaced just before this frame; the new one started from the old
+    /// one's position, speed and acceleration (bumpless).
+    pub const RETUNED: u32 = 1 << 6;
 }
 
 /// User header of the `samples` service: one per frame, written by the encoder source.
@@ -190,6 +201,169 @@ pub struct LoopStats {
     pub compute_max_ns: u64,
 }
 
+/// Bytes of [`ControlRequest::axis_name`].
+pub const CONTROL_NAME_LEN: usize = 64;
+/// Bytes of [`ControlRequest::spec`] and [`DesignSummary::spec`].
+pub const CONTROL_SPEC_LEN: usize = 192;
+/// Bytes of [`ControlResponse::message`].
+pub const CONTROL_MESSAGE_LEN: usize = 256;
+
+/// [`ControlRequest::kind`] values.
+pub mod control_kind {
+    /// Replace the filter of the addressed axes by [`spec`](super::ControlRequest::spec).
+    pub const SET_FILTER: u32 = 1;
+    /// The addressed axis's current spec, gains, scaling and poles.
+    pub const GET_DESIGN: u32 = 2;
+    /// Re-initialise the addressed axes at their next count.
+    pub const RESET_AXIS: u32 = 3;
+    /// Re-read the server's `--config` file and apply what changed.
+    pub const RELOAD: u32 = 4;
+}
+
+/// [`ControlRequest::axis_index`] meaning "every axis" (with [`control_kind::SET_FILTER`] and
+/// [`control_kind::RESET_AXIS`]).
+pub const CONTROL_ALL_AXES: u32 = u32::MAX;
+/// [`ControlRequest::axis_index`] meaning "the axis named in [`ControlRequest::axis_name`]".
+pub const CONTROL_BY_NAME: u32 = u32::MAX - 1;
+
+/// [`ControlResponse::status`] values.
+pub mod control_status {
+    /// Done (for `SET_FILTER`: handed to the loop, which swaps at the next frame boundary).
+    pub const OK: u32 = 0;
+    /// Refused; [`message`](super::ControlResponse::message) says why; nothing changed.
+    pub const REFUSED: u32 = 1;
+}
+
+/// Request of the `control` service (iceoryx2 request-response), sent by `tune` or any client.
+///
+/// Strings are UTF-8, NUL-padded (a string of exactly the field's length has no NUL).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("EncoderEstimator.ControlRequest.v1")]
+#[repr(C)]
+pub struct ControlRequest {
+    /// [`ABI_VERSION`] of the client.
+    pub abi_version: u32,
+    /// One of [`control_kind`].
+    pub kind: u32,
+    /// Axis index (wire order), or [`CONTROL_ALL_AXES`], or [`CONTROL_BY_NAME`].
+    pub axis_index: u32,
+    /// Zero.
+    pub reserved: u32,
+    /// Axis name when `axis_index` is [`CONTROL_BY_NAME`].
+    pub axis_name: [u8; CONTROL_NAME_LEN],
+    /// Filter spec for `SET_FILTER` (e.g. `sslkf:p0=600,w=600,phi=30`).
+    pub spec: [u8; CONTROL_SPEC_LEN],
+}
+
+impl Default for ControlRequest {
+    fn default() -> Self {
+        Self {
+            abi_version: ABI_VERSION,
+            kind: 0,
+            axis_index: 0,
+            reserved: 0,
+            axis_name: [0; CONTROL_NAME_LEN],
+            spec: [0; CONTROL_SPEC_LEN],
+        }
+    }
+}
+
+/// The design of one axis's filter, as `design --json` reports it (SSLKF fields are zero for
+/// other filters).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("EncoderEstimator.DesignSummary.v1")]
+#[repr(C)]
+pub struct DesignSummary {
+    /// The axis's current filter spec (UTF-8, NUL-padded).
+    pub spec: [u8; CONTROL_SPEC_LEN],
+    /// Axis index.
+    pub axis_index: u32,
+    /// 1 when the fields below hold an SSLKF design.
+    pub has_sslkf_design: u32,
+    /// Gain g = (g1, g2, g3) in SI units (Bellini eq. 10).
+    pub gain: [f64; 3],
+    /// Scaled gains g* (eq. 20).
+    pub gain_scaled: [f64; 3],
+    /// Fixed-point gains: 16-bit mantissas.
+    pub gain_mantissa: [i32; 3],
+    /// Fixed-point gains: right shifts.
+    pub gain_shift: [u32; 3],
+    /// kω (eq. 16).
+    pub k_omega: u32,
+    /// ka (eq. 18).
+    pub k_a: u32,
+    /// Closed-loop poles (z plane): real parts.
+    pub poles_re: [f64; 3],
+    /// Closed-loop poles (z plane): imaginary parts.
+    pub poles_im: [f64; 3],
+}
+
+impl Default for DesignSummary {
+    fn default() -> Self {
+        Self {
+            spec: [0; CONTROL_SPEC_LEN],
+            axis_index: 0,
+            has_sslkf_design: 0,
+            gain: [0.0; 3],
+            gain_scaled: [0.0; 3],
+            gain_mantissa: [0; 3],
+            gain_shift: [0; 3],
+            k_omega: 0,
+            k_a: 0,
+            poles_re: [0.0; 3],
+            poles_im: [0.0; 3],
+        }
+    }
+}
+
+/// Response of the `control` service.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("EncoderEstimator.ControlResponse.v1")]
+#[repr(C)]
+pub struct ControlResponse {
+    /// [`ABI_VERSION`] of the server.
+    pub abi_version: u32,
+    /// One of [`control_status`].
+    pub status: u32,
+    /// Axes the server serves.
+    pub axis_count: u32,
+    /// Axes the request changed (`SET_FILTER`, `RESET_AXIS`, `RELOAD`).
+    pub axes_changed: u32,
+    /// What happened, or why it was refused (UTF-8, NUL-padded).
+    pub message: [u8; CONTROL_MESSAGE_LEN],
+    /// For `GET_DESIGN` (and `SET_FILTER` of one axis): the axis's design.
+    pub design: DesignSummary,
+}
+
+impl Default for ControlResponse {
+    fn default() -> Self {
+        Self {
+            abi_version: ABI_VERSION,
+            status: control_status::OK,
+            axis_count: 0,
+            axes_changed: 0,
+            message: [0; CONTROL_MESSAGE_LEN],
+            design: DesignSummary::default(),
+        }
+    }
+}
+
+/// Writes `text` into a NUL-padded fixed field, cut at a UTF-8 character boundary if too long.
+pub fn put_str(field: &mut [u8], text: &str) {
+    let mut n = text.len().min(field.len());
+    while !text.is_char_boundary(n) {
+        n -= 1;
+    }
+    field.fill(0);
+    field[..n].copy_from_slice(&text.as_bytes()[..n]);
+}
+
+/// Reads a NUL-padded fixed field; `None` when it is not valid UTF-8.
+pub fn get_str(field: &[u8]) -> Option<&str> {
+    let end = field.iter().position(|&b| b == 0).unwrap_or(field.len());
+    core::str::from_utf8(&field[..end]).ok()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -294,5 +468,40 @@ mod tests {
                 LOOP_STATS_TYPE_NAME,
             ]
         );
+    }
+}
+
+#[cfg(test)]
+mod control_tests {
+    use super::*;
+    use core::mem::{align_of, offset_of, size_of};
+
+    #[test]
+    fn control_layout_is_frozen() {
+        assert_eq!(size_of::<ControlRequest>(), 16 + 64 + 192);
+        assert_eq!(align_of::<ControlRequest>(), 4);
+        assert_eq!(offset_of!(ControlRequest, axis_name), 16);
+        assert_eq!(offset_of!(ControlRequest, spec), 80);
+        assert_eq!(offset_of!(DesignSummary, axis_index), 192);
+        assert_eq!(offset_of!(DesignSummary, gain), 200);
+        assert_eq!(offset_of!(DesignSummary, gain_mantissa), 248);
+        assert_eq!(offset_of!(DesignSummary, k_omega), 272);
+        assert_eq!(offset_of!(DesignSummary, poles_re), 280);
+        assert_eq!(size_of::<DesignSummary>(), 328);
+        assert_eq!(align_of::<DesignSummary>(), 8);
+        assert_eq!(offset_of!(ControlResponse, message), 16);
+        assert_eq!(offset_of!(ControlResponse, design), 272);
+        assert_eq!(size_of::<ControlResponse>(), 600);
+    }
+
+    #[test]
+    fn put_str_cuts_at_a_char_boundary_works() {
+        let mut sut = [0xffu8; 5];
+        put_str(&mut sut, "abcdé"); // é is 2 bytes: only "abcd" fits
+        assert_eq!(&sut, b"abcd\0");
+        assert_eq!(get_str(&sut), Some("abcd"));
+        put_str(&mut sut, "xy");
+        assert_eq!(get_str(&sut), Some("xy"));
+        assert_eq!(get_str(&[0xff, 0xfe, 0]), None);
     }
 }

@@ -13,6 +13,8 @@ pub struct ServiceNames {
     pub estimates_ready: String,
     /// `LoopStats`, published by the server once a second.
     pub stats: String,
+    /// Request-response: `ControlRequest` → `ControlResponse`, served by the server.
+    pub control: String,
 }
 
 /// Longest instance name accepted (keeps every service name within iceoryx2's 255 bytes).
@@ -54,6 +56,7 @@ impl ServiceNames {
         Ok(Self {
             samples: format!("{base}/samples"),
             samples_ready: format!("{base}/samples-ready"),
+            control: format!("{base}/control"),
             estimates: format!("{base}/estimates"),
             estimates_ready: format!("{base}/estimates-ready"),
             stats: format!("{base}/stats"),

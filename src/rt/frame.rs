@@ -89,6 +89,10 @@ pub struct FrameCounters {
     pub invalid_inputs: u64,
     /// Times the input went stale.
     pub stale_events: u64,
+    /// Frames from a second publisher while the followed one was alive: rejected,
+    /// nothing re-initialised.
+    #[serde(default)]
+    pub foreign_frames: u64,
 }
 
 #[derive(Debug)]
@@ -148,7 +152,68 @@ pub struct FrameProcessor {
     /// A different source (publisher) sends from now on: re-initialise at its first frame.
     new_source: bool,
     stale: bool,
+    /// Per axis: re-initialise at the next frame (a `reset_axis` request).
+    reset_pending: Vec<bool>,
+    /// Per axis: its filter was replaced; the next frame flags it RETUNED.
+    retuned_pending: Vec<bool>,
+    /// Some axis is in `reset_pending` or `retuned_pending`.
+    control_pending: bool,
     counters: FrameCounters,
+}
+
+/// A filter change prepared off the real-time path by [`Retune::new`] (which
+/// designs and allocates), applied between frames by
+/// [`FrameProcessor::apply_retune`] (which neither allocates nor frees: what
+/// it replaces goes back inside the `Retune`, to be dropped by its sender).
+#[derive(Debug)]
+pub struct Retune {
+    /// The axes the new bank serves, in slot order.
+    axes: Vec<usize>,
+    /// The new bank (taken by `apply_retune`).
+    bank: Option<Bank>,
+    /// What `apply_retune` removed.
+    replaced: Vec<Bank>,
+    /// The old estimates of every axis (the new filters start from them).
+    seed: Vec<AxisEstimate>,
+}
+
+impl Retune {
+    /// Prepare `axes` (wire indices, ascending, of a server with `total` axes)
+    /// to run `spec` on `axis`. Designs the filter; the error is the design's.
+    pub fn new(
+        axes: Vec<usize>,
+        total: usize,
+        spec: &FilterSpec,
+        axis: &AxisConfig,
+    ) -> Result<Self, SpecError> {
+        let n = axes.len();
+        let filter = spec.build(axis, n)?;
+        let members = BankAxes::from_list(axes.clone());
+        let scratch = if matches!(members, BankAxes::List(_)) { n } else { 0 };
+        Ok(Self {
+            axes,
+            bank: Some(Bank {
+                filter,
+                axes: members,
+                counts: vec![0; scratch],
+                accel: vec![0.0; scratch],
+                out: vec![AxisEstimate::default(); scratch],
+            }),
+            // Every bank a processor can hold (see `FrameProcessor::new`).
+            replaced: Vec::with_capacity(2 * total + 1),
+            seed: vec![AxisEstimate::default(); total],
+        })
+    }
+
+    /// The axes this change concerns.
+    pub fn axes(&self) -> &[usize] {
+        &self.axes
+    }
+
+    /// Whether [`FrameProcessor::apply_retune`] took the new bank.
+    pub fn applied(&self) -> bool {
+        self.bank.is_none()
+    }
 }
 
 impl FrameProcessor {
@@ -167,7 +232,9 @@ impl FrameProcessor {
                 }
             }
         }
-        let mut banks = Vec::with_capacity(keys.len());
+        // Room for one retuned bank per axis on top of the grouping, so that
+        // `apply_retune` never reallocates on the real-time thread.
+        let mut banks = Vec::with_capacity(2 * axes.len() + 1);
         for ((spec, axis), list) in keys.iter().zip(members) {
             let n = list.len();
             let filter = spec
@@ -209,6 +276,9 @@ impl FrameProcessor {
             last_sequence: None,
             new_source: false,
             stale: false,
+            reset_pending: vec![false; n],
+            retuned_pending: vec![false; n],
+            control_pending: false,
             counters: FrameCounters::default(),
         })
     }
@@ -364,10 +434,30 @@ impl FrameProcessor {
         }
         self.counters.invalid_inputs += invalid;
         self.counters.count_jumps += jumps;
+        let mut reinit = reinit_all || jumps > 0;
+        if self.control_pending {
+            // Rare: a control request reset or retuned some axes since the last frame.
+            for ((status, reset), retuned) in self
+                .status
+                .iter_mut()
+                .zip(&mut self.reset_pending)
+                .zip(&mut self.retuned_pending)
+            {
+                if core::mem::take(reset) {
+                    *status |= axis_status::REINIT;
+                    reinit = true;
+                }
+                if core::mem::take(retuned) {
+                    *status |= axis_status::RETUNED;
+                    flags |= frame_flags::RETUNED;
+                }
+            }
+            self.control_pending = false;
+        }
         Ok(Checked {
             flags,
             periods,
-            reinit: reinit_all || jumps > 0,
+            reinit,
         })
     }
 
@@ -438,6 +528,72 @@ impl FrameProcessor {
                     }
                 }
             }
+        }
+    }
+
+    /// Count a frame of a publisher that is not the followed one (rejected).
+    pub fn count_foreign(&mut self) {
+        self.counters.foreign_frames += 1;
+    }
+
+    /// Re-initialise `axis` at its next count (a `reset_axis` request). No allocation.
+    pub fn request_reset(&mut self, axis: usize) {
+        if let Some(r) = self.reset_pending.get_mut(axis) {
+            *r = true;
+            self.control_pending = true;
+        }
+    }
+
+    /// Swap in a prepared filter change, between frames, bumplessly: the new
+    /// filter of each axis starts from the old one's estimate (position,
+    /// speed, acceleration) and last count. The other axes' filters are not
+    /// touched. A change of a single axis already retuned alone replaces that
+    /// bank; a change of every axis replaces every bank. No allocation and no
+    /// free: replaced banks go into `r`.
+    pub fn apply_retune(&mut self, r: &mut Retune) {
+        let Some(mut bank) = r.bank.take() else {
+            return;
+        };
+        // The current estimates: the new filters' starting point.
+        let mut seed = core::mem::take(&mut r.seed);
+        self.write_estimates(&mut seed);
+        for (slot, &axis) in r.axes.iter().enumerate() {
+            if let (Some(e), Some(&c)) = (seed.get(axis), self.last_count.get(axis)) {
+                bank.filter.seed_axis(slot, c, e);
+            }
+            if let Some(p) = self.retuned_pending.get_mut(axis) {
+                *p = true;
+            }
+        }
+        r.seed = seed;
+        self.control_pending = true;
+        let n = self.axes();
+        let same_axes = |b: &Bank| match &b.axes {
+            BankAxes::Range(s, e) => r.axes.len() == e - s && r.axes.first() == Some(s),
+            BankAxes::List(l) => *l == r.axes,
+        };
+        if r.axes.len() == n {
+            // Every axis: this bank is the only one from now on.
+            while let Some(old) = self.banks.pop() {
+                if r.replaced.len() < r.replaced.capacity() {
+                    r.replaced.push(old);
+                } else {
+                    // Unreachable by construction (capacity = every bank a processor can hold);
+                    // keep it rather than free it here.
+                    self.banks.push(old);
+                    break;
+                }
+            }
+            self.banks.push(bank);
+        } else if let Some(i) = self.banks.iter().position(same_axes) {
+            // A bank of exactly these axes (retuned before, or their own group): replace it.
+            r.replaced.push(core::mem::replace(&mut self.banks[i], bank));
+        } else if self.banks.len() < self.banks.capacity() {
+            // Banks later in the list override earlier ones in `write_estimates`.
+            self.banks.push(bank);
+        } else {
+            // No room without reallocating here: give the bank back unused.
+            r.bank = Some(bank);
         }
     }
 

@@ -3,6 +3,7 @@
 
 pub mod alloc;
 pub mod clock;
+pub mod control;
 pub mod frame;
 pub mod ports;
 pub(crate) mod reporter;

@@ -17,6 +17,7 @@ use crate::ipc::abi::{ABI_VERSION, SampleHeader, frame_flags};
 use crate::ipc::error::ClientError;
 use crate::ipc::services::ServiceNames;
 use crate::metrics::{IntervalLog, LatencySet, Percentiles, RunSummary};
+use crate::rt::control::{Change, ControlPlane};
 use crate::rt::frame::{FrameProcessor, Outcome};
 use crate::rt::ports::{EstimateSender, PublishError, SampleFrame, ServerPorts};
 use crate::rt::reporter::{Shared, ToReporter, reporter_thread, store_counters};
@@ -57,6 +58,8 @@ pub struct ServerOptions {
     pub duration: Option<Duration>,
     /// Export directory.
     pub hist_dir: Option<PathBuf>,
+    /// The `--config` file the configuration came from (`reload` and SIGHUP re-read it).
+    pub config_path: Option<PathBuf>,
 }
 
 /// Why the server could not run.
@@ -202,6 +205,7 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
             frame = server.ports.take();
         }
         let now = clock::monotonic_ns();
+        state.take_control();
         state.hold_if_stale(now, &mut sender);
         state.swap_interval(now);
         if state.finished(now) {
@@ -222,6 +226,8 @@ struct Server<'o> {
     period_ns: u64,
     stop: &'static AtomicBool,
     reporter: JoinHandle<(LatencySet, IntervalLog)>,
+    control: JoinHandle<()>,
+    control_done: Arc<AtomicBool>,
     // Dropped before the lock (field order): nothing of the instance outlives it.
     ports: ServerPorts,
     rt: RtSetup,
@@ -273,6 +279,34 @@ impl<'o> Server<'o> {
                 })?
         };
 
+        // The control plane, like the reporter, before the loop goes real-time.
+        let (to_loop, control_rx) = std::sync::mpsc::sync_channel::<Box<Change>>(1);
+        let (control_back, from_loop) = std::sync::mpsc::sync_channel::<Box<Change>>(4);
+        let control_done = Arc::new(AtomicBool::new(false));
+        let hup = signals::install_reload_handler();
+        let control = {
+            let plane = ControlPlane::new(
+                names.clone(),
+                &opts.config,
+                opts.config_path.clone(),
+                to_loop,
+                from_loop,
+            );
+            let done = Arc::clone(&control_done);
+            std::thread::Builder::new()
+                .name("ee-control".into())
+                .spawn(move || {
+                    if let Some(c) = reporter_cpu {
+                        let _ = sched::pin(c);
+                    }
+                    plane.run(&done, hup);
+                })
+                .map_err(|source| ServerError::Io {
+                    what: "cannot start the control thread".into(),
+                    source,
+                })?
+        };
+
         let ports = ServerPorts::open(&names, "server", axes)?;
         let rt = sched::make_realtime(opts.cpu, opts.priority);
         for w in &rt.warnings {
@@ -316,7 +350,11 @@ impl<'o> Server<'o> {
             next_report_ns: u64::MAX,
             last_input_ns: 0,
             next_hold_ns: u64::MAX,
-            last_origin: None,
+            followed: None,
+            followed_ns: 0,
+            control_rx,
+            control_back,
+            unreturned: None,
             published: 0,
             interval_dropped: false,
             publish_error: None,
@@ -328,6 +366,8 @@ impl<'o> Server<'o> {
             period_ns,
             stop,
             reporter,
+            control,
+            control_done,
             ports,
             rt,
             _lock: lock,
@@ -355,11 +395,17 @@ impl<'o> Server<'o> {
             axes,
             period_ns,
             reporter,
+            control,
+            control_done,
             ports,
             rt,
             ..
         } = self;
         drop(ports);
+        control_done.store(true, Ordering::Relaxed);
+        drop(state.control_rx);
+        drop(state.unreturned);
+        let _ = control.join();
         let (total, log) = reporter.join().map_err(|_| ServerError::ReporterPanicked)?;
         let duration_s = t_end.saturating_sub(start.t0_ns) as f64 / 1e9;
         let summary = RunSummary {
@@ -437,8 +483,15 @@ struct LoopState {
     last_input_ns: u64,
     /// When the next stale hold is due once holding (u64::MAX: not holding).
     next_hold_ns: u64,
-    /// The publisher the frames came from.
-    last_origin: Option<iceoryx2::identifiers::UniquePublisherId>,
+    /// The publisher followed (one source at a time).
+    followed: Option<iceoryx2::identifiers::UniquePublisherId>,
+    /// When it last sent a frame.
+    followed_ns: u64,
+    /// Changes from the control thread, and the way back for what they replaced.
+    control_rx: Receiver<Box<Change>>,
+    control_back: SyncSender<Box<Change>>,
+    /// A change the control thread has not taken back yet (never freed here).
+    unreturned: Option<Box<Change>>,
     published: u64,
     interval_dropped: bool,
     publish_error: Option<PublishError>,
@@ -490,12 +543,28 @@ impl LoopState {
     fn on_frame(&mut self, sample: &SampleFrame, sender: &mut EstimateSender<'_>) {
         let receive_ns = clock::monotonic_ns();
         let header = *sample.user_header();
-        // A new publisher is a new source: its sequence starts afresh.
+        // One source at a time: another publisher is followed only once the
+        // followed one has been silent for the stale limit (it left, or died).
         let origin = sample.origin();
-        if self.last_origin.is_some_and(|o| o != origin) {
-            self.processor.source_changed();
+        match self.followed {
+            Some(o) if o == origin => {}
+            Some(_) if receive_ns.saturating_sub(self.followed_ns) < self.stale_after_ns => {
+                self.processor.count_foreign();
+                let processor = &mut self.processor;
+                let sent = sender.publish(&header, receive_ns, frame_flags::REJECTED, u64::MAX, |out| {
+                    processor.write_estimates(out)
+                });
+                self.published += u64::from(sent.is_ok());
+                return;
+            }
+            Some(_) => {
+                // A new source: its sequence starts afresh (one REINIT).
+                self.processor.source_changed();
+                self.followed = Some(origin);
+            }
+            None => self.followed = Some(origin),
         }
-        self.last_origin = Some(origin);
+        self.followed_ns = receive_ns;
         let checked = self.processor.check(&header, sample.payload());
         let checked_ns = clock::monotonic_ns();
         let processor = &mut self.processor;
@@ -542,6 +611,35 @@ impl LoopState {
                 self.published += u64::from(sent.is_ok());
             }
             Err(_) => {} // duplicate or late: nothing to answer
+        }
+    }
+
+    /// Between frames: take a change from the control thread, apply it, and
+    /// give the box back (with what it replaced) to be dropped there.
+    fn take_control(&mut self) {
+        if let Some(back) = self.unreturned.take() {
+            if let Err(TrySendError::Full(back) | TrySendError::Disconnected(back)) =
+                self.control_back.try_send(back)
+            {
+                self.unreturned = Some(back);
+                return;
+            }
+        }
+        let Ok(mut change) = self.control_rx.try_recv() else {
+            return;
+        };
+        match &mut *change {
+            Change::Retune(r) => self.processor.apply_retune(r),
+            Change::Reset(axes) => {
+                for &a in axes.iter() {
+                    self.processor.request_reset(a);
+                }
+            }
+        }
+        if let Err(TrySendError::Full(back) | TrySendError::Disconnected(back)) =
+            self.control_back.try_send(change)
+        {
+            self.unreturned = Some(back);
         }
     }
 

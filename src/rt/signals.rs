@@ -31,6 +31,29 @@ pub fn install_termination_handler() -> &'static AtomicBool {
     &TERMINATE
 }
 
+static RELOAD: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_hup(_sig: libc::c_int) {
+    // Async-signal-safe: a relaxed atomic store.
+    RELOAD.store(true, Ordering::Relaxed);
+}
+
+/// Install the SIGHUP handler (idempotent) and return its flag: set by each
+/// SIGHUP, cleared by whoever acts on it (the control thread reloads the
+/// configuration file).
+pub fn install_reload_handler() -> &'static AtomicBool {
+    // SAFETY: as in `install_termination_handler`: a zeroed sigaction whose handler
+    // only performs an atomic store (async-signal-safe).
+    unsafe {
+        let mut sa: libc::sigaction = core::mem::zeroed();
+        sa.sa_sigaction = on_hup as extern "C" fn(libc::c_int) as libc::sighandler_t;
+        libc::sigemptyset(&mut sa.sa_mask);
+        sa.sa_flags = libc::SA_RESTART;
+        libc::sigaction(libc::SIGHUP, &sa, core::ptr::null_mut());
+    }
+    &RELOAD
+}
+
 /// Whether SIGINT or SIGTERM arrived.
 pub fn termination_requested() -> bool {
     TERMINATE.load(Ordering::Relaxed)

@@ -41,6 +41,8 @@ pub enum Command {
     #[command(hide = true)]
     /// Internal: the bench's subscriber and raw forwarder processes.
     BenchChild(BenchChildArgs),
+    /// Retune a running server: set an axis's filter, show the designs, reset an axis, reload the config.
+    Tune(TuneArgs),
 }
 
 pub use encoder_estimator::rt::wait::WaitStrategy;
@@ -373,6 +375,42 @@ The start-up window is the first 10 % of the run (at least 20 samples, at
 most N − 1); filters start from rest at sample 0 and are stepped for k = 1..=N.
 Profiles: trapezoid holds for max(0, D − 2·t1)/2 (t1 = speed/accel, D = the run)
 and then rests; step jumps at D/4; speed-change starts at D/4.";
+
+/// `tune`: talks to a running server's `control` service (iceoryx2 request-response).
+///
+/// Exit status: 0 done, 1 refused by the server (its message is printed), 2 no server answered
+/// within --timeout-ms.
+#[derive(Debug, Clone, Args)]
+#[command(group(clap::ArgGroup::new("action").required(true).args(["filter", "show", "reset", "reload"])))]
+#[command(group(clap::ArgGroup::new("target").args(["axis", "all"])))]
+pub struct TuneArgs {
+    #[command(flatten)]
+    pub instance: InstanceArgs,
+    /// The axis: its name or its index (wire order). With --filter or --reset; --show takes it too.
+    #[arg(long, conflicts_with = "all")]
+    pub axis: Option<String>,
+    /// Every axis (with --filter or --reset).
+    #[arg(long)]
+    pub all: bool,
+    /// Replace the axis's filter by this spec, bumplessly (e.g. `sslkf:p0=600,w=600,phi=30`).
+    #[arg(long, requires = "target")]
+    pub filter: Option<String>,
+    /// Print the current design of every axis (or of --axis).
+    #[arg(long)]
+    pub show: bool,
+    /// Re-initialise the axis (or --all) at its next count.
+    #[arg(long, requires = "target")]
+    pub reset: bool,
+    /// Re-read the server's --config file and apply what changed (as SIGHUP does).
+    #[arg(long)]
+    pub reload: bool,
+    /// Give up when no server answers within this many ms.
+    #[arg(long, default_value_t = 1000)]
+    pub timeout_ms: u64,
+    /// One JSON object on stdout (--show: a list of the axes' designs).
+    #[arg(long)]
+    pub json: bool,
+}
 
 /// `monitor`.
 #[derive(Debug, Clone, Args)]

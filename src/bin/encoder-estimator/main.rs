@@ -9,6 +9,7 @@ mod evaluate;
 mod monitor;
 mod serve;
 mod source;
+mod tune;
 
 use clap::Parser;
 use cli::{Cli, Command};
@@ -28,9 +29,12 @@ fn main() {
         Command::Monitor(a) => monitor::run(&a),
         Command::Evaluate(args) => evaluate::run(&args),
         Command::BenchChild(a) => bench_child::run(&a),
+        Command::Tune(a) => tune::run(&a),
     };
     if let Err(e) = result {
         eprintln!("encoder-estimator: error: {e:#}");
-        std::process::exit(1);
+        // A command may say which exit status its failure means (`tune`: 2 = no server).
+        let code = e.downcast_ref::<tune::Failure>().map_or(1, |f| f.code);
+        std::process::exit(code);
     }
 }

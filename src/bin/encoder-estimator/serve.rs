@@ -67,6 +67,7 @@ pub(crate) fn options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
         frames: args.frames,
         duration: args.duration.map(Duration::from_secs_f64),
         hist_dir: args.hist_dir.clone(),
+        config_path: args.config.clone(),
     })
 }
 

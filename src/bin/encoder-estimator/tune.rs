@@ -1,0 +1,224 @@
+//! `tune`: a client of a running server's `control` service. Exit status 0
+//! when done, 1 when the server refused (its reason is printed), 2 when no
+//! server answered within `--timeout-ms`.
+
+use crate::cli::TuneArgs;
+use anyhow::{Context, anyhow};
+use encoder_estimator::ipc::abi::{
+    CONTROL_ALL_AXES, CONTROL_BY_NAME, ControlRequest, ControlResponse, DesignSummary,
+    control_kind, control_status, get_str, put_str,
+};
+use encoder_estimator::ipc::qos;
+use encoder_estimator::ipc::services::ServiceNames;
+use iceoryx2::prelude::*;
+use serde_json::json;
+use std::time::{Duration, Instant};
+
+/// A failure of this command with the exit status it means (`main` uses `code`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub(crate) struct Failure {
+    /// 1: refused by the server; 2: no server answered.
+    pub code: i32,
+    message: String,
+}
+
+impl core::fmt::Display for Failure {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(&self.message)
+    }
+}
+
+impl std::error::Error for Failure {}
+
+/// Refused by the server: exit 1 with its message.
+fn refused(message: &str) -> anyhow::Error {
+    anyhow::Error::new(Failure {
+        code: 1,
+        message: format!("refused by the server: {message}"),
+    })
+}
+
+/// No server: exit 2.
+fn no_server(instance: &str, why: &str) -> anyhow::Error {
+    anyhow::Error::new(Failure {
+        code: 2,
+        message: format!(
+            "no server answers on instance `{instance}` ({why}); start `encoder-estimator serve --instance {instance}`"
+        ),
+    })
+}
+
+type Client = iceoryx2::port::client::Client<ipc::Service, ControlRequest, (), ControlResponse, ()>;
+
+/// Run `tune`.
+pub(crate) fn run(args: &TuneArgs) -> anyhow::Result<()> {
+    let instance = &args.instance.instance;
+    let names = ServiceNames::new(instance)?;
+    let timeout = Duration::from_millis(args.timeout_ms);
+    let node = qos::create_node("tune")?;
+    let name = ServiceName::new(&names.control).map_err(|e| anyhow!("{e:?}"))?;
+    // Open, never create: without a server there is nobody to answer.
+    let service = match node
+        .service_builder(&name)
+        .request_response::<ControlRequest, ControlResponse>()
+        .open()
+    {
+        Ok(s) => s,
+        Err(iceoryx2::service::builder::request_response::RequestResponseOpenError::DoesNotExist) => {
+            return Err(no_server(instance, "no control service"));
+        }
+        Err(e) => return Err(anyhow!("cannot open {}: {e:?}", names.control)),
+    };
+    let client = service
+        .client_builder()
+        .create()
+        .map_err(|e| anyhow!("cannot create a client of {}: {e:?}", names.control))?;
+    let ask = |req: ControlRequest| request(&client, req, timeout, instance);
+
+    let mut req = ControlRequest::default();
+    if let Some(axis) = &args.axis {
+        match axis.parse::<u32>() {
+            Ok(i) if i < CONTROL_BY_NAME => req.axis_index = i,
+            _ => {
+                req.axis_index = CONTROL_BY_NAME;
+                if axis.len() > req.axis_name.len() {
+                    return Err(anyhow!("--axis {axis}: names are at most {} bytes", req.axis_name.len()));
+                }
+                put_str(&mut req.axis_name, axis);
+            }
+        }
+    } else if args.all {
+        req.axis_index = CONTROL_ALL_AXES;
+    }
+
+    if args.show {
+        let designs = if args.axis.is_some() {
+            req.kind = control_kind::GET_DESIGN;
+            vec![answered(ask(req)?)?.design]
+        } else {
+            req.kind = control_kind::GET_DESIGN;
+            req.axis_index = 0;
+            let first = answered(ask(req)?)?;
+            let mut all = vec![first.design];
+            for i in 1..first.axis_count {
+                req.axis_index = i;
+                all.push(answered(ask(req)?)?.design);
+            }
+            all
+        };
+        if args.json {
+            let list: Vec<_> = designs.iter().map(design_json).collect();
+            println!("{}", serde_json::to_string(&json!({ "axes": list }))?);
+        } else {
+            for d in &designs {
+                println!("{}", design_line(d));
+            }
+        }
+        return Ok(());
+    }
+
+    if let Some(spec) = &args.filter {
+        req.kind = control_kind::SET_FILTER;
+        if spec.len() > req.spec.len() {
+            return Err(anyhow!("--filter: a spec is at most {} bytes", req.spec.len()));
+        }
+        put_str(&mut req.spec, spec);
+    } else if args.reset {
+        req.kind = control_kind::RESET_AXIS;
+    } else {
+        req.kind = control_kind::RELOAD;
+    }
+    let r = answered(ask(req)?)?;
+    let message = get_str(&r.message).unwrap_or("");
+    if args.json {
+        let mut o = json!({
+            "status": "ok",
+            "message": message,
+            "axes_changed": r.axes_changed,
+            "axis_count": r.axis_count,
+        });
+        if r.design.has_sslkf_design == 1 || r.design.spec[0] != 0 {
+            o["design"] = design_json(&r.design);
+        }
+        println!("{}", serde_json::to_string(&o)?);
+    } else {
+        println!("{message}");
+    }
+    Ok(())
+}
+
+/// An OK response, or the refusal as this command's error (exit 1).
+fn answered(r: ControlResponse) -> anyhow::Result<ControlResponse> {
+    if r.status == control_status::OK {
+        Ok(r)
+    } else {
+        Err(refused(get_str(&r.message).unwrap_or("(no message)")))
+    }
+}
+
+/// Send one request and wait for its response (exit 2 when none comes in time).
+fn request(
+    client: &Client,
+    req: ControlRequest,
+    timeout: Duration,
+    instance: &str,
+) -> anyhow::Result<ControlResponse> {
+    let pending = client
+        .send_copy(req)
+        .map_err(|e| anyhow!("cannot send the request: {e:?}"))?;
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        if let Some(response) = pending
+            .receive()
+            .map_err(|e| anyhow!("cannot receive the response: {e:?}"))
+            .context("control service")?
+        {
+            return Ok(*response.payload());
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    Err(no_server(instance, &format!("no answer within {} ms", timeout.as_millis())))
+}
+
+fn design_json(d: &DesignSummary) -> serde_json::Value {
+    let mut o = json!({
+        "axis": d.axis_index,
+        "spec": get_str(&d.spec).unwrap_or(""),
+    });
+    if d.has_sslkf_design == 1 {
+        o["g"] = json!(d.gain);
+        o["g_star"] = json!(d.gain_scaled);
+        o["g_fixed"] = json!((0..3)
+            .map(|k| json!({ "mantissa": d.gain_mantissa[k], "shift": d.gain_shift[k] }))
+            .collect::<Vec<_>>());
+        o["k_omega"] = json!(d.k_omega);
+        o["k_a"] = json!(d.k_a);
+        o["poles"] = json!((0..3)
+            .map(|k| json!({ "re": d.poles_re[k], "im": d.poles_im[k] }))
+            .collect::<Vec<_>>());
+    }
+    o
+}
+
+fn design_line(d: &DesignSummary) -> String {
+    let spec = get_str(&d.spec).unwrap_or("");
+    if d.has_sslkf_design == 1 {
+        format!(
+            "axis {}: {spec}  g = ({:.5}, {:.3}, {:.0})  kω = {}, ka = {}  g* = {}·2^-{}, {}·2^-{}, {}·2^-{}",
+            d.axis_index,
+            d.gain[0],
+            d.gain[1],
+            d.gain[2],
+            d.k_omega,
+            d.k_a,
+            d.gain_mantissa[0],
+            d.gain_shift[0],
+            d.gain_mantissa[1],
+            d.gain_shift[1],
+            d.gain_mantissa[2],
+            d.gain_shift[2],
+        )
+    } else {
+        format!("axis {}: {spec}", d.axis_index)
+    }
+}
