@@ -40,7 +40,8 @@ extern "C" {
 #define EE_FRAME_GAP (1u << 1)      /* input frames were lost before this one */
 #define EE_FRAME_REINIT (1u << 2)   /* filters re-initialised at this frame */
 #define EE_FRAME_STALE (1u << 3)    /* no input for the stale limit: a hold */
-#define EE_FRAME_REJECTED (1u << 4) /* newest input rejected; last good estimates */
+#define EE_FRAME_REJECTED (1u << 4) /* newest input rejected (or a second publisher's); last good estimates */
+#define EE_FRAME_RETUNED (1u << 5)  /* a control request replaced some axes' filters just before */
 
 /* EE_AxisEstimate.status */
 #define EE_AXIS_STALE (1u << 0)
@@ -49,6 +50,7 @@ extern "C" {
 #define EE_AXIS_INVALID_INPUT (1u << 3)
 #define EE_AXIS_GAP (1u << 4)
 #define EE_AXIS_REINIT (1u << 5)
+#define EE_AXIS_RETUNED (1u << 6) /* this axis's filter was replaced (bumplessly) just before */
 
 /* Service QoS contract (src/ipc/qos.rs). */
 #define EE_QOS_MAX_PUBLISHERS 4
@@ -127,6 +129,57 @@ typedef struct EE_LoopStats {
     uint64_t compute_max_ns;
 } EE_LoopStats;
 
+/* ---- The `control` service: iceoryx2 request-response, EE_ControlRequest -> EE_ControlResponse,
+ * iceoryx2's default request-response QoS. Strings are UTF-8, NUL-padded. ---- */
+#define EE_CONTROL_REQUEST_TYPE_NAME "EncoderEstimator.ControlRequest.v1"
+#define EE_CONTROL_RESPONSE_TYPE_NAME "EncoderEstimator.ControlResponse.v1"
+#define EE_CONTROL_NAME_LEN 64
+#define EE_CONTROL_SPEC_LEN 192
+#define EE_CONTROL_MESSAGE_LEN 256
+/* EE_ControlRequest.kind */
+#define EE_CONTROL_SET_FILTER 1u
+#define EE_CONTROL_GET_DESIGN 2u
+#define EE_CONTROL_RESET_AXIS 3u
+#define EE_CONTROL_RELOAD 4u
+/* EE_ControlRequest.axis_index */
+#define EE_CONTROL_ALL_AXES 0xFFFFFFFFu
+#define EE_CONTROL_BY_NAME 0xFFFFFFFEu
+/* EE_ControlResponse.status */
+#define EE_CONTROL_OK 0u
+#define EE_CONTROL_REFUSED 1u
+
+typedef struct EE_ControlRequest {
+    uint32_t abi_version; /* EE_ABI_VERSION */
+    uint32_t kind;        /* EE_CONTROL_SET_FILTER ... */
+    uint32_t axis_index;  /* index, EE_CONTROL_ALL_AXES or EE_CONTROL_BY_NAME */
+    uint32_t reserved;    /* zero */
+    char axis_name[EE_CONTROL_NAME_LEN];
+    char spec[EE_CONTROL_SPEC_LEN]; /* e.g. "sslkf:p0=600,w=600,phi=30" */
+} EE_ControlRequest;
+
+typedef struct EE_DesignSummary {
+    char spec[EE_CONTROL_SPEC_LEN]; /* the axis's current filter spec */
+    uint32_t axis_index;
+    uint32_t has_sslkf_design; /* 1: the fields below hold an SSLKF design */
+    double gain[3];            /* g (Bellini eq. 10) */
+    double gain_scaled[3];     /* g* (eq. 20) */
+    int32_t gain_mantissa[3];  /* 16-bit mantissas */
+    uint32_t gain_shift[3];    /* g* = mantissa * 2^-shift */
+    uint32_t k_omega;
+    uint32_t k_a;
+    double poles_re[3]; /* closed-loop poles, z plane */
+    double poles_im[3];
+} EE_DesignSummary;
+
+typedef struct EE_ControlResponse {
+    uint32_t abi_version;
+    uint32_t status;       /* EE_CONTROL_OK or EE_CONTROL_REFUSED */
+    uint32_t axis_count;   /* axes the server serves */
+    uint32_t axes_changed; /* axes the request changed */
+    char message[EE_CONTROL_MESSAGE_LEN];
+    EE_DesignSummary design;
+} EE_ControlResponse;
+
 #ifdef __cplusplus
 #define EE_STATIC_ASSERT(c, m) static_assert(c, m)
 #else
@@ -138,6 +191,9 @@ EE_STATIC_ASSERT(sizeof(EE_AxisSample) == 8, "EE_AxisSample layout");
 EE_STATIC_ASSERT(sizeof(EE_EstimateHeader) == 56, "EE_EstimateHeader layout");
 EE_STATIC_ASSERT(sizeof(EE_AxisEstimate) == 24, "EE_AxisEstimate layout");
 EE_STATIC_ASSERT(sizeof(EE_LoopStats) == 176, "EE_LoopStats layout");
+EE_STATIC_ASSERT(sizeof(EE_ControlRequest) == 272, "EE_ControlRequest layout");
+EE_STATIC_ASSERT(sizeof(EE_DesignSummary) == 328, "EE_DesignSummary layout");
+EE_STATIC_ASSERT(sizeof(EE_ControlResponse) == 600, "EE_ControlResponse layout");
 
 #ifdef __cplusplus
 } /* extern "C" */

@@ -2,6 +2,7 @@
 
 mod bench;
 mod clients;
+mod control;
 mod design;
 mod evaluate;
 mod fuzz_frame;

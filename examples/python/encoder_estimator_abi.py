@@ -101,7 +101,75 @@ class AxisEstimate(ctypes.Structure):
         return "EncoderEstimator.AxisEstimate.v1"
 
 
-for _t, _size in ((SampleHeader, 32), (AxisSample, 8), (EstimateHeader, 56), (AxisEstimate, 24)):
+# The `control` service (request-response; iceoryx2's default QoS). Strings: UTF-8, NUL-padded.
+CONTROL_SET_FILTER, CONTROL_GET_DESIGN, CONTROL_RESET_AXIS, CONTROL_RELOAD = 1, 2, 3, 4
+CONTROL_ALL_AXES, CONTROL_BY_NAME = 0xFFFFFFFF, 0xFFFFFFFE
+CONTROL_OK, CONTROL_REFUSED = 0, 1
+FRAME_RETUNED = 1 << 5
+AXIS_RETUNED = 1 << 6
+
+
+class ControlRequest(ctypes.Structure):
+    """Request of `control` (272 bytes)."""
+
+    _fields_ = [
+        ("abi_version", ctypes.c_uint32),
+        ("kind", ctypes.c_uint32),
+        ("axis_index", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+        ("axis_name", ctypes.c_char * 64),
+        ("spec", ctypes.c_char * 192),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "EncoderEstimator.ControlRequest.v1"
+
+
+class DesignSummary(ctypes.Structure):
+    """An axis's design inside a ControlResponse (328 bytes)."""
+
+    _fields_ = [
+        ("spec", ctypes.c_char * 192),
+        ("axis_index", ctypes.c_uint32),
+        ("has_sslkf_design", ctypes.c_uint32),
+        ("gain", ctypes.c_double * 3),
+        ("gain_scaled", ctypes.c_double * 3),
+        ("gain_mantissa", ctypes.c_int32 * 3),
+        ("gain_shift", ctypes.c_uint32 * 3),
+        ("k_omega", ctypes.c_uint32),
+        ("k_a", ctypes.c_uint32),
+        ("poles_re", ctypes.c_double * 3),
+        ("poles_im", ctypes.c_double * 3),
+    ]
+
+
+class ControlResponse(ctypes.Structure):
+    """Response of `control` (600 bytes)."""
+
+    _fields_ = [
+        ("abi_version", ctypes.c_uint32),
+        ("status", ctypes.c_uint32),
+        ("axis_count", ctypes.c_uint32),
+        ("axes_changed", ctypes.c_uint32),
+        ("message", ctypes.c_char * 256),
+        ("design", DesignSummary),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "EncoderEstimator.ControlResponse.v1"
+
+
+for _t, _size in (
+    (SampleHeader, 32),
+    (AxisSample, 8),
+    (EstimateHeader, 56),
+    (AxisEstimate, 24),
+    (ControlRequest, 272),
+    (DesignSummary, 328),
+    (ControlResponse, 600),
+):
     assert ctypes.sizeof(_t) == _size, (_t, ctypes.sizeof(_t))
 
 

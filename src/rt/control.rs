@@ -14,8 +14,8 @@ use crate::config::{AxisSetup, ServerConfig};
 use crate::design::SslkfDesign;
 use crate::filter::{AxisConfig, FilterKind, FilterSpec};
 use crate::ipc::abi::{
-    ABI_VERSION, CONTROL_ALL_AXES, CONTROL_BY_NAME, ControlRequest, ControlResponse,
-    DesignSummary, control_kind, control_status, get_str, put_str,
+    ABI_VERSION, CONTROL_ALL_AXES, CONTROL_BY_NAME, ControlRequest, ControlResponse, DesignSummary,
+    control_kind, control_status, get_str, put_str,
 };
 use crate::ipc::error::{ClientError, iceoryx};
 use crate::ipc::qos;
@@ -37,14 +37,13 @@ pub enum Change {
 }
 
 /// The `control` service: requests of [`ControlRequest`], responses of [`ControlResponse`].
-pub type ControlService =
-    iceoryx2::service::port_factory::request_response::PortFactory<
-        ipc::Service,
-        ControlRequest,
-        (),
-        ControlResponse,
-        (),
-    >;
+pub type ControlService = iceoryx2::service::port_factory::request_response::PortFactory<
+    ipc::Service,
+    ControlRequest,
+    (),
+    ControlResponse,
+    (),
+>;
 
 /// Opens (or creates) `encoder-estimator/<instance>/control` with iceoryx2's default
 /// request-response QoS (clients open it the same way).
@@ -52,8 +51,8 @@ pub fn control_service(
     node: &Node<ipc::Service>,
     names: &ServiceNames,
 ) -> Result<ControlService, ClientError> {
-    let name = ServiceName::new(&names.control)
-        .map_err(|e| iceoryx("service name", &names.control, e))?;
+    let name =
+        ServiceName::new(&names.control).map_err(|e| iceoryx("service name", &names.control, e))?;
     node.service_builder(&name)
         .request_response::<ControlRequest, ControlResponse>()
         .open_or_create()
@@ -173,7 +172,8 @@ impl ControlPlane {
                     let n = axes.len() as u32;
                     match self.hand_over(Change::Reset(axes)) {
                         Ok(()) => {
-                            let mut r = self.ok(format!("{n} axis(es) re-initialise at their next count"));
+                            let mut r =
+                                self.ok(format!("{n} axis(es) re-initialise at their next count"));
                             r.axes_changed = n;
                             r
                         }
@@ -203,7 +203,9 @@ impl ControlPlane {
                     .ok_or_else(|| format!("no axis named `{name}`"))
             }
             i if (i as usize) < n => Ok(vec![i as usize]),
-            i => Err(format!("axis index {i} is out of range: the server has {n} axes (0..{n})")),
+            i => Err(format!(
+                "axis index {i} is out of range: the server has {n} axes (0..{n})"
+            )),
         }
     }
 
@@ -270,7 +272,10 @@ impl ControlPlane {
                     change = c;
                     std::thread::sleep(POLL);
                 }
-                Err(_) => return Err("the real-time loop is not taking changes (busy or stopping); nothing changed".into()),
+                Err(_) => return Err(
+                    "the real-time loop is not taking changes (busy or stopping); nothing changed"
+                        .into(),
+                ),
             }
         }
         while Instant::now() < deadline {
@@ -278,7 +283,9 @@ impl ControlPlane {
                 Ok(back) => {
                     if let Change::Retune(r) = &*back {
                         if !r.applied() {
-                            return Err("the loop had no room for another bank; nothing changed".into());
+                            return Err(
+                                "the loop had no room for another bank; nothing changed".into()
+                            );
                         }
                     }
                     return Ok(());
@@ -300,7 +307,11 @@ impl ControlPlane {
             Err(e) => return self.refuse(e.to_string()),
         };
         if new.axes.len() != self.current.len()
-            || new.axes.iter().zip(&self.current).any(|(a, b)| a.name != b.name)
+            || new
+                .axes
+                .iter()
+                .zip(&self.current)
+                .any(|(a, b)| a.name != b.name)
         {
             return self.refuse(format!(
                 "{}: the axes (count, names or order) changed; that needs a restart",
@@ -315,7 +326,8 @@ impl ControlPlane {
         }
         let changed: Vec<usize> = (0..new.axes.len())
             .filter(|&i| {
-                new.axes[i].filter != self.current[i].filter || new.axes[i].axis != self.current[i].axis
+                new.axes[i].filter != self.current[i].filter
+                    || new.axes[i].axis != self.current[i].axis
             })
             .collect();
         for &i in &changed {

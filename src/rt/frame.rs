@@ -189,7 +189,11 @@ impl Retune {
         let n = axes.len();
         let filter = spec.build(axis, n)?;
         let members = BankAxes::from_list(axes.clone());
-        let scratch = if matches!(members, BankAxes::List(_)) { n } else { 0 };
+        let scratch = if matches!(members, BankAxes::List(_)) {
+            n
+        } else {
+            0
+        };
         Ok(Self {
             axes,
             bank: Some(Bank {
@@ -587,7 +591,8 @@ impl FrameProcessor {
             self.banks.push(bank);
         } else if let Some(i) = self.banks.iter().position(same_axes) {
             // A bank of exactly these axes (retuned before, or their own group): replace it.
-            r.replaced.push(core::mem::replace(&mut self.banks[i], bank));
+            r.replaced
+                .push(core::mem::replace(&mut self.banks[i], bank));
         } else if self.banks.len() < self.banks.capacity() {
             // Banks later in the list override earlier ones in `write_estimates`.
             self.banks.push(bank);

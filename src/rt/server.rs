@@ -551,9 +551,13 @@ impl LoopState {
             Some(_) if receive_ns.saturating_sub(self.followed_ns) < self.stale_after_ns => {
                 self.processor.count_foreign();
                 let processor = &mut self.processor;
-                let sent = sender.publish(&header, receive_ns, frame_flags::REJECTED, u64::MAX, |out| {
-                    processor.write_estimates(out)
-                });
+                let sent = sender.publish(
+                    &header,
+                    receive_ns,
+                    frame_flags::REJECTED,
+                    u64::MAX,
+                    |out| processor.write_estimates(out),
+                );
                 self.published += u64::from(sent.is_ok());
                 return;
             }

@@ -64,7 +64,9 @@ pub(crate) fn run(args: &TuneArgs) -> anyhow::Result<()> {
         .open()
     {
         Ok(s) => s,
-        Err(iceoryx2::service::builder::request_response::RequestResponseOpenError::DoesNotExist) => {
+        Err(
+            iceoryx2::service::builder::request_response::RequestResponseOpenError::DoesNotExist,
+        ) => {
             return Err(no_server(instance, "no control service"));
         }
         Err(e) => return Err(anyhow!("cannot open {}: {e:?}", names.control)),
@@ -82,7 +84,10 @@ pub(crate) fn run(args: &TuneArgs) -> anyhow::Result<()> {
             _ => {
                 req.axis_index = CONTROL_BY_NAME;
                 if axis.len() > req.axis_name.len() {
-                    return Err(anyhow!("--axis {axis}: names are at most {} bytes", req.axis_name.len()));
+                    return Err(anyhow!(
+                        "--axis {axis}: names are at most {} bytes",
+                        req.axis_name.len()
+                    ));
                 }
                 put_str(&mut req.axis_name, axis);
             }
@@ -120,7 +125,10 @@ pub(crate) fn run(args: &TuneArgs) -> anyhow::Result<()> {
     if let Some(spec) = &args.filter {
         req.kind = control_kind::SET_FILTER;
         if spec.len() > req.spec.len() {
-            return Err(anyhow!("--filter: a spec is at most {} bytes", req.spec.len()));
+            return Err(anyhow!(
+                "--filter: a spec is at most {} bytes",
+                req.spec.len()
+            ));
         }
         put_str(&mut req.spec, spec);
     } else if args.reset {
@@ -177,7 +185,10 @@ fn request(
         }
         std::thread::sleep(Duration::from_millis(1));
     }
-    Err(no_server(instance, &format!("no answer within {} ms", timeout.as_millis())))
+    Err(no_server(
+        instance,
+        &format!("no answer within {} ms", timeout.as_millis()),
+    ))
 }
 
 fn design_json(d: &DesignSummary) -> serde_json::Value {
@@ -188,14 +199,18 @@ fn design_json(d: &DesignSummary) -> serde_json::Value {
     if d.has_sslkf_design == 1 {
         o["g"] = json!(d.gain);
         o["g_star"] = json!(d.gain_scaled);
-        o["g_fixed"] = json!((0..3)
-            .map(|k| json!({ "mantissa": d.gain_mantissa[k], "shift": d.gain_shift[k] }))
-            .collect::<Vec<_>>());
+        o["g_fixed"] = json!(
+            (0..3)
+                .map(|k| json!({ "mantissa": d.gain_mantissa[k], "shift": d.gain_shift[k] }))
+                .collect::<Vec<_>>()
+        );
         o["k_omega"] = json!(d.k_omega);
         o["k_a"] = json!(d.k_a);
-        o["poles"] = json!((0..3)
-            .map(|k| json!({ "re": d.poles_re[k], "im": d.poles_im[k] }))
-            .collect::<Vec<_>>());
+        o["poles"] = json!(
+            (0..3)
+                .map(|k| json!({ "re": d.poles_re[k], "im": d.poles_im[k] }))
+                .collect::<Vec<_>>()
+        );
     }
     o
 }
