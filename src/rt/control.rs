@@ -63,7 +63,7 @@ pub fn control_service(
 /// between frames, and at least once a second without input).
 const APPLY_PATIENCE: Duration = Duration::from_secs(3);
 /// Poll period of the control thread.
-const POLL: Duration = Duration::from_millis(2);
+const POLL: Duration = Duration::from_millis(10);
 
 /// What the control thread knows and owns.
 pub(crate) struct ControlPlane {

@@ -879,4 +879,84 @@ mod tests {
         assert_eq!(sut.banks(), 2);
         assert_eq!(sut.axes(), 4);
     }
+
+    /// Frame `k` of 4 axes turning at 3, 5, 7 and 9 counts per period.
+    fn turning(k: u64) -> Vec<AxisSample> {
+        samples(&[3 * k as i32, 5 * k as i32, 7 * k as i32, 9 * k as i32])
+    }
+
+    #[test]
+    fn apply_retune_touches_only_its_axis_works() {
+        let mut sut = setup(4, "sslkf");
+        let mut reference = setup(4, "sslkf");
+        for k in 0..200 {
+            sut.process(&header(k, 4), &turning(k));
+            reference.process(&header(k, 4), &turning(k));
+        }
+        let spec = FilterSpec::parse("m-method").unwrap();
+        let mut change = Retune::new(vec![2], 4, &spec, &AxisConfig::PAPER_DRIVE).unwrap();
+        sut.apply_retune(&mut change);
+        assert!(change.applied());
+        assert_eq!(sut.banks(), 2);
+        for k in 200..400 {
+            let outcome = sut.process(&header(k, 4), &turning(k));
+            reference.process(&header(k, 4), &turning(k));
+            let retuned = outcome == Outcome::Updated { flags: ff::RETUNED };
+            assert_eq!(retuned, k == 200, "frame {k}: {outcome:?}");
+            for axis in [0, 1, 3] {
+                let (a, b) = (sut.estimates()[axis], reference.estimates()[axis]);
+                assert_eq!(a, b, "axis {axis} at frame {k}");
+            }
+            let st = sut.estimates()[2].status;
+            assert_eq!(st & st::RETUNED != 0, k == 200, "frame {k}");
+        }
+        // Axis 2 now runs the M-method: 7 counts per period exactly.
+        let omega = 7.0 * AxisConfig::PAPER_DRIVE.rad_per_count() / T;
+        assert!((f64::from(sut.estimates()[2].velocity) - omega).abs() < 1e-3);
+        // Retuning the same axis again replaces that bank instead of adding one.
+        let mut again = Retune::new(vec![2], 4, &spec, &AxisConfig::PAPER_DRIVE).unwrap();
+        sut.apply_retune(&mut again);
+        assert_eq!(sut.banks(), 2);
+        assert_eq!(again.replaced.len(), 1);
+    }
+
+    #[test]
+    fn apply_retune_of_every_axis_replaces_every_bank_works() {
+        let mut sut = setup(4, "sslkf");
+        for k in 0..10 {
+            sut.process(&header(k, 4), &turning(k));
+        }
+        let spec = FilterSpec::parse("m-method").unwrap();
+        let mut change = Retune::new((0..4).collect(), 4, &spec, &AxisConfig::PAPER_DRIVE).unwrap();
+        sut.apply_retune(&mut change);
+        assert_eq!(sut.banks(), 1);
+        assert_eq!(change.replaced.len(), 1);
+        sut.process(&header(10, 4), &turning(10));
+        sut.process(&header(11, 4), &turning(11));
+        let per_count = AxisConfig::PAPER_DRIVE.rad_per_count() / T;
+        for (axis, rate) in [3.0, 5.0, 7.0, 9.0].iter().enumerate() {
+            let v = f64::from(sut.estimates()[axis].velocity);
+            assert!((v - rate * per_count).abs() < 1e-3, "axis {axis}: {v}");
+        }
+    }
+
+    #[test]
+    fn request_reset_reinitialises_only_that_axis_works() {
+        let mut sut = setup(4, "sslkf");
+        for k in 0..100 {
+            sut.process(&header(k, 4), &turning(k));
+        }
+        sut.request_reset(1);
+        sut.request_reset(99); // out of range: ignored
+        sut.process(&header(100, 4), &turning(100));
+        let e = sut.estimates();
+        assert_ne!(e[1].status & st::REINIT, 0);
+        assert_eq!(e[1].velocity, 0.0);
+        for axis in [0, 2, 3] {
+            assert_eq!(e[axis].status & st::REINIT, 0, "axis {axis}");
+            assert!(e[axis].velocity > 0.0, "axis {axis}");
+        }
+        sut.process(&header(101, 4), &turning(101));
+        assert_eq!(sut.estimates()[1].status & st::REINIT, 0);
+    }
 }
