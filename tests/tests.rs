@@ -4,6 +4,7 @@ mod bench;
 mod clients;
 mod control;
 mod design;
+mod docs;
 mod evaluate;
 mod fuzz_frame;
 mod reliability;
