@@ -182,6 +182,10 @@ pub fn write_hgrm(h: &Histogram<u64>, out: &mut impl Write) -> std::io::Result<(
 
 /// An HdrHistogram interval log (`latency.hlog`): V2 DEFLATE-compressed
 /// histograms, tagged `e2e`, `compute`, `wakeup`, one line each per interval.
+///
+/// The text accumulates in a pending buffer until [`IntervalLog::drain_into`]
+/// writes it out, so a file can be appended interval by interval: the header
+/// lines (version, start time, column legend) go out with the first write.
 pub struct IntervalLog {
     buf: Vec<u8>,
     serializer: V2DeflateSerializer,
@@ -191,7 +195,7 @@ pub struct IntervalLog {
 impl core::fmt::Debug for IntervalLog {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         f.debug_struct("IntervalLog")
-            .field("bytes", &self.buf.len())
+            .field("pending_bytes", &self.buf.len())
             .field("start_ns", &self.start_ns)
             .finish()
     }
@@ -219,15 +223,15 @@ impl IntervalLog {
         }
     }
 
-    /// Append one interval (`set.start_ns` .. `end_ns`).
+    /// Append one interval (`set.start_ns` .. `end_ns`) to the pending text.
     pub fn append(&mut self, set: &LatencySet, end_ns: u64) -> std::io::Result<()> {
         let start = Duration::from_nanos(set.start_ns.saturating_sub(self.start_ns));
         let len = Duration::from_nanos(end_ns.saturating_sub(set.start_ns));
         let mut w = IntervalLogWriterBuilder::new()
             .with_max_value_divisor(1000.0)
             .begin_log_with(&mut self.buf, &mut self.serializer)?;
-        // The builder re-emits its divisor header on every begin; that is a comment line
-        // and harmless, but keep it to the first interval only.
+        // The builder re-emits its `#[MaxValueDivisor: 1000.000]` comment on
+        // every begin: a comment line, which the readers skip.
         for (tag, h) in [
             ("e2e", &set.e2e),
             ("compute", &set.compute),
@@ -239,12 +243,32 @@ impl IntervalLog {
         Ok(())
     }
 
-    /// The log text so far.
+    /// The text not yet written out (all of it, when nothing was drained).
     pub fn as_bytes(&self) -> &[u8] {
         &self.buf
     }
 
-    /// Write the log to `path`.
+    /// Write the pending text to `out`. What was written leaves the buffer
+    /// even when a later write fails, so a retry continues exactly where the
+    /// file stopped (no line is duplicated or cut in two by a retry).
+    pub fn drain_into(&mut self, out: &mut impl Write) -> std::io::Result<()> {
+        let mut done = 0;
+        let result = loop {
+            if done == self.buf.len() {
+                break Ok(());
+            }
+            match out.write(&self.buf[done..]) {
+                Ok(0) => break Err(std::io::ErrorKind::WriteZero.into()),
+                Ok(n) => done += n,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => break Err(e),
+            }
+        };
+        self.buf.drain(..done);
+        result
+    }
+
+    /// Write the log to `path` (the pending text; everything if nothing was drained).
     pub fn save(&self, path: &Path) -> std::io::Result<()> {
         std::fs::write(path, &self.buf)
     }
@@ -290,6 +314,14 @@ pub struct RunSummary {
     pub compute_ns: Percentiles,
     /// receive − sample time.
     pub wakeup_ns: Percentiles,
+    /// Failed writes of these files during the run (a full disk, a removed
+    /// directory); each is retried at the next interval.
+    #[serde(default)]
+    pub report_errors: u64,
+    /// `false` while the run goes (the file is rewritten every interval);
+    /// `true` once the server exited cleanly. A killed run leaves `false`.
+    #[serde(default)]
+    pub complete: bool,
 }
 
 /// Write `.hgrm` files, the interval log and `summary.json` into `dir`.
@@ -313,6 +345,218 @@ pub fn export(
     log.save(&dir.join("latency.hlog"))?;
     let json = serde_json::to_string_pretty(summary).map_err(std::io::Error::other)?;
     std::fs::write(dir.join("summary.json"), json + "\n")
+}
+
+/// Replace `dir/name` by `bytes` atomically: write `dir/.name.tmp`, then
+/// rename it over the old file, so a reader (or a crash) sees the old or the
+/// new content, never a part. With `sync`, the data is on disk before the rename.
+pub fn write_atomic(dir: &Path, name: &str, bytes: &[u8], sync: bool) -> std::io::Result<()> {
+    let tmp = dir.join(format!(".{name}.tmp"));
+    let mut f = std::fs::File::create(&tmp)?;
+    f.write_all(bytes)?;
+    if sync {
+        f.sync_data()?;
+    }
+    drop(f);
+    std::fs::rename(&tmp, dir.join(name))
+}
+
+/// The interval log, the `.hgrm` files and `summary.json` of a run, written
+/// as the run goes (by the reporter thread, never the real-time one).
+///
+/// - `latency.hlog` is appended once per interval and flushed to the kernel at
+///   once (a killed process loses nothing already written); it is fsynced at
+///   most once per `fsync_every` (against an OS crash or power cut).
+/// - `e2e.hgrm`, `compute.hgrm`, `wakeup.hgrm` and `summary.json` are
+///   replaced atomically every interval, so all four files describe the same
+///   full intervals as the log; `summary.json` says `"complete": false`
+///   until [`EvidenceWriter::finish`].
+///
+/// A failed write is counted ([`EvidenceWriter::errors`]) and retried at the
+/// next interval; the log's unwritten text is kept (up to
+/// [`EvidenceWriter::MAX_PENDING`] bytes) and written when the disk works again.
+#[derive(Debug)]
+pub struct EvidenceWriter {
+    dir: std::path::PathBuf,
+    log: IntervalLog,
+    hlog: Option<std::fs::File>,
+    fsync_every: Option<Duration>,
+    last_sync: Option<std::time::Instant>,
+    errors: u64,
+    last_error: Option<String>,
+}
+
+impl EvidenceWriter {
+    /// Pending interval-log text kept while writes fail (~16 MiB: hours of intervals).
+    pub const MAX_PENDING: usize = 16 << 20;
+
+    /// A writer into `dir` (created if missing at the first write); log
+    /// timestamps relative to `start_ns`; fsync at most every `fsync_every`
+    /// (`None`: never fsync; the kernel writes back in its own time).
+    pub fn new(dir: &Path, start_ns: u64, fsync_every: Option<Duration>) -> Self {
+        Self {
+            dir: dir.to_owned(),
+            log: IntervalLog::new(start_ns),
+            hlog: None,
+            fsync_every,
+            last_sync: None,
+            errors: 0,
+            last_error: None,
+        }
+    }
+
+    /// The directory written to.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Failed writes so far.
+    pub fn errors(&self) -> u64 {
+        self.errors
+    }
+
+    /// The last failure's message, taken (`None` when none since the last call).
+    pub fn take_last_error(&mut self) -> Option<String> {
+        self.last_error.take()
+    }
+
+    /// Write the log's header and a first `summary.json` (call at start-up).
+    pub fn start(&mut self, summary: &RunSummary) {
+        let sync = self.sync_due();
+        let r = self
+            .write_log(sync)
+            .and_then(|()| self.write_summary(summary, sync));
+        self.note(r, sync);
+    }
+
+    /// One interval: append it to the log, flush, rewrite the `.hgrm` files
+    /// of the run's `total` and `summary` (`complete` is written `false`).
+    pub fn interval(
+        &mut self,
+        set: &LatencySet,
+        end_ns: u64,
+        total: &LatencySet,
+        summary: &RunSummary,
+    ) {
+        self.append(set, end_ns);
+        let sync = self.sync_due();
+        let r = self
+            .write_log(sync)
+            .and_then(|()| self.write_hgrms(total, sync))
+            .and_then(|()| self.write_summary(summary, sync));
+        self.note(r, sync);
+    }
+
+    /// The last (partial) interval of a run: appended to the log only;
+    /// [`EvidenceWriter::finish`] writes the rest.
+    pub fn last_interval(&mut self, set: &LatencySet, end_ns: u64) {
+        self.append(set, end_ns);
+        let r = self.write_log(false);
+        self.note(r, false);
+    }
+
+    /// At a clean exit: the log, the `.hgrm` files and `summary` with
+    /// `"complete": true` and this writer's error count, all fsynced (unless
+    /// fsync is off). An error here is returned, not only counted.
+    pub fn finish(&mut self, total: &LatencySet, summary: &mut RunSummary) -> std::io::Result<()> {
+        let sync = self.fsync_every.is_some();
+        let r = self
+            .write_log(sync)
+            .and_then(|()| self.write_hgrms(total, sync));
+        if r.is_err() {
+            self.errors += 1;
+        }
+        summary.report_errors = self.errors;
+        summary.complete = true;
+        r?;
+        self.write_summary(summary, sync)?;
+        if sync {
+            sync_dir(&self.dir)?;
+        }
+        Ok(())
+    }
+
+    fn append(&mut self, set: &LatencySet, end_ns: u64) {
+        if self.log.as_bytes().len() > Self::MAX_PENDING {
+            // The disk has failed for hours: this interval is lost to the log (counted).
+            self.errors += 1;
+            self.last_error = Some(format!(
+                "{}: the interval log is {} MiB behind; dropping an interval",
+                self.dir.display(),
+                Self::MAX_PENDING >> 20
+            ));
+            return;
+        }
+        if let Err(e) = self.log.append(set, end_ns) {
+            self.errors += 1;
+            self.last_error = Some(format!("interval log: {e}"));
+        }
+    }
+
+    fn sync_due(&self) -> bool {
+        match (self.fsync_every, self.last_sync) {
+            (None, _) => false,
+            (Some(_), None) => true,
+            (Some(every), Some(t)) => t.elapsed() >= every,
+        }
+    }
+
+    fn note(&mut self, r: std::io::Result<()>, synced: bool) {
+        match r {
+            Ok(()) => {
+                if synced {
+                    self.last_sync = Some(std::time::Instant::now());
+                }
+            }
+            Err(e) => {
+                self.errors += 1;
+                self.last_error = Some(format!("cannot write to {}: {e}", self.dir.display()));
+            }
+        }
+    }
+
+    fn write_log(&mut self, sync: bool) -> std::io::Result<()> {
+        if self.hlog.is_none() {
+            std::fs::create_dir_all(&self.dir)?;
+            // Created anew (truncated) once per run; appended to from then on.
+            self.hlog = Some(std::fs::File::create(self.dir.join("latency.hlog"))?);
+        }
+        let Some(f) = self.hlog.as_mut() else {
+            return Ok(());
+        };
+        self.log.drain_into(f)?;
+        if sync {
+            f.sync_data()?;
+        }
+        Ok(())
+    }
+
+    fn write_hgrms(&self, total: &LatencySet, sync: bool) -> std::io::Result<()> {
+        for (name, h) in [
+            ("e2e.hgrm", &total.e2e),
+            ("compute.hgrm", &total.compute),
+            ("wakeup.hgrm", &total.wakeup),
+        ] {
+            let mut text = Vec::with_capacity(16 << 10);
+            write_hgrm(h, &mut text)?;
+            write_atomic(&self.dir, name, &text, sync)?;
+        }
+        Ok(())
+    }
+
+    fn write_summary(&self, summary: &RunSummary, sync: bool) -> std::io::Result<()> {
+        let json = serde_json::to_string_pretty(summary).map_err(std::io::Error::other)?;
+        write_atomic(&self.dir, "summary.json", (json + "\n").as_bytes(), sync)?;
+        if sync {
+            sync_dir(&self.dir)?;
+        }
+        Ok(())
+    }
+}
+
+/// fsync a directory: makes the renames in it durable.
+fn sync_dir(dir: &Path) -> std::io::Result<()> {
+    std::fs::File::open(dir)?.sync_all()
 }
 
 #[cfg(test)]
@@ -397,5 +641,124 @@ mod tests {
             }
         }
         assert_eq!(hists, 3);
+    }
+
+    /// Accepts `room` bytes, then fails.
+    struct FailsAfter {
+        out: Vec<u8>,
+        room: usize,
+    }
+
+    impl Write for FailsAfter {
+        fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+            if self.room == 0 {
+                return Err(std::io::ErrorKind::StorageFull.into());
+            }
+            let n = buf.len().min(self.room).min(7);
+            self.out.extend_from_slice(&buf[..n]);
+            self.room -= n;
+            Ok(n)
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn drain_into_resumes_after_a_failed_write() {
+        let mut sut = IntervalLog::new(0);
+        sut.append(&filled(), 1_000_000_001).unwrap();
+        let whole = sut.as_bytes().to_vec();
+        let mut disk = FailsAfter {
+            out: Vec::new(),
+            room: 100,
+        };
+        assert!(sut.drain_into(&mut disk).is_err());
+        assert_eq!(disk.out.len(), 100);
+        disk.room = usize::MAX;
+        sut.drain_into(&mut disk).unwrap();
+        assert_eq!(
+            disk.out, whole,
+            "the retry continues where the write stopped"
+        );
+        assert!(sut.as_bytes().is_empty());
+    }
+
+    fn e2e_total_of(log: &[u8]) -> (u64, usize) {
+        let mut total = 0;
+        let mut n = 0;
+        for entry in IntervalLogIterator::new(log) {
+            if let LogEntry::Interval(ih) = entry.unwrap() {
+                if ih.tag().map(|t| t.as_str()) == Some("e2e") {
+                    let bytes = base64::engine::general_purpose::STANDARD
+                        .decode(ih.encoded_histogram())
+                        .unwrap();
+                    let h: Histogram<u64> =
+                        Deserializer::new().deserialize(&mut &bytes[..]).unwrap();
+                    total += h.len();
+                    n += 1;
+                }
+            }
+        }
+        (total, n)
+    }
+
+    #[test]
+    fn evidence_writer_leaves_every_interval_before_finish() {
+        let dir = std::env::temp_dir().join(format!("ee-evidence-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut sut = EvidenceWriter::new(&dir.join("hist"), 0, Some(Duration::from_secs(1)));
+        let mut summary = RunSummary::default();
+        sut.start(&summary);
+        let mut total = LatencySet::new(0);
+        for i in 0..3u64 {
+            let mut set = filled();
+            set.start_ns = i * 1_000_000_000;
+            total.add(&set);
+            summary.counters.frames = total.e2e.len();
+            sut.interval(&set, (i + 1) * 1_000_000_000, &total, &summary);
+        }
+        // As a killed process leaves it: no finish.
+        let hist = dir.join("hist");
+        let log = std::fs::read(hist.join("latency.hlog")).unwrap();
+        assert!(log.starts_with(b"#[Logged with encoder-estimator"));
+        assert_eq!(e2e_total_of(&log), (3000, 3));
+        let s: RunSummary =
+            serde_json::from_str(&std::fs::read_to_string(hist.join("summary.json")).unwrap())
+                .unwrap();
+        assert!(!s.complete);
+        assert_eq!(s.counters.frames, 3000);
+        let hgrm = std::fs::read_to_string(hist.join("e2e.hgrm")).unwrap();
+        assert!(hgrm.contains("Total count    =         3000]"), "{hgrm}");
+        // No temp file is left beside them.
+        let names: Vec<String> = std::fs::read_dir(&hist)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        assert!(names.iter().all(|n| !n.ends_with(".tmp")), "{names:?}");
+        sut.finish(&total, &mut summary).unwrap();
+        let s: RunSummary =
+            serde_json::from_str(&std::fs::read_to_string(hist.join("summary.json")).unwrap())
+                .unwrap();
+        assert!(s.complete);
+        assert_eq!((s.report_errors, sut.errors()), (0, 0));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn evidence_writer_counts_failed_writes() {
+        // A regular file where the directory should be: every write fails.
+        let file = std::env::temp_dir().join(format!("ee-evidence-file-{}", std::process::id()));
+        std::fs::write(&file, b"x").unwrap();
+        let mut sut = EvidenceWriter::new(&file.join("hist"), 0, None);
+        let set = filled();
+        sut.interval(&set, 1_000_000_000, &set, &RunSummary::default());
+        sut.interval(&set, 2_000_000_000, &set, &RunSummary::default());
+        assert_eq!(sut.errors(), 2);
+        assert!(sut.take_last_error().is_some());
+        let mut summary = RunSummary::default();
+        assert!(sut.finish(&set, &mut summary).is_err());
+        assert_eq!(summary.report_errors, 3);
+        std::fs::remove_file(&file).unwrap();
     }
 }

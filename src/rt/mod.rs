@@ -4,6 +4,7 @@
 pub mod alloc;
 pub mod clock;
 pub mod frame;
+pub mod preflight;
 pub(crate) mod reporter;
 pub mod sched;
 pub mod server;

@@ -1,18 +1,23 @@
 //! The reporter thread (not real-time): receives each 1 s interval's
-//! histograms from the loop, merges them into the run's totals, appends the
-//! interval log and publishes `LoopStats` on the stats service. The loop hands
-//! sets over through bounded channels it only `try_send`s / `try_recv`s; the
-//! reporter polls, so the loop never has a waiter to wake.
+//! histograms from the loop, merges them into the run's totals, writes the
+//! evidence as it goes (appends the interval log, rewrites the `.hgrm` files
+//! and `summary.json` with `"complete": false`: see
+//! [`EvidenceWriter`](crate::metrics::EvidenceWriter)) and publishes
+//! `LoopStats` on the stats service. The loop hands sets over through bounded
+//! channels it only `try_send`s / `try_recv`s; the reporter polls, so the loop
+//! never has a waiter to wake, and a slow or failing disk never reaches it.
 
 use crate::ipc::abi::{ABI_VERSION, LoopStats};
 use crate::ipc::qos;
 use crate::ipc::services::ServiceNames;
-use crate::metrics::{IntervalLog, LatencySet, Percentiles};
-use crate::rt::frame::FrameProcessor;
+use crate::metrics::{EvidenceWriter, LatencySet, Percentiles, RunSummary};
+use crate::rt::alloc;
+use crate::rt::frame::{FrameCounters, FrameProcessor};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TryRecvError};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// Totals the loop publishes to the reporter (relaxed atomics: monotonic counters).
 #[derive(Debug, Default)]
@@ -21,6 +26,7 @@ pub(crate) struct Shared {
     published: AtomicU64,
     lost: AtomicU64,
     duplicates: AtomicU64,
+    reordered: AtomicU64,
     rejected: AtomicU64,
     restarts: AtomicU64,
     count_jumps: AtomicU64,
@@ -28,9 +34,82 @@ pub(crate) struct Shared {
     stale_events: AtomicU64,
 }
 
+impl Shared {
+    fn counters(&self) -> FrameCounters {
+        let l = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        FrameCounters {
+            frames: l(&self.frames),
+            lost: l(&self.lost),
+            duplicates: l(&self.duplicates),
+            reordered: l(&self.reordered),
+            rejected: l(&self.rejected),
+            restarts: l(&self.restarts),
+            count_jumps: l(&self.count_jumps),
+            invalid_inputs: l(&self.invalid_inputs),
+            stale_events: l(&self.stale_events),
+        }
+    }
+}
+
 pub(crate) enum ToReporter {
+    /// The loop is about to start (sent once, before it runs).
+    Started(Box<RunStart>),
     Interval(Box<LatencySet>, u64),
     Done(Box<LatencySet>, u64),
+}
+
+/// What the loop knows only once it is set up (for the running `summary.json`).
+#[derive(Debug)]
+pub(crate) struct RunStart {
+    /// CLOCK_MONOTONIC ns at the loop's start.
+    pub(crate) t0: u64,
+    /// Scheduling policy obtained.
+    pub(crate) policy: String,
+    /// CPU the loop runs on.
+    pub(crate) cpu: Option<usize>,
+    /// The counting allocator is installed.
+    pub(crate) counting: bool,
+    /// `alloc::armed_allocations()` at the start.
+    pub(crate) alloc_before: u64,
+    /// `alloc::foreign_allocations()` at the start.
+    pub(crate) foreign_before: u64,
+    /// The loop thread's CPU-time clock and its reading at the start.
+    pub(crate) cpu_clock: Option<(libc::clockid_t, u64)>,
+}
+
+impl RunStart {
+    /// The calling (loop) thread's CPU-time clock and its current reading.
+    pub(crate) fn this_thread_cpu_clock() -> Option<(libc::clockid_t, u64)> {
+        let mut id: libc::clockid_t = 0;
+        // SAFETY: pthread_self() is the calling thread; `id` is a valid, writable clockid_t.
+        let rc = unsafe { libc::pthread_getcpuclockid(libc::pthread_self(), &mut id) };
+        if rc != 0 {
+            return None;
+        }
+        clock_ns(id).map(|t| (id, t))
+    }
+}
+
+fn clock_ns(id: libc::clockid_t) -> Option<u64> {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; a stale clock id makes it fail, not misbehave.
+    let rc = unsafe { libc::clock_gettime(id, &mut ts) };
+    (rc == 0).then(|| ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64)
+}
+
+/// Where and how the reporter writes the run's evidence while it goes.
+#[derive(Debug, Clone)]
+pub(crate) struct Evidence {
+    /// `--hist-dir` (`None`: nothing is written).
+    pub(crate) dir: Option<PathBuf>,
+    /// fsync the files at most this often (`None`: never).
+    pub(crate) fsync_every: Option<Duration>,
+    /// The summary's fixed fields (budget, period, axes, wait); the reporter
+    /// fills the rest at each interval.
+    pub(crate) summary: RunSummary,
 }
 
 pub(crate) fn store_counters(shared: &Shared, p: &FrameProcessor, published: u64) {
@@ -38,10 +117,8 @@ pub(crate) fn store_counters(shared: &Shared, p: &FrameProcessor, published: u64
     shared.frames.store(c.frames, Ordering::Relaxed);
     shared.published.store(published, Ordering::Relaxed);
     shared.lost.store(c.lost, Ordering::Relaxed);
-    // The wire's `duplicates` counts duplicate and late (out-of-order) frames.
-    shared
-        .duplicates
-        .store(c.duplicates + c.reordered, Ordering::Relaxed);
+    shared.duplicates.store(c.duplicates, Ordering::Relaxed);
+    shared.reordered.store(c.reordered, Ordering::Relaxed);
     shared.rejected.store(c.rejected, Ordering::Relaxed);
     shared.restarts.store(c.restarts, Ordering::Relaxed);
     shared.count_jumps.store(c.count_jumps, Ordering::Relaxed);
@@ -51,7 +128,62 @@ pub(crate) fn store_counters(shared: &Shared, p: &FrameProcessor, published: u64
     shared.stale_events.store(c.stale_events, Ordering::Relaxed);
 }
 
-/// The reporter: merges intervals, writes the interval log, publishes `LoopStats`.
+/// The running summary after the interval ending at `end_ns` (`complete: false`).
+fn running_summary(
+    base: &RunSummary,
+    start: Option<&RunStart>,
+    shared: &Shared,
+    total: &LatencySet,
+    end_ns: u64,
+    report_errors: u64,
+) -> RunSummary {
+    let mut s = base.clone();
+    s.counters = shared.counters();
+    s.published = shared.published.load(Ordering::Relaxed);
+    s.misses = total.misses;
+    s.clamped = total.clamped;
+    s.e2e_ns = Percentiles::of(&total.e2e);
+    s.compute_ns = Percentiles::of(&total.compute);
+    s.wakeup_ns = Percentiles::of(&total.wakeup);
+    s.report_errors = report_errors;
+    s.complete = false;
+    if let Some(st) = start {
+        s.duration_s = end_ns.saturating_sub(st.t0) as f64 / 1e9;
+        if let Some((id, before)) = st.cpu_clock {
+            if let Some(now) = clock_ns(id) {
+                let cpu_ns = now.saturating_sub(before);
+                s.cpu_percent = if s.duration_s > 0.0 {
+                    cpu_ns as f64 / 1e7 / s.duration_s
+                } else {
+                    0.0
+                };
+            }
+        }
+        if st.counting {
+            s.rt_allocations = alloc::armed_allocations().saturating_sub(st.alloc_before);
+            s.ipc_allocations = alloc::foreign_allocations().saturating_sub(st.foreign_before);
+        }
+    }
+    s
+}
+
+/// Prints the writer's last failure, at most once a second.
+fn warn_errors(w: &mut EvidenceWriter, last_warned: &mut Option<Instant>) {
+    if last_warned.is_some_and(|t| t.elapsed() < Duration::from_secs(1)) {
+        return;
+    }
+    if let Some(e) = w.take_last_error() {
+        eprintln!(
+            "warning: {e} ({} failed write(s) so far; retrying each interval)",
+            w.errors()
+        );
+        *last_warned = Some(Instant::now());
+    }
+}
+
+/// The reporter: merges intervals, writes the evidence, publishes `LoopStats`.
+/// Returns the run's totals and the evidence writer (for its final write).
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn reporter_thread(
     rx: Receiver<ToReporter>,
     empties: SyncSender<Box<LatencySet>>,
@@ -60,9 +192,16 @@ pub(crate) fn reporter_thread(
     axes: usize,
     budget_ns: u64,
     start_ns: u64,
-) -> (LatencySet, IntervalLog) {
+    evidence: Evidence,
+) -> (LatencySet, Option<EvidenceWriter>) {
     let mut total = LatencySet::new(start_ns);
-    let mut log = IntervalLog::new(start_ns);
+    let mut writer = evidence
+        .dir
+        .as_deref()
+        .map(|d| EvidenceWriter::new(d, start_ns, evidence.fsync_every));
+    let mut base = evidence.summary;
+    let mut run_start: Option<Box<RunStart>> = None;
+    let mut last_warned = None;
     let stats_node = qos::create_server_node("reporter");
     let stats_pub = stats_node.as_ref().map_err(Clone::clone).and_then(|node| {
         let names = ServiceNames::new(instance)?;
@@ -83,12 +222,40 @@ pub(crate) fn reporter_thread(
             Err(TryRecvError::Disconnected) => break,
         };
         let (set, end_ns, done) = match msg {
+            ToReporter::Started(st) => {
+                base.policy.clone_from(&st.policy);
+                base.cpu = st.cpu;
+                if let Some(w) = writer.as_mut() {
+                    let errors = w.errors();
+                    w.start(&running_summary(
+                        &base,
+                        Some(&st),
+                        &shared,
+                        &total,
+                        st.t0,
+                        errors,
+                    ));
+                    warn_errors(w, &mut last_warned);
+                }
+                run_start = Some(st);
+                continue;
+            }
             ToReporter::Interval(s, t) => (s, t, false),
             ToReporter::Done(s, t) => (s, t, true),
         };
         total.add(&set);
-        if !set.e2e.is_empty() || !done {
-            let _ = log.append(&set, end_ns);
+        if let Some(w) = writer.as_mut() {
+            if done {
+                if !set.e2e.is_empty() {
+                    w.last_interval(&set, end_ns);
+                }
+            } else {
+                let errors = w.errors();
+                let summary =
+                    running_summary(&base, run_start.as_deref(), &shared, &total, end_ns, errors);
+                w.interval(&set, end_ns, &total, &summary);
+            }
+            warn_errors(w, &mut last_warned);
         }
         if let Ok(p) = &stats_pub {
             let e2e = Percentiles::of(&set.e2e);
@@ -102,7 +269,9 @@ pub(crate) fn reporter_thread(
                 published: shared.published.load(Ordering::Relaxed),
                 misses: total.misses,
                 lost: shared.lost.load(Ordering::Relaxed),
-                duplicates: shared.duplicates.load(Ordering::Relaxed),
+                // The wire's `duplicates` counts duplicate and late (out-of-order) frames.
+                duplicates: shared.duplicates.load(Ordering::Relaxed)
+                    + shared.reordered.load(Ordering::Relaxed),
                 rejected: shared.rejected.load(Ordering::Relaxed),
                 restarts: shared.restarts.load(Ordering::Relaxed),
                 count_jumps: shared.count_jumps.load(Ordering::Relaxed),
@@ -127,5 +296,5 @@ pub(crate) fn reporter_thread(
         set.reset(end_ns);
         let _ = empties.try_send(set);
     }
-    (total, log)
+    (total, writer)
 }

@@ -60,6 +60,8 @@ pub struct ServerOptions {
     pub duration: Option<Duration>,
     /// Export directory.
     pub hist_dir: Option<PathBuf>,
+    /// fsync the files in `hist_dir` at most this often (`None`: never).
+    pub fsync: Option<Duration>,
 }
 
 /// Why the server could not run.
@@ -203,6 +205,7 @@ fn thread_cpu_ns() -> u64 {
 
 /// Run the server until the frame count, the duration or a signal ends it.
 pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
+    crate::rt::preflight::check(opts)?;
     let names =
         ServiceNames::new(&opts.instance).map_err(|e| ServerError::Options(e.to_string()))?;
     let _lock = InstanceLock::acquire(&opts.instance)?;
@@ -228,6 +231,17 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
         let shared = Arc::clone(&shared);
         let instance = opts.instance.clone();
         let budget_ns = opts.budget_ns;
+        let evidence = crate::rt::reporter::Evidence {
+            dir: opts.hist_dir.clone(),
+            fsync_every: opts.fsync,
+            summary: RunSummary {
+                budget_ns: opts.budget_ns,
+                period_ns,
+                axes,
+                wait: opts.wait.name().to_owned(),
+                ..RunSummary::default()
+            },
+        };
         std::thread::Builder::new()
             .name("ee-reporter".into())
             .spawn(move || {
@@ -235,7 +249,7 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
                     let _ = sched::pin(c);
                 }
                 reporter_thread(
-                    full_rx, empty_tx, shared, &instance, axes, budget_ns, start_ns,
+                    full_rx, empty_tx, shared, &instance, axes, budget_ns, start_ns, evidence,
                 )
             })
             .map_err(|source| ServerError::Io {
@@ -291,6 +305,17 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
     let foreign_before = alloc::foreign_allocations();
     let cpu_before = thread_cpu_ns();
     let t0 = clock::monotonic_ns();
+    let _ = full_tx.send(ToReporter::Started(Box::new(
+        crate::rt::reporter::RunStart {
+            t0,
+            policy: rt.policy(),
+            cpu: rt.cpu,
+            counting,
+            alloc_before,
+            foreign_before,
+            cpu_clock: crate::rt::reporter::RunStart::this_thread_cpu_clock(),
+        },
+    )));
     alloc::arm_current_thread(true);
 
     let mut active: Box<LatencySet> = match empty_rx.try_recv() {
@@ -473,10 +498,10 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
     drop(_guard);
     drop(waitset);
     drop(ports);
-    let (total, log) = reporter.join().map_err(|_| ServerError::ReporterPanicked)?;
+    let (total, evidence) = reporter.join().map_err(|_| ServerError::ReporterPanicked)?;
     let c = processor.counters();
     let duration_s = (t_end - t0) as f64 / 1e9;
-    let summary = RunSummary {
+    let mut summary = RunSummary {
         counters: *c,
         published,
         misses: total.misses,
@@ -498,6 +523,8 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
         e2e_ns: Percentiles::of(&total.e2e),
         compute_ns: Percentiles::of(&total.compute),
         wakeup_ns: Percentiles::of(&total.wakeup),
+        report_errors: 0,
+        complete: true,
     };
     if interval_dropped {
         eprintln!(
@@ -512,8 +539,9 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
             "note: the counting allocator is not installed in this process; rt_allocations was not measured"
         );
     }
-    if let Some(dir) = &opts.hist_dir {
-        crate::metrics::export(dir, &total, &log, &summary).map_err(ServerError::Export)?;
+    if let Some(mut w) = evidence {
+        w.finish(&total, &mut summary)
+            .map_err(ServerError::Export)?;
     }
     Ok(summary)
 }

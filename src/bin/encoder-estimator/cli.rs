@@ -118,9 +118,17 @@ pub struct ServeArgs {
     /// Periods without input before every axis is flagged STALE.
     #[arg(long, default_value_t = 3)]
     pub stale_periods: u32,
-    /// Write e2e/compute/wakeup .hgrm, latency.hlog and summary.json here at exit.
+    /// Write e2e/compute/wakeup .hgrm, latency.hlog and summary.json here:
+    /// created and test-written at start-up, then written every 1 s interval
+    /// (a killed run leaves every full interval; `"complete": true` in
+    /// summary.json marks a clean exit).
     #[arg(long)]
     pub hist_dir: Option<PathBuf>,
+    /// fsync the --hist-dir files at most every this many ms (they reach the
+    /// kernel every interval whatever this is; fsync guards against an OS
+    /// crash or power cut). 0: never fsync.
+    #[arg(long, default_value_t = 1000)]
+    pub fsync_ms: u64,
     /// Stop after this many input frames, counted by sequence number (processed or lost).
     #[arg(long)]
     pub frames: Option<u64>,

@@ -75,6 +75,7 @@ pub(crate) fn options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
         frames: args.frames,
         duration: args.duration.map(Duration::from_secs_f64),
         hist_dir: args.hist_dir.clone(),
+        fsync: (args.fsync_ms > 0).then(|| Duration::from_millis(args.fsync_ms)),
     })
 }
 

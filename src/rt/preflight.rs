@@ -1,0 +1,227 @@
+//! Start-up checks of what a run needs outside the process, made before any
+//! iceoryx2 service, lock file or thread exists: the output directory can be
+//! written, and `/dev/shm` has room for the instance's shared memory. A
+//! failed check is one line and exit 1, like a bad configuration; nothing is
+//! left behind.
+//!
+//! Why `/dev/shm` is checked in advance: iceoryx2 0.10 sizes a segment with
+//! `ftruncate`, which succeeds on a tmpfs far too small for it (the file is
+//! sparse); the pages are only allocated when the publisher first writes a
+//! sample — and then the process dies of **SIGBUS**. Measured here: a server
+//! for 4096 axes starts "fine" on a 300 KiB `/dev/shm`, and the `source`
+//! feeding it dies with `Bus error` (exit 135) at its first frame. So the
+//! server compares the space the instance will touch with `statvfs` first,
+//! and installs a SIGBUS handler that says what most likely happened if the
+//! space goes away later.
+
+use crate::ipc::abi::{AxisEstimate, AxisSample, EstimateHeader, SampleHeader};
+use crate::ipc::qos;
+use crate::rt::server::{ServerError, ServerOptions};
+use std::io::Write;
+use std::path::Path;
+
+/// Where iceoryx2 puts its shared-memory segments on Linux.
+pub const SHM_DIR: &str = "/dev/shm";
+
+/// iceoryx2's default of samples a subscriber may hold at once (the crate does not change it).
+const SUBSCRIBER_MAX_BORROWED_SAMPLES: usize = 2;
+
+/// Per-sample overhead of a data segment beyond header and payload (iceoryx2
+/// 0.10's alignment and bookkeeping), bytes. Calibrated: the estimates segment
+/// measured 161 255 B for 64 axes and 9 644 519 B for 4096 axes, i.e. exactly
+/// 98 samples × 24 B per axis plus 10 727 B; 10 727 / 98 ≈ 110 B per sample,
+/// of which the 56 B `EstimateHeader`: 54 B rounded up to 64.
+const SAMPLE_OVERHEAD: usize = 64;
+
+/// Everything of an instance besides the two data segments (stats publisher
+/// segment 22 KiB, five dynamic service segments of ~4.3 KiB, the event
+/// segment, the node's), measured ~50 KiB, rounded up.
+const FIXED_BYTES: u64 = 128 << 10;
+
+/// The shared memory an instance needs, bytes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ShmNeed {
+    /// The server's own segments (the estimates publisher's, the stats publisher's, the services').
+    pub server: u64,
+    /// One `source`'s samples publisher segment.
+    pub source: u64,
+}
+
+impl ShmNeed {
+    /// Server and one source.
+    pub fn total(&self) -> u64 {
+        self.server + self.source
+    }
+}
+
+/// Samples a publisher's data segment holds: every subscriber's buffer and
+/// borrows, the history and the publisher's own loans (iceoryx2 0.10's sizing;
+/// 98 with this crate's QoS, confirmed by the measurement above).
+pub fn samples_per_segment() -> usize {
+    qos::MAX_SUBSCRIBERS * (qos::SUBSCRIBER_MAX_BUFFER_SIZE + SUBSCRIBER_MAX_BORROWED_SAMPLES)
+        + qos::HISTORY_SIZE
+        + qos::MAX_LOANED_SAMPLES
+}
+
+/// The shared memory an instance with `axes` axes needs (estimate, rounded up to pages).
+pub fn shm_needed(axes: usize) -> ShmNeed {
+    let pages = |b: usize| (b as u64).div_ceil(4096) * 4096;
+    let n = samples_per_segment();
+    let estimates = n
+        * (axes * core::mem::size_of::<AxisEstimate>()
+            + core::mem::size_of::<EstimateHeader>()
+            + SAMPLE_OVERHEAD);
+    let samples = n
+        * (axes * core::mem::size_of::<AxisSample>()
+            + core::mem::size_of::<SampleHeader>()
+            + SAMPLE_OVERHEAD);
+    ShmNeed {
+        server: pages(estimates) + FIXED_BYTES,
+        source: pages(samples),
+    }
+}
+
+/// Free space of the file system holding `path`, bytes (what an unprivileged writer may use).
+pub fn free_bytes(path: &Path) -> std::io::Result<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(path.as_os_str().as_bytes())
+        .map_err(|_| std::io::Error::from(std::io::ErrorKind::InvalidInput))?;
+    // SAFETY: an all-zero statvfs is a valid value of this plain C struct.
+    let mut st: libc::statvfs = unsafe { core::mem::zeroed() };
+    // SAFETY: `c` is a NUL-terminated path; `st` is a valid, writable statvfs.
+    let rc = unsafe { libc::statvfs(c.as_ptr(), &mut st) };
+    if rc != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(st.f_bavail as u64 * st.f_frsize as u64)
+}
+
+fn kib(b: u64) -> String {
+    if b >= 1 << 20 {
+        format!("{:.1} MiB", b as f64 / f64::from(1 << 20))
+    } else {
+        format!("{} KiB", b.div_ceil(1024))
+    }
+}
+
+/// Refuses when the file system of `shm_dir` has less free space than `axes` axes need.
+pub fn check_shm(shm_dir: &Path, axes: usize) -> Result<(), String> {
+    let need = shm_needed(axes);
+    let free = free_bytes(shm_dir).map_err(|e| {
+        format!(
+            "cannot check the free space of {} (iceoryx2's shared memory): {e}",
+            shm_dir.display()
+        )
+    })?;
+    if free < need.total() {
+        return Err(format!(
+            "{} has {} free, but an instance with {axes} axes needs about {} of shared memory ({} for the server, {} for one source); free space there or mount a larger tmpfs (e.g. `mount -o remount,size=1G {}`)",
+            shm_dir.display(),
+            kib(free),
+            kib(need.total()),
+            kib(need.server),
+            kib(need.source),
+            shm_dir.display(),
+        ));
+    }
+    Ok(())
+}
+
+/// Creates `dir` if missing and proves it writable by writing, syncing and
+/// removing a probe file.
+pub fn check_hist_dir(dir: &Path) -> Result<(), String> {
+    let fail = |what: &str, e: std::io::Error| {
+        format!(
+            "--hist-dir {}: {what}: {e}; refusing to start a run whose evidence could not be written",
+            dir.display()
+        )
+    };
+    std::fs::create_dir_all(dir).map_err(|e| fail("cannot create the directory", e))?;
+    let probe = dir.join(format!(".write-test-{}", std::process::id()));
+    let written = std::fs::File::create(&probe).and_then(|mut f| {
+        f.write_all(b"encoder-estimator write test\n")?;
+        f.sync_data()
+    });
+    let removed = std::fs::remove_file(&probe);
+    written.map_err(|e| fail("cannot write there", e))?;
+    removed.map_err(|e| fail("cannot remove a file there", e))?;
+    Ok(())
+}
+
+const SIGBUS_MESSAGE: &[u8] = b"encoder-estimator: fatal: bus error (SIGBUS) touching shared memory: most likely /dev/shm is full (iceoryx2 segments are sparse files whose pages are allocated on first write); free space in /dev/shm or enlarge it\n";
+
+extern "C" fn on_sigbus(_: libc::c_int) {
+    // SAFETY: write(2) and raise(3) are async-signal-safe; the message is a
+    // static buffer. SA_RESETHAND restored the default action, so the raise
+    // ends the process with SIGBUS as before (exit status and core dump kept).
+    unsafe {
+        let _ = libc::write(2, SIGBUS_MESSAGE.as_ptr().cast(), SIGBUS_MESSAGE.len());
+        libc::raise(libc::SIGBUS);
+    }
+}
+
+/// Makes a SIGBUS print what most likely caused it before the process dies of it.
+pub fn install_sigbus_message() {
+    // SAFETY: an all-zero sigaction is valid; the handler only calls
+    // async-signal-safe functions; SA_RESETHAND makes it run at most once.
+    unsafe {
+        let mut sa: libc::sigaction = core::mem::zeroed();
+        sa.sa_sigaction = on_sigbus as *const () as usize;
+        sa.sa_flags = libc::SA_RESETHAND;
+        libc::sigemptyset(&mut sa.sa_mask);
+        let _ = libc::sigaction(libc::SIGBUS, &sa, core::ptr::null_mut());
+    }
+}
+
+/// Every start-up check of a server run (call first: nothing exists yet).
+pub fn check(opts: &ServerOptions) -> Result<(), ServerError> {
+    if let Some(dir) = &opts.hist_dir {
+        check_hist_dir(dir).map_err(ServerError::Options)?;
+    }
+    check_shm(Path::new(SHM_DIR), opts.config.axes.len()).map_err(ServerError::Options)?;
+    install_sigbus_message();
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shm_needed_covers_the_measured_segments() {
+        // Measured here with iceoryx2 0.10: the server's estimates segment.
+        for (axes, measured) in [(64usize, 161_255u64), (4096, 9_644_519)] {
+            let sut = shm_needed(axes);
+            assert!(sut.server >= measured, "{axes} axes: {sut:?} < {measured}");
+            // …and not wildly more (within a page per sample + the fixed part).
+            assert!(sut.server < measured + FIXED_BYTES + 98 * 4096, "{sut:?}");
+        }
+        assert_eq!(samples_per_segment(), 98);
+    }
+
+    #[test]
+    fn check_hist_dir_creates_missing_dirs_and_refuses_proc() {
+        let base = std::env::temp_dir().join(format!("ee-preflight-{}", std::process::id()));
+        let sut = base.join("a/b");
+        check_hist_dir(&sut).unwrap();
+        assert!(sut.is_dir());
+        assert_eq!(
+            std::fs::read_dir(&sut).unwrap().count(),
+            0,
+            "probe left behind"
+        );
+        std::fs::remove_dir_all(&base).unwrap();
+        let e = check_hist_dir(Path::new("/proc/nope")).unwrap_err();
+        assert!(
+            e.starts_with("--hist-dir /proc/nope: ") && !e.contains('\n'),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn check_shm_names_the_size_needed() {
+        // Whatever /dev/shm has free, 2^40 axes do not fit; the message names the need.
+        let e = check_shm(Path::new("/"), 1 << 36).unwrap_err();
+        assert!(e.contains("axes needs about") && e.contains("MiB"), "{e}");
+    }
+}
