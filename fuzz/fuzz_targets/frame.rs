@@ -2,7 +2,8 @@
 //! `FrameProcessor::process`, for a filter chosen by the first byte. Panics
 //! (including arithmetic overflow: cargo fuzz builds with debug assertions),
 //! non-finite estimates and REJECTED/flag inconsistencies are crashes.
-//! Run: `cargo +nightly fuzz run frame` (see the README's "Failure behaviour").
+//! Run: `.ci/fuzz` (both targets, time-boxed, stable toolchain), or
+//! `cargo fuzz run --sanitizer none frame fuzz/corpus/frame fuzz/seeds/frame`.
 #![no_main]
 
 use encoder_estimator::filter::{AxisConfig, FilterSpec};
