@@ -4,6 +4,7 @@ mod bench;
 mod clients;
 mod design;
 mod evaluate;
+mod faults;
 mod fuzz_frame;
 mod reliability;
 mod serve;

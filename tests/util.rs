@@ -200,3 +200,58 @@ pub fn python_with_iceoryx2() -> bool {
         }
     }
 }
+
+/// Whether this test may do what needs root (`what`): true as root; outside
+/// CI a non-root run skips (prints why, returns false); with `CI=true` it fails.
+pub fn root_or_skip(what: &str) -> bool {
+    // SAFETY: geteuid has no preconditions.
+    if unsafe { libc::geteuid() } == 0 {
+        return true;
+    }
+    assert!(
+        std::env::var("CI").as_deref() != Ok("true"),
+        "{what} needs root, and CI=true: not skipping"
+    );
+    eprintln!("SKIPPED: {what} needs root");
+    false
+}
+
+/// Names of the iceoryx2 services whose name contains `instance`.
+pub fn services_named(instance: &str) -> Vec<String> {
+    let mut names = Vec::new();
+    let _ = ipc::Service::list(Config::global_config(), |s| {
+        let name = s.static_details.name().as_str().to_owned();
+        if name.contains(instance) {
+            names.push(name);
+        }
+        CallbackProgression::Continue
+    });
+    names
+}
+
+/// Sends `signal` to the child process `pid` (a PID this test spawned and has not reaped).
+pub fn signal(pid: u32, signal: i32) {
+    // SAFETY: kill(2) on the PID of a live child of this test.
+    let rc = unsafe { libc::kill(pid as i32, signal) };
+    assert_eq!(rc, 0, "kill({pid}, {signal})");
+}
+
+/// Waits (up to `timeout`) until `/proc/PID/stat` shows state `state` (e.g. 'T'); true if it did.
+pub fn wait_proc_state(pid: u32, state: char, timeout: std::time::Duration) -> bool {
+    let path = format!("/proc/{pid}/stat");
+    let deadline = std::time::Instant::now() + timeout;
+    loop {
+        let stat = std::fs::read_to_string(&path).unwrap_or_default();
+        // The state follows the parenthesised command name.
+        if stat
+            .rsplit_once(") ")
+            .is_some_and(|(_, rest)| rest.starts_with(state))
+        {
+            return true;
+        }
+        if std::time::Instant::now() >= deadline {
+            return false;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+}

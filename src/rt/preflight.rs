@@ -175,10 +175,11 @@ pub fn install_sigbus_message() {
 
 /// Every start-up check of a server run (call first: nothing exists yet).
 pub fn check(opts: &ServerOptions) -> Result<(), ServerError> {
+    // Shared memory first: a refusal then leaves no --hist-dir behind either.
+    check_shm(Path::new(SHM_DIR), opts.config.axes.len()).map_err(ServerError::Options)?;
     if let Some(dir) = &opts.hist_dir {
         check_hist_dir(dir).map_err(ServerError::Options)?;
     }
-    check_shm(Path::new(SHM_DIR), opts.config.axes.len()).map_err(ServerError::Options)?;
     install_sigbus_message();
     Ok(())
 }

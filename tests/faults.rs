@@ -1,0 +1,488 @@
+//! Faults of the machine rather than of the clients, with real processes:
+//! the server SIGKILLed mid-run (the evidence it leaves), outputs that cannot
+//! be written, a `/dev/shm` too small, the server SIGSTOPped, CPU hogs on
+//! both cores. Every process is the real binary on its own instance, killed
+//! by PID ([`ChildGuard`]); shared memory is cleaned by [`InstanceCleanup`].
+//! No test asserts a maximum time: [`PATIENCE`] only stops a hung test.
+//! See docs/failure-behaviour.md. Issue 17.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use base64::Engine;
+use encoder_estimator::ipc::client::{EstimateStream, StatsStream};
+use hdrhistogram::Histogram;
+use hdrhistogram::serialization::Deserializer;
+use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
+
+use crate::util::{
+    ChildGuard, InstanceCleanup, bin, root_or_skip, services_named, signal, unique_instance,
+    wait_proc_state,
+};
+
+/// Generous: only stops a hung test.
+const PATIENCE: Duration = Duration::from_secs(30);
+
+/// The source's default period, s, and so frames per second.
+const PERIOD_S: f64 = 150e-6;
+const FRAMES_PER_S: f64 = 1.0 / PERIOD_S;
+
+/// A per-test scratch directory, removed on drop.
+struct Scratch(PathBuf);
+
+impl Scratch {
+    fn new(instance: &str) -> Self {
+        let dir = std::env::temp_dir().join(format!("ee-faults-{instance}"));
+        std::fs::create_dir_all(&dir).unwrap();
+        Self(dir)
+    }
+    fn path(&self, name: &str) -> PathBuf {
+        self.0.join(name)
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// `serve` on `instance` with `args`, stderr to `log`.
+fn serve(instance: &str, args: &[&str], log: &Path) -> ChildGuard {
+    ChildGuard::spawn(
+        Command::new(bin())
+            .args(["serve", "--instance", instance])
+            .args(args)
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(log).unwrap()),
+    )
+    .unwrap()
+}
+
+/// `source` on `instance` (8 axes, paced at 150 µs) with `args`.
+fn source(instance: &str, args: &[&str]) -> ChildGuard {
+    ChildGuard::spawn(
+        Command::new(bin())
+            .args(["source", "--instance", instance])
+            .args(args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null()),
+    )
+    .unwrap()
+}
+
+fn summary(dir: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary.json");
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("summary.json: {e}: {text}"))
+}
+
+fn u(v: &serde_json::Value, key: &str) -> u64 {
+    v[key].as_u64().unwrap_or_else(|| panic!("{key} in {v}"))
+}
+
+/// Counts of the `e2e` histograms of an interval log, decoded with the
+/// hdrhistogram crate's own reader and deserializer.
+fn e2e_interval_counts(log: &[u8]) -> Vec<u64> {
+    let mut counts = Vec::new();
+    for entry in IntervalLogIterator::new(log) {
+        match entry.expect("a well-formed interval log line") {
+            LogEntry::Interval(ih) if ih.tag().map(|t| t.as_str()) == Some("e2e") => {
+                let bytes = base64::engine::general_purpose::STANDARD
+                    .decode(ih.encoded_histogram())
+                    .unwrap();
+                let h: Histogram<u64> = Deserializer::new().deserialize(&mut &bytes[..]).unwrap();
+                counts.push(h.len());
+            }
+            _ => {}
+        }
+    }
+    counts
+}
+
+/// `Total count` of an `.hgrm` file's footer.
+fn hgrm_total(path: &Path) -> u64 {
+    let text = std::fs::read_to_string(path).unwrap();
+    let line = text
+        .lines()
+        .find(|l| l.contains("Total count"))
+        .unwrap_or_else(|| panic!("no footer in {}", path.display()));
+    line.rsplit('=')
+        .next()
+        .unwrap()
+        .trim()
+        .trim_end_matches(']')
+        .trim()
+        .parse()
+        .unwrap()
+}
+
+/// The Done-when test of issue 17: a server SIGKILLed after a few seconds of
+/// a real run leaves an interval log whose total is the frames of the full
+/// intervals before the kill, and a `summary.json` saying `complete: false`.
+#[test]
+fn serve_sigkill_leaves_the_evidence_of_every_full_interval_works() {
+    let instance = unique_instance("fault-kill");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let scratch = Scratch::new(&instance);
+    let hist = scratch.path("hist");
+    let mut server = serve(
+        &instance,
+        &[
+            "--priority",
+            "0",
+            "--wait",
+            "event",
+            "--hist-dir",
+            hist.to_str().unwrap(),
+        ],
+        &scratch.path("serve.log"),
+    );
+    let probe = EstimateStream::new(&instance).unwrap();
+    probe.wait_for_server(PATIENCE).unwrap();
+    let mut stats = StatsStream::new(&instance).unwrap();
+    let t_source = Instant::now();
+    let mut src = source(&instance, &["--frames", "10000000"]);
+    // Watch the stats service for 4.5 s: the last interval the server announced before dying.
+    let mut last_announced = 0;
+    while t_source.elapsed() < Duration::from_millis(4500) {
+        if let Some(s) = stats.next_timeout(Duration::from_millis(50)).unwrap() {
+            last_announced = s.frames;
+        }
+    }
+    let t_kill = t_source.elapsed();
+    server.kill();
+    src.kill();
+    drop(probe);
+
+    let log = std::fs::read(hist.join("latency.hlog")).expect("latency.hlog left behind");
+    let text = String::from_utf8_lossy(&log);
+    // The header lines the standard tools expect, before any interval.
+    assert!(
+        text.starts_with("#[Logged with encoder-estimator"),
+        "{text}"
+    );
+    assert!(text.contains("#[Histogram log format version 1.3]\n"));
+    assert!(text.contains(
+        "\"StartTimestamp\",\"Interval_Length\",\"Interval_Max\",\"Interval_Compressed_Histogram\"\n"
+    ));
+    let counts = e2e_interval_counts(&log);
+    let total: u64 = counts.iter().sum();
+    let sent = t_kill.as_secs_f64() * FRAMES_PER_S;
+    let one_interval = FRAMES_PER_S;
+    let s = summary(&hist);
+    eprintln!(
+        "killed after {:.2} s of source: {} intervals in the log, e2e total {total}, per interval {counts:?}; ≈{sent:.0} frames sent; last announced on the stats service {last_announced}; summary.json frames {} lost {} complete {}",
+        t_kill.as_secs_f64(),
+        counts.len(),
+        u(&s, "frames"),
+        u(&s, "lost"),
+        s["complete"]
+    );
+    // The server ran ≥ 4.5 s: at least 4 intervals ended; one may not have been written yet.
+    assert!(counts.len() >= 3, "{counts:?}");
+    // Everything the server announced before the kill is in the file.
+    assert!(total >= last_announced, "{total} < {last_announced}");
+    // The frames of the full intervals before the kill, ± one interval: the
+    // part after the last full interval is less than one interval.
+    assert!(
+        total as f64 <= sent + 0.05 * one_interval,
+        "{total} > {sent}"
+    );
+    assert!(
+        total as f64 >= sent - 2.0 * one_interval,
+        "{total}: more than one interval short of {sent}"
+    );
+    // summary.json parses, says the run did not complete, and describes the
+    // same intervals (or one fewer, had the kill fallen between the two writes).
+    assert_eq!(s["complete"], serde_json::Value::Bool(false), "{s}");
+    let frames = u(&s, "frames");
+    let last = *counts.last().unwrap();
+    assert!(
+        frames == total || frames + last == total,
+        "summary frames {frames} vs log {total} (last interval {last})"
+    );
+    assert_eq!(u(&s, "report_errors"), 0);
+    // The .hgrm files are whole and agree with one of the two.
+    let hgrm = hgrm_total(&hist.join("e2e.hgrm"));
+    assert!((frames..=total).contains(&hgrm), "e2e.hgrm {hgrm}");
+    for name in ["compute.hgrm", "wakeup.hgrm"] {
+        assert!((frames..=total).contains(&hgrm_total(&hist.join(name))));
+    }
+    let leftovers: Vec<_> = std::fs::read_dir(&hist)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".tmp"))
+        .collect();
+    assert!(
+        leftovers.len() <= 1,
+        "at most the temp file being written at the kill: {leftovers:?}"
+    );
+}
+
+/// Runs `serve` with `args` to exit by itself; its status and stderr.
+fn serve_to_exit(instance: &str, args: &[&str]) -> (std::process::ExitStatus, String) {
+    let out = Command::new(bin())
+        .args(["serve", "--instance", instance])
+        .args(args)
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    (
+        out.status,
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn lock_file(instance: &str) -> PathBuf {
+    std::env::temp_dir()
+        .join("encoder-estimator")
+        .join(format!("{instance}.lock"))
+}
+
+#[test]
+fn serve_hist_dir_unwritable_is_refused_at_start_works() {
+    let instance = unique_instance("fault-histdir");
+    let _cleanup = InstanceCleanup::new(&instance);
+    // /proc refuses new directories; a regular file cannot hold one either.
+    let file = std::env::temp_dir().join(format!("ee-faults-file-{instance}"));
+    std::fs::write(&file, b"x").unwrap();
+    let under_file = file.join("hist");
+    for dir in [Path::new("/proc/nope"), under_file.as_path()] {
+        let d = dir.to_str().unwrap();
+        let (status, stderr) = serve_to_exit(&instance, &["--hist-dir", d, "--duration", "2"]);
+        assert_eq!(status.code(), Some(1), "{stderr}");
+        assert_eq!(stderr.lines().count(), 1, "one line: {stderr}");
+        assert!(stderr.contains(&format!("--hist-dir {d}")), "{stderr}");
+        // Refused before anything existed: no banner, no service, no lock file.
+        assert!(!stderr.contains("instance `"), "{stderr}");
+        assert!(services_named(&instance).is_empty());
+        assert!(!lock_file(&instance).exists());
+    }
+    std::fs::remove_file(&file).unwrap();
+}
+
+/// Total of `MiB` figure after `needs about` in the shm refusal.
+fn needed_mib(stderr: &str) -> f64 {
+    let rest = stderr
+        .split("needs about ")
+        .nth(1)
+        .unwrap_or_else(|| panic!("no size needed in: {stderr}"));
+    let (num, unit) = rest.split_once(' ').unwrap();
+    assert!(unit.starts_with("MiB"), "{stderr}");
+    num.parse().unwrap()
+}
+
+#[test]
+fn serve_shm_too_small_is_refused_at_start_works() {
+    if !root_or_skip("mounting a small tmpfs on /dev/shm in a private mount namespace") {
+        return;
+    }
+    let instance = unique_instance("fault-shm");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let scratch = Scratch::new(&instance);
+    let hist = scratch.path("hist");
+    // `unshare -m` gives the shell a private mount namespace (util-linux
+    // makes mounts in it private): the 300 KiB tmpfs hides /dev/shm for the
+    // server only. $0 is the binary; the rest are its arguments.
+    let out = Command::new("unshare")
+        .args([
+            "-m",
+            "sh",
+            "-c",
+            "mount -t tmpfs -o size=300k tmpfs /dev/shm || exit 99; exec \"$0\" \"$@\"",
+        ])
+        .arg(bin())
+        .args(["serve", "--instance", &instance, "--axes", "4096"])
+        .args(["--hist-dir", hist.to_str().unwrap(), "--duration", "2"])
+        .stdin(Stdio::null())
+        .output()
+        .expect("unshare (util-linux) runs");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_ne!(
+        out.status.code(),
+        Some(99),
+        "cannot mount a tmpfs in a private namespace: {stderr}"
+    );
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert_eq!(stderr.lines().count(), 1, "one line: {stderr}");
+    assert!(
+        stderr.contains("/dev/shm has") && stderr.contains("4096 axes"),
+        "{stderr}"
+    );
+    // Independently: the estimates publisher alone holds 98 samples
+    // (16 subscribers × (4 buffered + 2 borrowed) + 2 loans) of 4096 × 24 B.
+    let estimates_mib = (98 * 4096 * 24) as f64 / f64::from(1 << 20);
+    let need = needed_mib(&stderr);
+    assert!(need >= estimates_mib, "{need} MiB < {estimates_mib} MiB");
+    // Nothing left behind: no service, no lock file, no hist dir.
+    assert!(services_named(&instance).is_empty());
+    assert!(!lock_file(&instance).exists());
+    assert!(!hist.exists(), "hist dir created although refused");
+    eprintln!("refusal: {}", stderr.trim());
+}
+
+#[test]
+fn serve_sigstopped_500ms_catches_up_and_counts_works() {
+    let frames = 20_000u64;
+    let instance = unique_instance("fault-stop");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let scratch = Scratch::new(&instance);
+    let hist = scratch.path("hist");
+    let n = frames.to_string();
+    let mut server = serve(
+        &instance,
+        &[
+            "--priority",
+            "0",
+            "--wait",
+            "event",
+            "--frames",
+            &n,
+            "--hist-dir",
+            hist.to_str().unwrap(),
+        ],
+        &scratch.path("serve.log"),
+    );
+    let probe = EstimateStream::new(&instance).unwrap();
+    probe.wait_for_server(PATIENCE).unwrap();
+    drop(probe);
+    let mut src = source(&instance, &["--frames", &n]);
+    std::thread::sleep(Duration::from_secs(1));
+    signal(server.id(), libc::SIGSTOP);
+    assert!(wait_proc_state(server.id(), 'T', PATIENCE), "not stopped");
+    let stopped = Instant::now();
+    std::thread::sleep(Duration::from_millis(500));
+    signal(server.id(), libc::SIGCONT);
+    let stop_s = stopped.elapsed().as_secs_f64();
+    let status = server
+        .wait_timeout(PATIENCE)
+        .expect("the server catches up and stops at --frames");
+    assert!(status.success(), "{status:?}");
+    assert!(src.wait_timeout(PATIENCE).is_some_and(|s| s.success()));
+    let s = summary(&hist);
+    let (got, lost, misses) = (u(&s, "frames"), u(&s, "lost"), u(&s, "misses"));
+    eprintln!(
+        "SIGSTOP {stop_s:.3} s: frames {got} + lost {lost} = {} of {frames} sent; restarts {}, misses {misses}, e2e max {} µs, p99 {} µs",
+        got + lost,
+        u(&s, "restarts"),
+        s["e2e_ns"]["max"].as_u64().unwrap() / 1000,
+        s["e2e_ns"]["p99"].as_u64().unwrap() / 1000
+    );
+    assert_eq!(s["complete"], serde_json::Value::Bool(true));
+    // Every frame sent is processed or accounted as lost.
+    assert_eq!(got + lost, frames, "{s}");
+    // What was sent while stopped beyond the 4-deep buffer is lost, and counted.
+    let sent_while_stopped = 0.5 * FRAMES_PER_S;
+    assert!(
+        lost as f64 >= 0.8 * sent_while_stopped - 4.0,
+        "lost {lost} of ≈{sent_while_stopped:.0} sent while stopped"
+    );
+    // The frames still buffered when it resumed were over the budget: misses, not hidden.
+    assert!(misses >= 1, "{s}");
+    assert!(s["e2e_ns"]["max"].as_u64().unwrap() > u(&s, "budget_ns"));
+    // The interval log holds the same frames.
+    let counts = e2e_interval_counts(&std::fs::read(hist.join("latency.hlog")).unwrap());
+    assert_eq!(counts.iter().sum::<u64>(), got);
+}
+
+/// A process spinning at SCHED_OTHER pinned to `cpu` (a shell loop: no child of its own).
+fn hog(cpu: usize) -> ChildGuard {
+    let mut cmd = Command::new("sh");
+    cmd.args(["-c", "while :; do :; done"]);
+    use std::os::unix::process::CommandExt;
+    // SAFETY: the closure runs in the forked child before exec and only calls
+    // sched_setaffinity (async-signal-safe) on stack data.
+    unsafe {
+        cmd.pre_exec(move || {
+            let mut set: libc::cpu_set_t = core::mem::zeroed();
+            libc::CPU_SET(cpu, &mut set);
+            if libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    ChildGuard::spawn(cmd.stdout(Stdio::null())).unwrap()
+}
+
+/// `serve --wait hybrid` (SCHED_FIFO 80 by default) + a paced source of `frames`; the summary.
+fn hybrid_run(instance: &str, frames: u64, hogs: bool) -> serde_json::Value {
+    let scratch = Scratch::new(instance);
+    let hist = scratch.path("hist");
+    let n = frames.to_string();
+    let mut server = serve(
+        instance,
+        &[
+            "--wait",
+            "hybrid",
+            "--frames",
+            &n,
+            "--hist-dir",
+            hist.to_str().unwrap(),
+        ],
+        &scratch.path("serve.log"),
+    );
+    let probe = EstimateStream::new(instance).unwrap();
+    probe.wait_for_server(PATIENCE).unwrap();
+    drop(probe);
+    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let _hogs: Vec<ChildGuard> = if hogs {
+        (0..cpus.min(2)).map(|c| hog(cpus - 1 - c)).collect()
+    } else {
+        Vec::new()
+    };
+    let mut src = source(instance, &["--frames", &n]);
+    assert!(src.wait_timeout(PATIENCE * 2).is_some_and(|s| s.success()));
+    let status = server
+        .wait_timeout(PATIENCE)
+        .expect("server stops at --frames");
+    assert!(status.success(), "{status:?}");
+    summary(&hist)
+}
+
+#[test]
+fn serve_hybrid_fifo_with_cpu_hogs_on_both_cores_works() {
+    if !root_or_skip("SCHED_FIFO for the hybrid loop") {
+        return;
+    }
+    let frames = 20_000u64;
+    let quiet_instance = unique_instance("fault-hog-quiet");
+    let _c1 = InstanceCleanup::new(&quiet_instance);
+    let quiet = hybrid_run(&quiet_instance, frames, false);
+    let hog_instance = unique_instance("fault-hog");
+    let _c2 = InstanceCleanup::new(&hog_instance);
+    let hogged = hybrid_run(&hog_instance, frames, true);
+    for (name, s) in [("quiet", &quiet), ("hogs on both cores", &hogged)] {
+        eprintln!(
+            "hybrid {}, {name}: frames {} lost {} misses {} ({:.2} %); e2e p50/p99/p99.9/max {}/{}/{}/{} µs, compute p99 {:.1} µs, wakeup p99 {} µs",
+            s["policy"],
+            u(s, "frames"),
+            u(s, "lost"),
+            u(s, "misses"),
+            100.0 * u(s, "misses") as f64 / u(s, "frames").max(1) as f64,
+            s["e2e_ns"]["p50"].as_u64().unwrap() / 1000,
+            s["e2e_ns"]["p99"].as_u64().unwrap() / 1000,
+            s["e2e_ns"]["p999"].as_u64().unwrap() / 1000,
+            s["e2e_ns"]["max"].as_u64().unwrap() / 1000,
+            s["compute_ns"]["p99"].as_u64().unwrap() as f64 / 1000.0,
+            s["wakeup_ns"]["p99"].as_u64().unwrap() / 1000,
+        );
+    }
+    for s in [&quiet, &hogged] {
+        assert!(
+            s["policy"].as_str().unwrap().contains("FIFO"),
+            "{}",
+            s["policy"]
+        );
+        assert_eq!(u(s, "frames") + u(s, "lost"), frames, "{s}");
+        assert_eq!(s["complete"], serde_json::Value::Bool(true));
+    }
+    // Loose: under the hogs the FIFO loop still meets most deadlines.
+    assert!(
+        2 * u(&hogged, "misses") < u(&hogged, "frames"),
+        "misses {} of {} frames",
+        u(&hogged, "misses"),
+        u(&hogged, "frames")
+    );
+}
