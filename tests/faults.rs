@@ -486,3 +486,72 @@ fn serve_hybrid_fifo_with_cpu_hogs_on_both_cores_works() {
         u(&hogged, "frames")
     );
 }
+
+#[test]
+fn serve_disk_full_during_the_run_is_counted_and_recovered_works() {
+    if !root_or_skip("mounting a small tmpfs for --hist-dir in a private mount namespace") {
+        return;
+    }
+    let instance = unique_instance("fault-full");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let scratch = Scratch::new(&instance);
+    let hist = scratch.path("hist");
+    let out = scratch.path("out");
+    std::fs::create_dir_all(&hist).unwrap();
+    std::fs::create_dir_all(&out).unwrap();
+    // In a private mount namespace: a 256 KiB tmpfs as --hist-dir, filled
+    // from 2 s to 4 s of a 6 s run, then freed; the files are copied out at the end.
+    let script = r#"
+        mount -t tmpfs -o size=256k tmpfs "$1" || exit 99
+        "$0" serve --instance "$3" --priority 0 --wait event --hist-dir "$1" --duration 6 2>"$2/serve.log" &
+        pid=$!
+        sleep 2
+        dd if=/dev/zero of="$1/fill" bs=4k 2>/dev/null
+        sleep 2
+        rm "$1/fill"
+        wait $pid
+        rc=$?
+        cp "$1"/* "$2"/
+        exit $rc
+    "#;
+    let mut run = ChildGuard::spawn(
+        Command::new("unshare")
+            .args(["-m", "sh", "-c", script])
+            .arg(bin())
+            .args([&hist, &out])
+            .arg(&instance)
+            .stdout(Stdio::null()),
+    )
+    .expect("unshare (util-linux) runs");
+    let mut src = source(&instance, &["--frames", "60000"]);
+    let status = run.wait_timeout(PATIENCE).expect("serve --duration 6 ends");
+    src.kill();
+    let log = std::fs::read_to_string(out.join("serve.log")).unwrap_or_default();
+    assert_ne!(status.code(), Some(99), "cannot mount a tmpfs: {log}");
+    assert!(status.success(), "{status:?}: {log}");
+    let s = summary(&out);
+    let warnings: Vec<&str> = log
+        .lines()
+        .filter(|l| l.contains("failed write(s) so far"))
+        .collect();
+    eprintln!(
+        "disk full 2 s of 6: report_errors {}, {} warning lines, frames {}; first warning: {:?}",
+        u(&s, "report_errors"),
+        warnings.len(),
+        u(&s, "frames"),
+        warnings.first()
+    );
+    assert_eq!(s["complete"], serde_json::Value::Bool(true));
+    assert!(u(&s, "report_errors") >= 1, "{s}");
+    assert!(
+        !warnings.is_empty() && warnings[0].contains("No space left"),
+        "{log}"
+    );
+    // At most one line a second (a 2 s outage, intervals once a second).
+    assert!(warnings.len() <= 4, "{warnings:?}");
+    // The intervals that could not be written while the disk was full were
+    // kept and written once it had room: the log holds every frame.
+    let counts = e2e_interval_counts(&std::fs::read(out.join("latency.hlog")).unwrap());
+    assert_eq!(counts.iter().sum::<u64>(), u(&s, "frames"), "{counts:?}");
+    assert!(counts.len() >= 5, "{counts:?}");
+}
