@@ -381,7 +381,8 @@ pub struct EvidenceWriter {
     log: IntervalLog,
     hlog: Option<std::fs::File>,
     fsync_every: Option<Duration>,
-    last_sync: Option<std::time::Instant>,
+    /// CLOCK_MONOTONIC ns of the interval end at the last fsync.
+    last_sync_ns: Option<u64>,
     errors: u64,
     last_error: Option<String>,
 }
@@ -399,7 +400,7 @@ impl EvidenceWriter {
             log: IntervalLog::new(start_ns),
             hlog: None,
             fsync_every,
-            last_sync: None,
+            last_sync_ns: None,
             errors: 0,
             last_error: None,
         }
@@ -420,13 +421,14 @@ impl EvidenceWriter {
         self.last_error.take()
     }
 
-    /// Write the log's header and a first `summary.json` (call at start-up).
-    pub fn start(&mut self, summary: &RunSummary) {
-        let sync = self.sync_due();
+    /// Write the log's header and a first `summary.json` (call at start-up,
+    /// `now_ns` CLOCK_MONOTONIC).
+    pub fn start(&mut self, summary: &RunSummary, now_ns: u64) {
+        let sync = self.sync_due(now_ns);
         let r = self
             .write_log(sync)
             .and_then(|()| self.write_summary(summary, sync));
-        self.note(r, sync);
+        self.note(r, sync, now_ns);
     }
 
     /// One interval: append it to the log, flush, rewrite the `.hgrm` files
@@ -439,12 +441,12 @@ impl EvidenceWriter {
         summary: &RunSummary,
     ) {
         self.append(set, end_ns);
-        let sync = self.sync_due();
+        let sync = self.sync_due(end_ns);
         let r = self
             .write_log(sync)
             .and_then(|()| self.write_hgrms(total, sync))
             .and_then(|()| self.write_summary(summary, sync));
-        self.note(r, sync);
+        self.note(r, sync, end_ns);
     }
 
     /// The last (partial) interval of a run: appended to the log only;
@@ -452,7 +454,7 @@ impl EvidenceWriter {
     pub fn last_interval(&mut self, set: &LatencySet, end_ns: u64) {
         self.append(set, end_ns);
         let r = self.write_log(false);
-        self.note(r, false);
+        self.note(r, false, end_ns);
     }
 
     /// At a clean exit: the log, the `.hgrm` files and `summary` with
@@ -493,19 +495,21 @@ impl EvidenceWriter {
         }
     }
 
-    fn sync_due(&self) -> bool {
-        match (self.fsync_every, self.last_sync) {
+    /// Timed by the intervals' own end times (≥ 1 s apart), not by when the
+    /// reporter gets to them: with `--fsync-ms 1000` every interval is synced.
+    fn sync_due(&self, now_ns: u64) -> bool {
+        match (self.fsync_every, self.last_sync_ns) {
             (None, _) => false,
             (Some(_), None) => true,
-            (Some(every), Some(t)) => t.elapsed() >= every,
+            (Some(every), Some(t)) => now_ns.saturating_sub(t) >= every.as_nanos() as u64,
         }
     }
 
-    fn note(&mut self, r: std::io::Result<()>, synced: bool) {
+    fn note(&mut self, r: std::io::Result<()>, synced: bool, now_ns: u64) {
         match r {
             Ok(()) => {
                 if synced {
-                    self.last_sync = Some(std::time::Instant::now());
+                    self.last_sync_ns = Some(now_ns);
                 }
             }
             Err(e) => {
@@ -709,7 +713,7 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
         let mut sut = EvidenceWriter::new(&dir.join("hist"), 0, Some(Duration::from_secs(1)));
         let mut summary = RunSummary::default();
-        sut.start(&summary);
+        sut.start(&summary, 0);
         let mut total = LatencySet::new(0);
         for i in 0..3u64 {
             let mut set = filled();

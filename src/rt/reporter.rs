@@ -227,14 +227,10 @@ pub(crate) fn reporter_thread(
                 base.cpu = st.cpu;
                 if let Some(w) = writer.as_mut() {
                     let errors = w.errors();
-                    w.start(&running_summary(
-                        &base,
-                        Some(&st),
-                        &shared,
-                        &total,
+                    w.start(
+                        &running_summary(&base, Some(&st), &shared, &total, st.t0, errors),
                         st.t0,
-                        errors,
-                    ));
+                    );
                     warn_errors(w, &mut last_warned);
                 }
                 run_start = Some(st);
