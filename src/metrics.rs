@@ -211,9 +211,12 @@ impl IntervalLog {
         let mut buf = Vec::new();
         // The Rust writer omits the version line and the column legend that
         // the Java tools write and expect; write the standard header by hand.
+        // The timestamps are relative to `start_ns`, whose wall time is `now`:
+        // that is the BaseTime (with 0, Java's HistogramLogProcessor takes the
+        // timestamps as absolute, 1970, and finds no interval in its range).
         let _ = write!(
             buf,
-            "#[Logged with encoder-estimator {}]\n#[Histogram log format version 1.3]\n#[StartTime: {now:.3} (seconds since epoch)]\n#[BaseTime: 0.000 (seconds since epoch)]\n\"StartTimestamp\",\"Interval_Length\",\"Interval_Max\",\"Interval_Compressed_Histogram\"\n",
+            "#[Logged with encoder-estimator {}]\n#[Histogram log format version 1.3]\n#[StartTime: {now:.3} (seconds since epoch)]\n#[BaseTime: {now:.3} (seconds since epoch)]\n\"StartTimestamp\",\"Interval_Length\",\"Interval_Max\",\"Interval_Compressed_Histogram\"\n",
             env!("CARGO_PKG_VERSION")
         );
         Self {
