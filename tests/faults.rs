@@ -584,3 +584,74 @@ fn serve_disk_full_during_the_run_is_counted_and_recovered_works() {
     assert_eq!(counts.iter().sum::<u64>(), u(&s, "frames"), "{counts:?}");
     assert!(counts.len() >= 5, "{counts:?}");
 }
+
+const SIGBUS_CHILD_ENV: &str = "EE_FAULTS_SIGBUS_CHILD";
+
+/// Helper process: installs the server's SIGBUS message, then touches a
+/// shared mapping whose file was truncated under it — a real bus error, the
+/// one a full tmpfs gives.
+#[test]
+#[ignore = "helper process for sigbus_is_explained_before_the_process_dies_works"]
+fn sigbus_child() {
+    let Some(path) = std::env::var_os(SIGBUS_CHILD_ENV) else {
+        return;
+    };
+    encoder_estimator::rt::preflight::install_sigbus_message();
+    let file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(true)
+        .open(&path)
+        .unwrap();
+    file.set_len(8192).unwrap();
+    use std::os::fd::AsRawFd;
+    // SAFETY: no core file (the crash is the point); mmap of a file this
+    // process owns; the read after the truncation is meant to fault.
+    unsafe {
+        let no_core = libc::rlimit {
+            rlim_cur: 0,
+            rlim_max: 0,
+        };
+        libc::setrlimit(libc::RLIMIT_CORE, &no_core);
+        let p = libc::mmap(
+            core::ptr::null_mut(),
+            8192,
+            libc::PROT_READ,
+            libc::MAP_SHARED,
+            file.as_raw_fd(),
+            0,
+        );
+        assert_ne!(p, libc::MAP_FAILED);
+        file.set_len(0).unwrap();
+        let _ = core::ptr::read_volatile(p.cast::<u8>().add(4096));
+    }
+    unreachable!("no SIGBUS");
+}
+
+#[test]
+fn sigbus_is_explained_before_the_process_dies_works() {
+    let path = std::env::temp_dir().join(format!("ee-faults-sigbus-{}", std::process::id()));
+    let out = Command::new(std::env::current_exe().unwrap())
+        .args([
+            "--exact",
+            "faults::sigbus_child",
+            "--ignored",
+            "--test-threads=1",
+            "--nocapture",
+        ])
+        .env(SIGBUS_CHILD_ENV, &path)
+        .output()
+        .unwrap();
+    let _ = std::fs::remove_file(&path);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    use std::os::unix::process::ExitStatusExt;
+    // It still dies of the signal (exit status as before), after saying why.
+    assert_eq!(out.status.signal(), Some(libc::SIGBUS), "{stderr}");
+    assert!(
+        stderr.contains(
+            "fatal: bus error (SIGBUS) touching shared memory: most likely /dev/shm is full"
+        ),
+        "{stderr}"
+    );
+}
