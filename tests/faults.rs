@@ -166,6 +166,8 @@ fn serve_sigkill_leaves_the_evidence_of_every_full_interval_works() {
     server.kill();
     src.kill();
     drop(probe);
+    // The killed server could not remove its lock file (the kernel released the lock).
+    let _ = std::fs::remove_file(lock_file(&instance));
 
     let log = std::fs::read(hist.join("latency.hlog")).expect("latency.hlog left behind");
     let text = String::from_utf8_lossy(&log);
