@@ -6,6 +6,7 @@ mod control;
 mod design;
 mod docs;
 mod evaluate;
+mod faults;
 mod fuzz_frame;
 mod reliability;
 mod serve;

@@ -6,6 +6,7 @@ pub mod clock;
 pub mod control;
 pub mod frame;
 pub mod ports;
+pub mod preflight;
 pub(crate) mod reporter;
 pub mod sched;
 pub mod server;

@@ -16,7 +16,7 @@ use crate::config::ServerConfig;
 use crate::ipc::abi::{ABI_VERSION, SampleHeader, frame_flags};
 use crate::ipc::error::ClientError;
 use crate::ipc::services::ServiceNames;
-use crate::metrics::{IntervalLog, LatencySet, Percentiles, RunSummary};
+use crate::metrics::{LatencySet, Percentiles, RunSummary};
 use crate::rt::control::{Change, ControlPlane};
 use crate::rt::frame::{FrameProcessor, Outcome};
 use crate::rt::ports::{EstimateSender, PublishError, SampleFrame, ServerPorts};
@@ -58,6 +58,8 @@ pub struct ServerOptions {
     pub duration: Option<Duration>,
     /// Export directory.
     pub hist_dir: Option<PathBuf>,
+    /// fsync the files in `hist_dir` at most this often (`None`: never).
+    pub fsync: Option<Duration>,
     /// The `--config` file the configuration came from (`reload` and SIGHUP re-read it).
     pub config_path: Option<PathBuf>,
 }
@@ -182,7 +184,7 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
     // Loan the first estimate sample now: faults the publish path in before the first frame.
     let mut sender = EstimateSender::new(&server.ports, server.axes);
     let stop = server.stop;
-    state.arm();
+    state.arm(&server.rt);
 
     loop {
         let until = state.next_duty();
@@ -225,7 +227,7 @@ struct Server<'o> {
     axes: usize,
     period_ns: u64,
     stop: &'static AtomicBool,
-    reporter: JoinHandle<(LatencySet, IntervalLog)>,
+    reporter: JoinHandle<(LatencySet, Option<crate::metrics::EvidenceWriter>)>,
     control: JoinHandle<()>,
     control_done: Arc<AtomicBool>,
     // Dropped before the lock (field order): nothing of the instance outlives it.
@@ -239,6 +241,8 @@ impl<'o> Server<'o> {
     /// filter bank, start the reporter (before pinning: threads inherit
     /// affinity and policy), open every port, go real-time, print one line.
     fn start(opts: &'o ServerOptions) -> Result<(Self, LoopState), ServerError> {
+        // Outputs and shared memory checked before anything exists.
+        crate::rt::preflight::check(opts)?;
         let names =
             ServiceNames::new(&opts.instance).map_err(|e| ServerError::Options(e.to_string()))?;
         let lock = InstanceLock::acquire(&opts.instance)?;
@@ -263,6 +267,17 @@ impl<'o> Server<'o> {
             let shared = Arc::clone(&shared);
             let instance = opts.instance.clone();
             let budget_ns = opts.budget_ns;
+            let evidence = crate::rt::reporter::Evidence {
+                dir: opts.hist_dir.clone(),
+                fsync_every: opts.fsync,
+                summary: RunSummary {
+                    budget_ns: opts.budget_ns,
+                    period_ns,
+                    axes,
+                    wait: opts.wait.name().to_owned(),
+                    ..RunSummary::default()
+                },
+            };
             std::thread::Builder::new()
                 .name("ee-reporter".into())
                 .spawn(move || {
@@ -270,7 +285,7 @@ impl<'o> Server<'o> {
                         let _ = sched::pin(c);
                     }
                     reporter_thread(
-                        full_rx, empty_tx, shared, &instance, axes, budget_ns, start_ns,
+                        full_rx, empty_tx, shared, &instance, axes, budget_ns, start_ns, evidence,
                     )
                 })
                 .map_err(|source| ServerError::Io {
@@ -406,9 +421,9 @@ impl<'o> Server<'o> {
         drop(state.control_rx);
         drop(state.unreturned);
         let _ = control.join();
-        let (total, log) = reporter.join().map_err(|_| ServerError::ReporterPanicked)?;
+        let (total, evidence) = reporter.join().map_err(|_| ServerError::ReporterPanicked)?;
         let duration_s = t_end.saturating_sub(start.t0_ns) as f64 / 1e9;
-        let summary = RunSummary {
+        let mut summary = RunSummary {
             counters: *state.processor.counters(),
             published: state.published,
             misses: total.misses,
@@ -433,6 +448,8 @@ impl<'o> Server<'o> {
             check_ns: Percentiles::of(&total.check),
             filter_ns: Percentiles::of(&total.filter),
             publish_ns: Percentiles::of(&total.publish),
+            report_errors: 0,
+            complete: true,
         };
         if state.interval_dropped {
             eprintln!(
@@ -447,8 +464,9 @@ impl<'o> Server<'o> {
                 "note: the counting allocator is not installed in this process; rt_allocations was not measured"
             );
         }
-        if let Some(dir) = &opts.hist_dir {
-            crate::metrics::export(dir, &total, &log, &summary).map_err(ServerError::Export)?;
+        if let Some(mut w) = evidence {
+            w.finish(&total, &mut summary)
+                .map_err(ServerError::Export)?;
         }
         Ok(summary)
     }
@@ -501,7 +519,7 @@ struct LoopState {
 impl LoopState {
     /// Start the clocks and arm the allocation counter: from here on, this
     /// crate's code on this thread must not allocate.
-    fn arm(&mut self) {
+    fn arm(&mut self, rt: &RtSetup) {
         self.start = Baseline {
             allocations: alloc::armed_allocations(),
             foreign_allocations: alloc::foreign_allocations(),
@@ -509,6 +527,18 @@ impl LoopState {
             t0_ns: clock::monotonic_ns(),
         };
         let t0 = self.start.t0_ns;
+        // The reporter writes `summary.json` as the run goes: it needs the run's start.
+        let _ = self.to_reporter.send(ToReporter::Started(Box::new(
+            crate::rt::reporter::RunStart {
+                t0,
+                policy: rt.policy(),
+                cpu: rt.cpu,
+                counting: alloc::counting_installed(),
+                alloc_before: self.start.allocations,
+                foreign_before: self.start.foreign_allocations,
+                cpu_clock: crate::rt::reporter::RunStart::this_thread_cpu_clock(),
+            },
+        )));
         if let Ok(fresh) = self.empties.try_recv() {
             self.active = fresh;
         }

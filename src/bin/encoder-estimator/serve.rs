@@ -68,6 +68,7 @@ pub(crate) fn options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
         duration: args.duration.map(Duration::from_secs_f64),
         hist_dir: args.hist_dir.clone(),
         config_path: args.config.clone(),
+        fsync: (args.fsync_ms > 0).then(|| Duration::from_millis(args.fsync_ms)),
     })
 }
 
