@@ -9,6 +9,12 @@
 
 use core::f64::consts::TAU;
 
+/// The components of [`Profile::IrregularSine`]: (fraction of the amplitude,
+/// multiple of the base frequency). The amplitudes sum to 1, so |ω| never
+/// exceeds the amplitude; the frequencies are not harmonics of each other,
+/// so the waveform does not repeat within a base period.
+pub const IRREGULAR_SINE: [(f64, f64); 3] = [(0.6, 1.0), (0.3, 2.3), (0.1, 5.7)];
+
 /// True motion at one instant.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct MotionState {
@@ -47,6 +53,16 @@ pub enum Profile {
         /// Speed amplitude, rad/s.
         omega_amp: f64,
         /// Frequency, Hz (> 0).
+        freq_hz: f64,
+    },
+    /// Wang & Wan Fig. 5's "irregularly sinusoidal" speed: a sum of three
+    /// sines of different frequency and amplitude,
+    /// ω(t) = `omega_amp` · Σ aᵢ·sin(2π mᵢ `freq_hz` t) with (aᵢ, mᵢ) from
+    /// [`IRREGULAR_SINE`] = (0.6, 1), (0.3, 2.3), (0.1, 5.7).
+    IrregularSine {
+        /// Speed amplitude (bound of |ω|), rad/s.
+        omega_amp: f64,
+        /// Base frequency, Hz (> 0).
         freq_hz: f64,
     },
     /// ω = 0 before `t_step`, `omega` after (α is reported as 0: the impulse is not sampled).
@@ -130,6 +146,17 @@ impl Profile {
                     alpha: omega_amp * w * (w * t).cos(),
                 }
             }
+            Profile::IrregularSine { omega_amp, freq_hz } => {
+                let mut s = MotionState::default();
+                for (a, m) in IRREGULAR_SINE {
+                    let w = TAU * freq_hz * m;
+                    let amp = omega_amp * a;
+                    s.theta += amp * (1.0 - (w * t).cos()) / w;
+                    s.omega += amp * (w * t).sin();
+                    s.alpha += amp * w * (w * t).cos();
+                }
+                s
+            }
             Profile::Step { omega, t_step } => MotionState {
                 theta: omega * (t - t_step).max(0.0),
                 omega: if t >= t_step { omega } else { 0.0 },
@@ -180,6 +207,9 @@ impl Profile {
                     (omega_amp * (TAU * freq_hz * duration_s).sin()).abs()
                 }
             }
+            // The sum of the amplitudes: a bound, reached or nearly so in a
+            // few base periods.
+            Profile::IrregularSine { omega_amp, .. } => omega_amp.abs(),
             Profile::Step { omega, t_step } => {
                 if duration_s >= t_step {
                     omega.abs()
@@ -287,6 +317,10 @@ mod tests {
                 omega_amp: 62.8,
                 freq_hz: 1.0,
             },
+            Profile::IrregularSine {
+                omega_amp: 62.8,
+                freq_hz: 1.0,
+            },
             Profile::SpeedChange {
                 omega0: 10.0,
                 omega1: 44.0,
@@ -329,5 +363,21 @@ mod tests {
     fn quantise_floors_below_an_edge() {
         assert_eq!(quantise(TAU * 0.99995 / 10_000.0, 10_000), 0);
         assert_eq!(quantise(-TAU * 0.5 / 10_000.0, 10_000), -1);
+    }
+
+    #[test]
+    fn irregular_sine_is_the_documented_sum() {
+        // ω(0.1 s) at A = 1, f = 1 Hz: 0.6·sin(0.2π) + 0.3·sin(0.46π) + 0.1·sin(1.14π),
+        // evaluated apart (Python math.sin): 0.352671 + 0.297634 − 0.042578 = 0.607728.
+        let sut = Profile::IrregularSine {
+            omega_amp: 1.0,
+            freq_hz: 1.0,
+        };
+        assert!((sut.state(0.1).omega - 0.607_728).abs() < 1e-6);
+        let start = sut.state(0.0);
+        assert_eq!((start.theta, start.omega), (0.0, 0.0));
+        // α(0) = 2π·(0.6·1 + 0.3·2.3 + 0.1·5.7) = 2π·1.86.
+        assert!((start.alpha - TAU * 1.86).abs() < 1e-12);
+        assert_eq!(sut.max_speed(1.0), 1.0);
     }
 }

@@ -79,46 +79,79 @@ pub struct RiccatiParams {
 /// How the SDKF's process noise Q is obtained (Wang & Wan).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SdkfQ {
-    /// Eq. 7: Q = λ²T²Γ²·exp(−γω²).
+    /// Eq. 7: Q = λ²T²Γ²·exp(−γω²), clamped to [`q_min`, `q_max`](SdkfParams).
     AdaptiveExp,
-    /// Eq. 8: Q = λ²T²Γ² / (1 + γω²).
+    /// Eq. 8: Q = λ²T²Γ² / (1 + γω²), clamped to [`q_min`, `q_max`](SdkfParams).
     AdaptiveRational,
     /// A constant Q (`qc`).
     Const,
 }
 
+/// The time unit in which eqs. 7–11 are read (the paper gives none).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SdkfTime {
+    /// Milliseconds: T = 0.1 at 100 µs, kp = 0.9 ms⁻¹, ki = 0.5 ms⁻², τ = 0.1 ms
+    /// (the reading under which the paper's numbers are coherent; the default).
+    Millis,
+    /// Sampling periods: T = 1, kp = 0.9 and ki = 0.5 per period.
+    Periods,
+}
+
+/// How the SDKF estimates acceleration.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SdkfAccel {
+    /// The PLL (PI) structure of Fig. 4, eqs. 9–11 (the paper's proposal).
+    Pll,
+    /// Differentiating the SDKF's own speed (the paper's baseline in Figs. 5–7).
+    Diff,
+}
+
 /// Parameters of the SDKF with PLL acceleration (Wang & Wan eqs. 1–11).
+///
+/// Speeds are in the paper's "unit velocity" u (counts per sampling
+/// period), so Q and R are in u²; times are in [`time`](Self::time) units.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SdkfParams {
     /// Q mode.
     pub q: SdkfQ,
-    /// Q when `q` is `Const` (the paper's Fig. 2b: 10).
+    /// Q when `q` is `Const`, u² (the paper's Fig. 2b: 10).
     pub q_const: f64,
-    /// Measurement noise variance R; `None`: computed by eqs. 3–4.
+    /// Lower bound of the adaptive Q, u² (the paper's experiment: 1; 0 lifts it).
+    pub q_min: f64,
+    /// Upper bound of the adaptive Q, u² (the paper's experiment: 20; `f64::INFINITY` lifts it).
+    pub q_max: f64,
+    /// Measurement noise variance R, u² (the paper: 5); `None`: computed by eqs. 3–4.
     pub r: Option<f64>,
     /// λ of eqs. 7–8 (paper: 10).
     pub lambda: f64,
-    /// γ of eqs. 7–8 (paper: 1).
+    /// γ of eqs. 7–8, per (rated speed)² (paper: 1).
     pub gamma: f64,
     /// Correction factor δ of eq. 3 (paper: within ±0.2; default 0).
     pub delta: f64,
-    /// Rated speed n_N of eq. 4, r/min (paper: 3000).
+    /// Rated speed n_N of eq. 4 and of the exponent's speed scale, r/min (paper: 3000).
     pub rated_rpm: f64,
-    /// PLL proportional gain k_p of eqs. 9–11 (paper: 0.9).
+    /// PLL proportional gain k_p of eqs. 9–11, per time unit (paper: 0.9).
     pub kp: f64,
-    /// PLL integral gain k_i (paper: 0.5).
+    /// PLL integral gain k_i, per time unit squared (paper: 0.5).
     pub ki: f64,
     /// Low-pass time constant τ of eq. 10, s (paper: 100 µs).
     pub tau_s: f64,
+    /// The time unit of eqs. 7–11.
+    pub time: SdkfTime,
+    /// Acceleration by the PLL or by differentiation.
+    pub accel: SdkfAccel,
 }
 
 impl Default for SdkfParams {
-    /// The paper's values: adaptive Q by eq. 7, λ = 10, γ = 1, R by eq. 3, kp = 0.9, ki = 0.5, τ = 100 µs.
+    /// The paper's values: adaptive Q by eq. 7 with λ = 10, γ = 1, clamped to
+    /// [1, 20]; R = 5; kp = 0.9, ki = 0.5, τ = 100 µs; time in ms; PLL acceleration.
     fn default() -> Self {
         Self {
             q: SdkfQ::AdaptiveExp,
             q_const: 10.0,
-            r: None,
+            q_min: 1.0,
+            q_max: 20.0,
+            r: Some(5.0),
             lambda: 10.0,
             gamma: 1.0,
             delta: 0.0,
@@ -126,6 +159,8 @@ impl Default for SdkfParams {
             kp: 0.9,
             ki: 0.5,
             tau_s: 100e-6,
+            time: SdkfTime::Millis,
+            accel: SdkfAccel::Pll,
         }
     }
 }

@@ -156,3 +156,103 @@ fn design_invalid_parameters_fail() {
         );
     }
 }
+
+/// (re, im) of every entry of a JSON list of poles.
+fn poles(v: &serde_json::Value) -> Vec<(f64, f64)> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|p| (p["re"].as_f64().unwrap(), p["im"].as_f64().unwrap()))
+        .collect()
+}
+
+/// Wang & Wan: R = 5, Q ∈ [1, 20]; kp = 0.9, ki = 0.5, τ = 100 µs at T = 100 µs, time in ms.
+#[test]
+fn design_sdkf_defaults_are_the_papers_works() {
+    let sut = json(&["--filter", "sdkf", "--json"]);
+    assert_eq!(sut["r"], 5.0);
+    assert_eq!(
+        (sut["q_min"].as_f64(), sut["q_max"].as_f64()),
+        (Some(1.0), Some(20.0))
+    );
+    // Steady gain of eq. 6: P⁻ = (Q + √(Q² + 4QR))/2, G = P⁻/(P⁻ + R).
+    let g = |q: f64| {
+        let p = (q + (q * q + 20.0 * q).sqrt()) / 2.0;
+        p / (p + 5.0)
+    };
+    assert!(close(sut["gain_min"].as_f64().unwrap(), g(1.0), 1e-12));
+    assert!(close(sut["gain_max"].as_f64().unwrap(), g(20.0), 1e-12));
+    // Every s-pole, as z = e^{sT}, is a root of the loop's characteristic
+    // polynomial (z − 1)²(z − (1 − c)) + T·c·z·((kp + ki·T)z − kp), T = 0.1,
+    // c = 1 − e^{−1}, written here from eq. 11.
+    let (t, kp, ki) = (0.1, 0.9, 0.5);
+    let c = 1.0 - (-1.0f64).exp();
+    let s = poles(&sut["pll_poles"]);
+    assert_eq!(s.len(), 3);
+    for &(re, im) in &s {
+        let (m, a) = ((re * 100e-6).exp(), im * 100e-6);
+        let z = (m * a.cos(), m * a.sin());
+        let mul = |x: (f64, f64), y: (f64, f64)| (x.0 * y.0 - x.1 * y.1, x.0 * y.1 + x.1 * y.0);
+        let zm1 = (z.0 - 1.0, z.1);
+        let lhs = mul(mul(zm1, zm1), (z.0 - (1.0 - c), z.1));
+        let inner = ((kp + ki * t) * z.0 - kp, (kp + ki * t) * z.1);
+        let rhs = mul(z, inner);
+        let res = (lhs.0 + t * c * rhs.0, lhs.1 + t * c * rhs.1);
+        assert!(
+            res.0.hypot(res.1) < 1e-12,
+            "s = {re} + {im}j: residual {res:?}"
+        );
+    }
+    // The dominant pair, by an independent root finder (Durand–Kerner):
+    // s = −482.68 ± 569.81j s⁻¹: 118.85 Hz, ζ = 0.6464.
+    assert!((sut["pll_natural_hz"].as_f64().unwrap() - 118.851).abs() < 0.01);
+    assert!((sut["pll_damping"].as_f64().unwrap() - 0.64636).abs() < 1e-4);
+    assert!(
+        s.iter()
+            .any(|p| (p.0 + 482.68).abs() < 0.01 && (p.1 - 569.81).abs() < 0.01)
+    );
+}
+
+#[test]
+fn design_sdkf_per_period_reading_works() {
+    // T = τ = 1 period: the loop near 1.58 kHz with ζ ≈ 0.22 (the same root finder).
+    let sut = json(&["--filter", "sdkf:time=periods", "--json"]);
+    assert!((sut["pll_natural_hz"].as_f64().unwrap() - 1576.48).abs() < 0.05);
+    assert!((sut["pll_damping"].as_f64().unwrap() - 0.21981).abs() < 1e-4);
+}
+
+#[test]
+fn design_sdkf_constant_and_lifted_q_works() {
+    // Q = 10, R = 5: G = √3 − 1 (P⁻ = 5 + 5√3).
+    let sut = json(&["--filter", "sdkf:q=const", "--json"]);
+    let want = 3f64.sqrt() - 1.0;
+    assert!(close(sut["gain_min"].as_f64().unwrap(), want, 1e-12));
+    assert!(close(sut["gain_max"].as_f64().unwrap(), want, 1e-12));
+    // Bounds lifted: Q ∈ [0, ∞), G ∈ [0, 1]; the unbounded end is null.
+    let sut = json(&["--filter", "sdkf:qmin=0,qmax=inf", "--json"]);
+    assert_eq!(sut["q_max"], serde_json::Value::Null);
+    assert_eq!(
+        (sut["gain_min"].as_f64(), sut["gain_max"].as_f64()),
+        (Some(0.0), Some(1.0))
+    );
+}
+
+#[test]
+fn design_sdkf_table_names_the_poles_works() {
+    let out = design(&["--filter", "sdkf"]);
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    for needle in ["SDKF", "R = 5", "118.85", "0.6464"] {
+        assert!(text.contains(needle), "missing {needle}:\n{text}");
+    }
+}
+
+#[test]
+fn design_other_filters_fail() {
+    for (filter, needle) in [("m-method", "design covers"), ("kalman", "unknown filter")] {
+        let out = design(&["--filter", filter]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{filter} accepted");
+        assert!(err.contains(needle), "{filter}: {err}");
+    }
+}

@@ -1,6 +1,6 @@
 //! `evaluate` end to end: the real binary, its CSV and JSON, checked against
 //! the papers' numbers (Wang & Wan Table 1) and claims (Bellini §5, Wang & Wan
-//! Figs. 3 and 5). Golden values come from the papers or from hand
+//! Figs. 2–3, 5 and 6). Golden values come from the papers or from hand
 //! computation, never from the code under test.
 
 use std::process::{Command, Output};
@@ -171,9 +171,64 @@ fn evaluate_sslkf_lags_less_than_iir_on_a_ramp() {
     assert!(n_k <= n_2, "noise {n_k} vs {n_2}");
 }
 
+/// The per-sample CSV of `evaluate`: the header and the rows as numbers.
+fn csv(args: &[&str]) -> (Vec<String>, Vec<Vec<f64>>) {
+    let mut all = args.to_vec();
+    all.extend(["--csv", "-"]);
+    let out = evaluate(&all);
+    assert!(
+        out.status.success(),
+        "evaluate {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    let mut lines = text.lines();
+    let header = lines
+        .next()
+        .unwrap()
+        .split(',')
+        .map(str::to_owned)
+        .collect();
+    let rows = lines
+        .map(|l| l.split(',').map(|x| x.parse().unwrap()).collect())
+        .collect();
+    (header, rows)
+}
+
+/// The column called `name`.
+fn column(header: &[String], rows: &[Vec<f64>], name: &str) -> Vec<f64> {
+    let i = header
+        .iter()
+        .position(|h| h == name)
+        .unwrap_or_else(|| panic!("no column {name}"));
+    rows.iter().map(|r| r[i]).collect()
+}
+
+/// The shift L (0..=40 periods) of the true speed that best explains the
+/// estimate over `window` samples from `start`: the lag at that place.
+fn local_lag(est: &[f64], truth: &[f64], start: usize, window: usize) -> usize {
+    (0..=40usize)
+        .map(|lag| {
+            let s: f64 = (start..start + window)
+                .map(|k| (est[k] - truth[k - lag]).powi(2))
+                .sum();
+            (lag, s)
+        })
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .unwrap()
+        .0
+}
+
 #[test]
 fn evaluate_sslkf_feed_forward_lags_less_on_a_trapezoid() {
-    let v = json(&refs(&with(
+    // Bellini: ă = 0.5a reduces the lag around acceleration changes. The
+    // third-order model follows a constant acceleration without steady lag,
+    // so the lag shows only in the transient after each jump of the
+    // acceleration: the lag is measured there, as the best shift of the true
+    // speed over the 20 periods after the deceleration starts (where the
+    // speed moves, so a shift is observable), and the error's peak and RMS
+    // over the run.
+    let args = with(
         &BELLINI,
         &[
             "--profile",
@@ -187,14 +242,25 @@ fn evaluate_sslkf_feed_forward_lags_less_on_a_trapezoid() {
             "--filters",
             "sslkf,sslkf:ff=0.5",
         ],
-    )));
-    // The third-order model follows a constant acceleration without steady
-    // lag, so the whole-run best shift (`lag_s`) is 0 for both; the lag
-    // "around acceleration changes" is the transient after each jump of the
-    // acceleration, which the speed error's peak and RMS measure.
-    let (_, lag_0, _) = metrics(&v, "sslkf");
-    let (_, lag_ff, _) = metrics(&v, "sslkf:ff=0.5");
-    assert!(lag_ff <= lag_0, "lags {lag_ff} vs {lag_0}");
+    );
+    let (header, rows) = csv(&refs(&args));
+    let truth = column(&header, &rows, "true_velocity");
+    let accel = column(&header, &rows, "true_acceleration");
+    let plain = column(&header, &rows, "sslkf.velocity");
+    let ff = column(&header, &rows, "sslkf:ff=0.5.velocity");
+    // The deceleration's start: the acceleration jumps from 0 to −1000 rad/s².
+    let corner = (1..accel.len())
+        .find(|&k| accel[k - 1] == 0.0 && accel[k] < 0.0)
+        .expect("a deceleration");
+    let lag_0 = local_lag(&plain, &truth, corner, 20);
+    let lag_ff = local_lag(&ff, &truth, corner, 20);
+    assert!(
+        lag_0 >= 1,
+        "the plain SSLKF shows no lag to reduce: {lag_0}"
+    );
+    assert!(lag_ff < lag_0, "lags {lag_ff} vs {lag_0} periods");
+
+    let v = json(&refs(&args));
     let entry = |name: &str| {
         v["filters"]
             .as_array()
@@ -265,36 +331,110 @@ fn wang_speed_change(filters: &str) -> serde_json::Value {
     )))
 }
 
-#[test]
-fn evaluate_sdkf_adaptive_vs_constant_q() {
-    // The paper claims adaptive Q (λ = 10, γ = 1) is smoother than constant Q
-    // (Q = 10) at no more lag. With R by eq. 3 (0.0325 u²) both gains are ≈ 1
-    // in the units documented in `sdkf.rs`, so what holds is that the
-    // adaptive filter is no noisier than 1.02× the constant-Q one at equal
-    // lag, and the adaptation mechanism itself works: a smaller λ (0.3)
-    // is clearly smoother than constant Q at no more than 1 period more lag.
-    let v = wang_speed_change("sdkf,sdkf:q=const,sdkf:lambda=0.3");
-    let (n_a, lag_a, _) = metrics(&v, "sdkf");
-    let (n_c, lag_c, _) = metrics(&v, "sdkf:q=const");
-    let (n_s, lag_s, _) = metrics(&v, "sdkf:lambda=0.3");
-    assert!(lag_a <= lag_c, "lags {lag_a} vs {lag_c}");
-    assert!(n_a <= 1.02 * n_c, "noise {n_a} vs {n_c}");
-    assert!(n_s < 0.8 * n_c, "noise {n_s} vs {n_c}");
-    assert!(lag_s <= lag_c + 100e-6 + 1e-12, "lags {lag_s} vs {lag_c}");
+/// Wang & Wan's SDKF written again from the paper, in f64, independently of
+/// `src/filter/sdkf.rs`: eq. 1 on the counts (u = counts per period), eq. 6,
+/// Q constant or by eq. 7 clamped to [1, 20] with λ²T² = 10²·0.1² (time in
+/// ms), γ·(ω/50)² (ω per unit of 3000 r/min = 50 u), R = 5; and the PLL of
+/// eq. 11 with kp = 0.9, ki = 0.5, T = τ = 0.1 ms. Returns (speed rad/s,
+/// acceleration rad/s²) per sample. 10 000 counts/rev, 100 µs.
+fn paper_sdkf(counts: &[f64], q_const: Option<f64>) -> (Vec<f64>, Vec<f64>) {
+    let u = core::f64::consts::TAU / (10_000.0 * 100e-6);
+    let (r, t, kp, ki) = (5.0, 0.1, 0.9, 0.5);
+    let c = 1.0 - (-1.0f64).exp();
+    let (mut w, mut p) = (0.0, r);
+    let (mut w_pll, mut alpha, mut alpha_f, mut e_prev) = (0.0, 0.0, 0.0, 0.0);
+    let mut last = 0.0;
+    let mut out = (Vec::new(), Vec::new());
+    for &count in counts {
+        let m = count - last;
+        last = count;
+        let gamma = m - w;
+        let q = q_const.unwrap_or_else(|| {
+            (10.0f64 * 10.0 * t * t * gamma * gamma * (-(m / 50.0).powi(2)).exp()).clamp(1.0, 20.0)
+        });
+        let pp = p + q;
+        let g = pp / (pp + r);
+        w += g * gamma;
+        p = (1.0 - g) * pp;
+        let e = w - w_pll;
+        alpha += (kp + ki * t) * e - kp * e_prev;
+        e_prev = e;
+        alpha_f += c * (alpha - alpha_f);
+        w_pll += t * alpha_f;
+        out.0.push(w * u);
+        out.1.push(alpha * u / 1e-3);
+    }
+    out
 }
 
 #[test]
-fn evaluate_sdkf_pll_acceleration_vs_differentiation_on_a_sine() {
-    // Wang & Wan Fig. 5: 600 sin(2πt) r/min. Measured, the PLL acceleration
-    // (kp = 0.9, ki = 0.5 per sample) follows the SDKF speed closely, so on
-    // the paper's defaults it is about as noisy as differentiating the
-    // M-method; what holds is that it stays within 1.5× of it, and that with a
-    // smoother SDKF (λ = 0.3) it is clearly less noisy than differentiation.
-    let v = json(&refs(&with(
+fn evaluate_sdkf_defaults_are_the_papers_filter() {
+    // `sdkf` and `sdkf:q=const` with their defaults are the paper's filters
+    // (R = 5, Q ∈ [1, 20] / Q = 10, kp = 0.9, ki = 0.5, τ = 100 µs), sample
+    // by sample, on the 96 → 420 r/min run.
+    let args = with(
         &WANG,
         &[
             "--profile",
-            "sine",
+            "speed-change",
+            "--from-rpm",
+            "96",
+            "--speed-rpm",
+            "420",
+            "--accel",
+            "1000",
+            "--duration-ms",
+            "200",
+            "--filters",
+            "sdkf,sdkf:q=const",
+        ],
+    );
+    let (header, rows) = csv(&refs(&args));
+    let counts = column(&header, &rows, "count");
+    for (name, q) in [("sdkf", None), ("sdkf:q=const", Some(10.0))] {
+        let (w, a) = paper_sdkf(&counts, q);
+        let got_w = column(&header, &rows, &format!("{name}.velocity"));
+        let got_a = column(&header, &rows, &format!("{name}.acceleration"));
+        for k in 0..counts.len() {
+            assert!(
+                (got_w[k] - w[k]).abs() < 1e-3,
+                "{name} k={k}: speed {} vs {}",
+                got_w[k],
+                w[k]
+            );
+            assert!(
+                (got_a[k] - a[k]).abs() < 1.0 + 1e-4 * a[k].abs(),
+                "{name} k={k}: acceleration {} vs {}",
+                got_a[k],
+                a[k]
+            );
+        }
+    }
+}
+
+#[test]
+fn evaluate_sdkf_adaptive_vs_constant_q() {
+    // Wang & Wan Figs. 2 b and 3: adaptive Q (λ = 10, γ = 1, Q ∈ [1, 20]) is
+    // smoother than constant Q = 10 (R = 5 both), with almost no delay.
+    // Measured: noise 0.448 vs 1.071 rad/s, lag 0.2 vs 0.1 ms. Both are
+    // filters: clearly quieter than the M-method (1.687 rad/s). A filter
+    // stuck at gain 1 is the M-method and fails every comparison here.
+    let v = wang_speed_change("sdkf,sdkf:q=const,m-method");
+    let (n_a, lag_a, _) = metrics(&v, "sdkf");
+    let (n_c, lag_c, _) = metrics(&v, "sdkf:q=const");
+    let (n_m, _, _) = metrics(&v, "m-method");
+    assert!(n_a < 0.6 * n_c, "noise {n_a} vs {n_c}");
+    assert!(n_c < 0.8 * n_m, "noise {n_c} vs the M-method's {n_m}");
+    assert!(lag_a <= lag_c + 100e-6 + 1e-12, "lags {lag_a} vs {lag_c}");
+}
+
+/// (velocity_noise_rms, acceleration_rms_error) of `filters` on `profile` at 600 r/min, 1 Hz, 1 s.
+fn wang_sine(profile: &str, filters: &str) -> serde_json::Value {
+    json(&refs(&with(
+        &WANG,
+        &[
+            "--profile",
+            profile,
             "--speed-rpm",
             "600",
             "--freq-hz",
@@ -302,14 +442,64 @@ fn evaluate_sdkf_pll_acceleration_vs_differentiation_on_a_sine() {
             "--duration-ms",
             "1000",
             "--filters",
-            "sdkf,sdkf:lambda=0.3,m-method",
+            filters,
+        ],
+    )))
+}
+
+#[test]
+fn evaluate_sdkf_pll_acceleration_vs_differentiation_on_a_sine() {
+    // Wang & Wan Fig. 5: 600 sin(2πt) r/min, the PLL's acceleration against
+    // the paper's baseline, differentiating the same SDKF's speed. Measured:
+    // RMS error 677 vs 10 644 rad/s² (15.7×). A PLL that differentiates its
+    // reference is that baseline and fails here.
+    let v = wang_sine("sine", "sdkf,sdkf:accel=diff");
+    let (n_pll, _, a_pll) = metrics(&v, "sdkf");
+    let (n_diff, _, a_diff) = metrics(&v, "sdkf:accel=diff");
+    assert!(a_pll < 0.2 * a_diff, "{a_pll} vs {a_diff}");
+    // The same speed estimate: only the acceleration differs.
+    assert_eq!(n_pll, n_diff);
+}
+
+#[test]
+fn evaluate_sdkf_pll_vs_differentiation_on_the_irregular_sine() {
+    // Wang & Wan Fig. 5: on an irregular sine differentiation has "obvious
+    // noise and glitches", the PLL less. Measured: 694 vs 10 961 rad/s².
+    let v = wang_sine("irregular-sine", "sdkf,sdkf:accel=diff");
+    let (_, _, a_pll) = metrics(&v, "sdkf");
+    let (_, _, a_diff) = metrics(&v, "sdkf:accel=diff");
+    assert!(a_pll < 0.2 * a_diff, "{a_pll} vs {a_diff}");
+}
+
+#[test]
+fn evaluate_sdkf_step_of_fig6() {
+    // Wang & Wan Fig. 6: a 0 → 500 r/min step. Adaptive Q is smoother than
+    // constant Q = 10 and reaches the step as fast (it raises Q to 20 there);
+    // the PLL's acceleration is smoother than differentiation. Measured over
+    // the run: speed noise 0.744 vs 1.753 rad/s; acceleration RMS error 3 539
+    // vs 15 258 rad/s² (differentiating the same SDKF).
+    let v = json(&refs(&with(
+        &WANG,
+        &[
+            "--profile",
+            "step",
+            "--speed-rpm",
+            "500",
+            "--duration-ms",
+            "200",
+            "--filters",
+            "sdkf,sdkf:q=const,sdkf:accel=diff,sdkf:q=const:qc=1",
         ],
     )));
-    let (_, _, a_pll) = metrics(&v, "sdkf");
-    let (_, _, a_smooth) = metrics(&v, "sdkf:lambda=0.3");
-    let (_, _, a_diff) = metrics(&v, "m-method");
-    assert!(a_pll < 1.5 * a_diff, "{a_pll} vs {a_diff}");
-    assert!(a_smooth < 0.8 * a_diff, "{a_smooth} vs {a_diff}");
+    let (n_a, lag_a, a_pll) = metrics(&v, "sdkf");
+    let (n_c, lag_c, _) = metrics(&v, "sdkf:q=const");
+    let (_, _, a_diff) = metrics(&v, "sdkf:accel=diff");
+    let (n_1, _, _) = metrics(&v, "sdkf:q=const:qc=1");
+    assert!(n_a < 0.6 * n_c, "noise {n_a} vs {n_c}");
+    assert!(lag_a <= lag_c, "lags {lag_a} vs {lag_c}");
+    // Adaptation, not just a small Q: a constant Q = 1 is slower through the step.
+    assert!(n_a < 0.9 * n_1, "noise {n_a} vs constant Q = 1: {n_1}");
+    assert!(a_pll < 0.5 * a_diff, "{a_pll} vs {a_diff}");
 }
 
 #[test]

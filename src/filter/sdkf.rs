@@ -2,90 +2,175 @@
 //! speed, with adaptive process noise Q, and acceleration by a PLL (PI)
 //! structure instead of differentiation (eqs. 1–11).
 //!
-//! # Units: the interpretation chosen
+//! # Units: the reading chosen, and the arithmetic behind it
 //!
-//! The paper gives no units for eqs. 3 and 7–11, and its numbers are
-//! nonsense in SI: eq. 7 with γ = 1 in rad/s or r/min makes e^{−γω²} = 0 at
-//! every speed of the paper's runs, and kp = 0.9 s⁻¹ would be a 0.14 Hz
-//! acceleration loop. This implementation works, internally, in the units of
-//! a DSP drive loop:
+//! The paper gives no units for eqs. 3 and 7–11. It does state numbers:
+//! R = 5 and Q = 10 (Fig. 2 b), Q "in ranges of [1, 20]" with R = 5 (the
+//! experiment), λ = 10, γ = 1 (Fig. 3), kp = 0.9, ki = 0.5, τ = 100 µs
+//! (Fig. 5), gains "after divided by the calibration 100" and a velocity PI
+//! with a 10 ms integral time (the experiment). This implementation reads
+//! them in the units that make those numbers coherent:
 //!
-//! - **speed in "unit velocity" u = counts per period**, the paper's own unit
+//! - **Speed in "unit velocity" u = counts per period**, the paper's own unit
 //!   (one count per period, 60 r/min at 10 000 counts/rev and 100 µs). The
-//!   M-method speed (eq. 1) is then the count difference itself, and eq. 3
-//!   with N_I = 1 u, N_i = i u and ρ_i = 1/m_N reads
-//!   R = (1 + δ)/m_N · Σ_{i=1}^{m_N} 1/i², with m_N = n_N·L·T/60 (eq. 4,
-//!   rounded, at least 1). For the paper's encoder (L = 10 000, T = 100 µs,
-//!   n_N = 3000 r/min) m_N = 50 and R ≈ 0.0325 u².
-//! - **time in sampling periods** (T = 1) in eq. 7 and eqs. 9–11: the
-//!   "incremental digital form" of eq. 11 with kp = 0.9, ki = 0.5 only makes
-//!   sense per sample, and eq. 7's λ²T² is taken the same way, so
-//!   Q = λ²Γ²·e^{−γ ω_pu²} in u² with Γ = ω(k) − ω(k−1|k−1) in u.
+//!   M-method speed (eq. 1) is the count difference itself; **R = 5 u²** and
+//!   Q in u². With a constant Q the steady gain depends on Q/R only:
+//!   P⁻ = (Q + √(Q² + 4QR))/2, G = P⁻/(P⁻ + R). The paper's pair Q = 10,
+//!   R = 5 gives G = √3 − 1 = 0.732 (a filter, with "some obvious ripples",
+//!   as Fig. 2 b shows); its range Q ∈ [1, 20] gives G ∈ [0.358, 0.828].
+//!   In r/min, R = 5 would sit against a quantisation variance of
+//!   0.24 u² = 864 (r/min)² at 96 r/min (Table 1: counts 1 and 2, mean 1.6)
+//!   and give G ≈ 1, no filter at all.
+//! - **Time in milliseconds** (`time=ms`, the default): T = 0.1 at 100 µs,
+//!   τ = 0.1.
+//!   - Eq. 7: λ²T² = 10²·0.1² = 1, so Q = Γ²·e^{−γω²} u². A quantisation
+//!     innovation (|Γ| < 1 u) gives Q < 1, clamped to 1 (G = 0.36:
+//!     smoothing); the 0 → 500 r/min step of Fig. 6 (Γ = 8.3 u) gives
+//!     Q ≈ 67, clamped to 20 (G = 0.83: tracking). The clamp [1, 20] bites at
+//!     both ends in exactly the regimes the paper describes. Read per period
+//!     (T = 1), λ²T² = 100 and every innovation above 0.45 u already hits the
+//!     top of the range; read in seconds, λ²T² = 10⁻⁶ and Q never leaves 1.
+//!   - Eqs. 9–11: kp = 0.9 ms⁻¹ = 900 s⁻¹, ki = 0.5 ms⁻² = 5·10⁵ s⁻²,
+//!     τ = 0.1 ms. The continuous loop τs³ + s² + kp·s + ki = 0 (eq. 10
+//!     closed) has poles −466 ± 578j s⁻¹ (118 Hz, ζ = 0.63) and −9068 s⁻¹;
+//!     the discrete loop implemented here has 119 Hz, ζ = 0.65
+//!     (`encoder-estimator design --filter sdkf`). That is a velocity-loop
+//!     bandwidth, as the paper asks ("with regard to the bandwidth of
+//!     velocity loop"), next to its 10 ms velocity PI. Read per period, the
+//!     same numbers are kp = 9000 s⁻¹, ki = 5·10⁷ s⁻², τ = T: the discrete
+//!     loop's poles are at 1.58 kHz with ζ = 0.22, a resonance that
+//!     amplifies the quantisation noise (more than a first difference does),
+//!     so it can never be quieter than differentiation. `sdkf:time=periods`
+//!     keeps that reading, for comparison.
 //! - **ω in the exponent of eqs. 7–8 per unit of the rated speed**
-//!   (ω_pu = ω / m_N): γ multiplies a squared speed, so it needs a speed
-//!   scale, and the rated speed n_N is the one the paper uses (eq. 4). In u,
-//!   e^{−ω²} would switch Q off above ~3 u (180 r/min), freezing the filter
-//!   over the whole 420 r/min part of the paper's Fig. 3 run, which shows Q
-//!   varying there; per unit, Q decreases with speed monotonically (the
-//!   paper's first requirement) by e^{−γ} at rated speed.
+//!   (ω/m_N, m_N = n_N·L·T/60 counts per period at n_N = `rated_rpm`):
+//!   γ multiplies a squared speed, so it needs a speed scale, and the rated
+//!   speed is the one the paper uses (eq. 4). In u, e^{−ω²} would switch the
+//!   adaptation off above ~3 u (180 r/min). `rated_rpm` sets the scale
+//!   (at 10 000 counts/rev and 100 µs, `rated_rpm=60` makes it u).
 //!
-//! The consequence, measured and reported rather than tuned away: with the
-//! paper's λ = 10 this Q is ≈ 100·Γ² ≫ R, so the gain is ≈ 1 and the
-//! adaptive filter follows the M-method closely; smaller λ (e.g. 0.3) gives
-//! the smoothing the paper describes. The defaults stay the paper's.
+//! R by eq. 3 stays available (`sdkf:r=eq3`): with N_I = 1 u, N_i = i u and
+//! ρ_i = 1/m_N it reads R = (1 + δ)/m_N · Σ_{i=1}^{m_N} 1/i²; for the
+//! paper's encoder (m_N = 50) R ≈ 0.0325 u², Q/R ≈ 300 at Q = 10: G ≈ 0.997,
+//! the M-method itself.
 //!
-//! The PLL (Fig. 4, eqs. 9–11), per sample, with the SDKF speed ω as reference:
-//! Δω_k = ω_k − ω'_k; α_k = α_{k−1} + (kp + ki)Δω_k − kp·Δω_{k−1} (eq. 11,
-//! u/period); the low-pass 1/(1 + τs) of eq. 10 as a_f += (1 − e^{−T/τ})(α − a_f);
-//! ω'_{k+1} = ω'_k + a_f. The acceleration output is α (the PI output).
+//! # The PLL
 //!
+//! Fig. 4, eqs. 9–11, in the time unit above, with the SDKF speed ω as
+//! reference: Δω_k = ω_k − ω'_k; α_k = α_{k−1} + (kp + ki·T)Δω_k − kp·Δω_{k−1}
+//! (eq. 11, u per time unit); the low-pass 1/(1 + τs) of eq. 10 as
+//! a_f += (1 − e^{−T/τ})(α − a_f); ω'_{k+1} = ω'_k + T·a_f. The acceleration
+//! output is α (the PI output, eq. 9). `sdkf:accel=diff` replaces it by
+//! (ω_k − ω_{k−1})/T, the paper's baseline.
+//!
+//! # Implementation
+//!
+//! The state is f32 structure-of-arrays (the paper's DSP is a 32-bit fixed
+//! point chip; f32 carries ω to 10⁻⁷ relative), stepped in one fused pass
+//! per frame, monomorphised over the Q mode and the acceleration mode so the
+//! loop body has no branches and vectorises. e^x of eq. 7 is a branch-free
+//! polynomial ([`exp_neg`]), because a libm call per axis does not vectorise.
 //! At [`write`](BatchEstimator::write) everything is converted to SI:
-//! ω·2π/(cpr·T) rad/s and α·2π/(cpr·T²) rad/s²; position is the unwrapped
-//! count·2π/cpr.
+//! ω·2π/(cpr·T) rad/s and α·2π/(cpr·T·t_u) rad/s² (t_u the time unit in s);
+//! position is the unwrapped count·2π/cpr.
 
-use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper, baseline::estimate};
-use crate::params::{SdkfParams, SdkfQ};
+use super::{AxisConfig, AxisEstimate, BatchEstimator, baseline::estimate};
+use crate::params::{SdkfAccel, SdkfParams, SdkfQ, SdkfTime};
+use nalgebra::{Complex, Matrix3};
 
 /// Most periods the PLL is advanced in one step after lost frames (the PLL
 /// runs once per period; a longer gap is treated as this many).
 const MAX_PLL_CATCH_UP: u32 = 1024;
 
+/// Kernel selectors of the Q mode: eq. 7, eq. 8, constant.
+const EXP_Q: u8 = 0;
+const RATIONAL_Q: u8 = 1;
+const CONST_Q: u8 = 2;
+
+/// Largest P⁻, u²: keeps G = P⁻/(P⁻ + R) finite without a per-axis check.
+const P_MAX: f32 = 1e30;
+
+/// Largest λ²T²: with |Γ| < 2³² u, λ²T²Γ² stays finite in f32.
+const LAMBDA_SQ_T_SQ_MAX: f64 = 1e18;
+
+/// The coefficients of one bank, f32, designed once (`&self` in the kernel).
+#[derive(Debug, Clone, Copy)]
+struct Coeffs {
+    /// Constant Q, u².
+    q_const: f32,
+    /// Bounds of the adaptive Q, u².
+    q_min: f32,
+    q_max: f32,
+    /// λ²T² of eqs. 7–8, T in the time unit.
+    lambda_sq_t_sq: f32,
+    /// γ / m_N²: γ·ω² with ω in u gives γ·(ω per unit of rated speed)².
+    gamma_u: f32,
+    /// Measurement noise variance R, u².
+    r: f32,
+    kp: f32,
+    /// kp + ki·T of eq. 11.
+    kp_ki_t: f32,
+    /// 1 − e^{−T/τ} of the PLL's low-pass (1 when τ = 0).
+    lp_gain: f32,
+    /// T in the time unit (the PLL's integrator step).
+    t: f32,
+}
+
 /// A bank of SDKF + PLL estimators (Wang & Wan), state structure-of-arrays.
 #[derive(Debug, Clone)]
 pub struct SdkfBank {
     q: SdkfQ,
-    /// Constant Q, u².
-    q_const: f64,
-    /// λ² of eqs. 7–8 (T = 1 period).
-    lambda_sq: f64,
-    /// γ of eqs. 7–8, per (rated speed)².
-    gamma: f64,
-    /// 1/m_N: converts u to per unit of the rated speed.
-    inv_rated_u: f64,
-    /// Measurement noise variance R, u².
-    r: f64,
-    kp: f64,
-    ki: f64,
-    /// 1 − e^{−T/τ} of the PLL's low-pass (1 when τ = 0).
-    lp_gain: f64,
+    accel: SdkfAccel,
+    c: Coeffs,
     /// rad/s per u.
     si_speed: f64,
-    /// rad/s² per u/period.
+    /// rad/s² per u per time unit.
     si_accel: f64,
     rad_per_count: f64,
-    counts: CountUnwrapper,
+    /// Last raw count per axis.
+    last: Vec<i32>,
+    /// Net number of i32 wraps of the raw count since the reset: the
+    /// unwrapped count is `last + wraps·2³²` (32-bit lanes keep the pass
+    /// 4 axes wide on SSE2, where an i64 total halves it).
+    wraps: Vec<i32>,
     /// ω(k|k), u.
-    omega: Vec<f64>,
+    omega: Vec<f32>,
     /// P(k|k), u².
-    p: Vec<f64>,
+    p: Vec<f32>,
     /// PLL speed ω', u.
-    pll_omega: Vec<f64>,
-    /// PLL acceleration α (PI output), u/period.
-    pll_alpha: Vec<f64>,
-    /// Low-passed α, u/period.
-    pll_alpha_f: Vec<f64>,
+    pll_omega: Vec<f32>,
+    /// The acceleration output, u per time unit: the PI output α, or the difference.
+    alpha: Vec<f32>,
+    /// Low-passed α, u per time unit.
+    pll_alpha_f: Vec<f32>,
     /// Previous Δω, u.
-    pll_err: Vec<f64>,
+    pll_err: Vec<f32>,
+}
+
+/// (T in the time unit of eqs. 7–11, that unit in s) for a sampling period `period_s`.
+fn time_scale(time: SdkfTime, period_s: f64) -> (f64, f64) {
+    match time {
+        SdkfTime::Millis => (period_s * 1e3, 1e-3),
+        SdkfTime::Periods => (1.0, period_s),
+    }
+}
+
+/// The measurement noise variance R in u²: `p.r`, or eqs. 3–4 when `None`
+/// (or not a finite number > 0).
+fn noise_r(p: &SdkfParams, axis: &AxisConfig) -> f64 {
+    match p.r {
+        Some(r) if r.is_finite() && r > 0.0 => r,
+        _ => measurement_noise(p.delta, rated_units(p.rated_rpm, axis)),
+    }
+}
+
+/// 1 − e^{−T/τ}: the PLL low-pass's gain per period (1 when τ = 0).
+fn low_pass_gain(tau_s: f64, period_s: f64) -> f64 {
+    if tau_s > 0.0 && tau_s.is_finite() {
+        -(-period_s / tau_s).exp_m1()
+    } else {
+        1.0
+    }
 }
 
 impl SdkfBank {
@@ -93,45 +178,166 @@ impl SdkfBank {
     /// when `p.r` is `None`, computed here once.
     pub fn new(p: &SdkfParams, axis: &AxisConfig, axes: usize) -> Self {
         let cpr = f64::from(axis.counts_per_rev.max(1));
-        let t = axis.period_s;
+        let period = axis.period_s;
+        let (t, tu) = time_scale(p.time, period);
         let m_n = rated_units(p.rated_rpm, axis);
-        let r = match p.r {
-            Some(r) if r.is_finite() && r > 0.0 => r,
-            _ => measurement_noise(p.delta, m_n),
-        };
-        let lp_gain = if p.tau_s > 0.0 && p.tau_s.is_finite() {
-            -(-t / p.tau_s).exp_m1()
-        } else {
-            1.0
-        };
+        let r = noise_r(p, axis);
         let rad_per_count = core::f64::consts::TAU / cpr;
+        let c = Coeffs {
+            q_const: p.q_const as f32,
+            q_min: p.q_min as f32,
+            q_max: p.q_max.min(P_MAX as f64) as f32,
+            lambda_sq_t_sq: (p.lambda * p.lambda * t * t).min(LAMBDA_SQ_T_SQ_MAX) as f32,
+            gamma_u: (p.gamma / (m_n * m_n)) as f32,
+            r: r as f32,
+            kp: p.kp as f32,
+            kp_ki_t: (p.kp + p.ki * t) as f32,
+            lp_gain: low_pass_gain(p.tau_s, period) as f32,
+            t: t as f32,
+        };
         Self {
             q: p.q,
-            q_const: p.q_const,
-            lambda_sq: p.lambda * p.lambda,
-            gamma: p.gamma,
-            inv_rated_u: 1.0 / m_n,
-            r,
-            kp: p.kp,
-            ki: p.ki,
-            lp_gain,
-            si_speed: rad_per_count / t,
-            si_accel: rad_per_count / (t * t),
+            accel: p.accel,
+            c,
+            si_speed: rad_per_count / period,
+            si_accel: rad_per_count / (period * tu),
             rad_per_count,
-            counts: CountUnwrapper::new(axes),
+            last: vec![0; axes],
+            wraps: vec![0; axes],
             omega: vec![0.0; axes],
-            p: vec![r; axes],
+            p: vec![c.r; axes],
             pll_omega: vec![0.0; axes],
-            pll_alpha: vec![0.0; axes],
+            alpha: vec![0.0; axes],
             pll_alpha_f: vec![0.0; axes],
             pll_err: vec![0.0; axes],
         }
     }
 
+    /// The unwrapped count of one axis.
+    fn unwrapped(&self, axis: usize) -> i64 {
+        i64::from(self.last[axis]) + (i64::from(self.wraps[axis]) << 32)
+    }
+
     /// The measurement noise variance R in use, u² (counts per period, squared).
     pub fn measurement_noise(&self) -> f64 {
-        self.r
+        f64::from(self.c.r)
     }
+
+    /// The fused pass: M-method, eqs. 6–8 and one PLL step (or the
+    /// difference), for every axis. `Q` is [`EXP_Q`], [`RATIONAL_Q`] or [`CONST_Q`].
+    fn kernel<const Q: u8, const PLL: bool>(&mut self, counts: &[i32], periods: u32) {
+        let c = self.c;
+        let nf = periods as f32;
+        let inv_n = 1.0 / nf;
+        // 1/(n·T): the difference's divisor after a gap.
+        let inv_nt = 1.0 / (nf * c.t);
+        let len = counts.len().min(self.omega.len());
+        let counts = &counts[..len];
+        let last = &mut self.last[..len];
+        let wraps = &mut self.wraps[..len];
+        let omega = &mut self.omega[..len];
+        let p = &mut self.p[..len];
+        let pll_omega = &mut self.pll_omega[..len];
+        let alpha = &mut self.alpha[..len];
+        let alpha_f = &mut self.pll_alpha_f[..len];
+        let pll_err = &mut self.pll_err[..len];
+        for i in 0..len {
+            // Eq. 1: the M-method speed, u (over `n` periods after a gap).
+            let (count, before) = (counts[i], last[i]);
+            let delta = count.wrapping_sub(before);
+            last[i] = count;
+            // count − before overflowed i32 exactly when the signs say so; the
+            // raw count then wrapped once, in the direction of `delta`.
+            let overflowed = ((count ^ before) & (count ^ delta)) >> 31;
+            wraps[i] = wraps[i].wrapping_add(overflowed & ((delta >> 31) | 1));
+            let measured = delta as f32 * inv_n;
+            let prior = omega[i];
+            let gamma_k = measured - prior;
+            let q = if Q == CONST_Q {
+                c.q_const
+            } else {
+                let w2 = c.gamma_u * measured * measured;
+                let shape = if Q == EXP_Q {
+                    exp_neg(-w2)
+                } else {
+                    1.0 / (1.0 + w2)
+                };
+                let q = c.lambda_sq_t_sq * gamma_k * gamma_k * shape;
+                // Clamp as selects (NaN-free inputs), so the loop vectorises.
+                let q = if q < c.q_min { c.q_min } else { q };
+                if q > c.q_max { c.q_max } else { q }
+            };
+            // Eq. 6, with Q accumulated over every period since the last update.
+            // Capped so that G stays finite when the bounds are lifted (G = 1 − 10⁻³⁰·R).
+            let p_prior = p[i] + nf * q;
+            let p_prior = if p_prior > P_MAX { P_MAX } else { p_prior };
+            let g = p_prior / (p_prior + c.r);
+            let w = prior + g * gamma_k;
+            omega[i] = w;
+            // (1 − G)·P⁻ = R·P⁻/(P⁻ + R) = R·G.
+            p[i] = c.r * g;
+            if PLL {
+                // Eqs. 9–11, one period.
+                let err = w - pll_omega[i];
+                let a = alpha[i] + c.kp_ki_t * err - c.kp * pll_err[i];
+                alpha[i] = a;
+                pll_err[i] = err;
+                let af = alpha_f[i] + c.lp_gain * (a - alpha_f[i]);
+                alpha_f[i] = af;
+                pll_omega[i] += c.t * af;
+            } else {
+                alpha[i] = (w - prior) * inv_nt;
+            }
+        }
+    }
+
+    /// One more PLL period for every axis with the reference held (lost frames).
+    fn pll_catch_up(&mut self) {
+        let c = self.c;
+        let len = self.omega.len();
+        let omega = &self.omega[..len];
+        let pll_omega = &mut self.pll_omega[..len];
+        let alpha = &mut self.alpha[..len];
+        let alpha_f = &mut self.pll_alpha_f[..len];
+        let pll_err = &mut self.pll_err[..len];
+        for i in 0..len {
+            let err = omega[i] - pll_omega[i];
+            let a = alpha[i] + c.kp_ki_t * err - c.kp * pll_err[i];
+            alpha[i] = a;
+            pll_err[i] = err;
+            let af = alpha_f[i] + c.lp_gain * (a - alpha_f[i]);
+            alpha_f[i] = af;
+            pll_omega[i] += c.t * af;
+        }
+    }
+}
+
+/// e^x for x ≤ 0, branch-free (so a loop calling it vectorises), relative
+/// error below 3·10⁻⁷; x below −87 gives e^−87 (≈ 1.6·10⁻³⁸), NaN gives a
+/// finite value.
+///
+/// x = n·ln 2 + r with |r| ≤ ln 2 / 2, e^r by its degree-6 Taylor polynomial
+/// (remainder r⁷/7! < 1.2·10⁻⁷), 2ⁿ assembled in the exponent bits.
+#[inline(always)]
+pub fn exp_neg(x: f32) -> f32 {
+    // 1.5·2²³: adding it rounds to an integer held in the low mantissa bits.
+    const ROUND: f32 = 12_582_912.0;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    // NaN compares false: it becomes −87 here.
+    let x = if x >= -87.0 { x } else { -87.0 };
+    let x = if x > 0.0 { 0.0 } else { x };
+    let t = x * core::f32::consts::LOG2_E + ROUND;
+    let n = t - ROUND;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let poly = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    // t's bits are ROUND's plus n (two's complement); n ∈ [−126, 0].
+    let n_bits = t.to_bits().wrapping_sub(ROUND.to_bits());
+    let scale = f32::from_bits(n_bits.wrapping_add(127) << 23);
+    poly * scale
 }
 
 /// m_N of eq. 4: counts per period at the rated speed (> 0; at least 10⁻⁹).
@@ -156,59 +362,145 @@ pub fn measurement_noise(delta: f64, m_n: f64) -> f64 {
     if r.is_finite() && r > 0.0 { r } else { 1.0 }
 }
 
+/// The steady-state gain of the scalar Kalman filter of eq. 6 with constant
+/// Q and R: P⁻ = (Q + √(Q² + 4QR))/2, G = P⁻/(P⁻ + R). 1 for an infinite Q,
+/// 0 for Q = 0.
+pub fn steady_gain(q: f64, r: f64) -> f64 {
+    if q.is_infinite() {
+        return 1.0;
+    }
+    let p_prior = 0.5 * (q + (q * q + 4.0 * q * r).sqrt());
+    p_prior / (p_prior + r)
+}
+
+/// What `design --filter sdkf` shows: the gain range of the Q range and the
+/// PLL's closed-loop poles.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SdkfDesign {
+    /// The parameters designed for.
+    pub params: SdkfParams,
+    /// The axis designed for.
+    pub axis: AxisConfig,
+    /// Measurement noise variance R, u².
+    pub r: f64,
+    /// Smallest and largest Q the filter can use, u² (equal for a constant Q).
+    pub q_min: f64,
+    /// See `q_min` (infinite when the bound is lifted).
+    pub q_max: f64,
+    /// The steady gain at `q_min` and at `q_max`.
+    pub gain_min: f64,
+    /// See `gain_min`.
+    pub gain_max: f64,
+    /// The time unit of eqs. 7–11, s.
+    pub time_unit_s: f64,
+    /// T in that unit.
+    pub t: f64,
+    /// 1 − e^{−T/τ}.
+    pub lp_gain: f64,
+    /// Closed-loop poles of the discrete PLL (z-plane).
+    pub pll_poles_z: [Complex<f64>; 3],
+    /// The same poles as s = ln(z)/T_s, s⁻¹.
+    pub pll_poles_s: [Complex<f64>; 3],
+    /// Natural frequency |s|/2π of the dominant pole pair (the complex pair
+    /// with the smallest |s|; the slowest real pole when none is complex), Hz.
+    pub pll_natural_hz: f64,
+    /// Damping −Re(s)/|s| of that pole (1 for a real one).
+    pub pll_damping: f64,
+}
+
+impl SdkfDesign {
+    /// The design of `p` on `axis`.
+    ///
+    /// The PLL loop of eq. 11 closed through the low-pass and the integrator:
+    /// PI(z) = ((kp + ki·T)z − kp)/(z − 1), LP(z) = c·z/(z − (1 − c)),
+    /// I(z) = T/(z − 1), characteristic polynomial
+    /// (z − 1)²(z − (1 − c)) + T·c·z·((kp + ki·T)z − kp).
+    pub fn new(p: &SdkfParams, axis: &AxisConfig) -> Self {
+        let (t, tu) = time_scale(p.time, axis.period_s);
+        let r = noise_r(p, axis);
+        let (q_min, q_max) = match p.q {
+            SdkfQ::Const => (p.q_const, p.q_const),
+            SdkfQ::AdaptiveExp | SdkfQ::AdaptiveRational => (p.q_min, p.q_max),
+        };
+        let c = low_pass_gain(p.tau_s, axis.period_s);
+        let pll_poles_z = pll_poles(p.kp, p.ki, t, c);
+        let pll_poles_s = pll_poles_z.map(|z| z.ln() / axis.period_s);
+        let dominant = pll_poles_s
+            .iter()
+            .filter(|s| s.im.abs() > 1e-9 * s.norm())
+            .min_by(|a, b| a.norm().total_cmp(&b.norm()))
+            .or_else(|| {
+                pll_poles_s
+                    .iter()
+                    .min_by(|a, b| a.norm().total_cmp(&b.norm()))
+            })
+            .copied()
+            .unwrap_or_default();
+        let norm = dominant.norm();
+        Self {
+            params: *p,
+            axis: *axis,
+            r,
+            q_min,
+            q_max,
+            gain_min: steady_gain(q_min, r),
+            gain_max: steady_gain(q_max, r),
+            time_unit_s: tu,
+            t,
+            lp_gain: c,
+            pll_poles_z,
+            pll_poles_s,
+            pll_natural_hz: norm / core::f64::consts::TAU,
+            pll_damping: if norm > 0.0 { -dominant.re / norm } else { 1.0 },
+        }
+    }
+}
+
+/// The roots of z³ + a·z² + b·z + d for the PLL loop (companion-matrix eigenvalues).
+fn pll_poles(kp: f64, ki: f64, t: f64, c: f64) -> [Complex<f64>; 3] {
+    // (z − 1)²(z − (1 − c)) = z³ − (3 − c)z² + (3 − 2c)z − (1 − c).
+    let a = -(3.0 - c) + t * c * (kp + ki * t);
+    let b = (3.0 - 2.0 * c) - t * c * kp;
+    let d = -(1.0 - c);
+    let companion = Matrix3::new(-a, -b, -d, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0);
+    let e = companion.complex_eigenvalues();
+    let mut z = [e[0], e[1], e[2]];
+    z.sort_by(|x, y| y.norm().total_cmp(&x.norm()).then(y.im.total_cmp(&x.im)));
+    z
+}
+
 impl BatchEstimator for SdkfBank {
     fn axes(&self) -> usize {
         self.omega.len()
     }
 
     fn reset_axis(&mut self, axis: usize, count: i32) {
-        self.counts.reset(axis, count);
+        self.last[axis] = count;
+        self.wraps[axis] = 0;
         self.omega[axis] = 0.0;
-        self.p[axis] = self.r;
+        self.p[axis] = self.c.r;
         self.pll_omega[axis] = 0.0;
-        self.pll_alpha[axis] = 0.0;
+        self.alpha[axis] = 0.0;
         self.pll_alpha_f[axis] = 0.0;
         self.pll_err[axis] = 0.0;
     }
 
     fn step(&mut self, counts: &[i32], _expected_accel: &[f32], periods: u32) {
         let n = periods.max(1);
-        let nf = f64::from(n);
-        for (axis, &count) in counts.iter().enumerate().take(self.omega.len()) {
-            // Eq. 1: the M-method speed, u (over `n` periods after a gap).
-            let measured = f64::from(self.counts.update(axis, count)) / nf;
-            let prior = self.omega[axis];
-            let gamma_k = measured - prior;
-            let w_pu = measured * self.inv_rated_u;
-            let q = match self.q {
-                SdkfQ::AdaptiveExp => {
-                    self.lambda_sq * gamma_k * gamma_k * (-self.gamma * w_pu * w_pu).exp()
-                }
-                SdkfQ::AdaptiveRational => {
-                    self.lambda_sq * gamma_k * gamma_k / (1.0 + self.gamma * w_pu * w_pu)
-                }
-                SdkfQ::Const => self.q_const,
-            };
-            // Eq. 6, with Q accumulated over every period since the last update.
-            let p_prior = self.p[axis] + nf * q;
-            let g = p_prior / (p_prior + self.r);
-            if g.is_finite() {
-                self.omega[axis] = prior + g * gamma_k;
-                self.p[axis] = (1.0 - g) * p_prior;
-            } else {
-                // Q overflowed: the measurement is all we have.
-                self.omega[axis] = measured;
-                self.p[axis] = self.r;
+        match (self.q, self.accel) {
+            (SdkfQ::AdaptiveExp, SdkfAccel::Pll) => self.kernel::<EXP_Q, true>(counts, n),
+            (SdkfQ::AdaptiveRational, SdkfAccel::Pll) => self.kernel::<RATIONAL_Q, true>(counts, n),
+            (SdkfQ::Const, SdkfAccel::Pll) => self.kernel::<CONST_Q, true>(counts, n),
+            (SdkfQ::AdaptiveExp, SdkfAccel::Diff) => self.kernel::<EXP_Q, false>(counts, n),
+            (SdkfQ::AdaptiveRational, SdkfAccel::Diff) => {
+                self.kernel::<RATIONAL_Q, false>(counts, n)
             }
-            // Eqs. 9–11, once per period.
-            let reference = self.omega[axis];
-            for _ in 0..n.min(MAX_PLL_CATCH_UP) {
-                let err = reference - self.pll_omega[axis];
-                self.pll_alpha[axis] += (self.kp + self.ki) * err - self.kp * self.pll_err[axis];
-                self.pll_err[axis] = err;
-                self.pll_alpha_f[axis] +=
-                    self.lp_gain * (self.pll_alpha[axis] - self.pll_alpha_f[axis]);
-                self.pll_omega[axis] += self.pll_alpha_f[axis];
+            (SdkfQ::Const, SdkfAccel::Diff) => self.kernel::<CONST_Q, false>(counts, n),
+        }
+        if self.accel == SdkfAccel::Pll {
+            // The PLL runs once per period: the lost ones with the reference held.
+            for _ in 1..n.min(MAX_PLL_CATCH_UP) {
+                self.pll_catch_up();
             }
         }
     }
@@ -216,9 +508,9 @@ impl BatchEstimator for SdkfBank {
     fn write(&self, out: &mut [AxisEstimate]) {
         for (axis, o) in out.iter_mut().enumerate().take(self.omega.len()) {
             *o = estimate(
-                self.counts.total(axis) as f64 * self.rad_per_count,
-                self.omega[axis] * self.si_speed,
-                self.pll_alpha[axis] * self.si_accel,
+                self.unwrapped(axis) as f64 * self.rad_per_count,
+                f64::from(self.omega[axis]) * self.si_speed,
+                f64::from(self.alpha[axis]) * self.si_accel,
             );
         }
     }
@@ -241,14 +533,21 @@ mod tests {
         // m_N = 3000/60 · 10000 · 1e-4 = 50; R = (1/50)·Σ_{i=1}^{50} 1/i².
         // Σ_{i=1}^{50} 1/i² = π²/6 − ψ'(51) = 1.625132733621529 (ψ'(51) ≈ 1/51 + 1/(2·51²) + 1/(6·51³)).
         let want = 1.625_132_733_621_529 / 50.0;
-        let sut = SdkfBank::new(&SdkfParams::default(), &W_AND_W, 1);
-        assert!((sut.measurement_noise() - want).abs() < 1e-12);
-        let p = SdkfParams {
-            delta: 0.2,
+        let eq3 = SdkfParams {
+            r: None,
             ..SdkfParams::default()
         };
+        let sut = SdkfBank::new(&eq3, &W_AND_W, 1);
+        assert!((sut.measurement_noise() - want).abs() < 1e-8);
+        let p = SdkfParams { delta: 0.2, ..eq3 };
         let sut = SdkfBank::new(&p, &W_AND_W, 1);
-        assert!((sut.measurement_noise() - 1.2 * want).abs() < 1e-12);
+        assert!((sut.measurement_noise() - 1.2 * want).abs() < 1e-8);
+    }
+
+    #[test]
+    fn default_r_is_the_papers_five() {
+        let sut = SdkfBank::new(&SdkfParams::default(), &W_AND_W, 1);
+        assert_eq!(sut.measurement_noise(), 5.0);
     }
 
     #[test]
@@ -256,6 +555,89 @@ mod tests {
         let r = measurement_noise(0.0, 1e12);
         assert!(r > 0.0 && r.is_finite());
         assert!((r * 1e12 - core::f64::consts::PI.powi(2) / 6.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn steady_gain_of_the_papers_pair_is_sqrt3_minus_1() {
+        // Q = 10, R = 5: P⁻² − Q·P⁻ − Q·R = 0 → P⁻ = 5 + 5√3, G = P⁻/(P⁻ + 5) = √3 − 1.
+        assert!((steady_gain(10.0, 5.0) - (3f64.sqrt() - 1.0)).abs() < 1e-12);
+        // Q = 1, R = 5: P⁻ = (1 + √21)/2, G = P⁻/(P⁻ + 5).
+        let p = (1.0 + 21f64.sqrt()) / 2.0;
+        assert!((steady_gain(1.0, 5.0) - p / (p + 5.0)).abs() < 1e-12);
+        assert_eq!(steady_gain(f64::INFINITY, 5.0), 1.0);
+        assert_eq!(steady_gain(0.0, 5.0), 0.0);
+    }
+
+    #[test]
+    fn steady_gain_is_where_the_filter_settles() {
+        // Constant Q: eq. 6 iterated converges to the closed form.
+        let (q, r) = (3.0, 5.0);
+        let mut p = r;
+        let mut g = 0.0;
+        for _ in 0..200 {
+            let pp = p + q;
+            g = pp / (pp + r);
+            p = (1.0 - g) * pp;
+        }
+        assert!((g - steady_gain(q, r)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn exp_neg_matches_std_exp() {
+        let mut x = -87.0f32;
+        while x <= 0.0 {
+            let want = f64::from(x).exp();
+            let got = f64::from(exp_neg(x));
+            assert!((got - want).abs() <= 3e-7 * want, "{x}: {got} vs {want}");
+            x += 0.013;
+        }
+        assert_eq!(exp_neg(0.0), 1.0);
+        assert!((f64::from(exp_neg(-1e30)) - (-87f64).exp()).abs() < 1e-7 * (-87f64).exp());
+        assert!(exp_neg(f32::NAN).is_finite());
+        assert!(exp_neg(f32::NEG_INFINITY) > 0.0);
+    }
+
+    #[test]
+    fn design_of_the_paper_reads_time_in_ms() {
+        // Golden poles: the roots of the characteristic polynomial in the doc,
+        // for kp = 0.9, ki = 0.5, T = τ = 0.1 (c = 1 − e⁻¹), found by an
+        // independent Durand–Kerner iteration: z = 0.951332 ± 0.054266j and
+        // 0.405163; s = ln z / 100 µs = −482.68 ± 569.81j s⁻¹ (118.85 Hz,
+        // ζ = 0.6464) and −9034.6 s⁻¹.
+        let d = SdkfDesign::new(&SdkfParams::default(), &W_AND_W);
+        assert!((d.t - 0.1).abs() < 1e-15);
+        assert!(
+            (d.pll_natural_hz - 118.851).abs() < 0.01,
+            "{}",
+            d.pll_natural_hz
+        );
+        assert!((d.pll_damping - 0.64636).abs() < 1e-4, "{}", d.pll_damping);
+        let real = d.pll_poles_z.iter().find(|z| z.im == 0.0).unwrap();
+        assert!((real.re - 0.405_163_4).abs() < 1e-6);
+        let cplx = d.pll_poles_s.iter().find(|s| s.im > 0.0).unwrap();
+        assert!((cplx.re + 482.68).abs() < 0.01 && (cplx.im - 569.81).abs() < 0.01);
+        assert_eq!((d.q_min, d.q_max, d.r), (1.0, 20.0, 5.0));
+        let p1 = (1.0 + 21f64.sqrt()) / 2.0;
+        assert!((d.gain_min - p1 / (p1 + 5.0)).abs() < 1e-12);
+        let p20 = (20.0 + 800f64.sqrt()) / 2.0;
+        assert!((d.gain_max - p20 / (p20 + 5.0)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn design_per_period_is_the_resonant_loop() {
+        // T = τ = 1 period: z = 0.457144 ± 0.661804j, 0.568623 (same
+        // independent computation): 1576.5 Hz, ζ = 0.2198.
+        let p = SdkfParams {
+            time: SdkfTime::Periods,
+            ..SdkfParams::default()
+        };
+        let d = SdkfDesign::new(&p, &W_AND_W);
+        assert!(
+            (d.pll_natural_hz - 1576.48).abs() < 0.05,
+            "{}",
+            d.pll_natural_hz
+        );
+        assert!((d.pll_damping - 0.21981).abs() < 1e-4, "{}", d.pll_damping);
     }
 
     fn run(p: &SdkfParams, per_period: i32, n: usize) -> AxisEstimate {
@@ -275,22 +657,28 @@ mod tests {
     fn sdkf_on_constant_input_converges() {
         let want = 4.0 * TAU / (10_000.0 * 100e-6);
         for q in [SdkfQ::AdaptiveExp, SdkfQ::AdaptiveRational, SdkfQ::Const] {
-            let p = SdkfParams {
-                q,
-                ..SdkfParams::default()
-            };
-            let out = run(&p, 4, 2000);
-            assert!(
-                (f64::from(out.velocity) - want).abs() < 1e-3 * want,
-                "{q:?}: {}",
-                out.velocity
-            );
-            assert!(
-                f64::from(out.acceleration).abs() < 1.0,
-                "{q:?}: {}",
-                out.acceleration
-            );
-            assert!((out.position - 8000.0 * TAU / 10_000.0).abs() < 1e-9);
+            for accel in [SdkfAccel::Pll, SdkfAccel::Diff] {
+                for time in [SdkfTime::Millis, SdkfTime::Periods] {
+                    let p = SdkfParams {
+                        q,
+                        accel,
+                        time,
+                        ..SdkfParams::default()
+                    };
+                    let out = run(&p, 4, 4000);
+                    assert!(
+                        (f64::from(out.velocity) - want).abs() < 1e-3 * want,
+                        "{p:?}: {}",
+                        out.velocity
+                    );
+                    assert!(
+                        f64::from(out.acceleration).abs() < 1.0,
+                        "{p:?}: {}",
+                        out.acceleration
+                    );
+                    assert!((out.position - 16000.0 * TAU / 10_000.0).abs() < 1e-9);
+                }
+            }
         }
     }
 
@@ -304,44 +692,149 @@ mod tests {
             ..SdkfParams::default()
         };
         let out = run(&p, 3, 1);
-        let want = 12.0 / 14.0 * 3.0 * TAU / (10_000.0 * 100e-6);
+        let w = 12.0 / 14.0 * 3.0;
+        let want = w * TAU / (10_000.0 * 100e-6);
         assert!((f64::from(out.velocity) - want).abs() < 1e-4);
-        // PLL: Δω = ω, α = (kp + ki)·Δω (u/period) → SI.
-        let alpha = 1.4 * 12.0 / 14.0 * 3.0 * TAU / (10_000.0 * 1e-8);
-        assert!((f64::from(out.acceleration) - alpha).abs() < 1e-4 * alpha);
+        // PLL, time in ms (T = 0.1): Δω = ω, α = (kp + ki·T)·Δω u/ms → ×1000 /(cpr·T) rad/s².
+        let alpha = (0.9 + 0.05) * w * TAU / (10_000.0 * 100e-6 * 1e-3);
+        assert!((f64::from(out.acceleration) - alpha).abs() < 1e-5 * alpha);
+        // Differentiation: ω/T.
+        let diff = SdkfParams {
+            accel: SdkfAccel::Diff,
+            ..p
+        };
+        let out = run(&diff, 3, 1);
+        let alpha = w * TAU / (10_000.0 * 1e-8);
+        assert!((f64::from(out.acceleration) - alpha).abs() < 1e-5 * alpha);
+    }
+
+    #[test]
+    fn adaptive_q_is_clamped() {
+        // First step from rest at 3 u: Γ = 3, Q = λ²T²Γ²·e^{−γ(3/50)²} = 9·0.99641 (ms: λ²T² = 1).
+        let p = SdkfParams::default();
+        let q: f64 = 9.0 * (-(3.0f64 / 50.0).powi(2)).exp();
+        let pp = 5.0 + q;
+        let want = pp / (pp + 5.0) * 3.0 * TAU / (10_000.0 * 100e-6);
+        let out = run(&p, 3, 1);
+        assert!((f64::from(out.velocity) - want).abs() < 1e-5 * want);
+        // 30 u: Q = 900·e^{−0.36} = 628 → clamped to 20: G = 25/30.
+        let out = run(&p, 30, 1);
+        let want = 25.0 / 30.0 * 30.0 * TAU / (10_000.0 * 100e-6);
+        assert!((f64::from(out.velocity) - want).abs() < 1e-5 * want);
+        // Bounds lifted: G = (5 + 628.)/(10 + 628.).
+        let free = SdkfParams {
+            q_min: 0.0,
+            q_max: f64::INFINITY,
+            ..p
+        };
+        let q: f64 = 900.0 * (-0.36f64).exp();
+        let want = (5.0 + q) / (10.0 + q) * 30.0 * TAU / (10_000.0 * 100e-6);
+        let out = run(&free, 30, 1);
+        assert!((f64::from(out.velocity) - want).abs() < 1e-5 * want);
     }
 
     #[test]
     fn pll_tracks_a_speed_ramp() {
         // A count sequence with constant acceleration of 0.01 u/period: c_k = 0.005·k².
-        let p = SdkfParams::default();
-        let mut sut = SdkfBank::new(&p, &W_AND_W, 1);
-        sut.reset_axis(0, 0);
-        let mut sum = 0.0;
-        let mut out = [AxisEstimate::default()];
-        for k in 1..=3000i64 {
-            sut.step(&[(k * k / 200) as i32], &[0.0], 1);
-            if k > 2000 {
-                sut.write(&mut out);
-                sum += f64::from(out[0].acceleration);
+        for time in [SdkfTime::Millis, SdkfTime::Periods] {
+            let p = SdkfParams {
+                time,
+                ..SdkfParams::default()
+            };
+            let mut sut = SdkfBank::new(&p, &W_AND_W, 1);
+            sut.reset_axis(0, 0);
+            let mut sum = 0.0;
+            let mut out = [AxisEstimate::default()];
+            for k in 1..=3000i64 {
+                sut.step(&[(k * k / 200) as i32], &[0.0], 1);
+                if k > 2000 {
+                    sut.write(&mut out);
+                    sum += f64::from(out[0].acceleration);
+                }
             }
+            // The mean over the last 1000 periods (the quantisation noise averages out).
+            let want = 0.01 * TAU / (10_000.0 * 1e-8);
+            let got = sum / 1000.0;
+            assert!(
+                (got - want).abs() < 0.02 * want,
+                "{time:?}: {got} vs {want}"
+            );
         }
-        // The mean over the last 1000 periods (the quantisation noise averages out).
-        let want = 0.01 * TAU / (10_000.0 * 1e-8);
-        let got = sum / 1000.0;
-        assert!((got - want).abs() < 0.02 * want, "{got} vs {want}");
+    }
+
+    #[test]
+    fn lost_frames_advance_the_pll_per_period() {
+        // n periods in one step = n single steps with the same count increment spread out,
+        // for the PLL: after a gap the reference is held, so compare with a bank stepped
+        // through the same reference (constant speed already reached).
+        let p = SdkfParams::default();
+        let mut a = SdkfBank::new(&p, &W_AND_W, 2);
+        a.reset_axis(0, 0);
+        a.reset_axis(1, 0);
+        let mut c = 0i32;
+        for _ in 0..5000 {
+            c += 2;
+            a.step(&[c, c], &[0.0, 0.0], 1);
+        }
+        let mut b = a.clone();
+        // Gap of 3 periods at the same speed: 6 counts.
+        a.step(&[c + 6, c + 6], &[0.0, 0.0], 3);
+        for k in 1..=3 {
+            b.step(&[c + 2 * k, c + 2 * k], &[0.0, 0.0], 1);
+        }
+        let (mut oa, mut ob) = ([AxisEstimate::default(); 2], [AxisEstimate::default(); 2]);
+        a.write(&mut oa);
+        b.write(&mut ob);
+        assert_eq!(oa[0].position, ob[0].position);
+        assert!((oa[0].velocity - ob[0].velocity).abs() < 1e-3);
+        assert!((oa[1].acceleration - ob[1].acceleration).abs() < 1.0);
+    }
+
+    #[test]
+    fn position_follows_i32_wrap() {
+        // As CountUnwrapper: (MAX − 1) + 1 + 1 + 5, then back by 6.
+        let mut sut = SdkfBank::new(&SdkfParams::default(), &W_AND_W, 1);
+        sut.reset_axis(0, i32::MAX - 1);
+        let rad = TAU / 10_000.0;
+        let mut out = [AxisEstimate::default()];
+        for (c, want) in [
+            (i32::MAX, i64::from(i32::MAX)),
+            (i32::MIN, i64::from(i32::MAX) + 1),
+            (i32::MIN + 5, i64::from(i32::MAX) + 6),
+            (i32::MAX, i64::from(i32::MAX)),
+            (i32::MIN + 1, i64::from(i32::MAX) + 2),
+            (i32::MAX - 3, i64::from(i32::MAX) - 3),
+        ] {
+            sut.step(&[c], &[0.0], 1);
+            sut.write(&mut out);
+            assert_eq!(out[0].position, want as f64 * rad, "{c}");
+        }
+        // Negative direction: from MIN + 1 down through the wrap.
+        sut.reset_axis(0, i32::MIN + 1);
+        sut.step(&[i32::MAX - 1], &[0.0], 1);
+        sut.write(&mut out);
+        assert_eq!(out[0].position, (i64::from(i32::MIN) - 2) as f64 * rad);
     }
 
     #[test]
     fn sdkf_never_panics_on_wild_counts() {
-        let mut sut = SdkfBank::new(&SdkfParams::default(), &W_AND_W, 2);
-        sut.reset_axis(0, i32::MAX);
-        sut.reset_axis(1, 0);
-        for c in [i32::MIN, 0, i32::MAX, -5, i32::MIN] {
-            sut.step(&[c, c], &[f32::NAN, 0.0], u32::MAX);
+        for q_max in [20.0, f64::INFINITY] {
+            let p = SdkfParams {
+                q_max,
+                lambda: 1e30,
+                ..SdkfParams::default()
+            };
+            let mut sut = SdkfBank::new(&p, &W_AND_W, 2);
+            sut.reset_axis(0, i32::MAX);
+            sut.reset_axis(1, 0);
+            for c in [i32::MIN, 0, i32::MAX, -5, i32::MIN] {
+                sut.step(&[c, c], &[f32::NAN, 0.0], u32::MAX);
+                sut.step(&[c, c], &[f32::NAN, 0.0], 1);
+            }
+            let mut out = [AxisEstimate::default(); 2];
+            sut.write(&mut out);
+            assert!(out.iter().all(|o| o.position.is_finite()));
+            assert!(out.iter().all(|o| o.velocity.is_finite()), "{out:?}");
         }
-        let mut out = [AxisEstimate::default(); 2];
-        sut.write(&mut out);
-        assert!(out.iter().all(|o| o.position.is_finite()));
     }
 }

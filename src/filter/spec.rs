@@ -10,7 +10,7 @@ use super::{AxisConfig, BatchEstimator, baseline, sdkf, sslkf, sslkf_f64};
 use crate::design::{DesignError, SslkfDesign};
 use core::fmt;
 
-pub use crate::params::{RiccatiParams, SdkfParams, SdkfQ, SslkfParams};
+pub use crate::params::{RiccatiParams, SdkfAccel, SdkfParams, SdkfQ, SdkfTime, SslkfParams};
 
 /// Which filter, with its parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -206,7 +206,7 @@ impl FilterSpec {
             }
             "sdkf" => {
                 let mut p = SdkfParams::default();
-                const KEYS: &str = "q (adaptive-exp|adaptive-rational|const), qc, r, lambda, gamma, delta, rated_rpm, kp, ki, tau (s)";
+                const KEYS: &str = "q (adaptive-exp|adaptive-rational|const), qc, qmin, qmax (or inf), r (or eq3), lambda, gamma, delta, rated_rpm, kp, ki, tau (s), time (ms|periods), accel (pll|diff)";
                 for &(k, v) in &items {
                     match k {
                         "q" => {
@@ -225,7 +225,23 @@ impl FilterSpec {
                             }
                         }
                         "qc" => p.q_const = non_negative(name, k, v)?,
-                        "r" => p.r = Some(positive(name, k, v)?),
+                        "qmin" => p.q_min = non_negative(name, k, v)?,
+                        "qmax" => {
+                            p.q_max = match v {
+                                "inf" | "none" => f64::INFINITY,
+                                _ => non_negative(name, k, v)
+                                    .map_err(|_| bad_value(name, k, v, "a number >= 0, or inf"))?,
+                            }
+                        }
+                        "r" => {
+                            p.r =
+                                match v {
+                                    "eq3" => None,
+                                    _ => Some(positive(name, k, v).map_err(|_| {
+                                        bad_value(name, k, v, "a number > 0, or eq3")
+                                    })?),
+                                }
+                        }
                         "lambda" => p.lambda = non_negative(name, k, v)?,
                         "gamma" => p.gamma = non_negative(name, k, v)?,
                         "delta" => p.delta = in_open_range(name, k, v, -1.0, 1.0)?,
@@ -233,8 +249,30 @@ impl FilterSpec {
                         "kp" => p.kp = non_negative(name, k, v)?,
                         "ki" => p.ki = non_negative(name, k, v)?,
                         "tau" => p.tau_s = non_negative(name, k, v)?,
+                        "time" => {
+                            p.time = match v {
+                                "ms" => SdkfTime::Millis,
+                                "periods" => SdkfTime::Periods,
+                                _ => return Err(bad_value(name, k, v, "ms or periods")),
+                            }
+                        }
+                        "accel" => {
+                            p.accel = match v {
+                                "pll" => SdkfAccel::Pll,
+                                "diff" => SdkfAccel::Diff,
+                                _ => return Err(bad_value(name, k, v, "pll or diff")),
+                            }
+                        }
                         _ => return Err(unknown_key(name, k, KEYS)),
                     }
+                }
+                if p.q_min > p.q_max {
+                    return Err(bad_value(
+                        name,
+                        "qmin",
+                        &format!("{} (qmax={})", p.q_min, p.q_max),
+                        "qmin <= qmax",
+                    ));
                 }
                 FilterKind::Sdkf(p)
             }
@@ -480,11 +518,56 @@ mod tests {
             "sslkf:phi=90",
             "sslkf:p0=x",
             "sdkf:q=fast",
+            "sdkf:time=s",
+            "sdkf:accel=pllx",
+            "sdkf:r=eq4",
+            "sdkf:r=0",
+            "sdkf:qmax=-1",
+            "sdkf:qmin=30",
         ] {
             assert!(
                 matches!(FilterSpec::parse(bad), Err(SpecError::BadValue { .. })),
                 "{bad} should fail"
             );
         }
+    }
+
+    #[test]
+    fn parse_sdkf_keys_works() {
+        let sut = FilterSpec::parse("sdkf:r=eq3,qmin=0,qmax=inf,time=periods,accel=diff").unwrap();
+        let FilterKind::Sdkf(p) = sut.kind else {
+            panic!("wrong kind")
+        };
+        assert_eq!(p.r, None);
+        assert_eq!((p.q_min, p.q_max), (0.0, f64::INFINITY));
+        assert_eq!((p.time, p.accel), (SdkfTime::Periods, SdkfAccel::Diff));
+        let sut = FilterSpec::parse("sdkf:q=const:qc=7:r=2.5:qmax=30").unwrap();
+        let FilterKind::Sdkf(p) = sut.kind else {
+            panic!("wrong kind")
+        };
+        assert_eq!(
+            (p.q, p.q_const, p.r, p.q_max),
+            (SdkfQ::Const, 7.0, Some(2.5), 30.0)
+        );
+    }
+
+    #[test]
+    fn parse_sdkf_defaults_are_the_papers_numbers() {
+        // Wang & Wan: R = 5, Q ∈ [1, 20], constant Q = 10, λ = 10, γ = 1, kp = 0.9, ki = 0.5, τ = 100 µs.
+        let FilterKind::Sdkf(p) = FilterSpec::parse("sdkf").unwrap().kind else {
+            panic!("wrong kind")
+        };
+        assert_eq!(
+            (p.r, p.q_min, p.q_max, p.q_const),
+            (Some(5.0), 1.0, 20.0, 10.0)
+        );
+        assert_eq!(
+            (p.lambda, p.gamma, p.kp, p.ki, p.tau_s),
+            (10.0, 1.0, 0.9, 0.5, 100e-6)
+        );
+        assert_eq!(
+            (p.q, p.time, p.accel),
+            (SdkfQ::AdaptiveExp, SdkfTime::Millis, SdkfAccel::Pll)
+        );
     }
 }

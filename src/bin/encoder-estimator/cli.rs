@@ -72,6 +72,28 @@ pub enum ProfileName {
     SpeedChange,
 }
 
+/// Motion profile of `evaluate`: the profiles of [`ProfileName`] and the
+/// ones only the simulation offers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum EvaluateProfile {
+    /// Constant speed `--speed-rpm`.
+    Constant,
+    /// Constant acceleration `--accel` from rest.
+    Ramp,
+    /// Accelerate at `--accel` to `--speed-rpm`, hold, decelerate to rest.
+    Trapezoid,
+    /// Speed `--speed-rpm` × sin(2π `--freq-hz` t).
+    Sine,
+    /// Speed steps from 0 to `--speed-rpm` at a quarter of the run (Wang & Wan Fig. 6: 500 r/min).
+    Step,
+    /// Wang & Wan's run: `--from-rpm` (default 96), then from a quarter of the
+    /// run a linear change at `--accel` to `--speed-rpm`, then hold.
+    SpeedChange,
+    /// Wang & Wan Fig. 5's irregular sine: `--speed-rpm` × (0.6 sin(2πft) +
+    /// 0.3 sin(2π·2.3ft) + 0.1 sin(2π·5.7ft)), f = `--freq-hz`.
+    IrregularSine,
+}
+
 /// Flags shared by everything that talks to a server instance.
 #[derive(Debug, Clone, Args)]
 pub struct InstanceArgs {
@@ -279,9 +301,13 @@ pub struct BenchChildArgs {
 /// `design`.
 #[derive(Debug, Clone, Args)]
 pub struct DesignArgs {
-    /// Sampling period T, µs.
-    #[arg(long, default_value_t = 150.0)]
-    pub period_us: f64,
+    /// The filter to design: `sslkf` (default; also `sslkf-f64`) or an `sdkf[:key=value...]`
+    /// spec (its steady gain range and the PLL's closed-loop poles). The SSLKF is set by the flags below.
+    #[arg(long)]
+    pub filter: Option<String>,
+    /// Sampling period T, µs [default: 150 for sslkf, 100 for sdkf (Wang & Wan)].
+    #[arg(long)]
+    pub period_us: Option<f64>,
     /// Real pole p0, rad/s.
     #[arg(long, default_value_t = 1000.0)]
     pub p0: f64,
@@ -291,9 +317,9 @@ pub struct DesignArgs {
     /// Angle φ of the complex pole pair, degrees (0 < φ < 90).
     #[arg(long, default_value_t = 40.0)]
     pub phi_deg: f64,
-    /// Encoder counts per revolution.
-    #[arg(long, default_value_t = 8192)]
-    pub counts_per_rev: u32,
+    /// Encoder counts per revolution [default: 8192 for sslkf, 10000 for sdkf].
+    #[arg(long)]
+    pub counts_per_rev: Option<u32>,
     /// Largest speed, r/min (sets kω, eq. 16).
     #[arg(long, default_value_t = 6000.0)]
     pub omega_max_rpm: f64,
@@ -322,18 +348,18 @@ pub struct DesignArgs {
 #[command(after_long_help = EVALUATE_METRICS)]
 pub struct EvaluateArgs {
     /// Motion profile.
-    #[arg(long, value_enum, default_value_t = ProfileName::Ramp)]
-    pub profile: ProfileName,
-    /// Speed (constant, trapezoid plateau, sine amplitude, step height), r/min.
+    #[arg(long, value_enum, default_value_t = EvaluateProfile::Ramp)]
+    pub profile: EvaluateProfile,
+    /// Speed (constant, trapezoid plateau, sine amplitudes, step height), r/min.
     #[arg(long, default_value_t = 600.0)]
     pub speed_rpm: f64,
     /// Acceleration for ramp and trapezoid, rad/s².
     #[arg(long, default_value_t = 1000.0)]
     pub accel: f64,
-    /// Frequency of the sine profile, Hz.
+    /// Frequency of the sine profile (base frequency of irregular-sine), Hz.
     #[arg(long, default_value_t = 1.0)]
     pub freq_hz: f64,
-    /// Initial speed of the speed-change profile, r/min.
+    /// Initial speed of the speed-change profile, r/min (the other profiles start from rest).
     #[arg(long, default_value_t = 96.0)]
     pub from_rpm: f64,
     /// Number of samples (overrides --duration-ms).
@@ -381,7 +407,15 @@ Metrics (SI units), over the samples after the start-up window:
 The start-up window is the first 10 % of the run (at least 20 samples, at
 most N − 1); filters start from rest at sample 0 and are stepped for k = 1..=N.
 Profiles: trapezoid holds for max(0, D − 2·t1)/2 (t1 = speed/accel, D = the run)
-and then rests; step jumps at D/4; speed-change starts at D/4.";
+and then rests; step jumps at D/4 (its acceleration is reported as 0: the
+impulse is not sampled); speed-change starts at D/4; irregular-sine is
+A·(0.6 sin(2πft) + 0.3 sin(2π·2.3ft) + 0.1 sin(2π·5.7ft)), A = --speed-rpm,
+f = --freq-hz.
+Wang & Wan's runs (10 000 counts/rev, 100 µs: --counts-per-rev 10000 --period-us 100):
+  Figs. 2-3  --profile speed-change --from-rpm 96 --speed-rpm 420 --accel 1000 --duration-ms 200
+  Fig. 5     --profile sine --speed-rpm 600 --freq-hz 1 --duration-ms 1000, and irregular-sine
+  Fig. 6     --profile step --speed-rpm 500 --duration-ms 200
+  with --filters sdkf,sdkf:q=const,sdkf:accel=diff";
 
 /// `monitor`.
 #[derive(Debug, Clone, Args)]

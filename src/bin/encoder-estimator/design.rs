@@ -1,15 +1,41 @@
 //! The `design` command: print the SSLKF gain design (pole placement or
-//! Riccati) and its fixed-point scaling, as a table or one JSON object.
+//! Riccati) and its fixed-point scaling, or (`--filter sdkf[...]`) the SDKF's
+//! steady gain range and its PLL's closed-loop poles, as a table or one JSON
+//! object.
 
 use crate::cli::DesignArgs;
 use core::f64::consts::TAU;
 use encoder_estimator::design::{Complex, SslkfDesign};
-use encoder_estimator::filter::AxisConfig;
-use encoder_estimator::filter::spec::{RiccatiParams, SslkfParams};
+use encoder_estimator::filter::sdkf::SdkfDesign;
+use encoder_estimator::filter::spec::{
+    RiccatiParams, SdkfAccel, SdkfParams, SdkfQ, SdkfTime, SslkfParams,
+};
+use encoder_estimator::filter::{AxisConfig, FilterKind, FilterSpec};
 use serde_json::json;
 
 /// Run `design`.
 pub fn run(args: &DesignArgs) -> anyhow::Result<()> {
+    let spec = match &args.filter {
+        None => None,
+        Some(text) => Some(FilterSpec::parse(text).map_err(|e| anyhow::anyhow!("--filter: {e}"))?),
+    };
+    match spec.as_ref().map(|s| &s.kind) {
+        None => run_sslkf(args, None),
+        Some(FilterKind::Sslkf(p) | FilterKind::SslkfF64(p)) => {
+            // A bare `sslkf` takes the flags; a spec with parameters, its own.
+            let has_keys = spec.as_ref().is_some_and(|s| s.text.contains(':'));
+            run_sslkf(args, has_keys.then_some(*p))
+        }
+        Some(FilterKind::Sdkf(p)) => run_sdkf(args, spec.as_ref().map_or("sdkf", |s| &s.text), p),
+        Some(_) => anyhow::bail!(
+            "--filter: design covers sslkf, sslkf-f64 and sdkf, not `{}`",
+            args.filter.as_deref().unwrap_or_default()
+        ),
+    }
+}
+
+/// The SSLKF design: the flags' parameters, or `spec`'s.
+fn run_sslkf(args: &DesignArgs, spec: Option<SslkfParams>) -> anyhow::Result<()> {
     let riccati = [args.q_theta, args.q_omega, args.q_eps, args.r]
         .iter()
         .any(Option::is_some)
@@ -19,15 +45,15 @@ pub fn run(args: &DesignArgs) -> anyhow::Result<()> {
             q_eps: args.q_eps.unwrap_or(0.0),
             r: args.r.unwrap_or(1.0),
         });
-    let params = SslkfParams {
+    let params = spec.unwrap_or(SslkfParams {
         p0: args.p0,
         w: args.w,
         phi_deg: args.phi_deg,
         riccati,
-    };
+    });
     let axis = AxisConfig {
-        counts_per_rev: args.counts_per_rev,
-        period_s: args.period_us * 1e-6,
+        counts_per_rev: args.counts_per_rev.unwrap_or(8192),
+        period_s: args.period_us.unwrap_or(150.0) * 1e-6,
         omega_max: args.omega_max_rpm * TAU / 60.0,
         accel_max: args.accel_max,
     };
@@ -38,6 +64,130 @@ pub fn run(args: &DesignArgs) -> anyhow::Result<()> {
         print_table(&d, &params);
     }
     Ok(())
+}
+
+/// The SDKF design on Wang & Wan's encoder unless the flags say otherwise.
+fn run_sdkf(args: &DesignArgs, text: &str, p: &SdkfParams) -> anyhow::Result<()> {
+    let period_us = args.period_us.unwrap_or(100.0);
+    if !(period_us.is_finite() && period_us > 0.0) {
+        anyhow::bail!("--period-us must be a finite number > 0, got {period_us}");
+    }
+    let counts_per_rev = args.counts_per_rev.unwrap_or(10_000);
+    if counts_per_rev == 0 {
+        anyhow::bail!("--counts-per-rev must be at least 1, got 0");
+    }
+    let axis = AxisConfig {
+        counts_per_rev,
+        period_s: period_us / 1e6,
+        omega_max: args.omega_max_rpm * TAU / 60.0,
+        accel_max: args.accel_max,
+    };
+    let d = SdkfDesign::new(p, &axis);
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&sdkf_json(text, &d))?);
+    } else {
+        print_sdkf(text, &d);
+    }
+    Ok(())
+}
+
+fn q_name(q: SdkfQ) -> &'static str {
+    match q {
+        SdkfQ::AdaptiveExp => "adaptive-exp",
+        SdkfQ::AdaptiveRational => "adaptive-rational",
+        SdkfQ::Const => "const",
+    }
+}
+
+fn time_name(t: SdkfTime) -> &'static str {
+    match t {
+        SdkfTime::Millis => "ms",
+        SdkfTime::Periods => "periods",
+    }
+}
+
+fn accel_name(a: SdkfAccel) -> &'static str {
+    match a {
+        SdkfAccel::Pll => "pll",
+        SdkfAccel::Diff => "diff",
+    }
+}
+
+/// The SDKF design as JSON; an infinite `q_max` (bound lifted) is `null`.
+fn sdkf_json(text: &str, d: &SdkfDesign) -> serde_json::Value {
+    let p = &d.params;
+    let finite = |x: f64| x.is_finite().then_some(x);
+    json!({
+        "design": "sdkf",
+        "filter": text,
+        "period_s": d.axis.period_s,
+        "counts_per_rev": d.axis.counts_per_rev,
+        "q": q_name(p.q),
+        "q_min": finite(d.q_min),
+        "q_max": finite(d.q_max),
+        "r": d.r,
+        "gain_min": d.gain_min,
+        "gain_max": d.gain_max,
+        "accel": accel_name(p.accel),
+        "time": time_name(p.time),
+        "time_unit_s": d.time_unit_s,
+        "t": d.t,
+        "kp": p.kp,
+        "ki": p.ki,
+        "tau_s": p.tau_s,
+        "lp_gain": d.lp_gain,
+        "pll_poles": d.pll_poles_s.iter().map(|s| json!({ "re": s.re, "im": s.im })).collect::<Vec<_>>(),
+        "pll_poles_z": d.pll_poles_z.iter().map(pole_json).collect::<Vec<_>>(),
+        "pll_natural_hz": d.pll_natural_hz,
+        "pll_damping": d.pll_damping,
+    })
+}
+
+fn print_sdkf(text: &str, d: &SdkfDesign) {
+    let p = &d.params;
+    println!("SDKF design (`{text}`, Wang & Wan)");
+    println!(
+        "  axis     T = {} µs, {} counts/rev; speeds in u = counts per period (1 u = {:.4} rad/s)",
+        d.axis.period_s * 1e6,
+        d.axis.counts_per_rev,
+        TAU / (f64::from(d.axis.counts_per_rev) * d.axis.period_s)
+    );
+    println!(
+        "  Kalman   Q {} in [{}, {}] u², R = {} u²  →  steady gain G in [{:.6}, {:.6}]",
+        q_name(p.q),
+        d.q_min,
+        d.q_max,
+        d.r,
+        d.gain_min,
+        d.gain_max
+    );
+    println!(
+        "  time     eqs. 7–11 in {} (T = {} in that unit); acceleration by {}",
+        time_name(p.time),
+        d.t,
+        accel_name(p.accel)
+    );
+    println!(
+        "PLL (eqs. 9–11): kp = {}, ki = {} per unit, τ = {} µs, low-pass gain 1 − e^(−T/τ) = {:.6}",
+        p.kp,
+        p.ki,
+        p.tau_s * 1e6,
+        d.lp_gain
+    );
+    println!("closed-loop poles: z, and s = ln(z)/T");
+    for (z, s) in d.pll_poles_z.iter().zip(&d.pll_poles_s) {
+        println!(
+            "  {}    s = {:+.3} {:+.3}j s⁻¹  ({:.2} Hz)",
+            fmt_pole(z),
+            s.re,
+            s.im,
+            s.norm() / TAU
+        );
+    }
+    println!(
+        "  dominant: natural frequency {:.3} Hz, damping {:.4}",
+        d.pll_natural_hz, d.pll_damping
+    );
 }
 
 fn pole_json(p: &Complex<f64>) -> serde_json::Value {

@@ -2,7 +2,7 @@
 //! quantisation, and report speed and acceleration errors, lag and noise
 //! (see [`cli::EVALUATE_METRICS`]), a per-sample CSV and a plot.
 
-use crate::cli::{self, ProfileName};
+use crate::cli::{self, EvaluateProfile};
 use anyhow::{Context, Result, bail};
 use core::f64::consts::TAU;
 use encoder_estimator::encoder::{Profile, Simulation};
@@ -228,7 +228,7 @@ fn validate(args: &cli::EvaluateArgs) -> Result<Setup> {
     let omega = args.speed_rpm * TAU / 60.0;
     let accel_needed = matches!(
         args.profile,
-        ProfileName::Ramp | ProfileName::Trapezoid | ProfileName::SpeedChange
+        EvaluateProfile::Ramp | EvaluateProfile::Trapezoid | EvaluateProfile::SpeedChange
     );
     if accel_needed && !(args.accel.is_finite() && args.accel > 0.0) {
         bail!(
@@ -237,9 +237,9 @@ fn validate(args: &cli::EvaluateArgs) -> Result<Setup> {
         );
     }
     let profile = match args.profile {
-        ProfileName::Constant => Profile::Constant { omega },
-        ProfileName::Ramp => Profile::Ramp { accel: args.accel },
-        ProfileName::Trapezoid => {
+        EvaluateProfile::Constant => Profile::Constant { omega },
+        EvaluateProfile::Ramp => Profile::Ramp { accel: args.accel },
+        EvaluateProfile::Trapezoid => {
             let t1 = omega.abs() / args.accel;
             Profile::Trapezoid {
                 accel: args.accel,
@@ -247,23 +247,30 @@ fn validate(args: &cli::EvaluateArgs) -> Result<Setup> {
                 hold_s: (duration_s - 2.0 * t1).max(0.0) / 2.0,
             }
         }
-        ProfileName::Sine => {
+        EvaluateProfile::Sine | EvaluateProfile::IrregularSine => {
             if !(args.freq_hz.is_finite() && args.freq_hz > 0.0) {
                 bail!(
                     "--freq-hz must be a finite number > 0, got {}",
                     args.freq_hz
                 );
             }
-            Profile::Sine {
-                omega_amp: omega,
-                freq_hz: args.freq_hz,
+            if args.profile == EvaluateProfile::Sine {
+                Profile::Sine {
+                    omega_amp: omega,
+                    freq_hz: args.freq_hz,
+                }
+            } else {
+                Profile::IrregularSine {
+                    omega_amp: omega,
+                    freq_hz: args.freq_hz,
+                }
             }
         }
-        ProfileName::Step => Profile::Step {
+        EvaluateProfile::Step => Profile::Step {
             omega,
             t_step: duration_s / 4.0,
         },
-        ProfileName::SpeedChange => {
+        EvaluateProfile::SpeedChange => {
             if !args.from_rpm.is_finite() {
                 bail!("--from-rpm must be finite, got {}", args.from_rpm);
             }
@@ -357,14 +364,15 @@ fn measure(
     }
 }
 
-fn profile_name(p: ProfileName) -> &'static str {
+fn profile_name(p: EvaluateProfile) -> &'static str {
     match p {
-        ProfileName::Constant => "constant",
-        ProfileName::Ramp => "ramp",
-        ProfileName::Trapezoid => "trapezoid",
-        ProfileName::Sine => "sine",
-        ProfileName::Step => "step",
-        ProfileName::SpeedChange => "speed-change",
+        EvaluateProfile::Constant => "constant",
+        EvaluateProfile::Ramp => "ramp",
+        EvaluateProfile::Trapezoid => "trapezoid",
+        EvaluateProfile::Sine => "sine",
+        EvaluateProfile::Step => "step",
+        EvaluateProfile::SpeedChange => "speed-change",
+        EvaluateProfile::IrregularSine => "irregular-sine",
     }
 }
 
