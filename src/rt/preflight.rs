@@ -16,7 +16,6 @@
 
 use crate::ipc::abi::{AxisEstimate, AxisSample, EstimateHeader, SampleHeader};
 use crate::ipc::qos;
-use crate::rt::server::{ServerError, ServerOptions};
 use std::io::Write;
 use std::path::Path;
 
@@ -174,11 +173,11 @@ pub fn install_sigbus_message() {
 }
 
 /// Every start-up check of a server run (call first: nothing exists yet).
-pub fn check(opts: &ServerOptions) -> Result<(), ServerError> {
+pub fn check(axes: usize, hist_dir: Option<&Path>) -> Result<(), String> {
     // Shared memory first: a refusal then leaves no --hist-dir behind either.
-    check_shm(Path::new(SHM_DIR), opts.config.axes.len()).map_err(ServerError::Options)?;
-    if let Some(dir) = &opts.hist_dir {
-        check_hist_dir(dir).map_err(ServerError::Options)?;
+    check_shm(Path::new(SHM_DIR), axes)?;
+    if let Some(dir) = hist_dir {
+        check_hist_dir(dir)?;
     }
     install_sigbus_message();
     Ok(())

@@ -242,7 +242,8 @@ impl<'o> Server<'o> {
     /// affinity and policy), open every port, go real-time, print one line.
     fn start(opts: &'o ServerOptions) -> Result<(Self, LoopState), ServerError> {
         // Outputs and shared memory checked before anything exists.
-        crate::rt::preflight::check(opts)?;
+        crate::rt::preflight::check(opts.config.axes.len(), opts.hist_dir.as_deref())
+            .map_err(ServerError::Options)?;
         let names =
             ServiceNames::new(&opts.instance).map_err(|e| ServerError::Options(e.to_string()))?;
         let lock = InstanceLock::acquire(&opts.instance)?;
