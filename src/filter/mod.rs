@@ -9,12 +9,14 @@
 
 pub mod baseline;
 pub mod sdkf;
+pub mod simd;
 pub mod spec;
 pub mod sslkf;
 pub mod sslkf_f64;
 
 pub use crate::ipc::abi::AxisEstimate;
 pub use crate::params::AxisConfig;
+pub use simd::{Dispatch, kernel_name};
 pub use spec::{FilterKind, FilterSpec, SpecError};
 
 /// A bank of identical filters, one per axis, stepped together.

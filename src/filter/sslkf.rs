@@ -45,6 +45,7 @@
 //! error r·(M − 2^(32+k)/cpr)/2^k < cpr/2^k ≤ 1/cpr is below the distance of
 //! r·2^32/cpr to the next integer). Nothing is accumulated in floating point.
 
+use super::simd::{Dispatch, f32_to_i32_sat, f64_round_to_i32, i64_to_f64, multiversioned};
 use super::{AxisConfig, AxisEstimate, BatchEstimator};
 use crate::design::{DesignError, SslkfDesign};
 use crate::ipc::abi::axis_status;
@@ -153,6 +154,28 @@ impl Measure {
             Self::General { cpr, .. } => Some(cpr),
         }
     }
+
+    /// The form the fused kernel uses for this measurement.
+    fn lane(&self) -> MeasureLane {
+        match *self {
+            Self::PowerOfTwo { shift } => MeasureLane::PowerOfTwo(PowerOfTwoLane {
+                shift: shift & 31,
+                mask: if shift >= 32 { 0 } else { u32::MAX },
+            }),
+            Self::General { cpr, .. } if cpr <= SmallCprLane::MAX_CPR => {
+                MeasureLane::Small(SmallCprLane::new(cpr))
+            }
+            Self::General {
+                cpr,
+                magic,
+                magic_shift,
+            } => MeasureLane::Wide(WideCprLane {
+                cpr,
+                magic,
+                magic_shift,
+            }),
+        }
+    }
 }
 
 /// (residue + delta) mod cpr, exact for every delta.
@@ -172,6 +195,102 @@ fn advance_residue(residue: u32, delta: i32, cpr: u32) -> u32 {
     } else {
         x.rem_euclid(cpr) as u32
     }
+}
+
+/// One axis's measurement in the fused kernel: takes the raw count and its
+/// wrapping difference to the last one, advances the residue, returns θ_meas.
+trait MeasureStep: Copy {
+    fn step(self, count: i32, delta: i32, residue: &mut u32) -> i32;
+}
+
+/// cpr = 2^b: θ = count << (32 − b) (`mask` 0 for cpr = 1, whose shift is 32).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct PowerOfTwoLane {
+    shift: u32,
+    mask: u32,
+}
+
+impl MeasureStep for PowerOfTwoLane {
+    #[inline(always)]
+    fn step(self, count: i32, _delta: i32, _residue: &mut u32) -> i32 {
+        (((count as u32) << self.shift) & self.mask) as i32
+    }
+}
+
+/// cpr ≤ [`SmallCprLane::MAX_CPR`], not a power of two: the residue and θ in
+/// 32/64-bit lane arithmetic, exactly as [`advance_residue`] and
+/// [`Measure::angle`] compute them.
+///
+/// Residue: q = round(δ·(1/cpr)) in f64 is ⌊δ/cpr⌋ or ⌊δ/cpr⌋ + 1 (the
+/// relative error of the product is below 2^-51 and |δ/cpr| < 2^31), so
+/// δ − q·cpr ∈ [−cpr, cpr) and one conditional add, then one conditional
+/// subtract after adding the old residue, give (residue + δ) mod cpr exactly
+/// (wrapping i32 arithmetic: the true values fit).
+///
+/// Angle: ⌊r·2^32/cpr⌋ = (r·M) >> k with M = ⌊2^(32+k)/cpr⌋ + 1 for any
+/// 2^k ≥ cpr² (the argument in the module doc); the smallest such k keeps
+/// r·M < 2^(32+k) + cpr ≤ 2^63 + cpr, inside u64, for cpr² ≤ 2^31.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct SmallCprLane {
+    cpr: i32,
+    inv_cpr: f64,
+    magic: u64,
+    shift: u32,
+}
+
+impl SmallCprLane {
+    /// ⌊√2^31⌋: cpr² ≤ 2^31.
+    const MAX_CPR: u32 = 46_340;
+
+    fn new(cpr: u32) -> Self {
+        debug_assert!((2..=Self::MAX_CPR).contains(&cpr));
+        let sq = u64::from(cpr) * u64::from(cpr);
+        let k = 64 - (sq - 1).leading_zeros(); // 2^k ≥ cpr², k ≤ 31
+        Self {
+            cpr: cpr as i32,
+            inv_cpr: 1.0 / f64::from(cpr),
+            magic: ((1u128 << (32 + k)) / u128::from(cpr)) as u64 + 1,
+            shift: k,
+        }
+    }
+}
+
+impl MeasureStep for SmallCprLane {
+    #[inline(always)]
+    fn step(self, _count: i32, delta: i32, residue: &mut u32) -> i32 {
+        let cpr = self.cpr;
+        let q = f64_round_to_i32(f64::from(delta) * self.inv_cpr);
+        let rem = delta.wrapping_sub(q.wrapping_mul(cpr));
+        let rem = rem + if rem < 0 { cpr } else { 0 };
+        let r = *residue as i32 + rem;
+        let r = r - if r >= cpr { cpr } else { 0 };
+        *residue = r as u32;
+        ((u64::from(r as u32) * self.magic) >> self.shift) as u32 as i32
+    }
+}
+
+/// Any other cpr: 128-bit products, as [`Measure::General`] (not vectorised).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct WideCprLane {
+    cpr: u32,
+    magic: u128,
+    magic_shift: u32,
+}
+
+impl MeasureStep for WideCprLane {
+    #[inline(always)]
+    fn step(self, _count: i32, delta: i32, residue: &mut u32) -> i32 {
+        *residue = advance_residue(*residue, delta, self.cpr);
+        ((u128::from(*residue) * self.magic) >> self.magic_shift) as u32 as i32
+    }
+}
+
+/// The measurement of a bank, in the form its fused kernel takes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum MeasureLane {
+    PowerOfTwo(PowerOfTwoLane),
+    Small(SmallCprLane),
+    Wide(WideCprLane),
 }
 
 /// Saturating i32 addition; the second value is −1 when it saturated, else 0.
@@ -204,12 +323,197 @@ fn mul16(a: i16, b: i16) -> i32 {
     i32::from(a) * i32::from(b)
 }
 
+/// Eq. 13 for one axis: (θ̃, ω̃, saturation mask) from θ̂, ω̂ and a = ε̂ + ă.
+#[inline(always)]
+fn predict(k: &SslkfKernel, theta: i32, omega: i32, eps: i32, accel: i32) -> (i32, i32, i32) {
+    let (a, s0) = sat_add(eps, accel);
+    let theta_pred = theta
+        .wrapping_add(omega >> k.k1_shift)
+        .wrapping_add(a >> k.k2_shift);
+    let (omega_pred, s1) = sat_add(omega, a >> k.k3_shift);
+    (theta_pred, omega_pred, s0 | s1)
+}
+
+/// The per-axis arrays of a bank, re-sliced to the axes of one kernel call.
+///
+/// The kernels take them as separate `&mut` parameters, never inside a
+/// struct: only a parameter carries the no-alias guarantee that lets LLVM
+/// vectorise without runtime overlap checks between nine arrays.
+struct Lanes<'a> {
+    theta: &'a mut [i32],
+    omega: &'a mut [i32],
+    eps: &'a mut [i32],
+    accel: &'a mut [i32],
+    meas: &'a mut [i32],
+    last: &'a mut [i32],
+    total: &'a mut [i64],
+    residue: &'a mut [u32],
+    status: &'a mut [u32],
+}
+
+/// The fused pass over `counts.len()` axes (every array has at least that
+/// length, `expected_accel` too): measurement (unwrap, residue, θ_meas),
+/// ă → fixed, `gap` predictions through missing periods (eq. 13), then
+/// prediction, 16-bit error and correction (eqs. 13, 19), saturation status.
+///
+/// The arithmetic is the one the module doc describes, axis by axis; axes are
+/// independent, so the loop vectorises across them (`gap = 0`).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn fused<M: MeasureStep>(
+    k: &SslkfKernel,
+    measure: M,
+    accel_to_q16: f32,
+    gap: u32,
+    counts: &[i32],
+    expected_accel: &[f32],
+    theta: &mut [i32],
+    omega: &mut [i32],
+    eps: &mut [i32],
+    accel: &mut [i32],
+    meas: &mut [i32],
+    last: &mut [i32],
+    total: &mut [i64],
+    residue: &mut [u32],
+    status: &mut [u32],
+) {
+    let n = counts.len();
+    let (theta, omega, eps, accel, meas) = (
+        &mut theta[..n],
+        &mut omega[..n],
+        &mut eps[..n],
+        &mut accel[..n],
+        &mut meas[..n],
+    );
+    let (last, total, residue, status) = (
+        &mut last[..n],
+        &mut total[..n],
+        &mut residue[..n],
+        &mut status[..n],
+    );
+    let expected_accel = &expected_accel[..n];
+    let [m1, m2, m3] = k.mantissa.map(|m| m as i16);
+    for i in 0..n {
+        // ă → ε format, saturating, NaN → 0 (exactly `as`).
+        let accel_q16 = f32_to_i32_sat(expected_accel[i] * accel_to_q16);
+        accel[i] = accel_q16;
+        // Measurement.
+        let c = counts[i];
+        let delta = c.wrapping_sub(last[i]);
+        last[i] = c;
+        total[i] = total[i].wrapping_add(i64::from(delta));
+        let theta_meas = measure.step(c, delta, &mut residue[i]);
+        meas[i] = theta_meas;
+        // Predict through missing periods (eq. 13 alone).
+        let (mut th, mut w, e0) = (theta[i], omega[i], eps[i]);
+        let mut sat = 0;
+        for _ in 0..gap {
+            let (t, o, s) = predict(k, th, w, e0, accel_q16);
+            (th, w, sat) = (t, o, sat | s);
+        }
+        // Eq. 13.
+        let (theta_pred, omega_pred, s01) = predict(k, th, w, e0, accel_q16);
+        // e* = θ_meas* − θ̃*, the wrapping difference rounded to 16 bits.
+        let d = theta_meas.wrapping_sub(theta_pred);
+        let e = ((d >> FRACTION_BITS) + ((d >> (FRACTION_BITS - 1)) & 1)).min(0x7fff) as i16;
+        // Eq. 19: 16 × 16 → 32-bit products (|m·e| < 2^30).
+        let d_theta = mul16(m1, e)
+            .wrapping_shl(k.left[0])
+            .wrapping_add(k.round[0])
+            >> k.right[0];
+        let (d_omega, s2) = scale_sat(mul16(m2, e), k.left[1], k.right[1], k.round[1]);
+        let (d_eps, s3) = scale_sat(mul16(m3, e), k.left[2], k.right[2], k.round[2]);
+        theta[i] = theta_pred.wrapping_add(d_theta);
+        let (w, s4) = sat_add(omega_pred, d_omega);
+        let (x, s5) = sat_add(e0, d_eps);
+        omega[i] = w;
+        eps[i] = x;
+        status[i] = (sat | s01 | s2 | s3 | s4 | s5) as u32 & axis_status::SATURATED;
+    }
+}
+
+/// Defines a kernel entry point per measurement form, as the widest
+/// multiversioned variant and as the baseline.
+macro_rules! fused_entry {
+    ($widest:ident, $baseline:ident, $lane:ty) => {
+        multiversioned! {
+            #[allow(clippy::too_many_arguments)]
+            fn $widest(
+                k: &SslkfKernel,
+                measure: $lane,
+                accel_to_q16: f32,
+                counts: &[i32],
+                expected_accel: &[f32],
+                theta: &mut [i32],
+                omega: &mut [i32],
+                eps: &mut [i32],
+                accel: &mut [i32],
+                meas: &mut [i32],
+                last: &mut [i32],
+                total: &mut [i64],
+                residue: &mut [u32],
+                status: &mut [u32],
+            ) {
+                fused(
+                    k, measure, accel_to_q16, 0, counts, expected_accel, theta, omega, eps, accel,
+                    meas, last, total, residue, status,
+                )
+            }
+        }
+
+        #[allow(clippy::too_many_arguments)]
+        fn $baseline(
+            k: &SslkfKernel,
+            measure: $lane,
+            accel_to_q16: f32,
+            counts: &[i32],
+            expected_accel: &[f32],
+            theta: &mut [i32],
+            omega: &mut [i32],
+            eps: &mut [i32],
+            accel: &mut [i32],
+            meas: &mut [i32],
+            last: &mut [i32],
+            total: &mut [i64],
+            residue: &mut [u32],
+            status: &mut [u32],
+        ) {
+            fused(
+                k,
+                measure,
+                accel_to_q16,
+                0,
+                counts,
+                expected_accel,
+                theta,
+                omega,
+                eps,
+                accel,
+                meas,
+                last,
+                total,
+                residue,
+                status,
+            )
+        }
+    };
+}
+
+fused_entry!(fused_pow2_widest, fused_pow2_baseline, PowerOfTwoLane);
+fused_entry!(fused_small_widest, fused_small_baseline, SmallCprLane);
+fused_entry!(fused_wide_widest, fused_wide_baseline, WideCprLane);
+
+/// Zero ă for the axes beyond a short `expected_accel` slice.
+const ZERO_ACCEL: [f32; 64] = [0.0; 64];
+
 /// The fixed-point SSLKF for a bank of identical axes.
 #[derive(Debug, Clone)]
 pub struct SslkfBank {
     design: SslkfDesign,
     kernel: SslkfKernel,
     measure: Measure,
+    lane: MeasureLane,
+    dispatch: Dispatch,
     /// ă → ε format: 2^16/Sa (f32: ă is an f32 input and the product only needs 24 bits).
     accel_to_q16: f32,
     /// θ̂·2^32/2π (θ̂*·2^16), wrapping.
@@ -238,12 +542,16 @@ impl SslkfBank {
         Ok(Self::new(&SslkfDesign::new(p, axis)?, axes))
     }
 
-    /// Build `axes` filters of a finished design, all at count 0.
+    /// Build `axes` filters of a finished design, all at count 0, running
+    /// the process's default kernel variant ([`Dispatch::from_env`]).
     pub fn new(design: &SslkfDesign, axes: usize) -> Self {
+        let measure = Measure::new(design.axis.counts_per_rev.max(1));
         let mut bank = Self {
             design: *design,
             kernel: SslkfKernel::new(design),
-            measure: Measure::new(design.axis.counts_per_rev.max(1)),
+            measure,
+            lane: measure.lane(),
+            dispatch: Dispatch::from_env(),
             accel_to_q16: (FRACTION_SCALE / design.scaling.s_a) as f32,
             theta_q32: vec![0; axes],
             omega_q16: vec![0; axes],
@@ -280,114 +588,122 @@ impl SslkfBank {
         ))
     }
 
-    /// Float pre-pass: ă (rad/s²) → ă*·2^16, saturating, NaN → 0; missing entries are 0.
-    fn convert_accel(&mut self, expected_accel: &[f32], n: usize) {
-        let scale = self.accel_to_q16;
-        let m = n.min(expected_accel.len());
-        for (q, &a) in self.accel_q16[..m].iter_mut().zip(&expected_accel[..m]) {
-            // `as` saturates and maps NaN to 0.
-            *q = (a * scale) as i32;
-        }
-        self.accel_q16[m..n].fill(0);
-    }
-
-    /// Integer pre-pass: counts → unwrapped total, residue and θ_meas.
-    fn measure(&mut self, counts: &[i32], n: usize) {
-        let counts = &counts[..n];
-        let last = &mut self.last_count[..n];
-        let total = &mut self.total_count[..n];
-        let meas = &mut self.theta_meas_q32[..n];
-        match self.measure {
-            Measure::PowerOfTwo { shift } => {
-                for (((&c, l), t), m) in counts.iter().zip(last).zip(total).zip(meas) {
-                    let delta = c.wrapping_sub(*l);
-                    *l = c;
-                    *t = t.wrapping_add(i64::from(delta));
-                    *m = ((u64::from(c as u32) << shift) as u32) as i32;
-                }
-            }
-            Measure::General {
-                cpr,
-                magic,
-                magic_shift,
-            } => {
-                let res = &mut self.residue[..n];
-                for ((((&c, l), t), m), r) in counts.iter().zip(last).zip(total).zip(meas).zip(res)
-                {
-                    let delta = c.wrapping_sub(*l);
-                    *l = c;
-                    *t = t.wrapping_add(i64::from(delta));
-                    *r = advance_residue(*r, delta, cpr);
-                    *m = ((u128::from(*r) * magic) >> magic_shift) as u32 as i32;
-                }
-            }
+    /// The per-axis arrays of axes `range`.
+    fn lanes(&mut self, range: core::ops::Range<usize>) -> Lanes<'_> {
+        Lanes {
+            theta: &mut self.theta_q32[range.clone()],
+            omega: &mut self.omega_q16[range.clone()],
+            eps: &mut self.eps_q16[range.clone()],
+            accel: &mut self.accel_q16[range.clone()],
+            meas: &mut self.theta_meas_q32[range.clone()],
+            last: &mut self.last_count[range.clone()],
+            total: &mut self.total_count[range.clone()],
+            residue: &mut self.residue[range.clone()],
+            status: &mut self.status[range],
         }
     }
 
-    /// Eq. 13 alone, for periods without a measurement. ORs SATURATED into status.
-    fn predict_only(&mut self, n: usize) {
-        let k = self.kernel;
-        let it = self.theta_q32[..n]
-            .iter_mut()
-            .zip(&mut self.omega_q16[..n])
-            .zip(&self.eps_q16[..n])
-            .zip(&self.accel_q16[..n])
-            .zip(&mut self.status[..n]);
-        for ((((theta, omega), &eps), &accel), status) in it {
-            let (a, s0) = sat_add(eps, accel);
-            *theta = theta
-                .wrapping_add(*omega >> k.k1_shift)
-                .wrapping_add(a >> k.k2_shift);
-            let (w, s1) = sat_add(*omega, a >> k.k3_shift);
-            *omega = w;
-            *status |= (s0 | s1) as u32 & axis_status::SATURATED;
+    /// One kernel call over axes `start..start + counts.len()`.
+    fn run(&mut self, start: usize, counts: &[i32], expected_accel: &[f32], gap: u32) {
+        let (k, scale, lane, dispatch) = (self.kernel, self.accel_to_q16, self.lane, self.dispatch);
+        let l = self.lanes(start..start + counts.len());
+        let (c, a) = (counts, expected_accel);
+        macro_rules! call {
+            ($f:ident, $m:expr) => {
+                $f(
+                    &k, $m, scale, c, a, l.theta, l.omega, l.eps, l.accel, l.meas, l.last, l.total,
+                    l.residue, l.status,
+                )
+            };
+        }
+        macro_rules! call_gap {
+            ($m:expr) => {
+                fused(
+                    &k, $m, scale, gap, c, a, l.theta, l.omega, l.eps, l.accel, l.meas, l.last,
+                    l.total, l.residue, l.status,
+                )
+            };
+        }
+        match (lane, dispatch, gap) {
+            (MeasureLane::PowerOfTwo(m), Dispatch::Widest, 0) => call!(fused_pow2_widest, m),
+            (MeasureLane::PowerOfTwo(m), Dispatch::Baseline, 0) => call!(fused_pow2_baseline, m),
+            (MeasureLane::Small(m), Dispatch::Widest, 0) => call!(fused_small_widest, m),
+            (MeasureLane::Small(m), Dispatch::Baseline, 0) => call!(fused_small_baseline, m),
+            (MeasureLane::Wide(m), Dispatch::Widest, 0) => call!(fused_wide_widest, m),
+            (MeasureLane::Wide(m), Dispatch::Baseline, 0) => call!(fused_wide_baseline, m),
+            // Frames after lost ones: rare, not worth a vectorised variant.
+            (MeasureLane::PowerOfTwo(m), _, _) => call_gap!(m),
+            (MeasureLane::Small(m), _, _) => call_gap!(m),
+            (MeasureLane::Wide(m), _, _) => call_gap!(m),
         }
     }
 
-    /// Eqs. 13 and 19 for axes `..n`: predict, 16-bit error, correct.
-    /// `keep` keeps the status bits of a preceding `predict_only`.
-    fn predict_correct(&mut self, n: usize, keep: bool) {
-        let k = self.kernel;
-        let keep_mask = if keep { u32::MAX } else { 0 };
-        let [m1, m2, m3] = k.mantissa.map(|m| m as i16);
-        let it = self.theta_q32[..n]
-            .iter_mut()
-            .zip(&mut self.omega_q16[..n])
-            .zip(&mut self.eps_q16[..n])
-            .zip(&self.accel_q16[..n])
-            .zip(&self.theta_meas_q32[..n])
-            .zip(&mut self.status[..n]);
-        for (((((theta, omega), eps), &accel), &meas), status) in it {
-            // Eq. 13.
-            let (a, s0) = sat_add(*eps, accel);
-            let theta_pred = theta
-                .wrapping_add(*omega >> k.k1_shift)
-                .wrapping_add(a >> k.k2_shift);
-            let (omega_pred, s1) = sat_add(*omega, a >> k.k3_shift);
-            // e* = θ_meas* − θ̃*, the wrapping difference rounded to 16 bits.
-            let d = meas.wrapping_sub(theta_pred);
-            let e = ((d >> FRACTION_BITS) + ((d >> (FRACTION_BITS - 1)) & 1)).min(0x7fff) as i16;
-            // Eq. 19: 16 × 16 → 32-bit products (|m·e| < 2^30), which SSE2 has.
-            let d_theta = mul16(m1, e)
-                .wrapping_shl(k.left[0])
-                .wrapping_add(k.round[0])
-                >> k.right[0];
-            let (d_omega, s2) = scale_sat(mul16(m2, e), k.left[1], k.right[1], k.round[1]);
-            let (d_eps, s3) = scale_sat(mul16(m3, e), k.left[2], k.right[2], k.round[2]);
-            *theta = theta_pred.wrapping_add(d_theta);
-            let (w, s4) = sat_add(omega_pred, d_omega);
-            let (x, s5) = sat_add(*eps, d_eps);
-            *omega = w;
-            *eps = x;
-            let sat = (s0 | s1 | s2 | s3 | s4 | s5) as u32;
-            *status = (*status & keep_mask) | (sat & axis_status::SATURATED);
-        }
+    /// Run the kernel variant `dispatch` from now on (e.g. to compare the
+    /// baseline with the widest variant in one process).
+    pub fn set_dispatch(&mut self, dispatch: Dispatch) {
+        self.dispatch = dispatch;
     }
 
     fn reset_all(&mut self, counts: &[i32], n: usize) {
         for (i, &c) in counts[..n].iter().enumerate() {
             self.reset_axis(i, c);
         }
+    }
+}
+
+/// The estimate of one SSLKF axis (the `write` arithmetic, shared by its variants).
+#[derive(Debug, Clone, Copy)]
+struct WriteScale {
+    rad_per_count: f64,
+    rad_per_q32: f64,
+    s_omega: f64,
+    s_a: f64,
+}
+
+/// Writes `out.len()` estimates from the bank's arrays (all that long).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn write_estimates(
+    s: WriteScale,
+    out: &mut [AxisEstimate],
+    theta: &[i32],
+    meas: &[i32],
+    total: &[i64],
+    omega: &[i32],
+    eps: &[i32],
+    accel: &[i32],
+    status: &[u32],
+) {
+    let n = out.len();
+    let (theta, meas, total, omega) = (&theta[..n], &meas[..n], &total[..n], &omega[..n]);
+    let (eps, accel, status) = (&eps[..n], &accel[..n], &status[..n]);
+    for i in 0..n {
+        let offset = theta[i].wrapping_sub(meas[i]);
+        out[i] = AxisEstimate {
+            // `i64_to_f64` is `as f64`; eps + accel is exact in f64 (|·| < 2^32).
+            position: i64_to_f64(total[i]) * s.rad_per_count + f64::from(offset) * s.rad_per_q32,
+            velocity: (f64::from(omega[i]) * s.s_omega) as f32,
+            acceleration: ((f64::from(eps[i]) + f64::from(accel[i])) * s.s_a) as f32,
+            status: status[i],
+            reserved: 0,
+        };
+    }
+}
+
+multiversioned! {
+    #[allow(clippy::too_many_arguments)]
+    fn write_estimates_widest(
+        s: WriteScale,
+        out: &mut [AxisEstimate],
+        theta: &[i32],
+        meas: &[i32],
+        total: &[i64],
+        omega: &[i32],
+        eps: &[i32],
+        accel: &[i32],
+        status: &[u32],
+    ) {
+        write_estimates(s, out, theta, meas, total, omega, eps, accel, status)
     }
 }
 
@@ -427,40 +743,35 @@ impl BatchEstimator for SslkfBank {
             self.reset_all(counts, n);
             return;
         }
-        self.convert_accel(expected_accel, n);
-        if gap > 0 {
-            self.status[..n].fill(0);
-            for _ in 0..gap {
-                self.predict_only(n);
-            }
+        let m = n.min(expected_accel.len());
+        self.run(0, &counts[..m], &expected_accel[..m], gap);
+        let mut start = m;
+        while start < n {
+            let end = n.min(start + ZERO_ACCEL.len());
+            self.run(start, &counts[start..end], &ZERO_ACCEL[..end - start], gap);
+            start = end;
         }
-        self.measure(counts, n);
-        self.predict_correct(n, gap > 0);
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        let rad_per_count = TAU / f64::from(self.design.axis.counts_per_rev.max(1));
-        let rad_per_q32 = TAU / TWO_POW_32;
-        let s_omega = self.design.scaling.s_omega / FRACTION_SCALE;
-        let s_a = self.design.scaling.s_a / FRACTION_SCALE;
-        let it = out
-            .iter_mut()
-            .zip(&self.theta_q32)
-            .zip(&self.theta_meas_q32)
-            .zip(&self.total_count)
-            .zip(&self.omega_q16)
-            .zip(&self.eps_q16)
-            .zip(&self.accel_q16)
-            .zip(&self.status);
-        for (((((((o, &theta), &meas), &total), &omega), &eps), &accel), &status) in it {
-            let offset = theta.wrapping_sub(meas);
-            *o = AxisEstimate {
-                position: total as f64 * rad_per_count + f64::from(offset) * rad_per_q32,
-                velocity: (f64::from(omega) * s_omega) as f32,
-                acceleration: ((i64::from(eps) + i64::from(accel)) as f64 * s_a) as f32,
-                status,
-                reserved: 0,
-            };
+        let s = WriteScale {
+            rad_per_count: TAU / f64::from(self.design.axis.counts_per_rev.max(1)),
+            rad_per_q32: TAU / TWO_POW_32,
+            s_omega: self.design.scaling.s_omega / FRACTION_SCALE,
+            s_a: self.design.scaling.s_a / FRACTION_SCALE,
+        };
+        let n = out.len().min(self.axes());
+        let out = &mut out[..n];
+        let (t, m, tc) = (&self.theta_q32, &self.theta_meas_q32, &self.total_count);
+        let (w, e, a, st) = (
+            &self.omega_q16,
+            &self.eps_q16,
+            &self.accel_q16,
+            &self.status,
+        );
+        match self.dispatch {
+            Dispatch::Widest => write_estimates_widest(s, out, t, m, tc, w, e, a, st),
+            Dispatch::Baseline => write_estimates(s, out, t, m, tc, w, e, a, st),
         }
     }
 }
@@ -508,6 +819,127 @@ mod tests {
                 m.angle(0, cpr - 1),
                 ((u128::from(cpr - 1) << 32) / u128::from(cpr)) as u32 as i32
             );
+        }
+    }
+
+    #[test]
+    fn small_cpr_lane_matches_general_measure_works() {
+        for cpr in [
+            3u32,
+            100,
+            3600,
+            10_000,
+            40_000,
+            46_337,
+            SmallCprLane::MAX_CPR,
+        ] {
+            let general = Measure::new(cpr);
+            let MeasureLane::Small(lane) = general.lane() else {
+                panic!("cpr {cpr} is not in the small form");
+            };
+            // Every residue: the angle.
+            for r in 0..cpr {
+                let mut res = 0u32;
+                // delta = r from residue 0 lands on r.
+                let got = lane.step(0, r as i32, &mut res);
+                assert_eq!(res, r, "cpr {cpr}");
+                assert_eq!(got, general.angle(0, r), "cpr {cpr} r {r}");
+            }
+            // Residue steps: small and huge differences, from the edges.
+            for r in [0, 1, cpr / 2, cpr - 1] {
+                for d in [
+                    0,
+                    1,
+                    -1,
+                    cpr as i32 - 1,
+                    cpr as i32,
+                    -(cpr as i32),
+                    1 - cpr as i32,
+                    2 * cpr as i32 + 7,
+                    i32::MAX,
+                    i32::MIN,
+                    i32::MIN + 1,
+                    i32::MAX - 1,
+                    123_456_789,
+                    -987_654_321,
+                ] {
+                    let mut res = r;
+                    lane.step(0, d, &mut res);
+                    assert_eq!(res, advance_residue(r, d, cpr), "cpr {cpr} r {r} d {d}");
+                }
+            }
+        }
+        assert!(matches!(Measure::new(46_341).lane(), MeasureLane::Wide(_)));
+        assert!(matches!(
+            Measure::new(1 << 13).lane(),
+            MeasureLane::PowerOfTwo(_)
+        ));
+    }
+
+    proptest! {
+        #[test]
+        fn small_cpr_lane_residue_matches_rem_euclid_works(
+            cpr in 3u32..=SmallCprLane::MAX_CPR,
+            r_frac in 0.0f64..1.0,
+            d in any::<i32>(),
+        ) {
+            prop_assume!(!cpr.is_power_of_two());
+            let MeasureLane::Small(lane) = Measure::new(cpr).lane() else {
+                panic!("small form");
+            };
+            let r = ((f64::from(cpr) * r_frac) as u32).min(cpr - 1);
+            let mut res = r;
+            let got = lane.step(0, d, &mut res);
+            let want = (i64::from(r) + i64::from(d)).rem_euclid(i64::from(cpr)) as u32;
+            prop_assert_eq!(res, want);
+            prop_assert_eq!(got as u32, ((u128::from(want) << 32) / u128::from(cpr)) as u32);
+        }
+
+        /// The baseline and the widest variant give the same bits on random
+        /// inputs (the golden run checks the same on structured ones).
+        #[test]
+        fn dispatch_variants_agree_works(
+            seed in any::<u64>(),
+            cpr in prop_oneof![Just(8192u32), Just(10_000), Just(3600), Just(100_000), 100u32..(1 << 20)],
+            axes in 1usize..300,
+            periods in prop_oneof![Just(1u32), 1u32..5],
+        ) {
+            let axis = AxisConfig { counts_per_rev: cpr, ..AxisConfig::PAPER_DRIVE };
+            let Ok(design) = SslkfDesign::new(&SslkfParams::default(), &axis) else {
+                return Ok(());
+            };
+            let mut wide = SslkfBank::new(&design, axes);
+            wide.set_dispatch(Dispatch::Widest);
+            let mut base = wide.clone();
+            base.set_dispatch(Dispatch::Baseline);
+            let mut x = seed | 1;
+            let mut next = move || {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                x
+            };
+            let mut counts = vec![0i32; axes];
+            let mut accel = vec![0f32; axes];
+            let (mut o1, mut o2) = (vec![AxisEstimate::default(); axes], vec![AxisEstimate::default(); axes]);
+            for _ in 0..50 {
+                for (c, a) in counts.iter_mut().zip(&mut accel) {
+                    let r = next();
+                    *c = c.wrapping_add(if r % 17 == 0 { r as i32 } else { (r % 2001) as i32 - 1000 });
+                    *a = f32::from_bits((r >> 32) as u32);
+                }
+                wide.step(&counts, &accel, periods);
+                base.step(&counts, &accel, periods);
+                wide.write(&mut o1);
+                base.write(&mut o2);
+                for i in 0..axes {
+                    prop_assert_eq!(wide.raw_state(i), base.raw_state(i));
+                    prop_assert_eq!(o1[i].position.to_bits(), o2[i].position.to_bits());
+                    prop_assert_eq!(o1[i].velocity.to_bits(), o2[i].velocity.to_bits());
+                    prop_assert_eq!(o1[i].acceleration.to_bits(), o2[i].acceleration.to_bits());
+                    prop_assert_eq!(o1[i].status, o2[i].status);
+                }
+            }
         }
     }
 
