@@ -32,8 +32,11 @@
 use std::fmt::Write as _;
 use std::path::PathBuf;
 
+use encoder_estimator::filter::simd::KERNEL_ENV;
 use encoder_estimator::filter::sslkf::{MAX_GAP_PERIODS, SslkfBank};
-use encoder_estimator::filter::{AxisConfig, AxisEstimate, BatchEstimator, FilterKind, FilterSpec};
+use encoder_estimator::filter::{
+    AxisConfig, AxisEstimate, BatchEstimator, Dispatch, FilterKind, FilterSpec, kernel_name,
+};
 
 /// Frames per run.
 pub const FRAMES: usize = 3000;
@@ -494,4 +497,93 @@ fn golden_run_is_deterministic_and_sensitive_works() {
     };
     assert_eq!(hashes(&a).len(), CPRS.len() * FRAMES / HASH_EVERY);
     assert!(hashes(&a).iter().zip(hashes(&c)).all(|(x, y)| *x != y));
+}
+
+/// The golden run with every bank forced to the baseline variant and to the
+/// widest one the CPU runs: both equal the file, bit for bit.
+#[test]
+fn golden_baseline_and_widest_kernels_match_works() {
+    eprintln!("widest kernel here: {}", Dispatch::Widest.name());
+    for (name, spec) in KINDS {
+        let mut texts = Vec::new();
+        for dispatch in [Dispatch::Baseline, Dispatch::Widest] {
+            let build = |t: &str, a: &AxisConfig, n: usize| {
+                let mut bank = build_by_spec(t, a, n);
+                bank.as_dyn().set_dispatch(dispatch);
+                bank
+            };
+            let text = run(spec, &build);
+            check(name, &text);
+            texts.push(text);
+        }
+        assert_eq!(texts[0], texts[1], "{name}");
+    }
+}
+
+/// Kills and reaps a child process on drop.
+struct ChildGuard(std::process::Child);
+
+impl Drop for ChildGuard {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// `ENCODER_ESTIMATOR_KERNEL=baseline` makes a process's banks run the
+/// baseline variant (read once per process, so checked in a child: this test
+/// binary, running [`env_forced_baseline_child`]).
+#[test]
+fn env_forces_baseline_kernel_works() {
+    let exe = std::env::current_exe().expect("test binary");
+    let child = std::process::Command::new(exe)
+        .args([
+            "golden::env_forced_baseline_child",
+            "--exact",
+            "--ignored",
+            "--nocapture",
+        ])
+        .env(KERNEL_ENV, "baseline")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawn the test binary");
+    let mut guard = ChildGuard(child);
+    let start = std::time::Instant::now();
+    let status = loop {
+        if let Some(s) = guard.0.try_wait().expect("wait") {
+            break s;
+        }
+        assert!(
+            start.elapsed() < std::time::Duration::from_secs(120),
+            "child hangs"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    let mut out = String::new();
+    use std::io::Read as _;
+    if let Some(mut s) = guard.0.stdout.take() {
+        let _ = s.read_to_string(&mut out);
+    }
+    assert!(status.success(), "child failed:\n{out}");
+    assert!(out.contains("1 passed"), "child ran no test:\n{out}");
+    assert!(out.contains("kernel baseline"), "{out}");
+}
+
+/// Run by [`env_forces_baseline_kernel_works`] with the variable set.
+#[test]
+#[ignore = "run by env_forces_baseline_kernel_works in a child process"]
+fn env_forced_baseline_child() {
+    assert_eq!(
+        std::env::var(KERNEL_ENV).as_deref(),
+        Ok("baseline"),
+        "run through env_forces_baseline_kernel_works"
+    );
+    assert_eq!(kernel_name(), "baseline");
+    assert_eq!(Dispatch::from_env(), Dispatch::Baseline);
+    println!("kernel {}", kernel_name());
+    // Banks built the ordinary way run the baseline and still match.
+    for (name, spec) in KINDS {
+        check(name, &run(spec, &build_by_spec));
+    }
 }

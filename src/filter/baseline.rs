@@ -5,8 +5,10 @@
 //! All three are f64, structure-of-arrays over axes, allocation-free after
 //! construction, and take raw counts as wrapping `i32` (the difference of two
 //! consecutive counts is taken wrapping, so a counter that wraps at ±2^31 is
-//! followed exactly).
+//! followed exactly). Each `step` and `write` is one pass over the arrays,
+//! compiled per SIMD level and dispatched at run time ([`super::simd`]).
 
+use super::simd::{Dispatch, i64_to_f64, multiversioned};
 use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper};
 
 /// The M-method (Wang & Wan eq. 1, Bellini eq. 1): speed = Δcount·2π/(cpr·T·periods);
@@ -51,6 +53,10 @@ impl BatchEstimator for MMethodBank {
     fn write(&self, out: &mut [AxisEstimate]) {
         self.0.write(out);
     }
+
+    fn set_dispatch(&mut self, dispatch: Dispatch) {
+        self.0.set_dispatch(dispatch);
+    }
 }
 
 /// First-order low-pass of the M-method speed: 1/(1 + τs) discretised with a
@@ -71,6 +77,7 @@ pub struct IirBank {
     omega: Vec<f64>,
     /// Acceleration, rad/s².
     alpha: Vec<f64>,
+    dispatch: Dispatch,
 }
 
 impl IirBank {
@@ -90,7 +97,126 @@ impl IirBank {
             counts: CountUnwrapper::new(axes),
             omega: vec![0.0; axes],
             alpha: vec![0.0; axes],
+            dispatch: Dispatch::from_env(),
         }
+    }
+}
+
+/// One IIR (or M-method, `unit_gain`) period for `counts.len()` axes.
+///
+/// `unit_gain`: y = x exactly (τ = 0), else y = ω + gain·(x − ω); the
+/// expressions are today's, per axis, so every variant gives the same bits.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn iir_step(
+    rad_per_count: f64,
+    dt: f64,
+    gain: f64,
+    unit_gain: bool,
+    counts: &[i32],
+    last: &mut [i32],
+    total: &mut [i64],
+    omega: &mut [f64],
+    alpha: &mut [f64],
+) {
+    let n = counts.len();
+    let (last, total, omega, alpha) = (
+        &mut last[..n],
+        &mut total[..n],
+        &mut omega[..n],
+        &mut alpha[..n],
+    );
+    for i in 0..n {
+        let c = counts[i];
+        let delta = c.wrapping_sub(last[i]);
+        last[i] = c;
+        total[i] = total[i].wrapping_add(i64::from(delta));
+        let x = f64::from(delta) * rad_per_count / dt;
+        let w = omega[i];
+        // Gain 1 (τ = 0, the M-method) is exactly x, not x ± rounding.
+        let y = if unit_gain { x } else { w + gain * (x - w) };
+        alpha[i] = (y - w) / dt;
+        omega[i] = y;
+    }
+}
+
+multiversioned! {
+    #[allow(clippy::too_many_arguments)]
+    fn iir_step_widest(
+        rad_per_count: f64,
+        dt: f64,
+        gain: f64,
+        unit_gain: bool,
+        counts: &[i32],
+        last: &mut [i32],
+        total: &mut [i64],
+        omega: &mut [f64],
+        alpha: &mut [f64],
+    ) {
+        iir_step(rad_per_count, dt, gain, unit_gain, counts, last, total, omega, alpha)
+    }
+}
+
+/// position = total·rad/count − `offset`, velocity ω, acceleration α, for `out.len()` axes.
+/// `offset` is None for no offset (the IIR), the PLL's error otherwise.
+#[inline(always)]
+fn write_f64(
+    rad_per_count: f64,
+    out: &mut [AxisEstimate],
+    total: &[i64],
+    offset: Option<&[f64]>,
+    omega: &[f64],
+    alpha: &[f64],
+) {
+    let n = out.len();
+    let (total, omega, alpha) = (&total[..n], &omega[..n], &alpha[..n]);
+    match offset {
+        None => {
+            for i in 0..n {
+                out[i] = estimate(i64_to_f64(total[i]) * rad_per_count, omega[i], alpha[i]);
+            }
+        }
+        Some(err) => {
+            let err = &err[..n];
+            for i in 0..n {
+                out[i] = estimate(
+                    i64_to_f64(total[i]) * rad_per_count - err[i],
+                    omega[i],
+                    alpha[i],
+                );
+            }
+        }
+    }
+}
+
+multiversioned! {
+    fn write_f64_widest(
+        rad_per_count: f64,
+        out: &mut [AxisEstimate],
+        total: &[i64],
+        offset: Option<&[f64]>,
+        omega: &[f64],
+        alpha: &[f64],
+    ) {
+        write_f64(rad_per_count, out, total, offset, omega, alpha)
+    }
+}
+
+/// [`write_f64`] in the variant `dispatch` names.
+fn write_dispatched(
+    dispatch: Dispatch,
+    rad_per_count: f64,
+    out: &mut [AxisEstimate],
+    total: &[i64],
+    offset: Option<&[f64]>,
+    omega: &[f64],
+    alpha: &[f64],
+) {
+    let n = out.len().min(omega.len());
+    let out = &mut out[..n];
+    match dispatch {
+        Dispatch::Widest => write_f64_widest(rad_per_count, out, total, offset, omega, alpha),
+        Dispatch::Baseline => write_f64(rad_per_count, out, total, offset, omega, alpha),
     }
 }
 
@@ -122,28 +248,33 @@ impl BatchEstimator for IirBank {
         } else {
             iir_gain(f64::from(n), self.tau_periods)
         };
-        for (axis, &count) in counts.iter().enumerate().take(self.omega.len()) {
-            let delta = self.counts.update(axis, count);
-            let x = f64::from(delta) * self.rad_per_count / dt;
-            // Gain 1 (τ = 0, the M-method) is exactly x, not x ± rounding.
-            let y = if gain == 1.0 {
-                x
-            } else {
-                self.omega[axis] + gain * (x - self.omega[axis])
-            };
-            self.alpha[axis] = (y - self.omega[axis]) / dt;
-            self.omega[axis] = y;
+        let counts = &counts[..counts.len().min(self.omega.len())];
+        let (last, total) = self.counts.lanes_mut();
+        let (rpc, unit) = (self.rad_per_count, gain == 1.0);
+        let (omega, alpha) = (&mut self.omega[..], &mut self.alpha[..]);
+        match self.dispatch {
+            Dispatch::Widest => {
+                iir_step_widest(rpc, dt, gain, unit, counts, last, total, omega, alpha)
+            }
+            Dispatch::Baseline => iir_step(rpc, dt, gain, unit, counts, last, total, omega, alpha),
         }
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        for (axis, o) in out.iter_mut().enumerate().take(self.omega.len()) {
-            *o = estimate(
-                self.counts.total(axis) as f64 * self.rad_per_count,
-                self.omega[axis],
-                self.alpha[axis],
-            );
-        }
+        let total = self.counts.totals();
+        write_dispatched(
+            self.dispatch,
+            self.rad_per_count,
+            out,
+            total,
+            None,
+            &self.omega,
+            &self.alpha,
+        );
+    }
+
+    fn set_dispatch(&mut self, dispatch: Dispatch) {
+        self.dispatch = dispatch;
     }
 }
 
@@ -172,6 +303,7 @@ pub struct PllBank {
     alpha: Vec<f64>,
     /// The latest position error e, rad.
     err: Vec<f64>,
+    dispatch: Dispatch,
 }
 
 impl PllBank {
@@ -188,7 +320,65 @@ impl PllBank {
             omega: vec![0.0; axes],
             alpha: vec![0.0; axes],
             err: vec![0.0; axes],
+            dispatch: Dispatch::from_env(),
         }
+    }
+}
+
+/// The PLL's constants for one step.
+#[derive(Debug, Clone, Copy)]
+struct PllStep {
+    rad_per_count: f64,
+    t: f64,
+    coast: f64,
+    kp: f64,
+    ki: f64,
+}
+
+/// One PLL update for `counts.len()` axes (today's expressions, per axis).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn pll_step(
+    p: PllStep,
+    counts: &[i32],
+    last: &mut [i32],
+    total: &mut [i64],
+    theta_rel: &mut [f64],
+    omega: &mut [f64],
+    alpha: &mut [f64],
+    err: &mut [f64],
+) {
+    let n = counts.len();
+    let (last, total, theta_rel) = (&mut last[..n], &mut total[..n], &mut theta_rel[..n]);
+    let (omega, alpha, err) = (&mut omega[..n], &mut alpha[..n], &mut err[..n]);
+    for i in 0..n {
+        let c = counts[i];
+        let delta = c.wrapping_sub(last[i]);
+        last[i] = c;
+        total[i] = total[i].wrapping_add(i64::from(delta));
+        let th = theta_rel[i] + p.coast * omega[i] - f64::from(delta) * p.rad_per_count;
+        let e = -th;
+        let w = omega[i] + p.ki * p.t * e;
+        theta_rel[i] = th + p.t * (w + p.kp * e);
+        omega[i] = w;
+        alpha[i] = p.ki * e;
+        err[i] = e;
+    }
+}
+
+multiversioned! {
+    #[allow(clippy::too_many_arguments)]
+    fn pll_step_widest(
+        p: PllStep,
+        counts: &[i32],
+        last: &mut [i32],
+        total: &mut [i64],
+        theta_rel: &mut [f64],
+        omega: &mut [f64],
+        alpha: &mut [f64],
+        err: &mut [f64],
+    ) {
+        pll_step(p, counts, last, total, theta_rel, omega, alpha, err)
     }
 }
 
@@ -209,31 +399,44 @@ impl BatchEstimator for PllBank {
         let t = self.period_s;
         // Predict through lost periods at the held speed, then one update.
         let coast = t * f64::from(periods.max(1) - 1);
-        for (axis, &count) in counts.iter().enumerate().take(self.omega.len()) {
-            let delta = self.counts.update(axis, count);
-            let theta_rel = self.theta_rel[axis] + coast * self.omega[axis]
-                - f64::from(delta) * self.rad_per_count;
-            let e = -theta_rel;
-            let omega = self.omega[axis] + self.ki * t * e;
-            self.theta_rel[axis] = theta_rel + t * (omega + self.kp * e);
-            self.omega[axis] = omega;
-            self.alpha[axis] = self.ki * e;
-            self.err[axis] = e;
+        let p = PllStep {
+            rad_per_count: self.rad_per_count,
+            t,
+            coast,
+            kp: self.kp,
+            ki: self.ki,
+        };
+        let counts = &counts[..counts.len().min(self.omega.len())];
+        let (last, total) = self.counts.lanes_mut();
+        let (th, w) = (&mut self.theta_rel[..], &mut self.omega[..]);
+        let (a, e) = (&mut self.alpha[..], &mut self.err[..]);
+        match self.dispatch {
+            Dispatch::Widest => pll_step_widest(p, counts, last, total, th, w, a, e),
+            Dispatch::Baseline => pll_step(p, counts, last, total, th, w, a, e),
         }
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        for (axis, o) in out.iter_mut().enumerate().take(self.omega.len()) {
-            *o = estimate(
-                self.counts.total(axis) as f64 * self.rad_per_count - self.err[axis],
-                self.omega[axis],
-                self.alpha[axis],
-            );
-        }
+        let total = self.counts.totals();
+        let err = Some(&self.err[..]);
+        write_dispatched(
+            self.dispatch,
+            self.rad_per_count,
+            out,
+            total,
+            err,
+            &self.omega,
+            &self.alpha,
+        );
+    }
+
+    fn set_dispatch(&mut self, dispatch: Dispatch) {
+        self.dispatch = dispatch;
     }
 }
 
 /// An estimate with no status bits.
+#[inline(always)]
 pub(crate) fn estimate(position: f64, omega: f64, alpha: f64) -> AxisEstimate {
     AxisEstimate {
         position,

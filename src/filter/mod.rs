@@ -45,6 +45,13 @@ pub trait BatchEstimator: Send {
     /// position (rad, unwrapped), velocity (rad/s), acceleration (rad/s²) and
     /// the status bits the filter itself knows (`SATURATED`); other bits zero.
     fn write(&self, out: &mut [AxisEstimate]);
+
+    /// Run the kernel variant `dispatch` from now on (banks start with
+    /// [`Dispatch::from_env`]); the variants compute the same bits, so this
+    /// only changes speed. A filter with one variant ignores it.
+    fn set_dispatch(&mut self, dispatch: Dispatch) {
+        let _ = dispatch;
+    }
 }
 
 /// Unwraps raw i32 quadrature counts into a 64-bit running total, per axis.
@@ -86,6 +93,17 @@ impl CountUnwrapper {
     #[inline]
     pub fn total(&self, axis: usize) -> i64 {
         self.total[axis]
+    }
+
+    /// The unwrapped totals of every axis.
+    pub fn totals(&self) -> &[i64] {
+        &self.total
+    }
+
+    /// The last raw counts and the totals, for a batched kernel that does
+    /// [`update`](Self::update)'s arithmetic itself.
+    pub fn lanes_mut(&mut self) -> (&mut [i32], &mut [i64]) {
+        (&mut self.last, &mut self.total)
     }
 }
 

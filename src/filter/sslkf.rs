@@ -638,12 +638,6 @@ impl SslkfBank {
         }
     }
 
-    /// Run the kernel variant `dispatch` from now on (e.g. to compare the
-    /// baseline with the widest variant in one process).
-    pub fn set_dispatch(&mut self, dispatch: Dispatch) {
-        self.dispatch = dispatch;
-    }
-
     fn reset_all(&mut self, counts: &[i32], n: usize) {
         for (i, &c) in counts[..n].iter().enumerate() {
             self.reset_axis(i, c);
@@ -773,6 +767,10 @@ impl BatchEstimator for SslkfBank {
             Dispatch::Widest => write_estimates_widest(s, out, t, m, tc, w, e, a, st),
             Dispatch::Baseline => write_estimates(s, out, t, m, tc, w, e, a, st),
         }
+    }
+
+    fn set_dispatch(&mut self, dispatch: Dispatch) {
+        self.dispatch = dispatch;
     }
 }
 

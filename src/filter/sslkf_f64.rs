@@ -3,7 +3,13 @@
 //!
 //! State per axis, structure-of-arrays: θ̂ (rad, unwrapped), ω̂ (rad/s),
 //! ε̂ (rad/s²). The measurement is the unwrapped count · 2π/cpr.
+//!
+//! It is written as a user would write eq. 4 in f64, one axis at a time; the
+//! batch is one pass over the arrays, compiled per SIMD level and dispatched
+//! at run time ([`super::simd`]), like every bank, so the comparison with the
+//! fixed-point kernel is of arithmetic, not of loop structure.
 
+use super::simd::{Dispatch, i64_to_f64, multiversioned};
 use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper};
 use crate::design::{DesignError, SslkfDesign};
 use crate::filter::sslkf::MAX_GAP_PERIODS;
@@ -23,7 +29,117 @@ pub struct SslkfF64Bank {
     omega: Vec<f64>,
     eps: Vec<f64>,
     accel: Vec<f64>,
+    dispatch: Dispatch,
 }
+
+/// The constants of one step.
+#[derive(Debug, Clone, Copy)]
+struct Step {
+    t: f64,
+    half_t2: f64,
+    g: [f64; 3],
+    rad_per_count: f64,
+}
+
+/// Eq. 4 for `counts.len()` axes (`expected_accel` as long): `gap`
+/// predictions through missing periods, then prediction and correction.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn eq4(
+    s: Step,
+    gap: u32,
+    counts: &[i32],
+    expected_accel: &[f32],
+    last: &mut [i32],
+    total: &mut [i64],
+    theta: &mut [f64],
+    omega: &mut [f64],
+    eps: &mut [f64],
+    accel: &mut [f64],
+) {
+    let n = counts.len();
+    let expected_accel = &expected_accel[..n];
+    let (last, total, theta) = (&mut last[..n], &mut total[..n], &mut theta[..n]);
+    let (omega, eps, accel) = (&mut omega[..n], &mut eps[..n], &mut accel[..n]);
+    let (t, half_t2, [g1, g2, g3]) = (s.t, s.half_t2, s.g);
+    for i in 0..n {
+        let a_in = f64::from(expected_accel[i]);
+        let a_in = if a_in.is_finite() { a_in } else { 0.0 };
+        accel[i] = a_in;
+        let c = counts[i];
+        let delta = c.wrapping_sub(last[i]);
+        last[i] = c;
+        total[i] = total[i].wrapping_add(i64::from(delta));
+        let theta_meas = i64_to_f64(total[i]) * s.rad_per_count;
+        let (mut th, mut w, e) = (theta[i], omega[i], eps[i]);
+        let a = e + a_in;
+        for _ in 0..gap {
+            th += t * w + half_t2 * a;
+            w += t * a;
+        }
+        // Eq. 4: prediction, then correction.
+        let th_p = th + t * w + half_t2 * a;
+        let w_p = w + t * a;
+        let err = theta_meas - th_p;
+        theta[i] = th_p + g1 * err;
+        omega[i] = w_p + g2 * err;
+        eps[i] = e + g3 * err;
+    }
+}
+
+multiversioned! {
+    #[allow(clippy::too_many_arguments)]
+    fn eq4_widest(
+        s: Step,
+        counts: &[i32],
+        expected_accel: &[f32],
+        last: &mut [i32],
+        total: &mut [i64],
+        theta: &mut [f64],
+        omega: &mut [f64],
+        eps: &mut [f64],
+        accel: &mut [f64],
+    ) {
+        eq4(s, 0, counts, expected_accel, last, total, theta, omega, eps, accel)
+    }
+}
+
+/// Writes `out.len()` estimates.
+#[inline(always)]
+fn write_estimates(
+    out: &mut [AxisEstimate],
+    theta: &[f64],
+    omega: &[f64],
+    eps: &[f64],
+    accel: &[f64],
+) {
+    let n = out.len();
+    let (theta, omega, eps, accel) = (&theta[..n], &omega[..n], &eps[..n], &accel[..n]);
+    for i in 0..n {
+        out[i] = AxisEstimate {
+            position: theta[i],
+            velocity: omega[i] as f32,
+            acceleration: (eps[i] + accel[i]) as f32,
+            status: 0,
+            reserved: 0,
+        };
+    }
+}
+
+multiversioned! {
+    fn write_estimates_widest(
+        out: &mut [AxisEstimate],
+        theta: &[f64],
+        omega: &[f64],
+        eps: &[f64],
+        accel: &[f64],
+    ) {
+        write_estimates(out, theta, omega, eps, accel)
+    }
+}
+
+/// Zero ă for the axes beyond a short `expected_accel` slice.
+const ZERO_ACCEL: [f32; 64] = [0.0; 64];
 
 impl SslkfF64Bank {
     /// Design the gains for `(p, axis)` and build `axes` filters, all at count 0.
@@ -49,6 +165,29 @@ impl SslkfF64Bank {
             omega: vec![0.0; axes],
             eps: vec![0.0; axes],
             accel: vec![0.0; axes],
+            dispatch: Dispatch::from_env(),
+        }
+    }
+
+    /// One kernel call over axes `start..start + counts.len()`.
+    fn run(&mut self, start: usize, counts: &[i32], expected_accel: &[f32], gap: u32) {
+        let s = Step {
+            t: self.period_s,
+            half_t2: self.period_s * self.period_s / 2.0,
+            g: self.g,
+            rad_per_count: self.rad_per_count,
+        };
+        let r = start..start + counts.len();
+        let (last, total) = self.counts.lanes_mut();
+        let (last, total) = (&mut last[r.clone()], &mut total[r.clone()]);
+        let (th, w) = (&mut self.theta[r.clone()], &mut self.omega[r.clone()]);
+        let (e, a) = (&mut self.eps[r.clone()], &mut self.accel[r]);
+        let (c, x) = (counts, expected_accel);
+        match (self.dispatch, gap) {
+            (Dispatch::Widest, 0) => eq4_widest(s, c, x, last, total, th, w, e, a),
+            (Dispatch::Baseline, 0) => eq4(s, 0, c, x, last, total, th, w, e, a),
+            // Frames after lost ones: rare, not worth a vectorised variant.
+            _ => eq4(s, gap, c, x, last, total, th, w, e, a),
         }
     }
 
@@ -91,41 +230,28 @@ impl BatchEstimator for SslkfF64Bank {
             }
             return;
         }
-        let t = self.period_s;
-        let half_t2 = t * t / 2.0;
-        let [g1, g2, g3] = self.g;
-        for (i, &count) in counts[..n].iter().enumerate() {
-            let a_in = expected_accel.get(i).map_or(0.0, |&a| f64::from(a));
-            let a_in = if a_in.is_finite() { a_in } else { 0.0 };
-            self.accel[i] = a_in;
-            self.counts.update(i, count);
-            let theta_meas = self.counts.total(i) as f64 * self.rad_per_count;
-            let (mut th, mut w, e) = (self.theta[i], self.omega[i], self.eps[i]);
-            let a = e + a_in;
-            for _ in 0..gap {
-                th += t * w + half_t2 * a;
-                w += t * a;
-            }
-            // Eq. 4: prediction, then correction.
-            let th_p = th + t * w + half_t2 * a;
-            let w_p = w + t * a;
-            let err = theta_meas - th_p;
-            self.theta[i] = th_p + g1 * err;
-            self.omega[i] = w_p + g2 * err;
-            self.eps[i] = e + g3 * err;
+        let m = n.min(expected_accel.len());
+        self.run(0, &counts[..m], &expected_accel[..m], gap);
+        let mut start = m;
+        while start < n {
+            let end = n.min(start + ZERO_ACCEL.len());
+            self.run(start, &counts[start..end], &ZERO_ACCEL[..end - start], gap);
+            start = end;
         }
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        for (i, o) in out.iter_mut().enumerate().take(self.axes()) {
-            *o = AxisEstimate {
-                position: self.theta[i],
-                velocity: self.omega[i] as f32,
-                acceleration: (self.eps[i] + self.accel[i]) as f32,
-                status: 0,
-                reserved: 0,
-            };
+        let n = out.len().min(self.axes());
+        let out = &mut out[..n];
+        let (th, w, e, a) = (&self.theta, &self.omega, &self.eps, &self.accel);
+        match self.dispatch {
+            Dispatch::Widest => write_estimates_widest(out, th, w, e, a),
+            Dispatch::Baseline => write_estimates(out, th, w, e, a),
         }
+    }
+
+    fn set_dispatch(&mut self, dispatch: Dispatch) {
+        self.dispatch = dispatch;
     }
 }
 
