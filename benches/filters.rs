@@ -1,13 +1,18 @@
-//! Throughput of one batched `step` per filter kind, per axis count.
+//! Throughput of one batched `step` per filter kind, per axis count
+//! (`spec/<spec>/<axes>`, `direct/sslkf/{fixed,f64}/<axes>`), and of one
+//! `write` of every estimate (`write/<spec>/<axes>`).
 //!
-//! `cargo bench --bench filters -- sslkf` measures the SSLKF groups alone
-//! (the other kinds panic until their banks are built).
+//! The banks run the kernel variant [`kernel_name`] reports (printed first);
+//! `ENCODER_ESTIMATOR_KERNEL=baseline` forces the baseline variant.
+//! `cargo bench --bench filters -- '/1024$'` measures 1024 axes alone.
 
 use criterion::{BenchmarkId, Criterion, Throughput, black_box, criterion_group, criterion_main};
 use encoder_estimator::filter::spec::SslkfParams;
 use encoder_estimator::filter::sslkf::SslkfBank;
 use encoder_estimator::filter::sslkf_f64::SslkfF64Bank;
-use encoder_estimator::filter::{AxisConfig, BatchEstimator, FilterSpec};
+use encoder_estimator::filter::{
+    AxisConfig, AxisEstimate, BatchEstimator, FilterSpec, kernel_name,
+};
 
 const AXES: [usize; 4] = [1, 64, 1024, 4096];
 
@@ -64,19 +69,51 @@ fn by_spec(c: &mut Criterion, name: &str) {
     group.finish();
 }
 
+/// `write` of every axis's estimate after one step (the output a frame publishes).
+fn write_by_spec(c: &mut Criterion) {
+    let axis = AxisConfig::PAPER_DRIVE;
+    for name in SPECS {
+        let mut group = c.benchmark_group(format!("write/{name}"));
+        for axes in AXES {
+            group.throughput(Throughput::Elements(axes as u64));
+            let spec = FilterSpec::parse(name).expect("valid spec");
+            group.bench_with_input(BenchmarkId::from_parameter(axes), &axes, |b, &axes| {
+                let mut bank = spec.build(&axis, axes).expect("design");
+                let mut input = Input::new(axes);
+                input.advance();
+                bank.step(&input.counts, &input.accel, 1);
+                let mut out = vec![AxisEstimate::default(); axes];
+                b.iter(|| bank.write(black_box(&mut out)));
+            });
+        }
+        group.finish();
+    }
+}
+
+/// Every filter spec the benches run.
+const SPECS: [&str; 6] = [
+    "sslkf",
+    "sslkf-f64",
+    "sdkf",
+    "m-method",
+    "iir:tau=2",
+    "pll:bw=1000",
+];
+
 fn sslkf_spec(c: &mut Criterion) {
     by_spec(c, "sslkf");
     by_spec(c, "sslkf-f64");
 }
 
 fn other_specs(c: &mut Criterion) {
-    for name in ["sdkf", "m-method", "iir:tau=2", "pll:bw=1000"] {
+    for name in &SPECS[2..] {
         by_spec(c, name);
     }
 }
 
 /// The two SSLKF banks called directly (no dyn).
 fn sslkf_direct(c: &mut Criterion) {
+    eprintln!("kernel {}", kernel_name());
     let axis = AxisConfig::PAPER_DRIVE;
     let p = SslkfParams::default();
     let mut group = c.benchmark_group("direct/sslkf");
@@ -94,5 +131,11 @@ fn sslkf_direct(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, sslkf_direct, sslkf_spec, other_specs);
+criterion_group!(
+    benches,
+    sslkf_direct,
+    sslkf_spec,
+    other_specs,
+    write_by_spec
+);
 criterion_main!(benches);

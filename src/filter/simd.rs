@@ -98,19 +98,17 @@ multiversioned! {
 pub fn f32_to_i32_sat(x: f32) -> i32 {
     let bits = x.to_bits();
     let neg = (bits as i32) >> 31; // −1 for negative, else 0
-    let exp = ((bits >> 23) & 0xff) as i32;
-    let mant = (bits & 0x007f_ffff) | 0x0080_0000;
-    // |x| = mant·2^(exp − 150). |x| < 1 → 0; |x| ≥ 2^31 → saturate.
-    let up = (exp - 150).clamp(0, 7) as u32; // exp ∈ [150, 157]: shift left
-    let down = (150 - exp).clamp(0, 31) as u32; // exp ∈ [127, 149]: shift right
-    let magnitude = ((mant << up) >> down) as i32;
-    let magnitude = if exp < 127 { 0 } else { magnitude };
+    let exp = (bits >> 23) & 0xff;
+    // The significand with its leading 1 at bit 31: |x| = top·2^(exp − 158),
+    // so ⌊|x|⌋ = top >> (158 − exp) for exp ∈ [127, 157], and 0 below
+    // (shift ≥ 32; a shift by 32 or more is 0 on every SIMD level too).
+    let top = (bits << 8) | 0x8000_0000;
+    let magnitude = top.checked_shr(158u32.wrapping_sub(exp)).unwrap_or(0) as i32;
     // Two's-complement negation by the sign mask: (m ^ s) − s.
     let value = (magnitude ^ neg).wrapping_sub(neg);
-    let is_nan = exp == 0xff && (bits & 0x007f_ffff) != 0;
-    let saturated = neg ^ i32::MAX; // MAX for positive, MIN for negative
     if exp >= 158 {
-        if is_nan { 0 } else { saturated }
+        // |x| ≥ 2^31, ±Inf or NaN.
+        if x.is_nan() { 0 } else { neg ^ i32::MAX }
     } else {
         value
     }
@@ -134,6 +132,69 @@ pub fn i64_to_f64(i: i64) -> f64 {
     let lo = i as u32;
     f64::from(hi) * TWO_POW_32 + f64::from(lo)
 }
+
+/// Axes per block of [`write_blocked!`] (its arrays are 1 KiB on the stack).
+pub(crate) const WRITE_BLOCK: usize = 64;
+
+/// Writes `out.len()` estimates in blocks of [`WRITE_BLOCK`] axes: `body`
+/// computes the block `r`'s position, velocity and acceleration into the
+/// small arrays `pos`, `vel`, `acc` (a loop over plain arrays, which
+/// vectorises), then the 24-byte records are stored with `status` (a slice,
+/// or `None` for zero). LLVM does not vectorise a loop that computes and
+/// stores a struct of mixed f64/f32/u32 fields; split, the arithmetic
+/// vectorises and the store loop is only moves. A macro, not a closure: a
+/// closure is compiled without the caller's target features.
+macro_rules! write_blocked {
+    ($out:expr, $status:expr, |$r:ident, $pos:ident, $vel:ident, $acc:ident| $body:block) => {{
+        let out: &mut [$crate::filter::AxisEstimate] = $out;
+        let status: Option<&[u32]> = $status;
+        let mut position = [0f64; $crate::filter::simd::WRITE_BLOCK];
+        let mut velocity = [0f32; $crate::filter::simd::WRITE_BLOCK];
+        let mut acceleration = [0f32; $crate::filter::simd::WRITE_BLOCK];
+        let mut start = 0;
+        while start < out.len() {
+            let n = (out.len() - start).min($crate::filter::simd::WRITE_BLOCK);
+            let $r = start..start + n;
+            {
+                let ($pos, $vel, $acc) = (
+                    &mut position[..n],
+                    &mut velocity[..n],
+                    &mut acceleration[..n],
+                );
+                $body
+            }
+            let out = &mut out[start..start + n];
+            let (pos, vel, acc) = (&position[..n], &velocity[..n], &acceleration[..n]);
+            match status {
+                Some(status) => {
+                    let status = &status[start..start + n];
+                    for i in 0..n {
+                        out[i] = $crate::filter::AxisEstimate {
+                            position: pos[i],
+                            velocity: vel[i],
+                            acceleration: acc[i],
+                            status: status[i],
+                            reserved: 0,
+                        };
+                    }
+                }
+                None => {
+                    for i in 0..n {
+                        out[i] = $crate::filter::AxisEstimate {
+                            position: pos[i],
+                            velocity: vel[i],
+                            acceleration: acc[i],
+                            status: 0,
+                            reserved: 0,
+                        };
+                    }
+                }
+            }
+            start += n;
+        }
+    }};
+}
+pub(crate) use write_blocked;
 
 #[cfg(test)]
 mod tests {

@@ -45,7 +45,9 @@
 //! error r·(M − 2^(32+k)/cpr)/2^k < cpr/2^k ≤ 1/cpr is below the distance of
 //! r·2^32/cpr to the next integer). Nothing is accumulated in floating point.
 
-use super::simd::{Dispatch, f32_to_i32_sat, f64_round_to_i32, i64_to_f64, multiversioned};
+use super::simd::{
+    Dispatch, f32_to_i32_sat, f64_round_to_i32, i64_to_f64, multiversioned, write_blocked,
+};
 use super::{AxisConfig, AxisEstimate, BatchEstimator};
 use crate::design::{DesignError, SslkfDesign};
 use crate::ipc::abi::axis_status;
@@ -317,6 +319,18 @@ fn scale_sat(p: i32, left: u32, right: u32, round: i32) -> (i32, i32) {
     ((t + round) >> right, o)
 }
 
+/// The 16-bit prediction error of a wrapping 32-bit difference `d`:
+/// ⌊d/2^16⌋ + bit 15 of d (round half up), at most 2^15 − 1.
+///
+/// Computed as (min(d, 2^31 − 2^15 − 1) + 2^15) >> 16: with d = q·2^16 + r,
+/// ⌊(d + 2^15)/2^16⌋ = q + [r ≥ 2^15]; the min keeps the sum in i32 and maps
+/// every d whose rounded value would be 2^15 to 2^15 − 1 (three operations
+/// instead of five; equal for every d, see the unit test).
+#[inline(always)]
+fn error16(d: i32) -> i16 {
+    ((d.min(0x7fff_7fff) + (1 << (FRACTION_BITS - 1))) >> FRACTION_BITS) as i16
+}
+
 /// The exact 32-bit product of two 16-bit values.
 #[inline(always)]
 fn mul16(a: i16, b: i16) -> i32 {
@@ -415,7 +429,7 @@ fn fused<M: MeasureStep>(
         let (theta_pred, omega_pred, s01) = predict(k, th, w, e0, accel_q16);
         // e* = θ_meas* − θ̃*, the wrapping difference rounded to 16 bits.
         let d = theta_meas.wrapping_sub(theta_pred);
-        let e = ((d >> FRACTION_BITS) + ((d >> (FRACTION_BITS - 1)) & 1)).min(0x7fff) as i16;
+        let e = error16(d);
         // Eq. 19: 16 × 16 → 32-bit products (|m·e| < 2^30).
         let d_theta = mul16(m1, e)
             .wrapping_shl(k.left[0])
@@ -668,20 +682,17 @@ fn write_estimates(
     accel: &[i32],
     status: &[u32],
 ) {
-    let n = out.len();
-    let (theta, meas, total, omega) = (&theta[..n], &meas[..n], &total[..n], &omega[..n]);
-    let (eps, accel, status) = (&eps[..n], &accel[..n], &status[..n]);
-    for i in 0..n {
-        let offset = theta[i].wrapping_sub(meas[i]);
-        out[i] = AxisEstimate {
+    write_blocked!(out, Some(status), |r, pos, vel, acc| {
+        let (theta, meas, total) = (&theta[r.clone()], &meas[r.clone()], &total[r.clone()]);
+        let (omega, eps, accel) = (&omega[r.clone()], &eps[r.clone()], &accel[r]);
+        for i in 0..pos.len() {
+            let offset = theta[i].wrapping_sub(meas[i]);
             // `i64_to_f64` is `as f64`; eps + accel is exact in f64 (|·| < 2^32).
-            position: i64_to_f64(total[i]) * s.rad_per_count + f64::from(offset) * s.rad_per_q32,
-            velocity: (f64::from(omega[i]) * s.s_omega) as f32,
-            acceleration: ((f64::from(eps[i]) + f64::from(accel[i])) * s.s_a) as f32,
-            status: status[i],
-            reserved: 0,
-        };
-    }
+            pos[i] = i64_to_f64(total[i]) * s.rad_per_count + f64::from(offset) * s.rad_per_q32;
+            vel[i] = (f64::from(omega[i]) * s.s_omega) as f32;
+            acc[i] = ((f64::from(eps[i]) + f64::from(accel[i])) * s.s_a) as f32;
+        }
+    });
 }
 
 multiversioned! {
@@ -939,6 +950,43 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn error16_matches_round_and_clamp_works() {
+        let reference = |d: i32| ((d >> 16) + ((d >> 15) & 1)).min(0x7fff) as i16;
+        let mut d = i32::MIN;
+        loop {
+            for x in [
+                d,
+                d.wrapping_add(1),
+                d.wrapping_add(0x7fff),
+                d.wrapping_add(0x8000),
+            ] {
+                assert_eq!(error16(x), reference(x), "{x:#x}");
+            }
+            let Some(next) = d.checked_add(0x3fff) else {
+                break;
+            };
+            d = next;
+        }
+        for x in [
+            i32::MAX,
+            i32::MAX - 1,
+            0x7fff_8000,
+            0x7fff_7fff,
+            0x7fff_7fff - 1,
+            -1,
+            0,
+            0x8000,
+            0x7fff,
+        ] {
+            assert_eq!(error16(x), reference(x), "{x:#x}");
+        }
+        assert_eq!(error16(i32::MAX), 0x7fff);
+        assert_eq!(error16(0x8000), 1);
+        assert_eq!(error16(-0x8000), 0);
+        assert_eq!(error16(-0x8001), -1);
     }
 
     #[test]
