@@ -8,7 +8,7 @@
 //! followed exactly). Each `step` and `write` is one pass over the arrays,
 //! compiled per SIMD level and dispatched at run time ([`super::simd`]).
 
-use super::simd::{Dispatch, i64_to_f64, multiversioned, write_blocked};
+use super::simd::{Dispatch, multiversioned};
 use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper};
 
 /// The M-method (Wang & Wan eq. 1, Bellini eq. 1): speed = Δcount·2π/(cpr·T·periods);
@@ -168,27 +168,23 @@ fn write_f64(
     omega: &[f64],
     alpha: &[f64],
 ) {
-    write_blocked!(out, None, |r, pos, vel, acc| {
-        let (total, omega, alpha) = (&total[r.clone()], &omega[r.clone()], &alpha[r.clone()]);
-        let n = pos.len();
-        match offset {
-            None => {
-                for i in 0..n {
-                    pos[i] = i64_to_f64(total[i]) * rad_per_count;
-                }
-            }
-            Some(err) => {
-                let err = &err[r];
-                for i in 0..n {
-                    pos[i] = i64_to_f64(total[i]) * rad_per_count - err[i];
-                }
+    // One plain loop: measured faster here than computing in blocks and
+    // storing after (the f64 arithmetic is light; the 24-byte stores dominate).
+    let n = out.len();
+    let (total, omega, alpha) = (&total[..n], &omega[..n], &alpha[..n]);
+    match offset {
+        None => {
+            for i in 0..n {
+                out[i] = estimate(total[i] as f64 * rad_per_count, omega[i], alpha[i]);
             }
         }
-        for i in 0..n {
-            vel[i] = omega[i] as f32;
-            acc[i] = alpha[i] as f32;
+        Some(err) => {
+            let err = &err[..n];
+            for i in 0..n {
+                out[i] = estimate(total[i] as f64 * rad_per_count - err[i], omega[i], alpha[i]);
+            }
         }
-    });
+    }
 }
 
 multiversioned! {

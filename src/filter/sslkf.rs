@@ -415,7 +415,6 @@ fn fused<M: MeasureStep>(
         let c = counts[i];
         let delta = c.wrapping_sub(last[i]);
         last[i] = c;
-        total[i] = total[i].wrapping_add(i64::from(delta));
         let theta_meas = measure.step(c, delta, &mut residue[i]);
         meas[i] = theta_meas;
         // Predict through missing periods (eq. 13 alone).
@@ -443,6 +442,12 @@ fn fused<M: MeasureStep>(
         omega[i] = w;
         eps[i] = x;
         status[i] = (sat | s01 | s2 | s3 | s4 | s5) as u32 & axis_status::SATURATED;
+    }
+    // The 64-bit totals in a loop of their own: 64-bit lanes in the loop
+    // above would halve its width. A total's low 32 bits are always its last
+    // count, so `last − total as i32` is the difference that loop took.
+    for i in 0..n {
+        total[i] = total[i].wrapping_add(i64::from(last[i].wrapping_sub(total[i] as i32)));
     }
 }
 
