@@ -10,7 +10,7 @@
 //!   16 bits are the paper's θ*, which wraps the turn by itself (eq. 14);
 //! - `omega_q16: i32` = ω*·2^16 (LSB = Sω/2^16 rad/s), saturating;
 //! - `eps_q16: i32` = ε*·2^16 (LSB = Sa/2^16 rad/s²), saturating;
-//! - ă is converted once per step (a separate float pre-pass) into the same
+//! - ă is converted once per step (inside the fused pass, exactly as `as`) into the same
 //!   format as ε, saturating, NaN → 0;
 //! - the prediction error e* = θ_meas* − θ̃* is 16-bit (the wrapping 32-bit
 //!   difference rounded to its upper 16 bits, saturated to i16);
@@ -34,6 +34,16 @@
 //!
 //! The debug build checks every non-wrapping operation, so the tests
 //! (including the proptest at ±ωmax, ±amax) exercise this argument.
+//!
+//! # One pass
+//!
+//! A step is one loop over the axes' arrays — unwrap, residue, θ_meas, ă,
+//! eq. 13, 16-bit error, eq. 19, status — then a short loop for the 64-bit
+//! count totals (a 64-bit value in the main loop would halve its lane
+//! count). It is compiled for AVX-512, AVX2 and the baseline and chosen at
+//! run time ([`super::simd`]); the baseline variant runs the same arithmetic
+//! in three passes, which SSE2 runs faster. Every variant gives the same bits
+//! (`tests/golden.rs`).
 //!
 //! # Measurement
 //!
