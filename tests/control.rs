@@ -13,6 +13,8 @@ use std::time::{Duration, Instant};
 use encoder_estimator::config::ServerConfig;
 use encoder_estimator::ipc::abi::*;
 use encoder_estimator::ipc::client::{EstimateStream, SampleSource};
+use encoder_estimator::ipc::qos;
+use encoder_estimator::ipc::services::ServiceNames;
 use encoder_estimator::rt::frame::FrameProcessor;
 
 use crate::util::{
@@ -95,10 +97,16 @@ fn tune_retunes_one_axis_bumplessly_works() {
     stream.wait_for_server(PATIENCE).unwrap();
     wait_control(&instance);
 
+    // A raw subscriber: every queued frame, oldest first (an EstimateStream
+    // keeps only the newest).
+    let node = qos::create_node("test-tune").unwrap();
+    let names = ServiceNames::new(&instance).unwrap();
+    let service = qos::estimates_service(&node, &names).unwrap();
+    let sub = qos::estimates_subscriber(&service).unwrap();
     let mut frames: Vec<(EstimateHeader, Vec<AxisEstimate>)> = Vec::new();
-    let drain = |stream: &mut EstimateStream, frames: &mut Vec<_>| {
-        while let Some(f) = stream.next_timeout(Duration::from_millis(0)).unwrap() {
-            frames.push((*f.header(), f.estimates().to_vec()));
+    let drain = |_: &mut EstimateStream, frames: &mut Vec<_>| {
+        while let Some(s) = sub.receive().unwrap() {
+            frames.push((*s.user_header(), s.payload().to_vec()));
         }
     };
     let total = 1500u64;

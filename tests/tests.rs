@@ -8,6 +8,7 @@ mod docs;
 mod evaluate;
 mod faults;
 mod fuzz_frame;
+mod golden;
 mod reliability;
 mod serve;
 mod util;

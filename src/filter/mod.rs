@@ -9,19 +9,15 @@
 
 pub mod baseline;
 pub mod sdkf;
+pub mod simd;
 pub mod spec;
 pub mod sslkf;
 pub mod sslkf_f64;
 
 pub use crate::ipc::abi::AxisEstimate;
 pub use crate::params::AxisConfig;
+pub use simd::{Dispatch, kernel_name};
 pub use spec::{FilterKind, FilterSpec, SpecError};
-
-/// The batched kernel this process runs (`avx512`, `avx2` or `baseline`),
-/// chosen at run time from the CPU's features.
-pub fn kernel_name() -> &'static str {
-    "baseline"
-}
 
 /// A bank of identical filters, one per axis, stepped together.
 ///
@@ -58,6 +54,13 @@ pub trait BatchEstimator: Send {
     /// position (rad, unwrapped), velocity (rad/s), acceleration (rad/s²) and
     /// the status bits the filter itself knows (`SATURATED`); other bits zero.
     fn write(&self, out: &mut [AxisEstimate]);
+
+    /// Run the kernel variant `dispatch` from now on (banks start with
+    /// [`Dispatch::from_env`]); the variants compute the same bits, so this
+    /// only changes speed. A filter with one variant ignores it.
+    fn set_dispatch(&mut self, dispatch: Dispatch) {
+        let _ = dispatch;
+    }
 }
 
 /// Unwraps raw i32 quadrature counts into a 64-bit running total, per axis.
@@ -99,6 +102,17 @@ impl CountUnwrapper {
     #[inline]
     pub fn total(&self, axis: usize) -> i64 {
         self.total[axis]
+    }
+
+    /// The unwrapped totals of every axis.
+    pub fn totals(&self) -> &[i64] {
+        &self.total
+    }
+
+    /// The last raw counts and the totals, for a batched kernel that does
+    /// [`update`](Self::update)'s arithmetic itself.
+    pub fn lanes_mut(&mut self) -> (&mut [i32], &mut [i64]) {
+        (&mut self.last, &mut self.total)
     }
 }
 

@@ -485,6 +485,25 @@ impl BatchEstimator for SdkfBank {
         self.pll_err[axis] = 0.0;
     }
 
+    /// Bumpless start: the Kalman and PLL speeds and the acceleration from
+    /// `from` (in this bank's units), P at its reset value.
+    fn seed_axis(&mut self, axis: usize, count: i32, from: &AxisEstimate) {
+        self.reset_axis(axis, count);
+        if axis >= self.omega.len() {
+            return;
+        }
+        let unit = |x: f32, si: f64| {
+            let v = f64::from(x) / si;
+            if v.is_finite() { v as f32 } else { 0.0 }
+        };
+        let omega = unit(from.velocity, self.si_speed);
+        let alpha = unit(from.acceleration, self.si_accel);
+        self.omega[axis] = omega;
+        self.pll_omega[axis] = omega;
+        self.alpha[axis] = alpha;
+        self.pll_alpha_f[axis] = alpha;
+    }
+
     fn step(&mut self, counts: &[i32], _expected_accel: &[f32], periods: u32) {
         let n = periods.max(1);
         match (self.q, self.accel) {
