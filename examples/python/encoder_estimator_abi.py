@@ -3,7 +3,10 @@
 ctypes structures with the Rust types' layout; `type_name()` returns the
 Rust `#[type_name]`, which is what iceoryx2 matches (with size and
 alignment) when a service is opened. Also: service names and the QoS
-contract of src/ipc/qos.rs, and `open_services()` applying it.
+contract of src/ipc/qos.rs, `open_pubsub()`/`open_event()` applying it, and
+`open_pubsub_for_subscriber()`/`open_event_for_listener()`, which open an
+existing service with only a subscriber's requirements (so they also work on
+a host where the iceoryx2 zenoh tunnel created the services).
 
 Caveat (iceoryx2 issue #1533, 0.10.0): `len()` of a received or loaned slice
 is its size in BYTES, not elements. Bound every loop by the header's
@@ -11,6 +14,7 @@ is its size in BYTES, not elements. Bound every loop by the header's
 """
 
 import ctypes
+import time
 
 import iceoryx2 as iox2
 
@@ -36,6 +40,11 @@ MAX_LOANED_SAMPLES = 2  # not settable from Python 0.10; the default is 2 as wel
 SUBSCRIBER_BUFFER_SIZE = 4
 MAX_NOTIFIERS = 8
 MAX_LISTENERS = 16
+
+# What a subscriber requires of an existing service (src/ipc/qos.rs,
+# docs/wire-format.md): safe overflow and 2 borrowable samples; any other limit
+# the creator chose (e.g. the zenoh tunnel, with iceoryx2's defaults) is fine.
+SUBSCRIBER_MIN_BORROWED_SAMPLES = 2
 
 
 class SampleHeader(ctypes.Structure):
@@ -136,6 +145,83 @@ def open_event(node, instance: str, service: str):
         .max_nodes(MAX_NODES)
         .open_or_create()
     )
+
+
+# How long the *_for_subscriber helpers retry while another process creates or
+# removes the service (as src/ipc/qos.rs).
+RACE_TIMEOUT_S = 2.0
+
+
+def _open_else_create(open_, create):
+    """open_(); if the service does not exist, create(); if someone else created
+    (or is creating, or removing) it meanwhile, open again."""
+    deadline = time.monotonic() + RACE_TIMEOUT_S
+    while True:
+        try:
+            return open_()
+        except (iox2.PublishSubscribeOpenError, iox2.EventOpenError) as e:
+            reason = e.args[0] if e.args else ""
+            if reason == "DoesNotExist":
+                try:
+                    return create()
+                except (iox2.PublishSubscribeCreateError, iox2.EventCreateError) as c:
+                    reason = c.args[0] if c.args else ""
+                    if reason not in ("AlreadyExists", "IsBeingCreatedByAnotherInstance"):
+                        raise
+            elif reason not in ("HangsInCreation", "IsMarkedForDestruction"):
+                raise
+            if time.monotonic() >= deadline:
+                raise
+        time.sleep(0.001)
+
+
+def open_pubsub_for_subscriber(node, instance: str, service: str, payload, header):
+    """Opens a slice publish-subscribe service as a subscriber: an existing one
+    with only safe overflow and SUBSCRIBER_MIN_BORROWED_SAMPLES required, a
+    missing one created with the contract QoS (as `open_pubsub`)."""
+
+    def builder():
+        return (
+            node.service_builder(service_name(instance, service))
+            .publish_subscribe(iox2.Slice[payload])
+            .user_header(header)
+        )
+
+    return _open_else_create(
+        lambda: builder()
+        .enable_safe_overflow(ENABLE_SAFE_OVERFLOW)
+        .subscriber_max_borrowed_samples(SUBSCRIBER_MIN_BORROWED_SAMPLES)
+        .open(),
+        lambda: builder()
+        .max_publishers(MAX_PUBLISHERS)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .subscriber_max_buffer_size(SUBSCRIBER_MAX_BUFFER_SIZE)
+        .history_size(HISTORY_SIZE)
+        .enable_safe_overflow(ENABLE_SAFE_OVERFLOW)
+        .max_nodes(MAX_NODES)
+        .create(),
+    )
+
+
+def open_event_for_listener(node, instance: str, service: str):
+    """Opens an event service as a listener: an existing one with any limits,
+    a missing one created with the contract QoS (as `open_event`)."""
+    name = service_name(instance, service)
+    return _open_else_create(
+        lambda: node.service_builder(name).event().open(),
+        lambda: node.service_builder(name)
+        .event()
+        .max_notifiers(MAX_NOTIFIERS)
+        .max_listeners(MAX_LISTENERS)
+        .max_nodes(MAX_NODES)
+        .create(),
+    )
+
+
+def subscriber_buffer_size(service) -> int:
+    """SUBSCRIBER_BUFFER_SIZE, or less when the service allows less (the newest
+    sample is all a subscriber here takes; safe overflow keeps it)."""
+    return max(1, min(SUBSCRIBER_BUFFER_SIZE, service.static_config.subscriber_max_buffer_size))
 
 
 def create_node():

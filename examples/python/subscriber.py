@@ -18,10 +18,10 @@ from encoder_estimator_abi import (  # noqa: E402
     ABI_VERSION,
     AxisEstimate,
     EstimateHeader,
-    SUBSCRIBER_BUFFER_SIZE,
     create_node,
-    open_event,
-    open_pubsub,
+    open_event_for_listener,
+    open_pubsub_for_subscriber,
+    subscriber_buffer_size,
 )
 
 parser = argparse.ArgumentParser(description=__doc__)
@@ -32,9 +32,11 @@ parser.add_argument("--json", action="store_true")
 args = parser.parse_args()
 
 node = create_node()
-estimates = open_pubsub(node, args.instance, "estimates", AxisEstimate, EstimateHeader)
-subscriber = estimates.subscriber_builder().buffer_size(SUBSCRIBER_BUFFER_SIZE).create()
-listener = open_event(node, args.instance, "estimates-ready").listener_builder().create()
+# Open with a subscriber's requirements only: works on a host where the zenoh
+# tunnel created the services with iceoryx2's defaults (docs/remote.md).
+estimates = open_pubsub_for_subscriber(node, args.instance, "estimates", AxisEstimate, EstimateHeader)
+subscriber = estimates.subscriber_builder().buffer_size(subscriber_buffer_size(estimates)).create()
+listener = open_event_for_listener(node, args.instance, "estimates-ready").listener_builder().create()
 
 frames, last_sequence, axis_count, velocity0, flags = 0, None, 0, None, 0
 deadline = time.monotonic() + args.timeout

@@ -2,8 +2,13 @@
 //! [`SampleSource`] publishes count frames, an [`EstimateStream`] receives the
 //! server's estimates, a [`StatsStream`] its once-a-second [`LoopStats`].
 //!
-//! Every type opens its services with `open_or_create` and the QoS of
-//! [`qos`](super::qos), so clients and server can start in any order, and a
+//! A [`SampleSource`] opens its services with `open_or_create` and the QoS of
+//! [`qos`](super::qos); the subscribers ([`EstimateStream`], [`StatsStream`])
+//! open an existing service asking only for what a subscriber needs, and create
+//! it with the full QoS when they come first
+//! ([`qos::estimates_service_for_subscriber`]), so they also work on a host
+//! where the iceoryx2 zenoh tunnel created the services (docs/remote.md).
+//! Clients and server can start in any order, and a
 //! client outlives a server restart on the same instance without being
 //! recreated: its ports keep the services alive, and the new server opens them
 //! again (tested in `tests/clients.rs`).
@@ -282,12 +287,14 @@ pub struct EstimateStream {
 
 impl EstimateStream {
     /// Opens (or creates) the `estimates` and `estimates-ready` services of
-    /// `instance` and subscribes.
+    /// `instance` and subscribes. An existing service is opened with a
+    /// subscriber's requirements only
+    /// ([`qos::estimates_service_for_subscriber`]).
     pub fn new(instance: &str) -> Result<Self, ClientError> {
         let names = ServiceNames::new(instance)?;
         let node = qos::create_node("consumer")?;
-        let service = qos::estimates_service(&node, &names)?;
-        let ready = qos::estimates_ready_service(&node, &names)?;
+        let service = qos::estimates_service_for_subscriber(&node, &names)?;
+        let ready = qos::estimates_ready_service_for_listener(&node, &names)?;
         let subscriber = qos::estimates_subscriber(&service)?;
         let listener = qos::listener(&ready)?;
         Ok(Self {
@@ -435,11 +442,13 @@ impl StatsStream {
     /// How often [`next_timeout`](Self::next_timeout) polls (stats have no event service).
     pub const POLL_INTERVAL: Duration = Duration::from_millis(10);
 
-    /// Opens (or creates) the `stats` service of `instance` and subscribes.
+    /// Opens (or creates) the `stats` service of `instance` and subscribes. An
+    /// existing service is opened with a subscriber's requirements only
+    /// ([`qos::stats_service_for_subscriber`]).
     pub fn new(instance: &str) -> Result<Self, ClientError> {
         let names = ServiceNames::new(instance)?;
         let node = qos::create_node("monitor")?;
-        let service = qos::stats_service(&node, &names)?;
+        let service = qos::stats_service_for_subscriber(&node, &names)?;
         let subscriber = qos::stats_subscriber(&service)?;
         Ok(Self {
             subscriber,

@@ -12,7 +12,17 @@
 //!
 //! Who creates what: the server open_or_creates all five services (so it can
 //! start before the source); sources open_or_create `samples` and
-//! `samples-ready`, consumers `estimates`, `estimates-ready` and `stats`.
+//! `samples-ready`.
+//!
+//! Subscribers (consumers of `estimates` and `estimates-ready`, monitors of
+//! `stats`) are gentler: they *open* an existing service asking only for what
+//! a subscriber needs ([`SUBSCRIBER_REQUIRES_SAFE_OVERFLOW`],
+//! [`SUBSCRIBER_MIN_BORROWED_SAMPLES`]; nothing of an event service), and
+//! *create* it with the full contract only when it does not exist yet
+//! ([`estimates_service_for_subscriber`] and its siblings). So they also work
+//! on a service that someone else created with other limits, e.g. the
+//! iceoryx2 zenoh tunnel, which mirrors a remote host's services with
+//! iceoryx2's default QoS (docs/remote.md).
 
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -21,10 +31,17 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 use std::path::Path;
+use std::time::{Duration, Instant};
 
 use super::abi::{AxisEstimate, AxisSample, EstimateHeader, LoopStats, SampleHeader};
-use super::error::{ClientError, iceoryx as port_error, map_open_error, quiet_iceoryx2_logs};
+use super::error::{
+    ClientError, OpenOrCreateError, iceoryx as port_error, map_open_error, quiet_iceoryx2_logs,
+};
 use super::services::ServiceNames;
+use iceoryx2::service::builder::event::{EventCreateError, EventOpenError, EventOpenOrCreateError};
+use iceoryx2::service::builder::publish_subscribe::{
+    PublishSubscribeCreateError, PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
+};
 
 /// Publish-subscribe: publishers per service (source, spare, tools).
 pub const MAX_PUBLISHERS: usize = 4;
@@ -48,6 +65,20 @@ pub const SUBSCRIBER_BUFFER_SIZE: usize = 4;
 pub const MAX_NOTIFIERS: usize = 8;
 /// Event: listeners per service.
 pub const MAX_LISTENERS: usize = 16;
+
+/// What a subscriber requires of an *existing* publish-subscribe service
+/// (`estimates`, `stats`): safe overflow, because [`EstimateStream`] and
+/// [`StatsStream`] hand out the newest sample and the publisher must never
+/// block on (or lose the newest frames to) a slow subscriber.
+///
+/// [`EstimateStream`]: super::client::EstimateStream
+/// [`StatsStream`]: super::client::StatsStream
+pub const SUBSCRIBER_REQUIRES_SAFE_OVERFLOW: bool = ENABLE_SAFE_OVERFLOW;
+/// What a subscriber requires of an existing service: samples it may borrow
+/// at once — one held by the caller (an `EstimateFrame`) while the next
+/// `try_next` receives one more. iceoryx2's default is 2, which is what the
+/// server's services (created without setting it) and the tunnel's have.
+pub const SUBSCRIBER_MIN_BORROWED_SAMPLES: usize = 2;
 
 /// Every number of the contract above by name: the one list that the C header
 /// (`EE_QOS_<NAME>`) and the Python module (`<NAME>`) must repeat exactly
@@ -176,6 +207,183 @@ pub fn estimates_ready_service(
     event_service(node, &names.estimates_ready)
 }
 
+/// What [`open_else_create`] does after a failed step.
+enum Step {
+    /// The service does not exist: create it.
+    Create,
+    /// Another process is creating or removing it (or just created it): open again.
+    OpenAgain,
+    /// A real error.
+    Fail,
+}
+
+/// Classifies open and create failures for [`open_else_create`].
+trait Race: OpenOrCreateError {
+    fn step(&self) -> Step;
+}
+
+impl Race for PublishSubscribeOpenOrCreateError {
+    fn step(&self) -> Step {
+        use PublishSubscribeCreateError as C;
+        use PublishSubscribeOpenError as O;
+        match self {
+            Self::PublishSubscribeOpenError(O::DoesNotExist) => Step::Create,
+            Self::PublishSubscribeOpenError(O::HangsInCreation | O::IsMarkedForDestruction)
+            | Self::PublishSubscribeCreateError(
+                C::AlreadyExists | C::IsBeingCreatedByAnotherInstance,
+            ) => Step::OpenAgain,
+            _ => Step::Fail,
+        }
+    }
+}
+
+impl Race for EventOpenOrCreateError {
+    fn step(&self) -> Step {
+        use EventCreateError as C;
+        use EventOpenError as O;
+        match self {
+            Self::EventOpenError(O::DoesNotExist) => Step::Create,
+            Self::EventOpenError(O::HangsInCreation | O::IsMarkedForDestruction)
+            | Self::EventCreateError(C::AlreadyExists | C::IsBeingCreatedByAnotherInstance) => {
+                Step::OpenAgain
+            }
+            _ => Step::Fail,
+        }
+    }
+}
+
+/// How long [`open_else_create`] keeps retrying while other processes create
+/// or remove the service (iceoryx2's own `creation_timeout` is 500 ms).
+const RACE_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// Opens the service with `open`; if it does not exist, creates it with
+/// `create`; if someone else created it in between (or is creating or removing
+/// it), opens again — until [`RACE_TIMEOUT`].
+fn open_else_create<S, E: Race>(
+    service: &str,
+    mut open: impl FnMut() -> Result<S, E>,
+    mut create: impl FnMut() -> Result<S, E>,
+) -> Result<S, ClientError> {
+    let deadline = Instant::now() + RACE_TIMEOUT;
+    loop {
+        let mut error = match open() {
+            Ok(factory) => return Ok(factory),
+            Err(e) => e,
+        };
+        if let Step::Create = error.step() {
+            error = match create() {
+                Ok(factory) => return Ok(factory),
+                Err(e) => e,
+            };
+        }
+        match error.step() {
+            Step::OpenAgain if Instant::now() < deadline => {
+                std::thread::sleep(Duration::from_millis(1))
+            }
+            _ => return Err(map_open_error(service, error)),
+        }
+    }
+}
+
+/// Applies what a subscriber requires of an existing publish-subscribe service.
+macro_rules! subscriber_requirements {
+    ($builder:expr) => {
+        $builder
+            .enable_safe_overflow(SUBSCRIBER_REQUIRES_SAFE_OVERFLOW)
+            .subscriber_max_borrowed_samples(SUBSCRIBER_MIN_BORROWED_SAMPLES)
+    };
+}
+
+/// Opens `encoder-estimator/<instance>/estimates` as a subscriber: an existing
+/// service is accepted with any limits that satisfy
+/// [`SUBSCRIBER_REQUIRES_SAFE_OVERFLOW`] and [`SUBSCRIBER_MIN_BORROWED_SAMPLES`]
+/// (e.g. one the zenoh tunnel created with iceoryx2's defaults); a missing one
+/// is created with the full contract QoS, as [`estimates_service`] would.
+pub fn estimates_service_for_subscriber(
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+) -> Result<EstimatesService, ClientError> {
+    let name = service_name(&names.estimates)?;
+    let builder = || {
+        node.service_builder(&name)
+            .publish_subscribe::<[AxisEstimate]>()
+            .user_header::<EstimateHeader>()
+    };
+    open_else_create(
+        &names.estimates,
+        || {
+            subscriber_requirements!(builder())
+                .open()
+                .map_err(PublishSubscribeOpenOrCreateError::from)
+        },
+        || {
+            pubsub_qos!(builder())
+                .create()
+                .map_err(PublishSubscribeOpenOrCreateError::from)
+        },
+    )
+}
+
+/// Opens `encoder-estimator/<instance>/stats` as a subscriber (see
+/// [`estimates_service_for_subscriber`]); creates it with the contract QoS when missing.
+pub fn stats_service_for_subscriber(
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+) -> Result<StatsService, ClientError> {
+    let name = service_name(&names.stats)?;
+    let builder = || node.service_builder(&name).publish_subscribe::<LoopStats>();
+    open_else_create(
+        &names.stats,
+        || {
+            subscriber_requirements!(builder())
+                .open()
+                .map_err(PublishSubscribeOpenOrCreateError::from)
+        },
+        || {
+            pubsub_qos!(builder())
+                .create()
+                .map_err(PublishSubscribeOpenOrCreateError::from)
+        },
+    )
+}
+
+/// Opens `encoder-estimator/<instance>/estimates-ready` as a listener: an
+/// existing event service is accepted with any limits (one listener needs no
+/// more than a free listener slot, which iceoryx2 checks when the listener is
+/// created); a missing one is created with the contract QoS.
+pub fn estimates_ready_service_for_listener(
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+) -> Result<EventService, ClientError> {
+    let name = service_name(&names.estimates_ready)?;
+    open_else_create(
+        &names.estimates_ready,
+        || {
+            node.service_builder(&name)
+                .event()
+                .open()
+                .map_err(EventOpenOrCreateError::from)
+        },
+        || {
+            node.service_builder(&name)
+                .event()
+                .max_notifiers(MAX_NOTIFIERS)
+                .max_listeners(MAX_LISTENERS)
+                .max_nodes(MAX_NODES)
+                .create()
+                .map_err(EventOpenOrCreateError::from)
+        },
+    )
+}
+
+/// The buffer a subscriber asks for: [`SUBSCRIBER_BUFFER_SIZE`], or less when
+/// the service allows less (a service created by someone else, e.g. the
+/// tunnel: iceoryx2's default is 2). The clients only ever take the newest
+/// sample, and safe overflow keeps the newest, so any buffer ≥ 1 serves them.
+fn subscriber_buffer_size(service_max: usize) -> usize {
+    SUBSCRIBER_BUFFER_SIZE.min(service_max).max(1)
+}
+
 /// A publisher of `axes`-element slices with the contract's loans and growth.
 fn slice_publisher<T, H>(
     service: &publish_subscribe::PortFactory<ipc::Service, [T], H>,
@@ -219,13 +427,16 @@ pub fn estimates_publisher(
     slice_publisher(service, axes)
 }
 
-/// A subscriber of estimate frames.
+/// A subscriber of estimate frames, with a buffer of [`SUBSCRIBER_BUFFER_SIZE`]
+/// (less on a service that allows less, see [`subscriber_buffer_size`]).
 pub fn estimates_subscriber(
     service: &EstimatesService,
 ) -> Result<EstimatesSubscriber, ClientError> {
     service
         .subscriber_builder()
-        .buffer_size(SUBSCRIBER_BUFFER_SIZE)
+        .buffer_size(subscriber_buffer_size(
+            service.static_config().subscriber_max_buffer_size(),
+        ))
         .create()
         .map_err(|e| port_error("create subscriber", service.name().as_str(), e))
 }
@@ -239,11 +450,14 @@ pub fn stats_publisher(service: &StatsService) -> Result<StatsPublisher, ClientE
         .map_err(|e| port_error("create publisher", service.name().as_str(), e))
 }
 
-/// A subscriber of [`LoopStats`].
+/// A subscriber of [`LoopStats`], with a buffer of [`SUBSCRIBER_BUFFER_SIZE`]
+/// (less on a service that allows less, see [`subscriber_buffer_size`]).
 pub fn stats_subscriber(service: &StatsService) -> Result<StatsSubscriber, ClientError> {
     service
         .subscriber_builder()
-        .buffer_size(SUBSCRIBER_BUFFER_SIZE)
+        .buffer_size(subscriber_buffer_size(
+            service.static_config().subscriber_max_buffer_size(),
+        ))
         .create()
         .map_err(|e| port_error("create subscriber", service.name().as_str(), e))
 }
