@@ -379,15 +379,22 @@ and then rests; step jumps at D/4; speed-change starts at D/4.";
 pub struct MonitorArgs {
     #[command(flatten)]
     pub instance: InstanceArgs,
-    /// Stop after this many lines.
+    /// Stop after this many lines (with --all: this many rounds of one line per instance).
     #[arg(long)]
     pub count: Option<u64>,
-    /// Give up when no stats arrive within this many seconds.
+    /// Give up when no stats arrive within this many seconds (with --all: when
+    /// no instance is visible within this many seconds).
     #[arg(long, default_value_t = 3.0)]
     pub timeout: f64,
     /// One JSON object per line.
     #[arg(long)]
     pub json: bool,
+    /// Every instance visible (each `encoder-estimator/*/stats` service, local
+    /// or through the zenoh tunnel): once a second one line per instance with
+    /// its axes, frames, misses, lost, e2e and compute p99, and the age of its
+    /// last stats sample.
+    #[arg(long, conflicts_with = "instance")]
+    pub all: bool,
 }
 
 /// Checks shared by the commands that publish frames: an axis count the
