@@ -6,5 +6,6 @@ mod design;
 mod evaluate;
 mod fuzz_frame;
 mod reliability;
+mod remote;
 mod serve;
 mod util;
