@@ -20,15 +20,20 @@
 //! configs in cargo's target tmpdir, the binaries in `target/`).
 //!
 //! Needs root (mount namespaces), `unshare`/`nsenter` and the tunnel binary
-//! (`.ci/install-iox2`); skips without them outside CI.
+//! (`.ci/install-iox2`); skips without them outside CI. Two tests without the
+//! tunnel run everywhere: subscribers open services created with iceoryx2's
+//! defaults (as the tunnel creates them), and create them with the whole
+//! contract when they come first.
 
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use encoder_estimator::ipc::abi::AxisEstimate;
-use encoder_estimator::ipc::client::{EstimateStream, monotonic_now_ns};
+use encoder_estimator::ipc::abi::{ABI_VERSION, AxisEstimate, EstimateHeader, LoopStats};
+use encoder_estimator::ipc::client::{ClientError, EstimateStream, StatsStream, monotonic_now_ns};
+use encoder_estimator::ipc::qos;
+use encoder_estimator::ipc::services::ServiceNames;
 use iceoryx2::prelude::*;
 use iceoryx2::service::static_config::messaging_pattern::MessagingPattern;
 
@@ -333,7 +338,7 @@ fn remote_host_receives_stats_and_estimates_through_the_zenoh_tunnel_works() {
         .unwrap_or_else(|| panic!("no REMOTE_RESULT in {text}"));
     assert_ne!(
         result["max_publishers"].as_u64(),
-        Some(encoder_estimator::ipc::qos::MAX_PUBLISHERS as u64),
+        Some(qos::MAX_PUBLISHERS as u64),
         "host B's estimates service was created by the tunnel, not with our QoS: {result}"
     );
     assert!(result["frames"].as_u64().unwrap() >= 200, "{result}");
@@ -410,7 +415,111 @@ fn collect_matching(dir: &Path, hashes: &[String], out: &mut Vec<PathBuf>) {
     }
 }
 
-/// Helper mode, run by the test above inside host B (`--ignored --exact`):
+/// What the tunnel does on host B, without the tunnel: the services exist
+/// with iceoryx2's *default* QoS. The full contract is refused there (the
+/// error of issue 16), the subscribers open them and receive.
+#[test]
+fn subscribers_open_services_created_with_iceoryx2_defaults_works() {
+    let instance = unique_instance("defaults");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let names = ServiceNames::new(&instance).unwrap();
+    let defaults = &Config::global_config().defaults.publish_subscribe;
+    assert!(
+        defaults.max_publishers < qos::MAX_PUBLISHERS,
+        "precondition: iceoryx2's default allows fewer publishers than the contract"
+    );
+    let node = qos::create_node("test-defaults").unwrap();
+    let name = |n: &str| ServiceName::new(n).unwrap();
+    let estimates = node
+        .service_builder(&name(&names.estimates))
+        .publish_subscribe::<[AxisEstimate]>()
+        .user_header::<EstimateHeader>()
+        .create()
+        .unwrap();
+    let _ready = node
+        .service_builder(&name(&names.estimates_ready))
+        .event()
+        .create()
+        .unwrap();
+    let stats = node
+        .service_builder(&name(&names.stats))
+        .publish_subscribe::<LoopStats>()
+        .create()
+        .unwrap();
+
+    let err = qos::estimates_service(&node, &names).unwrap_err();
+    assert!(
+        matches!(&err, ClientError::IncompatibleQos { detail, .. }
+            if detail.contains("DoesNotSupportRequestedAmountOfPublishers")),
+        "{err:?}"
+    );
+
+    let mut stream = EstimateStream::new(&instance).unwrap().expect_axes(2);
+    let mut monitor = StatsStream::new(&instance).unwrap();
+    let publisher = estimates
+        .publisher_builder()
+        .initial_max_slice_len(2)
+        .create()
+        .unwrap();
+    let mut sample = publisher.loan_slice_uninit(2).unwrap();
+    *sample.user_header_mut() = EstimateHeader {
+        sequence: 7,
+        axis_count: 2,
+        abi_version: ABI_VERSION,
+        ..Default::default()
+    };
+    sample
+        .write_from_fn(|i| AxisEstimate {
+            velocity: 10.0 * (i + 1) as f32,
+            ..Default::default()
+        })
+        .send()
+        .unwrap();
+    let frame = stream.next_timeout(PATIENCE).unwrap().expect("the frame");
+    assert_eq!(frame.header().sequence, 7);
+    let speeds: Vec<f32> = frame.estimates().iter().map(|e| e.velocity).collect();
+    assert_eq!(speeds, [10.0, 20.0]);
+
+    let stats_publisher = stats.publisher_builder().create().unwrap();
+    stats_publisher
+        .send_copy(LoopStats {
+            abi_version: ABI_VERSION,
+            axis_count: 2,
+            frames: 41,
+            ..Default::default()
+        })
+        .unwrap();
+    let got = monitor.next_timeout(PATIENCE).unwrap().expect("the stats");
+    assert_eq!((got.axis_count, got.frames), (2, 41));
+}
+
+/// A subscriber that comes first creates the services with the whole
+/// contract, so the server (which asks for all of it) opens them later.
+#[test]
+fn subscriber_first_creates_the_services_with_the_contract_works() {
+    let instance = unique_instance("sub-first");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let names = ServiceNames::new(&instance).unwrap();
+    let _stream = EstimateStream::new(&instance).unwrap();
+    let _monitor = StatsStream::new(&instance).unwrap();
+    let node = qos::create_node("test-sub-first").unwrap();
+    let estimates = qos::estimates_service(&node, &names).unwrap();
+    let stats = qos::stats_service(&node, &names).unwrap();
+    let ready = qos::estimates_ready_service(&node, &names).unwrap();
+    for config in [estimates.static_config(), stats.static_config()] {
+        assert_eq!(config.max_publishers(), qos::MAX_PUBLISHERS);
+        assert_eq!(config.max_subscribers(), qos::MAX_SUBSCRIBERS);
+        assert_eq!(
+            config.subscriber_max_buffer_size(),
+            qos::SUBSCRIBER_MAX_BUFFER_SIZE
+        );
+        assert_eq!(config.max_nodes(), qos::MAX_NODES);
+    }
+    assert_eq!(ready.static_config().max_notifiers(), qos::MAX_NOTIFIERS);
+    assert_eq!(ready.static_config().max_listeners(), qos::MAX_LISTENERS);
+}
+
+/// Helper mode, run by the two-host test inside host B (`--ignored --exact`):
 /// waits until the tunnel has created `estimates`, notes the limits it was
 /// created with, receives `EE_REMOTE_FRAMES` frames through an
 /// [`EstimateStream`] and prints `REMOTE_RESULT {json}` (frames, axis count,
