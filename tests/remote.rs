@@ -126,8 +126,9 @@ impl HostB {
                 )
                 .arg(tunnel)
                 .args(args)
+                // Nobody reads its log: a pipe would fill and stall it.
                 .stdout(Stdio::null())
-                .stderr(Stdio::piped()),
+                .stderr(Stdio::null()),
         )
         .expect("unshare");
         let pid = guard.id();
