@@ -10,5 +10,6 @@ mod faults;
 mod fuzz_frame;
 mod golden;
 mod reliability;
+mod remote;
 mod serve;
 mod util;
