@@ -5,6 +5,7 @@ mod clients;
 mod design;
 mod evaluate;
 mod fuzz_frame;
+mod observe;
 mod reliability;
 mod serve;
 mod util;

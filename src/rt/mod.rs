@@ -4,6 +4,7 @@
 pub mod alloc;
 pub mod clock;
 pub mod frame;
+pub mod metrics_http;
 pub mod ports;
 pub(crate) mod reporter;
 pub mod sched;

@@ -9,6 +9,7 @@ use crate::ipc::qos;
 use crate::ipc::services::ServiceNames;
 use crate::metrics::{IntervalLog, LatencySet, Percentiles};
 use crate::rt::frame::FrameProcessor;
+use crate::rt::metrics_http::{MetricsCounters, MetricsExporter, MetricsSnapshot};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TryRecvError};
@@ -51,7 +52,9 @@ pub(crate) fn store_counters(shared: &Shared, p: &FrameProcessor, published: u64
     shared.stale_events.store(c.stale_events, Ordering::Relaxed);
 }
 
-/// The reporter: merges intervals, writes the interval log, publishes `LoopStats`.
+/// The reporter: merges intervals, writes the interval log, publishes `LoopStats`
+/// (and updates the OpenMetrics endpoint, when there is one).
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn reporter_thread(
     rx: Receiver<ToReporter>,
     empties: SyncSender<Box<LatencySet>>,
@@ -60,6 +63,7 @@ pub(crate) fn reporter_thread(
     axes: usize,
     budget_ns: u64,
     start_ns: u64,
+    metrics: Option<Arc<MetricsExporter>>,
 ) -> (LatencySet, IntervalLog) {
     let mut total = LatencySet::new(start_ns);
     let mut log = IntervalLog::new(start_ns);
@@ -90,7 +94,7 @@ pub(crate) fn reporter_thread(
         if !set.e2e.is_empty() || !done {
             let _ = log.append(&set, end_ns);
         }
-        if let Ok(p) = &stats_pub {
+        {
             let e2e = Percentiles::of(&set.e2e);
             let compute = Percentiles::of(&set.compute);
             let stats = LoopStats {
@@ -118,7 +122,17 @@ pub(crate) fn reporter_thread(
                 compute_p999_ns: compute.p999,
                 compute_max_ns: compute.max,
             };
-            let _ = p.send_copy(stats);
+            if let Ok(p) = &stats_pub {
+                let _ = p.send_copy(stats);
+            }
+            if let Some(m) = &metrics {
+                m.update(&MetricsSnapshot {
+                    counters: MetricsCounters::from_stats(&stats),
+                    e2e: &set.e2e,
+                    compute: &set.compute,
+                    final_update: done,
+                });
+            }
         }
         if done {
             break;

@@ -57,6 +57,8 @@ pub struct ServerOptions {
     pub duration: Option<Duration>,
     /// Export directory.
     pub hist_dir: Option<PathBuf>,
+    /// The OpenMetrics endpoint the reporter updates (bound before start-up).
+    pub metrics: Option<Arc<crate::rt::metrics_http::MetricsExporter>>,
 }
 
 /// Why the server could not run.
@@ -253,6 +255,11 @@ impl<'o> Server<'o> {
             let _ = empty_tx.try_send(Box::new(LatencySet::new(start_ns)));
         }
         let reporter_cpu = sched::other_cpu(opts.cpu);
+        if let Some(m) = &opts.metrics {
+            // This thread becomes the real-time one: its CPU share is a gauge.
+            m.watch_thread(crate::rt::metrics_http::current_tid());
+        }
+        let metrics = opts.metrics.clone();
         let reporter = {
             let shared = Arc::clone(&shared);
             let instance = opts.instance.clone();
@@ -264,7 +271,7 @@ impl<'o> Server<'o> {
                         let _ = sched::pin(c);
                     }
                     reporter_thread(
-                        full_rx, empty_tx, shared, &instance, axes, budget_ns, start_ns,
+                        full_rx, empty_tx, shared, &instance, axes, budget_ns, start_ns, metrics,
                     )
                 })
                 .map_err(|source| ServerError::Io {

@@ -38,6 +38,10 @@ pub enum Command {
     Evaluate(EvaluateArgs),
     /// Print a running server's statistics once a second.
     Monitor(MonitorArgs),
+    /// Record an instance's samples and estimates in iceoryx2's record format (a plain subscriber).
+    Record(RecordArgs),
+    /// Can this machine meet the budget? One line per item with ✓/✗ and what to change.
+    Check(CheckArgs),
     #[command(hide = true)]
     /// Internal: the bench's subscriber and raw forwarder processes.
     BenchChild(BenchChildArgs),
@@ -121,6 +125,14 @@ pub struct ServeArgs {
     /// Print the exit summary as one JSON object.
     #[arg(long)]
     pub json: bool,
+    /// Serve OpenMetrics text at http://ADDR/metrics (e.g. 127.0.0.1:9464) from a
+    /// non-real-time thread; off by default. See docs/observability.md.
+    #[arg(long)]
+    pub metrics_addr: Option<String>,
+    /// With --metrics-addr: keep serving the final values this many seconds
+    /// after the run ends (so a scraper reads them); SIGINT/SIGTERM ends it sooner.
+    #[arg(long, default_value_t = 0.0)]
+    pub metrics_linger: f64,
 }
 
 /// `source`.
@@ -177,6 +189,13 @@ pub struct SourceArgs {
     /// Print a JSON summary at exit.
     #[arg(long)]
     pub json: bool,
+    /// Republish a samples recording (iceoryx2 record file, either representation)
+    /// at its recorded timing instead of simulating; sets --axes from the file.
+    #[arg(long)]
+    pub replay: Option<PathBuf>,
+    /// With --replay: play back this many times faster (2 = twice as fast).
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
 }
 
 /// `bench`.
@@ -357,6 +376,10 @@ pub struct EvaluateArgs {
     /// One JSON object on stdout.
     #[arg(long)]
     pub json: bool,
+    /// Run the filters offline on a recorded samples stream (an iceoryx2 record
+    /// file, from `record` or `iox2 service record`) instead of a simulated profile.
+    #[arg(long)]
+    pub replay: Option<PathBuf>,
 }
 
 /// Metric definitions shown by `evaluate --help`.
@@ -386,6 +409,62 @@ pub struct MonitorArgs {
     #[arg(long, default_value_t = 3.0)]
     pub timeout: f64,
     /// One JSON object per line.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Data representation of a record file (the names `iox2 service record` uses).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum RecordFormat {
+    /// Hex text after a TOML header (iceoryx2's default).
+    #[value(name = "HUMANREADABLE", alias = "human-readable")]
+    HumanReadable,
+    /// Raw bytes.
+    #[value(name = "IOX2DUMP", alias = "iox2dump")]
+    Iox2Dump,
+}
+
+/// `record`.
+#[derive(Debug, Clone, Args)]
+pub struct RecordArgs {
+    #[command(flatten)]
+    pub instance: InstanceArgs,
+    /// Directory for `samples.iox2` and `estimates.iox2` (created; existing files are refused).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Stop after this many seconds (default: until SIGINT/SIGTERM).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Data representation of the files.
+    #[arg(long, value_enum, default_value_t = RecordFormat::HumanReadable)]
+    pub format: RecordFormat,
+    /// Stop after this many samples frames.
+    #[arg(long)]
+    pub frames: Option<u64>,
+    /// Give up when the instance's services do not exist within this many seconds.
+    #[arg(long, default_value_t = 10.0)]
+    pub timeout: f64,
+    /// One JSON object on stdout at the end.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `check`.
+#[derive(Debug, Clone, Args)]
+pub struct CheckArgs {
+    /// CPU to measure on (default: the one `serve` would use, the last core).
+    #[arg(long)]
+    pub cpu: Option<usize>,
+    /// Period of the timer measurement, µs.
+    #[arg(long, default_value_t = 150.0)]
+    pub period_us: f64,
+    /// Length of the timer measurement, s.
+    #[arg(long, default_value_t = 2.0)]
+    pub duration: f64,
+    /// SCHED_FIFO priority of the measuring thread (0: SCHED_OTHER).
+    #[arg(long, default_value_t = 80)]
+    pub priority: i32,
+    /// One JSON object on stdout.
     #[arg(long)]
     pub json: bool,
 }
@@ -483,6 +562,8 @@ impl ToArgv for ServeArgs {
             ("frames", opt(&self.frames)),
             ("duration", opt(&self.duration)),
             ("json", flag(self.json)),
+            ("metrics_addr", opt(&self.metrics_addr)),
+            ("metrics_linger", some(self.metrics_linger)),
         ]
     }
 }
@@ -514,6 +595,8 @@ impl ToArgv for SourceArgs {
             ("no_pacing", flag(self.no_pacing)),
             ("linger_ms", some(self.linger_ms)),
             ("json", flag(self.json)),
+            ("replay", path(&self.replay)),
+            ("speed", some(self.speed)),
         ]
     }
 }
@@ -566,6 +649,7 @@ mod tests {
         sut.frames = Some(99);
         sut.duration = Some(2.5);
         sut.json = true;
+        sut.metrics_addr = Some("127.0.0.1:9464".into());
         let Command::Serve(back) = reparse(sut.argv()) else {
             panic!("not serve")
         };
@@ -585,6 +669,8 @@ mod tests {
         sut.priority = 70;
         sut.no_pacing = true;
         sut.ff = 0.5;
+        sut.replay = Some("/tmp/r e/samples.iox2".into());
+        sut.speed = 2.5;
         let Command::Source(back) = reparse(sut.argv()) else {
             panic!("not source")
         };

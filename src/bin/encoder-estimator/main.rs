@@ -3,10 +3,13 @@
 
 mod bench;
 mod bench_child;
+mod check;
 mod cli;
 mod design;
 mod evaluate;
 mod monitor;
+mod record;
+mod replay;
 mod serve;
 mod source;
 
@@ -28,6 +31,8 @@ fn main() {
         Command::Monitor(a) => monitor::run(&a),
         Command::Evaluate(args) => evaluate::run(&args),
         Command::BenchChild(a) => bench_child::run(&a),
+        Command::Record(a) => record::run(&a),
+        Command::Check(a) => check::run(&a),
     };
     if let Err(e) = result {
         eprintln!("encoder-estimator: error: {e:#}");

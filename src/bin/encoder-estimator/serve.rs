@@ -4,8 +4,10 @@ use crate::cli::ServeArgs;
 use anyhow::{Context, bail};
 use encoder_estimator::config::ServerConfig;
 use encoder_estimator::metrics::{Percentiles, RunSummary};
-use encoder_estimator::rt::sched;
+use encoder_estimator::rt::metrics_http::MetricsExporter;
 use encoder_estimator::rt::server::{self, ServerOptions, WaitStrategy};
+use encoder_estimator::rt::{sched, signals};
+use std::sync::Arc;
 use std::time::Duration;
 
 /// Turn the command line into validated server options (no service is created here).
@@ -55,30 +57,67 @@ pub(crate) fn options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
         }
         None => sched::last_cpu(),
     };
+    if !(args.metrics_linger.is_finite() && args.metrics_linger >= 0.0) {
+        bail!(
+            "--metrics-linger {}: must be a number of seconds ≥ 0",
+            args.metrics_linger
+        );
+    }
+    let budget_ns = (budget_us * 1e3).round() as u64;
+    // Bound here, before any iceoryx2 service exists: a bad address is a one-line error.
+    let metrics = match &args.metrics_addr {
+        Some(addr) => Some(Arc::new(MetricsExporter::bind(
+            addr,
+            &args.instance.instance,
+            budget_ns,
+        )?)),
+        None => None,
+    };
     Ok(ServerOptions {
         instance: args.instance.instance.clone(),
         config,
         wait: args.wait,
         cpu,
         priority,
-        budget_ns: (budget_us * 1e3).round() as u64,
+        budget_ns,
         margin_ns: (args.margin_us * 1e3).round() as u64,
         stale_periods: args.stale_periods,
         frames: args.frames,
         duration: args.duration.map(Duration::from_secs_f64),
         hist_dir: args.hist_dir.clone(),
+        metrics,
     })
 }
 
 pub(crate) fn run(args: &ServeArgs) -> anyhow::Result<()> {
     let opts = options(args)?;
+    if let Some(m) = &opts.metrics {
+        eprintln!(
+            "encoder-estimator serve: metrics at http://{}/metrics",
+            m.local_addr()
+        );
+    }
     let summary = server::run(&opts).context("serve")?;
     if args.json {
         println!("{}", serde_json::to_string(&summary)?);
     } else {
         print_summary(&summary);
     }
+    if opts.metrics.is_some() && args.metrics_linger > 0.0 {
+        linger(Duration::from_secs_f64(args.metrics_linger));
+    }
     Ok(())
+}
+
+/// Keep the process (and so the endpoint, which serves the final values) up
+/// for `d`, or until SIGINT/SIGTERM.
+fn linger(d: Duration) {
+    use std::io::Write;
+    let _ = std::io::stdout().flush();
+    let end = std::time::Instant::now() + d;
+    while std::time::Instant::now() < end && !signals::termination_requested() {
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 fn us(ns: u64) -> f64 {

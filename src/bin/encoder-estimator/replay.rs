@@ -1,0 +1,1 @@
+//! `evaluate --replay`: the filters offline on a recorded samples stream.
