@@ -7,7 +7,9 @@ use std::path::PathBuf;
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::util::{ChildGuard, PATIENCE, bin, root, skip, unique_instance};
+use encoder_estimator::ipc::client::EstimateStream;
+
+use crate::util::{ChildGuard, InstanceCleanup, PATIENCE, bin, root, skip, unique_instance};
 
 fn temp_dir(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(unique_instance(tag));
@@ -177,4 +179,242 @@ fn deploy_unit_passes_systemd_analyze_verify_works() {
         "systemd-analyze verify complains: {ours:?}"
     );
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A port nobody listens on right now (the kernel's pick; freed before use).
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// `GET path` over HTTP/1.0: (status line, body); `None` while nothing listens.
+fn http_get(port: u16, path: &str) -> Option<(String, String)> {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).ok()?;
+    s.set_read_timeout(Some(PATIENCE)).ok()?;
+    write!(s, "GET {path} HTTP/1.0\r\nHost: localhost\r\n\r\n").ok()?;
+    let mut text = String::new();
+    s.read_to_string(&mut text).ok()?;
+    let (head, body) = text.split_once("\r\n\r\n")?;
+    Some((head.lines().next()?.to_owned(), body.to_owned()))
+}
+
+/// Parses OpenMetrics text with the official Python client's parsers: the
+/// strict OpenMetrics one and the classic Prometheus text one. Returns
+/// `{sample name + labels: value}` from the OpenMetrics parser, and the
+/// number of families the classic parser saw.
+const PARSE_PY: &str = r#"
+import json, sys
+from prometheus_client.openmetrics.parser import text_string_to_metric_families as om
+from prometheus_client.parser import text_string_to_metric_families as prom
+text = sys.stdin.read()
+out = {"samples": {}, "types": {}}
+for fam in om(text):
+    out["types"][fam.name] = fam.type
+    for s in fam.samples:
+        key = s.name + "".join("|%s=%s" % kv for kv in sorted(s.labels.items()))
+        out["samples"][key] = s.value
+out["classic_families"] = len(list(prom(text)))
+print(json.dumps(out))
+"#;
+
+fn parse_metrics(text: &str) -> Option<serde_json::Value> {
+    use std::io::Write;
+    let mut child = Command::new("python3")
+        .args(["-c", PARSE_PY])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .ok()?;
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(text.as_bytes())
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "the Python parser refused the text: {}\n{text}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    Some(serde_json::from_slice(&out.stdout).unwrap())
+}
+
+fn python_with_prometheus_client() -> bool {
+    let ok = Command::new("python3")
+        .args(["-c", "import prometheus_client"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !ok {
+        skip("python3 with `prometheus_client` (pip install -r examples/python/requirements.txt)");
+    }
+    ok
+}
+
+fn sample(parsed: &serde_json::Value, name: &str, instance: &str, le: Option<&str>) -> f64 {
+    let mut key = format!("{name}|instance={instance}");
+    if let Some(le) = le {
+        key = format!("{name}|instance={instance}|le={le}");
+    }
+    parsed["samples"][&key]
+        .as_f64()
+        .unwrap_or_else(|| panic!("no sample {key} in {}", parsed["samples"]))
+}
+
+fn terminate(guard: &ChildGuard) {
+    // SAFETY: kill(2) on the PID of a child this test spawned and still holds.
+    unsafe { libc::kill(guard.id() as i32, libc::SIGTERM) };
+}
+
+#[test]
+fn serve_metrics_endpoint_counts_equal_the_summary_works() {
+    if !python_with_prometheus_client() {
+        return;
+    }
+    let instance = unique_instance("metrics");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let dir = temp_dir("metrics");
+    let port = free_port();
+    let addr = format!("127.0.0.1:{port}");
+    let frames = "8000";
+    let mut serve = ChildGuard::spawn(
+        Command::new(bin())
+            .args(["serve", "--instance", &instance, "--frames", frames])
+            .args(["--metrics-addr", &addr, "--metrics-linger", "60"])
+            .arg("--hist-dir")
+            .arg(&dir)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped()),
+    )
+    .unwrap();
+    let stream = EstimateStream::new(&instance).unwrap();
+    stream.wait_for_server(PATIENCE).unwrap();
+    let _source = ChildGuard::spawn(
+        Command::new(bin())
+            .args(["source", "--instance", &instance, "--frames", frames])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null()),
+    )
+    .unwrap();
+
+    // A live scrape, mid-run.
+    let (status, live) = http_get(port, "/metrics").expect("the endpoint answers");
+    assert!(status.contains("200"), "{status}");
+    let parsed = parse_metrics(&live).unwrap();
+    assert_eq!(parsed["types"]["encoder_estimator_frames"], "counter");
+    assert_eq!(
+        parsed["types"]["encoder_estimator_e2e_seconds"],
+        "histogram"
+    );
+    assert_eq!(parsed["types"]["encoder_estimator_axes"], "gauge");
+    assert!(parsed["classic_families"].as_u64().unwrap() >= 16);
+    assert_eq!(
+        sample(&parsed, "encoder_estimator_budget_seconds", &instance, None),
+        150e-6
+    );
+    let (status, _) = http_get(port, "/other").unwrap();
+    assert!(status.contains("404"), "{status}");
+
+    // The run's last interval reached the endpoint: `finished` 1.
+    let deadline = Instant::now() + PATIENCE;
+    let last = loop {
+        let (_, text) = http_get(port, "/metrics").expect("the endpoint lingers");
+        if text.contains(&format!(
+            "encoder_estimator_finished{{instance=\"{instance}\"}} 1"
+        )) {
+            break text;
+        }
+        assert!(Instant::now() < deadline, "never finished:\n{text}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    terminate(&serve);
+    let status = serve
+        .wait_timeout(PATIENCE)
+        .expect("serve exits on SIGTERM");
+    assert!(status.success(), "{status:?}");
+
+    let parsed = parse_metrics(&last).unwrap();
+    let summary = crate::util::summary(&dir);
+    let get = |n: &str| sample(&parsed, n, &instance, None);
+    let want = |k: &str| summary[k].as_f64().unwrap();
+    eprintln!(
+        "metrics: frames {} misses {} published {}; summary.json: frames {} misses {} published {}",
+        get("encoder_estimator_frames_total"),
+        get("encoder_estimator_misses_total"),
+        get("encoder_estimator_published_total"),
+        want("frames"),
+        want("misses"),
+        want("published")
+    );
+    assert_eq!(get("encoder_estimator_frames_total"), want("frames"));
+    assert_eq!(get("encoder_estimator_misses_total"), want("misses"));
+    assert_eq!(get("encoder_estimator_published_total"), want("published"));
+    assert_eq!(get("encoder_estimator_lost_total"), want("lost"));
+    assert_eq!(
+        get("encoder_estimator_stale_events_total"),
+        want("stale_events")
+    );
+    assert_eq!(get("encoder_estimator_axes"), 8.0);
+    assert!(get("encoder_estimator_frames_total") > 0.0);
+    // Every processed frame is one e2e observation, and +Inf holds them all.
+    let count = get("encoder_estimator_e2e_seconds_count");
+    assert_eq!(count, want("frames"));
+    assert_eq!(
+        sample(
+            &parsed,
+            "encoder_estimator_e2e_seconds_bucket",
+            &instance,
+            Some("+Inf")
+        ),
+        count
+    );
+    // The budget is a bucket edge; what lies above it is the misses, up to
+    // hdrhistogram's resolution at the edge (values within 0.1 %).
+    let on_time = sample(
+        &parsed,
+        "encoder_estimator_e2e_seconds_bucket",
+        &instance,
+        Some("0.00015"),
+    );
+    assert!(on_time <= count);
+    assert!(
+        ((count - on_time) - want("misses")).abs() <= 0.001 * count + 2.0,
+        "over the budget {} vs misses {}",
+        count - on_time,
+        want("misses")
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn serve_refuses_a_bad_metrics_address_fails() {
+    let instance = unique_instance("badaddr");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let busy = taken.local_addr().unwrap().to_string();
+    for addr in ["not-an-address", busy.as_str()] {
+        let out = run_bin(&[
+            "serve",
+            "--instance",
+            &instance,
+            "--duration",
+            "5",
+            "--metrics-addr",
+            addr,
+        ]);
+        assert_eq!(out.status.code(), Some(1), "{addr}: {}", stderr(&out));
+        let err = stderr(&out);
+        assert_eq!(err.lines().count(), 1, "one line: {err}");
+        assert!(err.contains("--metrics-addr"), "{err}");
+        // Refused before any service of the instance existed.
+        assert!(
+            _cleanup.service_hashes().is_empty(),
+            "{addr}: a service was created"
+        );
+    }
 }

@@ -166,7 +166,7 @@ impl BucketHistogram {
             let i = self.edges_ns.partition_point(|&e| e < low);
             s.counts[i] += n;
             s.count += n;
-            s.sum_s += h.median_equivalent(low) as f64 * 1e-9 * n as f64;
+            s.sum_s += h.median_equivalent(low) as f64 / 1e9 * n as f64;
         }
     }
 }
@@ -182,7 +182,7 @@ impl EncodeMetric for BucketHistogram {
             .edges_ns
             .iter()
             .zip(&s.counts)
-            .map(|(&e, &c)| (e as f64 * 1e-9, c))
+            .map(|(&e, &c)| (e as f64 / 1e9, c))
             .collect();
         buckets.push((f64::MAX, s.counts[self.edges_ns.len()]));
         encoder.encode_histogram::<NoLabelSet>(s.sum_s, s.count, &buckets, None)
@@ -324,7 +324,7 @@ impl MetricsExporter {
             e2e: Arc::new(BucketHistogram::new(edges.clone())),
             compute: Arc::new(BucketHistogram::new(edges)),
         };
-        metrics.budget_seconds.set(budget_ns as f64 * 1e-9);
+        metrics.budget_seconds.set(budget_ns as f64 / 1e9);
         registry.register("axes", "Axes served", metrics.axes.clone());
         registry.register_with_unit(
             "budget",
@@ -410,7 +410,7 @@ impl MetricsExporter {
             counter.inner().fetch_max(get(c), Ordering::Relaxed);
         }
         self.metrics.axes.set(c.axes as i64);
-        self.metrics.budget_seconds.set(c.budget_ns as f64 * 1e-9);
+        self.metrics.budget_seconds.set(c.budget_ns as f64 / 1e9);
         self.metrics.e2e.add(snapshot.e2e);
         self.metrics.compute.add(snapshot.compute);
         {
