@@ -28,4 +28,5 @@ pub mod filter;
 pub mod ipc;
 pub mod metrics;
 pub mod params;
+pub mod record;
 pub mod rt;

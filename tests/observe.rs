@@ -418,3 +418,210 @@ fn serve_refuses_a_bad_metrics_address_fails() {
         );
     }
 }
+
+/// SIGTERMs `guard` and waits for a clean exit; returns its stdout.
+fn stop_and_collect(mut guard: ChildGuard) -> String {
+    terminate(&guard);
+    let mut child = guard.0.take().unwrap();
+    let deadline = Instant::now() + PATIENCE;
+    while child.try_wait().unwrap().is_none() {
+        assert!(
+            Instant::now() < deadline,
+            "pid {} ignored SIGTERM",
+            child.id()
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", stderr(&out));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn spawn_piped(args: &[&str]) -> ChildGuard {
+    ChildGuard::spawn(
+        Command::new(bin())
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped()),
+    )
+    .unwrap()
+}
+
+/// Waits until `path` exists (the recorder creates its files once subscribed).
+fn wait_for_file(path: &std::path::Path) {
+    let deadline = Instant::now() + PATIENCE;
+    while !path.exists() {
+        assert!(
+            Instant::now() < deadline,
+            "{} never appeared",
+            path.display()
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    // Both subscribers exist before the files are created; give iceoryx2 a moment.
+    std::thread::sleep(Duration::from_millis(200));
+}
+
+/// A 2 ms period: four frames of subscriber buffer are 8 ms, so a loaded
+/// machine does not make the recorder (SCHED_FIFO) or the server lose frames.
+const PERIOD_US: &str = "2000";
+const FRAMES: &str = "1000";
+
+/// A live run of `serve --filter SPEC` with `record` and `source`: the record
+/// directory, the summary and the recorder's JSON.
+fn live_recording(spec: &str, tag: &str) -> (PathBuf, serde_json::Value, serde_json::Value) {
+    let instance = unique_instance(tag);
+    let _cleanup = InstanceCleanup::new(&instance);
+    let dir = temp_dir(tag);
+    let hist = dir.join("hist");
+    let rec = dir.join("rec");
+    let serve = ChildGuard::spawn(
+        Command::new(bin())
+            .args(["serve", "--instance", &instance, "--filter", spec])
+            .args(["--period-us", PERIOD_US, "--frames", FRAMES])
+            .arg("--hist-dir")
+            .arg(&hist)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped()),
+    )
+    .unwrap();
+    let stream = EstimateStream::new(&instance).unwrap();
+    stream.wait_for_server(PATIENCE).unwrap();
+    let recorder = spawn_piped(&[
+        "record",
+        "--instance",
+        &instance,
+        "--out",
+        rec.to_str().unwrap(),
+        "--priority",
+        "70",
+        "--json",
+    ]);
+    wait_for_file(&rec.join("estimates.iox2"));
+    let source = spawn_piped(&[
+        "source",
+        "--instance",
+        &instance,
+        "--period-us",
+        PERIOD_US,
+        "--frames",
+        FRAMES,
+        "--priority",
+        "60",
+    ]);
+    let out = run_with_output(serve);
+    assert!(out.status.success(), "serve: {}", stderr(&out));
+    drop(source);
+    let rec_json: serde_json::Value =
+        serde_json::from_str(stop_and_collect(recorder).trim()).expect("record --json");
+    (rec, crate::util::summary(&hist), rec_json)
+}
+
+/// `(sequence, axis)` → the CSV's position, velocity, acceleration, status for `spec`.
+fn replayed_estimates(
+    csv: &str,
+    spec: &str,
+) -> std::collections::HashMap<(u64, usize), (u64, u32, u32, u32)> {
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| *h == name)
+            .unwrap_or_else(|| panic!("no column {name} in {header:?}"))
+    };
+    let (seq, axis) = (col("sequence"), col("axis"));
+    let p = col(&format!("{spec}.position"));
+    let v = col(&format!("{spec}.velocity"));
+    let a = col(&format!("{spec}.acceleration"));
+    let s = col(&format!("{spec}.status"));
+    lines
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (
+                (f[seq].parse().unwrap(), f[axis].parse().unwrap()),
+                (
+                    f[p].parse::<f64>().unwrap().to_bits(),
+                    f[v].parse::<f32>().unwrap().to_bits(),
+                    f[a].parse::<f32>().unwrap().to_bits(),
+                    f[s].parse().unwrap(),
+                ),
+            )
+        })
+        .collect()
+}
+
+/// Every estimate the server published live for a stepped frame equals,
+/// bit for bit, what `evaluate --replay` computes from the recorded samples.
+fn replay_is_bit_exact(spec: &str, tag: &str) {
+    use encoder_estimator::ipc::abi::frame_flags;
+    use encoder_estimator::record::Recording;
+    let (rec, summary, rec_json) = live_recording(spec, tag);
+    // The precondition of an exact replay: the recording has every frame.
+    assert_eq!(
+        rec_json["sample_gaps"], 0,
+        "the recorder lost frames: {rec_json}"
+    );
+    assert_eq!(summary["lost"], 0, "the server lost frames: {summary}");
+    assert_eq!(rec_json["samples"].as_u64(), summary["frames"].as_u64());
+
+    let csv = rec.join("replay.csv");
+    let out = run_bin(&[
+        "evaluate",
+        "--replay",
+        rec.join("samples.iox2").to_str().unwrap(),
+        "--filters",
+        spec,
+        "--period-us",
+        PERIOD_US,
+        "--csv",
+        csv.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(out.status.success(), "evaluate --replay: {}", stderr(&out));
+    let replayed = replayed_estimates(&std::fs::read_to_string(&csv).unwrap(), spec);
+
+    let live = Recording::open(&rec.join("estimates.iox2"))
+        .unwrap()
+        .estimate_frames()
+        .unwrap();
+    let (mut frames, mut values) = (0u64, 0u64);
+    for f in &live {
+        if f.header.flags & (frame_flags::STALE | frame_flags::REJECTED) != 0 {
+            continue;
+        }
+        frames += 1;
+        for (axis, e) in f.estimates.iter().enumerate() {
+            let got = replayed
+                .get(&(f.header.sequence, axis))
+                .unwrap_or_else(|| panic!("sequence {} not replayed", f.header.sequence));
+            let want = (
+                e.position.to_bits(),
+                e.velocity.to_bits(),
+                e.acceleration.to_bits(),
+                e.status,
+            );
+            assert_eq!(
+                *got, want,
+                "{spec}: sequence {} axis {axis}: replayed {got:?}, live {want:?} ({e:?})",
+                f.header.sequence
+            );
+            values += 1;
+        }
+    }
+    // Every stepped frame of the run was compared (the recorder lost no estimates).
+    assert_eq!(rec_json["estimate_gaps"], 0, "{rec_json}");
+    assert_eq!(Some(frames), summary["frames"].as_u64());
+    eprintln!("{spec}: {frames} live estimate frames, {values} axis estimates equal bit for bit");
+    let _ = std::fs::remove_dir_all(rec.parent().unwrap());
+}
+
+#[test]
+fn replay_reproduces_live_sslkf_estimates_bit_for_bit_works() {
+    replay_is_bit_exact("sslkf", "det-sslkf");
+}
+
+#[test]
+fn replay_reproduces_live_sdkf_estimates_bit_for_bit_works() {
+    replay_is_bit_exact("sdkf", "det-sdkf");
+}

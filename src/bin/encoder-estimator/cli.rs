@@ -441,9 +441,16 @@ pub struct RecordArgs {
     /// Stop after this many samples frames.
     #[arg(long)]
     pub frames: Option<u64>,
-    /// Give up when the instance's services do not exist within this many seconds.
+    /// Give up when no frame arrives within this many seconds.
     #[arg(long, default_value_t = 10.0)]
     pub timeout: f64,
+    /// SCHED_FIFO priority of the recorder (0 keeps SCHED_OTHER). A recorder
+    /// that is not scheduled for 4 periods loses frames (the subscriber buffer holds 4).
+    #[arg(long, default_value_t = 0)]
+    pub priority: i32,
+    /// CPU to pin the recorder to.
+    #[arg(long)]
+    pub cpu: Option<usize>,
     /// One JSON object on stdout at the end.
     #[arg(long)]
     pub json: bool,

@@ -37,6 +37,9 @@ struct FilterMetrics {
 
 /// Runs `evaluate`.
 pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
+    if let Some(file) = &args.replay {
+        return crate::replay::run(args, file);
+    }
     let setup = validate(args)?;
     let n = usize::try_from(setup.samples).context("--samples does not fit in memory")?;
     let mut banks: Vec<Box<dyn BatchEstimator>> = setup

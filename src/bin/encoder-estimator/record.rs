@@ -1,7 +1,170 @@
-//! `record`: an instance's samples and estimates, in iceoryx2's record format.
+//! `record`: an instance's samples and estimates into `DIR/samples.iox2` and
+//! `DIR/estimates.iox2`, in iceoryx2's record format (what `iox2 service
+//! record` writes), as a plain subscriber of each service: the server does
+//! not notice it beyond one more subscriber.
 
-use crate::cli::RecordArgs;
+use crate::cli::{RecordArgs, RecordFormat};
+use anyhow::{Context, Result, bail};
+use encoder_estimator::ipc::qos;
+use encoder_estimator::ipc::services::ServiceNames;
+use encoder_estimator::record::{RecordWriter, Representation};
+use encoder_estimator::rt::{sched, signals};
+use iceoryx2::prelude::*;
+use iceoryx2::service::static_config::publish_subscribe::StaticConfig;
+use iceoryx2_userland_record_and_replay::prelude::ServiceTypes;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
 
-pub(crate) fn run(_args: &RecordArgs) -> anyhow::Result<()> {
-    anyhow::bail!("record: not built yet")
+fn types(config: &StaticConfig) -> ServiceTypes {
+    let d = config.message_type_details();
+    ServiceTypes {
+        payload: d.payload,
+        user_header: d.user_header,
+        system_header: d.header,
+    }
+}
+
+/// The bytes of `value` as they lie in shared memory.
+fn bytes_of<T>(value: &T) -> &[u8] {
+    // SAFETY: `value` is a live reference to a `#[repr(C)]` shared-memory
+    // header (iceoryx2's system header); reading its `size_of::<T>()` bytes as
+    // `u8` is what `iox2 service record` does with the same header.
+    unsafe { core::slice::from_raw_parts((value as *const T).cast::<u8>(), size_of::<T>()) }
+}
+
+/// Runs `record`.
+pub(crate) fn run(args: &RecordArgs) -> Result<()> {
+    if let Some(d) = args.duration {
+        if !(d.is_finite() && d > 0.0) {
+            bail!("--duration {d}: must be a number of seconds > 0");
+        }
+    }
+    if !(args.timeout.is_finite() && args.timeout > 0.0) {
+        bail!(
+            "--timeout {}: must be a number of seconds > 0",
+            args.timeout
+        );
+    }
+    let instance = &args.instance.instance;
+    let names = ServiceNames::new(instance)?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let representation = match args.format {
+        RecordFormat::HumanReadable => Representation::HumanReadable,
+        RecordFormat::Iox2Dump => Representation::Iox2Dump,
+    };
+    let stop = signals::install_termination_handler();
+    if let Some(cpu) = args.cpu {
+        sched::pin(cpu).map_err(|e| anyhow::anyhow!("--cpu {cpu}: {e}"))?;
+    }
+    if args.priority > 0 {
+        if let Err(e) = sched::set_fifo(args.priority) {
+            eprintln!(
+                "warning: SCHED_FIFO {} refused ({e}); running SCHED_OTHER",
+                args.priority
+            );
+        }
+    }
+    let _ = sched::timer_slack_1ns();
+    let node = qos::create_node("recorder")?;
+    let samples_svc = qos::samples_service(&node, &names)?;
+    let estimates_svc = qos::estimates_service(&node, &names)?;
+    let samples_sub = qos::samples_subscriber(&samples_svc)?;
+    let estimates_sub = qos::estimates_subscriber(&estimates_svc)?;
+    let samples_path = args.out.join("samples.iox2");
+    let estimates_path = args.out.join("estimates.iox2");
+    let mut samples_file = RecordWriter::create(
+        &samples_path,
+        &names.samples,
+        types(samples_svc.static_config()),
+        representation,
+    )?;
+    let mut estimates_file = RecordWriter::create(
+        &estimates_path,
+        &names.estimates,
+        types(estimates_svc.static_config()),
+        representation,
+    )?;
+    eprintln!(
+        "encoder-estimator record: recording {} and {} into {}",
+        names.samples,
+        names.estimates,
+        args.out.display()
+    );
+
+    let start = Instant::now();
+    let deadline = args.duration.map(|d| start + Duration::from_secs_f64(d));
+    let timeout = start + Duration::from_secs_f64(args.timeout);
+    let (mut last_seq, mut sample_gaps) = (None::<u64>, 0u64);
+    let (mut last_out, mut estimate_gaps) = (None::<u64>, 0u64);
+    loop {
+        let mut got = false;
+        while let Some(s) = samples_sub.receive().context("receive samples")? {
+            let h = *s.user_header();
+            if let Some(l) = last_seq {
+                sample_gaps += h.sequence.saturating_sub(l + 1);
+            }
+            last_seq = Some(h.sequence);
+            samples_file.write(
+                start.elapsed(),
+                bytes_of(s.header()),
+                &encoder_estimator::record::sample_header_bytes(&h),
+                &encoder_estimator::record::samples_bytes(s.payload()),
+            )?;
+            got = true;
+        }
+        while let Some(e) = estimates_sub.receive().context("receive estimates")? {
+            let h = *e.user_header();
+            if let Some(l) = last_out {
+                estimate_gaps += h.output_sequence.saturating_sub(l + 1);
+            }
+            last_out = Some(h.output_sequence);
+            estimates_file.write(
+                start.elapsed(),
+                bytes_of(e.header()),
+                &encoder_estimator::record::estimate_header_bytes(&h),
+                &encoder_estimator::record::estimates_bytes(e.payload()),
+            )?;
+            got = true;
+        }
+        let now = Instant::now();
+        if stop.load(Ordering::Relaxed)
+            || deadline.is_some_and(|d| now >= d)
+            || args.frames.is_some_and(|n| samples_file.written >= n)
+        {
+            break;
+        }
+        if samples_file.written == 0 && estimates_file.written == 0 && now >= timeout {
+            bail!(
+                "no frames on instance `{instance}` within {} s (is a source or server running?)",
+                args.timeout
+            );
+        }
+        if !got {
+            // The subscriber buffers hold 4 frames (600 µs at 150 µs): poll well inside that.
+            std::thread::sleep(Duration::from_micros(100));
+        }
+    }
+    let summary = serde_json::json!({
+        "samples": samples_file.written,
+        "estimates": estimates_file.written,
+        "sample_gaps": sample_gaps,
+        "estimate_gaps": estimate_gaps,
+        "duration_s": start.elapsed().as_secs_f64(),
+        "samples_file": samples_path,
+        "estimates_file": estimates_path,
+    });
+    if args.json {
+        println!("{summary}");
+    } else {
+        eprintln!(
+            "encoder-estimator record: {} sample frames ({} missing by sequence), {} estimate frames ({} missing) in {:.1} s",
+            samples_file.written,
+            sample_gaps,
+            estimates_file.written,
+            estimate_gaps,
+            start.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
 }

@@ -1,1 +1,431 @@
-//! `evaluate --replay`: the filters offline on a recorded samples stream.
+//! `evaluate --replay FILE`: the filters offline on a recorded `samples`
+//! stream (from `record` or `iox2 service record`), with the recorded counts,
+//! ă and sample times.
+//!
+//! Each filter spec gets the server's own [`FrameProcessor`], built as
+//! `serve --axes N --period-us T --filter SPEC` builds it, and sees the
+//! frames in recorded order — sequence gaps become extra prediction periods,
+//! a new publisher (a change in iceoryx2's system header ids) re-initialises —
+//! so its estimates are bit for bit those a live server with that spec
+//! published for the same input.
+//!
+//! There is no ground truth in a recording, so the metrics compare against a
+//! zero-lag reference made from the same data: the central difference
+//! `(θ(k+W) − θ(k−W)) / (t(k+W) − t(k−W))` of the unwrapped counts over the
+//! real sample times (W = [`REFERENCE_HALF_WIDTH`] frames), symmetric and so
+//! without lag for motion that is smooth over 2W periods.
+
+// Frames, axes and filters are parallel arrays indexed together (k ± W, k − L).
+#![allow(clippy::needless_range_loop)]
+
+use crate::cli::EvaluateArgs;
+use anyhow::{Context, Result, bail};
+use encoder_estimator::config::ServerConfig;
+use encoder_estimator::filter::FilterSpec;
+use encoder_estimator::ipc::abi::AxisEstimate;
+use encoder_estimator::record::{Recording, SampleFrameRecord};
+use encoder_estimator::rt::frame::{FrameProcessor, Outcome};
+use std::io::{BufWriter, Write};
+use std::path::Path;
+
+/// Half width of the reference's central difference, frames.
+pub(crate) const REFERENCE_HALF_WIDTH: usize = 25;
+/// Largest lag searched, frames.
+const MAX_LAG: usize = 200;
+
+/// One filter's estimates for every stepped frame (index into the frames).
+struct Replayed {
+    spec: FilterSpec,
+    /// (frame index, estimates) for each frame the processor stepped.
+    outputs: Vec<(usize, Vec<AxisEstimate>)>,
+    lost: u64,
+    restarts: u64,
+}
+
+/// Steps `frames` through a fresh server frame processor for `spec`.
+fn replay(
+    frames: &[SampleFrameRecord],
+    axes: usize,
+    period_us: f64,
+    spec: &FilterSpec,
+) -> Result<Replayed> {
+    let config = ServerConfig::uniform(axes, period_us, &spec.text)
+        .map_err(|e| anyhow::anyhow!("filter `{}`: {e}", spec.text))?;
+    let mut p = FrameProcessor::new(&config.axes)
+        .map_err(|(axis, e)| anyhow::anyhow!("filter `{}`, {axis}: {e}", spec.text))?;
+    let mut outputs = Vec::with_capacity(frames.len());
+    let mut origin: Option<&[u8]> = None;
+    for (i, f) in frames.iter().enumerate() {
+        // As the server: a new publisher is a new source.
+        if origin.is_some_and(|o| o != f.origin.as_slice()) {
+            p.source_changed();
+        }
+        origin = Some(&f.origin);
+        if let Outcome::Updated { .. } = p.process(&f.header, &f.samples) {
+            outputs.push((i, p.estimates().to_vec()));
+        }
+    }
+    let c = *p.counters();
+    Ok(Replayed {
+        spec: spec.clone(),
+        outputs,
+        lost: c.lost,
+        restarts: c.restarts,
+    })
+}
+
+#[derive(Debug, serde::Serialize)]
+struct ReplayMetrics {
+    name: String,
+    frames_stepped: usize,
+    velocity_noise_rms: f64,
+    lag_s: f64,
+    velocity_rms_vs_reference: f64,
+    velocity_rms_difference_vs_first: f64,
+    acceleration_rms_difference_vs_first: f64,
+}
+
+/// Runs `evaluate --replay`.
+pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
+    let rec = Recording::open(path)?;
+    let frames = rec.sample_frames().map_err(|e| {
+        anyhow::anyhow!("{}: {e} (replay needs a samples recording)", path.display())
+    })?;
+    let Some(first) = frames.first() else {
+        bail!("{}: no frames recorded", path.display());
+    };
+    let axes = first.header.axis_count as usize;
+    if frames.iter().any(|f| f.samples.len() != axes) {
+        bail!(
+            "{}: the axis count changes within the recording",
+            path.display()
+        );
+    }
+    let text = if args.filters.is_empty() {
+        "sslkf".to_owned()
+    } else {
+        args.filters.join(",")
+    };
+    let specs = FilterSpec::parse_list(&text).map_err(|e| anyhow::anyhow!("--filters: {e}"))?;
+    let runs: Vec<Replayed> = specs
+        .iter()
+        .map(|s| replay(&frames, axes, args.period_us, s))
+        .collect::<Result<_>>()?;
+    let config = ServerConfig::uniform(axes, args.period_us, &specs[0].text)?;
+    let counts_per_rev = f64::from(config.axes[0].axis.counts_per_rev);
+
+    // Unwrapped positions (rad) and times (s) of every frame and axis.
+    let n = frames.len();
+    let t: Vec<f64> = frames
+        .iter()
+        .map(|f| {
+            (f.header
+                .sample_time_ns
+                .wrapping_sub(first.header.sample_time_ns)) as f64
+                * 1e-9
+        })
+        .collect();
+    let mut theta = vec![vec![0.0f64; n]; axes];
+    for a in 0..axes {
+        let mut acc: i64 = i64::from(first.samples[a].count);
+        let mut last = first.samples[a].count;
+        for (k, f) in frames.iter().enumerate() {
+            acc += i64::from(f.samples[a].count.wrapping_sub(last));
+            last = f.samples[a].count;
+            theta[a][k] = acc as f64 * core::f64::consts::TAU / counts_per_rev;
+        }
+    }
+    let w = REFERENCE_HALF_WIDTH;
+    let reference = |a: usize, k: usize| -> Option<f64> {
+        if k < w || k + w >= n {
+            return None;
+        }
+        let dt = t[k + w] - t[k - w];
+        (dt > 0.0).then(|| (theta[a][k + w] - theta[a][k - w]) / dt)
+    };
+
+    // Per filter, the speed of each frame index (NaN where not stepped).
+    let speed: Vec<Vec<Vec<f64>>> = runs
+        .iter()
+        .map(|r| {
+            let mut v = vec![vec![f64::NAN; n]; axes];
+            for (i, e) in &r.outputs {
+                for a in 0..axes {
+                    v[a][*i] = f64::from(e[a].velocity);
+                }
+            }
+            v
+        })
+        .collect();
+    let accel: Vec<Vec<Vec<f64>>> = runs
+        .iter()
+        .map(|r| {
+            let mut v = vec![vec![f64::NAN; n]; axes];
+            for (i, e) in &r.outputs {
+                for a in 0..axes {
+                    v[a][*i] = f64::from(e[a].acceleration);
+                }
+            }
+            v
+        })
+        .collect();
+    let startup = (n / 10).max(20).min(n.saturating_sub(1));
+    let rms_at = |f: usize, lag: usize| -> f64 {
+        let (mut s, mut c) = (0.0, 0usize);
+        for a in 0..axes {
+            for k in startup.max(lag)..n {
+                if let Some(r) = reference(a, k - lag) {
+                    let e = speed[f][a][k];
+                    if e.is_finite() {
+                        s += (e - r).powi(2);
+                        c += 1;
+                    }
+                }
+            }
+        }
+        if c == 0 {
+            f64::NAN
+        } else {
+            (s / c as f64).sqrt()
+        }
+    };
+    let diff = |x: &Vec<Vec<Vec<f64>>>, f: usize| -> f64 {
+        let (mut s, mut c) = (0.0, 0usize);
+        for a in 0..axes {
+            for k in startup..n {
+                let d = x[f][a][k] - x[0][a][k];
+                if d.is_finite() {
+                    s += d * d;
+                    c += 1;
+                }
+            }
+        }
+        if c == 0 {
+            f64::NAN
+        } else {
+            (s / c as f64).sqrt()
+        }
+    };
+    let period_s = args.period_us * 1e-6;
+    let metrics: Vec<ReplayMetrics> = runs
+        .iter()
+        .enumerate()
+        .map(|(f, r)| {
+            let (lag, noise) = (0..=MAX_LAG.min(startup))
+                .map(|l| (l, rms_at(f, l)))
+                .filter(|(_, v)| v.is_finite())
+                .min_by(|a, b| a.1.total_cmp(&b.1))
+                .unwrap_or((0, f64::NAN));
+            ReplayMetrics {
+                name: r.spec.text.clone(),
+                frames_stepped: r.outputs.len(),
+                velocity_noise_rms: noise,
+                lag_s: lag as f64 * period_s,
+                velocity_rms_vs_reference: rms_at(f, 0),
+                velocity_rms_difference_vs_first: diff(&speed, f),
+                acceleration_rms_difference_vs_first: diff(&accel, f),
+            }
+        })
+        .collect();
+
+    if let Some(csv) = &args.csv {
+        write_csv(csv, &frames, &runs, axes, &reference)?;
+    }
+    if let Some(png) = &args.plot {
+        plot(png, path, &t, &runs, &speed, &reference)?;
+    }
+    let json = serde_json::json!({
+        "replay": path,
+        "service": rec.service_name,
+        "representation": rec.representation,
+        "frames": n,
+        "axes": axes,
+        "period_us": args.period_us,
+        "duration_s": t.last().copied().unwrap_or(0.0),
+        "lost": runs[0].lost,
+        "restarts": runs[0].restarts,
+        "reference": {"kind": "central difference of the counts", "half_width_frames": w},
+        "startup_frames": startup,
+        "filters": metrics,
+    });
+    if args.json {
+        println!("{json}");
+    } else if args.csv.as_deref() != Some(Path::new("-")) {
+        println!(
+            "replay {}: {} frames of {} axes over {:.3} s ({} lost by sequence), reference: central difference over ±{w} frames",
+            path.display(),
+            n,
+            axes,
+            t.last().copied().unwrap_or(0.0),
+            runs[0].lost
+        );
+        println!(
+            "{:<28} {:>14} {:>10} {:>14} {:>14}",
+            "filter", "noise rad/s", "lag ms", "vs ref rad/s", "vs first rad/s"
+        );
+        for m in &metrics {
+            println!(
+                "{:<28} {:>14.4} {:>10.3} {:>14.4} {:>14.4}",
+                m.name,
+                m.velocity_noise_rms,
+                m.lag_s * 1e3,
+                m.velocity_rms_vs_reference,
+                m.velocity_rms_difference_vs_first
+            );
+        }
+    }
+    Ok(())
+}
+
+/// One row per stepped frame and axis; floats in Rust's shortest round-trip
+/// form, so the values read back bit for bit.
+fn write_csv(
+    path: &Path,
+    frames: &[SampleFrameRecord],
+    runs: &[Replayed],
+    axes: usize,
+    reference: &dyn Fn(usize, usize) -> Option<f64>,
+) -> Result<()> {
+    let mut w: Box<dyn Write> = if path == Path::new("-") {
+        Box::new(BufWriter::new(std::io::stdout().lock()))
+    } else {
+        Box::new(BufWriter::new(
+            std::fs::File::create(path)
+                .with_context(|| format!("cannot create {}", path.display()))?,
+        ))
+    };
+    write!(
+        w,
+        "k,sequence,sample_time_ns,axis,count,expected_accel,reference_velocity"
+    )?;
+    for r in runs {
+        write!(
+            w,
+            ",{0}.position,{0}.velocity,{0}.acceleration,{0}.status",
+            r.spec.text
+        )?;
+    }
+    writeln!(w)?;
+    // Frames stepped by the first filter; every filter steps the same frames
+    // (the checks do not depend on the filter).
+    let mut cursors = vec![0usize; runs.len()];
+    for (k, f) in frames.iter().enumerate() {
+        let stepped: Vec<Option<&Vec<AxisEstimate>>> = runs
+            .iter()
+            .zip(cursors.iter_mut())
+            .map(|(r, c)| match r.outputs.get(*c) {
+                Some((i, e)) if *i == k => {
+                    *c += 1;
+                    Some(e)
+                }
+                _ => None,
+            })
+            .collect();
+        if stepped.iter().all(Option::is_none) {
+            continue;
+        }
+        for a in 0..axes {
+            write!(
+                w,
+                "{k},{},{},{a},{},{},{}",
+                f.header.sequence,
+                f.header.sample_time_ns,
+                f.samples[a].count,
+                f.samples[a].expected_accel,
+                reference(a, k).map_or(String::new(), |v| v.to_string())
+            )?;
+            for e in &stepped {
+                match e {
+                    Some(e) => write!(
+                        w,
+                        ",{},{},{},{}",
+                        e[a].position, e[a].velocity, e[a].acceleration, e[a].status
+                    )?,
+                    None => write!(w, ",,,,")?,
+                }
+            }
+            writeln!(w)?;
+        }
+    }
+    w.flush()?;
+    Ok(())
+}
+
+/// Speed of axis 0: the reference and every filter, against time.
+fn plot(
+    png: &Path,
+    source: &Path,
+    t: &[f64],
+    runs: &[Replayed],
+    speed: &[Vec<Vec<f64>>],
+    reference: &dyn Fn(usize, usize) -> Option<f64>,
+) -> Result<()> {
+    use plotters::prelude::*;
+    let n = t.len();
+    let stride = n.div_ceil(4000).max(1);
+    let reference: Vec<(f64, f64)> = (0..n)
+        .step_by(stride)
+        .filter_map(|k| reference(0, k).map(|v| (t[k] * 1e3, v)))
+        .collect();
+    let (lo, hi) = reference
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &(_, v)| {
+            (a.min(v), b.max(v))
+        });
+    let (lo, hi) = if lo.is_finite() {
+        let m = (0.25 * (hi - lo)).max(1.0);
+        (lo - m, hi + m)
+    } else {
+        (-1.0, 1.0)
+    };
+    let t_end = t.last().copied().unwrap_or(0.0) * 1e3;
+    let root = BitMapBackend::new(png, (1400, 700)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let root = root.titled(
+        &format!("evaluate --replay {}: axis 0 speed", source.display()),
+        ("sans-serif", 24),
+    )?;
+    let mut chart = ChartBuilder::on(&root)
+        .margin(15)
+        .x_label_area_size(45)
+        .y_label_area_size(80)
+        .build_cartesian_2d(0.0..t_end.max(1e-3), lo..hi)?;
+    chart
+        .configure_mesh()
+        .x_desc("time [ms]")
+        .y_desc("speed [rad/s]")
+        .label_style(("sans-serif", 16))
+        .draw()?;
+    let colours = [
+        RGBColor(31, 119, 180),
+        RGBColor(255, 127, 14),
+        RGBColor(44, 160, 44),
+        RGBColor(214, 39, 40),
+        RGBColor(148, 103, 189),
+    ];
+    for (i, r) in runs.iter().enumerate() {
+        let c = colours[i % colours.len()];
+        chart
+            .draw_series(LineSeries::new(
+                (0..n)
+                    .step_by(stride)
+                    .filter(|&k| speed[i][0][k].is_finite())
+                    .map(|k| (t[k] * 1e3, speed[i][0][k].clamp(lo, hi))),
+                c.stroke_width(1),
+            ))?
+            .label(r.spec.text.as_str())
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], c.stroke_width(2)));
+    }
+    chart
+        .draw_series(LineSeries::new(reference, BLACK.stroke_width(2)))?
+        .label("reference (central difference)")
+        .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK.stroke_width(2)));
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 16))
+        .draw()?;
+    root.present()?;
+    Ok(())
+}

@@ -7,6 +7,86 @@ use encoder_estimator::ipc::abi::AxisSample;
 use encoder_estimator::ipc::client::SampleSource;
 use encoder_estimator::rt::{clock, sched, signals};
 use std::f64::consts::TAU;
+use std::sync::atomic::Ordering;
+
+/// `source --replay FILE`: republish a samples recording, each frame at its
+/// recorded offset from the first (`sample_time_ns`, divided by `--speed`),
+/// with its recorded sequence numbers (gaps kept), counts, ă and RESET
+/// flag, stamped with the time it is sent.
+fn replay(args: &SourceArgs, file: &std::path::Path) -> anyhow::Result<()> {
+    if !(args.speed.is_finite() && args.speed > 0.0) {
+        bail!("--speed {}: must be a number > 0", args.speed);
+    }
+    let rec = encoder_estimator::record::Recording::open(file)?;
+    let frames = rec
+        .sample_frames()
+        .map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+    let Some(first) = frames.first() else {
+        bail!("{}: no frames recorded", file.display());
+    };
+    let axes = first.samples.len();
+    crate::cli::check_axes_and_period(axes, args.period_us)?;
+    let stop = signals::install_termination_handler();
+    if let Some(cpu) = args.cpu {
+        sched::pin(cpu).map_err(|e| anyhow::anyhow!("--cpu {cpu}: {e}"))?;
+    }
+    if args.priority > 0 {
+        if let Err(e) = sched::set_fifo(args.priority) {
+            eprintln!(
+                "warning: SCHED_FIFO {} refused ({e}); running SCHED_OTHER",
+                args.priority
+            );
+        }
+    }
+    let _ = sched::timer_slack_1ns();
+    let mut source = SampleSource::new(&args.instance.instance, axes).context("source")?;
+    let t0 = clock::monotonic_ns() + 1_000_000;
+    let limit = args.frames.unwrap_or(u64::MAX);
+    let (mut sent, mut errors) = (0u64, 0u64);
+    for f in frames.iter().take(limit.try_into().unwrap_or(usize::MAX)) {
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
+        if f.samples.len() != axes {
+            errors += 1;
+            continue;
+        }
+        let offset = f
+            .header
+            .sample_time_ns
+            .saturating_sub(first.header.sample_time_ns);
+        if !args.no_pacing {
+            clock::sleep_until_ns(t0 + (offset as f64 / args.speed) as u64);
+        }
+        source.set_next_sequence(f.header.sequence);
+        if f.header.flags & encoder_estimator::ipc::abi::sample_flags::RESET != 0 {
+            source.reset();
+        }
+        if source
+            .publish_slice(clock::monotonic_ns(), &f.samples)
+            .is_err()
+        {
+            errors += 1;
+        }
+        sent += 1;
+    }
+    let linger_end = clock::monotonic_ns() + args.linger_ms * 1_000_000;
+    while !stop.load(Ordering::Relaxed) && clock::monotonic_ns() < linger_end {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    if args.json {
+        println!(
+            "{}",
+            serde_json::json!({"frames": sent, "errors": errors, "replay": file})
+        );
+    } else {
+        eprintln!(
+            "encoder-estimator source: replayed {sent} frames of {axes} axes from {} ({errors} errors)",
+            file.display()
+        );
+    }
+    Ok(())
+}
 
 /// The profile of axis `i` of `n`: the base profile at (1 + i/n) × the speed.
 pub(crate) fn axis_profile(args: &SourceArgs, i: usize, n: usize, duration_s: f64) -> Profile {
@@ -47,6 +127,9 @@ pub(crate) fn axis_profile(args: &SourceArgs, i: usize, n: usize, duration_s: f6
 }
 
 pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
+    if let Some(file) = &args.replay {
+        return replay(args, file);
+    }
     crate::cli::check_axes_and_period(args.axes, args.period_us)?;
     if args.counts_per_rev == 0 {
         bail!("--counts-per-rev 0: must be at least 1");
