@@ -374,3 +374,125 @@ impl RecordWriter {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use iceoryx2::prelude::*;
+
+    /// The type details iceoryx2 computes for our samples service (a
+    /// process-local service: nothing in shared memory).
+    fn sample_types() -> ServiceTypes {
+        crate::ipc::client::quiet_iceoryx2_logs();
+        let node = NodeBuilder::new().create::<local::Service>().unwrap();
+        let name = ServiceName::new("record-test/samples").unwrap();
+        let svc = node
+            .service_builder(&name)
+            .publish_subscribe::<[AxisSample]>()
+            .user_header::<SampleHeader>()
+            .create()
+            .unwrap();
+        let d = svc.static_config().message_type_details();
+        ServiceTypes {
+            payload: d.payload,
+            user_header: d.user_header,
+            system_header: d.header,
+        }
+    }
+
+    fn frames() -> Vec<(SampleHeader, Vec<AxisSample>)> {
+        (0..50u64)
+            .map(|k| {
+                let h = SampleHeader {
+                    sequence: 1 + k + k / 10, // with gaps
+                    sample_time_ns: 1_000_000_000 + k * 150_000,
+                    axis_count: 3,
+                    flags: u32::from(k == 7),
+                    abi_version: 1,
+                    reserved: 0,
+                };
+                let s = (0..3)
+                    .map(|a| AxisSample {
+                        count: (k as i32 - 25) * (a + 1) * 1000 + i32::MIN / 3 * a,
+                        expected_accel: if a == 2 { f32::NAN } else { k as f32 * -0.5 },
+                    })
+                    .collect();
+                (h, s)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn record_files_read_back_identically_works() {
+        let types = sample_types();
+        let system = vec![0xabu8; types.system_header.size()];
+        for rep in [Representation::HumanReadable, Representation::Iox2Dump] {
+            let path = std::env::temp_dir().join(format!(
+                "ee-record-test-{}-{rep:?}.iox2",
+                std::process::id()
+            ));
+            let _ = std::fs::remove_file(&path);
+            let mut sut =
+                RecordWriter::create(&path, "encoder-estimator/x/samples", types.clone(), rep)
+                    .unwrap();
+            let want = frames();
+            for (k, (h, s)) in want.iter().enumerate() {
+                sut.write(
+                    Duration::from_millis(k as u64 / 7),
+                    &system,
+                    &sample_header_bytes(h),
+                    &samples_bytes(s),
+                )
+                .unwrap();
+            }
+            drop(sut);
+            let back = Recording::open(&path).unwrap();
+            assert_eq!(back.representation, rep);
+            assert_eq!(back.service_name, "encoder-estimator/x/samples");
+            assert_eq!(back.payload_type, AXIS_SAMPLE_TYPE_NAME);
+            assert_eq!(back.user_header_type, SAMPLE_HEADER_TYPE_NAME);
+            let got = back.sample_frames().unwrap();
+            assert_eq!(got.len(), want.len());
+            for (k, (g, (h, s))) in got.iter().zip(&want).enumerate() {
+                assert_eq!(g.header, *h);
+                assert_eq!(g.timestamp, Duration::from_millis(k as u64 / 7));
+                assert_eq!(g.origin, system[..system.len() - 16]);
+                // Bit for bit, NaN included.
+                let bits = |v: &[AxisSample]| -> Vec<(i32, u32)> {
+                    v.iter()
+                        .map(|a| (a.count, a.expected_accel.to_bits()))
+                        .collect()
+                };
+                assert_eq!(bits(&g.samples), bits(s));
+            }
+            // Not an estimates recording.
+            assert!(back.estimate_frames().is_err());
+            let _ = std::fs::remove_file(&path);
+        }
+    }
+
+    #[test]
+    fn estimate_bytes_round_trip_works() {
+        let h = EstimateHeader {
+            sequence: 9,
+            sample_time_ns: 8,
+            receive_time_ns: 7,
+            publish_time_ns: 6,
+            output_sequence: 5,
+            compute_ns: 4,
+            flags: 3,
+            axis_count: 1,
+            abi_version: 1,
+        };
+        assert_eq!(decode_estimate_header(&estimate_header_bytes(&h)), Ok(h));
+        assert_eq!(estimate_header_bytes(&h).len(), size_of::<EstimateHeader>());
+        let e = [AxisEstimate {
+            position: -1.5e300,
+            velocity: 3.25,
+            acceleration: f32::MIN_POSITIVE,
+            status: 0x21,
+            reserved: 0,
+        }];
+        assert_eq!(estimates_bytes(&e).len(), size_of::<AxisEstimate>());
+    }
+}

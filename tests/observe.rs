@@ -551,25 +551,72 @@ fn replayed_estimates(
         .collect()
 }
 
+/// A copy of a `HUMANREADABLE` samples recording with only the records whose
+/// sequence (the first 8 bytes of the user header, little-endian) is in `keep`.
+fn keep_only(path: &std::path::Path, keep: &std::collections::HashSet<u64>) -> PathBuf {
+    let text = std::fs::read_to_string(path).unwrap();
+    let marker = "### Recorded Data Start ###\n";
+    let at = text.find(marker).expect("a HUMANREADABLE file") + marker.len();
+    let mut out = text[..at].to_owned();
+    for record in text[at..].split("\n\n").filter(|r| !r.trim().is_empty()) {
+        let user = record
+            .lines()
+            .find_map(|l| l.strip_prefix("usr head: "))
+            .expect("a user header line");
+        let bytes: Vec<u8> = user
+            .split_whitespace()
+            .map(|b| u8::from_str_radix(b, 16).unwrap())
+            .collect();
+        let sequence = u64::from_le_bytes(bytes[..8].try_into().unwrap());
+        if keep.contains(&sequence) {
+            out.push_str(record.trim_start_matches('\n'));
+            out.push_str("\n\n");
+        }
+    }
+    let filtered = path.with_file_name("samples-stepped.iox2");
+    std::fs::write(&filtered, out).unwrap();
+    filtered
+}
+
 /// Every estimate the server published live for a stepped frame equals,
 /// bit for bit, what `evaluate --replay` computes from the recorded samples.
 fn replay_is_bit_exact(spec: &str, tag: &str) {
     use encoder_estimator::ipc::abi::frame_flags;
     use encoder_estimator::record::Recording;
     let (rec, summary, rec_json) = live_recording(spec, tag);
-    // The precondition of an exact replay: the recording has every frame.
+    // The precondition of an exact replay: the recording has every frame
+    // the source sent, and every estimate the server published.
     assert_eq!(
         rec_json["sample_gaps"], 0,
         "the recorder lost frames: {rec_json}"
     );
-    assert_eq!(summary["lost"], 0, "the server lost frames: {summary}");
-    assert_eq!(rec_json["samples"].as_u64(), summary["frames"].as_u64());
+    assert_eq!(rec_json["estimate_gaps"], 0, "{rec_json}");
+    let live = Recording::open(&rec.join("estimates.iox2"))
+        .unwrap()
+        .estimate_frames()
+        .unwrap();
+    // A loaded machine can make the server itself miss a frame (its
+    // subscriber buffer overflowed): the server's input is then the recorded
+    // stream without it. The stepped frames are the estimates that answer a
+    // sample (not a stale hold, not a rejection).
+    let stepped: std::collections::HashSet<u64> = live
+        .iter()
+        .filter(|f| f.header.flags & (frame_flags::STALE | frame_flags::REJECTED) == 0)
+        .map(|f| f.header.sequence)
+        .collect();
+    assert_eq!(Some(stepped.len() as u64), summary["frames"].as_u64());
+    let input = keep_only(&rec.join("samples.iox2"), &stepped);
+    assert_eq!(
+        sample_frames(&input).len() as u64 + summary["lost"].as_u64().unwrap(),
+        rec_json["samples"].as_u64().unwrap(),
+        "the server lost exactly the frames it did not answer"
+    );
 
     let csv = rec.join("replay.csv");
     let out = run_bin(&[
         "evaluate",
         "--replay",
-        rec.join("samples.iox2").to_str().unwrap(),
+        input.to_str().unwrap(),
         "--filters",
         spec,
         "--period-us",
@@ -580,11 +627,6 @@ fn replay_is_bit_exact(spec: &str, tag: &str) {
     ]);
     assert!(out.status.success(), "evaluate --replay: {}", stderr(&out));
     let replayed = replayed_estimates(&std::fs::read_to_string(&csv).unwrap(), spec);
-
-    let live = Recording::open(&rec.join("estimates.iox2"))
-        .unwrap()
-        .estimate_frames()
-        .unwrap();
     let (mut frames, mut values) = (0u64, 0u64);
     for f in &live {
         if f.header.flags & (frame_flags::STALE | frame_flags::REJECTED) != 0 {
@@ -609,10 +651,12 @@ fn replay_is_bit_exact(spec: &str, tag: &str) {
             values += 1;
         }
     }
-    // Every stepped frame of the run was compared (the recorder lost no estimates).
-    assert_eq!(rec_json["estimate_gaps"], 0, "{rec_json}");
+    // Every stepped frame of the run was compared.
     assert_eq!(Some(frames), summary["frames"].as_u64());
-    eprintln!("{spec}: {frames} live estimate frames, {values} axis estimates equal bit for bit");
+    eprintln!(
+        "{spec}: {frames} live estimate frames, {values} axis estimates equal bit for bit (server lost {})",
+        summary["lost"]
+    );
     let _ = std::fs::remove_dir_all(rec.parent().unwrap());
 }
 
@@ -624,4 +668,206 @@ fn replay_reproduces_live_sslkf_estimates_bit_for_bit_works() {
 #[test]
 fn replay_reproduces_live_sdkf_estimates_bit_for_bit_works() {
     replay_is_bit_exact("sdkf", "det-sdkf");
+}
+
+fn sample_frames(path: &std::path::Path) -> Vec<encoder_estimator::record::SampleFrameRecord> {
+    encoder_estimator::record::Recording::open(path)
+        .unwrap_or_else(|e| panic!("{e}"))
+        .sample_frames()
+        .unwrap()
+}
+
+fn frame_key(f: &encoder_estimator::record::SampleFrameRecord) -> (u64, Vec<(i32, u32)>) {
+    (
+        f.header.sequence,
+        f.samples
+            .iter()
+            .map(|s| (s.count, s.expected_accel.to_bits()))
+            .collect(),
+    )
+}
+
+#[test]
+fn source_replay_republishes_a_recording_works() {
+    let (rec, _, first_json) = live_recording("sslkf", "srcreplay");
+    let original = sample_frames(&rec.join("samples.iox2"));
+    let instance = unique_instance("srcreplay2");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let rec2 = rec.parent().unwrap().join("rec2");
+    let recorder = spawn_piped(&[
+        "record",
+        "--instance",
+        &instance,
+        "--out",
+        rec2.to_str().unwrap(),
+        "--priority",
+        "70",
+        "--json",
+    ]);
+    wait_for_file(&rec2.join("samples.iox2"));
+    let out = run_bin(&[
+        "source",
+        "--instance",
+        &instance,
+        "--replay",
+        rec.join("samples.iox2").to_str().unwrap(),
+        "--period-us",
+        PERIOD_US,
+        "--speed",
+        "2",
+        "--priority",
+        "60",
+        "--json",
+    ]);
+    assert!(out.status.success(), "source --replay: {}", stderr(&out));
+    let rec_json: serde_json::Value =
+        serde_json::from_str(stop_and_collect(recorder).trim()).unwrap();
+    // The same frames: sequences, counts and ă, in order. (The second
+    // recorder, on a loaded machine, can itself miss a frame: its JSON counts
+    // them; every frame it has must be the original's, and nearly all are there.)
+    let again = sample_frames(&rec2.join("samples.iox2"));
+    let missed =
+        rec_json["sample_gaps"].as_u64().unwrap() - first_json["sample_gaps"].as_u64().unwrap();
+    assert_eq!(
+        again.len() as u64 + missed,
+        original.len() as u64,
+        "{rec_json}"
+    );
+    assert!(missed * 100 <= original.len() as u64, "{rec_json}");
+    let by_seq: std::collections::HashMap<u64, _> = original
+        .iter()
+        .map(|f| (f.header.sequence, frame_key(f)))
+        .collect();
+    let mut last = 0;
+    for f in &again {
+        assert_eq!(Some(&frame_key(f)), by_seq.get(&f.header.sequence));
+        assert!(f.header.sequence > last, "in order");
+        last = f.header.sequence;
+    }
+    // At --speed 2, no frame goes out before half its recorded offset.
+    let span = |v: &[encoder_estimator::record::SampleFrameRecord]| {
+        v.last().unwrap().header.sample_time_ns - v[0].header.sample_time_ns
+    };
+    assert!(
+        span(&again) as f64 >= 0.5 * span(&original) as f64 * 0.999,
+        "replayed over {} ns, recorded over {} ns",
+        span(&again),
+        span(&original)
+    );
+    let _ = std::fs::remove_dir_all(rec.parent().unwrap());
+}
+
+/// `iox2 service record` (iceoryx2-cli 0.10) of a live run, in both
+/// representations, next to our own `record`: `evaluate --replay` reads the
+/// iox2 files, and they hold the same frames as ours.
+#[test]
+fn iox2_service_record_files_replay_works() {
+    if Command::new("iox2").arg("--help").output().is_err() {
+        skip("iox2 not found (cargo install iceoryx2-cli --version 0.10.0)");
+        return;
+    }
+    let instance = unique_instance("iox2rec");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let dir = temp_dir("iox2rec");
+    let serve = ChildGuard::spawn(
+        Command::new(bin())
+            .args(["serve", "--instance", &instance])
+            .args(["--period-us", PERIOD_US, "--frames", "500"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped()),
+    )
+    .unwrap();
+    let stream = EstimateStream::new(&instance).unwrap();
+    stream.wait_for_server(PATIENCE).unwrap();
+    let service = format!("encoder-estimator/{instance}/samples");
+    let mut iox2 = Vec::new();
+    for rep in ["HUMANREADABLE", "IOX2DUMP"] {
+        let file = dir.join(format!("iox2-{rep}.iox2"));
+        iox2.push((
+            file.clone(),
+            ChildGuard::spawn(
+                Command::new("iox2")
+                    .args([
+                        "service",
+                        "record",
+                        "--data-representation",
+                        rep,
+                        "--output",
+                    ])
+                    .arg(&file)
+                    .arg(&service)
+                    .stdout(Stdio::null())
+                    .stderr(Stdio::piped()),
+            )
+            .unwrap(),
+        ));
+    }
+    let ours = dir.join("ours");
+    let recorder = spawn_piped(&[
+        "record",
+        "--instance",
+        &instance,
+        "--out",
+        ours.to_str().unwrap(),
+        "--json",
+    ]);
+    wait_for_file(&ours.join("samples.iox2"));
+    for (file, _) in &iox2 {
+        wait_for_file(file);
+    }
+    let source = spawn_piped(&[
+        "source",
+        "--instance",
+        &instance,
+        "--period-us",
+        PERIOD_US,
+        "--frames",
+        "500",
+    ]);
+    let out = run_with_output(serve);
+    assert!(out.status.success(), "serve: {}", stderr(&out));
+    drop(source);
+    stop_and_collect(recorder);
+    let our_frames: std::collections::HashMap<u64, (u64, Vec<(i32, u32)>)> =
+        sample_frames(&ours.join("samples.iox2"))
+            .iter()
+            .map(|f| (f.header.sequence, frame_key(f)))
+            .collect();
+    for (file, guard) in iox2 {
+        stop_and_collect(guard);
+        let out = run_bin(&[
+            "evaluate",
+            "--replay",
+            file.to_str().unwrap(),
+            "--period-us",
+            PERIOD_US,
+            "--filters",
+            "sslkf,sdkf",
+            "--json",
+        ]);
+        assert!(out.status.success(), "{}: {}", file.display(), stderr(&out));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let theirs = sample_frames(&file);
+        assert_eq!(v["frames"].as_u64(), Some(theirs.len() as u64));
+        assert!(
+            theirs.len() > 100,
+            "{}: {} frames",
+            file.display(),
+            theirs.len()
+        );
+        assert_eq!(v["filters"].as_array().unwrap().len(), 2);
+        let mut common = 0;
+        for f in &theirs {
+            if let Some(k) = our_frames.get(&f.header.sequence) {
+                assert_eq!(*k, frame_key(f), "sequence {}", f.header.sequence);
+                common += 1;
+            }
+        }
+        assert!(
+            common > 100,
+            "{}: {common} frames in common",
+            file.display()
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 }
