@@ -388,6 +388,28 @@ fn serve_metrics_endpoint_counts_equal_the_summary_works() {
         count - on_time,
         want("misses")
     );
+    // docs/grafana-dashboard.json queries only series the endpoint exports.
+    let dashboard = std::fs::read_to_string(root().join("docs/grafana-dashboard.json")).unwrap();
+    let _: serde_json::Value = serde_json::from_str(&dashboard).expect("the dashboard is JSON");
+    let exported: Vec<String> = parsed["samples"]
+        .as_object()
+        .unwrap()
+        .keys()
+        .map(|k| k.split('|').next().unwrap().to_owned())
+        .collect();
+    let mut used = 0;
+    for (i, _) in dashboard.match_indices("encoder_estimator_") {
+        let name: String = dashboard[i..]
+            .chars()
+            .take_while(|c| c.is_ascii_alphanumeric() || *c == '_')
+            .collect();
+        assert!(
+            exported.contains(&name),
+            "the dashboard uses {name}, not exported"
+        );
+        used += 1;
+    }
+    assert!(used >= 10, "{used} series in the dashboard");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
