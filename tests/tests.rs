@@ -9,6 +9,7 @@ mod evaluate;
 mod faults;
 mod fuzz_frame;
 mod golden;
+mod observe;
 mod reliability;
 mod remote;
 mod serve;

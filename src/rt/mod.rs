@@ -5,6 +5,7 @@ pub mod alloc;
 pub mod clock;
 pub mod control;
 pub mod frame;
+pub mod metrics_http;
 pub mod ports;
 pub mod preflight;
 pub(crate) mod reporter;

@@ -13,6 +13,7 @@ use crate::ipc::services::ServiceNames;
 use crate::metrics::{EvidenceWriter, LatencySet, Percentiles, RunSummary};
 use crate::rt::alloc;
 use crate::rt::frame::{FrameCounters, FrameProcessor};
+use crate::rt::metrics_http::{MetricsCounters, MetricsExporter, MetricsSnapshot};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -201,6 +202,7 @@ pub(crate) fn reporter_thread(
     budget_ns: u64,
     start_ns: u64,
     evidence: Evidence,
+    metrics: Option<Arc<MetricsExporter>>,
 ) -> (LatencySet, Option<EvidenceWriter>) {
     let mut total = LatencySet::new(start_ns);
     let mut writer = evidence
@@ -261,7 +263,7 @@ pub(crate) fn reporter_thread(
             }
             warn_errors(w, &mut last_warned);
         }
-        if let Ok(p) = &stats_pub {
+        {
             let e2e = Percentiles::of(&set.e2e);
             let compute = Percentiles::of(&set.compute);
             let stats = LoopStats {
@@ -291,7 +293,17 @@ pub(crate) fn reporter_thread(
                 compute_p999_ns: compute.p999,
                 compute_max_ns: compute.max,
             };
-            let _ = p.send_copy(stats);
+            if let Ok(p) = &stats_pub {
+                let _ = p.send_copy(stats);
+            }
+            if let Some(m) = &metrics {
+                m.update(&MetricsSnapshot {
+                    counters: MetricsCounters::from_stats(&stats),
+                    e2e: &set.e2e,
+                    compute: &set.compute,
+                    final_update: done,
+                });
+            }
         }
         if done {
             break;

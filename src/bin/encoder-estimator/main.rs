@@ -3,10 +3,13 @@
 
 mod bench;
 mod bench_child;
+mod check;
 mod cli;
 mod design;
 mod evaluate;
 mod monitor;
+mod record;
+mod replay;
 mod serve;
 mod source;
 mod tune;
@@ -30,6 +33,8 @@ fn main() {
         Command::Evaluate(args) => evaluate::run(&args),
         Command::BenchChild(a) => bench_child::run(&a),
         Command::Tune(a) => tune::run(&a),
+        Command::Record(a) => record::run(&a),
+        Command::Check(a) => check::run(&a),
     };
     if let Err(e) = result {
         eprintln!("encoder-estimator: error: {e:#}");
