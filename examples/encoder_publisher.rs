@@ -1,8 +1,13 @@
 //! Publishes a simulated encoder (sine speed profile, 8192 counts/rev) on n
 //! axes every 150 µs to an `encoder-estimator serve` instance.
 //!
+//! Each axis also carries the age of its last count edge (ABI v2
+//! `edge_age_ns`), as a 10 MHz edge-capture unit would report it; the
+//! `sslkf:edges` and `mt-method` filters use it, the others ignore it.
+//!
 //! `cargo run --release --example encoder_publisher [INSTANCE] [AXES]`
 
+use encoder_estimator::encoder::{EdgeTracker, Profile, Simulation};
 use encoder_estimator::ipc::abi::AxisSample;
 use encoder_estimator::ipc::client::{SampleSource, monotonic_now_ns};
 use std::f64::consts::TAU;
@@ -13,6 +18,8 @@ const COUNTS_PER_REV: f64 = 8192.0;
 /// Peak speed 1000 r/min, swept at 0.5 Hz.
 const PEAK_OMEGA: f64 = 1000.0 / 60.0 * TAU;
 const FREQ_HZ: f64 = 0.5;
+/// The edge-capture clock, MHz.
+const EDGE_CLOCK_MHZ: f64 = 10.0;
 
 fn main() -> Result<(), Box<dyn core::error::Error>> {
     let mut args = std::env::args().skip(1);
@@ -21,6 +28,22 @@ fn main() -> Result<(), Box<dyn core::error::Error>> {
     let mut source = SampleSource::new(&instance, axes)?;
     println!("publishing {axes} axes on instance {instance} every {PERIOD:?}");
 
+    // The simulated encoder of each axis (axis i turns (1 + i/axes) times as
+    // fast): its counts and the time of its last edge, found from the profile.
+    let mut encoders: Vec<EdgeTracker> = (0..axes)
+        .map(|i| {
+            let profile = Profile::Sine {
+                omega_amp: PEAK_OMEGA * (1.0 + i as f64 / axes as f64),
+                freq_hz: FREQ_HZ,
+            };
+            let sim = Simulation {
+                profile,
+                counts_per_rev: COUNTS_PER_REV as u32,
+                period_s: PERIOD.as_secs_f64(),
+            };
+            EdgeTracker::new(sim, EDGE_CLOCK_MHZ)
+        })
+        .collect();
     let start = Instant::now();
     for k in 0u64.. {
         // Absolute-time pacing: sleep to the k-th deadline, never accumulate drift.
@@ -28,15 +51,15 @@ fn main() -> Result<(), Box<dyn core::error::Error>> {
         if let Some(wait) = deadline.checked_duration_since(Instant::now()) {
             std::thread::sleep(wait);
         }
-        let t = k as f64 * PERIOD.as_secs_f64();
-        // θ(t) = ∫ ω̂ sin(2π f t) dt; axis i turns (1 + i/axes) times as fast.
-        let theta = PEAK_OMEGA / (TAU * FREQ_HZ) * (1.0 - (TAU * FREQ_HZ * t).cos());
+        // A real source latches the count and, from its capture unit, the time
+        // since the last count edge: TI eQEP's capture timer (QCTMR × the
+        // capture prescaler period), a Mesa hostmot2 encoder's edge timestamp
+        // subtracted from the sample timestamp, or a timer's input-capture
+        // register. No capture, or no edge yet: `AxisSample::new` (u32::MAX).
         source.publish(monotonic_now_ns(), |i| {
-            let scale = 1.0 + i as f64 / axes as f64;
-            AxisSample {
-                count: (scale * theta * COUNTS_PER_REV / TAU).floor() as i64 as i32,
-                expected_accel: 0.0, // unknown to a plain encoder (see speed_controller)
-            }
+            let (sample, edge_age_ns) = encoders[i].next(k);
+            // ă: 0.0, unknown to a plain encoder (see speed_controller).
+            AxisSample::with_edge_age(sample.count as i32, 0.0, edge_age_ns)
         })?;
         if k % 10_000 == 0 && !source.server_connected() {
             println!(

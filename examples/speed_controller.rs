@@ -34,6 +34,7 @@ fn main() -> Result<(), Box<dyn core::error::Error>> {
         source.publish(monotonic_now_ns(), |_| AxisSample {
             count: (theta * COUNTS_PER_REV / TAU).floor() as i64 as i32,
             expected_accel: accel as f32, // ă: what the controller commanded
+            ..Default::default()
         })?;
         // The estimate of this frame paces the loop (the server answers every frame).
         let Some(frame) = estimates.next_timeout(Duration::from_millis(100))? else {

@@ -1,5 +1,5 @@
 /*
- * encoder_estimator.h — the encoder-estimator wire ABI v1 for C and C++.
+ * encoder_estimator.h — the encoder-estimator wire ABI v2 for C and C++.
  *
  * Mirrors src/ipc/abi.rs exactly (fixed-width types, explicit reserved fields,
  * no implicit padding); tests/clients.rs compiles a program against this header
@@ -24,13 +24,13 @@
 extern "C" {
 #endif
 
-#define EE_ABI_VERSION 1u
+#define EE_ABI_VERSION 2u
 
-#define EE_SAMPLE_HEADER_TYPE_NAME "EncoderEstimator.SampleHeader.v1"
-#define EE_AXIS_SAMPLE_TYPE_NAME "EncoderEstimator.AxisSample.v1"
-#define EE_ESTIMATE_HEADER_TYPE_NAME "EncoderEstimator.EstimateHeader.v1"
-#define EE_AXIS_ESTIMATE_TYPE_NAME "EncoderEstimator.AxisEstimate.v1"
-#define EE_LOOP_STATS_TYPE_NAME "EncoderEstimator.LoopStats.v1"
+#define EE_SAMPLE_HEADER_TYPE_NAME "EncoderEstimator.SampleHeader.v2"
+#define EE_AXIS_SAMPLE_TYPE_NAME "EncoderEstimator.AxisSample.v2"
+#define EE_ESTIMATE_HEADER_TYPE_NAME "EncoderEstimator.EstimateHeader.v2"
+#define EE_AXIS_ESTIMATE_TYPE_NAME "EncoderEstimator.AxisEstimate.v2"
+#define EE_LOOP_STATS_TYPE_NAME "EncoderEstimator.LoopStats.v2"
 
 /* EE_SampleHeader.flags */
 #define EE_SAMPLE_RESET (1u << 0) /* re-initialise every axis from this frame */
@@ -76,7 +76,12 @@ typedef struct EE_SampleHeader {
 typedef struct EE_AxisSample {
     int32_t count;        /* raw accumulated quadrature count, wraps */
     float expected_accel; /* expected acceleration, rad/s^2, 0 when unknown */
+    uint32_t edge_age_ns; /* last count edge -> sample_time_ns, ns; EE_EDGE_AGE_UNKNOWN if not known (v2) */
+    uint32_t reserved;    /* zero */
 } EE_AxisSample;
+
+/* EE_AxisSample.edge_age_ns of a source without edge capture (or no edge yet). */
+#define EE_EDGE_AGE_UNKNOWN 0xFFFFFFFFu
 
 /* User header of `estimates`, written by the server. */
 typedef struct EE_EstimateHeader {
@@ -134,7 +139,7 @@ typedef struct EE_LoopStats {
 #endif
 
 EE_STATIC_ASSERT(sizeof(EE_SampleHeader) == 32, "EE_SampleHeader layout");
-EE_STATIC_ASSERT(sizeof(EE_AxisSample) == 8, "EE_AxisSample layout");
+EE_STATIC_ASSERT(sizeof(EE_AxisSample) == 16, "EE_AxisSample layout");
 EE_STATIC_ASSERT(sizeof(EE_EstimateHeader) == 56, "EE_EstimateHeader layout");
 EE_STATIC_ASSERT(sizeof(EE_AxisEstimate) == 24, "EE_AxisEstimate layout");
 EE_STATIC_ASSERT(sizeof(EE_LoopStats) == 176, "EE_LoopStats layout");

@@ -254,6 +254,136 @@ impl Simulation {
     }
 }
 
+/// Sub-intervals of a period searched for the last count change (an excursion
+/// that leaves and re-enters a count within one of them is not seen).
+pub const EDGE_SEARCH_STEPS: u32 = 16;
+
+/// Bisection steps that locate an edge inside a sub-interval (to 2^-60 of it).
+const EDGE_BISECTION_STEPS: u32 = 60;
+
+/// Edge times of a simulated encoder: for each sample, the instant of the
+/// last count change at or before it, found from the profile, and its age as
+/// an edge-capture unit (TI eQEP capture, Mesa hostmot2 timestamps, timer
+/// input capture) clocked at `clock_mhz` reports it.
+///
+/// The last edge inside period `(k−1)T, kT]` is found by checking the count
+/// at [`EDGE_SEARCH_STEPS`] sub-instants from the end backwards and bisecting
+/// the last sub-interval in which it changed, so it is exact (to 2^-60 of
+/// the sub-interval) for any profile that crosses an edge at most once per
+/// sub-interval. A period without a change keeps the previous edge.
+///
+/// The capture unit shares the sampling clock: the sample instant is a
+/// clock tick, the edge is latched at the first tick at or after it, so the
+/// reported age is `floor((kT − t_edge) · f)` ticks (0 ≤ true − reported < 1
+/// tick), converted to ns and rounded. No edge yet, a clock of 0 MHz (a
+/// source without edge capture) or an age beyond `u32::MAX − 1` ns is
+/// reported as `u32::MAX` (the wire's "not known").
+///
+/// ```
+/// use encoder_estimator::encoder::{EdgeTracker, Profile, Simulation};
+/// // One count (of 8192 per turn) every 10 periods of 150 µs.
+/// let omega = core::f64::consts::TAU / 8192.0 / 1.5e-3;
+/// let sim = Simulation { profile: Profile::Constant { omega }, counts_per_rev: 8192, period_s: 150e-6 };
+/// let mut sut = EdgeTracker::new(sim, 10.0);
+/// let ages: Vec<u32> = (0..=12).map(|k| sut.next(k).1).collect();
+/// assert_eq!(ages[9], u32::MAX); // no edge yet: the first is at 1.5 ms = sample 10
+/// assert_eq!(&ages[10..], &[0, 150_000, 300_000]);
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EdgeTracker {
+    sim: Simulation,
+    clock_hz: f64,
+    /// Exact time of the last edge so far.
+    last_edge_s: Option<f64>,
+    /// The previous sample: (k, count).
+    prev: Option<(u64, i64)>,
+}
+
+impl EdgeTracker {
+    /// Follow `sim` with a capture clock of `clock_mhz` MHz (0: no edge times).
+    pub fn new(sim: Simulation, clock_mhz: f64) -> Self {
+        let clock_hz = if clock_mhz.is_finite() && clock_mhz > 0.0 {
+            clock_mhz * 1e6
+        } else {
+            0.0
+        };
+        Self {
+            sim,
+            clock_hz,
+            last_edge_s: None,
+            prev: None,
+        }
+    }
+
+    /// The simulation followed.
+    pub fn simulation(&self) -> &Simulation {
+        &self.sim
+    }
+
+    /// Sample `k` and the exact time of the last edge at or before it (`None`:
+    /// no count change since the first sample). Call with k = 0, 1, 2, ...;
+    /// after any other `k` only the period ending at `k` is searched.
+    pub fn sample(&mut self, k: u64) -> (Sample, Option<f64>) {
+        let s = self.sim.sample(k);
+        let follows = matches!(self.prev, Some((pk, _)) if pk + 1 == k);
+        if k > 0 {
+            if !follows {
+                self.last_edge_s = None;
+            }
+            if let Some(t) = self.last_change(k, s.count) {
+                self.last_edge_s = Some(t);
+            }
+        }
+        self.prev = Some((k, s.count));
+        (s, self.last_edge_s)
+    }
+
+    /// Sample `k` and the edge age a capture unit reports, ns (`u32::MAX`: not known).
+    pub fn next(&mut self, k: u64) -> (Sample, u32) {
+        let (s, edge) = self.sample(k);
+        (s, self.age_ns(s.t, edge))
+    }
+
+    /// The reported age of an edge at `edge_s` seen from the sample at `t_s`.
+    pub fn age_ns(&self, t_s: f64, edge_s: Option<f64>) -> u32 {
+        let Some(edge) = edge_s else {
+            return u32::MAX;
+        };
+        if self.clock_hz == 0.0 {
+            return u32::MAX;
+        }
+        // A tiny tolerance so that an edge exactly on a tick is not pushed a tick late by rounding.
+        let ticks = ((t_s - edge).max(0.0) * self.clock_hz + 1e-6).floor();
+        let ns = (ticks * 1e9 / self.clock_hz).round();
+        if ns < f64::from(u32::MAX) {
+            ns as u32
+        } else {
+            u32::MAX
+        }
+    }
+
+    /// The last instant in ((k−1)T, kT] at which the count became `count`, if it changed there.
+    fn last_change(&self, k: u64, count: i64) -> Option<f64> {
+        let t1 = k as f64 * self.sim.period_s;
+        let t0 = (k - 1) as f64 * self.sim.period_s;
+        let at = |t: f64| quantise(self.sim.profile.state(t).theta, self.sim.counts_per_rev);
+        let steps = EDGE_SEARCH_STEPS;
+        let sub = |j: u32| t0 + (t1 - t0) * f64::from(j) / f64::from(steps);
+        // From the end backwards: the last sub-instant whose count differs.
+        let j = (0..steps).rev().find(|&j| at(sub(j)) != count)?;
+        let (mut lo, mut hi) = (sub(j), sub(j + 1));
+        for _ in 0..EDGE_BISECTION_STEPS {
+            let mid = 0.5 * (lo + hi);
+            if at(mid) == count {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+        }
+        Some(hi)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -323,6 +453,107 @@ mod tests {
         assert_eq!(end.omega, 0.0);
         // 2 × ½·a·t1² + ω·hold with t1 = 0.1 s.
         assert!((end.theta - (10.0 + 10.0)).abs() < 1e-9);
+    }
+
+    /// Edge instants from the closed form θ(t_e) = n·2π/cpr, computed here.
+    #[test]
+    fn edge_times_match_the_closed_form_works() {
+        let cpr = 8192u32;
+        let q = TAU / f64::from(cpr);
+        let t = 150e-6;
+        // Constant speed 1.1 counts per period from θ0 = 0: edge n at n·q/ω.
+        let omega = 1.1 * q / t;
+        let sut_sim = Simulation {
+            profile: Profile::Constant { omega },
+            counts_per_rev: cpr,
+            period_s: t,
+        };
+        let mut sut = EdgeTracker::new(sut_sim, 0.0);
+        for k in 0..2000u64 {
+            let (s, edge) = sut.sample(k);
+            if s.count == 0 {
+                assert_eq!(edge, None);
+                continue;
+            }
+            let want = s.count as f64 * q / omega;
+            let got = edge.unwrap();
+            // `quantise` takes angles within 1e-9 (relative) of an edge as on it.
+            let tol = 1e-9 * s.count as f64 * q / omega + 1e-15;
+            assert!((got - want).abs() <= tol, "k {k}: {got} vs {want}");
+            assert!(got <= s.t + 1e-15 && got > s.t - t / 1.1 - 1e-12);
+        }
+        // Ramp from rest: edge n at sqrt(2·n·q/a).
+        let a = 1000.0;
+        let mut sut = EdgeTracker::new(
+            Simulation {
+                profile: Profile::Ramp { accel: a },
+                counts_per_rev: cpr,
+                period_s: t,
+            },
+            0.0,
+        );
+        for k in 0..700u64 {
+            let (s, edge) = sut.sample(k);
+            if s.count > 0 {
+                let want = (2.0 * s.count as f64 * q / a).sqrt();
+                let tol = 1e-9 * s.count as f64 * q / (a * want) + 1e-15;
+                assert!((edge.unwrap() - want).abs() <= tol, "k {k}");
+            }
+        }
+    }
+
+    #[test]
+    fn edge_age_is_quantised_to_the_capture_clock_works() {
+        let cpr = 8192u32;
+        let q = TAU / f64::from(cpr);
+        let t = 150e-6;
+        let omega = 0.37 * q / t;
+        let sim = Simulation {
+            profile: Profile::Constant { omega },
+            counts_per_rev: cpr,
+            period_s: t,
+        };
+        let mut exact = EdgeTracker::new(sim, 0.0);
+        let mut sut = EdgeTracker::new(sim, 10.0);
+        let mut none = EdgeTracker::new(sim, 0.0);
+        for k in 0..3000u64 {
+            let (s, edge) = exact.sample(k);
+            let (_, age) = sut.next(k);
+            assert_eq!(none.next(k).1, u32::MAX, "clock 0 reports no edge times");
+            let Some(edge) = edge else {
+                assert_eq!(age, u32::MAX);
+                continue;
+            };
+            let true_ns = (s.t - edge) * 1e9;
+            // 10 MHz: a multiple of 100 ns, at most one tick below the truth.
+            assert_eq!(age % 100, 0, "k {k}");
+            let diff = true_ns - f64::from(age);
+            assert!((-1e-3..100.0 + 1e-3).contains(&diff), "k {k}: {diff}");
+        }
+    }
+
+    #[test]
+    fn edge_of_a_reversal_is_the_last_crossing_works() {
+        // Sine: forward then back through the same edges; the last edge before
+        // each sample must be a change *into* the sample's count.
+        let cpr = 1000u32;
+        let sim = Simulation {
+            profile: Profile::Sine {
+                omega_amp: 2.0,
+                freq_hz: 5.0,
+            },
+            counts_per_rev: cpr,
+            period_s: 1e-3,
+        };
+        let mut sut = EdgeTracker::new(sim, 0.0);
+        for k in 0..400u64 {
+            let (s, edge) = sut.sample(k);
+            if let Some(te) = edge {
+                let eps = 1e-9;
+                assert_eq!(quantise(sim.profile.state(te + eps).theta, cpr), s.count);
+                assert_ne!(quantise(sim.profile.state(te - eps).theta, cpr), s.count);
+            }
+        }
     }
 
     #[test]

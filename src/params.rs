@@ -129,3 +129,18 @@ impl Default for SdkfParams {
         }
     }
 }
+
+/// Parameters of the M/T method with edge timestamps (`mt-method`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MtMethodParams {
+    /// Time without an edge after which the speed is reported as 0, s
+    /// (LinuxCNC hostmot2's `vel-timeout`).
+    pub timeout_s: f64,
+}
+
+impl Default for MtMethodParams {
+    /// LinuxCNC's default `vel-timeout`: 0.5 s.
+    fn default() -> Self {
+        Self { timeout_s: 0.5 }
+    }
+}

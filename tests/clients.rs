@@ -104,6 +104,7 @@ fn sample_source_publish_reaches_raw_subscriber_works() {
                 .map(|a| AxisSample {
                     count: f * 100 + a - 150,
                     expected_accel: a as f32 * 0.5,
+                    ..Default::default()
                 })
                 .collect()
         })
@@ -201,7 +202,7 @@ fn estimate_stream_with_other_abi_version_or_axes_fails() {
     let estimates = [estimate(0, 0.0), estimate(1, 0.0)];
 
     let header = EstimateHeader {
-        abi_version: 2,
+        abi_version: ABI_VERSION + 1,
         ..server.header(2)
     };
     server.publish(header, &estimates);
@@ -209,13 +210,13 @@ fn estimate_stream_with_other_abi_version_or_axes_fails() {
     assert!(matches!(
         err,
         ClientError::AbiVersionMismatch {
-            server: 2,
+            server: 3,
             client: ABI_VERSION,
             ..
         }
     ));
     assert!(
-        err.to_string().contains("server speaks v2, this client v1"),
+        err.to_string().contains("server speaks v3, this client v2"),
         "{err}"
     );
 
@@ -247,9 +248,9 @@ struct SampleHeaderV0 {
     reserved: u32,
 }
 
-/// An `AxisSample` of another size.
+/// An `AxisSample` of another size (same type name).
 #[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
-#[type_name("EncoderEstimator.AxisSample.v1")]
+#[type_name("EncoderEstimator.AxisSample.v2")]
 #[repr(C)]
 struct AxisSampleWide {
     count: i64,
@@ -323,6 +324,7 @@ fn open_with_foreign_layout_fails_and_service_stays_usable() {
     sut.publish(5, |i| AxisSample {
         count: i as i32,
         expected_accel: 0.0,
+        ..Default::default()
     })
     .unwrap();
     assert_eq!(receive_samples(&server.samples_sub, 1).len(), 1);
@@ -384,6 +386,7 @@ fn wait_for_echo(
             .publish(0, |_| AxisSample {
                 count,
                 expected_accel: 0.0,
+                ..Default::default()
             })
             .unwrap();
         if let Some(f) = sut.next_timeout(Duration::from_millis(50)).unwrap() {
@@ -429,6 +432,7 @@ int main(void) {
   F(EE_SampleHeader, axis_count) F(EE_SampleHeader, flags) F(EE_SampleHeader, abi_version)
   F(EE_SampleHeader, reserved)
   S(EE_AxisSample) F(EE_AxisSample, count) F(EE_AxisSample, expected_accel)
+  F(EE_AxisSample, edge_age_ns) F(EE_AxisSample, reserved)
   S(EE_EstimateHeader) F(EE_EstimateHeader, sequence) F(EE_EstimateHeader, sample_time_ns)
   F(EE_EstimateHeader, receive_time_ns) F(EE_EstimateHeader, publish_time_ns)
   F(EE_EstimateHeader, output_sequence) F(EE_EstimateHeader, compute_ns) F(EE_EstimateHeader, flags)
@@ -446,6 +450,7 @@ int main(void) {
   F(EE_LoopStats, compute_p999_ns) F(EE_LoopStats, compute_max_ns)
   printf("ABI_VERSION %u\n", (unsigned)EE_ABI_VERSION);
   printf("SAMPLE_RESET %u\n", (unsigned)EE_SAMPLE_RESET);
+  printf("EDGE_AGE_UNKNOWN %u\n", (unsigned)EE_EDGE_AGE_UNKNOWN);
   printf("FRAME_LATE %u\nFRAME_GAP %u\nFRAME_REINIT %u\nFRAME_STALE %u\nFRAME_REJECTED %u\n",
          (unsigned)EE_FRAME_LATE, (unsigned)EE_FRAME_GAP, (unsigned)EE_FRAME_REINIT,
          (unsigned)EE_FRAME_STALE, (unsigned)EE_FRAME_REJECTED);
@@ -486,7 +491,14 @@ fn rust_layout() -> String {
         reserved
     );
     s!(AxisSample, "EE_AxisSample");
-    f!(AxisSample, "EE_AxisSample", count, expected_accel);
+    f!(
+        AxisSample,
+        "EE_AxisSample",
+        count,
+        expected_accel,
+        edge_age_ns,
+        reserved
+    );
     s!(EstimateHeader, "EE_EstimateHeader");
     f!(
         EstimateHeader,
@@ -540,7 +552,7 @@ fn rust_layout() -> String {
         compute_max_ns
     );
     out += &format!(
-        "ABI_VERSION {ABI_VERSION}\nSAMPLE_RESET {}\n",
+        "ABI_VERSION {ABI_VERSION}\nSAMPLE_RESET {}\nEDGE_AGE_UNKNOWN {EDGE_AGE_UNKNOWN}\n",
         sample_flags::RESET
     );
     use frame_flags as ff;
@@ -762,6 +774,7 @@ fn publish_constant_speed(source: &mut SampleSource, rpm: f64, duration: Duratio
             .publish(u64::from(k) * 150_000, |_| AxisSample {
                 count,
                 expected_accel: 0.0,
+                ..Default::default()
             })
             .unwrap();
         k += 1;

@@ -222,9 +222,17 @@ impl Generator {
                 } else {
                     (r.below(20_001) as f32 - 10_000.0) * 0.5
                 };
+                // Edge ages: any u32 (u32::MAX = not known) or a plausible one.
+                let edge_age_ns = if r.chance(m.random_accel_bits) {
+                    r.next() as u32
+                } else {
+                    r.below(2_000_000) as u32
+                };
                 AxisSample {
                     count: self.counts.get(i).copied().unwrap_or(r.next() as i32),
                     expected_accel,
+                    edge_age_ns,
+                    reserved: 0,
                 }
             })
             .collect();
@@ -503,4 +511,14 @@ fn process_fuzz_iir_works() {
 #[test]
 fn process_fuzz_pll_works() {
     fuzz("pll:bw=1000");
+}
+
+#[test]
+fn process_fuzz_sslkf_edges_works() {
+    fuzz("sslkf:edges");
+}
+
+#[test]
+fn process_fuzz_mt_method_works() {
+    fuzz("mt-method");
 }

@@ -571,6 +571,7 @@ impl BadFrameRun {
             .map(|&count| AxisSample {
                 count,
                 expected_accel: 0.0,
+                ..Default::default()
             })
             .collect()
     }

@@ -1,4 +1,4 @@
-"""The encoder-estimator wire ABI v1 for Python (mirrors src/ipc/abi.rs).
+"""The encoder-estimator wire ABI v2 for Python (mirrors src/ipc/abi.rs).
 
 ctypes structures with the Rust types' layout; `type_name()` returns the
 Rust `#[type_name]`, which is what iceoryx2 matches (with size and
@@ -14,7 +14,7 @@ import ctypes
 
 import iceoryx2 as iox2
 
-ABI_VERSION = 1
+ABI_VERSION = 2
 
 # Sample header flags.
 SAMPLE_RESET = 1 << 0
@@ -52,17 +52,27 @@ class SampleHeader(ctypes.Structure):
 
     @staticmethod
     def type_name() -> str:
-        return "EncoderEstimator.SampleHeader.v1"
+        return "EncoderEstimator.SampleHeader.v2"
+
+
+# AxisSample.edge_age_ns when the time of the last edge is not known.
+EDGE_AGE_UNKNOWN = 0xFFFFFFFF
 
 
 class AxisSample(ctypes.Structure):
-    """One axis of a sample frame (8 bytes)."""
+    """One axis of a sample frame (16 bytes). v2 added `edge_age_ns`: the time
+    from the axis's last count edge to `sample_time_ns`, ns, or EDGE_AGE_UNKNOWN."""
 
-    _fields_ = [("count", ctypes.c_int32), ("expected_accel", ctypes.c_float)]
+    _fields_ = [
+        ("count", ctypes.c_int32),
+        ("expected_accel", ctypes.c_float),
+        ("edge_age_ns", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+    ]
 
     @staticmethod
     def type_name() -> str:
-        return "EncoderEstimator.AxisSample.v1"
+        return "EncoderEstimator.AxisSample.v2"
 
 
 class EstimateHeader(ctypes.Structure):
@@ -82,7 +92,7 @@ class EstimateHeader(ctypes.Structure):
 
     @staticmethod
     def type_name() -> str:
-        return "EncoderEstimator.EstimateHeader.v1"
+        return "EncoderEstimator.EstimateHeader.v2"
 
 
 class AxisEstimate(ctypes.Structure):
@@ -98,11 +108,13 @@ class AxisEstimate(ctypes.Structure):
 
     @staticmethod
     def type_name() -> str:
-        return "EncoderEstimator.AxisEstimate.v1"
+        return "EncoderEstimator.AxisEstimate.v2"
 
 
-for _t, _size in ((SampleHeader, 32), (AxisSample, 8), (EstimateHeader, 56), (AxisEstimate, 24)):
+for _t, _size in ((SampleHeader, 32), (AxisSample, 16), (EstimateHeader, 56), (AxisEstimate, 24)):
     assert ctypes.sizeof(_t) == _size, (_t, ctypes.sizeof(_t))
+assert (AxisSample.count.offset, AxisSample.expected_accel.offset) == (0, 4)
+assert (AxisSample.edge_age_ns.offset, AxisSample.reserved.offset) == (8, 12)
 
 
 def service_name(instance: str, service: str) -> "iox2.ServiceName":

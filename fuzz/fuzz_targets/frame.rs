@@ -57,6 +57,8 @@ fuzz_target!(|data: &[u8]| {
             .map(|_| AxisSample {
                 count: b.u32() as i32,
                 expected_accel: f32::from_bits(b.u32()),
+                edge_age_ns: b.u32(),
+                reserved: 0,
             })
             .collect();
         if control & 8 != 0 {

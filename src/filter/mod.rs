@@ -8,9 +8,11 @@
 #![forbid(unsafe_code)]
 
 pub mod baseline;
+pub mod mt_method;
 pub mod sdkf;
 pub mod spec;
 pub mod sslkf;
+pub mod sslkf_edges;
 pub mod sslkf_f64;
 
 pub use crate::ipc::abi::AxisEstimate;
@@ -44,6 +46,21 @@ pub trait BatchEstimator: Send {
     /// update with these counts). `counts` and `expected_accel` (ă, rad/s²)
     /// have [`axes`](Self::axes) elements. Filters without an ă input ignore it.
     fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32);
+
+    /// [`step`](Self::step) with each axis's edge age (ABI v2
+    /// `AxisSample::edge_age_ns`: ns from the last count edge to the sample
+    /// instant, `u32::MAX` = not known). Filters that do not use edge times
+    /// ignore it (this default); `sslkf:edges` and `mt-method` override it.
+    fn step_with_edges(
+        &mut self,
+        counts: &[i32],
+        expected_accel: &[f32],
+        edge_age_ns: &[u32],
+        periods: u32,
+    ) {
+        let _ = edge_age_ns;
+        self.step(counts, expected_accel, periods)
+    }
 
     /// Write every axis's current estimate into `out` (`axes()` elements):
     /// position (rad, unwrapped), velocity (rad/s), acceleration (rad/s²) and

@@ -6,11 +6,11 @@
 //! spec only fails for reasons of design (an unstable pole choice, a speed
 //! range that does not fit the fixed-point scaling).
 
-use super::{AxisConfig, BatchEstimator, baseline, sdkf, sslkf, sslkf_f64};
+use super::{AxisConfig, BatchEstimator, baseline, mt_method, sdkf, sslkf, sslkf_edges, sslkf_f64};
 use crate::design::{DesignError, SslkfDesign};
 use core::fmt;
 
-pub use crate::params::{RiccatiParams, SdkfParams, SdkfQ, SslkfParams};
+pub use crate::params::{MtMethodParams, RiccatiParams, SdkfParams, SdkfQ, SslkfParams};
 
 /// Which filter, with its parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -33,6 +33,12 @@ pub enum FilterKind {
         /// Bandwidth, rad/s (> 0).
         bw: f64,
     },
+    /// `sslkf:edges`: the fixed-point SSLKF measuring the last edge's position at its instant.
+    SslkfEdges(SslkfParams),
+    /// `sslkf-f64:edges`: the same in f64 (the reference).
+    SslkfF64Edges(SslkfParams),
+    /// `mt-method[:timeout_ms=N]`: the M/T method with edge timestamps.
+    MtMethod(MtMethodParams),
 }
 
 /// A parsed filter specification.
@@ -133,13 +139,20 @@ impl std::error::Error for SpecError {
 
 impl FilterSpec {
     /// The filter names this parser knows.
-    pub const KNOWN_NAMES: [&'static str; 6] =
-        ["sslkf", "sslkf-f64", "sdkf", "m-method", "iir", "pll"];
+    pub const KNOWN_NAMES: [&'static str; 7] = [
+        "sslkf",
+        "sslkf-f64",
+        "sdkf",
+        "m-method",
+        "iir",
+        "pll",
+        "mt-method",
+    ];
 
     /// The comparison of the two papers: `sslkf`, `sslkf:ff=0.5`, `sslkf-f64`,
-    /// `sdkf`, `m-method`, `iir:tau=2`, `iir:tau=5`, `pll:bw=1000`.
-    pub const DEFAULT_SET: &'static str =
-        "sslkf,sslkf:ff=0.5,sslkf-f64,sdkf,m-method,iir:tau=2,iir:tau=5,pll:bw=1000";
+    /// `sdkf`, `m-method`, `iir:tau=2`, `iir:tau=5`, `pll:bw=1000`; then the
+    /// filters with edge timestamps, `sslkf:edges` and `mt-method`.
+    pub const DEFAULT_SET: &'static str = "sslkf,sslkf:ff=0.5,sslkf-f64,sdkf,m-method,iir:tau=2,iir:tau=5,pll:bw=1000,sslkf:edges,mt-method";
 
     /// Parse one spec, `name[:key=value[,key=value | :key=value]...]`.
     ///
@@ -162,6 +175,10 @@ impl FilterSpec {
         if let Some(rest) = rest {
             for item in rest.split([':', ',']) {
                 let item = item.trim();
+                if item == "edges" {
+                    items.push(("edges", ""));
+                    continue;
+                }
                 let Some((k, v)) = item.split_once('=') else {
                     return Err(SpecError::Malformed {
                         spec: text.to_owned(),
@@ -176,9 +193,11 @@ impl FilterSpec {
             "sslkf" | "sslkf-f64" => {
                 let mut p = SslkfParams::default();
                 let mut ric = [None::<f64>; 4];
-                const KEYS: &str = "p0, w, phi (degrees), ff, or q_theta, q_omega, q_eps, r for the Riccati design";
+                let mut edges = false;
+                const KEYS: &str = "p0, w, phi (degrees), ff, edges, or q_theta, q_omega, q_eps, r for the Riccati design";
                 for &(k, v) in &items {
                     match k {
+                        "edges" => edges = true,
                         "p0" => p.p0 = positive(name, k, v)?,
                         "w" => p.w = positive(name, k, v)?,
                         "phi" => p.phi_deg = in_open_range(name, k, v, 0.0, 90.0)?,
@@ -198,10 +217,11 @@ impl FilterSpec {
                         r: ric[3].unwrap_or(1.0),
                     });
                 }
-                if name == "sslkf" {
-                    FilterKind::Sslkf(p)
-                } else {
-                    FilterKind::SslkfF64(p)
+                match (name == "sslkf", edges) {
+                    (true, false) => FilterKind::Sslkf(p),
+                    (false, false) => FilterKind::SslkfF64(p),
+                    (true, true) => FilterKind::SslkfEdges(p),
+                    (false, true) => FilterKind::SslkfF64Edges(p),
                 }
             }
             "sdkf" => {
@@ -243,6 +263,16 @@ impl FilterSpec {
                     return Err(unknown_key(name, k, "none"));
                 }
                 FilterKind::MMethod
+            }
+            "mt-method" => {
+                let mut p = MtMethodParams::default();
+                for &(k, v) in &items {
+                    match k {
+                        "timeout_ms" => p.timeout_s = positive(name, k, v)? * 1e-3,
+                        _ => return Err(unknown_key(name, k, "timeout_ms")),
+                    }
+                }
+                FilterKind::MtMethod(p)
             }
             "iir" => {
                 let mut tau = None;
@@ -316,6 +346,15 @@ impl FilterSpec {
                 Box::new(baseline::IirBank::new(*tau_periods, axis, axes))
             }
             FilterKind::Pll { bw } => Box::new(baseline::PllBank::new(*bw, axis, axes)),
+            FilterKind::SslkfEdges(p) => {
+                Box::new(sslkf_edges::SslkfEdgesBank::from_params(p, axis, axes).map_err(design)?)
+            }
+            FilterKind::SslkfF64Edges(p) => Box::new(
+                sslkf_edges::SslkfEdgesF64Bank::from_params(p, axis, axes).map_err(design)?,
+            ),
+            FilterKind::MtMethod(p) => {
+                Box::new(mt_method::MtMethodBank::new(p.timeout_s, axis, axes))
+            }
         })
     }
 
@@ -323,13 +362,17 @@ impl FilterSpec {
     /// `Ok` exactly when [`build`](Self::build) would succeed.
     pub fn validate(&self, axis: &AxisConfig) -> Result<(), SpecError> {
         match &self.kind {
-            FilterKind::Sslkf(p) | FilterKind::SslkfF64(p) => SslkfDesign::new(p, axis)
+            FilterKind::Sslkf(p)
+            | FilterKind::SslkfF64(p)
+            | FilterKind::SslkfEdges(p)
+            | FilterKind::SslkfF64Edges(p) => SslkfDesign::new(p, axis)
                 .map(|_| ())
                 .map_err(SpecError::Design),
             FilterKind::Sdkf(_)
             | FilterKind::MMethod
             | FilterKind::Iir { .. }
-            | FilterKind::Pll { .. } => Ok(()),
+            | FilterKind::Pll { .. }
+            | FilterKind::MtMethod(_) => Ok(()),
         }
     }
 }
@@ -434,7 +477,42 @@ mod tests {
     #[test]
     fn parse_default_set_works() {
         let sut = FilterSpec::parse_list(FilterSpec::DEFAULT_SET).unwrap();
-        assert_eq!(sut.len(), 8);
+        assert_eq!(sut.len(), 10);
+    }
+
+    #[test]
+    fn parse_edge_filters_works() {
+        let sut = FilterSpec::parse("sslkf:edges").unwrap();
+        assert_eq!(sut.kind, FilterKind::SslkfEdges(SslkfParams::default()));
+        let sut = FilterSpec::parse("sslkf-f64:edges:p0=900").unwrap();
+        let FilterKind::SslkfF64Edges(p) = sut.kind else {
+            panic!("wrong kind")
+        };
+        assert_eq!(p.p0, 900.0);
+        let sut = FilterSpec::parse("sslkf:edges:ff=0.5").unwrap();
+        assert_eq!(sut.ff, 0.5);
+        assert!(matches!(sut.kind, FilterKind::SslkfEdges(_)));
+        let sut = FilterSpec::parse("mt-method").unwrap();
+        assert_eq!(
+            sut.kind,
+            FilterKind::MtMethod(MtMethodParams { timeout_s: 0.5 })
+        );
+        let sut = FilterSpec::parse("mt-method:timeout_ms=20").unwrap();
+        assert_eq!(
+            sut.kind,
+            FilterKind::MtMethod(MtMethodParams { timeout_s: 0.02 })
+        );
+        let list = FilterSpec::parse_list("sslkf,sslkf:edges,mt-method:timeout_ms=5").unwrap();
+        let texts: Vec<&str> = list.iter().map(|s| s.text.as_str()).collect();
+        assert_eq!(texts, ["sslkf", "sslkf:edges", "mt-method:timeout_ms=5"]);
+        assert!(matches!(
+            FilterSpec::parse("iir:edges"),
+            Err(SpecError::UnknownKey { .. })
+        ));
+        assert!(matches!(
+            FilterSpec::parse("mt-method:timeout_ms=0"),
+            Err(SpecError::BadValue { .. })
+        ));
     }
 
     #[test]

@@ -11,18 +11,18 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of this wire layout. Carried in every header and in the type names.
-pub const ABI_VERSION: u32 = 1;
+pub const ABI_VERSION: u32 = 2;
 
 /// Type name of [`SampleHeader`] as iceoryx2 sees it (other languages must use the same string).
-pub const SAMPLE_HEADER_TYPE_NAME: &str = "EncoderEstimator.SampleHeader.v1";
+pub const SAMPLE_HEADER_TYPE_NAME: &str = "EncoderEstimator.SampleHeader.v2";
 /// Type name of [`AxisSample`].
-pub const AXIS_SAMPLE_TYPE_NAME: &str = "EncoderEstimator.AxisSample.v1";
+pub const AXIS_SAMPLE_TYPE_NAME: &str = "EncoderEstimator.AxisSample.v2";
 /// Type name of [`EstimateHeader`].
-pub const ESTIMATE_HEADER_TYPE_NAME: &str = "EncoderEstimator.EstimateHeader.v1";
+pub const ESTIMATE_HEADER_TYPE_NAME: &str = "EncoderEstimator.EstimateHeader.v2";
 /// Type name of [`AxisEstimate`].
-pub const AXIS_ESTIMATE_TYPE_NAME: &str = "EncoderEstimator.AxisEstimate.v1";
+pub const AXIS_ESTIMATE_TYPE_NAME: &str = "EncoderEstimator.AxisEstimate.v2";
 /// Type name of [`LoopStats`].
-pub const LOOP_STATS_TYPE_NAME: &str = "EncoderEstimator.LoopStats.v1";
+pub const LOOP_STATS_TYPE_NAME: &str = "EncoderEstimator.LoopStats.v2";
 
 /// Bits of [`SampleHeader::flags`].
 pub mod sample_flags {
@@ -63,7 +63,7 @@ pub mod axis_status {
 
 /// User header of the `samples` service: one per frame, written by the encoder source.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("EncoderEstimator.SampleHeader.v1")]
+#[type_name("EncoderEstimator.SampleHeader.v2")]
 #[repr(C)]
 pub struct SampleHeader {
     /// +1 per frame. A gap means lost frames; equal means a duplicate; smaller means a restart.
@@ -80,20 +80,68 @@ pub struct SampleHeader {
     pub reserved: u32,
 }
 
+/// [`AxisSample::edge_age_ns`] when the source does not know the time of the last edge.
+pub const EDGE_AGE_UNKNOWN: u32 = u32::MAX;
+
 /// One axis of a sample frame.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("EncoderEstimator.AxisSample.v1")]
+///
+/// v2 added `edge_age_ns` (and `reserved`, so that the element stays a
+/// multiple of 8 bytes with no implicit padding). `Default` is count 0, ă 0,
+/// edge age unknown.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("EncoderEstimator.AxisSample.v2")]
 #[repr(C)]
 pub struct AxisSample {
     /// Raw accumulated quadrature count; wraps at i32 (differences are taken wrapping).
     pub count: i32,
     /// Expected acceleration ă in rad/s² for the period ending at this sample (0.0 when unknown).
     pub expected_accel: f32,
+    /// Time from this axis's last count edge (the last change of `count`) to
+    /// the instant the counts were latched (`sample_time_ns`), ns, as an
+    /// edge-capture unit measures it (TI eQEP capture, Mesa hostmot2 encoder
+    /// timestamps, timer input capture). [`EDGE_AGE_UNKNOWN`] (`u32::MAX`): not
+    /// known (no edge capture, no edge yet, or older than `u32::MAX − 1` ns).
+    pub edge_age_ns: u32,
+    /// Zero.
+    pub reserved: u32,
 }
+
+impl AxisSample {
+    /// A sample without an edge time (what a v1 source sent).
+    pub const fn new(count: i32, expected_accel: f32) -> Self {
+        Self {
+            count,
+            expected_accel,
+            edge_age_ns: EDGE_AGE_UNKNOWN,
+            reserved: 0,
+        }
+    }
+
+    /// A sample with the age of the last edge, ns.
+    pub const fn with_edge_age(count: i32, expected_accel: f32, edge_age_ns: u32) -> Self {
+        Self {
+            count,
+            expected_accel,
+            edge_age_ns,
+            reserved: 0,
+        }
+    }
+}
+
+impl Default for AxisSample {
+    fn default() -> Self {
+        Self::new(0, 0.0)
+    }
+}
+
+const _: () = assert!(core::mem::size_of::<AxisSample>() == 16);
+const _: () = assert!(core::mem::align_of::<AxisSample>() == 4);
+const _: () = assert!(core::mem::offset_of!(AxisSample, edge_age_ns) == 8);
+const _: () = assert!(core::mem::offset_of!(AxisSample, reserved) == 12);
 
 /// User header of the `estimates` service: one per published frame, written by the server.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("EncoderEstimator.EstimateHeader.v1")]
+#[type_name("EncoderEstimator.EstimateHeader.v2")]
 #[repr(C)]
 pub struct EstimateHeader {
     /// `sequence` of the input frame these estimates answer.
@@ -118,7 +166,7 @@ pub struct EstimateHeader {
 
 /// One axis of an estimate frame.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("EncoderEstimator.AxisEstimate.v1")]
+#[type_name("EncoderEstimator.AxisEstimate.v2")]
 #[repr(C)]
 pub struct AxisEstimate {
     /// Unwrapped multi-turn position, rad.
@@ -138,7 +186,7 @@ pub struct AxisEstimate {
 /// Counters are totals since the server started; latency figures cover the
 /// last interval (`interval_frames` frames), in ns.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("EncoderEstimator.LoopStats.v1")]
+#[type_name("EncoderEstimator.LoopStats.v2")]
 #[repr(C)]
 pub struct LoopStats {
     /// [`ABI_VERSION`] of the server.
@@ -209,10 +257,13 @@ mod tests {
 
     #[test]
     fn axis_sample_layout_is_frozen() {
-        assert_eq!(size_of::<AxisSample>(), 8);
+        assert_eq!(size_of::<AxisSample>(), 16);
         assert_eq!(align_of::<AxisSample>(), 4);
         assert_eq!(offset_of!(AxisSample, count), 0);
         assert_eq!(offset_of!(AxisSample, expected_accel), 4);
+        assert_eq!(offset_of!(AxisSample, edge_age_ns), 8);
+        assert_eq!(offset_of!(AxisSample, reserved), 12);
+        assert_eq!(AxisSample::default().edge_age_ns, u32::MAX);
     }
 
     #[test]
@@ -268,6 +319,20 @@ mod tests {
         assert_eq!(offset_of!(LoopStats, compute_p99_ns), 152);
         assert_eq!(offset_of!(LoopStats, compute_p999_ns), 160);
         assert_eq!(offset_of!(LoopStats, compute_max_ns), 168);
+    }
+
+    #[test]
+    fn type_names_are_version_two_works() {
+        for name in [
+            SAMPLE_HEADER_TYPE_NAME,
+            AXIS_SAMPLE_TYPE_NAME,
+            ESTIMATE_HEADER_TYPE_NAME,
+            AXIS_ESTIMATE_TYPE_NAME,
+            LOOP_STATS_TYPE_NAME,
+        ] {
+            assert!(name.ends_with(&format!(".v{ABI_VERSION}")), "{name}");
+        }
+        assert_eq!(ABI_VERSION, 2);
     }
 
     #[test]

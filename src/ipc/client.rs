@@ -20,7 +20,7 @@
 //! let mut source = SampleSource::new("default", 8)?;
 //! let mut estimates = EstimateStream::new("default")?;
 //! let now_ns = 0; // CLOCK_MONOTONIC when the counts were latched
-//! source.publish(now_ns, |axis| AxisSample { count: axis as i32, expected_accel: 0.0 })?;
+//! source.publish(now_ns, |axis| AxisSample::new(axis as i32, 0.0))?;
 //! if let Some(frame) = estimates.next_timeout(Duration::from_millis(10))? {
 //!     println!("axis 0: {} rad/s", frame.estimates()[0].velocity);
 //! }
@@ -74,7 +74,7 @@ pub fn cleanup_dead_nodes() -> usize {
 /// # fn main() -> Result<(), encoder_estimator::ipc::client::ClientError> {
 /// let mut sut = encoder_estimator::ipc::client::SampleSource::new("default", 2)?;
 /// let counts = [100, -7];
-/// let sequence = sut.publish(1_000, |i| AxisSample { count: counts[i], expected_accel: 0.0 })?;
+/// let sequence = sut.publish(1_000, |i| AxisSample::new(counts[i], 0.0))?;
 /// assert_eq!(sequence, 0);
 /// # Ok(())
 /// # }

@@ -99,6 +99,7 @@ struct Bank {
     /// Gather/scatter buffers (only for `BankAxes::List`).
     counts: Vec<i32>,
     accel: Vec<f32>,
+    edge_age: Vec<u32>,
     out: Vec<AxisEstimate>,
 }
 
@@ -138,9 +139,10 @@ pub struct FrameProcessor {
     max_step: Vec<i64>,
     accel_max: Vec<f32>,
     last_count: Vec<i32>,
-    /// The frame's counts and sanitised ă, de-interleaved (wire order).
+    /// The frame's counts, sanitised ă and edge ages, de-interleaved (wire order).
     counts: Vec<i32>,
     accel: Vec<f32>,
+    edge_age: Vec<u32>,
     /// Per-axis status bits of the current frame.
     status: Vec<u32>,
     estimates: Vec<AxisEstimate>,
@@ -184,6 +186,7 @@ impl FrameProcessor {
                 axes,
                 counts: vec![0; scratch],
                 accel: vec![0.0; scratch],
+                edge_age: vec![0; scratch],
                 out: vec![AxisEstimate::default(); scratch],
             });
         }
@@ -204,6 +207,7 @@ impl FrameProcessor {
             last_count: vec![0; n],
             counts: vec![0; n],
             accel: vec![0.0; n],
+            edge_age: vec![0; n],
             status: vec![0; n],
             estimates: vec![AxisEstimate::default(); n],
             last_sequence: None,
@@ -338,11 +342,12 @@ impl FrameProcessor {
             .iter()
             .zip(&mut self.counts)
             .zip(&mut self.accel)
+            .zip(&mut self.edge_age)
             .zip(&mut self.status)
             .zip(&mut self.last_count)
             .zip(&self.accel_max)
             .zip(&self.max_step);
-        for ((((((s, count), accel), status), last), &amax), &max_step) in it {
+        for (((((((s, count), accel), edge_age), status), last), &amax), &max_step) in it {
             let a = s.expected_accel;
             let finite = a.is_finite();
             let bad = !finite || a.abs() > amax;
@@ -350,6 +355,7 @@ impl FrameProcessor {
             let delta = i64::from(s.count.wrapping_sub(*last));
             let jump = !reinit_all && delta.abs() > max_step.saturating_mul(max_factor);
             *count = s.count;
+            *edge_age = s.edge_age_ns;
             *last = s.count;
             *status = gap_bit
                 | if bad { axis_status::INVALID_INPUT } else { 0 }
@@ -392,7 +398,12 @@ impl FrameProcessor {
                             }
                         }
                     }
-                    bank.filter.step(counts, &self.accel[start..end], periods);
+                    bank.filter.step_with_edges(
+                        counts,
+                        &self.accel[start..end],
+                        &self.edge_age[start..end],
+                        periods,
+                    );
                 }
                 // Scattered axes: gather, then step.
                 BankAxes::List(ref axes) => {
@@ -403,8 +414,10 @@ impl FrameProcessor {
                         }
                         bank.counts[slot] = c;
                         bank.accel[slot] = self.accel[axis];
+                        bank.edge_age[slot] = self.edge_age[axis];
                     }
-                    bank.filter.step(&bank.counts, &bank.accel, periods);
+                    bank.filter
+                        .step_with_edges(&bank.counts, &bank.accel, &bank.edge_age, periods);
                 }
             }
         }
@@ -501,6 +514,7 @@ mod tests {
             .map(|&count| AxisSample {
                 count,
                 expected_accel: 0.0,
+                ..Default::default()
             })
             .collect()
     }

@@ -155,6 +155,10 @@ pub struct SourceArgs {
     /// Publish ă = ff × the true acceleration.
     #[arg(long, default_value_t = 0.0)]
     pub ff: f64,
+    /// Edge-capture clock, MHz: publish each axis's last-edge age (ABI v2
+    /// `edge_age_ns`) quantised to it; 0 publishes "not known" (u32::MAX).
+    #[arg(long, default_value_t = 10.0)]
+    pub edge_clock_mhz: f64,
     /// Stop after this many frames (default: run until SIGINT/SIGTERM).
     #[arg(long)]
     pub frames: Option<u64>,
@@ -348,6 +352,11 @@ pub struct EvaluateArgs {
     /// Filter specs, comma-separated (repeatable). Default: the papers' comparison.
     #[arg(long)]
     pub filters: Vec<String>,
+    /// Edge-capture clock of the simulated encoder, MHz: the filters that use
+    /// edge times (`sslkf:edges`, `mt-method`) get the last edge's age
+    /// quantised to it; 0 = the source reports no edge times.
+    #[arg(long, default_value_t = 10.0)]
+    pub edge_clock_mhz: f64,
     /// Write one row per sample (`-` for stdout).
     #[arg(long)]
     pub csv: Option<PathBuf>,
@@ -507,6 +516,7 @@ impl ToArgv for SourceArgs {
             ("from_rpm", some(self.from_rpm)),
             ("counts_per_rev", some(self.counts_per_rev)),
             ("ff", some(self.ff)),
+            ("edge_clock_mhz", some(self.edge_clock_mhz)),
             ("frames", opt(&self.frames)),
             ("cpu", opt(&self.cpu)),
             ("priority", some(self.priority)),
@@ -585,6 +595,7 @@ mod tests {
         sut.priority = 70;
         sut.no_pacing = true;
         sut.ff = 0.5;
+        sut.edge_clock_mhz = 2.5;
         let Command::Source(back) = reparse(sut.argv()) else {
             panic!("not source")
         };

@@ -5,7 +5,7 @@
 use crate::cli::{self, ProfileName};
 use anyhow::{Context, Result, bail};
 use core::f64::consts::TAU;
-use encoder_estimator::encoder::{Profile, Simulation};
+use encoder_estimator::encoder::{EdgeTracker, Profile, Simulation};
 use encoder_estimator::filter::{AxisConfig, AxisEstimate, BatchEstimator, FilterSpec};
 use std::io::{BufWriter, IsTerminal, Write};
 use std::path::Path;
@@ -75,7 +75,8 @@ pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
     let mut est_omega: Vec<Vec<f32>> = banks.iter().map(|_| Vec::with_capacity(n)).collect();
     let mut est_alpha: Vec<Vec<f32>> = banks.iter().map(|_| Vec::with_capacity(n)).collect();
 
-    let first = sim.sample(0);
+    let mut edges = EdgeTracker::new(sim, args.edge_clock_mhz);
+    let first = edges.next(0).0;
     for b in &mut banks {
         b.reset_axis(0, first.count as i32);
     }
@@ -84,7 +85,7 @@ pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
     let started = Instant::now();
     let mut out = [AxisEstimate::default()];
     for k in 1..=setup.samples {
-        let s = sim.sample(k);
+        let (s, edge_age) = edges.next(k);
         true_omega.push(s.truth.omega);
         true_alpha.push(s.truth.alpha);
         let count = [s.count as i32];
@@ -96,7 +97,7 @@ pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
             )?;
         }
         for (i, b) in banks.iter_mut().enumerate() {
-            b.step(&count, &[(ff[i] * s.truth.alpha) as f32], 1);
+            b.step_with_edges(&count, &[(ff[i] * s.truth.alpha) as f32], &[edge_age], 1);
             b.write(&mut out);
             est_omega[i].push(out[0].velocity);
             est_alpha[i].push(out[0].acceleration);
@@ -191,6 +192,12 @@ fn validate(args: &cli::EvaluateArgs) -> Result<Setup> {
         bail!(
             "--accel-max must be a finite number > 0, got {}",
             args.accel_max
+        );
+    }
+    if !(args.edge_clock_mhz.is_finite() && args.edge_clock_mhz >= 0.0) {
+        bail!(
+            "--edge-clock-mhz must be a finite number >= 0, got {}",
+            args.edge_clock_mhz
         );
     }
     if !args.speed_rpm.is_finite() {

@@ -2,7 +2,7 @@
 
 use crate::cli::{ProfileName, SourceArgs};
 use anyhow::{Context, bail};
-use encoder_estimator::encoder::{Profile, Simulation, quantise};
+use encoder_estimator::encoder::{EdgeTracker, Profile, Simulation};
 use encoder_estimator::ipc::abi::AxisSample;
 use encoder_estimator::ipc::client::SampleSource;
 use encoder_estimator::rt::{clock, sched, signals};
@@ -56,6 +56,7 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
         ("--accel", args.accel),
         ("--freq-hz", args.freq_hz),
         ("--ff", args.ff),
+        ("--edge-clock-mhz", args.edge_clock_mhz),
     ] {
         if !v.is_finite() {
             bail!("{name} {v}: must be a finite number");
@@ -78,11 +79,19 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
     let period_ns = (args.period_us * 1e3).round() as u64;
     let period_s = period_ns as f64 * 1e-9;
     let duration_s = args.frames.map_or(60.0, |n| n as f64 * period_s);
-    let sims: Vec<Simulation> = (0..args.axes)
-        .map(|i| Simulation {
-            profile: axis_profile(args, i, args.axes, duration_s),
-            counts_per_rev: args.counts_per_rev,
-            period_s,
+    if args.edge_clock_mhz < 0.0 {
+        bail!("--edge-clock-mhz {}: must be >= 0", args.edge_clock_mhz);
+    }
+    // One edge tracker per axis: the counts and, with a capture clock, the
+    // age of each axis's last edge (what an eQEP capture unit latches).
+    let mut sims: Vec<EdgeTracker> = (0..args.axes)
+        .map(|i| {
+            let sim = Simulation {
+                profile: axis_profile(args, i, args.axes, duration_s),
+                counts_per_rev: args.counts_per_rev,
+                period_s,
+            };
+            EdgeTracker::new(sim, args.edge_clock_mhz)
         })
         .collect();
     let mut source = SampleSource::new(&args.instance.instance, args.axes).context("source")?;
@@ -95,12 +104,13 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
         if !args.no_pacing {
             clock::sleep_until_ns(t0 + k * period_ns);
         }
-        for (s, sim) in frame.iter_mut().zip(&sims) {
-            let sample = sim.sample(k);
-            *s = AxisSample {
-                count: quantise(sample.truth.theta, sim.counts_per_rev) as i32,
-                expected_accel: (args.ff * sample.truth.alpha) as f32,
-            };
+        for (s, sim) in frame.iter_mut().zip(&mut sims) {
+            let (sample, edge_age_ns) = sim.next(k);
+            *s = AxisSample::with_edge_age(
+                sample.count as i32,
+                (args.ff * sample.truth.alpha) as f32,
+                edge_age_ns,
+            );
         }
         // The counts are latched now: stamp the frame with this instant.
         let latched = clock::monotonic_ns();

@@ -1,0 +1,1083 @@
+//! Bellini's SSLKF with edge timestamps (`sslkf:edges`, `sslkf-f64:edges`):
+//! the measurement is the position of the last count edge, exact at that
+//! edge's instant, instead of the count at the sample instant (±½ count).
+//!
+//! # Measurement
+//!
+//! A count `c` occupies [c·q, (c+1)·q) (q = 2π/cpr). The edge into `c` is at
+//! c·q when the count rose, (c+1)·q when it fell; the filter keeps that
+//! direction per axis. With the edge age τ (ns from the edge to the sample,
+//! ABI v2 `edge_age_ns`), the prediction is taken back to the edge's instant,
+//! θ̃(kT − τ) = θ̃ − ω̃·τ + ½·a·τ² (a = ε̂ + ă; the text writes −½·a·τ²:
+//! going back in time the sign of the quadratic term is +), and the
+//! innovation e = θ_edge − θ̃(kT − τ) corrects the state at kT (eq. 19).
+//!
+//! - **A new edge in this period** (the count moved, or the age is shorter
+//!   than the previous age plus the elapsed periods): the equality above.
+//! - **No new edge**: the axis is still inside its count, θ(kT) ∈ [c·q,
+//!   (c+1)·q). A prediction inside is not corrected (pure prediction, eq.
+//!   13); a prediction outside is corrected to the nearest boundary. This is
+//!   what stops the estimate when the axis stops (the M/T method's bound).
+//! - **Age unknown** (`u32::MAX`): today's SSLKF measurement θ_meas = c·q at
+//!   the sample instant, the paper's gains.
+//!
+//! # Gains: the same poles, placed for the time between edges
+//!
+//! With one edge every period or more (|ω| ≥ one count per period) the gain
+//! is exactly the design's (Bellini eqs. 7–10, 20). At lower speed an edge
+//! arrives every D > 1 periods; re-using the one-period gain on each edge
+//! (or each period) is **unstable**: the spectral radius of the error
+//! dynamics over an edge cycle exceeds 1 from about 12–15 periods between
+//! edges (measured: 1.02 per period at 15, 1.05 at 20 with the paper's
+//! p0 = w = 1000 rad/s, φ = 40°, T = 150 µs). So each correction uses the
+//! gain that places the *same discrete-time poles raised to the power D*
+//! (the same continuous poles −p0, −w·e^{±jφ} discretised at D·T), D = the
+//! time between this edge and the previous one (for a correction to the
+//! boundary: the time since the last edge) in whole periods, 1 ≤ D ≤
+//! [`MAX_EDGE_PERIODS`]. The table of the 128 quantised gains is designed
+//! once, at construction.
+//!
+//! The gain design does **not** account for the lower measurement noise:
+//! pole placement never uses r, and the poles are the paper's, so that the
+//! bandwidth and lag stay those of `sslkf`. An application that wants to
+//! trade the lower noise for a smaller lag places faster poles
+//! (`sslkf:edges:p0=3000,w=3000`).
+//!
+//! # Number format and why nothing overflows
+//!
+//! The state is the SSLKF's (see [`crate::filter::sslkf`]): θ̂·2^32/2π
+//! wrapping i32, ω̂*·2^16 and ε̂*·2^16 saturating i32, ă in ε's format,
+//! shift-only prediction (eq. 13). Differences:
+//!
+//! - τ is converted once per axis to periods in Q16, τ_q = round(τ·2^16/T),
+//!   with τ ≤ 128·T, so 0 ≤ τ_q ≤ 2^23 (ages beyond 128 periods are clamped:
+//!   |ω| is then below one count per 128 periods and the clamp moves the
+//!   projection by less than a count).
+//! - The projection ω̃τ − ½aτ² (θ_q32) is computed in i64 as
+//!   u = ω̃ − ((a·τ_q) >> (17 + ka)), back = (u·τ_q) >> (16 + kω):
+//!   |a·τ_q| < 2^31·2^23 = 2^54; |u| < 2^31 + 2^37 < 2^38; |u·τ_q| < 2^61;
+//!   the result is truncated to i32, exact modulo 2^32 (θ wraps).
+//! - The innovation keeps the 16 fractional bits below θ*: e_q = the
+//!   wrapping 32-bit difference, i.e. e*·2^16 with |e*| < 2^15. The paper's
+//!   16-bit e* would quantise the now exact measurement to Sθ (1/8 count at
+//!   8192 counts/rev), which would be this filter's largest error.
+//!   Corrections are (m·e_q + 2^(s−1)) >> s in i64: |m·e_q| < 2^15·2^31 =
+//!   2^46, s ≤ 40; θ wraps, ω and ε saturate (flag SATURATED).
+//! - Gap prediction, saturation flags, reset and the gap limit are the SSLKF's.
+//!
+//! The debug build checks every non-wrapping operation; the proptest below
+//! runs random designs to ±ωmax, ±amax with random edge ages.
+
+use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper};
+use crate::design::{DesignError, FixedGain, SslkfDesign};
+use crate::filter::sslkf::{MAX_GAP_PERIODS, SslkfKernel};
+use crate::ipc::abi::axis_status;
+use crate::params::SslkfParams;
+use core::f64::consts::TAU;
+use nalgebra::Complex;
+
+/// Largest time between edges, in periods, that has its own gain; ages are clamped to it.
+pub const MAX_EDGE_PERIODS: usize = 128;
+
+/// Fractional bits of τ in periods.
+const TAU_BITS: u32 = 16;
+/// 2^32 as f64: θ_q32 LSB is 2π/2^32 rad.
+const TWO_POW_32: f64 = 4_294_967_296.0;
+const FRACTION_SCALE: f64 = 65_536.0;
+
+/// The gain vector g (f64) that places `poles` for period `period_s`
+/// (Bellini eqs. 8 → 9 → 10 with the characteristic polynomial of any three poles).
+fn gains_for_poles(poles: [Complex<f64>; 3], period_s: f64) -> [f64; 3] {
+    let [z0, z1, z2] = poles;
+    let c2 = -(z0 + z1 + z2).re;
+    let c1 = (z0 * z1 + z0 * z2 + z1 * z2).re;
+    let c0 = -(z0 * z1 * z2).re;
+    let t = period_s;
+    let l1 = c2 + 3.0;
+    let l2 = (c1 - c0 - 4.0 + 3.0 * l1) / (2.0 * t);
+    let l3 = (c1 + c0 - 2.0 + l1) / (t * t);
+    let g3 = l3;
+    let g2 = l2 - t * g3;
+    let g1 = l1 - t * g2 - g3 * t * t / 2.0;
+    [g1, g2, g3]
+}
+
+/// The f64 gain for an edge interval of `d` periods (index 1..=MAX): the design's poles to the power d.
+/// Row 0 is unused (equal to row 1).
+fn gain_table_f64(design: &SslkfDesign, base: [f64; 3]) -> Vec<[f64; 3]> {
+    let poles = design.gains.poles;
+    let t = design.axis.period_s;
+    let mut rows = vec![base; MAX_EDGE_PERIODS + 1];
+    for (d, row) in rows.iter_mut().enumerate().skip(2) {
+        let p = poles.map(|z| z.powi(d as i32));
+        *row = gains_for_poles(p, d as f64 * t);
+    }
+    rows
+}
+
+/// One quantised gain row: mantissas and shifts of g* = m·2^-s.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct GainRow {
+    m: [i64; 3],
+    s: [u32; 3],
+    round: [i64; 3],
+}
+
+impl GainRow {
+    fn new(g: [FixedGain; 3]) -> Self {
+        let m = g.map(|x| i64::from(x.mantissa));
+        let s = g.map(|x| x.shift);
+        let round = s.map(|s| if s == 0 { 0 } else { 1i64 << (s - 1) });
+        Self { m, s, round }
+    }
+
+    fn value(&self) -> [f64; 3] {
+        [0, 1, 2].map(|i| self.m[i] as f64 / 2f64.powi(self.s[i] as i32))
+    }
+}
+
+/// Timing of the edges: ns ↔ periods.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct EdgeClock {
+    period_ns: u64,
+    /// round(2^48 / T_ns).
+    inv_period: u64,
+}
+
+/// What an axis's edge age says about this update.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Edge {
+    /// Age unknown: the count measurement at the sample instant.
+    Unknown,
+    /// A new edge, `tau_q` periods (Q16) before the sample; gains for `d` periods.
+    New { tau_q: i64, d: usize },
+    /// No new edge; gains for `d` periods (the time since the last edge) if the prediction left the count.
+    None { d: usize },
+}
+
+impl EdgeClock {
+    fn new(period_s: f64) -> Self {
+        let period_ns = ((period_s * 1e9).round() as u64).max(1);
+        let inv_period = ((1u128 << 48) as f64 / period_ns as f64).round() as u64;
+        Self {
+            period_ns,
+            inv_period,
+        }
+    }
+
+    /// τ in periods, Q16, for `ns` clamped to MAX_EDGE_PERIODS periods: 0 ≤ τ_q ≤ 2^23.
+    #[inline(always)]
+    fn tau_q(&self, ns: u64) -> i64 {
+        let ns = ns.min(MAX_EDGE_PERIODS as u64 * self.period_ns);
+        // ns·inv < 2^7·T·2^48/T·(1 + 2^-40) < 2^56.
+        (((u128::from(ns) * u128::from(self.inv_period)) >> 32) as i64).min(1 << 23)
+    }
+
+    /// `ns` in whole periods, rounded, 1..=MAX_EDGE_PERIODS.
+    #[inline(always)]
+    fn periods(&self, ns: u64) -> usize {
+        let q = self.tau_q(ns);
+        (((q + (1 << (TAU_BITS - 1))) >> TAU_BITS) as usize).clamp(1, MAX_EDGE_PERIODS)
+    }
+
+    /// Classify one axis's update and advance its edge bookkeeping: `since`
+    /// (ns from the last edge to the previous sample, `u32::MAX` unknown) and
+    /// `upper` (the last edge entered the count from above).
+    #[inline(always)]
+    fn classify(
+        &self,
+        age: u32,
+        delta: i32,
+        periods: u32,
+        since: &mut u32,
+        upper: &mut bool,
+    ) -> Edge {
+        if age == u32::MAX {
+            *since = u32::MAX;
+            return Edge::Unknown;
+        }
+        let elapsed = u64::from(periods) * self.period_ns;
+        let known = *since != u32::MAX;
+        let expected = u64::from(*since) + elapsed;
+        let new_edge = delta != 0 || (known && u64::from(age) + self.period_ns / 2 < expected);
+        let edge = if new_edge {
+            *upper = match delta.signum() {
+                1 => false,
+                -1 => true,
+                // Edges that cancel: the last one left the count the other way.
+                _ => !*upper,
+            };
+            let interval = if known {
+                expected.saturating_sub(u64::from(age))
+            } else {
+                self.period_ns
+            };
+            Edge::New {
+                tau_q: self.tau_q(u64::from(age)),
+                d: self.periods(interval),
+            }
+        } else {
+            Edge::None {
+                d: self.periods(u64::from(age)),
+            }
+        };
+        *since = age;
+        edge
+    }
+}
+
+/// How a count residue becomes a 32-bit angle (the SSLKF's exact measurement, repeated here).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Measure {
+    /// cpr = 2^b: θ = count << (32 − b).
+    PowerOfTwo { shift: u32 },
+    /// θ = (residue·magic) >> magic_shift, exact (see `sslkf`).
+    General {
+        cpr: u32,
+        magic: u128,
+        magic_shift: u32,
+    },
+}
+
+impl Measure {
+    fn new(cpr: u32) -> Self {
+        if cpr.is_power_of_two() {
+            Self::PowerOfTwo {
+                shift: 32 - cpr.trailing_zeros(),
+            }
+        } else {
+            let bits = 32 - (cpr - 1).leading_zeros();
+            let k = 2 * bits;
+            Self::General {
+                cpr,
+                magic: (1u128 << (32 + k)) / u128::from(cpr) + 1,
+                magic_shift: k,
+            }
+        }
+    }
+
+    /// (θ of count c, θ of count c + 1), θ_q32, for a count whose residue is `residue`.
+    #[inline(always)]
+    fn angles(&self, count: i32, residue: u32) -> (i32, i32) {
+        match *self {
+            Self::PowerOfTwo { shift } => {
+                let at = |c: i32| ((u64::from(c as u32) << shift) as u32) as i32;
+                (at(count), at(count.wrapping_add(1)))
+            }
+            Self::General {
+                magic, magic_shift, ..
+            } => {
+                let at = |r: u32| ((u128::from(r) * magic) >> magic_shift) as u32 as i32;
+                // r + 1 = cpr gives exactly 2^32, i.e. 0 (magic·cpr ∈ (2^(32+k), 2^(32+k) + cpr]).
+                (at(residue), at(residue + 1))
+            }
+        }
+    }
+
+    fn residue(&self, count: i32) -> u32 {
+        match *self {
+            Self::PowerOfTwo { .. } => 0,
+            Self::General { cpr, .. } => i64::from(count).rem_euclid(i64::from(cpr)) as u32,
+        }
+    }
+
+    fn advance(&self, residue: u32, delta: i32) -> u32 {
+        match *self {
+            Self::PowerOfTwo { .. } => 0,
+            Self::General { cpr, .. } => {
+                (i64::from(residue) + i64::from(delta)).rem_euclid(i64::from(cpr)) as u32
+            }
+        }
+    }
+}
+
+/// Saturating i32 addition; the second value is −1 when it saturated, else 0.
+#[inline(always)]
+fn sat_add(x: i32, y: i32) -> (i32, i32) {
+    let s = x.wrapping_add(y);
+    let o = ((x ^ s) & (y ^ s)) >> 31;
+    let limit = (x >> 31) ^ i32::MAX;
+    (s ^ (o & (s ^ limit)), o)
+}
+
+/// An i64 saturated to i32; the second value is −1 when it saturated.
+#[inline(always)]
+fn sat_i32(x: i64) -> (i32, i32) {
+    let c = x.clamp(i64::from(i32::MIN), i64::from(i32::MAX));
+    (c as i32, -i32::from(c != x))
+}
+
+/// The fixed-point SSLKF with edge timestamps for a bank of identical axes.
+#[derive(Debug, Clone)]
+pub struct SslkfEdgesBank {
+    design: SslkfDesign,
+    kernel: SslkfKernel,
+    measure: Measure,
+    clock: EdgeClock,
+    gains: Vec<GainRow>,
+    accel_to_q16: f32,
+    theta_q32: Vec<i32>,
+    omega_q16: Vec<i32>,
+    eps_q16: Vec<i32>,
+    accel_q16: Vec<i32>,
+    /// θ of the current count (c·q), θ_q32, wrapping.
+    theta_meas_q32: Vec<i32>,
+    last_count: Vec<i32>,
+    total_count: Vec<i64>,
+    residue: Vec<u32>,
+    since_edge_ns: Vec<u32>,
+    upper: Vec<bool>,
+    status: Vec<u32>,
+}
+
+impl SslkfEdgesBank {
+    /// Design for `(p, axis)` and build `axes` filters, all at count 0.
+    pub fn from_params(
+        p: &SslkfParams,
+        axis: &AxisConfig,
+        axes: usize,
+    ) -> Result<Self, DesignError> {
+        Self::new(&SslkfDesign::new(p, axis)?, axes)
+    }
+
+    /// Build `axes` filters of a design (all at count 0): the gain table for
+    /// 1..=[`MAX_EDGE_PERIODS`] periods between edges. A row whose gain is
+    /// not representable repeats the row before it.
+    pub fn new(design: &SslkfDesign, axes: usize) -> Result<Self, DesignError> {
+        let table = gain_table_f64(design, design.gains.g);
+        let mut gains = vec![GainRow::new(design.g_fixed); MAX_EDGE_PERIODS + 1];
+        for d in 2..=MAX_EDGE_PERIODS {
+            let gs = design.scaling.g_star(table[d]);
+            let row = (|| {
+                Ok::<_, DesignError>([
+                    FixedGain::quantise(gs[0], 1)?,
+                    FixedGain::quantise(gs[1], 2)?,
+                    FixedGain::quantise(gs[2], 3)?,
+                ])
+            })();
+            gains[d] = match row {
+                Ok(g) => GainRow::new(g),
+                Err(_) => gains[d - 1],
+            };
+        }
+        let mut bank = Self {
+            design: *design,
+            kernel: SslkfKernel::new(design),
+            measure: Measure::new(design.axis.counts_per_rev.max(1)),
+            clock: EdgeClock::new(design.axis.period_s),
+            gains,
+            accel_to_q16: (FRACTION_SCALE / design.scaling.s_a) as f32,
+            theta_q32: vec![0; axes],
+            omega_q16: vec![0; axes],
+            eps_q16: vec![0; axes],
+            accel_q16: vec![0; axes],
+            theta_meas_q32: vec![0; axes],
+            last_count: vec![0; axes],
+            total_count: vec![0; axes],
+            residue: vec![0; axes],
+            since_edge_ns: vec![u32::MAX; axes],
+            upper: vec![false; axes],
+            status: vec![0; axes],
+        };
+        for i in 0..axes {
+            bank.reset_axis(i, 0);
+        }
+        Ok(bank)
+    }
+
+    /// The design in use.
+    pub fn design(&self) -> &SslkfDesign {
+        &self.design
+    }
+
+    /// The f64 gain that the quantised row for `d` periods between edges implements (1 ≤ d ≤ 128).
+    pub fn gain_for_periods(&self, d: usize) -> [f64; 3] {
+        let row = self.gains[d.clamp(1, MAX_EDGE_PERIODS)].value();
+        self.design.scaling.g_from_star(row)
+    }
+
+    fn predict_only(&mut self, n: usize) {
+        let k = self.kernel;
+        for i in 0..n {
+            let (a, s0) = sat_add(self.eps_q16[i], self.accel_q16[i]);
+            self.theta_q32[i] = self.theta_q32[i]
+                .wrapping_add(self.omega_q16[i] >> k.k1_shift)
+                .wrapping_add(a >> k.k2_shift);
+            let (w, s1) = sat_add(self.omega_q16[i], a >> k.k3_shift);
+            self.omega_q16[i] = w;
+            self.status[i] |= (s0 | s1) as u32 & axis_status::SATURATED;
+        }
+    }
+}
+
+impl BatchEstimator for SslkfEdgesBank {
+    fn axes(&self) -> usize {
+        self.theta_q32.len()
+    }
+
+    fn reset_axis(&mut self, axis: usize, count: i32) {
+        if axis >= self.axes() {
+            return;
+        }
+        let residue = self.measure.residue(count);
+        let (theta, _) = self.measure.angles(count, residue);
+        self.last_count[axis] = count;
+        self.total_count[axis] = i64::from(count);
+        self.residue[axis] = residue;
+        self.theta_meas_q32[axis] = theta;
+        self.theta_q32[axis] = theta;
+        self.omega_q16[axis] = 0;
+        self.eps_q16[axis] = 0;
+        self.accel_q16[axis] = 0;
+        self.since_edge_ns[axis] = u32::MAX;
+        self.upper[axis] = false;
+        self.status[axis] = 0;
+    }
+
+    /// Without edge ages: today's SSLKF measurement on every axis.
+    fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
+        self.step_with_edges(counts, expected_accel, &[], periods);
+    }
+
+    /// The SSLKF conventions (`min(axes, counts.len())` axes, missing ă = 0,
+    /// `periods = 0` is 1, a gap beyond `MAX_GAP_PERIODS` re-initialises);
+    /// missing `edge_age_ns` entries are "not known".
+    fn step_with_edges(
+        &mut self,
+        counts: &[i32],
+        expected_accel: &[f32],
+        edge_age_ns: &[u32],
+        periods: u32,
+    ) {
+        let n = self.axes().min(counts.len());
+        let periods = periods.max(1);
+        let gap = periods - 1;
+        if gap > MAX_GAP_PERIODS {
+            for (i, &c) in counts[..n].iter().enumerate() {
+                self.reset_axis(i, c);
+            }
+            return;
+        }
+        let scale = self.accel_to_q16;
+        for i in 0..n {
+            // `as` saturates and maps NaN to 0.
+            self.accel_q16[i] = expected_accel.get(i).map_or(0, |&a| (a * scale) as i32);
+        }
+        if gap > 0 {
+            self.status[..n].fill(0);
+            for _ in 0..gap {
+                self.predict_only(n);
+            }
+        }
+        let k = self.kernel;
+        let keep_mask = if gap > 0 { u32::MAX } else { 0 };
+        let omega_shift = 16 + k.k1_shift;
+        let accel_shift = 1 + TAU_BITS + k.k3_shift;
+        for (i, &c) in counts[..n].iter().enumerate() {
+            // Measurement: the count's interval [lo, hi).
+            let delta = c.wrapping_sub(self.last_count[i]);
+            self.last_count[i] = c;
+            self.total_count[i] = self.total_count[i].wrapping_add(i64::from(delta));
+            self.residue[i] = self.measure.advance(self.residue[i], delta);
+            let (lo, hi) = self.measure.angles(c, self.residue[i]);
+            self.theta_meas_q32[i] = lo;
+
+            // Eq. 13.
+            let (a, s0) = sat_add(self.eps_q16[i], self.accel_q16[i]);
+            let theta_pred = self.theta_q32[i]
+                .wrapping_add(self.omega_q16[i] >> k.k1_shift)
+                .wrapping_add(a >> k.k2_shift);
+            let (omega_pred, s1) = sat_add(self.omega_q16[i], a >> k.k3_shift);
+
+            let age = edge_age_ns.get(i).copied().unwrap_or(u32::MAX);
+            let edge = self.clock.classify(
+                age,
+                delta,
+                periods,
+                &mut self.since_edge_ns[i],
+                &mut self.upper[i],
+            );
+            // e*·2^16 (wrapping difference) and the gain row.
+            let (e, d) = match edge {
+                Edge::Unknown => (lo.wrapping_sub(theta_pred), 1),
+                Edge::New { tau_q, d } => {
+                    let u = i64::from(omega_pred) - ((i64::from(a) * tau_q) >> accel_shift);
+                    let back = ((u * tau_q) >> omega_shift) as i32;
+                    let edge = if self.upper[i] { hi } else { lo };
+                    (edge.wrapping_sub(theta_pred.wrapping_sub(back)), d)
+                }
+                Edge::None { d } => {
+                    let below = theta_pred.wrapping_sub(lo);
+                    let width = hi.wrapping_sub(lo) as u32;
+                    let e = if below < 0 {
+                        below.wrapping_neg()
+                    } else if below as u32 > width {
+                        (width as i32).wrapping_sub(below)
+                    } else {
+                        0
+                    };
+                    (e, d)
+                }
+            };
+            // Eq. 19 with the 32-bit error: round(m·e·2^-s).
+            let g = &self.gains[d];
+            let e = i64::from(e);
+            let corr = |j: usize| (g.m[j] * e + g.round[j]) >> g.s[j];
+            let d_theta = corr(0) as i32;
+            let (d_omega, s2) = sat_i32(corr(1));
+            let (d_eps, s3) = sat_i32(corr(2));
+            self.theta_q32[i] = theta_pred.wrapping_add(d_theta);
+            let (w, s4) = sat_add(omega_pred, d_omega);
+            let (x, s5) = sat_add(self.eps_q16[i], d_eps);
+            self.omega_q16[i] = w;
+            self.eps_q16[i] = x;
+            let sat = (s0 | s1 | s2 | s3 | s4 | s5) as u32;
+            self.status[i] = (self.status[i] & keep_mask) | (sat & axis_status::SATURATED);
+        }
+    }
+
+    fn write(&self, out: &mut [AxisEstimate]) {
+        let rad_per_count = TAU / f64::from(self.design.axis.counts_per_rev.max(1));
+        let rad_per_q32 = TAU / TWO_POW_32;
+        let s_omega = self.design.scaling.s_omega / FRACTION_SCALE;
+        let s_a = self.design.scaling.s_a / FRACTION_SCALE;
+        for (i, o) in out.iter_mut().enumerate().take(self.axes()) {
+            let offset = self.theta_q32[i].wrapping_sub(self.theta_meas_q32[i]);
+            *o = AxisEstimate {
+                position: self.total_count[i] as f64 * rad_per_count
+                    + f64::from(offset) * rad_per_q32,
+                velocity: (f64::from(self.omega_q16[i]) * s_omega) as f32,
+                acceleration: ((i64::from(self.eps_q16[i]) + i64::from(self.accel_q16[i])) as f64
+                    * s_a) as f32,
+                status: self.status[i],
+                reserved: 0,
+            };
+        }
+    }
+}
+
+/// The same filter in f64 (the reference for the fixed-point bank): θ̂ in
+/// rad (unwrapped), ω̂, ε̂; the same edge bookkeeping (shared code), the
+/// same gain schedule in f64.
+#[derive(Debug, Clone)]
+pub struct SslkfEdgesF64Bank {
+    design: SslkfDesign,
+    clock: EdgeClock,
+    gains: Vec<[f64; 3]>,
+    period_s: f64,
+    rad_per_count: f64,
+    counts: CountUnwrapper,
+    theta: Vec<f64>,
+    omega: Vec<f64>,
+    eps: Vec<f64>,
+    accel: Vec<f64>,
+    since_edge_ns: Vec<u32>,
+    upper: Vec<bool>,
+}
+
+impl SslkfEdgesF64Bank {
+    /// Design for `(p, axis)`: the exact f64 gains, `axes` filters at count 0.
+    pub fn from_params(
+        p: &SslkfParams,
+        axis: &AxisConfig,
+        axes: usize,
+    ) -> Result<Self, DesignError> {
+        let design = SslkfDesign::new(p, axis)?;
+        let gains = gain_table_f64(&design, design.gains.g);
+        Ok(Self::with_gain_table(&design, gains, axes))
+    }
+
+    /// The f64 filter with the gains the fixed-point bank's quantised table
+    /// implements (isolates the fixed-point arithmetic error).
+    pub fn matching(fixed: &SslkfEdgesBank, axes: usize) -> Self {
+        let gains = (0..=MAX_EDGE_PERIODS)
+            .map(|d| fixed.gain_for_periods(d))
+            .collect();
+        Self::with_gain_table(fixed.design(), gains, axes)
+    }
+
+    fn with_gain_table(design: &SslkfDesign, gains: Vec<[f64; 3]>, axes: usize) -> Self {
+        Self {
+            design: *design,
+            clock: EdgeClock::new(design.axis.period_s),
+            gains,
+            period_s: design.axis.period_s,
+            rad_per_count: TAU / f64::from(design.axis.counts_per_rev.max(1)),
+            counts: CountUnwrapper::new(axes),
+            theta: vec![0.0; axes],
+            omega: vec![0.0; axes],
+            eps: vec![0.0; axes],
+            accel: vec![0.0; axes],
+            since_edge_ns: vec![u32::MAX; axes],
+            upper: vec![false; axes],
+        }
+    }
+
+    /// The design in use.
+    pub fn design(&self) -> &SslkfDesign {
+        &self.design
+    }
+}
+
+impl BatchEstimator for SslkfEdgesF64Bank {
+    fn axes(&self) -> usize {
+        self.theta.len()
+    }
+
+    fn reset_axis(&mut self, axis: usize, count: i32) {
+        if axis >= self.axes() {
+            return;
+        }
+        self.counts.reset(axis, count);
+        self.theta[axis] = f64::from(count) * self.rad_per_count;
+        self.omega[axis] = 0.0;
+        self.eps[axis] = 0.0;
+        self.accel[axis] = 0.0;
+        self.since_edge_ns[axis] = u32::MAX;
+        self.upper[axis] = false;
+    }
+
+    fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
+        self.step_with_edges(counts, expected_accel, &[], periods);
+    }
+
+    fn step_with_edges(
+        &mut self,
+        counts: &[i32],
+        expected_accel: &[f32],
+        edge_age_ns: &[u32],
+        periods: u32,
+    ) {
+        let n = self.axes().min(counts.len());
+        let periods = periods.max(1);
+        let gap = periods - 1;
+        if gap > MAX_GAP_PERIODS {
+            for (i, &c) in counts[..n].iter().enumerate() {
+                self.reset_axis(i, c);
+            }
+            return;
+        }
+        let t = self.period_s;
+        let q = self.rad_per_count;
+        for (i, &c) in counts[..n].iter().enumerate() {
+            let a_in = expected_accel.get(i).map_or(0.0, |&a| f64::from(a));
+            let a_in = if a_in.is_finite() { a_in } else { 0.0 };
+            self.accel[i] = a_in;
+            let delta = self.counts.update(i, c);
+            let lo = self.counts.total(i) as f64 * q;
+            let hi = lo + q;
+            let (mut th, mut w, e0) = (self.theta[i], self.omega[i], self.eps[i]);
+            let a = e0 + a_in;
+            for _ in 0..gap {
+                th += t * w + t * t / 2.0 * a;
+                w += t * a;
+            }
+            let th_p = th + t * w + t * t / 2.0 * a;
+            let w_p = w + t * a;
+            let age = edge_age_ns.get(i).copied().unwrap_or(u32::MAX);
+            let edge = self.clock.classify(
+                age,
+                delta,
+                periods,
+                &mut self.since_edge_ns[i],
+                &mut self.upper[i],
+            );
+            let (err, d) = match edge {
+                Edge::Unknown => (lo - th_p, 1),
+                Edge::New { tau_q, d } => {
+                    let tau = tau_q as f64 / FRACTION_SCALE * t;
+                    let at_edge = th_p - w_p * tau + 0.5 * a * tau * tau;
+                    let edge = if self.upper[i] { hi } else { lo };
+                    (edge - at_edge, d)
+                }
+                Edge::None { d } => {
+                    let err = if th_p < lo {
+                        lo - th_p
+                    } else if th_p > hi {
+                        hi - th_p
+                    } else {
+                        0.0
+                    };
+                    (err, d)
+                }
+            };
+            let [g1, g2, g3] = self.gains[d];
+            self.theta[i] = th_p + g1 * err;
+            self.omega[i] = w_p + g2 * err;
+            self.eps[i] = e0 + g3 * err;
+        }
+    }
+
+    fn write(&self, out: &mut [AxisEstimate]) {
+        for (i, o) in out.iter_mut().enumerate().take(self.axes()) {
+            *o = AxisEstimate {
+                position: self.theta[i],
+                velocity: self.omega[i] as f32,
+                acceleration: (self.eps[i] + self.accel[i]) as f32,
+                status: 0,
+                reserved: 0,
+            };
+        }
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::needless_range_loop)]
+mod tests {
+    use super::*;
+    use crate::design::{Gains, SslkfDesign};
+    use crate::encoder::{EdgeTracker, Profile, Simulation};
+    use crate::filter::sslkf::SslkfBank;
+    use proptest::prelude::*;
+
+    const AXIS: AxisConfig = AxisConfig::PAPER_DRIVE;
+
+    fn estimate<B: BatchEstimator + ?Sized>(b: &B) -> AxisEstimate {
+        let mut out = [AxisEstimate::default()];
+        b.write(&mut out);
+        out[0]
+    }
+
+    /// One count per period, rad/s.
+    fn count_rate(axis: &AxisConfig) -> f64 {
+        TAU / f64::from(axis.counts_per_rev) / axis.period_s
+    }
+
+    /// Runs filters on a profile with edge ages at `clock_mhz`; per sample
+    /// (true ω, ω̂ of each filter, any SATURATED).
+    fn run(
+        axis: &AxisConfig,
+        profile: Profile,
+        n: u64,
+        clock_mhz: f64,
+        banks: &mut [&mut dyn BatchEstimator],
+    ) -> Vec<(f64, Vec<f64>, bool)> {
+        let sim = Simulation {
+            profile,
+            counts_per_rev: axis.counts_per_rev,
+            period_s: axis.period_s,
+        };
+        let mut edges = EdgeTracker::new(sim, clock_mhz);
+        let c0 = edges.next(0).0.count as i32;
+        for b in banks.iter_mut() {
+            b.reset_axis(0, c0);
+        }
+        let mut rows = Vec::with_capacity(n as usize);
+        for k in 1..=n {
+            let (s, age) = edges.next(k);
+            let mut w = Vec::with_capacity(banks.len());
+            let mut sat = false;
+            for b in banks.iter_mut() {
+                b.step_with_edges(&[s.count as i32], &[0.0], &[age], 1);
+                let e = estimate(&**b);
+                assert!(e.velocity.is_finite() && e.position.is_finite());
+                sat |= e.status & axis_status::SATURATED != 0;
+                w.push(f64::from(e.velocity));
+            }
+            rows.push((s.truth.omega, w, sat));
+        }
+        rows
+    }
+
+    fn rms(x: impl Iterator<Item = f64>) -> f64 {
+        let (s, n) = x.fold((0.0, 0usize), |(s, n), v| (s + v * v, n + 1));
+        (s / n.max(1) as f64).sqrt()
+    }
+
+    fn paper() -> (SslkfEdgesBank, SslkfEdgesF64Bank) {
+        let fixed = SslkfEdgesBank::from_params(&SslkfParams::default(), &AXIS, 1).unwrap();
+        let float = SslkfEdgesF64Bank::matching(&fixed, 1);
+        (fixed, float)
+    }
+
+    #[test]
+    fn gain_rows_place_the_poles_to_the_power_d_works() {
+        let (sut, _) = paper();
+        let design = *sut.design();
+        // Row 1 is the design's own quantised gain.
+        assert_eq!(sut.gains[1], GainRow::new(design.g_fixed));
+        for d in [2usize, 5, 10, 40, 128] {
+            let t = d as f64 * AXIS.period_s;
+            let g = gain_table_f64(&design, design.gains.g)[d];
+            // A_D(I − g cᵀ) analysed by the design module from g alone: its
+            // characteristic polynomial (eq. 7) is that of the poles^D, and (where
+            // the eigenvalues are well conditioned, not near a triple root at 0)
+            // its eigenvalues are the poles^D.
+            let analysed = Gains::from_g(t, g).unwrap();
+            let [z0, z1, z2] = design.gains.poles.map(|z| z.powi(d as i32));
+            let want = [
+                -(z0 * z1 * z2).re,
+                (z0 * z1 + z0 * z2 + z1 * z2).re,
+                -(z0 + z1 + z2).re,
+            ];
+            for i in 0..3 {
+                assert!((analysed.c[i] - want[i]).abs() < 1e-9, "d {d}: c{i}");
+            }
+            if d <= 40 {
+                for want in [z0, z1, z2] {
+                    let best = analysed
+                        .poles
+                        .iter()
+                        .map(|p| (p - want).norm())
+                        .fold(f64::MAX, f64::min);
+                    assert!(best < 1e-6, "d {d}: pole {want} not placed");
+                }
+            }
+            // The quantised row is within 2^-14 of it (15-bit mantissas).
+            let q = sut.gain_for_periods(d);
+            for i in 0..3 {
+                assert!(
+                    (q[i] - g[i]).abs() <= g[i].abs() * 2f64.powi(-13),
+                    "d {d} g{i}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn project_matches_f64_works() {
+        // The i64 projection against ω̃τ − ½aτ² in f64, at the format limits.
+        let (sut, _) = paper();
+        let k = sut.kernel;
+        let omega_shift = 16 + k.k1_shift;
+        let accel_shift = 1 + TAU_BITS + k.k3_shift;
+        for &(w, a, tau_q) in &[
+            (i32::MAX, i32::MIN, 1i64 << 23),
+            (i32::MIN, i32::MAX, 1 << 23),
+            (123_456_789, -98_765_432, 655_360),
+            (-5, 7, 1),
+        ] {
+            let u = i64::from(w) - ((i64::from(a) * tau_q) >> accel_shift);
+            let back = ((u * tau_q) >> omega_shift) as i32;
+            let tau = tau_q as f64 / 65536.0;
+            let want = f64::from(w) * tau / 2f64.powi(k.k1_shift as i32)
+                - f64::from(a) * tau * tau / 2f64.powi(k.k2_shift as i32);
+            let want = want.rem_euclid(TWO_POW_32);
+            let got = f64::from(back as u32);
+            let diff = (got - want).abs().min(TWO_POW_32 - (got - want).abs());
+            assert!(diff <= 2.0 + tau, "{w} {a} {tau_q}: {got} vs {want}");
+        }
+    }
+
+    /// (fixed − f64) speed in Sω over the rows after the first tenth: (RMS, first-tenth max, last-tenth max).
+    fn fixed_vs_f64(rows: &[(f64, Vec<f64>, bool)], s_omega: f64) -> (f64, f64, f64) {
+        let tenth = rows.len() / 10;
+        let d = |r: &(f64, Vec<f64>, bool)| (r.1[0] - r.1[1]).abs() / s_omega;
+        let max = |s: &[(f64, Vec<f64>, bool)]| s.iter().map(d).fold(0.0, f64::max);
+        (
+            rms(rows[tenth..].iter().map(d)),
+            max(&rows[tenth..2 * tenth]),
+            max(&rows[rows.len() - tenth..]),
+        )
+    }
+
+    #[test]
+    fn fixed_vs_f64_every_profile_works() {
+        let w1 = count_rate(&AXIS);
+        let s_omega = paper().0.design().scaling.s_omega;
+        let profiles = [
+            (Profile::Constant { omega: 1.1 * w1 }, 40_000),
+            (Profile::Constant { omega: 0.5 * w1 }, 40_000),
+            (Profile::Constant { omega: -0.1 * w1 }, 40_000),
+            (Profile::Constant { omega: 300.0 }, 40_000),
+            (Profile::Ramp { accel: 1000.0 }, 4000),
+            (
+                Profile::Sine {
+                    omega_amp: 20.0,
+                    freq_hz: 2.0,
+                },
+                40_000,
+            ),
+            (
+                Profile::Trapezoid {
+                    accel: 1000.0,
+                    omega: 50.0,
+                    hold_s: 1.0,
+                },
+                20_000,
+            ),
+        ];
+        for (p, n) in profiles {
+            let (mut fixed, mut float) = paper();
+            let rows = run(&AXIS, p, n, 10.0, &mut [&mut fixed, &mut float]);
+            let (r, first, last) = fixed_vs_f64(&rows, s_omega);
+            eprintln!("{p:?}: fixed vs f64 RMS {r:.3} Sω, max {first:.3} → {last:.3}");
+            assert!(r <= 2.0, "{p:?}: RMS {r} Sω");
+            assert!(
+                last <= first.max(1.0) * 1.5,
+                "{p:?}: drift {first} → {last}"
+            );
+            assert!(
+                rows[n as usize / 10..].iter().all(|r| !r.2),
+                "{p:?} saturated"
+            );
+        }
+    }
+
+    #[test]
+    fn low_speed_noise_far_below_sslkf_works() {
+        let w1 = count_rate(&AXIS);
+        for (f, factor) in [(1.1, 10.0), (0.5, 3.0), (0.1, 3.0)] {
+            let mut edges = SslkfEdgesBank::from_params(&SslkfParams::default(), &AXIS, 1).unwrap();
+            let mut plain = SslkfBank::from_params(&SslkfParams::default(), &AXIS, 1).unwrap();
+            let p = Profile::Constant { omega: f * w1 };
+            let n = 40_000;
+            let rows = run(&AXIS, p, n, 10.0, &mut [&mut edges, &mut plain]);
+            let tail = &rows[n as usize / 10..];
+            let e = rms(tail.iter().map(|r| r.1[0] - r.0));
+            let s = rms(tail.iter().map(|r| r.1[1] - r.0));
+            let max = tail
+                .iter()
+                .map(|r| (r.1[0] - r.0).abs())
+                .fold(0.0, f64::max);
+            eprintln!(
+                "{f} counts/period: sslkf:edges RMS {e:.5} (max {max:.5}), sslkf {s:.5} rad/s: {:.0}×",
+                s / e
+            );
+            assert!(e * factor < s, "{f}: {e} vs {s}");
+        }
+    }
+
+    #[test]
+    fn unknown_age_is_the_count_measurement_works() {
+        // u32::MAX everywhere: the SSLKF on counts (32-bit error), i.e. the f64 SSLKF with the same gains.
+        let (mut fixed, _) = paper();
+        let design = *fixed.design();
+        let mut float =
+            crate::filter::sslkf_f64::SslkfF64Bank::with_gains(&design, design.gains_fixed.g, 1);
+        let rows = run(
+            &AXIS,
+            Profile::Constant { omega: 123.4 },
+            20_000,
+            0.0,
+            &mut [&mut fixed, &mut float],
+        );
+        let (r, _, last) = fixed_vs_f64(&rows, design.scaling.s_omega);
+        assert!(r <= 2.0 && last <= 4.0, "RMS {r}, last {last}");
+    }
+
+    #[test]
+    fn stops_when_the_axis_stops_works() {
+        // Trapezoid to 20 rad/s and back to rest: after the stop no edge
+        // comes, and the boundary correction brings the speed to zero.
+        let (mut fixed, mut float) = paper();
+        let p = Profile::Trapezoid {
+            accel: 1000.0,
+            omega: 20.0,
+            hold_s: 0.02,
+        };
+        let rows = run(&AXIS, p, 4000, 10.0, &mut [&mut fixed, &mut float]);
+        // Rest from 0.06 s = sample 400; look after 0.3 s.
+        for r in &rows[2000..] {
+            assert_eq!(r.0, 0.0);
+            assert!(r.1[0].abs() < 0.05 && r.1[1].abs() < 0.05, "{:?}", r.1);
+        }
+    }
+
+    #[test]
+    fn negative_speed_uses_the_upper_edge_works() {
+        let w = -1.1 * count_rate(&AXIS);
+        let (mut fixed, _) = paper();
+        let rows = run(
+            &AXIS,
+            Profile::Constant { omega: w },
+            20_000,
+            10.0,
+            &mut [&mut fixed],
+        );
+        let tail = &rows[2000..];
+        let mean = tail.iter().map(|r| r.1[0] - r.0).sum::<f64>() / tail.len() as f64;
+        let e = rms(tail.iter().map(|r| r.1[0] - r.0));
+        assert!(mean.abs() < 0.01 && e < 0.02, "mean {mean}, rms {e}");
+    }
+
+    #[test]
+    fn non_power_of_two_cpr_works() {
+        let axis = AxisConfig {
+            counts_per_rev: 10_000,
+            ..AXIS
+        };
+        let mut fixed = SslkfEdgesBank::from_params(&SslkfParams::default(), &axis, 1).unwrap();
+        let mut float = SslkfEdgesF64Bank::matching(&fixed, 1);
+        let w = 0.3 * count_rate(&axis);
+        let rows = run(
+            &axis,
+            Profile::Constant { omega: w },
+            20_000,
+            10.0,
+            &mut [&mut fixed, &mut float],
+        );
+        let (r, _, _) = fixed_vs_f64(&rows, fixed.design().scaling.s_omega);
+        let tail = &rows[2000..];
+        let e = rms(tail.iter().map(|r| r.1[0] - r.0));
+        assert!(r <= 2.0 && e < 0.02, "fixed vs f64 {r} Sω, error {e}");
+    }
+
+    #[test]
+    fn short_slices_and_gaps_do_not_panic_works() {
+        let mut sut = SslkfEdgesBank::from_params(&SslkfParams::default(), &AXIS, 4).unwrap();
+        sut.step_with_edges(&[1, 2], &[], &[5], 1);
+        sut.step_with_edges(&[], &[1.0; 9], &[0; 9], 0);
+        sut.step_with_edges(&[3, 4, 5, 6], &[0.0; 4], &[u32::MAX - 1, 0, 7, u32::MAX], 9);
+        sut.step_with_edges(&[3, 4, 5, 6], &[0.0; 4], &[0; 4], MAX_GAP_PERIODS + 5);
+        let mut out = [AxisEstimate::default(); 4];
+        sut.write(&mut out);
+        assert!(out.iter().all(|e| e.velocity == 0.0));
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 40, ..ProptestConfig::default() })]
+
+        /// Random design, encoder, capture clock and smooth profile to ±ωmax at
+        /// up to amax, plus random edge ages on some frames: no panic (the debug
+        /// build checks every non-wrapping operation), finite outputs, and a
+        /// bounded difference to the f64 filter on the true ages when nothing saturated.
+        #[test]
+        fn random_designs_at_limits_do_not_overflow_works(
+            p0 in 100.0f64..5000.0,
+            w in 100.0f64..5000.0,
+            phi in 20.0f64..70.0,
+            cpr in 100u32..(1 << 20),
+            period in 50e-6f64..1e-3,
+            speed_log2 in 3.0f64..14.9,
+            accel_periods in 5.0f64..2000.0,
+            speed_frac in -1.0f64..1.0,
+            accel_frac in 0.3f64..0.95,
+            clock_mhz in prop_oneof![Just(0.0), 0.5f64..200.0],
+            garbage in proptest::collection::vec(any::<u32>(), 64),
+        ) {
+            let omega_min = TAU / 65536.0 / period;
+            let omega_max = omega_min * speed_log2.exp2();
+            let axis = AxisConfig {
+                counts_per_rev: cpr,
+                period_s: period,
+                omega_max,
+                accel_max: omega_max / (period * accel_periods),
+            };
+            let params = SslkfParams { p0, w, phi_deg: phi, riccati: None };
+            let Ok(design) = SslkfDesign::new(&params, &axis) else {
+                return Ok(());
+            };
+            let mut fixed = SslkfEdgesBank::new(&design, 1).unwrap();
+            let mut float = SslkfEdgesF64Bank::matching(&fixed, 1);
+            let wa = speed_frac * omega_max;
+            let amax = accel_frac * axis.accel_max;
+            let t_r = (wa.abs() * core::f64::consts::PI / (2.0 * amax)).max(period);
+            let n = ((t_r / period) as u64).min(10_000) + 2000;
+            let profile = Profile::Trapezoid { accel: amax, omega: wa, hold_s: 1e3 };
+            let rows = run(&axis, profile, n, clock_mhz, &mut [&mut fixed, &mut float]);
+            if !rows.iter().any(|r| r.2) {
+                let s = design.scaling.s_omega;
+                let d = rows[rows.len() / 2..].iter().map(|r| (r.1[0] - r.1[1]).abs() / s).fold(0.0, f64::max);
+                let bound = 16.0 + 8.0 * design.g_star[1];
+                prop_assert!(d <= bound, "diff {} Sω > {}", d, bound);
+            }
+            // Arbitrary ages and counts: still no panic, finite.
+            for (j, g) in garbage.chunks(2).enumerate() {
+                fixed.step_with_edges(&[g[0] as i32], &[f32::from_bits(g[1])], &[g[1]], 1 + (j as u32 % 3));
+                let e = estimate(&fixed);
+                prop_assert!(e.velocity.is_finite() && e.position.is_finite());
+            }
+        }
+    }
+}
