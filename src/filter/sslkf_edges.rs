@@ -509,14 +509,20 @@ impl BatchEstimator for SslkfEdgesBank {
                 Edge::None { d } => {
                     let below = theta_pred.wrapping_sub(lo);
                     let width = hi.wrapping_sub(lo) as u32;
-                    let e = if below < 0 {
-                        below.wrapping_neg()
+                    // Ahead of the motion (towards the next edge): the gain for the
+                    // time since the last edge. Back through the edge the axis came
+                    // in by (the estimate reversed, e.g. after a stop): one period's.
+                    let upper = self.upper[i];
+                    if below < 0 {
+                        (below.wrapping_neg(), if upper { d } else { 1 })
                     } else if below as u32 > width {
-                        (width as i32).wrapping_sub(below)
+                        (
+                            (width as i32).wrapping_sub(below),
+                            if upper { 1 } else { d },
+                        )
                     } else {
-                        0
-                    };
-                    (e, d)
+                        (0, d)
+                    }
                 }
             };
             // Eq. 19 with the 32-bit error: round(m·e·2^-s).
@@ -691,14 +697,14 @@ impl BatchEstimator for SslkfEdgesF64Bank {
                     (edge - at_edge, d)
                 }
                 Edge::None { d } => {
-                    let err = if th_p < lo {
-                        lo - th_p
+                    let upper = self.upper[i];
+                    if th_p < lo {
+                        (lo - th_p, if upper { d } else { 1 })
                     } else if th_p > hi {
-                        hi - th_p
+                        (hi - th_p, if upper { 1 } else { d })
                     } else {
-                        0.0
-                    };
-                    (err, d)
+                        (0.0, d)
+                    }
                 }
             };
             let [g1, g2, g3] = self.gains[d];
