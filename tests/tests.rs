@@ -3,6 +3,7 @@
 mod bench;
 mod clients;
 mod design;
+mod edges;
 mod evaluate;
 mod fuzz_frame;
 mod reliability;

@@ -170,7 +170,7 @@ impl EdgeClock {
     fn tau_q(&self, ns: u64) -> i64 {
         let ns = ns.min(MAX_EDGE_PERIODS as u64 * self.period_ns);
         // ns·inv < 2^7·T·2^48/T·(1 + 2^-40) < 2^56.
-        (((u128::from(ns) * u128::from(self.inv_period)) >> 32) as i64).min(1 << 23)
+        (((ns * self.inv_period) >> 32) as i64).min(1 << 23)
     }
 
     /// `ns` in whole periods, rounded, 1..=MAX_EDGE_PERIODS.

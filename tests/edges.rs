@@ -1,0 +1,226 @@
+//! Issue 13 end to end: a real `serve` running `sslkf:edges`, fed by
+//! `source --edge-clock-mhz 10` at low speed, publishes estimates as quiet
+//! as `evaluate` says; a v1 client (the old layout and type names) is
+//! refused with the clear message.
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use encoder_estimator::ipc::abi::frame_flags;
+use encoder_estimator::ipc::client::{ClientError, EstimateStream, SampleSource};
+use encoder_estimator::ipc::qos;
+use encoder_estimator::ipc::services::ServiceNames;
+use iceoryx2::prelude::*;
+
+use crate::util::{ChildGuard, InstanceCleanup, PATIENCE, bin, unique_instance};
+
+/// 1.1 counts per period on 8192 counts/rev at 150 µs, r/min: 1.1 × 60/(8192 · 150 µs).
+const LOW_RPM: f64 = 1.1 * 60.0 / (8192.0 * 150e-6);
+
+fn spawn(args: &[&str]) -> ChildGuard {
+    ChildGuard::spawn(
+        Command::new(bin())
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped()),
+    )
+    .unwrap()
+}
+
+/// `evaluate --json` velocity_rms_error of `filter` on the constant low-speed run of `samples`.
+fn evaluate_rms(filter: &str, samples: u64) -> f64 {
+    let out = Command::new(bin())
+        .args([
+            "evaluate",
+            "--json",
+            "--profile",
+            "constant",
+            "--speed-rpm",
+            &LOW_RPM.to_string(),
+            "--samples",
+            &samples.to_string(),
+            "--edge-clock-mhz",
+            "10",
+            "--filters",
+            filter,
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    v["filters"][0]["velocity_rms_error"].as_f64().unwrap()
+}
+
+#[test]
+fn serve_with_edge_source_matches_evaluate_works() {
+    let instance = unique_instance("edges-e2e");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let frames = 6000u64;
+    let mut server = spawn(&[
+        "serve",
+        "--instance",
+        &instance,
+        "--axes",
+        "1",
+        "--filter",
+        "sslkf:edges",
+        "--wait",
+        "event",
+        "--frames",
+        &frames.to_string(),
+        "--duration",
+        "25",
+    ]);
+    let mut stream = EstimateStream::new(&instance).unwrap();
+    stream.wait_for_server(PATIENCE).unwrap();
+    let mut source = spawn(&[
+        "source",
+        "--instance",
+        &instance,
+        "--axes",
+        "1",
+        "--frames",
+        &frames.to_string(),
+        "--profile",
+        "constant",
+        "--speed-rpm",
+        &LOW_RPM.to_string(),
+        "--edge-clock-mhz",
+        "10",
+    ]);
+    let omega = LOW_RPM * core::f64::consts::TAU / 60.0;
+    // Sample k of the source is sequence k + 1; skip evaluate's start-up window (10 %).
+    let (mut sq, mut n, mut gaps) = (0.0, 0u64, 0u64);
+    let deadline = Instant::now() + PATIENCE;
+    while Instant::now() < deadline {
+        match stream.next_timeout(Duration::from_millis(500)).unwrap() {
+            Some(f) => {
+                let h = *f.header();
+                if h.flags & (frame_flags::STALE | frame_flags::REJECTED) != 0 {
+                    continue;
+                }
+                gaps += u64::from(h.flags & frame_flags::GAP != 0);
+                if h.sequence > frames / 10 + 1 {
+                    let e = f64::from(f.estimates()[0].velocity) - omega;
+                    sq += e * e;
+                    n += 1;
+                }
+            }
+            None => break,
+        }
+    }
+    assert!(source.wait_timeout(PATIENCE).unwrap().success());
+    assert!(server.wait_timeout(PATIENCE).unwrap().success());
+    // The subscriber may miss estimates on a loaded machine (buffer 4, safe
+    // overflow): 500 are plenty for an RMS.
+    assert!(n >= 500, "only {n} estimates received");
+    let served = (sq / n as f64).sqrt();
+    let simulated = evaluate_rms("sslkf:edges", frames);
+    let counts_only = evaluate_rms("sslkf", frames);
+    eprintln!(
+        "at 1.1 counts/period: served sslkf:edges RMS {served:.6} rad/s over {n} frames ({gaps} gaps), \
+         evaluate {simulated:.6}, evaluate sslkf {counts_only:.6}"
+    );
+    // The server sees the same counts and edge ages as `evaluate` (the same
+    // encoder model and sample index) and runs the same arithmetic, so
+    // without lost frames the errors are the same up to the frames the
+    // subscriber skipped. Lost frames are predicted through (GAP) and may
+    // add a little: allow the simulated RMS plus 50 % and 2·10⁻⁵ rad/s
+    // (a thousandth of Sω). The edge ages must have crossed the wire: with
+    // counts only the error is sslkf's, > 1000× larger here.
+    assert!(
+        served <= 1.5 * simulated + 2e-5,
+        "served {served} vs evaluate {simulated}"
+    );
+    assert!(
+        served * 100.0 < counts_only,
+        "{served} vs sslkf {counts_only}"
+    );
+}
+
+/// v1's `AxisSample`: 8 bytes, no edge age.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[type_name("EncoderEstimator.AxisSample.v1")]
+#[repr(C)]
+struct AxisSampleV1 {
+    count: i32,
+    expected_accel: f32,
+}
+
+/// v1's `SampleHeader`: the same layout under its v1 name.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[type_name("EncoderEstimator.SampleHeader.v1")]
+#[repr(C)]
+struct SampleHeaderV1 {
+    sequence: u64,
+    sample_time_ns: u64,
+    axis_count: u32,
+    flags: u32,
+    abi_version: u32,
+    reserved: u32,
+}
+
+fn open_v1(
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+) -> Result<(), iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError> {
+    node.service_builder(&ServiceName::new(&names.samples).unwrap())
+        .publish_subscribe::<[AxisSampleV1]>()
+        .user_header::<SampleHeaderV1>()
+        .open_or_create()
+        .map(|_| ())
+}
+
+#[test]
+fn v1_client_is_refused_works() {
+    let instance = unique_instance("edges-v1");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let names = ServiceNames::new(&instance).unwrap();
+    let node = qos::create_node("test-v1").unwrap();
+
+    // A v1 process created the service: a v2 client names the mismatch.
+    {
+        let _v1 = node
+            .service_builder(&ServiceName::new(&names.samples).unwrap())
+            .publish_subscribe::<[AxisSampleV1]>()
+            .user_header::<SampleHeaderV1>()
+            .open_or_create()
+            .unwrap();
+        let err = SampleSource::new(&instance, 1).unwrap_err();
+        assert_eq!(
+            err,
+            ClientError::IncompatibleTypes {
+                service: names.samples.clone()
+            }
+        );
+        assert!(
+            err.to_string().starts_with(&format!(
+                "incompatible types on service {}: another process created it with a different layout",
+                names.samples
+            )),
+            "{err}"
+        );
+    }
+
+    // A v2 server runs: the v1 client's open is refused as incompatible types.
+    let mut server = spawn(&[
+        "serve",
+        "--instance",
+        &instance,
+        "--axes",
+        "1",
+        "--duration",
+        "20",
+    ]);
+    EstimateStream::new(&instance)
+        .unwrap()
+        .wait_for_server(PATIENCE)
+        .unwrap();
+    let err = open_v1(&node, &names).expect_err("a v1 client must be refused");
+    assert!(format!("{err:?}").contains("IncompatibleTypes"), "{err:?}");
+    server.kill();
+}
