@@ -224,3 +224,80 @@ fn v1_client_is_refused_works() {
     assert!(format!("{err:?}").contains("IncompatibleTypes"), "{err:?}");
     server.kill();
 }
+
+/// `evaluate --json` metrics (RMS, max, lag) of each filter of a run on Bellini's drive.
+fn evaluate_metrics(args: &[&str], filters: &str) -> Vec<(String, f64, f64, f64)> {
+    let out = Command::new(bin())
+        .args([
+            "evaluate",
+            "--json",
+            "--edge-clock-mhz",
+            "10",
+            "--filters",
+            filters,
+        ])
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    v["filters"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| {
+            (
+                f["name"].as_str().unwrap().to_owned(),
+                f["velocity_rms_error"].as_f64().unwrap(),
+                f["velocity_max_error"].as_f64().unwrap(),
+                f["lag_s"].as_f64().unwrap(),
+            )
+        })
+        .collect()
+}
+
+/// Issue 13's goals, as `evaluate` measures them: ≥ 10× less noise than
+/// `sslkf` at 1.1 counts per period, ≥ 3× at 0.1 (an edge every 10 periods)
+/// with a max error below sslkf's RMS (no spikes at edges), and no more lag
+/// on the 1000 rad/s² ramp.
+#[test]
+fn evaluate_sslkf_edges_meets_the_low_speed_goals_works() {
+    for (fraction, factor) in [(1.1, 10.0), (0.1, 3.0)] {
+        let rpm = (fraction / 1.1 * LOW_RPM).to_string();
+        let m = evaluate_metrics(
+            &[
+                "--profile",
+                "constant",
+                "--speed-rpm",
+                &rpm,
+                "--samples",
+                "20000",
+            ],
+            "sslkf,sslkf:edges",
+        );
+        let (sslkf, edges) = (&m[0], &m[1]);
+        eprintln!("{fraction} counts/period: {m:?}");
+        assert!(edges.1 * factor <= sslkf.1, "{fraction}: {m:?}");
+        assert!(edges.2 < sslkf.1, "{fraction}: spikes: {m:?}");
+    }
+    let m = evaluate_metrics(
+        &["--profile", "ramp", "--accel", "1000"],
+        "sslkf,sslkf:edges",
+    );
+    assert!(m[1].3 <= m[0].3, "lag {m:?}");
+    assert!(m[1].1 <= m[0].1, "ramp error {m:?}");
+}
+
+#[test]
+fn evaluate_negative_edge_clock_fails() {
+    let out = Command::new(bin())
+        .args(["evaluate", "--edge-clock-mhz=-1"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--edge-clock-mhz"));
+}
