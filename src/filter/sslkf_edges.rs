@@ -18,6 +18,14 @@
 //!   (c+1)·q). A prediction inside is not corrected (pure prediction, eq.
 //!   13); a prediction outside is corrected to the nearest boundary. This is
 //!   what stops the estimate when the axis stops (the M/T method's bound).
+//!   Running ahead of the motion (towards the next edge) is corrected with
+//!   the gain for the time since the last edge; crossing back through the
+//!   edge the axis came in by (the estimate reversed, e.g. after a stop)
+//!   with the one-period gain. (With the gentle gain there the estimate rang
+//!   at −2 rad/s for 80 ms after a 1000 rad/s² stop; with the one-period gain
+//!   ahead of the motion the 0.1·ωmin noise rose from 2·10⁻⁵ to 0.23 rad/s.)
+//!   At rest the estimate bounces between the two boundaries: a limit cycle
+//!   of about ±0.07 rad/s on the paper's drive (`sslkf`'s own: ±0.04).
 //! - **Age unknown** (`u32::MAX`): today's SSLKF measurement θ_meas = c·q at
 //!   the sample instant, the paper's gains.
 //!
