@@ -481,37 +481,46 @@ impl BatchEstimator for SslkfEdgesBank {
         let keep_mask = if gap > 0 { u32::MAX } else { 0 };
         let omega_shift = 16 + k.k1_shift;
         let accel_shift = 1 + TAU_BITS + k.k3_shift;
-        for (i, &c) in counts[..n].iter().enumerate() {
+        // Every per-axis array cut to n: the loop indexes them without bounds checks.
+        let last_count = &mut self.last_count[..n];
+        let total_count = &mut self.total_count[..n];
+        let residue = &mut self.residue[..n];
+        let theta_meas_q32 = &mut self.theta_meas_q32[..n];
+        let eps_q16 = &mut self.eps_q16[..n];
+        let accel_q16 = &mut self.accel_q16[..n];
+        let theta_q32 = &mut self.theta_q32[..n];
+        let omega_q16 = &mut self.omega_q16[..n];
+        let since_edge_ns = &mut self.since_edge_ns[..n];
+        let upper = &mut self.upper[..n];
+        let status = &mut self.status[..n];
+        let counts = &counts[..n];
+        for (i, &c) in counts.iter().enumerate() {
             // Measurement: the count's interval [lo, hi).
-            let delta = c.wrapping_sub(self.last_count[i]);
-            self.last_count[i] = c;
-            self.total_count[i] = self.total_count[i].wrapping_add(i64::from(delta));
-            self.residue[i] = self.measure.advance(self.residue[i], delta);
-            let (lo, hi) = self.measure.angles(c, self.residue[i]);
-            self.theta_meas_q32[i] = lo;
+            let delta = c.wrapping_sub(last_count[i]);
+            last_count[i] = c;
+            total_count[i] = total_count[i].wrapping_add(i64::from(delta));
+            residue[i] = self.measure.advance(residue[i], delta);
+            let (lo, hi) = self.measure.angles(c, residue[i]);
+            theta_meas_q32[i] = lo;
 
             // Eq. 13.
-            let (a, s0) = sat_add(self.eps_q16[i], self.accel_q16[i]);
-            let theta_pred = self.theta_q32[i]
-                .wrapping_add(self.omega_q16[i] >> k.k1_shift)
+            let (a, s0) = sat_add(eps_q16[i], accel_q16[i]);
+            let theta_pred = theta_q32[i]
+                .wrapping_add(omega_q16[i] >> k.k1_shift)
                 .wrapping_add(a >> k.k2_shift);
-            let (omega_pred, s1) = sat_add(self.omega_q16[i], a >> k.k3_shift);
+            let (omega_pred, s1) = sat_add(omega_q16[i], a >> k.k3_shift);
 
             let age = edge_age_ns.get(i).copied().unwrap_or(u32::MAX);
-            let edge = self.clock.classify(
-                age,
-                delta,
-                periods,
-                &mut self.since_edge_ns[i],
-                &mut self.upper[i],
-            );
+            let edge =
+                self.clock
+                    .classify(age, delta, periods, &mut since_edge_ns[i], &mut upper[i]);
             // e*·2^16 (wrapping difference) and the gain row.
             let (e, d) = match edge {
                 Edge::Unknown => (lo.wrapping_sub(theta_pred), 1),
                 Edge::New { tau_q, d } => {
                     let u = i64::from(omega_pred) - ((i64::from(a) * tau_q) >> accel_shift);
                     let back = ((u * tau_q) >> omega_shift) as i32;
-                    let edge = if self.upper[i] { hi } else { lo };
+                    let edge = if upper[i] { hi } else { lo };
                     (edge.wrapping_sub(theta_pred.wrapping_sub(back)), d)
                 }
                 Edge::None { d } => {
@@ -520,7 +529,7 @@ impl BatchEstimator for SslkfEdgesBank {
                     // Ahead of the motion (towards the next edge): the gain for the
                     // time since the last edge. Back through the edge the axis came
                     // in by (the estimate reversed, e.g. after a stop): one period's.
-                    let upper = self.upper[i];
+                    let upper = upper[i];
                     if below < 0 {
                         (below.wrapping_neg(), if upper { d } else { 1 })
                     } else if below as u32 > width {
@@ -540,13 +549,13 @@ impl BatchEstimator for SslkfEdgesBank {
             let d_theta = corr(0) as i32;
             let (d_omega, s2) = sat_i32(corr(1));
             let (d_eps, s3) = sat_i32(corr(2));
-            self.theta_q32[i] = theta_pred.wrapping_add(d_theta);
+            theta_q32[i] = theta_pred.wrapping_add(d_theta);
             let (w, s4) = sat_add(omega_pred, d_omega);
-            let (x, s5) = sat_add(self.eps_q16[i], d_eps);
-            self.omega_q16[i] = w;
-            self.eps_q16[i] = x;
+            let (x, s5) = sat_add(eps_q16[i], d_eps);
+            omega_q16[i] = w;
+            eps_q16[i] = x;
             let sat = (s0 | s1 | s2 | s3 | s4 | s5) as u32;
-            self.status[i] = (self.status[i] & keep_mask) | (sat & axis_status::SATURATED);
+            status[i] = (status[i] & keep_mask) | (sat & axis_status::SATURATED);
         }
     }
 
