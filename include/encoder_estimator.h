@@ -1,5 +1,5 @@
 /*
- * encoder_estimator.h — the encoder-estimator wire ABI v1 for C and C++.
+ * encoder_estimator.h — the encoder-estimator wire ABI v2 for C and C++.
  *
  * Mirrors src/ipc/abi.rs exactly (fixed-width types, explicit reserved fields,
  * no implicit padding); tests/clients.rs compiles a program against this header
@@ -24,13 +24,13 @@
 extern "C" {
 #endif
 
-#define EE_ABI_VERSION 1u
+#define EE_ABI_VERSION 2u
 
-#define EE_SAMPLE_HEADER_TYPE_NAME "EncoderEstimator.SampleHeader.v1"
-#define EE_AXIS_SAMPLE_TYPE_NAME "EncoderEstimator.AxisSample.v1"
-#define EE_ESTIMATE_HEADER_TYPE_NAME "EncoderEstimator.EstimateHeader.v1"
-#define EE_AXIS_ESTIMATE_TYPE_NAME "EncoderEstimator.AxisEstimate.v1"
-#define EE_LOOP_STATS_TYPE_NAME "EncoderEstimator.LoopStats.v1"
+#define EE_SAMPLE_HEADER_TYPE_NAME "EncoderEstimator.SampleHeader.v2"
+#define EE_AXIS_SAMPLE_TYPE_NAME "EncoderEstimator.AxisSample.v2"
+#define EE_ESTIMATE_HEADER_TYPE_NAME "EncoderEstimator.EstimateHeader.v2"
+#define EE_AXIS_ESTIMATE_TYPE_NAME "EncoderEstimator.AxisEstimate.v2"
+#define EE_LOOP_STATS_TYPE_NAME "EncoderEstimator.LoopStats.v2"
 
 /* EE_SampleHeader.flags */
 #define EE_SAMPLE_RESET (1u << 0) /* re-initialise every axis from this frame */
@@ -78,7 +78,12 @@ typedef struct EE_SampleHeader {
 typedef struct EE_AxisSample {
     int32_t count;        /* raw accumulated quadrature count, wraps */
     float expected_accel; /* expected acceleration, rad/s^2, 0 when unknown */
+    uint32_t edge_age_ns; /* last count edge -> sample_time_ns, ns; EE_EDGE_AGE_UNKNOWN if not known (v2) */
+    uint32_t reserved;    /* zero */
 } EE_AxisSample;
+
+/* EE_AxisSample.edge_age_ns of a source without edge capture (or no edge yet). */
+#define EE_EDGE_AGE_UNKNOWN 0xFFFFFFFFu
 
 /* User header of `estimates`, written by the server. */
 typedef struct EE_EstimateHeader {
@@ -127,12 +132,14 @@ typedef struct EE_LoopStats {
     uint64_t compute_p99_ns;
     uint64_t compute_p999_ns;
     uint64_t compute_max_ns;
+    uint64_t foreign_frames; /* frames of a second publisher, rejected (v2) */
+    uint64_t report_errors;  /* failed writes of the --hist-dir evidence (v2) */
 } EE_LoopStats;
 
 /* ---- The `control` service: iceoryx2 request-response, EE_ControlRequest -> EE_ControlResponse,
  * iceoryx2's default request-response QoS. Strings are UTF-8, NUL-padded. ---- */
-#define EE_CONTROL_REQUEST_TYPE_NAME "EncoderEstimator.ControlRequest.v1"
-#define EE_CONTROL_RESPONSE_TYPE_NAME "EncoderEstimator.ControlResponse.v1"
+#define EE_CONTROL_REQUEST_TYPE_NAME "EncoderEstimator.ControlRequest.v2"
+#define EE_CONTROL_RESPONSE_TYPE_NAME "EncoderEstimator.ControlResponse.v2"
 #define EE_CONTROL_NAME_LEN 64
 #define EE_CONTROL_SPEC_LEN 192
 #define EE_CONTROL_MESSAGE_LEN 256
@@ -187,10 +194,10 @@ typedef struct EE_ControlResponse {
 #endif
 
 EE_STATIC_ASSERT(sizeof(EE_SampleHeader) == 32, "EE_SampleHeader layout");
-EE_STATIC_ASSERT(sizeof(EE_AxisSample) == 8, "EE_AxisSample layout");
+EE_STATIC_ASSERT(sizeof(EE_AxisSample) == 16, "EE_AxisSample layout");
 EE_STATIC_ASSERT(sizeof(EE_EstimateHeader) == 56, "EE_EstimateHeader layout");
 EE_STATIC_ASSERT(sizeof(EE_AxisEstimate) == 24, "EE_AxisEstimate layout");
-EE_STATIC_ASSERT(sizeof(EE_LoopStats) == 176, "EE_LoopStats layout");
+EE_STATIC_ASSERT(sizeof(EE_LoopStats) == 192, "EE_LoopStats layout");
 EE_STATIC_ASSERT(sizeof(EE_ControlRequest) == 272, "EE_ControlRequest layout");
 EE_STATIC_ASSERT(sizeof(EE_DesignSummary) == 328, "EE_DesignSummary layout");
 EE_STATIC_ASSERT(sizeof(EE_ControlResponse) == 600, "EE_ControlResponse layout");

@@ -154,10 +154,12 @@ impl Recording {
                 let header = decode_sample_header(&r.user_header)?;
                 let samples = r
                     .payload
-                    .chunks_exact(8)
+                    .chunks_exact(core::mem::size_of::<AxisSample>())
                     .map(|c| AxisSample {
                         count: i32::from_le_bytes(c[0..4].try_into().expect("4 bytes")),
                         expected_accel: f32::from_le_bytes(c[4..8].try_into().expect("4 bytes")),
+                        edge_age_ns: u32::from_le_bytes(c[8..12].try_into().expect("4 bytes")),
+                        reserved: u32::from_le_bytes(c[12..16].try_into().expect("4 bytes")),
                     })
                     .collect();
                 Ok(SampleFrameRecord {
@@ -260,9 +262,11 @@ pub fn sample_header_bytes(h: &SampleHeader) -> Vec<u8> {
 pub fn samples_bytes(s: &[AxisSample]) -> Vec<u8> {
     s.iter()
         .flat_map(|a| {
-            let mut b = [0u8; 8];
+            let mut b = [0u8; core::mem::size_of::<AxisSample>()];
             b[..4].copy_from_slice(&a.count.to_le_bytes());
-            b[4..].copy_from_slice(&a.expected_accel.to_le_bytes());
+            b[4..8].copy_from_slice(&a.expected_accel.to_le_bytes());
+            b[8..12].copy_from_slice(&a.edge_age_ns.to_le_bytes());
+            b[12..].copy_from_slice(&a.reserved.to_le_bytes());
             b
         })
         .collect()
@@ -408,13 +412,15 @@ mod tests {
                     sample_time_ns: 1_000_000_000 + k * 150_000,
                     axis_count: 3,
                     flags: u32::from(k == 7),
-                    abi_version: 1,
+                    abi_version: crate::ipc::abi::ABI_VERSION,
                     reserved: 0,
                 };
                 let s = (0..3)
                     .map(|a| AxisSample {
                         count: (k as i32 - 25) * (a + 1) * 1000 + i32::MIN / 3 * a,
                         expected_accel: if a == 2 { f32::NAN } else { k as f32 * -0.5 },
+                        edge_age_ns: if a == 1 { k as u32 * 1000 } else { u32::MAX },
+                        reserved: 0,
                     })
                     .collect();
                 (h, s)
@@ -482,7 +488,7 @@ mod tests {
             compute_ns: 4,
             flags: 3,
             axis_count: 1,
-            abi_version: 1,
+            abi_version: crate::ipc::abi::ABI_VERSION,
         };
         assert_eq!(decode_estimate_header(&estimate_header_bytes(&h)), Ok(h));
         assert_eq!(estimate_header_bytes(&h).len(), size_of::<EstimateHeader>());

@@ -114,10 +114,7 @@ fn tune_retunes_one_axis_bumplessly_works() {
     let mut tuned = None;
     for k in 0..total {
         source
-            .publish(k * 150_000, |axis| AxisSample {
-                count: count(k, axis),
-                expected_accel: 0.0,
-            })
+            .publish(k * 150_000, |axis| AxisSample::new(count(k, axis), 0.0))
             .unwrap();
         if k == tune_at {
             let out = tune(
@@ -230,10 +227,7 @@ fn tune_retunes_one_axis_bumplessly_works() {
             reserved: 0,
         };
         let samples: Vec<_> = (0..AXES)
-            .map(|axis| AxisSample {
-                count: count(k, axis),
-                expected_accel: 0.0,
-            })
+            .map(|axis| AxisSample::new(count(k, axis), 0.0))
             .collect();
         sut.process(&header, &samples);
         by_seq.insert(k, sut.estimates().to_vec());

@@ -5,6 +5,7 @@ mod clients;
 mod control;
 mod design;
 mod docs;
+mod edges;
 mod evaluate;
 mod faults;
 mod fuzz_frame;

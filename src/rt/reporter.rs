@@ -292,6 +292,8 @@ pub(crate) fn reporter_thread(
                 compute_p99_ns: compute.p99,
                 compute_p999_ns: compute.p999,
                 compute_max_ns: compute.max,
+                foreign_frames: shared.foreign_frames.load(Ordering::Relaxed),
+                report_errors: writer.as_ref().map_or(0, |w| w.errors()),
             };
             if let Ok(p) = &stats_pub {
                 let _ = p.send_copy(stats);
