@@ -472,7 +472,7 @@ mod tests {
 
     #[test]
     fn loop_stats_layout_is_frozen() {
-        assert_eq!(size_of::<LoopStats>(), 8 + 8 * 21);
+        assert_eq!(size_of::<LoopStats>(), 8 + 8 * 23);
         assert_eq!(align_of::<LoopStats>(), 8);
         assert_eq!(offset_of!(LoopStats, abi_version), 0);
         assert_eq!(offset_of!(LoopStats, axis_count), 4);
