@@ -689,7 +689,10 @@ fn replay_reproduces_live_sslkf_estimates_bit_for_bit_works() {
 
 #[test]
 fn replay_reproduces_live_sdkf_estimates_bit_for_bit_works() {
-    replay_is_bit_exact("sdkf", "det-sdkf");
+    // At the test's 2 ms period the paper's PLL gains (time in ms) are unstable
+    // and refused (`SpecError::UnstablePll`); read per sample, the same
+    // filter with its PLL is stable at any period.
+    replay_is_bit_exact("sdkf:time=periods", "det-sdkf");
 }
 
 fn sample_frames(path: &std::path::Path) -> Vec<encoder_estimator::record::SampleFrameRecord> {

@@ -91,6 +91,14 @@ pub enum SpecError {
     },
     /// The gain design failed.
     Design(DesignError),
+    /// The SDKF's PLL (eqs. 9–11) is unstable at this sampling period: a closed-loop pole
+    /// lies on or outside the unit circle.
+    UnstablePll {
+        /// The largest |z| of the PLL's closed-loop poles.
+        pole_abs: f64,
+        /// The sampling period, µs.
+        period_us: f64,
+    },
 }
 
 impl fmt::Display for SpecError {
@@ -126,6 +134,13 @@ impl fmt::Display for SpecError {
                 "filter `{filter}`: {key}={value} is invalid: expected {expected}"
             ),
             Self::Design(e) => write!(f, "gain design failed: {e}"),
+            Self::UnstablePll {
+                pole_abs,
+                period_us,
+            } => write!(
+                f,
+                "gain design failed: the SDKF's PLL is unstable at T = {period_us} µs (a closed-loop pole at |z| = {pole_abs:.3} ≥ 1; see `design --filter sdkf --period-us {period_us}`); use accel=diff, smaller kp/ki, or a shorter period"
+            ),
         }
     }
 }
@@ -380,7 +395,10 @@ impl FilterSpec {
             FilterKind::SslkfF64(p) => {
                 Box::new(sslkf_f64::SslkfF64Bank::from_params(p, axis, axes).map_err(design)?)
             }
-            FilterKind::Sdkf(p) => Box::new(sdkf::SdkfBank::new(p, axis, axes)),
+            FilterKind::Sdkf(p) => {
+                self.validate(axis)?;
+                Box::new(sdkf::SdkfBank::new(p, axis, axes))
+            }
             FilterKind::MMethod => Box::new(baseline::MMethodBank::new(axis, axes)),
             FilterKind::Iir { tau_periods } => {
                 Box::new(baseline::IirBank::new(*tau_periods, axis, axes))
@@ -408,8 +426,23 @@ impl FilterSpec {
             | FilterKind::SslkfF64Edges(p) => SslkfDesign::new(p, axis)
                 .map(|_| ())
                 .map_err(SpecError::Design),
-            FilterKind::Sdkf(_)
-            | FilterKind::MMethod
+            FilterKind::Sdkf(p) => {
+                // The PLL of eqs. 9–11 is a fixed discrete loop: with a long
+                // period its poles leave the unit circle and the acceleration
+                // diverges (to ±inf, then NaN). Refuse such a design.
+                if p.accel == SdkfAccel::Pll {
+                    let d = sdkf::SdkfDesign::new(p, axis);
+                    let pole_abs = d.pll_poles_z.iter().map(|z| z.norm()).fold(0.0, f64::max);
+                    if !(pole_abs < 1.0) {
+                        return Err(SpecError::UnstablePll {
+                            pole_abs,
+                            period_us: axis.period_s * 1e6,
+                        });
+                    }
+                }
+                Ok(())
+            }
+            FilterKind::MMethod
             | FilterKind::Iir { .. }
             | FilterKind::Pll { .. }
             | FilterKind::MtMethod(_) => Ok(()),
