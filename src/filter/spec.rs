@@ -433,7 +433,7 @@ impl FilterSpec {
                 if p.accel == SdkfAccel::Pll {
                     let d = sdkf::SdkfDesign::new(p, axis);
                     let pole_abs = d.pll_poles_z.iter().map(|z| z.norm()).fold(0.0, f64::max);
-                    if !(pole_abs < 1.0) {
+                    if pole_abs.is_nan() || pole_abs >= 1.0 {
                         return Err(SpecError::UnstablePll {
                             pole_abs,
                             period_us: axis.period_s * 1e6,
