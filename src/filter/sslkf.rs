@@ -65,6 +65,9 @@ use crate::params::SslkfParams;
 use core::f64::consts::TAU;
 
 /// Most periods predicted through a gap; beyond it the axes are re-initialised.
+/// The server's frame processor re-initialises earlier (after
+/// `rt::frame::MAX_GAP_FRAMES` missing frames), so through the server this
+/// guard is not reached; it protects direct users of a bank.
 pub const MAX_GAP_PERIODS: u32 = 1024;
 
 /// 2^32 as f64: θ_q32 LSB is 2π/2^32 rad.
@@ -993,9 +996,10 @@ mod tests {
             periods in prop_oneof![Just(1u32), 1u32..5],
         ) {
             let axis = AxisConfig { counts_per_rev: cpr, ..AxisConfig::PAPER_DRIVE };
-            let Ok(design) = SslkfDesign::new(&SslkfParams::default(), &axis) else {
-                return Ok(());
-            };
+            let design = SslkfDesign::new(&SslkfParams::default(), &axis);
+            // A counts-per-rev whose scaling is refused is not a case of this property.
+            prop_assume!(design.is_ok());
+            let design = design.unwrap();
             let mut wide = SslkfBank::new(&design, axes);
             wide.set_dispatch(Dispatch::Widest);
             let mut base = wide.clone();
@@ -1102,12 +1106,22 @@ mod tests {
     }
 
     #[test]
-    fn step_with_short_slices_does_not_panic_works() {
+    fn step_with_short_slices_steps_the_axes_given_works() {
         let mut sut = paper_bank(4);
-        sut.step(&[1, 2], &[], 1);
-        sut.step(&[], &[1.0; 9], 0);
-        let mut out = [AxisEstimate::default(); 2];
+        // Two counts for four axes: axes 0 and 1 step, missing ă counts as 0.
+        sut.step(&[100, 200], &[], 1);
+        let mut out = [AxisEstimate::default(); 4];
         sut.write(&mut out);
+        assert!(
+            out[0].velocity > 0.0 && out[1].velocity > out[0].velocity,
+            "{out:?}"
+        );
+        assert_eq!((out[2].velocity, out[3].velocity), (0.0, 0.0));
+        // No counts, too many ă, periods 0 (taken as 1): nothing moves, no panic.
+        let before = out;
+        sut.step(&[], &[1.0; 9], 0);
+        sut.write(&mut out);
+        assert_eq!(out, before);
     }
 
     /// Runs the fixed and the f64 filter (same effective gains) on a count
@@ -1410,10 +1424,11 @@ mod tests {
                 accel_max: omega_max / (period * accel_periods),
             };
             let params = SslkfParams { p0, w, phi_deg: phi, riccati: None };
-            let Ok(design) = SslkfDesign::new(&params, &axis) else {
-                // A design outside the representable range is refused, not a panic.
-                return Ok(());
-            };
+            // A design outside the representable range is refused (an error, not a
+            // panic: `SslkfDesign::new` returned); it is not a case of this property.
+            let design = SslkfDesign::new(&params, &axis);
+            prop_assume!(design.is_ok());
+            let design = design.unwrap();
             let wa = speed_frac * omega_max;
             let amax = accel_frac * axis.accel_max;
             let t_r = (wa.abs() * core::f64::consts::PI / (2.0 * amax)).max(period);
