@@ -867,7 +867,8 @@ fn iox2_service_record_files_replay_works() {
             "--period-us",
             PERIOD_US,
             "--filters",
-            "sslkf,sdkf",
+            // At 2 ms the PLL of the default sdkf (time in ms) is unstable and refused.
+            "sslkf,sdkf:time=periods",
             "--json",
         ]);
         assert!(out.status.success(), "{}: {}", file.display(), stderr(&out));
