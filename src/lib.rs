@@ -28,5 +28,6 @@ pub mod filter;
 pub mod ipc;
 pub mod metrics;
 pub mod params;
+#[cfg(feature = "record")]
 pub mod record;
 pub mod rt;
