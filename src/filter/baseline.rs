@@ -9,7 +9,7 @@
 //! compiled per SIMD level and dispatched at run time ([`super::simd`]).
 
 use super::simd::{Dispatch, multiversioned};
-use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper};
+use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper, finite_or_zero};
 
 /// The M-method (Wang & Wan eq. 1, Bellini eq. 1): speed = Δcount·2π/(cpr·T·periods);
 /// acceleration by difference of that speed, Δω/(T·periods).
@@ -465,11 +465,6 @@ pub(crate) fn estimate(position: f64, omega: f64, alpha: f64) -> AxisEstimate {
         status: 0,
         reserved: 0,
     }
-}
-
-/// `x` as f64, or 0 when it is NaN or infinite.
-fn finite_or_zero(x: f32) -> f64 {
-    if x.is_finite() { f64::from(x) } else { 0.0 }
 }
 
 #[cfg(test)]

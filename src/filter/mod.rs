@@ -21,6 +21,11 @@ pub use crate::params::AxisConfig;
 pub use simd::{Dispatch, kernel_name};
 pub use spec::{FilterKind, FilterSpec, SpecError};
 
+/// `x` as f64, or 0 when it is NaN or infinite (a seed from another filter's estimate).
+pub(crate) fn finite_or_zero(x: f32) -> f64 {
+    if x.is_finite() { f64::from(x) } else { 0.0 }
+}
+
 /// A bank of identical filters, one per axis, stepped together.
 ///
 /// Protocol: construct, call [`reset_axis`](Self::reset_axis) for every axis

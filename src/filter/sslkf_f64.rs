@@ -10,7 +10,7 @@
 //! fixed-point kernel is of arithmetic, not of loop structure.
 
 use super::simd::{Dispatch, i64_to_f64, multiversioned};
-use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper};
+use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper, finite_or_zero};
 use crate::design::{DesignError, SslkfDesign};
 use crate::filter::sslkf::MAX_GAP_PERIODS;
 use crate::params::SslkfParams;
@@ -262,11 +262,6 @@ impl BatchEstimator for SslkfF64Bank {
     fn set_dispatch(&mut self, dispatch: Dispatch) {
         self.dispatch = dispatch;
     }
-}
-
-/// `x` as f64, or 0 when it is NaN or infinite.
-fn finite_or_zero(x: f32) -> f64 {
-    if x.is_finite() { f64::from(x) } else { 0.0 }
 }
 
 #[cfg(test)]

@@ -589,15 +589,7 @@ impl LoopState {
             Some(o) if o == origin => {}
             Some(_) if receive_ns.saturating_sub(self.followed_ns) < self.stale_after_ns => {
                 self.processor.count_foreign();
-                let processor = &mut self.processor;
-                let sent = sender.publish(
-                    &header,
-                    receive_ns,
-                    frame_flags::REJECTED,
-                    u64::MAX,
-                    |out| processor.write_estimates(out),
-                );
-                self.published += u64::from(sent.is_ok());
+                self.publish_held(sender, &header, receive_ns, frame_flags::REJECTED);
                 return;
             }
             Some(_) => {
@@ -643,15 +635,7 @@ impl LoopState {
                 }
             }
             Err(Outcome::Rejected(_)) => {
-                // The held estimates, flagged REJECTED (never LATE: no budget applies).
-                let sent = sender.publish(
-                    &header,
-                    receive_ns,
-                    frame_flags::REJECTED,
-                    u64::MAX,
-                    |out| processor.write_estimates(out),
-                );
-                self.published += u64::from(sent.is_ok());
+                self.publish_held(sender, &header, receive_ns, frame_flags::REJECTED);
             }
             Err(_) => {} // duplicate or late: nothing to answer
         }
@@ -686,6 +670,22 @@ impl LoopState {
         }
     }
 
+    /// Publish the held estimates (no measurement update) flagged `flag`
+    /// (REJECTED or STALE; never LATE: no budget applies to a hold).
+    fn publish_held(
+        &mut self,
+        sender: &mut EstimateSender<'_>,
+        header: &SampleHeader,
+        at_ns: u64,
+        flag: u32,
+    ) {
+        let processor = &mut self.processor;
+        let sent = sender.publish(header, at_ns, flag, u64::MAX, |out| {
+            processor.write_estimates(out)
+        });
+        self.published += u64::from(sent.is_ok());
+    }
+
     /// No input for `--stale-periods`: publish the held estimates, flagged
     /// STALE, once a period.
     fn hold_if_stale(&mut self, now: u64, sender: &mut EstimateSender<'_>) {
@@ -698,11 +698,7 @@ impl LoopState {
             sample_time_ns: now,
             ..SampleHeader::default()
         };
-        let processor = &mut self.processor;
-        let sent = sender.publish(&header, now, frame_flags::STALE, u64::MAX, |out| {
-            processor.write_estimates(out)
-        });
-        self.published += u64::from(sent.is_ok());
+        self.publish_held(sender, &header, now, frame_flags::STALE);
         self.next_hold_ns = now + self.period_ns;
         sender.loan_ahead();
     }
