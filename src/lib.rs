@@ -21,6 +21,7 @@
 #![warn(missing_docs, missing_debug_implementations, unreachable_pub)]
 #![deny(unsafe_op_in_unsafe_fn)]
 
+mod cast;
 pub mod config;
 pub mod design;
 pub mod encoder;

@@ -38,16 +38,25 @@
 //! # One pass
 //!
 //! A step is one loop over the axes' arrays — unwrap, residue, θ_meas, ă,
-//! eq. 13, 16-bit error, eq. 19, status — then a short loop for the 64-bit
-//! count totals (a 64-bit value in the main loop would halve its lane
-//! count). It is compiled for AVX-512, AVX2 and the baseline and chosen at
-//! run time ([`super::simd`]); the baseline variant runs the same arithmetic
-//! in three passes, which SSE2 runs faster. Every variant gives the same bits
-//! (`tests/golden.rs`).
+//! eq. 13, 16-bit error, eq. 19, status. The 64-bit count total is kept as
+//! the last i32 count and its signed wraps (total = wraps·2^32 + last), so
+//! the loop has 32-bit lanes only. It is compiled for AVX-512, AVX2 and the
+//! baseline and chosen at run time ([`super::simd`]); the baseline variant
+//! runs the same arithmetic in three passes, which SSE2 runs faster. Every
+//! variant gives the same bits (`tests/golden.rs`).
+//!
+//! The wide variants take a fast path per block of 16 axes: the same
+//! arithmetic with wrapping additions and one sign test per lane for every
+//! place that could saturate (ă beyond i32, a = ε̂ + ă, ω̃, the corrections
+//! through |e|, ω̂, ε̂). Where no lane of a block could saturate, wrapping and
+//! saturating arithmetic are the same bits and the status is 0, so the block
+//! is committed; otherwise its state is left untouched and the exact pass
+//! runs on it. The saturating forms (the sign tests, the selects) are what
+//! made the exact loop ~1.1 ns per axis; the fast path skips them.
 //!
 //! # Measurement
 //!
-//! Counts are unwrapped with wrapping i32 differences into an i64 total (for
+//! Counts are unwrapped with wrapping i32 differences into a 64-bit total (for
 //! the multi-turn position) and a residue modulo counts-per-rev. The measured
 //! angle is θ_meas = floor(residue·2^32/cpr), computed exactly: by a shift
 //! when cpr is a power of two, otherwise by a 128-bit multiply with a
@@ -56,9 +65,10 @@
 //! r·2^32/cpr to the next integer). Nothing is accumulated in floating point.
 
 use super::simd::{
-    Dispatch, f32_to_i32_sat, f64_round_to_i32, i64_to_f64, multiversioned, write_blocked,
+    Dispatch, f32_to_i32_sat, f64_round_to_i32, halves_to_f64, multiversioned, write_blocked,
 };
 use super::{AxisConfig, AxisEstimate, BatchEstimator};
+use crate::cast::f32_to_i32_checked;
 use crate::design::{DesignError, SslkfDesign};
 use crate::ipc::abi::axis_status;
 use crate::params::SslkfParams;
@@ -412,12 +422,22 @@ struct Lanes<'a> {
     accel: &'a mut [i32],
     meas: &'a mut [i32],
     last: &'a mut [i32],
-    total: &'a mut [i64],
+    wraps: &'a mut [i32],
     residue: &'a mut [u32],
     status: &'a mut [u32],
 }
 
-/// The fused pass over `counts.len()` axes (every array has at least that
+/// The signed wraps of a raw count from `before` to `count` (`delta` their
+/// wrapping difference): +1 when `before + delta` overflowed i32 upwards, −1
+/// downwards, else 0. The 64-bit total of the counts is `wraps·2^32 + last`.
+#[inline(always)]
+fn wrap_step(before: i32, count: i32, delta: i32) -> i32 {
+    // before + delta overflowed exactly when count's sign differs from both.
+    let overflowed = ((count ^ before) & (count ^ delta)) >> 31;
+    overflowed & ((delta >> 31) | 1)
+}
+
+/// The exact pass over `counts.len()` axes (every array has at least that
 /// length, `expected_accel` too): measurement (unwrap, residue, θ_meas),
 /// ă → fixed, `gap` predictions through missing periods (eq. 13), then
 /// prediction, 16-bit error and correction (eqs. 13, 19), saturation status.
@@ -445,7 +465,7 @@ fn fused<M: MeasureStep, const SPLIT: bool>(
     accel: &mut [i32],
     meas: &mut [i32],
     last: &mut [i32],
-    total: &mut [i64],
+    wraps: &mut [i32],
     residue: &mut [u32],
     status: &mut [u32],
 ) {
@@ -457,9 +477,9 @@ fn fused<M: MeasureStep, const SPLIT: bool>(
         &mut accel[..n],
         &mut meas[..n],
     );
-    let (last, total, residue, status) = (
+    let (last, wraps, residue, status) = (
         &mut last[..n],
-        &mut total[..n],
+        &mut wraps[..n],
         &mut residue[..n],
         &mut status[..n],
     );
@@ -471,6 +491,7 @@ fn fused<M: MeasureStep, const SPLIT: bool>(
         for i in 0..n {
             let c = counts[i];
             let delta = c.wrapping_sub(last[i]);
+            wraps[i] = wraps[i].wrapping_add(wrap_step(last[i], c, delta));
             last[i] = c;
             meas[i] = measure.step(c, delta, &mut residue[i]);
         }
@@ -493,6 +514,7 @@ fn fused<M: MeasureStep, const SPLIT: bool>(
             // Measurement.
             let c = counts[i];
             let delta = c.wrapping_sub(last[i]);
+            wraps[i] = wraps[i].wrapping_add(wrap_step(last[i], c, delta));
             last[i] = c;
             let theta_meas = measure.step(c, delta, &mut residue[i]);
             meas[i] = theta_meas;
@@ -507,11 +529,289 @@ fn fused<M: MeasureStep, const SPLIT: bool>(
             );
         }
     }
-    // The 64-bit totals in a loop of their own: 64-bit lanes in the loop
-    // above would halve its width. A total's low 32 bits are always its last
-    // count, so `last − total as i32` is the difference that loop took.
-    for i in 0..n {
-        total[i] = total[i].wrapping_add(i64::from(last[i].wrapping_sub(total[i] as i32)));
+}
+
+/// The constants of [`fast_block`]: the gains with their left shift folded
+/// into the mantissa, and the largest |e| for which no correction can
+/// saturate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct FastConstants {
+    /// m·2^(16−s) for s ≤ 16 (< 2^31 in magnitude), else m.
+    mantissa: [i32; 3],
+    round: [i32; 3],
+    right: [u32; 3],
+    /// |e| ≤ this ⇒ |m·e·2^left| < 2^31 for the saturating corrections
+    /// (Δω, Δε); `i32::MAX` when no 16-bit e can saturate them.
+    e_limit: i32,
+    /// Some gain has a right shift (and a rounding constant).
+    rounds: bool,
+}
+
+impl FastConstants {
+    fn new(k: &SslkfKernel) -> Self {
+        let m = k.mantissa.map(|m| i32::from(m as i16));
+        let mut e_limit = i32::MAX;
+        // Δθ wraps by definition; Δω and Δε saturate.
+        for (&m, &left) in m.iter().zip(&k.left).skip(1) {
+            let scaled = i64::from(m).abs() << left;
+            if left > 0 && scaled > 0 {
+                let limit = i64::from(i32::MAX) / scaled;
+                if limit < 1 << 15 {
+                    e_limit = e_limit.min(limit as i32);
+                }
+            }
+        }
+        Self {
+            mantissa: [0, 1, 2].map(|i| m[i].wrapping_shl(k.left[i])),
+            round: k.round,
+            right: k.right,
+            e_limit,
+            rounds: k.right.iter().any(|&r| r > 0),
+        }
+    }
+}
+
+/// Axes per block of the fast path: one AVX-512 register of i32 lanes.
+const FAST_BLOCK: usize = 16;
+
+/// The fast path of one block of [`FAST_BLOCK`] axes (every slice that
+/// long), `gap = 0`: the arithmetic of [`fused`] with wrapping additions and
+/// one sign test per lane of every place that could saturate — ă out of
+/// i32, a = ε̂ + ă, ω̃, the corrections of ω and ε (through |e|), ω̂ and ε̂.
+/// Where nothing saturates, saturating and wrapping arithmetic give the same
+/// bits and the status is 0, so the block's state is committed and `true`
+/// returned. Otherwise the state (θ̂, ω̂, ε̂, the count, its wraps and
+/// residue) is left as it was and `false` returned, for the caller to run
+/// the exact pass on the block (which rewrites ă, θ_meas and the status this
+/// pass wrote).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn fast_block<M: MeasureStep, const ROUND: bool>(
+    k: &SslkfKernel,
+    f: &FastConstants,
+    measure: M,
+    accel_to_q16: f32,
+    counts: &[i32],
+    expected_accel: &[f32],
+    theta: &mut [i32],
+    omega: &mut [i32],
+    eps: &mut [i32],
+    accel: &mut [i32],
+    meas: &mut [i32],
+    last: &mut [i32],
+    wraps: &mut [i32],
+    residue: &mut [u32],
+    status: &mut [u32],
+) -> bool {
+    const B: usize = FAST_BLOCK;
+    let (counts, expected_accel) = (&counts[..B], &expected_accel[..B]);
+    let (theta, omega, eps, accel, meas) = (
+        &mut theta[..B],
+        &mut omega[..B],
+        &mut eps[..B],
+        &mut accel[..B],
+        &mut meas[..B],
+    );
+    let (last, wraps, residue, status) = (
+        &mut last[..B],
+        &mut wraps[..B],
+        &mut residue[..B],
+        &mut status[..B],
+    );
+    let [mut nt, mut nw, mut ne, mut nwr] = [[0i32; B]; 4];
+    let mut nres = [0u32; B];
+    let mut flags = [0i32; B];
+    for j in 0..B {
+        let (accel_q16, in_range) = f32_to_i32_checked(expected_accel[j] * accel_to_q16);
+        let f_accel = -i32::from(!in_range);
+        accel[j] = accel_q16;
+        status[j] = 0;
+        let (c, before) = (counts[j], last[j]);
+        let delta = c.wrapping_sub(before);
+        let mut r = residue[j];
+        let theta_meas = measure.step(c, delta, &mut r);
+        meas[j] = theta_meas;
+        // Eq. 13, wrapping; a sign bit in f0/f1 marks an overflow.
+        let (e0, w0) = (eps[j], omega[j]);
+        let a = e0.wrapping_add(accel_q16);
+        let f0 = (e0 ^ a) & (accel_q16 ^ a);
+        let theta_pred = theta[j]
+            .wrapping_add(w0 >> k.k1_shift)
+            .wrapping_add(a >> k.k2_shift);
+        let a3 = a >> k.k3_shift;
+        let omega_pred = w0.wrapping_add(a3);
+        let f1 = (w0 ^ omega_pred) & (a3 ^ omega_pred);
+        // Eq. 19.
+        let e = i32::from(error16(theta_meas.wrapping_sub(theta_pred)));
+        let f_e = f.e_limit - e.abs();
+        let [d_theta, d_omega, d_eps] = [0, 1, 2].map(|i| {
+            let p = f.mantissa[i].wrapping_mul(e);
+            if ROUND {
+                p.wrapping_add(f.round[i]) >> f.right[i]
+            } else {
+                p
+            }
+        });
+        let w = omega_pred.wrapping_add(d_omega);
+        let f2 = (omega_pred ^ w) & (d_omega ^ w);
+        let x = e0.wrapping_add(d_eps);
+        let f3 = (e0 ^ x) & (d_eps ^ x);
+        nt[j] = theta_pred.wrapping_add(d_theta);
+        nw[j] = w;
+        ne[j] = x;
+        nwr[j] = wraps[j].wrapping_add(wrap_step(before, c, delta));
+        nres[j] = r;
+        flags[j] = f_accel | f0 | f1 | f_e | f2 | f3;
+    }
+    if flags.iter().any(|&x| x < 0) {
+        return false;
+    }
+    theta.copy_from_slice(&nt);
+    omega.copy_from_slice(&nw);
+    eps.copy_from_slice(&ne);
+    last.copy_from_slice(counts);
+    wraps.copy_from_slice(&nwr);
+    residue.copy_from_slice(&nres);
+    true
+}
+
+/// [`fast_block`] on the whole blocks of [`FAST_BLOCK`] axes of the slices
+/// (all `counts.len()` long or longer), in order, until one returns `false`:
+/// the number of blocks it committed.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn fast_run<M: MeasureStep, const ROUND: bool>(
+    k: &SslkfKernel,
+    f: &FastConstants,
+    measure: M,
+    accel_to_q16: f32,
+    counts: &[i32],
+    expected_accel: &[f32],
+    theta: &mut [i32],
+    omega: &mut [i32],
+    eps: &mut [i32],
+    accel: &mut [i32],
+    meas: &mut [i32],
+    last: &mut [i32],
+    wraps: &mut [i32],
+    residue: &mut [u32],
+    status: &mut [u32],
+) -> usize {
+    const B: usize = FAST_BLOCK;
+    // Chunk iterators, zipped: no bounds check inside the loop.
+    let blocks = counts
+        .chunks_exact(B)
+        .zip(expected_accel.chunks_exact(B))
+        .zip(theta.chunks_exact_mut(B))
+        .zip(omega.chunks_exact_mut(B))
+        .zip(eps.chunks_exact_mut(B))
+        .zip(accel.chunks_exact_mut(B))
+        .zip(meas.chunks_exact_mut(B))
+        .zip(last.chunks_exact_mut(B))
+        .zip(wraps.chunks_exact_mut(B))
+        .zip(residue.chunks_exact_mut(B))
+        .zip(status.chunks_exact_mut(B));
+    let mut done = 0;
+    for ((((((((((c, a), th), w), e), ac), m), l), wr), r), st) in blocks {
+        if !fast_block::<M, ROUND>(
+            k,
+            f,
+            measure,
+            accel_to_q16,
+            c,
+            a,
+            th,
+            w,
+            e,
+            ac,
+            m,
+            l,
+            wr,
+            r,
+            st,
+        ) {
+            break;
+        }
+        done += 1;
+    }
+    done
+}
+
+/// The widest variants' pass, `gap = 0`: [`fast_block`] per block of
+/// [`FAST_BLOCK`] axes, the exact [`fused`] pass for a block that could
+/// saturate somewhere and for the axes after the last whole block.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn fused_fast<M: MeasureStep>(
+    k: &SslkfKernel,
+    f: &FastConstants,
+    measure: M,
+    accel_to_q16: f32,
+    counts: &[i32],
+    expected_accel: &[f32],
+    theta: &mut [i32],
+    omega: &mut [i32],
+    eps: &mut [i32],
+    accel: &mut [i32],
+    meas: &mut [i32],
+    last: &mut [i32],
+    wraps: &mut [i32],
+    residue: &mut [u32],
+    status: &mut [u32],
+) {
+    let n = counts.len();
+    let whole = n - n % FAST_BLOCK;
+    let mut start = 0;
+    loop {
+        // Fast blocks until one could saturate (the common case: to the end).
+        let r = start..n;
+        macro_rules! run {
+            ($round:literal) => {
+                fast_run::<M, $round>(
+                    k,
+                    f,
+                    measure,
+                    accel_to_q16,
+                    &counts[r.clone()],
+                    &expected_accel[r.clone()],
+                    &mut theta[r.clone()],
+                    &mut omega[r.clone()],
+                    &mut eps[r.clone()],
+                    &mut accel[r.clone()],
+                    &mut meas[r.clone()],
+                    &mut last[r.clone()],
+                    &mut wraps[r.clone()],
+                    &mut residue[r.clone()],
+                    &mut status[r.clone()],
+                )
+            };
+        }
+        // A design whose shifts are all ≤ 16 (the usual case) needs no rounding.
+        start += FAST_BLOCK * if f.rounds { run!(true) } else { run!(false) };
+        // The exact pass for that block, or for the tail.
+        let end = if start < whole { start + FAST_BLOCK } else { n };
+        let r = start..end;
+        fused::<_, false>(
+            k,
+            measure,
+            accel_to_q16,
+            0,
+            &counts[r.clone()],
+            &expected_accel[r.clone()],
+            &mut theta[r.clone()],
+            &mut omega[r.clone()],
+            &mut eps[r.clone()],
+            &mut accel[r.clone()],
+            &mut meas[r.clone()],
+            &mut last[r.clone()],
+            &mut wraps[r.clone()],
+            &mut residue[r.clone()],
+            &mut status[r],
+        );
+        if end == n {
+            return;
+        }
+        start = end;
     }
 }
 
@@ -523,6 +823,7 @@ macro_rules! fused_entry {
             #[allow(clippy::too_many_arguments)]
             fn $widest(
                 k: &SslkfKernel,
+                f: &FastConstants,
                 measure: $lane,
                 accel_to_q16: f32,
                 counts: &[i32],
@@ -533,13 +834,13 @@ macro_rules! fused_entry {
                 accel: &mut [i32],
                 meas: &mut [i32],
                 last: &mut [i32],
-                total: &mut [i64],
+                wraps: &mut [i32],
                 residue: &mut [u32],
                 status: &mut [u32],
             ) {
-                fused::<_, false>(
-                    k, measure, accel_to_q16, 0, counts, expected_accel, theta, omega, eps, accel,
-                    meas, last, total, residue, status,
+                fused_fast(
+                    k, f, measure, accel_to_q16, counts, expected_accel, theta, omega, eps, accel,
+                    meas, last, wraps, residue, status,
                 )
             }
         }
@@ -547,6 +848,7 @@ macro_rules! fused_entry {
         #[allow(clippy::too_many_arguments)]
         fn $baseline(
             k: &SslkfKernel,
+            _f: &FastConstants,
             measure: $lane,
             accel_to_q16: f32,
             counts: &[i32],
@@ -557,7 +859,7 @@ macro_rules! fused_entry {
             accel: &mut [i32],
             meas: &mut [i32],
             last: &mut [i32],
-            total: &mut [i64],
+            wraps: &mut [i32],
             residue: &mut [u32],
             status: &mut [u32],
         ) {
@@ -574,7 +876,7 @@ macro_rules! fused_entry {
                 accel,
                 meas,
                 last,
-                total,
+                wraps,
                 residue,
                 status,
             )
@@ -594,6 +896,8 @@ const ZERO_ACCEL: [f32; 64] = [0.0; 64];
 pub struct SslkfBank {
     design: SslkfDesign,
     kernel: SslkfKernel,
+    /// The fast path's form of `kernel`.
+    fast: FastConstants,
     measure: Measure,
     lane: MeasureLane,
     dispatch: Dispatch,
@@ -610,7 +914,8 @@ pub struct SslkfBank {
     /// θ_meas·2^32/2π of the last step, wrapping.
     theta_meas_q32: Vec<i32>,
     last_count: Vec<i32>,
-    total_count: Vec<i64>,
+    /// Signed i32 wraps of the raw count: the 64-bit total is `wraps·2^32 + last_count`.
+    count_wraps: Vec<i32>,
     residue: Vec<u32>,
     status: Vec<u32>,
 }
@@ -632,6 +937,7 @@ impl SslkfBank {
         let mut bank = Self {
             design: *design,
             kernel: SslkfKernel::new(design),
+            fast: FastConstants::new(&SslkfKernel::new(design)),
             measure,
             lane: measure.lane(),
             dispatch: Dispatch::from_env(),
@@ -642,7 +948,7 @@ impl SslkfBank {
             accel_q16: vec![0; axes],
             theta_meas_q32: vec![0; axes],
             last_count: vec![0; axes],
-            total_count: vec![0; axes],
+            count_wraps: vec![0; axes],
             residue: vec![0; axes],
             status: vec![0; axes],
         };
@@ -671,6 +977,12 @@ impl SslkfBank {
         ))
     }
 
+    /// The unwrapped 64-bit count total of one axis, or `None` out of range.
+    pub fn total_count(&self, axis: usize) -> Option<i64> {
+        let (wraps, last) = (*self.count_wraps.get(axis)?, *self.last_count.get(axis)?);
+        Some((i64::from(wraps) << 32).wrapping_add(i64::from(last)))
+    }
+
     /// The per-axis arrays of axes `range`.
     fn lanes(&mut self, range: core::ops::Range<usize>) -> Lanes<'_> {
         Lanes {
@@ -680,7 +992,7 @@ impl SslkfBank {
             accel: &mut self.accel_q16[range.clone()],
             meas: &mut self.theta_meas_q32[range.clone()],
             last: &mut self.last_count[range.clone()],
-            total: &mut self.total_count[range.clone()],
+            wraps: &mut self.count_wraps[range.clone()],
             residue: &mut self.residue[range.clone()],
             status: &mut self.status[range],
         }
@@ -688,14 +1000,15 @@ impl SslkfBank {
 
     /// One kernel call over axes `start..start + counts.len()`.
     fn run(&mut self, start: usize, counts: &[i32], expected_accel: &[f32], gap: u32) {
-        let (k, scale, lane, dispatch) = (self.kernel, self.accel_to_q16, self.lane, self.dispatch);
+        let (k, f, scale) = (self.kernel, self.fast, self.accel_to_q16);
+        let (lane, dispatch) = (self.lane, self.dispatch);
         let l = self.lanes(start..start + counts.len());
         let (c, a) = (counts, expected_accel);
         macro_rules! call {
             ($f:ident, $m:expr) => {
                 $f(
-                    &k, $m, scale, c, a, l.theta, l.omega, l.eps, l.accel, l.meas, l.last, l.total,
-                    l.residue, l.status,
+                    &k, &f, $m, scale, c, a, l.theta, l.omega, l.eps, l.accel, l.meas, l.last,
+                    l.wraps, l.residue, l.status,
                 )
             };
         }
@@ -703,7 +1016,7 @@ impl SslkfBank {
             ($m:expr) => {
                 fused::<_, false>(
                     &k, $m, scale, gap, c, a, l.theta, l.omega, l.eps, l.accel, l.meas, l.last,
-                    l.total, l.residue, l.status,
+                    l.wraps, l.residue, l.status,
                 )
             };
         }
@@ -745,19 +1058,23 @@ fn write_estimates(
     out: &mut [AxisEstimate],
     theta: &[i32],
     meas: &[i32],
-    total: &[i64],
+    last: &[i32],
+    wraps: &[i32],
     omega: &[i32],
     eps: &[i32],
     accel: &[i32],
     status: &[u32],
 ) {
     write_blocked!(out, Some(status), |r, pos, vel, acc| {
-        let (theta, meas, total) = (&theta[r.clone()], &meas[r.clone()], &total[r.clone()]);
+        let (theta, meas) = (&theta[r.clone()], &meas[r.clone()]);
+        let (last, wraps) = (&last[r.clone()], &wraps[r.clone()]);
         let (omega, eps, accel) = (&omega[r.clone()], &eps[r.clone()], &accel[r]);
         for i in 0..pos.len() {
             let offset = theta[i].wrapping_sub(meas[i]);
-            // `i64_to_f64` is `as f64`; eps + accel is exact in f64 (|·| < 2^32).
-            pos[i] = i64_to_f64(total[i]) * s.rad_per_count + f64::from(offset) * s.rad_per_q32;
+            // The total wraps·2^32 + last as f64 (`as`, correctly rounded);
+            // eps + accel is exact in f64 (|·| < 2^32).
+            let total = halves_to_f64(wraps[i].wrapping_add(last[i] >> 31), last[i] as u32);
+            pos[i] = total * s.rad_per_count + f64::from(offset) * s.rad_per_q32;
             vel[i] = (f64::from(omega[i]) * s.s_omega) as f32;
             acc[i] = ((f64::from(eps[i]) + f64::from(accel[i])) * s.s_a) as f32;
         }
@@ -771,13 +1088,14 @@ multiversioned! {
         out: &mut [AxisEstimate],
         theta: &[i32],
         meas: &[i32],
-        total: &[i64],
+        last: &[i32],
+        wraps: &[i32],
         omega: &[i32],
         eps: &[i32],
         accel: &[i32],
         status: &[u32],
     ) {
-        write_estimates(s, out, theta, meas, total, omega, eps, accel, status)
+        write_estimates(s, out, theta, meas, last, wraps, omega, eps, accel, status)
     }
 }
 
@@ -796,7 +1114,7 @@ impl BatchEstimator for SslkfBank {
         };
         let theta = self.measure.angle(count, residue);
         self.last_count[axis] = count;
-        self.total_count[axis] = i64::from(count);
+        self.count_wraps[axis] = 0;
         self.residue[axis] = residue;
         self.theta_meas_q32[axis] = theta;
         self.theta_q32[axis] = theta;
@@ -849,7 +1167,8 @@ impl BatchEstimator for SslkfBank {
         };
         let n = out.len().min(self.axes());
         let out = &mut out[..n];
-        let (t, m, tc) = (&self.theta_q32, &self.theta_meas_q32, &self.total_count);
+        let (t, m) = (&self.theta_q32, &self.theta_meas_q32);
+        let (l, wr) = (&self.last_count, &self.count_wraps);
         let (w, e, a, st) = (
             &self.omega_q16,
             &self.eps_q16,
@@ -857,8 +1176,8 @@ impl BatchEstimator for SslkfBank {
             &self.status,
         );
         match self.dispatch {
-            Dispatch::Widest => write_estimates_widest(s, out, t, m, tc, w, e, a, st),
-            Dispatch::Baseline => write_estimates(s, out, t, m, tc, w, e, a, st),
+            Dispatch::Widest => write_estimates_widest(s, out, t, m, l, wr, w, e, a, st),
+            Dispatch::Baseline => write_estimates(s, out, t, m, l, wr, w, e, a, st),
         }
     }
 
@@ -994,6 +1313,7 @@ mod tests {
             cpr in prop_oneof![Just(8192u32), Just(10_000), Just(3600), Just(100_000), 100u32..(1 << 20)],
             axes in 1usize..300,
             periods in prop_oneof![Just(1u32), 1u32..5],
+            wild_one_in in prop_oneof![Just(1u64), Just(40), Just(u64::MAX)],
         ) {
             let axis = AxisConfig { counts_per_rev: cpr, ..AxisConfig::PAPER_DRIVE };
             let design = SslkfDesign::new(&SslkfParams::default(), &axis);
@@ -1017,8 +1337,16 @@ mod tests {
             for _ in 0..50 {
                 for (c, a) in counts.iter_mut().zip(&mut accel) {
                     let r = next();
-                    *c = c.wrapping_add(if r % 17 == 0 { r as i32 } else { (r % 2001) as i32 - 1000 });
-                    *a = f32::from_bits((r >> 32) as u32);
+                    // Every input wild (any count jump, any f32 bits for ă), one
+                    // in 40, or none: the widest variant's fast path runs on
+                    // the tame blocks and falls back on the others.
+                    let wild = (r >> 8) % wild_one_in == 0;
+                    *c = c.wrapping_add(if wild && r % 17 == 0 { r as i32 } else { (r % 201) as i32 - 100 });
+                    *a = if wild {
+                        f32::from_bits((r >> 32) as u32)
+                    } else {
+                        ((r >> 32) % 100_001) as f32 - 50_000.0
+                    };
                 }
                 wide.step(&counts, &accel, periods);
                 base.step(&counts, &accel, periods);
@@ -1327,7 +1655,7 @@ mod tests {
                 sut.step(&[target as i32], &[0.0], 1);
             }
             let est = estimate(&sut);
-            assert_eq!(sut.total_count[0], target);
+            assert_eq!(sut.total_count(0), Some(target));
             let want = target as f64 * TAU / f64::from(cpr);
             // The filter may rest anywhere inside the dead zone of the 16-bit
             // error, ±Sθ/2 around the measurement; the count part is exact.
