@@ -153,68 +153,34 @@ pub fn halves_to_f64(hi: i32, lo: u32) -> f64 {
     f64::from(hi) * TWO_POW_32 + f64::from(lo)
 }
 
-/// Axes per block of [`write_blocked!`] (its arrays are 1 KiB on the stack).
-pub(crate) const WRITE_BLOCK: usize = 64;
-
-/// Writes `out.len()` estimates in blocks of [`WRITE_BLOCK`] axes: `body`
-/// computes the block `r`'s position, velocity and acceleration into the
-/// small arrays `pos`, `vel`, `acc` (a loop over plain arrays, which
-/// vectorises), then the 24-byte records are stored with `status` (a slice,
-/// or `None` for zero). LLVM does not vectorise a loop that computes and
-/// stores a struct of mixed f64/f32/u32 fields; split, the arithmetic
-/// vectorises and the store loop is only moves. A macro, not a closure: a
-/// closure is compiled without the caller's target features.
-macro_rules! write_blocked {
-    ($out:expr, $status:expr, |$r:ident, $pos:ident, $vel:ident, $acc:ident| $body:block) => {{
-        let out: &mut [$crate::filter::AxisEstimate] = $out;
-        let status: Option<&[u32]> = $status;
-        let mut position = [0f64; $crate::filter::simd::WRITE_BLOCK];
-        let mut velocity = [0f32; $crate::filter::simd::WRITE_BLOCK];
-        let mut acceleration = [0f32; $crate::filter::simd::WRITE_BLOCK];
-        let mut start = 0;
-        while start < out.len() {
-            let n = (out.len() - start).min($crate::filter::simd::WRITE_BLOCK);
-            let $r = start..start + n;
-            {
-                let ($pos, $vel, $acc) = (
-                    &mut position[..n],
-                    &mut velocity[..n],
-                    &mut acceleration[..n],
-                );
-                $body
-            }
-            let out = &mut out[start..start + n];
-            let (pos, vel, acc) = (&position[..n], &velocity[..n], &acceleration[..n]);
-            match status {
-                Some(status) => {
-                    let status = &status[start..start + n];
-                    for i in 0..n {
-                        out[i] = $crate::filter::AxisEstimate {
-                            position: pos[i],
-                            velocity: vel[i],
-                            acceleration: acc[i],
-                            status: status[i],
-                            reserved: 0,
-                        };
-                    }
-                }
-                None => {
-                    for i in 0..n {
-                        out[i] = $crate::filter::AxisEstimate {
-                            position: pos[i],
-                            velocity: vel[i],
-                            acceleration: acc[i],
-                            status: 0,
-                            reserved: 0,
-                        };
-                    }
-                }
-            }
-            start += n;
-        }
-    }};
+/// The u64 whose memory holds the u32 `first`, then the u32 `second` (two
+/// adjacent 4-byte fields of a `repr(C)` record, as one word).
+#[inline(always)]
+pub(crate) fn word(first: u32, second: u32) -> u64 {
+    if cfg!(target_endian = "little") {
+        u64::from(first) | u64::from(second) << 32
+    } else {
+        u64::from(second) | u64::from(first) << 32
+    }
 }
-pub(crate) use write_blocked;
+
+/// One estimate record, built as its three 8-byte words (position; velocity
+/// and acceleration; status and the zero `reserved`): LLVM vectorises a loop
+/// storing these (an interleaved store of u64s), not one storing the mixed
+/// f64/f32/u32 fields one by one.
+#[inline(always)]
+pub(crate) fn record(
+    position: f64,
+    velocity: f32,
+    acceleration: f32,
+    status: u32,
+) -> crate::filter::AxisEstimate {
+    bytemuck::cast([
+        position.to_bits(),
+        word(velocity.to_bits(), acceleration.to_bits()),
+        word(status, 0),
+    ])
+}
 
 #[cfg(test)]
 mod tests {
@@ -339,6 +305,21 @@ mod tests {
             assert_eq!(f64_round_to_i32(y), want, "{y}");
         }
         assert_eq!(f64_round_to_i32(-2_147_483_648.0), i32::MIN);
+    }
+
+    #[test]
+    fn record_is_the_struct_field_by_field_works() {
+        for (p, v, a, s) in [
+            (1.5f64, -2.25f32, 3.0e9f32, 0x8000_0001u32),
+            (-0.0, f32::NAN, f32::NEG_INFINITY, 0),
+            (f64::MAX, f32::from_bits(1), -0.0, u32::MAX),
+        ] {
+            let r = record(p, v, a, s);
+            assert_eq!(r.position.to_bits(), p.to_bits());
+            assert_eq!(r.velocity.to_bits(), v.to_bits());
+            assert_eq!(r.acceleration.to_bits(), a.to_bits());
+            assert_eq!((r.status, r.reserved), (s, 0));
+        }
     }
 
     #[test]

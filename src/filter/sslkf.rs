@@ -65,7 +65,7 @@
 //! r·2^32/cpr to the next integer). Nothing is accumulated in floating point.
 
 use super::simd::{
-    Dispatch, f32_to_i32_sat, f64_round_to_i32, halves_to_f64, multiversioned, write_blocked,
+    Dispatch, f32_to_i32_sat, f64_round_to_i32, halves_to_f64, multiversioned, record,
 };
 use super::{AxisConfig, AxisEstimate, BatchEstimator};
 use crate::cast::f32_to_i32_checked;
@@ -1065,20 +1065,19 @@ fn write_estimates(
     accel: &[i32],
     status: &[u32],
 ) {
-    write_blocked!(out, Some(status), |r, pos, vel, acc| {
-        let (theta, meas) = (&theta[r.clone()], &meas[r.clone()]);
-        let (last, wraps) = (&last[r.clone()], &wraps[r.clone()]);
-        let (omega, eps, accel) = (&omega[r.clone()], &eps[r.clone()], &accel[r]);
-        for i in 0..pos.len() {
-            let offset = theta[i].wrapping_sub(meas[i]);
-            // The total wraps·2^32 + last as f64 (`as`, correctly rounded);
-            // eps + accel is exact in f64 (|·| < 2^32).
-            let total = halves_to_f64(wraps[i].wrapping_add(last[i] >> 31), last[i] as u32);
-            pos[i] = total * s.rad_per_count + f64::from(offset) * s.rad_per_q32;
-            vel[i] = (f64::from(omega[i]) * s.s_omega) as f32;
-            acc[i] = ((f64::from(eps[i]) + f64::from(accel[i])) * s.s_a) as f32;
-        }
-    });
+    let n = out.len();
+    let (theta, meas, last, wraps) = (&theta[..n], &meas[..n], &last[..n], &wraps[..n]);
+    let (omega, eps, accel, status) = (&omega[..n], &eps[..n], &accel[..n], &status[..n]);
+    for i in 0..n {
+        let offset = theta[i].wrapping_sub(meas[i]);
+        // The total wraps·2^32 + last as f64 (`as`, correctly rounded);
+        // eps + accel is exact in f64 (|·| < 2^32).
+        let total = halves_to_f64(wraps[i].wrapping_add(last[i] >> 31), last[i] as u32);
+        let position = total * s.rad_per_count + f64::from(offset) * s.rad_per_q32;
+        let velocity = (f64::from(omega[i]) * s.s_omega) as f32;
+        let acceleration = ((f64::from(eps[i]) + f64::from(accel[i])) * s.s_a) as f32;
+        out[i] = record(position, velocity, acceleration, status[i]);
+    }
 }
 
 multiversioned! {

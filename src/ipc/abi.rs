@@ -8,6 +8,7 @@
 //! garbage. Tests at the bottom of this file pin every size and offset, and
 //! `include/encoder_estimator.h` mirrors it for C and C++.
 
+use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of this wire layout. Carried in every header and in the type names.
@@ -99,7 +100,7 @@ pub const EDGE_AGE_UNKNOWN: u32 = u32::MAX;
 /// v2 added `edge_age_ns` (and `reserved`, so that the element stays a
 /// multiple of 8 bytes with no implicit padding). `Default` is count 0, ă 0,
 /// edge age unknown.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("EncoderEstimator.AxisSample.v2")]
 #[repr(C)]
 pub struct AxisSample {
@@ -176,7 +177,7 @@ pub struct EstimateHeader {
 }
 
 /// One axis of an estimate frame.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("EncoderEstimator.AxisEstimate.v2")]
 #[repr(C)]
 pub struct AxisEstimate {
