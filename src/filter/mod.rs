@@ -77,6 +77,16 @@ pub trait BatchEstimator: Send {
     /// the status bits the filter itself knows (`SATURATED`); other bits zero.
     fn write(&self, out: &mut [AxisEstimate]);
 
+    /// [`write`](Self::write), with `status[i]` OR-ed into the status bits of
+    /// estimate `i` (the bits the frame's checks set). Filters that can do it
+    /// in the same pass override this default.
+    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
+        self.write(out);
+        for (e, &s) in out.iter_mut().zip(status) {
+            e.status |= s;
+        }
+    }
+
     /// Run the kernel variant `dispatch` from now on (banks start with
     /// [`Dispatch::from_env`]); the variants compute the same bits, so this
     /// only changes speed. A filter with one variant ignores it.

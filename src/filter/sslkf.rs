@@ -977,6 +977,32 @@ impl SslkfBank {
         ))
     }
 
+    /// `write`, with `frame_status` (at least as long as the axes written)
+    /// OR-ed into every estimate's status in the same pass.
+    fn write_or(&self, out: &mut [AxisEstimate], frame_status: &[u32]) {
+        let s = WriteScale {
+            rad_per_count: TAU / f64::from(self.design.axis.counts_per_rev.max(1)),
+            rad_per_q32: TAU / TWO_POW_32,
+            s_omega: self.design.scaling.s_omega / FRACTION_SCALE,
+            s_a: self.design.scaling.s_a / FRACTION_SCALE,
+        };
+        let n = out.len().min(self.axes());
+        let out = &mut out[..n];
+        let (t, m) = (&self.theta_q32, &self.theta_meas_q32);
+        let (l, wr) = (&self.last_count, &self.count_wraps);
+        let (w, e, a, st) = (
+            &self.omega_q16,
+            &self.eps_q16,
+            &self.accel_q16,
+            &self.status,
+        );
+        let f = frame_status;
+        match self.dispatch {
+            Dispatch::Widest => write_estimates_widest(s, out, t, m, l, wr, w, e, a, st, f),
+            Dispatch::Baseline => write_estimates(s, out, t, m, l, wr, w, e, a, st, f),
+        }
+    }
+
     /// The unwrapped 64-bit count total of one axis, or `None` out of range.
     pub fn total_count(&self, axis: usize) -> Option<i64> {
         let (wraps, last) = (*self.count_wraps.get(axis)?, *self.last_count.get(axis)?);
@@ -1064,10 +1090,12 @@ fn write_estimates(
     eps: &[i32],
     accel: &[i32],
     status: &[u32],
+    frame_status: &[u32],
 ) {
     let n = out.len();
     let (theta, meas, last, wraps) = (&theta[..n], &meas[..n], &last[..n], &wraps[..n]);
-    let (omega, eps, accel, status) = (&omega[..n], &eps[..n], &accel[..n], &status[..n]);
+    let (omega, eps, accel) = (&omega[..n], &eps[..n], &accel[..n]);
+    let (status, frame_status) = (&status[..n], &frame_status[..n]);
     for i in 0..n {
         let offset = theta[i].wrapping_sub(meas[i]);
         // The total wraps·2^32 + last as f64 (`as`, correctly rounded);
@@ -1076,7 +1104,12 @@ fn write_estimates(
         let position = total * s.rad_per_count + f64::from(offset) * s.rad_per_q32;
         let velocity = (f64::from(omega[i]) * s.s_omega) as f32;
         let acceleration = ((f64::from(eps[i]) + f64::from(accel[i])) * s.s_a) as f32;
-        out[i] = record(position, velocity, acceleration, status[i]);
+        out[i] = record(
+            position,
+            velocity,
+            acceleration,
+            status[i] | frame_status[i],
+        );
     }
 }
 
@@ -1093,8 +1126,9 @@ multiversioned! {
         eps: &[i32],
         accel: &[i32],
         status: &[u32],
+        frame_status: &[u32],
     ) {
-        write_estimates(s, out, theta, meas, last, wraps, omega, eps, accel, status)
+        write_estimates(s, out, theta, meas, last, wraps, omega, eps, accel, status, frame_status)
     }
 }
 
@@ -1158,25 +1192,18 @@ impl BatchEstimator for SslkfBank {
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        let s = WriteScale {
-            rad_per_count: TAU / f64::from(self.design.axis.counts_per_rev.max(1)),
-            rad_per_q32: TAU / TWO_POW_32,
-            s_omega: self.design.scaling.s_omega / FRACTION_SCALE,
-            s_a: self.design.scaling.s_a / FRACTION_SCALE,
-        };
-        let n = out.len().min(self.axes());
-        let out = &mut out[..n];
-        let (t, m) = (&self.theta_q32, &self.theta_meas_q32);
-        let (l, wr) = (&self.last_count, &self.count_wraps);
-        let (w, e, a, st) = (
-            &self.omega_q16,
-            &self.eps_q16,
-            &self.accel_q16,
-            &self.status,
-        );
-        match self.dispatch {
-            Dispatch::Widest => write_estimates_widest(s, out, t, m, l, wr, w, e, a, st),
-            Dispatch::Baseline => write_estimates(s, out, t, m, l, wr, w, e, a, st),
+        // The bank's own status OR-ed with itself: the status alone.
+        self.write_or(out, &self.status);
+    }
+
+    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
+        if status.len() >= out.len().min(self.axes()) {
+            self.write_or(out, status);
+        } else {
+            self.write(out);
+            for (e, &s) in out.iter_mut().zip(status) {
+                e.status |= s;
+            }
         }
     }
 
@@ -1358,6 +1385,44 @@ mod tests {
                     prop_assert_eq!(o1[i].acceleration.to_bits(), o2[i].acceleration.to_bits());
                     prop_assert_eq!(o1[i].status, o2[i].status);
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn write_with_status_is_write_then_or_works() {
+        let axes = 37;
+        let mut sut = paper_bank(axes);
+        let counts: Vec<i32> = (0..axes as i32).map(|i| i * 13 - 200).collect();
+        // Axes started at a speed beyond ω's range, accelerating: they saturate.
+        let wild = AxisEstimate {
+            velocity: 1e30,
+            ..AxisEstimate::default()
+        };
+        for i in (0..axes).step_by(5) {
+            sut.seed_axis(i, 0, &wild);
+        }
+        let accel: Vec<f32> = (0..axes)
+            .map(|i| if i % 5 == 0 { 1e30 } else { 10.0 })
+            .collect();
+        sut.step(&counts, &accel, 1);
+        let frame: Vec<u32> = (0..axes as u32)
+            .map(|i| i.wrapping_mul(0x9e37_79b9) & 0x3f0)
+            .collect();
+        for len in [axes, axes - 5] {
+            let mut want = vec![AxisEstimate::default(); axes];
+            sut.write(&mut want);
+            for (e, &s) in want.iter_mut().zip(&frame[..len]) {
+                e.status |= s;
+            }
+            let mut got = vec![AxisEstimate::default(); axes];
+            sut.write_with_status(&mut got, &frame[..len]);
+            assert!(want.iter().any(|e| e.status & axis_status::SATURATED != 0));
+            for (g, w) in got.iter().zip(&want) {
+                assert_eq!(g.position.to_bits(), w.position.to_bits());
+                assert_eq!(g.velocity.to_bits(), w.velocity.to_bits());
+                assert_eq!(g.acceleration.to_bits(), w.acceleration.to_bits());
+                assert_eq!((g.status, g.reserved), (w.status, 0));
             }
         }
     }

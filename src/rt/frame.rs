@@ -12,7 +12,8 @@
 //! the elapsed periods re-initialises that axis only (COUNT_JUMP).
 #![forbid(unsafe_code)]
 
-use crate::filter::{AxisConfig, BatchEstimator, FilterSpec, SpecError};
+use crate::filter::simd::multiversioned;
+use crate::filter::{AxisConfig, BatchEstimator, Dispatch, FilterSpec, SpecError};
 use crate::ipc::abi::{
     ABI_VERSION, AxisEstimate, AxisSample, SampleHeader, axis_status, frame_flags, sample_flags,
 };
@@ -139,8 +140,11 @@ impl core::fmt::Debug for dyn BatchEstimator {
 #[derive(Debug)]
 pub struct FrameProcessor {
     banks: Vec<Bank>,
-    /// Largest plausible |Δcount| per period, per axis.
-    max_step: Vec<i64>,
+    /// Largest plausible |Δcount| per period, per axis (at most `u32::MAX`:
+    /// no |Δcount| of wrapping i32 counts exceeds 2^31).
+    max_step: Vec<u32>,
+    /// The kernel variant of the per-axis checks.
+    dispatch: Dispatch,
     accel_max: Vec<f32>,
     last_count: Vec<i32>,
     /// The frame's counts, sanitised ă and edge ages, de-interleaved (wire order).
@@ -223,6 +227,157 @@ impl Retune {
     }
 }
 
+/// The per-axis arrays of [`FrameProcessor::check`]'s pass over a frame.
+struct CheckLanes<'a> {
+    samples: &'a [AxisSample],
+    accel_max: &'a [f32],
+    max_step: &'a [u32],
+    counts: &'a mut [i32],
+    accel: &'a mut [f32],
+    edge_age: &'a mut [u32],
+    status: &'a mut [u32],
+    last: &'a mut [i32],
+}
+
+impl CheckLanes<'_> {
+    /// The pass, in the variant `dispatch` names: (invalid ă, count jumps).
+    fn run(
+        self,
+        dispatch: Dispatch,
+        base_status: u32,
+        reinit_all: bool,
+        periods: u32,
+    ) -> (u32, u32) {
+        let Self {
+            samples: s,
+            accel_max: m,
+            max_step: j,
+            counts: c,
+            accel: a,
+            edge_age: e,
+            status: st,
+            last: l,
+        } = self;
+        // No count jump is looked for in a frame that re-initialises every axis.
+        let periods = if reinit_all { 0 } else { periods };
+        match (dispatch, periods) {
+            (Dispatch::Widest, 1) => check_one_period(s, m, j, c, a, e, st, l, base_status),
+            (Dispatch::Widest, _) => check_widest(s, m, j, c, a, e, st, l, base_status, periods),
+            (Dispatch::Baseline, _) => {
+                check_axes::<false>(s, m, j, c, a, e, st, l, base_status, periods)
+            }
+        }
+    }
+}
+
+/// One frame's pass over its axes (every slice `samples.len()` long or
+/// longer): de-interleave the counts, ă and edge ages; ă non-finite → 0 and
+/// beyond ±amax → clamped, both flagged INVALID_INPUT; |Δcount| beyond
+/// `max_step·periods` flagged COUNT_JUMP | REINIT (`periods = 0`: no jump
+/// test). Returns (invalid ă, jumps). `ONE = true` is `periods = 1` with the
+/// multiplication left out. 32-bit lanes only, selects instead of branches:
+/// the loop vectorises.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn check_axes<const ONE: bool>(
+    samples: &[AxisSample],
+    accel_max: &[f32],
+    max_step: &[u32],
+    counts: &mut [i32],
+    accel: &mut [f32],
+    edge_age: &mut [u32],
+    status: &mut [u32],
+    last: &mut [i32],
+    base_status: u32,
+    periods: u32,
+) -> (u32, u32) {
+    let n = samples.len();
+    let (accel_max, max_step, counts, accel) = (
+        &accel_max[..n],
+        &max_step[..n],
+        &mut counts[..n],
+        &mut accel[..n],
+    );
+    let (edge_age, status, last) = (&mut edge_age[..n], &mut status[..n], &mut last[..n]);
+    let (mut invalid, mut jumps) = (0u32, 0u32);
+    for i in 0..n {
+        let s = samples[i];
+        let (x, amax) = (s.expected_accel, accel_max[i]);
+        let finite = x.is_finite();
+        let bad = !finite || x.abs() > amax;
+        // `x.clamp(-amax, amax)` for finite x, as selects.
+        let clamped = if x < -amax {
+            -amax
+        } else if x > amax {
+            amax
+        } else {
+            x
+        };
+        accel[i] = if finite { clamped } else { 0.0 };
+        // |Δcount| ≤ 2^31 fits u32; so does the threshold (saturated).
+        let step = s.count.wrapping_sub(last[i]).unsigned_abs();
+        let limit = if ONE {
+            max_step[i]
+        } else {
+            (u64::from(max_step[i]) * u64::from(periods)).min(u64::from(u32::MAX)) as u32
+        };
+        let jump = periods > 0 && step > limit;
+        counts[i] = s.count;
+        edge_age[i] = s.edge_age_ns;
+        last[i] = s.count;
+        status[i] = base_status
+            | if bad { axis_status::INVALID_INPUT } else { 0 }
+            | if jump {
+                axis_status::COUNT_JUMP | axis_status::REINIT
+            } else {
+                0
+            };
+        invalid += u32::from(bad);
+        jumps += u32::from(jump);
+    }
+    (invalid, jumps)
+}
+
+multiversioned! {
+    #[allow(clippy::too_many_arguments)]
+    fn check_one_period(
+        samples: &[AxisSample],
+        accel_max: &[f32],
+        max_step: &[u32],
+        counts: &mut [i32],
+        accel: &mut [f32],
+        edge_age: &mut [u32],
+        status: &mut [u32],
+        last: &mut [i32],
+        base_status: u32,
+    ) -> (u32, u32) {
+        check_axes::<true>(
+            samples, accel_max, max_step, counts, accel, edge_age, status, last, base_status, 1,
+        )
+    }
+}
+
+multiversioned! {
+    #[allow(clippy::too_many_arguments)]
+    fn check_widest(
+        samples: &[AxisSample],
+        accel_max: &[f32],
+        max_step: &[u32],
+        counts: &mut [i32],
+        accel: &mut [f32],
+        edge_age: &mut [u32],
+        status: &mut [u32],
+        last: &mut [i32],
+        base_status: u32,
+        periods: u32,
+    ) -> (u32, u32) {
+        check_axes::<false>(
+            samples, accel_max, max_step, counts, accel, edge_age, status, last, base_status,
+            periods,
+        )
+    }
+}
+
 impl FrameProcessor {
     /// Build the banks for `axes` (designs every filter; an error names the axis).
     pub fn new(axes: &[AxisSetup]) -> Result<Self, (String, SpecError)> {
@@ -268,13 +423,14 @@ impl FrameProcessor {
                 let per_period =
                     a.axis.omega_max * a.axis.period_s / TAU * f64::from(a.axis.counts_per_rev);
                 // 1.5× ωmax plus two counts of quantisation: what a healthy encoder cannot exceed.
-                (1.5 * per_period).ceil().min(1e15) as i64 + 2
+                ((1.5 * per_period).ceil().min(1e15) as u64 + 2).min(u64::from(u32::MAX)) as u32
             })
             .collect();
         let n = axes.len();
         Ok(Self {
             banks,
             max_step,
+            dispatch: Dispatch::from_env(),
             accel_max: axes.iter().map(|a| a.axis.accel_max as f32).collect(),
             last_count: vec![0; n],
             counts: vec![0; n],
@@ -407,42 +563,22 @@ impl FrameProcessor {
         self.stale = false;
         self.counters.frames += 1;
 
-        // Per axis, in wire order: de-interleave, sanitise ă, flag. Branch-free
-        // but for the (rare) count jump; one pass over the frame.
+        // Per axis, in wire order: de-interleave, sanitise ă, flag; one
+        // vectorised pass over the frame.
         let gap_bit = if periods > 1 { axis_status::GAP } else { 0 };
-        let max_factor = i64::from(periods);
-        let mut invalid = 0u64;
-        let mut jumps = 0u64;
-        let it = samples
-            .iter()
-            .zip(&mut self.counts)
-            .zip(&mut self.accel)
-            .zip(&mut self.edge_age)
-            .zip(&mut self.status)
-            .zip(&mut self.last_count)
-            .zip(&self.accel_max)
-            .zip(&self.max_step);
-        for (((((((s, count), accel), edge_age), status), last), &amax), &max_step) in it {
-            let a = s.expected_accel;
-            let finite = a.is_finite();
-            let bad = !finite || a.abs() > amax;
-            *accel = if finite { a.clamp(-amax, amax) } else { 0.0 };
-            let delta = i64::from(s.count.wrapping_sub(*last));
-            let jump = !reinit_all && delta.abs() > max_step.saturating_mul(max_factor);
-            *count = s.count;
-            *edge_age = s.edge_age_ns;
-            *last = s.count;
-            *status = gap_bit
-                | if bad { axis_status::INVALID_INPUT } else { 0 }
-                | if jump {
-                    axis_status::COUNT_JUMP | axis_status::REINIT
-                } else {
-                    0
-                }
-                | if reinit_all { axis_status::REINIT } else { 0 };
-            invalid += u64::from(bad);
-            jumps += u64::from(jump);
-        }
+        let reinit_bit = if reinit_all { axis_status::REINIT } else { 0 };
+        let lanes = CheckLanes {
+            samples,
+            accel_max: &self.accel_max,
+            max_step: &self.max_step,
+            counts: &mut self.counts,
+            accel: &mut self.accel,
+            edge_age: &mut self.edge_age,
+            status: &mut self.status,
+            last: &mut self.last_count,
+        };
+        let (invalid, jumps) = lanes.run(self.dispatch, gap_bit | reinit_bit, reinit_all, periods);
+        let (invalid, jumps) = (u64::from(invalid), u64::from(jumps));
         self.counters.invalid_inputs += invalid;
         self.counters.count_jumps += jumps;
         let mut reinit = reinit_all || jumps > 0;
@@ -529,10 +665,7 @@ impl FrameProcessor {
                     let Some(out) = out.get_mut(start..end) else {
                         continue;
                     };
-                    bank.filter.write(out);
-                    for (e, &st) in out.iter_mut().zip(&self.status[start..end]) {
-                        e.status |= st;
-                    }
+                    bank.filter.write_with_status(out, &self.status[start..end]);
                 }
                 // Scattered axes: write, then scatter.
                 BankAxes::List(ref axes) => {
