@@ -146,9 +146,10 @@ pub struct FrameProcessor {
     /// The kernel variant of the per-axis checks.
     dispatch: Dispatch,
     accel_max: Vec<f32>,
+    /// The last frame's counts (wire order): after a check, this frame's, which
+    /// the banks step with.
     last_count: Vec<i32>,
-    /// The frame's counts, sanitised ă and edge ages, de-interleaved (wire order).
-    counts: Vec<i32>,
+    /// The frame's sanitised ă and edge ages, de-interleaved (wire order).
     accel: Vec<f32>,
     edge_age: Vec<u32>,
     /// Per-axis status bits of the current frame.
@@ -232,7 +233,6 @@ struct CheckLanes<'a> {
     samples: &'a [AxisSample],
     accel_max: &'a [f32],
     max_step: &'a [u32],
-    counts: &'a mut [i32],
     accel: &'a mut [f32],
     edge_age: &'a mut [u32],
     status: &'a mut [u32],
@@ -252,7 +252,6 @@ impl CheckLanes<'_> {
             samples: s,
             accel_max: m,
             max_step: j,
-            counts: c,
             accel: a,
             edge_age: e,
             status: st,
@@ -261,17 +260,17 @@ impl CheckLanes<'_> {
         // No count jump is looked for in a frame that re-initialises every axis.
         let periods = if reinit_all { 0 } else { periods };
         match (dispatch, periods) {
-            (Dispatch::Widest, 1) => check_one_period(s, m, j, c, a, e, st, l, base_status),
-            (Dispatch::Widest, _) => check_widest(s, m, j, c, a, e, st, l, base_status, periods),
+            (Dispatch::Widest, 1) => check_one_period(s, m, j, a, e, st, l, base_status),
+            (Dispatch::Widest, _) => check_widest(s, m, j, a, e, st, l, base_status, periods),
             (Dispatch::Baseline, _) => {
-                check_axes::<false>(s, m, j, c, a, e, st, l, base_status, periods)
+                check_axes::<false>(s, m, j, a, e, st, l, base_status, periods)
             }
         }
     }
 }
 
 /// One frame's pass over its axes (every slice `samples.len()` long or
-/// longer): de-interleave the counts, ă and edge ages; ă non-finite → 0 and
+/// longer): the counts into `last`, ă and edge ages de-interleaved; ă non-finite → 0 and
 /// beyond ±amax → clamped, both flagged INVALID_INPUT; |Δcount| beyond
 /// `max_step·periods` flagged COUNT_JUMP | REINIT (`periods = 0`: no jump
 /// test). Returns (invalid ă, jumps). `ONE = true` is `periods = 1` with the
@@ -283,7 +282,6 @@ fn check_axes<const ONE: bool>(
     samples: &[AxisSample],
     accel_max: &[f32],
     max_step: &[u32],
-    counts: &mut [i32],
     accel: &mut [f32],
     edge_age: &mut [u32],
     status: &mut [u32],
@@ -292,12 +290,7 @@ fn check_axes<const ONE: bool>(
     periods: u32,
 ) -> (u32, u32) {
     let n = samples.len();
-    let (accel_max, max_step, counts, accel) = (
-        &accel_max[..n],
-        &max_step[..n],
-        &mut counts[..n],
-        &mut accel[..n],
-    );
+    let (accel_max, max_step, accel) = (&accel_max[..n], &max_step[..n], &mut accel[..n]);
     let (edge_age, status, last) = (&mut edge_age[..n], &mut status[..n], &mut last[..n]);
     let (mut invalid, mut jumps) = (0u32, 0u32);
     for i in 0..n {
@@ -322,7 +315,6 @@ fn check_axes<const ONE: bool>(
             (u64::from(max_step[i]) * u64::from(periods)).min(u64::from(u32::MAX)) as u32
         };
         let jump = periods > 0 && step > limit;
-        counts[i] = s.count;
         edge_age[i] = s.edge_age_ns;
         last[i] = s.count;
         status[i] = base_status
@@ -344,7 +336,6 @@ multiversioned! {
         samples: &[AxisSample],
         accel_max: &[f32],
         max_step: &[u32],
-        counts: &mut [i32],
         accel: &mut [f32],
         edge_age: &mut [u32],
         status: &mut [u32],
@@ -352,7 +343,7 @@ multiversioned! {
         base_status: u32,
     ) -> (u32, u32) {
         check_axes::<true>(
-            samples, accel_max, max_step, counts, accel, edge_age, status, last, base_status, 1,
+            samples, accel_max, max_step, accel, edge_age, status, last, base_status, 1,
         )
     }
 }
@@ -363,7 +354,6 @@ multiversioned! {
         samples: &[AxisSample],
         accel_max: &[f32],
         max_step: &[u32],
-        counts: &mut [i32],
         accel: &mut [f32],
         edge_age: &mut [u32],
         status: &mut [u32],
@@ -372,8 +362,7 @@ multiversioned! {
         periods: u32,
     ) -> (u32, u32) {
         check_axes::<false>(
-            samples, accel_max, max_step, counts, accel, edge_age, status, last, base_status,
-            periods,
+            samples, accel_max, max_step, accel, edge_age, status, last, base_status, periods,
         )
     }
 }
@@ -433,7 +422,6 @@ impl FrameProcessor {
             dispatch: Dispatch::from_env(),
             accel_max: axes.iter().map(|a| a.axis.accel_max as f32).collect(),
             last_count: vec![0; n],
-            counts: vec![0; n],
             accel: vec![0.0; n],
             edge_age: vec![0; n],
             status: vec![0; n],
@@ -571,7 +559,6 @@ impl FrameProcessor {
             samples,
             accel_max: &self.accel_max,
             max_step: &self.max_step,
-            counts: &mut self.counts,
             accel: &mut self.accel,
             edge_age: &mut self.edge_age,
             status: &mut self.status,
@@ -620,7 +607,7 @@ impl FrameProcessor {
             match bank.axes {
                 // Axes start..end in order: the bank works on the frame's own arrays.
                 BankAxes::Range(start, end) => {
-                    let counts = &self.counts[start..end];
+                    let counts = &self.last_count[start..end];
                     if reinit {
                         let status = &self.status[start..end];
                         for (slot, (&c, &st)) in counts.iter().zip(status).enumerate() {
@@ -639,7 +626,7 @@ impl FrameProcessor {
                 // Scattered axes: gather, then step.
                 BankAxes::List(ref axes) => {
                     for (slot, &axis) in axes.iter().enumerate() {
-                        let c = self.counts[axis];
+                        let c = self.last_count[axis];
                         if self.status[axis] & axis_status::REINIT != 0 {
                             bank.filter.reset_axis(slot, c);
                         }
