@@ -109,6 +109,15 @@ impl LatencySet {
         self.start_ns = start_ns;
     }
 
+    /// Start an empty set's interval at `start_ns`: what the real-time loop
+    /// does with a set the reporter gave back already emptied ([`reset`](Self::reset)
+    /// writes every bucket of six histograms, about 1.2 MB: ~20 µs even in
+    /// cache, too long for the loop).
+    pub fn restart(&mut self, start_ns: u64) {
+        debug_assert!(self.e2e.is_empty() && self.compute.is_empty() && self.misses == 0);
+        self.start_ns = start_ns;
+    }
+
     /// Add another set into this one.
     pub fn add(&mut self, other: &LatencySet) {
         // Same bounds on both sides: `add` cannot fail.

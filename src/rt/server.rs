@@ -712,7 +712,8 @@ impl LoopState {
         store_counters(&self.shared, &self.processor, self.published);
         match self.empties.try_recv() {
             Ok(mut fresh) => {
-                fresh.reset(now);
+                // The reporter emptied it before giving it back.
+                fresh.restart(now);
                 let full = core::mem::replace(&mut self.active, fresh);
                 if let Err(
                     TrySendError::Full(ToReporter::Interval(back, _))
