@@ -412,9 +412,10 @@ fn predict(k: &SslkfKernel, theta: i32, omega: i32, eps: i32, accel: i32) -> (i3
 
 /// The per-axis arrays of a bank, re-sliced to the axes of one kernel call.
 ///
-/// The kernels take them as separate `&mut` parameters, never inside a
-/// struct: only a parameter carries the no-alias guarantee that lets LLVM
-/// vectorise without runtime overlap checks between nine arrays.
+/// The multiversioned entry points take them as separate `&mut` parameters:
+/// only a parameter carries the no-alias guarantee that lets LLVM vectorise
+/// without runtime overlap checks between nine arrays. Inside an entry
+/// (everything below is `#[inline(always)]`) they travel in this struct.
 struct Lanes<'a> {
     theta: &'a mut [i32],
     omega: &'a mut [i32],
@@ -425,6 +426,24 @@ struct Lanes<'a> {
     wraps: &'a mut [i32],
     residue: &'a mut [u32],
     status: &'a mut [u32],
+}
+
+impl Lanes<'_> {
+    /// Axes `r` of these lanes.
+    #[inline(always)]
+    fn range(&mut self, r: core::ops::Range<usize>) -> Lanes<'_> {
+        Lanes {
+            theta: &mut self.theta[r.clone()],
+            omega: &mut self.omega[r.clone()],
+            eps: &mut self.eps[r.clone()],
+            accel: &mut self.accel[r.clone()],
+            meas: &mut self.meas[r.clone()],
+            last: &mut self.last[r.clone()],
+            wraps: &mut self.wraps[r.clone()],
+            residue: &mut self.residue[r.clone()],
+            status: &mut self.status[r],
+        }
+    }
 }
 
 /// The signed wraps of a raw count from `before` to `count` (`delta` their
@@ -451,7 +470,6 @@ fn wrap_step(before: i32, count: i32, delta: i32) -> i32 {
 /// SSE2 baseline (16 registers, no per-lane variable shift, no 32-bit
 /// multiply, so the fused loop spills and is partly scalarised).
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 fn fused<M: MeasureStep, const SPLIT: bool>(
     k: &SslkfKernel,
     measure: M,
@@ -459,31 +477,21 @@ fn fused<M: MeasureStep, const SPLIT: bool>(
     gap: u32,
     counts: &[i32],
     expected_accel: &[f32],
-    theta: &mut [i32],
-    omega: &mut [i32],
-    eps: &mut [i32],
-    accel: &mut [i32],
-    meas: &mut [i32],
-    last: &mut [i32],
-    wraps: &mut [i32],
-    residue: &mut [u32],
-    status: &mut [u32],
+    mut l: Lanes<'_>,
 ) {
     let n = counts.len();
-    let (theta, omega, eps, accel, meas) = (
-        &mut theta[..n],
-        &mut omega[..n],
-        &mut eps[..n],
-        &mut accel[..n],
-        &mut meas[..n],
-    );
-    let (last, wraps, residue, status) = (
-        &mut last[..n],
-        &mut wraps[..n],
-        &mut residue[..n],
-        &mut status[..n],
-    );
     let expected_accel = &expected_accel[..n];
+    let Lanes {
+        theta,
+        omega,
+        eps,
+        accel,
+        meas,
+        last,
+        wraps,
+        residue,
+        status,
+    } = l.range(0..n);
     if SPLIT {
         for i in 0..n {
             accel[i] = (expected_accel[i] * accel_to_q16) as i32;
@@ -585,7 +593,6 @@ const FAST_BLOCK: usize = 16;
 /// the exact pass on the block (which rewrites ă, θ_meas and the status this
 /// pass wrote).
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 fn fast_block<M: MeasureStep, const ROUND: bool>(
     k: &SslkfKernel,
     f: &FastConstants,
@@ -593,31 +600,21 @@ fn fast_block<M: MeasureStep, const ROUND: bool>(
     accel_to_q16: f32,
     counts: &[i32],
     expected_accel: &[f32],
-    theta: &mut [i32],
-    omega: &mut [i32],
-    eps: &mut [i32],
-    accel: &mut [i32],
-    meas: &mut [i32],
-    last: &mut [i32],
-    wraps: &mut [i32],
-    residue: &mut [u32],
-    status: &mut [u32],
+    mut l: Lanes<'_>,
 ) -> bool {
     const B: usize = FAST_BLOCK;
     let (counts, expected_accel) = (&counts[..B], &expected_accel[..B]);
-    let (theta, omega, eps, accel, meas) = (
-        &mut theta[..B],
-        &mut omega[..B],
-        &mut eps[..B],
-        &mut accel[..B],
-        &mut meas[..B],
-    );
-    let (last, wraps, residue, status) = (
-        &mut last[..B],
-        &mut wraps[..B],
-        &mut residue[..B],
-        &mut status[..B],
-    );
+    let Lanes {
+        theta,
+        omega,
+        eps,
+        accel,
+        meas,
+        last,
+        wraps,
+        residue,
+        status,
+    } = l.range(0..B);
     let [mut nt, mut nw, mut ne, mut nwr] = [[0i32; B]; 4];
     let mut nres = [0u32; B];
     let mut flags = [0i32; B];
@@ -679,7 +676,6 @@ fn fast_block<M: MeasureStep, const ROUND: bool>(
 /// (all `counts.len()` long or longer), in order, until one returns `false`:
 /// the number of blocks it committed.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 fn fast_run<M: MeasureStep, const ROUND: bool>(
     k: &SslkfKernel,
     f: &FastConstants,
@@ -687,49 +683,38 @@ fn fast_run<M: MeasureStep, const ROUND: bool>(
     accel_to_q16: f32,
     counts: &[i32],
     expected_accel: &[f32],
-    theta: &mut [i32],
-    omega: &mut [i32],
-    eps: &mut [i32],
-    accel: &mut [i32],
-    meas: &mut [i32],
-    last: &mut [i32],
-    wraps: &mut [i32],
-    residue: &mut [u32],
-    status: &mut [u32],
+    l: Lanes<'_>,
 ) -> usize {
     const B: usize = FAST_BLOCK;
     // Chunk iterators, zipped: no bounds check inside the loop.
     let blocks = counts
         .chunks_exact(B)
         .zip(expected_accel.chunks_exact(B))
-        .zip(theta.chunks_exact_mut(B))
-        .zip(omega.chunks_exact_mut(B))
-        .zip(eps.chunks_exact_mut(B))
-        .zip(accel.chunks_exact_mut(B))
-        .zip(meas.chunks_exact_mut(B))
-        .zip(last.chunks_exact_mut(B))
-        .zip(wraps.chunks_exact_mut(B))
-        .zip(residue.chunks_exact_mut(B))
-        .zip(status.chunks_exact_mut(B));
+        .zip(l.theta.chunks_exact_mut(B))
+        .zip(l.omega.chunks_exact_mut(B))
+        .zip(l.eps.chunks_exact_mut(B))
+        .zip(l.accel.chunks_exact_mut(B))
+        .zip(l.meas.chunks_exact_mut(B))
+        .zip(l.last.chunks_exact_mut(B))
+        .zip(l.wraps.chunks_exact_mut(B))
+        .zip(l.residue.chunks_exact_mut(B))
+        .zip(l.status.chunks_exact_mut(B));
     let mut done = 0;
-    for ((((((((((c, a), th), w), e), ac), m), l), wr), r), st) in blocks {
-        if !fast_block::<M, ROUND>(
-            k,
-            f,
-            measure,
-            accel_to_q16,
-            c,
-            a,
-            th,
-            w,
-            e,
-            ac,
-            m,
-            l,
-            wr,
-            r,
-            st,
-        ) {
+    for ((((((((((c, a), theta), omega), eps), accel), meas), last), wraps), residue), status) in
+        blocks
+    {
+        let l = Lanes {
+            theta,
+            omega,
+            eps,
+            accel,
+            meas,
+            last,
+            wraps,
+            residue,
+            status,
+        };
+        if !fast_block::<M, ROUND>(k, f, measure, accel_to_q16, c, a, l) {
             break;
         }
         done += 1;
@@ -741,7 +726,6 @@ fn fast_run<M: MeasureStep, const ROUND: bool>(
 /// [`FAST_BLOCK`] axes, the exact [`fused`] pass for a block that could
 /// saturate somewhere and for the axes after the last whole block.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 fn fused_fast<M: MeasureStep>(
     k: &SslkfKernel,
     f: &FastConstants,
@@ -749,65 +733,26 @@ fn fused_fast<M: MeasureStep>(
     accel_to_q16: f32,
     counts: &[i32],
     expected_accel: &[f32],
-    theta: &mut [i32],
-    omega: &mut [i32],
-    eps: &mut [i32],
-    accel: &mut [i32],
-    meas: &mut [i32],
-    last: &mut [i32],
-    wraps: &mut [i32],
-    residue: &mut [u32],
-    status: &mut [u32],
+    mut l: Lanes<'_>,
 ) {
     let n = counts.len();
     let whole = n - n % FAST_BLOCK;
     let mut start = 0;
     loop {
         // Fast blocks until one could saturate (the common case: to the end).
-        let r = start..n;
-        macro_rules! run {
-            ($round:literal) => {
-                fast_run::<M, $round>(
-                    k,
-                    f,
-                    measure,
-                    accel_to_q16,
-                    &counts[r.clone()],
-                    &expected_accel[r.clone()],
-                    &mut theta[r.clone()],
-                    &mut omega[r.clone()],
-                    &mut eps[r.clone()],
-                    &mut accel[r.clone()],
-                    &mut meas[r.clone()],
-                    &mut last[r.clone()],
-                    &mut wraps[r.clone()],
-                    &mut residue[r.clone()],
-                    &mut status[r.clone()],
-                )
-            };
-        }
+        let (c, a) = (&counts[start..], &expected_accel[start..n]);
+        let lanes = l.range(start..n);
         // A design whose shifts are all ≤ 16 (the usual case) needs no rounding.
-        start += FAST_BLOCK * if f.rounds { run!(true) } else { run!(false) };
+        start += FAST_BLOCK
+            * if f.rounds {
+                fast_run::<M, true>(k, f, measure, accel_to_q16, c, a, lanes)
+            } else {
+                fast_run::<M, false>(k, f, measure, accel_to_q16, c, a, lanes)
+            };
         // The exact pass for that block, or for the tail.
         let end = if start < whole { start + FAST_BLOCK } else { n };
-        let r = start..end;
-        fused::<_, false>(
-            k,
-            measure,
-            accel_to_q16,
-            0,
-            &counts[r.clone()],
-            &expected_accel[r.clone()],
-            &mut theta[r.clone()],
-            &mut omega[r.clone()],
-            &mut eps[r.clone()],
-            &mut accel[r.clone()],
-            &mut meas[r.clone()],
-            &mut last[r.clone()],
-            &mut wraps[r.clone()],
-            &mut residue[r.clone()],
-            &mut status[r],
-        );
+        let (c, a) = (&counts[start..end], &expected_accel[start..end]);
+        fused::<_, false>(k, measure, accel_to_q16, 0, c, a, l.range(start..end));
         if end == n {
             return;
         }
@@ -838,10 +783,8 @@ macro_rules! fused_entry {
                 residue: &mut [u32],
                 status: &mut [u32],
             ) {
-                fused_fast(
-                    k, f, measure, accel_to_q16, counts, expected_accel, theta, omega, eps, accel,
-                    meas, last, wraps, residue, status,
-                )
+                let l = Lanes { theta, omega, eps, accel, meas, last, wraps, residue, status };
+                fused_fast(k, f, measure, accel_to_q16, counts, expected_accel, l)
             }
         }
 
@@ -863,13 +806,7 @@ macro_rules! fused_entry {
             residue: &mut [u32],
             status: &mut [u32],
         ) {
-            fused::<_, true>(
-                k,
-                measure,
-                accel_to_q16,
-                0,
-                counts,
-                expected_accel,
+            let l = Lanes {
                 theta,
                 omega,
                 eps,
@@ -879,7 +816,8 @@ macro_rules! fused_entry {
                 wraps,
                 residue,
                 status,
-            )
+            };
+            fused::<_, true>(k, measure, accel_to_q16, 0, counts, expected_accel, l)
         }
     };
 }
@@ -1040,10 +978,7 @@ impl SslkfBank {
         }
         macro_rules! call_gap {
             ($m:expr) => {
-                fused::<_, false>(
-                    &k, $m, scale, gap, c, a, l.theta, l.omega, l.eps, l.accel, l.meas, l.last,
-                    l.wraps, l.residue, l.status,
-                )
+                fused::<_, false>(&k, $m, scale, gap, c, a, l)
             };
         }
         match (lane, dispatch, gap) {
