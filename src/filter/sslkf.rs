@@ -947,18 +947,18 @@ impl SslkfBank {
         Some((i64::from(wraps) << 32).wrapping_add(i64::from(last)))
     }
 
-    /// The per-axis arrays of axes `range`.
-    fn lanes(&mut self, range: core::ops::Range<usize>) -> Lanes<'_> {
+    /// The per-axis arrays of every axis.
+    fn lanes(&mut self) -> Lanes<'_> {
         Lanes {
-            theta: &mut self.theta_q32[range.clone()],
-            omega: &mut self.omega_q16[range.clone()],
-            eps: &mut self.eps_q16[range.clone()],
-            accel: &mut self.accel_q16[range.clone()],
-            meas: &mut self.theta_meas_q32[range.clone()],
-            last: &mut self.last_count[range.clone()],
-            wraps: &mut self.count_wraps[range.clone()],
-            residue: &mut self.residue[range.clone()],
-            status: &mut self.status[range],
+            theta: &mut self.theta_q32,
+            omega: &mut self.omega_q16,
+            eps: &mut self.eps_q16,
+            accel: &mut self.accel_q16,
+            meas: &mut self.theta_meas_q32,
+            last: &mut self.last_count,
+            wraps: &mut self.count_wraps,
+            residue: &mut self.residue,
+            status: &mut self.status,
         }
     }
 
@@ -966,7 +966,8 @@ impl SslkfBank {
     fn run(&mut self, start: usize, counts: &[i32], expected_accel: &[f32], gap: u32) {
         let (k, f, scale) = (self.kernel, self.fast, self.accel_to_q16);
         let (lane, dispatch) = (self.lane, self.dispatch);
-        let l = self.lanes(start..start + counts.len());
+        let mut all = self.lanes();
+        let l = all.range(start..start + counts.len());
         let (c, a) = (counts, expected_accel);
         macro_rules! call {
             ($f:ident, $m:expr) => {

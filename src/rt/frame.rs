@@ -259,12 +259,9 @@ impl CheckLanes<'_> {
         } = self;
         // No count jump is looked for in a frame that re-initialises every axis.
         let periods = if reinit_all { 0 } else { periods };
-        match (dispatch, periods) {
-            (Dispatch::Widest, 1) => check_one_period(s, m, j, a, e, st, l, base_status),
-            (Dispatch::Widest, _) => check_widest(s, m, j, a, e, st, l, base_status, periods),
-            (Dispatch::Baseline, _) => {
-                check_axes::<false>(s, m, j, a, e, st, l, base_status, periods)
-            }
+        match dispatch {
+            Dispatch::Widest => check_widest(s, m, j, a, e, st, l, base_status, periods),
+            Dispatch::Baseline => check_axes::<false>(s, m, j, a, e, st, l, base_status, periods),
         }
     }
 }
@@ -331,24 +328,8 @@ fn check_axes<const ONE: bool>(
 }
 
 multiversioned! {
-    #[allow(clippy::too_many_arguments)]
-    fn check_one_period(
-        samples: &[AxisSample],
-        accel_max: &[f32],
-        max_step: &[u32],
-        accel: &mut [f32],
-        edge_age: &mut [u32],
-        status: &mut [u32],
-        last: &mut [i32],
-        base_status: u32,
-    ) -> (u32, u32) {
-        check_axes::<true>(
-            samples, accel_max, max_step, accel, edge_age, status, last, base_status, 1,
-        )
-    }
-}
-
-multiversioned! {
+    /// [`check_axes`] in the widest variant, `periods = 1` (every frame but
+    /// those after a loss) without the multiplication.
     #[allow(clippy::too_many_arguments)]
     fn check_widest(
         samples: &[AxisSample],
@@ -361,9 +342,12 @@ multiversioned! {
         base_status: u32,
         periods: u32,
     ) -> (u32, u32) {
-        check_axes::<false>(
-            samples, accel_max, max_step, accel, edge_age, status, last, base_status, periods,
-        )
+        let (s, m, j, a, e, st, l) = (samples, accel_max, max_step, accel, edge_age, status, last);
+        if periods == 1 {
+            check_axes::<true>(s, m, j, a, e, st, l, base_status, 1)
+        } else {
+            check_axes::<false>(s, m, j, a, e, st, l, base_status, periods)
+        }
     }
 }
 
@@ -765,6 +749,77 @@ impl FrameProcessor {
 
 #[cfg(test)]
 mod tests {
+    use proptest::prelude::*;
+
+    proptest! {
+        /// The vectorised per-axis pass, both variants and both forms of
+        /// the jump limit, against the scalar formulation it replaced (i64
+        /// differences, `clamp`, a saturating i64 limit).
+        #[test]
+        fn check_axes_matches_the_scalar_reference_works(
+            seed in any::<u64>(),
+            n in 0usize..70,
+            periods in prop_oneof![Just(0u32), Just(1), 1u32..2000, Just(u32::MAX)],
+            base in prop_oneof![Just(0u32), Just(axis_status::GAP | axis_status::REINIT)],
+        ) {
+            let mut x = seed | 1;
+            let mut next = move || {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                x
+            };
+            let specials = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -0.0, 1e-40, f32::MAX];
+            let mut samples = vec![AxisSample::default(); n];
+            let mut last = vec![0i32; n];
+            let mut accel_max = vec![0f32; n];
+            let mut max_step = vec![0u32; n];
+            for i in 0..n {
+                let r = next();
+                last[i] = r as i32;
+                samples[i].count = if r % 3 == 0 { (r >> 32) as i32 } else { last[i].wrapping_add((r >> 40) as i32 % 5000 - 2500) };
+                samples[i].expected_accel = if r % 7 == 0 { specials[(r >> 8) as usize % 6] } else { ((r >> 16) % 200_001) as f32 - 100_000.0 };
+                samples[i].edge_age_ns = (r >> 24) as u32;
+                accel_max[i] = [1.0f32, 5e4, 3e38][(r >> 4) as usize % 3];
+                max_step[i] = [0u32, 3, 1000, u32::MAX][(r >> 12) as usize % 4];
+            }
+            // The reference.
+            let (mut inv, mut jmp) = (0u32, 0u32);
+            let mut want = Vec::new();
+            for i in 0..n {
+                let (a, amax) = (samples[i].expected_accel, accel_max[i]);
+                let bad = !a.is_finite() || a.abs() > amax;
+                let acc = if a.is_finite() { a.clamp(-amax, amax) } else { 0.0 };
+                let delta = i64::from(samples[i].count.wrapping_sub(last[i]));
+                let jump = periods > 0 && delta.abs() > i64::from(max_step[i]).saturating_mul(i64::from(periods));
+                let st = base
+                    | if bad { axis_status::INVALID_INPUT } else { 0 }
+                    | if jump { axis_status::COUNT_JUMP | axis_status::REINIT } else { 0 };
+                inv += u32::from(bad);
+                jmp += u32::from(jump);
+                want.push((acc.to_bits(), samples[i].edge_age_ns, st, samples[i].count));
+            }
+            for dispatch in [Dispatch::Widest, Dispatch::Baseline] {
+                let (mut accel, mut edge, mut status, mut l) =
+                    (vec![0f32; n], vec![0u32; n], vec![0u32; n], last.clone());
+                let lanes = CheckLanes {
+                    samples: &samples,
+                    accel_max: &accel_max,
+                    max_step: &max_step,
+                    accel: &mut accel,
+                    edge_age: &mut edge,
+                    status: &mut status,
+                    last: &mut l,
+                };
+                // `periods = 0` stands for a frame that re-initialises every axis.
+                let got_counts = lanes.run(dispatch, base, periods == 0, periods.max(1));
+                prop_assert_eq!(got_counts, (inv, jmp));
+                for i in 0..n {
+                    prop_assert_eq!((accel[i].to_bits(), edge[i], status[i], l[i]), want[i]);
+                }
+            }
+        }
+    }
     use super::*;
     use crate::ipc::abi::{axis_status as st, frame_flags as ff};
 
