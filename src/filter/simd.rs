@@ -72,6 +72,7 @@ fn widest_name() -> &'static str {
     ["baseline", "avx2", "avx512"][usize::from(widest_level())]
 }
 
+#[cfg(target_arch = "x86_64")]
 multiversioned! {
     /// 2 for the AVX-512 variant, 1 for AVX2, 0 for the baseline.
     fn widest_level() -> u8 {
@@ -84,6 +85,14 @@ multiversioned! {
             0
         }
     }
+}
+
+/// 0: the target list is x86-64's, so other architectures run their baseline
+/// (NEON on aarch64). `supports_feature_str("avx512f")` would panic there: the
+/// name is not one of that architecture's features.
+#[cfg(not(target_arch = "x86_64"))]
+fn widest_level() -> u8 {
+    0
 }
 
 /// `x as i32` for every f32 `x` — truncation toward zero, saturation at
