@@ -74,7 +74,8 @@
 //! ω·2π/(cpr·T) rad/s and α·2π/(cpr·T·t_u) rad/s² (t_u the time unit in s);
 //! position is the unwrapped count·2π/cpr.
 
-use super::{AxisConfig, AxisEstimate, BatchEstimator, baseline::estimate};
+use super::simd::{Dispatch, i64_to_f64, multiversioned, write_blocked};
+use super::{AxisConfig, AxisEstimate, BatchEstimator};
 use crate::params::{SdkfAccel, SdkfParams, SdkfQ, SdkfTime};
 use nalgebra::{Complex, Matrix3};
 
@@ -145,6 +146,7 @@ pub struct SdkfBank {
     pll_alpha_f: Vec<f32>,
     /// Previous Δω, u.
     pll_err: Vec<f32>,
+    dispatch: Dispatch,
 }
 
 /// (T in the time unit of eqs. 7–11, that unit in s) for a sampling period `period_s`.
@@ -210,105 +212,251 @@ impl SdkfBank {
             alpha: vec![0.0; axes],
             pll_alpha_f: vec![0.0; axes],
             pll_err: vec![0.0; axes],
+            dispatch: Dispatch::from_env(),
         }
-    }
-
-    /// The unwrapped count of one axis.
-    fn unwrapped(&self, axis: usize) -> i64 {
-        i64::from(self.last[axis]) + (i64::from(self.wraps[axis]) << 32)
     }
 
     /// The measurement noise variance R in use, u² (counts per period, squared).
     pub fn measurement_noise(&self) -> f64 {
         f64::from(self.c.r)
     }
+}
 
-    /// The fused pass: M-method, eqs. 6–8 and one PLL step (or the
-    /// difference), for every axis. `Q` is [`EXP_Q`], [`RATIONAL_Q`] or [`CONST_Q`].
-    fn kernel<const Q: u8, const PLL: bool>(&mut self, counts: &[i32], periods: u32) {
-        let c = self.c;
-        let nf = periods as f32;
-        let inv_n = 1.0 / nf;
-        // 1/(n·T): the difference's divisor after a gap.
-        let inv_nt = 1.0 / (nf * c.t);
-        let len = counts.len().min(self.omega.len());
-        let counts = &counts[..len];
-        let last = &mut self.last[..len];
-        let wraps = &mut self.wraps[..len];
-        let omega = &mut self.omega[..len];
-        let p = &mut self.p[..len];
-        let pll_omega = &mut self.pll_omega[..len];
-        let alpha = &mut self.alpha[..len];
-        let alpha_f = &mut self.pll_alpha_f[..len];
-        let pll_err = &mut self.pll_err[..len];
-        for i in 0..len {
-            // Eq. 1: the M-method speed, u (over `n` periods after a gap).
-            let (count, before) = (counts[i], last[i]);
-            let delta = count.wrapping_sub(before);
-            last[i] = count;
-            // count − before overflowed i32 exactly when the signs say so; the
-            // raw count then wrapped once, in the direction of `delta`.
-            let overflowed = ((count ^ before) & (count ^ delta)) >> 31;
-            wraps[i] = wraps[i].wrapping_add(overflowed & ((delta >> 31) | 1));
-            let measured = delta as f32 * inv_n;
-            let prior = omega[i];
-            let gamma_k = measured - prior;
-            let q = if Q == CONST_Q {
-                c.q_const
+/// The state lanes of a bank, each a separate `&mut` slice (so LLVM knows
+/// they do not alias and vectorises the fused pass without runtime checks).
+macro_rules! lanes {
+    ($bank:expr) => {
+        (
+            &mut $bank.last[..],
+            &mut $bank.wraps[..],
+            &mut $bank.omega[..],
+            &mut $bank.p[..],
+            &mut $bank.pll_omega[..],
+            &mut $bank.alpha[..],
+            &mut $bank.pll_alpha_f[..],
+            &mut $bank.pll_err[..],
+        )
+    };
+}
+
+/// The fused pass: M-method, eqs. 6–8 and one PLL step (or the
+/// difference), for every axis of `counts`. `Q` is [`EXP_Q`], [`RATIONAL_Q`]
+/// or [`CONST_Q`]. Element-wise f32/i32 arithmetic only, so every SIMD
+/// width computes the same bits.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn kernel<const Q: u8, const PLL: bool>(
+    c: Coeffs,
+    periods: u32,
+    counts: &[i32],
+    last: &mut [i32],
+    wraps: &mut [i32],
+    omega: &mut [f32],
+    p: &mut [f32],
+    pll_omega: &mut [f32],
+    alpha: &mut [f32],
+    alpha_f: &mut [f32],
+    pll_err: &mut [f32],
+) {
+    let nf = periods as f32;
+    let inv_n = 1.0 / nf;
+    // 1/(n·T): the difference's divisor after a gap.
+    let inv_nt = 1.0 / (nf * c.t);
+    let len = counts.len().min(omega.len());
+    let counts = &counts[..len];
+    let last = &mut last[..len];
+    let wraps = &mut wraps[..len];
+    let omega = &mut omega[..len];
+    let p = &mut p[..len];
+    let pll_omega = &mut pll_omega[..len];
+    let alpha = &mut alpha[..len];
+    let alpha_f = &mut alpha_f[..len];
+    let pll_err = &mut pll_err[..len];
+    for i in 0..len {
+        // Eq. 1: the M-method speed, u (over `n` periods after a gap).
+        let (count, before) = (counts[i], last[i]);
+        let delta = count.wrapping_sub(before);
+        last[i] = count;
+        // count − before overflowed i32 exactly when the signs say so; the
+        // raw count then wrapped once, in the direction of `delta`.
+        let overflowed = ((count ^ before) & (count ^ delta)) >> 31;
+        wraps[i] = wraps[i].wrapping_add(overflowed & ((delta >> 31) | 1));
+        let measured = delta as f32 * inv_n;
+        let prior = omega[i];
+        let gamma_k = measured - prior;
+        let q = if Q == CONST_Q {
+            c.q_const
+        } else {
+            let w2 = c.gamma_u * measured * measured;
+            let shape = if Q == EXP_Q {
+                exp_neg(-w2)
             } else {
-                let w2 = c.gamma_u * measured * measured;
-                let shape = if Q == EXP_Q {
-                    exp_neg(-w2)
-                } else {
-                    1.0 / (1.0 + w2)
-                };
-                let q = c.lambda_sq_t_sq * gamma_k * gamma_k * shape;
-                // Clamp as selects (NaN-free inputs), so the loop vectorises.
-                let q = if q < c.q_min { c.q_min } else { q };
-                if q > c.q_max { c.q_max } else { q }
+                1.0 / (1.0 + w2)
             };
-            // Eq. 6, with Q accumulated over every period since the last update.
-            // Capped so that G stays finite when the bounds are lifted (G = 1 − 10⁻³⁰·R).
-            let p_prior = p[i] + nf * q;
-            let p_prior = if p_prior > P_MAX { P_MAX } else { p_prior };
-            let g = p_prior / (p_prior + c.r);
-            let w = prior + g * gamma_k;
-            omega[i] = w;
-            // (1 − G)·P⁻ = R·P⁻/(P⁻ + R) = R·G.
-            p[i] = c.r * g;
-            if PLL {
-                // Eqs. 9–11, one period.
-                let err = w - pll_omega[i];
-                let a = alpha[i] + c.kp_ki_t * err - c.kp * pll_err[i];
-                alpha[i] = a;
-                pll_err[i] = err;
-                let af = alpha_f[i] + c.lp_gain * (a - alpha_f[i]);
-                alpha_f[i] = af;
-                pll_omega[i] += c.t * af;
-            } else {
-                alpha[i] = (w - prior) * inv_nt;
-            }
-        }
-    }
-
-    /// One more PLL period for every axis with the reference held (lost frames).
-    fn pll_catch_up(&mut self) {
-        let c = self.c;
-        let len = self.omega.len();
-        let omega = &self.omega[..len];
-        let pll_omega = &mut self.pll_omega[..len];
-        let alpha = &mut self.alpha[..len];
-        let alpha_f = &mut self.pll_alpha_f[..len];
-        let pll_err = &mut self.pll_err[..len];
-        for i in 0..len {
-            let err = omega[i] - pll_omega[i];
+            let q = c.lambda_sq_t_sq * gamma_k * gamma_k * shape;
+            // Clamp as selects (NaN-free inputs), so the loop vectorises.
+            let q = if q < c.q_min { c.q_min } else { q };
+            if q > c.q_max { c.q_max } else { q }
+        };
+        // Eq. 6, with Q accumulated over every period since the last update.
+        // Capped so that G stays finite when the bounds are lifted (G = 1 − 10⁻³⁰·R).
+        let p_prior = p[i] + nf * q;
+        let p_prior = if p_prior > P_MAX { P_MAX } else { p_prior };
+        let g = p_prior / (p_prior + c.r);
+        let w = prior + g * gamma_k;
+        omega[i] = w;
+        // (1 − G)·P⁻ = R·P⁻/(P⁻ + R) = R·G.
+        p[i] = c.r * g;
+        if PLL {
+            // Eqs. 9–11, one period.
+            let err = w - pll_omega[i];
             let a = alpha[i] + c.kp_ki_t * err - c.kp * pll_err[i];
             alpha[i] = a;
             pll_err[i] = err;
             let af = alpha_f[i] + c.lp_gain * (a - alpha_f[i]);
             alpha_f[i] = af;
             pll_omega[i] += c.t * af;
+        } else {
+            alpha[i] = (w - prior) * inv_nt;
         }
+    }
+}
+
+/// One more PLL period for every axis with the reference held (lost frames).
+#[inline(always)]
+fn pll_catch_up(
+    c: Coeffs,
+    omega: &[f32],
+    pll_omega: &mut [f32],
+    alpha: &mut [f32],
+    alpha_f: &mut [f32],
+    pll_err: &mut [f32],
+) {
+    let len = omega.len();
+    let pll_omega = &mut pll_omega[..len];
+    let alpha = &mut alpha[..len];
+    let alpha_f = &mut alpha_f[..len];
+    let pll_err = &mut pll_err[..len];
+    for i in 0..len {
+        let err = omega[i] - pll_omega[i];
+        let a = alpha[i] + c.kp_ki_t * err - c.kp * pll_err[i];
+        alpha[i] = a;
+        pll_err[i] = err;
+        let af = alpha_f[i] + c.lp_gain * (a - alpha_f[i]);
+        alpha_f[i] = af;
+        pll_omega[i] += c.t * af;
+    }
+}
+
+/// One `step` of a bank: the fused pass in the mode (`q`, `accel`), then the
+/// PLL's lost periods. `periods` ≥ 1.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn step_lanes(
+    q: SdkfQ,
+    accel: SdkfAccel,
+    c: Coeffs,
+    periods: u32,
+    counts: &[i32],
+    last: &mut [i32],
+    wraps: &mut [i32],
+    omega: &mut [f32],
+    p: &mut [f32],
+    pll_omega: &mut [f32],
+    alpha: &mut [f32],
+    alpha_f: &mut [f32],
+    pll_err: &mut [f32],
+) {
+    macro_rules! run {
+        ($q:expr, $pll:expr) => {
+            kernel::<$q, $pll>(
+                c, periods, counts, last, wraps, omega, p, pll_omega, alpha, alpha_f, pll_err,
+            )
+        };
+    }
+    match (q, accel) {
+        (SdkfQ::AdaptiveExp, SdkfAccel::Pll) => run!(EXP_Q, true),
+        (SdkfQ::AdaptiveRational, SdkfAccel::Pll) => run!(RATIONAL_Q, true),
+        (SdkfQ::Const, SdkfAccel::Pll) => run!(CONST_Q, true),
+        (SdkfQ::AdaptiveExp, SdkfAccel::Diff) => run!(EXP_Q, false),
+        (SdkfQ::AdaptiveRational, SdkfAccel::Diff) => run!(RATIONAL_Q, false),
+        (SdkfQ::Const, SdkfAccel::Diff) => run!(CONST_Q, false),
+    }
+    if accel == SdkfAccel::Pll {
+        // The PLL runs once per period: the lost ones with the reference held.
+        for _ in 1..periods.min(MAX_PLL_CATCH_UP) {
+            pll_catch_up(c, omega, pll_omega, alpha, alpha_f, pll_err);
+        }
+    }
+}
+
+multiversioned! {
+    #[allow(clippy::too_many_arguments)]
+    fn step_lanes_widest(
+        q: SdkfQ,
+        accel: SdkfAccel,
+        c: Coeffs,
+        periods: u32,
+        counts: &[i32],
+        last: &mut [i32],
+        wraps: &mut [i32],
+        omega: &mut [f32],
+        p: &mut [f32],
+        pll_omega: &mut [f32],
+        alpha: &mut [f32],
+        alpha_f: &mut [f32],
+        pll_err: &mut [f32],
+    ) {
+        step_lanes(
+            q, accel, c, periods, counts, last, wraps, omega, p, pll_omega, alpha, alpha_f,
+            pll_err,
+        )
+    }
+}
+
+/// The SI units of [`write_lanes`].
+#[derive(Debug, Clone, Copy)]
+struct WriteScale {
+    rad_per_count: f64,
+    si_speed: f64,
+    si_accel: f64,
+}
+
+/// Every estimate of `out.len()` axes: position = (last + wraps·2³²)·rad/count,
+/// velocity ω·si_speed, acceleration α·si_accel (the same expressions as
+/// [`estimate`], computed in blocks so that the arithmetic vectorises).
+#[inline(always)]
+fn write_lanes(
+    s: WriteScale,
+    out: &mut [AxisEstimate],
+    last: &[i32],
+    wraps: &[i32],
+    omega: &[f32],
+    alpha: &[f32],
+) {
+    write_blocked!(out, None, |r, pos, vel, acc| {
+        let (last, wraps) = (&last[r.clone()], &wraps[r.clone()]);
+        let (omega, alpha) = (&omega[r.clone()], &alpha[r]);
+        for i in 0..pos.len() {
+            let unwrapped = i64::from(last[i]) + (i64::from(wraps[i]) << 32);
+            // `i64_to_f64` is `as f64`.
+            pos[i] = i64_to_f64(unwrapped) * s.rad_per_count;
+            vel[i] = (f64::from(omega[i]) * s.si_speed) as f32;
+            acc[i] = (f64::from(alpha[i]) * s.si_accel) as f32;
+        }
+    });
+}
+
+multiversioned! {
+    fn write_lanes_widest(
+        s: WriteScale,
+        out: &mut [AxisEstimate],
+        last: &[i32],
+        wraps: &[i32],
+        omega: &[f32],
+        alpha: &[f32],
+    ) {
+        write_lanes(s, out, last, wraps, omega, alpha)
     }
 }
 
@@ -506,32 +654,35 @@ impl BatchEstimator for SdkfBank {
 
     fn step(&mut self, counts: &[i32], _expected_accel: &[f32], periods: u32) {
         let n = periods.max(1);
-        match (self.q, self.accel) {
-            (SdkfQ::AdaptiveExp, SdkfAccel::Pll) => self.kernel::<EXP_Q, true>(counts, n),
-            (SdkfQ::AdaptiveRational, SdkfAccel::Pll) => self.kernel::<RATIONAL_Q, true>(counts, n),
-            (SdkfQ::Const, SdkfAccel::Pll) => self.kernel::<CONST_Q, true>(counts, n),
-            (SdkfQ::AdaptiveExp, SdkfAccel::Diff) => self.kernel::<EXP_Q, false>(counts, n),
-            (SdkfQ::AdaptiveRational, SdkfAccel::Diff) => {
-                self.kernel::<RATIONAL_Q, false>(counts, n)
-            }
-            (SdkfQ::Const, SdkfAccel::Diff) => self.kernel::<CONST_Q, false>(counts, n),
-        }
-        if self.accel == SdkfAccel::Pll {
-            // The PLL runs once per period: the lost ones with the reference held.
-            for _ in 1..n.min(MAX_PLL_CATCH_UP) {
-                self.pll_catch_up();
-            }
+        let (q, accel, c, dispatch) = (self.q, self.accel, self.c, self.dispatch);
+        let (last, wraps, omega, p, pll_omega, alpha, alpha_f, pll_err) = lanes!(self);
+        match dispatch {
+            Dispatch::Widest => step_lanes_widest(
+                q, accel, c, n, counts, last, wraps, omega, p, pll_omega, alpha, alpha_f, pll_err,
+            ),
+            Dispatch::Baseline => step_lanes(
+                q, accel, c, n, counts, last, wraps, omega, p, pll_omega, alpha, alpha_f, pll_err,
+            ),
         }
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        for (axis, o) in out.iter_mut().enumerate().take(self.omega.len()) {
-            *o = estimate(
-                self.unwrapped(axis) as f64 * self.rad_per_count,
-                f64::from(self.omega[axis]) * self.si_speed,
-                f64::from(self.alpha[axis]) * self.si_accel,
-            );
+        let s = WriteScale {
+            rad_per_count: self.rad_per_count,
+            si_speed: self.si_speed,
+            si_accel: self.si_accel,
+        };
+        let n = out.len().min(self.omega.len());
+        let out = &mut out[..n];
+        let (last, wraps, omega, alpha) = (&self.last, &self.wraps, &self.omega, &self.alpha);
+        match self.dispatch {
+            Dispatch::Widest => write_lanes_widest(s, out, last, wraps, omega, alpha),
+            Dispatch::Baseline => write_lanes(s, out, last, wraps, omega, alpha),
         }
+    }
+
+    fn set_dispatch(&mut self, dispatch: Dispatch) {
+        self.dispatch = dispatch;
     }
 }
 
@@ -854,6 +1005,97 @@ mod tests {
             sut.write(&mut out);
             assert!(out.iter().all(|o| o.position.is_finite()));
             assert!(out.iter().all(|o| o.velocity.is_finite()), "{out:?}");
+        }
+    }
+
+    /// Every state lane of axis `i`, as bits.
+    fn state_bits(b: &SdkfBank, i: usize) -> [u32; 8] {
+        [
+            b.last[i] as u32,
+            b.wraps[i] as u32,
+            b.omega[i].to_bits(),
+            b.p[i].to_bits(),
+            b.pll_omega[i].to_bits(),
+            b.alpha[i].to_bits(),
+            b.pll_alpha_f[i].to_bits(),
+            b.pll_err[i].to_bits(),
+        ]
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn dispatch_variants_agree_works(
+            seed in proptest::prelude::any::<u64>(),
+            mode in 0usize..12,
+            axes in 1usize..300,
+            periods in proptest::prop_oneof![proptest::strategy::Just(1u32), 1u32..5],
+        ) {
+            let q = [SdkfQ::AdaptiveExp, SdkfQ::AdaptiveRational, SdkfQ::Const][mode % 3];
+            let accel = [SdkfAccel::Pll, SdkfAccel::Diff][mode / 3 % 2];
+            let time = [SdkfTime::Millis, SdkfTime::Periods][mode / 6];
+            let p = SdkfParams { q, accel, time, ..SdkfParams::default() };
+            let mut wide = SdkfBank::new(&p, &W_AND_W, axes);
+            wide.set_dispatch(Dispatch::Widest);
+            let mut base = wide.clone();
+            base.set_dispatch(Dispatch::Baseline);
+            let mut x = seed | 1;
+            let mut next = move || {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                x
+            };
+            for i in 0..axes {
+                let c = next() as i32;
+                wide.reset_axis(i, c);
+                base.reset_axis(i, c);
+            }
+            let mut counts: Vec<i32> = wide.last.clone();
+            let accel = vec![0f32; axes];
+            let (mut o1, mut o2) = (vec![AxisEstimate::default(); axes], vec![AxisEstimate::default(); axes]);
+            for _ in 0..50 {
+                for c in counts.iter_mut() {
+                    let r = next();
+                    // Mostly small steps, sometimes any count (wraps, huge innovations).
+                    *c = c.wrapping_add(if r % 17 == 0 { r as i32 } else { (r % 201) as i32 - 100 });
+                }
+                wide.step(&counts, &accel, periods);
+                base.step(&counts, &accel, periods);
+                wide.write(&mut o1);
+                base.write(&mut o2);
+                for i in 0..axes {
+                    proptest::prop_assert_eq!(state_bits(&wide, i), state_bits(&base, i));
+                    proptest::prop_assert_eq!(o1[i].position.to_bits(), o2[i].position.to_bits());
+                    proptest::prop_assert_eq!(o1[i].velocity.to_bits(), o2[i].velocity.to_bits());
+                    proptest::prop_assert_eq!(o1[i].acceleration.to_bits(), o2[i].acceleration.to_bits());
+                    proptest::prop_assert_eq!(o1[i].status, o2[i].status);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn write_matches_the_per_axis_expressions() {
+        // The blocked write against today's per-axis expressions, over more than one block.
+        let mut sut = SdkfBank::new(&SdkfParams::default(), &W_AND_W, 150);
+        let counts: Vec<i32> = (0..150).map(|i| i32::MAX - 40 + i).collect();
+        for i in 0..150 {
+            sut.reset_axis(i, i32::MAX - 100);
+        }
+        sut.step(&counts, &[0.0; 150], 1);
+        let mut out = vec![AxisEstimate::default(); 150];
+        sut.write(&mut out);
+        for (i, o) in out.iter().enumerate() {
+            let unwrapped = i64::from(sut.last[i]) + (i64::from(sut.wraps[i]) << 32);
+            assert_eq!(unwrapped, i64::from(i32::MAX) - 40 + i as i64);
+            assert_eq!(o.position, unwrapped as f64 * (TAU / 10_000.0));
+            let v = (f64::from(sut.omega[i]) * sut.si_speed) as f32;
+            let a = (f64::from(sut.alpha[i]) * sut.si_accel) as f32;
+            assert_eq!(
+                (o.velocity.to_bits(), o.acceleration.to_bits()),
+                (v.to_bits(), a.to_bits())
+            );
+            assert!(o.velocity > 0.0 && o.status == 0);
         }
     }
 }
