@@ -9,7 +9,7 @@
 //! compiled per SIMD level and dispatched at run time ([`super::simd`]).
 
 use super::simd::{Dispatch, multiversioned};
-use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper, finite_or_zero};
+use super::{AxisConfig, AxisEstimate, BatchEstimator, finite_or_zero};
 
 /// The M-method (Wang & Wan eq. 1, Bellini eq. 1): speed = Δcount·2π/(cpr·T·periods);
 /// acceleration by difference of that speed, Δω/(T·periods).
@@ -76,7 +76,8 @@ pub struct IirBank {
     tau_periods: f64,
     /// 1 − e^{−T/τ}, the gain for one period.
     gain: f64,
-    counts: CountUnwrapper,
+    /// Unwrapped counts (their low 32 bits are the last raw count).
+    total: Vec<i64>,
     /// Filtered speed, rad/s.
     omega: Vec<f64>,
     /// Acceleration, rad/s².
@@ -98,7 +99,7 @@ impl IirBank {
             period_s: axis.period_s,
             tau_periods,
             gain: iir_gain(1.0, tau_periods),
-            counts: CountUnwrapper::new(axes),
+            total: vec![0; axes],
             omega: vec![0.0; axes],
             alpha: vec![0.0; axes],
             dispatch: Dispatch::from_env(),
@@ -106,58 +107,165 @@ impl IirBank {
     }
 }
 
-/// One IIR (or M-method, `unit_gain`) period for `counts.len()` axes.
+/// The quotient a/b from the reciprocal `inv_b` = 1/b (rounded), bit for
+/// bit the IEEE quotient `a / b` where [`fma_quotient_is_exact`] holds for
+/// b and a: q = a·(1/b), then one Markstein correction with the exact
+/// remainder a − q·b (an FMA). Two FMAs and a multiplication instead of a
+/// division, which is what bounds these filters' throughput (an f64 division
+/// vectorises, but issues one lane per 2 cycles).
 ///
-/// `unit_gain`: y = x exactly (τ = 0), else y = ω + gain·(x − ω); the
-/// expressions are today's, per axis, so every variant gives the same bits.
+/// Markstein's theorem (Cornea, Harrison & Tang, *Scientific Computing on
+/// Itanium-based Systems*, Thm. 8.10; Muller et al., *Handbook of
+/// Floating-Point Arithmetic*, § 4.7): with y = RN(1/b) and q a faithful
+/// a/b, q + (a − bq)·y rounded once is RN(a/b), provided the remainder is
+/// exact (it is, with an FMA, when a is far from underflow) and nothing
+/// overflows. A zero `a` keeps its sign through the first product only, so
+/// that case returns it.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn iir_step(
+fn fma_quotient(a: f64, b: f64, inv_b: f64) -> f64 {
+    let q = a * inv_b;
+    let r = (-q).mul_add(b, a);
+    let corrected = r.mul_add(inv_b, q);
+    if q == 0.0 { q } else { corrected }
+}
+
+/// 2^-800 and 2^800: the range of magnitudes in which a state may enter
+/// [`fma_quotient`] (far from underflow and overflow).
+const FMA_STATE_MIN: f64 = pow2(-800);
+const FMA_STATE_MAX: f64 = pow2(800);
+
+/// 2^e for a normal power of two (e ∈ [−1022, 1023]).
+const fn pow2(e: i32) -> f64 {
+    f64::from_bits(((1023 + e) as u64) << 52)
+}
+
+/// The per-step conditions under which [`fma_quotient`] is the IEEE
+/// quotient for every axis whose state passes [`fma_state_ok`]: dt and its
+/// reciprocal normal and within 2^±100, rad/count within [2^-40, 2^10]
+/// (every counts-per-rev ≥ 1 is), the gain 1 or at least 2^-600.
+///
+/// Then every dividend is 0 or of magnitude within [2^-860, 2^920]: x = Δ·rad/count
+/// (Δ a nonzero i32) is ≥ 2^-40; y − ω with |ω| ∈ {0} ∪ [2^-800, 2^800] is
+/// 0, or ≥ 2^-853 (two floats, the larger ≥ 2^-800, differ by at least its
+/// half-ulp-grid 2^-853), or ≥ gain·|x| ≥ 2^-740 when ω = 0.
+fn fma_quotient_is_exact(rad_per_count: f64, dt: f64, inv_dt: f64, gain: f64) -> bool {
+    let in_range = |x: f64| (pow2(-100)..=pow2(100)).contains(&x);
+    in_range(dt)
+        && in_range(inv_dt)
+        && (pow2(-40)..=pow2(10)).contains(&rad_per_count)
+        && (gain == 1.0 || (pow2(-600)..=1.0).contains(&gain))
+}
+
+/// Whether every ω of a block is 0 or within [2^-800, 2^800] (NaN is not).
+/// A sum, not `all`, so that it vectorises.
+#[inline(always)]
+fn fma_state_ok(omega: &[f64]) -> bool {
+    let mut bad = 0u32;
+    for &w in omega {
+        let a = w.abs();
+        bad += u32::from(!(a == 0.0 || (FMA_STATE_MIN..=FMA_STATE_MAX).contains(&a)));
+    }
+    bad == 0
+}
+
+/// Axes per block of [`iir_step`]: the unit for which [`fma_state_ok`] picks
+/// the FMA quotient or the division.
+const IIR_BLOCK: usize = 64;
+
+/// The constants of one IIR step.
+#[derive(Debug, Clone, Copy)]
+struct IirStep {
     rad_per_count: f64,
     dt: f64,
+    /// RN(1/dt).
+    inv_dt: f64,
     gain: f64,
+    /// y = x exactly (τ = 0), else y = ω + gain·(x − ω).
     unit_gain: bool,
+    /// [`fma_quotient_is_exact`] for this step.
+    fma_ok: bool,
+    /// Every ω is 0, an f32 seed (2^±149) or an earlier x (the M-method,
+    /// τ = 0), so no block needs [`fma_state_ok`]: |x| ∈ [2^-40/dt, 2^41/dt],
+    /// and once dt = period·n is within 2^±100 for one n, the period is
+    /// within [2^-132, 2^100] and every dt (n < 2^32) within 2^±132, so
+    /// every x was within 2^±173, whatever the steps before computed.
+    x_states: bool,
+}
+
+/// One IIR period for one block; `FMA` divides by [`fma_quotient`], `UNIT`
+/// is `p.unit_gain` (a constant, so that the loop has no branch).
+#[inline(always)]
+fn iir_block<const FMA: bool, const UNIT: bool>(
+    p: IirStep,
     counts: &[i32],
-    last: &mut [i32],
     total: &mut [i64],
     omega: &mut [f64],
     alpha: &mut [f64],
 ) {
     let n = counts.len();
-    let (last, total, omega, alpha) = (
-        &mut last[..n],
-        &mut total[..n],
-        &mut omega[..n],
-        &mut alpha[..n],
-    );
+    let (total, omega, alpha) = (&mut total[..n], &mut omega[..n], &mut alpha[..n]);
+    let div = |a: f64| {
+        if FMA {
+            fma_quotient(a, p.dt, p.inv_dt)
+        } else {
+            a / p.dt
+        }
+    };
     for i in 0..n {
         let c = counts[i];
-        let delta = c.wrapping_sub(last[i]);
-        last[i] = c;
+        // The total's low 32 bits are the last raw count (it starts at the
+        // count and moves by wrapping i32 differences).
+        let delta = c.wrapping_sub(total[i] as i32);
         total[i] = total[i].wrapping_add(i64::from(delta));
-        let x = f64::from(delta) * rad_per_count / dt;
+        let x = div(f64::from(delta) * p.rad_per_count);
         let w = omega[i];
         // Gain 1 (τ = 0, the M-method) is exactly x, not x ± rounding.
-        let y = if unit_gain { x } else { w + gain * (x - w) };
-        alpha[i] = (y - w) / dt;
+        let y = if UNIT { x } else { w + p.gain * (x - w) };
+        alpha[i] = div(y - w);
         omega[i] = y;
     }
 }
 
+/// One IIR (or M-method) period for `counts.len()` axes, block by block.
+/// `FMA`: the variant has FMA instructions, so blocks that qualify divide by
+/// [`fma_quotient`] (the same bits as the division).
+#[inline(always)]
+fn iir_step<const FMA: bool>(
+    p: IirStep,
+    counts: &[i32],
+    total: &mut [i64],
+    omega: &mut [f64],
+    alpha: &mut [f64],
+) {
+    let n = counts.len();
+    let (total, omega, alpha) = (&mut total[..n], &mut omega[..n], &mut alpha[..n]);
+    let mut start = 0;
+    while start < n {
+        let r = start..(start + IIR_BLOCK).min(n);
+        let (c, t) = (&counts[r.clone()], &mut total[r.clone()]);
+        let (w, a) = (&mut omega[r.clone()], &mut alpha[r.clone()]);
+        let fma = FMA && p.fma_ok && (p.x_states || fma_state_ok(w));
+        match (fma, p.unit_gain) {
+            (true, true) => iir_block::<true, true>(p, c, t, w, a),
+            (true, false) => iir_block::<true, false>(p, c, t, w, a),
+            (false, true) => iir_block::<false, true>(p, c, t, w, a),
+            (false, false) => iir_block::<false, false>(p, c, t, w, a),
+        }
+        start = r.end;
+    }
+}
+
 multiversioned! {
-    #[allow(clippy::too_many_arguments)]
     fn iir_step_widest(
-        rad_per_count: f64,
-        dt: f64,
-        gain: f64,
-        unit_gain: bool,
+        p: IirStep,
         counts: &[i32],
-        last: &mut [i32],
         total: &mut [i64],
         omega: &mut [f64],
         alpha: &mut [f64],
     ) {
-        iir_step(rad_per_count, dt, gain, unit_gain, counts, last, total, omega, alpha)
+        // A constant of each variant (evaluated at compile time).
+        const FMA: bool = multiversion::target::selected_target!().supports_feature_str("fma");
+        iir_step::<FMA>(p, counts, total, omega, alpha)
     }
 }
 
@@ -237,7 +345,7 @@ impl BatchEstimator for IirBank {
     }
 
     fn reset_axis(&mut self, axis: usize, count: i32) {
-        self.counts.reset(axis, count);
+        self.total[axis] = i64::from(count);
         self.omega[axis] = 0.0;
         self.alpha[axis] = 0.0;
     }
@@ -260,19 +368,30 @@ impl BatchEstimator for IirBank {
             iir_gain(f64::from(n), self.tau_periods)
         };
         let counts = &counts[..counts.len().min(self.omega.len())];
-        let (last, total) = self.counts.lanes_mut();
-        let (rpc, unit) = (self.rad_per_count, gain == 1.0);
-        let (omega, alpha) = (&mut self.omega[..], &mut self.alpha[..]);
+        let inv_dt = 1.0 / dt;
+        let p = IirStep {
+            rad_per_count: self.rad_per_count,
+            dt,
+            inv_dt,
+            gain,
+            unit_gain: gain == 1.0,
+            fma_ok: fma_quotient_is_exact(self.rad_per_count, dt, inv_dt, gain),
+            x_states: self.tau_periods == 0.0,
+        };
+        let (total, omega, alpha) = (
+            &mut self.total[..],
+            &mut self.omega[..],
+            &mut self.alpha[..],
+        );
         match self.dispatch {
-            Dispatch::Widest => {
-                iir_step_widest(rpc, dt, gain, unit, counts, last, total, omega, alpha)
-            }
-            Dispatch::Baseline => iir_step(rpc, dt, gain, unit, counts, last, total, omega, alpha),
+            Dispatch::Widest => iir_step_widest(p, counts, total, omega, alpha),
+            // The division itself (no FMA on the baseline x86-64).
+            Dispatch::Baseline => iir_step::<false>(p, counts, total, omega, alpha),
         }
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        let total = self.counts.totals();
+        let total = &self.total;
         write_dispatched(
             self.dispatch,
             self.rad_per_count,
@@ -305,7 +424,8 @@ pub struct PllBank {
     period_s: f64,
     kp: f64,
     ki: f64,
-    counts: CountUnwrapper,
+    /// Unwrapped counts (their low 32 bits are the last raw count).
+    total: Vec<i64>,
     /// θ̂ − θ_meas(latest count), rad.
     theta_rel: Vec<f64>,
     /// ω̂, rad/s.
@@ -326,7 +446,7 @@ impl PllBank {
             period_s: axis.period_s,
             kp: 2.0 * bw,
             ki: bw * bw,
-            counts: CountUnwrapper::new(axes),
+            total: vec![0; axes],
             theta_rel: vec![0.0; axes],
             omega: vec![0.0; axes],
             alpha: vec![0.0; axes],
@@ -352,7 +472,6 @@ struct PllStep {
 fn pll_step(
     p: PllStep,
     counts: &[i32],
-    last: &mut [i32],
     total: &mut [i64],
     theta_rel: &mut [f64],
     omega: &mut [f64],
@@ -360,12 +479,12 @@ fn pll_step(
     err: &mut [f64],
 ) {
     let n = counts.len();
-    let (last, total, theta_rel) = (&mut last[..n], &mut total[..n], &mut theta_rel[..n]);
+    let (total, theta_rel) = (&mut total[..n], &mut theta_rel[..n]);
     let (omega, alpha, err) = (&mut omega[..n], &mut alpha[..n], &mut err[..n]);
     for i in 0..n {
         let c = counts[i];
-        let delta = c.wrapping_sub(last[i]);
-        last[i] = c;
+        // The total's low 32 bits are the last raw count.
+        let delta = c.wrapping_sub(total[i] as i32);
         total[i] = total[i].wrapping_add(i64::from(delta));
         let th = theta_rel[i] + p.coast * omega[i] - f64::from(delta) * p.rad_per_count;
         let e = -th;
@@ -382,14 +501,13 @@ multiversioned! {
     fn pll_step_widest(
         p: PllStep,
         counts: &[i32],
-        last: &mut [i32],
         total: &mut [i64],
         theta_rel: &mut [f64],
         omega: &mut [f64],
         alpha: &mut [f64],
         err: &mut [f64],
     ) {
-        pll_step(p, counts, last, total, theta_rel, omega, alpha, err)
+        pll_step(p, counts, total, theta_rel, omega, alpha, err)
     }
 }
 
@@ -399,7 +517,7 @@ impl BatchEstimator for PllBank {
     }
 
     fn reset_axis(&mut self, axis: usize, count: i32) {
-        self.counts.reset(axis, count);
+        self.total[axis] = i64::from(count);
         self.theta_rel[axis] = 0.0;
         self.omega[axis] = 0.0;
         self.alpha[axis] = 0.0;
@@ -427,17 +545,20 @@ impl BatchEstimator for PllBank {
             ki: self.ki,
         };
         let counts = &counts[..counts.len().min(self.omega.len())];
-        let (last, total) = self.counts.lanes_mut();
-        let (th, w) = (&mut self.theta_rel[..], &mut self.omega[..]);
+        let (total, th, w) = (
+            &mut self.total[..],
+            &mut self.theta_rel[..],
+            &mut self.omega[..],
+        );
         let (a, e) = (&mut self.alpha[..], &mut self.err[..]);
         match self.dispatch {
-            Dispatch::Widest => pll_step_widest(p, counts, last, total, th, w, a, e),
-            Dispatch::Baseline => pll_step(p, counts, last, total, th, w, a, e),
+            Dispatch::Widest => pll_step_widest(p, counts, total, th, w, a, e),
+            Dispatch::Baseline => pll_step(p, counts, total, th, w, a, e),
         }
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        let total = self.counts.totals();
+        let total = &self.total;
         let err = Some(&self.err[..]);
         write_dispatched(
             self.dispatch,
@@ -578,6 +699,178 @@ mod tests {
         for b in &mut banks {
             let out = run(b.as_mut(), &counts);
             assert!(out.iter().all(|o| o.position.is_finite()));
+        }
+    }
+
+    /// xorshift64: deterministic test inputs.
+    fn rng(seed: u64) -> impl FnMut() -> u64 {
+        let mut x = seed | 1;
+        move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        }
+    }
+
+    #[test]
+    fn fma_quotient_is_the_ieee_quotient_works() {
+        // The divisors the banks use (period·n) and random ones over 2^±100;
+        // dividends: count differences, any magnitude in 2^±900, both signs.
+        let mut next = rng(0x9e37_79b9_7f4a_7c15);
+        let mut divisors: Vec<f64> = [100e-6, 125e-6, 62.5e-6, 50e-6, 1e-3, 1.0 / 3.0, 7.0]
+            .iter()
+            .flat_map(|&t| [1.0, 2.0, 3.0, 5.0, 1000.0, 65_537.0].map(|n| t * n))
+            .collect();
+        for _ in 0..64 {
+            let e = 1023 - 100 + next() % 200;
+            divisors.push(f64::from_bits(e << 52 | next() >> 12));
+        }
+        let mut checked = 0u64;
+        for &b in &divisors {
+            let inv_b = 1.0 / b;
+            assert!(fma_quotient_is_exact(TAU / 10_000.0, b, inv_b, 1.0));
+            for k in 0..20_000u64 {
+                let r = next();
+                let a = match k % 3 {
+                    0 => f64::from(r as i32) * (TAU / 8192.0),
+                    1 => f64::from_bits((1023 - 900 + r % 1800) << 52 | r >> 12),
+                    _ => f64::from_bits((1023 - 60 + r % 120) << 52 | r >> 12),
+                };
+                let a = if r >> 63 == 1 { -a } else { a };
+                let (got, want) = (fma_quotient(a, b, inv_b), a / b);
+                assert_eq!(got.to_bits(), want.to_bits(), "{a:e} / {b:e}");
+                checked += 1;
+            }
+        }
+        assert!(checked > 1_000_000);
+        for a in [0.0, -0.0] {
+            assert_eq!(fma_quotient(a, 1e-4, 1e4).to_bits(), (a / 1e-4).to_bits());
+        }
+    }
+
+    #[test]
+    fn fma_quotient_needs_its_range_check_works() {
+        // Near underflow the remainder is not exact and the quotient can be
+        // off: the reason for `fma_state_ok` (this finds such a case).
+        let (b, inv_b) = (100e-6, 1.0 / 100e-6);
+        let mut next = rng(7);
+        let off = (0..100_000)
+            .map(|_| f64::from_bits(next() >> 12)) // subnormal dividends
+            .filter(|&a| fma_quotient(a, b, inv_b).to_bits() != (a / b).to_bits())
+            .count();
+        assert!(off > 0);
+        assert!(!fma_state_ok(&[1.0, 1e-300]));
+        assert!(!fma_state_ok(&[f64::NAN]));
+        assert!(!fma_state_ok(&[1e300]));
+        assert!(fma_state_ok(&[0.0, -0.0, 1e-200, -1e200, 3.0]));
+        assert!(!fma_quotient_is_exact(TAU / 10_000.0, 1e-40, 1e40, 1.0));
+        assert!(!fma_quotient_is_exact(f64::INFINITY, 1e-4, 1e4, 1.0));
+        assert!(!fma_quotient_is_exact(TAU / 10_000.0, 1e-4, 1e4, 1e-300));
+    }
+
+    /// The IIR recurrence with the division, per axis, written out (the reference).
+    fn iir_reference(tau: f64, w0: f64, counts: &[i32]) -> Vec<(f64, f64)> {
+        let (rpc, t) = (TAU / 10_000.0, 100e-6);
+        let g = if tau > 0.0 {
+            -(-1.0 / tau).exp_m1()
+        } else {
+            1.0
+        };
+        let mut w = w0;
+        counts
+            .windows(2)
+            .map(|c| {
+                let x = f64::from(c[1].wrapping_sub(c[0])) * rpc / t;
+                let y = if tau > 0.0 { w + g * (x - w) } else { x };
+                let a = (y - w) / t;
+                w = y;
+                (y, a)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn iir_decay_through_underflow_matches_the_division_works() {
+        // A seeded axis that stands still: ω decays geometrically through the
+        // subnormals (about 1500 periods at τ = 2) to a fixed point.
+        for dispatch in [Dispatch::Widest, Dispatch::Baseline] {
+            for (tau, seed) in [(2.0, 1.0f32), (5.0, -3.0e38), (2.0, 1e-44), (0.0, 7.0)] {
+                let mut sut = IirBank::new(tau, &W_AND_W, 3);
+                sut.set_dispatch(dispatch);
+                let from = AxisEstimate {
+                    velocity: seed,
+                    ..AxisEstimate::default()
+                };
+                for i in 0..3 {
+                    sut.seed_axis(i, 5, &from);
+                }
+                let counts = vec![5; 4000];
+                let want = iir_reference(tau, f64::from(seed), &counts);
+                let mut subnormal = false;
+                for (k, (y, a)) in want.iter().enumerate() {
+                    sut.step(&[5, 5, 5], &[0.0; 3], 1);
+                    subnormal |= y.is_subnormal();
+                    for i in 0..3 {
+                        assert_eq!(sut.omega[i].to_bits(), y.to_bits(), "{tau} {seed} k={k}");
+                        assert_eq!(sut.alpha[i].to_bits(), a.to_bits(), "{tau} {seed} k={k}");
+                    }
+                }
+                assert_eq!(subnormal, tau > 0.0, "{tau} {seed}");
+            }
+        }
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn dispatch_variants_agree_works(
+            seed in proptest::prelude::any::<u64>(),
+            kind in 0usize..4,
+            axes in 1usize..200,
+            periods in proptest::prop_oneof![proptest::strategy::Just(1u32), 1u32..5],
+        ) {
+            let mut next = rng(seed);
+            let make = |k: usize| -> Box<dyn BatchEstimator> {
+                match k {
+                    0 => Box::new(MMethodBank::new(&W_AND_W, axes)),
+                    1 => Box::new(IirBank::new(2.0, &W_AND_W, axes)),
+                    2 => Box::new(IirBank::new(1e6, &W_AND_W, axes)),
+                    _ => Box::new(PllBank::new(1000.0, &W_AND_W, axes)),
+                }
+            };
+            let (mut wide, mut base) = (make(kind), make(kind));
+            wide.set_dispatch(Dispatch::Widest);
+            base.set_dispatch(Dispatch::Baseline);
+            let mut counts = vec![0i32; axes];
+            for (i, c) in counts.iter_mut().enumerate() {
+                let r = next();
+                *c = r as i32;
+                // Seeds of every magnitude an f32 has, some 0 or non-finite.
+                let from = AxisEstimate {
+                    velocity: f32::from_bits((r >> 32) as u32),
+                    acceleration: f32::from_bits((r >> 16) as u32),
+                    ..AxisEstimate::default()
+                };
+                if r % 3 == 0 { wide.reset_axis(i, *c); base.reset_axis(i, *c); }
+                else { wide.seed_axis(i, *c, &from); base.seed_axis(i, *c, &from); }
+            }
+            let (mut o1, mut o2) = (vec![AxisEstimate::default(); axes], vec![AxisEstimate::default(); axes]);
+            for _ in 0..40 {
+                for c in counts.iter_mut() {
+                    let r = next();
+                    // Standing still, small steps, or any count.
+                    *c = c.wrapping_add(match r % 5 { 0 | 1 => 0, 2 => r as i32, _ => (r % 41) as i32 - 20 });
+                }
+                wide.step(&counts, &[0.0; 200][..axes], periods);
+                base.step(&counts, &[0.0; 200][..axes], periods);
+                wide.write(&mut o1);
+                base.write(&mut o2);
+                for i in 0..axes {
+                    proptest::prop_assert_eq!(o1[i].position.to_bits(), o2[i].position.to_bits());
+                    proptest::prop_assert_eq!(o1[i].velocity.to_bits(), o2[i].velocity.to_bits());
+                    proptest::prop_assert_eq!(o1[i].acceleration.to_bits(), o2[i].acceleration.to_bits());
+                }
+            }
         }
     }
 }
