@@ -119,20 +119,20 @@ impl IirBank {
 /// Floating-Point Arithmetic*, § 4.7): with y = RN(1/b) and q a faithful
 /// a/b, q + (a − bq)·y rounded once is RN(a/b), provided the remainder is
 /// exact (it is, with an FMA, when a is far from underflow) and nothing
-/// overflows. A zero `a` keeps its sign through the first product only, so
-/// that case returns it.
+/// overflows. `a` must not be −0 (it gives +0): no dividend here is. x =
+/// Δ·rad/count is +0 for Δ = 0 (rad/count > 0); y − ω is −0 only for
+/// y = −0 and ω = +0, and y = −0 needs ω = −0 (y = x, never −0, or
+/// y = ω + t, −0 only when both terms are).
 #[inline(always)]
 fn fma_quotient(a: f64, b: f64, inv_b: f64) -> f64 {
     let q = a * inv_b;
     let r = (-q).mul_add(b, a);
-    let corrected = r.mul_add(inv_b, q);
-    if q == 0.0 { q } else { corrected }
+    r.mul_add(inv_b, q)
 }
 
-/// 2^-800 and 2^800: the range of magnitudes in which a state may enter
-/// [`fma_quotient`] (far from underflow and overflow).
+/// 2^-800: the smallest nonzero magnitude of a state that may enter
+/// [`fma_quotient`] (far from underflow).
 const FMA_STATE_MIN: f64 = pow2(-800);
-const FMA_STATE_MAX: f64 = pow2(800);
 
 /// 2^e for a normal power of two (e ∈ [−1022, 1023]).
 const fn pow2(e: i32) -> f64 {
@@ -156,16 +156,23 @@ fn fma_quotient_is_exact(rad_per_count: f64, dt: f64, inv_dt: f64, gain: f64) ->
         && (gain == 1.0 || (pow2(-600)..=1.0).contains(&gain))
 }
 
-/// Whether every ω of a block is 0 or within [2^-800, 2^800] (NaN is not).
-/// A sum, not `all`, so that it vectorises.
+/// Whether every ω of a block is 0 or at least 2^-800 in magnitude.
+///
+/// No upper bound is needed: a state is a seed (an f32, below 2^128) or
+/// ω + gain·(x − ω) with gain ∈ (0, 1], which stays within max(|ω|, |x|)
+/// up to an ulp a step, and every x is within 2^173 when
+/// [`fma_quotient_is_exact`] holds for any step (see `IirStep::x_states`).
+/// In bits: (bits << 1) − 1, wrapping, maps ±0 to the top and keeps the order of
+/// the other magnitudes, so one unsigned minimum per lane decides the block
+/// (it vectorises; a NaN, which no state is, would pass).
 #[inline(always)]
 fn fma_state_ok(omega: &[f64]) -> bool {
-    let mut bad = 0u32;
+    const MIN: u64 = (FMA_STATE_MIN.to_bits() << 1) - 1;
+    let mut lowest = u64::MAX;
     for &w in omega {
-        let a = w.abs();
-        bad += u32::from(!(a == 0.0 || (FMA_STATE_MIN..=FMA_STATE_MAX).contains(&a)));
+        lowest = lowest.min((w.to_bits() << 1).wrapping_sub(1));
     }
-    bad == 0
+    lowest >= MIN
 }
 
 /// Axes per block of [`iir_step`]: the unit for which [`fma_state_ok`] picks
@@ -744,9 +751,9 @@ mod tests {
             }
         }
         assert!(checked > 1_000_000);
-        for a in [0.0, -0.0] {
-            assert_eq!(fma_quotient(a, 1e-4, 1e4).to_bits(), (a / 1e-4).to_bits());
-        }
+        assert_eq!(fma_quotient(0.0, 1e-4, 1e4).to_bits(), 0);
+        // The one dividend excluded by its contract (none of the banks' is −0).
+        assert_eq!(fma_quotient(-0.0, 1e-4, 1e4).to_bits(), 0);
     }
 
     #[test]
@@ -761,9 +768,20 @@ mod tests {
             .count();
         assert!(off > 0);
         assert!(!fma_state_ok(&[1.0, 1e-300]));
-        assert!(!fma_state_ok(&[f64::NAN]));
-        assert!(!fma_state_ok(&[1e300]));
-        assert!(fma_state_ok(&[0.0, -0.0, 1e-200, -1e200, 3.0]));
+        assert!(!fma_state_ok(&[-1e-300, 1.0]));
+        assert!(!fma_state_ok(&[f64::from_bits(1)]));
+        assert!(!fma_state_ok(&[pow2(-801), 0.0]));
+        assert!(!fma_state_ok(&[-pow2(-800) * (1.0 - f64::EPSILON / 2.0)]));
+        assert!(fma_state_ok(&[
+            0.0,
+            -0.0,
+            1e-200,
+            -1e200,
+            3.0,
+            pow2(-800),
+            -pow2(-800)
+        ]));
+        assert!(fma_state_ok(&[]));
         assert!(!fma_quotient_is_exact(TAU / 10_000.0, 1e-40, 1e40, 1.0));
         assert!(!fma_quotient_is_exact(f64::INFINITY, 1e-4, 1e4, 1.0));
         assert!(!fma_quotient_is_exact(TAU / 10_000.0, 1e-4, 1e4, 1e-300));
