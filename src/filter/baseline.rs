@@ -270,8 +270,13 @@ multiversioned! {
         omega: &mut [f64],
         alpha: &mut [f64],
     ) {
-        // A constant of each variant (evaluated at compile time).
+        // A constant of each variant (evaluated at compile time). "fma" is
+        // an x86 feature name (another architecture's name panics there);
+        // AArch64 has the FMA in its base instruction set.
+        #[cfg(target_arch = "x86_64")]
         const FMA: bool = multiversion::target::selected_target!().supports_feature_str("fma");
+        #[cfg(not(target_arch = "x86_64"))]
+        const FMA: bool = cfg!(target_arch = "aarch64");
         iir_step::<FMA>(p, counts, total, omega, alpha)
     }
 }
