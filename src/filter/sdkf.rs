@@ -241,11 +241,12 @@ macro_rules! lanes {
 
 /// The fused pass: M-method, eqs. 6–8 and one PLL step (or the
 /// difference), for every axis of `counts`. `Q` is [`EXP_Q`], [`RATIONAL_Q`]
-/// or [`CONST_Q`]. Element-wise f32/i32 arithmetic only, so every SIMD
+/// or [`CONST_Q`]. `ONE`: `periods` is 1, whose products (Δ·1/n, n·Q) are
+/// exact and left out. Element-wise f32/i32 arithmetic only, so every SIMD
 /// width computes the same bits.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn kernel<const Q: u8, const PLL: bool>(
+fn kernel<const Q: u8, const PLL: bool, const ONE: bool>(
     c: Coeffs,
     periods: u32,
     counts: &[i32],
@@ -281,7 +282,11 @@ fn kernel<const Q: u8, const PLL: bool>(
         // raw count then wrapped once, in the direction of `delta`.
         let overflowed = ((count ^ before) & (count ^ delta)) >> 31;
         wraps[i] = wraps[i].wrapping_add(overflowed & ((delta >> 31) | 1));
-        let measured = delta as f32 * inv_n;
+        let measured = if ONE {
+            delta as f32
+        } else {
+            delta as f32 * inv_n
+        };
         let prior = omega[i];
         let gamma_k = measured - prior;
         let q = if Q == CONST_Q {
@@ -300,7 +305,7 @@ fn kernel<const Q: u8, const PLL: bool>(
         };
         // Eq. 6, with Q accumulated over every period since the last update.
         // Capped so that G stays finite when the bounds are lifted (G = 1 − 10⁻³⁰·R).
-        let p_prior = p[i] + nf * q;
+        let p_prior = p[i] + if ONE { q } else { nf * q };
         let p_prior = if p_prior > P_MAX { P_MAX } else { p_prior };
         let g = p_prior / (p_prior + c.r);
         let w = prior + g * gamma_k;
@@ -369,9 +374,15 @@ fn step_lanes(
 ) {
     macro_rules! run {
         ($q:expr, $pll:expr) => {
-            kernel::<$q, $pll>(
-                c, periods, counts, last, wraps, omega, p, pll_omega, alpha, alpha_f, pll_err,
-            )
+            if periods == 1 {
+                kernel::<$q, $pll, true>(
+                    c, periods, counts, last, wraps, omega, p, pll_omega, alpha, alpha_f, pll_err,
+                )
+            } else {
+                kernel::<$q, $pll, false>(
+                    c, periods, counts, last, wraps, omega, p, pll_omega, alpha, alpha_f, pll_err,
+                )
+            }
         };
     }
     match (q, accel) {
