@@ -144,10 +144,12 @@ const fn pow2(e: i32) -> f64 {
 /// reciprocal normal and within 2^±100, rad/count within [2^-40, 2^10]
 /// (every counts-per-rev ≥ 1 is), the gain 1 or at least 2^-600.
 ///
-/// Then every dividend is 0 or of magnitude within [2^-860, 2^920]: x = Δ·rad/count
-/// (Δ a nonzero i32) is ≥ 2^-40; y − ω with |ω| ∈ {0} ∪ [2^-800, 2^800] is
-/// 0, or ≥ 2^-853 (two floats, the larger ≥ 2^-800, differ by at least its
-/// half-ulp-grid 2^-853), or ≥ gain·|x| ≥ 2^-740 when ω = 0.
+/// Then every dividend is 0 or of magnitude within [2^-853, 2^176] and
+/// every quotient below 2^276: Δ·rad/count (Δ a nonzero i32) is within
+/// [2^-40, 2^41]; y − ω with |ω| ∈ {0} ∪ [2^-800, 2^174] (see
+/// [`fma_state_ok`] for the upper bound) is 0, or ≥ 2^-853 (two floats, the
+/// larger ≥ 2^-800, differ by a multiple of 2^-853), or ≥ gain·|x| ≥
+/// 2^-600·2^-140 when ω = 0.
 fn fma_quotient_is_exact(rad_per_count: f64, dt: f64, inv_dt: f64, gain: f64) -> bool {
     let in_range = |x: f64| (pow2(-100)..=pow2(100)).contains(&x);
     in_range(dt)
@@ -160,7 +162,7 @@ fn fma_quotient_is_exact(rad_per_count: f64, dt: f64, inv_dt: f64, gain: f64) ->
 ///
 /// No upper bound is needed: a state is a seed (an f32, below 2^128) or
 /// ω + gain·(x − ω) with gain ∈ (0, 1], which stays within max(|ω|, |x|)
-/// up to an ulp a step, and every x is within 2^173 when
+/// up to an ulp a step (so below 2^174), and every x is within 2^173 when
 /// [`fma_quotient_is_exact`] holds for any step (see `IirStep::x_states`).
 /// In bits: (bits << 1) − 1, wrapping, maps ±0 to the top and keeps the order of
 /// the other magnitudes, so one unsigned minimum per lane decides the block
