@@ -8,7 +8,7 @@
 //! followed exactly). Each `step` and `write` is one pass over the arrays,
 //! compiled per SIMD level and dispatched at run time ([`super::simd`]).
 
-use super::simd::{Dispatch, multiversioned};
+use super::simd::{Dispatch, i64_to_f64, multiversioned, record};
 use super::{AxisConfig, AxisEstimate, BatchEstimator, finite_or_zero};
 
 /// The M-method (Wang & Wan eq. 1, Bellini eq. 1): speed = Δcount·2π/(cpr·T·periods);
@@ -56,6 +56,10 @@ impl BatchEstimator for MMethodBank {
 
     fn write(&self, out: &mut [AxisEstimate]) {
         self.0.write(out);
+    }
+
+    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
+        self.0.write_with_status(out, status);
     }
 
     fn set_dispatch(&mut self, dispatch: Dispatch) {
@@ -283,8 +287,11 @@ multiversioned! {
     }
 }
 
-/// position = total·rad/count − `offset`, velocity ω, acceleration α, for `out.len()` axes.
-/// `offset` is None for no offset (the IIR), the PLL's error otherwise.
+/// position = total·rad/count − `offset`, velocity ω, acceleration α (the
+/// expressions of `estimate`), status `status[i]` (0 without), for
+/// `out.len()` axes. `offset` is None for no offset (the IIR), the PLL's
+/// error otherwise. One loop storing each record as three u64 words
+/// ([`record`]), which vectorises (field by field it ran scalar).
 #[inline(always)]
 fn write_f64(
     rad_per_count: f64,
@@ -293,22 +300,32 @@ fn write_f64(
     offset: Option<&[f64]>,
     omega: &[f64],
     alpha: &[f64],
+    status: Option<&[u32]>,
 ) {
-    // One plain loop: measured faster here than computing in blocks and
-    // storing after (the f64 arithmetic is light; the 24-byte stores dominate).
     let n = out.len();
     let (total, omega, alpha) = (&total[..n], &omega[..n], &alpha[..n]);
-    match offset {
-        None => {
+    // `i64_to_f64` is `as f64`.
+    let base = |i: usize| i64_to_f64(total[i]) * rad_per_count;
+    macro_rules! fill {
+        ($pos:expr, $status:expr) => {
             for i in 0..n {
-                out[i] = estimate(total[i] as f64 * rad_per_count, omega[i], alpha[i]);
+                out[i] = record($pos(i), omega[i] as f32, alpha[i] as f32, $status(i));
             }
+        };
+    }
+    match (offset, status) {
+        (None, None) => fill!(base, |_| 0),
+        (None, Some(st)) => {
+            let st = &st[..n];
+            fill!(base, |i: usize| st[i])
         }
-        Some(err) => {
+        (Some(err), None) => {
             let err = &err[..n];
-            for i in 0..n {
-                out[i] = estimate(total[i] as f64 * rad_per_count - err[i], omega[i], alpha[i]);
-            }
+            fill!(|i: usize| base(i) - err[i], |_| 0)
+        }
+        (Some(err), Some(st)) => {
+            let (err, st) = (&err[..n], &st[..n]);
+            fill!(|i: usize| base(i) - err[i], |i: usize| st[i])
         }
     }
 }
@@ -321,12 +338,16 @@ multiversioned! {
         offset: Option<&[f64]>,
         omega: &[f64],
         alpha: &[f64],
+        status: Option<&[u32]>,
     ) {
-        write_f64(rad_per_count, out, total, offset, omega, alpha)
+        write_f64(rad_per_count, out, total, offset, omega, alpha, status)
     }
 }
 
-/// [`write_f64`] in the variant `dispatch` names.
+/// [`write_f64`] in the variant `dispatch` names; `status`, when given,
+/// covers every axis written (else it is OR-ed in after, as the default
+/// `write_with_status` does).
+#[allow(clippy::too_many_arguments)]
 fn write_dispatched(
     dispatch: Dispatch,
     rad_per_count: f64,
@@ -335,12 +356,26 @@ fn write_dispatched(
     offset: Option<&[f64]>,
     omega: &[f64],
     alpha: &[f64],
+    status: Option<&[u32]>,
 ) {
     let n = out.len().min(omega.len());
-    let out = &mut out[..n];
-    match dispatch {
-        Dispatch::Widest => write_f64_widest(rad_per_count, out, total, offset, omega, alpha),
-        Dispatch::Baseline => write_f64(rad_per_count, out, total, offset, omega, alpha),
+    let (fused, after) = match status {
+        Some(st) if st.len() >= n => (Some(&st[..n]), None),
+        other => (None, other),
+    };
+    {
+        let out = &mut out[..n];
+        match dispatch {
+            Dispatch::Widest => {
+                write_f64_widest(rad_per_count, out, total, offset, omega, alpha, fused)
+            }
+            Dispatch::Baseline => write_f64(rad_per_count, out, total, offset, omega, alpha, fused),
+        }
+    }
+    if let Some(st) = after {
+        for (e, &s) in out.iter_mut().zip(st) {
+            e.status |= s;
+        }
     }
 }
 
@@ -350,6 +385,15 @@ fn iir_gain(periods: f64, tau_periods: f64) -> f64 {
         -(-periods / tau_periods).exp_m1()
     } else {
         1.0
+    }
+}
+
+impl IirBank {
+    /// [`write_dispatched`] of this bank.
+    fn write_status(&self, out: &mut [AxisEstimate], status: Option<&[u32]>) {
+        let (total, omega, alpha) = (&self.total, &self.omega, &self.alpha);
+        let rpc = self.rad_per_count;
+        write_dispatched(self.dispatch, rpc, out, total, None, omega, alpha, status);
     }
 }
 
@@ -405,16 +449,12 @@ impl BatchEstimator for IirBank {
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        let total = &self.total;
-        write_dispatched(
-            self.dispatch,
-            self.rad_per_count,
-            out,
-            total,
-            None,
-            &self.omega,
-            &self.alpha,
-        );
+        self.write_status(out, None);
+    }
+
+    /// The frame's status in the same pass (this filter's own bits are 0).
+    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
+        self.write_status(out, Some(status));
     }
 
     fn set_dispatch(&mut self, dispatch: Dispatch) {
@@ -525,6 +565,15 @@ multiversioned! {
     }
 }
 
+impl PllBank {
+    /// [`write_dispatched`] of this bank (position less the loop's error).
+    fn write_status(&self, out: &mut [AxisEstimate], status: Option<&[u32]>) {
+        let (total, omega, alpha) = (&self.total, &self.omega, &self.alpha);
+        let (rpc, err) = (self.rad_per_count, Some(&self.err[..]));
+        write_dispatched(self.dispatch, rpc, out, total, err, omega, alpha, status);
+    }
+}
+
 impl BatchEstimator for PllBank {
     fn axes(&self) -> usize {
         self.omega.len()
@@ -572,17 +621,12 @@ impl BatchEstimator for PllBank {
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        let total = &self.total;
-        let err = Some(&self.err[..]);
-        write_dispatched(
-            self.dispatch,
-            self.rad_per_count,
-            out,
-            total,
-            err,
-            &self.omega,
-            &self.alpha,
-        );
+        self.write_status(out, None);
+    }
+
+    /// The frame's status in the same pass (this filter's own bits are 0).
+    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
+        self.write_status(out, Some(status));
     }
 
     fn set_dispatch(&mut self, dispatch: Dispatch) {
@@ -590,9 +634,10 @@ impl BatchEstimator for PllBank {
     }
 }
 
-/// An estimate with no status bits.
-#[inline(always)]
-pub(crate) fn estimate(position: f64, omega: f64, alpha: f64) -> AxisEstimate {
+/// An estimate with no status bits, field by field (the reference the
+/// tests hold `write` to).
+#[cfg(test)]
+fn estimate(position: f64, omega: f64, alpha: f64) -> AxisEstimate {
     AxisEstimate {
         position,
         velocity: omega as f32,
@@ -896,6 +941,80 @@ mod tests {
                     proptest::prop_assert_eq!(o1[i].acceleration.to_bits(), o2[i].acceleration.to_bits());
                 }
             }
+        }
+    }
+
+    #[test]
+    fn write_matches_the_per_axis_estimate_works() {
+        // Over more than one vector and a remainder, with and without the
+        // frame's status, against the field-by-field expressions.
+        let axes = 37;
+        let mut next = rng(11);
+        let mut banks: [Box<dyn BatchEstimator>; 3] = [
+            Box::new(MMethodBank::new(&W_AND_W, axes)),
+            Box::new(IirBank::new(2.0, &W_AND_W, axes)),
+            Box::new(PllBank::new(1000.0, &W_AND_W, axes)),
+        ];
+        let status: Vec<u32> = (0..axes).map(|_| next() as u32).collect();
+        for bank in &mut banks {
+            let mut counts: Vec<i32> = (0..axes).map(|_| next() as i32).collect();
+            for (i, &c) in counts.iter().enumerate() {
+                bank.reset_axis(i, c);
+            }
+            for _ in 0..3 {
+                for c in &mut counts {
+                    *c = c.wrapping_add((next() % 2001) as i32 - 1000);
+                }
+                bank.step(&counts, &vec![0.0; axes], 1);
+            }
+        }
+        let rpc = TAU / 10_000.0;
+        let iir = |b: &IirBank, i: usize| estimate(b.total[i] as f64 * rpc, b.omega[i], b.alpha[i]);
+        let pll = |b: &PllBank, i: usize| {
+            estimate(b.total[i] as f64 * rpc - b.err[i], b.omega[i], b.alpha[i])
+        };
+        for (k, bank) in banks.iter().enumerate() {
+            let (mut plain, mut with) = (
+                vec![AxisEstimate::default(); axes],
+                vec![AxisEstimate::default(); axes],
+            );
+            bank.write(&mut plain);
+            bank.write_with_status(&mut with, &status);
+            for i in 0..axes {
+                let want = plain[i];
+                assert_eq!(want.status, 0);
+                let mut w2 = want;
+                w2.status = status[i];
+                assert_eq!(with[i], w2, "bank {k} axis {i}");
+                assert!(
+                    want.position.is_finite() && want.velocity != 0.0,
+                    "bank {k} axis {i}"
+                );
+            }
+        }
+        // The reference expressions, on banks stepped the same way.
+        let mut iir_bank = IirBank::new(2.0, &W_AND_W, axes);
+        let mut pll_bank = PllBank::new(1000.0, &W_AND_W, axes);
+        let counts: Vec<i32> = (0..axes).map(|i| i32::MAX - 3 + 7 * i as i32).collect();
+        for i in 0..axes {
+            iir_bank.reset_axis(i, i32::MAX - 10);
+            pll_bank.reset_axis(i, i32::MAX - 10);
+        }
+        iir_bank.step(&counts, &vec![0.0; axes], 1);
+        pll_bank.step(&counts, &vec![0.0; axes], 1);
+        let mut out = vec![AxisEstimate::default(); axes];
+        iir_bank.write_with_status(&mut out, &status);
+        for i in 0..axes {
+            let mut want = iir(&iir_bank, i);
+            want.status = status[i];
+            assert_eq!(out[i], want, "iir axis {i}");
+        }
+        // A status slice shorter than the axes is OR-ed where it reaches.
+        pll_bank.write_with_status(&mut out, &status[..5]);
+        for i in 0..axes {
+            let mut want = pll(&pll_bank, i);
+            want.status = if i < 5 { status[i] } else { 0 };
+            assert_eq!(out[i], want, "pll axis {i}");
         }
     }
 }

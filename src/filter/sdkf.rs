@@ -74,7 +74,7 @@
 //! ω·2π/(cpr·T) rad/s and α·2π/(cpr·T·t_u) rad/s² (t_u the time unit in s);
 //! position is the unwrapped count·2π/cpr.
 
-use super::simd::{Dispatch, i64_to_f64, multiversioned, write_blocked};
+use super::simd::{Dispatch, halves_to_f64, multiversioned, record};
 use super::{AxisConfig, AxisEstimate, BatchEstimator};
 use crate::params::{SdkfAccel, SdkfParams, SdkfQ, SdkfTime};
 use nalgebra::{Complex, Matrix3};
@@ -434,9 +434,11 @@ struct WriteScale {
 }
 
 /// Every estimate of `out.len()` axes: position = (last + wraps·2³²)·rad/count,
-/// velocity ω·si_speed, acceleration α·si_accel (the same expressions as
-/// [`estimate`], computed in blocks so that the arithmetic vectorises).
+/// velocity ω·si_speed, acceleration α·si_accel (the expressions of
+/// `baseline::estimate`), status `status[i]` or 0 without `status` — one loop
+/// storing each record as three u64 words ([`record`]), which vectorises.
 #[inline(always)]
+#[allow(clippy::needless_range_loop)] // every lane indexed by the same i
 fn write_lanes(
     s: WriteScale,
     out: &mut [AxisEstimate],
@@ -444,18 +446,33 @@ fn write_lanes(
     wraps: &[i32],
     omega: &[f32],
     alpha: &[f32],
+    status: Option<&[u32]>,
 ) {
-    write_blocked!(out, None, |r, pos, vel, acc| {
-        let (last, wraps) = (&last[r.clone()], &wraps[r.clone()]);
-        let (omega, alpha) = (&omega[r.clone()], &alpha[r]);
-        for i in 0..pos.len() {
-            let unwrapped = i64::from(last[i]) + (i64::from(wraps[i]) << 32);
-            // `i64_to_f64` is `as f64`.
-            pos[i] = i64_to_f64(unwrapped) * s.rad_per_count;
-            vel[i] = (f64::from(omega[i]) * s.si_speed) as f32;
-            acc[i] = (f64::from(alpha[i]) * s.si_accel) as f32;
+    let n = out.len();
+    let (last, wraps, omega, alpha) = (&last[..n], &wraps[..n], &omega[..n], &alpha[..n]);
+    let one = |i: usize| {
+        // `halves_to_f64` is `(last + wraps·2³²) as f64`, correctly rounded.
+        let unwrapped = i64::from(last[i]) + (i64::from(wraps[i]) << 32);
+        let position = halves_to_f64((unwrapped >> 32) as i32, last[i] as u32) * s.rad_per_count;
+        let velocity = (f64::from(omega[i]) * s.si_speed) as f32;
+        let acceleration = (f64::from(alpha[i]) * s.si_accel) as f32;
+        (position, velocity, acceleration)
+    };
+    match status {
+        Some(status) => {
+            let status = &status[..n];
+            for i in 0..n {
+                let (p, v, a) = one(i);
+                out[i] = record(p, v, a, status[i]);
+            }
         }
-    });
+        None => {
+            for i in 0..n {
+                let (p, v, a) = one(i);
+                out[i] = record(p, v, a, 0);
+            }
+        }
+    }
 }
 
 multiversioned! {
@@ -466,8 +483,27 @@ multiversioned! {
         wraps: &[i32],
         omega: &[f32],
         alpha: &[f32],
+        status: Option<&[u32]>,
     ) {
-        write_lanes(s, out, last, wraps, omega, alpha)
+        write_lanes(s, out, last, wraps, omega, alpha, status)
+    }
+}
+
+impl SdkfBank {
+    /// [`write_lanes`] in the variant the bank runs; `status` covers `out` (or is None).
+    fn write_status(&self, out: &mut [AxisEstimate], status: Option<&[u32]>) {
+        let s = WriteScale {
+            rad_per_count: self.rad_per_count,
+            si_speed: self.si_speed,
+            si_accel: self.si_accel,
+        };
+        let n = out.len().min(self.omega.len());
+        let out = &mut out[..n];
+        let (last, wraps, omega, alpha) = (&self.last, &self.wraps, &self.omega, &self.alpha);
+        match self.dispatch {
+            Dispatch::Widest => write_lanes_widest(s, out, last, wraps, omega, alpha, status),
+            Dispatch::Baseline => write_lanes(s, out, last, wraps, omega, alpha, status),
+        }
     }
 }
 
@@ -678,17 +714,19 @@ impl BatchEstimator for SdkfBank {
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        let s = WriteScale {
-            rad_per_count: self.rad_per_count,
-            si_speed: self.si_speed,
-            si_accel: self.si_accel,
-        };
+        self.write_status(out, None);
+    }
+
+    /// The frame's status in the same pass (this filter's own bits are 0).
+    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
         let n = out.len().min(self.omega.len());
-        let out = &mut out[..n];
-        let (last, wraps, omega, alpha) = (&self.last, &self.wraps, &self.omega, &self.alpha);
-        match self.dispatch {
-            Dispatch::Widest => write_lanes_widest(s, out, last, wraps, omega, alpha),
-            Dispatch::Baseline => write_lanes(s, out, last, wraps, omega, alpha),
+        if status.len() >= n {
+            self.write_status(out, Some(&status[..n]));
+        } else {
+            self.write(out);
+            for (e, &s) in out.iter_mut().zip(status) {
+                e.status |= s;
+            }
         }
     }
 
@@ -1107,6 +1145,34 @@ mod tests {
                 (v.to_bits(), a.to_bits())
             );
             assert!(o.velocity > 0.0 && o.status == 0);
+        }
+        // The frame's status in the same pass; a shorter slice where it reaches.
+        let status: Vec<u32> = (0..150)
+            .map(|i| 0x9e37_79b9u32.wrapping_mul(i + 1))
+            .collect();
+        let mut with = vec![AxisEstimate::default(); 150];
+        sut.write_with_status(&mut with, &status);
+        for i in 0..150 {
+            assert_eq!(
+                with[i],
+                AxisEstimate {
+                    status: status[i],
+                    ..out[i]
+                },
+                "{i}"
+            );
+        }
+        sut.write_with_status(&mut with, &status[..7]);
+        for i in 0..150 {
+            let s = if i < 7 { status[i] } else { 0 };
+            assert_eq!(
+                with[i],
+                AxisEstimate {
+                    status: s,
+                    ..out[i]
+                },
+                "{i}"
+            );
         }
     }
 }
