@@ -8,8 +8,8 @@
 //! followed exactly). Each `step` and `write` is one pass over the arrays,
 //! compiled per SIMD level and dispatched at run time ([`super::simd`]).
 
-use super::simd::{Dispatch, multiversioned};
-use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper, finite_or_zero};
+use super::simd::{Dispatch, i64_to_f64, multiversioned, record};
+use super::{AxisConfig, AxisEstimate, BatchEstimator, finite_or_zero};
 
 /// The M-method (Wang & Wan eq. 1, Bellini eq. 1): speed = Δcount·2π/(cpr·T·periods);
 /// acceleration by difference of that speed, Δω/(T·periods).
@@ -58,6 +58,10 @@ impl BatchEstimator for MMethodBank {
         self.0.write(out);
     }
 
+    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
+        self.0.write_with_status(out, status);
+    }
+
     fn set_dispatch(&mut self, dispatch: Dispatch) {
         self.0.set_dispatch(dispatch);
     }
@@ -76,7 +80,8 @@ pub struct IirBank {
     tau_periods: f64,
     /// 1 − e^{−T/τ}, the gain for one period.
     gain: f64,
-    counts: CountUnwrapper,
+    /// Unwrapped counts (their low 32 bits are the last raw count).
+    total: Vec<i64>,
     /// Filtered speed, rad/s.
     omega: Vec<f64>,
     /// Acceleration, rad/s².
@@ -98,7 +103,7 @@ impl IirBank {
             period_s: axis.period_s,
             tau_periods,
             gain: iir_gain(1.0, tau_periods),
-            counts: CountUnwrapper::new(axes),
+            total: vec![0; axes],
             omega: vec![0.0; axes],
             alpha: vec![0.0; axes],
             dispatch: Dispatch::from_env(),
@@ -106,63 +111,187 @@ impl IirBank {
     }
 }
 
-/// One IIR (or M-method, `unit_gain`) period for `counts.len()` axes.
+/// The quotient a/b from the reciprocal `inv_b` = 1/b (rounded), bit for
+/// bit the IEEE quotient `a / b` where [`fma_quotient_is_exact`] holds for
+/// b and a: q = a·(1/b), then one Markstein correction with the exact
+/// remainder a − q·b (an FMA). Two FMAs and a multiplication instead of a
+/// division, which is what bounds these filters' throughput (an f64 division
+/// vectorises, but issues one lane per 2 cycles).
 ///
-/// `unit_gain`: y = x exactly (τ = 0), else y = ω + gain·(x − ω); the
-/// expressions are today's, per axis, so every variant gives the same bits.
+/// Markstein's theorem (Cornea, Harrison & Tang, *Scientific Computing on
+/// Itanium-based Systems*, Thm. 8.10; Muller et al., *Handbook of
+/// Floating-Point Arithmetic*, § 4.7): with y = RN(1/b) and q a faithful
+/// a/b, q + (a − bq)·y rounded once is RN(a/b), provided the remainder is
+/// exact (it is, with an FMA, when a is far from underflow) and nothing
+/// overflows. `a` must not be −0 (it gives +0): no dividend here is. x =
+/// Δ·rad/count is +0 for Δ = 0 (rad/count > 0); y − ω is −0 only for
+/// y = −0 and ω = +0, and y = −0 needs ω = −0 (y = x, never −0, or
+/// y = ω + t, −0 only when both terms are).
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn iir_step(
+fn fma_quotient(a: f64, b: f64, inv_b: f64) -> f64 {
+    let q = a * inv_b;
+    let r = (-q).mul_add(b, a);
+    r.mul_add(inv_b, q)
+}
+
+/// 2^-800: the smallest nonzero magnitude of a state that may enter
+/// [`fma_quotient`] (far from underflow).
+const FMA_STATE_MIN: f64 = pow2(-800);
+
+/// 2^e for a normal power of two (e ∈ [−1022, 1023]).
+const fn pow2(e: i32) -> f64 {
+    f64::from_bits(((1023 + e) as u64) << 52)
+}
+
+/// The per-step conditions under which [`fma_quotient`] is the IEEE
+/// quotient for every axis whose state passes [`fma_state_ok`]: dt and its
+/// reciprocal normal and within 2^±100, rad/count within [2^-40, 2^10]
+/// (every counts-per-rev ≥ 1 is), the gain 1 or at least 2^-600.
+///
+/// Then every dividend is 0 or of magnitude within [2^-853, 2^176] and
+/// every quotient below 2^276: Δ·rad/count (Δ a nonzero i32) is within
+/// [2^-40, 2^41]; y − ω with |ω| ∈ {0} ∪ [2^-800, 2^174] (see
+/// [`fma_state_ok`] for the upper bound) is 0, or ≥ 2^-853 (two floats, the
+/// larger ≥ 2^-800, differ by a multiple of 2^-853), or ≥ gain·|x| ≥
+/// 2^-600·2^-140 when ω = 0.
+fn fma_quotient_is_exact(rad_per_count: f64, dt: f64, inv_dt: f64, gain: f64) -> bool {
+    let in_range = |x: f64| (pow2(-100)..=pow2(100)).contains(&x);
+    in_range(dt)
+        && in_range(inv_dt)
+        && (pow2(-40)..=pow2(10)).contains(&rad_per_count)
+        && (gain == 1.0 || (pow2(-600)..=1.0).contains(&gain))
+}
+
+/// Whether every ω of a block is 0 or at least 2^-800 in magnitude.
+///
+/// No upper bound is needed: a state is a seed (an f32, below 2^128) or
+/// ω + gain·(x − ω) with gain ∈ (0, 1], which stays within max(|ω|, |x|)
+/// up to an ulp a step (so below 2^174), and every x is within 2^173 when
+/// [`fma_quotient_is_exact`] holds for any step (see `IirStep::x_states`).
+/// In bits: (bits << 1) − 1, wrapping, maps ±0 to the top and keeps the order of
+/// the other magnitudes, so one unsigned minimum per lane decides the block
+/// (it vectorises; a NaN, which no state is, would pass).
+#[inline(always)]
+fn fma_state_ok(omega: &[f64]) -> bool {
+    const MIN: u64 = (FMA_STATE_MIN.to_bits() << 1) - 1;
+    let mut lowest = u64::MAX;
+    for &w in omega {
+        lowest = lowest.min((w.to_bits() << 1).wrapping_sub(1));
+    }
+    lowest >= MIN
+}
+
+/// Axes per block of [`iir_step`]: the unit for which [`fma_state_ok`] picks
+/// the FMA quotient or the division.
+const IIR_BLOCK: usize = 64;
+
+/// The constants of one IIR step.
+#[derive(Debug, Clone, Copy)]
+struct IirStep {
     rad_per_count: f64,
     dt: f64,
+    /// RN(1/dt).
+    inv_dt: f64,
     gain: f64,
+    /// y = x exactly (τ = 0), else y = ω + gain·(x − ω).
     unit_gain: bool,
+    /// [`fma_quotient_is_exact`] for this step.
+    fma_ok: bool,
+    /// Every ω is 0, an f32 seed (2^±149) or an earlier x (the M-method,
+    /// τ = 0), so no block needs [`fma_state_ok`]: |x| ∈ [2^-40/dt, 2^41/dt],
+    /// and once dt = period·n is within 2^±100 for one n, the period is
+    /// within [2^-132, 2^100] and every dt (n < 2^32) within 2^±132, so
+    /// every x was within 2^±173, whatever the steps before computed.
+    x_states: bool,
+}
+
+/// One IIR period for one block; `FMA` divides by [`fma_quotient`], `UNIT`
+/// is `p.unit_gain` (a constant, so that the loop has no branch).
+#[inline(always)]
+fn iir_block<const FMA: bool, const UNIT: bool>(
+    p: IirStep,
     counts: &[i32],
-    last: &mut [i32],
     total: &mut [i64],
     omega: &mut [f64],
     alpha: &mut [f64],
 ) {
     let n = counts.len();
-    let (last, total, omega, alpha) = (
-        &mut last[..n],
-        &mut total[..n],
-        &mut omega[..n],
-        &mut alpha[..n],
-    );
+    let (total, omega, alpha) = (&mut total[..n], &mut omega[..n], &mut alpha[..n]);
+    let div = |a: f64| {
+        if FMA {
+            fma_quotient(a, p.dt, p.inv_dt)
+        } else {
+            a / p.dt
+        }
+    };
     for i in 0..n {
         let c = counts[i];
-        let delta = c.wrapping_sub(last[i]);
-        last[i] = c;
+        // The total's low 32 bits are the last raw count (it starts at the
+        // count and moves by wrapping i32 differences).
+        let delta = c.wrapping_sub(total[i] as i32);
         total[i] = total[i].wrapping_add(i64::from(delta));
-        let x = f64::from(delta) * rad_per_count / dt;
+        let x = div(f64::from(delta) * p.rad_per_count);
         let w = omega[i];
         // Gain 1 (τ = 0, the M-method) is exactly x, not x ± rounding.
-        let y = if unit_gain { x } else { w + gain * (x - w) };
-        alpha[i] = (y - w) / dt;
+        let y = if UNIT { x } else { w + p.gain * (x - w) };
+        alpha[i] = div(y - w);
         omega[i] = y;
     }
 }
 
+/// One IIR (or M-method) period for `counts.len()` axes, block by block.
+/// `FMA`: the variant has FMA instructions, so blocks that qualify divide by
+/// [`fma_quotient`] (the same bits as the division).
+#[inline(always)]
+fn iir_step<const FMA: bool>(
+    p: IirStep,
+    counts: &[i32],
+    total: &mut [i64],
+    omega: &mut [f64],
+    alpha: &mut [f64],
+) {
+    let n = counts.len();
+    let (total, omega, alpha) = (&mut total[..n], &mut omega[..n], &mut alpha[..n]);
+    let mut start = 0;
+    while start < n {
+        let r = start..(start + IIR_BLOCK).min(n);
+        let (c, t) = (&counts[r.clone()], &mut total[r.clone()]);
+        let (w, a) = (&mut omega[r.clone()], &mut alpha[r.clone()]);
+        let fma = FMA && p.fma_ok && (p.x_states || fma_state_ok(w));
+        match (fma, p.unit_gain) {
+            (true, true) => iir_block::<true, true>(p, c, t, w, a),
+            (true, false) => iir_block::<true, false>(p, c, t, w, a),
+            (false, true) => iir_block::<false, true>(p, c, t, w, a),
+            (false, false) => iir_block::<false, false>(p, c, t, w, a),
+        }
+        start = r.end;
+    }
+}
+
 multiversioned! {
-    #[allow(clippy::too_many_arguments)]
     fn iir_step_widest(
-        rad_per_count: f64,
-        dt: f64,
-        gain: f64,
-        unit_gain: bool,
+        p: IirStep,
         counts: &[i32],
-        last: &mut [i32],
         total: &mut [i64],
         omega: &mut [f64],
         alpha: &mut [f64],
     ) {
-        iir_step(rad_per_count, dt, gain, unit_gain, counts, last, total, omega, alpha)
+        // A constant of each variant (evaluated at compile time). "fma" is
+        // an x86 feature name (another architecture's name panics there);
+        // AArch64 has the FMA in its base instruction set.
+        #[cfg(target_arch = "x86_64")]
+        const FMA: bool = multiversion::target::selected_target!().supports_feature_str("fma");
+        #[cfg(not(target_arch = "x86_64"))]
+        const FMA: bool = cfg!(target_arch = "aarch64");
+        iir_step::<FMA>(p, counts, total, omega, alpha)
     }
 }
 
-/// position = total·rad/count − `offset`, velocity ω, acceleration α, for `out.len()` axes.
-/// `offset` is None for no offset (the IIR), the PLL's error otherwise.
+/// position = total·rad/count − `offset`, velocity ω, acceleration α (the
+/// expressions of `estimate`), status `status[i]` (0 without), for
+/// `out.len()` axes. `offset` is None for no offset (the IIR), the PLL's
+/// error otherwise. One loop storing each record as three u64 words
+/// ([`record`]), which vectorises (field by field it ran scalar).
 #[inline(always)]
 fn write_f64(
     rad_per_count: f64,
@@ -171,22 +300,32 @@ fn write_f64(
     offset: Option<&[f64]>,
     omega: &[f64],
     alpha: &[f64],
+    status: Option<&[u32]>,
 ) {
-    // One plain loop: measured faster here than computing in blocks and
-    // storing after (the f64 arithmetic is light; the 24-byte stores dominate).
     let n = out.len();
     let (total, omega, alpha) = (&total[..n], &omega[..n], &alpha[..n]);
-    match offset {
-        None => {
+    // `i64_to_f64` is `as f64`.
+    let base = |i: usize| i64_to_f64(total[i]) * rad_per_count;
+    macro_rules! fill {
+        ($pos:expr, $status:expr) => {
             for i in 0..n {
-                out[i] = estimate(total[i] as f64 * rad_per_count, omega[i], alpha[i]);
+                out[i] = record($pos(i), omega[i] as f32, alpha[i] as f32, $status(i));
             }
+        };
+    }
+    match (offset, status) {
+        (None, None) => fill!(base, |_| 0),
+        (None, Some(st)) => {
+            let st = &st[..n];
+            fill!(base, |i: usize| st[i])
         }
-        Some(err) => {
+        (Some(err), None) => {
             let err = &err[..n];
-            for i in 0..n {
-                out[i] = estimate(total[i] as f64 * rad_per_count - err[i], omega[i], alpha[i]);
-            }
+            fill!(|i: usize| base(i) - err[i], |_| 0)
+        }
+        (Some(err), Some(st)) => {
+            let (err, st) = (&err[..n], &st[..n]);
+            fill!(|i: usize| base(i) - err[i], |i: usize| st[i])
         }
     }
 }
@@ -199,12 +338,16 @@ multiversioned! {
         offset: Option<&[f64]>,
         omega: &[f64],
         alpha: &[f64],
+        status: Option<&[u32]>,
     ) {
-        write_f64(rad_per_count, out, total, offset, omega, alpha)
+        write_f64(rad_per_count, out, total, offset, omega, alpha, status)
     }
 }
 
-/// [`write_f64`] in the variant `dispatch` names.
+/// [`write_f64`] in the variant `dispatch` names; `status`, when given,
+/// covers every axis written (else it is OR-ed in after, as the default
+/// `write_with_status` does).
+#[allow(clippy::too_many_arguments)]
 fn write_dispatched(
     dispatch: Dispatch,
     rad_per_count: f64,
@@ -213,12 +356,26 @@ fn write_dispatched(
     offset: Option<&[f64]>,
     omega: &[f64],
     alpha: &[f64],
+    status: Option<&[u32]>,
 ) {
     let n = out.len().min(omega.len());
-    let out = &mut out[..n];
-    match dispatch {
-        Dispatch::Widest => write_f64_widest(rad_per_count, out, total, offset, omega, alpha),
-        Dispatch::Baseline => write_f64(rad_per_count, out, total, offset, omega, alpha),
+    let (fused, after) = match status {
+        Some(st) if st.len() >= n => (Some(&st[..n]), None),
+        other => (None, other),
+    };
+    {
+        let out = &mut out[..n];
+        match dispatch {
+            Dispatch::Widest => {
+                write_f64_widest(rad_per_count, out, total, offset, omega, alpha, fused)
+            }
+            Dispatch::Baseline => write_f64(rad_per_count, out, total, offset, omega, alpha, fused),
+        }
+    }
+    if let Some(st) = after {
+        for (e, &s) in out.iter_mut().zip(st) {
+            e.status |= s;
+        }
     }
 }
 
@@ -231,13 +388,22 @@ fn iir_gain(periods: f64, tau_periods: f64) -> f64 {
     }
 }
 
+impl IirBank {
+    /// [`write_dispatched`] of this bank.
+    fn write_status(&self, out: &mut [AxisEstimate], status: Option<&[u32]>) {
+        let (total, omega, alpha) = (&self.total, &self.omega, &self.alpha);
+        let rpc = self.rad_per_count;
+        write_dispatched(self.dispatch, rpc, out, total, None, omega, alpha, status);
+    }
+}
+
 impl BatchEstimator for IirBank {
     fn axes(&self) -> usize {
         self.omega.len()
     }
 
     fn reset_axis(&mut self, axis: usize, count: i32) {
-        self.counts.reset(axis, count);
+        self.total[axis] = i64::from(count);
         self.omega[axis] = 0.0;
         self.alpha[axis] = 0.0;
     }
@@ -260,28 +426,35 @@ impl BatchEstimator for IirBank {
             iir_gain(f64::from(n), self.tau_periods)
         };
         let counts = &counts[..counts.len().min(self.omega.len())];
-        let (last, total) = self.counts.lanes_mut();
-        let (rpc, unit) = (self.rad_per_count, gain == 1.0);
-        let (omega, alpha) = (&mut self.omega[..], &mut self.alpha[..]);
+        let inv_dt = 1.0 / dt;
+        let p = IirStep {
+            rad_per_count: self.rad_per_count,
+            dt,
+            inv_dt,
+            gain,
+            unit_gain: gain == 1.0,
+            fma_ok: fma_quotient_is_exact(self.rad_per_count, dt, inv_dt, gain),
+            x_states: self.tau_periods == 0.0,
+        };
+        let (total, omega, alpha) = (
+            &mut self.total[..],
+            &mut self.omega[..],
+            &mut self.alpha[..],
+        );
         match self.dispatch {
-            Dispatch::Widest => {
-                iir_step_widest(rpc, dt, gain, unit, counts, last, total, omega, alpha)
-            }
-            Dispatch::Baseline => iir_step(rpc, dt, gain, unit, counts, last, total, omega, alpha),
+            Dispatch::Widest => iir_step_widest(p, counts, total, omega, alpha),
+            // The division itself (no FMA on the baseline x86-64).
+            Dispatch::Baseline => iir_step::<false>(p, counts, total, omega, alpha),
         }
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        let total = self.counts.totals();
-        write_dispatched(
-            self.dispatch,
-            self.rad_per_count,
-            out,
-            total,
-            None,
-            &self.omega,
-            &self.alpha,
-        );
+        self.write_status(out, None);
+    }
+
+    /// The frame's status in the same pass (this filter's own bits are 0).
+    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
+        self.write_status(out, Some(status));
     }
 
     fn set_dispatch(&mut self, dispatch: Dispatch) {
@@ -305,7 +478,8 @@ pub struct PllBank {
     period_s: f64,
     kp: f64,
     ki: f64,
-    counts: CountUnwrapper,
+    /// Unwrapped counts (their low 32 bits are the last raw count).
+    total: Vec<i64>,
     /// θ̂ − θ_meas(latest count), rad.
     theta_rel: Vec<f64>,
     /// ω̂, rad/s.
@@ -326,7 +500,7 @@ impl PllBank {
             period_s: axis.period_s,
             kp: 2.0 * bw,
             ki: bw * bw,
-            counts: CountUnwrapper::new(axes),
+            total: vec![0; axes],
             theta_rel: vec![0.0; axes],
             omega: vec![0.0; axes],
             alpha: vec![0.0; axes],
@@ -352,7 +526,6 @@ struct PllStep {
 fn pll_step(
     p: PllStep,
     counts: &[i32],
-    last: &mut [i32],
     total: &mut [i64],
     theta_rel: &mut [f64],
     omega: &mut [f64],
@@ -360,12 +533,12 @@ fn pll_step(
     err: &mut [f64],
 ) {
     let n = counts.len();
-    let (last, total, theta_rel) = (&mut last[..n], &mut total[..n], &mut theta_rel[..n]);
+    let (total, theta_rel) = (&mut total[..n], &mut theta_rel[..n]);
     let (omega, alpha, err) = (&mut omega[..n], &mut alpha[..n], &mut err[..n]);
     for i in 0..n {
         let c = counts[i];
-        let delta = c.wrapping_sub(last[i]);
-        last[i] = c;
+        // The total's low 32 bits are the last raw count.
+        let delta = c.wrapping_sub(total[i] as i32);
         total[i] = total[i].wrapping_add(i64::from(delta));
         let th = theta_rel[i] + p.coast * omega[i] - f64::from(delta) * p.rad_per_count;
         let e = -th;
@@ -382,14 +555,22 @@ multiversioned! {
     fn pll_step_widest(
         p: PllStep,
         counts: &[i32],
-        last: &mut [i32],
         total: &mut [i64],
         theta_rel: &mut [f64],
         omega: &mut [f64],
         alpha: &mut [f64],
         err: &mut [f64],
     ) {
-        pll_step(p, counts, last, total, theta_rel, omega, alpha, err)
+        pll_step(p, counts, total, theta_rel, omega, alpha, err)
+    }
+}
+
+impl PllBank {
+    /// [`write_dispatched`] of this bank (position less the loop's error).
+    fn write_status(&self, out: &mut [AxisEstimate], status: Option<&[u32]>) {
+        let (total, omega, alpha) = (&self.total, &self.omega, &self.alpha);
+        let (rpc, err) = (self.rad_per_count, Some(&self.err[..]));
+        write_dispatched(self.dispatch, rpc, out, total, err, omega, alpha, status);
     }
 }
 
@@ -399,7 +580,7 @@ impl BatchEstimator for PllBank {
     }
 
     fn reset_axis(&mut self, axis: usize, count: i32) {
-        self.counts.reset(axis, count);
+        self.total[axis] = i64::from(count);
         self.theta_rel[axis] = 0.0;
         self.omega[axis] = 0.0;
         self.alpha[axis] = 0.0;
@@ -427,27 +608,25 @@ impl BatchEstimator for PllBank {
             ki: self.ki,
         };
         let counts = &counts[..counts.len().min(self.omega.len())];
-        let (last, total) = self.counts.lanes_mut();
-        let (th, w) = (&mut self.theta_rel[..], &mut self.omega[..]);
+        let (total, th, w) = (
+            &mut self.total[..],
+            &mut self.theta_rel[..],
+            &mut self.omega[..],
+        );
         let (a, e) = (&mut self.alpha[..], &mut self.err[..]);
         match self.dispatch {
-            Dispatch::Widest => pll_step_widest(p, counts, last, total, th, w, a, e),
-            Dispatch::Baseline => pll_step(p, counts, last, total, th, w, a, e),
+            Dispatch::Widest => pll_step_widest(p, counts, total, th, w, a, e),
+            Dispatch::Baseline => pll_step(p, counts, total, th, w, a, e),
         }
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        let total = self.counts.totals();
-        let err = Some(&self.err[..]);
-        write_dispatched(
-            self.dispatch,
-            self.rad_per_count,
-            out,
-            total,
-            err,
-            &self.omega,
-            &self.alpha,
-        );
+        self.write_status(out, None);
+    }
+
+    /// The frame's status in the same pass (this filter's own bits are 0).
+    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
+        self.write_status(out, Some(status));
     }
 
     fn set_dispatch(&mut self, dispatch: Dispatch) {
@@ -455,9 +634,10 @@ impl BatchEstimator for PllBank {
     }
 }
 
-/// An estimate with no status bits.
-#[inline(always)]
-pub(crate) fn estimate(position: f64, omega: f64, alpha: f64) -> AxisEstimate {
+/// An estimate with no status bits, field by field (the reference the
+/// tests hold `write` to).
+#[cfg(test)]
+fn estimate(position: f64, omega: f64, alpha: f64) -> AxisEstimate {
     AxisEstimate {
         position,
         velocity: omega as f32,
@@ -578,6 +758,263 @@ mod tests {
         for b in &mut banks {
             let out = run(b.as_mut(), &counts);
             assert!(out.iter().all(|o| o.position.is_finite()));
+        }
+    }
+
+    /// xorshift64: deterministic test inputs.
+    fn rng(seed: u64) -> impl FnMut() -> u64 {
+        let mut x = seed | 1;
+        move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        }
+    }
+
+    #[test]
+    fn fma_quotient_is_the_ieee_quotient_works() {
+        // The divisors the banks use (period·n) and random ones over 2^±100;
+        // dividends: count differences, any magnitude in 2^±900, both signs.
+        let mut next = rng(0x9e37_79b9_7f4a_7c15);
+        let mut divisors: Vec<f64> = [100e-6, 125e-6, 62.5e-6, 50e-6, 1e-3, 1.0 / 3.0, 7.0]
+            .iter()
+            .flat_map(|&t| [1.0, 2.0, 3.0, 5.0, 1000.0, 65_537.0].map(|n| t * n))
+            .collect();
+        for _ in 0..64 {
+            let e = 1023 - 100 + next() % 200;
+            divisors.push(f64::from_bits(e << 52 | next() >> 12));
+        }
+        let mut checked = 0u64;
+        for &b in &divisors {
+            let inv_b = 1.0 / b;
+            assert!(fma_quotient_is_exact(TAU / 10_000.0, b, inv_b, 1.0));
+            for k in 0..20_000u64 {
+                let r = next();
+                let a = match k % 3 {
+                    0 => f64::from(r as i32) * (TAU / 8192.0),
+                    1 => f64::from_bits((1023 - 900 + r % 1800) << 52 | r >> 12),
+                    _ => f64::from_bits((1023 - 60 + r % 120) << 52 | r >> 12),
+                };
+                let a = if r >> 63 == 1 { -a } else { a };
+                let (got, want) = (fma_quotient(a, b, inv_b), a / b);
+                assert_eq!(got.to_bits(), want.to_bits(), "{a:e} / {b:e}");
+                checked += 1;
+            }
+        }
+        assert!(checked > 1_000_000);
+        assert_eq!(fma_quotient(0.0, 1e-4, 1e4).to_bits(), 0);
+        // The one dividend excluded by its contract (none of the banks' is −0).
+        assert_eq!(fma_quotient(-0.0, 1e-4, 1e4).to_bits(), 0);
+    }
+
+    #[test]
+    fn fma_quotient_needs_its_range_check_works() {
+        // Near underflow the remainder is not exact and the quotient can be
+        // off: the reason for `fma_state_ok` (this finds such a case).
+        let (b, inv_b) = (100e-6, 1.0 / 100e-6);
+        let mut next = rng(7);
+        let off = (0..100_000)
+            .map(|_| f64::from_bits(next() >> 12)) // subnormal dividends
+            .filter(|&a| fma_quotient(a, b, inv_b).to_bits() != (a / b).to_bits())
+            .count();
+        assert!(off > 0);
+        assert!(!fma_state_ok(&[1.0, 1e-300]));
+        assert!(!fma_state_ok(&[-1e-300, 1.0]));
+        assert!(!fma_state_ok(&[f64::from_bits(1)]));
+        assert!(!fma_state_ok(&[pow2(-801), 0.0]));
+        assert!(!fma_state_ok(&[-pow2(-800) * (1.0 - f64::EPSILON / 2.0)]));
+        assert!(fma_state_ok(&[
+            0.0,
+            -0.0,
+            1e-200,
+            -1e200,
+            3.0,
+            pow2(-800),
+            -pow2(-800)
+        ]));
+        assert!(fma_state_ok(&[]));
+        assert!(!fma_quotient_is_exact(TAU / 10_000.0, 1e-40, 1e40, 1.0));
+        assert!(!fma_quotient_is_exact(f64::INFINITY, 1e-4, 1e4, 1.0));
+        assert!(!fma_quotient_is_exact(TAU / 10_000.0, 1e-4, 1e4, 1e-300));
+    }
+
+    /// The IIR recurrence with the division, per axis, written out (the reference).
+    fn iir_reference(tau: f64, w0: f64, counts: &[i32]) -> Vec<(f64, f64)> {
+        let (rpc, t) = (TAU / 10_000.0, 100e-6);
+        let g = if tau > 0.0 {
+            -(-1.0 / tau).exp_m1()
+        } else {
+            1.0
+        };
+        let mut w = w0;
+        counts
+            .windows(2)
+            .map(|c| {
+                let x = f64::from(c[1].wrapping_sub(c[0])) * rpc / t;
+                let y = if tau > 0.0 { w + g * (x - w) } else { x };
+                let a = (y - w) / t;
+                w = y;
+                (y, a)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn iir_decay_through_underflow_matches_the_division_works() {
+        // A seeded axis that stands still: ω decays geometrically through the
+        // subnormals (about 1500 periods at τ = 2) to a fixed point.
+        for dispatch in [Dispatch::Widest, Dispatch::Baseline] {
+            for (tau, seed) in [(2.0, 1.0f32), (5.0, -3.0e38), (2.0, 1e-44), (0.0, 7.0)] {
+                let mut sut = IirBank::new(tau, &W_AND_W, 3);
+                sut.set_dispatch(dispatch);
+                let from = AxisEstimate {
+                    velocity: seed,
+                    ..AxisEstimate::default()
+                };
+                for i in 0..3 {
+                    sut.seed_axis(i, 5, &from);
+                }
+                let counts = vec![5; 4000];
+                let want = iir_reference(tau, f64::from(seed), &counts);
+                let mut subnormal = false;
+                for (k, (y, a)) in want.iter().enumerate() {
+                    sut.step(&[5, 5, 5], &[0.0; 3], 1);
+                    subnormal |= y.is_subnormal();
+                    for i in 0..3 {
+                        assert_eq!(sut.omega[i].to_bits(), y.to_bits(), "{tau} {seed} k={k}");
+                        assert_eq!(sut.alpha[i].to_bits(), a.to_bits(), "{tau} {seed} k={k}");
+                    }
+                }
+                assert_eq!(subnormal, tau > 0.0, "{tau} {seed}");
+            }
+        }
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn dispatch_variants_agree_works(
+            seed in proptest::prelude::any::<u64>(),
+            kind in 0usize..4,
+            axes in 1usize..200,
+            periods in proptest::prop_oneof![proptest::strategy::Just(1u32), 1u32..5],
+        ) {
+            let mut next = rng(seed);
+            let make = |k: usize| -> Box<dyn BatchEstimator> {
+                match k {
+                    0 => Box::new(MMethodBank::new(&W_AND_W, axes)),
+                    1 => Box::new(IirBank::new(2.0, &W_AND_W, axes)),
+                    2 => Box::new(IirBank::new(1e6, &W_AND_W, axes)),
+                    _ => Box::new(PllBank::new(1000.0, &W_AND_W, axes)),
+                }
+            };
+            let (mut wide, mut base) = (make(kind), make(kind));
+            wide.set_dispatch(Dispatch::Widest);
+            base.set_dispatch(Dispatch::Baseline);
+            let mut counts = vec![0i32; axes];
+            for (i, c) in counts.iter_mut().enumerate() {
+                let r = next();
+                *c = r as i32;
+                // Seeds of every magnitude an f32 has, some 0 or non-finite.
+                let from = AxisEstimate {
+                    velocity: f32::from_bits((r >> 32) as u32),
+                    acceleration: f32::from_bits((r >> 16) as u32),
+                    ..AxisEstimate::default()
+                };
+                if r % 3 == 0 { wide.reset_axis(i, *c); base.reset_axis(i, *c); }
+                else { wide.seed_axis(i, *c, &from); base.seed_axis(i, *c, &from); }
+            }
+            let (mut o1, mut o2) = (vec![AxisEstimate::default(); axes], vec![AxisEstimate::default(); axes]);
+            for _ in 0..40 {
+                for c in counts.iter_mut() {
+                    let r = next();
+                    // Standing still, small steps, or any count.
+                    *c = c.wrapping_add(match r % 5 { 0 | 1 => 0, 2 => r as i32, _ => (r % 41) as i32 - 20 });
+                }
+                wide.step(&counts, &[0.0; 200][..axes], periods);
+                base.step(&counts, &[0.0; 200][..axes], periods);
+                wide.write(&mut o1);
+                base.write(&mut o2);
+                for i in 0..axes {
+                    proptest::prop_assert_eq!(o1[i].position.to_bits(), o2[i].position.to_bits());
+                    proptest::prop_assert_eq!(o1[i].velocity.to_bits(), o2[i].velocity.to_bits());
+                    proptest::prop_assert_eq!(o1[i].acceleration.to_bits(), o2[i].acceleration.to_bits());
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn write_matches_the_per_axis_estimate_works() {
+        // Over more than one vector and a remainder, with and without the
+        // frame's status, against the field-by-field expressions.
+        let axes = 37;
+        let mut next = rng(11);
+        let mut banks: [Box<dyn BatchEstimator>; 3] = [
+            Box::new(MMethodBank::new(&W_AND_W, axes)),
+            Box::new(IirBank::new(2.0, &W_AND_W, axes)),
+            Box::new(PllBank::new(1000.0, &W_AND_W, axes)),
+        ];
+        let status: Vec<u32> = (0..axes).map(|_| next() as u32).collect();
+        for bank in &mut banks {
+            let mut counts: Vec<i32> = (0..axes).map(|_| next() as i32).collect();
+            for (i, &c) in counts.iter().enumerate() {
+                bank.reset_axis(i, c);
+            }
+            for _ in 0..3 {
+                for c in &mut counts {
+                    *c = c.wrapping_add((next() % 2001) as i32 - 1000);
+                }
+                bank.step(&counts, &vec![0.0; axes], 1);
+            }
+        }
+        let rpc = TAU / 10_000.0;
+        let iir = |b: &IirBank, i: usize| estimate(b.total[i] as f64 * rpc, b.omega[i], b.alpha[i]);
+        let pll = |b: &PllBank, i: usize| {
+            estimate(b.total[i] as f64 * rpc - b.err[i], b.omega[i], b.alpha[i])
+        };
+        for (k, bank) in banks.iter().enumerate() {
+            let (mut plain, mut with) = (
+                vec![AxisEstimate::default(); axes],
+                vec![AxisEstimate::default(); axes],
+            );
+            bank.write(&mut plain);
+            bank.write_with_status(&mut with, &status);
+            for i in 0..axes {
+                let want = plain[i];
+                assert_eq!(want.status, 0);
+                let mut w2 = want;
+                w2.status = status[i];
+                assert_eq!(with[i], w2, "bank {k} axis {i}");
+                assert!(
+                    want.position.is_finite() && want.velocity != 0.0,
+                    "bank {k} axis {i}"
+                );
+            }
+        }
+        // The reference expressions, on banks stepped the same way.
+        let mut iir_bank = IirBank::new(2.0, &W_AND_W, axes);
+        let mut pll_bank = PllBank::new(1000.0, &W_AND_W, axes);
+        let counts: Vec<i32> = (0..axes).map(|i| i32::MAX - 3 + 7 * i as i32).collect();
+        for i in 0..axes {
+            iir_bank.reset_axis(i, i32::MAX - 10);
+            pll_bank.reset_axis(i, i32::MAX - 10);
+        }
+        iir_bank.step(&counts, &vec![0.0; axes], 1);
+        pll_bank.step(&counts, &vec![0.0; axes], 1);
+        let mut out = vec![AxisEstimate::default(); axes];
+        iir_bank.write_with_status(&mut out, &status);
+        for i in 0..axes {
+            let mut want = iir(&iir_bank, i);
+            want.status = status[i];
+            assert_eq!(out[i], want, "iir axis {i}");
+        }
+        // A status slice shorter than the axes is OR-ed where it reaches.
+        pll_bank.write_with_status(&mut out, &status[..5]);
+        for i in 0..axes {
+            let mut want = pll(&pll_bank, i);
+            want.status = if i < 5 { status[i] } else { 0 };
+            assert_eq!(out[i], want, "pll axis {i}");
         }
     }
 }
