@@ -26,6 +26,13 @@ pub(crate) fn finite_or_zero(x: f32) -> f64 {
     if x.is_finite() { f64::from(x) } else { 0.0 }
 }
 
+/// OR `status[i]` into the status of `out[i]`, as far as both go.
+pub(crate) fn or_status(out: &mut [AxisEstimate], status: &[u32]) {
+    for (e, &s) in out.iter_mut().zip(status) {
+        e.status |= s;
+    }
+}
+
 /// A bank of identical filters, one per axis, stepped together.
 ///
 /// Protocol: construct, call [`reset_axis`](Self::reset_axis) for every axis
@@ -82,9 +89,7 @@ pub trait BatchEstimator: Send {
     /// in the same pass override this default.
     fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
         self.write(out);
-        for (e, &s) in out.iter_mut().zip(status) {
-            e.status |= s;
-        }
+        or_status(out, status);
     }
 
     /// Run the kernel variant `dispatch` from now on (banks start with

@@ -724,9 +724,7 @@ impl BatchEstimator for SdkfBank {
             self.write_status(out, Some(&status[..n]));
         } else {
             self.write(out);
-            for (e, &s) in out.iter_mut().zip(status) {
-                e.status |= s;
-            }
+            super::or_status(out, status);
         }
     }
 

@@ -1137,9 +1137,7 @@ impl BatchEstimator for SslkfBank {
             self.write_or(out, status);
         } else {
             self.write(out);
-            for (e, &s) in out.iter_mut().zip(status) {
-                e.status |= s;
-            }
+            super::or_status(out, status);
         }
     }
 
