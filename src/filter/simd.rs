@@ -105,25 +105,6 @@ fn widest_level() -> u8 {
 /// on the edges by the unit tests.
 #[inline(always)]
 pub fn f32_to_i32_sat(x: f32) -> i32 {
-    let (value, in_range) = f32_to_i32_unsat(x);
-    if in_range < 0 {
-        // |x| ≥ 2^31, ±Inf or NaN.
-        if x.is_nan() {
-            0
-        } else {
-            ((x.to_bits() as i32) >> 31) ^ i32::MAX
-        }
-    } else {
-        value
-    }
-}
-
-/// The truncation of `x` toward zero and a range flag: the value is `x as
-/// i32` whenever the flag is ≥ 0, which is exactly when |x| < 2^31 (NaN and
-/// ±Inf give a negative flag). The fast path of a kernel that falls back to
-/// [`f32_to_i32_sat`] for a lane whose flag is negative.
-#[inline(always)]
-pub fn f32_to_i32_unsat(x: f32) -> (i32, i32) {
     let bits = x.to_bits();
     let neg = (bits as i32) >> 31; // −1 for negative, else 0
     let exp = (bits >> 23) & 0xff;
@@ -134,8 +115,12 @@ pub fn f32_to_i32_unsat(x: f32) -> (i32, i32) {
     let magnitude = top.checked_shr(158u32.wrapping_sub(exp)).unwrap_or(0) as i32;
     // Two's-complement negation by the sign mask: (m ^ s) − s.
     let value = (magnitude ^ neg).wrapping_sub(neg);
-    // exp ≥ 158: |x| ≥ 2^31, ±Inf or NaN.
-    (value, 157 - exp as i32)
+    if exp >= 158 {
+        // |x| ≥ 2^31, ±Inf or NaN.
+        if x.is_nan() { 0 } else { neg ^ i32::MAX }
+    } else {
+        value
+    }
 }
 
 /// `round(y)` of a finite f64 with |y| < 2^31 as i32, by the 1.5·2^52
@@ -253,14 +238,6 @@ mod tests {
                 for sign in [0u32, 1] {
                     let x = f32::from_bits(sign << 31 | exp << 23 | mant);
                     assert_eq!(f32_to_i32_sat(x), x as i32, "{:#010x}", x.to_bits());
-                    // The fast path's flag: in range exactly when |x| < 2^31
-                    // (an f64 comparison, independent of the bit arithmetic).
-                    let (value, flag) = f32_to_i32_unsat(x);
-                    let in_range = f64::from(x).abs() < 2_147_483_648.0;
-                    assert_eq!(flag >= 0, in_range, "{:#010x}", x.to_bits());
-                    if in_range {
-                        assert_eq!(value, x as i32, "{:#010x}", x.to_bits());
-                    }
                 }
             }
         }

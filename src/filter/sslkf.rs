@@ -872,10 +872,11 @@ impl SslkfBank {
     /// the process's default kernel variant ([`Dispatch::from_env`]).
     pub fn new(design: &SslkfDesign, axes: usize) -> Self {
         let measure = Measure::new(design.axis.counts_per_rev.max(1));
+        let kernel = SslkfKernel::new(design);
         let mut bank = Self {
             design: *design,
-            kernel: SslkfKernel::new(design),
-            fast: FastConstants::new(&SslkfKernel::new(design)),
+            kernel,
+            fast: FastConstants::new(&kernel),
             measure,
             lane: measure.lane(),
             dispatch: Dispatch::from_env(),
