@@ -7,10 +7,10 @@ use std::process::{Command, Stdio};
 use std::sync::mpsc;
 use std::time::Duration;
 
-use crate::util::{ChildGuard, InstanceCleanup, bin, unique_instance};
+use crate::util::{ChildGuard, InstanceCleanup, PATIENCE, bin, unique_instance};
 
-/// Generous: only stops a hung test.
-const PATIENCE: Duration = Duration::from_secs(300);
+/// A whole `bench` run takes minutes: ten times the suite's patience.
+const BENCH_PATIENCE: Duration = Duration::from_secs(PATIENCE.as_secs() * 10);
 
 /// Whether `pid` is still a live `encoder-estimator` process (zombies and reused PIDs do not count).
 fn alive(pid: u64) -> bool {
@@ -125,7 +125,7 @@ fn bench_with_a_killed_server_child_fails() {
     let mut server_pid = None;
     let mut pids = Vec::new();
     // Kill the server once the source runs (mid-measurement).
-    while let Ok(line) = rx.recv_timeout(PATIENCE) {
+    while let Ok(line) = rx.recv_timeout(BENCH_PATIENCE) {
         if line.starts_with("bench: started ") {
             pids.extend(pid_of(&line));
         }
@@ -145,7 +145,9 @@ fn bench_with_a_killed_server_child_fails() {
         unsafe { libc::kill(server_pid as libc::pid_t, libc::SIGKILL) },
         0
     );
-    let status = sut.wait_timeout(PATIENCE).expect("bench did not exit");
+    let status = sut
+        .wait_timeout(BENCH_PATIENCE)
+        .expect("bench did not exit");
     reader.join().unwrap();
     lines.extend(rx.try_iter());
     let text = lines.join("\n");

@@ -13,11 +13,8 @@ use encoder_estimator::ipc::services::ServiceNames;
 use iceoryx2::prelude::*;
 
 use crate::util::{
-    ChildGuard, InstanceCleanup, bin, python_with_iceoryx2, root, skip, unique_instance,
+    ChildGuard, InstanceCleanup, PATIENCE, bin, python_with_iceoryx2, root, skip, unique_instance,
 };
-
-/// Generous: tests never assert a maximum time, this only stops a hung test.
-const PATIENCE: Duration = Duration::from_secs(20);
 
 fn receive_samples(sub: &qos::SamplesSubscriber, n: usize) -> Vec<(SampleHeader, Vec<AxisSample>)> {
     let mut got = Vec::new();
@@ -655,7 +652,7 @@ fn python(script: &str, args: &[&str]) -> Option<ChildGuard> {
 }
 
 fn python_output(guard: ChildGuard) -> (bool, String) {
-    let out = guard.into_inner().unwrap().wait_with_output().unwrap();
+    let out = guard.wait_with_output().unwrap();
     let text = format!(
         "{}{}",
         String::from_utf8_lossy(&out.stdout),

@@ -18,19 +18,13 @@ use encoder_estimator::ipc::services::ServiceNames;
 use encoder_estimator::rt::frame::FrameProcessor;
 
 use crate::util::{
-    ChildGuard, InstanceCleanup, PATIENCE, bin, python_with_iceoryx2, root, skip, summary,
+    ChildGuard, InstanceCleanup, PATIENCE, Scratch, bin, python_with_iceoryx2, root, skip, summary,
     unique_instance,
 };
 
 const RPM: f64 = 300.0;
 const CPR: f64 = 8192.0;
 const T: f64 = 150e-6;
-
-fn temp_dir(tag: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(unique_instance(tag));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 fn serve(instance: &str, args: &[&str]) -> ChildGuard {
     ChildGuard::spawn(
@@ -83,7 +77,7 @@ fn tune_retunes_one_axis_bumplessly_works() {
     const AXES: usize = 8;
     let instance = unique_instance("tune");
     let _cleanup = InstanceCleanup::new(&instance);
-    let dir = temp_dir("tune-hist");
+    let dir = Scratch::new("tune-hist");
     let d = dir.display().to_string();
     // Frames come every ms (sample times still 150 µs apart): the server never
     // falls behind, so it processes every frame and the offline replay below
@@ -257,7 +251,6 @@ fn tune_retunes_one_axis_bumplessly_works() {
             );
         }
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 fn unsafe_kill(pid: u32, signal: i32) {
@@ -320,7 +313,7 @@ fn write(path: &Path, text: &str) {
 fn serve_sighup_reloads_the_config_or_refuses_a_broken_one_works() {
     let instance = unique_instance("hup");
     let _cleanup = InstanceCleanup::new(&instance);
-    let dir = temp_dir("hup");
+    let dir = Scratch::new("hup");
     let cfg = dir.join("axes.toml");
     let axis = |name: &str, filter: &str| {
         format!("[[axis]]\nname = \"{name}\"\ncounts_per_rev = 8192\nfilter = \"{filter}\"\n")
@@ -358,7 +351,7 @@ fn serve_sighup_reloads_the_config_or_refuses_a_broken_one_works() {
     std::thread::sleep(Duration::from_millis(200));
     assert_eq!(spec_of(1), "m-method");
     unsafe_kill(server.id(), libc::SIGTERM);
-    let out = server.into_inner().unwrap().wait_with_output().unwrap();
+    let out = server.wait_with_output().unwrap();
     assert!(out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("reload (SIGHUP): "), "{err}");
@@ -367,7 +360,6 @@ fn serve_sighup_reloads_the_config_or_refuses_a_broken_one_works() {
         "{err}"
     );
     assert!(err.contains("counts_per_rev"), "{err}");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 fn source(instance: &str, rpm: &str) -> ChildGuard {
@@ -413,7 +405,7 @@ fn wait_estimates(
 fn serve_follows_one_source_and_takes_the_next_when_it_dies_works() {
     let instance = unique_instance("two-src");
     let _cleanup = InstanceCleanup::new(&instance);
-    let dir = temp_dir("two-src");
+    let dir = Scratch::new("two-src");
     let d = dir.display().to_string();
     // A followed source counts as gone after 100 silent periods (15 ms): a
     // loaded machine may starve a live source for a few periods.
@@ -447,7 +439,6 @@ fn serve_follows_one_source_and_takes_the_next_when_it_dies_works() {
     assert!(s["foreign_frames"].as_u64().unwrap() > 100, "{s}");
     // One re-initialisation: the first frame of the second source once the first died.
     assert_eq!(s["restarts"], 1, "{s}");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// The control types and flags in `include/encoder_estimator.h` match the Rust ABI.
@@ -457,7 +448,7 @@ fn c_header_control_types_match_rust_works() {
         skip("no C compiler `cc` on PATH");
         return;
     }
-    let dir = temp_dir("c-control");
+    let dir = Scratch::new("c-control");
     let program = r#"
 #include <stdio.h>
 #include <stddef.h>
@@ -508,7 +499,6 @@ int main(void) {
         axis_status::RETUNED,
     );
     assert_eq!(got, want);
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// The Python example retunes an axis and reads its design back through the

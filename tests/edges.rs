@@ -17,6 +17,13 @@ use crate::util::{ChildGuard, InstanceCleanup, PATIENCE, bin, unique_instance};
 /// 1.1 counts per period on 8192 counts/rev at 150 µs, r/min: 1.1 × 60/(8192 · 150 µs).
 const LOW_RPM: f64 = 1.1 * 60.0 / (8192.0 * 150e-6);
 
+/// The end-to-end run's period: 1 ms, a pace a loaded 2-core machine holds
+/// (at 150 µs the server lost hundreds of frames beside a busy suite, and
+/// with them the comparison), at the same 1.1 counts per period.
+const E2E_PERIOD_US: &str = "1000";
+/// 1.1 counts per period at [`E2E_PERIOD_US`], r/min.
+const E2E_RPM: f64 = 1.1 * 60.0 / (8192.0 * 1e-3);
+
 fn spawn(args: &[&str]) -> ChildGuard {
     ChildGuard::spawn(
         Command::new(bin())
@@ -27,16 +34,19 @@ fn spawn(args: &[&str]) -> ChildGuard {
     .unwrap()
 }
 
-/// `evaluate --json` velocity_rms_error of `filter` on the constant low-speed run of `samples`.
+/// `evaluate --json` velocity_rms_error of `filter` on the constant
+/// [`E2E_RPM`] run of `samples` at [`E2E_PERIOD_US`].
 fn evaluate_rms(filter: &str, samples: u64) -> f64 {
     let out = Command::new(bin())
         .args([
             "evaluate",
             "--json",
+            "--period-us",
+            E2E_PERIOD_US,
             "--profile",
             "constant",
             "--speed-rpm",
-            &LOW_RPM.to_string(),
+            &E2E_RPM.to_string(),
             "--samples",
             &samples.to_string(),
             "--edge-clock-mhz",
@@ -70,6 +80,8 @@ fn serve_with_edge_source_matches_evaluate_works() {
         "sslkf:edges",
         "--wait",
         "event",
+        "--period-us",
+        E2E_PERIOD_US,
         "--frames",
         &frames.to_string(),
         "--duration",
@@ -88,13 +100,22 @@ fn serve_with_edge_source_matches_evaluate_works() {
         "--profile",
         "constant",
         "--speed-rpm",
-        &LOW_RPM.to_string(),
+        &E2E_RPM.to_string(),
+        "--period-us",
+        E2E_PERIOD_US,
         "--edge-clock-mhz",
         "10",
     ]);
-    let omega = LOW_RPM * core::f64::consts::TAU / 60.0;
+    let omega = E2E_RPM * core::f64::consts::TAU / 60.0;
     // Sample k of the source is sequence k + 1; skip evaluate's start-up window (10 %).
-    let (mut sq, mut n, mut gaps) = (0.0, 0u64, 0u64);
+    // `evaluate` has every sample; the server may lose some on a loaded
+    // machine (flagged GAP, predicted through). What a gap does to the
+    // estimate is the disturbance suite's to judge: here the frames up to
+    // RECOVERY sequences after a gap are left out, so that the comparison
+    // is of the same samples, through the same arithmetic.
+    const RECOVERY: u64 = 50;
+    let (mut sq, mut n, mut gaps, mut excluded) = (0.0, 0u64, 0u64, 0u64);
+    let (mut last_gap_at, mut prev) = (None::<u64>, None);
     let deadline = Instant::now() + PATIENCE;
     while Instant::now() < deadline {
         match stream.next_timeout(Duration::from_millis(500)).unwrap() {
@@ -103,8 +124,20 @@ fn serve_with_edge_source_matches_evaluate_works() {
                 if h.flags & (frame_flags::STALE | frame_flags::REJECTED) != 0 {
                     continue;
                 }
-                gaps += u64::from(h.flags & frame_flags::GAP != 0);
-                if h.sequence > frames / 10 + 1 {
+                // A GAP flag, or (when this subscriber missed the flagged
+                // frame) more input sequences than published frames since
+                // the last frame read here.
+                let skipped_inputs = prev.is_some_and(|(seq, out): (u64, u64)| {
+                    h.sequence.wrapping_sub(seq) != h.output_sequence.wrapping_sub(out)
+                });
+                prev = Some((h.sequence, h.output_sequence));
+                if h.flags & frame_flags::GAP != 0 || skipped_inputs {
+                    gaps += 1;
+                    last_gap_at = Some(h.sequence);
+                }
+                if last_gap_at.is_some_and(|g| h.sequence < g + RECOVERY) {
+                    excluded += 1;
+                } else if h.sequence > frames / 10 + 1 {
                     let e = f64::from(f.estimates()[0].velocity) - omega;
                     sq += e * e;
                     n += 1;
@@ -117,19 +150,21 @@ fn serve_with_edge_source_matches_evaluate_works() {
     assert!(server.wait_timeout(PATIENCE).unwrap().success());
     // The subscriber may miss estimates on a loaded machine (buffer 4, safe
     // overflow): 500 are plenty for an RMS.
-    assert!(n >= 500, "only {n} estimates received");
+    assert!(
+        n >= 500,
+        "only {n} estimates received ({gaps} gaps, {excluded} frames left out after them)"
+    );
     let served = (sq / n as f64).sqrt();
     let simulated = evaluate_rms("sslkf:edges", frames);
     let counts_only = evaluate_rms("sslkf", frames);
     eprintln!(
-        "at 1.1 counts/period: served sslkf:edges RMS {served:.6} rad/s over {n} frames ({gaps} gaps), \
+        "at 1.1 counts/period: served sslkf:edges RMS {served:.6} rad/s over {n} frames ({gaps} gaps, {excluded} frames left out after them), \
          evaluate {simulated:.6}, evaluate sslkf {counts_only:.6}"
     );
     // The server sees the same counts and edge ages as `evaluate` (the same
     // encoder model and sample index) and runs the same arithmetic, so
-    // without lost frames the errors are the same up to the frames the
-    // subscriber skipped. Lost frames are predicted through (GAP) and may
-    // add a little: allow the simulated RMS plus 50 % and 2·10⁻⁵ rad/s
+    // away from lost frames the errors are the same up to the frames the
+    // subscriber skipped: allow the simulated RMS plus 50 % and 2·10⁻⁵ rad/s
     // (a thousandth of Sω). The edge ages must have crossed the wire: with
     // counts only the error is sslkf's, > 1000× larger here.
     assert!(

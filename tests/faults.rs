@@ -17,47 +17,13 @@ use hdrhistogram::serialization::Deserializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
 
 use crate::util::{
-    ChildGuard, InstanceCleanup, bin, root_or_skip, services_named, signal, unique_instance,
-    wait_proc_state,
+    ChildGuard, InstanceCleanup, PATIENCE, Scratch, bin, output_locked, root_or_skip,
+    services_named, signal, unique_instance, wait_proc_state,
 };
-
-/// Generous: only stops a hung test.
-const PATIENCE: Duration = Duration::from_secs(30);
-
-/// The tests here that run a server with a paced source take turns: each
-/// loads both cores for seconds, and together they starved the timing-sensitive
-/// tests of other modules running beside them.
-static ONE_RUN_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn one_run_at_a_time() -> std::sync::MutexGuard<'static, ()> {
-    ONE_RUN_AT_A_TIME
-        .lock()
-        .unwrap_or_else(std::sync::PoisonError::into_inner)
-}
 
 /// The source's default period, s, and so frames per second.
 const PERIOD_S: f64 = 150e-6;
 const FRAMES_PER_S: f64 = 1.0 / PERIOD_S;
-
-/// A per-test scratch directory, removed on drop.
-struct Scratch(PathBuf);
-
-impl Scratch {
-    fn new(instance: &str) -> Self {
-        let dir = std::env::temp_dir().join(format!("ee-faults-{instance}"));
-        std::fs::create_dir_all(&dir).unwrap();
-        Self(dir)
-    }
-    fn path(&self, name: &str) -> PathBuf {
-        self.0.join(name)
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
 
 /// `serve` on `instance` with `args`, stderr to `log`.
 fn serve(instance: &str, args: &[&str], log: &Path) -> ChildGuard {
@@ -133,7 +99,7 @@ fn hgrm_total(path: &Path) -> u64 {
 /// intervals before the kill, and a `summary.json` saying `complete: false`.
 #[test]
 fn serve_sigkill_leaves_the_evidence_of_every_full_interval_works() {
-    let _turn = one_run_at_a_time();
+    let _turn = crate::util::rt_lock();
     let instance = unique_instance("fault-kill");
     let _cleanup = InstanceCleanup::new(&instance);
     let scratch = Scratch::new(&instance);
@@ -244,12 +210,12 @@ fn serve_sigkill_leaves_the_evidence_of_every_full_interval_works() {
 
 /// Runs `serve` with `args` to exit by itself; its status and stderr.
 fn serve_to_exit(instance: &str, args: &[&str]) -> (std::process::ExitStatus, String) {
-    let out = Command::new(bin())
-        .args(["serve", "--instance", instance])
-        .args(args)
-        .stdin(Stdio::null())
-        .output()
-        .unwrap();
+    let out = output_locked(
+        Command::new(bin())
+            .args(["serve", "--instance", instance])
+            .args(args)
+            .stdin(Stdio::null()),
+    );
     (
         out.status,
         String::from_utf8_lossy(&out.stderr).into_owned(),
@@ -307,19 +273,19 @@ fn serve_shm_too_small_is_refused_at_start_works() {
     // `unshare -m` gives the shell a private mount namespace (util-linux
     // makes mounts in it private): the 300 KiB tmpfs hides /dev/shm for the
     // server only. $0 is the binary; the rest are its arguments.
-    let out = Command::new("unshare")
-        .args([
-            "-m",
-            "sh",
-            "-c",
-            "mount -t tmpfs -o size=300k tmpfs /dev/shm || exit 99; exec \"$0\" \"$@\"",
-        ])
-        .arg(bin())
-        .args(["serve", "--instance", &instance, "--axes", "4096"])
-        .args(["--hist-dir", hist.to_str().unwrap(), "--duration", "2"])
-        .stdin(Stdio::null())
-        .output()
-        .expect("unshare (util-linux) runs");
+    let out = output_locked(
+        Command::new("unshare")
+            .args([
+                "-m",
+                "sh",
+                "-c",
+                "mount -t tmpfs -o size=300k tmpfs /dev/shm || exit 99; exec \"$0\" \"$@\"",
+            ])
+            .arg(bin())
+            .args(["serve", "--instance", &instance, "--axes", "4096"])
+            .args(["--hist-dir", hist.to_str().unwrap(), "--duration", "2"])
+            .stdin(Stdio::null()),
+    );
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_ne!(
         out.status.code(),
@@ -346,7 +312,7 @@ fn serve_shm_too_small_is_refused_at_start_works() {
 
 #[test]
 fn serve_sigstopped_500ms_catches_up_and_counts_works() {
-    let _turn = one_run_at_a_time();
+    let _turn = crate::util::rt_lock();
     let frames = 20_000u64;
     let instance = unique_instance("fault-stop");
     let _cleanup = InstanceCleanup::new(&instance);
@@ -472,7 +438,7 @@ fn hybrid_run(instance: &str, frames: u64, hogs: bool) -> serde_json::Value {
 #[test]
 #[ignore = "CPU hogs on every core: run alone (--ignored --exact), see the doc comment"]
 fn serve_hybrid_fifo_with_cpu_hogs_on_both_cores_works() {
-    let _turn = one_run_at_a_time();
+    let _turn = crate::util::rt_lock();
     if !root_or_skip("SCHED_FIFO for the hybrid loop") {
         return;
     }
@@ -519,7 +485,7 @@ fn serve_hybrid_fifo_with_cpu_hogs_on_both_cores_works() {
 
 #[test]
 fn serve_disk_full_during_the_run_is_counted_and_recovered_works() {
-    let _turn = one_run_at_a_time();
+    let _turn = crate::util::rt_lock();
     if !root_or_skip("mounting a small tmpfs for --hist-dir in a private mount namespace") {
         return;
     }

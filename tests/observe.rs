@@ -9,13 +9,9 @@ use std::time::{Duration, Instant};
 
 use encoder_estimator::ipc::client::EstimateStream;
 
-use crate::util::{ChildGuard, InstanceCleanup, PATIENCE, bin, root, skip, unique_instance};
-
-fn temp_dir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(unique_instance(tag));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
+use crate::util::{
+    ChildGuard, InstanceCleanup, PATIENCE, Scratch, bin, root, skip, unique_instance,
+};
 
 /// Runs to completion with a watchdog, keeping stdout and stderr.
 fn run_with_output(mut guard: ChildGuard) -> Output {
@@ -155,7 +151,7 @@ fn deploy_unit_passes_systemd_analyze_verify_works() {
         "/usr/local/bin/encoder-estimator ",
         &format!("{} ", bin().display()),
     );
-    let dir = temp_dir("unit");
+    let dir = Scratch::new("unit");
     std::fs::write(dir.join("encoder-estimator@.service"), unit).unwrap();
     std::os::unix::fs::symlink(
         "encoder-estimator@.service",
@@ -178,7 +174,6 @@ fn deploy_unit_passes_systemd_analyze_verify_works() {
         ours.is_empty(),
         "systemd-analyze verify complains: {ours:?}"
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// A port nobody listens on right now (the kernel's pick; freed before use).
@@ -278,7 +273,7 @@ fn serve_metrics_endpoint_counts_equal_the_summary_works() {
     }
     let instance = unique_instance("metrics");
     let _cleanup = InstanceCleanup::new(&instance);
-    let dir = temp_dir("metrics");
+    let dir = Scratch::new("metrics");
     let port = free_port();
     let addr = format!("127.0.0.1:{port}");
     let frames = "8000";
@@ -410,7 +405,6 @@ fn serve_metrics_endpoint_counts_equal_the_summary_works() {
         used += 1;
     }
     assert!(used >= 10, "{used} series in the dashboard");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -491,10 +485,12 @@ const FRAMES: &str = "1000";
 
 /// A live run of `serve --filter SPEC` with `record` and `source`: the record
 /// directory, the summary and the recorder's JSON.
-fn live_recording(spec: &str, tag: &str) -> (PathBuf, serde_json::Value, serde_json::Value) {
+/// The run's scratch directory (its `rec/` holds the recording), the
+/// server's summary and `record --json`.
+fn live_recording(spec: &str, tag: &str) -> (Scratch, serde_json::Value, serde_json::Value) {
     let instance = unique_instance(tag);
     let _cleanup = InstanceCleanup::new(&instance);
-    let dir = temp_dir(tag);
+    let dir = Scratch::new(tag);
     let hist = dir.join("hist");
     let rec = dir.join("rec");
     let serve = ChildGuard::spawn(
@@ -536,7 +532,8 @@ fn live_recording(spec: &str, tag: &str) -> (PathBuf, serde_json::Value, serde_j
     drop(source);
     let rec_json: serde_json::Value =
         serde_json::from_str(stop_and_collect(recorder).trim()).expect("record --json");
-    (rec, crate::util::summary(&hist), rec_json)
+    let summary = crate::util::summary(&hist);
+    (dir, summary, rec_json)
 }
 
 /// `(sequence, axis)` → the CSV's position, velocity, acceleration, status for `spec`.
@@ -605,7 +602,8 @@ fn keep_only(path: &std::path::Path, keep: &std::collections::HashSet<u64>) -> P
 fn replay_is_bit_exact(spec: &str, tag: &str) {
     use encoder_estimator::ipc::abi::frame_flags;
     use encoder_estimator::record::Recording;
-    let (rec, summary, rec_json) = live_recording(spec, tag);
+    let (dir, summary, rec_json) = live_recording(spec, tag);
+    let rec = dir.join("rec");
     // The precondition of an exact replay: the recording has every frame
     // the source sent, and every estimate the server published.
     assert_eq!(
@@ -679,7 +677,6 @@ fn replay_is_bit_exact(spec: &str, tag: &str) {
         "{spec}: {frames} live estimate frames, {values} axis estimates equal bit for bit (server lost {})",
         summary["lost"]
     );
-    let _ = std::fs::remove_dir_all(rec.parent().unwrap());
 }
 
 #[test]
@@ -714,7 +711,8 @@ fn frame_key(f: &encoder_estimator::record::SampleFrameRecord) -> (u64, Vec<(i32
 
 #[test]
 fn source_replay_republishes_a_recording_works() {
-    let (rec, _, first_json) = live_recording("sslkf", "srcreplay");
+    let (dir, _, first_json) = live_recording("sslkf", "srcreplay");
+    let rec = dir.join("rec");
     let original = sample_frames(&rec.join("samples.iox2"));
     let instance = unique_instance("srcreplay2");
     let _cleanup = InstanceCleanup::new(&instance);
@@ -779,7 +777,6 @@ fn source_replay_republishes_a_recording_works() {
         span(&again),
         span(&original)
     );
-    let _ = std::fs::remove_dir_all(rec.parent().unwrap());
 }
 
 /// `iox2 service record` (iceoryx2-cli 0.10) of a live run, in both
@@ -793,7 +790,7 @@ fn iox2_service_record_files_replay_works() {
     }
     let instance = unique_instance("iox2rec");
     let _cleanup = InstanceCleanup::new(&instance);
-    let dir = temp_dir("iox2rec");
+    let dir = Scratch::new("iox2rec");
     let serve = ChildGuard::spawn(
         Command::new(bin())
             .args(["serve", "--instance", &instance])
@@ -895,5 +892,4 @@ fn iox2_service_record_files_replay_works() {
             file.display()
         );
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -7,7 +7,7 @@
 //! stops a hung test. See the docs/failure-behaviour.md.
 
 use std::f64::consts::TAU;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -19,31 +19,12 @@ use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 
 use crate::util::{
-    ChildGuard, InstanceCleanup, PATIENCE, bin, is_root, root, skip, summary, unique_instance,
+    ChildGuard, InstanceCleanup, PATIENCE, Scratch, bin, is_root, output_locked, root, skip,
+    summary, unique_instance,
 };
 
 /// The filters the server tests run: the default (`sslkf`) and the M-method baseline.
 const FILTERS: [Option<&str>; 2] = [None, Some("m-method")];
-
-/// A per-test scratch directory, removed on drop.
-struct Scratch(PathBuf);
-
-impl Scratch {
-    fn new(instance: &str) -> Self {
-        let dir = std::env::temp_dir().join(format!("ee-rel-{instance}"));
-        std::fs::create_dir_all(&dir).unwrap();
-        Self(dir)
-    }
-    fn path(&self, name: &str) -> PathBuf {
-        self.0.join(name)
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
 
 /// `serve` on `instance` (SCHED_OTHER, event wait), stderr to `log`.
 fn serve(instance: &str, filter: Option<&str>, log: &Path, extra: &[&str]) -> ChildGuard {
@@ -1088,16 +1069,16 @@ fn client_of_other_user_is_refused_works() {
     let exe = scratch.path("encoder-estimator");
     std::fs::copy(bin(), &exe).unwrap();
     use std::os::unix::fs::PermissionsExt;
-    std::fs::set_permissions(&scratch.0, std::fs::Permissions::from_mode(0o755)).unwrap();
+    std::fs::set_permissions(&*scratch, std::fs::Permissions::from_mode(0o755)).unwrap();
     std::fs::set_permissions(&exe, std::fs::Permissions::from_mode(0o755)).unwrap();
     let as_user = |args: &[&str]| {
-        Command::new("runuser")
-            .args(["-u", &user, "--"])
-            .arg(&exe)
-            .args(args)
-            .env("TMPDIR", "/tmp")
-            .output()
-            .unwrap()
+        output_locked(
+            Command::new("runuser")
+                .args(["-u", &user, "--"])
+                .arg(&exe)
+                .args(args)
+                .env("TMPDIR", "/tmp"),
+        )
     };
     let version = as_user(&["--version"]);
     assert!(

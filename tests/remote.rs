@@ -2,8 +2,8 @@
 //!
 //! Host A is this machine as it is: `serve` and `source` of a unique instance
 //! and one `iox2-link-tunnel-zenoh`. Host B is a private mount namespace
-//! (`unshare -m`) with its own tmpfs on `/dev/shm` and `/tmp`, so it shares no
-//! iceoryx2 file with host A — only the loopback network, over which the two
+//! (`unshare -m`) with its own tmpfs on `/dev/shm` and `/tmp/iceoryx2` (the
+//! two places iceoryx2 keeps its files), so it shares no iceoryx2 file with host A — only the loopback network, over which the two
 //! tunnels talk zenoh on ports this test picks. On host B, `monitor --all
 //! --json`, `monitor --instance X --json`, an `EstimateStream` (this test
 //! binary in its helper mode, [`host_b_estimate_stream`]) and, when Python with
@@ -16,8 +16,10 @@
 //! (`unshare` and `sh` exec the tunnel; `nsenter` execs the others). Host B's
 //! tmpfs goes with its namespace when its last process is gone; host A's
 //! iceoryx2 files of the instance are removed by [`InstanceCleanup`] and
-//! checked to be gone. Every file host B needs lives outside `/tmp` (the zenoh
-//! configs in cargo's target tmpdir, the binaries in `target/`).
+//! checked to be gone. Only what must be hidden is: the rest of the file
+//! system, `/tmp` included, is host B's too, so the test works wherever the
+//! checkout lies (`/tmp`, `/var/tmp`, `/work`); the zenoh configs are in
+//! cargo's target tmpdir, the binaries in `target/`.
 //!
 //! Needs root (mount namespaces), `unshare`/`nsenter` and the tunnel binary
 //! (`.ci/install-iox2`); skips without them outside CI. Two tests without the
@@ -38,7 +40,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::static_config::messaging_pattern::MessagingPattern;
 
 use crate::util::{
-    ChildGuard, InstanceCleanup, PATIENCE, bin, is_root, python_with_iceoryx2, root, skip,
+    ChildGuard, InstanceCleanup, PATIENCE, Scratch, bin, is_root, python_with_iceoryx2, root, skip,
     unique_instance,
 };
 
@@ -100,16 +102,7 @@ fn tunnel_args(config: &Path, instance: &str) -> Vec<String> {
     ]
 }
 
-/// Removes a directory when dropped.
-struct TempDir(PathBuf);
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
-/// Host B: a mount namespace with its own `/dev/shm` and `/tmp`, held by its
+/// Host B: a mount namespace with its own `/dev/shm` and `/tmp/iceoryx2`, held by its
 /// tunnel (the namespace's first process).
 struct HostB {
     tunnel: ChildGuard,
@@ -122,7 +115,7 @@ impl HostB {
             Command::new("unshare")
                 .args(["-m", "--propagation", "private", "sh", "-c"])
                 .arg(
-                    "mount -t tmpfs tmpfs /dev/shm && mount -t tmpfs tmpfs /tmp && exec \"$0\" \"$@\"",
+                    "mkdir -p /tmp/iceoryx2 && mount -t tmpfs tmpfs /dev/shm && mount -t tmpfs tmpfs /tmp/iceoryx2 && exec \"$0\" \"$@\"",
                 )
                 .arg(tunnel)
                 .args(args)
@@ -175,7 +168,7 @@ fn output_of(command: &mut Command) -> Output {
         }
         std::thread::sleep(Duration::from_millis(10));
     }
-    guard.into_inner().unwrap().wait_with_output().unwrap()
+    guard.wait_with_output().unwrap()
 }
 
 fn json_lines(out: &Output) -> Vec<serde_json::Value> {
@@ -206,8 +199,8 @@ fn remote_host_receives_stats_and_estimates_through_the_zenoh_tunnel_works() {
     };
     let instance = unique_instance("remote");
     let _cleanup = InstanceCleanup::new(&instance);
-    let dir = TempDir(PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(&instance));
-    std::fs::create_dir_all(&dir.0).unwrap();
+    let dir = Scratch::at(PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(&instance));
+    std::fs::create_dir_all(&*dir).unwrap();
     let (port_a, port_b) = free_ports();
 
     // ---- host A: server, source, tunnel ----
@@ -251,7 +244,7 @@ fn remote_host_receives_stats_and_estimates_through_the_zenoh_tunnel_works() {
         std::thread::sleep(Duration::from_millis(10));
         hashes_on_a = _cleanup.service_hashes();
     }
-    let config_a = zenoh_config(&dir.0, "zenoh-a.json5", port_a, None);
+    let config_a = zenoh_config(&dir, "zenoh-a.json5", port_a, None);
     let _tunnel_a = ChildGuard::spawn(
         Command::new(&tunnel)
             .args(tunnel_args(&config_a, &instance))
@@ -261,7 +254,7 @@ fn remote_host_receives_stats_and_estimates_through_the_zenoh_tunnel_works() {
     .unwrap();
 
     // ---- host B: its tunnel, then the clients ----
-    let config_b = zenoh_config(&dir.0, "zenoh-b.json5", port_b, Some(port_a));
+    let config_b = zenoh_config(&dir, "zenoh-b.json5", port_b, Some(port_a));
     let host_b = HostB::start(&tunnel, &tunnel_args(&config_b, &instance));
 
     // monitor --all first: it opens only services it sees listed, i.e. the

@@ -13,13 +13,7 @@ use hdrhistogram::Histogram;
 use hdrhistogram::serialization::Deserializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
 
-use crate::util::{ChildGuard, InstanceCleanup, PATIENCE, bin, summary, unique_instance};
-
-fn temp_dir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(unique_instance(tag));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
+use crate::util::{ChildGuard, InstanceCleanup, PATIENCE, Scratch, bin, summary, unique_instance};
 
 fn spawn(args: &[&str]) -> ChildGuard {
     ChildGuard::spawn(
@@ -106,7 +100,7 @@ fn hlog_e2e_total(path: &Path) -> u64 {
 fn serve_with_source_tracks_speed_and_accounts_every_frame_works() {
     let instance = unique_instance("serve-e2e");
     let _cleanup = InstanceCleanup::new(&instance);
-    let dir = temp_dir("serve-e2e-hist");
+    let dir = Scratch::new("serve-e2e-hist");
     let frames = 4000u64;
     let server = spawn(&[
         "serve",
@@ -214,13 +208,12 @@ fn serve_with_source_tracks_speed_and_accounts_every_frame_works() {
         text.contains("# e2e") && text.contains("# misses:"),
         "{text}"
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 fn signal_ends_server_cleanly(signal: i32, tag: &str) {
     let instance = unique_instance(tag);
     let cleanup = InstanceCleanup::new(&instance);
-    let dir = temp_dir(tag);
+    let dir = Scratch::new(tag);
     let server = spawn(&[
         "serve",
         "--instance",
@@ -273,7 +266,6 @@ fn signal_ends_server_cleanly(signal: i32, tag: &str) {
         Vec::<PathBuf>::new(),
         "files were left behind"
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 fn unsafe_kill(pid: u32, signal: i32) -> i32 {

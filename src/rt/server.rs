@@ -331,7 +331,6 @@ impl<'o> Server<'o> {
                 })?
         };
 
-        let ports = ServerPorts::open(&names, "server", axes)?;
         let rt = sched::make_realtime(opts.cpu, opts.priority);
         for w in &rt.warnings {
             eprintln!("{w}");
@@ -344,20 +343,6 @@ impl<'o> Server<'o> {
                 );
             }
         }
-        eprintln!(
-            "encoder-estimator serve: instance `{}`, {} axes in {} bank(s), period {:.1} µs, budget {:.1} µs, wait {}, cpu {}, {}, mlockall {}, kernel {}, ABI v{ABI_VERSION}",
-            opts.instance,
-            axes,
-            processor.banks(),
-            period_ns as f64 / 1e3,
-            opts.budget_ns as f64 / 1e3,
-            opts.wait.name(),
-            rt.cpu.map_or("unpinned".to_owned(), |c| c.to_string()),
-            rt.policy(),
-            if rt.mlocked { "on" } else { "off" },
-            crate::filter::kernel_name(),
-        );
-
         let state = LoopState {
             processor,
             waiter: Waiter::new(opts.wait, period_ns, opts.margin_ns),
@@ -384,6 +369,26 @@ impl<'o> Server<'o> {
             publish_error: None,
             start: Baseline::default(),
         };
+        // The ports last, once the thread is real-time and the loop's memory
+        // is allocated and locked: a source that starts when the services
+        // appear finds a server that reads from its first frame on (opened
+        // earlier, the first frames could overflow the subscriber's buffer
+        // during the set-up and never be seen, nor counted as lost).
+        let ports = ServerPorts::open(&names, "server", axes)?;
+        eprintln!(
+            "encoder-estimator serve: instance `{}`, {} axes in {} bank(s), period {:.1} µs, budget {:.1} µs, wait {}, cpu {}, {}, mlockall {}, kernel {}, ABI v{ABI_VERSION}",
+            opts.instance,
+            axes,
+            state.processor.banks(),
+            period_ns as f64 / 1e3,
+            opts.budget_ns as f64 / 1e3,
+            opts.wait.name(),
+            rt.cpu.map_or("unpinned".to_owned(), |c| c.to_string()),
+            rt.policy(),
+            if rt.mlocked { "on" } else { "off" },
+            crate::filter::kernel_name(),
+        );
+
         let server = Self {
             opts,
             axes,
