@@ -252,9 +252,9 @@ fn python_with_prometheus_client() -> bool {
 }
 
 fn sample(parsed: &serde_json::Value, name: &str, instance: &str, le: Option<&str>) -> f64 {
-    let mut key = format!("{name}|instance={instance}");
+    let mut key = format!("{name}|ee_instance={instance}");
     if let Some(le) = le {
-        key = format!("{name}|instance={instance}|le={le}");
+        key = format!("{name}|ee_instance={instance}|le={le}");
     }
     parsed["samples"][&key]
         .as_f64()
@@ -320,7 +320,7 @@ fn serve_metrics_endpoint_counts_equal_the_summary_works() {
     let last = loop {
         let (_, text) = http_get(port, "/metrics").expect("the endpoint lingers");
         if text.contains(&format!(
-            "encoder_estimator_finished{{instance=\"{instance}\"}} 1"
+            "encoder_estimator_finished{{ee_instance=\"{instance}\"}} 1"
         )) {
             break text;
         }

@@ -6,7 +6,9 @@
 //! already has and that interval's hdrhistograms; a thread of the exporter's
 //! own answers HTTP requests (a small blocking server, `tiny_http`) with the
 //! registry encoded by `prometheus-client`. Every metric carries the label
-//! `instance`.
+//! [`INSTANCE_LABEL`] (`ee_instance`, the `--instance` name): not `instance`,
+//! which is Prometheus's own target label (`HOST:PORT` of the scrape) — a
+//! series with its own `instance` is stored as `exported_instance`.
 //!
 //! The histograms are Prometheus histograms (cumulative over the run) of
 //! `e2e` and `compute` in seconds, with edges 1-2-5 per decade from 1 µs to
@@ -28,6 +30,11 @@ use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
+
+/// The label naming the server's `--instance` on every metric. It was
+/// `instance` until the label collided with Prometheus's target label (the
+/// one rename issue 23 allowed).
+pub const INSTANCE_LABEL: &str = "ee_instance";
 
 /// Totals since the server started, as the stats service carries them.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -295,7 +302,11 @@ impl MetricsExporter {
 
         let mut registry = Registry::with_prefix_and_labels(
             "encoder_estimator",
-            [(Cow::Borrowed("instance"), Cow::Owned(instance.to_owned()))].into_iter(),
+            [(
+                Cow::Borrowed(INSTANCE_LABEL),
+                Cow::Owned(instance.to_owned()),
+            )]
+            .into_iter(),
         );
         let getters: [CounterOf; 10] = [
             |c| c.frames,
