@@ -44,6 +44,8 @@ pub struct ServerPorts {
     estimates: qos::EstimatesPublisher,
     estimates_ready: Notifier<Ipc>,
     waitset: WaitSet<Ipc>,
+    /// The `samples` service itself: its dynamic config lists the live publishers.
+    samples_service: qos::SamplesService,
     // Dropped last: the ports above belong to it.
     _node: Node<Ipc>,
 }
@@ -69,6 +71,7 @@ impl ServerPorts {
             estimates: qos::estimates_publisher(&estimates_svc, axes)?,
             estimates_ready: qos::notifier(&estimates_ready_svc)?,
             waitset,
+            samples_service: samples_svc,
             _node: node,
         })
     }
@@ -93,6 +96,29 @@ impl ServerPorts {
     pub fn take(&self) -> Option<SampleFrame> {
         // iceoryx2 allocates when publishers connect or leave: counted apart.
         alloc::foreign(|| self.samples.receive().ok().flatten())
+    }
+
+    /// Whether `publisher` still has a port on `samples`: a look at the
+    /// service's dynamic config in shared memory (no system call). A publisher
+    /// dropped (its process exited, cleanly or by SIGTERM/SIGINT) is gone at
+    /// once; a SIGKILLed one stays listed until its dead node is cleaned up
+    /// (`ipc::client::cleanup_dead_nodes`, or any process creating a node).
+    /// iceoryx2 0.10 allocates the listing's snapshot: counted apart, and the
+    /// server calls this at most once every few periods, never for a frame of
+    /// the followed publisher.
+    pub fn publisher_connected(&self, publisher: iceoryx2::identifiers::UniquePublisherId) -> bool {
+        let mut found = false;
+        alloc::foreign(|| {
+            self.samples_service.dynamic_config().list_publishers(|p| {
+                if p.publisher_id == publisher {
+                    found = true;
+                    CallbackProgression::Stop
+                } else {
+                    CallbackProgression::Continue
+                }
+            });
+        });
+        found
     }
 
     /// Block on `samples-ready` for at most `timeout_ns` (event mode), draining it.

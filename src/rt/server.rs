@@ -52,6 +52,9 @@ pub struct ServerOptions {
     pub margin_ns: u64,
     /// Periods without input before STALE.
     pub stale_periods: u32,
+    /// Follow another publisher after this long without a frame of the
+    /// followed one even if its port still exists (`serve --switch-after-ms`).
+    pub switch_after: Duration,
     /// Stop after this many input frames, counted by sequence (processed + lost).
     pub frames: Option<u64>,
     /// Stop after this long.
@@ -175,6 +178,33 @@ fn thread_cpu_ns() -> u64 {
 /// Length of one reporting interval (stats sample, interval-log entry).
 const REPORT_INTERVAL_NS: u64 = 1_000_000_000;
 
+/// The followed publisher's port is looked at at most once every this many
+/// periods (and only while another publisher sends and it is silent) ...
+const LIVENESS_CHECK_PERIODS: u64 = 10;
+/// ... and at most once a millisecond.
+const LIVENESS_CHECK_MIN_NS: u64 = 1_000_000;
+
+/// How often the sweeper looks at the loop's request, and the least time
+/// between two sweeps.
+const SWEEP_POLL: Duration = Duration::from_millis(5);
+const SWEEP_MIN_INTERVAL: Duration = Duration::from_millis(20);
+
+/// The sweeper thread (not real-time): while the loop suspects the followed
+/// source is dead (`suspect`: it is silent while another publisher sends),
+/// remove the resources of dead iceoryx2 nodes, so that a SIGKILLed source's
+/// publisher port disappears from `samples` and the loop can switch without
+/// waiting for `--switch-after-ms`. Ends when `done` is set.
+fn sweep_dead_nodes(done: &AtomicBool, suspect: &AtomicBool) {
+    while !done.load(Ordering::Relaxed) {
+        if suspect.swap(false, Ordering::Relaxed) {
+            crate::ipc::client::cleanup_dead_nodes();
+            std::thread::sleep(SWEEP_MIN_INTERVAL);
+        } else {
+            std::thread::sleep(SWEEP_POLL);
+        }
+    }
+}
+
 /// Run the server until the frame count, the duration or a signal ends it.
 ///
 /// The loop body reads top to bottom: wait → take → check → step → publish →
@@ -202,7 +232,7 @@ pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
         // Every queued frame, oldest first (the subscriber buffer holds 4;
         // anything older was overwritten and shows up as a sequence gap).
         while let Some(sample) = frame.take() {
-            state.on_frame(&sample, &mut sender);
+            state.on_frame(&sample, &mut sender, &server.ports);
             // After the answer is out: release the input, loan the next output.
             alloc::foreign(|| drop(sample));
             sender.loan_ahead();
@@ -232,6 +262,7 @@ struct Server<'o> {
     reporter: JoinHandle<(LatencySet, Option<crate::metrics::EvidenceWriter>)>,
     control: JoinHandle<()>,
     control_done: Arc<AtomicBool>,
+    sweeper: JoinHandle<()>,
     // Dropped before the lock (field order): nothing of the instance outlives it.
     ports: ServerPorts,
     rt: RtSetup,
@@ -331,6 +362,25 @@ impl<'o> Server<'o> {
                 })?
         };
 
+        // The sweeper: cleans dead nodes when the loop suspects the followed source died.
+        let suspect = Arc::new(AtomicBool::new(false));
+        let sweeper = {
+            let suspect = Arc::clone(&suspect);
+            let done = Arc::clone(&control_done);
+            std::thread::Builder::new()
+                .name("ee-sweeper".into())
+                .spawn(move || {
+                    if let Some(c) = reporter_cpu {
+                        let _ = sched::pin(c);
+                    }
+                    sweep_dead_nodes(&done, &suspect);
+                })
+                .map_err(|source| ServerError::Io {
+                    what: "cannot start the sweeper thread".into(),
+                    source,
+                })?
+        };
+
         let ports = ServerPorts::open(&names, "server", axes)?;
         let rt = sched::make_realtime(opts.cpu, opts.priority);
         for w in &rt.warnings {
@@ -376,6 +426,12 @@ impl<'o> Server<'o> {
             next_hold_ns: u64::MAX,
             followed: None,
             followed_ns: 0,
+            switch_after_ns: u64::try_from(opts.switch_after.as_nanos()).unwrap_or(u64::MAX),
+            liveness_every_ns: period_ns
+                .saturating_mul(LIVENESS_CHECK_PERIODS)
+                .max(LIVENESS_CHECK_MIN_NS),
+            liveness_checked_ns: 0,
+            suspect,
             control_rx,
             control_back,
             unreturned: None,
@@ -392,6 +448,7 @@ impl<'o> Server<'o> {
             reporter,
             control,
             control_done,
+            sweeper,
             ports,
             rt,
             _lock: lock,
@@ -421,6 +478,7 @@ impl<'o> Server<'o> {
             reporter,
             control,
             control_done,
+            sweeper,
             ports,
             rt,
             ..
@@ -430,6 +488,7 @@ impl<'o> Server<'o> {
         drop(state.control_rx);
         drop(state.unreturned);
         let _ = control.join();
+        let _ = sweeper.join();
         let (total, evidence) = reporter.join().map_err(|_| ServerError::ReporterPanicked)?;
         let duration_s = t_end.saturating_sub(start.t0_ns) as f64 / 1e9;
         let mut summary = RunSummary {
@@ -514,6 +573,16 @@ struct LoopState {
     followed: Option<iceoryx2::identifiers::UniquePublisherId>,
     /// When it last sent a frame.
     followed_ns: u64,
+    /// Follow another publisher after this long without a frame of the
+    /// followed one, even if its port still exists.
+    switch_after_ns: u64,
+    /// Look at the followed publisher's port at most this often.
+    liveness_every_ns: u64,
+    /// When it was last looked at.
+    liveness_checked_ns: u64,
+    /// Set when the followed publisher is silent while another one sends:
+    /// asks the sweeper thread to clean dead nodes (a SIGKILLed source's port).
+    suspect: Arc<AtomicBool>,
     /// Changes from the control thread, and the way back for what they replaced.
     control_rx: Receiver<Box<Change>>,
     control_back: SyncSender<Box<Change>>,
@@ -579,15 +648,22 @@ impl LoopState {
     /// One received frame: check → step → publish (estimates written straight
     /// into the loaned sample) → record.
     #[inline]
-    fn on_frame(&mut self, sample: &SampleFrame, sender: &mut EstimateSender<'_>) {
+    fn on_frame(
+        &mut self,
+        sample: &SampleFrame,
+        sender: &mut EstimateSender<'_>,
+        ports: &ServerPorts,
+    ) {
         let receive_ns = clock::monotonic_ns();
         let header = *sample.user_header();
         // One source at a time: another publisher is followed only once the
-        // followed one has been silent for the stale limit (it left, or died).
+        // followed one is gone (its port no longer exists) or has been silent
+        // for `--switch-after-ms`.
         let origin = sample.origin();
-        match self.followed {
+        let followed = self.followed;
+        match followed {
             Some(o) if o == origin => {}
-            Some(_) if receive_ns.saturating_sub(self.followed_ns) < self.stale_after_ns => {
+            Some(o) if !self.followed_gone(o, receive_ns, ports) => {
                 self.processor.count_foreign();
                 self.publish_held(sender, &header, receive_ns, frame_flags::REJECTED);
                 return;
@@ -639,6 +715,37 @@ impl LoopState {
             }
             Err(_) => {} // duplicate or late: nothing to answer
         }
+    }
+
+    /// A frame of another publisher arrived at `now`: is the followed one
+    /// (`followed`) gone? Yes after `--switch-after-ms` without a frame of it;
+    /// before that only if its port no longer exists, looked at most once
+    /// every `liveness_every_ns` and only once it has missed a period (a
+    /// publisher that sent within the last period is alive). Allocation-free
+    /// but for iceoryx2's own listing (counted apart).
+    fn followed_gone(
+        &mut self,
+        followed: iceoryx2::identifiers::UniquePublisherId,
+        now: u64,
+        ports: &ServerPorts,
+    ) -> bool {
+        let silent = now.saturating_sub(self.followed_ns);
+        if silent >= self.switch_after_ns {
+            return true;
+        }
+        if silent <= self.period_ns {
+            return false;
+        }
+        if silent >= self.liveness_every_ns {
+            // Silent for a while: if its process was SIGKILLed, only cleaning its
+            // dead node removes the port (off this thread).
+            self.suspect.store(true, Ordering::Relaxed);
+        }
+        if now.saturating_sub(self.liveness_checked_ns) < self.liveness_every_ns {
+            return false;
+        }
+        self.liveness_checked_ns = now;
+        !ports.publisher_connected(followed)
     }
 
     /// Between frames: take a change from the control thread, apply it, and

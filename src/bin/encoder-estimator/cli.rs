@@ -137,6 +137,13 @@ pub struct ServeArgs {
     /// Periods without input before every axis is flagged STALE.
     #[arg(long, default_value_t = 3)]
     pub stale_periods: u32,
+    /// With two publishers on the instance, follow the other one after this
+    /// many ms without a frame of the followed one even though its port still
+    /// exists (a stopped or hung source). A source whose port is gone (it
+    /// exited or was killed) is replaced at once; a live one never is before
+    /// this (see docs/server.md, "One source at a time").
+    #[arg(long, default_value_t = 1000)]
+    pub switch_after_ms: u64,
     /// Write e2e/compute/wakeup .hgrm, latency.hlog and summary.json here:
     /// created and test-written at start-up, then written every 1 s interval
     /// (a killed run leaves every full interval; `"complete": true` in
@@ -661,6 +668,7 @@ impl ToArgv for ServeArgs {
             ("budget_us", opt(&self.budget_us)),
             ("margin_us", some(self.margin_us)),
             ("stale_periods", some(self.stale_periods)),
+            ("switch_after_ms", some(self.switch_after_ms)),
             ("hist_dir", path(&self.hist_dir)),
             ("frames", opt(&self.frames)),
             ("duration", opt(&self.duration)),

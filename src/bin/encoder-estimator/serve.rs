@@ -45,6 +45,9 @@ pub(crate) fn options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
     if args.stale_periods == 0 {
         bail!("--stale-periods 0: must be at least 1");
     }
+    if args.switch_after_ms == 0 {
+        bail!("--switch-after-ms 0: must be at least 1");
+    }
     let cpu = match args.cpu {
         Some(c) => {
             if c >= 1024 || sched::pin_check(c).is_err() {
@@ -82,6 +85,7 @@ pub(crate) fn options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
         budget_ns,
         margin_ns: (args.margin_us * 1e3).round() as u64,
         stale_periods: args.stale_periods,
+        switch_after: Duration::from_millis(args.switch_after_ms),
         frames: args.frames,
         duration: args.duration.map(Duration::from_secs_f64),
         hist_dir: args.hist_dir.clone(),
