@@ -4,6 +4,7 @@ mod bench;
 mod clients;
 mod control;
 mod design;
+mod disturbance;
 mod docs;
 mod edges;
 mod evaluate;
