@@ -85,6 +85,19 @@ pub struct ServerConfig {
     pub axes: Vec<AxisSetup>,
 }
 
+/// Refuses a spec the server cannot honour: `ff=` scales the *true*
+/// acceleration, which only `evaluate`'s simulation has (the server, `tune`
+/// and `evaluate --replay` take ă from each frame's `expected_accel`).
+pub fn check_server_spec(spec: &FilterSpec) -> Result<(), String> {
+    if spec.ff != 0.0 {
+        return Err(format!(
+            "`{}`: ff= is for `evaluate`'s simulation only (ă = ff × the true acceleration); a server takes ă from each frame's expected_accel: drop ff=",
+            spec.text
+        ));
+    }
+    Ok(())
+}
+
 impl ServerConfig {
     /// `axes` axes of the paper's drive at `period_us`, all with `filter`.
     pub fn uniform(axes: usize, period_us: f64, filter: &str) -> Result<Self, ConfigError> {
@@ -96,6 +109,7 @@ impl ServerConfig {
         let period_s =
             check_period(period_us).map_err(|m| ConfigError(format!("--period-us: {m}")))?;
         let spec = FilterSpec::parse(filter).map_err(|e| ConfigError(format!("--filter: {e}")))?;
+        check_server_spec(&spec).map_err(|e| ConfigError(format!("--filter: {e}")))?;
         let axis = AxisConfig {
             period_s,
             ..AxisConfig::PAPER_DRIVE
@@ -124,6 +138,8 @@ impl ServerConfig {
             .map_err(|m| ConfigError(format!("{file}: key `period_us`: {m}")))?;
         let default_filter = raw.filter.as_deref().unwrap_or("sslkf");
         FilterSpec::parse(default_filter)
+            .map_err(|e| e.to_string())
+            .and_then(|s| check_server_spec(&s))
             .map_err(|e| ConfigError(format!("{file}: key `filter`: {e}")))?;
         if raw.axis.is_empty() {
             return Err(ConfigError(format!(
@@ -171,6 +187,7 @@ impl ServerConfig {
             }
             let text = a.filter.as_deref().unwrap_or(default_filter);
             let filter = FilterSpec::parse(text).map_err(|e| at("filter", e.to_string()))?;
+            check_server_spec(&filter).map_err(|e| at("filter", e))?;
             axes.push(AxisSetup {
                 name,
                 axis: AxisConfig {

@@ -113,9 +113,17 @@ pub struct Recording {
 }
 
 impl Recording {
-    /// Reads a whole file (either representation).
+    /// Reads a whole file (either representation). The file is checked by
+    /// [`validate`] first, so that iceoryx2's reader (which trusts the
+    /// sizes and the raw header it reads) only ever sees a well-formed file.
     pub fn open(path: &Path) -> Result<Self, RecordError> {
-        let representation = Representation::detect(path)?;
+        let bytes = std::fs::read(path).map_err(|e| err(path, e.to_string()))?;
+        let representation = validate(&bytes).map_err(|reason| {
+            err(
+                path,
+                format!("not an iceoryx2 record file of this build: {reason}"),
+            )
+        })?;
         let replayer = ReplayerOpener::new(&file_path(path)?)
             .data_representation(representation.iceoryx2())
             .open()
@@ -197,6 +205,300 @@ impl Recording {
                 })
             })
             .collect()
+    }
+}
+
+// ---- Validation of a record file before iceoryx2 reads it ----
+//
+// iceoryx2's reader trusts its input: an `IOX2DUMP` header is read as the raw
+// bytes of its `RecordHeader` struct (invalid enum values would be undefined
+// behaviour), a record's lengths are allocated as read (a text file gave a
+// 6.7 EB allocation and SIGABRT), and a `HUMANREADABLE` line is put into a
+// `String` unchecked and sliced at byte 10. [`validate`] checks all of that.
+
+use iceoryx2::constants::{MAX_SERVICE_NAME_LENGTH, MAX_TYPE_NAME_LENGTH};
+use iceoryx2_userland_record_and_replay::record_header::RecordHeader;
+
+/// Byte layout of iceoryx2 0.10's `StaticString<N>` (`#[repr(C)]`: the bytes,
+/// a terminator, then the length as a `u64`).
+const fn static_string_len_offset(capacity: usize) -> usize {
+    (capacity + 1).div_ceil(8) * 8
+}
+const fn static_string_size(capacity: usize) -> usize {
+    static_string_len_offset(capacity) + 8
+}
+/// `TypeDetail` (`#[repr(C)]`): variant (`#[repr(C)]` enum, a C int), type
+/// name, size, alignment.
+const TYPE_DETAIL_NAME: usize = 8;
+const TYPE_DETAIL_SIZE: usize = TYPE_DETAIL_NAME + static_string_size(MAX_TYPE_NAME_LENGTH);
+const TYPE_DETAIL_ALIGNMENT: usize = TYPE_DETAIL_SIZE + 8;
+// The layout above is the one this build links (a new iceoryx2 fails to compile here).
+const _: () = assert!(
+    size_of::<iceoryx2::service::static_config::message_type_details::TypeDetail>()
+        == TYPE_DETAIL_ALIGNMENT + 8
+);
+const _: () = assert!(
+    size_of::<iceoryx2::prelude::ServiceName>() == static_string_size(MAX_SERVICE_NAME_LENGTH)
+);
+const _: () = assert!(size_of::<iceoryx2::prelude::MessagingPattern>() == 4);
+
+/// Sizes from a record file's header.
+#[derive(Debug, Clone, Copy)]
+struct TypeSizes {
+    system_header: u64,
+    user_header: u64,
+    payload: u64,
+    payload_dynamic: bool,
+}
+
+/// A record's length field (iceoryx2 writes them little-endian).
+fn le_u64(b: &[u8], at: usize) -> u64 {
+    u64::from_le_bytes(b[at..at + 8].try_into().expect("8 bytes"))
+}
+
+/// A field of the raw header struct (this machine's byte order).
+fn ne_u64(b: &[u8], at: usize) -> u64 {
+    u64::from_ne_bytes(b[at..at + 8].try_into().expect("8 bytes"))
+}
+
+/// A `StaticString<capacity>` at `at`: its text, if the bytes are one.
+fn static_string(b: &[u8], at: usize, capacity: usize, what: &str) -> Result<String, String> {
+    let len = ne_u64(b, at + static_string_len_offset(capacity));
+    if len > capacity as u64 || b[at + capacity] != 0 {
+        return Err(format!("the header's {what} is not a string"));
+    }
+    let text = &b[at..at + len as usize];
+    match core::str::from_utf8(text) {
+        Ok(t) if !t.contains('\0') => Ok(t.to_owned()),
+        _ => Err(format!("the header's {what} is not UTF-8 text")),
+    }
+}
+
+/// A `TypeDetail` at `at`: (size, dynamic), if every field is valid.
+fn type_detail(b: &[u8], at: usize, what: &str) -> Result<(u64, bool), String> {
+    let variant = u32::from_ne_bytes(b[at..at + 4].try_into().expect("4 bytes"));
+    if variant > 1 {
+        return Err(format!(
+            "the header's {what} type variant {variant} is unknown"
+        ));
+    }
+    static_string(b, at + TYPE_DETAIL_NAME, MAX_TYPE_NAME_LENGTH, what)?;
+    let size = ne_u64(b, at + TYPE_DETAIL_SIZE);
+    let align = ne_u64(b, at + TYPE_DETAIL_ALIGNMENT);
+    if !align.is_power_of_two() {
+        return Err(format!(
+            "the header's {what} alignment {align} is not a power of two"
+        ));
+    }
+    Ok((size, variant == 1))
+}
+
+fn check_sizes(
+    sizes: TypeSizes,
+    sys: u64,
+    usr: u64,
+    payload: u64,
+    record: u64,
+) -> Result<(), String> {
+    if sys != sizes.system_header || usr != sizes.user_header {
+        return Err(format!(
+            "record {record}: headers of {sys} and {usr} bytes, the file header says {} and {}",
+            sizes.system_header, sizes.user_header
+        ));
+    }
+    let fits = if sizes.payload_dynamic {
+        if sizes.payload == 0 {
+            payload == 0
+        } else {
+            payload.is_multiple_of(sizes.payload)
+        }
+    } else {
+        payload == sizes.payload
+    };
+    if !fits {
+        return Err(format!(
+            "record {record}: a payload of {payload} bytes, not a whole number of {}-byte elements",
+            sizes.payload
+        ));
+    }
+    Ok(())
+}
+
+/// Checks an `IOX2DUMP` file: its raw header field by field, then every
+/// record's lengths against the header's sizes and the bytes left.
+fn validate_iox2dump(b: &[u8]) -> Result<(), String> {
+    use core::mem::offset_of;
+    let h = size_of::<RecordHeader>();
+    if b.len() < h {
+        return Err(format!(
+            "{} bytes, shorter than the {h}-byte IOX2DUMP header (and no `{}` line)",
+            b.len(),
+            core::str::from_utf8(HUMAN_READABLE_MARKER).unwrap_or_default()
+        ));
+    }
+    static_string(
+        b,
+        offset_of!(RecordHeader, service_name),
+        MAX_SERVICE_NAME_LENGTH,
+        "service name",
+    )?;
+    let version = ne_u64(b, offset_of!(RecordHeader, details.file_format_version));
+    if version != 1 {
+        return Err(format!("file format version {version}, this build reads 1"));
+    }
+    let pattern_at = offset_of!(RecordHeader, details.messaging_pattern);
+    let pattern = u32::from_ne_bytes(b[pattern_at..pattern_at + 4].try_into().expect("4 bytes"));
+    if pattern != iceoryx2::prelude::MessagingPattern::PublishSubscribe as u32 {
+        return Err(format!(
+            "messaging pattern {pattern}, not publish-subscribe"
+        ));
+    }
+    let (payload, payload_dynamic) = type_detail(
+        b,
+        offset_of!(RecordHeader, details.types.payload),
+        "payload",
+    )?;
+    let (user_header, _) = type_detail(
+        b,
+        offset_of!(RecordHeader, details.types.user_header),
+        "user header",
+    )?;
+    let (system_header, _) = type_detail(
+        b,
+        offset_of!(RecordHeader, details.types.system_header),
+        "system header",
+    )?;
+    let sizes = TypeSizes {
+        system_header,
+        user_header,
+        payload,
+        payload_dynamic,
+    };
+    let mut at = h;
+    let mut record = 0u64;
+    let field = |at: &mut usize, what: &str, record: u64| -> Result<u64, String> {
+        if b.len() - *at < 8 {
+            return Err(format!("record {record} is cut short in its {what} length"));
+        }
+        let len = le_u64(b, *at);
+        *at += 8;
+        if len > (b.len() - *at) as u64 {
+            return Err(format!(
+                "record {record}: a {what} of {len} bytes, more than the {} left in the file",
+                b.len() - *at
+            ));
+        }
+        *at += len as usize;
+        Ok(len)
+    };
+    while at < b.len() {
+        if b.len() - at < 8 {
+            return Err(format!("record {record} is cut short in its timestamp"));
+        }
+        at += 8;
+        let sys = field(&mut at, "system header", record)?;
+        let usr = field(&mut at, "user header", record)?;
+        let pay = field(&mut at, "payload", record)?;
+        check_sizes(sizes, sys, usr, pay, record)?;
+        record += 1;
+    }
+    Ok(())
+}
+
+/// Checks the records of a `HUMANREADABLE` file (after the marker line):
+/// ASCII lines, each group `time:` (decimal), `sys head:`, `usr head:`,
+/// `payload:` (hex bytes), as iceoryx2 writes them.
+fn validate_human_readable(records: &[u8]) -> Result<(), String> {
+    const PREFIXES: [&[u8]; 4] = [b"time:     ", b"sys head: ", b"usr head: ", b"payload:  "];
+    let mut which = 0usize;
+    let mut record = 0u64;
+    let mut lines = records.split(|&c| c == b'\n').peekable();
+    while let Some(line) = lines.next() {
+        if line.is_empty() {
+            continue;
+        }
+        let last = lines.peek().is_none();
+        if last {
+            // iceoryx2 drops an unterminated last line; it must still be ASCII.
+            if !line.is_ascii() {
+                return Err(format!("record {record}: a line that is not ASCII text"));
+            }
+            break;
+        }
+        let Some(value) = line.strip_prefix(PREFIXES[which]) else {
+            return Err(format!(
+                "record {record}: a line that does not start with `{}`",
+                String::from_utf8_lossy(PREFIXES[which]).trim_end()
+            ));
+        };
+        if !value.is_ascii() {
+            return Err(format!("record {record}: a line that is not ASCII text"));
+        }
+        let text = core::str::from_utf8(value).unwrap_or_default();
+        let ok = if which == 0 {
+            text.parse::<u64>().is_ok()
+        } else {
+            text.split_ascii_whitespace()
+                .all(|t| t.len() <= 2 && u8::from_str_radix(t, 16).is_ok())
+        };
+        if !ok {
+            return Err(format!(
+                "record {record}: `{}` is not {}",
+                String::from_utf8_lossy(PREFIXES[which]).trim_end(),
+                if which == 0 {
+                    "a number of ms"
+                } else {
+                    "hex bytes"
+                }
+            ));
+        }
+        which = (which + 1) % 4;
+        if which == 0 {
+            record += 1;
+        }
+    }
+    Ok(())
+}
+
+/// Checks that `bytes` are a well-formed iceoryx2 record file, and which
+/// representation: `HUMANREADABLE` when the marker line is there (the TOML
+/// header before it is parsed by iceoryx2's serde reader), otherwise
+/// `IOX2DUMP`, whose raw header is checked field by field for this build's
+/// iceoryx2 layout. Every record's lengths are checked against the file's
+/// size; no input makes it (or the reader after it) panic or allocate more
+/// than the file's size.
+pub fn validate(bytes: &[u8]) -> Result<Representation, String> {
+    let marker_line = |at: usize| {
+        bytes[at..].starts_with(HUMAN_READABLE_MARKER)
+            && (at == 0 || bytes[at - 1] == b'\n')
+            && matches!(
+                bytes.get(at + HUMAN_READABLE_MARKER.len()),
+                None | Some(b'\n')
+            )
+    };
+    let marker = bytes
+        .windows(HUMAN_READABLE_MARKER.len())
+        .enumerate()
+        .find(|&(at, w)| w == HUMAN_READABLE_MARKER && marker_line(at))
+        .map(|(at, _)| at);
+    match marker {
+        Some(at) => {
+            let header = &bytes[..at];
+            if core::str::from_utf8(header).is_err() {
+                return Err("the header before the marker line is not UTF-8 text".into());
+            }
+            let rest = (at + HUMAN_READABLE_MARKER.len() + 1).min(bytes.len());
+            validate_human_readable(&bytes[rest..])?;
+            Ok(Representation::HumanReadable)
+        }
+        None if !bytes.contains(&0) && core::str::from_utf8(bytes).is_ok() => Err(format!(
+            "text without the `{}` line (so not HUMANREADABLE), and IOX2DUMP files are binary",
+            core::str::from_utf8(HUMAN_READABLE_MARKER).unwrap_or_default()
+        )),
+        None => {
+            validate_iox2dump(bytes)?;
+            Ok(Representation::Iox2Dump)
+        }
     }
 }
 

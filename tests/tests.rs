@@ -10,6 +10,7 @@ mod evaluate;
 mod faults;
 mod fuzz_frame;
 mod golden;
+mod inputs;
 mod observe;
 mod reliability;
 mod remote;

@@ -20,9 +20,12 @@
 
 #![allow(dead_code)]
 
+use std::os::fd::AsRawFd;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command};
+use std::process::{Child, Command, Output};
 use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::{Condvar, Mutex, PoisonError};
+use std::thread::ThreadId;
 use std::time::{SystemTime, UNIX_EPOCH};
 
 use encoder_estimator::ipc::client::cleanup_dead_nodes;
@@ -30,6 +33,139 @@ use iceoryx2::prelude::*;
 
 /// Generous: tests never assert a maximum time, this only stops a hung test.
 pub const PATIENCE: std::time::Duration = std::time::Duration::from_secs(30);
+
+/// The file every test process locks (`flock`) while it runs processes: the
+/// same path for every checkout, so that two suites on one machine (two
+/// worktrees, `cargo test` beside `cargo nextest`) do not overlap either.
+/// Holding it from a shell: `flock /tmp/encoder-estimator-rt-tests.lock CMD`.
+pub const RT_LOCK_FILE: &str = "encoder-estimator-rt-tests.lock";
+
+/// Who holds the process tests' lock inside this test binary.
+struct RtState {
+    owner: Option<ThreadId>,
+    holds: usize,
+    file: Option<std::fs::File>,
+}
+
+static RT_STATE: Mutex<RtState> = Mutex::new(RtState {
+    owner: None,
+    holds: 0,
+    file: None,
+});
+static RT_FREED: Condvar = Condvar::new();
+
+/// One hold of the process tests' lock (see [`rt_lock`]); released on drop,
+/// from whichever thread drops it.
+#[derive(Debug)]
+pub struct RtLock(());
+
+/// Takes the lock that serialises every test which starts processes
+/// (servers, sources, subscribers, the CLI tools): at most one such test runs
+/// at a time on this machine, in this test binary (other threads wait here)
+/// and across processes (an exclusive `flock` on [`RT_LOCK_FILE`] in the
+/// temporary directory: nextest's per-test processes, a second checkout).
+/// Pure tests never take it and still run in parallel.
+///
+/// Re-entrant for the thread that holds it: a test may hold several
+/// [`ChildGuard`]s (each takes a hold) and call this itself around work that
+/// must not overlap another test's processes (an in-process publisher).
+/// The lock is released when the last hold is dropped. A test must not
+/// spawn processes from a second thread of its own while its first thread
+/// holds the lock (that thread would wait for the test to end).
+pub fn rt_lock() -> RtLock {
+    let me = std::thread::current().id();
+    let mut state = RT_STATE.lock().unwrap_or_else(PoisonError::into_inner);
+    while state.holds > 0 && state.owner != Some(me) {
+        state = RT_FREED.wait(state).unwrap_or_else(PoisonError::into_inner);
+    }
+    if state.holds == 0 {
+        let path = std::env::temp_dir().join(RT_LOCK_FILE);
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        // SAFETY: flock(2) on a descriptor this function owns; it blocks
+        // until no other process holds the lock and has no memory effects.
+        let rc = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX) };
+        assert_eq!(rc, 0, "flock {}", path.display());
+        state.file = Some(file);
+        state.owner = Some(me);
+    }
+    state.holds += 1;
+    RtLock(())
+}
+
+impl Drop for RtLock {
+    fn drop(&mut self) {
+        let mut state = RT_STATE.lock().unwrap_or_else(PoisonError::into_inner);
+        state.holds -= 1;
+        if state.holds == 0 {
+            // Closing the file releases the flock.
+            state.file = None;
+            state.owner = None;
+            RT_FREED.notify_all();
+        }
+    }
+}
+
+/// Runs `command` to completion under the [`rt_lock`] (for process tests
+/// that wait for a command's output instead of holding a [`ChildGuard`]).
+pub fn output_locked(command: &mut Command) -> Output {
+    let _rt = rt_lock();
+    command
+        .output()
+        .unwrap_or_else(|e| panic!("{command:?}: {e}"))
+}
+
+/// A per-test scratch directory, removed (with everything in it) on drop.
+/// Derefs to its [`Path`].
+#[derive(Debug)]
+pub struct Scratch(PathBuf);
+
+impl Scratch {
+    /// A new directory `ee-<tag>-<unique>` in the temporary directory.
+    pub fn new(tag: &str) -> Self {
+        Self::at(std::env::temp_dir().join(format!("ee-{}", unique_instance(tag))))
+    }
+
+    /// The directory `dir` (created, with its parents).
+    pub fn at(dir: PathBuf) -> Self {
+        std::fs::create_dir_all(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
+        Self(dir)
+    }
+
+    /// `name` inside the directory.
+    pub fn path(&self, name: &str) -> PathBuf {
+        self.0.join(name)
+    }
+}
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for Scratch {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<std::ffi::OsStr> for Scratch {
+    fn as_ref(&self) -> &std::ffi::OsStr {
+        self.0.as_os_str()
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
 
 /// The `summary.json` a server wrote into `dir`.
 pub fn summary(dir: &Path) -> serde_json::Value {
@@ -77,13 +213,17 @@ pub fn root() -> PathBuf {
 }
 
 /// A child process killed (SIGKILL, by its PID) and reaped when dropped.
+///
+/// Spawning one takes the [`rt_lock`] (held until the guard drops), so the
+/// processes of two tests never run at the same time.
 #[derive(Debug)]
-pub struct ChildGuard(pub Option<Child>);
+pub struct ChildGuard(pub Option<Child>, RtLock);
 
 impl ChildGuard {
-    /// Spawns `command`.
+    /// Spawns `command`, after taking the [`rt_lock`].
     pub fn spawn(command: &mut Command) -> std::io::Result<Self> {
-        command.spawn().map(|c| Self(Some(c)))
+        let lock = rt_lock();
+        command.spawn().map(|c| Self(Some(c), lock))
     }
 
     /// The child's PID.
@@ -120,9 +260,17 @@ impl ChildGuard {
         }
     }
 
-    /// Takes the child out of the guard (it is no longer killed on drop).
+    /// Takes the child out of the guard (it is no longer killed on drop;
+    /// the guard's hold of the [`rt_lock`] ends here).
     pub fn into_inner(mut self) -> Option<Child> {
         self.0.take()
+    }
+
+    /// Waits for the child to exit and collects its output, holding the
+    /// [`rt_lock`] until it has.
+    pub fn wait_with_output(mut self) -> std::io::Result<Output> {
+        let child = self.0.take().expect("the child is still in the guard");
+        child.wait_with_output()
     }
 }
 

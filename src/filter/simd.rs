@@ -37,8 +37,35 @@ pub enum Dispatch {
     Baseline,
 }
 
-/// The environment variable that forces the baseline kernels (`baseline`).
+/// The environment variable that forces the baseline kernels (`baseline`; `auto` or unset: the widest).
 pub const KERNEL_ENV: &str = "ENCODER_ESTIMATOR_KERNEL";
+
+/// The values [`KERNEL_ENV`] takes: `baseline` (force the baseline kernels)
+/// and `auto` (the widest the CPU runs, as when the variable is unset or empty).
+pub const KERNEL_ENV_VALUES: [&str; 2] = ["auto", "baseline"];
+
+/// `Err` (a one-line message) when [`KERNEL_ENV`] is set to anything but one
+/// of [`KERNEL_ENV_VALUES`] (case and surrounding blanks ignored) or empty:
+/// the command line refuses it rather than run a kernel the user did not ask for.
+pub fn check_kernel_env() -> Result<(), String> {
+    match std::env::var(KERNEL_ENV) {
+        Err(std::env::VarError::NotPresent) => Ok(()),
+        Ok(v)
+            if v.trim().is_empty()
+                || KERNEL_ENV_VALUES
+                    .iter()
+                    .any(|k| v.trim().eq_ignore_ascii_case(k)) =>
+        {
+            Ok(())
+        }
+        Ok(v) => Err(format!(
+            "{KERNEL_ENV}={v}: must be `auto` or `baseline` (unset or empty: auto)"
+        )),
+        Err(_) => Err(format!(
+            "{KERNEL_ENV}: not UTF-8 text; must be `auto` or `baseline`"
+        )),
+    }
+}
 
 impl Dispatch {
     /// The process default: [`Dispatch::Baseline`] when [`KERNEL_ENV`] is

@@ -154,6 +154,10 @@ impl std::error::Error for SpecError {
     }
 }
 
+/// Largest `sdkf:tau=` accepted, s: the PLL low-pass of eq. 10 is 100 µs in
+/// the paper; a second or more is a unit mistake (periods or ms given as s).
+pub const SDKF_TAU_MAX_S: f64 = 1.0;
+
 impl FilterSpec {
     /// The filter names this parser knows.
     pub const KNOWN_NAMES: [&'static str; 7] = [
@@ -285,7 +289,19 @@ impl FilterSpec {
                         "rated_rpm" => p.rated_rpm = positive(name, k, v)?,
                         "kp" => p.kp = non_negative(name, k, v)?,
                         "ki" => p.ki = non_negative(name, k, v)?,
-                        "tau" => p.tau_s = non_negative(name, k, v)?,
+                        "tau" => {
+                            // Seconds (iir's tau is periods): a value of periods
+                            // here would silently give a seconds-long low-pass.
+                            p.tau_s = non_negative(name, k, v)?;
+                            if p.tau_s > SDKF_TAU_MAX_S {
+                                return Err(bad_value(
+                                    name,
+                                    k,
+                                    v,
+                                    "seconds, at most 1 (the paper's is 0.0001 = 100 µs; iir's tau is in periods, sdkf's in s)",
+                                ));
+                            }
+                        }
                         "time" => {
                             p.time = match v {
                                 "ms" => SdkfTime::Millis,

@@ -105,16 +105,16 @@ pub struct ServeArgs {
     #[command(flatten)]
     pub instance: InstanceArgs,
     /// Number of axes of the paper's drive (8192 counts/rev, T = 150 µs, sslkf) when no --config is given.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 8, conflicts_with = "config")]
     pub axes: usize,
     /// Per-axis configuration (TOML); see docs/server.md.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Filter spec for every axis when no --config is given (e.g. `sslkf:p0=800`).
-    #[arg(long, default_value = "sslkf")]
+    #[arg(long, default_value = "sslkf", conflicts_with = "config")]
     pub filter: String,
-    /// Sampling period in µs when no --config is given.
-    #[arg(long, default_value_t = 150.0)]
+    /// Sampling period in µs when no --config is given (a source must publish at this period).
+    #[arg(long, default_value_t = 150.0, conflicts_with = "config")]
     pub period_us: f64,
     /// How the loop waits for frames.
     #[arg(long, value_enum, default_value_t = WaitStrategy::Hybrid)]
@@ -152,7 +152,7 @@ pub struct ServeArgs {
     #[arg(long)]
     pub frames: Option<u64>,
     /// Stop after this many seconds.
-    #[arg(long)]
+    #[arg(long, value_parser = seconds, allow_negative_numbers = true)]
     pub duration: Option<f64>,
     /// Print the exit summary as one JSON object.
     #[arg(long)]
@@ -163,7 +163,7 @@ pub struct ServeArgs {
     pub metrics_addr: Option<String>,
     /// With --metrics-addr: keep serving the final values this many seconds
     /// after the run ends (so a scraper reads them); SIGINT/SIGTERM ends it sooner.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, requires = "metrics_addr", value_parser = seconds, allow_negative_numbers = true)]
     pub metrics_linger: f64,
 }
 
@@ -172,8 +172,8 @@ pub struct ServeArgs {
 pub struct SourceArgs {
     #[command(flatten)]
     pub instance: InstanceArgs,
-    /// Number of axes to publish.
-    #[arg(long, default_value_t = 8)]
+    /// Number of axes to publish (with --replay: the file's).
+    #[arg(long, default_value_t = 8, conflicts_with = "replay")]
     pub axes: usize,
     /// Publishing period, µs.
     #[arg(long, default_value_t = 150.0)]
@@ -230,7 +230,7 @@ pub struct SourceArgs {
     #[arg(long)]
     pub replay: Option<PathBuf>,
     /// With --replay: play back this many times faster (2 = twice as fast).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, requires = "replay")]
     pub speed: f64,
 }
 
@@ -265,7 +265,7 @@ pub struct BenchArgs {
     #[arg(long)]
     pub no_floor: bool,
     /// Soak: run for this many seconds per mode instead of --frames.
-    #[arg(long)]
+    #[arg(long, value_parser = seconds, allow_negative_numbers = true)]
     pub soak: Option<f64>,
     /// One JSON object on stdout.
     #[arg(long)]
@@ -312,7 +312,7 @@ pub struct BenchChildArgs {
     #[arg(long)]
     pub budget_us: Option<f64>,
     /// Safety cap: stop after this many seconds.
-    #[arg(long)]
+    #[arg(long, value_parser = seconds, allow_negative_numbers = true)]
     pub duration: Option<f64>,
     /// Forwarder, hybrid: wake this many µs before the expected frame, then poll.
     #[arg(long, default_value_t = 50.0)]
@@ -371,8 +371,8 @@ pub struct DesignArgs {
 #[derive(Debug, Clone, Args)]
 #[command(after_long_help = EVALUATE_METRICS)]
 pub struct EvaluateArgs {
-    /// Motion profile.
-    #[arg(long, value_enum, default_value_t = EvaluateProfile::Ramp)]
+    /// Motion profile (not with --replay: the recording is the motion).
+    #[arg(long, value_enum, default_value_t = EvaluateProfile::Ramp, conflicts_with = "replay")]
     pub profile: EvaluateProfile,
     /// Speed (constant, trapezoid plateau, sine amplitudes, step height), r/min.
     #[arg(long, default_value_t = 600.0)]
@@ -390,14 +390,15 @@ pub struct EvaluateArgs {
     #[arg(long)]
     pub samples: Option<u64>,
     /// Duration of the run, ms.
-    #[arg(long, default_value_t = 100.0)]
+    #[arg(long, default_value_t = 100.0, allow_negative_numbers = true)]
     pub duration_ms: f64,
     /// Encoder counts per revolution.
     #[arg(long, default_value_t = 8192)]
     pub counts_per_rev: u32,
-    /// Sampling period, µs.
-    #[arg(long, default_value_t = 150.0)]
-    pub period_us: f64,
+    /// Sampling period, µs [default: 150; with --replay: the recording's, and a
+    /// value that contradicts it is refused].
+    #[arg(long)]
+    pub period_us: Option<f64>,
     /// Largest speed of the drive, r/min (SSLKF scaling; the profile must stay below it).
     #[arg(long, default_value_t = 6000.0)]
     pub omega_max_rpm: f64,
@@ -496,7 +497,7 @@ pub struct MonitorArgs {
     pub count: Option<u64>,
     /// Give up when no stats arrive within this many seconds (with --all: when
     /// no instance is visible within this many seconds).
-    #[arg(long, default_value_t = 3.0)]
+    #[arg(long, default_value_t = 3.0, value_parser = seconds, allow_negative_numbers = true)]
     pub timeout: f64,
     /// One JSON object per line.
     #[arg(long)]
@@ -529,7 +530,7 @@ pub struct RecordArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Stop after this many seconds (default: until SIGINT/SIGTERM).
-    #[arg(long)]
+    #[arg(long, value_parser = seconds, allow_negative_numbers = true)]
     pub duration: Option<f64>,
     /// Data representation of the files.
     #[arg(long, value_enum, default_value_t = RecordFormat::HumanReadable)]
@@ -538,7 +539,7 @@ pub struct RecordArgs {
     #[arg(long)]
     pub frames: Option<u64>,
     /// Give up when no frame arrives within this many seconds.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = 10.0, value_parser = seconds, allow_negative_numbers = true)]
     pub timeout: f64,
     /// SCHED_FIFO priority of the recorder (0 keeps SCHED_OTHER). A recorder
     /// that is not scheduled for 4 periods loses frames (the subscriber buffer holds 4).
@@ -562,7 +563,7 @@ pub struct CheckArgs {
     #[arg(long, default_value_t = 150.0)]
     pub period_us: f64,
     /// Length of the timer measurement, s.
-    #[arg(long, default_value_t = 2.0)]
+    #[arg(long, default_value_t = 2.0, value_parser = seconds, allow_negative_numbers = true)]
     pub duration: f64,
     /// SCHED_FIFO priority of the measuring thread (0: SCHED_OTHER).
     #[arg(long, default_value_t = 80)]
@@ -570,6 +571,60 @@ pub struct CheckArgs {
     /// One JSON object on stdout.
     #[arg(long)]
     pub json: bool,
+}
+
+/// The longest duration any flag takes, s (~31.7 years: far beyond any run,
+/// far below what `Instant + Duration` can hold).
+pub const MAX_SECONDS: f64 = 1e9;
+
+/// The one parser of every duration flag given in seconds (`serve
+/// --duration`, `monitor --timeout`, `record --duration/--timeout`, `check
+/// --duration`, `bench --soak`, `serve --metrics-linger`): a finite number
+/// from 0 to [`MAX_SECONDS`]. Commands that need more than 0 say so after.
+pub fn seconds(text: &str) -> Result<f64, String> {
+    let v: f64 = text
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{text}` is not a number of seconds"))?;
+    if !(v.is_finite() && (0.0..=MAX_SECONDS).contains(&v)) {
+        return Err(format!(
+            "{text} s: must be a number of seconds from 0 to {MAX_SECONDS:e}"
+        ));
+    }
+    Ok(v)
+}
+
+/// Checks at start that an output file (`--plot`, `--csv`) can be written, so
+/// a long run does not end in a lost result: an existing file is opened for
+/// writing (not truncated), a new one created and removed again. The error is
+/// one line in plain words naming the flag.
+pub fn check_output_file(flag: &str, path: &std::path::Path) -> anyhow::Result<()> {
+    let result = if path.exists() {
+        std::fs::OpenOptions::new().write(true).open(path).map(drop)
+    } else {
+        std::fs::File::create(path).and_then(|_| std::fs::remove_file(path))
+    };
+    result.map_err(|e| anyhow::anyhow!("{flag} {}: cannot write this file: {e}", path.display()))
+}
+
+/// An error in plain words: the I/O error inside it if there is one (a
+/// plotting error's Display is Rust debug text, `ImageError(IoError(Os …`).
+pub fn plain(e: &anyhow::Error) -> String {
+    e.chain()
+        .find_map(|c| c.downcast_ref::<std::io::Error>().map(ToString::to_string))
+        .unwrap_or_else(|| e.to_string())
+}
+
+/// The one check of every `--cpu` flag, with one wording.
+pub fn check_cpu(cpu: usize) -> anyhow::Result<usize> {
+    use encoder_estimator::rt::sched;
+    if cpu >= 1024 || sched::pin_check(cpu).is_err() {
+        anyhow::bail!(
+            "--cpu {cpu}: no such CPU available to this process (have {})",
+            sched::cpu_count()
+        );
+    }
+    Ok(cpu)
 }
 
 /// Checks shared by the commands that publish frames: an axis count the
@@ -651,10 +706,17 @@ impl ToArgv for ServeArgs {
     fn fields(&self) -> Vec<(&'static str, Option<String>)> {
         vec![
             ("instance", some(&self.instance.instance)),
-            ("axes", some(self.axes)),
+            // Given only without --config (they conflict with it).
+            ("axes", some(self.axes).filter(|_| self.config.is_none())),
             ("config", path(&self.config)),
-            ("filter", some(&self.filter)),
-            ("period_us", some(self.period_us)),
+            (
+                "filter",
+                some(&self.filter).filter(|_| self.config.is_none()),
+            ),
+            (
+                "period_us",
+                some(self.period_us).filter(|_| self.config.is_none()),
+            ),
             ("wait", some(self.wait.name())),
             ("cpu", opt(&self.cpu)),
             ("priority", opt(&self.priority)),
@@ -666,7 +728,10 @@ impl ToArgv for ServeArgs {
             ("duration", opt(&self.duration)),
             ("json", flag(self.json)),
             ("metrics_addr", opt(&self.metrics_addr)),
-            ("metrics_linger", some(self.metrics_linger)),
+            (
+                "metrics_linger",
+                some(self.metrics_linger).filter(|_| self.metrics_addr.is_some()),
+            ),
         ]
     }
 }
@@ -677,7 +742,8 @@ impl ToArgv for SourceArgs {
         use clap::ValueEnum;
         vec![
             ("instance", some(&self.instance.instance)),
-            ("axes", some(self.axes)),
+            // --replay takes the axes from the file, and --speed needs --replay.
+            ("axes", some(self.axes).filter(|_| self.replay.is_none())),
             ("period_us", some(self.period_us)),
             (
                 "profile",
@@ -700,7 +766,7 @@ impl ToArgv for SourceArgs {
             ("linger_ms", some(self.linger_ms)),
             ("json", flag(self.json)),
             ("replay", path(&self.replay)),
-            ("speed", some(self.speed)),
+            ("speed", some(self.speed).filter(|_| self.replay.is_some())),
         ]
     }
 }
@@ -766,7 +832,6 @@ mod tests {
             Command::Source(a) => Some(a),
             _ => None,
         });
-        sut.axes = 3;
         sut.profile = ProfileName::Trapezoid;
         sut.frames = Some(5);
         sut.cpu = Some(0);
@@ -776,6 +841,14 @@ mod tests {
         sut.replay = Some("/tmp/r e/samples.iox2".into());
         sut.speed = 2.5;
         sut.edge_clock_mhz = 2.5;
+        let Command::Source(back) = reparse(sut.argv()) else {
+            panic!("not source")
+        };
+        assert_eq!(format!("{back:?}"), format!("{sut:?}"));
+        // Without --replay: --axes is given, --speed is not.
+        sut.replay = None;
+        sut.speed = 1.0;
+        sut.axes = 3;
         let Command::Source(back) = reparse(sut.argv()) else {
             panic!("not source")
         };

@@ -26,9 +26,21 @@ pub fn run(args: &DesignArgs) -> anyhow::Result<()> {
             let has_keys = spec.as_ref().is_some_and(|s| s.text.contains(':'));
             run_sslkf(args, has_keys.then_some(*p))
         }
+        Some(FilterKind::SslkfEdges(p) | FilterKind::SslkfF64Edges(p)) => {
+            // docs/filters.md: with an edge every period or more, the gain is
+            // exactly the one-period design; between edges the filter predicts.
+            eprintln!(
+                "note: `{}`: the one-period design (the gain used whenever an edge arrives each period; see docs/filters.md, Gain design)",
+                args.filter.as_deref().unwrap_or_default()
+            );
+            let has_keys = spec
+                .as_ref()
+                .is_some_and(|s| s.text.split(':').any(|k| k.contains('=')));
+            run_sslkf(args, has_keys.then_some(*p))
+        }
         Some(FilterKind::Sdkf(p)) => run_sdkf(args, spec.as_ref().map_or("sdkf", |s| &s.text), p),
         Some(_) => anyhow::bail!(
-            "--filter: design covers sslkf, sslkf-f64 and sdkf, not `{}`",
+            "--filter: design covers sslkf, sslkf-f64 (and their :edges variants) and sdkf, not `{}`",
             args.filter.as_deref().unwrap_or_default()
         ),
     }

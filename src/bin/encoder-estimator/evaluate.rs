@@ -11,6 +11,8 @@ use std::io::{BufWriter, IsTerminal, Write};
 use std::path::Path;
 use std::time::Instant;
 
+/// `--period-us` when not given (the paper's drive).
+pub(crate) const DEFAULT_PERIOD_US: f64 = 150.0;
 /// Largest lag searched, periods.
 const MAX_LAG: usize = 200;
 /// Points per plotted series at most (the series are decimated to this).
@@ -40,7 +42,11 @@ pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
     if let Some(file) = &args.replay {
         return crate::replay::run(args, file);
     }
+    if args.json && args.csv.as_deref() == Some(Path::new("-")) {
+        bail!("--json conflicts with --csv - (both write to stdout): write the CSV to a file");
+    }
     let setup = validate(args)?;
+    check_outputs(args)?;
     let n = usize::try_from(setup.samples).context("--samples does not fit in memory")?;
     let mut banks: Vec<Box<dyn BatchEstimator>> = setup
         .specs
@@ -150,7 +156,9 @@ pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
             &est_omega,
             &est_alpha,
         )
-        .with_context(|| format!("cannot draw {}", path.display()))?;
+        .map_err(|e| {
+            anyhow::anyhow!("--plot {}: cannot draw: {}", path.display(), cli::plain(&e))
+        })?;
     }
 
     if csv_to_stdout {
@@ -174,13 +182,22 @@ pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
     Ok(())
 }
 
+/// `--plot` and `--csv FILE` writable, checked before the run.
+pub(crate) fn check_outputs(args: &cli::EvaluateArgs) -> Result<()> {
+    if let Some(p) = &args.plot {
+        cli::check_output_file("--plot", p)?;
+    }
+    if let Some(p) = args.csv.as_deref().filter(|p| *p != Path::new("-")) {
+        cli::check_output_file("--csv", p)?;
+    }
+    Ok(())
+}
+
 /// Check every argument; a one-line error names the problem.
 fn validate(args: &cli::EvaluateArgs) -> Result<Setup> {
-    if !(args.period_us.is_finite() && args.period_us > 0.0) {
-        bail!(
-            "--period-us must be a finite number > 0, got {}",
-            args.period_us
-        );
+    let period_us = args.period_us.unwrap_or(DEFAULT_PERIOD_US);
+    if !(period_us.is_finite() && period_us > 0.0) {
+        bail!("--period-us must be a finite number > 0, got {period_us}");
     }
     if args.counts_per_rev == 0 {
         bail!("--counts-per-rev must be at least 1, got 0");
@@ -206,7 +223,7 @@ fn validate(args: &cli::EvaluateArgs) -> Result<Setup> {
     if !args.speed_rpm.is_finite() {
         bail!("--speed-rpm must be finite, got {}", args.speed_rpm);
     }
-    let period_s = args.period_us / 1e6;
+    let period_s = period_us / 1e6;
     let samples = match args.samples {
         Some(0) => bail!("--samples must be at least 1, got 0"),
         Some(n) => n,
@@ -222,7 +239,7 @@ fn validate(args: &cli::EvaluateArgs) -> Result<Setup> {
                 bail!(
                     "--duration-ms {} is shorter than one period ({} µs)",
                     args.duration_ms,
-                    args.period_us
+                    period_us
                 );
             }
             if n > 1e10 {

@@ -22,9 +22,29 @@ use cli::{Cli, Command};
 static GLOBAL: encoder_estimator::rt::alloc::CountingAllocator =
     encoder_estimator::rt::alloc::CountingAllocator;
 
-fn main() {
-    let cli = Cli::parse();
-    let result: anyhow::Result<()> = match cli.command {
+/// Whether a panic's payload is std's "failed printing to stdout: Broken pipe".
+fn is_broken_stdout(payload: &(dyn std::any::Any + Send)) -> bool {
+    let text = payload
+        .downcast_ref::<String>()
+        .map(String::as_str)
+        .or_else(|| payload.downcast_ref::<&str>().copied())
+        .unwrap_or("");
+    text.starts_with("failed printing to stdout") && text.contains("Broken pipe")
+}
+
+/// Whether an error is a write to a closed pipe (`evaluate --csv - | head`).
+fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    if let Err(e) = encoder_estimator::filter::simd::check_kernel_env() {
+        anyhow::bail!("{e}");
+    }
+    match cli.command {
         Command::Serve(a) => serve::run(&a),
         Command::Source(a) => source::run(&a),
         Command::Bench(a) => bench::run(&a),
@@ -35,8 +55,31 @@ fn main() {
         Command::Tune(a) => tune::run(&a),
         Command::Record(a) => record::run(&a),
         Command::Check(a) => check::run(&a),
+    }
+}
+
+/// Exit status: 0 done; 1 an error (printed once, as a chain); `tune` 2 when no
+/// server answered. A closed stdout (`evaluate | head -1`) ends any command
+/// quietly with status 0, as the readers of a pipe expect: the panic of
+/// `println!` is caught after unwinding (so every iceoryx2 resource is
+/// dropped), a write error of kind `BrokenPipe` likewise.
+fn main() {
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        if !is_broken_stdout(info.payload()) {
+            default_hook(info);
+        }
+    }));
+    let cli = Cli::parse();
+    let result = match std::panic::catch_unwind(move || run(cli)) {
+        Ok(r) => r,
+        Err(payload) if is_broken_stdout(payload.as_ref()) => std::process::exit(0),
+        Err(payload) => std::panic::resume_unwind(payload),
     };
     if let Err(e) = result {
+        if is_broken_pipe(&e) {
+            std::process::exit(0);
+        }
         eprintln!("encoder-estimator: error: {e:#}");
         // A command may say which exit status its failure means (`tune`: 2 = no server).
         let code = e.downcast_ref::<tune::Failure>().map_or(1, |f| f.code);

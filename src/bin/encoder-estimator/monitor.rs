@@ -24,15 +24,27 @@ pub(crate) fn run(args: &MonitorArgs) -> anyhow::Result<()> {
     }
     let instance = &args.instance.instance;
     let mut stats = StatsStream::new(instance).context("monitor")?;
+    // Its own node only to sleep on: `Node::wait` ends on SIGINT/SIGTERM, and
+    // the loop then returns normally, so every iceoryx2 resource is dropped.
+    let node = qos::create_node("monitor-wait").context("monitor")?;
     let timeout = Duration::from_secs_f64(args.timeout);
     let mut printed = 0u64;
     let mut last: Option<(u64, u64)> = None;
     while args.count.is_none_or(|n| printed < n) {
-        let Some(s) = stats.next_timeout(timeout)? else {
-            bail!(
-                "no server statistics on instance `{instance}` within {:.1} s: is `encoder-estimator serve --instance {instance}` running?",
-                args.timeout
-            );
+        let give_up = Instant::now() + timeout;
+        let s = loop {
+            if let Some(s) = stats.try_next()? {
+                break s;
+            }
+            if Instant::now() >= give_up {
+                bail!(
+                    "no server statistics on instance `{instance}` within {:.1} s: is `encoder-estimator serve --instance {instance}` running?",
+                    args.timeout
+                );
+            }
+            if node.wait(StatsStream::POLL_INTERVAL).is_err() {
+                return Ok(()); // SIGINT or SIGTERM
+            }
         };
         let rate = match last {
             Some((frames, up)) if s.uptime_ns > up => {

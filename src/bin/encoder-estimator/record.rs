@@ -47,15 +47,47 @@ pub(crate) fn run(args: &RecordArgs) -> Result<()> {
     }
     let instance = &args.instance.instance;
     let names = ServiceNames::new(instance)?;
+    let created_dir = !args.out.exists();
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let samples_path = args.out.join("samples.iox2");
+    let estimates_path = args.out.join("estimates.iox2");
+    for p in [&samples_path, &estimates_path] {
+        if p.exists() {
+            bail!(
+                "{} exists: record into another --out directory (or remove it)",
+                p.display()
+            );
+        }
+    }
+    // A failed or empty recording leaves nothing behind: neither file, nor the
+    // directory if this run created it.
+    let result = record(args, &names, &samples_path, &estimates_path);
+    if result.is_err() {
+        let _ = std::fs::remove_file(&samples_path);
+        let _ = std::fs::remove_file(&estimates_path);
+        if created_dir {
+            let _ = std::fs::remove_dir(&args.out);
+        }
+    }
+    result
+}
+
+/// The recording itself, into the two files (which do not exist yet).
+fn record(
+    args: &RecordArgs,
+    names: &ServiceNames,
+    samples_path: &std::path::Path,
+    estimates_path: &std::path::Path,
+) -> Result<()> {
+    let instance = &args.instance.instance;
     let representation = match args.format {
         RecordFormat::HumanReadable => Representation::HumanReadable,
         RecordFormat::Iox2Dump => Representation::Iox2Dump,
     };
     let stop = signals::install_termination_handler();
     if let Some(cpu) = args.cpu {
-        sched::pin(cpu).map_err(|e| anyhow::anyhow!("--cpu {cpu}: {e}"))?;
+        sched::pin(crate::cli::check_cpu(cpu)?).map_err(|e| anyhow::anyhow!("--cpu {cpu}: {e}"))?;
     }
     if args.priority > 0 {
         if let Err(e) = sched::set_fifo(args.priority) {
@@ -71,16 +103,14 @@ pub(crate) fn run(args: &RecordArgs) -> Result<()> {
     let estimates_svc = qos::estimates_service(&node, &names)?;
     let samples_sub = qos::samples_subscriber(&samples_svc)?;
     let estimates_sub = qos::estimates_subscriber(&estimates_svc)?;
-    let samples_path = args.out.join("samples.iox2");
-    let estimates_path = args.out.join("estimates.iox2");
     let mut samples_file = RecordWriter::create(
-        &samples_path,
+        samples_path,
         &names.samples,
         types(samples_svc.static_config()),
         representation,
     )?;
     let mut estimates_file = RecordWriter::create(
-        &estimates_path,
+        estimates_path,
         &names.estimates,
         types(estimates_svc.static_config()),
         representation,
@@ -144,6 +174,12 @@ pub(crate) fn run(args: &RecordArgs) -> Result<()> {
             // The subscriber buffers hold 4 frames (600 µs at 150 µs): poll well inside that.
             std::thread::sleep(Duration::from_micros(100));
         }
+    }
+    if samples_file.written == 0 && estimates_file.written == 0 {
+        bail!(
+            "no frames recorded from instance `{instance}` in {:.1} s (is a source or server running? the empty files were removed)",
+            start.elapsed().as_secs_f64()
+        );
     }
     let summary = serde_json::json!({
         "samples": samples_file.written,

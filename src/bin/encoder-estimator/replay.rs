@@ -101,6 +101,11 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
             path.display()
         );
     }
+    let period_us = period_of(&frames, args.period_us, path)?;
+    crate::evaluate::check_outputs(args)?;
+    if args.json && args.csv.as_deref() == Some(Path::new("-")) {
+        bail!("--json conflicts with --csv - (both write to stdout): write the CSV to a file");
+    }
     let text = if args.filters.is_empty() {
         "sslkf".to_owned()
     } else {
@@ -109,9 +114,9 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
     let specs = FilterSpec::parse_list(&text).map_err(|e| anyhow::anyhow!("--filters: {e}"))?;
     let runs: Vec<Replayed> = specs
         .iter()
-        .map(|s| replay(&frames, axes, args.period_us, s))
+        .map(|s| replay(&frames, axes, period_us, s))
         .collect::<Result<_>>()?;
-    let config = ServerConfig::uniform(axes, args.period_us, &specs[0].text)?;
+    let config = ServerConfig::uniform(axes, period_us, &specs[0].text)?;
     let counts_per_rev = f64::from(config.axes[0].axis.counts_per_rev);
 
     // Unwrapped positions (rad) and times (s) of every frame and axis.
@@ -206,7 +211,7 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
             (s / c as f64).sqrt()
         }
     };
-    let period_s = args.period_us * 1e-6;
+    let period_s = period_us * 1e-6;
     let metrics: Vec<ReplayMetrics> = runs
         .iter()
         .enumerate()
@@ -232,7 +237,13 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
         write_csv(csv, &frames, &runs, axes, &reference)?;
     }
     if let Some(png) = &args.plot {
-        plot(png, path, &t, &runs, &speed, &reference)?;
+        plot(png, path, &t, &runs, &speed, &reference).map_err(|e| {
+            anyhow::anyhow!(
+                "--plot {}: cannot draw: {}",
+                png.display(),
+                crate::cli::plain(&e)
+            )
+        })?;
     }
     let json = serde_json::json!({
         "replay": path,
@@ -240,7 +251,7 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
         "representation": rec.representation,
         "frames": n,
         "axes": axes,
-        "period_us": args.period_us,
+        "period_us": period_us,
         "duration_s": t.last().copied().unwrap_or(0.0),
         "lost": runs[0].lost,
         "restarts": runs[0].restarts,
@@ -275,6 +286,40 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Largest relative difference between `--period-us` and the recording's period.
+const PERIOD_TOLERANCE: f64 = 0.01;
+
+/// The sampling period of a recording, µs: the median of the sample-time
+/// steps per sequence step (robust to jitter, gaps and a source restart).
+/// A `--period-us` given must agree with it within 1 %.
+fn period_of(frames: &[SampleFrameRecord], given: Option<f64>, path: &Path) -> Result<f64> {
+    let mut steps: Vec<f64> = frames
+        .windows(2)
+        .filter_map(|w| {
+            let ds = w[1].header.sequence.checked_sub(w[0].header.sequence)?;
+            let dt = w[1]
+                .header
+                .sample_time_ns
+                .checked_sub(w[0].header.sample_time_ns)?;
+            (ds > 0 && dt > 0).then(|| dt as f64 / ds as f64 / 1e3)
+        })
+        .collect();
+    steps.sort_by(f64::total_cmp);
+    let recorded = steps.get(steps.len() / 2).copied();
+    match (recorded, given) {
+        (Some(r), Some(g)) if !(g.is_finite() && (g - r).abs() <= PERIOD_TOLERANCE * r) => bail!(
+            "--period-us {g} contradicts the recording {}, whose sample times are {r:.3} µs apart (omit --period-us: it is taken from the file)",
+            path.display()
+        ),
+        (Some(r), _) => Ok((r * 1e3).round() / 1e3),
+        (None, Some(g)) if g.is_finite() && g > 0.0 => Ok(g),
+        (None, _) => bail!(
+            "{}: too few frames with increasing sample times to tell the period; give --period-us",
+            path.display()
+        ),
+    }
 }
 
 /// One row per stepped frame and axis; floats in Rust's shortest round-trip

@@ -10,6 +10,12 @@ use encoder_estimator::rt::{sched, signals};
 use std::sync::Arc;
 use std::time::Duration;
 
+/// Whether `--margin-us` is on this process's command line (`serve` runs
+/// only as its own process: the bench starts it by its argv).
+fn margin_given() -> bool {
+    std::env::args().any(|a| a == "--margin-us" || a.starts_with("--margin-us="))
+}
+
 /// Turn the command line into validated server options (no service is created here).
 pub(crate) fn options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
     let config = match &args.config {
@@ -22,9 +28,14 @@ pub(crate) fn options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
         bail!("--budget-us {budget_us}: must be a number > 0");
     }
     if !(args.margin_us.is_finite() && args.margin_us >= 0.0 && args.margin_us < period_us) {
+        // The user may not have given --margin-us at all: say it is the default.
+        let given = if !margin_given() {
+            format!("--margin-us {} (the default)", args.margin_us)
+        } else {
+            format!("--margin-us {}", args.margin_us)
+        };
         bail!(
-            "--margin-us {}: must be between 0 and the period ({period_us} µs)",
-            args.margin_us
+            "{given}: must be between 0 and the period ({period_us} µs); give a smaller --margin-us"
         );
     }
     let priority = args.priority.unwrap_or(match args.wait {
@@ -46,15 +57,7 @@ pub(crate) fn options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
         bail!("--stale-periods 0: must be at least 1");
     }
     let cpu = match args.cpu {
-        Some(c) => {
-            if c >= 1024 || sched::pin_check(c).is_err() {
-                bail!(
-                    "--cpu {c}: no such CPU available to this process (have {})",
-                    sched::cpu_count()
-                );
-            }
-            Some(c)
-        }
+        Some(c) => Some(crate::cli::check_cpu(c)?),
         None => sched::last_cpu(),
     };
     if !(args.metrics_linger.is_finite() && args.metrics_linger >= 0.0) {
@@ -154,7 +157,7 @@ pub(crate) fn print_summary(s: &RunSummary) {
     println!("{}", line("compute", &s.compute_ns, n));
     println!("{}", line("wakeup", &s.wakeup_ns, n));
     println!(
-        "# misses: {} of {} frames over {:.1} µs; lost {}, duplicates {}, late {}, rejected {}, restarts {}, count jumps {}, invalid ă {}, stale events {}; RT-thread allocations after start-up: {} ours, {} in iceoryx2",
+        "# misses: {} of {} frames over {:.1} µs; lost {}, duplicates {}, reordered {}, rejected {}, restarts {}, count jumps {}, invalid ă {}, stale events {}; RT-thread allocations after start-up: {} ours, {} in iceoryx2",
         s.misses,
         s.counters.frames,
         us(s.budget_ns),

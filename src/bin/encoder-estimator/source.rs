@@ -28,7 +28,7 @@ fn replay(args: &SourceArgs, file: &std::path::Path) -> anyhow::Result<()> {
     crate::cli::check_axes_and_period(axes, args.period_us)?;
     let stop = signals::install_termination_handler();
     if let Some(cpu) = args.cpu {
-        sched::pin(cpu).map_err(|e| anyhow::anyhow!("--cpu {cpu}: {e}"))?;
+        sched::pin(crate::cli::check_cpu(cpu)?).map_err(|e| anyhow::anyhow!("--cpu {cpu}: {e}"))?;
     }
     if args.priority > 0 {
         if let Err(e) = sched::set_fifo(args.priority) {
@@ -147,7 +147,7 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
     }
     let stop = signals::install_termination_handler();
     if let Some(cpu) = args.cpu {
-        sched::pin(cpu).map_err(|e| anyhow::anyhow!("--cpu {cpu}: {e}"))?;
+        sched::pin(crate::cli::check_cpu(cpu)?).map_err(|e| anyhow::anyhow!("--cpu {cpu}: {e}"))?;
     }
     if args.priority > 0 {
         if let Err(e) = sched::set_fifo(args.priority) {

@@ -52,6 +52,13 @@ type Client = iceoryx2::port::client::Client<ipc::Service, ControlRequest, (), C
 
 /// Run `tune`.
 pub(crate) fn run(args: &TuneArgs) -> anyhow::Result<()> {
+    if let Some(spec) = &args.filter {
+        // Before asking the server: it would ignore ff= (it has no true acceleration).
+        let parsed = encoder_estimator::filter::FilterSpec::parse(spec)
+            .map_err(|e| anyhow!("--filter: {e}"))?;
+        encoder_estimator::config::check_server_spec(&parsed)
+            .map_err(|e| anyhow!("--filter: {e}"))?;
+    }
     let instance = &args.instance.instance;
     let names = ServiceNames::new(instance)?;
     let timeout = Duration::from_millis(args.timeout_ms);
@@ -97,26 +104,35 @@ pub(crate) fn run(args: &TuneArgs) -> anyhow::Result<()> {
     }
 
     if args.show {
+        // Each answer's message is "axis I (`NAME`): SPEC": the name comes from there.
+        let named = |r: &ControlResponse| (r.design, axis_name(get_str(&r.message).unwrap_or("")));
         let designs = if args.axis.is_some() {
             req.kind = control_kind::GET_DESIGN;
-            vec![answered(ask(req)?)?.design]
+            vec![named(&answered(ask(req)?)?)]
         } else {
             req.kind = control_kind::GET_DESIGN;
             req.axis_index = 0;
             let first = answered(ask(req)?)?;
-            let mut all = vec![first.design];
+            let mut all = vec![named(&first)];
             for i in 1..first.axis_count {
                 req.axis_index = i;
-                all.push(answered(ask(req)?)?.design);
+                all.push(named(&answered(ask(req)?)?));
             }
             all
         };
         if args.json {
-            let list: Vec<_> = designs.iter().map(design_json).collect();
+            let list: Vec<_> = designs
+                .iter()
+                .map(|(d, name)| {
+                    let mut o = design_json(d);
+                    o["name"] = json!(name);
+                    o
+                })
+                .collect();
             println!("{}", serde_json::to_string(&json!({ "axes": list }))?);
         } else {
-            for d in &designs {
-                println!("{}", design_line(d));
+            for (d, name) in &designs {
+                println!("{}", design_line(d, name.as_deref()));
             }
         }
         return Ok(());
@@ -215,12 +231,38 @@ fn design_json(d: &DesignSummary) -> serde_json::Value {
     o
 }
 
-fn design_line(d: &DesignSummary) -> String {
+/// The axis name in a `get_design` answer's message, "axis I (`NAME`): SPEC".
+fn axis_name(message: &str) -> Option<String> {
+    let start = message.find("(`")? + 2;
+    let len = message[start..].find("`)")?;
+    Some(message[start..start + len].to_owned())
+}
+
+/// One z-plane pole as text: `0.86` or `0.84±0.11i`.
+fn pole(re: f64, im: f64) -> String {
+    if im.abs() < 1e-12 {
+        format!("{re:.5}")
+    } else {
+        format!("{re:.5}±{:.5}i", im.abs())
+    }
+}
+
+fn design_line(d: &DesignSummary, name: Option<&str>) -> String {
     let spec = get_str(&d.spec).unwrap_or("");
+    let axis = match name {
+        Some(n) => format!("axis {} `{n}`", d.axis_index),
+        None => format!("axis {}", d.axis_index),
+    };
     if d.has_sslkf_design == 1 {
+        // The poles: the real one, then one of the complex pair (its conjugate is implied).
+        let mut poles: Vec<String> = vec![pole(d.poles_re[0], d.poles_im[0])];
+        for k in 1..3 {
+            if d.poles_im[k] >= 0.0 || d.poles_im[k].abs() < 1e-12 {
+                poles.push(pole(d.poles_re[k], d.poles_im[k]));
+            }
+        }
         format!(
-            "axis {}: {spec}  g = ({:.5}, {:.3}, {:.0})  kω = {}, ka = {}  g* = {}·2^-{}, {}·2^-{}, {}·2^-{}",
-            d.axis_index,
+            "{axis}: {spec}  g = ({:.5}, {:.3}, {:.0})  kω = {}, ka = {}  g* = {}·2^-{}, {}·2^-{}, {}·2^-{}  poles z = {}",
             d.gain[0],
             d.gain[1],
             d.gain[2],
@@ -232,8 +274,9 @@ fn design_line(d: &DesignSummary) -> String {
             d.gain_shift[1],
             d.gain_mantissa[2],
             d.gain_shift[2],
+            poles.join(", "),
         )
     } else {
-        format!("axis {}: {spec}", d.axis_index)
+        format!("{axis}: {spec}")
     }
 }

@@ -96,6 +96,7 @@ fn plan(args: &BenchArgs) -> anyhow::Result<Plan> {
         if p.extension().and_then(|e| e.to_str()) != Some("png") {
             bail!("--plot {}: must be a .png file", p.display());
         }
+        crate::cli::check_output_file("--plot", p)?;
     }
     let prefix = args
         .instance_prefix
@@ -232,13 +233,20 @@ pub(crate) fn run(args: &BenchArgs) -> anyhow::Result<()> {
         procs.all_pids.clone(),
         budget_us,
     );
-    if let Some(p) = &args.plot {
-        plot(p, &report, &hist_root).with_context(|| format!("--plot {}", p.display()))?;
-    }
+    // The results first: a plot that fails after the run must not lose them.
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
         print_table(&report, args, budget_us);
+    }
+    if let Some(p) = &args.plot {
+        plot(p, &report, &hist_root).map_err(|e| {
+            anyhow!(
+                "--plot {}: cannot draw: {}",
+                p.display(),
+                crate::cli::plain(&e)
+            )
+        })?;
     }
     if temp {
         let _ = std::fs::remove_dir_all(&hist_root);
