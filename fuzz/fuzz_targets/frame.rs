@@ -11,14 +11,7 @@ use encoder_estimator::ipc::abi::{ABI_VERSION, AxisSample, SampleHeader, axis_st
 use encoder_estimator::rt::frame::{AxisSetup, FrameProcessor, Outcome};
 use libfuzzer_sys::fuzz_target;
 
-const FILTERS: [&str; 6] = [
-    "sslkf",
-    "sslkf-f64",
-    "sdkf",
-    "m-method",
-    "iir:tau=2",
-    "pll:bw=1000",
-];
+const FILTERS: [&str; 6] = ["sslkf", "sslkf-f64", "sdkf", "m-method", "iir:tau=2", "pll:bw=1000"];
 
 /// Reads little-endian integers from the input; zeros once it runs out.
 struct Bytes<'a>(&'a [u8]);
@@ -57,18 +50,10 @@ fuzz_target!(|data: &[u8]| {
             sample_time_ns: 0,
             axis_count: if control & 2 != 0 { n as u32 } else { b.u32() },
             flags: b.u32(),
-            abi_version: if control & 1 != 0 {
-                ABI_VERSION
-            } else {
-                b.u32()
-            },
+            abi_version: if control & 1 != 0 { ABI_VERSION } else { b.u32() },
             reserved: 0,
         };
-        let len = if control & 4 != 0 {
-            n
-        } else {
-            usize::from(b.u8()) % (2 * n + 1)
-        };
+        let len = if control & 4 != 0 { n } else { usize::from(b.u8()) % (2 * n + 1) };
         let samples: Vec<AxisSample> = (0..len)
             .map(|_| AxisSample {
                 count: b.u32() as i32,
@@ -89,13 +74,8 @@ fuzz_target!(|data: &[u8]| {
             Outcome::Updated { .. } => {
                 assert!(ok, "accepted a malformed frame");
                 for (e, s) in sut.estimates().iter().zip(&samples) {
-                    assert!(
-                        e.position.is_finite()
-                            && e.velocity.is_finite()
-                            && e.acceleration.is_finite()
-                    );
-                    let bad = !s.expected_accel.is_finite()
-                        || s.expected_accel.abs() > axis.accel_max as f32;
+                    assert!(e.position.is_finite() && e.velocity.is_finite() && e.acceleration.is_finite());
+                    let bad = !s.expected_accel.is_finite() || s.expected_accel.abs() > axis.accel_max as f32;
                     assert_eq!(e.status & axis_status::INVALID_INPUT != 0, bad);
                     if e.status & axis_status::COUNT_JUMP != 0 {
                         assert!(e.status & axis_status::REINIT != 0);

@@ -23,11 +23,7 @@ fn check_spec(spec: &FilterSpec) {
     let axis = AxisConfig::PAPER_DRIVE;
     let valid = spec.validate(&axis).is_ok();
     let built = spec.build(&axis, 1).is_ok();
-    assert_eq!(
-        valid, built,
-        "validate and build disagree on {:?}",
-        spec.text
-    );
+    assert_eq!(valid, built, "validate and build disagree on {:?}", spec.text);
 }
 
 fuzz_target!(|data: &[u8]| {
