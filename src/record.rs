@@ -417,13 +417,9 @@ fn validate_human_readable(records: &[u8]) -> Result<(), String> {
         if line.is_empty() {
             continue;
         }
-        let last = lines.peek().is_none();
-        if last {
-            // iceoryx2 drops an unterminated last line; it must still be ASCII.
-            if !line.is_ascii() {
-                return Err(format!("record {record}: a line that is not ASCII text"));
-            }
-            break;
+        if lines.peek().is_none() {
+            // iceoryx2 would drop an unterminated last line silently: a cut file.
+            return Err(format!("record {record} is cut short (no end of line)"));
         }
         let Some(value) = line.strip_prefix(PREFIXES[which]) else {
             return Err(format!(
@@ -456,6 +452,9 @@ fn validate_human_readable(records: &[u8]) -> Result<(), String> {
         if which == 0 {
             record += 1;
         }
+    }
+    if which != 0 {
+        return Err(format!("record {record} is cut short"));
     }
     Ok(())
 }
