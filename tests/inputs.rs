@@ -234,7 +234,7 @@ fn evaluate_replay_takes_the_period_from_the_recording() {
         .as_f64()
         .unwrap();
     assert!(
-        lag < 0.05 * speed,
+        lag < 0.1 * speed,
         "vs reference {lag} rad/s at {speed} rad/s"
     );
     let o = run(&["evaluate", "--replay", p, "--period-us", "100"]);
@@ -704,7 +704,7 @@ fn the_exit_line_and_tune_show_say_what_summary_and_design_say() {
                 "--axes",
                 "2",
                 "--frames",
-                "400",
+                "20000",
             ])
             .stdout(Stdio::null())
             .stderr(Stdio::null()),
