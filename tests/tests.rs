@@ -11,6 +11,7 @@ mod evaluate;
 mod faults;
 mod fuzz_frame;
 mod golden;
+mod inputs;
 mod observe;
 mod prometheus;
 mod reliability;
