@@ -42,6 +42,7 @@ extern "C" {
 #define EE_FRAME_STALE (1u << 3)    /* no input for the stale limit: a hold */
 #define EE_FRAME_REJECTED (1u << 4) /* newest input rejected (or a second publisher's); last good estimates */
 #define EE_FRAME_RETUNED (1u << 5)  /* a control request replaced some axes' filters just before */
+#define EE_FRAME_TIME_MISMATCH (1u << 6) /* sample_time_ns disagrees with the sequence (another period, or backwards) */
 
 /* EE_AxisEstimate.status */
 #define EE_AXIS_STALE (1u << 0)

@@ -11,6 +11,7 @@ mod faults;
 mod fuzz_frame;
 mod golden;
 mod observe;
+mod offline_disturbance;
 mod reliability;
 mod remote;
 mod serve;

@@ -8,8 +8,9 @@
 //! followed exactly). Each `step` and `write` is one pass over the arrays,
 //! compiled per SIMD level and dispatched at run time ([`super::simd`]).
 
+use super::gap::GapGain;
 use super::simd::{Dispatch, i64_to_f64, multiversioned, record};
-use super::{AxisConfig, AxisEstimate, BatchEstimator, finite_or_zero};
+use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, finite};
 
 /// The M-method (Wang & Wan eq. 1, Bellini eq. 1): speed = Δcount·2π/(cpr·T·periods);
 /// acceleration by difference of that speed, Δω/(T·periods).
@@ -46,8 +47,12 @@ impl BatchEstimator for MMethodBank {
         self.0.reset_axis(axis, count);
     }
 
-    fn seed_axis(&mut self, axis: usize, count: i32, from: &AxisEstimate) {
-        self.0.seed_axis(axis, count, from);
+    fn state(&self, axis: usize) -> Option<AxisState> {
+        self.0.state(axis)
+    }
+
+    fn seed_state(&mut self, axis: usize, state: &AxisState) {
+        self.0.seed_state(axis, state);
     }
 
     fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
@@ -403,18 +408,28 @@ impl BatchEstimator for IirBank {
     }
 
     fn reset_axis(&mut self, axis: usize, count: i32) {
-        self.total[axis] = i64::from(count);
-        self.omega[axis] = 0.0;
-        self.alpha[axis] = 0.0;
+        self.seed_state(axis, &AxisState::at_rest(i64::from(count)));
     }
 
-    /// Bumpless start: the low-passed speed and the acceleration from `from`.
-    fn seed_axis(&mut self, axis: usize, count: i32, from: &AxisEstimate) {
-        self.reset_axis(axis, count);
-        if axis < self.omega.len() {
-            self.omega[axis] = finite_or_zero(from.velocity);
-            self.alpha[axis] = finite_or_zero(from.acceleration);
+    /// The position is the count's: no offset.
+    fn state(&self, axis: usize) -> Option<AxisState> {
+        Some(AxisState {
+            total: *self.total.get(axis)?,
+            offset: 0.0,
+            velocity: self.omega[axis],
+            acceleration: self.alpha[axis],
+            expected_accel: 0.0,
+        })
+    }
+
+    /// The low-passed speed and the acceleration from `state`.
+    fn seed_state(&mut self, axis: usize, state: &AxisState) {
+        if axis >= self.omega.len() {
+            return;
         }
+        self.total[axis] = state.total;
+        self.omega[axis] = finite(state.velocity);
+        self.alpha[axis] = finite(state.acceleration);
     }
 
     fn step(&mut self, counts: &[i32], _expected_accel: &[f32], periods: u32) {
@@ -488,6 +503,9 @@ pub struct PllBank {
     alpha: Vec<f64>,
     /// The latest position error e, rad.
     err: Vec<f64>,
+    /// The gain of the measurement after lost frames (the loop as the
+    /// observer θ̂ = θ̃ + kp·T·e, ω̂ = ω̃ + ki·T·e; see [`super::gap`]).
+    gap: GapGain,
     dispatch: Dispatch,
 }
 
@@ -505,7 +523,36 @@ impl PllBank {
             omega: vec![0.0; axes],
             alpha: vec![0.0; axes],
             err: vec![0.0; axes],
+            gap: GapGain::new(
+                [2.0 * bw * axis.period_s, bw * bw * axis.period_s, 0.0],
+                axis.period_s,
+                axis.rad_per_count(),
+            ),
             dispatch: Dispatch::from_env(),
+        }
+    }
+
+    /// The frame after lost ones (rare, not vectorised): the prediction over
+    /// every period since the last frame, θ̃ = θ̂ + p·T·ω̂, then the gap gain's
+    /// correction. The position written is the corrected θ̂ (the one-period
+    /// step writes θ̃, the error left by a gap is not).
+    fn step_gap(&mut self, counts: &[i32], periods: u32) {
+        let t = self.period_s;
+        let [g1, g2, _] = self.gap.gain(periods);
+        let coast = t * f64::from(periods - 1);
+        let dt = t * f64::from(periods);
+        let n = counts.len().min(self.omega.len());
+        for (i, &c) in counts[..n].iter().enumerate() {
+            let delta = c.wrapping_sub(self.total[i] as i32);
+            self.total[i] = self.total[i].wrapping_add(i64::from(delta));
+            let th =
+                self.theta_rel[i] + coast * self.omega[i] - f64::from(delta) * self.rad_per_count;
+            let e = -th;
+            let w = self.omega[i] + g2 * e;
+            self.theta_rel[i] = th + g1 * e + t * w;
+            self.omega[i] = w;
+            self.alpha[i] = g2 * e / dt;
+            self.err[i] = e - g1 * e;
         }
     }
 }
@@ -580,26 +627,40 @@ impl BatchEstimator for PllBank {
     }
 
     fn reset_axis(&mut self, axis: usize, count: i32) {
-        self.total[axis] = i64::from(count);
-        self.theta_rel[axis] = 0.0;
-        self.omega[axis] = 0.0;
-        self.alpha[axis] = 0.0;
-        self.err[axis] = 0.0;
+        self.seed_state(axis, &AxisState::at_rest(i64::from(count)));
     }
 
-    /// Bumpless start: the loop's speed (its integrator) and acceleration from `from`.
-    fn seed_axis(&mut self, axis: usize, count: i32, from: &AxisEstimate) {
-        self.reset_axis(axis, count);
-        if axis < self.omega.len() {
-            self.omega[axis] = finite_or_zero(from.velocity);
-            self.alpha[axis] = finite_or_zero(from.acceleration);
+    /// The position written (θ_meas − e) as the offset.
+    fn state(&self, axis: usize) -> Option<AxisState> {
+        Some(AxisState {
+            total: *self.total.get(axis)?,
+            offset: -self.err[axis],
+            velocity: self.omega[axis],
+            acceleration: self.alpha[axis],
+            expected_accel: 0.0,
+        })
+    }
+
+    /// The loop's position, speed (its integrator) and acceleration from
+    /// `state`; its prediction to the next sample θ̂ + T·ω̂.
+    fn seed_state(&mut self, axis: usize, state: &AxisState) {
+        if axis >= self.omega.len() {
+            return;
         }
+        let (offset, omega) = (finite(state.offset), finite(state.velocity));
+        self.total[axis] = state.total;
+        self.err[axis] = -offset;
+        self.theta_rel[axis] = offset + self.period_s * omega;
+        self.omega[axis] = omega;
+        self.alpha[axis] = finite(state.acceleration);
     }
 
     fn step(&mut self, counts: &[i32], _expected_accel: &[f32], periods: u32) {
+        if periods > 1 {
+            return self.step_gap(counts, periods);
+        }
         let t = self.period_s;
-        // Predict through lost periods at the held speed, then one update.
-        let coast = t * f64::from(periods.max(1) - 1);
+        let coast = 0.0;
         let p = PllStep {
             rad_per_count: self.rad_per_count,
             t,
@@ -868,12 +929,13 @@ mod tests {
             for (tau, seed) in [(2.0, 1.0f32), (5.0, -3.0e38), (2.0, 1e-44), (0.0, 7.0)] {
                 let mut sut = IirBank::new(tau, &W_AND_W, 3);
                 sut.set_dispatch(dispatch);
-                let from = AxisEstimate {
-                    velocity: seed,
-                    ..AxisEstimate::default()
+                let from = AxisState {
+                    total: 5,
+                    velocity: f64::from(seed),
+                    ..AxisState::default()
                 };
                 for i in 0..3 {
-                    sut.seed_axis(i, 5, &from);
+                    sut.seed_state(i, &from);
                 }
                 let counts = vec![5; 4000];
                 let want = iir_reference(tau, f64::from(seed), &counts);
@@ -916,13 +978,14 @@ mod tests {
                 let r = next();
                 *c = r as i32;
                 // Seeds of every magnitude an f32 has, some 0 or non-finite.
-                let from = AxisEstimate {
-                    velocity: f32::from_bits((r >> 32) as u32),
-                    acceleration: f32::from_bits((r >> 16) as u32),
-                    ..AxisEstimate::default()
+                let from = AxisState {
+                    total: i64::from(*c),
+                    velocity: f64::from(f32::from_bits((r >> 32) as u32)),
+                    acceleration: f64::from(f32::from_bits((r >> 16) as u32)),
+                    ..AxisState::default()
                 };
                 if r % 3 == 0 { wide.reset_axis(i, *c); base.reset_axis(i, *c); }
-                else { wide.seed_axis(i, *c, &from); base.seed_axis(i, *c, &from); }
+                else { wide.seed_state(i, &from); base.seed_state(i, &from); }
             }
             let (mut o1, mut o2) = (vec![AxisEstimate::default(); axes], vec![AxisEstimate::default(); axes]);
             for _ in 0..40 {

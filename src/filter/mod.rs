@@ -8,6 +8,7 @@
 #![forbid(unsafe_code)]
 
 pub mod baseline;
+pub(crate) mod gap;
 pub mod mt_method;
 pub mod sdkf;
 pub mod simd;
@@ -20,11 +21,6 @@ pub use crate::ipc::abi::AxisEstimate;
 pub use crate::params::AxisConfig;
 pub use simd::{Dispatch, kernel_name};
 pub use spec::{FilterKind, FilterSpec, SpecError};
-
-/// `x` as f64, or 0 when it is NaN or infinite (a seed from another filter's estimate).
-pub(crate) fn finite_or_zero(x: f32) -> f64 {
-    if x.is_finite() { f64::from(x) } else { 0.0 }
-}
 
 /// OR `status[i]` into the status of `out[i]`, as far as both go.
 pub(crate) fn or_status(out: &mut [AxisEstimate], status: &[u32]) {
@@ -49,14 +45,19 @@ pub trait BatchEstimator: Send {
     /// speed and acceleration zero.
     fn reset_axis(&mut self, axis: usize, count: i32);
 
-    /// Re-initialise one axis bumplessly, from another filter's estimate
-    /// `from` (position, velocity, acceleration) at raw count `count`. The
-    /// default restarts from rest ([`reset_axis`](Self::reset_axis)); filters
-    /// that can take a state override it.
-    fn seed_axis(&mut self, axis: usize, count: i32, from: &AxisEstimate) {
-        let _ = from;
-        self.reset_axis(axis, count);
-    }
+    /// The exact state of one axis (this bank's own numbers converted once
+    /// to f64, the count total as it is), or `None` out of range: what a
+    /// bumpless retune starts the next filter from.
+    fn state(&self, axis: usize) -> Option<AxisState>;
+
+    /// Re-initialise one axis from `state`, in this bank's own number format
+    /// (rounded, saturated; a non-finite value is 0): count total
+    /// `state.total` (the raw count is its low 32 bits), position
+    /// `total·2π/cpr + offset` where the filter keeps a position of its own,
+    /// speed and acceleration. A filter's other internal states (covariances,
+    /// edge times) restart as [`reset_axis`](Self::reset_axis) sets them.
+    /// Out of range: nothing.
+    fn seed_state(&mut self, axis: usize, state: &AxisState);
 
     /// Advance every axis by `periods` sampling periods (`periods >= 1`; more
     /// than one means frames were lost: predict through the missing ones, then
@@ -100,6 +101,55 @@ pub trait BatchEstimator: Send {
     }
 }
 
+/// One axis's state in a form every filter kind can start from
+/// ([`BatchEstimator::state`], [`BatchEstimator::seed_state`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct AxisState {
+    /// The unwrapped count total; its low 32 bits are the last raw count.
+    pub total: i64,
+    /// The position estimate less `total·2π/cpr`, rad.
+    pub offset: f64,
+    /// Speed, rad/s.
+    pub velocity: f64,
+    /// Acceleration, rad/s² (ε̂ + ă for the SSLKF family).
+    pub acceleration: f64,
+    /// The ă included in `acceleration`, rad/s² (0 for kinds without an ă input).
+    pub expected_accel: f64,
+}
+
+impl AxisState {
+    /// At rest at count total `total` (a re-initialisation).
+    pub fn at_rest(total: i64) -> Self {
+        Self {
+            total,
+            ..Self::default()
+        }
+    }
+}
+
+/// `x`, or 0 when it is NaN or infinite.
+pub(crate) fn finite(x: f64) -> f64 {
+    if x.is_finite() { x } else { 0.0 }
+}
+
+/// `x` rounded to i32, saturating, non-finite → 0 (a seed in a fixed-point format).
+pub(crate) fn round_sat(x: f64) -> i32 {
+    finite(x).round() as i32
+}
+
+/// The count total that has `count` as its low 32 bits (modulo 2^32) and
+/// lies nearest `near` (a position in counts, e.g. the last estimate or its
+/// prediction): how a re-initialisation the source did not ask for keeps the
+/// multi-turn position. A non-finite `near` (or beyond ±2^62) gives `count`
+/// sign-extended.
+pub fn nearest_total(count: i32, near: f64) -> i64 {
+    if !near.is_finite() || near.abs() > 4.6e18 {
+        return i64::from(count);
+    }
+    let base = near.round() as i64;
+    base.wrapping_add(i64::from(count.wrapping_sub(base as i32)))
+}
+
 /// Unwraps raw i32 quadrature counts into a 64-bit running total, per axis.
 ///
 /// Differences are taken wrapping, so a counter that wraps at ±2^31 is
@@ -124,6 +174,12 @@ impl CountUnwrapper {
     pub fn reset(&mut self, axis: usize, count: i32) {
         self.last[axis] = count;
         self.total[axis] = i64::from(count);
+    }
+
+    /// Restart one axis at count total `total` (its low 32 bits the raw count).
+    pub fn set(&mut self, axis: usize, total: i64) {
+        self.last[axis] = total as i32;
+        self.total[axis] = total;
     }
 
     /// Take a new raw count; returns the wrapping difference to the previous one.
@@ -168,5 +224,29 @@ mod tests {
         assert_eq!(sut.total(0), i64::from(i32::MAX) + 6);
         assert_eq!(sut.update(0, i32::MAX), -6);
         assert_eq!(sut.total(0), i64::from(i32::MAX));
+    }
+
+    #[test]
+    fn nearest_total_keeps_the_turns_works() {
+        // Independent: the candidates count + j·2^32, the nearest by brute force.
+        let two32 = 1i64 << 32;
+        for (count, near) in [
+            (5i32, 5.0f64),
+            (i32::MIN + 3, f64::from(i32::MAX) + 10.0),
+            (i32::MAX - 2, -(f64::from(i32::MAX)) - 10.0),
+            (17, 3.0 * two32 as f64 + 1e6),
+            (-4, -7.5 * two32 as f64),
+        ] {
+            let want = (-10..=10)
+                .map(|j| i64::from(count) + j * two32)
+                .min_by(|a, b| {
+                    (*a as f64 - near)
+                        .abs()
+                        .total_cmp(&(*b as f64 - near).abs())
+                })
+                .unwrap();
+            assert_eq!(nearest_total(count, near), want, "{count} near {near}");
+        }
+        assert_eq!(nearest_total(9, f64::NAN), 9);
     }
 }

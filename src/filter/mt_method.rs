@@ -17,7 +17,7 @@
 //! difference of two successive M/T speeds over the time between their
 //! edges. f64, structure-of-arrays, no allocation after construction.
 
-use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper};
+use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, CountUnwrapper, finite};
 
 /// LinuxCNC's default `vel-timeout`, s.
 pub const DEFAULT_TIMEOUT_S: f64 = 0.5;
@@ -80,6 +80,30 @@ impl BatchEstimator for MtMethodBank {
         self.omega[axis] = 0.0;
         self.measured[axis] = 0.0;
         self.alpha[axis] = 0.0;
+    }
+
+    /// The position is the count's: no offset.
+    fn state(&self, axis: usize) -> Option<AxisState> {
+        Some(AxisState {
+            total: *self.counts.totals().get(axis)?,
+            offset: 0.0,
+            velocity: self.omega[axis],
+            acceleration: self.alpha[axis],
+            expected_accel: 0.0,
+        })
+    }
+
+    /// The speed (also as the held measurement) and the acceleration from
+    /// `state`; the last edge's time not known.
+    fn seed_state(&mut self, axis: usize, state: &AxisState) {
+        if axis >= self.axes() {
+            return;
+        }
+        self.reset_axis(axis, state.total as i32);
+        self.counts.set(axis, state.total);
+        self.omega[axis] = finite(state.velocity);
+        self.measured[axis] = self.omega[axis];
+        self.alpha[axis] = finite(state.acceleration);
     }
 
     /// Without edge ages: the M-method.

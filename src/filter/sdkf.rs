@@ -75,7 +75,7 @@
 //! position is the unwrapped count·2π/cpr.
 
 use super::simd::{Dispatch, halves_to_f64, multiversioned, record};
-use super::{AxisConfig, AxisEstimate, BatchEstimator};
+use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator};
 use crate::params::{SdkfAccel, SdkfParams, SdkfQ, SdkfTime};
 use nalgebra::{Complex, Matrix3};
 
@@ -307,11 +307,14 @@ fn kernel<const Q: u8, const PLL: bool, const ONE: bool>(
         // Capped so that G stays finite when the bounds are lifted (G = 1 − 10⁻³⁰·R).
         let p_prior = p[i] + if ONE { q } else { nf * q };
         let p_prior = if p_prior > P_MAX { P_MAX } else { p_prior };
-        let g = p_prior / (p_prior + c.r);
+        // The M-method speed over n periods (after lost frames) is the count
+        // difference over n: its quantisation variance is R/n², not R.
+        let r = if ONE { c.r } else { c.r * inv_n * inv_n };
+        let g = p_prior / (p_prior + r);
         let w = prior + g * gamma_k;
         omega[i] = w;
         // (1 − G)·P⁻ = R·P⁻/(P⁻ + R) = R·G.
-        p[i] = c.r * g;
+        p[i] = r * g;
         if PLL {
             // Eqs. 9–11, one period.
             let err = w - pll_omega[i];
@@ -670,6 +673,9 @@ impl BatchEstimator for SdkfBank {
     }
 
     fn reset_axis(&mut self, axis: usize, count: i32) {
+        if axis >= self.omega.len() {
+            return;
+        }
         self.last[axis] = count;
         self.wraps[axis] = 0;
         self.omega[axis] = 0.0;
@@ -680,19 +686,33 @@ impl BatchEstimator for SdkfBank {
         self.pll_err[axis] = 0.0;
     }
 
-    /// Bumpless start: the Kalman and PLL speeds and the acceleration from
-    /// `from` (in this bank's units), P at its reset value.
-    fn seed_axis(&mut self, axis: usize, count: i32, from: &AxisEstimate) {
-        self.reset_axis(axis, count);
+    /// The position is the count's: no offset.
+    fn state(&self, axis: usize) -> Option<AxisState> {
+        let (last, wraps) = (*self.last.get(axis)?, self.wraps[axis]);
+        Some(AxisState {
+            total: (i64::from(wraps) << 32).wrapping_add(i64::from(last)),
+            offset: 0.0,
+            velocity: f64::from(self.omega[axis]) * self.si_speed,
+            acceleration: f64::from(self.alpha[axis]) * self.si_accel,
+            expected_accel: 0.0,
+        })
+    }
+
+    /// The Kalman and PLL speeds and the acceleration from `state` (in this
+    /// bank's units), P at its reset value.
+    fn seed_state(&mut self, axis: usize, state: &AxisState) {
         if axis >= self.omega.len() {
             return;
         }
-        let unit = |x: f32, si: f64| {
-            let v = f64::from(x) / si;
+        let count = state.total as i32;
+        self.reset_axis(axis, count);
+        self.wraps[axis] = (state.total.wrapping_sub(i64::from(count)) >> 32) as i32;
+        let unit = |x: f64, si: f64| {
+            let v = x / si;
             if v.is_finite() { v as f32 } else { 0.0 }
         };
-        let omega = unit(from.velocity, self.si_speed);
-        let alpha = unit(from.acceleration, self.si_accel);
+        let omega = unit(state.velocity, self.si_speed);
+        let alpha = unit(state.acceleration, self.si_accel);
         self.omega[axis] = omega;
         self.pll_omega[axis] = omega;
         self.alpha[axis] = alpha;

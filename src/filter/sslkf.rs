@@ -64,10 +64,11 @@
 //! error r·(M − 2^(32+k)/cpr)/2^k < cpr/2^k ≤ 1/cpr is below the distance of
 //! r·2^32/cpr to the next integer). Nothing is accumulated in floating point.
 
+use super::gap::{GapGain, sat_i32};
 use super::simd::{
     Dispatch, f32_to_i32_sat, f64_round_to_i32, halves_to_f64, multiversioned, record,
 };
-use super::{AxisConfig, AxisEstimate, BatchEstimator};
+use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, finite, round_sat};
 use crate::cast::f32_to_i32_checked;
 use crate::design::{DesignError, SslkfDesign};
 use crate::ipc::abi::axis_status;
@@ -360,12 +361,11 @@ fn mul16(a: i16, b: i16) -> i32 {
     i32::from(a) * i32::from(b)
 }
 
-/// Eqs. 13 (with `gap` predictions through missing periods first) and 19 for
-/// one axis: updates θ̂, ω̂, ε̂ from θ_meas and ă; returns the status bits.
+/// Eqs. 13 and 19 for one axis: updates θ̂, ω̂, ε̂ from θ_meas and ă;
+/// returns the status bits. (Frames after lost ones: [`correct_gap`].)
 #[inline(always)]
 fn correct_axis(
     k: &SslkfKernel,
-    gap: u32,
     theta_meas: i32,
     accel_q16: i32,
     theta: &mut i32,
@@ -373,13 +373,7 @@ fn correct_axis(
     eps: &mut i32,
 ) -> u32 {
     let [m1, m2, m3] = k.mantissa.map(|m| m as i16);
-    // Predict through missing periods (eq. 13 alone).
-    let (mut th, mut w, e0) = (*theta, *omega, *eps);
-    let mut sat = 0;
-    for _ in 0..gap {
-        let (t, o, s) = predict(k, th, w, e0, accel_q16);
-        (th, w, sat) = (t, o, sat | s);
-    }
+    let (th, w, e0) = (*theta, *omega, *eps);
     // Eq. 13.
     let (theta_pred, omega_pred, s01) = predict(k, th, w, e0, accel_q16);
     // e* = θ_meas* − θ̃*, the wrapping difference rounded to 16 bits.
@@ -396,7 +390,52 @@ fn correct_axis(
     let (x, s5) = sat_add(e0, d_eps);
     *omega = w;
     *eps = x;
-    (sat | s01 | s2 | s3 | s4 | s5) as u32 & axis_status::SATURATED
+    (s01 | s2 | s3 | s4 | s5) as u32 & axis_status::SATURATED
+}
+
+/// Eq. 13 over `periods` periods in closed form, in the fixed-point
+/// formats: (θ̃, ω̃, saturation mask) from θ̂, ω̂ and a = ε̂ + ă. θ advances
+/// by (p·ω̂ + p(p−1)/2·(a >> ka)) >> kω + p·(a >> (1+ka+kω)) (the sum of the
+/// one-period steps to within p LSBs of θ_q32), wrapping; ω̃ saturates.
+/// Shared by `sslkf` and `sslkf:edges`.
+#[inline]
+pub(crate) fn predict_periods(
+    k: &SslkfKernel,
+    theta: i32,
+    omega: i32,
+    eps: i32,
+    accel: i32,
+    periods: u32,
+) -> (i32, i32, i32) {
+    let (a, s0) = sat_add(eps, accel);
+    let p = i64::from(periods);
+    let a3 = i64::from(a >> k.k3_shift);
+    let sum = p * i64::from(omega) + p * (p - 1) / 2 * a3;
+    let advance = (sum >> k.k1_shift) + p * i64::from(a >> k.k2_shift);
+    let theta_pred = theta.wrapping_add(advance as i32);
+    let (omega_pred, s1) = sat_i32(i64::from(omega) + p * a3);
+    (theta_pred, omega_pred, s0 | s1)
+}
+
+/// Eq. 19 with the gap gain g_p* (f64, per LSB of θ_q32 error: the gain
+/// of [`super::gap::GapGain`] through [`crate::design::FixedPointScaling::g_star`])
+/// and the full 32-bit error `e` (θ_q32 LSBs): (θ̂, ω̂, ε̂, saturation mask).
+/// Shared by `sslkf` and `sslkf:edges`.
+#[inline]
+pub(crate) fn correct_gap(
+    g_star: [f64; 3],
+    e: i32,
+    theta_pred: i32,
+    omega_pred: i32,
+    eps: i32,
+) -> (i32, i32, i32, i32) {
+    let e = f64::from(e);
+    // `as` saturates (and maps NaN to 0).
+    let d = g_star.map(|g| (g * e).round() as i64);
+    let theta = theta_pred.wrapping_add(d[0] as i32);
+    let (w, s0) = sat_i32(i64::from(omega_pred).saturating_add(d[1]));
+    let (x, s1) = sat_i32(i64::from(eps).saturating_add(d[2]));
+    (theta, w, x, s0 | s1)
 }
 
 /// Eq. 13 for one axis: (θ̃, ω̃, saturation mask) from θ̂, ω̂ and a = ε̂ + ă.
@@ -458,11 +497,11 @@ fn wrap_step(before: i32, count: i32, delta: i32) -> i32 {
 
 /// The exact pass over `counts.len()` axes (every array has at least that
 /// length, `expected_accel` too): measurement (unwrap, residue, θ_meas),
-/// ă → fixed, `gap` predictions through missing periods (eq. 13), then
-/// prediction, 16-bit error and correction (eqs. 13, 19), saturation status.
+/// ă → fixed, prediction, 16-bit error and correction (eqs. 13, 19),
+/// saturation status.
 ///
 /// The arithmetic is the one the module doc describes, axis by axis; axes are
-/// independent, so the loop vectorises across them (`gap = 0`).
+/// independent, so the loop vectorises across them.
 ///
 /// `SPLIT = true` (the baseline variant) runs the same arithmetic as three
 /// passes — ă with `as`, measurement, prediction and correction — as the
@@ -474,7 +513,6 @@ fn fused<M: MeasureStep, const SPLIT: bool>(
     k: &SslkfKernel,
     measure: M,
     accel_to_q16: f32,
-    gap: u32,
     counts: &[i32],
     expected_accel: &[f32],
     mut l: Lanes<'_>,
@@ -506,7 +544,6 @@ fn fused<M: MeasureStep, const SPLIT: bool>(
         for i in 0..n {
             status[i] = correct_axis(
                 k,
-                gap,
                 meas[i],
                 accel[i],
                 &mut theta[i],
@@ -528,7 +565,6 @@ fn fused<M: MeasureStep, const SPLIT: bool>(
             meas[i] = theta_meas;
             status[i] = correct_axis(
                 k,
-                gap,
                 theta_meas,
                 accel_q16,
                 &mut theta[i],
@@ -752,7 +788,7 @@ fn fused_fast<M: MeasureStep>(
         // The exact pass for that block, or for the tail.
         let end = if start < whole { start + FAST_BLOCK } else { n };
         let (c, a) = (&counts[start..end], &expected_accel[start..end]);
-        fused::<_, false>(k, measure, accel_to_q16, 0, c, a, l.range(start..end));
+        fused::<_, false>(k, measure, accel_to_q16, c, a, l.range(start..end));
         if end == n {
             return;
         }
@@ -817,7 +853,7 @@ macro_rules! fused_entry {
                 residue,
                 status,
             };
-            fused::<_, true>(k, measure, accel_to_q16, 0, counts, expected_accel, l)
+            fused::<_, true>(k, measure, accel_to_q16, counts, expected_accel, l)
         }
     };
 }
@@ -836,6 +872,8 @@ pub struct SslkfBank {
     kernel: SslkfKernel,
     /// The fast path's form of `kernel`.
     fast: FastConstants,
+    /// The gain of the measurement after lost frames.
+    gap: GapGain,
     measure: Measure,
     lane: MeasureLane,
     dispatch: Dispatch,
@@ -877,6 +915,11 @@ impl SslkfBank {
             design: *design,
             kernel,
             fast: FastConstants::new(&kernel),
+            gap: GapGain::new(
+                design.gains_fixed.g,
+                design.axis.period_s,
+                TAU / f64::from(design.axis.counts_per_rev.max(1)),
+            ),
             measure,
             lane: measure.lane(),
             dispatch: Dispatch::from_env(),
@@ -965,6 +1008,9 @@ impl SslkfBank {
 
     /// One kernel call over axes `start..start + counts.len()`.
     fn run(&mut self, start: usize, counts: &[i32], expected_accel: &[f32], gap: u32) {
+        if gap > 0 {
+            return self.run_gap(start, counts, expected_accel, gap + 1);
+        }
         let (k, f, scale) = (self.kernel, self.fast, self.accel_to_q16);
         let (lane, dispatch) = (self.lane, self.dispatch);
         let mut all = self.lanes();
@@ -978,22 +1024,43 @@ impl SslkfBank {
                 )
             };
         }
-        macro_rules! call_gap {
-            ($m:expr) => {
-                fused::<_, false>(&k, $m, scale, gap, c, a, l)
-            };
+        match (lane, dispatch) {
+            (MeasureLane::PowerOfTwo(m), Dispatch::Widest) => call!(fused_pow2_widest, m),
+            (MeasureLane::PowerOfTwo(m), Dispatch::Baseline) => call!(fused_pow2_baseline, m),
+            (MeasureLane::Small(m), Dispatch::Widest) => call!(fused_small_widest, m),
+            (MeasureLane::Small(m), Dispatch::Baseline) => call!(fused_small_baseline, m),
+            (MeasureLane::Wide(m), Dispatch::Widest) => call!(fused_wide_widest, m),
+            (MeasureLane::Wide(m), Dispatch::Baseline) => call!(fused_wide_baseline, m),
         }
-        match (lane, dispatch, gap) {
-            (MeasureLane::PowerOfTwo(m), Dispatch::Widest, 0) => call!(fused_pow2_widest, m),
-            (MeasureLane::PowerOfTwo(m), Dispatch::Baseline, 0) => call!(fused_pow2_baseline, m),
-            (MeasureLane::Small(m), Dispatch::Widest, 0) => call!(fused_small_widest, m),
-            (MeasureLane::Small(m), Dispatch::Baseline, 0) => call!(fused_small_baseline, m),
-            (MeasureLane::Wide(m), Dispatch::Widest, 0) => call!(fused_wide_widest, m),
-            (MeasureLane::Wide(m), Dispatch::Baseline, 0) => call!(fused_wide_baseline, m),
-            // Frames after lost ones: rare, not worth a vectorised variant.
-            (MeasureLane::PowerOfTwo(m), _, _) => call_gap!(m),
-            (MeasureLane::Small(m), _, _) => call_gap!(m),
-            (MeasureLane::Wide(m), _, _) => call_gap!(m),
+    }
+
+    /// The frame after lost ones (rare, not vectorised), axes
+    /// `start..start + counts.len()`: the measurement, eq. 13 over `periods`
+    /// periods ([`predict_periods`]) and eq. 19 with the gap gain
+    /// ([`correct_gap`], [`super::gap`]).
+    fn run_gap(&mut self, start: usize, counts: &[i32], expected_accel: &[f32], periods: u32) {
+        let k = self.kernel;
+        let g_star = self.design.scaling.g_star(self.gap.gain(periods));
+        for (j, (&c, &x)) in counts.iter().zip(expected_accel).enumerate() {
+            let i = start + j;
+            let accel_q16 = f32_to_i32_sat(x * self.accel_to_q16);
+            self.accel_q16[i] = accel_q16;
+            let before = self.last_count[i];
+            let delta = c.wrapping_sub(before);
+            self.count_wraps[i] = self.count_wraps[i].wrapping_add(wrap_step(before, c, delta));
+            self.last_count[i] = c;
+            if let Some(cpr) = self.measure.cpr() {
+                self.residue[i] = advance_residue(self.residue[i], delta, cpr);
+            }
+            let theta_meas = self.measure.angle(c, self.residue[i]);
+            self.theta_meas_q32[i] = theta_meas;
+            let (eps, omega, theta) = (self.eps_q16[i], self.omega_q16[i], self.theta_q32[i]);
+            let (tp, wp, s0) = predict_periods(&k, theta, omega, eps, accel_q16, periods);
+            let (t, w, e, s1) = correct_gap(g_star, theta_meas.wrapping_sub(tp), tp, wp, eps);
+            self.theta_q32[i] = t;
+            self.omega_q16[i] = w;
+            self.eps_q16[i] = e;
+            self.status[i] = (s0 | s1) as u32 & axis_status::SATURATED;
         }
     }
 
@@ -1094,17 +1161,37 @@ impl BatchEstimator for SslkfBank {
         self.status[axis] = 0;
     }
 
-    /// Bumpless start: position from the count, ω̂ and ε̂ from `from` in this
-    /// bank's fixed-point formats (rounded, saturated; a non-finite value is 0).
-    fn seed_axis(&mut self, axis: usize, count: i32, from: &AxisEstimate) {
-        self.reset_axis(axis, count);
+    fn state(&self, axis: usize) -> Option<AxisState> {
+        let total = self.total_count(axis)?;
+        let s = &self.design.scaling;
+        let (s_omega, s_a) = (s.s_omega / FRACTION_SCALE, s.s_a / FRACTION_SCALE);
+        let offset = self.theta_q32[axis].wrapping_sub(self.theta_meas_q32[axis]);
+        let accel = f64::from(self.accel_q16[axis]);
+        Some(AxisState {
+            total,
+            offset: f64::from(offset) * (TAU / TWO_POW_32),
+            velocity: f64::from(self.omega_q16[axis]) * s_omega,
+            acceleration: (f64::from(self.eps_q16[axis]) + accel) * s_a,
+            expected_accel: accel * s_a,
+        })
+    }
+
+    /// The count total, θ̂ = θ_meas + offset, ω̂ and ε̂ (the acceleration less
+    /// the ă in it) in this bank's fixed-point formats.
+    fn seed_state(&mut self, axis: usize, state: &AxisState) {
         if axis >= self.axes() {
             return;
         }
-        let to_q16 = |x: f32, lsb: f64| (f64::from(x) / lsb).round() as i32;
+        let count = state.total as i32;
+        self.reset_axis(axis, count);
+        self.count_wraps[axis] = (state.total.wrapping_sub(i64::from(count)) >> 32) as i32;
         let s = &self.design.scaling;
-        self.omega_q16[axis] = to_q16(from.velocity, s.s_omega / FRACTION_SCALE);
-        self.eps_q16[axis] = to_q16(from.acceleration, s.s_a / FRACTION_SCALE);
+        let (s_omega, s_a) = (s.s_omega / FRACTION_SCALE, s.s_a / FRACTION_SCALE);
+        // |offset| is a fraction of a turn: the q32 angle wraps.
+        let offset = (finite(state.offset) * (TWO_POW_32 / TAU)).round() as i64 as i32;
+        self.theta_q32[axis] = self.theta_meas_q32[axis].wrapping_add(offset);
+        self.omega_q16[axis] = round_sat(state.velocity / s_omega);
+        self.eps_q16[axis] = round_sat((state.acceleration - state.expected_accel) / s_a);
     }
 
     /// Advance `min(axes, counts.len())` axes; missing ă entries count as 0.
@@ -1330,12 +1417,12 @@ mod tests {
         let mut sut = paper_bank(axes);
         let counts: Vec<i32> = (0..axes as i32).map(|i| i * 13 - 200).collect();
         // Axes started at a speed beyond ω's range, accelerating: they saturate.
-        let wild = AxisEstimate {
+        let wild = AxisState {
             velocity: 1e30,
-            ..AxisEstimate::default()
+            ..AxisState::default()
         };
         for i in (0..axes).step_by(5) {
-            sut.seed_axis(i, 0, &wild);
+            sut.seed_state(i, &wild);
         }
         let accel: Vec<f32> = (0..axes)
             .map(|i| if i % 5 == 0 { 1e30 } else { 10.0 })

@@ -71,14 +71,18 @@
 //!   8192 counts/rev), which would be this filter's largest error.
 //!   Corrections are (m·e_q + 2^(s−1)) >> s in i64: |m·e_q| < 2^15·2^31 =
 //!   2^46, s ≤ 40; θ wraps, ω and ε saturate (flag SATURATED).
-//! - Gap prediction, saturation flags, reset and the gap limit are the SSLKF's.
+//! - Gap prediction and gain ([`super::gap`]), saturation flags, reset and
+//!   the gap limit are the SSLKF's.
 //!
 //! The debug build checks every non-wrapping operation; the proptest below
 //! runs random designs to ±ωmax, ±amax with random edge ages.
 
-use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper};
+use super::gap::{self, GapGain, sat_i32};
+use super::{
+    AxisConfig, AxisEstimate, AxisState, BatchEstimator, CountUnwrapper, finite, round_sat,
+};
 use crate::design::{DesignError, FixedGain, SslkfDesign};
-use crate::filter::sslkf::{MAX_GAP_PERIODS, SslkfKernel};
+use crate::filter::sslkf::{MAX_GAP_PERIODS, SslkfKernel, correct_gap, predict_periods};
 use crate::ipc::abi::axis_status;
 use crate::params::SslkfParams;
 use core::f64::consts::TAU;
@@ -308,13 +312,6 @@ fn sat_add(x: i32, y: i32) -> (i32, i32) {
     (s ^ (o & (s ^ limit)), o)
 }
 
-/// An i64 saturated to i32; the second value is −1 when it saturated.
-#[inline(always)]
-fn sat_i32(x: i64) -> (i32, i32) {
-    let c = x.clamp(i64::from(i32::MIN), i64::from(i32::MAX));
-    (c as i32, -i32::from(c != x))
-}
-
 /// The fixed-point SSLKF with edge timestamps for a bank of identical axes.
 #[derive(Debug, Clone)]
 pub struct SslkfEdgesBank {
@@ -323,6 +320,8 @@ pub struct SslkfEdgesBank {
     measure: Measure,
     clock: EdgeClock,
     gains: Vec<GainRow>,
+    /// The gain of the measurement after lost frames.
+    gap: GapGain,
     accel_to_q16: f32,
     theta_q32: Vec<i32>,
     omega_q16: Vec<i32>,
@@ -374,6 +373,11 @@ impl SslkfEdgesBank {
             measure: Measure::new(design.axis.counts_per_rev.max(1)),
             clock: EdgeClock::new(design.axis.period_s),
             gains,
+            gap: GapGain::new(
+                design.gains_fixed.g,
+                design.axis.period_s,
+                TAU / f64::from(design.axis.counts_per_rev.max(1)),
+            ),
             accel_to_q16: (FRACTION_SCALE / design.scaling.s_a) as f32,
             theta_q32: vec![0; axes],
             omega_q16: vec![0; axes],
@@ -403,19 +407,6 @@ impl SslkfEdgesBank {
         let row = self.gains[d.clamp(1, MAX_EDGE_PERIODS)].value();
         self.design.scaling.g_from_star(row)
     }
-
-    fn predict_only(&mut self, n: usize) {
-        let k = self.kernel;
-        for i in 0..n {
-            let (a, s0) = sat_add(self.eps_q16[i], self.accel_q16[i]);
-            self.theta_q32[i] = self.theta_q32[i]
-                .wrapping_add(self.omega_q16[i] >> k.k1_shift)
-                .wrapping_add(a >> k.k2_shift);
-            let (w, s1) = sat_add(self.omega_q16[i], a >> k.k3_shift);
-            self.omega_q16[i] = w;
-            self.status[i] |= (s0 | s1) as u32 & axis_status::SATURATED;
-        }
-    }
 }
 
 impl BatchEstimator for SslkfEdgesBank {
@@ -440,6 +431,38 @@ impl BatchEstimator for SslkfEdgesBank {
         self.since_edge_ns[axis] = u32::MAX;
         self.upper[axis] = false;
         self.status[axis] = 0;
+    }
+
+    fn state(&self, axis: usize) -> Option<AxisState> {
+        let total = *self.total_count.get(axis)?;
+        let s = &self.design.scaling;
+        let (s_omega, s_a) = (s.s_omega / FRACTION_SCALE, s.s_a / FRACTION_SCALE);
+        let offset = self.theta_q32[axis].wrapping_sub(self.theta_meas_q32[axis]);
+        let accel = f64::from(self.accel_q16[axis]);
+        Some(AxisState {
+            total,
+            offset: f64::from(offset) * (TAU / TWO_POW_32),
+            velocity: f64::from(self.omega_q16[axis]) * s_omega,
+            acceleration: (f64::from(self.eps_q16[axis]) + accel) * s_a,
+            expected_accel: accel * s_a,
+        })
+    }
+
+    /// As `sslkf`'s; the edge direction from the sign of the speed, the last
+    /// edge's time not known.
+    fn seed_state(&mut self, axis: usize, state: &AxisState) {
+        if axis >= self.axes() {
+            return;
+        }
+        self.reset_axis(axis, state.total as i32);
+        self.total_count[axis] = state.total;
+        let s = &self.design.scaling;
+        let (s_omega, s_a) = (s.s_omega / FRACTION_SCALE, s.s_a / FRACTION_SCALE);
+        let offset = (finite(state.offset) * (TWO_POW_32 / TAU)).round() as i64 as i32;
+        self.theta_q32[axis] = self.theta_meas_q32[axis].wrapping_add(offset);
+        self.omega_q16[axis] = round_sat(state.velocity / s_omega);
+        self.eps_q16[axis] = round_sat((state.acceleration - state.expected_accel) / s_a);
+        self.upper[axis] = state.velocity < 0.0;
     }
 
     /// Without edge ages: today's SSLKF measurement on every axis.
@@ -471,14 +494,9 @@ impl BatchEstimator for SslkfEdgesBank {
             // `as` saturates and maps NaN to 0.
             self.accel_q16[i] = expected_accel.get(i).map_or(0, |&a| (a * scale) as i32);
         }
-        if gap > 0 {
-            self.status[..n].fill(0);
-            for _ in 0..gap {
-                self.predict_only(n);
-            }
-        }
         let k = self.kernel;
-        let keep_mask = if gap > 0 { u32::MAX } else { 0 };
+        // After lost frames: the gap gain (`super::gap`), in θ_q32 LSBs.
+        let g_gap = self.design.scaling.g_star(self.gap.gain(periods));
         let omega_shift = 16 + k.k1_shift;
         let accel_shift = 1 + TAU_BITS + k.k3_shift;
         // Every per-axis array cut to n: the loop indexes them without bounds checks.
@@ -509,6 +527,13 @@ impl BatchEstimator for SslkfEdgesBank {
                 .wrapping_add(omega_q16[i] >> k.k1_shift)
                 .wrapping_add(a >> k.k2_shift);
             let (omega_pred, s1) = sat_add(omega_q16[i], a >> k.k3_shift);
+            // After lost frames: eq. 13 over every period since the last frame.
+            let (theta_pred, omega_pred, s1) = if gap == 0 {
+                (theta_pred, omega_pred, s1)
+            } else {
+                let (th, w, e) = (theta_q32[i], omega_q16[i], eps_q16[i]);
+                predict_periods(&k, th, w, e, accel_q16[i], periods)
+            };
 
             let age = edge_age_ns.get(i).copied().unwrap_or(u32::MAX);
             let edge =
@@ -542,6 +567,14 @@ impl BatchEstimator for SslkfEdgesBank {
                     }
                 }
             };
+            if gap > 0 {
+                let (t, w, x, s2) = correct_gap(g_gap, e, theta_pred, omega_pred, eps_q16[i]);
+                theta_q32[i] = t;
+                omega_q16[i] = w;
+                eps_q16[i] = x;
+                status[i] = (s0 | s1 | s2) as u32 & axis_status::SATURATED;
+                continue;
+            }
             // Eq. 19 with the 32-bit error: round(m·e·2^-s).
             let g = &self.gains[d];
             let e = i64::from(e);
@@ -555,7 +588,7 @@ impl BatchEstimator for SslkfEdgesBank {
             omega_q16[i] = w;
             eps_q16[i] = x;
             let sat = (s0 | s1 | s2 | s3 | s4 | s5) as u32;
-            status[i] = (status[i] & keep_mask) | (sat & axis_status::SATURATED);
+            status[i] = sat & axis_status::SATURATED;
         }
     }
 
@@ -587,6 +620,8 @@ pub struct SslkfEdgesF64Bank {
     design: SslkfDesign,
     clock: EdgeClock,
     gains: Vec<[f64; 3]>,
+    /// The gain of the measurement after lost frames.
+    gap: GapGain,
     period_s: f64,
     rad_per_count: f64,
     counts: CountUnwrapper,
@@ -623,6 +658,11 @@ impl SslkfEdgesF64Bank {
         Self {
             design: *design,
             clock: EdgeClock::new(design.axis.period_s),
+            gap: GapGain::new(
+                gains[1],
+                design.axis.period_s,
+                TAU / f64::from(design.axis.counts_per_rev.max(1)),
+            ),
             gains,
             period_s: design.axis.period_s,
             rad_per_count: TAU / f64::from(design.axis.counts_per_rev.max(1)),
@@ -660,6 +700,30 @@ impl BatchEstimator for SslkfEdgesF64Bank {
         self.upper[axis] = false;
     }
 
+    fn state(&self, axis: usize) -> Option<AxisState> {
+        let total = *self.counts.totals().get(axis)?;
+        Some(AxisState {
+            total,
+            offset: self.theta[axis] - total as f64 * self.rad_per_count,
+            velocity: self.omega[axis],
+            acceleration: self.eps[axis] + self.accel[axis],
+            expected_accel: self.accel[axis],
+        })
+    }
+
+    /// As `sslkf-f64`'s; the edge direction from the sign of the speed.
+    fn seed_state(&mut self, axis: usize, state: &AxisState) {
+        if axis >= self.axes() {
+            return;
+        }
+        self.reset_axis(axis, state.total as i32);
+        self.counts.set(axis, state.total);
+        self.theta[axis] = state.total as f64 * self.rad_per_count + finite(state.offset);
+        self.omega[axis] = finite(state.velocity);
+        self.eps[axis] = finite(state.acceleration - state.expected_accel);
+        self.upper[axis] = state.velocity < 0.0;
+    }
+
     fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
         self.step_with_edges(counts, expected_accel, &[], periods);
     }
@@ -682,6 +746,7 @@ impl BatchEstimator for SslkfEdgesF64Bank {
         }
         let t = self.period_s;
         let q = self.rad_per_count;
+        let g_gap = self.gap.gain(periods);
         for (i, &c) in counts[..n].iter().enumerate() {
             let a_in = expected_accel.get(i).map_or(0.0, |&a| f64::from(a));
             let a_in = if a_in.is_finite() { a_in } else { 0.0 };
@@ -689,14 +754,14 @@ impl BatchEstimator for SslkfEdgesF64Bank {
             let delta = self.counts.update(i, c);
             let lo = self.counts.total(i) as f64 * q;
             let hi = lo + q;
-            let (mut th, mut w, e0) = (self.theta[i], self.omega[i], self.eps[i]);
+            let (th, w, e0) = (self.theta[i], self.omega[i], self.eps[i]);
             let a = e0 + a_in;
-            for _ in 0..gap {
-                th += t * w + t * t / 2.0 * a;
-                w += t * a;
-            }
-            let th_p = th + t * w + t * t / 2.0 * a;
-            let w_p = w + t * a;
+            // Eq. 13 (over every period since the last frame after lost ones).
+            let (th_p, w_p) = if gap == 0 {
+                (th + t * w + t * t / 2.0 * a, w + t * a)
+            } else {
+                gap::predict(th, w, a, t * f64::from(periods))
+            };
             let age = edge_age_ns.get(i).copied().unwrap_or(u32::MAX);
             let edge = self.clock.classify(
                 age,
@@ -724,7 +789,7 @@ impl BatchEstimator for SslkfEdgesF64Bank {
                     }
                 }
             };
-            let [g1, g2, g3] = self.gains[d];
+            let [g1, g2, g3] = if gap == 0 { self.gains[d] } else { g_gap };
             self.theta[i] = th_p + g1 * err;
             self.omega[i] = w_p + g2 * err;
             self.eps[i] = e0 + g3 * err;

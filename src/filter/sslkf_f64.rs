@@ -9,8 +9,9 @@
 //! at run time ([`super::simd`]), like every bank, so the comparison with the
 //! fixed-point kernel is of arithmetic, not of loop structure.
 
+use super::gap::GapGain;
 use super::simd::{Dispatch, i64_to_f64, multiversioned};
-use super::{AxisConfig, AxisEstimate, BatchEstimator, CountUnwrapper, finite_or_zero};
+use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, CountUnwrapper, finite};
 use crate::design::{DesignError, SslkfDesign};
 use crate::filter::sslkf::MAX_GAP_PERIODS;
 use crate::params::SslkfParams;
@@ -22,6 +23,8 @@ pub struct SslkfF64Bank {
     design: SslkfDesign,
     /// The gain in use (rad, rad/s, rad/s² per rad of prediction error).
     g: [f64; 3],
+    /// The gain of the measurement after lost frames.
+    gap: GapGain,
     period_s: f64,
     rad_per_count: f64,
     counts: CountUnwrapper,
@@ -41,13 +44,13 @@ struct Step {
     rad_per_count: f64,
 }
 
-/// Eq. 4 for `counts.len()` axes (`expected_accel` as long): `gap`
-/// predictions through missing periods, then prediction and correction.
+/// Eq. 4 for `counts.len()` axes (`expected_accel` as long): prediction
+/// over `s.t` (one period, or every period since the last frame in closed
+/// form after lost ones), then correction with `s.g`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn eq4(
     s: Step,
-    gap: u32,
     counts: &[i32],
     expected_accel: &[f32],
     last: &mut [i32],
@@ -71,12 +74,8 @@ fn eq4(
         last[i] = c;
         total[i] = total[i].wrapping_add(i64::from(delta));
         let theta_meas = i64_to_f64(total[i]) * s.rad_per_count;
-        let (mut th, mut w, e) = (theta[i], omega[i], eps[i]);
+        let (th, w, e) = (theta[i], omega[i], eps[i]);
         let a = e + a_in;
-        for _ in 0..gap {
-            th += t * w + half_t2 * a;
-            w += t * a;
-        }
         // Eq. 4: prediction, then correction.
         let th_p = th + t * w + half_t2 * a;
         let w_p = w + t * a;
@@ -100,7 +99,7 @@ multiversioned! {
         eps: &mut [f64],
         accel: &mut [f64],
     ) {
-        eq4(s, 0, counts, expected_accel, last, total, theta, omega, eps, accel)
+        eq4(s, counts, expected_accel, last, total, theta, omega, eps, accel)
     }
 }
 
@@ -158,6 +157,11 @@ impl SslkfF64Bank {
         Self {
             design: *design,
             g,
+            gap: GapGain::new(
+                g,
+                design.axis.period_s,
+                TAU / f64::from(design.axis.counts_per_rev.max(1)),
+            ),
             period_s: design.axis.period_s,
             rad_per_count: TAU / f64::from(design.axis.counts_per_rev.max(1)),
             counts: CountUnwrapper::new(axes),
@@ -171,10 +175,17 @@ impl SslkfF64Bank {
 
     /// One kernel call over axes `start..start + counts.len()`.
     fn run(&mut self, start: usize, counts: &[i32], expected_accel: &[f32], gap: u32) {
+        // After lost frames: eq. 13 over every period since the last frame
+        // (closed form), corrected with the gap gain (`super::gap`).
+        let dt = self.period_s * f64::from(gap + 1);
         let s = Step {
-            t: self.period_s,
-            half_t2: self.period_s * self.period_s / 2.0,
-            g: self.g,
+            t: dt,
+            half_t2: dt * dt / 2.0,
+            g: if gap == 0 {
+                self.g
+            } else {
+                self.gap.gain(gap + 1)
+            },
             rad_per_count: self.rad_per_count,
         };
         let r = start..start + counts.len();
@@ -185,9 +196,8 @@ impl SslkfF64Bank {
         let (c, x) = (counts, expected_accel);
         match (self.dispatch, gap) {
             (Dispatch::Widest, 0) => eq4_widest(s, c, x, last, total, th, w, e, a),
-            (Dispatch::Baseline, 0) => eq4(s, 0, c, x, last, total, th, w, e, a),
             // Frames after lost ones: rare, not worth a vectorised variant.
-            _ => eq4(s, gap, c, x, last, total, th, w, e, a),
+            _ => eq4(s, c, x, last, total, th, w, e, a),
         }
     }
 
@@ -211,20 +221,31 @@ impl BatchEstimator for SslkfF64Bank {
         if axis >= self.axes() {
             return;
         }
-        self.counts.reset(axis, count);
-        self.theta[axis] = f64::from(count) * self.rad_per_count;
-        self.omega[axis] = 0.0;
-        self.eps[axis] = 0.0;
-        self.accel[axis] = 0.0;
+        self.seed_state(axis, &AxisState::at_rest(i64::from(count)));
     }
 
-    /// Bumpless start: position from the count, ω̂ and ε̂ from `from`.
-    fn seed_axis(&mut self, axis: usize, count: i32, from: &AxisEstimate) {
-        self.reset_axis(axis, count);
-        if axis < self.axes() {
-            self.omega[axis] = finite_or_zero(from.velocity);
-            self.eps[axis] = finite_or_zero(from.acceleration);
+    fn state(&self, axis: usize) -> Option<AxisState> {
+        let total = *self.counts.totals().get(axis)?;
+        Some(AxisState {
+            total,
+            offset: self.theta[axis] - i64_to_f64(total) * self.rad_per_count,
+            velocity: self.omega[axis],
+            acceleration: self.eps[axis] + self.accel[axis],
+            expected_accel: self.accel[axis],
+        })
+    }
+
+    /// θ̂ = total·q + offset, ω̂, and ε̂ = the acceleration less the ă in it.
+    fn seed_state(&mut self, axis: usize, state: &AxisState) {
+        if axis >= self.axes() {
+            return;
         }
+        self.counts.set(axis, state.total);
+        let base = i64_to_f64(state.total) * self.rad_per_count;
+        self.theta[axis] = base + finite(state.offset);
+        self.omega[axis] = finite(state.velocity);
+        self.eps[axis] = finite(state.acceleration - state.expected_accel);
+        self.accel[axis] = 0.0;
     }
 
     /// Same conventions as the fixed-point bank: `min(axes, counts.len())`

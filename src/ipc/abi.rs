@@ -52,6 +52,11 @@ pub mod frame_flags {
     /// A control request changed the filter of one or more axes just before this frame
     /// (the axes concerned carry [`axis_status::RETUNED`](super::axis_status::RETUNED)).
     pub const RETUNED: u32 = 1 << 5;
+    /// This frame's `sample_time_ns` disagrees with its sequence: it did not
+    /// move by (sequence difference) × the server's period, to within half a
+    /// period, or it went backwards (a source publishing at another period
+    /// than `serve --period-us`). The filters stepped by the sequence.
+    pub const TIME_MISMATCH: u32 = 1 << 6;
 }
 
 /// Bits of [`AxisEstimate::status`].

@@ -13,7 +13,9 @@
 #![forbid(unsafe_code)]
 
 use crate::filter::simd::multiversioned;
-use crate::filter::{AxisConfig, BatchEstimator, Dispatch, FilterSpec, SpecError};
+use crate::filter::{
+    AxisConfig, AxisState, BatchEstimator, Dispatch, FilterSpec, SpecError, nearest_total,
+};
 use crate::ipc::abi::{
     ABI_VERSION, AxisEstimate, AxisSample, SampleHeader, axis_status, frame_flags, sample_flags,
 };
@@ -66,6 +68,12 @@ pub struct Checked {
     periods: u32,
     /// Some axis is flagged REINIT.
     reinit: bool,
+    /// The re-initialisation re-bases the position to the count (RESET, or
+    /// the first frame); otherwise it keeps the multi-turn position.
+    rebase: bool,
+    /// Periods since the last accepted frame (what the position is predicted
+    /// over to keep it continuous across a re-initialisation).
+    elapsed: u64,
 }
 
 /// Running totals of what the processor saw (the stats service carries them).
@@ -94,6 +102,11 @@ pub struct FrameCounters {
     /// nothing re-initialised.
     #[serde(default)]
     pub foreign_frames: u64,
+    /// Frames whose `sample_time_ns` disagrees with their sequence (flagged
+    /// TIME_MISMATCH): a source at another period than the server's, or a
+    /// sample time that went backwards.
+    #[serde(default)]
+    pub time_mismatch: u64,
 }
 
 #[derive(Debug)]
@@ -101,11 +114,71 @@ struct Bank {
     filter: Box<dyn BatchEstimator>,
     /// Which axes the bank's slots are.
     axes: BankAxes,
-    /// Gather/scatter buffers (only for `BankAxes::List`).
+    /// Gather/scatter buffers (slot order; used for `BankAxes::List`), one
+    /// per slot, so that a bank can become a list without allocating.
     counts: Vec<i32>,
     accel: Vec<f32>,
     edge_age: Vec<u32>,
     out: Vec<AxisEstimate>,
+    /// Room for the slot list when a range loses an axis to a retune.
+    spare: Vec<usize>,
+}
+
+/// A slot of a `BankAxes::List` whose axis moved to another bank: still
+/// stepped (with its last count), never written.
+const RETIRED: usize = usize::MAX;
+
+impl Bank {
+    fn new(filter: Box<dyn BatchEstimator>, list: Vec<usize>) -> Self {
+        let n = list.len();
+        Self {
+            filter,
+            axes: BankAxes::from_list(list),
+            counts: vec![0; n],
+            accel: vec![0.0; n],
+            edge_age: vec![u32::MAX; n],
+            out: vec![AxisEstimate::default(); n],
+            spare: Vec::with_capacity(n),
+        }
+    }
+
+    /// The slot of wire axis `axis`, if this bank serves it.
+    fn slot(&self, axis: usize) -> Option<usize> {
+        match &self.axes {
+            BankAxes::Range(s, e) => (*s..*e).contains(&axis).then(|| axis - s),
+            BankAxes::List(l) => l.iter().position(|&a| a == axis),
+        }
+    }
+
+    /// Stop serving the axes in `moved` (ascending): they have a new bank.
+    /// No allocation (a range becomes a list in `spare`).
+    fn retire(&mut self, moved: &[usize]) {
+        let gone = |a: usize| moved.binary_search(&a).is_ok();
+        match &mut self.axes {
+            BankAxes::Range(s, e) => {
+                if !(*s..*e).any(gone) {
+                    return;
+                }
+                let mut list = core::mem::take(&mut self.spare);
+                list.clear();
+                list.extend((*s..*e).map(|a| if gone(a) { RETIRED } else { a }));
+                // A range has its filter's slot count: the buffers are that long.
+                self.axes = BankAxes::List(list);
+            }
+            BankAxes::List(l) => {
+                for a in l.iter_mut() {
+                    if *a != RETIRED && gone(*a) {
+                        *a = RETIRED;
+                    }
+                }
+            }
+        }
+    }
+
+    /// Serves no axis any more.
+    fn is_empty(&self) -> bool {
+        matches!(&self.axes, BankAxes::List(l) if l.iter().all(|&a| a == RETIRED))
+    }
 }
 
 /// The axes of a bank, slot by slot.
@@ -113,7 +186,7 @@ struct Bank {
 enum BankAxes {
     /// Axes `start..end`, in order (the usual case: no gather or scatter).
     Range(usize, usize),
-    /// Any other set.
+    /// Any other set ([`RETIRED`]: a slot no axis uses any more).
     List(Vec<usize>),
 }
 
@@ -125,6 +198,30 @@ impl BankAxes {
             _ => Self::List(axes),
         }
     }
+}
+
+/// Re-initialise slot `slot` of `filter` at raw count `count`, speed and
+/// acceleration 0. `rebase`: the position becomes the count (RESET, first
+/// frame). Otherwise the multi-turn position is kept: the new count total is
+/// the one with `count` as its low 32 bits nearest the filter's last position
+/// predicted `dt` s ahead ([`nearest_total`]). The one place every
+/// re-initialisation goes through.
+fn reinit_slot(
+    filter: &mut dyn BatchEstimator,
+    slot: usize,
+    count: i32,
+    rebase: bool,
+    dt: f64,
+    rad_per_count: f64,
+) {
+    if rebase {
+        filter.reset_axis(slot, count);
+        return;
+    }
+    let near = filter.state(slot).map_or(f64::NAN, |s| {
+        s.total as f64 + (s.offset + s.velocity * dt) / rad_per_count
+    });
+    filter.seed_state(slot, &AxisState::at_rest(nearest_total(count, near)));
 }
 
 impl core::fmt::Debug for dyn BatchEstimator {
@@ -156,6 +253,13 @@ pub struct FrameProcessor {
     status: Vec<u32>,
     estimates: Vec<AxisEstimate>,
     last_sequence: Option<u64>,
+    /// `sample_time_ns` of the last accepted frame.
+    last_time_ns: u64,
+    /// The server's period, ns (what `sample_time_ns` is compared with).
+    period_ns: u64,
+    /// Per axis: rad per count and the period, s (continuity of a re-initialisation).
+    rad_per_count: Vec<f64>,
+    period_s: Vec<f64>,
     /// A different source (publisher) sends from now on: re-initialise at its first frame.
     new_source: bool,
     stale: bool,
@@ -180,8 +284,6 @@ pub struct Retune {
     bank: Option<Bank>,
     /// What `apply_retune` removed.
     replaced: Vec<Bank>,
-    /// The old estimates of every axis (the new filters start from them).
-    seed: Vec<AxisEstimate>,
 }
 
 impl Retune {
@@ -193,27 +295,12 @@ impl Retune {
         spec: &FilterSpec,
         axis: &AxisConfig,
     ) -> Result<Self, SpecError> {
-        let n = axes.len();
-        let filter = spec.build(axis, n)?;
-        let members = BankAxes::from_list(axes.clone());
-        let scratch = if matches!(members, BankAxes::List(_)) {
-            n
-        } else {
-            0
-        };
+        let filter = spec.build(axis, axes.len())?;
         Ok(Self {
+            bank: Some(Bank::new(filter, axes.clone())),
             axes,
-            bank: Some(Bank {
-                filter,
-                axes: members,
-                counts: vec![0; scratch],
-                accel: vec![0.0; scratch],
-                edge_age: vec![0; scratch],
-                out: vec![AxisEstimate::default(); scratch],
-            }),
             // Every bank a processor can hold (see `FrameProcessor::new`).
             replaced: Vec::with_capacity(2 * total + 1),
-            seed: vec![AxisEstimate::default(); total],
         })
     }
 
@@ -371,24 +458,10 @@ impl FrameProcessor {
         // `apply_retune` never reallocates on the real-time thread.
         let mut banks = Vec::with_capacity(2 * axes.len() + 1);
         for ((spec, axis), list) in keys.iter().zip(members) {
-            let n = list.len();
             let filter = spec
-                .build(axis, n)
+                .build(axis, list.len())
                 .map_err(|e| (axes[list[0]].name.clone(), e))?;
-            let axes = BankAxes::from_list(list);
-            let scratch = if matches!(axes, BankAxes::List(_)) {
-                n
-            } else {
-                0
-            };
-            banks.push(Bank {
-                filter,
-                axes,
-                counts: vec![0; scratch],
-                accel: vec![0.0; scratch],
-                edge_age: vec![0; scratch],
-                out: vec![AxisEstimate::default(); scratch],
-            });
+            banks.push(Bank::new(filter, list));
         }
         let max_step = axes
             .iter()
@@ -411,6 +484,12 @@ impl FrameProcessor {
             status: vec![0; n],
             estimates: vec![AxisEstimate::default(); n],
             last_sequence: None,
+            last_time_ns: 0,
+            period_ns: axes.first().map_or(0, |a| {
+                (a.axis.period_s * 1e9).round().clamp(0.0, 1e18) as u64
+            }),
+            rad_per_count: axes.iter().map(|a| a.axis.rad_per_count()).collect(),
+            period_s: axes.iter().map(|a| a.axis.period_s).collect(),
             new_source: false,
             stale: false,
             reset_pending: vec![false; n],
@@ -491,7 +570,9 @@ impl FrameProcessor {
 
         let mut flags = 0;
         let reset = header.flags & sample_flags::RESET != 0;
+        let rebase = reset || self.last_sequence.is_none();
         let mut periods: u32 = 1;
+        let mut elapsed: u64 = 1;
         let reinit_all = match self.last_sequence {
             None => true,
             Some(last) if header.sequence == last && !reset && !self.new_source => {
@@ -515,6 +596,9 @@ impl FrameProcessor {
                         self.counters.lost = self.counters.lost.saturating_add(missing);
                         flags |= frame_flags::GAP;
                     }
+                    if !self.new_source {
+                        elapsed = header.sequence - last;
+                    }
                 }
                 let restart =
                     reset || self.new_source || header.sequence < last || missing > MAX_GAP_FRAMES;
@@ -522,6 +606,15 @@ impl FrameProcessor {
                     self.counters.restarts += 1;
                 } else {
                     periods = missing as u32 + 1;
+                    // The sample time must have moved by the same number of
+                    // periods (to within half of one). The sequence is what
+                    // the filters step by; a disagreement is flagged, counted.
+                    let expected = u64::from(periods).saturating_mul(self.period_ns);
+                    let moved = header.sample_time_ns.wrapping_sub(self.last_time_ns) as i64;
+                    if moved < 0 || (moved as u64).abs_diff(expected) > self.period_ns / 2 {
+                        flags |= frame_flags::TIME_MISMATCH;
+                        self.counters.time_mismatch += 1;
+                    }
                 }
                 restart
             }
@@ -532,6 +625,7 @@ impl FrameProcessor {
         }
         self.new_source = false;
         self.last_sequence = Some(header.sequence);
+        self.last_time_ns = header.sample_time_ns;
         self.stale = false;
         self.counters.frames += 1;
 
@@ -576,6 +670,8 @@ impl FrameProcessor {
             flags,
             periods,
             reinit,
+            rebase,
+            elapsed,
         })
     }
 
@@ -586,6 +682,8 @@ impl FrameProcessor {
             flags,
             periods,
             reinit,
+            rebase,
+            elapsed,
         } = checked;
         for bank in &mut self.banks {
             match bank.axes {
@@ -596,7 +694,18 @@ impl FrameProcessor {
                         let status = &self.status[start..end];
                         for (slot, (&c, &st)) in counts.iter().zip(status).enumerate() {
                             if st & axis_status::REINIT != 0 {
-                                bank.filter.reset_axis(slot, c);
+                                let (q, t) = (
+                                    self.rad_per_count[start + slot],
+                                    self.period_s[start + slot],
+                                );
+                                reinit_slot(
+                                    &mut *bank.filter,
+                                    slot,
+                                    c,
+                                    rebase,
+                                    elapsed as f64 * t,
+                                    q,
+                                );
                             }
                         }
                     }
@@ -610,9 +719,16 @@ impl FrameProcessor {
                 // Scattered axes: gather, then step.
                 BankAxes::List(ref axes) => {
                     for (slot, &axis) in axes.iter().enumerate() {
+                        if axis == RETIRED {
+                            // Served elsewhere now: held at its last count.
+                            bank.accel[slot] = 0.0;
+                            bank.edge_age[slot] = u32::MAX;
+                            continue;
+                        }
                         let c = self.last_count[axis];
                         if self.status[axis] & axis_status::REINIT != 0 {
-                            bank.filter.reset_axis(slot, c);
+                            let (q, t) = (self.rad_per_count[axis], self.period_s[axis]);
+                            reinit_slot(&mut *bank.filter, slot, c, rebase, elapsed as f64 * t, q);
                         }
                         bank.counts[slot] = c;
                         bank.accel[slot] = self.accel[axis];
@@ -666,58 +782,54 @@ impl FrameProcessor {
         }
     }
 
+    /// The exact state of wire axis `axis` in the filter that serves it.
+    fn axis_state(&self, axis: usize) -> Option<AxisState> {
+        self.banks
+            .iter()
+            .find_map(|b| b.slot(axis).and_then(|slot| b.filter.state(slot)))
+    }
+
     /// Swap in a prepared filter change, between frames, bumplessly: the new
-    /// filter of each axis starts from the old one's estimate (position,
-    /// speed, acceleration) and last count. The other axes' filters are not
-    /// touched. A change of a single axis already retuned alone replaces that
-    /// bank; a change of every axis replaces every bank. No allocation and no
-    /// free: replaced banks go into `r`.
+    /// filter of each axis starts from the old one's exact state (count
+    /// total, position, speed, acceleration; [`BatchEstimator::state`]) in its
+    /// own number format, and the axis is flagged RETUNED at the next frame.
+    /// The other axes' filters are not touched. Each axis is served by
+    /// exactly one bank: the old banks stop serving the retuned axes (a bank
+    /// left with none is removed). No allocation and no free: removed banks
+    /// go into `r`.
     pub fn apply_retune(&mut self, r: &mut Retune) {
         let Some(mut bank) = r.bank.take() else {
             return;
         };
-        // The current estimates: the new filters' starting point.
-        let mut seed = core::mem::take(&mut r.seed);
-        self.write_estimates(&mut seed);
+        if r.replaced.capacity() < self.banks.len() + 1 {
+            // Not prepared for this processor (cannot happen through `Retune::new`).
+            r.bank = Some(bank);
+            return;
+        }
         for (slot, &axis) in r.axes.iter().enumerate() {
-            if let (Some(e), Some(&c)) = (seed.get(axis), self.last_count.get(axis)) {
-                bank.filter.seed_axis(slot, c, e);
+            match (self.axis_state(axis), self.last_count.get(axis)) {
+                (Some(state), _) => bank.filter.seed_state(slot, &state),
+                (None, Some(&c)) => bank.filter.reset_axis(slot, c),
+                (None, None) => {}
             }
             if let Some(p) = self.retuned_pending.get_mut(axis) {
                 *p = true;
             }
         }
-        r.seed = seed;
         self.control_pending = true;
-        let n = self.axes();
-        let same_axes = |b: &Bank| match &b.axes {
-            BankAxes::Range(s, e) => r.axes.len() == e - s && r.axes.first() == Some(s),
-            BankAxes::List(l) => *l == r.axes,
-        };
-        if r.axes.len() == n {
-            // Every axis: this bank is the only one from now on.
-            while let Some(old) = self.banks.pop() {
-                if r.replaced.len() < r.replaced.capacity() {
-                    r.replaced.push(old);
-                } else {
-                    // Unreachable by construction (capacity = every bank a processor can hold);
-                    // keep it rather than free it here.
-                    self.banks.push(old);
-                    break;
-                }
-            }
-            self.banks.push(bank);
-        } else if let Some(i) = self.banks.iter().position(same_axes) {
-            // A bank of exactly these axes (retuned before, or their own group): replace it.
-            r.replaced
-                .push(core::mem::replace(&mut self.banks[i], bank));
-        } else if self.banks.len() < self.banks.capacity() {
-            // Banks later in the list override earlier ones in `write_estimates`.
-            self.banks.push(bank);
-        } else {
-            // No room without reallocating here: give the bank back unused.
-            r.bank = Some(bank);
+        for b in &mut self.banks {
+            b.retire(&r.axes);
         }
+        let mut i = 0;
+        while i < self.banks.len() {
+            if self.banks[i].is_empty() && r.replaced.len() < r.replaced.capacity() {
+                r.replaced.push(self.banks.swap_remove(i));
+            } else {
+                i += 1;
+            }
+        }
+        // Non-empty banks serve disjoint axes: fewer than the capacity.
+        self.banks.push(bank);
     }
 
     /// Frames now come from a different source (publisher): its first frame

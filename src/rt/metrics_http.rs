@@ -52,6 +52,8 @@ pub struct MetricsCounters {
     pub invalid_inputs: u64,
     /// Times the input went stale.
     pub stale_events: u64,
+    /// Frames flagged TIME_MISMATCH (not in `LoopStats` v2: it has no room left).
+    pub time_mismatch: u64,
     /// Axes served.
     pub axes: u64,
     /// Deadline, ns.
@@ -72,6 +74,7 @@ impl MetricsCounters {
             count_jumps: s.count_jumps,
             invalid_inputs: s.invalid_inputs,
             stale_events: s.stale_events,
+            time_mismatch: 0,
             axes: u64::from(s.axis_count),
             budget_ns: s.budget_ns,
         }
@@ -199,7 +202,7 @@ type CounterOf = fn(&MetricsCounters) -> u64;
 /// Every metric of the endpoint.
 #[derive(Debug)]
 struct Metrics {
-    counters: [(Counter, CounterOf); 10],
+    counters: [(Counter, CounterOf); 11],
     axes: Gauge,
     budget_seconds: Gauge<f64, AtomicU64>,
     rt_cpu_percent: Gauge<f64, AtomicU64>,
@@ -253,7 +256,7 @@ impl core::fmt::Debug for MetricsExporter {
     }
 }
 
-const COUNTERS: [(&str, &str); 10] = [
+const COUNTERS: [(&str, &str); 11] = [
     ("frames", "Input frames processed (accepted)"),
     ("published", "Estimate frames published"),
     (
@@ -276,6 +279,10 @@ const COUNTERS: [(&str, &str); 10] = [
     ("count_jumps", "Axis updates flagged COUNT_JUMP"),
     ("invalid_inputs", "Axis updates flagged INVALID_INPUT"),
     ("stale_events", "Times the input went stale"),
+    (
+        "time_mismatch",
+        "Frames whose sample_time_ns disagreed with their sequence (flagged TIME_MISMATCH)",
+    ),
 ];
 
 impl MetricsExporter {
@@ -297,7 +304,7 @@ impl MetricsExporter {
             "encoder_estimator",
             [(Cow::Borrowed("instance"), Cow::Owned(instance.to_owned()))].into_iter(),
         );
-        let getters: [CounterOf; 10] = [
+        let getters: [CounterOf; 11] = [
             |c| c.frames,
             |c| c.published,
             |c| c.misses,
@@ -308,6 +315,7 @@ impl MetricsExporter {
             |c| c.count_jumps,
             |c| c.invalid_inputs,
             |c| c.stale_events,
+            |c| c.time_mismatch,
         ];
         let counters = getters.map(|g| (Counter::default(), g));
         for ((name, help), (c, _)) in COUNTERS.iter().zip(&counters) {

@@ -34,6 +34,7 @@ pub(crate) struct Shared {
     invalid_inputs: AtomicU64,
     stale_events: AtomicU64,
     foreign_frames: AtomicU64,
+    time_mismatch: AtomicU64,
 }
 
 impl Shared {
@@ -50,6 +51,7 @@ impl Shared {
             invalid_inputs: l(&self.invalid_inputs),
             stale_events: l(&self.stale_events),
             foreign_frames: l(&self.foreign_frames),
+            time_mismatch: l(&self.time_mismatch),
         }
     }
 }
@@ -132,6 +134,9 @@ pub(crate) fn store_counters(shared: &Shared, p: &FrameProcessor, published: u64
     shared
         .foreign_frames
         .store(c.foreign_frames, Ordering::Relaxed);
+    shared
+        .time_mismatch
+        .store(c.time_mismatch, Ordering::Relaxed);
 }
 
 /// The running summary after the interval ending at `end_ns` (`complete: false`).
@@ -300,7 +305,11 @@ pub(crate) fn reporter_thread(
             }
             if let Some(m) = &metrics {
                 m.update(&MetricsSnapshot {
-                    counters: MetricsCounters::from_stats(&stats),
+                    counters: MetricsCounters {
+                        // Not in LoopStats v2 (no room left): from the loop's totals.
+                        time_mismatch: shared.time_mismatch.load(Ordering::Relaxed),
+                        ..MetricsCounters::from_stats(&stats)
+                    },
                     e2e: &set.e2e,
                     compute: &set.compute,
                     final_update: done,

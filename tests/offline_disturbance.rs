@@ -1,0 +1,348 @@
+//! Disturbances offline: `FrameProcessor` driven by exact simulated frames
+//! (`encoder::EdgeTracker`), every estimate judged against the true motion.
+//! Gaps at constant speed (issue 21 item 1), position continuity across every
+//! re-initialisation but RESET (item 2), and the 9 × 9 live-swap matrix (item 3).
+
+use core::f64::consts::TAU;
+use encoder_estimator::config::AxisSetup;
+use encoder_estimator::encoder::{EdgeTracker, Profile, Simulation};
+use encoder_estimator::filter::{AxisConfig, FilterSpec};
+use encoder_estimator::ipc::abi::{
+    ABI_VERSION, AxisEstimate, AxisSample, SampleHeader, axis_status, frame_flags, sample_flags,
+};
+use encoder_estimator::rt::frame::{FrameProcessor, Outcome, Retune};
+
+/// Every filter kind of `--filter`.
+const KINDS: [&str; 9] = [
+    "sslkf",
+    "sslkf:edges",
+    "sslkf-f64",
+    "sslkf-f64:edges",
+    "sdkf",
+    "m-method",
+    "mt-method",
+    "iir",
+    "pll",
+];
+
+const PERIOD_S: f64 = 1e-3;
+const PERIOD_NS: u64 = 1_000_000;
+
+fn axis() -> AxisConfig {
+    AxisConfig {
+        period_s: PERIOD_S,
+        ..AxisConfig::PAPER_DRIVE
+    }
+}
+
+fn rpm(r: f64) -> f64 {
+    r * TAU / 60.0
+}
+
+/// A source of exact frames: one encoder simulation per axis (with edge
+/// times at 100 MHz), sampled at `k·T`, counts offset by `offset` (so that an
+/// i32 wrap can be put anywhere) and sent as wrapping i32.
+struct Source {
+    tracks: Vec<EdgeTracker>,
+    offset: i64,
+}
+
+/// One frame's samples and the true motion at it.
+struct Frame {
+    samples: Vec<AxisSample>,
+    /// (θ, ω) per axis, θ including the count offset.
+    truth: Vec<(f64, f64)>,
+}
+
+impl Source {
+    fn new(profiles: &[Profile], offset: i64) -> Self {
+        let tracks = profiles
+            .iter()
+            .map(|&profile| {
+                EdgeTracker::new(
+                    Simulation {
+                        profile,
+                        counts_per_rev: axis().counts_per_rev,
+                        period_s: PERIOD_S,
+                    },
+                    100.0,
+                )
+            })
+            .collect();
+        Self { tracks, offset }
+    }
+
+    /// Frame `k` (call for every k in order, sent or not: the edge capture
+    /// runs whether the frame reaches the server or not).
+    fn frame(&mut self, k: u64) -> Frame {
+        let rpc = axis().rad_per_count();
+        let mut samples = Vec::new();
+        let mut truth = Vec::new();
+        for t in &mut self.tracks {
+            let (s, age) = t.next(k);
+            let count = s.count + self.offset;
+            samples.push(AxisSample {
+                count: count as i32,
+                expected_accel: 0.0,
+                edge_age_ns: age,
+                reserved: 0,
+            });
+            truth.push((s.truth.theta + self.offset as f64 * rpc, s.truth.omega));
+        }
+        Frame { samples, truth }
+    }
+}
+
+fn header(sequence: u64, time_ns: u64, axes: usize, flags: u32) -> SampleHeader {
+    SampleHeader {
+        sequence,
+        sample_time_ns: time_ns,
+        axis_count: axes as u32,
+        flags,
+        abi_version: ABI_VERSION,
+        reserved: 0,
+    }
+}
+
+fn processor(n: usize, spec: &str) -> FrameProcessor {
+    let axes = AxisSetup::uniform(n, axis(), &FilterSpec::parse(spec).unwrap());
+    FrameProcessor::new(&axes).unwrap()
+}
+
+/// The four axes of the issue: 600, 900, 1200 and 1500 r/min, constant.
+fn constant_profiles() -> Vec<Profile> {
+    [600.0, 900.0, 1200.0, 1500.0]
+        .iter()
+        .map(|&r| Profile::Constant { omega: rpm(r) })
+        .collect()
+}
+
+/// Worst |ω̂ − ω| over the axes of one frame.
+fn speed_error(est: &[AxisEstimate], truth: &[(f64, f64)]) -> f64 {
+    est.iter()
+        .zip(truth)
+        .map(|(e, t)| (f64::from(e.velocity) - t.1).abs())
+        .fold(0.0, f64::max)
+}
+
+/// Worst |θ̂ − θ| over the axes of one frame, in counts.
+fn position_error_counts(est: &[AxisEstimate], truth: &[(f64, f64)]) -> f64 {
+    let rpc = axis().rad_per_count();
+    est.iter()
+        .zip(truth)
+        .map(|(e, t)| (e.position - t.0).abs() / rpc)
+        .fold(0.0, f64::max)
+}
+
+/// Settling frames before anything is judged.
+const SETTLE: u64 = 2000;
+/// Frames of steady state measured.
+const STEADY: u64 = 2000;
+/// Frames judged after a disturbance.
+const AFTER: u64 = 50;
+
+/// The steady-state worst speed error of `spec` at constant speed, and the
+/// worst speed error in the [`AFTER`] frames after a gap of `k` frames.
+fn gap_run(spec: &str, k: u64) -> (f64, f64, u32) {
+    let mut src = Source::new(&constant_profiles(), 0);
+    let mut sut = processor(4, spec);
+    let mut steady: f64 = 0.0;
+    let mut after: f64 = 0.0;
+    let mut flags_seen = 0;
+    let gap_at = SETTLE + STEADY;
+    let mut seq = 0;
+    for f in 0..gap_at + k + AFTER + 1 {
+        let frame = src.frame(f);
+        if (gap_at + 1..=gap_at + k).contains(&f) {
+            continue;
+        }
+        let out = sut.process(&header(f, f * PERIOD_NS, 4, 0), &frame.samples);
+        seq = f;
+        if let Outcome::Updated { flags } = out {
+            if f > gap_at {
+                flags_seen |= flags;
+            }
+        }
+        let err = speed_error(sut.estimates(), &frame.truth);
+        if (SETTLE..gap_at).contains(&f) {
+            steady = steady.max(err);
+        } else if f > gap_at {
+            after = after.max(err);
+        }
+    }
+    assert_eq!(seq, gap_at + k + AFTER);
+    (steady, after, flags_seen)
+}
+
+#[test]
+fn gap_at_constant_speed_is_predicted_through_every_kind_works() {
+    for spec in KINDS {
+        for k in [1u64, 3, 10, 37, 200, 999] {
+            let (steady, after, flags) = gap_run(spec, k);
+            eprintln!("{spec:>16} k={k:>4}: steady {steady:.3} after {after:.3} rad/s");
+            assert_eq!(flags & frame_flags::REINIT, 0, "{spec} k={k}");
+            assert_ne!(flags & frame_flags::GAP, 0, "{spec} k={k}");
+        }
+    }
+}
+
+/// Count offset that puts the i32 wrap of the fastest axis inside the run:
+/// the wire counts start 60 000 counts below `i32::MAX`.
+const NEAR_WRAP: i64 = i32::MAX as i64 - 60_000;
+
+/// The re-initialisations a source does not ask for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Reinit {
+    GapBeyondLimit,
+    SequenceBack,
+    NewSource,
+}
+
+/// Position error (counts) at the re-initialising frame, and the flags.
+fn reinit_run(spec: &str, how: Reinit) -> (f64, u32) {
+    let mut src = Source::new(&constant_profiles(), NEAR_WRAP);
+    let mut sut = processor(4, spec);
+    let mut seq = 0u64;
+    let mut k = 0u64;
+    // 1500 r/min is 204.8 counts per period: past the wrap after ~300 frames.
+    while k < 1000 {
+        let f = src.frame(k);
+        sut.process(&header(seq, k * PERIOD_NS, 4, 0), &f.samples);
+        (seq, k) = (seq + 1, k + 1);
+    }
+    match how {
+        Reinit::GapBeyondLimit => {
+            for _ in 0..1500 {
+                src.frame(k);
+                (seq, k) = (seq + 1, k + 1);
+            }
+        }
+        Reinit::SequenceBack => seq = 1,
+        Reinit::NewSource => sut.source_changed(),
+    }
+    let f = src.frame(k);
+    let Outcome::Updated { flags } = sut.process(&header(seq, k * PERIOD_NS, 4, 0), &f.samples)
+    else {
+        panic!("{spec} {how:?}: not updated");
+    };
+    (position_error_counts(sut.estimates(), &f.truth), flags)
+}
+
+#[test]
+fn reinit_keeps_the_multi_turn_position_every_kind_works() {
+    for spec in KINDS {
+        for how in [
+            Reinit::GapBeyondLimit,
+            Reinit::SequenceBack,
+            Reinit::NewSource,
+        ] {
+            let (err, flags) = reinit_run(spec, how);
+            eprintln!("{spec:>16} {how:?}: position error {err:.3} counts");
+            assert_ne!(flags & frame_flags::REINIT, 0, "{spec} {how:?}");
+            assert!(
+                err <= 2.0,
+                "{spec} {how:?}: {err} counts off the true motion"
+            );
+        }
+    }
+}
+
+#[test]
+fn count_jump_keeps_the_turns_and_reset_rebases_works() {
+    let rpc = axis().rad_per_count();
+    for spec in KINDS {
+        let mut src = Source::new(&constant_profiles(), NEAR_WRAP);
+        let mut sut = processor(4, spec);
+        for k in 0..1000 {
+            let f = src.frame(k);
+            sut.process(&header(k, k * PERIOD_NS, 4, 0), &f.samples);
+        }
+        // Axis 0's count jumps by 100 000 (a glitch the source did not announce).
+        let mut f = src.frame(1000);
+        f.samples[0].count = f.samples[0].count.wrapping_add(100_000);
+        sut.process(&header(1000, 1000 * PERIOD_NS, 4, 0), &f.samples);
+        let e = sut.estimates()[0];
+        assert_ne!(e.status & axis_status::COUNT_JUMP, 0, "{spec}");
+        let want = f.truth[0].0 + 100_000.0 * rpc;
+        assert!(
+            (e.position - want).abs() <= 2.0 * rpc,
+            "{spec}: {} vs {want}",
+            e.position
+        );
+        // RESET re-bases every axis to its raw count (homing).
+        let f = src.frame(1001);
+        sut.process(
+            &header(1001, 1001 * PERIOD_NS, 4, sample_flags::RESET),
+            &f.samples,
+        );
+        for (e, s) in sut.estimates().iter().zip(&f.samples) {
+            let want = f64::from(s.count) * rpc;
+            assert!(
+                (e.position - want).abs() <= 2.0 * rpc,
+                "{spec}: RESET {} vs {want}",
+                e.position
+            );
+        }
+    }
+}
+
+/// The speed step of a live swap `from` → `to` of axis 1 of 2 (300 and
+/// 600 r/min), the position error at the swap (counts), the flags; axis 0
+/// must stay bit-identical with a processor that was not retuned.
+fn swap_run(from: &str, to: &str) -> (f64, f64, u32, u32) {
+    let profiles = [
+        Profile::Constant { omega: rpm(600.0) },
+        Profile::Constant { omega: rpm(300.0) },
+    ];
+    let mut src = Source::new(&profiles, NEAR_WRAP);
+    let mut sut = processor(2, from);
+    let mut reference = processor(2, from);
+    let mut before = AxisEstimate::default();
+    for k in 0..3000 {
+        let f = src.frame(k);
+        sut.process(&header(k, k * PERIOD_NS, 2, 0), &f.samples);
+        reference.process(&header(k, k * PERIOD_NS, 2, 0), &f.samples);
+        before = sut.estimates()[1];
+    }
+    let spec = FilterSpec::parse(to).unwrap();
+    let mut change = Retune::new(vec![1], 2, &spec, &axis()).unwrap();
+    sut.apply_retune(&mut change);
+    assert!(change.applied());
+    assert_eq!(sut.banks(), 2, "{from} -> {to}: one bank per axis set");
+    let f = src.frame(3000);
+    let out = sut.process(&header(3000, 3000 * PERIOD_NS, 2, 0), &f.samples);
+    reference.process(&header(3000, 3000 * PERIOD_NS, 2, 0), &f.samples);
+    let Outcome::Updated { flags } = out else {
+        panic!("{from} -> {to}: {out:?}");
+    };
+    let after = sut.estimates()[1];
+    assert_eq!(
+        sut.estimates()[0],
+        reference.estimates()[0],
+        "{from} -> {to}: axis 0 touched"
+    );
+    let step = f64::from(after.velocity - before.velocity).abs();
+    let pos = (after.position - f.truth[1].0).abs() / axis().rad_per_count();
+    (step, pos, flags, after.status)
+}
+
+#[test]
+fn live_swap_matrix_is_bumpless_works() {
+    let mut worst: f64 = 0.0;
+    for from in KINDS {
+        for to in KINDS {
+            let (step, pos, flags, status) = swap_run(from, to);
+            eprintln!(
+                "{from:>16} -> {to:<16} speed step {step:.3} rad/s, position {pos:.3} counts"
+            );
+            worst = worst.max(step);
+            assert_ne!(flags & frame_flags::RETUNED, 0, "{from} -> {to}");
+            assert_eq!(flags & frame_flags::REINIT, 0, "{from} -> {to}");
+            assert_ne!(status & axis_status::RETUNED, 0, "{from} -> {to}");
+            assert_eq!(status & axis_status::REINIT, 0, "{from} -> {to}");
+            assert!(step <= 1.0, "{from} -> {to}: speed step {step} rad/s");
+            assert!(pos <= 2.0, "{from} -> {to}: position {pos} counts off");
+        }
+    }
+    eprintln!("worst speed step {worst:.3} rad/s");
+}
