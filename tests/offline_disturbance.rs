@@ -184,6 +184,15 @@ fn gap_at_constant_speed_is_predicted_through_every_kind_works() {
             eprintln!("{spec:>16} k={k:>4}: steady {steady:.3} after {after:.3} rad/s");
             assert_eq!(flags & frame_flags::REINIT, 0, "{spec} k={k}");
             assert_ne!(flags & frame_flags::GAP, 0, "{spec} k={k}");
+            assert_eq!(flags & frame_flags::TIME_MISMATCH, 0, "{spec} k={k}");
+            assert!(
+                steady > 0.0,
+                "{spec}: no steady-state error measured (NaN?)"
+            );
+            assert!(
+                after <= 2.0 * steady,
+                "{spec} k={k}: {after} rad/s after the gap, steady state {steady}"
+            );
         }
     }
 }
