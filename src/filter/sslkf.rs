@@ -417,19 +417,62 @@ pub(crate) fn predict_periods(
     (theta_pred, omega_pred, s0 | s1)
 }
 
+/// The prediction error after a gap in whole θ_q32 LSBs, **not** modulo a
+/// turn: `wrapped` is the 32-bit difference (θ_meas − θ̃ modulo 2^32, what a
+/// 32-bit angle can hold), `approx` any value within half a turn of the true
+/// error. The result is the one congruent to `wrapped` modulo 2^32 nearest to
+/// `approx`.
+///
+/// Through a long gap the prediction error can exceed half a turn (ε̂'s
+/// steady-state noise times (pT)²/2: several turns at p ≈ 1000, T = 1 ms),
+/// and the wrapping difference alone then corrects ω̂ and ε̂ by the wrong
+/// number of turns (g_p ≈ 2/(pT) per rad for ω: 12.6 rad/s a turn).
+#[inline]
+pub(crate) fn unwrap_error(wrapped: i32, approx: i64) -> i64 {
+    let w = i64::from(wrapped);
+    // approx − w is a multiple of 2^32 to within half a turn: round it.
+    let turns = (approx.wrapping_sub(w).wrapping_add(1 << 31)) >> 32;
+    w.wrapping_add(turns.wrapping_shl(32))
+}
+
+/// The measured advance of the angle through a gap in θ_q32 LSBs, unwrapped:
+/// the count change `delta` (the wrapping i32 difference the bank unwraps
+/// its total with) times 2^32/cpr, to within one LSB.
+#[inline]
+pub(crate) fn count_advance_q32(delta: i32, counts_per_rev: u32) -> i64 {
+    (i64::from(delta) << 32) / i64::from(counts_per_rev.max(1))
+}
+
+/// The unwrapped prediction advance of [`predict_periods`] (θ_q32 LSBs over
+/// `periods`, not modulo a turn).
+#[inline]
+pub(crate) fn predicted_advance(
+    k: &SslkfKernel,
+    omega: i32,
+    eps: i32,
+    accel: i32,
+    periods: u32,
+) -> i64 {
+    let (a, _) = sat_add(eps, accel);
+    let p = i64::from(periods);
+    let a3 = i64::from(a >> k.k3_shift);
+    let sum = p * i64::from(omega) + p * (p - 1) / 2 * a3;
+    (sum >> k.k1_shift) + p * i64::from(a >> k.k2_shift)
+}
+
 /// Eq. 19 with the gap gain g_p* (f64, per LSB of θ_q32 error: the gain
 /// of [`super::gap::GapGain`] through [`crate::design::FixedPointScaling::g_star`])
-/// and the full 32-bit error `e` (θ_q32 LSBs): (θ̂, ω̂, ε̂, saturation mask).
+/// and the full error `e` (θ_q32 LSBs, unwrapped: [`unwrap_error`]): (θ̂, ω̂, ε̂, saturation mask).
 /// Shared by `sslkf` and `sslkf:edges`.
 #[inline]
 pub(crate) fn correct_gap(
     g_star: [f64; 3],
-    e: i32,
+    e: i64,
     theta_pred: i32,
     omega_pred: i32,
     eps: i32,
 ) -> (i32, i32, i32, i32) {
-    let e = f64::from(e);
+    let e = e as f64;
     // `as` saturates (and maps NaN to 0).
     let d = g_star.map(|g| (g * e).round() as i64);
     let theta = theta_pred.wrapping_add(d[0] as i32);
@@ -1041,6 +1084,7 @@ impl SslkfBank {
     fn run_gap(&mut self, start: usize, counts: &[i32], expected_accel: &[f32], periods: u32) {
         let k = self.kernel;
         let g_star = self.design.scaling.g_star(self.gap.gain(periods));
+        let cpr_all = self.design.axis.counts_per_rev;
         for (j, (&c, &x)) in counts.iter().zip(expected_accel).enumerate() {
             let i = start + j;
             let accel_q16 = f32_to_i32_sat(x * self.accel_to_q16);
@@ -1053,10 +1097,17 @@ impl SslkfBank {
                 self.residue[i] = advance_residue(self.residue[i], delta, cpr);
             }
             let theta_meas = self.measure.angle(c, self.residue[i]);
+            let meas_before = self.theta_meas_q32[i];
             self.theta_meas_q32[i] = theta_meas;
             let (eps, omega, theta) = (self.eps_q16[i], self.omega_q16[i], self.theta_q32[i]);
             let (tp, wp, s0) = predict_periods(&k, theta, omega, eps, accel_q16, periods);
-            let (t, w, e, s1) = correct_gap(g_star, theta_meas.wrapping_sub(tp), tp, wp, eps);
+            // The error through the gap, unwrapped by the measured count change
+            // (the previous θ_meas is within a fraction of a turn of θ̂).
+            let approx = i64::from(meas_before.wrapping_sub(theta))
+                + count_advance_q32(delta, cpr_all)
+                - predicted_advance(&k, omega, eps, accel_q16, periods);
+            let err = unwrap_error(theta_meas.wrapping_sub(tp), approx);
+            let (t, w, e, s1) = correct_gap(g_star, err, tp, wp, eps);
             self.theta_q32[i] = t;
             self.omega_q16[i] = w;
             self.eps_q16[i] = e;

@@ -82,7 +82,10 @@ use super::{
     AxisConfig, AxisEstimate, AxisState, BatchEstimator, CountUnwrapper, finite, round_sat,
 };
 use crate::design::{DesignError, FixedGain, SslkfDesign};
-use crate::filter::sslkf::{MAX_GAP_PERIODS, SslkfKernel, correct_gap, predict_periods};
+use crate::filter::sslkf::{
+    MAX_GAP_PERIODS, SslkfKernel, correct_gap, count_advance_q32, predict_periods,
+    predicted_advance, unwrap_error,
+};
 use crate::ipc::abi::axis_status;
 use crate::params::SslkfParams;
 use core::f64::consts::TAU;
@@ -497,6 +500,7 @@ impl BatchEstimator for SslkfEdgesBank {
         let k = self.kernel;
         // After lost frames: the gap gain (`super::gap`), in θ_q32 LSBs.
         let g_gap = self.design.scaling.g_star(self.gap.gain(periods));
+        let cpr = self.design.axis.counts_per_rev;
         let omega_shift = 16 + k.k1_shift;
         let accel_shift = 1 + TAU_BITS + k.k3_shift;
         // Every per-axis array cut to n: the loop indexes them without bounds checks.
@@ -519,6 +523,7 @@ impl BatchEstimator for SslkfEdgesBank {
             total_count[i] = total_count[i].wrapping_add(i64::from(delta));
             residue[i] = self.measure.advance(residue[i], delta);
             let (lo, hi) = self.measure.angles(c, residue[i]);
+            let meas_before = theta_meas_q32[i];
             theta_meas_q32[i] = lo;
 
             // Eq. 13.
@@ -568,6 +573,12 @@ impl BatchEstimator for SslkfEdgesBank {
                 }
             };
             if gap > 0 {
+                // Unwrapped by the measured count change (`sslkf::unwrap_error`).
+                let (th, w, x) = (theta_q32[i], omega_q16[i], eps_q16[i]);
+                let approx = i64::from(meas_before.wrapping_sub(th))
+                    + count_advance_q32(delta, cpr)
+                    - predicted_advance(&k, w, x, accel_q16[i], periods);
+                let e = unwrap_error(e, approx);
                 let (t, w, x, s2) = correct_gap(g_gap, e, theta_pred, omega_pred, eps_q16[i]);
                 theta_q32[i] = t;
                 omega_q16[i] = w;
