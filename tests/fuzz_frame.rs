@@ -238,7 +238,13 @@ impl Generator {
             .collect();
         let header = SampleHeader {
             sequence: self.sequence,
-            sample_time_ns: r.next(),
+            // Mostly the server's period per sequence step (150 µs, the
+            // PAPER_DRIVE period), now and then anything (TIME_MISMATCH).
+            sample_time_ns: if r.chance(128) {
+                r.next()
+            } else {
+                self.sequence.wrapping_mul(150_000)
+            },
             axis_count: if r.chance(m.bad_axis_count) {
                 if r.chance(512) {
                     r.next() as u32
@@ -293,6 +299,8 @@ fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError>
     let mut sut = FrameProcessor::new(&setups).unwrap();
     let mut generator = Generator::new(mix);
     let mut last: Option<u64> = None;
+    let mut last_time_ns = 0u64;
+    let period_ns = (axis.period_s * 1e9).round() as u64;
     for k in 0..FRAMES_PER_CASE {
         let f = generator.next();
         let (h, s) = (&f.header, &f.samples[..]);
@@ -378,7 +386,20 @@ fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError>
         if gap {
             expected_flags |= frame_flags::GAP;
         }
+        // docs/wire-format.md: the sample time must move by (sequence
+        // difference) × the period, to within half a period, forwards.
+        let mut mismatch = 0;
+        if !reinit_all {
+            let want = (missing.unwrap_or(0) + 1).saturating_mul(period_ns);
+            let moved = h.sample_time_ns.wrapping_sub(last_time_ns) as i64;
+            if moved < 0 || (moved as u64).abs_diff(want) > period_ns / 2 {
+                expected_flags |= frame_flags::TIME_MISMATCH;
+                mismatch = 1;
+            }
+        }
         prop_assert_eq!(flags, expected_flags, "frame flags: {}", ctx());
+        prop_assert_eq!(c1.time_mismatch, c0.time_mismatch + mismatch, "{}", ctx());
+        last_time_ns = h.sample_time_ns;
         prop_assert_eq!(c1.frames, c0.frames + 1, "{}", ctx());
         prop_assert_eq!(sut.last_sequence(), Some(h.sequence), "{}", ctx());
         prop_assert!(!sut.is_stale(), "{}", ctx());
