@@ -13,6 +13,7 @@ mod fuzz_frame;
 mod golden;
 mod inputs;
 mod observe;
+mod offline_disturbance;
 mod prometheus;
 mod reliability;
 mod remote;
