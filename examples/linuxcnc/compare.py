@@ -1,0 +1,148 @@
+#!/usr/bin/env python3
+"""The comparison table of docs/linuxcnc.md from halsampler files (stdlib only).
+
+    python3 compare.py sim-spindle.samples                    # examples/linuxcnc/sim-spindle.hal
+    python3 compare.py compare-0.samples compare-1.samples    # examples/linuxcnc/compare.hal
+
+Every line of a halsampler file is one servo period (1 ms); `overrun` lines
+(lost samples) are dropped, with a warning. The first --skip-s seconds
+(default 2: start-up, the servers connecting) are left out. For every
+estimator, against the commanded speed (what sim_encoder was told, rev/s):
+
+  rms      RMS of (estimate - command), rev/s
+  max      largest |estimate - command|, rev/s
+  lag      the delay, ms, in whole servo periods (0..20), that minimises the RMS
+           of (estimate(t) - command(t - lag))
+  rms@lag  that RMS: the error left once the delay is taken out (noise + shape)
+  noise    on the constant-speed encoders: the RMS about the estimate's own mean
+
+`--json` prints the rows as JSON instead of a Markdown table.
+"""
+
+import argparse
+import json
+import math
+import sys
+
+PERIOD_MS = 1.0
+
+# Column layouts, recognised by the column count.
+SIM_SPINDLE = {  # sim-spindle.hal: one encoder, 4 columns
+    4: [("sine", 100, {"LinuxCNC encoder": 1, "ours (sslkf)": 2})],
+}
+COMPARE_ESTIMATORS = {
+    "LinuxCNC encoder": 1,
+    "ours sslkf": 2,
+    "ours sdkf": 3,
+    "ours m-method": 4,
+}
+# compare.hal: two files of three encoders, 5 columns each (command first).
+COMPARE = [
+    [("sine", 100), ("sine", 1000), ("ramp", 100)],
+    [("ramp", 1000), ("constant", 100), ("constant", 1000)],
+]
+
+
+def read(path):
+    rows, overruns = [], 0
+    with open(path) as f:
+        for line in f:
+            line = line.strip()
+            if not line:
+                continue
+            if line == "overrun":
+                overruns += 1
+                continue
+            rows.append([float(x) for x in line.split()])
+    if overruns:
+        print(f"warning: {path}: {overruns} overrun line(s): samples were lost", file=sys.stderr)
+    if not rows:
+        sys.exit(f"{path}: no samples")
+    return rows
+
+
+def rms(xs):
+    return math.sqrt(sum(x * x for x in xs) / len(xs)) if xs else float("nan")
+
+
+def measure(cmd, est, profile):
+    n = len(cmd)
+    err = [e - c for e, c in zip(est, cmd)]
+    best = None
+    for lag in range(0, 21):
+        r = rms([est[i] - cmd[i - lag] for i in range(20, n)])
+        if best is None or r < best[1]:
+            best = (lag, r)
+    row = {
+        "rms": rms(err),
+        "max": max(abs(x) for x in err),
+        "lag_ms": best[0] * PERIOD_MS,
+        "rms_at_lag": best[1],
+    }
+    if profile == "constant":
+        mean = sum(est) / n
+        row["noise"] = rms([e - mean for e in est])
+    return row
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("files", nargs="+", help="halsampler output files")
+    ap.add_argument("--skip-s", type=float, default=2.0, help="seconds left out at the start (default 2)")
+    ap.add_argument("--json", action="store_true", help="JSON rows instead of a table")
+    a = ap.parse_args()
+
+    skip = int(a.skip_s * 1000 / PERIOD_MS)
+    tables = [read(p) for p in a.files]
+    groups = []  # (profile, ppr, {estimator: column}, rows)
+    if len(tables) == 1 and len(tables[0][0]) in SIM_SPINDLE:
+        rows = tables[0]
+        for profile, ppr, est in SIM_SPINDLE[len(rows[0])]:
+            groups.append((profile, ppr, est, [r[: 1 + max(est.values())] for r in rows], 0))
+    elif len(tables) == 2 and all(len(t[0]) == 15 for t in tables):
+        for t, layout in zip(tables, COMPARE):
+            for k, (profile, ppr) in enumerate(layout):
+                groups.append((profile, ppr, COMPARE_ESTIMATORS, t, 5 * k))
+    else:
+        sys.exit(
+            "expected one sim-spindle.samples file (4 columns) or the two compare-*.samples "
+            "files (15 columns each); see the top of this script"
+        )
+
+    out = []
+    for profile, ppr, estimators, rows, base in groups:
+        rows = rows[skip:]
+        if len(rows) < 1000:
+            sys.exit(f"only {len(rows)} samples after --skip-s: record longer")
+        cmd = [r[base] for r in rows]
+        for name, col in estimators.items():
+            est = [r[base + col] for r in rows]
+            m = measure(cmd, est, profile)
+            m.update({"profile": profile, "ppr": ppr, "estimator": name, "samples": len(rows)})
+            out.append(m)
+
+    if a.json:
+        print(json.dumps(out, indent=1))
+        return
+    print("| profile | ppr | estimator | RMS error [rev/s] | max error [rev/s] | lag [ms] | RMS at lag [rev/s] | noise [rev/s] |")
+    print("|---|---:|---|---:|---:|---:|---:|---:|")
+    for m in out:
+        noise = f"{m['noise']:.4f}" if "noise" in m else "—"
+        print(
+            f"| {m['profile']} | {m['ppr']} | {m['estimator']} | {m['rms']:.4f} | {m['max']:.4f} "
+            f"| {m['lag_ms']:.0f} | {m['rms_at_lag']:.4f} | {noise} |"
+        )
+    # The issue's goal: ours against LinuxCNC's on the 100 ppr sine.
+    sine = [m for m in out if m["profile"] == "sine" and m["ppr"] == 100]
+    lcnc = next((m for m in sine if m["estimator"].startswith("LinuxCNC")), None)
+    ours = next((m for m in sine if "sslkf" in m["estimator"]), None)
+    if lcnc and ours:
+        print()
+        print(
+            f"sine, 100 ppr: RMS error ours (sslkf) / LinuxCNC encoder = "
+            f"{ours['rms']:.4f} / {lcnc['rms']:.4f} = {ours['rms'] / lcnc['rms']:.2f}"
+        )
+
+
+if __name__ == "__main__":
+    main()

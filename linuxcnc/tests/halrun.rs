@@ -1,0 +1,433 @@
+//! End to end under LinuxCNC: `halrun -f` of the examples, as an ordinary
+//! user this test creates (rtapi_app refuses root), in a private mount and IPC
+//! namespace with its own `/tmp` and `/dev/shm` (so that iceoryx2's files and
+//! HAL's shared memory vanish with it and never meet another run's).
+//!
+//! Needs root (useradd, unshare, mount), LinuxCNC (`halrun`, Debian
+//! `linuxcnc-uspace`), python3, and `encoder-estimator` built beside this
+//! crate's binary (`cargo build --release` at the root). `.ci/linuxcnc`
+//! provides all of them; where one is missing the tests skip, and under
+//! `CI=true` they fail.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+/// useradd and userdel lock /etc/passwd: one test at a time.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_owned()
+}
+
+fn bridge_bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_encoder-estimator-hal"))
+}
+
+fn server_bin() -> PathBuf {
+    bridge_bin().with_file_name("encoder-estimator")
+}
+
+fn on_path(tool: &str) -> bool {
+    Command::new("sh")
+        .args(["-c", &format!("command -v {tool}")])
+        .output()
+        .is_ok_and(|o| o.status.success())
+}
+
+/// `None` when everything is there; else what is missing. Under CI=true a
+/// missing prerequisite is a failure, not a skip.
+fn missing() -> Option<String> {
+    let mut need = Vec::new();
+    // SAFETY: geteuid has no preconditions.
+    if unsafe { libc::geteuid() } != 0 {
+        need.push("root (to create the test user and the namespace)".to_owned());
+    }
+    for tool in [
+        "halrun",
+        "halcmd",
+        "halsampler",
+        "unshare",
+        "useradd",
+        "userdel",
+        "runuser",
+        "python3",
+        "timeout",
+        "setcap",
+    ] {
+        if !on_path(tool) {
+            need.push(tool.to_owned());
+        }
+    }
+    if !server_bin().is_file() {
+        need.push(format!(
+            "{} (cargo build --release at the root)",
+            server_bin().display()
+        ));
+    }
+    if need.is_empty() {
+        return None;
+    }
+    let text = format!("missing: {}", need.join(", "));
+    if std::env::var("CI").is_ok_and(|v| v == "true") {
+        panic!("{text} (CI=true: a missing prerequisite fails; .ci/linuxcnc installs them)");
+    }
+    eprintln!("skipped: {text}");
+    Some(text)
+}
+
+/// An ordinary user and its work directory (with copies of the binaries and
+/// examples, so that nothing of the checkout needs to be readable by it);
+/// both removed on drop, with any process the user still has.
+struct TestUser {
+    name: String,
+    dir: PathBuf,
+}
+
+impl TestUser {
+    fn new(tag: &str) -> Self {
+        let name = format!("eehal{tag}{}", std::process::id() % 100_000);
+        let dir = PathBuf::from(format!("/var/tmp/encoder-estimator-hal-test-{name}"));
+        let _ = std::fs::remove_dir_all(&dir);
+        let ok = Command::new("useradd")
+            .args(["--create-home", "--shell", "/bin/sh", &name])
+            .status()
+            .expect("useradd");
+        assert!(ok.success(), "useradd {name} failed");
+        let me = Self { name, dir };
+        std::fs::create_dir_all(me.dir.join("bin")).unwrap();
+        for bin in [bridge_bin(), server_bin()] {
+            std::fs::copy(&bin, me.dir.join("bin").join(bin.file_name().unwrap())).unwrap();
+        }
+        for f in ["sim-spindle.hal", "compare.hal", "compare.py"] {
+            std::fs::copy(repo().join("examples/linuxcnc").join(f), me.dir.join(f)).unwrap();
+        }
+        let ok = Command::new("chown")
+            .args(["-R", &me.name])
+            .arg(&me.dir)
+            .status()
+            .unwrap();
+        assert!(ok.success());
+        // The deployment of docs/linuxcnc.md: SCHED_FIFO (and mlockall for the server)
+        // through file capabilities, not root. After chown, which clears them.
+        for (bin, caps) in [
+            ("encoder-estimator", "cap_sys_nice,cap_ipc_lock+ep"),
+            ("encoder-estimator-hal", "cap_sys_nice+ep"),
+        ] {
+            let ok = Command::new("setcap")
+                .arg(caps)
+                .arg(me.dir.join("bin").join(bin))
+                .status()
+                .expect("setcap");
+            assert!(ok.success(), "setcap {caps} {bin}");
+        }
+        me
+    }
+
+    /// Runs `script` (sh) as the user, in the work directory, in a new mount and
+    /// IPC namespace with fresh tmpfs /tmp and /dev/shm; killed after `limit`.
+    fn run(&self, script: &str, limit: Duration) -> Output {
+        let inner = format!(
+            "mount -t tmpfs -o mode=1777 tmpfs /tmp && mount -t tmpfs -o mode=1777 tmpfs /dev/shm && \
+             exec runuser -u {user} -- env -i HOME=/home/{user} USER={user} LOGNAME={user} \
+             PATH={dir}/bin:/usr/local/bin:/usr/bin:/bin sh -c 'cd {dir} && {script}'",
+            user = self.name,
+            dir = self.dir.display(),
+        );
+        let start = Instant::now();
+        let out = Command::new("timeout")
+            .args(["--kill-after=5", &format!("{}", limit.as_secs())])
+            .args([
+                "unshare",
+                "--mount",
+                "--ipc",
+                "--propagation",
+                "private",
+                "sh",
+                "-c",
+                &inner,
+            ])
+            .output()
+            .expect("timeout/unshare");
+        eprintln!(
+            "--- {script} ({:.1} s, {})\n{}{}",
+            start.elapsed().as_secs_f64(),
+            out.status,
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        out
+    }
+
+    /// Pids of the user's processes still alive.
+    fn leftovers(&self) -> Vec<i32> {
+        let out = Command::new("ps")
+            .args(["-u", &self.name, "-o", "pid="])
+            .output()
+            .unwrap();
+        String::from_utf8_lossy(&out.stdout)
+            .split_whitespace()
+            .filter_map(|p| p.parse().ok())
+            .collect()
+    }
+}
+
+impl Drop for TestUser {
+    fn drop(&mut self) {
+        // This test's own user: whatever it still runs was started here.
+        for pid in self.leftovers() {
+            // SAFETY: kill by pid of a process of this test's user.
+            unsafe { libc::kill(pid, libc::SIGKILL) };
+        }
+        std::thread::sleep(Duration::from_millis(100));
+        let _ = Command::new("userdel")
+            .args(["--remove", &self.name])
+            .output();
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+fn text(out: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    )
+}
+
+/// Rows of a halsampler file (overrun lines dropped).
+fn samples(path: &Path) -> Vec<Vec<f64>> {
+    std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .lines()
+        .filter(|l| !l.trim().is_empty() && l.trim() != "overrun")
+        .map(|l| l.split_whitespace().map(|x| x.parse().unwrap()).collect())
+        .collect()
+}
+
+fn assert_clean_exit(user: &TestUser, log: &str) {
+    // halrun has returned; give the last exits a moment.
+    let deadline = Instant::now() + Duration::from_secs(3);
+    while !user.leftovers().is_empty() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let left = Command::new("ps")
+        .args(["-u", &user.name, "-o", "pid=,args="])
+        .output()
+        .unwrap();
+    let left = String::from_utf8_lossy(&left.stdout);
+    assert!(
+        left.trim().is_empty(),
+        "processes left after halrun:\n{left}\n{log}"
+    );
+}
+
+#[test]
+fn sim_spindle_follows_the_commanded_speed_as_an_ordinary_user_works() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    if missing().is_some() {
+        return;
+    }
+    let user = TestUser::new("s");
+    let out = user.run("halrun -f sim-spindle.hal", Duration::from_secs(90));
+    let log = text(&out);
+    assert!(out.status.success(), "halrun failed:\n{log}");
+    assert_clean_exit(&user, &log);
+    // `show pin ee` lists every pin (the issue's goal).
+    for pin in [
+        "ee.0.counts",
+        "ee.0.expected-accel",
+        "ee.0.edge-age-ns",
+        "ee.0.position",
+        "ee.0.velocity",
+        "ee.0.acceleration",
+        "ee.0.status",
+        "ee.0.valid",
+        "ee.frames",
+        "ee.misses",
+        "ee.connected",
+    ] {
+        assert!(log.contains(pin), "`show pin ee` lacks {pin}:\n{log}");
+    }
+    assert!(
+        log.contains("stopped after"),
+        "the component did not say it stopped:\n{log}"
+    );
+    // setcap (docs/linuxcnc.md): both run SCHED_FIFO as the ordinary user.
+    assert!(
+        log.contains("SCHED_FIFO 80, mlockall on"),
+        "the server did not get SCHED_FIFO and mlockall from its capabilities:\n{log}"
+    );
+    assert!(
+        !log.contains("--priority 70: SCHED_FIFO refused"),
+        "the component did not get SCHED_FIFO from its capability:\n{log}"
+    );
+    assert!(
+        log.contains("encoder-estimator serve: "),
+        "the server's exit summary is missing:\n{log}"
+    );
+
+    // Columns: commanded speed, LinuxCNC's velocity, ours, ours valid (rev/s).
+    let rows = samples(&user.dir.join("sim-spindle.samples"));
+    assert!(rows.len() >= 9000, "{} samples", rows.len());
+    let rows = &rows[2000..]; // 2 s of start-up
+    let n = rows.len() as f64;
+    let valid = rows.iter().filter(|r| r[3] != 0.0).count() as f64 / n;
+    let err: Vec<f64> = rows.iter().map(|r| r[2] - r[0]).collect();
+    let rms = (err.iter().map(|e| e * e).sum::<f64>() / n).sqrt();
+    let mean = err.iter().sum::<f64>() / n;
+    let lcnc = (rows.iter().map(|r| (r[1] - r[0]).powi(2)).sum::<f64>() / n).sqrt();
+    eprintln!(
+        "sim-spindle: ours RMS error {rms:.4} rev/s (mean {mean:+.4}), LinuxCNC's {lcnc:.4}, valid {:.1} %",
+        100.0 * valid
+    );
+    assert!(
+        valid >= 0.95,
+        "ee.0.valid only {:.1} % of the time",
+        100.0 * valid
+    );
+    // The commanded speed spans 0.5..2.5 rev/s; measured here 0.02 (LinuxCNC's 0.026).
+    assert!(
+        rms < 0.06,
+        "RMS error {rms} rev/s against the commanded speed"
+    );
+    assert!(
+        mean.abs() < 0.01,
+        "mean error {mean} rev/s: a scale or sign error?"
+    );
+}
+
+#[test]
+fn compare_prints_its_table_works() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    if missing().is_some() {
+        return;
+    }
+    let user = TestUser::new("c");
+    let out = user.run(
+        "halrun -f compare.hal && python3 compare.py compare-0.samples compare-1.samples",
+        Duration::from_secs(120),
+    );
+    let log = text(&out);
+    assert!(out.status.success(), "halrun or compare.py failed:\n{log}");
+    assert_clean_exit(&user, &log);
+    assert!(
+        log.contains("| profile | ppr | estimator | RMS error [rev/s] |"),
+        "no table:\n{log}"
+    );
+    for row in [
+        "| sine | 100 | LinuxCNC encoder |",
+        "| constant | 1000 | ours sslkf |",
+        "| ramp | 100 | ours m-method |",
+    ] {
+        assert!(log.contains(row), "the table lacks {row}:\n{log}");
+    }
+    let ratio: f64 = log
+        .lines()
+        .find_map(|l| l.strip_prefix("sine, 100 ppr: RMS error ours (sslkf) / LinuxCNC encoder = "))
+        .and_then(|l| l.rsplit(" = ").next())
+        .and_then(|r| r.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no ratio line:\n{log}"));
+    eprintln!("sine, 100 ppr: ours / LinuxCNC = {ratio}");
+    // Measured 0.7; a loose bound, because a loaded machine delays the userspace bridge.
+    assert!(ratio < 1.5, "ours is {ratio} × LinuxCNC's RMS error");
+}
+
+#[test]
+fn missing_mismatched_or_dead_server_never_hangs_hal_works() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    if missing().is_some() {
+        return;
+    }
+    let user = TestUser::new("d");
+    // No server at first; then one comes (attached), is refused to a 2-axis
+    // bridge, and is SIGKILLed: HAL goes on answering throughout.
+    let hal = "\
+loadrt threads name1=servo period1=1000000
+loadusr -Wn ee encoder-estimator-hal --name ee --instance dead --axes 1 --period-us 1000 --counts-per-rev 400 --timeout-ms 50
+start
+loadusr -w sleep 0.5
+loadusr -w echo PHASE-1
+show pin ee.connected
+loadusr -w sh start-server.sh
+loadusr -w echo PHASE-2
+show pin ee.connected
+show pin ee.0.valid
+loadusr -w -i encoder-estimator-hal --name ee2 --instance dead --axes 2 --counts-per-rev 400
+loadusr -w sh kill-server.sh
+loadusr -w echo PHASE-3
+show pin ee.connected
+show pin ee.0.valid
+";
+    // (halcmd expands `$`: the shell parts are scripts.)
+    let files = [
+        ("dead.hal", hal),
+        (
+            "start-server.sh",
+            "encoder-estimator serve --instance dead --axes 1 --period-us 1000 \\\n  --filter sslkf:p0=50,w=50,phi=40 > serve.log 2>&1 &\necho $! > server.pid\nsleep 3\n",
+        ),
+        (
+            "kill-server.sh",
+            "kill -KILL \"$(cat server.pid)\"\nsleep 1\n",
+        ),
+    ];
+    for (name, body) in files {
+        std::fs::write(user.dir.join(name), body).unwrap();
+        let _ = Command::new("chown")
+            .arg(&user.name)
+            .arg(user.dir.join(name))
+            .status();
+    }
+    let start = Instant::now();
+    let out = user.run("halrun -f dead.hal", Duration::from_secs(60));
+    let log = text(&out);
+    assert!(out.status.success(), "halrun failed:\n{log}");
+    assert!(
+        start.elapsed() < Duration::from_secs(30),
+        "took {:?}",
+        start.elapsed()
+    );
+    assert_clean_exit(&user, &log);
+    let phase = |n: u32| -> &str {
+        let from = log
+            .find(&format!("PHASE-{n}"))
+            .unwrap_or_else(|| panic!("no PHASE-{n}:\n{log}"));
+        let rest = &log[from..];
+        let to = rest[8..].find("PHASE-").map_or(rest.len(), |i| i + 8);
+        &rest[..to]
+    };
+    let line = |p: &str, pin: &str| -> String {
+        p.lines()
+            .find(|l| l.trim_end().ends_with(pin) || l.contains(&format!("{pin} ")))
+            .unwrap_or("")
+            .to_owned()
+    };
+    assert!(
+        line(phase(1), "ee.connected").contains("FALSE"),
+        "no server, yet connected:\n{log}"
+    );
+    assert!(
+        line(phase(2), "ee.connected").contains("TRUE"),
+        "the server came, not connected:\n{log}"
+    );
+    assert!(
+        line(phase(2), "ee.0.valid").contains("TRUE"),
+        "the server came, not valid:\n{log}"
+    );
+    assert!(
+        log.contains("serves 1 axes, this component has --axes 2"),
+        "a 2-axis bridge was not refused with one line:\n{log}"
+    );
+    assert!(
+        line(phase(3), "ee.connected").contains("FALSE"),
+        "the server died, still connected:\n{log}"
+    );
+    assert!(
+        line(phase(3), "ee.0.valid").contains("FALSE"),
+        "the server died, still valid:\n{log}"
+    );
+}
