@@ -2,6 +2,8 @@
 
 use std::path::PathBuf;
 
+use encoder_estimator::config::ServerConfig;
+
 /// The filter `--serve` gives every axis unless `--filter` says otherwise: the
 /// SSLKF with its poles at 50/50 rad/s, φ = 40°, a compromise for 100–1000
 /// ppr encoders sampled at 1 ms (docs/linuxcnc.md#choosing-the-filter).
@@ -32,7 +34,8 @@ PINS (N = 0 .. axes-1; velocities in position-scale units per second, like Linux
     <name>.N.status          u32   out  the server's axis status bits (docs/wire-format.md)
     <name>.N.valid           bit   out  the estimates are fresh and trustworthy (gate your loop on it)
     <name>.frames            u32   out  sample frames sent
-    <name>.misses            u32   out  periods whose answer did not come back in time, or whose tick was late
+    <name>.misses            u32   out  periods not answered in time, or skipped because this component woke
+                                         more than 1/4 period late (the server predicts through those)
     <name>.connected         bit   out  a server answers (false: none, dead, or mismatched)
 
 OPTIONS
@@ -49,6 +52,9 @@ OPTIONS
                            with these axes, period, counts/rev and filter; stop it on exit
     --filter SPEC          filter of every axis, with --serve [default: sslkf:p0=50,w=50,phi=40];
                            e.g. sslkf, sslkf:edges, sdkf, m-method, iir:tau=5 (docs/filters.md)
+    --serve-config FILE    with --serve: the server's own axes.toml (docs/server.md) instead of one
+                           generated from the flags, e.g. for a filter per axis; --axes, --period-us
+                           and --counts-per-rev default to the file's and must agree with it
     --omega-max-rpm R      largest speed, r/min, with --serve (fixed-point range, count-jump limit) [default: 6000]
     --accel-max A          largest acceleration, rad/s^2, with --serve [default: 50000]
     --server PATH          the encoder-estimator binary for --serve
@@ -79,6 +85,7 @@ pub struct Args {
     pub position_scale: Vec<f64>,
     pub serve: bool,
     pub filter: String,
+    pub serve_config: Option<PathBuf>,
     pub omega_max_rpm: f64,
     pub accel_max: f64,
     pub server: Option<PathBuf>,
@@ -123,8 +130,9 @@ pub fn parse(argv: impl IntoIterator<Item = String>) -> Result<Parsed, String> {
     let mut it = argv.into_iter();
     let mut name = "ee".to_owned();
     let mut instance = "default".to_owned();
-    let mut axes = 1usize;
-    let mut period_us = 1000.0f64;
+    let mut axes: Option<usize> = None;
+    let mut period_us: Option<f64> = None;
+    let mut serve_config: Option<PathBuf> = None;
     let mut cpr: Option<String> = None;
     let mut scale: Option<String> = None;
     let mut serve = false;
@@ -155,8 +163,9 @@ pub fn parse(argv: impl IntoIterator<Item = String>) -> Result<Parsed, String> {
             "-V" | "--version" => return Ok(Parsed::Version),
             "--name" => name = value()?,
             "--instance" => instance = value()?,
-            "--axes" => axes = num(&flag, value()?)?,
-            "--period-us" => period_us = num(&flag, value()?)?,
+            "--axes" => axes = Some(num(&flag, value()?)?),
+            "--period-us" => period_us = Some(num(&flag, value()?)?),
+            "--serve-config" => serve_config = Some(PathBuf::from(value()?)),
             "--counts-per-rev" => cpr = Some(value()?),
             "--position-scale" => scale = Some(value()?),
             "--serve" => serve = true,
@@ -175,6 +184,38 @@ pub fn parse(argv: impl IntoIterator<Item = String>) -> Result<Parsed, String> {
             "--name `{name}`: a HAL name without spaces or dots"
         ));
     }
+    // --serve-config: the file's axes, period and counts/rev, unless the flags say (and agree).
+    let file = match &serve_config {
+        Some(path) => {
+            if !serve {
+                return Err("--serve-config needs --serve".into());
+            }
+            let c = ServerConfig::from_file(path).map_err(|e| e.to_string())?;
+            let f_axes = c.axes.len();
+            let f_period = c.period_s * 1e6;
+            let f_cpr: Vec<u32> = c.axes.iter().map(|a| a.axis.counts_per_rev).collect();
+            if let Some(n) = axes
+                && n != f_axes
+            {
+                return Err(format!(
+                    "--axes {n} but {} configures {f_axes} axes",
+                    path.display()
+                ));
+            }
+            if let Some(p) = period_us
+                && (p - f_period).abs() > 1e-6 * f_period
+            {
+                return Err(format!(
+                    "--period-us {p} but {} has period_us = {f_period}",
+                    path.display()
+                ));
+            }
+            Some((path.clone(), f_axes, f_period, f_cpr))
+        }
+        None => None,
+    };
+    let axes = axes.or(file.as_ref().map(|f| f.1)).unwrap_or(1);
+    let period_us = period_us.or(file.as_ref().map(|f| f.2)).unwrap_or(1000.0);
     if axes == 0 || axes > 64 {
         return Err(format!("--axes {axes}: 1 to 64"));
     }
@@ -183,14 +224,25 @@ pub fn parse(argv: impl IntoIterator<Item = String>) -> Result<Parsed, String> {
             "--period-us {period_us}: 50 to 1000000 µs (a userspace component cannot keep a faster period)"
         ));
     }
-    let cpr = cpr.ok_or(
-        "--counts-per-rev is required: the counts per revolution after decoding (4 × ppr for quadrature)",
-    )?;
-    let counts_per_rev = per_axis(
-        "--counts-per-rev",
-        list::<u32>("--counts-per-rev", &cpr)?,
-        axes,
-    )?;
+    let counts_per_rev = match (cpr, &file) {
+        (Some(cpr), _) => per_axis(
+            "--counts-per-rev",
+            list::<u32>("--counts-per-rev", &cpr)?,
+            axes,
+        )?,
+        (None, Some(f)) => f.3.clone(),
+        (None, None) => {
+            return Err("--counts-per-rev is required: the counts per revolution after decoding (4 × ppr for quadrature)".into());
+        }
+    };
+    if let Some((path, _, _, f_cpr)) = &file
+        && *f_cpr != counts_per_rev
+    {
+        return Err(format!(
+            "--counts-per-rev {counts_per_rev:?} but {} has {f_cpr:?}",
+            path.display()
+        ));
+    }
     if let Some(c) = counts_per_rev.iter().find(|&&c| c < 4) {
         return Err(format!("--counts-per-rev {c}: at least 4"));
     }
@@ -222,6 +274,7 @@ pub fn parse(argv: impl IntoIterator<Item = String>) -> Result<Parsed, String> {
         position_scale,
         serve,
         filter,
+        serve_config,
         omega_max_rpm,
         accel_max,
         server,
@@ -245,8 +298,16 @@ impl Args {
         }
     }
 
-    /// The `--config` file `--serve` gives the server.
-    pub fn server_config(&self) -> String {
+    /// The `--config` text `--serve` gives the server: the `--serve-config` file's, or one from the flags.
+    pub fn server_config(&self) -> Result<String, String> {
+        match &self.serve_config {
+            Some(p) => std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display())),
+            None => Ok(self.generated_config()),
+        }
+    }
+
+    /// The server configuration the flags describe.
+    pub fn generated_config(&self) -> String {
         let mut s = format!(
             "# written by encoder-estimator-hal --serve for HAL component `{}`\n\
              period_us = {:?}\nfilter = \"{}\"\n",
@@ -349,7 +410,7 @@ mod tests {
             "--name sp --axes 2 --counts-per-rev 400,8192 --period-us 500 --filter sslkf:edges",
         )
         .unwrap();
-        let toml = a.server_config();
+        let toml = a.generated_config();
         assert!(toml.contains("period_us = 500.0\n"), "{toml}");
         assert!(toml.contains("filter = \"sslkf:edges\"\n"), "{toml}");
         assert!(
@@ -357,6 +418,44 @@ mod tests {
             "{toml}"
         );
         assert_eq!(toml.matches("[[axis]]").count(), 2);
+    }
+
+    #[test]
+    fn serve_config_supplies_and_checks_works() {
+        let dir = std::env::temp_dir().join(format!("ee-hal-args-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("axes.toml");
+        std::fs::write(
+            &f,
+            "period_us = 500.0\n[[axis]]\ncounts_per_rev = 400\nfilter = \"sdkf\"\n[[axis]]\ncounts_per_rev = 4000\n",
+        )
+        .unwrap();
+        let p = f.display();
+        let a = run(&format!("--serve --serve-config {p}")).unwrap();
+        assert_eq!((a.axes, a.period_us), (2, 500.0));
+        assert_eq!(a.counts_per_rev, [400, 4000]);
+        assert!(a.server_config().unwrap().contains("sdkf"));
+        assert!(
+            run(&format!("--serve --serve-config {p} --axes 3"))
+                .unwrap_err()
+                .contains("configures 2 axes")
+        );
+        assert!(
+            run(&format!("--serve --serve-config {p} --period-us 1000"))
+                .unwrap_err()
+                .contains("period_us = 500")
+        );
+        assert!(
+            run(&format!("--serve --serve-config {p} --counts-per-rev 400"))
+                .unwrap_err()
+                .contains("has [400, 4000]")
+        );
+        assert!(
+            run(&format!("--serve-config {p}"))
+                .unwrap_err()
+                .contains("needs --serve")
+        );
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
@@ -370,6 +469,7 @@ mod tests {
             "--position-scale",
             "--serve",
             "--filter",
+            "--serve-config",
             "--omega-max-rpm",
             "--accel-max",
             "--server",

@@ -26,6 +26,10 @@ use bridge::{Agreement, Answer, AxisOut, Link, Units, Verdict, axis_out};
 use child::ServerChild;
 use hal::{Component, HalError, Pin};
 
+/// A tick whose pins are read more than period / LATE_FRACTION after its time is
+/// skipped (a gap the server predicts through), not sent.
+const LATE_FRACTION: u64 = 4;
+
 fn main() -> ExitCode {
     let me = "encoder-estimator-hal";
     match args::parse(std::env::args().skip(1)) {
@@ -134,7 +138,7 @@ fn run(a: &Args) -> Result<(), String> {
     // one-line messages), then start the server before HAL is told we are ready.
     let mut server = None;
     if a.serve {
-        let toml = a.server_config();
+        let toml = a.server_config()?;
         ServerConfig::from_toml(&toml, "the --serve configuration").map_err(|e| e.to_string())?;
         let exe = child::find_server(a.server.as_deref())?;
         cleanup_dead_nodes();
@@ -260,6 +264,16 @@ fn run(a: &Args) -> Result<(), String> {
             );
         }
         let sample_time = monotonic_now_ns();
+        if sample_time > next + period_ns / LATE_FRACTION {
+            // Read too late: these counts belong to another instant than the filter
+            // assumes (it steps by whole periods). Not sending them, and skipping their
+            // sequence number, makes the server predict through the tick instead.
+            misses = misses.wrapping_add(1);
+            source.set_next_sequence(source.next_sequence().wrapping_add(1));
+            agreement.restart();
+            next += period_ns;
+            continue;
+        }
         let sent = match source.publish_slice(sample_time, &samples) {
             Ok(s) => s,
             Err(e) => {

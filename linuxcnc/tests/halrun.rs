@@ -103,7 +103,12 @@ impl TestUser {
         for bin in [bridge_bin(), server_bin()] {
             std::fs::copy(&bin, me.dir.join("bin").join(bin.file_name().unwrap())).unwrap();
         }
-        for f in ["sim-spindle.hal", "compare.hal", "compare.py"] {
+        for f in [
+            "sim-spindle.hal",
+            "compare.hal",
+            "compare.toml",
+            "compare.py",
+        ] {
             std::fs::copy(repo().join("examples/linuxcnc").join(f), me.dir.join(f)).unwrap();
         }
         let ok = Command::new("chown")
@@ -333,7 +338,8 @@ fn compare_prints_its_table_works() {
         .and_then(|r| r.trim().parse().ok())
         .unwrap_or_else(|| panic!("no ratio line:\n{log}"));
     eprintln!("sine, 100 ppr: ours / LinuxCNC = {ratio}");
-    // Measured 0.7; a loose bound, because a loaded machine delays the userspace bridge.
+    // Measured 0.48 on a quiet run, 0.96 with the machine loaded 6x over its cores (the
+    // userspace component then wakes late and skips ticks): a bound with room for load.
     assert!(ratio < 1.5, "ours is {ratio} × LinuxCNC's RMS error");
 }
 
