@@ -368,6 +368,10 @@ loadusr -w sh kill-server.sh
 loadusr -w echo PHASE-3
 show pin ee.connected
 show pin ee.0.valid
+loadusr -Wn eei encoder-estimator-hal --name eei --instance dead --axes 1 --counts-per-rev 400
+loadusr -w sh sigint.sh
+loadusr -w echo PHASE-4
+show comp eei
 ";
     // (halcmd expands `$`: the shell parts are scripts.)
     let files = [
@@ -379,6 +383,16 @@ show pin ee.0.valid
         (
             "kill-server.sh",
             "kill -KILL \"$(cat server.pid)\"\nsleep 1\n",
+        ),
+        (
+            // Gone, or a zombie: halcmd reaps it only after this script.
+            "sigint.sh",
+            "pid=$(halcmd show comp eei | awk '$3 == \"eei\" { print $4 }')\n\
+             kill -INT \"$pid\"\n\
+             for i in $(seq 50); do\n\
+             case \"$(ps -o stat= -p \"$pid\")\" in \"\"|Z*) exit 0;; esac; sleep 0.1\n\
+             done\n\
+             echo \"eei still running 5 s after SIGINT\"\n",
         ),
     ];
     for (name, body) in files {
@@ -435,5 +449,17 @@ show pin ee.0.valid
     assert!(
         line(phase(3), "ee.0.valid").contains("FALSE"),
         "the server died, still valid:\n{log}"
+    );
+    // SIGINT: a clean exit, out of HAL.
+    assert!(
+        log.contains("encoder-estimator-hal eei: stopped after"),
+        "eei did not stop cleanly on SIGINT:\n{log}"
+    );
+    assert!(!log.contains("eei still running"), "{log}");
+    assert!(
+        !phase(4)
+            .lines()
+            .any(|l| l.split_whitespace().nth(2) == Some("eei")),
+        "eei still in `show comp` after SIGINT:\n{log}"
     );
 }
