@@ -134,6 +134,9 @@ fn set_priority(priority: i32) -> Result<(), String> {
 
 fn run(a: &Args) -> Result<(), String> {
     let period_ns = a.period_ns();
+    // Now, for SIGTERM/SIGINT during start-up, and again once iceoryx2's nodes
+    // exist (they install their own handler), so that this one is what stays.
+    install_termination_handler();
     // --serve: check the generated configuration in-process (the server's own
     // one-line messages), then start the server before HAL is told we are ready.
     let mut server = None;
@@ -153,6 +156,9 @@ fn run(a: &Args) -> Result<(), String> {
         // Wait (bounded) for the server to subscribe, so that the first frames are answered.
         let deadline = monotonic_now_ns() + 10_000_000_000;
         while !source.server_connected() && monotonic_now_ns() < deadline {
+            if termination_requested() {
+                return Ok(());
+            }
             if let Some(status) = child.exited() {
                 return Err(format!(
                     "encoder-estimator serve exited ({status}) before serving instance {} (its message is above)",
@@ -186,7 +192,6 @@ fn run(a: &Args) -> Result<(), String> {
             Err(e) => return Err(e.to_string()),
         }
     }
-    // After iceoryx2's nodes exist, so that this handler is the one that stays.
     install_termination_handler();
     if let Err(e) = set_priority(a.priority) {
         eprintln!("encoder-estimator-hal {}: {e}", a.name);
