@@ -66,7 +66,9 @@ const KINDS: [&str; 9] = [
     "m-method",
     "mt-method",
     "iir",
-    "pll",
+    // The default pll (bw = 1000 rad/s) is unstable at this test's T = 1 ms
+    // (bw·T = 1: it diverges, with or without a retune); 200 rad/s is stable.
+    "pll:bw=200",
 ];
 /// Frames of a disturbance's window, and the first ones the gap goal bounds.
 const WINDOW: u64 = 300;
@@ -512,6 +514,9 @@ fn flag_names(frame: u32, axes: u32) -> String {
 struct Row {
     name: String,
     pos_max: f64,
+    /// Worst |position error| over the axes at the re-initialising answer
+    /// (the first flagged REINIT): the multi-turn total the server chose.
+    pos_reinit: Option<f64>,
     spd_max: f64,
     /// Worst speed error in the first 50 frames over the steady-state worst, per axis, the largest.
     ratio_50: f64,
@@ -575,6 +580,14 @@ fn measure(rig: &Rig, m: &Mark, end: u64, band: &Band, tainted: &HashSet<u64>) -
     let ratio_50 = (0..AXES)
         .map(|a| worst50[a] / band.spd[a])
         .fold(0.0, f64::max);
+    let pos_reinit = measured
+        .iter()
+        .find(|a| a.h.flags & frame_flags::REINIT != 0)
+        .map(|a| {
+            (0..AXES)
+                .map(|axis| rig.errors(a, axis).0.abs())
+                .fold(0.0, f64::max)
+        });
     let step = m.retune.map(|_| {
         // The first answer flagged RETUNED after the tune started, and the measured one before it.
         let i = rig
@@ -597,6 +610,7 @@ fn measure(rig: &Rig, m: &Mark, end: u64, band: &Band, tainted: &HashSet<u64>) -
     Row {
         name: m.name.clone(),
         pos_max,
+        pos_reinit,
         spd_max,
         ratio_50,
         recovery,
@@ -747,9 +761,14 @@ fn disturbances_are_measured_against_the_true_motion_works() {
             ));
         }
         let reinit = r.flags.contains("REINIT");
-        if (m.continuity_goal || reinit) && !m.name.contains("RESET") && r.pos_max > 2.0 {
+        // Item 2's goal is the multi-turn total a re-initialisation picks (the
+        // position at the re-initialising frame). After it the axis restarts
+        // at speed 0 and the position lags until the filter has the speed
+        // again: that transient is `pos_max`, in the table, not bounded here.
+        let at_reinit = r.pos_reinit.unwrap_or(r.pos_max);
+        if (m.continuity_goal || reinit) && !m.name.contains("RESET") && at_reinit > 2.0 {
             failures.push(format!(
-                "{}: position error {:.1} counts across a re-initialisation (goal ≤ 2)",
+                "{}: position error {at_reinit:.1} counts at the re-initialisation (goal ≤ 2; worst in the window {:.1})",
                 r.name, r.pos_max
             ));
         }

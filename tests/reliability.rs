@@ -596,7 +596,14 @@ impl BadFrameRun {
         for _ in 0..k {
             let (h, e) = self.good();
             last = e;
-            assert_eq!(h.flags & !frame_flags::LATE, 0, "{h:?}");
+            // This test exchanges one frame at a time and stamps each with
+            // the clock at send, not on the server's period: TIME_MISMATCH
+            // (like LATE) says so, and is not what this test is about.
+            assert_eq!(
+                h.flags & !(frame_flags::LATE | frame_flags::TIME_MISMATCH),
+                0,
+                "{h:?}"
+            );
         }
         assert!(last.iter().all(|x| x.status == 0), "{last:?}");
         last

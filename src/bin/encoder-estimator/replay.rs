@@ -313,8 +313,11 @@ fn period_of(frames: &[SampleFrameRecord], given: Option<f64>, path: &Path) -> R
             "--period-us {g} contradicts the recording {}, whose sample times are {r:.3} µs apart (omit --period-us: it is taken from the file)",
             path.display()
         ),
+        // A given period that agrees is the server's configured one: the
+        // recorded steps carry the source's jitter, and a replay with their
+        // median would design other gains than the live server did.
+        (_, Some(g)) if g.is_finite() && g > 0.0 => Ok(g),
         (Some(r), _) => Ok((r * 1e3).round() / 1e3),
-        (None, Some(g)) if g.is_finite() && g > 0.0 => Ok(g),
         (None, _) => bail!(
             "{}: too few frames with increasing sample times to tell the period; give --period-us",
             path.display()
