@@ -310,7 +310,7 @@ fn check_sizes(
         if sizes.payload == 0 {
             payload == 0
         } else {
-            payload.is_multiple_of(sizes.payload)
+            payload % sizes.payload == 0
         }
     } else {
         payload == sizes.payload

@@ -557,12 +557,12 @@ fn measure(rig: &Rig, m: &Mark, end: u64, band: &Band, tainted: &HashSet<u64>) -
     let first = measured.first().map_or(m.k, |a| a.k);
     for a in &measured {
         let mut out = false;
-        for axis in 0..AXES {
+        for (axis, worst) in worst50.iter_mut().enumerate() {
             let (p, s) = rig.errors(a, axis);
             pos_max = pos_max.max(p.abs());
             spd_max = spd_max.max(s.abs());
             if a.k < first + GOAL_FRAMES {
-                worst50[axis] = worst50[axis].max(s.abs());
+                *worst = worst.max(s.abs());
             }
             out |= s.abs() > band.spd[axis];
         }

@@ -99,8 +99,8 @@ fn record(
     }
     let _ = sched::timer_slack_1ns();
     let node = qos::create_node("recorder")?;
-    let samples_svc = qos::samples_service(&node, &names)?;
-    let estimates_svc = qos::estimates_service(&node, &names)?;
+    let samples_svc = qos::samples_service(&node, names)?;
+    let estimates_svc = qos::estimates_service(&node, names)?;
     let samples_sub = qos::samples_subscriber(&samples_svc)?;
     let estimates_sub = qos::estimates_subscriber(&estimates_svc)?;
     let mut samples_file = RecordWriter::create(
