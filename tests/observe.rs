@@ -10,7 +10,8 @@ use std::time::{Duration, Instant};
 use encoder_estimator::ipc::client::EstimateStream;
 
 use crate::util::{
-    ChildGuard, InstanceCleanup, PATIENCE, Scratch, bin, root, skip, unique_instance,
+    ChildGuard, InstanceCleanup, PATIENCE, Scratch, bin, free_port, http_get, root, skip,
+    unique_instance,
 };
 
 /// Runs to completion with a watchdog, keeping stdout and stderr.
@@ -174,27 +175,6 @@ fn deploy_unit_passes_systemd_analyze_verify_works() {
         ours.is_empty(),
         "systemd-analyze verify complains: {ours:?}"
     );
-}
-
-/// A port nobody listens on right now (the kernel's pick; freed before use).
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-/// `GET path` over HTTP/1.0: (status line, body); `None` while nothing listens.
-fn http_get(port: u16, path: &str) -> Option<(String, String)> {
-    use std::io::{Read, Write};
-    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).ok()?;
-    s.set_read_timeout(Some(PATIENCE)).ok()?;
-    write!(s, "GET {path} HTTP/1.0\r\nHost: localhost\r\n\r\n").ok()?;
-    let mut text = String::new();
-    s.read_to_string(&mut text).ok()?;
-    let (head, body) = text.split_once("\r\n\r\n")?;
-    Some((head.lines().next()?.to_owned(), body.to_owned()))
 }
 
 /// Parses OpenMetrics text with the official Python client's parsers: the

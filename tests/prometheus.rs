@@ -9,7 +9,8 @@ use std::time::{Duration, Instant};
 use encoder_estimator::ipc::client::EstimateStream;
 
 use crate::util::{
-    ChildGuard, InstanceCleanup, PATIENCE, Scratch, bin, skip, summary, unique_instance,
+    ChildGuard, InstanceCleanup, PATIENCE, Scratch, bin, free_port, http_get, skip, summary,
+    unique_instance,
 };
 
 /// Waits for `guard` to exit by itself; panics (the guard kills it) if it hangs.
@@ -18,26 +19,6 @@ fn wait_success(guard: &mut ChildGuard, what: &str) {
         .wait_timeout(Duration::from_secs(90))
         .unwrap_or_else(|| panic!("{what} did not exit"));
     assert!(status.success(), "{what}: {status:?}");
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-/// `GET path` over HTTP/1.0: (status line, body); `None` while nothing listens.
-fn http_get(port: u16, path: &str) -> Option<(String, String)> {
-    use std::io::{Read, Write};
-    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).ok()?;
-    s.set_read_timeout(Some(PATIENCE)).ok()?;
-    write!(s, "GET {path} HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n").ok()?;
-    let mut text = String::new();
-    s.read_to_string(&mut text).ok()?;
-    let (head, body) = text.split_once("\r\n\r\n")?;
-    Some((head.lines().next()?.to_owned(), body.to_owned()))
 }
 
 /// Percent-encodes a query parameter (RFC 3986 unreserved characters stay).
