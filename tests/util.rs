@@ -286,6 +286,12 @@ impl Drop for ChildGuard {
 #[derive(Debug)]
 pub struct InstanceCleanup {
     instance: String,
+    /// Every hash [`service_hashes`](Self::service_hashes) has seen: a
+    /// service whose last node died is no longer listed, but a dead node's
+    /// tag of it may still lie in `/tmp/iceoryx2/nodes/` (iceoryx2 cannot
+    /// deregister a node from a service that is already gone, or another
+    /// process was cleaning the same dead node at that moment).
+    seen: Mutex<Vec<String>>,
 }
 
 impl InstanceCleanup {
@@ -293,6 +299,7 @@ impl InstanceCleanup {
     pub fn new(instance: &str) -> Self {
         Self {
             instance: instance.to_owned(),
+            seen: Mutex::new(Vec::new()),
         }
     }
 
@@ -310,19 +317,34 @@ impl InstanceCleanup {
             }
             CallbackProgression::Continue
         });
+        let mut seen = self.seen.lock().unwrap_or_else(PoisonError::into_inner);
+        for hash in &hashes {
+            if !seen.contains(hash) {
+                seen.push(hash.clone());
+            }
+        }
         hashes
     }
 
     /// Runs the cleanup now; returns the entries it had to remove by hand.
     pub fn run(&self) -> Vec<PathBuf> {
         cleanup_dead_nodes();
-        let hashes = self.service_hashes();
+        self.service_hashes();
+        let hashes = self
+            .seen
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .clone();
         let mut removed = Vec::new();
         if hashes.is_empty() {
             return removed;
         }
         remove_matching(Path::new("/dev/shm"), &hashes, &mut removed);
         remove_matching(Path::new("/tmp/iceoryx2"), &hashes, &mut removed);
+        if !removed.is_empty() {
+            // A dead node whose tags were removed by hand now cleans up whole.
+            cleanup_dead_nodes();
+        }
         removed
     }
 }
