@@ -339,9 +339,15 @@ pub struct RunSummary {
     pub cpu_percent: f64,
     /// Heap allocations made by this crate's code on the RT thread after start-up (must be 0).
     pub rt_allocations: u64,
-    /// Heap allocations made inside iceoryx2 calls on the RT thread after start-up
-    /// (iceoryx2 0.10: one small block per loaned sample, plus connection changes).
+    /// Heap allocations made inside iceoryx2 calls on the RT thread after
+    /// start-up: what the RT thread's block pool could not serve (0 in steady
+    /// state; see `rt::alloc`).
     pub ipc_allocations: u64,
+    /// Allocations inside iceoryx2 calls on the RT thread served by its
+    /// pre-faulted fixed-block pool (no heap, no lock, no syscall): iceoryx2
+    /// 0.10 makes one small reference-counted block per loaned sample.
+    #[serde(default)]
+    pub ipc_pool_allocations: u64,
     /// Latencies clamped to the histogram range.
     pub clamped: u64,
     /// publish − sample time.

@@ -182,8 +182,10 @@ fn serve_with_source_tracks_speed_and_accounts_every_frame_works() {
     assert_eq!(s["rejected"].as_u64(), Some(0));
     assert_eq!(s["axes"].as_u64(), Some(8));
     assert_eq!(s["budget_ns"].as_u64(), Some(150_000));
-    // The loop's own code does not allocate after start-up.
+    // The loop's own code does not allocate after start-up, and iceoryx2's
+    // blocks come from the RT thread's pool, not the heap.
     assert_eq!(s["rt_allocations"].as_u64(), Some(0), "{s}");
+    assert_eq!(s["ipc_allocations"].as_u64(), Some(0), "{s}");
     for key in ["e2e_ns", "compute_ns", "wakeup_ns"] {
         let p = &s[key];
         let v: Vec<u64> = ["p50", "p90", "p99", "p999", "p9999", "max"]
@@ -417,4 +419,78 @@ fn monitor_without_server_fails() {
         err.contains("no server") && err.contains(&instance),
         "{err}"
     );
+}
+
+/// In every wait mode, with a source connecting during the run, the RT
+/// thread never calls the heap allocator, iceoryx2 included: iceoryx2's one
+/// block per loaned estimate (and per WaitSet wake-up in `event`) comes from
+/// the pre-faulted pool, and the connection's blocks too.
+#[test]
+fn serve_rt_thread_never_calls_the_heap_in_any_wait_mode_works() {
+    let frames = 1500u64;
+    for wait in ["spin", "hybrid", "event"] {
+        let instance = unique_instance(&format!("serve-heap-{wait}"));
+        let _cleanup = InstanceCleanup::new(&instance);
+        let dir = Scratch::new("serve-heap");
+        let server = spawn(&[
+            "serve",
+            "--instance",
+            &instance,
+            "--axes",
+            "4",
+            "--period-us",
+            "1000",
+            "--wait",
+            wait,
+            "--frames",
+            &frames.to_string(),
+            "--duration",
+            "25",
+            "--hist-dir",
+            dir.to_str().unwrap(),
+        ]);
+        drop(wait_for_server(&instance));
+        let source = spawn(&[
+            "source",
+            "--instance",
+            &instance,
+            "--axes",
+            "4",
+            "--period-us",
+            "1000",
+            "--frames",
+            &frames.to_string(),
+        ]);
+        let src = run_with_output(source);
+        assert!(
+            src.status.success(),
+            "{}",
+            String::from_utf8_lossy(&src.stderr)
+        );
+        let out = run_with_output(server);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let s = summary(&dir);
+        let processed = s["frames"].as_u64().unwrap();
+        assert!(processed > 0, "{wait}: {s}");
+        assert_eq!(s["rt_allocations"].as_u64(), Some(0), "{wait}: {s}");
+        assert_eq!(s["ipc_allocations"].as_u64(), Some(0), "{wait}: {s}");
+        // One pool block at least per published estimate: the pool is what
+        // served iceoryx2 (a counter that stayed 0 would prove nothing).
+        let pooled = s["ipc_pool_allocations"].as_u64().unwrap();
+        assert!(
+            pooled >= processed,
+            "{wait}: {pooled} pool blocks for {processed} frames: {s}"
+        );
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            stdout.contains(&format!(
+                "0 ours, 0 in iceoryx2 ({pooled} of its blocks from the RT pool)"
+            )),
+            "{wait}: {stdout}"
+        );
+    }
 }

@@ -86,15 +86,61 @@ pub fn rt_lock() -> RtLock {
             .write(true)
             .open(&path)
             .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-        // SAFETY: flock(2) on a descriptor this function owns; it blocks
-        // until no other process holds the lock and has no memory effects.
-        let rc = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX) };
-        assert_eq!(rc, 0, "flock {}", path.display());
+        // SAFETY: flock(2) on a descriptor this function owns; it has no
+        // memory effects.
+        let free = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } == 0;
+        // `flock LOCKFILE cargo test ...` from a shell holds it for us: waiting
+        // for our own ancestor would never end.
+        if !free && !held_by_an_ancestor(&file) {
+            // SAFETY: as above; this call blocks until no other process holds it.
+            let rc = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX) };
+            assert_eq!(rc, 0, "flock {}", path.display());
+        }
         state.file = Some(file);
         state.owner = Some(me);
     }
     state.holds += 1;
     RtLock(())
+}
+
+/// Whether a process this one descends from holds a `flock` on `file`
+/// (read from `/proc/locks`, which names the holder's PID and the inode).
+fn held_by_an_ancestor(file: &std::fs::File) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    let Ok(inode) = file.metadata().map(|m| m.ino()) else {
+        return false;
+    };
+    let holders: Vec<u32> = std::fs::read_to_string("/proc/locks")
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|line| {
+            let f: Vec<&str> = line.split_whitespace().collect();
+            // "1: FLOCK ADVISORY WRITE <pid> <maj>:<min>:<inode> 0 EOF"
+            let i = f.iter().position(|w| *w == "FLOCK")?;
+            let pid = f.get(i + 3)?.parse().ok()?;
+            let ino: u64 = f.get(i + 4)?.rsplit(':').next()?.parse().ok()?;
+            (ino == inode).then_some(pid)
+        })
+        .collect();
+    let mut pid = std::process::id();
+    while pid > 1 {
+        let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+            return false;
+        };
+        // "<pid> (<comm>) <state> <ppid> ...": the comm may hold spaces.
+        let Some(ppid) = stat
+            .rsplit_once(')')
+            .and_then(|(_, rest)| rest.split_whitespace().nth(1))
+            .and_then(|p| p.parse().ok())
+        else {
+            return false;
+        };
+        if holders.contains(&ppid) {
+            return true;
+        }
+        pid = ppid;
+    }
+    false
 }
 
 impl Drop for RtLock {

@@ -78,6 +78,8 @@ pub(crate) struct RunStart {
     pub(crate) alloc_before: u64,
     /// `alloc::foreign_allocations()` at the start.
     pub(crate) foreign_before: u64,
+    /// `alloc::pool_allocations()` at the start.
+    pub(crate) pool_before: u64,
     /// The loop thread's CPU-time clock and its reading at the start.
     pub(crate) cpu_clock: Option<(libc::clockid_t, u64)>,
 }
@@ -176,6 +178,7 @@ fn running_summary(
         if st.counting {
             s.rt_allocations = alloc::armed_allocations().saturating_sub(st.alloc_before);
             s.ipc_allocations = alloc::foreign_allocations().saturating_sub(st.foreign_before);
+            s.ipc_pool_allocations = alloc::pool_allocations().saturating_sub(st.pool_before);
         }
     }
     s

@@ -382,6 +382,9 @@ impl<'o> Server<'o> {
         };
 
         let rt = sched::make_realtime(opts.cpu, opts.priority);
+        // iceoryx2's small blocks come from this pool on the RT thread: fault
+        // it in now (mlockall has, when permitted), not at the first frames.
+        alloc::prefault_pool();
         for w in &rt.warnings {
             eprintln!("{w}");
         }
@@ -470,6 +473,7 @@ impl<'o> Server<'o> {
         let cpu_ns = thread_cpu_ns() - start.cpu_ns;
         let rt_allocations = alloc::armed_allocations() - start.allocations;
         let ipc_allocations = alloc::foreign_allocations() - start.foreign_allocations;
+        let ipc_pool_allocations = alloc::pool_allocations() - start.pool_allocations;
         let counting = alloc::counting_installed();
         store_counters(&state.shared, &state.processor, state.published);
         let _ = state
@@ -514,6 +518,7 @@ impl<'o> Server<'o> {
             },
             rt_allocations: if counting { rt_allocations } else { 0 },
             ipc_allocations: if counting { ipc_allocations } else { 0 },
+            ipc_pool_allocations: if counting { ipc_pool_allocations } else { 0 },
             clamped: total.clamped,
             e2e_ns: Percentiles::of(&total.e2e),
             compute_ns: Percentiles::of(&total.compute),
@@ -552,6 +557,7 @@ struct Baseline {
     cpu_ns: u64,
     allocations: u64,
     foreign_allocations: u64,
+    pool_allocations: u64,
 }
 
 /// Everything the loop changes, and the steps it is made of.
@@ -606,6 +612,7 @@ impl LoopState {
         self.start = Baseline {
             allocations: alloc::armed_allocations(),
             foreign_allocations: alloc::foreign_allocations(),
+            pool_allocations: alloc::pool_allocations(),
             cpu_ns: thread_cpu_ns(),
             t0_ns: clock::monotonic_ns(),
         };
@@ -619,6 +626,7 @@ impl LoopState {
                 counting: alloc::counting_installed(),
                 alloc_before: self.start.allocations,
                 foreign_before: self.start.foreign_allocations,
+                pool_before: self.start.pool_allocations,
                 cpu_clock: crate::rt::reporter::RunStart::this_thread_cpu_clock(),
             },
         )));

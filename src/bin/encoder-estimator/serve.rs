@@ -161,7 +161,7 @@ pub(crate) fn print_summary(s: &RunSummary) {
     println!("{}", line("compute", &s.compute_ns, n));
     println!("{}", line("wakeup", &s.wakeup_ns, n));
     println!(
-        "# misses: {} of {} frames over {:.1} µs; lost {}, duplicates {}, reordered {}, rejected {}, restarts {}, count jumps {}, invalid ă {}, stale events {}; RT-thread allocations after start-up: {} ours, {} in iceoryx2",
+        "# misses: {} of {} frames over {:.1} µs; lost {}, duplicates {}, reordered {}, rejected {}, restarts {}, count jumps {}, invalid ă {}, stale events {}; RT-thread heap allocations after start-up: {} ours, {} in iceoryx2 ({} of its blocks from the RT pool)",
         s.misses,
         s.counters.frames,
         us(s.budget_ns),
@@ -174,6 +174,7 @@ pub(crate) fn print_summary(s: &RunSummary) {
         s.counters.invalid_inputs,
         s.counters.stale_events,
         s.rt_allocations,
-        s.ipc_allocations
+        s.ipc_allocations,
+        s.ipc_pool_allocations
     );
 }
