@@ -35,8 +35,11 @@ COMPARE_ESTIMATORS = {
     "ours sslkf": 2,
     "ours sdkf": 3,
     "ours m-method": 4,
+    "ours sslkf:edges": 5,
 }
-# compare.hal: two files of three encoders, 5 columns each (command first).
+# compare.hal: two files of three encoders, 6 columns each (command first; the
+# second file has two more, the edge age of encoder 4 and its ticks). Files of
+# 15 columns (5 per encoder, no sslkf:edges) are from compare.hal before edge_age.
 COMPARE = [
     [("sine", 100), ("sine", 1000), ("ramp", 100)],
     [("ramp", 1000), ("constant", 100), ("constant", 1000)],
@@ -100,13 +103,18 @@ def main():
         for profile, ppr, est in SIM_SPINDLE[len(rows[0])]:
             groups.append((profile, ppr, est, [r[: 1 + max(est.values())] for r in rows], 0))
     elif len(tables) == 2 and all(len(t[0]) == 15 for t in tables):
+        old = {k: v for k, v in COMPARE_ESTIMATORS.items() if v < 5}
         for t, layout in zip(tables, COMPARE):
             for k, (profile, ppr) in enumerate(layout):
-                groups.append((profile, ppr, COMPARE_ESTIMATORS, t, 5 * k))
+                groups.append((profile, ppr, old, t, 5 * k))
+    elif len(tables) == 2 and len(tables[0][0]) == 18 and len(tables[1][0]) == 20:
+        for t, layout in zip(tables, COMPARE):
+            for k, (profile, ppr) in enumerate(layout):
+                groups.append((profile, ppr, COMPARE_ESTIMATORS, t, 6 * k))
     else:
         sys.exit(
             "expected one sim-spindle.samples file (4 columns) or the two compare-*.samples "
-            "files (15 columns each); see the top of this script"
+            "files (18 and 20 columns); see the top of this script"
         )
 
     out = []
@@ -135,12 +143,24 @@ def main():
     # The goal: ours against LinuxCNC's on the 100 ppr sine.
     sine = [m for m in out if m["profile"] == "sine" and m["ppr"] == 100]
     lcnc = next((m for m in sine if m["estimator"].startswith("LinuxCNC")), None)
-    ours = next((m for m in sine if "sslkf" in m["estimator"]), None)
+    ours = next((m for m in sine if m["estimator"] == "ours sslkf"), None)
     if lcnc and ours:
         print()
         print(
             f"sine, 100 ppr: RMS error ours (sslkf) / LinuxCNC encoder = "
             f"{ours['rms']:.4f} / {lcnc['rms']:.4f} = {ours['rms'] / lcnc['rms']:.2f}"
+        )
+    # sslkf:edges (edge times from edge_age) against LinuxCNC's, every profile.
+    for m in out:
+        if m["estimator"] != "ours sslkf:edges":
+            continue
+        ref = next(
+            r for r in out
+            if r["profile"] == m["profile"] and r["ppr"] == m["ppr"] and r["estimator"].startswith("LinuxCNC")
+        )
+        print(
+            f"{m['profile']}, {m['ppr']} ppr: RMS error ours (sslkf:edges) / LinuxCNC encoder = "
+            f"{m['rms']:.4f} / {ref['rms']:.4f} = {m['rms'] / ref['rms']:.2f}"
         )
 
 

@@ -27,7 +27,10 @@ PINS (N = 0 .. axes-1; velocities in position-scale units per second, like Linux
     <name>.N.counts          s32   in   raw accumulated count (encoder.N.rawcounts, hm2_*.encoder.NN.rawcounts)
     <name>.N.expected-accel  float in   expected acceleration, units/s^2 (feed-forward; 0 if unknown)
     <name>.N.edge-age-ns     u32   in   ns from the last count edge to the moment the counts were read
-                                         (for the sslkf:edges filter; 0xFFFFFFFF = unknown, the default)
+                                         (for the sslkf:edges filter; 0xFFFFFFFF = unknown, the default;
+                                         edge-age.N.edge-age-ns of linuxcnc/hal/edge_age.comp)
+    <name>.N.edge-seq        u32   in   the writer's sequence (edge-age.N.sample-seq): counts and
+                                         edge-age-ns are read until it is even and unchanged around them
     <name>.N.position        float out  filtered position, units (counts / position-scale)
     <name>.N.velocity        float out  units/s
     <name>.N.acceleration    float out  units/s^2

@@ -60,6 +60,7 @@ struct AxisPins<'c> {
     counts: Pin<'c, i32>,
     expected_accel: Pin<'c, f64>,
     edge_age_ns: Pin<'c, u32>,
+    edge_seq: Pin<'c, u32>,
     position: Pin<'c, f64>,
     velocity: Pin<'c, f64>,
     acceleration: Pin<'c, f64>,
@@ -81,6 +82,7 @@ fn make_pins(comp: &Component, axes: usize) -> Result<Pins<'_>, HalError> {
             counts: comp.input(&format!("{i}.counts"))?,
             expected_accel: comp.input(&format!("{i}.expected-accel"))?,
             edge_age_ns: comp.input(&format!("{i}.edge-age-ns"))?,
+            edge_seq: comp.input(&format!("{i}.edge-seq"))?,
             position: comp.output(&format!("{i}.position"))?,
             velocity: comp.output(&format!("{i}.velocity"))?,
             acceleration: comp.output(&format!("{i}.acceleration"))?,
@@ -97,6 +99,29 @@ fn make_pins(comp: &Component, axes: usize) -> Result<Pins<'_>, HalError> {
         misses: comp.output("misses")?,
         connected: comp.output("connected")?,
     })
+}
+
+/// `counts` and `edge-age-ns` of one sample: when they come from a realtime
+/// component that writes them in another thread (linuxcnc/hal/edge_age.comp),
+/// its `sample-seq`, netted to `edge-seq`, is odd while it writes and even
+/// after, so a pair read between two equal even values belongs together. An
+/// unconnected `edge-seq` stays 0: the first read is taken.
+fn read_counts_and_age(p: &AxisPins<'_>) -> (i32, u32) {
+    use std::sync::atomic::{Ordering, fence};
+    let mut pair = (0, EDGE_AGE_UNKNOWN);
+    // The writer holds the odd value for well under a microsecond.
+    for _ in 0..100 {
+        let before = p.edge_seq.get();
+        fence(Ordering::Acquire);
+        pair = (p.counts.get(), p.edge_age_ns.get());
+        fence(Ordering::Acquire);
+        if before & 1 == 0 && p.edge_seq.get() == before {
+            return pair;
+        }
+        std::hint::spin_loop();
+    }
+    // Never consistent (a writer stuck mid-write): the count alone is still a sample.
+    (pair.0, EDGE_AGE_UNKNOWN)
 }
 
 /// One line per kind of trouble, printed when it starts (not every period).
@@ -261,12 +286,10 @@ fn run(a: &Args) -> Result<(), String> {
             agreement.restart();
         }
         for (i, p) in pins.axes.iter().enumerate() {
-            counts[i] = p.counts.get();
-            samples[i] = AxisSample::with_edge_age(
-                counts[i],
-                units[i].accel_to_rad(p.expected_accel.get()),
-                p.edge_age_ns.get(),
-            );
+            let (c, age) = read_counts_and_age(p);
+            counts[i] = c;
+            samples[i] =
+                AxisSample::with_edge_age(c, units[i].accel_to_rad(p.expected_accel.get()), age);
         }
         let sample_time = monotonic_now_ns();
         if sample_time > next + period_ns / LATE_FRACTION {

@@ -14,6 +14,9 @@ use std::process::{Command, Output};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
+/// The realtime component of linuxcnc/hal/edge_age.comp, as `halcompile --install` puts it.
+const EDGE_AGE_MODULE: &str = "/usr/lib/linuxcnc/modules/edge_age.so";
+
 /// useradd and userdel lock /etc/passwd: one test at a time.
 static SERIAL: Mutex<()> = Mutex::new(());
 
@@ -62,6 +65,11 @@ fn missing() -> Option<String> {
         if !on_path(tool) {
             need.push(tool.to_owned());
         }
+    }
+    if !Path::new(EDGE_AGE_MODULE).is_file() {
+        need.push(format!(
+            "{EDGE_AGE_MODULE} (halcompile --install linuxcnc/hal/edge_age.comp, as .ci/linuxcnc does)"
+        ));
     }
     if !server_bin().is_file() {
         need.push(format!(
@@ -341,6 +349,86 @@ fn compare_prints_its_table_works() {
     // Measured 0.48 on a quiet run, 0.96 with the machine loaded 6x over its cores (the
     // userspace component then wakes late and skips ticks): a bound with room for load.
     assert!(ratio < 1.5, "ours is {ratio} × LinuxCNC's RMS error");
+    for row in [
+        "| sine | 100 | ours sslkf:edges |",
+        "| constant | 1000 | ours sslkf:edges |",
+    ] {
+        assert!(log.contains(row), "the table lacks {row}:\n{log}");
+    }
+    edge_age_is_real_and_sslkf_edges_follows(&samples(&user.dir.join("compare-1.samples")));
+}
+
+/// compare-1.samples, encoder 4: sim_encoder at a constant 1.5 rev/s, 100 ppr
+/// (400 counts/rev), fast thread 50 µs. Columns 6 (command) and 11
+/// (`sslkf:edges` velocity), 18 (`edge-age.4.edge-age-ns`), 19 (`edge-age.4.ticks`).
+fn edge_age_is_real_and_sslkf_edges_follows(rows: &[Vec<f64>]) {
+    const T_FAST_NS: u64 = 50_000;
+    let speed = 1.5; // rev/s
+    let edges_per_s = speed * 400.0;
+    // sim_encoder steps on fast ticks: an edge every 33.3 ticks, i.e. 33 or 34 apart.
+    let edge_ticks = 1e9 / edges_per_s / T_FAST_NS as f64;
+    assert!(rows.len() >= 9000, "{} samples", rows.len());
+    assert!(
+        rows.iter().all(|r| r.len() == 20),
+        "compare-1.samples has 20 columns"
+    );
+    let rows = &rows[2000..];
+    let age: Vec<u64> = rows.iter().map(|r| r[18] as u64).collect();
+    let ticks: Vec<u32> = rows.iter().map(|r| r[19] as u32).collect();
+
+    // The age never reaches the next edge: at most ceil(33.3) - 1 ticks.
+    let max_age = (edge_ticks.ceil() as u64 - 1) * T_FAST_NS;
+    let worst = *age.iter().max().unwrap();
+    assert!(
+        worst <= max_age,
+        "edge age {worst} ns at constant speed: an edge every {edge_ticks:.2} ticks allows {max_age}"
+    );
+    // Between two servo samples Δ fast ticks pass: the age either grew by exactly
+    // Δ × 50 µs (no edge) or restarted at an edge within them (< Δ × 50 µs).
+    let (mut resets, mut may_hold_two) = (0u64, 0u64);
+    for i in 1..rows.len() {
+        let dt = u64::from(ticks[i].wrapping_sub(ticks[i - 1])) * T_FAST_NS;
+        if age[i] == age[i - 1] + dt {
+            continue;
+        }
+        assert!(
+            age[i] < dt,
+            "sample {i}: edge age {} ns after {} ns and {dt} ns of fast ticks: neither grown nor restarted",
+            age[i],
+            age[i - 1]
+        );
+        resets += 1;
+        if dt as f64 > (edge_ticks - 1.0) * T_FAST_NS as f64 {
+            may_hold_two += 1;
+        }
+    }
+    // One restart per edge: the edges sim_encoder made in the fast ticks counted.
+    let total_ticks = f64::from(ticks[ticks.len() - 1].wrapping_sub(ticks[0]));
+    let edges = total_ticks / edge_ticks;
+    eprintln!(
+        "edge_age: max age {worst} ns, {resets} restarts for {edges:.0} edges in {total_ticks} ticks ({may_hold_two} sample gaps long enough for two)"
+    );
+    assert!(
+        (resets as f64) <= edges + 1.0 && resets as f64 >= edges - 1.0 - may_hold_two as f64,
+        "{resets} restarts of the edge age for {edges:.1} edges"
+    );
+
+    // sslkf:edges against the commanded speed. Each edge time is quantised to the
+    // fast tick: one edge interval (33.3 ticks) measures the speed to ±1 tick, i.e.
+    // ±speed/33.3 = 0.045 rev/s; the filter averages many intervals, so its RMS
+    // error is below that (measured 0.012), unless the edge ages were wrong.
+    let n = rows.len() as f64;
+    let err: Vec<f64> = rows.iter().map(|r| r[11] - r[6]).collect();
+    let rms = (err.iter().map(|e| e * e).sum::<f64>() / n).sqrt();
+    let mean = err.iter().sum::<f64>() / n;
+    let bound = speed / edge_ticks;
+    eprintln!(
+        "sslkf:edges at 1.5 rev/s, 100 ppr: RMS error {rms:.4} rev/s (mean {mean:+.4}), bound {bound:.4}"
+    );
+    assert!(rms < bound, "sslkf:edges RMS error {rms} rev/s ≥ {bound}");
+    // The travel over 10 s is exact to a count (0.00025 rev/s); the rest is the drift
+    // between HAL's tick time and the real clock on a loaded machine (docs/linuxcnc.md).
+    assert!(mean.abs() < 0.01, "sslkf:edges mean error {mean} rev/s");
 }
 
 #[test]
