@@ -4,6 +4,9 @@
     python3 compare.py sim-spindle.samples                    # examples/linuxcnc/sim-spindle.hal
     python3 compare.py compare-0.samples compare-1.samples    # examples/linuxcnc/compare.hal
 
+compare.hal's estimators: LinuxCNC's encoder, and ours with sslkf, sdkf,
+m-method and sslkf:edges (fed by the realtime component edge_age).
+
 Every line of a halsampler file is one servo period (1 ms); `overrun` lines
 (lost samples) are dropped, with a warning. The first --skip-s seconds
 (default 2: start-up, the servers connecting) are left out. For every
@@ -11,6 +14,8 @@ estimator, against the commanded speed (what sim_encoder was told, rev/s):
 
   rms      RMS of (estimate - command), rev/s
   max      largest |estimate - command|, rev/s
+  p90      the 90th percentile of |estimate - command|, rev/s: the error without
+           its tail (a userspace component's late wake-ups make the maximum)
   lag      the delay, ms, in whole servo periods (0..20), that minimises the RMS
            of (estimate(t) - command(t - lag))
   rms@lag  that RMS: the error left once the delay is taken out (noise + shape)
@@ -79,6 +84,7 @@ def measure(cmd, est, profile):
     row = {
         "rms": rms(err),
         "max": max(abs(x) for x in err),
+        "p90": sorted(abs(x) for x in err)[n * 9 // 10],
         "lag_ms": best[0] * PERIOD_MS,
         "rms_at_lag": best[1],
     }
@@ -132,13 +138,13 @@ def main():
     if a.json:
         print(json.dumps(out, indent=1))
         return
-    print("| profile | ppr | estimator | RMS error [rev/s] | max error [rev/s] | lag [ms] | RMS at lag [rev/s] | noise [rev/s] |")
-    print("|---|---:|---|---:|---:|---:|---:|---:|")
+    print("| profile | ppr | estimator | RMS error [rev/s] | max error [rev/s] | lag [ms] | RMS at lag [rev/s] | noise [rev/s] | p90 error [rev/s] |")
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|")
     for m in out:
         noise = f"{m['noise']:.4f}" if "noise" in m else "—"
         print(
             f"| {m['profile']} | {m['ppr']} | {m['estimator']} | {m['rms']:.4f} | {m['max']:.4f} "
-            f"| {m['lag_ms']:.0f} | {m['rms_at_lag']:.4f} | {noise} |"
+            f"| {m['lag_ms']:.0f} | {m['rms_at_lag']:.4f} | {noise} | {m['p90']:.4f} |"
         )
     # The goal: ours against LinuxCNC's on the 100 ppr sine.
     sine = [m for m in out if m["profile"] == "sine" and m["ppr"] == 100]
