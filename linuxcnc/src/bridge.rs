@@ -4,7 +4,9 @@
 
 use core::f64::consts::TAU;
 
-use encoder_estimator::ipc::abi::{AxisEstimate, EstimateHeader, axis_status, frame_flags};
+use encoder_estimator::ipc::abi::{
+    AxisEstimate, EDGE_AGE_UNKNOWN, EstimateHeader, axis_status, frame_flags,
+};
 
 /// Axis status bits that make `<name>.N.valid` false.
 pub const INVALID_AXIS: u32 =
@@ -57,6 +59,32 @@ pub fn axis_out(units: &Units, e: &AxisEstimate, frame_flags: u32, fresh: bool) 
         status: e.status,
         valid: fresh && e.status & INVALID_AXIS == 0 && frame_flags & INVALID_FRAME == 0,
     }
+}
+
+/// Reads a count and its edge age written together by a realtime component in
+/// another thread (linuxcnc/hal/edge_age.comp), whose sequence (`sample-seq`,
+/// netted to `edge-seq`) is odd while it writes and even after: a pair read
+/// between two equal even values belongs together. An unconnected `edge-seq`
+/// stays 0, so the first read is taken. After 100 torn reads (a writer stuck
+/// mid-write) the count is still a sample, its age is unknown.
+pub fn read_consistent(
+    mut seq: impl FnMut() -> u32,
+    mut pair: impl FnMut() -> (i32, u32),
+) -> (i32, u32) {
+    use std::sync::atomic::{Ordering, fence};
+    let mut last = (0, EDGE_AGE_UNKNOWN);
+    // The writer holds the odd value for well under a microsecond.
+    for _ in 0..100 {
+        let before = seq();
+        fence(Ordering::Acquire);
+        last = pair();
+        fence(Ordering::Acquire);
+        if before & 1 == 0 && seq() == before {
+            return last;
+        }
+        std::hint::spin_loop();
+    }
+    (last.0, EDGE_AGE_UNKNOWN)
 }
 
 /// Whether the server answers: the newest answer is for a frame sampled less
@@ -258,6 +286,51 @@ mod tests {
             axis_out(&u, &e, 0, true).valid,
             "a gap predicted through is still valid"
         );
+    }
+
+    #[test]
+    fn read_consistent_rereads_a_torn_pair_works() {
+        use std::cell::Cell;
+        // Unconnected edge-seq (0): one read.
+        let reads = Cell::new(0);
+        let got = read_consistent(
+            || 0,
+            || {
+                reads.set(reads.get() + 1);
+                (5, 700)
+            },
+        );
+        assert_eq!((got, reads.get()), ((5, 700), 1));
+
+        // The writer is mid-write (odd) at the first read (seq is not looked at
+        // again), writes again between the second read's two looks at seq, then
+        // rests: the third pair is taken.
+        let seqs = [3u32, 4, 6, 6, 6];
+        let pairs = [(1, 10), (2, 20), (3, 30)];
+        let (s, p) = (Cell::new(0), Cell::new(0));
+        let got = read_consistent(
+            || {
+                s.set(s.get() + 1);
+                seqs[s.get() - 1]
+            },
+            || {
+                p.set(p.get() + 1);
+                pairs[p.get() - 1]
+            },
+        );
+        assert_eq!(got, (3, 30));
+        assert_eq!((s.get(), p.get()), (5, 3));
+
+        // Never consistent: the count, with the age unknown.
+        let n = Cell::new(0u32);
+        let got = read_consistent(
+            || {
+                n.set(n.get() + 1);
+                n.get()
+            },
+            || (9, 123),
+        );
+        assert_eq!(got, (9, EDGE_AGE_UNKNOWN));
     }
 
     fn header(sequence: u64, sample_time_ns: u64) -> EstimateHeader {

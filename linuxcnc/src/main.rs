@@ -101,27 +101,13 @@ fn make_pins(comp: &Component, axes: usize) -> Result<Pins<'_>, HalError> {
     })
 }
 
-/// `counts` and `edge-age-ns` of one sample: when they come from a realtime
-/// component that writes them in another thread (linuxcnc/hal/edge_age.comp),
-/// its `sample-seq`, netted to `edge-seq`, is odd while it writes and even
-/// after, so a pair read between two equal even values belongs together. An
-/// unconnected `edge-seq` stays 0: the first read is taken.
+/// `counts` and `edge-age-ns` of one sample, read under `edge-seq`
+/// ([`bridge::read_consistent`]).
 fn read_counts_and_age(p: &AxisPins<'_>) -> (i32, u32) {
-    use std::sync::atomic::{Ordering, fence};
-    let mut pair = (0, EDGE_AGE_UNKNOWN);
-    // The writer holds the odd value for well under a microsecond.
-    for _ in 0..100 {
-        let before = p.edge_seq.get();
-        fence(Ordering::Acquire);
-        pair = (p.counts.get(), p.edge_age_ns.get());
-        fence(Ordering::Acquire);
-        if before & 1 == 0 && p.edge_seq.get() == before {
-            return pair;
-        }
-        std::hint::spin_loop();
-    }
-    // Never consistent (a writer stuck mid-write): the count alone is still a sample.
-    (pair.0, EDGE_AGE_UNKNOWN)
+    bridge::read_consistent(
+        || p.edge_seq.get(),
+        || (p.counts.get(), p.edge_age_ns.get()),
+    )
 }
 
 /// One line per kind of trouble, printed when it starts (not every period).

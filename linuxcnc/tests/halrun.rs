@@ -255,6 +255,7 @@ fn sim_spindle_follows_the_commanded_speed_as_an_ordinary_user_works() {
         "ee.0.counts",
         "ee.0.expected-accel",
         "ee.0.edge-age-ns",
+        "ee.0.edge-seq",
         "ee.0.position",
         "ee.0.velocity",
         "ee.0.acceleration",
