@@ -42,8 +42,9 @@ COMPARE_ESTIMATORS = {
     "ours m-method": 4,
     "ours sslkf:edges": 5,
 }
-# compare.hal: two files of three encoders, 6 columns each (command first; the
-# second file has two more, the edge age of encoder 4 and its ticks). Files of
+# compare.hal: two files of three encoders, 6 columns each (command first), and
+# two more: the first file edge-age.0's phase-ns and ticks, the second
+# edge-age.4's edge-age-ns and ticks. Files of
 # 15 columns (5 per encoder, no sslkf:edges) are from compare.hal before edge_age.
 COMPARE = [
     [("sine", 100), ("sine", 1000), ("ramp", 100)],
@@ -113,14 +114,14 @@ def main():
         for t, layout in zip(tables, COMPARE):
             for k, (profile, ppr) in enumerate(layout):
                 groups.append((profile, ppr, old, t, 5 * k))
-    elif len(tables) == 2 and len(tables[0][0]) == 18 and len(tables[1][0]) == 20:
+    elif len(tables) == 2 and all(len(t[0]) == 20 for t in tables):
         for t, layout in zip(tables, COMPARE):
             for k, (profile, ppr) in enumerate(layout):
                 groups.append((profile, ppr, COMPARE_ESTIMATORS, t, 6 * k))
     else:
         sys.exit(
             "expected one sim-spindle.samples file (4 columns) or the two compare-*.samples "
-            "files (18 and 20 columns); see the top of this script"
+            "files (20 columns each); see the top of this script"
         )
 
     out = []
@@ -167,6 +168,23 @@ def main():
         print(
             f"{m['profile']}, {m['ppr']} ppr: RMS error ours (sslkf:edges) / LinuxCNC encoder = "
             f"{m['rms']:.4f} / {ref['rms']:.4f} = {m['rms'] / ref['rms']:.2f}"
+        )
+
+    # How the servo thread's capture falls against the fast thread (edge-age.0).
+    if len(tables[0][0]) == 20:
+        rows = tables[0][skip:]
+        phase = sorted(r[18] / 1000.0 for r in rows)
+        steps = {}
+        for a_, b_ in zip(rows, rows[1:]):
+            d = (int(b_[19]) - int(a_[19])) % 2**32
+            steps[d] = steps.get(d, 0) + 1
+        common = sorted(steps.items(), key=lambda kv: -kv[1])[:6]
+        n = len(phase)
+        print(
+            f"edge_age: capture {phase[n // 100]:.0f} / {phase[n // 2]:.0f} / {phase[99 * n // 100]:.0f} µs "
+            f"(p1 / p50 / p99) after the fast tick it latched, {100.0 * sum(p < 50 for p in phase) / n:.0f} % "
+            f"within one fast period; fast ticks per servo period: "
+            + ", ".join(f"{d}: {c}" for d, c in common)
         )
 
 
