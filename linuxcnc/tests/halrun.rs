@@ -356,6 +356,10 @@ fn compare_prints_its_table_works() {
     ] {
         assert!(log.contains(row), "the table lacks {row}:\n{log}");
     }
+    assert!(
+        log.contains("edge_age: capture "),
+        "compare.py did not say where the captures fell against the fast thread:\n{log}"
+    );
     edge_age_is_real_and_sslkf_edges_follows(&samples(&user.dir.join("compare-1.samples")));
 }
 
