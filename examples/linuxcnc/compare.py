@@ -4,6 +4,9 @@
     python3 compare.py sim-spindle.samples                    # examples/linuxcnc/sim-spindle.hal
     python3 compare.py compare-0.samples compare-1.samples    # examples/linuxcnc/compare.hal
 
+compare.hal's estimators: LinuxCNC's encoder, and ours with sslkf, sdkf,
+m-method and sslkf:edges (fed by the realtime component edge_age).
+
 Every line of a halsampler file is one servo period (1 ms); `overrun` lines
 (lost samples) are dropped, with a warning. The first --skip-s seconds
 (default 2: start-up, the servers connecting) are left out. For every
@@ -11,6 +14,8 @@ estimator, against the commanded speed (what sim_encoder was told, rev/s):
 
   rms      RMS of (estimate - command), rev/s
   max      largest |estimate - command|, rev/s
+  p90      the 90th percentile of |estimate - command|, rev/s: the error without
+           its tail (a userspace component's late wake-ups make the maximum)
   lag      the delay, ms, in whole servo periods (0..20), that minimises the RMS
            of (estimate(t) - command(t - lag))
   rms@lag  that RMS: the error left once the delay is taken out (noise + shape)
@@ -35,8 +40,12 @@ COMPARE_ESTIMATORS = {
     "ours sslkf": 2,
     "ours sdkf": 3,
     "ours m-method": 4,
+    "ours sslkf:edges": 5,
 }
-# compare.hal: two files of three encoders, 5 columns each (command first).
+# compare.hal: two files of three encoders, 6 columns each (command first), and
+# two more: the first file edge-age.0's phase-ns and ticks, the second
+# edge-age.4's edge-age-ns and ticks. Files of
+# 15 columns (5 per encoder, no sslkf:edges) are from compare.hal before edge_age.
 COMPARE = [
     [("sine", 100), ("sine", 1000), ("ramp", 100)],
     [("ramp", 1000), ("constant", 100), ("constant", 1000)],
@@ -76,6 +85,7 @@ def measure(cmd, est, profile):
     row = {
         "rms": rms(err),
         "max": max(abs(x) for x in err),
+        "p90": sorted(abs(x) for x in err)[n * 9 // 10],
         "lag_ms": best[0] * PERIOD_MS,
         "rms_at_lag": best[1],
     }
@@ -100,13 +110,18 @@ def main():
         for profile, ppr, est in SIM_SPINDLE[len(rows[0])]:
             groups.append((profile, ppr, est, [r[: 1 + max(est.values())] for r in rows], 0))
     elif len(tables) == 2 and all(len(t[0]) == 15 for t in tables):
+        old = {k: v for k, v in COMPARE_ESTIMATORS.items() if v < 5}
         for t, layout in zip(tables, COMPARE):
             for k, (profile, ppr) in enumerate(layout):
-                groups.append((profile, ppr, COMPARE_ESTIMATORS, t, 5 * k))
+                groups.append((profile, ppr, old, t, 5 * k))
+    elif len(tables) == 2 and all(len(t[0]) == 20 for t in tables):
+        for t, layout in zip(tables, COMPARE):
+            for k, (profile, ppr) in enumerate(layout):
+                groups.append((profile, ppr, COMPARE_ESTIMATORS, t, 6 * k))
     else:
         sys.exit(
             "expected one sim-spindle.samples file (4 columns) or the two compare-*.samples "
-            "files (15 columns each); see the top of this script"
+            "files (20 columns each); see the top of this script"
         )
 
     out = []
@@ -124,23 +139,52 @@ def main():
     if a.json:
         print(json.dumps(out, indent=1))
         return
-    print("| profile | ppr | estimator | RMS error [rev/s] | max error [rev/s] | lag [ms] | RMS at lag [rev/s] | noise [rev/s] |")
-    print("|---|---:|---|---:|---:|---:|---:|---:|")
+    print("| profile | ppr | estimator | RMS error [rev/s] | max error [rev/s] | lag [ms] | RMS at lag [rev/s] | noise [rev/s] | p90 error [rev/s] |")
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|")
     for m in out:
         noise = f"{m['noise']:.4f}" if "noise" in m else "—"
         print(
             f"| {m['profile']} | {m['ppr']} | {m['estimator']} | {m['rms']:.4f} | {m['max']:.4f} "
-            f"| {m['lag_ms']:.0f} | {m['rms_at_lag']:.4f} | {noise} |"
+            f"| {m['lag_ms']:.0f} | {m['rms_at_lag']:.4f} | {noise} | {m['p90']:.4f} |"
         )
     # The issue's goal: ours against LinuxCNC's on the 100 ppr sine.
     sine = [m for m in out if m["profile"] == "sine" and m["ppr"] == 100]
     lcnc = next((m for m in sine if m["estimator"].startswith("LinuxCNC")), None)
-    ours = next((m for m in sine if "sslkf" in m["estimator"]), None)
+    ours = next((m for m in sine if m["estimator"] == "ours sslkf"), None)
     if lcnc and ours:
         print()
         print(
             f"sine, 100 ppr: RMS error ours (sslkf) / LinuxCNC encoder = "
             f"{ours['rms']:.4f} / {lcnc['rms']:.4f} = {ours['rms'] / lcnc['rms']:.2f}"
+        )
+    # sslkf:edges (edge times from edge_age) against LinuxCNC's, every profile.
+    for m in out:
+        if m["estimator"] != "ours sslkf:edges":
+            continue
+        ref = next(
+            r for r in out
+            if r["profile"] == m["profile"] and r["ppr"] == m["ppr"] and r["estimator"].startswith("LinuxCNC")
+        )
+        print(
+            f"{m['profile']}, {m['ppr']} ppr: RMS error ours (sslkf:edges) / LinuxCNC encoder = "
+            f"{m['rms']:.4f} / {ref['rms']:.4f} = {m['rms'] / ref['rms']:.2f}"
+        )
+
+    # How the servo thread's capture falls against the fast thread (edge-age.0).
+    if len(tables[0][0]) == 20:
+        rows = tables[0][skip:]
+        phase = sorted(r[18] / 1000.0 for r in rows)
+        steps = {}
+        for a_, b_ in zip(rows, rows[1:]):
+            d = (int(b_[19]) - int(a_[19])) % 2**32
+            steps[d] = steps.get(d, 0) + 1
+        common = sorted(steps.items(), key=lambda kv: -kv[1])[:6]
+        n = len(phase)
+        print(
+            f"edge_age: capture {phase[n // 100]:.0f} / {phase[n // 2]:.0f} / {phase[99 * n // 100]:.0f} µs "
+            f"(p1 / p50 / p99) after the fast tick it latched, {100.0 * sum(p < 50 for p in phase) / n:.0f} % "
+            f"within one fast period; fast ticks per servo period: "
+            + ", ".join(f"{d}: {c}" for d, c in common)
         )
 
 
