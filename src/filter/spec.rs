@@ -99,6 +99,46 @@ pub enum SpecError {
         /// The sampling period, µs.
         period_us: f64,
     },
+    /// `pll:bw=B` is unstable at this sampling period: the discrete loop is
+    /// stable exactly for 0 < B·T < 2(√2 − 1) ([`pll_bw_max`]).
+    UnstablePllBandwidth {
+        /// The bandwidth asked for, rad/s.
+        bw: f64,
+        /// The sampling period, µs.
+        period_us: f64,
+        /// The stable range's upper end at this period, rad/s (exclusive).
+        bw_max: f64,
+        /// The largest |z| of the loop's closed-loop poles.
+        pole_abs: f64,
+    },
+}
+
+/// bw·T below which `pll:bw` is stable: 2(√2 − 1) ≈ 0.828 (docs/filters.md).
+pub const PLL_BW_T_MAX: f64 = 2.0 * (core::f64::consts::SQRT_2 - 1.0);
+
+/// The largest stable `pll` bandwidth at period `period_s` (exclusive), rad/s.
+pub fn pll_bw_max(period_s: f64) -> f64 {
+    PLL_BW_T_MAX / period_s
+}
+
+/// The largest |z| of the closed-loop poles of `pll:bw` at period `t`.
+///
+/// The loop (baseline.rs `PllBank`): e = θ − θ̃, ω̂' = ω̂ + ki·T·e,
+/// θ̃' = θ̃ + T·(ω̂' + kp·e), kp = 2·bw, ki = bw². Its error (θ − θ̃, ω − ω̂)
+/// at constant speed evolves by A = [[1 − kp·T − ki·T², T], [−ki·T, 1]]:
+/// z² − (2 − 2a − a²)·z + (1 − 2a) with a = bw·T. Jury: |1 − 2a| < 1 and
+/// 4 − 4a − a² > 0 (the other condition is a² > 0), so 0 < a < 2(√2 − 1).
+pub fn pll_pole_abs(bw: f64, t: f64) -> f64 {
+    let a = bw * t;
+    let (tr, det) = (2.0 - 2.0 * a - a * a, 1.0 - 2.0 * a);
+    let disc = tr * tr - 4.0 * det;
+    if disc >= 0.0 {
+        let r = disc.sqrt();
+        ((tr + r) / 2.0).abs().max(((tr - r) / 2.0).abs())
+    } else {
+        // A complex pair: |z|² = det.
+        det.abs().sqrt()
+    }
 }
 
 impl fmt::Display for SpecError {
@@ -140,6 +180,15 @@ impl fmt::Display for SpecError {
             } => write!(
                 f,
                 "gain design failed: the SDKF's PLL is unstable at T = {period_us} µs (a closed-loop pole at |z| = {pole_abs:.3} ≥ 1; see `design --filter sdkf --period-us {period_us}`); use accel=diff, smaller kp/ki, or a shorter period"
+            ),
+            Self::UnstablePllBandwidth {
+                bw,
+                period_us,
+                bw_max,
+                pole_abs,
+            } => write!(
+                f,
+                "gain design failed: `pll` with bw={bw} rad/s is unstable at T = {period_us} µs (a closed-loop pole at |z| = {pole_abs:.3} ≥ 1): the loop is stable for 0 < bw·T < 2(√2 − 1) ≈ 0.828, i.e. 0 < bw < {bw_max:.1} rad/s at this period; use a smaller bw or a shorter period"
             ),
         }
     }
@@ -419,7 +468,10 @@ impl FilterSpec {
             FilterKind::Iir { tau_periods } => {
                 Box::new(baseline::IirBank::new(*tau_periods, axis, axes))
             }
-            FilterKind::Pll { bw } => Box::new(baseline::PllBank::new(*bw, axis, axes)),
+            FilterKind::Pll { bw } => {
+                self.validate(axis)?;
+                Box::new(baseline::PllBank::new(*bw, axis, axes))
+            }
             FilterKind::SslkfEdges(p) => {
                 Box::new(sslkf_edges::SslkfEdgesBank::from_params(p, axis, axes).map_err(design)?)
             }
@@ -458,10 +510,22 @@ impl FilterSpec {
                 }
                 Ok(())
             }
-            FilterKind::MMethod
-            | FilterKind::Iir { .. }
-            | FilterKind::Pll { .. }
-            | FilterKind::MtMethod(_) => Ok(()),
+            FilterKind::Pll { bw } => {
+                // A fixed discrete loop: stable only for bw·T below
+                // 2(√2 − 1) (`pll_pole_abs`); beyond, it diverges to NaN.
+                let t = axis.period_s;
+                let bw_max = pll_bw_max(t);
+                if !bw.is_finite() || *bw >= bw_max {
+                    return Err(SpecError::UnstablePllBandwidth {
+                        bw: *bw,
+                        period_us: t * 1e6,
+                        bw_max,
+                        pole_abs: pll_pole_abs(*bw, t),
+                    });
+                }
+                Ok(())
+            }
+            FilterKind::MMethod | FilterKind::Iir { .. } | FilterKind::MtMethod(_) => Ok(()),
         }
     }
 }
@@ -561,6 +625,87 @@ mod tests {
         let sut = FilterSpec::parse_list("sslkf:p0=900,w=900,iir:tau=2,m-method").unwrap();
         let texts: Vec<&str> = sut.iter().map(|s| s.text.as_str()).collect();
         assert_eq!(texts, ["sslkf:p0=900,w=900", "iir:tau=2", "m-method"]);
+    }
+
+    #[test]
+    fn pll_stability_bound_matches_the_loop_eigenvalues_works() {
+        use crate::filter::AxisEstimate;
+        // Independent: the eigenvalues (nalgebra) of the error map of the
+        // loop's equations, over a grid of bw·T across the bound.
+        let t = 1e-3;
+        for i in 1..400 {
+            let a = f64::from(i) * 0.0025;
+            let bw = a / t;
+            let (kp, ki) = (2.0 * bw, bw * bw);
+            let m = nalgebra::Matrix2::new(1.0 - kp * t - ki * t * t, t, -ki * t, 1.0);
+            let rho = m
+                .complex_eigenvalues()
+                .iter()
+                .map(|z| z.norm())
+                .fold(0.0, f64::max);
+            assert!((rho - pll_pole_abs(bw, t)).abs() < 1e-9, "a={a}: {rho}");
+            assert_eq!(rho < 1.0, bw < pll_bw_max(t), "a={a}: |z| = {rho}");
+        }
+        assert!((pll_bw_max(1e-3) - 828.427).abs() < 1e-3);
+        // The bank itself: from a count step, just inside the bound the error
+        // dies out, just beyond it grows.
+        let run = |bw: f64| {
+            let axis = AxisConfig {
+                period_s: t,
+                ..AxisConfig::PAPER_DRIVE
+            };
+            let mut sut = baseline::PllBank::new(bw, &axis, 1);
+            sut.reset_axis(0, 0);
+            let mut out = [AxisEstimate::default()];
+            for _ in 0..20_000 {
+                sut.step(&[100], &[0.0], 1);
+            }
+            sut.write(&mut out);
+            (out[0].position - 100.0 * axis.rad_per_count()).abs()
+        };
+        let max = pll_bw_max(t);
+        assert!(run(0.98 * max) < 1e-9, "{}", run(0.98 * max));
+        let beyond = run(1.02 * max);
+        assert!(beyond.is_nan() || beyond > 1.0, "{beyond}");
+    }
+
+    #[test]
+    fn unstable_pll_is_refused_with_the_stable_range_works() {
+        let at = |period_s: f64| AxisConfig {
+            period_s,
+            ..AxisConfig::PAPER_DRIVE
+        };
+        let pll = FilterSpec::parse("pll").unwrap();
+        // serve's default period (150 µs): the default bw = 1000 is stable.
+        assert!(pll.validate(&at(150e-6)).is_ok());
+        assert!(pll.build(&at(150e-6), 2).is_ok());
+        assert!(
+            FilterSpec::parse("sslkf")
+                .unwrap()
+                .build(&at(150e-6), 1)
+                .is_ok()
+        );
+        // At 1 ms it is not (bw·T = 1): refused with the range.
+        let err = pll.build(&at(1e-3), 1).expect_err("refused");
+        let text = err.to_string();
+        assert!(
+            matches!(err, SpecError::UnstablePllBandwidth { .. }),
+            "{text}"
+        );
+        assert!(text.contains("0 < bw < 828.4 rad/s"), "{text}");
+        assert!(text.contains("T = 1000 µs"), "{text}");
+        assert!(
+            FilterSpec::parse("pll:bw=800")
+                .unwrap()
+                .validate(&at(1e-3))
+                .is_ok()
+        );
+        assert!(
+            FilterSpec::parse("pll:bw=829")
+                .unwrap()
+                .validate(&at(1e-3))
+                .is_err()
+        );
     }
 
     #[test]
