@@ -761,16 +761,25 @@ fn disturbances_are_measured_against_the_true_motion_works() {
             ));
         }
         let reinit = r.flags.contains("REINIT");
-        // Item 2's goal is the multi-turn total a re-initialisation picks (the
-        // position at the re-initialising frame). After it the axis restarts
-        // at speed 0 and the position lags until the filter has the speed
-        // again: that transient is `pos_max`, in the table, not bounded here.
+        // Item 2's goal: the position within 2 counts of the true motion at
+        // the re-initialising frame and in every frame after it (the filter
+        // restarts from the speed of the motion, frame.rs `Why`), and the
+        // speed error in the next 50 frames within the gap goal's 2× the
+        // steady-state worst. RESET restarts at speed 0 (its lag is tabled).
         let at_reinit = r.pos_reinit.unwrap_or(r.pos_max);
-        if (m.continuity_goal || reinit) && !m.name.contains("RESET") && at_reinit > 2.0 {
-            failures.push(format!(
-                "{}: position error {at_reinit:.1} counts at the re-initialisation (goal ≤ 2; worst in the window {:.1})",
-                r.name, r.pos_max
-            ));
+        if (m.continuity_goal || reinit) && !m.name.contains("RESET") {
+            if r.pos_max > 2.0 {
+                failures.push(format!(
+                    "{}: position error {:.2} counts in the window (goal ≤ 2; at the re-initialisation {at_reinit:.2})",
+                    r.name, r.pos_max
+                ));
+            }
+            if r.ratio_50 > 2.0 {
+                failures.push(format!(
+                    "{}: worst speed error in the next {GOAL_FRAMES} frames is {:.1}× the steady-state worst (goal ≤ 2×)",
+                    r.name, r.ratio_50
+                ));
+            }
         }
         if let (Some(ok), Some((step, retuned))) = (m.retune, r.step) {
             if !ok {

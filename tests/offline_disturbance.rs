@@ -209,16 +209,43 @@ enum Reinit {
     NewSource,
 }
 
-/// Position error (counts) at the re-initialising frame, and the flags.
-fn reinit_run(spec: &str, how: Reinit) -> (f64, u32) {
+/// Frames judged after a re-initialisation.
+const REINIT_WINDOW: u64 = 300;
+/// Consecutive frames inside the band that count as back in it (as in `disturbance.rs`).
+const BACK_FRAMES: u64 = 50;
+
+/// What a re-initialisation did, against the true motion.
+#[derive(Debug)]
+struct ReinitRow {
+    /// Position error at the re-initialising frame, counts (worst axis).
+    at: f64,
+    /// Worst position error over it and the [`REINIT_WINDOW`] frames after, counts.
+    pos_max: f64,
+    /// Worst speed error over the same frames, rad/s.
+    spd_max: f64,
+    /// Worst steady-state speed error before it (the band), rad/s.
+    band: f64,
+    /// Frames from the re-initialising one until [`BACK_FRAMES`] consecutive
+    /// frames have every axis's speed error within the band.
+    back: Option<u64>,
+    flags: u32,
+}
+
+/// One re-initialisation of `how` after 1000 frames (the wire counts near
+/// the i32 wrap), then [`REINIT_WINDOW`] frames of the same motion.
+fn reinit_run(spec: &str, how: Reinit) -> ReinitRow {
     let mut src = Source::new(&constant_profiles(), NEAR_WRAP);
     let mut sut = processor(4, spec);
     let mut seq = 0u64;
     let mut k = 0u64;
+    let mut band: f64 = 0.0;
     // 1500 r/min is 204.8 counts per period: past the wrap after ~300 frames.
     while k < 1000 {
         let f = src.frame(k);
         sut.process(&header(seq, k * PERIOD_NS, 4, 0), &f.samples);
+        if k >= 500 {
+            band = band.max(speed_error(sut.estimates(), &f.truth));
+        }
         (seq, k) = (seq + 1, k + 1);
     }
     match how {
@@ -236,7 +263,29 @@ fn reinit_run(spec: &str, how: Reinit) -> (f64, u32) {
     else {
         panic!("{spec} {how:?}: not updated");
     };
-    (position_error_counts(sut.estimates(), &f.truth), flags)
+    let at = position_error_counts(sut.estimates(), &f.truth);
+    let (mut pos_max, mut spd_max) = (at, speed_error(sut.estimates(), &f.truth));
+    let (mut run, mut back) = (u64::from(spd_max <= band), None);
+    for i in 1..=REINIT_WINDOW {
+        (seq, k) = (seq + 1, k + 1);
+        let f = src.frame(k);
+        sut.process(&header(seq, k * PERIOD_NS, 4, 0), &f.samples);
+        pos_max = pos_max.max(position_error_counts(sut.estimates(), &f.truth));
+        let err = speed_error(sut.estimates(), &f.truth);
+        spd_max = spd_max.max(err);
+        run = if err <= band { run + 1 } else { 0 };
+        if run == BACK_FRAMES && back.is_none() {
+            back = Some(i + 1 - BACK_FRAMES);
+        }
+    }
+    ReinitRow {
+        at,
+        pos_max,
+        spd_max,
+        band,
+        back,
+        flags,
+    }
 }
 
 #[test]
@@ -247,16 +296,35 @@ fn reinit_keeps_the_multi_turn_position_every_kind_works() {
             Reinit::SequenceBack,
             Reinit::NewSource,
         ] {
-            let (err, flags) = reinit_run(spec, how);
-            eprintln!("{spec:>16} {how:?}: position error {err:.3} counts");
-            assert_ne!(flags & frame_flags::REINIT, 0, "{spec} {how:?}");
+            let r = reinit_run(spec, how);
+            eprintln!(
+                "{spec:>16} {how:>14?}: position at the reinit {:.3}, worst after {:.3} counts; speed worst {:.3} rad/s (band {:.3}), back in the band after {:?} frames",
+                r.at, r.pos_max, r.spd_max, r.band, r.back
+            );
+            assert_ne!(r.flags & frame_flags::REINIT, 0, "{spec} {how:?}");
+            assert!(r.band > 0.0, "{spec}: no steady-state error measured");
+            // Issue 21's goal, at the re-initialisation and in every frame after it.
             assert!(
-                err <= 2.0,
-                "{spec} {how:?}: {err} counts off the true motion"
+                r.pos_max <= 2.0,
+                "{spec} {how:?}: {} counts off the true motion (at the reinit {})",
+                r.pos_max,
+                r.at
+            );
+            // Measured: back in 0–14 frames (sdkf, iir after a restart: 14).
+            // With speed 0 after a re-initialisation (before) it was 9–10 frames
+            // of up to 157 rad/s and 17 counts of lag.
+            assert!(
+                r.back.is_some_and(|n| n <= REINIT_BACK_MAX),
+                "{spec} {how:?}: back in the band after {:?} frames (bound {REINIT_BACK_MAX})",
+                r.back
             );
         }
     }
 }
+
+/// Frames after a re-initialisation until the speed is back in the band:
+/// the bound asserted (measured at most 14).
+const REINIT_BACK_MAX: u64 = 20;
 
 #[test]
 fn count_jump_keeps_the_turns_and_reset_rebases_works() {
@@ -280,10 +348,26 @@ fn count_jump_keeps_the_turns_and_reset_rebases_works() {
             "{spec}: {} vs {want}",
             e.position
         );
+        // The count jumped, not the motion: the speed is kept, and the
+        // position follows the jumped counts in every frame after it.
+        let (mut pos, mut spd) = (0.0f64, f64::from(e.velocity) - f.truth[0].1);
+        spd = spd.abs();
+        for k in 1001..1300 {
+            let mut f = src.frame(k);
+            f.samples[0].count = f.samples[0].count.wrapping_add(100_000);
+            sut.process(&header(k, k * PERIOD_NS, 4, 0), &f.samples);
+            let e = sut.estimates()[0];
+            pos = pos.max((e.position - f.truth[0].0 - 100_000.0 * rpc).abs() / rpc);
+            spd = spd.max((f64::from(e.velocity) - f.truth[0].1).abs());
+        }
+        eprintln!("{spec:>16} COUNT_JUMP: worst position {pos:.3} counts, speed {spd:.3} rad/s");
+        assert!(pos <= 2.0, "{spec}: {pos} counts off after the jump");
+        // Measured ≤ 0.71 rad/s (the M-method's quantum); at speed 0 it was 62.8 rad/s.
+        assert!(spd <= 1.0, "{spec}: speed error {spd} rad/s after the jump");
         // RESET re-bases every axis to its raw count (homing).
-        let f = src.frame(1001);
+        let f = src.frame(1300);
         sut.process(
-            &header(1001, 1001 * PERIOD_NS, 4, sample_flags::RESET),
+            &header(1300, 1300 * PERIOD_NS, 4, sample_flags::RESET),
             &f.samples,
         );
         for (e, s) in sut.estimates().iter().zip(&f.samples) {

@@ -68,12 +68,31 @@ pub struct Checked {
     periods: u32,
     /// Some axis is flagged REINIT.
     reinit: bool,
-    /// The re-initialisation re-bases the position to the count (RESET, or
-    /// the first frame); otherwise it keeps the multi-turn position.
-    rebase: bool,
     /// Periods since the last accepted frame (what the position is predicted
     /// over to keep it continuous across a re-initialisation).
     elapsed: u64,
+    /// Why every axis re-initialises (when the frame does).
+    why: Why,
+}
+
+/// Why an axis re-initialises: what its new speed is started from
+/// ([`reinit_slot`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Why {
+    /// `RESET` or the first frame: the position becomes the count, speed 0.
+    Rebase,
+    /// A gap beyond [`MAX_GAP_FRAMES`] from the same source: the mean speed
+    /// over the gap, Δ(count total) / (elapsed periods · T).
+    Gap,
+    /// A new source or a sequence gone back: no time relation to the last
+    /// frame. The last speed as the prior, replaced at the next frame by the
+    /// two-point speed (the count difference of the first two frames).
+    Restart,
+    /// A `COUNT_JUMP` of one axis: the count jumped, not the motion; the
+    /// speed and its prediction are kept.
+    CountJump,
+    /// A `reset_axis` control request: speed 0, position continuous.
+    Request,
 }
 
 /// Running totals of what the processor saw (the stats service carries them).
@@ -200,28 +219,146 @@ impl BankAxes {
     }
 }
 
-/// Re-initialise slot `slot` of `filter` at raw count `count`, speed and
-/// acceleration 0. `rebase`: the position becomes the count (RESET, first
-/// frame). Otherwise the multi-turn position is kept: the new count total is
-/// the one with `count` as its low 32 bits nearest the filter's last position
-/// predicted `dt` s ahead ([`nearest_total`]). The one place every
-/// re-initialisation goes through.
-fn reinit_slot(
-    filter: &mut dyn BatchEstimator,
-    slot: usize,
-    count: i32,
-    rebase: bool,
-    dt: f64,
+/// One axis's constants for a re-initialisation.
+#[derive(Debug, Clone, Copy)]
+struct Reinit {
+    /// Periods since the last accepted frame.
+    elapsed: u64,
+    /// Periods the bank steps this frame.
+    periods: u32,
     rad_per_count: f64,
-) {
-    if rebase {
+    period_s: f64,
+    /// The largest plausible |speed|, rad/s: a seed beyond it is 0.
+    speed_max: f64,
+}
+
+/// `v` if it is a plausible speed (finite, within `max`), else 0.
+fn plausible(v: f64, max: f64) -> f64 {
+    if v.is_finite() && v.abs() <= max {
+        v
+    } else {
+        0.0
+    }
+}
+
+/// Seed `slot` so that its step of this frame (`r.periods` periods) lands on
+/// count total `total` at speed `v`, acceleration 0: the state of a motion at
+/// constant speed `v` through `total`, `r.periods` periods before it (a whole
+/// number of counts back, the fraction in the offset, so that fixed-point
+/// filters get it exactly). `v = 0` is the filter at rest at `total`.
+fn seed_through(filter: &mut dyn BatchEstimator, slot: usize, total: i64, v: f64, r: &Reinit) {
+    let back = v * f64::from(r.periods) * r.period_s;
+    let d = (back / r.rad_per_count).round();
+    filter.seed_state(
+        slot,
+        &AxisState {
+            total: total.wrapping_sub(d as i64),
+            offset: d * r.rad_per_count - back,
+            velocity: v,
+            ..AxisState::default()
+        },
+    );
+}
+
+/// Re-initialise slot `slot` of `filter` at raw count `count`, for reason
+/// `why`. `Rebase`: the position becomes the count (RESET, first frame),
+/// speed 0. Otherwise the multi-turn position is kept: the new count total is
+/// the one with `count` as its low 32 bits nearest the filter's last position
+/// predicted over the elapsed periods ([`nearest_total`]), and the speed is
+/// the best one there is ([`Why`]): the mean over a gap beyond the limit, the
+/// last estimate after a count jump or (until the next frame's two-point
+/// speed) a restart, 0 for a `reset_axis` request. The one place every
+/// re-initialisation goes through.
+fn reinit_slot(filter: &mut dyn BatchEstimator, slot: usize, count: i32, why: Why, r: &Reinit) {
+    if why == Why::Rebase {
         filter.reset_axis(slot, count);
         return;
     }
-    let near = filter.state(slot).map_or(f64::NAN, |s| {
-        s.total as f64 + (s.offset + s.velocity * dt) / rad_per_count
-    });
-    filter.seed_state(slot, &AxisState::at_rest(nearest_total(count, near)));
+    let dt = r.elapsed as f64 * r.period_s;
+    let Some(s) = filter.state(slot) else {
+        filter.reset_axis(slot, count);
+        return;
+    };
+    let last = plausible(s.velocity, r.speed_max);
+    let near = s.total as f64 + (s.offset + last * dt) / r.rad_per_count;
+    let total = nearest_total(count, near);
+    let v = match why {
+        Why::Gap => plausible(
+            total.wrapping_sub(s.total) as f64 * r.rad_per_count / dt,
+            r.speed_max,
+        ),
+        Why::Restart | Why::CountJump => last,
+        Why::Request | Why::Rebase => 0.0,
+    };
+    seed_through(filter, slot, total, v, r);
+}
+
+/// The second frame after a restart: seed `slot` at the last frame's count
+/// total with the two-point speed, so that this frame's step lands on
+/// `count`. The speed is the count difference over the time between the
+/// last edges before the two frames (`ages`: their edge ages, ns) when both
+/// are known and an edge came in between, else over `r.periods` periods.
+fn two_point_slot(
+    filter: &mut dyn BatchEstimator,
+    slot: usize,
+    count: i32,
+    ages: (u32, u32),
+    r: &Reinit,
+) {
+    let Some(s) = filter.state(slot) else {
+        return;
+    };
+    let delta = count.wrapping_sub(s.total as i32);
+    let frames = f64::from(r.periods) * r.period_s;
+    let between_edges = frames - f64::from(ages.1) * 1e-9 + f64::from(ages.0) * 1e-9;
+    let known = ages.0 != u32::MAX && ages.1 != u32::MAX && delta != 0;
+    let dt = if known && between_edges > 0.0 {
+        between_edges
+    } else {
+        frames
+    };
+    let v = f64::from(delta) * r.rad_per_count / dt;
+    let v = plausible(v, r.speed_max);
+    filter.seed_state(
+        slot,
+        &AxisState {
+            total: s.total,
+            velocity: v,
+            ..AxisState::default()
+        },
+    );
+}
+
+/// One axis before its bank steps: re-initialise it when flagged REINIT
+/// (for the frame's reason `frame_why`, else its own: `COUNT_JUMP` or a
+/// `reset_axis` request), or, the frame after a restart, re-seed it with the
+/// two-point speed. `age`: the frame's edge age of the axis; `two_point`:
+/// its "re-seed at the next frame", `armed_age` the edge age when it was set.
+fn prepare_slot(
+    filter: &mut dyn BatchEstimator,
+    slot: usize,
+    count: i32,
+    status: u32,
+    frame_why: Option<Why>,
+    r: &Reinit,
+    (age, two_point, armed_age): (u32, &mut bool, &mut u32),
+) {
+    if status & axis_status::REINIT != 0 {
+        let why = frame_why.unwrap_or(if status & axis_status::COUNT_JUMP != 0 {
+            Why::CountJump
+        } else {
+            Why::Request
+        });
+        reinit_slot(filter, slot, count, why, r);
+        // A count jump before the two-point re-seed leaves it due.
+        if why == Why::Restart {
+            *armed_age = age;
+        }
+        *two_point = why == Why::Restart || (why == Why::CountJump && *two_point);
+    } else if *two_point {
+        two_point_slot(filter, slot, count, (*armed_age, age), r);
+        *two_point = false;
+    }
 }
 
 impl core::fmt::Debug for dyn BatchEstimator {
@@ -260,6 +397,14 @@ pub struct FrameProcessor {
     /// Per axis: rad per count and the period, s (continuity of a re-initialisation).
     rad_per_count: Vec<f64>,
     period_s: Vec<f64>,
+    /// Per axis: the largest plausible |speed| of a seed, rad/s (1.5 ωmax).
+    speed_max: Vec<f64>,
+    /// Per axis: re-seed with the two-point speed at the next frame (after a
+    /// restart, [`Why::Restart`]); `two_point_armed` of them are set.
+    two_point: Vec<bool>,
+    two_point_armed: usize,
+    /// Per axis: the edge age (ns) of the frame that set `two_point`.
+    two_point_age: Vec<u32>,
     /// A different source (publisher) sends from now on: re-initialise at its first frame.
     new_source: bool,
     stale: bool,
@@ -490,6 +635,10 @@ impl FrameProcessor {
             }),
             rad_per_count: axes.iter().map(|a| a.axis.rad_per_count()).collect(),
             period_s: axes.iter().map(|a| a.axis.period_s).collect(),
+            speed_max: axes.iter().map(|a| 1.5 * a.axis.omega_max).collect(),
+            two_point: vec![false; n],
+            two_point_armed: 0,
+            two_point_age: vec![u32::MAX; n],
             new_source: false,
             stale: false,
             reset_pending: vec![false; n],
@@ -573,6 +722,7 @@ impl FrameProcessor {
         let rebase = reset || self.last_sequence.is_none();
         let mut periods: u32 = 1;
         let mut elapsed: u64 = 1;
+        let mut why = Why::Rebase;
         let reinit_all = match self.last_sequence {
             None => true,
             Some(last) if header.sequence == last && !reset && !self.new_source => {
@@ -604,6 +754,13 @@ impl FrameProcessor {
                     reset || self.new_source || header.sequence < last || missing > MAX_GAP_FRAMES;
                 if restart {
                     self.counters.restarts += 1;
+                    why = if rebase {
+                        Why::Rebase
+                    } else if self.new_source || header.sequence < last {
+                        Why::Restart
+                    } else {
+                        Why::Gap
+                    };
                 } else {
                     periods = missing as u32 + 1;
                     // The sample time must have moved by the same number of
@@ -670,8 +827,8 @@ impl FrameProcessor {
             flags,
             periods,
             reinit,
-            rebase,
             elapsed,
+            why,
         })
     }
 
@@ -682,31 +839,35 @@ impl FrameProcessor {
             flags,
             periods,
             reinit,
-            rebase,
             elapsed,
+            why,
         } = checked;
+        // Why every axis re-initialises, when the frame does; else per axis.
+        let frame_why = (flags & frame_flags::REINIT != 0).then_some(why);
+        // Rare: some axis re-initialises, or re-seeds after a restart.
+        let prepare = reinit || self.two_point_armed > 0;
         for bank in &mut self.banks {
             match bank.axes {
                 // Axes start..end in order: the bank works on the frame's own arrays.
                 BankAxes::Range(start, end) => {
                     let counts = &self.last_count[start..end];
-                    if reinit {
+                    if prepare {
                         let status = &self.status[start..end];
                         for (slot, (&c, &st)) in counts.iter().zip(status).enumerate() {
-                            if st & axis_status::REINIT != 0 {
-                                let (q, t) = (
-                                    self.rad_per_count[start + slot],
-                                    self.period_s[start + slot],
-                                );
-                                reinit_slot(
-                                    &mut *bank.filter,
-                                    slot,
-                                    c,
-                                    rebase,
-                                    elapsed as f64 * t,
-                                    q,
-                                );
-                            }
+                            let axis = start + slot;
+                            let r = Reinit {
+                                elapsed,
+                                periods,
+                                rad_per_count: self.rad_per_count[axis],
+                                period_s: self.period_s[axis],
+                                speed_max: self.speed_max[axis],
+                            };
+                            let tp = (
+                                self.edge_age[axis],
+                                &mut self.two_point[axis],
+                                &mut self.two_point_age[axis],
+                            );
+                            prepare_slot(&mut *bank.filter, slot, c, st, frame_why, &r, tp);
                         }
                     }
                     bank.filter.step_with_edges(
@@ -726,9 +887,21 @@ impl FrameProcessor {
                             continue;
                         }
                         let c = self.last_count[axis];
-                        if self.status[axis] & axis_status::REINIT != 0 {
-                            let (q, t) = (self.rad_per_count[axis], self.period_s[axis]);
-                            reinit_slot(&mut *bank.filter, slot, c, rebase, elapsed as f64 * t, q);
+                        if prepare {
+                            let r = Reinit {
+                                elapsed,
+                                periods,
+                                rad_per_count: self.rad_per_count[axis],
+                                period_s: self.period_s[axis],
+                                speed_max: self.speed_max[axis],
+                            };
+                            let tp = (
+                                self.edge_age[axis],
+                                &mut self.two_point[axis],
+                                &mut self.two_point_age[axis],
+                            );
+                            let st = self.status[axis];
+                            prepare_slot(&mut *bank.filter, slot, c, st, frame_why, &r, tp);
                         }
                         bank.counts[slot] = c;
                         bank.accel[slot] = self.accel[axis];
@@ -738,6 +911,9 @@ impl FrameProcessor {
                         .step_with_edges(&bank.counts, &bank.accel, &bank.edge_age, periods);
                 }
             }
+        }
+        if prepare {
+            self.two_point_armed = self.two_point.iter().filter(|&&b| b).count();
         }
         Outcome::Updated { flags }
     }
@@ -1064,7 +1240,86 @@ mod tests {
         let out = sut.process(&header(1, 1), &samples(&[1000]));
         assert_eq!(out, Outcome::Updated { flags: ff::REINIT });
         assert_eq!(sut.counters().restarts, 1);
-        assert_eq!(sut.estimates()[0].velocity, 0.0);
+        // No time relation to the old frames: the last speed (5 counts a
+        // period) is the prior, at the new count.
+        assert_close(sut.estimates()[0].velocity, m_speed(5, 1));
+        assert_eq!(sut.estimates()[0].position, 1000.0 * TAU / 8192.0);
+        // The next frame: the two-point speed.
+        sut.process(&header(2, 1), &samples(&[1003]));
+        assert_close(sut.estimates()[0].velocity, m_speed(3, 1));
+    }
+
+    #[test]
+    fn restart_reseeds_every_kind_with_the_two_point_speed_works() {
+        // Independent: the speed of two frames 3 periods apart, 41 counts.
+        for spec in [
+            "sslkf",
+            "sslkf:edges",
+            "sslkf-f64",
+            "sslkf-f64:edges",
+            "sdkf",
+            "m-method",
+            "mt-method",
+            "iir",
+            "pll",
+        ] {
+            let mut sut = setup(1, spec);
+            for k in 0..200u64 {
+                sut.process(&header(k, 1), &samples(&[(k * 9) as i32]));
+            }
+            sut.source_changed();
+            sut.process(&header(0, 1), &samples(&[50_000]));
+            sut.process(&header(3, 1), &samples(&[50_041]));
+            let e = sut.estimates()[0];
+            let want = 41.0 * TAU / 8192.0 / (3.0 * 150e-6);
+            assert!(
+                (f64::from(e.velocity) - want).abs() < 1e-3 * want,
+                "{spec}: {} vs {want}",
+                e.velocity
+            );
+            let pos = 50_041.0 * TAU / 8192.0;
+            assert!((e.position - pos).abs() < TAU / 8192.0, "{spec}");
+        }
+    }
+
+    #[test]
+    fn gap_beyond_the_limit_seeds_the_mean_speed_every_kind_works() {
+        // 1500 frames lost at 7 counts a period: the mean speed over the gap,
+        // counted by hand, is 7 counts a period.
+        for spec in [
+            "sslkf",
+            "sslkf:edges",
+            "sslkf-f64",
+            "sslkf-f64:edges",
+            "sdkf",
+            "m-method",
+            "mt-method",
+            "iir",
+            "pll",
+        ] {
+            let mut sut = setup(1, spec);
+            for k in 0..500u64 {
+                sut.process(&header(k, 1), &samples(&[(k * 7) as i32]));
+            }
+            let k = 499 + 1501;
+            let out = sut.process(&header(k, 1), &samples(&[(k * 7) as i32]));
+            assert_eq!(
+                out,
+                Outcome::Updated {
+                    flags: ff::GAP | ff::REINIT
+                },
+                "{spec}"
+            );
+            let e = sut.estimates()[0];
+            let want = f64::from(m_speed(7, 1));
+            assert!(
+                (f64::from(e.velocity) - want).abs() < 1e-3 * want,
+                "{spec}: {} vs {want}",
+                e.velocity
+            );
+            let pos = (k * 7) as f64 * TAU / 8192.0;
+            assert!((e.position - pos).abs() < TAU / 8192.0, "{spec}");
+        }
     }
 
     #[test]
@@ -1098,7 +1353,8 @@ mod tests {
         let out = sut.process(&header(12, 1), &samples(&[500]));
         assert_eq!(out, Outcome::Updated { flags: ff::REINIT });
         assert_eq!(sut.counters().restarts, 1);
-        assert_eq!(sut.estimates()[0].velocity, 0.0);
+        // The last speed as the prior until the next frame's two-point speed.
+        assert_close(sut.estimates()[0].velocity, m_speed(3, 1));
     }
 
     #[test]
