@@ -67,7 +67,7 @@ const KINDS: [&str; 9] = [
     "mt-method",
     "iir",
     // The default pll (bw = 1000 rad/s) is unstable at this test's T = 1 ms
-    // (bw·T = 1: it diverges, with or without a retune); 200 rad/s is stable.
+    // (bw·T = 1, beyond 2(√2 − 1)) and refused by `tune`; 200 rad/s is stable.
     "pll:bw=200",
 ];
 /// Frames of a disturbance's window, and the first ones the gap goal bounds.

@@ -22,8 +22,9 @@ const KINDS: [&str; 9] = [
     "m-method",
     "mt-method",
     "iir",
-    // The default bw = 1000 rad/s is unstable at T = 1 ms (bw·T = 1: the
-    // discrete loop diverges to NaN); 200 rad/s is a PLL for this period.
+    // The default bw = 1000 rad/s is unstable at T = 1 ms (bw·T = 1, beyond
+    // 2(√2 − 1)): refused there (`SpecError::UnstablePllBandwidth`); 200 rad/s
+    // is a PLL for this period.
     "pll:bw=200",
 ];
 
