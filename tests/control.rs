@@ -533,3 +533,39 @@ fn python_tune_sets_filter_and_gets_design_works() {
     let shown: serde_json::Value = serde_json::from_slice(&shown.stdout).unwrap();
     assert_eq!(shown["axes"][0]["g"], v["design"]["g"]);
 }
+
+/// A client that is not `tune` (the Python example, through the official
+/// binding) sends `ff=`: the server refuses it with the reason and keeps the
+/// running filter, where it used to drop ff= silently.
+#[test]
+fn python_tune_with_ff_is_refused_by_the_server_works() {
+    if !python_with_iceoryx2() {
+        return;
+    }
+    let instance = unique_instance("py-ff");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let _server = serve(&instance, &["--axes", "2", "--duration", "60"]);
+    wait_control(&instance);
+    let before = tune(&instance, &["--axis", "1", "--show", "--json"]);
+    let before: serde_json::Value = serde_json::from_slice(&before.stdout).unwrap();
+    let out = Command::new("python3")
+        .arg(root().join("examples/python/tune.py"))
+        .args(["--instance", &instance, "--axis", "1"])
+        .args(["--filter", "sslkf:p0=600,w=600,phi=30,ff=0.5"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1), "{}", text(&out));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("ff= is for `evaluate`'s simulation only"),
+        "{err}"
+    );
+    assert!(err.contains("the running filter stays"), "{err}");
+    let after = tune(&instance, &["--axis", "1", "--show", "--json"]);
+    let after: serde_json::Value = serde_json::from_slice(&after.stdout).unwrap();
+    assert_eq!(
+        after["axes"][0]["spec"], before["axes"][0]["spec"],
+        "{after}"
+    );
+    assert_eq!(after["axes"][0]["g"], before["axes"][0]["g"], "{after}");
+}

@@ -212,8 +212,12 @@ impl ControlPlane {
     /// Design, build and hand over new filters for `axes`; refused with the
     /// design's reason, in which case nothing changes.
     fn set_filter(&mut self, axes: &[usize], spec: &FilterSpec) -> ControlResponse {
-        let mut spec = spec.clone();
-        spec.ff = 0.0;
+        // A client other than `tune` (Python, C) may send ff=: refuse it
+        // rather than drop it silently (a server has no true acceleration).
+        if let Err(e) = crate::config::check_server_spec(spec) {
+            return self.refuse(format!("{e}; the running filter stays"));
+        }
+        let spec = spec.clone();
         // One bank per distinct encoder among the axes.
         let mut groups: Vec<(AxisConfig, Vec<usize>)> = Vec::new();
         for &i in axes {
