@@ -20,6 +20,39 @@ const EDGE_AGE_MODULE: &str = "/usr/lib/linuxcnc/modules/edge_age.so";
 /// useradd and userdel lock /etc/passwd: one test at a time.
 static SERIAL: Mutex<()> = Mutex::new(());
 
+/// The lock the root crate's process tests take (`tests/util.rs`,
+/// `rt_lock`): a HAL run (servers at SCHED_FIFO, HAL's threads) must not
+/// overlap another suite's real-time processes on this machine either.
+const RT_LOCK_FILE: &str = "encoder-estimator-rt-tests.lock";
+
+/// One test at a time in this process, and none beside another suite's
+/// real-time processes: held until dropped.
+struct Serial {
+    _guard: std::sync::MutexGuard<'static, ()>,
+    _file: std::fs::File,
+}
+
+fn serial() -> Serial {
+    use std::os::fd::AsRawFd;
+    let guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let path = std::env::temp_dir().join(RT_LOCK_FILE);
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    // SAFETY: flock(2) on a descriptor we own; it blocks until no other
+    // process holds the lock and has no memory effects. Closing the file
+    // (dropping `Serial`) releases it.
+    let rc = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX) };
+    assert_eq!(rc, 0, "flock {}", path.display());
+    Serial {
+        _guard: guard,
+        _file: file,
+    }
+}
+
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .parent()
@@ -241,7 +274,7 @@ fn assert_clean_exit(user: &TestUser, log: &str) {
 
 #[test]
 fn sim_spindle_follows_the_commanded_speed_as_an_ordinary_user_works() {
-    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let _serial = serial();
     if missing().is_some() {
         return;
     }
@@ -317,7 +350,7 @@ fn sim_spindle_follows_the_commanded_speed_as_an_ordinary_user_works() {
 
 #[test]
 fn compare_prints_its_table_works() {
-    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let _serial = serial();
     if missing().is_some() {
         return;
     }
@@ -443,7 +476,7 @@ fn edge_age_is_real_and_sslkf_edges_follows(rows: &[Vec<f64>]) {
 
 #[test]
 fn missing_mismatched_or_dead_server_never_hangs_hal_works() {
-    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let _serial = serial();
     if missing().is_some() {
         return;
     }
