@@ -704,6 +704,28 @@ fn disturbances_are_measured_against_the_true_motion_works() {
         false,
     );
     rig.run(WINDOW);
+    // RESET is one frame's flag: on a loaded machine that frame can be lost
+    // on the way (the server's `lost` counts it; no estimate of it exists),
+    // and then nothing was re-based. Judge by what the server received: if
+    // its estimate of the RESET frame exists, it must be the re-base (REINIT);
+    // if the frame was lost, the truth is not re-based either, and the row
+    // says so.
+    match rig.answers.iter().find(|a| a.k == at && a.measured()) {
+        Some(a) => assert_ne!(
+            a.h.flags & frame_flags::REINIT,
+            0,
+            "the server's estimate of the RESET frame {at} is not a re-initialisation: {:?}",
+            a.h
+        ),
+        None => {
+            rig.epochs.pop();
+            let last = rig.marks.len() - 1;
+            rig.marks[last].name =
+                "`RESET`: its frame was lost on the way (counted in `lost`), nothing re-based"
+                    .to_owned();
+            eprintln!("the RESET frame {at} never reached the server: not re-based");
+        }
+    }
     // The source's publisher dropped and a new one (sequence from 0): a restarted source.
     let at = rig.k;
     rig.main = None;
