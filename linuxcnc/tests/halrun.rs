@@ -423,7 +423,7 @@ fn edge_age_is_real_and_sslkf_edges_follows(rows: &[Vec<f64>]) {
     );
     // Between two servo samples Δ fast ticks pass: the age either grew by exactly
     // Δ × 50 µs (no edge) or restarted at an edge within them (< Δ × 50 µs).
-    let (mut resets, mut may_hold_two) = (0u64, 0u64);
+    let (mut resets, mut may_hold_more) = (0u64, 0u64);
     for i in 1..rows.len() {
         let dt = u64::from(ticks[i].wrapping_sub(ticks[i - 1])) * T_FAST_NS;
         if age[i] == age[i - 1] + dt {
@@ -436,19 +436,20 @@ fn edge_age_is_real_and_sslkf_edges_follows(rows: &[Vec<f64>]) {
             age[i - 1]
         );
         resets += 1;
-        if dt as f64 > (edge_ticks - 1.0) * T_FAST_NS as f64 {
-            may_hold_two += 1;
-        }
+        // Edges come 33 or 34 ticks apart: Δ ticks hold at most
+        // Δ / 33 + 1 of them, all seen as this one restart (a servo period
+        // stretched by a loaded machine holds several).
+        may_hold_more += u64::from(ticks[i].wrapping_sub(ticks[i - 1])) / edge_ticks.floor() as u64;
     }
     // One restart per edge: the edges sim_encoder made in the fast ticks counted.
     let total_ticks = f64::from(ticks[ticks.len() - 1].wrapping_sub(ticks[0]));
     let edges = total_ticks / edge_ticks;
     eprintln!(
-        "edge_age: max age {worst} ns, {resets} restarts for {edges:.0} edges in {total_ticks} ticks ({may_hold_two} sample gaps long enough for two)"
+        "edge_age: max age {worst} ns, {resets} restarts for {edges:.0} edges in {total_ticks} ticks (the sample gaps could hide {may_hold_more} more)"
     );
     assert!(
-        (resets as f64) <= edges + 1.0 && resets as f64 >= edges - 1.0 - may_hold_two as f64,
-        "{resets} restarts of the edge age for {edges:.1} edges"
+        (resets as f64) <= edges + 1.0 && resets as f64 >= edges - 1.0 - may_hold_more as f64,
+        "{resets} restarts of the edge age for {edges:.1} edges (the sample gaps could hide {may_hold_more})"
     );
 
     // sslkf:edges against the commanded speed. Each edge time is quantised to the
