@@ -43,10 +43,9 @@ use encoder_estimator::ipc::services::ServiceNames;
 use encoder_estimator::rt::clock::monotonic_ns;
 use iceoryx2::prelude::*;
 
-use crate::util::{ChildGuard, InstanceCleanup, bin, signal, summary, unique_instance};
-
-/// Only stops a hung test.
-const PATIENCE: Duration = Duration::from_secs(30);
+use crate::util::{
+    ChildGuard, InstanceCleanup, KINDS, PATIENCE, bin, signal, summary, unique_instance,
+};
 const PERIOD_NS: u64 = 1_000_000;
 const PERIOD_S: f64 = 1e-3;
 const AXES: usize = 4;
@@ -56,20 +55,6 @@ const RPM: [f64; AXES] = [300.0, 600.0, 1000.0, 1500.0];
 const START: [i64; AXES] = [0, -1_000_000, 123_457, i32::MAX as i64 - 60_000];
 /// The axis retuned live (600 r/min: inside the issue's 300–600 r/min).
 const TUNED_AXIS: usize = 1;
-/// The filter kinds of issue 21 item 3.
-const KINDS: [&str; 9] = [
-    "sslkf",
-    "sslkf:edges",
-    "sslkf-f64",
-    "sslkf-f64:edges",
-    "sdkf",
-    "m-method",
-    "mt-method",
-    "iir",
-    // The default pll (bw = 1000 rad/s) is unstable at this test's T = 1 ms
-    // (bw·T = 1, beyond 2(√2 − 1)) and refused by `tune`; 200 rad/s is stable.
-    "pll:bw=200",
-];
 /// Frames of a disturbance's window, and the first ones the gap goal bounds.
 const WINDOW: u64 = 300;
 const GOAL_FRAMES: u64 = 50;

@@ -12,21 +12,7 @@ use encoder_estimator::ipc::abi::{
 };
 use encoder_estimator::rt::frame::{FrameProcessor, Outcome, Retune};
 
-/// Every filter kind of `--filter`.
-const KINDS: [&str; 9] = [
-    "sslkf",
-    "sslkf:edges",
-    "sslkf-f64",
-    "sslkf-f64:edges",
-    "sdkf",
-    "m-method",
-    "mt-method",
-    "iir",
-    // The default bw = 1000 rad/s is unstable at T = 1 ms (bw·T = 1, beyond
-    // 2(√2 − 1)): refused there (`SpecError::UnstablePllBandwidth`); 200 rad/s
-    // is a PLL for this period.
-    "pll:bw=200",
-];
+use crate::util::KINDS;
 
 const PERIOD_S: f64 = 1e-3;
 const PERIOD_NS: u64 = 1_000_000;

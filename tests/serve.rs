@@ -46,6 +46,17 @@ fn run_with_output(mut guard: ChildGuard) -> Output {
     }
 }
 
+/// [`run_with_output`], and the process must have succeeded (its stderr if not).
+fn run_ok(guard: ChildGuard) -> Output {
+    let out = run_with_output(guard);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 fn wait_for_server(instance: &str) -> EstimateStream {
     let stream = EstimateStream::new(instance).unwrap();
     stream.wait_for_server(PATIENCE).unwrap();
@@ -146,18 +157,8 @@ fn serve_with_source_tracks_speed_and_accounts_every_frame_works() {
             None => break,
         }
     }
-    let src = run_with_output(source);
-    assert!(
-        src.status.success(),
-        "{}",
-        String::from_utf8_lossy(&src.stderr)
-    );
-    let out = run_with_output(server);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    run_ok(source);
+    let out = run_ok(server);
     assert!(headers > 0);
 
     // Axis i runs at (1 + i/8) × 300 r/min (the source's documented profile).
@@ -237,8 +238,7 @@ fn signal_ends_server_cleanly(signal: i32, tag: &str) {
         "--frames",
         "2000",
     ]);
-    let src = run_with_output(source);
-    assert!(src.status.success());
+    run_ok(source);
     drop(stream);
     let pid = server.id();
     let t0 = Instant::now();
@@ -379,7 +379,7 @@ fn monitor_prints_lines_of_a_running_server_works() {
         "--frames",
         "100000",
     ]);
-    let out = run_with_output(spawn(&[
+    let out = run_ok(spawn(&[
         "monitor",
         "--instance",
         &instance,
@@ -387,11 +387,6 @@ fn monitor_prints_lines_of_a_running_server_works() {
         "2",
         "--json",
     ]));
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let text = String::from_utf8_lossy(&out.stdout);
     let lines: Vec<serde_json::Value> = text
         .lines()
@@ -461,18 +456,8 @@ fn serve_rt_thread_never_calls_the_heap_in_any_wait_mode_works() {
             "--frames",
             &frames.to_string(),
         ]);
-        let src = run_with_output(source);
-        assert!(
-            src.status.success(),
-            "{}",
-            String::from_utf8_lossy(&src.stderr)
-        );
-        let out = run_with_output(server);
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        run_ok(source);
+        let out = run_ok(server);
         let s = summary(&dir);
         let processed = s["frames"].as_u64().unwrap();
         assert!(processed > 0, "{wait}: {s}");

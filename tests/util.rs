@@ -31,6 +31,22 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use encoder_estimator::ipc::client::cleanup_dead_nodes;
 use iceoryx2::prelude::*;
 
+/// Every filter kind of `--filter` (issue 21 item 3), as the disturbance
+/// tests run them at T = 1 ms: the default pll (bw = 1000 rad/s) is unstable
+/// there (bw·T = 1, beyond 2(√2 − 1)) and refused
+/// (`SpecError::UnstablePllBandwidth`); 200 rad/s is a PLL for this period.
+pub const KINDS: [&str; 9] = [
+    "sslkf",
+    "sslkf:edges",
+    "sslkf-f64",
+    "sslkf-f64:edges",
+    "sdkf",
+    "m-method",
+    "mt-method",
+    "iir",
+    "pll:bw=200",
+];
+
 /// Generous: tests never assert a maximum time, this only stops a hung test.
 pub const PATIENCE: std::time::Duration = std::time::Duration::from_secs(30);
 

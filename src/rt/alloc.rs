@@ -123,12 +123,13 @@ impl<const SIZE: usize, const BLOCKS: usize, const WORDS: usize> Pool<SIZE, BLOC
 /// loop's thread (measured with `serve` and `source`, every wait mode): a
 /// ~100-byte block per loaned sample and per WaitSet wake-up; at a
 /// publisher's connection, blocks of 256 B–4 KiB and one of ~290 KiB.
-static SMALL: Pool<256, 512, 8> = Pool::new(); // 128 KiB
-static MEDIUM: Pool<4096, 32, 1> = Pool::new(); // 128 KiB
-static LARGE: Pool<{ 512 * 1024 }, 4, 1> = Pool::new(); // 2 MiB
-
+const SMALL_BLOCK: usize = 256;
+const MEDIUM_BLOCK: usize = 4096;
 /// The largest block the pool serves, bytes.
 pub const POOL_BLOCK_MAX: usize = 512 * 1024;
+static SMALL: Pool<SMALL_BLOCK, 512, 8> = Pool::new(); // 128 KiB
+static MEDIUM: Pool<MEDIUM_BLOCK, 32, 1> = Pool::new(); // 128 KiB
+static LARGE: Pool<POOL_BLOCK_MAX, 4, 1> = Pool::new(); // 2 MiB
 
 /// Whether an allocation on this thread may come from the pool.
 #[inline]
@@ -147,17 +148,16 @@ fn from_pool(layout: Layout) -> Option<*mut u8> {
         return None;
     }
     let size = layout.size();
-    let block = (size <= 256)
+    let block = (size <= SMALL_BLOCK)
         .then(|| SMALL.claim())
         .flatten()
-        .or_else(|| (size <= 4096).then(|| MEDIUM.claim()).flatten())
+        .or_else(|| (size <= MEDIUM_BLOCK).then(|| MEDIUM.claim()).flatten())
         .or_else(|| LARGE.claim())?;
     POOL_ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
     Some(block)
 }
 
-/// The size of the pool block `ptr` points to, and releases it; `None` if
-/// `ptr` is not the pool's.
+/// Releases the pool block `ptr` points to; `None` if `ptr` is not the pool's.
 #[inline]
 fn pool_release(ptr: *mut u8) -> Option<()> {
     if let Some(i) = SMALL.index_of(ptr) {
@@ -174,9 +174,9 @@ fn pool_release(ptr: *mut u8) -> Option<()> {
 #[inline]
 fn pool_capacity(ptr: *mut u8) -> Option<usize> {
     if SMALL.index_of(ptr).is_some() {
-        Some(256)
+        Some(SMALL_BLOCK)
     } else if MEDIUM.index_of(ptr).is_some() {
-        Some(4096)
+        Some(MEDIUM_BLOCK)
     } else {
         LARGE.index_of(ptr).map(|_| POOL_BLOCK_MAX)
     }

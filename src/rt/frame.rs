@@ -1249,20 +1249,24 @@ mod tests {
         assert_close(sut.estimates()[0].velocity, m_speed(3, 1));
     }
 
+    /// Every filter kind of `--filter` (at this module's T = 150 µs the
+    /// default pll is stable).
+    const KINDS: [&str; 9] = [
+        "sslkf",
+        "sslkf:edges",
+        "sslkf-f64",
+        "sslkf-f64:edges",
+        "sdkf",
+        "m-method",
+        "mt-method",
+        "iir",
+        "pll",
+    ];
+
     #[test]
     fn restart_reseeds_every_kind_with_the_two_point_speed_works() {
         // Independent: the speed of two frames 3 periods apart, 41 counts.
-        for spec in [
-            "sslkf",
-            "sslkf:edges",
-            "sslkf-f64",
-            "sslkf-f64:edges",
-            "sdkf",
-            "m-method",
-            "mt-method",
-            "iir",
-            "pll",
-        ] {
+        for spec in KINDS {
             let mut sut = setup(1, spec);
             for k in 0..200u64 {
                 sut.process(&header(k, 1), &samples(&[(k * 9) as i32]));
@@ -1286,17 +1290,7 @@ mod tests {
     fn gap_beyond_the_limit_seeds_the_mean_speed_every_kind_works() {
         // 1500 frames lost at 7 counts a period: the mean speed over the gap,
         // counted by hand, is 7 counts a period.
-        for spec in [
-            "sslkf",
-            "sslkf:edges",
-            "sslkf-f64",
-            "sslkf-f64:edges",
-            "sdkf",
-            "m-method",
-            "mt-method",
-            "iir",
-            "pll",
-        ] {
+        for spec in KINDS {
             let mut sut = setup(1, spec);
             for k in 0..500u64 {
                 sut.process(&header(k, 1), &samples(&[(k * 7) as i32]));
