@@ -12,6 +12,7 @@
 //!
 //! Tour:
 //! - [`params`]: axis and filter parameters, plain values (the bottom layer);
+//! - [`counters`]: the run's counters, defined once (bottom layer too);
 //! - [`filter`]: the estimators (no `unsafe`, no allocation in `step`);
 //! - [`design`]: gain design (pole placement, Riccati) and fixed-point scaling;
 //! - [`encoder`]: motion profiles and exact encoder quantisation;
@@ -23,6 +24,7 @@
 
 mod cast;
 pub mod config;
+pub mod counters;
 pub mod design;
 pub mod encoder;
 pub mod filter;

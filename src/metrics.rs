@@ -10,7 +10,7 @@
 //! All values are recorded in nanoseconds with 3 significant figures; the
 //! text exports (`.hgrm`, the interval log's max column) are in microseconds.
 
-use crate::rt::frame::FrameCounters;
+use crate::counters::Counters;
 use hdrhistogram::Histogram;
 use hdrhistogram::serialization::V2DeflateSerializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
@@ -313,14 +313,10 @@ impl IntervalLog {
 /// `summary.json` of a server run.
 #[derive(Debug, Clone, Default, Serialize, serde::Deserialize)]
 pub struct RunSummary {
-    /// Frames processed, lost, duplicate, late, rejected; restarts, count
-    /// jumps, invalid ă, stale events (flattened: one key each).
+    /// Every counter of the run (flattened: one key each, see
+    /// [`Counters::INFO`]).
     #[serde(flatten)]
-    pub counters: FrameCounters,
-    /// Estimate frames published.
-    pub published: u64,
-    /// Frames over the budget.
-    pub misses: u64,
+    pub counters: Counters,
     /// Deadline, ns.
     pub budget_ns: u64,
     /// Sampling period, ns.
@@ -365,10 +361,6 @@ pub struct RunSummary {
     /// `compute_ns`, part 3: stepped → sent (estimates into shared memory, send, notify).
     #[serde(default)]
     pub publish_ns: Percentiles,
-    /// Failed writes of these files during the run (a full disk, a removed
-    /// directory); each is retried at the next interval.
-    #[serde(default)]
-    pub report_errors: u64,
     /// `false` while the run goes (the file is rewritten every interval);
     /// `true` once the server exited cleanly. A killed run leaves `false`.
     #[serde(default)]
@@ -519,7 +511,7 @@ impl EvidenceWriter {
         if r.is_err() {
             self.errors += 1;
         }
-        summary.report_errors = self.errors;
+        summary.counters.report_errors = self.errors;
         summary.complete = true;
         r?;
         self.write_summary(summary, sync)?;
@@ -796,8 +788,22 @@ mod tests {
             serde_json::from_str(&std::fs::read_to_string(hist.join("summary.json")).unwrap())
                 .unwrap();
         assert!(s.complete);
-        assert_eq!((s.report_errors, sut.errors()), (0, 0));
+        assert_eq!((s.counters.report_errors, sut.errors()), (0, 0));
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn summary_json_has_every_counter_as_a_top_level_key_works() {
+        let summary = RunSummary {
+            counters: crate::counters::one_bit_each(),
+            ..RunSummary::default()
+        };
+        let v = serde_json::to_value(&summary).unwrap();
+        for (i, info) in Counters::INFO.iter().enumerate() {
+            assert_eq!(v[info.name], 1u64 << i, "{}", info.name);
+        }
+        let back: RunSummary = serde_json::from_value(v).unwrap();
+        assert_eq!(back.counters, summary.counters);
     }
 
     #[test]
@@ -813,7 +819,7 @@ mod tests {
         assert!(sut.take_last_error().is_some());
         let mut summary = RunSummary::default();
         assert!(sut.finish(&set, &mut summary).is_err());
-        assert_eq!(summary.report_errors, 3);
+        assert_eq!(summary.counters.report_errors, 3);
         std::fs::remove_file(&file).unwrap();
     }
 }

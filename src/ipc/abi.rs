@@ -8,6 +8,7 @@
 //! garbage. Tests at the bottom of this file pin every size and offset, and
 //! `include/encoder_estimator.h` mirrors it for C and C++.
 
+use crate::counters::Counters;
 use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -259,6 +260,27 @@ pub struct LoopStats {
     pub report_errors: u64,
 }
 
+impl LoopStats {
+    /// Set the counter fields from the run's [`Counters`]. The v2 layout is
+    /// fixed: its `duplicates` counts duplicate and late (out-of-order)
+    /// frames (`Counters::duplicates + Counters::reordered`), and it has no
+    /// field for `time_mismatch` (that one is in `summary.json` and `/metrics`).
+    pub fn set_counters(&mut self, c: &Counters) {
+        self.frames = c.frames;
+        self.published = c.published;
+        self.misses = c.misses;
+        self.lost = c.lost;
+        self.duplicates = c.duplicates.saturating_add(c.reordered);
+        self.rejected = c.rejected;
+        self.restarts = c.restarts;
+        self.count_jumps = c.count_jumps;
+        self.invalid_inputs = c.invalid_inputs;
+        self.stale_events = c.stale_events;
+        self.foreign_frames = c.foreign_frames;
+        self.report_errors = c.report_errors;
+    }
+}
+
 /// Bytes of [`ControlRequest::axis_name`].
 pub const CONTROL_NAME_LEN: usize = 64;
 /// Bytes of [`ControlRequest::spec`] and [`DesignSummary::spec`].
@@ -426,6 +448,52 @@ pub fn get_str(field: &[u8]) -> Option<&str> {
 mod tests {
     use super::*;
     use core::mem::{align_of, offset_of, size_of};
+
+    #[test]
+    fn loop_stats_carries_every_counter_but_time_mismatch_works() {
+        let c = crate::counters::one_bit_each();
+        let mut s = LoopStats::default();
+        s.set_counters(&c);
+        // Every u64 of the v2 layout, by its wire name.
+        let wire = [
+            ("budget_ns", s.budget_ns),
+            ("uptime_ns", s.uptime_ns),
+            ("frames", s.frames),
+            ("published", s.published),
+            ("misses", s.misses),
+            ("lost", s.lost),
+            ("duplicates", s.duplicates),
+            ("rejected", s.rejected),
+            ("restarts", s.restarts),
+            ("count_jumps", s.count_jumps),
+            ("invalid_inputs", s.invalid_inputs),
+            ("stale_events", s.stale_events),
+            ("interval_frames", s.interval_frames),
+            ("e2e_p50_ns", s.e2e_p50_ns),
+            ("e2e_p99_ns", s.e2e_p99_ns),
+            ("e2e_p999_ns", s.e2e_p999_ns),
+            ("e2e_max_ns", s.e2e_max_ns),
+            ("compute_p50_ns", s.compute_p50_ns),
+            ("compute_p99_ns", s.compute_p99_ns),
+            ("compute_p999_ns", s.compute_p999_ns),
+            ("compute_max_ns", s.compute_max_ns),
+            ("foreign_frames", s.foreign_frames),
+            ("report_errors", s.report_errors),
+        ];
+        for (i, info) in Counters::INFO.iter().enumerate() {
+            let holders: Vec<_> = wire
+                .iter()
+                .filter(|(_, v)| v & (1 << i) != 0)
+                .map(|(n, _)| *n)
+                .collect();
+            let want = match info.name {
+                "time_mismatch" => vec![],
+                "reordered" => vec!["duplicates"],
+                name => vec![name],
+            };
+            assert_eq!(holders, want, "counter {}", info.name);
+        }
+    }
 
     #[test]
     fn sample_header_layout_is_frozen() {

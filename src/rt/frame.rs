@@ -12,6 +12,7 @@
 //! the elapsed periods re-initialises that axis only (COUNT_JUMP).
 #![forbid(unsafe_code)]
 
+use crate::counters::Counters;
 use crate::filter::simd::multiversioned;
 use crate::filter::{
     AxisConfig, AxisState, BatchEstimator, Dispatch, FilterSpec, SpecError, nearest_total,
@@ -93,39 +94,6 @@ enum Why {
     CountJump,
     /// A `reset_axis` control request: speed 0, position continuous.
     Request,
-}
-
-/// Running totals of what the processor saw (the stats service carries them).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-pub struct FrameCounters {
-    /// Frames accepted and stepped.
-    pub frames: u64,
-    /// Frames missing from sequence gaps.
-    pub lost: u64,
-    /// Duplicate frames ignored.
-    pub duplicates: u64,
-    /// Late (out-of-order) frames ignored.
-    pub reordered: u64,
-    /// Frames rejected.
-    pub rejected: u64,
-    /// Re-initialisations: a new source, a sequence more than
-    /// [`REORDER_WINDOW`] back, a RESET flag, a gap over [`MAX_GAP_FRAMES`].
-    pub restarts: u64,
-    /// Axis updates flagged COUNT_JUMP.
-    pub count_jumps: u64,
-    /// Axis updates flagged INVALID_INPUT.
-    pub invalid_inputs: u64,
-    /// Times the input went stale.
-    pub stale_events: u64,
-    /// Frames from a second publisher while the followed one was alive: rejected,
-    /// nothing re-initialised.
-    #[serde(default)]
-    pub foreign_frames: u64,
-    /// Frames whose `sample_time_ns` disagrees with their sequence (flagged
-    /// TIME_MISMATCH): a source at another period than the server's, or a
-    /// sample time that went backwards.
-    #[serde(default)]
-    pub time_mismatch: u64,
 }
 
 #[derive(Debug)]
@@ -414,7 +382,7 @@ pub struct FrameProcessor {
     retuned_pending: Vec<bool>,
     /// Some axis is in `reset_pending` or `retuned_pending`.
     control_pending: bool,
-    counters: FrameCounters,
+    counters: Counters,
 }
 
 /// A filter change prepared off the real-time path by [`Retune::new`] (which
@@ -644,7 +612,7 @@ impl FrameProcessor {
             reset_pending: vec![false; n],
             retuned_pending: vec![false; n],
             control_pending: false,
-            counters: FrameCounters::default(),
+            counters: Counters::default(),
         })
     }
 
@@ -663,8 +631,9 @@ impl FrameProcessor {
         &self.estimates
     }
 
-    /// Totals so far.
-    pub fn counters(&self) -> &FrameCounters {
+    /// The frame counts so far (`published`, `misses` and `report_errors`
+    /// are the loop's and the reporter's: 0 here).
+    pub fn counters(&self) -> &Counters {
         &self.counters
     }
 

@@ -18,7 +18,7 @@
 //! hdrhistogram range, so one within 0.1 % above an edge may be counted
 //! below it. The exact miss count is the `misses` counter.
 
-use crate::ipc::abi::LoopStats;
+use crate::counters::Counters;
 use hdrhistogram::Histogram;
 use prometheus_client::encoding::{EncodeMetric, MetricEncoder, NoLabelSet};
 use prometheus_client::metrics::counter::Counter;
@@ -36,63 +36,15 @@ use std::thread::JoinHandle;
 /// one rename issue 23 allowed).
 pub const INSTANCE_LABEL: &str = "ee_instance";
 
-/// Totals since the server started, as the stats service carries them.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct MetricsCounters {
-    /// Input frames processed.
-    pub frames: u64,
-    /// Estimate frames published.
-    pub published: u64,
-    /// Frames whose e2e latency exceeded the budget.
-    pub misses: u64,
-    /// Input frames lost in sequence gaps.
-    pub lost: u64,
-    /// Duplicate and late input frames ignored.
-    pub duplicates: u64,
-    /// Input frames rejected.
-    pub rejected: u64,
-    /// Re-initialisations.
-    pub restarts: u64,
-    /// Axis updates flagged COUNT_JUMP.
-    pub count_jumps: u64,
-    /// Axis updates flagged INVALID_INPUT.
-    pub invalid_inputs: u64,
-    /// Times the input went stale.
-    pub stale_events: u64,
-    /// Frames flagged TIME_MISMATCH (not in `LoopStats` v2: it has no room left).
-    pub time_mismatch: u64,
+/// What the reporter hands over once per interval.
+#[derive(Debug)]
+pub struct MetricsSnapshot<'a> {
+    /// Totals since start: one `encoder_estimator_<name>_total` counter each.
+    pub counters: Counters,
     /// Axes served.
     pub axes: u64,
     /// Deadline, ns.
     pub budget_ns: u64,
-}
-
-impl MetricsCounters {
-    /// The counters of a [`LoopStats`] (what the reporter publishes each interval).
-    pub fn from_stats(s: &LoopStats) -> Self {
-        Self {
-            frames: s.frames,
-            published: s.published,
-            misses: s.misses,
-            lost: s.lost,
-            duplicates: s.duplicates,
-            rejected: s.rejected,
-            restarts: s.restarts,
-            count_jumps: s.count_jumps,
-            invalid_inputs: s.invalid_inputs,
-            stale_events: s.stale_events,
-            time_mismatch: 0,
-            axes: u64::from(s.axis_count),
-            budget_ns: s.budget_ns,
-        }
-    }
-}
-
-/// What the reporter hands over once per interval.
-#[derive(Debug)]
-pub struct MetricsSnapshot<'a> {
-    /// Totals since start.
-    pub counters: MetricsCounters,
     /// This interval's e2e latencies, ns.
     pub e2e: &'a Histogram<u64>,
     /// This interval's compute latencies, ns.
@@ -203,13 +155,11 @@ impl EncodeMetric for BucketHistogram {
     }
 }
 
-/// Which field of [`MetricsCounters`] a counter shows.
-type CounterOf = fn(&MetricsCounters) -> u64;
-
 /// Every metric of the endpoint.
 #[derive(Debug)]
 struct Metrics {
-    counters: [(Counter, CounterOf); 11],
+    /// One per [`Counters::INFO`] entry, in its order.
+    counters: Vec<Counter>,
     axes: Gauge,
     budget_seconds: Gauge<f64, AtomicU64>,
     rt_cpu_percent: Gauge<f64, AtomicU64>,
@@ -263,35 +213,6 @@ impl core::fmt::Debug for MetricsExporter {
     }
 }
 
-const COUNTERS: [(&str, &str); 11] = [
-    ("frames", "Input frames processed (accepted)"),
-    ("published", "Estimate frames published"),
-    (
-        "misses",
-        "Frames whose e2e latency (publish - sample time) exceeded the budget",
-    ),
-    ("lost", "Input frames lost, from sequence gaps"),
-    (
-        "duplicates",
-        "Duplicate and late (out-of-order) input frames ignored",
-    ),
-    (
-        "rejected",
-        "Input frames rejected (axis count, slice length, ABI version)",
-    ),
-    (
-        "restarts",
-        "Re-initialisations (new source, sequence back, RESET, long gap)",
-    ),
-    ("count_jumps", "Axis updates flagged COUNT_JUMP"),
-    ("invalid_inputs", "Axis updates flagged INVALID_INPUT"),
-    ("stale_events", "Times the input went stale"),
-    (
-        "time_mismatch",
-        "Frames whose sample_time_ns disagreed with their sequence (flagged TIME_MISMATCH)",
-    ),
-];
-
 impl MetricsExporter {
     /// Listens on `addr` (e.g. `127.0.0.1:9464`) and starts the HTTP thread.
     /// Call before any iceoryx2 service exists: a bad address fails here.
@@ -315,23 +236,16 @@ impl MetricsExporter {
             )]
             .into_iter(),
         );
-        let getters: [CounterOf; 11] = [
-            |c| c.frames,
-            |c| c.published,
-            |c| c.misses,
-            |c| c.lost,
-            |c| c.duplicates,
-            |c| c.rejected,
-            |c| c.restarts,
-            |c| c.count_jumps,
-            |c| c.invalid_inputs,
-            |c| c.stale_events,
-            |c| c.time_mismatch,
-        ];
-        let counters = getters.map(|g| (Counter::default(), g));
-        for ((name, help), (c, _)) in COUNTERS.iter().zip(&counters) {
-            registry.register(*name, *help, c.clone());
-        }
+        let counters: Vec<Counter> = Counters::INFO
+            .iter()
+            .map(|info| {
+                let c = Counter::default();
+                // The registry ends the help with a period of its own.
+                let help = info.help.trim_end_matches('.');
+                registry.register(info.name, help, c.clone());
+                c
+            })
+            .collect();
         let edges = bucket_edges_ns(budget_ns);
         let metrics = Metrics {
             counters,
@@ -423,13 +337,14 @@ impl MetricsExporter {
     /// One reporting interval: set the counters, add the interval's
     /// histograms, recompute the real-time thread's CPU share.
     pub fn update(&self, snapshot: &MetricsSnapshot<'_>) {
-        let c = &snapshot.counters;
-        for (counter, get) in &self.metrics.counters {
+        for ((_, value), counter) in snapshot.counters.values().zip(&self.metrics.counters) {
             // Absolute totals from the loop: a counter never goes down within a run.
-            counter.inner().fetch_max(get(c), Ordering::Relaxed);
+            counter.inner().fetch_max(value, Ordering::Relaxed);
         }
-        self.metrics.axes.set(c.axes as i64);
-        self.metrics.budget_seconds.set(c.budget_ns as f64 / 1e9);
+        self.metrics.axes.set(snapshot.axes as i64);
+        self.metrics
+            .budget_seconds
+            .set(snapshot.budget_ns as f64 / 1e9);
         self.metrics.e2e.add(snapshot.e2e);
         self.metrics.compute.add(snapshot.compute);
         {
@@ -501,6 +416,36 @@ pub fn current_tid() -> i32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_counter_is_exported_with_its_value_works() {
+        let sut = MetricsExporter::bind("127.0.0.1:0", "unit", 150_000).unwrap();
+        let h = Histogram::<u64>::new_with_bounds(1, 1_000_000_000, 3).unwrap();
+        let counters = crate::counters::one_bit_each();
+        sut.update(&MetricsSnapshot {
+            counters,
+            axes: 4,
+            budget_ns: 150_000,
+            e2e: &h,
+            compute: &h,
+            final_update: false,
+        });
+        let text = sut.encode();
+        for (i, info) in Counters::INFO.iter().enumerate() {
+            let name = format!("encoder_estimator_{}_total", info.name);
+            let line = format!("{name}{{{INSTANCE_LABEL}=\"unit\"}} {}", 1u64 << i);
+            assert!(text.lines().any(|l| l == line), "no `{line}` in\n{text}");
+            let help = format!(
+                "# HELP encoder_estimator_{} {}",
+                info.name,
+                info.help.trim_end_matches('.')
+            );
+            assert!(
+                text.lines().any(|l| l.starts_with(&help)),
+                "no `{help}` in\n{text}"
+            );
+        }
+    }
 
     #[test]
     fn bucket_edges_include_the_budget_works() {

@@ -7,54 +7,21 @@
 //! channels it only `try_send`s / `try_recv`s; the reporter polls, so the loop
 //! never has a waiter to wake, and a slow or failing disk never reaches it.
 
+use crate::counters::{AtomicCounters, Counters};
 use crate::ipc::abi::{ABI_VERSION, LoopStats};
 use crate::ipc::qos;
 use crate::ipc::services::ServiceNames;
 use crate::metrics::{EvidenceWriter, LatencySet, Percentiles, RunSummary};
 use crate::rt::alloc;
-use crate::rt::frame::{FrameCounters, FrameProcessor};
-use crate::rt::metrics_http::{MetricsCounters, MetricsExporter, MetricsSnapshot};
+use crate::rt::frame::FrameProcessor;
+use crate::rt::metrics_http::{MetricsExporter, MetricsSnapshot};
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TryRecvError};
 use std::time::{Duration, Instant};
 
-/// Totals the loop publishes to the reporter (relaxed atomics: monotonic counters).
-#[derive(Debug, Default)]
-pub(crate) struct Shared {
-    pub(crate) frames: AtomicU64,
-    published: AtomicU64,
-    lost: AtomicU64,
-    duplicates: AtomicU64,
-    reordered: AtomicU64,
-    rejected: AtomicU64,
-    restarts: AtomicU64,
-    count_jumps: AtomicU64,
-    invalid_inputs: AtomicU64,
-    stale_events: AtomicU64,
-    foreign_frames: AtomicU64,
-    time_mismatch: AtomicU64,
-}
-
-impl Shared {
-    fn counters(&self) -> FrameCounters {
-        let l = |a: &AtomicU64| a.load(Ordering::Relaxed);
-        FrameCounters {
-            frames: l(&self.frames),
-            lost: l(&self.lost),
-            duplicates: l(&self.duplicates),
-            reordered: l(&self.reordered),
-            rejected: l(&self.rejected),
-            restarts: l(&self.restarts),
-            count_jumps: l(&self.count_jumps),
-            invalid_inputs: l(&self.invalid_inputs),
-            stale_events: l(&self.stale_events),
-            foreign_frames: l(&self.foreign_frames),
-            time_mismatch: l(&self.time_mismatch),
-        }
-    }
-}
+/// Totals the loop publishes to the reporter.
+pub(crate) type Shared = AtomicCounters;
 
 pub(crate) enum ToReporter {
     /// The loop is about to start (sent once, before it runs).
@@ -119,26 +86,21 @@ pub(crate) struct Evidence {
     pub(crate) summary: RunSummary,
 }
 
+/// Publish the loop's totals (the processor's, and `published`) to the reporter.
 pub(crate) fn store_counters(shared: &Shared, p: &FrameProcessor, published: u64) {
-    let c = p.counters();
-    shared.frames.store(c.frames, Ordering::Relaxed);
-    shared.published.store(published, Ordering::Relaxed);
-    shared.lost.store(c.lost, Ordering::Relaxed);
-    shared.duplicates.store(c.duplicates, Ordering::Relaxed);
-    shared.reordered.store(c.reordered, Ordering::Relaxed);
-    shared.rejected.store(c.rejected, Ordering::Relaxed);
-    shared.restarts.store(c.restarts, Ordering::Relaxed);
-    shared.count_jumps.store(c.count_jumps, Ordering::Relaxed);
-    shared
-        .invalid_inputs
-        .store(c.invalid_inputs, Ordering::Relaxed);
-    shared.stale_events.store(c.stale_events, Ordering::Relaxed);
-    shared
-        .foreign_frames
-        .store(c.foreign_frames, Ordering::Relaxed);
-    shared
-        .time_mismatch
-        .store(c.time_mismatch, Ordering::Relaxed);
+    shared.store(&Counters {
+        published,
+        ..*p.counters()
+    });
+}
+
+/// The run's totals now: the loop's, with the reporter's own (`misses`, `report_errors`).
+fn totals(shared: &Shared, total: &LatencySet, report_errors: u64) -> Counters {
+    Counters {
+        misses: total.misses,
+        report_errors,
+        ..shared.load()
+    }
 }
 
 /// The running summary after the interval ending at `end_ns` (`complete: false`).
@@ -151,9 +113,7 @@ fn running_summary(
     report_errors: u64,
 ) -> RunSummary {
     let mut s = base.clone();
-    s.counters = shared.counters();
-    s.published = shared.published.load(Ordering::Relaxed);
-    s.misses = total.misses;
+    s.counters = totals(shared, total, report_errors);
     s.clamped = total.clamped;
     s.e2e_ns = Percentiles::of(&total.e2e);
     s.compute_ns = Percentiles::of(&total.compute);
@@ -161,7 +121,6 @@ fn running_summary(
     s.check_ns = Percentiles::of(&total.check);
     s.filter_ns = Percentiles::of(&total.filter);
     s.publish_ns = Percentiles::of(&total.publish);
-    s.report_errors = report_errors;
     s.complete = false;
     if let Some(st) = start {
         s.duration_s = end_ns.saturating_sub(st.t0) as f64 / 1e9;
@@ -274,23 +233,12 @@ pub(crate) fn reporter_thread(
         {
             let e2e = Percentiles::of(&set.e2e);
             let compute = Percentiles::of(&set.compute);
-            let stats = LoopStats {
+            let counters = totals(&shared, &total, writer.as_ref().map_or(0, |w| w.errors()));
+            let mut stats = LoopStats {
                 abi_version: ABI_VERSION,
                 axis_count: axes as u32,
                 budget_ns,
                 uptime_ns: end_ns.saturating_sub(start_ns),
-                frames: shared.frames.load(Ordering::Relaxed),
-                published: shared.published.load(Ordering::Relaxed),
-                misses: total.misses,
-                lost: shared.lost.load(Ordering::Relaxed),
-                // The wire's `duplicates` counts duplicate and late (out-of-order) frames.
-                duplicates: shared.duplicates.load(Ordering::Relaxed)
-                    + shared.reordered.load(Ordering::Relaxed),
-                rejected: shared.rejected.load(Ordering::Relaxed),
-                restarts: shared.restarts.load(Ordering::Relaxed),
-                count_jumps: shared.count_jumps.load(Ordering::Relaxed),
-                invalid_inputs: shared.invalid_inputs.load(Ordering::Relaxed),
-                stale_events: shared.stale_events.load(Ordering::Relaxed),
                 interval_frames: set.e2e.len(),
                 e2e_p50_ns: e2e.p50,
                 e2e_p99_ns: e2e.p99,
@@ -300,19 +248,17 @@ pub(crate) fn reporter_thread(
                 compute_p99_ns: compute.p99,
                 compute_p999_ns: compute.p999,
                 compute_max_ns: compute.max,
-                foreign_frames: shared.foreign_frames.load(Ordering::Relaxed),
-                report_errors: writer.as_ref().map_or(0, |w| w.errors()),
+                ..LoopStats::default()
             };
+            stats.set_counters(&counters);
             if let Ok(p) = &stats_pub {
                 let _ = p.send_copy(stats);
             }
             if let Some(m) = &metrics {
                 m.update(&MetricsSnapshot {
-                    counters: MetricsCounters {
-                        // Not in LoopStats v2 (no room left): from the loop's totals.
-                        time_mismatch: shared.time_mismatch.load(Ordering::Relaxed),
-                        ..MetricsCounters::from_stats(&stats)
-                    },
+                    counters,
+                    axes: axes as u64,
+                    budget_ns,
                     e2e: &set.e2e,
                     compute: &set.compute,
                     final_update: done,

@@ -13,6 +13,7 @@
 //! bounded channels that the loop only ever `try_send`s / `try_recv`s.
 
 use crate::config::ServerConfig;
+use crate::counters::Counters;
 use crate::ipc::abi::{ABI_VERSION, SampleHeader, frame_flags};
 use crate::ipc::error::ClientError;
 use crate::ipc::services::ServiceNames;
@@ -501,9 +502,11 @@ impl<'o> Server<'o> {
         let (total, evidence) = reporter.join().map_err(|_| ServerError::ReporterPanicked)?;
         let duration_s = t_end.saturating_sub(start.t0_ns) as f64 / 1e9;
         let mut summary = RunSummary {
-            counters: *state.processor.counters(),
-            published: state.published,
-            misses: total.misses,
+            counters: Counters {
+                published: state.published,
+                misses: total.misses,
+                ..*state.processor.counters()
+            },
             budget_ns: opts.budget_ns,
             period_ns,
             axes,
@@ -526,7 +529,6 @@ impl<'o> Server<'o> {
             check_ns: Percentiles::of(&total.check),
             filter_ns: Percentiles::of(&total.filter),
             publish_ns: Percentiles::of(&total.publish),
-            report_errors: 0,
             complete: true,
         };
         if state.interval_dropped {

@@ -162,7 +162,7 @@ pub(crate) fn print_summary(s: &RunSummary) {
     println!("{}", line("wakeup", &s.wakeup_ns, n));
     println!(
         "# misses: {} of {} frames over {:.1} µs; lost {}, duplicates {}, reordered {}, rejected {}, restarts {}, count jumps {}, invalid ă {}, stale events {}; RT-thread heap allocations after start-up: {} ours, {} in iceoryx2 ({} of its blocks from the RT pool)",
-        s.misses,
+        s.counters.misses,
         s.counters.frames,
         us(s.budget_ns),
         s.counters.lost,

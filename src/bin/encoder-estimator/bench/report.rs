@@ -90,7 +90,7 @@ impl ModeResult {
             server_filter_ns: s.map(|s| s.filter_ns),
             server_publish_ns: s.map(|s| s.publish_ns),
             server_e2e_ns: s.map(|s| s.e2e_ns),
-            server_misses: s.map(|s| s.misses),
+            server_misses: s.map(|s| s.counters.misses),
             server_policy: s.map(|s| s.policy.clone()),
             subscriber_blocking: d.blocking,
             server_pid: server.head_pid,
