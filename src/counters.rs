@@ -7,12 +7,11 @@
 //! it: `summary.json` (the struct itself, flattened: one key per counter),
 //! `/metrics` (one `encoder_estimator_<name>_total` counter each, with
 //! [`CounterInfo::help`] as its help) and the stats service's `LoopStats`
-//! (see [`LoopStats::set_counters`](crate::ipc::abi::LoopStats::set_counters),
-//! whose fixed v2 layout folds `reordered` into `duplicates` and has no room
-//! for `time_mismatch`).
+//! (`ipc::abi::LoopStats::set_counters`: its fixed v2 layout folds
+//! `reordered` into `duplicates` and has no room for `time_mismatch`).
 //!
 //! This module depends on nothing else of the crate: it is the bottom layer,
-//! beside [`params`](crate::params).
+//! beside `params`, `clock` and `estimate`.
 #![forbid(unsafe_code)]
 
 use core::sync::atomic::{AtomicU64, Ordering};

@@ -12,7 +12,9 @@
 //!
 //! Tour:
 //! - [`params`]: axis and filter parameters, plain values (the bottom layer);
-//! - [`counters`]: the run's counters, defined once (bottom layer too);
+//! - [`counters`], [`clock`], [`estimate`]: the run's counters (defined
+//!   once), the monotonic clock and the estimate record the filters write
+//!   (bottom layer too);
 //! - [`filter`]: the estimators (no `unsafe`, no allocation in `step`);
 //! - [`design`]: gain design (pole placement, Riccati) and fixed-point scaling;
 //! - [`encoder`]: motion profiles and exact encoder quantisation;
@@ -23,10 +25,12 @@
 #![deny(unsafe_op_in_unsafe_fn)]
 
 mod cast;
+pub mod clock;
 pub mod config;
 pub mod counters;
 pub mod design;
 pub mod encoder;
+pub mod estimate;
 pub mod filter;
 pub mod ipc;
 pub mod metrics;

@@ -33,6 +33,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use encoder_estimator::clock::monotonic_ns;
 use encoder_estimator::encoder::{EdgeTracker, Profile, Simulation};
 use encoder_estimator::ipc::abi::{
     AxisEstimate, AxisSample, EstimateHeader, axis_status, frame_flags,
@@ -40,7 +41,6 @@ use encoder_estimator::ipc::abi::{
 use encoder_estimator::ipc::client::{EstimateStream, SampleSource, StatsStream};
 use encoder_estimator::ipc::qos;
 use encoder_estimator::ipc::services::ServiceNames;
-use encoder_estimator::rt::clock::monotonic_ns;
 use iceoryx2::prelude::*;
 
 use crate::util::{

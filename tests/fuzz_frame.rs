@@ -14,12 +14,13 @@
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
+use encoder_estimator::config::AxisSetup;
 use encoder_estimator::filter::{AxisConfig, FilterSpec};
 use encoder_estimator::ipc::abi::{
     ABI_VERSION, AxisEstimate, AxisSample, SampleHeader, axis_status, frame_flags, sample_flags,
 };
 use encoder_estimator::rt::frame::{
-    AxisSetup, FrameProcessor, MAX_GAP_FRAMES, Outcome, REORDER_WINDOW, Rejection,
+    FrameProcessor, MAX_GAP_FRAMES, Outcome, REORDER_WINDOW, Rejection,
 };
 use proptest::prelude::*;
 

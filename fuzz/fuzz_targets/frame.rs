@@ -8,7 +8,8 @@
 
 use encoder_estimator::filter::{AxisConfig, FilterSpec};
 use encoder_estimator::ipc::abi::{ABI_VERSION, AxisSample, SampleHeader, axis_status};
-use encoder_estimator::rt::frame::{AxisSetup, FrameProcessor, Outcome};
+use encoder_estimator::config::AxisSetup;
+use encoder_estimator::rt::frame::{FrameProcessor, Outcome};
 use libfuzzer_sys::fuzz_target;
 
 const FILTERS: [&str; 6] = ["sslkf", "sslkf-f64", "sdkf", "m-method", "iir:tau=2", "pll:bw=1000"];

@@ -13,12 +13,12 @@ mod hal;
 use std::process::ExitCode;
 use std::time::Duration;
 
+use encoder_estimator::clock::sleep_until_ns;
 use encoder_estimator::config::ServerConfig;
 use encoder_estimator::ipc::abi::{AxisEstimate, AxisSample, EDGE_AGE_UNKNOWN};
 use encoder_estimator::ipc::client::{
     ClientError, EstimateStream, SampleSource, StatsStream, cleanup_dead_nodes, monotonic_now_ns,
 };
-use encoder_estimator::rt::clock::sleep_until_ns;
 use encoder_estimator::rt::signals::{install_termination_handler, termination_requested};
 
 use args::{Args, Parsed};

@@ -17,7 +17,7 @@ pub mod sslkf;
 pub mod sslkf_edges;
 pub mod sslkf_f64;
 
-pub use crate::ipc::abi::AxisEstimate;
+pub use crate::estimate::AxisEstimate;
 pub use crate::params::AxisConfig;
 pub use simd::{Dispatch, kernel_name};
 pub use spec::{FilterKind, FilterSpec, SpecError};
@@ -206,6 +206,12 @@ impl CountUnwrapper {
     /// [`update`](Self::update)'s arithmetic itself.
     pub fn lanes_mut(&mut self) -> (&mut [i32], &mut [i64]) {
         (&mut self.last, &mut self.total)
+    }
+}
+
+impl core::fmt::Debug for dyn BatchEstimator {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "BatchEstimator({} axes)", self.axes())
     }
 }
 

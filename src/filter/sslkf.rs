@@ -71,7 +71,7 @@ use super::simd::{
 use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, finite, round_sat};
 use crate::cast::f32_to_i32_checked;
 use crate::design::{DesignError, SslkfDesign};
-use crate::ipc::abi::axis_status;
+use crate::estimate::axis_status;
 use crate::params::SslkfParams;
 use core::f64::consts::TAU;
 

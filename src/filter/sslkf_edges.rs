@@ -82,11 +82,11 @@ use super::{
     AxisConfig, AxisEstimate, AxisState, BatchEstimator, CountUnwrapper, finite, round_sat,
 };
 use crate::design::{DesignError, FixedGain, SslkfDesign};
+use crate::estimate::axis_status;
 use crate::filter::sslkf::{
     MAX_GAP_PERIODS, SslkfKernel, correct_gap, count_advance_q32, predict_periods,
     predicted_advance, unwrap_error,
 };
-use crate::ipc::abi::axis_status;
 use crate::params::SslkfParams;
 use core::f64::consts::TAU;
 use nalgebra::Complex;

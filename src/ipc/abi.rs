@@ -60,24 +60,7 @@ pub mod frame_flags {
     pub const TIME_MISMATCH: u32 = 1 << 6;
 }
 
-/// Bits of [`AxisEstimate::status`].
-pub mod axis_status {
-    /// No fresh count for this axis for the stale limit (source gone or frames rejected).
-    pub const STALE: u32 = 1 << 0;
-    /// The count moved further in one period than the axis's ωmax allows; the axis was re-initialised.
-    pub const COUNT_JUMP: u32 = 1 << 1;
-    /// A fixed-point state hit its range limit (speed or acceleration beyond ωmax / amax).
-    pub const SATURATED: u32 = 1 << 2;
-    /// The expected acceleration was NaN, infinite or beyond amax; it was replaced by 0 or clamped.
-    pub const INVALID_INPUT: u32 = 1 << 3;
-    /// This axis was predicted through missing frames before this update.
-    pub const GAP: u32 = 1 << 4;
-    /// This axis was (re-)initialised at this frame: speed and acceleration restart from 0.
-    pub const REINIT: u32 = 1 << 5;
-    /// This axis's filter was replaced just before this frame; the new one started from the old
-    /// one's position, speed and acceleration (bumpless).
-    pub const RETUNED: u32 = 1 << 6;
-}
+pub use crate::estimate::{AxisEstimate, axis_status};
 
 /// User header of the `samples` service: one per frame, written by the encoder source.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
@@ -180,23 +163,6 @@ pub struct EstimateHeader {
     pub axis_count: u32,
     /// [`ABI_VERSION`] of the server.
     pub abi_version: u32,
-}
-
-/// One axis of an estimate frame.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Pod, Zeroable)]
-#[type_name("EncoderEstimator.AxisEstimate.v2")]
-#[repr(C)]
-pub struct AxisEstimate {
-    /// Unwrapped multi-turn position, rad.
-    pub position: f64,
-    /// Speed, rad/s.
-    pub velocity: f32,
-    /// Acceleration ε̂ + ă, rad/s².
-    pub acceleration: f32,
-    /// [`axis_status`] bits.
-    pub status: u32,
-    /// Zero.
-    pub reserved: u32,
 }
 
 /// Payload of the `stats` service, published by the server once a second.

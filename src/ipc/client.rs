@@ -48,7 +48,7 @@ use super::services::ServiceNames;
 
 pub use super::error::{ClientError, quiet_iceoryx2_logs};
 /// CLOCK_MONOTONIC now, ns: the clock of every `*_time_ns` field of the wire ABI.
-pub use crate::rt::clock::monotonic_ns as monotonic_now_ns;
+pub use crate::clock::monotonic_ns as monotonic_now_ns;
 
 /// Removes the stale resources (ports, shared memory, node files) of every dead
 /// iceoryx2 node of this user, e.g. of a SIGKILLed server or source. Returns how

@@ -488,7 +488,7 @@ pub fn create_node(role: &str) -> Result<Node<ipc::Service>, ClientError> {
 }
 
 /// A node for the server's own threads (and the bench's floor forwarder): iceoryx2's signal
-/// handling is disabled, because those loops poll [`crate::rt::signals`] instead (a spin loop
+/// handling is disabled, because those loops poll `rt::signals` instead (a spin loop
 /// never blocks in iceoryx2, so iceoryx2 could not stop it).
 pub fn create_server_node(role: &str) -> Result<Node<ipc::Service>, ClientError> {
     node_with(role, SignalHandlingMode::Disabled)

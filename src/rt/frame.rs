@@ -30,7 +30,7 @@ pub const MAX_GAP_FRAMES: u64 = 1000;
 /// restart of the source's sequence: every axis is re-initialised.
 pub const REORDER_WINDOW: u64 = 64;
 
-pub use crate::config::AxisSetup;
+use crate::config::AxisSetup;
 
 /// Why a frame was rejected.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -326,12 +326,6 @@ fn prepare_slot(
     } else if *two_point {
         two_point_slot(filter, slot, count, (*armed_age, age), r);
         *two_point = false;
-    }
-}
-
-impl core::fmt::Debug for dyn BatchEstimator {
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        write!(f, "BatchEstimator({} axes)", self.axes())
     }
 }
 

@@ -331,7 +331,7 @@ impl MetricsExporter {
     pub fn watch_thread(&self, tid: i32) {
         let mut c = self.cpu.lock().unwrap_or_else(|e| e.into_inner());
         c.tid = Some(tid);
-        c.last = thread_cpu_ns(tid).map(|cpu| (crate::rt::clock::monotonic_ns(), cpu));
+        c.last = thread_cpu_ns(tid).map(|cpu| (crate::clock::monotonic_ns(), cpu));
     }
 
     /// One reporting interval: set the counters, add the interval's
@@ -350,7 +350,7 @@ impl MetricsExporter {
         {
             let mut clock = self.cpu.lock().unwrap_or_else(|e| e.into_inner());
             if let Some(tid) = clock.tid {
-                let now = crate::rt::clock::monotonic_ns();
+                let now = crate::clock::monotonic_ns();
                 if let (Some(cpu), Some((t0, c0))) = (thread_cpu_ns(tid), clock.last) {
                     if now > t0 {
                         let pct = 100.0 * cpu.saturating_sub(c0) as f64 / (now - t0) as f64;

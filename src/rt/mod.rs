@@ -2,7 +2,8 @@
 //! the server loop.
 
 pub mod alloc;
-pub mod clock;
+/// The clock moved to the bottom layer ([`crate::clock`]); kept here for old paths.
+pub use crate::clock;
 pub mod control;
 pub mod frame;
 pub mod metrics_http;

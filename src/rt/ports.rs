@@ -7,6 +7,7 @@
 //! connection change, a WaitSet wake-up); every such call is wrapped in
 //! [`alloc::foreign`], so that `rt_allocations` counts only this crate's own.
 
+use crate::clock;
 use crate::ipc::abi::{
     ABI_VERSION, AxisEstimate, AxisSample, EstimateHeader, SampleHeader, frame_flags,
 };
@@ -14,7 +15,6 @@ use crate::ipc::error::{ClientError, iceoryx};
 use crate::ipc::qos;
 use crate::ipc::services::ServiceNames;
 use crate::rt::alloc;
-use crate::rt::clock;
 use crate::rt::wait::WaitStrategy;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;

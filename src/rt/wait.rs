@@ -9,7 +9,7 @@
 //!   frame, then poll; it sleeps every period, so the kernel's RT throttling
 //!   never stalls it.
 
-use crate::rt::clock;
+use crate::clock;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// How the real-time loop waits for the next sample frame (`--wait`).
