@@ -24,17 +24,23 @@
 #![warn(missing_docs, missing_debug_implementations, unreachable_pub)]
 #![deny(unsafe_op_in_unsafe_fn)]
 
+#[cfg(feature = "server")]
 mod cast;
 pub mod clock;
+#[cfg(feature = "server")]
 pub mod config;
 pub mod counters;
+#[cfg(feature = "server")]
 pub mod design;
 pub mod encoder;
 pub mod estimate;
+#[cfg(feature = "server")]
 pub mod filter;
 pub mod ipc;
+#[cfg(feature = "server")]
 pub mod metrics;
 pub mod params;
 #[cfg(feature = "record")]
 pub mod record;
+#[cfg(feature = "server")]
 pub mod rt;
