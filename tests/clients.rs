@@ -13,7 +13,8 @@ use encoder_estimator::ipc::services::ServiceNames;
 use iceoryx2::prelude::*;
 
 use crate::util::{
-    ChildGuard, InstanceCleanup, PATIENCE, bin, python_with_iceoryx2, root, skip, unique_instance,
+    self as util, ChildGuard, InstanceCleanup, PATIENCE, Scratch, Stderr, python_with_iceoryx2,
+    root, skip, unique_instance,
 };
 
 fn receive_samples(sub: &qos::SamplesSubscriber, n: usize) -> Vec<(SampleHeader, Vec<AxisSample>)> {
@@ -586,8 +587,7 @@ fn c_header_layout_matches_rust() {
         skip("no C compiler `cc` on PATH");
         return;
     }
-    let dir = std::env::temp_dir().join(unique_instance("c-layout"));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = Scratch::new("c-layout");
     let source = dir.join("layout.c");
     std::fs::write(&source, C_LAYOUT_PROGRAM).unwrap();
     let exe = dir.join("layout");
@@ -632,7 +632,6 @@ fn c_header_layout_matches_rust() {
             assert_eq!(c.lines().count(), rust.lines().count());
         }
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// Runs `examples/python/<script>` with `args`; `None` (skipped) without python3 + iceoryx2.
@@ -740,21 +739,8 @@ fn python_publisher_reaches_raw_subscriber_works() {
 /// Starts `encoder-estimator serve` on `instance`.
 fn serve(instance: &str, axes: usize, extra: &[&str]) -> ChildGuard {
     let axes = axes.to_string();
-    ChildGuard::spawn(
-        Command::new(bin())
-            .args([
-                "serve",
-                "--instance",
-                instance,
-                "--axes",
-                &axes,
-                "--priority",
-                "0",
-            ])
-            .args(extra)
-            .stdout(Stdio::null()),
-    )
-    .unwrap()
+    let args = [&["--axes", &axes, "--priority", "0"][..], extra].concat();
+    util::serve(instance, &args, Stderr::Inherit)
 }
 
 /// Publishes `rpm` on every axis at 150 µs for `duration` with `source`; returns the true ω, rad/s.

@@ -7,7 +7,7 @@
 use std::f64::consts::TAU;
 use std::io::Write as _;
 use std::path::Path;
-use std::process::{Command, Output, Stdio};
+use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
 use encoder_estimator::config::ServerConfig;
@@ -18,8 +18,8 @@ use encoder_estimator::ipc::services::ServiceNames;
 use encoder_estimator::rt::frame::FrameProcessor;
 
 use crate::util::{
-    ChildGuard, InstanceCleanup, PATIENCE, Scratch, bin, python_with_iceoryx2, root, skip, summary,
-    unique_instance,
+    self as util, ChildGuard, InstanceCleanup, PATIENCE, Scratch, Stderr, bin,
+    python_with_iceoryx2, root, skip, summary, unique_instance,
 };
 
 const RPM: f64 = 300.0;
@@ -27,14 +27,8 @@ const CPR: f64 = 8192.0;
 const T: f64 = 150e-6;
 
 fn serve(instance: &str, args: &[&str]) -> ChildGuard {
-    ChildGuard::spawn(
-        Command::new(bin())
-            .args(["serve", "--instance", instance, "--wait", "event"])
-            .args(args)
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped()),
-    )
-    .unwrap()
+    let args = [&["--wait", "event"][..], args].concat();
+    util::serve(instance, &args, Stderr::Piped)
 }
 
 fn tune(instance: &str, args: &[&str]) -> Output {
@@ -363,22 +357,8 @@ fn serve_sighup_reloads_the_config_or_refuses_a_broken_one_works() {
 }
 
 fn source(instance: &str, rpm: &str) -> ChildGuard {
-    ChildGuard::spawn(
-        Command::new(bin())
-            .args([
-                "source",
-                "--instance",
-                instance,
-                "--axes",
-                "2",
-                "--profile",
-                "constant",
-            ])
-            .args(["--speed-rpm", rpm])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null()),
-    )
-    .unwrap()
+    let args = ["--axes", "2", "--profile", "constant", "--speed-rpm", rpm];
+    util::source(instance, &args)
 }
 
 /// The newest fresh (not STALE, not REJECTED) estimates, within `PATIENCE`, that satisfy `ok`.

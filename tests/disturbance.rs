@@ -29,7 +29,7 @@
 use std::collections::HashSet;
 use std::f64::consts::TAU;
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -44,7 +44,8 @@ use encoder_estimator::ipc::services::ServiceNames;
 use iceoryx2::prelude::*;
 
 use crate::util::{
-    ChildGuard, InstanceCleanup, KINDS, PATIENCE, bin, signal, summary, unique_instance,
+    self as util, ChildGuard, InstanceCleanup, KINDS, PATIENCE, Scratch, Stderr, bin, signal,
+    summary, unique_instance,
 };
 const PERIOD_NS: u64 = 1_000_000;
 const PERIOD_S: f64 = 1e-3;
@@ -79,34 +80,14 @@ fn sim(rpm: f64) -> Simulation {
     }
 }
 
-/// A per-test directory, removed on drop.
-struct Dir(PathBuf);
-
-impl Dir {
-    fn new(instance: &str) -> Self {
-        let d = std::env::temp_dir().join(format!("ee-dist-{instance}"));
-        std::fs::create_dir_all(&d).unwrap();
-        Self(d)
-    }
-}
-
-impl Drop for Dir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
 fn serve(instance: &str, hist: &Path, log: &Path) -> ChildGuard {
-    ChildGuard::spawn(
-        Command::new(bin())
-            .args(["serve", "--instance", instance, "--axes"])
-            .arg(AXES.to_string())
-            .args(["--period-us", "1000", "--wait", "event", "--hist-dir"])
-            .arg(hist)
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(log).unwrap()),
+    let (axes, hist) = (AXES.to_string(), hist.to_str().expect("a UTF-8 path"));
+    let args = ["--axes", &axes, "--period-us", "1000", "--wait", "event"];
+    util::serve(
+        instance,
+        &[&args[..], &["--hist-dir", hist]].concat(),
+        Stderr::File(log),
     )
-    .unwrap()
 }
 
 /// SIGTERM, wait, and the run's `summary.json`.
@@ -647,8 +628,8 @@ fn disturbances_are_measured_against_the_true_motion_works() {
     // --- One source, every disturbance in turn. ---
     let instance = unique_instance("dist");
     let _cleanup = InstanceCleanup::new(&instance);
-    let dir = Dir::new(&instance);
-    let (hist, log) = (dir.0.join("hist"), dir.0.join("serve.log"));
+    let dir = Scratch::new("dist");
+    let (hist, log) = (dir.join("hist"), dir.join("serve.log"));
     let server = serve(&instance, &hist, &log);
     let server_pid = server.id();
     wait_for_server(&instance);
@@ -739,9 +720,9 @@ fn disturbances_are_measured_against_the_true_motion_works() {
     rig.run(WINDOW);
     // A live retune of axis 1 to every kind, and back.
     for kind in KINDS {
-        rig.retune("sslkf", kind, &dir.0.join("tune.log"));
+        rig.retune("sslkf", kind, &dir.join("tune.log"));
         if kind != "sslkf" {
-            rig.retune(kind, "sslkf", &dir.0.join("tune.log"));
+            rig.retune(kind, "sslkf", &dir.join("tune.log"));
         }
     }
     let s = stop(server, &hist, &log);
@@ -818,8 +799,8 @@ fn disturbances_are_measured_against_the_true_motion_works() {
     // --- A second live publisher, CPU hogs on both cores. ---
     let instance = unique_instance("dist-two");
     let _cleanup2 = InstanceCleanup::new(&instance);
-    let dir2 = Dir::new(&instance);
-    let (hist, log) = (dir2.0.join("hist"), dir2.0.join("serve.log"));
+    let dir2 = Scratch::new("dist-two");
+    let (hist, log) = (dir2.join("hist"), dir2.join("serve.log"));
     let server = serve(&instance, &hist, &log);
     wait_for_server(&instance);
     let mut rig = Rig::new(&instance);
@@ -912,8 +893,8 @@ fn cli_source(instance: &str, rpm: &str) -> ChildGuard {
 fn serve_two_live_sources_under_load_never_restart_and_switch_once_when_the_followed_dies_works() {
     let instance = unique_instance("arb");
     let _cleanup = InstanceCleanup::new(&instance);
-    let dir = Dir::new(&instance);
-    let (hist, log) = (dir.0.join("hist"), dir.0.join("serve.log"));
+    let dir = Scratch::new("dist");
+    let (hist, log) = (dir.join("hist"), dir.join("serve.log"));
     let server = ChildGuard::spawn(
         Command::new(bin())
             .args(["serve", "--instance", &instance, "--axes", "2"])

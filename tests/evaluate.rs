@@ -3,6 +3,7 @@
 //! Figs. 2–3, 5 and 6). Golden values come from the papers or from hand
 //! computation, never from the code under test.
 
+use crate::util::Scratch;
 use std::process::{Command, Output};
 
 fn evaluate(args: &[&str]) -> Output {
@@ -504,8 +505,7 @@ fn evaluate_sdkf_step_of_fig6() {
 
 #[test]
 fn evaluate_plot_is_a_png_of_the_expected_size() {
-    let dir = std::env::temp_dir().join(format!("ee-eval-plot-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = Scratch::new("eval-plot");
     let path = dir.join("ramp.png");
     let out = evaluate(&[
         "--profile",
@@ -531,7 +531,6 @@ fn evaluate_plot_is_a_png_of_the_expected_size() {
     assert_eq!((info.width, info.height), (1400, 1000));
     // Not a blank image: some pixels are not white.
     assert!(buf.iter().any(|&b| b < 200));
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 fn fails_with(args: &[&str], needle: &str) {

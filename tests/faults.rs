@@ -17,8 +17,8 @@ use hdrhistogram::serialization::Deserializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
 
 use crate::util::{
-    ChildGuard, InstanceCleanup, PATIENCE, Scratch, bin, output_locked, root_or_skip,
-    services_named, signal, unique_instance, wait_proc_state,
+    self as util, ChildGuard, InstanceCleanup, PATIENCE, Scratch, Stderr, bin, output_locked,
+    root_or_skip, services_named, signal, source, summary, unique_instance, wait_proc_state,
 };
 
 /// The source's default period, s, and so frames per second.
@@ -27,31 +27,7 @@ const FRAMES_PER_S: f64 = 1.0 / PERIOD_S;
 
 /// `serve` on `instance` with `args`, stderr to `log`.
 fn serve(instance: &str, args: &[&str], log: &Path) -> ChildGuard {
-    ChildGuard::spawn(
-        Command::new(bin())
-            .args(["serve", "--instance", instance])
-            .args(args)
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(log).unwrap()),
-    )
-    .unwrap()
-}
-
-/// `source` on `instance` (8 axes, paced at 150 µs) with `args`.
-fn source(instance: &str, args: &[&str]) -> ChildGuard {
-    ChildGuard::spawn(
-        Command::new(bin())
-            .args(["source", "--instance", instance])
-            .args(args)
-            .stdout(Stdio::null())
-            .stderr(Stdio::null()),
-    )
-    .unwrap()
-}
-
-fn summary(dir: &Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary.json");
-    serde_json::from_str(&text).unwrap_or_else(|e| panic!("summary.json: {e}: {text}"))
+    util::serve(instance, args, Stderr::File(log))
 }
 
 fn u(v: &serde_json::Value, key: &str) -> u64 {
@@ -233,7 +209,8 @@ fn serve_hist_dir_unwritable_is_refused_at_start_works() {
     let instance = unique_instance("fault-histdir");
     let _cleanup = InstanceCleanup::new(&instance);
     // /proc refuses new directories; a regular file cannot hold one either.
-    let file = std::env::temp_dir().join(format!("ee-faults-file-{instance}"));
+    let scratch = Scratch::new(&instance);
+    let file = scratch.path("a-file");
     std::fs::write(&file, b"x").unwrap();
     let under_file = file.join("hist");
     for dir in [Path::new("/proc/nope"), under_file.as_path()] {

@@ -10,30 +10,9 @@ use std::time::{Duration, Instant};
 use encoder_estimator::ipc::client::EstimateStream;
 
 use crate::util::{
-    ChildGuard, InstanceCleanup, PATIENCE, Scratch, bin, free_port, http_get, root, skip,
-    unique_instance,
+    ChildGuard, InstanceCleanup, PATIENCE, Scratch, bin, free_port, http_get, root,
+    run_with_output, skip, unique_instance,
 };
-
-/// Runs to completion with a watchdog, keeping stdout and stderr.
-fn run_with_output(mut guard: ChildGuard) -> Output {
-    let mut child = guard.0.take().unwrap();
-    let pid = child.id();
-    let deadline = Instant::now() + PATIENCE;
-    loop {
-        if let Ok(Some(_)) = child.try_wait() {
-            return child.wait_with_output().unwrap();
-        }
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            let out = child.wait_with_output().unwrap();
-            panic!(
-                "pid {pid} hung; stderr: {}",
-                String::from_utf8_lossy(&out.stderr)
-            );
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-}
 
 fn run_bin(args: &[&str]) -> Output {
     let guard = ChildGuard::spawn(

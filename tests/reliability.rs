@@ -19,8 +19,8 @@ use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 
 use crate::util::{
-    ChildGuard, InstanceCleanup, PATIENCE, Scratch, bin, is_root, output_locked, root, skip,
-    summary, unique_instance,
+    self as util, ChildGuard, InstanceCleanup, PATIENCE, Scratch, Stderr, bin, is_root,
+    output_locked, root, skip, source, summary, unique_instance,
 };
 
 /// The filters the server tests run: the default (`sslkf`) and the M-method baseline.
@@ -28,35 +28,9 @@ const FILTERS: [Option<&str>; 2] = [None, Some("m-method")];
 
 /// `serve` on `instance` (SCHED_OTHER, event wait), stderr to `log`.
 fn serve(instance: &str, filter: Option<&str>, log: &Path, extra: &[&str]) -> ChildGuard {
-    let mut cmd = Command::new(bin());
-    cmd.args([
-        "serve",
-        "--instance",
-        instance,
-        "--priority",
-        "0",
-        "--wait",
-        "event",
-    ]);
-    if let Some(f) = filter {
-        cmd.args(["--filter", f]);
-    }
-    cmd.args(extra)
-        .stdout(Stdio::null())
-        .stderr(std::fs::File::create(log).unwrap());
-    ChildGuard::spawn(&mut cmd).unwrap()
-}
-
-/// `source` on `instance` with `args`.
-fn source(instance: &str, args: &[&str]) -> ChildGuard {
-    ChildGuard::spawn(
-        Command::new(bin())
-            .args(["source", "--instance", instance])
-            .args(args)
-            .stdout(Stdio::null())
-            .stderr(Stdio::null()),
-    )
-    .unwrap()
+    let filter = filter.map_or(vec![], |f| vec!["--filter", f]);
+    let args = [&["--priority", "0", "--wait", "event"][..], &filter, extra].concat();
+    util::serve(instance, &args, Stderr::File(log))
 }
 
 fn alive(child: &mut ChildGuard) -> bool {

@@ -13,7 +13,9 @@ use hdrhistogram::Histogram;
 use hdrhistogram::serialization::Deserializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
 
-use crate::util::{ChildGuard, InstanceCleanup, PATIENCE, Scratch, bin, summary, unique_instance};
+use crate::util::{
+    ChildGuard, InstanceCleanup, PATIENCE, Scratch, bin, run_with_output, summary, unique_instance,
+};
 
 fn spawn(args: &[&str]) -> ChildGuard {
     ChildGuard::spawn(
@@ -23,27 +25,6 @@ fn spawn(args: &[&str]) -> ChildGuard {
             .stderr(Stdio::piped()),
     )
     .unwrap()
-}
-
-/// Runs to completion with a watchdog, keeping stdout and stderr.
-fn run_with_output(mut guard: ChildGuard) -> Output {
-    let mut child = guard.0.take().unwrap();
-    let pid = child.id();
-    let deadline = Instant::now() + PATIENCE;
-    loop {
-        if let Ok(Some(_)) = child.try_wait() {
-            return child.wait_with_output().unwrap();
-        }
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            let out = child.wait_with_output().unwrap();
-            panic!(
-                "pid {pid} hung; stderr: {}",
-                String::from_utf8_lossy(&out.stderr)
-            );
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
 }
 
 /// [`run_with_output`], and the process must have succeeded (its stderr if not).

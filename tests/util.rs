@@ -22,7 +22,7 @@
 
 use std::os::fd::AsRawFd;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output};
+use std::process::{Child, Command, Output, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::{Condvar, Mutex, PoisonError};
 use std::thread::ThreadId;
@@ -339,6 +339,72 @@ impl ChildGuard {
 impl Drop for ChildGuard {
     fn drop(&mut self) {
         self.kill();
+    }
+}
+
+/// Where a launched command's stderr goes (its stdout is always discarded).
+#[derive(Debug, Clone, Copy)]
+pub enum Stderr<'a> {
+    /// Discarded.
+    Null,
+    /// The test process's own stderr (shown as it comes, not captured).
+    Inherit,
+    /// A pipe the test reads (`wait_with_output`, [`run_with_output`]).
+    Piped,
+    /// Written to this file (created), for a message on failure.
+    File(&'a Path),
+}
+
+/// The one launcher of the binary's long-running commands:
+/// `encoder-estimator COMMAND --instance INSTANCE ARGS…`, stdout discarded,
+/// as a [`ChildGuard`] (so under the [`rt_lock`], killed by PID on drop).
+pub fn launch(command: &str, instance: &str, args: &[&str], stderr: Stderr<'_>) -> ChildGuard {
+    let mut cmd = Command::new(bin());
+    cmd.args([command, "--instance", instance])
+        .args(args)
+        .stdout(Stdio::null());
+    match stderr {
+        Stderr::Null => cmd.stderr(Stdio::null()),
+        Stderr::Inherit => cmd.stderr(Stdio::inherit()),
+        Stderr::Piped => cmd.stderr(Stdio::piped()),
+        Stderr::File(path) => cmd.stderr(
+            std::fs::File::create(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())),
+        ),
+    };
+    ChildGuard::spawn(&mut cmd).unwrap_or_else(|e| panic!("{command} {instance}: {e}"))
+}
+
+/// `encoder-estimator serve --instance INSTANCE ARGS…` (see [`launch`]).
+pub fn serve(instance: &str, args: &[&str], stderr: Stderr<'_>) -> ChildGuard {
+    launch("serve", instance, args, stderr)
+}
+
+/// `encoder-estimator source --instance INSTANCE ARGS…`, stderr discarded
+/// (see [`launch`]).
+pub fn source(instance: &str, args: &[&str]) -> ChildGuard {
+    launch("source", instance, args, Stderr::Null)
+}
+
+/// Runs the guarded child to completion, keeping stdout and stderr (as the
+/// command was spawned with them); SIGKILLs it and fails with its stderr if
+/// it is still running after [`PATIENCE`].
+pub fn run_with_output(mut guard: ChildGuard) -> Output {
+    let mut child = guard.0.take().expect("the child is still in the guard");
+    let pid = child.id();
+    let deadline = std::time::Instant::now() + PATIENCE;
+    loop {
+        if let Ok(Some(_)) = child.try_wait() {
+            return child.wait_with_output().unwrap();
+        }
+        if std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            let out = child.wait_with_output().unwrap();
+            panic!(
+                "pid {pid} hung; stderr: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
     }
 }
 
