@@ -340,6 +340,15 @@ pub fn place_poles(spec: &PolePlacement) -> Result<Gains, DesignError> {
     let c2 = -2.0 * rho1 * vp.cos() - rho0;
     let c1 = rho1 * (2.0 * rho0 * vp.cos() + rho1);
     let c0 = -rho0 * rho1 * rho1;
+    let mut gains = Gains::from_g(t, gains_of_polynomial([c2, c1, c0], t))?;
+    gains.placed = Some(placed);
+    Ok(gains)
+}
+
+/// The gain vector g of the characteristic polynomial z³ + c2·z² + c1·z + c0
+/// (`[c2, c1, c0]`) at period `t`: Bellini eq. 9 (l from c), then eq. 10
+/// (g from l).
+pub fn gains_of_polynomial([c2, c1, c0]: [f64; 3], t: f64) -> [f64; 3] {
     // Eq. 9.
     let l1 = c2 + 3.0;
     let l2 = (c1 - c0 - 4.0 + 3.0 * l1) / (2.0 * t);
@@ -348,9 +357,7 @@ pub fn place_poles(spec: &PolePlacement) -> Result<Gains, DesignError> {
     let g3 = l3;
     let g2 = l2 - t * g3;
     let g1 = l1 - t * g2 - g3 * t * t / 2.0;
-    let mut gains = Gains::from_g(t, [g1, g2, g3])?;
-    gains.placed = Some(placed);
-    Ok(gains)
+    [g1, g2, g3]
 }
 
 /// The "usual" design: iterate the discrete Riccati equation

@@ -8,6 +8,7 @@
 #![forbid(unsafe_code)]
 
 pub mod baseline;
+pub(crate) mod fixed;
 pub(crate) mod gap;
 pub mod mt_method;
 pub mod sdkf;

@@ -170,8 +170,7 @@ pub fn i64_to_f64(i: i64) -> f64 {
 /// whose halves these are).
 #[inline(always)]
 pub fn halves_to_f64(hi: i32, lo: u32) -> f64 {
-    const TWO_POW_32: f64 = 4_294_967_296.0;
-    f64::from(hi) * TWO_POW_32 + f64::from(lo)
+    f64::from(hi) * super::fixed::TWO_POW_32 + f64::from(lo)
 }
 
 /// The u64 whose memory holds the u32 `first`, then the u32 `second` (two

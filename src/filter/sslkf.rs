@@ -64,11 +64,14 @@
 //! error r·(M − 2^(32+k)/cpr)/2^k < cpr/2^k ≤ 1/cpr is below the distance of
 //! r·2^32/cpr to the next integer). Nothing is accumulated in floating point.
 
+use super::fixed::{
+    FRACTION_BITS, FRACTION_SCALE, Measure, QAxis, TWO_POW_32, advance_residue, sat_add,
+};
 use super::gap::{GapGain, sat_i32};
 use super::simd::{
     Dispatch, f32_to_i32_sat, f64_round_to_i32, halves_to_f64, multiversioned, record,
 };
-use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, finite, round_sat};
+use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator};
 use crate::cast::f32_to_i32_checked;
 use crate::design::{DesignError, SslkfDesign};
 use crate::estimate::axis_status;
@@ -80,12 +83,6 @@ use core::f64::consts::TAU;
 /// `rt::frame::MAX_GAP_FRAMES` missing frames), so through the server this
 /// guard is not reached; it protects direct users of a bank.
 pub const MAX_GAP_PERIODS: u32 = 1024;
-
-/// 2^32 as f64: θ_q32 LSB is 2π/2^32 rad.
-const TWO_POW_32: f64 = 4_294_967_296.0;
-/// The 16 fractional bits below the paper's 16-bit representation.
-const FRACTION_BITS: u32 = 16;
-const FRACTION_SCALE: f64 = 65_536.0;
 
 /// The per-bank constants of the integer kernel, hoisted out of the loop.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -132,55 +129,7 @@ impl SslkfKernel {
     }
 }
 
-/// How a count residue becomes a 32-bit angle.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Measure {
-    /// cpr = 2^b: θ = count << (32 − b).
-    PowerOfTwo { shift: u32 },
-    /// θ = (residue·magic) >> magic_shift.
-    General {
-        cpr: u32,
-        magic: u128,
-        magic_shift: u32,
-    },
-}
-
 impl Measure {
-    fn new(cpr: u32) -> Self {
-        if cpr.is_power_of_two() {
-            Self::PowerOfTwo {
-                shift: 32 - cpr.trailing_zeros(),
-            }
-        } else {
-            let bits = 32 - (cpr - 1).leading_zeros(); // 2^bits ≥ cpr
-            let k = 2 * bits;
-            let magic = (1u128 << (32 + k)) / u128::from(cpr) + 1;
-            Self::General {
-                cpr,
-                magic,
-                magic_shift: k,
-            }
-        }
-    }
-
-    /// θ_q32 of a raw count whose residue modulo cpr is `residue`.
-    #[inline]
-    fn angle(&self, count: i32, residue: u32) -> i32 {
-        match *self {
-            Self::PowerOfTwo { shift } => ((u64::from(count as u32) << shift) as u32) as i32,
-            Self::General {
-                magic, magic_shift, ..
-            } => ((u128::from(residue) * magic) >> magic_shift) as u32 as i32,
-        }
-    }
-
-    fn cpr(&self) -> Option<u32> {
-        match *self {
-            Self::PowerOfTwo { .. } => None,
-            Self::General { cpr, .. } => Some(cpr),
-        }
-    }
-
     /// The form the fused kernel uses for this measurement.
     fn lane(&self) -> MeasureLane {
         match *self {
@@ -201,25 +150,6 @@ impl Measure {
                 magic_shift,
             }),
         }
-    }
-}
-
-/// (residue + delta) mod cpr, exact for every delta.
-#[inline]
-fn advance_residue(residue: u32, delta: i32, cpr: u32) -> u32 {
-    let cpr = i64::from(cpr);
-    let x = i64::from(residue) + i64::from(delta);
-    let x = if x < 0 {
-        x + cpr
-    } else if x >= cpr {
-        x - cpr
-    } else {
-        x
-    };
-    if (0..cpr).contains(&x) {
-        x as u32
-    } else {
-        x.rem_euclid(cpr) as u32
     }
 }
 
@@ -317,18 +247,6 @@ enum MeasureLane {
     PowerOfTwo(PowerOfTwoLane),
     Small(SmallCprLane),
     Wide(WideCprLane),
-}
-
-/// Saturating i32 addition; the second value is −1 when it saturated, else 0.
-///
-/// Written with wrapping arithmetic and a sign test instead of
-/// `overflowing_add`, whose intrinsic blocks LLVM's loop vectoriser.
-#[inline(always)]
-fn sat_add(x: i32, y: i32) -> (i32, i32) {
-    let s = x.wrapping_add(y);
-    let o = ((x ^ s) & (y ^ s)) >> 31;
-    let limit = (x >> 31) ^ i32::MAX;
-    (s ^ (o & (s ^ limit)), o)
 }
 
 /// round(p · 2^(left − right)) with saturation on the left shift; the
@@ -1196,10 +1114,7 @@ impl BatchEstimator for SslkfBank {
         if axis >= self.axes() {
             return;
         }
-        let residue = match self.measure.cpr() {
-            Some(cpr) => i64::from(count).rem_euclid(i64::from(cpr)) as u32,
-            None => 0,
-        };
+        let residue = self.measure.residue(count);
         let theta = self.measure.angle(count, residue);
         self.last_count[axis] = count;
         self.count_wraps[axis] = 0;
@@ -1214,17 +1129,13 @@ impl BatchEstimator for SslkfBank {
 
     fn state(&self, axis: usize) -> Option<AxisState> {
         let total = self.total_count(axis)?;
-        let s = &self.design.scaling;
-        let (s_omega, s_a) = (s.s_omega / FRACTION_SCALE, s.s_a / FRACTION_SCALE);
-        let offset = self.theta_q32[axis].wrapping_sub(self.theta_meas_q32[axis]);
-        let accel = f64::from(self.accel_q16[axis]);
-        Some(AxisState {
-            total,
-            offset: f64::from(offset) * (TAU / TWO_POW_32),
-            velocity: f64::from(self.omega_q16[axis]) * s_omega,
-            acceleration: (f64::from(self.eps_q16[axis]) + accel) * s_a,
-            expected_accel: accel * s_a,
-        })
+        let q = QAxis {
+            offset: self.theta_q32[axis].wrapping_sub(self.theta_meas_q32[axis]),
+            omega: self.omega_q16[axis],
+            eps: self.eps_q16[axis],
+            accel: self.accel_q16[axis],
+        };
+        Some(q.to_state(total, &self.design.scaling))
     }
 
     /// The count total, θ̂ = θ_meas + offset, ω̂ and ε̂ (the acceleration less
@@ -1236,13 +1147,10 @@ impl BatchEstimator for SslkfBank {
         let count = state.total as i32;
         self.reset_axis(axis, count);
         self.count_wraps[axis] = (state.total.wrapping_sub(i64::from(count)) >> 32) as i32;
-        let s = &self.design.scaling;
-        let (s_omega, s_a) = (s.s_omega / FRACTION_SCALE, s.s_a / FRACTION_SCALE);
-        // |offset| is a fraction of a turn: the q32 angle wraps.
-        let offset = (finite(state.offset) * (TWO_POW_32 / TAU)).round() as i64 as i32;
-        self.theta_q32[axis] = self.theta_meas_q32[axis].wrapping_add(offset);
-        self.omega_q16[axis] = round_sat(state.velocity / s_omega);
-        self.eps_q16[axis] = round_sat((state.acceleration - state.expected_accel) / s_a);
+        let q = QAxis::from_state(state, &self.design.scaling);
+        self.theta_q32[axis] = self.theta_meas_q32[axis].wrapping_add(q.offset);
+        self.omega_q16[axis] = q.omega;
+        self.eps_q16[axis] = q.eps;
     }
 
     /// Advance `min(axes, counts.len())` axes; missing ă entries count as 0.

@@ -77,10 +77,9 @@
 //! The debug build checks every non-wrapping operation; the proptest below
 //! runs random designs to ±ωmax, ±amax with random edge ages.
 
+use super::fixed::{FRACTION_SCALE, Measure, QAxis, TWO_POW_32, sat_add};
 use super::gap::{self, GapGain, sat_i32};
-use super::{
-    AxisConfig, AxisEstimate, AxisState, BatchEstimator, CountUnwrapper, finite, round_sat,
-};
+use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, CountUnwrapper, finite};
 use crate::design::{DesignError, FixedGain, SslkfDesign};
 use crate::estimate::axis_status;
 use crate::filter::sslkf::{
@@ -96,9 +95,6 @@ pub const MAX_EDGE_PERIODS: usize = 128;
 
 /// Fractional bits of τ in periods.
 const TAU_BITS: u32 = 16;
-/// 2^32 as f64: θ_q32 LSB is 2π/2^32 rad.
-const TWO_POW_32: f64 = 4_294_967_296.0;
-const FRACTION_SCALE: f64 = 65_536.0;
 
 /// The gain vector g (f64) that places `poles` for period `period_s`
 /// (Bellini eqs. 8 → 9 → 10 with the characteristic polynomial of any three poles).
@@ -107,14 +103,7 @@ fn gains_for_poles(poles: [Complex<f64>; 3], period_s: f64) -> [f64; 3] {
     let c2 = -(z0 + z1 + z2).re;
     let c1 = (z0 * z1 + z0 * z2 + z1 * z2).re;
     let c0 = -(z0 * z1 * z2).re;
-    let t = period_s;
-    let l1 = c2 + 3.0;
-    let l2 = (c1 - c0 - 4.0 + 3.0 * l1) / (2.0 * t);
-    let l3 = (c1 + c0 - 2.0 + l1) / (t * t);
-    let g3 = l3;
-    let g2 = l2 - t * g3;
-    let g1 = l1 - t * g2 - g3 * t * t / 2.0;
-    [g1, g2, g3]
+    crate::design::gains_of_polynomial([c2, c1, c0], period_s)
 }
 
 /// The f64 gain for an edge interval of `d` periods (index 1..=MAX): the design's poles to the power d.
@@ -241,80 +230,6 @@ impl EdgeClock {
     }
 }
 
-/// How a count residue becomes a 32-bit angle (the SSLKF's exact measurement, repeated here).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Measure {
-    /// cpr = 2^b: θ = count << (32 − b).
-    PowerOfTwo { shift: u32 },
-    /// θ = (residue·magic) >> magic_shift, exact (see `sslkf`).
-    General {
-        cpr: u32,
-        magic: u128,
-        magic_shift: u32,
-    },
-}
-
-impl Measure {
-    fn new(cpr: u32) -> Self {
-        if cpr.is_power_of_two() {
-            Self::PowerOfTwo {
-                shift: 32 - cpr.trailing_zeros(),
-            }
-        } else {
-            let bits = 32 - (cpr - 1).leading_zeros();
-            let k = 2 * bits;
-            Self::General {
-                cpr,
-                magic: (1u128 << (32 + k)) / u128::from(cpr) + 1,
-                magic_shift: k,
-            }
-        }
-    }
-
-    /// (θ of count c, θ of count c + 1), θ_q32, for a count whose residue is `residue`.
-    #[inline(always)]
-    fn angles(&self, count: i32, residue: u32) -> (i32, i32) {
-        match *self {
-            Self::PowerOfTwo { shift } => {
-                let at = |c: i32| ((u64::from(c as u32) << shift) as u32) as i32;
-                (at(count), at(count.wrapping_add(1)))
-            }
-            Self::General {
-                magic, magic_shift, ..
-            } => {
-                let at = |r: u32| ((u128::from(r) * magic) >> magic_shift) as u32 as i32;
-                // r + 1 = cpr gives exactly 2^32, i.e. 0 (magic·cpr ∈ (2^(32+k), 2^(32+k) + cpr]).
-                (at(residue), at(residue + 1))
-            }
-        }
-    }
-
-    fn residue(&self, count: i32) -> u32 {
-        match *self {
-            Self::PowerOfTwo { .. } => 0,
-            Self::General { cpr, .. } => i64::from(count).rem_euclid(i64::from(cpr)) as u32,
-        }
-    }
-
-    fn advance(&self, residue: u32, delta: i32) -> u32 {
-        match *self {
-            Self::PowerOfTwo { .. } => 0,
-            Self::General { cpr, .. } => {
-                (i64::from(residue) + i64::from(delta)).rem_euclid(i64::from(cpr)) as u32
-            }
-        }
-    }
-}
-
-/// Saturating i32 addition; the second value is −1 when it saturated, else 0.
-#[inline(always)]
-fn sat_add(x: i32, y: i32) -> (i32, i32) {
-    let s = x.wrapping_add(y);
-    let o = ((x ^ s) & (y ^ s)) >> 31;
-    let limit = (x >> 31) ^ i32::MAX;
-    (s ^ (o & (s ^ limit)), o)
-}
-
 /// The fixed-point SSLKF with edge timestamps for a bank of identical axes.
 #[derive(Debug, Clone)]
 pub struct SslkfEdgesBank {
@@ -438,17 +353,13 @@ impl BatchEstimator for SslkfEdgesBank {
 
     fn state(&self, axis: usize) -> Option<AxisState> {
         let total = *self.total_count.get(axis)?;
-        let s = &self.design.scaling;
-        let (s_omega, s_a) = (s.s_omega / FRACTION_SCALE, s.s_a / FRACTION_SCALE);
-        let offset = self.theta_q32[axis].wrapping_sub(self.theta_meas_q32[axis]);
-        let accel = f64::from(self.accel_q16[axis]);
-        Some(AxisState {
-            total,
-            offset: f64::from(offset) * (TAU / TWO_POW_32),
-            velocity: f64::from(self.omega_q16[axis]) * s_omega,
-            acceleration: (f64::from(self.eps_q16[axis]) + accel) * s_a,
-            expected_accel: accel * s_a,
-        })
+        let q = QAxis {
+            offset: self.theta_q32[axis].wrapping_sub(self.theta_meas_q32[axis]),
+            omega: self.omega_q16[axis],
+            eps: self.eps_q16[axis],
+            accel: self.accel_q16[axis],
+        };
+        Some(q.to_state(total, &self.design.scaling))
     }
 
     /// As `sslkf`'s; the edge direction from the sign of the speed, the last
@@ -459,12 +370,10 @@ impl BatchEstimator for SslkfEdgesBank {
         }
         self.reset_axis(axis, state.total as i32);
         self.total_count[axis] = state.total;
-        let s = &self.design.scaling;
-        let (s_omega, s_a) = (s.s_omega / FRACTION_SCALE, s.s_a / FRACTION_SCALE);
-        let offset = (finite(state.offset) * (TWO_POW_32 / TAU)).round() as i64 as i32;
-        self.theta_q32[axis] = self.theta_meas_q32[axis].wrapping_add(offset);
-        self.omega_q16[axis] = round_sat(state.velocity / s_omega);
-        self.eps_q16[axis] = round_sat((state.acceleration - state.expected_accel) / s_a);
+        let q = QAxis::from_state(state, &self.design.scaling);
+        self.theta_q32[axis] = self.theta_meas_q32[axis].wrapping_add(q.offset);
+        self.omega_q16[axis] = q.omega;
+        self.eps_q16[axis] = q.eps;
         self.upper[axis] = state.velocity < 0.0;
     }
 
