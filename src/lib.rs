@@ -20,7 +20,9 @@
 //! - [`encoder`]: motion profiles and exact encoder quantisation;
 //! - [`ipc`]: the wire ABI and the client library;
 //! - [`rt`]: the real-time loop, scheduling, clocks;
-//! - [`metrics`]: latency histograms, deadline accounting, export.
+//! - [`metrics`]: latency histograms, deadline accounting, export;
+//! - [`log`]: the one sink for the library's warnings (stderr unless the
+//!   binary or an embedder sets another), and [`log::chain`] for errors.
 #![warn(missing_docs, missing_debug_implementations, unreachable_pub)]
 #![deny(unsafe_op_in_unsafe_fn)]
 
@@ -37,6 +39,7 @@ pub mod estimate;
 #[cfg(feature = "server")]
 pub mod filter;
 pub mod ipc;
+pub mod log;
 #[cfg(feature = "server")]
 pub mod metrics;
 pub mod params;

@@ -44,10 +44,34 @@ pub const KERNEL_ENV: &str = "ENCODER_ESTIMATOR_KERNEL";
 /// and `auto` (the widest the CPU runs, as when the variable is unset or empty).
 pub const KERNEL_ENV_VALUES: [&str; 2] = ["auto", "baseline"];
 
-/// `Err` (a one-line message) when [`KERNEL_ENV`] is set to anything but one
-/// of [`KERNEL_ENV_VALUES`] (case and surrounding blanks ignored) or empty:
+/// [`KERNEL_ENV`] set to a value [`check_kernel_env`] refuses.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct KernelEnvError {
+    /// The value, `None` when it is not UTF-8 text.
+    pub value: Option<String>,
+}
+
+impl core::fmt::Display for KernelEnvError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match &self.value {
+            Some(v) => write!(
+                f,
+                "{KERNEL_ENV}={v}: must be `auto` or `baseline` (unset or empty: auto)"
+            ),
+            None => write!(
+                f,
+                "{KERNEL_ENV}: not UTF-8 text; must be `auto` or `baseline`"
+            ),
+        }
+    }
+}
+
+impl std::error::Error for KernelEnvError {}
+
+/// `Err` when [`KERNEL_ENV`] is set to anything but one of
+/// [`KERNEL_ENV_VALUES`] (case and surrounding blanks ignored) or empty:
 /// the command line refuses it rather than run a kernel the user did not ask for.
-pub fn check_kernel_env() -> Result<(), String> {
+pub fn check_kernel_env() -> Result<(), KernelEnvError> {
     match std::env::var(KERNEL_ENV) {
         Err(std::env::VarError::NotPresent) => Ok(()),
         Ok(v)
@@ -58,12 +82,8 @@ pub fn check_kernel_env() -> Result<(), String> {
         {
             Ok(())
         }
-        Ok(v) => Err(format!(
-            "{KERNEL_ENV}={v}: must be `auto` or `baseline` (unset or empty: auto)"
-        )),
-        Err(_) => Err(format!(
-            "{KERNEL_ENV}: not UTF-8 text; must be `auto` or `baseline`"
-        )),
+        Ok(v) => Err(KernelEnvError { value: Some(v) }),
+        Err(_) => Err(KernelEnvError { value: None }),
     }
 }
 

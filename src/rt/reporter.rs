@@ -149,7 +149,7 @@ fn warn_errors(w: &mut EvidenceWriter, last_warned: &mut Option<Instant>) {
         return;
     }
     if let Some(e) = w.take_last_error() {
-        eprintln!(
+        crate::log::emitf!(
             "warning: {e} ({} failed write(s) so far; retrying each interval)",
             w.errors()
         );
@@ -186,7 +186,7 @@ pub(crate) fn reporter_thread(
         qos::stats_publisher(&svc)
     });
     if let Err(e) = &stats_pub {
-        eprintln!("warning: no stats service: {e}");
+        crate::log::emitf!("warning: no stats service: {e}");
     }
     loop {
         // Poll rather than block: the loop's try_send then never has a waiter to wake.

@@ -1,9 +1,41 @@
 //! Making a thread real-time: pinning, SCHED_FIFO, mlockall, timer slack,
 //! `/dev/cpu_dma_latency`, pre-faulting. Each step reports what it got; a
 //! refused step is one clear warning line and the server carries on.
+//!
+//! Each step that is one system call returns its [`io::Error`]; pinning,
+//! which core_affinity answers with a bool, returns a [`PinError`].
 
 use std::fs::File;
-use std::io::Write;
+use std::io::{self, Write};
+
+/// Why the calling thread could not be pinned to a CPU.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum PinError {
+    /// The CPU does not exist or is not in this process's affinity mask.
+    Unavailable {
+        /// The CPU asked for.
+        cpu: usize,
+    },
+    /// The CPU is available but the kernel refused the affinity change.
+    Refused {
+        /// The CPU asked for.
+        cpu: usize,
+    },
+}
+
+impl core::fmt::Display for PinError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            Self::Unavailable { cpu } => {
+                write!(f, "CPU {cpu} is not available to this process")
+            }
+            Self::Refused { cpu } => write!(f, "could not pin to CPU {cpu}"),
+        }
+    }
+}
+
+impl std::error::Error for PinError {}
 
 /// What the real-time set-up obtained.
 #[derive(Debug, Default)]
@@ -43,20 +75,20 @@ pub fn cpu_count() -> usize {
 }
 
 /// Pin the calling thread to `cpu`.
-pub fn pin(cpu: usize) -> Result<(), String> {
+pub fn pin(cpu: usize) -> Result<(), PinError> {
     let ids = core_affinity::get_core_ids().unwrap_or_default();
     let Some(id) = ids.into_iter().find(|c| c.id == cpu) else {
-        return Err(format!("CPU {cpu} is not available to this process"));
+        return Err(PinError::Unavailable { cpu });
     };
     if core_affinity::set_for_current(id) {
         Ok(())
     } else {
-        Err(format!("could not pin to CPU {cpu}"))
+        Err(PinError::Refused { cpu })
     }
 }
 
 /// Switch the calling thread to SCHED_FIFO at `priority` (1..=99).
-pub fn set_fifo(priority: i32) -> Result<(), String> {
+pub fn set_fifo(priority: i32) -> io::Result<()> {
     let param = libc::sched_param {
         sched_priority: priority,
     };
@@ -65,40 +97,38 @@ pub fn set_fifo(priority: i32) -> Result<(), String> {
     if rc == 0 {
         Ok(())
     } else {
-        Err(std::io::Error::last_os_error().to_string())
+        Err(io::Error::last_os_error())
     }
 }
 
 /// Lock all current and future pages in memory.
-pub fn lock_memory() -> Result<(), String> {
+pub fn lock_memory() -> io::Result<()> {
     // SAFETY: mlockall has no memory-safety preconditions.
     let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
     if rc == 0 {
         Ok(())
     } else {
-        Err(std::io::Error::last_os_error().to_string())
+        Err(io::Error::last_os_error())
     }
 }
 
 /// Set the calling thread's timer slack to 1 ns (the default 50 µs delays every wake-up).
-pub fn timer_slack_1ns() -> Result<(), String> {
+pub fn timer_slack_1ns() -> io::Result<()> {
     // SAFETY: PR_SET_TIMERSLACK takes an unsigned long by value; no pointers.
     let rc = unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0) };
     if rc == 0 {
         Ok(())
     } else {
-        Err(std::io::Error::last_os_error().to_string())
+        Err(io::Error::last_os_error())
     }
 }
 
 /// Hold `/dev/cpu_dma_latency` at 0 µs while the returned file is open.
-pub fn hold_cpu_dma_latency() -> Result<File, String> {
+pub fn hold_cpu_dma_latency() -> io::Result<File> {
     let mut f = std::fs::OpenOptions::new()
         .write(true)
-        .open("/dev/cpu_dma_latency")
-        .map_err(|e| e.to_string())?;
-    f.write_all(&0i32.to_ne_bytes())
-        .map_err(|e| e.to_string())?;
+        .open("/dev/cpu_dma_latency")?;
+    f.write_all(&0i32.to_ne_bytes())?;
     Ok(f)
 }
 
@@ -164,12 +194,12 @@ pub fn make_realtime(cpu: Option<usize>, priority: i32) -> RtSetup {
 }
 
 /// Whether `cpu` exists and is in this process's affinity mask (without pinning).
-pub fn pin_check(cpu: usize) -> Result<(), String> {
+pub fn pin_check(cpu: usize) -> Result<(), PinError> {
     let ids = core_affinity::get_core_ids().unwrap_or_default();
     if ids.iter().any(|c| c.id == cpu) {
         Ok(())
     } else {
-        Err(format!("CPU {cpu} is not available to this process"))
+        Err(PinError::Unavailable { cpu })
     }
 }
 

@@ -64,6 +64,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
 /// `println!` is caught after unwinding (so every iceoryx2 resource is
 /// dropped), a write error of kind `BrokenPipe` likewise.
 fn main() {
+    // The library's warnings on stderr, as the command line's own lines.
+    encoder_estimator::log::set_sink(encoder_estimator::log::stderr);
     let default_hook = std::panic::take_hook();
     std::panic::set_hook(Box::new(move |info| {
         if !is_broken_stdout(info.payload()) {
