@@ -46,7 +46,7 @@ use super::error::iceoryx;
 use super::qos::{self, EstimatesService, EstimatesSubscriber, SamplesPublisher, SamplesService};
 use super::services::ServiceNames;
 
-pub use super::error::{ClientError, quiet_iceoryx2_logs};
+pub use super::error::{ClientError, IceoryxError, quiet_iceoryx2_logs};
 /// CLOCK_MONOTONIC now, ns: the clock of every `*_time_ns` field of the wire ABI.
 pub use crate::clock::monotonic_ns as monotonic_now_ns;
 

@@ -82,10 +82,50 @@ pub enum ClientError {
         operation: &'static str,
         /// The service (or node) concerned.
         service: String,
-        /// iceoryx2's error.
-        detail: String,
+        /// iceoryx2's error, its own value ([`IceoryxError::get`] to downcast it).
+        error: IceoryxError,
     },
 }
+
+/// An iceoryx2 error kept as its own value (iceoryx2 0.10's are `Copy`
+/// enums, one type per operation), so that a caller can downcast it to the
+/// kind rather than parse text. Compared by type and variant (their `Debug`).
+#[derive(Clone)]
+pub struct IceoryxError(std::sync::Arc<dyn std::error::Error + Send + Sync>);
+
+impl IceoryxError {
+    /// Wraps one of iceoryx2's errors.
+    pub fn new(e: impl std::error::Error + Send + Sync + 'static) -> Self {
+        Self(std::sync::Arc::new(e))
+    }
+
+    /// The iceoryx2 error: `e.get().downcast_ref::<LoanError>()`.
+    pub fn get(&self) -> &(dyn std::error::Error + Send + Sync + 'static) {
+        &*self.0
+    }
+}
+
+impl fmt::Debug for IceoryxError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        fmt::Debug::fmt(&*self.0, f)
+    }
+}
+
+/// iceoryx2's `Display` is `Type::Variant`; the messages here keep the
+/// variant alone (its `Debug`), as they always did.
+impl fmt::Display for IceoryxError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        fmt::Debug::fmt(&*self.0, f)
+    }
+}
+
+impl PartialEq for IceoryxError {
+    fn eq(&self, other: &Self) -> bool {
+        self.0.to_string() == other.0.to_string()
+    }
+}
+
+impl Eq for IceoryxError {}
 
 impl fmt::Display for ClientError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
@@ -130,20 +170,16 @@ impl fmt::Display for ClientError {
             Self::Iceoryx {
                 operation,
                 service,
-                detail,
-            } => write!(f, "iceoryx2 {operation} failed on {service}: {detail}"),
+                error,
+            } => write!(f, "iceoryx2 {operation} failed on {service}: {error}"),
         }
     }
 }
 
-impl std::error::Error for ClientError {
-    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
-        match self {
-            Self::InvalidInstance(e) => Some(e),
-            _ => None,
-        }
-    }
-}
+/// No `source()`: every message already says its cause's words (the
+/// instance name's error, iceoryx2's), and the variant holds the cause, so a
+/// chain printer that wraps a `ClientError` says each cause once.
+impl std::error::Error for ClientError {}
 
 impl From<InstanceNameError> for ClientError {
     fn from(e: InstanceNameError) -> Self {
@@ -161,7 +197,7 @@ enum OpenFailure {
 }
 
 /// iceoryx2 open-or-create errors this crate maps to [`ClientError`].
-pub(crate) trait OpenOrCreateError: fmt::Debug {
+pub(crate) trait OpenOrCreateError: std::error::Error + Send + Sync + 'static {
     /// Classifies the failure.
     #[allow(private_interfaces)]
     fn classify(&self) -> OpenFailure;
@@ -233,16 +269,20 @@ pub(crate) fn map_open_error(service: &str, e: impl OpenOrCreateError) -> Client
         OpenFailure::Other => ClientError::Iceoryx {
             operation: "open_or_create",
             service,
-            detail: format!("{e:?}"),
+            error: IceoryxError::new(e),
         },
     }
 }
 
-pub(crate) fn iceoryx(operation: &'static str, service: &str, e: impl fmt::Debug) -> ClientError {
+pub(crate) fn iceoryx(
+    operation: &'static str,
+    service: &str,
+    e: impl std::error::Error + Send + Sync + 'static,
+) -> ClientError {
     ClientError::Iceoryx {
         operation,
         service: service.to_owned(),
-        detail: format!("{e:?}"),
+        error: IceoryxError::new(e),
     }
 }
 

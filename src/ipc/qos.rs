@@ -120,11 +120,7 @@ pub type StatsPublisher = Publisher<ipc::Service, LoopStats, ()>;
 pub type StatsSubscriber = Subscriber<ipc::Service, LoopStats, ()>;
 
 fn service_name(name: &str) -> Result<ServiceName, ClientError> {
-    ServiceName::new(name).map_err(|e| ClientError::Iceoryx {
-        operation: "service name",
-        service: name.to_owned(),
-        detail: format!("{e:?}"),
-    })
+    ServiceName::new(name).map_err(|e| port_error("service name", name, e))
 }
 
 /// Applies the publish-subscribe QoS of this module to a builder.
