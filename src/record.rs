@@ -459,6 +459,22 @@ fn validate_human_readable(records: &[u8]) -> Result<(), String> {
     Ok(())
 }
 
+/// Why bytes are not a well-formed iceoryx2 record file of this build
+/// ([`validate`]): what is wrong, and at which record or field.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct InvalidRecord {
+    /// What is wrong, phrased (e.g. `record 3 is cut short`).
+    pub reason: String,
+}
+
+impl core::fmt::Display for InvalidRecord {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(&self.reason)
+    }
+}
+
+impl std::error::Error for InvalidRecord {}
+
 /// Checks that `bytes` are a well-formed iceoryx2 record file, and which
 /// representation: `HUMANREADABLE` when the marker line is there (the TOML
 /// header before it is parsed by iceoryx2's serde reader), otherwise
@@ -466,7 +482,11 @@ fn validate_human_readable(records: &[u8]) -> Result<(), String> {
 /// iceoryx2 layout. Every record's lengths are checked against the file's
 /// size; no input makes it (or the reader after it) panic or allocate more
 /// than the file's size.
-pub fn validate(bytes: &[u8]) -> Result<Representation, String> {
+pub fn validate(bytes: &[u8]) -> Result<Representation, InvalidRecord> {
+    validate_representation(bytes).map_err(|reason| InvalidRecord { reason })
+}
+
+fn validate_representation(bytes: &[u8]) -> Result<Representation, String> {
     let marker_line = |at: usize| {
         bytes[at..].starts_with(HUMAN_READABLE_MARKER)
             && (at == 0 || bytes[at - 1] == b'\n')

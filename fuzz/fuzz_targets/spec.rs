@@ -47,8 +47,8 @@ fuzz_target!(|data: &[u8]| {
             if let Ok(cfg) = ServerConfig::from_toml(&text, "fuzz.toml") {
                 assert!((1..=MAX_AXES).contains(&cfg.axes.len()));
                 assert!(cfg.period_s.is_finite() && cfg.period_s > 0.0);
-                if let Err((axis, e)) = FrameProcessor::new(&cfg.axes) {
-                    panic!("validated config does not build: axis {axis}: {e}");
+                if let Err(e) = FrameProcessor::new(&cfg.axes) {
+                    panic!("validated config does not build: {e}: {}", e.source);
                 }
             }
         }

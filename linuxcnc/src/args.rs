@@ -193,7 +193,7 @@ pub fn parse(argv: impl IntoIterator<Item = String>) -> Result<Parsed, String> {
             if !serve {
                 return Err("--serve-config needs --serve".into());
             }
-            let c = ServerConfig::from_file(path).map_err(|e| e.to_string())?;
+            let c = ServerConfig::from_file(path).map_err(|e| encoder_estimator::log::chain(&e))?;
             let f_axes = c.axes.len();
             let f_period = c.period_s * 1e6;
             let f_cpr: Vec<u32> = c.axes.iter().map(|a| a.axis.counts_per_rev).collect();

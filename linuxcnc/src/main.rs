@@ -153,7 +153,8 @@ fn run(a: &Args) -> Result<(), String> {
     let mut server = None;
     if a.serve {
         let toml = a.server_config()?;
-        ServerConfig::from_toml(&toml, "the --serve configuration").map_err(|e| e.to_string())?;
+        ServerConfig::from_toml(&toml, "the --serve configuration")
+            .map_err(|e| encoder_estimator::log::chain(&e))?;
         let exe = child::find_server(a.server.as_deref())?;
         cleanup_dead_nodes();
         server = Some(ServerChild::start(&exe, &a.instance, &toml, &a.serve_args)?);

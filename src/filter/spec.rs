@@ -194,14 +194,11 @@ impl fmt::Display for SpecError {
     }
 }
 
-impl std::error::Error for SpecError {
-    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
-        match self {
-            Self::Design(e) => Some(e),
-            _ => None,
-        }
-    }
-}
+/// No `source()`: every message already carries its cause's words (a
+/// [`SpecError::Design`] says the [`DesignError`](crate::design::DesignError)'s
+/// text, and the variant holds it), so a chain printer — anyhow's `{:#}`,
+/// [`crate::log::chain`] — that wraps a `SpecError` says each cause once.
+impl std::error::Error for SpecError {}
 
 /// Largest `sdkf:tau=` accepted, s: the PLL low-pass of eq. 10 is 100 µs in
 /// the paper; a second or more is a unit mistake (periods or ms given as s).

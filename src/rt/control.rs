@@ -107,7 +107,9 @@ impl ControlPlane {
         let server = match &service {
             Ok((_, _, server)) => Some(server),
             Err(e) => {
-                eprintln!("warning: no control service (tune will not reach this server): {e}");
+                crate::log::emitf!(
+                    "warning: no control service (tune will not reach this server): {e}"
+                );
                 None
             }
         };
@@ -121,8 +123,8 @@ impl ControlPlane {
             if hup.swap(false, Ordering::Relaxed) {
                 let r = self.reload();
                 match r.status {
-                    control_status::OK => eprintln!("reload (SIGHUP): {}", message(&r)),
-                    _ => eprintln!(
+                    control_status::OK => crate::log::emitf!("reload (SIGHUP): {}", message(&r)),
+                    _ => crate::log::emitf!(
                         "reload (SIGHUP) refused, the running configuration stays: {}",
                         message(&r)
                     ),
@@ -308,7 +310,7 @@ impl ControlPlane {
         };
         let new = match ServerConfig::from_file(&path) {
             Ok(c) => c,
-            Err(e) => return self.refuse(e.to_string()),
+            Err(e) => return self.refuse(crate::log::chain(&e)),
         };
         if new.axes.len() != self.current.len()
             || new

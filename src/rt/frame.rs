@@ -329,6 +329,27 @@ fn prepare_slot(
     }
 }
 
+/// Why [`FrameProcessor::new`] could not build an axis's filter bank.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SetupError {
+    /// The first axis of the bank that failed.
+    pub axis: String,
+    /// Why its filter could not be built.
+    pub source: SpecError,
+}
+
+impl core::fmt::Display for SetupError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "axis `{}`", self.axis)
+    }
+}
+
+impl std::error::Error for SetupError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        Some(&self.source)
+    }
+}
+
 /// Steps every axis of a frame through its filter bank.
 ///
 /// Axes with the same filter spec and axis configuration share one bank, so
@@ -547,7 +568,7 @@ multiversioned! {
 
 impl FrameProcessor {
     /// Build the banks for `axes` (designs every filter; an error names the axis).
-    pub fn new(axes: &[AxisSetup]) -> Result<Self, (String, SpecError)> {
+    pub fn new(axes: &[AxisSetup]) -> Result<Self, SetupError> {
         // Group axes by (filter, encoder): one bank each.
         let mut keys: Vec<(FilterSpec, AxisConfig)> = Vec::new();
         let mut members: Vec<Vec<usize>> = Vec::new();
@@ -565,9 +586,10 @@ impl FrameProcessor {
         // `apply_retune` never reallocates on the real-time thread.
         let mut banks = Vec::with_capacity(2 * axes.len() + 1);
         for ((spec, axis), list) in keys.iter().zip(members) {
-            let filter = spec
-                .build(axis, list.len())
-                .map_err(|e| (axes[list[0]].name.clone(), e))?;
+            let filter = spec.build(axis, list.len()).map_err(|source| SetupError {
+                axis: axes[list[0]].name.clone(),
+                source,
+            })?;
             banks.push(Bank::new(filter, list));
         }
         let max_step = axes

@@ -59,16 +59,41 @@ pub struct MetricsError {
     /// The address asked for.
     pub addr: String,
     /// What went wrong.
-    pub reason: String,
+    pub kind: MetricsErrorKind,
+}
+
+/// What went wrong binding the exporter.
+#[derive(Debug)]
+#[non_exhaustive]
+pub enum MetricsErrorKind {
+    /// The address is not `IP:PORT`.
+    NotAnAddress(std::net::AddrParseError),
+    /// The address parses but cannot be listened on (in use, not local, not permitted).
+    Listen(Box<dyn std::error::Error + Send + Sync>),
+    /// The HTTP thread could not be started.
+    Thread(std::io::Error),
 }
 
 impl core::fmt::Display for MetricsError {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        write!(f, "--metrics-addr {}: {}", self.addr, self.reason)
+        let what = match self.kind {
+            MetricsErrorKind::NotAnAddress(_) => "not an IP:PORT address",
+            MetricsErrorKind::Listen(_) => "cannot listen",
+            MetricsErrorKind::Thread(_) => "cannot start the HTTP thread",
+        };
+        write!(f, "metrics address {}: {what}", self.addr)
     }
 }
 
-impl std::error::Error for MetricsError {}
+impl std::error::Error for MetricsError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match &self.kind {
+            MetricsErrorKind::NotAnAddress(e) => Some(e),
+            MetricsErrorKind::Listen(e) => Some(e.as_ref()),
+            MetricsErrorKind::Thread(e) => Some(e),
+        }
+    }
+}
 
 /// Histogram edges in seconds: 1-2-5 from 1 µs to 10 ms, plus the budget.
 pub fn bucket_edges_ns(budget_ns: u64) -> Vec<u64> {
@@ -217,15 +242,14 @@ impl MetricsExporter {
     /// Listens on `addr` (e.g. `127.0.0.1:9464`) and starts the HTTP thread.
     /// Call before any iceoryx2 service exists: a bad address fails here.
     pub fn bind(addr: &str, instance: &str, budget_ns: u64) -> Result<Self, MetricsError> {
-        let err = |reason: String| MetricsError {
+        let err = |kind| MetricsError {
             addr: addr.to_owned(),
-            reason,
+            kind,
         };
         let sock: SocketAddr = addr
             .parse()
-            .map_err(|e| err(format!("not an IP:PORT address ({e})")))?;
-        let server =
-            tiny_http::Server::http(sock).map_err(|e| err(format!("cannot listen: {e}")))?;
+            .map_err(|e| err(MetricsErrorKind::NotAnAddress(e)))?;
+        let server = tiny_http::Server::http(sock).map_err(|e| err(MetricsErrorKind::Listen(e)))?;
         let local = server.server_addr().to_ip().unwrap_or(sock);
 
         let mut registry = Registry::with_prefix_and_labels(
@@ -303,7 +327,7 @@ impl MetricsExporter {
             std::thread::Builder::new()
                 .name("ee-metrics".into())
                 .spawn(move || serve_http(&server, &registry, &scrapes))
-                .map_err(|e| err(format!("cannot start the HTTP thread: {e}")))?
+                .map_err(|e| err(MetricsErrorKind::Thread(e)))?
         };
         Ok(Self {
             registry,

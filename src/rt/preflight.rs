@@ -16,8 +16,8 @@
 
 use crate::ipc::abi::{AxisEstimate, AxisSample, EstimateHeader, SampleHeader};
 use crate::ipc::qos;
-use std::io::Write;
-use std::path::Path;
+use std::io::{self, Write};
+use std::path::{Path, PathBuf};
 
 /// Where iceoryx2 puts its shared-memory segments on Linux.
 pub const SHM_DIR: &str = "/dev/shm";
@@ -103,47 +103,136 @@ fn kib(b: u64) -> String {
     }
 }
 
+/// Why a start-up check refused the run. `Display` says what failed and
+/// where; [`source`](std::error::Error::source) is the operating system's error.
+#[derive(Debug)]
+#[non_exhaustive]
+pub enum PreflightError {
+    /// The free space of the shared-memory directory could not be read (`statvfs`).
+    ShmUnchecked {
+        /// The directory (`/dev/shm`).
+        dir: PathBuf,
+        /// The operating system's error.
+        source: io::Error,
+    },
+    /// The shared-memory file system has less free space than the instance needs.
+    ShmTooSmall {
+        /// The directory (`/dev/shm`).
+        dir: PathBuf,
+        /// The instance's axes.
+        axes: usize,
+        /// Free bytes there.
+        free: u64,
+        /// What the instance needs.
+        need: ShmNeed,
+    },
+    /// The histogram directory could not be created, written or cleaned.
+    HistDir {
+        /// The directory.
+        dir: PathBuf,
+        /// The step that failed.
+        step: HistDirStep,
+        /// The operating system's error.
+        source: io::Error,
+    },
+}
+
+/// The step of [`check_hist_dir`] that failed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum HistDirStep {
+    /// Creating the directory (and its parents).
+    Create,
+    /// Writing and syncing a probe file in it.
+    Write,
+    /// Removing the probe file.
+    Remove,
+}
+
+impl core::fmt::Display for HistDirStep {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(match self {
+            Self::Create => "cannot create the directory",
+            Self::Write => "cannot write there",
+            Self::Remove => "cannot remove a file there",
+        })
+    }
+}
+
+impl core::fmt::Display for PreflightError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            Self::ShmUnchecked { dir, .. } => write!(
+                f,
+                "cannot check the free space of {} (iceoryx2's shared memory)",
+                dir.display()
+            ),
+            Self::ShmTooSmall {
+                dir,
+                axes,
+                free,
+                need,
+            } => write!(
+                f,
+                "{} has {} free, but an instance with {axes} axes needs about {} of shared memory ({} for the server, {} for one source); free space there or mount a larger tmpfs (e.g. `mount -o remount,size=1G {}`)",
+                dir.display(),
+                kib(*free),
+                kib(need.total()),
+                kib(need.server),
+                kib(need.source),
+                dir.display(),
+            ),
+            Self::HistDir { dir, step, .. } => {
+                write!(f, "histogram directory {}: {step}", dir.display())
+            }
+        }
+    }
+}
+
+impl std::error::Error for PreflightError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            Self::ShmUnchecked { source, .. } | Self::HistDir { source, .. } => Some(source),
+            Self::ShmTooSmall { .. } => None,
+        }
+    }
+}
+
 /// Refuses when the file system of `shm_dir` has less free space than `axes` axes need.
-pub fn check_shm(shm_dir: &Path, axes: usize) -> Result<(), String> {
+pub fn check_shm(shm_dir: &Path, axes: usize) -> Result<(), PreflightError> {
     let need = shm_needed(axes);
-    let free = free_bytes(shm_dir).map_err(|e| {
-        format!(
-            "cannot check the free space of {} (iceoryx2's shared memory): {e}",
-            shm_dir.display()
-        )
+    let free = free_bytes(shm_dir).map_err(|source| PreflightError::ShmUnchecked {
+        dir: shm_dir.to_owned(),
+        source,
     })?;
     if free < need.total() {
-        return Err(format!(
-            "{} has {} free, but an instance with {axes} axes needs about {} of shared memory ({} for the server, {} for one source); free space there or mount a larger tmpfs (e.g. `mount -o remount,size=1G {}`)",
-            shm_dir.display(),
-            kib(free),
-            kib(need.total()),
-            kib(need.server),
-            kib(need.source),
-            shm_dir.display(),
-        ));
+        return Err(PreflightError::ShmTooSmall {
+            dir: shm_dir.to_owned(),
+            axes,
+            free,
+            need,
+        });
     }
     Ok(())
 }
 
 /// Creates `dir` if missing and proves it writable by writing, syncing and
 /// removing a probe file.
-pub fn check_hist_dir(dir: &Path) -> Result<(), String> {
-    let fail = |what: &str, e: std::io::Error| {
-        format!(
-            "--hist-dir {}: {what}: {e}; refusing to start a run whose evidence could not be written",
-            dir.display()
-        )
+pub fn check_hist_dir(dir: &Path) -> Result<(), PreflightError> {
+    let fail = |step: HistDirStep, source: io::Error| PreflightError::HistDir {
+        dir: dir.to_owned(),
+        step,
+        source,
     };
-    std::fs::create_dir_all(dir).map_err(|e| fail("cannot create the directory", e))?;
+    std::fs::create_dir_all(dir).map_err(|e| fail(HistDirStep::Create, e))?;
     let probe = dir.join(format!(".write-test-{}", std::process::id()));
     let written = std::fs::File::create(&probe).and_then(|mut f| {
         f.write_all(b"encoder-estimator write test\n")?;
         f.sync_data()
     });
     let removed = std::fs::remove_file(&probe);
-    written.map_err(|e| fail("cannot write there", e))?;
-    removed.map_err(|e| fail("cannot remove a file there", e))?;
+    written.map_err(|e| fail(HistDirStep::Write, e))?;
+    removed.map_err(|e| fail(HistDirStep::Remove, e))?;
     Ok(())
 }
 
@@ -173,8 +262,8 @@ pub fn install_sigbus_message() {
 }
 
 /// Every start-up check of a server run (call first: nothing exists yet).
-pub fn check(axes: usize, hist_dir: Option<&Path>) -> Result<(), String> {
-    // Shared memory first: a refusal then leaves no --hist-dir behind either.
+pub fn check(axes: usize, hist_dir: Option<&Path>) -> Result<(), PreflightError> {
+    // Shared memory first: a refusal then leaves no histogram directory behind either.
     check_shm(Path::new(SHM_DIR), axes)?;
     if let Some(dir) = hist_dir {
         check_hist_dir(dir)?;
@@ -213,15 +302,27 @@ mod tests {
         std::fs::remove_dir_all(&base).unwrap();
         let e = check_hist_dir(Path::new("/proc/nope")).unwrap_err();
         assert!(
-            e.starts_with("--hist-dir /proc/nope: ") && !e.contains('\n'),
-            "{e}"
+            matches!(
+                &e,
+                PreflightError::HistDir {
+                    step: HistDirStep::Create,
+                    ..
+                }
+            ),
+            "{e:?}"
+        );
+        let line = crate::log::chain(&e);
+        assert!(
+            line.starts_with("histogram directory /proc/nope: cannot create the directory: ")
+                && !line.contains('\n'),
+            "{line}"
         );
     }
 
     #[test]
     fn check_shm_names_the_size_needed() {
         // Whatever /dev/shm has free, 2^40 axes do not fit; the message names the need.
-        let e = check_shm(Path::new("/"), 1 << 36).unwrap_err();
+        let e = check_shm(Path::new("/"), 1 << 36).unwrap_err().to_string();
         assert!(e.contains("axes needs about") && e.contains("MiB"), "{e}");
     }
 }

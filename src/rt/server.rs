@@ -70,7 +70,9 @@ pub struct ServerOptions {
     pub metrics: Option<Arc<crate::rt::metrics_http::MetricsExporter>>,
 }
 
-/// Why the server could not run.
+/// Why the server could not run. `Display` says what failed, without its
+/// cause; [`source`](std::error::Error::source) is the cause
+/// ([`crate::log::chain`] or anyhow's `{:#}` print both on one line).
 #[derive(Debug)]
 #[non_exhaustive]
 pub enum ServerError {
@@ -80,8 +82,12 @@ pub enum ServerError {
     Ipc(ClientError),
     /// Writing the histograms failed.
     Export(std::io::Error),
-    /// Bad options or configuration (an invalid instance name, an axis whose filter cannot be built).
+    /// Bad options (an invalid instance name).
     Options(String),
+    /// A start-up check refused the run: the shared memory or the histogram directory.
+    Preflight(crate::rt::preflight::PreflightError),
+    /// An axis's filter bank could not be built.
+    Setup(crate::rt::frame::SetupError),
     /// A file or thread the server needs could not be created.
     Io {
         /// What was attempted.
@@ -101,9 +107,11 @@ impl core::fmt::Display for ServerError {
                 "another encoder-estimator server is already running on instance `{i}`; stop it or use --instance NAME"
             ),
             Self::Ipc(e) => write!(f, "{e}"),
-            Self::Export(e) => write!(f, "cannot write the histograms: {e}"),
+            Self::Export(_) => write!(f, "cannot write the histograms"),
             Self::Options(m) => write!(f, "{m}"),
-            Self::Io { what, source } => write!(f, "{what}: {source}"),
+            Self::Preflight(e) => write!(f, "{e}"),
+            Self::Setup(e) => write!(f, "{e}"),
+            Self::Io { what, .. } => write!(f, "{what}"),
             Self::ReporterPanicked => write!(f, "the reporter thread panicked"),
         }
     }
@@ -112,8 +120,11 @@ impl core::fmt::Display for ServerError {
 impl std::error::Error for ServerError {
     fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
         match self {
-            Self::Ipc(e) => Some(e),
             Self::Export(e) | Self::Io { source: e, .. } => Some(e),
+            // Transparent: the inner error's own words, then its cause.
+            Self::Ipc(e) => e.source(),
+            Self::Preflight(e) => e.source(),
+            Self::Setup(e) => e.source(),
             _ => None,
         }
     }
@@ -277,7 +288,7 @@ impl<'o> Server<'o> {
     fn start(opts: &'o ServerOptions) -> Result<(Self, LoopState), ServerError> {
         // Outputs and shared memory checked before anything exists.
         crate::rt::preflight::check(opts.config.axes.len(), opts.hist_dir.as_deref())
-            .map_err(ServerError::Options)?;
+            .map_err(ServerError::Preflight)?;
         let names =
             ServiceNames::new(&opts.instance).map_err(|e| ServerError::Options(e.to_string()))?;
         let lock = InstanceLock::acquire(&opts.instance)?;
@@ -287,8 +298,7 @@ impl<'o> Server<'o> {
 
         let axes = opts.config.axes.len();
         let period_ns = (opts.config.period_s * 1e9).round() as u64;
-        let processor = FrameProcessor::new(&opts.config.axes)
-            .map_err(|(axis, e)| ServerError::Options(format!("axis `{axis}`: {e}")))?;
+        let processor = FrameProcessor::new(&opts.config.axes).map_err(ServerError::Setup)?;
 
         let shared = Arc::new(Shared::default());
         let (to_reporter, full_rx) = std::sync::mpsc::sync_channel::<ToReporter>(4);
@@ -387,11 +397,11 @@ impl<'o> Server<'o> {
         // it in now (mlockall has, when permitted), not at the first frames.
         alloc::prefault_pool();
         for w in &rt.warnings {
-            eprintln!("{w}");
+            crate::log::emitf!("{w}");
         }
         if opts.wait == WaitStrategy::Spin && rt.fifo_priority.is_some() {
             if let Some((runtime, period)) = sched::rt_throttling() {
-                eprintln!(
+                crate::log::emitf!(
                     "warning: spin at SCHED_FIFO is throttled by the kernel ({runtime}/{period} µs RT runtime): expect a ~{} ms stall each second; use --wait hybrid or --priority 0",
                     (period - runtime) / 1000
                 );
@@ -435,7 +445,7 @@ impl<'o> Server<'o> {
         // earlier, the first frames could overflow the subscriber's buffer
         // during the set-up and never be seen, nor counted as lost).
         let ports = ServerPorts::open(&names, "server", axes)?;
-        eprintln!(
+        crate::log::emitf!(
             "encoder-estimator serve: instance `{}`, {} axes in {} bank(s), period {:.1} µs, budget {:.1} µs, wait {}, cpu {}, {}, mlockall {}, kernel {}, ABI v{ABI_VERSION}",
             opts.instance,
             axes,
@@ -532,15 +542,15 @@ impl<'o> Server<'o> {
             complete: true,
         };
         if state.interval_dropped {
-            eprintln!(
+            crate::log::emitf!(
                 "warning: the reporter fell behind; some 1 s intervals were merged into the next"
             );
         }
         if let Some(e) = state.publish_error {
-            eprintln!("warning: publishing failed at least once: {e}");
+            crate::log::emitf!("warning: publishing failed at least once: {e}");
         }
         if !counting {
-            eprintln!(
+            crate::log::emitf!(
                 "note: the counting allocator is not installed in this process; rt_allocations was not measured"
             );
         }

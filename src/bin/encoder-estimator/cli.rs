@@ -634,17 +634,37 @@ pub fn check_cpu(cpu: usize) -> anyhow::Result<usize> {
     Ok(cpu)
 }
 
-/// Checks shared by the commands that publish frames: an axis count the
-/// server accepts and a period of at least 1 µs.
+/// Checks shared by the commands that publish frames: the library's own
+/// checks of an axis count and a period, the ones a server makes.
 pub fn check_axes_and_period(axes: usize, period_us: f64) -> anyhow::Result<()> {
-    let max = encoder_estimator::config::MAX_AXES;
-    if axes == 0 || axes > max {
-        anyhow::bail!("--axes {axes}: must be between 1 and {max}");
-    }
-    if !(period_us.is_finite() && period_us >= 1.0) {
-        anyhow::bail!("--period-us {period_us}: must be a number ≥ 1");
-    }
+    use encoder_estimator::config;
+    config::check_axes(axes).map_err(flagged)?;
+    config::check_period_us(period_us).map_err(flagged)?;
     Ok(())
+}
+
+/// A configuration error worded for the command line: an error of
+/// `ServerConfig::uniform`'s arguments names the flag that gave the value
+/// (`--axes 0: must be between 1 and 65536`); a file's error names the file.
+pub fn flagged(e: encoder_estimator::config::ConfigError) -> anyhow::Error {
+    use encoder_estimator::config::ConfigErrorKind as K;
+    if e.at().is_some() {
+        return e.into();
+    }
+    let flag = match e.kind() {
+        K::Axes(_) => "--axes".to_owned(),
+        K::PeriodUs(_) => "--period-us".to_owned(),
+        K::Spec(_) | K::NotForServer(_) => "--filter".to_owned(),
+        K::Design { axis, spec, .. } => format!("--filter `{spec}` for {axis}"),
+        _ => return e.into(),
+    };
+    match (e.reason(), std::error::Error::source(&e)) {
+        (Some(r), _) => anyhow::anyhow!("{flag} {r}"),
+        (None, Some(cause)) => {
+            anyhow::anyhow!("{flag}: {}", encoder_estimator::log::chain(cause))
+        }
+        (None, None) => anyhow::anyhow!("{flag}: {e}"),
+    }
 }
 
 /// Child command lines built from the clap structs themselves: the bench

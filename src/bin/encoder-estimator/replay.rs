@@ -50,9 +50,9 @@ fn replay(
     spec: &FilterSpec,
 ) -> Result<Replayed> {
     let config = ServerConfig::uniform(axes, period_us, &spec.text)
-        .map_err(|e| anyhow::anyhow!("filter `{}`: {e}", spec.text))?;
+        .map_err(|e| anyhow::anyhow!("filter `{}`: {:#}", spec.text, crate::cli::flagged(e)))?;
     let mut p = FrameProcessor::new(&config.axes)
-        .map_err(|(axis, e)| anyhow::anyhow!("filter `{}`, {axis}: {e}", spec.text))?;
+        .map_err(|e| anyhow::anyhow!("filter `{}`, {}: {}", spec.text, e.axis, e.source))?;
     let mut outputs = Vec::with_capacity(frames.len());
     let mut origin: Option<&[u8]> = None;
     for (i, f) in frames.iter().enumerate() {
@@ -116,7 +116,8 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
         .iter()
         .map(|s| replay(&frames, axes, period_us, s))
         .collect::<Result<_>>()?;
-    let config = ServerConfig::uniform(axes, period_us, &specs[0].text)?;
+    let config =
+        ServerConfig::uniform(axes, period_us, &specs[0].text).map_err(crate::cli::flagged)?;
     let counts_per_rev = f64::from(config.axes[0].axis.counts_per_rev);
 
     // Unwrapped positions (rad) and times (s) of every frame and axis.

@@ -4,8 +4,9 @@ use crate::cli::ServeArgs;
 use anyhow::{Context, bail};
 use encoder_estimator::config::ServerConfig;
 use encoder_estimator::metrics::{Percentiles, RunSummary};
-use encoder_estimator::rt::metrics_http::MetricsExporter;
-use encoder_estimator::rt::server::{self, ServerOptions, WaitStrategy};
+use encoder_estimator::rt::metrics_http::{MetricsErrorKind, MetricsExporter};
+use encoder_estimator::rt::preflight::PreflightError;
+use encoder_estimator::rt::server::{self, ServerError, ServerOptions, WaitStrategy};
 use encoder_estimator::rt::{sched, signals};
 use std::sync::Arc;
 use std::time::Duration;
@@ -20,7 +21,8 @@ fn margin_given() -> bool {
 pub(crate) fn options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
     let config = match &args.config {
         Some(path) => ServerConfig::from_file(path)?,
-        None => ServerConfig::uniform(args.axes, args.period_us, &args.filter)?,
+        None => ServerConfig::uniform(args.axes, args.period_us, &args.filter)
+            .map_err(crate::cli::flagged)?,
     };
     let period_us = config.period_s * 1e6;
     let budget_us = args.budget_us.unwrap_or(period_us);
@@ -72,11 +74,23 @@ pub(crate) fn options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
     let budget_ns = (budget_us * 1e3).round() as u64;
     // Bound here, before any iceoryx2 service exists: a bad address is a one-line error.
     let metrics = match &args.metrics_addr {
-        Some(addr) => Some(Arc::new(MetricsExporter::bind(
-            addr,
-            &args.instance.instance,
-            budget_ns,
-        )?)),
+        Some(addr) => Some(Arc::new(
+            MetricsExporter::bind(addr, &args.instance.instance, budget_ns).map_err(|e| {
+                // The flag here; the library says only the address and what failed.
+                match &e.kind {
+                    MetricsErrorKind::NotAnAddress(cause) => {
+                        anyhow::anyhow!("--metrics-addr {addr}: not an IP:PORT address ({cause})")
+                    }
+                    MetricsErrorKind::Listen(cause) => {
+                        anyhow::anyhow!("--metrics-addr {addr}: cannot listen: {cause}")
+                    }
+                    MetricsErrorKind::Thread(cause) => anyhow::anyhow!(
+                        "--metrics-addr {addr}: cannot start the HTTP thread: {cause}"
+                    ),
+                    _ => anyhow::Error::new(e).context("--metrics-addr"),
+                }
+            })?,
+        )),
         None => None,
     };
     Ok(ServerOptions {
@@ -98,6 +112,17 @@ pub(crate) fn options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
     })
 }
 
+/// The server's error, with the flag that gave the value it refused.
+fn flagged(e: ServerError) -> anyhow::Error {
+    match &e {
+        ServerError::Preflight(PreflightError::HistDir { dir, step, source }) => anyhow::anyhow!(
+            "--hist-dir {}: {step}: {source}; refusing to start a run whose evidence could not be written",
+            dir.display()
+        ),
+        _ => e.into(),
+    }
+}
+
 pub(crate) fn run(args: &ServeArgs) -> anyhow::Result<()> {
     let opts = options(args)?;
     if let Some(m) = &opts.metrics {
@@ -106,7 +131,7 @@ pub(crate) fn run(args: &ServeArgs) -> anyhow::Result<()> {
             m.local_addr()
         );
     }
-    let summary = server::run(&opts).context("serve")?;
+    let summary = server::run(&opts).map_err(flagged).context("serve")?;
     if args.json {
         println!("{}", serde_json::to_string(&summary)?);
     } else {

@@ -77,7 +77,7 @@ fn plan(args: &BenchArgs) -> anyhow::Result<Plan> {
         bail!("--wait: give at least one of spin, hybrid, event");
     }
     encoder_estimator::config::ServerConfig::uniform(args.axes, args.period_us, &args.filter)
-        .map_err(|e| anyhow!("{e}"))?;
+        .map_err(crate::cli::flagged)?;
     let budget_us = args.budget_us.unwrap_or(args.period_us);
     if !(budget_us.is_finite() && budget_us > 0.0) {
         bail!("--budget-us {budget_us}: must be a number > 0");
