@@ -35,12 +35,15 @@ pub fn emit(line: &str) {
     SINK.get().copied().unwrap_or(stderr)(line);
 }
 
-/// `emitf!("…", args)`: [`emit`] of the formatted line (crate-internal).
+/// `emitf!("…", args)`: [`emit`] of the formatted line (crate-internal; the
+/// server's modules are its only users).
+#[cfg(feature = "server")]
 macro_rules! emitf {
     ($($arg:tt)*) => {
         $crate::log::emit(&format!($($arg)*))
     };
 }
+#[cfg(feature = "server")]
 pub(crate) use emitf;
 
 /// An error and each of its [`source`](std::error::Error::source)s, joined
