@@ -21,6 +21,15 @@ static SINK: OnceLock<Sink> = OnceLock::new();
 
 /// Sets the sink once per process. `false` when one was already set (the
 /// first stays: lines already emitted went there).
+///
+/// ```
+/// fn to_my_log(line: &str) {
+///     // e.g. rtapi_print_msg, syslog, a ring buffer
+///     let _ = line;
+/// }
+/// encoder_estimator::log::set_sink(to_my_log);
+/// encoder_estimator::log::emit("warning: this goes to to_my_log");
+/// ```
 pub fn set_sink(sink: Sink) -> bool {
     SINK.set(sink).is_ok()
 }
