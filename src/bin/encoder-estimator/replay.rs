@@ -292,23 +292,70 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
 /// Largest relative difference between `--period-us` and the recording's period.
 const PERIOD_TOLERANCE: f64 = 0.01;
 
-/// The sampling period of a recording, µs: the median of the sample-time
-/// steps per sequence step (robust to jitter, gaps and a source restart).
-/// A `--period-us` given must agree with it within 1 %.
-fn period_of(frames: &[SampleFrameRecord], given: Option<f64>, path: &Path) -> Result<f64> {
+/// Frames a run needs for its end-to-end slope to be the recording's period.
+const MIN_RUN: usize = 16;
+
+/// [`period_of`]'s estimate from (sequence, sample time ns) pairs, µs.
+fn recorded_period_us(frames: &[(u64, u64)]) -> Option<f64> {
+    let step = |a: (u64, u64), b: (u64, u64)| -> Option<(u64, u64)> {
+        let ds = b.0.checked_sub(a.0).filter(|&d| d > 0)?;
+        let dt = b.1.checked_sub(a.1).filter(|&d| d > 0)?;
+        Some((ds, dt))
+    };
+    // The longest run of increasing sequence and sample time.
+    let (mut best, mut start) = ((0, 0), 0);
+    for i in 1..=frames.len() {
+        if i == frames.len() || step(frames[i - 1], frames[i]).is_none() {
+            if i - start > best.1 - best.0 {
+                best = (start, i);
+            }
+            start = i;
+        }
+    }
+    if best.1 - best.0 >= MIN_RUN {
+        let run = &frames[best.0..best.1];
+        let slope = |a: (u64, u64), b: (u64, u64)| step(a, b).map(|(ds, dt)| dt as f64 / ds as f64);
+        // A late frame is never early: the least-late frame of the first and
+        // of the last quarter (against the end-to-end slope) lie on the schedule.
+        let p0 = slope(run[0], run[run.len() - 1])?;
+        let late = |f: &(u64, u64)| f.1 as f64 - (f.0 - run[0].0) as f64 * p0;
+        let quarter = run.len() / 4;
+        let least_late = |part: &[(u64, u64)]| {
+            part.iter()
+                .copied()
+                .min_by(|x, y| late(x).total_cmp(&late(y)))
+        };
+        let a = least_late(&run[..quarter])?;
+        let b = least_late(&run[run.len() - quarter..])?;
+        return slope(a, b).map(|p| p / 1e3);
+    }
     let mut steps: Vec<f64> = frames
         .windows(2)
-        .filter_map(|w| {
-            let ds = w[1].header.sequence.checked_sub(w[0].header.sequence)?;
-            let dt = w[1]
-                .header
-                .sample_time_ns
-                .checked_sub(w[0].header.sample_time_ns)?;
-            (ds > 0 && dt > 0).then(|| dt as f64 / ds as f64 / 1e3)
-        })
+        .filter_map(|w| step(w[0], w[1]).map(|(ds, dt)| dt as f64 / ds as f64 / 1e3))
         .collect();
     steps.sort_by(f64::total_cmp);
-    let recorded = steps.get(steps.len() / 2).copied();
+    steps.get(steps.len() / 2).copied()
+}
+
+/// The sampling period of a recording, µs.
+///
+/// The frames are split into runs where both the sequence and the sample
+/// time increase (a source restart or a clock step starts a new run). On the
+/// longest run of at least [`MIN_RUN`] frames it is the slope,
+/// Δ(sample time) ÷ Δ(sequence), between the least-late frame of its first
+/// quarter and that of its last: exact for a source on its schedule, and not
+/// fooled by the bunches a starved source sends when it catches up (frames
+/// stamped late by a varying amount, never early; the median of per-frame
+/// steps is then the bunches' spacing). A shorter recording takes the median
+/// of the per-frame steps.
+/// A `--period-us` given must agree with it within 1 %.
+fn period_of(frames: &[SampleFrameRecord], given: Option<f64>, path: &Path) -> Result<f64> {
+    let recorded = recorded_period_us(
+        &frames
+            .iter()
+            .map(|f| (f.header.sequence, f.header.sample_time_ns))
+            .collect::<Vec<_>>(),
+    );
     match (recorded, given) {
         (Some(r), Some(g)) if !(g.is_finite() && (g - r).abs() <= PERIOD_TOLERANCE * r) => bail!(
             "--period-us {g} contradicts the recording {}, whose sample times are {r:.3} µs apart (omit --period-us: it is taken from the file)",
@@ -477,4 +524,61 @@ fn plot(
         .draw()?;
     root.present()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 2 ms source that is starved: its wake-ups are late by a varying
+    /// amount and it sends what it missed back to back, stamping each frame
+    /// when it sends it (as `source` and the examples do).
+    fn starved_source(frames: u64) -> Vec<(u64, u64)> {
+        let period = 2_000_000u64;
+        let mut now = 0u64;
+        (0..frames)
+            .map(|k| {
+                let due = k * period;
+                // Every 5th wake-up is 7 ms late; the four after it catch up at once.
+                if k % 5 == 0 {
+                    now = now.max(due + 7_000_000);
+                } else {
+                    now = now.max(due) + 5_000;
+                }
+                (k + 1, now)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn recorded_period_of_a_starved_source_is_its_schedule_works() {
+        let frames = starved_source(500);
+        let r = recorded_period_us(&frames).unwrap();
+        assert!((r - 2000.0).abs() < 1e-9, "{r}");
+        // The median of the per-frame steps would be the bunches' spacing.
+        let mut steps: Vec<f64> = frames
+            .windows(2)
+            .map(|w| (w[1].1 - w[0].1) as f64 / 1e3)
+            .collect();
+        steps.sort_by(f64::total_cmp);
+        assert!(steps[steps.len() / 2] < 0.9 * 2000.0);
+    }
+
+    #[test]
+    fn recorded_period_takes_the_longest_run_and_short_ones_their_median_works() {
+        // 40 frames at 100 µs, then a restarted source (sequence from 1 again) at 250 µs for 100.
+        let mut frames: Vec<(u64, u64)> = (0..40).map(|k| (k + 1, k * 100_000)).collect();
+        frames.extend((0..100).map(|k| (k + 1, 10_000_000 + k * 250_000)));
+        assert_eq!(recorded_period_us(&frames), Some(250.0));
+        // A gap inside a run counts by sequence.
+        let gapped: Vec<(u64, u64)> = (0..50u64)
+            .filter(|k| k % 7 != 3)
+            .map(|k| (k + 1, k * 150_000))
+            .collect();
+        assert_eq!(recorded_period_us(&gapped), Some(150.0));
+        // Too short for a run: the median step.
+        let short = [(1, 0), (2, 100_000), (3, 200_000), (4, 900_000)];
+        assert_eq!(recorded_period_us(&short), Some(100.0));
+        assert_eq!(recorded_period_us(&[(1, 0)]), None);
+    }
 }
