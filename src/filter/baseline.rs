@@ -8,8 +8,9 @@
 //! followed exactly). Each `step` and `write` is one pass over the arrays,
 //! compiled per SIMD level and dispatched at run time ([`super::simd`]).
 
+use super::bank::{active, dispatched, fused_write_and_dispatch, write_pass};
 use super::gap::GapGain;
-use super::simd::{Dispatch, i64_to_f64, multiversioned, record};
+use super::simd::{Dispatch, i64_to_f64, record};
 use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, finite};
 
 /// The M-method (Wang & Wan eq. 1, Bellini eq. 1): speed = Δcount·2π/(cpr·T·periods);
@@ -273,14 +274,18 @@ fn iir_step<const FMA: bool>(
     }
 }
 
-multiversioned! {
-    fn iir_step_widest(
+dispatched! {
+    /// [`iir_step`] in the variant the bank runs: the widest with the FMA
+    /// quotient where its instructions are, the baseline with the division
+    /// itself (no FMA on the baseline x86-64).
+    fn iir_step_dispatched(
         p: IirStep,
         counts: &[i32],
         total: &mut [i64],
         omega: &mut [f64],
         alpha: &mut [f64],
-    ) {
+    )
+    widest {
         // A constant of each variant (evaluated at compile time). "fma" is
         // an x86 feature name (another architecture's name panics there);
         // AArch64 has the FMA in its base instruction set.
@@ -290,53 +295,18 @@ multiversioned! {
         const FMA: bool = cfg!(target_arch = "aarch64");
         iir_step::<FMA>(p, counts, total, omega, alpha)
     }
-}
-
-/// position = total·rad/count − `offset`, velocity ω, acceleration α (the
-/// expressions of `estimate`), status `status[i]` (0 without), for
-/// `out.len()` axes. `offset` is None for no offset (the IIR), the PLL's
-/// error otherwise. One loop storing each record as three u64 words
-/// ([`record`]), which vectorises (field by field it ran scalar).
-#[inline(always)]
-fn write_f64(
-    rad_per_count: f64,
-    out: &mut [AxisEstimate],
-    total: &[i64],
-    offset: Option<&[f64]>,
-    omega: &[f64],
-    alpha: &[f64],
-    status: Option<&[u32]>,
-) {
-    let n = out.len();
-    let (total, omega, alpha) = (&total[..n], &omega[..n], &alpha[..n]);
-    // `i64_to_f64` is `as f64`.
-    let base = |i: usize| i64_to_f64(total[i]) * rad_per_count;
-    macro_rules! fill {
-        ($pos:expr, $status:expr) => {
-            for i in 0..n {
-                out[i] = record($pos(i), omega[i] as f32, alpha[i] as f32, $status(i));
-            }
-        };
-    }
-    match (offset, status) {
-        (None, None) => fill!(base, |_| 0),
-        (None, Some(st)) => {
-            let st = &st[..n];
-            fill!(base, |i: usize| st[i])
-        }
-        (Some(err), None) => {
-            let err = &err[..n];
-            fill!(|i: usize| base(i) - err[i], |_| 0)
-        }
-        (Some(err), Some(st)) => {
-            let (err, st) = (&err[..n], &st[..n]);
-            fill!(|i: usize| base(i) - err[i], |i: usize| st[i])
-        }
+    baseline {
+        iir_step::<false>(p, counts, total, omega, alpha)
     }
 }
 
-multiversioned! {
-    fn write_f64_widest(
+dispatched! {
+    /// position = total·rad/count − `offset`, velocity ω, acceleration α (the
+    /// expressions of `estimate`), status `status[i]` (0 without), for
+    /// `out.len()` axes. `offset` is None for no offset (the IIR), the PLL's
+    /// error otherwise. One loop storing each record as three u64 words
+    /// ([`record`]), which vectorises (field by field it ran scalar).
+    fn write_f64(
         rad_per_count: f64,
         out: &mut [AxisEstimate],
         total: &[i64],
@@ -345,13 +315,36 @@ multiversioned! {
         alpha: &[f64],
         status: Option<&[u32]>,
     ) {
-        write_f64(rad_per_count, out, total, offset, omega, alpha, status)
+        let n = out.len();
+        let (total, omega, alpha) = (&total[..n], &omega[..n], &alpha[..n]);
+        // `i64_to_f64` is `as f64`.
+        let base = |i: usize| i64_to_f64(total[i]) * rad_per_count;
+        macro_rules! fill {
+            ($pos:expr, $status:expr) => {
+                for i in 0..n {
+                    out[i] = record($pos(i), omega[i] as f32, alpha[i] as f32, $status(i));
+                }
+            };
+        }
+        match (offset, status) {
+            (None, None) => fill!(base, |_| 0),
+            (None, Some(st)) => {
+                let st = &st[..n];
+                fill!(base, |i: usize| st[i])
+            }
+            (Some(err), None) => {
+                let err = &err[..n];
+                fill!(|i: usize| base(i) - err[i], |_| 0)
+            }
+            (Some(err), Some(st)) => {
+                let (err, st) = (&err[..n], &st[..n]);
+                fill!(|i: usize| base(i) - err[i], |i: usize| st[i])
+            }
+        }
     }
 }
 
-/// [`write_f64`] in the variant `dispatch` names; `status`, when given,
-/// covers every axis written (else it is OR-ed in after, as the default
-/// `write_with_status` does).
+/// [`write_f64`] in the variant `dispatch` names, through the write protocol.
 #[allow(clippy::too_many_arguments)]
 fn write_dispatched(
     dispatch: Dispatch,
@@ -363,25 +356,10 @@ fn write_dispatched(
     alpha: &[f64],
     status: Option<&[u32]>,
 ) {
-    let n = out.len().min(omega.len());
-    let (fused, after) = match status {
-        Some(st) if st.len() >= n => (Some(&st[..n]), None),
-        other => (None, other),
-    };
-    {
-        let out = &mut out[..n];
-        match dispatch {
-            Dispatch::Widest => {
-                write_f64_widest(rad_per_count, out, total, offset, omega, alpha, fused)
-            }
-            Dispatch::Baseline => write_f64(rad_per_count, out, total, offset, omega, alpha, fused),
-        }
-    }
-    if let Some(st) = after {
-        for (e, &s) in out.iter_mut().zip(st) {
-            e.status |= s;
-        }
-    }
+    let rpc = rad_per_count;
+    write_pass(omega.len(), out, status, |o, st| {
+        write_f64(dispatch, rpc, o, total, offset, omega, alpha, st)
+    });
 }
 
 /// 1 − e^{−n/τ} for n periods and τ in periods (1 when τ = 0).
@@ -440,7 +418,7 @@ impl BatchEstimator for IirBank {
         } else {
             iir_gain(f64::from(n), self.tau_periods)
         };
-        let counts = &counts[..counts.len().min(self.omega.len())];
+        let counts = active(self.omega.len(), counts);
         let inv_dt = 1.0 / dt;
         let p = IirStep {
             rad_per_count: self.rad_per_count,
@@ -456,25 +434,10 @@ impl BatchEstimator for IirBank {
             &mut self.omega[..],
             &mut self.alpha[..],
         );
-        match self.dispatch {
-            Dispatch::Widest => iir_step_widest(p, counts, total, omega, alpha),
-            // The division itself (no FMA on the baseline x86-64).
-            Dispatch::Baseline => iir_step::<false>(p, counts, total, omega, alpha),
-        }
+        iir_step_dispatched(self.dispatch, p, counts, total, omega, alpha);
     }
 
-    fn write(&self, out: &mut [AxisEstimate]) {
-        self.write_status(out, None);
-    }
-
-    /// The frame's status in the same pass (this filter's own bits are 0).
-    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
-        self.write_status(out, Some(status));
-    }
-
-    fn set_dispatch(&mut self, dispatch: Dispatch) {
-        self.dispatch = dispatch;
-    }
+    fused_write_and_dispatch!();
 }
 
 /// The second-order tracking PLL of common drive firmware (a type-II
@@ -541,8 +504,7 @@ impl PllBank {
         let [g1, g2, _] = self.gap.gain(periods);
         let coast = t * f64::from(periods - 1);
         let dt = t * f64::from(periods);
-        let n = counts.len().min(self.omega.len());
-        for (i, &c) in counts[..n].iter().enumerate() {
+        for (i, &c) in active(self.omega.len(), counts).iter().enumerate() {
             let delta = c.wrapping_sub(self.total[i] as i32);
             self.total[i] = self.total[i].wrapping_add(i64::from(delta));
             let th =
@@ -567,39 +529,9 @@ struct PllStep {
     ki: f64,
 }
 
-/// One PLL update for `counts.len()` axes (today's expressions, per axis).
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn pll_step(
-    p: PllStep,
-    counts: &[i32],
-    total: &mut [i64],
-    theta_rel: &mut [f64],
-    omega: &mut [f64],
-    alpha: &mut [f64],
-    err: &mut [f64],
-) {
-    let n = counts.len();
-    let (total, theta_rel) = (&mut total[..n], &mut theta_rel[..n]);
-    let (omega, alpha, err) = (&mut omega[..n], &mut alpha[..n], &mut err[..n]);
-    for i in 0..n {
-        let c = counts[i];
-        // The total's low 32 bits are the last raw count.
-        let delta = c.wrapping_sub(total[i] as i32);
-        total[i] = total[i].wrapping_add(i64::from(delta));
-        let th = theta_rel[i] + p.coast * omega[i] - f64::from(delta) * p.rad_per_count;
-        let e = -th;
-        let w = omega[i] + p.ki * p.t * e;
-        theta_rel[i] = th + p.t * (w + p.kp * e);
-        omega[i] = w;
-        alpha[i] = p.ki * e;
-        err[i] = e;
-    }
-}
-
-multiversioned! {
-    #[allow(clippy::too_many_arguments)]
-    fn pll_step_widest(
+dispatched! {
+    /// One PLL update for `counts.len()` axes (today's expressions, per axis).
+    fn pll_step(
         p: PllStep,
         counts: &[i32],
         total: &mut [i64],
@@ -608,7 +540,22 @@ multiversioned! {
         alpha: &mut [f64],
         err: &mut [f64],
     ) {
-        pll_step(p, counts, total, theta_rel, omega, alpha, err)
+        let n = counts.len();
+        let (total, theta_rel) = (&mut total[..n], &mut theta_rel[..n]);
+        let (omega, alpha, err) = (&mut omega[..n], &mut alpha[..n], &mut err[..n]);
+        for i in 0..n {
+            let c = counts[i];
+            // The total's low 32 bits are the last raw count.
+            let delta = c.wrapping_sub(total[i] as i32);
+            total[i] = total[i].wrapping_add(i64::from(delta));
+            let th = theta_rel[i] + p.coast * omega[i] - f64::from(delta) * p.rad_per_count;
+            let e = -th;
+            let w = omega[i] + p.ki * p.t * e;
+            theta_rel[i] = th + p.t * (w + p.kp * e);
+            omega[i] = w;
+            alpha[i] = p.ki * e;
+            err[i] = e;
+        }
     }
 }
 
@@ -668,31 +615,17 @@ impl BatchEstimator for PllBank {
             kp: self.kp,
             ki: self.ki,
         };
-        let counts = &counts[..counts.len().min(self.omega.len())];
+        let counts = active(self.omega.len(), counts);
         let (total, th, w) = (
             &mut self.total[..],
             &mut self.theta_rel[..],
             &mut self.omega[..],
         );
         let (a, e) = (&mut self.alpha[..], &mut self.err[..]);
-        match self.dispatch {
-            Dispatch::Widest => pll_step_widest(p, counts, total, th, w, a, e),
-            Dispatch::Baseline => pll_step(p, counts, total, th, w, a, e),
-        }
+        pll_step(self.dispatch, p, counts, total, th, w, a, e);
     }
 
-    fn write(&self, out: &mut [AxisEstimate]) {
-        self.write_status(out, None);
-    }
-
-    /// The frame's status in the same pass (this filter's own bits are 0).
-    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
-        self.write_status(out, Some(status));
-    }
-
-    fn set_dispatch(&mut self, dispatch: Dispatch) {
-        self.dispatch = dispatch;
-    }
+    fused_write_and_dispatch!();
 }
 
 /// An estimate with no status bits, field by field (the reference the
@@ -711,27 +644,8 @@ fn estimate(position: f64, omega: f64, alpha: f64) -> AxisEstimate {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::filter::bank::testing::{W_AND_W, assert_status_in_write, rng, run};
     use core::f64::consts::TAU;
-
-    const W_AND_W: AxisConfig = AxisConfig {
-        counts_per_rev: 10_000,
-        period_s: 100e-6,
-        omega_max: 3000.0 * TAU / 60.0,
-        accel_max: 50_000.0,
-    };
-
-    fn run(sut: &mut dyn BatchEstimator, counts: &[i32]) -> Vec<AxisEstimate> {
-        sut.reset_axis(0, counts[0]);
-        counts[1..]
-            .iter()
-            .map(|&c| {
-                sut.step(&[c], &[0.0], 1);
-                let mut out = [AxisEstimate::default()];
-                sut.write(&mut out);
-                out[0]
-            })
-            .collect()
-    }
 
     #[test]
     fn m_method_on_table1_counts_works() {
@@ -819,17 +733,6 @@ mod tests {
         for b in &mut banks {
             let out = run(b.as_mut(), &counts);
             assert!(out.iter().all(|o| o.position.is_finite()));
-        }
-    }
-
-    /// xorshift64: deterministic test inputs.
-    fn rng(seed: u64) -> impl FnMut() -> u64 {
-        let mut x = seed | 1;
-        move || {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            x
         }
     }
 
@@ -1037,18 +940,11 @@ mod tests {
             estimate(b.total[i] as f64 * rpc - b.err[i], b.omega[i], b.alpha[i])
         };
         for (k, bank) in banks.iter().enumerate() {
-            let (mut plain, mut with) = (
-                vec![AxisEstimate::default(); axes],
-                vec![AxisEstimate::default(); axes],
-            );
+            assert_status_in_write(bank.as_ref(), &status, 5);
+            let mut plain = vec![AxisEstimate::default(); axes];
             bank.write(&mut plain);
-            bank.write_with_status(&mut with, &status);
-            for i in 0..axes {
-                let want = plain[i];
+            for (i, want) in plain.iter().enumerate() {
                 assert_eq!(want.status, 0);
-                let mut w2 = want;
-                w2.status = status[i];
-                assert_eq!(with[i], w2, "bank {k} axis {i}");
                 assert!(
                     want.position.is_finite() && want.velocity != 0.0,
                     "bank {k} axis {i}"

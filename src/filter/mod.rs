@@ -7,6 +7,7 @@
 //! sampling period. Nothing here allocates after construction.
 #![forbid(unsafe_code)]
 
+pub(crate) mod bank;
 pub mod baseline;
 pub(crate) mod fixed;
 pub(crate) mod gap;

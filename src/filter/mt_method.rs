@@ -17,6 +17,7 @@
 //! difference of two successive M/T speeds over the time between their
 //! edges. f64, structure-of-arrays, no allocation after construction.
 
+use super::bank::active;
 use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, CountUnwrapper, finite};
 
 /// LinuxCNC's default `vel-timeout`, s.
@@ -72,14 +73,7 @@ impl BatchEstimator for MtMethodBank {
     }
 
     fn reset_axis(&mut self, axis: usize, count: i32) {
-        if axis >= self.axes() {
-            return;
-        }
-        self.counts.reset(axis, count);
-        self.since_edge[axis] = f64::INFINITY;
-        self.omega[axis] = 0.0;
-        self.measured[axis] = 0.0;
-        self.alpha[axis] = 0.0;
+        self.seed_state(axis, &AxisState::at_rest(i64::from(count)));
     }
 
     /// The position is the count's: no offset.
@@ -99,8 +93,8 @@ impl BatchEstimator for MtMethodBank {
         if axis >= self.axes() {
             return;
         }
-        self.reset_axis(axis, state.total as i32);
         self.counts.set(axis, state.total);
+        self.since_edge[axis] = f64::INFINITY;
         self.omega[axis] = finite(state.velocity);
         self.measured[axis] = self.omega[axis];
         self.alpha[axis] = finite(state.acceleration);
@@ -119,9 +113,8 @@ impl BatchEstimator for MtMethodBank {
         edge_age_ns: &[u32],
         periods: u32,
     ) {
-        let n = self.axes().min(counts.len());
         let dt = self.period_s * f64::from(periods.max(1));
-        for (i, &c) in counts[..n].iter().enumerate() {
+        for (i, &c) in active(self.axes(), counts).iter().enumerate() {
             let delta = f64::from(self.counts.update(i, c));
             let age = edge_age_ns.get(i).copied().unwrap_or(u32::MAX);
             if age == u32::MAX {

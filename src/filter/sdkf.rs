@@ -74,7 +74,8 @@
 //! ω·2π/(cpr·T) rad/s and α·2π/(cpr·T·t_u) rad/s² (t_u the time unit in s);
 //! position is the unwrapped count·2π/cpr.
 
-use super::simd::{Dispatch, halves_to_f64, multiversioned, record};
+use super::bank::{active, dispatched, fused_write_and_dispatch, write_pass};
+use super::simd::{Dispatch, halves_to_f64, record};
 use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator};
 use crate::params::{SdkfAccel, SdkfParams, SdkfQ, SdkfTime};
 use nalgebra::{Complex, Matrix3};
@@ -316,14 +317,7 @@ fn kernel<const Q: u8, const PLL: bool, const ONE: bool>(
         // (1 − G)·P⁻ = R·P⁻/(P⁻ + R) = R·G.
         p[i] = r * g;
         if PLL {
-            // Eqs. 9–11, one period.
-            let err = w - pll_omega[i];
-            let a = alpha[i] + c.kp_ki_t * err - c.kp * pll_err[i];
-            alpha[i] = a;
-            pll_err[i] = err;
-            let af = alpha_f[i] + c.lp_gain * (a - alpha_f[i]);
-            alpha_f[i] = af;
-            pll_omega[i] += c.t * af;
+            pll_period(&c, w, i, pll_omega, alpha, alpha_f, pll_err);
         } else {
             alpha[i] = (w - prior) * inv_nt;
         }
@@ -332,6 +326,7 @@ fn kernel<const Q: u8, const PLL: bool, const ONE: bool>(
 
 /// One more PLL period for every axis with the reference held (lost frames).
 #[inline(always)]
+#[allow(clippy::needless_range_loop)] // every lane indexed by the same i
 fn pll_catch_up(
     c: Coeffs,
     omega: &[f32],
@@ -346,67 +341,34 @@ fn pll_catch_up(
     let alpha_f = &mut alpha_f[..len];
     let pll_err = &mut pll_err[..len];
     for i in 0..len {
-        let err = omega[i] - pll_omega[i];
-        let a = alpha[i] + c.kp_ki_t * err - c.kp * pll_err[i];
-        alpha[i] = a;
-        pll_err[i] = err;
-        let af = alpha_f[i] + c.lp_gain * (a - alpha_f[i]);
-        alpha_f[i] = af;
-        pll_omega[i] += c.t * af;
+        pll_period(&c, omega[i], i, pll_omega, alpha, alpha_f, pll_err);
     }
 }
 
-/// One `step` of a bank: the fused pass in the mode (`q`, `accel`), then the
-/// PLL's lost periods. `periods` ≥ 1.
+/// Eqs. 9–11, one PLL period of axis `i`, with the speed `w` as reference.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn step_lanes(
-    q: SdkfQ,
-    accel: SdkfAccel,
-    c: Coeffs,
-    periods: u32,
-    counts: &[i32],
-    last: &mut [i32],
-    wraps: &mut [i32],
-    omega: &mut [f32],
-    p: &mut [f32],
+fn pll_period(
+    c: &Coeffs,
+    w: f32,
+    i: usize,
     pll_omega: &mut [f32],
     alpha: &mut [f32],
     alpha_f: &mut [f32],
     pll_err: &mut [f32],
 ) {
-    macro_rules! run {
-        ($q:expr, $pll:expr) => {
-            if periods == 1 {
-                kernel::<$q, $pll, true>(
-                    c, periods, counts, last, wraps, omega, p, pll_omega, alpha, alpha_f, pll_err,
-                )
-            } else {
-                kernel::<$q, $pll, false>(
-                    c, periods, counts, last, wraps, omega, p, pll_omega, alpha, alpha_f, pll_err,
-                )
-            }
-        };
-    }
-    match (q, accel) {
-        (SdkfQ::AdaptiveExp, SdkfAccel::Pll) => run!(EXP_Q, true),
-        (SdkfQ::AdaptiveRational, SdkfAccel::Pll) => run!(RATIONAL_Q, true),
-        (SdkfQ::Const, SdkfAccel::Pll) => run!(CONST_Q, true),
-        (SdkfQ::AdaptiveExp, SdkfAccel::Diff) => run!(EXP_Q, false),
-        (SdkfQ::AdaptiveRational, SdkfAccel::Diff) => run!(RATIONAL_Q, false),
-        (SdkfQ::Const, SdkfAccel::Diff) => run!(CONST_Q, false),
-    }
-    if accel == SdkfAccel::Pll {
-        // The PLL runs once per period: the lost ones with the reference held.
-        for _ in 1..periods.min(MAX_PLL_CATCH_UP) {
-            pll_catch_up(c, omega, pll_omega, alpha, alpha_f, pll_err);
-        }
-    }
+    let err = w - pll_omega[i];
+    let a = alpha[i] + c.kp_ki_t * err - c.kp * pll_err[i];
+    alpha[i] = a;
+    pll_err[i] = err;
+    let af = alpha_f[i] + c.lp_gain * (a - alpha_f[i]);
+    alpha_f[i] = af;
+    pll_omega[i] += c.t * af;
 }
 
-multiversioned! {
-    #[allow(clippy::too_many_arguments)]
-    fn step_lanes_widest(
+dispatched! {
+    /// One `step` of a bank: the fused pass in the mode (`q`, `accel`), then
+    /// the PLL's lost periods. `periods` ≥ 1.
+    fn step_lanes(
         q: SdkfQ,
         accel: SdkfAccel,
         c: Coeffs,
@@ -421,10 +383,35 @@ multiversioned! {
         alpha_f: &mut [f32],
         pll_err: &mut [f32],
     ) {
-        step_lanes(
-            q, accel, c, periods, counts, last, wraps, omega, p, pll_omega, alpha, alpha_f,
-            pll_err,
-        )
+        macro_rules! run {
+            ($q:expr, $pll:expr) => {
+                if periods == 1 {
+                    kernel::<$q, $pll, true>(
+                        c, periods, counts, last, wraps, omega, p, pll_omega, alpha, alpha_f,
+                        pll_err,
+                    )
+                } else {
+                    kernel::<$q, $pll, false>(
+                        c, periods, counts, last, wraps, omega, p, pll_omega, alpha, alpha_f,
+                        pll_err,
+                    )
+                }
+            };
+        }
+        match (q, accel) {
+            (SdkfQ::AdaptiveExp, SdkfAccel::Pll) => run!(EXP_Q, true),
+            (SdkfQ::AdaptiveRational, SdkfAccel::Pll) => run!(RATIONAL_Q, true),
+            (SdkfQ::Const, SdkfAccel::Pll) => run!(CONST_Q, true),
+            (SdkfQ::AdaptiveExp, SdkfAccel::Diff) => run!(EXP_Q, false),
+            (SdkfQ::AdaptiveRational, SdkfAccel::Diff) => run!(RATIONAL_Q, false),
+            (SdkfQ::Const, SdkfAccel::Diff) => run!(CONST_Q, false),
+        }
+        if accel == SdkfAccel::Pll {
+            // The PLL runs once per period: the lost ones with the reference held.
+            for _ in 1..periods.min(MAX_PLL_CATCH_UP) {
+                pll_catch_up(c, omega, pll_omega, alpha, alpha_f, pll_err);
+            }
+        }
     }
 }
 
@@ -436,50 +423,13 @@ struct WriteScale {
     si_accel: f64,
 }
 
-/// Every estimate of `out.len()` axes: position = (last + wraps·2³²)·rad/count,
-/// velocity ω·si_speed, acceleration α·si_accel (the expressions of
-/// `baseline::estimate`), status `status[i]` or 0 without `status` — one loop
-/// storing each record as three u64 words ([`record`]), which vectorises.
-#[inline(always)]
-#[allow(clippy::needless_range_loop)] // every lane indexed by the same i
-fn write_lanes(
-    s: WriteScale,
-    out: &mut [AxisEstimate],
-    last: &[i32],
-    wraps: &[i32],
-    omega: &[f32],
-    alpha: &[f32],
-    status: Option<&[u32]>,
-) {
-    let n = out.len();
-    let (last, wraps, omega, alpha) = (&last[..n], &wraps[..n], &omega[..n], &alpha[..n]);
-    let one = |i: usize| {
-        // `halves_to_f64` is `(last + wraps·2³²) as f64`, correctly rounded.
-        let unwrapped = i64::from(last[i]) + (i64::from(wraps[i]) << 32);
-        let position = halves_to_f64((unwrapped >> 32) as i32, last[i] as u32) * s.rad_per_count;
-        let velocity = (f64::from(omega[i]) * s.si_speed) as f32;
-        let acceleration = (f64::from(alpha[i]) * s.si_accel) as f32;
-        (position, velocity, acceleration)
-    };
-    match status {
-        Some(status) => {
-            let status = &status[..n];
-            for i in 0..n {
-                let (p, v, a) = one(i);
-                out[i] = record(p, v, a, status[i]);
-            }
-        }
-        None => {
-            for i in 0..n {
-                let (p, v, a) = one(i);
-                out[i] = record(p, v, a, 0);
-            }
-        }
-    }
-}
-
-multiversioned! {
-    fn write_lanes_widest(
+dispatched! {
+    /// Every estimate of `out.len()` axes: position = (last + wraps·2³²)·rad/count,
+    /// velocity ω·si_speed, acceleration α·si_accel (the expressions of
+    /// `baseline::estimate`), status `status[i]` or 0 without `status` — one loop
+    /// storing each record as three u64 words ([`record`]), which vectorises.
+    #[allow(clippy::needless_range_loop)] // every lane indexed by the same i
+    fn write_lanes(
         s: WriteScale,
         out: &mut [AxisEstimate],
         last: &[i32],
@@ -488,25 +438,47 @@ multiversioned! {
         alpha: &[f32],
         status: Option<&[u32]>,
     ) {
-        write_lanes(s, out, last, wraps, omega, alpha, status)
+        let n = out.len();
+        let (last, wraps, omega, alpha) = (&last[..n], &wraps[..n], &omega[..n], &alpha[..n]);
+        let one = |i: usize| {
+            // `halves_to_f64` is `(last + wraps·2³²) as f64`, correctly rounded.
+            let unwrapped = i64::from(last[i]) + (i64::from(wraps[i]) << 32);
+            let position =
+                halves_to_f64((unwrapped >> 32) as i32, last[i] as u32) * s.rad_per_count;
+            let velocity = (f64::from(omega[i]) * s.si_speed) as f32;
+            let acceleration = (f64::from(alpha[i]) * s.si_accel) as f32;
+            (position, velocity, acceleration)
+        };
+        match status {
+            Some(status) => {
+                let status = &status[..n];
+                for i in 0..n {
+                    let (p, v, a) = one(i);
+                    out[i] = record(p, v, a, status[i]);
+                }
+            }
+            None => {
+                for i in 0..n {
+                    let (p, v, a) = one(i);
+                    out[i] = record(p, v, a, 0);
+                }
+            }
+        }
     }
 }
 
 impl SdkfBank {
-    /// [`write_lanes`] in the variant the bank runs; `status` covers `out` (or is None).
+    /// [`write_lanes`] in the variant the bank runs, through the write protocol.
     fn write_status(&self, out: &mut [AxisEstimate], status: Option<&[u32]>) {
         let s = WriteScale {
             rad_per_count: self.rad_per_count,
             si_speed: self.si_speed,
             si_accel: self.si_accel,
         };
-        let n = out.len().min(self.omega.len());
-        let out = &mut out[..n];
         let (last, wraps, omega, alpha) = (&self.last, &self.wraps, &self.omega, &self.alpha);
-        match self.dispatch {
-            Dispatch::Widest => write_lanes_widest(s, out, last, wraps, omega, alpha, status),
-            Dispatch::Baseline => write_lanes(s, out, last, wraps, omega, alpha, status),
-        }
+        write_pass(self.omega.len(), out, status, |out, status| {
+            write_lanes(self.dispatch, s, out, last, wraps, omega, alpha, status)
+        });
     }
 }
 
@@ -722,48 +694,22 @@ impl BatchEstimator for SdkfBank {
     fn step(&mut self, counts: &[i32], _expected_accel: &[f32], periods: u32) {
         let n = periods.max(1);
         let (q, accel, c, dispatch) = (self.q, self.accel, self.c, self.dispatch);
+        let counts = active(self.omega.len(), counts);
         let (last, wraps, omega, p, pll_omega, alpha, alpha_f, pll_err) = lanes!(self);
-        match dispatch {
-            Dispatch::Widest => step_lanes_widest(
-                q, accel, c, n, counts, last, wraps, omega, p, pll_omega, alpha, alpha_f, pll_err,
-            ),
-            Dispatch::Baseline => step_lanes(
-                q, accel, c, n, counts, last, wraps, omega, p, pll_omega, alpha, alpha_f, pll_err,
-            ),
-        }
+        step_lanes(
+            dispatch, q, accel, c, n, counts, last, wraps, omega, p, pll_omega, alpha, alpha_f,
+            pll_err,
+        );
     }
 
-    fn write(&self, out: &mut [AxisEstimate]) {
-        self.write_status(out, None);
-    }
-
-    /// The frame's status in the same pass (this filter's own bits are 0).
-    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
-        let n = out.len().min(self.omega.len());
-        if status.len() >= n {
-            self.write_status(out, Some(&status[..n]));
-        } else {
-            self.write(out);
-            super::or_status(out, status);
-        }
-    }
-
-    fn set_dispatch(&mut self, dispatch: Dispatch) {
-        self.dispatch = dispatch;
-    }
+    fused_write_and_dispatch!();
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::filter::bank::testing::{W_AND_W, assert_status_in_write, rng};
     use core::f64::consts::TAU;
-
-    const W_AND_W: AxisConfig = AxisConfig {
-        counts_per_rev: 10_000,
-        period_s: 100e-6,
-        omega_max: 3000.0 * TAU / 60.0,
-        accel_max: 50_000.0,
-    };
 
     #[test]
     fn r_by_eq3_for_the_papers_encoder_works() {
@@ -1105,13 +1051,7 @@ mod tests {
             wide.set_dispatch(Dispatch::Widest);
             let mut base = wide.clone();
             base.set_dispatch(Dispatch::Baseline);
-            let mut x = seed | 1;
-            let mut next = move || {
-                x ^= x << 13;
-                x ^= x >> 7;
-                x ^= x << 17;
-                x
-            };
+            let mut next = rng(seed);
             for i in 0..axes {
                 let c = next() as i32;
                 wide.reset_axis(i, c);
@@ -1168,29 +1108,6 @@ mod tests {
         let status: Vec<u32> = (0..150)
             .map(|i| 0x9e37_79b9u32.wrapping_mul(i + 1))
             .collect();
-        let mut with = vec![AxisEstimate::default(); 150];
-        sut.write_with_status(&mut with, &status);
-        for i in 0..150 {
-            assert_eq!(
-                with[i],
-                AxisEstimate {
-                    status: status[i],
-                    ..out[i]
-                },
-                "{i}"
-            );
-        }
-        sut.write_with_status(&mut with, &status[..7]);
-        for i in 0..150 {
-            let s = if i < 7 { status[i] } else { 0 };
-            assert_eq!(
-                with[i],
-                AxisEstimate {
-                    status: s,
-                    ..out[i]
-                },
-                "{i}"
-            );
-        }
+        assert_status_in_write(&sut, &status, 7);
     }
 }

@@ -9,11 +9,11 @@
 //! at run time ([`super::simd`]), like every bank, so the comparison with the
 //! fixed-point kernel is of arithmetic, not of loop structure.
 
+use super::bank::{dispatched, step_observer, write_pass};
 use super::gap::GapGain;
-use super::simd::{Dispatch, i64_to_f64, multiversioned};
+use super::simd::{Dispatch, i64_to_f64};
 use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, CountUnwrapper, finite};
 use crate::design::{DesignError, SslkfDesign};
-use crate::filter::sslkf::MAX_GAP_PERIODS;
 use crate::params::SslkfParams;
 use core::f64::consts::TAU;
 
@@ -44,51 +44,11 @@ struct Step {
     rad_per_count: f64,
 }
 
-/// Eq. 4 for `counts.len()` axes (`expected_accel` as long): prediction
-/// over `s.t` (one period, or every period since the last frame in closed
-/// form after lost ones), then correction with `s.g`.
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn eq4(
-    s: Step,
-    counts: &[i32],
-    expected_accel: &[f32],
-    last: &mut [i32],
-    total: &mut [i64],
-    theta: &mut [f64],
-    omega: &mut [f64],
-    eps: &mut [f64],
-    accel: &mut [f64],
-) {
-    let n = counts.len();
-    let expected_accel = &expected_accel[..n];
-    let (last, total, theta) = (&mut last[..n], &mut total[..n], &mut theta[..n]);
-    let (omega, eps, accel) = (&mut omega[..n], &mut eps[..n], &mut accel[..n]);
-    let (t, half_t2, [g1, g2, g3]) = (s.t, s.half_t2, s.g);
-    for i in 0..n {
-        let a_in = f64::from(expected_accel[i]);
-        let a_in = if a_in.is_finite() { a_in } else { 0.0 };
-        accel[i] = a_in;
-        let c = counts[i];
-        let delta = c.wrapping_sub(last[i]);
-        last[i] = c;
-        total[i] = total[i].wrapping_add(i64::from(delta));
-        let theta_meas = i64_to_f64(total[i]) * s.rad_per_count;
-        let (th, w, e) = (theta[i], omega[i], eps[i]);
-        let a = e + a_in;
-        // Eq. 4: prediction, then correction.
-        let th_p = th + t * w + half_t2 * a;
-        let w_p = w + t * a;
-        let err = theta_meas - th_p;
-        theta[i] = th_p + g1 * err;
-        omega[i] = w_p + g2 * err;
-        eps[i] = e + g3 * err;
-    }
-}
-
-multiversioned! {
-    #[allow(clippy::too_many_arguments)]
-    fn eq4_widest(
+dispatched! {
+    /// Eq. 4 for `counts.len()` axes (`expected_accel` as long): prediction
+    /// over `s.t` (one period, or every period since the last frame in closed
+    /// form after lost ones), then correction with `s.g`.
+    fn eq4(
         s: Step,
         counts: &[i32],
         expected_accel: &[f32],
@@ -99,46 +59,55 @@ multiversioned! {
         eps: &mut [f64],
         accel: &mut [f64],
     ) {
-        eq4(s, counts, expected_accel, last, total, theta, omega, eps, accel)
+        let n = counts.len();
+        let expected_accel = &expected_accel[..n];
+        let (last, total, theta) = (&mut last[..n], &mut total[..n], &mut theta[..n]);
+        let (omega, eps, accel) = (&mut omega[..n], &mut eps[..n], &mut accel[..n]);
+        let (t, half_t2, [g1, g2, g3]) = (s.t, s.half_t2, s.g);
+        for i in 0..n {
+            let a_in = f64::from(expected_accel[i]);
+            let a_in = if a_in.is_finite() { a_in } else { 0.0 };
+            accel[i] = a_in;
+            let c = counts[i];
+            let delta = c.wrapping_sub(last[i]);
+            last[i] = c;
+            total[i] = total[i].wrapping_add(i64::from(delta));
+            let theta_meas = i64_to_f64(total[i]) * s.rad_per_count;
+            let (th, w, e) = (theta[i], omega[i], eps[i]);
+            let a = e + a_in;
+            // Eq. 4: prediction, then correction.
+            let th_p = th + t * w + half_t2 * a;
+            let w_p = w + t * a;
+            let err = theta_meas - th_p;
+            theta[i] = th_p + g1 * err;
+            omega[i] = w_p + g2 * err;
+            eps[i] = e + g3 * err;
+        }
     }
 }
 
-/// Writes `out.len()` estimates.
-#[inline(always)]
-fn write_estimates(
-    out: &mut [AxisEstimate],
-    theta: &[f64],
-    omega: &[f64],
-    eps: &[f64],
-    accel: &[f64],
-) {
-    let n = out.len();
-    let (theta, omega, eps, accel) = (&theta[..n], &omega[..n], &eps[..n], &accel[..n]);
-    for i in 0..n {
-        out[i] = AxisEstimate {
-            position: theta[i],
-            velocity: omega[i] as f32,
-            acceleration: (eps[i] + accel[i]) as f32,
-            status: 0,
-            reserved: 0,
-        };
-    }
-}
-
-multiversioned! {
-    fn write_estimates_widest(
+dispatched! {
+    /// Writes `out.len()` estimates.
+    fn write_estimates(
         out: &mut [AxisEstimate],
         theta: &[f64],
         omega: &[f64],
         eps: &[f64],
         accel: &[f64],
     ) {
-        write_estimates(out, theta, omega, eps, accel)
+        let n = out.len();
+        let (theta, omega, eps, accel) = (&theta[..n], &omega[..n], &eps[..n], &accel[..n]);
+        for i in 0..n {
+            out[i] = AxisEstimate {
+                position: theta[i],
+                velocity: omega[i] as f32,
+                acceleration: (eps[i] + accel[i]) as f32,
+                status: 0,
+                reserved: 0,
+            };
+        }
     }
 }
-
-/// Zero ă for the axes beyond a short `expected_accel` slice.
-const ZERO_ACCEL: [f32; 64] = [0.0; 64];
 
 impl SslkfF64Bank {
     /// Design the gains for `(p, axis)` and build `axes` filters, all at count 0.
@@ -193,12 +162,14 @@ impl SslkfF64Bank {
         let (last, total) = (&mut last[r.clone()], &mut total[r.clone()]);
         let (th, w) = (&mut self.theta[r.clone()], &mut self.omega[r.clone()]);
         let (e, a) = (&mut self.eps[r.clone()], &mut self.accel[r]);
+        // Frames after lost ones: rare, not worth a vectorised variant.
+        let d = if gap == 0 {
+            self.dispatch
+        } else {
+            Dispatch::Baseline
+        };
         let (c, x) = (counts, expected_accel);
-        match (self.dispatch, gap) {
-            (Dispatch::Widest, 0) => eq4_widest(s, c, x, last, total, th, w, e, a),
-            // Frames after lost ones: rare, not worth a vectorised variant.
-            _ => eq4(s, c, x, last, total, th, w, e, a),
-        }
+        eq4(d, s, c, x, last, total, th, w, e, a);
     }
 
     /// The design in use.
@@ -218,9 +189,6 @@ impl BatchEstimator for SslkfF64Bank {
     }
 
     fn reset_axis(&mut self, axis: usize, count: i32) {
-        if axis >= self.axes() {
-            return;
-        }
         self.seed_state(axis, &AxisState::at_rest(i64::from(count)));
     }
 
@@ -252,32 +220,14 @@ impl BatchEstimator for SslkfF64Bank {
     /// axes, missing or non-finite ă is 0, `periods = 0` is 1, a gap beyond
     /// `MAX_GAP_PERIODS` re-initialises.
     fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
-        let n = self.axes().min(counts.len());
-        let gap = periods.max(1) - 1;
-        if gap > MAX_GAP_PERIODS {
-            for (i, &c) in counts[..n].iter().enumerate() {
-                self.reset_axis(i, c);
-            }
-            return;
-        }
-        let m = n.min(expected_accel.len());
-        self.run(0, &counts[..m], &expected_accel[..m], gap);
-        let mut start = m;
-        while start < n {
-            let end = n.min(start + ZERO_ACCEL.len());
-            self.run(start, &counts[start..end], &ZERO_ACCEL[..end - start], gap);
-            start = end;
-        }
+        step_observer(self, counts, expected_accel, periods, Self::run);
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        let n = out.len().min(self.axes());
-        let out = &mut out[..n];
         let (th, w, e, a) = (&self.theta, &self.omega, &self.eps, &self.accel);
-        match self.dispatch {
-            Dispatch::Widest => write_estimates_widest(out, th, w, e, a),
-            Dispatch::Baseline => write_estimates(out, th, w, e, a),
-        }
+        write_pass(self.axes(), out, None, |out, _| {
+            write_estimates(self.dispatch, out, th, w, e, a)
+        });
     }
 
     fn set_dispatch(&mut self, dispatch: Dispatch) {

@@ -1,0 +1,193 @@
+//! The step protocol the banks share, written once: which axes a frame
+//! advances, the gap limit, the short ă slice, the fused `write_with_status`
+//! pass and the SIMD dispatch of a kernel. A bank keeps its coefficients, its
+//! structure-of-arrays state and its kernel arithmetic.
+#![forbid(unsafe_code)]
+
+use super::{AxisEstimate, BatchEstimator, or_status};
+use crate::filter::sslkf::MAX_GAP_PERIODS;
+
+/// A kernel compiled as every bank runs it: `fn name(dispatch, args…)` runs
+/// the widest [`multiversioned!`](super::simd) variant of the `widest` body
+/// for [`Dispatch::Widest`](super::Dispatch::Widest) and the `baseline` body
+/// (the same body when only one is given) for `Dispatch::Baseline`. The
+/// signature is written once; both bodies see the arguments by name.
+macro_rules! dispatched {
+    (
+        $(#[$attr:meta])*
+        fn $name:ident($($arg:ident: $ty:ty),* $(,)?)
+        widest { $($widest:tt)* }
+        baseline { $($baseline:tt)* }
+    ) => {
+        $(#[$attr])*
+        #[allow(clippy::too_many_arguments)]
+        fn $name(dispatch: $crate::filter::simd::Dispatch, $($arg: $ty),*) {
+            $crate::filter::simd::multiversioned! {
+                #[allow(clippy::too_many_arguments)]
+                fn widest($($arg: $ty),*) { $($widest)* }
+            }
+            match dispatch {
+                $crate::filter::simd::Dispatch::Widest => widest($($arg),*),
+                $crate::filter::simd::Dispatch::Baseline => { $($baseline)* }
+            }
+        }
+    };
+    (
+        $(#[$attr:meta])*
+        fn $name:ident($($arg:ident: $ty:ty),* $(,)?) { $($body:tt)* }
+    ) => {
+        $crate::filter::bank::dispatched! {
+            $(#[$attr])*
+            fn $name($($arg: $ty),*) widest { $($body)* } baseline { $($body)* }
+        }
+    };
+}
+pub(crate) use dispatched;
+
+/// The [`BatchEstimator`] methods of a bank that has a `dispatch` field and a
+/// fused `fn write_status(&self, out, status: Option<&[u32]>)` (through
+/// [`write_pass`]): `write`, `write_with_status` in the same pass, and
+/// `set_dispatch`. Expands inside the `impl BatchEstimator`.
+macro_rules! fused_write_and_dispatch {
+    () => {
+        fn write(&self, out: &mut [$crate::filter::AxisEstimate]) {
+            self.write_status(out, None);
+        }
+
+        /// The frame's status in the same pass (this filter's own bits are 0).
+        fn write_with_status(&self, out: &mut [$crate::filter::AxisEstimate], status: &[u32]) {
+            self.write_status(out, Some(status));
+        }
+
+        fn set_dispatch(&mut self, dispatch: $crate::filter::Dispatch) {
+            self.dispatch = dispatch;
+        }
+    };
+}
+pub(crate) use fused_write_and_dispatch;
+
+/// The counts of the axes a frame advances: the first `min(axes, counts.len())`.
+#[inline]
+pub(crate) fn active(axes: usize, counts: &[i32]) -> &[i32] {
+    &counts[..axes.min(counts.len())]
+}
+
+/// The write protocol: `pass` stores the estimates of the
+/// `min(out.len(), axes)` axes written, with the frame's `status` when it
+/// covers all of them (one pass); a shorter `status` is OR-ed in after, as
+/// far as it reaches.
+#[inline]
+pub(crate) fn write_pass(
+    axes: usize,
+    out: &mut [AxisEstimate],
+    status: Option<&[u32]>,
+    pass: impl FnOnce(&mut [AxisEstimate], Option<&[u32]>),
+) {
+    let n = out.len().min(axes);
+    let out = &mut out[..n];
+    match status {
+        Some(st) if st.len() >= n => pass(out, Some(&st[..n])),
+        other => {
+            pass(out, None);
+            if let Some(st) = other {
+                or_status(out, st);
+            }
+        }
+    }
+}
+
+/// Zero ă for the axes beyond a short `expected_accel` slice.
+const ZERO_ACCEL: [f32; 64] = [0.0; 64];
+
+/// The step protocol of an observer with an ă input: `min(axes,
+/// counts.len())` axes, `periods = 0` is 1, a gap of more than
+/// [`MAX_GAP_PERIODS`] lost periods re-initialises the axes at these counts
+/// ([`BatchEstimator::reset_axis`]); else `run(bank, start, counts, ă, gap)`
+/// over consecutive axis ranges, ă 0 beyond `expected_accel` (`gap` the
+/// lost periods, 0 for none).
+pub(crate) fn step_observer<B: BatchEstimator>(
+    bank: &mut B,
+    counts: &[i32],
+    expected_accel: &[f32],
+    periods: u32,
+    run: impl Fn(&mut B, usize, &[i32], &[f32], u32),
+) {
+    let counts = active(bank.axes(), counts);
+    let gap = periods.max(1) - 1;
+    if gap > MAX_GAP_PERIODS {
+        for (i, &c) in counts.iter().enumerate() {
+            bank.reset_axis(i, c);
+        }
+        return;
+    }
+    let (n, m) = (counts.len(), counts.len().min(expected_accel.len()));
+    run(bank, 0, &counts[..m], &expected_accel[..m], gap);
+    let mut start = m;
+    while start < n {
+        let end = n.min(start + ZERO_ACCEL.len());
+        let (c, zero) = (&counts[start..end], &ZERO_ACCEL[..end - start]);
+        run(bank, start, c, zero, gap);
+        start = end;
+    }
+}
+
+/// What the banks' unit tests share.
+#[cfg(test)]
+pub(crate) mod testing {
+    use super::super::{AxisConfig, AxisEstimate, BatchEstimator};
+    use core::f64::consts::TAU;
+
+    /// Wang & Wan's drive: 10 000 counts/rev sampled every 100 µs.
+    pub(crate) const W_AND_W: AxisConfig = AxisConfig {
+        counts_per_rev: 10_000,
+        period_s: 100e-6,
+        omega_max: 3000.0 * TAU / 60.0,
+        accel_max: 50_000.0,
+    };
+
+    /// xorshift64: deterministic test inputs.
+    pub(crate) fn rng(seed: u64) -> impl FnMut() -> u64 {
+        let mut x = seed | 1;
+        move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        }
+    }
+
+    /// Axis 0 reset at `counts[0]`, then stepped one period per further
+    /// count: the estimate after each step.
+    pub(crate) fn run(sut: &mut dyn BatchEstimator, counts: &[i32]) -> Vec<AxisEstimate> {
+        sut.reset_axis(0, counts[0]);
+        counts[1..]
+            .iter()
+            .map(|&c| {
+                sut.step(&[c], &[0.0], 1);
+                let mut out = [AxisEstimate::default()];
+                sut.write(&mut out);
+                out[0]
+            })
+            .collect()
+    }
+
+    /// `write_with_status` is `write` with the status set, for a status of
+    /// every axis and for one that covers only the first `short` axes.
+    pub(crate) fn assert_status_in_write(sut: &dyn BatchEstimator, status: &[u32], short: usize) {
+        let axes = sut.axes();
+        let mut plain = vec![AxisEstimate::default(); axes];
+        sut.write(&mut plain);
+        let mut with = vec![AxisEstimate::default(); axes];
+        for len in [axes, short] {
+            sut.write_with_status(&mut with, &status[..len]);
+            for i in 0..axes {
+                let s = if i < len { status[i] } else { 0 };
+                let want = AxisEstimate {
+                    status: plain[i].status | s,
+                    ..plain[i]
+                };
+                assert_eq!(with[i], want, "{len} statuses, axis {i}");
+            }
+        }
+    }
+}
