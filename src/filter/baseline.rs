@@ -44,10 +44,6 @@ impl BatchEstimator for MMethodBank {
         self.0.axes()
     }
 
-    fn reset_axis(&mut self, axis: usize, count: i32) {
-        self.0.reset_axis(axis, count);
-    }
-
     fn state(&self, axis: usize) -> Option<AxisState> {
         self.0.state(axis)
     }
@@ -344,24 +340,6 @@ dispatched! {
     }
 }
 
-/// [`write_f64`] in the variant `dispatch` names, through the write protocol.
-#[allow(clippy::too_many_arguments)]
-fn write_dispatched(
-    dispatch: Dispatch,
-    rad_per_count: f64,
-    out: &mut [AxisEstimate],
-    total: &[i64],
-    offset: Option<&[f64]>,
-    omega: &[f64],
-    alpha: &[f64],
-    status: Option<&[u32]>,
-) {
-    let rpc = rad_per_count;
-    write_pass(omega.len(), out, status, |o, st| {
-        write_f64(dispatch, rpc, o, total, offset, omega, alpha, st)
-    });
-}
-
 /// 1 − e^{−n/τ} for n periods and τ in periods (1 when τ = 0).
 fn iir_gain(periods: f64, tau_periods: f64) -> f64 {
     if tau_periods > 0.0 {
@@ -372,11 +350,13 @@ fn iir_gain(periods: f64, tau_periods: f64) -> f64 {
 }
 
 impl IirBank {
-    /// [`write_dispatched`] of this bank.
+    /// [`write_f64`] of this bank, through the write protocol.
     fn write_status(&self, out: &mut [AxisEstimate], status: Option<&[u32]>) {
-        let (total, omega, alpha) = (&self.total, &self.omega, &self.alpha);
-        let rpc = self.rad_per_count;
-        write_dispatched(self.dispatch, rpc, out, total, None, omega, alpha, status);
+        let (d, rpc, total) = (self.dispatch, self.rad_per_count, &self.total);
+        let (omega, alpha) = (&self.omega, &self.alpha);
+        write_pass(omega.len(), out, status, |o, st| {
+            write_f64(d, rpc, o, total, None, omega, alpha, st)
+        });
     }
 }
 
@@ -385,19 +365,10 @@ impl BatchEstimator for IirBank {
         self.omega.len()
     }
 
-    fn reset_axis(&mut self, axis: usize, count: i32) {
-        self.seed_state(axis, &AxisState::at_rest(i64::from(count)));
-    }
-
     /// The position is the count's: no offset.
     fn state(&self, axis: usize) -> Option<AxisState> {
-        Some(AxisState {
-            total: *self.total.get(axis)?,
-            offset: 0.0,
-            velocity: self.omega[axis],
-            acceleration: self.alpha[axis],
-            expected_accel: 0.0,
-        })
+        let (total, w, a) = (*self.total.get(axis)?, self.omega[axis], self.alpha[axis]);
+        Some(AxisState::without_accel(total, 0.0, w, a))
     }
 
     /// The low-passed speed and the acceleration from `state`.
@@ -560,11 +531,14 @@ dispatched! {
 }
 
 impl PllBank {
-    /// [`write_dispatched`] of this bank (position less the loop's error).
+    /// [`write_f64`] of this bank (position less the loop's error), through
+    /// the write protocol.
     fn write_status(&self, out: &mut [AxisEstimate], status: Option<&[u32]>) {
-        let (total, omega, alpha) = (&self.total, &self.omega, &self.alpha);
-        let (rpc, err) = (self.rad_per_count, Some(&self.err[..]));
-        write_dispatched(self.dispatch, rpc, out, total, err, omega, alpha, status);
+        let (d, rpc, total) = (self.dispatch, self.rad_per_count, &self.total);
+        let (omega, alpha, err) = (&self.omega, &self.alpha, Some(&self.err[..]));
+        write_pass(omega.len(), out, status, |o, st| {
+            write_f64(d, rpc, o, total, err, omega, alpha, st)
+        });
     }
 }
 
@@ -573,19 +547,11 @@ impl BatchEstimator for PllBank {
         self.omega.len()
     }
 
-    fn reset_axis(&mut self, axis: usize, count: i32) {
-        self.seed_state(axis, &AxisState::at_rest(i64::from(count)));
-    }
-
     /// The position written (θ_meas − e) as the offset.
     fn state(&self, axis: usize) -> Option<AxisState> {
-        Some(AxisState {
-            total: *self.total.get(axis)?,
-            offset: -self.err[axis],
-            velocity: self.omega[axis],
-            acceleration: self.alpha[axis],
-            expected_accel: 0.0,
-        })
+        let (total, offset) = (*self.total.get(axis)?, -self.err[axis]);
+        let (w, a) = (self.omega[axis], self.alpha[axis]);
+        Some(AxisState::without_accel(total, offset, w, a))
     }
 
     /// The loop's position, speed (its integrator) and acceleration from

@@ -44,8 +44,11 @@ pub trait BatchEstimator: Send {
     fn axes(&self) -> usize;
 
     /// Re-initialise one axis at raw count `count`: position from the count,
-    /// speed and acceleration zero.
-    fn reset_axis(&mut self, axis: usize, count: i32);
+    /// speed and acceleration zero. By default
+    /// [`seed_state`](Self::seed_state) at rest at that count (sign-extended).
+    fn reset_axis(&mut self, axis: usize, count: i32) {
+        self.seed_state(axis, &AxisState::at_rest(i64::from(count)));
+    }
 
     /// The exact state of one axis (this bank's own numbers converted once
     /// to f64, the count total as it is), or `None` out of range: what a
@@ -125,6 +128,17 @@ impl AxisState {
         Self {
             total,
             ..Self::default()
+        }
+    }
+
+    /// The state of a filter without an ă input (`expected_accel` 0).
+    pub(crate) fn without_accel(total: i64, offset: f64, velocity: f64, acceleration: f64) -> Self {
+        Self {
+            total,
+            offset,
+            velocity,
+            acceleration,
+            expected_accel: 0.0,
         }
     }
 }

@@ -72,19 +72,11 @@ impl BatchEstimator for MtMethodBank {
         self.omega.len()
     }
 
-    fn reset_axis(&mut self, axis: usize, count: i32) {
-        self.seed_state(axis, &AxisState::at_rest(i64::from(count)));
-    }
-
     /// The position is the count's: no offset.
     fn state(&self, axis: usize) -> Option<AxisState> {
-        Some(AxisState {
-            total: *self.counts.totals().get(axis)?,
-            offset: 0.0,
-            velocity: self.omega[axis],
-            acceleration: self.alpha[axis],
-            expected_accel: 0.0,
-        })
+        let total = *self.counts.totals().get(axis)?;
+        let (w, a) = (self.omega[axis], self.alpha[axis]);
+        Some(AxisState::without_accel(total, 0.0, w, a))
     }
 
     /// The speed (also as the held measurement) and the acceleration from

@@ -223,23 +223,6 @@ impl SdkfBank {
     }
 }
 
-/// The state lanes of a bank, each a separate `&mut` slice (so LLVM knows
-/// they do not alias and vectorises the fused pass without runtime checks).
-macro_rules! lanes {
-    ($bank:expr) => {
-        (
-            &mut $bank.last[..],
-            &mut $bank.wraps[..],
-            &mut $bank.omega[..],
-            &mut $bank.p[..],
-            &mut $bank.pll_omega[..],
-            &mut $bank.alpha[..],
-            &mut $bank.pll_alpha_f[..],
-            &mut $bank.pll_err[..],
-        )
-    };
-}
-
 /// The fused pass: M-method, eqs. 6–8 and one PLL step (or the
 /// difference), for every axis of `counts`. `Q` is [`EXP_Q`], [`RATIONAL_Q`]
 /// or [`CONST_Q`]. `ONE`: `periods` is 1, whose products (Δ·1/n, n·Q) are
@@ -661,13 +644,10 @@ impl BatchEstimator for SdkfBank {
     /// The position is the count's: no offset.
     fn state(&self, axis: usize) -> Option<AxisState> {
         let (last, wraps) = (*self.last.get(axis)?, self.wraps[axis]);
-        Some(AxisState {
-            total: (i64::from(wraps) << 32).wrapping_add(i64::from(last)),
-            offset: 0.0,
-            velocity: f64::from(self.omega[axis]) * self.si_speed,
-            acceleration: f64::from(self.alpha[axis]) * self.si_accel,
-            expected_accel: 0.0,
-        })
+        let total = (i64::from(wraps) << 32).wrapping_add(i64::from(last));
+        let velocity = f64::from(self.omega[axis]) * self.si_speed;
+        let acceleration = f64::from(self.alpha[axis]) * self.si_accel;
+        Some(AxisState::without_accel(total, 0.0, velocity, acceleration))
     }
 
     /// The Kalman and PLL speeds and the acceleration from `state` (in this
@@ -692,13 +672,17 @@ impl BatchEstimator for SdkfBank {
     }
 
     fn step(&mut self, counts: &[i32], _expected_accel: &[f32], periods: u32) {
-        let n = periods.max(1);
-        let (q, accel, c, dispatch) = (self.q, self.accel, self.c, self.dispatch);
-        let counts = active(self.omega.len(), counts);
-        let (last, wraps, omega, p, pll_omega, alpha, alpha_f, pll_err) = lanes!(self);
+        let (n, counts, s) = (periods.max(1), active(self.omega.len(), counts), self);
+        // Each lane a separate `&mut` slice: the kernel's arguments do not alias.
+        let (last, wraps, omega, p) = (&mut s.last, &mut s.wraps, &mut s.omega, &mut s.p);
+        let (pw, a, af, e) = (
+            &mut s.pll_omega,
+            &mut s.alpha,
+            &mut s.pll_alpha_f,
+            &mut s.pll_err,
+        );
         step_lanes(
-            dispatch, q, accel, c, n, counts, last, wraps, omega, p, pll_omega, alpha, alpha_f,
-            pll_err,
+            s.dispatch, s.q, s.accel, s.c, n, counts, last, wraps, omega, p, pw, a, af, e,
         );
     }
 

@@ -188,10 +188,6 @@ impl BatchEstimator for SslkfF64Bank {
         self.theta.len()
     }
 
-    fn reset_axis(&mut self, axis: usize, count: i32) {
-        self.seed_state(axis, &AxisState::at_rest(i64::from(count)));
-    }
-
     fn state(&self, axis: usize) -> Option<AxisState> {
         let total = *self.counts.totals().get(axis)?;
         Some(AxisState {
