@@ -238,10 +238,7 @@ fn kernel<const Q: u8, const PLL: bool, const ONE: bool>(
     wraps: &mut [i32],
     omega: &mut [f32],
     p: &mut [f32],
-    pll_omega: &mut [f32],
-    alpha: &mut [f32],
-    alpha_f: &mut [f32],
-    pll_err: &mut [f32],
+    pll: &mut PllLanes<'_>,
 ) {
     let nf = periods as f32;
     let inv_n = 1.0 / nf;
@@ -253,10 +250,7 @@ fn kernel<const Q: u8, const PLL: bool, const ONE: bool>(
     let wraps = &mut wraps[..len];
     let omega = &mut omega[..len];
     let p = &mut p[..len];
-    let pll_omega = &mut pll_omega[..len];
-    let alpha = &mut alpha[..len];
-    let alpha_f = &mut alpha_f[..len];
-    let pll_err = &mut pll_err[..len];
+    let mut pll = pll.first(len);
     for i in 0..len {
         // Eq. 1: the M-method speed, u (over `n` periods after a gap).
         let (count, before) = (counts[i], last[i]);
@@ -300,52 +294,56 @@ fn kernel<const Q: u8, const PLL: bool, const ONE: bool>(
         // (1 − G)·P⁻ = R·P⁻/(P⁻ + R) = R·G.
         p[i] = r * g;
         if PLL {
-            pll_period(&c, w, i, pll_omega, alpha, alpha_f, pll_err);
+            pll.period(&c, w, i);
         } else {
-            alpha[i] = (w - prior) * inv_nt;
+            pll.alpha[i] = (w - prior) * inv_nt;
         }
     }
 }
 
-/// One more PLL period for every axis with the reference held (lost frames).
-#[inline(always)]
-#[allow(clippy::needless_range_loop)] // every lane indexed by the same i
-fn pll_catch_up(
-    c: Coeffs,
-    omega: &[f32],
-    pll_omega: &mut [f32],
-    alpha: &mut [f32],
-    alpha_f: &mut [f32],
-    pll_err: &mut [f32],
-) {
-    let len = omega.len();
-    let pll_omega = &mut pll_omega[..len];
-    let alpha = &mut alpha[..len];
-    let alpha_f = &mut alpha_f[..len];
-    let pll_err = &mut pll_err[..len];
-    for i in 0..len {
-        pll_period(&c, omega[i], i, pll_omega, alpha, alpha_f, pll_err);
-    }
+/// The PLL's lanes of a bank, each a separate `&mut` slice: ω' (u), the
+/// acceleration output α, its low-passed a_f (u per time unit) and the
+/// previous Δω (u).
+struct PllLanes<'a> {
+    omega: &'a mut [f32],
+    alpha: &'a mut [f32],
+    alpha_f: &'a mut [f32],
+    err: &'a mut [f32],
 }
 
-/// Eqs. 9–11, one PLL period of axis `i`, with the speed `w` as reference.
-#[inline(always)]
-fn pll_period(
-    c: &Coeffs,
-    w: f32,
-    i: usize,
-    pll_omega: &mut [f32],
-    alpha: &mut [f32],
-    alpha_f: &mut [f32],
-    pll_err: &mut [f32],
-) {
-    let err = w - pll_omega[i];
-    let a = alpha[i] + c.kp_ki_t * err - c.kp * pll_err[i];
-    alpha[i] = a;
-    pll_err[i] = err;
-    let af = alpha_f[i] + c.lp_gain * (a - alpha_f[i]);
-    alpha_f[i] = af;
-    pll_omega[i] += c.t * af;
+impl PllLanes<'_> {
+    /// The first `len` axes of every lane.
+    #[inline(always)]
+    fn first(&mut self, len: usize) -> PllLanes<'_> {
+        PllLanes {
+            omega: &mut self.omega[..len],
+            alpha: &mut self.alpha[..len],
+            alpha_f: &mut self.alpha_f[..len],
+            err: &mut self.err[..len],
+        }
+    }
+
+    /// Eqs. 9–11, one PLL period of axis `i`, with the speed `w` as reference.
+    #[inline(always)]
+    fn period(&mut self, c: &Coeffs, w: f32, i: usize) {
+        let err = w - self.omega[i];
+        let a = self.alpha[i] + c.kp_ki_t * err - c.kp * self.err[i];
+        self.alpha[i] = a;
+        self.err[i] = err;
+        let af = self.alpha_f[i] + c.lp_gain * (a - self.alpha_f[i]);
+        self.alpha_f[i] = af;
+        self.omega[i] += c.t * af;
+    }
+
+    /// One more PLL period for every axis with the reference `omega` held
+    /// (lost frames).
+    #[inline(always)]
+    fn catch_up(&mut self, c: &Coeffs, omega: &[f32]) {
+        let mut pll = self.first(omega.len());
+        for (i, &w) in omega.iter().enumerate() {
+            pll.period(c, w, i);
+        }
+    }
 }
 
 dispatched! {
@@ -366,18 +364,18 @@ dispatched! {
         alpha_f: &mut [f32],
         pll_err: &mut [f32],
     ) {
+        let mut pll = PllLanes {
+            omega: pll_omega,
+            alpha,
+            alpha_f,
+            err: pll_err,
+        };
         macro_rules! run {
             ($q:expr, $pll:expr) => {
                 if periods == 1 {
-                    kernel::<$q, $pll, true>(
-                        c, periods, counts, last, wraps, omega, p, pll_omega, alpha, alpha_f,
-                        pll_err,
-                    )
+                    kernel::<$q, $pll, true>(c, periods, counts, last, wraps, omega, p, &mut pll)
                 } else {
-                    kernel::<$q, $pll, false>(
-                        c, periods, counts, last, wraps, omega, p, pll_omega, alpha, alpha_f,
-                        pll_err,
-                    )
+                    kernel::<$q, $pll, false>(c, periods, counts, last, wraps, omega, p, &mut pll)
                 }
             };
         }
@@ -392,7 +390,7 @@ dispatched! {
         if accel == SdkfAccel::Pll {
             // The PLL runs once per period: the lost ones with the reference held.
             for _ in 1..periods.min(MAX_PLL_CATCH_UP) {
-                pll_catch_up(c, omega, pll_omega, alpha, alpha_f, pll_err);
+                pll.catch_up(&c, omega);
             }
         }
     }
