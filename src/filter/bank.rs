@@ -191,3 +191,33 @@ pub(crate) mod testing {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::{AxisConfig, AxisEstimate, AxisState, FilterSpec};
+
+    #[test]
+    fn every_bank_takes_any_axis_and_slice_length_works() {
+        // The protocol: no panic for an axis out of range (state None), a
+        // slice of any length, any `periods` (0 and past the gap limit).
+        for spec in FilterSpec::parse_list(FilterSpec::DEFAULT_SET).unwrap() {
+            let mut sut = spec.build(&AxisConfig::PAPER_DRIVE, 3).unwrap();
+            for axis in [3, 4, usize::MAX] {
+                sut.reset_axis(axis, 7);
+                sut.seed_state(axis, &AxisState::at_rest(7));
+                assert_eq!(sut.state(axis), None, "{}", spec.text);
+            }
+            for periods in [0, 1, 2, 5000, u32::MAX] {
+                for n in [0, 2, 3, 5, 100] {
+                    let counts = vec![5i32; n];
+                    sut.step(&counts, &vec![0.0; n.min(1)], periods);
+                    sut.step_with_edges(&counts, &[], &vec![0; n], periods);
+                    let mut out = vec![AxisEstimate::default(); n];
+                    sut.write(&mut out);
+                    sut.write_with_status(&mut out, &vec![1; n / 2]);
+                }
+            }
+            assert!(sut.state(2).is_some(), "{}", spec.text);
+        }
+    }
+}
