@@ -1,5 +1,5 @@
 //! Throughput of one batched `step` per filter kind, per axis count
-//! (`spec/<spec>/<axes>`, `direct/sslkf/{fixed,f64}/<axes>`), and of one
+//! (`spec/<spec>/<axes>`, `sslkf:edges` among them, `direct/sslkf/{fixed,f64}/<axes>`), and of one
 //! `write` of every estimate (`write/<spec>/<axes>`).
 //!
 //! The banks run the kernel variant [`kernel_name`] reports (printed first);
@@ -103,6 +103,7 @@ const SPECS: [&str; 6] = [
 fn sslkf_spec(c: &mut Criterion) {
     by_spec(c, "sslkf");
     by_spec(c, "sslkf-f64");
+    by_spec(c, "sslkf:edges");
 }
 
 fn other_specs(c: &mut Criterion) {
