@@ -163,3 +163,122 @@ impl QAxis {
         }
     }
 }
+
+/// The signed wraps of a raw count from `before` to `count` (`delta` their
+/// wrapping difference): +1 when `before + delta` overflowed i32 upwards, −1
+/// downwards, else 0. The 64-bit total of the counts is `wraps·2^32 + last`.
+#[inline(always)]
+pub(crate) fn wrap_step(before: i32, count: i32, delta: i32) -> i32 {
+    // before + delta overflowed exactly when count's sign differs from both.
+    let overflowed = ((count ^ before) & (count ^ delta)) >> 31;
+    overflowed & ((delta >> 31) | 1)
+}
+
+/// The per-axis state of an integer SSLKF bank (`sslkf`, `sslkf:edges`),
+/// structure of arrays, one element per axis, in the formats of [`QAxis`].
+#[derive(Debug, Clone)]
+pub(crate) struct QState {
+    /// θ̂·2^32/2π (θ̂*·2^16), wrapping.
+    pub(crate) theta: Vec<i32>,
+    /// ω̂*·2^16.
+    pub(crate) omega: Vec<i32>,
+    /// ε̂*·2^16.
+    pub(crate) eps: Vec<i32>,
+    /// ă*·2^16 of the last step.
+    pub(crate) accel: Vec<i32>,
+    /// θ_meas·2^32/2π of the last step (the angle of the count), wrapping.
+    pub(crate) meas: Vec<i32>,
+    /// The last raw count.
+    pub(crate) last: Vec<i32>,
+    /// Signed i32 wraps of the raw count: the 64-bit total is `wraps·2^32 + last`.
+    pub(crate) wraps: Vec<i32>,
+    /// The count modulo counts-per-rev (0 for a power of two).
+    pub(crate) residue: Vec<u32>,
+    pub(crate) status: Vec<u32>,
+}
+
+impl QState {
+    /// `axes` axes at count 0, at rest.
+    pub(crate) fn new(axes: usize) -> Self {
+        Self {
+            theta: vec![0; axes],
+            omega: vec![0; axes],
+            eps: vec![0; axes],
+            accel: vec![0; axes],
+            meas: vec![0; axes],
+            last: vec![0; axes],
+            wraps: vec![0; axes],
+            residue: vec![0; axes],
+            status: vec![0; axes],
+        }
+    }
+
+    pub(crate) fn axes(&self) -> usize {
+        self.theta.len()
+    }
+
+    /// Axis `axis` at `count`, at rest; `false` (and nothing) out of range.
+    pub(crate) fn reset(&mut self, axis: usize, count: i32, measure: &Measure) -> bool {
+        if axis >= self.axes() {
+            return false;
+        }
+        let residue = measure.residue(count);
+        let theta = measure.angle(count, residue);
+        self.last[axis] = count;
+        self.wraps[axis] = 0;
+        self.residue[axis] = residue;
+        self.meas[axis] = theta;
+        self.theta[axis] = theta;
+        self.omega[axis] = 0;
+        self.eps[axis] = 0;
+        self.accel[axis] = 0;
+        self.status[axis] = 0;
+        true
+    }
+
+    /// Axes `0..counts.len()` at these counts, at rest.
+    pub(crate) fn reset_all(&mut self, counts: &[i32], measure: &Measure) {
+        for (i, &c) in counts.iter().enumerate() {
+            self.reset(i, c, measure);
+        }
+    }
+
+    /// The unwrapped 64-bit count total of one axis, or `None` out of range.
+    pub(crate) fn total(&self, axis: usize) -> Option<i64> {
+        let (wraps, last) = (*self.wraps.get(axis)?, *self.last.get(axis)?);
+        Some((i64::from(wraps) << 32).wrapping_add(i64::from(last)))
+    }
+
+    /// One axis's state in f64, or `None` out of range.
+    pub(crate) fn state(&self, axis: usize, scaling: &FixedPointScaling) -> Option<AxisState> {
+        let total = self.total(axis)?;
+        let q = QAxis {
+            offset: self.theta[axis].wrapping_sub(self.meas[axis]),
+            omega: self.omega[axis],
+            eps: self.eps[axis],
+            accel: self.accel[axis],
+        };
+        Some(q.to_state(total, scaling))
+    }
+
+    /// Axis `axis` at the count total, θ̂ = θ_meas + offset, ω̂ and ε̂ (the
+    /// acceleration less the ă in it) of `state`; `false` (and nothing) out of range.
+    pub(crate) fn seed(
+        &mut self,
+        axis: usize,
+        state: &AxisState,
+        measure: &Measure,
+        scaling: &FixedPointScaling,
+    ) -> bool {
+        let count = state.total as i32;
+        if !self.reset(axis, count, measure) {
+            return false;
+        }
+        self.wraps[axis] = (state.total.wrapping_sub(i64::from(count)) >> 32) as i32;
+        let q = QAxis::from_state(state, scaling);
+        self.theta[axis] = self.meas[axis].wrapping_add(q.offset);
+        self.omega[axis] = q.omega;
+        self.eps[axis] = q.eps;
+        true
+    }
+}

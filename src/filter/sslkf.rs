@@ -65,7 +65,7 @@
 //! r·2^32/cpr to the next integer). Nothing is accumulated in floating point.
 
 use super::fixed::{
-    FRACTION_BITS, FRACTION_SCALE, Measure, QAxis, TWO_POW_32, advance_residue, sat_add,
+    FRACTION_BITS, FRACTION_SCALE, Measure, QState, TWO_POW_32, advance_residue, sat_add, wrap_step,
 };
 use super::gap::{GapGain, sat_i32};
 use super::simd::{
@@ -83,6 +83,14 @@ use core::f64::consts::TAU;
 /// `rt::frame::MAX_GAP_FRAMES` missing frames), so through the server this
 /// guard is not reached; it protects direct users of a bank.
 pub const MAX_GAP_PERIODS: u32 = 1024;
+
+/// The periods a step advances (`periods = 0` is 1), or `None` when more than
+/// [`MAX_GAP_PERIODS`] were lost: then the axes are re-initialised at the counts.
+#[inline]
+pub(crate) fn step_periods(periods: u32) -> Option<u32> {
+    let periods = periods.max(1);
+    (periods - 1 <= MAX_GAP_PERIODS).then_some(periods)
+}
 
 /// The per-bank constants of the integer kernel, hoisted out of the loop.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -293,7 +301,7 @@ fn correct_axis(
     let [m1, m2, m3] = k.mantissa.map(|m| m as i16);
     let (th, w, e0) = (*theta, *omega, *eps);
     // Eq. 13.
-    let (theta_pred, omega_pred, s01) = predict(k, th, w, e0, accel_q16);
+    let (theta_pred, omega_pred, _, s01) = predict::<false>(k, th, w, e0, accel_q16);
     // e* = θ_meas* − θ̃*, the wrapping difference rounded to 16 bits.
     let e = error16(theta_meas.wrapping_sub(theta_pred));
     // Eq. 19: 16 × 16 → 32-bit products (|m·e| < 2^30).
@@ -327,11 +335,9 @@ pub(crate) fn predict_periods(
 ) -> (i32, i32, i32) {
     let (a, s0) = sat_add(eps, accel);
     let p = i64::from(periods);
-    let a3 = i64::from(a >> k.k3_shift);
-    let sum = p * i64::from(omega) + p * (p - 1) / 2 * a3;
-    let advance = (sum >> k.k1_shift) + p * i64::from(a >> k.k2_shift);
+    let advance = predicted_advance(k, omega, eps, accel, periods);
     let theta_pred = theta.wrapping_add(advance as i32);
-    let (omega_pred, s1) = sat_i32(i64::from(omega) + p * a3);
+    let (omega_pred, s1) = sat_i32(i64::from(omega) + p * i64::from(a >> k.k3_shift));
     (theta_pred, omega_pred, s0 | s1)
 }
 
@@ -399,15 +405,89 @@ pub(crate) fn correct_gap(
     (theta, w, x, s0 | s1)
 }
 
-/// Eq. 13 for one axis: (θ̃, ω̃, saturation mask) from θ̂, ω̂ and a = ε̂ + ă.
+/// The constants of a frame after lost ones ([`predict_periods`],
+/// [`correct_gap`]), shared by `sslkf` and `sslkf:edges`.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct GapStep {
+    kernel: SslkfKernel,
+    /// The gap gain in θ_q32 LSBs ([`super::gap`]).
+    g_star: [f64; 3],
+    counts_per_rev: u32,
+    periods: u32,
+}
+
+impl GapStep {
+    /// For `periods` periods since the last frame of a bank of `design`.
+    pub(crate) fn new(
+        design: &SslkfDesign,
+        kernel: &SslkfKernel,
+        gap: &GapGain,
+        periods: u32,
+    ) -> Self {
+        Self {
+            kernel: *kernel,
+            g_star: design.scaling.g_star(gap.gain(periods)),
+            counts_per_rev: design.axis.counts_per_rev,
+            periods,
+        }
+    }
+
+    /// Eq. 13 over the periods: (θ̃, ω̃, saturation mask) from `prior`
+    /// = [θ̂, ω̂, ε̂, ă, the previous θ_meas].
+    #[inline]
+    pub(crate) fn predict(&self, prior: [i32; 5]) -> (i32, i32, i32) {
+        let [theta, omega, eps, accel, _] = prior;
+        predict_periods(&self.kernel, theta, omega, eps, accel, self.periods)
+    }
+
+    /// Eq. 19 with the gap gain: the error `wrapped` (θ_q32, modulo a turn)
+    /// unwrapped by the measured count change `delta` (the previous θ_meas is
+    /// within a fraction of a turn of θ̂), applied to the prediction
+    /// `(θ̃, ω̃)`: (θ̂, ω̂, ε̂, saturation mask).
+    #[inline]
+    pub(crate) fn correct(
+        &self,
+        prior: [i32; 5],
+        delta: i32,
+        wrapped: i32,
+        (theta_pred, omega_pred): (i32, i32),
+    ) -> (i32, i32, i32, i32) {
+        let [theta, omega, eps, accel, meas_before] = prior;
+        let k = &self.kernel;
+        let approx = i64::from(meas_before.wrapping_sub(theta))
+            + count_advance_q32(delta, self.counts_per_rev)
+            - predicted_advance(k, omega, eps, accel, self.periods);
+        let err = unwrap_error(wrapped, approx);
+        correct_gap(self.g_star, err, theta_pred, omega_pred, eps)
+    }
+}
+
+/// Eq. 13 for one axis, written once: (θ̃, ω̃, a = ε̂ + ă, the OR of the
+/// additions' overflow flags) from θ̂, ω̂, ε̂ and ă. Saturating (`WRAPPING =
+/// false`, the flag −1 where it saturated: the exact passes, `sslkf:edges`)
+/// or wrapping (the flag's sign bit set where it overflowed: the fast path).
 #[inline(always)]
-fn predict(k: &SslkfKernel, theta: i32, omega: i32, eps: i32, accel: i32) -> (i32, i32, i32) {
-    let (a, s0) = sat_add(eps, accel);
+pub(crate) fn predict<const WRAPPING: bool>(
+    k: &SslkfKernel,
+    theta: i32,
+    omega: i32,
+    eps: i32,
+    accel: i32,
+) -> (i32, i32, i32, i32) {
+    let add = |x: i32, y: i32| {
+        if WRAPPING {
+            let s = x.wrapping_add(y);
+            (s, (x ^ s) & (y ^ s))
+        } else {
+            sat_add(x, y)
+        }
+    };
+    let (a, f0) = add(eps, accel);
     let theta_pred = theta
         .wrapping_add(omega >> k.k1_shift)
         .wrapping_add(a >> k.k2_shift);
-    let (omega_pred, s1) = sat_add(omega, a >> k.k3_shift);
-    (theta_pred, omega_pred, s0 | s1)
+    let (omega_pred, f1) = add(omega, a >> k.k3_shift);
+    (theta_pred, omega_pred, a, f0 | f1)
 }
 
 /// The per-axis arrays of a bank, re-sliced to the axes of one kernel call.
@@ -444,16 +524,6 @@ impl Lanes<'_> {
             status: &mut self.status[r],
         }
     }
-}
-
-/// The signed wraps of a raw count from `before` to `count` (`delta` their
-/// wrapping difference): +1 when `before + delta` overflowed i32 upwards, −1
-/// downwards, else 0. The 64-bit total of the counts is `wraps·2^32 + last`.
-#[inline(always)]
-fn wrap_step(before: i32, count: i32, delta: i32) -> i32 {
-    // before + delta overflowed exactly when count's sign differs from both.
-    let overflowed = ((count ^ before) & (count ^ delta)) >> 31;
-    overflowed & ((delta >> 31) | 1)
 }
 
 /// The exact pass over `counts.len()` axes (every array has at least that
@@ -625,16 +695,10 @@ fn fast_block<M: MeasureStep, const ROUND: bool>(
         let mut r = residue[j];
         let theta_meas = measure.step(c, delta, &mut r);
         meas[j] = theta_meas;
-        // Eq. 13, wrapping; a sign bit in f0/f1 marks an overflow.
-        let (e0, w0) = (eps[j], omega[j]);
-        let a = e0.wrapping_add(accel_q16);
-        let f0 = (e0 ^ a) & (accel_q16 ^ a);
-        let theta_pred = theta[j]
-            .wrapping_add(w0 >> k.k1_shift)
-            .wrapping_add(a >> k.k2_shift);
-        let a3 = a >> k.k3_shift;
-        let omega_pred = w0.wrapping_add(a3);
-        let f1 = (w0 ^ omega_pred) & (a3 ^ omega_pred);
+        // Eq. 13, wrapping; a sign bit in f01 marks an overflow.
+        let e0 = eps[j];
+        let (theta_pred, omega_pred, _, f01) =
+            predict::<true>(k, theta[j], omega[j], e0, accel_q16);
         // Eq. 19.
         let e = i32::from(error16(theta_meas.wrapping_sub(theta_pred)));
         let f_e = f.e_limit - e.abs();
@@ -655,7 +719,7 @@ fn fast_block<M: MeasureStep, const ROUND: bool>(
         ne[j] = x;
         nwr[j] = wraps[j].wrapping_add(wrap_step(before, c, delta));
         nres[j] = r;
-        flags[j] = f_accel | f0 | f1 | f_e | f2 | f3;
+        flags[j] = f_accel | f01 | f_e | f2 | f3;
     }
     if flags.iter().any(|&x| x < 0) {
         return false;
@@ -757,16 +821,37 @@ fn fused_fast<M: MeasureStep>(
     }
 }
 
-/// Defines a kernel entry point per measurement form, as the widest
-/// multiversioned variant and as the baseline.
+/// The baseline variants' pass: [`fused`] as three passes (`_f` unused).
+#[inline(always)]
+fn fused_split<M: MeasureStep>(
+    k: &SslkfKernel,
+    _f: &FastConstants,
+    measure: M,
+    accel_to_q16: f32,
+    counts: &[i32],
+    expected_accel: &[f32],
+    l: Lanes<'_>,
+) {
+    fused::<M, true>(k, measure, accel_to_q16, counts, expected_accel, l)
+}
+
+/// An item as it is (the baseline entry: not multiversioned).
+macro_rules! plain {
+    ($($item:tt)*) => { $($item)* };
+}
+
+/// Defines the kernel entry point `$name`, generic over the measurement
+/// form, wrapped in `$wrap` ([`multiversioned`] or [`plain`]), that runs
+/// `$pass` on the bank's arrays. The nine state arrays are separate `&mut`
+/// parameters (see [`Lanes`]), listed here once for both entries.
 macro_rules! fused_entry {
-    ($widest:ident, $baseline:ident, $lane:ty) => {
-        multiversioned! {
+    ($wrap:ident, $name:ident, $pass:ident) => {
+        $wrap! {
             #[allow(clippy::too_many_arguments)]
-            fn $widest(
+            fn $name<M: MeasureStep>(
                 k: &SslkfKernel,
                 f: &FastConstants,
-                measure: $lane,
+                measure: M,
                 accel_to_q16: f32,
                 counts: &[i32],
                 expected_accel: &[f32],
@@ -781,47 +866,14 @@ macro_rules! fused_entry {
                 status: &mut [u32],
             ) {
                 let l = Lanes { theta, omega, eps, accel, meas, last, wraps, residue, status };
-                fused_fast(k, f, measure, accel_to_q16, counts, expected_accel, l)
+                $pass(k, f, measure, accel_to_q16, counts, expected_accel, l)
             }
-        }
-
-        #[allow(clippy::too_many_arguments)]
-        fn $baseline(
-            k: &SslkfKernel,
-            _f: &FastConstants,
-            measure: $lane,
-            accel_to_q16: f32,
-            counts: &[i32],
-            expected_accel: &[f32],
-            theta: &mut [i32],
-            omega: &mut [i32],
-            eps: &mut [i32],
-            accel: &mut [i32],
-            meas: &mut [i32],
-            last: &mut [i32],
-            wraps: &mut [i32],
-            residue: &mut [u32],
-            status: &mut [u32],
-        ) {
-            let l = Lanes {
-                theta,
-                omega,
-                eps,
-                accel,
-                meas,
-                last,
-                wraps,
-                residue,
-                status,
-            };
-            fused::<_, true>(k, measure, accel_to_q16, counts, expected_accel, l)
         }
     };
 }
 
-fused_entry!(fused_pow2_widest, fused_pow2_baseline, PowerOfTwoLane);
-fused_entry!(fused_small_widest, fused_small_baseline, SmallCprLane);
-fused_entry!(fused_wide_widest, fused_wide_baseline, WideCprLane);
+fused_entry!(multiversioned, fused_widest, fused_fast);
+fused_entry!(plain, fused_baseline, fused_split);
 
 /// Zero ă for the axes beyond a short `expected_accel` slice.
 const ZERO_ACCEL: [f32; 64] = [0.0; 64];
@@ -829,32 +881,10 @@ const ZERO_ACCEL: [f32; 64] = [0.0; 64];
 /// The fixed-point SSLKF for a bank of identical axes.
 #[derive(Debug, Clone)]
 pub struct SslkfBank {
-    design: SslkfDesign,
-    kernel: SslkfKernel,
-    /// The fast path's form of `kernel`.
+    core: QCore,
+    /// The fast path's form of the kernel constants.
     fast: FastConstants,
-    /// The gain of the measurement after lost frames.
-    gap: GapGain,
-    measure: Measure,
     lane: MeasureLane,
-    dispatch: Dispatch,
-    /// ă → ε format: 2^16/Sa (f32: ă is an f32 input and the product only needs 24 bits).
-    accel_to_q16: f32,
-    /// θ̂·2^32/2π (θ̂*·2^16), wrapping.
-    theta_q32: Vec<i32>,
-    /// ω̂*·2^16.
-    omega_q16: Vec<i32>,
-    /// ε̂*·2^16.
-    eps_q16: Vec<i32>,
-    /// ă*·2^16 of the last step.
-    accel_q16: Vec<i32>,
-    /// θ_meas·2^32/2π of the last step, wrapping.
-    theta_meas_q32: Vec<i32>,
-    last_count: Vec<i32>,
-    /// Signed i32 wraps of the raw count: the 64-bit total is `wraps·2^32 + last_count`.
-    count_wraps: Vec<i32>,
-    residue: Vec<u32>,
-    status: Vec<u32>,
 }
 
 impl SslkfBank {
@@ -870,100 +900,48 @@ impl SslkfBank {
     /// Build `axes` filters of a finished design, all at count 0, running
     /// the process's default kernel variant ([`Dispatch::from_env`]).
     pub fn new(design: &SslkfDesign, axes: usize) -> Self {
-        let measure = Measure::new(design.axis.counts_per_rev.max(1));
-        let kernel = SslkfKernel::new(design);
-        let mut bank = Self {
-            design: *design,
-            kernel,
-            fast: FastConstants::new(&kernel),
-            gap: GapGain::new(
-                design.gains_fixed.g,
-                design.axis.period_s,
-                TAU / f64::from(design.axis.counts_per_rev.max(1)),
-            ),
-            measure,
-            lane: measure.lane(),
-            dispatch: Dispatch::from_env(),
-            accel_to_q16: (FRACTION_SCALE / design.scaling.s_a) as f32,
-            theta_q32: vec![0; axes],
-            omega_q16: vec![0; axes],
-            eps_q16: vec![0; axes],
-            accel_q16: vec![0; axes],
-            theta_meas_q32: vec![0; axes],
-            last_count: vec![0; axes],
-            count_wraps: vec![0; axes],
-            residue: vec![0; axes],
-            status: vec![0; axes],
-        };
-        for i in 0..axes {
-            bank.reset_axis(i, 0);
+        let core = QCore::new(design, axes);
+        Self {
+            fast: FastConstants::new(&core.kernel),
+            lane: core.measure.lane(),
+            core,
         }
-        bank
     }
 
     /// The design in use.
     pub fn design(&self) -> &SslkfDesign {
-        &self.design
+        &self.core.design
     }
 
     /// The kernel constants in use.
     pub fn kernel(&self) -> &SslkfKernel {
-        &self.kernel
+        &self.core.kernel
     }
 
     /// Raw state of one axis: (θ̂·2^32/2π wrapping, ω̂*·2^16, ε̂*·2^16), or `None` out of range.
     pub fn raw_state(&self, axis: usize) -> Option<(i32, i32, i32)> {
-        Some((
-            *self.theta_q32.get(axis)?,
-            *self.omega_q16.get(axis)?,
-            *self.eps_q16.get(axis)?,
-        ))
-    }
-
-    /// `write`, with `frame_status` (at least as long as the axes written)
-    /// OR-ed into every estimate's status in the same pass.
-    fn write_or(&self, out: &mut [AxisEstimate], frame_status: &[u32]) {
-        let s = WriteScale {
-            rad_per_count: TAU / f64::from(self.design.axis.counts_per_rev.max(1)),
-            rad_per_q32: TAU / TWO_POW_32,
-            s_omega: self.design.scaling.s_omega / FRACTION_SCALE,
-            s_a: self.design.scaling.s_a / FRACTION_SCALE,
-        };
-        let n = out.len().min(self.axes());
-        let out = &mut out[..n];
-        let (t, m) = (&self.theta_q32, &self.theta_meas_q32);
-        let (l, wr) = (&self.last_count, &self.count_wraps);
-        let (w, e, a, st) = (
-            &self.omega_q16,
-            &self.eps_q16,
-            &self.accel_q16,
-            &self.status,
-        );
-        let f = frame_status;
-        match self.dispatch {
-            Dispatch::Widest => write_estimates_widest(s, out, t, m, l, wr, w, e, a, st, f),
-            Dispatch::Baseline => write_estimates(s, out, t, m, l, wr, w, e, a, st, f),
-        }
+        let q = &self.core.q;
+        Some((*q.theta.get(axis)?, *q.omega.get(axis)?, *q.eps.get(axis)?))
     }
 
     /// The unwrapped 64-bit count total of one axis, or `None` out of range.
     pub fn total_count(&self, axis: usize) -> Option<i64> {
-        let (wraps, last) = (*self.count_wraps.get(axis)?, *self.last_count.get(axis)?);
-        Some((i64::from(wraps) << 32).wrapping_add(i64::from(last)))
+        self.core.q.total(axis)
     }
 
     /// The per-axis arrays of every axis.
     fn lanes(&mut self) -> Lanes<'_> {
+        let q = &mut self.core.q;
         Lanes {
-            theta: &mut self.theta_q32,
-            omega: &mut self.omega_q16,
-            eps: &mut self.eps_q16,
-            accel: &mut self.accel_q16,
-            meas: &mut self.theta_meas_q32,
-            last: &mut self.last_count,
-            wraps: &mut self.count_wraps,
-            residue: &mut self.residue,
-            status: &mut self.status,
+            theta: &mut q.theta,
+            omega: &mut q.omega,
+            eps: &mut q.eps,
+            accel: &mut q.accel,
+            meas: &mut q.meas,
+            last: &mut q.last,
+            wraps: &mut q.wraps,
+            residue: &mut q.residue,
+            status: &mut q.status,
         }
     }
 
@@ -972,26 +950,29 @@ impl SslkfBank {
         if gap > 0 {
             return self.run_gap(start, counts, expected_accel, gap + 1);
         }
-        let (k, f, scale) = (self.kernel, self.fast, self.accel_to_q16);
-        let (lane, dispatch) = (self.lane, self.dispatch);
+        let (k, f, scale) = (self.core.kernel, self.fast, self.core.accel_to_q16);
+        let (lane, dispatch) = (self.lane, self.core.dispatch);
         let mut all = self.lanes();
         let l = all.range(start..start + counts.len());
         let (c, a) = (counts, expected_accel);
         macro_rules! call {
-            ($f:ident, $m:expr) => {
-                $f(
+            ($entry:ident, $m:expr) => {
+                $entry(
                     &k, &f, $m, scale, c, a, l.theta, l.omega, l.eps, l.accel, l.meas, l.last,
                     l.wraps, l.residue, l.status,
                 )
             };
+            ($m:expr) => {
+                match dispatch {
+                    Dispatch::Widest => call!(fused_widest, $m),
+                    Dispatch::Baseline => call!(fused_baseline, $m),
+                }
+            };
         }
-        match (lane, dispatch) {
-            (MeasureLane::PowerOfTwo(m), Dispatch::Widest) => call!(fused_pow2_widest, m),
-            (MeasureLane::PowerOfTwo(m), Dispatch::Baseline) => call!(fused_pow2_baseline, m),
-            (MeasureLane::Small(m), Dispatch::Widest) => call!(fused_small_widest, m),
-            (MeasureLane::Small(m), Dispatch::Baseline) => call!(fused_small_baseline, m),
-            (MeasureLane::Wide(m), Dispatch::Widest) => call!(fused_wide_widest, m),
-            (MeasureLane::Wide(m), Dispatch::Baseline) => call!(fused_wide_baseline, m),
+        match lane {
+            MeasureLane::PowerOfTwo(m) => call!(m),
+            MeasureLane::Small(m) => call!(m),
+            MeasureLane::Wide(m) => call!(m),
         }
     }
 
@@ -1000,42 +981,28 @@ impl SslkfBank {
     /// periods ([`predict_periods`]) and eq. 19 with the gap gain
     /// ([`correct_gap`], [`super::gap`]).
     fn run_gap(&mut self, start: usize, counts: &[i32], expected_accel: &[f32], periods: u32) {
-        let k = self.kernel;
-        let g_star = self.design.scaling.g_star(self.gap.gain(periods));
-        let cpr_all = self.design.axis.counts_per_rev;
+        let gap = self.core.gap_step(periods);
+        let q = &mut self.core.q;
         for (j, (&c, &x)) in counts.iter().zip(expected_accel).enumerate() {
             let i = start + j;
-            let accel_q16 = f32_to_i32_sat(x * self.accel_to_q16);
-            self.accel_q16[i] = accel_q16;
-            let before = self.last_count[i];
+            let accel_q16 = f32_to_i32_sat(x * self.core.accel_to_q16);
+            q.accel[i] = accel_q16;
+            let before = q.last[i];
             let delta = c.wrapping_sub(before);
-            self.count_wraps[i] = self.count_wraps[i].wrapping_add(wrap_step(before, c, delta));
-            self.last_count[i] = c;
-            if let Some(cpr) = self.measure.cpr() {
-                self.residue[i] = advance_residue(self.residue[i], delta, cpr);
+            q.wraps[i] = q.wraps[i].wrapping_add(wrap_step(before, c, delta));
+            q.last[i] = c;
+            if let Some(cpr) = self.core.measure.cpr() {
+                q.residue[i] = advance_residue(q.residue[i], delta, cpr);
             }
-            let theta_meas = self.measure.angle(c, self.residue[i]);
-            let meas_before = self.theta_meas_q32[i];
-            self.theta_meas_q32[i] = theta_meas;
-            let (eps, omega, theta) = (self.eps_q16[i], self.omega_q16[i], self.theta_q32[i]);
-            let (tp, wp, s0) = predict_periods(&k, theta, omega, eps, accel_q16, periods);
-            // The error through the gap, unwrapped by the measured count change
-            // (the previous θ_meas is within a fraction of a turn of θ̂).
-            let approx = i64::from(meas_before.wrapping_sub(theta))
-                + count_advance_q32(delta, cpr_all)
-                - predicted_advance(&k, omega, eps, accel_q16, periods);
-            let err = unwrap_error(theta_meas.wrapping_sub(tp), approx);
-            let (t, w, e, s1) = correct_gap(g_star, err, tp, wp, eps);
-            self.theta_q32[i] = t;
-            self.omega_q16[i] = w;
-            self.eps_q16[i] = e;
-            self.status[i] = (s0 | s1) as u32 & axis_status::SATURATED;
-        }
-    }
-
-    fn reset_all(&mut self, counts: &[i32], n: usize) {
-        for (i, &c) in counts[..n].iter().enumerate() {
-            self.reset_axis(i, c);
+            let theta_meas = self.core.measure.angle(c, q.residue[i]);
+            let prior = [q.theta[i], q.omega[i], q.eps[i], accel_q16, q.meas[i]];
+            q.meas[i] = theta_meas;
+            let (tp, wp, s0) = gap.predict(prior);
+            let (t, w, e, s1) = gap.correct(prior, delta, theta_meas.wrapping_sub(tp), (tp, wp));
+            q.theta[i] = t;
+            q.omega[i] = w;
+            q.eps[i] = e;
+            q.status[i] = (s0 | s1) as u32 & axis_status::SATURATED;
         }
     }
 }
@@ -1049,26 +1016,24 @@ struct WriteScale {
     s_a: f64,
 }
 
-/// Writes `out.len()` estimates from the bank's arrays (all that long).
+impl WriteScale {
+    fn new(design: &SslkfDesign) -> Self {
+        Self {
+            rad_per_count: TAU / f64::from(design.axis.counts_per_rev.max(1)),
+            rad_per_q32: TAU / TWO_POW_32,
+            s_omega: design.scaling.s_omega / FRACTION_SCALE,
+            s_a: design.scaling.s_a / FRACTION_SCALE,
+        }
+    }
+}
+
+/// Writes `out.len()` estimates from the state's arrays (all that long).
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn write_estimates(
-    s: WriteScale,
-    out: &mut [AxisEstimate],
-    theta: &[i32],
-    meas: &[i32],
-    last: &[i32],
-    wraps: &[i32],
-    omega: &[i32],
-    eps: &[i32],
-    accel: &[i32],
-    status: &[u32],
-    frame_status: &[u32],
-) {
+fn write_estimates(s: WriteScale, out: &mut [AxisEstimate], q: &QState, frame_status: &[u32]) {
     let n = out.len();
-    let (theta, meas, last, wraps) = (&theta[..n], &meas[..n], &last[..n], &wraps[..n]);
-    let (omega, eps, accel) = (&omega[..n], &eps[..n], &accel[..n]);
-    let (status, frame_status) = (&status[..n], &frame_status[..n]);
+    let (theta, meas, last, wraps) = (&q.theta[..n], &q.meas[..n], &q.last[..n], &q.wraps[..n]);
+    let (omega, eps, accel) = (&q.omega[..n], &q.eps[..n], &q.accel[..n]);
+    let (status, frame_status) = (&q.status[..n], &frame_status[..n]);
     for i in 0..n {
         let offset = theta[i].wrapping_sub(meas[i]);
         // The total wraps·2^32 + last as f64 (`as`, correctly rounded);
@@ -1087,70 +1052,124 @@ fn write_estimates(
 }
 
 multiversioned! {
-    #[allow(clippy::too_many_arguments)]
-    fn write_estimates_widest(
-        s: WriteScale,
+    fn write_estimates_widest(s: WriteScale, out: &mut [AxisEstimate], q: &QState, frame_status: &[u32]) {
+        write_estimates(s, out, q, frame_status)
+    }
+}
+
+impl QState {
+    /// `write` of a bank of `design`: the estimates of the first
+    /// `min(out.len(), axes)` axes, with `frame_status` OR-ed into each
+    /// status (the bank's own when it is shorter than the axes written).
+    pub(crate) fn write_with_status(
+        &self,
+        design: &SslkfDesign,
+        dispatch: Dispatch,
         out: &mut [AxisEstimate],
-        theta: &[i32],
-        meas: &[i32],
-        last: &[i32],
-        wraps: &[i32],
-        omega: &[i32],
-        eps: &[i32],
-        accel: &[i32],
-        status: &[u32],
         frame_status: &[u32],
     ) {
-        write_estimates(s, out, theta, meas, last, wraps, omega, eps, accel, status, frame_status)
+        let n = out.len().min(self.axes());
+        let out = &mut out[..n];
+        // The bank's own status OR-ed with itself: the status alone.
+        let (f, or) = if frame_status.len() >= n {
+            (frame_status, false)
+        } else {
+            (&self.status[..], true)
+        };
+        let s = WriteScale::new(design);
+        match dispatch {
+            Dispatch::Widest => write_estimates_widest(s, out, self, f),
+            Dispatch::Baseline => write_estimates(s, out, self, f),
+        }
+        if or {
+            super::or_status(out, frame_status);
+        }
+    }
+}
+
+/// What both integer SSLKF banks (`sslkf`, `sslkf:edges`) are made of: a
+/// design, its constants and the per-axis [`QState`]; their reset, state,
+/// seed, gap step and write, written once.
+#[derive(Debug, Clone)]
+pub(crate) struct QCore {
+    pub(crate) design: SslkfDesign,
+    pub(crate) kernel: SslkfKernel,
+    pub(crate) measure: Measure,
+    /// The gain of the measurement after lost frames.
+    pub(crate) gap: GapGain,
+    pub(crate) dispatch: Dispatch,
+    /// ă → ε format: 2^16/Sa (f32: ă is an f32 input and the product only needs 24 bits).
+    pub(crate) accel_to_q16: f32,
+    pub(crate) q: QState,
+}
+
+impl QCore {
+    /// `axes` axes of `design` at count 0, at rest, running the process's
+    /// default kernel variant ([`Dispatch::from_env`]).
+    pub(crate) fn new(design: &SslkfDesign, axes: usize) -> Self {
+        let cpr = design.axis.counts_per_rev.max(1);
+        let mut core = Self {
+            design: *design,
+            kernel: SslkfKernel::new(design),
+            measure: Measure::new(cpr),
+            gap: GapGain::new(
+                design.gains_fixed.g,
+                design.axis.period_s,
+                TAU / f64::from(cpr),
+            ),
+            dispatch: Dispatch::from_env(),
+            accel_to_q16: (FRACTION_SCALE / design.scaling.s_a) as f32,
+            q: QState::new(axes),
+        };
+        for i in 0..axes {
+            core.reset(i, 0);
+        }
+        core
+    }
+
+    /// Axis `axis` at `count`, at rest; `false` (and nothing) out of range.
+    pub(crate) fn reset(&mut self, axis: usize, count: i32) -> bool {
+        self.q.reset(axis, count, &self.measure)
+    }
+
+    pub(crate) fn state(&self, axis: usize) -> Option<AxisState> {
+        self.q.state(axis, &self.design.scaling)
+    }
+
+    /// [`QState::seed`]; `false` (and nothing) out of range.
+    pub(crate) fn seed(&mut self, axis: usize, state: &AxisState) -> bool {
+        self.q
+            .seed(axis, state, &self.measure, &self.design.scaling)
+    }
+
+    /// The constants of a frame `periods` periods after the last one.
+    pub(crate) fn gap_step(&self, periods: u32) -> GapStep {
+        GapStep::new(&self.design, &self.kernel, &self.gap, periods)
+    }
+
+    /// [`QState::write_with_status`] in this bank's formats and kernel variant.
+    pub(crate) fn write_with_status(&self, out: &mut [AxisEstimate], frame_status: &[u32]) {
+        (self.q).write_with_status(&self.design, self.dispatch, out, frame_status);
     }
 }
 
 impl BatchEstimator for SslkfBank {
     fn axes(&self) -> usize {
-        self.theta_q32.len()
+        self.core.q.axes()
     }
 
     fn reset_axis(&mut self, axis: usize, count: i32) {
-        if axis >= self.axes() {
-            return;
-        }
-        let residue = self.measure.residue(count);
-        let theta = self.measure.angle(count, residue);
-        self.last_count[axis] = count;
-        self.count_wraps[axis] = 0;
-        self.residue[axis] = residue;
-        self.theta_meas_q32[axis] = theta;
-        self.theta_q32[axis] = theta;
-        self.omega_q16[axis] = 0;
-        self.eps_q16[axis] = 0;
-        self.accel_q16[axis] = 0;
-        self.status[axis] = 0;
+        self.core.reset(axis, count);
     }
 
     fn state(&self, axis: usize) -> Option<AxisState> {
-        let total = self.total_count(axis)?;
-        let q = QAxis {
-            offset: self.theta_q32[axis].wrapping_sub(self.theta_meas_q32[axis]),
-            omega: self.omega_q16[axis],
-            eps: self.eps_q16[axis],
-            accel: self.accel_q16[axis],
-        };
-        Some(q.to_state(total, &self.design.scaling))
+        self.core.state(axis)
     }
 
     /// The count total, θ̂ = θ_meas + offset, ω̂ and ε̂ (the acceleration less
     /// the ă in it) in this bank's fixed-point formats.
     fn seed_state(&mut self, axis: usize, state: &AxisState) {
-        if axis >= self.axes() {
-            return;
-        }
-        let count = state.total as i32;
-        self.reset_axis(axis, count);
-        self.count_wraps[axis] = (state.total.wrapping_sub(i64::from(count)) >> 32) as i32;
-        let q = QAxis::from_state(state, &self.design.scaling);
-        self.theta_q32[axis] = self.theta_meas_q32[axis].wrapping_add(q.offset);
-        self.omega_q16[axis] = q.omega;
-        self.eps_q16[axis] = q.eps;
+        self.core.seed(axis, state);
     }
 
     /// Advance `min(axes, counts.len())` axes; missing ă entries count as 0.
@@ -1159,11 +1178,10 @@ impl BatchEstimator for SslkfBank {
     /// this step's ă for every missing period.
     fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
         let n = self.axes().min(counts.len());
-        let gap = periods.max(1) - 1;
-        if gap > MAX_GAP_PERIODS {
-            self.reset_all(counts, n);
-            return;
-        }
+        let Some(periods) = step_periods(periods) else {
+            return self.core.q.reset_all(&counts[..n], &self.core.measure);
+        };
+        let gap = periods - 1;
         let m = n.min(expected_accel.len());
         self.run(0, &counts[..m], &expected_accel[..m], gap);
         let mut start = m;
@@ -1175,21 +1193,15 @@ impl BatchEstimator for SslkfBank {
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        // The bank's own status OR-ed with itself: the status alone.
-        self.write_or(out, &self.status);
+        self.core.write_with_status(out, &self.core.q.status);
     }
 
     fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
-        if status.len() >= out.len().min(self.axes()) {
-            self.write_or(out, status);
-        } else {
-            self.write(out);
-            super::or_status(out, status);
-        }
+        self.core.write_with_status(out, status);
     }
 
     fn set_dispatch(&mut self, dispatch: Dispatch) {
-        self.dispatch = dispatch;
+        self.core.dispatch = dispatch;
     }
 }
 
@@ -1713,7 +1725,7 @@ mod tests {
             // The measured angle equals the exact residue.
             let residue = target.rem_euclid(i64::from(cpr)) as u128;
             assert_eq!(
-                sut.theta_meas_q32[0] as u32,
+                sut.core.q.meas[0] as u32,
                 ((residue << 32) / u128::from(cpr)) as u32
             );
             // At rest the 16-bit error leaves a small limit cycle (measured

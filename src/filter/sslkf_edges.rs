@@ -77,15 +77,13 @@
 //! The debug build checks every non-wrapping operation; the proptest below
 //! runs random designs to ±ωmax, ±amax with random edge ages.
 
-use super::fixed::{FRACTION_SCALE, Measure, QAxis, TWO_POW_32, sat_add};
+use super::fixed::{FRACTION_SCALE, sat_add, wrap_step};
 use super::gap::{self, GapGain, sat_i32};
+use super::simd::Dispatch;
+use super::sslkf::{QCore, predict, step_periods};
 use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, CountUnwrapper, finite};
 use crate::design::{DesignError, FixedGain, SslkfDesign};
 use crate::estimate::axis_status;
-use crate::filter::sslkf::{
-    MAX_GAP_PERIODS, SslkfKernel, correct_gap, count_advance_q32, predict_periods,
-    predicted_advance, unwrap_error,
-};
 use crate::params::SslkfParams;
 use core::f64::consts::TAU;
 use nalgebra::Complex;
@@ -233,26 +231,12 @@ impl EdgeClock {
 /// The fixed-point SSLKF with edge timestamps for a bank of identical axes.
 #[derive(Debug, Clone)]
 pub struct SslkfEdgesBank {
-    design: SslkfDesign,
-    kernel: SslkfKernel,
-    measure: Measure,
+    /// The SSLKF's; its θ_meas is the angle of the current count (c·q).
+    core: QCore,
     clock: EdgeClock,
     gains: Vec<GainRow>,
-    /// The gain of the measurement after lost frames.
-    gap: GapGain,
-    accel_to_q16: f32,
-    theta_q32: Vec<i32>,
-    omega_q16: Vec<i32>,
-    eps_q16: Vec<i32>,
-    accel_q16: Vec<i32>,
-    /// θ of the current count (c·q), θ_q32, wrapping.
-    theta_meas_q32: Vec<i32>,
-    last_count: Vec<i32>,
-    total_count: Vec<i64>,
-    residue: Vec<u32>,
     since_edge_ns: Vec<u32>,
     upper: Vec<bool>,
-    status: Vec<u32>,
 }
 
 impl SslkfEdgesBank {
@@ -285,96 +269,50 @@ impl SslkfEdgesBank {
                 Err(_) => gains[d - 1],
             };
         }
-        let mut bank = Self {
-            design: *design,
-            kernel: SslkfKernel::new(design),
-            measure: Measure::new(design.axis.counts_per_rev.max(1)),
+        Ok(Self {
+            core: QCore::new(design, axes),
             clock: EdgeClock::new(design.axis.period_s),
             gains,
-            gap: GapGain::new(
-                design.gains_fixed.g,
-                design.axis.period_s,
-                TAU / f64::from(design.axis.counts_per_rev.max(1)),
-            ),
-            accel_to_q16: (FRACTION_SCALE / design.scaling.s_a) as f32,
-            theta_q32: vec![0; axes],
-            omega_q16: vec![0; axes],
-            eps_q16: vec![0; axes],
-            accel_q16: vec![0; axes],
-            theta_meas_q32: vec![0; axes],
-            last_count: vec![0; axes],
-            total_count: vec![0; axes],
-            residue: vec![0; axes],
             since_edge_ns: vec![u32::MAX; axes],
             upper: vec![false; axes],
-            status: vec![0; axes],
-        };
-        for i in 0..axes {
-            bank.reset_axis(i, 0);
-        }
-        Ok(bank)
+        })
     }
 
     /// The design in use.
     pub fn design(&self) -> &SslkfDesign {
-        &self.design
+        &self.core.design
     }
 
     /// The f64 gain that the quantised row for `d` periods between edges implements (1 ≤ d ≤ 128).
     pub fn gain_for_periods(&self, d: usize) -> [f64; 3] {
         let row = self.gains[d.clamp(1, MAX_EDGE_PERIODS)].value();
-        self.design.scaling.g_from_star(row)
+        self.core.design.scaling.g_from_star(row)
     }
 }
 
 impl BatchEstimator for SslkfEdgesBank {
     fn axes(&self) -> usize {
-        self.theta_q32.len()
+        self.core.q.axes()
     }
 
     fn reset_axis(&mut self, axis: usize, count: i32) {
-        if axis >= self.axes() {
-            return;
+        if self.core.reset(axis, count) {
+            self.since_edge_ns[axis] = u32::MAX;
+            self.upper[axis] = false;
         }
-        let residue = self.measure.residue(count);
-        let (theta, _) = self.measure.angles(count, residue);
-        self.last_count[axis] = count;
-        self.total_count[axis] = i64::from(count);
-        self.residue[axis] = residue;
-        self.theta_meas_q32[axis] = theta;
-        self.theta_q32[axis] = theta;
-        self.omega_q16[axis] = 0;
-        self.eps_q16[axis] = 0;
-        self.accel_q16[axis] = 0;
-        self.since_edge_ns[axis] = u32::MAX;
-        self.upper[axis] = false;
-        self.status[axis] = 0;
     }
 
     fn state(&self, axis: usize) -> Option<AxisState> {
-        let total = *self.total_count.get(axis)?;
-        let q = QAxis {
-            offset: self.theta_q32[axis].wrapping_sub(self.theta_meas_q32[axis]),
-            omega: self.omega_q16[axis],
-            eps: self.eps_q16[axis],
-            accel: self.accel_q16[axis],
-        };
-        Some(q.to_state(total, &self.design.scaling))
+        self.core.state(axis)
     }
 
     /// As `sslkf`'s; the edge direction from the sign of the speed, the last
     /// edge's time not known.
     fn seed_state(&mut self, axis: usize, state: &AxisState) {
-        if axis >= self.axes() {
-            return;
+        if self.core.seed(axis, state) {
+            self.since_edge_ns[axis] = u32::MAX;
+            self.upper[axis] = state.velocity < 0.0;
         }
-        self.reset_axis(axis, state.total as i32);
-        self.total_count[axis] = state.total;
-        let q = QAxis::from_state(state, &self.design.scaling);
-        self.theta_q32[axis] = self.theta_meas_q32[axis].wrapping_add(q.offset);
-        self.omega_q16[axis] = q.omega;
-        self.eps_q16[axis] = q.eps;
-        self.upper[axis] = state.velocity < 0.0;
     }
 
     /// Without edge ages: today's SSLKF measurement on every axis.
@@ -393,60 +331,49 @@ impl BatchEstimator for SslkfEdgesBank {
         periods: u32,
     ) {
         let n = self.axes().min(counts.len());
-        let periods = periods.max(1);
-        let gap = periods - 1;
-        if gap > MAX_GAP_PERIODS {
+        let Some(periods) = step_periods(periods) else {
             for (i, &c) in counts[..n].iter().enumerate() {
                 self.reset_axis(i, c);
             }
             return;
-        }
-        let scale = self.accel_to_q16;
+        };
+        let gap = periods - 1;
+        let scale = self.core.accel_to_q16;
         for i in 0..n {
             // `as` saturates and maps NaN to 0.
-            self.accel_q16[i] = expected_accel.get(i).map_or(0, |&a| (a * scale) as i32);
+            self.core.q.accel[i] = expected_accel.get(i).map_or(0, |&a| (a * scale) as i32);
         }
-        let k = self.kernel;
-        // After lost frames: the gap gain (`super::gap`), in θ_q32 LSBs.
-        let g_gap = self.design.scaling.g_star(self.gap.gain(periods));
-        let cpr = self.design.axis.counts_per_rev;
+        let k = self.core.kernel;
+        // After lost frames: eq. 13 over every period since the last frame
+        // and the gap gain, as `sslkf`'s.
+        let after_gap = self.core.gap_step(periods);
         let omega_shift = 16 + k.k1_shift;
         let accel_shift = 1 + TAU_BITS + k.k3_shift;
         // Every per-axis array cut to n: the loop indexes them without bounds checks.
-        let last_count = &mut self.last_count[..n];
-        let total_count = &mut self.total_count[..n];
-        let residue = &mut self.residue[..n];
-        let theta_meas_q32 = &mut self.theta_meas_q32[..n];
-        let eps_q16 = &mut self.eps_q16[..n];
-        let accel_q16 = &mut self.accel_q16[..n];
-        let theta_q32 = &mut self.theta_q32[..n];
-        let omega_q16 = &mut self.omega_q16[..n];
+        let q = &mut self.core.q;
+        let (last, wraps, residue) = (&mut q.last[..n], &mut q.wraps[..n], &mut q.residue[..n]);
+        let (meas, eps, accel) = (&mut q.meas[..n], &mut q.eps[..n], &mut q.accel[..n]);
+        let (theta, omega, status) = (&mut q.theta[..n], &mut q.omega[..n], &mut q.status[..n]);
         let since_edge_ns = &mut self.since_edge_ns[..n];
         let upper = &mut self.upper[..n];
-        let status = &mut self.status[..n];
         let counts = &counts[..n];
         for (i, &c) in counts.iter().enumerate() {
             // Measurement: the count's interval [lo, hi).
-            let delta = c.wrapping_sub(last_count[i]);
-            last_count[i] = c;
-            total_count[i] = total_count[i].wrapping_add(i64::from(delta));
-            residue[i] = self.measure.advance(residue[i], delta);
-            let (lo, hi) = self.measure.angles(c, residue[i]);
-            let meas_before = theta_meas_q32[i];
-            theta_meas_q32[i] = lo;
+            let before = last[i];
+            let delta = c.wrapping_sub(before);
+            wraps[i] = wraps[i].wrapping_add(wrap_step(before, c, delta));
+            last[i] = c;
+            residue[i] = self.core.measure.advance(residue[i], delta);
+            let (lo, hi) = self.core.measure.angles(c, residue[i]);
+            let prior = [theta[i], omega[i], eps[i], accel[i], meas[i]];
+            meas[i] = lo;
 
-            // Eq. 13.
-            let (a, s0) = sat_add(eps_q16[i], accel_q16[i]);
-            let theta_pred = theta_q32[i]
-                .wrapping_add(omega_q16[i] >> k.k1_shift)
-                .wrapping_add(a >> k.k2_shift);
-            let (omega_pred, s1) = sat_add(omega_q16[i], a >> k.k3_shift);
-            // After lost frames: eq. 13 over every period since the last frame.
-            let (theta_pred, omega_pred, s1) = if gap == 0 {
-                (theta_pred, omega_pred, s1)
+            // Eq. 13 (over every period since the last frame after lost ones).
+            let (theta_pred, omega_pred, a, s01) = if gap == 0 {
+                predict::<false>(&k, theta[i], omega[i], eps[i], accel[i])
             } else {
-                let (th, w, e) = (theta_q32[i], omega_q16[i], eps_q16[i]);
-                predict_periods(&k, th, w, e, accel_q16[i], periods)
+                let (t, w, s) = after_gap.predict(prior);
+                (t, w, sat_add(eps[i], accel[i]).0, s)
             };
 
             let age = edge_age_ns.get(i).copied().unwrap_or(u32::MAX);
@@ -482,17 +409,12 @@ impl BatchEstimator for SslkfEdgesBank {
                 }
             };
             if gap > 0 {
-                // Unwrapped by the measured count change (`sslkf::unwrap_error`).
-                let (th, w, x) = (theta_q32[i], omega_q16[i], eps_q16[i]);
-                let approx = i64::from(meas_before.wrapping_sub(th))
-                    + count_advance_q32(delta, cpr)
-                    - predicted_advance(&k, w, x, accel_q16[i], periods);
-                let e = unwrap_error(e, approx);
-                let (t, w, x, s2) = correct_gap(g_gap, e, theta_pred, omega_pred, eps_q16[i]);
-                theta_q32[i] = t;
-                omega_q16[i] = w;
-                eps_q16[i] = x;
-                status[i] = (s0 | s1 | s2) as u32 & axis_status::SATURATED;
+                // Unwrapped by the measured count change (`sslkf::GapStep`).
+                let (t, w, x, s2) = after_gap.correct(prior, delta, e, (theta_pred, omega_pred));
+                theta[i] = t;
+                omega[i] = w;
+                eps[i] = x;
+                status[i] = (s01 | s2) as u32 & axis_status::SATURATED;
                 continue;
             }
             // Eq. 19 with the 32-bit error: round(m·e·2^-s).
@@ -502,33 +424,26 @@ impl BatchEstimator for SslkfEdgesBank {
             let d_theta = corr(0) as i32;
             let (d_omega, s2) = sat_i32(corr(1));
             let (d_eps, s3) = sat_i32(corr(2));
-            theta_q32[i] = theta_pred.wrapping_add(d_theta);
+            theta[i] = theta_pred.wrapping_add(d_theta);
             let (w, s4) = sat_add(omega_pred, d_omega);
-            let (x, s5) = sat_add(eps_q16[i], d_eps);
-            omega_q16[i] = w;
-            eps_q16[i] = x;
-            let sat = (s0 | s1 | s2 | s3 | s4 | s5) as u32;
+            let (x, s5) = sat_add(eps[i], d_eps);
+            omega[i] = w;
+            eps[i] = x;
+            let sat = (s01 | s2 | s3 | s4 | s5) as u32;
             status[i] = sat & axis_status::SATURATED;
         }
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        let rad_per_count = TAU / f64::from(self.design.axis.counts_per_rev.max(1));
-        let rad_per_q32 = TAU / TWO_POW_32;
-        let s_omega = self.design.scaling.s_omega / FRACTION_SCALE;
-        let s_a = self.design.scaling.s_a / FRACTION_SCALE;
-        for (i, o) in out.iter_mut().enumerate().take(self.axes()) {
-            let offset = self.theta_q32[i].wrapping_sub(self.theta_meas_q32[i]);
-            *o = AxisEstimate {
-                position: self.total_count[i] as f64 * rad_per_count
-                    + f64::from(offset) * rad_per_q32,
-                velocity: (f64::from(self.omega_q16[i]) * s_omega) as f32,
-                acceleration: ((i64::from(self.eps_q16[i]) + i64::from(self.accel_q16[i])) as f64
-                    * s_a) as f32,
-                status: self.status[i],
-                reserved: 0,
-            };
-        }
+        self.core.write_with_status(out, &self.core.q.status);
+    }
+
+    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
+        self.core.write_with_status(out, status);
+    }
+
+    fn set_dispatch(&mut self, dispatch: Dispatch) {
+        self.core.dispatch = dispatch;
     }
 }
 
@@ -656,14 +571,13 @@ impl BatchEstimator for SslkfEdgesF64Bank {
         periods: u32,
     ) {
         let n = self.axes().min(counts.len());
-        let periods = periods.max(1);
-        let gap = periods - 1;
-        if gap > MAX_GAP_PERIODS {
+        let Some(periods) = step_periods(periods) else {
             for (i, &c) in counts[..n].iter().enumerate() {
                 self.reset_axis(i, c);
             }
             return;
-        }
+        };
+        let gap = periods - 1;
         let t = self.period_s;
         let q = self.rad_per_count;
         let g_gap = self.gap.gain(periods);
@@ -735,6 +649,8 @@ mod tests {
     use super::*;
     use crate::design::{Gains, SslkfDesign};
     use crate::encoder::{EdgeTracker, Profile, Simulation};
+    use crate::filter::fixed::TWO_POW_32;
+    use crate::filter::sslkf::MAX_GAP_PERIODS;
     use crate::filter::sslkf::SslkfBank;
     use proptest::prelude::*;
 
@@ -846,7 +762,7 @@ mod tests {
     fn project_matches_f64_works() {
         // The i64 projection against ω̃τ − ½aτ² in f64, at the format limits.
         let (sut, _) = paper();
-        let k = sut.kernel;
+        let k = sut.core.kernel;
         let omega_shift = 16 + k.k1_shift;
         let accel_shift = 1 + TAU_BITS + k.k3_shift;
         for &(w, a, tau_q) in &[
