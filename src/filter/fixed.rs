@@ -236,13 +236,6 @@ impl QState {
         true
     }
 
-    /// Axes `0..counts.len()` at these counts, at rest.
-    pub(crate) fn reset_all(&mut self, counts: &[i32], measure: &Measure) {
-        for (i, &c) in counts.iter().enumerate() {
-            self.reset(i, c, measure);
-        }
-    }
-
     /// The unwrapped 64-bit count total of one axis, or `None` out of range.
     pub(crate) fn total(&self, axis: usize) -> Option<i64> {
         let (wraps, last) = (*self.wraps.get(axis)?, *self.last.get(axis)?);

@@ -92,6 +92,22 @@ pub(crate) fn step_periods(periods: u32) -> Option<u32> {
     (periods - 1 <= MAX_GAP_PERIODS).then_some(periods)
 }
 
+/// [`step_periods`]; when it is `None`, first re-initialises the first
+/// `min(axes, counts.len())` axes of `bank` at `counts`.
+pub(crate) fn periods_or_reset<B: BatchEstimator + ?Sized>(
+    bank: &mut B,
+    counts: &[i32],
+    periods: u32,
+) -> Option<u32> {
+    let periods = step_periods(periods);
+    if periods.is_none() {
+        for (i, &c) in counts.iter().take(bank.axes()).enumerate() {
+            bank.reset_axis(i, c);
+        }
+    }
+    periods
+}
+
 /// The per-bank constants of the integer kernel, hoisted out of the loop.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct SslkfKernel {
@@ -855,15 +871,10 @@ macro_rules! fused_entry {
                 accel_to_q16: f32,
                 counts: &[i32],
                 expected_accel: &[f32],
-                theta: &mut [i32],
-                omega: &mut [i32],
-                eps: &mut [i32],
-                accel: &mut [i32],
-                meas: &mut [i32],
-                last: &mut [i32],
-                wraps: &mut [i32],
-                residue: &mut [u32],
-                status: &mut [u32],
+                // The nine arrays of `Lanes`.
+                theta: &mut [i32], omega: &mut [i32], eps: &mut [i32], accel: &mut [i32],
+                meas: &mut [i32], last: &mut [i32], wraps: &mut [i32],
+                residue: &mut [u32], status: &mut [u32],
             ) {
                 let l = Lanes { theta, omega, eps, accel, meas, last, wraps, residue, status };
                 $pass(k, f, measure, accel_to_q16, counts, expected_accel, l)
@@ -1092,14 +1103,19 @@ impl QState {
 /// seed, gap step and write, written once.
 #[derive(Debug, Clone)]
 pub(crate) struct QCore {
+    /// The gains, the scaling (Sθ, Sω, Sa) and the axis.
     pub(crate) design: SslkfDesign,
+    /// The design's shifts and gain mantissas, as the kernels take them.
     pub(crate) kernel: SslkfKernel,
+    /// Count → θ_q32, exactly.
     pub(crate) measure: Measure,
     /// The gain of the measurement after lost frames.
     pub(crate) gap: GapGain,
+    /// The kernel variant the bank runs.
     pub(crate) dispatch: Dispatch,
     /// ă → ε format: 2^16/Sa (f32: ă is an f32 input and the product only needs 24 bits).
     pub(crate) accel_to_q16: f32,
+    /// Every axis's state.
     pub(crate) q: QState,
 }
 
@@ -1178,8 +1194,8 @@ impl BatchEstimator for SslkfBank {
     /// this step's ă for every missing period.
     fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
         let n = self.axes().min(counts.len());
-        let Some(periods) = step_periods(periods) else {
-            return self.core.q.reset_all(&counts[..n], &self.core.measure);
+        let Some(periods) = periods_or_reset(self, counts, periods) else {
+            return;
         };
         let gap = periods - 1;
         let m = n.min(expected_accel.len());

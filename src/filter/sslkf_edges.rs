@@ -80,7 +80,7 @@
 use super::fixed::{FRACTION_SCALE, sat_add, wrap_step};
 use super::gap::{self, GapGain, sat_i32};
 use super::simd::Dispatch;
-use super::sslkf::{QCore, predict, step_periods};
+use super::sslkf::{QCore, periods_or_reset, predict};
 use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, CountUnwrapper, finite};
 use crate::design::{DesignError, FixedGain, SslkfDesign};
 use crate::estimate::axis_status;
@@ -331,10 +331,7 @@ impl BatchEstimator for SslkfEdgesBank {
         periods: u32,
     ) {
         let n = self.axes().min(counts.len());
-        let Some(periods) = step_periods(periods) else {
-            for (i, &c) in counts[..n].iter().enumerate() {
-                self.reset_axis(i, c);
-            }
+        let Some(periods) = periods_or_reset(self, counts, periods) else {
             return;
         };
         let gap = periods - 1;
@@ -571,10 +568,7 @@ impl BatchEstimator for SslkfEdgesF64Bank {
         periods: u32,
     ) {
         let n = self.axes().min(counts.len());
-        let Some(periods) = step_periods(periods) else {
-            for (i, &c) in counts[..n].iter().enumerate() {
-                self.reset_axis(i, c);
-            }
+        let Some(periods) = periods_or_reset(self, counts, periods) else {
             return;
         };
         let gap = periods - 1;
