@@ -542,6 +542,16 @@ impl Lanes<'_> {
     }
 }
 
+/// The constants of one kernel call: the kernel's, the fast path's, the
+/// measurement form and the ă scale (2^16/Sa).
+#[derive(Clone, Copy)]
+struct Pass<'a, M> {
+    k: &'a SslkfKernel,
+    f: &'a FastConstants,
+    measure: M,
+    accel_to_q16: f32,
+}
+
 /// The exact pass over `counts.len()` axes (every array has at least that
 /// length, `expected_accel` too): measurement (unwrap, residue, θ_meas),
 /// ă → fixed, prediction, 16-bit error and correction (eqs. 13, 19),
@@ -557,13 +567,17 @@ impl Lanes<'_> {
 /// multiply, so the fused loop spills and is partly scalarised).
 #[inline(always)]
 fn fused<M: MeasureStep, const SPLIT: bool>(
-    k: &SslkfKernel,
-    measure: M,
-    accel_to_q16: f32,
+    p: Pass<'_, M>,
     counts: &[i32],
     expected_accel: &[f32],
     mut l: Lanes<'_>,
 ) {
+    let Pass {
+        k,
+        measure,
+        accel_to_q16,
+        ..
+    } = p;
     let n = counts.len();
     let expected_accel = &expected_accel[..n];
     let Lanes {
@@ -677,14 +691,17 @@ const FAST_BLOCK: usize = 16;
 /// pass wrote).
 #[inline(always)]
 fn fast_block<M: MeasureStep, const ROUND: bool>(
-    k: &SslkfKernel,
-    f: &FastConstants,
-    measure: M,
-    accel_to_q16: f32,
+    p: Pass<'_, M>,
     counts: &[i32],
     expected_accel: &[f32],
     mut l: Lanes<'_>,
 ) -> bool {
+    let Pass {
+        k,
+        f,
+        measure,
+        accel_to_q16,
+    } = p;
     const B: usize = FAST_BLOCK;
     let (counts, expected_accel) = (&counts[..B], &expected_accel[..B]);
     let Lanes {
@@ -754,10 +771,7 @@ fn fast_block<M: MeasureStep, const ROUND: bool>(
 /// the number of blocks it committed.
 #[inline(always)]
 fn fast_run<M: MeasureStep, const ROUND: bool>(
-    k: &SslkfKernel,
-    f: &FastConstants,
-    measure: M,
-    accel_to_q16: f32,
+    p: Pass<'_, M>,
     counts: &[i32],
     expected_accel: &[f32],
     l: Lanes<'_>,
@@ -791,7 +805,7 @@ fn fast_run<M: MeasureStep, const ROUND: bool>(
             residue,
             status,
         };
-        if !fast_block::<M, ROUND>(k, f, measure, accel_to_q16, c, a, l) {
+        if !fast_block::<M, ROUND>(p, c, a, l) {
             break;
         }
         done += 1;
@@ -804,10 +818,7 @@ fn fast_run<M: MeasureStep, const ROUND: bool>(
 /// saturate somewhere and for the axes after the last whole block.
 #[inline(always)]
 fn fused_fast<M: MeasureStep>(
-    k: &SslkfKernel,
-    f: &FastConstants,
-    measure: M,
-    accel_to_q16: f32,
+    p: Pass<'_, M>,
     counts: &[i32],
     expected_accel: &[f32],
     mut l: Lanes<'_>,
@@ -821,34 +832,20 @@ fn fused_fast<M: MeasureStep>(
         let lanes = l.range(start..n);
         // A design whose shifts are all ≤ 16 (the usual case) needs no rounding.
         start += FAST_BLOCK
-            * if f.rounds {
-                fast_run::<M, true>(k, f, measure, accel_to_q16, c, a, lanes)
+            * if p.f.rounds {
+                fast_run::<M, true>(p, c, a, lanes)
             } else {
-                fast_run::<M, false>(k, f, measure, accel_to_q16, c, a, lanes)
+                fast_run::<M, false>(p, c, a, lanes)
             };
         // The exact pass for that block, or for the tail.
         let end = if start < whole { start + FAST_BLOCK } else { n };
         let (c, a) = (&counts[start..end], &expected_accel[start..end]);
-        fused::<_, false>(k, measure, accel_to_q16, c, a, l.range(start..end));
+        fused::<_, false>(p, c, a, l.range(start..end));
         if end == n {
             return;
         }
         start = end;
     }
-}
-
-/// The baseline variants' pass: [`fused`] as three passes (`_f` unused).
-#[inline(always)]
-fn fused_split<M: MeasureStep>(
-    k: &SslkfKernel,
-    _f: &FastConstants,
-    measure: M,
-    accel_to_q16: f32,
-    counts: &[i32],
-    expected_accel: &[f32],
-    l: Lanes<'_>,
-) {
-    fused::<M, true>(k, measure, accel_to_q16, counts, expected_accel, l)
 }
 
 /// An item as it is (the baseline entry: not multiversioned).
@@ -861,14 +858,11 @@ macro_rules! plain {
 /// `$pass` on the bank's arrays. The nine state arrays are separate `&mut`
 /// parameters (see [`Lanes`]), listed here once for both entries.
 macro_rules! fused_entry {
-    ($wrap:ident, $name:ident, $pass:ident) => {
+    ($wrap:ident, $name:ident, $pass:expr) => {
         $wrap! {
             #[allow(clippy::too_many_arguments)]
             fn $name<M: MeasureStep>(
-                k: &SslkfKernel,
-                f: &FastConstants,
-                measure: M,
-                accel_to_q16: f32,
+                p: Pass<'_, M>,
                 counts: &[i32],
                 expected_accel: &[f32],
                 // The nine arrays of `Lanes`.
@@ -877,14 +871,14 @@ macro_rules! fused_entry {
                 residue: &mut [u32], status: &mut [u32],
             ) {
                 let l = Lanes { theta, omega, eps, accel, meas, last, wraps, residue, status };
-                $pass(k, f, measure, accel_to_q16, counts, expected_accel, l)
+                $pass(p, counts, expected_accel, l)
             }
         }
     };
 }
 
 fused_entry!(multiversioned, fused_widest, fused_fast);
-fused_entry!(plain, fused_baseline, fused_split);
+fused_entry!(plain, fused_baseline, fused::<M, true>);
 
 /// Zero ă for the axes beyond a short `expected_accel` slice.
 const ZERO_ACCEL: [f32; 64] = [0.0; 64];
@@ -969,8 +963,23 @@ impl SslkfBank {
         macro_rules! call {
             ($entry:ident, $m:expr) => {
                 $entry(
-                    &k, &f, $m, scale, c, a, l.theta, l.omega, l.eps, l.accel, l.meas, l.last,
-                    l.wraps, l.residue, l.status,
+                    Pass {
+                        k: &k,
+                        f: &f,
+                        measure: $m,
+                        accel_to_q16: scale,
+                    },
+                    c,
+                    a,
+                    l.theta,
+                    l.omega,
+                    l.eps,
+                    l.accel,
+                    l.meas,
+                    l.last,
+                    l.wraps,
+                    l.residue,
+                    l.status,
                 )
             };
             ($m:expr) => {
