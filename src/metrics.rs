@@ -317,6 +317,12 @@ pub struct RunSummary {
     /// [`Counters::INFO`]).
     #[serde(flatten)]
     pub counters: Counters,
+    /// Sequence number of the first frame the run accepted (`null` before
+    /// any). What a source sent before it was never seen, so `lost` cannot
+    /// count it: a source that started at sequence 1 lost `first_sequence − 1`
+    /// frames before the server's first read (the subscriber buffer holds 4).
+    #[serde(default)]
+    pub first_sequence: Option<u64>,
     /// Deadline, ns.
     pub budget_ns: u64,
     /// Sampling period, ns.
@@ -804,6 +810,25 @@ mod tests {
         }
         let back: RunSummary = serde_json::from_value(v).unwrap();
         assert_eq!(back.counters, summary.counters);
+    }
+
+    #[test]
+    fn summary_json_first_sequence_is_null_before_a_frame_and_reads_back_works() {
+        let none = serde_json::to_value(RunSummary::default()).unwrap();
+        assert!(none["first_sequence"].is_null(), "{none}");
+        let seven = RunSummary {
+            first_sequence: Some(7),
+            ..RunSummary::default()
+        };
+        let v = serde_json::to_value(&seven).unwrap();
+        assert_eq!(v["first_sequence"], 7);
+        let back: RunSummary = serde_json::from_value(v).unwrap();
+        assert_eq!(back.first_sequence, Some(7));
+        // A summary written before the key existed still reads.
+        let mut old = none;
+        old.as_object_mut().unwrap().remove("first_sequence");
+        let back: RunSummary = serde_json::from_value(old).unwrap();
+        assert_eq!(back.first_sequence, None);
     }
 
     #[test]

@@ -287,6 +287,14 @@ fn serve_shm_too_small_is_refused_at_start_works() {
     eprintln!("refusal: {}", stderr.trim());
 }
 
+/// The server runs SCHED_OTHER and is stopped by the test once the source
+/// has sent everything (not by `--frames`): on a loaded machine a
+/// SCHED_OTHER server can first read after the source has sent more than its
+/// 4-deep buffer holds, and those first frames are lost without a gap to
+/// count them (`first_sequence` > 1). `--frames` counts processed + lost, so
+/// it would wait for them forever; the accounting below includes them. The
+/// source stays 2 s after its last frame, so the server reads the last one
+/// before the publisher (and its unread samples) goes.
 #[test]
 fn serve_sigstopped_500ms_catches_up_and_counts_works() {
     let _turn = crate::util::rt_lock();
@@ -303,8 +311,6 @@ fn serve_sigstopped_500ms_catches_up_and_counts_works() {
             "0",
             "--wait",
             "event",
-            "--frames",
-            &n,
             "--hist-dir",
             hist.to_str().unwrap(),
         ],
@@ -313,7 +319,7 @@ fn serve_sigstopped_500ms_catches_up_and_counts_works() {
     let probe = EstimateStream::new(&instance).unwrap();
     probe.wait_for_server(PATIENCE).unwrap();
     drop(probe);
-    let mut src = source(&instance, &["--frames", &n]);
+    let mut src = source(&instance, &["--frames", &n, "--linger-ms", "2000"]);
     std::thread::sleep(Duration::from_secs(1));
     signal(server.id(), libc::SIGSTOP);
     assert!(wait_proc_state(server.id(), 'T', PATIENCE), "not stopped");
@@ -321,23 +327,25 @@ fn serve_sigstopped_500ms_catches_up_and_counts_works() {
     std::thread::sleep(Duration::from_millis(500));
     signal(server.id(), libc::SIGCONT);
     let stop_s = stopped.elapsed().as_secs_f64();
+    assert!(src.wait_timeout(PATIENCE).is_some_and(|s| s.success()));
+    signal(server.id(), libc::SIGTERM);
     let status = server
         .wait_timeout(PATIENCE)
-        .expect("the server catches up and stops at --frames");
+        .expect("the server exits on SIGTERM");
     assert!(status.success(), "{status:?}");
-    assert!(src.wait_timeout(PATIENCE).is_some_and(|s| s.success()));
     let s = summary(&hist);
     let (got, lost, misses) = (u(&s, "frames"), u(&s, "lost"), u(&s, "misses"));
+    let unseen = u(&s, "first_sequence") - 1;
     eprintln!(
-        "SIGSTOP {stop_s:.3} s: frames {got} + lost {lost} = {} of {frames} sent; restarts {}, misses {misses}, e2e max {} µs, p99 {} µs",
-        got + lost,
+        "SIGSTOP {stop_s:.3} s: frames {got} + lost {lost} + {unseen} before the first read = {} of {frames} sent; restarts {}, misses {misses}, e2e max {} µs, p99 {} µs",
+        got + lost + unseen,
         u(&s, "restarts"),
         s["e2e_ns"]["max"].as_u64().unwrap() / 1000,
         s["e2e_ns"]["p99"].as_u64().unwrap() / 1000
     );
     assert_eq!(s["complete"], serde_json::Value::Bool(true));
     // Every frame sent is processed or accounted as lost.
-    assert_eq!(got + lost, frames, "{s}");
+    assert_eq!(util::accounted(&s, 1), frames, "{s}");
     // What was sent while stopped beyond the 4-deep buffer is lost, and
     // counted (half of it at least: a source descheduled meanwhile sends late).
     let sent_while_stopped = 0.5 * FRAMES_PER_S;
@@ -448,7 +456,7 @@ fn serve_hybrid_fifo_with_cpu_hogs_on_both_cores_works() {
             "{}",
             s["policy"]
         );
-        assert_eq!(u(s, "frames") + u(s, "lost"), frames, "{s}");
+        assert_eq!(util::accounted(s, 1), frames, "{s}");
         assert_eq!(s["complete"], serde_json::Value::Bool(true));
     }
     // Loose: under the hogs the FIFO loop still meets most deadlines.

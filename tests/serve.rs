@@ -159,8 +159,7 @@ fn serve_with_source_tracks_speed_and_accounts_every_frame_works() {
     // Every frame the source sent is either processed or accounted as lost.
     let s = summary(&dir);
     let processed = s["frames"].as_u64().unwrap();
-    let lost = s["lost"].as_u64().unwrap();
-    assert_eq!(processed + lost, frames, "{s}");
+    assert_eq!(crate::util::accounted(&s, 1), frames, "{s}");
     assert_eq!(s["rejected"].as_u64(), Some(0));
     assert_eq!(s["axes"].as_u64(), Some(8));
     assert_eq!(s["budget_ns"].as_u64(), Some(150_000));

@@ -236,6 +236,25 @@ pub fn summary(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&text).expect("summary.json parses")
 }
 
+/// Every frame of a source that started at sequence `first_sent`, as the
+/// run's `summary.json` accounts for it: processed (`frames`), lost in a
+/// gap (`lost`), and lost before the first frame the server accepted
+/// (`first_sequence − first_sent`: sent before its first read, e.g. by a
+/// SCHED_OTHER server woken late on a loaded machine while the 4-deep
+/// buffer overflowed; no gap can count those).
+pub fn accounted(s: &serde_json::Value, first_sent: u64) -> u64 {
+    let field = |k: &str| {
+        s[k].as_u64()
+            .unwrap_or_else(|| panic!("summary.json has no {k}: {s}"))
+    };
+    let first = field("first_sequence");
+    assert!(
+        first >= first_sent,
+        "first sequence {first} < {first_sent}: {s}"
+    );
+    field("frames") + field("lost") + (first - first_sent)
+}
+
 /// A test's prerequisite (a compiler, root, Python, a CLI) is missing: on a
 /// developer's machine the test is skipped with a `SKIPPED:` line; under CI
 /// (`CI=true`, as `.ci/run` runs) it fails, because CI installs everything

@@ -372,6 +372,9 @@ pub struct FrameProcessor {
     /// Per-axis status bits of the current frame.
     status: Vec<u32>,
     estimates: Vec<AxisEstimate>,
+    /// Sequence of the first accepted frame: what came before it was never
+    /// seen (sent before the server first read), so no gap can count it.
+    first_sequence: Option<u64>,
     last_sequence: Option<u64>,
     /// `sample_time_ns` of the last accepted frame.
     last_time_ns: u64,
@@ -612,6 +615,7 @@ impl FrameProcessor {
             edge_age: vec![0; n],
             status: vec![0; n],
             estimates: vec![AxisEstimate::default(); n],
+            first_sequence: None,
             last_sequence: None,
             last_time_ns: 0,
             period_ns: axes.first().map_or(0, |a| {
@@ -651,6 +655,14 @@ impl FrameProcessor {
     /// are the loop's and the reporter's: 0 here).
     pub fn counters(&self) -> &Counters {
         &self.counters
+    }
+
+    /// Sequence of the first accepted frame (`None` before any). Frames a
+    /// source sent before it (before the server first read them; the
+    /// subscriber buffer holds 4) are lost without a gap to show it: with a
+    /// source that starts at sequence 1, `first_sequence - 1` of them.
+    pub fn first_sequence(&self) -> Option<u64> {
+        self.first_sequence
     }
 
     /// Sequence of the last accepted frame.
@@ -766,6 +778,7 @@ impl FrameProcessor {
             periods = 1;
         }
         self.new_source = false;
+        self.first_sequence.get_or_insert(header.sequence);
         self.last_sequence = Some(header.sequence);
         self.last_time_ns = header.sample_time_ns;
         self.stale = false;
@@ -1145,6 +1158,25 @@ mod tests {
         assert_eq!(out, Outcome::Updated { flags: ff::REINIT });
         assert!(sut.estimates().iter().all(|e| e.status & st::REINIT != 0));
         assert_eq!(sut.last_sequence(), Some(7));
+    }
+
+    #[test]
+    fn first_sequence_is_the_first_accepted_frame_through_gaps_and_restarts_works() {
+        let mut sut = setup(2, "m-method");
+        assert_eq!(sut.first_sequence(), None);
+        // A rejected frame is not accepted: it does not set it.
+        let _ = sut.process(&header(3, 1), &samples(&[10]));
+        assert_eq!(sut.first_sequence(), None);
+        // A gap, a late frame, a jump beyond the gap limit (a restart).
+        for (seq, count) in [(7, 10), (8, 11), (12, 15), (2, 15), (100_000, 15)] {
+            let _ = sut.process(&header(seq, 2), &samples(&[count, count]));
+            assert_eq!(sut.first_sequence(), Some(7), "after sequence {seq}");
+        }
+        let c = sut.counters();
+        assert_eq!((c.reordered, c.restarts), (1, 1));
+        assert_eq!(sut.last_sequence(), Some(100_000));
+        // The gaps after 7 are counted; what came before 7 cannot be.
+        assert_eq!(c.lost, 3 + (100_000 - 12 - 1));
     }
 
     #[test]

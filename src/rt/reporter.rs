@@ -17,11 +17,30 @@ use crate::rt::frame::FrameProcessor;
 use crate::rt::metrics_http::{MetricsExporter, MetricsSnapshot};
 use std::path::PathBuf;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TryRecvError};
 use std::time::{Duration, Instant};
 
-/// Totals the loop publishes to the reporter.
-pub(crate) type Shared = AtomicCounters;
+/// What the loop publishes to the reporter: its totals, and the sequence of
+/// the first frame it accepted.
+#[derive(Debug, Default)]
+pub(crate) struct Shared {
+    counters: AtomicCounters,
+    first_seen: AtomicBool,
+    first_sequence: AtomicU64,
+}
+
+impl Shared {
+    fn load(&self) -> Counters {
+        self.counters.load()
+    }
+
+    fn first_sequence(&self) -> Option<u64> {
+        self.first_seen
+            .load(Ordering::Acquire)
+            .then(|| self.first_sequence.load(Ordering::Relaxed))
+    }
+}
 
 pub(crate) enum ToReporter {
     /// The loop is about to start (sent once, before it runs).
@@ -88,10 +107,14 @@ pub(crate) struct Evidence {
 
 /// Publish the loop's totals (the processor's, and `published`) to the reporter.
 pub(crate) fn store_counters(shared: &Shared, p: &FrameProcessor, published: u64) {
-    shared.store(&Counters {
+    shared.counters.store(&Counters {
         published,
         ..*p.counters()
     });
+    if let Some(first) = p.first_sequence() {
+        shared.first_sequence.store(first, Ordering::Relaxed);
+        shared.first_seen.store(true, Ordering::Release);
+    }
 }
 
 /// The run's totals now: the loop's, with the reporter's own (`misses`, `report_errors`).
@@ -114,6 +137,7 @@ fn running_summary(
 ) -> RunSummary {
     let mut s = base.clone();
     s.counters = totals(shared, total, report_errors);
+    s.first_sequence = shared.first_sequence();
     s.clamped = total.clamped;
     s.e2e_ns = Percentiles::of(&total.e2e);
     s.compute_ns = Percentiles::of(&total.compute);

@@ -517,6 +517,7 @@ impl<'o> Server<'o> {
                 misses: total.misses,
                 ..*state.processor.counters()
             },
+            first_sequence: state.processor.first_sequence(),
             budget_ns: opts.budget_ns,
             period_ns,
             axes,
