@@ -45,7 +45,7 @@ use iceoryx2::prelude::*;
 
 use crate::util::{
     self as util, ChildGuard, InstanceCleanup, KINDS, PATIENCE, Scratch, Stderr, bin, signal,
-    summary, unique_instance,
+    summary, u, unique_instance,
 };
 const PERIOD_NS: u64 = 1_000_000;
 const PERIOD_S: f64 = 1e-3;
@@ -611,10 +611,6 @@ fn table(rows: &[Row]) -> String {
         );
     }
     t
-}
-
-fn u(v: &serde_json::Value, key: &str) -> u64 {
-    v[key].as_u64().unwrap_or_else(|| panic!("{key} in {v}"))
 }
 
 /// Issue 21's disturbances on one server, then a second live publisher under

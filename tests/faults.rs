@@ -18,7 +18,7 @@ use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
 
 use crate::util::{
     self as util, ChildGuard, InstanceCleanup, PATIENCE, Scratch, Stderr, bin, output_locked,
-    root_or_skip, services_named, signal, source, summary, unique_instance, wait_proc_state,
+    root_or_skip, services_named, signal, source, summary, u, unique_instance, wait_proc_state,
 };
 
 /// The source's default period, s, and so frames per second.
@@ -28,10 +28,6 @@ const FRAMES_PER_S: f64 = 1.0 / PERIOD_S;
 /// `serve` on `instance` with `args`, stderr to `log`.
 fn serve(instance: &str, args: &[&str], log: &Path) -> ChildGuard {
     util::serve(instance, args, Stderr::File(log))
-}
-
-fn u(v: &serde_json::Value, key: &str) -> u64 {
-    v[key].as_u64().unwrap_or_else(|| panic!("{key} in {v}"))
 }
 
 /// Counts of the `e2e` histograms of an interval log, decoded with the

@@ -20,7 +20,7 @@ use iceoryx2::prelude::*;
 
 use crate::util::{
     self as util, ChildGuard, InstanceCleanup, PATIENCE, Scratch, Stderr, bin, is_root,
-    output_locked, root, skip, source, summary, unique_instance,
+    output_locked, root, skip, source, summary, u, unique_instance,
 };
 
 /// The filters the server tests run: the default (`sslkf`) and the M-method baseline.
@@ -140,10 +140,6 @@ fn stop_and_summary(child: &mut ChildGuard, dir: &Path) -> serde_json::Value {
         .expect("server exits on SIGTERM");
     assert!(status.success(), "server exit: {status:?}");
     summary(dir)
-}
-
-fn u(v: &serde_json::Value, key: &str) -> u64 {
-    v[key].as_u64().unwrap_or_else(|| panic!("{key} in {v}"))
 }
 
 /// Sends frame `sequence` (8 axes at count 0) from `src`, a publisher that

@@ -236,6 +236,12 @@ pub fn summary(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&text).expect("summary.json parses")
 }
 
+/// The unsigned integer `key` of a JSON object (a `summary.json`), or a
+/// panic naming the key and the object.
+pub fn u(v: &serde_json::Value, key: &str) -> u64 {
+    v[key].as_u64().unwrap_or_else(|| panic!("{key} in {v}"))
+}
+
 /// Every frame of a source that started at sequence `first_sent`, as the
 /// run's `summary.json` accounts for it: processed (`frames`), lost in a
 /// gap (`lost`), and lost before the first frame the server accepted
@@ -243,16 +249,12 @@ pub fn summary(dir: &Path) -> serde_json::Value {
 /// SCHED_OTHER server woken late on a loaded machine while the 4-deep
 /// buffer overflowed; no gap can count those).
 pub fn accounted(s: &serde_json::Value, first_sent: u64) -> u64 {
-    let field = |k: &str| {
-        s[k].as_u64()
-            .unwrap_or_else(|| panic!("summary.json has no {k}: {s}"))
-    };
-    let first = field("first_sequence");
+    let first = u(s, "first_sequence");
     assert!(
         first >= first_sent,
         "first sequence {first} < {first_sent}: {s}"
     );
-    field("frames") + field("lost") + (first - first_sent)
+    u(s, "frames") + u(s, "lost") + (first - first_sent)
 }
 
 /// A test's prerequisite (a compiler, root, Python, a CLI) is missing: on a
