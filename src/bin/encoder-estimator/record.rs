@@ -73,7 +73,46 @@ pub(crate) fn run(args: &RecordArgs) -> Result<()> {
     result
 }
 
+/// One frame copied out of shared memory, on its way to its file.
+struct Pending {
+    /// `true`: `samples.iox2`; `false`: `estimates.iox2`.
+    sample: bool,
+    timestamp: Duration,
+    system_header: Vec<u8>,
+    user_header: Vec<u8>,
+    payload: Vec<u8>,
+}
+
+/// Frames the receiving loop may hand on while the writer is blocked on the
+/// disk (a page-cache flush can stall a write for tens of ms; the subscriber
+/// buffers hold 4 frames): about 6 s at 150 µs for both services.
+const PENDING_FRAMES: usize = 1 << 16;
+
+/// The writer thread: appends each frame to its file, in the order received,
+/// until the loop hangs up; returns the records written to each file, or the
+/// first write error (the loop sees the hang-up and stops).
+fn write_all(
+    rx: &std::sync::mpsc::Receiver<Pending>,
+    mut samples_file: RecordWriter,
+    mut estimates_file: RecordWriter,
+) -> Result<(u64, u64)> {
+    for p in rx {
+        let file = if p.sample {
+            &mut samples_file
+        } else {
+            &mut estimates_file
+        };
+        file.write(p.timestamp, &p.system_header, &p.user_header, &p.payload)?;
+    }
+    Ok((samples_file.written, estimates_file.written))
+}
+
 /// The recording itself, into the two files (which do not exist yet).
+///
+/// Receiving and writing are two threads: the loop (at `--priority`, pinned
+/// to `--cpu`) only copies each frame out of shared memory and hands it on,
+/// so a disk that stalls does not make the 4-deep subscriber buffers
+/// overflow; the writer (SCHED_OTHER, unpinned) appends to the files.
 fn record(
     args: &RecordArgs,
     names: &ServiceNames,
@@ -86,6 +125,30 @@ fn record(
         RecordFormat::Iox2Dump => Representation::Iox2Dump,
     };
     let stop = signals::install_termination_handler();
+    let node = qos::create_node("recorder")?;
+    let samples_svc = qos::samples_service(&node, names)?;
+    let estimates_svc = qos::estimates_service(&node, names)?;
+    let samples_sub = qos::samples_subscriber(&samples_svc)?;
+    let estimates_sub = qos::estimates_subscriber(&estimates_svc)?;
+    let samples_file = RecordWriter::create(
+        samples_path,
+        &names.samples,
+        types(samples_svc.static_config()),
+        representation,
+    )?;
+    let estimates_file = RecordWriter::create(
+        estimates_path,
+        &names.estimates,
+        types(estimates_svc.static_config()),
+        representation,
+    )?;
+    // Started before this thread is pinned and made real-time: the writer
+    // keeps the default policy and may run on any CPU.
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Pending>(PENDING_FRAMES);
+    let writer = std::thread::Builder::new()
+        .name("ee-record-writer".into())
+        .spawn(move || write_all(&rx, samples_file, estimates_file))
+        .context("start the writer thread")?;
     if let Some(cpu) = args.cpu {
         sched::pin(crate::cli::check_cpu(cpu)?).map_err(|e| anyhow::anyhow!("--cpu {cpu}: {e}"))?;
     }
@@ -98,23 +161,6 @@ fn record(
         }
     }
     let _ = sched::timer_slack_1ns();
-    let node = qos::create_node("recorder")?;
-    let samples_svc = qos::samples_service(&node, names)?;
-    let estimates_svc = qos::estimates_service(&node, names)?;
-    let samples_sub = qos::samples_subscriber(&samples_svc)?;
-    let estimates_sub = qos::estimates_subscriber(&estimates_svc)?;
-    let mut samples_file = RecordWriter::create(
-        samples_path,
-        &names.samples,
-        types(samples_svc.static_config()),
-        representation,
-    )?;
-    let mut estimates_file = RecordWriter::create(
-        estimates_path,
-        &names.estimates,
-        types(estimates_svc.static_config()),
-        representation,
-    )?;
     eprintln!(
         "encoder-estimator record: recording {} and {} into {}",
         names.samples,
@@ -123,67 +169,24 @@ fn record(
     );
 
     let start = Instant::now();
-    let deadline = args.duration.map(|d| start + Duration::from_secs_f64(d));
-    let timeout = start + Duration::from_secs_f64(args.timeout);
-    let (mut last_seq, mut sample_gaps) = (None::<u64>, 0u64);
-    let (mut last_out, mut estimate_gaps) = (None::<u64>, 0u64);
-    loop {
-        let mut got = false;
-        while let Some(s) = samples_sub.receive().context("receive samples")? {
-            let h = *s.user_header();
-            if let Some(l) = last_seq {
-                sample_gaps += h.sequence.saturating_sub(l + 1);
-            }
-            last_seq = Some(h.sequence);
-            samples_file.write(
-                start.elapsed(),
-                bytes_of(s.header()),
-                &encoder_estimator::record::sample_header_bytes(&h),
-                &encoder_estimator::record::samples_bytes(s.payload()),
-            )?;
-            got = true;
-        }
-        while let Some(e) = estimates_sub.receive().context("receive estimates")? {
-            let h = *e.user_header();
-            if let Some(l) = last_out {
-                estimate_gaps += h.output_sequence.saturating_sub(l + 1);
-            }
-            last_out = Some(h.output_sequence);
-            estimates_file.write(
-                start.elapsed(),
-                bytes_of(e.header()),
-                &encoder_estimator::record::estimate_header_bytes(&h),
-                &encoder_estimator::record::estimates_bytes(e.payload()),
-            )?;
-            got = true;
-        }
-        let now = Instant::now();
-        if stop.load(Ordering::Relaxed)
-            || deadline.is_some_and(|d| now >= d)
-            || args.frames.is_some_and(|n| samples_file.written >= n)
-        {
-            break;
-        }
-        if samples_file.written == 0 && estimates_file.written == 0 && now >= timeout {
-            bail!(
-                "no frames on instance `{instance}` within {} s (is a source or server running?)",
-                args.timeout
-            );
-        }
-        if !got {
-            // The subscriber buffers hold 4 frames (600 µs at 150 µs): poll well inside that.
-            std::thread::sleep(Duration::from_micros(100));
-        }
-    }
-    if samples_file.written == 0 && estimates_file.written == 0 {
+    // The loop ends on its own terms or with an error; either way the writer
+    // is hung up on and joined before the files are looked at (or removed).
+    let looped = receive_all(args, (&samples_sub, &estimates_sub), &tx, start, stop);
+    drop(tx);
+    let written = writer
+        .join()
+        .map_err(|_| anyhow::anyhow!("the writer thread panicked"))?;
+    let (sample_gaps, estimate_gaps) = looped?;
+    let (samples, estimates) = written?;
+    if samples == 0 && estimates == 0 {
         bail!(
             "no frames recorded from instance `{instance}` in {:.1} s (is a source or server running? the empty files were removed)",
             start.elapsed().as_secs_f64()
         );
     }
     let summary = serde_json::json!({
-        "samples": samples_file.written,
-        "estimates": estimates_file.written,
+        "samples": samples,
+        "estimates": estimates,
         "sample_gaps": sample_gaps,
         "estimate_gaps": estimate_gaps,
         "duration_s": start.elapsed().as_secs_f64(),
@@ -194,13 +197,84 @@ fn record(
         println!("{summary}");
     } else {
         eprintln!(
-            "encoder-estimator record: {} sample frames ({} missing by sequence), {} estimate frames ({} missing) in {:.1} s",
-            samples_file.written,
-            sample_gaps,
-            estimates_file.written,
-            estimate_gaps,
+            "encoder-estimator record: {samples} sample frames ({sample_gaps} missing by sequence), {estimates} estimate frames ({estimate_gaps} missing) in {:.1} s",
             start.elapsed().as_secs_f64()
         );
     }
     Ok(())
+}
+
+/// The receiving loop: every frame of both services, copied and handed to
+/// the writer, until a signal, `--duration`, `--frames` or the writer's
+/// failure; returns the frames missing by sequence (samples, estimates).
+fn receive_all(
+    args: &RecordArgs,
+    (samples_sub, estimates_sub): (&qos::SamplesSubscriber, &qos::EstimatesSubscriber),
+    tx: &std::sync::mpsc::SyncSender<Pending>,
+    start: Instant,
+    stop: &std::sync::atomic::AtomicBool,
+) -> Result<(u64, u64)> {
+    let instance = &args.instance.instance;
+    let deadline = args.duration.map(|d| start + Duration::from_secs_f64(d));
+    let timeout = start + Duration::from_secs_f64(args.timeout);
+    let (mut last_seq, mut sample_gaps) = (None::<u64>, 0u64);
+    let (mut last_out, mut estimate_gaps) = (None::<u64>, 0u64);
+    let (mut samples, mut estimates) = (0u64, 0u64);
+    // `false` once the writer has gone (it failed: its error is returned below).
+    let mut writing = true;
+    while writing {
+        let mut got = false;
+        while let Some(s) = samples_sub.receive().context("receive samples")? {
+            let h = *s.user_header();
+            if let Some(l) = last_seq {
+                sample_gaps += h.sequence.saturating_sub(l + 1);
+            }
+            last_seq = Some(h.sequence);
+            let p = Pending {
+                sample: true,
+                timestamp: start.elapsed(),
+                system_header: bytes_of(s.header()).to_vec(),
+                user_header: encoder_estimator::record::sample_header_bytes(&h),
+                payload: encoder_estimator::record::samples_bytes(s.payload()),
+            };
+            writing &= tx.send(p).is_ok();
+            samples += 1;
+            got = true;
+        }
+        while let Some(e) = estimates_sub.receive().context("receive estimates")? {
+            let h = *e.user_header();
+            if let Some(l) = last_out {
+                estimate_gaps += h.output_sequence.saturating_sub(l + 1);
+            }
+            last_out = Some(h.output_sequence);
+            let p = Pending {
+                sample: false,
+                timestamp: start.elapsed(),
+                system_header: bytes_of(e.header()).to_vec(),
+                user_header: encoder_estimator::record::estimate_header_bytes(&h),
+                payload: encoder_estimator::record::estimates_bytes(e.payload()),
+            };
+            writing &= tx.send(p).is_ok();
+            estimates += 1;
+            got = true;
+        }
+        let now = Instant::now();
+        if stop.load(Ordering::Relaxed)
+            || deadline.is_some_and(|d| now >= d)
+            || args.frames.is_some_and(|n| samples >= n)
+        {
+            break;
+        }
+        if samples == 0 && estimates == 0 && now >= timeout {
+            bail!(
+                "no frames on instance `{instance}` within {} s (is a source or server running?)",
+                args.timeout
+            );
+        }
+        if !got {
+            // The subscriber buffers hold 4 frames (600 µs at 150 µs): poll well inside that.
+            std::thread::sleep(Duration::from_micros(100));
+        }
+    }
+    Ok((sample_gaps, estimate_gaps))
 }
