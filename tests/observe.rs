@@ -852,3 +852,112 @@ fn iox2_service_record_files_replay_works() {
         );
     }
 }
+
+/// A loop-mounted ext4 image at `mnt`; thawed (if frozen), unmounted and
+/// its loop device released when dropped, on every path.
+struct LoopMount {
+    mnt: PathBuf,
+}
+
+impl LoopMount {
+    /// Formats a 64 MiB image at `image` and mounts it at `mnt`.
+    fn new(image: &std::path::Path, mnt: &std::path::Path) -> Self {
+        let ok = |c: &mut Command| {
+            let o = c.output().unwrap_or_else(|e| panic!("{c:?}: {e}"));
+            assert!(
+                o.status.success(),
+                "{c:?}: {}",
+                String::from_utf8_lossy(&o.stderr)
+            );
+        };
+        std::fs::File::create(image)
+            .and_then(|f| f.set_len(64 << 20))
+            .unwrap();
+        ok(Command::new("mkfs.ext4").args(["-q", "-F"]).arg(image));
+        std::fs::create_dir_all(mnt).unwrap();
+        ok(Command::new("mount")
+            .args(["-o", "loop"])
+            .arg(image)
+            .arg(mnt));
+        Self {
+            mnt: mnt.to_owned(),
+        }
+    }
+
+    /// `fsfreeze -f` (`true`) or `-u`: writes to the filesystem block until thawed.
+    fn freeze(&self, frozen: bool) -> bool {
+        Command::new("fsfreeze")
+            .arg(if frozen { "-f" } else { "-u" })
+            .arg(&self.mnt)
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success())
+    }
+}
+
+impl Drop for LoopMount {
+    fn drop(&mut self) {
+        let _ = self.freeze(false);
+        let _ = Command::new("umount").arg(&self.mnt).status();
+    }
+}
+
+/// `record` keeps every frame while its disk stalls: the filesystem its files
+/// are on is frozen (`fsfreeze`: every write blocks) for 500 ms in the middle
+/// of a 1 kHz run. The receiving loop only hands frames to the writer
+/// thread, so none is lost by sequence, and all are in the file once thawed.
+/// (Before, the loop wrote each frame itself: a blocked write let the 4-deep
+/// subscriber buffers overflow.)
+#[test]
+fn record_keeps_every_frame_while_its_disk_is_frozen_works() {
+    let _turn = crate::util::rt_lock();
+    if !crate::util::root_or_skip("a loop-mounted filesystem to freeze") {
+        return;
+    }
+    for tool in ["mkfs.ext4", "fsfreeze", "mount", "umount"] {
+        if Command::new(tool).arg("--version").output().is_err() {
+            return skip(&format!(
+                "{tool} is not installed (e2fsprogs, util-linux, mount)"
+            ));
+        }
+    }
+    let instance = unique_instance("rec-freeze");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let scratch = Scratch::new(&instance);
+    let disk = LoopMount::new(&scratch.path("disk.img"), &scratch.path("mnt"));
+    let out = disk.mnt.join("rec");
+    let recorder = spawn_piped(&[
+        "record",
+        "--instance",
+        &instance,
+        "--out",
+        out.to_str().unwrap(),
+        "--priority",
+        "70",
+        "--json",
+    ]);
+    wait_for_file(&out.join("samples.iox2"));
+    let frames = 2000u64;
+    let n = frames.to_string();
+    let src = ChildGuard::spawn(
+        Command::new(bin())
+            .args(["source", "--instance", &instance, "--axes", "2"])
+            .args(["--period-us", "1000", "--frames", &n, "--priority", "60"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null()),
+    )
+    .unwrap();
+    std::thread::sleep(Duration::from_millis(700));
+    assert!(disk.freeze(true), "fsfreeze -f {}", disk.mnt.display());
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(disk.freeze(false), "fsfreeze -u {}", disk.mnt.display());
+    let status = run_with_output(src).status;
+    assert!(status.success(), "source: {status:?}");
+    let json: serde_json::Value = serde_json::from_str(stop_and_collect(recorder).trim()).unwrap();
+    eprintln!("recorded across a 500 ms freeze: {json}");
+    assert_eq!(json["sample_gaps"], 0, "{json}");
+    assert_eq!(json["samples"], frames, "{json}");
+    let got = sample_frames(&out.join("samples.iox2"));
+    let sequences: Vec<u64> = got.iter().map(|f| f.header.sequence).collect();
+    assert_eq!(sequences, (1..=frames).collect::<Vec<_>>());
+}
