@@ -904,10 +904,13 @@ impl Drop for LoopMount {
 
 /// `record` keeps every frame while its disk stalls: the filesystem its files
 /// are on is frozen (`fsfreeze`: every write blocks) for 500 ms in the middle
-/// of a 1 kHz run. The receiving loop only hands frames to the writer
-/// thread, so none is lost by sequence, and all are in the file once thawed.
-/// (Before, the loop wrote each frame itself: a blocked write let the 4-deep
-/// subscriber buffers overflow.)
+/// of a 200 Hz run (100 frames while frozen). The receiving loop only hands
+/// frames to the writer thread, so none is lost by sequence, and all are in
+/// the file once thawed. (Before, the loop wrote each frame itself: a blocked
+/// write let the 4-deep subscriber buffers overflow, and ~96 were lost.)
+/// The 5 ms period makes the buffers hold 20 ms, well above the few-ms
+/// hypervisor stalls any process here sees (NOTES.md), so only the disk is
+/// on trial.
 #[test]
 fn record_keeps_every_frame_while_its_disk_is_frozen_works() {
     let _turn = crate::util::rt_lock();
@@ -937,12 +940,12 @@ fn record_keeps_every_frame_while_its_disk_is_frozen_works() {
         "--json",
     ]);
     wait_for_file(&out.join("samples.iox2"));
-    let frames = 2000u64;
+    let frames = 400u64;
     let n = frames.to_string();
     let src = ChildGuard::spawn(
         Command::new(bin())
             .args(["source", "--instance", &instance, "--axes", "2"])
-            .args(["--period-us", "1000", "--frames", &n, "--priority", "60"])
+            .args(["--period-us", "5000", "--frames", &n, "--priority", "60"])
             .stdout(Stdio::null())
             .stderr(Stdio::null()),
     )
