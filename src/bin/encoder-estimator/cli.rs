@@ -548,11 +548,13 @@ pub struct RecordArgs {
     /// Give up when no frame arrives within this many seconds.
     #[arg(long, default_value_t = 10.0, value_parser = seconds, allow_negative_numbers = true)]
     pub timeout: f64,
-    /// SCHED_FIFO priority of the recorder (0 keeps SCHED_OTHER). A recorder
-    /// that is not scheduled for 4 periods loses frames (the subscriber buffer holds 4).
+    /// SCHED_FIFO priority of the recorder's receiving thread (0 keeps
+    /// SCHED_OTHER). A receiver that is not scheduled for 4 periods loses
+    /// frames (the subscriber buffer holds 4); the files are written by a
+    /// separate SCHED_OTHER thread, so a stalled disk does not delay it.
     #[arg(long, default_value_t = 0)]
     pub priority: i32,
-    /// CPU to pin the recorder to.
+    /// CPU to pin the recorder's receiving thread to (the writer may run on any).
     #[arg(long)]
     pub cpu: Option<usize>,
     /// One JSON object on stdout at the end.
