@@ -48,6 +48,58 @@ impl core::fmt::Display for RecordError {
 
 impl std::error::Error for RecordError {}
 
+/// Why [`Recording::sample_frames`] or [`Recording::estimate_frames`] could
+/// not decode a recording's frames.
+#[derive(Debug, Clone, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum FrameError {
+    /// The recording is of another service: its (user header, payload) type
+    /// names are not the ones asked for.
+    WrongTypes {
+        /// The recorded service.
+        service: String,
+        /// The recording's (user header, payload) type names.
+        found: (String, String),
+        /// The (user header, payload) type names asked for.
+        expected: (&'static str, &'static str),
+    },
+    /// A record's user header is not the size of the header type.
+    HeaderSize {
+        /// The record, from 0, in file order.
+        record: usize,
+        /// Its user header's length, bytes.
+        len: usize,
+        /// The header type's size, bytes.
+        expected: usize,
+    },
+}
+
+impl core::fmt::Display for FrameError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            Self::WrongTypes {
+                service,
+                found,
+                expected,
+            } => write!(
+                f,
+                "service `{service}` records {}/{}, not {}/{}",
+                found.0, found.1, expected.0, expected.1
+            ),
+            Self::HeaderSize {
+                record,
+                len,
+                expected,
+            } => write!(
+                f,
+                "record {record} has a user header of {len} bytes, not {expected}"
+            ),
+        }
+    }
+}
+
+impl std::error::Error for FrameError {}
+
 fn err(path: &Path, reason: impl Into<String>) -> RecordError {
     RecordError {
         path: path.to_owned(),
@@ -143,23 +195,29 @@ impl Recording {
         })
     }
 
-    fn expect_types(&self, payload: &str, header: &str) -> Result<(), String> {
-        if self.payload_type != payload || self.user_header_type != header {
-            return Err(format!(
-                "service `{}` records {}/{}, not {payload}/{header}",
-                self.service_name, self.user_header_type, self.payload_type
-            ));
+    fn expect_types(
+        &self,
+        payload: &'static str,
+        user_header: &'static str,
+    ) -> Result<(), FrameError> {
+        if self.payload_type != payload || self.user_header_type != user_header {
+            return Err(FrameError::WrongTypes {
+                service: self.service_name.clone(),
+                found: (self.user_header_type.clone(), self.payload_type.clone()),
+                expected: (user_header, payload),
+            });
         }
         Ok(())
     }
 
     /// The sample frames of a `samples` recording.
-    pub fn sample_frames(&self) -> Result<Vec<SampleFrameRecord>, String> {
+    pub fn sample_frames(&self) -> Result<Vec<SampleFrameRecord>, FrameError> {
         self.expect_types(AXIS_SAMPLE_TYPE_NAME, SAMPLE_HEADER_TYPE_NAME)?;
         self.records
             .iter()
-            .map(|r| {
-                let header = decode_sample_header(&r.user_header)?;
+            .enumerate()
+            .map(|(record, r)| {
+                let header = decode_sample_header(record, &r.user_header)?;
                 let samples = r
                     .payload
                     .chunks_exact(core::mem::size_of::<AxisSample>())
@@ -181,12 +239,13 @@ impl Recording {
     }
 
     /// The estimate frames of an `estimates` recording.
-    pub fn estimate_frames(&self) -> Result<Vec<EstimateFrameRecord>, String> {
+    pub fn estimate_frames(&self) -> Result<Vec<EstimateFrameRecord>, FrameError> {
         self.expect_types(AXIS_ESTIMATE_TYPE_NAME, ESTIMATE_HEADER_TYPE_NAME)?;
         self.records
             .iter()
-            .map(|r| {
-                let header = decode_estimate_header(&r.user_header)?;
+            .enumerate()
+            .map(|(record, r)| {
+                let header = decode_estimate_header(record, &r.user_header)?;
                 let estimates = r
                     .payload
                     .chunks_exact(24)
@@ -536,10 +595,21 @@ fn u32_at(b: &[u8], at: usize) -> u32 {
     u32::from_le_bytes(b[at..at + 4].try_into().expect("4 bytes"))
 }
 
-fn decode_sample_header(b: &[u8]) -> Result<SampleHeader, String> {
-    if b.len() != size_of::<SampleHeader>() {
-        return Err(format!("a sample header of {} bytes", b.len()));
+/// `Err` unless the user header `b` of record `record` is `T`'s size.
+fn header_size<T>(record: usize, b: &[u8]) -> Result<(), FrameError> {
+    if b.len() == size_of::<T>() {
+        Ok(())
+    } else {
+        Err(FrameError::HeaderSize {
+            record,
+            len: b.len(),
+            expected: size_of::<T>(),
+        })
     }
+}
+
+fn decode_sample_header(record: usize, b: &[u8]) -> Result<SampleHeader, FrameError> {
+    header_size::<SampleHeader>(record, b)?;
     Ok(SampleHeader {
         sequence: u64_at(b, 0),
         sample_time_ns: u64_at(b, 8),
@@ -550,10 +620,8 @@ fn decode_sample_header(b: &[u8]) -> Result<SampleHeader, String> {
     })
 }
 
-fn decode_estimate_header(b: &[u8]) -> Result<EstimateHeader, String> {
-    if b.len() != size_of::<EstimateHeader>() {
-        return Err(format!("an estimate header of {} bytes", b.len()));
-    }
+fn decode_estimate_header(record: usize, b: &[u8]) -> Result<EstimateHeader, FrameError> {
+    header_size::<EstimateHeader>(record, b)?;
     Ok(EstimateHeader {
         sequence: u64_at(b, 0),
         sample_time_ns: u64_at(b, 8),
@@ -792,8 +860,35 @@ mod tests {
                 };
                 assert_eq!(bits(&g.samples), bits(s));
             }
-            // Not an estimates recording.
-            assert!(back.estimate_frames().is_err());
+            // Not an estimates recording: the kind says which types it has.
+            assert_eq!(
+                back.estimate_frames().unwrap_err(),
+                FrameError::WrongTypes {
+                    service: "encoder-estimator/x/samples".into(),
+                    found: (SAMPLE_HEADER_TYPE_NAME.into(), AXIS_SAMPLE_TYPE_NAME.into()),
+                    expected: (ESTIMATE_HEADER_TYPE_NAME, AXIS_ESTIMATE_TYPE_NAME),
+                }
+            );
+            // A record whose user header lost a byte is named, from 0.
+            let mut cut = back;
+            cut.records[3].user_header.pop();
+            let e = cut.sample_frames().unwrap_err();
+            assert_eq!(
+                e,
+                FrameError::HeaderSize {
+                    record: 3,
+                    len: size_of::<SampleHeader>() - 1,
+                    expected: size_of::<SampleHeader>(),
+                }
+            );
+            assert_eq!(
+                e.to_string(),
+                format!(
+                    "record 3 has a user header of {} bytes, not {}",
+                    size_of::<SampleHeader>() - 1,
+                    size_of::<SampleHeader>()
+                )
+            );
             let _ = std::fs::remove_file(&path);
         }
     }
@@ -811,7 +906,7 @@ mod tests {
             axis_count: 1,
             abi_version: crate::ipc::abi::ABI_VERSION,
         };
-        assert_eq!(decode_estimate_header(&estimate_header_bytes(&h)), Ok(h));
+        assert_eq!(decode_estimate_header(0, &estimate_header_bytes(&h)), Ok(h));
         assert_eq!(estimate_header_bytes(&h).len(), size_of::<EstimateHeader>());
         let e = [AxisEstimate {
             position: -1.5e300,
