@@ -136,19 +136,40 @@ macro_rules! pubsub_qos {
     };
 }
 
+/// Opens or creates the frame service `name` (`[T]` with a `H` header) with the contract QoS.
+fn slice_service<T, H>(
+    node: &Node<ipc::Service>,
+    name: &str,
+) -> Result<publish_subscribe::PortFactory<ipc::Service, [T], H>, ClientError>
+where
+    T: core::fmt::Debug + ZeroCopySend + 'static,
+    H: core::fmt::Debug + ZeroCopySend + 'static,
+{
+    pubsub_qos!(
+        node.service_builder(&service_name(name)?)
+            .publish_subscribe::<[T]>()
+            .user_header::<H>()
+    )
+    .open_or_create()
+    .map_err(|e| map_open_error(name, e))
+}
+
+/// Applies the event QoS of this module to a builder.
+macro_rules! event_qos {
+    ($builder:expr) => {
+        $builder
+            .max_notifiers(MAX_NOTIFIERS)
+            .max_listeners(MAX_LISTENERS)
+            .max_nodes(MAX_NODES)
+    };
+}
+
 /// Opens or creates `encoder-estimator/<instance>/samples` with the contract QoS.
 pub fn samples_service(
     node: &Node<ipc::Service>,
     names: &ServiceNames,
 ) -> Result<SamplesService, ClientError> {
-    let name = service_name(&names.samples)?;
-    pubsub_qos!(
-        node.service_builder(&name)
-            .publish_subscribe::<[AxisSample]>()
-            .user_header::<SampleHeader>()
-    )
-    .open_or_create()
-    .map_err(|e| map_open_error(&names.samples, e))
+    slice_service(node, &names.samples)
 }
 
 /// Opens or creates `encoder-estimator/<instance>/estimates` with the contract QoS.
@@ -156,14 +177,7 @@ pub fn estimates_service(
     node: &Node<ipc::Service>,
     names: &ServiceNames,
 ) -> Result<EstimatesService, ClientError> {
-    let name = service_name(&names.estimates)?;
-    pubsub_qos!(
-        node.service_builder(&name)
-            .publish_subscribe::<[AxisEstimate]>()
-            .user_header::<EstimateHeader>()
-    )
-    .open_or_create()
-    .map_err(|e| map_open_error(&names.estimates, e))
+    slice_service(node, &names.estimates)
 }
 
 /// Opens or creates `encoder-estimator/<instance>/stats` with the contract QoS.
@@ -178,11 +192,7 @@ pub fn stats_service(
 }
 
 fn event_service(node: &Node<ipc::Service>, name: &str) -> Result<EventService, ClientError> {
-    node.service_builder(&service_name(name)?)
-        .event()
-        .max_notifiers(MAX_NOTIFIERS)
-        .max_listeners(MAX_LISTENERS)
-        .max_nodes(MAX_NODES)
+    event_qos!(node.service_builder(&service_name(name)?).event())
         .open_or_create()
         .map_err(|e| map_open_error(name, e))
 }
@@ -290,6 +300,29 @@ macro_rules! subscriber_requirements {
     };
 }
 
+/// [`open_else_create`] of a publish-subscribe service as a subscriber: opens
+/// what `$builder()` builds with [`subscriber_requirements`], creates it with
+/// the contract QoS. A macro, not a function: iceoryx2 has separate `open` and
+/// `create` methods for slice and for sized payloads.
+macro_rules! open_for_subscriber {
+    ($service:expr, $builder:expr) => {{
+        let builder = $builder;
+        open_else_create(
+            $service,
+            || {
+                subscriber_requirements!(builder())
+                    .open()
+                    .map_err(PublishSubscribeOpenOrCreateError::from)
+            },
+            || {
+                pubsub_qos!(builder())
+                    .create()
+                    .map_err(PublishSubscribeOpenOrCreateError::from)
+            },
+        )
+    }};
+}
+
 /// Opens `encoder-estimator/<instance>/estimates` as a subscriber: an existing
 /// service is accepted with any limits that satisfy
 /// [`SUBSCRIBER_REQUIRES_SAFE_OVERFLOW`] and [`SUBSCRIBER_MIN_BORROWED_SAMPLES`]
@@ -300,24 +333,11 @@ pub fn estimates_service_for_subscriber(
     names: &ServiceNames,
 ) -> Result<EstimatesService, ClientError> {
     let name = service_name(&names.estimates)?;
-    let builder = || {
+    open_for_subscriber!(&names.estimates, || {
         node.service_builder(&name)
             .publish_subscribe::<[AxisEstimate]>()
             .user_header::<EstimateHeader>()
-    };
-    open_else_create(
-        &names.estimates,
-        || {
-            subscriber_requirements!(builder())
-                .open()
-                .map_err(PublishSubscribeOpenOrCreateError::from)
-        },
-        || {
-            pubsub_qos!(builder())
-                .create()
-                .map_err(PublishSubscribeOpenOrCreateError::from)
-        },
-    )
+    })
 }
 
 /// Opens `encoder-estimator/<instance>/stats` as a subscriber (see
@@ -327,20 +347,9 @@ pub fn stats_service_for_subscriber(
     names: &ServiceNames,
 ) -> Result<StatsService, ClientError> {
     let name = service_name(&names.stats)?;
-    let builder = || node.service_builder(&name).publish_subscribe::<LoopStats>();
-    open_else_create(
-        &names.stats,
-        || {
-            subscriber_requirements!(builder())
-                .open()
-                .map_err(PublishSubscribeOpenOrCreateError::from)
-        },
-        || {
-            pubsub_qos!(builder())
-                .create()
-                .map_err(PublishSubscribeOpenOrCreateError::from)
-        },
-    )
+    open_for_subscriber!(&names.stats, || {
+        node.service_builder(&name).publish_subscribe::<LoopStats>()
+    })
 }
 
 /// Opens `encoder-estimator/<instance>/estimates-ready` as a listener: an
@@ -361,11 +370,7 @@ pub fn estimates_ready_service_for_listener(
                 .map_err(EventOpenOrCreateError::from)
         },
         || {
-            node.service_builder(&name)
-                .event()
-                .max_notifiers(MAX_NOTIFIERS)
-                .max_listeners(MAX_LISTENERS)
-                .max_nodes(MAX_NODES)
+            event_qos!(node.service_builder(&name).event())
                 .create()
                 .map_err(EventOpenOrCreateError::from)
         },
