@@ -329,6 +329,59 @@ fn prepare_slot(
     }
 }
 
+/// Per axis (wire order): the constants of a re-initialisation and the
+/// two-point re-seed state.
+#[derive(Debug)]
+struct Reseed {
+    /// Rad per count and the period, s (continuity of a re-initialisation).
+    rad_per_count: Vec<f64>,
+    period_s: Vec<f64>,
+    /// The largest plausible |speed| of a seed, rad/s (1.5 ωmax).
+    speed_max: Vec<f64>,
+    /// Re-seed with the two-point speed at the next frame (after a restart,
+    /// [`Why::Restart`]).
+    two_point: Vec<bool>,
+    /// The edge age (ns) of the frame that set `two_point`.
+    two_point_age: Vec<u32>,
+}
+
+/// What [`Reseed::prepare`] reads of the frame (arrays in wire order).
+struct FrameReinit<'a> {
+    elapsed: u64,
+    periods: u32,
+    frame_why: Option<Why>,
+    counts: &'a [i32],
+    status: &'a [u32],
+    edge_age: &'a [u32],
+}
+
+impl Reseed {
+    /// [`prepare_slot`] for wire axis `axis`, slot `slot` of its bank's `filter`.
+    #[inline]
+    fn prepare(
+        &mut self,
+        filter: &mut dyn BatchEstimator,
+        slot: usize,
+        axis: usize,
+        frame: &FrameReinit,
+    ) {
+        let r = Reinit {
+            elapsed: frame.elapsed,
+            periods: frame.periods,
+            rad_per_count: self.rad_per_count[axis],
+            period_s: self.period_s[axis],
+            speed_max: self.speed_max[axis],
+        };
+        let tp = (
+            frame.edge_age[axis],
+            &mut self.two_point[axis],
+            &mut self.two_point_age[axis],
+        );
+        let (count, status) = (frame.counts[axis], frame.status[axis]);
+        prepare_slot(filter, slot, count, status, frame.frame_why, &r, tp);
+    }
+}
+
 /// Why [`FrameProcessor::new`] could not build an axis's filter bank.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SetupError {
@@ -380,17 +433,10 @@ pub struct FrameProcessor {
     last_time_ns: u64,
     /// The server's period, ns (what `sample_time_ns` is compared with).
     period_ns: u64,
-    /// Per axis: rad per count and the period, s (continuity of a re-initialisation).
-    rad_per_count: Vec<f64>,
-    period_s: Vec<f64>,
-    /// Per axis: the largest plausible |speed| of a seed, rad/s (1.5 ωmax).
-    speed_max: Vec<f64>,
-    /// Per axis: re-seed with the two-point speed at the next frame (after a
-    /// restart, [`Why::Restart`]); `two_point_armed` of them are set.
-    two_point: Vec<bool>,
+    /// Per axis: what re-initialising or re-seeding it needs.
+    reseed: Reseed,
+    /// How many axes have `reseed.two_point` set.
     two_point_armed: usize,
-    /// Per axis: the edge age (ns) of the frame that set `two_point`.
-    two_point_age: Vec<u32>,
     /// A different source (publisher) sends from now on: re-initialise at its first frame.
     new_source: bool,
     stale: bool,
@@ -466,44 +512,33 @@ impl CheckLanes<'_> {
         reinit_all: bool,
         periods: u32,
     ) -> (u32, u32) {
-        let Self {
-            samples: s,
-            accel_max: m,
-            max_step: j,
-            accel: a,
-            edge_age: e,
-            status: st,
-            last: l,
-        } = self;
         // No count jump is looked for in a frame that re-initialises every axis.
         let periods = if reinit_all { 0 } else { periods };
         match dispatch {
-            Dispatch::Widest => check_widest(s, m, j, a, e, st, l, base_status, periods),
-            Dispatch::Baseline => check_axes::<false>(s, m, j, a, e, st, l, base_status, periods),
+            Dispatch::Widest => check_widest(self, base_status, periods),
+            Dispatch::Baseline => check_axes::<false>(self, base_status, periods),
         }
     }
 }
 
-/// One frame's pass over its axes (every slice `samples.len()` long or
-/// longer): the counts into `last`, ă and edge ages de-interleaved; ă non-finite → 0 and
+/// One frame's pass over its axes (every slice of `lanes` `samples.len()`
+/// long or longer): the counts into `last`, ă and edge ages de-interleaved; ă non-finite → 0 and
 /// beyond ±amax → clamped, both flagged INVALID_INPUT; |Δcount| beyond
 /// `max_step·periods` flagged COUNT_JUMP | REINIT (`periods = 0`: no jump
 /// test). Returns (invalid ă, jumps). `ONE = true` is `periods = 1` with the
 /// multiplication left out. 32-bit lanes only, selects instead of branches:
 /// the loop vectorises.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn check_axes<const ONE: bool>(
-    samples: &[AxisSample],
-    accel_max: &[f32],
-    max_step: &[u32],
-    accel: &mut [f32],
-    edge_age: &mut [u32],
-    status: &mut [u32],
-    last: &mut [i32],
-    base_status: u32,
-    periods: u32,
-) -> (u32, u32) {
+fn check_axes<const ONE: bool>(lanes: CheckLanes, base_status: u32, periods: u32) -> (u32, u32) {
+    let CheckLanes {
+        samples,
+        accel_max,
+        max_step,
+        accel,
+        edge_age,
+        status,
+        last,
+    } = lanes;
     let n = samples.len();
     let (accel_max, max_step, accel) = (&accel_max[..n], &max_step[..n], &mut accel[..n]);
     let (edge_age, status, last) = (&mut edge_age[..n], &mut status[..n], &mut last[..n]);
@@ -548,23 +583,11 @@ fn check_axes<const ONE: bool>(
 multiversioned! {
     /// [`check_axes`] in the widest variant, `periods = 1` (every frame but
     /// those after a loss) without the multiplication.
-    #[allow(clippy::too_many_arguments)]
-    fn check_widest(
-        samples: &[AxisSample],
-        accel_max: &[f32],
-        max_step: &[u32],
-        accel: &mut [f32],
-        edge_age: &mut [u32],
-        status: &mut [u32],
-        last: &mut [i32],
-        base_status: u32,
-        periods: u32,
-    ) -> (u32, u32) {
-        let (s, m, j, a, e, st, l) = (samples, accel_max, max_step, accel, edge_age, status, last);
+    fn check_widest(lanes: CheckLanes, base_status: u32, periods: u32) -> (u32, u32) {
         if periods == 1 {
-            check_axes::<true>(s, m, j, a, e, st, l, base_status, 1)
+            check_axes::<true>(lanes, base_status, 1)
         } else {
-            check_axes::<false>(s, m, j, a, e, st, l, base_status, periods)
+            check_axes::<false>(lanes, base_status, periods)
         }
     }
 }
@@ -621,12 +644,14 @@ impl FrameProcessor {
             period_ns: axes.first().map_or(0, |a| {
                 (a.axis.period_s * 1e9).round().clamp(0.0, 1e18) as u64
             }),
-            rad_per_count: axes.iter().map(|a| a.axis.rad_per_count()).collect(),
-            period_s: axes.iter().map(|a| a.axis.period_s).collect(),
-            speed_max: axes.iter().map(|a| 1.5 * a.axis.omega_max).collect(),
-            two_point: vec![false; n],
+            reseed: Reseed {
+                rad_per_count: axes.iter().map(|a| a.axis.rad_per_count()).collect(),
+                period_s: axes.iter().map(|a| a.axis.period_s).collect(),
+                speed_max: axes.iter().map(|a| 1.5 * a.axis.omega_max).collect(),
+                two_point: vec![false; n],
+                two_point_age: vec![u32::MAX; n],
+            },
             two_point_armed: 0,
-            two_point_age: vec![u32::MAX; n],
             new_source: false,
             stale: false,
             reset_pending: vec![false; n],
@@ -844,32 +869,25 @@ impl FrameProcessor {
         let frame_why = (flags & frame_flags::REINIT != 0).then_some(why);
         // Rare: some axis re-initialises, or re-seeds after a restart.
         let prepare = reinit || self.two_point_armed > 0;
+        let frame = FrameReinit {
+            elapsed,
+            periods,
+            frame_why,
+            counts: &self.last_count,
+            status: &self.status,
+            edge_age: &self.edge_age,
+        };
         for bank in &mut self.banks {
             match bank.axes {
                 // Axes start..end in order: the bank works on the frame's own arrays.
                 BankAxes::Range(start, end) => {
-                    let counts = &self.last_count[start..end];
                     if prepare {
-                        let status = &self.status[start..end];
-                        for (slot, (&c, &st)) in counts.iter().zip(status).enumerate() {
-                            let axis = start + slot;
-                            let r = Reinit {
-                                elapsed,
-                                periods,
-                                rad_per_count: self.rad_per_count[axis],
-                                period_s: self.period_s[axis],
-                                speed_max: self.speed_max[axis],
-                            };
-                            let tp = (
-                                self.edge_age[axis],
-                                &mut self.two_point[axis],
-                                &mut self.two_point_age[axis],
-                            );
-                            prepare_slot(&mut *bank.filter, slot, c, st, frame_why, &r, tp);
+                        for (slot, axis) in (start..end).enumerate() {
+                            self.reseed.prepare(&mut *bank.filter, slot, axis, &frame);
                         }
                     }
                     bank.filter.step_with_edges(
-                        counts,
+                        &self.last_count[start..end],
                         &self.accel[start..end],
                         &self.edge_age[start..end],
                         periods,
@@ -884,24 +902,10 @@ impl FrameProcessor {
                             bank.edge_age[slot] = u32::MAX;
                             continue;
                         }
-                        let c = self.last_count[axis];
                         if prepare {
-                            let r = Reinit {
-                                elapsed,
-                                periods,
-                                rad_per_count: self.rad_per_count[axis],
-                                period_s: self.period_s[axis],
-                                speed_max: self.speed_max[axis],
-                            };
-                            let tp = (
-                                self.edge_age[axis],
-                                &mut self.two_point[axis],
-                                &mut self.two_point_age[axis],
-                            );
-                            let st = self.status[axis];
-                            prepare_slot(&mut *bank.filter, slot, c, st, frame_why, &r, tp);
+                            self.reseed.prepare(&mut *bank.filter, slot, axis, &frame);
                         }
-                        bank.counts[slot] = c;
+                        bank.counts[slot] = self.last_count[axis];
                         bank.accel[slot] = self.accel[axis];
                         bank.edge_age[slot] = self.edge_age[axis];
                     }
@@ -911,7 +915,7 @@ impl FrameProcessor {
             }
         }
         if prepare {
-            self.two_point_armed = self.two_point.iter().filter(|&&b| b).count();
+            self.two_point_armed = self.reseed.two_point.iter().filter(|&&b| b).count();
         }
         Outcome::Updated { flags }
     }
