@@ -636,6 +636,24 @@ pub fn check_cpu(cpu: usize) -> anyhow::Result<usize> {
     Ok(cpu)
 }
 
+/// Makes the calling thread the real-time one of a `source` or `record`:
+/// pinned to `--cpu` (checked; an error names the flag), SCHED_FIFO at
+/// `--priority` when above 0 (a refusal is a warning: it runs SCHED_OTHER),
+/// and a 1 ns timer slack.
+pub fn make_realtime(cpu: Option<usize>, priority: i32) -> anyhow::Result<()> {
+    use encoder_estimator::rt::sched;
+    if let Some(cpu) = cpu {
+        sched::pin(check_cpu(cpu)?).map_err(|e| anyhow::anyhow!("--cpu {cpu}: {e}"))?;
+    }
+    if priority > 0 {
+        if let Err(e) = sched::set_fifo(priority) {
+            eprintln!("warning: SCHED_FIFO {priority} refused ({e}); running SCHED_OTHER");
+        }
+    }
+    let _ = sched::timer_slack_1ns();
+    Ok(())
+}
+
 /// Checks shared by the commands that publish frames: the library's own
 /// checks of an axis count and a period, the ones a server makes.
 pub fn check_axes_and_period(axes: usize, period_us: f64) -> anyhow::Result<()> {

@@ -8,7 +8,7 @@ use anyhow::{Context, Result, bail};
 use encoder_estimator::ipc::qos;
 use encoder_estimator::ipc::services::ServiceNames;
 use encoder_estimator::record::{RecordWriter, Representation};
-use encoder_estimator::rt::{sched, signals};
+use encoder_estimator::rt::signals;
 use iceoryx2::prelude::*;
 use iceoryx2::service::static_config::publish_subscribe::StaticConfig;
 use iceoryx2_userland_record_and_replay::prelude::ServiceTypes;
@@ -149,18 +149,7 @@ fn record(
         .name("ee-record-writer".into())
         .spawn(move || write_all(&rx, samples_file, estimates_file))
         .context("start the writer thread")?;
-    if let Some(cpu) = args.cpu {
-        sched::pin(crate::cli::check_cpu(cpu)?).map_err(|e| anyhow::anyhow!("--cpu {cpu}: {e}"))?;
-    }
-    if args.priority > 0 {
-        if let Err(e) = sched::set_fifo(args.priority) {
-            eprintln!(
-                "warning: SCHED_FIFO {} refused ({e}); running SCHED_OTHER",
-                args.priority
-            );
-        }
-    }
-    let _ = sched::timer_slack_1ns();
+    crate::cli::make_realtime(args.cpu, args.priority)?;
     eprintln!(
         "encoder-estimator record: recording {} and {} into {}",
         names.samples,

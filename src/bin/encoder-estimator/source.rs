@@ -5,7 +5,7 @@ use anyhow::{Context, bail};
 use encoder_estimator::encoder::{EdgeTracker, Profile, Simulation};
 use encoder_estimator::ipc::abi::AxisSample;
 use encoder_estimator::ipc::client::SampleSource;
-use encoder_estimator::rt::{clock, sched, signals};
+use encoder_estimator::rt::{clock, signals};
 use std::f64::consts::TAU;
 use std::sync::atomic::Ordering;
 
@@ -27,18 +27,7 @@ fn replay(args: &SourceArgs, file: &std::path::Path) -> anyhow::Result<()> {
     let axes = first.samples.len();
     crate::cli::check_axes_and_period(axes, args.period_us)?;
     let stop = signals::install_termination_handler();
-    if let Some(cpu) = args.cpu {
-        sched::pin(crate::cli::check_cpu(cpu)?).map_err(|e| anyhow::anyhow!("--cpu {cpu}: {e}"))?;
-    }
-    if args.priority > 0 {
-        if let Err(e) = sched::set_fifo(args.priority) {
-            eprintln!(
-                "warning: SCHED_FIFO {} refused ({e}); running SCHED_OTHER",
-                args.priority
-            );
-        }
-    }
-    let _ = sched::timer_slack_1ns();
+    crate::cli::make_realtime(args.cpu, args.priority)?;
     let mut source = SampleSource::new(&args.instance.instance, axes).context("source")?;
     let t0 = clock::monotonic_ns() + 1_000_000;
     let limit = args.frames.unwrap_or(u64::MAX);
@@ -146,18 +135,7 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
         }
     }
     let stop = signals::install_termination_handler();
-    if let Some(cpu) = args.cpu {
-        sched::pin(crate::cli::check_cpu(cpu)?).map_err(|e| anyhow::anyhow!("--cpu {cpu}: {e}"))?;
-    }
-    if args.priority > 0 {
-        if let Err(e) = sched::set_fifo(args.priority) {
-            eprintln!(
-                "warning: SCHED_FIFO {} refused ({e}); running SCHED_OTHER",
-                args.priority
-            );
-        }
-    }
-    let _ = sched::timer_slack_1ns();
+    crate::cli::make_realtime(args.cpu, args.priority)?;
 
     let period_ns = (args.period_us * 1e3).round() as u64;
     let period_s = period_ns as f64 * 1e-9;
