@@ -418,6 +418,18 @@ impl EdgeTracker {
 mod tests {
     use super::*;
 
+    /// The paper's drive: 8192 counts/rev, T = 150 µs; `PAPER_Q` rad per count.
+    const PAPER_T: f64 = 150e-6;
+    const PAPER_Q: f64 = TAU / 8192.0;
+
+    fn paper_drive(profile: Profile) -> Simulation {
+        Simulation {
+            profile,
+            counts_per_rev: 8192,
+            period_s: PAPER_T,
+        }
+    }
+
     /// Wang & Wan, Table 1: 96 r/min, 2500 lines × 4, T = 100 µs.
     #[test]
     fn table1_counts_are_exact() {
@@ -492,17 +504,10 @@ mod tests {
     /// Edge instants from the closed form θ(t_e) = n·2π/cpr, computed here.
     #[test]
     fn edge_times_match_the_closed_form_works() {
-        let cpr = 8192u32;
-        let q = TAU / f64::from(cpr);
-        let t = 150e-6;
+        let (q, t) = (PAPER_Q, PAPER_T);
         // Constant speed 1.1 counts per period from θ0 = 0: edge n at n·q/ω.
         let omega = 1.1 * q / t;
-        let sut_sim = Simulation {
-            profile: Profile::Constant { omega },
-            counts_per_rev: cpr,
-            period_s: t,
-        };
-        let mut sut = EdgeTracker::new(sut_sim, 0.0);
+        let mut sut = EdgeTracker::new(paper_drive(Profile::Constant { omega }), 0.0);
         for k in 0..2000u64 {
             let (s, edge) = sut.sample(k);
             if s.count == 0 {
@@ -518,14 +523,7 @@ mod tests {
         }
         // Ramp from rest: edge n at sqrt(2·n·q/a).
         let a = 1000.0;
-        let mut sut = EdgeTracker::new(
-            Simulation {
-                profile: Profile::Ramp { accel: a },
-                counts_per_rev: cpr,
-                period_s: t,
-            },
-            0.0,
-        );
+        let mut sut = EdgeTracker::new(paper_drive(Profile::Ramp { accel: a }), 0.0);
         for k in 0..700u64 {
             let (s, edge) = sut.sample(k);
             if s.count > 0 {
@@ -538,15 +536,8 @@ mod tests {
 
     #[test]
     fn edge_age_is_quantised_to_the_capture_clock_works() {
-        let cpr = 8192u32;
-        let q = TAU / f64::from(cpr);
-        let t = 150e-6;
-        let omega = 0.37 * q / t;
-        let sim = Simulation {
-            profile: Profile::Constant { omega },
-            counts_per_rev: cpr,
-            period_s: t,
-        };
+        let omega = 0.37 * PAPER_Q / PAPER_T;
+        let sim = paper_drive(Profile::Constant { omega });
         let mut exact = EdgeTracker::new(sim, 0.0);
         let mut sut = EdgeTracker::new(sim, 10.0);
         let mut none = EdgeTracker::new(sim, 0.0);
