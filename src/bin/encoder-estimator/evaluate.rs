@@ -487,18 +487,7 @@ fn plot(
     let stride = n.div_ceil(PLOT_POINTS).max(1);
     let idx: Vec<usize> = (0..n).step_by(stride).collect();
     let t_end = t_ms(n.saturating_sub(1));
-    let colours = [
-        RGBColor(31, 119, 180),
-        RGBColor(255, 127, 14),
-        RGBColor(44, 160, 44),
-        RGBColor(214, 39, 40),
-        RGBColor(148, 103, 189),
-        RGBColor(140, 86, 75),
-        RGBColor(227, 119, 194),
-        RGBColor(127, 127, 127),
-        RGBColor(188, 189, 34),
-        RGBColor(23, 190, 207),
-    ];
+    let colours = crate::plot::PALETTE;
     let root = BitMapBackend::new(path, (1400, 1000)).into_drawing_area();
     root.fill(&WHITE)?;
     let caption = format!(
@@ -542,29 +531,19 @@ fn plot(
             .draw()?;
         for (i, (spec, e)) in setup.specs.iter().zip(est).enumerate() {
             let c = colours[i % colours.len()];
-            chart
-                .draw_series(LineSeries::new(
-                    idx.iter()
-                        .map(|&k| (t_ms(k), f64::from(e[k]).clamp(lo, hi))),
-                    c.stroke_width(1),
-                ))?
-                .label(spec.text.as_str())
-                .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], c.stroke_width(2)));
+            let line = chart.draw_series(LineSeries::new(
+                idx.iter()
+                    .map(|&k| (t_ms(k), f64::from(e[k]).clamp(lo, hi))),
+                c.stroke_width(1),
+            ))?;
+            crate::plot::line_legend(line, spec.text.as_str(), c.stroke_width(2));
         }
-        chart
-            .draw_series(LineSeries::new(
-                idx.iter().map(|&k| (t_ms(k), truth[k])),
-                BLACK.stroke_width(2),
-            ))?
-            .label("true")
-            .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK.stroke_width(2)));
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 15))
-            .draw()?;
+        let line = chart.draw_series(LineSeries::new(
+            idx.iter().map(|&k| (t_ms(k), truth[k])),
+            BLACK.stroke_width(2),
+        ))?;
+        crate::plot::line_legend(line, "true", BLACK.stroke_width(2));
+        crate::plot::draw_legend(&mut chart, SeriesLabelPosition::UpperLeft, 15)?;
     }
     root.present()?;
     Ok(())

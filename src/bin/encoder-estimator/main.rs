@@ -8,6 +8,7 @@ mod cli;
 mod design;
 mod evaluate;
 mod monitor;
+mod plot;
 mod record;
 mod replay;
 mod serve;

@@ -492,36 +492,25 @@ fn plot(
         .y_desc("speed [rad/s]")
         .label_style(("sans-serif", 16))
         .draw()?;
-    let colours = [
-        RGBColor(31, 119, 180),
-        RGBColor(255, 127, 14),
-        RGBColor(44, 160, 44),
-        RGBColor(214, 39, 40),
-        RGBColor(148, 103, 189),
-    ];
+    let colours = crate::plot::PALETTE;
     for (i, r) in runs.iter().enumerate() {
         let c = colours[i % colours.len()];
-        chart
-            .draw_series(LineSeries::new(
-                (0..n)
-                    .step_by(stride)
-                    .filter(|&k| speed[i][0][k].is_finite())
-                    .map(|k| (t[k] * 1e3, speed[i][0][k].clamp(lo, hi))),
-                c.stroke_width(1),
-            ))?
-            .label(r.spec.text.as_str())
-            .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], c.stroke_width(2)));
+        let line = chart.draw_series(LineSeries::new(
+            (0..n)
+                .step_by(stride)
+                .filter(|&k| speed[i][0][k].is_finite())
+                .map(|k| (t[k] * 1e3, speed[i][0][k].clamp(lo, hi))),
+            c.stroke_width(1),
+        ))?;
+        crate::plot::line_legend(line, r.spec.text.as_str(), c.stroke_width(2));
     }
-    chart
-        .draw_series(LineSeries::new(reference, BLACK.stroke_width(2)))?
-        .label("reference (central difference)")
-        .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK.stroke_width(2)));
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 16))
-        .draw()?;
+    let line = chart.draw_series(LineSeries::new(reference, BLACK.stroke_width(2)))?;
+    crate::plot::line_legend(
+        line,
+        "reference (central difference)",
+        BLACK.stroke_width(2),
+    );
+    crate::plot::draw_legend(&mut chart, SeriesLabelPosition::MiddleRight, 16)?;
     root.present()?;
     Ok(())
 }

@@ -92,22 +92,14 @@ pub(super) fn plot(path: &Path, r: &Report, hist_root: &Path) -> anyhow::Result<
     // Budget line.
     let budget = r.modes.first().map_or(0.0, |m| m.budget_ns as f64 / 1e3);
     if budget > lo && budget < hi {
-        chart
-            .draw_series(DashedLineSeries::new(
-                [(1.0, budget), (x_max, budget)],
-                8,
-                6,
-                BLACK.mix(0.6).stroke_width(1),
-            ))?
-            .label(format!("budget {budget} µs"))
-            .legend(|(x, y)| {
-                plotters::element::DashedPathElement::new(
-                    [(x, y), (x + 20, y)],
-                    5,
-                    3,
-                    BLACK.mix(0.6).stroke_width(1),
-                )
-            });
+        let style = BLACK.mix(0.6).stroke_width(1);
+        let line = chart.draw_series(DashedLineSeries::new(
+            [(1.0, budget), (x_max, budget)],
+            8,
+            6,
+            style,
+        ))?;
+        crate::plot::dashed_legend(line, format!("budget {budget} µs"), style);
     }
     for (wait, what, pts) in &series {
         let i = r.modes.iter().position(|m| m.wait == *wait).unwrap_or(0);
@@ -118,31 +110,15 @@ pub(super) fn plot(path: &Path, r: &Report, hist_root: &Path) -> anyhow::Result<
             .collect();
         let label = format!("{wait} {what}");
         if *what == "server" {
-            chart
-                .draw_series(LineSeries::new(pts, c.stroke_width(3)))?
-                .label(label)
-                .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], c.stroke_width(3)));
+            let line = chart.draw_series(LineSeries::new(pts, c.stroke_width(3)))?;
+            crate::plot::line_legend(line, label, c.stroke_width(3));
         } else {
-            chart
-                .draw_series(DashedLineSeries::new(pts, 6, 4, c.stroke_width(2)))?
-                .label(label)
-                .legend(move |(x, y)| {
-                    plotters::element::DashedPathElement::new(
-                        [(x, y), (x + 20, y)],
-                        5,
-                        3,
-                        c.stroke_width(2),
-                    )
-                });
+            let style = c.stroke_width(2);
+            let line = chart.draw_series(DashedLineSeries::new(pts, 6, 4, style))?;
+            crate::plot::dashed_legend(line, label, style);
         }
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperLeft)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 16))
-        .draw()?;
+    crate::plot::draw_legend(&mut chart, SeriesLabelPosition::UpperLeft, 16)?;
     root.present()?;
     Ok(())
 }
