@@ -217,6 +217,28 @@ fn sweep_dead_nodes(done: &AtomicBool, suspect: &AtomicBool) {
     }
 }
 
+/// Starts the server's non-real-time helper thread `ee-<name>` (reporter,
+/// control, sweeper), pinned to `cpu` when given (best effort: off the
+/// real-time CPU).
+fn spawn_helper<T: Send + 'static>(
+    name: &str,
+    cpu: Option<usize>,
+    body: impl FnOnce() -> T + Send + 'static,
+) -> Result<JoinHandle<T>, ServerError> {
+    std::thread::Builder::new()
+        .name(format!("ee-{name}"))
+        .spawn(move || {
+            if let Some(c) = cpu {
+                let _ = sched::pin(c);
+            }
+            body()
+        })
+        .map_err(|source| ServerError::Io {
+            what: format!("cannot start the {name} thread"),
+            source,
+        })
+}
+
 /// Run the server until the frame count, the duration or a signal ends it.
 ///
 /// The loop body reads top to bottom: wait → take → check → step → publish →
@@ -328,21 +350,12 @@ impl<'o> Server<'o> {
                     ..RunSummary::default()
                 },
             };
-            std::thread::Builder::new()
-                .name("ee-reporter".into())
-                .spawn(move || {
-                    if let Some(c) = reporter_cpu {
-                        let _ = sched::pin(c);
-                    }
-                    reporter_thread(
-                        full_rx, empty_tx, shared, &instance, axes, budget_ns, start_ns, evidence,
-                        metrics,
-                    )
-                })
-                .map_err(|source| ServerError::Io {
-                    what: "cannot start the reporter thread".into(),
-                    source,
-                })?
+            spawn_helper("reporter", reporter_cpu, move || {
+                reporter_thread(
+                    full_rx, empty_tx, shared, &instance, axes, budget_ns, start_ns, evidence,
+                    metrics,
+                )
+            })?
         };
 
         // The control plane, like the reporter, before the loop goes real-time.
@@ -359,18 +372,7 @@ impl<'o> Server<'o> {
                 from_loop,
             );
             let done = Arc::clone(&control_done);
-            std::thread::Builder::new()
-                .name("ee-control".into())
-                .spawn(move || {
-                    if let Some(c) = reporter_cpu {
-                        let _ = sched::pin(c);
-                    }
-                    plane.run(&done, hup);
-                })
-                .map_err(|source| ServerError::Io {
-                    what: "cannot start the control thread".into(),
-                    source,
-                })?
+            spawn_helper("control", reporter_cpu, move || plane.run(&done, hup))?
         };
 
         // The sweeper: cleans dead nodes when the loop suspects the followed source died.
@@ -378,18 +380,9 @@ impl<'o> Server<'o> {
         let sweeper = {
             let suspect = Arc::clone(&suspect);
             let done = Arc::clone(&control_done);
-            std::thread::Builder::new()
-                .name("ee-sweeper".into())
-                .spawn(move || {
-                    if let Some(c) = reporter_cpu {
-                        let _ = sched::pin(c);
-                    }
-                    sweep_dead_nodes(&done, &suspect);
-                })
-                .map_err(|source| ServerError::Io {
-                    what: "cannot start the sweeper thread".into(),
-                    source,
-                })?
+            spawn_helper("sweeper", reporter_cpu, move || {
+                sweep_dead_nodes(&done, &suspect)
+            })?
         };
 
         let rt = sched::make_realtime(opts.cpu, opts.priority);
