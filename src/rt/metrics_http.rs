@@ -304,18 +304,21 @@ impl MetricsExporter {
             "Intervals the reporter handed to this endpoint",
             metrics.updates.clone(),
         );
-        registry.register_with_unit(
-            "e2e",
-            "End-to-end latency: publish time - sample time",
-            Unit::Seconds,
-            Shared(Arc::clone(&metrics.e2e)),
-        );
-        registry.register_with_unit(
-            "compute",
-            "Compute latency: publish time - receive time",
-            Unit::Seconds,
-            Shared(Arc::clone(&metrics.compute)),
-        );
+        for (name, help, histogram) in [
+            (
+                "e2e",
+                "End-to-end latency: publish time - sample time",
+                &metrics.e2e,
+            ),
+            (
+                "compute",
+                "Compute latency: publish time - receive time",
+                &metrics.compute,
+            ),
+        ] {
+            let histogram = Shared(Arc::clone(histogram));
+            registry.register_with_unit(name, help, Unit::Seconds, histogram);
+        }
 
         let registry = Arc::new(registry);
         let server = Arc::new(server);
