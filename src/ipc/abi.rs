@@ -461,84 +461,102 @@ mod tests {
         }
     }
 
+    /// Asserts `$t`'s size, alignment and the offset of each field: its
+    /// frozen wire layout (docs/wire-format.md, include/encoder_estimator.h).
+    macro_rules! assert_layout {
+        ($t:ty, size $size:expr, align $align:expr, { $($field:ident: $offset:expr),* $(,)? }) => {
+            assert_eq!(size_of::<$t>(), $size, "size of {}", stringify!($t));
+            assert_eq!(align_of::<$t>(), $align, "alignment of {}", stringify!($t));
+            $(
+                assert_eq!(
+                    offset_of!($t, $field),
+                    $offset,
+                    "offset of {}.{}",
+                    stringify!($t),
+                    stringify!($field)
+                );
+            )*
+        };
+    }
+
     #[test]
     fn sample_header_layout_is_frozen() {
-        assert_eq!(size_of::<SampleHeader>(), 32);
-        assert_eq!(align_of::<SampleHeader>(), 8);
-        assert_eq!(offset_of!(SampleHeader, sequence), 0);
-        assert_eq!(offset_of!(SampleHeader, sample_time_ns), 8);
-        assert_eq!(offset_of!(SampleHeader, axis_count), 16);
-        assert_eq!(offset_of!(SampleHeader, flags), 20);
-        assert_eq!(offset_of!(SampleHeader, abi_version), 24);
-        assert_eq!(offset_of!(SampleHeader, reserved), 28);
+        assert_layout!(SampleHeader, size 32, align 8, {
+            sequence: 0,
+            sample_time_ns: 8,
+            axis_count: 16,
+            flags: 20,
+            abi_version: 24,
+            reserved: 28,
+        });
     }
 
     #[test]
     fn axis_sample_layout_is_frozen() {
-        assert_eq!(size_of::<AxisSample>(), 16);
-        assert_eq!(align_of::<AxisSample>(), 4);
-        assert_eq!(offset_of!(AxisSample, count), 0);
-        assert_eq!(offset_of!(AxisSample, expected_accel), 4);
-        assert_eq!(offset_of!(AxisSample, edge_age_ns), 8);
-        assert_eq!(offset_of!(AxisSample, reserved), 12);
+        assert_layout!(AxisSample, size 16, align 4, {
+            count: 0,
+            expected_accel: 4,
+            edge_age_ns: 8,
+            reserved: 12,
+        });
         assert_eq!(AxisSample::default().edge_age_ns, u32::MAX);
     }
 
     #[test]
     fn estimate_header_layout_is_frozen() {
-        assert_eq!(size_of::<EstimateHeader>(), 56);
-        assert_eq!(align_of::<EstimateHeader>(), 8);
-        assert_eq!(offset_of!(EstimateHeader, sequence), 0);
-        assert_eq!(offset_of!(EstimateHeader, sample_time_ns), 8);
-        assert_eq!(offset_of!(EstimateHeader, receive_time_ns), 16);
-        assert_eq!(offset_of!(EstimateHeader, publish_time_ns), 24);
-        assert_eq!(offset_of!(EstimateHeader, output_sequence), 32);
-        assert_eq!(offset_of!(EstimateHeader, compute_ns), 40);
-        assert_eq!(offset_of!(EstimateHeader, flags), 44);
-        assert_eq!(offset_of!(EstimateHeader, axis_count), 48);
-        assert_eq!(offset_of!(EstimateHeader, abi_version), 52);
+        assert_layout!(EstimateHeader, size 56, align 8, {
+            sequence: 0,
+            sample_time_ns: 8,
+            receive_time_ns: 16,
+            publish_time_ns: 24,
+            output_sequence: 32,
+            compute_ns: 40,
+            flags: 44,
+            axis_count: 48,
+            abi_version: 52,
+        });
     }
 
     #[test]
     fn axis_estimate_layout_is_frozen() {
-        assert_eq!(size_of::<AxisEstimate>(), 24);
-        assert_eq!(align_of::<AxisEstimate>(), 8);
-        assert_eq!(offset_of!(AxisEstimate, position), 0);
-        assert_eq!(offset_of!(AxisEstimate, velocity), 8);
-        assert_eq!(offset_of!(AxisEstimate, acceleration), 12);
-        assert_eq!(offset_of!(AxisEstimate, status), 16);
-        assert_eq!(offset_of!(AxisEstimate, reserved), 20);
+        assert_layout!(AxisEstimate, size 24, align 8, {
+            position: 0,
+            velocity: 8,
+            acceleration: 12,
+            status: 16,
+            reserved: 20,
+        });
     }
 
     #[test]
     fn loop_stats_layout_is_frozen() {
-        assert_eq!(size_of::<LoopStats>(), 8 + 8 * 23);
-        assert_eq!(align_of::<LoopStats>(), 8);
-        assert_eq!(offset_of!(LoopStats, abi_version), 0);
-        assert_eq!(offset_of!(LoopStats, axis_count), 4);
-        assert_eq!(offset_of!(LoopStats, budget_ns), 8);
-        assert_eq!(offset_of!(LoopStats, uptime_ns), 16);
-        assert_eq!(offset_of!(LoopStats, frames), 24);
-        assert_eq!(offset_of!(LoopStats, published), 32);
-        assert_eq!(offset_of!(LoopStats, misses), 40);
-        assert_eq!(offset_of!(LoopStats, lost), 48);
-        assert_eq!(offset_of!(LoopStats, duplicates), 56);
-        assert_eq!(offset_of!(LoopStats, rejected), 64);
-        assert_eq!(offset_of!(LoopStats, restarts), 72);
-        assert_eq!(offset_of!(LoopStats, count_jumps), 80);
-        assert_eq!(offset_of!(LoopStats, invalid_inputs), 88);
-        assert_eq!(offset_of!(LoopStats, stale_events), 96);
-        assert_eq!(offset_of!(LoopStats, interval_frames), 104);
-        assert_eq!(offset_of!(LoopStats, e2e_p50_ns), 112);
-        assert_eq!(offset_of!(LoopStats, e2e_p99_ns), 120);
-        assert_eq!(offset_of!(LoopStats, e2e_p999_ns), 128);
-        assert_eq!(offset_of!(LoopStats, e2e_max_ns), 136);
-        assert_eq!(offset_of!(LoopStats, compute_p50_ns), 144);
-        assert_eq!(offset_of!(LoopStats, compute_p99_ns), 152);
-        assert_eq!(offset_of!(LoopStats, compute_p999_ns), 160);
-        assert_eq!(offset_of!(LoopStats, compute_max_ns), 168);
-        assert_eq!(offset_of!(LoopStats, foreign_frames), 176);
-        assert_eq!(offset_of!(LoopStats, report_errors), 184);
+        assert_layout!(LoopStats, size 8 + 8 * 23, align 8, {
+            abi_version: 0,
+            axis_count: 4,
+            budget_ns: 8,
+            uptime_ns: 16,
+            frames: 24,
+            published: 32,
+            misses: 40,
+            lost: 48,
+            duplicates: 56,
+            rejected: 64,
+            restarts: 72,
+            count_jumps: 80,
+            invalid_inputs: 88,
+            stale_events: 96,
+            interval_frames: 104,
+            e2e_p50_ns: 112,
+            e2e_p99_ns: 120,
+            e2e_p999_ns: 128,
+            e2e_max_ns: 136,
+            compute_p50_ns: 144,
+            compute_p99_ns: 152,
+            compute_p999_ns: 160,
+            compute_max_ns: 168,
+            foreign_frames: 176,
+            report_errors: 184,
+        });
         assert_eq!(size_of::<LoopStats>(), 192);
     }
 
