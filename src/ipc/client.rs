@@ -221,6 +221,19 @@ impl EstimateFrame {
     }
 }
 
+/// A frame of `service` whose `abi_version` is not this client's [`ABI_VERSION`] is refused.
+#[inline]
+fn check_abi(service: &str, abi_version: u32) -> Result<(), ClientError> {
+    if abi_version != ABI_VERSION {
+        return Err(ClientError::AbiVersionMismatch {
+            service: service.to_owned(),
+            server: abi_version,
+            client: ABI_VERSION,
+        });
+    }
+    Ok(())
+}
+
 /// Drains `subscriber` and keeps only the newest sample, never borrowing more than one at a time.
 fn newest<P, H>(
     subscriber: &iceoryx2::port::subscriber::Subscriber<ipc::Service, P, H>,
@@ -342,13 +355,7 @@ impl EstimateStream {
             return Ok(None);
         };
         let header = *sample.user_header();
-        if header.abi_version != ABI_VERSION {
-            return Err(ClientError::AbiVersionMismatch {
-                service: service.clone(),
-                server: header.abi_version,
-                client: ABI_VERSION,
-            });
-        }
+        check_abi(service, header.abi_version)?;
         let axes = header.axis_count as usize;
         if axes > sample.payload().len() {
             return Err(ClientError::MalformedFrame {
@@ -465,13 +472,7 @@ impl StatsStream {
             return Ok(None);
         };
         let stats = *sample.payload();
-        if stats.abi_version != ABI_VERSION {
-            return Err(ClientError::AbiVersionMismatch {
-                service: service.clone(),
-                server: stats.abi_version,
-                client: ABI_VERSION,
-            });
-        }
+        check_abi(service, stats.abi_version)?;
         Ok(Some(stats))
     }
 
