@@ -150,31 +150,22 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
         (dt > 0.0).then(|| (theta[a][k + w] - theta[a][k - w]) / dt)
     };
 
-    // Per filter, the speed of each frame index (NaN where not stepped).
-    let speed: Vec<Vec<Vec<f64>>> = runs
-        .iter()
-        .map(|r| {
-            let mut v = vec![vec![f64::NAN; n]; axes];
-            for (i, e) in &r.outputs {
-                for a in 0..axes {
-                    v[a][*i] = f64::from(e[a].velocity);
+    // Per filter and axis, one output of each frame index (NaN where not stepped).
+    let per_frame = |output: fn(&AxisEstimate) -> f32| -> Vec<Vec<Vec<f64>>> {
+        runs.iter()
+            .map(|r| {
+                let mut v = vec![vec![f64::NAN; n]; axes];
+                for (i, e) in &r.outputs {
+                    for a in 0..axes {
+                        v[a][*i] = f64::from(output(&e[a]));
+                    }
                 }
-            }
-            v
-        })
-        .collect();
-    let accel: Vec<Vec<Vec<f64>>> = runs
-        .iter()
-        .map(|r| {
-            let mut v = vec![vec![f64::NAN; n]; axes];
-            for (i, e) in &r.outputs {
-                for a in 0..axes {
-                    v[a][*i] = f64::from(e[a].acceleration);
-                }
-            }
-            v
-        })
-        .collect();
+                v
+            })
+            .collect()
+    };
+    let speed = per_frame(|e| e.velocity);
+    let accel = per_frame(|e| e.acceleration);
     let startup = (n / 10).max(20).min(n.saturating_sub(1));
     let rms_at = |f: usize, lag: usize| -> f64 {
         let (mut s, mut c) = (0.0, 0usize);
