@@ -90,13 +90,11 @@ pub(crate) fn run(args: &TuneArgs) -> anyhow::Result<()> {
             Ok(i) if i < CONTROL_BY_NAME => req.axis_index = i,
             _ => {
                 req.axis_index = CONTROL_BY_NAME;
-                if axis.len() > req.axis_name.len() {
-                    return Err(anyhow!(
-                        "--axis {axis}: names are at most {} bytes",
-                        req.axis_name.len()
-                    ));
-                }
-                put_str(&mut req.axis_name, axis);
+                put_flag(
+                    &mut req.axis_name,
+                    axis,
+                    &format!("--axis {axis}: names are"),
+                )?;
             }
         }
     } else if args.all {
@@ -106,11 +104,10 @@ pub(crate) fn run(args: &TuneArgs) -> anyhow::Result<()> {
     if args.show {
         // Each answer's message is "axis I (`NAME`): SPEC": the name comes from there.
         let named = |r: &ControlResponse| (r.design, axis_name(get_str(&r.message).unwrap_or("")));
+        req.kind = control_kind::GET_DESIGN;
         let designs = if args.axis.is_some() {
-            req.kind = control_kind::GET_DESIGN;
             vec![named(&answered(ask(req)?)?)]
         } else {
-            req.kind = control_kind::GET_DESIGN;
             req.axis_index = 0;
             let first = answered(ask(req)?)?;
             let mut all = vec![named(&first)];
@@ -140,13 +137,7 @@ pub(crate) fn run(args: &TuneArgs) -> anyhow::Result<()> {
 
     if let Some(spec) = &args.filter {
         req.kind = control_kind::SET_FILTER;
-        if spec.len() > req.spec.len() {
-            return Err(anyhow!(
-                "--filter: a spec is at most {} bytes",
-                req.spec.len()
-            ));
-        }
-        put_str(&mut req.spec, spec);
+        put_flag(&mut req.spec, spec, "--filter: a spec is")?;
     } else if args.reset {
         req.kind = control_kind::RESET_AXIS;
     } else {
@@ -168,6 +159,16 @@ pub(crate) fn run(args: &TuneArgs) -> anyhow::Result<()> {
     } else {
         println!("{message}");
     }
+    Ok(())
+}
+
+/// A flag's text into a fixed request field; a text longer than the field is
+/// refused, `what` naming the flag (`"--filter: a spec is"` at most N bytes).
+fn put_flag(field: &mut [u8], text: &str, what: &str) -> anyhow::Result<()> {
+    if text.len() > field.len() {
+        return Err(anyhow!("{what} at most {} bytes", field.len()));
+    }
+    put_str(field, text);
     Ok(())
 }
 
@@ -215,18 +216,14 @@ fn design_json(d: &DesignSummary) -> serde_json::Value {
     if d.has_sslkf_design == 1 {
         o["g"] = json!(d.gain);
         o["g_star"] = json!(d.gain_scaled);
-        o["g_fixed"] = json!(
-            (0..3)
-                .map(|k| json!({ "mantissa": d.gain_mantissa[k], "shift": d.gain_shift[k] }))
-                .collect::<Vec<_>>()
-        );
+        o["g_fixed"] = (0..3)
+            .map(|k| json!({ "mantissa": d.gain_mantissa[k], "shift": d.gain_shift[k] }))
+            .collect();
         o["k_omega"] = json!(d.k_omega);
         o["k_a"] = json!(d.k_a);
-        o["poles"] = json!(
-            (0..3)
-                .map(|k| json!({ "re": d.poles_re[k], "im": d.poles_im[k] }))
-                .collect::<Vec<_>>()
-        );
+        o["poles"] = (0..3)
+            .map(|k| json!({ "re": d.poles_re[k], "im": d.poles_im[k] }))
+            .collect();
     }
     o
 }
