@@ -212,56 +212,53 @@ impl Recording {
 
     /// The sample frames of a `samples` recording.
     pub fn sample_frames(&self) -> Result<Vec<SampleFrameRecord>, FrameError> {
-        self.expect_types(AXIS_SAMPLE_TYPE_NAME, SAMPLE_HEADER_TYPE_NAME)?;
-        self.records
-            .iter()
-            .enumerate()
-            .map(|(record, r)| {
-                let header = decode_sample_header(record, &r.user_header)?;
-                let samples = r
-                    .payload
-                    .chunks_exact(core::mem::size_of::<AxisSample>())
-                    .map(|c| AxisSample {
-                        count: i32::from_le_bytes(c[0..4].try_into().expect("4 bytes")),
-                        expected_accel: f32::from_le_bytes(c[4..8].try_into().expect("4 bytes")),
-                        edge_age_ns: u32::from_le_bytes(c[8..12].try_into().expect("4 bytes")),
-                        reserved: u32::from_le_bytes(c[12..16].try_into().expect("4 bytes")),
-                    })
-                    .collect();
-                Ok(SampleFrameRecord {
-                    timestamp: r.timestamp,
-                    origin: origin_of(&r.system_header),
-                    header,
-                    samples,
-                })
-            })
-            .collect()
+        let types = (AXIS_SAMPLE_TYPE_NAME, SAMPLE_HEADER_TYPE_NAME);
+        self.frames(
+            types,
+            decode_sample_header,
+            decode_sample,
+            |r, header, samples| SampleFrameRecord {
+                timestamp: r.timestamp,
+                origin: origin_of(&r.system_header),
+                header,
+                samples,
+            },
+        )
     }
 
     /// The estimate frames of an `estimates` recording.
     pub fn estimate_frames(&self) -> Result<Vec<EstimateFrameRecord>, FrameError> {
-        self.expect_types(AXIS_ESTIMATE_TYPE_NAME, ESTIMATE_HEADER_TYPE_NAME)?;
+        let types = (AXIS_ESTIMATE_TYPE_NAME, ESTIMATE_HEADER_TYPE_NAME);
+        self.frames(
+            types,
+            decode_estimate_header,
+            decode_estimate,
+            |r, header, estimates| EstimateFrameRecord {
+                timestamp: r.timestamp,
+                header,
+                estimates,
+            },
+        )
+    }
+
+    /// Every record decoded as a frame of payload elements `E` (`element`
+    /// decodes one, `size_of::<E>()` bytes) under a user header `H`, once the
+    /// recording's `(payload, user header)` type names are checked.
+    fn frames<H, E, F>(
+        &self,
+        (payload, user_header): (&'static str, &'static str),
+        header: fn(usize, &[u8]) -> Result<H, FrameError>,
+        element: fn(&[u8]) -> E,
+        frame: impl Fn(&Record, H, Vec<E>) -> F,
+    ) -> Result<Vec<F>, FrameError> {
+        self.expect_types(payload, user_header)?;
         self.records
             .iter()
             .enumerate()
             .map(|(record, r)| {
-                let header = decode_estimate_header(record, &r.user_header)?;
-                let estimates = r
-                    .payload
-                    .chunks_exact(24)
-                    .map(|c| AxisEstimate {
-                        position: f64::from_le_bytes(c[0..8].try_into().expect("8 bytes")),
-                        velocity: f32::from_le_bytes(c[8..12].try_into().expect("4 bytes")),
-                        acceleration: f32::from_le_bytes(c[12..16].try_into().expect("4 bytes")),
-                        status: u32::from_le_bytes(c[16..20].try_into().expect("4 bytes")),
-                        reserved: u32::from_le_bytes(c[20..24].try_into().expect("4 bytes")),
-                    })
-                    .collect();
-                Ok(EstimateFrameRecord {
-                    timestamp: r.timestamp,
-                    header,
-                    estimates,
-                })
+                let h = header(record, &r.user_header)?;
+                let elements = r.payload.chunks_exact(size_of::<E>()).map(element);
+                Ok(frame(r, h, elements.collect()))
             })
             .collect()
     }
@@ -633,6 +630,31 @@ fn decode_estimate_header(record: usize, b: &[u8]) -> Result<EstimateHeader, Fra
         axis_count: u32_at(b, 48),
         abi_version: u32_at(b, 52),
     })
+}
+
+fn f32_at(b: &[u8], at: usize) -> f32 {
+    f32::from_bits(u32_at(b, at))
+}
+
+/// One [`AxisSample`] from its 16 bytes.
+fn decode_sample(c: &[u8]) -> AxisSample {
+    AxisSample {
+        count: u32_at(c, 0) as i32,
+        expected_accel: f32_at(c, 4),
+        edge_age_ns: u32_at(c, 8),
+        reserved: u32_at(c, 12),
+    }
+}
+
+/// One [`AxisEstimate`] from its 24 bytes.
+fn decode_estimate(c: &[u8]) -> AxisEstimate {
+    AxisEstimate {
+        position: f64::from_bits(u64_at(c, 0)),
+        velocity: f32_at(c, 8),
+        acceleration: f32_at(c, 12),
+        status: u32_at(c, 16),
+        reserved: u32_at(c, 20),
+    }
 }
 
 /// The bytes of a [`SampleHeader`] as they lie in shared memory (little-endian, no padding).
