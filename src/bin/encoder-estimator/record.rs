@@ -206,19 +206,14 @@ fn receive_all(
     let instance = &args.instance.instance;
     let deadline = args.duration.map(|d| start + Duration::from_secs_f64(d));
     let timeout = start + Duration::from_secs_f64(args.timeout);
-    let (mut last_seq, mut sample_gaps) = (None::<u64>, 0u64);
-    let (mut last_out, mut estimate_gaps) = (None::<u64>, 0u64);
-    let (mut samples, mut estimates) = (0u64, 0u64);
+    let (mut samples, mut estimates) = (Seen::default(), Seen::default());
     // `false` once the writer has gone (it failed: its error is returned below).
     let mut writing = true;
     while writing {
         let mut got = false;
         while let Some(s) = samples_sub.receive().context("receive samples")? {
             let h = *s.user_header();
-            if let Some(l) = last_seq {
-                sample_gaps += h.sequence.saturating_sub(l + 1);
-            }
-            last_seq = Some(h.sequence);
+            samples.saw(h.sequence);
             let p = Pending {
                 sample: true,
                 timestamp: start.elapsed(),
@@ -227,15 +222,11 @@ fn receive_all(
                 payload: encoder_estimator::record::samples_bytes(s.payload()),
             };
             writing &= tx.send(p).is_ok();
-            samples += 1;
             got = true;
         }
         while let Some(e) = estimates_sub.receive().context("receive estimates")? {
             let h = *e.user_header();
-            if let Some(l) = last_out {
-                estimate_gaps += h.output_sequence.saturating_sub(l + 1);
-            }
-            last_out = Some(h.output_sequence);
+            estimates.saw(h.output_sequence);
             let p = Pending {
                 sample: false,
                 timestamp: start.elapsed(),
@@ -244,17 +235,16 @@ fn receive_all(
                 payload: encoder_estimator::record::estimates_bytes(e.payload()),
             };
             writing &= tx.send(p).is_ok();
-            estimates += 1;
             got = true;
         }
         let now = Instant::now();
         if stop.load(Ordering::Relaxed)
             || deadline.is_some_and(|d| now >= d)
-            || args.frames.is_some_and(|n| samples >= n)
+            || args.frames.is_some_and(|n| samples.frames >= n)
         {
             break;
         }
-        if samples == 0 && estimates == 0 && now >= timeout {
+        if samples.frames == 0 && estimates.frames == 0 && now >= timeout {
             bail!(
                 "no frames on instance `{instance}` within {} s (is a source or server running?)",
                 args.timeout
@@ -265,5 +255,23 @@ fn receive_all(
             std::thread::sleep(Duration::from_micros(100));
         }
     }
-    Ok((sample_gaps, estimate_gaps))
+    Ok((samples.gaps, estimates.gaps))
+}
+
+/// One service's frames received and the frames missing between them by sequence.
+#[derive(Default)]
+struct Seen {
+    frames: u64,
+    gaps: u64,
+    last: Option<u64>,
+}
+
+impl Seen {
+    fn saw(&mut self, sequence: u64) {
+        if let Some(l) = self.last {
+            self.gaps += sequence.saturating_sub(l + 1);
+        }
+        self.last = Some(sequence);
+        self.frames += 1;
+    }
 }
