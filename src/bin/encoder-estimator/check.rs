@@ -28,6 +28,15 @@ enum Status {
 }
 
 impl Status {
+    /// `Ok` when `ok`, else `Warn` when `warn`, else `Fail`.
+    fn of(ok: bool, warn: bool) -> Self {
+        match (ok, warn) {
+            (true, _) => Self::Ok,
+            (false, true) => Self::Warn,
+            (false, false) => Self::Fail,
+        }
+    }
+
     fn symbol(self) -> &'static str {
         match self {
             Self::Ok => "✓",
@@ -185,13 +194,7 @@ fn sched_fifo(caps: Option<u64>) -> Item {
         show_limit(hard),
         if cap { "yes" } else { "no" }
     );
-    let status = if allowed {
-        Status::Ok
-    } else if soft.is_some_and(|s| s > 0) {
-        Status::Warn
-    } else {
-        Status::Fail
-    };
+    let status = Status::of(allowed, soft.is_some_and(|s| s > 0));
     Item::new("sched_fifo", status, value)
         .advise("SCHED_FIFO 80 needs CAP_SYS_NICE or `ulimit -r 99` (limits.conf `rtprio`, systemd LimitRTPRIO=99)")
         .data(serde_json::json!({"rtprio_soft": soft, "rtprio_hard": hard, "cap_sys_nice": cap}))
@@ -353,13 +356,7 @@ fn c_states(cpu: Option<usize>) -> Item {
         },
         states.len()
     );
-    let status = if writable {
-        Status::Ok
-    } else if deepest > 10 {
-        Status::Fail
-    } else {
-        Status::Warn
-    };
+    let status = Status::of(writable, deepest <= 10);
     Item::new("c_states", status, value)
         .advise("serve needs write access to /dev/cpu_dma_latency (root, or a udev rule) to keep idle CPUs out of deep C-states; else boot with `processor.max_cstate=1 intel_idle.max_cstate=0`")
         .data(serde_json::json!({"dma_latency_writable": writable, "driver": driver, "states": states}))
@@ -519,13 +516,10 @@ fn timer(cpu: Option<usize>, args: &CheckArgs) -> Item {
     );
     // The loop needs its wake-up plus compute and publish within the period:
     // half the period for the wake-up's p99.9 leaves the other half.
-    let status = if p999 <= period_ns / 2 && r.policy.starts_with("SCHED_FIFO") {
-        Status::Ok
-    } else if p99 <= period_ns / 2 {
-        Status::Warn
-    } else {
-        Status::Fail
-    };
+    let status = Status::of(
+        p999 <= period_ns / 2 && r.policy.starts_with("SCHED_FIFO"),
+        p99 <= period_ns / 2,
+    );
     Item::new("timer_wakeup", status, value)
         .advise("late wake-ups come from the items above (SCHED_FIFO, isolated CPU, C-states, PREEMPT_RT) or the hypervisor; --wait spin avoids the wake-up at the cost of a whole CPU")
         .data(serde_json::json!({
