@@ -8,7 +8,7 @@ use anyhow::{Context, Result, bail};
 use encoder_estimator::ipc::qos;
 use encoder_estimator::ipc::services::ServiceNames;
 use encoder_estimator::record::{RecordWriter, Representation};
-use encoder_estimator::rt::{sched, signals};
+use encoder_estimator::rt::signals;
 use iceoryx2::prelude::*;
 use iceoryx2::service::static_config::publish_subscribe::StaticConfig;
 use iceoryx2_userland_record_and_replay::prelude::ServiceTypes;
@@ -149,18 +149,7 @@ fn record(
         .name("ee-record-writer".into())
         .spawn(move || write_all(&rx, samples_file, estimates_file))
         .context("start the writer thread")?;
-    if let Some(cpu) = args.cpu {
-        sched::pin(crate::cli::check_cpu(cpu)?).map_err(|e| anyhow::anyhow!("--cpu {cpu}: {e}"))?;
-    }
-    if args.priority > 0 {
-        if let Err(e) = sched::set_fifo(args.priority) {
-            eprintln!(
-                "warning: SCHED_FIFO {} refused ({e}); running SCHED_OTHER",
-                args.priority
-            );
-        }
-    }
-    let _ = sched::timer_slack_1ns();
+    crate::cli::make_realtime(args.cpu, args.priority)?;
     eprintln!(
         "encoder-estimator record: recording {} and {} into {}",
         names.samples,
@@ -217,19 +206,14 @@ fn receive_all(
     let instance = &args.instance.instance;
     let deadline = args.duration.map(|d| start + Duration::from_secs_f64(d));
     let timeout = start + Duration::from_secs_f64(args.timeout);
-    let (mut last_seq, mut sample_gaps) = (None::<u64>, 0u64);
-    let (mut last_out, mut estimate_gaps) = (None::<u64>, 0u64);
-    let (mut samples, mut estimates) = (0u64, 0u64);
+    let (mut samples, mut estimates) = (Seen::default(), Seen::default());
     // `false` once the writer has gone (it failed: its error is returned below).
     let mut writing = true;
     while writing {
         let mut got = false;
         while let Some(s) = samples_sub.receive().context("receive samples")? {
             let h = *s.user_header();
-            if let Some(l) = last_seq {
-                sample_gaps += h.sequence.saturating_sub(l + 1);
-            }
-            last_seq = Some(h.sequence);
+            samples.saw(h.sequence);
             let p = Pending {
                 sample: true,
                 timestamp: start.elapsed(),
@@ -238,15 +222,11 @@ fn receive_all(
                 payload: encoder_estimator::record::samples_bytes(s.payload()),
             };
             writing &= tx.send(p).is_ok();
-            samples += 1;
             got = true;
         }
         while let Some(e) = estimates_sub.receive().context("receive estimates")? {
             let h = *e.user_header();
-            if let Some(l) = last_out {
-                estimate_gaps += h.output_sequence.saturating_sub(l + 1);
-            }
-            last_out = Some(h.output_sequence);
+            estimates.saw(h.output_sequence);
             let p = Pending {
                 sample: false,
                 timestamp: start.elapsed(),
@@ -255,17 +235,16 @@ fn receive_all(
                 payload: encoder_estimator::record::estimates_bytes(e.payload()),
             };
             writing &= tx.send(p).is_ok();
-            estimates += 1;
             got = true;
         }
         let now = Instant::now();
         if stop.load(Ordering::Relaxed)
             || deadline.is_some_and(|d| now >= d)
-            || args.frames.is_some_and(|n| samples >= n)
+            || args.frames.is_some_and(|n| samples.frames >= n)
         {
             break;
         }
-        if samples == 0 && estimates == 0 && now >= timeout {
+        if samples.frames == 0 && estimates.frames == 0 && now >= timeout {
             bail!(
                 "no frames on instance `{instance}` within {} s (is a source or server running?)",
                 args.timeout
@@ -276,5 +255,23 @@ fn receive_all(
             std::thread::sleep(Duration::from_micros(100));
         }
     }
-    Ok((sample_gaps, estimate_gaps))
+    Ok((samples.gaps, estimates.gaps))
+}
+
+/// One service's frames received and the frames missing between them by sequence.
+#[derive(Default)]
+struct Seen {
+    frames: u64,
+    gaps: u64,
+    last: Option<u64>,
+}
+
+impl Seen {
+    fn saw(&mut self, sequence: u64) {
+        if let Some(l) = self.last {
+            self.gaps += sequence.saturating_sub(l + 1);
+        }
+        self.last = Some(sequence);
+        self.frames += 1;
+    }
 }
