@@ -64,6 +64,7 @@
 //! error r·(M − 2^(32+k)/cpr)/2^k < cpr/2^k ≤ 1/cpr is below the distance of
 //! r·2^32/cpr to the next integer). Nothing is accumulated in floating point.
 
+use super::bank::step_observer;
 use super::fixed::{
     FRACTION_BITS, FRACTION_SCALE, Measure, QState, TWO_POW_32, advance_residue, sat_add, wrap_step,
 };
@@ -880,9 +881,6 @@ macro_rules! fused_entry {
 fused_entry!(multiversioned, fused_widest, fused_fast);
 fused_entry!(plain, fused_baseline, fused::<M, true>);
 
-/// Zero ă for the axes beyond a short `expected_accel` slice.
-const ZERO_ACCEL: [f32; 64] = [0.0; 64];
-
 /// The fixed-point SSLKF for a bank of identical axes.
 #[derive(Debug, Clone)]
 pub struct SslkfBank {
@@ -1178,17 +1176,40 @@ impl QCore {
     }
 }
 
+/// The [`BatchEstimator`] methods of a bank on a [`QCore`] (its `core`
+/// field) that both integer banks share: `axes`, `state`,
+/// `write`, `write_with_status` (the bank's own status OR-ed in the same
+/// pass) and `set_dispatch`. Expands inside the `impl BatchEstimator`.
+macro_rules! core_protocol {
+    () => {
+        fn axes(&self) -> usize {
+            self.core.q.axes()
+        }
+
+        fn state(&self, axis: usize) -> Option<$crate::filter::AxisState> {
+            self.core.state(axis)
+        }
+
+        fn write(&self, out: &mut [$crate::filter::AxisEstimate]) {
+            self.core.write_with_status(out, &self.core.q.status);
+        }
+
+        fn write_with_status(&self, out: &mut [$crate::filter::AxisEstimate], status: &[u32]) {
+            self.core.write_with_status(out, status);
+        }
+
+        fn set_dispatch(&mut self, dispatch: $crate::filter::Dispatch) {
+            self.core.dispatch = dispatch;
+        }
+    };
+}
+pub(crate) use core_protocol;
+
 impl BatchEstimator for SslkfBank {
-    fn axes(&self) -> usize {
-        self.core.q.axes()
-    }
+    core_protocol!();
 
     fn reset_axis(&mut self, axis: usize, count: i32) {
         self.core.reset(axis, count);
-    }
-
-    fn state(&self, axis: usize) -> Option<AxisState> {
-        self.core.state(axis)
     }
 
     /// The count total, θ̂ = θ_meas + offset, ω̂ and ε̂ (the acceleration less
@@ -1202,31 +1223,7 @@ impl BatchEstimator for SslkfBank {
     /// re-initialises the axes at these counts. Predicting through a gap uses
     /// this step's ă for every missing period.
     fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
-        let n = self.axes().min(counts.len());
-        let Some(periods) = periods_or_reset(self, counts, periods) else {
-            return;
-        };
-        let gap = periods - 1;
-        let m = n.min(expected_accel.len());
-        self.run(0, &counts[..m], &expected_accel[..m], gap);
-        let mut start = m;
-        while start < n {
-            let end = n.min(start + ZERO_ACCEL.len());
-            self.run(start, &counts[start..end], &ZERO_ACCEL[..end - start], gap);
-            start = end;
-        }
-    }
-
-    fn write(&self, out: &mut [AxisEstimate]) {
-        self.core.write_with_status(out, &self.core.q.status);
-    }
-
-    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
-        self.core.write_with_status(out, status);
-    }
-
-    fn set_dispatch(&mut self, dispatch: Dispatch) {
-        self.core.dispatch = dispatch;
+        step_observer(self, counts, expected_accel, periods, Self::run);
     }
 }
 

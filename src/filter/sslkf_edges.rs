@@ -79,8 +79,7 @@
 
 use super::fixed::{FRACTION_SCALE, sat_add, wrap_step};
 use super::gap::{self, GapGain, sat_i32};
-use super::simd::Dispatch;
-use super::sslkf::{QCore, periods_or_reset, predict};
+use super::sslkf::{QCore, core_protocol, periods_or_reset, predict};
 use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, CountUnwrapper, finite};
 use crate::design::{DesignError, FixedGain, SslkfDesign};
 use crate::estimate::axis_status;
@@ -291,19 +290,13 @@ impl SslkfEdgesBank {
 }
 
 impl BatchEstimator for SslkfEdgesBank {
-    fn axes(&self) -> usize {
-        self.core.q.axes()
-    }
+    core_protocol!();
 
     fn reset_axis(&mut self, axis: usize, count: i32) {
         if self.core.reset(axis, count) {
             self.since_edge_ns[axis] = u32::MAX;
             self.upper[axis] = false;
         }
-    }
-
-    fn state(&self, axis: usize) -> Option<AxisState> {
-        self.core.state(axis)
     }
 
     /// As `sslkf`'s; the edge direction from the sign of the speed, the last
@@ -429,18 +422,6 @@ impl BatchEstimator for SslkfEdgesBank {
             let sat = (s01 | s2 | s3 | s4 | s5) as u32;
             status[i] = sat & axis_status::SATURATED;
         }
-    }
-
-    fn write(&self, out: &mut [AxisEstimate]) {
-        self.core.write_with_status(out, &self.core.q.status);
-    }
-
-    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
-        self.core.write_with_status(out, status);
-    }
-
-    fn set_dispatch(&mut self, dispatch: Dispatch) {
-        self.core.dispatch = dispatch;
     }
 }
 
