@@ -78,13 +78,14 @@
 //! runs random designs to ±ωmax, ±amax with random edge ages.
 
 use super::fixed::{FRACTION_SCALE, sat_add, wrap_step};
-use super::gap::{self, GapGain, sat_i32};
+use super::gap::{self, sat_i32};
+use super::simd::Dispatch;
 use super::sslkf::{QCore, core_protocol, periods_or_reset, predict};
-use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, CountUnwrapper, finite};
+use super::sslkf_f64::F64Core;
+use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator};
 use crate::design::{DesignError, FixedGain, SslkfDesign};
 use crate::estimate::axis_status;
 use crate::params::SslkfParams;
-use core::f64::consts::TAU;
 use nalgebra::Complex;
 
 /// Largest time between edges, in periods, that has its own gain; ages are clamped to it.
@@ -227,15 +228,40 @@ impl EdgeClock {
     }
 }
 
+/// The edge bookkeeping of both edge banks, per axis: the time from the
+/// last edge to the previous sample (`u32::MAX` not known) and whether that
+/// edge entered the count from above ([`EdgeClock::classify`]).
+#[derive(Debug, Clone)]
+struct Edges {
+    clock: EdgeClock,
+    since_edge_ns: Vec<u32>,
+    upper: Vec<bool>,
+}
+
+impl Edges {
+    fn new(period_s: f64, axes: usize) -> Self {
+        Self {
+            clock: EdgeClock::new(period_s),
+            since_edge_ns: vec![u32::MAX; axes],
+            upper: vec![false; axes],
+        }
+    }
+
+    /// A re-initialised axis: the last edge's time not known, its direction
+    /// from the sign of the speed `velocity`.
+    fn restart(&mut self, axis: usize, velocity: f64) {
+        self.since_edge_ns[axis] = u32::MAX;
+        self.upper[axis] = velocity < 0.0;
+    }
+}
+
 /// The fixed-point SSLKF with edge timestamps for a bank of identical axes.
 #[derive(Debug, Clone)]
 pub struct SslkfEdgesBank {
     /// The SSLKF's; its θ_meas is the angle of the current count (c·q).
     core: QCore,
-    clock: EdgeClock,
     gains: Vec<GainRow>,
-    since_edge_ns: Vec<u32>,
-    upper: Vec<bool>,
+    edges: Edges,
 }
 
 impl SslkfEdgesBank {
@@ -270,10 +296,8 @@ impl SslkfEdgesBank {
         }
         Ok(Self {
             core: QCore::new(design, axes),
-            clock: EdgeClock::new(design.axis.period_s),
             gains,
-            since_edge_ns: vec![u32::MAX; axes],
-            upper: vec![false; axes],
+            edges: Edges::new(design.axis.period_s, axes),
         })
     }
 
@@ -294,8 +318,7 @@ impl BatchEstimator for SslkfEdgesBank {
 
     fn reset_axis(&mut self, axis: usize, count: i32) {
         if self.core.reset(axis, count) {
-            self.since_edge_ns[axis] = u32::MAX;
-            self.upper[axis] = false;
+            self.edges.restart(axis, 0.0);
         }
     }
 
@@ -303,8 +326,7 @@ impl BatchEstimator for SslkfEdgesBank {
     /// edge's time not known.
     fn seed_state(&mut self, axis: usize, state: &AxisState) {
         if self.core.seed(axis, state) {
-            self.since_edge_ns[axis] = u32::MAX;
-            self.upper[axis] = state.velocity < 0.0;
+            self.edges.restart(axis, state.velocity);
         }
     }
 
@@ -344,8 +366,10 @@ impl BatchEstimator for SslkfEdgesBank {
         let (last, wraps, residue) = (&mut q.last[..n], &mut q.wraps[..n], &mut q.residue[..n]);
         let (meas, eps, accel) = (&mut q.meas[..n], &mut q.eps[..n], &mut q.accel[..n]);
         let (theta, omega, status) = (&mut q.theta[..n], &mut q.omega[..n], &mut q.status[..n]);
-        let since_edge_ns = &mut self.since_edge_ns[..n];
-        let upper = &mut self.upper[..n];
+        // The loop's constants in locals, not re-read through `self`.
+        let (clock, measure, gains) = (self.edges.clock, self.core.measure, &self.gains[..]);
+        let since_edge_ns = &mut self.edges.since_edge_ns[..n];
+        let upper = &mut self.edges.upper[..n];
         let counts = &counts[..n];
         for (i, &c) in counts.iter().enumerate() {
             // Measurement: the count's interval [lo, hi).
@@ -353,8 +377,8 @@ impl BatchEstimator for SslkfEdgesBank {
             let delta = c.wrapping_sub(before);
             wraps[i] = wraps[i].wrapping_add(wrap_step(before, c, delta));
             last[i] = c;
-            residue[i] = self.core.measure.advance(residue[i], delta);
-            let (lo, hi) = self.core.measure.angles(c, residue[i]);
+            residue[i] = measure.advance(residue[i], delta);
+            let (lo, hi) = measure.angles(c, residue[i]);
             let prior = [theta[i], omega[i], eps[i], accel[i], meas[i]];
             meas[i] = lo;
 
@@ -367,9 +391,7 @@ impl BatchEstimator for SslkfEdgesBank {
             };
 
             let age = edge_age_ns.get(i).copied().unwrap_or(u32::MAX);
-            let edge =
-                self.clock
-                    .classify(age, delta, periods, &mut since_edge_ns[i], &mut upper[i]);
+            let edge = clock.classify(age, delta, periods, &mut since_edge_ns[i], &mut upper[i]);
             // e*·2^16 (wrapping difference) and the gain row.
             let (e, d) = match edge {
                 Edge::Unknown => (lo.wrapping_sub(theta_pred), 1),
@@ -408,7 +430,7 @@ impl BatchEstimator for SslkfEdgesBank {
                 continue;
             }
             // Eq. 19 with the 32-bit error: round(m·e·2^-s).
-            let g = &self.gains[d];
+            let g = &gains[d];
             let e = i64::from(e);
             let corr = |j: usize| (g.m[j] * e + g.round[j]) >> g.s[j];
             let d_theta = corr(0) as i32;
@@ -430,20 +452,9 @@ impl BatchEstimator for SslkfEdgesBank {
 /// same gain schedule in f64.
 #[derive(Debug, Clone)]
 pub struct SslkfEdgesF64Bank {
-    design: SslkfDesign,
-    clock: EdgeClock,
+    core: F64Core,
     gains: Vec<[f64; 3]>,
-    /// The gain of the measurement after lost frames.
-    gap: GapGain,
-    period_s: f64,
-    rad_per_count: f64,
-    counts: CountUnwrapper,
-    theta: Vec<f64>,
-    omega: Vec<f64>,
-    eps: Vec<f64>,
-    accel: Vec<f64>,
-    since_edge_ns: Vec<u32>,
-    upper: Vec<bool>,
+    edges: Edges,
 }
 
 impl SslkfEdgesF64Bank {
@@ -469,72 +480,33 @@ impl SslkfEdgesF64Bank {
 
     fn with_gain_table(design: &SslkfDesign, gains: Vec<[f64; 3]>, axes: usize) -> Self {
         Self {
-            design: *design,
-            clock: EdgeClock::new(design.axis.period_s),
-            gap: GapGain::new(
-                gains[1],
-                design.axis.period_s,
-                TAU / f64::from(design.axis.counts_per_rev.max(1)),
-            ),
+            core: F64Core::new(design, gains[1], axes),
             gains,
-            period_s: design.axis.period_s,
-            rad_per_count: TAU / f64::from(design.axis.counts_per_rev.max(1)),
-            counts: CountUnwrapper::new(axes),
-            theta: vec![0.0; axes],
-            omega: vec![0.0; axes],
-            eps: vec![0.0; axes],
-            accel: vec![0.0; axes],
-            since_edge_ns: vec![u32::MAX; axes],
-            upper: vec![false; axes],
+            edges: Edges::new(design.axis.period_s, axes),
         }
     }
 
     /// The design in use.
     pub fn design(&self) -> &SslkfDesign {
-        &self.design
+        &self.core.design
     }
 }
 
 impl BatchEstimator for SslkfEdgesF64Bank {
     fn axes(&self) -> usize {
-        self.theta.len()
-    }
-
-    fn reset_axis(&mut self, axis: usize, count: i32) {
-        if axis >= self.axes() {
-            return;
-        }
-        self.counts.reset(axis, count);
-        self.theta[axis] = f64::from(count) * self.rad_per_count;
-        self.omega[axis] = 0.0;
-        self.eps[axis] = 0.0;
-        self.accel[axis] = 0.0;
-        self.since_edge_ns[axis] = u32::MAX;
-        self.upper[axis] = false;
+        self.core.axes()
     }
 
     fn state(&self, axis: usize) -> Option<AxisState> {
-        let total = *self.counts.totals().get(axis)?;
-        Some(AxisState {
-            total,
-            offset: self.theta[axis] - total as f64 * self.rad_per_count,
-            velocity: self.omega[axis],
-            acceleration: self.eps[axis] + self.accel[axis],
-            expected_accel: self.accel[axis],
-        })
+        self.core.state(axis)
     }
 
-    /// As `sslkf-f64`'s; the edge direction from the sign of the speed.
+    /// As `sslkf-f64`'s (a reset: at rest at the count); the edge direction
+    /// from the sign of the speed.
     fn seed_state(&mut self, axis: usize, state: &AxisState) {
-        if axis >= self.axes() {
-            return;
+        if self.core.seed(axis, state) {
+            self.edges.restart(axis, state.velocity);
         }
-        self.reset_axis(axis, state.total as i32);
-        self.counts.set(axis, state.total);
-        self.theta[axis] = state.total as f64 * self.rad_per_count + finite(state.offset);
-        self.omega[axis] = finite(state.velocity);
-        self.eps[axis] = finite(state.acceleration - state.expected_accel);
-        self.upper[axis] = state.velocity < 0.0;
     }
 
     fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
@@ -553,17 +525,17 @@ impl BatchEstimator for SslkfEdgesF64Bank {
             return;
         };
         let gap = periods - 1;
-        let t = self.period_s;
-        let q = self.rad_per_count;
-        let g_gap = self.gap.gain(periods);
+        let t = self.core.period_s;
+        let q = self.core.rad_per_count;
+        let g_gap = self.core.gap.gain(periods);
         for (i, &c) in counts[..n].iter().enumerate() {
             let a_in = expected_accel.get(i).map_or(0.0, |&a| f64::from(a));
             let a_in = if a_in.is_finite() { a_in } else { 0.0 };
-            self.accel[i] = a_in;
-            let delta = self.counts.update(i, c);
-            let lo = self.counts.total(i) as f64 * q;
+            self.core.accel[i] = a_in;
+            let delta = self.core.counts.update(i, c);
+            let lo = self.core.counts.total(i) as f64 * q;
             let hi = lo + q;
-            let (th, w, e0) = (self.theta[i], self.omega[i], self.eps[i]);
+            let (th, w, e0) = (self.core.theta[i], self.core.omega[i], self.core.eps[i]);
             let a = e0 + a_in;
             // Eq. 13 (over every period since the last frame after lost ones).
             let (th_p, w_p) = if gap == 0 {
@@ -572,23 +544,23 @@ impl BatchEstimator for SslkfEdgesF64Bank {
                 gap::predict(th, w, a, t * f64::from(periods))
             };
             let age = edge_age_ns.get(i).copied().unwrap_or(u32::MAX);
-            let edge = self.clock.classify(
+            let edge = self.edges.clock.classify(
                 age,
                 delta,
                 periods,
-                &mut self.since_edge_ns[i],
-                &mut self.upper[i],
+                &mut self.edges.since_edge_ns[i],
+                &mut self.edges.upper[i],
             );
             let (err, d) = match edge {
                 Edge::Unknown => (lo - th_p, 1),
                 Edge::New { tau_q, d } => {
                     let tau = tau_q as f64 / FRACTION_SCALE * t;
                     let at_edge = th_p - w_p * tau + 0.5 * a * tau * tau;
-                    let edge = if self.upper[i] { hi } else { lo };
+                    let edge = if self.edges.upper[i] { hi } else { lo };
                     (edge - at_edge, d)
                 }
                 Edge::None { d } => {
-                    let upper = self.upper[i];
+                    let upper = self.edges.upper[i];
                     if th_p < lo {
                         (lo - th_p, if upper { d } else { 1 })
                     } else if th_p > hi {
@@ -599,22 +571,14 @@ impl BatchEstimator for SslkfEdgesF64Bank {
                 }
             };
             let [g1, g2, g3] = if gap == 0 { self.gains[d] } else { g_gap };
-            self.theta[i] = th_p + g1 * err;
-            self.omega[i] = w_p + g2 * err;
-            self.eps[i] = e0 + g3 * err;
+            self.core.theta[i] = th_p + g1 * err;
+            self.core.omega[i] = w_p + g2 * err;
+            self.core.eps[i] = e0 + g3 * err;
         }
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        for (i, o) in out.iter_mut().enumerate().take(self.axes()) {
-            *o = AxisEstimate {
-                position: self.theta[i],
-                velocity: self.omega[i] as f32,
-                acceleration: (self.eps[i] + self.accel[i]) as f32,
-                status: 0,
-                reserved: 0,
-            };
-        }
+        self.core.write(Dispatch::Baseline, out);
     }
 }
 
@@ -627,6 +591,7 @@ mod tests {
     use crate::filter::fixed::TWO_POW_32;
     use crate::filter::sslkf::MAX_GAP_PERIODS;
     use crate::filter::sslkf::SslkfBank;
+    use core::f64::consts::TAU;
     use proptest::prelude::*;
 
     const AXIS: AxisConfig = AxisConfig::PAPER_DRIVE;

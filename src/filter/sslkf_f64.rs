@@ -20,19 +20,85 @@ use core::f64::consts::TAU;
 /// The f64 SSLKF for a bank of identical axes.
 #[derive(Debug, Clone)]
 pub struct SslkfF64Bank {
-    design: SslkfDesign,
+    core: F64Core,
     /// The gain in use (rad, rad/s, rad/s² per rad of prediction error).
     g: [f64; 3],
-    /// The gain of the measurement after lost frames.
-    gap: GapGain,
-    period_s: f64,
-    rad_per_count: f64,
-    counts: CountUnwrapper,
-    theta: Vec<f64>,
-    omega: Vec<f64>,
-    eps: Vec<f64>,
-    accel: Vec<f64>,
     dispatch: Dispatch,
+}
+
+/// What both f64 SSLKF banks (`sslkf-f64`, `sslkf-f64:edges`) are made of:
+/// the design, the gap gain and the per-axis state (the count total, θ̂ in
+/// rad unwrapped, ω̂, ε̂ and ă); their state and seed, written once.
+#[derive(Debug, Clone)]
+pub(crate) struct F64Core {
+    pub(crate) design: SslkfDesign,
+    /// The gain of the measurement after lost frames.
+    pub(crate) gap: GapGain,
+    pub(crate) period_s: f64,
+    pub(crate) rad_per_count: f64,
+    pub(crate) counts: CountUnwrapper,
+    pub(crate) theta: Vec<f64>,
+    pub(crate) omega: Vec<f64>,
+    pub(crate) eps: Vec<f64>,
+    pub(crate) accel: Vec<f64>,
+}
+
+impl F64Core {
+    /// `axes` axes of `design` at count 0, at rest; the gap gain designed
+    /// from the one-period gain `g`.
+    pub(crate) fn new(design: &SslkfDesign, g: [f64; 3], axes: usize) -> Self {
+        let rad_per_count = TAU / f64::from(design.axis.counts_per_rev.max(1));
+        Self {
+            design: *design,
+            gap: GapGain::new(g, design.axis.period_s, rad_per_count),
+            period_s: design.axis.period_s,
+            rad_per_count,
+            counts: CountUnwrapper::new(axes),
+            theta: vec![0.0; axes],
+            omega: vec![0.0; axes],
+            eps: vec![0.0; axes],
+            accel: vec![0.0; axes],
+        }
+    }
+
+    pub(crate) fn axes(&self) -> usize {
+        self.theta.len()
+    }
+
+    pub(crate) fn state(&self, axis: usize) -> Option<AxisState> {
+        let total = *self.counts.totals().get(axis)?;
+        Some(AxisState {
+            total,
+            offset: self.theta[axis] - i64_to_f64(total) * self.rad_per_count,
+            velocity: self.omega[axis],
+            acceleration: self.eps[axis] + self.accel[axis],
+            expected_accel: self.accel[axis],
+        })
+    }
+
+    /// θ̂ = total·q + offset, ω̂, ε̂ = the acceleration less the ă in it, ă 0
+    /// (at rest at a count: a reset); `false` (and nothing) out of range.
+    pub(crate) fn seed(&mut self, axis: usize, state: &AxisState) -> bool {
+        if axis >= self.axes() {
+            return false;
+        }
+        self.counts.set(axis, state.total);
+        let base = i64_to_f64(state.total) * self.rad_per_count;
+        self.theta[axis] = base + finite(state.offset);
+        self.omega[axis] = finite(state.velocity);
+        self.eps[axis] = finite(state.acceleration - state.expected_accel);
+        self.accel[axis] = 0.0;
+        true
+    }
+
+    /// The estimates of the first `min(out.len(), axes)` axes (status 0), by
+    /// kernel variant `dispatch`.
+    pub(crate) fn write(&self, dispatch: Dispatch, out: &mut [AxisEstimate]) {
+        let (th, w, e, a) = (&self.theta, &self.omega, &self.eps, &self.accel);
+        write_pass(self.axes(), out, None, |out, _| {
+            write_estimates(dispatch, out, th, w, e, a)
+        });
+    }
 }
 
 /// The constants of one step.
@@ -124,20 +190,8 @@ impl SslkfF64Bank {
     /// `design.gains_fixed.g`, to isolate the fixed-point arithmetic error).
     pub fn with_gains(design: &SslkfDesign, g: [f64; 3], axes: usize) -> Self {
         Self {
-            design: *design,
+            core: F64Core::new(design, g, axes),
             g,
-            gap: GapGain::new(
-                g,
-                design.axis.period_s,
-                TAU / f64::from(design.axis.counts_per_rev.max(1)),
-            ),
-            period_s: design.axis.period_s,
-            rad_per_count: TAU / f64::from(design.axis.counts_per_rev.max(1)),
-            counts: CountUnwrapper::new(axes),
-            theta: vec![0.0; axes],
-            omega: vec![0.0; axes],
-            eps: vec![0.0; axes],
-            accel: vec![0.0; axes],
             dispatch: Dispatch::from_env(),
         }
     }
@@ -146,22 +200,23 @@ impl SslkfF64Bank {
     fn run(&mut self, start: usize, counts: &[i32], expected_accel: &[f32], gap: u32) {
         // After lost frames: eq. 13 over every period since the last frame
         // (closed form), corrected with the gap gain (`super::gap`).
-        let dt = self.period_s * f64::from(gap + 1);
+        let q = &mut self.core;
+        let dt = q.period_s * f64::from(gap + 1);
         let s = Step {
             t: dt,
             half_t2: dt * dt / 2.0,
             g: if gap == 0 {
                 self.g
             } else {
-                self.gap.gain(gap + 1)
+                q.gap.gain(gap + 1)
             },
-            rad_per_count: self.rad_per_count,
+            rad_per_count: q.rad_per_count,
         };
         let r = start..start + counts.len();
-        let (last, total) = self.counts.lanes_mut();
+        let (last, total) = q.counts.lanes_mut();
         let (last, total) = (&mut last[r.clone()], &mut total[r.clone()]);
-        let (th, w) = (&mut self.theta[r.clone()], &mut self.omega[r.clone()]);
-        let (e, a) = (&mut self.eps[r.clone()], &mut self.accel[r]);
+        let (th, w) = (&mut q.theta[r.clone()], &mut q.omega[r.clone()]);
+        let (e, a) = (&mut q.eps[r.clone()], &mut q.accel[r]);
         // Frames after lost ones: rare, not worth a vectorised variant.
         let d = if gap == 0 {
             self.dispatch
@@ -174,7 +229,7 @@ impl SslkfF64Bank {
 
     /// The design in use.
     pub fn design(&self) -> &SslkfDesign {
-        &self.design
+        &self.core.design
     }
 
     /// The gain in use.
@@ -185,31 +240,16 @@ impl SslkfF64Bank {
 
 impl BatchEstimator for SslkfF64Bank {
     fn axes(&self) -> usize {
-        self.theta.len()
+        self.core.axes()
     }
 
     fn state(&self, axis: usize) -> Option<AxisState> {
-        let total = *self.counts.totals().get(axis)?;
-        Some(AxisState {
-            total,
-            offset: self.theta[axis] - i64_to_f64(total) * self.rad_per_count,
-            velocity: self.omega[axis],
-            acceleration: self.eps[axis] + self.accel[axis],
-            expected_accel: self.accel[axis],
-        })
+        self.core.state(axis)
     }
 
     /// θ̂ = total·q + offset, ω̂, and ε̂ = the acceleration less the ă in it.
     fn seed_state(&mut self, axis: usize, state: &AxisState) {
-        if axis >= self.axes() {
-            return;
-        }
-        self.counts.set(axis, state.total);
-        let base = i64_to_f64(state.total) * self.rad_per_count;
-        self.theta[axis] = base + finite(state.offset);
-        self.omega[axis] = finite(state.velocity);
-        self.eps[axis] = finite(state.acceleration - state.expected_accel);
-        self.accel[axis] = 0.0;
+        self.core.seed(axis, state);
     }
 
     /// Same conventions as the fixed-point bank: `min(axes, counts.len())`
@@ -220,10 +260,7 @@ impl BatchEstimator for SslkfF64Bank {
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        let (th, w, e, a) = (&self.theta, &self.omega, &self.eps, &self.accel);
-        write_pass(self.axes(), out, None, |out, _| {
-            write_estimates(self.dispatch, out, th, w, e, a)
-        });
+        self.core.write(self.dispatch, out);
     }
 
     fn set_dispatch(&mut self, dispatch: Dispatch) {
