@@ -66,6 +66,22 @@ macro_rules! fused_write_and_dispatch {
 }
 pub(crate) use fused_write_and_dispatch;
 
+/// The [`BatchEstimator`] methods of a bank whose state lives in a `core`
+/// field with `axes()` and `state(axis)` (the SSLKF family's `QCore` and
+/// `F64Core`). Expands inside the `impl BatchEstimator`.
+macro_rules! core_state {
+    () => {
+        fn axes(&self) -> usize {
+            self.core.axes()
+        }
+
+        fn state(&self, axis: usize) -> Option<$crate::filter::AxisState> {
+            self.core.state(axis)
+        }
+    };
+}
+pub(crate) use core_state;
+
 /// The counts of the axes a frame advances: the first `min(axes, counts.len())`.
 #[inline]
 pub(crate) fn active(axes: usize, counts: &[i32]) -> &[i32] {

@@ -1155,6 +1155,10 @@ impl QCore {
         self.q.reset(axis, count, &self.measure)
     }
 
+    pub(crate) fn axes(&self) -> usize {
+        self.q.axes()
+    }
+
     pub(crate) fn state(&self, axis: usize) -> Option<AxisState> {
         self.q.state(axis, &self.design.scaling)
     }
@@ -1177,18 +1181,13 @@ impl QCore {
 }
 
 /// The [`BatchEstimator`] methods of a bank on a [`QCore`] (its `core`
-/// field) that both integer banks share: `axes`, `state`,
-/// `write`, `write_with_status` (the bank's own status OR-ed in the same
-/// pass) and `set_dispatch`. Expands inside the `impl BatchEstimator`.
+/// field) that both integer banks share: `axes`, `state`
+/// ([`core_state!`](super::bank::core_state)), `write`, `write_with_status`
+/// (the bank's own status OR-ed in the same pass) and `set_dispatch`.
+/// Expands inside the `impl BatchEstimator`.
 macro_rules! core_protocol {
     () => {
-        fn axes(&self) -> usize {
-            self.core.q.axes()
-        }
-
-        fn state(&self, axis: usize) -> Option<$crate::filter::AxisState> {
-            self.core.state(axis)
-        }
+        $crate::filter::bank::core_state!();
 
         fn write(&self, out: &mut [$crate::filter::AxisEstimate]) {
             self.core.write_with_status(out, &self.core.q.status);

@@ -77,6 +77,7 @@
 //! The debug build checks every non-wrapping operation; the proptest below
 //! runs random designs to ±ωmax, ±amax with random edge ages.
 
+use super::bank::core_state;
 use super::fixed::{FRACTION_SCALE, sat_add, wrap_step};
 use super::gap::{self, sat_i32};
 use super::simd::Dispatch;
@@ -255,6 +256,41 @@ impl Edges {
     }
 }
 
+/// The [`BatchEstimator`] methods both edge banks share (a `core` with
+/// `seed`, the [`Edges`] in `edges`, an inherent `run(counts, ă, ages,
+/// periods)`): `seed_state` (the core's seed; the edge direction from the
+/// sign of the speed, the last edge's time not known), `step` (no edge ages:
+/// the SSLKF measurement on every axis) and `step_with_edges` with the SSLKF
+/// conventions: `min(axes, counts.len())` axes, missing ă = 0, `periods = 0`
+/// is 1, a gap beyond `MAX_GAP_PERIODS` re-initialises; missing
+/// `edge_age_ns` entries are "not known".
+macro_rules! edge_protocol {
+    () => {
+        fn seed_state(&mut self, axis: usize, state: &AxisState) {
+            if self.core.seed(axis, state) {
+                self.edges.restart(axis, state.velocity);
+            }
+        }
+
+        fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
+            self.step_with_edges(counts, expected_accel, &[], periods);
+        }
+
+        fn step_with_edges(
+            &mut self,
+            counts: &[i32],
+            expected_accel: &[f32],
+            edge_age_ns: &[u32],
+            periods: u32,
+        ) {
+            let n = self.axes().min(counts.len());
+            if let Some(periods) = periods_or_reset(self, counts, periods) {
+                self.run(&counts[..n], expected_accel, edge_age_ns, periods);
+            }
+        }
+    };
+}
+
 /// The fixed-point SSLKF with edge timestamps for a bank of identical axes.
 #[derive(Debug, Clone)]
 pub struct SslkfEdgesBank {
@@ -322,38 +358,18 @@ impl BatchEstimator for SslkfEdgesBank {
         }
     }
 
-    /// As `sslkf`'s; the edge direction from the sign of the speed, the last
-    /// edge's time not known.
-    fn seed_state(&mut self, axis: usize, state: &AxisState) {
-        if self.core.seed(axis, state) {
-            self.edges.restart(axis, state.velocity);
-        }
-    }
+    edge_protocol!();
+}
 
-    /// Without edge ages: today's SSLKF measurement on every axis.
-    fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
-        self.step_with_edges(counts, expected_accel, &[], periods);
-    }
-
-    /// The SSLKF conventions (`min(axes, counts.len())` axes, missing ă = 0,
-    /// `periods = 0` is 1, a gap beyond `MAX_GAP_PERIODS` re-initialises);
-    /// missing `edge_age_ns` entries are "not known".
-    fn step_with_edges(
-        &mut self,
-        counts: &[i32],
-        expected_accel: &[f32],
-        edge_age_ns: &[u32],
-        periods: u32,
-    ) {
-        let n = self.axes().min(counts.len());
-        let Some(periods) = periods_or_reset(self, counts, periods) else {
-            return;
-        };
+impl SslkfEdgesBank {
+    /// [`edge_protocol!`]'s pass over the axes of `counts` (ă `expected`, edge ages `ages`).
+    fn run(&mut self, counts: &[i32], expected: &[f32], ages: &[u32], periods: u32) {
+        let n = counts.len();
         let gap = periods - 1;
         let scale = self.core.accel_to_q16;
         for i in 0..n {
             // `as` saturates and maps NaN to 0.
-            self.core.q.accel[i] = expected_accel.get(i).map_or(0, |&a| (a * scale) as i32);
+            self.core.q.accel[i] = expected.get(i).map_or(0, |&a| (a * scale) as i32);
         }
         let k = self.core.kernel;
         // After lost frames: eq. 13 over every period since the last frame
@@ -390,7 +406,7 @@ impl BatchEstimator for SslkfEdgesBank {
                 (t, w, sat_add(eps[i], accel[i]).0, s)
             };
 
-            let age = edge_age_ns.get(i).copied().unwrap_or(u32::MAX);
+            let age = ages.get(i).copied().unwrap_or(u32::MAX);
             let edge = clock.classify(age, delta, periods, &mut since_edge_ns[i], &mut upper[i]);
             // e*·2^16 (wrapping difference) and the gain row.
             let (e, d) = match edge {
@@ -493,43 +509,24 @@ impl SslkfEdgesF64Bank {
 }
 
 impl BatchEstimator for SslkfEdgesF64Bank {
-    fn axes(&self) -> usize {
-        self.core.axes()
-    }
+    core_state!();
+    edge_protocol!();
 
-    fn state(&self, axis: usize) -> Option<AxisState> {
-        self.core.state(axis)
+    fn write(&self, out: &mut [AxisEstimate]) {
+        self.core.write(Dispatch::Baseline, out);
     }
+}
 
-    /// As `sslkf-f64`'s (a reset: at rest at the count); the edge direction
-    /// from the sign of the speed.
-    fn seed_state(&mut self, axis: usize, state: &AxisState) {
-        if self.core.seed(axis, state) {
-            self.edges.restart(axis, state.velocity);
-        }
-    }
-
-    fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
-        self.step_with_edges(counts, expected_accel, &[], periods);
-    }
-
-    fn step_with_edges(
-        &mut self,
-        counts: &[i32],
-        expected_accel: &[f32],
-        edge_age_ns: &[u32],
-        periods: u32,
-    ) {
-        let n = self.axes().min(counts.len());
-        let Some(periods) = periods_or_reset(self, counts, periods) else {
-            return;
-        };
+impl SslkfEdgesF64Bank {
+    /// [`edge_protocol!`]'s pass over the axes of `counts` (ă `expected`, edge ages `ages`).
+    fn run(&mut self, counts: &[i32], expected: &[f32], ages: &[u32], periods: u32) {
+        let n = counts.len();
         let gap = periods - 1;
         let t = self.core.period_s;
         let q = self.core.rad_per_count;
         let g_gap = self.core.gap.gain(periods);
         for (i, &c) in counts[..n].iter().enumerate() {
-            let a_in = expected_accel.get(i).map_or(0.0, |&a| f64::from(a));
+            let a_in = expected.get(i).map_or(0.0, |&a| f64::from(a));
             let a_in = if a_in.is_finite() { a_in } else { 0.0 };
             self.core.accel[i] = a_in;
             let delta = self.core.counts.update(i, c);
@@ -543,7 +540,7 @@ impl BatchEstimator for SslkfEdgesF64Bank {
             } else {
                 gap::predict(th, w, a, t * f64::from(periods))
             };
-            let age = edge_age_ns.get(i).copied().unwrap_or(u32::MAX);
+            let age = ages.get(i).copied().unwrap_or(u32::MAX);
             let edge = self.edges.clock.classify(
                 age,
                 delta,
@@ -575,10 +572,6 @@ impl BatchEstimator for SslkfEdgesF64Bank {
             self.core.omega[i] = w_p + g2 * err;
             self.core.eps[i] = e0 + g3 * err;
         }
-    }
-
-    fn write(&self, out: &mut [AxisEstimate]) {
-        self.core.write(Dispatch::Baseline, out);
     }
 }
 

@@ -9,7 +9,7 @@
 //! at run time ([`super::simd`]), like every bank, so the comparison with the
 //! fixed-point kernel is of arithmetic, not of loop structure.
 
-use super::bank::{dispatched, step_observer, write_pass};
+use super::bank::{core_state, dispatched, step_observer, write_pass};
 use super::gap::GapGain;
 use super::simd::{Dispatch, i64_to_f64};
 use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, CountUnwrapper, finite};
@@ -239,13 +239,7 @@ impl SslkfF64Bank {
 }
 
 impl BatchEstimator for SslkfF64Bank {
-    fn axes(&self) -> usize {
-        self.core.axes()
-    }
-
-    fn state(&self, axis: usize) -> Option<AxisState> {
-        self.core.state(axis)
-    }
+    core_state!();
 
     /// θ̂ = total·q + offset, ω̂, and ε̂ = the acceleration less the ă in it.
     fn seed_state(&mut self, axis: usize, state: &AxisState) {
