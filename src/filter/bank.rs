@@ -151,7 +151,9 @@ pub(crate) fn step_observer<B: BatchEstimator>(
 #[cfg(test)]
 pub(crate) mod testing {
     use super::super::{AxisConfig, AxisEstimate, BatchEstimator};
+    use crate::params::SslkfParams;
     use core::f64::consts::TAU;
+    use proptest::prelude::*;
 
     /// Wang & Wan's drive: 10 000 counts/rev sampled every 100 µs.
     pub(crate) const W_AND_W: AxisConfig = AxisConfig {
@@ -160,6 +162,42 @@ pub(crate) mod testing {
         omega_max: 3000.0 * TAU / 60.0,
         accel_max: 50_000.0,
     };
+
+    /// A random SSLKF design at the limits of its range (p0, w, φ, the
+    /// encoder, the period, ωmax up to 2^14.9 ωmin, amax) and a smooth speed
+    /// profile on it: (axis, parameters, [wa, amax, t_r]), to the speed `wa`
+    /// (±ωmax) at up to `amax` in `t_r`. What the SSLKF banks' overflow
+    /// proptests draw.
+    pub(crate) fn limits_case() -> impl Strategy<Value = (AxisConfig, SslkfParams, [f64; 3])> {
+        let design = (100.0f64..5000.0, 100.0f64..5000.0, 20.0f64..70.0);
+        let drive = (
+            100u32..(1 << 20),
+            50e-6f64..1e-3,
+            3.0f64..14.9,
+            5.0f64..2000.0,
+        );
+        let profile = (-1.0f64..1.0, 0.3f64..0.95);
+        (design, drive, profile).prop_map(|((p0, w, phi_deg), drive, (speed, accel))| {
+            let (counts_per_rev, period_s, speed_log2, accel_periods) = drive;
+            let omega_max = TAU / 65536.0 / period_s * speed_log2.exp2();
+            let accel_max = omega_max / (period_s * accel_periods);
+            let axis = AxisConfig {
+                counts_per_rev,
+                period_s,
+                omega_max,
+                accel_max,
+            };
+            let params = SslkfParams {
+                p0,
+                w,
+                phi_deg,
+                riccati: None,
+            };
+            let (wa, amax) = (speed * omega_max, accel * accel_max);
+            let t_r = (wa.abs() * core::f64::consts::PI / (2.0 * amax)).max(period_s);
+            (axis, params, [wa, amax, t_r])
+        })
+    }
 
     /// xorshift64: deterministic test inputs.
     pub(crate) fn rng(seed: u64) -> impl FnMut() -> u64 {

@@ -179,6 +179,13 @@ mod tests {
 
     const T: f64 = 150e-6;
 
+    /// One axis of the paper's drive with timeout `timeout_s`, reset at count 0.
+    fn bank(timeout_s: f64) -> MtMethodBank {
+        let mut sut = MtMethodBank::new(timeout_s, &AxisConfig::PAPER_DRIVE, 1);
+        sut.reset_axis(0, 0);
+        sut
+    }
+
     fn velocity(b: &MtMethodBank) -> f64 {
         let mut out = [AxisEstimate::default()];
         b.write(&mut out);
@@ -187,9 +194,7 @@ mod tests {
 
     #[test]
     fn two_edges_give_the_exact_speed_works() {
-        let axis = AxisConfig::PAPER_DRIVE;
-        let mut sut = MtMethodBank::new(0.5, &axis, 1);
-        sut.reset_axis(0, 0);
+        let mut sut = bank(0.5);
         // Edge into count 1 at 40 µs before sample 1; count 2 at 10 µs before sample 4.
         sut.step_with_edges(&[1], &[0.0], &[40_000], 1);
         for age in [190_000, 340_000] {
@@ -207,9 +212,7 @@ mod tests {
 
     #[test]
     fn no_edge_bounds_then_times_out_works() {
-        let axis = AxisConfig::PAPER_DRIVE;
-        let mut sut = MtMethodBank::new(0.01, &axis, 1);
-        sut.reset_axis(0, 0);
+        let mut sut = bank(0.01);
         sut.step_with_edges(&[1], &[0.0], &[0], 1);
         sut.step_with_edges(&[2], &[0.0], &[0], 1); // one count per period
         let fast = TAU / 8192.0 / T;
@@ -233,9 +236,7 @@ mod tests {
 
     #[test]
     fn unknown_age_is_the_m_method_works() {
-        let axis = AxisConfig::PAPER_DRIVE;
-        let mut sut = MtMethodBank::new(0.5, &axis, 1);
-        sut.reset_axis(0, 0);
+        let mut sut = bank(0.5);
         sut.step(&[3], &[0.0], 1);
         let want = 3.0 * TAU / (8192.0 * T);
         assert!((velocity(&sut) - want).abs() < 1e-4 * want);

@@ -1229,6 +1229,7 @@ impl BatchEstimator for SslkfBank {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::filter::bank::testing::limits_case;
     use crate::filter::sslkf_f64::SslkfF64Bank;
     use proptest::prelude::*;
 
@@ -1810,34 +1811,15 @@ mod tests {
         /// difference to the f64 filter when nothing saturated.
         #[test]
         fn random_designs_at_limits_do_not_overflow_works(
-            p0 in 100.0f64..5000.0,
-            w in 100.0f64..5000.0,
-            phi in 20.0f64..70.0,
-            cpr in 100u32..(1 << 20),
-            period in 50e-6f64..1e-3,
-            speed_log2 in 3.0f64..14.9,
-            accel_periods in 5.0f64..2000.0,
-            speed_frac in -1.0f64..1.0,
-            accel_frac in 0.3f64..0.95,
+            (axis, params, [wa, _, t_r]) in limits_case(),
             ff in 0.0f64..1.0,
         ) {
-            let omega_min = TAU / 65536.0 / period;
-            let omega_max = omega_min * speed_log2.exp2();
-            let axis = AxisConfig {
-                counts_per_rev: cpr,
-                period_s: period,
-                omega_max,
-                accel_max: omega_max / (period * accel_periods),
-            };
-            let params = SslkfParams { p0, w, phi_deg: phi, riccati: None };
+            let period = axis.period_s;
             // A design outside the representable range is refused (an error, not a
             // panic: `SslkfDesign::new` returned); it is not a case of this property.
             let design = SslkfDesign::new(&params, &axis);
             prop_assume!(design.is_ok());
             let design = design.unwrap();
-            let wa = speed_frac * omega_max;
-            let amax = accel_frac * axis.accel_max;
-            let t_r = (wa.abs() * core::f64::consts::PI / (2.0 * amax)).max(period);
             let hold = 3000usize;
             let n = ((t_r / period) as usize).min(20_000) + hold;
             let pi = core::f64::consts::PI;

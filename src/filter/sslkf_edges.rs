@@ -581,6 +581,7 @@ mod tests {
     use super::*;
     use crate::design::{Gains, SslkfDesign};
     use crate::encoder::{EdgeTracker, Profile, Simulation};
+    use crate::filter::bank::testing::limits_case;
     use crate::filter::fixed::TWO_POW_32;
     use crate::filter::sslkf::MAX_GAP_PERIODS;
     use crate::filter::sslkf::SslkfBank;
@@ -898,35 +899,16 @@ mod tests {
         /// bounded difference to the f64 filter on the true ages when nothing saturated.
         #[test]
         fn random_designs_at_limits_do_not_overflow_works(
-            p0 in 100.0f64..5000.0,
-            w in 100.0f64..5000.0,
-            phi in 20.0f64..70.0,
-            cpr in 100u32..(1 << 20),
-            period in 50e-6f64..1e-3,
-            speed_log2 in 3.0f64..14.9,
-            accel_periods in 5.0f64..2000.0,
-            speed_frac in -1.0f64..1.0,
-            accel_frac in 0.3f64..0.95,
+            (axis, params, [wa, amax, t_r]) in limits_case(),
             clock_mhz in prop_oneof![Just(0.0), 0.5f64..200.0],
             garbage in proptest::collection::vec(any::<u32>(), 64),
         ) {
-            let omega_min = TAU / 65536.0 / period;
-            let omega_max = omega_min * speed_log2.exp2();
-            let axis = AxisConfig {
-                counts_per_rev: cpr,
-                period_s: period,
-                omega_max,
-                accel_max: omega_max / (period * accel_periods),
-            };
-            let params = SslkfParams { p0, w, phi_deg: phi, riccati: None };
+            let period = axis.period_s;
             let Ok(design) = SslkfDesign::new(&params, &axis) else {
                 return Ok(());
             };
             let mut fixed = SslkfEdgesBank::new(&design, 1).unwrap();
             let mut float = SslkfEdgesF64Bank::matching(&fixed, 1);
-            let wa = speed_frac * omega_max;
-            let amax = accel_frac * axis.accel_max;
-            let t_r = (wa.abs() * core::f64::consts::PI / (2.0 * amax)).max(period);
             let n = ((t_r / period) as u64).min(10_000) + 2000;
             let profile = Profile::Trapezoid { accel: amax, omega: wa, hold_s: 1e3 };
             let rows = run(&axis, profile, n, clock_mhz, &mut [&mut fixed, &mut float]);
