@@ -64,6 +64,7 @@
 //! error r·(M − 2^(32+k)/cpr)/2^k < cpr/2^k ≤ 1/cpr is below the distance of
 //! r·2^32/cpr to the next integer). Nothing is accumulated in floating point.
 
+use super::bank::step_observer;
 use super::fixed::{
     FRACTION_BITS, FRACTION_SCALE, Measure, QState, TWO_POW_32, advance_residue, sat_add, wrap_step,
 };
@@ -880,9 +881,6 @@ macro_rules! fused_entry {
 fused_entry!(multiversioned, fused_widest, fused_fast);
 fused_entry!(plain, fused_baseline, fused::<M, true>);
 
-/// Zero ă for the axes beyond a short `expected_accel` slice.
-const ZERO_ACCEL: [f32; 64] = [0.0; 64];
-
 /// The fixed-point SSLKF for a bank of identical axes.
 #[derive(Debug, Clone)]
 pub struct SslkfBank {
@@ -1157,6 +1155,10 @@ impl QCore {
         self.q.reset(axis, count, &self.measure)
     }
 
+    pub(crate) fn axes(&self) -> usize {
+        self.q.axes()
+    }
+
     pub(crate) fn state(&self, axis: usize) -> Option<AxisState> {
         self.q.state(axis, &self.design.scaling)
     }
@@ -1178,17 +1180,35 @@ impl QCore {
     }
 }
 
+/// The [`BatchEstimator`] methods of a bank on a [`QCore`] (its `core`
+/// field) that both integer banks share: `axes`, `state`
+/// ([`core_state!`](super::bank::core_state)), `write`, `write_with_status`
+/// (the bank's own status OR-ed in the same pass) and `set_dispatch`.
+/// Expands inside the `impl BatchEstimator`.
+macro_rules! core_protocol {
+    () => {
+        $crate::filter::bank::core_state!();
+
+        fn write(&self, out: &mut [$crate::filter::AxisEstimate]) {
+            self.core.write_with_status(out, &self.core.q.status);
+        }
+
+        fn write_with_status(&self, out: &mut [$crate::filter::AxisEstimate], status: &[u32]) {
+            self.core.write_with_status(out, status);
+        }
+
+        fn set_dispatch(&mut self, dispatch: $crate::filter::Dispatch) {
+            self.core.dispatch = dispatch;
+        }
+    };
+}
+pub(crate) use core_protocol;
+
 impl BatchEstimator for SslkfBank {
-    fn axes(&self) -> usize {
-        self.core.q.axes()
-    }
+    core_protocol!();
 
     fn reset_axis(&mut self, axis: usize, count: i32) {
         self.core.reset(axis, count);
-    }
-
-    fn state(&self, axis: usize) -> Option<AxisState> {
-        self.core.state(axis)
     }
 
     /// The count total, θ̂ = θ_meas + offset, ω̂ and ε̂ (the acceleration less
@@ -1202,37 +1222,14 @@ impl BatchEstimator for SslkfBank {
     /// re-initialises the axes at these counts. Predicting through a gap uses
     /// this step's ă for every missing period.
     fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
-        let n = self.axes().min(counts.len());
-        let Some(periods) = periods_or_reset(self, counts, periods) else {
-            return;
-        };
-        let gap = periods - 1;
-        let m = n.min(expected_accel.len());
-        self.run(0, &counts[..m], &expected_accel[..m], gap);
-        let mut start = m;
-        while start < n {
-            let end = n.min(start + ZERO_ACCEL.len());
-            self.run(start, &counts[start..end], &ZERO_ACCEL[..end - start], gap);
-            start = end;
-        }
-    }
-
-    fn write(&self, out: &mut [AxisEstimate]) {
-        self.core.write_with_status(out, &self.core.q.status);
-    }
-
-    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
-        self.core.write_with_status(out, status);
-    }
-
-    fn set_dispatch(&mut self, dispatch: Dispatch) {
-        self.core.dispatch = dispatch;
+        step_observer(self, counts, expected_accel, periods, Self::run);
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::filter::bank::testing::limits_case;
     use crate::filter::sslkf_f64::SslkfF64Bank;
     use proptest::prelude::*;
 
@@ -1814,34 +1811,15 @@ mod tests {
         /// difference to the f64 filter when nothing saturated.
         #[test]
         fn random_designs_at_limits_do_not_overflow_works(
-            p0 in 100.0f64..5000.0,
-            w in 100.0f64..5000.0,
-            phi in 20.0f64..70.0,
-            cpr in 100u32..(1 << 20),
-            period in 50e-6f64..1e-3,
-            speed_log2 in 3.0f64..14.9,
-            accel_periods in 5.0f64..2000.0,
-            speed_frac in -1.0f64..1.0,
-            accel_frac in 0.3f64..0.95,
+            (axis, params, [wa, _, t_r]) in limits_case(),
             ff in 0.0f64..1.0,
         ) {
-            let omega_min = TAU / 65536.0 / period;
-            let omega_max = omega_min * speed_log2.exp2();
-            let axis = AxisConfig {
-                counts_per_rev: cpr,
-                period_s: period,
-                omega_max,
-                accel_max: omega_max / (period * accel_periods),
-            };
-            let params = SslkfParams { p0, w, phi_deg: phi, riccati: None };
+            let period = axis.period_s;
             // A design outside the representable range is refused (an error, not a
             // panic: `SslkfDesign::new` returned); it is not a case of this property.
             let design = SslkfDesign::new(&params, &axis);
             prop_assume!(design.is_ok());
             let design = design.unwrap();
-            let wa = speed_frac * omega_max;
-            let amax = accel_frac * axis.accel_max;
-            let t_r = (wa.abs() * core::f64::consts::PI / (2.0 * amax)).max(period);
             let hold = 3000usize;
             let n = ((t_r / period) as usize).min(20_000) + hold;
             let pi = core::f64::consts::PI;
