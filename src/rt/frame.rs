@@ -514,31 +514,45 @@ impl CheckLanes<'_> {
     ) -> (u32, u32) {
         // No count jump is looked for in a frame that re-initialises every axis.
         let periods = if reinit_all { 0 } else { periods };
+        // The slices go to the pass one by one, not in this struct: only a
+        // reference argument is `noalias` to LLVM, and with the struct the
+        // AVX-512 variant grew 5 103 → 6 914 bytes of run-time overlap checks.
+        let Self {
+            samples: s,
+            accel_max: m,
+            max_step: j,
+            accel: a,
+            edge_age: e,
+            status: st,
+            last: l,
+        } = self;
         match dispatch {
-            Dispatch::Widest => check_widest(self, base_status, periods),
-            Dispatch::Baseline => check_axes::<false>(self, base_status, periods),
+            Dispatch::Widest => check_widest(s, m, j, a, e, st, l, base_status, periods),
+            Dispatch::Baseline => check_axes::<false>(s, m, j, a, e, st, l, base_status, periods),
         }
     }
 }
 
-/// One frame's pass over its axes (every slice of `lanes` `samples.len()`
-/// long or longer): the counts into `last`, ă and edge ages de-interleaved; ă non-finite → 0 and
+/// One frame's pass over its axes (every slice `samples.len()` long or
+/// longer): the counts into `last`, ă and edge ages de-interleaved; ă non-finite → 0 and
 /// beyond ±amax → clamped, both flagged INVALID_INPUT; |Δcount| beyond
 /// `max_step·periods` flagged COUNT_JUMP | REINIT (`periods = 0`: no jump
 /// test). Returns (invalid ă, jumps). `ONE = true` is `periods = 1` with the
 /// multiplication left out. 32-bit lanes only, selects instead of branches:
 /// the loop vectorises.
 #[inline(always)]
-fn check_axes<const ONE: bool>(lanes: CheckLanes, base_status: u32, periods: u32) -> (u32, u32) {
-    let CheckLanes {
-        samples,
-        accel_max,
-        max_step,
-        accel,
-        edge_age,
-        status,
-        last,
-    } = lanes;
+#[allow(clippy::too_many_arguments)]
+fn check_axes<const ONE: bool>(
+    samples: &[AxisSample],
+    accel_max: &[f32],
+    max_step: &[u32],
+    accel: &mut [f32],
+    edge_age: &mut [u32],
+    status: &mut [u32],
+    last: &mut [i32],
+    base_status: u32,
+    periods: u32,
+) -> (u32, u32) {
     let n = samples.len();
     let (accel_max, max_step, accel) = (&accel_max[..n], &max_step[..n], &mut accel[..n]);
     let (edge_age, status, last) = (&mut edge_age[..n], &mut status[..n], &mut last[..n]);
@@ -583,11 +597,23 @@ fn check_axes<const ONE: bool>(lanes: CheckLanes, base_status: u32, periods: u32
 multiversioned! {
     /// [`check_axes`] in the widest variant, `periods = 1` (every frame but
     /// those after a loss) without the multiplication.
-    fn check_widest(lanes: CheckLanes, base_status: u32, periods: u32) -> (u32, u32) {
+    #[allow(clippy::too_many_arguments)]
+    fn check_widest(
+        samples: &[AxisSample],
+        accel_max: &[f32],
+        max_step: &[u32],
+        accel: &mut [f32],
+        edge_age: &mut [u32],
+        status: &mut [u32],
+        last: &mut [i32],
+        base_status: u32,
+        periods: u32,
+    ) -> (u32, u32) {
+        let (s, m, j, a, e, st, l) = (samples, accel_max, max_step, accel, edge_age, status, last);
         if periods == 1 {
-            check_axes::<true>(lanes, base_status, 1)
+            check_axes::<true>(s, m, j, a, e, st, l, base_status, 1)
         } else {
-            check_axes::<false>(lanes, base_status, periods)
+            check_axes::<false>(s, m, j, a, e, st, l, base_status, periods)
         }
     }
 }
