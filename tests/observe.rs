@@ -422,6 +422,24 @@ fn spawn_piped(args: &[&str]) -> ChildGuard {
     .unwrap()
 }
 
+/// `record --instance instance --out out --priority 70 --json`, returned once
+/// it is subscribed to both services (it creates its files after that,
+/// `estimates.iox2` last).
+fn start_recorder(instance: &str, out: &std::path::Path) -> ChildGuard {
+    let recorder = spawn_piped(&[
+        "record",
+        "--instance",
+        instance,
+        "--out",
+        out.to_str().unwrap(),
+        "--priority",
+        "70",
+        "--json",
+    ]);
+    wait_for_file(&out.join("estimates.iox2"));
+    recorder
+}
+
 /// Waits until `path` exists (the recorder creates its files once subscribed).
 fn wait_for_file(path: &std::path::Path) {
     let deadline = Instant::now() + PATIENCE;
@@ -464,17 +482,7 @@ fn live_recording(spec: &str, tag: &str) -> (Scratch, serde_json::Value, serde_j
     .unwrap();
     let stream = EstimateStream::new(&instance).unwrap();
     stream.wait_for_server(PATIENCE).unwrap();
-    let recorder = spawn_piped(&[
-        "record",
-        "--instance",
-        &instance,
-        "--out",
-        rec.to_str().unwrap(),
-        "--priority",
-        "70",
-        "--json",
-    ]);
-    wait_for_file(&rec.join("estimates.iox2"));
+    let recorder = start_recorder(&instance, &rec);
     let source = spawn_piped(&[
         "source",
         "--instance",
@@ -676,17 +684,7 @@ fn source_replay_republishes_a_recording_works() {
     let instance = unique_instance("srcreplay2");
     let _cleanup = InstanceCleanup::new(&instance);
     let rec2 = rec.parent().unwrap().join("rec2");
-    let recorder = spawn_piped(&[
-        "record",
-        "--instance",
-        &instance,
-        "--out",
-        rec2.to_str().unwrap(),
-        "--priority",
-        "70",
-        "--json",
-    ]);
-    wait_for_file(&rec2.join("samples.iox2"));
+    let recorder = start_recorder(&instance, &rec2);
     let out = run_bin(&[
         "source",
         "--instance",
@@ -784,15 +782,7 @@ fn iox2_service_record_files_replay_works() {
         ));
     }
     let ours = dir.join("ours");
-    let recorder = spawn_piped(&[
-        "record",
-        "--instance",
-        &instance,
-        "--out",
-        ours.to_str().unwrap(),
-        "--json",
-    ]);
-    wait_for_file(&ours.join("samples.iox2"));
+    let recorder = start_recorder(&instance, &ours);
     for (file, _) in &iox2 {
         wait_for_file(file);
     }
@@ -929,17 +919,7 @@ fn record_keeps_every_frame_while_its_disk_is_frozen_works() {
     let scratch = Scratch::new(&instance);
     let disk = LoopMount::new(&scratch.path("disk.img"), &scratch.path("mnt"));
     let out = disk.mnt.join("rec");
-    let recorder = spawn_piped(&[
-        "record",
-        "--instance",
-        &instance,
-        "--out",
-        out.to_str().unwrap(),
-        "--priority",
-        "70",
-        "--json",
-    ]);
-    wait_for_file(&out.join("samples.iox2"));
+    let recorder = start_recorder(&instance, &out);
     let frames = 400u64;
     let n = frames.to_string();
     let src = ChildGuard::spawn(
