@@ -5,7 +5,30 @@
 #![forbid(unsafe_code)]
 
 use super::{AxisEstimate, BatchEstimator, or_status};
-use crate::filter::sslkf::MAX_GAP_PERIODS;
+
+/// Most periods predicted through a gap; beyond it the axes are re-initialised.
+/// The server's frame processor re-initialises earlier (after
+/// `rt::frame::MAX_GAP_FRAMES` missing frames), so through the server this
+/// guard is not reached; it protects direct users of a bank.
+pub const MAX_GAP_PERIODS: u32 = 1024;
+
+/// The periods a step advances (`periods = 0` is 1), or `None` when more
+/// than [`MAX_GAP_PERIODS`] were lost: then the first `min(axes,
+/// counts.len())` axes of `bank` have been re-initialised at `counts`.
+pub(crate) fn periods_or_reset<B: BatchEstimator + ?Sized>(
+    bank: &mut B,
+    counts: &[i32],
+    periods: u32,
+) -> Option<u32> {
+    let periods = periods.max(1);
+    if periods - 1 <= MAX_GAP_PERIODS {
+        return Some(periods);
+    }
+    for (i, &c) in active(bank.axes(), counts).iter().enumerate() {
+        bank.reset_axis(i, c);
+    }
+    None
+}
 
 /// A kernel compiled as every bank runs it: `fn name(dispatch, args…)` runs
 /// the widest [`multiversioned!`](super::simd) variant of the `widest` body
@@ -128,14 +151,10 @@ pub(crate) fn step_observer<B: BatchEstimator>(
     periods: u32,
     run: impl Fn(&mut B, usize, &[i32], &[f32], u32),
 ) {
-    let counts = active(bank.axes(), counts);
-    let gap = periods.max(1) - 1;
-    if gap > MAX_GAP_PERIODS {
-        for (i, &c) in counts.iter().enumerate() {
-            bank.reset_axis(i, c);
-        }
+    let Some(periods) = periods_or_reset(bank, counts, periods) else {
         return;
-    }
+    };
+    let (counts, gap) = (active(bank.axes(), counts), periods - 1);
     let (n, m) = (counts.len(), counts.len().min(expected_accel.len()));
     run(bank, 0, &counts[..m], &expected_accel[..m], gap);
     let mut start = m;

@@ -79,35 +79,8 @@ use crate::estimate::axis_status;
 use crate::params::SslkfParams;
 use core::f64::consts::TAU;
 
-/// Most periods predicted through a gap; beyond it the axes are re-initialised.
-/// The server's frame processor re-initialises earlier (after
-/// `rt::frame::MAX_GAP_FRAMES` missing frames), so through the server this
-/// guard is not reached; it protects direct users of a bank.
-pub const MAX_GAP_PERIODS: u32 = 1024;
-
-/// The periods a step advances (`periods = 0` is 1), or `None` when more than
-/// [`MAX_GAP_PERIODS`] were lost: then the axes are re-initialised at the counts.
-#[inline]
-pub(crate) fn step_periods(periods: u32) -> Option<u32> {
-    let periods = periods.max(1);
-    (periods - 1 <= MAX_GAP_PERIODS).then_some(periods)
-}
-
-/// [`step_periods`]; when it is `None`, first re-initialises the first
-/// `min(axes, counts.len())` axes of `bank` at `counts`.
-pub(crate) fn periods_or_reset<B: BatchEstimator + ?Sized>(
-    bank: &mut B,
-    counts: &[i32],
-    periods: u32,
-) -> Option<u32> {
-    let periods = step_periods(periods);
-    if periods.is_none() {
-        for (i, &c) in counts.iter().take(bank.axes()).enumerate() {
-            bank.reset_axis(i, c);
-        }
-    }
-    periods
-}
+/// Most periods predicted through a gap: the limit of the step protocol every bank shares.
+pub use super::bank::MAX_GAP_PERIODS;
 
 /// The per-bank constants of the integer kernel, hoisted out of the loop.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

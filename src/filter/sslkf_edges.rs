@@ -78,10 +78,11 @@
 //! runs random designs to ±ωmax, ±amax with random edge ages.
 
 use super::bank::core_state;
+use super::bank::periods_or_reset;
 use super::fixed::{FRACTION_SCALE, sat_add, wrap_step};
 use super::gap::{self, sat_i32};
 use super::simd::Dispatch;
-use super::sslkf::{QCore, core_protocol, periods_or_reset, predict};
+use super::sslkf::{QCore, core_protocol, predict};
 use super::sslkf_f64::F64Core;
 use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator};
 use crate::design::{DesignError, FixedGain, SslkfDesign};
