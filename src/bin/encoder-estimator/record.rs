@@ -85,7 +85,7 @@ struct Pending {
 
 /// Frames the receiving loop may hand on while the writer is blocked on the
 /// disk (a page-cache flush can stall a write for tens of ms; the subscriber
-/// buffers hold 4 frames): about 6 s at 150 µs for both services.
+/// buffers hold 4 frames): about 4.9 s of both services at 150 µs (9.8 s of one).
 const PENDING_FRAMES: usize = 1 << 16;
 
 /// The writer thread: appends each frame to its file, in the order received,
