@@ -77,8 +77,7 @@
 //! The debug build checks every non-wrapping operation; the proptest below
 //! runs random designs to ±ωmax, ±amax with random edge ages.
 
-use super::bank::core_state;
-use super::bank::periods_or_reset;
+use super::bank::{active, core_state, periods_or_reset};
 use super::fixed::{FRACTION_SCALE, sat_add, wrap_step};
 use super::gap::{self, sat_i32};
 use super::simd::Dispatch;
@@ -284,9 +283,9 @@ macro_rules! edge_protocol {
             edge_age_ns: &[u32],
             periods: u32,
         ) {
-            let n = self.axes().min(counts.len());
             if let Some(periods) = periods_or_reset(self, counts, periods) {
-                self.run(&counts[..n], expected_accel, edge_age_ns, periods);
+                let counts = active(self.axes(), counts);
+                self.run(counts, expected_accel, edge_age_ns, periods);
             }
         }
     };
