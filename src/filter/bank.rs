@@ -4,31 +4,13 @@
 //! structure-of-arrays state and its kernel arithmetic.
 #![forbid(unsafe_code)]
 
-use super::{AxisEstimate, BatchEstimator, or_status};
+use super::{AxisEstimate, AxisState, BatchEstimator, Dispatch, or_status};
 
 /// Most periods predicted through a gap; beyond it the axes are re-initialised.
 /// The server's frame processor re-initialises earlier (after
 /// `rt::frame::MAX_GAP_FRAMES` missing frames), so through the server this
 /// guard is not reached; it protects direct users of a bank.
 pub const MAX_GAP_PERIODS: u32 = 1024;
-
-/// The periods a step advances (`periods = 0` is 1), or `None` when more
-/// than [`MAX_GAP_PERIODS`] were lost: then the first `min(axes,
-/// counts.len())` axes of `bank` have been re-initialised at `counts`.
-pub(crate) fn periods_or_reset<B: BatchEstimator + ?Sized>(
-    bank: &mut B,
-    counts: &[i32],
-    periods: u32,
-) -> Option<u32> {
-    let periods = periods.max(1);
-    if periods - 1 <= MAX_GAP_PERIODS {
-        return Some(periods);
-    }
-    for (i, &c) in active(bank.axes(), counts).iter().enumerate() {
-        bank.reset_axis(i, c);
-    }
-    None
-}
 
 /// A kernel compiled as every bank runs it: `fn name(dispatch, args…)` runs
 /// the widest [`multiversioned!`](super::simd) variant of the `widest` body
@@ -89,22 +71,6 @@ macro_rules! fused_write_and_dispatch {
 }
 pub(crate) use fused_write_and_dispatch;
 
-/// The [`BatchEstimator`] methods of a bank whose state lives in a `core`
-/// field with `axes()` and `state(axis)` (the SSLKF family's `QCore` and
-/// `F64Core`). Expands inside the `impl BatchEstimator`.
-macro_rules! core_state {
-    () => {
-        fn axes(&self) -> usize {
-            self.core.axes()
-        }
-
-        fn state(&self, axis: usize) -> Option<$crate::filter::AxisState> {
-            self.core.state(axis)
-        }
-    };
-}
-pub(crate) use core_state;
-
 /// The counts of the axes a frame advances: the first `min(axes, counts.len())`.
 #[inline]
 pub(crate) fn active(axes: usize, counts: &[i32]) -> &[i32] {
@@ -138,31 +104,193 @@ pub(crate) fn write_pass(
 /// Zero ă for the axes beyond a short `expected_accel` slice.
 const ZERO_ACCEL: [f32; 64] = [0.0; 64];
 
-/// The step protocol of an observer with an ă input: `min(axes,
-/// counts.len())` axes, `periods = 0` is 1, a gap of more than
-/// [`MAX_GAP_PERIODS`] lost periods re-initialises the axes at these counts
-/// ([`BatchEstimator::reset_axis`]); else `run(bank, start, counts, ă, gap)`
-/// over consecutive axis ranges, ă 0 beyond `expected_accel` (`gap` the
-/// lost periods, 0 for none).
-pub(crate) fn step_observer<B: BatchEstimator>(
-    bank: &mut B,
-    counts: &[i32],
-    expected_accel: &[f32],
-    periods: u32,
-    run: impl Fn(&mut B, usize, &[i32], &[f32], u32),
-) {
-    let Some(periods) = periods_or_reset(bank, counts, periods) else {
-        return;
-    };
-    let (counts, gap) = (active(bank.axes(), counts), periods - 1);
-    let (n, m) = (counts.len(), counts.len().min(expected_accel.len()));
-    run(bank, 0, &counts[..m], &expected_accel[..m], gap);
-    let mut start = m;
-    while start < n {
-        let end = n.min(start + ZERO_ACCEL.len());
-        let (c, zero) = (&counts[start..end], &ZERO_ACCEL[..end - start]);
-        run(bank, start, c, zero, gap);
-        start = end;
+/// One kernel call: axes `start..start + counts.len()` of a frame.
+#[derive(Debug, Clone, Copy)]
+pub struct Frame<'a> {
+    /// The first axis of the call.
+    pub start: usize,
+    /// The raw counts of the call's axes.
+    pub counts: &'a [i32],
+    /// ă of the call's axes, rad/s²: as long as `counts` for a kernel that
+    /// reads it ([`Kernel::ACCEL`]; zeros where the caller gave none), else empty.
+    pub expected_accel: &'a [f32],
+    /// The edge ages of the call's axes as far as the caller gave them
+    /// (shorter, or empty: the rest are `u32::MAX`, not known).
+    pub edge_age_ns: &'a [u32],
+    /// Periods since the last frame, 1 ..= [`MAX_GAP_PERIODS`] + 1.
+    pub periods: u32,
+}
+
+impl Frame<'_> {
+    /// The edge age of the call's axis `i` (`u32::MAX` where none was given).
+    #[inline]
+    pub fn edge_age(&self, i: usize) -> u32 {
+        self.edge_age_ns.get(i).copied().unwrap_or(u32::MAX)
+    }
+}
+
+/// What one filter brings to the step protocol of [`Bank`]: its
+/// coefficients (`self`, immutable, from its design), the per-axis state it
+/// keeps (structure-of-arrays) and the arithmetic of one step and one write.
+/// The bank does everything else: the axis range checks, the slice
+/// clamping, `periods` ≥ 1, the gap limit, the short ă slice, the status
+/// merge and the kernel variant.
+pub trait Kernel: Clone + core::fmt::Debug + Send {
+    /// Every axis's state.
+    type State: Clone + core::fmt::Debug + Send;
+
+    /// Whether [`run`](Self::run) reads ă (then a short ă slice is padded
+    /// with zeros for it; else [`Frame::expected_accel`] is empty).
+    const ACCEL: bool;
+
+    /// The state of `axes` axes, each at count 0, at rest.
+    fn new_state(&self, axes: usize) -> Self::State;
+
+    /// The number of axes in `state`.
+    fn axes(state: &Self::State) -> usize;
+
+    /// [`BatchEstimator::state`] of axis `axis` (< `axes`).
+    fn state(&self, state: &Self::State, axis: usize) -> AxisState;
+
+    /// [`BatchEstimator::seed_state`] of axis `axis` (< `axes`).
+    fn seed(&self, state: &mut Self::State, axis: usize, seed: &AxisState);
+
+    /// [`BatchEstimator::reset_axis`] of axis `axis` (< `axes`): by default
+    /// [`seed`](Self::seed) at rest at that count.
+    fn reset(&self, state: &mut Self::State, axis: usize, count: i32) {
+        self.seed(state, axis, &AxisState::at_rest(i64::from(count)));
+    }
+
+    /// Advance the frame's axes (all in range) by `frame.periods` periods.
+    fn run(&self, state: &mut Self::State, dispatch: Dispatch, frame: Frame<'_>);
+
+    /// Store the estimates of the first `out.len()` (≤ `axes`) axes, with
+    /// `status[i]` (as long as `out`, when given) OR-ed into each status.
+    fn write(
+        &self,
+        state: &Self::State,
+        dispatch: Dispatch,
+        out: &mut [AxisEstimate],
+        status: Option<&[u32]>,
+    );
+}
+
+/// A bank of identical filters, one per axis: a [`Kernel`]'s coefficients,
+/// its state, the kernel variant it runs, and the step protocol of
+/// [`BatchEstimator`], written once for every filter.
+#[derive(Debug, Clone)]
+pub struct Bank<K: Kernel> {
+    kernel: K,
+    state: K::State,
+    dispatch: Dispatch,
+}
+
+impl<K: Kernel> Bank<K> {
+    /// `axes` axes of `kernel` at count 0, at rest, running the process's
+    /// default kernel variant ([`Dispatch::from_env`]).
+    pub fn of(kernel: K, axes: usize) -> Self {
+        Self {
+            state: kernel.new_state(axes),
+            kernel,
+            dispatch: Dispatch::from_env(),
+        }
+    }
+
+    /// The coefficients in use.
+    pub fn coefficients(&self) -> &K {
+        &self.kernel
+    }
+
+    /// Every axis's state, as the kernel keeps it.
+    pub(crate) fn lanes(&self) -> &K::State {
+        &self.state
+    }
+}
+
+impl<K: Kernel> BatchEstimator for Bank<K> {
+    fn axes(&self) -> usize {
+        K::axes(&self.state)
+    }
+
+    fn reset_axis(&mut self, axis: usize, count: i32) {
+        if axis < self.axes() {
+            self.kernel.reset(&mut self.state, axis, count);
+        }
+    }
+
+    fn state(&self, axis: usize) -> Option<AxisState> {
+        (axis < self.axes()).then(|| self.kernel.state(&self.state, axis))
+    }
+
+    fn seed_state(&mut self, axis: usize, state: &AxisState) {
+        if axis < self.axes() {
+            self.kernel.seed(&mut self.state, axis, state);
+        }
+    }
+
+    fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
+        self.step_with_edges(counts, expected_accel, &[], periods);
+    }
+
+    /// Advance `min(axes, counts.len())` axes; missing ă entries count as 0,
+    /// missing edge ages as not known. `periods = 0` is taken as 1; more than
+    /// [`MAX_GAP_PERIODS`] + 1 re-initialises the axes at these counts.
+    fn step_with_edges(
+        &mut self,
+        counts: &[i32],
+        expected_accel: &[f32],
+        edge_age_ns: &[u32],
+        periods: u32,
+    ) {
+        let periods = periods.max(1);
+        let (kernel, state, dispatch) = (&self.kernel, &mut self.state, self.dispatch);
+        let counts = active(K::axes(state), counts);
+        if periods - 1 > MAX_GAP_PERIODS {
+            for (i, &c) in counts.iter().enumerate() {
+                kernel.reset(state, i, c);
+            }
+            return;
+        }
+        let mut run = |start: usize, counts: &[i32], expected_accel: &[f32]| {
+            let ages = &edge_age_ns[start.min(edge_age_ns.len())..];
+            let end = counts.len().min(ages.len());
+            let frame = Frame {
+                start,
+                counts,
+                expected_accel,
+                edge_age_ns: &ages[..end],
+                periods,
+            };
+            kernel.run(state, dispatch, frame);
+        };
+        if !K::ACCEL {
+            return run(0, counts, &[]);
+        }
+        let (n, m) = (counts.len(), counts.len().min(expected_accel.len()));
+        run(0, &counts[..m], &expected_accel[..m]);
+        let mut start = m;
+        while start < n {
+            let end = n.min(start + ZERO_ACCEL.len());
+            run(start, &counts[start..end], &ZERO_ACCEL[..end - start]);
+            start = end;
+        }
+    }
+
+    fn write(&self, out: &mut [AxisEstimate]) {
+        write_pass(self.axes(), out, None, |out, status| {
+            (self.kernel).write(&self.state, self.dispatch, out, status)
+        });
+    }
+
+    /// The frame's status in the same pass.
+    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
+        write_pass(self.axes(), out, Some(status), |out, status| {
+            (self.kernel).write(&self.state, self.dispatch, out, status)
+        });
+    }
+
+    fn set_dispatch(&mut self, dispatch: Dispatch) {
+        self.dispatch = dispatch;
     }
 }
 

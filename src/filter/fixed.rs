@@ -177,7 +177,7 @@ pub(crate) fn wrap_step(before: i32, count: i32, delta: i32) -> i32 {
 /// The per-axis state of an integer SSLKF bank (`sslkf`, `sslkf:edges`),
 /// structure of arrays, one element per axis, in the formats of [`QAxis`].
 #[derive(Debug, Clone)]
-pub(crate) struct QState {
+pub struct QState {
     /// θ̂·2^32/2π (θ̂*·2^16), wrapping.
     pub(crate) theta: Vec<i32>,
     /// ω̂*·2^16.
@@ -217,11 +217,8 @@ impl QState {
         self.theta.len()
     }
 
-    /// Axis `axis` at `count`, at rest; `false` (and nothing) out of range.
-    pub(crate) fn reset(&mut self, axis: usize, count: i32, measure: &Measure) -> bool {
-        if axis >= self.axes() {
-            return false;
-        }
+    /// Axis `axis` (< `axes`) at `count`, at rest.
+    pub(crate) fn reset(&mut self, axis: usize, count: i32, measure: &Measure) {
         let residue = measure.residue(count);
         let theta = measure.angle(count, residue);
         self.last[axis] = count;
@@ -233,45 +230,40 @@ impl QState {
         self.eps[axis] = 0;
         self.accel[axis] = 0;
         self.status[axis] = 0;
-        true
     }
 
-    /// The unwrapped 64-bit count total of one axis, or `None` out of range.
-    pub(crate) fn total(&self, axis: usize) -> Option<i64> {
-        let (wraps, last) = (*self.wraps.get(axis)?, *self.last.get(axis)?);
-        Some((i64::from(wraps) << 32).wrapping_add(i64::from(last)))
+    /// The unwrapped 64-bit count total of axis `axis` (< `axes`).
+    pub(crate) fn total(&self, axis: usize) -> i64 {
+        (i64::from(self.wraps[axis]) << 32).wrapping_add(i64::from(self.last[axis]))
     }
 
-    /// One axis's state in f64, or `None` out of range.
-    pub(crate) fn state(&self, axis: usize, scaling: &FixedPointScaling) -> Option<AxisState> {
-        let total = self.total(axis)?;
+    /// The state of axis `axis` (< `axes`) in f64.
+    pub(crate) fn state(&self, axis: usize, scaling: &FixedPointScaling) -> AxisState {
+        let total = self.total(axis);
         let q = QAxis {
             offset: self.theta[axis].wrapping_sub(self.meas[axis]),
             omega: self.omega[axis],
             eps: self.eps[axis],
             accel: self.accel[axis],
         };
-        Some(q.to_state(total, scaling))
+        q.to_state(total, scaling)
     }
 
     /// Axis `axis` at the count total, θ̂ = θ_meas + offset, ω̂ and ε̂ (the
-    /// acceleration less the ă in it) of `state`; `false` (and nothing) out of range.
+    /// acceleration less the ă in it) of `state` (`axis` < `axes`).
     pub(crate) fn seed(
         &mut self,
         axis: usize,
         state: &AxisState,
         measure: &Measure,
         scaling: &FixedPointScaling,
-    ) -> bool {
+    ) {
         let count = state.total as i32;
-        if !self.reset(axis, count, measure) {
-            return false;
-        }
+        self.reset(axis, count, measure);
         self.wraps[axis] = (state.total.wrapping_sub(i64::from(count)) >> 32) as i32;
         let q = QAxis::from_state(state, scaling);
         self.theta[axis] = self.meas[axis].wrapping_add(q.offset);
         self.omega[axis] = q.omega;
         self.eps[axis] = q.eps;
-        true
     }
 }

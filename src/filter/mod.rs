@@ -7,7 +7,7 @@
 //! sampling period. Nothing here allocates after construction.
 #![forbid(unsafe_code)]
 
-pub(crate) mod bank;
+pub mod bank;
 pub mod baseline;
 pub(crate) mod fixed;
 pub(crate) mod gap;
@@ -21,6 +21,7 @@ pub mod sslkf_f64;
 
 pub use crate::estimate::AxisEstimate;
 pub use crate::params::AxisConfig;
+pub use bank::{Bank, Frame, Kernel};
 pub use simd::{Dispatch, kernel_name};
 pub use spec::{FilterKind, FilterSpec, SpecError};
 

@@ -64,9 +64,9 @@
 //! error r·(M − 2^(32+k)/cpr)/2^k < cpr/2^k ≤ 1/cpr is below the distance of
 //! r·2^32/cpr to the next integer). Nothing is accumulated in floating point.
 
-use super::bank::step_observer;
+use super::bank::{Bank, Frame, Kernel};
 use super::fixed::{
-    FRACTION_BITS, FRACTION_SCALE, Measure, QState, TWO_POW_32, advance_residue, sat_add, wrap_step,
+    FRACTION_BITS, FRACTION_SCALE, Measure, TWO_POW_32, advance_residue, sat_add, wrap_step,
 };
 use super::gap::{GapGain, sat_i32};
 use super::simd::{
@@ -81,6 +81,7 @@ use core::f64::consts::TAU;
 
 /// Most periods predicted through a gap: the limit of the step protocol every bank shares.
 pub use super::bank::MAX_GAP_PERIODS;
+pub use super::fixed::QState;
 
 /// The per-bank constants of the integer kernel, hoisted out of the loop.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -516,6 +517,23 @@ impl Lanes<'_> {
     }
 }
 
+impl QState {
+    /// The per-axis arrays of every axis.
+    fn lanes(&mut self) -> Lanes<'_> {
+        Lanes {
+            theta: &mut self.theta,
+            omega: &mut self.omega,
+            eps: &mut self.eps,
+            accel: &mut self.accel,
+            meas: &mut self.meas,
+            last: &mut self.last,
+            wraps: &mut self.wraps,
+            residue: &mut self.residue,
+            status: &mut self.status,
+        }
+    }
+}
+
 /// The constants of one kernel call: the kernel's, the fast path's, the
 /// measurement form and the ă scale (2^16/Sa).
 #[derive(Clone, Copy)]
@@ -854,89 +872,137 @@ macro_rules! fused_entry {
 fused_entry!(multiversioned, fused_widest, fused_fast);
 fused_entry!(plain, fused_baseline, fused::<M, true>);
 
-/// The fixed-point SSLKF for a bank of identical axes.
+/// The coefficients of a fixed-point SSLKF bank: a design, its constants in
+/// the forms the kernels take, and its measurement.
 #[derive(Debug, Clone)]
-pub struct SslkfBank {
-    core: QCore,
+pub struct Sslkf {
+    /// The gains, the scaling (Sθ, Sω, Sa) and the axis.
+    pub(crate) design: SslkfDesign,
+    /// The design's shifts and gain mantissas, as the kernels take them.
+    pub(crate) kernel: SslkfKernel,
+    /// Count → θ_q32, exactly.
+    pub(crate) measure: Measure,
+    /// The gain of the measurement after lost frames.
+    pub(crate) gap: GapGain,
+    /// ă → ε format: 2^16/Sa (f32: ă is an f32 input and the product only needs 24 bits).
+    pub(crate) accel_to_q16: f32,
     /// The fast path's form of the kernel constants.
     fast: FastConstants,
     lane: MeasureLane,
 }
 
-impl SslkfBank {
-    /// Design the gains for `(p, axis)` and build `axes` filters, all at count 0.
-    pub fn from_params(
-        p: &SslkfParams,
-        axis: &AxisConfig,
-        axes: usize,
-    ) -> Result<Self, DesignError> {
-        Ok(Self::new(&SslkfDesign::new(p, axis)?, axes))
-    }
+/// The fixed-point SSLKF for a bank of identical axes.
+pub type SslkfBank = Bank<Sslkf>;
 
-    /// Build `axes` filters of a finished design, all at count 0, running
-    /// the process's default kernel variant ([`Dispatch::from_env`]).
-    pub fn new(design: &SslkfDesign, axes: usize) -> Self {
-        let core = QCore::new(design, axes);
+impl Sslkf {
+    /// The coefficients of a finished design.
+    pub fn new(design: &SslkfDesign) -> Self {
+        let cpr = design.axis.counts_per_rev.max(1);
+        let kernel = SslkfKernel::new(design);
+        let measure = Measure::new(cpr);
         Self {
-            fast: FastConstants::new(&core.kernel),
-            lane: core.measure.lane(),
-            core,
+            design: *design,
+            kernel,
+            measure,
+            gap: GapGain::new(
+                design.gains_fixed.g,
+                design.axis.period_s,
+                TAU / f64::from(cpr),
+            ),
+            accel_to_q16: (FRACTION_SCALE / design.scaling.s_a) as f32,
+            fast: FastConstants::new(&kernel),
+            lane: measure.lane(),
         }
     }
 
     /// The design in use.
     pub fn design(&self) -> &SslkfDesign {
-        &self.core.design
+        &self.design
     }
 
-    /// The kernel constants in use.
-    pub fn kernel(&self) -> &SslkfKernel {
-        &self.core.kernel
+    /// The constants of a frame `periods` periods after the last one.
+    pub(crate) fn gap_step(&self, periods: u32) -> GapStep {
+        GapStep::new(&self.design, &self.kernel, &self.gap, periods)
     }
 
-    /// Raw state of one axis: (θ̂·2^32/2π wrapping, ω̂*·2^16, ε̂*·2^16), or `None` out of range.
-    pub fn raw_state(&self, axis: usize) -> Option<(i32, i32, i32)> {
-        let q = &self.core.q;
-        Some((*q.theta.get(axis)?, *q.omega.get(axis)?, *q.eps.get(axis)?))
-    }
-
-    /// The unwrapped 64-bit count total of one axis, or `None` out of range.
-    pub fn total_count(&self, axis: usize) -> Option<i64> {
-        self.core.q.total(axis)
-    }
-
-    /// The per-axis arrays of every axis.
-    fn lanes(&mut self) -> Lanes<'_> {
-        let q = &mut self.core.q;
-        Lanes {
-            theta: &mut q.theta,
-            omega: &mut q.omega,
-            eps: &mut q.eps,
-            accel: &mut q.accel,
-            meas: &mut q.meas,
-            last: &mut q.last,
-            wraps: &mut q.wraps,
-            residue: &mut q.residue,
-            status: &mut q.status,
+    /// The frame after lost ones (rare, not vectorised), axes
+    /// `start..start + counts.len()`: the measurement, eq. 13 over `periods`
+    /// periods ([`predict_periods`]) and eq. 19 with the gap gain
+    /// ([`correct_gap`], [`super::gap`]).
+    fn run_gap(&self, q: &mut QState, f: Frame<'_>) {
+        let gap = self.gap_step(f.periods);
+        for (j, (&c, &x)) in f.counts.iter().zip(f.expected_accel).enumerate() {
+            let i = f.start + j;
+            let accel_q16 = f32_to_i32_sat(x * self.accel_to_q16);
+            q.accel[i] = accel_q16;
+            let before = q.last[i];
+            let delta = c.wrapping_sub(before);
+            q.wraps[i] = q.wraps[i].wrapping_add(wrap_step(before, c, delta));
+            q.last[i] = c;
+            if let Some(cpr) = self.measure.cpr() {
+                q.residue[i] = advance_residue(q.residue[i], delta, cpr);
+            }
+            let theta_meas = self.measure.angle(c, q.residue[i]);
+            let prior = [q.theta[i], q.omega[i], q.eps[i], accel_q16, q.meas[i]];
+            q.meas[i] = theta_meas;
+            let (tp, wp, s0) = gap.predict(prior);
+            let (t, w, e, s1) = gap.correct(prior, delta, theta_meas.wrapping_sub(tp), (tp, wp));
+            q.theta[i] = t;
+            q.omega[i] = w;
+            q.eps[i] = e;
+            q.status[i] = (s0 | s1) as u32 & axis_status::SATURATED;
         }
     }
+}
 
-    /// One kernel call over axes `start..start + counts.len()`.
-    fn run(&mut self, start: usize, counts: &[i32], expected_accel: &[f32], gap: u32) {
-        if gap > 0 {
-            return self.run_gap(start, counts, expected_accel, gap + 1);
+/// The integer SSLKF state of both integer banks (`sslkf`, `sslkf:edges`):
+/// reset, state, seed and write in a design's formats.
+impl Kernel for Sslkf {
+    type State = QState;
+    const ACCEL: bool = true;
+
+    fn new_state(&self, axes: usize) -> QState {
+        let mut q = QState::new(axes);
+        for i in 0..axes {
+            q.reset(i, 0, &self.measure);
         }
-        let (k, f, scale) = (self.core.kernel, self.fast, self.core.accel_to_q16);
-        let (lane, dispatch) = (self.lane, self.core.dispatch);
-        let mut all = self.lanes();
-        let l = all.range(start..start + counts.len());
-        let (c, a) = (counts, expected_accel);
+        q
+    }
+
+    fn axes(q: &QState) -> usize {
+        q.axes()
+    }
+
+    fn state(&self, q: &QState, axis: usize) -> AxisState {
+        q.state(axis, &self.design.scaling)
+    }
+
+    /// The count total, θ̂ = θ_meas + offset, ω̂ and ε̂ (the acceleration less
+    /// the ă in it) in this bank's fixed-point formats.
+    fn seed(&self, q: &mut QState, axis: usize, state: &AxisState) {
+        q.seed(axis, state, &self.measure, &self.design.scaling);
+    }
+
+    fn reset(&self, q: &mut QState, axis: usize, count: i32) {
+        q.reset(axis, count, &self.measure);
+    }
+
+    /// One kernel call; predicting through a gap uses this step's ă for
+    /// every missing period.
+    fn run(&self, q: &mut QState, dispatch: Dispatch, f: Frame<'_>) {
+        if f.periods > 1 {
+            return self.run_gap(q, f);
+        }
+        let (k, fast, scale) = (&self.kernel, &self.fast, self.accel_to_q16);
+        let mut all = q.lanes();
+        let l = all.range(f.start..f.start + f.counts.len());
+        let (c, a) = (f.counts, f.expected_accel);
         macro_rules! call {
             ($entry:ident, $m:expr) => {
                 $entry(
                     Pass {
-                        k: &k,
-                        f: &f,
+                        k,
+                        f: fast,
                         measure: $m,
                         accel_to_q16: scale,
                     },
@@ -960,41 +1026,66 @@ impl SslkfBank {
                 }
             };
         }
-        match lane {
+        match self.lane {
             MeasureLane::PowerOfTwo(m) => call!(m),
             MeasureLane::Small(m) => call!(m),
             MeasureLane::Wide(m) => call!(m),
         }
     }
 
-    /// The frame after lost ones (rare, not vectorised), axes
-    /// `start..start + counts.len()`: the measurement, eq. 13 over `periods`
-    /// periods ([`predict_periods`]) and eq. 19 with the gap gain
-    /// ([`correct_gap`], [`super::gap`]).
-    fn run_gap(&mut self, start: usize, counts: &[i32], expected_accel: &[f32], periods: u32) {
-        let gap = self.core.gap_step(periods);
-        let q = &mut self.core.q;
-        for (j, (&c, &x)) in counts.iter().zip(expected_accel).enumerate() {
-            let i = start + j;
-            let accel_q16 = f32_to_i32_sat(x * self.core.accel_to_q16);
-            q.accel[i] = accel_q16;
-            let before = q.last[i];
-            let delta = c.wrapping_sub(before);
-            q.wraps[i] = q.wraps[i].wrapping_add(wrap_step(before, c, delta));
-            q.last[i] = c;
-            if let Some(cpr) = self.core.measure.cpr() {
-                q.residue[i] = advance_residue(q.residue[i], delta, cpr);
-            }
-            let theta_meas = self.core.measure.angle(c, q.residue[i]);
-            let prior = [q.theta[i], q.omega[i], q.eps[i], accel_q16, q.meas[i]];
-            q.meas[i] = theta_meas;
-            let (tp, wp, s0) = gap.predict(prior);
-            let (t, w, e, s1) = gap.correct(prior, delta, theta_meas.wrapping_sub(tp), (tp, wp));
-            q.theta[i] = t;
-            q.omega[i] = w;
-            q.eps[i] = e;
-            q.status[i] = (s0 | s1) as u32 & axis_status::SATURATED;
+    /// The bank's own status OR-ed with the frame's, in the same pass.
+    fn write(
+        &self,
+        q: &QState,
+        dispatch: Dispatch,
+        out: &mut [AxisEstimate],
+        status: Option<&[u32]>,
+    ) {
+        let s = WriteScale::new(&self.design);
+        // Without a frame status: the bank's own OR-ed with itself.
+        let f = status.unwrap_or(&q.status);
+        match dispatch {
+            Dispatch::Widest => write_estimates_widest(s, out, q, f),
+            Dispatch::Baseline => write_estimates(s, out, q, f),
         }
+    }
+}
+
+impl Bank<Sslkf> {
+    /// Design the gains for `(p, axis)` and build `axes` filters, all at count 0.
+    pub fn from_params(
+        p: &SslkfParams,
+        axis: &AxisConfig,
+        axes: usize,
+    ) -> Result<Self, DesignError> {
+        Ok(Self::new(&SslkfDesign::new(p, axis)?, axes))
+    }
+
+    /// Build `axes` filters of a finished design, all at count 0, running
+    /// the process's default kernel variant ([`Dispatch::from_env`]).
+    pub fn new(design: &SslkfDesign, axes: usize) -> Self {
+        Self::of(Sslkf::new(design), axes)
+    }
+
+    /// The design in use.
+    pub fn design(&self) -> &SslkfDesign {
+        &self.coefficients().design
+    }
+
+    /// The kernel constants in use.
+    pub fn kernel(&self) -> &SslkfKernel {
+        &self.coefficients().kernel
+    }
+
+    /// Raw state of one axis: (θ̂·2^32/2π wrapping, ω̂*·2^16, ε̂*·2^16), or `None` out of range.
+    pub fn raw_state(&self, axis: usize) -> Option<(i32, i32, i32)> {
+        let q = self.lanes();
+        Some((*q.theta.get(axis)?, *q.omega.get(axis)?, *q.eps.get(axis)?))
+    }
+
+    /// The unwrapped 64-bit count total of one axis, or `None` out of range.
+    pub fn total_count(&self, axis: usize) -> Option<i64> {
+        (axis < self.axes()).then(|| self.lanes().total(axis))
     }
 }
 
@@ -1045,157 +1136,6 @@ fn write_estimates(s: WriteScale, out: &mut [AxisEstimate], q: &QState, frame_st
 multiversioned! {
     fn write_estimates_widest(s: WriteScale, out: &mut [AxisEstimate], q: &QState, frame_status: &[u32]) {
         write_estimates(s, out, q, frame_status)
-    }
-}
-
-impl QState {
-    /// `write` of a bank of `design`: the estimates of the first
-    /// `min(out.len(), axes)` axes, with `frame_status` OR-ed into each
-    /// status (the bank's own when it is shorter than the axes written).
-    pub(crate) fn write_with_status(
-        &self,
-        design: &SslkfDesign,
-        dispatch: Dispatch,
-        out: &mut [AxisEstimate],
-        frame_status: &[u32],
-    ) {
-        let n = out.len().min(self.axes());
-        let out = &mut out[..n];
-        // The bank's own status OR-ed with itself: the status alone.
-        let (f, or) = if frame_status.len() >= n {
-            (frame_status, false)
-        } else {
-            (&self.status[..], true)
-        };
-        let s = WriteScale::new(design);
-        match dispatch {
-            Dispatch::Widest => write_estimates_widest(s, out, self, f),
-            Dispatch::Baseline => write_estimates(s, out, self, f),
-        }
-        if or {
-            super::or_status(out, frame_status);
-        }
-    }
-}
-
-/// What both integer SSLKF banks (`sslkf`, `sslkf:edges`) are made of: a
-/// design, its constants and the per-axis [`QState`]; their reset, state,
-/// seed, gap step and write, written once.
-#[derive(Debug, Clone)]
-pub(crate) struct QCore {
-    /// The gains, the scaling (Sθ, Sω, Sa) and the axis.
-    pub(crate) design: SslkfDesign,
-    /// The design's shifts and gain mantissas, as the kernels take them.
-    pub(crate) kernel: SslkfKernel,
-    /// Count → θ_q32, exactly.
-    pub(crate) measure: Measure,
-    /// The gain of the measurement after lost frames.
-    pub(crate) gap: GapGain,
-    /// The kernel variant the bank runs.
-    pub(crate) dispatch: Dispatch,
-    /// ă → ε format: 2^16/Sa (f32: ă is an f32 input and the product only needs 24 bits).
-    pub(crate) accel_to_q16: f32,
-    /// Every axis's state.
-    pub(crate) q: QState,
-}
-
-impl QCore {
-    /// `axes` axes of `design` at count 0, at rest, running the process's
-    /// default kernel variant ([`Dispatch::from_env`]).
-    pub(crate) fn new(design: &SslkfDesign, axes: usize) -> Self {
-        let cpr = design.axis.counts_per_rev.max(1);
-        let mut core = Self {
-            design: *design,
-            kernel: SslkfKernel::new(design),
-            measure: Measure::new(cpr),
-            gap: GapGain::new(
-                design.gains_fixed.g,
-                design.axis.period_s,
-                TAU / f64::from(cpr),
-            ),
-            dispatch: Dispatch::from_env(),
-            accel_to_q16: (FRACTION_SCALE / design.scaling.s_a) as f32,
-            q: QState::new(axes),
-        };
-        for i in 0..axes {
-            core.reset(i, 0);
-        }
-        core
-    }
-
-    /// Axis `axis` at `count`, at rest; `false` (and nothing) out of range.
-    pub(crate) fn reset(&mut self, axis: usize, count: i32) -> bool {
-        self.q.reset(axis, count, &self.measure)
-    }
-
-    pub(crate) fn axes(&self) -> usize {
-        self.q.axes()
-    }
-
-    pub(crate) fn state(&self, axis: usize) -> Option<AxisState> {
-        self.q.state(axis, &self.design.scaling)
-    }
-
-    /// [`QState::seed`]; `false` (and nothing) out of range.
-    pub(crate) fn seed(&mut self, axis: usize, state: &AxisState) -> bool {
-        self.q
-            .seed(axis, state, &self.measure, &self.design.scaling)
-    }
-
-    /// The constants of a frame `periods` periods after the last one.
-    pub(crate) fn gap_step(&self, periods: u32) -> GapStep {
-        GapStep::new(&self.design, &self.kernel, &self.gap, periods)
-    }
-
-    /// [`QState::write_with_status`] in this bank's formats and kernel variant.
-    pub(crate) fn write_with_status(&self, out: &mut [AxisEstimate], frame_status: &[u32]) {
-        (self.q).write_with_status(&self.design, self.dispatch, out, frame_status);
-    }
-}
-
-/// The [`BatchEstimator`] methods of a bank on a [`QCore`] (its `core`
-/// field) that both integer banks share: `axes`, `state`
-/// ([`core_state!`](super::bank::core_state)), `write`, `write_with_status`
-/// (the bank's own status OR-ed in the same pass) and `set_dispatch`.
-/// Expands inside the `impl BatchEstimator`.
-macro_rules! core_protocol {
-    () => {
-        $crate::filter::bank::core_state!();
-
-        fn write(&self, out: &mut [$crate::filter::AxisEstimate]) {
-            self.core.write_with_status(out, &self.core.q.status);
-        }
-
-        fn write_with_status(&self, out: &mut [$crate::filter::AxisEstimate], status: &[u32]) {
-            self.core.write_with_status(out, status);
-        }
-
-        fn set_dispatch(&mut self, dispatch: $crate::filter::Dispatch) {
-            self.core.dispatch = dispatch;
-        }
-    };
-}
-pub(crate) use core_protocol;
-
-impl BatchEstimator for SslkfBank {
-    core_protocol!();
-
-    fn reset_axis(&mut self, axis: usize, count: i32) {
-        self.core.reset(axis, count);
-    }
-
-    /// The count total, θ̂ = θ_meas + offset, ω̂ and ε̂ (the acceleration less
-    /// the ă in it) in this bank's fixed-point formats.
-    fn seed_state(&mut self, axis: usize, state: &AxisState) {
-        self.core.seed(axis, state);
-    }
-
-    /// Advance `min(axes, counts.len())` axes; missing ă entries count as 0.
-    /// `periods = 0` is taken as 1; more than [`MAX_GAP_PERIODS`] + 1
-    /// re-initialises the axes at these counts. Predicting through a gap uses
-    /// this step's ă for every missing period.
-    fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
-        step_observer(self, counts, expected_accel, periods, Self::run);
     }
 }
 

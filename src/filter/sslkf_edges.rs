@@ -77,13 +77,13 @@
 //! The debug build checks every non-wrapping operation; the proptest below
 //! runs random designs to ±ωmax, ±amax with random edge ages.
 
-use super::bank::{active, core_state, periods_or_reset};
+use super::bank::{Bank, Frame, Kernel};
 use super::fixed::{FRACTION_SCALE, sat_add, wrap_step};
 use super::gap::{self, sat_i32};
 use super::simd::Dispatch;
-use super::sslkf::{QCore, core_protocol, predict};
-use super::sslkf_f64::F64Core;
-use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator};
+use super::sslkf::{Sslkf, predict};
+use super::sslkf_f64::SslkfF64;
+use super::{AxisConfig, AxisEstimate, AxisState};
 use crate::design::{DesignError, FixedGain, SslkfDesign};
 use crate::estimate::axis_status;
 use crate::params::SslkfParams;
@@ -229,20 +229,21 @@ impl EdgeClock {
     }
 }
 
-/// The edge bookkeeping of both edge banks, per axis: the time from the
-/// last edge to the previous sample (`u32::MAX` not known) and whether that
-/// edge entered the count from above ([`EdgeClock::classify`]).
+/// The state of both edge banks: the base filter's (`QState`, `F64State`)
+/// and, per axis, the time from the last edge to the previous sample
+/// (`u32::MAX` not known) and whether that edge entered the count from
+/// above ([`EdgeClock::classify`]).
 #[derive(Debug, Clone)]
-struct Edges {
-    clock: EdgeClock,
+pub struct EdgeState<S> {
+    core: S,
     since_edge_ns: Vec<u32>,
     upper: Vec<bool>,
 }
 
-impl Edges {
-    fn new(period_s: f64, axes: usize) -> Self {
+impl<S> EdgeState<S> {
+    fn new(core: S, axes: usize) -> Self {
         Self {
-            clock: EdgeClock::new(period_s),
+            core,
             since_edge_ns: vec![u32::MAX; axes],
             upper: vec![false; axes],
         }
@@ -256,64 +257,66 @@ impl Edges {
     }
 }
 
-/// The [`BatchEstimator`] methods both edge banks share (a `core` with
-/// `seed`, the [`Edges`] in `edges`, an inherent `run(counts, ă, ages,
-/// periods)`): `seed_state` (the core's seed; the edge direction from the
-/// sign of the speed, the last edge's time not known), `step` (no edge ages:
-/// the SSLKF measurement on every axis) and `step_with_edges` with the SSLKF
-/// conventions: `min(axes, counts.len())` axes, missing ă = 0, `periods = 0`
-/// is 1, a gap beyond `MAX_GAP_PERIODS` re-initialises; missing
-/// `edge_age_ns` entries are "not known".
-macro_rules! edge_protocol {
-    () => {
-        fn seed_state(&mut self, axis: usize, state: &AxisState) {
-            if self.core.seed(axis, state) {
-                self.edges.restart(axis, state.velocity);
-            }
+/// The [`Kernel`] methods both edge kernels take from their base filter (a
+/// `base` field of kind `$base`, the state's `core`): the state, the write,
+/// and reset and seed (the base's; the edge direction from the sign of the
+/// speed, the last edge's time not known). Expands inside the `impl Kernel`.
+macro_rules! edge_base {
+    ($base:ty) => {
+        type State = EdgeState<<$base as Kernel>::State>;
+        const ACCEL: bool = true;
+
+        fn new_state(&self, axes: usize) -> Self::State {
+            EdgeState::new(self.base.new_state(axes), axes)
         }
 
-        fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
-            self.step_with_edges(counts, expected_accel, &[], periods);
+        fn axes(q: &Self::State) -> usize {
+            <$base as Kernel>::axes(&q.core)
         }
 
-        fn step_with_edges(
-            &mut self,
-            counts: &[i32],
-            expected_accel: &[f32],
-            edge_age_ns: &[u32],
-            periods: u32,
+        fn state(&self, q: &Self::State, axis: usize) -> AxisState {
+            self.base.state(&q.core, axis)
+        }
+
+        fn seed(&self, q: &mut Self::State, axis: usize, state: &AxisState) {
+            self.base.seed(&mut q.core, axis, state);
+            q.restart(axis, state.velocity);
+        }
+
+        fn reset(&self, q: &mut Self::State, axis: usize, count: i32) {
+            self.base.reset(&mut q.core, axis, count);
+            q.restart(axis, 0.0);
+        }
+
+        fn write(
+            &self,
+            q: &Self::State,
+            dispatch: Dispatch,
+            out: &mut [AxisEstimate],
+            status: Option<&[u32]>,
         ) {
-            if let Some(periods) = periods_or_reset(self, counts, periods) {
-                let counts = active(self.axes(), counts);
-                self.run(counts, expected_accel, edge_age_ns, periods);
-            }
+            self.base.write(&q.core, dispatch, out, status);
         }
     };
 }
 
-/// The fixed-point SSLKF with edge timestamps for a bank of identical axes.
+/// The coefficients of the fixed-point SSLKF with edge timestamps.
 #[derive(Debug, Clone)]
-pub struct SslkfEdgesBank {
+pub struct SslkfEdges {
     /// The SSLKF's; its θ_meas is the angle of the current count (c·q).
-    core: QCore,
+    base: Sslkf,
     gains: Vec<GainRow>,
-    edges: Edges,
+    clock: EdgeClock,
 }
 
-impl SslkfEdgesBank {
-    /// Design for `(p, axis)` and build `axes` filters, all at count 0.
-    pub fn from_params(
-        p: &SslkfParams,
-        axis: &AxisConfig,
-        axes: usize,
-    ) -> Result<Self, DesignError> {
-        Self::new(&SslkfDesign::new(p, axis)?, axes)
-    }
+/// The fixed-point SSLKF with edge timestamps for a bank of identical axes.
+pub type SslkfEdgesBank = Bank<SslkfEdges>;
 
-    /// Build `axes` filters of a design (all at count 0): the gain table for
+impl SslkfEdges {
+    /// The coefficients of a design: the gain table for
     /// 1..=[`MAX_EDGE_PERIODS`] periods between edges. A row whose gain is
     /// not representable repeats the row before it.
-    pub fn new(design: &SslkfDesign, axes: usize) -> Result<Self, DesignError> {
+    pub fn new(design: &SslkfDesign) -> Self {
         let table = gain_table_f64(design, design.gains.g);
         let mut gains = vec![GainRow::new(design.g_fixed); MAX_EDGE_PERIODS + 1];
         for d in 2..=MAX_EDGE_PERIODS {
@@ -330,63 +333,74 @@ impl SslkfEdgesBank {
                 Err(_) => gains[d - 1],
             };
         }
-        Ok(Self {
-            core: QCore::new(design, axes),
+        Self {
+            base: Sslkf::new(design),
             gains,
-            edges: Edges::new(design.axis.period_s, axes),
-        })
+            clock: EdgeClock::new(design.axis.period_s),
+        }
+    }
+}
+
+impl Bank<SslkfEdges> {
+    /// Design for `(p, axis)` and build `axes` filters, all at count 0.
+    pub fn from_params(
+        p: &SslkfParams,
+        axis: &AxisConfig,
+        axes: usize,
+    ) -> Result<Self, DesignError> {
+        Self::new(&SslkfDesign::new(p, axis)?, axes)
+    }
+
+    /// Build `axes` filters of a design (all at count 0) ([`SslkfEdges::new`]).
+    pub fn new(design: &SslkfDesign, axes: usize) -> Result<Self, DesignError> {
+        Ok(Self::of(SslkfEdges::new(design), axes))
     }
 
     /// The design in use.
     pub fn design(&self) -> &SslkfDesign {
-        &self.core.design
+        &self.coefficients().base.design
     }
 
     /// The f64 gain that the quantised row for `d` periods between edges implements (1 ≤ d ≤ 128).
     pub fn gain_for_periods(&self, d: usize) -> [f64; 3] {
-        let row = self.gains[d.clamp(1, MAX_EDGE_PERIODS)].value();
-        self.core.design.scaling.g_from_star(row)
+        let row = self.coefficients().gains[d.clamp(1, MAX_EDGE_PERIODS)].value();
+        self.design().scaling.g_from_star(row)
     }
 }
 
-impl BatchEstimator for SslkfEdgesBank {
-    core_protocol!();
+impl Kernel for SslkfEdges {
+    edge_base!(Sslkf);
 
-    fn reset_axis(&mut self, axis: usize, count: i32) {
-        if self.core.reset(axis, count) {
-            self.edges.restart(axis, 0.0);
-        }
-    }
-
-    edge_protocol!();
-}
-
-impl SslkfEdgesBank {
-    /// [`edge_protocol!`]'s pass over the axes of `counts` (ă `expected`, edge ages `ages`).
-    fn run(&mut self, counts: &[i32], expected: &[f32], ages: &[u32], periods: u32) {
-        let n = counts.len();
-        let gap = periods - 1;
-        let scale = self.core.accel_to_q16;
-        for i in 0..n {
+    /// The frame's axes: the edge measurement, eq. 13 and eq. 19 with the
+    /// gain for the time between edges.
+    fn run(&self, st: &mut Self::State, _dispatch: Dispatch, f: Frame<'_>) {
+        let (n, r) = (f.counts.len(), f.start..f.start + f.counts.len());
+        let (periods, gap) = (f.periods, f.periods - 1);
+        let base = &self.base;
+        let q = &mut st.core;
+        let scale = base.accel_to_q16;
+        for (a, &x) in q.accel[r.clone()].iter_mut().zip(f.expected_accel) {
             // `as` saturates and maps NaN to 0.
-            self.core.q.accel[i] = expected.get(i).map_or(0, |&a| (a * scale) as i32);
+            *a = (x * scale) as i32;
         }
-        let k = self.core.kernel;
+        let k = base.kernel;
         // After lost frames: eq. 13 over every period since the last frame
         // and the gap gain, as `sslkf`'s.
-        let after_gap = self.core.gap_step(periods);
+        let after_gap = base.gap_step(periods);
         let omega_shift = 16 + k.k1_shift;
         let accel_shift = 1 + TAU_BITS + k.k3_shift;
-        // Every per-axis array cut to n: the loop indexes them without bounds checks.
-        let q = &mut self.core.q;
-        let (last, wraps, residue) = (&mut q.last[..n], &mut q.wraps[..n], &mut q.residue[..n]);
-        let (meas, eps, accel) = (&mut q.meas[..n], &mut q.eps[..n], &mut q.accel[..n]);
-        let (theta, omega, status) = (&mut q.theta[..n], &mut q.omega[..n], &mut q.status[..n]);
+        // Every per-axis array cut to the frame's axes: the loop indexes them
+        // without bounds checks.
+        let (last, wraps) = (&mut q.last[r.clone()], &mut q.wraps[r.clone()]);
+        let (residue, meas) = (&mut q.residue[r.clone()], &mut q.meas[r.clone()]);
+        let (eps, accel) = (&mut q.eps[r.clone()], &mut q.accel[r.clone()]);
+        let (theta, omega) = (&mut q.theta[r.clone()], &mut q.omega[r.clone()]);
+        let status = &mut q.status[r.clone()];
         // The loop's constants in locals, not re-read through `self`.
-        let (clock, measure, gains) = (self.edges.clock, self.core.measure, &self.gains[..]);
-        let since_edge_ns = &mut self.edges.since_edge_ns[..n];
-        let upper = &mut self.edges.upper[..n];
-        let counts = &counts[..n];
+        let (clock, measure, gains) = (self.clock, base.measure, &self.gains[..]);
+        let since_edge_ns = &mut st.since_edge_ns[r.clone()];
+        let upper = &mut st.upper[r];
+        let counts = &f.counts[..n];
         for (i, &c) in counts.iter().enumerate() {
             // Measurement: the count's interval [lo, hi).
             let before = last[i];
@@ -406,7 +420,7 @@ impl SslkfEdgesBank {
                 (t, w, sat_add(eps[i], accel[i]).0, s)
             };
 
-            let age = ages.get(i).copied().unwrap_or(u32::MAX);
+            let age = f.edge_age(i);
             let edge = clock.classify(age, delta, periods, &mut since_edge_ns[i], &mut upper[i]);
             // e*·2^16 (wrapping difference) and the gain row.
             let (e, d) = match edge {
@@ -463,17 +477,32 @@ impl SslkfEdgesBank {
     }
 }
 
-/// The same filter in f64 (the reference for the fixed-point bank): θ̂ in
-/// rad (unwrapped), ω̂, ε̂; the same edge bookkeeping (shared code), the
-/// same gain schedule in f64.
+/// The coefficients of the same filter in f64 (the reference for the
+/// fixed-point bank): θ̂ in rad (unwrapped), ω̂, ε̂; the same edge
+/// bookkeeping (shared code), the same gain schedule in f64.
 #[derive(Debug, Clone)]
-pub struct SslkfEdgesF64Bank {
-    core: F64Core,
+pub struct SslkfEdgesF64 {
+    base: SslkfF64,
     gains: Vec<[f64; 3]>,
-    edges: Edges,
+    clock: EdgeClock,
 }
 
-impl SslkfEdgesF64Bank {
+/// The f64 SSLKF with edge timestamps for a bank of identical axes.
+pub type SslkfEdgesF64Bank = Bank<SslkfEdgesF64>;
+
+impl SslkfEdgesF64 {
+    /// The coefficients of `design` with the gain table `gains` (rows
+    /// 0..=[`MAX_EDGE_PERIODS`]).
+    fn with_gain_table(design: &SslkfDesign, gains: Vec<[f64; 3]>) -> Self {
+        Self {
+            base: SslkfF64::new(design, gains[1]),
+            gains,
+            clock: EdgeClock::new(design.axis.period_s),
+        }
+    }
+}
+
+impl Bank<SslkfEdgesF64> {
     /// Design for `(p, axis)`: the exact f64 gains, `axes` filters at count 0.
     pub fn from_params(
         p: &SslkfParams,
@@ -482,7 +511,7 @@ impl SslkfEdgesF64Bank {
     ) -> Result<Self, DesignError> {
         let design = SslkfDesign::new(p, axis)?;
         let gains = gain_table_f64(&design, design.gains.g);
-        Ok(Self::with_gain_table(&design, gains, axes))
+        Ok(Self::of(SslkfEdgesF64::with_gain_table(&design, gains), axes))
     }
 
     /// The f64 filter with the gains the fixed-point bank's quantised table
@@ -491,48 +520,34 @@ impl SslkfEdgesF64Bank {
         let gains = (0..=MAX_EDGE_PERIODS)
             .map(|d| fixed.gain_for_periods(d))
             .collect();
-        Self::with_gain_table(fixed.design(), gains, axes)
-    }
-
-    fn with_gain_table(design: &SslkfDesign, gains: Vec<[f64; 3]>, axes: usize) -> Self {
-        Self {
-            core: F64Core::new(design, gains[1], axes),
-            gains,
-            edges: Edges::new(design.axis.period_s, axes),
-        }
+        Self::of(SslkfEdgesF64::with_gain_table(fixed.design(), gains), axes)
     }
 
     /// The design in use.
     pub fn design(&self) -> &SslkfDesign {
-        &self.core.design
+        &self.coefficients().base.design
     }
 }
 
-impl BatchEstimator for SslkfEdgesF64Bank {
-    core_state!();
-    edge_protocol!();
+impl Kernel for SslkfEdgesF64 {
+    edge_base!(SslkfF64);
 
-    fn write(&self, out: &mut [AxisEstimate]) {
-        self.core.write(Dispatch::Baseline, out);
-    }
-}
-
-impl SslkfEdgesF64Bank {
-    /// [`edge_protocol!`]'s pass over the axes of `counts` (ă `expected`, edge ages `ages`).
-    fn run(&mut self, counts: &[i32], expected: &[f32], ages: &[u32], periods: u32) {
-        let n = counts.len();
-        let gap = periods - 1;
-        let t = self.core.period_s;
-        let q = self.core.rad_per_count;
-        let g_gap = self.core.gap.gain(periods);
-        for (i, &c) in counts[..n].iter().enumerate() {
-            let a_in = expected.get(i).map_or(0.0, |&a| f64::from(a));
+    /// The frame's axes, as the fixed-point kernel's.
+    fn run(&self, st: &mut Self::State, _dispatch: Dispatch, f: Frame<'_>) {
+        let (periods, gap) = (f.periods, f.periods - 1);
+        let t = self.base.period_s;
+        let q = self.base.rad_per_count;
+        let g_gap = self.base.gap.gain(periods);
+        let core = &mut st.core;
+        for (j, (&c, &x)) in f.counts.iter().zip(f.expected_accel).enumerate() {
+            let i = f.start + j;
+            let a_in = f64::from(x);
             let a_in = if a_in.is_finite() { a_in } else { 0.0 };
-            self.core.accel[i] = a_in;
-            let delta = self.core.counts.update(i, c);
-            let lo = self.core.counts.total(i) as f64 * q;
+            core.accel[i] = a_in;
+            let delta = core.counts.update(i, c);
+            let lo = core.counts.total(i) as f64 * q;
             let hi = lo + q;
-            let (th, w, e0) = (self.core.theta[i], self.core.omega[i], self.core.eps[i]);
+            let (th, w, e0) = (core.theta[i], core.omega[i], core.eps[i]);
             let a = e0 + a_in;
             // Eq. 13 (over every period since the last frame after lost ones).
             let (th_p, w_p) = if gap == 0 {
@@ -540,24 +555,24 @@ impl SslkfEdgesF64Bank {
             } else {
                 gap::predict(th, w, a, t * f64::from(periods))
             };
-            let age = ages.get(i).copied().unwrap_or(u32::MAX);
-            let edge = self.edges.clock.classify(
+            let age = f.edge_age(j);
+            let edge = (self.clock).classify(
                 age,
                 delta,
                 periods,
-                &mut self.edges.since_edge_ns[i],
-                &mut self.edges.upper[i],
+                &mut st.since_edge_ns[i],
+                &mut st.upper[i],
             );
             let (err, d) = match edge {
                 Edge::Unknown => (lo - th_p, 1),
                 Edge::New { tau_q, d } => {
                     let tau = tau_q as f64 / FRACTION_SCALE * t;
                     let at_edge = th_p - w_p * tau + 0.5 * a * tau * tau;
-                    let edge = if self.edges.upper[i] { hi } else { lo };
+                    let edge = if st.upper[i] { hi } else { lo };
                     (edge - at_edge, d)
                 }
                 Edge::None { d } => {
-                    let upper = self.edges.upper[i];
+                    let upper = st.upper[i];
                     if th_p < lo {
                         (lo - th_p, if upper { d } else { 1 })
                     } else if th_p > hi {
@@ -568,9 +583,9 @@ impl SslkfEdgesF64Bank {
                 }
             };
             let [g1, g2, g3] = if gap == 0 { self.gains[d] } else { g_gap };
-            self.core.theta[i] = th_p + g1 * err;
-            self.core.omega[i] = w_p + g2 * err;
-            self.core.eps[i] = e0 + g3 * err;
+            core.theta[i] = th_p + g1 * err;
+            core.omega[i] = w_p + g2 * err;
+            core.eps[i] = e0 + g3 * err;
         }
     }
 }

@@ -9,33 +9,36 @@
 //! at run time ([`super::simd`]), like every bank, so the comparison with the
 //! fixed-point kernel is of arithmetic, not of loop structure.
 
-use super::bank::{core_state, dispatched, step_observer, write_pass};
+use super::bank::{Bank, Frame, Kernel, dispatched};
 use super::gap::GapGain;
 use super::simd::{Dispatch, i64_to_f64};
-use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, CountUnwrapper, finite};
+use super::{AxisConfig, AxisEstimate, AxisState, CountUnwrapper, finite, or_status};
 use crate::design::{DesignError, SslkfDesign};
 use crate::params::SslkfParams;
 use core::f64::consts::TAU;
 
-/// The f64 SSLKF for a bank of identical axes.
+/// The coefficients of an f64 SSLKF bank: a design and the gains it runs
+/// (the design's own, or another set to compare with).
 #[derive(Debug, Clone)]
-pub struct SslkfF64Bank {
-    core: F64Core,
-    /// The gain in use (rad, rad/s, rad/s² per rad of prediction error).
-    g: [f64; 3],
-    dispatch: Dispatch,
-}
-
-/// What both f64 SSLKF banks (`sslkf-f64`, `sslkf-f64:edges`) are made of:
-/// the design, the gap gain and the per-axis state (the count total, θ̂ in
-/// rad unwrapped, ω̂, ε̂ and ă); their state and seed, written once.
-#[derive(Debug, Clone)]
-pub(crate) struct F64Core {
+pub struct SslkfF64 {
+    /// The design (its axis, poles and scaling).
     pub(crate) design: SslkfDesign,
+    /// The gain of one period (rad, rad/s, rad/s² per rad of prediction error).
+    pub(crate) g: [f64; 3],
     /// The gain of the measurement after lost frames.
     pub(crate) gap: GapGain,
     pub(crate) period_s: f64,
     pub(crate) rad_per_count: f64,
+}
+
+/// The SSLKF in f64 for a bank of identical axes.
+pub type SslkfF64Bank = Bank<SslkfF64>;
+
+/// The per-axis state of both f64 SSLKF banks (`sslkf-f64`,
+/// `sslkf-f64:edges`), structure of arrays: the count totals, θ̂ (rad,
+/// unwrapped), ω̂, ε̂ and the ă of the last step.
+#[derive(Debug, Clone)]
+pub struct F64State {
     pub(crate) counts: CountUnwrapper,
     pub(crate) theta: Vec<f64>,
     pub(crate) omega: Vec<f64>,
@@ -43,61 +46,17 @@ pub(crate) struct F64Core {
     pub(crate) accel: Vec<f64>,
 }
 
-impl F64Core {
-    /// `axes` axes of `design` at count 0, at rest; the gap gain designed
-    /// from the one-period gain `g`.
-    pub(crate) fn new(design: &SslkfDesign, g: [f64; 3], axes: usize) -> Self {
+impl SslkfF64 {
+    /// The coefficients of `design` with the gains `g`.
+    pub fn new(design: &SslkfDesign, g: [f64; 3]) -> Self {
         let rad_per_count = TAU / f64::from(design.axis.counts_per_rev.max(1));
         Self {
             design: *design,
+            g,
             gap: GapGain::new(g, design.axis.period_s, rad_per_count),
             period_s: design.axis.period_s,
             rad_per_count,
-            counts: CountUnwrapper::new(axes),
-            theta: vec![0.0; axes],
-            omega: vec![0.0; axes],
-            eps: vec![0.0; axes],
-            accel: vec![0.0; axes],
         }
-    }
-
-    pub(crate) fn axes(&self) -> usize {
-        self.theta.len()
-    }
-
-    pub(crate) fn state(&self, axis: usize) -> Option<AxisState> {
-        let total = *self.counts.totals().get(axis)?;
-        Some(AxisState {
-            total,
-            offset: self.theta[axis] - i64_to_f64(total) * self.rad_per_count,
-            velocity: self.omega[axis],
-            acceleration: self.eps[axis] + self.accel[axis],
-            expected_accel: self.accel[axis],
-        })
-    }
-
-    /// θ̂ = total·q + offset, ω̂, ε̂ = the acceleration less the ă in it, ă 0
-    /// (at rest at a count: a reset); `false` (and nothing) out of range.
-    pub(crate) fn seed(&mut self, axis: usize, state: &AxisState) -> bool {
-        if axis >= self.axes() {
-            return false;
-        }
-        self.counts.set(axis, state.total);
-        let base = i64_to_f64(state.total) * self.rad_per_count;
-        self.theta[axis] = base + finite(state.offset);
-        self.omega[axis] = finite(state.velocity);
-        self.eps[axis] = finite(state.acceleration - state.expected_accel);
-        self.accel[axis] = 0.0;
-        true
-    }
-
-    /// The estimates of the first `min(out.len(), axes)` axes (status 0), by
-    /// kernel variant `dispatch`.
-    pub(crate) fn write(&self, dispatch: Dispatch, out: &mut [AxisEstimate]) {
-        let (th, w, e, a) = (&self.theta, &self.omega, &self.eps, &self.accel);
-        write_pass(self.axes(), out, None, |out, _| {
-            write_estimates(dispatch, out, th, w, e, a)
-        });
     }
 }
 
@@ -175,8 +134,94 @@ dispatched! {
     }
 }
 
-impl SslkfF64Bank {
-    /// Design the gains for `(p, axis)` and build `axes` filters, all at count 0.
+/// Reset, state, seed and write of both f64 banks; the step of `sslkf-f64`.
+impl Kernel for SslkfF64 {
+    type State = F64State;
+    const ACCEL: bool = true;
+
+    fn new_state(&self, axes: usize) -> F64State {
+        F64State {
+            counts: CountUnwrapper::new(axes),
+            theta: vec![0.0; axes],
+            omega: vec![0.0; axes],
+            eps: vec![0.0; axes],
+            accel: vec![0.0; axes],
+        }
+    }
+
+    fn axes(q: &F64State) -> usize {
+        q.theta.len()
+    }
+
+    fn state(&self, q: &F64State, axis: usize) -> AxisState {
+        let total = q.counts.total(axis);
+        AxisState {
+            total,
+            offset: q.theta[axis] - i64_to_f64(total) * self.rad_per_count,
+            velocity: q.omega[axis],
+            acceleration: q.eps[axis] + q.accel[axis],
+            expected_accel: q.accel[axis],
+        }
+    }
+
+    /// θ̂ = total·q + offset, ω̂, ε̂ = the acceleration less the ă in it, ă 0
+    /// (at rest at a count: a reset).
+    fn seed(&self, q: &mut F64State, axis: usize, state: &AxisState) {
+        q.counts.set(axis, state.total);
+        let base = i64_to_f64(state.total) * self.rad_per_count;
+        q.theta[axis] = base + finite(state.offset);
+        q.omega[axis] = finite(state.velocity);
+        q.eps[axis] = finite(state.acceleration - state.expected_accel);
+        q.accel[axis] = 0.0;
+    }
+
+    /// Eq. 4 over the frame's axes; a non-finite ă is 0.
+    fn run(&self, q: &mut F64State, dispatch: Dispatch, f: Frame<'_>) {
+        let gap = f.periods - 1;
+        let dt = self.period_s * f64::from(f.periods);
+        let s = Step {
+            t: dt,
+            half_t2: dt * dt / 2.0,
+            g: if gap == 0 {
+                self.g
+            } else {
+                self.gap.gain(f.periods)
+            },
+            rad_per_count: self.rad_per_count,
+        };
+        let r = f.start..f.start + f.counts.len();
+        let (last, total) = q.counts.lanes_mut();
+        let (last, total) = (&mut last[r.clone()], &mut total[r.clone()]);
+        let (th, w) = (&mut q.theta[r.clone()], &mut q.omega[r.clone()]);
+        let (e, a) = (&mut q.eps[r.clone()], &mut q.accel[r]);
+        let d = if gap == 0 {
+            dispatch
+        } else {
+            Dispatch::Baseline
+        };
+        let (c, x) = (f.counts, f.expected_accel);
+        eq4(d, s, c, x, last, total, th, w, e, a);
+    }
+
+    /// The estimates (status 0, then the frame's OR-ed in).
+    fn write(
+        &self,
+        q: &F64State,
+        dispatch: Dispatch,
+        out: &mut [AxisEstimate],
+        status: Option<&[u32]>,
+    ) {
+        let (th, w, e, a) = (&q.theta, &q.omega, &q.eps, &q.accel);
+        write_estimates(dispatch, out, th, w, e, a);
+        if let Some(st) = status {
+            or_status(out, st);
+        }
+    }
+}
+
+impl Bank<SslkfF64> {
+    /// Design the gains for `(p, axis)` (f64, not quantised) and build `axes`
+    /// filters, all at count 0.
     pub fn from_params(
         p: &SslkfParams,
         axis: &AxisConfig,
@@ -186,79 +231,20 @@ impl SslkfF64Bank {
         Ok(Self::with_gains(&design, design.gains.g, axes))
     }
 
-    /// A bank that uses gain `g` instead of the design's f64 gain (e.g.
-    /// `design.gains_fixed.g`, to isolate the fixed-point arithmetic error).
+    /// `axes` filters of `design` running the gains `g` (e.g. the
+    /// fixed-point bank's quantised gains, to isolate its arithmetic error).
     pub fn with_gains(design: &SslkfDesign, g: [f64; 3], axes: usize) -> Self {
-        Self {
-            core: F64Core::new(design, g, axes),
-            g,
-            dispatch: Dispatch::from_env(),
-        }
-    }
-
-    /// One kernel call over axes `start..start + counts.len()`.
-    fn run(&mut self, start: usize, counts: &[i32], expected_accel: &[f32], gap: u32) {
-        // After lost frames: eq. 13 over every period since the last frame
-        // (closed form), corrected with the gap gain (`super::gap`).
-        let q = &mut self.core;
-        let dt = q.period_s * f64::from(gap + 1);
-        let s = Step {
-            t: dt,
-            half_t2: dt * dt / 2.0,
-            g: if gap == 0 {
-                self.g
-            } else {
-                q.gap.gain(gap + 1)
-            },
-            rad_per_count: q.rad_per_count,
-        };
-        let r = start..start + counts.len();
-        let (last, total) = q.counts.lanes_mut();
-        let (last, total) = (&mut last[r.clone()], &mut total[r.clone()]);
-        let (th, w) = (&mut q.theta[r.clone()], &mut q.omega[r.clone()]);
-        let (e, a) = (&mut q.eps[r.clone()], &mut q.accel[r]);
-        // Frames after lost ones: rare, not worth a vectorised variant.
-        let d = if gap == 0 {
-            self.dispatch
-        } else {
-            Dispatch::Baseline
-        };
-        let (c, x) = (counts, expected_accel);
-        eq4(d, s, c, x, last, total, th, w, e, a);
+        Self::of(SslkfF64::new(design, g), axes)
     }
 
     /// The design in use.
     pub fn design(&self) -> &SslkfDesign {
-        &self.core.design
+        &self.coefficients().design
     }
 
-    /// The gain in use.
+    /// The gains in use.
     pub fn gain(&self) -> [f64; 3] {
-        self.g
-    }
-}
-
-impl BatchEstimator for SslkfF64Bank {
-    core_state!();
-
-    /// θ̂ = total·q + offset, ω̂, and ε̂ = the acceleration less the ă in it.
-    fn seed_state(&mut self, axis: usize, state: &AxisState) {
-        self.core.seed(axis, state);
-    }
-
-    /// Same conventions as the fixed-point bank: `min(axes, counts.len())`
-    /// axes, missing or non-finite ă is 0, `periods = 0` is 1, a gap beyond
-    /// `MAX_GAP_PERIODS` re-initialises.
-    fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
-        step_observer(self, counts, expected_accel, periods, Self::run);
-    }
-
-    fn write(&self, out: &mut [AxisEstimate]) {
-        self.core.write(self.dispatch, out);
-    }
-
-    fn set_dispatch(&mut self, dispatch: Dispatch) {
-        self.dispatch = dispatch;
+        self.coefficients().g
     }
 }
 
