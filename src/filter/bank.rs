@@ -4,7 +4,9 @@
 //! structure-of-arrays state and its kernel arithmetic.
 #![forbid(unsafe_code)]
 
-use super::{AxisEstimate, AxisState, BatchEstimator, Dispatch, or_status};
+use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, Dispatch, or_status};
+use crate::design::{DesignError, SslkfDesign};
+use crate::params::SslkfParams;
 
 /// Most periods predicted through a gap; beyond it the axes are re-initialised.
 /// The server's frame processor re-initialises earlier (after
@@ -291,6 +293,32 @@ impl<K: Kernel> BatchEstimator for Bank<K> {
 
     fn set_dispatch(&mut self, dispatch: Dispatch) {
         self.dispatch = dispatch;
+    }
+}
+
+/// A kernel of the SSLKF family (`sslkf`, `sslkf-f64` and their `:edges`
+/// forms): its coefficients from a finished design.
+pub trait SslkfFamily: Kernel {
+    /// The coefficients of `design` (its own gains, in this kernel's form).
+    fn from_design(design: &SslkfDesign) -> Self;
+
+    /// The design in use.
+    fn design(&self) -> &SslkfDesign;
+}
+
+impl<K: SslkfFamily> Bank<K> {
+    /// Design the gains for `(p, axis)` and build `axes` filters, all at count 0.
+    pub fn from_params(
+        p: &SslkfParams,
+        axis: &AxisConfig,
+        axes: usize,
+    ) -> Result<Self, DesignError> {
+        Ok(Self::of(K::from_design(&SslkfDesign::new(p, axis)?), axes))
+    }
+
+    /// The design in use.
+    pub fn design(&self) -> &SslkfDesign {
+        self.coefficients().design()
     }
 }
 

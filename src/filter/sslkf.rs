@@ -64,7 +64,7 @@
 //! error r·(M − 2^(32+k)/cpr)/2^k < cpr/2^k ≤ 1/cpr is below the distance of
 //! r·2^32/cpr to the next integer). Nothing is accumulated in floating point.
 
-use super::bank::{Bank, Frame, Kernel};
+use super::bank::{Bank, Frame, Kernel, SslkfFamily};
 use super::fixed::{
     FRACTION_BITS, FRACTION_SCALE, Measure, TWO_POW_32, advance_residue, sat_add, wrap_step,
 };
@@ -72,11 +72,10 @@ use super::gap::{GapGain, sat_i32};
 use super::simd::{
     Dispatch, f32_to_i32_sat, f64_round_to_i32, halves_to_f64, multiversioned, record,
 };
-use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator};
+use super::{AxisEstimate, AxisState, BatchEstimator};
 use crate::cast::f32_to_i32_checked;
-use crate::design::{DesignError, SslkfDesign};
+use crate::design::SslkfDesign;
 use crate::estimate::axis_status;
-use crate::params::SslkfParams;
 use core::f64::consts::TAU;
 
 /// Most periods predicted through a gap: the limit of the step protocol every bank shares.
@@ -915,11 +914,6 @@ impl Sslkf {
         }
     }
 
-    /// The design in use.
-    pub fn design(&self) -> &SslkfDesign {
-        &self.design
-    }
-
     /// The constants of a frame `periods` periods after the last one.
     pub(crate) fn gap_step(&self, periods: u32) -> GapStep {
         GapStep::new(&self.design, &self.kernel, &self.gap, periods)
@@ -1051,25 +1045,21 @@ impl Kernel for Sslkf {
     }
 }
 
-impl Bank<Sslkf> {
-    /// Design the gains for `(p, axis)` and build `axes` filters, all at count 0.
-    pub fn from_params(
-        p: &SslkfParams,
-        axis: &AxisConfig,
-        axes: usize,
-    ) -> Result<Self, DesignError> {
-        Ok(Self::new(&SslkfDesign::new(p, axis)?, axes))
+impl SslkfFamily for Sslkf {
+    fn from_design(design: &SslkfDesign) -> Self {
+        Self::new(design)
     }
 
+    fn design(&self) -> &SslkfDesign {
+        &self.design
+    }
+}
+
+impl Bank<Sslkf> {
     /// Build `axes` filters of a finished design, all at count 0, running
     /// the process's default kernel variant ([`Dispatch::from_env`]).
     pub fn new(design: &SslkfDesign, axes: usize) -> Self {
         Self::of(Sslkf::new(design), axes)
-    }
-
-    /// The design in use.
-    pub fn design(&self) -> &SslkfDesign {
-        &self.coefficients().design
     }
 
     /// The kernel constants in use.
@@ -1144,6 +1134,7 @@ mod tests {
     use super::*;
     use crate::filter::bank::testing::limits_case;
     use crate::filter::sslkf_f64::SslkfF64Bank;
+    use crate::params::{AxisConfig, SslkfParams};
     use proptest::prelude::*;
 
     fn paper_bank(axes: usize) -> SslkfBank {

@@ -77,16 +77,15 @@
 //! The debug build checks every non-wrapping operation; the proptest below
 //! runs random designs to ±ωmax, ±amax with random edge ages.
 
-use super::bank::{Bank, Frame, Kernel};
+use super::bank::{Bank, Frame, Kernel, SslkfFamily};
 use super::fixed::{FRACTION_SCALE, sat_add, wrap_step};
 use super::gap::{self, sat_i32};
 use super::simd::Dispatch;
 use super::sslkf::{Sslkf, predict};
 use super::sslkf_f64::SslkfF64;
-use super::{AxisConfig, AxisEstimate, AxisState};
+use super::{AxisEstimate, AxisState};
 use crate::design::{DesignError, FixedGain, SslkfDesign};
 use crate::estimate::axis_status;
-use crate::params::SslkfParams;
 use nalgebra::Complex;
 
 /// Largest time between edges, in periods, that has its own gain; ages are clamped to it.
@@ -341,24 +340,20 @@ impl SslkfEdges {
     }
 }
 
-impl Bank<SslkfEdges> {
-    /// Design for `(p, axis)` and build `axes` filters, all at count 0.
-    pub fn from_params(
-        p: &SslkfParams,
-        axis: &AxisConfig,
-        axes: usize,
-    ) -> Result<Self, DesignError> {
-        Self::new(&SslkfDesign::new(p, axis)?, axes)
+impl SslkfFamily for SslkfEdges {
+    fn from_design(design: &SslkfDesign) -> Self {
+        Self::new(design)
     }
 
+    fn design(&self) -> &SslkfDesign {
+        &self.base.design
+    }
+}
+
+impl Bank<SslkfEdges> {
     /// Build `axes` filters of a design (all at count 0) ([`SslkfEdges::new`]).
     pub fn new(design: &SslkfDesign, axes: usize) -> Result<Self, DesignError> {
         Ok(Self::of(SslkfEdges::new(design), axes))
-    }
-
-    /// The design in use.
-    pub fn design(&self) -> &SslkfDesign {
-        &self.coefficients().base.design
     }
 
     /// The f64 gain that the quantised row for `d` periods between edges implements (1 ≤ d ≤ 128).
@@ -502,21 +497,18 @@ impl SslkfEdgesF64 {
     }
 }
 
-impl Bank<SslkfEdgesF64> {
-    /// Design for `(p, axis)`: the exact f64 gains, `axes` filters at count 0.
-    pub fn from_params(
-        p: &SslkfParams,
-        axis: &AxisConfig,
-        axes: usize,
-    ) -> Result<Self, DesignError> {
-        let design = SslkfDesign::new(p, axis)?;
-        let gains = gain_table_f64(&design, design.gains.g);
-        Ok(Self::of(
-            SslkfEdgesF64::with_gain_table(&design, gains),
-            axes,
-        ))
+/// The exact f64 gains of the design.
+impl SslkfFamily for SslkfEdgesF64 {
+    fn from_design(design: &SslkfDesign) -> Self {
+        Self::with_gain_table(design, gain_table_f64(design, design.gains.g))
     }
 
+    fn design(&self) -> &SslkfDesign {
+        &self.base.design
+    }
+}
+
+impl Bank<SslkfEdgesF64> {
     /// The f64 filter with the gains the fixed-point bank's quantised table
     /// implements (isolates the fixed-point arithmetic error).
     pub fn matching(fixed: &SslkfEdgesBank, axes: usize) -> Self {
@@ -524,11 +516,6 @@ impl Bank<SslkfEdgesF64> {
             .map(|d| fixed.gain_for_periods(d))
             .collect();
         Self::of(SslkfEdgesF64::with_gain_table(fixed.design(), gains), axes)
-    }
-
-    /// The design in use.
-    pub fn design(&self) -> &SslkfDesign {
-        &self.coefficients().base.design
     }
 }
 
@@ -604,6 +591,7 @@ mod tests {
     use crate::filter::fixed::TWO_POW_32;
     use crate::filter::sslkf::MAX_GAP_PERIODS;
     use crate::filter::sslkf::SslkfBank;
+    use crate::params::{AxisConfig, SslkfParams};
     use core::f64::consts::TAU;
     use proptest::prelude::*;
 

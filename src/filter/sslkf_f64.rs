@@ -9,12 +9,11 @@
 //! at run time ([`super::simd`]), like every bank, so the comparison with the
 //! fixed-point kernel is of arithmetic, not of loop structure.
 
-use super::bank::{Bank, Frame, Kernel, dispatched};
+use super::bank::{Bank, Frame, Kernel, SslkfFamily, dispatched};
 use super::gap::GapGain;
 use super::simd::{Dispatch, i64_to_f64};
-use super::{AxisConfig, AxisEstimate, AxisState, CountUnwrapper, finite, or_status};
-use crate::design::{DesignError, SslkfDesign};
-use crate::params::SslkfParams;
+use super::{AxisEstimate, AxisState, CountUnwrapper, finite, or_status};
+use crate::design::SslkfDesign;
 use core::f64::consts::TAU;
 
 /// The coefficients of an f64 SSLKF bank: a design and the gains it runs
@@ -219,27 +218,22 @@ impl Kernel for SslkfF64 {
     }
 }
 
-impl Bank<SslkfF64> {
-    /// Design the gains for `(p, axis)` (f64, not quantised) and build `axes`
-    /// filters, all at count 0.
-    pub fn from_params(
-        p: &SslkfParams,
-        axis: &AxisConfig,
-        axes: usize,
-    ) -> Result<Self, DesignError> {
-        let design = SslkfDesign::new(p, axis)?;
-        Ok(Self::with_gains(&design, design.gains.g, axes))
+/// The design's f64 gains (not quantised).
+impl SslkfFamily for SslkfF64 {
+    fn from_design(design: &SslkfDesign) -> Self {
+        Self::new(design, design.gains.g)
     }
 
+    fn design(&self) -> &SslkfDesign {
+        &self.design
+    }
+}
+
+impl Bank<SslkfF64> {
     /// `axes` filters of `design` running the gains `g` (e.g. the
     /// fixed-point bank's quantised gains, to isolate its arithmetic error).
     pub fn with_gains(design: &SslkfDesign, g: [f64; 3], axes: usize) -> Self {
         Self::of(SslkfF64::new(design, g), axes)
-    }
-
-    /// The design in use.
-    pub fn design(&self) -> &SslkfDesign {
-        &self.coefficients().design
     }
 
     /// The gains in use.
@@ -252,6 +246,7 @@ impl Bank<SslkfF64> {
 mod tests {
     use super::*;
     use crate::filter::BatchEstimator;
+    use crate::params::{AxisConfig, SslkfParams};
 
     #[test]
     fn constant_speed_is_tracked_works() {
