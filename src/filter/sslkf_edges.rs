@@ -596,6 +596,7 @@ mod tests {
     use super::*;
     use crate::design::{Gains, SslkfDesign};
     use crate::encoder::{EdgeTracker, Profile, Simulation};
+    use crate::filter::BatchEstimator;
     use crate::filter::bank::testing::limits_case;
     use crate::filter::fixed::TWO_POW_32;
     use crate::filter::sslkf::MAX_GAP_PERIODS;
@@ -668,7 +669,7 @@ mod tests {
         let (sut, _) = paper();
         let design = *sut.design();
         // Row 1 is the design's own quantised gain.
-        assert_eq!(sut.gains[1], GainRow::new(design.g_fixed));
+        assert_eq!(sut.coefficients().gains[1], GainRow::new(design.g_fixed));
         for d in [2usize, 5, 10, 40, 128] {
             let t = d as f64 * AXIS.period_s;
             let g = gain_table_f64(&design, design.gains.g)[d];
@@ -711,7 +712,7 @@ mod tests {
     fn project_matches_f64_works() {
         // The i64 projection against ω̃τ − ½aτ² in f64, at the format limits.
         let (sut, _) = paper();
-        let k = sut.core.kernel;
+        let k = sut.coefficients().base.kernel;
         let omega_shift = 16 + k.k1_shift;
         let accel_shift = 1 + TAU_BITS + k.k3_shift;
         for &(w, a, tau_q) in &[
