@@ -511,7 +511,10 @@ impl Bank<SslkfEdgesF64> {
     ) -> Result<Self, DesignError> {
         let design = SslkfDesign::new(p, axis)?;
         let gains = gain_table_f64(&design, design.gains.g);
-        Ok(Self::of(SslkfEdgesF64::with_gain_table(&design, gains), axes))
+        Ok(Self::of(
+            SslkfEdgesF64::with_gain_table(&design, gains),
+            axes,
+        ))
     }
 
     /// The f64 filter with the gains the fixed-point bank's quantised table
