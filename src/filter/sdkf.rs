@@ -1067,7 +1067,8 @@ mod tests {
     fn write_matches_the_per_axis_expressions() {
         // The blocked write against today's per-axis expressions, over more than one block.
         let mut sut = SdkfBank::new(&SdkfParams::default(), &W_AND_W, 150);
-        let counts: Vec<i32> = (0..150).map(|i| i32::MAX - 40 + i).collect();
+        // Past i32::MAX: the raw counts wrap, the unwrapped ones go on.
+        let counts: Vec<i32> = (0..150).map(|i| (i32::MAX - 40).wrapping_add(i)).collect();
         for i in 0..150 {
             sut.reset_axis(i, i32::MAX - 100);
         }
