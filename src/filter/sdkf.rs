@@ -65,23 +65,31 @@
 //!
 //! # Implementation
 //!
-//! The state is f32 structure-of-arrays (the paper's DSP is a 32-bit fixed
-//! point chip; f32 carries ω to 10⁻⁷ relative), stepped in one fused pass
-//! per frame, monomorphised over the Q mode and the acceleration mode so the
-//! loop body has no branches and vectorises. e^x of eq. 7 is a branch-free
-//! polynomial ([`exp_neg`]), because a libm call per axis does not vectorise.
-//! At [`write`](BatchEstimator::write) everything is converted to SI:
+//! [`SdkfBank`] is a [`Bank`] of the [`Sdkf`] kernel: [`Sdkf`] holds the
+//! coefficients (designed once, immutable), [`SdkfState`] the per-axis
+//! state, and the bank the step protocol (axis range, slice lengths, the gap
+//! limit [`MAX_GAP_PERIODS`](super::bank::MAX_GAP_PERIODS), the status
+//! merge, the kernel variant). The state is f32 structure-of-arrays (the
+//! paper's DSP is a 32-bit fixed point chip; f32 carries ω to 10⁻⁷
+//! relative), stepped in one fused pass per frame, monomorphised over the Q
+//! mode and the acceleration mode so the loop body has no branches and
+//! vectorises. e^x of eq. 7 is a branch-free polynomial ([`exp_neg`]),
+//! because a libm call per axis does not vectorise. At
+//! [`write`](super::BatchEstimator::write) everything is converted to SI:
 //! ω·2π/(cpr·T) rad/s and α·2π/(cpr·T·t_u) rad/s² (t_u the time unit in s);
 //! position is the unwrapped count·2π/cpr.
 
-use super::bank::{active, dispatched, fused_write_and_dispatch, write_pass};
+use super::bank::{Bank, Frame, Kernel, dispatched};
 use super::simd::{Dispatch, halves_to_f64, record};
-use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator};
+use super::{AxisConfig, AxisEstimate, AxisState};
 use crate::params::{SdkfAccel, SdkfParams, SdkfQ, SdkfTime};
 use nalgebra::{Complex, Matrix3};
 
 /// Most periods the PLL is advanced in one step after lost frames (the PLL
-/// runs once per period; a longer gap is treated as this many).
+/// runs once per period; a longer gap is treated as this many). The bank
+/// steps at most [`MAX_GAP_PERIODS`](super::bank::MAX_GAP_PERIODS) + 1 =
+/// 1025 periods (a longer gap re-initialises the axes), so this bites only
+/// there: a step of 1025 periods advances the PLL by 1024.
 const MAX_PLL_CATCH_UP: u32 = 1024;
 
 /// Kernel selectors of the Q mode: eq. 7, eq. 8, constant.
@@ -118,9 +126,11 @@ struct Coeffs {
     t: f32,
 }
 
-/// A bank of SDKF + PLL estimators (Wang & Wan), state structure-of-arrays.
+/// The coefficients of an SDKF + PLL bank (Wang & Wan): the Q and
+/// acceleration modes, the kernel's f32 constants and the SI scales,
+/// designed once by [`Sdkf::new`] and immutable after.
 #[derive(Debug, Clone)]
-pub struct SdkfBank {
+pub struct Sdkf {
     q: SdkfQ,
     accel: SdkfAccel,
     c: Coeffs,
@@ -129,6 +139,15 @@ pub struct SdkfBank {
     /// rad/s² per u per time unit.
     si_accel: f64,
     rad_per_count: f64,
+}
+
+/// A bank of SDKF + PLL estimators (Wang & Wan), state structure-of-arrays.
+pub type SdkfBank = Bank<Sdkf>;
+
+/// The per-axis state of an SDKF bank, structure-of-arrays: the raw count
+/// and its wraps, the Kalman speed and variance, and the PLL's lanes.
+#[derive(Debug, Clone)]
+pub struct SdkfState {
     /// Last raw count per axis.
     last: Vec<i32>,
     /// Net number of i32 wraps of the raw count since the reset: the
@@ -147,7 +166,6 @@ pub struct SdkfBank {
     pll_alpha_f: Vec<f32>,
     /// Previous Δω, u.
     pll_err: Vec<f32>,
-    dispatch: Dispatch,
 }
 
 /// (T in the time unit of eqs. 7–11, that unit in s) for a sampling period `period_s`.
@@ -176,10 +194,10 @@ fn low_pass_gain(tau_s: f64, period_s: f64) -> f64 {
     }
 }
 
-impl SdkfBank {
-    /// A bank of `axes` SDKFs for `axis` with parameters `p`; R by eqs. 3–4
-    /// when `p.r` is `None`, computed here once.
-    pub fn new(p: &SdkfParams, axis: &AxisConfig, axes: usize) -> Self {
+impl Sdkf {
+    /// The coefficients of the SDKF for `axis` with parameters `p`; R by
+    /// eqs. 3–4 when `p.r` is `None`, computed here once.
+    pub fn new(p: &SdkfParams, axis: &AxisConfig) -> Self {
         let cpr = f64::from(axis.counts_per_rev.max(1));
         let period = axis.period_s;
         let (t, tu) = time_scale(p.time, period);
@@ -205,21 +223,25 @@ impl SdkfBank {
             si_speed: rad_per_count / period,
             si_accel: rad_per_count / (period * tu),
             rad_per_count,
-            last: vec![0; axes],
-            wraps: vec![0; axes],
-            omega: vec![0.0; axes],
-            p: vec![c.r; axes],
-            pll_omega: vec![0.0; axes],
-            alpha: vec![0.0; axes],
-            pll_alpha_f: vec![0.0; axes],
-            pll_err: vec![0.0; axes],
-            dispatch: Dispatch::from_env(),
         }
     }
 
     /// The measurement noise variance R in use, u² (counts per period, squared).
     pub fn measurement_noise(&self) -> f64 {
         f64::from(self.c.r)
+    }
+}
+
+impl Bank<Sdkf> {
+    /// A bank of `axes` SDKFs for `axis` with parameters `p`, all at count 0,
+    /// at rest; R by eqs. 3–4 when `p.r` is `None`, computed here once.
+    pub fn new(p: &SdkfParams, axis: &AxisConfig, axes: usize) -> Self {
+        Self::of(Sdkf::new(p, axis), axes)
+    }
+
+    /// The measurement noise variance R in use, u² (counts per period, squared).
+    pub fn measurement_noise(&self) -> f64 {
+        self.coefficients().measurement_noise()
     }
 }
 
@@ -448,21 +470,6 @@ dispatched! {
     }
 }
 
-impl SdkfBank {
-    /// [`write_lanes`] in the variant the bank runs, through the write protocol.
-    fn write_status(&self, out: &mut [AxisEstimate], status: Option<&[u32]>) {
-        let s = WriteScale {
-            rad_per_count: self.rad_per_count,
-            si_speed: self.si_speed,
-            si_accel: self.si_accel,
-        };
-        let (last, wraps, omega, alpha) = (&self.last, &self.wraps, &self.omega, &self.alpha);
-        write_pass(self.omega.len(), out, status, |out, status| {
-            write_lanes(self.dispatch, s, out, last, wraps, omega, alpha, status)
-        });
-    }
-}
-
 /// e^x for x ≤ 0, branch-free (so a loop calling it vectorises), relative
 /// error below 3·10⁻⁷; x below −87 gives e^−87 (≈ 1.6·10⁻³⁸), NaN gives a
 /// finite value.
@@ -620,76 +627,103 @@ fn pll_poles(kp: f64, ki: f64, t: f64, c: f64) -> [Complex<f64>; 3] {
     z
 }
 
-impl BatchEstimator for SdkfBank {
-    fn axes(&self) -> usize {
-        self.omega.len()
+/// Reset, state, seed, step and write of an SDKF bank.
+impl Kernel for Sdkf {
+    type State = SdkfState;
+    const ACCEL: bool = false;
+
+    fn new_state(&self, axes: usize) -> SdkfState {
+        SdkfState {
+            last: vec![0; axes],
+            wraps: vec![0; axes],
+            omega: vec![0.0; axes],
+            p: vec![self.c.r; axes],
+            pll_omega: vec![0.0; axes],
+            alpha: vec![0.0; axes],
+            pll_alpha_f: vec![0.0; axes],
+            pll_err: vec![0.0; axes],
+        }
     }
 
-    fn reset_axis(&mut self, axis: usize, count: i32) {
-        if axis >= self.omega.len() {
-            return;
-        }
-        self.last[axis] = count;
-        self.wraps[axis] = 0;
-        self.omega[axis] = 0.0;
-        self.p[axis] = self.c.r;
-        self.pll_omega[axis] = 0.0;
-        self.alpha[axis] = 0.0;
-        self.pll_alpha_f[axis] = 0.0;
-        self.pll_err[axis] = 0.0;
+    fn axes(s: &SdkfState) -> usize {
+        s.omega.len()
     }
 
     /// The position is the count's: no offset.
-    fn state(&self, axis: usize) -> Option<AxisState> {
-        let (last, wraps) = (*self.last.get(axis)?, self.wraps[axis]);
+    fn state(&self, s: &SdkfState, axis: usize) -> AxisState {
+        let (last, wraps) = (s.last[axis], s.wraps[axis]);
         let total = (i64::from(wraps) << 32).wrapping_add(i64::from(last));
-        let velocity = f64::from(self.omega[axis]) * self.si_speed;
-        let acceleration = f64::from(self.alpha[axis]) * self.si_accel;
-        Some(AxisState::without_accel(total, 0.0, velocity, acceleration))
+        let velocity = f64::from(s.omega[axis]) * self.si_speed;
+        let acceleration = f64::from(s.alpha[axis]) * self.si_accel;
+        AxisState::without_accel(total, 0.0, velocity, acceleration)
     }
 
     /// The Kalman and PLL speeds and the acceleration from `state` (in this
     /// bank's units), P at its reset value.
-    fn seed_state(&mut self, axis: usize, state: &AxisState) {
-        if axis >= self.omega.len() {
-            return;
-        }
+    fn seed(&self, s: &mut SdkfState, axis: usize, state: &AxisState) {
         let count = state.total as i32;
-        self.reset_axis(axis, count);
-        self.wraps[axis] = (state.total.wrapping_sub(i64::from(count)) >> 32) as i32;
+        self.reset(s, axis, count);
+        s.wraps[axis] = (state.total.wrapping_sub(i64::from(count)) >> 32) as i32;
         let unit = |x: f64, si: f64| {
             let v = x / si;
             if v.is_finite() { v as f32 } else { 0.0 }
         };
         let omega = unit(state.velocity, self.si_speed);
         let alpha = unit(state.acceleration, self.si_accel);
-        self.omega[axis] = omega;
-        self.pll_omega[axis] = omega;
-        self.alpha[axis] = alpha;
-        self.pll_alpha_f[axis] = alpha;
+        s.omega[axis] = omega;
+        s.pll_omega[axis] = omega;
+        s.alpha[axis] = alpha;
+        s.pll_alpha_f[axis] = alpha;
     }
 
-    fn step(&mut self, counts: &[i32], _expected_accel: &[f32], periods: u32) {
-        let (n, counts, s) = (periods.max(1), active(self.omega.len(), counts), self);
+    /// At rest at `count`, no wraps, P = R, the PLL at rest.
+    fn reset(&self, s: &mut SdkfState, axis: usize, count: i32) {
+        s.last[axis] = count;
+        s.wraps[axis] = 0;
+        s.omega[axis] = 0.0;
+        s.p[axis] = self.c.r;
+        s.pll_omega[axis] = 0.0;
+        s.alpha[axis] = 0.0;
+        s.pll_alpha_f[axis] = 0.0;
+        s.pll_err[axis] = 0.0;
+    }
+
+    /// [`step_lanes`] over the frame's axes (ă is not an input of the SDKF).
+    fn run(&self, s: &mut SdkfState, dispatch: Dispatch, f: Frame<'_>) {
+        let r = f.start..f.start + f.counts.len();
         // Each lane a separate `&mut` slice: the kernel's arguments do not alias.
-        let (last, wraps, omega, p) = (&mut s.last, &mut s.wraps, &mut s.omega, &mut s.p);
-        let (pw, a, af, e) = (
-            &mut s.pll_omega,
-            &mut s.alpha,
-            &mut s.pll_alpha_f,
-            &mut s.pll_err,
-        );
+        let (last, wraps) = (&mut s.last[r.clone()], &mut s.wraps[r.clone()]);
+        let (omega, p) = (&mut s.omega[r.clone()], &mut s.p[r.clone()]);
+        let (pw, a) = (&mut s.pll_omega[r.clone()], &mut s.alpha[r.clone()]);
+        let (af, e) = (&mut s.pll_alpha_f[r.clone()], &mut s.pll_err[r]);
+        let (q, accel, c, n, counts) = (self.q, self.accel, self.c, f.periods, f.counts);
         step_lanes(
-            s.dispatch, s.q, s.accel, s.c, n, counts, last, wraps, omega, p, pw, a, af, e,
+            dispatch, q, accel, c, n, counts, last, wraps, omega, p, pw, a, af, e,
         );
     }
 
-    fused_write_and_dispatch!();
+    /// [`write_lanes`]: this filter's own status bits are 0.
+    fn write(
+        &self,
+        s: &SdkfState,
+        dispatch: Dispatch,
+        out: &mut [AxisEstimate],
+        status: Option<&[u32]>,
+    ) {
+        let scale = WriteScale {
+            rad_per_count: self.rad_per_count,
+            si_speed: self.si_speed,
+            si_accel: self.si_accel,
+        };
+        let (last, wraps, omega, alpha) = (&s.last, &s.wraps, &s.omega, &s.alpha);
+        write_lanes(dispatch, scale, out, last, wraps, omega, alpha, status);
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::filter::BatchEstimator;
     use crate::filter::bank::testing::{W_AND_W, assert_status_in_write, rng};
     use core::f64::consts::TAU;
 
@@ -1005,15 +1039,16 @@ mod tests {
 
     /// Every state lane of axis `i`, as bits.
     fn state_bits(b: &SdkfBank, i: usize) -> [u32; 8] {
+        let s = b.lanes();
         [
-            b.last[i] as u32,
-            b.wraps[i] as u32,
-            b.omega[i].to_bits(),
-            b.p[i].to_bits(),
-            b.pll_omega[i].to_bits(),
-            b.alpha[i].to_bits(),
-            b.pll_alpha_f[i].to_bits(),
-            b.pll_err[i].to_bits(),
+            s.last[i] as u32,
+            s.wraps[i] as u32,
+            s.omega[i].to_bits(),
+            s.p[i].to_bits(),
+            s.pll_omega[i].to_bits(),
+            s.alpha[i].to_bits(),
+            s.pll_alpha_f[i].to_bits(),
+            s.pll_err[i].to_bits(),
         ]
     }
 
@@ -1039,7 +1074,7 @@ mod tests {
                 wide.reset_axis(i, c);
                 base.reset_axis(i, c);
             }
-            let mut counts: Vec<i32> = wide.last.clone();
+            let mut counts: Vec<i32> = wide.lanes().last.clone();
             let accel = vec![0f32; axes];
             let (mut o1, mut o2) = (vec![AxisEstimate::default(); axes], vec![AxisEstimate::default(); axes]);
             for _ in 0..50 {
@@ -1075,12 +1110,13 @@ mod tests {
         sut.step(&counts, &[0.0; 150], 1);
         let mut out = vec![AxisEstimate::default(); 150];
         sut.write(&mut out);
+        let (s, k) = (sut.lanes(), sut.coefficients());
         for (i, o) in out.iter().enumerate() {
-            let unwrapped = i64::from(sut.last[i]) + (i64::from(sut.wraps[i]) << 32);
+            let unwrapped = i64::from(s.last[i]) + (i64::from(s.wraps[i]) << 32);
             assert_eq!(unwrapped, i64::from(i32::MAX) - 40 + i as i64);
             assert_eq!(o.position, unwrapped as f64 * (TAU / 10_000.0));
-            let v = (f64::from(sut.omega[i]) * sut.si_speed) as f32;
-            let a = (f64::from(sut.alpha[i]) * sut.si_accel) as f32;
+            let v = (f64::from(s.omega[i]) * k.si_speed) as f32;
+            let a = (f64::from(s.alpha[i]) * k.si_accel) as f32;
             assert_eq!(
                 (o.velocity.to_bits(), o.acceleration.to_bits()),
                 (v.to_bits(), a.to_bits())
