@@ -724,6 +724,7 @@ impl Kernel for Sdkf {
 mod tests {
     use super::*;
     use crate::filter::BatchEstimator;
+    use crate::filter::bank::MAX_GAP_PERIODS;
     use crate::filter::bank::testing::{W_AND_W, assert_status_in_write, rng};
     use core::f64::consts::TAU;
 
@@ -1017,23 +1018,60 @@ mod tests {
 
     #[test]
     fn sdkf_never_panics_on_wild_counts() {
+        // Every jump between wild counts, over one period and over the
+        // longest gap the bank steps through (1025 periods).
         for q_max in [20.0, f64::INFINITY] {
             let p = SdkfParams {
                 q_max,
                 lambda: 1e30,
                 ..SdkfParams::default()
             };
-            let mut sut = SdkfBank::new(&p, &W_AND_W, 2);
-            sut.reset_axis(0, i32::MAX);
-            sut.reset_axis(1, 0);
-            for c in [i32::MIN, 0, i32::MAX, -5, i32::MIN] {
-                sut.step(&[c, c], &[f32::NAN, 0.0], u32::MAX);
-                sut.step(&[c, c], &[f32::NAN, 0.0], 1);
+            for periods in [1, 2, MAX_GAP_PERIODS + 1] {
+                let mut sut = SdkfBank::new(&p, &W_AND_W, 2);
+                sut.reset_axis(0, i32::MAX);
+                sut.reset_axis(1, 0);
+                for c in [i32::MIN, 0, i32::MAX, -5, i32::MIN] {
+                    sut.step(&[c, c], &[f32::NAN, 0.0], periods);
+                    sut.step(&[c, c], &[f32::NAN, 0.0], 1);
+                }
+                let mut out = [AxisEstimate::default(); 2];
+                sut.write(&mut out);
+                assert!(out.iter().all(|o| o.position.is_finite()));
+                assert!(out.iter().all(|o| o.velocity.is_finite()), "{out:?}");
             }
-            let mut out = [AxisEstimate::default(); 2];
-            sut.write(&mut out);
-            assert!(out.iter().all(|o| o.position.is_finite()));
-            assert!(out.iter().all(|o| o.velocity.is_finite()), "{out:?}");
+        }
+    }
+
+    #[test]
+    fn a_gap_past_the_limit_reinitialises_the_axes() {
+        // More than MAX_GAP_PERIODS + 1 periods: the active axes are reset
+        // at the step's counts (the bank's protocol); the others are kept.
+        let mut sut = SdkfBank::new(&SdkfParams::default(), &W_AND_W, 3);
+        let mut c = 0i32;
+        for _ in 0..100 {
+            c += 3;
+            sut.step(&[c, c, c], &[], 1);
+        }
+        let kept = state_bits(&sut, 2);
+        let mut want = sut.clone();
+        want.reset_axis(0, 17);
+        want.reset_axis(1, -4);
+        for periods in [MAX_GAP_PERIODS + 2, u32::MAX] {
+            let mut gap = sut.clone();
+            gap.step(&[17, -4], &[], periods);
+            for i in 0..2 {
+                assert_eq!(state_bits(&gap, i), state_bits(&want, i), "{periods}");
+            }
+            assert_eq!(state_bits(&gap, 2), kept);
+        }
+        // 1025 periods are still stepped through (the PLL by 1024), and
+        // only the frame's axes: the PLL of the others is not advanced.
+        for periods in [3, MAX_GAP_PERIODS + 1] {
+            let mut gap = sut.clone();
+            let next = c + 3 * periods as i32;
+            gap.step(&[next, next], &[], periods);
+            assert!(gap.lanes().omega[0] > 2.9 && gap.lanes().last[0] == next);
+            assert_eq!(state_bits(&gap, 2), kept, "{periods}");
         }
     }
 
