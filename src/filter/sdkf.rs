@@ -688,7 +688,8 @@ impl Kernel for Sdkf {
         s.pll_err[axis] = 0.0;
     }
 
-    /// [`step_lanes`] over the frame's axes (ă is not an input of the SDKF).
+    /// The fused pass (`step_lanes`) over the frame's axes (ă is not an input
+    /// of the SDKF).
     fn run(&self, s: &mut SdkfState, dispatch: Dispatch, f: Frame<'_>) {
         let r = f.start..f.start + f.counts.len();
         // Each lane a separate `&mut` slice: the kernel's arguments do not alias.
@@ -702,7 +703,7 @@ impl Kernel for Sdkf {
         );
     }
 
-    /// [`write_lanes`]: this filter's own status bits are 0.
+    /// One pass (`write_lanes`): this filter's own status bits are 0.
     fn write(
         &self,
         s: &SdkfState,
