@@ -119,7 +119,7 @@ pub struct Frame<'a> {
     /// The edge ages of the call's axes as far as the caller gave them
     /// (shorter, or empty: the rest are `u32::MAX`, not known).
     pub edge_age_ns: &'a [u32],
-    /// Periods since the last frame, 1 ..= [`MAX_GAP_PERIODS`] + 1.
+    /// Periods since the last frame, 1 ..= [`Kernel::MAX_GAP`] + 1.
     pub periods: u32,
 }
 
@@ -144,6 +144,12 @@ pub trait Kernel: Clone + core::fmt::Debug + Send {
     /// Whether [`run`](Self::run) reads ă (then a short ă slice is padded
     /// with zeros for it; else [`Frame::expected_accel`] is empty).
     const ACCEL: bool;
+
+    /// Most lost periods a frame is predicted through; after more the
+    /// frame re-initialises its axes at their counts. [`MAX_GAP_PERIODS`]
+    /// for the observers whose gap step needs it (the SSLKF family);
+    /// `u32::MAX` for a filter that steps through any gap itself.
+    const MAX_GAP: u32 = MAX_GAP_PERIODS;
 
     /// The state of `axes` axes, each at count 0, at rest.
     fn new_state(&self, axes: usize) -> Self::State;
@@ -236,7 +242,7 @@ impl<K: Kernel> BatchEstimator for Bank<K> {
 
     /// Advance `min(axes, counts.len())` axes; missing ă entries count as 0,
     /// missing edge ages as not known. `periods = 0` is taken as 1; more than
-    /// [`MAX_GAP_PERIODS`] + 1 re-initialises the axes at these counts.
+    /// [`Kernel::MAX_GAP`] + 1 re-initialises the axes at these counts.
     fn step_with_edges(
         &mut self,
         counts: &[i32],
@@ -247,7 +253,7 @@ impl<K: Kernel> BatchEstimator for Bank<K> {
         let periods = periods.max(1);
         let (kernel, state, dispatch) = (&self.kernel, &mut self.state, self.dispatch);
         let counts = active(K::axes(state), counts);
-        if periods - 1 > MAX_GAP_PERIODS {
+        if periods - 1 > K::MAX_GAP {
             for (i, &c) in counts.iter().enumerate() {
                 kernel.reset(state, i, c);
             }
