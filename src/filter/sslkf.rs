@@ -1660,7 +1660,7 @@ mod tests {
             // The measured angle equals the exact residue.
             let residue = target.rem_euclid(i64::from(cpr)) as u128;
             assert_eq!(
-                sut.core.q.meas[0] as u32,
+                sut.lanes().meas[0] as u32,
                 ((residue << 32) / u128::from(cpr)) as u32
             );
             // At rest the 16-bit error leaves a small limit cycle (measured

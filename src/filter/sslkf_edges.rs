@@ -511,7 +511,10 @@ impl Bank<SslkfEdgesF64> {
     ) -> Result<Self, DesignError> {
         let design = SslkfDesign::new(p, axis)?;
         let gains = gain_table_f64(&design, design.gains.g);
-        Ok(Self::of(SslkfEdgesF64::with_gain_table(&design, gains), axes))
+        Ok(Self::of(
+            SslkfEdgesF64::with_gain_table(&design, gains),
+            axes,
+        ))
     }
 
     /// The f64 filter with the gains the fixed-point bank's quantised table
@@ -596,6 +599,7 @@ mod tests {
     use super::*;
     use crate::design::{Gains, SslkfDesign};
     use crate::encoder::{EdgeTracker, Profile, Simulation};
+    use crate::filter::BatchEstimator;
     use crate::filter::bank::testing::limits_case;
     use crate::filter::fixed::TWO_POW_32;
     use crate::filter::sslkf::MAX_GAP_PERIODS;
@@ -668,7 +672,7 @@ mod tests {
         let (sut, _) = paper();
         let design = *sut.design();
         // Row 1 is the design's own quantised gain.
-        assert_eq!(sut.gains[1], GainRow::new(design.g_fixed));
+        assert_eq!(sut.coefficients().gains[1], GainRow::new(design.g_fixed));
         for d in [2usize, 5, 10, 40, 128] {
             let t = d as f64 * AXIS.period_s;
             let g = gain_table_f64(&design, design.gains.g)[d];
@@ -711,7 +715,7 @@ mod tests {
     fn project_matches_f64_works() {
         // The i64 projection against ω̃τ − ½aτ² in f64, at the format limits.
         let (sut, _) = paper();
-        let k = sut.core.kernel;
+        let k = sut.coefficients().base.kernel;
         let omega_shift = 16 + k.k1_shift;
         let accel_shift = 1 + TAU_BITS + k.k3_shift;
         for &(w, a, tau_q) in &[

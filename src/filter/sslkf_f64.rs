@@ -251,6 +251,7 @@ impl Bank<SslkfF64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::filter::BatchEstimator;
 
     #[test]
     fn constant_speed_is_tracked_works() {
