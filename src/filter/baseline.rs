@@ -920,7 +920,9 @@ mod tests {
         // The reference expressions, on banks stepped the same way.
         let mut iir_bank = IirBank::new(2.0, &W_AND_W, axes);
         let mut pll_bank = PllBank::new(1000.0, &W_AND_W, axes);
-        let counts: Vec<i32> = (0..axes).map(|i| i32::MAX - 3 + 7 * i as i32).collect();
+        let counts: Vec<i32> = (0..axes)
+            .map(|i| (i32::MAX - 3).wrapping_add(7 * i as i32))
+            .collect();
         for i in 0..axes {
             iir_bank.reset_axis(i, i32::MAX - 10);
             pll_bank.reset_axis(i, i32::MAX - 10);
