@@ -8,7 +8,7 @@
 //! followed exactly). Each `step` and `write` is one pass over the arrays,
 //! compiled per SIMD level and dispatched at run time ([`super::simd`]).
 
-use super::bank::{active, dispatched, fused_write_and_dispatch, write_pass};
+use super::bank::{MAX_GAP_PERIODS, active, dispatched, fused_write_and_dispatch, write_pass};
 use super::gap::GapGain;
 use super::simd::{Dispatch, i64_to_f64, record};
 use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, finite};
@@ -381,15 +381,22 @@ impl BatchEstimator for IirBank {
         self.alpha[axis] = finite(state.acceleration);
     }
 
+    /// More than [`MAX_GAP_PERIODS`] + 1 periods re-initialises the axes at these counts.
     fn step(&mut self, counts: &[i32], _expected_accel: &[f32], periods: u32) {
         let n = periods.max(1);
+        let counts = active(self.omega.len(), counts);
+        if n - 1 > MAX_GAP_PERIODS {
+            for (i, &c) in counts.iter().enumerate() {
+                self.reset_axis(i, c);
+            }
+            return;
+        }
         let dt = self.period_s * f64::from(n);
         let gain = if n == 1 {
             self.gain
         } else {
             iir_gain(f64::from(n), self.tau_periods)
         };
-        let counts = active(self.omega.len(), counts);
         let inv_dt = 1.0 / dt;
         let p = IirStep {
             rad_per_count: self.rad_per_count,
@@ -568,7 +575,14 @@ impl BatchEstimator for PllBank {
         self.alpha[axis] = finite(state.acceleration);
     }
 
+    /// More than [`MAX_GAP_PERIODS`] + 1 periods re-initialises the axes at these counts.
     fn step(&mut self, counts: &[i32], _expected_accel: &[f32], periods: u32) {
+        if periods.max(1) - 1 > MAX_GAP_PERIODS {
+            for (i, &c) in active(self.omega.len(), counts).iter().enumerate() {
+                self.reset_axis(i, c);
+            }
+            return;
+        }
         if periods > 1 {
             return self.step_gap(counts, periods);
         }
@@ -640,6 +654,28 @@ mod tests {
         sut.write(&mut out);
         let want = 2.0 * TAU / (10_000.0 * 100e-6);
         assert!((f64::from(out[0].velocity) - want).abs() < 1e-3);
+    }
+
+    #[test]
+    fn a_gap_beyond_the_limit_reinitialises_works() {
+        // The banks' protocol: MAX_GAP_PERIODS + 1 periods are stepped
+        // through, one more re-initialises the axes at the frame's counts.
+        let mut banks: [Box<dyn BatchEstimator>; 3] = [
+            Box::new(MMethodBank::new(&W_AND_W, 2)),
+            Box::new(IirBank::new(2.0, &W_AND_W, 2)),
+            Box::new(PllBank::new(1000.0, &W_AND_W, 2)),
+        ];
+        for (k, sut) in banks.iter_mut().enumerate() {
+            sut.reset_axis(0, 0);
+            sut.reset_axis(1, 0);
+            sut.step(&[5, 5], &[0.0; 2], 1);
+            sut.step(&[6, 900], &[0.0; 2], MAX_GAP_PERIODS + 1);
+            assert_ne!(sut.state(1).unwrap().velocity, 0.0, "bank {k}");
+            sut.step(&[7, i32::MIN], &[0.0; 2], MAX_GAP_PERIODS + 2);
+            assert_eq!(sut.state(0), Some(AxisState::at_rest(7)), "bank {k}");
+            let min = AxisState::at_rest(i64::from(i32::MIN));
+            assert_eq!(sut.state(1), Some(min), "bank {k}");
+        }
     }
 
     #[test]

@@ -17,7 +17,7 @@
 //! difference of two successive M/T speeds over the time between their
 //! edges. f64, structure-of-arrays, no allocation after construction.
 
-use super::bank::active;
+use super::bank::{MAX_GAP_PERIODS, active};
 use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, CountUnwrapper, finite};
 
 /// LinuxCNC's default `vel-timeout`, s.
@@ -97,7 +97,8 @@ impl BatchEstimator for MtMethodBank {
         self.step_with_edges(counts, expected_accel, &[], periods);
     }
 
-    /// Missing `edge_age_ns` entries are "not known".
+    /// Missing `edge_age_ns` entries are "not known"; more than
+    /// [`MAX_GAP_PERIODS`] + 1 periods re-initialises the axes at these counts.
     fn step_with_edges(
         &mut self,
         counts: &[i32],
@@ -105,6 +106,12 @@ impl BatchEstimator for MtMethodBank {
         edge_age_ns: &[u32],
         periods: u32,
     ) {
+        if periods.max(1) - 1 > MAX_GAP_PERIODS {
+            for (i, &c) in active(self.axes(), counts).iter().enumerate() {
+                self.reset_axis(i, c);
+            }
+            return;
+        }
         let dt = self.period_s * f64::from(periods.max(1));
         for (i, &c) in active(self.axes(), counts).iter().enumerate() {
             let delta = f64::from(self.counts.update(i, c));
@@ -232,6 +239,22 @@ mod tests {
             }
             last = v;
         }
+    }
+
+    #[test]
+    fn a_gap_beyond_the_limit_reinitialises_works() {
+        // MAX_GAP_PERIODS + 1 periods are stepped through, one more
+        // re-initialises at the frame's count (the last edge not known).
+        let mut sut = bank(0.5);
+        sut.step_with_edges(&[1], &[0.0], &[0], 1);
+        sut.step_with_edges(&[2], &[0.0], &[0], MAX_GAP_PERIODS + 1);
+        assert!(velocity(&sut) > 0.0);
+        sut.step_with_edges(&[-3], &[0.0], &[0], MAX_GAP_PERIODS + 2);
+        assert_eq!(sut.state(0), Some(AxisState::at_rest(-3)));
+        // At rest with the edge not known: the next step is the M-method's.
+        sut.step(&[-1], &[0.0], 1);
+        let want = 2.0 * TAU / (8192.0 * T);
+        assert!((velocity(&sut) - want).abs() < 1e-4 * want);
     }
 
     #[test]
