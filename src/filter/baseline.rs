@@ -5,13 +5,16 @@
 //! All three are f64, structure-of-arrays over axes, allocation-free after
 //! construction, and take raw counts as wrapping `i32` (the difference of two
 //! consecutive counts is taken wrapping, so a counter that wraps at ±2^31 is
-//! followed exactly). Each `step` and `write` is one pass over the arrays,
-//! compiled per SIMD level and dispatched at run time ([`super::simd`]).
+//! followed exactly). Each is a [`Kernel`] of the generic [`Bank`] (which
+//! keeps the step protocol): its coefficients (`MMethod`, `Iir`, `Pll`) apart
+//! from its state (`IirState`, `PllState`). Each step and write is one pass
+//! over the arrays, compiled per SIMD level and dispatched at run time
+//! ([`super::simd`]).
 
-use super::bank::{MAX_GAP_PERIODS, active, dispatched, fused_write_and_dispatch, write_pass};
+use super::bank::{Bank, Frame, Kernel, dispatched};
 use super::gap::GapGain;
 use super::simd::{Dispatch, i64_to_f64, record};
-use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, finite};
+use super::{AxisConfig, AxisEstimate, AxisState, finite};
 
 /// The M-method (Wang & Wan eq. 1, Bellini eq. 1): speed = Δcount·2π/(cpr·T·periods);
 /// acceleration by difference of that speed, Δω/(T·periods).
@@ -28,44 +31,61 @@ use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, finite};
 /// assert!((out[0].velocity - 4.0 * core::f32::consts::PI).abs() < 1e-4);
 /// ```
 ///
-/// It is the IIR bank below without filtering (τ = 0, gain 1): y = x, α = Δx/Δt.
+/// It is the IIR kernel below without filtering (τ = 0, gain 1): y = x,
+/// α = Δx/Δt. Its coefficients are the [`Iir`]'s, its state an [`IirState`].
 #[derive(Debug, Clone)]
-pub struct MMethodBank(IirBank);
+pub struct MMethod(Iir);
 
-impl MMethodBank {
-    /// A bank of `axes` M-method estimators for `axis`.
-    pub fn new(axis: &AxisConfig, axes: usize) -> Self {
-        Self(IirBank::new(0.0, axis, axes))
+/// A bank of M-method estimators.
+pub type MMethodBank = Bank<MMethod>;
+
+impl MMethod {
+    /// The coefficients for `axis`: the [`Iir`] with τ = 0.
+    pub fn new(axis: &AxisConfig) -> Self {
+        Self(Iir::new(0.0, axis))
     }
 }
 
-impl BatchEstimator for MMethodBank {
-    fn axes(&self) -> usize {
-        self.0.axes()
+/// The [`Iir`] kernel's, with τ = 0.
+impl Kernel for MMethod {
+    type State = IirState;
+    const ACCEL: bool = false;
+
+    fn new_state(&self, axes: usize) -> IirState {
+        self.0.new_state(axes)
     }
 
-    fn state(&self, axis: usize) -> Option<AxisState> {
-        self.0.state(axis)
+    fn axes(q: &IirState) -> usize {
+        Iir::axes(q)
     }
 
-    fn seed_state(&mut self, axis: usize, state: &AxisState) {
-        self.0.seed_state(axis, state);
+    fn state(&self, q: &IirState, axis: usize) -> AxisState {
+        self.0.state(q, axis)
     }
 
-    fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
-        self.0.step(counts, expected_accel, periods);
+    fn seed(&self, q: &mut IirState, axis: usize, state: &AxisState) {
+        self.0.seed(q, axis, state);
     }
 
-    fn write(&self, out: &mut [AxisEstimate]) {
-        self.0.write(out);
+    fn run(&self, q: &mut IirState, dispatch: Dispatch, f: Frame<'_>) {
+        self.0.run(q, dispatch, f);
     }
 
-    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
-        self.0.write_with_status(out, status);
+    fn write(
+        &self,
+        q: &IirState,
+        dispatch: Dispatch,
+        out: &mut [AxisEstimate],
+        status: Option<&[u32]>,
+    ) {
+        self.0.write(q, dispatch, out, status);
     }
+}
 
-    fn set_dispatch(&mut self, dispatch: Dispatch) {
-        self.0.set_dispatch(dispatch);
+impl Bank<MMethod> {
+    /// A bank of `axes` M-method estimators for `axis`.
+    pub fn new(axis: &AxisConfig, axes: usize) -> Self {
+        Self::of(MMethod::new(axis), axes)
     }
 }
 
@@ -74,27 +94,35 @@ impl BatchEstimator for MMethodBank {
 /// (Bellini's Fig. 2 uses τ = 2T and 5T). Acceleration by difference of the
 /// filtered speed.
 ///
-/// The step response after k periods is exactly 1 − e^{−kT/τ}.
+/// The step response after k periods is exactly 1 − e^{−kT/τ}. These are
+/// the coefficients; the per-axis state is an [`IirState`].
 #[derive(Debug, Clone)]
-pub struct IirBank {
+pub struct Iir {
     rad_per_count: f64,
     period_s: f64,
     tau_periods: f64,
     /// 1 − e^{−T/τ}, the gain for one period.
     gain: f64,
-    /// Unwrapped counts (their low 32 bits are the last raw count).
-    total: Vec<i64>,
-    /// Filtered speed, rad/s.
-    omega: Vec<f64>,
-    /// Acceleration, rad/s².
-    alpha: Vec<f64>,
-    dispatch: Dispatch,
 }
 
-impl IirBank {
-    /// A bank of `axes` low-pass filters with time constant `tau_periods` periods
+/// The per-axis state of the IIR and M-method banks, structure of arrays.
+#[derive(Debug, Clone)]
+pub struct IirState {
+    /// Unwrapped counts (their low 32 bits are the last raw count).
+    pub(crate) total: Vec<i64>,
+    /// Filtered speed, rad/s.
+    pub(crate) omega: Vec<f64>,
+    /// Acceleration, rad/s².
+    pub(crate) alpha: Vec<f64>,
+}
+
+/// A bank of IIR low-pass filters of the M-method speed.
+pub type IirBank = Bank<Iir>;
+
+impl Iir {
+    /// The coefficients for `axis` with time constant `tau_periods` periods
     /// (> 0; a non-positive or non-finite value is taken as 0, i.e. no filtering).
-    pub fn new(tau_periods: f64, axis: &AxisConfig, axes: usize) -> Self {
+    pub fn new(tau_periods: f64, axis: &AxisConfig) -> Self {
         let tau_periods = if tau_periods.is_finite() && tau_periods > 0.0 {
             tau_periods
         } else {
@@ -105,11 +133,15 @@ impl IirBank {
             period_s: axis.period_s,
             tau_periods,
             gain: iir_gain(1.0, tau_periods),
-            total: vec![0; axes],
-            omega: vec![0.0; axes],
-            alpha: vec![0.0; axes],
-            dispatch: Dispatch::from_env(),
         }
+    }
+}
+
+impl Bank<Iir> {
+    /// A bank of `axes` low-pass filters with time constant `tau_periods` periods
+    /// (> 0; a non-positive or non-finite value is taken as 0, i.e. no filtering).
+    pub fn new(tau_periods: f64, axis: &AxisConfig, axes: usize) -> Self {
+        Self::of(Iir::new(tau_periods, axis), axes)
     }
 }
 
@@ -349,48 +381,39 @@ fn iir_gain(periods: f64, tau_periods: f64) -> f64 {
     }
 }
 
-impl IirBank {
-    /// [`write_f64`] of this bank, through the write protocol.
-    fn write_status(&self, out: &mut [AxisEstimate], status: Option<&[u32]>) {
-        let (d, rpc, total) = (self.dispatch, self.rad_per_count, &self.total);
-        let (omega, alpha) = (&self.omega, &self.alpha);
-        write_pass(omega.len(), out, status, |o, st| {
-            write_f64(d, rpc, o, total, None, omega, alpha, st)
-        });
-    }
-}
+/// The IIR's step and write (and the M-method's, τ = 0).
+impl Kernel for Iir {
+    type State = IirState;
+    const ACCEL: bool = false;
 
-impl BatchEstimator for IirBank {
-    fn axes(&self) -> usize {
-        self.omega.len()
+    fn new_state(&self, axes: usize) -> IirState {
+        IirState {
+            total: vec![0; axes],
+            omega: vec![0.0; axes],
+            alpha: vec![0.0; axes],
+        }
+    }
+
+    fn axes(q: &IirState) -> usize {
+        q.omega.len()
     }
 
     /// The position is the count's: no offset.
-    fn state(&self, axis: usize) -> Option<AxisState> {
-        let (total, w, a) = (*self.total.get(axis)?, self.omega[axis], self.alpha[axis]);
-        Some(AxisState::without_accel(total, 0.0, w, a))
+    fn state(&self, q: &IirState, axis: usize) -> AxisState {
+        AxisState::without_accel(q.total[axis], 0.0, q.omega[axis], q.alpha[axis])
     }
 
     /// The low-passed speed and the acceleration from `state`.
-    fn seed_state(&mut self, axis: usize, state: &AxisState) {
-        if axis >= self.omega.len() {
-            return;
-        }
-        self.total[axis] = state.total;
-        self.omega[axis] = finite(state.velocity);
-        self.alpha[axis] = finite(state.acceleration);
+    fn seed(&self, q: &mut IirState, axis: usize, state: &AxisState) {
+        q.total[axis] = state.total;
+        q.omega[axis] = finite(state.velocity);
+        q.alpha[axis] = finite(state.acceleration);
     }
 
-    /// More than [`MAX_GAP_PERIODS`] + 1 periods re-initialises the axes at these counts.
-    fn step(&mut self, counts: &[i32], _expected_accel: &[f32], periods: u32) {
-        let n = periods.max(1);
-        let counts = active(self.omega.len(), counts);
-        if n - 1 > MAX_GAP_PERIODS {
-            for (i, &c) in counts.iter().enumerate() {
-                self.reset_axis(i, c);
-            }
-            return;
-        }
+    /// One [`iir_step`] over the frame's axes: the difference over all
+    /// `periods`, filtered with the gain for `periods`.
+    fn run(&self, q: &mut IirState, dispatch: Dispatch, f: Frame<'_>) {
+        let n = f.periods;
         let dt = self.period_s * f64::from(n);
         let gain = if n == 1 {
             self.gain
@@ -407,15 +430,26 @@ impl BatchEstimator for IirBank {
             fma_ok: fma_quotient_is_exact(self.rad_per_count, dt, inv_dt, gain),
             x_states: self.tau_periods == 0.0,
         };
+        let r = f.start..f.start + f.counts.len();
         let (total, omega, alpha) = (
-            &mut self.total[..],
-            &mut self.omega[..],
-            &mut self.alpha[..],
+            &mut q.total[r.clone()],
+            &mut q.omega[r.clone()],
+            &mut q.alpha[r],
         );
-        iir_step_dispatched(self.dispatch, p, counts, total, omega, alpha);
+        iir_step_dispatched(dispatch, p, f.counts, total, omega, alpha);
     }
 
-    fused_write_and_dispatch!();
+    /// [`write_f64`] without an offset, the frame's status in the same pass.
+    fn write(
+        &self,
+        q: &IirState,
+        dispatch: Dispatch,
+        out: &mut [AxisEstimate],
+        status: Option<&[u32]>,
+    ) {
+        let (rpc, total, omega, alpha) = (self.rad_per_count, &q.total, &q.omega, &q.alpha);
+        write_f64(dispatch, rpc, out, total, None, omega, alpha, status);
+    }
 }
 
 /// The second-order tracking PLL of common drive firmware (a type-II
@@ -428,48 +462,52 @@ impl BatchEstimator for IirBank {
 /// sample's count (before the prediction to the next). θ̂ is kept relative to the
 /// latest count, so the error is computed from wrapping count differences
 /// and loses no precision however far the axis turns.
+///
+/// These are the coefficients; the per-axis state is a [`PllState`].
 #[derive(Debug, Clone)]
-pub struct PllBank {
+pub struct Pll {
     rad_per_count: f64,
     period_s: f64,
     kp: f64,
     ki: f64,
-    /// Unwrapped counts (their low 32 bits are the last raw count).
-    total: Vec<i64>,
-    /// θ̂ − θ_meas(latest count), rad.
-    theta_rel: Vec<f64>,
-    /// ω̂, rad/s.
-    omega: Vec<f64>,
-    /// ki·e, rad/s².
-    alpha: Vec<f64>,
-    /// The latest position error e, rad.
-    err: Vec<f64>,
     /// The gain of the measurement after lost frames (the loop as the
     /// observer θ̂ = θ̃ + kp·T·e, ω̂ = ω̃ + ki·T·e; see [`super::gap`]).
     gap: GapGain,
-    dispatch: Dispatch,
 }
 
-impl PllBank {
-    /// A bank of `axes` PLLs of bandwidth `bw` rad/s (kp = 2·bw, ki = bw²).
-    pub fn new(bw: f64, axis: &AxisConfig, axes: usize) -> Self {
+/// The per-axis state of the PLL bank, structure of arrays.
+#[derive(Debug, Clone)]
+pub struct PllState {
+    /// Unwrapped counts (their low 32 bits are the last raw count).
+    pub(crate) total: Vec<i64>,
+    /// θ̂ − θ_meas(latest count), rad.
+    pub(crate) theta_rel: Vec<f64>,
+    /// ω̂, rad/s.
+    pub(crate) omega: Vec<f64>,
+    /// ki·e, rad/s².
+    pub(crate) alpha: Vec<f64>,
+    /// The latest position error e, rad.
+    pub(crate) err: Vec<f64>,
+}
+
+/// A bank of tracking PLLs.
+pub type PllBank = Bank<Pll>;
+
+impl Pll {
+    /// The coefficients of a PLL of bandwidth `bw` rad/s (kp = 2·bw,
+    /// ki = bw²) for `axis` (a non-positive or non-finite `bw` is 0).
+    pub fn new(bw: f64, axis: &AxisConfig) -> Self {
         let bw = if bw.is_finite() && bw > 0.0 { bw } else { 0.0 };
         Self {
             rad_per_count: axis.rad_per_count(),
             period_s: axis.period_s,
             kp: 2.0 * bw,
             ki: bw * bw,
-            total: vec![0; axes],
-            theta_rel: vec![0.0; axes],
-            omega: vec![0.0; axes],
-            alpha: vec![0.0; axes],
-            err: vec![0.0; axes],
             gap: GapGain::new(
                 [2.0 * bw * axis.period_s, bw * bw * axis.period_s, 0.0],
                 axis.period_s,
                 axis.rad_per_count(),
             ),
-            dispatch: Dispatch::from_env(),
         }
     }
 
@@ -477,23 +515,33 @@ impl PllBank {
     /// every period since the last frame, θ̃ = θ̂ + p·T·ω̂, then the gap gain's
     /// correction. The position written is the corrected θ̂ (the one-period
     /// step writes θ̃, the error left by a gap is not).
-    fn step_gap(&mut self, counts: &[i32], periods: u32) {
+    fn run_gap(&self, q: &mut PllState, f: Frame<'_>) {
         let t = self.period_s;
-        let [g1, g2, _] = self.gap.gain(periods);
-        let coast = t * f64::from(periods - 1);
-        let dt = t * f64::from(periods);
-        for (i, &c) in active(self.omega.len(), counts).iter().enumerate() {
-            let delta = c.wrapping_sub(self.total[i] as i32);
-            self.total[i] = self.total[i].wrapping_add(i64::from(delta));
-            let th =
-                self.theta_rel[i] + coast * self.omega[i] - f64::from(delta) * self.rad_per_count;
+        let [g1, g2, _] = self.gap.gain(f.periods);
+        let coast = t * f64::from(f.periods - 1);
+        let dt = t * f64::from(f.periods);
+        let r = f.start..f.start + f.counts.len();
+        let (total, theta_rel) = (&mut q.total[r.clone()], &mut q.theta_rel[r.clone()]);
+        let (omega, alpha) = (&mut q.omega[r.clone()], &mut q.alpha[r.clone()]);
+        let err = &mut q.err[r];
+        for (i, &c) in f.counts.iter().enumerate() {
+            let delta = c.wrapping_sub(total[i] as i32);
+            total[i] = total[i].wrapping_add(i64::from(delta));
+            let th = theta_rel[i] + coast * omega[i] - f64::from(delta) * self.rad_per_count;
             let e = -th;
-            let w = self.omega[i] + g2 * e;
-            self.theta_rel[i] = th + g1 * e + t * w;
-            self.omega[i] = w;
-            self.alpha[i] = g2 * e / dt;
-            self.err[i] = e - g1 * e;
+            let w = omega[i] + g2 * e;
+            theta_rel[i] = th + g1 * e + t * w;
+            omega[i] = w;
+            alpha[i] = g2 * e / dt;
+            err[i] = e - g1 * e;
         }
+    }
+}
+
+impl Bank<Pll> {
+    /// A bank of `axes` PLLs of bandwidth `bw` rad/s (kp = 2·bw, ki = bw²).
+    pub fn new(bw: f64, axis: &AxisConfig, axes: usize) -> Self {
+        Self::of(Pll::new(bw, axis), axes)
     }
 }
 
@@ -537,54 +585,46 @@ dispatched! {
     }
 }
 
-impl PllBank {
-    /// [`write_f64`] of this bank (position less the loop's error), through
-    /// the write protocol.
-    fn write_status(&self, out: &mut [AxisEstimate], status: Option<&[u32]>) {
-        let (d, rpc, total) = (self.dispatch, self.rad_per_count, &self.total);
-        let (omega, alpha, err) = (&self.omega, &self.alpha, Some(&self.err[..]));
-        write_pass(omega.len(), out, status, |o, st| {
-            write_f64(d, rpc, o, total, err, omega, alpha, st)
-        });
-    }
-}
+/// The PLL's step (the gap step after lost frames) and write.
+impl Kernel for Pll {
+    type State = PllState;
+    const ACCEL: bool = false;
 
-impl BatchEstimator for PllBank {
-    fn axes(&self) -> usize {
-        self.omega.len()
+    fn new_state(&self, axes: usize) -> PllState {
+        PllState {
+            total: vec![0; axes],
+            theta_rel: vec![0.0; axes],
+            omega: vec![0.0; axes],
+            alpha: vec![0.0; axes],
+            err: vec![0.0; axes],
+        }
+    }
+
+    fn axes(q: &PllState) -> usize {
+        q.omega.len()
     }
 
     /// The position written (θ_meas − e) as the offset.
-    fn state(&self, axis: usize) -> Option<AxisState> {
-        let (total, offset) = (*self.total.get(axis)?, -self.err[axis]);
-        let (w, a) = (self.omega[axis], self.alpha[axis]);
-        Some(AxisState::without_accel(total, offset, w, a))
+    fn state(&self, q: &PllState, axis: usize) -> AxisState {
+        let (total, offset) = (q.total[axis], -q.err[axis]);
+        AxisState::without_accel(total, offset, q.omega[axis], q.alpha[axis])
     }
 
     /// The loop's position, speed (its integrator) and acceleration from
     /// `state`; its prediction to the next sample θ̂ + T·ω̂.
-    fn seed_state(&mut self, axis: usize, state: &AxisState) {
-        if axis >= self.omega.len() {
-            return;
-        }
+    fn seed(&self, q: &mut PllState, axis: usize, state: &AxisState) {
         let (offset, omega) = (finite(state.offset), finite(state.velocity));
-        self.total[axis] = state.total;
-        self.err[axis] = -offset;
-        self.theta_rel[axis] = offset + self.period_s * omega;
-        self.omega[axis] = omega;
-        self.alpha[axis] = finite(state.acceleration);
+        q.total[axis] = state.total;
+        q.err[axis] = -offset;
+        q.theta_rel[axis] = offset + self.period_s * omega;
+        q.omega[axis] = omega;
+        q.alpha[axis] = finite(state.acceleration);
     }
 
-    /// More than [`MAX_GAP_PERIODS`] + 1 periods re-initialises the axes at these counts.
-    fn step(&mut self, counts: &[i32], _expected_accel: &[f32], periods: u32) {
-        if periods.max(1) - 1 > MAX_GAP_PERIODS {
-            for (i, &c) in active(self.omega.len(), counts).iter().enumerate() {
-                self.reset_axis(i, c);
-            }
-            return;
-        }
-        if periods > 1 {
-            return self.step_gap(counts, periods);
+    /// One [`pll_step`] over the frame's axes; after lost frames the gap step.
+    fn run(&self, q: &mut PllState, dispatch: Dispatch, f: Frame<'_>) {
+        if f.periods > 1 {
+            return self.run_gap(q, f);
         }
         let t = self.period_s;
         let coast = 0.0;
@@ -595,17 +635,28 @@ impl BatchEstimator for PllBank {
             kp: self.kp,
             ki: self.ki,
         };
-        let counts = active(self.omega.len(), counts);
+        let r = f.start..f.start + f.counts.len();
         let (total, th, w) = (
-            &mut self.total[..],
-            &mut self.theta_rel[..],
-            &mut self.omega[..],
+            &mut q.total[r.clone()],
+            &mut q.theta_rel[r.clone()],
+            &mut q.omega[r.clone()],
         );
-        let (a, e) = (&mut self.alpha[..], &mut self.err[..]);
-        pll_step(self.dispatch, p, counts, total, th, w, a, e);
+        let (a, e) = (&mut q.alpha[r.clone()], &mut q.err[r]);
+        pll_step(dispatch, p, f.counts, total, th, w, a, e);
     }
 
-    fused_write_and_dispatch!();
+    /// [`write_f64`] with the position less the loop's error, the frame's
+    /// status in the same pass.
+    fn write(
+        &self,
+        q: &PllState,
+        dispatch: Dispatch,
+        out: &mut [AxisEstimate],
+        status: Option<&[u32]>,
+    ) {
+        let (rpc, total, err) = (self.rad_per_count, &q.total, Some(&q.err[..]));
+        write_f64(dispatch, rpc, out, total, err, &q.omega, &q.alpha, status);
+    }
 }
 
 /// An estimate with no status bits, field by field (the reference the
@@ -624,6 +675,8 @@ fn estimate(position: f64, omega: f64, alpha: f64) -> AxisEstimate {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::filter::BatchEstimator;
+    use crate::filter::bank::MAX_GAP_PERIODS;
     use crate::filter::bank::testing::{W_AND_W, assert_status_in_write, rng, run};
     use core::f64::consts::TAU;
 
@@ -849,8 +902,9 @@ mod tests {
                     sut.step(&[5, 5, 5], &[0.0; 3], 1);
                     subnormal |= y.is_subnormal();
                     for i in 0..3 {
-                        assert_eq!(sut.omega[i].to_bits(), y.to_bits(), "{tau} {seed} k={k}");
-                        assert_eq!(sut.alpha[i].to_bits(), a.to_bits(), "{tau} {seed} k={k}");
+                        let q = sut.lanes();
+                        assert_eq!(q.omega[i].to_bits(), y.to_bits(), "{tau} {seed} k={k}");
+                        assert_eq!(q.alpha[i].to_bits(), a.to_bits(), "{tau} {seed} k={k}");
                     }
                 }
                 assert_eq!(subnormal, tau > 0.0, "{tau} {seed}");
@@ -937,9 +991,13 @@ mod tests {
             }
         }
         let rpc = TAU / 10_000.0;
-        let iir = |b: &IirBank, i: usize| estimate(b.total[i] as f64 * rpc, b.omega[i], b.alpha[i]);
+        let iir = |b: &IirBank, i: usize| {
+            let q = b.lanes();
+            estimate(q.total[i] as f64 * rpc, q.omega[i], q.alpha[i])
+        };
         let pll = |b: &PllBank, i: usize| {
-            estimate(b.total[i] as f64 * rpc - b.err[i], b.omega[i], b.alpha[i])
+            let q = b.lanes();
+            estimate(q.total[i] as f64 * rpc - q.err[i], q.omega[i], q.alpha[i])
         };
         for (k, bank) in banks.iter().enumerate() {
             assert_status_in_write(bank.as_ref(), &status, 5);
