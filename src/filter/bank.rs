@@ -16,17 +16,18 @@ pub const MAX_GAP_PERIODS: u32 = 1024;
 /// the widest [`multiversioned!`](super::simd) variant of the `widest` body
 /// for [`Dispatch::Widest`](super::Dispatch::Widest) and the `baseline` body
 /// (the same body when only one is given) for `Dispatch::Baseline`. The
-/// signature is written once; both bodies see the arguments by name.
+/// signature (with an optional visibility) is written once; both bodies see
+/// the arguments by name.
 macro_rules! dispatched {
     (
         $(#[$attr:meta])*
-        fn $name:ident($($arg:ident: $ty:ty),* $(,)?)
+        $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?)
         widest { $($widest:tt)* }
         baseline { $($baseline:tt)* }
     ) => {
         $(#[$attr])*
         #[allow(clippy::too_many_arguments)]
-        fn $name(dispatch: $crate::filter::simd::Dispatch, $($arg: $ty),*) {
+        $vis fn $name(dispatch: $crate::filter::simd::Dispatch, $($arg: $ty),*) {
             $crate::filter::simd::multiversioned! {
                 #[allow(clippy::too_many_arguments)]
                 fn widest($($arg: $ty),*) { $($widest)* }
@@ -39,11 +40,11 @@ macro_rules! dispatched {
     };
     (
         $(#[$attr:meta])*
-        fn $name:ident($($arg:ident: $ty:ty),* $(,)?) { $($body:tt)* }
+        $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) { $($body:tt)* }
     ) => {
         $crate::filter::bank::dispatched! {
             $(#[$attr])*
-            fn $name($($arg: $ty),*) widest { $($body)* } baseline { $($body)* }
+            $vis fn $name($($arg: $ty),*) widest { $($body)* } baseline { $($body)* }
         }
     };
 }
@@ -297,7 +298,8 @@ impl<K: Kernel> BatchEstimator for Bank<K> {
 /// What the banks' unit tests share.
 #[cfg(test)]
 pub(crate) mod testing {
-    use super::super::{AxisConfig, AxisEstimate, BatchEstimator};
+    use super::super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, Dispatch};
+    use super::{Frame, Kernel};
     use crate::params::SslkfParams;
     use core::f64::consts::TAU;
     use proptest::prelude::*;
@@ -370,6 +372,55 @@ pub(crate) mod testing {
                 out[0]
             })
             .collect()
+    }
+
+    /// [`Kernel::run`] honours [`Frame::start`]: a frame split in three
+    /// calls (`start` 0, 2, 5; both kernel variants) advances the axes as the
+    /// whole frame does, over a few steps of `periods` from seeded states,
+    /// and a call leaves the axes outside it as they were.
+    pub(crate) fn assert_run_honours_start<K: Kernel>(kernel: &K, periods: u32) {
+        const AXES: usize = 7;
+        let mut whole = kernel.new_state(AXES);
+        for i in 0..AXES {
+            let seed = AxisState {
+                total: 10 * i as i64 - 20,
+                offset: 1e-4 * i as f64,
+                velocity: 3.0 * i as f64 - 7.0,
+                acceleration: 50.0 - 20.0 * i as f64,
+                expected_accel: 0.0,
+            };
+            kernel.seed(&mut whole, i, &seed);
+        }
+        let mut parts = whole.clone();
+        let accel = [25.0f32; AXES];
+        let ages: [u32; AXES] = core::array::from_fn(|i| match i % 3 {
+            0 => u32::MAX,
+            1 => 20_000 * i as u32,
+            _ => 0,
+        });
+        for k in 1..=4 {
+            let counts: [i32; AXES] = core::array::from_fn(|i| 10 * i as i32 - 20 + k * i as i32);
+            let frame = |r: core::ops::Range<usize>| Frame {
+                start: r.start,
+                counts: &counts[r.clone()],
+                expected_accel: if K::ACCEL { &accel[r.clone()] } else { &[] },
+                edge_age_ns: &ages[r],
+                periods,
+            };
+            kernel.run(&mut whole, Dispatch::Baseline, frame(0..AXES));
+            let before = parts.clone();
+            kernel.run(&mut parts, Dispatch::Widest, frame(2..5));
+            for i in (0..2).chain(5..AXES) {
+                let (got, want) = (kernel.state(&parts, i), kernel.state(&before, i));
+                assert_eq!(got, want, "axis {i} outside the call, step {k}");
+            }
+            kernel.run(&mut parts, Dispatch::Baseline, frame(0..2));
+            kernel.run(&mut parts, Dispatch::Baseline, frame(5..AXES));
+            for i in 0..AXES {
+                let (got, want) = (kernel.state(&parts, i), kernel.state(&whole, i));
+                assert_eq!(got, want, "axis {i}, step {k}");
+            }
+        }
     }
 
     /// `write_with_status` is `write` with the status set, for a status of

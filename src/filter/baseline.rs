@@ -331,10 +331,11 @@ dispatched! {
 dispatched! {
     /// position = total·rad/count − `offset`, velocity ω, acceleration α (the
     /// expressions of `estimate`), status `status[i]` (0 without), for
-    /// `out.len()` axes. `offset` is None for no offset (the IIR), the PLL's
-    /// error otherwise. One loop storing each record as three u64 words
-    /// ([`record`]), which vectorises (field by field it ran scalar).
-    fn write_f64(
+    /// `out.len()` axes. `offset` is None for no offset (the IIR, the M/T
+    /// method), the PLL's error otherwise. One loop storing each record as
+    /// three u64 words ([`record`]), which vectorises (field by field it ran
+    /// scalar).
+    pub(super) fn write_f64(
         rad_per_count: f64,
         out: &mut [AxisEstimate],
         total: &[i64],
@@ -410,7 +411,7 @@ impl Kernel for Iir {
         q.alpha[axis] = finite(state.acceleration);
     }
 
-    /// One [`iir_step`] over the frame's axes: the difference over all
+    /// One `iir_step` over the frame's axes: the difference over all
     /// `periods`, filtered with the gain for `periods`.
     fn run(&self, q: &mut IirState, dispatch: Dispatch, f: Frame<'_>) {
         let n = f.periods;
@@ -439,7 +440,7 @@ impl Kernel for Iir {
         iir_step_dispatched(dispatch, p, f.counts, total, omega, alpha);
     }
 
-    /// [`write_f64`] without an offset, the frame's status in the same pass.
+    /// `write_f64` without an offset, the frame's status in the same pass.
     fn write(
         &self,
         q: &IirState,
@@ -621,7 +622,7 @@ impl Kernel for Pll {
         q.alpha[axis] = finite(state.acceleration);
     }
 
-    /// One [`pll_step`] over the frame's axes; after lost frames the gap step.
+    /// One `pll_step` over the frame's axes; after lost frames the gap step.
     fn run(&self, q: &mut PllState, dispatch: Dispatch, f: Frame<'_>) {
         if f.periods > 1 {
             return self.run_gap(q, f);
@@ -645,7 +646,7 @@ impl Kernel for Pll {
         pll_step(dispatch, p, f.counts, total, th, w, a, e);
     }
 
-    /// [`write_f64`] with the position less the loop's error, the frame's
+    /// `write_f64` with the position less the loop's error, the frame's
     /// status in the same pass.
     fn write(
         &self,
@@ -677,7 +678,9 @@ mod tests {
     use super::*;
     use crate::filter::BatchEstimator;
     use crate::filter::bank::MAX_GAP_PERIODS;
-    use crate::filter::bank::testing::{W_AND_W, assert_status_in_write, rng, run};
+    use crate::filter::bank::testing::{
+        W_AND_W, assert_run_honours_start, assert_status_in_write, rng, run,
+    };
     use core::f64::consts::TAU;
 
     #[test]
@@ -728,6 +731,15 @@ mod tests {
             assert_eq!(sut.state(0), Some(AxisState::at_rest(7)), "bank {k}");
             let min = AxisState::at_rest(i64::from(i32::MIN));
             assert_eq!(sut.state(1), Some(min), "bank {k}");
+        }
+    }
+
+    #[test]
+    fn kernels_honour_the_frame_start_works() {
+        for periods in [1, 3, MAX_GAP_PERIODS + 1] {
+            assert_run_honours_start(&MMethod::new(&W_AND_W), periods);
+            assert_run_honours_start(&Iir::new(2.0, &W_AND_W), periods);
+            assert_run_honours_start(&Pll::new(1000.0, &W_AND_W), periods);
         }
     }
 

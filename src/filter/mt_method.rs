@@ -15,35 +15,48 @@
 //! `vel-timeout`, default 0.5 s as there). With an unknown edge age
 //! (`u32::MAX`) the period is estimated by the M-method. Acceleration is the
 //! difference of two successive M/T speeds over the time between their
-//! edges. f64, structure-of-arrays, no allocation after construction.
+//! edges. f64, structure-of-arrays, no allocation after construction: a
+//! [`Kernel`] of the generic [`Bank`], which keeps the step protocol (a gap
+//! beyond its limit re-initialises); the estimates are written by the
+//! baselines' vectorised store, with the frame's status in the same pass.
 
-use super::bank::{MAX_GAP_PERIODS, active};
-use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, CountUnwrapper, finite};
+use super::bank::{Bank, Frame, Kernel};
+use super::baseline::write_f64;
+use super::{AxisConfig, AxisEstimate, AxisState, CountUnwrapper, Dispatch, finite};
 
 /// LinuxCNC's default `vel-timeout`, s.
 pub const DEFAULT_TIMEOUT_S: f64 = 0.5;
 
-/// The M/T method for a bank of identical axes.
+/// The coefficients of the M/T method; the per-axis state is an
+/// [`MtMethodState`].
 #[derive(Debug, Clone)]
-pub struct MtMethodBank {
+pub struct MtMethod {
     rad_per_count: f64,
     period_s: f64,
     timeout_s: f64,
-    counts: CountUnwrapper,
-    /// Time from the last edge to the last sample, s (infinite: not known).
-    since_edge: Vec<f64>,
-    /// Reported speed, rad/s.
-    omega: Vec<f64>,
-    /// The last M/T measurement, rad/s (what is held).
-    measured: Vec<f64>,
-    /// Acceleration, rad/s².
-    alpha: Vec<f64>,
 }
 
-impl MtMethodBank {
-    /// A bank of `axes` M/T estimators for `axis`; the speed drops to 0 after
-    /// `timeout_s` without an edge (non-finite or ≤ 0: [`DEFAULT_TIMEOUT_S`]).
-    pub fn new(timeout_s: f64, axis: &AxisConfig, axes: usize) -> Self {
+/// The per-axis state of the M/T method, structure of arrays.
+#[derive(Debug, Clone)]
+pub struct MtMethodState {
+    pub(crate) counts: CountUnwrapper,
+    /// Time from the last edge to the last sample, s (infinite: not known).
+    pub(crate) since_edge: Vec<f64>,
+    /// Reported speed, rad/s.
+    pub(crate) omega: Vec<f64>,
+    /// The last M/T measurement, rad/s (what is held).
+    pub(crate) measured: Vec<f64>,
+    /// Acceleration, rad/s².
+    pub(crate) alpha: Vec<f64>,
+}
+
+/// The M/T method for a bank of identical axes.
+pub type MtMethodBank = Bank<MtMethod>;
+
+impl MtMethod {
+    /// The coefficients for `axis`; the speed drops to 0 after `timeout_s`
+    /// without an edge (non-finite or ≤ 0: [`DEFAULT_TIMEOUT_S`]).
+    pub fn new(timeout_s: f64, axis: &AxisConfig) -> Self {
         let timeout_s = if timeout_s.is_finite() && timeout_s > 0.0 {
             timeout_s
         } else {
@@ -53,11 +66,6 @@ impl MtMethodBank {
             rad_per_count: axis.rad_per_count(),
             period_s: axis.period_s,
             timeout_s,
-            counts: CountUnwrapper::new(axes),
-            since_edge: vec![f64::INFINITY; axes],
-            omega: vec![0.0; axes],
-            measured: vec![0.0; axes],
-            alpha: vec![0.0; axes],
         }
     }
 
@@ -67,65 +75,74 @@ impl MtMethodBank {
     }
 }
 
-impl BatchEstimator for MtMethodBank {
-    fn axes(&self) -> usize {
-        self.omega.len()
+impl Bank<MtMethod> {
+    /// A bank of `axes` M/T estimators for `axis`; the speed drops to 0 after
+    /// `timeout_s` without an edge (non-finite or ≤ 0: [`DEFAULT_TIMEOUT_S`]).
+    pub fn new(timeout_s: f64, axis: &AxisConfig, axes: usize) -> Self {
+        Self::of(MtMethod::new(timeout_s, axis), axes)
+    }
+
+    /// The timeout in use, s.
+    pub fn timeout_s(&self) -> f64 {
+        self.coefficients().timeout_s
+    }
+}
+
+/// The M/T method's step (per axis, branching: not vectorised) and write.
+impl Kernel for MtMethod {
+    type State = MtMethodState;
+    const ACCEL: bool = false;
+
+    fn new_state(&self, axes: usize) -> MtMethodState {
+        MtMethodState {
+            counts: CountUnwrapper::new(axes),
+            since_edge: vec![f64::INFINITY; axes],
+            omega: vec![0.0; axes],
+            measured: vec![0.0; axes],
+            alpha: vec![0.0; axes],
+        }
+    }
+
+    fn axes(q: &MtMethodState) -> usize {
+        q.omega.len()
     }
 
     /// The position is the count's: no offset.
-    fn state(&self, axis: usize) -> Option<AxisState> {
-        let total = *self.counts.totals().get(axis)?;
-        let (w, a) = (self.omega[axis], self.alpha[axis]);
-        Some(AxisState::without_accel(total, 0.0, w, a))
+    fn state(&self, q: &MtMethodState, axis: usize) -> AxisState {
+        let (w, a) = (q.omega[axis], q.alpha[axis]);
+        AxisState::without_accel(q.counts.total(axis), 0.0, w, a)
     }
 
     /// The speed (also as the held measurement) and the acceleration from
     /// `state`; the last edge's time not known.
-    fn seed_state(&mut self, axis: usize, state: &AxisState) {
-        if axis >= self.axes() {
-            return;
-        }
-        self.counts.set(axis, state.total);
-        self.since_edge[axis] = f64::INFINITY;
-        self.omega[axis] = finite(state.velocity);
-        self.measured[axis] = self.omega[axis];
-        self.alpha[axis] = finite(state.acceleration);
+    fn seed(&self, q: &mut MtMethodState, axis: usize, state: &AxisState) {
+        q.counts.set(axis, state.total);
+        q.since_edge[axis] = f64::INFINITY;
+        q.omega[axis] = finite(state.velocity);
+        q.measured[axis] = q.omega[axis];
+        q.alpha[axis] = finite(state.acceleration);
     }
 
-    /// Without edge ages: the M-method.
-    fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
-        self.step_with_edges(counts, expected_accel, &[], periods);
-    }
-
-    /// Missing `edge_age_ns` entries are "not known"; more than
-    /// [`MAX_GAP_PERIODS`] + 1 periods re-initialises the axes at these counts.
-    fn step_with_edges(
-        &mut self,
-        counts: &[i32],
-        _expected_accel: &[f32],
-        edge_age_ns: &[u32],
-        periods: u32,
-    ) {
-        if periods.max(1) - 1 > MAX_GAP_PERIODS {
-            for (i, &c) in active(self.axes(), counts).iter().enumerate() {
-                self.reset_axis(i, c);
-            }
-            return;
-        }
-        let dt = self.period_s * f64::from(periods.max(1));
-        for (i, &c) in active(self.axes(), counts).iter().enumerate() {
-            let delta = f64::from(self.counts.update(i, c));
-            let age = edge_age_ns.get(i).copied().unwrap_or(u32::MAX);
+    /// The frame's axes by their edge ages ([`Frame::edge_age`]); an age
+    /// not known (`u32::MAX`, or none given): the M-method.
+    fn run(&self, q: &mut MtMethodState, _dispatch: Dispatch, f: Frame<'_>) {
+        let dt = self.period_s * f64::from(f.periods);
+        let r = f.start..f.start + f.counts.len();
+        let (since_edge, omega) = (&mut q.since_edge[r.clone()], &mut q.omega[r.clone()]);
+        let (measured, alpha) = (&mut q.measured[r.clone()], &mut q.alpha[r]);
+        for (i, &c) in f.counts.iter().enumerate() {
+            let delta = f64::from(q.counts.update(f.start + i, c));
+            let age = f.edge_age(i);
             if age == u32::MAX {
                 let w = delta * self.rad_per_count / dt;
-                self.alpha[i] = (w - self.omega[i]) / dt;
-                self.omega[i] = w;
-                self.measured[i] = w;
-                self.since_edge[i] = f64::INFINITY;
+                alpha[i] = (w - omega[i]) / dt;
+                omega[i] = w;
+                measured[i] = w;
+                since_edge[i] = f64::INFINITY;
                 continue;
             }
             let age_s = f64::from(age) * 1e-9;
-            let expected = self.since_edge[i] + dt;
+            let expected = since_edge[i] + dt;
             let new_edge = delta != 0.0 || age_s + 0.5 * self.period_s < expected;
             if new_edge && delta != 0.0 {
                 // Δc edges between the previous last edge and this one.
@@ -140,48 +157,52 @@ impl BatchEstimator for MtMethodBank {
                 } else {
                     dt
                 };
-                self.alpha[i] = (w - self.measured[i]) / between;
-                self.omega[i] = w;
-                self.measured[i] = w;
+                alpha[i] = (w - measured[i]) / between;
+                omega[i] = w;
+                measured[i] = w;
             } else if new_edge {
                 // Edges that cancel (a count left and re-entered): no net motion.
-                self.alpha[i] = 0.0;
-                self.omega[i] = 0.0;
-                self.measured[i] = 0.0;
+                alpha[i] = 0.0;
+                omega[i] = 0.0;
+                measured[i] = 0.0;
             } else if age_s > self.timeout_s {
-                self.alpha[i] = 0.0;
-                self.omega[i] = 0.0;
+                alpha[i] = 0.0;
+                omega[i] = 0.0;
             } else {
                 // No edge yet: the speed is at most one count over the time since the last one.
                 let bound = self.rad_per_count / age_s.max(f64::MIN_POSITIVE);
-                let held = self.measured[i];
+                let held = measured[i];
                 if held.abs() > bound {
-                    self.omega[i] = bound.copysign(held);
-                    self.alpha[i] = 0.0;
+                    omega[i] = bound.copysign(held);
+                    alpha[i] = 0.0;
                 } else {
-                    self.omega[i] = held;
+                    omega[i] = held;
                 }
             }
-            self.since_edge[i] = age_s;
+            since_edge[i] = age_s;
         }
     }
 
-    fn write(&self, out: &mut [AxisEstimate]) {
-        for (i, o) in out.iter_mut().enumerate().take(self.axes()) {
-            *o = AxisEstimate {
-                position: self.counts.total(i) as f64 * self.rad_per_count,
-                velocity: self.omega[i] as f32,
-                acceleration: self.alpha[i] as f32,
-                status: 0,
-                reserved: 0,
-            };
-        }
+    /// The baselines' `write_f64` (no offset), the frame's status in the
+    /// same pass.
+    fn write(
+        &self,
+        q: &MtMethodState,
+        dispatch: Dispatch,
+        out: &mut [AxisEstimate],
+        status: Option<&[u32]>,
+    ) {
+        let (rpc, total) = (self.rad_per_count, q.counts.totals());
+        write_f64(dispatch, rpc, out, total, None, &q.omega, &q.alpha, status);
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::filter::BatchEstimator;
+    use crate::filter::bank::MAX_GAP_PERIODS;
+    use crate::filter::bank::testing::{assert_run_honours_start, assert_status_in_write};
     use core::f64::consts::TAU;
 
     const T: f64 = 150e-6;
@@ -255,6 +276,40 @@ mod tests {
         sut.step(&[-1], &[0.0], 1);
         let want = 2.0 * TAU / (8192.0 * T);
         assert!((velocity(&sut) - want).abs() < 1e-4 * want);
+    }
+
+    #[test]
+    fn kernel_honours_the_frame_start_works() {
+        for periods in [1, 3, MAX_GAP_PERIODS + 1] {
+            assert_run_honours_start(&MtMethod::new(0.5, &AxisConfig::PAPER_DRIVE), periods);
+        }
+    }
+
+    #[test]
+    fn write_with_status_is_write_with_the_status_works() {
+        // Before, the default (write, then OR the status); now the same pass.
+        let axes = 9;
+        let mut sut = MtMethodBank::new(0.5, &AxisConfig::PAPER_DRIVE, axes);
+        let counts: Vec<i32> = (0..axes as i32)
+            .map(|i| (i32::MAX - 4).wrapping_add(3 * i))
+            .collect();
+        for (i, &c) in counts.iter().enumerate() {
+            sut.reset_axis(i, c.wrapping_sub(5 * i as i32));
+        }
+        let ages: Vec<u32> = (0..axes as u32).map(|i| 10_000 * i).collect();
+        sut.step_with_edges(&counts, &[], &ages, 2);
+        let status: Vec<u32> = (0..axes as u32).map(|i| 0x8000_0001 ^ (i << 3)).collect();
+        assert_status_in_write(&sut, &status, 4);
+        let mut out = vec![AxisEstimate::default(); axes];
+        sut.write(&mut out);
+        for (i, o) in out.iter().enumerate() {
+            let total = sut.state(i).unwrap().total;
+            assert_eq!(o.position, total as f64 * TAU / 8192.0, "axis {i}");
+            assert_eq!(o.velocity, sut.lanes().omega[i] as f32, "axis {i}");
+            assert_eq!(o.acceleration, sut.lanes().alpha[i] as f32, "axis {i}");
+            assert_eq!(o.status, 0, "axis {i}");
+        }
+        assert!(out.iter().skip(1).all(|o| o.velocity != 0.0));
     }
 
     #[test]
