@@ -14,7 +14,7 @@
 use super::bank::{Bank, Frame, Kernel, dispatched};
 use super::gap::GapGain;
 use super::simd::{Dispatch, i64_to_f64, record};
-use super::{AxisConfig, AxisEstimate, AxisState, finite};
+use super::{AxisConfig, AxisEstimate, AxisState, finite, unwrap_step};
 
 /// The M-method (Wang & Wan eq. 1, Bellini eq. 1): speed = Δcount·2π/(cpr·T·periods);
 /// acceleration by difference of that speed, Δω/(T·periods).
@@ -108,7 +108,7 @@ pub struct Iir {
 /// The per-axis state of the IIR and M-method banks, structure of arrays.
 #[derive(Debug, Clone)]
 pub struct IirState {
-    /// Unwrapped counts (their low 32 bits are the last raw count).
+    /// Unwrapped counts, their low 32 bits the last raw count ([`unwrap_step`]).
     pub(crate) total: Vec<i64>,
     /// Filtered speed, rad/s.
     pub(crate) omega: Vec<f64>,
@@ -259,11 +259,7 @@ fn iir_block<const FMA: bool, const UNIT: bool>(
         }
     };
     for i in 0..n {
-        let c = counts[i];
-        // The total's low 32 bits are the last raw count (it starts at the
-        // count and moves by wrapping i32 differences).
-        let delta = c.wrapping_sub(total[i] as i32);
-        total[i] = total[i].wrapping_add(i64::from(delta));
+        let delta = unwrap_step(&mut total[i], counts[i]);
         let x = div(f64::from(delta) * p.rad_per_count);
         let w = omega[i];
         // Gain 1 (τ = 0, the M-method) is exactly x, not x ± rounding.
@@ -479,7 +475,7 @@ pub struct Pll {
 /// The per-axis state of the PLL bank, structure of arrays.
 #[derive(Debug, Clone)]
 pub struct PllState {
-    /// Unwrapped counts (their low 32 bits are the last raw count).
+    /// Unwrapped counts, their low 32 bits the last raw count ([`unwrap_step`]).
     pub(crate) total: Vec<i64>,
     /// θ̂ − θ_meas(latest count), rad.
     pub(crate) theta_rel: Vec<f64>,
@@ -526,8 +522,7 @@ impl Pll {
         let (omega, alpha) = (&mut q.omega[r.clone()], &mut q.alpha[r.clone()]);
         let err = &mut q.err[r];
         for (i, &c) in f.counts.iter().enumerate() {
-            let delta = c.wrapping_sub(total[i] as i32);
-            total[i] = total[i].wrapping_add(i64::from(delta));
+            let delta = unwrap_step(&mut total[i], c);
             let th = theta_rel[i] + coast * omega[i] - f64::from(delta) * self.rad_per_count;
             let e = -th;
             let w = omega[i] + g2 * e;
@@ -571,10 +566,7 @@ dispatched! {
         let (total, theta_rel) = (&mut total[..n], &mut theta_rel[..n]);
         let (omega, alpha, err) = (&mut omega[..n], &mut alpha[..n], &mut err[..n]);
         for i in 0..n {
-            let c = counts[i];
-            // The total's low 32 bits are the last raw count.
-            let delta = c.wrapping_sub(total[i] as i32);
-            total[i] = total[i].wrapping_add(i64::from(delta));
+            let delta = unwrap_step(&mut total[i], counts[i]);
             let th = theta_rel[i] + p.coast * omega[i] - f64::from(delta) * p.rad_per_count;
             let e = -th;
             let w = omega[i] + p.ki * p.t * e;

@@ -167,6 +167,20 @@ pub fn nearest_total(count: i32, near: f64) -> i64 {
     base.wrapping_add(i64::from(count.wrapping_sub(base as i32)))
 }
 
+/// Take raw count `count` into the unwrapped count total `total`, whose low
+/// 32 bits are the last raw count (it starts at a count, or at a seed's
+/// total, and moves by wrapping i32 differences); returns the wrapping
+/// difference. The total-only form of [`CountUnwrapper::update`], as the
+/// lanes of the banks that keep no separate last count (m-method, iir, pll,
+/// mt-method) hold it; it follows a counter that wraps at ±2^31 under the
+/// same condition.
+#[inline(always)]
+pub(crate) fn unwrap_step(total: &mut i64, count: i32) -> i32 {
+    let delta = count.wrapping_sub(*total as i32);
+    *total = total.wrapping_add(i64::from(delta));
+    delta
+}
+
 /// Unwraps raw i32 quadrature counts into a 64-bit running total, per axis.
 ///
 /// Differences are taken wrapping, so a counter that wraps at ±2^31 is
@@ -247,6 +261,22 @@ mod tests {
         assert_eq!(sut.total(0), i64::from(i32::MAX) + 6);
         assert_eq!(sut.update(0, i32::MAX), -6);
         assert_eq!(sut.total(0), i64::from(i32::MAX));
+    }
+
+    #[test]
+    fn unwrap_step_is_count_unwrapper_update_works() {
+        let mut reference = CountUnwrapper::new(1);
+        let mut total = i64::from(i32::MAX) - 1;
+        reference.set(0, total);
+        for count in [i32::MAX, i32::MIN, i32::MIN + 5, i32::MAX, -7, 0, i32::MIN] {
+            assert_eq!(unwrap_step(&mut total, count), reference.update(0, count));
+            assert_eq!(total, reference.total(0));
+            assert_eq!(total as i32, count);
+        }
+        // From a seed's total several turns of 2^32 out.
+        let mut total = 3 * (1i64 << 32) + 17;
+        assert_eq!(unwrap_step(&mut total, 20), 3);
+        assert_eq!(total, 3 * (1i64 << 32) + 20);
     }
 
     #[test]

@@ -22,7 +22,7 @@
 
 use super::bank::{Bank, Frame, Kernel};
 use super::baseline::write_f64;
-use super::{AxisConfig, AxisEstimate, AxisState, CountUnwrapper, Dispatch, finite};
+use super::{AxisConfig, AxisEstimate, AxisState, Dispatch, finite, unwrap_step};
 
 /// LinuxCNC's default `vel-timeout`, s.
 pub const DEFAULT_TIMEOUT_S: f64 = 0.5;
@@ -39,7 +39,8 @@ pub struct MtMethod {
 /// The per-axis state of the M/T method, structure of arrays.
 #[derive(Debug, Clone)]
 pub struct MtMethodState {
-    pub(crate) counts: CountUnwrapper,
+    /// Unwrapped counts, their low 32 bits the last raw count ([`unwrap_step`]).
+    pub(crate) total: Vec<i64>,
     /// Time from the last edge to the last sample, s (infinite: not known).
     pub(crate) since_edge: Vec<f64>,
     /// Reported speed, rad/s.
@@ -95,7 +96,7 @@ impl Kernel for MtMethod {
 
     fn new_state(&self, axes: usize) -> MtMethodState {
         MtMethodState {
-            counts: CountUnwrapper::new(axes),
+            total: vec![0; axes],
             since_edge: vec![f64::INFINITY; axes],
             omega: vec![0.0; axes],
             measured: vec![0.0; axes],
@@ -110,13 +111,13 @@ impl Kernel for MtMethod {
     /// The position is the count's: no offset.
     fn state(&self, q: &MtMethodState, axis: usize) -> AxisState {
         let (w, a) = (q.omega[axis], q.alpha[axis]);
-        AxisState::without_accel(q.counts.total(axis), 0.0, w, a)
+        AxisState::without_accel(q.total[axis], 0.0, w, a)
     }
 
     /// The speed (also as the held measurement) and the acceleration from
     /// `state`; the last edge's time not known.
     fn seed(&self, q: &mut MtMethodState, axis: usize, state: &AxisState) {
-        q.counts.set(axis, state.total);
+        q.total[axis] = state.total;
         q.since_edge[axis] = f64::INFINITY;
         q.omega[axis] = finite(state.velocity);
         q.measured[axis] = q.omega[axis];
@@ -128,10 +129,11 @@ impl Kernel for MtMethod {
     fn run(&self, q: &mut MtMethodState, _dispatch: Dispatch, f: Frame<'_>) {
         let dt = self.period_s * f64::from(f.periods);
         let r = f.start..f.start + f.counts.len();
+        let total = &mut q.total[r.clone()];
         let (since_edge, omega) = (&mut q.since_edge[r.clone()], &mut q.omega[r.clone()]);
         let (measured, alpha) = (&mut q.measured[r.clone()], &mut q.alpha[r]);
         for (i, &c) in f.counts.iter().enumerate() {
-            let delta = f64::from(q.counts.update(f.start + i, c));
+            let delta = f64::from(unwrap_step(&mut total[i], c));
             let age = f.edge_age(i);
             if age == u32::MAX {
                 let w = delta * self.rad_per_count / dt;
@@ -192,7 +194,7 @@ impl Kernel for MtMethod {
         out: &mut [AxisEstimate],
         status: Option<&[u32]>,
     ) {
-        let (rpc, total) = (self.rad_per_count, q.counts.totals());
+        let (rpc, total) = (self.rad_per_count, &q.total);
         write_f64(dispatch, rpc, out, total, None, &q.omega, &q.alpha, status);
     }
 }
