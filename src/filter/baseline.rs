@@ -259,7 +259,8 @@ fn iir_block<const FMA: bool, const UNIT: bool>(
         }
     };
     for i in 0..n {
-        let delta = unwrap_step(&mut total[i], counts[i]);
+        let c = counts[i];
+        let delta = unwrap_step(&mut total[i], c);
         let x = div(f64::from(delta) * p.rad_per_count);
         let w = omega[i];
         // Gain 1 (τ = 0, the M-method) is exactly x, not x ± rounding.
@@ -566,7 +567,8 @@ dispatched! {
         let (total, theta_rel) = (&mut total[..n], &mut theta_rel[..n]);
         let (omega, alpha, err) = (&mut omega[..n], &mut alpha[..n], &mut err[..n]);
         for i in 0..n {
-            let delta = unwrap_step(&mut total[i], counts[i]);
+            let c = counts[i];
+            let delta = unwrap_step(&mut total[i], c);
             let th = theta_rel[i] + p.coast * omega[i] - f64::from(delta) * p.rad_per_count;
             let e = -th;
             let w = omega[i] + p.ki * p.t * e;
