@@ -509,10 +509,11 @@ impl Pll {
         }
     }
 
-    /// The frame after lost ones (rare, not vectorised): the prediction over
-    /// every period since the last frame, θ̃ = θ̂ + p·T·ω̂, then the gap gain's
-    /// correction. The position written is the corrected θ̂ (the one-period
-    /// step writes θ̃, the error left by a gap is not).
+    /// The frame after lost ones (rare: one variant, not dispatched; the
+    /// compiler may vectorise it for the baseline target): the prediction
+    /// over every period since the last frame, θ̃ = θ̂ + p·T·ω̂, then the gap
+    /// gain's correction. The position written is the corrected θ̂ (the
+    /// one-period step writes θ̃, the error left by a gap is not).
     fn run_gap(&self, q: &mut PllState, f: Frame<'_>) {
         let t = self.period_s;
         let [g1, g2, _] = self.gap.gain(f.periods);
