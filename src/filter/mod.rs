@@ -74,7 +74,9 @@ pub trait BatchEstimator: Send {
     /// [`step`](Self::step) with each axis's edge age (ABI v2
     /// `AxisSample::edge_age_ns`: ns from the last count edge to the sample
     /// instant, `u32::MAX` = not known). Filters that do not use edge times
-    /// ignore it (this default); `sslkf:edges` and `mt-method` override it.
+    /// ignore it (this default; a [`Bank`] hands the ages to its [`Kernel`],
+    /// and those of `sslkf:edges`, `sslkf-f64:edges` and `mt-method` read
+    /// them through [`Frame::edge_age`]).
     fn step_with_edges(
         &mut self,
         counts: &[i32],
