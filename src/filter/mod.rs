@@ -172,10 +172,11 @@ pub fn nearest_total(count: i32, near: f64) -> i64 {
 /// Take raw count `count` into the unwrapped count total `total`, whose low
 /// 32 bits are the last raw count (it starts at a count, or at a seed's
 /// total, and moves by wrapping i32 differences); returns the wrapping
-/// difference. The total-only form of [`CountUnwrapper::update`], as the
-/// lanes of the banks that keep no separate last count (m-method, iir, pll,
-/// mt-method) hold it; it follows a counter that wraps at ±2^31 under the
-/// same condition.
+/// difference: the one count unwrapper of the f64 kernels (every bank but
+/// the 32-bit-lane ones, `sslkf`, `sslkf:edges` and `sdkf`, which keep the
+/// last count and its wraps as two i32 lanes, `fixed::wrap_step`). It
+/// follows a counter that wraps at ±2^31 as long as fewer than 2^31 counts
+/// pass between two samples.
 #[inline(always)]
 pub(crate) fn unwrap_step(total: &mut i64, count: i32) -> i32 {
     let delta = count.wrapping_sub(*total as i32);
@@ -183,14 +184,14 @@ pub(crate) fn unwrap_step(total: &mut i64, count: i32) -> i32 {
     delta
 }
 
-/// Unwraps raw i32 quadrature counts into a 64-bit running total, per axis.
+/// Unwraps raw i32 quadrature counts into a 64-bit running total, per axis
+/// ([`unwrap_step`] on each; the total's low 32 bits are the last raw count).
 ///
 /// Differences are taken wrapping, so a counter that wraps at ±2^31 is
 /// followed exactly as long as fewer than 2^31 counts pass between two
 /// samples.
 #[derive(Debug, Clone, Default)]
 pub struct CountUnwrapper {
-    last: Vec<i32>,
     total: Vec<i64>,
 }
 
@@ -198,30 +199,24 @@ impl CountUnwrapper {
     /// `axes` axes, all at count 0.
     pub fn new(axes: usize) -> Self {
         Self {
-            last: vec![0; axes],
             total: vec![0; axes],
         }
     }
 
     /// Restart one axis: its total becomes `count` (sign-extended).
     pub fn reset(&mut self, axis: usize, count: i32) {
-        self.last[axis] = count;
         self.total[axis] = i64::from(count);
     }
 
     /// Restart one axis at count total `total` (its low 32 bits the raw count).
     pub fn set(&mut self, axis: usize, total: i64) {
-        self.last[axis] = total as i32;
         self.total[axis] = total;
     }
 
     /// Take a new raw count; returns the wrapping difference to the previous one.
     #[inline]
     pub fn update(&mut self, axis: usize, count: i32) -> i32 {
-        let delta = count.wrapping_sub(self.last[axis]);
-        self.last[axis] = count;
-        self.total[axis] = self.total[axis].wrapping_add(i64::from(delta));
-        delta
+        unwrap_step(&mut self.total[axis], count)
     }
 
     /// The unwrapped total of one axis.
@@ -235,10 +230,9 @@ impl CountUnwrapper {
         &self.total
     }
 
-    /// The last raw counts and the totals, for a batched kernel that does
-    /// [`update`](Self::update)'s arithmetic itself.
-    pub fn lanes_mut(&mut self) -> (&mut [i32], &mut [i64]) {
-        (&mut self.last, &mut self.total)
+    /// The totals, for a batched kernel that runs [`unwrap_step`] on them itself.
+    pub fn totals_mut(&mut self) -> &mut [i64] {
+        &mut self.total
     }
 }
 
@@ -266,19 +260,35 @@ mod tests {
     }
 
     #[test]
-    fn unwrap_step_is_count_unwrapper_update_works() {
-        let mut reference = CountUnwrapper::new(1);
-        let mut total = i64::from(i32::MAX) - 1;
-        reference.set(0, total);
-        for count in [i32::MAX, i32::MIN, i32::MIN + 5, i32::MAX, -7, 0, i32::MIN] {
-            assert_eq!(unwrap_step(&mut total, count), reference.update(0, count));
-            assert_eq!(total, reference.total(0));
-            assert_eq!(total as i32, count);
+    fn both_count_unwrappers_agree_works() {
+        // The i64 total (`unwrap_step`) against the 32-bit-lane form (last
+        // count + i32 wraps, `fixed::wrap_step`) and an i128 reference of
+        // the wrapping differences, from a seed several turns of 2^32 out.
+        let mut rng = crate::filter::bank::testing::rng(7);
+        let start = 3 * (1i64 << 32) - 5;
+        let (mut total, mut last, mut wraps) = (start, start as i32, 3i32);
+        let mut reference = i128::from(start);
+        let mut count = last;
+        for k in 0..20_000 {
+            let r = rng();
+            count = match k % 4 {
+                0 => count.wrapping_add((r >> 40) as i32 - (1 << 23)),
+                1 => r as i32,
+                2 => i32::MAX - (r % 3) as i32,
+                _ => i32::MIN + (r % 3) as i32,
+            };
+            let delta = unwrap_step(&mut total, count);
+            assert_eq!(delta, count.wrapping_sub(last));
+            reference += i128::from(delta);
+            wraps = wraps.wrapping_add(fixed::wrap_step(last, count, delta));
+            last = count;
+            assert_eq!(i128::from(total), reference, "step {k}");
+            assert_eq!(
+                (i64::from(wraps) << 32) + i64::from(last),
+                total,
+                "step {k}"
+            );
         }
-        // From a seed's total several turns of 2^32 out.
-        let mut total = 3 * (1i64 << 32) + 17;
-        assert_eq!(unwrap_step(&mut total, 20), 3);
-        assert_eq!(total, 3 * (1i64 << 32) + 20);
     }
 
     #[test]

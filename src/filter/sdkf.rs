@@ -81,6 +81,7 @@
 //! position is the unwrapped count·2π/cpr.
 
 use super::bank::{Bank, Frame, Kernel, dispatched};
+use super::fixed::wrap_step;
 use super::simd::{Dispatch, halves_to_f64, record};
 use super::{AxisConfig, AxisEstimate, AxisState};
 use crate::params::{SdkfAccel, SdkfParams, SdkfQ, SdkfTime};
@@ -276,10 +277,7 @@ fn kernel<const Q: u8, const PLL: bool, const ONE: bool>(
         let (count, before) = (counts[i], last[i]);
         let delta = count.wrapping_sub(before);
         last[i] = count;
-        // count − before overflowed i32 exactly when the signs say so; the
-        // raw count then wrapped once, in the direction of `delta`.
-        let overflowed = ((count ^ before) & (count ^ delta)) >> 31;
-        wraps[i] = wraps[i].wrapping_add(overflowed & ((delta >> 31) | 1));
+        wraps[i] = wraps[i].wrapping_add(wrap_step(before, count, delta));
         let measured = if ONE {
             delta as f32
         } else {

@@ -12,7 +12,7 @@
 use super::bank::{Bank, Frame, Kernel, SslkfFamily, dispatched};
 use super::gap::GapGain;
 use super::simd::{Dispatch, i64_to_f64};
-use super::{AxisEstimate, AxisState, CountUnwrapper, finite, or_status};
+use super::{AxisEstimate, AxisState, CountUnwrapper, finite, or_status, unwrap_step};
 use crate::design::SslkfDesign;
 use core::f64::consts::TAU;
 
@@ -76,7 +76,6 @@ dispatched! {
         s: Step,
         counts: &[i32],
         expected_accel: &[f32],
-        last: &mut [i32],
         total: &mut [i64],
         theta: &mut [f64],
         omega: &mut [f64],
@@ -85,17 +84,14 @@ dispatched! {
     ) {
         let n = counts.len();
         let expected_accel = &expected_accel[..n];
-        let (last, total, theta) = (&mut last[..n], &mut total[..n], &mut theta[..n]);
+        let (total, theta) = (&mut total[..n], &mut theta[..n]);
         let (omega, eps, accel) = (&mut omega[..n], &mut eps[..n], &mut accel[..n]);
         let (t, half_t2, [g1, g2, g3]) = (s.t, s.half_t2, s.g);
         for i in 0..n {
             let a_in = f64::from(expected_accel[i]);
             let a_in = if a_in.is_finite() { a_in } else { 0.0 };
             accel[i] = a_in;
-            let c = counts[i];
-            let delta = c.wrapping_sub(last[i]);
-            last[i] = c;
-            total[i] = total[i].wrapping_add(i64::from(delta));
+            unwrap_step(&mut total[i], counts[i]);
             let theta_meas = i64_to_f64(total[i]) * s.rad_per_count;
             let (th, w, e) = (theta[i], omega[i], eps[i]);
             let a = e + a_in;
@@ -189,8 +185,7 @@ impl Kernel for SslkfF64 {
             rad_per_count: self.rad_per_count,
         };
         let r = f.start..f.start + f.counts.len();
-        let (last, total) = q.counts.lanes_mut();
-        let (last, total) = (&mut last[r.clone()], &mut total[r.clone()]);
+        let total = &mut q.counts.totals_mut()[r.clone()];
         let (th, w) = (&mut q.theta[r.clone()], &mut q.omega[r.clone()]);
         let (e, a) = (&mut q.eps[r.clone()], &mut q.accel[r]);
         let d = if gap == 0 {
@@ -199,7 +194,7 @@ impl Kernel for SslkfF64 {
             Dispatch::Baseline
         };
         let (c, x) = (f.counts, f.expected_accel);
-        eq4(d, s, c, x, last, total, th, w, e, a);
+        eq4(d, s, c, x, total, th, w, e, a);
     }
 
     /// The estimates (status 0, then the frame's OR-ed in).
