@@ -110,6 +110,52 @@ impl Frame<'_> {
     }
 }
 
+/// A structure-of-arrays state: one `Vec` per quantity, each with one
+/// element per axis.
+pub trait Lanes {
+    /// The number of axes.
+    fn axes(&self) -> usize;
+}
+
+/// Declares a [`Lanes`] state: `lanes! { /// doc  pub struct Name { /// doc
+/// field: type = initial value, … } }` is a struct of one `pub(crate)
+/// Vec<type>` per field, `Name::new(axes)` with every element at its initial
+/// value, and its [`Lanes::axes`] (the first field's length).
+macro_rules! lanes {
+    (
+        $(#[$attr:meta])*
+        pub struct $name:ident {
+            $(#[$first_attr:meta])* $first:ident: $first_ty:ty = $first_init:expr,
+            $($(#[$field_attr:meta])* $field:ident: $ty:ty = $init:expr,)*
+        }
+    ) => {
+        $(#[$attr])*
+        #[derive(Debug, Clone)]
+        pub struct $name {
+            $(#[$first_attr])*
+            pub(crate) $first: Vec<$first_ty>,
+            $($(#[$field_attr])* pub(crate) $field: Vec<$ty>,)*
+        }
+
+        impl $name {
+            /// `axes` axes, each lane at its initial value.
+            pub(crate) fn new(axes: usize) -> Self {
+                Self {
+                    $first: vec![$first_init; axes],
+                    $($field: vec![$init; axes],)*
+                }
+            }
+        }
+
+        impl $crate::filter::bank::Lanes for $name {
+            fn axes(&self) -> usize {
+                self.$first.len()
+            }
+        }
+    };
+}
+pub(crate) use lanes;
+
 /// What one filter brings to the step protocol of [`Bank`]: its
 /// coefficients (`self`, immutable, from its design), the per-axis state it
 /// keeps (structure-of-arrays) and the arithmetic of one step and one write.
@@ -118,7 +164,7 @@ impl Frame<'_> {
 /// merge and the kernel variant.
 pub trait Kernel: Clone + core::fmt::Debug + Send {
     /// Every axis's state.
-    type State: Clone + core::fmt::Debug + Send;
+    type State: Lanes + Clone + core::fmt::Debug + Send;
 
     /// Whether [`run`](Self::run) reads ă (then a short ă slice is padded
     /// with zeros for it; else [`Frame::expected_accel`] is empty).
@@ -132,9 +178,6 @@ pub trait Kernel: Clone + core::fmt::Debug + Send {
 
     /// The state of `axes` axes, each at count 0, at rest.
     fn new_state(&self, axes: usize) -> Self::State;
-
-    /// The number of axes in `state`.
-    fn axes(state: &Self::State) -> usize;
 
     /// [`BatchEstimator::state`] of axis `axis` (< `axes`).
     fn state(&self, state: &Self::State, axis: usize) -> AxisState;
@@ -196,7 +239,7 @@ impl<K: Kernel> Bank<K> {
 
 impl<K: Kernel> BatchEstimator for Bank<K> {
     fn axes(&self) -> usize {
-        K::axes(&self.state)
+        self.state.axes()
     }
 
     fn reset_axis(&mut self, axis: usize, count: i32) {
@@ -231,7 +274,7 @@ impl<K: Kernel> BatchEstimator for Bank<K> {
     ) {
         let periods = periods.max(1);
         let (kernel, state, dispatch) = (&self.kernel, &mut self.state, self.dispatch);
-        let counts = active(K::axes(state), counts);
+        let counts = active(state.axes(), counts);
         if periods - 1 > K::MAX_GAP {
             for (i, &c) in counts.iter().enumerate() {
                 kernel.reset(state, i, c);

@@ -11,7 +11,7 @@
 //! over the arrays, compiled per SIMD level and dispatched at run time
 //! ([`super::simd`]).
 
-use super::bank::{Bank, Frame, Kernel, dispatched};
+use super::bank::{Bank, Frame, Kernel, dispatched, lanes};
 use super::gap::GapGain;
 use super::simd::{Dispatch, i64_to_f64, record};
 use super::{AxisConfig, AxisEstimate, AxisState, finite, unwrap_step};
@@ -54,11 +54,7 @@ impl Kernel for MMethod {
     const MAX_GAP: u32 = u32::MAX;
 
     fn new_state(&self, axes: usize) -> IirState {
-        self.0.new_state(axes)
-    }
-
-    fn axes(q: &IirState) -> usize {
-        Iir::axes(q)
+        IirState::new(axes)
     }
 
     fn state(&self, q: &IirState, axis: usize) -> AxisState {
@@ -107,15 +103,16 @@ pub struct Iir {
     gain: f64,
 }
 
-/// The per-axis state of the IIR and M-method banks, structure of arrays.
-#[derive(Debug, Clone)]
-pub struct IirState {
-    /// Unwrapped counts, their low 32 bits the last raw count ([`unwrap_step`]).
-    pub(crate) total: Vec<i64>,
-    /// Filtered speed, rad/s.
-    pub(crate) omega: Vec<f64>,
-    /// Acceleration, rad/s².
-    pub(crate) alpha: Vec<f64>,
+lanes! {
+    /// The per-axis state of the IIR and M-method banks, structure of arrays.
+    pub struct IirState {
+        /// Unwrapped counts, their low 32 bits the last raw count ([`unwrap_step`]).
+        total: i64 = 0,
+        /// Filtered speed, rad/s.
+        omega: f64 = 0.0,
+        /// Acceleration, rad/s².
+        alpha: f64 = 0.0,
+    }
 }
 
 /// A bank of IIR low-pass filters of the M-method speed.
@@ -396,10 +393,6 @@ impl Kernel for Iir {
         }
     }
 
-    fn axes(q: &IirState) -> usize {
-        q.omega.len()
-    }
-
     /// The position is the count's: no offset.
     fn state(&self, q: &IirState, axis: usize) -> AxisState {
         AxisState::without_accel(q.total[axis], 0.0, q.omega[axis], q.alpha[axis])
@@ -477,19 +470,20 @@ pub struct Pll {
     gap: GapGain,
 }
 
-/// The per-axis state of the PLL bank, structure of arrays.
-#[derive(Debug, Clone)]
-pub struct PllState {
-    /// Unwrapped counts, their low 32 bits the last raw count ([`unwrap_step`]).
-    pub(crate) total: Vec<i64>,
-    /// θ̂ − θ_meas(latest count), rad.
-    pub(crate) theta_rel: Vec<f64>,
-    /// ω̂, rad/s.
-    pub(crate) omega: Vec<f64>,
-    /// ki·e, rad/s².
-    pub(crate) alpha: Vec<f64>,
-    /// The latest position error e, rad.
-    pub(crate) err: Vec<f64>,
+lanes! {
+    /// The per-axis state of the PLL bank, structure of arrays.
+    pub struct PllState {
+        /// Unwrapped counts, their low 32 bits the last raw count ([`unwrap_step`]).
+        total: i64 = 0,
+        /// θ̂ − θ_meas(latest count), rad.
+        theta_rel: f64 = 0.0,
+        /// ω̂, rad/s.
+        omega: f64 = 0.0,
+        /// ki·e, rad/s².
+        alpha: f64 = 0.0,
+        /// The latest position error e, rad.
+        err: f64 = 0.0,
+    }
 }
 
 /// A bank of tracking PLLs.
@@ -593,17 +587,7 @@ impl Kernel for Pll {
     const MAX_GAP: u32 = u32::MAX;
 
     fn new_state(&self, axes: usize) -> PllState {
-        PllState {
-            total: vec![0; axes],
-            theta_rel: vec![0.0; axes],
-            omega: vec![0.0; axes],
-            alpha: vec![0.0; axes],
-            err: vec![0.0; axes],
-        }
-    }
-
-    fn axes(q: &PllState) -> usize {
-        q.omega.len()
+        PllState::new(axes)
     }
 
     /// The position written (θ_meas − e) as the offset.

@@ -3,6 +3,7 @@
 //! count → angle measurement, and one axis's state to and from [`AxisState`].
 #![forbid(unsafe_code)]
 
+use super::bank::lanes;
 use super::{AxisState, finite, round_sat};
 use crate::design::FixedPointScaling;
 use core::f64::consts::TAU;
@@ -174,49 +175,31 @@ pub(crate) fn wrap_step(before: i32, count: i32, delta: i32) -> i32 {
     overflowed & ((delta >> 31) | 1)
 }
 
-/// The per-axis state of an integer SSLKF bank (`sslkf`, `sslkf:edges`),
-/// structure of arrays, one element per axis, in the formats of [`QAxis`].
-#[derive(Debug, Clone)]
-pub struct QState {
-    /// θ̂·2^32/2π (θ̂*·2^16), wrapping.
-    pub(crate) theta: Vec<i32>,
-    /// ω̂*·2^16.
-    pub(crate) omega: Vec<i32>,
-    /// ε̂*·2^16.
-    pub(crate) eps: Vec<i32>,
-    /// ă*·2^16 of the last step.
-    pub(crate) accel: Vec<i32>,
-    /// θ_meas·2^32/2π of the last step (the angle of the count), wrapping.
-    pub(crate) meas: Vec<i32>,
-    /// The last raw count.
-    pub(crate) last: Vec<i32>,
-    /// Signed i32 wraps of the raw count: the 64-bit total is `wraps·2^32 + last`.
-    pub(crate) wraps: Vec<i32>,
-    /// The count modulo counts-per-rev (0 for a power of two).
-    pub(crate) residue: Vec<u32>,
-    pub(crate) status: Vec<u32>,
+lanes! {
+    /// The per-axis state of an integer SSLKF bank (`sslkf`, `sslkf:edges`),
+    /// structure of arrays, one element per axis, in the formats of [`QAxis`].
+    pub struct QState {
+        /// θ̂·2^32/2π (θ̂*·2^16), wrapping.
+        theta: i32 = 0,
+        /// ω̂*·2^16.
+        omega: i32 = 0,
+        /// ε̂*·2^16.
+        eps: i32 = 0,
+        /// ă*·2^16 of the last step.
+        accel: i32 = 0,
+        /// θ_meas·2^32/2π of the last step (the angle of the count), wrapping.
+        meas: i32 = 0,
+        /// The last raw count.
+        last: i32 = 0,
+        /// Signed i32 wraps of the raw count: the 64-bit total is `wraps·2^32 + last`.
+        wraps: i32 = 0,
+        /// The count modulo counts-per-rev (0 for a power of two).
+        residue: u32 = 0,
+        status: u32 = 0,
+    }
 }
 
 impl QState {
-    /// `axes` axes at count 0, at rest.
-    pub(crate) fn new(axes: usize) -> Self {
-        Self {
-            theta: vec![0; axes],
-            omega: vec![0; axes],
-            eps: vec![0; axes],
-            accel: vec![0; axes],
-            meas: vec![0; axes],
-            last: vec![0; axes],
-            wraps: vec![0; axes],
-            residue: vec![0; axes],
-            status: vec![0; axes],
-        }
-    }
-
-    pub(crate) fn axes(&self) -> usize {
-        self.theta.len()
-    }
-
     /// Axis `axis` (< `axes`) at `count`, at rest.
     pub(crate) fn reset(&mut self, axis: usize, count: i32, measure: &Measure) {
         let residue = measure.residue(count);

@@ -20,7 +20,7 @@
 //! kernel steps through any gap); the estimates are written by the
 //! baselines' vectorised store, with the frame's status in the same pass.
 
-use super::bank::{Bank, Frame, Kernel};
+use super::bank::{Bank, Frame, Kernel, lanes};
 use super::baseline::write_f64;
 use super::{AxisConfig, AxisEstimate, AxisState, Dispatch, finite, unwrap_step};
 
@@ -36,19 +36,20 @@ pub struct MtMethod {
     timeout_s: f64,
 }
 
-/// The per-axis state of the M/T method, structure of arrays.
-#[derive(Debug, Clone)]
-pub struct MtMethodState {
-    /// Unwrapped counts, their low 32 bits the last raw count ([`unwrap_step`]).
-    pub(crate) total: Vec<i64>,
-    /// Time from the last edge to the last sample, s (infinite: not known).
-    pub(crate) since_edge: Vec<f64>,
-    /// Reported speed, rad/s.
-    pub(crate) omega: Vec<f64>,
-    /// The last M/T measurement, rad/s (what is held).
-    pub(crate) measured: Vec<f64>,
-    /// Acceleration, rad/s².
-    pub(crate) alpha: Vec<f64>,
+lanes! {
+    /// The per-axis state of the M/T method, structure of arrays.
+    pub struct MtMethodState {
+        /// Unwrapped counts, their low 32 bits the last raw count ([`unwrap_step`]).
+        total: i64 = 0,
+        /// Time from the last edge to the last sample, s (infinite: not known).
+        since_edge: f64 = f64::INFINITY,
+        /// Reported speed, rad/s.
+        omega: f64 = 0.0,
+        /// The last M/T measurement, rad/s (what is held).
+        measured: f64 = 0.0,
+        /// Acceleration, rad/s².
+        alpha: f64 = 0.0,
+    }
 }
 
 /// The M/T method for a bank of identical axes.
@@ -97,17 +98,7 @@ impl Kernel for MtMethod {
     const MAX_GAP: u32 = u32::MAX;
 
     fn new_state(&self, axes: usize) -> MtMethodState {
-        MtMethodState {
-            total: vec![0; axes],
-            since_edge: vec![f64::INFINITY; axes],
-            omega: vec![0.0; axes],
-            measured: vec![0.0; axes],
-            alpha: vec![0.0; axes],
-        }
-    }
-
-    fn axes(q: &MtMethodState) -> usize {
-        q.omega.len()
+        MtMethodState::new(axes)
     }
 
     /// The position is the count's: no offset.

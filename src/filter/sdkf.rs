@@ -80,7 +80,7 @@
 //! ω·2π/(cpr·T) rad/s and α·2π/(cpr·T·t_u) rad/s² (t_u the time unit in s);
 //! position is the unwrapped count·2π/cpr.
 
-use super::bank::{Bank, Frame, Kernel, dispatched};
+use super::bank::{Bank, Frame, Kernel, dispatched, lanes};
 use super::fixed::wrap_step;
 use super::simd::{Dispatch, halves_to_f64, record};
 use super::{AxisConfig, AxisEstimate, AxisState};
@@ -143,28 +143,29 @@ pub struct Sdkf {
 /// A bank of SDKF + PLL estimators (Wang & Wan), state structure-of-arrays.
 pub type SdkfBank = Bank<Sdkf>;
 
-/// The per-axis state of an SDKF bank, structure-of-arrays: the raw count
-/// and its wraps, the Kalman speed and variance, and the PLL's lanes.
-#[derive(Debug, Clone)]
-pub struct SdkfState {
-    /// Last raw count per axis.
-    last: Vec<i32>,
-    /// Net number of i32 wraps of the raw count since the reset: the
-    /// unwrapped count is `last + wraps·2³²` (32-bit lanes keep the pass
-    /// 4 axes wide on SSE2, where an i64 total halves it).
-    wraps: Vec<i32>,
-    /// ω(k|k), u.
-    omega: Vec<f32>,
-    /// P(k|k), u².
-    p: Vec<f32>,
-    /// PLL speed ω', u.
-    pll_omega: Vec<f32>,
-    /// The acceleration output, u per time unit: the PI output α, or the difference.
-    alpha: Vec<f32>,
-    /// Low-passed α, u per time unit.
-    pll_alpha_f: Vec<f32>,
-    /// Previous Δω, u.
-    pll_err: Vec<f32>,
+lanes! {
+    /// The per-axis state of an SDKF bank, structure-of-arrays: the raw count
+    /// and its wraps, the Kalman speed and variance, and the PLL's lanes.
+    pub struct SdkfState {
+        /// Last raw count per axis.
+        last: i32 = 0,
+        /// Net number of i32 wraps of the raw count since the reset: the
+        /// unwrapped count is `last + wraps·2³²` (32-bit lanes keep the pass
+        /// 4 axes wide on SSE2, where an i64 total halves it).
+        wraps: i32 = 0,
+        /// ω(k|k), u.
+        omega: f32 = 0.0,
+        /// P(k|k), u².
+        p: f32 = 0.0,
+        /// PLL speed ω', u.
+        pll_omega: f32 = 0.0,
+        /// The acceleration output, u per time unit: the PI output α, or the difference.
+        alpha: f32 = 0.0,
+        /// Low-passed α, u per time unit.
+        pll_alpha_f: f32 = 0.0,
+        /// Previous Δω, u.
+        pll_err: f32 = 0.0,
+    }
 }
 
 /// (T in the time unit of eqs. 7–11, that unit in s) for a sampling period `period_s`.
@@ -630,21 +631,11 @@ impl Kernel for Sdkf {
     /// Any gap is stepped through (the PLL up to `MAX_PLL_CATCH_UP` periods).
     const MAX_GAP: u32 = u32::MAX;
 
+    /// P at its reset value R, everything else 0.
     fn new_state(&self, axes: usize) -> SdkfState {
-        SdkfState {
-            last: vec![0; axes],
-            wraps: vec![0; axes],
-            omega: vec![0.0; axes],
-            p: vec![self.c.r; axes],
-            pll_omega: vec![0.0; axes],
-            alpha: vec![0.0; axes],
-            pll_alpha_f: vec![0.0; axes],
-            pll_err: vec![0.0; axes],
-        }
-    }
-
-    fn axes(s: &SdkfState) -> usize {
-        s.omega.len()
+        let mut s = SdkfState::new(axes);
+        s.p.fill(self.c.r);
+        s
     }
 
     /// The position is the count's: no offset.

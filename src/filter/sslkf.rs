@@ -963,10 +963,6 @@ impl Kernel for Sslkf {
         q
     }
 
-    fn axes(q: &QState) -> usize {
-        q.axes()
-    }
-
     fn state(&self, q: &QState, axis: usize) -> AxisState {
         q.state(axis, &self.design.scaling)
     }

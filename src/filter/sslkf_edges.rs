@@ -77,13 +77,13 @@
 //! The debug build checks every non-wrapping operation; the proptest below
 //! runs random designs to ±ωmax, ±amax with random edge ages.
 
-use super::bank::{Bank, Frame, Kernel, SslkfFamily};
+use super::bank::{Bank, Frame, Kernel, Lanes, SslkfFamily};
 use super::fixed::{FRACTION_SCALE, sat_add, wrap_step};
 use super::gap::{self, sat_i32};
 use super::simd::Dispatch;
 use super::sslkf::{Sslkf, predict};
 use super::sslkf_f64::SslkfF64;
-use super::{AxisEstimate, AxisState};
+use super::{AxisEstimate, AxisState, unwrap_step};
 use crate::design::{DesignError, FixedGain, SslkfDesign};
 use crate::estimate::axis_status;
 use nalgebra::Complex;
@@ -239,6 +239,12 @@ pub struct EdgeState<S> {
     upper: Vec<bool>,
 }
 
+impl<S: Lanes> Lanes for EdgeState<S> {
+    fn axes(&self) -> usize {
+        self.core.axes()
+    }
+}
+
 impl<S> EdgeState<S> {
     fn new(core: S, axes: usize) -> Self {
         Self {
@@ -267,10 +273,6 @@ macro_rules! edge_base {
 
         fn new_state(&self, axes: usize) -> Self::State {
             EdgeState::new(self.base.new_state(axes), axes)
-        }
-
-        fn axes(q: &Self::State) -> usize {
-            <$base as Kernel>::axes(&q.core)
         }
 
         fn state(&self, q: &Self::State, axis: usize) -> AxisState {
@@ -534,8 +536,8 @@ impl Kernel for SslkfEdgesF64 {
             let a_in = f64::from(x);
             let a_in = if a_in.is_finite() { a_in } else { 0.0 };
             core.accel[i] = a_in;
-            let delta = core.counts.update(i, c);
-            let lo = core.counts.total(i) as f64 * q;
+            let delta = unwrap_step(&mut core.total[i], c);
+            let lo = core.total[i] as f64 * q;
             let hi = lo + q;
             let (th, w, e0) = (core.theta[i], core.omega[i], core.eps[i]);
             let a = e0 + a_in;

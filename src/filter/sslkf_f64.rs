@@ -9,10 +9,10 @@
 //! at run time ([`super::simd`]), like every bank, so the comparison with the
 //! fixed-point kernel is of arithmetic, not of loop structure.
 
-use super::bank::{Bank, Frame, Kernel, SslkfFamily, dispatched};
+use super::bank::{Bank, Frame, Kernel, SslkfFamily, dispatched, lanes};
 use super::gap::GapGain;
 use super::simd::{Dispatch, i64_to_f64};
-use super::{AxisEstimate, AxisState, CountUnwrapper, finite, or_status, unwrap_step};
+use super::{AxisEstimate, AxisState, finite, or_status, unwrap_step};
 use crate::design::SslkfDesign;
 use core::f64::consts::TAU;
 
@@ -33,16 +33,18 @@ pub struct SslkfF64 {
 /// The SSLKF in f64 for a bank of identical axes.
 pub type SslkfF64Bank = Bank<SslkfF64>;
 
-/// The per-axis state of both f64 SSLKF banks (`sslkf-f64`,
-/// `sslkf-f64:edges`), structure of arrays: the count totals, θ̂ (rad,
-/// unwrapped), ω̂, ε̂ and the ă of the last step.
-#[derive(Debug, Clone)]
-pub struct F64State {
-    pub(crate) counts: CountUnwrapper,
-    pub(crate) theta: Vec<f64>,
-    pub(crate) omega: Vec<f64>,
-    pub(crate) eps: Vec<f64>,
-    pub(crate) accel: Vec<f64>,
+lanes! {
+    /// The per-axis state of both f64 SSLKF banks (`sslkf-f64`,
+    /// `sslkf-f64:edges`), structure of arrays: the count totals, θ̂ (rad,
+    /// unwrapped), ω̂, ε̂ and the ă of the last step.
+    pub struct F64State {
+        /// Unwrapped counts, their low 32 bits the last raw count ([`unwrap_step`]).
+        total: i64 = 0,
+        theta: f64 = 0.0,
+        omega: f64 = 0.0,
+        eps: f64 = 0.0,
+        accel: f64 = 0.0,
+    }
 }
 
 impl SslkfF64 {
@@ -135,21 +137,11 @@ impl Kernel for SslkfF64 {
     const ACCEL: bool = true;
 
     fn new_state(&self, axes: usize) -> F64State {
-        F64State {
-            counts: CountUnwrapper::new(axes),
-            theta: vec![0.0; axes],
-            omega: vec![0.0; axes],
-            eps: vec![0.0; axes],
-            accel: vec![0.0; axes],
-        }
-    }
-
-    fn axes(q: &F64State) -> usize {
-        q.theta.len()
+        F64State::new(axes)
     }
 
     fn state(&self, q: &F64State, axis: usize) -> AxisState {
-        let total = q.counts.total(axis);
+        let total = q.total[axis];
         AxisState {
             total,
             offset: q.theta[axis] - i64_to_f64(total) * self.rad_per_count,
@@ -162,7 +154,7 @@ impl Kernel for SslkfF64 {
     /// θ̂ = total·q + offset, ω̂, ε̂ = the acceleration less the ă in it, ă 0
     /// (at rest at a count: a reset).
     fn seed(&self, q: &mut F64State, axis: usize, state: &AxisState) {
-        q.counts.set(axis, state.total);
+        q.total[axis] = state.total;
         let base = i64_to_f64(state.total) * self.rad_per_count;
         q.theta[axis] = base + finite(state.offset);
         q.omega[axis] = finite(state.velocity);
@@ -185,7 +177,7 @@ impl Kernel for SslkfF64 {
             rad_per_count: self.rad_per_count,
         };
         let r = f.start..f.start + f.counts.len();
-        let total = &mut q.counts.totals_mut()[r.clone()];
+        let total = &mut q.total[r.clone()];
         let (th, w) = (&mut q.theta[r.clone()], &mut q.omega[r.clone()]);
         let (e, a) = (&mut q.eps[r.clone()], &mut q.accel[r]);
         let d = if gap == 0 {
