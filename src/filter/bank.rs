@@ -502,6 +502,25 @@ pub(crate) mod testing {
 #[cfg(test)]
 mod tests {
     use super::super::{AxisConfig, AxisEstimate, AxisState, FilterSpec};
+    use super::{MAX_GAP_PERIODS, SslkfFamily, testing::assert_run_honours_start};
+    use crate::design::SslkfDesign;
+    use crate::filter::{sdkf, sslkf, sslkf_edges, sslkf_f64};
+    use crate::params::{SdkfParams, SslkfParams};
+
+    #[test]
+    fn the_sslkf_family_and_sdkf_honour_the_frame_start_works() {
+        // (The baselines' and mt-method's kernels are checked in their modules.)
+        let axis = AxisConfig::PAPER_DRIVE;
+        let design = SslkfDesign::new(&SslkfParams::default(), &axis).unwrap();
+        for periods in [1, 3, MAX_GAP_PERIODS + 1] {
+            assert_run_honours_start(&sslkf::Sslkf::from_design(&design), periods);
+            assert_run_honours_start(&sslkf_f64::SslkfF64::from_design(&design), periods);
+            assert_run_honours_start(&sslkf_edges::SslkfEdges::from_design(&design), periods);
+            let f64_edges = sslkf_edges::SslkfEdgesF64::from_design(&design);
+            assert_run_honours_start(&f64_edges, periods);
+            assert_run_honours_start(&sdkf::Sdkf::new(&SdkfParams::default(), &axis), periods);
+        }
+    }
 
     #[test]
     fn every_bank_takes_any_axis_and_slice_length_works() {
