@@ -1,15 +1,19 @@
-//! The step protocol the banks share, written once: which axes a frame
-//! advances, the gap limit, the short ă slice, the fused `write_with_status`
-//! pass and the SIMD dispatch of a kernel. A bank keeps its coefficients, its
-//! structure-of-arrays state and its kernel arithmetic.
+//! One bank for every filter: [`Bank<K>`](Bank) implements
+//! [`BatchEstimator`] once (the axis range checks, which axes a frame
+//! advances, `periods` ≥ 1, the gap limit, the short ă slice, the status
+//! merged in the write pass, the kernel variant), and each filter is a
+//! [`Kernel`]: its coefficients (designed once, immutable), its
+//! structure-of-arrays state (`lanes!`) and the arithmetic of one step and
+//! one write, as quartiq's idsp keeps coefficients apart from state.
+//! `dispatched!` writes a kernel's signature once for its SIMD variants.
 #![forbid(unsafe_code)]
 
 use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, Dispatch, or_status};
 use crate::design::{DesignError, SslkfDesign};
 use crate::params::SslkfParams;
 
-/// Most periods predicted through a gap; beyond it the axes are re-initialised.
-/// The server's frame processor re-initialises earlier (after
+/// Most periods the SSLKF family predicts through a gap ([`Kernel::MAX_GAP`]);
+/// beyond it the axes are re-initialised. The server's frame processor re-initialises earlier (after
 /// `rt::frame::MAX_GAP_FRAMES` missing frames), so through the server this
 /// guard is not reached; it protects direct users of a bank.
 pub const MAX_GAP_PERIODS: u32 = 1024;

@@ -177,7 +177,7 @@ pub(crate) fn wrap_step(before: i32, count: i32, delta: i32) -> i32 {
 
 lanes! {
     /// The per-axis state of an integer SSLKF bank (`sslkf`, `sslkf:edges`),
-    /// structure of arrays, one element per axis, in the formats of [`QAxis`].
+    /// structure of arrays, one element per axis, in the formats of `QAxis`.
     pub struct QState {
         /// θ̂·2^32/2π (θ̂*·2^16), wrapping.
         theta: i32 = 0,

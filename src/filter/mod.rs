@@ -185,7 +185,7 @@ pub(crate) fn unwrap_step(total: &mut i64, count: i32) -> i32 {
 }
 
 /// Unwraps raw i32 quadrature counts into a 64-bit running total, per axis
-/// ([`unwrap_step`] on each; the total's low 32 bits are the last raw count).
+/// (`unwrap_step` on each; the total's low 32 bits are the last raw count).
 ///
 /// Differences are taken wrapping, so a counter that wraps at ±2^31 is
 /// followed exactly as long as fewer than 2^31 counts pass between two
@@ -230,7 +230,7 @@ impl CountUnwrapper {
         &self.total
     }
 
-    /// The totals, for a batched kernel that runs [`unwrap_step`] on them itself.
+    /// The totals, for a batched kernel that runs `unwrap_step` on them itself.
     pub fn totals_mut(&mut self) -> &mut [i64] {
         &mut self.total
     }

@@ -71,7 +71,7 @@
 //!   8192 counts/rev), which would be this filter's largest error.
 //!   Corrections are (m·e_q + 2^(s−1)) >> s in i64: |m·e_q| < 2^15·2^31 =
 //!   2^46, s ≤ 40; θ wraps, ω and ε saturate (flag SATURATED).
-//! - Gap prediction and gain ([`super::gap`]), saturation flags, reset and
+//! - Gap prediction and gain (`super::gap`), saturation flags, reset and
 //!   the gap limit are the SSLKF's.
 //!
 //! The debug build checks every non-wrapping operation; the proptest below
@@ -231,7 +231,7 @@ impl EdgeClock {
 /// The state of both edge banks: the base filter's (`QState`, `F64State`)
 /// and, per axis, the time from the last edge to the previous sample
 /// (`u32::MAX` not known) and whether that edge entered the count from
-/// above ([`EdgeClock::classify`]).
+/// above (`EdgeClock::classify`).
 #[derive(Debug, Clone)]
 pub struct EdgeState<S> {
     core: S,
