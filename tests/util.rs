@@ -300,13 +300,13 @@ pub fn root() -> PathBuf {
 /// Spawning one takes the [`rt_lock`] (held until the guard drops), so the
 /// processes of two tests never run at the same time.
 #[derive(Debug)]
-pub struct ChildGuard(pub Option<Child>, RtLock);
+pub struct ChildGuard(pub Option<Child>, RtLock, Option<u32>);
 
 impl ChildGuard {
     /// Spawns `command`, after taking the [`rt_lock`].
     pub fn spawn(command: &mut Command) -> std::io::Result<Self> {
         let lock = rt_lock();
-        command.spawn().map(|c| Self(Some(c), lock))
+        command.spawn().map(|c| Self(Some(c), lock, None))
     }
 
     /// The child's PID.
@@ -314,12 +314,15 @@ impl ChildGuard {
         self.0.as_ref().map_or(0, Child::id)
     }
 
-    /// SIGKILLs the child now and reaps it.
+    /// SIGKILLs the child now and reaps it. What it leaves in shared memory
+    /// stays until the guard drops (a test of a restart wants the stale
+    /// ports there).
     pub fn kill(&mut self) {
         if let Some(mut child) = self.0.take() {
             // Child::kill sends SIGKILL to this PID only.
             let _ = child.kill();
             let _ = child.wait();
+            self.2 = Some(child.id());
         }
     }
 
@@ -333,6 +336,7 @@ impl ChildGuard {
         loop {
             let child = self.0.as_mut()?;
             if let Ok(Some(status)) = child.try_wait() {
+                self.2 = Some(child.id());
                 self.0 = None;
                 return Some(status);
             }
@@ -357,10 +361,62 @@ impl ChildGuard {
     }
 }
 
+/// Kills the child; once it is reaped (here, by [`kill`](ChildGuard::kill)
+/// or [`wait_timeout`](ChildGuard::wait_timeout)), iceoryx2 cleans up after
+/// the dead node and the `/dev/shm` segments that cleanup left and that this
+/// child made are removed ([`remove_shm_of`]).
 impl Drop for ChildGuard {
     fn drop(&mut self) {
         self.kill();
+        if let Some(pid) = self.2 {
+            cleanup_dead_nodes();
+            remove_shm_of(pid);
+        }
     }
+}
+
+/// The creating PID in the name of an iceoryx2 segment
+/// `iox2_<hash>_<id>.<kind>`: its unique id is `counter << 96 | pid << 64 |
+/// ns << 32 | seconds` (iceoryx2's `UniqueSystemId`), so bits 64..96.
+fn shm_creator(name: &str) -> Option<u32> {
+    let stem = name.strip_prefix("iox2_")?.split('.').next()?;
+    let id: u128 = stem.rsplit('_').next()?.parse().ok()?;
+    Some((id >> 64) as u32)
+}
+
+/// Removes the `/dev/shm` segments the (dead, reaped) process `pid` made:
+/// a port's `.dynamic` segment survives a SIGKILL now and then, even after
+/// iceoryx2's own dead-node cleanup, and nothing else would ever remove it
+/// (its name carries no instance). Returns what it removed.
+pub fn remove_shm_of(pid: u32) -> Vec<PathBuf> {
+    let mut removed = Vec::new();
+    let Ok(entries) = std::fs::read_dir("/dev/shm") else {
+        return removed;
+    };
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if shm_creator(&name) == Some(pid) && std::fs::remove_file(entry.path()).is_ok() {
+            removed.push(entry.path());
+        }
+    }
+    removed
+}
+
+#[test]
+fn shm_creator_reads_the_pid_of_a_segment_name_works() {
+    // Names as this machine's runs left them; the PIDs were those of the
+    // `serve` and test processes (read off `strace -f -e execve`).
+    let name =
+        "iox2_112437a14a36c452eeea7e2aefc2af954fc5a3f2_79228472217126303652301017021.dynamic";
+    assert_eq!(shm_creator(name), Some(16789));
+    let id = (7u128 << 96) | (4242u128 << 64) | (123u128 << 32) | 99;
+    assert_eq!(
+        shm_creator(&format!("iox2_33c1ac61_{id}.event_mgmt")),
+        Some(4242)
+    );
+    // Not an iceoryx2 segment with an id: no PID.
+    assert_eq!(shm_creator("iox2_9204dd18_node.0_10_0.global_mgmt"), None);
+    assert_eq!(shm_creator("other_123.dynamic"), None);
 }
 
 /// Where a launched command's stderr goes (its stdout is always discarded).
