@@ -8,6 +8,7 @@
 //! `dispatched!` writes a kernel's signature once for its SIMD variants.
 #![forbid(unsafe_code)]
 
+use super::lanes::Lanes;
 use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, Dispatch, or_status};
 use crate::design::{DesignError, SslkfDesign};
 use crate::params::SslkfParams;
@@ -113,52 +114,6 @@ impl Frame<'_> {
         self.edge_age_ns.get(i).copied().unwrap_or(u32::MAX)
     }
 }
-
-/// A structure-of-arrays state: one `Vec` per quantity, each with one
-/// element per axis.
-pub trait Lanes {
-    /// The number of axes.
-    fn axes(&self) -> usize;
-}
-
-/// Declares a [`Lanes`] state: `lanes! { /// doc  pub struct Name { /// doc
-/// field: type = initial value, … } }` is a struct of one `pub(crate)
-/// Vec<type>` per field, `Name::new(axes)` with every element at its initial
-/// value, and its [`Lanes::axes`] (the first field's length).
-macro_rules! lanes {
-    (
-        $(#[$attr:meta])*
-        pub struct $name:ident {
-            $(#[$first_attr:meta])* $first:ident: $first_ty:ty = $first_init:expr,
-            $($(#[$field_attr:meta])* $field:ident: $ty:ty = $init:expr,)*
-        }
-    ) => {
-        $(#[$attr])*
-        #[derive(Debug, Clone)]
-        pub struct $name {
-            $(#[$first_attr])*
-            pub(crate) $first: Vec<$first_ty>,
-            $($(#[$field_attr])* pub(crate) $field: Vec<$ty>,)*
-        }
-
-        impl $name {
-            /// `axes` axes, each lane at its initial value.
-            pub(crate) fn new(axes: usize) -> Self {
-                Self {
-                    $first: vec![$first_init; axes],
-                    $($field: vec![$init; axes],)*
-                }
-            }
-        }
-
-        impl $crate::filter::bank::Lanes for $name {
-            fn axes(&self) -> usize {
-                self.$first.len()
-            }
-        }
-    };
-}
-pub(crate) use lanes;
 
 /// What one filter brings to the step protocol of [`Bank`]: its
 /// coefficients (`self`, immutable, from its design), the per-axis state it

@@ -11,8 +11,9 @@
 //! over the arrays, compiled per SIMD level and dispatched at run time
 //! ([`super::simd`]).
 
-use super::bank::{Bank, Frame, Kernel, dispatched, lanes};
+use super::bank::{Bank, Frame, Kernel, dispatched};
 use super::gap::GapGain;
+use super::lanes::lanes;
 use super::simd::{Dispatch, i64_to_f64, record};
 use super::{AxisConfig, AxisEstimate, AxisState, finite, unwrap_step};
 

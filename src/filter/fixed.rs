@@ -3,7 +3,7 @@
 //! count → angle measurement, and one axis's state to and from [`AxisState`].
 #![forbid(unsafe_code)]
 
-use super::bank::lanes;
+use super::lanes::lanes;
 use super::{AxisState, finite, round_sat};
 use crate::design::FixedPointScaling;
 use core::f64::consts::TAU;

@@ -11,6 +11,7 @@ pub mod bank;
 pub mod baseline;
 pub(crate) mod fixed;
 pub(crate) mod gap;
+pub mod lanes;
 pub mod mt_method;
 pub mod sdkf;
 pub mod simd;

@@ -20,8 +20,9 @@
 //! kernel steps through any gap); the estimates are written by the
 //! baselines' vectorised store, with the frame's status in the same pass.
 
-use super::bank::{Bank, Frame, Kernel, lanes};
+use super::bank::{Bank, Frame, Kernel};
 use super::baseline::write_f64;
+use super::lanes::lanes;
 use super::{AxisConfig, AxisEstimate, AxisState, Dispatch, finite, unwrap_step};
 
 /// LinuxCNC's default `vel-timeout`, s.

@@ -80,8 +80,9 @@
 //! ω·2π/(cpr·T) rad/s and α·2π/(cpr·T·t_u) rad/s² (t_u the time unit in s);
 //! position is the unwrapped count·2π/cpr.
 
-use super::bank::{Bank, Frame, Kernel, dispatched, lanes};
+use super::bank::{Bank, Frame, Kernel, dispatched};
 use super::fixed::wrap_step;
+use super::lanes::lanes;
 use super::simd::{Dispatch, halves_to_f64, record};
 use super::{AxisConfig, AxisEstimate, AxisState};
 use crate::params::{SdkfAccel, SdkfParams, SdkfQ, SdkfTime};

@@ -77,9 +77,10 @@
 //! The debug build checks every non-wrapping operation; the proptest below
 //! runs random designs to ±ωmax, ±amax with random edge ages.
 
-use super::bank::{Bank, Frame, Kernel, Lanes, SslkfFamily};
+use super::bank::{Bank, Frame, Kernel, SslkfFamily};
 use super::fixed::{FRACTION_SCALE, sat_add, wrap_step};
 use super::gap::{self, sat_i32};
+use super::lanes::Lanes;
 use super::simd::Dispatch;
 use super::sslkf::{Sslkf, predict};
 use super::sslkf_f64::SslkfF64;

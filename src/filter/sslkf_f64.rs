@@ -9,8 +9,9 @@
 //! at run time ([`super::simd`]), like every bank, so the comparison with the
 //! fixed-point kernel is of arithmetic, not of loop structure.
 
-use super::bank::{Bank, Frame, Kernel, SslkfFamily, dispatched, lanes};
+use super::bank::{Bank, Frame, Kernel, SslkfFamily, dispatched};
 use super::gap::GapGain;
+use super::lanes::lanes;
 use super::simd::{Dispatch, i64_to_f64};
 use super::{AxisEstimate, AxisState, finite, or_status, unwrap_step};
 use crate::design::SslkfDesign;
