@@ -428,3 +428,74 @@ fn live_swap_matrix_is_bumpless_works() {
     }
     eprintln!("worst speed step {worst:.3} rad/s");
 }
+
+/// A retune to the filter an axis already runs changes nothing but the
+/// RETUNED flag: a same-kind retune keeps the filter's whole state
+/// (covariances, edge times, PLL lanes), not only what `AxisState` carries.
+/// Judged against a processor that was never retuned, bit for bit, for 1 000
+/// frames after the swap, on an accelerating and a sinusoidal axis; axes
+/// `tuned` of 2 retuned.
+fn same_spec_run(spec: &str, tuned: &[usize]) {
+    let profiles = [
+        Profile::Trapezoid {
+            accel: 400.0,
+            omega: rpm(900.0),
+            hold_s: 0.5,
+        },
+        Profile::Sine {
+            omega_amp: rpm(300.0),
+            freq_hz: 3.0,
+        },
+    ];
+    let mut src = Source::new(&profiles, NEAR_WRAP);
+    let mut sut = processor(2, spec);
+    let mut reference = processor(2, spec);
+    let bits = |e: &AxisEstimate| {
+        (
+            e.position.to_bits(),
+            e.velocity.to_bits(),
+            e.acceleration.to_bits(),
+            e.status & !axis_status::RETUNED,
+        )
+    };
+    for k in 0..3000 {
+        if k == 1500 {
+            let spec = FilterSpec::parse(spec).unwrap();
+            let mut change = Retune::new(tuned.to_vec(), 2, &spec, &axis()).unwrap();
+            sut.apply_retune(&mut change);
+            assert!(change.applied(), "{spec:?}");
+        }
+        let f = src.frame(k);
+        let out = sut.process(&header(k, k * PERIOD_NS, 2, 0), &f.samples);
+        reference.process(&header(k, k * PERIOD_NS, 2, 0), &f.samples);
+        if k == 1500 {
+            assert_eq!(
+                out,
+                Outcome::Updated {
+                    flags: frame_flags::RETUNED
+                },
+                "{spec} {tuned:?}"
+            );
+        }
+        for (axis, (a, b)) in sut
+            .estimates()
+            .iter()
+            .zip(reference.estimates())
+            .enumerate()
+        {
+            assert_eq!(
+                bits(a),
+                bits(b),
+                "{spec}, axes {tuned:?} retuned: axis {axis} at frame {k}"
+            );
+        }
+    }
+}
+
+#[test]
+fn same_spec_retune_is_invisible_every_kind_works() {
+    for spec in KINDS {
+        same_spec_run(spec, &[1]);
+        same_spec_run(spec, &[0, 1]);
+    }
+}

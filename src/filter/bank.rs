@@ -12,6 +12,7 @@ use super::lanes::Lanes;
 use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, Dispatch, or_status};
 use crate::design::{DesignError, SslkfDesign};
 use crate::params::SslkfParams;
+use core::any::Any;
 
 /// Most periods the SSLKF family predicts through a gap ([`Kernel::MAX_GAP`]);
 /// beyond it the axes are re-initialised. The server's frame processor re-initialises earlier (after
@@ -121,7 +122,7 @@ impl Frame<'_> {
 /// The bank does everything else: the axis range checks, the slice
 /// clamping, `periods` ≥ 1, the gap limit, the short ă slice, the status
 /// merge and the kernel variant.
-pub trait Kernel: Clone + core::fmt::Debug + Send {
+pub trait Kernel: Clone + core::fmt::Debug + Send + 'static {
     /// Every axis's state.
     type State: Lanes + Clone + core::fmt::Debug + Send;
 
@@ -162,6 +163,11 @@ pub trait Kernel: Clone + core::fmt::Debug + Send {
         out: &mut [AxisEstimate],
         status: Option<&[u32]>,
     );
+
+    /// Whether a state kept under `old`'s coefficients means the same under
+    /// these (the same number formats and units): then a retune from `old`
+    /// keeps each axis's whole state ([`BatchEstimator::adopt_state`]).
+    fn same_format(&self, old: &Self) -> bool;
 }
 
 /// A bank of identical filters, one per axis: a [`Kernel`]'s coefficients,
@@ -280,6 +286,24 @@ impl<K: Kernel> BatchEstimator for Bank<K> {
 
     fn set_dispatch(&mut self, dispatch: Dispatch) {
         self.dispatch = dispatch;
+    }
+
+    fn as_any(&self) -> Option<&dyn Any> {
+        Some(self)
+    }
+
+    /// Only from a bank of the same kernel type whose coefficients keep the
+    /// state in the same format ([`Kernel::same_format`]).
+    fn adopt_state(&mut self, axis: usize, from: &dyn BatchEstimator, from_axis: usize) -> bool {
+        let Some(old) = from.as_any().and_then(|a| a.downcast_ref::<Self>()) else {
+            return false;
+        };
+        let adopt =
+            axis < self.axes() && from_axis < old.axes() && self.kernel.same_format(&old.kernel);
+        if adopt {
+            self.state.copy_axis(axis, &old.state, from_axis);
+        }
+        adopt
     }
 }
 
@@ -503,6 +527,96 @@ mod tests {
                 }
             }
             assert!(sut.state(2).is_some(), "{}", spec.text);
+        }
+    }
+
+    #[test]
+    fn adopt_state_takes_the_whole_state_only_in_its_own_format_works() {
+        let axis = AxisConfig::PAPER_DRIVE;
+        // Another ωmax: another SSLKF scaling (Sω, Sa), the same f64 units.
+        let faster = AxisConfig {
+            omega_max: 2.0 * axis.omega_max,
+            ..axis
+        };
+        let build = |spec: &str, axis: &AxisConfig, n| {
+            FilterSpec::parse(spec).unwrap().build(axis, n).unwrap()
+        };
+        let same = |from: &'static str| (from, from, axis, true);
+        let cases = [
+            same("sslkf"),
+            same("sslkf:edges"),
+            same("sslkf-f64:edges"),
+            same("sdkf"),
+            same("m-method"),
+            same("mt-method"),
+            ("sslkf", "sslkf:p0=600,w=600,phi=30", axis, true),
+            ("sslkf", "sslkf", faster, false),
+            ("sslkf:edges", "sslkf:edges", faster, false),
+            ("sslkf-f64", "sslkf-f64:p0=600,w=600", faster, true),
+            ("sdkf", "sdkf:q=const,lambda=2", axis, true),
+            // ms → periods: another unit u of the lanes (T = 150 µs).
+            ("sdkf", "sdkf:time=periods", axis, false),
+            ("iir:tau=2", "iir:tau=5", axis, true),
+            ("pll:bw=1000", "pll:bw=300", axis, true),
+            ("mt-method", "mt-method:timeout_ms=5", axis, true),
+            // Another kind: never, whatever the numbers.
+            ("m-method", "iir:tau=2", axis, false),
+            ("sslkf", "sslkf-f64", axis, false),
+            ("sslkf", "sslkf:edges", axis, false),
+            ("sdkf", "pll:bw=1000", axis, false),
+        ];
+        // Axis `a` at frame `k`: its count and edge age, accelerating from
+        // under a count per period (frames without an edge too).
+        let sample = |k: usize, a: usize| {
+            let (k, a) = (k as f64, a as f64 + 1.0);
+            let x = a * k / 5.0 + k * k / 20_000.0 + 17.0 * a;
+            let v = a / 5.0 + k / 10_000.0;
+            let age_ns = (x - x.floor()) / v * axis.period_s * 1e9;
+            (x.floor() as i32, age_ns as u32)
+        };
+        let frame = |k: usize| -> (Vec<i32>, Vec<u32>) { (0..3).map(|a| sample(k, a)).unzip() };
+        for (from, to, to_axis, adopts) in cases {
+            let what = format!("{from} → {to}");
+            let mut old = build(from, &axis, 3);
+            for (a, &c) in frame(0).0.iter().enumerate() {
+                old.reset_axis(a, c);
+            }
+            for k in 1..400 {
+                let (counts, ages) = frame(k);
+                old.step_with_edges(&counts, &[10.0; 3], &ages, 1);
+            }
+            let mut new = build(to, &to_axis, 2);
+            let fresh = new.state(1);
+            // Out of range on either side: refused, no panic.
+            assert!(!new.adopt_state(2, old.as_ref(), 0), "{what}");
+            assert!(!new.adopt_state(0, old.as_ref(), 3), "{what}");
+            assert_eq!(new.adopt_state(1, old.as_ref(), 2), adopts, "{what}");
+            if !adopts {
+                assert_eq!(new.state(1), fresh, "{what}: a refusal changes nothing");
+                continue;
+            }
+            // The exact state, in the same format, and only that axis.
+            assert_eq!(new.state(1), old.state(2), "{what}");
+            assert_ne!(new.state(0), old.state(2), "{what}");
+            if from != to {
+                continue;
+            }
+            // The same coefficients go on as if nothing happened: every lane
+            // came along (a lane left behind, an SDKF's P or an edge time,
+            // would change the next estimates).
+            for k in 400..600 {
+                let (counts, ages) = frame(k);
+                old.step_with_edges(&counts, &[10.0; 3], &ages, 1);
+                new.step_with_edges(&[0, counts[2]], &[0.0, 10.0], &[0, ages[2]], 1);
+                let (mut a, mut b) = ([AxisEstimate::default(); 3], [AxisEstimate::default(); 2]);
+                old.write(&mut a);
+                new.write(&mut b);
+                assert_eq!(
+                    (b[1].position, b[1].velocity, b[1].acceleration, b[1].status),
+                    (a[2].position, a[2].velocity, a[2].acceleration, a[2].status),
+                    "{what}: frame {k}"
+                );
+            }
         }
     }
 }

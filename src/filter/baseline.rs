@@ -79,6 +79,10 @@ impl Kernel for MMethod {
     ) {
         self.0.write(q, dispatch, out, status);
     }
+
+    fn same_format(&self, old: &Self) -> bool {
+        self.0.same_format(&old.0)
+    }
 }
 
 impl Bank<MMethod> {
@@ -446,6 +450,11 @@ impl Kernel for Iir {
         let (rpc, total, omega, alpha) = (self.rad_per_count, &q.total, &q.omega, &q.alpha);
         write_f64(dispatch, rpc, out, total, None, omega, alpha, status);
     }
+
+    /// The lanes are counts and SI units: the same for the same axis scale.
+    fn same_format(&self, old: &Self) -> bool {
+        (self.rad_per_count, self.period_s) == (old.rad_per_count, old.period_s)
+    }
 }
 
 /// The second-order tracking PLL of common drive firmware (a type-II
@@ -643,6 +652,11 @@ impl Kernel for Pll {
     ) {
         let (rpc, total, err) = (self.rad_per_count, &q.total, Some(&q.err[..]));
         write_f64(dispatch, rpc, out, total, err, &q.omega, &q.alpha, status);
+    }
+
+    /// The lanes are counts and SI units: the same for the same axis scale.
+    fn same_format(&self, old: &Self) -> bool {
+        (self.rad_per_count, self.period_s) == (old.rad_per_count, old.period_s)
     }
 }
 

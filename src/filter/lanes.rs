@@ -8,12 +8,17 @@
 pub trait Lanes {
     /// The number of axes.
     fn axes(&self) -> usize;
+
+    /// Every lane of axis `axis` from axis `from_axis` of `from` (both in
+    /// range; the caller checks): one axis's whole state, copied.
+    fn copy_axis(&mut self, axis: usize, from: &Self, from_axis: usize);
 }
 
 /// Declares a [`Lanes`] state: `lanes! { /// doc  pub struct Name { /// doc
 /// field: type = initial value, … } }` is a struct of one `pub(crate)
 /// Vec<type>` per field, `Name::new(axes)` with every element at its initial
-/// value, and its [`Lanes::axes`] (the first field's length).
+/// value, its [`Lanes::axes`] (the first field's length) and
+/// [`Lanes::copy_axis`] (every field).
 macro_rules! lanes {
     (
         $(#[$attr:meta])*
@@ -43,6 +48,11 @@ macro_rules! lanes {
         impl $crate::filter::lanes::Lanes for $name {
             fn axes(&self) -> usize {
                 self.$first.len()
+            }
+
+            fn copy_axis(&mut self, axis: usize, from: &Self, from_axis: usize) {
+                self.$first[axis] = from.$first[from_axis];
+                $(self.$field[axis] = from.$field[from_axis];)*
             }
         }
     };

@@ -62,7 +62,8 @@ pub trait BatchEstimator: Send {
     /// `state.total` (the raw count is its low 32 bits), position
     /// `total·2π/cpr + offset` where the filter keeps a position of its own,
     /// speed and acceleration. A filter's other internal states (covariances,
-    /// edge times) restart as [`reset_axis`](Self::reset_axis) sets them.
+    /// edge times) restart as [`reset_axis`](Self::reset_axis) sets them
+    /// (a same-kind retune keeps them: [`adopt_state`](Self::adopt_state)).
     /// Out of range: nothing.
     fn seed_state(&mut self, axis: usize, state: &AxisState);
 
@@ -107,6 +108,26 @@ pub trait BatchEstimator: Send {
     /// only changes speed. A filter with one variant ignores it.
     fn set_dispatch(&mut self, dispatch: Dispatch) {
         let _ = dispatch;
+    }
+
+    /// This bank as [`Any`](core::any::Any), for
+    /// [`adopt_state`](Self::adopt_state) to recognise its own kind; `None`
+    /// (this default) for a filter that adopts no other's state.
+    fn as_any(&self) -> Option<&dyn core::any::Any> {
+        None
+    }
+
+    /// A same-kind retune: take axis `axis`'s whole state (covariances, edge
+    /// times, every internal lane, not only what [`AxisState`] carries) from
+    /// axis `from_axis` of `from`, when `from` is the same kind of filter
+    /// and keeps its state in the same number format; the new coefficients
+    /// then go on from exactly where the old ones were. Returns whether it
+    /// did; on `false` nothing changed (the caller seeds from
+    /// [`state`](Self::state) instead). This default adopts nothing. No
+    /// allocation.
+    fn adopt_state(&mut self, axis: usize, from: &dyn BatchEstimator, from_axis: usize) -> bool {
+        let _ = (axis, from, from_axis);
+        false
     }
 }
 

@@ -191,6 +191,11 @@ impl Kernel for MtMethod {
         let (rpc, total) = (self.rad_per_count, &q.total);
         write_f64(dispatch, rpc, out, total, None, &q.omega, &q.alpha, status);
     }
+
+    /// The lanes are counts and SI units: the same for the same axis scale.
+    fn same_format(&self, old: &Self) -> bool {
+        (self.rad_per_count, self.period_s) == (old.rad_per_count, old.period_s)
+    }
 }
 
 #[cfg(test)]

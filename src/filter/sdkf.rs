@@ -709,6 +709,12 @@ impl Kernel for Sdkf {
         let (last, wraps, omega, alpha) = (&s.last, &s.wraps, &s.omega, &s.alpha);
         write_lanes(dispatch, scale, out, last, wraps, omega, alpha, status);
     }
+
+    /// The lanes are in the time unit of eqs. 7–11 (u): the same when it is.
+    fn same_format(&self, old: &Self) -> bool {
+        let unit = |k: &Self| (k.si_speed, k.si_accel, k.rad_per_count);
+        unit(self) == unit(old)
+    }
 }
 
 #[cfg(test)]

@@ -1039,6 +1039,11 @@ impl Kernel for Sslkf {
             Dispatch::Baseline => write_estimates(s, out, q, f),
         }
     }
+
+    /// The lanes are in the design's scaling (Sθ, Sω, Sa) of the axis's count.
+    fn same_format(&self, old: &Self) -> bool {
+        (self.design.axis, self.design.scaling) == (old.design.axis, old.design.scaling)
+    }
 }
 
 impl SslkfFamily for Sslkf {

@@ -244,6 +244,12 @@ impl<S: Lanes> Lanes for EdgeState<S> {
     fn axes(&self) -> usize {
         self.core.axes()
     }
+
+    fn copy_axis(&mut self, axis: usize, from: &Self, from_axis: usize) {
+        self.core.copy_axis(axis, &from.core, from_axis);
+        self.since_edge_ns[axis] = from.since_edge_ns[from_axis];
+        self.upper[axis] = from.upper[from_axis];
+    }
 }
 
 impl<S> EdgeState<S> {
@@ -265,7 +271,7 @@ impl<S> EdgeState<S> {
 
 /// The [`Kernel`] methods both edge kernels take from their base filter (a
 /// `base` field of kind `$base`, the state's `core`): the state, the write,
-/// and reset and seed (the base's; the edge direction from the sign of the
+/// the state's format, and reset and seed (the base's; the edge direction from the sign of the
 /// speed, the last edge's time not known). Expands inside the `impl Kernel`.
 macro_rules! edge_base {
     ($base:ty) => {
@@ -298,6 +304,10 @@ macro_rules! edge_base {
             status: Option<&[u32]>,
         ) {
             self.base.write(&q.core, dispatch, out, status);
+        }
+
+        fn same_format(&self, old: &Self) -> bool {
+            self.base.same_format(&old.base)
         }
     };
 }

@@ -204,6 +204,11 @@ impl Kernel for SslkfF64 {
             or_status(out, st);
         }
     }
+
+    /// The lanes are counts and SI units: the same for the same axis scale.
+    fn same_format(&self, old: &Self) -> bool {
+        (self.rad_per_count, self.period_s) == (old.rad_per_count, old.period_s)
+    }
 }
 
 /// The design's f64 gains (not quantised).

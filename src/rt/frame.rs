@@ -986,17 +986,21 @@ impl FrameProcessor {
         }
     }
 
-    /// The exact state of wire axis `axis` in the filter that serves it.
-    fn axis_state(&self, axis: usize) -> Option<AxisState> {
+    /// The filter that serves wire axis `axis`, and the axis's slot in it.
+    fn serving(&self, axis: usize) -> Option<(&dyn BatchEstimator, usize)> {
         self.banks
             .iter()
-            .find_map(|b| b.slot(axis).and_then(|slot| b.filter.state(slot)))
+            .find_map(|b| Some((b.filter.as_ref(), b.slot(axis)?)))
     }
 
-    /// Swap in a prepared filter change, between frames, bumplessly: the new
-    /// filter of each axis starts from the old one's exact state (count
-    /// total, position, speed, acceleration; [`BatchEstimator::state`]) in its
-    /// own number format, and the axis is flagged RETUNED at the next frame.
+    /// Swap in a prepared filter change, between frames, bumplessly, and
+    /// flag the axes RETUNED at the next frame. Where the old filter of an
+    /// axis is the same kind in the same number format, the new coefficients
+    /// take its whole state ([`BatchEstimator::adopt_state`]: covariances,
+    /// edge times, every lane; a retune to the same spec changes nothing
+    /// else); otherwise the new filter starts from the old one's exact state
+    /// (count total, position, speed, acceleration; [`BatchEstimator::state`])
+    /// in its own number format.
     /// The other axes' filters are not touched. Each axis is served by
     /// exactly one bank: the old banks stop serving the retuned axes (a bank
     /// left with none is removed). No allocation and no free: removed banks
@@ -1011,10 +1015,14 @@ impl FrameProcessor {
             return;
         }
         for (slot, &axis) in r.axes.iter().enumerate() {
-            match (self.axis_state(axis), self.last_count.get(axis)) {
-                (Some(state), _) => bank.filter.seed_state(slot, &state),
-                (None, Some(&c)) => bank.filter.reset_axis(slot, c),
-                (None, None) => {}
+            if let Some((old, at)) = self.serving(axis) {
+                if !bank.filter.adopt_state(slot, old, at)
+                    && let Some(state) = old.state(at)
+                {
+                    bank.filter.seed_state(slot, &state);
+                }
+            } else if let Some(&c) = self.last_count.get(axis) {
+                bank.filter.reset_axis(slot, c);
             }
             if let Some(p) = self.retuned_pending.get_mut(axis) {
                 *p = true;
