@@ -408,6 +408,75 @@ fn swap_run(from: &str, to: &str) -> (f64, f64, u32, u32) {
     (step, pos, flags, after.status)
 }
 
+/// Worst speed error (rad/s) over frames 1500..1600 of a sinusoidal axis
+/// (300 r/min amplitude, 3 Hz) for `from` retuned to `to` at frame 1500,
+/// and for each of the two never retuned.
+fn retune_on_sine(from: &str, to: &str) -> [f64; 3] {
+    let profile = [Profile::Sine {
+        omega_amp: rpm(300.0),
+        freq_hz: 3.0,
+    }];
+    let mut src = Source::new(&profile, NEAR_WRAP);
+    let mut sut = processor(1, from);
+    let mut refs = [processor(1, from), processor(1, to)];
+    let mut worst = [0.0f64; 3];
+    for k in 0..1600 {
+        if k == 1500 {
+            let spec = FilterSpec::parse(to).unwrap();
+            let mut change = Retune::new(vec![0], 1, &spec, &axis()).unwrap();
+            sut.apply_retune(&mut change);
+            assert!(change.applied(), "{from} -> {to}");
+        }
+        let f = src.frame(k);
+        let h = header(k, k * PERIOD_NS, 1, 0);
+        let out = sut.process(&h, &f.samples);
+        for r in &mut refs {
+            r.process(&h, &f.samples);
+        }
+        if k == 1500 {
+            assert_eq!(
+                out,
+                Outcome::Updated {
+                    flags: frame_flags::RETUNED
+                },
+                "{from} -> {to}"
+            );
+        }
+        if k >= 1500 {
+            for (w, p) in worst.iter_mut().zip([&sut, &refs[0], &refs[1]]) {
+                *w = w.max(speed_error(p.estimates(), &f.truth));
+            }
+        }
+    }
+    worst
+}
+
+#[test]
+fn same_kind_retune_to_new_coefficients_stays_true_works() {
+    // The whole state carries over (adopt_state) and the new coefficients go
+    // on from it: right after the swap the speed is as close to the true
+    // motion as either filter's own, never retuned.
+    for (from, to) in [
+        ("sslkf", "sslkf:p0=600,w=600,phi=30"),
+        ("sslkf:edges", "sslkf:edges:p0=600,w=600"),
+        ("sslkf-f64", "sslkf-f64:p0=900,w=300"),
+        ("sdkf", "sdkf:q=const,lambda=2"),
+        ("sdkf", "sdkf:tau=0.001"),
+        ("iir:tau=2", "iir:tau=5"),
+        ("pll:bw=200", "pll:bw=300"),
+        ("mt-method", "mt-method:timeout_ms=5"),
+    ] {
+        let [sut, a, b] = retune_on_sine(from, to);
+        eprintln!(
+            "{from:>16} -> {to:<28} worst speed error after: {sut:.3} rad/s (never retuned: {a:.3}, {b:.3})"
+        );
+        assert!(
+            sut <= 1.05 * a.max(b) + 0.02,
+            "{from} -> {to}: {sut} rad/s after the swap, {a} and {b} without"
+        );
+    }
+}
+
 #[test]
 fn live_swap_matrix_is_bumpless_works() {
     let mut worst: f64 = 0.0;
