@@ -195,7 +195,7 @@ impl fmt::Display for SpecError {
 }
 
 /// No `source()`: every message already carries its cause's words (a
-/// [`SpecError::Design`] says the [`DesignError`](crate::design::DesignError)'s
+/// [`SpecError::Design`] says the [`DesignError`]'s
 /// text, and the variant holds it), so a chain printer — anyhow's `{:#}`,
 /// [`crate::log::chain`] — that wraps a `SpecError` says each cause once.
 impl std::error::Error for SpecError {}

@@ -3,7 +3,7 @@
 //! server's estimates, a [`StatsStream`] its once-a-second [`LoopStats`].
 //!
 //! A [`SampleSource`] opens its services with `open_or_create` and the QoS of
-//! [`qos`](super::qos); the subscribers ([`EstimateStream`], [`StatsStream`])
+//! [`qos`]; the subscribers ([`EstimateStream`], [`StatsStream`])
 //! open an existing service asking only for what a subscriber needs, and create
 //! it with the full QoS when they come first
 //! ([`qos::estimates_service_for_subscriber`]), so they also work on a host

@@ -429,7 +429,7 @@ pub fn estimates_publisher(
 }
 
 /// A subscriber of estimate frames, with a buffer of [`SUBSCRIBER_BUFFER_SIZE`]
-/// (less on a service that allows less, see [`subscriber_buffer_size`]).
+/// (less on a service that allows less, see `subscriber_buffer_size`).
 pub fn estimates_subscriber(
     service: &EstimatesService,
 ) -> Result<EstimatesSubscriber, ClientError> {
@@ -452,7 +452,7 @@ pub fn stats_publisher(service: &StatsService) -> Result<StatsPublisher, ClientE
 }
 
 /// A subscriber of [`LoopStats`], with a buffer of [`SUBSCRIBER_BUFFER_SIZE`]
-/// (less on a service that allows less, see [`subscriber_buffer_size`]).
+/// (less on a service that allows less, see `subscriber_buffer_size`).
 pub fn stats_subscriber(service: &StatsService) -> Result<StatsSubscriber, ClientError> {
     service
         .subscriber_builder()

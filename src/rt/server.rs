@@ -242,7 +242,7 @@ fn spawn_helper<T: Send + 'static>(
 /// Run the server until the frame count, the duration or a signal ends it.
 ///
 /// The loop body reads top to bottom: wait → take → check → step → publish →
-/// record (in [`LoopState::on_frame`]); the stale hold and the interval swap
+/// record (in `LoopState::on_frame`); the stale hold and the interval swap
 /// run between frames.
 pub fn run(opts: &ServerOptions) -> Result<RunSummary, ServerError> {
     let (server, mut state) = Server::start(opts)?;
