@@ -200,6 +200,13 @@ impl<K: Kernel> Bank<K> {
     pub(crate) fn lanes(&self) -> &K::State {
         &self.state
     }
+
+    /// The kernel's write, through the write protocol ([`write_pass`]).
+    fn write_status(&self, out: &mut [AxisEstimate], status: Option<&[u32]>) {
+        write_pass(self.axes(), out, status, |out, status| {
+            (self.kernel).write(&self.state, self.dispatch, out, status)
+        });
+    }
 }
 
 impl<K: Kernel> BatchEstimator for Bank<K> {
@@ -272,16 +279,12 @@ impl<K: Kernel> BatchEstimator for Bank<K> {
     }
 
     fn write(&self, out: &mut [AxisEstimate]) {
-        write_pass(self.axes(), out, None, |out, status| {
-            (self.kernel).write(&self.state, self.dispatch, out, status)
-        });
+        self.write_status(out, None);
     }
 
     /// The frame's status in the same pass.
     fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
-        write_pass(self.axes(), out, Some(status), |out, status| {
-            (self.kernel).write(&self.state, self.dispatch, out, status)
-        });
+        self.write_status(out, Some(status));
     }
 
     fn set_dispatch(&mut self, dispatch: Dispatch) {
