@@ -3,12 +3,21 @@
 //! one batched step per filter bank, estimate assembly), per axis count and
 //! filter. `Throughput::Elements(axes)` reports axes per second.
 //!
+//! `retune/…`: `FrameProcessor::apply_retune` of every axis at a frame
+//! boundary (on the real-time thread), from one bank serving a range
+//! (`range`) and from a bank serving a scattered list (`list`: one axis
+//! retuned before), to the same kind (the state adopted) and to `pll` (a
+//! seed across kinds).
+//!
 //! `cargo bench --bench server_path` (add `-- m-method` to run one filter).
 
-use criterion::{BenchmarkId, Criterion, Throughput, black_box, criterion_group, criterion_main};
+use criterion::{
+    BatchSize, BenchmarkId, Criterion, Throughput, black_box, criterion_group, criterion_main,
+};
 use encoder_estimator::config::ServerConfig;
+use encoder_estimator::filter::{AxisConfig, FilterSpec};
 use encoder_estimator::ipc::abi::{ABI_VERSION, AxisSample, SampleHeader};
-use encoder_estimator::rt::frame::FrameProcessor;
+use encoder_estimator::rt::frame::{FrameProcessor, Retune};
 
 const AXES: [usize; 4] = [1, 64, 1024, 4096];
 const FILTERS: [&str; 4] = ["sslkf", "m-method", "sdkf", "pll:bw=1000"];
@@ -47,5 +56,43 @@ fn server_path(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, server_path);
+fn retune(c: &mut Criterion) {
+    const AXES: usize = 4096;
+    let config = ServerConfig::uniform(AXES, PERIOD_US, "sslkf").expect("valid filter");
+    let axis = AxisConfig {
+        period_s: PERIOD_US * 1e-6,
+        ..AxisConfig::PAPER_DRIVE
+    };
+    let mut group = c.benchmark_group("retune");
+    group.throughput(Throughput::Elements(AXES as u64));
+    for (from, to) in [
+        ("range", "sslkf"),
+        ("list", "sslkf"),
+        ("range", "pll:bw=1000"),
+    ] {
+        let spec = FilterSpec::parse(to).expect("valid filter");
+        group.bench_function(format!("{from}/{to}/{AXES}"), |b| {
+            b.iter_batched(
+                || {
+                    let mut sut = FrameProcessor::new(&config.axes).expect("design");
+                    if from == "list" {
+                        let mut one = Retune::new(vec![1], AXES, &spec, &axis).expect("design");
+                        sut.apply_retune(&mut one);
+                    }
+                    let all = Retune::new((0..AXES).collect(), AXES, &spec, &axis).expect("design");
+                    (sut, all)
+                },
+                |(mut sut, mut all)| {
+                    sut.apply_retune(&mut all);
+                    assert!(all.applied());
+                    (sut, all)
+                },
+                BatchSize::LargeInput,
+            );
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, server_path, retune);
 criterion_main!(benches);

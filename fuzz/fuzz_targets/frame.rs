@@ -9,10 +9,22 @@
 use encoder_estimator::filter::{AxisConfig, FilterSpec};
 use encoder_estimator::ipc::abi::{ABI_VERSION, AxisSample, SampleHeader, axis_status};
 use encoder_estimator::config::AxisSetup;
-use encoder_estimator::rt::frame::{FrameProcessor, Outcome};
+use encoder_estimator::rt::frame::{FrameProcessor, Outcome, Retune};
 use libfuzzer_sys::fuzz_target;
 
-const FILTERS: [&str; 6] = ["sslkf", "sslkf-f64", "sdkf", "m-method", "iir:tau=2", "pll:bw=1000"];
+const FILTERS: [&str; 11] = [
+    "sslkf",
+    "sslkf-f64",
+    "sdkf",
+    "m-method",
+    "iir:tau=2",
+    "pll:bw=1000",
+    "sslkf:edges",
+    "sslkf-f64:edges",
+    "mt-method",
+    "sslkf:p0=600,w=600,phi=30",
+    "sdkf:q=const,time=periods",
+];
 
 /// Reads little-endian integers from the input; zeros once it runs out.
 struct Bytes<'a>(&'a [u8]);
@@ -44,8 +56,25 @@ fuzz_target!(|data: &[u8]| {
     let setups = AxisSetup::uniform(n, axis, &FilterSpec::parse(spec).unwrap());
     let mut sut = FrameProcessor::new(&setups).unwrap();
     while !b.0.is_empty() {
-        // Control byte: bit 0 valid ABI, bit 1 axis_count = n, bit 2 len = n, bit 3 mark stale.
+        // Control byte: bit 0 valid ABI, bit 1 axis_count = n, bit 2 len = n,
+        // bit 3 mark stale, bit 4 a retune first (filter byte, axis mask byte:
+        // axes in any order, some the processor may not have).
         let control = b.u8();
+        if control & 16 != 0 {
+            let spec = FilterSpec::parse(FILTERS[usize::from(b.u8()) % FILTERS.len()]).unwrap();
+            let mask = b.u8();
+            let axes: Vec<usize> = (0..8).rev().filter(|i| mask & (1 << i) != 0).collect();
+            if let Ok(mut change) = Retune::new(axes.clone(), n, &spec, &axis) {
+                let banks = sut.banks();
+                sut.apply_retune(&mut change);
+                let fits = !axes.is_empty() && axes.iter().all(|&a| a < n);
+                assert_eq!(change.applied(), fits, "retune of {axes:?} of {n} axes");
+                assert!(sut.banks() <= n, "{} banks for {n} axes", sut.banks());
+                if !fits {
+                    assert_eq!(sut.banks(), banks);
+                }
+            }
+        }
         let header = SampleHeader {
             sequence: b.u64(),
             sample_time_ns: 0,

@@ -111,9 +111,15 @@ struct Bank {
     spare: Vec<usize>,
 }
 
-/// A slot of a `BankAxes::List` whose axis moved to another bank: still
-/// stepped (with its last count), never written.
-const RETIRED: usize = usize::MAX;
+/// `FrameProcessor::owner` of an axis no bank serves.
+const NO_BANK: (usize, usize) = (usize::MAX, usize::MAX);
+
+/// Set in a slot of a `BankAxes::List` whose axis moved to another bank:
+/// still stepped (with its last count), never written. The axis stays in the
+/// other bits, so a list stays sorted by `axis & !RETIRED` (`Bank::retire`
+/// merges it with the moved axes), and an index with this bit is out of range
+/// of any frame.
+const RETIRED: usize = 1 << (usize::BITS - 1);
 
 impl Bank {
     fn new(filter: Box<dyn BatchEstimator>, list: Vec<usize>) -> Self {
@@ -129,33 +135,34 @@ impl Bank {
         }
     }
 
-    /// The slot of wire axis `axis`, if this bank serves it.
-    fn slot(&self, axis: usize) -> Option<usize> {
-        match &self.axes {
-            BankAxes::Range(s, e) => (*s..*e).contains(&axis).then(|| axis - s),
-            BankAxes::List(l) => l.iter().position(|&a| a == axis),
-        }
-    }
-
     /// Stop serving the axes in `moved` (ascending): they have a new bank.
     /// No allocation (a range becomes a list in `spare`).
     fn retire(&mut self, moved: &[usize]) {
         let gone = |a: usize| moved.binary_search(&a).is_ok();
         match &mut self.axes {
             BankAxes::Range(s, e) => {
-                if !(*s..*e).any(gone) {
+                // How many of `moved` (ascending, each once) are in s..e.
+                let within =
+                    moved.partition_point(|&a| a < *e) - moved.partition_point(|&a| a < *s);
+                if within == 0 {
                     return;
                 }
                 let mut list = core::mem::take(&mut self.spare);
                 list.clear();
-                list.extend((*s..*e).map(|a| if gone(a) { RETIRED } else { a }));
+                if within < *e - *s {
+                    list.extend((*s..*e).map(|a| if gone(a) { a | RETIRED } else { a }));
+                }
+                // (Every axis moved: the empty list, a bank that serves none.)
                 // A range has its filter's slot count: the buffers are that long.
                 self.axes = BankAxes::List(list);
             }
+            // Both ascending (the list less its RETIRED slots): one merge pass.
             BankAxes::List(l) => {
-                for a in l.iter_mut() {
-                    if *a != RETIRED && gone(*a) {
-                        *a = RETIRED;
+                let mut moved = moved.iter().peekable();
+                for a in l.iter_mut().filter(|a| **a & RETIRED == 0) {
+                    while moved.next_if(|&&m| m < *a).is_some() {}
+                    if moved.peek() == Some(&&*a) {
+                        *a |= RETIRED;
                     }
                 }
             }
@@ -164,7 +171,7 @@ impl Bank {
 
     /// Serves no axis any more.
     fn is_empty(&self) -> bool {
-        matches!(&self.axes, BankAxes::List(l) if l.iter().all(|&a| a == RETIRED))
+        matches!(&self.axes, BankAxes::List(l) if l.iter().all(|&a| a & RETIRED != 0))
     }
 }
 
@@ -410,6 +417,9 @@ impl std::error::Error for SetupError {
 #[derive(Debug)]
 pub struct FrameProcessor {
     banks: Vec<Bank>,
+    /// Per wire axis: (index in `banks`, slot) of the bank serving it
+    /// (`NO_BANK` for none), rebuilt whenever the banks change.
+    owner: Vec<(usize, usize)>,
     /// Largest plausible |Δcount| per period, per axis (at most `u32::MAX`:
     /// no |Δcount| of wrapping i32 counts exceeds 2^31).
     max_step: Vec<u32>,
@@ -464,14 +474,18 @@ pub struct Retune {
 }
 
 impl Retune {
-    /// Prepare `axes` (wire indices, ascending, of a server with `total` axes)
-    /// to run `spec` on `axis`. Designs the filter; the error is the design's.
+    /// Prepare `axes` (wire indices of a server with `total` axes, in any
+    /// order; taken sorted, each once) to run `spec` on `axis`. Designs the
+    /// filter; the error is the design's. An axis ≥ `total` makes
+    /// [`FrameProcessor::apply_retune`] refuse the change.
     pub fn new(
-        axes: Vec<usize>,
+        mut axes: Vec<usize>,
         total: usize,
         spec: &FilterSpec,
         axis: &AxisConfig,
     ) -> Result<Self, SpecError> {
+        axes.sort_unstable();
+        axes.dedup();
         let filter = spec.build(axis, axes.len())?;
         Ok(Self {
             bank: Some(Bank::new(filter, axes.clone())),
@@ -654,8 +668,9 @@ impl FrameProcessor {
             })
             .collect();
         let n = axes.len();
-        Ok(Self {
+        let mut sut = Self {
             banks,
+            owner: vec![NO_BANK; n],
             max_step,
             dispatch: Dispatch::from_env(),
             accel_max: axes.iter().map(|a| a.axis.accel_max as f32).collect(),
@@ -684,7 +699,9 @@ impl FrameProcessor {
             retuned_pending: vec![false; n],
             control_pending: false,
             counters: Counters::default(),
-        })
+        };
+        sut.index_owners();
+        Ok(sut)
     }
 
     /// Number of axes.
@@ -922,7 +939,7 @@ impl FrameProcessor {
                 // Scattered axes: gather, then step.
                 BankAxes::List(ref axes) => {
                     for (slot, &axis) in axes.iter().enumerate() {
-                        if axis == RETIRED {
+                        if axis & RETIRED != 0 {
                             // Served elsewhere now: held at its last count.
                             bank.accel[slot] = 0.0;
                             bank.edge_age[slot] = u32::MAX;
@@ -988,9 +1005,27 @@ impl FrameProcessor {
 
     /// The filter that serves wire axis `axis`, and the axis's slot in it.
     fn serving(&self, axis: usize) -> Option<(&dyn BatchEstimator, usize)> {
-        self.banks
-            .iter()
-            .find_map(|b| Some((b.filter.as_ref(), b.slot(axis)?)))
+        let &(bank, slot) = self.owner.get(axis)?;
+        Some((self.banks.get(bank)?.filter.as_ref(), slot))
+    }
+
+    /// Rebuild `owner` from the banks (one pass over their slots).
+    fn index_owners(&mut self) {
+        self.owner.fill(NO_BANK);
+        for (b, bank) in self.banks.iter().enumerate() {
+            let mut own = |slot: usize, axis: usize| {
+                if let Some(o) = self.owner.get_mut(axis) {
+                    *o = (b, slot);
+                }
+            };
+            match &bank.axes {
+                BankAxes::Range(start, end) => {
+                    (*start..*end).enumerate().for_each(|(s, a)| own(s, a))
+                }
+                // A RETIRED slot's index is out of range of `owner`.
+                BankAxes::List(l) => l.iter().enumerate().for_each(|(s, &a)| own(s, a)),
+            }
+        }
     }
 
     /// Swap in a prepared filter change, between frames, bumplessly, and
@@ -1004,13 +1039,16 @@ impl FrameProcessor {
     /// The other axes' filters are not touched. Each axis is served by
     /// exactly one bank: the old banks stop serving the retuned axes (a bank
     /// left with none is removed). No allocation and no free: removed banks
-    /// go into `r`.
+    /// go into `r`. A change of no axis, or for an axis this processor does
+    /// not have, is not applied ([`Retune::applied`] stays false).
     pub fn apply_retune(&mut self, r: &mut Retune) {
         let Some(mut bank) = r.bank.take() else {
             return;
         };
-        if r.replaced.capacity() < self.banks.len() + 1 {
-            // Not prepared for this processor (cannot happen through `Retune::new`).
+        let fits = r.axes.last().is_some_and(|&a| a < self.last_count.len());
+        if !fits || r.replaced.capacity() < self.banks.len() + 1 {
+            // Not prepared for this processor (no axis, an axis it does not
+            // have, or `Retune::new` given fewer axes than it has): not applied.
             r.bank = Some(bank);
             return;
         }
@@ -1042,6 +1080,7 @@ impl FrameProcessor {
         }
         // Non-empty banks serve disjoint axes: fewer than the capacity.
         self.banks.push(bank);
+        self.index_owners();
     }
 
     /// Frames now come from a different source (publisher): its first frame
@@ -1545,6 +1584,91 @@ mod tests {
             let v = f64::from(sut.estimates()[axis].velocity);
             assert!((v - rate * per_count).abs() < 1e-3, "axis {axis}: {v}");
         }
+    }
+
+    /// 8 axes at 1..=8 counts per period, `frames` frames from frame `k`.
+    fn run_rates(sut: &mut FrameProcessor, k: &mut u64, frames: u64) {
+        for _ in 0..frames {
+            let counts: Vec<i32> = (1..=8).map(|r| r * *k as i32).collect();
+            sut.process(&header(*k, 8), &samples(&counts));
+            *k += 1;
+        }
+    }
+
+    fn retune(sut: &mut FrameProcessor, axes: &[usize], spec: &str) -> Retune {
+        let spec = FilterSpec::parse(spec).unwrap();
+        let mut change = Retune::new(axes.to_vec(), 8, &spec, &AxisConfig::PAPER_DRIVE).unwrap();
+        sut.apply_retune(&mut change);
+        change
+    }
+
+    /// Retunes that leave banks serving scattered slot lists (some slots
+    /// retired), given unsorted and with an axis twice; after each, every
+    /// axis's speed is its own rate, from the first frame on (a slot taken
+    /// from the wrong axis, or a retired one, would start it at another's, or
+    /// at a stale one). Returns the frame count.
+    fn chain_of_retunes(sut: &mut FrameProcessor) -> u64 {
+        let per_count = AxisConfig::PAPER_DRIVE.rad_per_count() / T;
+        let mut k = 0;
+        run_rates(sut, &mut k, 300);
+        for (axes, spec) in [
+            (&[5, 1, 5][..], "sdkf"),
+            (&[3, 1, 6][..], "m-method"),
+            (&[7, 0, 2, 4][..], "sslkf:p0=600,w=600,phi=30"),
+            (&[6, 5][..], "sdkf"),
+        ] {
+            let change = retune(sut, axes, spec);
+            let mut want = axes.to_vec();
+            want.sort_unstable();
+            want.dedup();
+            assert_eq!(change.axes(), want, "{spec}");
+            assert!(change.applied(), "{spec}");
+            // Right after the swap (bumpless) and 300 frames on.
+            for frames in [1, 300] {
+                run_rates(sut, &mut k, frames);
+                for (axis, e) in sut.estimates().iter().enumerate() {
+                    let (v, rate) = (f64::from(e.velocity), (axis + 1) as f64 * per_count);
+                    assert!(
+                        (v - rate).abs() < 0.01 * rate,
+                        "{spec}, {frames} frames on: axis {axis} {v}, not {rate}"
+                    );
+                }
+            }
+        }
+        k
+    }
+
+    #[test]
+    fn apply_retune_chains_over_scattered_axes_works() {
+        let (mut sut, mut reference) = (setup(8, "sslkf"), setup(8, "sslkf"));
+        let mut k = chain_of_retunes(&mut sut);
+        assert_eq!(chain_of_retunes(&mut reference), k);
+        // Every axis retuned to what it runs: no estimate changes, so every
+        // slot lookup found the axis's own state.
+        for (axes, spec) in [
+            (&[0, 2, 4, 7][..], "sslkf:p0=600,w=600,phi=30"),
+            (&[1, 3][..], "m-method"),
+            (&[5, 6][..], "sdkf"),
+        ] {
+            assert!(retune(&mut sut, axes, spec).applied(), "{spec}");
+        }
+        let mut k2 = k;
+        for _ in 0..100 {
+            run_rates(&mut sut, &mut k, 1);
+            run_rates(&mut reference, &mut k2, 1);
+            for (a, b) in sut.estimates().iter().zip(reference.estimates()) {
+                let masked = |e: &AxisEstimate| AxisEstimate {
+                    status: e.status & !st::RETUNED,
+                    ..*e
+                };
+                assert_eq!(masked(a), masked(b), "frame {k}");
+            }
+        }
+        // No axis, or an axis the processor does not have: refused, nothing changes.
+        let banks = sut.banks();
+        assert!(!retune(&mut sut, &[2, 8], "m-method").applied());
+        assert!(!retune(&mut sut, &[], "m-method").applied());
+        assert_eq!(sut.banks(), banks);
     }
 
     #[test]
