@@ -8,7 +8,7 @@
 //! exercises state: gaps after duplicates, jumps after re-initialisation,
 //! stale marks between frames. A failure prints the seed, the frame index
 //! and the frame. `cargo test --release` (CI) runs 1024 cases × 4096 frames
-//! per filter (≈4.2 M frames each, ≈25 M in all); a debug build (where arithmetic overflow panics) runs 32 × 1024.
+//! per filter (≈4.2 M frames each, ≈38 M in all, 9 kinds); a debug build (where arithmetic overflow panics) runs 32 × 1024.
 //! `FUZZ_FRAME_CASES` overrides the number of cases.
 
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -543,4 +543,9 @@ fn process_fuzz_sslkf_edges_works() {
 #[test]
 fn process_fuzz_mt_method_works() {
     fuzz("mt-method");
+}
+
+#[test]
+fn process_fuzz_sslkf_f64_edges_works() {
+    fuzz("sslkf-f64:edges");
 }
