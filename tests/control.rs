@@ -1,5 +1,5 @@
 //! The control plane with real processes (issue 14): `tune` against a
-//! running `serve` (bumpless retune of one axis, the other axes bit-identical
+//! running `serve` (bumpless retunes, every axis bit-identical
 //! to an offline run without the tune, refused designs), SIGHUP reload, one
 //! source at a time, `tune` without a server, and the control types' layout
 //! in C and Python.
@@ -11,11 +11,12 @@ use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
 use encoder_estimator::config::ServerConfig;
+use encoder_estimator::filter::FilterSpec;
 use encoder_estimator::ipc::abi::*;
 use encoder_estimator::ipc::client::{EstimateStream, SampleSource};
 use encoder_estimator::ipc::qos;
 use encoder_estimator::ipc::services::ServiceNames;
-use encoder_estimator::rt::frame::FrameProcessor;
+use encoder_estimator::rt::frame::{FrameProcessor, Retune};
 
 use crate::util::{
     self as util, ChildGuard, InstanceCleanup, PATIENCE, Scratch, Stderr, bin,
@@ -98,19 +99,25 @@ fn tune_retunes_one_axis_bumplessly_works() {
         }
     };
     let total = 1500u64;
-    let tune_at = 700u64;
-    let mut tuned = None;
+    // The tunes, by frame: axis 2 to sdkf, axis 3 to new gains, and axis 2
+    // again to the sdkf it runs. That last one keeps sdkf's whole state (its
+    // P too: issue 22, item 2), so the replay below, which does not do it,
+    // must still agree bit for bit.
+    let tunes: [(u64, usize, &str); 3] = [
+        (300, 2, "sdkf"),
+        (700, 3, "sslkf:p0=600,w=600,phi=30"),
+        (1000, 2, "sdkf"),
+    ];
     for k in 0..total {
         source
             .publish(k * 150_000, |axis| AxisSample::new(count(k, axis), 0.0))
             .unwrap();
-        if k == tune_at {
-            let out = tune(
-                &instance,
-                &["--axis", "3", "--filter", "sslkf:p0=600,w=600,phi=30"],
-            );
-            assert!(out.status.success(), "tune: {}", text(&out));
-            tuned = Some(k);
+        for &(at, axis, spec) in &tunes {
+            if k == at {
+                let axis = axis.to_string();
+                let out = tune(&instance, &["--axis", &axis, "--filter", spec]);
+                assert!(out.status.success(), "tune: {}", text(&out));
+            }
         }
         std::thread::sleep(Duration::from_millis(1));
         drain(&mut stream, &mut frames);
@@ -119,8 +126,6 @@ fn tune_retunes_one_axis_bumplessly_works() {
     while Instant::now() < deadline {
         drain(&mut stream, &mut frames);
     }
-    let tuned = tuned.unwrap();
-
     // get_design shows the new gains: the same as `design` prints for that spec.
     let shown = tune(&instance, &["--axis", "3", "--show", "--json"]);
     assert!(shown.status.success(), "{}", text(&shown));
@@ -143,7 +148,10 @@ fn tune_retunes_one_axis_bumplessly_works() {
     assert_eq!(shown["axes"][0]["g"], design["g"], "{shown} vs {design}");
     let other = tune(&instance, &["--axis", "2", "--show", "--json"]);
     let other: serde_json::Value = serde_json::from_slice(&other.stdout).unwrap();
-    assert_eq!(other["axes"][0]["spec"], "sslkf");
+    assert_eq!(other["axes"][0]["spec"], "sdkf");
+    let untouched = tune(&instance, &["--axis", "1", "--show", "--json"]);
+    let untouched: serde_json::Value = serde_json::from_slice(&untouched.stdout).unwrap();
+    assert_eq!(untouched["axes"][0]["spec"], "sslkf");
 
     unsafe_kill(server.id(), libc::SIGTERM);
     let status = server
@@ -167,24 +175,26 @@ fn tune_retunes_one_axis_bumplessly_works() {
         );
     }
 
-    // Exactly one frame is RETUNED, after the request, and only axis 3 in it.
+    // Exactly three frames are RETUNED, each after its request, with its axis alone.
     let retuned: Vec<_> = frames
         .iter()
         .filter(|(h, _)| h.flags & frame_flags::RETUNED != 0)
         .collect();
-    assert_eq!(retuned.len(), 1, "RETUNED frames");
-    let (rh, re) = retuned[0];
-    assert!(
-        rh.sequence >= tuned,
-        "retuned at {} before the request at {tuned}",
-        rh.sequence
-    );
-    for (axis, e) in re.iter().enumerate() {
-        assert_eq!(
-            e.status & axis_status::RETUNED != 0,
-            axis == 3,
-            "axis {axis}"
+    assert_eq!(retuned.len(), 3, "RETUNED frames");
+    for ((rh, re), &(request, tuned_axis, _)) in retuned.iter().zip(&tunes) {
+        assert!(
+            rh.sequence >= request,
+            "retuned at {} before the request at {request}",
+            rh.sequence
         );
+        for (axis, e) in re.iter().enumerate() {
+            assert_eq!(
+                e.status & axis_status::RETUNED != 0,
+                axis == tuned_axis,
+                "axis {axis} in the frame of {}",
+                rh.sequence
+            );
+        }
     }
 
     // Bumpless: axis 3 tracks 300 r/min within 1 rad/s through the swap.
@@ -200,15 +210,26 @@ fn tune_retunes_one_axis_bumplessly_works() {
         }
     }
 
-    // The other axes are bit-identical to a run without the tune: the same
-    // frames the server stepped (a loaded machine can make it miss one; it
-    // then predicted through the gap, and so does the replay).
+    // Every axis is bit-identical to an offline replay of the frames the
+    // server stepped (a loaded machine can make it miss one; it then
+    // predicted through the gap, and so does the replay), with the first two
+    // retunes applied before the frames the server flagged RETUNED, and not
+    // the third: a retune to the spec an axis runs changes no estimate.
     let stepped: std::collections::HashSet<u64> = frames.iter().map(|(h, _)| h.sequence).collect();
     assert_eq!(Some(stepped.len() as u64), s["frames"].as_u64(), "{s}");
     let config = ServerConfig::uniform(AXES, 150.0, "sslkf").unwrap();
     let mut sut = FrameProcessor::new(&config.axes).unwrap();
     let mut by_seq = std::collections::HashMap::new();
     for k in (0..total).filter(|k| stepped.contains(k)) {
+        for ((rh, _), &(_, axis, spec)) in retuned.iter().zip(&tunes).take(2) {
+            if rh.sequence == k {
+                let spec = FilterSpec::parse(spec).unwrap();
+                let axis_config = config.axes[axis].axis;
+                let mut change = Retune::new(vec![axis], AXES, &spec, &axis_config).unwrap();
+                sut.apply_retune(&mut change);
+                assert!(change.applied());
+            }
+        }
         let header = SampleHeader {
             sequence: k,
             sample_time_ns: k * 150_000,
@@ -225,20 +246,20 @@ fn tune_retunes_one_axis_bumplessly_works() {
     }
     for (h, e) in &frames {
         let want = &by_seq[&h.sequence];
-        for axis in (0..AXES).filter(|&a| a != 3) {
+        for axis in 0..AXES {
             let (a, b) = (e[axis], want[axis]);
             assert_eq!(
                 (
                     a.position.to_bits(),
                     a.velocity.to_bits(),
                     a.acceleration.to_bits(),
-                    a.status
+                    a.status & !axis_status::RETUNED
                 ),
                 (
                     b.position.to_bits(),
                     b.velocity.to_bits(),
                     b.acceleration.to_bits(),
-                    b.status
+                    b.status & !axis_status::RETUNED
                 ),
                 "axis {axis} at frame {}",
                 h.sequence
