@@ -475,6 +475,10 @@ pub struct TuneArgs {
     #[arg(long)]
     pub all: bool,
     /// Replace the axis's filter by this spec, bumplessly (e.g. `sslkf:p0=600,w=600,phi=30`).
+    ///
+    /// Within one kind (new gains, tau, bw, q) the filter keeps its whole state and only its
+    /// coefficients change; to another kind it starts from the old one's position, speed and
+    /// acceleration. Either way the axis is flagged RETUNED in the next estimate frame.
     #[arg(long, requires = "target")]
     pub filter: Option<String>,
     /// Print the current design of every axis (or of --axis).
