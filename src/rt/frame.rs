@@ -135,35 +135,31 @@ impl Bank {
         }
     }
 
-    /// Stop serving the axes in `moved` (ascending): they have a new bank.
-    /// No allocation (a range becomes a list in `spare`).
+    /// Stop serving the axes in `moved` (ascending, each once): they have a
+    /// new bank. No allocation (a range becomes a list in `spare`).
     fn retire(&mut self, moved: &[usize]) {
-        let gone = |a: usize| moved.binary_search(&a).is_ok();
-        match &mut self.axes {
-            BankAxes::Range(s, e) => {
-                // How many of `moved` (ascending, each once) are in s..e.
-                let within =
-                    moved.partition_point(|&a| a < *e) - moved.partition_point(|&a| a < *s);
-                if within == 0 {
-                    return;
-                }
-                let mut list = core::mem::take(&mut self.spare);
-                list.clear();
-                if within < *e - *s {
-                    list.extend((*s..*e).map(|a| if gone(a) { a | RETIRED } else { a }));
-                }
-                // (Every axis moved: the empty list, a bank that serves none.)
-                // A range has its filter's slot count: the buffers are that long.
-                self.axes = BankAxes::List(list);
+        if let BankAxes::Range(s, e) = self.axes {
+            // How many of `moved` are in s..e.
+            let within = moved.partition_point(|&a| a < e) - moved.partition_point(|&a| a < s);
+            if within == 0 {
+                return;
             }
-            // Both ascending (the list less its RETIRED slots): one merge pass.
-            BankAxes::List(l) => {
-                let mut moved = moved.iter().peekable();
-                for a in l.iter_mut().filter(|a| **a & RETIRED == 0) {
-                    while moved.next_if(|&&m| m < *a).is_some() {}
-                    if moved.peek() == Some(&&*a) {
-                        *a |= RETIRED;
-                    }
+            let mut list = core::mem::take(&mut self.spare);
+            list.clear();
+            // Every axis moved: the empty list, a bank that serves none. (A
+            // range has its filter's slot count: the buffers are that long.)
+            if within < e - s {
+                list.extend(s..e);
+            }
+            self.axes = BankAxes::List(list);
+        }
+        // Both ascending (the list less its RETIRED slots): one merge pass.
+        if let BankAxes::List(l) = &mut self.axes {
+            let mut moved = moved.iter().peekable();
+            for a in l.iter_mut().filter(|a| **a & RETIRED == 0) {
+                while moved.next_if(|&&m| m < *a).is_some() {}
+                if moved.peek() == Some(&&*a) {
+                    *a |= RETIRED;
                 }
             }
         }
