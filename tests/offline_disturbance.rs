@@ -368,6 +368,14 @@ fn count_jump_keeps_the_turns_and_reset_rebases_works() {
     }
 }
 
+/// Retune `axes` of the `n` axes of `sut` to `spec`, live; it must be applied.
+fn retune(sut: &mut FrameProcessor, axes: &[usize], n: usize, spec: &str) {
+    let parsed = FilterSpec::parse(spec).unwrap();
+    let mut change = Retune::new(axes.to_vec(), n, &parsed, &axis()).unwrap();
+    sut.apply_retune(&mut change);
+    assert!(change.applied(), "retune of {axes:?} to {spec}");
+}
+
 /// The speed step of a live swap `from` → `to` of axis 1 of 2 (300 and
 /// 600 r/min), the position error at the swap (counts), the flags; axis 0
 /// must stay bit-identical with a processor that was not retuned.
@@ -386,10 +394,7 @@ fn swap_run(from: &str, to: &str) -> (f64, f64, u32, u32) {
         reference.process(&header(k, k * PERIOD_NS, 2, 0), &f.samples);
         before = sut.estimates()[1];
     }
-    let spec = FilterSpec::parse(to).unwrap();
-    let mut change = Retune::new(vec![1], 2, &spec, &axis()).unwrap();
-    sut.apply_retune(&mut change);
-    assert!(change.applied());
+    retune(&mut sut, &[1], 2, to);
     assert_eq!(sut.banks(), 2, "{from} -> {to}: one bank per axis set");
     let f = src.frame(3000);
     let out = sut.process(&header(3000, 3000 * PERIOD_NS, 2, 0), &f.samples);
@@ -422,10 +427,7 @@ fn retune_on_sine(from: &str, to: &str) -> [f64; 3] {
     let mut worst = [0.0f64; 3];
     for k in 0..1600 {
         if k == 1500 {
-            let spec = FilterSpec::parse(to).unwrap();
-            let mut change = Retune::new(vec![0], 1, &spec, &axis()).unwrap();
-            sut.apply_retune(&mut change);
-            assert!(change.applied(), "{from} -> {to}");
+            retune(&mut sut, &[0], 1, to);
         }
         let f = src.frame(k);
         let h = header(k, k * PERIOD_NS, 1, 0);
@@ -501,7 +503,7 @@ fn live_swap_matrix_is_bumpless_works() {
 /// A retune to the filter an axis already runs changes nothing but the
 /// RETUNED flag: a same-kind retune keeps the filter's whole state
 /// (covariances, edge times, PLL lanes), not only what `AxisState` carries.
-/// Judged against a processor that was never retuned, bit for bit, for 1 000
+/// Judged against a processor that was never retuned, bit for bit, for 1 500
 /// frames after the swap, on an accelerating and a sinusoidal axis; axes
 /// `tuned` of 2 retuned.
 fn same_spec_run(spec: &str, tuned: &[usize]) {
@@ -529,10 +531,7 @@ fn same_spec_run(spec: &str, tuned: &[usize]) {
     };
     for k in 0..3000 {
         if k == 1500 {
-            let spec = FilterSpec::parse(spec).unwrap();
-            let mut change = Retune::new(tuned.to_vec(), 2, &spec, &axis()).unwrap();
-            sut.apply_retune(&mut change);
-            assert!(change.applied(), "{spec:?}");
+            retune(&mut sut, tuned, 2, spec);
         }
         let f = src.frame(k);
         let out = sut.process(&header(k, k * PERIOD_NS, 2, 0), &f.samples);

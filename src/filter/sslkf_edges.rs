@@ -271,8 +271,9 @@ impl<S> EdgeState<S> {
 
 /// The [`Kernel`] methods both edge kernels take from their base filter (a
 /// `base` field of kind `$base`, the state's `core`): the state, the write,
-/// the state's format, and reset and seed (the base's; the edge direction from the sign of the
-/// speed, the last edge's time not known). Expands inside the `impl Kernel`.
+/// the state's format, and reset and seed (the base's; the edge direction
+/// from the sign of the speed, the last edge's time not known). Expands
+/// inside the `impl Kernel`.
 macro_rules! edge_base {
     ($base:ty) => {
         type State = EdgeState<<$base as Kernel>::State>;
