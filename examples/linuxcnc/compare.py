@@ -157,6 +157,12 @@ def main():
             f"sine, 100 ppr: RMS error ours (sslkf) / LinuxCNC encoder = "
             f"{ours['rms']:.4f} / {lcnc['rms']:.4f} = {ours['rms'] / lcnc['rms']:.2f}"
         )
+        # The same without the error's tail: the late wake-ups of a userspace
+        # component on a loaded machine make the RMS, not the filter.
+        print(
+            f"sine, 100 ppr: p90 error ours (sslkf) / LinuxCNC encoder = "
+            f"{ours['p90']:.4f} / {lcnc['p90']:.4f} = {ours['p90'] / lcnc['p90']:.2f}"
+        )
     # sslkf:edges (edge times from edge_age) against LinuxCNC's, every profile.
     for m in out:
         if m["estimator"] != "ours sslkf:edges":

@@ -373,16 +373,25 @@ fn compare_prints_its_table_works() {
     ] {
         assert!(log.contains(row), "the table lacks {row}:\n{log}");
     }
-    let ratio: f64 = log
-        .lines()
-        .find_map(|l| l.strip_prefix("sine, 100 ppr: RMS error ours (sslkf) / LinuxCNC encoder = "))
-        .and_then(|l| l.rsplit(" = ").next())
-        .and_then(|r| r.trim().parse().ok())
-        .unwrap_or_else(|| panic!("no ratio line:\n{log}"));
-    eprintln!("sine, 100 ppr: ours / LinuxCNC = {ratio}");
-    // Measured 0.48 on a quiet run, 0.96 with the machine loaded 6x over its cores (the
-    // userspace component then wakes late and skips ticks): a bound with room for load.
-    assert!(ratio < 1.5, "ours is {ratio} × LinuxCNC's RMS error");
+    let ratio = |what: &str| -> f64 {
+        let prefix = format!("sine, 100 ppr: {what} ours (sslkf) / LinuxCNC encoder = ");
+        log.lines()
+            .find_map(|l| l.strip_prefix(prefix.as_str()))
+            .and_then(|l| l.rsplit(" = ").next())
+            .and_then(|r| r.trim().parse().ok())
+            .unwrap_or_else(|| panic!("no `{prefix}` line:\n{log}"))
+    };
+    let (rms, p90) = (ratio("RMS error"), ratio("p90 error"));
+    eprintln!("sine, 100 ppr: ours / LinuxCNC = {rms} (RMS), {p90} (p90)");
+    // The RMS ratio is the run's more than the filter's: 0.48 on a quiet run,
+    // 7.0 after a 6.5 ms stall of the host that made the component miss 166
+    // periods (docs/linuxcnc.md). The 90th percentile leaves out that tail of
+    // late wake-ups: ours must beat LinuxCNC's there (measured 0.50 in the
+    // documented table; a filter with a wrong scale or sign is far above 1).
+    assert!(
+        p90 < 1.0,
+        "ours is {p90} × LinuxCNC's p90 error (RMS {rms} ×)"
+    );
     for row in [
         "| sine | 100 | ours sslkf:edges |",
         "| constant | 1000 | ours sslkf:edges |",
