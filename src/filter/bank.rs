@@ -116,6 +116,16 @@ impl Frame<'_> {
     }
 }
 
+/// One kernel write: where the estimates go, and the frame's status.
+#[derive(Debug)]
+pub struct Output<'a> {
+    /// The records of the first `estimates.len()` (≤ axes) axes.
+    pub estimates: &'a mut [AxisEstimate],
+    /// The frame's status of each, as long as `estimates`, to OR into the
+    /// kernel's own; `None`: the kernel's own only.
+    pub status: Option<&'a [u32]>,
+}
+
 /// What one filter brings to the step protocol of [`Bank`]: its
 /// coefficients (`self`, immutable, from its design), the per-axis state it
 /// keeps (structure-of-arrays) and the arithmetic of one step and one write.
@@ -154,15 +164,9 @@ pub trait Kernel: Clone + core::fmt::Debug + Send + 'static {
     /// Advance the frame's axes (all in range) by `frame.periods` periods.
     fn run(&self, state: &mut Self::State, dispatch: Dispatch, frame: Frame<'_>);
 
-    /// Store the estimates of the first `out.len()` (≤ `axes`) axes, with
-    /// `status[i]` (as long as `out`, when given) OR-ed into each status.
-    fn write(
-        &self,
-        state: &Self::State,
-        dispatch: Dispatch,
-        out: &mut [AxisEstimate],
-        status: Option<&[u32]>,
-    );
+    /// Store the estimates of `out`'s axes, with the frame's status (when
+    /// given) OR-ed into each.
+    fn write(&self, state: &Self::State, dispatch: Dispatch, out: Output<'_>);
 
     /// Whether a state kept under `old`'s coefficients means the same under
     /// these (the same number formats and units): then a retune from `old`
@@ -203,8 +207,9 @@ impl<K: Kernel> Bank<K> {
 
     /// The kernel's write, through the write protocol ([`write_pass`]).
     fn write_status(&self, out: &mut [AxisEstimate], status: Option<&[u32]>) {
-        write_pass(self.axes(), out, status, |out, status| {
-            (self.kernel).write(&self.state, self.dispatch, out, status)
+        write_pass(self.axes(), out, status, |estimates, status| {
+            let out = Output { estimates, status };
+            self.kernel.write(&self.state, self.dispatch, out)
         });
     }
 }

@@ -11,7 +11,7 @@
 //! over the arrays, compiled per SIMD level and dispatched at run time
 //! ([`super::simd`]).
 
-use super::bank::{Bank, Frame, Kernel, dispatched};
+use super::bank::{Bank, Frame, Kernel, Output, dispatched};
 use super::gap::GapGain;
 use super::lanes::lanes;
 use super::simd::{Dispatch, i64_to_f64, record};
@@ -70,14 +70,8 @@ impl Kernel for MMethod {
         self.0.run(q, dispatch, f);
     }
 
-    fn write(
-        &self,
-        q: &IirState,
-        dispatch: Dispatch,
-        out: &mut [AxisEstimate],
-        status: Option<&[u32]>,
-    ) {
-        self.0.write(q, dispatch, out, status);
+    fn write(&self, q: &IirState, dispatch: Dispatch, out: Output<'_>) {
+        self.0.write(q, dispatch, out);
     }
 
     fn same_format(&self, old: &Self) -> bool {
@@ -440,15 +434,10 @@ impl Kernel for Iir {
     }
 
     /// `write_f64` without an offset, the frame's status in the same pass.
-    fn write(
-        &self,
-        q: &IirState,
-        dispatch: Dispatch,
-        out: &mut [AxisEstimate],
-        status: Option<&[u32]>,
-    ) {
+    fn write(&self, q: &IirState, dispatch: Dispatch, out: Output<'_>) {
         let (rpc, total, omega, alpha) = (self.rad_per_count, &q.total, &q.omega, &q.alpha);
-        write_f64(dispatch, rpc, out, total, None, omega, alpha, status);
+        let Output { estimates, status } = out;
+        write_f64(dispatch, rpc, estimates, total, None, omega, alpha, status);
     }
 
     /// The lanes are counts and SI units: the same for the same axis scale.
@@ -643,15 +632,12 @@ impl Kernel for Pll {
 
     /// `write_f64` with the position less the loop's error, the frame's
     /// status in the same pass.
-    fn write(
-        &self,
-        q: &PllState,
-        dispatch: Dispatch,
-        out: &mut [AxisEstimate],
-        status: Option<&[u32]>,
-    ) {
+    fn write(&self, q: &PllState, dispatch: Dispatch, out: Output<'_>) {
         let (rpc, total, err) = (self.rad_per_count, &q.total, Some(&q.err[..]));
-        write_f64(dispatch, rpc, out, total, err, &q.omega, &q.alpha, status);
+        let Output { estimates, status } = out;
+        write_f64(
+            dispatch, rpc, estimates, total, err, &q.omega, &q.alpha, status,
+        );
     }
 
     /// The lanes are counts and SI units: the same for the same axis scale.

@@ -22,7 +22,7 @@ pub mod sslkf_f64;
 
 pub use crate::estimate::AxisEstimate;
 pub use crate::params::AxisConfig;
-pub use bank::{Bank, Frame, Kernel};
+pub use bank::{Bank, Frame, Kernel, Output};
 pub use simd::{Dispatch, kernel_name};
 pub use spec::{FilterKind, FilterSpec, SpecError};
 

@@ -20,10 +20,10 @@
 //! kernel steps through any gap); the estimates are written by the
 //! baselines' vectorised store, with the frame's status in the same pass.
 
-use super::bank::{Bank, Frame, Kernel};
+use super::bank::{Bank, Frame, Kernel, Output};
 use super::baseline::write_f64;
 use super::lanes::lanes;
-use super::{AxisConfig, AxisEstimate, AxisState, Dispatch, finite, unwrap_step};
+use super::{AxisConfig, AxisState, Dispatch, finite, unwrap_step};
 
 /// LinuxCNC's default `vel-timeout`, s.
 pub const DEFAULT_TIMEOUT_S: f64 = 0.5;
@@ -181,15 +181,11 @@ impl Kernel for MtMethod {
 
     /// The baselines' `write_f64` (no offset), the frame's status in the
     /// same pass.
-    fn write(
-        &self,
-        q: &MtMethodState,
-        dispatch: Dispatch,
-        out: &mut [AxisEstimate],
-        status: Option<&[u32]>,
-    ) {
-        let (rpc, total) = (self.rad_per_count, &q.total);
-        write_f64(dispatch, rpc, out, total, None, &q.omega, &q.alpha, status);
+    fn write(&self, q: &MtMethodState, dispatch: Dispatch, out: Output<'_>) {
+        let (rpc, total, Output { estimates, status }) = (self.rad_per_count, &q.total, out);
+        write_f64(
+            dispatch, rpc, estimates, total, None, &q.omega, &q.alpha, status,
+        );
     }
 
     /// The lanes are counts and SI units: the same for the same axis scale.
@@ -201,9 +197,9 @@ impl Kernel for MtMethod {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::filter::BatchEstimator;
     use crate::filter::bank::MAX_GAP_PERIODS;
     use crate::filter::bank::testing::{assert_run_honours_start, assert_status_in_write};
+    use crate::filter::{AxisEstimate, BatchEstimator};
     use core::f64::consts::TAU;
 
     const T: f64 = 150e-6;

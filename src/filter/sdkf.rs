@@ -80,7 +80,7 @@
 //! ω·2π/(cpr·T) rad/s and α·2π/(cpr·T·t_u) rad/s² (t_u the time unit in s);
 //! position is the unwrapped count·2π/cpr.
 
-use super::bank::{Bank, Frame, Kernel, dispatched};
+use super::bank::{Bank, Frame, Kernel, Output, dispatched};
 use super::fixed::wrap_step;
 use super::lanes::lanes;
 use super::simd::{Dispatch, halves_to_f64, record};
@@ -694,20 +694,17 @@ impl Kernel for Sdkf {
     }
 
     /// One pass (`write_lanes`): this filter's own status bits are 0.
-    fn write(
-        &self,
-        s: &SdkfState,
-        dispatch: Dispatch,
-        out: &mut [AxisEstimate],
-        status: Option<&[u32]>,
-    ) {
+    fn write(&self, s: &SdkfState, dispatch: Dispatch, out: Output<'_>) {
         let scale = WriteScale {
             rad_per_count: self.rad_per_count,
             si_speed: self.si_speed,
             si_accel: self.si_accel,
         };
         let (last, wraps, omega, alpha) = (&s.last, &s.wraps, &s.omega, &s.alpha);
-        write_lanes(dispatch, scale, out, last, wraps, omega, alpha, status);
+        let Output { estimates, status } = out;
+        write_lanes(
+            dispatch, scale, estimates, last, wraps, omega, alpha, status,
+        );
     }
 
     /// The lanes are in the time unit of eqs. 7–11 (u): the same when it is.

@@ -64,7 +64,7 @@
 //! error r·(M − 2^(32+k)/cpr)/2^k < cpr/2^k ≤ 1/cpr is below the distance of
 //! r·2^32/cpr to the next integer). Nothing is accumulated in floating point.
 
-use super::bank::{Bank, Frame, Kernel, SslkfFamily};
+use super::bank::{Bank, Frame, Kernel, Output, SslkfFamily};
 use super::fixed::{
     FRACTION_BITS, FRACTION_SCALE, Measure, TWO_POW_32, advance_residue, sat_add, wrap_step,
 };
@@ -1024,19 +1024,13 @@ impl Kernel for Sslkf {
     }
 
     /// The bank's own status OR-ed with the frame's, in the same pass.
-    fn write(
-        &self,
-        q: &QState,
-        dispatch: Dispatch,
-        out: &mut [AxisEstimate],
-        status: Option<&[u32]>,
-    ) {
+    fn write(&self, q: &QState, dispatch: Dispatch, out: Output<'_>) {
         let s = WriteScale::new(&self.design);
         // Without a frame status: the bank's own OR-ed with itself.
-        let f = status.unwrap_or(&q.status);
+        let (e, f) = (out.estimates, out.status.unwrap_or(&q.status));
         match dispatch {
-            Dispatch::Widest => write_estimates_widest(s, out, q, f),
-            Dispatch::Baseline => write_estimates(s, out, q, f),
+            Dispatch::Widest => write_estimates_widest(s, e, q, f),
+            Dispatch::Baseline => write_estimates(s, e, q, f),
         }
     }
 

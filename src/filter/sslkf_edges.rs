@@ -77,14 +77,14 @@
 //! The debug build checks every non-wrapping operation; the proptest below
 //! runs random designs to ±ωmax, ±amax with random edge ages.
 
-use super::bank::{Bank, Frame, Kernel, SslkfFamily};
+use super::bank::{Bank, Frame, Kernel, Output, SslkfFamily};
 use super::fixed::{FRACTION_SCALE, sat_add, wrap_step};
 use super::gap::{self, sat_i32};
 use super::lanes::Lanes;
 use super::simd::Dispatch;
 use super::sslkf::{Sslkf, predict};
 use super::sslkf_f64::SslkfF64;
-use super::{AxisEstimate, AxisState, unwrap_step};
+use super::{AxisState, unwrap_step};
 use crate::design::{DesignError, FixedGain, SslkfDesign};
 use crate::estimate::axis_status;
 use nalgebra::Complex;
@@ -297,14 +297,8 @@ macro_rules! edge_base {
             q.restart(axis, 0.0);
         }
 
-        fn write(
-            &self,
-            q: &Self::State,
-            dispatch: Dispatch,
-            out: &mut [AxisEstimate],
-            status: Option<&[u32]>,
-        ) {
-            self.base.write(&q.core, dispatch, out, status);
+        fn write(&self, q: &Self::State, dispatch: Dispatch, out: Output<'_>) {
+            self.base.write(&q.core, dispatch, out);
         }
 
         fn same_format(&self, old: &Self) -> bool {
@@ -600,6 +594,7 @@ mod tests {
     use super::*;
     use crate::design::{Gains, SslkfDesign};
     use crate::encoder::{EdgeTracker, Profile, Simulation};
+    use crate::filter::AxisEstimate;
     use crate::filter::BatchEstimator;
     use crate::filter::bank::testing::limits_case;
     use crate::filter::fixed::TWO_POW_32;

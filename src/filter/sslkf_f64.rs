@@ -9,7 +9,7 @@
 //! at run time ([`super::simd`]), like every bank, so the comparison with the
 //! fixed-point kernel is of arithmetic, not of loop structure.
 
-use super::bank::{Bank, Frame, Kernel, SslkfFamily, dispatched};
+use super::bank::{Bank, Frame, Kernel, Output, SslkfFamily, dispatched};
 use super::gap::GapGain;
 use super::lanes::lanes;
 use super::simd::{Dispatch, i64_to_f64};
@@ -191,17 +191,11 @@ impl Kernel for SslkfF64 {
     }
 
     /// The estimates (status 0, then the frame's OR-ed in).
-    fn write(
-        &self,
-        q: &F64State,
-        dispatch: Dispatch,
-        out: &mut [AxisEstimate],
-        status: Option<&[u32]>,
-    ) {
+    fn write(&self, q: &F64State, dispatch: Dispatch, out: Output<'_>) {
         let (th, w, e, a) = (&q.theta, &q.omega, &q.eps, &q.accel);
-        write_estimates(dispatch, out, th, w, e, a);
-        if let Some(st) = status {
-            or_status(out, st);
+        write_estimates(dispatch, out.estimates, th, w, e, a);
+        if let Some(st) = out.status {
+            or_status(out.estimates, st);
         }
     }
 
