@@ -308,24 +308,25 @@ pub fn transition(period_s: f64) -> Matrix3<f64> {
     Matrix3::new(1.0, t, t * t / 2.0, 0.0, 1.0, t, 0.0, 0.0, 1.0)
 }
 
-fn check_period(period_s: f64) -> Result<(), DesignError> {
-    if period_s.is_finite() && period_s > 0.0 {
-        Ok(())
+/// `x` when it is finite and > 0, else the error `invalid(x)`.
+fn positive(x: f64, invalid: fn(f64) -> DesignError) -> Result<f64, DesignError> {
+    if x.is_finite() && x > 0.0 {
+        Ok(x)
     } else {
-        Err(DesignError::InvalidPeriod(period_s))
+        Err(invalid(x))
     }
+}
+
+fn check_period(period_s: f64) -> Result<f64, DesignError> {
+    positive(period_s, DesignError::InvalidPeriod)
 }
 
 /// Pole placement, Bellini eqs. 7–10: poles (ρ0, ρ1 e^{±jϕ}) → c → l → g.
 pub fn place_poles(spec: &PolePlacement) -> Result<Gains, DesignError> {
     let t = spec.period_s;
     check_period(t)?;
-    if !(spec.p0.is_finite() && spec.p0 > 0.0) {
-        return Err(DesignError::InvalidRealPole(spec.p0));
-    }
-    if !(spec.w.is_finite() && spec.w > 0.0) {
-        return Err(DesignError::InvalidPoleModulus(spec.w));
-    }
+    positive(spec.p0, DesignError::InvalidRealPole)?;
+    positive(spec.w, DesignError::InvalidPoleModulus)?;
     if !(spec.phi_deg > 0.0 && spec.phi_deg < 90.0) {
         return Err(DesignError::InvalidPoleAngle(spec.phi_deg));
     }
@@ -435,12 +436,8 @@ impl FixedPointScaling {
     pub fn new(axis: &AxisConfig) -> Result<Self, DesignError> {
         let t = axis.period_s;
         check_period(t)?;
-        if !(axis.omega_max.is_finite() && axis.omega_max > 0.0) {
-            return Err(DesignError::InvalidOmegaMax(axis.omega_max));
-        }
-        if !(axis.accel_max.is_finite() && axis.accel_max > 0.0) {
-            return Err(DesignError::InvalidAccelMax(axis.accel_max));
-        }
+        positive(axis.omega_max, DesignError::InvalidOmegaMax)?;
+        positive(axis.accel_max, DesignError::InvalidAccelMax)?;
         let s_theta = TAU / 65536.0;
         let omega_min = s_theta / t;
         let ratio = axis.omega_max / omega_min;
@@ -639,6 +636,7 @@ impl SslkfDesign {
 #[allow(clippy::needless_range_loop)]
 mod tests {
     use super::*;
+    use core::mem::discriminant;
 
     const PAPER: PolePlacement = PolePlacement {
         p0: 1000.0,
@@ -771,44 +769,42 @@ mod tests {
         place_poles(&p)
     }
 
-    #[test]
-    fn place_poles_bad_period_fails() {
-        for v in [0.0, -1e-4, f64::NAN, f64::INFINITY] {
-            assert!(matches!(
-                with(|p| p.period_s = v),
-                Err(DesignError::InvalidPeriod(_))
-            ));
+    const NOT_POSITIVE: &[f64] = &[0.0, -1.0, f64::NAN, f64::INFINITY];
+
+    /// `design` with each invalid value of each parameter (named, with its
+    /// values and an error of the kind they must give) fails with that kind.
+    fn assert_refused<T: core::fmt::Debug>(
+        design: impl Fn(&str, f64) -> Result<T, DesignError>,
+        cases: &[(&str, &[f64], DesignError)],
+    ) {
+        for (name, values, kind) in cases {
+            for &v in *values {
+                let got = design(name, v);
+                let same_kind = |e: &DesignError| discriminant(e) == discriminant(kind);
+                assert!(got.as_ref().is_err_and(same_kind), "{name} = {v}: {got:?}");
+            }
         }
     }
 
     #[test]
-    fn place_poles_bad_p0_fails() {
-        for v in [0.0, -1.0, f64::NAN, f64::INFINITY] {
-            assert!(matches!(
-                with(|p| p.p0 = v),
-                Err(DesignError::InvalidRealPole(_))
-            ));
-        }
-    }
-
-    #[test]
-    fn place_poles_bad_w_fails() {
-        for v in [0.0, -1.0, f64::NAN, f64::INFINITY] {
-            assert!(matches!(
-                with(|p| p.w = v),
-                Err(DesignError::InvalidPoleModulus(_))
-            ));
-        }
-    }
-
-    #[test]
-    fn place_poles_bad_phi_fails() {
-        for v in [0.0, 90.0, -10.0, 120.0, f64::NAN] {
-            assert!(matches!(
-                with(|p| p.phi_deg = v),
-                Err(DesignError::InvalidPoleAngle(_))
-            ));
-        }
+    fn place_poles_bad_parameter_fails() {
+        let design = |name: &str, v| {
+            with(|p| match name {
+                "period_s" => p.period_s = v,
+                "p0" => p.p0 = v,
+                "w" => p.w = v,
+                _ => p.phi_deg = v,
+            })
+        };
+        let period = &[0.0, -1e-4, f64::NAN, f64::INFINITY];
+        let phi = &[0.0, 90.0, -10.0, 120.0, f64::NAN];
+        let cases = [
+            ("period_s", &period[..], DesignError::InvalidPeriod(0.0)),
+            ("p0", NOT_POSITIVE, DesignError::InvalidRealPole(0.0)),
+            ("w", NOT_POSITIVE, DesignError::InvalidPoleModulus(0.0)),
+            ("phi_deg", phi, DesignError::InvalidPoleAngle(0.0)),
+        ];
+        assert_refused(design, &cases);
     }
 
     #[test]
@@ -840,23 +836,18 @@ mod tests {
     }
 
     #[test]
-    fn design_bad_omega_max_fails() {
-        for v in [0.0, -1.0, f64::NAN, f64::INFINITY] {
-            assert!(matches!(
-                axis_with(|a| a.omega_max = v),
-                Err(DesignError::InvalidOmegaMax(_))
-            ));
-        }
-    }
-
-    #[test]
-    fn design_bad_accel_max_fails() {
-        for v in [0.0, -1.0, f64::NAN, f64::INFINITY] {
-            assert!(matches!(
-                axis_with(|a| a.accel_max = v),
-                Err(DesignError::InvalidAccelMax(_))
-            ));
-        }
+    fn design_bad_limit_fails() {
+        let design = |name: &str, v| {
+            axis_with(|a| match name {
+                "omega_max" => a.omega_max = v,
+                _ => a.accel_max = v,
+            })
+        };
+        let cases = [
+            ("omega_max", NOT_POSITIVE, DesignError::InvalidOmegaMax(0.0)),
+            ("accel_max", NOT_POSITIVE, DesignError::InvalidAccelMax(0.0)),
+        ];
+        assert_refused(design, &cases);
     }
 
     #[test]

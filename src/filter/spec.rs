@@ -383,38 +383,17 @@ impl FilterSpec {
             }
             "mt-method" => {
                 let mut p = MtMethodParams::default();
-                for &(k, v) in &items {
-                    match k {
-                        "timeout_ms" => p.timeout_s = positive(name, k, v)? * 1e-3,
-                        _ => return Err(unknown_key(name, k, "timeout_ms")),
-                    }
+                if let Some(ms) = one_positive(name, &items, "timeout_ms", "timeout_ms")? {
+                    p.timeout_s = ms * 1e-3;
                 }
                 FilterKind::MtMethod(p)
             }
-            "iir" => {
-                let mut tau = None;
-                for &(k, v) in &items {
-                    match k {
-                        "tau" => tau = Some(positive(name, k, v)?),
-                        _ => return Err(unknown_key(name, k, "tau (periods)")),
-                    }
-                }
-                FilterKind::Iir {
-                    tau_periods: tau.unwrap_or(2.0),
-                }
-            }
-            "pll" => {
-                let mut bw = None;
-                for &(k, v) in &items {
-                    match k {
-                        "bw" => bw = Some(positive(name, k, v)?),
-                        _ => return Err(unknown_key(name, k, "bw (rad/s)")),
-                    }
-                }
-                FilterKind::Pll {
-                    bw: bw.unwrap_or(1000.0),
-                }
-            }
+            "iir" => FilterKind::Iir {
+                tau_periods: one_positive(name, &items, "tau", "tau (periods)")?.unwrap_or(2.0),
+            },
+            "pll" => FilterKind::Pll {
+                bw: one_positive(name, &items, "bw", "bw (rad/s)")?.unwrap_or(1000.0),
+            },
             other => return Err(SpecError::UnknownFilter(other.to_owned())),
         };
         Ok(Self {
@@ -546,6 +525,24 @@ fn positive(filter: &str, key: &str, value: &str) -> Result<f64, SpecError> {
     } else {
         Err(bad_value(filter, key, value, "a number > 0"))
     }
+}
+
+/// The one parameter of a filter that has one, `key` (a number > 0), when
+/// given (the last of repeats); any other key is refused.
+fn one_positive(
+    filter: &str,
+    items: &[(&str, &str)],
+    key: &str,
+    allowed: &'static str,
+) -> Result<Option<f64>, SpecError> {
+    let mut x = None;
+    for &(k, v) in items {
+        if k != key {
+            return Err(unknown_key(filter, k, allowed));
+        }
+        x = Some(positive(filter, k, v)?);
+    }
+    Ok(x)
 }
 
 fn non_negative(filter: &str, key: &str, value: &str) -> Result<f64, SpecError> {
