@@ -484,25 +484,14 @@ impl<'o> Server<'o> {
             .to_reporter
             .send(ToReporter::Done(state.active, t_end));
         drop(state.to_reporter);
-        let Self {
-            opts,
-            axes,
-            period_ns,
-            reporter,
-            control,
-            control_done,
-            sweeper,
-            ports,
-            rt,
-            ..
-        } = self;
-        drop(ports);
-        control_done.store(true, Ordering::Relaxed);
+        drop(self.ports);
+        self.control_done.store(true, Ordering::Relaxed);
         drop(state.control_rx);
         drop(state.unreturned);
-        let _ = control.join();
-        let _ = sweeper.join();
-        let (total, evidence) = reporter.join().map_err(|_| ServerError::ReporterPanicked)?;
+        let _ = self.control.join();
+        let _ = self.sweeper.join();
+        let reporter = self.reporter.join();
+        let (total, evidence) = reporter.map_err(|_| ServerError::ReporterPanicked)?;
         let duration_s = t_end.saturating_sub(start.t0_ns) as f64 / 1e9;
         let mut summary = RunSummary {
             counters: Counters {
@@ -511,12 +500,12 @@ impl<'o> Server<'o> {
                 ..*state.processor.counters()
             },
             first_sequence: state.processor.first_sequence(),
-            budget_ns: opts.budget_ns,
-            period_ns,
-            axes,
-            wait: opts.wait.name().to_owned(),
-            policy: rt.policy(),
-            cpu: rt.cpu,
+            budget_ns: self.opts.budget_ns,
+            period_ns: self.period_ns,
+            axes: self.axes,
+            wait: self.opts.wait.name().to_owned(),
+            policy: self.rt.policy(),
+            cpu: self.rt.cpu,
             duration_s,
             cpu_percent: if duration_s > 0.0 {
                 cpu_ns as f64 / 1e7 / duration_s
