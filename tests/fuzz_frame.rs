@@ -6,7 +6,9 @@
 //! Each proptest case is a stream of [`FRAMES_PER_CASE`] frames generated
 //! from a seed and a mix of fault probabilities (the strategy), so a case
 //! exercises state: gaps after duplicates, jumps after re-initialisation,
-//! stale marks between frames. A failure prints the seed, the frame index
+//! stale marks between frames, live retunes of random axes to any of
+//! [`RETUNE_SPECS`] (now and then naming an axis the processor does not
+//! have, which must be refused). A failure prints the seed, the frame index
 //! and the frame. `cargo test --release` (CI) runs 1024 cases × 4096 frames
 //! per filter (≈4.2 M frames each, ≈38 M in all, 9 kinds); a debug build (where arithmetic overflow panics) runs 32 × 1024.
 //! `FUZZ_FRAME_CASES` overrides the number of cases.
@@ -20,7 +22,7 @@ use encoder_estimator::ipc::abi::{
     ABI_VERSION, AxisEstimate, AxisSample, SampleHeader, axis_status, frame_flags, sample_flags,
 };
 use encoder_estimator::rt::frame::{
-    FrameProcessor, MAX_GAP_FRAMES, Outcome, REORDER_WINDOW, Rejection,
+    FrameProcessor, MAX_GAP_FRAMES, Outcome, REORDER_WINDOW, Rejection, Retune,
 };
 use proptest::prelude::*;
 
@@ -42,7 +44,25 @@ const AXIS_BITS: u32 = axis_status::STALE
     | axis_status::SATURATED
     | axis_status::INVALID_INPUT
     | axis_status::GAP
-    | axis_status::REINIT;
+    | axis_status::REINIT
+    | axis_status::RETUNED;
+
+/// What a live retune switches axes to: every kind, and new coefficients of
+/// some (same kind, same format: the state is adopted; `time=periods` and
+/// another kind: seeded).
+const RETUNE_SPECS: [&str; 11] = [
+    "sslkf",
+    "sslkf:p0=600,w=600,phi=30",
+    "sslkf-f64",
+    "sslkf:edges",
+    "sslkf-f64:edges",
+    "sdkf",
+    "sdkf:time=periods",
+    "m-method",
+    "mt-method",
+    "iir:tau=5",
+    "pll:bw=300",
+];
 
 /// xorshift64*: fast, deterministic, good enough to pick faults.
 #[derive(Debug, Clone)]
@@ -84,13 +104,14 @@ struct Mix {
     bad_accel: u32,
     random_accel_bits: u32,
     stale: u32,
+    retune: u32,
 }
 
 fn mix() -> impl Strategy<Value = Mix> {
     let p = || 0u32..200;
     (
         (1usize..=6, any::<u64>(), p(), p(), p(), p(), p(), p()),
-        (p(), p(), p(), p(), p(), p(), p(), p(), p()),
+        (p(), p(), p(), p(), p(), p(), p(), p(), p(), p()),
     )
         .prop_map(
             |(
@@ -105,6 +126,7 @@ fn mix() -> impl Strategy<Value = Mix> {
                     bad_accel,
                     random_accel_bits,
                     stale,
+                    retune,
                 ),
             )| Mix {
                 axes,
@@ -124,6 +146,7 @@ fn mix() -> impl Strategy<Value = Mix> {
                 bad_accel,
                 random_accel_bits,
                 stale,
+                retune: retune / 16,
             },
         )
 }
@@ -302,7 +325,50 @@ fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError>
     let mut last: Option<u64> = None;
     let mut last_time_ns = 0u64;
     let period_ns = (axis.period_s * 1e9).round() as u64;
+    // The axes retuned since the last updated frame: that frame flags them.
+    let mut retuned = vec![false; n];
+    let mut picker = Rng(mix.seed.rotate_left(17) | 1);
     for k in 0..FRAMES_PER_CASE {
+        if picker.chance(mix.retune) {
+            let to = RETUNE_SPECS[picker.below(RETUNE_SPECS.len() as u64) as usize];
+            let mask = picker.next();
+            // Now and then one axis beyond the processor's: refused whole.
+            let beyond = picker.chance(128);
+            let mut axes: Vec<usize> = (0..n).filter(|&a| mask >> a & 1 != 0).collect();
+            if beyond {
+                axes.push(n + picker.below(3) as usize);
+            }
+            // In any order, an axis named twice: `Retune::new` sorts and dedups.
+            if picker.chance(256) {
+                axes.reverse();
+            }
+            if picker.chance(256) && !axes.is_empty() {
+                axes.push(axes[0]);
+            }
+            let mut r = Retune::new(axes.clone(), n, &FilterSpec::parse(to).unwrap(), &axis)
+                .map_err(|e| TestCaseError::fail(format!("{to}: {e}")))?;
+            let banks = sut.banks();
+            sut.apply_retune(&mut r);
+            let applies = !beyond && !axes.is_empty();
+            prop_assert_eq!(
+                r.applied(),
+                applies,
+                "{}, seed {:#x}, before frame {}: retune of {:?} to {}",
+                spec,
+                mix.seed,
+                k,
+                axes,
+                to
+            );
+            if applies {
+                axes.iter().for_each(|&a| retuned[a] = true);
+                totals.0[6].fetch_add(1, Ordering::Relaxed);
+            } else {
+                prop_assert_eq!(sut.banks(), banks, "a refused retune changed the banks");
+            }
+            // Each axis is served by exactly one bank: never more banks than axes.
+            prop_assert!(sut.banks() <= n, "{} banks for {} axes", sut.banks(), n);
+        }
         let f = generator.next();
         let (h, s) = (&f.header, &f.samples[..]);
         let ctx = || format!("{spec}, seed {:#x}, frame {k}: {h:?} {s:?}", mix.seed);
@@ -387,6 +453,9 @@ fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError>
         if gap {
             expected_flags |= frame_flags::GAP;
         }
+        if retuned.contains(&true) {
+            expected_flags |= frame_flags::RETUNED;
+        }
         // docs/wire-format.md: the sample time must move by (sequence
         // difference) × the period, to within half a period, forwards.
         let mut mismatch = 0;
@@ -457,6 +526,13 @@ fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError>
                 i,
                 ctx()
             );
+            prop_assert_eq!(
+                e.status & axis_status::RETUNED != 0,
+                core::mem::take(&mut retuned[i]),
+                "axis {} RETUNED: {}",
+                i,
+                ctx()
+            );
         }
         prop_assert_eq!(c1.invalid_inputs, c0.invalid_inputs + invalid, "{}", ctx());
         prop_assert_eq!(c1.count_jumps, c0.count_jumps + jumps, "{}", ctx());
@@ -475,9 +551,10 @@ fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError>
     Ok(())
 }
 
-/// Frames, rejected, duplicates, restarts, count jumps, invalid ă over every case.
+/// Frames, rejected, duplicates, restarts, count jumps, invalid ă and
+/// applied retunes over every case.
 #[derive(Debug, Default)]
-struct Totals([AtomicU64; 6]);
+struct Totals([AtomicU64; 7]);
 
 fn fuzz(spec: &str) {
     let start = Instant::now();
@@ -494,14 +571,15 @@ fn fuzz(spec: &str) {
     let t: Vec<u64> = totals.0.iter().map(|a| a.load(Ordering::Relaxed)).collect();
     let s = start.elapsed().as_secs_f64();
     eprintln!(
-        "fuzz_frame {spec}: {} frames in {s:.1} s ({:.2} M frames/s); rejected {}, duplicates {}, restarts {}, count jumps {}, invalid ă {}",
+        "fuzz_frame {spec}: {} frames in {s:.1} s ({:.2} M frames/s); rejected {}, duplicates {}, restarts {}, count jumps {}, invalid ă {}, retunes {}",
         t[0],
         t[0] as f64 / s / 1e6,
         t[1],
         t[2],
         t[3],
         t[4],
-        t[5]
+        t[5],
+        t[6]
     );
 }
 
