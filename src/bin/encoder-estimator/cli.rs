@@ -729,11 +729,15 @@ pub trait ToArgv {
 }
 
 /// The parser's defaults for a subcommand's arguments (`required` ones given in `required`).
-pub fn defaults<T: ToArgv>(required: &[&str], pick: impl FnOnce(Command) -> Option<T>) -> T {
+pub fn defaults<T: ToArgv + clap::FromArgMatches>(required: &[&str]) -> T {
+    use clap::CommandFactory;
     let mut argv = vec!["encoder-estimator", T::COMMAND];
     argv.extend_from_slice(required);
-    let cli = Cli::try_parse_from(argv).expect("the defaults parse");
-    pick(cli.command).expect("the subcommand parsed is the one asked for")
+    let matches = Cli::command()
+        .try_get_matches_from(argv)
+        .expect("the defaults parse");
+    let (_, command) = matches.subcommand().expect("a subcommand was parsed");
+    T::from_arg_matches(command).expect("the subcommand parsed is the one asked for")
 }
 
 fn some<T: ToString>(v: T) -> Option<String> {
@@ -856,10 +860,7 @@ mod tests {
 
     #[test]
     fn serve_args_argv_round_trips_works() {
-        let mut sut = defaults::<ServeArgs>(&[], |c| match c {
-            Command::Serve(a) => Some(a),
-            _ => None,
-        });
+        let mut sut = defaults::<ServeArgs>(&[]);
         sut.instance.instance = "x-1".into();
         sut.axes = 17;
         sut.filter = "sslkf:p0=900,w=900".into();
@@ -880,10 +881,7 @@ mod tests {
 
     #[test]
     fn source_args_argv_round_trips_works() {
-        let mut sut = defaults::<SourceArgs>(&[], |c| match c {
-            Command::Source(a) => Some(a),
-            _ => None,
-        });
+        let mut sut = defaults::<SourceArgs>(&[]);
         sut.profile = ProfileName::Trapezoid;
         sut.frames = Some(5);
         sut.cpu = Some(0);
@@ -909,13 +907,8 @@ mod tests {
 
     #[test]
     fn bench_child_args_argv_round_trips_works() {
-        let mut sut = defaults::<BenchChildArgs>(
-            &["--role", "forwarder", "--frames", "1", "--axes", "1"],
-            |c| match c {
-                Command::BenchChild(a) => Some(a),
-                _ => None,
-            },
-        );
+        let mut sut =
+            defaults::<BenchChildArgs>(&["--role", "forwarder", "--frames", "1", "--axes", "1"]);
         sut.role = "subscriber".into();
         sut.frames = 1234;
         sut.axes = 64;

@@ -19,7 +19,7 @@ pub(super) struct Cyclictest {
 
 /// Run `cyclictest` on the server's CPU; `Ok(None)` when it is not installed.
 pub(super) fn cyclictest(ctx: &Ctx<'_>) -> anyhow::Result<Option<Cyclictest>> {
-    let budget_us = ctx.budget_us;
+    let budget_us = ctx.plan.budget_us;
     let hist = (budget_us * 2.0).ceil().max(1.0) as u64;
     let args = [
         s("-p"),
@@ -30,7 +30,7 @@ pub(super) fn cyclictest(ctx: &Ctx<'_>) -> anyhow::Result<Option<Cyclictest>> {
         s("-i"),
         s(ctx.args.period_us.round() as u64),
         s("-l"),
-        s(ctx.frames),
+        s(ctx.plan.frames),
         s("-q"),
         s("-h"),
         s(hist),
@@ -55,7 +55,7 @@ pub(super) fn cyclictest(ctx: &Ctx<'_>) -> anyhow::Result<Option<Cyclictest>> {
     Ok(Some(parse_cyclictest(
         &String::from_utf8_lossy(&out.stdout),
         command,
-        ctx.frames,
+        ctx.plan.frames,
         budget_us,
     )))
 }

@@ -36,10 +36,7 @@ use procs::*;
 use report::*;
 
 use crate::bench_child::SubscriberReport;
-use crate::cli::{
-    self, BenchArgs, BenchChildArgs, Command as CliCommand, ServeArgs, SourceArgs, ToArgv,
-    WaitStrategy,
-};
+use crate::cli::{self, BenchArgs, BenchChildArgs, ServeArgs, SourceArgs, ToArgv, WaitStrategy};
 use anyhow::{Context, anyhow, bail};
 use encoder_estimator::metrics::{Percentiles, RunSummary};
 use encoder_estimator::rt::{sched, signals};
@@ -139,23 +136,22 @@ fn progress_bar(total_frames: u64) -> Option<indicatif::ProgressBar> {
 
 /// Run the bench.
 pub(crate) fn run(args: &BenchArgs) -> anyhow::Result<()> {
+    let plan = plan(args)?;
     let Plan {
         frames,
         budget_us,
-        prefix,
-        hist_root,
         temp,
-    } = plan(args)?;
+        ..
+    } = plan;
+    let (prefix, hist_root) = (&plan.prefix, &plan.hist_root);
     signals::install_termination_handler();
     let place = placement();
     let cpus = sched::cpu_count();
     let ctx = Ctx {
         args,
-        frames,
-        budget_us,
+        plan: &plan,
         place,
         subscriber_spins: cpus >= 3,
-        hist_root: hist_root.clone(),
     };
     let paths_per_mode = if args.no_floor { 1 } else { 2 };
     let mut procs = Procs {
@@ -205,7 +201,7 @@ pub(crate) fn run(args: &BenchArgs) -> anyhow::Result<()> {
     if let Some(e) = failure {
         procs.stop_all();
         if temp {
-            let _ = std::fs::remove_dir_all(&hist_root);
+            let _ = std::fs::remove_dir_all(hist_root);
         }
         return Err(e);
     }
@@ -240,7 +236,7 @@ pub(crate) fn run(args: &BenchArgs) -> anyhow::Result<()> {
         print_table(&report, args, budget_us);
     }
     if let Some(p) = &args.plot {
-        plot(p, &report, &hist_root).map_err(|e| {
+        plot(p, &report, hist_root).map_err(|e| {
             anyhow!(
                 "--plot {}: cannot draw: {}",
                 p.display(),
@@ -249,7 +245,7 @@ pub(crate) fn run(args: &BenchArgs) -> anyhow::Result<()> {
         })?;
     }
     if temp {
-        let _ = std::fs::remove_dir_all(&hist_root);
+        let _ = std::fs::remove_dir_all(hist_root);
     }
     if interrupted {
         bail!("interrupted: the table shows what was measured before the signal");

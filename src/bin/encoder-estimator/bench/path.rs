@@ -11,25 +11,26 @@ pub(super) struct PathResult {
     pub(super) interrupted: bool,
 }
 
-/// Everything a path needs to know.
+/// Everything a path needs to know: the flags, what [`plan`] made of them,
+/// and where the processes run.
 pub(super) struct Ctx<'a> {
     pub(super) args: &'a BenchArgs,
-    pub(super) frames: u64,
-    pub(super) budget_us: f64,
+    pub(super) plan: &'a Plan,
     pub(super) place: Placement,
     pub(super) subscriber_spins: bool,
-    pub(super) hist_root: PathBuf,
 }
 
-/// `bench-child` arguments at the parser's defaults.
-pub(super) fn child_defaults() -> BenchChildArgs {
-    cli::defaults::<BenchChildArgs>(
-        &["--role", "subscriber", "--frames", "1", "--axes", "1"],
-        |c| match c {
-            CliCommand::BenchChild(a) => Some(a),
-            _ => None,
-        },
-    )
+/// A `bench-child` in `role` on `instance`, otherwise at the parser's
+/// defaults: the path's frames of the bench's axes and period, with the
+/// safety cap `cap_s` (s) on its run.
+fn child(role: &str, instance: &str, ctx: &Ctx<'_>, cap_s: f64) -> BenchChildArgs {
+    let mut c = cli::defaults::<BenchChildArgs>(&["--role", role, "--frames", "1", "--axes", "1"]);
+    c.instance.instance = instance.to_owned();
+    c.axes = ctx.args.axes;
+    c.period_us = ctx.args.period_us;
+    c.frames = ctx.plan.frames;
+    c.duration = Some(cap_s);
+    c
 }
 
 pub(super) fn run_path(
@@ -41,40 +42,31 @@ pub(super) fn run_path(
 ) -> anyhow::Result<PathResult> {
     let a = ctx.args;
     let name = mode.name();
-    let mode_dir = ctx.hist_root.join(name);
+    let mode_dir = ctx.plan.hist_root.join(name);
     let sub_dir = mode_dir.join(if floor { "floor" } else { "subscriber" });
     let _ = std::fs::remove_file(sub_dir.join("delivery.json"));
     let period_s = a.period_us * 1e-6;
-    let cap_s = ctx.frames as f64 * period_s + 60.0;
+    let cap_s = ctx.plan.frames as f64 * period_s + 60.0;
     let path = if floor { "floor" } else { "server" };
 
     // ---- the head: server or forwarder, alone on the last CPU ----
     let head = if floor {
-        let mut c = child_defaults();
-        c.role = "forwarder".into();
-        c.instance.instance = instance.to_owned();
-        c.axes = a.axes;
-        c.period_us = a.period_us;
+        let mut c = child("forwarder", instance, ctx, cap_s);
         c.wait = mode;
-        c.frames = ctx.frames;
         c.cpu = Some(ctx.place.server);
         c.priority = if mode == WaitStrategy::Spin { 0 } else { 80 };
-        c.duration = Some(cap_s);
         let i = procs.spawn(format!("forwarder ({name})"), &c.argv())?;
         procs.wait_ready(i, true, |l| l == "ready")?;
         i
     } else {
-        let mut c = cli::defaults::<ServeArgs>(&[], |c| match c {
-            CliCommand::Serve(a) => Some(a),
-            _ => None,
-        });
+        let mut c = cli::defaults::<ServeArgs>(&[]);
         c.instance.instance = instance.to_owned();
         c.axes = a.axes;
         c.period_us = a.period_us;
         c.wait = mode;
         c.filter = a.filter.clone();
-        c.budget_us = Some(ctx.budget_us);
-        c.frames = Some(ctx.frames);
+        c.budget_us = Some(ctx.plan.budget_us);
+        c.frames = Some(ctx.plan.frames);
         c.duration = Some(cap_s);
         c.cpu = Some(ctx.place.server);
         c.hist_dir = Some(mode_dir.join("server"));
@@ -86,30 +78,21 @@ pub(super) fn run_path(
 
     // ---- the subscriber ----
     let spins = ctx.subscriber_spins && mode != WaitStrategy::Event;
-    let mut c = child_defaults();
-    c.role = "subscriber".into();
-    c.instance.instance = instance.to_owned();
-    c.axes = a.axes;
-    c.period_us = a.period_us;
+    let mut c = child("subscriber", instance, ctx, cap_s);
     c.wait = if spins { mode } else { WaitStrategy::Event };
-    c.frames = ctx.frames;
     c.cpu = Some(ctx.place.subscriber);
     c.priority = if spins { 0 } else { SUBSCRIBER_PRIORITY };
-    c.budget_us = Some(ctx.budget_us);
-    c.duration = Some(cap_s);
+    c.budget_us = Some(ctx.plan.budget_us);
     c.out = Some(sub_dir.clone());
     let sub = procs.spawn(format!("subscriber ({name}, {path})"), &c.argv())?;
     procs.wait_ready(sub, true, |l| l == "ready")?;
 
     // ---- the source ----
-    let mut c = cli::defaults::<SourceArgs>(&[], |c| match c {
-        CliCommand::Source(a) => Some(a),
-        _ => None,
-    });
+    let mut c = cli::defaults::<SourceArgs>(&[]);
     c.instance.instance = instance.to_owned();
     c.axes = a.axes;
     c.period_us = a.period_us;
-    c.frames = Some(ctx.frames);
+    c.frames = Some(ctx.plan.frames);
     c.cpu = Some(ctx.place.source);
     c.priority = SOURCE_PRIORITY;
     let v = c.argv();
@@ -132,7 +115,7 @@ pub(super) fn run_path(
         if let Some(pb) = &procs.progress {
             let done = (started.elapsed().as_secs_f64() / period_s) as u64;
             pb.set_message(format!("{name} {path}"));
-            pb.set_position(pb.position().max(done.min(ctx.frames)));
+            pb.set_position(pb.position().max(done.min(ctx.plan.frames)));
         }
         std::thread::sleep(Duration::from_millis(20));
     }
