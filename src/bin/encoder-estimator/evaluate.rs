@@ -3,6 +3,7 @@
 //! (see [`cli::EVALUATE_METRICS`]), a per-sample CSV and a plot.
 
 use crate::cli::{self, EvaluateProfile};
+use crate::plot::Mark;
 use anyhow::{Context, Result, bail};
 use core::f64::consts::TAU;
 use encoder_estimator::encoder::{EdgeTracker, Profile, Simulation};
@@ -536,13 +537,13 @@ fn plot(
                     .map(|&k| (t_ms(k), f64::from(e[k]).clamp(lo, hi))),
                 c.stroke_width(1),
             ))?;
-            crate::plot::line_legend(line, spec.text.as_str(), c.stroke_width(2));
+            crate::plot::legend(line, spec.text.as_str(), c.stroke_width(2), Mark::Line);
         }
         let line = chart.draw_series(LineSeries::new(
             idx.iter().map(|&k| (t_ms(k), truth[k])),
             BLACK.stroke_width(2),
         ))?;
-        crate::plot::line_legend(line, "true", BLACK.stroke_width(2));
+        crate::plot::legend(line, "true", BLACK.stroke_width(2), Mark::Line);
         crate::plot::draw_legend(&mut chart, SeriesLabelPosition::UpperLeft, 15)?;
     }
     root.present()?;

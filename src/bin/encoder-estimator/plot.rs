@@ -4,7 +4,7 @@
 use plotters::chart::{ChartContext, SeriesAnno, SeriesLabelPosition};
 use plotters::coord::CoordTranslate;
 use plotters::drawing::DrawingAreaErrorKind;
-use plotters::element::{DashedPathElement, PathElement};
+use plotters::element::{DashedPathElement, IntoDynElement, PathElement};
 use plotters::prelude::*;
 
 /// The line colours, one per filter, in order (matplotlib's tab10).
@@ -21,26 +21,30 @@ pub const PALETTE: [RGBColor; 10] = [
     RGBColor(23, 190, 207),
 ];
 
-/// Names a drawn series in the legend, marked by a short line in `style`.
-pub fn line_legend<DB: DrawingBackend>(
-    series: &mut SeriesAnno<'_, DB>,
-    label: impl Into<String>,
-    style: ShapeStyle,
-) {
-    series
-        .label(label)
-        .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], style));
+/// How a legend entry marks its series: as the series is drawn, a short
+/// solid or dashed line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mark {
+    /// A solid line.
+    Line,
+    /// A dashed line.
+    Dashed,
 }
 
-/// Names a drawn dashed series in the legend, marked by a short dashed line in `style`.
-pub fn dashed_legend<DB: DrawingBackend>(
-    series: &mut SeriesAnno<'_, DB>,
+/// Names a drawn series in the legend, marked by a short line of `mark` in `style`.
+pub fn legend<'a, DB: DrawingBackend + 'a>(
+    series: &mut SeriesAnno<'a, DB>,
     label: impl Into<String>,
     style: ShapeStyle,
+    mark: Mark,
 ) {
-    series
-        .label(label)
-        .legend(move |(x, y)| DashedPathElement::new([(x, y), (x + 20, y)], 5, 3, style));
+    series.label(label).legend(move |(x, y)| {
+        let ends = [(x, y), (x + 20, y)];
+        match mark {
+            Mark::Line => PathElement::new(ends, style).into_dyn(),
+            Mark::Dashed => DashedPathElement::new(ends, 5, 3, style).into_dyn(),
+        }
+    });
 }
 
 /// Draws the legend box at `position`: framed, on translucent white, in `font_px` text.

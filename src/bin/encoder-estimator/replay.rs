@@ -19,6 +19,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use crate::cli::EvaluateArgs;
+use crate::plot::Mark;
 use anyhow::{Context, Result, bail};
 use encoder_estimator::config::ServerConfig;
 use encoder_estimator::filter::FilterSpec;
@@ -493,13 +494,14 @@ fn plot(
                 .map(|k| (t[k] * 1e3, speed[i][0][k].clamp(lo, hi))),
             c.stroke_width(1),
         ))?;
-        crate::plot::line_legend(line, r.spec.text.as_str(), c.stroke_width(2));
+        crate::plot::legend(line, r.spec.text.as_str(), c.stroke_width(2), Mark::Line);
     }
     let line = chart.draw_series(LineSeries::new(reference, BLACK.stroke_width(2)))?;
-    crate::plot::line_legend(
+    crate::plot::legend(
         line,
         "reference (central difference)",
         BLACK.stroke_width(2),
+        Mark::Line,
     );
     crate::plot::draw_legend(&mut chart, SeriesLabelPosition::MiddleRight, 16)?;
     root.present()?;

@@ -1,6 +1,7 @@
 //! The percentile-distribution plot of server and floor (`bench --plot`).
 
 use super::*;
+use crate::plot::Mark;
 
 /// (1/(1−percentile), µs) points of a `.hgrm` file.
 pub(super) fn read_hgrm(path: &Path) -> Vec<(f64, f64)> {
@@ -99,7 +100,7 @@ pub(super) fn plot(path: &Path, r: &Report, hist_root: &Path) -> anyhow::Result<
             6,
             style,
         ))?;
-        crate::plot::dashed_legend(line, format!("budget {budget} µs"), style);
+        crate::plot::legend(line, format!("budget {budget} µs"), style, Mark::Dashed);
     }
     for (wait, what, pts) in &series {
         let i = r.modes.iter().position(|m| m.wait == *wait).unwrap_or(0);
@@ -111,11 +112,11 @@ pub(super) fn plot(path: &Path, r: &Report, hist_root: &Path) -> anyhow::Result<
         let label = format!("{wait} {what}");
         if *what == "server" {
             let line = chart.draw_series(LineSeries::new(pts, c.stroke_width(3)))?;
-            crate::plot::line_legend(line, label, c.stroke_width(3));
+            crate::plot::legend(line, label, c.stroke_width(3), Mark::Line);
         } else {
             let style = c.stroke_width(2);
             let line = chart.draw_series(DashedLineSeries::new(pts, 6, 4, style))?;
-            crate::plot::dashed_legend(line, label, style);
+            crate::plot::legend(line, label, style, Mark::Dashed);
         }
     }
     crate::plot::draw_legend(&mut chart, SeriesLabelPosition::UpperLeft, 16)?;
