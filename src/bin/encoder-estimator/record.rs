@@ -7,21 +7,36 @@ use crate::cli::{RecordArgs, RecordFormat};
 use anyhow::{Context, Result, bail};
 use encoder_estimator::ipc::qos;
 use encoder_estimator::ipc::services::ServiceNames;
-use encoder_estimator::record::{RecordWriter, Representation};
+use encoder_estimator::record::{
+    RecordWriter, Representation, estimate_header_bytes, estimates_bytes, sample_header_bytes,
+    samples_bytes,
+};
 use encoder_estimator::rt::signals;
+use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
-use iceoryx2::service::static_config::publish_subscribe::StaticConfig;
+use iceoryx2::service::port_factory::publish_subscribe;
 use iceoryx2_userland_record_and_replay::prelude::ServiceTypes;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
-fn types(config: &StaticConfig) -> ServiceTypes {
-    let d = config.message_type_details();
-    ServiceTypes {
+/// A new record file at `path` of `service`: its name and message types.
+fn record_file<P, H>(
+    path: &std::path::Path,
+    service: &publish_subscribe::PortFactory<ipc::Service, P, H>,
+    representation: Representation,
+) -> Result<RecordWriter>
+where
+    P: IceoryxSend + core::fmt::Debug + ?Sized,
+    H: core::fmt::Debug + ZeroCopySend,
+{
+    let d = service.static_config().message_type_details();
+    let types = ServiceTypes {
         payload: d.payload,
         user_header: d.user_header,
         system_header: d.header,
-    }
+    };
+    let name = service.name().as_str();
+    Ok(RecordWriter::create(path, name, types, representation)?)
 }
 
 /// The bytes of `value` as they lie in shared memory.
@@ -130,18 +145,8 @@ fn record(
     let estimates_svc = qos::estimates_service(&node, names)?;
     let samples_sub = qos::samples_subscriber(&samples_svc)?;
     let estimates_sub = qos::estimates_subscriber(&estimates_svc)?;
-    let samples_file = RecordWriter::create(
-        samples_path,
-        &names.samples,
-        types(samples_svc.static_config()),
-        representation,
-    )?;
-    let estimates_file = RecordWriter::create(
-        estimates_path,
-        &names.estimates,
-        types(estimates_svc.static_config()),
-        representation,
-    )?;
+    let samples_file = record_file(samples_path, &samples_svc, representation)?;
+    let estimates_file = record_file(estimates_path, &estimates_svc, representation)?;
     // Started before this thread is pinned and made real-time: the writer
     // keeps the default policy and may run on any CPU.
     let (tx, rx) = std::sync::mpsc::sync_channel::<Pending>(PENDING_FRAMES);
@@ -210,33 +215,21 @@ fn receive_all(
     // `false` once the writer has gone (it failed: its error is returned below).
     let mut writing = true;
     while writing {
-        let mut got = false;
-        while let Some(s) = samples_sub.receive().context("receive samples")? {
-            let h = *s.user_header();
-            samples.saw(h.sequence);
-            let p = Pending {
-                sample: true,
-                timestamp: start.elapsed(),
-                system_header: bytes_of(s.header()).to_vec(),
-                user_header: encoder_estimator::record::sample_header_bytes(&h),
-                payload: encoder_estimator::record::samples_bytes(s.payload()),
-            };
-            writing &= tx.send(p).is_ok();
-            got = true;
-        }
-        while let Some(e) = estimates_sub.receive().context("receive estimates")? {
-            let h = *e.user_header();
-            estimates.saw(h.output_sequence);
-            let p = Pending {
-                sample: false,
-                timestamp: start.elapsed(),
-                system_header: bytes_of(e.header()).to_vec(),
-                user_header: encoder_estimator::record::estimate_header_bytes(&h),
-                payload: encoder_estimator::record::estimates_bytes(e.payload()),
-            };
-            writing &= tx.send(p).is_ok();
-            got = true;
-        }
+        let to_writer = (tx, start);
+        let (got_samples, samples_taken) =
+            drain(samples_sub, true, &mut samples, to_writer, |h, p| {
+                (h.sequence, sample_header_bytes(h), samples_bytes(p))
+            })?;
+        let (got_estimates, estimates_taken) =
+            drain(estimates_sub, false, &mut estimates, to_writer, |h, p| {
+                (
+                    h.output_sequence,
+                    estimate_header_bytes(h),
+                    estimates_bytes(p),
+                )
+            })?;
+        writing = samples_taken && estimates_taken;
+        let got = got_samples || got_estimates;
         let now = Instant::now();
         if stop.load(Ordering::Relaxed)
             || deadline.is_some_and(|d| now >= d)
@@ -256,6 +249,44 @@ fn receive_all(
         }
     }
     Ok((samples.gaps, estimates.gaps))
+}
+
+/// Hands every frame waiting at `sub` to the writer, for `samples.iox2`
+/// when `sample` (else `estimates.iox2`), timed from `start`, and counts it
+/// in `seen`; `copy` gives a frame's sequence number and the record bytes of
+/// its user header and payload. Returns whether any frame arrived and
+/// whether the writer took them all (`false`: it has gone).
+fn drain<T, H>(
+    sub: &Subscriber<ipc::Service, [T], H>,
+    sample: bool,
+    seen: &mut Seen,
+    (tx, start): (&std::sync::mpsc::SyncSender<Pending>, Instant),
+    copy: impl Fn(&H, &[T]) -> (u64, Vec<u8>, Vec<u8>),
+) -> Result<(bool, bool)>
+where
+    T: core::fmt::Debug + ZeroCopySend,
+    H: core::fmt::Debug + ZeroCopySend,
+{
+    let what = if sample {
+        "receive samples"
+    } else {
+        "receive estimates"
+    };
+    let (mut got, mut taken) = (false, true);
+    while let Some(s) = sub.receive().context(what)? {
+        let (sequence, user_header, payload) = copy(s.user_header(), s.payload());
+        seen.saw(sequence);
+        let p = Pending {
+            sample,
+            timestamp: start.elapsed(),
+            system_header: bytes_of(s.header()).to_vec(),
+            user_header,
+            payload,
+        };
+        taken &= tx.send(p).is_ok();
+        got = true;
+    }
+    Ok((got, taken))
 }
 
 /// One service's frames received and the frames missing between them by sequence.
