@@ -411,13 +411,38 @@ pub fn samples_publisher(
     slice_publisher(service, axes)
 }
 
-/// A subscriber of sample frames (what the server reads).
-pub fn samples_subscriber(service: &SamplesService) -> Result<SamplesSubscriber, ClientError> {
+/// A subscriber with a buffer of `buffer` samples.
+fn subscriber<P, H>(
+    service: &publish_subscribe::PortFactory<ipc::Service, P, H>,
+    buffer: usize,
+) -> Result<Subscriber<ipc::Service, P, H>, ClientError>
+where
+    P: IceoryxSend + core::fmt::Debug + ?Sized,
+    H: core::fmt::Debug + ZeroCopySend,
+{
     service
         .subscriber_builder()
-        .buffer_size(SUBSCRIBER_BUFFER_SIZE)
+        .buffer_size(buffer)
         .create()
         .map_err(|e| port_error("create subscriber", service.name().as_str(), e))
+}
+
+/// A subscriber with a buffer of [`SUBSCRIBER_BUFFER_SIZE`], or less on a
+/// service that allows less (see `subscriber_buffer_size`).
+fn fitted_subscriber<P, H>(
+    service: &publish_subscribe::PortFactory<ipc::Service, P, H>,
+) -> Result<Subscriber<ipc::Service, P, H>, ClientError>
+where
+    P: IceoryxSend + core::fmt::Debug + ?Sized,
+    H: core::fmt::Debug + ZeroCopySend,
+{
+    let service_max = service.static_config().subscriber_max_buffer_size();
+    subscriber(service, subscriber_buffer_size(service_max))
+}
+
+/// A subscriber of sample frames (what the server reads).
+pub fn samples_subscriber(service: &SamplesService) -> Result<SamplesSubscriber, ClientError> {
+    subscriber(service, SUBSCRIBER_BUFFER_SIZE)
 }
 
 /// A publisher of estimate frames of `axes` axes (what the server writes).
@@ -433,13 +458,7 @@ pub fn estimates_publisher(
 pub fn estimates_subscriber(
     service: &EstimatesService,
 ) -> Result<EstimatesSubscriber, ClientError> {
-    service
-        .subscriber_builder()
-        .buffer_size(subscriber_buffer_size(
-            service.static_config().subscriber_max_buffer_size(),
-        ))
-        .create()
-        .map_err(|e| port_error("create subscriber", service.name().as_str(), e))
+    fitted_subscriber(service)
 }
 
 /// A publisher of [`LoopStats`] (the server, once a second).
@@ -454,13 +473,7 @@ pub fn stats_publisher(service: &StatsService) -> Result<StatsPublisher, ClientE
 /// A subscriber of [`LoopStats`], with a buffer of [`SUBSCRIBER_BUFFER_SIZE`]
 /// (less on a service that allows less, see `subscriber_buffer_size`).
 pub fn stats_subscriber(service: &StatsService) -> Result<StatsSubscriber, ClientError> {
-    service
-        .subscriber_builder()
-        .buffer_size(subscriber_buffer_size(
-            service.static_config().subscriber_max_buffer_size(),
-        ))
-        .create()
-        .map_err(|e| port_error("create subscriber", service.name().as_str(), e))
+    fitted_subscriber(service)
 }
 
 /// A notifier on an event service (`notify()` after every `send()`).
