@@ -258,6 +258,27 @@ where
     Ok(newest)
 }
 
+/// The `next_timeout` of a stream: `try_next` until it gives one or `timeout`
+/// has passed (`None`), `pause` for at most the time left between tries.
+fn next_within<S, T>(
+    stream: &mut S,
+    timeout: Duration,
+    try_next: impl Fn(&mut S) -> Result<Option<T>, ClientError>,
+    pause: impl Fn(&S, Duration) -> Result<(), ClientError>,
+) -> Result<Option<T>, ClientError> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(next) = try_next(stream)? {
+            return Ok(Some(next));
+        }
+        let now = Instant::now();
+        if now >= deadline {
+            return Ok(None);
+        }
+        pause(stream, deadline - now)?;
+    }
+}
+
 fn wait_on(
     listener: &Listener<ipc::Service>,
     timeout: Duration,
@@ -394,19 +415,11 @@ impl EstimateStream {
         &mut self,
         timeout: Duration,
     ) -> Result<Option<EstimateFrame>, ClientError> {
-        let deadline = Instant::now() + timeout;
-        loop {
-            if let Some(frame) = self.try_next()? {
-                return Ok(Some(frame));
-            }
-            let now = Instant::now();
-            if now >= deadline {
-                return Ok(None);
-            }
-            // Returns at the first notification and drains every pending one, so
-            // notifications of frames already taken only cost one extra turn.
-            wait_on(&self.listener, deadline - now, &self.names.estimates_ready)?;
-        }
+        // `wait_on` returns at the first notification and drains every pending
+        // one, so notifications of frames already taken only cost one extra turn.
+        next_within(self, timeout, Self::try_next, |s, left| {
+            wait_on(&s.listener, left, &s.names.estimates_ready)
+        })
     }
 
     /// The newest frame, busy-polling until `deadline` (lowest latency, burns the core). `None` at the deadline.
@@ -478,17 +491,10 @@ impl StatsStream {
 
     /// The newest stats, polling every [`POLL_INTERVAL`](Self::POLL_INTERVAL) up to `timeout`.
     pub fn next_timeout(&mut self, timeout: Duration) -> Result<Option<LoopStats>, ClientError> {
-        let deadline = Instant::now() + timeout;
-        loop {
-            if let Some(stats) = self.try_next()? {
-                return Ok(Some(stats));
-            }
-            let now = Instant::now();
-            if now >= deadline {
-                return Ok(None);
-            }
-            std::thread::sleep(Self::POLL_INTERVAL.min(deadline - now));
-        }
+        next_within(self, timeout, Self::try_next, |_, left| {
+            std::thread::sleep(Self::POLL_INTERVAL.min(left));
+            Ok(())
+        })
     }
 }
 
