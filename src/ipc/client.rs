@@ -43,7 +43,9 @@ use iceoryx2::sample::Sample;
 
 use super::abi::{ABI_VERSION, AxisEstimate, AxisSample, EstimateHeader, LoopStats, sample_flags};
 use super::error::iceoryx;
-use super::qos::{self, EstimatesService, EstimatesSubscriber, SamplesPublisher, SamplesService};
+use super::qos::{
+    self, EstimatesService, EstimatesSubscriber, EventService, SamplesPublisher, SamplesService,
+};
 use super::services::ServiceNames;
 
 pub use super::error::{ClientError, IceoryxError, quiet_iceoryx2_logs};
@@ -86,33 +88,64 @@ pub fn cleanup_dead_nodes() -> usize {
 /// ```
 #[derive(Debug)]
 pub struct SampleSource {
-    publisher: SamplesPublisher,
-    notifier: Notifier<ipc::Service>,
-    service: SamplesService,
-    // Dropped last: the ports above belong to it.
-    _node: Node<ipc::Service>,
-    names: ServiceNames,
+    /// The publisher on `samples`, the notifier on `samples-ready`.
+    ports: Ports<SamplesPublisher, Notifier<ipc::Service>, SamplesService>,
     axes: usize,
     next_sequence: u64,
     pending_flags: u32,
+}
+
+/// A client's ports on one instance: the `data` port on `service`, the
+/// `event` port on its `-ready` service, the node they belong to.
+#[derive(Debug)]
+struct Ports<D, E, S> {
+    data: D,
+    event: E,
+    service: S,
+    names: ServiceNames,
+    // Dropped last: the ports above belong to it.
+    _node: Node<ipc::Service>,
+}
+
+impl<D, E, S> Ports<D, E, S> {
+    /// Opens `service` and `ready` of `instance` on a node of `role`, then
+    /// creates the `data` port on the first and the `event` port on the second.
+    fn open(
+        instance: &str,
+        role: &str,
+        service: impl FnOnce(&Node<ipc::Service>, &ServiceNames) -> Result<S, ClientError>,
+        ready: impl FnOnce(&Node<ipc::Service>, &ServiceNames) -> Result<EventService, ClientError>,
+        data: impl FnOnce(&S) -> Result<D, ClientError>,
+        event: impl FnOnce(&EventService) -> Result<E, ClientError>,
+    ) -> Result<Self, ClientError> {
+        let names = ServiceNames::new(instance)?;
+        let node = qos::create_node(role)?;
+        let service = service(&node, &names)?;
+        let ready = ready(&node, &names)?;
+        Ok(Self {
+            data: data(&service)?,
+            event: event(&ready)?,
+            service,
+            names,
+            _node: node,
+        })
+    }
 }
 
 impl SampleSource {
     /// Opens (or creates) the `samples` and `samples-ready` services of
     /// `instance` and creates a publisher for frames of `axes` axes.
     pub fn new(instance: &str, axes: usize) -> Result<Self, ClientError> {
-        let names = ServiceNames::new(instance)?;
-        let node = qos::create_node("source")?;
-        let service = qos::samples_service(&node, &names)?;
-        let ready = qos::samples_ready_service(&node, &names)?;
-        let publisher = qos::samples_publisher(&service, axes)?;
-        let notifier = qos::notifier(&ready)?;
+        let ports = Ports::open(
+            instance,
+            "source",
+            qos::samples_service,
+            qos::samples_ready_service,
+            |service| qos::samples_publisher(service, axes),
+            qos::notifier,
+        )?;
         Ok(Self {
-            publisher,
-            notifier,
-            service,
-            _node: node,
-            names,
+            ports,
             axes,
             next_sequence: 0,
             pending_flags: 0,
@@ -141,7 +174,7 @@ impl SampleSource {
 
     /// Whether a subscriber (normally the server) is connected to `samples`.
     pub fn server_connected(&self) -> bool {
-        self.service.dynamic_config().number_of_subscribers() > 0
+        self.ports.service.dynamic_config().number_of_subscribers() > 0
     }
 
     /// Publishes one frame: `fill(axis)` gives each axis's sample. Stamps
@@ -152,9 +185,10 @@ impl SampleSource {
         sample_time_ns: u64,
         fill: impl FnMut(usize) -> AxisSample,
     ) -> Result<u64, ClientError> {
-        let service = &self.names.samples;
+        let service = &self.ports.names.samples;
         let mut sample = self
-            .publisher
+            .ports
+            .data
             .loan_slice_uninit(self.axes)
             .map_err(|e| iceoryx("loan", service, e))?;
         let sequence = self.next_sequence;
@@ -170,9 +204,11 @@ impl SampleSource {
         sample.send().map_err(|e| iceoryx("send", service, e))?;
         self.pending_flags = 0;
         self.next_sequence = sequence.wrapping_add(1);
-        self.notifier
+        let ready = &self.ports.names.samples_ready;
+        self.ports
+            .event
             .notify()
-            .map_err(|e| iceoryx("notify", &self.names.samples_ready, e))?;
+            .map_err(|e| iceoryx("notify", ready, e))?;
         Ok(sequence)
     }
 
@@ -310,11 +346,8 @@ fn wait_on(
 /// ```
 #[derive(Debug)]
 pub struct EstimateStream {
-    subscriber: EstimatesSubscriber,
-    listener: Listener<ipc::Service>,
-    service: EstimatesService,
-    _node: Node<ipc::Service>,
-    names: ServiceNames,
+    /// The subscriber on `estimates`, the listener on `estimates-ready`.
+    ports: Ports<EstimatesSubscriber, Listener<ipc::Service>, EstimatesService>,
     instance: String,
     expected_axes: Option<usize>,
 }
@@ -325,18 +358,16 @@ impl EstimateStream {
     /// subscriber's requirements only
     /// ([`qos::estimates_service_for_subscriber`]).
     pub fn new(instance: &str) -> Result<Self, ClientError> {
-        let names = ServiceNames::new(instance)?;
-        let node = qos::create_node("consumer")?;
-        let service = qos::estimates_service_for_subscriber(&node, &names)?;
-        let ready = qos::estimates_ready_service_for_listener(&node, &names)?;
-        let subscriber = qos::estimates_subscriber(&service)?;
-        let listener = qos::listener(&ready)?;
+        let ports = Ports::open(
+            instance,
+            "consumer",
+            qos::estimates_service_for_subscriber,
+            qos::estimates_ready_service_for_listener,
+            qos::estimates_subscriber,
+            qos::listener,
+        )?;
         Ok(Self {
-            subscriber,
-            listener,
-            service,
-            _node: node,
-            names,
+            ports,
             instance: instance.to_owned(),
             expected_axes: None,
         })
@@ -351,7 +382,7 @@ impl EstimateStream {
 
     /// Whether a publisher (normally the server) is connected to `estimates`.
     pub fn server_connected(&self) -> bool {
-        self.service.dynamic_config().number_of_publishers() > 0
+        self.ports.service.dynamic_config().number_of_publishers() > 0
     }
 
     /// Waits until a server publishes on the instance; [`ClientError::ServerNotRunning`] after `timeout`.
@@ -371,8 +402,8 @@ impl EstimateStream {
     /// The newest frame received since the last call, or `None`; never blocks.
     /// Older frames still queued are skipped.
     pub fn try_next(&mut self) -> Result<Option<EstimateFrame>, ClientError> {
-        let service = &self.names.estimates;
-        let Some(sample) = newest(&self.subscriber, |s| s.receive(), service)? else {
+        let service = &self.ports.names.estimates;
+        let Some(sample) = newest(&self.ports.data, |s| s.receive(), service)? else {
             return Ok(None);
         };
         let header = *sample.user_header();
@@ -418,7 +449,7 @@ impl EstimateStream {
         // `wait_on` returns at the first notification and drains every pending
         // one, so notifications of frames already taken only cost one extra turn.
         next_within(self, timeout, Self::try_next, |s, left| {
-            wait_on(&s.listener, left, &s.names.estimates_ready)
+            wait_on(&s.ports.event, left, &s.ports.names.estimates_ready)
         })
     }
 
@@ -427,7 +458,7 @@ impl EstimateStream {
         loop {
             if let Some(frame) = self.try_next()? {
                 // Keep the listener from piling up notifications nobody waits for.
-                let _ = self.listener.try_wait(|_| {});
+                let _ = self.ports.event.try_wait(|_| {});
                 return Ok(Some(frame));
             }
             if Instant::now() >= deadline {
