@@ -15,7 +15,7 @@ use super::bank::{Bank, Frame, Kernel, Output, dispatched};
 use super::gap::GapGain;
 use super::lanes::lanes;
 use super::simd::{Dispatch, i64_to_f64, record};
-use super::{AxisConfig, AxisEstimate, AxisState, finite, unwrap_step};
+use super::{AxisConfig, AxisEstimate, AxisState, AxisUnits, finite, positive_or, unwrap_step};
 
 /// The M-method (Wang & Wan eq. 1, Bellini eq. 1): speed = Δcount·2π/(cpr·T·periods);
 /// acceleration by difference of that speed, Δω/(T·periods).
@@ -95,8 +95,7 @@ impl Bank<MMethod> {
 /// the coefficients; the per-axis state is an [`IirState`].
 #[derive(Debug, Clone)]
 pub struct Iir {
-    rad_per_count: f64,
-    period_s: f64,
+    units: AxisUnits,
     tau_periods: f64,
     /// 1 − e^{−T/τ}, the gain for one period.
     gain: f64,
@@ -121,14 +120,9 @@ impl Iir {
     /// The coefficients for `axis` with time constant `tau_periods` periods
     /// (> 0; a non-positive or non-finite value is taken as 0, i.e. no filtering).
     pub fn new(tau_periods: f64, axis: &AxisConfig) -> Self {
-        let tau_periods = if tau_periods.is_finite() && tau_periods > 0.0 {
-            tau_periods
-        } else {
-            0.0
-        };
+        let tau_periods = positive_or(tau_periods, 0.0);
         Self {
-            rad_per_count: axis.rad_per_count(),
-            period_s: axis.period_s,
+            units: AxisUnits::of(axis),
             tau_periods,
             gain: iir_gain(1.0, tau_periods),
         }
@@ -408,7 +402,7 @@ impl Kernel for Iir {
     /// `periods`, filtered with the gain for `periods`.
     fn run(&self, q: &mut IirState, dispatch: Dispatch, f: Frame<'_>) {
         let n = f.periods;
-        let dt = self.period_s * f64::from(n);
+        let dt = self.units.period_s * f64::from(n);
         let gain = if n == 1 {
             self.gain
         } else {
@@ -416,12 +410,12 @@ impl Kernel for Iir {
         };
         let inv_dt = 1.0 / dt;
         let p = IirStep {
-            rad_per_count: self.rad_per_count,
+            rad_per_count: self.units.rad_per_count,
             dt,
             inv_dt,
             gain,
             unit_gain: gain == 1.0,
-            fma_ok: fma_quotient_is_exact(self.rad_per_count, dt, inv_dt, gain),
+            fma_ok: fma_quotient_is_exact(self.units.rad_per_count, dt, inv_dt, gain),
             x_states: self.tau_periods == 0.0,
         };
         let r = f.start..f.start + f.counts.len();
@@ -435,14 +429,14 @@ impl Kernel for Iir {
 
     /// `write_f64` without an offset, the frame's status in the same pass.
     fn write(&self, q: &IirState, dispatch: Dispatch, out: Output<'_>) {
-        let (rpc, total, omega, alpha) = (self.rad_per_count, &q.total, &q.omega, &q.alpha);
+        let (rpc, total, omega, alpha) = (self.units.rad_per_count, &q.total, &q.omega, &q.alpha);
         let Output { estimates, status } = out;
         write_f64(dispatch, rpc, estimates, total, None, omega, alpha, status);
     }
 
     /// The lanes are counts and SI units: the same for the same axis scale.
     fn same_format(&self, old: &Self) -> bool {
-        (self.rad_per_count, self.period_s) == (old.rad_per_count, old.period_s)
+        self.units == old.units
     }
 }
 
@@ -460,8 +454,7 @@ impl Kernel for Iir {
 /// These are the coefficients; the per-axis state is a [`PllState`].
 #[derive(Debug, Clone)]
 pub struct Pll {
-    rad_per_count: f64,
-    period_s: f64,
+    units: AxisUnits,
     kp: f64,
     ki: f64,
     /// The gain of the measurement after lost frames (the loop as the
@@ -492,10 +485,9 @@ impl Pll {
     /// The coefficients of a PLL of bandwidth `bw` rad/s (kp = 2·bw,
     /// ki = bw²) for `axis` (a non-positive or non-finite `bw` is 0).
     pub fn new(bw: f64, axis: &AxisConfig) -> Self {
-        let bw = if bw.is_finite() && bw > 0.0 { bw } else { 0.0 };
+        let bw = positive_or(bw, 0.0);
         Self {
-            rad_per_count: axis.rad_per_count(),
-            period_s: axis.period_s,
+            units: AxisUnits::of(axis),
             kp: 2.0 * bw,
             ki: bw * bw,
             gap: GapGain::new(
@@ -512,7 +504,7 @@ impl Pll {
     /// gain's correction. The position written is the corrected θ̂ (the
     /// one-period step writes θ̃, the error left by a gap is not).
     fn run_gap(&self, q: &mut PllState, f: Frame<'_>) {
-        let t = self.period_s;
+        let t = self.units.period_s;
         let [g1, g2, _] = self.gap.gain(f.periods);
         let coast = t * f64::from(f.periods - 1);
         let dt = t * f64::from(f.periods);
@@ -522,7 +514,7 @@ impl Pll {
         let err = &mut q.err[r];
         for (i, &c) in f.counts.iter().enumerate() {
             let delta = unwrap_step(&mut total[i], c);
-            let th = theta_rel[i] + coast * omega[i] - f64::from(delta) * self.rad_per_count;
+            let th = theta_rel[i] + coast * omega[i] - f64::from(delta) * self.units.rad_per_count;
             let e = -th;
             let w = omega[i] + g2 * e;
             theta_rel[i] = th + g1 * e + t * w;
@@ -601,7 +593,7 @@ impl Kernel for Pll {
         let (offset, omega) = (finite(state.offset), finite(state.velocity));
         q.total[axis] = state.total;
         q.err[axis] = -offset;
-        q.theta_rel[axis] = offset + self.period_s * omega;
+        q.theta_rel[axis] = offset + self.units.period_s * omega;
         q.omega[axis] = omega;
         q.alpha[axis] = finite(state.acceleration);
     }
@@ -611,10 +603,10 @@ impl Kernel for Pll {
         if f.periods > 1 {
             return self.run_gap(q, f);
         }
-        let t = self.period_s;
+        let t = self.units.period_s;
         let coast = 0.0;
         let p = PllStep {
-            rad_per_count: self.rad_per_count,
+            rad_per_count: self.units.rad_per_count,
             t,
             coast,
             kp: self.kp,
@@ -633,7 +625,7 @@ impl Kernel for Pll {
     /// `write_f64` with the position less the loop's error, the frame's
     /// status in the same pass.
     fn write(&self, q: &PllState, dispatch: Dispatch, out: Output<'_>) {
-        let (rpc, total, err) = (self.rad_per_count, &q.total, Some(&q.err[..]));
+        let (rpc, total, err) = (self.units.rad_per_count, &q.total, Some(&q.err[..]));
         let Output { estimates, status } = out;
         write_f64(
             dispatch, rpc, estimates, total, err, &q.omega, &q.alpha, status,
@@ -642,7 +634,7 @@ impl Kernel for Pll {
 
     /// The lanes are counts and SI units: the same for the same axis scale.
     fn same_format(&self, old: &Self) -> bool {
-        (self.rad_per_count, self.period_s) == (old.rad_per_count, old.period_s)
+        self.units == old.units
     }
 }
 

@@ -191,6 +191,35 @@ pub fn nearest_total(count: i32, near: f64) -> i64 {
     base.wrapping_add(i64::from(count.wrapping_sub(base as i32)))
 }
 
+/// The units of an f64 kernel's lanes: counts of `rad_per_count` radians,
+/// SI units over periods of `period_s`. Two kernels with equal units keep
+/// states that mean the same ([`Kernel::same_format`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct AxisUnits {
+    pub(crate) rad_per_count: f64,
+    pub(crate) period_s: f64,
+}
+
+impl AxisUnits {
+    /// The units of `axis`.
+    pub(crate) fn of(axis: &AxisConfig) -> Self {
+        Self {
+            rad_per_count: axis.rad_per_count(),
+            period_s: axis.period_s,
+        }
+    }
+}
+
+/// `x` where it is finite and > 0, else `otherwise` (a filter parameter
+/// out of its domain takes its documented fallback).
+pub(crate) fn positive_or(x: f64, otherwise: f64) -> f64 {
+    if x.is_finite() && x > 0.0 {
+        x
+    } else {
+        otherwise
+    }
+}
+
 /// Take raw count `count` into the unwrapped count total `total`, whose low
 /// 32 bits are the last raw count (it starts at a count, or at a seed's
 /// total, and moves by wrapping i32 differences); returns the wrapping

@@ -23,7 +23,7 @@
 use super::bank::{Bank, Frame, Kernel, Output};
 use super::baseline::write_f64;
 use super::lanes::lanes;
-use super::{AxisConfig, AxisState, Dispatch, finite, unwrap_step};
+use super::{AxisConfig, AxisState, AxisUnits, Dispatch, finite, positive_or, unwrap_step};
 
 /// LinuxCNC's default `vel-timeout`, s.
 pub const DEFAULT_TIMEOUT_S: f64 = 0.5;
@@ -32,8 +32,7 @@ pub const DEFAULT_TIMEOUT_S: f64 = 0.5;
 /// [`MtMethodState`].
 #[derive(Debug, Clone)]
 pub struct MtMethod {
-    rad_per_count: f64,
-    period_s: f64,
+    units: AxisUnits,
     timeout_s: f64,
 }
 
@@ -60,15 +59,9 @@ impl MtMethod {
     /// The coefficients for `axis`; the speed drops to 0 after `timeout_s`
     /// without an edge (non-finite or ≤ 0: [`DEFAULT_TIMEOUT_S`]).
     pub fn new(timeout_s: f64, axis: &AxisConfig) -> Self {
-        let timeout_s = if timeout_s.is_finite() && timeout_s > 0.0 {
-            timeout_s
-        } else {
-            DEFAULT_TIMEOUT_S
-        };
         Self {
-            rad_per_count: axis.rad_per_count(),
-            period_s: axis.period_s,
-            timeout_s,
+            units: AxisUnits::of(axis),
+            timeout_s: positive_or(timeout_s, DEFAULT_TIMEOUT_S),
         }
     }
 
@@ -121,7 +114,7 @@ impl Kernel for MtMethod {
     /// The frame's axes by their edge ages ([`Frame::edge_age`]); an age
     /// not known (`u32::MAX`, or none given): the M-method.
     fn run(&self, q: &mut MtMethodState, _dispatch: Dispatch, f: Frame<'_>) {
-        let dt = self.period_s * f64::from(f.periods);
+        let dt = self.units.period_s * f64::from(f.periods);
         let r = f.start..f.start + f.counts.len();
         let total = &mut q.total[r.clone()];
         let (since_edge, omega) = (&mut q.since_edge[r.clone()], &mut q.omega[r.clone()]);
@@ -130,7 +123,7 @@ impl Kernel for MtMethod {
             let delta = f64::from(unwrap_step(&mut total[i], c));
             let age = f.edge_age(i);
             if age == u32::MAX {
-                let w = delta * self.rad_per_count / dt;
+                let w = delta * self.units.rad_per_count / dt;
                 alpha[i] = (w - omega[i]) / dt;
                 omega[i] = w;
                 measured[i] = w;
@@ -139,14 +132,14 @@ impl Kernel for MtMethod {
             }
             let age_s = f64::from(age) * 1e-9;
             let expected = since_edge[i] + dt;
-            let new_edge = delta != 0.0 || age_s + 0.5 * self.period_s < expected;
+            let new_edge = delta != 0.0 || age_s + 0.5 * self.units.period_s < expected;
             if new_edge && delta != 0.0 {
                 // Δc edges between the previous last edge and this one.
                 let span = expected - age_s;
                 let w = if span.is_finite() && span > 0.0 {
-                    delta * self.rad_per_count / span
+                    delta * self.units.rad_per_count / span
                 } else {
-                    delta * self.rad_per_count / dt
+                    delta * self.units.rad_per_count / dt
                 };
                 let between = if span.is_finite() && span > 0.0 {
                     span
@@ -166,7 +159,7 @@ impl Kernel for MtMethod {
                 omega[i] = 0.0;
             } else {
                 // No edge yet: the speed is at most one count over the time since the last one.
-                let bound = self.rad_per_count / age_s.max(f64::MIN_POSITIVE);
+                let bound = self.units.rad_per_count / age_s.max(f64::MIN_POSITIVE);
                 let held = measured[i];
                 if held.abs() > bound {
                     omega[i] = bound.copysign(held);
@@ -182,7 +175,7 @@ impl Kernel for MtMethod {
     /// The baselines' `write_f64` (no offset), the frame's status in the
     /// same pass.
     fn write(&self, q: &MtMethodState, dispatch: Dispatch, out: Output<'_>) {
-        let (rpc, total, Output { estimates, status }) = (self.rad_per_count, &q.total, out);
+        let (rpc, total, Output { estimates, status }) = (self.units.rad_per_count, &q.total, out);
         write_f64(
             dispatch, rpc, estimates, total, None, &q.omega, &q.alpha, status,
         );
@@ -190,7 +183,7 @@ impl Kernel for MtMethod {
 
     /// The lanes are counts and SI units: the same for the same axis scale.
     fn same_format(&self, old: &Self) -> bool {
-        (self.rad_per_count, self.period_s) == (old.rad_per_count, old.period_s)
+        self.units == old.units
     }
 }
 

@@ -533,8 +533,8 @@ impl Kernel for SslkfEdgesF64 {
     /// The frame's axes, as the fixed-point kernel's.
     fn run(&self, st: &mut Self::State, _dispatch: Dispatch, f: Frame<'_>) {
         let (periods, gap) = (f.periods, f.periods - 1);
-        let t = self.base.period_s;
-        let q = self.base.rad_per_count;
+        let t = self.base.units.period_s;
+        let q = self.base.units.rad_per_count;
         let g_gap = self.base.gap.gain(periods);
         let core = &mut st.core;
         for (j, (&c, &x)) in f.counts.iter().zip(f.expected_accel).enumerate() {

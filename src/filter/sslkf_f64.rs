@@ -13,7 +13,7 @@ use super::bank::{Bank, Frame, Kernel, Output, SslkfFamily, dispatched};
 use super::gap::GapGain;
 use super::lanes::lanes;
 use super::simd::{Dispatch, i64_to_f64};
-use super::{AxisEstimate, AxisState, finite, or_status, unwrap_step};
+use super::{AxisEstimate, AxisState, AxisUnits, finite, or_status, unwrap_step};
 use crate::design::SslkfDesign;
 use core::f64::consts::TAU;
 
@@ -27,8 +27,8 @@ pub struct SslkfF64 {
     pub(crate) g: [f64; 3],
     /// The gain of the measurement after lost frames.
     pub(crate) gap: GapGain,
-    pub(crate) period_s: f64,
-    pub(crate) rad_per_count: f64,
+    /// The axis's units (rad per count as TAU / counts per rev, at least one count).
+    pub(crate) units: AxisUnits,
 }
 
 /// The SSLKF in f64 for a bank of identical axes.
@@ -56,8 +56,10 @@ impl SslkfF64 {
             design: *design,
             g,
             gap: GapGain::new(g, design.axis.period_s, rad_per_count),
-            period_s: design.axis.period_s,
-            rad_per_count,
+            units: AxisUnits {
+                rad_per_count,
+                period_s: design.axis.period_s,
+            },
         }
     }
 }
@@ -145,7 +147,7 @@ impl Kernel for SslkfF64 {
         let total = q.total[axis];
         AxisState {
             total,
-            offset: q.theta[axis] - i64_to_f64(total) * self.rad_per_count,
+            offset: q.theta[axis] - i64_to_f64(total) * self.units.rad_per_count,
             velocity: q.omega[axis],
             acceleration: q.eps[axis] + q.accel[axis],
             expected_accel: q.accel[axis],
@@ -156,7 +158,7 @@ impl Kernel for SslkfF64 {
     /// (at rest at a count: a reset).
     fn seed(&self, q: &mut F64State, axis: usize, state: &AxisState) {
         q.total[axis] = state.total;
-        let base = i64_to_f64(state.total) * self.rad_per_count;
+        let base = i64_to_f64(state.total) * self.units.rad_per_count;
         q.theta[axis] = base + finite(state.offset);
         q.omega[axis] = finite(state.velocity);
         q.eps[axis] = finite(state.acceleration - state.expected_accel);
@@ -166,7 +168,7 @@ impl Kernel for SslkfF64 {
     /// Eq. 4 over the frame's axes; a non-finite ă is 0.
     fn run(&self, q: &mut F64State, dispatch: Dispatch, f: Frame<'_>) {
         let gap = f.periods - 1;
-        let dt = self.period_s * f64::from(f.periods);
+        let dt = self.units.period_s * f64::from(f.periods);
         let s = Step {
             t: dt,
             half_t2: dt * dt / 2.0,
@@ -175,7 +177,7 @@ impl Kernel for SslkfF64 {
             } else {
                 self.gap.gain(f.periods)
             },
-            rad_per_count: self.rad_per_count,
+            rad_per_count: self.units.rad_per_count,
         };
         let r = f.start..f.start + f.counts.len();
         let total = &mut q.total[r.clone()];
@@ -201,7 +203,7 @@ impl Kernel for SslkfF64 {
 
     /// The lanes are counts and SI units: the same for the same axis scale.
     fn same_format(&self, old: &Self) -> bool {
-        (self.rad_per_count, self.period_s) == (old.rad_per_count, old.period_s)
+        self.units == old.units
     }
 }
 
