@@ -323,8 +323,7 @@ fn check_period(period_s: f64) -> Result<f64, DesignError> {
 
 /// Pole placement, Bellini eqs. 7–10: poles (ρ0, ρ1 e^{±jϕ}) → c → l → g.
 pub fn place_poles(spec: &PolePlacement) -> Result<Gains, DesignError> {
-    let t = spec.period_s;
-    check_period(t)?;
+    let t = check_period(spec.period_s)?;
     positive(spec.p0, DesignError::InvalidRealPole)?;
     positive(spec.w, DesignError::InvalidPoleModulus)?;
     if !(spec.phi_deg > 0.0 && spec.phi_deg < 90.0) {
@@ -434,8 +433,7 @@ pub struct FixedPointScaling {
 impl FixedPointScaling {
     /// Scale for an axis: validates T, ωmax and amax.
     pub fn new(axis: &AxisConfig) -> Result<Self, DesignError> {
-        let t = axis.period_s;
-        check_period(t)?;
+        let t = check_period(axis.period_s)?;
         positive(axis.omega_max, DesignError::InvalidOmegaMax)?;
         positive(axis.accel_max, DesignError::InvalidAccelMax)?;
         let s_theta = TAU / 65536.0;

@@ -175,7 +175,8 @@ impl Kernel for MtMethod {
     /// The baselines' `write_f64` (no offset), the frame's status in the
     /// same pass.
     fn write(&self, q: &MtMethodState, dispatch: Dispatch, out: Output<'_>) {
-        let (rpc, total, Output { estimates, status }) = (self.units.rad_per_count, &q.total, out);
+        let (rpc, total) = (self.units.rad_per_count, &q.total);
+        let Output { estimates, status } = out;
         write_f64(
             dispatch, rpc, estimates, total, None, &q.omega, &q.alpha, status,
         );

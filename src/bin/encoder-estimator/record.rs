@@ -214,8 +214,8 @@ fn receive_all(
     let (mut samples, mut estimates) = (Seen::default(), Seen::default());
     // `false` once the writer has gone (it failed: its error is returned below).
     let mut writing = true;
+    let to_writer = (tx, start);
     while writing {
-        let to_writer = (tx, start);
         let (got_samples, samples_taken) =
             drain(samples_sub, true, &mut samples, to_writer, |h, p| {
                 (h.sequence, sample_header_bytes(h), samples_bytes(p))
