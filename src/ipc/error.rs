@@ -187,27 +187,41 @@ impl From<InstanceNameError> for ClientError {
     }
 }
 
-/// What an iceoryx2 open-or-create failure means for a client.
+/// What an iceoryx2 open-or-create failure means: for
+/// `qos::open_else_create`'s next step (`Missing`: create it; `Busy`: open
+/// again) and for a client ([`map_open_error`]).
 #[derive(Debug)]
-enum OpenFailure {
+pub(crate) enum OpenFailure {
+    /// The service does not exist.
+    Missing,
+    /// Another process is creating or removing it, or has just created it.
+    Busy,
+    /// Another layout (type names or sizes, or messaging pattern).
     Types,
+    /// Other limits than ours.
     Qos,
+    /// It belongs to another user.
     Permissions,
+    /// Anything else.
     Other,
 }
 
 /// iceoryx2 open-or-create errors this crate maps to [`ClientError`].
 pub(crate) trait OpenOrCreateError: std::error::Error + Send + Sync + 'static {
     /// Classifies the failure.
-    #[allow(private_interfaces)]
     fn classify(&self) -> OpenFailure;
 }
 
 impl OpenOrCreateError for PublishSubscribeOpenOrCreateError {
-    #[allow(private_interfaces)]
     fn classify(&self) -> OpenFailure {
+        use PublishSubscribeCreateError as C;
         use PublishSubscribeOpenError as O;
         match self {
+            Self::PublishSubscribeOpenError(O::DoesNotExist) => OpenFailure::Missing,
+            Self::PublishSubscribeOpenError(O::HangsInCreation | O::IsMarkedForDestruction)
+            | Self::PublishSubscribeCreateError(
+                C::AlreadyExists | C::IsBeingCreatedByAnotherInstance,
+            ) => OpenFailure::Busy,
             Self::PublishSubscribeOpenError(
                 O::IncompatibleTypes | O::IncompatibleMessagingPattern,
             ) => OpenFailure::Types,
@@ -222,19 +236,24 @@ impl OpenOrCreateError for PublishSubscribeOpenOrCreateError {
                 | O::ExceedsMaxNumberOfNodes,
             ) => OpenFailure::Qos,
             Self::PublishSubscribeOpenError(O::InsufficientPermissions)
-            | Self::PublishSubscribeCreateError(
-                PublishSubscribeCreateError::InsufficientPermissions,
-            ) => OpenFailure::Permissions,
+            | Self::PublishSubscribeCreateError(C::InsufficientPermissions) => {
+                OpenFailure::Permissions
+            }
             _ => OpenFailure::Other,
         }
     }
 }
 
 impl OpenOrCreateError for EventOpenOrCreateError {
-    #[allow(private_interfaces)]
     fn classify(&self) -> OpenFailure {
+        use EventCreateError as C;
         use EventOpenError as O;
         match self {
+            Self::EventOpenError(O::DoesNotExist) => OpenFailure::Missing,
+            Self::EventOpenError(O::HangsInCreation | O::IsMarkedForDestruction)
+            | Self::EventCreateError(C::AlreadyExists | C::IsBeingCreatedByAnotherInstance) => {
+                OpenFailure::Busy
+            }
             Self::EventOpenError(O::IncompatibleMessagingPattern) => OpenFailure::Types,
             Self::EventOpenError(
                 O::DoesNotSupportRequestedAmountOfNotifiers
@@ -248,9 +267,7 @@ impl OpenOrCreateError for EventOpenOrCreateError {
                 | O::IncompatibleNotifierDeadEvent,
             ) => OpenFailure::Qos,
             Self::EventOpenError(O::InsufficientPermissions)
-            | Self::EventCreateError(EventCreateError::InsufficientPermissions) => {
-                OpenFailure::Permissions
-            }
+            | Self::EventCreateError(C::InsufficientPermissions) => OpenFailure::Permissions,
             _ => OpenFailure::Other,
         }
     }
@@ -266,7 +283,7 @@ pub(crate) fn map_open_error(service: &str, e: impl OpenOrCreateError) -> Client
             detail: format!("{e:?}"),
         },
         OpenFailure::Permissions => ClientError::PermissionDenied { service },
-        OpenFailure::Other => ClientError::Iceoryx {
+        OpenFailure::Missing | OpenFailure::Busy | OpenFailure::Other => ClientError::Iceoryx {
             operation: "open_or_create",
             service,
             error: IceoryxError::new(e),

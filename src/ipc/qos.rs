@@ -35,13 +35,12 @@ use std::time::{Duration, Instant};
 
 use super::abi::{AxisEstimate, AxisSample, EstimateHeader, LoopStats, SampleHeader};
 use super::error::{
-    ClientError, OpenOrCreateError, iceoryx as port_error, map_open_error, quiet_iceoryx2_logs,
+    ClientError, OpenFailure, OpenOrCreateError, iceoryx as port_error, map_open_error,
+    quiet_iceoryx2_logs,
 };
 use super::services::ServiceNames;
-use iceoryx2::service::builder::event::{EventCreateError, EventOpenError, EventOpenOrCreateError};
-use iceoryx2::service::builder::publish_subscribe::{
-    PublishSubscribeCreateError, PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
-};
+use iceoryx2::service::builder::event::EventOpenOrCreateError;
+use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
 
 /// Publish-subscribe: publishers per service (source, spare, tools).
 pub const MAX_PUBLISHERS: usize = 4;
@@ -213,51 +212,6 @@ pub fn estimates_ready_service(
     event_service(node, &names.estimates_ready)
 }
 
-/// What [`open_else_create`] does after a failed step.
-enum Step {
-    /// The service does not exist: create it.
-    Create,
-    /// Another process is creating or removing it (or just created it): open again.
-    OpenAgain,
-    /// A real error.
-    Fail,
-}
-
-/// Classifies open and create failures for [`open_else_create`].
-trait Race: OpenOrCreateError {
-    fn step(&self) -> Step;
-}
-
-impl Race for PublishSubscribeOpenOrCreateError {
-    fn step(&self) -> Step {
-        use PublishSubscribeCreateError as C;
-        use PublishSubscribeOpenError as O;
-        match self {
-            Self::PublishSubscribeOpenError(O::DoesNotExist) => Step::Create,
-            Self::PublishSubscribeOpenError(O::HangsInCreation | O::IsMarkedForDestruction)
-            | Self::PublishSubscribeCreateError(
-                C::AlreadyExists | C::IsBeingCreatedByAnotherInstance,
-            ) => Step::OpenAgain,
-            _ => Step::Fail,
-        }
-    }
-}
-
-impl Race for EventOpenOrCreateError {
-    fn step(&self) -> Step {
-        use EventCreateError as C;
-        use EventOpenError as O;
-        match self {
-            Self::EventOpenError(O::DoesNotExist) => Step::Create,
-            Self::EventOpenError(O::HangsInCreation | O::IsMarkedForDestruction)
-            | Self::EventCreateError(C::AlreadyExists | C::IsBeingCreatedByAnotherInstance) => {
-                Step::OpenAgain
-            }
-            _ => Step::Fail,
-        }
-    }
-}
-
 /// How long [`open_else_create`] keeps retrying while other processes create
 /// or remove the service (iceoryx2's own `creation_timeout` is 500 ms).
 const RACE_TIMEOUT: Duration = Duration::from_secs(2);
@@ -265,7 +219,7 @@ const RACE_TIMEOUT: Duration = Duration::from_secs(2);
 /// Opens the service with `open`; if it does not exist, creates it with
 /// `create`; if someone else created it in between (or is creating or removing
 /// it), opens again — until [`RACE_TIMEOUT`].
-fn open_else_create<S, E: Race>(
+fn open_else_create<S, E: OpenOrCreateError>(
     service: &str,
     mut open: impl FnMut() -> Result<S, E>,
     mut create: impl FnMut() -> Result<S, E>,
@@ -276,14 +230,14 @@ fn open_else_create<S, E: Race>(
             Ok(factory) => return Ok(factory),
             Err(e) => e,
         };
-        if let Step::Create = error.step() {
+        if let OpenFailure::Missing = error.classify() {
             error = match create() {
                 Ok(factory) => return Ok(factory),
                 Err(e) => e,
             };
         }
-        match error.step() {
-            Step::OpenAgain if Instant::now() < deadline => {
+        match error.classify() {
+            OpenFailure::Busy if Instant::now() < deadline => {
                 std::thread::sleep(Duration::from_millis(1))
             }
             _ => return Err(map_open_error(service, error)),
