@@ -51,28 +51,9 @@ pub enum Command {
 
 pub use encoder_estimator::rt::wait::WaitStrategy;
 
-/// Motion profile of a simulated axis.
+/// Motion profile of a simulated axis (`source`, `evaluate`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum ProfileName {
-    /// Constant speed `--speed-rpm`.
-    Constant,
-    /// Constant acceleration `--accel` from rest.
-    Ramp,
-    /// Accelerate at `--accel` to `--speed-rpm`, hold, decelerate to rest.
-    Trapezoid,
-    /// Speed `--speed-rpm` × sin(2π `--freq-hz` t).
-    Sine,
-    /// Speed steps from 0 to `--speed-rpm` at a quarter of the run.
-    Step,
-    /// Wang & Wan's run: `--from-rpm` (default 96), then from a quarter of the
-    /// run a linear change at `--accel` to `--speed-rpm`, then hold.
-    SpeedChange,
-}
-
-/// Motion profile of `evaluate`: the profiles of [`ProfileName`] and the
-/// ones only the simulation offers.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum EvaluateProfile {
     /// Constant speed `--speed-rpm`.
     Constant,
     /// Constant acceleration `--accel` from rest.
@@ -89,6 +70,15 @@ pub enum EvaluateProfile {
     /// Wang & Wan Fig. 5's irregular sine: `--speed-rpm` × (0.6 sin(2πft) +
     /// 0.3 sin(2π·2.3ft) + 0.1 sin(2π·5.7ft)), f = `--freq-hz`.
     IrregularSine,
+}
+
+impl ProfileName {
+    /// The name on the command line (and in `evaluate`'s report).
+    pub fn name(self) -> String {
+        self.to_possible_value()
+            .map(|v| v.get_name().to_owned())
+            .unwrap_or_default()
+    }
 }
 
 /// Flags shared by everything that talks to a server instance.
@@ -194,7 +184,7 @@ pub struct SourceArgs {
     /// Acceleration for ramp and trapezoid, rad/s².
     #[arg(long, default_value_t = 1000.0)]
     pub accel: f64,
-    /// Frequency of the sine profile, Hz.
+    /// Frequency of the sine profile (base frequency of irregular-sine), Hz.
     #[arg(long, default_value_t = 1.0)]
     pub freq_hz: f64,
     /// Initial speed of the speed-change profile, r/min.
@@ -379,8 +369,8 @@ pub struct DesignArgs {
 #[command(after_long_help = EVALUATE_METRICS)]
 pub struct EvaluateArgs {
     /// Motion profile (not with --replay: the recording is the motion).
-    #[arg(long, value_enum, default_value_t = EvaluateProfile::Ramp, conflicts_with = "replay")]
-    pub profile: EvaluateProfile,
+    #[arg(long, value_enum, default_value_t = ProfileName::Ramp, conflicts_with = "replay")]
+    pub profile: ProfileName,
     /// Speed (constant, trapezoid plateau, sine amplitudes, step height), r/min.
     #[arg(long, default_value_t = 600.0)]
     pub speed_rpm: f64,
@@ -795,18 +785,12 @@ impl ToArgv for ServeArgs {
 impl ToArgv for SourceArgs {
     const COMMAND: &'static str = "source";
     fn fields(&self) -> Vec<(&'static str, Option<String>)> {
-        use clap::ValueEnum;
         vec![
             ("instance", some(&self.instance.instance)),
             // --replay takes the axes from the file, and --speed needs --replay.
             ("axes", some(self.axes).filter(|_| self.replay.is_none())),
             ("period_us", some(self.period_us)),
-            (
-                "profile",
-                self.profile
-                    .to_possible_value()
-                    .map(|v| v.get_name().to_owned()),
-            ),
+            ("profile", Some(self.profile.name())),
             ("speed_rpm", some(self.speed_rpm)),
             ("accel", some(self.accel)),
             ("freq_hz", some(self.freq_hz)),
@@ -903,6 +887,31 @@ mod tests {
             panic!("not source")
         };
         assert_eq!(format!("{back:?}"), format!("{sut:?}"));
+    }
+
+    #[test]
+    fn profile_names_are_the_command_line_ones_works() {
+        // The names README, docs and scripts pass to `--profile`, and
+        // `evaluate --json` reports as "profile".
+        let named = [
+            (ProfileName::Constant, "constant"),
+            (ProfileName::Ramp, "ramp"),
+            (ProfileName::Trapezoid, "trapezoid"),
+            (ProfileName::Sine, "sine"),
+            (ProfileName::Step, "step"),
+            (ProfileName::SpeedChange, "speed-change"),
+            (ProfileName::IrregularSine, "irregular-sine"),
+        ];
+        assert_eq!(named.len(), ProfileName::value_variants().len());
+        for (profile, name) in named {
+            assert_eq!(profile.name(), name);
+            let mut sut = defaults::<SourceArgs>(&[]);
+            sut.profile = profile;
+            let Command::Source(back) = reparse(sut.argv()) else {
+                panic!("not source")
+            };
+            assert_eq!(back.profile, profile, "{name}");
+        }
     }
 
     #[test]

@@ -2,7 +2,7 @@
 //! quantisation, and report speed and acceleration errors, lag and noise
 //! (see [`cli::EVALUATE_METRICS`]), a per-sample CSV and a plot.
 
-use crate::cli::{self, EvaluateProfile};
+use crate::cli::{self, ProfileName};
 use crate::plot::Mark;
 use anyhow::{Context, Result, bail};
 use core::f64::consts::TAU;
@@ -165,7 +165,7 @@ pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
     if csv_to_stdout {
         return Ok(());
     }
-    let profile = profile_name(args.profile);
+    let profile = args.profile.name();
     if args.json {
         let json = serde_json::json!({
             "profile": profile,
@@ -178,7 +178,7 @@ pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
         });
         println!("{json}");
     } else {
-        print_table(profile, &setup, &metrics, skip, simulated_s, elapsed_s);
+        print_table(&profile, &setup, &metrics, skip, simulated_s, elapsed_s);
     }
     Ok(())
 }
@@ -256,7 +256,7 @@ fn validate(args: &cli::EvaluateArgs) -> Result<Setup> {
     let omega = args.speed_rpm * TAU / 60.0;
     let accel_needed = matches!(
         args.profile,
-        EvaluateProfile::Ramp | EvaluateProfile::Trapezoid | EvaluateProfile::SpeedChange
+        ProfileName::Ramp | ProfileName::Trapezoid | ProfileName::SpeedChange
     );
     if accel_needed && !(args.accel.is_finite() && args.accel > 0.0) {
         bail!(
@@ -265,9 +265,9 @@ fn validate(args: &cli::EvaluateArgs) -> Result<Setup> {
         );
     }
     let profile = match args.profile {
-        EvaluateProfile::Constant => Profile::Constant { omega },
-        EvaluateProfile::Ramp => Profile::Ramp { accel: args.accel },
-        EvaluateProfile::Trapezoid => {
+        ProfileName::Constant => Profile::Constant { omega },
+        ProfileName::Ramp => Profile::Ramp { accel: args.accel },
+        ProfileName::Trapezoid => {
             let t1 = omega.abs() / args.accel;
             Profile::Trapezoid {
                 accel: args.accel,
@@ -275,14 +275,14 @@ fn validate(args: &cli::EvaluateArgs) -> Result<Setup> {
                 hold_s: (duration_s - 2.0 * t1).max(0.0) / 2.0,
             }
         }
-        EvaluateProfile::Sine | EvaluateProfile::IrregularSine => {
+        ProfileName::Sine | ProfileName::IrregularSine => {
             if !(args.freq_hz.is_finite() && args.freq_hz > 0.0) {
                 bail!(
                     "--freq-hz must be a finite number > 0, got {}",
                     args.freq_hz
                 );
             }
-            if args.profile == EvaluateProfile::Sine {
+            if args.profile == ProfileName::Sine {
                 Profile::Sine {
                     omega_amp: omega,
                     freq_hz: args.freq_hz,
@@ -294,11 +294,11 @@ fn validate(args: &cli::EvaluateArgs) -> Result<Setup> {
                 }
             }
         }
-        EvaluateProfile::Step => Profile::Step {
+        ProfileName::Step => Profile::Step {
             omega,
             t_step: duration_s / 4.0,
         },
-        EvaluateProfile::SpeedChange => {
+        ProfileName::SpeedChange => {
             if !args.from_rpm.is_finite() {
                 bail!("--from-rpm must be finite, got {}", args.from_rpm);
             }
@@ -392,18 +392,6 @@ fn measure(
     }
 }
 
-fn profile_name(p: EvaluateProfile) -> &'static str {
-    match p {
-        EvaluateProfile::Constant => "constant",
-        EvaluateProfile::Ramp => "ramp",
-        EvaluateProfile::Trapezoid => "trapezoid",
-        EvaluateProfile::Sine => "sine",
-        EvaluateProfile::Step => "step",
-        EvaluateProfile::SpeedChange => "speed-change",
-        EvaluateProfile::IrregularSine => "irregular-sine",
-    }
-}
-
 /// A progress bar on stderr when both stdout and stderr are terminals (and stdout carries no CSV).
 fn progress_bar(samples: u64, csv_to_stdout: bool) -> indicatif::ProgressBar {
     let on_terminal =
@@ -493,7 +481,7 @@ fn plot(
     root.fill(&WHITE)?;
     let caption = format!(
         "evaluate --profile {}: {} counts/rev, T = {} µs, {} samples",
-        profile_name(args.profile),
+        args.profile.name(),
         setup.axis.counts_per_rev,
         setup.axis.period_s * 1e6,
         setup.samples

@@ -98,6 +98,10 @@ pub(crate) fn axis_profile(args: &SourceArgs, i: usize, n: usize, duration_s: f6
             omega_amp: omega,
             freq_hz: args.freq_hz,
         },
+        ProfileName::IrregularSine => Profile::IrregularSine {
+            omega_amp: omega,
+            freq_hz: args.freq_hz,
+        },
         ProfileName::Step => Profile::Step {
             omega,
             t_step: duration_s / 4.0,
@@ -198,4 +202,38 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cli::{Cli, Command};
+    use clap::Parser;
+
+    #[test]
+    fn irregular_sine_scales_its_amplitude_per_axis_works() {
+        let cli = Cli::try_parse_from([
+            "encoder-estimator",
+            "source",
+            "--profile",
+            "irregular-sine",
+            "--speed-rpm",
+            "600",
+            "--freq-hz",
+            "2",
+        ])
+        .expect("valid flags");
+        let Command::Source(args) = cli.command else {
+            panic!("not source")
+        };
+        // Axis 1 of 2 runs at 1.5 × 600 r/min = 30π rad/s.
+        let Profile::IrregularSine { omega_amp, freq_hz } = axis_profile(&args, 1, 2, 1.0) else {
+            panic!("not the irregular sine")
+        };
+        assert!(
+            (omega_amp - 30.0 * std::f64::consts::PI).abs() < 1e-12,
+            "{omega_amp}"
+        );
+        assert_eq!(freq_hz, 2.0);
+    }
 }
