@@ -8,7 +8,10 @@
 //! exercises state: gaps after duplicates, jumps after re-initialisation,
 //! stale marks between frames, live retunes of random axes to any of
 //! [`RETUNE_SPECS`] (now and then naming an axis the processor does not
-//! have, which must be refused). A failure prints the seed, the frame index
+//! have, which must be refused), and retunes of random axes to the spec they
+//! already run: a reference processor fed the same frames and every other
+//! retune, but not those, must give the same estimates bit for bit (each
+//! axis's whole state adopted, whichever banks it came from). A failure prints the seed, the frame index
 //! and the frame. `cargo test --release` (CI) runs 1024 cases × 4096 frames
 //! per filter (≈4.2 M frames each, ≈38 M in all, 9 kinds); a debug build (where arithmetic overflow panics) runs 32 × 1024.
 //! `FUZZ_FRAME_CASES` overrides the number of cases.
@@ -313,6 +316,13 @@ fn bits(e: &[AxisEstimate]) -> Vec<(u64, u32, u32, u32)> {
         .collect()
 }
 
+/// [`bits`] without `RETUNED`.
+fn unflagged(e: &[AxisEstimate]) -> Vec<(u64, u32, u32, u32)> {
+    let mut b = bits(e);
+    b.iter_mut().for_each(|x| x.3 &= !axis_status::RETUNED);
+    b
+}
+
 /// Runs one case through `spec`; `Err` names the frame that broke a property.
 /// Adds the frames and the processor's counters to `totals`.
 fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError> {
@@ -321,6 +331,10 @@ fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError>
     let amax = axis.accel_max as f32;
     let setups = AxisSetup::uniform(n, axis, &FilterSpec::parse(spec).unwrap());
     let mut sut = FrameProcessor::new(&setups).unwrap();
+    // Gets every frame and every retune but the ones to an axis's own spec.
+    let mut reference = FrameProcessor::new(&setups).unwrap();
+    // The spec each axis runs.
+    let mut running = vec![spec; n];
     let mut generator = Generator::new(mix);
     let mut last: Option<u64> = None;
     let mut last_time_ns = 0u64;
@@ -329,7 +343,27 @@ fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError>
     let mut retuned = vec![false; n];
     let mut picker = Rng(mix.seed.rotate_left(17) | 1);
     for k in 0..FRAMES_PER_CASE {
-        if picker.chance(mix.retune) {
+        if picker.chance(mix.retune) && picker.chance(256) {
+            // To the spec they run: some of the axes that run axis a's.
+            let a = picker.below(n as u64) as usize;
+            let mask = picker.next();
+            let axes: Vec<usize> = (0..n)
+                .filter(|&b| b == a || (running[b] == running[a] && mask >> b & 1 != 0))
+                .collect();
+            let to = FilterSpec::parse(running[a]).unwrap();
+            let mut r = Retune::new(axes.clone(), n, &to, &axis)
+                .map_err(|e| TestCaseError::fail(format!("{}: {e}", running[a])))?;
+            sut.apply_retune(&mut r);
+            prop_assert!(
+                r.applied(),
+                "{}: retune of {:?} to their own {}",
+                spec,
+                axes,
+                running[a]
+            );
+            axes.iter().for_each(|&a| retuned[a] = true);
+            totals.0[6].fetch_add(1, Ordering::Relaxed);
+        } else if picker.chance(mix.retune) {
             let to = RETUNE_SPECS[picker.below(RETUNE_SPECS.len() as u64) as usize];
             let mask = picker.next();
             // Now and then one axis beyond the processor's: refused whole.
@@ -345,10 +379,14 @@ fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError>
             if picker.chance(256) && !axes.is_empty() {
                 axes.push(axes[0]);
             }
-            let mut r = Retune::new(axes.clone(), n, &FilterSpec::parse(to).unwrap(), &axis)
+            let to_spec = FilterSpec::parse(to).unwrap();
+            let mut r = Retune::new(axes.clone(), n, &to_spec, &axis)
                 .map_err(|e| TestCaseError::fail(format!("{to}: {e}")))?;
             let banks = sut.banks();
             sut.apply_retune(&mut r);
+            let mut also = Retune::new(axes.clone(), n, &to_spec, &axis)
+                .map_err(|e| TestCaseError::fail(format!("{to}: {e}")))?;
+            reference.apply_retune(&mut also);
             let applies = !beyond && !axes.is_empty();
             prop_assert_eq!(
                 r.applied(),
@@ -361,7 +399,10 @@ fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError>
                 to
             );
             if applies {
-                axes.iter().for_each(|&a| retuned[a] = true);
+                axes.iter().for_each(|&a| {
+                    retuned[a] = true;
+                    running[a] = to;
+                });
                 totals.0[6].fetch_add(1, Ordering::Relaxed);
             } else {
                 prop_assert_eq!(sut.banks(), banks, "a refused retune changed the banks");
@@ -374,6 +415,7 @@ fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError>
         let ctx = || format!("{spec}, seed {:#x}, frame {k}: {h:?} {s:?}", mix.seed);
         if f.stale_before && last.is_some() {
             sut.mark_stale();
+            reference.mark_stale();
             prop_assert!(
                 sut.estimates()
                     .iter()
@@ -386,6 +428,13 @@ fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError>
         let c0 = *sut.counters();
         let out = sut.process(h, s);
         let c1 = *sut.counters();
+        reference.process(h, s);
+        prop_assert_eq!(
+            unflagged(sut.estimates()),
+            unflagged(reference.estimates()),
+            "a retune to the spec the axes run changed an estimate: {}",
+            ctx()
+        );
 
         let expected_rejection = if h.abi_version != ABI_VERSION {
             Some(Rejection::AbiVersion(h.abi_version))

@@ -300,18 +300,34 @@ impl<K: Kernel> BatchEstimator for Bank<K> {
         Some(self)
     }
 
-    /// Only from a bank of the same kernel type whose coefficients keep the
-    /// state in the same format ([`Kernel::same_format`]).
     fn adopt_state(&mut self, axis: usize, from: &dyn BatchEstimator, from_axis: usize) -> bool {
+        self.adopt_states(axis, from, from_axis, 1) == 1
+    }
+
+    /// Only from a bank of the same kernel type whose coefficients keep the
+    /// state in the same format ([`Kernel::same_format`]): checked once, then
+    /// each lane is copied as one block.
+    fn adopt_states(
+        &mut self,
+        axis: usize,
+        from: &dyn BatchEstimator,
+        from_axis: usize,
+        len: usize,
+    ) -> usize {
         let Some(old) = from.as_any().and_then(|a| a.downcast_ref::<Self>()) else {
-            return false;
+            return 0;
         };
-        let adopt =
-            axis < self.axes() && from_axis < old.axes() && self.kernel.same_format(&old.kernel);
-        if adopt {
-            self.state.copy_axis(axis, &old.state, from_axis);
+        if !self.kernel.same_format(&old.kernel) {
+            return 0;
         }
-        adopt
+        let room = |axes: usize, at: usize| axes.saturating_sub(at);
+        let len = len
+            .min(room(self.axes(), axis))
+            .min(room(old.axes(), from_axis));
+        if len > 0 {
+            self.state.copy_axes(axis, &old.state, from_axis, len);
+        }
+        len
     }
 }
 
@@ -497,6 +513,35 @@ mod tests {
     use crate::design::SslkfDesign;
     use crate::filter::{sdkf, sslkf, sslkf_edges, sslkf_f64};
     use crate::params::{SdkfParams, SslkfParams};
+
+    #[test]
+    fn adopt_states_takes_a_run_within_both_banks_only_works() {
+        let axis = AxisConfig::PAPER_DRIVE;
+        let build = |spec: &str, n| FilterSpec::parse(spec).unwrap().build(&axis, n).unwrap();
+        let mut old = build("sslkf", 6);
+        // Axis a turns at a + 1 counts per period: six different states.
+        for k in 1..=400 {
+            let counts: Vec<i32> = (1..=6).map(|r| r * k).collect();
+            old.step(&counts, &[0.0; 6], 1);
+        }
+        let mut sut = build("sslkf", 4);
+        let fresh = sut.state(0);
+        // Slots 2 and 3 are all the room there is: two adopted, from 3 and 4.
+        assert_eq!(sut.adopt_states(2, old.as_ref(), 3, 5), 2);
+        assert_eq!(sut.state(2), old.state(3));
+        assert_eq!(sut.state(3), old.state(4));
+        assert_eq!((sut.state(0), sut.state(1)), (fresh, fresh));
+        // Only old's last axis is left from 5 on; none from beyond it.
+        assert_eq!(sut.adopt_states(0, old.as_ref(), 5, 3), 1);
+        assert_eq!(sut.state(0), old.state(5));
+        assert_eq!(sut.adopt_states(0, old.as_ref(), 6, 1), 0);
+        assert_eq!(sut.adopt_states(4, old.as_ref(), 0, 1), 0);
+        // Another kind: none, and nothing changes.
+        let mut other = build("pll:bw=1000", 4);
+        let before: Vec<_> = (0..4).map(|a| other.state(a)).collect();
+        assert_eq!(other.adopt_states(0, old.as_ref(), 0, 4), 0);
+        assert_eq!((0..4).map(|a| other.state(a)).collect::<Vec<_>>(), before);
+    }
 
     #[test]
     fn the_sslkf_family_and_sdkf_honour_the_frame_start_works() {

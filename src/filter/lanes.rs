@@ -9,16 +9,17 @@ pub trait Lanes {
     /// The number of axes.
     fn axes(&self) -> usize;
 
-    /// Every lane of axis `axis` from axis `from_axis` of `from` (both in
-    /// range; the caller checks): one axis's whole state, copied.
-    fn copy_axis(&mut self, axis: usize, from: &Self, from_axis: usize);
+    /// Every lane of the `len` axes from `axis` on, from the `len` axes of
+    /// `from` from `from_axis` on (all in range; the caller checks): those
+    /// axes' whole state, copied, one block per lane.
+    fn copy_axes(&mut self, axis: usize, from: &Self, from_axis: usize, len: usize);
 }
 
 /// Declares a [`Lanes`] state: `lanes! { /// doc  pub struct Name { /// doc
 /// field: type = initial value, … } }` is a struct of one `pub(crate)
 /// Vec<type>` per field, `Name::new(axes)` with every element at its initial
 /// value, its [`Lanes::axes`] (the first field's length) and
-/// [`Lanes::copy_axis`] (every field).
+/// [`Lanes::copy_axes`] (every field).
 macro_rules! lanes {
     (
         $(#[$attr:meta])*
@@ -50,9 +51,11 @@ macro_rules! lanes {
                 self.$first.len()
             }
 
-            fn copy_axis(&mut self, axis: usize, from: &Self, from_axis: usize) {
-                self.$first[axis] = from.$first[from_axis];
-                $(self.$field[axis] = from.$field[from_axis];)*
+            fn copy_axes(&mut self, axis: usize, from: &Self, from_axis: usize, len: usize) {
+                self.$first[axis..axis + len]
+                    .copy_from_slice(&from.$first[from_axis..from_axis + len]);
+                $(self.$field[axis..axis + len]
+                    .copy_from_slice(&from.$field[from_axis..from_axis + len]);)*
             }
         }
     };

@@ -129,6 +129,25 @@ pub trait BatchEstimator: Send {
         let _ = (axis, from, from_axis);
         false
     }
+
+    /// [`adopt_state`](Self::adopt_state) of the `len` axes from `axis` on,
+    /// from the `len` axes of `from` from `from_axis` on. Returns how many,
+    /// counted from the first, it adopted (this default: one at a time,
+    /// until one is refused; a [`Bank`] checks kind and format once and
+    /// copies each lane as one block). No allocation.
+    fn adopt_states(
+        &mut self,
+        axis: usize,
+        from: &dyn BatchEstimator,
+        from_axis: usize,
+        len: usize,
+    ) -> usize {
+        (0..len)
+            .take_while(|&i| {
+                self.adopt_state(axis.saturating_add(i), from, from_axis.saturating_add(i))
+            })
+            .count()
+    }
 }
 
 /// One axis's state in a form every filter kind can start from

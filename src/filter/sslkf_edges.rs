@@ -245,10 +245,11 @@ impl<S: Lanes> Lanes for EdgeState<S> {
         self.core.axes()
     }
 
-    fn copy_axis(&mut self, axis: usize, from: &Self, from_axis: usize) {
-        self.core.copy_axis(axis, &from.core, from_axis);
-        self.since_edge_ns[axis] = from.since_edge_ns[from_axis];
-        self.upper[axis] = from.upper[from_axis];
+    fn copy_axes(&mut self, axis: usize, from: &Self, from_axis: usize, len: usize) {
+        self.core.copy_axes(axis, &from.core, from_axis, len);
+        let (to, from_range) = (axis..axis + len, from_axis..from_axis + len);
+        self.since_edge_ns[to.clone()].copy_from_slice(&from.since_edge_ns[from_range.clone()]);
+        self.upper[to].copy_from_slice(&from.upper[from_range]);
     }
 }
 

@@ -999,12 +999,6 @@ impl FrameProcessor {
         }
     }
 
-    /// The filter that serves wire axis `axis`, and the axis's slot in it.
-    fn serving(&self, axis: usize) -> Option<(&dyn BatchEstimator, usize)> {
-        let &(bank, slot) = self.owner.get(axis)?;
-        Some((self.banks.get(bank)?.filter.as_ref(), slot))
-    }
-
     /// Rebuild `owner` from the banks (one pass over their slots).
     fn index_owners(&mut self) {
         self.owner.fill(NO_BANK);
@@ -1048,16 +1042,32 @@ impl FrameProcessor {
             r.bank = Some(bank);
             return;
         }
-        for (slot, &axis) in r.axes.iter().enumerate() {
-            if let Some((old, at)) = self.serving(axis) {
-                if !bank.filter.adopt_state(slot, old, at)
-                    && let Some(state) = old.state(at)
-                {
-                    bank.filter.seed_state(slot, &state);
+        // Runs of axes that are consecutive slots of one old bank move in one
+        // call each (a range bank retuned whole: one run).
+        let mut slot = 0;
+        while let Some(&axis) = r.axes.get(slot) {
+            let &(b, at) = self.owner.get(axis).unwrap_or(&NO_BANK);
+            let Some(old) = self.banks.get(b).map(|k| k.filter.as_ref()) else {
+                if let Some(&c) = self.last_count.get(axis) {
+                    bank.filter.reset_axis(slot, c);
                 }
-            } else if let Some(&c) = self.last_count.get(axis) {
-                bank.filter.reset_axis(slot, c);
+                slot += 1;
+                continue;
+            };
+            let run = r.axes[slot..]
+                .iter()
+                .zip(at..)
+                .take_while(|&(&a, s)| self.owner.get(a) == Some(&(b, s)))
+                .count();
+            // Another kind or format: each axis from the old one's exact state.
+            for i in bank.filter.adopt_states(slot, old, at, run)..run {
+                if let Some(state) = old.state(at + i) {
+                    bank.filter.seed_state(slot + i, &state);
+                }
             }
+            slot += run;
+        }
+        for &axis in &r.axes {
             if let Some(p) = self.retuned_pending.get_mut(axis) {
                 *p = true;
             }
