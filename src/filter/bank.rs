@@ -13,6 +13,7 @@ use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, Dispatch, or_st
 use crate::design::{DesignError, SslkfDesign};
 use crate::params::SslkfParams;
 use core::any::Any;
+use core::ops::Range;
 
 /// Most periods the SSLKF family predicts through a gap ([`Kernel::MAX_GAP`]);
 /// beyond it the axes are re-initialised. The server's frame processor re-initialises earlier (after
@@ -301,31 +302,24 @@ impl<K: Kernel> BatchEstimator for Bank<K> {
     }
 
     fn adopt_state(&mut self, axis: usize, from: &dyn BatchEstimator, from_axis: usize) -> bool {
-        self.adopt_states(axis, from, from_axis, 1) == 1
+        self.adopt_states(from, from_axis..from_axis.saturating_add(1), axis) == 1
     }
 
     /// Only from a bank of the same kernel type whose coefficients keep the
     /// state in the same format ([`Kernel::same_format`]): checked once, then
     /// each lane is copied as one block.
-    fn adopt_states(
-        &mut self,
-        axis: usize,
-        from: &dyn BatchEstimator,
-        from_axis: usize,
-        len: usize,
-    ) -> usize {
+    fn adopt_states(&mut self, from: &dyn BatchEstimator, src: Range<usize>, dest: usize) -> usize {
         let Some(old) = from.as_any().and_then(|a| a.downcast_ref::<Self>()) else {
             return 0;
         };
         if !self.kernel.same_format(&old.kernel) {
             return 0;
         }
-        let room = |axes: usize, at: usize| axes.saturating_sub(at);
-        let len = len
-            .min(room(self.axes(), axis))
-            .min(room(old.axes(), from_axis));
+        let len = (src.len())
+            .min(self.axes().saturating_sub(dest))
+            .min(old.axes().saturating_sub(src.start));
         if len > 0 {
-            self.state.copy_axes(axis, &old.state, from_axis, len);
+            self.state.copy_axes(dest, &old.state, src.start, len);
         }
         len
     }
@@ -527,19 +521,19 @@ mod tests {
         let mut sut = build("sslkf", 4);
         let fresh = sut.state(0);
         // Slots 2 and 3 are all the room there is: two adopted, from 3 and 4.
-        assert_eq!(sut.adopt_states(2, old.as_ref(), 3, 5), 2);
+        assert_eq!(sut.adopt_states(old.as_ref(), 3..8, 2), 2);
         assert_eq!(sut.state(2), old.state(3));
         assert_eq!(sut.state(3), old.state(4));
         assert_eq!((sut.state(0), sut.state(1)), (fresh, fresh));
         // Only old's last axis is left from 5 on; none from beyond it.
-        assert_eq!(sut.adopt_states(0, old.as_ref(), 5, 3), 1);
+        assert_eq!(sut.adopt_states(old.as_ref(), 5..8, 0), 1);
         assert_eq!(sut.state(0), old.state(5));
-        assert_eq!(sut.adopt_states(0, old.as_ref(), 6, 1), 0);
-        assert_eq!(sut.adopt_states(4, old.as_ref(), 0, 1), 0);
+        assert_eq!(sut.adopt_states(old.as_ref(), 6..7, 0), 0);
+        assert_eq!(sut.adopt_states(old.as_ref(), 0..1, 4), 0);
         // Another kind: none, and nothing changes.
         let mut other = build("pll:bw=1000", 4);
         let before: Vec<_> = (0..4).map(|a| other.state(a)).collect();
-        assert_eq!(other.adopt_states(0, old.as_ref(), 0, 4), 0);
+        assert_eq!(other.adopt_states(old.as_ref(), 0..4, 0), 0);
         assert_eq!((0..4).map(|a| other.state(a)).collect::<Vec<_>>(), before);
     }
 

@@ -23,6 +23,7 @@ pub mod sslkf_f64;
 pub use crate::estimate::AxisEstimate;
 pub use crate::params::AxisConfig;
 pub use bank::{Bank, Frame, Kernel, Output};
+use core::ops::Range;
 pub use simd::{Dispatch, kernel_name};
 pub use spec::{FilterKind, FilterSpec, SpecError};
 
@@ -130,22 +131,14 @@ pub trait BatchEstimator: Send {
         false
     }
 
-    /// [`adopt_state`](Self::adopt_state) of the `len` axes from `axis` on,
-    /// from the `len` axes of `from` from `from_axis` on. Returns how many,
-    /// counted from the first, it adopted (this default: one at a time,
-    /// until one is refused; a [`Bank`] checks kind and format once and
-    /// copies each lane as one block). No allocation.
-    fn adopt_states(
-        &mut self,
-        axis: usize,
-        from: &dyn BatchEstimator,
-        from_axis: usize,
-        len: usize,
-    ) -> usize {
-        (0..len)
-            .take_while(|&i| {
-                self.adopt_state(axis.saturating_add(i), from, from_axis.saturating_add(i))
-            })
+    /// [`adopt_state`](Self::adopt_state) of the axes `src` of `from` into
+    /// the axes from `dest` on (as `slice::copy_within` names them). Returns
+    /// how many, counted from the first, it adopted (this default: one at a
+    /// time, until one is refused; a [`Bank`] checks kind and format once
+    /// and copies each lane as one block). No allocation.
+    fn adopt_states(&mut self, from: &dyn BatchEstimator, src: Range<usize>, dest: usize) -> usize {
+        src.enumerate()
+            .take_while(|&(i, a)| self.adopt_state(dest.saturating_add(i), from, a))
             .count()
     }
 }

@@ -1060,7 +1060,7 @@ impl FrameProcessor {
                 .take_while(|&(&a, s)| self.owner.get(a) == Some(&(b, s)))
                 .count();
             // Another kind or format: each axis from the old one's exact state.
-            for i in bank.filter.adopt_states(slot, old, at, run)..run {
+            for i in bank.filter.adopt_states(old, at..at + run, slot)..run {
                 if let Some(state) = old.state(at + i) {
                     bank.filter.seed_state(slot + i, &state);
                 }

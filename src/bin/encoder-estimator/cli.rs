@@ -2,6 +2,8 @@
 //! by scripts; add, never rename.
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
+use encoder_estimator::encoder::Profile;
+use std::f64::consts::TAU;
 use std::path::PathBuf;
 
 /// Real-time shared-memory estimation server for incremental encoders.
@@ -72,7 +74,67 @@ pub enum ProfileName {
     IrregularSine,
 }
 
+/// The motion flags of `source` and `evaluate` and the run they describe.
+#[derive(Debug, Clone, Copy)]
+pub struct Motion {
+    /// `--speed-rpm`, r/min.
+    pub speed_rpm: f64,
+    /// `--from-rpm`, r/min.
+    pub from_rpm: f64,
+    /// `--accel`, rad/s².
+    pub accel: f64,
+    /// `--freq-hz`, Hz.
+    pub freq_hz: f64,
+    /// Factor on the speeds (and on the ramp's acceleration): `source`'s
+    /// axis i runs at (1 + i/axes) × the speed; 1 in `evaluate`.
+    pub scale: f64,
+    /// Length of the run, s.
+    pub duration_s: f64,
+    /// Sampling period, s: the shortest speed change.
+    pub period_s: f64,
+}
+
 impl ProfileName {
+    /// The motion this profile and these flags describe. A zero `--accel`
+    /// is taken as 10⁻⁹ rad/s² where the profile divides by it.
+    pub fn profile(self, m: &Motion) -> Profile {
+        let rad_s = |rpm: f64| rpm * TAU / 60.0 * m.scale;
+        let omega = rad_s(m.speed_rpm);
+        let accel = m.accel.abs().max(1e-9);
+        match self {
+            Self::Constant => Profile::Constant { omega },
+            Self::Ramp => Profile::Ramp {
+                accel: m.accel * m.scale,
+            },
+            Self::Trapezoid => Profile::Trapezoid {
+                accel: m.accel,
+                omega,
+                hold_s: (m.duration_s - 2.0 * omega.abs() / accel).max(0.0) / 2.0,
+            },
+            Self::Sine => Profile::Sine {
+                omega_amp: omega,
+                freq_hz: m.freq_hz,
+            },
+            Self::IrregularSine => Profile::IrregularSine {
+                omega_amp: omega,
+                freq_hz: m.freq_hz,
+            },
+            Self::Step => Profile::Step {
+                omega,
+                t_step: m.duration_s / 4.0,
+            },
+            Self::SpeedChange => {
+                let (omega0, t0) = (rad_s(m.from_rpm), m.duration_s / 4.0);
+                Profile::SpeedChange {
+                    omega0,
+                    omega1: omega,
+                    t0,
+                    t1: t0 + ((omega - omega0).abs() / accel).max(m.period_s),
+                }
+            }
+        }
+    }
+
     /// The name on the command line (and in `evaluate`'s report).
     pub fn name(self) -> String {
         self.to_possible_value()

@@ -253,7 +253,6 @@ fn validate(args: &cli::EvaluateArgs) -> Result<Setup> {
         }
     };
     let duration_s = samples as f64 * period_s;
-    let omega = args.speed_rpm * TAU / 60.0;
     let accel_needed = matches!(
         args.profile,
         ProfileName::Ramp | ProfileName::Trapezoid | ProfileName::SpeedChange
@@ -264,55 +263,25 @@ fn validate(args: &cli::EvaluateArgs) -> Result<Setup> {
             args.accel
         );
     }
-    let profile = match args.profile {
-        ProfileName::Constant => Profile::Constant { omega },
-        ProfileName::Ramp => Profile::Ramp { accel: args.accel },
-        ProfileName::Trapezoid => {
-            let t1 = omega.abs() / args.accel;
-            Profile::Trapezoid {
-                accel: args.accel,
-                omega,
-                hold_s: (duration_s - 2.0 * t1).max(0.0) / 2.0,
-            }
-        }
-        ProfileName::Sine | ProfileName::IrregularSine => {
-            if !(args.freq_hz.is_finite() && args.freq_hz > 0.0) {
-                bail!(
-                    "--freq-hz must be a finite number > 0, got {}",
-                    args.freq_hz
-                );
-            }
-            if args.profile == ProfileName::Sine {
-                Profile::Sine {
-                    omega_amp: omega,
-                    freq_hz: args.freq_hz,
-                }
-            } else {
-                Profile::IrregularSine {
-                    omega_amp: omega,
-                    freq_hz: args.freq_hz,
-                }
-            }
-        }
-        ProfileName::Step => Profile::Step {
-            omega,
-            t_step: duration_s / 4.0,
-        },
-        ProfileName::SpeedChange => {
-            if !args.from_rpm.is_finite() {
-                bail!("--from-rpm must be finite, got {}", args.from_rpm);
-            }
-            let omega0 = args.from_rpm * TAU / 60.0;
-            let t0 = duration_s / 4.0;
-            let dt = ((omega - omega0).abs() / args.accel).max(period_s);
-            Profile::SpeedChange {
-                omega0,
-                omega1: omega,
-                t0,
-                t1: t0 + dt,
-            }
-        }
-    };
+    let sine = matches!(args.profile, ProfileName::Sine | ProfileName::IrregularSine);
+    if sine && !(args.freq_hz.is_finite() && args.freq_hz > 0.0) {
+        bail!(
+            "--freq-hz must be a finite number > 0, got {}",
+            args.freq_hz
+        );
+    }
+    if args.profile == ProfileName::SpeedChange && !args.from_rpm.is_finite() {
+        bail!("--from-rpm must be finite, got {}", args.from_rpm);
+    }
+    let profile = args.profile.profile(&cli::Motion {
+        speed_rpm: args.speed_rpm,
+        from_rpm: args.from_rpm,
+        accel: args.accel,
+        freq_hz: args.freq_hz,
+        scale: 1.0,
+        duration_s,
+        period_s,
+    });
     let omega_max = args.omega_max_rpm * TAU / 60.0;
     let peak = profile.max_speed(duration_s);
     if peak > omega_max {

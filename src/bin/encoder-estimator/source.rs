@@ -1,12 +1,11 @@
 //! `source`: a simulated encoder publisher, paced by absolute-time sleeps.
 
-use crate::cli::{ProfileName, SourceArgs};
+use crate::cli::{Motion, SourceArgs};
 use anyhow::{Context, bail};
 use encoder_estimator::encoder::{EdgeTracker, Profile, Simulation};
 use encoder_estimator::ipc::abi::AxisSample;
 use encoder_estimator::ipc::client::SampleSource;
 use encoder_estimator::rt::{clock, signals};
-use std::f64::consts::TAU;
 use std::sync::atomic::Ordering;
 
 /// `source --replay FILE`: republish a samples recording, each frame at its
@@ -78,45 +77,22 @@ fn replay(args: &SourceArgs, file: &std::path::Path) -> anyhow::Result<()> {
 }
 
 /// The profile of axis `i` of `n`: the base profile at (1 + i/n) × the speed.
-pub(crate) fn axis_profile(args: &SourceArgs, i: usize, n: usize, duration_s: f64) -> Profile {
-    let scale = 1.0 + i as f64 / n as f64;
-    let omega = args.speed_rpm * TAU / 60.0 * scale;
-    match args.profile {
-        ProfileName::Constant => Profile::Constant { omega },
-        ProfileName::Ramp => Profile::Ramp {
-            accel: args.accel * scale,
-        },
-        ProfileName::Trapezoid => {
-            let t1 = omega.abs() / args.accel.abs().max(1e-9);
-            Profile::Trapezoid {
-                accel: args.accel,
-                omega,
-                hold_s: (duration_s - 2.0 * t1).max(0.0) / 2.0,
-            }
-        }
-        ProfileName::Sine => Profile::Sine {
-            omega_amp: omega,
-            freq_hz: args.freq_hz,
-        },
-        ProfileName::IrregularSine => Profile::IrregularSine {
-            omega_amp: omega,
-            freq_hz: args.freq_hz,
-        },
-        ProfileName::Step => Profile::Step {
-            omega,
-            t_step: duration_s / 4.0,
-        },
-        ProfileName::SpeedChange => {
-            let omega0 = args.from_rpm * TAU / 60.0 * scale;
-            let t0 = duration_s / 4.0;
-            Profile::SpeedChange {
-                omega0,
-                omega1: omega,
-                t0,
-                t1: t0 + ((omega - omega0).abs() / args.accel.abs().max(1e-9)).max(1e-9),
-            }
-        }
-    }
+pub(crate) fn axis_profile(
+    args: &SourceArgs,
+    i: usize,
+    n: usize,
+    duration_s: f64,
+    period_s: f64,
+) -> Profile {
+    args.profile.profile(&Motion {
+        speed_rpm: args.speed_rpm,
+        from_rpm: args.from_rpm,
+        accel: args.accel,
+        freq_hz: args.freq_hz,
+        scale: 1.0 + i as f64 / n as f64,
+        duration_s,
+        period_s,
+    })
 }
 
 pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
@@ -152,7 +128,7 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
     let mut sims: Vec<EdgeTracker> = (0..args.axes)
         .map(|i| {
             let sim = Simulation {
-                profile: axis_profile(args, i, args.axes, duration_s),
+                profile: axis_profile(args, i, args.axes, duration_s, period_s),
                 counts_per_rev: args.counts_per_rev,
                 period_s,
             };
@@ -227,7 +203,8 @@ mod tests {
             panic!("not source")
         };
         // Axis 1 of 2 runs at 1.5 × 600 r/min = 30π rad/s.
-        let Profile::IrregularSine { omega_amp, freq_hz } = axis_profile(&args, 1, 2, 1.0) else {
+        let Profile::IrregularSine { omega_amp, freq_hz } = axis_profile(&args, 1, 2, 1.0, 150e-6)
+        else {
             panic!("not the irregular sine")
         };
         assert!(
