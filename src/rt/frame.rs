@@ -1059,10 +1059,16 @@ impl FrameProcessor {
                 .zip(at..)
                 .take_while(|&(&a, s)| self.owner.get(a) == Some(&(b, s)))
                 .count();
-            // Another kind or format: each axis from the old one's exact state.
-            for i in bank.filter.adopt_states(old, at..at + run, slot)..run {
-                if let Some(state) = old.state(at + i) {
-                    bank.filter.seed_state(slot + i, &state);
+            // What is not adopted (another kind or format) starts from the
+            // old filter's exact state, and the rest of the run is offered again.
+            let mut i = 0;
+            while i < run {
+                i += bank.filter.adopt_states(old, at + i..at + run, slot + i);
+                if i < run {
+                    if let Some(state) = old.state(at + i) {
+                        bank.filter.seed_state(slot + i, &state);
+                    }
+                    i += 1;
                 }
             }
             slot += run;
