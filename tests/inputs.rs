@@ -335,6 +335,29 @@ fn every_duration_flag_is_validated_by_one_parser() {
     );
 }
 
+#[test]
+fn source_refuses_a_motion_it_cannot_draw() {
+    // A sine of frequency 0 is 0/0 in its position: every count would be NaN.
+    let i = unique_instance("srcmotion");
+    for (flags, want) in [
+        (
+            ["--profile", "sine", "--freq-hz", "0"],
+            "--freq-hz 0: must be > 0",
+        ),
+        (
+            ["--profile", "irregular-sine", "--freq-hz=-1", "--axes=2"],
+            "--freq-hz -1: must be > 0",
+        ),
+        (
+            ["--profile", "speed-change", "--from-rpm", "nan"],
+            "--from-rpm NaN: must be a finite number",
+        ),
+    ] {
+        let o = run(&[&["source", "--instance", &i, "--frames", "1"][..], &flags].concat());
+        refused(&o, 1, &[want]);
+    }
+}
+
 // ---- processes and files left behind ----
 
 /// Polls `f` until it holds or PATIENCE runs out.

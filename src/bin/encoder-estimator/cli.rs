@@ -95,12 +95,17 @@ pub struct Motion {
 }
 
 impl ProfileName {
-    /// The motion this profile and these flags describe. A zero `--accel`
-    /// is taken as 10⁻⁹ rad/s² where the profile divides by it.
+    /// The motion this profile and these flags describe. A zero (or
+    /// non-finite) `--accel` is taken as 10⁻⁹ rad/s² where the profile
+    /// divides by it.
     pub fn profile(self, m: &Motion) -> Profile {
         let rad_s = |rpm: f64| rpm * TAU / 60.0 * m.scale;
         let omega = rad_s(m.speed_rpm);
-        let accel = m.accel.abs().max(1e-9);
+        let accel = if m.accel.abs() > 0.0 {
+            m.accel.abs()
+        } else {
+            1e-9
+        };
         match self {
             Self::Constant => Profile::Constant { omega },
             Self::Ramp => Profile::Ramp {

@@ -1,6 +1,6 @@
 //! `source`: a simulated encoder publisher, paced by absolute-time sleeps.
 
-use crate::cli::{Motion, SourceArgs};
+use crate::cli::{Motion, ProfileName, SourceArgs};
 use anyhow::{Context, bail};
 use encoder_estimator::encoder::{EdgeTracker, Profile, Simulation};
 use encoder_estimator::ipc::abi::AxisSample;
@@ -107,12 +107,17 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
         ("--speed-rpm", args.speed_rpm),
         ("--accel", args.accel),
         ("--freq-hz", args.freq_hz),
+        ("--from-rpm", args.from_rpm),
         ("--ff", args.ff),
         ("--edge-clock-mhz", args.edge_clock_mhz),
     ] {
         if !v.is_finite() {
             bail!("{name} {v}: must be a finite number");
         }
+    }
+    let sine = matches!(args.profile, ProfileName::Sine | ProfileName::IrregularSine);
+    if sine && args.freq_hz <= 0.0 {
+        bail!("--freq-hz {}: must be > 0 for this profile", args.freq_hz);
     }
     let stop = signals::install_termination_handler();
     crate::cli::make_realtime(args.cpu, args.priority)?;
