@@ -342,6 +342,10 @@ fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError>
     // The axes retuned since the last updated frame: that frame flags them.
     let mut retuned = vec![false; n];
     let mut picker = Rng(mix.seed.rotate_left(17) | 1);
+    let prepare = |axes: &[usize], to: &str| {
+        Retune::new(axes.to_vec(), n, &FilterSpec::parse(to).unwrap(), &axis)
+            .map_err(|e| TestCaseError::fail(format!("{to}: {e}")))
+    };
     for k in 0..FRAMES_PER_CASE {
         if picker.chance(mix.retune) && picker.chance(256) {
             // To the spec they run: some of the axes that run axis a's.
@@ -350,9 +354,7 @@ fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError>
             let axes: Vec<usize> = (0..n)
                 .filter(|&b| b == a || (running[b] == running[a] && mask >> b & 1 != 0))
                 .collect();
-            let to = FilterSpec::parse(running[a]).unwrap();
-            let mut r = Retune::new(axes.clone(), n, &to, &axis)
-                .map_err(|e| TestCaseError::fail(format!("{}: {e}", running[a])))?;
+            let mut r = prepare(&axes, running[a])?;
             sut.apply_retune(&mut r);
             prop_assert!(
                 r.applied(),
@@ -379,14 +381,10 @@ fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError>
             if picker.chance(256) && !axes.is_empty() {
                 axes.push(axes[0]);
             }
-            let to_spec = FilterSpec::parse(to).unwrap();
-            let mut r = Retune::new(axes.clone(), n, &to_spec, &axis)
-                .map_err(|e| TestCaseError::fail(format!("{to}: {e}")))?;
+            let mut r = prepare(&axes, to)?;
             let banks = sut.banks();
             sut.apply_retune(&mut r);
-            let mut also = Retune::new(axes.clone(), n, &to_spec, &axis)
-                .map_err(|e| TestCaseError::fail(format!("{to}: {e}")))?;
-            reference.apply_retune(&mut also);
+            reference.apply_retune(&mut prepare(&axes, to)?);
             let applies = !beyond && !axes.is_empty();
             prop_assert_eq!(
                 r.applied(),

@@ -342,11 +342,11 @@ fn source_refuses_a_motion_it_cannot_draw() {
     for (flags, want) in [
         (
             ["--profile", "sine", "--freq-hz", "0"],
-            "--freq-hz 0: must be > 0",
+            "--freq-hz must be a finite number > 0, got 0",
         ),
         (
             ["--profile", "irregular-sine", "--freq-hz=-1", "--axes=2"],
-            "--freq-hz -1: must be > 0",
+            "--freq-hz must be a finite number > 0, got -1",
         ),
         (
             ["--profile", "speed-change", "--from-rpm", "nan"],

@@ -315,7 +315,8 @@ impl<K: Kernel> BatchEstimator for Bank<K> {
         if !self.kernel.same_format(&old.kernel) {
             return 0;
         }
-        let len = (src.len())
+        let len = src
+            .len()
             .min(self.axes().saturating_sub(dest))
             .min(old.axes().saturating_sub(src.start));
         if len > 0 {

@@ -140,6 +140,16 @@ impl ProfileName {
         }
     }
 
+    /// `--freq-hz` is finite and > 0 where this profile is a sine (at 0 its
+    /// position is 0/0: every count would be NaN).
+    pub fn check_frequency(self, freq_hz: f64) -> anyhow::Result<()> {
+        let sine = matches!(self, Self::Sine | Self::IrregularSine);
+        if sine && !(freq_hz.is_finite() && freq_hz > 0.0) {
+            anyhow::bail!("--freq-hz must be a finite number > 0, got {freq_hz}");
+        }
+        Ok(())
+    }
+
     /// The name on the command line (and in `evaluate`'s report).
     pub fn name(self) -> String {
         self.to_possible_value()

@@ -263,13 +263,7 @@ fn validate(args: &cli::EvaluateArgs) -> Result<Setup> {
             args.accel
         );
     }
-    let sine = matches!(args.profile, ProfileName::Sine | ProfileName::IrregularSine);
-    if sine && !(args.freq_hz.is_finite() && args.freq_hz > 0.0) {
-        bail!(
-            "--freq-hz must be a finite number > 0, got {}",
-            args.freq_hz
-        );
-    }
+    args.profile.check_frequency(args.freq_hz)?;
     if args.profile == ProfileName::SpeedChange && !args.from_rpm.is_finite() {
         bail!("--from-rpm must be finite, got {}", args.from_rpm);
     }

@@ -1,6 +1,6 @@
 //! `source`: a simulated encoder publisher, paced by absolute-time sleeps.
 
-use crate::cli::{Motion, ProfileName, SourceArgs};
+use crate::cli::{Motion, SourceArgs};
 use anyhow::{Context, bail};
 use encoder_estimator::encoder::{EdgeTracker, Profile, Simulation};
 use encoder_estimator::ipc::abi::AxisSample;
@@ -115,10 +115,7 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
             bail!("{name} {v}: must be a finite number");
         }
     }
-    let sine = matches!(args.profile, ProfileName::Sine | ProfileName::IrregularSine);
-    if sine && args.freq_hz <= 0.0 {
-        bail!("--freq-hz {}: must be > 0 for this profile", args.freq_hz);
-    }
+    args.profile.check_frequency(args.freq_hz)?;
     let stop = signals::install_termination_handler();
     crate::cli::make_realtime(args.cpu, args.priority)?;
 
