@@ -245,6 +245,39 @@ fn evaluate_replay_takes_the_period_from_the_recording() {
     refused(&o, 2, &["--profile", "--replay"]);
 }
 
+#[test]
+fn source_replay_waiting_for_a_far_frame_stops_on_sigterm() {
+    let dir = Scratch::new("slowreplay");
+    let path = dir.join("samples.iox2");
+    write_recording(&path, Representation::HumanReadable, 3, 150_000);
+    // At 1e-6× the second frame is due in 150 s; at 1e-15× its offset
+    // overflowed the deadline, which wrapped, and every frame went out at once.
+    for speed in ["1e-6", "1e-15"] {
+        let instance = unique_instance("slowreplay");
+        let _cleanup = InstanceCleanup::new(&instance);
+        let mut cmd = Command::new(bin());
+        cmd.args(["source", "--instance", &instance, "--json", "--replay"])
+            .arg(&path)
+            .args(["--speed", speed, "--linger-ms", "0"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null());
+        let mut guard = ChildGuard::spawn(&mut cmd).unwrap();
+        let mut stdout = guard.0.as_mut().and_then(|c| c.stdout.take()).unwrap();
+        std::thread::sleep(Duration::from_millis(500));
+        signal(guard.id(), libc::SIGTERM);
+        let status = guard.wait_timeout(PATIENCE);
+        assert!(
+            status.is_some(),
+            "--speed {speed}: still running after SIGTERM"
+        );
+        assert!(status.unwrap().success(), "--speed {speed}: {status:?}");
+        let mut out = String::new();
+        stdout.read_to_string(&mut out).unwrap();
+        let j: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+        assert_eq!(j["frames"], 1, "--speed {speed}: {out}");
+    }
+}
+
 // ---- broken pipes ----
 
 /// Runs the command with its stdout a pipe whose reader is already gone.
@@ -523,6 +556,21 @@ fn conflicting_flags_are_errors_naming_both() {
             &["evaluate", "--replay", c, "--profile", "sine"],
             "--replay",
             "--profile",
+        ),
+        (
+            &["source", "--replay", c, "--profile", "sine"],
+            "--replay",
+            "--profile",
+        ),
+        (
+            &["source", "--replay", c, "--counts-per-rev", "1000"],
+            "--replay",
+            "--counts-per-rev",
+        ),
+        (
+            &["source", "--replay", c, "--first-sequence", "9"],
+            "--replay",
+            "--first-sequence",
         ),
     ] {
         let mut full = args.to_vec();

@@ -249,33 +249,34 @@ pub struct SourceArgs {
     /// Number of axes to publish (with --replay: the file's).
     #[arg(long, default_value_t = 8, conflicts_with = "replay")]
     pub axes: usize,
-    /// Publishing period, µs.
+    /// Publishing period, µs (with --replay only checked: the frames keep
+    /// their recorded times).
     #[arg(long, default_value_t = 150.0)]
     pub period_us: f64,
     /// Motion profile of every axis (axis i runs at (1 + i/axes) × the speed).
-    #[arg(long, value_enum, default_value_t = ProfileName::Sine)]
+    #[arg(long, value_enum, default_value_t = ProfileName::Sine, conflicts_with = "replay")]
     pub profile: ProfileName,
     /// Peak speed, r/min.
-    #[arg(long, default_value_t = 600.0)]
+    #[arg(long, default_value_t = 600.0, conflicts_with = "replay")]
     pub speed_rpm: f64,
     /// Acceleration for ramp and trapezoid, rad/s².
-    #[arg(long, default_value_t = 1000.0)]
+    #[arg(long, default_value_t = 1000.0, conflicts_with = "replay")]
     pub accel: f64,
     /// Frequency of the sine profile (base frequency of irregular-sine), Hz.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, conflicts_with = "replay")]
     pub freq_hz: f64,
     /// Initial speed of the speed-change profile, r/min.
-    #[arg(long, default_value_t = 96.0)]
+    #[arg(long, default_value_t = 96.0, conflicts_with = "replay")]
     pub from_rpm: f64,
     /// Encoder counts per revolution.
-    #[arg(long, default_value_t = 8192)]
+    #[arg(long, default_value_t = 8192, conflicts_with = "replay")]
     pub counts_per_rev: u32,
     /// Publish ă = ff × the true acceleration.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, conflicts_with = "replay")]
     pub ff: f64,
     /// Edge-capture clock, MHz: publish each axis's last-edge age (ABI v2
     /// `edge_age_ns`) quantised to it; 0 publishes "not known" (u32::MAX).
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = 10.0, conflicts_with = "replay")]
     pub edge_clock_mhz: f64,
     /// Stop after this many frames (default: run until SIGINT/SIGTERM).
     #[arg(long)]
@@ -287,7 +288,7 @@ pub struct SourceArgs {
     #[arg(long, default_value_t = 0)]
     pub priority: i32,
     /// Sequence number of the first frame.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, conflicts_with = "replay")]
     pub first_sequence: u64,
     /// Publish back to back without sleeping (soak and throughput tests).
     #[arg(long)]
@@ -300,7 +301,10 @@ pub struct SourceArgs {
     #[arg(long)]
     pub json: bool,
     /// Republish a samples recording (iceoryx2 record file, either representation)
-    /// at its recorded timing instead of simulating; sets --axes from the file.
+    /// at its recorded timing instead of simulating; sets --axes from the file,
+    /// and the recording is the motion (not with the simulation's flags:
+    /// --profile, --speed-rpm, --accel, --freq-hz, --from-rpm, --counts-per-rev,
+    /// --ff, --edge-clock-mhz, --first-sequence).
     #[arg(long)]
     pub replay: Option<PathBuf>,
     /// With --replay: play back this many times faster (2 = twice as fast).

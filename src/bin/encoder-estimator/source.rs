@@ -44,7 +44,12 @@ fn replay(args: &SourceArgs, file: &std::path::Path) -> anyhow::Result<()> {
             .sample_time_ns
             .saturating_sub(first.header.sample_time_ns);
         if !args.no_pacing {
-            clock::sleep_until_ns(t0 + (offset as f64 / args.speed) as u64);
+            // A slow --speed or a long pause in the recording: the float
+            // saturates, the sum saturates, and the wait still ends on a signal.
+            let due = t0.saturating_add((offset as f64 / args.speed) as u64);
+            if !sleep_until_unless_stopped(due, stop) {
+                break;
+            }
         }
         source.set_next_sequence(f.header.sequence);
         if f.header.flags & encoder_estimator::ipc::abi::sample_flags::RESET != 0 {
@@ -74,6 +79,26 @@ fn replay(args: &SourceArgs, file: &std::path::Path) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// Longest single sleep of a replay: a wait for a frame far ahead still
+/// looks at the stop flag this often (`clock::sleep_until_ns` resumes after a
+/// signal, by design, for the pacing of the real-time paths).
+const STOP_POLL_NS: u64 = 50_000_000;
+
+/// Sleep until `deadline_ns`, in slices of at most [`STOP_POLL_NS`]; false
+/// when `stop` was raised first.
+fn sleep_until_unless_stopped(deadline_ns: u64, stop: &std::sync::atomic::AtomicBool) -> bool {
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            return false;
+        }
+        let now = clock::monotonic_ns();
+        if now >= deadline_ns {
+            return true;
+        }
+        clock::sleep_until_ns(deadline_ns.min(now.saturating_add(STOP_POLL_NS)));
+    }
 }
 
 /// The profile of axis `i` of `n`: the base profile at (1 + i/n) × the speed.
