@@ -306,7 +306,8 @@ impl ServerConfig {
         let mut axes: Vec<AxisSetup> = Vec::with_capacity(raw.axis.len());
         for (i, a) in raw.axis.iter().enumerate() {
             let name = a.name.clone().unwrap_or_else(|| format!("axis{i}"));
-            let place = |key: &str| format!("{file}: axis `{name}` (#{i}): key `{key}`");
+            let shown = shorten(&name);
+            let place = |key: &str| format!("{file}: axis `{shown}` (#{i}): key `{key}`");
             let at = |key: &str, msg: String| {
                 ConfigError::new(place(key), ConfigErrorKind::Invalid(msg))
             };
@@ -315,6 +316,9 @@ impl ServerConfig {
             }
             if axes.iter().any(|x| x.name == name) {
                 return Err(at("name", format!("duplicate axis name `{name}`")));
+            }
+            if let Some(why) = unaddressable(&name) {
+                return Err(at("name", why));
             }
             let cpr = a.counts_per_rev.unwrap_or(8192);
             if !(1..=i64::from(u32::MAX)).contains(&cpr) {
@@ -424,6 +428,42 @@ fn toml_error(e: &toml::de::Error, text: &str, file: &str) -> ConfigError {
     ConfigError::new(at, ConfigErrorKind::Invalid(msg.to_owned()))
 }
 
+/// `name` for a message: a name too long to address is cut to its first
+/// 32 characters (a 100 kB name would be the whole message).
+fn shorten(name: &str) -> std::borrow::Cow<'_, str> {
+    match name.char_indices().nth(32) {
+        Some((cut, _)) if name.len() > crate::ipc::abi::CONTROL_NAME_LEN => {
+            format!("{}…", &name[..cut]).into()
+        }
+        _ => name.into(),
+    }
+}
+
+/// Why `tune --axis NAME` (the control wire) could not address an axis of
+/// this name, if it could not: longer than the request's name field, a
+/// control character (NUL ends the field, a newline breaks `tune --show`),
+/// or digits only (read as the axis index).
+fn unaddressable(name: &str) -> Option<String> {
+    use crate::ipc::abi::CONTROL_NAME_LEN;
+    if name.len() > CONTROL_NAME_LEN {
+        return Some(format!(
+            "{} bytes: at most {CONTROL_NAME_LEN} (what a control request carries)",
+            name.len()
+        ));
+    }
+    if name.chars().any(char::is_control) {
+        return Some(format!(
+            "{name:?}: must not contain control characters (NUL, newline, tab, …)"
+        ));
+    }
+    if name.bytes().all(|b| b.is_ascii_digit()) {
+        return Some(format!(
+            "`{name}`: digits only read as an axis index (`tune --axis {name}`); add a letter"
+        ));
+    }
+    None
+}
+
 fn cfg_index(axes: &[AxisSetup], name: &str) -> usize {
     axes.iter().position(|a| a.name == name).unwrap_or(0)
 }
@@ -452,6 +492,35 @@ mod tests {
         let e = ServerConfig::uniform(8, 150.0, "sslkf:p0=1e-9").unwrap_err();
         assert!(matches!(e.kind(), ConfigErrorKind::Design { .. }), "{e:?}");
         assert!(!chain(&e).contains("--"), "{e}");
+    }
+
+    #[test]
+    fn names_tune_could_not_address_are_refused_fails() {
+        let file = |name: &str| format!("[[axis]]\nname = {name:?}\n");
+        let long = "a".repeat(65);
+        for (name, needle) in [
+            ("7", "digits only read as an axis index"),
+            ("0042", "digits only"),
+            ("x\ny", "control characters"),
+            ("x\ty", "control characters"),
+            (long.as_str(), "65 bytes: at most 64"),
+        ] {
+            let e = ServerConfig::from_toml(&file(name), "f.toml").unwrap_err();
+            let line = chain(&e);
+            assert!(
+                line.contains("key `name`") && line.contains(needle),
+                "{name:?}: {line}"
+            );
+        }
+        let nul = ServerConfig::from_toml("[[axis]]\nname = \"x\\u0000y\"\n", "f.toml");
+        assert!(chain(&nul.unwrap_err()).contains("control characters"));
+        // The location of a long name is cut, not the whole name.
+        let e = ServerConfig::from_toml(&file(&"b".repeat(100_000)), "f.toml").unwrap_err();
+        assert!(chain(&e).len() < 200, "{}", chain(&e).len());
+        for name in ["a".repeat(64), "x7".into(), "7x".into(), "spindle ü".into()] {
+            let cfg = ServerConfig::from_toml(&file(&name), "f.toml").unwrap();
+            assert_eq!(cfg.axes[0].name, name);
+        }
     }
 
     #[test]
