@@ -62,6 +62,13 @@ pub enum SpecError {
     Empty,
     /// The name is not one of the known filters.
     UnknownFilter(String),
+    /// A key given twice (which one was meant is not clear).
+    DuplicateKey {
+        /// The spec.
+        spec: String,
+        /// The key.
+        key: String,
+    },
     /// A `key=value` item had no `=`.
     Malformed {
         /// The spec.
@@ -150,6 +157,9 @@ impl fmt::Display for SpecError {
                 "unknown filter `{name}` (known: {})",
                 FilterSpec::KNOWN_NAMES.join(", ")
             ),
+            Self::DuplicateKey { spec, key } => {
+                write!(f, "filter spec `{spec}` gives `{key}` twice")
+            }
             Self::Malformed { spec, item } => {
                 write!(
                     f,
@@ -253,6 +263,14 @@ impl FilterSpec {
                     });
                 };
                 items.push((k.trim(), v.trim()));
+            }
+        }
+        for (i, &(k, _)) in items.iter().enumerate() {
+            if items[..i].iter().any(|&(seen, _)| seen == k) {
+                return Err(SpecError::DuplicateKey {
+                    spec: text.to_owned(),
+                    key: k.to_owned(),
+                });
             }
         }
         let mut ff = 0.0;
@@ -404,16 +422,20 @@ impl FilterSpec {
     }
 
     /// Parse a comma-separated list of specs. A comma starts a new spec when
-    /// the item after it is not a bare `key=value`, so
-    /// `sslkf:p0=900,w=900,iir:tau=2` is two specs.
+    /// the item after it is not a bare `key=value` (or the bare `edges`), so
+    /// `sslkf:p0=900,w=900,iir:tau=2` is two specs and `sslkf:p0=900,edges`
+    /// one, as [`parse`](Self::parse) reads it.
     pub fn parse_list(text: &str) -> Result<Vec<Self>, SpecError> {
         let mut groups: Vec<String> = Vec::new();
         for item in text.split(',') {
             let item = item.trim();
-            let continues = !item.contains(':') && item.contains('=') && !groups.is_empty();
+            let continues = !item.contains(':')
+                && (item.contains('=') || item == "edges")
+                && !groups.is_empty();
             if continues {
                 let last = groups.last_mut().expect("non-empty checked");
-                last.push(',');
+                // `sslkf,edges` is `sslkf:edges`: the first item after a name.
+                last.push(if last.contains(':') { ',' } else { ':' });
                 last.push_str(item);
             } else {
                 groups.push(item.to_owned());
@@ -619,6 +641,33 @@ mod tests {
         let sut = FilterSpec::parse_list("sslkf:p0=900,w=900,iir:tau=2,m-method").unwrap();
         let texts: Vec<&str> = sut.iter().map(|s| s.text.as_str()).collect();
         assert_eq!(texts, ["sslkf:p0=900,w=900", "iir:tau=2", "m-method"]);
+        // The bare `edges` belongs to the spec before it, as in `parse`.
+        let sut = FilterSpec::parse_list("sslkf:p0=900,edges,sslkf,edges,pll").unwrap();
+        let texts: Vec<&str> = sut.iter().map(|s| s.text.as_str()).collect();
+        assert_eq!(texts, ["sslkf:p0=900,edges", "sslkf:edges", "pll"]);
+        assert!(matches!(sut[0].kind, FilterKind::SslkfEdges(p) if p.p0 == 900.0));
+        assert_eq!(
+            sut[0].kind,
+            FilterSpec::parse("sslkf:p0=900,edges").unwrap().kind
+        );
+    }
+
+    #[test]
+    fn a_key_given_twice_is_refused_fails() {
+        for text in [
+            "sslkf:p0=1000,p0=2000",
+            "iir:tau=2,tau=3",
+            "sslkf:edges,w=9,edges",
+        ] {
+            let e = FilterSpec::parse(text).unwrap_err();
+            assert!(matches!(e, SpecError::DuplicateKey { .. }), "{text}: {e:?}");
+            assert!(e.to_string().contains("twice"), "{e}");
+        }
+        let e = FilterSpec::parse_list("m-method,sslkf:p0=1,w=2,p0=3").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "filter spec `sslkf:p0=1,w=2,p0=3` gives `p0` twice"
+        );
     }
 
     #[test]
