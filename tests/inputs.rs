@@ -391,6 +391,68 @@ fn source_refuses_a_motion_it_cannot_draw() {
     }
 }
 
+#[test]
+fn values_that_would_do_nothing_or_out_of_range_are_refused() {
+    let i = unique_instance("nothing");
+    let out = std::env::temp_dir().join(&i);
+    let out = out.to_str().unwrap();
+    // Before: a `record` that then said "no frames recorded (is a source
+    // running?)", a `tune` that said "no server answers", a `check` that
+    // measured 0 wake-ups and said ok, a `source`/`record` that only warned
+    // about a priority `serve` and `check` refuse.
+    for (args, code, want) in [
+        (
+            &["record", "--instance", &i, "--out", out, "--frames", "0"][..],
+            2,
+            "'0' for '--frames",
+        ),
+        (
+            &["tune", "--instance", &i, "--show", "--timeout-ms", "0"],
+            2,
+            "'0' for '--timeout-ms",
+        ),
+        (
+            &["monitor", "--instance", &i, "--count", "0"],
+            2,
+            "'0' for '--count",
+        ),
+        (
+            &["check", "--duration", "1e-9"],
+            1,
+            "--duration 0.000000001: shorter than one period",
+        ),
+        (
+            &[
+                "source",
+                "--instance",
+                &i,
+                "--frames",
+                "1",
+                "--priority",
+                "100",
+            ],
+            1,
+            "--priority 100: must be between 0 (SCHED_OTHER) and 99",
+        ),
+        (
+            &[
+                "record",
+                "--instance",
+                &i,
+                "--out",
+                out,
+                "--priority",
+                "100",
+            ],
+            1,
+            "--priority 100: must be between 0 (SCHED_OTHER) and 99",
+        ),
+    ] {
+        refused(&run(args), code, &[want]);
+        assert!(!Path::new(out).exists(), "{args:?} created {out}");
+    }
+}
+
 // ---- processes and files left behind ----
 
 /// Polls `f` until it holds or PATIENCE runs out.

@@ -94,12 +94,14 @@ pub(crate) fn run(args: &CheckArgs) -> Result<()> {
             args.duration
         );
     }
-    if !(0..=99).contains(&args.priority) {
+    if args.duration * 1e6 < args.period_us {
         bail!(
-            "--priority {}: must be between 0 (SCHED_OTHER) and 99",
-            args.priority
+            "--duration {}: shorter than one period (--period-us {}): no wake-up would be measured",
+            args.duration,
+            args.period_us
         );
     }
+    crate::cli::check_priority(args.priority)?;
     let cpu = match args.cpu {
         Some(c) => {
             if sched::pin_check(c).is_err() {

@@ -561,8 +561,8 @@ pub struct TuneArgs {
     /// Re-read the server's --config file and apply what changed (as SIGHUP does).
     #[arg(long)]
     pub reload: bool,
-    /// Give up when no server answers within this many ms.
-    #[arg(long, default_value_t = 1000)]
+    /// Give up when no server answers within this many ms (at least 1).
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
     pub timeout_ms: u64,
     /// One JSON object on stdout (--show: a list of the axes' designs).
     #[arg(long)]
@@ -575,7 +575,7 @@ pub struct MonitorArgs {
     #[command(flatten)]
     pub instance: InstanceArgs,
     /// Stop after this many lines (with --all: this many rounds of one line per instance).
-    #[arg(long)]
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     pub count: Option<u64>,
     /// Give up when no stats arrive within this many seconds (with --all: when
     /// no instance is visible within this many seconds).
@@ -617,8 +617,8 @@ pub struct RecordArgs {
     /// Data representation of the files.
     #[arg(long, value_enum, default_value_t = RecordFormat::HumanReadable)]
     pub format: RecordFormat,
-    /// Stop after this many samples frames.
-    #[arg(long)]
+    /// Stop after this many samples frames (at least 1).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     pub frames: Option<u64>,
     /// Give up when no frame arrives within this many seconds.
     #[arg(long, default_value_t = 10.0, value_parser = seconds, allow_negative_numbers = true)]
@@ -717,6 +717,7 @@ pub fn check_cpu(cpu: usize) -> anyhow::Result<usize> {
 /// and a 1 ns timer slack.
 pub fn make_realtime(cpu: Option<usize>, priority: i32) -> anyhow::Result<()> {
     use encoder_estimator::rt::sched;
+    check_priority(priority)?;
     if let Some(cpu) = cpu {
         sched::pin(check_cpu(cpu)?).map_err(|e| anyhow::anyhow!("--cpu {cpu}: {e}"))?;
     }
@@ -726,6 +727,16 @@ pub fn make_realtime(cpu: Option<usize>, priority: i32) -> anyhow::Result<()> {
         }
     }
     let _ = sched::timer_slack_1ns();
+    Ok(())
+}
+
+/// `--priority`: SCHED_FIFO's range, or 0 for SCHED_OTHER. A value outside
+/// it is a mistake, refused; a valid one the system does not permit is a
+/// warning, and the command runs SCHED_OTHER ([`make_realtime`]).
+pub fn check_priority(priority: i32) -> anyhow::Result<()> {
+    if !(0..=99).contains(&priority) {
+        anyhow::bail!("--priority {priority}: must be between 0 (SCHED_OTHER) and 99");
+    }
     Ok(())
 }
 

@@ -44,9 +44,7 @@ pub(crate) fn options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
         WaitStrategy::Spin => 0,
         _ => 80,
     });
-    if !(0..=99).contains(&priority) {
-        bail!("--priority {priority}: must be between 0 (SCHED_OTHER) and 99");
-    }
+    crate::cli::check_priority(priority)?;
     if let Some(d) = args.duration {
         if !(d.is_finite() && d > 0.0) {
             bail!("--duration {d}: must be a number of seconds > 0");
