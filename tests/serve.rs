@@ -459,3 +459,40 @@ fn serve_rt_thread_never_calls_the_heap_in_any_wait_mode_works() {
         );
     }
 }
+
+#[test]
+fn serve_says_once_when_a_source_does_not_match_it_works() {
+    // A source at 150 µs into a 1 ms server (every frame TIME_MISMATCH, the
+    // speed 6.7× off), and one of 8 axes into a 3-axis server (every frame
+    // rejected): before, only the counters said so.
+    for (server_args, source_args, want, count) in [
+        (
+            ["--axes", "3", "--period-us", "1000"],
+            ["--axes", "3", "--period-us", "150"],
+            "sample times disagree with their sequence",
+            "time_mismatch",
+        ),
+        (
+            ["--axes", "3", "--period-us", "150"],
+            ["--axes", "8", "--period-us", "150"],
+            "frames rejected (counted in rejected)",
+            "rejected",
+        ),
+    ] {
+        let instance = unique_instance("serve-mismatch");
+        let _cleanup = InstanceCleanup::new(&instance);
+        let dir = Scratch::new("serve-mismatch");
+        let mut args = vec!["serve", "--instance", &instance, "--wait", "event"];
+        args.extend(server_args);
+        args.extend(["--duration", "3", "--hist-dir", dir.to_str().unwrap()]);
+        let server = spawn(&args);
+        wait_for_server(&instance);
+        let mut args = vec!["source", "--instance", &instance, "--frames", "1500"];
+        args.extend(source_args);
+        run_ok(spawn(&args));
+        let out = run_ok(server);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(err.matches(want).count(), 1, "{count}: {err}");
+        assert!(summary(&dir)[count].as_u64().unwrap() > 0, "{count}");
+    }
+}

@@ -182,6 +182,32 @@ fn warn_errors(w: &mut EvidenceWriter, last_warned: &mut Option<Instant>) {
 }
 
 /// The reporter: merges intervals, writes the evidence, publishes `LoopStats`.
+/// What the reporter has said once: the first sign of a source that does
+/// not match the server (every frame of it is then flagged or counted, and
+/// the estimates are wrong or absent, so one line says why at once).
+#[derive(Debug, Default)]
+struct Said {
+    time_mismatch: bool,
+    rejected: bool,
+}
+
+impl Said {
+    fn first_signs_of_a_misconfigured_source(&mut self, c: &Counters, axes: usize) {
+        if c.time_mismatch > 0 && !self.time_mismatch {
+            self.time_mismatch = true;
+            crate::log::emitf!(
+                "warning: frames' sample times disagree with their sequence at this server's period (flagged TIME_MISMATCH, counted in time_mismatch): is the source publishing at another period? The filters step one period per frame"
+            );
+        }
+        if c.rejected > 0 && !self.rejected {
+            self.rejected = true;
+            crate::log::emitf!(
+                "warning: frames rejected (counted in rejected): their axis count, slice length or ABI version is not this server's ({axes} axes, ABI {ABI_VERSION}); they get no estimates"
+            );
+        }
+    }
+}
+
 /// Returns the run's totals and the evidence writer (for its final write).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn reporter_thread(
@@ -212,6 +238,7 @@ pub(crate) fn reporter_thread(
     if let Err(e) = &stats_pub {
         crate::log::emitf!("warning: no stats service: {e}");
     }
+    let mut said = Said::default();
     loop {
         // Poll rather than block: the loop's try_send then never has a waiter to wake.
         let msg = match rx.try_recv() {
@@ -258,6 +285,7 @@ pub(crate) fn reporter_thread(
             let e2e = Percentiles::of(&set.e2e);
             let compute = Percentiles::of(&set.compute);
             let counters = totals(&shared, &total, writer.as_ref().map_or(0, |w| w.errors()));
+            said.first_signs_of_a_misconfigured_source(&counters, axes);
             let mut stats = LoopStats {
                 abi_version: ABI_VERSION,
                 axis_count: axes as u32,
