@@ -157,6 +157,38 @@ fn design_invalid_parameters_fail() {
     }
 }
 
+#[test]
+fn design_flags_beside_a_spec_that_sets_the_design_fail() {
+    // Before, the spec silently won (`sslkf:p0=500 --p0 700` designed 500;
+    // `sdkf --p0 500` ignored --p0).
+    for (args, needle) in [
+        (
+            &["--filter", "sslkf:p0=500", "--p0", "700"][..],
+            "--p0: the spec `sslkf:p0=500` is the design",
+        ),
+        (
+            &["--filter", "sslkf:edges,w=900", "--phi-deg", "30"],
+            "--phi-deg: the spec",
+        ),
+        (
+            &["--filter", "sdkf", "--q-theta", "1"],
+            "--q-theta is an SSLKF flag",
+        ),
+    ] {
+        let out = design(args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{args:?}: {err}");
+        assert!(err.contains(needle), "{args:?}: {err}");
+    }
+    // A bare `sslkf` (and `sslkf:edges`) is designed by the flags.
+    for filter in ["sslkf", "sslkf:edges"] {
+        let sut = json(&["--filter", filter, "--p0", "700", "--json"]);
+        let flags = json(&["--p0", "700", "--json"]);
+        assert_eq!(sut["g"], flags["g"], "{filter}");
+        assert_ne!(sut["g"], json(&["--json"])["g"], "{filter}");
+    }
+}
+
 /// (re, im) of every entry of a JSON list of poles.
 fn poles(v: &serde_json::Value) -> Vec<(f64, f64)> {
     v.as_array()

@@ -410,15 +410,16 @@ pub struct DesignArgs {
     /// Sampling period T, µs [default: 150 for sslkf, 100 for sdkf (Wang & Wan)].
     #[arg(long)]
     pub period_us: Option<f64>,
-    /// Real pole p0, rad/s.
-    #[arg(long, default_value_t = 1000.0)]
-    pub p0: f64,
-    /// Modulus w of the complex pole pair, rad/s.
-    #[arg(long, default_value_t = 1000.0)]
-    pub w: f64,
-    /// Angle φ of the complex pole pair, degrees (0 < φ < 90).
-    #[arg(long, default_value_t = 40.0)]
-    pub phi_deg: f64,
+    /// Real pole p0, rad/s [default: 1000]. Not with a --filter spec that has
+    /// keys, nor with sdkf: the spec is the design.
+    #[arg(long)]
+    pub p0: Option<f64>,
+    /// Modulus w of the complex pole pair, rad/s [default: 1000].
+    #[arg(long)]
+    pub w: Option<f64>,
+    /// Angle φ of the complex pole pair, degrees (0 < φ < 90) [default: 40].
+    #[arg(long)]
+    pub phi_deg: Option<f64>,
     /// Encoder counts per revolution [default: 8192 for sslkf, 10000 for sdkf].
     #[arg(long)]
     pub counts_per_rev: Option<u32>,

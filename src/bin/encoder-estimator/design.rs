@@ -19,12 +19,28 @@ pub fn run(args: &DesignArgs) -> anyhow::Result<()> {
         None => None,
         Some(text) => Some(FilterSpec::parse(text).map_err(|e| anyhow::anyhow!("--filter: {e}"))?),
     };
-    match spec.as_ref().map(|s| &s.kind) {
+    let given = design_flags_given(args);
+    let kind = spec.as_ref().map(|s| &s.kind);
+    let takes_flags = match kind {
+        None => true,
+        // A bare `sslkf` (or `sslkf:edges`) takes the flags; a spec with parameters, its own.
+        Some(FilterKind::Sslkf(_) | FilterKind::SslkfF64(_)) => !has_keys(&args.filter),
+        Some(FilterKind::SslkfEdges(_) | FilterKind::SslkfF64Edges(_)) => !has_keys(&args.filter),
+        Some(_) => false,
+    };
+    if let (false, Some(flag)) = (takes_flags, given) {
+        let text = args.filter.as_deref().unwrap_or_default();
+        if matches!(kind, Some(FilterKind::Sdkf(_))) {
+            anyhow::bail!("{flag} is an SSLKF flag: `{text}` takes its parameters in the spec");
+        }
+        anyhow::bail!(
+            "{flag}: the spec `{text}` is the design; give the parameters in --filter or in the flags, not both"
+        );
+    }
+    match kind {
         None => run_sslkf(args, None),
         Some(FilterKind::Sslkf(p) | FilterKind::SslkfF64(p)) => {
-            // A bare `sslkf` takes the flags; a spec with parameters, its own.
-            let has_keys = spec.as_ref().is_some_and(|s| s.text.contains(':'));
-            run_sslkf(args, has_keys.then_some(*p))
+            run_sslkf(args, (!takes_flags).then_some(*p))
         }
         Some(FilterKind::SslkfEdges(p) | FilterKind::SslkfF64Edges(p)) => {
             // docs/filters.md: with an edge every period or more, the gain is
@@ -33,10 +49,7 @@ pub fn run(args: &DesignArgs) -> anyhow::Result<()> {
                 "note: `{}`: the one-period design (the gain used whenever an edge arrives each period; see docs/filters.md, Gain design)",
                 args.filter.as_deref().unwrap_or_default()
             );
-            let has_keys = spec
-                .as_ref()
-                .is_some_and(|s| s.text.split(':').any(|k| k.contains('=')));
-            run_sslkf(args, has_keys.then_some(*p))
+            run_sslkf(args, (!takes_flags).then_some(*p))
         }
         Some(FilterKind::Sdkf(p)) => run_sdkf(args, spec.as_ref().map_or("sdkf", |s| &s.text), p),
         Some(_) => anyhow::bail!(
@@ -44,6 +57,26 @@ pub fn run(args: &DesignArgs) -> anyhow::Result<()> {
             args.filter.as_deref().unwrap_or_default()
         ),
     }
+}
+
+/// Whether a `--filter` spec gives parameters (`key=value`; a bare `edges` is none).
+fn has_keys(filter: &Option<String>) -> bool {
+    filter.as_deref().is_some_and(|t| t.contains('='))
+}
+
+/// The first SSLKF design flag given, if any (they are for a bare `sslkf`).
+fn design_flags_given(args: &DesignArgs) -> Option<&'static str> {
+    [
+        ("--p0", args.p0),
+        ("--w", args.w),
+        ("--phi-deg", args.phi_deg),
+        ("--q-theta", args.q_theta),
+        ("--q-omega", args.q_omega),
+        ("--q-eps", args.q_eps),
+        ("--r", args.r),
+    ]
+    .into_iter()
+    .find_map(|(flag, v)| v.map(|_| flag))
 }
 
 /// The SSLKF design: the flags' parameters, or `spec`'s.
@@ -57,10 +90,11 @@ fn run_sslkf(args: &DesignArgs, spec: Option<SslkfParams>) -> anyhow::Result<()>
             q_eps: args.q_eps.unwrap_or(0.0),
             r: args.r.unwrap_or(1.0),
         });
+    let paper = SslkfParams::default();
     let params = spec.unwrap_or(SslkfParams {
-        p0: args.p0,
-        w: args.w,
-        phi_deg: args.phi_deg,
+        p0: args.p0.unwrap_or(paper.p0),
+        w: args.w.unwrap_or(paper.w),
+        phi_deg: args.phi_deg.unwrap_or(paper.phi_deg),
         riccati,
     });
     let axis = AxisConfig {
