@@ -762,7 +762,8 @@ pub fn flagged(e: encoder_estimator::config::ConfigError) -> anyhow::Error {
         K::Axes(_) => "--axes".to_owned(),
         K::PeriodUs(_) => "--period-us".to_owned(),
         K::Spec(_) | K::NotForServer(_) => "--filter".to_owned(),
-        K::Design { axis, spec, .. } => format!("--filter `{spec}` for {axis}"),
+        // The paper's drive is fixed here: the design depends on the filter and the period.
+        K::Design { axis, spec, .. } => format!("--filter `{spec}` for {axis} (with --period-us)"),
         _ => return e.into(),
     };
     match (e.reason(), std::error::Error::source(&e)) {
