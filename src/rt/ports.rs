@@ -76,13 +76,14 @@ impl ServerPorts {
         })
     }
 
-    /// For `event`: attach `samples-ready` to the WaitSet (keep the guard for
-    /// the run). Other strategies never block in iceoryx2: `None`.
+    /// For `event` and `hybrid` (which blocks while no source sends): attach
+    /// `samples-ready` to the WaitSet (keep the guard for the run). `spin`
+    /// never blocks in iceoryx2: `None`.
     pub fn attach(
         &self,
         wait: WaitStrategy,
     ) -> Result<Option<WaitSetGuard<'_, '_, Ipc>>, ClientError> {
-        if wait != WaitStrategy::Event {
+        if wait == WaitStrategy::Spin {
             return Ok(None);
         }
         self.waitset

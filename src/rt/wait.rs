@@ -7,7 +7,8 @@
 //! - `Hybrid`: learn the frame phase from `sample_time_ns`,
 //!   sleep with an absolute timer until a margin before the next expected
 //!   frame, then poll; it sleeps every period, so the kernel's RT throttling
-//!   never stalls it.
+//!   never stalls it. With no source to follow (no frame yet, or none for
+//!   [`IDLE_PERIODS`]) it blocks on the event, as `Event` does.
 
 use crate::clock;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -34,6 +35,12 @@ impl WaitStrategy {
         }
     }
 }
+
+/// Periods without a frame after which `Hybrid` stops polling for the next
+/// one and blocks on the event until a frame comes (the phase it would poll
+/// at is then a guess: polling half of every period for it burnt half a core,
+/// at SCHED_FIFO, on a server whose source had gone).
+pub const IDLE_PERIODS: u64 = 8;
 
 /// Lower-envelope tracker of the source's frame phase (hybrid mode).
 ///
@@ -75,6 +82,12 @@ impl PhaseTracker {
                 }
             }
         });
+    }
+
+    /// Whether no frame was seen yet, or none for [`IDLE_PERIODS`] before `now`.
+    pub fn idle(&self, now: u64) -> bool {
+        self.expected
+            .is_none_or(|e| now.saturating_sub(e) > IDLE_PERIODS * self.period_ns)
     }
 
     /// The next expected sample time after `now`, once a frame was seen.
@@ -137,11 +150,12 @@ impl Waiter {
                     return Some(s);
                 }
                 let now = clock::monotonic_ns();
-                let wake = match self.phase.next_after(now) {
-                    Some(e) => e.saturating_sub(self.margin_ns),
-                    None => now + self.period_ns / 2,
-                }
-                .min(until_ns);
+                let Some(next) = self.phase.next_after(now).filter(|_| !self.phase.idle(now))
+                else {
+                    block(self.period_ns.min(until_ns.saturating_sub(now)).max(1));
+                    return take();
+                };
+                let wake = next.saturating_sub(self.margin_ns).min(until_ns);
                 if wake > now + 2_000 {
                     clock::sleep_until_ns(wake);
                 }
@@ -233,6 +247,57 @@ mod tests {
             );
             assert_eq!(got, Some(7), "{strategy:?}");
         }
+    }
+
+    #[test]
+    fn hybrid_blocks_on_the_event_without_a_source_and_polls_with_one_works() {
+        let stop = AtomicBool::new(false);
+        let (mut polls, mut blocks) = (0u32, 0u32);
+        let mut sut = Waiter::new(WaitStrategy::Hybrid, P, 30_000);
+        let now = clock::monotonic_ns();
+        // No frame yet: one bounded block, no polling.
+        let got: Option<u32> = sut.wait(
+            || {
+                polls += 1;
+                None
+            },
+            |ns| {
+                blocks += 1;
+                assert!((1..=P).contains(&ns), "{ns}");
+            },
+            now + 10 * P,
+            &stop,
+        );
+        assert_eq!((got, blocks), (None, 1));
+        assert!(polls <= 2, "{polls} polls");
+        // A source silent for more than IDLE_PERIODS: the same.
+        sut.observe(now.saturating_sub((IDLE_PERIODS + 2) * P));
+        let (mut polls, mut blocks) = (0u32, 0u32);
+        let _ = sut.wait(
+            || -> Option<u32> {
+                polls += 1;
+                None
+            },
+            |_| blocks += 1,
+            clock::monotonic_ns() + 10 * P,
+            &stop,
+        );
+        assert_eq!(blocks, 1);
+        assert!(polls <= 2, "{polls} polls");
+        // A frame a period ago: no block; it sleeps, then polls for the next.
+        sut.observe(clock::monotonic_ns().saturating_sub(P));
+        let (mut polls, mut blocks) = (0u32, 0u32);
+        let _ = sut.wait(
+            || -> Option<u32> {
+                polls += 1;
+                None
+            },
+            |_| blocks += 1,
+            clock::monotonic_ns() + 3 * P,
+            &stop,
+        );
+        assert_eq!(blocks, 0);
+        assert!(polls > 2, "{polls} polls");
     }
 
     #[test]
