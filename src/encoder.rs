@@ -369,7 +369,13 @@ impl EdgeTracker {
     }
 
     /// Sample `k` and the edge age a capture unit reports, ns (`u32::MAX`: not known).
+    /// Without a capture clock every age is not known, and no edge is searched
+    /// for (the search is most of a sample's cost: 16 + 60 profile evaluations).
     pub fn next(&mut self, k: u64) -> (Sample, u32) {
+        if self.clock_hz == 0.0 {
+            (self.last_edge_s, self.prev) = (None, None);
+            return (self.sim.sample(k), u32::MAX);
+        }
         let (s, edge) = self.sample(k);
         (s, self.age_ns(s.t, edge))
     }
