@@ -7,18 +7,62 @@ use std::process::Command;
 
 use crate::util::{bin, root};
 
-/// The targets of `[text](target)` and `![alt](target)` links that are not URLs or anchors.
-fn relative_links(markdown: &str) -> Vec<String> {
+/// The targets of `[text](target)` and `![alt](target)` links that are not
+/// URLs: (file, anchor), the file empty for a link within the page.
+fn relative_links(markdown: &str) -> Vec<(String, Option<String>)> {
     let mut out = Vec::new();
     let mut rest = markdown;
     while let Some(i) = rest.find("](") {
         rest = &rest[i + 2..];
         let Some(end) = rest.find(')') else { break };
         let target = &rest[..end];
-        if !target.contains("://") && !target.starts_with('#') && !target.is_empty() {
-            out.push(target.split('#').next().unwrap_or(target).to_owned());
+        if !target.contains("://") && !target.is_empty() {
+            let (file, anchor) = match target.split_once('#') {
+                Some((f, a)) => (f, Some(a.to_owned())),
+                None => (target, None),
+            };
+            out.push((file.to_owned(), anchor));
         }
         rest = &rest[end..];
+    }
+    out
+}
+
+/// The anchors of a Markdown page as GitHub makes them: each heading's slug
+/// (lower case; letters, digits, `-` and `_` kept, a space made `-`, the rest
+/// dropped; a repeated slug gets `-1`, `-2`, …) and every `<a id="…">`.
+fn anchors(markdown: &str) -> Vec<String> {
+    let mut out: Vec<String> = Vec::new();
+    let mut fenced = false;
+    for line in markdown.lines() {
+        if line.starts_with("```") {
+            fenced = !fenced;
+        }
+        if !fenced && line.starts_with('#') {
+            let title = line.trim_start_matches('#').trim();
+            let slug: String = title
+                .to_lowercase()
+                .chars()
+                .filter_map(|c| match c {
+                    ' ' => Some('-'),
+                    c if c.is_alphanumeric() || c == '-' || c == '_' => Some(c),
+                    _ => None,
+                })
+                .collect();
+            let n = out.iter().filter(|a| **a == slug).count();
+            out.push(if n == 0 {
+                slug.clone()
+            } else {
+                format!("{slug}-{n}")
+            });
+        }
+        let mut rest = line;
+        while let Some(i) = rest.find("<a id=\"") {
+            rest = &rest[i + 7..];
+            if let Some(end) = rest.find('"') {
+                out.push(rest[..end].to_owned());
+            }
+        }
     }
     out
 }
@@ -36,18 +80,48 @@ fn docs_relative_links_resolve_works() {
     for file in &files {
         let text = std::fs::read_to_string(file).unwrap();
         let dir = file.parent().unwrap_or(Path::new("."));
-        for link in relative_links(&text) {
+        for (link, anchor) in relative_links(&text) {
+            let target = if link.is_empty() {
+                file.clone()
+            } else {
+                dir.join(&link)
+            };
             assert!(
-                dir.join(&link).exists(),
+                target.exists(),
                 "{}: link `{link}` points at nothing",
                 file.display()
             );
+            if let Some(anchor) = anchor.filter(|_| target.extension().is_some_and(|x| x == "md")) {
+                let page = std::fs::read_to_string(&target).unwrap();
+                assert!(
+                    anchors(&page).contains(&anchor),
+                    "{}: link `{link}#{anchor}`: no such heading or anchor in {}",
+                    file.display(),
+                    target.display()
+                );
+            }
             checked += 1;
         }
     }
     assert!(
         checked >= 10,
         "only {checked} links found: is the parser broken?"
+    );
+}
+
+#[test]
+fn anchors_are_githubs_slugs_works() {
+    let page = "# Observability: metrics, record & replay, check\n## `encoder-estimator check`\n\
+                ```sh\n# not a heading\n```\n## Gain design\n## Gain design\n| <a id=\"two\"></a>x |\n";
+    assert_eq!(
+        anchors(page),
+        [
+            "observability-metrics-record--replay-check",
+            "encoder-estimator-check",
+            "gain-design",
+            "gain-design-1",
+            "two"
+        ]
     );
 }
 
