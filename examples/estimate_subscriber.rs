@@ -4,6 +4,7 @@
 
 use encoder_estimator::ipc::abi::frame_flags;
 use encoder_estimator::ipc::client::EstimateStream;
+use std::io::Write;
 use std::time::{Duration, Instant};
 
 const PRINT_EVERY: Duration = Duration::from_millis(250);
@@ -11,15 +12,25 @@ const PRINT_EVERY: Duration = Duration::from_millis(250);
 fn main() -> Result<(), Box<dyn core::error::Error>> {
     let instance = std::env::args().nth(1).unwrap_or_else(|| "default".into());
     let mut estimates = EstimateStream::new(&instance)?;
-    println!("waiting for estimates on instance {instance}");
+    // writeln! rather than println!: a closed pipe (`| head`) ends the
+    // program quietly instead of panicking.
+    let mut out = std::io::stdout().lock();
+    if writeln!(out, "waiting for estimates on instance {instance}").is_err() {
+        return Ok(());
+    }
 
     let mut frames = 0u64;
     let mut next_print = Instant::now();
     loop {
         let Some(frame) = estimates.next_timeout(Duration::from_secs(1))? else {
-            println!(
+            if writeln!(
+                out,
                 "no estimates for 1 s (is `encoder-estimator serve --instance {instance}` running?)"
-            );
+            )
+            .is_err()
+            {
+                return Ok(());
+            }
             continue;
         };
         frames += 1;
@@ -32,8 +43,9 @@ fn main() -> Result<(), Box<dyn core::error::Error>> {
             continue;
         };
         let flag = |bit, name| if h.flags & bit != 0 { name } else { "" };
-        println!(
-            "#{:>8} ({frames} frames) θ {:>10.3} rad  ω {:>9.3} rad/s  α {:>10.1} rad/s²  status {:#x} {}{}{}{}",
+        let line = writeln!(
+            out,
+            "#{:>8} ({frames} frames) θ {:>10.3} rad  ω {:>9.3} rad/s  α {:>10.1} rad/s²  status {:#x} {}{}{}{}{}{}{}",
             h.sequence,
             axis0.position,
             axis0.velocity,
@@ -43,6 +55,12 @@ fn main() -> Result<(), Box<dyn core::error::Error>> {
             flag(frame_flags::GAP, "GAP "),
             flag(frame_flags::REINIT, "REINIT "),
             flag(frame_flags::STALE, "STALE "),
+            flag(frame_flags::REJECTED, "REJECTED "),
+            flag(frame_flags::RETUNED, "RETUNED "),
+            flag(frame_flags::TIME_MISMATCH, "TIME_MISMATCH "),
         );
+        if line.is_err() {
+            return Ok(());
+        }
     }
 }
