@@ -195,9 +195,7 @@ fn serve_to_exit(instance: &str, args: &[&str]) -> (std::process::ExitStatus, St
 }
 
 fn lock_file(instance: &str) -> PathBuf {
-    std::env::temp_dir()
-        .join("encoder-estimator")
-        .join(format!("{instance}.lock"))
+    encoder_estimator::rt::lock::instance_lock_path(instance)
 }
 
 #[test]

@@ -265,40 +265,54 @@ fn serve_sigint_exits_cleanly_works() {
     signal_ends_server_cleanly(libc::SIGINT, "serve-sigint");
 }
 
-#[test]
-fn serve_second_server_on_same_instance_fails() {
-    let instance = unique_instance("serve-twice");
+/// Two `serve` on one instance, each with `TMPDIR` set to its own directory
+/// when `own_tmpdirs`: the second is refused, whatever its `TMPDIR`.
+fn second_server_on_same_instance_is_refused(tag: &str, own_tmpdirs: bool) {
+    let instance = unique_instance(tag);
     let _cleanup = InstanceCleanup::new(&instance);
-    let _first = spawn(&[
-        "serve",
-        "--instance",
-        &instance,
-        "--axes",
-        "2",
-        "--wait",
-        "event",
-        "--duration",
-        "20",
-    ]);
+    let tmpdirs = [Scratch::new("tmpdir-a"), Scratch::new("tmpdir-b")];
+    let serve = |tmpdir: &Scratch| {
+        let mut cmd = Command::new(bin());
+        cmd.args(["serve", "--instance", &instance, "--axes", "2"])
+            .args(["--wait", "event", "--duration", "20"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        if own_tmpdirs {
+            cmd.env("TMPDIR", tmpdir.as_os_str());
+        }
+        ChildGuard::spawn(&mut cmd).unwrap()
+    };
+    let _first = serve(&tmpdirs[0]);
     let _stream = wait_for_server(&instance);
-    let second = spawn(&[
-        "serve",
-        "--instance",
-        &instance,
-        "--axes",
-        "2",
-        "--wait",
-        "event",
-        "--duration",
-        "20",
-    ]);
-    let out = run_with_output(second);
+    // The lock lies at its fixed place, not under either $TMPDIR.
+    let lock = encoder_estimator::rt::lock::instance_lock_path(&instance);
+    assert!(lock.exists(), "{} missing", lock.display());
+    let out = run_with_output(serve(&tmpdirs[1]));
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         err.contains("already running") && err.contains(&instance),
         "{err}"
     );
+    for dir in &tmpdirs {
+        assert!(
+            !dir.path("encoder-estimator").exists(),
+            "a lock directory under $TMPDIR {}",
+            dir.display()
+        );
+    }
+}
+
+#[test]
+fn serve_second_server_on_same_instance_fails() {
+    second_server_on_same_instance_is_refused("serve-twice", false);
+}
+
+/// The lock once lived under `$TMPDIR`, iceoryx2's services do not: two
+/// servers with different `TMPDIR` both started and answered every client twice.
+#[test]
+fn serve_second_server_on_same_instance_with_another_tmpdir_fails() {
+    second_server_on_same_instance_is_refused("serve-twice-tmpdir", true);
 }
 
 #[test]

@@ -20,6 +20,7 @@ use crate::ipc::services::ServiceNames;
 use crate::metrics::{LatencySet, Percentiles, RunSummary};
 use crate::rt::control::{Change, ControlPlane};
 use crate::rt::frame::{FrameProcessor, Outcome};
+use crate::rt::lock::InstanceLock;
 use crate::rt::ports::{EstimateSender, PublishError, SampleFrame, ServerPorts};
 use crate::rt::reporter::{Shared, ToReporter, reporter_thread, store_counters};
 use crate::rt::sched::RtSetup;
@@ -133,46 +134,6 @@ impl std::error::Error for ServerError {
 impl From<ClientError> for ServerError {
     fn from(e: ClientError) -> Self {
         Self::Ipc(e)
-    }
-}
-
-/// An advisory lock: one server per instance. Released by the kernel when the process dies.
-#[derive(Debug)]
-struct InstanceLock {
-    _file: std::fs::File,
-    path: PathBuf,
-}
-
-impl InstanceLock {
-    fn acquire(instance: &str) -> Result<Self, ServerError> {
-        let dir = std::env::temp_dir().join("encoder-estimator");
-        std::fs::create_dir_all(&dir).map_err(|source| ServerError::Io {
-            what: format!("cannot create {}", dir.display()),
-            source,
-        })?;
-        let path = dir.join(format!("{instance}.lock"));
-        let file = std::fs::OpenOptions::new()
-            .create(true)
-            .truncate(false)
-            .write(true)
-            .open(&path)
-            .map_err(|source| ServerError::Io {
-                what: format!("cannot open {}", path.display()),
-                source,
-            })?;
-        use std::os::fd::AsRawFd;
-        // SAFETY: flock on a file descriptor this function owns; no memory is involved.
-        let rc = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
-        if rc != 0 {
-            return Err(ServerError::AlreadyRunning(instance.to_owned()));
-        }
-        Ok(Self { _file: file, path })
-    }
-}
-
-impl Drop for InstanceLock {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_file(&self.path);
     }
 }
 
