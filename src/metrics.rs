@@ -571,7 +571,9 @@ impl EvidenceWriter {
     fn write_log(&mut self, sync: bool) -> std::io::Result<()> {
         if self.hlog.is_none() {
             std::fs::create_dir_all(&self.dir)?;
-            // Created anew (truncated) once per run; appended to from then on.
+            // Created once per run and appended to from then on. A previous
+            // run's log is not truncated: the server moved it aside at start-up
+            // (`rt::hist_dir`), under the directory's lock.
             self.hlog = Some(std::fs::File::create(self.dir.join("latency.hlog"))?);
         }
         let Some(f) = self.hlog.as_mut() else {

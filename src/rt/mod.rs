@@ -6,6 +6,7 @@ pub mod alloc;
 pub use crate::clock;
 pub mod control;
 pub mod frame;
+pub mod hist_dir;
 pub mod lock;
 pub mod metrics_http;
 pub mod ports;

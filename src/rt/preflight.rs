@@ -1,8 +1,9 @@
 //! Start-up checks of what a run needs outside the process, made before any
-//! iceoryx2 service, lock file or thread exists: the output directory can be
-//! written, and `/dev/shm` has room for the instance's shared memory. A
-//! failed check is one line and exit 1, like a bad configuration; nothing is
-//! left behind.
+//! iceoryx2 service, instance lock or thread exists: `/dev/shm` has room for
+//! the instance's shared memory, and the output directory is this server's
+//! alone (locked: see [`crate::rt::hist_dir`]) and can be written. A failed
+//! check is one line and exit 1, like a bad configuration; nothing is left
+//! behind but the directory and its lock file.
 //!
 //! Why `/dev/shm` is checked in advance: iceoryx2 0.10 sizes a segment with
 //! `ftruncate`, which succeeds on a tmpfs far too small for it (the file is
@@ -16,6 +17,7 @@
 
 use crate::ipc::abi::{AxisEstimate, AxisSample, EstimateHeader, SampleHeader};
 use crate::ipc::qos;
+use crate::rt::hist_dir::HistDirLock;
 use std::io::{self, Write};
 use std::path::{Path, PathBuf};
 
@@ -126,7 +128,8 @@ pub enum PreflightError {
         /// What the instance needs.
         need: ShmNeed,
     },
-    /// The histogram directory could not be created, written or cleaned.
+    /// The histogram directory could not be created, locked, written or
+    /// cleaned, or the previous run's files in it could not be moved aside.
     HistDir {
         /// The directory.
         dir: PathBuf,
@@ -135,26 +138,38 @@ pub enum PreflightError {
         /// The operating system's error.
         source: io::Error,
     },
+    /// Another running server holds the histogram directory's lock: two runs
+    /// would overwrite each other's files.
+    HistDirInUse {
+        /// The directory.
+        dir: PathBuf,
+    },
 }
 
-/// The step of [`check_hist_dir`] that failed.
+/// The step of [`check_hist_dir`] (or of keeping the previous run) that failed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[non_exhaustive]
 pub enum HistDirStep {
     /// Creating the directory (and its parents).
     Create,
+    /// Opening or locking its lock file ([`crate::rt::hist_dir::LOCK_FILE`]).
+    Lock,
     /// Writing and syncing a probe file in it.
     Write,
     /// Removing the probe file.
     Remove,
+    /// Moving the previous run's files into [`crate::rt::hist_dir::PREVIOUS_DIR`].
+    KeepPrevious,
 }
 
 impl core::fmt::Display for HistDirStep {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         f.write_str(match self {
             Self::Create => "cannot create the directory",
+            Self::Lock => "cannot lock it",
             Self::Write => "cannot write there",
             Self::Remove => "cannot remove a file there",
+            Self::KeepPrevious => "cannot move the previous run's files into previous/",
         })
     }
 }
@@ -185,6 +200,11 @@ impl core::fmt::Display for PreflightError {
             Self::HistDir { dir, step, .. } => {
                 write!(f, "histogram directory {}: {step}", dir.display())
             }
+            Self::HistDirInUse { dir } => write!(
+                f,
+                "histogram directory {} is in use by another running server",
+                dir.display()
+            ),
         }
     }
 }
@@ -193,7 +213,7 @@ impl std::error::Error for PreflightError {
     fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
         match self {
             Self::ShmUnchecked { source, .. } | Self::HistDir { source, .. } => Some(source),
-            Self::ShmTooSmall { .. } => None,
+            Self::ShmTooSmall { .. } | Self::HistDirInUse { .. } => None,
         }
     }
 }
@@ -216,15 +236,18 @@ pub fn check_shm(shm_dir: &Path, axes: usize) -> Result<(), PreflightError> {
     Ok(())
 }
 
-/// Creates `dir` if missing and proves it writable by writing, syncing and
-/// removing a probe file.
-pub fn check_hist_dir(dir: &Path) -> Result<(), PreflightError> {
+/// Creates `dir` if missing, locks it for this run (refused when another
+/// live server holds it) and proves it writable by writing, syncing and
+/// removing a probe file. The lock lasts as long as the returned value.
+pub fn check_hist_dir(dir: &Path) -> Result<HistDirLock, PreflightError> {
     let fail = |step: HistDirStep, source: io::Error| PreflightError::HistDir {
         dir: dir.to_owned(),
         step,
         source,
     };
     std::fs::create_dir_all(dir).map_err(|e| fail(HistDirStep::Create, e))?;
+    // Before anything is written: a live server's files are never touched.
+    let lock = HistDirLock::acquire(dir)?;
     let probe = dir.join(format!(".write-test-{}", std::process::id()));
     let written = std::fs::File::create(&probe).and_then(|mut f| {
         f.write_all(b"encoder-estimator write test\n")?;
@@ -233,7 +256,7 @@ pub fn check_hist_dir(dir: &Path) -> Result<(), PreflightError> {
     let removed = std::fs::remove_file(&probe);
     written.map_err(|e| fail(HistDirStep::Write, e))?;
     removed.map_err(|e| fail(HistDirStep::Remove, e))?;
-    Ok(())
+    Ok(lock)
 }
 
 const SIGBUS_MESSAGE: &[u8] = b"encoder-estimator: fatal: bus error (SIGBUS) touching shared memory: most likely /dev/shm is full (iceoryx2 segments are sparse files whose pages are allocated on first write); free space in /dev/shm or enlarge it\n";
@@ -262,14 +285,13 @@ pub fn install_sigbus_message() {
 }
 
 /// Every start-up check of a server run (call first: nothing exists yet).
-pub fn check(axes: usize, hist_dir: Option<&Path>) -> Result<(), PreflightError> {
+/// Returns the histogram directory's lock, to hold for the whole run.
+pub fn check(axes: usize, hist_dir: Option<&Path>) -> Result<Option<HistDirLock>, PreflightError> {
     // Shared memory first: a refusal then leaves no histogram directory behind either.
     check_shm(Path::new(SHM_DIR), axes)?;
-    if let Some(dir) = hist_dir {
-        check_hist_dir(dir)?;
-    }
+    let lock = hist_dir.map(check_hist_dir).transpose()?;
     install_sigbus_message();
-    Ok(())
+    Ok(lock)
 }
 
 #[cfg(test)]
@@ -292,13 +314,17 @@ mod tests {
     fn check_hist_dir_creates_missing_dirs_and_refuses_proc() {
         let base = std::env::temp_dir().join(format!("ee-preflight-{}", std::process::id()));
         let sut = base.join("a/b");
-        check_hist_dir(&sut).unwrap();
+        let lock = check_hist_dir(&sut).unwrap();
         assert!(sut.is_dir());
-        assert_eq!(
-            std::fs::read_dir(&sut).unwrap().count(),
-            0,
-            "probe left behind"
-        );
+        let left: Vec<_> = std::fs::read_dir(&sut)
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(left, [".lock"], "probe left behind");
+        // Held: a second server is refused before it writes anything.
+        let e = check_hist_dir(&sut).unwrap_err();
+        assert!(matches!(&e, PreflightError::HistDirInUse { .. }), "{e:?}");
+        drop(lock);
         std::fs::remove_dir_all(&base).unwrap();
         let e = check_hist_dir(Path::new("/proc/nope")).unwrap_err();
         assert!(

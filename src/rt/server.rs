@@ -262,6 +262,8 @@ struct Server<'o> {
     ports: ServerPorts,
     rt: RtSetup,
     _lock: InstanceLock,
+    // Held until the run's last file is written (`finish` writes them before it drops).
+    _hist_dir: Option<crate::rt::hist_dir::HistDirLock>,
 }
 
 impl<'o> Server<'o> {
@@ -269,12 +271,35 @@ impl<'o> Server<'o> {
     /// filter bank, start the reporter (before pinning: threads inherit
     /// affinity and policy), open every port, go real-time, print one line.
     fn start(opts: &'o ServerOptions) -> Result<(Self, LoopState), ServerError> {
-        // Outputs and shared memory checked before anything exists.
-        crate::rt::preflight::check(opts.config.axes.len(), opts.hist_dir.as_deref())
-            .map_err(ServerError::Preflight)?;
+        // Outputs and shared memory checked before anything exists; the
+        // histogram directory is locked for this run from here on.
+        let hist_dir =
+            crate::rt::preflight::check(opts.config.axes.len(), opts.hist_dir.as_deref())
+                .map_err(ServerError::Preflight)?;
         let names =
             ServiceNames::new(&opts.instance).map_err(|e| ServerError::Options(e.to_string()))?;
         let lock = InstanceLock::acquire(&opts.instance)?;
+        if let Some(h) = &hist_dir {
+            // Once this run is sure to be the instance's: a killed run's evidence is kept.
+            if let Some(kept) = h.keep_previous_run().map_err(ServerError::Preflight)? {
+                let removed = match kept.removed.as_slice() {
+                    [] => String::new(),
+                    r => format!(
+                        "; removed the oldest ({})",
+                        r.iter()
+                            .map(|p| p.display().to_string())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ),
+                };
+                crate::log::emitf!(
+                    "note: the previous run's files in {} were moved to {} (the {} most recent previous runs are kept{removed})",
+                    h.dir().display(),
+                    kept.path.display(),
+                    crate::rt::hist_dir::PREVIOUS_RUNS_KEPT,
+                );
+            }
+        }
         crate::ipc::client::quiet_iceoryx2_logs();
         let stop = signals::install_termination_handler();
         crate::ipc::client::cleanup_dead_nodes();
@@ -425,6 +450,7 @@ impl<'o> Server<'o> {
             ports,
             rt,
             _lock: lock,
+            _hist_dir: hist_dir,
         };
         Ok((server, state))
     }

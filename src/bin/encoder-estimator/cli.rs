@@ -212,9 +212,11 @@ pub struct ServeArgs {
     #[arg(long, default_value_t = 1000)]
     pub switch_after_ms: u64,
     /// Write e2e/compute/wakeup .hgrm, latency.hlog and summary.json here:
-    /// created and test-written at start-up, then written every 1 s interval
-    /// (a killed run leaves every full interval; `"complete": true` in
-    /// summary.json marks a clean exit).
+    /// created, locked (one running server per directory) and test-written
+    /// at start-up, then written every 1 s interval (a killed run leaves
+    /// every full interval; `"complete": true` in summary.json marks a clean
+    /// exit). A previous run's files there are first moved into
+    /// previous/<its start, UTC>/; the 8 most recent previous runs are kept.
     #[arg(long)]
     pub hist_dir: Option<PathBuf>,
     /// fsync the --hist-dir files at most every this many ms (they reach the

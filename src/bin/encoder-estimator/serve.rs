@@ -117,6 +117,10 @@ fn flagged(e: ServerError) -> anyhow::Error {
             "--hist-dir {}: {step}: {source}; refusing to start a run whose evidence could not be written",
             dir.display()
         ),
+        ServerError::Preflight(PreflightError::HistDirInUse { dir }) => anyhow::anyhow!(
+            "--hist-dir {} is in use by another running server; give each server its own --hist-dir",
+            dir.display()
+        ),
         _ => e.into(),
     }
 }
