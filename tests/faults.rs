@@ -180,6 +180,182 @@ fn serve_sigkill_leaves_the_evidence_of_every_full_interval_works() {
     );
 }
 
+/// Waits (up to [`PATIENCE`]) until `f` holds; whether it did.
+fn within_patience(mut f: impl FnMut() -> bool) -> bool {
+    let deadline = Instant::now() + PATIENCE;
+    while Instant::now() < deadline {
+        if f() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    false
+}
+
+/// `hist/latency.hlog`'s e2e interval counts, empty while it does not exist.
+fn hlog_counts(hist: &Path) -> Vec<u64> {
+    std::fs::read(hist.join("latency.hlog"))
+        .map_or_else(|_| Vec::new(), |l| e2e_interval_counts(&l))
+}
+
+/// The review's finding: a server SIGKILLed with `--hist-dir D` left its
+/// evidence (`complete: false`), and the next `serve` on D — systemd's
+/// restart a second later — truncated it. Now the restarted server moves the
+/// killed run's files into `D/previous/<its start>/`, byte for byte, and
+/// starts fresh.
+#[test]
+fn serve_restarted_on_the_hist_dir_of_a_killed_run_keeps_that_run_works() {
+    let _turn = crate::util::rt_lock();
+    let instance = unique_instance("fault-keep");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let scratch = Scratch::new(&instance);
+    let hist = scratch.path("hist");
+    let d = hist.to_str().unwrap();
+    let mut killed = serve(
+        &instance,
+        &["--priority", "0", "--wait", "event", "--hist-dir", d],
+        &scratch.path("killed.log"),
+    );
+    let probe = EstimateStream::new(&instance).unwrap();
+    probe.wait_for_server(PATIENCE).unwrap();
+    let mut src = source(&instance, &["--frames", "10000000"]);
+    // Some full intervals with frames in them, as the review's run had.
+    assert!(
+        within_patience(|| hlog_counts(&hist).iter().filter(|&&c| c > 0).count() >= 2),
+        "no two intervals with frames: {:?}",
+        hlog_counts(&hist)
+    );
+    killed.kill();
+    src.kill();
+    drop(probe);
+    let old_log = std::fs::read(hist.join("latency.hlog")).unwrap();
+    let old_summary = std::fs::read(hist.join("summary.json")).unwrap();
+    let old = summary(&hist);
+    assert_eq!(old["complete"], serde_json::Value::Bool(false), "{old}");
+    assert!(u(&old, "frames") > 0, "{old}");
+    // Where it must go: the run's start, from the log's own header.
+    let start: f64 = String::from_utf8_lossy(&old_log)
+        .lines()
+        .find_map(|l| l.strip_prefix("#[StartTime: "))
+        .and_then(|r| r.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .expect("a StartTime in the log");
+    let name = encoder_estimator::rt::hist_dir::utc_name(start as u64);
+    let kept = hist.join("previous").join(&name);
+
+    let log = scratch.path("restarted.log");
+    let mut restarted = serve(
+        &instance,
+        &["--priority", "0", "--wait", "event", "--hist-dir", d],
+        &log,
+    );
+    let probe = EstimateStream::new(&instance).unwrap();
+    probe.wait_for_server(PATIENCE).unwrap();
+    drop(probe);
+    // The killed run's files, unchanged, under previous/<start>/.
+    assert_eq!(
+        std::fs::read(kept.join("latency.hlog")).unwrap(),
+        old_log,
+        "latency.hlog kept as it was"
+    );
+    assert_eq!(
+        std::fs::read(kept.join("summary.json")).unwrap(),
+        old_summary
+    );
+    let s = summary(&kept);
+    assert_eq!(u(&s, "frames"), u(&old, "frames"));
+    assert_eq!(s["complete"], serde_json::Value::Bool(false));
+    for name in ["e2e.hgrm", "compute.hgrm", "wakeup.hgrm"] {
+        assert!(kept.join(name).is_file(), "{name} not kept");
+    }
+    // The new run's files are its own: a fresh log (no interval with a
+    // frame: no source runs) and summary.json, once the loop has started.
+    assert!(
+        within_patience(|| hist.join("summary.json").exists()),
+        "no new summary.json"
+    );
+    let new_log = std::fs::read(hist.join("latency.hlog")).unwrap();
+    assert_ne!(new_log, old_log);
+    assert!(hlog_counts(&hist).iter().all(|&c| c == 0));
+    let fresh = summary(&hist);
+    assert_eq!(
+        (u(&fresh, "frames"), &fresh["complete"]),
+        (0, &serde_json::Value::Bool(false)),
+        "{fresh}"
+    );
+    signal(restarted.id(), libc::SIGTERM);
+    let status = restarted.wait_timeout(PATIENCE).expect("exits on SIGTERM");
+    assert!(status.success(), "{status:?}");
+    assert_eq!(summary(&hist)["complete"], serde_json::Value::Bool(true));
+    // One line says where the previous run went.
+    let stderr = std::fs::read_to_string(&log).unwrap();
+    let note: Vec<&str> = stderr
+        .lines()
+        .filter(|l| l.contains("previous run"))
+        .collect();
+    assert_eq!(note.len(), 1, "{stderr}");
+    assert!(note[0].contains(&kept.display().to_string()), "{stderr}");
+    eprintln!("{}", note[0]);
+}
+
+/// Two live servers (two instances) given one `--hist-dir` overwrote each
+/// other's files; the second is now refused before it writes anything.
+#[test]
+fn serve_second_server_on_a_live_hist_dir_is_refused_works() {
+    let _turn = crate::util::rt_lock();
+    let instance = unique_instance("fault-histlock");
+    let other = unique_instance("fault-histlock-b");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let _cleanup_other = InstanceCleanup::new(&other);
+    let scratch = Scratch::new(&instance);
+    let hist = scratch.path("hist");
+    let d = hist.to_str().unwrap();
+    let mut first = serve(
+        &instance,
+        &["--priority", "0", "--wait", "event", "--hist-dir", d],
+        &scratch.path("first.log"),
+    );
+    let probe = EstimateStream::new(&instance).unwrap();
+    probe.wait_for_server(PATIENCE).unwrap();
+    drop(probe);
+    assert!(
+        within_patience(|| hist.join("summary.json").exists()),
+        "the first server wrote no summary.json"
+    );
+    let header = |log: &[u8]| {
+        String::from_utf8_lossy(log)
+            .lines()
+            .find(|l| l.starts_with("#[StartTime: "))
+            .map(str::to_owned)
+    };
+    let before = std::fs::read(hist.join("latency.hlog")).unwrap();
+
+    let (status, stderr) = serve_to_exit(&other, &["--hist-dir", d, "--duration", "2"]);
+    assert_eq!(status.code(), Some(1), "{stderr}");
+    assert_eq!(stderr.lines().count(), 1, "one line: {stderr}");
+    assert!(
+        stderr.contains(&format!(
+            "--hist-dir {d} is in use by another running server"
+        )),
+        "{stderr}"
+    );
+    // Refused before anything of its own existed.
+    assert!(!stderr.contains("instance `"), "{stderr}");
+    assert!(services_named(&other).is_empty());
+    assert!(!lock_file(&other).exists());
+    // The first server's files are where they were, and still its own:
+    // the same log, only appended to; nothing was moved aside.
+    assert!(!hist.join("previous").exists());
+    let after = std::fs::read(hist.join("latency.hlog")).unwrap();
+    assert!(after.starts_with(&before), "latency.hlog rewritten");
+    assert_eq!(header(&after), header(&before));
+    signal(first.id(), libc::SIGTERM);
+    let status = first.wait_timeout(PATIENCE).expect("exits on SIGTERM");
+    assert!(status.success(), "{status:?}");
+    let s = summary(&hist);
+    assert_eq!(s["complete"], serde_json::Value::Bool(true), "{s}");
+}
+
 /// Runs `serve` with `args` to exit by itself; its status and stderr.
 fn serve_to_exit(instance: &str, args: &[&str]) -> (std::process::ExitStatus, String) {
     let out = output_locked(
