@@ -20,7 +20,7 @@ use iceoryx2::prelude::*;
 
 use crate::util::{
     self as util, ChildGuard, InstanceCleanup, PATIENCE, Scratch, Stderr, bin, is_root,
-    output_locked, root, skip, source, summary, u, unique_instance,
+    output_locked, root, services_named, skip, source, summary, u, unique_instance,
 };
 
 /// The filters the server tests run: the default (`sslkf`) and the M-method baseline.
@@ -1111,6 +1111,34 @@ fn client_of_other_user_is_refused_works() {
             "the refusal does not say what failed: {stderr}"
         );
     }
+    // A second server as the other user: root's lock file (0644) is locked
+    // read-only, so it is refused as a second server of the instance.
+    let out = as_user(&["serve", "--instance", &instance, "--duration", "5"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    eprintln!("as {user}: serve → {:?}: {}", out.status, stderr.trim());
+    assert!(!out.status.success(), "serve as another user ran: {stderr}");
+    assert!(
+        stderr.contains("already running") && stderr.contains(&instance),
+        "{stderr}"
+    );
+    // A lock file it cannot even open: the refusal says whose it probably is
+    // (before, a bare "Permission denied").
+    let unreadable = unique_instance("rel-access-lock");
+    let lock = encoder_estimator::rt::lock::instance_lock_path(&unreadable);
+    std::fs::write(&lock, b"").unwrap();
+    std::fs::set_permissions(&lock, std::fs::Permissions::from_mode(0o600)).unwrap();
+    let out = as_user(&["serve", "--instance", &unreadable, "--duration", "5"]);
+    let _ = std::fs::remove_file(&lock);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    eprintln!("as {user}: serve → {:?}: {}", out.status, stderr.trim());
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+    assert!(
+        stderr.contains("another user's server probably holds instance")
+            && stderr.contains("Permission denied"),
+        "{stderr}"
+    );
+    assert!(services_named(&unreadable).is_empty());
     assert!(alive(&mut server), "server died: {}", read(&log));
     assert!(alive(&mut src), "source died");
 }
