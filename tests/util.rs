@@ -554,9 +554,16 @@ impl InstanceCleanup {
     }
 }
 
+/// Also removes the instance's lock file
+/// (`encoder_estimator::rt::lock::instance_lock_path`), which a SIGKILLed
+/// server leaves (every [`ChildGuard`] kills with SIGKILL): declared before
+/// the guards, this drops after them, when no server of the instance is left.
 impl Drop for InstanceCleanup {
     fn drop(&mut self) {
         self.run();
+        let _ = std::fs::remove_file(encoder_estimator::rt::lock::instance_lock_path(
+            &self.instance,
+        ));
     }
 }
 
