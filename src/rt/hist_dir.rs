@@ -24,8 +24,10 @@ pub const LOCK_FILE: &str = ".lock";
 pub const PREVIOUS_DIR: &str = "previous";
 
 /// Previous runs kept under [`PREVIOUS_DIR`]; the oldest beyond this are
-/// removed when a new run starts. Eight: a week of daily restarts, or a crash
-/// loop's first seconds, with the run before them, at a few MiB per run-hour.
+/// removed when a new run starts. Eight: a week of daily restarts and the run
+/// before them, or the first seconds of a crash loop and the runs before it.
+/// A count, not a size: the interval log grows about 3 KB a second while
+/// frames arrive (measured: 19 KB for 6 s at T = 150 µs), ≈ 260 MB a day.
 pub const PREVIOUS_RUNS_KEPT: usize = 8;
 
 /// The files a run writes (`EvidenceWriter`), and what a kill can leave of
