@@ -6,9 +6,11 @@
 //! its node and service files under `/tmp/iceoryx2` (its platform constant
 //! `ICEORYX2_ROOT_PATH`) whatever `$TMPDIR` says, so two servers started with
 //! different `$TMPDIR` share one instance's services and must meet at one
-//! lock. (An iceoryx2 configuration file that moves iceoryx2's root is not
-//! followed here: this crate never loads one, and a lock that moved with it
-//! would have to read the same file.)
+//! lock. (iceoryx2 also reads an `iceoryx2.toml` if one exists — under
+//! `config/` in the working directory, the user's configuration directory or
+//! `/etc/iceoryx2/` — whose `root-path` would move its files; this lock does
+//! not follow such a file. None is shipped or needed: with one, keep every
+//! server of an instance on the same configuration.)
 
 use crate::rt::server::ServerError;
 use std::fs::File;
