@@ -597,8 +597,159 @@ fn evaluate_non_positive_samples_or_duration_fails() {
     fails_with(&["--duration-ms=-1"], "--duration-ms");
 }
 
+/// `evaluate ARGS` under a virtual-memory limit of `kib` KiB (`ulimit -v`).
+fn evaluate_limited(kib: u64, args: &[&str]) -> Output {
+    Command::new("sh")
+        .arg("-c")
+        .arg(format!("ulimit -v {kib} && exec \"$0\" evaluate \"$@\""))
+        .arg(env!("CARGO_BIN_EXE_encoder-estimator"))
+        .args(args)
+        .output()
+        .expect("sh runs")
+}
+
+#[test]
+fn evaluate_run_too_long_for_memory_fails() {
+    // Before: `capacity overflow` (a panic, exit 101). 24 bytes a sample
+    // (two f64 truths, two f32 estimates): 2^64 − 1 samples are 4·10^11 GiB.
+    let out = evaluate(&[
+        "--profile",
+        "constant",
+        "--samples",
+        "18446744073709551615",
+        "--filters",
+        "m-method",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
+    assert!(
+        err.contains("cannot hold 18446744073709551615 samples") && err.contains("--samples"),
+        "{err}"
+    );
+    // Before: `memory allocation of 2400000000 bytes failed`, SIGABRT. 10^8
+    // samples of one filter are 2.4·10^9 bytes (2.2 GiB), beyond a 1.5 GiB limit.
+    let out = evaluate_limited(
+        1_500_000,
+        &[
+            "--profile",
+            "constant",
+            "--samples",
+            "100000000",
+            "--filters",
+            "m-method",
+        ],
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("cannot hold 100000000 samples in memory (about 2.2 GiB"),
+        "{err}"
+    );
+    // The same through --duration-ms: 10^9 ms at 150 µs are 6.7·10^9 samples.
+    let out = evaluate_limited(
+        1_500_000,
+        &[
+            "--profile",
+            "constant",
+            "--duration-ms",
+            "1e9",
+            "--filters",
+            "m-method",
+        ],
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("cannot hold 6666666667 samples") && err.contains("--duration-ms"),
+        "{err}"
+    );
+}
+
 #[test]
 fn evaluate_bad_freq_fails() {
     fails_with(&["--profile", "sine", "--freq-hz", "0"], "--freq-hz");
     fails_with(&["--profile", "sine", "--freq-hz", "nan"], "--freq-hz");
+}
+
+// ---- --replay ----
+
+/// The type details iceoryx2 computes for the samples service (a
+/// process-local service: nothing in shared memory).
+fn sample_types() -> iceoryx2_userland_record_and_replay::prelude::ServiceTypes {
+    use encoder_estimator::ipc::abi::{AxisSample, SampleHeader};
+    use iceoryx2::prelude::*;
+    encoder_estimator::ipc::client::quiet_iceoryx2_logs();
+    let node = NodeBuilder::new().create::<local::Service>().unwrap();
+    let name = ServiceName::new(&crate::util::unique_instance("evaltypes")).unwrap();
+    let svc = node
+        .service_builder(&name)
+        .publish_subscribe::<[AxisSample]>()
+        .user_header::<SampleHeader>()
+        .create()
+        .unwrap();
+    let d = svc.static_config().message_type_details();
+    iceoryx2_userland_record_and_replay::prelude::ServiceTypes {
+        payload: d.payload,
+        user_header: d.user_header,
+        system_header: d.header,
+    }
+}
+
+/// Writes a samples recording (HUMANREADABLE) of `frames` frames of `axes`
+/// axes, one every `period_ns` (sequence 1, 2, …), frame k's axis a at count
+/// `count(k, a)` with ă = `accel` rad/s²; record k is stamped `stamp_ms(k)`.
+fn write_recording(
+    path: &std::path::Path,
+    frames: u64,
+    axes: usize,
+    period_ns: u64,
+    count: impl Fn(u64, usize) -> i32,
+    accel: f32,
+    stamp_ms: impl Fn(u64) -> u64,
+) {
+    use encoder_estimator::ipc::abi::{ABI_VERSION, AxisSample, SampleHeader};
+    use encoder_estimator::record::{
+        RecordWriter, Representation, sample_header_bytes, samples_bytes,
+    };
+    let types = sample_types();
+    let system = vec![0x5au8; types.system_header.size()];
+    let mut w = RecordWriter::create(
+        path,
+        "encoder-estimator/evaluate/samples",
+        types,
+        Representation::HumanReadable,
+    )
+    .unwrap();
+    for k in 0..frames {
+        let h = SampleHeader {
+            sequence: 1 + k,
+            sample_time_ns: 1_000_000_000 + k * period_ns,
+            axis_count: axes as u32,
+            flags: 0,
+            abi_version: ABI_VERSION,
+            reserved: 0,
+        };
+        let s: Vec<AxisSample> = (0..axes)
+            .map(|a| AxisSample {
+                count: count(k, a),
+                expected_accel: accel,
+                edge_age_ns: u32::MAX,
+                reserved: 0,
+            })
+            .collect();
+        w.write(
+            std::time::Duration::from_millis(stamp_ms(k)),
+            &system,
+            &sample_header_bytes(&h),
+            &samples_bytes(&s),
+        )
+        .unwrap();
+    }
+}
+
+/// Milliseconds since the first frame of a frame at `period_ns`.
+fn on_time(period_ns: u64) -> impl Fn(u64) -> u64 {
+    move |k| k * period_ns / 1_000_000
 }

@@ -63,6 +63,16 @@ pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
         period_s: setup.axis.period_s,
     };
 
+    // Truth and estimates, index 0 = sample 1: the metrics need every sample.
+    let Some((mut true_omega, mut true_alpha, mut est_omega, mut est_alpha)) =
+        series(n, banks.len())
+    else {
+        bail!(
+            "cannot hold {n} samples in memory (about {} for the series); use fewer --samples or a shorter --duration-ms",
+            gib(series_bytes(n, banks.len()))
+        );
+    };
+
     let csv_to_stdout = args.csv.as_deref() == Some(Path::new("-"));
     let mut csv: Option<Box<dyn Write>> = match &args.csv {
         None => None,
@@ -78,12 +88,6 @@ pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
         }
         writeln!(w)?;
     }
-
-    // Truth and estimates, index 0 = sample 1.
-    let mut true_omega = Vec::with_capacity(n + 1);
-    let mut true_alpha = Vec::with_capacity(n);
-    let mut est_omega: Vec<Vec<f32>> = banks.iter().map(|_| Vec::with_capacity(n)).collect();
-    let mut est_alpha: Vec<Vec<f32>> = banks.iter().map(|_| Vec::with_capacity(n)).collect();
 
     let mut edges = EdgeTracker::new(sim, args.edge_clock_mhz);
     let first = edges.next(0).0;
@@ -181,6 +185,39 @@ pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
         print_table(&profile, &setup, &metrics, skip, simulated_s, elapsed_s);
     }
     Ok(())
+}
+
+/// The per-sample series of a run: true speed and acceleration, and each
+/// filter's estimates of them.
+type Series = (Vec<f64>, Vec<f64>, Vec<Vec<f32>>, Vec<Vec<f32>>);
+
+/// Empty [`Series`] with room for `n` samples of `filters` filters, or `None`
+/// when that memory cannot be had (reserved fallibly: a run too long for
+/// this machine is refused, never aborted).
+fn series(n: usize, filters: usize) -> Option<Series> {
+    fn room<T>(n: usize) -> Option<Vec<T>> {
+        let mut v = Vec::new();
+        v.try_reserve_exact(n).ok()?;
+        Some(v)
+    }
+    let estimates = || (0..filters).map(|_| room(n)).collect::<Option<Vec<_>>>();
+    Some((room(n)?, room(n)?, estimates()?, estimates()?))
+}
+
+/// Bytes of the [`Series`] of `n` samples and `filters` filters.
+fn series_bytes(n: usize, filters: usize) -> u128 {
+    let per_sample = 2 * size_of::<f64>() + 2 * filters * size_of::<f32>();
+    n as u128 * per_sample as u128
+}
+
+/// `bytes` in GiB, for a message.
+fn gib(bytes: u128) -> String {
+    let g = bytes as f64 / f64::from(1u32 << 30);
+    if g < 10.0 {
+        format!("{g:.1} GiB")
+    } else {
+        format!("{g:.0} GiB")
+    }
 }
 
 /// `--plot` and `--csv FILE` writable, checked before the run.
@@ -510,6 +547,20 @@ mod tests {
         assert_eq!(startup_window(10), 9);
         assert_eq!(startup_window(100), 20);
         assert_eq!(startup_window(1000), 100);
+    }
+
+    #[test]
+    fn series_beyond_memory_is_refused_not_aborted_works() {
+        // Two f64 truths and, per filter, two f32 estimates a sample.
+        assert_eq!(series_bytes(100_000_000, 1), 2_400_000_000);
+        assert_eq!(series_bytes(1000, 3), 40_000);
+        assert_eq!(gib(2_400_000_000), "2.2 GiB");
+        assert_eq!(gib(80 << 30), "80 GiB");
+        assert!(series(usize::MAX, 1).is_none());
+        assert!(series(usize::MAX / 4, 0).is_none());
+        let (a, b, c, d) = series(10, 2).unwrap();
+        assert!(a.capacity() >= 10 && b.capacity() >= 10);
+        assert_eq!((c.len(), d.len()), (2, 2));
     }
 
     #[test]
