@@ -668,88 +668,63 @@ fn evaluate_run_too_long_for_memory_fails() {
 }
 
 #[test]
+fn evaluate_output_files_are_checked_before_the_run() {
+    let dir = Scratch::new("eval-outputs");
+    let csv = dir.join("run.csv");
+    let csv_s = csv.to_str().unwrap();
+    let quick = [
+        "--profile",
+        "ramp",
+        "--samples",
+        "300",
+        "--filters",
+        "m-method",
+    ];
+    // One file for both: before, the PNG silently replaced the CSV.
+    let same = dir.join("same.png");
+    std::fs::write(&same, "kept").unwrap();
+    let same_s = same.to_str().unwrap();
+    let other = format!("{}/./same.png", dir.display());
+    for (c, p) in [(same_s, same_s), (other.as_str(), same_s)] {
+        let args = [&quick[..], &["--csv", c, "--plot", p]].concat();
+        fails_with(&args, "are the same file");
+        fails_with(&args, "--csv");
+        fails_with(&args, "--plot");
+    }
+    assert_eq!(std::fs::read_to_string(&same).unwrap(), "kept");
+    // A format the plot cannot be written in: refused before anything is
+    // written (before: the run, the CSV, then a Debug dump and no results).
+    for (name, why) in [
+        ("q.jpeg2", "ending in `.jpeg2`"),
+        ("q", "without an extension"),
+    ] {
+        let p = dir.join(name);
+        let args = [&quick[..], &["--csv", csv_s, "--plot", p.to_str().unwrap()]].concat();
+        fails_with(&args, why);
+        fails_with(&args, "--plot");
+        assert!(!csv.exists() && !p.exists());
+    }
+    // Every format the help names is written, the table printed.
+    for ext in ["png", "JPG", "jpeg", "bmp"] {
+        let p = dir.join(format!("q.{ext}"));
+        let out = evaluate(&[&quick[..], &["--plot", p.to_str().unwrap()]].concat());
+        assert!(
+            out.status.success(),
+            "{ext}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(String::from_utf8_lossy(&out.stdout).starts_with("profile ramp, 300 samples"));
+        assert!(std::fs::metadata(&p).unwrap().len() > 1000, "{ext}");
+    }
+    // A write error names the flag and the file (before: the bare OS error).
+    fails_with(
+        &[&quick[..], &["--csv", "/dev/full"]].concat(),
+        "--csv /dev/full: cannot write: ",
+    );
+}
+
+#[test]
 fn evaluate_bad_freq_fails() {
     fails_with(&["--profile", "sine", "--freq-hz", "0"], "--freq-hz");
     fails_with(&["--profile", "sine", "--freq-hz", "nan"], "--freq-hz");
-}
-
-// ---- --replay ----
-
-/// The type details iceoryx2 computes for the samples service (a
-/// process-local service: nothing in shared memory).
-fn sample_types() -> iceoryx2_userland_record_and_replay::prelude::ServiceTypes {
-    use encoder_estimator::ipc::abi::{AxisSample, SampleHeader};
-    use iceoryx2::prelude::*;
-    encoder_estimator::ipc::client::quiet_iceoryx2_logs();
-    let node = NodeBuilder::new().create::<local::Service>().unwrap();
-    let name = ServiceName::new(&crate::util::unique_instance("evaltypes")).unwrap();
-    let svc = node
-        .service_builder(&name)
-        .publish_subscribe::<[AxisSample]>()
-        .user_header::<SampleHeader>()
-        .create()
-        .unwrap();
-    let d = svc.static_config().message_type_details();
-    iceoryx2_userland_record_and_replay::prelude::ServiceTypes {
-        payload: d.payload,
-        user_header: d.user_header,
-        system_header: d.header,
-    }
-}
-
-/// Writes a samples recording (HUMANREADABLE) of `frames` frames of `axes`
-/// axes, one every `period_ns` (sequence 1, 2, …), frame k's axis a at count
-/// `count(k, a)` with ă = `accel` rad/s²; record k is stamped `stamp_ms(k)`.
-fn write_recording(
-    path: &std::path::Path,
-    frames: u64,
-    axes: usize,
-    period_ns: u64,
-    count: impl Fn(u64, usize) -> i32,
-    accel: f32,
-    stamp_ms: impl Fn(u64) -> u64,
-) {
-    use encoder_estimator::ipc::abi::{ABI_VERSION, AxisSample, SampleHeader};
-    use encoder_estimator::record::{
-        RecordWriter, Representation, sample_header_bytes, samples_bytes,
-    };
-    let types = sample_types();
-    let system = vec![0x5au8; types.system_header.size()];
-    let mut w = RecordWriter::create(
-        path,
-        "encoder-estimator/evaluate/samples",
-        types,
-        Representation::HumanReadable,
-    )
-    .unwrap();
-    for k in 0..frames {
-        let h = SampleHeader {
-            sequence: 1 + k,
-            sample_time_ns: 1_000_000_000 + k * period_ns,
-            axis_count: axes as u32,
-            flags: 0,
-            abi_version: ABI_VERSION,
-            reserved: 0,
-        };
-        let s: Vec<AxisSample> = (0..axes)
-            .map(|a| AxisSample {
-                count: count(k, a),
-                expected_accel: accel,
-                edge_age_ns: u32::MAX,
-                reserved: 0,
-            })
-            .collect();
-        w.write(
-            std::time::Duration::from_millis(stamp_ms(k)),
-            &system,
-            &sample_header_bytes(&h),
-            &samples_bytes(&s),
-        )
-        .unwrap();
-    }
-}
-
-/// Milliseconds since the first frame of a frame at `period_ns`.
-fn on_time(period_ns: u64) -> impl Fn(u64) -> u64 {
-    move |k| k * period_ns / 1_000_000
 }

@@ -74,19 +74,15 @@ pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
     };
 
     let csv_to_stdout = args.csv.as_deref() == Some(Path::new("-"));
-    let mut csv: Option<Box<dyn Write>> = match &args.csv {
-        None => None,
-        Some(_) if csv_to_stdout => Some(Box::new(BufWriter::new(std::io::stdout().lock()))),
-        Some(p) => Some(Box::new(BufWriter::new(
-            std::fs::File::create(p).with_context(|| format!("cannot create {}", p.display()))?,
-        ))),
-    };
+    let csv_path = args.csv.as_deref().unwrap_or(Path::new("-"));
+    let csv_err = csv_error(csv_path);
+    let mut csv = args.csv.as_deref().map(csv_writer).transpose()?;
     if let Some(w) = csv.as_mut() {
-        write!(w, "k,t,true_position,true_velocity,true_acceleration,count")?;
+        write!(w, "k,t,true_position,true_velocity,true_acceleration,count").map_err(&csv_err)?;
         for s in &setup.specs {
-            write!(w, ",{0}.velocity,{0}.acceleration", s.text)?;
+            write!(w, ",{0}.velocity,{0}.acceleration", s.text).map_err(&csv_err)?;
         }
-        writeln!(w)?;
+        writeln!(w).map_err(&csv_err)?;
     }
 
     let mut edges = EdgeTracker::new(sim, args.edge_clock_mhz);
@@ -108,7 +104,8 @@ pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
                 w,
                 "{k},{},{},{},{},{}",
                 s.t, s.truth.theta, s.truth.omega, s.truth.alpha, s.count
-            )?;
+            )
+            .map_err(&csv_err)?;
         }
         for (i, b) in banks.iter_mut().enumerate() {
             b.step_with_edges(&count, &[(ff[i] * s.truth.alpha) as f32], &[edge_age], 1);
@@ -116,19 +113,20 @@ pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
             est_omega[i].push(out[0].velocity);
             est_alpha[i].push(out[0].acceleration);
             if let Some(w) = csv.as_mut() {
-                write!(w, ",{},{}", out[0].velocity, out[0].acceleration)?;
+                write!(w, ",{},{}", out[0].velocity, out[0].acceleration).map_err(&csv_err)?;
             }
         }
         if let Some(w) = csv.as_mut() {
-            writeln!(w)?;
+            writeln!(w).map_err(&csv_err)?;
         }
         if k % 8192 == 0 {
             progress.set_position(k);
         }
     }
     if let Some(w) = csv.as_mut() {
-        w.flush()?;
+        w.flush().map_err(&csv_err)?;
     }
+    drop(csv);
     let simulated_s = started.elapsed().as_secs_f64();
     progress.finish_and_clear();
 
@@ -151,6 +149,23 @@ pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
         .collect();
     let elapsed_s = started.elapsed().as_secs_f64();
 
+    // The results first: a plot that cannot be written does not lose them.
+    let profile = args.profile.name();
+    if args.json {
+        let json = serde_json::json!({
+            "profile": profile,
+            "samples": setup.samples,
+            "period_s": setup.axis.period_s,
+            "counts_per_rev": setup.axis.counts_per_rev,
+            "startup_samples": skip,
+            "elapsed_s": elapsed_s,
+            "filters": metrics,
+        });
+        println!("{json}");
+    } else if !csv_to_stdout {
+        print_table(&profile, &setup, &metrics, skip, simulated_s, elapsed_s);
+    }
+
     if let Some(path) = &args.plot {
         plot(
             path,
@@ -164,25 +179,6 @@ pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
         .map_err(|e| {
             anyhow::anyhow!("--plot {}: cannot draw: {}", path.display(), cli::plain(&e))
         })?;
-    }
-
-    if csv_to_stdout {
-        return Ok(());
-    }
-    let profile = args.profile.name();
-    if args.json {
-        let json = serde_json::json!({
-            "profile": profile,
-            "samples": setup.samples,
-            "period_s": setup.axis.period_s,
-            "counts_per_rev": setup.axis.counts_per_rev,
-            "startup_samples": skip,
-            "elapsed_s": elapsed_s,
-            "filters": metrics,
-        });
-        println!("{json}");
-    } else {
-        print_table(&profile, &setup, &metrics, skip, simulated_s, elapsed_s);
     }
     Ok(())
 }
@@ -220,15 +216,83 @@ fn gib(bytes: u128) -> String {
     }
 }
 
-/// `--plot` and `--csv FILE` writable, checked before the run.
+/// The image formats `--plot` writes, by file extension (any case): those
+/// plotters' bitmap backend encodes in this build (its `image` crate has the
+/// png, jpeg and bmp encoders).
+const PLOT_EXTENSIONS: [&str; 4] = ["png", "jpg", "jpeg", "bmp"];
+
+/// `--plot` and `--csv FILE` checked before the run: a format the plot can be
+/// written in, two different files, both writable.
 pub(crate) fn check_outputs(args: &cli::EvaluateArgs) -> Result<()> {
+    let csv = args.csv.as_deref().filter(|p| *p != Path::new("-"));
     if let Some(p) = &args.plot {
+        let ext = p.extension().and_then(|e| e.to_str()).unwrap_or_default();
+        if !PLOT_EXTENSIONS.iter().any(|x| x.eq_ignore_ascii_case(ext)) {
+            let file = match p.extension() {
+                Some(e) => format!("a file ending in `.{}`", e.to_string_lossy()),
+                None => "a file without an extension".to_owned(),
+            };
+            bail!(
+                "--plot {}: cannot draw to {file}: give a .png (or .jpg, .jpeg, .bmp) file",
+                p.display()
+            );
+        }
+        if let Some(c) = csv.filter(|c| same_file(p, c)) {
+            bail!(
+                "--csv {} and --plot {} are the same file (the plot would overwrite the CSV): give each its own",
+                c.display(),
+                p.display()
+            );
+        }
         cli::check_output_file("--plot", p)?;
     }
-    if let Some(p) = args.csv.as_deref().filter(|p| *p != Path::new("-")) {
+    if let Some(p) = csv {
         cli::check_output_file("--csv", p)?;
     }
     Ok(())
+}
+
+/// Whether `a` and `b` name one file: the same path, the same existing file
+/// (a link, another spelling), or the same name in the same directory.
+fn same_file(a: &Path, b: &Path) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    if a == b {
+        return true;
+    }
+    if let (Ok(x), Ok(y)) = (std::fs::metadata(a), std::fs::metadata(b)) {
+        return (x.dev(), x.ino()) == (y.dev(), y.ino());
+    }
+    let place = |p: &Path| {
+        let dir = p.parent().filter(|d| !d.as_os_str().is_empty());
+        let dir = std::fs::canonicalize(dir.unwrap_or(Path::new("."))).ok()?;
+        Some(dir.join(p.file_name()?))
+    };
+    matches!((place(a), place(b)), (Some(x), Some(y)) if x == y)
+}
+
+/// A write error of the `--csv` output, naming the flag and the file (the
+/// I/O error stays in the chain: a closed stdout still ends quietly).
+pub(crate) fn csv_error(path: &Path) -> impl Fn(std::io::Error) -> anyhow::Error + '_ {
+    move |e| {
+        let what = if path == Path::new("-") {
+            "- (stdout)".to_owned()
+        } else {
+            path.display().to_string()
+        };
+        anyhow::Error::new(e).context(format!("--csv {what}: cannot write"))
+    }
+}
+
+/// The `--csv` output: stdout for `-`, else the file, created.
+pub(crate) fn csv_writer(path: &Path) -> Result<Box<dyn Write>> {
+    Ok(if path == Path::new("-") {
+        Box::new(BufWriter::new(std::io::stdout().lock()))
+    } else {
+        let file = std::fs::File::create(path).map_err(|e| {
+            anyhow::anyhow!("--csv {}: cannot create this file: {e}", path.display())
+        })?;
+        Box::new(BufWriter::new(file))
+    })
 }
 
 /// Check every argument; a one-line error names the problem.
@@ -561,6 +625,48 @@ mod tests {
         let (a, b, c, d) = series(10, 2).unwrap();
         assert!(a.capacity() >= 10 && b.capacity() >= 10);
         assert_eq!((c.len(), d.len()), (2, 2));
+    }
+
+    #[test]
+    fn plot_extensions_are_those_the_backend_writes_works() {
+        use plotters::prelude::*;
+        let dir = std::env::temp_dir().join(format!("ee-plot-formats-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let draw = |ext: &str| {
+            let path = dir.join(format!("x.{ext}"));
+            let root = BitMapBackend::new(&path, (8, 8)).into_drawing_area();
+            let written = root.fill(&WHITE).is_ok() && root.present().is_ok();
+            drop(root);
+            let _ = std::fs::remove_file(&path);
+            written
+        };
+        for ext in PLOT_EXTENSIONS {
+            assert!(draw(ext), "{ext}");
+            assert!(draw(&ext.to_ascii_uppercase()), "{ext}");
+        }
+        // Formats of the image crate this build does not encode.
+        for ext in [
+            "gif", "tif", "tiff", "webp", "ico", "ppm", "tga", "qoi", "jpeg2", "svg",
+        ] {
+            assert!(!draw(ext), "{ext} is written: add it to PLOT_EXTENSIONS");
+        }
+        std::fs::remove_dir(&dir).unwrap();
+    }
+
+    #[test]
+    fn same_file_sees_other_spellings_works() {
+        let dir = std::env::temp_dir().join(format!("ee-same-file-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("sub")).unwrap();
+        let a = dir.join("a.png");
+        assert!(same_file(&a, &a));
+        assert!(same_file(&a, &dir.join("sub/../a.png")));
+        assert!(same_file(&a, &dir.join("./a.png")));
+        assert!(!same_file(&a, &dir.join("b.png")));
+        assert!(!same_file(&a, &dir.join("sub/a.png")));
+        std::fs::write(&a, b"x").unwrap();
+        std::os::unix::fs::symlink(&a, dir.join("link.png")).unwrap();
+        assert!(same_file(&dir.join("link.png"), &a));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

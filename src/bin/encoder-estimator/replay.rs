@@ -20,13 +20,13 @@
 
 use crate::cli::EvaluateArgs;
 use crate::plot::Mark;
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use encoder_estimator::config::ServerConfig;
 use encoder_estimator::filter::FilterSpec;
 use encoder_estimator::ipc::abi::AxisEstimate;
 use encoder_estimator::record::{Recording, SampleFrameRecord};
 use encoder_estimator::rt::frame::{FrameProcessor, Outcome};
-use std::io::{BufWriter, Write};
+use std::io::Write;
 use std::path::Path;
 
 /// Half width of the reference's central difference, frames.
@@ -226,18 +226,6 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
         })
         .collect();
 
-    if let Some(csv) = &args.csv {
-        write_csv(csv, &frames, &runs, axes, &reference)?;
-    }
-    if let Some(png) = &args.plot {
-        plot(png, path, &t, &runs, &speed, &reference).map_err(|e| {
-            anyhow::anyhow!(
-                "--plot {}: cannot draw: {}",
-                png.display(),
-                crate::cli::plain(&e)
-            )
-        })?;
-    }
     let json = serde_json::json!({
         "replay": path,
         "service": rec.service_name,
@@ -277,6 +265,19 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
                 m.velocity_rms_difference_vs_first
             );
         }
+    }
+    // After the results: a file that cannot be written does not lose them.
+    if let Some(csv) = &args.csv {
+        write_csv(csv, &frames, &runs, axes, &reference)?;
+    }
+    if let Some(png) = &args.plot {
+        plot(png, path, &t, &runs, &speed, &reference).map_err(|e| {
+            anyhow::anyhow!(
+                "--plot {}: cannot draw: {}",
+                png.display(),
+                crate::cli::plain(&e)
+            )
+        })?;
     }
     Ok(())
 }
@@ -374,14 +375,17 @@ fn write_csv(
     axes: usize,
     reference: &dyn Fn(usize, usize) -> Option<f64>,
 ) -> Result<()> {
-    let mut w: Box<dyn Write> = if path == Path::new("-") {
-        Box::new(BufWriter::new(std::io::stdout().lock()))
-    } else {
-        Box::new(BufWriter::new(
-            std::fs::File::create(path)
-                .with_context(|| format!("cannot create {}", path.display()))?,
-        ))
-    };
+    let mut w = crate::evaluate::csv_writer(path)?;
+    write_rows(&mut w, frames, runs, axes, reference).map_err(crate::evaluate::csv_error(path))
+}
+
+fn write_rows(
+    w: &mut dyn Write,
+    frames: &[SampleFrameRecord],
+    runs: &[Replayed],
+    axes: usize,
+    reference: &dyn Fn(usize, usize) -> Option<f64>,
+) -> std::io::Result<()> {
     write!(
         w,
         "k,sequence,sample_time_ns,axis,count,expected_accel,reference_velocity"
