@@ -728,3 +728,272 @@ fn evaluate_bad_freq_fails() {
     fails_with(&["--profile", "sine", "--freq-hz", "0"], "--freq-hz");
     fails_with(&["--profile", "sine", "--freq-hz", "nan"], "--freq-hz");
 }
+
+// ---- --replay ----
+
+/// The type details iceoryx2 computes for the samples service (a
+/// process-local service: nothing in shared memory).
+fn sample_types() -> iceoryx2_userland_record_and_replay::prelude::ServiceTypes {
+    use encoder_estimator::ipc::abi::{AxisSample, SampleHeader};
+    use iceoryx2::prelude::*;
+    encoder_estimator::ipc::client::quiet_iceoryx2_logs();
+    let node = NodeBuilder::new().create::<local::Service>().unwrap();
+    let name = ServiceName::new(&crate::util::unique_instance("evaltypes")).unwrap();
+    let svc = node
+        .service_builder(&name)
+        .publish_subscribe::<[AxisSample]>()
+        .user_header::<SampleHeader>()
+        .create()
+        .unwrap();
+    let d = svc.static_config().message_type_details();
+    iceoryx2_userland_record_and_replay::prelude::ServiceTypes {
+        payload: d.payload,
+        user_header: d.user_header,
+        system_header: d.header,
+    }
+}
+
+/// Writes a samples recording (HUMANREADABLE) of `frames` frames of `axes`
+/// axes, one every `period_ns` (sequence 1, 2, …), frame k's axis a at count
+/// `count(k, a)` with ă = `accel` rad/s²; record k is stamped `stamp_ms(k)`.
+fn write_recording(
+    path: &std::path::Path,
+    frames: u64,
+    axes: usize,
+    period_ns: u64,
+    count: impl Fn(u64, usize) -> i32,
+    accel: f32,
+    stamp_ms: impl Fn(u64) -> u64,
+) {
+    use encoder_estimator::ipc::abi::{ABI_VERSION, AxisSample, SampleHeader};
+    use encoder_estimator::record::{
+        RecordWriter, Representation, sample_header_bytes, samples_bytes,
+    };
+    let types = sample_types();
+    let system = vec![0x5au8; types.system_header.size()];
+    let mut w = RecordWriter::create(
+        path,
+        "encoder-estimator/evaluate/samples",
+        types,
+        Representation::HumanReadable,
+    )
+    .unwrap();
+    for k in 0..frames {
+        let h = SampleHeader {
+            sequence: 1 + k,
+            sample_time_ns: 1_000_000_000 + k * period_ns,
+            axis_count: axes as u32,
+            flags: 0,
+            abi_version: ABI_VERSION,
+            reserved: 0,
+        };
+        let s: Vec<AxisSample> = (0..axes)
+            .map(|a| AxisSample {
+                count: count(k, a),
+                expected_accel: accel,
+                edge_age_ns: u32::MAX,
+                reserved: 0,
+            })
+            .collect();
+        w.write(
+            std::time::Duration::from_millis(stamp_ms(k)),
+            &system,
+            &sample_header_bytes(&h),
+            &samples_bytes(&s),
+        )
+        .unwrap();
+    }
+}
+
+/// Milliseconds since the first frame of a frame at `period_ns`.
+fn on_time(period_ns: u64) -> impl Fn(u64) -> u64 {
+    move |k| k * period_ns / 1_000_000
+}
+
+/// `evaluate --replay FILE ARGS --csv -`: the header and the rows, as text
+/// (`reference_velocity` is empty near the ends).
+fn replay_csv(file: &std::path::Path, args: &[&str]) -> (Vec<String>, Vec<Vec<String>>) {
+    let mut all = vec!["--replay", file.to_str().unwrap()];
+    all.extend_from_slice(args);
+    all.extend(["--csv", "-"]);
+    let out = evaluate(&all);
+    assert!(
+        out.status.success(),
+        "evaluate {all:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    let mut lines = text
+        .lines()
+        .map(|l| l.split(',').map(str::to_owned).collect());
+    let header = lines.next().expect("a header");
+    (header, lines.collect())
+}
+
+/// The column `name` of a replay CSV, as numbers (`None` where empty).
+fn replay_column(header: &[String], rows: &[Vec<String>], name: &str) -> Vec<Option<f64>> {
+    let i = header
+        .iter()
+        .position(|h| h == name)
+        .unwrap_or_else(|| panic!("no column {name} in {header:?}"));
+    rows.iter().map(|r| r[i].parse().ok()).collect()
+}
+
+#[test]
+fn evaluate_replay_takes_the_encoder_from_counts_per_rev() {
+    // Before: the paper's 8192 counts/rev whatever --counts-per-rev said.
+    // A 4096-count encoder turning at 50 rad/s, sampled every 150 µs
+    // (4.89 counts a period).
+    let dir = Scratch::new("eval-replay-cpr");
+    let file = dir.join("samples.iox2");
+    let (omega, t, cpr) = (50.0, 150e-6, 4096.0);
+    let count = |k: u64| (omega * k as f64 * t * cpr / core::f64::consts::TAU).floor() as i32;
+    write_recording(
+        &file,
+        600,
+        1,
+        150_000,
+        |k, _| count(k),
+        0.0,
+        on_time(150_000),
+    );
+    let (h4, r4) = replay_csv(
+        &file,
+        &["--counts-per-rev", "4096", "--filters", "m-method,sslkf"],
+    );
+    let (h8, r8) = replay_csv(&file, &["--filters", "m-method,sslkf"]);
+    assert_eq!(r4.len(), r8.len());
+    // A count is 2π/4096 rad against 2π/8192: the position-linear M-method
+    // and the reference are twice as fast: the reference (f64, a power of two
+    // scales without rounding) exactly, the M-method's f32 within a few ulps.
+    for (name, ulps) in [("reference_velocity", 0.0), ("m-method.velocity", 4.0)] {
+        let (a, b) = (replay_column(&h4, &r4, name), replay_column(&h8, &r8, name));
+        assert!(a.iter().filter(|v| v.is_some()).count() > 500, "{name}");
+        for (k, (a, b)) in a.iter().zip(&b).enumerate() {
+            let (Some(a), Some(b)) = (a, b) else {
+                assert_eq!(a.is_some(), b.is_some(), "{name}, row {k}");
+                continue;
+            };
+            let tolerance = ulps * f64::from(f32::EPSILON) * a.abs();
+            assert!(
+                (a - 2.0 * b).abs() <= tolerance,
+                "{name}, row {k}: {a} vs 2 × {b}"
+            );
+        }
+    }
+    // With the right encoder the estimates are the true 50 rad/s: the
+    // M-method's mean over the last 500 frames is the count advance over
+    // them (within a count: 2π/4096/(500 T) = 0.02 rad/s), the SSLKF tracks it.
+    let mean = |v: &[Option<f64>]| v.iter().map(|x| x.unwrap()).sum::<f64>() / v.len() as f64;
+    let m4 = replay_column(&h4, &r4, "m-method.velocity");
+    let m8 = replay_column(&h8, &r8, "m-method.velocity");
+    let (m4, m8) = (mean(&m4[m4.len() - 500..]), mean(&m8[m8.len() - 500..]));
+    assert!(
+        (m4 - omega).abs() < 0.03,
+        "M-method at 4096 counts/rev: {m4}"
+    );
+    assert!(
+        (m8 - omega / 2.0).abs() < 0.03,
+        "M-method at 8192 counts/rev: {m8}"
+    );
+    let s4 = replay_column(&h4, &r4, "sslkf.velocity");
+    let s4 = mean(&s4[s4.len() - 500..]);
+    assert!((s4 - omega).abs() < 0.1, "sslkf at 4096 counts/rev: {s4}");
+}
+
+#[test]
+fn evaluate_replay_takes_the_limits_from_omega_max_and_accel_max() {
+    // As `serve` with these limits: a count step beyond 1.5·ωmax·T (in counts)
+    // + 2 is a jump, an ă beyond --accel-max is clamped; both flagged per axis.
+    // 60 r/min at 150 µs on 8192 counts/rev is 1.2288 counts a period:
+    // ceil(1.5 · 1.2288) + 2 = 4 counts, so 5 counts a period jump; the
+    // default 6000 r/min allows 187.
+    const COUNT_JUMP: u32 = 1 << 1;
+    const INVALID_INPUT: u32 = 1 << 3;
+    let dir = Scratch::new("eval-replay-limits");
+    let file = dir.join("samples.iox2");
+    write_recording(
+        &file,
+        200,
+        1,
+        150_000,
+        |k, _| 5 * k as i32,
+        30_000.0,
+        on_time(150_000),
+    );
+    let flags = |args: &[&str]| -> Vec<u32> {
+        let mut all = vec!["--filters", "sslkf"];
+        all.extend_from_slice(args);
+        let (h, r) = replay_csv(&file, &all);
+        replay_column(&h, &r, "sslkf.status")
+            .iter()
+            .map(|s| s.unwrap() as u32)
+            .collect()
+    };
+    let all_rows = |v: &[u32], bit: u32| v[1..].iter().all(|s| s & bit != 0);
+    let no_row = |v: &[u32], bit: u32| v.iter().all(|s| s & bit == 0);
+    let default = flags(&[]);
+    assert!(
+        no_row(&default, COUNT_JUMP) && no_row(&default, INVALID_INPUT),
+        "{default:?}"
+    );
+    let slow = flags(&["--omega-max-rpm", "60"]);
+    assert!(
+        all_rows(&slow, COUNT_JUMP) && no_row(&slow, INVALID_INPUT),
+        "{slow:?}"
+    );
+    let weak = flags(&["--accel-max", "20000"]);
+    assert!(
+        all_rows(&weak, INVALID_INPUT) && no_row(&weak, COUNT_JUMP),
+        "{weak:?}"
+    );
+    // A value the drive cannot have is refused as for a simulation.
+    let f = file.to_str().unwrap();
+    fails_with(
+        &["--replay", f, "--counts-per-rev", "0"],
+        "--counts-per-rev must be at least 1",
+    );
+    fails_with(
+        &["--replay", f, "--omega-max-rpm", "0"],
+        "--omega-max-rpm must be",
+    );
+    fails_with(
+        &["--replay", f, "--accel-max", "nan"],
+        "--accel-max must be",
+    );
+}
+
+#[test]
+fn evaluate_replay_refuses_the_simulation_flags() {
+    // Before: accepted and silently ignored (only --profile was refused).
+    let dir = Scratch::new("eval-replay-sim");
+    let file = dir.join("samples.iox2");
+    write_recording(
+        &file,
+        60,
+        1,
+        150_000,
+        |k, _| k as i32,
+        0.0,
+        on_time(150_000),
+    );
+    let f = file.to_str().unwrap();
+    for (flag, value) in [
+        ("--profile", "sine"),
+        ("--speed-rpm", "100"),
+        ("--accel", "5"),
+        ("--freq-hz", "2"),
+        ("--from-rpm", "1"),
+        ("--samples", "10"),
+        ("--duration-ms", "5"),
+        ("--edge-clock-mhz", "0"),
+    ] {
+        let out = evaluate(&["--replay", f, flag, value]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{flag}: {err}");
+        assert!(
+            err.contains("cannot be used with") && err.contains(flag) && err.contains("--replay"),
+            "{flag}: {err}"
+        );
+    }
+}

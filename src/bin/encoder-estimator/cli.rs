@@ -456,34 +456,41 @@ pub struct EvaluateArgs {
     #[arg(long, value_enum, default_value_t = ProfileName::Ramp, conflicts_with = "replay")]
     pub profile: ProfileName,
     /// Speed (constant, trapezoid plateau, sine amplitudes, step height), r/min.
-    #[arg(long, default_value_t = 600.0)]
+    #[arg(long, default_value_t = 600.0, conflicts_with = "replay")]
     pub speed_rpm: f64,
     /// Acceleration for ramp and trapezoid, rad/s².
-    #[arg(long, default_value_t = 1000.0)]
+    #[arg(long, default_value_t = 1000.0, conflicts_with = "replay")]
     pub accel: f64,
     /// Frequency of the sine profile (base frequency of irregular-sine), Hz.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, conflicts_with = "replay")]
     pub freq_hz: f64,
     /// Initial speed of the speed-change profile, r/min (the other profiles start from rest).
-    #[arg(long, default_value_t = 96.0)]
+    #[arg(long, default_value_t = 96.0, conflicts_with = "replay")]
     pub from_rpm: f64,
     /// Number of samples (overrides --duration-ms).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "replay")]
     pub samples: Option<u64>,
     /// Duration of the run, ms.
-    #[arg(long, default_value_t = 100.0, allow_negative_numbers = true)]
+    #[arg(
+        long,
+        default_value_t = 100.0,
+        allow_negative_numbers = true,
+        conflicts_with = "replay"
+    )]
     pub duration_ms: f64,
-    /// Encoder counts per revolution.
+    /// Encoder counts per revolution (with --replay: the recorded encoder's).
     #[arg(long, default_value_t = 8192)]
     pub counts_per_rev: u32,
     /// Sampling period, µs [default: 150; with --replay: the recording's, and a
     /// value that contradicts it is refused].
     #[arg(long)]
     pub period_us: Option<f64>,
-    /// Largest speed of the drive, r/min (SSLKF scaling; the profile must stay below it).
+    /// Largest speed of the drive, r/min (SSLKF scaling; the profile must stay
+    /// below it; with --replay also the count-jump limit, as in `serve`).
     #[arg(long, default_value_t = 6000.0)]
     pub omega_max_rpm: f64,
-    /// Largest acceleration of the drive, rad/s².
+    /// Largest acceleration of the drive, rad/s² (with --replay also the limit
+    /// of the recorded ă, as in `serve`).
     #[arg(long, default_value_t = 50_000.0)]
     pub accel_max: f64,
     /// Filter specs, comma-separated (repeatable). Default: the papers' comparison.
@@ -491,8 +498,9 @@ pub struct EvaluateArgs {
     pub filters: Vec<String>,
     /// Edge-capture clock of the simulated encoder, MHz: the filters that use
     /// edge times (`sslkf:edges`, `mt-method`) get the last edge's age
-    /// quantised to it; 0 = the source reports no edge times.
-    #[arg(long, default_value_t = 10.0)]
+    /// quantised to it; 0 = the source reports no edge times (not with
+    /// --replay: a recording has the edge ages its source sent).
+    #[arg(long, default_value_t = 10.0, conflicts_with = "replay")]
     pub edge_clock_mhz: f64,
     /// Write one row per sample (`-` for stdout).
     #[arg(long)]
@@ -505,6 +513,10 @@ pub struct EvaluateArgs {
     pub json: bool,
     /// Run the filters offline on a recorded samples stream (an iceoryx2 record
     /// file, from `record` or `iox2 service record`) instead of a simulated profile.
+    /// The encoder and drive flags (--counts-per-rev, --omega-max-rpm,
+    /// --accel-max; --period-us) describe the recorded axes; the motion flags
+    /// (--profile, --speed-rpm, --accel, --freq-hz, --from-rpm, --samples,
+    /// --duration-ms) and --edge-clock-mhz are refused with it.
     #[arg(long)]
     pub replay: Option<PathBuf>,
 }

@@ -301,21 +301,8 @@ fn validate(args: &cli::EvaluateArgs) -> Result<Setup> {
     if !(period_us.is_finite() && period_us > 0.0) {
         bail!("--period-us must be a finite number > 0, got {period_us}");
     }
-    if args.counts_per_rev == 0 {
-        bail!("--counts-per-rev must be at least 1, got 0");
-    }
-    if !(args.omega_max_rpm.is_finite() && args.omega_max_rpm > 0.0) {
-        bail!(
-            "--omega-max-rpm must be a finite number > 0, got {}",
-            args.omega_max_rpm
-        );
-    }
-    if !(args.accel_max.is_finite() && args.accel_max > 0.0) {
-        bail!(
-            "--accel-max must be a finite number > 0, got {}",
-            args.accel_max
-        );
-    }
+    let period_s = period_us / 1e6;
+    let axis = drive(args, period_s)?;
     if !(args.edge_clock_mhz.is_finite() && args.edge_clock_mhz >= 0.0) {
         bail!(
             "--edge-clock-mhz must be a finite number >= 0, got {}",
@@ -325,7 +312,6 @@ fn validate(args: &cli::EvaluateArgs) -> Result<Setup> {
     if !args.speed_rpm.is_finite() {
         bail!("--speed-rpm must be finite, got {}", args.speed_rpm);
     }
-    let period_s = period_us / 1e6;
     let samples = match args.samples {
         Some(0) => bail!("--samples must be at least 1, got 0"),
         Some(n) => n,
@@ -377,9 +363,8 @@ fn validate(args: &cli::EvaluateArgs) -> Result<Setup> {
         duration_s,
         period_s,
     });
-    let omega_max = args.omega_max_rpm * TAU / 60.0;
     let peak = profile.max_speed(duration_s);
-    if peak > omega_max {
+    if peak > axis.omega_max {
         bail!(
             "the profile reaches {:.1} r/min, above --omega-max-rpm {}",
             peak * 60.0 / TAU,
@@ -394,14 +379,36 @@ fn validate(args: &cli::EvaluateArgs) -> Result<Setup> {
     let specs = FilterSpec::parse_list(&text).map_err(|e| anyhow::anyhow!("--filters: {e}"))?;
     Ok(Setup {
         profile,
-        axis: AxisConfig {
-            counts_per_rev: args.counts_per_rev,
-            period_s,
-            omega_max,
-            accel_max: args.accel_max,
-        },
+        axis,
         samples,
         specs,
+    })
+}
+
+/// The encoder and the drive's limits (`--counts-per-rev`, `--omega-max-rpm`,
+/// `--accel-max`), checked, at a sampling period of `period_s`: the simulated
+/// axis, or each recorded axis of a replay.
+pub(crate) fn drive(args: &cli::EvaluateArgs, period_s: f64) -> Result<AxisConfig> {
+    if args.counts_per_rev == 0 {
+        bail!("--counts-per-rev must be at least 1, got 0");
+    }
+    if !(args.omega_max_rpm.is_finite() && args.omega_max_rpm > 0.0) {
+        bail!(
+            "--omega-max-rpm must be a finite number > 0, got {}",
+            args.omega_max_rpm
+        );
+    }
+    if !(args.accel_max.is_finite() && args.accel_max > 0.0) {
+        bail!(
+            "--accel-max must be a finite number > 0, got {}",
+            args.accel_max
+        );
+    }
+    Ok(AxisConfig {
+        counts_per_rev: args.counts_per_rev,
+        period_s,
+        omega_max: args.omega_max_rpm * TAU / 60.0,
+        accel_max: args.accel_max,
     })
 }
 

@@ -2,8 +2,11 @@
 //! stream (from `record` or `iox2 service record`), with the recorded counts,
 //! ă and sample times.
 //!
-//! Each filter spec gets the server's own [`FrameProcessor`], built as
-//! `serve --axes N --period-us T --filter SPEC` builds it, and sees the
+//! Each filter spec gets the server's own [`FrameProcessor`], built as a
+//! server builds it for N axes of that filter on the encoder and limits of
+//! `--counts-per-rev`, `--omega-max-rpm` and `--accel-max` (by default the
+//! paper's drive: what `serve --axes N --period-us T --filter SPEC` runs;
+//! otherwise a `serve --config` with those keys on every axis), and sees the
 //! frames in recorded order — sequence gaps become extra prediction periods,
 //! a new publisher (a change in iceoryx2's system header ids) re-initialises —
 //! so its estimates are bit for bit those a live server with that spec
@@ -21,8 +24,8 @@
 use crate::cli::EvaluateArgs;
 use crate::plot::Mark;
 use anyhow::{Result, bail};
-use encoder_estimator::config::ServerConfig;
-use encoder_estimator::filter::FilterSpec;
+use encoder_estimator::config::{self, AxisSetup};
+use encoder_estimator::filter::{AxisConfig, FilterSpec};
 use encoder_estimator::ipc::abi::AxisEstimate;
 use encoder_estimator::record::{Recording, SampleFrameRecord};
 use encoder_estimator::rt::frame::{FrameProcessor, Outcome};
@@ -43,17 +46,17 @@ struct Replayed {
     restarts: u64,
 }
 
-/// Steps `frames` through a fresh server frame processor for `spec`.
+/// Steps `frames` through a fresh server frame processor for `spec`, every
+/// one of the `axes` axes on `drive` (as `serve --config` builds it).
 fn replay(
     frames: &[SampleFrameRecord],
     axes: usize,
-    period_us: f64,
+    drive: &AxisConfig,
     spec: &FilterSpec,
 ) -> Result<Replayed> {
-    let config = ServerConfig::uniform(axes, period_us, &spec.text)
-        .map_err(|e| anyhow::anyhow!("filter `{}`: {:#}", spec.text, crate::cli::flagged(e)))?;
-    let mut p = FrameProcessor::new(&config.axes)
-        .map_err(|e| anyhow::anyhow!("filter `{}`, {}: {}", spec.text, e.axis, e.source))?;
+    config::check_server_spec(spec).map_err(|e| anyhow::anyhow!("--filters {e}"))?;
+    let mut p = FrameProcessor::new(&AxisSetup::uniform(axes, *drive, spec))
+        .map_err(|e| anyhow::anyhow!("filter `{}`: {}", spec.text, e.source))?;
     let mut outputs = Vec::with_capacity(frames.len());
     let mut origin: Option<&[u8]> = None;
     for (i, f) in frames.iter().enumerate() {
@@ -102,7 +105,16 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
             path.display()
         );
     }
+    if config::check_axes(axes).is_err() {
+        bail!(
+            "{}: frames of {axes} axes: a server takes 1 to {}",
+            path.display(),
+            config::MAX_AXES
+        );
+    }
     let period_us = period_of(&frames, args.period_us, path)?;
+    let period_s = config::check_period_us(period_us).map_err(crate::cli::flagged)?;
+    let drive = crate::evaluate::drive(args, period_s)?;
     crate::evaluate::check_outputs(args)?;
     if args.json && args.csv.as_deref() == Some(Path::new("-")) {
         bail!("--json conflicts with --csv - (both write to stdout): write the CSV to a file");
@@ -115,11 +127,9 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
     let specs = FilterSpec::parse_list(&text).map_err(|e| anyhow::anyhow!("--filters: {e}"))?;
     let runs: Vec<Replayed> = specs
         .iter()
-        .map(|s| replay(&frames, axes, period_us, s))
+        .map(|s| replay(&frames, axes, &drive, s))
         .collect::<Result<_>>()?;
-    let config =
-        ServerConfig::uniform(axes, period_us, &specs[0].text).map_err(crate::cli::flagged)?;
-    let counts_per_rev = f64::from(config.axes[0].axis.counts_per_rev);
+    let counts_per_rev = f64::from(drive.counts_per_rev);
 
     // Unwrapped positions (rad) and times (s) of every frame and axis.
     let n = frames.len();
@@ -204,7 +214,6 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
             (s / c as f64).sqrt()
         }
     };
-    let period_s = period_us * 1e-6;
     let metrics: Vec<ReplayMetrics> = runs
         .iter()
         .enumerate()
