@@ -505,7 +505,8 @@ pub struct EvaluateArgs {
     /// Write one row per sample (`-` for stdout).
     #[arg(long)]
     pub csv: Option<PathBuf>,
-    /// Draw speed and acceleration against time to this PNG.
+    /// Draw speed and acceleration against time to this PNG (or .jpg, .jpeg,
+    /// .bmp: the format follows the extension).
     #[arg(long)]
     pub plot: Option<PathBuf>,
     /// One JSON object on stdout.
