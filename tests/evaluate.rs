@@ -997,3 +997,49 @@ fn evaluate_replay_refuses_the_simulation_flags() {
         );
     }
 }
+
+#[test]
+fn evaluate_replay_of_a_recording_too_short_for_the_reference_fails() {
+    // The reference at frame k is (θ(k+25) − θ(k−25))/(t(k+25) − t(k−25)):
+    // it needs 2·25 + 1 = 51 frames. Before: NaN metrics (JSON null), exit 0.
+    let dir = Scratch::new("eval-replay-short");
+    for frames in [2u64, 5, 50] {
+        let file = dir.join(format!("{frames}.iox2"));
+        write_recording(
+            &file,
+            frames,
+            1,
+            150_000,
+            |k, _| 3 * k as i32,
+            0.0,
+            on_time(150_000),
+        );
+        let args = ["--replay", file.to_str().unwrap(), "--json"];
+        fails_with(
+            &args,
+            &format!("{frames} frames recorded; the metrics need at least 51"),
+        );
+    }
+    let file = dir.join("51.iox2");
+    write_recording(
+        &file,
+        51,
+        1,
+        150_000,
+        |k, _| 3 * k as i32,
+        0.0,
+        on_time(150_000),
+    );
+    let out = evaluate(&["--replay", file.to_str().unwrap(), "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["frames"], 51);
+    let f = &v["filters"][0];
+    for k in ["velocity_noise_rms", "velocity_rms_vs_reference", "lag_s"] {
+        assert!(f[k].as_f64().is_some_and(f64::is_finite), "{k}: {f}");
+    }
+}

@@ -98,6 +98,16 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
     let Some(first) = frames.first() else {
         bail!("{}: no frames recorded", path.display());
     };
+    // The reference of frame k needs frames k ± W: a shorter recording has
+    // none, and every metric would be NaN.
+    let needed = 2 * REFERENCE_HALF_WIDTH + 1;
+    if frames.len() < needed {
+        bail!(
+            "{}: {} frames recorded; the metrics need at least {needed} (the reference speed is a central difference over ±{REFERENCE_HALF_WIDTH} frames)",
+            path.display(),
+            frames.len()
+        );
+    }
     let axes = first.header.axis_count as usize;
     if frames.iter().any(|f| f.samples.len() != axes) {
         bail!(
