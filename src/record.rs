@@ -380,6 +380,19 @@ fn check_sizes(
     Ok(())
 }
 
+/// Record `record`'s timestamp `ms` against the one before, `last_ms`:
+/// iceoryx2's reader refuses a recording that goes back in time (its
+/// `CorruptedTimeline`), so the check refuses it first, naming the record.
+/// `Ok` the new last timestamp.
+fn check_timeline(record: u64, ms: u64, last_ms: u64) -> Result<u64, String> {
+    if ms < last_ms {
+        return Err(format!(
+            "record {record} is stamped {ms} ms, before the {last_ms} ms of the record before it (a recording never goes back in time)"
+        ));
+    }
+    Ok(ms)
+}
+
 /// Checks an `IOX2DUMP` file: its raw header field by field, then every
 /// record's lengths against the header's sizes and the bytes left.
 fn validate_iox2dump(b: &[u8]) -> Result<(), String> {
@@ -447,10 +460,12 @@ fn validate_iox2dump(b: &[u8]) -> Result<(), String> {
         *at += len as usize;
         Ok(len)
     };
+    let mut last_ms = 0u64;
     while at < b.len() {
         if b.len() - at < 8 {
             return Err(format!("record {record} is cut short in its timestamp"));
         }
+        last_ms = check_timeline(record, le_u64(b, at), last_ms)?;
         at += 8;
         let sys = field(&mut at, "system header", record)?;
         let usr = field(&mut at, "user header", record)?;
@@ -468,6 +483,7 @@ fn validate_human_readable(records: &[u8]) -> Result<(), String> {
     const PREFIXES: [&[u8]; 4] = [b"time:     ", b"sys head: ", b"usr head: ", b"payload:  "];
     let mut which = 0usize;
     let mut record = 0u64;
+    let mut last_ms = 0u64;
     let mut lines = records.split(|&c| c == b'\n').peekable();
     while let Some(line) = lines.next() {
         if line.is_empty() {
@@ -488,7 +504,13 @@ fn validate_human_readable(records: &[u8]) -> Result<(), String> {
         }
         let text = core::str::from_utf8(value).unwrap_or_default();
         let ok = if which == 0 {
-            text.parse::<u64>().is_ok()
+            match text.parse::<u64>() {
+                Ok(ms) => {
+                    last_ms = check_timeline(record, ms, last_ms)?;
+                    true
+                }
+                Err(_) => false,
+            }
         } else {
             text.split_ascii_whitespace()
                 .all(|t| t.len() <= 2 && u8::from_str_radix(t, 16).is_ok())
@@ -536,8 +558,9 @@ impl std::error::Error for InvalidRecord {}
 /// header before it is parsed by iceoryx2's serde reader), otherwise
 /// `IOX2DUMP`, whose raw header is checked field by field for this build's
 /// iceoryx2 layout. Every record's lengths are checked against the file's
-/// size; no input makes it (or the reader after it) panic or allocate more
-/// than the file's size.
+/// size, and its timestamp against the record before (never earlier); no
+/// input makes it (or the reader after it) panic or allocate more than the
+/// file's size.
 pub fn validate(bytes: &[u8]) -> Result<Representation, InvalidRecord> {
     validate_representation(bytes).map_err(|reason| InvalidRecord { reason })
 }

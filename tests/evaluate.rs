@@ -765,19 +765,28 @@ fn write_recording(
     accel: f32,
     stamp_ms: impl Fn(u64) -> u64,
 ) {
+    let rep = encoder_estimator::record::Representation::HumanReadable;
+    write_recording_as(rep, path, frames, axes, period_ns, count, accel, stamp_ms);
+}
+
+/// [`write_recording`] in representation `rep`.
+#[allow(clippy::too_many_arguments)]
+fn write_recording_as(
+    rep: encoder_estimator::record::Representation,
+    path: &std::path::Path,
+    frames: u64,
+    axes: usize,
+    period_ns: u64,
+    count: impl Fn(u64, usize) -> i32,
+    accel: f32,
+    stamp_ms: impl Fn(u64) -> u64,
+) {
     use encoder_estimator::ipc::abi::{ABI_VERSION, AxisSample, SampleHeader};
-    use encoder_estimator::record::{
-        RecordWriter, Representation, sample_header_bytes, samples_bytes,
-    };
+    use encoder_estimator::record::{RecordWriter, sample_header_bytes, samples_bytes};
     let types = sample_types();
     let system = vec![0x5au8; types.system_header.size()];
-    let mut w = RecordWriter::create(
-        path,
-        "encoder-estimator/evaluate/samples",
-        types,
-        Representation::HumanReadable,
-    )
-    .unwrap();
+    let mut w =
+        RecordWriter::create(path, "encoder-estimator/evaluate/samples", types, rep).unwrap();
     for k in 0..frames {
         let h = SampleHeader {
             sequence: 1 + k,
@@ -1042,4 +1051,78 @@ fn evaluate_replay_of_a_recording_too_short_for_the_reference_fails() {
     for k in ["velocity_noise_rms", "velocity_rms_vs_reference", "lag_s"] {
         assert!(f[k].as_f64().is_some_and(f64::is_finite), "{k}: {f}");
     }
+}
+
+#[test]
+fn evaluate_replay_of_a_recording_back_in_time_is_refused_as_not_a_record_file() {
+    // iceoryx2's reader refuses records stamped earlier than the one before;
+    // before, the validator let them through and the error was
+    // `corrupted record (CorruptedTimeline)`. Now it is the one line of every
+    // other malformed file, naming the record.
+    use encoder_estimator::record::Representation;
+    let dir = Scratch::new("eval-replay-reversed");
+    // HUMANREADABLE, 100 frames 1 ms apart, records in reverse order:
+    // record 0 is stamped 99 ms, record 1 98 ms.
+    let forward = dir.join("forward.iox2");
+    write_recording(&forward, 100, 1, 1_000_000, |k, _| k as i32, 0.0, |k| k);
+    let text = std::fs::read_to_string(&forward).unwrap();
+    let marker = "### Recorded Data Start ###\n";
+    let (head, body) = text.split_once(marker).unwrap();
+    let records: Vec<&str> = body
+        .split("\n\n")
+        .filter(|r| !r.trim().is_empty())
+        .collect();
+    assert_eq!(records.len(), 100);
+    assert!(records[99].starts_with("time:     99\n"));
+    let reversed: Vec<&str> = records.into_iter().rev().collect();
+    let human = dir.join("reversed.iox2");
+    std::fs::write(
+        &human,
+        format!("{head}{marker}{}\n\n", reversed.join("\n\n")),
+    )
+    .unwrap();
+    // IOX2DUMP: the first record's timestamp (the 8 bytes after the header)
+    // set to 1000 ms, after the 1 ms of record 1.
+    let dump = dir.join("dump.iox2");
+    write_recording_as(
+        Representation::Iox2Dump,
+        &dump,
+        100,
+        1,
+        1_000_000,
+        |k, _| k as i32,
+        0.0,
+        |k| k,
+    );
+    let mut bytes = std::fs::read(&dump).unwrap();
+    let h = size_of::<iceoryx2_userland_record_and_replay::record_header::RecordHeader>();
+    assert_eq!(bytes[h..h + 8], 0u64.to_le_bytes());
+    bytes[h..h + 8].copy_from_slice(&1000u64.to_le_bytes());
+    std::fs::write(&dump, &bytes).unwrap();
+    for (file, why) in [
+        (
+            &human,
+            "record 1 is stamped 98 ms, before the 99 ms of the record before it",
+        ),
+        (
+            &dump,
+            "record 1 is stamped 1 ms, before the 1000 ms of the record before it",
+        ),
+    ] {
+        let f = file.to_str().unwrap();
+        let args = ["--replay", f];
+        fails_with(
+            &args,
+            &format!("{f}: not an iceoryx2 record file of this build: {why}"),
+        );
+        let err = String::from_utf8_lossy(&evaluate(&args).stderr).into_owned();
+        assert!(!err.contains("CorruptedTimeline"), "{err}");
+    }
+    // The forward file is read.
+    let out = evaluate(&["--replay", forward.to_str().unwrap(), "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
