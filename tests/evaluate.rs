@@ -1126,3 +1126,33 @@ fn evaluate_replay_of_a_recording_back_in_time_is_refused_as_not_a_record_file()
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+#[test]
+fn evaluate_replay_does_not_overwrite_its_recording() {
+    // Before: `--csv` the recording's own path replaced it by the CSV.
+    let dir = Scratch::new("eval-replay-self");
+    let file = dir.join("samples.png");
+    write_recording(
+        &file,
+        60,
+        1,
+        150_000,
+        |k, _| k as i32,
+        0.0,
+        on_time(150_000),
+    );
+    let before = std::fs::read(&file).unwrap();
+    let f = file.to_str().unwrap();
+    let other = format!("{}/./samples.png", dir.display());
+    fails_with(&["--replay", f, "--csv", f], "--csv");
+    fails_with(
+        &["--replay", f, "--csv", &other],
+        "is the --replay recording",
+    );
+    fails_with(&["--replay", f, "--plot", f], "--plot");
+    fails_with(
+        &["--replay", f, "--plot", &other],
+        "is the --replay recording",
+    );
+    assert_eq!(std::fs::read(&file).unwrap(), before);
+}

@@ -222,9 +222,20 @@ fn gib(bytes: u128) -> String {
 const PLOT_EXTENSIONS: [&str; 4] = ["png", "jpg", "jpeg", "bmp"];
 
 /// `--plot` and `--csv FILE` checked before the run: a format the plot can be
-/// written in, two different files, both writable.
+/// written in, two different files, neither the `--replay` recording, both
+/// writable.
 pub(crate) fn check_outputs(args: &cli::EvaluateArgs) -> Result<()> {
     let csv = args.csv.as_deref().filter(|p| *p != Path::new("-"));
+    for (flag, out) in [("--csv", csv), ("--plot", args.plot.as_deref())] {
+        if let (Some(out), Some(input)) = (out, &args.replay) {
+            if same_file(out, input) {
+                bail!(
+                    "{flag} {} is the --replay recording (it would be overwritten): give another file",
+                    out.display()
+                );
+            }
+        }
+    }
     if let Some(p) = &args.plot {
         let ext = p.extension().and_then(|e| e.to_str()).unwrap_or_default();
         if !PLOT_EXTENSIONS.iter().any(|x| x.eq_ignore_ascii_case(ext)) {
