@@ -894,23 +894,25 @@ impl ToArgv for ServeArgs {
 impl ToArgv for SourceArgs {
     const COMMAND: &'static str = "source";
     fn fields(&self) -> Vec<(&'static str, Option<String>)> {
+        // --replay takes the axes and the motion from the file (the simulation's
+        // flags conflict with it), and --speed needs --replay.
+        let sim = |v: Option<String>| v.filter(|_| self.replay.is_none());
         vec![
             ("instance", some(&self.instance.instance)),
-            // --replay takes the axes from the file, and --speed needs --replay.
-            ("axes", some(self.axes).filter(|_| self.replay.is_none())),
+            ("axes", sim(some(self.axes))),
             ("period_us", some(self.period_us)),
-            ("profile", Some(self.profile.name())),
-            ("speed_rpm", some(self.speed_rpm)),
-            ("accel", some(self.accel)),
-            ("freq_hz", some(self.freq_hz)),
-            ("from_rpm", some(self.from_rpm)),
-            ("counts_per_rev", some(self.counts_per_rev)),
-            ("ff", some(self.ff)),
-            ("edge_clock_mhz", some(self.edge_clock_mhz)),
+            ("profile", sim(Some(self.profile.name()))),
+            ("speed_rpm", sim(some(self.speed_rpm))),
+            ("accel", sim(some(self.accel))),
+            ("freq_hz", sim(some(self.freq_hz))),
+            ("from_rpm", sim(some(self.from_rpm))),
+            ("counts_per_rev", sim(some(self.counts_per_rev))),
+            ("ff", sim(some(self.ff))),
+            ("edge_clock_mhz", sim(some(self.edge_clock_mhz))),
             ("frames", opt(&self.frames)),
             ("cpu", opt(&self.cpu)),
             ("priority", some(self.priority)),
-            ("first_sequence", some(self.first_sequence)),
+            ("first_sequence", sim(some(self.first_sequence))),
             ("no_pacing", flag(self.no_pacing)),
             ("linger_ms", some(self.linger_ms)),
             ("json", flag(self.json)),
@@ -975,23 +977,24 @@ mod tests {
     #[test]
     fn source_args_argv_round_trips_works() {
         let mut sut = defaults::<SourceArgs>(&[]);
-        sut.profile = ProfileName::Trapezoid;
         sut.frames = Some(5);
         sut.cpu = Some(0);
         sut.priority = 70;
         sut.no_pacing = true;
-        sut.ff = 0.5;
         sut.replay = Some("/tmp/r e/samples.iox2".into());
         sut.speed = 2.5;
-        sut.edge_clock_mhz = 2.5;
         let Command::Source(back) = reparse(sut.argv()) else {
             panic!("not source")
         };
         assert_eq!(format!("{back:?}"), format!("{sut:?}"));
-        // Without --replay: --axes is given, --speed is not.
+        // Without --replay: --axes and the motion are given, --speed is not.
         sut.replay = None;
         sut.speed = 1.0;
         sut.axes = 3;
+        sut.profile = ProfileName::Trapezoid;
+        sut.ff = 0.5;
+        sut.edge_clock_mhz = 2.5;
+        sut.first_sequence = 9;
         let Command::Source(back) = reparse(sut.argv()) else {
             panic!("not source")
         };
