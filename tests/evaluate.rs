@@ -731,28 +731,6 @@ fn evaluate_bad_freq_fails() {
 
 // ---- --replay ----
 
-/// The type details iceoryx2 computes for the samples service (a
-/// process-local service: nothing in shared memory).
-fn sample_types() -> iceoryx2_userland_record_and_replay::prelude::ServiceTypes {
-    use encoder_estimator::ipc::abi::{AxisSample, SampleHeader};
-    use iceoryx2::prelude::*;
-    encoder_estimator::ipc::client::quiet_iceoryx2_logs();
-    let node = NodeBuilder::new().create::<local::Service>().unwrap();
-    let name = ServiceName::new(&crate::util::unique_instance("evaltypes")).unwrap();
-    let svc = node
-        .service_builder(&name)
-        .publish_subscribe::<[AxisSample]>()
-        .user_header::<SampleHeader>()
-        .create()
-        .unwrap();
-    let d = svc.static_config().message_type_details();
-    iceoryx2_userland_record_and_replay::prelude::ServiceTypes {
-        payload: d.payload,
-        user_header: d.user_header,
-        system_header: d.header,
-    }
-}
-
 /// Writes a samples recording (HUMANREADABLE) of `frames` frames of `axes`
 /// axes, one every `period_ns` (sequence 1, 2, …), frame k's axis a at count
 /// `count(k, a)` with ă = `accel` rad/s²; record k is stamped `stamp_ms(k)`.
@@ -783,7 +761,7 @@ fn write_recording_as(
 ) {
     use encoder_estimator::ipc::abi::{ABI_VERSION, AxisSample, SampleHeader};
     use encoder_estimator::record::{RecordWriter, sample_header_bytes, samples_bytes};
-    let types = sample_types();
+    let types = crate::util::sample_types();
     let system = vec![0x5au8; types.system_header.size()];
     let mut w =
         RecordWriter::create(path, "encoder-estimator/evaluate/samples", types, rep).unwrap();

@@ -11,8 +11,6 @@ use encoder_estimator::ipc::abi::{ABI_VERSION, AxisSample, SampleHeader};
 use encoder_estimator::record::{
     RecordWriter, Recording, Representation, sample_header_bytes, samples_bytes, validate,
 };
-use iceoryx2::prelude::*;
-use iceoryx2_userland_record_and_replay::prelude::ServiceTypes;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
@@ -42,30 +40,10 @@ fn refused(o: &Output, code: i32, needles: &[&str]) {
 
 // ---- recordings ----
 
-/// The type details iceoryx2 computes for our samples service (a
-/// process-local service: nothing in shared memory).
-fn sample_types() -> ServiceTypes {
-    encoder_estimator::ipc::client::quiet_iceoryx2_logs();
-    let node = NodeBuilder::new().create::<local::Service>().unwrap();
-    let name = ServiceName::new(&unique_instance("types")).unwrap();
-    let svc = node
-        .service_builder(&name)
-        .publish_subscribe::<[AxisSample]>()
-        .user_header::<SampleHeader>()
-        .create()
-        .unwrap();
-    let d = svc.static_config().message_type_details();
-    ServiceTypes {
-        payload: d.payload,
-        user_header: d.user_header,
-        system_header: d.header,
-    }
-}
-
 /// A samples recording of `frames` frames of 2 axes at `period_ns`, the
 /// axes turning at 1 and 2 counts a frame.
 fn write_recording(path: &Path, rep: Representation, frames: u64, period_ns: u64) {
-    let types = sample_types();
+    let types = crate::util::sample_types();
     let system = vec![0x5au8; types.system_header.size()];
     let mut w = RecordWriter::create(path, "encoder-estimator/rec/samples", types, rep).unwrap();
     for k in 0..frames {

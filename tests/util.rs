@@ -685,3 +685,25 @@ pub fn http_get(port: u16, path: &str) -> Option<(String, String)> {
     let (head, body) = text.split_once("\r\n\r\n")?;
     Some((head.lines().next()?.to_owned(), body.to_owned()))
 }
+
+/// The type details iceoryx2 computes for the samples service, as a record
+/// file's header holds them (a process-local service: nothing in shared memory).
+pub fn sample_types() -> iceoryx2_userland_record_and_replay::prelude::ServiceTypes {
+    use encoder_estimator::ipc::abi::{AxisSample, SampleHeader};
+    use iceoryx2::prelude::*;
+    encoder_estimator::ipc::client::quiet_iceoryx2_logs();
+    let node = NodeBuilder::new().create::<local::Service>().unwrap();
+    let name = ServiceName::new(&unique_instance("types")).unwrap();
+    let svc = node
+        .service_builder(&name)
+        .publish_subscribe::<[AxisSample]>()
+        .user_header::<SampleHeader>()
+        .create()
+        .unwrap();
+    let d = svc.static_config().message_type_details();
+    iceoryx2_userland_record_and_replay::prelude::ServiceTypes {
+        payload: d.payload,
+        user_header: d.user_header,
+        system_header: d.header,
+    }
+}

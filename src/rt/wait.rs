@@ -249,13 +249,11 @@ mod tests {
         }
     }
 
-    #[test]
-    fn hybrid_blocks_on_the_event_without_a_source_and_polls_with_one_works() {
+    /// One wait of `sut` for a frame that does not come, until `periods`
+    /// periods from now: (polls, blocks), each block at most a period.
+    fn one_empty_wait(sut: &mut Waiter, periods: u64) -> (u32, u32) {
         let stop = AtomicBool::new(false);
         let (mut polls, mut blocks) = (0u32, 0u32);
-        let mut sut = Waiter::new(WaitStrategy::Hybrid, P, 30_000);
-        let now = clock::monotonic_ns();
-        // No frame yet: one bounded block, no polling.
         let got: Option<u32> = sut.wait(
             || {
                 polls += 1;
@@ -265,37 +263,28 @@ mod tests {
                 blocks += 1;
                 assert!((1..=P).contains(&ns), "{ns}");
             },
-            now + 10 * P,
+            clock::monotonic_ns() + periods * P,
             &stop,
         );
-        assert_eq!((got, blocks), (None, 1));
+        assert_eq!(got, None);
+        (polls, blocks)
+    }
+
+    #[test]
+    fn hybrid_blocks_on_the_event_without_a_source_and_polls_with_one_works() {
+        let mut sut = Waiter::new(WaitStrategy::Hybrid, P, 30_000);
+        // No frame yet: one bounded block, no polling.
+        let (polls, blocks) = one_empty_wait(&mut sut, 10);
+        assert_eq!(blocks, 1);
         assert!(polls <= 2, "{polls} polls");
         // A source silent for more than IDLE_PERIODS: the same.
-        sut.observe(now.saturating_sub((IDLE_PERIODS + 2) * P));
-        let (mut polls, mut blocks) = (0u32, 0u32);
-        let _ = sut.wait(
-            || -> Option<u32> {
-                polls += 1;
-                None
-            },
-            |_| blocks += 1,
-            clock::monotonic_ns() + 10 * P,
-            &stop,
-        );
+        sut.observe(clock::monotonic_ns().saturating_sub((IDLE_PERIODS + 2) * P));
+        let (polls, blocks) = one_empty_wait(&mut sut, 10);
         assert_eq!(blocks, 1);
         assert!(polls <= 2, "{polls} polls");
         // A frame a period ago: no block; it sleeps, then polls for the next.
         sut.observe(clock::monotonic_ns().saturating_sub(P));
-        let (mut polls, mut blocks) = (0u32, 0u32);
-        let _ = sut.wait(
-            || -> Option<u32> {
-                polls += 1;
-                None
-            },
-            |_| blocks += 1,
-            clock::monotonic_ns() + 3 * P,
-            &stop,
-        );
+        let (polls, blocks) = one_empty_wait(&mut sut, 3);
         assert_eq!(blocks, 0);
         assert!(polls > 2, "{polls} polls");
     }
