@@ -731,6 +731,13 @@ fn evaluate_bad_freq_fails() {
 
 // ---- --replay ----
 
+/// [`write_recording`] of one axis turning `per_frame` counts a frame, ă 0,
+/// every frame on time at 150 µs.
+fn steady_recording(path: &std::path::Path, frames: u64, per_frame: i32) {
+    let count = move |k: u64, _| per_frame * k as i32;
+    write_recording(path, frames, 1, 150_000, count, 0.0, on_time(150_000));
+}
+
 /// Writes a samples recording (HUMANREADABLE) of `frames` frames of `axes`
 /// axes, one every `period_ns` (sequence 1, 2, …), frame k's axis a at count
 /// `count(k, a)` with ă = `accel` rad/s²; record k is stamped `stamp_ms(k)`.
@@ -955,15 +962,7 @@ fn evaluate_replay_refuses_the_simulation_flags() {
     // Before: accepted and silently ignored (only --profile was refused).
     let dir = Scratch::new("eval-replay-sim");
     let file = dir.join("samples.iox2");
-    write_recording(
-        &file,
-        60,
-        1,
-        150_000,
-        |k, _| k as i32,
-        0.0,
-        on_time(150_000),
-    );
+    steady_recording(&file, 60, 1);
     let f = file.to_str().unwrap();
     for (flag, value) in [
         ("--profile", "sine"),
@@ -992,15 +991,7 @@ fn evaluate_replay_of_a_recording_too_short_for_the_reference_fails() {
     let dir = Scratch::new("eval-replay-short");
     for frames in [2u64, 5, 50] {
         let file = dir.join(format!("{frames}.iox2"));
-        write_recording(
-            &file,
-            frames,
-            1,
-            150_000,
-            |k, _| 3 * k as i32,
-            0.0,
-            on_time(150_000),
-        );
+        steady_recording(&file, frames, 3);
         let args = ["--replay", file.to_str().unwrap(), "--json"];
         fails_with(
             &args,
@@ -1008,15 +999,7 @@ fn evaluate_replay_of_a_recording_too_short_for_the_reference_fails() {
         );
     }
     let file = dir.join("51.iox2");
-    write_recording(
-        &file,
-        51,
-        1,
-        150_000,
-        |k, _| 3 * k as i32,
-        0.0,
-        on_time(150_000),
-    );
+    steady_recording(&file, 51, 3);
     let out = evaluate(&["--replay", file.to_str().unwrap(), "--json"]);
     assert!(
         out.status.success(),
@@ -1110,15 +1093,7 @@ fn evaluate_replay_does_not_overwrite_its_recording() {
     // Before: `--csv` the recording's own path replaced it by the CSV.
     let dir = Scratch::new("eval-replay-self");
     let file = dir.join("samples.png");
-    write_recording(
-        &file,
-        60,
-        1,
-        150_000,
-        |k, _| k as i32,
-        0.0,
-        on_time(150_000),
-    );
+    steady_recording(&file, 60, 1);
     let before = std::fs::read(&file).unwrap();
     let f = file.to_str().unwrap();
     let other = format!("{}/./samples.png", dir.display());
