@@ -456,9 +456,10 @@ fn unaddressable(name: &str) -> Option<String> {
             "{name:?}: must not contain control characters (NUL, newline, tab, …)"
         ));
     }
-    if name.bytes().all(|b| b.is_ascii_digit()) {
+    // `tune --axis` reads what parses as a u32 as the index (digits, or `+` and digits).
+    if name.parse::<u32>().is_ok() || name.bytes().all(|b| b.is_ascii_digit()) {
         return Some(format!(
-            "`{name}`: digits only read as an axis index (`tune --axis {name}`); add a letter"
+            "`{name}`: a number reads as an axis index (`tune --axis {name}`); add a letter"
         ));
     }
     None
@@ -499,8 +500,10 @@ mod tests {
         let file = |name: &str| format!("[[axis]]\nname = {name:?}\n");
         let long = "a".repeat(65);
         for (name, needle) in [
-            ("7", "digits only read as an axis index"),
-            ("0042", "digits only"),
+            ("7", "a number reads as an axis index"),
+            ("0042", "a number reads"),
+            ("+1", "a number reads"),
+            ("99999999999", "a number reads"),
             ("x\ny", "control characters"),
             ("x\ty", "control characters"),
             (long.as_str(), "65 bytes: at most 64"),
