@@ -271,10 +271,14 @@ fn second_server_on_same_instance_is_refused(tag: &str, own_tmpdirs: bool) {
     let instance = unique_instance(tag);
     let _cleanup = InstanceCleanup::new(&instance);
     let tmpdirs = [Scratch::new("tmpdir-a"), Scratch::new("tmpdir-b")];
+    // Both with the same --hist-dir, as the unit's command line run again by
+    // hand: the refusal is the instance's, not "--hist-dir … is in use".
+    let hist = Scratch::new("twice-hist");
     let serve = |tmpdir: &Scratch| {
         let mut cmd = Command::new(bin());
         cmd.args(["serve", "--instance", &instance, "--axes", "2"])
-            .args(["--wait", "event", "--duration", "20"])
+            .args(["--wait", "event", "--duration", "20", "--hist-dir"])
+            .arg(hist.as_os_str())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped());
         if own_tmpdirs {

@@ -271,14 +271,17 @@ impl<'o> Server<'o> {
     /// filter bank, start the reporter (before pinning: threads inherit
     /// affinity and policy), open every port, go real-time, print one line.
     fn start(opts: &'o ServerOptions) -> Result<(Self, LoopState), ServerError> {
-        // Outputs and shared memory checked before anything exists; the
+        // The instance first: a second server of this instance (with its
+        // --hist-dir too, as the unit's command line run again by hand) is
+        // told it is already running, not that the directory is in use.
+        let names =
+            ServiceNames::new(&opts.instance).map_err(|e| ServerError::Options(e.to_string()))?;
+        let lock = InstanceLock::acquire(&opts.instance)?;
+        // Outputs and shared memory checked before any service exists; the
         // histogram directory is locked for this run from here on.
         let hist_dir =
             crate::rt::preflight::check(opts.config.axes.len(), opts.hist_dir.as_deref())
                 .map_err(ServerError::Preflight)?;
-        let names =
-            ServiceNames::new(&opts.instance).map_err(|e| ServerError::Options(e.to_string()))?;
-        let lock = InstanceLock::acquire(&opts.instance)?;
         if let Some(h) = &hist_dir {
             // Once this run is sure to be the instance's: a killed run's evidence is kept.
             if let Some(kept) = h.keep_previous_run().map_err(ServerError::Preflight)? {
@@ -298,6 +301,9 @@ impl<'o> Server<'o> {
                     kept.path.display(),
                     crate::rt::hist_dir::PREVIOUS_RUNS_KEPT,
                 );
+                if let Some(e) = &kept.prune_error {
+                    crate::log::emitf!("warning: {e}");
+                }
             }
         }
         crate::ipc::client::quiet_iceoryx2_logs();
