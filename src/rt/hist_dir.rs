@@ -25,7 +25,8 @@ pub const PREVIOUS_DIR: &str = "previous";
 
 /// Previous runs kept under [`PREVIOUS_DIR`]; the oldest beyond this are
 /// removed when a new run starts. Eight: a week of daily restarts and the run
-/// before them, or the first seconds of a crash loop and the runs before it.
+/// before them; in a crash loop, the last eight crashes (the first one is
+/// gone after eight more).
 /// A count, not a size: the interval log grows about 3 KB a second while
 /// frames arrive (measured: 19 KB for 6 s at T = 150 µs), ≈ 260 MB a day.
 pub const PREVIOUS_RUNS_KEPT: usize = 8;
@@ -60,6 +61,9 @@ pub struct KeptRun {
     pub path: PathBuf,
     /// Older runs removed to keep [`PREVIOUS_RUNS_KEPT`], oldest first.
     pub removed: Vec<PathBuf>,
+    /// Why removing the older runs stopped, if it did (the run starts all
+    /// the same: its own evidence is not at stake, only disk space).
+    pub prune_error: Option<String>,
 }
 
 impl HistDirLock {
@@ -120,12 +124,25 @@ impl HistDirLock {
         for name in &files {
             std::fs::rename(self.dir.join(name), path.join(name)).map_err(fail)?;
         }
-        let removed = prune(&previous, PREVIOUS_RUNS_KEPT, &path).map_err(fail)?;
+        let (removed, prune_error) = match prune(&previous, PREVIOUS_RUNS_KEPT, &path) {
+            Ok(removed) => (removed, None),
+            Err(e) => (
+                Vec::new(),
+                Some(format!(
+                    "cannot remove the oldest of {}: {e}",
+                    previous.display()
+                )),
+            ),
+        };
         // The renames survive a power cut too (best effort: the run goes on without).
         for d in [&path, &previous, &self.dir] {
             let _ = File::open(d).and_then(|f| f.sync_all());
         }
-        Ok(Some(KeptRun { path, removed }))
+        Ok(Some(KeptRun {
+            path,
+            removed,
+            prune_error,
+        }))
     }
 }
 
@@ -373,7 +390,8 @@ mod tests {
             kept,
             KeptRun {
                 path: run.clone(),
-                removed: vec![]
+                removed: vec![],
+                prune_error: None,
             }
         );
         assert_eq!(std::fs::read(run.join("latency.hlog")).unwrap(), hlog);
