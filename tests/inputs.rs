@@ -241,7 +241,13 @@ fn source_replay_waiting_for_a_far_frame_stops_on_sigterm() {
             .stderr(Stdio::null());
         let mut guard = ChildGuard::spawn(&mut cmd).unwrap();
         let mut stdout = guard.0.as_mut().and_then(|c| c.stdout.take()).unwrap();
-        std::thread::sleep(Duration::from_millis(500));
+        // Its services exist once its handler is installed and its publisher
+        // made; the first frame is due 1 ms later.
+        assert!(
+            eventually(|| !services_named(&instance).is_empty()),
+            "--speed {speed}: the source never made its services"
+        );
+        std::thread::sleep(Duration::from_millis(300));
         signal(guard.id(), libc::SIGTERM);
         let status = guard.wait_timeout(PATIENCE);
         assert!(
@@ -381,18 +387,18 @@ fn values_that_would_do_nothing_or_out_of_range_are_refused() {
     for (args, code, want) in [
         (
             &["record", "--instance", &i, "--out", out, "--frames", "0"][..],
-            2,
-            "'0' for '--frames",
+            1,
+            "--frames 0: must be at least 1",
         ),
         (
             &["tune", "--instance", &i, "--show", "--timeout-ms", "0"],
-            2,
-            "'0' for '--timeout-ms",
+            1,
+            "--timeout-ms 0: must be at least 1",
         ),
         (
             &["monitor", "--instance", &i, "--count", "0"],
-            2,
-            "'0' for '--count",
+            1,
+            "--count 0: must be at least 1",
         ),
         (
             &["check", "--duration", "1e-9"],

@@ -578,7 +578,7 @@ pub struct TuneArgs {
     #[arg(long)]
     pub reload: bool,
     /// Give up when no server answers within this many ms (at least 1).
-    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, default_value_t = 1000)]
     pub timeout_ms: u64,
     /// One JSON object on stdout (--show: a list of the axes' designs).
     #[arg(long)]
@@ -591,7 +591,7 @@ pub struct MonitorArgs {
     #[command(flatten)]
     pub instance: InstanceArgs,
     /// Stop after this many lines (with --all: this many rounds of one line per instance).
-    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long)]
     pub count: Option<u64>,
     /// Give up when no stats arrive within this many seconds (with --all: when
     /// no instance is visible within this many seconds).
@@ -634,7 +634,7 @@ pub struct RecordArgs {
     #[arg(long, value_enum, default_value_t = RecordFormat::HumanReadable)]
     pub format: RecordFormat,
     /// Stop after this many samples frames (at least 1).
-    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long)]
     pub frames: Option<u64>,
     /// Give up when no frame arrives within this many seconds.
     #[arg(long, default_value_t = 10.0, value_parser = seconds, allow_negative_numbers = true)]

@@ -19,6 +19,9 @@ pub(crate) fn run(args: &MonitorArgs) -> anyhow::Result<()> {
             args.timeout
         );
     }
+    if args.count == Some(0) {
+        bail!("--count 0: must be at least 1");
+    }
     if args.all {
         return run_all(args);
     }

@@ -49,6 +49,9 @@ fn bytes_of<T>(value: &T) -> &[u8] {
 
 /// Runs `record`.
 pub(crate) fn run(args: &RecordArgs) -> Result<()> {
+    if args.frames == Some(0) {
+        bail!("--frames 0: must be at least 1");
+    }
     if let Some(d) = args.duration {
         if !(d.is_finite() && d > 0.0) {
             bail!("--duration {d}: must be a number of seconds > 0");

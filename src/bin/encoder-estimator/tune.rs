@@ -59,6 +59,9 @@ pub(crate) fn run(args: &TuneArgs) -> anyhow::Result<()> {
         encoder_estimator::config::check_server_spec(&parsed)
             .map_err(|e| anyhow!("--filter: {e}"))?;
     }
+    if args.timeout_ms == 0 {
+        anyhow::bail!("--timeout-ms 0: must be at least 1");
+    }
     let instance = &args.instance.instance;
     let names = ServiceNames::new(instance)?;
     let timeout = Duration::from_millis(args.timeout_ms);
