@@ -174,6 +174,8 @@ fn design_flags_beside_a_spec_that_sets_the_design_fail() {
             &["--filter", "sdkf", "--q-theta", "1"],
             "--q-theta is an SSLKF flag",
         ),
+        // A filter design does not cover is refused as such, flags or not.
+        (&["--filter", "pll", "--p0", "5"], "design covers sslkf"),
     ] {
         let out = design(args);
         let err = String::from_utf8_lossy(&out.stderr);

@@ -561,9 +561,20 @@ impl InstanceCleanup {
 impl Drop for InstanceCleanup {
     fn drop(&mut self) {
         self.run();
-        let _ = std::fs::remove_file(encoder_estimator::rt::lock::instance_lock_path(
-            &self.instance,
-        ));
+        let own = encoder_estimator::rt::lock::instance_lock_path(&self.instance);
+        let _ = std::fs::remove_file(&own);
+        // And those of the instances derived from it (the bench's
+        // `<prefix>-<mode>` servers): the same name and a `-` before the rest.
+        let (Some(dir), Some(stem)) = (own.parent(), own.file_stem()) else {
+            return;
+        };
+        let derived = format!("{}-", stem.to_string_lossy());
+        for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if name.starts_with(&derived) && name.ends_with(".lock") {
+                let _ = std::fs::remove_file(entry.path());
+            }
+        }
     }
 }
 

@@ -72,7 +72,9 @@ fn shared_dir(dir: &Path) -> Result<(), ServerError> {
         Err(e) if e.kind() == io::ErrorKind::AlreadyExists => {
             // SAFETY: geteuid has no preconditions and cannot fail.
             let me = unsafe { libc::geteuid() };
-            if let Ok(m) = std::fs::metadata(dir) {
+            // symlink_metadata: a link planted at this path is not followed
+            // (its target is left alone; opening the lock file then fails).
+            if let Ok(m) = std::fs::symlink_metadata(dir) {
                 if m.is_dir() && m.uid() == me && m.mode() & 0o7777 != 0o1777 {
                     let _ = std::fs::set_permissions(dir, sticky);
                 }

@@ -34,7 +34,7 @@ type EstimateLoan = iceoryx2::sample_mut_uninit::SampleMutUninit<
 >;
 
 /// Every port the loop needs, created before the first frame: the samples
-/// subscriber and its `samples-ready` listener (in a WaitSet for `event`),
+/// subscriber and its `samples-ready` listener (in a WaitSet for `event` and `hybrid`),
 /// the estimates publisher and its `estimates-ready` notifier.
 #[derive(Debug)]
 pub struct ServerPorts {
@@ -122,7 +122,8 @@ impl ServerPorts {
         found
     }
 
-    /// Block on `samples-ready` for at most `timeout_ns` (event mode), draining it.
+    /// Block on `samples-ready` for at most `timeout_ns` (`event`, and `hybrid`
+    /// while no source sends), draining it.
     #[inline]
     pub fn block(&self, timeout_ns: u64) {
         // The WaitSet allocates a little per wake-up in iceoryx2 0.10: counted apart.

@@ -181,7 +181,6 @@ fn warn_errors(w: &mut EvidenceWriter, last_warned: &mut Option<Instant>) {
     }
 }
 
-/// The reporter: merges intervals, writes the evidence, publishes `LoopStats`.
 /// What the reporter has said once: the first sign of a source that does
 /// not match the server (every frame of it is then flagged or counted, and
 /// the estimates are wrong or absent, so one line says why at once).
@@ -208,6 +207,7 @@ impl Said {
     }
 }
 
+/// The reporter: merges intervals, writes the evidence, publishes `LoopStats`.
 /// Returns the run's totals and the evidence writer (for its final write).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn reporter_thread(

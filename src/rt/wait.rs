@@ -127,7 +127,7 @@ impl Waiter {
     }
 
     /// Wait for the next frame: `take` polls the subscriber, `block(ns)` blocks
-    /// on the event for at most `ns` (event mode). Returns `None` when
+    /// on the event for at most `ns` (`event`; `hybrid` with no source). Returns `None` when
     /// `until_ns` (the loop's next other duty) passes, when a hybrid wait
     /// gives up on a missing frame, or when `stop` is set. No allocation.
     #[inline]
@@ -282,8 +282,10 @@ mod tests {
         let (polls, blocks) = one_empty_wait(&mut sut, 10);
         assert_eq!(blocks, 1);
         assert!(polls <= 2, "{polls} polls");
-        // A frame a period ago: no block; it sleeps, then polls for the next.
-        sut.observe(clock::monotonic_ns().saturating_sub(P));
+        // A frame just now: no block; it polls until `until`. (A period of
+        // 1 000 P: only a stall of 8 000 P = 1.2 s could make it look idle.)
+        let mut sut = Waiter::new(WaitStrategy::Hybrid, 1_000 * P, 30_000);
+        sut.observe(clock::monotonic_ns());
         let (polls, blocks) = one_empty_wait(&mut sut, 3);
         assert_eq!(blocks, 0);
         assert!(polls > 2, "{polls} polls");

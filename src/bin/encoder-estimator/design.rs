@@ -26,7 +26,9 @@ pub fn run(args: &DesignArgs) -> anyhow::Result<()> {
         // A bare `sslkf` (or `sslkf:edges`) takes the flags; a spec with parameters, its own.
         Some(FilterKind::Sslkf(_) | FilterKind::SslkfF64(_)) => !has_keys(&args.filter),
         Some(FilterKind::SslkfEdges(_) | FilterKind::SslkfF64Edges(_)) => !has_keys(&args.filter),
-        Some(_) => false,
+        Some(FilterKind::Sdkf(_)) => false,
+        // Not designed here at all: refused below, whatever the flags.
+        Some(_) => true,
     };
     if let (false, Some(flag)) = (takes_flags, given) {
         let text = args.filter.as_deref().unwrap_or_default();
