@@ -47,3 +47,5 @@ pub mod params;
 pub mod record;
 #[cfg(feature = "server")]
 pub mod rt;
+#[cfg(all(test, any(feature = "server", feature = "record")))]
+mod scratch;

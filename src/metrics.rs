@@ -760,8 +760,7 @@ mod tests {
 
     #[test]
     fn evidence_writer_leaves_every_interval_before_finish() {
-        let dir = std::env::temp_dir().join(format!("ee-evidence-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
+        let dir = crate::scratch::Scratch::new("evidence");
         let mut sut = EvidenceWriter::new(&dir.join("hist"), 0, Some(Duration::from_secs(1)));
         let mut summary = RunSummary::default();
         sut.start(&summary, 0);
@@ -797,7 +796,6 @@ mod tests {
                 .unwrap();
         assert!(s.complete);
         assert_eq!((s.counters.report_errors, sut.errors()), (0, 0));
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
@@ -836,7 +834,8 @@ mod tests {
     #[test]
     fn evidence_writer_counts_failed_writes() {
         // A regular file where the directory should be: every write fails.
-        let file = std::env::temp_dir().join(format!("ee-evidence-file-{}", std::process::id()));
+        let dir = crate::scratch::Scratch::new("evidence-file");
+        let file = dir.join("file");
         std::fs::write(&file, b"x").unwrap();
         let mut sut = EvidenceWriter::new(&file.join("hist"), 0, None);
         let set = filled();
@@ -847,6 +846,5 @@ mod tests {
         let mut summary = RunSummary::default();
         assert!(sut.finish(&set, &mut summary).is_err());
         assert_eq!(summary.counters.report_errors, 3);
-        std::fs::remove_file(&file).unwrap();
     }
 }

@@ -866,12 +866,9 @@ mod tests {
     fn record_files_read_back_identically_works() {
         let types = sample_types();
         let system = vec![0xabu8; types.system_header.size()];
+        let dir = crate::scratch::Scratch::new("record");
         for rep in [Representation::HumanReadable, Representation::Iox2Dump] {
-            let path = std::env::temp_dir().join(format!(
-                "ee-record-test-{}-{rep:?}.iox2",
-                std::process::id()
-            ));
-            let _ = std::fs::remove_file(&path);
+            let path = dir.join(format!("{rep:?}.iox2"));
             let mut sut =
                 RecordWriter::create(&path, "encoder-estimator/x/samples", types.clone(), rep)
                     .unwrap();
@@ -934,7 +931,6 @@ mod tests {
                     size_of::<SampleHeader>()
                 )
             );
-            let _ = std::fs::remove_file(&path);
         }
     }
 

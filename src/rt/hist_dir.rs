@@ -287,13 +287,7 @@ fn civil_from_days(days: u64) -> (u64, u64, u64) {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn scratch(tag: &str) -> PathBuf {
-        let dir = std::env::temp_dir().join(format!("ee-histdir-{tag}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        dir
-    }
+    use crate::scratch::Scratch;
 
     fn names(dir: &Path) -> Vec<String> {
         let mut v: Vec<String> = std::fs::read_dir(dir)
@@ -332,7 +326,7 @@ mod tests {
 
     #[test]
     fn prune_keeps_the_eight_most_recent_of_nine_runs_works() {
-        let previous = scratch("prune");
+        let previous = Scratch::new("histdir-prune");
         let mut all = Vec::new();
         for day in 1..=9 {
             let name = format!("2026-12-{day:02}T00-00-00Z");
@@ -354,13 +348,12 @@ mod tests {
                 .unwrap()
                 .is_empty()
         );
-        std::fs::remove_dir_all(&previous).unwrap();
     }
 
     #[test]
     fn prune_never_removes_the_run_just_kept_works() {
         // The clock went back (no RTC until NTP): the run just kept sorts oldest.
-        let previous = scratch("spare");
+        let previous = Scratch::new("histdir-spare");
         for name in [
             "1970-01-01T00-00-05Z",
             "2026-12-01T00-00-00Z",
@@ -372,12 +365,11 @@ mod tests {
         let removed = prune(&previous, 2, &just_kept).unwrap();
         assert_eq!(removed, vec![previous.join("2026-12-01T00-00-00Z")]);
         assert!(just_kept.is_dir());
-        std::fs::remove_dir_all(&previous).unwrap();
     }
 
     #[test]
     fn keep_previous_run_moves_the_files_and_names_them_by_start_works() {
-        let dir = scratch("keep");
+        let dir = Scratch::new("histdir-keep");
         let hlog = b"#[Logged with encoder-estimator 0.1.0]\n#[Histogram log format version 1.3]\n#[StartTime: 1798012862.250 (seconds since epoch)]\n";
         std::fs::write(dir.join("latency.hlog"), hlog).unwrap();
         std::fs::write(dir.join("summary.json"), b"{\"frames\": 7}\n").unwrap();
@@ -414,13 +406,11 @@ mod tests {
         std::fs::write(dir.join("latency.hlog"), hlog).unwrap();
         let again = sut.keep_previous_run().unwrap().unwrap();
         assert_eq!(again.path, dir.join("previous/2026-12-23T08-01-02Z-2"));
-        drop(sut);
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
     fn keep_previous_run_without_a_log_names_the_run_by_its_files_mtime_works() {
-        let dir = scratch("mtime");
+        let dir = Scratch::new("histdir-mtime");
         let file = dir.join("summary.json");
         std::fs::write(&file, b"{}").unwrap();
         let t = UNIX_EPOCH + std::time::Duration::from_secs(1_798_012_862);
@@ -433,13 +423,11 @@ mod tests {
         let sut = HistDirLock::acquire(&dir).unwrap();
         let kept = sut.keep_previous_run().unwrap().unwrap();
         assert_eq!(kept.path, dir.join("previous/2026-12-23T08-01-02Z"));
-        drop(sut);
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
     fn keep_previous_run_removes_the_oldest_beyond_eight_works() {
-        let dir = scratch("nine");
+        let dir = Scratch::new("histdir-nine");
         let sut = HistDirLock::acquire(&dir).unwrap();
         let mut kept = Vec::new();
         for i in 0..=PREVIOUS_RUNS_KEPT as u64 {
@@ -455,13 +443,11 @@ mod tests {
         assert_eq!(last.removed, vec![kept[0].path.clone()]);
         assert!(!kept[0].path.exists());
         assert_eq!(names(&dir.join(PREVIOUS_DIR)).len(), PREVIOUS_RUNS_KEPT);
-        drop(sut);
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
     fn hist_dir_lock_refuses_a_second_holder_works() {
-        let dir = scratch("second");
+        let dir = Scratch::new("histdir-second");
         let first = HistDirLock::acquire(&dir).unwrap();
         let e = HistDirLock::acquire(&dir).unwrap_err();
         assert!(matches!(&e, PreflightError::HistDirInUse { .. }), "{e:?}");
@@ -474,8 +460,6 @@ mod tests {
         );
         drop(first);
         let again = HistDirLock::acquire(&dir).unwrap();
-        assert_eq!(again.dir(), dir);
-        drop(again);
-        std::fs::remove_dir_all(&dir).unwrap();
+        assert_eq!(again.dir(), &*dir);
     }
 }

@@ -202,16 +202,13 @@ impl Drop for InstanceLock {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn scratch(tag: &str) -> PathBuf {
-        let dir = std::env::temp_dir().join(format!("ee-lock-{tag}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        dir
-    }
+    use crate::scratch::Scratch;
 
     #[test]
     fn instance_lock_refuses_a_second_holder_and_is_removed_at_drop_works() {
-        let dir = scratch("second");
+        let scratch = Scratch::new("lock-second");
+        // Not there yet: acquire creates it, sticky and writable for all.
+        let dir = scratch.join("locks");
         let sut = InstanceLock::acquire_in(&dir, "i").unwrap();
         let mode = std::fs::metadata(&dir).unwrap().mode() & 0o7777;
         assert_eq!(mode, 0o1777, "{mode:o}");
@@ -228,24 +225,19 @@ mod tests {
         assert!(!dir.join("i.lock").exists(), "removed at drop");
         let again = InstanceLock::acquire_in(&dir, "i").unwrap();
         drop((again, other));
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
     fn instance_lock_takes_over_a_file_a_killed_server_left_works() {
-        let dir = scratch("left");
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = Scratch::new("lock-left");
         std::fs::write(dir.join("i.lock"), b"").unwrap();
         let sut = InstanceLock::acquire_in(&dir, "i").unwrap();
         assert!(names_same_file(&dir.join("i.lock"), &sut._file));
-        drop(sut);
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
     fn names_same_file_sees_a_removed_or_replaced_lock_file_works() {
-        let dir = scratch("replaced");
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = Scratch::new("lock-replaced");
         let path = dir.join("i.lock");
         let old = open_lock_file(&path).unwrap();
         assert!(names_same_file(&path, &old));
@@ -260,19 +252,15 @@ mod tests {
         let sut = InstanceLock::acquire_in(&dir, "i").unwrap();
         assert!(names_same_file(&path, &sut._file));
         assert!(!try_flock(&new).unwrap(), "the lock is on the current file");
-        drop((sut, old, new));
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
     fn open_lock_file_never_follows_a_symbolic_link_works() {
-        let dir = scratch("symlink");
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = Scratch::new("lock-symlink");
         let target = dir.join("target");
         std::os::unix::fs::symlink(&target, dir.join("i.lock")).unwrap();
         let e = InstanceLock::acquire_in(&dir, "i").unwrap_err();
         assert!(matches!(&e, ServerError::Io { .. }), "{e:?}");
         assert!(!target.exists(), "followed the link");
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -312,7 +312,7 @@ mod tests {
 
     #[test]
     fn check_hist_dir_creates_missing_dirs_and_refuses_proc() {
-        let base = std::env::temp_dir().join(format!("ee-preflight-{}", std::process::id()));
+        let base = crate::scratch::Scratch::new("preflight");
         let sut = base.join("a/b");
         let lock = check_hist_dir(&sut).unwrap();
         assert!(sut.is_dir());
@@ -324,8 +324,7 @@ mod tests {
         // Held: a second server is refused before it writes anything.
         let e = check_hist_dir(&sut).unwrap_err();
         assert!(matches!(&e, PreflightError::HistDirInUse { .. }), "{e:?}");
-        drop(lock);
-        std::fs::remove_dir_all(&base).unwrap();
+        drop((lock, base));
         let e = check_hist_dir(Path::new("/proc/nope")).unwrap_err();
         assert!(
             matches!(
