@@ -1,6 +1,7 @@
 //! The documents stay true to the program: every relative link of the README
 //! and of `docs/` points at a file that exists, and the metric definitions in
-//! `docs/filters.md` are the ones `evaluate --help` prints.
+//! `docs/filters.md` are the ones `evaluate --help` prints; the configuration
+//! files the docs show are ones the server takes.
 
 use std::path::Path;
 use std::process::Command;
@@ -154,4 +155,63 @@ fn docs_metrics_are_the_evaluate_help_text_works() {
             "docs/filters.md says `{line}`, which `evaluate --help` does not"
         );
     }
+}
+
+/// The bodies of the shell heredocs `cat > PATH <<'TAG'` … `TAG` in `markdown`.
+fn heredocs(markdown: &str) -> Vec<(String, String)> {
+    let mut out = Vec::new();
+    let mut lines = markdown.lines();
+    while let Some(line) = lines.next() {
+        let Some(rest) = line.trim().strip_prefix("cat > ") else {
+            continue;
+        };
+        let Some((path, tag)) = rest.split_once(" <<'") else {
+            continue;
+        };
+        let tag = tag.trim_end_matches('\'');
+        let body: Vec<&str> = lines.by_ref().take_while(|l| l.trim() != tag).collect();
+        out.push((path.to_owned(), body.join("\n")));
+    }
+    out
+}
+
+#[test]
+fn deploy_recipe_writes_the_config_it_names_and_the_docs_configs_parse_works() {
+    let deploy = std::fs::read_to_string(root().join("docs/deploy.md")).unwrap();
+    let files = heredocs(&deploy);
+    let env = files
+        .iter()
+        .find(|(p, _)| p.ends_with(".env"))
+        .expect("the recipe writes the unit's .env file");
+    // EE_ARGS=--config PATH …
+    let words: Vec<&str> = env.1.split([' ', '=', '\n']).collect();
+    let configs: Vec<&str> = words
+        .windows(2)
+        .filter(|w| w[0] == "--config")
+        .map(|w| w[1])
+        .collect();
+    assert_eq!(configs.len(), 1, "EE_ARGS gives one --config: {}", env.1);
+    let (_, text) = files
+        .iter()
+        .find(|(p, _)| p == configs[0])
+        .unwrap_or_else(|| {
+            panic!(
+                "EE_ARGS names --config {}, which the recipe never writes",
+                configs[0]
+            )
+        });
+    let cfg = encoder_estimator::config::ServerConfig::from_toml(text, configs[0])
+        .unwrap_or_else(|e| panic!("{}: {e}", configs[0]));
+    assert!(!cfg.axes.is_empty());
+    // server.md's example configuration is one the server takes.
+    let server = std::fs::read_to_string(root().join("docs/server.md")).unwrap();
+    let block = server
+        .split("```toml\n")
+        .nth(1)
+        .and_then(|b| b.split("```").next())
+        .expect("server.md's toml example");
+    let cfg = encoder_estimator::config::ServerConfig::from_toml(block, "server.md")
+        .unwrap_or_else(|e| panic!("server.md's example: {e}"));
+    let names: Vec<&str> = cfg.axes.iter().map(|a| a.name.as_str()).collect();
+    assert_eq!(names, ["spindle", "table"]);
 }
