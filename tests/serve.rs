@@ -298,6 +298,8 @@ fn second_server_on_same_instance_is_refused(tag: &str, own_tmpdirs: bool) {
         err.contains("already running") && err.contains(&instance),
         "{err}"
     );
+    // The command, not the library, names the flag that picks another instance.
+    assert!(err.contains("use --instance NAME"), "{err}");
     for dir in &tmpdirs {
         assert!(
             !dir.path("encoder-estimator").exists(),

@@ -105,7 +105,7 @@ impl core::fmt::Display for ServerError {
         match self {
             Self::AlreadyRunning(i) => write!(
                 f,
-                "another encoder-estimator server is already running on instance `{i}`; stop it or use --instance NAME"
+                "another encoder-estimator server is already running on instance `{i}`"
             ),
             Self::Ipc(e) => write!(f, "{e}"),
             Self::Export(_) => write!(f, "cannot write the histograms"),
@@ -387,7 +387,7 @@ impl<'o> Server<'o> {
         if opts.wait == WaitStrategy::Spin && rt.fifo_priority.is_some() {
             if let Some((runtime, period)) = sched::rt_throttling() {
                 crate::log::emitf!(
-                    "warning: spin at SCHED_FIFO is throttled by the kernel ({runtime}/{period} µs RT runtime): expect a ~{} ms stall each second; use --wait hybrid or --priority 0",
+                    "warning: spin at SCHED_FIFO is throttled by the kernel ({runtime}/{period} µs RT runtime): expect a ~{} ms stall each second, which the hybrid wait or priority 0 (no SCHED_FIFO) avoids",
                     (period - runtime) / 1000
                 );
             }

@@ -121,6 +121,7 @@ fn flagged(e: ServerError) -> anyhow::Error {
             "--hist-dir {} is in use by another running server; give each server its own --hist-dir",
             dir.display()
         ),
+        ServerError::AlreadyRunning(_) => anyhow::anyhow!("{e}; stop it or use --instance NAME"),
         _ => e.into(),
     }
 }
