@@ -2,9 +2,15 @@
 //! run, both through `FilterSpec::build` (dyn dispatch, as the server runs
 //! them) and both called with `step_with_edges` (`sslkf` ignores the ages).
 //!
+//! `source/<clock>/64`: one frame of `source`'s simulated encoders, as it
+//! runs them by default (64 axes of the 1 Hz, 600 r/min sine, axis i at
+//! (1 + i/64) × the speed): the counts and each axis's last edge for a
+//! 10 MHz capture clock, against the counts alone (clock 0) in the same run.
+//!
 //! `cargo bench --bench edges`
 
 use criterion::{BenchmarkId, Criterion, Throughput, black_box, criterion_group, criterion_main};
+use encoder_estimator::encoder::{EdgeTracker, Profile, Simulation};
 use encoder_estimator::filter::{AxisConfig, FilterSpec};
 
 const AXES: usize = 1024;
@@ -87,5 +93,38 @@ fn edges_vs_sslkf(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, edges_vs_sslkf);
+fn source_frame(c: &mut Criterion) {
+    const SOURCE_AXES: usize = 64;
+    let mut group = c.benchmark_group("source");
+    group.throughput(Throughput::Elements(SOURCE_AXES as u64));
+    for clock_mhz in [0.0, 10.0] {
+        let id = BenchmarkId::new(format!("{clock_mhz}MHz"), SOURCE_AXES);
+        group.bench_function(id, |b| {
+            let mut axes: Vec<EdgeTracker> = (0..SOURCE_AXES)
+                .map(|i| {
+                    let scale = 1.0 + i as f64 / SOURCE_AXES as f64;
+                    let sim = Simulation {
+                        profile: Profile::Sine {
+                            omega_amp: 600.0 * std::f64::consts::TAU / 60.0 * scale,
+                            freq_hz: 1.0,
+                        },
+                        counts_per_rev: 8192,
+                        period_s: 150e-6,
+                    };
+                    EdgeTracker::new(sim, clock_mhz)
+                })
+                .collect();
+            let mut k = 0u64;
+            b.iter(|| {
+                for axis in &mut axes {
+                    black_box(axis.next(k));
+                }
+                k += 1;
+            });
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, edges_vs_sslkf, source_frame);
 criterion_main!(benches);

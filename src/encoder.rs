@@ -288,7 +288,8 @@ impl Simulation {
 /// that leaves and re-enters a count within one of them is not seen).
 pub const EDGE_SEARCH_STEPS: u32 = 16;
 
-/// Bisection steps that locate an edge inside a sub-interval (to 2^-60 of it).
+/// Bisection steps that locate an edge inside a sub-interval (to 2^-60 of it,
+/// or to two adjacent doubles, which comes first once t > 40 ns).
 const EDGE_BISECTION_STEPS: u32 = 60;
 
 /// Edge times of a simulated encoder: for each sample, the instant of the
@@ -370,7 +371,9 @@ impl EdgeTracker {
 
     /// Sample `k` and the edge age a capture unit reports, ns (`u32::MAX`: not known).
     /// Without a capture clock every age is not known, and no edge is searched
-    /// for (the search is most of a sample's cost: 16 + 60 profile evaluations).
+    /// for (the search is most of a sample's cost: up to 16 + 60 profile
+    /// evaluations; at t ≈ 1 s the bisection ends after 35 halvings: see
+    /// `cargo bench --bench edges -- source`).
     pub fn next(&mut self, k: u64) -> (Sample, u32) {
         if self.clock_hz == 0.0 {
             (self.last_edge_s, self.prev) = (None, None);
@@ -410,6 +413,12 @@ impl EdgeTracker {
         let (mut lo, mut hi) = (sub(j), sub(j + 1));
         for _ in 0..EDGE_BISECTION_STEPS {
             let mid = 0.5 * (lo + hi);
+            // lo and hi are adjacent doubles: every further step would
+            // compute this mid again and change neither (the same result,
+            // after 35 of the 60 steps at t ≈ 1 s).
+            if mid == lo || mid == hi {
+                break;
+            }
             if at(mid) == count {
                 hi = mid;
             } else {
@@ -537,6 +546,74 @@ mod tests {
                 let tol = 1e-9 * s.count as f64 * q / (a * want) + 1e-15;
                 assert!((edge.unwrap() - want).abs() <= tol, "k {k}");
             }
+        }
+    }
+
+    /// The search stops its bisection once the bracket is two adjacent
+    /// doubles: the edge is the one all 60 halvings give, bit for bit.
+    #[test]
+    fn edge_search_ends_where_sixty_halvings_would_works() {
+        let full = |sim: &Simulation, k: u64, count: i64| -> Option<f64> {
+            let (t0, t1) = ((k - 1) as f64 * sim.period_s, k as f64 * sim.period_s);
+            let at = |t: f64| quantise(sim.profile.state(t).theta, sim.counts_per_rev);
+            let n = f64::from(EDGE_SEARCH_STEPS);
+            let sub = |j: u32| t0 + (t1 - t0) * f64::from(j) / n;
+            let j = (0..EDGE_SEARCH_STEPS)
+                .rev()
+                .find(|&j| at(sub(j)) != count)?;
+            let (mut lo, mut hi) = (sub(j), sub(j + 1));
+            for _ in 0..60 {
+                let mid = 0.5 * (lo + hi);
+                if at(mid) == count {
+                    hi = mid;
+                } else {
+                    lo = mid;
+                }
+            }
+            Some(hi)
+        };
+        let w = TAU * 600.0 / 60.0;
+        for (profile, from) in [
+            (
+                Profile::IrregularSine {
+                    omega_amp: w,
+                    freq_hz: 3.0,
+                },
+                0,
+            ),
+            (Profile::Ramp { accel: 1000.0 }, 0),
+            (
+                Profile::Constant {
+                    omega: 0.3 * PAPER_Q / PAPER_T,
+                },
+                0,
+            ),
+            // Late in a long run (t ≈ 1 h): fewer halvings are left to do.
+            (
+                Profile::Constant {
+                    omega: 2.7 * PAPER_Q / PAPER_T,
+                },
+                24_000_000,
+            ),
+        ] {
+            let sim = paper_drive(profile);
+            let mut sut = EdgeTracker::new(sim, 0.0);
+            let mut edges = 0;
+            for k in from..from + 3000 {
+                let (s, edge) = sut.sample(k);
+                if k == from {
+                    continue;
+                }
+                if let Some(want) = full(&sim, k, s.count) {
+                    assert_eq!(
+                        edge.map(f64::to_bits),
+                        Some(want.to_bits()),
+                        "{profile:?} k {k}"
+                    );
+                    edges += 1;
+                }
+            }
+            assert!(edges > 100, "{profile:?}: {edges} edges");
         }
     }
 
