@@ -1,7 +1,8 @@
 //! Recordings of the `samples` and `estimates` services in iceoryx2's own
 //! record format — the files `iox2 service record` writes (iceoryx2-cli
-//! 0.10), read and written with iceoryx2's userland record-and-replay crate,
-//! so files from either tool are interchangeable.
+//! 0.10), written with iceoryx2's userland record-and-replay crate, whose
+//! reader parses a file's header, so files from either tool are
+//! interchangeable (the records are decoded here: [`Recording::open`]).
 //!
 //! A file is a record header (the service name, the iceoryx2 version and the
 //! payload, user-header and system-header type details) and one record per
@@ -21,6 +22,7 @@ use crate::ipc::abi::{
     ESTIMATE_HEADER_TYPE_NAME, EstimateHeader, SAMPLE_HEADER_TYPE_NAME, SampleHeader,
 };
 use iceoryx2::prelude::{SemanticString, ServiceName};
+use iceoryx2::service::static_config::message_type_details::TypeVariant;
 use iceoryx2_userland_record_and_replay::prelude::{
     DataRepresentation, FilePath, RawRecord, Record, RecorderBuilder, ReplayerOpener, ServiceTypes,
 };
@@ -166,25 +168,38 @@ pub struct Recording {
 
 impl Recording {
     /// Reads a whole file (either representation). The file is checked by
-    /// [`validate`] first, so that iceoryx2's reader (which trusts the
-    /// sizes and the raw header it reads) only ever sees a well-formed file.
+    /// [`validate`], which also finds its records; iceoryx2's reader parses
+    /// only the header (the type details), and the records are decoded from
+    /// the bytes already in memory: its reader makes one `read(2)` per byte
+    /// of a `HUMANREADABLE` file (50 s for 34 MB, 51 000 frames of 8 axes).
     pub fn open(path: &Path) -> Result<Self, RecordError> {
         let bytes = std::fs::read(path).map_err(|e| err(path, e.to_string()))?;
-        let representation = validate(&bytes).map_err(|reason| {
+        let invalid = |reason| {
             err(
                 path,
                 format!("not an iceoryx2 record file of this build: {reason}"),
             )
-        })?;
+        };
+        let mut found = Vec::new();
+        let representation = walk(&bytes, &mut |r| found.push(r)).map_err(invalid)?;
         let replayer = ReplayerOpener::new(&file_path(path)?)
             .data_representation(representation.iceoryx2())
             .open()
             .map_err(|e| err(path, format!("not an iceoryx2 record file ({e:?})")))?;
         let header = replayer.header().clone();
-        let records = replayer
-            .read_into_buffer()
-            .map_err(|e| err(path, format!("corrupted record ({e:?})")))?;
         let types = &header.details.types;
+        let sizes = TypeSizes {
+            system_header: types.system_header.size() as u64,
+            user_header: types.user_header.size() as u64,
+            payload: types.payload.size() as u64,
+            payload_dynamic: types.payload.variant() == TypeVariant::Dynamic,
+        };
+        let records = found
+            .iter()
+            .enumerate()
+            .map(|(i, r)| r.decode(representation, sizes, i as u64))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(invalid)?;
         Ok(Self {
             service_name: header.service_name.as_str().to_owned(),
             payload_type: types.payload.type_name().to_string(),
@@ -395,7 +410,7 @@ fn check_timeline(record: u64, ms: u64, last_ms: u64) -> Result<u64, String> {
 
 /// Checks an `IOX2DUMP` file: its raw header field by field, then every
 /// record's lengths against the header's sizes and the bytes left.
-fn validate_iox2dump(b: &[u8]) -> Result<(), String> {
+fn walk_iox2dump<'a>(b: &'a [u8], each: &mut dyn FnMut(FileRecord<'a>)) -> Result<(), String> {
     use core::mem::offset_of;
     let h = size_of::<RecordHeader>();
     if b.len() < h {
@@ -445,7 +460,7 @@ fn validate_iox2dump(b: &[u8]) -> Result<(), String> {
     };
     let mut at = h;
     let mut record = 0u64;
-    let field = |at: &mut usize, what: &str, record: u64| -> Result<u64, String> {
+    let field = |at: &mut usize, what: &str, record: u64| -> Result<&'a [u8], String> {
         if b.len() - *at < 8 {
             return Err(format!("record {record} is cut short in its {what} length"));
         }
@@ -457,8 +472,9 @@ fn validate_iox2dump(b: &[u8]) -> Result<(), String> {
                 b.len() - *at
             ));
         }
+        let start = *at;
         *at += len as usize;
-        Ok(len)
+        Ok(&b[start..*at])
     };
     let mut last_ms = 0u64;
     while at < b.len() {
@@ -470,7 +486,12 @@ fn validate_iox2dump(b: &[u8]) -> Result<(), String> {
         let sys = field(&mut at, "system header", record)?;
         let usr = field(&mut at, "user header", record)?;
         let pay = field(&mut at, "payload", record)?;
-        check_sizes(sizes, sys, usr, pay, record)?;
+        let len = |f: &[u8]| f.len() as u64;
+        check_sizes(sizes, len(sys), len(usr), len(pay), record)?;
+        each(FileRecord {
+            ms: last_ms,
+            fields: [sys, usr, pay],
+        });
         record += 1;
     }
     Ok(())
@@ -479,8 +500,12 @@ fn validate_iox2dump(b: &[u8]) -> Result<(), String> {
 /// Checks the records of a `HUMANREADABLE` file (after the marker line):
 /// ASCII lines, each group `time:` (decimal), `sys head:`, `usr head:`,
 /// `payload:` (hex bytes), as iceoryx2 writes them.
-fn validate_human_readable(records: &[u8]) -> Result<(), String> {
+fn walk_human_readable<'a>(
+    records: &'a [u8],
+    each: &mut dyn FnMut(FileRecord<'a>),
+) -> Result<(), String> {
     const PREFIXES: [&[u8]; 4] = [b"time:     ", b"sys head: ", b"usr head: ", b"payload:  "];
+    let mut fields: [&[u8]; 3] = [&[]; 3];
     let mut which = 0usize;
     let mut record = 0u64;
     let mut last_ms = 0u64;
@@ -526,8 +551,15 @@ fn validate_human_readable(records: &[u8]) -> Result<(), String> {
                 }
             ));
         }
+        if which > 0 {
+            fields[which - 1] = value;
+        }
         which = (which + 1) % 4;
         if which == 0 {
+            each(FileRecord {
+                ms: last_ms,
+                fields,
+            });
             record += 1;
         }
     }
@@ -562,10 +594,54 @@ impl std::error::Error for InvalidRecord {}
 /// input makes it (or the reader after it) panic or allocate more than the
 /// file's size.
 pub fn validate(bytes: &[u8]) -> Result<Representation, InvalidRecord> {
-    validate_representation(bytes).map_err(|reason| InvalidRecord { reason })
+    walk(bytes, &mut |_| {}).map_err(|reason| InvalidRecord { reason })
 }
 
-fn validate_representation(bytes: &[u8]) -> Result<Representation, String> {
+/// One record as a file holds it, checked by [`walk`]: its timestamp, ms,
+/// and its system header, user header and payload, as raw bytes
+/// (`IOX2DUMP`) or as the hex text of its lines (`HUMANREADABLE`).
+#[derive(Debug, Clone, Copy)]
+struct FileRecord<'a> {
+    ms: u64,
+    fields: [&'a [u8]; 3],
+}
+
+impl FileRecord<'_> {
+    /// The record as iceoryx2's reader gives it, its sizes checked against
+    /// the header's `sizes` (`record`: its index, for the message).
+    fn decode(
+        &self,
+        representation: Representation,
+        sizes: TypeSizes,
+        record: u64,
+    ) -> Result<Record, String> {
+        let [sys, usr, pay] = self.fields.map(|f| match representation {
+            Representation::Iox2Dump => f.to_vec(),
+            // As iceoryx2's reader decodes a line; `walk` checked that it is
+            // ASCII and every token a byte in hex.
+            Representation::HumanReadable => core::str::from_utf8(f)
+                .unwrap_or_default()
+                .split_ascii_whitespace()
+                .map(|t| u8::from_str_radix(t, 16).unwrap_or_default())
+                .collect(),
+        });
+        let len = |f: &[u8]| f.len() as u64;
+        check_sizes(sizes, len(&sys), len(&usr), len(&pay), record)?;
+        Ok(Record {
+            timestamp: Duration::from_millis(self.ms),
+            system_header: sys,
+            user_header: usr,
+            payload: pay,
+        })
+    }
+}
+
+/// Checks `bytes` as [`validate`] says, handing `each` every record in
+/// file order; the representation.
+fn walk<'a>(
+    bytes: &'a [u8],
+    each: &mut dyn FnMut(FileRecord<'a>),
+) -> Result<Representation, String> {
     let marker_line = |at: usize| {
         bytes[at..].starts_with(HUMAN_READABLE_MARKER)
             && (at == 0 || bytes[at - 1] == b'\n')
@@ -586,7 +662,7 @@ fn validate_representation(bytes: &[u8]) -> Result<Representation, String> {
                 return Err("the header before the marker line is not UTF-8 text".into());
             }
             let rest = (at + HUMAN_READABLE_MARKER.len() + 1).min(bytes.len());
-            validate_human_readable(&bytes[rest..])?;
+            walk_human_readable(&bytes[rest..], each)?;
             Ok(Representation::HumanReadable)
         }
         None if !bytes.contains(&0) && core::str::from_utf8(bytes).is_ok() => Err(format!(
@@ -594,7 +670,7 @@ fn validate_representation(bytes: &[u8]) -> Result<Representation, String> {
             core::str::from_utf8(HUMAN_READABLE_MARKER).unwrap_or_default()
         )),
         None => {
-            validate_iox2dump(bytes)?;
+            walk_iox2dump(bytes, each)?;
             Ok(Representation::Iox2Dump)
         }
     }
@@ -885,6 +961,27 @@ mod tests {
             drop(sut);
             let back = Recording::open(&path).unwrap();
             assert_eq!(back.representation, rep);
+            // The records decoded from the bytes are the ones iceoryx2's own
+            // reader gives.
+            let theirs = ReplayerOpener::new(&file_path(&path).unwrap())
+                .data_representation(rep.iceoryx2())
+                .open()
+                .unwrap()
+                .read_into_buffer()
+                .unwrap();
+            let fields = |r: &Record| {
+                (
+                    r.timestamp,
+                    r.system_header.clone(),
+                    r.user_header.clone(),
+                    r.payload.clone(),
+                )
+            };
+            assert_eq!(
+                back.records.iter().map(fields).collect::<Vec<_>>(),
+                theirs.iter().map(fields).collect::<Vec<_>>(),
+                "{rep:?}"
+            );
             assert_eq!(back.service_name, "encoder-estimator/x/samples");
             assert_eq!(back.payload_type, AXIS_SAMPLE_TYPE_NAME);
             assert_eq!(back.user_header_type, SAMPLE_HEADER_TYPE_NAME);
