@@ -14,8 +14,9 @@
 //! subscriber runs at SCHED_FIFO 75 above the source (70): `sample_time_ns`
 //! is stamped at latch time, so the source's own jitter (and a late latch
 //! caused by the subscriber's few µs of work) never enters the delivery
-//! latency, while a subscriber preempted by the source's simulation (≈ 30 ns
-//! per axis: 4096 axes take most of a period) would.
+//! latency, while a subscriber preempted by the source's simulation (≈ 1.9 µs
+//! per axis with its 10 MHz edge times, 40 ns without: 64 axes take 119 µs
+//! of the 150 µs period, `cargo bench --bench edges -- source`) would.
 //! With 3 or more CPUs the subscriber gets its own CPU and busy-polls in the
 //! spin and hybrid modes.
 //!
