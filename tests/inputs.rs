@@ -376,6 +376,41 @@ fn source_refuses_a_motion_it_cannot_draw() {
 }
 
 #[test]
+fn source_says_when_its_frames_come_out_later_than_the_period_works() {
+    // 4096 axes with edge times: ≈ 8 ms of simulation a frame, against 150 µs.
+    let instance = unique_instance("srclate");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let common = [
+        "source",
+        "--instance",
+        &instance,
+        "--axes",
+        "4096",
+        "--frames",
+        "5",
+    ];
+    let extra = ["--json", "--linger-ms", "0"];
+    let o = run(&[&common[..], &extra].concat());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+    assert_eq!(v["frames"], 5, "{v}");
+    assert!(v["late"].as_u64().is_some_and(|n| n >= 1), "{v}");
+    let err = stderr(&o);
+    assert!(
+        err.contains("frames were published after the next was due")
+            && err.contains("4096 axes with edge times")
+            && err.contains("--edge-clock-mhz 0"),
+        "{err}"
+    );
+    // Unpaced, no frame is due at a time: none is late.
+    let o = run(&[&common[..], &extra, &["--no-pacing"]].concat());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+    assert_eq!(v["late"], 0, "{v}");
+    assert!(!stderr(&o).contains("warning"), "{}", stderr(&o));
+}
+
+#[test]
 fn values_that_would_do_nothing_or_out_of_range_are_refused() {
     let i = unique_instance("nothing");
     let out = std::env::temp_dir().join(&i);

@@ -43,6 +43,18 @@ pub enum FilterKind {
     MtMethod(MtMethodParams),
 }
 
+impl FilterKind {
+    /// Whether the filter reads each axis's last-edge age
+    /// (`AxisSample::edge_age_ns`): `sslkf:edges`, `sslkf-f64:edges` and
+    /// `mt-method`; the others step on the counts alone.
+    pub fn uses_edge_times(&self) -> bool {
+        matches!(
+            self,
+            Self::SslkfEdges(_) | Self::SslkfF64Edges(_) | Self::MtMethod(_)
+        )
+    }
+}
+
 /// A parsed filter specification.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FilterSpec {
@@ -622,6 +634,35 @@ mod tests {
         assert_eq!(sut.ff, 0.0);
         let sut = FilterSpec::parse("sdkf").unwrap();
         assert_eq!(sut.kind, FilterKind::Sdkf(SdkfParams::default()));
+    }
+
+    /// `uses_edge_times` is true exactly of the kinds whose estimates change
+    /// with the edge ages: two banks fed the same counts, one with known
+    /// ages and one without, part ways only for those.
+    #[test]
+    fn uses_edge_times_is_whether_the_ages_change_the_estimates_works() {
+        let axis = AxisConfig::PAPER_DRIVE;
+        let mut specs: Vec<&str> = FilterSpec::KNOWN_NAMES.to_vec();
+        specs.extend(["sslkf:edges", "sslkf-f64:edges"]);
+        for text in specs {
+            let spec = FilterSpec::parse(text).unwrap();
+            let (mut aged, mut blind) =
+                (spec.build(&axis, 1).unwrap(), spec.build(&axis, 1).unwrap());
+            let mut differ = false;
+            // 0.7 counts a period: an edge in most periods, at a known age.
+            for k in 1..400u32 {
+                let count = (f64::from(k) * 0.7) as i32;
+                // The last edge was fract(0.7·k)/0.7 periods ago.
+                let age = ((f64::from(k) * 0.7).fract() / 0.7 * 150_000.0) as u32;
+                aged.step_with_edges(&[count], &[0.0], &[age], 1);
+                blind.step_with_edges(&[count], &[0.0], &[u32::MAX], 1);
+                let mut e = [crate::filter::AxisEstimate::default(); 2];
+                aged.write(&mut e[..1]);
+                blind.write(&mut e[1..]);
+                differ |= e[0].velocity != e[1].velocity || e[0].position != e[1].position;
+            }
+            assert_eq!(differ, spec.kind.uses_edge_times(), "{text}");
+        }
     }
 
     #[test]

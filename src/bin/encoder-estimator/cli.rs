@@ -278,6 +278,8 @@ pub struct SourceArgs {
     pub ff: f64,
     /// Edge-capture clock, MHz: publish each axis's last-edge age (ABI v2
     /// `edge_age_ns`) quantised to it; 0 publishes "not known" (u32::MAX).
+    /// Finding the edges costs ≈ 2 µs an axis a frame (64 axes fit in a
+    /// 150 µs period, 128 do not; without edges ≈ 40 ns an axis).
     #[arg(long, default_value_t = 10.0, conflicts_with = "replay")]
     pub edge_clock_mhz: f64,
     /// Stop after this many frames (default: run until SIGINT/SIGTERM).
@@ -299,7 +301,8 @@ pub struct SourceArgs {
     /// reads it (iceoryx2 drops the unread samples of a publisher that left).
     #[arg(long, default_value_t = 100)]
     pub linger_ms: u64,
-    /// Print a JSON summary at exit.
+    /// Print a JSON summary at exit: `frames`, `errors`, `late` (frames
+    /// published after the next was due), `first_sequence`, `duration_s`.
     #[arg(long)]
     pub json: bool,
     /// Republish a samples recording (iceoryx2 record file, either representation)

@@ -168,6 +168,9 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
     let t0 = clock::monotonic_ns() + 1_000_000;
     let mut k: u64 = 0;
     let mut errors = 0u64;
+    // Frames published after the next one was due: the simulation of the
+    // axes took longer than the period.
+    let mut late = 0u64;
     while !stop.load(std::sync::atomic::Ordering::Relaxed) && args.frames.is_none_or(|n| k < n) {
         if !args.no_pacing {
             clock::sleep_until_ns(t0 + k * period_ns);
@@ -186,6 +189,7 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
             errors += 1;
         }
         k += 1;
+        late += u64::from(!args.no_pacing && latched > t0 + k * period_ns);
     }
     let elapsed = (clock::monotonic_ns().saturating_sub(t0)) as f64 / 1e9;
     // Give the server time to take the last frames before the publisher goes.
@@ -193,14 +197,31 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
     while !stop.load(std::sync::atomic::Ordering::Relaxed) && clock::monotonic_ns() < linger_end {
         std::thread::sleep(std::time::Duration::from_millis(5));
     }
+    if late > 0 {
+        eprintln!(
+            "encoder-estimator source: warning: {late} of {k} frames were published after the next was due (simulating {} axes{} took longer than the {} µs period; fewer axes{} take less)",
+            args.axes,
+            if args.edge_clock_mhz > 0.0 {
+                " with edge times"
+            } else {
+                ""
+            },
+            args.period_us,
+            if args.edge_clock_mhz > 0.0 {
+                ", a longer --period-us or --edge-clock-mhz 0"
+            } else {
+                " or a longer --period-us"
+            },
+        );
+    }
     if args.json {
         println!(
             "{}",
-            serde_json::json!({"frames": k, "errors": errors, "first_sequence": args.first_sequence, "duration_s": elapsed})
+            serde_json::json!({"frames": k, "errors": errors, "late": late, "first_sequence": args.first_sequence, "duration_s": elapsed})
         );
     } else {
         eprintln!(
-            "encoder-estimator source: published {k} frames of {} axes ({errors} errors) in {elapsed:.1} s",
+            "encoder-estimator source: published {k} frames of {} axes ({errors} errors, {late} late) in {elapsed:.1} s",
             args.axes
         );
     }

@@ -68,6 +68,18 @@ struct Plan {
     hist_root: PathBuf,
     /// `hist_root` is ours (no --hist-dir): removed at the end.
     temp: bool,
+    /// The source's capture clock: its default where the filter reads edge
+    /// times, else 0 (finding each axis's last edge costs the source ≈ 1.9 µs
+    /// an axis, which at 4096 axes stretched every period to 7.6 ms).
+    edge_clock_mhz: Option<f64>,
+}
+
+/// The source's `--edge-clock-mhz` for a server running `filter`: its
+/// default (`None`) where the filter reads edge times, else 0.
+fn source_edge_clock(filter: &str) -> Option<f64> {
+    let edges = encoder_estimator::filter::FilterSpec::parse(filter)
+        .is_ok_and(|s| s.kind.uses_edge_times());
+    (!edges).then_some(0.0)
 }
 
 fn plan(args: &BenchArgs) -> anyhow::Result<Plan> {
@@ -117,6 +129,7 @@ fn plan(args: &BenchArgs) -> anyhow::Result<Plan> {
         prefix,
         hist_root,
         temp,
+        edge_clock_mhz: source_edge_clock(&args.filter),
     })
 }
 
@@ -268,6 +281,21 @@ mod tests {
             verdict(12, 0, 200_000, 150.0, 4_100_000),
             "deadline missed: 12 of 200000 frames over 150 µs (worst 4.1 ms)"
         );
+    }
+
+    #[test]
+    fn source_computes_edge_times_only_for_a_filter_that_reads_them_works() {
+        for f in ["sslkf", "sslkf:p0=900", "sdkf", "pll:bw=500", "m-method"] {
+            assert_eq!(source_edge_clock(f), Some(0.0), "{f}");
+        }
+        for f in [
+            "sslkf:edges",
+            "sslkf-f64:edges",
+            "mt-method",
+            "sslkf:p0=900,edges",
+        ] {
+            assert_eq!(source_edge_clock(f), None, "{f}");
+        }
     }
 
     #[test]

@@ -95,6 +95,9 @@ pub(super) fn run_path(
     c.frames = Some(ctx.plan.frames);
     c.cpu = Some(ctx.place.source);
     c.priority = SOURCE_PRIORITY;
+    if let Some(mhz) = ctx.plan.edge_clock_mhz {
+        c.edge_clock_mhz = mhz;
+    }
     let v = c.argv();
     let src = procs.spawn(format!("source ({name}, {path})"), &v)?;
 
@@ -138,6 +141,20 @@ pub(super) fn run_path(
     procs.stop_all();
     if let Some(pb) = &procs.progress {
         pb.inc(0);
+    }
+    // A source that could not keep the period says so: the run was not at it.
+    let warnings: Vec<String> = procs.list[src]
+        .stderr
+        .lock()
+        .map(|l| {
+            l.iter()
+                .filter(|t| t.contains("warning:"))
+                .cloned()
+                .collect()
+        })
+        .unwrap_or_default();
+    for w in warnings {
+        procs.say(&format!("bench: source ({name}, {path}): {w}"));
     }
     let report_path = sub_dir.join("delivery.json");
     let delivery: SubscriberReport = std::fs::read_to_string(&report_path)
