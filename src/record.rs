@@ -171,9 +171,22 @@ impl Recording {
     /// [`validate`], which also finds its records; iceoryx2's reader parses
     /// only the header (the type details), and the records are decoded from
     /// the bytes already in memory: its reader makes one `read(2)` per byte
-    /// of a `HUMANREADABLE` file (50 s for 34 MB, 51 000 frames of 8 axes).
+    /// of a `HUMANREADABLE` file (36 s for 34 MB, 51 000 frames of 8 axes).
     pub fn open(path: &Path) -> Result<Self, RecordError> {
-        let bytes = std::fs::read(path).map_err(|e| err(path, e.to_string()))?;
+        use std::io::Read;
+        use std::os::fd::AsRawFd;
+        let mut file = std::fs::File::open(path).map_err(|e| err(path, e.to_string()))?;
+        let mut bytes = Vec::new();
+        file.read_to_end(&mut bytes)
+            .map_err(|e| err(path, e.to_string()))?;
+        // iceoryx2 opens a path: this descriptor's, so that the header it
+        // parses is the one checked here even if `path` is replaced meanwhile.
+        let fd_path = PathBuf::from(format!("/proc/self/fd/{}", file.as_raw_fd()));
+        let header_path = if fd_path.exists() {
+            fd_path
+        } else {
+            path.to_owned()
+        };
         let invalid = |reason| {
             err(
                 path,
@@ -182,7 +195,7 @@ impl Recording {
         };
         let mut found = Vec::new();
         let representation = walk(&bytes, &mut |r| found.push(r)).map_err(invalid)?;
-        let replayer = ReplayerOpener::new(&file_path(path)?)
+        let replayer = ReplayerOpener::new(&file_path(&header_path)?)
             .data_representation(representation.iceoryx2())
             .open()
             .map_err(|e| err(path, format!("not an iceoryx2 record file ({e:?})")))?;
@@ -279,13 +292,15 @@ impl Recording {
     }
 }
 
-// ---- Validation of a record file before iceoryx2 reads it ----
+// ---- Validation of a record file before iceoryx2 reads its header ----
 //
 // iceoryx2's reader trusts its input: an `IOX2DUMP` header is read as the raw
 // bytes of its `RecordHeader` struct (invalid enum values would be undefined
 // behaviour), a record's lengths are allocated as read (a text file gave a
 // 6.7 EB allocation and SIGABRT), and a `HUMANREADABLE` line is put into a
-// `String` unchecked and sliced at byte 10. [`validate`] checks all of that.
+// `String` unchecked and sliced at byte 10. [`validate`] checks all of that;
+// `Recording::open` lets iceoryx2 parse only the header, and decodes the
+// records walked here itself.
 
 use iceoryx2::constants::{MAX_SERVICE_NAME_LENGTH, MAX_TYPE_NAME_LENGTH};
 use iceoryx2_userland_record_and_replay::record_header::RecordHeader;
