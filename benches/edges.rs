@@ -2,10 +2,11 @@
 //! run, both through `FilterSpec::build` (dyn dispatch, as the server runs
 //! them) and both called with `step_with_edges` (`sslkf` ignores the ages).
 //!
-//! `source/<clock>/64`: one frame of `source`'s simulated encoders, as it
-//! runs them by default (64 axes of the 1 Hz, 600 r/min sine, axis i at
-//! (1 + i/64) × the speed): the counts and each axis's last edge for a
-//! 10 MHz capture clock, against the counts alone (clock 0) in the same run.
+//! `source/<clock>/64`: one frame of the simulated encoders of the `source`
+//! that `bench` starts (64 axes, `bench`'s default, of `source`'s default
+//! profile: the 1 Hz, 600 r/min sine, axis i at (1 + i/64) × the speed): the
+//! counts and each axis's last edge for a 10 MHz capture clock, against the
+//! counts alone (clock 0) in the same run.
 //!
 //! `cargo bench --bench edges`
 

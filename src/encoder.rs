@@ -289,7 +289,8 @@ impl Simulation {
 pub const EDGE_SEARCH_STEPS: u32 = 16;
 
 /// Bisection steps that locate an edge inside a sub-interval (to 2^-60 of it,
-/// or to two adjacent doubles, which comes first once t > 40 ns).
+/// or to two adjacent doubles, which comes first from t ≈ 60 ns on at
+/// T = 150 µs).
 const EDGE_BISECTION_STEPS: u32 = 60;
 
 /// Edge times of a simulated encoder: for each sample, the instant of the
