@@ -398,9 +398,15 @@ fn source_says_when_its_frames_come_out_later_than_the_period_works() {
     let err = stderr(&o);
     assert!(
         err.contains("frames were published after the next was due")
-            && err.contains("4096 axes with edge times")
-            && err.contains("--edge-clock-mhz 0"),
+            && err.contains("simulating 4096 axes with edge times took")
+            && err.contains("--edge-clock-mhz 0 take less"),
         "{err}"
+    );
+    // Its own time: most of a period or more, every frame.
+    let mean = v["simulate_mean_us"].as_f64().unwrap();
+    assert!(
+        mean > 75.0 && v["simulate_max_us"].as_f64().unwrap() >= mean,
+        "{v}"
     );
     // Unpaced, no frame is due at a time: none is late.
     let o = run(&[&common[..], &extra, &["--no-pacing"]].concat());

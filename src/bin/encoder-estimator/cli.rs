@@ -302,7 +302,9 @@ pub struct SourceArgs {
     #[arg(long, default_value_t = 100)]
     pub linger_ms: u64,
     /// Print a JSON summary at exit: `frames`, `errors`, `late` (frames
-    /// published after the next was due), `first_sequence`, `duration_s`.
+    /// published after the next was due), `simulate_mean_us` and
+    /// `simulate_max_us` (the simulation's time a frame), `first_sequence`,
+    /// `duration_s`.
     #[arg(long)]
     pub json: bool,
     /// Republish a samples recording (iceoryx2 record file, either representation)

@@ -171,10 +171,13 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
     // Frames published after the next one was due: the simulation of the
     // axes took longer than the period.
     let mut late = 0u64;
+    // The simulation's time a frame (wake-up to latch): total and largest, ns.
+    let (mut sim_ns, mut sim_max_ns) = (0u64, 0u64);
     while !stop.load(std::sync::atomic::Ordering::Relaxed) && args.frames.is_none_or(|n| k < n) {
         if !args.no_pacing {
             clock::sleep_until_ns(t0 + k * period_ns);
         }
+        let woke = clock::monotonic_ns();
         for (s, sim) in frame.iter_mut().zip(&mut sims) {
             let (sample, edge_age_ns) = sim.next(k);
             *s = AxisSample::with_edge_age(
@@ -185,6 +188,8 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
         }
         // The counts are latched now: stamp the frame with this instant.
         let latched = clock::monotonic_ns();
+        let took = latched.saturating_sub(woke);
+        (sim_ns, sim_max_ns) = (sim_ns + took, sim_max_ns.max(took));
         if source.publish_slice(latched, &frame).is_err() {
             errors += 1;
         }
@@ -197,9 +202,14 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
     while !stop.load(std::sync::atomic::Ordering::Relaxed) && clock::monotonic_ns() < linger_end {
         std::thread::sleep(std::time::Duration::from_millis(5));
     }
+    let sim_mean_us = sim_ns as f64 / k.max(1) as f64 / 1e3;
+    let sim_max_us = sim_max_ns as f64 / 1e3;
     if late > 0 {
+        // Most of the period simulating: the cost is the cause; otherwise the
+        // source was stalled (preempted, a hypervisor) past a due time.
+        let costly = sim_mean_us > 0.5 * args.period_us;
         eprintln!(
-            "encoder-estimator source: warning: {late} of {k} frames were published after the next was due (simulating {} axes{} took longer than the {} µs period; fewer axes{} take less)",
+            "encoder-estimator source: warning: {late} of {k} frames were published after the next was due; simulating {} axes{} took {sim_mean_us:.1} µs a frame on average, {sim_max_us:.1} µs at most, of the {} µs period{}",
             args.axes,
             if args.edge_clock_mhz > 0.0 {
                 " with edge times"
@@ -207,17 +217,18 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
                 ""
             },
             args.period_us,
-            if args.edge_clock_mhz > 0.0 {
-                ", a longer --period-us or --edge-clock-mhz 0"
-            } else {
-                " or a longer --period-us"
+            match (costly, args.edge_clock_mhz > 0.0) {
+                (true, true) =>
+                    " (fewer axes, a longer --period-us or --edge-clock-mhz 0 take less)",
+                (true, false) => " (fewer axes or a longer --period-us take less)",
+                (false, _) => " (so the source was stalled past a due time)",
             },
         );
     }
     if args.json {
         println!(
             "{}",
-            serde_json::json!({"frames": k, "errors": errors, "late": late, "first_sequence": args.first_sequence, "duration_s": elapsed})
+            serde_json::json!({"frames": k, "errors": errors, "late": late, "simulate_mean_us": sim_mean_us, "simulate_max_us": sim_max_us, "first_sequence": args.first_sequence, "duration_s": elapsed})
         );
     } else {
         eprintln!(
