@@ -204,12 +204,12 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
     }
     let sim_mean_us = sim_ns as f64 / k.max(1) as f64 / 1e3;
     let sim_max_us = sim_max_ns as f64 / 1e3;
-    if late > 0 {
-        // Most of the period simulating: the cost is the cause; otherwise the
-        // source was stalled (preempted, a hypervisor) past a due time.
-        let costly = sim_mean_us > 0.5 * args.period_us;
+    // Most of the period simulating: the cost is the cause, and the user can
+    // change it. (A few late frames of a cheap simulation are stalls of the
+    // source, which `late` counts and the machine's own tests measure.)
+    if late > 0 && sim_mean_us > 0.5 * args.period_us {
         eprintln!(
-            "encoder-estimator source: warning: {late} of {k} frames were published after the next was due; simulating {} axes{} took {sim_mean_us:.1} µs a frame on average, {sim_max_us:.1} µs at most, of the {} µs period{}",
+            "encoder-estimator source: warning: {late} of {k} frames were published after the next was due; simulating {} axes{} took {sim_mean_us:.1} µs a frame on average, {sim_max_us:.1} µs at most, of the {} µs period ({} take less)",
             args.axes,
             if args.edge_clock_mhz > 0.0 {
                 " with edge times"
@@ -217,11 +217,10 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
                 ""
             },
             args.period_us,
-            match (costly, args.edge_clock_mhz > 0.0) {
-                (true, true) =>
-                    " (fewer axes, a longer --period-us or --edge-clock-mhz 0 take less)",
-                (true, false) => " (fewer axes or a longer --period-us take less)",
-                (false, _) => " (so the source was stalled past a due time)",
+            if args.edge_clock_mhz > 0.0 {
+                "fewer axes, a longer --period-us or --edge-clock-mhz 0"
+            } else {
+                "fewer axes or a longer --period-us"
             },
         );
     }
