@@ -455,6 +455,63 @@ fn wait_for_file(path: &std::path::Path) {
     std::thread::sleep(Duration::from_millis(200));
 }
 
+/// `record --frames N` of a source that sends fewer: it gives up `--timeout`
+/// after the last frame (exit 1, saying how many it has), and the files keep
+/// them; before, it waited for the missing frames until a signal.
+#[test]
+fn record_gives_up_on_a_source_that_stops_short_of_its_frames_works() {
+    let instance = unique_instance("recshort");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let dir = Scratch::new("recshort");
+    let rec = dir.join("rec");
+    let recorder = spawn_piped(&[
+        "record",
+        "--instance",
+        &instance,
+        "--out",
+        rec.to_str().unwrap(),
+        "--priority",
+        "70",
+        "--frames",
+        "500",
+        "--timeout",
+        "1",
+        "--json",
+    ]);
+    wait_for_file(&rec.join("estimates.iox2"));
+    let source = run_bin(&[
+        "source",
+        "--instance",
+        &instance,
+        "--axes",
+        "2",
+        "--frames",
+        "50",
+        "--period-us",
+        PERIOD_US,
+    ]);
+    assert!(
+        source.status.success(),
+        "{}",
+        String::from_utf8_lossy(&source.stderr)
+    );
+    // Hangs (and fails after PATIENCE) if record waits for the 450 others.
+    let out = run_with_output(recorder);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    let summary: serde_json::Value =
+        serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+    let n = summary["samples"].as_u64().unwrap();
+    assert!((1..=50).contains(&n), "{summary}");
+    assert!(
+        err.contains(&format!("only {n} of the 500 sample frames asked for"))
+            && err.contains("for 1 s"),
+        "{err}"
+    );
+    let kept = encoder_estimator::record::Recording::open(&rec.join("samples.iox2")).unwrap();
+    assert_eq!(kept.sample_frames().unwrap().len() as u64, n);
+}
+
 /// A 2 ms period: four frames of subscriber buffer are 8 ms, so a loaded
 /// machine does not make the recorder (SCHED_FIFO) or the server lose frames.
 const PERIOD_US: &str = "2000";

@@ -641,7 +641,9 @@ pub struct RecordArgs {
     /// Stop after this many samples frames (at least 1).
     #[arg(long)]
     pub frames: Option<u64>,
-    /// Give up when no frame arrives within this many seconds.
+    /// Give up when no frame arrives within this many seconds, and with
+    /// --frames when none arrives for this long before the count is reached
+    /// (exit 1; the files keep what was recorded).
     #[arg(long, default_value_t = 10.0, value_parser = seconds, allow_negative_numbers = true)]
     pub timeout: f64,
     /// SCHED_FIFO priority of the recorder's receiving thread (0 keeps

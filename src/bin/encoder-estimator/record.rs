@@ -79,7 +79,8 @@ pub(crate) fn run(args: &RecordArgs) -> Result<()> {
         }
     }
     // A failed or empty recording leaves nothing behind: neither file, nor the
-    // directory if this run created it.
+    // directory if this run created it. One cut short by a silent source
+    // keeps what it recorded, and fails.
     let result = record(args, &names, &samples_path, &estimates_path);
     if result.is_err() {
         let _ = std::fs::remove_file(&samples_path);
@@ -88,7 +89,10 @@ pub(crate) fn run(args: &RecordArgs) -> Result<()> {
             let _ = std::fs::remove_dir(&args.out);
         }
     }
-    result
+    match result? {
+        Some(short) => Err(anyhow::anyhow!(short)),
+        None => Ok(()),
+    }
 }
 
 /// One frame copied out of shared memory, on its way to its file.
@@ -126,6 +130,7 @@ fn write_all(
 }
 
 /// The recording itself, into the two files (which do not exist yet).
+/// `Some(why)`: the files hold a recording cut short of `--frames`.
 ///
 /// Receiving and writing are two threads: the loop (at `--priority`, pinned
 /// to `--cpu`) only copies each frame out of shared memory and hands it on,
@@ -136,7 +141,7 @@ fn record(
     names: &ServiceNames,
     samples_path: &std::path::Path,
     estimates_path: &std::path::Path,
-) -> Result<()> {
+) -> Result<Option<String>> {
     let instance = &args.instance.instance;
     let representation = match args.format {
         RecordFormat::HumanReadable => Representation::HumanReadable,
@@ -173,7 +178,7 @@ fn record(
     let written = writer
         .join()
         .map_err(|_| anyhow::anyhow!("the writer thread panicked"))?;
-    let (sample_gaps, estimate_gaps) = looped?;
+    let (sample_gaps, estimate_gaps, silent) = looped?;
     let (samples, estimates) = written?;
     if samples == 0 && estimates == 0 {
         bail!(
@@ -198,22 +203,33 @@ fn record(
             start.elapsed().as_secs_f64()
         );
     }
-    Ok(())
+    Ok(silent.then(|| {
+        format!(
+            "only {samples} of the {} sample frames asked for: none arrived on instance `{instance}` for {} s (the source ended or frames were lost; the files keep what was recorded)",
+            args.frames.unwrap_or_default(),
+            args.timeout
+        )
+    }))
 }
 
 /// The receiving loop: every frame of both services, copied and handed to
 /// the writer, until a signal, `--duration`, `--frames` or the writer's
-/// failure; returns the frames missing by sequence (samples, estimates).
+/// failure, or with `--frames` a silence of `--timeout` before the count is
+/// reached; returns the frames missing by sequence (samples, estimates) and
+/// whether it ended on that silence.
 fn receive_all(
     args: &RecordArgs,
     (samples_sub, estimates_sub): (&qos::SamplesSubscriber, &qos::EstimatesSubscriber),
     tx: &std::sync::mpsc::SyncSender<Pending>,
     start: Instant,
     stop: &std::sync::atomic::AtomicBool,
-) -> Result<(u64, u64)> {
+) -> Result<(u64, u64, bool)> {
     let instance = &args.instance.instance;
     let deadline = args.duration.map(|d| start + Duration::from_secs_f64(d));
-    let timeout = start + Duration::from_secs_f64(args.timeout);
+    let patience = Duration::from_secs_f64(args.timeout);
+    let timeout = start + patience;
+    let mut last_frame = start;
+    let mut silent = false;
     let (mut samples, mut estimates) = (Seen::default(), Seen::default());
     // `false` once the writer has gone (it failed: its error is returned below).
     let mut writing = true;
@@ -234,6 +250,15 @@ fn receive_all(
         writing = samples_taken && estimates_taken;
         let got = got_samples || got_estimates;
         let now = Instant::now();
+        if got {
+            last_frame = now;
+        }
+        // Asked for a count the source stopped short of: the source ended
+        // (or lost frames the count included), so do not wait for ever.
+        if args.frames.is_some() && samples.frames > 0 && now - last_frame >= patience {
+            silent = true;
+            break;
+        }
         if stop.load(Ordering::Relaxed)
             || deadline.is_some_and(|d| now >= d)
             || args.frames.is_some_and(|n| samples.frames >= n)
@@ -251,7 +276,7 @@ fn receive_all(
             std::thread::sleep(Duration::from_micros(100));
         }
     }
-    Ok((samples.gaps, estimates.gaps))
+    Ok((samples.gaps, estimates.gaps, silent))
 }
 
 /// Hands every frame waiting at `sub` to the writer, for `samples.iox2`
