@@ -9,7 +9,6 @@
 //! every day does not fill the disk.
 
 use crate::rt::lock::try_flock;
-use crate::rt::preflight::{HistDirStep, PreflightError};
 use std::fs::File;
 use std::io::{self, Read};
 use std::path::{Path, PathBuf};
@@ -67,30 +66,19 @@ pub struct KeptRun {
 }
 
 impl HistDirLock {
-    /// Locks `dir` (which exists): [`PreflightError::HistDirInUse`] when
-    /// another live process holds it.
-    pub fn acquire(dir: &Path) -> Result<Self, PreflightError> {
-        let fail = |source| PreflightError::HistDir {
-            dir: dir.to_owned(),
-            step: HistDirStep::Lock,
-            source,
-        };
+    /// Locks `dir` (which exists): `None` when another live process holds
+    /// it; `Err` when its lock file cannot be opened or locked.
+    pub fn acquire(dir: &Path) -> io::Result<Option<Self>> {
         let file = std::fs::OpenOptions::new()
             .read(true)
             .write(true)
             .create(true)
             .truncate(false)
-            .open(dir.join(LOCK_FILE))
-            .map_err(fail)?;
-        if !try_flock(&file).map_err(fail)? {
-            return Err(PreflightError::HistDirInUse {
-                dir: dir.to_owned(),
-            });
-        }
-        Ok(Self {
+            .open(dir.join(LOCK_FILE))?;
+        Ok(try_flock(&file)?.then(|| Self {
             _file: file,
             dir: dir.to_owned(),
-        })
+        }))
     }
 
     /// The directory locked.
@@ -105,12 +93,7 @@ impl HistDirLock {
     /// modification time), with `-2`, `-3`, … when taken. Then removes the
     /// oldest previous runs beyond [`PREVIOUS_RUNS_KEPT`] (never the one just
     /// kept). `None` when there was nothing to keep.
-    pub fn keep_previous_run(&self) -> Result<Option<KeptRun>, PreflightError> {
-        let fail = |source| PreflightError::HistDir {
-            dir: self.dir.clone(),
-            step: HistDirStep::KeepPrevious,
-            source,
-        };
+    pub fn keep_previous_run(&self) -> io::Result<Option<KeptRun>> {
         let files = run_files_in(&self.dir);
         if files.is_empty() {
             return Ok(None);
@@ -119,10 +102,10 @@ impl HistDirLock {
             .or_else(|| oldest_mtime_s(&self.dir, &files))
             .unwrap_or(0);
         let previous = self.dir.join(PREVIOUS_DIR);
-        std::fs::create_dir_all(&previous).map_err(fail)?;
-        let path = new_run_dir(&previous, &utc_name(start)).map_err(fail)?;
+        std::fs::create_dir_all(&previous)?;
+        let path = new_run_dir(&previous, &utc_name(start))?;
         for name in &files {
-            std::fs::rename(self.dir.join(name), path.join(name)).map_err(fail)?;
+            std::fs::rename(self.dir.join(name), path.join(name))?;
         }
         let (removed, prune_error) = match prune(&previous, PREVIOUS_RUNS_KEPT, &path) {
             Ok(removed) => (removed, None),
@@ -375,7 +358,7 @@ mod tests {
         std::fs::write(dir.join("summary.json"), b"{\"frames\": 7}\n").unwrap();
         std::fs::write(dir.join(".summary.json.tmp"), b"{\"fr").unwrap();
         std::fs::write(dir.join("README"), b"the operator's").unwrap();
-        let sut = HistDirLock::acquire(&dir).unwrap();
+        let sut = HistDirLock::acquire(&dir).unwrap().unwrap();
         let kept = sut.keep_previous_run().unwrap().expect("a previous run");
         let run = dir.join("previous/2026-12-23T08-01-02Z");
         assert_eq!(
@@ -420,7 +403,7 @@ mod tests {
             .unwrap()
             .set_modified(t)
             .unwrap();
-        let sut = HistDirLock::acquire(&dir).unwrap();
+        let sut = HistDirLock::acquire(&dir).unwrap().unwrap();
         let kept = sut.keep_previous_run().unwrap().unwrap();
         assert_eq!(kept.path, dir.join("previous/2026-12-23T08-01-02Z"));
     }
@@ -428,7 +411,7 @@ mod tests {
     #[test]
     fn keep_previous_run_removes_the_oldest_beyond_eight_works() {
         let dir = Scratch::new("histdir-nine");
-        let sut = HistDirLock::acquire(&dir).unwrap();
+        let sut = HistDirLock::acquire(&dir).unwrap().unwrap();
         let mut kept = Vec::new();
         for i in 0..=PREVIOUS_RUNS_KEPT as u64 {
             let start = 1_798_012_862 + i * 86_400;
@@ -448,18 +431,13 @@ mod tests {
     #[test]
     fn hist_dir_lock_refuses_a_second_holder_works() {
         let dir = Scratch::new("histdir-second");
-        let first = HistDirLock::acquire(&dir).unwrap();
-        let e = HistDirLock::acquire(&dir).unwrap_err();
-        assert!(matches!(&e, PreflightError::HistDirInUse { .. }), "{e:?}");
-        assert_eq!(
-            e.to_string(),
-            format!(
-                "histogram directory {} is in use by another running server",
-                dir.display()
-            )
+        let first = HistDirLock::acquire(&dir).unwrap().unwrap();
+        assert!(
+            HistDirLock::acquire(&dir).unwrap().is_none(),
+            "locked twice"
         );
         drop(first);
-        let again = HistDirLock::acquire(&dir).unwrap();
+        let again = HistDirLock::acquire(&dir).unwrap().unwrap();
         assert_eq!(again.dir(), &*dir);
     }
 }

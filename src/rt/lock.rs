@@ -12,7 +12,6 @@
 //! not follow such a file. None is shipped or needed: with one, keep every
 //! server of an instance on the same configuration.)
 
-use crate::rt::server::ServerError;
 use std::fs::File;
 use std::io;
 use std::os::fd::AsRawFd;
@@ -27,6 +26,21 @@ pub const INSTANCE_LOCK_DIR: &str = "/tmp/encoder-estimator";
 /// The lock file of `instance`.
 pub fn instance_lock_path(instance: &str) -> PathBuf {
     Path::new(INSTANCE_LOCK_DIR).join(format!("{instance}.lock"))
+}
+
+/// Why the instance lock was not taken (the server's
+/// `LockError::AlreadyRunning` and `LockError::Io`).
+#[derive(Debug)]
+pub(crate) enum LockError {
+    /// Another live process holds the instance.
+    AlreadyRunning(String),
+    /// Its directory or file could not be made, opened or locked.
+    Io {
+        /// What was attempted.
+        what: String,
+        /// The operating system's error.
+        source: io::Error,
+    },
 }
 
 /// How often a lock that turned out to be on a replaced file is taken again
@@ -61,11 +75,11 @@ fn names_same_file(path: &Path, file: &File) -> bool {
 /// Creates `dir` mode 1777 if missing. An existing one of this user with
 /// another mode (0755: made by an older version) is opened up; one of another
 /// user is left as it is (opening the lock file then says whose it is).
-fn shared_dir(dir: &Path) -> Result<(), ServerError> {
+fn shared_dir(dir: &Path) -> Result<(), LockError> {
     let sticky = std::fs::Permissions::from_mode(0o1777);
     match std::fs::DirBuilder::new().mode(0o1777).create(dir) {
         // mkdir applied the umask (1755 under 022): set the mode itself.
-        Ok(()) => std::fs::set_permissions(dir, sticky).map_err(|source| ServerError::Io {
+        Ok(()) => std::fs::set_permissions(dir, sticky).map_err(|source| LockError::Io {
             what: format!("cannot make {} writable for every user", dir.display()),
             source,
         }),
@@ -81,7 +95,7 @@ fn shared_dir(dir: &Path) -> Result<(), ServerError> {
             }
             Ok(())
         }
-        Err(source) => Err(ServerError::Io {
+        Err(source) => Err(LockError::Io {
             what: format!("cannot create {}", dir.display()),
             source,
         }),
@@ -141,12 +155,12 @@ pub(crate) struct InstanceLock {
 
 impl InstanceLock {
     /// The lock of `instance` in [`INSTANCE_LOCK_DIR`].
-    pub(crate) fn acquire(instance: &str) -> Result<Self, ServerError> {
+    pub(crate) fn acquire(instance: &str) -> Result<Self, LockError> {
         Self::acquire_in(Path::new(INSTANCE_LOCK_DIR), instance)
     }
 
     /// The lock of `instance` in `dir` (tests use their own).
-    fn acquire_in(dir: &Path, instance: &str) -> Result<Self, ServerError> {
+    fn acquire_in(dir: &Path, instance: &str) -> Result<Self, LockError> {
         shared_dir(dir)?;
         let path = dir.join(format!("{instance}.lock"));
         for _ in 0..LOCK_ATTEMPTS {
@@ -155,7 +169,7 @@ impl InstanceLock {
                 // Removed by a server that just ended, between our two opens.
                 Err(e) if e.kind() == io::ErrorKind::NotFound => continue,
                 Err(source) if source.kind() == io::ErrorKind::PermissionDenied => {
-                    return Err(ServerError::Io {
+                    return Err(LockError::Io {
                         what: format!(
                             "cannot open {}: another user's server probably holds instance `{instance}` (the lock file or its directory belongs to that user; run the servers and clients of an instance as one user)",
                             path.display()
@@ -164,25 +178,25 @@ impl InstanceLock {
                     });
                 }
                 Err(source) => {
-                    return Err(ServerError::Io {
+                    return Err(LockError::Io {
                         what: format!("cannot open {}", path.display()),
                         source,
                     });
                 }
             };
-            let locked = try_flock(&file).map_err(|source| ServerError::Io {
+            let locked = try_flock(&file).map_err(|source| LockError::Io {
                 what: format!("cannot lock {}", path.display()),
                 source,
             })?;
             if !locked {
-                return Err(ServerError::AlreadyRunning(instance.to_owned()));
+                return Err(LockError::AlreadyRunning(instance.to_owned()));
             }
             if names_same_file(&path, &file) {
                 return Ok(Self { _file: file, path });
             }
             // Locked a file its holder removed on exit: drop it, take the current one.
         }
-        Err(ServerError::Io {
+        Err(LockError::Io {
             what: format!(
                 "cannot lock {}: the file was replaced {LOCK_ATTEMPTS} times while it was being locked",
                 path.display()
@@ -215,9 +229,10 @@ mod tests {
         // flock is per open file: a second open in this process conflicts too.
         let e = InstanceLock::acquire_in(&dir, "i").unwrap_err();
         assert!(
-            matches!(&e, ServerError::AlreadyRunning(i) if i == "i"),
+            matches!(&e, LockError::AlreadyRunning(i) if i == "i"),
             "{e:?}"
         );
+        let e = crate::rt::server::ServerError::from(e);
         assert!(e.to_string().contains("already running"), "{e}");
         // Another instance is another lock.
         let other = InstanceLock::acquire_in(&dir, "j").unwrap();
@@ -260,7 +275,7 @@ mod tests {
         let target = dir.join("target");
         std::os::unix::fs::symlink(&target, dir.join("i.lock")).unwrap();
         let e = InstanceLock::acquire_in(&dir, "i").unwrap_err();
-        assert!(matches!(&e, ServerError::Io { .. }), "{e:?}");
+        assert!(matches!(&e, LockError::Io { .. }), "{e:?}");
         assert!(!target.exists(), "followed the link");
     }
 }

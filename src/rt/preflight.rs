@@ -247,7 +247,11 @@ pub fn check_hist_dir(dir: &Path) -> Result<HistDirLock, PreflightError> {
     };
     std::fs::create_dir_all(dir).map_err(|e| fail(HistDirStep::Create, e))?;
     // Before anything is written: a live server's files are never touched.
-    let lock = HistDirLock::acquire(dir)?;
+    let lock = HistDirLock::acquire(dir)
+        .map_err(|e| fail(HistDirStep::Lock, e))?
+        .ok_or_else(|| PreflightError::HistDirInUse {
+            dir: dir.to_owned(),
+        })?;
     let probe = dir.join(format!(".write-test-{}", std::process::id()));
     let written = std::fs::File::create(&probe).and_then(|mut f| {
         f.write_all(b"encoder-estimator write test\n")?;
@@ -324,6 +328,13 @@ mod tests {
         // Held: a second server is refused before it writes anything.
         let e = check_hist_dir(&sut).unwrap_err();
         assert!(matches!(&e, PreflightError::HistDirInUse { .. }), "{e:?}");
+        assert_eq!(
+            e.to_string(),
+            format!(
+                "histogram directory {} is in use by another running server",
+                sut.display()
+            )
+        );
         drop((lock, base));
         let e = check_hist_dir(Path::new("/proc/nope")).unwrap_err();
         assert!(

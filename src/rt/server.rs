@@ -20,8 +20,9 @@ use crate::ipc::services::ServiceNames;
 use crate::metrics::{LatencySet, Percentiles, RunSummary};
 use crate::rt::control::{Change, ControlPlane};
 use crate::rt::frame::{FrameProcessor, Outcome};
-use crate::rt::lock::InstanceLock;
+use crate::rt::lock::{InstanceLock, LockError};
 use crate::rt::ports::{EstimateSender, PublishError, SampleFrame, ServerPorts};
+use crate::rt::preflight::{HistDirStep, PreflightError};
 use crate::rt::reporter::{Shared, ToReporter, reporter_thread, store_counters};
 use crate::rt::sched::RtSetup;
 use crate::rt::wait::Waiter;
@@ -86,7 +87,7 @@ pub enum ServerError {
     /// Bad options (an invalid instance name).
     Options(String),
     /// A start-up check refused the run: the shared memory or the histogram directory.
-    Preflight(crate::rt::preflight::PreflightError),
+    Preflight(PreflightError),
     /// An axis's filter bank could not be built.
     Setup(crate::rt::frame::SetupError),
     /// A file or thread the server needs could not be created.
@@ -134,6 +135,15 @@ impl std::error::Error for ServerError {
 impl From<ClientError> for ServerError {
     fn from(e: ClientError) -> Self {
         Self::Ipc(e)
+    }
+}
+
+impl From<LockError> for ServerError {
+    fn from(e: LockError) -> Self {
+        match e {
+            LockError::AlreadyRunning(instance) => Self::AlreadyRunning(instance),
+            LockError::Io { what, source } => Self::Io { what, source },
+        }
     }
 }
 
@@ -284,7 +294,14 @@ impl<'o> Server<'o> {
                 .map_err(ServerError::Preflight)?;
         if let Some(h) = &hist_dir {
             // Once this run is sure to be the instance's: a killed run's evidence is kept.
-            if let Some(kept) = h.keep_previous_run().map_err(ServerError::Preflight)? {
+            let kept = h.keep_previous_run().map_err(|source| {
+                ServerError::Preflight(PreflightError::HistDir {
+                    dir: h.dir().to_owned(),
+                    step: HistDirStep::KeepPrevious,
+                    source,
+                })
+            })?;
+            if let Some(kept) = kept {
                 let removed = match kept.removed.as_slice() {
                     [] => String::new(),
                     r => format!(
