@@ -24,8 +24,12 @@ pub fn run(args: &DesignArgs) -> anyhow::Result<()> {
     let takes_flags = match kind {
         None => true,
         // A bare `sslkf` (or `sslkf:edges`) takes the flags; a spec with parameters, its own.
-        Some(FilterKind::Sslkf(_) | FilterKind::SslkfF64(_)) => !has_keys(&args.filter),
-        Some(FilterKind::SslkfEdges(_) | FilterKind::SslkfF64Edges(_)) => !has_keys(&args.filter),
+        Some(
+            FilterKind::Sslkf(_)
+            | FilterKind::SslkfF64(_)
+            | FilterKind::SslkfEdges(_)
+            | FilterKind::SslkfF64Edges(_),
+        ) => !has_keys(&args.filter),
         Some(FilterKind::Sdkf(_)) => false,
         // Not designed here at all: refused below, whatever the flags.
         Some(_) => true,

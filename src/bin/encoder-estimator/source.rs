@@ -168,8 +168,8 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
     let t0 = clock::monotonic_ns() + 1_000_000;
     let mut k: u64 = 0;
     let mut errors = 0u64;
-    // Frames published after the next one was due: the simulation of the
-    // axes took longer than the period.
+    // Frames published after the next one was due: the simulation took
+    // longer than the period, or the source was stalled past a due time.
     let mut late = 0u64;
     // The simulation's time a frame (wake-up to latch): total and largest, ns.
     let (mut sim_ns, mut sim_max_ns) = (0u64, 0u64);
