@@ -56,7 +56,7 @@ extern "C" {
 /* Service QoS contract (src/ipc/qos.rs). */
 #define EE_QOS_MAX_PUBLISHERS 4
 #define EE_QOS_MAX_SUBSCRIBERS 16
-#define EE_QOS_SUBSCRIBER_MAX_BUFFER_SIZE 4
+#define EE_QOS_SUBSCRIBER_MAX_BUFFER_SIZE 64
 #define EE_QOS_HISTORY_SIZE 0
 #define EE_QOS_ENABLE_SAFE_OVERFLOW 1
 #define EE_QOS_MAX_NODES 32

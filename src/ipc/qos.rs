@@ -46,8 +46,12 @@ use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateE
 pub const MAX_PUBLISHERS: usize = 4;
 /// Publish-subscribe: subscribers per service (server, controllers, loggers, monitor).
 pub const MAX_SUBSCRIBERS: usize = 16;
-/// Publish-subscribe: the largest buffer a subscriber may ask for.
-pub const SUBSCRIBER_MAX_BUFFER_SIZE: usize = 4;
+/// Publish-subscribe: the largest buffer a subscriber may ask for — the
+/// recorder's ([`RECORDER_BUFFER_SIZE`]); real-time clients ask for
+/// [`SUBSCRIBER_BUFFER_SIZE`]. iceoryx2 sizes every publisher's data segment
+/// for all subscribers holding this many frames (docs/server.md gives the
+/// shared memory it costs).
+pub const SUBSCRIBER_MAX_BUFFER_SIZE: usize = 64;
 /// Publish-subscribe: no history — a late joiner starts with the next frame.
 pub const HISTORY_SIZE: usize = 0;
 /// Publish-subscribe: a full subscriber buffer drops its oldest sample; a publisher never blocks.
@@ -58,8 +62,15 @@ pub const MAX_NODES: usize = 32;
 pub const MAX_LOANED_SAMPLES: usize = 2;
 /// Publisher: slices grow in powers of two beyond `initial_max_slice_len(axes)`.
 pub const ALLOCATION_STRATEGY: AllocationStrategy = AllocationStrategy::PowerOfTwo;
-/// Subscriber: buffer size (newest 4 frames kept).
+/// Subscriber: buffer size of a real-time client (newest 4 frames kept; it
+/// only ever takes the newest).
 pub const SUBSCRIBER_BUFFER_SIZE: usize = 4;
+/// Subscriber: buffer size of an observer that must see every frame (`record`):
+/// 64 frames, 9.6 ms at 150 µs and 128 ms at 2 ms, longer than the 5–7 ms
+/// stalls a process sees on a loaded VM. Not part of [`CONTRACT`]: it is what
+/// the recorder asks for, bounded by the service's
+/// `subscriber_max_buffer_size` ([`deep_samples_subscriber`]).
+pub const RECORDER_BUFFER_SIZE: usize = SUBSCRIBER_MAX_BUFFER_SIZE;
 /// Event: notifiers per service.
 pub const MAX_NOTIFIERS: usize = 8;
 /// Event: listeners per service.
@@ -294,6 +305,22 @@ pub fn estimates_service_for_subscriber(
     })
 }
 
+/// Opens `encoder-estimator/<instance>/samples` as a subscriber (see
+/// [`estimates_service_for_subscriber`]): an observer of the samples (`record`)
+/// accepts a service created with other limits; a missing one is created with
+/// the contract QoS, as [`samples_service`] would.
+pub fn samples_service_for_subscriber(
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+) -> Result<SamplesService, ClientError> {
+    let name = service_name(&names.samples)?;
+    open_for_subscriber!(&names.samples, || {
+        node.service_builder(&name)
+            .publish_subscribe::<[AxisSample]>()
+            .user_header::<SampleHeader>()
+    })
+}
+
 /// Opens `encoder-estimator/<instance>/stats` as a subscriber (see
 /// [`estimates_service_for_subscriber`]); creates it with the contract QoS when missing.
 pub fn stats_service_for_subscriber(
@@ -397,6 +424,38 @@ where
 /// A subscriber of sample frames (what the server reads).
 pub fn samples_subscriber(service: &SamplesService) -> Result<SamplesSubscriber, ClientError> {
     subscriber(service, SUBSCRIBER_BUFFER_SIZE)
+}
+
+/// A subscriber with a buffer of [`RECORDER_BUFFER_SIZE`], or the service's
+/// `subscriber_max_buffer_size` when that is less (a service created by an
+/// older server, or by the zenoh tunnel with iceoryx2's default of 2), and
+/// the buffer it got.
+fn deep_subscriber<P, H>(
+    service: &publish_subscribe::PortFactory<ipc::Service, P, H>,
+) -> Result<(Subscriber<ipc::Service, P, H>, usize), ClientError>
+where
+    P: IceoryxSend + core::fmt::Debug + ?Sized,
+    H: core::fmt::Debug + ZeroCopySend,
+{
+    let service_max = service.static_config().subscriber_max_buffer_size();
+    let buffer = RECORDER_BUFFER_SIZE.min(service_max).max(1);
+    Ok((subscriber(service, buffer)?, buffer))
+}
+
+/// A subscriber of sample frames for an observer that must not lose frames
+/// to a stall of its own (`record`): [`RECORDER_BUFFER_SIZE`] deep, or as deep
+/// as the service allows; returns the depth it got.
+pub fn deep_samples_subscriber(
+    service: &SamplesService,
+) -> Result<(SamplesSubscriber, usize), ClientError> {
+    deep_subscriber(service)
+}
+
+/// A subscriber of estimate frames as deep as [`deep_samples_subscriber`]'s.
+pub fn deep_estimates_subscriber(
+    service: &EstimatesService,
+) -> Result<(EstimatesSubscriber, usize), ClientError> {
+    deep_subscriber(service)
 }
 
 /// A publisher of estimate frames of `axes` axes (what the server writes).

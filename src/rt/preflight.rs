@@ -28,16 +28,22 @@ pub const SHM_DIR: &str = "/dev/shm";
 const SUBSCRIBER_MAX_BORROWED_SAMPLES: usize = 2;
 
 /// Per-sample overhead of a data segment beyond header and payload (iceoryx2
-/// 0.10's alignment and bookkeeping), bytes. Calibrated: the estimates segment
-/// measured 161 255 B for 64 axes and 9 644 519 B for 4096 axes, i.e. exactly
-/// 98 samples × 24 B per axis plus 10 727 B; 10 727 / 98 ≈ 110 B per sample,
-/// of which the 56 B `EstimateHeader`: 54 B rounded up to 64.
+/// 0.10's alignment and bookkeeping), bytes. Calibrated with this crate's QoS
+/// (1 058 samples per segment): the estimates segment measured 317 543 B for
+/// 8 axes, 1 739 495 B for 64 and 104 120 039 B for 4096 axes, i.e. exactly
+/// 1 058 samples × 24 B per axis plus 114 407 B (108.1 B per sample, of which
+/// the 56 B `EstimateHeader`); the samples segment 224 439, 1 172 407 and
+/// 69 426 103 B, 1 058 × 16 B per axis plus 89 015 B (84.1 B per sample, of
+/// which the 32 B `SampleHeader`). 64 B beyond the header covers both.
 const SAMPLE_OVERHEAD: usize = 64;
 
-/// Everything of an instance besides the two data segments (stats publisher
-/// segment 22 KiB, five dynamic service segments of ~4.3 KiB, the event
-/// segment, the node's), measured ~50 KiB, rounded up.
-const FIXED_BYTES: u64 = 128 << 10;
+/// Everything of an instance besides the two data segments, measured
+/// 538 425 B for the server alone (the stats publisher's segment 253 590 B,
+/// a second data segment of 258 302 B, the dynamic service segments of
+/// ~4.3 KiB, the event and node segments), plus 278 250 B per subscriber
+/// connection (the server's to the source; a monitor or recorder adds its
+/// own): 1 MiB, rounded up.
+const FIXED_BYTES: u64 = 1 << 20;
 
 /// The shared memory an instance needs, bytes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -57,7 +63,7 @@ impl ShmNeed {
 
 /// Samples a publisher's data segment holds: every subscriber's buffer and
 /// borrows, the history and the publisher's own loans (iceoryx2 0.10's sizing;
-/// 98 with this crate's QoS, confirmed by the measurement above).
+/// 1 058 with this crate's QoS, confirmed by the measurements above).
 pub fn samples_per_segment() -> usize {
     qos::MAX_SUBSCRIBERS * (qos::SUBSCRIBER_MAX_BUFFER_SIZE + SUBSCRIBER_MAX_BORROWED_SAMPLES)
         + qos::HISTORY_SIZE
@@ -304,14 +310,26 @@ mod tests {
 
     #[test]
     fn shm_needed_covers_the_measured_segments() {
-        // Measured here with iceoryx2 0.10: the server's estimates segment.
-        for (axes, measured) in [(64usize, 161_255u64), (4096, 9_644_519)] {
+        // iceoryx2 0.10's sizing of a data segment, from the QoS: every
+        // subscriber's buffer and borrows, the history, the publisher's loans.
+        assert_eq!(samples_per_segment(), 16 * (64 + 2) + 2);
+        let n = samples_per_segment() as u64;
+        // Measured here with iceoryx2 0.10 (`ls -l /dev/shm` of a running
+        // `serve --axes N` fed by `source --axes N`): the estimates and the
+        // samples publishers' data segments.
+        for (axes, estimates, samples) in [
+            (8usize, 317_543u64, 224_439u64),
+            (64, 1_739_495, 1_172_407),
+            (4096, 104_120_039, 69_426_103),
+        ] {
             let sut = shm_needed(axes);
-            assert!(sut.server >= measured, "{axes} axes: {sut:?} < {measured}");
-            // …and not wildly more (within a page per sample + the fixed part).
-            assert!(sut.server < measured + FIXED_BYTES + 98 * 4096, "{sut:?}");
+            let server = sut.server - FIXED_BYTES;
+            assert!(server >= estimates, "{axes} axes: {sut:?} < {estimates}");
+            assert!(sut.source >= samples, "{axes} axes: {sut:?} < {samples}");
+            // …and not wildly more: within 16 B per sample and a page.
+            assert!(server < estimates + 16 * n + 4096, "{axes}: {sut:?}");
+            assert!(sut.source < samples + 16 * n + 4096, "{axes}: {sut:?}");
         }
-        assert_eq!(samples_per_segment(), 98);
     }
 
     #[test]
