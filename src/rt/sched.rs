@@ -101,6 +101,12 @@ pub fn set_fifo(priority: i32) -> io::Result<()> {
     }
 }
 
+/// Whether the calling thread runs SCHED_FIFO (what [`set_fifo`] obtained).
+pub fn is_fifo() -> bool {
+    // SAFETY: sched_getscheduler(0) reads the calling thread's policy; no pointer.
+    unsafe { libc::sched_getscheduler(0) == libc::SCHED_FIFO }
+}
+
 /// Lock all current and future pages in memory.
 pub fn lock_memory() -> io::Result<()> {
     // SAFETY: mlockall has no memory-safety preconditions.

@@ -647,10 +647,12 @@ pub struct RecordArgs {
     #[arg(long, default_value_t = 10.0, value_parser = seconds, allow_negative_numbers = true)]
     pub timeout: f64,
     /// SCHED_FIFO priority of the recorder's receiving thread (0 keeps
-    /// SCHED_OTHER). A receiver that is not scheduled for 4 periods loses
-    /// frames (the subscriber buffer holds 4); the files are written by a
-    /// separate SCHED_OTHER thread, so a stalled disk does not delay it.
-    #[arg(long, default_value_t = 0)]
+    /// SCHED_OTHER; where SCHED_FIFO is not permitted it says so and runs
+    /// SCHED_OTHER). A receiver that is not scheduled for 64 periods loses
+    /// frames (its subscriber buffers hold 64), and the recording then ends
+    /// with exit 1 saying how many; the files are written by a separate
+    /// SCHED_OTHER thread, so a stalled disk does not delay it.
+    #[arg(long, default_value_t = 70)]
     pub priority: i32,
     /// CPU to pin the recorder's receiving thread to (the writer may run on any).
     #[arg(long)]

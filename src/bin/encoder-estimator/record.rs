@@ -149,10 +149,17 @@ fn record(
     };
     let stop = signals::install_termination_handler();
     let node = qos::create_node("recorder")?;
-    let samples_svc = qos::samples_service(&node, names)?;
-    let estimates_svc = qos::estimates_service(&node, names)?;
-    let samples_sub = qos::samples_subscriber(&samples_svc)?;
-    let estimates_sub = qos::estimates_subscriber(&estimates_svc)?;
+    let samples_svc = qos::samples_service_for_subscriber(&node, names)?;
+    let estimates_svc = qos::estimates_service_for_subscriber(&node, names)?;
+    let (samples_sub, samples_depth) = qos::deep_samples_subscriber(&samples_svc)?;
+    let (estimates_sub, estimates_depth) = qos::deep_estimates_subscriber(&estimates_svc)?;
+    let depth = samples_depth.min(estimates_depth);
+    if depth < qos::RECORDER_BUFFER_SIZE {
+        eprintln!(
+            "warning: instance `{instance}`'s services hold at most {depth} frames a subscriber (not {}): they were created by an older server or a tunnel, and a stall of the recorder over {depth} periods loses frames",
+            qos::RECORDER_BUFFER_SIZE
+        );
+    }
     let samples_file = record_file(samples_path, &samples_svc, representation)?;
     let estimates_file = record_file(estimates_path, &estimates_svc, representation)?;
     // Started before this thread is pinned and made real-time: the writer
@@ -178,7 +185,12 @@ fn record(
     let written = writer
         .join()
         .map_err(|_| anyhow::anyhow!("the writer thread panicked"))?;
-    let (sample_gaps, estimate_gaps, silent) = looped?;
+    let Received {
+        sample_gaps,
+        estimate_gaps,
+        silent,
+        longest_pause,
+    } = looped?;
     let (samples, estimates) = written?;
     if samples == 0 && estimates == 0 {
         bail!(
@@ -192,6 +204,8 @@ fn record(
         "sample_gaps": sample_gaps,
         "estimate_gaps": estimate_gaps,
         "duration_s": start.elapsed().as_secs_f64(),
+        "buffer_frames": depth,
+        "longest_pause_ms": longest_pause.as_secs_f64() * 1e3,
         "samples_file": samples_path,
         "estimates_file": estimates_path,
     });
@@ -203,13 +217,39 @@ fn record(
             start.elapsed().as_secs_f64()
         );
     }
-    Ok(silent.then(|| {
-        format!(
+    if silent {
+        return Ok(Some(format!(
             "only {samples} of the {} sample frames asked for: none arrived on instance `{instance}` for {} s (the source ended or frames were lost; the files keep what was recorded)",
             args.frames.unwrap_or_default(),
             args.timeout
-        )
-    }))
+        )));
+    }
+    Ok((sample_gaps > 0 || estimate_gaps > 0)
+        .then(|| lost_frames(args, (sample_gaps, estimate_gaps), depth, longest_pause)))
+}
+
+/// Why a recording misses frames by sequence, and what helps: the recorder
+/// lost them when it was not scheduled for longer than its buffer holds (its
+/// longest pause between two polls says so), else its source or server did
+/// not send them (a restart, frames the server did not answer).
+fn lost_frames(
+    args: &RecordArgs,
+    (sample_gaps, estimate_gaps): (u64, u64),
+    depth: usize,
+    longest_pause: Duration,
+) -> String {
+    let what = format!(
+        "the recording misses {sample_gaps} sample and {estimate_gaps} estimate frames by sequence (the files keep what was recorded)"
+    );
+    let pause_ms = longest_pause.as_secs_f64() * 1e3;
+    let policy = if args.priority > 0 && encoder_estimator::rt::sched::is_fifo() {
+        format!("at SCHED_FIFO {}", args.priority)
+    } else {
+        "at SCHED_OTHER: give it --priority".to_owned()
+    };
+    format!(
+        "{what}: the recorder's subscribers hold {depth} frames and its receiving thread paused up to {pause_ms:.1} ms between polls ({policy}); a pause longer than {depth} periods loses frames, and frames its source never sent count too"
+    )
 }
 
 /// The receiving loop: every frame of both services, copied and handed to
@@ -223,7 +263,7 @@ fn receive_all(
     tx: &std::sync::mpsc::SyncSender<Pending>,
     start: Instant,
     stop: &std::sync::atomic::AtomicBool,
-) -> Result<(u64, u64, bool)> {
+) -> Result<Received> {
     let instance = &args.instance.instance;
     let deadline = args.duration.map(|d| start + Duration::from_secs_f64(d));
     let patience = Duration::from_secs_f64(args.timeout);
@@ -234,7 +274,11 @@ fn receive_all(
     // `false` once the writer has gone (it failed: its error is returned below).
     let mut writing = true;
     let to_writer = (tx, start);
+    let (mut last_poll, mut longest_pause) = (start, Duration::ZERO);
     while writing {
+        let polled = Instant::now();
+        longest_pause = longest_pause.max(polled - last_poll);
+        last_poll = polled;
         let (got_samples, samples_taken) =
             drain(samples_sub, true, &mut samples, to_writer, |h, p| {
                 (h.sequence, sample_header_bytes(h), samples_bytes(p))
@@ -272,11 +316,30 @@ fn receive_all(
             );
         }
         if !got {
-            // The subscriber buffers hold 4 frames (600 µs at 150 µs): poll well inside that.
+            // Poll well inside what the subscriber buffers hold (64 frames,
+            // 9.6 ms at 150 µs; a tunnel's service may allow only 2).
             std::thread::sleep(Duration::from_micros(100));
         }
     }
-    Ok((samples.gaps, estimates.gaps, silent))
+    Ok(Received {
+        sample_gaps: samples.gaps,
+        estimate_gaps: estimates.gaps,
+        silent,
+        longest_pause,
+    })
+}
+
+/// What the receiving loop saw.
+struct Received {
+    /// Sample frames missing by sequence.
+    sample_gaps: u64,
+    /// Estimate frames missing by (output) sequence.
+    estimate_gaps: u64,
+    /// It ended on a silence of `--timeout` before `--frames` was reached.
+    silent: bool,
+    /// The longest time between two polls of the subscribers (how long the
+    /// receiving thread was not scheduled, or a burst took to copy).
+    longest_pause: Duration,
 }
 
 /// Hands every frame waiting at `sub` to the writer, for `samples.iox2`
