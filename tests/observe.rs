@@ -248,9 +248,15 @@ fn serve_metrics_endpoint_counts_equal_the_summary_works() {
     .unwrap();
     let stream = EstimateStream::new(&instance).unwrap();
     stream.wait_for_server(PATIENCE).unwrap();
+    // The source runs until it is dropped: `serve --frames` counts from the
+    // server's first read, and on a loaded machine the first frames can
+    // overflow its 4-frame buffer (600 µs) before that read; a source that
+    // stopped at the same count then left the server short of it for ever
+    // ("never finished"; reproduced beside two CPU hogs: 1 run in 12 began
+    // at sequence 3 and counted 7 998 of 8 000).
     let _source = ChildGuard::spawn(
         Command::new(bin())
-            .args(["source", "--instance", &instance, "--frames", frames])
+            .args(["source", "--instance", &instance])
             .stdout(Stdio::null())
             .stderr(Stdio::null()),
     )
@@ -395,7 +401,14 @@ fn serve_refuses_a_bad_metrics_address_fails() {
 }
 
 /// SIGTERMs `guard` and waits for a clean exit; returns its stdout.
-fn stop_and_collect(mut guard: ChildGuard) -> String {
+fn stop_and_collect(guard: ChildGuard) -> String {
+    let out = stop_and_collect_output(guard);
+    assert!(out.status.success(), "{}", stderr(&out));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// SIGTERM to the child, and its output once it has exited (whatever its status).
+fn stop_and_collect_output(mut guard: ChildGuard) -> Output {
     terminate(&guard);
     let mut child = guard.0.take().unwrap();
     let deadline = Instant::now() + PATIENCE;
@@ -407,9 +420,7 @@ fn stop_and_collect(mut guard: ChildGuard) -> String {
         );
         std::thread::sleep(Duration::from_millis(10));
     }
-    let out = child.wait_with_output().unwrap();
-    assert!(out.status.success(), "{}", stderr(&out));
-    String::from_utf8_lossy(&out.stdout).into_owned()
+    child.wait_with_output().unwrap()
 }
 
 fn spawn_piped(args: &[&str]) -> ChildGuard {
@@ -540,22 +551,34 @@ fn live_recording(spec: &str, tag: &str) -> (Scratch, serde_json::Value, serde_j
     let stream = EstimateStream::new(&instance).unwrap();
     stream.wait_for_server(PATIENCE).unwrap();
     let recorder = start_recorder(&instance, &rec);
+    // The source runs until it is dropped: the server's `--frames` counts from
+    // its first read, so a source stopping at the same count would leave it
+    // waiting for ever if its first frames overflowed before that read.
     let source = spawn_piped(&[
         "source",
         "--instance",
         &instance,
         "--period-us",
         PERIOD_US,
-        "--frames",
-        FRAMES,
         "--priority",
         "60",
     ]);
     let out = run_with_output(serve);
     assert!(out.status.success(), "serve: {}", stderr(&out));
     drop(source);
-    let rec_json: serde_json::Value =
-        serde_json::from_str(stop_and_collect(recorder).trim()).expect("record --json");
+    // A recorder that lost frames by sequence ends with exit 1 and still
+    // prints its JSON; whether that matters is the caller's to judge.
+    let out = stop_and_collect_output(recorder);
+    let rec_json: serde_json::Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("record --json ({e}): {}", stderr(&out)));
+    let gaps =
+        rec_json["sample_gaps"].as_u64().unwrap() + rec_json["estimate_gaps"].as_u64().unwrap();
+    assert_eq!(
+        out.status.success(),
+        gaps == 0,
+        "record exits 0 exactly when it missed no frame: {rec_json} {}",
+        stderr(&out)
+    );
     let summary = crate::util::summary(&hist);
     (dir, summary, rec_json)
 }
@@ -621,40 +644,89 @@ fn keep_only(path: &std::path::Path, keep: &std::collections::HashSet<u64>) -> P
     filtered
 }
 
+/// The sample sequences the server stepped (answered with an estimate that
+/// is not a stale hold nor a rejection), from the recorded estimates, and the
+/// last output sequence those are known up to.
+///
+/// An estimate frame the recorder missed (`estimate_gaps`) hides which sample
+/// it answered. When the server lost no input frame (`summary.lost` 0) and
+/// rejected none, it stepped every sample between the recorded neighbours of
+/// the hole; otherwise the stepped set is known only up to the first hole, and
+/// the comparison stops there (`Some(output_sequence)`).
+fn stepped_sequences(
+    live: &[encoder_estimator::record::EstimateFrameRecord],
+    summary: &serde_json::Value,
+) -> (std::collections::HashSet<u64>, Option<u64>) {
+    use encoder_estimator::ipc::abi::frame_flags;
+    let answers = |f: &encoder_estimator::record::EstimateFrameRecord| {
+        f.header.flags & (frame_flags::STALE | frame_flags::REJECTED) == 0
+    };
+    let server_dropped = summary["lost"].as_u64().unwrap() + summary["rejected"].as_u64().unwrap();
+    let mut stepped = std::collections::HashSet::new();
+    let mut previous: Option<&encoder_estimator::record::EstimateFrameRecord> = None;
+    for f in live {
+        if let Some(p) = previous {
+            if f.header.output_sequence > p.header.output_sequence + 1 {
+                if server_dropped > 0 {
+                    return (stepped, Some(p.header.output_sequence));
+                }
+                stepped.extend(p.header.sequence + 1..f.header.sequence);
+            }
+        }
+        if answers(f) {
+            stepped.insert(f.header.sequence);
+        }
+        previous = Some(f);
+    }
+    (stepped, None)
+}
+
 /// Every estimate the server published live for a stepped frame equals,
 /// bit for bit, what `evaluate --replay` computes from the recorded samples.
+///
+/// The replay needs every *sample* (`sample_gaps` 0: the recorder's 64-frame
+/// buffers hold 128 ms at the test's 2 ms); an estimate frame the recorder
+/// missed is one comparison fewer, not a failure (the recorder's own test,
+/// `record_keeps_every_frame_through_a_stall_shorter_than_its_buffer_works`,
+/// holds it to losing none).
 fn replay_is_bit_exact(spec: &str, tag: &str) {
     use encoder_estimator::ipc::abi::frame_flags;
     use encoder_estimator::record::Recording;
     let (dir, summary, rec_json) = live_recording(spec, tag);
     let rec = dir.join("rec");
-    // The precondition of an exact replay: the recording has every frame
-    // the source sent, and every estimate the server published.
+    // The precondition of an exact replay: the recording has every frame the source sent.
     assert_eq!(
         rec_json["sample_gaps"], 0,
         "the recorder lost frames: {rec_json}"
     );
-    assert_eq!(rec_json["estimate_gaps"], 0, "{rec_json}");
     let live = Recording::open(&rec.join("estimates.iox2"))
         .unwrap()
         .estimate_frames()
         .unwrap();
     // A loaded machine can make the server itself miss a frame (its
     // subscriber buffer overflowed): the server's input is then the recorded
-    // stream without it. The stepped frames are the estimates that answer a
-    // sample (not a stale hold, not a rejection).
-    let stepped: std::collections::HashSet<u64> = live
-        .iter()
-        .filter(|f| f.header.flags & (frame_flags::STALE | frame_flags::REJECTED) == 0)
-        .map(|f| f.header.sequence)
-        .collect();
-    assert_eq!(Some(stepped.len() as u64), summary["frames"].as_u64());
+    // stream without it.
+    let (stepped, known_up_to) = stepped_sequences(&live, &summary);
+    let complete = known_up_to.is_none();
+    if complete {
+        assert_eq!(Some(stepped.len() as u64), summary["frames"].as_u64());
+    }
     let input = keep_only(&rec.join("samples.iox2"), &stepped);
-    assert_eq!(
-        sample_frames(&input).len() as u64 + summary["lost"].as_u64().unwrap(),
-        rec_json["samples"].as_u64().unwrap(),
-        "the server lost exactly the frames it did not answer"
-    );
+    if complete {
+        // The samples of the server's run: from its first read to the last
+        // frame it answered (the source went on until it was stopped).
+        let first = summary["first_sequence"].as_u64().unwrap();
+        let last = stepped.iter().max().copied().unwrap();
+        let in_run = sample_frames(&rec.join("samples.iox2"))
+            .iter()
+            .filter(|f| (first..=last).contains(&f.header.sequence))
+            .count() as u64;
+        assert_eq!(
+            sample_frames(&input).len() as u64 + summary["lost"].as_u64().unwrap(),
+            in_run,
+            "the server lost exactly the frames it did not answer"
+        );
+    }
 
     let csv = rec.join("replay.csv");
     let out = run_bin(&[
@@ -673,6 +745,9 @@ fn replay_is_bit_exact(spec: &str, tag: &str) {
     let replayed = replayed_estimates(&std::fs::read_to_string(&csv).unwrap(), spec);
     let (mut frames, mut values) = (0u64, 0u64);
     for f in &live {
+        if known_up_to.is_some_and(|last| f.header.output_sequence > last) {
+            break;
+        }
         if f.header.flags & (frame_flags::STALE | frame_flags::REJECTED) != 0 {
             continue;
         }
@@ -695,11 +770,25 @@ fn replay_is_bit_exact(spec: &str, tag: &str) {
             values += 1;
         }
     }
-    // Every stepped frame of the run was compared.
-    assert_eq!(Some(frames), summary["frames"].as_u64());
+    // Every stepped frame the recording holds was compared: all of the
+    // run's but those whose estimates the recorder missed.
+    let missed = rec_json["estimate_gaps"].as_u64().unwrap();
+    if complete {
+        let all = summary["frames"].as_u64().unwrap();
+        assert!(
+            frames <= all && frames + missed >= all,
+            "{frames} compared + {missed} missed vs {all} stepped"
+        );
+    }
+    assert!(frames >= 51, "{frames} frames compared");
     eprintln!(
-        "{spec}: {frames} live estimate frames, {values} axis estimates equal bit for bit (server lost {})",
-        summary["lost"]
+        "{spec}: {frames} live estimate frames, {values} axis estimates equal bit for bit (server lost {}, recorder missed {missed} estimate frames{})",
+        summary["lost"],
+        if complete {
+            ""
+        } else {
+            "; compared up to the first"
+        }
     );
 }
 
@@ -843,15 +932,9 @@ fn iox2_service_record_files_replay_works() {
     for (file, _) in &iox2 {
         wait_for_file(file);
     }
-    let source = spawn_piped(&[
-        "source",
-        "--instance",
-        &instance,
-        "--period-us",
-        PERIOD_US,
-        "--frames",
-        "500",
-    ]);
+    // Until dropped, not `--frames 500`: the server counts from its first
+    // read (see `serve_metrics_endpoint_counts_equal_the_summary_works`).
+    let source = spawn_piped(&["source", "--instance", &instance, "--period-us", PERIOD_US]);
     let out = run_with_output(serve);
     assert!(out.status.success(), "serve: {}", stderr(&out));
     drop(source);
@@ -955,9 +1038,9 @@ impl Drop for LoopMount {
 /// frames to the writer thread, so none is lost by sequence, and all are in
 /// the file once thawed. (Before, the loop wrote each frame itself: a blocked
 /// write let the 4-deep subscriber buffers overflow, and ~96 were lost.)
-/// The 5 ms period makes the buffers hold 20 ms, well above the few-ms
-/// hypervisor stalls any process here sees (NOTES.md), so only the disk is
-/// on trial.
+/// The freeze (100 frames) outlasts the recorder's 64-frame buffers (320 ms
+/// at 5 ms), so only the hand-off to the writer can keep every frame; the
+/// buffers themselves are on trial in the SIGSTOP tests below.
 #[test]
 fn record_keeps_every_frame_while_its_disk_is_frozen_works() {
     let _turn = crate::util::rt_lock();
@@ -1000,4 +1083,76 @@ fn record_keeps_every_frame_while_its_disk_is_frozen_works() {
     let got = sample_frames(&out.join("samples.iox2"));
     let sequences: Vec<u64> = got.iter().map(|f| f.header.sequence).collect();
     assert_eq!(sequences, (1..=frames).collect::<Vec<_>>());
+}
+
+/// A `record` of a 200 Hz two-axis source (no server) stopped with SIGSTOP
+/// for `stall` in the middle of 400 frames: the recorder's exit status, its
+/// `--json` and its stderr.
+fn record_through_a_stall(tag: &str, stall: Duration) -> (Output, serde_json::Value) {
+    let instance = unique_instance(tag);
+    let _cleanup = InstanceCleanup::new(&instance);
+    let scratch = Scratch::new(&instance);
+    let recorder = start_recorder(&instance, &scratch.path("rec"));
+    let src = ChildGuard::spawn(
+        Command::new(bin())
+            .args(["source", "--instance", &instance, "--axes", "2"])
+            .args(["--period-us", "5000", "--frames", "400", "--priority", "60"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null()),
+    )
+    .unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let pid = recorder.id() as i32;
+    // SAFETY: kill(2) on the PID of a child this test spawned and still holds.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGSTOP) }, 0);
+    std::thread::sleep(stall);
+    // SAFETY: as above.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGCONT) }, 0);
+    let status = run_with_output(src).status;
+    assert!(status.success(), "source: {status:?}");
+    let out = stop_and_collect_output(recorder);
+    let json = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("record --json ({e}): {}", stderr(&out)));
+    eprintln!("record through a {stall:?} stall: {json}");
+    (out, json)
+}
+
+/// The recorder's subscriber buffers carry it through a stall of its own:
+/// stopped for 200 ms of a 200 Hz run (40 frames, ten times a real-time
+/// client's 4-frame buffer, which lost 36 of them before) it keeps every
+/// frame, and exits 0.
+#[test]
+fn record_keeps_every_frame_through_a_stall_shorter_than_its_buffer_works() {
+    let (out, json) = record_through_a_stall("rec-stall", Duration::from_millis(200));
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(json["buffer_frames"], 64, "{json}");
+    assert_eq!(json["sample_gaps"], 0, "{json}");
+    assert_eq!(json["samples"], 400, "{json}");
+    assert!(
+        json["longest_pause_ms"].as_f64().unwrap() >= 150.0,
+        "{json}"
+    );
+}
+
+/// Stopped for longer than its buffers hold (800 ms: 160 frames against 64),
+/// the recorder loses frames and says so: exit 1, the frames missing by
+/// sequence in `--json` and on stderr, with the pause that explains them.
+#[test]
+fn record_that_loses_frames_to_a_long_stall_says_so_fails() {
+    let (out, json) = record_through_a_stall("rec-stall-long", Duration::from_millis(800));
+    assert!(!out.status.success(), "exit 0 with frames lost: {json}");
+    let gaps = json["sample_gaps"].as_u64().unwrap();
+    // 160 frames sent while stopped, 64 of them kept.
+    assert!((40..=160).contains(&gaps), "{json}");
+    assert_eq!(json["samples"].as_u64().unwrap() + gaps, 400, "{json}");
+    assert!(
+        json["longest_pause_ms"].as_f64().unwrap() >= 700.0,
+        "{json}"
+    );
+    let err = stderr(&out);
+    assert!(
+        err.contains(&format!("misses {gaps} sample and 0 estimate frames"))
+            && err.contains("paused up to"),
+        "{err}"
+    );
 }

@@ -115,14 +115,18 @@ fn prometheus_stores_our_label_beside_its_instance_label_works() {
     .unwrap();
     let stream = EstimateStream::new(&instance).unwrap();
     stream.wait_for_server(PATIENCE).unwrap();
-    let mut source = ChildGuard::spawn(
+    // The source runs until it is dropped: `serve --frames` counts from the
+    // server's first read, and on a loaded machine the source's first frames
+    // can overflow the server's 4-frame buffer (600 µs) before that read; a
+    // source that stopped at the same count then left the server short of it
+    // for ever (seen: first sequence 3, 7 998 of 8 000, beside two CPU hogs).
+    let source = ChildGuard::spawn(
         Command::new(bin())
-            .args(["source", "--instance", &instance, "--frames", frames])
+            .args(["source", "--instance", &instance])
             .stdout(Stdio::null())
             .stderr(Stdio::inherit()),
     )
     .unwrap();
-    wait_success(&mut source, "source");
 
     // Prometheus has scraped the final values: `finished` 1.
     let ours = format!("{{ee_instance=\"{instance}\"}}");
@@ -164,6 +168,7 @@ fn prometheus_stores_our_label_beside_its_instance_label_works() {
     // SIGTERM ends the linger: summary.json is complete.
     crate::util::signal(serve.id(), libc::SIGTERM);
     wait_success(&mut serve, "serve");
+    drop(source);
     prometheus.kill();
     drop(stream);
     let s = summary(&hist);
