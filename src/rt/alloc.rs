@@ -277,6 +277,12 @@ pub fn arm_current_thread(armed: bool) {
     ARMED.with(|a| a.set(armed));
 }
 
+/// Whether the calling thread is armed (for a caller that arms around a call
+/// and must restore what it found, as the C library's publish and receive do).
+pub fn is_armed() -> bool {
+    ARMED.try_with(Cell::get).unwrap_or(false)
+}
+
 /// Run `f` (a call into a dependency) with its allocations counted apart, in
 /// [`foreign_allocations`]. iceoryx2 0.10 allocates one small reference-counted
 /// block per loaned sample and some on connection changes; this separates them
