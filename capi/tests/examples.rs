@@ -1,0 +1,392 @@
+//! The C and C++ examples, built with `cc` / `c++` against an installed copy
+//! of the library (headers, `.so`, `.a` and `encoder-estimator.pc` under a
+//! scratch prefix, found through `pkg-config` only), then run: the C++ speed
+//! loop on its own, the C publisher → `serve` → the C subscriber beside a
+//! Rust subscriber of the same run.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use ee::ipc::client::EstimateStream;
+
+use crate::c::bits;
+use crate::util::{
+    ChildGuard, InstanceCleanup, PATIENCE, Scratch, Stderr, accounted, run_with_output, serve,
+    skip, summary, unique_instance,
+};
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn have(tool: &str) -> bool {
+    let found = Command::new(tool)
+        .arg("--version")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !found {
+        skip(&format!("{tool} not installed"));
+    }
+    found
+}
+
+/// The library installed under a scratch prefix, as `make install` (or the
+/// Debian package, at /usr) lays it out.
+struct Installed {
+    prefix: Scratch,
+}
+
+impl Installed {
+    fn new() -> Option<Self> {
+        if !(have("cc") && have("c++") && have("pkg-config")) {
+            return None;
+        }
+        let built = Path::new(env!("EE_PROFILE_DIR"));
+        let prefix = Scratch::new("capi-prefix");
+        for dir in ["include", "lib/pkgconfig", "bin"] {
+            std::fs::create_dir_all(prefix.join(dir)).unwrap();
+        }
+        for h in ["encoder_estimator.h", "encoder_estimator.hpp"] {
+            std::fs::copy(
+                root().join("include").join(h),
+                prefix.join("include").join(h),
+            )
+            .unwrap();
+        }
+        for lib in ["libencoder_estimator.so", "libencoder_estimator.a"] {
+            let from = built.join(lib);
+            std::fs::copy(&from, prefix.join("lib").join(lib)).unwrap_or_else(|e| {
+                panic!(
+                    "{}: {e} (cargo build --release -p encoder-estimator-c)",
+                    from.display()
+                )
+            });
+        }
+        let pc = std::fs::read_to_string(root().join("capi/encoder-estimator.pc")).unwrap();
+        let pc: String = pc
+            .lines()
+            .map(|l| {
+                if l.starts_with("prefix=") {
+                    format!("prefix={}\n", prefix.display())
+                } else {
+                    format!("{l}\n")
+                }
+            })
+            .collect();
+        std::fs::write(prefix.join("lib/pkgconfig/encoder-estimator.pc"), pc).unwrap();
+        Some(Self { prefix })
+    }
+
+    /// `pkg-config ARGS encoder-estimator`, split into words.
+    fn pkg_config(&self, args: &[&str]) -> Vec<String> {
+        let out = Command::new("pkg-config")
+            .args(args)
+            .arg("encoder-estimator")
+            .env("PKG_CONFIG_PATH", self.prefix.join("lib/pkgconfig"))
+            .env_remove("PKG_CONFIG_LIBDIR")
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout)
+            .unwrap()
+            .split_whitespace()
+            .map(str::to_owned)
+            .collect()
+    }
+
+    /// `compiler FLAGS SOURCE -o OUT $(pkg-config --cflags --libs encoder-estimator)`.
+    fn build(&self, compiler: &str, flags: &[&str], source: &str, out: &str) -> PathBuf {
+        let exe = self.prefix.join("bin").join(out);
+        let libs = self.pkg_config(&["--cflags", "--libs"]);
+        let result = Command::new(compiler)
+            .args(flags)
+            .arg(root().join(source))
+            .arg("-o")
+            .arg(&exe)
+            .args(&libs)
+            .output()
+            .unwrap();
+        assert!(
+            result.status.success(),
+            "{compiler} {flags:?} {source} {libs:?}:\n{}",
+            String::from_utf8_lossy(&result.stderr)
+        );
+        exe
+    }
+
+    /// A command running `exe` against the installed `.so`.
+    fn command(&self, exe: &Path) -> Command {
+        let mut c = Command::new(exe);
+        c.env("LD_LIBRARY_PATH", self.prefix.join("lib"));
+        c
+    }
+}
+
+const C_FLAGS: &[&str] = &["-std=c11", "-Wall", "-Wextra", "-Werror", "-O2"];
+
+#[test]
+fn examples_build_against_the_installed_files_works() {
+    let Some(sut) = Installed::new() else { return };
+    // What pkg-config gives is the prefix's, nothing of this checkout.
+    let cflags = sut.pkg_config(&["--cflags"]);
+    assert_eq!(cflags, [format!("-I{}/include", sut.prefix.display())]);
+    assert_eq!(
+        sut.pkg_config(&["--modversion"]),
+        [env!("CARGO_PKG_VERSION")]
+    );
+    sut.build("cc", C_FLAGS, "examples/c/publisher.c", "publisher");
+    sut.build("cc", C_FLAGS, "examples/c/subscriber.c", "subscriber");
+    let cxx = ["-Wall", "-Wextra", "-Werror", "-O2"];
+    sut.build(
+        "c++",
+        &[&["-std=c++17"], &cxx[..]].concat(),
+        "examples/cpp/speed_loop.cpp",
+        "speed17",
+    );
+    // The wrapper needs no exceptions, and has spans in C++20.
+    sut.build(
+        "c++",
+        &[&["-std=c++20", "-fno-exceptions"], &cxx[..]].concat(),
+        "examples/cpp/speed_loop.cpp",
+        "speed20",
+    );
+    // Statically: the .a and pkg-config's private libraries suffice.
+    let mut libs = sut.pkg_config(&["--static", "--libs"]);
+    for w in &mut libs {
+        if w == "-lencoder_estimator" {
+            *w = sut
+                .prefix
+                .join("lib/libencoder_estimator.a")
+                .display()
+                .to_string();
+        }
+    }
+    let exe = sut.prefix.join("bin/publisher-static");
+    let out = Command::new("cc")
+        .args(C_FLAGS)
+        .args(&cflags)
+        .arg(root().join("examples/c/publisher.c"))
+        .arg("-o")
+        .arg(&exe)
+        .args(&libs)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // A static binary does not need the .so; its usage check runs.
+    let out = Command::new(&exe).args(["x", "0"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("AXES"));
+}
+
+#[test]
+fn cpp_speed_loop_holds_the_target_speed_works() {
+    let Some(sut) = Installed::new() else { return };
+    let exe = sut.build(
+        "c++",
+        &["-std=c++17", "-O2"],
+        "examples/cpp/speed_loop.cpp",
+        "speed_loop",
+    );
+    let out = sut.command(&exe).args(["600", "1.0"]).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // "target T rad/s, estimated E, true W": the loop's own speed is within 1 % of the target.
+    let last = text.lines().last().unwrap();
+    let numbers: Vec<f64> = last
+        .split(|c: char| !(c.is_ascii_digit() || c == '.' || c == '-'))
+        .filter_map(|w| w.parse().ok())
+        .collect();
+    let [target, estimated, truth] = numbers[..] else {
+        panic!("{last}")
+    };
+    assert!((target - 62.832).abs() < 0.01, "{last}");
+    assert!((truth - target).abs() < 0.01 * target, "{last}");
+    assert!((estimated - truth).abs() < 0.5, "{last}");
+}
+
+#[test]
+fn c_publisher_to_serve_to_c_subscriber_accounts_every_frame_works() {
+    let Some(sut) = Installed::new() else { return };
+    if !crate::util::bin().exists() {
+        skip("the server binary is not built (`cargo build --release`)");
+        return;
+    }
+    let publisher = sut.build("cc", C_FLAGS, "examples/c/publisher.c", "publisher");
+    let subscriber = sut.build("cc", C_FLAGS, "examples/c/subscriber.c", "subscriber");
+    let instance = unique_instance("capi-pair");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let hist = Scratch::new("capi-pair-hist");
+    let frames = 4000u64;
+    let server = serve(
+        &instance,
+        &[
+            "--axes",
+            "8",
+            "--wait",
+            "event",
+            "--frames",
+            &frames.to_string(),
+            "--duration",
+            "25",
+            "--hist-dir",
+            hist.to_str().unwrap(),
+        ],
+        Stderr::Piped,
+    );
+    let stream = EstimateStream::new(&instance).unwrap();
+    stream.wait_for_server(PATIENCE).unwrap();
+    // A Rust subscriber of the same run, on its own thread (its ports stay there).
+    let (tx, rx) = std::sync::mpsc::channel::<()>();
+    drop(stream);
+    let rust_instance = instance.clone();
+    let rust = std::thread::spawn(move || {
+        let mut stream = EstimateStream::new(&rust_instance).unwrap();
+        tx.send(()).unwrap();
+        let mut got: BTreeMap<u64, Vec<(u64, u32, u32, u32)>> = BTreeMap::new();
+        while let Some(f) = stream.next_timeout(Duration::from_secs(3)).unwrap() {
+            got.insert(
+                f.header().output_sequence,
+                f.estimates().iter().map(bits).collect(),
+            );
+        }
+        got
+    });
+    rx.recv().unwrap();
+    // Its dump (~1 MB) goes to a file: a pipe nobody reads until the end would block it.
+    let dump = hist.path("c-subscriber.txt");
+    let mut c_sub = sut.command(&subscriber);
+    c_sub
+        .args([instance.as_str(), &frames.to_string(), "dump"])
+        .stdout(std::fs::File::create(&dump).unwrap())
+        .stderr(Stdio::piped());
+    let c_sub = ChildGuard::spawn(&mut c_sub).unwrap();
+    std::thread::sleep(Duration::from_millis(300)); // the C subscriber has subscribed
+    let mut c_pub = sut.command(&publisher);
+    c_pub
+        .args([instance.as_str(), "8", &frames.to_string()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    let out = run_with_output(ChildGuard::spawn(&mut c_pub).unwrap());
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains(&format!("sent {frames}")));
+    let served = run_with_output(server);
+    assert!(
+        served.status.success(),
+        "{}",
+        String::from_utf8_lossy(&served.stderr)
+    );
+    let sub = run_with_output(c_sub);
+    let sub_err = String::from_utf8_lossy(&sub.stderr).into_owned();
+    assert!(sub.status.success(), "{sub_err}");
+    let rust = rust.join().unwrap();
+
+    // Every frame the C publisher sent (from sequence 0) is processed or lost.
+    let s = summary(&hist);
+    assert_eq!(accounted(&s, 0), frames, "{s}");
+    assert_eq!(s["rejected"].as_u64(), Some(0), "{s}");
+    // What the C subscriber received is bit for bit what the Rust one did.
+    let c: BTreeMap<u64, Vec<(u64, u32, u32, u32)>> = std::fs::read_to_string(&dump)
+        .unwrap()
+        .lines()
+        .map(|line| {
+            let mut w = line.split(' ');
+            let output_sequence = w.next().unwrap().parse().unwrap();
+            let estimates = w
+                .skip(2)
+                .map(|e| {
+                    let f: Vec<&str> = e.split(':').collect();
+                    let hex = |i: usize| u64::from_str_radix(f[i], 16).unwrap();
+                    (hex(0), hex(1) as u32, hex(2) as u32, hex(3) as u32)
+                })
+                .collect();
+            (output_sequence, estimates)
+        })
+        .collect();
+    let common: Vec<_> = c.keys().filter(|k| rust.contains_key(k)).collect();
+    eprintln!(
+        "C subscriber {} frames, Rust subscriber {}, in common {}; C delivery: {}",
+        c.len(),
+        rust.len(),
+        common.len(),
+        sub_err.trim()
+    );
+    assert!(
+        common.len() as u64 > frames / 2,
+        "{} in common",
+        common.len()
+    );
+    for k in common {
+        assert_eq!(c[k].len(), 8);
+        assert_eq!(c[k], rust[k], "output_sequence {k}");
+    }
+    // The estimates are of moving axes (not zeros): axis 7 turns at 800 r/min.
+    let last = c.values().last().unwrap();
+    let omega = f32::from_bits(last[7].1);
+    assert!(
+        (f64::from(omega) - 800.0 * std::f64::consts::TAU / 60.0).abs() < 1.0,
+        "{omega}"
+    );
+}
+
+#[test]
+fn docs_c_example_counts_to_speed_works() {
+    let Some(sut) = Installed::new() else { return };
+    let page = std::fs::read_to_string(root().join("docs/c-api.md")).unwrap();
+    let start = page.find("```c\n").expect("a C block in docs/c-api.md") + 5;
+    let code = &page[start..start + page[start..].find("```").unwrap()];
+    assert!(
+        code.lines().count() <= 25,
+        "the page promises a short example"
+    );
+    let source = sut.prefix.join("counts.c");
+    std::fs::write(&source, code).unwrap();
+    // The page's own command line: `cc counts.c -o counts $(pkg-config …) -lm`.
+    let exe = sut.prefix.join("bin/counts");
+    let out = Command::new("cc")
+        .args(["-Wall", "-Wextra", "-Werror"])
+        .arg(&source)
+        .arg("-o")
+        .arg(&exe)
+        .args(sut.pkg_config(&["--cflags", "--libs"]))
+        .arg("-lm")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = sut.command(&exe).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let speed: f64 = text
+        .strip_prefix("speed ")
+        .and_then(|t| t.split(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("{text}"));
+    assert!((speed - 100.0).abs() < 0.1, "{text}");
+}
