@@ -291,7 +291,8 @@ void ee_processor_free(EE_Processor *processor);
 uint32_t ee_processor_axes(const EE_Processor *processor);
 /* One frame in (header + count samples), one out (out_header + axes estimates, capacity >= axes),
  * exactly as `serve`: EE_OK, EE_REJECTED (held estimates written), EE_NO_DATA (duplicate or late:
- * nothing written), or an error. No allocation. */
+ * nothing written), or an error. out_header's receive_time_ns, publish_time_ns and compute_ns are 0
+ * (no transport). No allocation, no clock read. */
 int ee_processor_step(EE_Processor *processor, const EE_SampleHeader *header,
                       const EE_AxisSample *samples, size_t count,
                       EE_EstimateHeader *out_header, EE_AxisEstimate *out, size_t capacity);

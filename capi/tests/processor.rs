@@ -149,6 +149,11 @@ fn processor_step_is_bit_identical_to_the_frame_processor_for_every_kind_works()
                     assert_eq!(got.sequence, h.sequence);
                     assert_eq!(got.sample_time_ns, h.sample_time_ns);
                     assert_eq!((got.axis_count, got.abi_version), (3, ABI_VERSION));
+                    // No transport, no times (and no clock read).
+                    assert_eq!(
+                        (got.receive_time_ns, got.publish_time_ns, got.compute_ns),
+                        (0, 0, 0)
+                    );
                     assert_eq!(got.output_sequence, updated + rejected_before(k));
                     assert_eq!(
                         out.map(|e| bits(&e)),
@@ -226,7 +231,7 @@ fn processor_tracks_the_true_motion_works() {
                 omega_amp: 200.0,
                 freq_hz: 5.0,
             },
-            2.0,
+            0.3,
         ),
     ] {
         let sim = Simulation {

@@ -5,8 +5,10 @@
 //! `ee_processor_step` is what `serve` does with one received frame: check
 //! (ABI version, axis count, slice length, sequence: duplicate, late, gap,
 //! restart, RESET), step every filter bank, write the estimates with their
-//! status bits and stamp the estimate header as the server stamps it. It
-//! allocates nothing and makes no system call (the clock is the vDSO's).
+//! status bits and stamp the estimate header as the server stamps it — but
+//! for the transport's times (`receive_time_ns`, `publish_time_ns`,
+//! `compute_ns`: 0, there is no transport; two clock reads were a quarter of
+//! a step's time at 8 axes). It allocates nothing and reads no clock.
 
 use std::ffi::{c_char, c_int};
 use std::path::Path;
@@ -54,7 +56,6 @@ impl Processor {
         out_header: &mut EstimateHeader,
         out: &mut [AxisEstimate],
     ) -> c_int {
-        let receive_ns = ee::clock::monotonic_ns();
         let (flags, status) = match self.frames.check(header, samples) {
             Ok(checked) => match self.frames.step(checked) {
                 Outcome::Updated { flags } => (flags, EE_OK),
@@ -63,7 +64,7 @@ impl Processor {
             Err(Outcome::Rejected(_)) => (frame_flags::REJECTED, EE_REJECTED),
             Err(_) => return EE_NO_DATA,
         };
-        self.answer(header, receive_ns, flags, out_header, out);
+        self.answer(header, flags, out_header, out);
         status
     }
 
@@ -81,15 +82,15 @@ impl Processor {
             sample_time_ns: now_ns,
             ..SampleHeader::default()
         };
-        self.answer(&header, now_ns, frame_flags::STALE, out_header, out);
+        self.answer(&header, frame_flags::STALE, out_header, out);
     }
 
     /// Writes the estimates and the header answering `input` (what the
-    /// server's `EstimateSender::publish` writes, without `LATE`: no budget).
+    /// server's `EstimateSender::publish` writes, without `LATE`: no budget,
+    /// and without the transport's times).
     fn answer(
         &mut self,
         input: &SampleHeader,
-        receive_ns: u64,
         flags: u32,
         out_header: &mut EstimateHeader,
         out: &mut [AxisEstimate],
@@ -98,17 +99,14 @@ impl Processor {
         let out = &mut out[..n];
         out.fill(AxisEstimate::default());
         self.frames.write_estimates(out);
-        let publish_ns = ee::clock::monotonic_ns();
         self.output_sequence += 1;
         *out_header = EstimateHeader {
             sequence: input.sequence,
             sample_time_ns: input.sample_time_ns,
-            receive_time_ns: receive_ns,
-            publish_time_ns: publish_ns,
+            receive_time_ns: 0,
+            publish_time_ns: 0,
             output_sequence: self.output_sequence,
-            compute_ns: publish_ns
-                .saturating_sub(receive_ns)
-                .min(u64::from(u32::MAX)) as u32,
+            compute_ns: 0,
             flags,
             axis_count: n as u32,
             abi_version: ABI_VERSION,
@@ -335,7 +333,9 @@ unsafe fn outputs<'a>(
 /// processor's axes. Returns `EE_OK` (estimates and header written),
 /// `EE_REJECTED` (the frame was refused: the held estimates written, flagged
 /// `EE_FRAME_REJECTED`), `EE_NO_DATA` (a duplicate or late frame: nothing
-/// written), or an error (NULL, short `out`). No allocation, no system call.
+/// written), or an error (NULL, short `out`). The header's
+/// `receive_time_ns`, `publish_time_ns` and `compute_ns` are 0 (no
+/// transport). No allocation, no clock read, no system call.
 ///
 /// # Safety
 /// `processor` is a live processor used by no other thread during the
