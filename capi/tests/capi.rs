@@ -17,6 +17,7 @@ mod ffi;
 mod util;
 
 mod c;
+mod deb;
 mod examples;
 mod header;
 mod processor;
