@@ -259,13 +259,18 @@ fn c_publisher_to_serve_to_c_subscriber_accounts_every_frame_works() {
         let mut stream = EstimateStream::new(&rust_instance).unwrap();
         tx.send(()).unwrap();
         let mut got: BTreeMap<u64, Vec<(u64, u32, u32, u32)>> = BTreeMap::new();
+        let mut latency = Vec::with_capacity(8192);
         while let Some(f) = stream.next_timeout(Duration::from_secs(3)).unwrap() {
+            // Delivery as the C subscriber measures it: receive − sample time.
+            latency.push(ee::clock::monotonic_ns().saturating_sub(f.header().sample_time_ns));
             got.insert(
                 f.header().output_sequence,
                 f.estimates().iter().map(bits).collect(),
             );
         }
-        got
+        latency.sort_unstable();
+        let at = |q: f64| latency.get((latency.len() as f64 * q) as usize).copied();
+        (got, at(0.5), at(0.99))
     });
     rx.recv().unwrap();
     // Its dump (~1 MB) goes to a file: a pipe nobody reads until the end would block it.
@@ -298,7 +303,7 @@ fn c_publisher_to_serve_to_c_subscriber_accounts_every_frame_works() {
     let sub = run_with_output(c_sub);
     let sub_err = String::from_utf8_lossy(&sub.stderr).into_owned();
     assert!(sub.status.success(), "{sub_err}");
-    let rust = rust.join().unwrap();
+    let (rust, rust_p50, rust_p99) = rust.join().unwrap();
 
     // Every frame the C publisher sent (from sequence 0) is processed or lost.
     let s = summary(&hist);
@@ -324,7 +329,8 @@ fn c_publisher_to_serve_to_c_subscriber_accounts_every_frame_works() {
         .collect();
     let common: Vec<_> = c.keys().filter(|k| rust.contains_key(k)).collect();
     eprintln!(
-        "C subscriber {} frames, Rust subscriber {}, in common {}; C delivery: {}",
+        "C subscriber {} frames, Rust subscriber {}, in common {}; C delivery: {}; \
+         Rust delivery (same run): p50_ns {rust_p50:?} p99_ns {rust_p99:?}",
         c.len(),
         rust.len(),
         common.len(),
