@@ -44,7 +44,11 @@ fn main() -> Result<(), Box<dyn core::error::Error>> {
             EdgeTracker::new(sim, EDGE_CLOCK_MHZ)
         })
         .collect();
-    let start = Instant::now();
+    // Frame k describes the encoder at start + k·T: that instant is its
+    // `sample_time_ns` (docs/wire-format.md), however late this process wakes
+    // for it. (Instant is CLOCK_MONOTONIC on Linux, like `monotonic_now_ns`.)
+    let (start, start_ns) = (Instant::now(), monotonic_now_ns());
+    let period_ns = PERIOD.as_nanos() as u64;
     for k in 0u64.. {
         // Absolute-time pacing: sleep to the k-th deadline, never accumulate drift.
         let deadline = start + PERIOD * k as u32;
@@ -55,8 +59,9 @@ fn main() -> Result<(), Box<dyn core::error::Error>> {
         // since the last count edge: TI eQEP's capture timer (QCTMR × the
         // capture prescaler period), a Mesa hostmot2 encoder's edge timestamp
         // subtracted from the sample timestamp, or a timer's input-capture
-        // register. No capture, or no edge yet: `AxisSample::new` (u32::MAX).
-        source.publish(monotonic_now_ns(), |i| {
+        // register, and stamps the frame with the instant it latched them.
+        // No capture, or no edge yet: `AxisSample::new` (u32::MAX).
+        source.publish(start_ns + k * period_ns, |i| {
             let (sample, edge_age_ns) = encoders[i].next(k);
             // ă: 0.0, unknown to a plain encoder (see speed_controller).
             AxisSample::with_edge_age(sample.count as i32, 0.0, edge_age_ns)

@@ -8,7 +8,7 @@
 use encoder_estimator::ipc::abi::AxisSample;
 use encoder_estimator::ipc::client::{EstimateStream, SampleSource, monotonic_now_ns};
 use std::f64::consts::TAU;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 const T: f64 = 150e-6; // s, the server's period
 const J: f64 = 2e-4; // kg·m², motor + load inertia
@@ -26,15 +26,24 @@ fn main() -> Result<(), Box<dyn core::error::Error>> {
     estimates.wait_for_server(Duration::from_secs(10))?;
 
     let (mut theta, mut omega, mut integral, mut torque) = (0.0_f64, 0.0_f64, 0.0_f64, 0.0_f64);
+    // The plant steps T a frame, in real time: frame k describes it at
+    // start + k·T, which is its `sample_time_ns` (docs/wire-format.md).
+    let (start, start_ns) = (Instant::now(), monotonic_now_ns());
     for k in 0u64.. {
         // Plant: one period of J·dω/dt = torque (exact for constant torque).
         let accel = torque / J;
         theta += omega * T + 0.5 * accel * T * T;
         omega += accel * T;
-        source.publish(monotonic_now_ns(), |_| AxisSample {
-            count: (theta * COUNTS_PER_REV / TAU).floor() as i64 as i32,
-            expected_accel: accel as f32, // ă: what the controller commanded
-            ..Default::default()
+        let due = start + Duration::from_secs_f64(k as f64 * T);
+        if let Some(wait) = due.checked_duration_since(Instant::now()) {
+            std::thread::sleep(wait);
+        }
+        source.publish(start_ns + (k as f64 * T * 1e9).round() as u64, |_| {
+            AxisSample {
+                count: (theta * COUNTS_PER_REV / TAU).floor() as i64 as i32,
+                expected_accel: accel as f32, // ă: what the controller commanded
+                ..Default::default()
+            }
         })?;
         // The estimate of this frame paces the loop (the server answers every frame).
         let Some(frame) = estimates.next_timeout(Duration::from_millis(100))? else {

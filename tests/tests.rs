@@ -9,6 +9,7 @@ mod docs;
 mod edges;
 mod evaluate;
 mod faults;
+mod first_hour;
 mod fuzz_frame;
 mod golden;
 mod inputs;

@@ -51,7 +51,11 @@ notifier = open_event(node, args.instance, "samples-ready").notifier_builder().c
 
 omega = args.speed_rpm * 2.0 * math.pi / 60.0
 period = args.period_us * 1e-6
-start = time.monotonic()
+# Frame k describes the encoder at start + k*T: that instant is its
+# sample_time_ns (docs/wire-format.md), however late this process wakes for it.
+start_ns = time.monotonic_ns()
+start = start_ns * 1e-9
+period_ns = round(args.period_us * 1000)
 for sequence in range(args.frames):
     deadline = start + sequence * period
     delay = deadline - time.monotonic()
@@ -70,7 +74,7 @@ for sequence in range(args.frames):
     sample = publisher.loan_slice_uninit(args.axes)
     header = sample.user_header().contents
     header.sequence = sequence
-    header.sample_time_ns = time.monotonic_ns()
+    header.sample_time_ns = start_ns + sequence * period_ns
     header.axis_count = args.axes
     header.flags = 0
     header.abi_version = ABI_VERSION

@@ -1,9 +1,13 @@
 //! `bench-child`: the bench's hidden helper processes.
 //!
 //! - `--role subscriber` receives every estimate frame of an instance and
-//!   measures delivery latency = its receive time − `sample_time_ns` into a
-//!   pre-allocated HDR histogram; at the end it writes `delivery.hgrm` and
-//!   `delivery.json` ([`SubscriberReport`]) into `--out`.
+//!   measures delivery latency = its receive time − the instant the source
+//!   published the frame (`--publish-times`, [`crate::publish_times`]; without
+//!   it, − `sample_time_ns`) and the age of the data = its receive time −
+//!   `sample_time_ns` (the instant the counts describe, so the source's own
+//!   wake-up lateness is in it) into pre-allocated HDR histograms; at the end
+//!   it writes `delivery.hgrm` and `delivery.json` ([`SubscriberReport`]) into
+//!   `--out`.
 //! - `--role forwarder` is the floor: a plain iceoryx2 hop that copies each
 //!   sample frame into an estimates frame of the same length (count →
 //!   position, nothing computed), sends and notifies, with the server's own
@@ -50,8 +54,17 @@ pub(crate) struct SubscriberReport {
     pub first_sequence: Option<u64>,
     /// Last sequence received.
     pub last_sequence: Option<u64>,
-    /// Delivery latency (receive − sample time) percentiles, ns.
+    /// Delivery latency (receive − publish instant; receive − sample time
+    /// when the source stored no publish instant) percentiles, ns.
     pub e2e_ns: Percentiles,
+    /// Age of the data at the subscriber (receive − `sample_time_ns`, the
+    /// instant the counts describe: the source's wake-up lateness included), ns.
+    #[serde(default)]
+    pub sample_age_ns: Percentiles,
+    /// Frames whose publish instant the source stored (the rest are measured
+    /// from their sample time).
+    #[serde(default)]
+    pub publish_timed: u64,
     /// Whether the subscriber blocked on the event (true) or busy-polled.
     pub blocking: bool,
 }
@@ -117,6 +130,13 @@ fn subscriber(args: &BenchChildArgs) -> anyhow::Result<()> {
     let sub = qos::estimates_subscriber(&service)?;
     let listener = qos::listener(&ready_svc)?;
     let mut hist = metrics::new_histogram();
+    let mut age_hist = metrics::new_histogram();
+    let publish_times = args
+        .publish_times
+        .as_deref()
+        .map(crate::publish_times::PublishTimes::open)
+        .transpose()?;
+    let mut publish_timed = 0u64;
     realtime(args);
     ready();
 
@@ -147,8 +167,14 @@ fn subscriber(args: &BenchChildArgs) -> anyhow::Result<()> {
             if h.sequence < first_expected || h.sequence > last_expected {
                 continue;
             }
-            let latency = now.saturating_sub(h.sample_time_ns);
+            let sent = publish_times
+                .as_ref()
+                .and_then(|t| t.get(h.sequence - first_expected));
+            publish_timed += u64::from(sent.is_some());
+            let age = now.saturating_sub(h.sample_time_ns);
+            let latency = sent.map_or(age, |t| now.saturating_sub(t));
             metrics::record_clamped(&mut hist, latency);
+            metrics::record_clamped(&mut age_hist, age);
             misses += u64::from(latency > budget_ns);
             received += 1;
             highest = Some(h.sequence);
@@ -189,6 +215,8 @@ fn subscriber(args: &BenchChildArgs) -> anyhow::Result<()> {
         first_sequence: first_seen,
         last_sequence: highest,
         e2e_ns: Percentiles::of(&hist),
+        sample_age_ns: Percentiles::of(&age_hist),
+        publish_timed,
         blocking,
     };
     write_report(out_dir, &hist, &report)?;

@@ -295,8 +295,14 @@ pub struct SourceArgs {
     #[arg(long, default_value_t = 1, conflicts_with = "replay")]
     pub first_sequence: u64,
     /// Publish back to back without sleeping (soak and throughput tests).
+    /// Each frame is then stamped when it is sent (paced, `sample_time_ns` is
+    /// the instant its counts describe, t0 + k × the period).
     #[arg(long)]
     pub no_pacing: bool,
+    /// The bench's side channel: store each frame's publish instant in this
+    /// file (made by the bench; one u64 per frame).
+    #[arg(long, hide = true, conflicts_with = "replay")]
+    pub publish_times: Option<PathBuf>,
     /// Keep the publisher this many ms after the last frame, so the server
     /// reads it (iceoryx2 drops the unread samples of a publisher that left).
     #[arg(long, default_value_t = 100)]
@@ -405,6 +411,10 @@ pub struct BenchChildArgs {
     /// Subscriber: sequence number of the source's first frame.
     #[arg(long, default_value_t = 1)]
     pub first_sequence: u64,
+    /// Subscriber: the file where the source stores each frame's publish
+    /// instant (delivery latency = receive − that instant).
+    #[arg(long)]
+    pub publish_times: Option<PathBuf>,
 }
 
 /// `design`.
@@ -921,6 +931,7 @@ impl ToArgv for SourceArgs {
             ("priority", some(self.priority)),
             ("first_sequence", sim(some(self.first_sequence))),
             ("no_pacing", flag(self.no_pacing)),
+            ("publish_times", path(&self.publish_times)),
             ("linger_ms", some(self.linger_ms)),
             ("json", flag(self.json)),
             ("replay", path(&self.replay)),
@@ -946,6 +957,7 @@ impl ToArgv for BenchChildArgs {
             ("duration", opt(&self.duration)),
             ("margin_us", some(self.margin_us)),
             ("first_sequence", some(self.first_sequence)),
+            ("publish_times", path(&self.publish_times)),
         ]
     }
 }

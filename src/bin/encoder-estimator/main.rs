@@ -9,6 +9,7 @@ mod design;
 mod evaluate;
 mod monitor;
 mod plot;
+mod publish_times;
 mod record;
 mod replay;
 mod serve;

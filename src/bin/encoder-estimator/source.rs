@@ -11,7 +11,7 @@ use std::sync::atomic::Ordering;
 /// `source --replay FILE`: republish a samples recording, each frame at its
 /// recorded offset from the first (`sample_time_ns`, divided by `--speed`),
 /// with its recorded sequence numbers (gaps kept), counts, ă and RESET
-/// flag, stamped with the time it is sent.
+/// flag, stamped with that instant (`--no-pacing`: when it is sent).
 fn replay(args: &SourceArgs, file: &std::path::Path) -> anyhow::Result<()> {
     if !(args.speed.is_finite() && args.speed > 0.0) {
         bail!("--speed {}: must be a number > 0", args.speed);
@@ -43,22 +43,26 @@ fn replay(args: &SourceArgs, file: &std::path::Path) -> anyhow::Result<()> {
             .header
             .sample_time_ns
             .saturating_sub(first.header.sample_time_ns);
-        if !args.no_pacing {
+        // Paced, the frame describes the recorded instant moved to this run
+        // (its offset from the first, divided by --speed): that instant is its
+        // `sample_time_ns`, however late the source wakes for it. Unpaced,
+        // there is no such instant: it is stamped when it is sent.
+        let sample_time = if args.no_pacing {
+            clock::monotonic_ns()
+        } else {
             // A slow --speed or a long pause in the recording: the float
             // saturates, the sum saturates, and the wait still ends on a signal.
             let due = t0.saturating_add((offset as f64 / args.speed) as u64);
             if !sleep_until_unless_stopped(due, stop) {
                 break;
             }
-        }
+            due
+        };
         source.set_next_sequence(f.header.sequence);
         if f.header.flags & encoder_estimator::ipc::abi::sample_flags::RESET != 0 {
             source.reset();
         }
-        if source
-            .publish_slice(clock::monotonic_ns(), &f.samples)
-            .is_err()
-        {
+        if source.publish_slice(sample_time, &f.samples).is_err() {
             errors += 1;
         }
         sent += 1;
@@ -165,19 +169,27 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
     let mut source = SampleSource::new(&args.instance.instance, args.axes).context("source")?;
     source.set_next_sequence(args.first_sequence);
     let mut frame = vec![AxisSample::default(); args.axes];
+    let publish_times = args
+        .publish_times
+        .as_deref()
+        .map(crate::publish_times::PublishTimes::open)
+        .transpose()?;
     let t0 = clock::monotonic_ns() + 1_000_000;
     let mut k: u64 = 0;
     let mut errors = 0u64;
     // Frames published after the next one was due: the simulation took
     // longer than the period, or the source was stalled past a due time.
     let mut late = 0u64;
-    // The simulation's time a frame (wake-up to latch): total and largest, ns.
+    // The simulation's time a frame: total and largest, ns.
     let (mut sim_ns, mut sim_max_ns) = (0u64, 0u64);
     while !stop.load(std::sync::atomic::Ordering::Relaxed) && args.frames.is_none_or(|n| k < n) {
-        if !args.no_pacing {
-            clock::sleep_until_ns(t0 + k * period_ns);
-        }
-        let woke = clock::monotonic_ns();
+        // Frame k describes the motion at t0 + k·T: that instant is its
+        // `sample_time_ns` (docs/wire-format.md), whenever it is sent. Its counts are computed
+        // before that instant (as a capture unit has them latched at it), so
+        // that it goes out as soon as the source wakes, with no simulation
+        // time in between.
+        let due = t0 + k * period_ns;
+        let started = clock::monotonic_ns();
         for (s, sim) in frame.iter_mut().zip(&mut sims) {
             let (sample, edge_age_ns) = sim.next(k);
             *s = AxisSample::with_edge_age(
@@ -186,15 +198,24 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
                 edge_age_ns,
             );
         }
-        // The counts are latched now: stamp the frame with this instant.
-        let latched = clock::monotonic_ns();
-        let took = latched.saturating_sub(woke);
+        let took = clock::monotonic_ns().saturating_sub(started);
         (sim_ns, sim_max_ns) = (sim_ns + took, sim_max_ns.max(took));
-        if source.publish_slice(latched, &frame).is_err() {
+        // Unpaced (a throughput test), frames run ahead of the clock and have
+        // no due instant: each is stamped when it is sent.
+        let sample_time = if args.no_pacing {
+            clock::monotonic_ns()
+        } else {
+            clock::sleep_until_ns(due);
+            due
+        };
+        if let Some(times) = &publish_times {
+            times.set(k, clock::monotonic_ns());
+        }
+        if source.publish_slice(sample_time, &frame).is_err() {
             errors += 1;
         }
         k += 1;
-        late += u64::from(!args.no_pacing && latched > t0 + k * period_ns);
+        late += u64::from(!args.no_pacing && clock::monotonic_ns() > t0 + k * period_ns);
     }
     let elapsed = (clock::monotonic_ns().saturating_sub(t0)) as f64 / 1e9;
     // Give the server time to take the last frames before the publisher goes.

@@ -5,18 +5,22 @@
 //! on a fresh instance: `serve`, a `bench-child --role subscriber` and a
 //! `source`; then the same source and subscriber through a `bench-child
 //! --role forwarder` (copy, no filter) on another instance — the floor. The
-//! subscriber measures delivery latency (its receive time − the frame's
-//! `sample_time_ns`, CLOCK_MONOTONIC) for every frame.
+//! subscriber measures delivery latency (its receive time − the instant the
+//! source published the frame, which the source stores in a shared file,
+//! [`crate::publish_times`]) and the age of the data (its receive time − the
+//! frame's `sample_time_ns`, the instant the counts describe) for every frame,
+//! CLOCK_MONOTONIC.
 //!
 //! Pinning: on 2 CPUs the server (or forwarder) is alone on the last CPU and
 //! source and subscriber share CPU 0, where the subscriber blocks on the
 //! event (a same-core busy-poll would cost a whole scheduler slice). The
-//! subscriber runs at SCHED_FIFO 75 above the source (70): `sample_time_ns`
-//! is stamped at latch time, so the source's own jitter (and a late latch
-//! caused by the subscriber's few µs of work) never enters the delivery
-//! latency, while a subscriber preempted by the source's simulation (≈ 1.9 µs
-//! per axis with its 10 MHz edge times, 40 ns without: 64 axes take 119 µs
-//! of the 150 µs period, `cargo bench --bench edges -- source`) would.
+//! subscriber runs at SCHED_FIFO 75 above the source (70): delivery is
+//! measured from the publish instant, so the source's own wake-up jitter (and
+//! a late wake-up caused by the subscriber's few µs of work) never enters it
+//! (it is in the age), while a subscriber preempted by the source's
+//! simulation (≈ 1.9 µs per axis with its 10 MHz edge times, 40 ns without:
+//! 64 axes take 119 µs of the 150 µs period, `cargo bench --bench edges --
+//! source`; the source computes a frame before its due instant) would.
 //! With 3 or more CPUs the subscriber gets its own CPU and busy-polls in the
 //! spin and hybrid modes.
 //!

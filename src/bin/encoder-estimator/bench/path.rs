@@ -77,6 +77,13 @@ pub(super) fn run_path(
     };
 
     // ---- the subscriber ----
+    // The source stores each frame's publish instant here, the subscriber
+    // measures delivery from it (`sample_time_ns` is the instant the counts
+    // describe, earlier by the source's wake-up lateness).
+    std::fs::create_dir_all(&sub_dir)
+        .with_context(|| format!("cannot create {}", sub_dir.display()))?;
+    let times = sub_dir.join("publish-times.bin");
+    crate::publish_times::PublishTimes::create(&times, ctx.plan.frames)?;
     let spins = ctx.subscriber_spins && mode != WaitStrategy::Event;
     let mut c = child("subscriber", instance, ctx, cap_s);
     c.wait = if spins { mode } else { WaitStrategy::Event };
@@ -84,6 +91,7 @@ pub(super) fn run_path(
     c.priority = if spins { 0 } else { SUBSCRIBER_PRIORITY };
     c.budget_us = Some(ctx.plan.budget_us);
     c.out = Some(sub_dir.clone());
+    c.publish_times = Some(times.clone());
     let sub = procs.spawn(format!("subscriber ({name}, {path})"), &c.argv())?;
     procs.wait_ready(sub, true, |l| l == "ready")?;
 
@@ -95,6 +103,7 @@ pub(super) fn run_path(
     c.frames = Some(ctx.plan.frames);
     c.cpu = Some(ctx.place.source);
     c.priority = SOURCE_PRIORITY;
+    c.publish_times = Some(times.clone());
     if let Some(mhz) = ctx.plan.edge_clock_mhz {
         c.edge_clock_mhz = mhz;
     }
@@ -178,6 +187,7 @@ pub(super) fn run_path(
     };
     let head_pid = procs.list[head].pid;
     procs.clear();
+    let _ = std::fs::remove_file(&times);
     Ok(PathResult {
         delivery,
         summary,

@@ -11,7 +11,11 @@ pub(super) struct ModeResult {
     pub(super) lost: u64,
     pub(super) budget_ns: u64,
     pub(super) misses: u64,
+    /// Delivery latency: subscriber receive − the source's publish instant.
     pub(super) e2e_ns: Percentiles,
+    /// Age of the data: subscriber receive − `sample_time_ns` (the instant the
+    /// counts describe; the source's wake-up lateness is in it).
+    pub(super) sample_age_ns: Percentiles,
     pub(super) floor_ns: Option<Percentiles>,
     pub(super) floor_received: Option<u64>,
     pub(super) floor_lost: Option<u64>,
@@ -78,6 +82,7 @@ impl ModeResult {
             budget_ns: d.budget_ns,
             misses: d.misses,
             e2e_ns: d.e2e_ns,
+            sample_age_ns: d.sample_age_ns,
             floor_ns: f.map(|f| f.e2e_ns),
             floor_received: f.map(|f| f.received),
             floor_lost: f.map(|f| f.lost),
@@ -275,6 +280,10 @@ pub(super) fn print_table(r: &Report, args: &BenchArgs, budget_us: f64) {
                 rt(m.e2e_ns.max, f.max),
             );
         }
+        println!(
+            "{}   (receive − sample time: the source's wake-up lateness included)",
+            row("age", &m.sample_age_ns)
+        );
         match (&m.server_compute_ns, m.server_cpu_percent) {
             (Some(c), Some(cpu)) => println!(
                 "  server: compute p99 {:.1} µs, CPU {cpu:.1} % (RT thread, {}), its own publish − sample misses {}",

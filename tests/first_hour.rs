@@ -1,0 +1,157 @@
+//! Issue 37, "the first hour of a new user": no false alarms, every
+//! misconfiguration caught, every refusal says the fix. Each test names the
+//! row of the issue's table it is for.
+
+use crate::util::{InstanceCleanup, PATIENCE, Scratch, source, unique_instance};
+use encoder_estimator::ipc::abi::{ABI_VERSION, AxisSample, SampleHeader};
+use encoder_estimator::ipc::qos;
+use encoder_estimator::ipc::services::ServiceNames;
+use encoder_estimator::record::{RecordWriter, Representation, sample_header_bytes, samples_bytes};
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+/// Every sample frame of `instance` until `n` arrived, `guard` ended and
+/// nothing more came, or [`PATIENCE`] × 2 passed; the subscriber exists
+/// before this returns control to `start` (which starts the publisher).
+fn samples_of(
+    instance: &str,
+    n: usize,
+    start: impl FnOnce() -> crate::util::ChildGuard,
+) -> Vec<SampleHeader> {
+    let names = ServiceNames::new(instance).unwrap();
+    let node = qos::create_node("first-hour-test").unwrap();
+    let svc = qos::samples_service(&node, &names).unwrap();
+    let sub = qos::samples_subscriber(&svc).unwrap();
+    let mut guard = start();
+    let mut got = Vec::new();
+    let deadline = Instant::now() + PATIENCE * 2;
+    let mut ended_at: Option<Instant> = None;
+    while got.len() < n && Instant::now() < deadline {
+        match sub.receive().unwrap() {
+            Some(s) => got.push(*s.user_header()),
+            None => {
+                if ended_at.is_none() && guard.0.as_mut().unwrap().try_wait().unwrap().is_some() {
+                    ended_at = Some(Instant::now());
+                }
+                if ended_at.is_some_and(|t| t.elapsed() > Duration::from_millis(500)) {
+                    break;
+                }
+                std::thread::sleep(Duration::from_micros(200));
+            }
+        }
+    }
+    drop(guard);
+    got
+}
+
+/// Row 1 (the README's quick start warned "sample times disagree" with a
+/// source and a server both at 150 µs): the simulated source stamped each
+/// frame with the instant it had finished it, so every late wake-up of the
+/// source moved its `sample_time_ns` off the period grid. It must be the
+/// instant the counts describe, `t0 + k·T`, exactly. Failed before: the
+/// steps were the source's wake-ups (1 000 000 ± its lateness ns).
+#[test]
+fn source_stamps_the_instant_the_counts_describe_works() {
+    let instance = unique_instance("fh-stamp");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let frames = 300;
+    let got = samples_of(&instance, frames, || {
+        source(
+            &instance,
+            &["--axes", "2", "--period-us", "1000", "--frames", "300"],
+        )
+    });
+    assert!(
+        got.len() > frames / 2,
+        "only {} of {frames} frames",
+        got.len()
+    );
+    let first = got[0];
+    let off_grid: Vec<(u64, i64)> = got
+        .iter()
+        .filter_map(|h| {
+            let want = first.sample_time_ns + (h.sequence - first.sequence) * 1_000_000;
+            (h.sample_time_ns != want).then(|| (h.sequence, h.sample_time_ns as i64 - want as i64))
+        })
+        .take(5)
+        .collect();
+    assert!(
+        off_grid.is_empty(),
+        "frames off the 1 ms grid (sequence, ns off): {off_grid:?}"
+    );
+}
+
+/// A samples recording of `frames` frames whose sample times jitter: frame k
+/// at 1 s + k ms + (k mod 7) × 20 µs.
+fn write_jittered_recording(path: &Path, frames: u64) -> Vec<u64> {
+    let types = crate::util::sample_types();
+    let system = vec![0x5au8; types.system_header.size()];
+    let mut w = RecordWriter::create(
+        path,
+        "encoder-estimator/rec/samples",
+        types,
+        Representation::Iox2Dump,
+    )
+    .unwrap();
+    let mut times = Vec::new();
+    for k in 0..frames {
+        let t = 1_000_000_000 + k * 1_000_000 + (k % 7) * 20_000;
+        times.push(t);
+        let h = SampleHeader {
+            sequence: 1 + k,
+            sample_time_ns: t,
+            axis_count: 1,
+            flags: 0,
+            abi_version: ABI_VERSION,
+            reserved: 0,
+        };
+        w.write(
+            Duration::from_millis(k),
+            &system,
+            &sample_header_bytes(&h),
+            &samples_bytes(&[AxisSample::new(k as i32, 0.0)]),
+        )
+        .unwrap();
+    }
+    times
+}
+
+/// Row 1, `source --replay`: each frame describes its recorded instant; the
+/// replay stamps that instant moved to this run (its offset from the first,
+/// divided by --speed), not the instant it got round to sending it. Failed
+/// before: each frame carried its send time.
+#[test]
+fn source_replay_stamps_the_recorded_instants_works() {
+    let dir = Scratch::new("fh-replay");
+    let file = dir.join("samples.iox2");
+    let times = write_jittered_recording(&file, 200);
+    let instance = unique_instance("fh-replay");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let got = samples_of(&instance, times.len(), || {
+        source(
+            &instance,
+            &["--replay", file.to_str().unwrap(), "--speed", "2"],
+        )
+    });
+    assert!(
+        got.len() > times.len() / 2,
+        "only {} of {} frames",
+        got.len(),
+        times.len()
+    );
+    let first = got[0];
+    let t_first = times[(first.sequence - 1) as usize];
+    let wrong: Vec<(u64, i64)> = got
+        .iter()
+        .filter_map(|h| {
+            let recorded = times[(h.sequence - 1) as usize];
+            let want = first.sample_time_ns + (recorded - t_first) / 2;
+            (h.sample_time_ns != want).then(|| (h.sequence, h.sample_time_ns as i64 - want as i64))
+        })
+        .take(5)
+        .collect();
+    assert!(
+        wrong.is_empty(),
+        "frames not at their recorded instants / 2 (sequence, ns off): {wrong:?}"
+    );
+}
