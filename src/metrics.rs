@@ -53,6 +53,12 @@ pub struct LatencySet {
     pub filter: Histogram<u64>,
     /// Part 3: stepped → sent (estimates written into shared memory, header, send, notify).
     pub publish: Histogram<u64>,
+    /// How far each frame's sample time moved per sequence step (the source's
+    /// period as its sample times say it), ns.
+    pub sample_step: Histogram<u64>,
+    /// How far each frame's sample time lay behind the period grid's earliest
+    /// phase (the source's jitter), ns.
+    pub sample_lateness: Histogram<u64>,
     /// Frames whose e2e exceeded the budget.
     pub misses: u64,
     /// Values clamped to the histogram range.
@@ -71,6 +77,8 @@ impl LatencySet {
             check: new_histogram(),
             filter: new_histogram(),
             publish: new_histogram(),
+            sample_step: new_histogram(),
+            sample_lateness: new_histogram(),
             misses: 0,
             clamped: 0,
             start_ns,
@@ -96,6 +104,15 @@ impl LatencySet {
         self.clamped += u64::from(!ok);
     }
 
+    /// Record how one frame's sample time stood against the period grid (0,
+    /// the common lateness, is kept as 1 ns, and not counted in `clamped`,
+    /// which is about latencies). No allocation.
+    #[inline]
+    pub fn record_sample_timing(&mut self, step_ns: u64, lateness_ns: u64) {
+        record_clamped(&mut self.sample_step, step_ns);
+        record_clamped(&mut self.sample_lateness, lateness_ns);
+    }
+
     /// Empty it for reuse (no allocation).
     pub fn reset(&mut self, start_ns: u64) {
         self.e2e.reset();
@@ -104,6 +121,8 @@ impl LatencySet {
         self.check.reset();
         self.filter.reset();
         self.publish.reset();
+        self.sample_step.reset();
+        self.sample_lateness.reset();
         self.misses = 0;
         self.clamped = 0;
         self.start_ns = start_ns;
@@ -111,7 +130,7 @@ impl LatencySet {
 
     /// Start an empty set's interval at `start_ns`: what the real-time loop
     /// does with a set the reporter gave back already emptied ([`reset`](Self::reset)
-    /// writes every bucket of six histograms, about 1.2 MB: ~20 µs even in
+    /// writes every bucket of eight histograms, about 1.6 MB: ~20 µs even in
     /// cache, too long for the loop).
     pub fn restart(&mut self, start_ns: u64) {
         debug_assert!(self.e2e.is_empty() && self.compute.is_empty() && self.misses == 0);
@@ -127,6 +146,8 @@ impl LatencySet {
         let _ = self.check.add(&other.check);
         let _ = self.filter.add(&other.filter);
         let _ = self.publish.add(&other.publish);
+        let _ = self.sample_step.add(&other.sample_step);
+        let _ = self.sample_lateness.add(&other.sample_lateness);
         self.misses += other.misses;
         self.clamped += other.clamped;
     }

@@ -155,3 +155,80 @@ fn source_replay_stamps_the_recorded_instants_works() {
         "frames not at their recorded instants / 2 (sequence, ns off): {wrong:?}"
     );
 }
+
+/// Row 1, the warning itself: it said "is the source publishing at another
+/// period?" for a source that was at the server's period and only jittered.
+/// Now it says which it is, from what the server measured: the median step
+/// for a source at another period, the p99 of the lateness for one that
+/// jitters, and what helps. Failed before: neither "another period: its
+/// sample times step by" nor "jitter … at p99" was in the warning.
+#[test]
+fn serve_says_which_time_mismatch_it_is_works() {
+    use encoder_estimator::ipc::client::{EstimateStream, SampleSource, monotonic_now_ns};
+    // (sample time of frame k at period 1 ms, what the warning must say)
+    type Stamp = fn(u64) -> u64;
+    let cases: [(&str, Stamp, &[&str]); 2] = [
+        (
+            "another-period",
+            |k| k * 150_000,
+            &[
+                "the source publishes at another period",
+                "step by 150 µs a frame",
+                "this server's period is 1000 µs",
+                "--period-us 150",
+            ],
+        ),
+        (
+            "jitter",
+            // On the 1 ms grid, but every 20th frame 700 µs late.
+            |k| k * 1_000_000 + if k % 20 == 0 { 700_000 } else { 0 },
+            &[
+                "its samples jitter",
+                "1000 µs median step",
+                "700 µs at p99",
+                "the instant the counts describe",
+                "SCHED_FIFO",
+            ],
+        ),
+    ];
+    for (what, stamp, want) in cases {
+        let instance = unique_instance("fh-mismatch");
+        let _cleanup = InstanceCleanup::new(&instance);
+        let server = crate::util::serve(
+            &instance,
+            &[
+                "--axes",
+                "1",
+                "--period-us",
+                "1000",
+                "--wait",
+                "event",
+                "--duration",
+                "3",
+            ],
+            crate::util::Stderr::Piped,
+        );
+        EstimateStream::new(&instance)
+            .unwrap()
+            .wait_for_server(PATIENCE)
+            .unwrap();
+        let mut sut = SampleSource::new(&instance, 1).unwrap();
+        let t0 = monotonic_now_ns();
+        for k in 0..1200u64 {
+            std::thread::sleep(Duration::from_micros(1000));
+            sut.publish_slice(t0 + stamp(k), &[AxisSample::new(k as i32, 0.0)])
+                .unwrap();
+        }
+        drop(sut);
+        let out = crate::util::run_with_output(server);
+        let err = String::from_utf8_lossy(&out.stderr);
+        let lines: Vec<&str> = err
+            .lines()
+            .filter(|l| l.contains("sample times disagree with their sequence"))
+            .collect();
+        assert_eq!(lines.len(), 1, "{what}: {err}");
+        for w in want {
+            assert!(lines[0].contains(w), "{what}: lacks {w:?}: {}", lines[0]);
+        }
+    }
+}

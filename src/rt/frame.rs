@@ -74,6 +74,31 @@ pub struct Checked {
     elapsed: u64,
     /// Why every axis re-initialises (when the frame does).
     why: Why,
+    /// How this frame's sample time stood against the period grid.
+    timing: Option<SampleTiming>,
+}
+
+/// How a frame's `sample_time_ns` stood against the server's period: what
+/// the TIME_MISMATCH warning says (a source at another period moves each
+/// frame by its own period; a jittering one by the period, give or take its
+/// lateness). Measured in [`FrameProcessor::check`], allocation-free.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SampleTiming {
+    /// How far the sample time moved per sequence step since the last
+    /// accepted frame, ns (0 when it went backwards).
+    pub step_ns: u64,
+    /// How far behind the earliest-seen phase of the period grid this frame's
+    /// sample time lies, ns: `(sample_time − sequence·T) − min` of that since
+    /// the source's last re-initialisation.
+    pub lateness_ns: u64,
+}
+
+impl Checked {
+    /// How the frame's sample time stood against the period grid (`None` for
+    /// a frame that re-initialises: no previous frame to compare with).
+    pub fn timing(&self) -> Option<SampleTiming> {
+        self.timing
+    }
 }
 
 /// Why an axis re-initialises: what its new speed is started from
@@ -437,6 +462,9 @@ pub struct FrameProcessor {
     last_sequence: Option<u64>,
     /// `sample_time_ns` of the last accepted frame.
     last_time_ns: u64,
+    /// The earliest phase seen of the period grid, `sample_time − sequence·T`
+    /// (wrapping), since the last re-initialisation ([`SampleTiming`]).
+    grid_phase_ns: u64,
     /// The server's period, ns (what `sample_time_ns` is compared with).
     period_ns: u64,
     /// Per axis: what re-initialising or re-seeding it needs.
@@ -678,6 +706,7 @@ impl FrameProcessor {
             first_sequence: None,
             last_sequence: None,
             last_time_ns: 0,
+            grid_phase_ns: 0,
             period_ns: axes.first().map_or(0, |a| {
                 (a.axis.period_s * 1e9).round().clamp(0.0, 1e18) as u64
             }),
@@ -784,6 +813,7 @@ impl FrameProcessor {
         let mut periods: u32 = 1;
         let mut elapsed: u64 = 1;
         let mut why = Why::Rebase;
+        let mut timing = None;
         let reinit_all = match self.last_sequence {
             None => true,
             Some(last) if header.sequence == last && !reset && !self.new_source => {
@@ -833,6 +863,23 @@ impl FrameProcessor {
                         flags |= frame_flags::TIME_MISMATCH;
                         self.counters.time_mismatch += 1;
                     }
+                    // What the warning will say which it is from: the step per
+                    // period, and the lateness behind the earliest grid phase.
+                    let phase = header
+                        .sample_time_ns
+                        .wrapping_sub(header.sequence.wrapping_mul(self.period_ns));
+                    let behind = phase.wrapping_sub(self.grid_phase_ns) as i64;
+                    if behind < 0 {
+                        self.grid_phase_ns = phase;
+                    }
+                    timing = Some(SampleTiming {
+                        step_ns: if moved < 0 {
+                            0
+                        } else {
+                            moved as u64 / u64::from(periods)
+                        },
+                        lateness_ns: behind.max(0) as u64,
+                    });
                 }
                 restart
             }
@@ -840,6 +887,9 @@ impl FrameProcessor {
         if reinit_all {
             flags |= frame_flags::REINIT;
             periods = 1;
+            self.grid_phase_ns = header
+                .sample_time_ns
+                .wrapping_sub(header.sequence.wrapping_mul(self.period_ns));
         }
         self.new_source = false;
         self.first_sequence.get_or_insert(header.sequence);
@@ -891,6 +941,7 @@ impl FrameProcessor {
             reinit,
             elapsed,
             why,
+            timing,
         })
     }
 
@@ -903,6 +954,7 @@ impl FrameProcessor {
             reinit,
             elapsed,
             why,
+            timing: _,
         } = checked;
         // Why every axis re-initialises, when the frame does; else per axis.
         let frame_why = (flags & frame_flags::REINIT != 0).then_some(why);
@@ -1238,6 +1290,44 @@ mod tests {
 
     fn assert_close(a: f32, b: f32) {
         assert!((a - b).abs() <= 1e-3 * b.abs().max(1.0), "{a} != {b}");
+    }
+
+    /// Issue 37: what the TIME_MISMATCH warning is worded from. A frame on the
+    /// grid is 0 late and steps one period; a late one is as late as it is, and
+    /// the next on-time one steps back by that; a gap steps per period; the
+    /// first frame (and a restart) has none.
+    #[test]
+    fn check_measures_the_sample_time_step_and_lateness_works() {
+        let mut sut = setup(1, "m-method");
+        let at = |sequence: u64, time: u64| SampleHeader {
+            sample_time_ns: time,
+            ..header(sequence, 1)
+        };
+        let timing = |sut: &mut FrameProcessor, h: SampleHeader| {
+            let c = sut.check(&h, &samples(&[0])).unwrap();
+            let t = c.timing();
+            sut.step(c);
+            t
+        };
+        assert_eq!(timing(&mut sut, at(10, 1_000_000)), None);
+        let on = |step_ns, lateness_ns| {
+            Some(SampleTiming {
+                step_ns,
+                lateness_ns,
+            })
+        };
+        assert_eq!(timing(&mut sut, at(11, 1_150_000)), on(150_000, 0));
+        assert_eq!(timing(&mut sut, at(12, 1_340_000)), on(190_000, 40_000));
+        assert_eq!(timing(&mut sut, at(13, 1_450_000)), on(110_000, 0));
+        // Three frames lost: the step is per period.
+        assert_eq!(timing(&mut sut, at(17, 2_050_000)), on(150_000, 0));
+        // Earlier than the grid so far: it becomes the grid's phase.
+        assert_eq!(timing(&mut sut, at(18, 2_190_000)), on(140_000, 0));
+        assert_eq!(timing(&mut sut, at(19, 2_350_000)), on(160_000, 10_000));
+        // Backwards: step 0 (and TIME_MISMATCH).
+        let c = sut.check(&at(20, 2_000_000), &samples(&[0])).unwrap();
+        assert_eq!(c.timing().map(|t| t.step_ns), Some(0));
+        assert_ne!(c.flags & ff::TIME_MISMATCH, 0);
     }
 
     #[test]

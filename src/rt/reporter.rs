@@ -191,11 +191,18 @@ struct Said {
 }
 
 impl Said {
-    fn first_signs_of_a_misconfigured_source(&mut self, c: &Counters, axes: usize) {
+    fn first_signs_of_a_misconfigured_source(
+        &mut self,
+        c: &Counters,
+        axes: usize,
+        timing: &LatencySet,
+        period_ns: u64,
+    ) {
         if c.time_mismatch > 0 && !self.time_mismatch {
             self.time_mismatch = true;
             crate::log::emitf!(
-                "warning: frames' sample times disagree with their sequence at this server's period (flagged TIME_MISMATCH, counted in time_mismatch): is the source publishing at another period? The filters step one period per frame"
+                "warning: frames' sample times disagree with their sequence at this server's period (flagged TIME_MISMATCH, counted in time_mismatch): {}",
+                time_mismatch_cause(timing, period_ns, c.time_mismatch)
             );
         }
         if c.rejected > 0 && !self.rejected {
@@ -204,6 +211,48 @@ impl Said {
                 "warning: frames rejected (counted in rejected): their axis count, slice length or ABI version is not this server's ({axes} axes, ABI {ABI_VERSION}); they get no estimates"
             );
         }
+    }
+}
+
+/// Which it is, from what the loop measured of the sample times
+/// ([`LatencySet::sample_step`], [`LatencySet::sample_lateness`]): a source at
+/// another period moves its sample time by its own period a frame; one whose
+/// samples jitter moves it by this server's period, give or take its lateness.
+/// And what helps.
+pub(crate) fn time_mismatch_cause(timing: &LatencySet, period_ns: u64, mismatched: u64) -> String {
+    let us = |ns: u64| ns as f64 / 1e3;
+    let period_us = us(period_ns);
+    let steps = timing.sample_step.len();
+    if steps == 0 {
+        return format!(
+            "{mismatched} frame(s) so far, none measured yet; the filters step one period ({period_us} µs) per frame"
+        );
+    }
+    let median = timing.sample_step.value_at_quantile(0.5);
+    if median.abs_diff(period_ns) > period_ns / 10 {
+        let ratio = median as f64 / period_ns as f64;
+        format!(
+            "the source publishes at another period: its sample times step by {:.0} µs a frame (median of {steps}), this server's period is {period_us} µs. The filters step one period per frame, so every speed is off by {ratio:.3}×: run both at one period (`serve --period-us {:.0}`, or the source at {period_us} µs)",
+            us(median),
+            us(median),
+        )
+    } else if timing.sample_lateness.max() <= period_ns / 2 {
+        // Neither the period nor lateness explains it: the time jumped
+        // (backwards, or ahead of the grid) while the sequence went on.
+        format!(
+            "the source is at this server's period ({:.0} µs median step of {steps}, {period_us} µs) and its samples are never more than half a period late, but its sample times jumped ({mismatched} frame(s) so far went backwards or moved by more than half a period against their sequence): a source that restarted its time base (or its clock) without restarting its sequence. Give a restart a new sequence or the RESET flag (`SampleSource::reset`), and keep sample_time_ns on one CLOCK_MONOTONIC timeline",
+            us(median),
+        )
+    } else {
+        let p99 = timing.sample_lateness.value_at_quantile(0.99);
+        let max = timing.sample_lateness.max();
+        format!(
+            "the source is at this server's period ({:.0} µs median step of {steps}, {period_us} µs) but its samples jitter: their lateness behind the period grid is {:.0} µs at p99, {:.0} µs at most ({mismatched} frame(s) so far moved by more than half a period, {:.0} µs, from the one before). Stamp sample_time_ns with the instant the counts describe (their latch, or the source's due tick t0 + k·T), not the instant the frame is sent, and run the source at a real-time priority (SCHED_FIFO: `source --priority`, CAP_SYS_NICE)",
+            us(median),
+            us(p99),
+            us(max),
+            us(period_ns / 2),
+        )
     }
 }
 
@@ -216,6 +265,7 @@ pub(crate) fn reporter_thread(
     shared: Arc<Shared>,
     instance: &str,
     axes: usize,
+    period_ns: u64,
     budget_ns: u64,
     start_ns: u64,
     evidence: Evidence,
@@ -285,7 +335,7 @@ pub(crate) fn reporter_thread(
             let e2e = Percentiles::of(&set.e2e);
             let compute = Percentiles::of(&set.compute);
             let counters = totals(&shared, &total, writer.as_ref().map_or(0, |w| w.errors()));
-            said.first_signs_of_a_misconfigured_source(&counters, axes);
+            said.first_signs_of_a_misconfigured_source(&counters, axes, &set, period_ns);
             let mut stats = LoopStats {
                 abi_version: ABI_VERSION,
                 axis_count: axes as u32,
@@ -325,4 +375,55 @@ pub(crate) fn reporter_thread(
         let _ = empties.try_send(set);
     }
     (total, writer)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn measured(steps: impl Iterator<Item = (u64, u64)>) -> LatencySet {
+        let mut sut = LatencySet::new(0);
+        for (step, lateness) in steps {
+            sut.record_sample_timing(step, lateness);
+        }
+        sut
+    }
+
+    /// Issue 37: the warning says which it is from what was measured.
+    #[test]
+    fn time_mismatch_cause_tells_another_period_from_jitter_works() {
+        // A 150 µs source into a 1 ms server.
+        let other = measured((0..1000).map(|k| (150_000, k * 850_000)));
+        let m = time_mismatch_cause(&other, 1_000_000, 1000);
+        assert!(m.contains("another period"), "{m}");
+        assert!(m.contains("step by 150 µs a frame"), "{m}");
+        assert!(m.contains("--period-us 150"), "{m}");
+        assert!(m.contains("0.150×"), "{m}");
+        assert!(!m.contains("jitter"), "{m}");
+        // A 1 ms source that is 600 µs late on 2 % of its frames.
+        let jitter = measured((0..1000).map(|k| {
+            if k % 50 == 0 {
+                (1_600_000, 600_000)
+            } else {
+                (1_000_000, 0)
+            }
+        }));
+        let m = time_mismatch_cause(&jitter, 1_000_000, 40);
+        assert!(m.contains("jitter"), "{m}");
+        assert!(m.contains("1000 µs median step"), "{m}");
+        assert!(m.contains("600 µs at p99"), "{m}");
+        assert!(m.contains("instant the counts describe"), "{m}");
+        assert!(m.contains("SCHED_FIFO"), "{m}");
+        assert!(!m.contains("another period"), "{m}");
+        // On the grid, never late, but the time went back (a source that
+        // restarted its clock and not its sequence): neither of the two.
+        let jumped = measured((0..1000).map(|k| (if k % 100 == 0 { 0 } else { 1_000_000 }, 0)));
+        let m = time_mismatch_cause(&jumped, 1_000_000, 10);
+        assert!(m.contains("its sample times jumped"), "{m}");
+        assert!(m.contains("RESET"), "{m}");
+        assert!(
+            !m.contains("jitter") && !m.contains("another period"),
+            "{m}"
+        );
+    }
 }

@@ -361,8 +361,8 @@ impl<'o> Server<'o> {
             };
             spawn_helper("reporter", reporter_cpu, move || {
                 reporter_thread(
-                    full_rx, empty_tx, shared, &instance, axes, budget_ns, start_ns, evidence,
-                    metrics,
+                    full_rx, empty_tx, shared, &instance, axes, period_ns, budget_ns, start_ns,
+                    evidence, metrics,
                 )
             })?
         };
@@ -699,6 +699,7 @@ impl LoopState {
         let processor = &mut self.processor;
         match checked {
             Ok(checked) => {
+                let timing = checked.timing();
                 let Outcome::Updated { flags } = processor.step(checked) else {
                     unreachable!("step always updates")
                 };
@@ -722,6 +723,10 @@ impl LoopState {
                             stepped_ns - checked_ns,
                             publish_ns.saturating_sub(stepped_ns),
                         );
+                        // For the TIME_MISMATCH warning (worded by the reporter).
+                        if let Some(t) = timing {
+                            self.active.record_sample_timing(t.step_ns, t.lateness_ns);
+                        }
                     }
                     Err(e) => {
                         self.publish_error.get_or_insert(e);
