@@ -135,8 +135,9 @@ impl Representation {
     pub fn detect(path: &Path) -> Result<Self, RecordError> {
         use std::io::Read;
         let mut head = Vec::new();
-        std::fs::File::open(path)
-            .and_then(|f| f.take(1 << 16).read_to_end(&mut head))
+        open_regular(path)?
+            .take(HEADER_PREFIX_BYTES as u64)
+            .read_to_end(&mut head)
             .map_err(|e| err(path, e.to_string()))?;
         let human = head
             .windows(HUMAN_READABLE_MARKER.len())
@@ -175,10 +176,30 @@ impl Recording {
     pub fn open(path: &Path) -> Result<Self, RecordError> {
         use std::io::Read;
         use std::os::fd::AsRawFd;
-        let mut file = std::fs::File::open(path).map_err(|e| err(path, e.to_string()))?;
-        let mut bytes = Vec::new();
-        file.read_to_end(&mut bytes)
+        let invalid = |reason| {
+            err(
+                path,
+                format!("not an iceoryx2 record file of this build: {reason}"),
+            )
+        };
+        let mut file = open_regular(path)?;
+        // The header first, from a bounded prefix: a file that is no recording
+        // is refused there, in milliseconds, whatever its size.
+        let mut bytes = Vec::with_capacity(
+            HEADER_PREFIX_BYTES.min(
+                file.metadata()
+                    .map_or(0, |m| usize::try_from(m.len()).unwrap_or(usize::MAX)),
+            ),
+        );
+        (&mut file)
+            .take(HEADER_PREFIX_BYTES as u64)
+            .read_to_end(&mut bytes)
             .map_err(|e| err(path, e.to_string()))?;
+        if bytes.len() == HEADER_PREFIX_BYTES {
+            check_header(&bytes).map_err(invalid)?;
+            file.read_to_end(&mut bytes)
+                .map_err(|e| err(path, e.to_string()))?;
+        }
         // iceoryx2 opens a path: this descriptor's, so that the header it
         // parses is the one checked here even if `path` is replaced meanwhile.
         let fd_path = PathBuf::from(format!("/proc/self/fd/{}", file.as_raw_fd()));
@@ -186,12 +207,6 @@ impl Recording {
             fd_path
         } else {
             path.to_owned()
-        };
-        let invalid = |reason| {
-            err(
-                path,
-                format!("not an iceoryx2 record file of this build: {reason}"),
-            )
         };
         let mut found = Vec::new();
         let representation = walk(&bytes, &mut |r| found.push(r)).map_err(invalid)?;
@@ -426,6 +441,13 @@ fn check_timeline(record: u64, ms: u64, last_ms: u64) -> Result<u64, String> {
 /// Checks an `IOX2DUMP` file: its raw header field by field, then every
 /// record's lengths against the header's sizes and the bytes left.
 fn walk_iox2dump<'a>(b: &'a [u8], each: &mut dyn FnMut(FileRecord<'a>)) -> Result<(), String> {
+    let sizes = iox2dump_header(b)?;
+    walk_iox2dump_records(b, sizes, each)
+}
+
+/// The raw `IOX2DUMP` header at the start of `b`, field by field: the sizes
+/// it gives (only the header's bytes are looked at).
+fn iox2dump_header(b: &[u8]) -> Result<TypeSizes, String> {
     use core::mem::offset_of;
     let h = size_of::<RecordHeader>();
     if b.len() < h {
@@ -467,12 +489,21 @@ fn walk_iox2dump<'a>(b: &'a [u8], each: &mut dyn FnMut(FileRecord<'a>)) -> Resul
         offset_of!(RecordHeader, details.types.system_header),
         "system header",
     )?;
-    let sizes = TypeSizes {
+    Ok(TypeSizes {
         system_header,
         user_header,
         payload,
         payload_dynamic,
-    };
+    })
+}
+
+/// The rest of [`walk_iox2dump`]: the records after the header.
+fn walk_iox2dump_records<'a>(
+    b: &'a [u8],
+    sizes: TypeSizes,
+    each: &mut dyn FnMut(FileRecord<'a>),
+) -> Result<(), String> {
+    let h = size_of::<RecordHeader>();
     let mut at = h;
     let mut record = 0u64;
     let field = |at: &mut usize, what: &str, record: u64| -> Result<&'a [u8], String> {
@@ -657,20 +688,7 @@ fn walk<'a>(
     bytes: &'a [u8],
     each: &mut dyn FnMut(FileRecord<'a>),
 ) -> Result<Representation, String> {
-    let marker_line = |at: usize| {
-        bytes[at..].starts_with(HUMAN_READABLE_MARKER)
-            && (at == 0 || bytes[at - 1] == b'\n')
-            && matches!(
-                bytes.get(at + HUMAN_READABLE_MARKER.len()),
-                None | Some(b'\n')
-            )
-    };
-    let marker = bytes
-        .windows(HUMAN_READABLE_MARKER.len())
-        .enumerate()
-        .find(|&(at, w)| w == HUMAN_READABLE_MARKER && marker_line(at))
-        .map(|(at, _)| at);
-    match marker {
+    match marker_line(bytes) {
         Some(at) => {
             let header = &bytes[..at];
             if core::str::from_utf8(header).is_err() {
@@ -689,6 +707,95 @@ fn walk<'a>(
             Ok(Representation::Iox2Dump)
         }
     }
+}
+
+/// Where the `HUMANREADABLE` marker line starts in `bytes` (a whole line of
+/// its own), if it is there.
+fn marker_line(bytes: &[u8]) -> Option<usize> {
+    let whole_line = |at: usize| {
+        (at == 0 || bytes[at - 1] == b'\n')
+            && matches!(
+                bytes.get(at + HUMAN_READABLE_MARKER.len()),
+                None | Some(b'\n')
+            )
+    };
+    bytes
+        .windows(HUMAN_READABLE_MARKER.len())
+        .enumerate()
+        .find(|&(at, w)| w == HUMAN_READABLE_MARKER && whole_line(at))
+        .map(|(at, _)| at)
+}
+
+/// How much of a file [`Recording::open`] reads before it has judged the
+/// header: every header iceoryx2 0.10 writes is far shorter (the TOML of a
+/// `HUMANREADABLE` file is under 2 KiB: one service name and three type names
+/// of at most 255 bytes; the raw `IOX2DUMP` header is `size_of::<RecordHeader>()`).
+pub const HEADER_PREFIX_BYTES: usize = 64 * 1024;
+
+/// Judges a file from its first bytes, `prefix` (the whole file when it is
+/// no longer, which [`walk`] then judges whole): a `HUMANREADABLE` header is
+/// UTF-8 text ending at the marker line, an `IOX2DUMP` one a raw header whose
+/// every field is valid. A file that is neither is refused here, without
+/// reading the rest (a 3 GB file, `/dev/zero`'s zeros).
+fn check_header(prefix: &[u8]) -> Result<(), String> {
+    if let Some(at) = marker_line(prefix) {
+        return if core::str::from_utf8(&prefix[..at]).is_err() {
+            Err("the header before the marker line is not UTF-8 text".into())
+        } else {
+            Ok(())
+        };
+    }
+    // Text (a cut multi-byte character at the end aside) is no IOX2DUMP file.
+    let text = match core::str::from_utf8(prefix) {
+        Ok(_) => true,
+        Err(e) => e.error_len().is_none() && e.valid_up_to() + 4 > prefix.len(),
+    };
+    if text && !prefix.contains(&0) {
+        return Err(format!(
+            "text without the `{}` line in its first {} bytes (so not HUMANREADABLE), and IOX2DUMP files are binary",
+            core::str::from_utf8(HUMAN_READABLE_MARKER).unwrap_or_default(),
+            prefix.len()
+        ));
+    }
+    iox2dump_header(prefix).map(|_| ())
+}
+
+/// Opens `path` for reading a recording: a regular file only (a FIFO, a
+/// device or a socket has no header to check before a read that may never end,
+/// and iceoryx2's reader opens the path a second time), opened without
+/// blocking on a FIFO that has no writer.
+fn open_regular(path: &Path) -> Result<std::fs::File, RecordError> {
+    use std::os::unix::fs::{FileTypeExt, OpenOptionsExt};
+    let file = std::fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NONBLOCK | libc::O_CLOEXEC)
+        .open(path)
+        .map_err(|e| err(path, e.to_string()))?;
+    let kind = file
+        .metadata()
+        .map_err(|e| err(path, e.to_string()))?
+        .file_type();
+    let what = if kind.is_file() {
+        return Ok(file);
+    } else if kind.is_fifo() {
+        "a FIFO"
+    } else if kind.is_char_device() {
+        "a character device"
+    } else if kind.is_block_device() {
+        "a block device"
+    } else if kind.is_socket() {
+        "a socket"
+    } else if kind.is_dir() {
+        "a directory"
+    } else {
+        "not a regular file"
+    };
+    Err(err(
+        path,
+        format!(
+            "not an iceoryx2 record file of this build: {what}, not a regular file (a recording is read from a file: copy it into one first)"
+        ),
+    ))
 }
 
 /// The publisher a record came from: iceoryx2's system header without its

@@ -232,3 +232,71 @@ fn serve_says_which_time_mismatch_it_is_works() {
         }
     }
 }
+
+/// Runs `encoder-estimator ARGS` (guarded) to its end and returns it with
+/// how long it took.
+fn timed(args: &[&str]) -> (std::process::Output, Duration) {
+    let start = Instant::now();
+    let guard = crate::util::ChildGuard::spawn(
+        std::process::Command::new(crate::util::bin())
+            .args(args)
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped()),
+    )
+    .unwrap();
+    let out = crate::util::run_with_output(guard);
+    (out, start.elapsed())
+}
+
+/// Row 8 (`evaluate --replay` of a 3 GB non-recording read it all, 2.1 GB of
+/// memory and 20 s, and `/dev/zero` never ended): a recording's header is at
+/// its start, so a file that is none is refused there, with the one-line
+/// error of every malformed file. The bound is 100 ms; asserted
+/// generously (2 s), since a loaded machine may take longer to start a
+/// process at all. Memory is bounded by construction: at most
+/// `HEADER_PREFIX_BYTES` are read before the verdict. Failed before: the
+/// 3 GB file was read whole (and took longer than 2 s), `/dev/zero` and the
+/// FIFO hung until the guard killed them.
+#[test]
+fn recording_readers_refuse_a_non_recording_at_its_header_works() {
+    let dir = Scratch::new("fh-not-a-recording");
+    // 3 GB, sparse (no disk used): a little text, then zeros.
+    let big = dir.join("big.iox2");
+    {
+        use std::io::Write;
+        let mut f = std::fs::File::create(&big).unwrap();
+        f.write_all(b"this is a log file, not a recording\n")
+            .unwrap();
+        f.set_len(3 << 30).unwrap();
+    }
+    // Text only (no marker line), larger than the prefix that is read.
+    let text = dir.join("text.iox2");
+    std::fs::write(&text, "key = \"value\"\n".repeat(20_000)).unwrap();
+    let fifo = dir.join("fifo.iox2");
+    let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+    // SAFETY: a NUL-terminated path; mkfifo only reads it.
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+    let cases = [
+        (big.to_str().unwrap(), "not an iceoryx2 record file"),
+        (text.to_str().unwrap(), "not an iceoryx2 record file"),
+        ("/dev/zero", "a character device, not a regular file"),
+        (fifo.to_str().unwrap(), "a FIFO, not a regular file"),
+    ];
+    for (file, want) in cases {
+        for command in [
+            &["evaluate", "--replay", file][..],
+            &["source", "--instance", "fh-never-opened", "--replay", file][..],
+        ] {
+            let (out, took) = timed(command);
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert!(!out.status.success(), "{command:?} succeeded: {err}");
+            assert!(err.contains(want), "{command:?}: lacks {want:?}: {err}");
+            assert_eq!(err.trim_end().lines().count(), 1, "{command:?}: {err}");
+            assert!(
+                took < Duration::from_secs(2),
+                "{command:?} took {took:?} to refuse it"
+            );
+        }
+    }
+}
