@@ -300,3 +300,112 @@ fn recording_readers_refuse_a_non_recording_at_its_header_works() {
         }
     }
 }
+
+/// Whether this test can run as another user in its own mount namespace;
+/// under CI=true a missing prerequisite is a failure, not a skip.
+fn can_run_as_another_user() -> bool {
+    let mut need = Vec::new();
+    // SAFETY: geteuid has no preconditions.
+    if unsafe { libc::geteuid() } != 0 {
+        need.push("root".to_owned());
+    }
+    for tool in ["useradd", "userdel", "unshare", "runuser", "timeout"] {
+        let found = std::process::Command::new("sh")
+            .args(["-c", &format!("command -v {tool}")])
+            .output()
+            .is_ok_and(|o| o.status.success());
+        if !found {
+            need.push(tool.to_owned());
+        }
+    }
+    if need.is_empty() {
+        return true;
+    }
+    let text = format!("missing: {}", need.join(", "));
+    if std::env::var("CI").is_ok_and(|v| v == "true") {
+        panic!("{text} (CI=true: a missing prerequisite fails)");
+    }
+    eprintln!("skipped: {text}");
+    false
+}
+
+/// An ordinary user without a home, removed on drop with every process it
+/// still has (killed by PID: they were started by this test).
+struct OtherUser(String);
+
+impl OtherUser {
+    fn new(tag: &str) -> Self {
+        let name = format!("eefh{tag}{}", std::process::id() % 100_000);
+        let ok = std::process::Command::new("useradd")
+            .args(["--no-create-home", "--shell", "/bin/sh", &name])
+            .status()
+            .unwrap();
+        assert!(ok.success(), "useradd {name}");
+        Self(name)
+    }
+}
+
+impl Drop for OtherUser {
+    fn drop(&mut self) {
+        let out = std::process::Command::new("ps")
+            .args(["-u", &self.0, "-o", "pid="])
+            .output()
+            .unwrap();
+        for pid in String::from_utf8_lossy(&out.stdout)
+            .split_whitespace()
+            .filter_map(|p| p.parse::<i32>().ok())
+        {
+            // SAFETY: kill by PID of a process of this test's own user.
+            unsafe { libc::kill(pid, libc::SIGKILL) };
+        }
+        let _ = std::process::Command::new("userdel").arg(&self.0).output();
+    }
+}
+
+/// Row 5 (after root once ran an iceoryx2 program, every command of an
+/// ordinary user said "permission denied … (run client and server as the same
+/// user)", also when both were that user): the refusal says that iceoryx2's
+/// directory belongs to root, and the fix. Run as an ordinary user in a
+/// private mount and IPC namespace whose fresh `/tmp` holds a root-owned
+/// `/tmp/iceoryx2` (mode 755), as root leaves it. Failed before: the message
+/// named neither the owner nor the fix.
+#[test]
+fn a_root_owned_iceoryx2_directory_is_named_with_its_fix_works() {
+    if !can_run_as_another_user() {
+        return;
+    }
+    let user = OtherUser::new("r");
+    let bin = crate::util::bin();
+    let instance = unique_instance("fh-root-dir");
+    for (what, args) in [
+        ("serve", "serve --axes 1 --duration 1"),
+        ("source", "source --axes 1 --frames 10"),
+        ("monitor", "monitor --count 1 --timeout 1"),
+    ] {
+        let script = format!(
+            "mount -t tmpfs -o mode=1777 tmpfs /tmp && mount -t tmpfs -o mode=1777 tmpfs /dev/shm && \
+             mkdir -m 755 /tmp/iceoryx2 && \
+             exec runuser -u {user} -- {bin} {args} --instance {instance}",
+            user = user.0,
+            bin = bin.display(),
+        );
+        let guard = crate::util::ChildGuard::spawn(
+            std::process::Command::new("timeout")
+                .args(["--kill-after=5", "30", "unshare", "--mount", "--ipc"])
+                .args(["--propagation", "private", "sh", "-c", &script])
+                .stdin(std::process::Stdio::null())
+                .stdout(std::process::Stdio::piped())
+                .stderr(std::process::Stdio::piped()),
+        )
+        .unwrap();
+        let out = crate::util::run_with_output(guard);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{what} succeeded: {err}");
+        for want in [
+            "/tmp/iceoryx2 belongs to uid 0 (root",
+            "with no iceoryx2 process running, remove it (`sudo rm -rf /tmp/iceoryx2`)",
+        ] {
+            assert!(err.contains(want), "{what}: lacks {want:?}: {err}");
+        }
+    }
+}

@@ -162,10 +162,13 @@ impl fmt::Display for ClientError {
                 f,
                 "incompatible QoS on service {service}: another process created it with other limits ({detail}); open every service with encoder_estimator::ipc::qos"
             ),
-            Self::PermissionDenied { service } => write!(
-                f,
-                "permission denied on service {service}: it belongs to another user (run client and server as the same user)"
-            ),
+            Self::PermissionDenied { service } => match foreign_iceoryx2_root() {
+                Some(root) => write!(f, "permission denied on service {service}: {root}"),
+                None => write!(
+                    f,
+                    "permission denied on service {service}: it belongs to another user (run client and server as the same user)"
+                ),
+            },
             Self::Interrupted => write!(f, "interrupted by a signal"),
             Self::Iceoryx {
                 operation,
@@ -174,6 +177,71 @@ impl fmt::Display for ClientError {
             } => write!(f, "iceoryx2 {operation} failed on {service}: {error}"),
         }
     }
+}
+
+/// iceoryx2's own directory (`/tmp/iceoryx2` by default) when it belongs to
+/// another user than this process's: what a refusal then says, with the fix.
+/// The common case is root: a root process ran an iceoryx2 program once, and
+/// every ordinary user (LinuxCNC's, a service's) is refused from then on,
+/// even a client and server of the same user (issue 37). Looked at when a
+/// refusal is worded, never on a real-time path.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ForeignIceoryx2Root {
+    /// The directory.
+    pub path: String,
+    /// Its owner.
+    pub owner_uid: u32,
+    /// This process's effective uid.
+    pub uid: u32,
+}
+
+impl fmt::Display for ForeignIceoryx2Root {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let Self {
+            path,
+            owner_uid,
+            uid,
+        } = self;
+        let who = if *owner_uid == 0 {
+            "uid 0 (root: root once ran an iceoryx2 program on this machine)".to_owned()
+        } else {
+            format!("uid {owner_uid}")
+        };
+        write!(
+            f,
+            "iceoryx2's directory {path} belongs to {who}, not to this user (uid {uid}), so no process of this user can create its files there, even with a server of this same user. Fix: with no iceoryx2 process running, remove it (`sudo rm -rf {path}`): the next iceoryx2 program creates it again as its user's; or run the server and its clients as the same user as its owner, uid {owner_uid} (`encoder-estimator check` shows it as iceoryx2_root)"
+        )
+    }
+}
+
+/// [`ForeignIceoryx2Root`] if iceoryx2's directory exists and belongs to
+/// another user than this process's (root itself is never refused).
+pub fn foreign_iceoryx2_root() -> Option<ForeignIceoryx2Root> {
+    use std::os::unix::fs::MetadataExt;
+    let root = iceoryx2::config::Config::global_config()
+        .global
+        .root_path()
+        .to_string();
+    let path = root.trim_end_matches('/').to_owned();
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    let uid = unsafe { libc::geteuid() };
+    let owner_uid = std::fs::metadata(&path).ok()?.uid();
+    let c_path = std::ffi::CString::new(path.as_bytes()).ok()?;
+    // SAFETY: a NUL-terminated path; faccessat only reads it. AT_EACCESS:
+    // checked for the effective uid, the one iceoryx2 creates files as.
+    let writable = unsafe {
+        libc::faccessat(
+            libc::AT_FDCWD,
+            c_path.as_ptr(),
+            libc::W_OK | libc::X_OK,
+            libc::AT_EACCESS,
+        )
+    } == 0;
+    (owner_uid != uid && uid != 0 && !writable).then_some(ForeignIceoryx2Root {
+        path,
+        owner_uid,
+        uid,
+    })
 }
 
 /// No `source()`: every message already says its cause's words (the
