@@ -315,20 +315,47 @@ fn next_within<S, T>(
     }
 }
 
+/// Waits up to `timeout` for a notification on `listener`, then drains every
+/// pending one. Not iceoryx2's `timed_wait`: that sets `SO_RCVTIMEO` on the
+/// listener's socket, which the kernel rounds up to whole jiffies (4–10 ms),
+/// so a wait of a fraction of a period lasted ten periods when no
+/// notification came (issue 37: the LinuxCNC component without a server sent
+/// one frame in ten). `ppoll` on the socket's descriptor keeps the timeout to
+/// the microsecond (high-resolution timers).
 fn wait_on(
     listener: &Listener<ipc::Service>,
     timeout: Duration,
     service: &str,
 ) -> Result<(), ClientError> {
-    listener
-        .timed_wait(|_| {}, timeout)
-        .map(|_| ())
-        .map_err(|e| match e {
-            iceoryx2::port::listener::ListenerWaitError::InterruptSignal => {
-                ClientError::Interrupted
-            }
-            e => iceoryx("wait", service, e),
-        })
+    use iceoryx2::prelude::FileDescriptorBased;
+    let mut fd = libc::pollfd {
+        // SAFETY: the descriptor is only polled during this call, while
+        // `listener` (which owns it) is borrowed; it is never stored or closed.
+        fd: unsafe { listener.file_descriptor().native_handle() },
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    let ts = libc::timespec {
+        tv_sec: timeout.as_secs().min(i64::MAX as u64) as libc::time_t,
+        tv_nsec: timeout.subsec_nanos() as libc::c_long,
+    };
+    // SAFETY: one valid pollfd for the duration of the call, a valid
+    // timespec, no signal mask (null: the caller's stays).
+    let rc = unsafe { libc::ppoll(&mut fd, 1, &ts, core::ptr::null()) };
+    if rc < 0 {
+        let e = std::io::Error::last_os_error();
+        return if e.raw_os_error() == Some(libc::EINTR) {
+            Err(ClientError::Interrupted)
+        } else {
+            Err(iceoryx("wait", service, e))
+        };
+    }
+    if rc > 0 {
+        listener
+            .try_wait(|_| {})
+            .map_err(|e| iceoryx("wait", service, e))?;
+    }
+    Ok(())
 }
 
 /// Receives the server's estimate frames: the consumer side.
