@@ -409,3 +409,37 @@ fn a_root_owned_iceoryx2_directory_is_named_with_its_fix_works() {
         }
     }
 }
+
+/// Row 4 (the examples' recipe, `PATH=…/target/release:$PATH halrun -f
+/// compare.hal`, ran binaries without capabilities: `SCHED_FIFO 80 refused`,
+/// 592 misses): the recipe installs the binaries and gives them their
+/// capabilities after the last copy (copying drops them), and runs `halrun`
+/// with those, not with target/release's. Failed before: the block put
+/// target/release on PATH and had no `setcap`.
+#[test]
+fn linuxcnc_examples_recipe_keeps_the_capabilities_works() {
+    let doc = std::fs::read_to_string(crate::util::root().join("docs/linuxcnc.md")).unwrap();
+    let from = doc.find("\n## Examples").expect("the Examples section");
+    let section = &doc[from..];
+    let start = section.find("```sh\n").expect("its recipe") + 6;
+    let block = &section[start..start + section[start..].find("```").unwrap()];
+    assert!(!block.contains("target/release:$PATH"), "{block}");
+    let at = |s: &str| {
+        block
+            .rfind(s)
+            .unwrap_or_else(|| panic!("lacks {s:?}: {block}"))
+    };
+    let installed = at(
+        "install -m 755 target/release/encoder-estimator target/release/encoder-estimator-hal /usr/local/bin/",
+    );
+    let server = at("setcap cap_sys_nice,cap_ipc_lock+ep /usr/local/bin/encoder-estimator\n");
+    let component = at("setcap cap_sys_nice+ep /usr/local/bin/encoder-estimator-hal\n");
+    let halrun = at("halrun -f compare.hal");
+    assert!(installed < server && installed < component, "{block}");
+    assert!(server < halrun && component < halrun, "{block}");
+    // Nothing copies the binaries again after setcap.
+    assert!(
+        !block[server.max(component)..].contains("target/release/"),
+        "{block}"
+    );
+}

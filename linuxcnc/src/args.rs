@@ -8,6 +8,11 @@ use encoder_estimator::config::ServerConfig;
 /// SSLKF with its poles at 50/50 rad/s, φ = 40°, a compromise for 100–1000
 /// ppr encoders sampled at 1 ms (docs/linuxcnc.md#choosing-the-filter).
 pub const DEFAULT_FILTER: &str = "sslkf:p0=50,w=50,phi=40";
+/// The SCHED_FIFO priority the component takes when `--priority` is not given
+/// and CAP_SYS_NICE permits it: below the server's default 80, so that the
+/// server it waits for is never preempted by it (issue 37: the two-line recipe
+/// without `--priority` missed 260 of 1 248 periods on a busy machine).
+pub const DEFAULT_PRIORITY: i32 = 70;
 
 pub const HELP: &str = "\
 encoder-estimator-hal: a LinuxCNC userspace HAL component that sends encoder counts
@@ -64,7 +69,8 @@ OPTIONS
     --serve-arg ARG        one more argument for `encoder-estimator serve` (repeatable), e.g.
                            --serve-arg --cpu --serve-arg 1
     --timeout-ms MS        no answer for this long: connected and valid go false [default: 20 periods, >= 20]
-    --priority P           SCHED_FIFO priority of this component's thread (needs CAP_SYS_NICE) [default: 0 = normal]
+    --priority P           SCHED_FIFO priority of this component's thread (needs CAP_SYS_NICE); 0 = normal
+                           [default: 70 when permitted, else normal, said once at start]
     --help                 this text
     --version              the version
 
@@ -94,7 +100,8 @@ pub struct Args {
     pub server: Option<PathBuf>,
     pub serve_args: Vec<String>,
     pub timeout_ms: Option<f64>,
-    pub priority: i32,
+    /// `None`: [`DEFAULT_PRIORITY`] when permitted, else normal (said once).
+    pub priority: Option<i32>,
 }
 
 /// What the command line asks for.
@@ -145,7 +152,7 @@ pub fn parse(argv: impl IntoIterator<Item = String>) -> Result<Parsed, String> {
     let mut server = None;
     let mut serve_args = Vec::new();
     let mut timeout_ms: Option<f64> = None;
-    let mut priority = 0;
+    let mut priority: Option<i32> = None;
     while let Some(arg) = it.next() {
         let (flag, inline) = match arg.split_once('=') {
             Some((f, v)) if f.starts_with("--") => (f.to_owned(), Some(v.to_owned())),
@@ -178,7 +185,7 @@ pub fn parse(argv: impl IntoIterator<Item = String>) -> Result<Parsed, String> {
             "--server" => server = Some(PathBuf::from(value()?)),
             "--serve-arg" => serve_args.push(value()?),
             "--timeout-ms" => timeout_ms = Some(num(&flag, value()?)?),
-            "--priority" => priority = num(&flag, value()?)?,
+            "--priority" => priority = Some(num(&flag, value()?)?),
             other => return Err(format!("unknown argument `{other}` (see --help)")),
         }
     }
@@ -265,7 +272,9 @@ pub fn parse(argv: impl IntoIterator<Item = String>) -> Result<Parsed, String> {
     {
         return Err(format!("--timeout-ms {t}: a positive number"));
     }
-    if !(0..=99).contains(&priority) {
+    if let Some(priority) = priority
+        && !(0..=99).contains(&priority)
+    {
         return Err(format!("--priority {priority}: 0 to 99"));
     }
     Ok(Parsed::Run(Box::new(Args {
@@ -350,6 +359,13 @@ mod tests {
         assert_eq!(a.period_ns(), 1_000_000);
         assert_eq!(a.timeout_ns(), 20_000_000);
         assert_eq!(a.filter, DEFAULT_FILTER);
+        // Issue 37: no --priority is "SCHED_FIFO when permitted", not "normal".
+        assert_eq!(a.priority, None);
+        assert_eq!(
+            run("--counts-per-rev 400 --priority 0").unwrap().priority,
+            Some(0)
+        );
+        assert!(run("--counts-per-rev 400 --priority 100").is_err());
     }
 
     #[test]

@@ -158,9 +158,16 @@ impl Link {
 }
 
 /// Checks, while an axis turns, that the server's speed agrees with the counts:
-/// over a window, Σ v̂·T must match the counts' own travel. A server with
-/// another period (or counts/rev) than this component scales every speed by
-/// the ratio; the filter's lag changes the sum by only lag × Δspeed.
+/// over a window of frames, Σ v̂·T must match the counts' own travel. A server
+/// with another period (or counts/rev) than this component scales every speed
+/// by the ratio; the filter's lag changes the sum by only lag × Δspeed.
+///
+/// It judges the answers it has: each on-time answer adds the travel since the
+/// previously answered frame and v̂ × the periods between them (a Riemann sum
+/// of the speed over the answered frames), so misses in between only thin the
+/// sum out; a gap of more than [`MAX_GAP`](Self::MAX_GAP) periods starts the
+/// chain again (issue 37: restarting the window at every miss turned the check
+/// off at any miss rate above about one in the window's length).
 #[derive(Debug, Clone)]
 pub struct Agreement {
     window: u32,
@@ -169,7 +176,8 @@ pub struct Agreement {
     frames: u32,
     estimated_rad: Vec<f64>,
     counted: Vec<i64>,
-    last_count: Vec<Option<i32>>,
+    last_count: Vec<i32>,
+    last_sequence: Option<u64>,
 }
 
 /// A window's verdict.
@@ -186,7 +194,11 @@ pub enum Verdict {
 impl Agreement {
     /// Travel needed on an axis before it is judged, counts.
     pub const MIN_TRAVEL: i64 = 200;
+    /// The longest run of periods between two answers that still adds to the
+    /// sums (beyond it, the speed may have changed too much in between).
+    pub const MAX_GAP: u64 = 20;
 
+    /// `window`: answers judged per verdict.
     pub fn new(counts_per_rev: &[u32], period_s: f64, window: u32) -> Self {
         let n = counts_per_rev.len();
         Self {
@@ -196,18 +208,28 @@ impl Agreement {
             frames: 0,
             estimated_rad: vec![0.0; n],
             counted: vec![0; n],
-            last_count: vec![None; n],
+            last_count: vec![0; n],
+            last_sequence: None,
         }
     }
 
-    /// An on-time answer to the frame carrying `counts`.
-    pub fn add(&mut self, counts: &[i32], estimates: &[AxisEstimate]) -> Verdict {
+    /// An on-time answer to frame `sequence`, which carried `counts`.
+    pub fn add(&mut self, sequence: u64, counts: &[i32], estimates: &[AxisEstimate]) -> Verdict {
+        let periods = self
+            .last_sequence
+            .map(|last| sequence.wrapping_sub(last))
+            .filter(|p| (1..=Self::MAX_GAP).contains(p));
+        let follows = periods.is_some();
         for (i, (&c, e)) in counts.iter().zip(estimates).enumerate() {
-            if let Some(last) = self.last_count[i] {
-                self.counted[i] += i64::from(c.wrapping_sub(last));
-                self.estimated_rad[i] += f64::from(e.velocity) * self.period_s;
+            if let Some(p) = periods {
+                self.counted[i] += i64::from(c.wrapping_sub(self.last_count[i]));
+                self.estimated_rad[i] += f64::from(e.velocity) * self.period_s * p as f64;
             }
-            self.last_count[i] = Some(c);
+            self.last_count[i] = c;
+        }
+        self.last_sequence = Some(sequence);
+        if !follows {
+            return Verdict::Undecided;
         }
         self.frames += 1;
         if self.frames < self.window {
@@ -225,16 +247,10 @@ impl Agreement {
                 verdict = Verdict::Agrees;
             }
         }
-        self.restart();
-        verdict
-    }
-
-    /// A missed answer breaks the sums: start a new window.
-    pub fn restart(&mut self) {
         self.frames = 0;
         self.estimated_rad.fill(0.0);
         self.counted.fill(0);
-        self.last_count.fill(None);
+        verdict
     }
 }
 
@@ -386,25 +402,63 @@ mod tests {
     fn agreement_spots_a_period_mismatch_works() {
         // 400 counts/rev at 1 ms; the axis turns at 2 rev/s = 0.8 counts/period.
         let mut sut = Agreement::new(&[400], 1e-3, 500);
-        let run = |sut: &mut Agreement, speed_factor: f64| {
+        let run = |sut: &mut Agreement, from: u64, speed_factor: f64| {
             let mut verdict = Verdict::Undecided;
-            for k in 0..500 {
+            for k in from..from + 501 {
                 let count = (k as f64 * 0.8).floor() as i32;
                 let v = (2.0 * TAU * speed_factor) as f32;
-                verdict = sut.add(&[count], &[est(v)]);
+                verdict = sut.add(k, &[count], &[est(v)]);
             }
             verdict
         };
-        assert_eq!(run(&mut sut, 1.0), Verdict::Agrees);
+        assert_eq!(run(&mut sut, 0, 1.0), Verdict::Agrees);
         // A server at 150 µs reads the same counts per frame as 1/0.15 times the speed.
-        match run(&mut sut, 1.0 / 0.15) {
+        match run(&mut sut, 1000, 1.0 / 0.15) {
             Verdict::Disagrees { axis: 0, ratio } => assert!((ratio - 6.67).abs() < 0.1, "{ratio}"),
             v => panic!("{v:?}"),
         }
         // Standing still decides nothing.
         let mut still = Agreement::new(&[400], 1e-3, 10);
-        for _ in 0..10 {
-            assert_eq!(still.add(&[7], &[est(0.0)]), Verdict::Undecided);
+        for k in 0..20 {
+            assert_eq!(still.add(k, &[7], &[est(0.0)]), Verdict::Undecided);
+        }
+    }
+
+    /// Issue 37: a component at 400 counts/rev attached to a server at 4 000,
+    /// the encoder at 2 rev/s, missing one period in 2 to 400 (unanswered, or
+    /// skipped): the window of 2 000 frames restarted at every miss and never
+    /// decided, so the wrong speeds (0.1 ×) went on the pins as valid. Judged
+    /// across the misses, it decides within one window's worth of answers.
+    #[test]
+    fn agreement_decides_whatever_the_miss_rate_works() {
+        for miss_every in [2u64, 7, 50, 400] {
+            let mut sut = Agreement::new(&[400], 1e-3, 2000);
+            // What the server says: counts/4000 per period, i.e. a tenth.
+            let v = (2.0 * TAU * 0.1) as f32;
+            let mut verdict = None;
+            let mut answered = 0u32;
+            for k in 0..20_000u64 {
+                if k % miss_every == miss_every - 1 {
+                    continue;
+                }
+                answered += 1;
+                let count = (k as f64 * 0.8).floor() as i32;
+                match sut.add(k, &[count], &[est(v)]) {
+                    Verdict::Undecided => {}
+                    v => {
+                        verdict = Some(v);
+                        break;
+                    }
+                }
+            }
+            match verdict {
+                Some(Verdict::Disagrees { axis: 0, ratio }) => {
+                    assert!((ratio - 0.1).abs() < 0.01, "1 in {miss_every}: {ratio}")
+                }
+                v => panic!("1 in {miss_every}: {v:?} after {answered} answers"),
+            }
+            // Every answer but the first is judged: one window's worth.
+            assert_eq!(answered, 2001, "1 in {miss_every}");
         }
     }
 }

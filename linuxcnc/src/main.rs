@@ -126,21 +126,33 @@ impl Said {
     }
 }
 
-fn set_priority(priority: i32) -> Result<(), String> {
-    if priority == 0 {
-        return Ok(());
-    }
-    let param = libc::sched_param {
-        sched_priority: priority,
+/// Takes SCHED_FIFO at `--priority` (or [`args::DEFAULT_PRIORITY`] when none was
+/// given). Returns what the thread got, for the start-up line, and a warning
+/// when SCHED_FIFO was asked for (or is the default) and refused.
+fn set_priority(priority: Option<i32>) -> (String, Option<String>) {
+    let (p, asked) = match priority {
+        Some(0) => return ("SCHED_OTHER (--priority 0)".to_owned(), None),
+        Some(p) => (p, format!("--priority {p}")),
+        None => (
+            args::DEFAULT_PRIORITY,
+            format!("SCHED_FIFO {} (the default)", args::DEFAULT_PRIORITY),
+        ),
     };
+    let param = libc::sched_param { sched_priority: p };
     // SAFETY: a valid sched_param for this thread (pid 0 = the caller).
-    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
-        return Err(format!(
-            "--priority {priority}: SCHED_FIFO refused ({}); running at normal priority (grant CAP_SYS_NICE, docs/linuxcnc.md)",
-            std::io::Error::last_os_error()
-        ));
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } == 0 {
+        return (format!("SCHED_FIFO {p}"), None);
     }
-    Ok(())
+    let e = std::io::Error::last_os_error();
+    let exe = std::env::current_exe()
+        .map(|p| p.display().to_string())
+        .unwrap_or_else(|_| "encoder-estimator-hal".to_owned());
+    (
+        "SCHED_OTHER (SCHED_FIFO refused)".to_owned(),
+        Some(format!(
+            "{asked}: SCHED_FIFO refused ({e}); running at normal priority, so a busy machine makes it miss periods. Grant it CAP_SYS_NICE: `sudo setcap cap_sys_nice+ep {exe}` (after the last copy: copying drops capabilities; docs/linuxcnc.md), or --priority 0 to ask for none"
+        )),
+    )
 }
 
 fn run(a: &Args) -> Result<(), String> {
@@ -205,7 +217,8 @@ fn run(a: &Args) -> Result<(), String> {
         }
     }
     install_termination_handler();
-    if let Err(e) = set_priority(a.priority) {
+    let (scheduling, refused) = set_priority(a.priority);
+    if let Some(e) = refused {
         eprintln!("encoder-estimator-hal {}: {e}", a.name);
     }
 
@@ -227,7 +240,7 @@ fn run(a: &Args) -> Result<(), String> {
         let _ = alias.ready();
     }
     eprintln!(
-        "encoder-estimator-hal {}: {} axes every {} µs on instance {}{}",
+        "encoder-estimator-hal {}: {} axes every {} µs on instance {}{}, {scheduling}",
         a.name,
         a.axes,
         a.period_us,
@@ -270,7 +283,6 @@ fn run(a: &Args) -> Result<(), String> {
             misses = misses.wrapping_add(skipped as u32);
             next += skipped * period_ns;
             source.set_next_sequence(source.next_sequence().wrapping_add(skipped));
-            agreement.restart();
         }
         for (i, p) in pins.axes.iter().enumerate() {
             let (c, age) = read_counts_and_age(p);
@@ -285,7 +297,6 @@ fn run(a: &Args) -> Result<(), String> {
             // sequence number, makes the server predict through the tick instead.
             misses = misses.wrapping_add(1);
             source.set_next_sequence(source.next_sequence().wrapping_add(1));
-            agreement.restart();
             next += period_ns;
             continue;
         }
@@ -328,7 +339,7 @@ fn run(a: &Args) -> Result<(), String> {
                     }
                     if kind == Answer::OnTime {
                         on_time = true;
-                        match agreement.add(&counts, &estimates) {
+                        match agreement.add(sent, &counts, &estimates) {
                             Verdict::Disagrees { axis, ratio } if mismatch.is_none() => {
                                 let m = format!(
                                     "the server's speeds on instance {} are {ratio:.3} × what axis {axis}'s counts say: its period or counts/rev differ from this component's (--period-us {}, --counts-per-rev {}); its estimates are not used",
@@ -364,7 +375,6 @@ fn run(a: &Args) -> Result<(), String> {
         }
         if !on_time {
             misses = misses.wrapping_add(1);
-            agreement.restart();
         }
         if mismatch.is_some() {
             link.drop_answers();

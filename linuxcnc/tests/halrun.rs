@@ -177,9 +177,15 @@ impl TestUser {
     /// Runs `script` (sh) as the user, in the work directory, in a new mount and
     /// IPC namespace with fresh tmpfs /tmp and /dev/shm; killed after `limit`.
     fn run(&self, script: &str, limit: Duration) -> Output {
+        self.run_after("true", script, limit)
+    }
+
+    /// [`run`](Self::run), with `as_root` run first (as root, in the namespace,
+    /// after the fresh /tmp and /dev/shm are mounted).
+    fn run_after(&self, as_root: &str, script: &str, limit: Duration) -> Output {
         let inner = format!(
             "mount -t tmpfs -o mode=1777 tmpfs /tmp && mount -t tmpfs -o mode=1777 tmpfs /dev/shm && \
-             exec runuser -u {user} -- env -i HOME=/home/{user} USER={user} LOGNAME={user} \
+             {as_root} && exec runuser -u {user} -- env -i HOME=/home/{user} USER={user} LOGNAME={user} \
              PATH={dir}/bin:/usr/local/bin:/usr/bin:/bin sh -c 'cd {dir} && {script}'",
             user = self.name,
             dir = self.dir.display(),
@@ -603,4 +609,176 @@ show comp eei
             .any(|l| l.split_whitespace().nth(2) == Some("eei")),
         "eei still in `show comp` after SIGINT:\n{log}"
     );
+}
+
+/// The two-line recipe of docs/linuxcnc.md, as printed there.
+fn docs_two_lines() -> Vec<String> {
+    let doc = std::fs::read_to_string(repo().join("docs/linuxcnc.md")).unwrap();
+    let from = doc
+        .find("## Two lines in a `.hal` file")
+        .expect("the section");
+    let block = &doc[from..];
+    let start = block.find("```\n").expect("its code block") + 4;
+    let end = start + block[start..].find("```").unwrap();
+    let lines: Vec<String> = block[start..end].lines().map(str::to_owned).collect();
+    assert_eq!(lines.len(), 2, "{lines:?}");
+    lines
+}
+
+/// Issue 37, rows 2, 3 and 6, in one HAL session on a turning encoder (a
+/// 100 ppr `sim_encoder` at 2 rev/s, 800 counts/s):
+///
+/// - the docs' two-line recipe as printed takes SCHED_FIFO by itself (the
+///   binaries have the capabilities the docs give them) and says so: before,
+///   it ran at normal priority unless `--priority` was added, and missed a
+///   fifth of its periods on a busy machine;
+/// - a component with no server still sends a frame every period (`frames`
+///   about the periods, each one a miss): before, iceoryx2's timed wait,
+///   rounded to jiffies, made it send one frame in ten (115 frames, 995
+///   misses in 1.1 s);
+/// - a component at 400 counts/rev attached to a server of 8 192 counts/rev
+///   (`serve --axes 1`'s default drive) is told in one line that the speeds
+///   are 400 / 8192 = 0.049 × what the counts say, and `connected` and
+///   `valid` are false: before, the agreement window restarted at every miss
+///   and never decided on a machine that misses more than one period in
+///   2 000.
+#[test]
+fn first_hour_recipe_no_server_and_mismatch_works() {
+    let _serial = serial();
+    if missing().is_some() {
+        return;
+    }
+    let user = TestUser::new("f");
+    let recipe = docs_two_lines().join("\n");
+    let hal = format!(
+        "\
+loadrt threads name1=fast period1=50000 name2=servo period2=1000000
+loadrt sim_encoder num_chan=1
+loadrt encoder num_chan=1
+addf sim-encoder.make-pulses fast
+addf encoder.update-counters fast
+addf sim-encoder.update-speed servo
+addf encoder.capture-position servo
+setp sim-encoder.0.ppr 100
+setp sim-encoder.0.speed 2
+setp encoder.0.x4-mode 1
+net phase-a sim-encoder.0.phase-A => encoder.0.phase-A
+net phase-b sim-encoder.0.phase-B => encoder.0.phase-B
+{recipe}
+loadusr -Wn nos encoder-estimator-hal --name nos --instance fh-nobody --axes 1 --period-us 1000 --counts-per-rev 400
+loadusr -w sh start-server.sh
+loadusr -Wn mm encoder-estimator-hal --name mm --instance fh-mm --axes 1 --period-us 1000 --counts-per-rev 400
+net spindle-counts => mm.0.counts
+start
+loadusr -w sleep 8
+loadusr -w echo PHASE-1
+show pin nos.frames
+show pin nos.misses
+show pin mm.connected
+show pin mm.0.valid
+show pin ee.connected
+loadusr -w sh kill-server.sh
+"
+    );
+    let files = [
+        ("first-hour.hal", hal.as_str()),
+        (
+            "start-server.sh",
+            "encoder-estimator serve --instance fh-mm --axes 1 --period-us 1000 --wait event > serve.log 2>&1 &\necho $! > server.pid\nsleep 2\n",
+        ),
+        (
+            "kill-server.sh",
+            "kill -TERM \"$(cat server.pid)\"\nsleep 1\n",
+        ),
+    ];
+    for (name, body) in files {
+        std::fs::write(user.dir.join(name), body).unwrap();
+        let _ = Command::new("chown")
+            .arg(&user.name)
+            .arg(user.dir.join(name))
+            .status();
+    }
+    let out = user.run("halrun -f first-hour.hal", Duration::from_secs(90));
+    let log = text(&out);
+    assert!(out.status.success(), "halrun failed:\n{log}");
+    assert_clean_exit(&user, &log);
+    // The recipe's component: SCHED_FIFO by itself.
+    let ee_start = log
+        .lines()
+        .find(|l| l.starts_with("encoder-estimator-hal ee: 1 axes every"))
+        .unwrap_or_else(|| panic!("no start-up line of ee:\n{log}"));
+    assert!(
+        ee_start.ends_with(", SCHED_FIFO 70"),
+        "the recipe as printed did not get SCHED_FIFO: {ee_start}\n{log}"
+    );
+    let from = log
+        .find("PHASE-1")
+        .unwrap_or_else(|| panic!("no PHASE-1:\n{log}"));
+    let phase = &log[from..];
+    let pin = |name: &str| -> String {
+        phase
+            .lines()
+            .find(|l| l.trim_end().ends_with(&format!(" {name}")))
+            .unwrap_or_else(|| panic!("no pin {name}:\n{log}"))
+            .split_whitespace()
+            .nth(3)
+            .unwrap()
+            .to_owned()
+    };
+    let hex = |v: String| u32::from_str_radix(v.trim_start_matches("0x"), 16).unwrap();
+    // No server: a frame every period it was not late for, each one a miss.
+    let (frames, misses) = (hex(pin("nos.frames")), hex(pin("nos.misses")));
+    assert!(
+        misses > 1000 && u64::from(frames) * 10 >= u64::from(misses) * 8,
+        "no server: {frames} frames for {misses} misses\n{log}"
+    );
+    // The mismatched server: one line with the factor, not used.
+    let told: Vec<&str> = log
+        .lines()
+        .filter(|l| l.starts_with("encoder-estimator-hal mm: the server's speeds"))
+        .collect();
+    assert_eq!(told.len(), 1, "{log}");
+    assert!(
+        told[0].contains("are 0.049 × what axis 0's counts say"),
+        "{}\n{log}",
+        told[0]
+    );
+    assert_eq!(pin("mm.connected"), "FALSE", "{log}");
+    assert_eq!(pin("mm.0.valid"), "FALSE", "{log}");
+    // The recipe's own server agrees: connected.
+    assert_eq!(pin("ee.connected"), "TRUE", "{log}");
+}
+
+/// Issue 37, row 5: after root once ran an iceoryx2 program, `/tmp/iceoryx2`
+/// is root's (mode 755) and the component, run as the LinuxCNC user, was
+/// refused with "(run client and server as the same user)", also with
+/// `--serve`, where they are. Now its refusal names the owner and the fix,
+/// and `loadusr` fails.
+#[test]
+fn root_owned_iceoryx2_directory_is_named_with_its_fix_works() {
+    let _serial = serial();
+    if missing().is_some() {
+        return;
+    }
+    let user = TestUser::new("r");
+    std::fs::write(
+        user.dir.join("root-dir.hal"),
+        "loadusr -Wn ee encoder-estimator-hal --name ee --instance fh-root --axes 1 --serve --period-us 1000 --counts-per-rev 400\n",
+    )
+    .unwrap();
+    let out = user.run_after(
+        "mkdir -m 755 /tmp/iceoryx2",
+        "halrun -f root-dir.hal",
+        Duration::from_secs(60),
+    );
+    let log = text(&out);
+    assert!(!out.status.success(), "loadusr did not fail:\n{log}");
+    for want in [
+        "encoder-estimator-hal ee: ",
+        "/tmp/iceoryx2 belongs to uid 0 (root",
+        "with no iceoryx2 process running, remove it (`sudo rm -rf /tmp/iceoryx2`)",
+    ] {
+        assert!(log.contains(want), "lacks {want:?}:\n{log}");
+    }
+    assert_clean_exit(&user, &log);
 }
