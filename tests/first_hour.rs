@@ -233,31 +233,49 @@ fn serve_says_which_time_mismatch_it_is_works() {
     }
 }
 
-/// Runs `encoder-estimator ARGS` (guarded) to its end and returns it with
-/// how long it took.
-fn timed(args: &[&str]) -> (std::process::Output, Duration) {
-    let start = Instant::now();
-    let guard = crate::util::ChildGuard::spawn(
-        std::process::Command::new(crate::util::bin())
-            .args(args)
-            .stdin(std::process::Stdio::null())
-            .stdout(std::process::Stdio::piped())
-            .stderr(std::process::Stdio::piped()),
-    )
-    .unwrap();
-    let out = crate::util::run_with_output(guard);
-    (out, start.elapsed())
+/// Runs the binary with `args` (stdout discarded, stderr to a file) and
+/// returns its exit status, its stderr and its peak resident memory, KiB
+/// (`wait4`'s `ru_maxrss`); `None` when it had not ended after
+/// [`crate::util::PATIENCE`] (it is then killed by PID and reaped).
+fn peak_memory(args: &[&str], stderr: &std::path::Path) -> Option<(i32, String, i64)> {
+    let child = std::process::Command::new(crate::util::bin())
+        .args(args)
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::fs::File::create(stderr).unwrap())
+        .spawn()
+        .unwrap();
+    let pid = child.id() as libc::pid_t;
+    let deadline = Instant::now() + crate::util::PATIENCE;
+    loop {
+        let mut status = 0;
+        // SAFETY: an all-zero rusage is a valid value of this plain C struct.
+        let mut usage: libc::rusage = unsafe { core::mem::zeroed() };
+        // SAFETY: `pid` is our unreaped child; both pointers are valid and writable.
+        let reaped = unsafe { libc::wait4(pid, &mut status, libc::WNOHANG, &mut usage) };
+        if reaped == pid {
+            let err = std::fs::read_to_string(stderr).unwrap_or_default();
+            return Some((status, err, usage.ru_maxrss));
+        }
+        if Instant::now() > deadline {
+            // SAFETY: `pid` is our child, not yet reaped: the PID is still ours.
+            unsafe { libc::kill(pid, libc::SIGKILL) };
+            // SAFETY: as above; blocks until the killed child is reaped.
+            unsafe { libc::waitpid(pid, &mut status, 0) };
+            return None;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
 }
 
 /// Row 8 (`evaluate --replay` of a 3 GB non-recording read it all, 2.1 GB of
 /// memory and 20 s, and `/dev/zero` never ended): a recording's header is at
 /// its start, so a file that is none is refused there, with the one-line
-/// error of every malformed file. The bound is 100 ms; asserted
-/// generously (2 s), since a loaded machine may take longer to start a
-/// process at all. Memory is bounded by construction: at most
-/// `HEADER_PREFIX_BYTES` are read before the verdict. Failed before: the
-/// 3 GB file was read whole (and took longer than 2 s), `/dev/zero` and the
-/// FIFO hung until the guard killed them.
+/// error of every malformed file, and read no further: its peak memory
+/// stays that of a process that read a header (under 64 MiB, against 2.1 GB
+/// before). The "under 100 ms" is what we measured on a quiet
+/// machine, not asserted (a loaded one may take longer to start a process at
+/// all); that it ends at all is (`/dev/zero` and the FIFO never ended).
 #[test]
 fn recording_readers_refuse_a_non_recording_at_its_header_works() {
     let dir = Scratch::new("fh-not-a-recording");
@@ -288,15 +306,16 @@ fn recording_readers_refuse_a_non_recording_at_its_header_works() {
             &["evaluate", "--replay", file][..],
             &["source", "--instance", "fh-never-opened", "--replay", file][..],
         ] {
-            let (out, took) = timed(command);
-            let err = String::from_utf8_lossy(&out.stderr);
-            assert!(!out.status.success(), "{command:?} succeeded: {err}");
+            let (status, err, peak_kib) = peak_memory(command, &dir.join("stderr"))
+                .unwrap_or_else(|| panic!("{command:?} did not end"));
+            eprintln!("{command:?}: exit status {status:#x}, peak memory {peak_kib} KiB");
+            assert!(
+                libc::WIFEXITED(status) && libc::WEXITSTATUS(status) != 0,
+                "{command:?}: status {status:#x}: {err}"
+            );
             assert!(err.contains(want), "{command:?}: lacks {want:?}: {err}");
             assert_eq!(err.trim_end().lines().count(), 1, "{command:?}: {err}");
-            assert!(
-                took < Duration::from_secs(2),
-                "{command:?} took {took:?} to refuse it"
-            );
+            assert!(peak_kib < 64 << 10, "{command:?}: peak {peak_kib} KiB");
         }
     }
 }
