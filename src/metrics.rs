@@ -61,6 +61,9 @@ pub struct LatencySet {
     pub sample_lateness: Histogram<u64>,
     /// Frames whose e2e exceeded the budget.
     pub misses: u64,
+    /// Of the misses, the frames already older than the budget when the loop
+    /// had them in hand (`wakeup` over it): the source sent them late.
+    pub late_arrivals: u64,
     /// Values clamped to the histogram range.
     pub clamped: u64,
     /// CLOCK_MONOTONIC ns of the interval start.
@@ -80,6 +83,7 @@ impl LatencySet {
             sample_step: new_histogram(),
             sample_lateness: new_histogram(),
             misses: 0,
+            late_arrivals: 0,
             clamped: 0,
             start_ns,
         }
@@ -93,6 +97,7 @@ impl LatencySet {
             & record_clamped(&mut self.wakeup, wakeup);
         self.clamped += u64::from(!ok);
         self.misses += u64::from(e2e > budget_ns);
+        self.late_arrivals += u64::from(wakeup > budget_ns);
     }
 
     /// Record where one frame's compute time went (see [`check`](Self::check)). No allocation.
@@ -124,6 +129,7 @@ impl LatencySet {
         self.sample_step.reset();
         self.sample_lateness.reset();
         self.misses = 0;
+        self.late_arrivals = 0;
         self.clamped = 0;
         self.start_ns = start_ns;
     }
@@ -149,6 +155,7 @@ impl LatencySet {
         let _ = self.sample_step.add(&other.sample_step);
         let _ = self.sample_lateness.add(&other.sample_lateness);
         self.misses += other.misses;
+        self.late_arrivals += other.late_arrivals;
         self.clamped += other.clamped;
     }
 }
@@ -371,6 +378,11 @@ pub struct RunSummary {
     /// 0.10 makes one small reference-counted block per loaned sample.
     #[serde(default)]
     pub ipc_pool_allocations: u64,
+    /// Of the `misses`, the frames that arrived already older than the
+    /// budget (receive − sample time over it: the source sent them late, the
+    /// server could not have met the deadline).
+    #[serde(default)]
+    pub late_arrivals: u64,
     /// Latencies clamped to the histogram range.
     pub clamped: u64,
     /// publish − sample time.
@@ -655,6 +667,8 @@ mod tests {
         let sut = filled();
         // e2e = 1000..=1_000_000 ns step 1000; over 900 µs: 901..=1000 → 100 frames.
         assert_eq!(sut.misses, 100);
+        // wakeup = 990..=990_000 ns step 990; over 900 µs: v ≥ 910 → 91 frames.
+        assert_eq!(sut.late_arrivals, 91);
         assert_eq!(sut.e2e.len(), 1000);
     }
 

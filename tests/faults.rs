@@ -606,12 +606,13 @@ fn serve_hybrid_fifo_with_cpu_hogs_on_both_cores_works() {
     let hogged = hybrid_run(&hog_instance, frames, true);
     for (name, s) in [("quiet", &quiet), ("hogs on both cores", &hogged)] {
         eprintln!(
-            "hybrid {}, {name}: frames {} lost {} misses {} ({:.2} %); e2e p50/p99/p99.9/max {}/{}/{}/{} µs, compute p99 {:.1} µs, wakeup p99 {} µs",
+            "hybrid {}, {name}: frames {} lost {} misses {} ({:.2} %, {} arrived late); e2e p50/p99/p99.9/max {}/{}/{}/{} µs, compute p99 {:.1} µs, wakeup p99 {} µs",
             s["policy"],
             u(s, "frames"),
             u(s, "lost"),
             u(s, "misses"),
             100.0 * u(s, "misses") as f64 / u(s, "frames").max(1) as f64,
+            u(s, "late_arrivals"),
             s["e2e_ns"]["p50"].as_u64().unwrap() / 1000,
             s["e2e_ns"]["p99"].as_u64().unwrap() / 1000,
             s["e2e_ns"]["p999"].as_u64().unwrap() / 1000,
@@ -629,11 +630,16 @@ fn serve_hybrid_fifo_with_cpu_hogs_on_both_cores_works() {
         assert_eq!(util::accounted(s, 1), frames, "{s}");
         assert_eq!(s["complete"], serde_json::Value::Bool(true));
     }
-    // Loose: under the hogs the FIFO loop still meets most deadlines.
+    // Loose: under the hogs the FIFO loop still meets most deadlines it
+    // could meet. `sample_time_ns` is the instant the counts describe, so a
+    // frame the paced source (SCHED_OTHER, beside a hog) sent late arrives
+    // already over the budget: those are the source's (`late_arrivals`, a
+    // subset of `misses`), not the loop's.
+    let (misses, late) = (u(&hogged, "misses"), u(&hogged, "late_arrivals"));
+    assert!(late <= misses, "{late} late arrivals of {misses} misses");
     assert!(
-        2 * u(&hogged, "misses") < u(&hogged, "frames"),
-        "misses {} of {} frames",
-        u(&hogged, "misses"),
+        2 * (misses - late) < u(&hogged, "frames"),
+        "misses {misses} ({late} arrived late) of {} frames",
         u(&hogged, "frames")
     );
 }

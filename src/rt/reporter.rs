@@ -139,6 +139,7 @@ fn running_summary(
     s.counters = totals(shared, total, report_errors);
     s.first_sequence = shared.first_sequence();
     s.clamped = total.clamped;
+    s.late_arrivals = total.late_arrivals;
     s.e2e_ns = Percentiles::of(&total.e2e);
     s.compute_ns = Percentiles::of(&total.compute);
     s.wakeup_ns = Percentiles::of(&total.wakeup);

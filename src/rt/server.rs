@@ -526,6 +526,7 @@ impl<'o> Server<'o> {
             ipc_allocations: if counting { ipc_allocations } else { 0 },
             ipc_pool_allocations: if counting { ipc_pool_allocations } else { 0 },
             clamped: total.clamped,
+            late_arrivals: total.late_arrivals,
             e2e_ns: Percentiles::of(&total.e2e),
             compute_ns: Percentiles::of(&total.compute),
             wakeup_ns: Percentiles::of(&total.wakeup),

@@ -189,10 +189,11 @@ pub(crate) fn print_summary(s: &RunSummary) {
     println!("{}", line("compute", &s.compute_ns, n));
     println!("{}", line("wakeup", &s.wakeup_ns, n));
     println!(
-        "# misses: {} of {} frames over {:.1} µs; lost {}, duplicates {}, reordered {}, rejected {}, restarts {}, count jumps {}, invalid ă {}, stale events {}; RT-thread heap allocations after start-up: {} ours, {} in iceoryx2 ({} of its blocks from the RT pool)",
+        "# misses: {} of {} frames over {:.1} µs ({} of them arrived older than that: their source sent them late); lost {}, duplicates {}, reordered {}, rejected {}, restarts {}, count jumps {}, invalid ă {}, stale events {}; RT-thread heap allocations after start-up: {} ours, {} in iceoryx2 ({} of its blocks from the RT pool)",
         s.counters.misses,
         s.counters.frames,
         us(s.budget_ns),
+        s.late_arrivals,
         s.counters.lost,
         s.counters.duplicates,
         s.counters.reordered,
