@@ -237,6 +237,10 @@ fn serve_says_which_time_mismatch_it_is_works() {
 /// returns its exit status, its stderr and its peak resident memory, KiB
 /// (`wait4`'s `ru_maxrss`); `None` when it had not ended after
 /// [`crate::util::PATIENCE`] (it is then killed by PID and reaped).
+#[expect(
+    clippy::zombie_processes,
+    reason = "reaped by wait4 (for its rusage), or killed and reaped by waitpid"
+)]
 fn peak_memory(args: &[&str], stderr: &std::path::Path) -> Option<(i32, String, i64)> {
     let child = std::process::Command::new(crate::util::bin())
         .args(args)
