@@ -398,7 +398,10 @@ fn a_root_owned_iceoryx2_directory_is_named_with_its_fix_works() {
         return;
     }
     let user = OtherUser::new("r");
-    let bin = crate::util::bin();
+    // The fresh /tmp hides the build's, and a checkout under /tmp (a CI
+    // clone) with it: the user runs a copy kept outside /tmp.
+    let bin_dir = BinCopy::new();
+    let bin = bin_dir.0.join("encoder-estimator");
     let instance = unique_instance("fh-root-dir");
     for (what, args) in [
         ("serve", "serve --axes 1 --duration 1"),
@@ -430,6 +433,35 @@ fn a_root_owned_iceoryx2_directory_is_named_with_its_fix_works() {
         ] {
             assert!(err.contains(want), "{what}: lacks {want:?}: {err}");
         }
+    }
+}
+
+/// A copy of the binary under `/var/tmp` (outside `/tmp`), readable and
+/// executable by every user; removed when dropped, on every path.
+struct BinCopy(std::path::PathBuf);
+
+impl BinCopy {
+    fn new() -> Self {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = std::path::PathBuf::from(format!(
+            "/var/tmp/ee-fh-bin-{}-{}",
+            std::process::id(),
+            unique_instance("b")
+        ));
+        std::fs::create_dir_all(&dir).unwrap();
+        let copy = Self(dir);
+        let exe = copy.0.join("encoder-estimator");
+        std::fs::copy(crate::util::bin(), &exe).unwrap();
+        for (path, mode) in [(&copy.0, 0o755), (&exe, 0o755)] {
+            std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode)).unwrap();
+        }
+        copy
+    }
+}
+
+impl Drop for BinCopy {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
     }
 }
 
