@@ -5,7 +5,8 @@
 //! `edge_age_ns`), as a 10 MHz edge-capture unit would report it; the
 //! `sslkf:edges` and `mt-method` filters use it, the others ignore it.
 //!
-//! `cargo run --release --example encoder_publisher [INSTANCE] [AXES]`
+//! `cargo run --release --example encoder_publisher [INSTANCE] [AXES] [FRAMES]`
+//! (FRAMES 0 or none: forever; else it stops after FRAMES and prints `sent FRAMES`)
 
 use encoder_estimator::encoder::{EdgeTracker, Profile, Simulation};
 use encoder_estimator::ipc::abi::AxisSample;
@@ -25,6 +26,7 @@ fn main() -> Result<(), Box<dyn core::error::Error>> {
     let mut args = std::env::args().skip(1);
     let instance = args.next().unwrap_or_else(|| "default".into());
     let axes: usize = args.next().map_or(Ok(8), |a| a.parse())?;
+    let frames: u64 = args.next().map_or(Ok(0), |a| a.parse())?;
     let mut source = SampleSource::new(&instance, axes)?;
     println!("publishing {axes} axes on instance {instance} every {PERIOD:?}");
 
@@ -49,7 +51,8 @@ fn main() -> Result<(), Box<dyn core::error::Error>> {
     // for it. (Instant is CLOCK_MONOTONIC on Linux, like `monotonic_now_ns`.)
     let (start, start_ns) = (Instant::now(), monotonic_now_ns());
     let period_ns = PERIOD.as_nanos() as u64;
-    for k in 0u64.. {
+    let end = if frames == 0 { u64::MAX } else { frames };
+    for k in 0..end {
         // Absolute-time pacing: sleep to the k-th deadline, never accumulate drift.
         let deadline = start + PERIOD * k as u32;
         if let Some(wait) = deadline.checked_duration_since(Instant::now()) {
@@ -72,5 +75,6 @@ fn main() -> Result<(), Box<dyn core::error::Error>> {
             );
         }
     }
+    println!("sent {frames}");
     Ok(())
 }

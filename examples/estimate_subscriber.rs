@@ -1,16 +1,24 @@
 //! Prints the estimates of axis 0 (and the frame flags) a few times a second.
 //!
-//! `cargo run --release --example estimate_subscriber [INSTANCE]`
+//! `cargo run --release --example estimate_subscriber [INSTANCE] [FRAMES]`
+//!
+//! With FRAMES, it stops after FRAMES frames (or 2 s without one) and prints
+//! the delivery latency (receive − sample time) p50 and p99 on stderr, as
+//! `examples/c/subscriber.c` does: `frames N p50_ns X p99_ns Y`.
 
 use encoder_estimator::ipc::abi::frame_flags;
-use encoder_estimator::ipc::client::EstimateStream;
+use encoder_estimator::ipc::client::{EstimateStream, monotonic_now_ns};
 use std::io::Write;
 use std::time::{Duration, Instant};
 
 const PRINT_EVERY: Duration = Duration::from_millis(250);
 
 fn main() -> Result<(), Box<dyn core::error::Error>> {
-    let instance = std::env::args().nth(1).unwrap_or_else(|| "default".into());
+    let mut args = std::env::args().skip(1);
+    let instance = args.next().unwrap_or_else(|| "default".into());
+    let wanted: usize = args.next().map_or(Ok(0), |a| a.parse())?;
+    // Allocated before the first frame: the loop only writes into it.
+    let mut latency: Vec<u64> = Vec::with_capacity(wanted);
     let mut estimates = EstimateStream::new(&instance)?;
     // writeln! rather than println!: a closed pipe (`| head`) ends the
     // program quietly instead of panicking.
@@ -21,8 +29,14 @@ fn main() -> Result<(), Box<dyn core::error::Error>> {
 
     let mut frames = 0u64;
     let mut next_print = Instant::now();
-    loop {
-        let Some(frame) = estimates.next_timeout(Duration::from_secs(1))? else {
+    while wanted == 0 || latency.len() < wanted {
+        let timeout = Duration::from_secs(if wanted == 0 { 1 } else { 2 });
+        let next = estimates.next_timeout(timeout)?;
+        let now_ns = monotonic_now_ns();
+        if next.is_none() && wanted > 0 && frames > 0 {
+            break; // the source stopped
+        }
+        let Some(frame) = next else {
             if writeln!(
                 out,
                 "no estimates for 1 s (is `encoder-estimator serve --instance {instance}` running?)"
@@ -34,6 +48,9 @@ fn main() -> Result<(), Box<dyn core::error::Error>> {
             continue;
         };
         frames += 1;
+        if wanted > 0 {
+            latency.push(now_ns.saturating_sub(frame.header().sample_time_ns));
+        }
         if Instant::now() < next_print {
             continue;
         }
@@ -63,4 +80,15 @@ fn main() -> Result<(), Box<dyn core::error::Error>> {
             return Ok(());
         }
     }
+    if !latency.is_empty() {
+        latency.sort_unstable();
+        let at = |q: f64| latency[((latency.len() as f64 * q) as usize).min(latency.len() - 1)];
+        eprintln!(
+            "frames {} p50_ns {} p99_ns {}",
+            latency.len(),
+            at(0.5),
+            at(0.99)
+        );
+    }
+    Ok(())
 }

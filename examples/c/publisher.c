@@ -33,13 +33,14 @@ int main(int argc, char **argv) {
     printf("publishing %u axes on instance %s every 150 us\n", axes, instance);
 
     EE_AxisSample samples[MAX_AXES];
-    struct timespec next;
-    clock_gettime(CLOCK_MONOTONIC, &next);
+    /* Frame k describes the encoder at start + k * T: that instant is its
+     * sample time (docs/wire-format.md), however late this process wakes. */
+    uint64_t start_ns = ee_monotonic_ns();
     unsigned long long k;
     for (k = 0; frames == 0 || k < frames; k++) {
-        /* Absolute-time pacing: no drift. */
-        next.tv_nsec += (long)PERIOD_NS;
-        if (next.tv_nsec >= 1000000000L) { next.tv_nsec -= 1000000000L; next.tv_sec++; }
+        /* Absolute-time pacing: sleep to the k-th tick, no drift. */
+        uint64_t due = start_ns + k * PERIOD_NS;
+        struct timespec next = {(time_t)(due / 1000000000ull), (long)(due % 1000000000ull)};
         clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &next, NULL);
         /* Axis i turns at 100 * (i + 1) r/min: 8192 * rpm / 60 counts/s. */
         for (unsigned i = 0; i < axes; i++) {
@@ -49,7 +50,7 @@ int main(int argc, char **argv) {
             samples[i].edge_age_ns = EE_EDGE_AGE_UNKNOWN; /* no edge capture */
             samples[i].reserved = 0;
         }
-        s = ee_source_publish(source, ee_monotonic_ns(), samples, axes, NULL);
+        s = ee_source_publish(source, due, samples, axes, NULL);
         if (s != EE_OK) { ee_source_free(source); return fail("ee_source_publish", s); }
     }
     printf("sent %llu\n", k);
