@@ -21,7 +21,9 @@ mod deb;
 mod examples;
 mod header;
 mod processor;
+mod record;
 mod shm;
+mod syscalls;
 
 /// The library's allocator (as `src/lib.rs` installs it in the cdylib): it
 /// counts the allocations of armed threads and serves iceoryx2's blocks

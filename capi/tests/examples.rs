@@ -36,12 +36,12 @@ pub(crate) fn have(tool: &str) -> bool {
 
 /// The library installed under a scratch prefix, as `make install` (or the
 /// Debian package, at /usr) lays it out.
-struct Installed {
-    prefix: Scratch,
+pub(crate) struct Installed {
+    pub(crate) prefix: Scratch,
 }
 
 impl Installed {
-    fn new() -> Option<Self> {
+    pub(crate) fn new() -> Option<Self> {
         if !(have("cc") && have("c++") && have("pkg-config")) {
             return None;
         }
@@ -82,7 +82,7 @@ impl Installed {
     }
 
     /// `pkg-config ARGS encoder-estimator`, split into words.
-    fn pkg_config(&self, args: &[&str]) -> Vec<String> {
+    pub(crate) fn pkg_config(&self, args: &[&str]) -> Vec<String> {
         let out = Command::new("pkg-config")
             .args(args)
             .arg("encoder-estimator")
@@ -103,7 +103,7 @@ impl Installed {
     }
 
     /// `compiler FLAGS SOURCE -o OUT $(pkg-config --cflags --libs encoder-estimator)`.
-    fn build(&self, compiler: &str, flags: &[&str], source: &str, out: &str) -> PathBuf {
+    pub(crate) fn build(&self, compiler: &str, flags: &[&str], source: &str, out: &str) -> PathBuf {
         let exe = self.prefix.join("bin").join(out);
         let libs = self.pkg_config(&["--cflags", "--libs"]);
         let result = Command::new(compiler)
@@ -123,14 +123,14 @@ impl Installed {
     }
 
     /// A command running `exe` against the installed `.so`.
-    fn command(&self, exe: &Path) -> Command {
+    pub(crate) fn command(&self, exe: &Path) -> Command {
         let mut c = Command::new(exe);
         c.env("LD_LIBRARY_PATH", self.prefix.join("lib"));
         c
     }
 }
 
-const C_FLAGS: &[&str] = &["-std=c11", "-Wall", "-Wextra", "-Werror", "-O2"];
+pub(crate) const C_FLAGS: &[&str] = &["-std=c11", "-Wall", "-Wextra", "-Werror", "-O2"];
 
 #[test]
 fn examples_build_against_the_installed_files_works() {
@@ -411,46 +411,113 @@ pub(crate) fn assert_counts_to_speed(mut command: Command) {
 }
 
 /// The C program of the step timing: `ee_processor_step` from C on AXES
-/// axes for FRAMES frames (sslkf, constant speeds), ns per frame on stdout.
+/// axes (sslkf, constant speeds), ROUNDS rounds of FRAMES frames after a
+/// warm-up round; the best round's thread CPU time per frame, ns, on stdout.
+/// CPU time rather than wall time: a preempted round on a shared machine
+/// does not count the time it did not run.
 const C_STEP_TIMING: &str = r#"
 #define _POSIX_C_SOURCE 200809L
 #include <encoder_estimator.h>
 #include <stdio.h>
 #include <stdlib.h>
+#include <time.h>
+static double cpu_ns(void) {
+    struct timespec t;
+    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &t);
+    return (double)t.tv_sec * 1e9 + (double)t.tv_nsec;
+}
 int main(int argc, char **argv) {
     unsigned axes = (unsigned)atoi(argv[1]);
     unsigned long frames = strtoul(argv[2], NULL, 10);
+    unsigned rounds = (unsigned)atoi(argv[3]);
     EE_Processor *p = NULL;
     if (ee_processor_create_uniform(axes, 150.0, "sslkf", &p) != EE_OK) return 1;
     EE_AxisSample *in = calloc(axes, sizeof *in);
     EE_AxisEstimate *out = calloc(axes, sizeof *out);
     EE_EstimateHeader oh;
-    uint64_t start = 0;
-    for (unsigned long k = 0; k < frames; k++) {
-        if (k == frames / 10) start = ee_monotonic_ns();
-        for (unsigned i = 0; i < axes; i++) {
-            in[i].count = (int32_t)(k * (i + 1) / 3);
-            in[i].edge_age_ns = EE_EDGE_AGE_UNKNOWN;
+    double best = 1e300;
+    unsigned long k = 0;
+    for (unsigned r = 0; r <= rounds; r++) {
+        double start = cpu_ns();
+        for (unsigned long f = 0; f < frames; f++, k++) {
+            for (unsigned i = 0; i < axes; i++) {
+                in[i].count = (int32_t)(k * (i + 1) / 3);
+                in[i].edge_age_ns = EE_EDGE_AGE_UNKNOWN;
+            }
+            EE_SampleHeader h = {k, k * 150000, axes, 0, EE_ABI_VERSION, 0};
+            if (ee_processor_step(p, &h, in, axes, &oh, out, axes) != EE_OK) return 2;
         }
-        EE_SampleHeader h = {k, k * 150000, axes, 0, EE_ABI_VERSION, 0};
-        if (ee_processor_step(p, &h, in, axes, &oh, out, axes) != EE_OK) return 2;
+        double ns = (cpu_ns() - start) / (double)frames;
+        if (r > 0 && ns < best) best = ns; /* round 0 warms up */
     }
-    printf("%.1f\n", (double)(ee_monotonic_ns() - start) / (double)(frames - frames / 10));
+    printf("%.1f\n", best);
     ee_processor_free(p);
     return 0;
 }
 "#;
 
-/// The issue's goal "in-process step from C within 1.2× the Rust
-/// FrameProcessor's time per frame at 8 and 64 axes", measured in one run
-/// (the same frames, the C program and then the Rust processor, three times
-/// each, the best kept). A measurement, not a check: `--ignored` prints it.
-#[test]
-#[ignore = "a timing measurement: run with --ignored --nocapture on a quiet machine"]
-fn step_from_c_time_per_frame_against_the_frame_processor() {
+/// This thread's CPU time, ns (what the C program's `cpu_ns` reads).
+fn thread_cpu_ns() -> f64 {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `t` is a valid timespec to write; the clock id is a constant.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
+    t.tv_sec as f64 * 1e9 + t.tv_nsec as f64
+}
+
+/// What the C program does, on the Rust `FrameProcessor` as `serve` drives
+/// it (check, step, the estimates written into a cleared buffer): the best
+/// round's CPU time per frame, ns.
+fn rust_step_timing(axes: usize, frames: u64, rounds: u32) -> f64 {
     use ee::config::ServerConfig;
-    use ee::ipc::abi::{ABI_VERSION, AxisSample, SampleHeader};
+    use ee::ipc::abi::{ABI_VERSION, AxisEstimate, AxisSample, SampleHeader};
     use ee::rt::frame::FrameProcessor;
+    let config = ServerConfig::uniform(axes, 150.0, "sslkf").unwrap();
+    let mut p = FrameProcessor::new(&config.axes).unwrap();
+    let mut input = vec![AxisSample::default(); axes];
+    let mut est = vec![AxisEstimate::default(); axes];
+    let mut best = f64::MAX;
+    let mut k = 0u64;
+    for r in 0..=rounds {
+        let start = thread_cpu_ns();
+        for _ in 0..frames {
+            for (i, s) in input.iter_mut().enumerate() {
+                s.count = (k * (i as u64 + 1) / 3) as i32;
+                s.edge_age_ns = u32::MAX;
+            }
+            let h = SampleHeader {
+                sequence: k,
+                sample_time_ns: k * 150_000,
+                axis_count: axes as u32,
+                flags: 0,
+                abi_version: ABI_VERSION,
+                reserved: 0,
+            };
+            let checked = p.check(&h, &input).unwrap();
+            let _ = p.step(checked);
+            est.fill(AxisEstimate::default());
+            p.write_estimates(&mut est);
+            std::hint::black_box(&est);
+            k += 1;
+        }
+        let ns = (thread_cpu_ns() - start) / frames as f64;
+        if r > 0 {
+            best = best.min(ns);
+        }
+    }
+    best
+}
+
+/// The issue's goal "in-process step from C within 1.2× the Rust
+/// FrameProcessor's time per frame at 8 and 64 axes", measured in one run:
+/// the C program and the Rust processor take turns (five turns each, every
+/// turn 20 rounds of 20 000 frames), each keeps its best round's CPU time
+/// per frame. A measurement, not a check: `--ignored --nocapture` prints it.
+#[test]
+#[ignore = "a timing measurement: run with --ignored --nocapture"]
+fn step_from_c_time_per_frame_against_the_frame_processor() {
     let Some(sut) = Installed::new() else { return };
     let source = sut.prefix.join("step_timing.c");
     std::fs::write(&source, C_STEP_TIMING).unwrap();
@@ -468,52 +535,139 @@ fn step_from_c_time_per_frame_against_the_frame_processor() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let frames = 200_000u64;
+    let (frames, rounds) = (20_000u64, 20u32);
     for axes in [8usize, 64] {
-        let mut c_best = f64::MAX;
-        let mut rust_best = f64::MAX;
-        for _ in 0..3 {
+        let (mut c_best, mut rust_best) = (f64::MAX, f64::MAX);
+        for _ in 0..5 {
             let out = sut
                 .command(&exe)
-                .args([axes.to_string(), frames.to_string()])
+                .args([axes.to_string(), frames.to_string(), rounds.to_string()])
                 .output()
                 .unwrap();
             assert!(out.status.success());
             let ns: f64 = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap();
             c_best = c_best.min(ns);
-            let config = ServerConfig::uniform(axes, 150.0, "sslkf").unwrap();
-            let mut p = FrameProcessor::new(&config.axes).unwrap();
-            let mut input = vec![AxisSample::default(); axes];
-            let mut est = vec![ee::ipc::abi::AxisEstimate::default(); axes];
-            let mut start = std::time::Instant::now();
-            for k in 0..frames {
-                if k == frames / 10 {
-                    start = std::time::Instant::now();
-                }
-                for (i, s) in input.iter_mut().enumerate() {
-                    s.count = (k * (i as u64 + 1) / 3) as i32;
-                    s.edge_age_ns = u32::MAX;
-                }
-                let h = SampleHeader {
-                    sequence: k,
-                    sample_time_ns: k * 150_000,
-                    axis_count: axes as u32,
-                    flags: 0,
-                    abi_version: ABI_VERSION,
-                    reserved: 0,
-                };
-                let checked = p.check(&h, &input).unwrap();
-                let _ = p.step(checked);
-                p.write_estimates(&mut est);
-                std::hint::black_box(&est);
-            }
-            let ns = start.elapsed().as_nanos() as f64 / (frames - frames / 10) as f64;
-            rust_best = rust_best.min(ns);
+            rust_best = rust_best.min(rust_step_timing(axes, frames, rounds));
         }
         eprintln!(
             "{axes} axes: ee_processor_step from C {c_best:.1} ns/frame, FrameProcessor \
              {rust_best:.1} ns/frame: {:.2}x",
             c_best / rust_best
+        );
+    }
+}
+
+/// One pair's run: `serve --axes 8 --wait event` on a fresh instance, the
+/// subscriber (`SUBSCRIBER INSTANCE FRAMES`) and then the publisher
+/// (`PUBLISHER INSTANCE 8 FRAMES`); the subscriber's delivery line
+/// (`frames N p50_ns X p99_ns Y`) parsed: (frames, p50, p99).
+fn pair_delivery(mut publisher: Command, mut subscriber: Command, frames: u64) -> [u64; 3] {
+    let instance = unique_instance("capi-delivery");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let hist = Scratch::new("capi-delivery-hist");
+    let server = serve(
+        &instance,
+        &[
+            "--axes",
+            "8",
+            "--wait",
+            "event",
+            "--frames",
+            &frames.to_string(),
+            "--duration",
+            "25",
+            "--hist-dir",
+            hist.to_str().unwrap(),
+        ],
+        Stderr::Piped,
+    );
+    EstimateStream::new(&instance)
+        .unwrap()
+        .wait_for_server(PATIENCE)
+        .unwrap();
+    subscriber
+        .args([instance.as_str(), &frames.to_string()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    let sub = ChildGuard::spawn(&mut subscriber).unwrap();
+    std::thread::sleep(Duration::from_millis(300)); // it has subscribed
+    publisher
+        .args([instance.as_str(), "8", &frames.to_string()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    let out = run_with_output(ChildGuard::spawn(&mut publisher).unwrap());
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let served = run_with_output(server);
+    assert!(
+        served.status.success(),
+        "{}",
+        String::from_utf8_lossy(&served.stderr)
+    );
+    let sub = run_with_output(sub);
+    let text = String::from_utf8_lossy(&sub.stderr).into_owned();
+    assert!(sub.status.success(), "{text}");
+    let line = text
+        .lines()
+        .find(|l| l.starts_with("frames "))
+        .unwrap_or_else(|| panic!("no delivery line: {text}"));
+    let words: Vec<&str> = line.split(' ').collect();
+    let [_, n, _, p50, _, p99] = words[..] else {
+        panic!("{line}")
+    };
+    [n, p50, p99].map(|w| w.parse().unwrap())
+}
+
+/// The issue's goal "delivery p50 and p99 of the C pair within 1.1× the
+/// Rust example pair's, measured in the same run": the C pair
+/// (examples/c/publisher.c → serve → examples/c/subscriber.c) and the Rust
+/// example pair (`encoder_publisher` → serve → `estimate_subscriber`, both
+/// given a frame count) take turns, five runs of 4 000 frames at 150 µs
+/// each; delivery is receive − sample time (the publisher's due tick) in
+/// both. The medians of the runs' p50 and p99 are compared. A measurement,
+/// not a check: `--ignored --nocapture` prints it.
+#[test]
+#[ignore = "a latency measurement: run with --ignored --nocapture"]
+fn delivery_of_the_c_pair_against_the_rust_example_pair() {
+    let Some(sut) = Installed::new() else { return };
+    let examples = Path::new(env!("EE_PROFILE_DIR")).join("examples");
+    let rust_pub = examples.join("encoder_publisher");
+    let rust_sub = examples.join("estimate_subscriber");
+    assert!(
+        rust_pub.exists() && rust_sub.exists() && crate::util::bin().exists(),
+        "needs the server and the Rust examples: cargo build --release --examples"
+    );
+    let c_pub = sut.build("cc", C_FLAGS, "examples/c/publisher.c", "publisher");
+    let c_sub = sut.build("cc", C_FLAGS, "examples/c/subscriber.c", "subscriber");
+    let frames = 4000u64;
+    let (mut c, mut rust) = (Vec::new(), Vec::new());
+    for _ in 0..5 {
+        c.push(pair_delivery(
+            sut.command(&c_pub),
+            sut.command(&c_sub),
+            frames,
+        ));
+        rust.push(pair_delivery(
+            Command::new(&rust_pub),
+            Command::new(&rust_sub),
+            frames,
+        ));
+    }
+    let median = |runs: &[[u64; 3]], i: usize| {
+        let mut v: Vec<u64> = runs.iter().map(|r| r[i]).collect();
+        v.sort_unstable();
+        v[v.len() / 2]
+    };
+    eprintln!("C pair runs (frames, p50_ns, p99_ns): {c:?}");
+    eprintln!("Rust example pair runs: {rust:?}");
+    for (name, i) in [("p50", 1), ("p99", 2)] {
+        let (cm, rm) = (median(&c, i), median(&rust, i));
+        eprintln!(
+            "delivery {name}: C pair {cm} ns, Rust example pair {rm} ns: {:.2}x",
+            cm as f64 / rm as f64
         );
     }
 }

@@ -22,11 +22,11 @@ use crate::util::{
 };
 
 /// The server's period here: lockstep frames, far from any deadline.
-const PERIOD_US: u64 = 1000;
+pub(crate) const PERIOD_US: u64 = 1000;
 const SECOND_NS: u64 = 1_000_000_000;
 
 /// A configuration of one axis per filter kind.
-fn config() -> String {
+pub(crate) fn config() -> String {
     let mut toml = format!("period_us = {PERIOD_US}.0\n");
     for (i, kind) in KINDS.iter().enumerate() {
         toml.push_str(&format!(
@@ -37,7 +37,7 @@ fn config() -> String {
 }
 
 /// The server binary, or a skip (a failure under CI) when it is not built.
-fn server_built() -> bool {
+pub(crate) fn server_built() -> bool {
     let bin = crate::util::bin();
     if bin.exists() {
         return true;
