@@ -59,6 +59,29 @@ pub fn control_service(
         .map_err(|e| iceoryx("open_or_create", &names.control, e))
 }
 
+/// Opens — never creates — `encoder-estimator/<instance>/control`, as a
+/// client does (`tune`, the C library's `ee_control_open`): without a server
+/// there is nobody to answer, so a missing service is
+/// [`ClientError::ServerNotRunning`].
+pub fn open_control_service(
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+    instance: &str,
+) -> Result<ControlService, ClientError> {
+    use iceoryx2::service::builder::request_response::RequestResponseOpenError;
+    let name =
+        ServiceName::new(&names.control).map_err(|e| iceoryx("service name", &names.control, e))?;
+    node.service_builder(&name)
+        .request_response::<ControlRequest, ControlResponse>()
+        .open()
+        .map_err(|e| match e {
+            RequestResponseOpenError::DoesNotExist => ClientError::ServerNotRunning {
+                instance: instance.to_owned(),
+            },
+            e => iceoryx("open", &names.control, e),
+        })
+}
+
 /// How long a request waits for the loop to take its change (the loop looks
 /// between frames, and at least once a second without input).
 const APPLY_PATIENCE: Duration = Duration::from_secs(3);

@@ -466,31 +466,7 @@ pub unsafe extern "C" fn ee_control_open(instance: *const c_char, out: *mut *mut
         let names = ServiceNames::new(instance)
             .map_err(|e| Error::new(EE_ERR_INVALID_ARGUMENT, e.to_string()))?;
         let node = ee::ipc::qos::create_node("tune")?;
-        let name = ServiceName::new(&names.control)
-            .map_err(|e| Error::new(EE_ERR_INVALID_ARGUMENT, format!("{e:?}")))?;
-        let service = match node
-            .service_builder(&name)
-            .request_response::<ControlRequest, ControlResponse>()
-            .open()
-        {
-            Ok(s) => s,
-            Err(
-                iceoryx2::service::builder::request_response::RequestResponseOpenError::DoesNotExist,
-            ) => {
-                return Err(Error::new(
-                    EE_ERR_NO_SERVER,
-                    format!(
-                        "server not running on instance {instance} (no control service; start `encoder-estimator serve --instance {instance}`)"
-                    ),
-                ));
-            }
-            Err(e) => {
-                return Err(Error::new(
-                    EE_ERR_IPC,
-                    format!("cannot open {}: {e:?}", names.control),
-                ));
-            }
-        };
+        let service = ee::rt::control::open_control_service(&node, &names, instance)?;
         let client = service.client_builder().create().map_err(|e| {
             Error::new(
                 EE_ERR_IPC,

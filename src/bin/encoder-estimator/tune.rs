@@ -8,8 +8,10 @@ use encoder_estimator::ipc::abi::{
     CONTROL_ALL_AXES, CONTROL_BY_NAME, ControlRequest, ControlResponse, DesignSummary,
     control_kind, control_status, get_str, put_str,
 };
+use encoder_estimator::ipc::client::ClientError;
 use encoder_estimator::ipc::qos;
 use encoder_estimator::ipc::services::ServiceNames;
+use encoder_estimator::rt::control::open_control_service;
 use iceoryx2::prelude::*;
 use serde_json::json;
 use std::time::{Duration, Instant};
@@ -66,20 +68,12 @@ pub(crate) fn run(args: &TuneArgs) -> anyhow::Result<()> {
     let names = ServiceNames::new(instance)?;
     let timeout = Duration::from_millis(args.timeout_ms);
     let node = qos::create_node("tune")?;
-    let name = ServiceName::new(&names.control).map_err(|e| anyhow!("{e:?}"))?;
-    // Open, never create: without a server there is nobody to answer.
-    let service = match node
-        .service_builder(&name)
-        .request_response::<ControlRequest, ControlResponse>()
-        .open()
-    {
+    let service = match open_control_service(&node, &names, instance) {
         Ok(s) => s,
-        Err(
-            iceoryx2::service::builder::request_response::RequestResponseOpenError::DoesNotExist,
-        ) => {
+        Err(ClientError::ServerNotRunning { .. }) => {
             return Err(no_server(instance, "no control service"));
         }
-        Err(e) => return Err(anyhow!("cannot open {}: {e:?}", names.control)),
+        Err(e) => return Err(e.into()),
     };
     let client = service
         .client_builder()
