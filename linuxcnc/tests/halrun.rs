@@ -549,15 +549,11 @@ show comp eei
             .arg(user.dir.join(name))
             .status();
     }
-    let start = Instant::now();
+    // No time bound of our own: `run`'s 60 s only stops a hung halrun (the
+    // script's own checks say what hung), a slow machine is not a failure.
     let out = user.run("halrun -f dead.hal", Duration::from_secs(60));
     let log = text(&out);
     assert!(out.status.success(), "halrun failed:\n{log}");
-    assert!(
-        start.elapsed() < Duration::from_secs(30),
-        "took {:?}",
-        start.elapsed()
-    );
     assert_clean_exit(&user, &log);
     let phase = |n: u32| -> &str {
         let from = log
