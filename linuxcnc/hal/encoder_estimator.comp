@@ -56,6 +56,7 @@ never allocates and makes no system call.
 
 pin out u32 step_ns "ns spent in the last call of update (rtapi_get_time before and after)";
 pin out u32 lost "Periods predicted through since start (ticks late by half a period or more)";
+pin out s32 late_ns "How late the last call came after its tick's due time, ns (uspace: from the thread's deadline; 0 where unknown)";
 pin out u32 skipped "Ticks skipped because they fell in a period already sampled (a thread catching up)";
 
 function update "Step every axis: read the pins, one ee_processor_step, write the pins";
@@ -114,8 +115,9 @@ static EE_Processor *cur;                       /* the processor stepped */
 static long cur_period;                         /* the period it was designed for, ns */
 static EE_AxisSample samples[EE_MAX_AXES];
 static EE_AxisEstimate est[EE_MAX_AXES];
-static int started;                             /* t0 and last_seq hold */
-static rtapi_s64 t0;                            /* due time of sequence 0, rtapi time (CLOCK_MONOTONIC ns) */
+static int started;                             /* 2: last_due, base and last_seq hold */
+static rtapi_s64 last_due;                      /* the last tick's due time, rtapi time (CLOCK_MONOTONIC ns) */
+static rtapi_u64 base;                          /* the thread's periods since the first tick, by due times */
 static rtapi_u64 last_seq;
 static int said_error;
 
@@ -410,21 +412,28 @@ FUNCTION(update) {
         }
     }
 
-    /* The sequence number counts the thread's periods since the first tick,
-       from the tick's due time (uspace: the thread's own deadline,
-       rtapi_task_pll_get_reference), plus the whole periods this call is
-       late: a tick a period or more late is a gap (the filters predict
-       through it), and a tick of a thread catching up after an overrun,
-       which falls in a period already sampled, is skipped. */
+    /* The sequence number counts the thread's periods from tick to tick,
+       by the ticks' due times (uspace: the thread's own deadline,
+       rtapi_task_pll_get_reference; from one tick to the next, so that a
+       PLL-corrected period (hm2_eth) does not accumulate), plus the whole
+       periods this call is late: a tick a period or more late is a gap (the
+       filters predict through it), and a tick of a thread catching up after
+       an overrun, which falls in a period already sampled, is skipped. */
     due = rtapi_task_pll_get_reference();
     if (due <= 0 || due > now) due = now;
     late = now - due;
+    late_ns = late > 0x7fffffff ? 0x7fffffff : (rtapi_s32)late;
     if (!started) {
         started = 1;
-        t0 = due;
+        base = 0;
         seq = (rtapi_u64)(late / period);
     } else {
-        seq = (rtapi_u64)((due - t0 + period / 2) / period) + (rtapi_u64)(late / period);
+        rtapi_s64 d = due - last_due;
+        base += d <= period / 2 ? 1 : (rtapi_u64)((d + period / 2) / period);
+        seq = base + (rtapi_u64)(late / period);
+    }
+    last_due = due;
+    if (started > 1) {
         if (seq <= last_seq) {
             skipped++;
             step_ns = (rtapi_u32)(rtapi_get_time() - now);
@@ -432,6 +441,7 @@ FUNCTION(update) {
         }
         if (seq > last_seq + 1) lost += (rtapi_u32)(seq - last_seq - 1);
     }
+    started = 2;
     last_seq = seq;
 
     for (i = 0; i < count; i++) {
@@ -443,7 +453,8 @@ FUNCTION(update) {
         samples[i].reserved = 0;
     }
     h.sequence = seq;
-    h.sample_time_ns = (uint64_t)(t0 + (rtapi_s64)seq * period);
+    /* The instant the counts are taken for: the due time of the period they fall in. */
+    h.sample_time_ns = (uint64_t)(due + (late / period) * period);
     h.axis_count = (uint32_t)count;
     h.flags = 0;
     h.abi_version = EE_ABI_VERSION;
