@@ -127,6 +127,8 @@ static long ready_period;
 static long wanted_period;                      /* function -> helper: the thread's period */
 static EE_Processor *retired_proc;              /* function -> helper: to free */
 static int helper_stop;
+static int ran;                                 /* the function has run at least once */
+static int stop_req, stop_ack;                  /* rtapi_app_exit -> function -> rtapi_app_exit */
 static int helper_running;
 static pthread_t helper;
 
@@ -334,6 +336,11 @@ static int parse_modparams(void) {
 EXTRA_SETUP() {
     int i, r;
     (void)extra_arg;
+    /* A module dlopen'd again need not get fresh statics (if rtapi_app's dlclose
+       did not unload it): start from a clean state. */
+    cur = NULL; ready_proc = NULL; retired_proc = NULL; wanted_period = 0;
+    helper_stop = 0; helper_running = 0; ran = 0; stop_req = 0; stop_ack = 0;
+    started = 0; said_error = 0;
     if ((r = parse_modparams()) != 0) return r;
     if (period_ns < 10000 || period_ns > 1000000000) {
         rtapi_print_msg(RTAPI_MSG_ERR, "encoder_estimator: period_ns=%d: 10000 to 1000000000 ns\n", period_ns);
@@ -365,6 +372,16 @@ EXTRA_SETUP() {
 }
 
 EXTRA_CLEANUP() {
+    /* halcompile's rtapi_app_exit calls this before hal_exit takes the function
+       out of its thread: while the thread runs, ask the function to stop using
+       the processor, and wait (up to 100 ms) until a call has seen it, which
+       means the last step is over, before freeing. */
+    if (__atomic_load_n(&ran, __ATOMIC_ACQUIRE)) {
+        int i;
+        struct timespec ms = {0, 1000000};
+        __atomic_store_n(&stop_req, 1, __ATOMIC_RELEASE);
+        for (i = 0; i < 100 && !__atomic_load_n(&stop_ack, __ATOMIC_ACQUIRE); i++) nanosleep(&ms, NULL);
+    }
     if (helper_running) {
         __atomic_store_n(&helper_stop, 1, __ATOMIC_RELEASE);
         pthread_join(helper, NULL);
@@ -389,6 +406,11 @@ FUNCTION(update) {
     EE_EstimateHeader oh;
     int i, st;
 
+    if (__atomic_load_n(&stop_req, __ATOMIC_ACQUIRE)) {
+        __atomic_store_n(&stop_ack, 1, __ATOMIC_RELEASE);
+        return;
+    }
+    if (!ran) __atomic_store_n(&ran, 1, __ATOMIC_RELEASE);
     if (period != cur_period) {
         /* The thread's period is not the design's: take the helper's processor when it is ready. */
         EE_Processor *r = __atomic_load_n(&ready_proc, __ATOMIC_ACQUIRE);
