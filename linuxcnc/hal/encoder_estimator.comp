@@ -9,6 +9,19 @@ of this tick's counts is on the pins in this tick.
   loadrt encoder_estimator count=2 counts_per_rev=400,4000 filter=sslkf:p0=50,w=50,phi=40,sdkf
   addf encoder-estimator.update servo-thread
 
+Per axis N (0 to count-1; made by the component itself, so not in the PINS
+list below), with the units and meanings of encoder-estimator-hal's ee.N.*
+(docs/linuxcnc.md):
+
+  encoder-estimator.N.counts          s32 in   the raw accumulated count (encoder.N.rawcounts, hm2 ...rawcounts)
+  encoder-estimator.N.expected-accel  float in expected acceleration, user units/s^2 (0: unknown)
+  encoder-estimator.N.edge-age-ns     u32 in   ns from the last edge to the sample (edge_age's edge-age-ns), 0xFFFFFFFF unknown
+  encoder-estimator.N.position        float out filtered position, user units (counts / position_scale)
+  encoder-estimator.N.velocity        float out user units/s
+  encoder-estimator.N.acceleration    float out user units/s^2
+  encoder-estimator.N.status          u32 out  the axis status bits (docs/wire-format.md)
+  encoder-estimator.N.valid           bit out  no STALE, COUNT_JUMP, SATURATED or REINIT bit, frame not rejected
+
 *count* axes (1 to 64, default 1). *counts_per_rev* (required: counts per turn
 after decoding, 4 x ppr for quadrature) and *position_scale* (counts per user
 unit, default counts_per_rev: revolutions and rev/s) take one value for every
@@ -55,7 +68,7 @@ never allocates and makes no system call.
 """;
 
 pin out u32 step_ns "ns spent in the last call of update (rtapi_get_time before and after)";
-pin out u32 lost "Periods predicted through since start (ticks late by half a period or more)";
+pin out u32 lost "Periods predicted through since start (the calls a period or more late)";
 pin out s32 late_ns "How late the last call came after its tick's due time, ns (uspace: from the thread's deadline; 0 where unknown)";
 pin out u32 skipped "Ticks skipped because they fell in a period already sampled (a thread catching up)";
 
@@ -185,6 +198,11 @@ static void *helper_main(void *arg) {
             }
             __atomic_compare_exchange_n(&wanted_period, &want, 0, 0, __ATOMIC_ACQ_REL, __ATOMIC_RELAXED);
         }
+        /* 2 ms until the function has run and while a design is wanted or
+           waits to be taken; then 50 ms (a later addf to another thread). */
+        ts.tv_nsec = (!__atomic_load_n(&ran, __ATOMIC_ACQUIRE)
+                      || __atomic_load_n(&wanted_period, __ATOMIC_ACQUIRE)
+                      || __atomic_load_n(&ready_proc, __ATOMIC_ACQUIRE)) ? 2000000 : 50000000;
         nanosleep(&ts, NULL);
     }
     return NULL;

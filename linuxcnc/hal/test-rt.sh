@@ -1,0 +1,83 @@
+#!/usr/bin/env bash
+# Checks the realtime component encoder_estimator (issue 36) in halrun, as
+# root (it installs the module and creates a user): builds and installs it
+# with build-rt.sh against LIBDIR, then as an ordinary user (rtapi_app refuses
+# root) in a private mount and IPC namespace (own /tmp and /dev/shm, as
+# linuxcnc/tests/halrun.rs does):
+#   1. examples/linuxcnc/sim-spindle-rt.hal: every pin listed; velocity
+#      against the commanded sine: RMS < 0.05 rev/s, |mean| < 0.01, valid
+#      >= 95 % of the samples (compare.py's figures are printed);
+#   2. bad modparams fail loadrt with one line naming them;
+#   3. unloadrt while the thread runs, then loadrt again, at another period.
+#
+#   sudo linuxcnc/hal/test-rt.sh [LIBDIR]     (default: target/release)
+set -euo pipefail
+here="$(cd "$(dirname "$0")" && pwd)"
+root="$(cd "$here/../.." && pwd)"
+libdir="${1:-$root/target/release}"
+"$here/build-rt.sh" --install "$libdir" >/dev/null
+user="eert$$"
+dir="/var/tmp/encoder-estimator-rt-test-$user"
+useradd --create-home --shell /bin/sh "$user"
+cleanup() { userdel -r "$user" 2>/dev/null || true; rm -rf "$dir"; }
+trap cleanup EXIT
+mkdir -p "$dir"
+cp "$root/examples/linuxcnc/sim-spindle-rt.hal" "$root/examples/linuxcnc/compare.py" "$dir/"
+as_user() {
+    timeout --kill-after=5 60 unshare --mount --ipc --propagation private sh -c \
+        "mount -t tmpfs -o mode=1777 tmpfs /tmp && mount -t tmpfs -o mode=1777 tmpfs /dev/shm && \
+         exec runuser -u $user -- env -i HOME=/home/$user USER=$user LOGNAME=$user PATH=/usr/bin:/bin sh -c 'cd $dir && $1'"
+}
+fail() { echo "test-rt: FAIL: $*" >&2; exit 1; }
+
+# 1. the example
+chown -R "$user" "$dir"
+out="$(as_user 'halrun -f sim-spindle-rt.hal' 2>&1)" || fail "sim-spindle-rt.hal: $out"
+for pin in 0.counts 0.expected-accel 0.edge-age-ns 0.position 0.velocity 0.acceleration 0.status 0.valid step-ns; do
+    grep -q "encoder-estimator\.$pin\b" <<<"$out" || fail "no pin encoder-estimator.$pin in: $out"
+done
+as_user 'python3 compare.py sim-spindle-rt.samples'
+python3 - "$dir/sim-spindle-rt.samples" <<'PY' || fail "sim-spindle-rt.samples"
+import math, sys
+rows = [l.split() for l in open(sys.argv[1]) if len(l.split()) == 4][2000:]
+err = [float(r[2]) - float(r[0]) for r in rows]
+valid = sum(1 for r in rows if r[3] == "1") / len(rows)
+rms = math.sqrt(sum(e * e for e in err) / len(err)); mean = sum(err) / len(err)
+print(f"test-rt: sine 100 ppr: RMS {rms:.4f} rev/s, mean {mean:+.5f}, valid {100 * valid:.1f} % of {len(rows)}")
+sys.exit(0 if rms < 0.05 and abs(mean) < 0.01 and valid >= 0.95 else 1)
+PY
+
+# 2. bad modparams: loadrt fails, one line of ours names the parameter
+for case in "count|count=0 counts_per_rev=400" "counts_per_rev|count=1" \
+            "counts_per_rev|count=2 counts_per_rev=400,x" \
+            "position_scale|count=1 counts_per_rev=400 position_scale=0" \
+            "filter|count=2 counts_per_rev=400 filter=sslkf:p0=50,w=50,phi=40,bogus" \
+            "filter|count=1 counts_per_rev=400 filter=sdkf,sdkf"; do
+    param="${case%%|*}"; args="${case#*|}"
+    printf 'loadrt threads name1=servo-thread period1=1000000\nloadrt encoder_estimator %s\n' "$args" >"$dir/bad.hal"
+    chown "$user" "$dir/bad.hal"
+    if out="$(as_user 'halrun -f bad.hal' 2>&1)"; then fail "loadrt $args succeeded"; fi
+    n="$(grep -c "^encoder_estimator: $param=" <<<"$out" || true)"
+    [ "$n" = 1 ] || fail "loadrt $args: expected one line naming $param, got: $out"
+done
+echo "test-rt: bad modparams refused, one line each"
+
+# 3. unload while running, load again at another period
+cat >"$dir/unload.hal" <<'HAL'
+loadrt threads name1=servo-thread period1=500000
+loadrt encoder_estimator count=6 counts_per_rev=400
+addf encoder-estimator.update servo-thread
+start
+loadusr -w sleep 0.3
+getp encoder-estimator.0.valid
+unloadrt encoder_estimator
+loadrt encoder_estimator count=2 counts_per_rev=400 period_ns=500000
+addf encoder-estimator.update servo-thread
+loadusr -w sleep 0.3
+getp encoder-estimator.1.valid
+HAL
+chown "$user" "$dir/unload.hal"
+out="$(as_user 'halrun -f unload.hal' 2>&1)" || fail "unload.hal: $out"
+[ "$(grep -c '^TRUE$' <<<"$out")" = 2 ] || fail "unload.hal: $out"
+echo "test-rt: unloadrt while running and loadrt again: ok"
+echo "test-rt: ok"
