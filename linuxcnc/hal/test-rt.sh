@@ -10,12 +10,14 @@
 #   2. bad modparams fail loadrt with one line naming them;
 #   3. unloadrt while the thread runs, then loadrt again, at another period.
 #
-#   sudo linuxcnc/hal/test-rt.sh [LIBDIR]     (default: target/release)
+#   sudo linuxcnc/hal/test-rt.sh [--static] [LIBDIR]     (default: target/release)
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 root="$(cd "$here/../.." && pwd)"
+static=()
+if [ "${1:-}" = "--static" ]; then static=(--static); shift; fi
 libdir="${1:-$root/target/release}"
-"$here/build-rt.sh" --install "$libdir" >/dev/null
+OUT_DIR=/tmp "$here/build-rt.sh" --install "${static[@]}" "$libdir" >/dev/null
 user="eert$$"
 dir="/var/tmp/encoder-estimator-rt-test-$user"
 useradd --create-home --shell /bin/sh "$user"
