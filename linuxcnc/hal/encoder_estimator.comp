@@ -145,12 +145,12 @@ static int stop_req, stop_ack;                  /* rtapi_app_exit -> function ->
 static int helper_running;
 static pthread_t helper;
 
-static int build_toml(long period_ns) {
+static int build_toml(long design_ns) {
     size_t n = 0;
     int i, w;
     w = rtapi_snprintf(toml_text, sizeof(toml_text),
         "# encoder_estimator (HAL realtime component), thread period %ld ns\nperiod_us = %.3f\n",
-        period_ns, (double)period_ns / 1000.0);
+        design_ns, (double)design_ns / 1000.0);
     if (w < 0 || (size_t)w >= sizeof(toml_text)) return -1;
     n = (size_t)w;
     for (i = 0; i < count; i++) {
@@ -164,16 +164,16 @@ static int build_toml(long period_ns) {
     return 0;
 }
 
-static int create_for(long period_ns, EE_Processor **out) {
+static int create_for(long design_ns, EE_Processor **out) {
     int st;
-    if (build_toml(period_ns) != 0) {
+    if (build_toml(design_ns) != 0) {
         rtapi_print_msg(RTAPI_MSG_ERR, "encoder_estimator: configuration too long\n");
         return EE_ERR_CONFIG;
     }
     st = ee_processor_create_toml(toml_text, "encoder_estimator modparams", out);
     if (st != EE_OK)
         rtapi_print_msg(RTAPI_MSG_ERR, "encoder_estimator: filter=%s counts_per_rev=%s at period %ld ns: %s\n",
-                        filter, counts_per_rev, period_ns, ee_last_error_message());
+                        filter, counts_per_rev, design_ns, ee_last_error_message());
     return st;
 }
 
@@ -439,6 +439,7 @@ FUNCTION(update) {
             cur = r;
             cur_period = period;
             started = 0;
+            __atomic_store_n(&wanted_period, 0, __ATOMIC_RELEASE);
         } else {
             if (r && !__atomic_load_n(&retired_proc, __ATOMIC_ACQUIRE)) {
                 /* made for an older period */
