@@ -23,10 +23,12 @@
 # rpath; LIBDIR=/usr/lib gives the same line. Moving or rebuilding the library
 # in LIBDIR changes what the module loads: install a copy for a machine.
 #
-# halcompile --compile alone cannot be used: the Makefile it writes sets
-# EXTRA_CFLAGS itself, so the header's directory could not be added. This
-# script does halcompile's two steps itself: --preprocess to C, then LinuxCNC's
-# Makefile.modinc, with the include directory and LDFLAGS added.
+# halcompile alone finds the header only beside the .comp or installed
+# (/usr/include, the Debian package): the Makefile it writes sets EXTRA_CFLAGS
+# itself. With the header installed, the issue's line works as it is:
+#   LDFLAGS="-L<dir> -Wl,--no-as-needed -lencoder_estimator -Wl,-rpath,<dir>" halcompile --install encoder_estimator.comp
+# This script does halcompile's two steps itself, for a checkout: --preprocess
+# to C, then LinuxCNC's Makefile.modinc, with include/ and LDFLAGS added.
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 root="$(cd "$here/../.." && pwd)"
