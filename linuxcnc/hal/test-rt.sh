@@ -12,6 +12,11 @@
 #
 #   sudo linuxcnc/hal/test-rt.sh [--static] [LIBDIR]     (default: target/release)
 set -euo pipefail
+# One HAL session on the machine at a time (halrun refuses to start beside
+# another rtapi_app, even in another namespace): the lock the project's
+# real-time test suites take (tests/util.rs, linuxcnc/tests/halrun.rs).
+exec 9>"${TMPDIR:-/tmp}/encoder-estimator-rt-tests.lock"
+flock 9
 here="$(cd "$(dirname "$0")" && pwd)"
 root="$(cd "$here/../.." && pwd)"
 static=()
