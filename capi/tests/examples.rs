@@ -220,21 +220,11 @@ fn cpp_speed_loop_holds_the_target_speed_works() {
     assert!((estimated - truth).abs() < 0.5, "{last}");
 }
 
-#[test]
-fn c_publisher_to_serve_to_c_subscriber_accounts_every_frame_works() {
-    let Some(sut) = Installed::new() else { return };
-    if !crate::util::bin().exists() {
-        skip("the server binary is not built (`cargo build --release`)");
-        return;
-    }
-    let publisher = sut.build("cc", C_FLAGS, "examples/c/publisher.c", "publisher");
-    let subscriber = sut.build("cc", C_FLAGS, "examples/c/subscriber.c", "subscriber");
-    let instance = unique_instance("capi-pair");
-    let _cleanup = InstanceCleanup::new(&instance);
-    let hist = Scratch::new("capi-pair-hist");
-    let frames = 4000u64;
+/// The pairs' server: `serve --axes 8 --wait event --frames FRAMES` on
+/// `instance`, its summary in `hist`, returned once it publishes.
+fn pair_server(instance: &str, frames: u64, hist: &Scratch) -> ChildGuard {
     let server = serve(
-        &instance,
+        instance,
         &[
             "--axes",
             "8",
@@ -249,11 +239,29 @@ fn c_publisher_to_serve_to_c_subscriber_accounts_every_frame_works() {
         ],
         Stderr::Piped,
     );
-    let stream = EstimateStream::new(&instance).unwrap();
-    stream.wait_for_server(PATIENCE).unwrap();
+    EstimateStream::new(instance)
+        .unwrap()
+        .wait_for_server(PATIENCE)
+        .unwrap();
+    server
+}
+
+#[test]
+fn c_publisher_to_serve_to_c_subscriber_accounts_every_frame_works() {
+    let Some(sut) = Installed::new() else { return };
+    if !crate::util::bin().exists() {
+        skip("the server binary is not built (`cargo build --release`)");
+        return;
+    }
+    let publisher = sut.build("cc", C_FLAGS, "examples/c/publisher.c", "publisher");
+    let subscriber = sut.build("cc", C_FLAGS, "examples/c/subscriber.c", "subscriber");
+    let instance = unique_instance("capi-pair");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let hist = Scratch::new("capi-pair-hist");
+    let frames = 4000u64;
+    let server = pair_server(&instance, frames, &hist);
     // A Rust subscriber of the same run, on its own thread (its ports stay there).
     let (tx, rx) = std::sync::mpsc::channel::<()>();
-    drop(stream);
     let rust_instance = instance.clone();
     let rust = std::thread::spawn(move || {
         let mut stream = EstimateStream::new(&rust_instance).unwrap();
@@ -565,26 +573,7 @@ fn pair_delivery(mut publisher: Command, mut subscriber: Command, frames: u64) -
     let instance = unique_instance("capi-delivery");
     let _cleanup = InstanceCleanup::new(&instance);
     let hist = Scratch::new("capi-delivery-hist");
-    let server = serve(
-        &instance,
-        &[
-            "--axes",
-            "8",
-            "--wait",
-            "event",
-            "--frames",
-            &frames.to_string(),
-            "--duration",
-            "25",
-            "--hist-dir",
-            hist.to_str().unwrap(),
-        ],
-        Stderr::Piped,
-    );
-    EstimateStream::new(&instance)
-        .unwrap()
-        .wait_for_server(PATIENCE)
-        .unwrap();
+    let server = pair_server(&instance, frames, &hist);
     subscriber
         .args([instance.as_str(), &frames.to_string()])
         .stdout(Stdio::null())

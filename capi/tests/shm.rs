@@ -18,7 +18,7 @@ use ee::rt::alloc;
 use crate::c::{Control, Estimates, Processor, Source, Stats, bits, last_error};
 use crate::ffi;
 use crate::util::{
-    InstanceCleanup, KINDS, PATIENCE, Scratch, Stderr, serve, skip, unique_instance,
+    ChildGuard, InstanceCleanup, KINDS, PATIENCE, Scratch, Stderr, serve, skip, unique_instance,
 };
 
 /// The server's period here: lockstep frames, far from any deadline.
@@ -47,6 +47,25 @@ pub(crate) fn server_built() -> bool {
         bin.display()
     ));
     false
+}
+
+/// `serve --axes 8` at 1 ms on `instance`, woken by each frame (`--wait
+/// event`), never holding STALE: a server for lockstep round trips.
+pub(crate) fn lockstep_server(instance: &str) -> ChildGuard {
+    serve(
+        instance,
+        &[
+            "--axes",
+            "8",
+            "--period-us",
+            "1000",
+            "--stale-periods",
+            "100000",
+            "--wait",
+            "event",
+        ],
+        Stderr::Null,
+    )
 }
 
 /// Frame `k` of every axis: axis i on a sine of its own amplitude.
@@ -271,20 +290,7 @@ fn publish_receive_and_step_allocate_nothing_after_open_works() {
     let instance = unique_instance("capi-alloc");
     let _cleanup = InstanceCleanup::new(&instance);
     let axes = 8;
-    let _server = serve(
-        &instance,
-        &[
-            "--axes",
-            "8",
-            "--period-us",
-            "1000",
-            "--stale-periods",
-            "100000",
-            "--wait",
-            "event",
-        ],
-        Stderr::Null,
-    );
+    let _server = lockstep_server(&instance);
     let mut run = Run::start(&instance, axes);
     let mut sut = Processor::uniform(axes as u32, 1000.0, None).unwrap();
     let mut frame = vec![AxisSample::default(); axes];

@@ -15,8 +15,8 @@ use std::collections::BTreeMap;
 use std::process::Command;
 
 use crate::examples::{C_FLAGS, Installed, have};
-use crate::shm::server_built;
-use crate::util::{InstanceCleanup, PATIENCE, Scratch, Stderr, serve, unique_instance};
+use crate::shm::{lockstep_server, server_built};
+use crate::util::{InstanceCleanup, PATIENCE, Scratch, unique_instance};
 use ee::ipc::client::EstimateStream;
 
 /// One traced system call: its name and the innermost frame of its stack
@@ -94,20 +94,7 @@ fn publish_receive_and_step_make_no_syscall_beyond_iceoryx2s_works() {
     let exe = sut.build("cc", C_FLAGS, "capi/tests/syscalls.c", "syscalls");
     let instance = unique_instance("capi-syscalls");
     let _cleanup = InstanceCleanup::new(&instance);
-    let _server = serve(
-        &instance,
-        &[
-            "--axes",
-            "8",
-            "--period-us",
-            "1000",
-            "--stale-periods",
-            "100000",
-            "--wait",
-            "event",
-        ],
-        Stderr::Null,
-    );
+    let _server = lockstep_server(&instance);
     EstimateStream::new(&instance)
         .unwrap()
         .wait_for_server(PATIENCE)
