@@ -272,20 +272,25 @@ def main():
 
     # How the servo thread's capture falls against the fast thread (edge-age.0).
     if len(tables[0][0]) == 20:
-        rows = tables[0][skip:]
-        phase = sorted(r[18] / 1000.0 for r in rows)
-        steps = {}
-        for a_, b_ in zip(rows, rows[1:]):
-            d = (int(b_[19]) - int(a_[19])) % 2**32
-            steps[d] = steps.get(d, 0) + 1
-        common = sorted(steps.items(), key=lambda kv: -kv[1])[:6]
-        n = len(phase)
-        print(
-            f"edge_age: capture {phase[n // 100]:.0f} / {phase[n // 2]:.0f} / {phase[99 * n // 100]:.0f} µs "
-            f"(p1 / p50 / p99) after the fast tick it latched, {100.0 * sum(p < 50 for p in phase) / n:.0f} % "
-            f"within one fast period; fast ticks per servo period: "
-            + ", ".join(f"{d}: {c}" for d, c in common)
-        )
+        print_edge_age_phase(tables[0][skip:], 18, 19)
+
+
+def print_edge_age_phase(rows, phase_col, tick_col):
+    """edge-age.0's capture phase (ns after the fast tick it latched, column
+    phase_col) and its fast-tick counter's steps per servo period (tick_col)."""
+    phase = sorted(r[phase_col] / 1000.0 for r in rows)
+    steps = {}
+    for a_, b_ in zip(rows, rows[1:]):
+        d = (int(b_[tick_col]) - int(a_[tick_col])) % 2**32
+        steps[d] = steps.get(d, 0) + 1
+    common = sorted(steps.items(), key=lambda kv: -kv[1])[:6]
+    n = len(phase)
+    print(
+        f"edge_age: capture {phase[n // 100]:.0f} / {phase[n // 2]:.0f} / {phase[99 * n // 100]:.0f} µs "
+        f"(p1 / p50 / p99) after the fast tick it latched, {100.0 * sum(p < 50 for p in phase) / n:.0f} % "
+        f"within one fast period; fast ticks per servo period: "
+        + ", ".join(f"{d}: {c}" for d, c in common)
+    )
 
 
 def print_table(out):
@@ -314,8 +319,6 @@ def report_rt(out, tables, skip, as_json):
             "profile": m["profile"], "ppr": m["ppr"], "estimator": m["estimator"],
             "rms": m["rms"], "lcnc_rms": ref["rms"], "ratio": m["rms"] / ref["rms"],
         })
-    rows = tables[0][skip:]
-    phase = sorted(r[12] / 1000.0 for r in rows)
     servo = servo_figures(tables[2][skip:]) if len(tables) == 3 else None
     if as_json:
         print(json.dumps({"rows": out, "ratios": ratios, "servo": servo}, indent=1))
@@ -327,18 +330,7 @@ def report_rt(out, tables, skip, as_json):
             f"{q['profile']}, {q['ppr']} ppr: RMS error {q['estimator']} / LinuxCNC encoder = "
             f"{q['rms']:.4f} / {q['lcnc_rms']:.4f} = {q['ratio']:.2f}"
         )
-    steps = {}
-    for a_, b_ in zip(rows, rows[1:]):
-        d = (int(b_[13]) - int(a_[13])) % 2**32
-        steps[d] = steps.get(d, 0) + 1
-    common = sorted(steps.items(), key=lambda kv: -kv[1])[:6]
-    n = len(phase)
-    print(
-        f"edge_age: capture {phase[n // 100]:.0f} / {phase[n // 2]:.0f} / {phase[99 * n // 100]:.0f} µs "
-        f"(p1 / p50 / p99) after the fast tick it latched, {100.0 * sum(p < 50 for p in phase) / n:.0f} % "
-        f"within one fast period; fast ticks per servo period: "
-        + ", ".join(f"{d}: {c}" for d, c in common)
-    )
+    print_edge_age_phase(tables[0][skip:], 12, 13)
     if servo is not None:
         print_servo(servo)
 
