@@ -1,15 +1,29 @@
 //! CLOCK_MONOTONIC in nanoseconds — the time base every process on the
-//! machine shares (`sample_time_ns`, `publish_time_ns`) — and absolute sleeps.
+//! machine shares (`sample_time_ns`, `publish_time_ns`) — a thread's CPU
+//! time, and absolute sleeps.
 
 /// Now, CLOCK_MONOTONIC, ns.
 #[inline]
 pub fn monotonic_ns() -> u64 {
+    read_ns(libc::CLOCK_MONOTONIC)
+}
+
+/// The calling thread's CPU time (CLOCK_THREAD_CPUTIME_ID), ns: the time it
+/// ran, not the time it was preempted.
+#[inline]
+pub fn thread_cpu_ns() -> u64 {
+    read_ns(libc::CLOCK_THREAD_CPUTIME_ID)
+}
+
+#[inline]
+fn read_ns(clock: libc::clockid_t) -> u64 {
     let mut ts = libc::timespec {
         tv_sec: 0,
         tv_nsec: 0,
     };
-    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    // SAFETY: `ts` is a valid, writable timespec; both clocks used here
+    // always exist on Linux.
+    unsafe { libc::clock_gettime(clock, &mut ts) };
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 

@@ -464,17 +464,6 @@ int main(int argc, char **argv) {
 }
 "#;
 
-/// This thread's CPU time, ns (what the C program's `cpu_ns` reads).
-fn thread_cpu_ns() -> f64 {
-    let mut t = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `t` is a valid timespec to write; the clock id is a constant.
-    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
-    t.tv_sec as f64 * 1e9 + t.tv_nsec as f64
-}
-
 /// What the C program does, on the Rust `FrameProcessor` as `serve` drives
 /// it (check, step, the estimates written into a cleared buffer): the best
 /// round's CPU time per frame, ns.
@@ -489,7 +478,7 @@ fn rust_step_timing(axes: usize, frames: u64, rounds: u32) -> f64 {
     let mut best = f64::MAX;
     let mut k = 0u64;
     for r in 0..=rounds {
-        let start = thread_cpu_ns();
+        let start = ee::clock::thread_cpu_ns();
         for _ in 0..frames {
             for (i, s) in input.iter_mut().enumerate() {
                 s.count = (k * (i as u64 + 1) / 3) as i32;
@@ -510,7 +499,8 @@ fn rust_step_timing(axes: usize, frames: u64, rounds: u32) -> f64 {
             std::hint::black_box(&est);
             k += 1;
         }
-        let ns = (thread_cpu_ns() - start) / frames as f64;
+        // The clock the C program's `cpu_ns` reads.
+        let ns = (ee::clock::thread_cpu_ns() - start) as f64 / frames as f64;
         if r > 0 {
             best = best.min(ns);
         }

@@ -147,17 +147,6 @@ impl From<LockError> for ServerError {
     }
 }
 
-/// CPU time of the calling thread, ns.
-fn thread_cpu_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid, writable timespec.
-    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
-
 /// Length of one reporting interval (stats sample, interval-log entry).
 const REPORT_INTERVAL_NS: u64 = 1_000_000_000;
 
@@ -484,7 +473,7 @@ impl<'o> Server<'o> {
         alloc::arm_current_thread(false);
         let t_end = clock::monotonic_ns();
         let start = state.start;
-        let cpu_ns = thread_cpu_ns() - start.cpu_ns;
+        let cpu_ns = clock::thread_cpu_ns() - start.cpu_ns;
         let rt_allocations = alloc::armed_allocations() - start.allocations;
         let ipc_allocations = alloc::foreign_allocations() - start.foreign_allocations;
         let ipc_pool_allocations = alloc::pool_allocations() - start.pool_allocations;
@@ -619,7 +608,7 @@ impl LoopState {
             allocations: alloc::armed_allocations(),
             foreign_allocations: alloc::foreign_allocations(),
             pool_allocations: alloc::pool_allocations(),
-            cpu_ns: thread_cpu_ns(),
+            cpu_ns: clock::thread_cpu_ns(),
             t0_ns: clock::monotonic_ns(),
         };
         let t0 = self.start.t0_ns;
