@@ -233,14 +233,7 @@ def main():
     if a.json:
         print(json.dumps(out, indent=1))
         return
-    print("| profile | ppr | estimator | RMS error [rev/s] | max error [rev/s] | lag [ms] | RMS at lag [rev/s] | noise [rev/s] | p90 error [rev/s] |")
-    print("|---|---:|---|---:|---:|---:|---:|---:|---:|")
-    for m in out:
-        noise = f"{m['noise']:.4f}" if "noise" in m else "—"
-        print(
-            f"| {m['profile']} | {m['ppr']} | {m['estimator']} | {m['rms']:.4f} | {m['max']:.4f} "
-            f"| {m['lag_ms']:.0f} | {m['rms_at_lag']:.4f} | {noise} | {m['p90']:.4f} |"
-        )
+    print_table(out)
     # The issue's goal: ours against LinuxCNC's on the 100 ppr sine.
     sine = [m for m in out if m["profile"] == "sine" and m["ppr"] == 100]
     lcnc = next((m for m in sine if m["estimator"].startswith("LinuxCNC")), None)
@@ -261,10 +254,7 @@ def main():
     for m in out:
         if m["estimator"] != "ours sslkf:edges":
             continue
-        ref = next(
-            r for r in out
-            if r["profile"] == m["profile"] and r["ppr"] == m["ppr"] and r["estimator"].startswith("LinuxCNC")
-        )
+        ref = linuxcnc_row(out, m)
         print(
             f"{m['profile']}, {m['ppr']} ppr: RMS error ours (sslkf:edges) / LinuxCNC encoder = "
             f"{m['rms']:.4f} / {ref['rms']:.4f} = {m['rms'] / ref['rms']:.2f}"
@@ -293,6 +283,14 @@ def print_edge_age_phase(rows, phase_col, tick_col):
     )
 
 
+def linuxcnc_row(out, m):
+    """The LinuxCNC encoder's row of m's profile and ppr."""
+    return next(
+        r for r in out
+        if r["profile"] == m["profile"] and r["ppr"] == m["ppr"] and r["estimator"].startswith("LinuxCNC")
+    )
+
+
 def print_table(out):
     print("| profile | ppr | estimator | RMS error [rev/s] | max error [rev/s] | lag [ms] | RMS at lag [rev/s] | noise [rev/s] | p90 error [rev/s] |")
     print("|---|---:|---|---:|---:|---:|---:|---:|---:|")
@@ -311,10 +309,7 @@ def report_rt(out, tables, skip, as_json):
     for m in out:
         if not m["estimator"].startswith("ours rt"):
             continue
-        ref = next(
-            r for r in out
-            if r["profile"] == m["profile"] and r["ppr"] == m["ppr"] and r["estimator"].startswith("LinuxCNC")
-        )
+        ref = linuxcnc_row(out, m)
         ratios.append({
             "profile": m["profile"], "ppr": m["ppr"], "estimator": m["estimator"],
             "rms": m["rms"], "lcnc_rms": ref["rms"], "ratio": m["rms"] / ref["rms"],
