@@ -39,7 +39,8 @@ fn main() -> Result<(), Box<dyn core::error::Error>> {
         let Some(frame) = next else {
             if writeln!(
                 out,
-                "no estimates for 1 s (is `encoder-estimator serve --instance {instance}` running?)"
+                "no estimates for {} s (is `encoder-estimator serve --instance {instance}` running?)",
+                timeout.as_secs()
             )
             .is_err()
             {
