@@ -127,20 +127,17 @@ fn publish_receive_and_step_make_no_syscall_beyond_iceoryx2s_works() {
 
     let steps = between(&trace, "ee-steps-begin", "ee-steps-end");
     assert!(steps.is_empty(), "{frames} steps made calls: {steps:#?}");
-    for (begin, end) in [
-        ("ee-round-trips-begin", "ee-round-trips-end"),
-        ("ee-waits-begin", "ee-waits-end"),
-    ] {
-        let calls = between(&trace, begin, end);
+    let round_trips = between(&trace, "ee-round-trips-begin", "ee-round-trips-end");
+    let waits = between(&trace, "ee-waits-begin", "ee-waits-end");
+    for (stretch, calls) in [("round trips", &round_trips), ("waits", &waits)] {
         let foreign: Vec<String> = calls.iter().filter_map(foreign).collect();
-        assert!(foreign.is_empty(), "{begin}: {foreign:#?}");
+        assert!(foreign.is_empty(), "{stretch}: {foreign:#?}");
         eprintln!(
-            "{begin}: {} calls {:?}, all iceoryx2's or the wait's ppoll",
+            "{stretch}: {} calls {:?}, all iceoryx2's or the wait's ppoll",
             calls.len(),
-            by_name(&calls)
+            by_name(calls)
         );
     }
     // The timed-out waits blocked: 20 of them, one ppoll each at least.
-    let waits = between(&trace, "ee-waits-begin", "ee-waits-end");
     assert!(by_name(&waits).get("ppoll").copied().unwrap_or(0) >= 20);
 }
