@@ -49,3 +49,5 @@ pub mod record;
 pub mod rt;
 #[cfg(all(test, any(feature = "server", feature = "record")))]
 mod scratch;
+#[doc(hidden)]
+pub mod test_rng;

@@ -16,6 +16,7 @@
 //! per filter (≈4.2 M frames each, ≈38 M in all, 9 kinds); a debug build (where arithmetic overflow panics) runs 32 × 1024.
 //! `FUZZ_FRAME_CASES` overrides the number of cases.
 
+use encoder_estimator::test_rng::TestRng as Rng;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
@@ -66,26 +67,6 @@ const RETUNE_SPECS: [&str; 11] = [
     "iir:tau=5",
     "pll:bw=300",
 ];
-
-/// xorshift64*: fast, deterministic, good enough to pick faults.
-#[derive(Debug, Clone)]
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        self.0.wrapping_mul(0x2545_F491_4F6C_DD1D)
-    }
-    /// True with probability `p_per_1024`/1024.
-    fn chance(&mut self, p_per_1024: u32) -> bool {
-        (self.next() >> 54) < u64::from(p_per_1024)
-    }
-    fn below(&mut self, n: u64) -> u64 {
-        if n == 0 { 0 } else { self.next() % n }
-    }
-}
 
 /// How often each fault appears in a case (per 1024 frames or axis updates).
 #[derive(Debug, Clone)]
@@ -188,7 +169,7 @@ struct Generator {
 
 impl Generator {
     fn new(mix: &Mix) -> Self {
-        let mut rng = Rng(mix.seed);
+        let mut rng = Rng::new(mix.seed);
         let n = mix.axes;
         let counts = (0..n).map(|_| rng.next() as i32).collect();
         // Up to ±20 counts/period: below ωmax (20.48 counts per 150 µs at 8192 counts/rev).
@@ -341,7 +322,7 @@ fn run_case(spec: &str, mix: &Mix, totals: &Totals) -> Result<(), TestCaseError>
     let period_ns = (axis.period_s * 1e9).round() as u64;
     // The axes retuned since the last updated frame: that frame flags them.
     let mut retuned = vec![false; n];
-    let mut picker = Rng(mix.seed.rotate_left(17) | 1);
+    let mut picker = Rng::new(mix.seed.rotate_left(17) | 1);
     let prepare = |axes: &[usize], to: &str| {
         Retune::new(axes.to_vec(), n, &FilterSpec::parse(to).unwrap(), &axis)
             .map_err(|e| TestCaseError::fail(format!("{to}: {e}")))

@@ -29,6 +29,7 @@
 //! `sslkf`, its raw fixed-point state, folded into a running hash that is
 //! written every [`HASH_EVERY`] frames; the last frame is written in full.
 
+use encoder_estimator::test_rng::TestRng as Rng;
 use std::fmt::Write as _;
 use std::path::PathBuf;
 
@@ -85,19 +86,6 @@ const SPEEDS: [(i64, i64); 8] = [
     (-3, 10),
     (12, 10),
 ];
-
-/// xorshift64*.
-#[derive(Debug, Clone)]
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        self.0.wrapping_mul(0x2545_F491_4F6C_DD1D)
-    }
-}
 
 /// How one axis moves.
 #[derive(Debug, Clone, Copy)]
@@ -292,7 +280,7 @@ pub fn run(spec_text: &str, build: Build<'_>) -> String {
 fn run_one(spec_text: &str, axis: &AxisConfig, build: Build<'_>, text: &mut String) {
     let mut sut = build(spec_text, axis, AXES);
     let mut motion = axes(axis);
-    let mut rng = Rng(0x9E37_79B9_7F4A_7C15 ^ u64::from(axis.counts_per_rev));
+    let mut rng = Rng::new(0x9E37_79B9_7F4A_7C15 ^ u64::from(axis.counts_per_rev));
     let half_turn = i64::from(axis.counts_per_rev / 2);
     let cpr = f64::from(axis.counts_per_rev);
     // counts·2^16 per period² → rad/s².

@@ -144,13 +144,7 @@ fn damaged_recordings_are_refused_and_whole_ones_read() {
 #[test]
 fn mutated_recordings_never_crash_the_reader() {
     let dir = Scratch::new("mutate");
-    let mut x: u64 = 0x9e37_79b9_7f4a_7c15;
-    let mut next = move || {
-        x ^= x << 13;
-        x ^= x >> 7;
-        x ^= x << 17;
-        x
-    };
+    let mut next = encoder_estimator::test_rng::TestRng::new(0x9e37_79b9_7f4a_7c15).into_fn();
     let mut refused_count = 0;
     for rep in [Representation::HumanReadable, Representation::Iox2Dump] {
         let path = dir.join(format!("{rep:?}.iox2"));

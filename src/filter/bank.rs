@@ -405,15 +405,9 @@ pub(crate) mod testing {
         })
     }
 
-    /// xorshift64: deterministic test inputs.
+    /// The suite's generator as a closure: deterministic test inputs.
     pub(crate) fn rng(seed: u64) -> impl FnMut() -> u64 {
-        let mut x = seed | 1;
-        move || {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            x
-        }
+        crate::test_rng::TestRng::new(seed).into_fn()
     }
 
     /// Axis 0 reset at `counts[0]`, then stepped one period per further

@@ -1264,13 +1264,7 @@ mod tests {
             wide.set_dispatch(Dispatch::Widest);
             let mut base = wide.clone();
             base.set_dispatch(Dispatch::Baseline);
-            let mut x = seed | 1;
-            let mut next = move || {
-                x ^= x << 13;
-                x ^= x >> 7;
-                x ^= x << 17;
-                x
-            };
+            let mut next = crate::test_rng::TestRng::new(seed | 1).into_fn();
             let mut counts = vec![0i32; axes];
             let mut accel = vec![0f32; axes];
             let (mut o1, mut o2) = (vec![AxisEstimate::default(); axes], vec![AxisEstimate::default(); axes]);

@@ -1189,13 +1189,7 @@ mod tests {
             periods in prop_oneof![Just(0u32), Just(1), 1u32..2000, Just(u32::MAX)],
             base in prop_oneof![Just(0u32), Just(axis_status::GAP | axis_status::REINIT)],
         ) {
-            let mut x = seed | 1;
-            let mut next = move || {
-                x ^= x << 13;
-                x ^= x >> 7;
-                x ^= x << 17;
-                x
-            };
+            let mut next = crate::test_rng::TestRng::new(seed | 1).into_fn();
             let specials = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -0.0, 1e-40, f32::MAX];
             let mut samples = vec![AxisSample::default(); n];
             let mut last = vec![0i32; n];
