@@ -8,7 +8,14 @@
 #      against the commanded sine: RMS < 0.05 rev/s, |mean| < 0.01, valid
 #      >= 95 % of the samples (compare.py's figures are printed);
 #   2. bad modparams fail loadrt with one line naming them;
-#   3. unloadrt while the thread runs, then loadrt again, at another period.
+#   3. unloadrt while the thread runs, then loadrt again, at another period;
+#   4. examples/linuxcnc/compare-rt.hal with a busy loop on every core (the
+#      load of issue 36's goals): RMS velocity error against the commanded
+#      speed, as a ratio to LinuxCNC's `encoder`, on the six profiles (sine,
+#      ramp, constant at 100 and 1000 ppr), one filter spec each: `sslkf`
+#      <= 0.9 on every profile, `sslkf:edges` <= 0.5 on every profile but the
+#      100 ppr ramp (measured 0.56-0.62 there, docs/linuxcnc.md says why;
+#      checked <= 0.9), `valid` on >= 99.9 % of the ticks after the first 2 s.
 #
 #   sudo linuxcnc/hal/test-rt.sh [--static] [LIBDIR]     (default: target/release)
 set -euo pipefail
@@ -23,13 +30,20 @@ static=()
 if [ "${1:-}" = "--static" ]; then static=(--static); shift; fi
 libdir="${1:-$root/target/release}"
 OUT_DIR=/tmp "$here/build-rt.sh" --install "${static[@]}" "$libdir" >/dev/null
+# compare-rt.hal also loads edge_age (.ci/linuxcnc installs it too).
+(cd /tmp && halcompile --install "$here/edge_age.comp" >/dev/null)
 user="eert$$"
 dir="/var/tmp/encoder-estimator-rt-test-$user"
 useradd --create-home --shell /bin/sh "$user"
-cleanup() { userdel -r "$user" 2>/dev/null || true; rm -rf "$dir"; }
+hogs=()
+cleanup() {
+    for pid in "${hogs[@]}"; do kill "$pid" 2>/dev/null || true; done
+    userdel -r "$user" 2>/dev/null || true; rm -rf "$dir"
+}
 trap cleanup EXIT
 mkdir -p "$dir"
-cp "$root/examples/linuxcnc/sim-spindle-rt.hal" "$root/examples/linuxcnc/compare.py" "$dir/"
+cp "$root/examples/linuxcnc/sim-spindle-rt.hal" "$root/examples/linuxcnc/compare-rt.hal" \
+    "$root/examples/linuxcnc/compare.py" "$dir/"
 as_user() {
     timeout --kill-after=5 60 unshare --mount --ipc --propagation private sh -c \
         "mount -t tmpfs -o mode=1777 tmpfs /tmp && mount -t tmpfs -o mode=1777 tmpfs /dev/shm && \
@@ -87,4 +101,53 @@ chown "$user" "$dir/unload.hal"
 out="$(as_user 'halrun -f unload.hal' 2>&1)" || fail "unload.hal: $out"
 [ "$(grep -c '^TRUE$' <<<"$out")" = 2 ] || fail "unload.hal: $out"
 echo "test-rt: unloadrt while running and loadrt again: ok"
+
+# 4. the comparison under load: a busy loop on every core for the session.
+# The goals are for a servo thread that keeps its ticks beside the loops; a
+# session that lost more than 2 % of them (the machine busier than that:
+# other builds, a noisy neighbour) measures the overload, not the filter, and
+# is run again, at most three times; the check fails if none kept its ticks.
+compare_under_load() {
+    for _ in $(seq "$(nproc)"); do
+        ( while :; do :; done ) &
+        hogs+=("$!")
+    done
+    chown -R "$user" "$dir"
+    local out
+    out="$(as_user 'halrun -f compare-rt.hal' 2>&1)" || fail "compare-rt.hal: $out"
+    for pid in "${hogs[@]}"; do kill "$pid" 2>/dev/null || true; done
+    hogs=()
+    as_user 'python3 compare.py --json compare-rt-0.samples compare-rt-1.samples compare-rt-2.samples' \
+        >"$dir/compare-rt.json" || fail "compare.py on compare-rt.hal's samples"
+    python3 - "$dir/compare-rt.json" <<'PY'
+import json, sys
+r = json.load(open(sys.argv[1]))
+s = r["servo"]
+print(f"test-rt: under load: valid {s['valid_pct_min']:.2f} % of {s['samples']} ticks (worst axis), "
+      f"lost {s['lost']}, step-ns p50 {s['step_ns_p50']:.0f} p99 {s['step_ns_p99']:.0f}")
+if s["lost"] > 0.02 * s["samples"]:
+    print(f"test-rt: under load: the servo thread lost {s['lost']} ticks, over 2 %: the machine is busier than the goals' load")
+    sys.exit(3)
+bad = []
+for q in r["ratios"]:
+    edges = "edges" in q["estimator"]
+    bound = 0.9 if not edges or (q["profile"] == "ramp" and q["ppr"] == 100) else 0.5
+    ok = q["ratio"] <= bound
+    print(f"test-rt: under load: {q['profile']} {q['ppr']} ppr {q['estimator']}: RMS {q['rms']:.4f} "
+          f"/ LinuxCNC {q['lcnc_rms']:.4f} = {q['ratio']:.2f} (<= {bound}: {'ok' if ok else 'NO'})")
+    bad += [] if ok else [q]
+if len(r["ratios"]) != 12:
+    bad.append(f"{len(r['ratios'])} ratios, expected 12")
+if s["valid_pct_min"] < 99.9:
+    bad.append("valid")
+sys.exit(1 if bad else 0)
+PY
+}
+for attempt in 1 2 3; do
+    rc=0; compare_under_load || rc=$?
+    [ "$rc" = 0 ] && break
+    [ "$rc" = 3 ] || fail "compare-rt.hal under load: a goal above does not hold"
+    [ "$attempt" = 3 ] && fail "compare-rt.hal under load: three sessions lost over 2 % of their ticks"
+done
+echo "test-rt: compare-rt.hal under load: ok"
 echo "test-rt: ok"
