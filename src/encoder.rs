@@ -284,6 +284,150 @@ impl Simulation {
     }
 }
 
+/// How a real incremental encoder places its edges (all zero: the ideal
+/// encoder [`quantise`] models, whose four edges per line sit exactly a
+/// quarter line apart).
+///
+/// A line (4 counts, 360 electrical degrees) has four edges: A rises at 0°,
+/// B rises at 90° + `phase_deg`, A falls at 180° + `duty_deg`, B falls at
+/// 270° + `phase_deg` + `duty_deg` (both channels high for 180° + `duty_deg`).
+/// The four offsets, in counts, are taken about their mean, so the encoder's
+/// zero is the ideal one's on average. `eccentricity_lines` adds a
+/// once-per-revolution error to every edge, `ε · sin(2π · edge / counts_per_rev)`
+/// lines (a disc mounted off-centre). `jitter_ns` is the RMS of a Gaussian
+/// error of each reported edge time (the count changes at the true edge).
+/// `missing_ppm` and `extra_ppm`: per million edges crossed, a count the
+/// decoder loses or counts twice (a glitch on a line), a lasting error of one
+/// count from then on, as a real decoder's would be.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct EncoderErrors {
+    /// A/B phase error, electrical degrees (B's edges late by it).
+    pub phase_deg: f64,
+    /// Duty-cycle error, electrical degrees (falling edges late by it).
+    pub duty_deg: f64,
+    /// Once-per-revolution edge position error, fraction of a line (amplitude).
+    pub eccentricity_lines: f64,
+    /// RMS edge-time jitter, ns.
+    pub jitter_ns: f64,
+    /// Lost counts per million edges crossed.
+    pub missing_ppm: f64,
+    /// Doubled counts per million edges crossed.
+    pub extra_ppm: f64,
+}
+
+/// A value of [`EncoderErrors`] out of its range (the name of the field and why).
+#[derive(Debug, Clone, PartialEq)]
+pub struct EncoderErrorsInvalid(pub String);
+
+impl core::fmt::Display for EncoderErrorsInvalid {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for EncoderErrorsInvalid {}
+
+impl EncoderErrors {
+    /// The ideal encoder.
+    pub const IDEAL: Self = Self {
+        phase_deg: 0.0,
+        duty_deg: 0.0,
+        eccentricity_lines: 0.0,
+        jitter_ns: 0.0,
+        missing_ppm: 0.0,
+        extra_ppm: 0.0,
+    };
+
+    /// Whether every error is zero.
+    pub fn is_ideal(&self) -> bool {
+        *self == Self::IDEAL
+    }
+
+    /// Checks the ranges in which edges stay in order: |phase|, |duty| and
+    /// |phase + duty| below 90° (an edge may not pass its neighbour),
+    /// eccentricity in [0, 1) line, jitter in [0, 10⁹) ns, the rates in
+    /// [0, 10⁶] per million.
+    pub fn validate(&self) -> Result<(), EncoderErrorsInvalid> {
+        let bad =
+            |what: &str, v: f64, why: &str| Err(EncoderErrorsInvalid(format!("{what} {v}: {why}")));
+        for (what, v) in [
+            ("phase error", self.phase_deg),
+            ("duty error", self.duty_deg),
+        ] {
+            if !(v.is_finite() && v.abs() < 90.0) {
+                return bad(what, v, "must be within ±90 electrical degrees");
+            }
+        }
+        if (self.phase_deg + self.duty_deg).abs() >= 90.0 {
+            return bad(
+                "phase + duty error",
+                self.phase_deg + self.duty_deg,
+                "must be within ±90 electrical degrees",
+            );
+        }
+        if !(self.eccentricity_lines.is_finite() && (0.0..1.0).contains(&self.eccentricity_lines)) {
+            return bad(
+                "eccentricity",
+                self.eccentricity_lines,
+                "must be in [0, 1) line",
+            );
+        }
+        if !(self.jitter_ns.is_finite() && (0.0..1e9).contains(&self.jitter_ns)) {
+            return bad("edge jitter", self.jitter_ns, "must be in [0, 1e9) ns");
+        }
+        for (what, v) in [
+            ("missing edges", self.missing_ppm),
+            ("extra edges", self.extra_ppm),
+        ] {
+            if !(v.is_finite() && (0.0..=1e6).contains(&v)) {
+                return bad(what, v, "must be in [0, 1e6] per million");
+            }
+        }
+        Ok(())
+    }
+
+    /// The offset of edge `b` (the one between counts b−1 and b) from its
+    /// ideal place, counts.
+    pub fn edge_offset(&self, b: i64, counts_per_rev: u32) -> f64 {
+        let o = [
+            0.0,
+            self.phase_deg,
+            self.duty_deg,
+            self.phase_deg + self.duty_deg,
+        ];
+        let mean = (self.phase_deg + self.duty_deg) / 2.0;
+        let quarter = (o[b.rem_euclid(4) as usize] - mean) / 90.0;
+        let ecc = if self.eccentricity_lines == 0.0 {
+            0.0
+        } else {
+            let turn = b.rem_euclid(i64::from(counts_per_rev)) as f64 / f64::from(counts_per_rev);
+            4.0 * self.eccentricity_lines * (TAU * turn).sin()
+        };
+        quarter + ecc
+    }
+
+    /// The count of this encoder at angle `theta`: the last edge at or
+    /// before it ([`quantise`] for the ideal encoder; lost and doubled counts
+    /// are the tracker's, not a function of the angle).
+    pub fn quantise(&self, theta: f64, counts_per_rev: u32) -> i64 {
+        let n = quantise(theta, counts_per_rev);
+        if self.phase_deg == 0.0 && self.duty_deg == 0.0 && self.eccentricity_lines == 0.0 {
+            return n;
+        }
+        let x = theta / TAU * f64::from(counts_per_rev);
+        let at = |b: i64| b as f64 + self.edge_offset(b, counts_per_rev);
+        // Edges stay in order (validate), and move at most 4 + 1 counts: a few steps.
+        let mut c = n;
+        while at(c + 1) <= x {
+            c += 1;
+        }
+        while at(c) > x {
+            c -= 1;
+        }
+        c
+    }
+}
+
 /// Sub-intervals of a period searched for the last count change (an excursion
 /// that leaves and re-enters a count within one of them is not seen).
 pub const EDGE_SEARCH_STEPS: u32 = 16;
@@ -327,8 +471,16 @@ pub struct EdgeTracker {
     clock_hz: f64,
     /// Exact time of the last edge so far.
     last_edge_s: Option<f64>,
-    /// The previous sample: (k, count).
+    /// The previous sample: (k, count of the encoder's edges, no slips).
     prev: Option<(u64, i64)>,
+    /// The encoder's edge placement ([`EncoderErrors::IDEAL`] by default).
+    errors: EncoderErrors,
+    /// The last edge's time as the capture unit saw it (with jitter).
+    reported_edge_s: Option<f64>,
+    /// Counts lost (−) or doubled (+) by the decoder so far.
+    slip: i64,
+    /// xorshift64* state of the jitter and slips (deterministic per seed).
+    rng: u64,
 }
 
 impl EdgeTracker {
@@ -344,7 +496,72 @@ impl EdgeTracker {
             clock_hz,
             last_edge_s: None,
             prev: None,
+            errors: EncoderErrors::IDEAL,
+            reported_edge_s: None,
+            slip: 0,
+            rng: 0x9E37_79B9_7F4A_7C15,
         }
+    }
+
+    /// Follow `sim` on a real encoder: its edges placed by `errors` (checked
+    /// with [`EncoderErrors::validate`]), its jitter and slips drawn from a
+    /// generator started at `seed` (the same seed, the same run).
+    pub fn with_errors(
+        sim: Simulation,
+        clock_mhz: f64,
+        errors: EncoderErrors,
+        seed: u64,
+    ) -> Result<Self, EncoderErrorsInvalid> {
+        errors.validate()?;
+        let mut sut = Self::new(sim, clock_mhz);
+        sut.errors = errors;
+        sut.rng = seed.max(1);
+        Ok(sut)
+    }
+
+    /// The encoder's edge placement.
+    pub fn errors(&self) -> &EncoderErrors {
+        &self.errors
+    }
+
+    /// The next 64 bits of the tracker's xorshift64* generator.
+    fn draw(&mut self) -> u64 {
+        self.rng ^= self.rng >> 12;
+        self.rng ^= self.rng << 25;
+        self.rng ^= self.rng >> 27;
+        self.rng.wrapping_mul(0x2545_F491_4F6C_DD1D)
+    }
+
+    /// Uniform in (0, 1).
+    fn uniform(&mut self) -> f64 {
+        ((self.draw() >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    }
+
+    /// The count slips of `crossed` edges crossed in direction `dir` (±1).
+    fn slips(&mut self, crossed: u64, dir: i64) -> i64 {
+        let (miss, extra) = (self.errors.missing_ppm * 1e-6, self.errors.extra_ppm * 1e-6);
+        if miss == 0.0 && extra == 0.0 {
+            return 0;
+        }
+        let mut slip = 0;
+        for _ in 0..crossed.min(1 << 16) {
+            let u = self.uniform();
+            if u < miss {
+                slip -= dir;
+            } else if u < miss + extra {
+                slip += dir;
+            }
+        }
+        slip
+    }
+
+    /// A Gaussian draw of the edge-time jitter, s.
+    fn jitter_s(&mut self) -> f64 {
+        if self.errors.jitter_ns == 0.0 {
+            return 0.0;
+        }
+        let (u1, u2) = (self.uniform(), self.uniform());
+        self.errors.jitter_ns * 1e-9 * (-2.0 * u1.ln()).sqrt() * (TAU * u2).cos()
     }
 
     /// The simulation followed.
@@ -355,18 +572,32 @@ impl EdgeTracker {
     /// Sample `k` and the exact time of the last edge at or before it (`None`:
     /// no count change since the first sample). Call with k = 0, 1, 2, ...;
     /// after any other `k` only the period ending at `k` is searched.
+    /// On a real encoder ([`EdgeTracker::with_errors`]) the count is that
+    /// encoder's, with its slips, and the edge time the true one (without
+    /// jitter: [`EdgeTracker::next`] reports the jittered one).
     pub fn sample(&mut self, k: u64) -> (Sample, Option<f64>) {
-        let s = self.sim.sample(k);
+        let mut s = self.sim.sample(k);
+        if !self.errors.is_ideal() {
+            s.count = self.errors.quantise(s.truth.theta, self.sim.counts_per_rev);
+        }
         let follows = matches!(self.prev, Some((pk, _)) if pk + 1 == k);
         if k > 0 {
             if !follows {
                 self.last_edge_s = None;
+                self.reported_edge_s = None;
             }
             if let Some(t) = self.last_change(k, s.count) {
                 self.last_edge_s = Some(t);
+                let jitter = self.jitter_s();
+                self.reported_edge_s = Some(t + jitter);
+            }
+            if let Some((_, pc)) = self.prev.filter(|_| follows) {
+                let moved = s.count - pc;
+                self.slip += self.slips(moved.unsigned_abs(), moved.signum());
             }
         }
         self.prev = Some((k, s.count));
+        s.count += self.slip;
         (s, self.last_edge_s)
     }
 
@@ -376,11 +607,13 @@ impl EdgeTracker {
     /// evaluations; at t ≈ 1 s the bisection ends after 35 halvings: see
     /// `cargo bench --bench edges -- source`).
     pub fn next(&mut self, k: u64) -> (Sample, u32) {
-        if self.clock_hz == 0.0 {
+        if self.clock_hz == 0.0 && self.errors.is_ideal() {
             (self.last_edge_s, self.prev) = (None, None);
             return (self.sim.sample(k), u32::MAX);
         }
-        let (s, edge) = self.sample(k);
+        let (s, _) = self.sample(k);
+        // The jittered edge is never reported after the sample that sees it.
+        let edge = self.reported_edge_s.map(|t| t.min(s.t));
         (s, self.age_ns(s.t, edge))
     }
 
@@ -406,7 +639,10 @@ impl EdgeTracker {
     fn last_change(&self, k: u64, count: i64) -> Option<f64> {
         let t1 = k as f64 * self.sim.period_s;
         let t0 = (k - 1) as f64 * self.sim.period_s;
-        let at = |t: f64| quantise(self.sim.profile.state(t).theta, self.sim.counts_per_rev);
+        let at = |t: f64| {
+            self.errors
+                .quantise(self.sim.profile.state(t).theta, self.sim.counts_per_rev)
+        };
         let steps = EDGE_SEARCH_STEPS;
         let sub = |j: u32| t0 + (t1 - t0) * f64::from(j) / f64::from(steps);
         // From the end backwards: the last sub-instant whose count differs.
@@ -685,5 +921,232 @@ mod tests {
         // α(0) = 2π·(0.6·1 + 0.3·2.3 + 0.1·5.7) = 2π·1.86.
         assert!((start.alpha - TAU * 1.86).abs() < 1e-12);
         assert_eq!(sut.max_speed(1.0), 1.0);
+    }
+
+    /// The edges a tracker reports at a constant speed fine enough for one
+    /// edge per period at most: (the count after it, its true time).
+    fn edge_times(errors: EncoderErrors, omega: f64, cpr: u32, n: u64) -> Vec<(i64, f64)> {
+        let sim = Simulation {
+            profile: Profile::Constant { omega },
+            counts_per_rev: cpr,
+            period_s: 1e-5,
+        };
+        let mut sut = EdgeTracker::with_errors(sim, 10.0, errors, 1).unwrap();
+        let mut out: Vec<(i64, f64)> = Vec::new();
+        for k in 0..=n {
+            let (s, edge) = sut.sample(k);
+            if let Some(t) = edge {
+                if out.last().is_none_or(|&(c, _)| c != s.count) {
+                    out.push((s.count, t));
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn ideal_errors_are_the_ideal_tracker_works() {
+        let sim = paper_drive(Profile::Sine {
+            omega_amp: 40.0,
+            freq_hz: 3.0,
+        });
+        let mut ideal = EdgeTracker::new(sim, 10.0);
+        let mut sut = EdgeTracker::with_errors(sim, 10.0, EncoderErrors::IDEAL, 7).unwrap();
+        for k in 0..5000 {
+            assert_eq!(ideal.next(k), sut.next(k), "sample {k}");
+        }
+    }
+
+    #[test]
+    fn phase_and_duty_errors_move_the_quarter_edges_works() {
+        // φ = 10°, δ = 6°: within a line the edges sit at 0°, 100°, 186°, 286°
+        // (independently: A rises at 0, B at 90 + φ, A falls at 180 + δ, B at
+        // 270 + φ + δ), so the intervals between consecutive edges are 100,
+        // 86, 100 and 74 electrical degrees, and every fourth edge is a whole
+        // line (360°) after its own kind.
+        let errors = EncoderErrors {
+            phase_deg: 10.0,
+            duty_deg: 6.0,
+            ..EncoderErrors::IDEAL
+        };
+        let cpr = 400;
+        let omega = 2.0; // rad/s: 127 counts/s, an edge per 787 periods of 10 µs
+        let deg_s = TAU / f64::from(cpr) / 4.0 / 90.0 / omega * 4.0; // s per electrical degree
+        let edges = edge_times(errors, omega, cpr, 200_000);
+        assert!(edges.len() > 200, "{} edges", edges.len());
+        for w in edges.windows(5) {
+            let (c, t) = w[0];
+            let expect = match c.rem_euclid(4) {
+                0 => 100.0, // the next edge is B's rise (count 1)
+                1 => 86.0,
+                2 => 100.0,
+                _ => 74.0,
+            };
+            let got = (w[1].1 - t) / deg_s;
+            assert!(
+                (got - expect).abs() < 0.01,
+                "edge after count {c}: {got}° not {expect}°"
+            );
+            let line = (w[4].1 - t) / deg_s;
+            assert!(
+                (line - 360.0).abs() < 0.01,
+                "a line from count {c}: {line}°"
+            );
+        }
+    }
+
+    #[test]
+    fn eccentricity_is_once_per_revolution_works() {
+        let errors = EncoderErrors {
+            eccentricity_lines: 0.1,
+            ..EncoderErrors::IDEAL
+        };
+        let cpr = 1000;
+        // 0.1 line = 0.4 count at a quarter and three quarters of a turn, 0 at 0 and a half.
+        for (b, expect) in [(0, 0.0), (250, 0.4), (500, 0.0), (750, -0.4), (1250, 0.4)] {
+            let got = errors.edge_offset(b, cpr);
+            assert!((got - expect).abs() < 1e-12, "edge {b}: {got}");
+        }
+        // The count follows the moved edge: edge 250 sits at 250.4 counts.
+        let theta = |x: f64| x / f64::from(cpr) * TAU;
+        assert_eq!(errors.quantise(theta(250.3), cpr), 249);
+        assert_eq!(errors.quantise(theta(250.5), cpr), 250);
+    }
+
+    #[test]
+    fn jitter_moves_the_reported_edge_by_its_rms_works() {
+        let omega = 30.0;
+        let sim = Simulation {
+            profile: Profile::Constant { omega },
+            counts_per_rev: 8192,
+            period_s: 1e-3,
+        };
+        let errors = EncoderErrors {
+            jitter_ns: 200.0,
+            ..EncoderErrors::IDEAL
+        };
+        let mut ideal = EdgeTracker::new(sim, 1000.0);
+        let mut sut = EdgeTracker::with_errors(sim, 1000.0, errors, 3).unwrap();
+        let mut d2 = 0.0;
+        let n = 20_000;
+        for k in 0..n {
+            let ((s0, a0), (s1, a1)) = (ideal.next(k), sut.next(k));
+            assert_eq!(s0.count, s1.count, "jitter moves the time, not the count");
+            if k > 0 {
+                let d = f64::from(a1) - f64::from(a0);
+                d2 += d * d;
+            }
+        }
+        let rms = (d2 / (n - 1) as f64).sqrt();
+        // 1 GHz capture: the RMS of the age differences is the jitter's.
+        assert!((rms - 200.0).abs() < 10.0, "RMS {rms} ns");
+    }
+
+    #[test]
+    fn missing_and_extra_edges_slip_the_count_works() {
+        let omega = 100.0;
+        let sim = Simulation {
+            profile: Profile::Constant { omega },
+            counts_per_rev: 8192,
+            period_s: 1e-3,
+        };
+        let run = |errors: EncoderErrors| {
+            let mut sut = EdgeTracker::with_errors(sim, 10.0, errors, 5).unwrap();
+            let got = (0..=1000).map(|k| sut.next(k).0.count).last().unwrap();
+            (got, sim.sample(1000).count)
+        };
+        let all_lost = EncoderErrors {
+            missing_ppm: 1e6,
+            ..EncoderErrors::IDEAL
+        };
+        let mut sut = EdgeTracker::with_errors(sim, 10.0, all_lost, 5).unwrap();
+        assert!(
+            (0..1000).all(|k| sut.next(k).0.count == 0),
+            "every edge lost: the count stays"
+        );
+        let (got, ideal) = run(EncoderErrors {
+            extra_ppm: 1e6,
+            ..EncoderErrors::IDEAL
+        });
+        assert_eq!(got, 2 * ideal, "every edge doubled");
+        // 1000 per million over the 130 000 edges of 1 s: about 130 lost (Poisson, ±5σ).
+        let (got, ideal) = run(EncoderErrors {
+            missing_ppm: 1000.0,
+            ..EncoderErrors::IDEAL
+        });
+        let lost = ideal - got;
+        let mean = ideal as f64 * 1e-3;
+        assert!(
+            (lost as f64 - mean).abs() < 5.0 * mean.sqrt(),
+            "{lost} lost of {ideal}, expected ≈ {mean}"
+        );
+    }
+
+    #[test]
+    fn out_of_range_errors_are_refused_by_name_works() {
+        for (e, name) in [
+            (
+                EncoderErrors {
+                    phase_deg: 90.0,
+                    ..EncoderErrors::IDEAL
+                },
+                "phase error",
+            ),
+            (
+                EncoderErrors {
+                    duty_deg: f64::NAN,
+                    ..EncoderErrors::IDEAL
+                },
+                "duty error",
+            ),
+            (
+                EncoderErrors {
+                    phase_deg: 50.0,
+                    duty_deg: 45.0,
+                    ..EncoderErrors::IDEAL
+                },
+                "phase + duty",
+            ),
+            (
+                EncoderErrors {
+                    eccentricity_lines: 1.0,
+                    ..EncoderErrors::IDEAL
+                },
+                "eccentricity",
+            ),
+            (
+                EncoderErrors {
+                    jitter_ns: -1.0,
+                    ..EncoderErrors::IDEAL
+                },
+                "edge jitter",
+            ),
+            (
+                EncoderErrors {
+                    missing_ppm: 2e6,
+                    ..EncoderErrors::IDEAL
+                },
+                "missing edges",
+            ),
+            (
+                EncoderErrors {
+                    extra_ppm: -1.0,
+                    ..EncoderErrors::IDEAL
+                },
+                "extra edges",
+            ),
+        ] {
+            let err = e.validate().unwrap_err().to_string();
+            assert!(err.starts_with(name), "{err}");
+        }
+        assert!(
+            EncoderErrors {
+                phase_deg: -45.0,
+                duty_deg: 44.0,
+                ..EncoderErrors::IDEAL
+            }
+            .validate()
+            .is_ok()
+        );
     }
 }
