@@ -16,6 +16,7 @@ mod inputs;
 mod observe;
 mod offline_disturbance;
 mod prometheus;
+mod real_encoder;
 mod reliability;
 mod remote;
 mod serve;

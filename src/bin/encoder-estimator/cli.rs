@@ -1,6 +1,7 @@
 //! The command line: the contract of DESIGN.md §5. Names here are relied on
 //! by scripts; add, never rename.
 
+use crate::encoder_args::EncoderArgs;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use encoder_estimator::encoder::Profile;
 use std::f64::consts::TAU;
@@ -282,6 +283,9 @@ pub struct SourceArgs {
     /// 150 µs period, 128 do not; without edges ≈ 40 ns an axis).
     #[arg(long, default_value_t = 10.0, conflicts_with = "replay")]
     pub edge_clock_mhz: f64,
+    /// The simulated encoder's imperfections (default: ideal).
+    #[command(flatten)]
+    pub encoder: EncoderArgs,
     /// Stop after this many frames (default: run until SIGINT/SIGTERM).
     #[arg(long)]
     pub frames: Option<u64>,
@@ -517,6 +521,9 @@ pub struct EvaluateArgs {
     /// --replay: a recording has the edge ages its source sent).
     #[arg(long, default_value_t = 10.0, conflicts_with = "replay")]
     pub edge_clock_mhz: f64,
+    /// The simulated encoder's imperfections (default: ideal).
+    #[command(flatten)]
+    pub encoder: EncoderArgs,
     /// Write one row per sample (`-` for stdout).
     #[arg(long)]
     pub csv: Option<PathBuf>,
@@ -916,7 +923,7 @@ impl ToArgv for SourceArgs {
         // --replay takes the axes and the motion from the file (the simulation's
         // flags conflict with it), and --speed needs --replay.
         let sim = |v: Option<String>| v.filter(|_| self.replay.is_none());
-        vec![
+        let mut fields = vec![
             ("instance", some(&self.instance.instance)),
             ("axes", sim(some(self.axes))),
             ("period_us", some(self.period_us)),
@@ -928,6 +935,15 @@ impl ToArgv for SourceArgs {
             ("counts_per_rev", sim(some(self.counts_per_rev))),
             ("ff", sim(some(self.ff))),
             ("edge_clock_mhz", sim(some(self.edge_clock_mhz))),
+        ];
+        // The encoder's flags, where they are not the ideal encoder's default.
+        fields.extend(
+            self.encoder
+                .fields()
+                .into_iter()
+                .map(|(name, v)| (name, sim(some(v)).filter(|_| v != 0.0))),
+        );
+        fields.extend([
             ("frames", opt(&self.frames)),
             ("cpu", opt(&self.cpu)),
             ("priority", some(self.priority)),
@@ -938,7 +954,8 @@ impl ToArgv for SourceArgs {
             ("json", flag(self.json)),
             ("replay", path(&self.replay)),
             ("speed", some(self.speed).filter(|_| self.replay.is_some())),
-        ]
+        ]);
+        fields
     }
 }
 

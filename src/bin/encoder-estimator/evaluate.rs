@@ -85,7 +85,7 @@ pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
         writeln!(w).map_err(&csv_err)?;
     }
 
-    let mut edges = EdgeTracker::new(sim, args.edge_clock_mhz);
+    let mut edges = EdgeTracker::with_errors(sim, args.edge_clock_mhz, args.encoder.errors()?, 1)?;
     let first = edges.next(0).0;
     for b in &mut banks {
         b.reset_axis(0, first.count as i32);
@@ -157,6 +157,7 @@ pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
             "samples": setup.samples,
             "period_s": setup.axis.period_s,
             "counts_per_rev": setup.axis.counts_per_rev,
+            "encoder": args.encoder.json(),
             "startup_samples": skip,
             "elapsed_s": elapsed_s,
             "filters": metrics,

@@ -6,6 +6,7 @@ mod bench_child;
 mod check;
 mod cli;
 mod design;
+mod encoder_args;
 mod evaluate;
 mod monitor;
 mod plot;

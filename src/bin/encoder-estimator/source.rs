@@ -156,6 +156,7 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
     }
     // One edge tracker per axis: the counts and, with a capture clock, the
     // age of each axis's last edge (what an eQEP capture unit latches).
+    let errors = args.encoder.errors()?;
     let mut sims: Vec<EdgeTracker> = (0..args.axes)
         .map(|i| {
             let sim = Simulation {
@@ -163,9 +164,10 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
                 counts_per_rev: args.counts_per_rev,
                 period_s,
             };
-            EdgeTracker::new(sim, args.edge_clock_mhz)
+            // One generator per axis: their jitter and slips differ.
+            EdgeTracker::with_errors(sim, args.edge_clock_mhz, errors, i as u64 + 1)
         })
-        .collect();
+        .collect::<Result<_, _>>()?;
     let mut source = SampleSource::new(&args.instance.instance, args.axes).context("source")?;
     source.set_next_sequence(args.first_sequence);
     let mut frame = vec![AxisSample::default(); args.axes];

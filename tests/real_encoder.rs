@@ -1,0 +1,233 @@
+//! Issue 39, item 1: a real encoder in the simulation. `evaluate` and
+//! `source` place the edges of an encoder with A/B phase and duty-cycle
+//! errors, eccentricity, edge-time jitter and lost or doubled counts
+//! (`EncoderErrors`). The reference figures are the issue's, measured with a
+//! Python source of its author's that placed the edges of such an encoder
+//! (T = 1 ms, 8192 counts/rev, constant speed, a real `serve`): an
+//! independent model, not this code.
+
+use std::process::{Command, Output};
+
+fn run(cmd: &str, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_encoder-estimator"))
+        .arg(cmd)
+        .args(args)
+        .output()
+        .expect("the binary runs")
+}
+
+/// `evaluate --json` on the issue's drive: constant `omega` rad/s, T = 1 ms,
+/// 8192 counts/rev, 6 s; `sslkf` and `sslkf:edges`; the RMS speed errors.
+fn rms(omega: f64, encoder: &[&str]) -> (f64, f64, serde_json::Value) {
+    let rpm = (omega * 60.0 / core::f64::consts::TAU).to_string();
+    let mut args = vec![
+        "--json",
+        "--profile",
+        "constant",
+        "--speed-rpm",
+        &rpm,
+        "--period-us",
+        "1000",
+        "--counts-per-rev",
+        "8192",
+        "--duration-ms",
+        "6000",
+        "--filters",
+        "sslkf,sslkf:edges",
+    ];
+    args.extend_from_slice(encoder);
+    let out = run("evaluate", &args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let f = |i: usize| v["filters"][i]["velocity_rms_error"].as_f64().unwrap();
+    (f(0), f(1), v)
+}
+
+const PHASE_10_DUTY_6: [&str; 4] = ["--phase-error-deg", "10", "--duty-error-deg", "6"];
+const PHASE_3_DUTY_2: [&str; 4] = ["--phase-error-deg", "3", "--duty-error-deg", "2"];
+
+#[test]
+fn evaluate_real_encoder_matches_the_issues_measurement_works() {
+    // The issue's table: speed, encoder, sslkf RMS, sslkf:edges RMS (rad/s).
+    let table: [(f64, &[&str], f64, f64); 6] = [
+        (0.5, &[], 0.228, 0.00003),
+        (0.5, &PHASE_10_DUTY_6, 0.234, 0.0877),
+        (3.0, &[], 0.201, 0.00008),
+        (3.0, &PHASE_3_DUTY_2, 0.201, 0.0089),
+        (3.0, &PHASE_10_DUTY_6, 0.199, 0.0290),
+        (30.0, &PHASE_10_DUTY_6, 0.229, 0.0509),
+    ];
+    for (omega, encoder, counts, edges) in table {
+        let (got_counts, got_edges, v) = rms(omega, encoder);
+        eprintln!(
+            "{omega} rad/s {encoder:?}: sslkf {got_counts:.4} (issue {counts}), sslkf:edges {got_edges:.3e} (issue {edges})"
+        );
+        // sslkf sees counts only: the edges' places move its noise little.
+        assert!(
+            (got_counts / counts - 1.0).abs() < 0.1,
+            "{omega} {encoder:?}: sslkf {got_counts} vs {counts}"
+        );
+        // The edge filter's error is the edges' displacement: within 10 %
+        // of the issue's (its own run, its own start), and for the ideal
+        // encoder within the same order of magnitude (≤ 10⁻⁴ rad/s).
+        if encoder.is_empty() {
+            assert!(got_edges < 1e-4, "{omega}: ideal sslkf:edges {got_edges}");
+        } else {
+            assert!(
+                (got_edges / edges - 1.0).abs() < 0.1,
+                "{omega} {encoder:?}: sslkf:edges {got_edges} vs {edges}"
+            );
+        }
+        let phase = if encoder.is_empty() {
+            0.0
+        } else {
+            encoder[1].parse().unwrap()
+        };
+        assert_eq!(
+            v["encoder"]["phase_error_deg"].as_f64(),
+            Some(phase),
+            "--json names the encoder"
+        );
+    }
+}
+
+#[test]
+fn evaluate_ideal_flags_are_the_default_encoder_works() {
+    let zero = [
+        "--phase-error-deg",
+        "0",
+        "--duty-error-deg",
+        "0",
+        "--eccentricity-lines",
+        "0",
+        "--edge-jitter-ns",
+        "0",
+        "--missing-edges-ppm",
+        "0",
+        "--extra-edges-ppm",
+        "0",
+    ];
+    let (_, _, a) = rms(3.0, &[]);
+    let (_, _, b) = rms(3.0, &zero);
+    assert_eq!(
+        a["filters"], b["filters"],
+        "zero errors are the ideal encoder, to the bit"
+    );
+    for k in [
+        "phase_error_deg",
+        "duty_error_deg",
+        "eccentricity_lines",
+        "edge_jitter_ns",
+        "missing_edges_ppm",
+        "extra_edges_ppm",
+    ] {
+        assert_eq!(a["encoder"][k].as_f64(), Some(0.0), "{k}");
+    }
+}
+
+#[test]
+fn evaluate_jitter_and_lost_counts_reach_the_estimate_works() {
+    // Jitter of 2 µs at 3 rad/s moves an edge by 2 µs × 3911 counts/s ≈ 0.008
+    // count: the edge filter's noise grows from 8·10⁻⁵ rad/s by far more than
+    // 10×, and stays far below counts-only sslkf's.
+    let (counts, edges, _) = rms(3.0, &["--edge-jitter-ns", "2000"]);
+    assert!(
+        edges > 1e-3 && edges < counts / 5.0,
+        "jitter: sslkf:edges {edges}, sslkf {counts}"
+    );
+    // A lost count every 10 000 edges: the position ends about 2.3 counts
+    // short (23 466 edges in 6 s), the speed does not drift.
+    let out = run(
+        "evaluate",
+        &[
+            "--csv",
+            "-",
+            "--profile",
+            "constant",
+            "--speed-rpm",
+            "28.6479",
+            "--period-us",
+            "1000",
+            "--counts-per-rev",
+            "8192",
+            "--duration-ms",
+            "6000",
+            "--filters",
+            "sslkf",
+            "--missing-edges-ppm",
+            "100",
+        ],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    let last: Vec<f64> = text
+        .lines()
+        .last()
+        .unwrap()
+        .split(',')
+        .map(|x| x.parse().unwrap())
+        .collect();
+    // k, t, true θ, true ω, true α, count
+    let ideal = (last[2] / core::f64::consts::TAU * 8192.0).floor();
+    let lost = ideal - last[5];
+    assert!(
+        (0.0..=12.0).contains(&lost),
+        "{lost} counts lost (expected ≈ 2.3, Poisson)"
+    );
+    assert!(
+        (last[6] - last[3]).abs() < 0.5,
+        "speed {} vs {}",
+        last[6],
+        last[3]
+    );
+}
+
+#[test]
+fn bad_encoder_flags_name_the_flag_works() {
+    for (cmd, flag, value) in [
+        ("evaluate", "--phase-error-deg", "95"),
+        ("evaluate", "--eccentricity-lines", "1.5"),
+        ("evaluate", "--edge-jitter-ns=-1", ""),
+        ("source", "--duty-error-deg", "nan"),
+        ("source", "--missing-edges-ppm", "2000000"),
+    ] {
+        let mut args: Vec<&str> = vec![flag];
+        args.extend([value].into_iter().filter(|v| !v.is_empty()));
+        if cmd == "source" {
+            args.extend(["--frames", "1"]);
+        }
+        let out = run(cmd, &args);
+        assert_eq!(out.status.code(), Some(1), "{cmd} {args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        let name = flag.split('=').next().unwrap();
+        assert!(
+            err.contains(name) && err.lines().count() == 1,
+            "{cmd} {args:?}: {err}"
+        );
+    }
+    let out = run(
+        "evaluate",
+        &["--phase-error-deg", "45", "--duty-error-deg", "45"],
+    );
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--phase-error-deg + --duty-error-deg"));
+    // A recording has its own encoder: the flags conflict with --replay.
+    let out = run(
+        "evaluate",
+        &["--replay", "/nonexistent.iox2", "--phase-error-deg", "3"],
+    );
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
