@@ -231,3 +231,37 @@ fn bad_encoder_flags_name_the_flag_works() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+#[test]
+fn source_json_names_its_encoder_works() {
+    // A process on shared memory: one at a time on the machine, as every such test.
+    let _rt = crate::util::rt_lock();
+    let instance = crate::util::unique_instance("real-encoder-source");
+    let _cleanup = crate::util::InstanceCleanup::new(&instance);
+    let out = run(
+        "source",
+        &[
+            "--instance",
+            &instance,
+            "--axes",
+            "2",
+            "--frames",
+            "20",
+            "--phase-error-deg",
+            "3",
+            "--eccentricity-lines",
+            "0.05",
+            "--json",
+        ],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["frames"], 20);
+    assert_eq!(v["encoder"]["phase_error_deg"].as_f64(), Some(3.0));
+    assert_eq!(v["encoder"]["eccentricity_lines"].as_f64(), Some(0.05));
+    assert_eq!(v["encoder"]["duty_error_deg"].as_f64(), Some(0.0));
+}

@@ -250,7 +250,7 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
     if args.json {
         println!(
             "{}",
-            serde_json::json!({"frames": k, "errors": errors, "late": late, "simulate_mean_us": sim_mean_us, "simulate_max_us": sim_max_us, "first_sequence": args.first_sequence, "duration_s": elapsed})
+            serde_json::json!({"frames": k, "errors": errors, "late": late, "simulate_mean_us": sim_mean_us, "simulate_max_us": sim_max_us, "first_sequence": args.first_sequence, "duration_s": elapsed, "encoder": args.encoder.json()})
         );
     } else {
         eprintln!(
