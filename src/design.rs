@@ -631,8 +631,8 @@ impl SslkfDesign {
 }
 
 #[cfg(test)]
-#[allow(clippy::needless_range_loop)]
 mod tests {
+    #![allow(clippy::needless_range_loop)]
     use super::*;
     use core::mem::discriminant;
 
