@@ -257,6 +257,52 @@ pub(crate) fn time_mismatch_cause(timing: &LatencySet, period_ns: u64, mismatche
     }
 }
 
+/// The stats service's sample of one interval (`set`) with the run's
+/// totals `counters`.
+fn loop_stats(
+    set: &LatencySet,
+    counters: &Counters,
+    axes: usize,
+    budget_ns: u64,
+    uptime_ns: u64,
+) -> LoopStats {
+    let e2e = Percentiles::of(&set.e2e);
+    let compute = Percentiles::of(&set.compute);
+    let mut stats = LoopStats {
+        abi_version: ABI_VERSION,
+        axis_count: axes as u32,
+        budget_ns,
+        uptime_ns,
+        interval_frames: set.e2e.len(),
+        e2e_p50_ns: e2e.p50,
+        e2e_p99_ns: e2e.p99,
+        e2e_p999_ns: e2e.p999,
+        e2e_max_ns: e2e.max,
+        compute_p50_ns: compute.p50,
+        compute_p99_ns: compute.p99,
+        compute_p999_ns: compute.p999,
+        compute_max_ns: compute.max,
+        ..LoopStats::default()
+    };
+    stats.set_counters(counters);
+    stats
+}
+
+/// The stats service's publisher on `node` (`Err` when there is none: the
+/// reporter goes on without).
+fn stats_publisher(
+    node: &Result<
+        iceoryx2::node::Node<iceoryx2::service::ipc::Service>,
+        crate::ipc::error::ClientError,
+    >,
+    instance: &str,
+) -> Result<qos::StatsPublisher, crate::ipc::error::ClientError> {
+    let node = node.as_ref().map_err(Clone::clone)?;
+    let names = ServiceNames::new(instance)?;
+    let svc = qos::stats_service(node, &names)?;
+    qos::stats_publisher(&svc)
+}
+
 /// The reporter: merges intervals, writes the evidence, publishes `LoopStats`.
 /// Returns the run's totals and the evidence writer (for its final write).
 #[allow(clippy::too_many_arguments)]
@@ -281,11 +327,7 @@ pub(crate) fn reporter_thread(
     let mut run_start: Option<Box<RunStart>> = None;
     let mut last_warned = None;
     let stats_node = qos::create_server_node("reporter");
-    let stats_pub = stats_node.as_ref().map_err(Clone::clone).and_then(|node| {
-        let names = ServiceNames::new(instance)?;
-        let svc = qos::stats_service(node, &names)?;
-        qos::stats_publisher(&svc)
-    });
+    let stats_pub = stats_publisher(&stats_node, instance);
     if let Err(e) = &stats_pub {
         crate::log::emitf!("warning: no stats service: {e}");
     }
@@ -333,27 +375,10 @@ pub(crate) fn reporter_thread(
             warn_errors(w, &mut last_warned);
         }
         {
-            let e2e = Percentiles::of(&set.e2e);
-            let compute = Percentiles::of(&set.compute);
             let counters = totals(&shared, &total, writer.as_ref().map_or(0, |w| w.errors()));
             said.first_signs_of_a_misconfigured_source(&counters, axes, &set, period_ns);
-            let mut stats = LoopStats {
-                abi_version: ABI_VERSION,
-                axis_count: axes as u32,
-                budget_ns,
-                uptime_ns: end_ns.saturating_sub(start_ns),
-                interval_frames: set.e2e.len(),
-                e2e_p50_ns: e2e.p50,
-                e2e_p99_ns: e2e.p99,
-                e2e_p999_ns: e2e.p999,
-                e2e_max_ns: e2e.max,
-                compute_p50_ns: compute.p50,
-                compute_p99_ns: compute.p99,
-                compute_p999_ns: compute.p999,
-                compute_max_ns: compute.max,
-                ..LoopStats::default()
-            };
-            stats.set_counters(&counters);
+            let uptime_ns = end_ns.saturating_sub(start_ns);
+            let stats = loop_stats(&set, &counters, axes, budget_ns, uptime_ns);
             if let Ok(p) = &stats_pub {
                 let _ = p.send_copy(stats);
             }

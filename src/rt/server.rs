@@ -20,6 +20,7 @@ use crate::ipc::services::ServiceNames;
 use crate::metrics::{LatencySet, Percentiles, RunSummary};
 use crate::rt::control::{Change, ControlPlane};
 use crate::rt::frame::{FrameProcessor, Outcome};
+use crate::rt::hist_dir::HistDirLock;
 use crate::rt::lock::{InstanceLock, LockError};
 use crate::rt::ports::{EstimateSender, PublishError, SampleFrame, ServerPorts};
 use crate::rt::preflight::{HistDirStep, PreflightError};
@@ -270,48 +271,7 @@ impl<'o> Server<'o> {
     /// filter bank, start the reporter (before pinning: threads inherit
     /// affinity and policy), open every port, go real-time, print one line.
     fn start(opts: &'o ServerOptions) -> Result<(Self, LoopState), ServerError> {
-        // The instance first: a second server of this instance (with its
-        // --hist-dir too, as the unit's command line run again by hand) is
-        // told it is already running, not that the directory is in use.
-        let names =
-            ServiceNames::new(&opts.instance).map_err(|e| ServerError::Options(e.to_string()))?;
-        let lock = InstanceLock::acquire(&opts.instance)?;
-        // Outputs and shared memory checked before any service exists; the
-        // histogram directory is locked for this run from here on.
-        let hist_dir =
-            crate::rt::preflight::check(opts.config.axes.len(), opts.hist_dir.as_deref())
-                .map_err(ServerError::Preflight)?;
-        if let Some(h) = &hist_dir {
-            // Once this run is sure to be the instance's: a killed run's evidence is kept.
-            let kept = h.keep_previous_run().map_err(|source| {
-                ServerError::Preflight(PreflightError::HistDir {
-                    dir: h.dir().to_owned(),
-                    step: HistDirStep::KeepPrevious,
-                    source,
-                })
-            })?;
-            if let Some(kept) = kept {
-                let removed = match kept.removed.as_slice() {
-                    [] => String::new(),
-                    r => format!(
-                        "; removed the oldest ({})",
-                        r.iter()
-                            .map(|p| p.display().to_string())
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    ),
-                };
-                crate::log::emitf!(
-                    "note: the previous run's files in {} were moved to {} (the {} most recent previous runs are kept{removed})",
-                    h.dir().display(),
-                    kept.path.display(),
-                    crate::rt::hist_dir::PREVIOUS_RUNS_KEPT,
-                );
-                if let Some(e) = &kept.prune_error {
-                    crate::log::emitf!("warning: {e}");
-                }
-            }
-        }
+        let (names, lock, hist_dir) = claim_instance(opts)?;
         crate::ipc::client::quiet_iceoryx2_logs();
         let stop = signals::install_termination_handler();
         crate::ipc::client::cleanup_dead_nodes();
@@ -320,144 +280,45 @@ impl<'o> Server<'o> {
         let period_ns = (opts.config.period_s * 1e9).round() as u64;
         let processor = FrameProcessor::new(&opts.config.axes).map_err(ServerError::Setup)?;
 
-        let shared = Arc::new(Shared::default());
-        let (to_reporter, full_rx) = std::sync::mpsc::sync_channel::<ToReporter>(4);
-        let (empty_tx, empties) = std::sync::mpsc::sync_channel::<Box<LatencySet>>(4);
-        let start_ns = clock::monotonic_ns();
-        for _ in 0..3 {
-            let _ = empty_tx.try_send(Box::new(LatencySet::new(start_ns)));
-        }
-        let reporter_cpu = sched::other_cpu(opts.cpu);
-        if let Some(m) = &opts.metrics {
-            // This thread becomes the real-time one: its CPU share is a gauge.
-            m.watch_thread(crate::rt::metrics_http::current_tid());
-        }
-        let metrics = opts.metrics.clone();
-        let reporter = {
-            let shared = Arc::clone(&shared);
-            let instance = opts.instance.clone();
-            let budget_ns = opts.budget_ns;
-            let evidence = crate::rt::reporter::Evidence {
-                dir: opts.hist_dir.clone(),
-                fsync_every: opts.fsync,
-                summary: RunSummary {
-                    budget_ns: opts.budget_ns,
-                    period_ns,
-                    axes,
-                    wait: opts.wait.name().to_owned(),
-                    ..RunSummary::default()
-                },
-            };
-            spawn_helper("reporter", reporter_cpu, move || {
-                reporter_thread(
-                    full_rx, empty_tx, shared, &instance, axes, period_ns, budget_ns, start_ns,
-                    evidence, metrics,
-                )
-            })?
-        };
-
+        let helper_cpu = sched::other_cpu(opts.cpu);
+        let reporter = start_reporter(opts, axes, period_ns, helper_cpu)?;
         // The control plane, like the reporter, before the loop goes real-time.
-        let (to_loop, control_rx) = std::sync::mpsc::sync_channel::<Box<Change>>(1);
-        let (control_back, from_loop) = std::sync::mpsc::sync_channel::<Box<Change>>(4);
-        let control_done = Arc::new(AtomicBool::new(false));
-        let hup = signals::install_reload_handler();
-        let control = {
-            let plane = ControlPlane::new(
-                names.clone(),
-                &opts.config,
-                opts.config_path.clone(),
-                to_loop,
-                from_loop,
-            );
-            let done = Arc::clone(&control_done);
-            spawn_helper("control", reporter_cpu, move || plane.run(&done, hup))?
-        };
-
+        let control = start_control(opts, &names, helper_cpu)?;
         // The sweeper: cleans dead nodes when the loop suspects the followed source died.
         let suspect = Arc::new(AtomicBool::new(false));
         let sweeper = {
             let suspect = Arc::clone(&suspect);
-            let done = Arc::clone(&control_done);
-            spawn_helper("sweeper", reporter_cpu, move || {
+            let done = Arc::clone(&control.done);
+            spawn_helper("sweeper", helper_cpu, move || {
                 sweep_dead_nodes(&done, &suspect)
             })?
         };
 
-        let rt = sched::make_realtime(opts.cpu, opts.priority);
-        // iceoryx2's small blocks come from this pool on the RT thread: fault
-        // it in now (mlockall has, when permitted), not at the first frames.
-        alloc::prefault_pool();
-        for w in &rt.warnings {
-            crate::log::emitf!("{w}");
-        }
-        if opts.wait == WaitStrategy::Spin && rt.fifo_priority.is_some() {
-            if let Some((runtime, period)) = sched::rt_throttling() {
-                crate::log::emitf!(
-                    "warning: spin at SCHED_FIFO is throttled by the kernel ({runtime}/{period} µs RT runtime): expect a ~{} ms stall each second, which the hybrid wait or priority 0 (no SCHED_FIFO) avoids",
-                    (period - runtime) / 1000
-                );
-            }
-        }
-        let state = LoopState {
+        let rt = go_realtime(opts);
+        let state = LoopState::new(
+            opts,
             processor,
-            waiter: Waiter::new(opts.wait, period_ns, opts.margin_ns),
-            shared,
-            to_reporter,
-            empties,
-            active: Box::new(LatencySet::new(start_ns)),
-            budget_ns: opts.budget_ns,
             period_ns,
-            stale_after_ns: period_ns.saturating_mul(u64::from(opts.stale_periods.max(1))),
-            frames_limit: opts.frames,
-            duration: opts.duration,
-            deadline_ns: None,
-            next_report_ns: u64::MAX,
-            last_input_ns: 0,
-            next_hold_ns: u64::MAX,
-            followed: None,
-            followed_ns: 0,
-            switch_after_ns: u64::try_from(opts.switch_after.as_nanos()).unwrap_or(u64::MAX),
-            liveness_every_ns: period_ns
-                .saturating_mul(LIVENESS_CHECK_PERIODS)
-                .max(LIVENESS_CHECK_MIN_NS),
-            liveness_checked_ns: 0,
+            reporter.ends,
+            control.ends,
             suspect,
-            control_rx,
-            control_back,
-            unreturned: None,
-            published: 0,
-            interval_dropped: false,
-            publish_error: None,
-            start: Baseline::default(),
-        };
+        );
         // The ports last, once the thread is real-time and the loop's memory
         // is allocated and locked: a source that starts when the services
         // appear finds a server that reads from its first frame on (opened
         // earlier, the first frames could overflow the subscriber's buffer
         // during the set-up and never be seen, nor counted as lost).
         let ports = ServerPorts::open(&names, "server", axes)?;
-        crate::log::emitf!(
-            "encoder-estimator serve: instance `{}`, {} axes in {} bank(s), period {:.1} µs, budget {:.1} µs, wait {}, cpu {}, {}, mlockall {}, kernel {}, ABI v{ABI_VERSION}",
-            opts.instance,
-            axes,
-            state.processor.banks(),
-            period_ns as f64 / 1e3,
-            opts.budget_ns as f64 / 1e3,
-            opts.wait.name(),
-            rt.cpu.map_or("unpinned".to_owned(), |c| c.to_string()),
-            rt.policy(),
-            if rt.mlocked { "on" } else { "off" },
-            crate::filter::kernel_name(),
-        );
+        announce(opts, state.processor.banks(), period_ns, &rt);
 
         let server = Self {
             opts,
             axes,
             period_ns,
             stop,
-            reporter,
-            control,
-            control_done,
+            reporter: reporter.thread,
+            control: control.thread,
+            control_done: control.done,
             sweeper,
             ports,
             rt,
@@ -545,6 +406,208 @@ impl<'o> Server<'o> {
     }
 }
 
+/// The instance first: a second server of this instance (with its
+/// --hist-dir too, as the unit's command line run again by hand) is told it
+/// is already running, not that the directory is in use. Then the outputs
+/// and shared memory are checked before any service exists, and the
+/// histogram directory is locked for this run (a killed run's evidence kept).
+fn claim_instance(
+    opts: &ServerOptions,
+) -> Result<(ServiceNames, InstanceLock, Option<HistDirLock>), ServerError> {
+    let names =
+        ServiceNames::new(&opts.instance).map_err(|e| ServerError::Options(e.to_string()))?;
+    let lock = InstanceLock::acquire(&opts.instance)?;
+    let hist_dir = crate::rt::preflight::check(opts.config.axes.len(), opts.hist_dir.as_deref())
+        .map_err(ServerError::Preflight)?;
+    if let Some(h) = &hist_dir {
+        keep_previous_run(h)?;
+    }
+    Ok((names, lock, hist_dir))
+}
+
+/// Once this run is sure to be the instance's: move the previous run's
+/// files in the histogram directory aside, and say where.
+fn keep_previous_run(h: &HistDirLock) -> Result<(), ServerError> {
+    let kept = h.keep_previous_run().map_err(|source| {
+        ServerError::Preflight(PreflightError::HistDir {
+            dir: h.dir().to_owned(),
+            step: HistDirStep::KeepPrevious,
+            source,
+        })
+    })?;
+    let Some(kept) = kept else {
+        return Ok(());
+    };
+    let removed = match kept.removed.as_slice() {
+        [] => String::new(),
+        r => format!(
+            "; removed the oldest ({})",
+            r.iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    };
+    crate::log::emitf!(
+        "note: the previous run's files in {} were moved to {} (the {} most recent previous runs are kept{removed})",
+        h.dir().display(),
+        kept.path.display(),
+        crate::rt::hist_dir::PREVIOUS_RUNS_KEPT,
+    );
+    if let Some(e) = &kept.prune_error {
+        crate::log::emitf!("warning: {e}");
+    }
+    Ok(())
+}
+
+/// The reporter thread and the loop's ends of its channels.
+struct ReporterLink {
+    thread: JoinHandle<(LatencySet, Option<crate::metrics::EvidenceWriter>)>,
+    ends: ReporterEnds,
+}
+
+/// What the loop hands the reporter through: its totals, the full sets, the empty ones.
+struct ReporterEnds {
+    shared: Arc<Shared>,
+    to_reporter: SyncSender<ToReporter>,
+    /// Emptied sets coming back (three to start with).
+    empties: Receiver<Box<LatencySet>>,
+    /// CLOCK_MONOTONIC ns when the sets were made.
+    start_ns: u64,
+}
+
+/// Start the reporter thread on `cpu`, with the sets it swaps with the loop.
+fn start_reporter(
+    opts: &ServerOptions,
+    axes: usize,
+    period_ns: u64,
+    cpu: Option<usize>,
+) -> Result<ReporterLink, ServerError> {
+    let shared = Arc::new(Shared::default());
+    let (to_reporter, full_rx) = std::sync::mpsc::sync_channel::<ToReporter>(4);
+    let (empty_tx, empties) = std::sync::mpsc::sync_channel::<Box<LatencySet>>(4);
+    let start_ns = clock::monotonic_ns();
+    for _ in 0..3 {
+        let _ = empty_tx.try_send(Box::new(LatencySet::new(start_ns)));
+    }
+    if let Some(m) = &opts.metrics {
+        // This thread becomes the real-time one: its CPU share is a gauge.
+        m.watch_thread(crate::rt::metrics_http::current_tid());
+    }
+    let metrics = opts.metrics.clone();
+    let thread = {
+        let shared = Arc::clone(&shared);
+        let instance = opts.instance.clone();
+        let budget_ns = opts.budget_ns;
+        let evidence = crate::rt::reporter::Evidence {
+            dir: opts.hist_dir.clone(),
+            fsync_every: opts.fsync,
+            summary: RunSummary {
+                budget_ns: opts.budget_ns,
+                period_ns,
+                axes,
+                wait: opts.wait.name().to_owned(),
+                ..RunSummary::default()
+            },
+        };
+        spawn_helper("reporter", cpu, move || {
+            reporter_thread(
+                full_rx, empty_tx, shared, &instance, axes, period_ns, budget_ns, start_ns,
+                evidence, metrics,
+            )
+        })?
+    };
+    Ok(ReporterLink {
+        thread,
+        ends: ReporterEnds {
+            shared,
+            to_reporter,
+            empties,
+            start_ns,
+        },
+    })
+}
+
+/// The loop's ends of the control plane's channels: changes in, and the
+/// way back for what they replaced.
+struct ControlEnds {
+    rx: Receiver<Box<Change>>,
+    back: SyncSender<Box<Change>>,
+}
+
+/// The control thread, its end flag (the sweeper's too) and the loop's ends.
+struct ControlLink {
+    thread: JoinHandle<()>,
+    done: Arc<AtomicBool>,
+    ends: ControlEnds,
+}
+
+/// Start the control plane's thread on `cpu` (SIGHUP reloads from here on).
+fn start_control(
+    opts: &ServerOptions,
+    names: &ServiceNames,
+    cpu: Option<usize>,
+) -> Result<ControlLink, ServerError> {
+    let (to_loop, rx) = std::sync::mpsc::sync_channel::<Box<Change>>(1);
+    let (back, from_loop) = std::sync::mpsc::sync_channel::<Box<Change>>(4);
+    let done = Arc::new(AtomicBool::new(false));
+    let hup = signals::install_reload_handler();
+    let plane = ControlPlane::new(
+        names.clone(),
+        &opts.config,
+        opts.config_path.clone(),
+        to_loop,
+        from_loop,
+    );
+    let thread = {
+        let done = Arc::clone(&done);
+        spawn_helper("control", cpu, move || plane.run(&done, hup))?
+    };
+    Ok(ControlLink {
+        thread,
+        done,
+        ends: ControlEnds { rx, back },
+    })
+}
+
+/// Make this thread the real-time one (pinned, SCHED_FIFO, memory locked)
+/// and say what could not be had.
+fn go_realtime(opts: &ServerOptions) -> RtSetup {
+    let rt = sched::make_realtime(opts.cpu, opts.priority);
+    // iceoryx2's small blocks come from this pool on the RT thread: fault
+    // it in now (mlockall has, when permitted), not at the first frames.
+    alloc::prefault_pool();
+    for w in &rt.warnings {
+        crate::log::emitf!("{w}");
+    }
+    if opts.wait == WaitStrategy::Spin && rt.fifo_priority.is_some() {
+        if let Some((runtime, period)) = sched::rt_throttling() {
+            crate::log::emitf!(
+                "warning: spin at SCHED_FIFO is throttled by the kernel ({runtime}/{period} µs RT runtime): expect a ~{} ms stall each second, which the hybrid wait or priority 0 (no SCHED_FIFO) avoids",
+                (period - runtime) / 1000
+            );
+        }
+    }
+    rt
+}
+
+/// The start-up line: what runs, on what, how.
+fn announce(opts: &ServerOptions, banks: usize, period_ns: u64, rt: &RtSetup) {
+    crate::log::emitf!(
+        "encoder-estimator serve: instance `{}`, {} axes in {} bank(s), period {:.1} µs, budget {:.1} µs, wait {}, cpu {}, {}, mlockall {}, kernel {}, ABI v{ABI_VERSION}",
+        opts.instance,
+        opts.config.axes.len(),
+        banks,
+        period_ns as f64 / 1e3,
+        opts.budget_ns as f64 / 1e3,
+        opts.wait.name(),
+        rt.cpu.map_or("unpinned".to_owned(), |c| c.to_string()),
+        rt.policy(),
+        if rt.mlocked { "on" } else { "off" },
+        crate::filter::kernel_name(),
+    );
+}
+
 /// Where the run's CPU and allocation counters stood when the loop started.
 #[derive(Debug, Clone, Copy, Default)]
 struct Baseline {
@@ -601,6 +664,49 @@ struct LoopState {
 }
 
 impl LoopState {
+    /// The loop's state before its first wait (armed by [`arm`](Self::arm)).
+    fn new(
+        opts: &ServerOptions,
+        processor: FrameProcessor,
+        period_ns: u64,
+        reporter: ReporterEnds,
+        control: ControlEnds,
+        suspect: Arc<AtomicBool>,
+    ) -> Self {
+        Self {
+            processor,
+            waiter: Waiter::new(opts.wait, period_ns, opts.margin_ns),
+            shared: reporter.shared,
+            to_reporter: reporter.to_reporter,
+            empties: reporter.empties,
+            active: Box::new(LatencySet::new(reporter.start_ns)),
+            budget_ns: opts.budget_ns,
+            period_ns,
+            stale_after_ns: period_ns.saturating_mul(u64::from(opts.stale_periods.max(1))),
+            frames_limit: opts.frames,
+            duration: opts.duration,
+            deadline_ns: None,
+            next_report_ns: u64::MAX,
+            last_input_ns: 0,
+            next_hold_ns: u64::MAX,
+            followed: None,
+            followed_ns: 0,
+            switch_after_ns: u64::try_from(opts.switch_after.as_nanos()).unwrap_or(u64::MAX),
+            liveness_every_ns: period_ns
+                .saturating_mul(LIVENESS_CHECK_PERIODS)
+                .max(LIVENESS_CHECK_MIN_NS),
+            liveness_checked_ns: 0,
+            suspect,
+            control_rx: control.rx,
+            control_back: control.back,
+            unreturned: None,
+            published: 0,
+            interval_dropped: false,
+            publish_error: None,
+            start: Baseline::default(),
+        }
+    }
+
     /// Start the clocks and arm the allocation counter: from here on, this
     /// crate's code on this thread must not allocate.
     fn arm(&mut self, rt: &RtSetup) {
