@@ -1,10 +1,11 @@
 //! The run's counters, each named and explained once.
 //!
 //! [`Counters`] is the one struct of totals a server run keeps. The real-time
-//! loop fills its part (the frame processor's counts and `published`) and
-//! hands it to the reporter through [`AtomicCounters`]; the reporter adds
-//! `misses` and `report_errors`. Everything that shows them is derived from
-//! it: `summary.json` (the struct itself, flattened: one key per counter),
+//! loop fills its part (the frame processor's counts, and its own
+//! `published` and `misses`) and hands it to the reporter through
+//! [`AtomicCounters`]; the reporter adds `report_errors`. Everything that
+//! shows them is derived from it: the server's exit line
+//! ([`Counters::listed`]), `summary.json` (the struct itself, flattened: one key per counter),
 //! `/metrics` (one `encoder_estimator_<name>_total` counter each, with
 //! [`CounterInfo::help`] as its help) and the stats service's `LoopStats`
 //! (`ipc::abi::LoopStats::set_counters`: its fixed v2 layout folds
@@ -17,20 +18,23 @@
 use core::sync::atomic::{AtomicU64, Ordering};
 
 /// A counter's name (its `summary.json` key; its `/metrics` name is
-/// `encoder_estimator_<name>_total`) and what it counts.
+/// `encoder_estimator_<name>_total`), what it counts, and its word in the
+/// server's exit line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct CounterInfo {
     /// The field's name.
     pub name: &'static str,
     /// One line on what it counts (the field's doc comment).
     pub help: &'static str,
+    /// What the exit line calls it (`count jumps`, `invalid ă`).
+    pub label: &'static str,
 }
 
 /// Defines [`Counters`], its [`CounterInfo`] table and [`AtomicCounters`]
 /// from one list, so that a counter cannot be added to one and forgotten in
 /// another.
 macro_rules! counters {
-    ($( #[doc = $help:literal] $name:ident, )*) => {
+    ($( #[doc = $help:literal] $name:ident = $label:literal, )*) => {
         /// Totals since the server started (or, for the frame processor's own
         /// copy, since it was built). One key each in `summary.json`.
         #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -45,12 +49,20 @@ macro_rules! counters {
         impl Counters {
             /// Every counter's name and help, in field order.
             pub const INFO: &'static [CounterInfo] = &[
-                $( CounterInfo { name: stringify!($name), help: $help.trim_ascii() }, )*
+                $( CounterInfo { name: stringify!($name), help: $help.trim_ascii(), label: $label }, )*
             ];
 
             /// Every counter with its value, in field order.
             pub fn values(&self) -> impl Iterator<Item = (&'static CounterInfo, u64)> {
                 Self::INFO.iter().zip([$( self.$name, )*])
+            }
+
+            /// Each counter the sum of `self`'s and `other`'s (saturating):
+            /// the loop's counts and the frame processor's, which keep apart
+            /// ones, make the run's totals.
+            #[must_use]
+            pub fn plus(&self, other: &Counters) -> Counters {
+                Counters { $( $name: self.$name.saturating_add(other.$name), )* }
             }
         }
 
@@ -78,33 +90,67 @@ macro_rules! counters {
 
 counters! {
     /// Input frames accepted and stepped.
-    frames,
+    frames = "frames",
     /// Estimate frames published.
-    published,
+    published = "published",
     /// Frames whose e2e latency (publish - sample time) exceeded the budget.
-    misses,
+    misses = "misses",
     /// Input frames lost, from sequence gaps.
-    lost,
+    lost = "lost",
     /// Duplicate input frames ignored (late ones are counted in `reordered`).
-    duplicates,
+    duplicates = "duplicates",
     /// Late (out-of-order) input frames ignored.
-    reordered,
+    reordered = "reordered",
     /// Input frames rejected (axis count, slice length, ABI version).
-    rejected,
+    rejected = "rejected",
     /// Re-initialisations: a new source, a sequence far back, a RESET flag, a long gap.
-    restarts,
+    restarts = "restarts",
     /// Axis updates flagged COUNT_JUMP.
-    count_jumps,
+    count_jumps = "count jumps",
     /// Axis updates flagged INVALID_INPUT.
-    invalid_inputs,
+    invalid_inputs = "invalid ă",
     /// Times the input went stale.
-    stale_events,
+    stale_events = "stale events",
     /// Input frames from a second publisher while the followed one was alive (rejected).
-    foreign_frames,
+    foreign_frames = "foreign frames",
     /// Frames whose sample_time_ns disagreed with their sequence (flagged TIME_MISMATCH).
-    time_mismatch,
+    time_mismatch = "time mismatch",
     /// Failed writes of the --hist-dir evidence (a full disk, a removed directory; retried).
-    report_errors,
+    report_errors = "report errors",
+}
+
+/// The exit line's list of counters: `label value` of each but those named
+/// in `except` (which the line has said already), comma-separated, in field
+/// order ([`Counters::listed`]).
+#[derive(Debug, Clone, Copy)]
+pub struct CounterList<'a> {
+    counters: &'a Counters,
+    except: &'a [&'a str],
+}
+
+impl core::fmt::Display for CounterList<'_> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        let shown = self
+            .counters
+            .values()
+            .filter(|(i, _)| !self.except.contains(&i.name));
+        for (n, (info, value)) in shown.enumerate() {
+            let sep = if n == 0 { "" } else { ", " };
+            write!(f, "{sep}{} {value}", info.label)?;
+        }
+        Ok(())
+    }
+}
+
+impl Counters {
+    /// Every counter but those named in `except`, as the exit line lists
+    /// them: `lost 0, duplicates 0, …, count jumps 0, invalid ă 0, …`.
+    pub fn listed<'a>(&'a self, except: &'a [&'a str]) -> CounterList<'a> {
+        CounterList {
+            counters: self,
+            except,
+        }
+    }
 }
 
 /// Counters with distinct values, one bit each (counter `i` is `1 << i`),
@@ -153,6 +199,37 @@ mod tests {
         // A summary.json written before a counter existed still reads.
         let old: Counters = serde_json::from_str(r#"{"frames": 7}"#).unwrap();
         assert_eq!((old.frames, old.report_errors), (7, 0));
+    }
+
+    #[test]
+    fn listed_names_every_counter_but_the_excepted_once_works() {
+        let c = one_bit_each();
+        let line = c.listed(&["frames", "misses"]).to_string();
+        let items: Vec<&str> = line.split(", ").collect();
+        assert_eq!(items.len(), Counters::INFO.len() - 2, "{line}");
+        for (i, (info, _)) in c.values().enumerate() {
+            let item = format!("{} {}", info.label, 1u64 << i);
+            let shown = items.contains(&item.as_str());
+            assert_eq!(shown, !["frames", "misses"].contains(&info.name), "{line}");
+        }
+        // The words the exit line always had, and its order.
+        let at = |w: &str| line.find(w).unwrap_or_else(|| panic!("{w}: {line}"));
+        assert!(at("lost ") < at("duplicates ") && at("restarts ") < at("count jumps "));
+        assert!(at("count jumps ") < at("invalid ă ") && at("invalid ă ") < at("stale events "));
+    }
+
+    #[test]
+    fn plus_adds_each_counter_works() {
+        let c = one_bit_each();
+        let sum = c.plus(&c);
+        for ((info, a), (_, b)) in c.values().zip(sum.values()) {
+            assert_eq!(b, 2 * a, "{}", info.name);
+        }
+        let max = Counters {
+            frames: u64::MAX,
+            ..Counters::default()
+        };
+        assert_eq!(max.plus(&c).frames, u64::MAX);
     }
 
     #[test]

@@ -59,10 +59,10 @@ pub struct LatencySet {
     /// How far each frame's sample time lay behind the period grid's earliest
     /// phase (the source's jitter), ns.
     pub sample_lateness: Histogram<u64>,
-    /// Frames whose e2e exceeded the budget.
-    pub misses: u64,
-    /// Of the misses, the frames already older than the budget when the loop
-    /// had them in hand (`wakeup` over it): the source sent them late.
+    /// Of the frames whose e2e exceeded the budget (the `misses` counter,
+    /// which the loop keeps: [`record`](Self::record) says which frame
+    /// missed), those already older than the budget when the loop had them
+    /// in hand (`wakeup` over it): the source sent them late.
     pub late_arrivals: u64,
     /// Values clamped to the histogram range.
     pub clamped: u64,
@@ -82,22 +82,23 @@ impl LatencySet {
             publish: new_histogram(),
             sample_step: new_histogram(),
             sample_lateness: new_histogram(),
-            misses: 0,
             late_arrivals: 0,
             clamped: 0,
             start_ns,
         }
     }
 
-    /// Record one frame. No allocation.
+    /// Record one frame. Returns whether it missed the budget (e2e over
+    /// it: one more for the `misses` counter). No allocation.
     #[inline]
-    pub fn record(&mut self, e2e: u64, compute: u64, wakeup: u64, budget_ns: u64) {
+    #[must_use = "a frame over the budget is a miss to count"]
+    pub fn record(&mut self, e2e: u64, compute: u64, wakeup: u64, budget_ns: u64) -> bool {
         let ok = record_clamped(&mut self.e2e, e2e)
             & record_clamped(&mut self.compute, compute)
             & record_clamped(&mut self.wakeup, wakeup);
         self.clamped += u64::from(!ok);
-        self.misses += u64::from(e2e > budget_ns);
         self.late_arrivals += u64::from(wakeup > budget_ns);
+        e2e > budget_ns
     }
 
     /// Record where one frame's compute time went (see [`check`](Self::check)). No allocation.
@@ -128,7 +129,6 @@ impl LatencySet {
         self.publish.reset();
         self.sample_step.reset();
         self.sample_lateness.reset();
-        self.misses = 0;
         self.late_arrivals = 0;
         self.clamped = 0;
         self.start_ns = start_ns;
@@ -139,7 +139,7 @@ impl LatencySet {
     /// writes every bucket of eight histograms, about 1.6 MB: ~20 µs even in
     /// cache, too long for the loop).
     pub fn restart(&mut self, start_ns: u64) {
-        debug_assert!(self.e2e.is_empty() && self.compute.is_empty() && self.misses == 0);
+        debug_assert!(self.e2e.is_empty() && self.compute.is_empty() && self.late_arrivals == 0);
         self.start_ns = start_ns;
     }
 
@@ -154,7 +154,6 @@ impl LatencySet {
         let _ = self.publish.add(&other.publish);
         let _ = self.sample_step.add(&other.sample_step);
         let _ = self.sample_lateness.add(&other.sample_lateness);
-        self.misses += other.misses;
         self.late_arrivals += other.late_arrivals;
         self.clamped += other.clamped;
     }
@@ -654,19 +653,25 @@ mod tests {
     use hdrhistogram::serialization::Deserializer;
     use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
 
-    fn filled() -> LatencySet {
+    /// 1000 frames, and how many of them missed the 900 µs budget.
+    fn filled_counting_misses() -> (LatencySet, u64) {
         let mut s = LatencySet::new(1_000);
+        let mut misses = 0;
         for v in 1..=1000u64 {
-            s.record(v * 1000, v * 10, v * 990, 900_000);
+            misses += u64::from(s.record(v * 1000, v * 10, v * 990, 900_000));
         }
-        s
+        (s, misses)
+    }
+
+    fn filled() -> LatencySet {
+        filled_counting_misses().0
     }
 
     #[test]
     fn record_counts_misses_over_the_budget() {
-        let sut = filled();
+        let (sut, misses) = filled_counting_misses();
         // e2e = 1000..=1_000_000 ns step 1000; over 900 µs: 901..=1000 → 100 frames.
-        assert_eq!(sut.misses, 100);
+        assert_eq!(misses, 100);
         // wakeup = 990..=990_000 ns step 990; over 900 µs: v ≥ 910 → 91 frames.
         assert_eq!(sut.late_arrivals, 91);
         assert_eq!(sut.e2e.len(), 1000);
@@ -675,7 +680,7 @@ mod tests {
     #[test]
     fn record_clamps_out_of_range_values() {
         let mut sut = LatencySet::new(0);
-        sut.record(HIST_MAX_NS * 2, 0, 5, 1);
+        let _ = sut.record(HIST_MAX_NS * 2, 0, 5, 1);
         assert_eq!(sut.clamped, 1);
         assert_eq!(sut.e2e.len(), 1);
     }

@@ -105,22 +105,19 @@ pub(crate) struct Evidence {
     pub(crate) summary: RunSummary,
 }
 
-/// Publish the loop's totals (the processor's, and `published`) to the reporter.
-pub(crate) fn store_counters(shared: &Shared, p: &FrameProcessor, published: u64) {
-    shared.counters.store(&Counters {
-        published,
-        ..*p.counters()
-    });
+/// Publish the loop's totals (the processor's, and the loop's `own`:
+/// `published`, `misses`) to the reporter.
+pub(crate) fn store_counters(shared: &Shared, p: &FrameProcessor, own: &Counters) {
+    shared.counters.store(&p.counters().plus(own));
     if let Some(first) = p.first_sequence() {
         shared.first_sequence.store(first, Ordering::Relaxed);
         shared.first_seen.store(true, Ordering::Release);
     }
 }
 
-/// The run's totals now: the loop's, with the reporter's own (`misses`, `report_errors`).
-fn totals(shared: &Shared, total: &LatencySet, report_errors: u64) -> Counters {
+/// The run's totals now: the loop's, with the reporter's own (`report_errors`).
+fn totals(shared: &Shared, report_errors: u64) -> Counters {
     Counters {
-        misses: total.misses,
         report_errors,
         ..shared.load()
     }
@@ -136,7 +133,7 @@ fn running_summary(
     report_errors: u64,
 ) -> RunSummary {
     let mut s = base.clone();
-    s.counters = totals(shared, total, report_errors);
+    s.counters = totals(shared, report_errors);
     s.first_sequence = shared.first_sequence();
     s.clamped = total.clamped;
     s.late_arrivals = total.late_arrivals;
@@ -375,7 +372,7 @@ pub(crate) fn reporter_thread(
             warn_errors(w, &mut last_warned);
         }
         {
-            let counters = totals(&shared, &total, writer.as_ref().map_or(0, |w| w.errors()));
+            let counters = totals(&shared, writer.as_ref().map_or(0, |w| w.errors()));
             said.first_signs_of_a_misconfigured_source(&counters, axes, &set, period_ns);
             let uptime_ns = end_ns.saturating_sub(start_ns);
             let stats = loop_stats(&set, &counters, axes, budget_ns, uptime_ns);

@@ -339,7 +339,7 @@ impl<'o> Server<'o> {
         let ipc_allocations = alloc::foreign_allocations() - start.foreign_allocations;
         let ipc_pool_allocations = alloc::pool_allocations() - start.pool_allocations;
         let counting = alloc::counting_installed();
-        store_counters(&state.shared, &state.processor, state.published);
+        store_counters(&state.shared, &state.processor, &state.own);
         let _ = state
             .to_reporter
             .send(ToReporter::Done(state.active, t_end));
@@ -354,11 +354,7 @@ impl<'o> Server<'o> {
         let (total, evidence) = reporter.map_err(|_| ServerError::ReporterPanicked)?;
         let duration_s = t_end.saturating_sub(start.t0_ns) as f64 / 1e9;
         let mut summary = RunSummary {
-            counters: Counters {
-                published: state.published,
-                misses: total.misses,
-                ..*state.processor.counters()
-            },
+            counters: state.processor.counters().plus(&state.own),
             first_sequence: state.processor.first_sequence(),
             budget_ns: self.opts.budget_ns,
             period_ns: self.period_ns,
@@ -657,7 +653,9 @@ struct LoopState {
     control_back: SyncSender<Box<Change>>,
     /// A change the control thread has not taken back yet (never freed here).
     unreturned: Option<Box<Change>>,
-    published: u64,
+    /// The loop's own counts (`published`, `misses`); the frame
+    /// processor keeps the others.
+    own: Counters,
     interval_dropped: bool,
     publish_error: Option<PublishError>,
     start: Baseline,
@@ -700,7 +698,7 @@ impl LoopState {
             control_rx: control.rx,
             control_back: control.back,
             unreturned: None,
-            published: 0,
+            own: Counters::default(),
             interval_dropped: false,
             publish_error: None,
             start: Baseline::default(),
@@ -807,13 +805,14 @@ impl LoopState {
                     processor.write_estimates(out)
                 }) {
                     Ok(publish_ns) => {
-                        self.published += 1;
-                        self.active.record(
+                        self.own.published += 1;
+                        let missed = self.active.record(
                             publish_ns.saturating_sub(header.sample_time_ns),
                             publish_ns - receive_ns,
                             receive_ns.saturating_sub(header.sample_time_ns),
                             self.budget_ns,
                         );
+                        self.own.misses += u64::from(missed);
                         self.active.record_breakdown(
                             checked_ns - receive_ns,
                             stepped_ns - checked_ns,
@@ -909,7 +908,7 @@ impl LoopState {
         let sent = sender.publish(header, at_ns, flag, u64::MAX, |out| {
             processor.write_estimates(out)
         });
-        self.published += u64::from(sent.is_ok());
+        self.own.published += u64::from(sent.is_ok());
     }
 
     /// No input for `--stale-periods`: publish the held estimates, flagged
@@ -935,7 +934,7 @@ impl LoopState {
         if now < self.next_report_ns {
             return;
         }
-        store_counters(&self.shared, &self.processor, self.published);
+        store_counters(&self.shared, &self.processor, &self.own);
         match self.empties.try_recv() {
             Ok(mut fresh) => {
                 // The reporter emptied it before giving it back.

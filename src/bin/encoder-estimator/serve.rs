@@ -189,19 +189,13 @@ pub(crate) fn print_summary(s: &RunSummary) {
     println!("{}", line("compute", &s.compute_ns, n));
     println!("{}", line("wakeup", &s.wakeup_ns, n));
     println!(
-        "# misses: {} of {} frames over {:.1} µs ({} of them arrived older than that: their source sent them late); lost {}, duplicates {}, reordered {}, rejected {}, restarts {}, count jumps {}, invalid ă {}, stale events {}; RT-thread heap allocations after start-up: {} ours, {} in iceoryx2 ({} of its blocks from the RT pool)",
+        "# misses: {} of {} frames over {:.1} µs ({} of them arrived older than that: their source sent them late); {}; RT-thread heap allocations after start-up: {} ours, {} in iceoryx2 ({} of its blocks from the RT pool)",
         s.counters.misses,
         s.counters.frames,
         us(s.budget_ns),
         s.late_arrivals,
-        s.counters.lost,
-        s.counters.duplicates,
-        s.counters.reordered,
-        s.counters.rejected,
-        s.counters.restarts,
-        s.counters.count_jumps,
-        s.counters.invalid_inputs,
-        s.counters.stale_events,
+        // Every other counter, as `counters!` defines them.
+        s.counters.listed(&["misses", "frames"]),
         s.rt_allocations,
         s.ipc_allocations,
         s.ipc_pool_allocations
