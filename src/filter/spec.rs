@@ -260,171 +260,11 @@ impl FilterSpec {
             Some((n, r)) => (n.trim(), Some(r)),
             None => (text, None),
         };
-        let mut items: Vec<(&str, &str)> = Vec::new();
-        if let Some(rest) = rest {
-            for item in rest.split([':', ',']) {
-                let item = item.trim();
-                if item == "edges" {
-                    items.push(("edges", ""));
-                    continue;
-                }
-                let Some((k, v)) = item.split_once('=') else {
-                    return Err(SpecError::Malformed {
-                        spec: text.to_owned(),
-                        item: item.to_owned(),
-                    });
-                };
-                items.push((k.trim(), v.trim()));
-            }
-        }
-        for (i, &(k, _)) in items.iter().enumerate() {
-            if items[..i].iter().any(|&(seen, _)| seen == k) {
-                return Err(SpecError::DuplicateKey {
-                    spec: text.to_owned(),
-                    key: k.to_owned(),
-                });
-            }
-        }
-        let mut ff = 0.0;
-        let kind = match name {
-            "sslkf" | "sslkf-f64" => {
-                let mut p = SslkfParams::default();
-                let mut ric = [None::<f64>; 4];
-                let mut edges = false;
-                const KEYS: &str = "p0, w, phi (degrees), ff, edges, or q_theta, q_omega, q_eps, r for the Riccati design";
-                for &(k, v) in &items {
-                    match k {
-                        "edges" => edges = true,
-                        "p0" => p.p0 = positive(name, k, v)?,
-                        "w" => p.w = positive(name, k, v)?,
-                        "phi" => p.phi_deg = in_open_range(name, k, v, 0.0, 90.0)?,
-                        "ff" => ff = finite(name, k, v)?,
-                        "q_theta" => ric[0] = Some(non_negative(name, k, v)?),
-                        "q_omega" => ric[1] = Some(non_negative(name, k, v)?),
-                        "q_eps" => ric[2] = Some(non_negative(name, k, v)?),
-                        "r" => ric[3] = Some(positive(name, k, v)?),
-                        _ => return Err(unknown_key(name, k, KEYS)),
-                    }
-                }
-                if ric.iter().any(Option::is_some) {
-                    p.riccati = Some(RiccatiParams {
-                        q_theta: ric[0].unwrap_or(0.0),
-                        q_omega: ric[1].unwrap_or(0.0),
-                        q_eps: ric[2].unwrap_or(0.0),
-                        r: ric[3].unwrap_or(1.0),
-                    });
-                }
-                match (name == "sslkf", edges) {
-                    (true, false) => FilterKind::Sslkf(p),
-                    (false, false) => FilterKind::SslkfF64(p),
-                    (true, true) => FilterKind::SslkfEdges(p),
-                    (false, true) => FilterKind::SslkfF64Edges(p),
-                }
-            }
-            "sdkf" => {
-                let mut p = SdkfParams::default();
-                const KEYS: &str = "q (adaptive-exp|adaptive-rational|const), qc, qmin, qmax (or inf), r (or eq3), lambda, gamma, delta, rated_rpm, kp, ki, tau (s), time (ms|periods), accel (pll|diff)";
-                for &(k, v) in &items {
-                    match k {
-                        "q" => {
-                            p.q = match v {
-                                "adaptive-exp" | "adaptive" | "exp" => SdkfQ::AdaptiveExp,
-                                "adaptive-rational" | "rational" => SdkfQ::AdaptiveRational,
-                                "const" => SdkfQ::Const,
-                                _ => {
-                                    return Err(bad_value(
-                                        name,
-                                        k,
-                                        v,
-                                        "adaptive-exp, adaptive-rational or const",
-                                    ));
-                                }
-                            }
-                        }
-                        "qc" => p.q_const = non_negative(name, k, v)?,
-                        "qmin" => p.q_min = non_negative(name, k, v)?,
-                        "qmax" => {
-                            p.q_max = match v {
-                                "inf" | "none" => f64::INFINITY,
-                                _ => non_negative(name, k, v)
-                                    .map_err(|_| bad_value(name, k, v, "a number >= 0, or inf"))?,
-                            }
-                        }
-                        "r" => {
-                            p.r =
-                                match v {
-                                    "eq3" => None,
-                                    _ => Some(positive(name, k, v).map_err(|_| {
-                                        bad_value(name, k, v, "a number > 0, or eq3")
-                                    })?),
-                                }
-                        }
-                        "lambda" => p.lambda = non_negative(name, k, v)?,
-                        "gamma" => p.gamma = non_negative(name, k, v)?,
-                        "delta" => p.delta = in_open_range(name, k, v, -1.0, 1.0)?,
-                        "rated_rpm" => p.rated_rpm = positive(name, k, v)?,
-                        "kp" => p.kp = non_negative(name, k, v)?,
-                        "ki" => p.ki = non_negative(name, k, v)?,
-                        "tau" => {
-                            // Seconds (iir's tau is periods): a value of periods
-                            // here would silently give a seconds-long low-pass.
-                            p.tau_s = non_negative(name, k, v)?;
-                            if p.tau_s > SDKF_TAU_MAX_S {
-                                return Err(bad_value(
-                                    name,
-                                    k,
-                                    v,
-                                    "seconds, at most 1 (the paper's is 0.0001 = 100 µs; iir's tau is in periods, sdkf's in s)",
-                                ));
-                            }
-                        }
-                        "time" => {
-                            p.time = match v {
-                                "ms" => SdkfTime::Millis,
-                                "periods" => SdkfTime::Periods,
-                                _ => return Err(bad_value(name, k, v, "ms or periods")),
-                            }
-                        }
-                        "accel" => {
-                            p.accel = match v {
-                                "pll" => SdkfAccel::Pll,
-                                "diff" => SdkfAccel::Diff,
-                                _ => return Err(bad_value(name, k, v, "pll or diff")),
-                            }
-                        }
-                        _ => return Err(unknown_key(name, k, KEYS)),
-                    }
-                }
-                if p.q_min > p.q_max {
-                    return Err(bad_value(
-                        name,
-                        "qmin",
-                        &format!("{} (qmax={})", p.q_min, p.q_max),
-                        "qmin <= qmax",
-                    ));
-                }
-                FilterKind::Sdkf(p)
-            }
-            "m-method" => {
-                if let Some(&(k, _)) = items.first() {
-                    return Err(unknown_key(name, k, "none"));
-                }
-                FilterKind::MMethod
-            }
-            "mt-method" => {
-                let mut p = MtMethodParams::default();
-                if let Some(ms) = one_positive(name, &items, "timeout_ms", "timeout_ms")? {
-                    p.timeout_s = ms * 1e-3;
-                }
-                FilterKind::MtMethod(p)
-            }
-            "iir" => FilterKind::Iir {
-                tau_periods: one_positive(name, &items, "tau", "tau (periods)")?.unwrap_or(2.0),
-            },
-            "pll" => FilterKind::Pll {
-                bw: one_positive(name, &items, "bw", "bw (rad/s)")?.unwrap_or(1000.0),
-            },
-            other => return Err(SpecError::UnknownFilter(other.to_owned())),
+        let items = key_values(text, rest)?;
+        // Only the SSLKF takes `ff`; the others refuse it as an unknown key.
+        let (kind, ff) = match name {
+            "sslkf" | "sslkf-f64" => parse_sslkf(name, &items)?,
+            _ => (parse_other(name, &items)?, 0.0),
         };
         Ok(Self {
             text: text.to_owned(),
@@ -538,6 +378,192 @@ impl FilterSpec {
             FilterKind::MMethod | FilterKind::Iir { .. } | FilterKind::MtMethod(_) => Ok(()),
         }
     }
+}
+
+/// The `key=value` items of a spec after its name (`rest`; the bare `edges`
+/// as `("edges", "")`), each key at most once; `text` (the whole spec) names
+/// the spec in an error.
+fn key_values<'a>(text: &str, rest: Option<&'a str>) -> Result<Vec<(&'a str, &'a str)>, SpecError> {
+    let mut items: Vec<(&str, &str)> = Vec::new();
+    if let Some(rest) = rest {
+        for item in rest.split([':', ',']) {
+            let item = item.trim();
+            if item == "edges" {
+                items.push(("edges", ""));
+                continue;
+            }
+            let Some((k, v)) = item.split_once('=') else {
+                return Err(SpecError::Malformed {
+                    spec: text.to_owned(),
+                    item: item.to_owned(),
+                });
+            };
+            items.push((k.trim(), v.trim()));
+        }
+    }
+    for (i, &(k, _)) in items.iter().enumerate() {
+        if items[..i].iter().any(|&(seen, _)| seen == k) {
+            return Err(SpecError::DuplicateKey {
+                spec: text.to_owned(),
+                key: k.to_owned(),
+            });
+        }
+    }
+    Ok(items)
+}
+
+/// The keys of `sslkf` and `sslkf-f64` (`name`): the filter and `ff`.
+fn parse_sslkf(name: &str, items: &[(&str, &str)]) -> Result<(FilterKind, f64), SpecError> {
+    let mut p = SslkfParams::default();
+    let mut ric = [None::<f64>; 4];
+    let mut edges = false;
+    let mut ff = 0.0;
+    const KEYS: &str =
+        "p0, w, phi (degrees), ff, edges, or q_theta, q_omega, q_eps, r for the Riccati design";
+    for &(k, v) in items {
+        match k {
+            "edges" => edges = true,
+            "p0" => p.p0 = positive(name, k, v)?,
+            "w" => p.w = positive(name, k, v)?,
+            "phi" => p.phi_deg = in_open_range(name, k, v, 0.0, 90.0)?,
+            "ff" => ff = finite(name, k, v)?,
+            "q_theta" => ric[0] = Some(non_negative(name, k, v)?),
+            "q_omega" => ric[1] = Some(non_negative(name, k, v)?),
+            "q_eps" => ric[2] = Some(non_negative(name, k, v)?),
+            "r" => ric[3] = Some(positive(name, k, v)?),
+            _ => return Err(unknown_key(name, k, KEYS)),
+        }
+    }
+    if ric.iter().any(Option::is_some) {
+        p.riccati = Some(RiccatiParams {
+            q_theta: ric[0].unwrap_or(0.0),
+            q_omega: ric[1].unwrap_or(0.0),
+            q_eps: ric[2].unwrap_or(0.0),
+            r: ric[3].unwrap_or(1.0),
+        });
+    }
+    let kind = match (name == "sslkf", edges) {
+        (true, false) => FilterKind::Sslkf(p),
+        (false, false) => FilterKind::SslkfF64(p),
+        (true, true) => FilterKind::SslkfEdges(p),
+        (false, true) => FilterKind::SslkfF64Edges(p),
+    };
+    Ok((kind, ff))
+}
+
+/// The keys of every filter but the SSLKF (`name`): `sdkf`'s, `mt-method`'s
+/// `timeout_ms`, `iir`'s `tau`, `pll`'s `bw`; `m-method` has none.
+fn parse_other(name: &str, items: &[(&str, &str)]) -> Result<FilterKind, SpecError> {
+    let kind = match name {
+        "sdkf" => parse_sdkf(name, items)?,
+        "m-method" => {
+            if let Some(&(k, _)) = items.first() {
+                return Err(unknown_key(name, k, "none"));
+            }
+            FilterKind::MMethod
+        }
+        "mt-method" => {
+            let mut p = MtMethodParams::default();
+            if let Some(ms) = one_positive(name, items, "timeout_ms", "timeout_ms")? {
+                p.timeout_s = ms * 1e-3;
+            }
+            FilterKind::MtMethod(p)
+        }
+        "iir" => FilterKind::Iir {
+            tau_periods: one_positive(name, items, "tau", "tau (periods)")?.unwrap_or(2.0),
+        },
+        "pll" => FilterKind::Pll {
+            bw: one_positive(name, items, "bw", "bw (rad/s)")?.unwrap_or(1000.0),
+        },
+        other => return Err(SpecError::UnknownFilter(other.to_owned())),
+    };
+    Ok(kind)
+}
+
+/// The keys of `sdkf`.
+fn parse_sdkf(name: &str, items: &[(&str, &str)]) -> Result<FilterKind, SpecError> {
+    let mut p = SdkfParams::default();
+    const KEYS: &str = "q (adaptive-exp|adaptive-rational|const), qc, qmin, qmax (or inf), r (or eq3), lambda, gamma, delta, rated_rpm, kp, ki, tau (s), time (ms|periods), accel (pll|diff)";
+    for &(k, v) in items {
+        match k {
+            "q" => {
+                p.q = match v {
+                    "adaptive-exp" | "adaptive" | "exp" => SdkfQ::AdaptiveExp,
+                    "adaptive-rational" | "rational" => SdkfQ::AdaptiveRational,
+                    "const" => SdkfQ::Const,
+                    _ => {
+                        return Err(bad_value(
+                            name,
+                            k,
+                            v,
+                            "adaptive-exp, adaptive-rational or const",
+                        ));
+                    }
+                }
+            }
+            "qc" => p.q_const = non_negative(name, k, v)?,
+            "qmin" => p.q_min = non_negative(name, k, v)?,
+            "qmax" => {
+                p.q_max = match v {
+                    "inf" | "none" => f64::INFINITY,
+                    _ => non_negative(name, k, v)
+                        .map_err(|_| bad_value(name, k, v, "a number >= 0, or inf"))?,
+                }
+            }
+            "r" => {
+                p.r = match v {
+                    "eq3" => None,
+                    _ => Some(
+                        positive(name, k, v)
+                            .map_err(|_| bad_value(name, k, v, "a number > 0, or eq3"))?,
+                    ),
+                }
+            }
+            "lambda" => p.lambda = non_negative(name, k, v)?,
+            "gamma" => p.gamma = non_negative(name, k, v)?,
+            "delta" => p.delta = in_open_range(name, k, v, -1.0, 1.0)?,
+            "rated_rpm" => p.rated_rpm = positive(name, k, v)?,
+            "kp" => p.kp = non_negative(name, k, v)?,
+            "ki" => p.ki = non_negative(name, k, v)?,
+            "tau" => {
+                // Seconds (iir's tau is periods): a value of periods
+                // here would silently give a seconds-long low-pass.
+                p.tau_s = non_negative(name, k, v)?;
+                if p.tau_s > SDKF_TAU_MAX_S {
+                    return Err(bad_value(
+                        name,
+                        k,
+                        v,
+                        "seconds, at most 1 (the paper's is 0.0001 = 100 µs; iir's tau is in periods, sdkf's in s)",
+                    ));
+                }
+            }
+            "time" => {
+                p.time = match v {
+                    "ms" => SdkfTime::Millis,
+                    "periods" => SdkfTime::Periods,
+                    _ => return Err(bad_value(name, k, v, "ms or periods")),
+                }
+            }
+            "accel" => {
+                p.accel = match v {
+                    "pll" => SdkfAccel::Pll,
+                    "diff" => SdkfAccel::Diff,
+                    _ => return Err(bad_value(name, k, v, "pll or diff")),
+                }
+            }
+            _ => return Err(unknown_key(name, k, KEYS)),
+        }
+    }
+    if p.q_min > p.q_max {
+        return Err(bad_value(
+            name,
+            "qmin",
+            &format!("{} (qmax={})", p.q_min, p.q_max),
+            "qmin <= qmax",
+        ));
+    }
+    Ok(FilterKind::Sdkf(p))
 }
 
 fn number(filter: &str, key: &str, value: &str, expected: &'static str) -> Result<f64, SpecError> {
