@@ -86,6 +86,70 @@ pub enum Profile {
     },
 }
 
+/// [`Profile::Trapezoid`] at time `t`: accelerate at |`accel`| to `omega`,
+/// hold it `hold_s`, decelerate as fast to rest.
+fn trapezoid(accel: f64, omega: f64, hold_s: f64, t: f64) -> MotionState {
+    let a = accel.abs() * omega.signum();
+    let t1 = if accel == 0.0 { 0.0 } else { (omega / a).abs() };
+    let th1 = 0.5 * a * t1 * t1;
+    let t2 = t1 + hold_s.max(0.0);
+    let th2 = th1 + omega * (t2 - t1);
+    let t3 = t2 + t1;
+    if t < t1 {
+        MotionState {
+            theta: 0.5 * a * t * t,
+            omega: a * t,
+            alpha: a,
+        }
+    } else if t < t2 {
+        MotionState {
+            theta: th1 + omega * (t - t1),
+            omega,
+            alpha: 0.0,
+        }
+    } else if t < t3 {
+        let d = t - t2;
+        MotionState {
+            theta: th2 + omega * d - 0.5 * a * d * d,
+            omega: omega - a * d,
+            alpha: -a,
+        }
+    } else {
+        MotionState {
+            theta: th2 + 0.5 * omega * t1,
+            omega: 0.0,
+            alpha: 0.0,
+        }
+    }
+}
+
+/// [`Profile::SpeedChange`] at time `t`: `omega0`, a constant acceleration
+/// from `t0` to `t1`, then `omega1`.
+fn speed_change(omega0: f64, omega1: f64, t0: f64, t1: f64, t: f64) -> MotionState {
+    let a = (omega1 - omega0) / (t1 - t0);
+    if t < t0 {
+        MotionState {
+            theta: omega0 * t,
+            omega: omega0,
+            alpha: 0.0,
+        }
+    } else if t < t1 {
+        let d = t - t0;
+        MotionState {
+            theta: omega0 * t + 0.5 * a * d * d,
+            omega: omega0 + a * d,
+            alpha: a,
+        }
+    } else {
+        let d = t1 - t0;
+        MotionState {
+            theta: omega0 * t1 + 0.5 * a * d * d + omega1 * (t - t1),
+            omega: omega1,
+            alpha: 0.0,
+        }
+    }
+}
+
 impl Profile {
     /// The true motion at time `t` (s, ≥ 0).
     pub fn state(&self, t: f64) -> MotionState {
@@ -104,40 +168,7 @@ impl Profile {
                 accel,
                 omega,
                 hold_s,
-            } => {
-                let a = accel.abs() * omega.signum();
-                let t1 = if accel == 0.0 { 0.0 } else { (omega / a).abs() };
-                let th1 = 0.5 * a * t1 * t1;
-                let t2 = t1 + hold_s.max(0.0);
-                let th2 = th1 + omega * (t2 - t1);
-                let t3 = t2 + t1;
-                if t < t1 {
-                    MotionState {
-                        theta: 0.5 * a * t * t,
-                        omega: a * t,
-                        alpha: a,
-                    }
-                } else if t < t2 {
-                    MotionState {
-                        theta: th1 + omega * (t - t1),
-                        omega,
-                        alpha: 0.0,
-                    }
-                } else if t < t3 {
-                    let d = t - t2;
-                    MotionState {
-                        theta: th2 + omega * d - 0.5 * a * d * d,
-                        omega: omega - a * d,
-                        alpha: -a,
-                    }
-                } else {
-                    MotionState {
-                        theta: th2 + 0.5 * omega * t1,
-                        omega: 0.0,
-                        alpha: 0.0,
-                    }
-                }
-            }
+            } => trapezoid(accel, omega, hold_s, t),
             Profile::Sine { omega_amp, freq_hz } => {
                 let w = TAU * freq_hz;
                 MotionState {
@@ -167,30 +198,7 @@ impl Profile {
                 omega1,
                 t0,
                 t1,
-            } => {
-                let a = (omega1 - omega0) / (t1 - t0);
-                if t < t0 {
-                    MotionState {
-                        theta: omega0 * t,
-                        omega: omega0,
-                        alpha: 0.0,
-                    }
-                } else if t < t1 {
-                    let d = t - t0;
-                    MotionState {
-                        theta: omega0 * t + 0.5 * a * d * d,
-                        omega: omega0 + a * d,
-                        alpha: a,
-                    }
-                } else {
-                    let d = t1 - t0;
-                    MotionState {
-                        theta: omega0 * t1 + 0.5 * a * d * d + omega1 * (t - t1),
-                        omega: omega1,
-                        alpha: 0.0,
-                    }
-                }
-            }
+            } => speed_change(omega0, omega1, t0, t1, t),
         }
     }
 
