@@ -135,95 +135,57 @@ fn per_axis<T: Copy>(flag: &str, mut values: Vec<T>, axes: usize) -> Result<Vec<
     }
 }
 
+/// The flags as given, before their checks and the `--serve-config` file's defaults.
+struct Given {
+    name: String,
+    instance: String,
+    axes: Option<usize>,
+    period_us: Option<f64>,
+    serve_config: Option<PathBuf>,
+    cpr: Option<String>,
+    scale: Option<String>,
+    serve: bool,
+    filter: String,
+    omega_max_rpm: f64,
+    accel_max: f64,
+    server: Option<PathBuf>,
+    serve_args: Vec<String>,
+    timeout_ms: Option<f64>,
+    priority: Option<i32>,
+}
+
+/// What `--serve-config FILE` says: its path, axes, period (µs) and counts/rev.
+type FileAxes = (PathBuf, usize, f64, Vec<u32>);
+
 /// Parses the arguments after the program name.
 pub fn parse(argv: impl IntoIterator<Item = String>) -> Result<Parsed, String> {
-    let mut it = argv.into_iter();
-    let mut name = "ee".to_owned();
-    let mut instance = "default".to_owned();
-    let mut axes: Option<usize> = None;
-    let mut period_us: Option<f64> = None;
-    let mut serve_config: Option<PathBuf> = None;
-    let mut cpr: Option<String> = None;
-    let mut scale: Option<String> = None;
-    let mut serve = false;
-    let mut filter = DEFAULT_FILTER.to_owned();
-    let mut omega_max_rpm = 6000.0;
-    let mut accel_max = 50_000.0;
-    let mut server = None;
-    let mut serve_args = Vec::new();
-    let mut timeout_ms: Option<f64> = None;
-    let mut priority: Option<i32> = None;
-    while let Some(arg) = it.next() {
-        let (flag, inline) = match arg.split_once('=') {
-            Some((f, v)) if f.starts_with("--") => (f.to_owned(), Some(v.to_owned())),
-            _ => (arg.clone(), None),
-        };
-        let mut value = || -> Result<String, String> {
-            inline
-                .clone()
-                .or_else(|| it.next())
-                .ok_or_else(|| format!("{flag} needs a value (see --help)"))
-        };
-        fn num<T: core::str::FromStr>(flag: &str, v: String) -> Result<T, String> {
-            v.parse()
-                .map_err(|_| format!("{flag}: `{v}` is not a valid number"))
-        }
-        match flag.as_str() {
-            "-h" | "--help" => return Ok(Parsed::Help),
-            "-V" | "--version" => return Ok(Parsed::Version),
-            "--name" => name = value()?,
-            "--instance" => instance = value()?,
-            "--axes" => axes = Some(num(&flag, value()?)?),
-            "--period-us" => period_us = Some(num(&flag, value()?)?),
-            "--serve-config" => serve_config = Some(PathBuf::from(value()?)),
-            "--counts-per-rev" => cpr = Some(value()?),
-            "--position-scale" => scale = Some(value()?),
-            "--serve" => serve = true,
-            "--filter" => filter = value()?,
-            "--omega-max-rpm" => omega_max_rpm = num(&flag, value()?)?,
-            "--accel-max" => accel_max = num(&flag, value()?)?,
-            "--server" => server = Some(PathBuf::from(value()?)),
-            "--serve-arg" => serve_args.push(value()?),
-            "--timeout-ms" => timeout_ms = Some(num(&flag, value()?)?),
-            "--priority" => priority = Some(num(&flag, value()?)?),
-            other => return Err(format!("unknown argument `{other}` (see --help)")),
-        }
-    }
+    let g = match read_flags(argv)? {
+        Ok(given) => given,
+        Err(help_or_version) => return Ok(help_or_version),
+    };
+    let Given {
+        name,
+        instance,
+        axes,
+        period_us,
+        serve_config,
+        cpr,
+        scale,
+        serve,
+        filter,
+        omega_max_rpm,
+        accel_max,
+        server,
+        serve_args,
+        timeout_ms,
+        priority,
+    } = g;
     if name.is_empty() || name.contains(|c: char| c.is_whitespace() || c == '.') {
         return Err(format!(
             "--name `{name}`: a HAL name without spaces or dots"
         ));
     }
-    // --serve-config: the file's axes, period and counts/rev, unless the flags say (and agree).
-    let file = match &serve_config {
-        Some(path) => {
-            if !serve {
-                return Err("--serve-config needs --serve".into());
-            }
-            let c = ServerConfig::from_file(path).map_err(|e| encoder_estimator::log::chain(&e))?;
-            let f_axes = c.axes.len();
-            let f_period = c.period_s * 1e6;
-            let f_cpr: Vec<u32> = c.axes.iter().map(|a| a.axis.counts_per_rev).collect();
-            if let Some(n) = axes
-                && n != f_axes
-            {
-                return Err(format!(
-                    "--axes {n} but {} configures {f_axes} axes",
-                    path.display()
-                ));
-            }
-            if let Some(p) = period_us
-                && (p - f_period).abs() > 1e-6 * f_period
-            {
-                return Err(format!(
-                    "--period-us {p} but {} has period_us = {f_period}",
-                    path.display()
-                ));
-            }
-            Some((path.clone(), f_axes, f_period, f_cpr))
-        }
-        None => None,
-    };
+    let file = serve_config_file(serve_config.as_ref(), serve, axes, period_us)?;
     let axes = axes.or(file.as_ref().map(|f| f.1)).unwrap_or(1);
     let period_us = period_us.or(file.as_ref().map(|f| f.2)).unwrap_or(1000.0);
     if axes == 0 || axes > 64 {
@@ -234,28 +196,7 @@ pub fn parse(argv: impl IntoIterator<Item = String>) -> Result<Parsed, String> {
             "--period-us {period_us}: 50 to 1000000 µs (a userspace component cannot keep a faster period)"
         ));
     }
-    let counts_per_rev = match (cpr, &file) {
-        (Some(cpr), _) => per_axis(
-            "--counts-per-rev",
-            list::<u32>("--counts-per-rev", &cpr)?,
-            axes,
-        )?,
-        (None, Some(f)) => f.3.clone(),
-        (None, None) => {
-            return Err("--counts-per-rev is required: the counts per revolution after decoding (4 × ppr for quadrature)".into());
-        }
-    };
-    if let Some((path, _, _, f_cpr)) = &file
-        && *f_cpr != counts_per_rev
-    {
-        return Err(format!(
-            "--counts-per-rev {counts_per_rev:?} but {} has {f_cpr:?}",
-            path.display()
-        ));
-    }
-    if let Some(c) = counts_per_rev.iter().find(|&&c| c < 4) {
-        return Err(format!("--counts-per-rev {c}: at least 4"));
-    }
+    let counts_per_rev = counts_per_rev(cpr, file.as_ref(), axes)?;
     let position_scale = match scale {
         Some(s) => per_axis(
             "--position-scale",
@@ -294,6 +235,135 @@ pub fn parse(argv: impl IntoIterator<Item = String>) -> Result<Parsed, String> {
         timeout_ms,
         priority,
     })))
+}
+
+/// Reads the flags (their values parsed, not yet checked); `Err` is `--help`
+/// or `--version`, which end the reading.
+fn read_flags(argv: impl IntoIterator<Item = String>) -> Result<Result<Given, Parsed>, String> {
+    let mut it = argv.into_iter();
+    let mut g = Given {
+        name: "ee".to_owned(),
+        instance: "default".to_owned(),
+        axes: None,
+        period_us: None,
+        serve_config: None,
+        cpr: None,
+        scale: None,
+        serve: false,
+        filter: DEFAULT_FILTER.to_owned(),
+        omega_max_rpm: 6000.0,
+        accel_max: 50_000.0,
+        server: None,
+        serve_args: Vec::new(),
+        timeout_ms: None,
+        priority: None,
+    };
+    while let Some(arg) = it.next() {
+        let (flag, inline) = match arg.split_once('=') {
+            Some((f, v)) if f.starts_with("--") => (f.to_owned(), Some(v.to_owned())),
+            _ => (arg.clone(), None),
+        };
+        let mut value = || -> Result<String, String> {
+            inline
+                .clone()
+                .or_else(|| it.next())
+                .ok_or_else(|| format!("{flag} needs a value (see --help)"))
+        };
+        fn num<T: core::str::FromStr>(flag: &str, v: String) -> Result<T, String> {
+            v.parse()
+                .map_err(|_| format!("{flag}: `{v}` is not a valid number"))
+        }
+        match flag.as_str() {
+            "-h" | "--help" => return Ok(Err(Parsed::Help)),
+            "-V" | "--version" => return Ok(Err(Parsed::Version)),
+            "--name" => g.name = value()?,
+            "--instance" => g.instance = value()?,
+            "--axes" => g.axes = Some(num(&flag, value()?)?),
+            "--period-us" => g.period_us = Some(num(&flag, value()?)?),
+            "--serve-config" => g.serve_config = Some(PathBuf::from(value()?)),
+            "--counts-per-rev" => g.cpr = Some(value()?),
+            "--position-scale" => g.scale = Some(value()?),
+            "--serve" => g.serve = true,
+            "--filter" => g.filter = value()?,
+            "--omega-max-rpm" => g.omega_max_rpm = num(&flag, value()?)?,
+            "--accel-max" => g.accel_max = num(&flag, value()?)?,
+            "--server" => g.server = Some(PathBuf::from(value()?)),
+            "--serve-arg" => g.serve_args.push(value()?),
+            "--timeout-ms" => g.timeout_ms = Some(num(&flag, value()?)?),
+            "--priority" => g.priority = Some(num(&flag, value()?)?),
+            other => return Err(format!("unknown argument `{other}` (see --help)")),
+        }
+    }
+    Ok(Ok(g))
+}
+
+/// `--serve-config`: the file's axes, period and counts/rev, unless the flags
+/// say (and agree).
+fn serve_config_file(
+    serve_config: Option<&PathBuf>,
+    serve: bool,
+    axes: Option<usize>,
+    period_us: Option<f64>,
+) -> Result<Option<FileAxes>, String> {
+    let Some(path) = serve_config else {
+        return Ok(None);
+    };
+    if !serve {
+        return Err("--serve-config needs --serve".into());
+    }
+    let c = ServerConfig::from_file(path).map_err(|e| encoder_estimator::log::chain(&e))?;
+    let f_axes = c.axes.len();
+    let f_period = c.period_s * 1e6;
+    let f_cpr: Vec<u32> = c.axes.iter().map(|a| a.axis.counts_per_rev).collect();
+    if let Some(n) = axes
+        && n != f_axes
+    {
+        return Err(format!(
+            "--axes {n} but {} configures {f_axes} axes",
+            path.display()
+        ));
+    }
+    if let Some(p) = period_us
+        && (p - f_period).abs() > 1e-6 * f_period
+    {
+        return Err(format!(
+            "--period-us {p} but {} has period_us = {f_period}",
+            path.display()
+        ));
+    }
+    Ok(Some((path.clone(), f_axes, f_period, f_cpr)))
+}
+
+/// `--counts-per-rev` (one, or one per axis), else the `--serve-config` file's;
+/// the two agree, and every value is at least 4.
+fn counts_per_rev(
+    cpr: Option<String>,
+    file: Option<&FileAxes>,
+    axes: usize,
+) -> Result<Vec<u32>, String> {
+    let counts_per_rev = match (cpr, file) {
+        (Some(cpr), _) => per_axis(
+            "--counts-per-rev",
+            list::<u32>("--counts-per-rev", &cpr)?,
+            axes,
+        )?,
+        (None, Some(f)) => f.3.clone(),
+        (None, None) => {
+            return Err("--counts-per-rev is required: the counts per revolution after decoding (4 × ppr for quadrature)".into());
+        }
+    };
+    if let Some((path, _, _, f_cpr)) = file
+        && *f_cpr != counts_per_rev
+    {
+        return Err(format!(
+            "--counts-per-rev {counts_per_rev:?} but {} has {f_cpr:?}",
+            path.display()
+        ));
+    }
+    if let Some(c) = counts_per_rev.iter().find(|&&c| c < 4) {
+        return Err(format!("--counts-per-rev {c}: at least 4"));
+    }
+    Ok(counts_per_rev)
 }
 
 impl Args {
