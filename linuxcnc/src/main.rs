@@ -156,32 +156,94 @@ fn set_priority(priority: Option<i32>) -> (String, Option<String>) {
 }
 
 fn run(a: &Args) -> Result<(), String> {
-    let period_ns = a.period_ns();
     // Now, for SIGTERM/SIGINT during start-up, and again once iceoryx2's nodes
     // exist (they install their own handler), so that this one is what stays.
     install_termination_handler();
-    // --serve: check the generated configuration in-process (the server's own
-    // one-line messages), then start the server before HAL is told we are ready.
-    let mut server = None;
-    if a.serve {
-        let toml = a.server_config()?;
-        ServerConfig::from_toml(&toml, "the --serve configuration")
-            .map_err(|e| encoder_estimator::log::chain(&e))?;
-        let exe = child::find_server(a.server.as_deref())?;
-        cleanup_dead_nodes();
-        server = Some(ServerChild::start(&exe, &a.instance, &toml, &a.serve_args)?);
-    }
-
+    let mut server = start_server(a)?;
     let mut source = SampleSource::new(&a.instance, a.axes).map_err(|e| e.to_string())?;
     let mut stream = EstimateStream::new(&a.instance)
         .map_err(|e| e.to_string())?
         .expect_axes(a.axes);
-    if let Some(child) = server.as_mut() {
+    if !meet_server(a, &source, server.as_mut())? {
+        return Ok(());
+    }
+    install_termination_handler();
+    let (scheduling, refused) = set_priority(a.priority);
+    if let Some(e) = refused {
+        eprintln!("encoder-estimator-hal {}: {e}", a.name);
+    }
+
+    let comp = Component::new(&a.name).map_err(|e| e.to_string())?;
+    let pins = make_pins(&comp, a.axes).map_err(|e| e.to_string())?;
+    comp.ready().map_err(|e| e.to_string())?;
+    let alias = program_alias(&comp);
+    eprintln!(
+        "encoder-estimator-hal {}: {} axes every {} µs on instance {}{}, {scheduling}",
+        a.name,
+        a.axes,
+        a.period_us,
+        a.instance,
+        match &server {
+            Some(c) => format!(", server pid {} ({})", c.id(), a.filter),
+            None => " (attached)".to_owned(),
+        }
+    );
+
+    let mut bridge = Bridge::new(a);
+    bridge.serve(&pins, &mut source, &mut stream, server.as_mut());
+    pins.connected.set(false);
+    for p in &pins.axes {
+        p.valid.set(false);
+    }
+    drop(pins);
+    drop(alias);
+    drop(comp);
+    drop(stream);
+    drop(source);
+    if let Some(mut c) = server.take() {
+        c.stop(Duration::from_secs(3));
+    }
+    eprintln!(
+        "encoder-estimator-hal {}: stopped after {} frames, {} misses",
+        a.name, bridge.frames, bridge.misses
+    );
+    Ok(())
+}
+
+/// `--serve`: checks the generated configuration in-process (the server's own
+/// one-line messages), then starts the server before HAL is told we are ready.
+fn start_server(a: &Args) -> Result<Option<ServerChild>, String> {
+    if !a.serve {
+        return Ok(None);
+    }
+    let toml = a.server_config()?;
+    ServerConfig::from_toml(&toml, "the --serve configuration")
+        .map_err(|e| encoder_estimator::log::chain(&e))?;
+    let exe = child::find_server(a.server.as_deref())?;
+    cleanup_dead_nodes();
+    Ok(Some(ServerChild::start(
+        &exe,
+        &a.instance,
+        &toml,
+        &a.serve_args,
+    )?))
+}
+
+/// Before HAL is told we are ready: the server started waited for (bounded)
+/// until it subscribes, so that the first frames are answered; a running one
+/// attached to refused when it serves another axis count. `false`: a
+/// termination was asked for meanwhile.
+fn meet_server(
+    a: &Args,
+    source: &SampleSource,
+    server: Option<&mut ServerChild>,
+) -> Result<bool, String> {
+    if let Some(child) = server {
         // Wait (bounded) for the server to subscribe, so that the first frames are answered.
         let deadline = monotonic_now_ns() + 10_000_000_000;
         while !source.server_connected() && monotonic_now_ns() < deadline {
             if termination_requested() {
-                return Ok(());
+                return Ok(false);
             }
             if let Some(status) = child.exited() {
                 return Err(format!(
@@ -216,19 +278,14 @@ fn run(a: &Args) -> Result<(), String> {
             Err(e) => return Err(e.to_string()),
         }
     }
-    install_termination_handler();
-    let (scheduling, refused) = set_priority(a.priority);
-    if let Some(e) = refused {
-        eprintln!("encoder-estimator-hal {}: {e}", a.name);
-    }
+    Ok(true)
+}
 
-    let comp = Component::new(&a.name).map_err(|e| e.to_string())?;
-    let pins = make_pins(&comp, a.axes).map_err(|e| e.to_string())?;
-    comp.ready().map_err(|e| e.to_string())?;
-    // `loadusr -W encoder-estimator-hal --name ee ...` waits for a component named
-    // after the program: give it one (no pins) when --name differs, so that the
-    // line does not hang halcmd. A second instance finds the name taken and goes
-    // on without it (it should be loaded with `-Wn NAME`).
+/// `loadusr -W encoder-estimator-hal --name ee ...` waits for a component named
+/// after the program: give it one (no pins) when --name differs, so that the
+/// line does not hang halcmd. A second instance finds the name taken and goes
+/// on without it (it should be loaded with `-Wn NAME`).
+fn program_alias(comp: &Component) -> Option<Component> {
     let program = std::env::args()
         .next()
         .and_then(|p| p.rsplit('/').next().map(str::to_owned))
@@ -239,84 +296,160 @@ fn run(a: &Args) -> Result<(), String> {
     if let Some(alias) = &alias {
         let _ = alias.ready();
     }
-    eprintln!(
-        "encoder-estimator-hal {}: {} axes every {} µs on instance {}{}, {scheduling}",
-        a.name,
-        a.axes,
-        a.period_us,
-        a.instance,
-        match &server {
-            Some(c) => format!(", server pid {} ({})", c.id(), a.filter),
-            None => " (attached)".to_owned(),
-        }
-    );
+    alias
+}
 
-    let units: Vec<Units> = a
-        .counts_per_rev
-        .iter()
-        .zip(&a.position_scale)
-        .map(|(&c, &s)| Units::new(c, s))
-        .collect();
-    let mut link = Link::new(a.timeout_ns());
-    let mut agreement = Agreement::new(&a.counts_per_rev, period_ns as f64 * 1e-9, 2000);
-    let mut mismatch: Option<String> = None;
-    let mut said = Said::default();
-    let mut samples = vec![AxisSample::default(); a.axes];
-    let mut counts = vec![0i32; a.axes];
-    let mut estimates: Vec<AxisEstimate> = Vec::with_capacity(a.axes);
-    let mut out = vec![AxisOut::default(); a.axes];
-    let (mut frames, mut misses) = (0u32, 0u32);
-    let mut server_reported = false;
+/// The state of the periodic loop: the link to the server, what was sent and
+/// answered, and the pins' next values.
+struct Bridge<'a> {
+    a: &'a Args,
+    period_ns: u64,
+    units: Vec<Units>,
+    link: Link,
+    agreement: Agreement,
+    /// Why the server's estimates are not used (its speeds disagree with the counts).
+    mismatch: Option<String>,
+    said: Said,
+    samples: Vec<AxisSample>,
+    counts: Vec<i32>,
+    estimates: Vec<AxisEstimate>,
+    out: Vec<AxisOut>,
+    frames: u32,
+    misses: u32,
+}
 
-    let mut next = monotonic_now_ns() + period_ns;
-    while !termination_requested() {
-        sleep_until_ns(next);
-        if termination_requested() {
-            break;
+impl<'a> Bridge<'a> {
+    fn new(a: &'a Args) -> Self {
+        let period_ns = a.period_ns();
+        Self {
+            a,
+            period_ns,
+            units: a
+                .counts_per_rev
+                .iter()
+                .zip(&a.position_scale)
+                .map(|(&c, &s)| Units::new(c, s))
+                .collect(),
+            link: Link::new(a.timeout_ns()),
+            agreement: Agreement::new(&a.counts_per_rev, period_ns as f64 * 1e-9, 2000),
+            mismatch: None,
+            said: Said::default(),
+            samples: vec![AxisSample::default(); a.axes],
+            counts: vec![0i32; a.axes],
+            estimates: Vec::with_capacity(a.axes),
+            out: vec![AxisOut::default(); a.axes],
+            frames: 0,
+            misses: 0,
         }
-        let mut now = monotonic_now_ns();
-        if now >= next + period_ns {
+    }
+
+    /// Every period until a termination is asked for: one frame sent, its
+    /// answer awaited, the pins written.
+    fn serve(
+        &mut self,
+        pins: &Pins<'_>,
+        source: &mut SampleSource,
+        stream: &mut EstimateStream,
+        mut server: Option<&mut ServerChild>,
+    ) {
+        let period_ns = self.period_ns;
+        let mut server_reported = false;
+        let mut next = monotonic_now_ns() + period_ns;
+        while !termination_requested() {
+            sleep_until_ns(next);
+            if termination_requested() {
+                break;
+            }
+            let Some((sent, sample_time)) = self.send(pins, source, &mut next) else {
+                next += period_ns;
+                continue;
+            };
+            // Wait for the answer until 80 % of the period has gone.
+            let on_time = self.await_answer(stream, sent, sample_time, next + period_ns * 4 / 5);
+            if !on_time {
+                self.misses = self.misses.wrapping_add(1);
+            }
+            if self.mismatch.is_some() {
+                self.link.drop_answers();
+            }
+            self.write_pins(pins, sent);
+            if let Some(c) = server.as_deref_mut()
+                && !server_reported
+                && let Some(status) = c.exited()
+            {
+                eprintln!(
+                    "encoder-estimator-hal {}: the server it started exited ({status}); connected goes false",
+                    self.a.name
+                );
+                server_reported = true;
+            }
+            next += period_ns;
+        }
+    }
+
+    /// Reads the pins and publishes one frame for the tick at `next`: its
+    /// sequence and sample time, or `None` when the tick is a miss (read too
+    /// late, or not published). A wake one or more periods late first moves
+    /// `next` past the ticks missed.
+    fn send(
+        &mut self,
+        pins: &Pins<'_>,
+        source: &mut SampleSource,
+        next: &mut u64,
+    ) -> Option<(u64, u64)> {
+        let period_ns = self.period_ns;
+        let now = monotonic_now_ns();
+        if now >= *next + period_ns {
             // Woke one or more periods late: those ticks are missed; keep the phase.
             // Their sequence numbers are skipped too, so that the server sees a gap and
             // predicts through it instead of taking two periods' travel for one.
-            let skipped = (now - next) / period_ns;
-            misses = misses.wrapping_add(skipped as u32);
-            next += skipped * period_ns;
+            let skipped = (now - *next) / period_ns;
+            self.misses = self.misses.wrapping_add(skipped as u32);
+            *next += skipped * period_ns;
             source.set_next_sequence(source.next_sequence().wrapping_add(skipped));
         }
         for (i, p) in pins.axes.iter().enumerate() {
             let (c, age) = read_counts_and_age(p);
-            counts[i] = c;
-            samples[i] =
-                AxisSample::with_edge_age(c, units[i].accel_to_rad(p.expected_accel.get()), age);
+            self.counts[i] = c;
+            self.samples[i] = AxisSample::with_edge_age(
+                c,
+                self.units[i].accel_to_rad(p.expected_accel.get()),
+                age,
+            );
         }
         let sample_time = monotonic_now_ns();
-        if sample_time > next + period_ns / LATE_FRACTION {
+        if sample_time > *next + period_ns / LATE_FRACTION {
             // Read too late: these counts belong to another instant than the filter
             // assumes (it steps by whole periods). Not sending them, and skipping their
             // sequence number, makes the server predict through the tick instead.
-            misses = misses.wrapping_add(1);
+            self.misses = self.misses.wrapping_add(1);
             source.set_next_sequence(source.next_sequence().wrapping_add(1));
-            next += period_ns;
-            continue;
+            return None;
         }
-        let sent = match source.publish_slice(sample_time, &samples) {
+        let sent = match source.publish_slice(sample_time, &self.samples) {
             Ok(s) => s,
             Err(e) => {
-                said.say(&a.name, format!("publishing: {e}"));
-                misses = misses.wrapping_add(1);
+                self.said.say(&self.a.name, format!("publishing: {e}"));
+                self.misses = self.misses.wrapping_add(1);
                 source.set_next_sequence(source.next_sequence().wrapping_add(1));
-                next += period_ns;
-                continue;
+                return None;
             }
         };
-        frames = frames.wrapping_add(1);
+        self.frames = self.frames.wrapping_add(1);
+        Some((sent, sample_time))
+    }
 
-        // Wait for the answer until 80 % of the period has gone.
-        let answer_deadline = next + period_ns * 4 / 5;
-        let mut on_time = false;
+    /// Takes the server's answers until the one to frame `sent` or
+    /// `answer_deadline`; whether that answer came in time.
+    fn await_answer(
+        &mut self,
+        stream: &mut EstimateStream,
+        sent: u64,
+        sample_time: u64,
+        answer_deadline: u64,
+    ) -> bool {
         loop {
-            now = monotonic_now_ns();
+            let now = monotonic_now_ns();
             let left = Duration::from_nanos(answer_deadline.saturating_sub(now));
             let got = if left.is_zero() {
                 stream.try_next()
@@ -326,80 +459,87 @@ fn run(a: &Args) -> Result<(), String> {
             match got {
                 Ok(Some(frame)) => {
                     let header = *frame.header();
-                    let kind = link.take(&header, sent, sample_time);
+                    let kind = self.link.take(&header, sent, sample_time);
                     if kind == Answer::Stale {
                         continue;
                     }
-                    frame.copy_into(&mut estimates);
+                    frame.copy_into(&mut self.estimates);
                     drop(frame);
-                    if mismatch.is_none() {
-                        for (i, e) in estimates.iter().enumerate() {
-                            out[i] = axis_out(&units[i], e, header.flags, true);
+                    if self.mismatch.is_none() {
+                        for (i, e) in self.estimates.iter().enumerate() {
+                            self.out[i] = axis_out(&self.units[i], e, header.flags, true);
                         }
                     }
                     if kind == Answer::OnTime {
-                        on_time = true;
-                        match agreement.add(sent, &counts, &estimates) {
-                            Verdict::Disagrees { axis, ratio } if mismatch.is_none() => {
-                                let m = format!(
-                                    "the server's speeds on instance {} are {ratio:.3} × what axis {axis}'s counts say: its period or counts/rev differ from this component's (--period-us {}, --counts-per-rev {}); its estimates are not used",
-                                    a.instance, a.period_us, a.counts_per_rev[axis]
-                                );
-                                said.say(&a.name, m.clone());
-                                mismatch = Some(m);
-                            }
-                            Verdict::Agrees if mismatch.is_some() => {
-                                eprintln!(
-                                    "encoder-estimator-hal {}: the server's speeds agree with the counts again",
-                                    a.name
-                                );
-                                mismatch = None;
-                            }
-                            _ => {}
-                        }
-                        break;
+                        self.check_agreement(sent);
+                        return true;
                     }
                 }
-                Ok(None) => break,
-                Err(ClientError::Interrupted) => break,
+                Ok(None) => return false,
+                Err(ClientError::Interrupted) => return false,
                 Err(e) => {
                     // Another axis count, ABI version or a malformed frame: not ours to use.
-                    said.say(&a.name, e.to_string());
-                    link.drop_answers();
-                    break;
+                    self.said.say(&self.a.name, e.to_string());
+                    self.link.drop_answers();
+                    return false;
                 }
             }
             if left.is_zero() {
-                break;
+                return false;
             }
         }
-        if !on_time {
-            misses = misses.wrapping_add(1);
+    }
+
+    /// Compares the on-time answer to frame `sent` with the counts: a server
+    /// whose speeds disagree is reported, and its estimates not used, until
+    /// they agree again.
+    fn check_agreement(&mut self, sent: u64) {
+        let a = self.a;
+        match self.agreement.add(sent, &self.counts, &self.estimates) {
+            Verdict::Disagrees { axis, ratio } if self.mismatch.is_none() => {
+                let m = format!(
+                    "the server's speeds on instance {} are {ratio:.3} × what axis {axis}'s counts say: its period or counts/rev differ from this component's (--period-us {}, --counts-per-rev {}); its estimates are not used",
+                    a.instance, a.period_us, a.counts_per_rev[axis]
+                );
+                self.said.say(&a.name, m.clone());
+                self.mismatch = Some(m);
+            }
+            Verdict::Agrees if self.mismatch.is_some() => {
+                eprintln!(
+                    "encoder-estimator-hal {}: the server's speeds agree with the counts again",
+                    a.name
+                );
+                self.mismatch = None;
+            }
+            _ => {}
         }
-        if mismatch.is_some() {
-            link.drop_answers();
-        }
-        let connected = link.connected(monotonic_now_ns());
+    }
+
+    /// Writes the estimates, counters and `connected` to the pins after frame
+    /// `sent`, saying when the connection comes or goes.
+    fn write_pins(&mut self, pins: &Pins<'_>, sent: u64) {
+        let a = self.a;
+        let connected = self.link.connected(monotonic_now_ns());
         // Valid: the pins hold the answer to this frame or to one of the two before.
-        let recent = link.newest_sequence().is_some_and(|s| sent - s <= 2);
-        for (p, o) in pins.axes.iter().zip(&out) {
+        let recent = self.link.newest_sequence().is_some_and(|s| sent - s <= 2);
+        for (p, o) in pins.axes.iter().zip(&self.out) {
             p.position.set(o.position);
             p.velocity.set(o.velocity);
             p.acceleration.set(o.acceleration);
             p.status.set(o.status);
             p.valid.set(connected && recent && o.valid);
         }
-        pins.frames.set(frames);
-        pins.misses.set(misses);
+        pins.frames.set(self.frames);
+        pins.misses.set(self.misses);
         if connected != pins.connected.get() {
             if connected {
-                said.clear();
+                self.said.clear();
                 eprintln!(
                     "encoder-estimator-hal {}: connected to instance {}",
                     a.name, a.instance
                 );
-            } else if mismatch.is_none() {
-                said.say(
+            } else if self.mismatch.is_none() {
+                self.said.say(
                     &a.name,
                     format!(
                         "no answer from the server on instance {} for {} ms: connected and valid are false",
@@ -410,33 +550,5 @@ fn run(a: &Args) -> Result<(), String> {
             }
         }
         pins.connected.set(connected);
-        if let Some(c) = server.as_mut()
-            && !server_reported
-            && let Some(status) = c.exited()
-        {
-            eprintln!(
-                "encoder-estimator-hal {}: the server it started exited ({status}); connected goes false",
-                a.name
-            );
-            server_reported = true;
-        }
-        next += period_ns;
     }
-    pins.connected.set(false);
-    for p in &pins.axes {
-        p.valid.set(false);
-    }
-    drop(pins);
-    drop(alias);
-    drop(comp);
-    drop(stream);
-    drop(source);
-    if let Some(mut c) = server.take() {
-        c.stop(Duration::from_secs(3));
-    }
-    eprintln!(
-        "encoder-estimator-hal {}: stopped after {frames} frames, {misses} misses",
-        a.name
-    );
-    Ok(())
 }
