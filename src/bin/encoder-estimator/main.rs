@@ -7,6 +7,7 @@ mod check;
 mod cli;
 mod design;
 mod evaluate;
+mod evaluate_common;
 mod monitor;
 mod plot;
 mod publish_times;

@@ -95,6 +95,79 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
     let frames = rec.sample_frames().map_err(|e| {
         anyhow::anyhow!("{}: {e} (replay needs a samples recording)", path.display())
     })?;
+    let axes = check_frames(&frames, path)?;
+    let period_us = period_of(&frames, args.period_us, path)?;
+    let period_s = config::check_period_us(period_us).map_err(crate::cli::flagged)?;
+    let drive = crate::evaluate_common::drive(args, period_s)?;
+    crate::evaluate_common::check_outputs(args)?;
+    if args.json && args.csv.as_deref() == Some(Path::new("-")) {
+        bail!("--json conflicts with --csv - (both write to stdout): write the CSV to a file");
+    }
+    let text = if args.filters.is_empty() {
+        "sslkf".to_owned()
+    } else {
+        args.filters.join(",")
+    };
+    let specs = FilterSpec::parse_list(&text).map_err(|e| anyhow::anyhow!("--filters: {e}"))?;
+    let runs: Vec<Replayed> = specs
+        .iter()
+        .map(|s| replay(&frames, axes, &drive, s))
+        .collect::<Result<_>>()?;
+
+    let n = frames.len();
+    let (t, theta) = positions(&frames, axes, f64::from(drive.counts_per_rev));
+    let w = REFERENCE_HALF_WIDTH;
+    let reference = |a: usize, k: usize| -> Option<f64> {
+        if k < w || k + w >= n {
+            return None;
+        }
+        let dt = t[k + w] - t[k - w];
+        (dt > 0.0).then(|| (theta[a][k + w] - theta[a][k - w]) / dt)
+    };
+    let speed = per_frame(&runs, axes, n, |e| e.velocity);
+    let accel = per_frame(&runs, axes, n, |e| e.acceleration);
+    let startup = (n / 10).max(20).min(n.saturating_sub(1));
+    let metrics = measure(&runs, &speed, &accel, &reference, startup, period_s);
+
+    let json = serde_json::json!({
+        "replay": path,
+        "service": rec.service_name,
+        "representation": rec.representation,
+        "frames": n,
+        "axes": axes,
+        "period_us": period_us,
+        "duration_s": t.last().copied().unwrap_or(0.0),
+        "lost": runs[0].lost,
+        "restarts": runs[0].restarts,
+        "reference": {"kind": "central difference of the counts", "half_width_frames": w},
+        "startup_frames": startup,
+        "filters": metrics,
+    });
+    if args.json {
+        println!("{json}");
+    } else if args.csv.as_deref() != Some(Path::new("-")) {
+        print_table(path, &t, axes, runs[0].lost, &metrics);
+    }
+    // After the results: a file that cannot be written does not lose them.
+    if let Some(csv) = &args.csv {
+        write_csv(csv, &frames, &runs, axes, &reference)?;
+    }
+    if let Some(png) = &args.plot {
+        plot(png, path, &t, &runs, &speed, &reference).map_err(|e| {
+            anyhow::anyhow!(
+                "--plot {}: cannot draw: {}",
+                png.display(),
+                crate::cli::plain(&e)
+            )
+        })?;
+    }
+    Ok(())
+}
+
+/// The recording's frames checked for a replay: enough of them for the
+/// reference, one axis count throughout, one a server takes. Returns that
+/// axis count.
+fn check_frames(frames: &[SampleFrameRecord], path: &Path) -> Result<usize> {
     let Some(first) = frames.first() else {
         bail!("{}: no frames recorded", path.display());
     };
@@ -122,26 +195,17 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
             config::MAX_AXES
         );
     }
-    let period_us = period_of(&frames, args.period_us, path)?;
-    let period_s = config::check_period_us(period_us).map_err(crate::cli::flagged)?;
-    let drive = crate::evaluate::drive(args, period_s)?;
-    crate::evaluate::check_outputs(args)?;
-    if args.json && args.csv.as_deref() == Some(Path::new("-")) {
-        bail!("--json conflicts with --csv - (both write to stdout): write the CSV to a file");
-    }
-    let text = if args.filters.is_empty() {
-        "sslkf".to_owned()
-    } else {
-        args.filters.join(",")
-    };
-    let specs = FilterSpec::parse_list(&text).map_err(|e| anyhow::anyhow!("--filters: {e}"))?;
-    let runs: Vec<Replayed> = specs
-        .iter()
-        .map(|s| replay(&frames, axes, &drive, s))
-        .collect::<Result<_>>()?;
-    let counts_per_rev = f64::from(drive.counts_per_rev);
+    Ok(axes)
+}
 
-    // Unwrapped positions (rad) and times (s) of every frame and axis.
+/// The time of every frame (s, from the first) and the unwrapped position of
+/// every axis at it (rad; `[axis][frame]`).
+fn positions(
+    frames: &[SampleFrameRecord],
+    axes: usize,
+    counts_per_rev: f64,
+) -> (Vec<f64>, Vec<Vec<f64>>) {
+    let first = &frames[0];
     let n = frames.len();
     let t: Vec<f64> = frames
         .iter()
@@ -162,32 +226,41 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
             theta[a][k] = acc as f64 * core::f64::consts::TAU / counts_per_rev;
         }
     }
-    let w = REFERENCE_HALF_WIDTH;
-    let reference = |a: usize, k: usize| -> Option<f64> {
-        if k < w || k + w >= n {
-            return None;
-        }
-        let dt = t[k + w] - t[k - w];
-        (dt > 0.0).then(|| (theta[a][k + w] - theta[a][k - w]) / dt)
-    };
+    (t, theta)
+}
 
-    // Per filter and axis, one output of each frame index (NaN where not stepped).
-    let per_frame = |output: fn(&AxisEstimate) -> f32| -> Vec<Vec<Vec<f64>>> {
-        runs.iter()
-            .map(|r| {
-                let mut v = vec![vec![f64::NAN; n]; axes];
-                for (i, e) in &r.outputs {
-                    for a in 0..axes {
-                        v[a][*i] = f64::from(output(&e[a]));
-                    }
+/// Per filter and axis, one output of each frame index (NaN where not stepped).
+fn per_frame(
+    runs: &[Replayed],
+    axes: usize,
+    n: usize,
+    output: fn(&AxisEstimate) -> f32,
+) -> Vec<Vec<Vec<f64>>> {
+    runs.iter()
+        .map(|r| {
+            let mut v = vec![vec![f64::NAN; n]; axes];
+            for (i, e) in &r.outputs {
+                for a in 0..axes {
+                    v[a][*i] = f64::from(output(&e[a]));
                 }
-                v
-            })
-            .collect()
-    };
-    let speed = per_frame(|e| e.velocity);
-    let accel = per_frame(|e| e.acceleration);
-    let startup = (n / 10).max(20).min(n.saturating_sub(1));
+            }
+            v
+        })
+        .collect()
+}
+
+/// The metrics of every filter from frame `startup` on: `speed` and `accel`
+/// are [`per_frame`]'s, `reference(axis, frame)` the reference speed.
+fn measure(
+    runs: &[Replayed],
+    speed: &[Vec<Vec<f64>>],
+    accel: &[Vec<Vec<f64>>],
+    reference: &dyn Fn(usize, usize) -> Option<f64>,
+    startup: usize,
+    period_s: f64,
+) -> Vec<ReplayMetrics> {
+    let axes = speed.first().map_or(0, Vec::len);
+    let n = speed.first().and_then(|s| s.first()).map_or(0, Vec::len);
     let rms_at = |f: usize, lag: usize| -> f64 {
         let (mut s, mut c) = (0.0, 0usize);
         for a in 0..axes {
@@ -207,7 +280,7 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
             (s / c as f64).sqrt()
         }
     };
-    let diff = |x: &Vec<Vec<Vec<f64>>>, f: usize| -> f64 {
+    let diff = |x: &[Vec<Vec<f64>>], f: usize| -> f64 {
         let (mut s, mut c) = (0.0, 0usize);
         for a in 0..axes {
             for k in startup..n {
@@ -224,8 +297,7 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
             (s / c as f64).sqrt()
         }
     };
-    let metrics: Vec<ReplayMetrics> = runs
-        .iter()
+    runs.iter()
         .enumerate()
         .map(|(f, r)| {
             let (lag, noise) = (0..=MAX_LAG.min(startup))
@@ -239,66 +311,38 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
                 velocity_noise_rms: noise,
                 lag_s: lag as f64 * period_s,
                 velocity_rms_vs_reference: rms_at(f, 0),
-                velocity_rms_difference_vs_first: diff(&speed, f),
-                acceleration_rms_difference_vs_first: diff(&accel, f),
+                velocity_rms_difference_vs_first: diff(speed, f),
+                acceleration_rms_difference_vs_first: diff(accel, f),
             }
         })
-        .collect();
+        .collect()
+}
 
-    let json = serde_json::json!({
-        "replay": path,
-        "service": rec.service_name,
-        "representation": rec.representation,
-        "frames": n,
-        "axes": axes,
-        "period_us": period_us,
-        "duration_s": t.last().copied().unwrap_or(0.0),
-        "lost": runs[0].lost,
-        "restarts": runs[0].restarts,
-        "reference": {"kind": "central difference of the counts", "half_width_frames": w},
-        "startup_frames": startup,
-        "filters": metrics,
-    });
-    if args.json {
-        println!("{json}");
-    } else if args.csv.as_deref() != Some(Path::new("-")) {
+/// The summary line and one line per filter (what `--json` does not print).
+fn print_table(path: &Path, t: &[f64], axes: usize, lost: u64, metrics: &[ReplayMetrics]) {
+    let w = REFERENCE_HALF_WIDTH;
+    println!(
+        "replay {}: {} frames of {} axes over {:.3} s ({} lost by sequence), reference: central difference over ±{w} frames",
+        path.display(),
+        t.len(),
+        axes,
+        t.last().copied().unwrap_or(0.0),
+        lost
+    );
+    println!(
+        "{:<28} {:>14} {:>10} {:>14} {:>14}",
+        "filter", "noise rad/s", "lag ms", "vs ref rad/s", "vs first rad/s"
+    );
+    for m in metrics {
         println!(
-            "replay {}: {} frames of {} axes over {:.3} s ({} lost by sequence), reference: central difference over ±{w} frames",
-            path.display(),
-            n,
-            axes,
-            t.last().copied().unwrap_or(0.0),
-            runs[0].lost
+            "{:<28} {:>14.4} {:>10.3} {:>14.4} {:>14.4}",
+            m.name,
+            m.velocity_noise_rms,
+            m.lag_s * 1e3,
+            m.velocity_rms_vs_reference,
+            m.velocity_rms_difference_vs_first
         );
-        println!(
-            "{:<28} {:>14} {:>10} {:>14} {:>14}",
-            "filter", "noise rad/s", "lag ms", "vs ref rad/s", "vs first rad/s"
-        );
-        for m in &metrics {
-            println!(
-                "{:<28} {:>14.4} {:>10.3} {:>14.4} {:>14.4}",
-                m.name,
-                m.velocity_noise_rms,
-                m.lag_s * 1e3,
-                m.velocity_rms_vs_reference,
-                m.velocity_rms_difference_vs_first
-            );
-        }
     }
-    // After the results: a file that cannot be written does not lose them.
-    if let Some(csv) = &args.csv {
-        write_csv(csv, &frames, &runs, axes, &reference)?;
-    }
-    if let Some(png) = &args.plot {
-        plot(png, path, &t, &runs, &speed, &reference).map_err(|e| {
-            anyhow::anyhow!(
-                "--plot {}: cannot draw: {}",
-                png.display(),
-                crate::cli::plain(&e)
-            )
-        })?;
-    }
-    Ok(())
 }
 
 /// Largest relative difference between `--period-us` and the recording's period.
@@ -394,8 +438,9 @@ fn write_csv(
     axes: usize,
     reference: &dyn Fn(usize, usize) -> Option<f64>,
 ) -> Result<()> {
-    let mut w = crate::evaluate::csv_writer(path)?;
-    write_rows(&mut w, frames, runs, axes, reference).map_err(crate::evaluate::csv_error(path))
+    let mut w = crate::evaluate_common::csv_writer(path)?;
+    write_rows(&mut w, frames, runs, axes, reference)
+        .map_err(crate::evaluate_common::csv_error(path))
 }
 
 fn write_rows(
