@@ -109,6 +109,98 @@ fn deadline_of(args: &BenchChildArgs, start: u64) -> u64 {
         .map_or(u64::MAX, |d| start + (d * 1e9) as u64)
 }
 
+/// What the subscriber counts of the estimate frames it receives: the
+/// expected ones are `first_expected ..= last_expected`.
+struct Tally {
+    first_expected: u64,
+    last_expected: u64,
+    budget_ns: u64,
+    publish_times: Option<crate::publish_times::PublishTimes>,
+    /// Delivery latency: from the publish instant when stored, else the sample's age.
+    hist: hdrhistogram::Histogram<u64>,
+    age_hist: hdrhistogram::Histogram<u64>,
+    publish_timed: u64,
+    received: u64,
+    duplicates: u64,
+    misses: u64,
+    first_seen: Option<u64>,
+    highest: Option<u64>,
+}
+
+impl Tally {
+    fn new(
+        first_expected: u64,
+        frames: u64,
+        budget_ns: u64,
+        publish_times: Option<crate::publish_times::PublishTimes>,
+    ) -> Self {
+        Self {
+            first_expected,
+            last_expected: first_expected + frames - 1,
+            budget_ns,
+            publish_times,
+            hist: metrics::new_histogram(),
+            age_hist: metrics::new_histogram(),
+            publish_timed: 0,
+            received: 0,
+            duplicates: 0,
+            misses: 0,
+            first_seen: None,
+            highest: None,
+        }
+    }
+
+    /// Counts the frame of header `h` received at `now` (ns); `true` when it
+    /// is the last one expected.
+    fn take(&mut self, h: &EstimateHeader, now: u64) -> bool {
+        if h.flags & (frame_flags::STALE | frame_flags::REJECTED) != 0 {
+            return false;
+        }
+        if self.highest.is_some_and(|hi| h.sequence <= hi) {
+            self.duplicates += 1;
+            return false;
+        }
+        if h.sequence < self.first_expected || h.sequence > self.last_expected {
+            return false;
+        }
+        let sent = self
+            .publish_times
+            .as_ref()
+            .and_then(|t| t.get(h.sequence - self.first_expected));
+        self.publish_timed += u64::from(sent.is_some());
+        let age = now.saturating_sub(h.sample_time_ns);
+        let latency = sent.map_or(age, |t| now.saturating_sub(t));
+        metrics::record_clamped(&mut self.hist, latency);
+        metrics::record_clamped(&mut self.age_hist, age);
+        self.misses += u64::from(latency > self.budget_ns);
+        self.received += 1;
+        self.highest = Some(h.sequence);
+        if self.first_seen.is_none() {
+            self.first_seen = Some(h.sequence);
+        }
+        h.sequence >= self.last_expected
+    }
+
+    /// The report of a run of `frames` frames (`blocking`: the subscriber waited on events).
+    fn report(&self, frames: u64, blocking: bool) -> SubscriberReport {
+        SubscriberReport {
+            frames,
+            reached: self.highest.map_or(0, |h| h + 1 - self.first_expected),
+            received: self.received,
+            lost: frames.saturating_sub(self.received),
+            duplicates: self.duplicates,
+            misses: self.misses,
+            budget_ns: self.budget_ns,
+            first_sequence: self.first_seen,
+            last_sequence: self.highest,
+            e2e_ns: Percentiles::of(&self.hist),
+            sample_age_ns: Percentiles::of(&self.age_hist),
+            publish_timed: self.publish_timed,
+            blocking,
+        }
+    }
+}
+
 fn subscriber(args: &BenchChildArgs) -> anyhow::Result<()> {
     let stop = signals::install_termination_handler();
     let out_dir = args
@@ -129,26 +221,17 @@ fn subscriber(args: &BenchChildArgs) -> anyhow::Result<()> {
     let ready_svc = qos::estimates_ready_service(&node, &names)?;
     let sub = qos::estimates_subscriber(&service)?;
     let listener = qos::listener(&ready_svc)?;
-    let mut hist = metrics::new_histogram();
-    let mut age_hist = metrics::new_histogram();
     let publish_times = args
         .publish_times
         .as_deref()
         .map(crate::publish_times::PublishTimes::open)
         .transpose()?;
-    let mut publish_timed = 0u64;
+    let mut tally = Tally::new(args.first_sequence, args.frames, budget_ns, publish_times);
     realtime(args);
     ready();
 
-    let first_expected = args.first_sequence;
-    let last_expected = first_expected + args.frames - 1;
     let start = clock::monotonic_ns();
     let hard_deadline = deadline_of(args, start);
-    let mut received = 0u64;
-    let mut duplicates = 0u64;
-    let mut misses = 0u64;
-    let mut first_seen: Option<u64> = None;
-    let mut highest: Option<u64> = None;
     let mut spins = 0u32;
 
     'run: loop {
@@ -157,31 +240,7 @@ fn subscriber(args: &BenchChildArgs) -> anyhow::Result<()> {
             let now = clock::monotonic_ns();
             let h: EstimateHeader = *sample.user_header();
             drop(sample);
-            if h.flags & (frame_flags::STALE | frame_flags::REJECTED) != 0 {
-                continue;
-            }
-            if highest.is_some_and(|hi| h.sequence <= hi) {
-                duplicates += 1;
-                continue;
-            }
-            if h.sequence < first_expected || h.sequence > last_expected {
-                continue;
-            }
-            let sent = publish_times
-                .as_ref()
-                .and_then(|t| t.get(h.sequence - first_expected));
-            publish_timed += u64::from(sent.is_some());
-            let age = now.saturating_sub(h.sample_time_ns);
-            let latency = sent.map_or(age, |t| now.saturating_sub(t));
-            metrics::record_clamped(&mut hist, latency);
-            metrics::record_clamped(&mut age_hist, age);
-            misses += u64::from(latency > budget_ns);
-            received += 1;
-            highest = Some(h.sequence);
-            if first_seen.is_none() {
-                first_seen = Some(h.sequence);
-            }
-            if h.sequence >= last_expected {
+            if tally.take(&h, now) {
                 break 'run;
             }
         }
@@ -204,22 +263,8 @@ fn subscriber(args: &BenchChildArgs) -> anyhow::Result<()> {
         }
     }
 
-    let report = SubscriberReport {
-        frames: args.frames,
-        reached: highest.map_or(0, |h| h + 1 - first_expected),
-        received,
-        lost: args.frames.saturating_sub(received),
-        duplicates,
-        misses,
-        budget_ns,
-        first_sequence: first_seen,
-        last_sequence: highest,
-        e2e_ns: Percentiles::of(&hist),
-        sample_age_ns: Percentiles::of(&age_hist),
-        publish_timed,
-        blocking,
-    };
-    write_report(out_dir, &hist, &report)?;
+    let report = tally.report(args.frames, blocking);
+    write_report(out_dir, &tally.hist, &report)?;
     drop(listener);
     drop(sub);
     drop(node);

@@ -124,10 +124,9 @@ pub(crate) fn axis_profile(
     })
 }
 
-pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
-    if let Some(file) = &args.replay {
-        return replay(args, file);
-    }
+/// The simulation's flags checked: the axes and period as a server checks
+/// them, a count per revolution, finite numbers, the profile's frequency.
+fn check_simulation(args: &SourceArgs) -> anyhow::Result<()> {
     crate::cli::check_axes_and_period(args.axes, args.period_us)?;
     if args.counts_per_rev == 0 {
         bail!("--counts-per-rev 0: must be at least 1");
@@ -145,6 +144,39 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
         }
     }
     args.profile.check_frequency(args.freq_hz)?;
+    Ok(())
+}
+
+/// Most of the period simulating: the cost is the cause, and the user can
+/// change it. (A few late frames of a cheap simulation are stalls of the
+/// source, which `late` counts and the machine's own tests measure.) `late`
+/// of `k` frames were late; the simulation took `sim_mean_us` a frame on
+/// average, `sim_max_us` at most.
+fn warn_if_slow(args: &SourceArgs, late: u64, k: u64, sim_mean_us: f64, sim_max_us: f64) {
+    if late > 0 && sim_mean_us > 0.5 * args.period_us {
+        eprintln!(
+            "encoder-estimator source: warning: {late} of {k} frames were published after the next was due; simulating {} axes{} took {sim_mean_us:.1} µs a frame on average, {sim_max_us:.1} µs at most, of the {} µs period ({} take less)",
+            args.axes,
+            if args.edge_clock_mhz > 0.0 {
+                " with edge times"
+            } else {
+                ""
+            },
+            args.period_us,
+            if args.edge_clock_mhz > 0.0 {
+                "fewer axes, a longer --period-us or --edge-clock-mhz 0"
+            } else {
+                "fewer axes or a longer --period-us"
+            },
+        );
+    }
+}
+
+pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
+    if let Some(file) = &args.replay {
+        return replay(args, file);
+    }
+    check_simulation(args)?;
     let stop = signals::install_termination_handler();
     crate::cli::make_realtime(args.cpu, args.priority)?;
 
@@ -225,26 +257,7 @@ pub(crate) fn run(args: &SourceArgs) -> anyhow::Result<()> {
     }
     let sim_mean_us = sim_ns as f64 / k.max(1) as f64 / 1e3;
     let sim_max_us = sim_max_ns as f64 / 1e3;
-    // Most of the period simulating: the cost is the cause, and the user can
-    // change it. (A few late frames of a cheap simulation are stalls of the
-    // source, which `late` counts and the machine's own tests measure.)
-    if late > 0 && sim_mean_us > 0.5 * args.period_us {
-        eprintln!(
-            "encoder-estimator source: warning: {late} of {k} frames were published after the next was due; simulating {} axes{} took {sim_mean_us:.1} µs a frame on average, {sim_max_us:.1} µs at most, of the {} µs period ({} take less)",
-            args.axes,
-            if args.edge_clock_mhz > 0.0 {
-                " with edge times"
-            } else {
-                ""
-            },
-            args.period_us,
-            if args.edge_clock_mhz > 0.0 {
-                "fewer axes, a longer --period-us or --edge-clock-mhz 0"
-            } else {
-                "fewer axes or a longer --period-us"
-            },
-        );
-    }
+    warn_if_slow(args, late, k, sim_mean_us, sim_max_us);
     if args.json {
         println!(
             "{}",

@@ -152,38 +152,21 @@ fn progress_bar(total_frames: u64) -> Option<indicatif::ProgressBar> {
     })
 }
 
-/// Run the bench.
-pub(crate) fn run(args: &BenchArgs) -> anyhow::Result<()> {
-    let plan = plan(args)?;
-    let Plan {
-        frames,
-        budget_us,
-        temp,
-        ..
-    } = plan;
-    let (prefix, hist_root) = (&plan.prefix, &plan.hist_root);
-    signals::install_termination_handler();
-    let place = placement();
-    let cpus = sched::cpu_count();
-    let ctx = Ctx {
-        args,
-        plan: &plan,
-        place,
-        subscriber_spins: cpus >= 3,
-    };
-    let paths_per_mode = if args.no_floor { 1 } else { 2 };
-    let mut procs = Procs {
-        list: Vec::new(),
-        all_pids: Vec::new(),
-        progress: progress_bar(frames * (args.wait.len() * paths_per_mode) as u64),
-    };
-
-    // ---- per mode: the server path, then the floor path ----
+/// Each `--wait` mode's paths in turn: the server path, then (without
+/// `--no-floor`) the floor path. Stops at the first failure (returned with
+/// the modes measured before it) or termination request.
+fn run_modes(
+    procs: &mut Procs,
+    ctx: &Ctx<'_>,
+    paths_per_mode: usize,
+) -> (Vec<ModeResult>, Option<anyhow::Error>) {
+    let (args, frames, budget_us) = (ctx.args, ctx.plan.frames, ctx.plan.budget_us);
+    let prefix = &ctx.plan.prefix;
     let mut modes: Vec<ModeResult> = Vec::new();
     let mut failure: Option<anyhow::Error> = None;
     for (k, &mode) in args.wait.iter().enumerate() {
         let name = mode.name();
-        let server = run_path(&mut procs, &ctx, mode, &format!("{prefix}-{name}"), false);
+        let server = run_path(procs, ctx, mode, &format!("{prefix}-{name}"), false);
         let server = match server {
             Ok(r) => r,
             Err(e) => {
@@ -195,7 +178,7 @@ pub(crate) fn run(args: &BenchArgs) -> anyhow::Result<()> {
             None
         } else {
             let instance = format!("{prefix}-{name}-floor");
-            run_path(&mut procs, &ctx, mode, &instance, true)
+            run_path(procs, ctx, mode, &instance, true)
                 .map_err(|e| failure = Some(e))
                 .ok()
         };
@@ -213,6 +196,37 @@ pub(crate) fn run(args: &BenchArgs) -> anyhow::Result<()> {
             break;
         }
     }
+    (modes, failure)
+}
+
+/// Run the bench.
+pub(crate) fn run(args: &BenchArgs) -> anyhow::Result<()> {
+    let plan = plan(args)?;
+    let Plan {
+        frames,
+        budget_us,
+        temp,
+        ..
+    } = plan;
+    let hist_root = &plan.hist_root;
+    signals::install_termination_handler();
+    let place = placement();
+    let cpus = sched::cpu_count();
+    let ctx = Ctx {
+        args,
+        plan: &plan,
+        place,
+        subscriber_spins: cpus >= 3,
+    };
+    let paths_per_mode = if args.no_floor { 1 } else { 2 };
+    let mut procs = Procs {
+        list: Vec::new(),
+        all_pids: Vec::new(),
+        progress: progress_bar(frames * (args.wait.len() * paths_per_mode) as u64),
+    };
+
+    // ---- per mode: the server path, then the floor path ----
+    let (modes, failure) = run_modes(&mut procs, &ctx, paths_per_mode);
     if let Some(pb) = procs.progress.take() {
         pb.finish_and_clear();
     }

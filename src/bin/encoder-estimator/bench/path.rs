@@ -50,31 +50,7 @@ pub(super) fn run_path(
     let path = if floor { "floor" } else { "server" };
 
     // ---- the head: server or forwarder, alone on the last CPU ----
-    let head = if floor {
-        let mut c = child("forwarder", instance, ctx, cap_s);
-        c.wait = mode;
-        c.cpu = Some(ctx.place.server);
-        c.priority = if mode == WaitStrategy::Spin { 0 } else { 80 };
-        let i = procs.spawn(format!("forwarder ({name})"), &c.argv())?;
-        procs.wait_ready(i, true, |l| l == "ready")?;
-        i
-    } else {
-        let mut c = cli::defaults::<ServeArgs>(&[]);
-        c.instance.instance = instance.to_owned();
-        c.axes = a.axes;
-        c.period_us = a.period_us;
-        c.wait = mode;
-        c.filter = a.filter.clone();
-        c.budget_us = Some(ctx.plan.budget_us);
-        c.frames = Some(ctx.plan.frames);
-        c.duration = Some(cap_s);
-        c.cpu = Some(ctx.place.server);
-        c.hist_dir = Some(mode_dir.join("server"));
-        c.json = true;
-        let i = procs.spawn(format!("serve ({name})"), &c.argv())?;
-        procs.wait_ready(i, false, |l| l.starts_with("encoder-estimator serve:"))?;
-        i
-    };
+    let head = start_head(procs, ctx, mode, instance, floor, &mode_dir, cap_s)?;
 
     // ---- the subscriber ----
     // The source stores each frame's publish instant here, the subscriber
@@ -96,75 +72,19 @@ pub(super) fn run_path(
     procs.wait_ready(sub, true, |l| l == "ready")?;
 
     // ---- the source ----
-    let mut c = cli::defaults::<SourceArgs>(&[]);
-    c.instance.instance = instance.to_owned();
-    c.axes = a.axes;
-    c.period_us = a.period_us;
-    c.frames = Some(ctx.plan.frames);
-    c.cpu = Some(ctx.place.source);
-    c.priority = SOURCE_PRIORITY;
-    c.publish_times = Some(times.clone());
-    if let Some(mhz) = ctx.plan.edge_clock_mhz {
-        c.edge_clock_mhz = mhz;
-    }
-    let v = c.argv();
-    let src = procs.spawn(format!("source ({name}, {path})"), &v)?;
+    let src = start_source(
+        procs,
+        ctx,
+        instance,
+        &times,
+        &format!("source ({name}, {path})"),
+    )?;
 
-    let started = Instant::now();
-    let mut interrupted = false;
-    loop {
-        if let Some(e) = procs.crashed() {
-            procs.stop_all();
-            return Err(e);
-        }
-        if signals::termination_requested() {
-            interrupted = true;
-            break;
-        }
-        if procs.list[src].poll().is_some() {
-            break;
-        }
-        if let Some(pb) = &procs.progress {
-            let done = (started.elapsed().as_secs_f64() / period_s) as u64;
-            pb.set_message(format!("{name} {path}"));
-            pb.set_position(pb.position().max(done.min(ctx.plan.frames)));
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let interrupted = watch(procs, ctx, src, &format!("{name} {path}"), period_s)?;
     // ---- drain: let subscriber and head finish by themselves, then stop them ----
-    let deadline = Instant::now() + DRAIN_GRACE;
-    while !interrupted
-        && Instant::now() < deadline
-        && (procs.list[sub].poll().is_none() || procs.list[head].poll().is_none())
-    {
-        if let Some(e) = procs.crashed() {
-            procs.stop_all();
-            return Err(e);
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    if let Some(e) = procs.crashed() {
-        procs.stop_all();
-        return Err(e);
-    }
-    procs.stop_all();
-    if let Some(pb) = &procs.progress {
-        pb.inc(0);
-    }
+    drain(procs, sub, head, interrupted)?;
     // A source that could not keep the period says so: the run was not at it.
-    let warnings: Vec<String> = procs.list[src]
-        .stderr
-        .lock()
-        .map(|l| {
-            l.iter()
-                .filter(|t| t.contains("warning:"))
-                .cloned()
-                .collect()
-        })
-        .unwrap_or_default();
-    for w in warnings {
-        procs.say(&format!("bench: source ({name}, {path}): {w}"));
-    }
+    pass_on_warnings(procs, src, &format!("bench: source ({name}, {path})"));
     let report_path = sub_dir.join("delivery.json");
     let delivery: SubscriberReport = std::fs::read_to_string(&report_path)
         .ok()
@@ -194,4 +114,145 @@ pub(super) fn run_path(
         head_pid,
         interrupted,
     })
+}
+
+/// Starts the head of a path on its CPU: the floor's forwarder, or the
+/// server (its histograms in `mode_dir`/server), and waits until it is ready.
+fn start_head(
+    procs: &mut Procs,
+    ctx: &Ctx<'_>,
+    mode: WaitStrategy,
+    instance: &str,
+    floor: bool,
+    mode_dir: &std::path::Path,
+    cap_s: f64,
+) -> anyhow::Result<usize> {
+    let a = ctx.args;
+    let name = mode.name();
+    Ok(if floor {
+        let mut c = child("forwarder", instance, ctx, cap_s);
+        c.wait = mode;
+        c.cpu = Some(ctx.place.server);
+        c.priority = if mode == WaitStrategy::Spin { 0 } else { 80 };
+        let i = procs.spawn(format!("forwarder ({name})"), &c.argv())?;
+        procs.wait_ready(i, true, |l| l == "ready")?;
+        i
+    } else {
+        let mut c = cli::defaults::<ServeArgs>(&[]);
+        c.instance.instance = instance.to_owned();
+        c.axes = a.axes;
+        c.period_us = a.period_us;
+        c.wait = mode;
+        c.filter = a.filter.clone();
+        c.budget_us = Some(ctx.plan.budget_us);
+        c.frames = Some(ctx.plan.frames);
+        c.duration = Some(cap_s);
+        c.cpu = Some(ctx.place.server);
+        c.hist_dir = Some(mode_dir.join("server"));
+        c.json = true;
+        let i = procs.spawn(format!("serve ({name})"), &c.argv())?;
+        procs.wait_ready(i, false, |l| l.starts_with("encoder-estimator serve:"))?;
+        i
+    })
+}
+
+/// Starts the source of a path (named `label`), storing each frame's publish
+/// instant in `times`.
+fn start_source(
+    procs: &mut Procs,
+    ctx: &Ctx<'_>,
+    instance: &str,
+    times: &std::path::Path,
+    label: &str,
+) -> anyhow::Result<usize> {
+    let a = ctx.args;
+    let mut c = cli::defaults::<SourceArgs>(&[]);
+    c.instance.instance = instance.to_owned();
+    c.axes = a.axes;
+    c.period_us = a.period_us;
+    c.frames = Some(ctx.plan.frames);
+    c.cpu = Some(ctx.place.source);
+    c.priority = SOURCE_PRIORITY;
+    c.publish_times = Some(times.to_path_buf());
+    if let Some(mhz) = ctx.plan.edge_clock_mhz {
+        c.edge_clock_mhz = mhz;
+    }
+    let v = c.argv();
+    procs.spawn(label.to_owned(), &v)
+}
+
+/// Waits until the source `src` has sent its frames (the progress bar says
+/// `message`), or a termination is asked for (`true`: interrupted). A
+/// crashed process stops them all.
+fn watch(
+    procs: &mut Procs,
+    ctx: &Ctx<'_>,
+    src: usize,
+    message: &str,
+    period_s: f64,
+) -> anyhow::Result<bool> {
+    let started = Instant::now();
+    let mut interrupted = false;
+    loop {
+        if let Some(e) = procs.crashed() {
+            procs.stop_all();
+            return Err(e);
+        }
+        if signals::termination_requested() {
+            interrupted = true;
+            break;
+        }
+        if procs.list[src].poll().is_some() {
+            break;
+        }
+        if let Some(pb) = &procs.progress {
+            let done = (started.elapsed().as_secs_f64() / period_s) as u64;
+            pb.set_message(message.to_owned());
+            pb.set_position(pb.position().max(done.min(ctx.plan.frames)));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Ok(interrupted)
+}
+
+/// Lets the subscriber `sub` and the head `head` finish by themselves (not
+/// after an interruption), then stops every process.
+fn drain(procs: &mut Procs, sub: usize, head: usize, interrupted: bool) -> anyhow::Result<()> {
+    let deadline = Instant::now() + DRAIN_GRACE;
+    while !interrupted
+        && Instant::now() < deadline
+        && (procs.list[sub].poll().is_none() || procs.list[head].poll().is_none())
+    {
+        if let Some(e) = procs.crashed() {
+            procs.stop_all();
+            return Err(e);
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    if let Some(e) = procs.crashed() {
+        procs.stop_all();
+        return Err(e);
+    }
+    procs.stop_all();
+    if let Some(pb) = &procs.progress {
+        pb.inc(0);
+    }
+    Ok(())
+}
+
+/// The source's warnings (`src`) passed on, each after `who`.
+fn pass_on_warnings(procs: &Procs, src: usize, who: &str) {
+    let warnings: Vec<String> = procs.list[src]
+        .stderr
+        .lock()
+        .map(|l| {
+            l.iter()
+                .filter(|t| t.contains("warning:"))
+                .cloned()
+                .collect()
+        })
+        .unwrap_or_default();
+    for w in warnings {
+        procs.say(&format!("{who}: {w}"));
+    }
 }
