@@ -8,6 +8,7 @@ mod cli;
 mod design;
 mod encoder_args;
 mod evaluate;
+mod evaluate_common;
 mod monitor;
 mod plot;
 mod publish_times;
