@@ -1,6 +1,6 @@
 //! `sslkf:edges` against `sslkf`: one batched step at 1024 axes, in the same
 //! run, both through `FilterSpec::build` (dyn dispatch, as the server runs
-//! them) and both called with `step_with_edges` (`sslkf` ignores the ages).
+//! them) and both called with the edge ages (`sslkf` ignores the ages).
 //!
 //! `source/<clock>/64`: one frame of the simulated encoders of the `source`
 //! that `bench` starts (64 axes, `bench`'s default, of `source`'s default
@@ -82,7 +82,7 @@ fn edges_vs_sslkf(c: &mut Criterion) {
             }
             b.iter(|| {
                 let f = input.advance();
-                bank.step_with_edges(
+                bank.step(
                     black_box(&input.counts),
                     black_box(&input.accel),
                     black_box(&input.ages[f]),

@@ -50,7 +50,7 @@ fn bench_step<B: BatchEstimator + ?Sized>(
     }
     b.iter(|| {
         input.advance();
-        bank.step(black_box(&input.counts), black_box(&input.accel), 1);
+        bank.step(black_box(&input.counts), black_box(&input.accel), &[], 1);
     });
 }
 
@@ -81,9 +81,9 @@ fn write_by_spec(c: &mut Criterion) {
                 let mut bank = spec.build(&axis, axes).expect("design");
                 let mut input = Input::new(axes);
                 input.advance();
-                bank.step(&input.counts, &input.accel, 1);
+                bank.step(&input.counts, &input.accel, &[], 1);
                 let mut out = vec![AxisEstimate::default(); axes];
-                b.iter(|| bank.write(black_box(&mut out)));
+                b.iter(|| bank.write(black_box(&mut out), &[]));
             });
         }
         group.finish();

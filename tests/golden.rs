@@ -330,8 +330,8 @@ fn run_one(spec_text: &str, axis: &AxisConfig, build: Build<'_>, text: &mut Stri
             (AXES, AXES)
         };
         let bank = sut.as_dyn();
-        bank.step(&counts[..nc], &accel[..na], periods);
-        bank.write(&mut out);
+        bank.step(&counts[..nc], &accel[..na], &[], periods);
+        bank.write(&mut out, &[]);
         for o in &out {
             hash = mix(hash, o.position.to_bits());
             hash = mix(hash, u64::from(o.velocity.to_bits()));

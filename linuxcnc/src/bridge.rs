@@ -4,6 +4,7 @@
 
 use core::f64::consts::TAU;
 
+use encoder_estimator::filter::count_step;
 use encoder_estimator::ipc::abi::{
     AxisEstimate, EDGE_AGE_UNKNOWN, EstimateHeader, axis_status, frame_flags,
 };
@@ -221,11 +222,11 @@ impl Agreement {
             .filter(|p| (1..=Self::MAX_GAP).contains(p));
         let follows = periods.is_some();
         for (i, (&c, e)) in counts.iter().zip(estimates).enumerate() {
+            let delta = count_step(&mut self.last_count[i], c);
             if let Some(p) = periods {
-                self.counted[i] += i64::from(c.wrapping_sub(self.last_count[i]));
+                self.counted[i] += i64::from(delta);
                 self.estimated_rad[i] += f64::from(e.velocity) * self.period_s * p as f64;
             }
-            self.last_count[i] = c;
         }
         self.last_sequence = Some(sequence);
         if !follows {

@@ -1,11 +1,11 @@
 //! One bank for every filter: [`Bank<K>`](Bank) implements
 //! [`BatchEstimator`] once (the axis range checks, which axes a frame
 //! advances, `periods` ≥ 1, the gap limit, the short ă slice, the status
-//! merged in the write pass, the kernel variant), and each filter is a
+//! merged in the write pass, the dispatch variant), and each filter is a
 //! [`Kernel`]: its coefficients (designed once, immutable), its
 //! structure-of-arrays state (`lanes!`) and the arithmetic of one step and
 //! one write, as quartiq's idsp keeps coefficients apart from state.
-//! `dispatched!` writes a kernel's signature once for its SIMD variants.
+//! `dispatched!` writes a pass's signature once for its SIMD variants.
 #![forbid(unsafe_code)]
 
 use super::lanes::Lanes;
@@ -21,7 +21,7 @@ use core::ops::Range;
 /// guard is not reached; it protects direct users of a bank.
 pub const MAX_GAP_PERIODS: u32 = 1024;
 
-/// A kernel compiled as every bank runs it: `fn name(dispatch, args…)` runs
+/// A pass compiled as every bank runs it: `fn name(dispatch, args…)` runs
 /// the widest [`multiversioned!`](super::simd) variant of the `widest` body
 /// for [`Dispatch::Widest`](super::Dispatch::Widest) and the `baseline` body
 /// (the same body when only one is given) for `Dispatch::Baseline`. The
@@ -73,28 +73,25 @@ pub(crate) fn active(axes: usize, counts: &[i32]) -> &[i32] {
 pub(crate) fn write_pass(
     axes: usize,
     out: &mut [AxisEstimate],
-    status: Option<&[u32]>,
+    status: &[u32],
     pass: impl FnOnce(&mut [AxisEstimate], Option<&[u32]>),
 ) {
     let n = out.len().min(axes);
     let out = &mut out[..n];
-    match status {
-        Some(st) if st.len() >= n => pass(out, Some(&st[..n])),
-        other => {
-            pass(out, None);
-            if let Some(st) = other {
-                or_status(out, st);
-            }
-        }
+    if status.len() >= n {
+        pass(out, Some(&status[..n]));
+    } else {
+        pass(out, None);
+        or_status(out, status);
     }
 }
 
 /// Zero ă for the axes beyond a short `expected_accel` slice.
 const ZERO_ACCEL: [f32; 64] = [0.0; 64];
 
-/// One kernel call: axes `start..start + counts.len()` of a frame.
+/// One `Kernel::run` call: axes `start..start + counts.len()` of a step.
 #[derive(Debug, Clone, Copy)]
-pub struct Frame<'a> {
+pub struct Batch<'a> {
     /// The first axis of the call.
     pub start: usize,
     /// The raw counts of the call's axes.
@@ -109,7 +106,7 @@ pub struct Frame<'a> {
     pub periods: u32,
 }
 
-impl Frame<'_> {
+impl Batch<'_> {
     /// The edge age of the call's axis `i` (`u32::MAX` where none was given).
     #[inline]
     pub fn edge_age(&self, i: usize) -> u32 {
@@ -117,7 +114,7 @@ impl Frame<'_> {
     }
 }
 
-/// One kernel write: where the estimates go, and the frame's status.
+/// One `Kernel::write`: where the estimates go, and the frame's status.
 #[derive(Debug)]
 pub struct Output<'a> {
     /// The records of the first `estimates.len()` (≤ axes) axes.
@@ -132,13 +129,13 @@ pub struct Output<'a> {
 /// keeps (structure-of-arrays) and the arithmetic of one step and one write.
 /// The bank does everything else: the axis range checks, the slice
 /// clamping, `periods` ≥ 1, the gap limit, the short ă slice, the status
-/// merge and the kernel variant.
+/// merge and the dispatch variant.
 pub trait Kernel: Clone + core::fmt::Debug + Send + 'static {
     /// Every axis's state.
     type State: Lanes + Clone + core::fmt::Debug + Send;
 
     /// Whether [`run`](Self::run) reads ă (then a short ă slice is padded
-    /// with zeros for it; else [`Frame::expected_accel`] is empty).
+    /// with zeros for it; else [`Batch::expected_accel`] is empty).
     const ACCEL: bool;
 
     /// Most lost periods a frame is predicted through; after more the
@@ -163,7 +160,7 @@ pub trait Kernel: Clone + core::fmt::Debug + Send + 'static {
     }
 
     /// Advance the frame's axes (all in range) by `frame.periods` periods.
-    fn run(&self, state: &mut Self::State, dispatch: Dispatch, frame: Frame<'_>);
+    fn run(&self, state: &mut Self::State, dispatch: Dispatch, frame: Batch<'_>);
 
     /// Store the estimates of `out`'s axes, with the frame's status (when
     /// given) OR-ed into each.
@@ -171,12 +168,12 @@ pub trait Kernel: Clone + core::fmt::Debug + Send + 'static {
 
     /// Whether a state kept under `old`'s coefficients means the same under
     /// these (the same number formats and units): then a retune from `old`
-    /// keeps each axis's whole state ([`BatchEstimator::adopt_state`]).
+    /// keeps each axis's whole state ([`BatchEstimator::adopt_states`]).
     fn same_format(&self, old: &Self) -> bool;
 }
 
 /// A bank of identical filters, one per axis: a [`Kernel`]'s coefficients,
-/// its state, the kernel variant it runs, and the step protocol of
+/// its state, the dispatch variant it runs, and the step protocol of
 /// [`BatchEstimator`], written once for every filter.
 #[derive(Debug, Clone)]
 pub struct Bank<K: Kernel> {
@@ -187,7 +184,7 @@ pub struct Bank<K: Kernel> {
 
 impl<K: Kernel> Bank<K> {
     /// `axes` axes of `kernel` at count 0, at rest, running the process's
-    /// default kernel variant ([`Dispatch::from_env`]).
+    /// default dispatch variant ([`Dispatch::from_env`]).
     pub fn of(kernel: K, axes: usize) -> Self {
         Self {
             state: kernel.new_state(axes),
@@ -204,14 +201,6 @@ impl<K: Kernel> Bank<K> {
     /// Every axis's state, as the kernel keeps it.
     pub(crate) fn lanes(&self) -> &K::State {
         &self.state
-    }
-
-    /// The kernel's write, through the write protocol ([`write_pass`]).
-    fn write_status(&self, out: &mut [AxisEstimate], status: Option<&[u32]>) {
-        write_pass(self.axes(), out, status, |estimates, status| {
-            let out = Output { estimates, status };
-            self.kernel.write(&self.state, self.dispatch, out)
-        });
     }
 }
 
@@ -236,20 +225,10 @@ impl<K: Kernel> BatchEstimator for Bank<K> {
         }
     }
 
-    fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32) {
-        self.step_with_edges(counts, expected_accel, &[], periods);
-    }
-
     /// Advance `min(axes, counts.len())` axes; missing ă entries count as 0,
     /// missing edge ages as not known. `periods = 0` is taken as 1; more than
     /// [`Kernel::MAX_GAP`] + 1 re-initialises the axes at these counts.
-    fn step_with_edges(
-        &mut self,
-        counts: &[i32],
-        expected_accel: &[f32],
-        edge_age_ns: &[u32],
-        periods: u32,
-    ) {
+    fn step(&mut self, counts: &[i32], expected_accel: &[f32], edge_age_ns: &[u32], periods: u32) {
         let periods = periods.max(1);
         let (kernel, state, dispatch) = (&self.kernel, &mut self.state, self.dispatch);
         let counts = active(state.axes(), counts);
@@ -262,7 +241,7 @@ impl<K: Kernel> BatchEstimator for Bank<K> {
         let mut run = |start: usize, counts: &[i32], expected_accel: &[f32]| {
             let ages = &edge_age_ns[start.min(edge_age_ns.len())..];
             let end = counts.len().min(ages.len());
-            let frame = Frame {
+            let frame = Batch {
                 start,
                 counts,
                 expected_accel,
@@ -284,32 +263,27 @@ impl<K: Kernel> BatchEstimator for Bank<K> {
         }
     }
 
-    fn write(&self, out: &mut [AxisEstimate]) {
-        self.write_status(out, None);
-    }
-
-    /// The frame's status in the same pass.
-    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
-        self.write_status(out, Some(status));
+    /// The frame's status in the same pass where it covers every axis written.
+    fn write(&self, out: &mut [AxisEstimate], status: &[u32]) {
+        write_pass(self.axes(), out, status, |estimates, status| {
+            let out = Output { estimates, status };
+            self.kernel.write(&self.state, self.dispatch, out)
+        });
     }
 
     fn set_dispatch(&mut self, dispatch: Dispatch) {
         self.dispatch = dispatch;
     }
 
-    fn as_any(&self) -> Option<&dyn Any> {
-        Some(self)
-    }
-
-    fn adopt_state(&mut self, axis: usize, from: &dyn BatchEstimator, from_axis: usize) -> bool {
-        self.adopt_states(from, from_axis..from_axis.saturating_add(1), axis) == 1
+    fn as_any(&self) -> &dyn Any {
+        self
     }
 
     /// Only from a bank of the same kernel type whose coefficients keep the
     /// state in the same format ([`Kernel::same_format`]): checked once, then
     /// each lane is copied as one block.
     fn adopt_states(&mut self, from: &dyn BatchEstimator, src: Range<usize>, dest: usize) -> usize {
-        let Some(old) = from.as_any().and_then(|a| a.downcast_ref::<Self>()) else {
+        let Some(old) = from.as_any().downcast_ref::<Self>() else {
             return 0;
         };
         if !self.kernel.same_format(&old.kernel) {
@@ -356,7 +330,7 @@ impl<K: SslkfFamily> Bank<K> {
 #[cfg(test)]
 pub(crate) mod testing {
     use super::super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, Dispatch};
-    use super::{Frame, Kernel};
+    use super::{Batch, Kernel};
     use crate::params::SslkfParams;
     use core::f64::consts::TAU;
     use proptest::prelude::*;
@@ -417,16 +391,16 @@ pub(crate) mod testing {
         counts[1..]
             .iter()
             .map(|&c| {
-                sut.step(&[c], &[0.0], 1);
+                sut.step(&[c], &[0.0], &[], 1);
                 let mut out = [AxisEstimate::default()];
-                sut.write(&mut out);
+                sut.write(&mut out, &[]);
                 out[0]
             })
             .collect()
     }
 
-    /// [`Kernel::run`] honours [`Frame::start`]: a frame split in three
-    /// calls (`start` 0, 2, 5; both kernel variants) advances the axes as the
+    /// [`Kernel::run`] honours [`Batch::start`]: a frame split in three
+    /// calls (`start` 0, 2, 5; both dispatch variants) advances the axes as the
     /// whole frame does, over a few steps of `periods` from seeded states,
     /// and a call leaves the axes outside it as they were.
     pub(crate) fn assert_run_honours_start<K: Kernel>(kernel: &K, periods: u32) {
@@ -451,7 +425,7 @@ pub(crate) mod testing {
         });
         for k in 1..=4 {
             let counts: [i32; AXES] = core::array::from_fn(|i| 10 * i as i32 - 20 + k * i as i32);
-            let frame = |r: core::ops::Range<usize>| Frame {
+            let frame = |r: core::ops::Range<usize>| Batch {
                 start: r.start,
                 counts: &counts[r.clone()],
                 expected_accel: if K::ACCEL { &accel[r.clone()] } else { &[] },
@@ -474,15 +448,15 @@ pub(crate) mod testing {
         }
     }
 
-    /// `write_with_status` is `write` with the status set, for a status of
+    /// `write` with a status is `write` without one, then the status set, for a status of
     /// every axis and for one that covers only the first `short` axes.
     pub(crate) fn assert_status_in_write(sut: &dyn BatchEstimator, status: &[u32], short: usize) {
         let axes = sut.axes();
         let mut plain = vec![AxisEstimate::default(); axes];
-        sut.write(&mut plain);
+        sut.write(&mut plain, &[]);
         let mut with = vec![AxisEstimate::default(); axes];
         for len in [axes, short] {
-            sut.write_with_status(&mut with, &status[..len]);
+            sut.write(&mut with, &status[..len]);
             for i in 0..axes {
                 let s = if i < len { status[i] } else { 0 };
                 let want = AxisEstimate {
@@ -511,7 +485,7 @@ mod tests {
         // Axis a turns at a + 1 counts per period: six different states.
         for k in 1..=400 {
             let counts: Vec<i32> = (1..=6).map(|r| r * k).collect();
-            old.step(&counts, &[0.0; 6], 1);
+            old.step(&counts, &[0.0; 6], &[], 1);
         }
         let mut sut = build("sslkf", 4);
         let fresh = sut.state(0);
@@ -561,11 +535,11 @@ mod tests {
             for periods in [0, 1, 2, 5000, u32::MAX] {
                 for n in [0, 2, 3, 5, 100] {
                     let counts = vec![5i32; n];
-                    sut.step(&counts, &vec![0.0; n.min(1)], periods);
-                    sut.step_with_edges(&counts, &[], &vec![0; n], periods);
+                    sut.step(&counts, &vec![0.0; n.min(1)], &[], periods);
+                    sut.step(&counts, &[], &vec![0; n], periods);
                     let mut out = vec![AxisEstimate::default(); n];
-                    sut.write(&mut out);
-                    sut.write_with_status(&mut out, &vec![1; n / 2]);
+                    sut.write(&mut out, &[]);
+                    sut.write(&mut out, &vec![1; n / 2]);
                 }
             }
             assert!(sut.state(2).is_some(), "{}", spec.text);
@@ -625,14 +599,15 @@ mod tests {
             }
             for k in 1..400 {
                 let (counts, ages) = frame(k);
-                old.step_with_edges(&counts, &[10.0; 3], &ages, 1);
+                old.step(&counts, &[10.0; 3], &ages, 1);
             }
             let mut new = build(to, &to_axis, 2);
             let fresh = new.state(1);
             // Out of range on either side: refused, no panic.
-            assert!(!new.adopt_state(2, old.as_ref(), 0), "{what}");
-            assert!(!new.adopt_state(0, old.as_ref(), 3), "{what}");
-            assert_eq!(new.adopt_state(1, old.as_ref(), 2), adopts, "{what}");
+            assert_eq!(new.adopt_states(old.as_ref(), 0..1, 2), 0, "{what}");
+            assert_eq!(new.adopt_states(old.as_ref(), 3..4, 0), 0, "{what}");
+            let adopted = new.adopt_states(old.as_ref(), 2..3, 1);
+            assert_eq!(adopted == 1, adopts, "{what}");
             if !adopts {
                 assert_eq!(new.state(1), fresh, "{what}: a refusal changes nothing");
                 continue;
@@ -648,11 +623,11 @@ mod tests {
             // would change the next estimates).
             for k in 400..600 {
                 let (counts, ages) = frame(k);
-                old.step_with_edges(&counts, &[10.0; 3], &ages, 1);
-                new.step_with_edges(&[0, counts[2]], &[0.0, 10.0], &[0, ages[2]], 1);
+                old.step(&counts, &[10.0; 3], &ages, 1);
+                new.step(&[0, counts[2]], &[0.0, 10.0], &[0, ages[2]], 1);
                 let (mut a, mut b) = ([AxisEstimate::default(); 3], [AxisEstimate::default(); 2]);
-                old.write(&mut a);
-                new.write(&mut b);
+                old.write(&mut a, &[]);
+                new.write(&mut b, &[]);
                 assert_eq!(
                     (b[1].position, b[1].velocity, b[1].acceleration, b[1].status),
                     (a[2].position, a[2].velocity, a[2].acceleration, a[2].status),

@@ -11,7 +11,7 @@
 //! over the arrays, compiled per SIMD level and dispatched at run time
 //! ([`super::simd`]).
 
-use super::bank::{Bank, Frame, Kernel, Output, dispatched};
+use super::bank::{Bank, Batch, Kernel, Output, dispatched};
 use super::gap::GapGain;
 use super::lanes::lanes;
 use super::simd::{Dispatch, i64_to_f64, record};
@@ -25,9 +25,9 @@ use super::{AxisConfig, AxisEstimate, AxisState, AxisUnits, finite, positive_or,
 /// let axis = AxisConfig { counts_per_rev: 10_000, period_s: 100e-6, ..AxisConfig::PAPER_DRIVE };
 /// let mut sut = MMethodBank::new(&axis, 1);
 /// sut.reset_axis(0, 0);
-/// sut.step(&[2], &[0.0], 1);
+/// sut.step(&[2], &[0.0], &[], 1);
 /// let mut out = [AxisEstimate::default()];
-/// sut.write(&mut out);
+/// sut.write(&mut out, &[]);
 /// // 2 counts in 100 µs on 10 000 counts/rev = 120 r/min = 4π rad/s.
 /// assert!((out[0].velocity - 4.0 * core::f32::consts::PI).abs() < 1e-4);
 /// ```
@@ -66,7 +66,7 @@ impl Kernel for MMethod {
         self.0.seed(q, axis, state);
     }
 
-    fn run(&self, q: &mut IirState, dispatch: Dispatch, f: Frame<'_>) {
+    fn run(&self, q: &mut IirState, dispatch: Dispatch, f: Batch<'_>) {
         self.0.run(q, dispatch, f);
     }
 
@@ -400,7 +400,7 @@ impl Kernel for Iir {
 
     /// One `iir_step` over the frame's axes: the difference over all
     /// `periods`, filtered with the gain for `periods`.
-    fn run(&self, q: &mut IirState, dispatch: Dispatch, f: Frame<'_>) {
+    fn run(&self, q: &mut IirState, dispatch: Dispatch, f: Batch<'_>) {
         let n = f.periods;
         let dt = self.units.period_s * f64::from(n);
         let gain = if n == 1 {
@@ -503,7 +503,7 @@ impl Pll {
     /// over every period since the last frame, θ̃ = θ̂ + p·T·ω̂, then the gap
     /// gain's correction. The position written is the corrected θ̂ (the
     /// one-period step writes θ̃, the error left by a gap is not).
-    fn run_gap(&self, q: &mut PllState, f: Frame<'_>) {
+    fn run_gap(&self, q: &mut PllState, f: Batch<'_>) {
         let t = self.units.period_s;
         let [g1, g2, _] = self.gap.gain(f.periods);
         let coast = t * f64::from(f.periods - 1);
@@ -599,7 +599,7 @@ impl Kernel for Pll {
     }
 
     /// One `pll_step` over the frame's axes; after lost frames the gap step.
-    fn run(&self, q: &mut PllState, dispatch: Dispatch, f: Frame<'_>) {
+    fn run(&self, q: &mut PllState, dispatch: Dispatch, f: Batch<'_>) {
         if f.periods > 1 {
             return self.run_gap(q, f);
         }
@@ -683,9 +683,9 @@ mod tests {
     fn m_method_over_lost_periods_and_wrap_works() {
         let mut sut = MMethodBank::new(&W_AND_W, 1);
         sut.reset_axis(0, i32::MAX - 3);
-        sut.step(&[i32::MIN + 4], &[0.0], 4); // 8 counts in 4 periods
+        sut.step(&[i32::MIN + 4], &[0.0], &[], 4); // 8 counts in 4 periods
         let mut out = [AxisEstimate::default()];
-        sut.write(&mut out);
+        sut.write(&mut out, &[]);
         let want = 2.0 * TAU / (10_000.0 * 100e-6);
         assert!((f64::from(out[0].velocity) - want).abs() < 1e-3);
     }
@@ -704,11 +704,11 @@ mod tests {
         for (k, sut) in banks.iter_mut().enumerate() {
             sut.reset_axis(0, 0);
             sut.reset_axis(1, 0);
-            sut.step(&[5, 5], &[0.0; 2], 1);
+            sut.step(&[5, 5], &[0.0; 2], &[], 1);
             for periods in [MAX_GAP_PERIODS + 1, MAX_GAP_PERIODS + 2, 5000] {
                 let s = sut.state(1).unwrap();
                 let next = s.total + 2 * i64::from(periods);
-                sut.step(&[5, next as i32], &[0.0; 2], periods);
+                sut.step(&[5, next as i32], &[0.0; 2], &[], periods);
                 let s = sut.state(1).unwrap();
                 assert_eq!(s.total, next, "bank {k}, {periods}");
                 assert!(s.velocity > 0.1 * rate, "bank {k}, {periods}: {s:?}");
@@ -893,7 +893,7 @@ mod tests {
                 let want = iir_reference(tau, f64::from(seed), &counts);
                 let mut subnormal = false;
                 for (k, (y, a)) in want.iter().enumerate() {
-                    sut.step(&[5, 5, 5], &[0.0; 3], 1);
+                    sut.step(&[5, 5, 5], &[0.0; 3], &[], 1);
                     subnormal |= y.is_subnormal();
                     for i in 0..3 {
                         let q = sut.lanes();
@@ -947,10 +947,10 @@ mod tests {
                     // Standing still, small steps, or any count.
                     *c = c.wrapping_add(match r % 5 { 0 | 1 => 0, 2 => r as i32, _ => (r % 41) as i32 - 20 });
                 }
-                wide.step(&counts, &[0.0; 200][..axes], periods);
-                base.step(&counts, &[0.0; 200][..axes], periods);
-                wide.write(&mut o1);
-                base.write(&mut o2);
+                wide.step(&counts, &[0.0; 200][..axes], &[], periods);
+                base.step(&counts, &[0.0; 200][..axes], &[], periods);
+                wide.write(&mut o1, &[]);
+                base.write(&mut o2, &[]);
                 for i in 0..axes {
                     proptest::prop_assert_eq!(o1[i].position.to_bits(), o2[i].position.to_bits());
                     proptest::prop_assert_eq!(o1[i].velocity.to_bits(), o2[i].velocity.to_bits());
@@ -981,7 +981,7 @@ mod tests {
                 for c in &mut counts {
                     *c = c.wrapping_add((next() % 2001) as i32 - 1000);
                 }
-                bank.step(&counts, &vec![0.0; axes], 1);
+                bank.step(&counts, &vec![0.0; axes], &[], 1);
             }
         }
         let rpc = TAU / 10_000.0;
@@ -996,7 +996,7 @@ mod tests {
         for (k, bank) in banks.iter().enumerate() {
             assert_status_in_write(bank.as_ref(), &status, 5);
             let mut plain = vec![AxisEstimate::default(); axes];
-            bank.write(&mut plain);
+            bank.write(&mut plain, &[]);
             for (i, want) in plain.iter().enumerate() {
                 assert_eq!(want.status, 0);
                 assert!(
@@ -1015,17 +1015,17 @@ mod tests {
             iir_bank.reset_axis(i, i32::MAX - 10);
             pll_bank.reset_axis(i, i32::MAX - 10);
         }
-        iir_bank.step(&counts, &vec![0.0; axes], 1);
-        pll_bank.step(&counts, &vec![0.0; axes], 1);
+        iir_bank.step(&counts, &vec![0.0; axes], &[], 1);
+        pll_bank.step(&counts, &vec![0.0; axes], &[], 1);
         let mut out = vec![AxisEstimate::default(); axes];
-        iir_bank.write_with_status(&mut out, &status);
+        iir_bank.write(&mut out, &status);
         for i in 0..axes {
             let mut want = iir(&iir_bank, i);
             want.status = status[i];
             assert_eq!(out[i], want, "iir axis {i}");
         }
         // A status slice shorter than the axes is OR-ed where it reaches.
-        pll_bank.write_with_status(&mut out, &status[..5]);
+        pll_bank.write(&mut out, &status[..5]);
         for i in 0..axes {
             let mut want = pll(&pll_bank, i);
             want.status = if i < 5 { status[i] } else { 0 };

@@ -4,7 +4,7 @@
 #![forbid(unsafe_code)]
 
 use super::lanes::lanes;
-use super::{AxisState, finite, round_sat};
+use super::{AxisState, count_step, finite, round_sat};
 use crate::design::FixedPointScaling;
 use core::f64::consts::TAU;
 
@@ -173,6 +173,17 @@ pub(crate) fn wrap_step(before: i32, count: i32, delta: i32) -> i32 {
     // before + delta overflowed exactly when count's sign differs from both.
     let overflowed = ((count ^ before) & (count ^ delta)) >> 31;
     overflowed & ((delta >> 31) | 1)
+}
+
+/// [`count_step`] in the 32-bit lanes: the last raw count `last` and its
+/// signed wraps `wraps` (the 64-bit total is `wraps·2^32 + last`) take
+/// `count`; returns the wrapping difference.
+#[inline(always)]
+pub(crate) fn lane_count_step(last: &mut i32, wraps: &mut i32, count: i32) -> i32 {
+    let before = *last;
+    let delta = count_step(last, count);
+    *wraps = wraps.wrapping_add(wrap_step(before, count, delta));
+    delta
 }
 
 lanes! {

@@ -2,7 +2,7 @@
 //! (the SSLKF family and the PLL).
 //!
 //! After `p` periods without a measurement the prediction is eq. 13 over
-//! `p` periods (its closed form [`predict`]). What was wrong before is the
+//! `p` periods (its closed form `sslkf_f64::predict`). What was wrong before is the
 //! correction: it used the one-period steady-state gain `g`, which is the
 //! right weight only for a prediction one period old. Bellini's Kalman
 //! algorithm (§3, steps 2–3) says what the weight is after `p` predictions:
@@ -23,12 +23,6 @@
 pub(crate) fn sat_i32(x: i64) -> (i32, i32) {
     let c = x.clamp(i64::from(i32::MIN), i64::from(i32::MAX));
     (c as i32, -i32::from(c != x))
-}
-
-/// The closed form of eq. 13 over `dt` = p·T: (θ̃, ω̃) from θ̂, ω̂ and a = ε̂ + ă.
-#[inline]
-pub(crate) fn predict(theta: f64, omega: f64, a: f64, dt: f64) -> (f64, f64) {
-    (theta + dt * omega + 0.5 * dt * dt * a, omega + dt * a)
 }
 
 /// The Kalman gain of the measurement after a gap, from a fixed-gain
@@ -163,17 +157,5 @@ mod tests {
         let sut = GapGain::new([-1.0, 0.0, 0.0], 1e-3, 1e-3);
         assert!(!sut.ok);
         assert_eq!(sut.gain(10), [-1.0, 0.0, 0.0]);
-    }
-
-    #[test]
-    fn predict_is_eq13_repeated_works() {
-        let (t, a) = (1e-3, 7.0);
-        let (mut th, mut w) = (0.5, 3.0);
-        for _ in 0..10 {
-            th += t * w + 0.5 * t * t * a;
-            w += t * a;
-        }
-        let (th2, w2) = predict(0.5, 3.0, a, 10.0 * t);
-        assert!((th - th2).abs() < 1e-12 && (w - w2).abs() < 1e-12);
     }
 }

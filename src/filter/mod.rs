@@ -22,7 +22,7 @@ pub mod sslkf_f64;
 
 pub use crate::estimate::AxisEstimate;
 pub use crate::params::AxisConfig;
-pub use bank::{Bank, Frame, Kernel, Output};
+pub use bank::{Bank, Batch, Kernel, Output};
 use core::ops::Range;
 pub use simd::{Dispatch, kernel_name};
 pub use spec::{FilterKind, FilterSpec, SpecError};
@@ -34,7 +34,8 @@ pub(crate) fn or_status(out: &mut [AxisEstimate], status: &[u32]) {
     }
 }
 
-/// A bank of identical filters, one per axis, stepped together.
+/// A bank of identical filters, one per axis, stepped together (its one
+/// implementer: [`Bank`]).
 ///
 /// Protocol: construct, call [`reset_axis`](Self::reset_axis) for every axis
 /// with its first count, then call [`step`](Self::step) once per sampling
@@ -47,11 +48,9 @@ pub trait BatchEstimator: Send {
     fn axes(&self) -> usize;
 
     /// Re-initialise one axis at raw count `count`: position from the count,
-    /// speed and acceleration zero. By default
-    /// [`seed_state`](Self::seed_state) at rest at that count (sign-extended).
-    fn reset_axis(&mut self, axis: usize, count: i32) {
-        self.seed_state(axis, &AxisState::at_rest(i64::from(count)));
-    }
+    /// speed and acceleration zero ([`seed_state`](Self::seed_state) at rest
+    /// at that count, sign-extended).
+    fn reset_axis(&mut self, axis: usize, count: i32);
 
     /// The exact state of one axis (this bank's own numbers converted once
     /// to f64, the count total as it is), or `None` out of range: what a
@@ -64,83 +63,47 @@ pub trait BatchEstimator: Send {
     /// `total·2π/cpr + offset` where the filter keeps a position of its own,
     /// speed and acceleration. A filter's other internal states (covariances,
     /// edge times) restart as [`reset_axis`](Self::reset_axis) sets them
-    /// (a same-kind retune keeps them: [`adopt_state`](Self::adopt_state)).
+    /// (a same-kind retune keeps them: [`adopt_states`](Self::adopt_states)).
     /// Out of range: nothing.
     fn seed_state(&mut self, axis: usize, state: &AxisState);
 
     /// Advance every axis by `periods` sampling periods (`periods >= 1`; more
     /// than one means frames were lost: predict through the missing ones, then
     /// update with these counts). `counts` and `expected_accel` (ă, rad/s²)
-    /// have [`axes`](Self::axes) elements. Filters without an ă input ignore it.
-    fn step(&mut self, counts: &[i32], expected_accel: &[f32], periods: u32);
-
-    /// [`step`](Self::step) with each axis's edge age (ABI v2
-    /// `AxisSample::edge_age_ns`: ns from the last count edge to the sample
-    /// instant, `u32::MAX` = not known). Filters that do not use edge times
-    /// ignore it (this default; a [`Bank`] hands the ages to its [`Kernel`],
-    /// and those of `sslkf:edges`, `sslkf-f64:edges` and `mt-method` read
-    /// them through [`Frame::edge_age`]).
-    fn step_with_edges(
-        &mut self,
-        counts: &[i32],
-        expected_accel: &[f32],
-        edge_age_ns: &[u32],
-        periods: u32,
-    ) {
-        let _ = edge_age_ns;
-        self.step(counts, expected_accel, periods)
-    }
+    /// have [`axes`](Self::axes) elements; `edge_age_ns` is each axis's edge
+    /// age (ABI v2 `AxisSample::edge_age_ns`: ns from the last count edge to
+    /// the sample instant, `u32::MAX` = not known), as many as are known
+    /// (`&[]`: none). Filters without an ă input ignore it; those that do not
+    /// use edge times ignore the ages (a [`Bank`] hands them to its
+    /// [`Kernel`]; those of `sslkf:edges`, `sslkf-f64:edges` and `mt-method`
+    /// read them through [`Batch::edge_age`]).
+    fn step(&mut self, counts: &[i32], expected_accel: &[f32], edge_age_ns: &[u32], periods: u32);
 
     /// Write every axis's current estimate into `out` (`axes()` elements):
     /// position (rad, unwrapped), velocity (rad/s), acceleration (rad/s²) and
-    /// the status bits the filter itself knows (`SATURATED`); other bits zero.
-    fn write(&self, out: &mut [AxisEstimate]);
+    /// the status bits the filter itself knows (`SATURATED`), with
+    /// `status[i]` (the bits the frame's checks set) OR-ed into estimate `i`
+    /// as far as both go (`&[]`: none), in the same pass.
+    fn write(&self, out: &mut [AxisEstimate], status: &[u32]);
 
-    /// [`write`](Self::write), with `status[i]` OR-ed into the status bits of
-    /// estimate `i` (the bits the frame's checks set). Filters that can do it
-    /// in the same pass override this default.
-    fn write_with_status(&self, out: &mut [AxisEstimate], status: &[u32]) {
-        self.write(out);
-        or_status(out, status);
-    }
-
-    /// Run the kernel variant `dispatch` from now on (banks start with
+    /// Run the dispatch variant `dispatch` from now on (banks start with
     /// [`Dispatch::from_env`]); the variants compute the same bits, so this
-    /// only changes speed. A filter with one variant ignores it.
-    fn set_dispatch(&mut self, dispatch: Dispatch) {
-        let _ = dispatch;
-    }
+    /// only changes speed.
+    fn set_dispatch(&mut self, dispatch: Dispatch);
 
     /// This bank as [`Any`](core::any::Any), for
-    /// [`adopt_state`](Self::adopt_state) to recognise its own kind; `None`
-    /// (this default) for a filter that adopts no other's state.
-    fn as_any(&self) -> Option<&dyn core::any::Any> {
-        None
-    }
+    /// [`adopt_states`](Self::adopt_states) to recognise its own kind.
+    fn as_any(&self) -> &dyn core::any::Any;
 
-    /// A same-kind retune: take axis `axis`'s whole state (covariances, edge
-    /// times, every internal lane, not only what [`AxisState`] carries) from
-    /// axis `from_axis` of `from`, when `from` is the same kind of filter
-    /// and keeps its state in the same number format; the new coefficients
-    /// then go on from exactly where the old ones were. Returns whether it
-    /// did; on `false` nothing changed (the caller seeds from
-    /// [`state`](Self::state) instead). This default adopts nothing. No
-    /// allocation.
-    fn adopt_state(&mut self, axis: usize, from: &dyn BatchEstimator, from_axis: usize) -> bool {
-        let _ = (axis, from, from_axis);
-        false
-    }
-
-    /// [`adopt_state`](Self::adopt_state) of the axes `src` of `from` into
-    /// the axes from `dest` on (as `slice::copy_within` names them). Returns
-    /// how many, counted from the first, it adopted (this default: one at a
-    /// time, until one is refused; a [`Bank`] checks kind and format once
-    /// and copies each lane as one block). No allocation.
-    fn adopt_states(&mut self, from: &dyn BatchEstimator, src: Range<usize>, dest: usize) -> usize {
-        src.enumerate()
-            .take_while(|&(i, a)| self.adopt_state(dest.saturating_add(i), from, a))
-            .count()
-    }
+    /// A same-kind retune of the axes `src` of `from` into the axes from
+    /// `dest` on (as `slice::copy_within` names them): each takes its whole
+    /// state (covariances, edge times, every internal lane, not only what
+    /// [`AxisState`] carries), when `from` is the same kind of filter and
+    /// keeps its state in the same number format; the new coefficients then
+    /// go on from exactly where the old ones were. Returns how many, counted
+    /// from the first, it adopted; the others are unchanged (the caller seeds
+    /// them from [`state`](Self::state) instead). No allocation.
+    fn adopt_states(&mut self, from: &dyn BatchEstimator, src: Range<usize>, dest: usize) -> usize;
 }
 
 /// One axis's state in a form every filter kind can start from
@@ -232,17 +195,27 @@ pub(crate) fn positive_or(x: f64, otherwise: f64) -> f64 {
     }
 }
 
-/// Take raw count `count` into the unwrapped count total `total`, whose low
-/// 32 bits are the last raw count (it starts at a count, or at a seed's
-/// total, and moves by wrapping i32 differences); returns the wrapping
-/// difference: the one count unwrapper of the f64 kernels (every bank but
-/// the 32-bit-lane ones, `sslkf`, `sslkf:edges` and `sdkf`, which keep the
-/// last count and its wraps as two i32 lanes, `fixed::wrap_step`). It
-/// follows a counter that wraps at ±2^31 as long as fewer than 2^31 counts
-/// pass between two samples.
+/// The count step, written once for every filter, the replay and the
+/// LinuxCNC bridge: the wrapping i32 difference from the last raw count
+/// `last` to `count`, and `last` becomes `count`. It follows a counter that
+/// wraps at ±2^31 as long as fewer than 2^31 counts pass between two
+/// samples. Its two running totals: `unwrap_step` (an i64 total, the f64
+/// kinds) and `fixed::lane_count_step` (the last count and its wraps as
+/// two i32 lanes: `sslkf`, `sslkf:edges`, `sdkf`).
+#[inline(always)]
+pub fn count_step(last: &mut i32, count: i32) -> i32 {
+    let delta = count.wrapping_sub(*last);
+    *last = count;
+    delta
+}
+
+/// [`count_step`] into the unwrapped count total `total`, whose low 32 bits
+/// are the last raw count (it starts at a count, or at a seed's total, and
+/// moves by the step's differences); returns the difference.
 #[inline(always)]
 pub(crate) fn unwrap_step(total: &mut i64, count: i32) -> i32 {
-    let delta = count.wrapping_sub(*total as i32);
+    let mut last = *total as i32;
+    let delta = count_step(&mut last, count);
     *total = total.wrapping_add(i64::from(delta));
     delta
 }
@@ -293,7 +266,7 @@ impl CountUnwrapper {
         &self.total
     }
 
-    /// The totals, for a batched kernel that runs `unwrap_step` on them itself.
+    /// The totals, for a batched pass that runs `unwrap_step` on them itself.
     pub fn totals_mut(&mut self) -> &mut [i64] {
         &mut self.total
     }
@@ -325,7 +298,7 @@ mod tests {
     #[test]
     fn both_count_unwrappers_agree_works() {
         // The i64 total (`unwrap_step`) against the 32-bit-lane form (last
-        // count + i32 wraps, `fixed::wrap_step`) and an i128 reference of
+        // count + i32 wraps, `fixed::lane_count_step`) and an i128 reference of
         // the wrapping differences, from a seed several turns of 2^32 out.
         let mut rng = crate::filter::bank::testing::rng(7);
         let start = 3 * (1i64 << 32) - 5;
@@ -343,8 +316,7 @@ mod tests {
             let delta = unwrap_step(&mut total, count);
             assert_eq!(delta, count.wrapping_sub(last));
             reference += i128::from(delta);
-            wraps = wraps.wrapping_add(fixed::wrap_step(last, count, delta));
-            last = count;
+            assert_eq!(fixed::lane_count_step(&mut last, &mut wraps, count), delta);
             assert_eq!(i128::from(total), reference, "step {k}");
             assert_eq!(
                 (i64::from(wraps) << 32) + i64::from(last),

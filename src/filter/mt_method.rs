@@ -20,7 +20,7 @@
 //! kernel steps through any gap); the estimates are written by the
 //! baselines' vectorised store, with the frame's status in the same pass.
 
-use super::bank::{Bank, Frame, Kernel, Output};
+use super::bank::{Bank, Batch, Kernel, Output};
 use super::baseline::write_f64;
 use super::lanes::lanes;
 use super::{AxisConfig, AxisState, AxisUnits, Dispatch, finite, positive_or, unwrap_step};
@@ -111,9 +111,9 @@ impl Kernel for MtMethod {
         q.alpha[axis] = finite(state.acceleration);
     }
 
-    /// The frame's axes by their edge ages ([`Frame::edge_age`]); an age
+    /// The frame's axes by their edge ages ([`Batch::edge_age`]); an age
     /// not known (`u32::MAX`, or none given): the M-method.
-    fn run(&self, q: &mut MtMethodState, _dispatch: Dispatch, f: Frame<'_>) {
+    fn run(&self, q: &mut MtMethodState, _dispatch: Dispatch, f: Batch<'_>) {
         let dt = self.units.period_s * f64::from(f.periods);
         let r = f.start..f.start + f.counts.len();
         let total = &mut q.total[r.clone()];
@@ -207,7 +207,7 @@ mod tests {
 
     fn velocity(b: &MtMethodBank) -> f64 {
         let mut out = [AxisEstimate::default()];
-        b.write(&mut out);
+        b.write(&mut out, &[]);
         f64::from(out[0].velocity)
     }
 
@@ -215,11 +215,11 @@ mod tests {
     fn two_edges_give_the_exact_speed_works() {
         let mut sut = bank(0.5);
         // Edge into count 1 at 40 µs before sample 1; count 2 at 10 µs before sample 4.
-        sut.step_with_edges(&[1], &[0.0], &[40_000], 1);
+        sut.step(&[1], &[0.0], &[40_000], 1);
         for age in [190_000, 340_000] {
-            sut.step_with_edges(&[1], &[0.0], &[age], 1);
+            sut.step(&[1], &[0.0], &[age], 1);
         }
-        sut.step_with_edges(&[2], &[0.0], &[10_000], 1);
+        sut.step(&[2], &[0.0], &[10_000], 1);
         // One count in 40 + 3·150 − 10 = 480 µs.
         let want = TAU / 8192.0 / 480e-6;
         assert!(
@@ -232,8 +232,8 @@ mod tests {
     #[test]
     fn no_edge_bounds_then_times_out_works() {
         let mut sut = bank(0.01);
-        sut.step_with_edges(&[1], &[0.0], &[0], 1);
-        sut.step_with_edges(&[2], &[0.0], &[0], 1); // one count per period
+        sut.step(&[1], &[0.0], &[0], 1);
+        sut.step(&[2], &[0.0], &[0], 1); // one count per period
         let fast = TAU / 8192.0 / T;
         assert!((velocity(&sut) - fast).abs() < 1e-3 * fast);
         // Then no edge: the bound q/age takes over, then the timeout.
@@ -241,7 +241,7 @@ mod tests {
         let mut last = velocity(&sut);
         for _ in 0..60 {
             age += 150_000;
-            sut.step_with_edges(&[2], &[0.0], &[age], 1);
+            sut.step(&[2], &[0.0], &[age], 1);
             let v = velocity(&sut);
             let bound = TAU / 8192.0 / (f64::from(age) * 1e-9);
             if f64::from(age) * 1e-9 <= 0.01 {
@@ -259,8 +259,8 @@ mod tests {
         // the SSLKF's limit): the M/T speed over the gap.
         for periods in [MAX_GAP_PERIODS + 1, MAX_GAP_PERIODS + 2, 5000] {
             let mut sut = bank(0.5);
-            sut.step_with_edges(&[1], &[0.0], &[0], 1);
-            sut.step_with_edges(&[3], &[0.0], &[0], periods);
+            sut.step(&[1], &[0.0], &[0], 1);
+            sut.step(&[3], &[0.0], &[0], periods);
             let want = 2.0 * TAU / (8192.0 * T * f64::from(periods));
             assert!((velocity(&sut) - want).abs() < 1e-6 * want, "{periods}");
         }
@@ -274,7 +274,7 @@ mod tests {
     }
 
     #[test]
-    fn write_with_status_is_write_with_the_status_works() {
+    fn write_with_a_status_is_write_with_the_status_works() {
         // Before, the default (write, then OR the status); now the same pass.
         let axes = 9;
         let mut sut = MtMethodBank::new(0.5, &AxisConfig::PAPER_DRIVE, axes);
@@ -285,11 +285,11 @@ mod tests {
             sut.reset_axis(i, c.wrapping_sub(5 * i as i32));
         }
         let ages: Vec<u32> = (0..axes as u32).map(|i| 10_000 * i).collect();
-        sut.step_with_edges(&counts, &[], &ages, 2);
+        sut.step(&counts, &[], &ages, 2);
         let status: Vec<u32> = (0..axes as u32).map(|i| 0x8000_0001 ^ (i << 3)).collect();
         assert_status_in_write(&sut, &status, 4);
         let mut out = vec![AxisEstimate::default(); axes];
-        sut.write(&mut out);
+        sut.write(&mut out, &[]);
         for (i, o) in out.iter().enumerate() {
             let total = sut.state(i).unwrap().total;
             assert_eq!(o.position, total as f64 * TAU / 8192.0, "axis {i}");
@@ -303,7 +303,7 @@ mod tests {
     #[test]
     fn unknown_age_is_the_m_method_works() {
         let mut sut = bank(0.5);
-        sut.step(&[3], &[0.0], 1);
+        sut.step(&[3], &[0.0], &[], 1);
         let want = 3.0 * TAU / (8192.0 * T);
         assert!((velocity(&sut) - want).abs() < 1e-4 * want);
     }

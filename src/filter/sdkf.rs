@@ -68,7 +68,7 @@
 //! [`SdkfBank`] is a [`Bank`] of the [`Sdkf`] kernel: [`Sdkf`] holds the
 //! coefficients (designed once, immutable), [`SdkfState`] the per-axis
 //! state, and the bank the step protocol (axis range, slice lengths, the
-//! status merge, the kernel variant). A gap of any length is stepped
+//! status merge, the dispatch variant). A gap of any length is stepped
 //! through (`Kernel::MAX_GAP` is `u32::MAX`): the M-method over the whole
 //! gap, the PLL advanced per period up to `MAX_PLL_CATCH_UP`. The state is f32 structure-of-arrays (the
 //! paper's DSP is a 32-bit fixed point chip; f32 carries ω to 10⁻⁷
@@ -80,8 +80,8 @@
 //! ω·2π/(cpr·T) rad/s and α·2π/(cpr·T·t_u) rad/s² (t_u the time unit in s);
 //! position is the unwrapped count·2π/cpr.
 
-use super::bank::{Bank, Frame, Kernel, Output, dispatched};
-use super::fixed::wrap_step;
+use super::bank::{Bank, Batch, Kernel, Output, dispatched};
+use super::fixed::lane_count_step;
 use super::lanes::lanes;
 use super::simd::{Dispatch, halves_to_f64, record};
 use super::{AxisConfig, AxisEstimate, AxisState};
@@ -103,7 +103,7 @@ const P_MAX: f32 = 1e30;
 /// Largest λ²T²: with |Γ| < 2³² u, λ²T²Γ² stays finite in f32.
 const LAMBDA_SQ_T_SQ_MAX: f64 = 1e18;
 
-/// The coefficients of one bank, f32, designed once (`&self` in the kernel).
+/// The coefficients of one bank, f32, designed once (`&self` in `Kernel::run`).
 #[derive(Debug, Clone, Copy)]
 struct Coeffs {
     /// Constant Q, u².
@@ -127,7 +127,7 @@ struct Coeffs {
 }
 
 /// The coefficients of an SDKF + PLL bank (Wang & Wan): the Q and
-/// acceleration modes, the kernel's f32 constants and the SI scales,
+/// acceleration modes, the passes' f32 constants and the SI scales,
 /// designed once by [`Sdkf::new`] and immutable after.
 #[derive(Debug, Clone)]
 pub struct Sdkf {
@@ -253,7 +253,7 @@ impl Bank<Sdkf> {
 /// width computes the same bits.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn kernel<const Q: u8, const PLL: bool, const ONE: bool>(
+fn pass<const Q: u8, const PLL: bool, const ONE: bool>(
     c: Coeffs,
     periods: u32,
     counts: &[i32],
@@ -276,10 +276,7 @@ fn kernel<const Q: u8, const PLL: bool, const ONE: bool>(
     let mut pll = pll.first(len);
     for i in 0..len {
         // Eq. 1: the M-method speed, u (over `n` periods after a gap).
-        let (count, before) = (counts[i], last[i]);
-        let delta = count.wrapping_sub(before);
-        last[i] = count;
-        wraps[i] = wraps[i].wrapping_add(wrap_step(before, count, delta));
+        let delta = lane_count_step(&mut last[i], &mut wraps[i], counts[i]);
         let measured = if ONE {
             delta as f32
         } else {
@@ -393,9 +390,9 @@ dispatched! {
         macro_rules! run {
             ($q:expr, $pll:expr) => {
                 if periods == 1 {
-                    kernel::<$q, $pll, true>(c, periods, counts, last, wraps, omega, p, &mut pll)
+                    pass::<$q, $pll, true>(c, periods, counts, last, wraps, omega, p, &mut pll)
                 } else {
-                    kernel::<$q, $pll, false>(c, periods, counts, last, wraps, omega, p, &mut pll)
+                    pass::<$q, $pll, false>(c, periods, counts, last, wraps, omega, p, &mut pll)
                 }
             };
         }
@@ -680,9 +677,9 @@ impl Kernel for Sdkf {
 
     /// The fused pass (`step_lanes`) over the frame's axes (ă is not an input
     /// of the SDKF).
-    fn run(&self, s: &mut SdkfState, dispatch: Dispatch, f: Frame<'_>) {
+    fn run(&self, s: &mut SdkfState, dispatch: Dispatch, f: Batch<'_>) {
         let r = f.start..f.start + f.counts.len();
-        // Each lane a separate `&mut` slice: the kernel's arguments do not alias.
+        // Each lane a separate `&mut` slice: the pass's arguments do not alias.
         let (last, wraps) = (&mut s.last[r.clone()], &mut s.wraps[r.clone()]);
         let (omega, p) = (&mut s.omega[r.clone()], &mut s.p[r.clone()]);
         let (pw, a) = (&mut s.pll_omega[r.clone()], &mut s.alpha[r.clone()]);
@@ -840,10 +837,10 @@ mod tests {
         let mut count = 0i32;
         for _ in 0..n {
             count = count.wrapping_add(per_period);
-            sut.step(&[count], &[0.0], 1);
+            sut.step(&[count], &[0.0], &[], 1);
         }
         let mut out = [AxisEstimate::default()];
-        sut.write(&mut out);
+        sut.write(&mut out, &[]);
         out[0]
     }
 
@@ -940,9 +937,9 @@ mod tests {
             let mut sum = 0.0;
             let mut out = [AxisEstimate::default()];
             for k in 1..=3000i64 {
-                sut.step(&[(k * k / 200) as i32], &[0.0], 1);
+                sut.step(&[(k * k / 200) as i32], &[0.0], &[], 1);
                 if k > 2000 {
-                    sut.write(&mut out);
+                    sut.write(&mut out, &[]);
                     sum += f64::from(out[0].acceleration);
                 }
             }
@@ -968,17 +965,17 @@ mod tests {
         let mut c = 0i32;
         for _ in 0..5000 {
             c += 2;
-            a.step(&[c, c], &[0.0, 0.0], 1);
+            a.step(&[c, c], &[0.0, 0.0], &[], 1);
         }
         let mut b = a.clone();
         // Gap of 3 periods at the same speed: 6 counts.
-        a.step(&[c + 6, c + 6], &[0.0, 0.0], 3);
+        a.step(&[c + 6, c + 6], &[0.0, 0.0], &[], 3);
         for k in 1..=3 {
-            b.step(&[c + 2 * k, c + 2 * k], &[0.0, 0.0], 1);
+            b.step(&[c + 2 * k, c + 2 * k], &[0.0, 0.0], &[], 1);
         }
         let (mut oa, mut ob) = ([AxisEstimate::default(); 2], [AxisEstimate::default(); 2]);
-        a.write(&mut oa);
-        b.write(&mut ob);
+        a.write(&mut oa, &[]);
+        b.write(&mut ob, &[]);
         assert_eq!(oa[0].position, ob[0].position);
         assert!((oa[0].velocity - ob[0].velocity).abs() < 1e-3);
         assert!((oa[1].acceleration - ob[1].acceleration).abs() < 1.0);
@@ -999,14 +996,14 @@ mod tests {
             (i32::MIN + 1, i64::from(i32::MAX) + 2),
             (i32::MAX - 3, i64::from(i32::MAX) - 3),
         ] {
-            sut.step(&[c], &[0.0], 1);
-            sut.write(&mut out);
+            sut.step(&[c], &[0.0], &[], 1);
+            sut.write(&mut out, &[]);
             assert_eq!(out[0].position, want as f64 * rad, "{c}");
         }
         // Negative direction: from MIN + 1 down through the wrap.
         sut.reset_axis(0, i32::MIN + 1);
-        sut.step(&[i32::MAX - 1], &[0.0], 1);
-        sut.write(&mut out);
+        sut.step(&[i32::MAX - 1], &[0.0], &[], 1);
+        sut.write(&mut out, &[]);
         assert_eq!(out[0].position, (i64::from(i32::MIN) - 2) as f64 * rad);
     }
 
@@ -1025,11 +1022,11 @@ mod tests {
                 sut.reset_axis(0, i32::MAX);
                 sut.reset_axis(1, 0);
                 for c in [i32::MIN, 0, i32::MAX, -5, i32::MIN] {
-                    sut.step(&[c, c], &[f32::NAN, 0.0], periods);
-                    sut.step(&[c, c], &[f32::NAN, 0.0], 1);
+                    sut.step(&[c, c], &[f32::NAN, 0.0], &[], periods);
+                    sut.step(&[c, c], &[f32::NAN, 0.0], &[], 1);
                 }
                 let mut out = [AxisEstimate::default(); 2];
-                sut.write(&mut out);
+                sut.write(&mut out, &[]);
                 assert!(out.iter().all(|o| o.position.is_finite()));
                 assert!(out.iter().all(|o| o.velocity.is_finite()), "{out:?}");
             }
@@ -1046,13 +1043,13 @@ mod tests {
         let mut c = 0i32;
         for _ in 0..100 {
             c += 3;
-            sut.step(&[c, c, c], &[], 1);
+            sut.step(&[c, c, c], &[], &[], 1);
         }
         let kept = state_bits(&sut, 2);
         for periods in [3, MAX_GAP_PERIODS + 1, MAX_GAP_PERIODS + 2, 5000] {
             let mut gap = sut.clone();
             let next = c + 3 * periods as i32;
-            gap.step(&[next, next], &[], periods);
+            gap.step(&[next, next], &[], &[], periods);
             for i in 0..2 {
                 let w = gap.lanes().omega[i];
                 assert!((w - 3.0).abs() < 0.1, "{periods}: ω {w}");
@@ -1108,10 +1105,10 @@ mod tests {
                     // Mostly small steps, sometimes any count (wraps, huge innovations).
                     *c = c.wrapping_add(if r % 17 == 0 { r as i32 } else { (r % 201) as i32 - 100 });
                 }
-                wide.step(&counts, &accel, periods);
-                base.step(&counts, &accel, periods);
-                wide.write(&mut o1);
-                base.write(&mut o2);
+                wide.step(&counts, &accel, &[], periods);
+                base.step(&counts, &accel, &[], periods);
+                wide.write(&mut o1, &[]);
+                base.write(&mut o2, &[]);
                 for i in 0..axes {
                     proptest::prop_assert_eq!(state_bits(&wide, i), state_bits(&base, i));
                     proptest::prop_assert_eq!(o1[i].position.to_bits(), o2[i].position.to_bits());
@@ -1132,9 +1129,9 @@ mod tests {
         for i in 0..150 {
             sut.reset_axis(i, i32::MAX - 100);
         }
-        sut.step(&counts, &[0.0; 150], 1);
+        sut.step(&counts, &[0.0; 150], &[], 1);
         let mut out = vec![AxisEstimate::default(); 150];
-        sut.write(&mut out);
+        sut.write(&mut out, &[]);
         let (s, k) = (sut.lanes(), sut.coefficients());
         for (i, o) in out.iter().enumerate() {
             let unwrapped = i64::from(s.last[i]) + (i64::from(s.wraps[i]) << 32);

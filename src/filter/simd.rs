@@ -1,5 +1,5 @@
-//! Runtime choice of the widest kernel variant the CPU runs, and the
-//! vectorisable building blocks the fused kernels share.
+//! Runtime choice of the widest dispatch variant the CPU runs, and the
+//! vectorisable building blocks the passes share.
 //!
 //! Every bank's hot loop is compiled several times by [`multiversion`]: for
 //! AVX-512 (F, BW, CD, DQ, VL), for AVX2 (x86-64-v3) and for the target's
@@ -15,7 +15,7 @@ use std::sync::OnceLock;
 /// Applies `multiversion` with this crate's target list to one function.
 ///
 /// The list is written once here so that [`widest_name`] reports exactly the
-/// variant the kernels run.
+/// variant the passes run.
 macro_rules! multiversioned {
     ($($item:tt)*) => {
         #[multiversion::multiversion(targets(
@@ -27,7 +27,7 @@ macro_rules! multiversioned {
 }
 pub(crate) use multiversioned;
 
-/// Which compiled variant of the kernels a bank runs.
+/// Which compiled variant of the passes a bank runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Dispatch {
     /// The widest variant this CPU supports, chosen at run time.
@@ -37,7 +37,7 @@ pub enum Dispatch {
     Baseline,
 }
 
-/// The environment variable that forces the baseline kernels (`baseline`; `auto` or unset: the widest).
+/// The environment variable that forces the baseline passes (`baseline`; `auto` or unset: the widest).
 pub const KERNEL_ENV: &str = "ENCODER_ESTIMATOR_KERNEL";
 
 /// The values [`KERNEL_ENV`] takes: `baseline` (force the baseline kernels)
@@ -70,7 +70,7 @@ impl std::error::Error for KernelEnvError {}
 
 /// `Err` when [`KERNEL_ENV`] is set to anything but one of
 /// [`KERNEL_ENV_VALUES`] (case and surrounding blanks ignored) or empty:
-/// the command line refuses it rather than run a kernel the user did not ask for.
+/// the command line refuses it rather than run a variant the user did not ask for.
 pub fn check_kernel_env() -> Result<(), KernelEnvError> {
     match std::env::var(KERNEL_ENV) {
         Err(std::env::VarError::NotPresent) => Ok(()),
@@ -107,7 +107,7 @@ impl Dispatch {
     }
 }
 
-/// The kernel variant new banks run in this process: `"avx512"`, `"avx2"` or
+/// The dispatch variant new banks run in this process: `"avx512"`, `"avx2"` or
 /// `"baseline"` (the last also on other architectures, and when
 /// `ENCODER_ESTIMATOR_KERNEL=baseline`).
 pub fn kernel_name() -> &'static str {

@@ -654,11 +654,11 @@ mod tests {
                 let count = (f64::from(k) * 0.7) as i32;
                 // The last edge was fract(0.7·k)/0.7 periods ago.
                 let age = ((f64::from(k) * 0.7).fract() / 0.7 * 150_000.0) as u32;
-                aged.step_with_edges(&[count], &[0.0], &[age], 1);
-                blind.step_with_edges(&[count], &[0.0], &[u32::MAX], 1);
+                aged.step(&[count], &[0.0], &[age], 1);
+                blind.step(&[count], &[0.0], &[u32::MAX], 1);
                 let mut e = [crate::filter::AxisEstimate::default(); 2];
-                aged.write(&mut e[..1]);
-                blind.write(&mut e[1..]);
+                aged.write(&mut e[..1], &[]);
+                blind.write(&mut e[1..], &[]);
                 differ |= e[0].velocity != e[1].velocity || e[0].position != e[1].position;
             }
             assert_eq!(differ, spec.kind.uses_edge_times(), "{text}");
@@ -742,9 +742,9 @@ mod tests {
             sut.reset_axis(0, 0);
             let mut out = [AxisEstimate::default()];
             for _ in 0..20_000 {
-                sut.step(&[100], &[0.0], 1);
+                sut.step(&[100], &[0.0], &[], 1);
             }
-            sut.write(&mut out);
+            sut.write(&mut out, &[]);
             (out[0].position - 100.0 * axis.rad_per_count()).abs()
         };
         let max = pll_bw_max(t);

@@ -77,13 +77,13 @@
 //! The debug build checks every non-wrapping operation; the proptest below
 //! runs random designs to ±ωmax, ±amax with random edge ages.
 
-use super::bank::{Bank, Frame, Kernel, Output, SslkfFamily};
-use super::fixed::{FRACTION_SCALE, sat_add, wrap_step};
-use super::gap::{self, sat_i32};
+use super::bank::{Bank, Batch, Kernel, Output, SslkfFamily};
+use super::fixed::{FRACTION_SCALE, lane_count_step, sat_add};
+use super::gap::sat_i32;
 use super::lanes::Lanes;
 use super::simd::Dispatch;
-use super::sslkf::{Sslkf, predict};
-use super::sslkf_f64::SslkfF64;
+use super::sslkf::{Sslkf, correct, predict};
+use super::sslkf_f64::{self, SslkfF64};
 use super::{AxisState, unwrap_step};
 use crate::design::{DesignError, FixedGain, SslkfDesign};
 use crate::estimate::axis_status;
@@ -377,7 +377,7 @@ impl Kernel for SslkfEdges {
 
     /// The frame's axes: the edge measurement, eq. 13 and eq. 19 with the
     /// gain for the time between edges.
-    fn run(&self, st: &mut Self::State, _dispatch: Dispatch, f: Frame<'_>) {
+    fn run(&self, st: &mut Self::State, _dispatch: Dispatch, f: Batch<'_>) {
         let (n, r) = (f.counts.len(), f.start..f.start + f.counts.len());
         let (periods, gap) = (f.periods, f.periods - 1);
         let base = &self.base;
@@ -387,7 +387,7 @@ impl Kernel for SslkfEdges {
             // `as` saturates and maps NaN to 0.
             *a = (x * scale) as i32;
         }
-        let k = base.kernel;
+        let k = base.shifts;
         // After lost frames: eq. 13 over every period since the last frame
         // and the gap gain, as `sslkf`'s.
         let after_gap = base.gap_step(periods);
@@ -407,10 +407,7 @@ impl Kernel for SslkfEdges {
         let counts = &f.counts[..n];
         for (i, &c) in counts.iter().enumerate() {
             // Measurement: the count's interval [lo, hi).
-            let before = last[i];
-            let delta = c.wrapping_sub(before);
-            wraps[i] = wraps[i].wrapping_add(wrap_step(before, c, delta));
-            last[i] = c;
+            let delta = lane_count_step(&mut last[i], &mut wraps[i], c);
             residue[i] = measure.advance(residue[i], delta);
             let (lo, hi) = measure.angles(c, residue[i]);
             let prior = [theta[i], omega[i], eps[i], accel[i], meas[i]];
@@ -470,12 +467,10 @@ impl Kernel for SslkfEdges {
             let d_theta = corr(0) as i32;
             let (d_omega, s2) = sat_i32(corr(1));
             let (d_eps, s3) = sat_i32(corr(2));
-            theta[i] = theta_pred.wrapping_add(d_theta);
-            let (w, s4) = sat_add(omega_pred, d_omega);
-            let (x, s5) = sat_add(eps[i], d_eps);
-            omega[i] = w;
-            eps[i] = x;
-            let sat = (s01 | s2 | s3 | s4 | s5) as u32;
+            let s45;
+            (theta[i], omega[i], eps[i], s45) =
+                correct(theta_pred, omega_pred, eps[i], [d_theta, d_omega, d_eps]);
+            let sat = (s01 | s2 | s3 | s45) as u32;
             status[i] = sat & axis_status::SATURATED;
         }
     }
@@ -531,8 +526,8 @@ impl Bank<SslkfEdgesF64> {
 impl Kernel for SslkfEdgesF64 {
     edge_base!(SslkfF64);
 
-    /// The frame's axes, as the fixed-point kernel's.
-    fn run(&self, st: &mut Self::State, _dispatch: Dispatch, f: Frame<'_>) {
+    /// The frame's axes, as the fixed-point one's.
+    fn run(&self, st: &mut Self::State, _dispatch: Dispatch, f: Batch<'_>) {
         let (periods, gap) = (f.periods, f.periods - 1);
         let t = self.base.units.period_s;
         let q = self.base.units.rad_per_count;
@@ -549,11 +544,7 @@ impl Kernel for SslkfEdgesF64 {
             let (th, w, e0) = (core.theta[i], core.omega[i], core.eps[i]);
             let a = e0 + a_in;
             // Eq. 13 (over every period since the last frame after lost ones).
-            let (th_p, w_p) = if gap == 0 {
-                (th + t * w + t * t / 2.0 * a, w + t * a)
-            } else {
-                gap::predict(th, w, a, t * f64::from(periods))
-            };
+            let (th_p, w_p) = sslkf_f64::predict(th, w, a, t * f64::from(periods));
             let age = f.edge_age(j);
             let edge = (self.clock).classify(
                 age,
@@ -581,10 +572,9 @@ impl Kernel for SslkfEdgesF64 {
                     }
                 }
             };
-            let [g1, g2, g3] = if gap == 0 { self.gains[d] } else { g_gap };
-            core.theta[i] = th_p + g1 * err;
-            core.omega[i] = w_p + g2 * err;
-            core.eps[i] = e0 + g3 * err;
+            let g = if gap == 0 { self.gains[d] } else { g_gap };
+            (core.theta[i], core.omega[i], core.eps[i]) =
+                sslkf_f64::correct((th_p, w_p), e0, g, err);
         }
     }
 }
@@ -609,7 +599,7 @@ mod tests {
 
     fn estimate<B: BatchEstimator + ?Sized>(b: &B) -> AxisEstimate {
         let mut out = [AxisEstimate::default()];
-        b.write(&mut out);
+        b.write(&mut out, &[]);
         out[0]
     }
 
@@ -643,7 +633,7 @@ mod tests {
             let mut w = Vec::with_capacity(banks.len());
             let mut sat = false;
             for b in banks.iter_mut() {
-                b.step_with_edges(&[s.count as i32], &[0.0], &[age], 1);
+                b.step(&[s.count as i32], &[0.0], &[age], 1);
                 let e = estimate(&**b);
                 assert!(e.velocity.is_finite() && e.position.is_finite());
                 sat |= e.status & axis_status::SATURATED != 0;
@@ -713,7 +703,7 @@ mod tests {
     fn project_matches_f64_works() {
         // The i64 projection against ω̃τ − ½aτ² in f64, at the format limits.
         let (sut, _) = paper();
-        let k = sut.coefficients().base.kernel;
+        let k = sut.coefficients().base.shifts;
         let omega_shift = 16 + k.k1_shift;
         let accel_shift = 1 + TAU_BITS + k.k3_shift;
         for &(w, a, tau_q) in &[
@@ -898,12 +888,12 @@ mod tests {
     #[test]
     fn short_slices_and_gaps_do_not_panic_works() {
         let mut sut = SslkfEdgesBank::from_params(&SslkfParams::default(), &AXIS, 4).unwrap();
-        sut.step_with_edges(&[1, 2], &[], &[5], 1);
-        sut.step_with_edges(&[], &[1.0; 9], &[0; 9], 0);
-        sut.step_with_edges(&[3, 4, 5, 6], &[0.0; 4], &[u32::MAX - 1, 0, 7, u32::MAX], 9);
-        sut.step_with_edges(&[3, 4, 5, 6], &[0.0; 4], &[0; 4], MAX_GAP_PERIODS + 5);
+        sut.step(&[1, 2], &[], &[5], 1);
+        sut.step(&[], &[1.0; 9], &[0; 9], 0);
+        sut.step(&[3, 4, 5, 6], &[0.0; 4], &[u32::MAX - 1, 0, 7, u32::MAX], 9);
+        sut.step(&[3, 4, 5, 6], &[0.0; 4], &[0; 4], MAX_GAP_PERIODS + 5);
         let mut out = [AxisEstimate::default(); 4];
-        sut.write(&mut out);
+        sut.write(&mut out, &[]);
         assert!(out.iter().all(|e| e.velocity == 0.0));
     }
 
@@ -937,7 +927,7 @@ mod tests {
             }
             // Arbitrary ages and counts: still no panic, finite.
             for (j, g) in garbage.chunks(2).enumerate() {
-                fixed.step_with_edges(&[g[0] as i32], &[f32::from_bits(g[1])], &[g[1]], 1 + (j as u32 % 3));
+                fixed.step(&[g[0] as i32], &[f32::from_bits(g[1])], &[g[1]], 1 + (j as u32 % 3));
                 let e = estimate(&fixed);
                 prop_assert!(e.velocity.is_finite() && e.position.is_finite());
             }

@@ -7,9 +7,9 @@
 //! It is written as a user would write eq. 4 in f64, one axis at a time; the
 //! batch is one pass over the arrays, compiled per SIMD level and dispatched
 //! at run time ([`super::simd`]), like every bank, so the comparison with the
-//! fixed-point kernel is of arithmetic, not of loop structure.
+//! fixed-point filter is of arithmetic, not of loop structure.
 
-use super::bank::{Bank, Frame, Kernel, Output, SslkfFamily, dispatched};
+use super::bank::{Bank, Batch, Kernel, Output, SslkfFamily, dispatched};
 use super::gap::GapGain;
 use super::lanes::lanes;
 use super::simd::{Dispatch, i64_to_f64};
@@ -64,11 +64,29 @@ impl SslkfF64 {
     }
 }
 
+/// Eq. 13 in f64, written once (every f64 SSLKF kind, one period or a
+/// gap's closed form): (θ̃, ω̃) over `dt` = p·T from θ̂, ω̂ and a = ε̂ + ă.
+#[inline(always)]
+pub(crate) fn predict(theta: f64, omega: f64, a: f64, dt: f64) -> (f64, f64) {
+    (theta + dt * omega + 0.5 * dt * dt * a, omega + dt * a)
+}
+
+/// Eq. 19 in f64, written once: (θ̂, ω̂, ε̂) from the prediction (θ̃, ω̃), ε̂,
+/// the gain `g` and the prediction error `err`.
+#[inline(always)]
+pub(crate) fn correct(
+    (theta_pred, omega_pred): (f64, f64),
+    eps: f64,
+    [g1, g2, g3]: [f64; 3],
+    err: f64,
+) -> (f64, f64, f64) {
+    (theta_pred + g1 * err, omega_pred + g2 * err, eps + g3 * err)
+}
+
 /// The constants of one step.
 #[derive(Debug, Clone, Copy)]
 struct Step {
     t: f64,
-    half_t2: f64,
     g: [f64; 3],
     rad_per_count: f64,
 }
@@ -91,7 +109,7 @@ dispatched! {
         let expected_accel = &expected_accel[..n];
         let (total, theta) = (&mut total[..n], &mut theta[..n]);
         let (omega, eps, accel) = (&mut omega[..n], &mut eps[..n], &mut accel[..n]);
-        let (t, half_t2, [g1, g2, g3]) = (s.t, s.half_t2, s.g);
+        let (t, g) = (s.t, s.g);
         for i in 0..n {
             let a_in = f64::from(expected_accel[i]);
             let a_in = if a_in.is_finite() { a_in } else { 0.0 };
@@ -101,12 +119,8 @@ dispatched! {
             let (th, w, e) = (theta[i], omega[i], eps[i]);
             let a = e + a_in;
             // Eq. 4: prediction, then correction.
-            let th_p = th + t * w + half_t2 * a;
-            let w_p = w + t * a;
-            let err = theta_meas - th_p;
-            theta[i] = th_p + g1 * err;
-            omega[i] = w_p + g2 * err;
-            eps[i] = e + g3 * err;
+            let (th_p, w_p) = predict(th, w, a, t);
+            (theta[i], omega[i], eps[i]) = correct((th_p, w_p), e, g, theta_meas - th_p);
         }
     }
 }
@@ -166,12 +180,11 @@ impl Kernel for SslkfF64 {
     }
 
     /// Eq. 4 over the frame's axes; a non-finite ă is 0.
-    fn run(&self, q: &mut F64State, dispatch: Dispatch, f: Frame<'_>) {
+    fn run(&self, q: &mut F64State, dispatch: Dispatch, f: Batch<'_>) {
         let gap = f.periods - 1;
         let dt = self.units.period_s * f64::from(f.periods);
         let s = Step {
             t: dt,
-            half_t2: dt * dt / 2.0,
             g: if gap == 0 {
                 self.g
             } else {
@@ -238,6 +251,18 @@ mod tests {
     use crate::params::{AxisConfig, SslkfParams};
 
     #[test]
+    fn predict_is_eq13_repeated_works() {
+        let (t, a) = (1e-3, 7.0);
+        let (mut th, mut w) = (0.5, 3.0);
+        for _ in 0..10 {
+            th += t * w + 0.5 * t * t * a;
+            w += t * a;
+        }
+        let (th2, w2) = predict(0.5, 3.0, a, 10.0 * t);
+        assert!((th - th2).abs() < 1e-12 && (w - w2).abs() < 1e-12);
+    }
+
+    #[test]
     fn constant_speed_is_tracked_works() {
         let axis = AxisConfig::PAPER_DRIVE;
         let mut sut = SslkfF64Bank::from_params(&SslkfParams::default(), &axis, 1).unwrap();
@@ -248,10 +273,10 @@ mod tests {
         let mut sum = 0.0;
         let n = 20_000;
         for k in 1..=n {
-            sut.step(&[count(k)], &[0.0], 1);
+            sut.step(&[count(k)], &[0.0], &[], 1);
             if k > n / 2 {
                 let mut out = [AxisEstimate::default()];
-                sut.write(&mut out);
+                sut.write(&mut out, &[]);
                 sum += f64::from(out[0].velocity) - w;
             }
         }
@@ -265,9 +290,9 @@ mod tests {
         let axis = AxisConfig::PAPER_DRIVE;
         let mut sut = SslkfF64Bank::from_params(&SslkfParams::default(), &axis, 1).unwrap();
         sut.reset_axis(0, 0);
-        sut.step(&[1], &[0.0], 1);
+        sut.step(&[1], &[0.0], &[], 1);
         let mut out = [AxisEstimate::default()];
-        sut.write(&mut out);
+        sut.write(&mut out, &[]);
         let e = TAU / 8192.0;
         let g = sut.gain();
         assert!((out[0].position - g[0] * e).abs() < 1e-15);

@@ -977,7 +977,7 @@ impl FrameProcessor {
                             self.reseed.prepare(&mut *bank.filter, slot, axis, &frame);
                         }
                     }
-                    bank.filter.step_with_edges(
+                    bank.filter.step(
                         &self.last_count[start..end],
                         &self.accel[start..end],
                         &self.edge_age[start..end],
@@ -1001,7 +1001,7 @@ impl FrameProcessor {
                         bank.edge_age[slot] = self.edge_age[axis];
                     }
                     bank.filter
-                        .step_with_edges(&bank.counts, &bank.accel, &bank.edge_age, periods);
+                        .step(&bank.counts, &bank.accel, &bank.edge_age, periods);
                 }
             }
         }
@@ -1021,11 +1021,11 @@ impl FrameProcessor {
                     let Some(out) = out.get_mut(start..end) else {
                         continue;
                     };
-                    bank.filter.write_with_status(out, &self.status[start..end]);
+                    bank.filter.write(out, &self.status[start..end]);
                 }
                 // Scattered axes: write, then scatter.
                 BankAxes::List(ref axes) => {
-                    bank.filter.write(&mut bank.out);
+                    bank.filter.write(&mut bank.out, &[]);
                     for (slot, &axis) in axes.iter().enumerate() {
                         if let Some(o) = out.get_mut(axis) {
                             let mut e = bank.out[slot];
@@ -1073,7 +1073,7 @@ impl FrameProcessor {
     /// Swap in a prepared filter change, between frames, bumplessly, and
     /// flag the axes RETUNED at the next frame. Where the old filter of an
     /// axis is the same kind in the same number format, the new coefficients
-    /// take its whole state ([`BatchEstimator::adopt_state`]: covariances,
+    /// take its whole state ([`BatchEstimator::adopt_states`]: covariances,
     /// edge times, every lane; a retune to the same spec changes nothing
     /// else); otherwise the new filter starts from the old one's exact state
     /// (count total, position, speed, acceleration; [`BatchEstimator::state`])

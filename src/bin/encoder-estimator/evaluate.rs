@@ -108,8 +108,8 @@ pub fn run(args: &cli::EvaluateArgs) -> Result<()> {
             .map_err(&csv_err)?;
         }
         for (i, b) in banks.iter_mut().enumerate() {
-            b.step_with_edges(&count, &[(ff[i] * s.truth.alpha) as f32], &[edge_age], 1);
-            b.write(&mut out);
+            b.step(&count, &[(ff[i] * s.truth.alpha) as f32], &[edge_age], 1);
+            b.write(&mut out, &[]);
             est_omega[i].push(out[0].velocity);
             est_alpha[i].push(out[0].acceleration);
             if let Some(w) = csv.as_mut() {

@@ -25,7 +25,7 @@ use crate::cli::EvaluateArgs;
 use crate::plot::Mark;
 use anyhow::{Result, bail};
 use encoder_estimator::config::{self, AxisSetup};
-use encoder_estimator::filter::{AxisConfig, FilterSpec};
+use encoder_estimator::filter::{AxisConfig, FilterSpec, count_step};
 use encoder_estimator::ipc::abi::AxisEstimate;
 use encoder_estimator::record::{Recording, SampleFrameRecord};
 use encoder_estimator::rt::frame::{FrameProcessor, Outcome};
@@ -157,8 +157,7 @@ pub(crate) fn run(args: &EvaluateArgs, path: &Path) -> Result<()> {
         let mut acc: i64 = i64::from(first.samples[a].count);
         let mut last = first.samples[a].count;
         for (k, f) in frames.iter().enumerate() {
-            acc += i64::from(f.samples[a].count.wrapping_sub(last));
-            last = f.samples[a].count;
+            acc += i64::from(count_step(&mut last, f.samples[a].count));
             theta[a][k] = acc as f64 * core::f64::consts::TAU / counts_per_rev;
         }
     }

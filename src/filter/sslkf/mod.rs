@@ -64,828 +64,45 @@
 //! error r·(M − 2^(32+k)/cpr)/2^k < cpr/2^k ≤ 1/cpr is below the distance of
 //! r·2^32/cpr to the next integer). Nothing is accumulated in floating point.
 
-use super::bank::{Bank, Frame, Kernel, Output, SslkfFamily};
-use super::fixed::{
-    FRACTION_BITS, FRACTION_SCALE, Measure, TWO_POW_32, advance_residue, sat_add, wrap_step,
-};
-use super::gap::{GapGain, sat_i32};
-use super::simd::{
-    Dispatch, f32_to_i32_sat, f64_round_to_i32, halves_to_f64, multiversioned, record,
-};
+#![forbid(unsafe_code)]
+
+mod fast;
+mod maths;
+mod pass;
+
+use self::fast::FastConstants;
+use self::maths::GapStep;
+use self::pass::{MeasureLane, Pass, fused_baseline, fused_widest};
+use super::bank::{Bank, Batch, Kernel, Output, SslkfFamily};
+use super::fixed::{FRACTION_SCALE, Measure, TWO_POW_32, advance_residue, lane_count_step};
+use super::gap::GapGain;
+use super::simd::{Dispatch, f32_to_i32_sat, halves_to_f64, multiversioned, record};
 use super::{AxisEstimate, AxisState, BatchEstimator};
-use crate::cast::f32_to_i32_checked;
 use crate::design::SslkfDesign;
 use crate::estimate::axis_status;
 use core::f64::consts::TAU;
 
+pub use self::maths::SslkfShifts;
+pub(crate) use self::maths::{correct, predict};
 /// Most periods predicted through a gap: the limit of the step protocol every bank shares.
 pub use super::bank::MAX_GAP_PERIODS;
 pub use super::fixed::QState;
 
-/// The per-bank constants of the integer kernel, hoisted out of the loop.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct SslkfKernel {
-    /// Right shift for k1 = 2^-kω.
-    pub k1_shift: u32,
-    /// Right shift for k2 = 2^-(1+ka+kω).
-    pub k2_shift: u32,
-    /// Right shift for k3 = 2^-ka.
-    pub k3_shift: u32,
-    /// Gain mantissas m1..m3 (g* = m·2^-s).
-    pub mantissa: [i32; 3],
-    /// Left shift 16 − s where s ≤ 16, else 0.
-    pub left: [u32; 3],
-    /// Right shift s − 16 where s > 16, else 0.
-    pub right: [u32; 3],
-    /// Rounding constant for the right shift, 2^(right−1) or 0.
-    pub round: [i32; 3],
-}
-
-impl SslkfKernel {
-    /// The kernel constants of a design.
-    pub fn new(design: &SslkfDesign) -> Self {
-        let s = &design.scaling;
-        let mut k = Self {
-            k1_shift: s.k1_shift(),
-            k2_shift: s.k2_shift(),
-            k3_shift: s.k3_shift(),
-            mantissa: [0; 3],
-            left: [0; 3],
-            right: [0; 3],
-            round: [0; 3],
-        };
-        for (i, g) in design.g_fixed.iter().enumerate() {
-            k.mantissa[i] = i32::from(g.mantissa);
-            if g.shift <= FRACTION_BITS {
-                k.left[i] = FRACTION_BITS - g.shift;
-            } else {
-                k.right[i] = g.shift - FRACTION_BITS;
-                k.round[i] = (1i32 << k.right[i]) >> 1;
-            }
-        }
-        k
-    }
-}
-
-impl Measure {
-    /// The form the fused kernel uses for this measurement.
-    fn lane(&self) -> MeasureLane {
-        match *self {
-            Self::PowerOfTwo { shift } => MeasureLane::PowerOfTwo(PowerOfTwoLane {
-                shift: shift & 31,
-                mask: if shift >= 32 { 0 } else { u32::MAX },
-            }),
-            Self::General { cpr, .. } if cpr <= SmallCprLane::MAX_CPR => {
-                MeasureLane::Small(SmallCprLane::new(cpr))
-            }
-            Self::General {
-                cpr,
-                magic,
-                magic_shift,
-            } => MeasureLane::Wide(WideCprLane {
-                cpr,
-                magic,
-                magic_shift,
-            }),
-        }
-    }
-}
-
-/// One axis's measurement in the fused kernel: takes the raw count and its
-/// wrapping difference to the last one, advances the residue, returns θ_meas.
-trait MeasureStep: Copy {
-    fn step(self, count: i32, delta: i32, residue: &mut u32) -> i32;
-}
-
-/// cpr = 2^b: θ = count << (32 − b) (`mask` 0 for cpr = 1, whose shift is 32).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct PowerOfTwoLane {
-    shift: u32,
-    mask: u32,
-}
-
-impl MeasureStep for PowerOfTwoLane {
-    #[inline(always)]
-    fn step(self, count: i32, _delta: i32, _residue: &mut u32) -> i32 {
-        (((count as u32) << self.shift) & self.mask) as i32
-    }
-}
-
-/// cpr ≤ [`SmallCprLane::MAX_CPR`], not a power of two: the residue and θ in
-/// 32/64-bit lane arithmetic, exactly as [`advance_residue`] and
-/// [`Measure::angle`] compute them.
-///
-/// Residue: q = round(δ·(1/cpr)) in f64 is ⌊δ/cpr⌋ or ⌊δ/cpr⌋ + 1 (the
-/// relative error of the product is below 2^-51 and |δ/cpr| < 2^31), so
-/// δ − q·cpr ∈ [−cpr, cpr) and one conditional add, then one conditional
-/// subtract after adding the old residue, give (residue + δ) mod cpr exactly
-/// (wrapping i32 arithmetic: the true values fit).
-///
-/// Angle: ⌊r·2^32/cpr⌋ = (r·M) >> k with M = ⌊2^(32+k)/cpr⌋ + 1 for any
-/// 2^k ≥ cpr² (the argument in the module doc); the smallest such k keeps
-/// r·M < 2^(32+k) + cpr ≤ 2^63 + cpr, inside u64, for cpr² ≤ 2^31.
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct SmallCprLane {
-    cpr: i32,
-    inv_cpr: f64,
-    magic: u64,
-    shift: u32,
-}
-
-impl SmallCprLane {
-    /// ⌊√2^31⌋: cpr² ≤ 2^31.
-    const MAX_CPR: u32 = 46_340;
-
-    fn new(cpr: u32) -> Self {
-        debug_assert!((2..=Self::MAX_CPR).contains(&cpr));
-        let sq = u64::from(cpr) * u64::from(cpr);
-        let k = 64 - (sq - 1).leading_zeros(); // 2^k ≥ cpr², k ≤ 31
-        Self {
-            cpr: cpr as i32,
-            inv_cpr: 1.0 / f64::from(cpr),
-            magic: ((1u128 << (32 + k)) / u128::from(cpr)) as u64 + 1,
-            shift: k,
-        }
-    }
-}
-
-impl MeasureStep for SmallCprLane {
-    #[inline(always)]
-    fn step(self, _count: i32, delta: i32, residue: &mut u32) -> i32 {
-        let cpr = self.cpr;
-        let q = f64_round_to_i32(f64::from(delta) * self.inv_cpr);
-        let rem = delta.wrapping_sub(q.wrapping_mul(cpr));
-        let rem = rem + if rem < 0 { cpr } else { 0 };
-        let r = *residue as i32 + rem;
-        let r = r - if r >= cpr { cpr } else { 0 };
-        *residue = r as u32;
-        ((u64::from(r as u32) * self.magic) >> self.shift) as u32 as i32
-    }
-}
-
-/// Any other cpr: 128-bit products, as [`Measure::General`] (not vectorised).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct WideCprLane {
-    cpr: u32,
-    magic: u128,
-    magic_shift: u32,
-}
-
-impl MeasureStep for WideCprLane {
-    #[inline(always)]
-    fn step(self, _count: i32, delta: i32, residue: &mut u32) -> i32 {
-        *residue = advance_residue(*residue, delta, self.cpr);
-        ((u128::from(*residue) * self.magic) >> self.magic_shift) as u32 as i32
-    }
-}
-
-/// The measurement of a bank, in the form its fused kernel takes.
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum MeasureLane {
-    PowerOfTwo(PowerOfTwoLane),
-    Small(SmallCprLane),
-    Wide(WideCprLane),
-}
-
-/// round(p · 2^(left − right)) with saturation on the left shift; the
-/// second value is −1 when it saturated, else 0.
-#[inline(always)]
-fn scale_sat(p: i32, left: u32, right: u32, round: i32) -> (i32, i32) {
-    let t = p.wrapping_shl(left);
-    let o = -i32::from((t >> left) != p);
-    let limit = (p >> 31) ^ i32::MAX;
-    let t = t ^ (o & (t ^ limit));
-    // left > 0 ⇒ round = 0; left = 0 ⇒ |t| < 2^30, round ≤ 2^23.
-    ((t + round) >> right, o)
-}
-
-/// The 16-bit prediction error of a wrapping 32-bit difference `d`:
-/// ⌊d/2^16⌋ + bit 15 of d (round half up), at most 2^15 − 1.
-///
-/// Computed as (min(d, 2^31 − 2^15 − 1) + 2^15) >> 16: with d = q·2^16 + r,
-/// ⌊(d + 2^15)/2^16⌋ = q + [r ≥ 2^15]; the min keeps the sum in i32 and maps
-/// every d whose rounded value would be 2^15 to 2^15 − 1 (three operations
-/// instead of five; equal for every d, see the unit test).
-#[inline(always)]
-fn error16(d: i32) -> i16 {
-    ((d.min(0x7fff_7fff) + (1 << (FRACTION_BITS - 1))) >> FRACTION_BITS) as i16
-}
-
-/// The exact 32-bit product of two 16-bit values.
-#[inline(always)]
-fn mul16(a: i16, b: i16) -> i32 {
-    i32::from(a) * i32::from(b)
-}
-
-/// Eqs. 13 and 19 for one axis: updates θ̂, ω̂, ε̂ from θ_meas and ă;
-/// returns the status bits. (Frames after lost ones: [`correct_gap`].)
-#[inline(always)]
-fn correct_axis(
-    k: &SslkfKernel,
-    theta_meas: i32,
-    accel_q16: i32,
-    theta: &mut i32,
-    omega: &mut i32,
-    eps: &mut i32,
-) -> u32 {
-    let [m1, m2, m3] = k.mantissa.map(|m| m as i16);
-    let (th, w, e0) = (*theta, *omega, *eps);
-    // Eq. 13.
-    let (theta_pred, omega_pred, _, s01) = predict::<false>(k, th, w, e0, accel_q16);
-    // e* = θ_meas* − θ̃*, the wrapping difference rounded to 16 bits.
-    let e = error16(theta_meas.wrapping_sub(theta_pred));
-    // Eq. 19: 16 × 16 → 32-bit products (|m·e| < 2^30).
-    let d_theta = mul16(m1, e)
-        .wrapping_shl(k.left[0])
-        .wrapping_add(k.round[0])
-        >> k.right[0];
-    let (d_omega, s2) = scale_sat(mul16(m2, e), k.left[1], k.right[1], k.round[1]);
-    let (d_eps, s3) = scale_sat(mul16(m3, e), k.left[2], k.right[2], k.round[2]);
-    *theta = theta_pred.wrapping_add(d_theta);
-    let (w, s4) = sat_add(omega_pred, d_omega);
-    let (x, s5) = sat_add(e0, d_eps);
-    *omega = w;
-    *eps = x;
-    (s01 | s2 | s3 | s4 | s5) as u32 & axis_status::SATURATED
-}
-
-/// Eq. 13 over `periods` periods in closed form, in the fixed-point
-/// formats: (θ̃, ω̃, saturation mask) from θ̂, ω̂ and a = ε̂ + ă. θ advances
-/// by (p·ω̂ + p(p−1)/2·(a >> ka)) >> kω + p·(a >> (1+ka+kω)) (the sum of the
-/// one-period steps to within p LSBs of θ_q32), wrapping; ω̃ saturates.
-/// Shared by `sslkf` and `sslkf:edges`.
-#[inline]
-pub(crate) fn predict_periods(
-    k: &SslkfKernel,
-    theta: i32,
-    omega: i32,
-    eps: i32,
-    accel: i32,
-    periods: u32,
-) -> (i32, i32, i32) {
-    let (a, s0) = sat_add(eps, accel);
-    let p = i64::from(periods);
-    let advance = predicted_advance(k, omega, eps, accel, periods);
-    let theta_pred = theta.wrapping_add(advance as i32);
-    let (omega_pred, s1) = sat_i32(i64::from(omega) + p * i64::from(a >> k.k3_shift));
-    (theta_pred, omega_pred, s0 | s1)
-}
-
-/// The prediction error after a gap in whole θ_q32 LSBs, **not** modulo a
-/// turn: `wrapped` is the 32-bit difference (θ_meas − θ̃ modulo 2^32, what a
-/// 32-bit angle can hold), `approx` any value within half a turn of the true
-/// error. The result is the one congruent to `wrapped` modulo 2^32 nearest to
-/// `approx`.
-///
-/// Through a long gap the prediction error can exceed half a turn (ε̂'s
-/// steady-state noise times (pT)²/2: several turns at p ≈ 1000, T = 1 ms),
-/// and the wrapping difference alone then corrects ω̂ and ε̂ by the wrong
-/// number of turns (g_p ≈ 2/(pT) per rad for ω: 12.6 rad/s a turn).
-#[inline]
-pub(crate) fn unwrap_error(wrapped: i32, approx: i64) -> i64 {
-    let w = i64::from(wrapped);
-    // approx − w is a multiple of 2^32 to within half a turn: round it.
-    let turns = (approx.wrapping_sub(w).wrapping_add(1 << 31)) >> 32;
-    w.wrapping_add(turns.wrapping_shl(32))
-}
-
-/// The measured advance of the angle through a gap in θ_q32 LSBs, unwrapped:
-/// the count change `delta` (the wrapping i32 difference the bank unwraps
-/// its total with) times 2^32/cpr, to within one LSB.
-#[inline]
-pub(crate) fn count_advance_q32(delta: i32, counts_per_rev: u32) -> i64 {
-    (i64::from(delta) << 32) / i64::from(counts_per_rev.max(1))
-}
-
-/// The unwrapped prediction advance of [`predict_periods`] (θ_q32 LSBs over
-/// `periods`, not modulo a turn).
-#[inline]
-pub(crate) fn predicted_advance(
-    k: &SslkfKernel,
-    omega: i32,
-    eps: i32,
-    accel: i32,
-    periods: u32,
-) -> i64 {
-    let (a, _) = sat_add(eps, accel);
-    let p = i64::from(periods);
-    let a3 = i64::from(a >> k.k3_shift);
-    let sum = p * i64::from(omega) + p * (p - 1) / 2 * a3;
-    (sum >> k.k1_shift) + p * i64::from(a >> k.k2_shift)
-}
-
-/// Eq. 19 with the gap gain g_p* (f64, per LSB of θ_q32 error: the gain
-/// of [`super::gap::GapGain`] through [`crate::design::FixedPointScaling::g_star`])
-/// and the full error `e` (θ_q32 LSBs, unwrapped: [`unwrap_error`]): (θ̂, ω̂, ε̂, saturation mask).
-/// Shared by `sslkf` and `sslkf:edges`.
-#[inline]
-pub(crate) fn correct_gap(
-    g_star: [f64; 3],
-    e: i64,
-    theta_pred: i32,
-    omega_pred: i32,
-    eps: i32,
-) -> (i32, i32, i32, i32) {
-    let e = e as f64;
-    // `as` saturates (and maps NaN to 0).
-    let d = g_star.map(|g| (g * e).round() as i64);
-    let theta = theta_pred.wrapping_add(d[0] as i32);
-    let (w, s0) = sat_i32(i64::from(omega_pred).saturating_add(d[1]));
-    let (x, s1) = sat_i32(i64::from(eps).saturating_add(d[2]));
-    (theta, w, x, s0 | s1)
-}
-
-/// The constants of a frame after lost ones ([`predict_periods`],
-/// [`correct_gap`]), shared by `sslkf` and `sslkf:edges`.
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct GapStep {
-    kernel: SslkfKernel,
-    /// The gap gain in θ_q32 LSBs ([`super::gap`]).
-    g_star: [f64; 3],
-    counts_per_rev: u32,
-    periods: u32,
-}
-
-impl GapStep {
-    /// For `periods` periods since the last frame of a bank of `design`.
-    pub(crate) fn new(
-        design: &SslkfDesign,
-        kernel: &SslkfKernel,
-        gap: &GapGain,
-        periods: u32,
-    ) -> Self {
-        Self {
-            kernel: *kernel,
-            g_star: design.scaling.g_star(gap.gain(periods)),
-            counts_per_rev: design.axis.counts_per_rev,
-            periods,
-        }
-    }
-
-    /// Eq. 13 over the periods: (θ̃, ω̃, saturation mask) from `prior`
-    /// = [θ̂, ω̂, ε̂, ă, the previous θ_meas].
-    #[inline]
-    pub(crate) fn predict(&self, prior: [i32; 5]) -> (i32, i32, i32) {
-        let [theta, omega, eps, accel, _] = prior;
-        predict_periods(&self.kernel, theta, omega, eps, accel, self.periods)
-    }
-
-    /// Eq. 19 with the gap gain: the error `wrapped` (θ_q32, modulo a turn)
-    /// unwrapped by the measured count change `delta` (the previous θ_meas is
-    /// within a fraction of a turn of θ̂), applied to the prediction
-    /// `(θ̃, ω̃)`: (θ̂, ω̂, ε̂, saturation mask).
-    #[inline]
-    pub(crate) fn correct(
-        &self,
-        prior: [i32; 5],
-        delta: i32,
-        wrapped: i32,
-        (theta_pred, omega_pred): (i32, i32),
-    ) -> (i32, i32, i32, i32) {
-        let [theta, omega, eps, accel, meas_before] = prior;
-        let k = &self.kernel;
-        let approx = i64::from(meas_before.wrapping_sub(theta))
-            + count_advance_q32(delta, self.counts_per_rev)
-            - predicted_advance(k, omega, eps, accel, self.periods);
-        let err = unwrap_error(wrapped, approx);
-        correct_gap(self.g_star, err, theta_pred, omega_pred, eps)
-    }
-}
-
-/// Eq. 13 for one axis, written once: (θ̃, ω̃, a = ε̂ + ă, the OR of the
-/// additions' overflow flags) from θ̂, ω̂, ε̂ and ă. Saturating (`WRAPPING =
-/// false`, the flag −1 where it saturated: the exact passes, `sslkf:edges`)
-/// or wrapping (the flag's sign bit set where it overflowed: the fast path).
-#[inline(always)]
-pub(crate) fn predict<const WRAPPING: bool>(
-    k: &SslkfKernel,
-    theta: i32,
-    omega: i32,
-    eps: i32,
-    accel: i32,
-) -> (i32, i32, i32, i32) {
-    let add = |x: i32, y: i32| {
-        if WRAPPING {
-            let s = x.wrapping_add(y);
-            (s, (x ^ s) & (y ^ s))
-        } else {
-            sat_add(x, y)
-        }
-    };
-    let (a, f0) = add(eps, accel);
-    let theta_pred = theta
-        .wrapping_add(omega >> k.k1_shift)
-        .wrapping_add(a >> k.k2_shift);
-    let (omega_pred, f1) = add(omega, a >> k.k3_shift);
-    (theta_pred, omega_pred, a, f0 | f1)
-}
-
-/// The per-axis arrays of a bank, re-sliced to the axes of one kernel call.
-///
-/// The multiversioned entry points take them as separate `&mut` parameters:
-/// only a parameter carries the no-alias guarantee that lets LLVM vectorise
-/// without runtime overlap checks between nine arrays. Inside an entry
-/// (everything below is `#[inline(always)]`) they travel in this struct.
-struct Lanes<'a> {
-    theta: &'a mut [i32],
-    omega: &'a mut [i32],
-    eps: &'a mut [i32],
-    accel: &'a mut [i32],
-    meas: &'a mut [i32],
-    last: &'a mut [i32],
-    wraps: &'a mut [i32],
-    residue: &'a mut [u32],
-    status: &'a mut [u32],
-}
-
-impl Lanes<'_> {
-    /// Axes `r` of these lanes.
-    #[inline(always)]
-    fn range(&mut self, r: core::ops::Range<usize>) -> Lanes<'_> {
-        Lanes {
-            theta: &mut self.theta[r.clone()],
-            omega: &mut self.omega[r.clone()],
-            eps: &mut self.eps[r.clone()],
-            accel: &mut self.accel[r.clone()],
-            meas: &mut self.meas[r.clone()],
-            last: &mut self.last[r.clone()],
-            wraps: &mut self.wraps[r.clone()],
-            residue: &mut self.residue[r.clone()],
-            status: &mut self.status[r],
-        }
-    }
-}
-
-impl QState {
-    /// The per-axis arrays of every axis.
-    fn lanes(&mut self) -> Lanes<'_> {
-        Lanes {
-            theta: &mut self.theta,
-            omega: &mut self.omega,
-            eps: &mut self.eps,
-            accel: &mut self.accel,
-            meas: &mut self.meas,
-            last: &mut self.last,
-            wraps: &mut self.wraps,
-            residue: &mut self.residue,
-            status: &mut self.status,
-        }
-    }
-}
-
-/// The constants of one kernel call: the kernel's, the fast path's, the
-/// measurement form and the ă scale (2^16/Sa).
-#[derive(Clone, Copy)]
-struct Pass<'a, M> {
-    k: &'a SslkfKernel,
-    f: &'a FastConstants,
-    measure: M,
-    accel_to_q16: f32,
-}
-
-/// The exact pass over `counts.len()` axes (every array has at least that
-/// length, `expected_accel` too): measurement (unwrap, residue, θ_meas),
-/// ă → fixed, prediction, 16-bit error and correction (eqs. 13, 19),
-/// saturation status.
-///
-/// The arithmetic is the one the module doc describes, axis by axis; axes are
-/// independent, so the loop vectorises across them.
-///
-/// `SPLIT = true` (the baseline variant) runs the same arithmetic as three
-/// passes — ă with `as`, measurement, prediction and correction — as the
-/// filter did before: measured ~2× faster than the fused loop on x86-64's
-/// SSE2 baseline (16 registers, no per-lane variable shift, no 32-bit
-/// multiply, so the fused loop spills and is partly scalarised).
-#[inline(always)]
-fn fused<M: MeasureStep, const SPLIT: bool>(
-    p: Pass<'_, M>,
-    counts: &[i32],
-    expected_accel: &[f32],
-    mut l: Lanes<'_>,
-) {
-    let Pass {
-        k,
-        measure,
-        accel_to_q16,
-        ..
-    } = p;
-    let n = counts.len();
-    let expected_accel = &expected_accel[..n];
-    let Lanes {
-        theta,
-        omega,
-        eps,
-        accel,
-        meas,
-        last,
-        wraps,
-        residue,
-        status,
-    } = l.range(0..n);
-    if SPLIT {
-        for i in 0..n {
-            accel[i] = (expected_accel[i] * accel_to_q16) as i32;
-        }
-        for i in 0..n {
-            let c = counts[i];
-            let delta = c.wrapping_sub(last[i]);
-            wraps[i] = wraps[i].wrapping_add(wrap_step(last[i], c, delta));
-            last[i] = c;
-            meas[i] = measure.step(c, delta, &mut residue[i]);
-        }
-        for i in 0..n {
-            status[i] = correct_axis(
-                k,
-                meas[i],
-                accel[i],
-                &mut theta[i],
-                &mut omega[i],
-                &mut eps[i],
-            );
-        }
-    } else {
-        for i in 0..n {
-            // ă → ε format, saturating, NaN → 0 (exactly `as`).
-            let accel_q16 = f32_to_i32_sat(expected_accel[i] * accel_to_q16);
-            accel[i] = accel_q16;
-            // Measurement.
-            let c = counts[i];
-            let delta = c.wrapping_sub(last[i]);
-            wraps[i] = wraps[i].wrapping_add(wrap_step(last[i], c, delta));
-            last[i] = c;
-            let theta_meas = measure.step(c, delta, &mut residue[i]);
-            meas[i] = theta_meas;
-            status[i] = correct_axis(
-                k,
-                theta_meas,
-                accel_q16,
-                &mut theta[i],
-                &mut omega[i],
-                &mut eps[i],
-            );
-        }
-    }
-}
-
-/// The constants of [`fast_block`]: the gains with their left shift folded
-/// into the mantissa, and the largest |e| for which no correction can
-/// saturate.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct FastConstants {
-    /// m·2^(16−s) for s ≤ 16 (< 2^31 in magnitude), else m.
-    mantissa: [i32; 3],
-    round: [i32; 3],
-    right: [u32; 3],
-    /// |e| ≤ this ⇒ |m·e·2^left| < 2^31 for the saturating corrections
-    /// (Δω, Δε); `i32::MAX` when no 16-bit e can saturate them.
-    e_limit: i32,
-    /// Some gain has a right shift (and a rounding constant).
-    rounds: bool,
-}
-
-impl FastConstants {
-    fn new(k: &SslkfKernel) -> Self {
-        let m = k.mantissa.map(|m| i32::from(m as i16));
-        let mut e_limit = i32::MAX;
-        // Δθ wraps by definition; Δω and Δε saturate.
-        for (&m, &left) in m.iter().zip(&k.left).skip(1) {
-            let scaled = i64::from(m).abs() << left;
-            if left > 0 && scaled > 0 {
-                let limit = i64::from(i32::MAX) / scaled;
-                if limit < 1 << 15 {
-                    e_limit = e_limit.min(limit as i32);
-                }
-            }
-        }
-        Self {
-            mantissa: [0, 1, 2].map(|i| m[i].wrapping_shl(k.left[i])),
-            round: k.round,
-            right: k.right,
-            e_limit,
-            rounds: k.right.iter().any(|&r| r > 0),
-        }
-    }
-}
-
-/// Axes per block of the fast path: one AVX-512 register of i32 lanes.
-const FAST_BLOCK: usize = 16;
-
-/// The fast path of one block of [`FAST_BLOCK`] axes (every slice that
-/// long), `gap = 0`: the arithmetic of [`fused`] with wrapping additions and
-/// one sign test per lane of every place that could saturate — ă out of
-/// i32, a = ε̂ + ă, ω̃, the corrections of ω and ε (through |e|), ω̂ and ε̂.
-/// Where nothing saturates, saturating and wrapping arithmetic give the same
-/// bits and the status is 0, so the block's state is committed and `true`
-/// returned. Otherwise the state (θ̂, ω̂, ε̂, the count, its wraps and
-/// residue) is left as it was and `false` returned, for the caller to run
-/// the exact pass on the block (which rewrites ă, θ_meas and the status this
-/// pass wrote).
-#[inline(always)]
-fn fast_block<M: MeasureStep, const ROUND: bool>(
-    p: Pass<'_, M>,
-    counts: &[i32],
-    expected_accel: &[f32],
-    mut l: Lanes<'_>,
-) -> bool {
-    let Pass {
-        k,
-        f,
-        measure,
-        accel_to_q16,
-    } = p;
-    const B: usize = FAST_BLOCK;
-    let (counts, expected_accel) = (&counts[..B], &expected_accel[..B]);
-    let Lanes {
-        theta,
-        omega,
-        eps,
-        accel,
-        meas,
-        last,
-        wraps,
-        residue,
-        status,
-    } = l.range(0..B);
-    let [mut nt, mut nw, mut ne, mut nwr] = [[0i32; B]; 4];
-    let mut nres = [0u32; B];
-    let mut flags = [0i32; B];
-    for j in 0..B {
-        let (accel_q16, in_range) = f32_to_i32_checked(expected_accel[j] * accel_to_q16);
-        let f_accel = -i32::from(!in_range);
-        accel[j] = accel_q16;
-        status[j] = 0;
-        let (c, before) = (counts[j], last[j]);
-        let delta = c.wrapping_sub(before);
-        let mut r = residue[j];
-        let theta_meas = measure.step(c, delta, &mut r);
-        meas[j] = theta_meas;
-        // Eq. 13, wrapping; a sign bit in f01 marks an overflow.
-        let e0 = eps[j];
-        let (theta_pred, omega_pred, _, f01) =
-            predict::<true>(k, theta[j], omega[j], e0, accel_q16);
-        // Eq. 19.
-        let e = i32::from(error16(theta_meas.wrapping_sub(theta_pred)));
-        let f_e = f.e_limit - e.abs();
-        let [d_theta, d_omega, d_eps] = [0, 1, 2].map(|i| {
-            let p = f.mantissa[i].wrapping_mul(e);
-            if ROUND {
-                p.wrapping_add(f.round[i]) >> f.right[i]
-            } else {
-                p
-            }
-        });
-        let w = omega_pred.wrapping_add(d_omega);
-        let f2 = (omega_pred ^ w) & (d_omega ^ w);
-        let x = e0.wrapping_add(d_eps);
-        let f3 = (e0 ^ x) & (d_eps ^ x);
-        nt[j] = theta_pred.wrapping_add(d_theta);
-        nw[j] = w;
-        ne[j] = x;
-        nwr[j] = wraps[j].wrapping_add(wrap_step(before, c, delta));
-        nres[j] = r;
-        flags[j] = f_accel | f01 | f_e | f2 | f3;
-    }
-    if flags.iter().any(|&x| x < 0) {
-        return false;
-    }
-    theta.copy_from_slice(&nt);
-    omega.copy_from_slice(&nw);
-    eps.copy_from_slice(&ne);
-    last.copy_from_slice(counts);
-    wraps.copy_from_slice(&nwr);
-    residue.copy_from_slice(&nres);
-    true
-}
-
-/// [`fast_block`] on the whole blocks of [`FAST_BLOCK`] axes of the slices
-/// (all `counts.len()` long or longer), in order, until one returns `false`:
-/// the number of blocks it committed.
-#[inline(always)]
-fn fast_run<M: MeasureStep, const ROUND: bool>(
-    p: Pass<'_, M>,
-    counts: &[i32],
-    expected_accel: &[f32],
-    l: Lanes<'_>,
-) -> usize {
-    const B: usize = FAST_BLOCK;
-    // Chunk iterators, zipped: no bounds check inside the loop.
-    let blocks = counts
-        .chunks_exact(B)
-        .zip(expected_accel.chunks_exact(B))
-        .zip(l.theta.chunks_exact_mut(B))
-        .zip(l.omega.chunks_exact_mut(B))
-        .zip(l.eps.chunks_exact_mut(B))
-        .zip(l.accel.chunks_exact_mut(B))
-        .zip(l.meas.chunks_exact_mut(B))
-        .zip(l.last.chunks_exact_mut(B))
-        .zip(l.wraps.chunks_exact_mut(B))
-        .zip(l.residue.chunks_exact_mut(B))
-        .zip(l.status.chunks_exact_mut(B));
-    let mut done = 0;
-    for ((((((((((c, a), theta), omega), eps), accel), meas), last), wraps), residue), status) in
-        blocks
-    {
-        let l = Lanes {
-            theta,
-            omega,
-            eps,
-            accel,
-            meas,
-            last,
-            wraps,
-            residue,
-            status,
-        };
-        if !fast_block::<M, ROUND>(p, c, a, l) {
-            break;
-        }
-        done += 1;
-    }
-    done
-}
-
-/// The widest variants' pass, `gap = 0`: [`fast_block`] per block of
-/// [`FAST_BLOCK`] axes, the exact [`fused`] pass for a block that could
-/// saturate somewhere and for the axes after the last whole block.
-#[inline(always)]
-fn fused_fast<M: MeasureStep>(
-    p: Pass<'_, M>,
-    counts: &[i32],
-    expected_accel: &[f32],
-    mut l: Lanes<'_>,
-) {
-    let n = counts.len();
-    let whole = n - n % FAST_BLOCK;
-    let mut start = 0;
-    loop {
-        // Fast blocks until one could saturate (the common case: to the end).
-        let (c, a) = (&counts[start..], &expected_accel[start..n]);
-        let lanes = l.range(start..n);
-        // A design whose shifts are all ≤ 16 (the usual case) needs no rounding.
-        start += FAST_BLOCK
-            * if p.f.rounds {
-                fast_run::<M, true>(p, c, a, lanes)
-            } else {
-                fast_run::<M, false>(p, c, a, lanes)
-            };
-        // The exact pass for that block, or for the tail.
-        let end = if start < whole { start + FAST_BLOCK } else { n };
-        let (c, a) = (&counts[start..end], &expected_accel[start..end]);
-        fused::<_, false>(p, c, a, l.range(start..end));
-        if end == n {
-            return;
-        }
-        start = end;
-    }
-}
-
-/// An item as it is (the baseline entry: not multiversioned).
-macro_rules! plain {
-    ($($item:tt)*) => { $($item)* };
-}
-
-/// Defines the kernel entry point `$name`, generic over the measurement
-/// form, wrapped in `$wrap` ([`multiversioned`] or [`plain`]), that runs
-/// `$pass` on the bank's arrays. The nine state arrays are separate `&mut`
-/// parameters (see [`Lanes`]), listed here once for both entries.
-macro_rules! fused_entry {
-    ($wrap:ident, $name:ident, $pass:expr) => {
-        $wrap! {
-            #[allow(clippy::too_many_arguments)]
-            fn $name<M: MeasureStep>(
-                p: Pass<'_, M>,
-                counts: &[i32],
-                expected_accel: &[f32],
-                // The nine arrays of `Lanes`.
-                theta: &mut [i32], omega: &mut [i32], eps: &mut [i32], accel: &mut [i32],
-                meas: &mut [i32], last: &mut [i32], wraps: &mut [i32],
-                residue: &mut [u32], status: &mut [u32],
-            ) {
-                let l = Lanes { theta, omega, eps, accel, meas, last, wraps, residue, status };
-                $pass(p, counts, expected_accel, l)
-            }
-        }
-    };
-}
-
-fused_entry!(multiversioned, fused_widest, fused_fast);
-fused_entry!(plain, fused_baseline, fused::<M, true>);
-
 /// The coefficients of a fixed-point SSLKF bank: a design, its constants in
-/// the forms the kernels take, and its measurement.
+/// the forms the passes take, and its measurement.
 #[derive(Debug, Clone)]
 pub struct Sslkf {
     /// The gains, the scaling (Sθ, Sω, Sa) and the axis.
     pub(crate) design: SslkfDesign,
-    /// The design's shifts and gain mantissas, as the kernels take them.
-    pub(crate) kernel: SslkfKernel,
+    /// The design's shifts and gain mantissas, as the passes take them.
+    pub(crate) shifts: SslkfShifts,
     /// Count → θ_q32, exactly.
     pub(crate) measure: Measure,
     /// The gain of the measurement after lost frames.
     pub(crate) gap: GapGain,
     /// ă → ε format: 2^16/Sa (f32: ă is an f32 input and the product only needs 24 bits).
     pub(crate) accel_to_q16: f32,
-    /// The fast path's form of the kernel constants.
+    /// The fast path's form of the shifts.
     fast: FastConstants,
     lane: MeasureLane,
 }
@@ -897,11 +114,11 @@ impl Sslkf {
     /// The coefficients of a finished design.
     pub fn new(design: &SslkfDesign) -> Self {
         let cpr = design.axis.counts_per_rev.max(1);
-        let kernel = SslkfKernel::new(design);
+        let shifts = SslkfShifts::new(design);
         let measure = Measure::new(cpr);
         Self {
             design: *design,
-            kernel,
+            shifts,
             measure,
             gap: GapGain::new(
                 design.gains_fixed.g,
@@ -909,30 +126,27 @@ impl Sslkf {
                 TAU / f64::from(cpr),
             ),
             accel_to_q16: (FRACTION_SCALE / design.scaling.s_a) as f32,
-            fast: FastConstants::new(&kernel),
+            fast: FastConstants::new(&shifts),
             lane: measure.lane(),
         }
     }
 
     /// The constants of a frame `periods` periods after the last one.
     pub(crate) fn gap_step(&self, periods: u32) -> GapStep {
-        GapStep::new(&self.design, &self.kernel, &self.gap, periods)
+        GapStep::new(&self.design, &self.shifts, &self.gap, periods)
     }
 
     /// The frame after lost ones (rare, not vectorised), axes
     /// `start..start + counts.len()`: the measurement, eq. 13 over `periods`
     /// periods ([`predict_periods`]) and eq. 19 with the gap gain
     /// ([`correct_gap`], [`super::gap`]).
-    fn run_gap(&self, q: &mut QState, f: Frame<'_>) {
+    fn run_gap(&self, q: &mut QState, f: Batch<'_>) {
         let gap = self.gap_step(f.periods);
         for (j, (&c, &x)) in f.counts.iter().zip(f.expected_accel).enumerate() {
             let i = f.start + j;
             let accel_q16 = f32_to_i32_sat(x * self.accel_to_q16);
             q.accel[i] = accel_q16;
-            let before = q.last[i];
-            let delta = c.wrapping_sub(before);
-            q.wraps[i] = q.wraps[i].wrapping_add(wrap_step(before, c, delta));
-            q.last[i] = c;
+            let delta = lane_count_step(&mut q.last[i], &mut q.wraps[i], c);
             if let Some(cpr) = self.measure.cpr() {
                 q.residue[i] = advance_residue(q.residue[i], delta, cpr);
             }
@@ -977,14 +191,14 @@ impl Kernel for Sslkf {
         q.reset(axis, count, &self.measure);
     }
 
-    /// One kernel call; predicting through a gap uses this step's ă for
+    /// One `run`; predicting through a gap uses this step's ă for
     /// every missing period.
-    fn run(&self, q: &mut QState, dispatch: Dispatch, f: Frame<'_>) {
+    fn run(&self, q: &mut QState, dispatch: Dispatch, f: Batch<'_>) {
         if f.periods > 1 {
             return self.run_gap(q, f);
         }
-        let (k, fast, scale) = (&self.kernel, &self.fast, self.accel_to_q16);
-        let mut all = q.lanes();
+        let (k, fast, scale) = (&self.shifts, &self.fast, self.accel_to_q16);
+        let mut all = q.slices();
         let l = all.range(f.start..f.start + f.counts.len());
         let (c, a) = (f.counts, f.expected_accel);
         macro_rules! call {
@@ -1052,14 +266,14 @@ impl SslkfFamily for Sslkf {
 
 impl Bank<Sslkf> {
     /// Build `axes` filters of a finished design, all at count 0, running
-    /// the process's default kernel variant ([`Dispatch::from_env`]).
+    /// the process's default dispatch variant ([`Dispatch::from_env`]).
     pub fn new(design: &SslkfDesign, axes: usize) -> Self {
         Self::of(Sslkf::new(design), axes)
     }
 
-    /// The kernel constants in use.
-    pub fn kernel(&self) -> &SslkfKernel {
-        &self.coefficients().kernel
+    /// The shifts in use.
+    pub fn shifts(&self) -> &SslkfShifts {
+        &self.coefficients().shifts
     }
 
     /// Raw state of one axis: (θ̂·2^32/2π wrapping, ω̂*·2^16, ε̂*·2^16), or `None` out of range.
@@ -1126,6 +340,8 @@ multiversioned! {
 
 #[cfg(test)]
 mod tests {
+    use super::maths::*;
+    use super::pass::*;
     use super::*;
     use crate::filter::bank::testing::limits_case;
     use crate::filter::sslkf_f64::SslkfF64Bank;
@@ -1138,7 +354,7 @@ mod tests {
 
     fn estimate<B: BatchEstimator>(b: &B) -> AxisEstimate {
         let mut out = [AxisEstimate::default()];
-        b.write(&mut out);
+        b.write(&mut out, &[]);
         out[0]
     }
 
@@ -1282,10 +498,10 @@ mod tests {
                         ((r >> 32) % 100_001) as f32 - 50_000.0
                     };
                 }
-                wide.step(&counts, &accel, periods);
-                base.step(&counts, &accel, periods);
-                wide.write(&mut o1);
-                base.write(&mut o2);
+                wide.step(&counts, &accel, &[], periods);
+                base.step(&counts, &accel, &[], periods);
+                wide.write(&mut o1, &[]);
+                base.write(&mut o2, &[]);
                 for i in 0..axes {
                     prop_assert_eq!(wide.raw_state(i), base.raw_state(i));
                     prop_assert_eq!(o1[i].position.to_bits(), o2[i].position.to_bits());
@@ -1298,7 +514,7 @@ mod tests {
     }
 
     #[test]
-    fn write_with_status_is_write_then_or_works() {
+    fn write_with_a_status_is_write_then_or_works() {
         let axes = 37;
         let mut sut = paper_bank(axes);
         let counts: Vec<i32> = (0..axes as i32).map(|i| i * 13 - 200).collect();
@@ -1313,18 +529,18 @@ mod tests {
         let accel: Vec<f32> = (0..axes)
             .map(|i| if i % 5 == 0 { 1e30 } else { 10.0 })
             .collect();
-        sut.step(&counts, &accel, 1);
+        sut.step(&counts, &accel, &[], 1);
         let frame: Vec<u32> = (0..axes as u32)
             .map(|i| i.wrapping_mul(0x9e37_79b9) & 0x3f0)
             .collect();
         for len in [axes, axes - 5] {
             let mut want = vec![AxisEstimate::default(); axes];
-            sut.write(&mut want);
+            sut.write(&mut want, &[]);
             for (e, &s) in want.iter_mut().zip(&frame[..len]) {
                 e.status |= s;
             }
             let mut got = vec![AxisEstimate::default(); axes];
-            sut.write_with_status(&mut got, &frame[..len]);
+            sut.write(&mut got, &frame[..len]);
             assert!(want.iter().any(|e| e.status & axis_status::SATURATED != 0));
             for (g, w) in got.iter().zip(&want) {
                 assert_eq!(g.position.to_bits(), w.position.to_bits());
@@ -1385,9 +601,9 @@ mod tests {
     }
 
     #[test]
-    fn kernel_paper_constants_work() {
+    fn shifts_paper_constants_work() {
         let sut = paper_bank(1);
-        let k = sut.kernel();
+        let k = sut.shifts();
         assert_eq!((k.k1_shift, k.k2_shift, k.k3_shift), (5, 12, 6));
         assert_eq!(k.mantissa, [20710, 24780, 23444]);
         assert_eq!(k.left, [0, 2, 4]);
@@ -1398,7 +614,7 @@ mod tests {
         let mut sut = paper_bank(2);
         sut.reset_axis(1, 4096);
         let mut out = [AxisEstimate::default(); 2];
-        sut.write(&mut out);
+        sut.write(&mut out, &[]);
         assert!((out[1].position - core::f64::consts::PI).abs() < 1e-12);
         assert_eq!((out[1].velocity, out[1].acceleration), (0.0, 0.0));
         // Out of range: ignored, no panic.
@@ -1409,9 +625,9 @@ mod tests {
     fn step_with_short_slices_steps_the_axes_given_works() {
         let mut sut = paper_bank(4);
         // Two counts for four axes: axes 0 and 1 step, missing ă counts as 0.
-        sut.step(&[100, 200], &[], 1);
+        sut.step(&[100, 200], &[], &[], 1);
         let mut out = [AxisEstimate::default(); 4];
-        sut.write(&mut out);
+        sut.write(&mut out, &[]);
         assert!(
             out[0].velocity > 0.0 && out[1].velocity > out[0].velocity,
             "{out:?}"
@@ -1419,8 +635,8 @@ mod tests {
         assert_eq!((out[2].velocity, out[3].velocity), (0.0, 0.0));
         // No counts, too many ă, periods 0 (taken as 1): nothing moves, no panic.
         let before = out;
-        sut.step(&[], &[1.0; 9], 0);
-        sut.write(&mut out);
+        sut.step(&[], &[1.0; 9], &[], 0);
+        sut.write(&mut out, &[]);
         assert_eq!(out, before);
     }
 
@@ -1447,8 +663,8 @@ mod tests {
             let (th, w, a) = theta(k as f64 * axis.period_s);
             let c = count(th);
             let acc = [(ff * a) as f32];
-            fixed.step(&[c], &acc, 1);
-            float.step(&[c], &acc, 1);
+            fixed.step(&[c], &acc, &[], 1);
+            float.step(&[c], &acc, &[], 1);
             let (ef, e64) = (estimate(&fixed), estimate(&float));
             assert!(ef.position.is_finite() && ef.velocity.is_finite());
             rows.push((
@@ -1621,10 +837,10 @@ mod tests {
             let stride = 1i64 << 30;
             while c + stride < target {
                 c += stride;
-                sut.step(&[c as i32], &[0.0], 1);
+                sut.step(&[c as i32], &[0.0], &[], 1);
             }
             for _ in 0..5000 {
-                sut.step(&[target as i32], &[0.0], 1);
+                sut.step(&[target as i32], &[0.0], &[], 1);
             }
             let est = estimate(&sut);
             assert_eq!(sut.total_count(0), Some(target));
@@ -1664,10 +880,10 @@ mod tests {
         let count = |k: u64| (w * k as f64 * axis.period_s * cpr / TAU).floor() as i32;
         sut.reset_axis(0, 0);
         for k in 1..4000 {
-            sut.step(&[count(k)], &[0.0], 1);
+            sut.step(&[count(k)], &[0.0], &[], 1);
         }
         // Skip 9 frames.
-        sut.step(&[count(4009)], &[0.0], 10);
+        sut.step(&[count(4009)], &[0.0], &[], 10);
         let est = estimate(&sut);
         assert!(
             (f64::from(est.velocity) - w).abs() < 1.0,
@@ -1675,7 +891,7 @@ mod tests {
             est.velocity
         );
         // A gap beyond the cap re-initialises.
-        sut.step(&[count(9000)], &[0.0], MAX_GAP_PERIODS + 2);
+        sut.step(&[count(9000)], &[0.0], &[], MAX_GAP_PERIODS + 2);
         let est = estimate(&sut);
         assert_eq!(est.velocity, 0.0);
         assert!((est.position - f64::from(count(9000)) * TAU / cpr).abs() < 1e-9);
@@ -1686,13 +902,13 @@ mod tests {
         let mut sut = paper_bank(1);
         // A half-turn jump every period: far beyond ωmax.
         for k in 0..200 {
-            sut.step(&[k * 4096], &[f32::INFINITY], 1);
+            sut.step(&[k * 4096], &[f32::INFINITY], &[], 1);
         }
         let est = estimate(&sut);
         assert_ne!(est.status & axis_status::SATURATED, 0);
         assert!(est.velocity.is_finite() && est.acceleration.is_finite());
         // NaN ă is taken as 0.
-        sut.step(&[0], &[f32::NAN], 1);
+        sut.step(&[0], &[f32::NAN], &[], 1);
         assert!(estimate(&sut).acceleration.is_finite());
     }
 
