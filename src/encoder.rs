@@ -1021,14 +1021,19 @@ mod tests {
         assert_eq!(errors.quantise(theta(250.5), cpr), 250);
     }
 
-    #[test]
-    fn jitter_moves_the_reported_edge_by_its_rms_works() {
-        let omega = 30.0;
-        let sim = Simulation {
+    /// Constant `omega` on 8192 counts/rev sampled every 1 ms.
+    fn constant_1ms(omega: f64) -> Simulation {
+        Simulation {
             profile: Profile::Constant { omega },
             counts_per_rev: 8192,
             period_s: 1e-3,
-        };
+        }
+    }
+
+    #[test]
+    fn jitter_moves_the_reported_edge_by_its_rms_works() {
+        let omega = 30.0;
+        let sim = constant_1ms(omega);
         let errors = EncoderErrors {
             jitter_ns: 200.0,
             ..EncoderErrors::IDEAL
@@ -1053,11 +1058,7 @@ mod tests {
     #[test]
     fn missing_and_extra_edges_slip_the_count_works() {
         let omega = 100.0;
-        let sim = Simulation {
-            profile: Profile::Constant { omega },
-            counts_per_rev: 8192,
-            period_s: 1e-3,
-        };
+        let sim = constant_1ms(omega);
         let run = |errors: EncoderErrors| {
             let mut sut = EdgeTracker::with_errors(sim, 10.0, errors, 5).unwrap();
             let got = (0..=1000).map(|k| sut.next(k).0.count).last().unwrap();
