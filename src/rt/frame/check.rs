@@ -237,6 +237,7 @@ pub(super) struct CheckLanes<'a> {
 
 impl CheckLanes<'_> {
     /// The pass, in the variant `dispatch` names: (invalid ă, count jumps).
+    #[inline]
     pub(super) fn run(
         self,
         dispatch: Dispatch,

@@ -140,6 +140,7 @@ fn two_point_slot(
 /// `reset_axis` request), or, the frame after a restart, re-seed it with the
 /// two-point speed. `age`: the frame's edge age of the axis; `two_point`:
 /// its "re-seed at the next frame", `armed_age` the edge age when it was set.
+#[inline]
 fn prepare_slot(
     filter: &mut dyn BatchEstimator,
     slot: usize,
