@@ -4,50 +4,10 @@
 //! did.
 #![forbid(unsafe_code)]
 
-use super::maths::{SslkfShifts, Wrapping, correct, error16, predict};
+use super::maths::{Wrapping, correct, error16, predict};
 use super::pass::{MeasureStep, Pass, Slices, fused};
 use crate::cast::f32_to_i32_checked;
 use crate::filter::fixed::lane_count_step;
-
-/// The constants of [`fast_block`]: the gains with their left shift folded
-/// into the mantissa, and the largest |e| for which no correction can
-/// saturate.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(super) struct FastConstants {
-    /// m·2^(16−s) for s ≤ 16 (< 2^31 in magnitude), else m.
-    pub(super) mantissa: [i32; 3],
-    pub(super) round: [i32; 3],
-    pub(super) right: [u32; 3],
-    /// |e| ≤ this ⇒ |m·e·2^left| < 2^31 for the saturating corrections
-    /// (Δω, Δε); `i32::MAX` when no 16-bit e can saturate them.
-    pub(super) e_limit: i32,
-    /// Some gain has a right shift (and a rounding constant).
-    pub(super) rounds: bool,
-}
-
-impl FastConstants {
-    pub(super) fn new(k: &SslkfShifts) -> Self {
-        let m = k.mantissa.map(|m| i32::from(m as i16));
-        let mut e_limit = i32::MAX;
-        // Δθ wraps by definition; Δω and Δε saturate.
-        for (&m, &left) in m.iter().zip(&k.left).skip(1) {
-            let scaled = i64::from(m).abs() << left;
-            if left > 0 && scaled > 0 {
-                let limit = i64::from(i32::MAX) / scaled;
-                if limit < 1 << 15 {
-                    e_limit = e_limit.min(limit as i32);
-                }
-            }
-        }
-        Self {
-            mantissa: [0, 1, 2].map(|i| m[i].wrapping_shl(k.left[i])),
-            round: k.round,
-            right: k.right,
-            e_limit,
-            rounds: k.right.iter().any(|&r| r > 0),
-        }
-    }
-}
 
 /// Axes per block of the fast path: one AVX-512 register of i32 lanes.
 pub(super) const FAST_BLOCK: usize = 16;

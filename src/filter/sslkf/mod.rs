@@ -70,9 +70,9 @@ mod fast;
 mod maths;
 mod pass;
 
-use self::fast::FastConstants;
+use self::fast::fused_fast;
 use self::maths::GapStep;
-use self::pass::{MeasureLane, Pass, fused_baseline, fused_widest};
+use self::pass::{FastConstants, MeasureLane, MeasureStep, Pass, Slices, fused};
 use super::bank::{Bank, Batch, Kernel, Output, SslkfFamily};
 use super::fixed::{FRACTION_SCALE, Measure, TWO_POW_32, advance_residue, lane_count_step};
 use super::gap::GapGain;
@@ -81,6 +81,38 @@ use super::{AxisEstimate, AxisState, BatchEstimator};
 use crate::design::SslkfDesign;
 use crate::estimate::axis_status;
 use core::f64::consts::TAU;
+
+/// An item as it is (the baseline entry: not multiversioned).
+macro_rules! plain {
+    ($($item:tt)*) => { $($item)* };
+}
+
+/// Defines the pass entry point `$name`, generic over the measurement
+/// form, wrapped in `$wrap` ([`multiversioned`] or [`plain`]), that runs
+/// `$pass` on the bank's arrays. The nine state arrays are separate `&mut`
+/// parameters (see [`Slices`]), listed here once for both entries.
+macro_rules! fused_entry {
+    ($wrap:ident, $name:ident, $pass:expr) => {
+        $wrap! {
+            #[allow(clippy::too_many_arguments)]
+            fn $name<M: MeasureStep>(
+                p: Pass<'_, M>,
+                counts: &[i32],
+                expected_accel: &[f32],
+                // The nine arrays of `Slices`.
+                theta: &mut [i32], omega: &mut [i32], eps: &mut [i32], accel: &mut [i32],
+                meas: &mut [i32], last: &mut [i32], wraps: &mut [i32],
+                residue: &mut [u32], status: &mut [u32],
+            ) {
+                let l = Slices { theta, omega, eps, accel, meas, last, wraps, residue, status };
+                $pass(p, counts, expected_accel, l)
+            }
+        }
+    };
+}
+
+fused_entry!(multiversioned, fused_widest, fused_fast);
+fused_entry!(plain, fused_baseline, fused::<M, true>);
 
 pub use self::maths::SslkfShifts;
 pub(crate) use self::maths::{correct, predict};

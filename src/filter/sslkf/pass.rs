@@ -3,10 +3,9 @@
 //! the exact pass and the entry points compiled per SIMD level.
 #![forbid(unsafe_code)]
 
-use super::fast::{FastConstants, fused_fast};
 use super::maths::{SslkfShifts, correct_axis};
 use crate::filter::fixed::{Measure, QState, advance_residue, lane_count_step};
-use crate::filter::simd::{f32_to_i32_sat, f64_round_to_i32, multiversioned};
+use crate::filter::simd::{f32_to_i32_sat, f64_round_to_i32};
 
 impl Measure {
     /// The form the passes use for this measurement.
@@ -181,6 +180,46 @@ impl QState {
     }
 }
 
+/// The constants of the fast path's [`fast_block`](super::fast::fast_block): the gains with their left shift folded
+/// into the mantissa, and the largest |e| for which no correction can
+/// saturate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) struct FastConstants {
+    /// m·2^(16−s) for s ≤ 16 (< 2^31 in magnitude), else m.
+    pub(super) mantissa: [i32; 3],
+    pub(super) round: [i32; 3],
+    pub(super) right: [u32; 3],
+    /// |e| ≤ this ⇒ |m·e·2^left| < 2^31 for the saturating corrections
+    /// (Δω, Δε); `i32::MAX` when no 16-bit e can saturate them.
+    pub(super) e_limit: i32,
+    /// Some gain has a right shift (and a rounding constant).
+    pub(super) rounds: bool,
+}
+
+impl FastConstants {
+    pub(super) fn new(k: &SslkfShifts) -> Self {
+        let m = k.mantissa.map(|m| i32::from(m as i16));
+        let mut e_limit = i32::MAX;
+        // Δθ wraps by definition; Δω and Δε saturate.
+        for (&m, &left) in m.iter().zip(&k.left).skip(1) {
+            let scaled = i64::from(m).abs() << left;
+            if left > 0 && scaled > 0 {
+                let limit = i64::from(i32::MAX) / scaled;
+                if limit < 1 << 15 {
+                    e_limit = e_limit.min(limit as i32);
+                }
+            }
+        }
+        Self {
+            mantissa: [0, 1, 2].map(|i| m[i].wrapping_shl(k.left[i])),
+            round: k.round,
+            right: k.right,
+            e_limit,
+            rounds: k.right.iter().any(|&r| r > 0),
+        }
+    }
+}
+
 /// The constants of one pass: the shifts, the fast path's, the
 /// measurement form and the ă scale (2^16/Sa).
 #[derive(Clone, Copy)]
@@ -270,35 +309,3 @@ pub(super) fn fused<M: MeasureStep, const SPLIT: bool>(
         }
     }
 }
-
-/// An item as it is (the baseline entry: not multiversioned).
-macro_rules! plain {
-    ($($item:tt)*) => { $($item)* };
-}
-
-/// Defines the pass entry point `$name`, generic over the measurement
-/// form, wrapped in `$wrap` ([`multiversioned`] or [`plain`]), that runs
-/// `$pass` on the bank's arrays. The nine state arrays are separate `&mut`
-/// parameters (see [`Slices`]), listed here once for both entries.
-macro_rules! fused_entry {
-    ($wrap:ident, $name:ident, $pass:expr) => {
-        $wrap! {
-            #[allow(clippy::too_many_arguments)]
-            pub(super) fn $name<M: MeasureStep>(
-                p: Pass<'_, M>,
-                counts: &[i32],
-                expected_accel: &[f32],
-                // The nine arrays of `Slices`.
-                theta: &mut [i32], omega: &mut [i32], eps: &mut [i32], accel: &mut [i32],
-                meas: &mut [i32], last: &mut [i32], wraps: &mut [i32],
-                residue: &mut [u32], status: &mut [u32],
-            ) {
-                let l = Slices { theta, omega, eps, accel, meas, last, wraps, residue, status };
-                $pass(p, counts, expected_accel, l)
-            }
-        }
-    };
-}
-
-fused_entry!(multiversioned, fused_widest, fused_fast);
-fused_entry!(plain, fused_baseline, fused::<M, true>);
