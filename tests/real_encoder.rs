@@ -16,6 +16,17 @@ fn run(cmd: &str, args: &[&str]) -> Output {
         .expect("the binary runs")
 }
 
+/// The command's stdout; it must succeed.
+fn run_ok(cmd: &str, args: &[&str]) -> Vec<u8> {
+    let out = run(cmd, args);
+    assert!(
+        out.status.success(),
+        "{cmd} {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out.stdout
+}
+
 /// `evaluate --json` on the drive: constant `omega` rad/s, T = 1 ms,
 /// 8192 counts/rev, 6 s; `sslkf` and `sslkf:edges`; the RMS speed errors.
 fn rms(omega: f64, encoder: &[&str]) -> (f64, f64, serde_json::Value) {
@@ -36,13 +47,7 @@ fn rms(omega: f64, encoder: &[&str]) -> (f64, f64, serde_json::Value) {
         "sslkf,sslkf:edges",
     ];
     args.extend_from_slice(encoder);
-    let out = run("evaluate", &args);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&run_ok("evaluate", &args)).unwrap();
     let f = |i: usize| v["filters"][i]["velocity_rms_error"].as_f64().unwrap();
     (f(0), f(1), v)
 }
@@ -141,7 +146,7 @@ fn evaluate_jitter_and_lost_counts_reach_the_estimate_works() {
     );
     // A lost count every 10 000 edges: the position ends about 2.3 counts
     // short (23 466 edges in 6 s), the speed does not drift.
-    let out = run(
+    let stdout = run_ok(
         "evaluate",
         &[
             "--csv",
@@ -162,12 +167,7 @@ fn evaluate_jitter_and_lost_counts_reach_the_estimate_works() {
             "100",
         ],
     );
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let text = String::from_utf8(out.stdout).unwrap();
+    let text = String::from_utf8(stdout).unwrap();
     let last: Vec<f64> = text
         .lines()
         .last()
@@ -238,7 +238,7 @@ fn source_json_names_its_encoder_works() {
     let _rt = crate::util::rt_lock();
     let instance = crate::util::unique_instance("real-encoder-source");
     let _cleanup = crate::util::InstanceCleanup::new(&instance);
-    let out = run(
+    let stdout = run_ok(
         "source",
         &[
             "--instance",
@@ -254,12 +254,7 @@ fn source_json_names_its_encoder_works() {
             "--json",
         ],
     );
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&stdout).unwrap();
     assert_eq!(v["frames"], 20);
     assert_eq!(v["encoder"]["phase_error_deg"].as_f64(), Some(3.0));
     assert_eq!(v["encoder"]["eccentricity_lines"].as_f64(), Some(0.05));
