@@ -1,11 +1,13 @@
-//! The test suite's one pseudo-random generator (xorshift64\*): unit tests,
-//! integration tests, the golden runs and the fuzz targets draw their inputs
-//! from it, so a sequence means the same thing everywhere. Not for anything
-//! but tests: it is fast and deterministic, not statistically strong.
+//! The project's one pseudo-random generator (xorshift64\*): unit tests,
+//! integration tests and the golden runs draw their inputs from it, and the
+//! encoder simulation its edge jitter and lost counts
+//! ([`crate::encoder::EdgeTracker::with_errors`]), so a sequence means the
+//! same thing everywhere. Fast and deterministic, not statistically strong:
+//! for tests and simulation only.
 
 /// xorshift64\* (Vigna 2016): 64 bits of state, a period of 2⁶⁴ − 1.
 #[doc(hidden)]
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TestRng(u64);
 
 impl TestRng {
