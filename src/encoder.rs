@@ -7,6 +7,7 @@
 //! an encoder edge is taken as on the edge, so that floating-point rounding
 //! cannot turn an exact 8 into 7.999… (which would shift Wang & Wan's Table 1).
 
+use crate::test_rng::TestRng;
 use core::f64::consts::TAU;
 
 /// The components of [`Profile::IrregularSine`]: (fraction of the amplitude,
@@ -323,13 +324,55 @@ pub struct EncoderErrors {
     pub extra_ppm: f64,
 }
 
-/// A value of [`EncoderErrors`] out of its range (the name of the field and why).
+/// Which value of [`EncoderErrors`] is out of its range.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EncoderErrorField {
+    /// `phase_deg`.
+    Phase,
+    /// `duty_deg`.
+    Duty,
+    /// `phase_deg + duty_deg`.
+    PhasePlusDuty,
+    /// `eccentricity_lines`.
+    Eccentricity,
+    /// `jitter_ns`.
+    Jitter,
+    /// `missing_ppm`.
+    Missing,
+    /// `extra_ppm`.
+    Extra,
+}
+
+impl EncoderErrorField {
+    /// The value's name in plain words.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Phase => "phase error",
+            Self::Duty => "duty error",
+            Self::PhasePlusDuty => "phase + duty error",
+            Self::Eccentricity => "eccentricity",
+            Self::Jitter => "edge jitter",
+            Self::Missing => "missing edges",
+            Self::Extra => "extra edges",
+        }
+    }
+}
+
+/// A value of [`EncoderErrors`] out of its range: which, what it was, and
+/// the range it must be in.
 #[derive(Debug, Clone, PartialEq)]
-pub struct EncoderErrorsInvalid(pub String);
+pub struct EncoderErrorsInvalid {
+    /// The value out of range.
+    pub field: EncoderErrorField,
+    /// What it was.
+    pub value: f64,
+    /// The range it must be in, in words.
+    pub why: &'static str,
+}
 
 impl core::fmt::Display for EncoderErrorsInvalid {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        f.write_str(&self.0)
+        write!(f, "{} {}: {}", self.field.name(), self.value, self.why)
     }
 }
 
@@ -356,39 +399,29 @@ impl EncoderErrors {
     /// eccentricity in [0, 1) line, jitter in [0, 10⁹) ns, the rates in
     /// [0, 10⁶] per million.
     pub fn validate(&self) -> Result<(), EncoderErrorsInvalid> {
-        let bad =
-            |what: &str, v: f64, why: &str| Err(EncoderErrorsInvalid(format!("{what} {v}: {why}")));
-        for (what, v) in [
-            ("phase error", self.phase_deg),
-            ("duty error", self.duty_deg),
-        ] {
+        use EncoderErrorField as F;
+        let bad = |field, value, why| Err(EncoderErrorsInvalid { field, value, why });
+        const DEGREES: &str = "must be within ±90 electrical degrees";
+        for (field, v) in [(F::Phase, self.phase_deg), (F::Duty, self.duty_deg)] {
             if !(v.is_finite() && v.abs() < 90.0) {
-                return bad(what, v, "must be within ±90 electrical degrees");
+                return bad(field, v, DEGREES);
             }
         }
-        if (self.phase_deg + self.duty_deg).abs() >= 90.0 {
-            return bad(
-                "phase + duty error",
-                self.phase_deg + self.duty_deg,
-                "must be within ±90 electrical degrees",
-            );
+        let sum = self.phase_deg + self.duty_deg;
+        if sum.abs() >= 90.0 {
+            return bad(F::PhasePlusDuty, sum, DEGREES);
         }
-        if !(self.eccentricity_lines.is_finite() && (0.0..1.0).contains(&self.eccentricity_lines)) {
-            return bad(
-                "eccentricity",
-                self.eccentricity_lines,
-                "must be in [0, 1) line",
-            );
+        let e = self.eccentricity_lines;
+        if !(e.is_finite() && (0.0..1.0).contains(&e)) {
+            return bad(F::Eccentricity, e, "must be in [0, 1) line");
         }
-        if !(self.jitter_ns.is_finite() && (0.0..1e9).contains(&self.jitter_ns)) {
-            return bad("edge jitter", self.jitter_ns, "must be in [0, 1e9) ns");
+        let j = self.jitter_ns;
+        if !(j.is_finite() && (0.0..1e9).contains(&j)) {
+            return bad(F::Jitter, j, "must be in [0, 1e9) ns");
         }
-        for (what, v) in [
-            ("missing edges", self.missing_ppm),
-            ("extra edges", self.extra_ppm),
-        ] {
+        for (field, v) in [(F::Missing, self.missing_ppm), (F::Extra, self.extra_ppm)] {
             if !(v.is_finite() && (0.0..=1e6).contains(&v)) {
-                return bad(what, v, "must be in [0, 1e6] per million");
+                return bad(field, v, "must be in [0, 1e6] per million");
             }
         }
         Ok(())
@@ -487,8 +520,8 @@ pub struct EdgeTracker {
     reported_edge_s: Option<f64>,
     /// Counts lost (−) or doubled (+) by the decoder so far.
     slip: i64,
-    /// xorshift64* state of the jitter and slips (deterministic per seed).
-    rng: u64,
+    /// The generator of the jitter and slips (deterministic per seed).
+    rng: TestRng,
 }
 
 impl EdgeTracker {
@@ -507,7 +540,7 @@ impl EdgeTracker {
             errors: EncoderErrors::IDEAL,
             reported_edge_s: None,
             slip: 0,
-            rng: 0x9E37_79B9_7F4A_7C15,
+            rng: TestRng::new(0x9E37_79B9_7F4A_7C15),
         }
     }
 
@@ -523,26 +556,13 @@ impl EdgeTracker {
         errors.validate()?;
         let mut sut = Self::new(sim, clock_mhz);
         sut.errors = errors;
-        sut.rng = seed.max(1);
+        sut.rng = TestRng::new(seed);
         Ok(sut)
-    }
-
-    /// The encoder's edge placement.
-    pub fn errors(&self) -> &EncoderErrors {
-        &self.errors
-    }
-
-    /// The next 64 bits of the tracker's xorshift64* generator.
-    fn draw(&mut self) -> u64 {
-        self.rng ^= self.rng >> 12;
-        self.rng ^= self.rng << 25;
-        self.rng ^= self.rng >> 27;
-        self.rng.wrapping_mul(0x2545_F491_4F6C_DD1D)
     }
 
     /// Uniform in (0, 1).
     fn uniform(&mut self) -> f64 {
-        ((self.draw() >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        ((self.rng.next() >> 11) as f64 + 0.5) / (1u64 << 53) as f64
     }
 
     /// The count slips of `crossed` edges crossed in direction `dir` (±1).

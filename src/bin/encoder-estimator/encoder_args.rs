@@ -3,7 +3,7 @@
 //! one does to the edges).
 
 use clap::Args;
-use encoder_estimator::encoder::EncoderErrors;
+use encoder_estimator::encoder::{EncoderErrorField, EncoderErrors};
 
 /// How the simulated encoder places its edges; every default is the ideal
 /// encoder's (its four edges a line exactly a quarter line apart). Not with
@@ -73,19 +73,16 @@ impl EncoderArgs {
     pub fn errors(&self) -> anyhow::Result<EncoderErrors> {
         let errors = self.unchecked();
         if let Err(e) = errors.validate() {
-            let text = e.to_string();
-            let flag = [
-                ("phase + duty error", "--phase-error-deg + --duty-error-deg"),
-                ("phase error", "--phase-error-deg"),
-                ("duty error", "--duty-error-deg"),
-                ("eccentricity", "--eccentricity-lines"),
-                ("edge jitter", "--edge-jitter-ns"),
-                ("missing edges", "--missing-edges-ppm"),
-                ("extra edges", "--extra-edges-ppm"),
-            ]
-            .into_iter()
-            .find_map(|(what, flag)| text.strip_prefix(what).map(|rest| format!("{flag}{rest}")));
-            anyhow::bail!(flag.unwrap_or(text));
+            let flag = match e.field {
+                EncoderErrorField::Phase => "--phase-error-deg",
+                EncoderErrorField::Duty => "--duty-error-deg",
+                EncoderErrorField::PhasePlusDuty => "--phase-error-deg + --duty-error-deg",
+                EncoderErrorField::Eccentricity => "--eccentricity-lines",
+                EncoderErrorField::Jitter => "--edge-jitter-ns",
+                EncoderErrorField::Missing => "--missing-edges-ppm",
+                EncoderErrorField::Extra => "--extra-edges-ppm",
+            };
+            anyhow::bail!("{flag} {}: {}", e.value, e.why);
         }
         Ok(errors)
     }
@@ -104,14 +101,12 @@ impl EncoderArgs {
 
     /// The `encoder` object of `--json`: the flags by their names.
     pub fn json(&self) -> serde_json::Value {
-        serde_json::json!({
-            "phase_error_deg": self.phase_error_deg,
-            "duty_error_deg": self.duty_error_deg,
-            "eccentricity_lines": self.eccentricity_lines,
-            "edge_jitter_ns": self.edge_jitter_ns,
-            "missing_edges_ppm": self.missing_edges_ppm,
-            "extra_edges_ppm": self.extra_edges_ppm,
-        })
+        let fields = self.fields().into_iter();
+        serde_json::Value::Object(
+            fields
+                .map(|(name, v)| (name.to_owned(), v.into()))
+                .collect(),
+        )
     }
 
     /// `(flag name, value)` of every flag, for a command line that passes them on.
