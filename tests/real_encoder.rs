@@ -27,12 +27,11 @@ fn run_ok(cmd: &str, args: &[&str]) -> Vec<u8> {
     out.stdout
 }
 
-/// `evaluate --json` on the drive: constant `omega` rad/s, T = 1 ms,
-/// 8192 counts/rev, 6 s; `sslkf` and `sslkf:edges`; the RMS speed errors.
-fn rms(omega: f64, encoder: &[&str]) -> (f64, f64, serde_json::Value) {
+/// `evaluate` on the drive: constant `omega` rad/s, T = 1 ms, 8192
+/// counts/rev, 6 s, then `more` (output, filters, encoder flags); its stdout.
+fn evaluate_drive(omega: f64, more: &[&str]) -> Vec<u8> {
     let rpm = (omega * 60.0 / core::f64::consts::TAU).to_string();
     let mut args = vec![
-        "--json",
         "--profile",
         "constant",
         "--speed-rpm",
@@ -43,11 +42,17 @@ fn rms(omega: f64, encoder: &[&str]) -> (f64, f64, serde_json::Value) {
         "8192",
         "--duration-ms",
         "6000",
-        "--filters",
-        "sslkf,sslkf:edges",
     ];
-    args.extend_from_slice(encoder);
-    let v: serde_json::Value = serde_json::from_slice(&run_ok("evaluate", &args)).unwrap();
+    args.extend_from_slice(more);
+    run_ok("evaluate", &args)
+}
+
+/// `evaluate --json` on the drive with `sslkf` and `sslkf:edges`:
+/// the RMS speed errors, and the JSON.
+fn rms(omega: f64, encoder: &[&str]) -> (f64, f64, serde_json::Value) {
+    let mut more = vec!["--json", "--filters", "sslkf,sslkf:edges"];
+    more.extend_from_slice(encoder);
+    let v: serde_json::Value = serde_json::from_slice(&evaluate_drive(omega, &more)).unwrap();
     let f = |i: usize| v["filters"][i]["velocity_rms_error"].as_f64().unwrap();
     (f(0), f(1), v)
 }
@@ -146,21 +151,11 @@ fn evaluate_jitter_and_lost_counts_reach_the_estimate_works() {
     );
     // A lost count every 10 000 edges: the position ends about 2.3 counts
     // short (23 466 edges in 6 s), the speed does not drift.
-    let stdout = run_ok(
-        "evaluate",
+    let stdout = evaluate_drive(
+        3.0,
         &[
             "--csv",
             "-",
-            "--profile",
-            "constant",
-            "--speed-rpm",
-            "28.6479",
-            "--period-us",
-            "1000",
-            "--counts-per-rev",
-            "8192",
-            "--duration-ms",
-            "6000",
             "--filters",
             "sslkf",
             "--missing-edges-ppm",
