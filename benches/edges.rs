@@ -1,6 +1,8 @@
 //! `sslkf:edges` against `sslkf`: one batched step at 1024 axes, in the same
 //! run, both through `FilterSpec::build` (dyn dispatch, as the server runs
-//! them) and both called with the edge ages (`sslkf` ignores the ages).
+//! them) and both called with the edge ages (`sslkf` ignores the ages); and
+//! `sslkf:edges` (which learns the edges' places) against
+//! `sslkf:edges:offsets=ideal` (which assumes them).
 //!
 //! `source/<clock>/64`: one frame of the simulated encoders of the `source`
 //! that `bench` starts (64 axes, `bench`'s default, of `source`'s default
@@ -72,7 +74,13 @@ fn edges_vs_sslkf(c: &mut Criterion) {
     let axis = AxisConfig::PAPER_DRIVE;
     let mut group = c.benchmark_group("edges");
     group.throughput(Throughput::Elements(AXES as u64));
-    for name in ["sslkf", "sslkf:edges", "sslkf-f64:edges", "mt-method"] {
+    for name in [
+        "sslkf",
+        "sslkf:edges",
+        "sslkf:edges:offsets=ideal",
+        "sslkf-f64:edges",
+        "mt-method",
+    ] {
         let spec = FilterSpec::parse(name).expect("valid spec");
         group.bench_with_input(BenchmarkId::new(name, AXES), &AXES, |b, &axes| {
             let mut bank = spec.build(&axis, axes).expect("design");

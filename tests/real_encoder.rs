@@ -1,10 +1,14 @@
-//! Issue 39, item 1: a real encoder in the simulation. `evaluate` and
-//! `source` place the edges of an encoder with A/B phase and duty-cycle
-//! errors, eccentricity, edge-time jitter and lost or doubled counts
-//! (`EncoderErrors`). The reference figures are the issue's, measured with a
-//! Python source of its author's that placed the edges of such an encoder
-//! (T = 1 ms, 8192 counts/rev, constant speed, a real `serve`): an
-//! independent model, not this code.
+//! Issue 39: a real encoder in the simulation, and the edge filter that
+//! keeps its gain on one. `evaluate` and `source` place the edges of an
+//! encoder with A/B phase and duty-cycle errors, eccentricity, edge-time
+//! jitter and lost or doubled counts (`EncoderErrors`). The reference figures
+//! are the issue's, measured with a Python source of its author's that placed
+//! the edges of such an encoder (T = 1 ms, 8192 counts/rev, constant speed, a
+//! real `serve`): an independent model, not this code. They were measured
+//! with the edge filter that assumed an ideal encoder, which
+//! `sslkf:edges:offsets=ideal` still is; `sslkf:edges` (its default,
+//! `offsets=learn`) learns the edges' places, and is held to the issue's
+//! goals against the true speed.
 
 use std::process::{Command, Output};
 
@@ -47,14 +51,20 @@ fn evaluate_drive(omega: f64, more: &[&str]) -> Vec<u8> {
     run_ok("evaluate", &args)
 }
 
-/// `evaluate --json` on the issue's drive with `sslkf` and `sslkf:edges`:
-/// the RMS speed errors, and the JSON.
-fn rms(omega: f64, encoder: &[&str]) -> (f64, f64, serde_json::Value) {
-    let mut more = vec!["--json", "--filters", "sslkf,sslkf:edges"];
+/// `evaluate --json` on the issue's drive with `sslkf` and `edges` (an edge
+/// filter's spec): the RMS speed errors, and the JSON.
+fn rms_of(edges: &str, omega: f64, encoder: &[&str]) -> (f64, f64, serde_json::Value) {
+    let filters = format!("sslkf,{edges}");
+    let mut more = vec!["--json", "--filters", &filters];
     more.extend_from_slice(encoder);
     let v: serde_json::Value = serde_json::from_slice(&evaluate_drive(omega, &more)).unwrap();
     let f = |i: usize| v["filters"][i]["velocity_rms_error"].as_f64().unwrap();
     (f(0), f(1), v)
+}
+
+/// [`rms_of`] the edge filter that assumes an ideal encoder (the issue's).
+fn rms(omega: f64, encoder: &[&str]) -> (f64, f64, serde_json::Value) {
+    rms_of("sslkf:edges:offsets=ideal", omega, encoder)
 }
 
 const PHASE_10_DUTY_6: [&str; 4] = ["--phase-error-deg", "10", "--duty-error-deg", "6"];
@@ -81,9 +91,9 @@ fn evaluate_real_encoder_matches_the_issues_measurement_works() {
             (got_counts / counts - 1.0).abs() < 0.1,
             "{omega} {encoder:?}: sslkf {got_counts} vs {counts}"
         );
-        // The edge filter's error is the edges' displacement: within 10 %
-        // of the issue's (its own run, its own start), and for the ideal
-        // encoder within the same order of magnitude (≤ 10⁻⁴ rad/s).
+        // The ideal-encoder edge filter's error is the edges' displacement:
+        // within 10 % of the issue's (its own run, its own start), and for
+        // the ideal encoder within the same order of magnitude (≤ 10⁻⁴ rad/s).
         if encoder.is_empty() {
             assert!(got_edges < 1e-4, "{omega}: ideal sslkf:edges {got_edges}");
         } else {
@@ -103,6 +113,74 @@ fn evaluate_real_encoder_matches_the_issues_measurement_works() {
             "--json names the encoder"
         );
     }
+}
+
+/// Issue 39's goals, in one run each against the true speed: `sslkf:edges`
+/// as users write it has ≥ 100× less speed noise than `sslkf` at 0.5, 3 and
+/// 30 rad/s with phase 10°, duty 6°, ≥ 300× at 3 rad/s with phase 3°, duty
+/// 2°, and on the ideal encoder ≥ 1 000× at 3 rad/s and within 10 % of the
+/// filter that assumes an ideal encoder at every speed (it costs the ideal
+/// encoder nothing).
+#[test]
+fn evaluate_learnt_offsets_keep_the_gain_of_edges_works() {
+    let goals: [(f64, &[&str], f64); 4] = [
+        (0.5, &PHASE_10_DUTY_6, 100.0),
+        (3.0, &PHASE_10_DUTY_6, 100.0),
+        (30.0, &PHASE_10_DUTY_6, 100.0),
+        (3.0, &PHASE_3_DUTY_2, 300.0),
+    ];
+    for (omega, encoder, goal) in goals {
+        let (counts, edges, _) = rms_of("sslkf:edges", omega, encoder);
+        let gain = counts / edges;
+        eprintln!("{omega} rad/s {encoder:?}: gain of edges {gain:.0}× (goal {goal}×)");
+        assert!(gain >= goal, "{omega} {encoder:?}: {gain}× < {goal}×");
+    }
+    for omega in [0.5, 3.0, 30.0] {
+        let (counts, learn, _) = rms_of("sslkf:edges", omega, &[]);
+        let (_, ideal, _) = rms(omega, &[]);
+        eprintln!("{omega} rad/s ideal encoder: learnt {learn:.3e}, assumed ideal {ideal:.3e}");
+        assert!(learn <= 1.1 * ideal, "{omega}: {learn} vs {ideal}");
+        if omega == 3.0 {
+            assert!(counts / learn >= 1000.0, "{}×", counts / learn);
+        }
+    }
+}
+
+/// The offsets are learnt within one revolution at 3 rad/s (2 094 periods):
+/// over the second half of the first revolution the speed noise is within
+/// 2× of the last second's (the converged filter's), on phase 10°, duty 6°.
+#[test]
+fn evaluate_learnt_offsets_converge_within_one_revolution_works() {
+    let stdout = evaluate_drive(
+        3.0,
+        &[
+            "--csv",
+            "-",
+            "--filters",
+            "sslkf:edges",
+            "--phase-error-deg",
+            "10",
+            "--duty-error-deg",
+            "6",
+        ],
+    );
+    let text = String::from_utf8(stdout).unwrap();
+    // k, t, true θ, true ω, true α, count, then ω̂ and α̂ of the filter.
+    let err: Vec<f64> = text
+        .lines()
+        .filter_map(|l| {
+            let f: Vec<f64> = l
+                .split(',')
+                .map(|x| x.parse().ok())
+                .collect::<Option<_>>()?;
+            Some(f[6] - f[3])
+        })
+        .collect();
+    assert!(err.len() >= 6000, "{} rows", err.len());
+    let rms = |w: &[f64]| (w.iter().map(|e| e * e).sum::<f64>() / w.len() as f64).sqrt();
+    let (late, last) = (rms(&err[1047..2094]), rms(&err[err.len() - 1000..]));
+    eprintln!("second half of the first turn {late:.3e}, last second {last:.3e}");
+    assert!(late <= 2.0 * last, "{late} vs {last}");
 }
 
 #[test]

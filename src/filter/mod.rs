@@ -9,6 +9,7 @@
 
 pub mod bank;
 pub mod baseline;
+pub mod edge_offsets;
 pub(crate) mod fixed;
 pub(crate) mod gap;
 pub mod lanes;

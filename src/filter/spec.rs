@@ -6,6 +6,7 @@
 //! spec only fails for reasons of design (an unstable pole choice, a speed
 //! range that does not fit the fixed-point scaling).
 
+pub use super::sslkf_edges::EdgeModel;
 use super::{AxisConfig, BatchEstimator, baseline, mt_method, sdkf, sslkf, sslkf_edges, sslkf_f64};
 use crate::design::{DesignError, SslkfDesign};
 use core::fmt;
@@ -35,10 +36,11 @@ pub enum FilterKind {
         /// Bandwidth, rad/s (> 0).
         bw: f64,
     },
-    /// `sslkf:edges`: the fixed-point SSLKF measuring the last edge's position at its instant.
-    SslkfEdges(SslkfParams),
+    /// `sslkf:edges`: the fixed-point SSLKF measuring the last edge's position
+    /// at its instant, and what it assumes of the encoder's edges (`offsets`).
+    SslkfEdges(SslkfParams, EdgeModel),
     /// `sslkf-f64:edges`: the same in f64 (the reference).
-    SslkfF64Edges(SslkfParams),
+    SslkfF64Edges(SslkfParams, EdgeModel),
     /// `mt-method[:timeout_ms=N]`: the M/T method with edge timestamps.
     MtMethod(MtMethodParams),
 }
@@ -50,7 +52,7 @@ impl FilterKind {
     pub fn uses_edge_times(&self) -> bool {
         matches!(
             self,
-            Self::SslkfEdges(_) | Self::SslkfF64Edges(_) | Self::MtMethod(_)
+            Self::SslkfEdges(..) | Self::SslkfF64Edges(..) | Self::MtMethod(_)
         )
     }
 }
@@ -322,11 +324,12 @@ impl FilterSpec {
                 self.validate(axis)?;
                 Box::new(baseline::PllBank::new(*bw, axis, axes))
             }
-            FilterKind::SslkfEdges(p) => {
-                Box::new(sslkf_edges::SslkfEdgesBank::from_params(p, axis, axes).map_err(design)?)
-            }
-            FilterKind::SslkfF64Edges(p) => Box::new(
-                sslkf_edges::SslkfEdgesF64Bank::from_params(p, axis, axes).map_err(design)?,
+            FilterKind::SslkfEdges(p, model) => Box::new(
+                sslkf_edges::SslkfEdgesBank::with_model(p, *model, axis, axes).map_err(design)?,
+            ),
+            FilterKind::SslkfF64Edges(p, model) => Box::new(
+                sslkf_edges::SslkfEdgesF64Bank::with_model(p, *model, axis, axes)
+                    .map_err(design)?,
             ),
             FilterKind::MtMethod(p) => {
                 Box::new(mt_method::MtMethodBank::new(p.timeout_s, axis, axes))
@@ -340,8 +343,8 @@ impl FilterSpec {
         match &self.kind {
             FilterKind::Sslkf(p)
             | FilterKind::SslkfF64(p)
-            | FilterKind::SslkfEdges(p)
-            | FilterKind::SslkfF64Edges(p) => SslkfDesign::new(p, axis)
+            | FilterKind::SslkfEdges(p, _)
+            | FilterKind::SslkfF64Edges(p, _) => SslkfDesign::new(p, axis)
                 .map(|_| ())
                 .map_err(SpecError::Design),
             FilterKind::Sdkf(p) => {
@@ -417,12 +420,26 @@ fn parse_sslkf(name: &str, items: &[(&str, &str)]) -> Result<(FilterKind, f64), 
     let mut p = SslkfParams::default();
     let mut ric = [None::<f64>; 4];
     let mut edges = false;
+    let mut model = None;
     let mut ff = 0.0;
-    const KEYS: &str =
-        "p0, w, phi (degrees), ff, edges, or q_theta, q_omega, q_eps, r for the Riccati design";
+    const KEYS: &str = "p0, w, phi (degrees), ff, edges, offsets (with edges: learn or ideal), or q_theta, q_omega, q_eps, r for the Riccati design";
     for &(k, v) in items {
         match k {
             "edges" => edges = true,
+            "offsets" => {
+                model = Some(match v {
+                    "learn" => EdgeModel::Learn,
+                    "ideal" => EdgeModel::Ideal,
+                    _ => {
+                        return Err(SpecError::BadValue {
+                            filter: name.to_owned(),
+                            key: k.to_owned(),
+                            value: v.to_owned(),
+                            expected: "learn or ideal",
+                        });
+                    }
+                })
+            }
             "p0" => p.p0 = positive(name, k, v)?,
             "w" => p.w = positive(name, k, v)?,
             "phi" => p.phi_deg = in_open_range(name, k, v, 0.0, 90.0)?,
@@ -442,11 +459,24 @@ fn parse_sslkf(name: &str, items: &[(&str, &str)]) -> Result<(FilterKind, f64), 
             r: ric[3].unwrap_or(1.0),
         });
     }
+    if let (false, Some(_)) = (edges, model) {
+        return Err(SpecError::BadValue {
+            filter: name.to_owned(),
+            key: "offsets".to_owned(),
+            value: items
+                .iter()
+                .find(|(k, _)| *k == "offsets")
+                .map_or("", |kv| kv.1)
+                .to_owned(),
+            expected: "`edges` too (the places of the edges that `sslkf:edges` measures)",
+        });
+    }
+    let model = model.unwrap_or_default();
     let kind = match (name == "sslkf", edges) {
         (true, false) => FilterKind::Sslkf(p),
         (false, false) => FilterKind::SslkfF64(p),
-        (true, true) => FilterKind::SslkfEdges(p),
-        (false, true) => FilterKind::SslkfF64Edges(p),
+        (true, true) => FilterKind::SslkfEdges(p, model),
+        (false, true) => FilterKind::SslkfF64Edges(p, model),
     };
     Ok((kind, ff))
 }
@@ -712,7 +742,7 @@ mod tests {
         let sut = FilterSpec::parse_list("sslkf:p0=900,edges,sslkf,edges,pll").unwrap();
         let texts: Vec<&str> = sut.iter().map(|s| s.text.as_str()).collect();
         assert_eq!(texts, ["sslkf:p0=900,edges", "sslkf:edges", "pll"]);
-        assert!(matches!(sut[0].kind, FilterKind::SslkfEdges(p) if p.p0 == 900.0));
+        assert!(matches!(sut[0].kind, FilterKind::SslkfEdges(p, _) if p.p0 == 900.0));
         assert_eq!(
             sut[0].kind,
             FilterSpec::parse("sslkf:p0=900,edges").unwrap().kind
@@ -827,15 +857,47 @@ mod tests {
     #[test]
     fn parse_edge_filters_works() {
         let sut = FilterSpec::parse("sslkf:edges").unwrap();
-        assert_eq!(sut.kind, FilterKind::SslkfEdges(SslkfParams::default()));
+        assert_eq!(
+            sut.kind,
+            FilterKind::SslkfEdges(SslkfParams::default(), EdgeModel::Learn)
+        );
         let sut = FilterSpec::parse("sslkf-f64:edges:p0=900").unwrap();
-        let FilterKind::SslkfF64Edges(p) = sut.kind else {
+        let FilterKind::SslkfF64Edges(p, _) = sut.kind else {
             panic!("wrong kind")
         };
         assert_eq!(p.p0, 900.0);
         let sut = FilterSpec::parse("sslkf:edges:ff=0.5").unwrap();
         assert_eq!(sut.ff, 0.5);
-        assert!(matches!(sut.kind, FilterKind::SslkfEdges(_)));
+        assert!(matches!(sut.kind, FilterKind::SslkfEdges(..)));
+        // What the edge filters assume of the edges' places.
+        for (text, model) in [
+            ("sslkf:edges:offsets=ideal", EdgeModel::Ideal),
+            ("sslkf:edges:offsets=learn", EdgeModel::Learn),
+            ("sslkf:p0=900,edges,offsets=ideal", EdgeModel::Ideal),
+        ] {
+            let sut = FilterSpec::parse(text).unwrap();
+            assert!(
+                matches!(sut.kind, FilterKind::SslkfEdges(_, m) if m == model),
+                "{text}"
+            );
+        }
+        let list = FilterSpec::parse_list("sslkf:edges,offsets=ideal,sslkf-f64:edges").unwrap();
+        assert!(matches!(
+            list[0].kind,
+            FilterKind::SslkfEdges(_, EdgeModel::Ideal)
+        ));
+        assert!(matches!(
+            list[1].kind,
+            FilterKind::SslkfF64Edges(_, EdgeModel::Learn)
+        ));
+        for bad in [
+            "sslkf:edges:offsets=real",
+            "sslkf:offsets=ideal",
+            "sslkf-f64:offsets=learn",
+        ] {
+            let e = FilterSpec::parse(bad).unwrap_err().to_string();
+            assert!(e.contains("offsets="), "{bad}: {e}");
+        }
         let sut = FilterSpec::parse("mt-method").unwrap();
         assert_eq!(
             sut.kind,

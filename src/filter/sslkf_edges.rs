@@ -78,6 +78,7 @@
 //! runs random designs to ±ωmax, ±amax with random edge ages.
 
 use super::bank::{Bank, Batch, Kernel, Output, SslkfFamily};
+use super::edge_offsets::{AxisOffsets, OFFSET_BITS};
 use super::fixed::{FRACTION_SCALE, lane_count_step, sat_add};
 use super::gap::sat_i32;
 use super::lanes::Lanes;
@@ -87,6 +88,7 @@ use super::sslkf_f64::{self, SslkfF64};
 use super::{AxisState, unwrap_step};
 use crate::design::{DesignError, FixedGain, SslkfDesign};
 use crate::estimate::axis_status;
+use crate::params::{AxisConfig, SslkfParams};
 use nalgebra::Complex;
 
 /// Largest time between edges, in periods, that has its own gain; ages are clamped to it.
@@ -94,6 +96,10 @@ pub const MAX_EDGE_PERIODS: usize = 128;
 
 /// Fractional bits of τ in periods.
 const TAU_BITS: u32 = 16;
+
+/// τ_q at its clamp ([`MAX_EDGE_PERIODS`] periods): an edge this old has no
+/// exact time, and teaches its offset nothing.
+const MAX_TAU_Q: i64 = (MAX_EDGE_PERIODS as i64) << TAU_BITS;
 
 /// The gain vector g (f64) that places `poles` for period `period_s`
 /// (Bellini eqs. 8 → 9 → 10 with the characteristic polynomial of any three poles).
@@ -232,12 +238,14 @@ impl EdgeClock {
 /// The state of both edge banks: the base filter's (`QState`, `F64State`)
 /// and, per axis, the time from the last edge to the previous sample
 /// (`u32::MAX` not known) and whether that edge entered the count from
-/// above (`EdgeClock::classify`).
+/// above (`EdgeClock::classify`), and the encoder's learnt edge offsets
+/// ([`super::edge_offsets`]).
 #[derive(Debug, Clone)]
 pub struct EdgeState<S> {
     core: S,
     since_edge_ns: Vec<u32>,
     upper: Vec<bool>,
+    offsets: Vec<AxisOffsets>,
 }
 
 impl<S: Lanes> Lanes for EdgeState<S> {
@@ -249,7 +257,8 @@ impl<S: Lanes> Lanes for EdgeState<S> {
         self.core.copy_axes(axis, &from.core, from_axis, len);
         let (to, from_range) = (axis..axis + len, from_axis..from_axis + len);
         self.since_edge_ns[to.clone()].copy_from_slice(&from.since_edge_ns[from_range.clone()]);
-        self.upper[to].copy_from_slice(&from.upper[from_range]);
+        self.upper[to.clone()].copy_from_slice(&from.upper[from_range.clone()]);
+        self.offsets[to].copy_from_slice(&from.offsets[from_range]);
     }
 }
 
@@ -259,14 +268,44 @@ impl<S> EdgeState<S> {
             core,
             since_edge_ns: vec![u32::MAX; axes],
             upper: vec![false; axes],
+            offsets: vec![AxisOffsets::NEW; axes],
         }
     }
 
     /// A re-initialised axis: the last edge's time not known, its direction
-    /// from the sign of the speed `velocity`.
+    /// from the sign of the speed `velocity`, nothing learnt of its encoder.
     fn restart(&mut self, axis: usize, velocity: f64) {
         self.since_edge_ns[axis] = u32::MAX;
         self.upper[axis] = velocity < 0.0;
+        self.offsets[axis] = AxisOffsets::NEW;
+    }
+
+    /// One axis's learnt edge offsets (`None` out of range).
+    pub fn offsets(&self, axis: usize) -> Option<&AxisOffsets> {
+        self.offsets.get(axis)
+    }
+}
+
+/// What the edge filters assume of the encoder's edges (spec key `offsets`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum EdgeModel {
+    /// Learn each axis's four edge offsets online (`offsets=learn`, the
+    /// default; [`super::edge_offsets`]).
+    #[default]
+    Learn,
+    /// The four edges of a line exactly a quarter line apart (`offsets=ideal`:
+    /// the filter as it was before it learnt them).
+    Ideal,
+}
+
+/// The boundary of the last edge into count `c` and the way it was crossed:
+/// `c` rising (+1), `c + 1` falling (−1, the count entered from above).
+#[inline(always)]
+fn edge_boundary(c: i32, upper: bool) -> (i32, i8) {
+    if upper {
+        (c.wrapping_add(1), -1)
+    } else {
+        (c, 1)
     }
 }
 
@@ -303,7 +342,7 @@ macro_rules! edge_base {
         }
 
         fn same_format(&self, old: &Self) -> bool {
-            self.base.same_format(&old.base)
+            self.base.same_format(&old.base) && self.model == old.model
         }
     };
 }
@@ -315,6 +354,9 @@ pub struct SslkfEdges {
     base: Sslkf,
     gains: Vec<GainRow>,
     clock: EdgeClock,
+    model: EdgeModel,
+    /// Offsets (Q24 counts) → θ_q32: θ = (o·m) >> 28, m = round(2^36/cpr).
+    offset_to_theta: i64,
 }
 
 /// The fixed-point SSLKF with edge timestamps for a bank of identical axes.
@@ -341,11 +383,25 @@ impl SslkfEdges {
                 Err(_) => gains[d - 1],
             };
         }
+        let cpr = design.axis.counts_per_rev.max(1);
         Self {
             base: Sslkf::new(design),
             gains,
             clock: EdgeClock::new(design.axis.period_s),
+            model: EdgeModel::Learn,
+            offset_to_theta: ((1u64 << 36) as f64 / f64::from(cpr)).round() as i64,
         }
+    }
+
+    /// The same filter assuming `model` of the encoder's edges.
+    pub fn with_model(self, model: EdgeModel) -> Self {
+        Self { model, ..self }
+    }
+
+    /// A learnt offset (Q24 counts, |o| ≤ 2^26) in θ_q32: |o·m| ≤ 2^26·2^36 = 2^62.
+    #[inline(always)]
+    fn theta_of(&self, offset: i32) -> i32 {
+        ((i64::from(offset) * self.offset_to_theta) >> (36 - (32 - OFFSET_BITS))) as i32
     }
 }
 
@@ -363,6 +419,23 @@ impl Bank<SslkfEdges> {
     /// Build `axes` filters of a design (all at count 0) ([`SslkfEdges::new`]).
     pub fn new(design: &SslkfDesign, axes: usize) -> Result<Self, DesignError> {
         Ok(Self::of(SslkfEdges::new(design), axes))
+    }
+
+    /// Design the gains for `(p, axis)` and build `axes` filters assuming
+    /// `model` of the encoder's edges, all at count 0.
+    pub fn with_model(
+        p: &SslkfParams,
+        model: EdgeModel,
+        axis: &AxisConfig,
+        axes: usize,
+    ) -> Result<Self, DesignError> {
+        let kernel = SslkfEdges::new(&SslkfDesign::new(p, axis)?).with_model(model);
+        Ok(Self::of(kernel, axes))
+    }
+
+    /// One axis's learnt edge offsets (`None` out of range).
+    pub fn offsets(&self, axis: usize) -> Option<&AxisOffsets> {
+        self.lanes().offsets(axis)
     }
 
     /// The f64 gain that the quantised row for `d` periods between edges implements (1 ≤ d ≤ 128).
@@ -403,7 +476,9 @@ impl Kernel for SslkfEdges {
         // The loop's constants in locals, not re-read through `self`.
         let (clock, measure, gains) = (self.clock, base.measure, &self.gains[..]);
         let since_edge_ns = &mut st.since_edge_ns[r.clone()];
-        let upper = &mut st.upper[r];
+        let upper = &mut st.upper[r.clone()];
+        let offsets = &mut st.offsets[r];
+        let learn = self.model == EdgeModel::Learn;
         let counts = &f.counts[..n];
         for (i, &c) in counts.iter().enumerate() {
             // Measurement: the count's interval [lo, hi).
@@ -423,16 +498,26 @@ impl Kernel for SslkfEdges {
 
             let age = f.edge_age(i);
             let edge = clock.classify(age, delta, periods, &mut since_edge_ns[i], &mut upper[i]);
+            let off = &mut offsets[i];
+            off.elapse(periods);
             // e*·2^16 (wrapping difference) and the gain row.
             let (e, d) = match edge {
                 Edge::Unknown => (lo.wrapping_sub(theta_pred), 1),
                 Edge::New { tau_q, d } => {
+                    let (b, dir) = edge_boundary(c, upper[i]);
+                    if learn && tau_q < MAX_TAU_Q {
+                        off.edge(b, dir, tau_q);
+                    }
                     let u = i64::from(omega_pred) - ((i64::from(a) * tau_q) >> accel_shift);
                     let back = ((u * tau_q) >> omega_shift) as i32;
                     let edge = if upper[i] { hi } else { lo };
+                    let edge = edge.wrapping_add(self.theta_of(off.offset(b)));
                     (edge.wrapping_sub(theta_pred.wrapping_sub(back)), d)
                 }
                 Edge::None { d } => {
+                    // The count's interval on this encoder: its edges' places.
+                    let lo = lo.wrapping_add(self.theta_of(off.offset(c)));
+                    let hi = hi.wrapping_add(self.theta_of(off.offset(c.wrapping_add(1))));
                     let below = theta_pred.wrapping_sub(lo);
                     let width = hi.wrapping_sub(lo) as u32;
                     // Ahead of the motion (towards the next edge): the gain for the
@@ -484,6 +569,7 @@ pub struct SslkfEdgesF64 {
     base: SslkfF64,
     gains: Vec<[f64; 3]>,
     clock: EdgeClock,
+    model: EdgeModel,
 }
 
 /// The f64 SSLKF with edge timestamps for a bank of identical axes.
@@ -497,7 +583,13 @@ impl SslkfEdgesF64 {
             base: SslkfF64::new(design, gains[1]),
             gains,
             clock: EdgeClock::new(design.axis.period_s),
+            model: EdgeModel::Learn,
         }
+    }
+
+    /// The same filter assuming `model` of the encoder's edges.
+    pub fn with_model(self, model: EdgeModel) -> Self {
+        Self { model, ..self }
     }
 }
 
@@ -519,7 +611,25 @@ impl Bank<SslkfEdgesF64> {
         let gains = (0..=MAX_EDGE_PERIODS)
             .map(|d| fixed.gain_for_periods(d))
             .collect();
-        Self::of(SslkfEdgesF64::with_gain_table(fixed.design(), gains), axes)
+        let kernel = SslkfEdgesF64::with_gain_table(fixed.design(), gains);
+        Self::of(kernel.with_model(fixed.coefficients().model), axes)
+    }
+
+    /// Design the gains for `(p, axis)` and build `axes` filters assuming
+    /// `model` of the encoder's edges, all at count 0.
+    pub fn with_model(
+        p: &SslkfParams,
+        model: EdgeModel,
+        axis: &AxisConfig,
+        axes: usize,
+    ) -> Result<Self, DesignError> {
+        let kernel = SslkfEdgesF64::from_design(&SslkfDesign::new(p, axis)?).with_model(model);
+        Ok(Self::of(kernel, axes))
+    }
+
+    /// One axis's learnt edge offsets (`None` out of range).
+    pub fn offsets(&self, axis: usize) -> Option<&AxisOffsets> {
+        self.lanes().offsets(axis)
     }
 }
 
@@ -532,6 +642,7 @@ impl Kernel for SslkfEdgesF64 {
         let t = self.base.units.period_s;
         let q = self.base.units.rad_per_count;
         let g_gap = self.base.gap.gain(periods);
+        let learn = self.model == EdgeModel::Learn;
         let core = &mut st.core;
         for (j, (&c, &x)) in f.counts.iter().zip(f.expected_accel).enumerate() {
             let i = f.start + j;
@@ -553,15 +664,27 @@ impl Kernel for SslkfEdgesF64 {
                 &mut st.since_edge_ns[i],
                 &mut st.upper[i],
             );
+            let off = &mut st.offsets[i];
+            off.elapse(periods);
+            // A learnt offset (Q24 counts) in rad.
+            let rad = |o: i32| f64::from(o) * (q / f64::from(1u32 << OFFSET_BITS));
+            // The count total's boundaries, wrapped as the wire's counts are.
+            let c32 = core.total[i] as i32;
             let (err, d) = match edge {
                 Edge::Unknown => (lo - th_p, 1),
                 Edge::New { tau_q, d } => {
+                    let (b, dir) = edge_boundary(c32, st.upper[i]);
+                    if learn && tau_q < MAX_TAU_Q {
+                        off.edge(b, dir, tau_q);
+                    }
                     let tau = tau_q as f64 / FRACTION_SCALE * t;
                     let at_edge = th_p - w_p * tau + 0.5 * a * tau * tau;
-                    let edge = if st.upper[i] { hi } else { lo };
+                    let edge = if st.upper[i] { hi } else { lo } + rad(off.offset(b));
                     (edge - at_edge, d)
                 }
                 Edge::None { d } => {
+                    let lo = lo + rad(off.offset(c32));
+                    let hi = hi + rad(off.offset(c32.wrapping_add(1)));
                     let upper = st.upper[i];
                     if th_p < lo {
                         (lo - th_p, if upper { d } else { 1 })
@@ -883,6 +1006,88 @@ mod tests {
         let tail = &rows[2000..];
         let e = rms(tail.iter().map(|r| r.1[0] - r.0));
         assert!(r <= 2.0 && e < 0.02, "fixed vs f64 {r} Sω, error {e}");
+    }
+
+    /// Issue 39's drive (T = 1 ms, 8192 counts/rev) at `omega` rad/s on an
+    /// encoder with phase 10°, duty 6°, through both banks (`model`), `n`
+    /// periods: the fixed and f64 banks, and the encoder's own offsets (from
+    /// its model, about their mean).
+    fn real_encoder(
+        omega: f64,
+        model: EdgeModel,
+        n: u64,
+    ) -> (SslkfEdgesBank, SslkfEdgesF64Bank, [f64; 4]) {
+        use crate::encoder::EncoderErrors;
+        let axis = AxisConfig {
+            counts_per_rev: 8192,
+            period_s: 1e-3,
+            ..AXIS
+        };
+        let sim = Simulation {
+            profile: Profile::Constant { omega },
+            counts_per_rev: 8192,
+            period_s: 1e-3,
+        };
+        let errors = EncoderErrors {
+            phase_deg: 10.0,
+            duty_deg: 6.0,
+            ..EncoderErrors::IDEAL
+        };
+        let truth = [0, 1, 2, 3].map(|b| errors.edge_offset(b, 8192));
+        let mut edges = EdgeTracker::with_errors(sim, 10.0, errors, 7).unwrap();
+        let p = SslkfParams::default();
+        let mut fixed = SslkfEdgesBank::with_model(&p, model, &axis, 1).unwrap();
+        let mut float = SslkfEdgesF64Bank::with_model(&p, model, &axis, 1).unwrap();
+        let c0 = edges.next(0).0.count as i32;
+        fixed.reset_axis(0, c0);
+        float.reset_axis(0, c0);
+        for k in 1..=n {
+            let (s, age) = edges.next(k);
+            fixed.step(&[s.count as i32], &[0.0], &[age], 1);
+            float.step(&[s.count as i32], &[0.0], &[age], 1);
+        }
+        (fixed, float, truth)
+    }
+
+    #[test]
+    fn both_banks_learn_the_encoders_offsets_works() {
+        for omega in [0.5, 3.0, 30.0] {
+            let (fixed, float, truth) = real_encoder(omega, EdgeModel::Learn, 3000);
+            for (name, got) in [
+                ("fixed", fixed.offsets(0).unwrap()),
+                ("f64", float.offsets(0).unwrap()),
+            ] {
+                let c = got.counts();
+                let err = (0..4).map(|i| (c[i] - truth[i]).abs()).fold(0.0, f64::max);
+                assert!(err < 2e-3, "{omega} rad/s {name}: {c:?} vs {truth:?}");
+                assert!(got.learnt() > 100, "{omega} {name}: {}", got.learnt());
+            }
+            // The speed is the true one to the ideal encoder's noise.
+            let w = f64::from(estimate(&fixed).velocity);
+            assert!((w - omega).abs() < 2e-3, "{omega}: ω̂ {w}");
+        }
+    }
+
+    #[test]
+    fn ideal_model_reset_and_a_new_model_forget_the_offsets_works() {
+        let (mut fixed, _, truth) = real_encoder(3.0, EdgeModel::Learn, 2000);
+        assert!((fixed.offsets(0).unwrap().counts()[0] - truth[0]).abs() < 2e-3);
+        // Seeding the axis (a retune to another kind or model) and a reset start afresh.
+        let state = fixed.state(0).unwrap();
+        fixed.seed_state(0, &state);
+        assert_eq!(fixed.offsets(0).unwrap().counts(), [0.0; 4]);
+        let (mut fixed, _, _) = real_encoder(3.0, EdgeModel::Learn, 2000);
+        fixed.reset_axis(0, 0);
+        assert_eq!(fixed.offsets(0).unwrap().counts(), [0.0; 4]);
+        assert_eq!(fixed.offsets(0).unwrap().learnt(), 0);
+        // The ideal model never learns.
+        let (fixed, float, _) = real_encoder(3.0, EdgeModel::Ideal, 2000);
+        assert_eq!(fixed.offsets(0).unwrap().learnt(), 0);
+        assert_eq!(float.offsets(0).unwrap().learnt(), 0);
+        // A retune between the models is not the same format: the axis is seeded.
+        let learn = SslkfEdges::new(fixed.design());
+        assert!(!learn.same_format(&learn.clone().with_model(EdgeModel::Ideal)));
+        assert!(learn.same_format(&learn.clone()));
     }
 
     #[test]

@@ -27,8 +27,8 @@ pub fn run(args: &DesignArgs) -> anyhow::Result<()> {
         Some(
             FilterKind::Sslkf(_)
             | FilterKind::SslkfF64(_)
-            | FilterKind::SslkfEdges(_)
-            | FilterKind::SslkfF64Edges(_),
+            | FilterKind::SslkfEdges(..)
+            | FilterKind::SslkfF64Edges(..),
         ) => !has_keys(&args.filter),
         Some(FilterKind::Sdkf(_)) => false,
         // Not designed here at all: refused below, whatever the flags.
@@ -48,7 +48,7 @@ pub fn run(args: &DesignArgs) -> anyhow::Result<()> {
         Some(FilterKind::Sslkf(p) | FilterKind::SslkfF64(p)) => {
             run_sslkf(args, (!takes_flags).then_some(*p))
         }
-        Some(FilterKind::SslkfEdges(p) | FilterKind::SslkfF64Edges(p)) => {
+        Some(FilterKind::SslkfEdges(p, _) | FilterKind::SslkfF64Edges(p, _)) => {
             // docs/filters.md: with an edge every period or more, the gain is
             // exactly the one-period design; between edges the filter predicts.
             eprintln!(
