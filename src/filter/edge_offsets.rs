@@ -193,8 +193,11 @@ impl AxisOffsets {
         {
             return;
         }
+        // 2^62/span, once: the chord's slope and positions are products
+        // (i128; span ≥ 1, so inv ≤ 2^62, and its relative error ≤ 2^24/2^62).
+        let inv = i128::from((1i64 << 62) / span);
         // The chord's slope, Q16 counts/period: moved·2^32/span < 2^46.
-        let slope = (i64::from(moved) << 32) / span;
+        let slope = ((i128::from(moved) * inv) >> 30) as i64;
         let mid = prev.t + span / 2;
         self.seen[r].slope = slope;
         self.seen[r].mid = mid;
@@ -209,14 +212,14 @@ impl AxisOffsets {
         }
         // |Δslope| < 2^47, << 16 < 2^63.
         let accel = ((slope - prev.slope) << TIME_BITS) / gap;
-        self.learn(r, prev, span, moved, accel);
+        self.learn(r, prev, span, inv, moved, accel);
     }
 
-    /// The differences the chord of kind `r` from `prev` (`span` long,
-    /// `moved` counts, in acceleration `accel`) measures against the other
-    /// kinds' last edges inside it.
+    /// The differences the chord of kind `r` from `prev` (`span` long, `inv`
+    /// = 2^62/span, `moved` counts, in acceleration `accel`) measures against
+    /// the other kinds' last edges inside it.
     #[inline]
-    fn learn(&mut self, r: usize, prev: SeenEdge, span: i64, moved: i32, accel: i64) {
+    fn learn(&mut self, r: usize, prev: SeenEdge, span: i64, inv: i128, moved: i32, accel: i64) {
         let dir = prev.dir;
         for s in 0..4 {
             if s == r {
@@ -229,8 +232,9 @@ impl AxisOffsets {
                 continue;
             }
             // The chord's position at t_s, Q24 counts past b′ in the direction
-            // of motion: moved·u·2^24/span, |moved·u| < 2^14·2^24 = 2^38 → < 2^62.
-            let chord = ((i64::from(moved) * u) << OFFSET_BITS) / span;
+            // of motion: moved·u·2^24/span = moved·u·inv >> 38, with
+            // moved·u < 2^14·2^24 = 2^38 and inv ≤ 2^62: < 2^100 in i128.
+            let chord = ((i128::from(i64::from(moved) * u) * inv) >> (62 - OFFSET_BITS)) as i64;
             // ½·a·u·(span − u): u·(span − u) ≤ span²/4 < 2^46 (Q32 periods²)
             // → >> 16 keeps Q16, < 2^30; a clamped to 2^38 (2^22
             // counts/period², far beyond any drive) for `curvature_q24`.
