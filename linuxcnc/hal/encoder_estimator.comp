@@ -65,9 +65,16 @@ another period, a helper thread of the module
 (not the realtime one) designs them for that period at the first tick, and
 the axes are not valid until it has (a few milliseconds). The function itself
 never allocates and makes no system call.
+
+The processor holds the axes sorted by filter spec and counts per turn (the
+pins keep their numbers): axes with the same spec and encoder are one filter
+bank in the library, and adjacent they are stepped in place, without a gather
+and a scatter per call; the estimates are the same in any order. step-ns is
+measured with rtapi_get_clocks() (the TSC on x86), in ns by the rate measured
+against rtapi_get_time() over 10 ms at loadrt.
 """;
 
-pin out u32 step_ns "ns spent in the last call of update (rtapi_get_time before and after)";
+pin out u32 step_ns "ns spent in the last call of update (rtapi_get_clocks before and after, in ns by the rate measured at loadrt)";
 pin out u32 lost "Periods predicted through since start (the calls a period or more late)";
 pin out s32 late_ns "How late the last call came after its tick's due time, ns (uspace: from the thread's deadline; 0 where unknown)";
 pin out u32 skipped "Ticks skipped because they fell in a period already sampled (a thread catching up)";
@@ -106,6 +113,8 @@ RTAPI_MP_INT(period_ns, "the period (ns) loadrt designs the filters for, default
 static char *position_scale = "";
 RTAPI_MP_STRING(position_scale, "counts per user unit, one or one per axis (default counts_per_rev)");
 
+/* What the function needs of one axis, in the processor's axis order
+   (`wire_axis`): its pins and its scale, side by side. */
 struct ee_axis_pins {
     hal_s32_t *counts;
     hal_float_t *expected_accel;
@@ -115,18 +124,29 @@ struct ee_axis_pins {
     hal_float_t *acceleration;
     hal_u32_t *status;
     hal_bit_t *valid;
+    double units_per_rad;                       /* counts_per_rev / (2 pi position_scale) */
 };
 
-static struct ee_axis_pins *axis_pins;          /* hal_malloc'd, count of them */
-static double units_per_rad[EE_MAX_AXES];       /* counts_per_rev / (2 pi position_scale) */
+static struct ee_axis_pins *axis_pins;          /* hal_malloc'd (HAL wants pin pointers in its memory), count of them, by processor axis */
+static double units_per_rad[EE_MAX_AXES];       /* by user axis (the pins' N) */
 static unsigned axis_cpr[EE_MAX_AXES];
 static char axis_filter[EE_MAX_AXES][EE_SPEC_MAX];
+/* The processor's axis k is the user's axis wire_user[k]: the axes sorted
+   (stably) by filter spec and counts per turn, so that the axes the library
+   puts in one filter bank (same spec, same encoder) are adjacent and each
+   bank steps its part of the frame in place, with no gather or scatter.
+   Each axis's estimate is the same in any order (the banks' lanes are
+   independent). */
+static int wire_user[EE_MAX_AXES];
 static char toml_text[EE_MAX_AXES * (EE_SPEC_MAX + 160) + 256];
+/* ns per rtapi_get_clocks() tick, measured at loadrt (step-ns). */
+static double ns_per_clock;
 
 /* Used by the function only. */
 static EE_Processor *cur;                       /* the processor stepped */
 static long cur_period;                         /* the period it was designed for, ns */
-static EE_AxisSample samples[EE_MAX_AXES];
+static EE_SampleHeader sample_header;           /* abi_version, axis_count set at loadrt */
+static EE_AxisSample samples[EE_MAX_AXES];      /* reserved: 0 */
 static EE_AxisEstimate est[EE_MAX_AXES];
 static int started;                             /* 2: last_due, base and last_seq hold */
 static rtapi_s64 last_due;                      /* the last tick's due time, rtapi time (CLOCK_MONOTONIC ns) */
@@ -145,7 +165,7 @@ static int stop_req, stop_ack;                  /* rtapi_app_exit -> function ->
 static int helper_running;
 static pthread_t helper;
 
-static int build_toml(long design_ns) {
+static int build_toml(long design_ns, const int *order) {
     size_t n = 0;
     int i, w;
     w = rtapi_snprintf(toml_text, sizeof(toml_text),
@@ -154,23 +174,34 @@ static int build_toml(long design_ns) {
     if (w < 0 || (size_t)w >= sizeof(toml_text)) return -1;
     n = (size_t)w;
     for (i = 0; i < count; i++) {
+        int u = order ? order[i] : i;
         w = rtapi_snprintf(toml_text + n, sizeof(toml_text) - n,
             "\n[[axis]]\nname = \"encoder-estimator.%d\"\ncounts_per_rev = %u\n"
             "omega_max_rpm = 6000.0\naccel_max = 50000.0\nfilter = \"%s\"\n",
-            i, axis_cpr[i], axis_filter[i]);
+            u, axis_cpr[u], axis_filter[u]);
         if (w < 0 || (size_t)w >= sizeof(toml_text) - n) return -1;
         n += (size_t)w;
     }
     return 0;
 }
 
+/* The processor for design_ns, its axes in wire_user's order. A refused
+   configuration is said as the user's order names it (the axis's number in
+   the error is its N): then it is designed once more in that order. */
 static int create_for(long design_ns, EE_Processor **out) {
-    int st;
-    if (build_toml(design_ns) != 0) {
+    int st, i, sorted = 0;
+    for (i = 0; i < count; i++) sorted |= wire_user[i] != i;
+    if (build_toml(design_ns, wire_user) != 0) {
         rtapi_print_msg(RTAPI_MSG_ERR, "encoder_estimator: configuration too long\n");
         return EE_ERR_CONFIG;
     }
     st = ee_processor_create_toml(toml_text, "encoder_estimator modparams", out);
+    if (st != EE_OK && sorted && build_toml(design_ns, NULL) == 0) {
+        EE_Processor *p = NULL;
+        int again = ee_processor_create_toml(toml_text, "encoder_estimator modparams", &p);
+        if (again == EE_OK) ee_processor_free(p); /* not expected: the same axes */
+        else st = again;
+    }
     if (st != EE_OK)
         rtapi_print_msg(RTAPI_MSG_ERR, "encoder_estimator: filter=%s counts_per_rev=%s at period %ld ns: %s\n",
                         filter, counts_per_rev, design_ns, ee_last_error_message());
@@ -351,8 +382,56 @@ static int parse_modparams(void) {
     return split_filters();
 }
 
+/* wire_user: the axes stably sorted by (filter spec, counts per turn). */
+static void order_axes(void) {
+    int i, j;
+    for (i = 0; i < count; i++) {
+        int u = i;
+        for (j = i; j > 0; j--) {
+            int v = wire_user[j - 1], c = strcmp(axis_filter[v], axis_filter[u]);
+            if (c < 0 || (c == 0 && axis_cpr[v] <= axis_cpr[u])) break;
+            wire_user[j] = v;
+        }
+        wire_user[j] = u;
+    }
+}
+
+/* ns per rtapi_get_clocks() tick (the TSC on x86 uspace, rtapi_get_time's
+   ns elsewhere): both clocks over 10 ms, each end the clocks reading with the
+   tightest pair of rtapi_get_time around it out of five. */
+static void clock_pair(rtapi_s64 *t, long long *c) {
+    rtapi_s64 best = -1;
+    int i;
+    for (i = 0; i < 5; i++) {
+        rtapi_s64 a = rtapi_get_time();
+        long long k = rtapi_get_clocks();
+        rtapi_s64 b = rtapi_get_time();
+        if (best < 0 || b - a < best) {
+            best = b - a;
+            *t = a + (b - a) / 2;
+            *c = k;
+        }
+    }
+}
+
+static double measure_clock_rate(void) {
+    struct timespec ts = {0, 10000000};
+    rtapi_s64 t0, t1;
+    long long c0, c1;
+    clock_pair(&t0, &c0);
+    nanosleep(&ts, NULL);
+    clock_pair(&t1, &c1);
+    return c1 > c0 && t1 > t0 ? (double)(t1 - t0) / (double)(c1 - c0) : 1.0;
+}
+
+/* step-ns of a call that began at rtapi_get_clocks() = start. */
+static inline rtapi_u32 step_time(long long start) {
+    double ns = (double)(rtapi_get_clocks() - start) * ns_per_clock;
+    return ns <= 0.0 ? 0 : ns >= 4294967295.0 ? 0xffffffffu : (rtapi_u32)ns;
+}
+
 EXTRA_SETUP() {
-    int i, r;
+    int i, k, r;
     (void)extra_arg;
     /* A module dlopen'd again need not get fresh statics (if rtapi_app's dlclose
        did not unload it): start from a clean state. */
@@ -364,13 +443,21 @@ EXTRA_SETUP() {
         rtapi_print_msg(RTAPI_MSG_ERR, "encoder_estimator: period_ns=%d: 10000 to 1000000000 ns\n", period_ns);
         return -EINVAL;
     }
+    order_axes();
     if (create_for(period_ns, &cur) != EE_OK) return -EINVAL;
     cur_period = period_ns;
+    ns_per_clock = measure_clock_rate();
     axis_pins = hal_malloc(sizeof(*axis_pins) * (size_t)count);
     if (!axis_pins) return -ENOMEM;
     memset(axis_pins, 0, sizeof(*axis_pins) * (size_t)count);
-    for (i = 0; i < count; i++) {
-        struct ee_axis_pins *a = &axis_pins[i];
+    memset(samples, 0, sizeof(samples));
+    memset(&sample_header, 0, sizeof(sample_header));
+    sample_header.axis_count = (uint32_t)count;
+    sample_header.abi_version = EE_ABI_VERSION;
+    for (k = 0; k < count; k++) {
+        struct ee_axis_pins *a = &axis_pins[k];
+        i = wire_user[k];
+        a->units_per_rad = units_per_rad[i];
         if ((r = hal_pin_s32_newf(HAL_IN, &a->counts, comp_id, "%s.%d.counts", prefix, i))) return r;
         if ((r = hal_pin_float_newf(HAL_IN, &a->expected_accel, comp_id, "%s.%d.expected-accel", prefix, i))) return r;
         if ((r = hal_pin_u32_newf(HAL_IN, &a->edge_age_ns, comp_id, "%s.%d.edge-age-ns", prefix, i))) return r;
@@ -417,10 +504,10 @@ static void all_invalid(void) {
 }
 
 FUNCTION(update) {
+    long long start = rtapi_get_clocks();
     rtapi_s64 now = rtapi_get_time();
     rtapi_s64 due, late;
     rtapi_u64 seq;
-    EE_SampleHeader h;
     EE_EstimateHeader oh;
     int i, st;
 
@@ -448,7 +535,7 @@ FUNCTION(update) {
             }
             __atomic_store_n(&wanted_period, period, __ATOMIC_RELEASE);
             all_invalid();
-            step_ns = (rtapi_u32)(rtapi_get_time() - now);
+            step_ns = step_time(start);
             return;
         }
     }
@@ -477,7 +564,7 @@ FUNCTION(update) {
     if (started > 1) {
         if (seq <= last_seq) {
             skipped++;
-            step_ns = (rtapi_u32)(rtapi_get_time() - now);
+            step_ns = step_time(start);
             return;
         }
         if (seq > last_seq + 1) lost += (rtapi_u32)(seq - last_seq - 1);
@@ -485,30 +572,26 @@ FUNCTION(update) {
     started = 2;
     last_seq = seq;
 
+    /* In the processor's axis order (wire_user). */
     for (i = 0; i < count; i++) {
-        struct ee_axis_pins *a = &axis_pins[i];
-        double acc = *a->expected_accel / units_per_rad[i];
+        const struct ee_axis_pins *a = &axis_pins[i];
+        double acc = *a->expected_accel / a->units_per_rad;
         samples[i].count = *a->counts;
         samples[i].expected_accel = isfinite(acc) ? (float)acc : 0.0f;
         samples[i].edge_age_ns = *a->edge_age_ns;
-        samples[i].reserved = 0;
     }
-    h.sequence = seq;
+    sample_header.sequence = seq;
     /* The instant the counts are taken for: the due time of the period they fall in. */
-    h.sample_time_ns = (uint64_t)(due + (late / period) * period);
-    h.axis_count = (uint32_t)count;
-    h.flags = 0;
-    h.abi_version = EE_ABI_VERSION;
-    h.reserved = 0;
+    sample_header.sample_time_ns = (uint64_t)(due + (late / period) * period);
 
-    st = ee_processor_step(cur, &h, samples, (size_t)count, &oh, est, EE_MAX_AXES);
+    st = ee_processor_step(cur, &sample_header, samples, (size_t)count, &oh, est, EE_MAX_AXES);
     if (st == EE_OK || st == EE_REJECTED) {
         int frame_bad = st == EE_REJECTED || (oh.flags & EE_INVALID_FRAME);
         for (i = 0; i < count; i++) {
-            struct ee_axis_pins *a = &axis_pins[i];
-            *a->position = est[i].position * units_per_rad[i];
-            *a->velocity = (double)est[i].velocity * units_per_rad[i];
-            *a->acceleration = (double)est[i].acceleration * units_per_rad[i];
+            const struct ee_axis_pins *a = &axis_pins[i];
+            *a->position = est[i].position * a->units_per_rad;
+            *a->velocity = (double)est[i].velocity * a->units_per_rad;
+            *a->acceleration = (double)est[i].acceleration * a->units_per_rad;
             *a->status = est[i].status;
             *a->valid = !frame_bad && !(est[i].status & EE_INVALID_AXIS);
         }
@@ -519,5 +602,5 @@ FUNCTION(update) {
             rtapi_print_msg(RTAPI_MSG_ERR, "encoder_estimator: ee_processor_step: %s\n", ee_status_name(st));
         }
     }
-    step_ns = (rtapi_u32)(rtapi_get_time() - now);
+    step_ns = step_time(start);
 }
