@@ -52,7 +52,10 @@
 //! saturating arithmetic are the same bits and the status is 0, so the block
 //! is committed; otherwise its state is left untouched and the exact pass
 //! runs on it. The saturating forms (the sign tests, the selects) are what
-//! made the exact loop ~1.1 ns per axis; the fast path skips them.
+//! made the exact loop ~1.1 ns per axis; the fast path skips them. A pass
+//! over fewer axes than one block (a LinuxCNC machine's few axes per
+//! encoder) runs the baseline variant whatever the dispatch: faster there,
+//! and less code to bring into a cold cache.
 //!
 //! # Measurement
 //!
@@ -119,6 +122,24 @@ pub(crate) use self::maths::{correct, predict};
 /// Most periods predicted through a gap: the limit of the step protocol every bank shares.
 pub use super::bank::MAX_GAP_PERIODS;
 pub use super::fixed::QState;
+
+/// The dispatch variant for a pass over `axes` axes: the baseline's
+/// below one block of the fast path ([`fast::FAST_BLOCK`]). The widest
+/// variants' gain is their vectors and their fast path, which a few axes do
+/// not fill (their exact pass then runs its scalar remainder, with the
+/// saturating selects): for 6 axes in two banks of 3
+/// (`examples/linuxcnc/step-time-rt.hal`'s), the baseline's step and write
+/// made a whole `ee_processor_step` 14 % faster, 494 against 572 TSC clocks
+/// (median, warm, pinned, three alternations; ~5 % with L2 evicted). The
+/// variants give the same bits.
+#[inline]
+fn small_bank(dispatch: Dispatch, axes: usize) -> Dispatch {
+    if axes < fast::FAST_BLOCK {
+        Dispatch::Baseline
+    } else {
+        dispatch
+    }
+}
 
 /// The coefficients of a fixed-point SSLKF bank: a design, its constants in
 /// the forms the passes take, and its measurement.
@@ -230,6 +251,7 @@ impl Kernel for Sslkf {
             return self.run_gap(q, f);
         }
         let (k, fast, scale) = (&self.shifts, &self.fast, self.accel_to_q16);
+        let dispatch = small_bank(dispatch, f.counts.len());
         let mut all = q.slices();
         let l = all.range(f.start..f.start + f.counts.len());
         let (c, a) = (f.counts, f.expected_accel);
@@ -274,7 +296,7 @@ impl Kernel for Sslkf {
         let s = WriteScale::new(&self.design);
         // Without a frame status: the bank's own OR-ed with itself.
         let (e, f) = (out.estimates, out.status.unwrap_or(&q.status));
-        match dispatch {
+        match small_bank(dispatch, e.len()) {
             Dispatch::Widest => write_estimates_widest(s, e, q, f),
             Dispatch::Baseline => write_estimates(s, e, q, f),
         }
