@@ -69,9 +69,13 @@ never allocates and makes no system call.
 The processor holds the axes sorted by filter spec and counts per turn (the
 pins keep their numbers): axes with the same spec and encoder are one filter
 bank in the library, and adjacent they are stepped in place, without a gather
-and a scatter per call; the estimates are the same in any order. step-ns is
-measured with rtapi_get_clocks() (the TSC on x86), in ns by the rate measured
-against rtapi_get_time() over 10 ms at loadrt.
+and a scatter per call; the estimates are the same in any order. The
+function reads rtapi_get_clocks() (the TSC on x86) at its start and its end
+and no other clock: step-ns is their difference in ns (by the rate measured
+against rtapi_get_time() over 10 ms at loadrt), and the time the lateness is
+taken from is the first, mapped to rtapi_get_time()'s by an anchor the helper
+thread refreshes whenever it wakes (at least every 50 ms; rtapi_get_time()
+itself when the anchor is over a second away).
 """;
 
 pin out u32 step_ns "ns spent in the last call of update (rtapi_get_clocks before and after, in ns by the rate measured at loadrt)";
@@ -139,8 +143,30 @@ static char axis_filter[EE_MAX_AXES][EE_SPEC_MAX];
    independent). */
 static int wire_user[EE_MAX_AXES];
 static char toml_text[EE_MAX_AXES * (EE_SPEC_MAX + 160) + 256];
-/* ns per rtapi_get_clocks() tick, measured at loadrt (step-ns). */
-static double ns_per_clock;
+/* rtapi time from rtapi_get_clocks() (the TSC on x86 uspace), so that the
+   function reads the clock once at its start and once at its end, both
+   cheap, instead of rtapi_get_time() (clock_gettime through the vDSO: ~80
+   TSC clocks warm, 210-240 in a HAL thread here): time = t + (clocks - c) *
+   ns_per_clock. The helper thread writes a fresh anchor every time it wakes
+   (2 or 50 ms) into the slot the function is not reading, then publishes
+   it (clock_gen: the slot in use is clock_gen & 1); the rate is measured
+   from the first anchor, over ever longer. A read that sees clock_gen
+   change under it, or an anchor over a second away (a starved helper), reads
+   rtapi_get_time() instead. The error is the rate's over at most the time
+   since the anchor: a CLOCK_MONOTONIC slewed by NTP at its most, 500 ppm,
+   against the average rate, is 25 us over 50 ms, far inside the period the
+   function rounds `late` to. */
+struct ee_clock_anchor {
+    rtapi_s64 t;                                /* rtapi_get_time() ... */
+    long long c;                                /* ... at this rtapi_get_clocks() */
+    double ns_per_clock;
+};
+static struct ee_clock_anchor clock_anchor[2];
+static unsigned clock_gen;
+static struct ee_clock_anchor clock_first;      /* helper only: the first anchor */
+static double ns_per_clock;                     /* step-ns: the rate over 10 ms at loadrt */
+#define EE_ANCHOR_MAX_NS 1000000000.0
+static void publish_anchor(void);
 
 /* Used by the function only. */
 static EE_Processor *cur;                       /* the processor stepped */
@@ -218,6 +244,7 @@ static void *helper_main(void *arg) {
         EE_Processor *r = __atomic_exchange_n(&retired_proc, NULL, __ATOMIC_ACQ_REL);
         long want = __atomic_load_n(&wanted_period, __ATOMIC_ACQUIRE);
         if (r) ee_processor_free(r);
+        publish_anchor();
         if (want > 0 && want != failed && !__atomic_load_n(&ready_proc, __ATOMIC_ACQUIRE)) {
             EE_Processor *p = NULL;
             if (create_for(want, &p) == EE_OK) {
@@ -414,14 +441,51 @@ static void clock_pair(rtapi_s64 *t, long long *c) {
     }
 }
 
-static double measure_clock_rate(void) {
+/* A new anchor from the helper: the rate over the time since the first. */
+static void publish_anchor(void) {
+    struct ee_clock_anchor a;
+    struct ee_clock_anchor *slot;
+    unsigned g = __atomic_load_n(&clock_gen, __ATOMIC_RELAXED);
+    clock_pair(&a.t, &a.c);
+    a.ns_per_clock = a.c > clock_first.c && a.t > clock_first.t
+        ? (double)(a.t - clock_first.t) / (double)(a.c - clock_first.c)
+        : clock_anchor[g & 1].ns_per_clock;
+    slot = &clock_anchor[(g + 1) & 1];
+    __atomic_store(&slot->t, &a.t, __ATOMIC_RELAXED);
+    __atomic_store(&slot->c, &a.c, __ATOMIC_RELAXED);
+    __atomic_store(&slot->ns_per_clock, &a.ns_per_clock, __ATOMIC_RELAXED);
+    __atomic_store_n(&clock_gen, g + 1, __ATOMIC_RELEASE);
+}
+
+/* At loadrt: the first anchor, and the rate over 10 ms. */
+static void start_clock(void) {
     struct timespec ts = {0, 10000000};
-    rtapi_s64 t0, t1;
-    long long c0, c1;
-    clock_pair(&t0, &c0);
+    clock_pair(&clock_first.t, &clock_first.c);
+    clock_first.ns_per_clock = 1.0;
+    clock_anchor[0] = clock_first;
+    clock_anchor[1] = clock_first;
+    clock_gen = 0;
     nanosleep(&ts, NULL);
-    clock_pair(&t1, &c1);
-    return c1 > c0 && t1 > t0 ? (double)(t1 - t0) / (double)(c1 - c0) : 1.0;
+    publish_anchor();
+    ns_per_clock = clock_anchor[clock_gen & 1].ns_per_clock;
+}
+
+/* The anchor the function reads (a seqlock read that never waits: 0 if
+   the helper published meanwhile). */
+static inline int read_anchor(struct ee_clock_anchor *a) {
+    unsigned g = __atomic_load_n(&clock_gen, __ATOMIC_ACQUIRE);
+    const struct ee_clock_anchor *slot = &clock_anchor[g & 1];
+    __atomic_load(&slot->t, &a->t, __ATOMIC_RELAXED);
+    __atomic_load(&slot->c, &a->c, __ATOMIC_RELAXED);
+    __atomic_load(&slot->ns_per_clock, &a->ns_per_clock, __ATOMIC_RELAXED);
+    __atomic_thread_fence(__ATOMIC_ACQUIRE);
+    return __atomic_load_n(&clock_gen, __ATOMIC_RELAXED) == g;
+}
+
+/* rtapi_get_time() at rtapi_get_clocks() = clocks, from the anchor. */
+static inline rtapi_s64 time_at(long long clocks, const struct ee_clock_anchor *a, int fresh) {
+    double ns = (double)(clocks - a->c) * a->ns_per_clock;
+    return fresh && ns > -EE_ANCHOR_MAX_NS && ns < EE_ANCHOR_MAX_NS ? a->t + (rtapi_s64)ns : rtapi_get_time();
 }
 
 /* step-ns of a call that began at rtapi_get_clocks() = start. */
@@ -446,7 +510,7 @@ EXTRA_SETUP() {
     order_axes();
     if (create_for(period_ns, &cur) != EE_OK) return -EINVAL;
     cur_period = period_ns;
-    ns_per_clock = measure_clock_rate();
+    start_clock();
     axis_pins = hal_malloc(sizeof(*axis_pins) * (size_t)count);
     if (!axis_pins) return -ENOMEM;
     memset(axis_pins, 0, sizeof(*axis_pins) * (size_t)count);
@@ -505,7 +569,9 @@ static void all_invalid(void) {
 
 FUNCTION(update) {
     long long start = rtapi_get_clocks();
-    rtapi_s64 now = rtapi_get_time();
+    struct ee_clock_anchor clk;
+    int fresh = read_anchor(&clk);
+    rtapi_s64 now = time_at(start, &clk, fresh);
     rtapi_s64 due, late;
     rtapi_u64 seq;
     EE_EstimateHeader oh;
