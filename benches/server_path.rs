@@ -9,6 +9,12 @@
 //! retuned before), to the same kind (the state adopted) and to `pll` (a
 //! seed across kinds).
 //!
+//! `linuxcnc/…`: the realtime LinuxCNC component's call, 6 `sslkf` axes at
+//! 1 ms of two encoders (400 and 4 000 counts per turn: two banks of 3, as
+//! `examples/linuxcnc/step-time-rt.hal`), the banks' axes adjacent
+//! (`sorted`, the order the component gives the processor) or interleaved
+//! (`interleaved`: each bank gathers and scatters its axes).
+//!
 //! `cargo bench --bench server_path` (add `-- m-method` to run one filter).
 
 use criterion::{
@@ -94,5 +100,53 @@ fn retune(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, server_path, retune);
+/// The `[[axis]]` tables of 6 `sslkf` axes of these counts per turn, 1 ms.
+fn linuxcnc_config(counts_per_rev: [u32; 6]) -> ServerConfig {
+    let mut toml = String::from("period_us = 1000.0\n");
+    for (i, cpr) in counts_per_rev.iter().enumerate() {
+        toml += &format!(
+            "[[axis]]\nname = \"a{i}\"\ncounts_per_rev = {cpr}\nomega_max_rpm = 6000.0\n\
+             accel_max = 50000.0\nfilter = \"sslkf:p0=50,w=50,phi=40\"\n"
+        );
+    }
+    ServerConfig::from_toml(&toml, "linuxcnc").expect("valid configuration")
+}
+
+fn linuxcnc(c: &mut Criterion) {
+    let mut group = c.benchmark_group("linuxcnc");
+    group.throughput(Throughput::Elements(6));
+    for (order, cpr) in [
+        ("sorted", [400, 400, 400, 4000, 4000, 4000]),
+        ("interleaved", [400, 4000, 400, 4000, 400, 4000]),
+    ] {
+        let config = linuxcnc_config(cpr);
+        let mut sut = FrameProcessor::new(&config.axes).expect("design");
+        // 1.5 rev/s: 0.6 and 6 counts per period.
+        let step: Vec<f64> = cpr.iter().map(|&c| 1.5 * f64::from(c) / 1000.0).collect();
+        let mut position = [0.0f64; 6];
+        let mut frame = vec![AxisSample::default(); 6];
+        let mut header = SampleHeader {
+            sequence: 0,
+            sample_time_ns: 0,
+            axis_count: 6,
+            flags: 0,
+            abi_version: ABI_VERSION,
+            reserved: 0,
+        };
+        group.bench_function(format!("sslkf/{order}/6"), |b| {
+            b.iter(|| {
+                header.sequence += 1;
+                header.sample_time_ns += 1_000_000;
+                for ((s, p), v) in frame.iter_mut().zip(&mut position).zip(&step) {
+                    *p += v;
+                    s.count = *p as i32;
+                }
+                black_box(sut.process(black_box(&header), black_box(&frame)))
+            });
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, server_path, retune, linuxcnc);
 criterion_main!(benches);
