@@ -155,7 +155,10 @@ static char toml_text[EE_MAX_AXES * (EE_SPEC_MAX + 160) + 256];
    rtapi_get_time() instead. The error is the rate's over at most the time
    since the anchor: a CLOCK_MONOTONIC slewed by NTP at its most, 500 ppm,
    against the average rate, is 25 us over 50 ms, far inside the period the
-   function rounds `late` to. */
+   function rounds `late` to. The helper and the function may run on
+   different CPUs: this takes the TSC to be one clock on all of them, as
+   Linux does when its clocksource is `tsc` (constant_tsc, nonstop_tsc;
+   this VM's). */
 struct ee_clock_anchor {
     rtapi_s64 t;                                /* rtapi_get_time() ... */
     long long c;                                /* ... at this rtapi_get_clocks() */
