@@ -333,3 +333,94 @@ fn source_json_names_its_encoder_works() {
     assert_eq!(v["encoder"]["eccentricity_lines"].as_f64(), Some(0.05));
     assert_eq!(v["encoder"]["duty_error_deg"].as_f64(), Some(0.0));
 }
+
+/// The learnt offsets are visible where users look: `tune --show --json`
+/// (`edge_offsets`, `edge_offset_differences`) and `/metrics`
+/// (`encoder_estimator_edge_offset_counts{axis, edge}`), on a real `serve`
+/// fed by a `source` whose encoder has phase 10°, duty 6°: they are that
+/// encoder's offsets (from its model: −0.0889, +0.0222, −0.0222, +0.0889
+/// counts); a retune to a filter that learns none hides them, and a retune
+/// back starts from zero.
+#[test]
+fn serve_shows_the_learnt_offsets_in_tune_and_metrics_works() {
+    use crate::util::{
+        InstanceCleanup, PATIENCE, Stderr, free_port, http_get, serve, source, unique_instance,
+    };
+    use std::time::{Duration, Instant};
+    let instance = unique_instance("offsets");
+    let _cleanup = InstanceCleanup::new(&instance);
+    let port = free_port();
+    let addr = format!("127.0.0.1:{port}");
+    let _serve = serve(
+        &instance,
+        &["--filter", "sslkf:edges", "--metrics-addr", &addr],
+        Stderr::Null,
+    );
+    let _source = source(
+        &instance,
+        &["--phase-error-deg", "10", "--duty-error-deg", "6"],
+    );
+    let truth = [0.0, 10.0, 6.0, 16.0].map(|d: f64| (d - 8.0) / 90.0);
+    let tune = |args: &[&str]| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_encoder-estimator"))
+            .args(["tune", "--instance", &instance])
+            .args(args)
+            .output()
+            .unwrap();
+        (out.status.success(), out.stdout)
+    };
+    let shown = |axis: &str| -> Option<(Vec<f64>, u64)> {
+        let (ok, out) = tune(&["--show", "--axis", axis, "--json"]);
+        let v: serde_json::Value = serde_json::from_slice(&out).ok().filter(|_| ok)?;
+        let a = &v["axes"][0];
+        let q = a["edge_offsets"]
+            .as_array()?
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        Some((q, a["edge_offset_differences"].as_u64()?))
+    };
+    // Learnt within a few seconds (the source's 600 r/min sine, T = 150 µs).
+    let deadline = Instant::now() + PATIENCE;
+    let learnt = loop {
+        if let Some((q, n)) = shown("0") {
+            if n > 2000 && (0..4).all(|i| (q[i] - truth[i]).abs() < 3e-3) {
+                break q;
+            }
+        }
+        assert!(Instant::now() < deadline, "not learnt: {:?}", shown("0"));
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    eprintln!("tune --show: {learnt:?} (encoder {truth:?})");
+    let (status, text) = http_get(port, "/metrics").expect("/metrics answers");
+    assert!(status.contains("200"), "{status}");
+    for (edge, want) in truth.iter().enumerate() {
+        let key =
+            format!("edge_offset_counts{{ee_instance=\"{instance}\",axis=\"0\",edge=\"{edge}\"}} ");
+        let line = text
+            .lines()
+            .find(|l| l.contains(&key))
+            .unwrap_or_else(|| panic!("{key}:\n{text}"));
+        let v: f64 = line.rsplit(' ').next().unwrap().parse().unwrap();
+        assert!((v - want).abs() < 3e-3, "{line}");
+    }
+    // Another filter learns none: no offsets shown, once the loop has stored (≤ 1 s).
+    assert!(tune(&["--axis", "0", "--filter", "sslkf"]).0);
+    let deadline = Instant::now() + PATIENCE;
+    while shown("0").is_some() {
+        assert!(
+            Instant::now() < deadline,
+            "offsets still shown after the retune"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    // Back to sslkf:edges: learnt afresh from zero differences.
+    assert!(tune(&["--axis", "0", "--filter", "sslkf:edges"]).0);
+    std::thread::sleep(Duration::from_millis(1500));
+    let (_, n) = shown("0").expect("sslkf:edges shows its offsets");
+    let (_, others) = shown("1").expect("axis 1 kept learning");
+    assert!(
+        n < others,
+        "axis 0 started afresh: {n} vs axis 1's {others} differences"
+    );
+}

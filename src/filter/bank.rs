@@ -8,6 +8,7 @@
 //! `dispatched!` writes a pass's signature once for its SIMD variants.
 #![forbid(unsafe_code)]
 
+use super::edge_offsets::AxisOffsets;
 use super::lanes::Lanes;
 use super::{AxisConfig, AxisEstimate, AxisState, BatchEstimator, Dispatch, or_status};
 use crate::design::{DesignError, SslkfDesign};
@@ -170,6 +171,12 @@ pub trait Kernel: Clone + core::fmt::Debug + Send + 'static {
     /// these (the same number formats and units): then a retune from `old`
     /// keeps each axis's whole state ([`BatchEstimator::adopt_states`]).
     fn same_format(&self, old: &Self) -> bool;
+
+    /// [`BatchEstimator::edge_offsets`] of axis `axis` (< `axes`): none but
+    /// for the edge filters.
+    fn edge_offsets(&self, _state: &Self::State, _axis: usize) -> Option<AxisOffsets> {
+        None
+    }
 }
 
 /// A bank of identical filters, one per axis: a [`Kernel`]'s coefficients,
@@ -217,6 +224,14 @@ impl<K: Kernel> BatchEstimator for Bank<K> {
 
     fn state(&self, axis: usize) -> Option<AxisState> {
         (axis < self.axes()).then(|| self.kernel.state(&self.state, axis))
+    }
+
+    fn edge_offsets(&self, axis: usize) -> Option<AxisOffsets> {
+        if axis < self.axes() {
+            self.kernel.edge_offsets(&self.state, axis)
+        } else {
+            None
+        }
     }
 
     fn seed_state(&mut self, axis: usize, state: &AxisState) {

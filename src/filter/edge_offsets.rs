@@ -160,6 +160,11 @@ impl AxisOffsets {
             .map(|o| f64::from(o) / f64::from(1u32 << OFFSET_BITS))
     }
 
+    /// The four offsets as kept, Q24 counts (index: boundary mod 4).
+    pub fn q24(&self) -> [i32; 4] {
+        self.offsets
+    }
+
     /// How many differences have been learnt from (saturating).
     pub fn learnt(&self) -> u32 {
         self.learnt

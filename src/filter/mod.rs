@@ -105,6 +105,11 @@ pub trait BatchEstimator: Send {
     /// from the first, it adopted; the others are unchanged (the caller seeds
     /// them from [`state`](Self::state) instead). No allocation.
     fn adopt_states(&mut self, from: &dyn BatchEstimator, src: Range<usize>, dest: usize) -> usize;
+
+    /// The encoder's edge offsets this bank has learnt for one axis
+    /// (`sslkf:edges`, `sslkf-f64:edges`: [`edge_offsets`]); `None` for a
+    /// filter that learns none, or out of range.
+    fn edge_offsets(&self, axis: usize) -> Option<edge_offsets::AxisOffsets>;
 }
 
 /// One axis's state in a form every filter kind can start from

@@ -344,6 +344,9 @@ macro_rules! edge_base {
         fn same_format(&self, old: &Self) -> bool {
             self.base.same_format(&old.base) && self.model == old.model
         }
+        fn edge_offsets(&self, q: &Self::State, axis: usize) -> Option<AxisOffsets> {
+            (self.model == EdgeModel::Learn).then(|| q.offsets[axis])
+        }
     };
 }
 

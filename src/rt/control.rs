@@ -21,8 +21,10 @@ use crate::ipc::error::{ClientError, iceoryx};
 use crate::ipc::qos;
 use crate::ipc::services::ServiceNames;
 use crate::rt::frame::Retune;
+use crate::rt::reporter::Shared;
 use iceoryx2::prelude::*;
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TryRecvError};
 use std::time::{Duration, Instant};
@@ -46,6 +48,11 @@ pub type ControlService = iceoryx2::service::port_factory::request_response::Por
 >;
 
 /// Opens (or creates) `encoder-estimator/<instance>/control` with iceoryx2's default
+/// What follows the spec in a `GET_DESIGN` answer's message when the axis's
+/// filter learns edge offsets: "; edge offsets D0 D1 D2 D3 counts from N
+/// differences" (counts, by boundary mod 4; `tune --show` reads them).
+pub const EDGE_OFFSETS: &str = "edge offsets";
+
 /// request-response QoS (clients open it the same way).
 pub fn control_service(
     node: &Node<ipc::Service>,
@@ -97,6 +104,8 @@ pub(crate) struct ControlPlane {
     config_path: Option<PathBuf>,
     to_loop: SyncSender<Box<Change>>,
     from_loop: Receiver<Box<Change>>,
+    /// What the loop last stored of its filters (the learnt edge offsets).
+    learnt: Arc<Shared>,
 }
 
 impl ControlPlane {
@@ -106,6 +115,7 @@ impl ControlPlane {
         config_path: Option<PathBuf>,
         to_loop: SyncSender<Box<Change>>,
         from_loop: Receiver<Box<Change>>,
+        learnt: Arc<Shared>,
     ) -> Self {
         Self {
             names,
@@ -114,6 +124,7 @@ impl ControlPlane {
             config_path,
             to_loop,
             from_loop,
+            learnt,
         }
     }
 
@@ -182,10 +193,19 @@ impl ControlPlane {
             }
             control_kind::GET_DESIGN => match self.axes_of(req) {
                 Ok(axes) if axes.len() == 1 => {
-                    let mut r = self.ok(format!(
-                        "axis {} (`{}`): {}",
-                        axes[0], self.current[axes[0]].name, self.current[axes[0]].filter.text
-                    ));
+                    let a = axes[0];
+                    let mut text = format!(
+                        "axis {a} (`{}`): {}",
+                        self.current[a].name, self.current[a].filter.text
+                    );
+                    // As the loop stored them last (once a second).
+                    if let Some(Some((q, n))) = self.learnt.edge_offsets().get(a) {
+                        text += &format!(
+                            "; {EDGE_OFFSETS} {:+.4} {:+.4} {:+.4} {:+.4} counts from {n} differences",
+                            q[0], q[1], q[2], q[3]
+                        );
+                    }
+                    let mut r = self.ok(text);
                     r.design = self.summary(axes[0]);
                     r
                 }

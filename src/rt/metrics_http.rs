@@ -22,6 +22,7 @@ use crate::counters::Counters;
 use hdrhistogram::Histogram;
 use prometheus_client::encoding::{EncodeMetric, MetricEncoder, NoLabelSet};
 use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::{MetricType, TypedMetric};
 use prometheus_client::registry::{Registry, Unit};
@@ -49,6 +50,9 @@ pub struct MetricsSnapshot<'a> {
     pub e2e: &'a Histogram<u64>,
     /// This interval's compute latencies, ns.
     pub compute: &'a Histogram<u64>,
+    /// Per axis, the edge offsets its filter has learnt (counts, by boundary
+    /// mod 4) and the differences learnt from; `None`: it learns none.
+    pub edge_offsets: &'a [Option<([f64; 4], u32)>],
     /// The run is over: these are the final values (`finished` becomes 1).
     pub final_update: bool,
 }
@@ -192,7 +196,14 @@ struct Metrics {
     updates: Counter,
     e2e: Arc<BucketHistogram>,
     compute: Arc<BucketHistogram>,
+    /// Per axis and edge (boundary mod 4), the learnt edge offset, counts.
+    edge_offset: Family<Labels, Gauge<f64, AtomicU64>>,
+    /// Per axis, the differences its edge offsets were learnt from.
+    edge_differences: Family<Labels, Gauge>,
 }
+
+/// The labels of a per-axis metric: `axis` and, for an edge's, `edge`.
+type Labels = Vec<(&'static str, String)>;
 
 /// Wrapper so that an `Arc`ed histogram can be registered.
 #[derive(Debug)]
@@ -280,7 +291,19 @@ impl MetricsExporter {
             updates: Counter::default(),
             e2e: Arc::new(BucketHistogram::new(edges.clone())),
             compute: Arc::new(BucketHistogram::new(edges)),
+            edge_offset: Family::default(),
+            edge_differences: Family::default(),
         };
+        registry.register(
+            "edge_offset_counts",
+            "Edge offset an sslkf:edges axis has learnt, counts, per axis and edge (boundary mod 4)",
+            metrics.edge_offset.clone(),
+        );
+        registry.register(
+            "edge_offset_differences",
+            "Differences an sslkf:edges axis's edge offsets were learnt from",
+            metrics.edge_differences.clone(),
+        );
         metrics.budget_seconds.set(budget_ns as f64 / 1e9);
         registry.register("axes", "Axes served", metrics.axes.clone());
         registry.register_with_unit(
@@ -374,6 +397,33 @@ impl MetricsExporter {
             .set(snapshot.budget_ns as f64 / 1e9);
         self.metrics.e2e.add(snapshot.e2e);
         self.metrics.compute.add(snapshot.compute);
+        for (axis, learnt) in snapshot.edge_offsets.iter().enumerate() {
+            let labels = |edge: Option<usize>| {
+                let mut l = vec![("axis", axis.to_string())];
+                l.extend(edge.map(|e| ("edge", e.to_string())));
+                l
+            };
+            match learnt {
+                Some((offsets, differences)) => {
+                    for (edge, &v) in offsets.iter().enumerate() {
+                        self.metrics
+                            .edge_offset
+                            .get_or_create(&labels(Some(edge)))
+                            .set(v);
+                    }
+                    (self.metrics.edge_differences)
+                        .get_or_create(&labels(None))
+                        .set(i64::from(*differences));
+                }
+                // A filter that learns none (any more, after a retune): no series.
+                None => {
+                    for edge in 0..4 {
+                        self.metrics.edge_offset.remove(&labels(Some(edge)));
+                    }
+                    self.metrics.edge_differences.remove(&labels(None));
+                }
+            }
+        }
         {
             let mut clock = self.cpu.lock().unwrap_or_else(|e| e.into_inner());
             if let Some(tid) = clock.tid {
@@ -455,6 +505,7 @@ mod tests {
             budget_ns: 150_000,
             e2e: &h,
             compute: &h,
+            edge_offsets: &[],
             final_update: false,
         });
         let text = sut.encode();

@@ -17,7 +17,7 @@ use crate::rt::frame::FrameProcessor;
 use crate::rt::metrics_http::{MetricsExporter, MetricsSnapshot};
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI32, AtomicU32, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TryRecvError};
 use std::time::{Duration, Instant};
 
@@ -28,6 +28,50 @@ pub(crate) struct Shared {
     counters: AtomicCounters,
     first_seen: AtomicBool,
     first_sequence: AtomicU64,
+    /// Per wire axis, the edge offsets its filter has learnt.
+    edge_offsets: Box<[EdgeOffsetsCell]>,
+}
+
+/// One axis's learnt edge offsets, as the loop last stored them.
+#[derive(Debug, Default)]
+struct EdgeOffsetsCell {
+    /// 0: the axis's filter learns none; 1: the values below are its.
+    learns: AtomicBool,
+    /// The four offsets, Q24 counts (boundary mod 4).
+    q24: [AtomicI32; 4],
+    /// Differences learnt from.
+    differences: AtomicU32,
+}
+
+/// One axis's learnt edge offsets as the reporter reads them: the four
+/// offsets in counts (by boundary mod 4) and the differences learnt from.
+pub(crate) type EdgeOffsetsRead = Option<([f64; 4], u32)>;
+
+impl Shared {
+    /// Room for `axes` axes' edge offsets.
+    pub(crate) fn new(axes: usize) -> Self {
+        Self {
+            edge_offsets: (0..axes).map(|_| EdgeOffsetsCell::default()).collect(),
+            ..Self::default()
+        }
+    }
+
+    /// Every axis's learnt edge offsets (the reporter's thread: allocates).
+    pub(crate) fn edge_offsets(&self) -> Vec<EdgeOffsetsRead> {
+        let scale = f64::from(1u32 << crate::filter::edge_offsets::OFFSET_BITS);
+        self.edge_offsets
+            .iter()
+            .map(|c| {
+                c.learns.load(Ordering::Relaxed).then(|| {
+                    let q = c
+                        .q24
+                        .each_ref()
+                        .map(|v| f64::from(v.load(Ordering::Relaxed)) / scale);
+                    (q, c.differences.load(Ordering::Relaxed))
+                })
+            })
+            .collect()
+    }
 }
 
 impl Shared {
@@ -109,6 +153,17 @@ pub(crate) struct Evidence {
 /// `published`, `misses`) to the reporter.
 pub(crate) fn store_counters(shared: &Shared, p: &FrameProcessor, own: &Counters) {
     shared.counters.store(&p.counters().plus(own));
+    // Once a second, one virtual call and five stores per axis; no allocation.
+    for (axis, cell) in shared.edge_offsets.iter().enumerate() {
+        let learnt = p.edge_offsets(axis);
+        if let Some(o) = &learnt {
+            for (v, q) in cell.q24.iter().zip(o.q24()) {
+                v.store(q, Ordering::Relaxed);
+            }
+            cell.differences.store(o.learnt(), Ordering::Relaxed);
+        }
+        cell.learns.store(learnt.is_some(), Ordering::Relaxed);
+    }
     if let Some(first) = p.first_sequence() {
         shared.first_sequence.store(first, Ordering::Relaxed);
         shared.first_seen.store(true, Ordering::Release);
@@ -386,6 +441,7 @@ pub(crate) fn reporter_thread(
                     budget_ns,
                     e2e: &set.e2e,
                     compute: &set.compute,
+                    edge_offsets: &shared.edge_offsets(),
                     final_update: done,
                 });
             }

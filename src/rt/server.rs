@@ -283,7 +283,8 @@ impl<'o> Server<'o> {
         let helper_cpu = sched::other_cpu(opts.cpu);
         let reporter = start_reporter(opts, axes, period_ns, helper_cpu)?;
         // The control plane, like the reporter, before the loop goes real-time.
-        let control = start_control(opts, &names, helper_cpu)?;
+        let learnt = Arc::clone(&reporter.ends.shared);
+        let control = start_control(opts, &names, learnt, helper_cpu)?;
         // The sweeper: cleans dead nodes when the loop suspects the followed source died.
         let suspect = Arc::new(AtomicBool::new(false));
         let sweeper = {
@@ -479,7 +480,7 @@ fn start_reporter(
     period_ns: u64,
     cpu: Option<usize>,
 ) -> Result<ReporterLink, ServerError> {
-    let shared = Arc::new(Shared::default());
+    let shared = Arc::new(Shared::new(axes));
     let (to_reporter, full_rx) = std::sync::mpsc::sync_channel::<ToReporter>(4);
     let (empty_tx, empties) = std::sync::mpsc::sync_channel::<Box<LatencySet>>(4);
     let start_ns = clock::monotonic_ns();
@@ -542,6 +543,7 @@ struct ControlLink {
 fn start_control(
     opts: &ServerOptions,
     names: &ServiceNames,
+    learnt: Arc<Shared>,
     cpu: Option<usize>,
 ) -> Result<ControlLink, ServerError> {
     let (to_loop, rx) = std::sync::mpsc::sync_channel::<Box<Change>>(1);
@@ -554,6 +556,7 @@ fn start_control(
         opts.config_path.clone(),
         to_loop,
         from_loop,
+        learnt,
     );
     let thread = {
         let done = Arc::clone(&done);

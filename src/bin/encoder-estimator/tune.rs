@@ -11,7 +11,7 @@ use encoder_estimator::ipc::abi::{
 use encoder_estimator::ipc::client::ClientError;
 use encoder_estimator::ipc::qos;
 use encoder_estimator::ipc::services::ServiceNames;
-use encoder_estimator::rt::control::open_control_service;
+use encoder_estimator::rt::control::{EDGE_OFFSETS, open_control_service};
 use iceoryx2::prelude::*;
 use serde_json::json;
 use std::time::{Duration, Instant};
@@ -100,7 +100,10 @@ pub(crate) fn run(args: &TuneArgs) -> anyhow::Result<()> {
 
     if args.show {
         // Each answer's message is "axis I (`NAME`): SPEC": the name comes from there.
-        let named = |r: &ControlResponse| (r.design, axis_name(get_str(&r.message).unwrap_or("")));
+        let named = |r: &ControlResponse| {
+            let message = get_str(&r.message).unwrap_or("");
+            (r.design, axis_name(message), edge_offsets(message))
+        };
         req.kind = control_kind::GET_DESIGN;
         let designs = if args.axis.is_some() {
             vec![named(&answered(ask(req)?)?)]
@@ -117,16 +120,26 @@ pub(crate) fn run(args: &TuneArgs) -> anyhow::Result<()> {
         if args.json {
             let list: Vec<_> = designs
                 .iter()
-                .map(|(d, name)| {
+                .map(|(d, name, learnt)| {
                     let mut o = design_json(d);
                     o["name"] = json!(name);
+                    if let Some((offsets, n)) = learnt {
+                        o["edge_offsets"] = json!(offsets);
+                        o["edge_offset_differences"] = json!(n);
+                    }
                     o
                 })
                 .collect();
             println!("{}", serde_json::to_string(&json!({ "axes": list }))?);
         } else {
-            for (d, name) in &designs {
+            for (d, name, learnt) in &designs {
                 println!("{}", design_line(d, name.as_deref()));
+                if let Some((q, n)) = learnt {
+                    println!(
+                        "  edge offsets (counts, boundary mod 4 = 0..3): {:+.4} {:+.4} {:+.4} {:+.4}, from {n} differences",
+                        q[0], q[1], q[2], q[3]
+                    );
+                }
             }
         }
         return Ok(());
@@ -230,6 +243,20 @@ fn axis_name(message: &str) -> Option<String> {
     let start = message.find("(`")? + 2;
     let len = message[start..].find("`)")?;
     Some(message[start..start + len].to_owned())
+}
+
+/// The learnt edge offsets in a `get_design` answer's message, after
+/// "; edge offsets ": four numbers (counts) and the differences learnt from.
+fn edge_offsets(message: &str) -> Option<([f64; 4], u64)> {
+    let tail = &message[message.find(&format!("; {EDGE_OFFSETS} "))? + EDGE_OFFSETS.len() + 3..];
+    let words: Vec<&str> = tail.split_whitespace().collect();
+    let mut q = [0.0; 4];
+    for (v, w) in q.iter_mut().zip(&words) {
+        *v = w.parse().ok()?;
+    }
+    // "... counts from N differences"
+    let n = words.get(6)?.parse().ok()?;
+    Some((q, n))
 }
 
 /// One z-plane pole as text: `0.86` or `0.84±0.11i`.

@@ -262,6 +262,14 @@ impl FrameProcessor {
         self.banks.len()
     }
 
+    /// The edge offsets the filter of wire axis `axis` has learnt
+    /// ([`BatchEstimator::edge_offsets`]); `None` for a filter that learns
+    /// none. No allocation.
+    pub fn edge_offsets(&self, axis: usize) -> Option<crate::filter::edge_offsets::AxisOffsets> {
+        let &(b, slot) = self.owner.get(axis)?;
+        self.banks.get(b)?.filter.edge_offsets(slot)
+    }
+
     /// The estimates of the last frame (or the held ones).
     pub fn estimates(&self) -> &[AxisEstimate] {
         &self.estimates
