@@ -156,8 +156,7 @@ impl AxisOffsets {
 
     /// The four offsets, counts (index: boundary mod 4).
     pub fn counts(&self) -> [f64; 4] {
-        self.offsets
-            .map(|o| f64::from(o) / f64::from(1u32 << OFFSET_BITS))
+        counts_of(self.offsets)
     }
 
     /// The four offsets as kept, Q24 counts (index: boundary mod 4).
@@ -264,6 +263,11 @@ impl AxisOffsets {
             self.learnt = self.learnt.saturating_add(1);
         }
     }
+}
+
+/// Offsets in Q24 counts ([`AxisOffsets::q24`]) in counts.
+pub fn counts_of(q24: [i32; 4]) -> [f64; 4] {
+    q24.map(|o| f64::from(o) / f64::from(1u32 << OFFSET_BITS))
 }
 
 /// ½·a·p in Q24 counts for a in Q16 counts/period² (|a| ≤ 2^38) and p in Q16

@@ -298,6 +298,35 @@ pub enum EdgeModel {
     Ideal,
 }
 
+/// The two edge kernels, fixed point and f64: designed as the SSLKF is, and
+/// told what to assume of the encoder's edges.
+pub trait EdgeKernel: SslkfFamily {
+    /// The same filter assuming `model` of the encoder's edges.
+    fn with_model(self, model: EdgeModel) -> Self;
+}
+
+impl<S: 'static, K: EdgeKernel + Kernel<State = EdgeState<S>>> Bank<K> {
+    /// Design the gains for `(p, axis)` and build `axes` filters assuming
+    /// `model` of the encoder's edges, all at count 0.
+    pub fn with_model(
+        p: &SslkfParams,
+        model: EdgeModel,
+        axis: &AxisConfig,
+        axes: usize,
+    ) -> Result<Self, DesignError> {
+        let kernel = K::from_design(&SslkfDesign::new(p, axis)?).with_model(model);
+        Ok(Self::of(kernel, axes))
+    }
+
+    /// One axis's edge offsets as its state holds them, whether or not the
+    /// model learns them (`None` out of range;
+    /// [`BatchEstimator::edge_offsets`](super::BatchEstimator::edge_offsets)
+    /// gives them only when it does).
+    pub fn offsets(&self, axis: usize) -> Option<&AxisOffsets> {
+        self.lanes().offsets(axis)
+    }
+}
+
 /// The boundary of the last edge into count `c` and the way it was crossed:
 /// `c` rising (+1), `c + 1` falling (−1, the count entered from above).
 #[inline(always)]
@@ -396,15 +425,16 @@ impl SslkfEdges {
         }
     }
 
-    /// The same filter assuming `model` of the encoder's edges.
-    pub fn with_model(self, model: EdgeModel) -> Self {
-        Self { model, ..self }
-    }
-
     /// A learnt offset (Q24 counts, |o| ≤ 2^26) in θ_q32: |o·m| ≤ 2^26·2^36 = 2^62.
     #[inline(always)]
     fn theta_of(&self, offset: i32) -> i32 {
         ((i64::from(offset) * self.offset_to_theta) >> (36 - (32 - OFFSET_BITS))) as i32
+    }
+}
+
+impl EdgeKernel for SslkfEdges {
+    fn with_model(self, model: EdgeModel) -> Self {
+        Self { model, ..self }
     }
 }
 
@@ -422,23 +452,6 @@ impl Bank<SslkfEdges> {
     /// Build `axes` filters of a design (all at count 0) ([`SslkfEdges::new`]).
     pub fn new(design: &SslkfDesign, axes: usize) -> Result<Self, DesignError> {
         Ok(Self::of(SslkfEdges::new(design), axes))
-    }
-
-    /// Design the gains for `(p, axis)` and build `axes` filters assuming
-    /// `model` of the encoder's edges, all at count 0.
-    pub fn with_model(
-        p: &SslkfParams,
-        model: EdgeModel,
-        axis: &AxisConfig,
-        axes: usize,
-    ) -> Result<Self, DesignError> {
-        let kernel = SslkfEdges::new(&SslkfDesign::new(p, axis)?).with_model(model);
-        Ok(Self::of(kernel, axes))
-    }
-
-    /// One axis's learnt edge offsets (`None` out of range).
-    pub fn offsets(&self, axis: usize) -> Option<&AxisOffsets> {
-        self.lanes().offsets(axis)
     }
 
     /// The f64 gain that the quantised row for `d` periods between edges implements (1 ≤ d ≤ 128).
@@ -589,9 +602,10 @@ impl SslkfEdgesF64 {
             model: EdgeModel::Learn,
         }
     }
+}
 
-    /// The same filter assuming `model` of the encoder's edges.
-    pub fn with_model(self, model: EdgeModel) -> Self {
+impl EdgeKernel for SslkfEdgesF64 {
+    fn with_model(self, model: EdgeModel) -> Self {
         Self { model, ..self }
     }
 }
@@ -616,23 +630,6 @@ impl Bank<SslkfEdgesF64> {
             .collect();
         let kernel = SslkfEdgesF64::with_gain_table(fixed.design(), gains);
         Self::of(kernel.with_model(fixed.coefficients().model), axes)
-    }
-
-    /// Design the gains for `(p, axis)` and build `axes` filters assuming
-    /// `model` of the encoder's edges, all at count 0.
-    pub fn with_model(
-        p: &SslkfParams,
-        model: EdgeModel,
-        axis: &AxisConfig,
-        axes: usize,
-    ) -> Result<Self, DesignError> {
-        let kernel = SslkfEdgesF64::from_design(&SslkfDesign::new(p, axis)?).with_model(model);
-        Ok(Self::of(kernel, axes))
-    }
-
-    /// One axis's learnt edge offsets (`None` out of range).
-    pub fn offsets(&self, axis: usize) -> Option<&AxisOffsets> {
-        self.lanes().offsets(axis)
     }
 }
 

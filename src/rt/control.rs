@@ -199,7 +199,7 @@ impl ControlPlane {
                         self.current[a].name, self.current[a].filter.text
                     );
                     // As the loop stored them last (once a second).
-                    if let Some(Some((q, n))) = self.learnt.edge_offsets().get(a) {
+                    if let Some((q, n)) = self.learnt.edge_offsets_of(a) {
                         text += &format!(
                             "; {EDGE_OFFSETS} {:+.4} {:+.4} {:+.4} {:+.4} counts from {n} differences",
                             q[0], q[1], q[2], q[3]

@@ -56,20 +56,22 @@ impl Shared {
         }
     }
 
+    /// One axis's learnt edge offsets (`None` also out of range).
+    pub(crate) fn edge_offsets_of(&self, axis: usize) -> EdgeOffsetsRead {
+        let c = self.edge_offsets.get(axis)?;
+        c.learns.load(Ordering::Relaxed).then(|| {
+            let q24 = c.q24.each_ref().map(|v| v.load(Ordering::Relaxed));
+            (
+                crate::filter::edge_offsets::counts_of(q24),
+                c.differences.load(Ordering::Relaxed),
+            )
+        })
+    }
+
     /// Every axis's learnt edge offsets (the reporter's thread: allocates).
     pub(crate) fn edge_offsets(&self) -> Vec<EdgeOffsetsRead> {
-        let scale = f64::from(1u32 << crate::filter::edge_offsets::OFFSET_BITS);
-        self.edge_offsets
-            .iter()
-            .map(|c| {
-                c.learns.load(Ordering::Relaxed).then(|| {
-                    let q = c
-                        .q24
-                        .each_ref()
-                        .map(|v| f64::from(v.load(Ordering::Relaxed)) / scale);
-                    (q, c.differences.load(Ordering::Relaxed))
-                })
-            })
+        (0..self.edge_offsets.len())
+            .map(|a| self.edge_offsets_of(a))
             .collect()
     }
 }
