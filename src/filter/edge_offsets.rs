@@ -51,13 +51,27 @@
 //! of the four stays zero (the mean offset is the encoder's zero, which
 //! nothing can observe), and since m does not depend on the estimates, the
 //! step is a contraction for any 0 < μ < 2 on any sequence of pairs:
-//! nothing to tune against the filter's poles. μ = 1/8 learns a 10° / 6°
-//! encoder's offsets to 10⁻³ count in about 700 periods at 3 rad/s on
-//! issue 39's drive (a third of a turn) and costs an ideal encoder ≤ 5 % of
-//! its noise (1/32 took a whole turn; 1/4 cost 7 % at 30 rad/s). An
-//! estimate moves by at most μ/2 of a count per difference, so the
-//! measurement it corrects moves smoothly (bumpless). Integer arithmetic only: offsets in Q24 counts,
+//! nothing to tune against the filter's poles. An estimate moves by at most
+//! μ/2 of a count per difference, so the measurement it corrects moves
+//! smoothly (bumpless). Integer arithmetic only: offsets in Q24 counts,
 //! times in Q16 periods (the edge clock's τ), i64 products bounded below.
+//!
+//! # What it costs: a chord at most every [`LEARN_PERIODS`]
+//!
+//! Every edge is remembered (its kind's last two: a few stores), but a chord
+//! costs three 64-bit divisions (its slope, the slope of the chord before
+//! it, the acceleration) and up to three differences, about 150 cycles: at
+//! an edge every period that is the whole filter's step again. So an axis
+//! learns from one chord in [`LEARN_PERIODS`] = 8 periods at most, with
+//! μ = 1/4 (a chord holding an edge of another kind; the cheap tests come
+//! first and most edges stop there). On `cargo bench --bench edges` (1024
+//! axes, nearly all with an edge every frame) that is 1.3–1.5× the step of
+//! `offsets=ideal`, against 2.9× learning from every edge with μ = 1/8.
+//! It learns a 10° / 6° encoder's offsets to 10⁻³ count within about 250
+//! periods at 0.65, 3.9 and 39 counts per period (0.5, 3 and 30 rad/s on
+//! issue 39's drive; every edge with μ = 1/8 took 100–450), and costs an
+//! ideal encoder ≤ 6 % of its noise. A frame in which every axis learns (a
+//! bank's first edges) still costs about 3× `offsets=ideal`'s.
 //!
 //! A lost or doubled count relabels every later edge by one kind: the
 //! offsets are then learnt again, at the same rate as at the start.
@@ -70,7 +84,7 @@
 pub const OFFSET_BITS: u32 = 24;
 
 /// μ = 2^−MU_SHIFT: the learning step per measured difference.
-pub const MU_SHIFT: u32 = 3;
+pub const MU_SHIFT: u32 = 2;
 
 /// The longest chord used, periods.
 pub const MAX_CHORD_PERIODS: i64 = 256;
@@ -87,10 +101,16 @@ pub const MAX_OFFSET: i32 = 1 << 26;
 /// acceleration's estimate more than the offsets are worth.
 pub const MAX_CURVATURE: i64 = 1 << (OFFSET_BITS - 4);
 
+/// The fewest periods between two chords learnt from, per axis (see
+/// [What it costs](self#what-it-costs-a-chord-at-most-every-learn_periods)):
+/// at an edge every period one edge in 8 pays a chord's divisions, and an
+/// axis with an edge every 8 periods or fewer learns from every chord.
+pub const LEARN_PERIODS: i64 = 8;
+
 /// Fractional bits of the edge times (the edge clock's τ).
 const TIME_BITS: u32 = 16;
 
-/// The last edge seen of one kind, and the chord that ended at it.
+/// An edge seen: its instant, boundary and direction.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct SeenEdge {
     /// Its instant, Q16 periods on the axis's clock (`i64::MIN`: none yet).
@@ -99,19 +119,12 @@ struct SeenEdge {
     b: i32,
     /// +1 when the count rose through it, −1 when it fell.
     dir: i8,
-    /// The slope of the chord from the edge of this kind before it, Q16
-    /// counts/period in the direction of motion (`i64::MIN`: none).
-    slope: i64,
-    /// That chord's midpoint, Q16 periods.
-    mid: i64,
 }
 
 const NO_EDGE: SeenEdge = SeenEdge {
     t: i64::MIN,
     b: 0,
     dir: 0,
-    slope: i64::MIN,
-    mid: 0,
 };
 
 /// One axis's learnt offsets and the edges they are learnt from.
@@ -120,7 +133,13 @@ pub struct AxisOffsets {
     /// The axis's clock: Q16 periods since the filter started (it only
     /// orders and subtracts edge times; wraps after 2^47 periods).
     now: i64,
-    seen: [SeenEdge; 4],
+    /// The last edge of each kind (boundary mod 4) …
+    last: [SeenEdge; 4],
+    /// … and the one of the same kind before it.
+    before: [SeenEdge; 4],
+    /// No chord is learnt from before this instant (Q16 periods):
+    /// [`LEARN_PERIODS`] after the last one.
+    next: i64,
     /// δ\[b mod 4\] in Q24 counts, summing to zero.
     offsets: [i32; 4],
     /// Differences measured so far (saturating), for the output.
@@ -137,7 +156,9 @@ impl AxisOffsets {
     /// Nothing learnt yet: the ideal encoder's offsets.
     pub const NEW: Self = Self {
         now: 0,
-        seen: [NO_EDGE; 4],
+        last: [NO_EDGE; 4],
+        before: [NO_EDGE; 4],
+        next: 0,
         offsets: [0; 4],
         learnt: 0,
     };
@@ -170,30 +191,53 @@ impl AxisOffsets {
     }
 
     /// A new edge: boundary `b`, crossed upwards (`dir` +1) or downwards
-    /// (−1), `tau_q` periods (Q16) before the sample just counted. Learns
-    /// from the chord it closes with the last edge of its kind, then
-    /// remembers it.
-    #[inline]
+    /// (−1), `tau_q` periods (Q16) before the sample just counted.
+    /// Remembers it, and learns from the chord it closes with the last edge
+    /// of its kind when that chord holds an edge of another kind and none
+    /// was learnt from in the last [`LEARN_PERIODS`].
+    #[inline(always)]
     pub fn edge(&mut self, b: i32, dir: i8, tau_q: i64) {
         let t = self.now.wrapping_sub(tau_q);
         let r = (b & 3) as usize;
-        let prev = self.seen[r];
-        self.seen[r] = SeenEdge {
-            t,
-            b,
-            dir,
-            ..NO_EDGE
-        };
-        if prev.t == i64::MIN || prev.dir != dir {
+        let (first, prev) = (self.before[r], self.last[r]);
+        self.before[r] = prev;
+        self.last[r] = SeenEdge { t, b, dir };
+        // The cheap tests first (a few compares, no division): most edges
+        // stop here, and only a chord that passes them costs the divisions.
+        if t.wrapping_sub(self.next) < 0 || prev.dir != dir {
             return;
         }
+        let inside = |e: SeenEdge| e.dir == dir && e.t > prev.t && e.t < t;
+        let [e0, e1, e2, e3] = self.last;
+        if !(inside(e0) || inside(e1) || inside(e2) || inside(e3)) {
+            return;
+        }
+        self.chord(r, first, prev, SeenEdge { t, b, dir });
+    }
+
+    /// The chord of kind `r` from `prev` to `e` (`first` the edge of that
+    /// kind before `prev`), which holds an edge of another kind: its
+    /// differences, if it passes the gates. Out of line: one edge in
+    /// [`LEARN_PERIODS`] at most comes here, and the step's loop stays small.
+    #[inline(never)]
+    fn chord(&mut self, r: usize, first: SeenEdge, prev: SeenEdge, e: SeenEdge) {
+        let SeenEdge { t, b, dir } = e;
         let span = t.wrapping_sub(prev.t);
         // Counts moved, in the direction of motion: a positive multiple of 4.
         let moved = b.wrapping_sub(prev.b).wrapping_mul(i32::from(dir));
-        if span <= 0
-            || span > MAX_CHORD_PERIODS << TIME_BITS
+        // The chord of the same kind before it, for the acceleration: also
+        // the same way (none after a start or a reversal: nothing learnt).
+        let span0 = prev.t.wrapping_sub(first.t);
+        let moved0 = prev.b.wrapping_sub(first.b).wrapping_mul(i32::from(dir));
+        if span > MAX_CHORD_PERIODS << TIME_BITS
             || moved <= 0
             || moved > MAX_CHORD_COUNTS
+            || first.t == i64::MIN
+            || first.dir != dir
+            || span0 <= 0
+            || span0 > MAX_CHORD_PERIODS << TIME_BITS
+            || moved0 <= 0
+            || moved0 > MAX_CHORD_COUNTS
         {
             return;
         }
@@ -202,20 +246,22 @@ impl AxisOffsets {
         let inv = i128::from((1i64 << 62) / span);
         // The chord's slope, Q16 counts/period: moved·2^32/span < 2^46.
         let slope = ((i128::from(moved) * inv) >> 30) as i64;
-        let mid = prev.t + span / 2;
-        self.seen[r].slope = slope;
-        self.seen[r].mid = mid;
         // The acceleration (Q16 counts/period²), from the slopes of this
-        // chord and the one before it of the same kind: the slopes of a
-        // parabola's chords are its speeds at their midpoints, and the
-        // offset cancels in each. Without the chord before (the first after
-        // a start or a reversal) the curvature is not known: nothing learnt.
-        let gap = mid - prev.mid;
-        if prev.slope == i64::MIN || gap <= 0 || gap > (2 * MAX_CHORD_PERIODS) << TIME_BITS {
+        // chord and the one before it: the slopes of a parabola's chords are
+        // its speeds at their midpoints, and the offset cancels in each. The
+        // midpoints are gap = (span0 + span)/2 apart, so a = Δslope/gap, and
+        // with the earlier slope moved0/span0 that is one division:
+        // a = (slope·span0 − moved0)/(span0·gap). The numerator is Q32
+        // counts, exact but for the slope's rounding; over 2^14 counts (a
+        // speed change no curvature correction of 1/16 count survives) the
+        // chord is not used, so << 16 stays under 2^63, and span0·gap ≤ 2^48.
+        let dspan = i128::from(slope) * i128::from(span0) - (i128::from(moved0) << 32);
+        if dspan.unsigned_abs() >= 1 << 46 {
             return;
         }
-        // |Δslope| < 2^47, << 16 < 2^63.
-        let accel = ((slope - prev.slope) << TIME_BITS) / gap;
+        let gap = (span0 + span) / 2;
+        let accel = ((dspan as i64) << TIME_BITS) / (span0 * gap);
+        self.next = t.wrapping_add(LEARN_PERIODS << TIME_BITS);
         self.learn(r, prev, span, inv, moved, accel);
     }
 
@@ -229,7 +275,7 @@ impl AxisOffsets {
             if s == r {
                 continue;
             }
-            let e = self.seen[s];
+            let e = self.last[s];
             let u = e.t.wrapping_sub(prev.t);
             let at = e.b.wrapping_sub(prev.b).wrapping_mul(i32::from(dir));
             if e.t == i64::MIN || e.dir != dir || u <= 0 || u >= span || at <= 0 || at >= moved {
@@ -373,6 +419,26 @@ mod tests {
                 err < 5e-3,
                 "v {v}, a {a}: offsets {:?}, error {err}",
                 sut.counts()
+            );
+        }
+    }
+
+    #[test]
+    fn a_chord_at_most_every_learn_periods_works() {
+        let delta = phase_10_duty_6();
+        let periods = 4000u32;
+        let most = 3 * (periods / LEARN_PERIODS as u32 + 1);
+        // An edge every period, each chord holding the three other kinds:
+        // the limit decides, and the chords it lets through are learnt from.
+        // Slower than an edge every LEARN_PERIODS (0.11 counts per period:
+        // 440 edges), the edges decide: most give two or three differences.
+        for (v, least) in [(39.1, most * 3 / 4), (7.3, most / 2), (0.11, 2 * 440)] {
+            let learnt = learn(delta, v, 0.0, periods).learnt();
+            eprintln!("{v} counts/period: {learnt} differences (at most {most})");
+            assert!(learnt <= most, "{v}: {learnt} differences, at most {most}");
+            assert!(
+                learnt >= least,
+                "{v}: {learnt} differences, at least {least}"
             );
         }
     }
