@@ -59,18 +59,21 @@
 //! # What it costs: a chord at most every [`LEARN_PERIODS`]
 //!
 //! Every edge is remembered (its kind's last two: a few stores), but a chord
-//! costs three 64-bit divisions (its slope, the slope of the chord before
-//! it, the acceleration) and up to three differences, about 150 cycles: at
-//! an edge every period that is the whole filter's step again. So an axis
-//! learns from one chord in [`LEARN_PERIODS`] = 8 periods at most, with
-//! μ = 1/4 (a chord holding an edge of another kind; the cheap tests come
+//! costs two 64-bit divisions (its slope, the acceleration) and up to three
+//! differences, about as much as the whole filter's step at an edge every
+//! period. So an axis learns from one chord in [`LEARN_PERIODS`] = 8 periods
+//! at most (a chord holding an edge of another kind; the cheap tests come
 //! first and most edges stop there). On `cargo bench --bench edges` (1024
-//! axes, nearly all with an edge every frame) that is 1.3–1.5× the step of
-//! `offsets=ideal`, against 2.9× learning from every edge with μ = 1/8.
-//! It learns a 10° / 6° encoder's offsets to 10⁻³ count within about 250
-//! periods at 0.65, 3.9 and 39 counts per period (0.5, 3 and 30 rad/s on
-//! issue 39's drive; every edge with μ = 1/8 took 100–450), and costs an
-//! ideal encoder ≤ 6 % of its noise. A frame in which every axis learns (a
+//! axes, nearly all with an edge every frame) that is about 1.4× the step of
+//! `offsets=ideal`, against 2.9× learning from every edge. With μ = 1/8 it
+//! learns a 10° / 6° encoder's offsets to 10⁻³ count within 350–500 periods
+//! at 0.65, 3.9 and 39 counts per period (0.5, 3 and 30 rad/s on issue 39's
+//! drive; from every edge it took 100–450), and costs an ideal encoder
+//! ≤ 3 % of its noise. μ = 1/4 converged in 250 periods but, on an ideal
+//! encoder at a constant 164 counts per period, learnt the 10 MHz clock's
+//! periodic pattern into offsets of 0.006 count after a re-initialisation
+//! (speed spikes of twice the steady state's error); 1/4 for the first
+//! differences only did the same. A frame in which every axis learns (a
 //! bank's first edges) still costs about 3× `offsets=ideal`'s.
 //!
 //! A lost or doubled count relabels every later edge by one kind: the
@@ -84,7 +87,7 @@
 pub const OFFSET_BITS: u32 = 24;
 
 /// μ = 2^−MU_SHIFT: the learning step per measured difference.
-pub const MU_SHIFT: u32 = 2;
+pub const MU_SHIFT: u32 = 3;
 
 /// The longest chord used, periods.
 pub const MAX_CHORD_PERIODS: i64 = 256;
