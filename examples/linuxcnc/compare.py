@@ -115,6 +115,7 @@ def servo_figures(rows, axes=RT_AXES, channels=RT_CHANNELS):
         "step_ns_max": max(step),
         "late_ns_p50": quantile(late, 0.5),
         "late_ns_p99": quantile(late, 0.99),
+        "late_ns_max": max(late),
         "lost": int(rows[-1][axes + 2] - rows[0][axes + 2]),
         "skipped": int(rows[-1][axes + 3] - rows[0][axes + 3]),
         "update_time_p50": quantile(ee_time, 0.5),
