@@ -13,9 +13,8 @@
 #      load of issue 36's goals): RMS velocity error against the commanded
 #      speed, as a ratio to LinuxCNC's `encoder`, on the six profiles (sine,
 #      ramp, constant at 100 and 1000 ppr), one filter spec each: `sslkf`
-#      <= 0.9 on every profile, `sslkf:edges` <= 0.5 on every profile but the
-#      100 ppr ramp (measured 0.56-0.62 there, docs/linuxcnc.md says why;
-#      checked <= 0.9), `valid` on >= 99.9 % of the ticks after the first 2 s.
+#      <= 0.9 and `sslkf:edges` <= 0.5 on every profile, `valid` on >= 99.9 %
+#      of the ticks after the first 2 s.
 #
 #   sudo linuxcnc/hal/test-rt.sh [--static] [LIBDIR]     (default: target/release)
 set -euo pipefail
@@ -131,7 +130,7 @@ if s["lost"] > 0.02 * s["samples"]:
 bad = []
 for q in r["ratios"]:
     edges = "edges" in q["estimator"]
-    bound = 0.9 if not edges or (q["profile"] == "ramp" and q["ppr"] == 100) else 0.5
+    bound = 0.5 if edges else 0.9
     ok = q["ratio"] <= bound
     print(f"test-rt: under load: {q['profile']} {q['ppr']} ppr {q['estimator']}: RMS {q['rms']:.4f} "
           f"/ LinuxCNC {q['lcnc_rms']:.4f} = {q['ratio']:.2f} (<= {bound}: {'ok' if ok else 'NO'})")
@@ -140,6 +139,16 @@ if len(r["ratios"]) != 12:
     bad.append(f"{len(r['ratios'])} ratios, expected 12")
 if s["valid_pct_min"] < 99.9:
     bad.append("valid")
+# A servo tick over two periods late is rtapi_app stalled, and when the fast
+# thread stalls with it, so does its simulated encoder: the shaft stops for
+# those milliseconds while the commanded speed, the reference, does not. A filter
+# with memory then shows that stop for tens of milliseconds after it
+# (docs/linuxcnc.md). Such a session that misses a bound measured the
+# stall, not the filter: it is run again, as an overloaded one is; a session
+# that misses a bound without a stall fails at once.
+if bad and s["late_ns_max"] > 2 * 1_000_000:
+    print(f"test-rt: under load: the servo thread woke {s['late_ns_max'] / 1e6:.1f} ms late once: rtapi_app stalled")
+    sys.exit(3)
 sys.exit(1 if bad else 0)
 PY
 }
@@ -147,7 +156,7 @@ for attempt in 1 2 3; do
     rc=0; compare_under_load || rc=$?
     [ "$rc" = 0 ] && break
     [ "$rc" = 3 ] || fail "compare-rt.hal under load: a goal above does not hold"
-    [ "$attempt" = 3 ] && fail "compare-rt.hal under load: three sessions lost over 2 % of their ticks"
+    [ "$attempt" = 3 ] && fail "compare-rt.hal under load: three sessions lost over 2 % of their ticks or stalled"
 done
 echo "test-rt: compare-rt.hal under load: ok"
 echo "test-rt: ok"
