@@ -327,6 +327,39 @@ fn evaluate_sslkf_edges_meets_the_low_speed_goals_works() {
     assert!(m[1].1 <= m[0].1, "ramp error {m:?}");
 }
 
+/// Issue 39's goal for the ideal encoder: issue 13's figures within 10 %.
+/// Issue 13 measured `sslkf:edges` (then assuming ideal edges) on Bellini's
+/// drive at exactly 1.1 and 0.1 counts per period (one count per period is
+/// 48.828125 r/min): 1 624× and 11 820× less speed noise than `sslkf`. The
+/// learning default must keep them. At an edge every 10 periods the figure
+/// depends on how the edges fall on the edge clock, so the speeds are the
+/// exact fractions, written out (1.1 and 0.1 are not exact in binary).
+#[test]
+fn evaluate_ideal_encoder_keeps_issue_13s_gains_works() {
+    for (rpm, samples, issue_13) in [
+        ("53.7109375", "40000", 1624.0),
+        ("4.8828125", "20000", 11820.0),
+    ] {
+        let m = evaluate_metrics(
+            &[
+                "--profile",
+                "constant",
+                "--speed-rpm",
+                rpm,
+                "--samples",
+                samples,
+            ],
+            "sslkf,sslkf:edges",
+        );
+        let gain = m[0].1 / m[1].1;
+        eprintln!("{rpm} r/min: gain of edges {gain:.0}× (issue 13: {issue_13}×)");
+        assert!(
+            gain >= 0.9 * issue_13,
+            "{rpm} r/min: {gain}× < 0.9 × {issue_13}×"
+        );
+    }
+}
+
 #[test]
 fn evaluate_negative_edge_clock_fails() {
     let out = Command::new(bin())

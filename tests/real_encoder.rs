@@ -183,46 +183,6 @@ fn evaluate_learnt_offsets_converge_within_one_revolution_works() {
     assert!(late <= 2.0 * last, "{late} vs {last}");
 }
 
-/// Issue 39's goal for the ideal encoder: issue 13's figures within 10 %.
-/// Issue 13 measured `sslkf:edges` (then assuming ideal edges) on Bellini's
-/// drive (8192 counts/rev, T = 150 µs, 10 MHz edge clock) at exactly 1.1
-/// and 0.1 counts per period (one count per period is 48.828125 r/min):
-/// 1 624× and 11 820× less speed noise than `sslkf`. The learning default
-/// must keep them. At an edge every 10 periods the figure depends on how the
-/// edges fall on the edge clock, so the speeds are the exact fractions.
-#[test]
-fn evaluate_ideal_encoder_keeps_issue_13s_gains_works() {
-    for (rpm, samples, issue_13) in [
-        ("53.7109375", "40000", 1624.0),
-        ("4.8828125", "20000", 11820.0),
-    ] {
-        let stdout = run_ok(
-            "evaluate",
-            &[
-                "--profile",
-                "constant",
-                "--speed-rpm",
-                rpm,
-                "--samples",
-                samples,
-                "--edge-clock-mhz",
-                "10",
-                "--filters",
-                "sslkf,sslkf:edges",
-                "--json",
-            ],
-        );
-        let v: serde_json::Value = serde_json::from_slice(&stdout).unwrap();
-        let rms = |i: usize| v["filters"][i]["velocity_rms_error"].as_f64().unwrap();
-        let gain = rms(0) / rms(1);
-        eprintln!("{rpm} r/min: gain of edges {gain:.0}× (issue 13: {issue_13}×)");
-        assert!(
-            gain >= 0.9 * issue_13,
-            "{rpm} r/min: {gain}× < 0.9 × {issue_13}×"
-        );
-    }
-}
-
 #[test]
 fn evaluate_ideal_flags_are_the_default_encoder_works() {
     let zero = [
